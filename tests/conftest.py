@@ -1,0 +1,42 @@
+"""Shared fixtures. Real KITTI frames come from ``LASERNET_KITTI_DIR`` (set by .ci/run to
+``../shared/data/kitti``); tests that need them skip with the reason when it is not set."""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+
+def _kitti_dir() -> Path | None:
+    value = os.environ.get("LASERNET_KITTI_DIR")
+    if not value:
+        return None
+    return Path(value)
+
+
+@pytest.fixture(scope="session")
+def kitti_dir() -> Path:
+    """The KITTI object layout root (``training/velodyne``, ``training/label_2``, ``training/calib``)."""
+    root = _kitti_dir()
+    if root is None:
+        pytest.skip("LASERNET_KITTI_DIR is not set: point it at a KITTI layout (e.g. ../shared/data/kitti)")
+    if not (root / "training" / "velodyne").is_dir():
+        pytest.skip(f"LASERNET_KITTI_DIR={root} has no training/velodyne folder")
+    return root
+
+
+@pytest.fixture(scope="session")
+def kitti_bins(kitti_dir: Path) -> list[Path]:
+    """The real KITTI velodyne sweeps, sorted by frame id."""
+    paths = sorted((kitti_dir / "training" / "velodyne").glob("*.bin"))
+    if not paths:
+        pytest.skip(f"no .bin sweeps under {kitti_dir}/training/velodyne")
+    return paths
+
+
+@pytest.fixture
+def rng() -> np.random.Generator:
+    return np.random.default_rng(20190615)
