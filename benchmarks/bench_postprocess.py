@@ -1,0 +1,293 @@
+"""Post-processing of one frame: mean shift + fusion + adaptive NMS (``service.postprocess``).
+
+The frame: 64 × 2048 output planes (``--width 512`` for the front-90° image) with 20,000 foreground
+pixels on 30 objects, each a block of pixels as in a range image, in the KITTI training labels'
+class mix (80.6 % vehicles, 11.6 % pedestrians, 4.0 % cyclists of the three classes → 24 vehicles,
+4 pedestrians, 2 bikes) with KITTI-like sizes,
+spread over x 5–70 m, y ±35 m. Vehicles have K = 3 components (the truth, a box shifted 1 m along
+the heading, a box turned 90°; α ≈ 0.6 / 0.3 / 0.1), the other classes K = 1. Every pixel's box is
+its object's box plus noise (centre σ 0.25 m for vehicles, 0.1 m otherwise; size 0.1 m; heading
+0.05 rad) with σ ∈ [0.2, 0.6] m; padding planes hold garbage. So mean shift sees ≈ 56,000 centres.
+
+Reported (median of ``--repeats`` runs, pinned to one core): the whole ``postprocess`` call (hard
+and soft NMS), its parts on the same data as the pipeline gives them (one grouped mean shift over
+every class and component, one fusion, NMS per class; the rest of the call is gathering the
+foreground pixels out of the planes), and side by side the slow references: exact mean shift
+(``exact_mean_shift``, per point to convergence, O(N²)) on the pedestrian and bike centres, and the
+shapely NMS on all candidates.
+
+Usage: ``python benchmarks/bench_postprocess.py [--repeats 21] [--width 2048] [--quick]``.
+"""
+
+from __future__ import annotations
+
+import os
+
+for _var in ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "OPENBLAS_NUM_THREADS"):
+    os.environ[_var] = "1"
+
+import argparse  # noqa: E402
+import datetime  # noqa: E402
+import platform  # noqa: E402
+import statistics  # noqa: E402
+import sys  # noqa: E402
+import time  # noqa: E402
+from collections.abc import Callable  # noqa: E402
+from dataclasses import dataclass  # noqa: E402
+from pathlib import Path  # noqa: E402
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+import numpy as np  # noqa: E402
+
+from service.boxes import box_corners  # noqa: E402
+from service.meanshift import cluster_means, fuse_clusters_planes, mean_shift_clusters  # noqa: E402
+from service.nms import adaptive_nms  # noqa: E402
+from service.postprocess import NmsMode, PostprocessConfig, postprocess  # noqa: E402
+from service.reference.postprocess import adaptive_nms_shapely_reference, exact_mean_shift  # noqa: E402
+
+H = 64
+C, K = 3, 3
+# Per class: objects of the 30, (length, width) mean and spread in metres, relative point count.
+_CLASSES = (
+    (24, (4.2, 1.7), (0.4, 0.1), 1.0),
+    (4, (0.84, 0.66), (0.1, 0.05), 0.25),
+    (2, (1.76, 0.6), (0.15, 0.05), 0.35),
+)
+
+
+@dataclass(frozen=True)
+class Frame:
+    class_probs: np.ndarray
+    corners: np.ndarray
+    log_sigma: np.ndarray
+    mixture_weights: np.ndarray
+    valid: np.ndarray
+
+
+def make_frame(rng: np.random.Generator, width: int, foreground: int) -> Frame:
+    pixels = H * width
+    probs = np.empty((C + 1, pixels), dtype=np.float32)
+    probs[0], probs[1:] = 0.94, 0.02
+    corners = rng.uniform(-100.0, 100.0, (C, K, 8, pixels)).astype(np.float32)
+    log_sigma = rng.uniform(-3.0, 1.0, (C, K, pixels)).astype(np.float32)
+    weights = rng.dirichlet(np.ones(K), (C, pixels)).transpose(0, 2, 1).astype(np.float32)
+    valid = rng.uniform(size=pixels) < 0.6
+
+    objects = [(c, spec) for c, spec in enumerate(_CLASSES) for _ in range(spec[0])]
+    rng.shuffle(objects)
+    share = np.array([spec[3] for _, spec in objects]) * rng.uniform(0.3, 1.7, len(objects))
+    counts = np.floor(share / share.sum() * foreground).astype(int)
+    counts[0] += foreground - counts.sum()
+    # As in a real range image, an object's pixels form a block: a span of columns (its azimuth
+    # extent; the spans tile 90 % of the width in proportion to the point counts) times the rows
+    # it needs, at a random height.
+    spans = np.maximum(1, np.floor(counts / foreground * 0.9 * width)).astype(int)
+    first_column = np.concatenate([[0], np.cumsum(spans)[:-1]]) + rng.integers(0, max(1, width // 20))
+    centres: list[np.ndarray] = []
+    for (c, (_, size_mean, size_std, _)), n, span, col in zip(
+        objects, counts, spans, first_column, strict=True
+    ):
+        while True:
+            centre = np.array([rng.uniform(5.0, 70.0), rng.uniform(-35.0, 35.0)])
+            if all(np.linalg.norm(centre - other) > 6.0 for other in centres):
+                break
+        centres.append(centre)
+        rows = -(-n // span)
+        if rows > H:
+            raise ValueError(f"{foreground} points do not fit a {H}×{width} image as blocks")
+        top = int(rng.integers(0, H - rows + 1))
+        block = (np.arange(top, top + rows)[:, None] * width + np.arange(col, col + span)[None, :]).reshape(
+            -1
+        )
+        pix = block[:n]
+        valid[pix] = True
+        size = np.asarray(size_mean) + rng.normal(0.0, 1.0, 2) * np.asarray(size_std)
+        heading = rng.uniform(-np.pi, np.pi)
+        probs[:, pix] = 0.05
+        probs[1 + c, pix] = 0.8
+        noise = 0.25 if c == 0 else 0.1
+        direction = np.array([np.cos(heading), np.sin(heading)])
+        hypotheses = [
+            (centre, heading, 0.6),
+            (centre + direction, heading, 0.3),
+            (centre, heading + 1.57, 0.1),
+        ]
+        for k, (mu, phi, alpha) in enumerate(hypotheses if c == 0 else hypotheses[:1]):
+            box = box_corners(
+                mu + rng.normal(0.0, noise, (n, 2)),
+                size + rng.normal(0.0, 0.1, (n, 2)),
+                phi + rng.normal(0.0, 0.05, n),
+            )
+            corners[c, k][:, pix] = box.reshape(n, 8).T
+            log_sigma[c, k, pix] = np.log(rng.uniform(0.2, 0.6, n))
+            weights[c, k, pix] = alpha if c == 0 else 1.0
+    return Frame(
+        class_probs=probs.reshape(C + 1, H, width),
+        corners=corners.reshape(C, K, 8, H, width),
+        log_sigma=log_sigma.reshape(C, K, H, width),
+        mixture_weights=weights.reshape(C, K, H, width),
+        valid=valid.reshape(H, width),
+    )
+
+
+@dataclass(frozen=True)
+class Extracted:
+    """The pipeline's inputs to mean shift and fusion: every (class, component) stage's foreground
+    pixels, stage after stage, as ``postprocess`` gathers them."""
+
+    planes: np.ndarray  # float64[8, N], the boxes' flat corner vectors as rows
+    centers: np.ndarray  # float64[N, 2]
+    sigma: np.ndarray  # float64[N]
+    alpha: np.ndarray  # float64[N]
+    stage: np.ndarray  # int64[N]
+    stage_class: np.ndarray  # int64[S]
+
+
+def extract(frame: Frame, config: PostprocessConfig) -> Extracted:
+    pixels = frame.valid.size
+    planes, sigma, alpha, stage, stage_class = [], [], [], [], []
+    for c in range(C):
+        mask = frame.valid.reshape(-1) & (frame.class_probs[1 + c].reshape(-1) > config.threshold)
+        fg = np.flatnonzero(mask)
+        for k in range(config.components_per_class[c] if fg.size else 0):
+            planes.append(np.take(frame.corners[c, k].reshape(8, pixels), fg, axis=1).astype(np.float64))
+            sigma.append(np.exp(frame.log_sigma[c, k].reshape(-1)[fg].astype(np.float64)))
+            alpha.append(frame.mixture_weights[c, k].reshape(-1)[fg].astype(np.float64))
+            stage.append(np.full(fg.size, len(stage_class)))
+            stage_class.append(c)
+    joined = np.concatenate(planes, axis=1)
+    centers = np.stack([joined[0::2].mean(axis=0), joined[1::2].mean(axis=0)], axis=1)
+    return Extracted(
+        joined,
+        centers,
+        np.concatenate(sigma),
+        np.concatenate(alpha),
+        np.concatenate(stage),
+        np.array(stage_class),
+    )
+
+
+def _median_ms(fn: Callable[[], object], repeats: int) -> float:
+    times = []
+    for _ in range(repeats):
+        start = time.perf_counter()
+        fn()
+        times.append(time.perf_counter() - start)
+    return 1e3 * statistics.median(times)
+
+
+def _pin_to_one_core() -> str:
+    if not hasattr(os, "sched_setaffinity"):
+        return "not pinned (no sched_setaffinity)"
+    cpu = min(os.sched_getaffinity(0))
+    os.sched_setaffinity(0, {cpu})
+    return f"pinned to cpu {cpu}"
+
+
+def _cpu_name() -> str:
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.processor() or platform.machine()
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--repeats", type=int, default=21, help="timed runs per row (median reported)")
+    parser.add_argument("--width", type=int, default=2048, help="output plane width (2048 or 512)")
+    parser.add_argument("--points", type=int, default=20_000, help="foreground pixels")
+    parser.add_argument("--quick", action="store_true", help="3 repeats, 4,000 points (smoke test)")
+    args = parser.parse_args(argv)
+    if args.quick:
+        args.repeats, args.points = 3, 4000
+    pinned = _pin_to_one_core()
+    rng = np.random.default_rng(2019)
+    frame = make_frame(rng, args.width, args.points)
+    hard = PostprocessConfig(nms=NmsMode.ADAPTIVE_HARD)
+    soft = PostprocessConfig(nms=NmsMode.ADAPTIVE_SOFT)
+
+    def run(config: PostprocessConfig) -> object:
+        return postprocess(
+            frame.class_probs, frame.corners, frame.log_sigma, frame.mixture_weights, frame.valid, config
+        )
+
+    # The parts, on the inputs the pipeline gives them: one grouped mean shift over every class and
+    # component, one fusion, then NMS per class over that class's fused clusters.
+    data = extract(frame, hard)
+    labels = mean_shift_clusters(data.centers, groups=data.stage)
+    m = int(labels.max()) + 1
+    fused, fused_sigma = fuse_clusters_planes(labels, data.planes, data.sigma, m)
+    cluster_alpha = cluster_means(labels, data.alpha, m)
+    cluster_stage = np.empty(m, dtype=np.int64)
+    cluster_stage[labels] = data.stage
+    cluster_class = data.stage_class[cluster_stage]
+    per_class = [
+        (fused[cluster_class == c], fused_sigma[cluster_class == c], cluster_alpha[cluster_class == c], w)
+        for c, w in enumerate(hard.mean_widths)
+    ]
+
+    def all_nms(soft_nms: bool) -> None:
+        for boxes, sigma, alpha, width in per_class:
+            adaptive_nms(boxes, sigma, alpha, mean_width=width, soft=soft_nms)
+
+    def all_shapely_nms() -> None:
+        for boxes, sigma, alpha, width in per_class:
+            adaptive_nms_shapely_reference(boxes, sigma, alpha, mean_width=width, soft=False)
+
+    rows = [
+        (
+            "postprocess, adaptive hard NMS",
+            _median_ms(lambda: run(hard), args.repeats),
+            f"{len(run(hard))} detections",
+        ),
+        (
+            "postprocess, adaptive soft NMS",
+            _median_ms(lambda: run(soft), args.repeats),
+            f"{len(run(soft))} detections",
+        ),
+        (
+            "part: mean shift, all classes × components in one grouped call",
+            _median_ms(lambda: mean_shift_clusters(data.centers, groups=data.stage), args.repeats),
+            f"{len(labels)} centres → {m} clusters",
+        ),
+        (
+            "part: fusion",
+            _median_ms(lambda: fuse_clusters_planes(labels, data.planes, data.sigma, m), args.repeats),
+            "",
+        ),
+        ("part: adaptive NMS, hard", _median_ms(lambda: all_nms(False), args.repeats), f"{m} candidates"),
+        ("part: adaptive NMS, soft", _median_ms(lambda: all_nms(True), args.repeats), f"{m} candidates"),
+    ]
+    nms_ms = rows[4][1]
+    shapely_ms = _median_ms(all_shapely_nms, max(1, min(args.repeats, 3)))
+    rows.append(("shapely adaptive NMS, hard (reference)", shapely_ms, f"{shapely_ms / nms_ms:.0f}× ours"))
+
+    small = data.centers[data.stage_class[data.stage] > 0]
+    ours_small = _median_ms(lambda: mean_shift_clusters(small), args.repeats)
+    exact_small = _median_ms(lambda: exact_mean_shift(small, 2 * hard.bin_size**2), 1)
+    rows.append(("mean shift, pedestrian + bike centres", ours_small, f"{len(small)} centres"))
+    rows.append(
+        ("exact mean shift, same centres (reference)", exact_small, f"{exact_small / ours_small:.0f}× ours")
+    )
+
+    print(
+        f"# post-processing of one frame — {platform.node()}, {_cpu_name()}, "
+        f"{datetime.datetime.now().astimezone():%Y-%m-%d %H:%M %Z}"
+    )
+    print(
+        f"numpy {np.__version__}, {pinned}, {H}×{args.width} planes, {args.points} foreground pixels "
+        f"on 30 objects, median of {args.repeats} runs (references: 1–3)\n"
+    )
+    print("| step | median ms | notes |")
+    print("|---|---|---|")
+    for name, ms, note in rows:
+        print(f"| {name} | {ms:.2f} | {note} |")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,340 @@
+"""One image's network outputs → detections: threshold, mean shift, fusion, score, NMS (paper §3.4–3.6).
+
+Inputs follow the ONNX contract of DESIGN.md with the batch dimension removed, for C classes, K
+mixture planes and an H × W range image:
+
+- ``class_probs`` float[C+1, H, W]: channel 0 is background, channel 1+c is class c;
+- ``corners`` float[C, K, 8, H, W]: each pixel's box for class c and component k, absolute BEV corners
+  in the LiDAR frame (metres), flat ``[b1x, b1y, …, b4x, b4y]`` in the order of ``service.boxes``;
+- ``log_sigma`` float[C, K, H, W]: log of the corner standard deviation σ (metres);
+- ``mixture_weights`` float[C, K, H, W]: α, probabilities over the K planes;
+- ``valid`` bool[H, W]: the range image's mask (pixels that hold a LiDAR point).
+
+Steps, per class c:
+
+1. foreground = ``valid`` and p_c > threshold (strictly; NaN probabilities are never foreground);
+2. for each real component k < K_c (planes beyond K_c are never read): σ = exp(log σ) clamped to
+   [min_sigma, max_sigma]; the foreground pixels' k-th box centres are clustered by
+   :func:`service.meanshift.mean_shift_clusters` (or each pixel is its own cluster when
+   ``mean_shift=False``, the paper's ablation); each cluster becomes one candidate: the
+   product-of-Gaussians fusion of its boxes (b̂, σ̂), the mean class probability and mean α of its
+   members, the likelihood score α/(2σ̂);
+3. NMS over all of the class's candidates, every component together: adaptive hard or soft with the
+   class's mean width, or fixed-threshold (ranked by the same likelihood score, so that the ablation
+   changes the threshold alone).
+
+The detections of all classes are then sorted by score, descending (ties keep class order, then the
+NMS order). Non-finite network outputs at foreground pixels raise ValueError.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from service.meanshift import cluster_means, cluster_sizes, fuse_clusters_planes, mean_shift_clusters
+from service.nms import NmsMode, adaptive_nms, likelihood_score, nms
+
+__all__ = ["NmsMode", "PostprocessConfig", "RawDetections", "postprocess"]
+
+
+@dataclass(frozen=True)
+class PostprocessConfig:
+    """How network outputs become detections.
+
+    class_names: the C object classes, in the order of the network's class planes.
+    components_per_class: K_c, how many of the K mixture planes are real for class c (the rest are
+        padding and are ignored whatever they hold).
+    mean_widths: w per class in metres, the width of adaptive NMS's worst case. The defaults are the
+        mean ``w`` of the KITTI training labels (``shared/data/kitti_train_labels_lidar.csv``, every
+        non-DontCare label of 7,474 frames) with Car/Van/Truck → vehicle (32,731 boxes: 1.685 m),
+        Pedestrian/Person_sitting → pedestrian (4,708: 0.657 m), Cyclist → bike (1,626: 0.597 m).
+    probability_threshold: a pixel is foreground for class c when p_c exceeds this. ``None`` means
+        1/(C+1), the paper's 1/C with its C counting the background class: the probability a pixel
+        would have with no preference among the C+1 outcomes.
+    bin_size, iterations: mean shift's Δ (metres) and number of iterations (paper: 0.5 m, 3).
+    mean_shift: False makes every foreground pixel its own cluster (the paper's "no mean shift").
+    nms: adaptive hard, adaptive soft (the best row of the paper's ablation study) or fixed-threshold NMS.
+    fixed_iou_threshold: the threshold of ``NmsMode.FIXED`` (the paper's baseline: 0.1).
+    min_sigma, max_sigma: σ = exp(log σ) is clamped to this range (metres), so that an underflow to
+        0 or an overflow to inf cannot make 1/σ² infinite or zero for every member of a cluster.
+    """
+
+    class_names: tuple[str, ...] = ("vehicle", "pedestrian", "bike")
+    components_per_class: tuple[int, ...] = (3, 1, 1)
+    mean_widths: tuple[float, ...] = (1.685, 0.657, 0.597)
+    probability_threshold: float | None = None
+    bin_size: float = 0.5
+    iterations: int = 3
+    mean_shift: bool = True
+    nms: NmsMode = NmsMode.ADAPTIVE_SOFT
+    fixed_iou_threshold: float = 0.1
+    min_sigma: float = 1e-3
+    max_sigma: float = 1e3
+
+    def __post_init__(self) -> None:
+        c = len(self.class_names)
+        if c == 0:
+            raise ValueError("class_names must name at least one class")
+        if len(self.components_per_class) != c or len(self.mean_widths) != c:
+            raise ValueError(
+                f"components_per_class ({len(self.components_per_class)}) and mean_widths "
+                f"({len(self.mean_widths)}) must have one entry per class ({c})"
+            )
+        if any(int(k) != k or k < 1 for k in self.components_per_class):
+            raise ValueError(
+                f"components_per_class must be positive integers, got {self.components_per_class}"
+            )
+        if not all(math.isfinite(w) and w > 0 for w in self.mean_widths):
+            raise ValueError(f"mean_widths must be positive metres, got {self.mean_widths}")
+        if self.probability_threshold is not None and not 0.0 <= self.probability_threshold < 1.0:
+            raise ValueError(f"probability_threshold must lie in [0, 1), got {self.probability_threshold}")
+        if not (math.isfinite(self.bin_size) and self.bin_size > 0):
+            raise ValueError(f"bin_size must be positive metres, got {self.bin_size}")
+        if int(self.iterations) != self.iterations or self.iterations < 0:
+            raise ValueError(f"iterations must be a non-negative integer, got {self.iterations}")
+        if not isinstance(self.nms, NmsMode):
+            raise ValueError(f"nms must be an NmsMode, got {self.nms!r}")
+        if not 0.0 <= self.fixed_iou_threshold <= 1.0:
+            raise ValueError(f"fixed_iou_threshold must lie in [0, 1], got {self.fixed_iou_threshold}")
+        if not (0 < self.min_sigma <= self.max_sigma and math.isfinite(self.max_sigma)):
+            raise ValueError(f"need 0 < min_sigma <= max_sigma < inf, got {self.min_sigma}, {self.max_sigma}")
+
+    @property
+    def threshold(self) -> float:
+        """The foreground threshold in effect: ``probability_threshold`` or 1/(C+1)."""
+        if self.probability_threshold is not None:
+            return self.probability_threshold
+        return 1.0 / (len(self.class_names) + 1)
+
+
+@dataclass(frozen=True)
+class RawDetections:
+    """Detections of one image before they are mapped back to points, sorted by score, descending.
+
+    label: int64[M], class index into ``PostprocessConfig.class_names``.
+    probability: float64[M], mean class probability p_c of the cluster's pixels.
+    alpha: float64[M], mean mixture weight α_k of the cluster's pixels.
+    sigma: float64[M], the fused corner standard deviation σ̂ in metres, after NMS (soft NMS raises it).
+    score: float64[M], the likelihood α/(2σ) with that σ, in 1/m.
+    corners: float64[M, 4, 2], the fused BEV corners (metres, LiDAR frame, ``service.boxes`` order).
+    component: int64[M], the mixture component k the detection came from.
+    num_points: int64[M], the number of pixels in the cluster.
+    member_indptr: int64[M+1], member_pixels: int64[sum(num_points)]: the cluster's pixels as flat
+        indices into H·W (row-major); detection i's are
+        ``member_pixels[member_indptr[i]:member_indptr[i+1]]``, in ascending order.
+    """
+
+    label: np.ndarray
+    probability: np.ndarray
+    alpha: np.ndarray
+    sigma: np.ndarray
+    score: np.ndarray
+    corners: np.ndarray
+    component: np.ndarray
+    num_points: np.ndarray
+    member_indptr: np.ndarray
+    member_pixels: np.ndarray
+
+    def __len__(self) -> int:
+        return int(self.label.shape[0])
+
+    def members(self, i: int) -> np.ndarray:
+        """int64[num_points[i]], the flat pixel indices of detection i."""
+        return self.member_pixels[self.member_indptr[i] : self.member_indptr[i + 1]]
+
+    @staticmethod
+    def empty() -> RawDetections:
+        """No detections: every array of length 0 (``member_indptr`` is ``[0]``)."""
+        floats = np.zeros(0)
+        ints = np.zeros(0, dtype=np.int64)
+        return RawDetections(
+            label=ints,
+            probability=floats,
+            alpha=floats,
+            sigma=floats,
+            score=floats,
+            corners=np.zeros((0, 4, 2)),
+            component=ints,
+            num_points=ints,
+            member_indptr=np.zeros(1, dtype=np.int64),
+            member_pixels=ints,
+        )
+
+
+def _check_shapes(
+    class_probs: np.ndarray,
+    corners: np.ndarray,
+    log_sigma: np.ndarray,
+    mixture_weights: np.ndarray,
+    valid: np.ndarray,
+    config: PostprocessConfig,
+) -> tuple[int, int, int]:
+    c = len(config.class_names)
+    if valid.ndim != 2:
+        raise ValueError(f"valid must have shape [H, W], got {valid.shape}")
+    h, w = valid.shape
+    if class_probs.shape != (c + 1, h, w):
+        raise ValueError(f"class_probs must have shape {(c + 1, h, w)} (C+1, H, W), got {class_probs.shape}")
+    if corners.ndim != 5 or corners.shape[0] != c or corners.shape[2:] != (8, h, w):
+        raise ValueError(f"corners must have shape ({c}, K, 8, {h}, {w}), got {corners.shape}")
+    k = corners.shape[1]
+    if k < max(config.components_per_class):
+        raise ValueError(
+            f"corners has K={k} planes, fewer than components_per_class {config.components_per_class}"
+        )
+    for array, name in ((log_sigma, "log_sigma"), (mixture_weights, "mixture_weights")):
+        if array.shape != (c, k, h, w):
+            raise ValueError(f"{name} must have shape {(c, k, h, w)}, got {array.shape}")
+    return h, w, k
+
+
+def postprocess(
+    class_probs: np.ndarray,
+    corners: np.ndarray,
+    log_sigma: np.ndarray,
+    mixture_weights: np.ndarray,
+    valid: np.ndarray,
+    config: PostprocessConfig | None = None,
+) -> RawDetections:
+    """Detections of one image from its network outputs (module docstring for shapes and steps).
+
+    Args:
+        class_probs: float[C+1, H, W]; corners: float[C, K, 8, H, W] metres; log_sigma: float[C, K, H, W];
+        mixture_weights: float[C, K, H, W]; valid: bool[H, W].
+        config: :class:`PostprocessConfig`; ``None`` means the defaults.
+
+    Returns:
+        :class:`RawDetections`, sorted by score descending; empty (with the right shapes) when no
+        pixel is foreground.
+
+    Raises:
+        ValueError: when the shapes disagree with each other or with the config, or a foreground
+            pixel's outputs are not finite.
+    """
+    config = PostprocessConfig() if config is None else config
+    class_probs = np.asarray(class_probs)
+    corners = np.asarray(corners)
+    log_sigma = np.asarray(log_sigma)
+    mixture_weights = np.asarray(mixture_weights)
+    valid = np.asarray(valid, dtype=bool)
+    h, w, _ = _check_shapes(class_probs, corners, log_sigma, mixture_weights, valid, config)
+    pixels = h * w
+    valid_flat = valid.reshape(pixels)
+    threshold = config.threshold
+
+    # Gather every (class, component) stage's foreground pixels into one flat set of boxes, so that
+    # mean shift and fusion run once per image (stages as groups) instead of once per stage.
+    stages: list[tuple[int, int, np.ndarray]] = []
+    object_probs = class_probs[1:].reshape(len(config.class_names), pixels)
+    for c in range(len(config.class_names)):
+        foreground = np.flatnonzero(valid_flat & (object_probs[c] > threshold))
+        if foreground.size:
+            stages.extend((c, k, foreground) for k in range(config.components_per_class[c]))
+    total = sum(fg.size for _, _, fg in stages)
+    if total == 0:
+        return RawDetections.empty()
+
+    # Boxes as coordinate planes [8, n] (the network's layout): the row-wise work is contiguous.
+    # Kept in the network's float (float32 from ONNX): half the memory traffic, and every sum
+    # over them below accumulates in float64.
+    planes = np.empty((8, total), dtype=corners.dtype if corners.dtype == np.float32 else np.float64)
+    log_s = np.empty(total)
+    alpha = np.empty(total)
+    pixel = np.empty(total, dtype=np.int64)
+    stage_of_point = np.empty(total, dtype=np.int64)
+    start = 0
+    for index, (c, k, foreground) in enumerate(stages):
+        end = start + foreground.size
+        planes[:, start:end] = np.take(corners[c, k].reshape(8, pixels), foreground, axis=1)
+        log_s[start:end] = log_sigma[c, k].reshape(pixels)[foreground]
+        alpha[start:end] = mixture_weights[c, k].reshape(pixels)[foreground]
+        pixel[start:end] = foreground
+        stage_of_point[start:end] = index
+        start = end
+    sigma = np.exp(np.clip(log_s, math.log(config.min_sigma), math.log(config.max_sigma)))
+
+    if config.mean_shift:
+        # Box centre = mean of the four corners (service.boxes.box_centers), in float64. Built as
+        # [2, n] rows and passed transposed, so that mean shift reads x and y contiguously.
+        xy = np.empty((2, total))
+        for axis in (0, 1):
+            np.add(planes[axis], planes[axis + 2], out=xy[axis], dtype=np.float64)
+            xy[axis] += planes[axis + 4]
+            xy[axis] += planes[axis + 6]
+            xy[axis] *= 0.25
+        labels = mean_shift_clusters(
+            xy.T, bin_size=config.bin_size, iterations=config.iterations, groups=stage_of_point
+        )
+    else:
+        if not np.all(np.isfinite(planes)):
+            raise ValueError("corners must be finite at foreground pixels")
+        labels = np.arange(total, dtype=np.int64)
+    m = int(labels.max()) + 1
+    fused, fused_sigma = fuse_clusters_planes(labels, planes, sigma, m)
+    size = cluster_sizes(labels, m)
+    cluster_alpha = cluster_means(labels, alpha, m)
+    cluster_stage = np.empty(m, dtype=np.int64)
+    cluster_stage[labels] = stage_of_point
+    stage_class = np.array([c for c, _, _ in stages], dtype=np.int64)
+    stage_component = np.array([k for _, k, _ in stages], dtype=np.int64)
+    cluster_class = stage_class[cluster_stage]
+    # Pixels grouped by cluster; stable, so each cluster's pixels stay in ascending order. Labels
+    # below 2¹⁶ sort as uint16, which numpy radix-sorts (several times faster).
+    keys = labels.astype(np.uint16) if m <= 1 << 16 else labels
+    grouped_pixels = pixel[np.argsort(keys, kind="stable")]
+    member_start = np.cumsum(size) - size
+
+    # Clusters are numbered stage after stage, so each class's candidates form one run.
+    kept, kept_sigma, kept_score = [], [], []
+    for c in np.unique(cluster_class).tolist():
+        candidates = np.flatnonzero(cluster_class == c)
+        keep, nms_sigma, score = _suppress(
+            fused[candidates],
+            fused_sigma[candidates],
+            cluster_alpha[candidates],
+            config.mean_widths[c],
+            config,
+        )
+        kept.append(candidates[keep])
+        kept_sigma.append(nms_sigma)
+        kept_score.append(score)
+    score = np.concatenate(kept_score)
+    order = np.argsort(-score, kind="stable")
+    chosen = np.concatenate(kept)[order]
+    num_points = size[chosen].astype(np.int64)
+    indptr = np.concatenate([[0], np.cumsum(num_points)]).astype(np.int64)
+    # Flat positions of every kept member: its cluster's run start plus 0 … num_points−1.
+    within = np.arange(int(indptr[-1]), dtype=np.int64) - np.repeat(indptr[:-1], num_points)
+    member_pixels = grouped_pixels[np.repeat(member_start[chosen], num_points) + within]
+    label = cluster_class[chosen]
+    # The class probability is only reported, so it is averaged over the kept clusters alone.
+    member_probability = object_probs[np.repeat(label, num_points), member_pixels].astype(np.float64)
+    return RawDetections(
+        label=label,
+        probability=np.add.reduceat(member_probability, indptr[:-1]) / num_points,
+        alpha=cluster_alpha[chosen],
+        sigma=np.concatenate(kept_sigma)[order],
+        score=score[order],
+        corners=fused[chosen],
+        component=stage_component[cluster_stage[chosen]],
+        num_points=num_points,
+        member_indptr=indptr,
+        member_pixels=member_pixels,
+    )
+
+
+def _suppress(
+    corners: np.ndarray, sigma: np.ndarray, alpha: np.ndarray, mean_width: float, config: PostprocessConfig
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """NMS over one class's candidates: (kept indices in score order, their σ, their scores)."""
+    if config.nms is NmsMode.FIXED:
+        score = likelihood_score(alpha, sigma)
+        keep = nms(corners, score, iou_threshold=config.fixed_iou_threshold)
+        return keep, sigma[keep], score[keep]
+    result = adaptive_nms(
+        corners, sigma, alpha, mean_width=mean_width, soft=config.nms is NmsMode.ADAPTIVE_SOFT
+    )
+    return result.keep, result.sigma, result.score
