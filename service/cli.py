@@ -8,11 +8,20 @@ a traceback.
 from __future__ import annotations
 
 import argparse
+import hashlib
+import itertools
+import math
+import shlex
 import sys
 from collections.abc import Sequence
+from pathlib import Path
+from typing import TYPE_CHECKING
 
 from service import __version__
 from service.errors import LaserNetError
+
+if TYPE_CHECKING:
+    from service.sweep import Sweep
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -22,8 +31,173 @@ def build_parser() -> argparse.ArgumentParser:
     )
     parser.add_argument("--version", action="version", version=f"lasernet {__version__}")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)
-    del sub  # sub-commands are added below as they are implemented
+    _add_calibrate_sensor(sub)
+    _add_range_image(sub)
     return parser
+
+
+def _read_sweep(path: str) -> Sweep:
+    """``read_sweep``, with the file named in the error when the reader's message does not."""
+    from service.errors import InvalidSweepError
+    from service.sweep import read_sweep
+
+    try:
+        return read_sweep(path)
+    except InvalidSweepError as exc:
+        if str(path) in str(exc):
+            raise
+        raise InvalidSweepError(f"{path}: {exc}") from None
+
+
+def _add_calibrate_sensor(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser(
+        "calibrate-sensor",
+        help="fit a sensor model (per-laser elevation and vertical offset) to ordered sweeps",
+        description=(
+            "Fit a sensor model to sweeps stored ring after ring (KITTI .bin): per laser a robust line "
+            "z = offset + tan(elevation)·ρ, the ring start azimuth and the mounting height."
+        ),
+    )
+    p.add_argument("sweeps", nargs="+", metavar="SWEEP", help="ordered sweep files (.bin, .npy, .pcd)")
+    p.add_argument("--out", required=True, metavar="SENSOR.json", help="where to write the model")
+    p.add_argument("--name", default="calibrated-sensor", help="the model's name")
+    p.add_argument(
+        "--mounting-height",
+        type=float,
+        default=None,
+        metavar="M",
+        help="sensor height above the ground in metres (default: estimated from the ground returns)",
+    )
+    p.add_argument("--table", action="store_true", help="also print every laser's fit")
+    p.set_defaults(handler=_cmd_calibrate_sensor)
+
+
+def _cmd_calibrate_sensor(args: argparse.Namespace) -> int:
+    from service.rings import calibrate_sensor
+    from service.sensor import FrameRecord
+
+    if args.mounting_height is not None and not (
+        math.isfinite(args.mounting_height) and args.mounting_height >= 0
+    ):
+        raise LaserNetError(f"--mounting-height must be a finite number >= 0, got {args.mounting_height}")
+    clouds, frames = [], []
+    for path in args.sweeps:
+        sweep = _read_sweep(path)
+        clouds.append(sweep.xyz)
+        digest = hashlib.sha256(Path(path).read_bytes()).hexdigest()
+        frames.append(FrameRecord(path=str(path), sha256=digest, num_points=sweep.num_points))
+    command = [
+        "lasernet",
+        "calibrate-sensor",
+        *map(str, args.sweeps),
+        "--name",
+        args.name,
+        "--out",
+        str(args.out),
+    ]
+    if args.mounting_height is not None:
+        command += ["--mounting-height", repr(args.mounting_height)]
+    model = calibrate_sensor(
+        clouds,
+        name=args.name,
+        mounting_height=args.mounting_height,
+        command=shlex.join(command),
+        frames=frames,
+    )
+    model.save(args.out)
+
+    record = model.calibration
+    assert record is not None
+    deg = [math.degrees(e) for e in model.elevation]
+    ordered = sorted(deg)
+    spacing = sorted(b - a for a, b in itertools.pairwise(ordered))
+    worst = int(record.residual_rms.argmax())
+    print(
+        f"calibrated {model.name!r} on {len(clouds)} sweep(s) ({sum(c.shape[0] for c in clouds)} points): "
+        f"{model.num_lasers} lasers"
+    )
+    print(
+        f"  elevation   {max(deg):+.3f}° .. {min(deg):+.3f}°"
+        + (f" (spacing {spacing[0]:.3f}° .. {spacing[-1]:.3f}°)" if spacing else "")
+    )
+    print(f"  offset      {model.vertical_offset.min():+.4f} .. {model.vertical_offset.max():+.4f} m")
+    print(
+        f"  fit RMS     {1e3 * record.residual_rms.min():.2f} .. {1e3 * record.residual_rms.max():.2f} mm "
+        f"(worst: laser {worst}); inliers >= {100 * record.inlier_fraction.min():.2f} %"
+    )
+    print(f"  ring start  {math.degrees(model.ring_start_azimuth):.6f}°")
+    print(
+        f"  mounting    {model.mounting_height:.3f} m ("
+        + ("given" if args.mounting_height is not None else "estimated from ground returns")
+        + ")"
+    )
+    if args.table:
+        print("  laser  elevation°   offset m   RMS mm   inliers   points")
+        for k in range(model.num_lasers):
+            print(
+                f"  {k:5d}  {deg[k]:+10.4f}  {model.vertical_offset[k]:+8.4f}  "
+                f"{1e3 * record.residual_rms[k]:7.3f}  {100 * record.inlier_fraction[k]:7.2f}%  "
+                f"{record.num_points[k]:7d}"
+            )
+    print(f"wrote {args.out}")
+    return 0
+
+
+def _add_range_image(sub: argparse._SubParsersAction) -> None:
+    from service.range_image import FOVS
+    from service.rings import RING_METHODS
+
+    p = sub.add_parser(
+        "range-image",
+        help="turn a sweep into LaserNet's 5-channel range image (.npy or .png)",
+        description=(
+            "Build the range image (channels range, height, azimuth, intensity, mask; rows = lasers by "
+            "elevation, columns = azimuth) of a sweep and write it as .npy (float32 [5, H, W]) or .png."
+        ),
+    )
+    p.add_argument("sweep", metavar="SWEEP", help="a sweep file (.bin, .npy, .pcd)")
+    p.add_argument("--fov", choices=FOVS, default="front", help="front 90° (default) or full 360°")
+    p.add_argument(
+        "--ring",
+        choices=RING_METHODS,
+        default="auto",
+        help="how to get laser ids: from the ring field, the point order, the sensor geometry, or auto",
+    )
+    p.add_argument(
+        "--sensor", metavar="FILE", default=None, help="sensor model JSON (default: HDL-64E KITTI)"
+    )
+    p.add_argument("--uniform", action="store_true", help="uniform elevation rows (the paper's ablation)")
+    p.add_argument("--out", required=True, metavar="FILE", help="output .npy or .png")
+    p.set_defaults(handler=_cmd_range_image)
+
+
+def _cmd_range_image(args: argparse.Namespace) -> int:
+    import numpy as np
+
+    from service.range_image import RangeImageConfig, RowMode, build_range_image, range_image_channels_png
+    from service.sensor import default_sensor_model, load_sensor_model
+
+    out = Path(args.out)
+    suffix = out.suffix.lower()
+    if suffix not in (".npy", ".png"):
+        raise LaserNetError(f"--out must end in .npy or .png, got {out.name!r}")
+    sensor = default_sensor_model() if args.sensor is None else load_sensor_model(args.sensor)
+    sweep = _read_sweep(args.sweep)
+    config = RangeImageConfig(fov=args.fov, row_mode=RowMode.UNIFORM if args.uniform else RowMode.LASER)
+    result = build_range_image(sweep, sensor, config, ring_method=args.ring)
+    if suffix == ".npy":
+        with out.open("wb") as fp:
+            np.save(fp, result.image, allow_pickle=False)
+    else:
+        out.write_bytes(range_image_channels_png(result))
+    channels, height, width = result.image.shape
+    print(
+        f"{args.sweep}: {sweep.num_points} points -> range image {channels}x{height}x{width} "
+        f"({args.fov}, {config.row_mode.value} rows, sensor {sensor.name}), fill {result.fill_fraction:.1%}, "
+        f"ring method {result.ring_method}"
+    )
+    print(f"wrote {out}")
+    return 0
 
 
 def main(argv: Sequence[str] | None = None) -> int:
