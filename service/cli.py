@@ -208,8 +208,10 @@ def main(argv: Sequence[str] | None = None) -> int:
     except LaserNetError as exc:
         print(f"lasernet {args.command}: error: {exc}", file=sys.stderr)
         return 2
-    except FileNotFoundError as exc:
-        print(f"lasernet {args.command}: error: {exc.strerror}: {exc.filename}", file=sys.stderr)
+    except OSError as exc:
+        # Missing, unreadable or mistyped paths (a folder where a file is wanted): one line, no traceback.
+        where = f": {exc.filename}" if exc.filename else ""
+        print(f"lasernet {args.command}: error: {exc.strerror or exc}{where}", file=sys.stderr)
         return 2
 
 

@@ -68,6 +68,9 @@ MAX_RING = 255
 #: Intensities this far outside [0, 1] (after scaling) are rounding, not a wrong scale; they are clipped.
 INTENSITY_TOLERANCE = 1e-6
 SUPPORTED_SUFFIXES = (".bin", ".npy", ".pcd")
+#: Largest |x|, |y| or |z| accepted, metres. Finite but absurd coordinates (1e30) would overflow the
+#: range channel (r² in float32) into inf and poison the network; no LiDAR sees past a few hundred metres.
+MAX_COORDINATE = 10_000.0
 
 _FIELDS_HELP = (
     f"known fields: {', '.join(KNOWN_FIELDS)} "
@@ -226,6 +229,15 @@ def sweep_from_array(
         raise InvalidSweepError(
             f"the sweep has {bad_values} non-finite values (NaN, ±inf, or beyond float32's range); "
             f"the first is in row {row} ({values}); drop or fix those points before sending"
+        )
+
+    far = np.abs(points[:, :3]) > MAX_COORDINATE
+    if far.any():
+        row = int(np.flatnonzero(far.any(axis=1))[0])
+        values = ", ".join(f"{name}={_number(array[row, column[name]])}" for name in ("x", "y", "z"))
+        raise InvalidSweepError(
+            f"{int(np.count_nonzero(far.any(axis=1)))} points have a coordinate beyond ±{MAX_COORDINATE:g} m "
+            f"(the first is row {row}: {values}); coordinates are metres in the sensor frame"
         )
 
     out_of_range = (intensity < -INTENSITY_TOLERANCE) | (intensity > 1.0 + INTENSITY_TOLERANCE)

@@ -77,6 +77,11 @@ def test_range_image_bad_input(ordered_bin: Path, tmp_path: Path, capsys: pytest
     code, _, stderr = run(capsys, "range-image", tmp_path / "missing.bin", "--out", tmp_path / "x.npy")
     assert code == 2 and "missing.bin" in stderr
 
+    folder = tmp_path / "a_folder.bin"
+    folder.mkdir()
+    code, _, stderr = run(capsys, "range-image", folder, "--out", tmp_path / "x.npy")
+    assert code == 2 and "a_folder.bin" in stderr and len(stderr.strip().splitlines()) == 1
+
     code, _, stderr = run(capsys, "range-image", ordered_bin, "--out", tmp_path / "x.jpg")
     assert code == 2 and ".npy or .png" in stderr
 

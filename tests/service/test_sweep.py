@@ -128,7 +128,8 @@ def test_parse_fields_rejects_malformed_lists(text: str) -> None:
 
 @pytest.mark.parametrize("dtype", ["<f4", ">f4", "<f8", "<i4", "<u2", "<f2"])
 def test_sweep_from_array_converts_any_real_dtype(rng: np.random.Generator, dtype: str) -> None:
-    raw = np.column_stack([rng.integers(-50, 50, (40, 3)), rng.integers(0, 2, 40)]).astype(dtype)
+    low = 0 if np.dtype(dtype).kind == "u" else -50  # unsigned types hold no negative coordinates
+    raw = np.column_stack([rng.integers(low, 50, (40, 3)), rng.integers(0, 2, 40)]).astype(dtype)
     sweep = sweep_from_array(raw)
     assert sweep.points.dtype == np.float32 and sweep.points.flags.c_contiguous
     np.testing.assert_array_equal(sweep.points, raw.astype(np.float64).astype(np.float32))
@@ -191,6 +192,8 @@ def test_intensity_rounding_is_clipped_but_real_excess_is_not() -> None:
         (np.array([[0, 0, 0, 0], [1, np.nan, 0, 0], [np.inf, 0, 0, 0]]), None, ["2 non-finite", "row 1"]),
         (np.array([[0, 0, 0, 0], [0, 0, 1e39, 0]]), None, ["1 non-finite", "row 1", "float32"]),
         (np.array([[0, 0, 0, 0.5, np.nan]]), RING_FIELDS, ["1 non-finite", "row 0"]),
+        (np.array([[0, 0, 0, 0], [1, 2, 3, 0], [0, -2e4, 0, 0]]), None, ["1 points", "±10000 m", "row 2"]),
+        (np.array([[0, 0, 1e30, 0]]), None, ["beyond ±10000 m", "z=1e+30"]),
         (np.array([[0, 0, 0, 0.5], [0, 0, 0, 200.0]]), None, ["1 intensity", "row 1", "intensity_scale=255"]),
         (np.array([[0, 0, 0, -0.5]]), None, ["1 intensity", "-0.5"]),
         (np.array([[0, 0, 0, 0.5, 3.5]]), RING_FIELDS, ["ring", "3.5", "row 0"]),
