@@ -25,11 +25,9 @@ import argparse  # noqa: E402
 import datetime  # noqa: E402
 import math  # noqa: E402
 import platform  # noqa: E402
-import statistics  # noqa: E402
-import time  # noqa: E402
-from collections.abc import Callable  # noqa: E402
 
 import numpy as np  # noqa: E402
+from _harness import median_ms, pin_to_one_core  # noqa: E402
 
 from service.boxes import box_corners, rotated_iou_bev  # noqa: E402
 from service.reference.geometry import iou_shapely  # noqa: E402
@@ -67,23 +65,6 @@ def _shapely_vectorised(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     return inter / union
 
 
-def _median_ms(fn: Callable[[], object], repeats: int) -> float:
-    times = []
-    for _ in range(repeats):
-        start = time.perf_counter()
-        fn()
-        times.append(time.perf_counter() - start)
-    return 1e3 * statistics.median(times)
-
-
-def _pin_to_one_core() -> str:
-    if not hasattr(os, "sched_setaffinity"):
-        return "not pinned (no sched_setaffinity)"
-    cpu = min(os.sched_getaffinity(0))
-    os.sched_setaffinity(0, {cpu})
-    return f"pinned to cpu {cpu}"
-
-
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--repeats", type=int, default=5, help="timed runs per cell (median reported)")
@@ -94,7 +75,7 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     if args.quick:
         args.repeats, args.scene_n, args.dense_n, args.large_n = 2, 60, 30, 200
-    pinned = _pin_to_one_core()
+    pinned = pin_to_one_core()
     rng = np.random.default_rng(2019)
 
     cases = [
@@ -117,15 +98,15 @@ def main(argv: list[str] | None = None) -> int:
     for name, a, b, with_shapely in cases:
         ours = rotated_iou_bev(a, b)
         overlapping = int(np.count_nonzero(ours))
-        ours_ms = _median_ms(lambda a=a, b=b: rotated_iou_bev(a, b), args.repeats)
+        ours_ms = median_ms(lambda a=a, b=b: rotated_iou_bev(a, b), args.repeats)
         shape = f"{len(a)}×{len(b)}"
         if not with_shapely:
             print(f"| {name} | {shape} | {overlapping} | {ours_ms:.1f} | — | — | — | — | — |")
             continue
         reference = iou_shapely(a, b)
         diff = float(np.max(np.abs(ours - reference)))
-        ref_ms = _median_ms(lambda a=a, b=b: iou_shapely(a, b), max(1, min(args.repeats, 3)))
-        vec_ms = _median_ms(lambda a=a, b=b: _shapely_vectorised(a, b), args.repeats)
+        ref_ms = median_ms(lambda a=a, b=b: iou_shapely(a, b), max(1, min(args.repeats, 3)))
+        vec_ms = median_ms(lambda a=a, b=b: _shapely_vectorised(a, b), args.repeats)
         print(
             f"| {name} | {shape} | {overlapping} | {ours_ms:.1f} | {ref_ms:.1f} | {vec_ms:.1f} "
             f"| {ref_ms / ours_ms:.0f}× | {vec_ms / ours_ms:.1f}× | {diff:.1e} |"

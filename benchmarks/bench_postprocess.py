@@ -29,16 +29,14 @@ for _var in ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "OPENBLAS_NUM_THREADS"):
 import argparse  # noqa: E402
 import datetime  # noqa: E402
 import platform  # noqa: E402
-import statistics  # noqa: E402
 import sys  # noqa: E402
-import time  # noqa: E402
-from collections.abc import Callable  # noqa: E402
 from dataclasses import dataclass  # noqa: E402
 from pathlib import Path  # noqa: E402
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 import numpy as np  # noqa: E402
+from _harness import cpu_name, median_ms, pin_to_one_core  # noqa: E402
 
 from service.boxes import box_corners  # noqa: E402
 from service.meanshift import cluster_means, fuse_clusters_planes, mean_shift_clusters  # noqa: E402
@@ -168,33 +166,6 @@ def extract(frame: Frame, config: PostprocessConfig) -> Extracted:
     )
 
 
-def _median_ms(fn: Callable[[], object], repeats: int) -> float:
-    times = []
-    for _ in range(repeats):
-        start = time.perf_counter()
-        fn()
-        times.append(time.perf_counter() - start)
-    return 1e3 * statistics.median(times)
-
-
-def _pin_to_one_core() -> str:
-    if not hasattr(os, "sched_setaffinity"):
-        return "not pinned (no sched_setaffinity)"
-    cpu = min(os.sched_getaffinity(0))
-    os.sched_setaffinity(0, {cpu})
-    return f"pinned to cpu {cpu}"
-
-
-def _cpu_name() -> str:
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return platform.processor() or platform.machine()
-
-
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--repeats", type=int, default=21, help="timed runs per row (median reported)")
@@ -204,7 +175,7 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     if args.quick:
         args.repeats, args.points = 3, 4000
-    pinned = _pin_to_one_core()
+    pinned = pin_to_one_core()
     rng = np.random.default_rng(2019)
     frame = make_frame(rng, args.width, args.points)
     hard = PostprocessConfig(nms=NmsMode.ADAPTIVE_HARD)
@@ -241,41 +212,41 @@ def main(argv: list[str] | None = None) -> int:
     rows = [
         (
             "postprocess, adaptive hard NMS",
-            _median_ms(lambda: run(hard), args.repeats),
+            median_ms(lambda: run(hard), args.repeats),
             f"{len(run(hard))} detections",
         ),
         (
             "postprocess, adaptive soft NMS",
-            _median_ms(lambda: run(soft), args.repeats),
+            median_ms(lambda: run(soft), args.repeats),
             f"{len(run(soft))} detections",
         ),
         (
             "part: mean shift, all classes × components in one grouped call",
-            _median_ms(lambda: mean_shift_clusters(data.centers, groups=data.stage), args.repeats),
+            median_ms(lambda: mean_shift_clusters(data.centers, groups=data.stage), args.repeats),
             f"{len(labels)} centres → {m} clusters",
         ),
         (
             "part: fusion",
-            _median_ms(lambda: fuse_clusters_planes(labels, data.planes, data.sigma, m), args.repeats),
+            median_ms(lambda: fuse_clusters_planes(labels, data.planes, data.sigma, m), args.repeats),
             "",
         ),
-        ("part: adaptive NMS, hard", _median_ms(lambda: all_nms(False), args.repeats), f"{m} candidates"),
-        ("part: adaptive NMS, soft", _median_ms(lambda: all_nms(True), args.repeats), f"{m} candidates"),
+        ("part: adaptive NMS, hard", median_ms(lambda: all_nms(False), args.repeats), f"{m} candidates"),
+        ("part: adaptive NMS, soft", median_ms(lambda: all_nms(True), args.repeats), f"{m} candidates"),
     ]
     nms_ms = rows[4][1]
-    shapely_ms = _median_ms(all_shapely_nms, max(1, min(args.repeats, 3)))
+    shapely_ms = median_ms(all_shapely_nms, max(1, min(args.repeats, 3)))
     rows.append(("shapely adaptive NMS, hard (reference)", shapely_ms, f"{shapely_ms / nms_ms:.0f}× ours"))
 
     small = data.centers[data.stage_class[data.stage] > 0]
-    ours_small = _median_ms(lambda: mean_shift_clusters(small), args.repeats)
-    exact_small = _median_ms(lambda: exact_mean_shift(small, 2 * hard.bin_size**2), 1)
+    ours_small = median_ms(lambda: mean_shift_clusters(small), args.repeats)
+    exact_small = median_ms(lambda: exact_mean_shift(small, 2 * hard.bin_size**2), 1, warmup=0)
     rows.append(("mean shift, pedestrian + bike centres", ours_small, f"{len(small)} centres"))
     rows.append(
         ("exact mean shift, same centres (reference)", exact_small, f"{exact_small / ours_small:.0f}× ours")
     )
 
     print(
-        f"# post-processing of one frame — {platform.node()}, {_cpu_name()}, "
+        f"# post-processing of one frame — {platform.node()}, {cpu_name()}, "
         f"{datetime.datetime.now().astimezone():%Y-%m-%d %H:%M %Z}"
     )
     print(

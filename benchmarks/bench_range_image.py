@@ -20,12 +20,11 @@ for _var in ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "OPENBLAS_NUM_THREADS"):
 import argparse  # noqa: E402
 import datetime  # noqa: E402
 import platform  # noqa: E402
-import statistics  # noqa: E402
-import time  # noqa: E402
 from collections.abc import Callable  # noqa: E402
 from pathlib import Path  # noqa: E402
 
 import numpy as np  # noqa: E402
+from _harness import median_ms, pin_to_one_core  # noqa: E402
 
 from service.range_image import RangeImageConfig, RowMode, build_range_image  # noqa: E402
 from service.rings import recover_rings  # noqa: E402
@@ -33,24 +32,6 @@ from service.sensor import default_sensor_model  # noqa: E402
 from service.sweep import Sweep, read_sweep  # noqa: E402
 
 _REPO = Path(__file__).resolve().parent.parent
-
-
-def _median_ms(fn: Callable[[], object], repeats: int) -> float:
-    fn()
-    times = []
-    for _ in range(repeats):
-        start = time.perf_counter()
-        fn()
-        times.append(time.perf_counter() - start)
-    return 1e3 * statistics.median(times)
-
-
-def _pin_to_one_core() -> str:
-    if not hasattr(os, "sched_setaffinity"):
-        return "not pinned (no sched_setaffinity)"
-    cpu = min(os.sched_getaffinity(0))
-    os.sched_setaffinity(0, {cpu})
-    return f"pinned to cpu {cpu}"
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -62,7 +43,7 @@ def main(argv: list[str] | None = None) -> int:
     bins = sorted((Path(args.kitti_dir) / "training" / "velodyne").glob("*.bin"))
     if not bins:
         parser.error(f"no .bin sweeps under {args.kitti_dir}/training/velodyne")
-    pinned = _pin_to_one_core()
+    pinned = pin_to_one_core()
 
     sweeps = [read_sweep(p) for p in bins]
     chosen = min(range(len(sweeps)), key=lambda i: abs(sweeps[i].num_points - 120_000))
@@ -98,7 +79,7 @@ def main(argv: list[str] | None = None) -> int:
     print("| image | laser ids | median ms |")
     print("|---|---|---|")
     for image, rings, fn in cases:
-        print(f"| {image} | {rings} | {_median_ms(fn, args.repeat):.2f} |")
+        print(f"| {image} | {rings} | {median_ms(fn, args.repeat):.2f} |")
     return 0
 
 
