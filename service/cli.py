@@ -33,6 +33,10 @@ def build_parser() -> argparse.ArgumentParser:
     sub = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)
     _add_calibrate_sensor(sub)
     _add_range_image(sub)
+    # The simulator is numpy-only (model_export.data), so it works in a serving install too.
+    from model_export.data.simulator import add_simulate_command
+
+    add_simulate_command(sub)
     return parser
 
 

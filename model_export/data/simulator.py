@@ -1,0 +1,649 @@
+"""A simulated Velodyne HDL-64E in procedural street scenes, written in the KITTI object layout.
+
+One frame (:func:`simulate_frame`): a scene (:mod:`model_export.data.scene`) is cast against the
+sensor's firing grid (:mod:`model_export.data.raycast`): every laser of the :class:`SensorModel` fires
+``columns_360`` times per turn (each laser with its own small azimuth phase, as real lasers are not
+aligned), from its own vertical offset. The ``front`` field of view fires only the ±45° wedge plus a margin.
+The sensor's own vehicle blocks rays (no return). Then, per ray:
+
+- range noise (Gaussian, σ = ``range_noise`` metres, along the ray);
+- returns dropped by a received-power model: ``P = reflectivity · cos(incidence) / r²`` against a soft
+  threshold (so dark surfaces, grazing ground and far targets drop more), plus a small random dropout;
+  nothing beyond ``max_range``;
+- intensity = reflectivity · (a + (1 − a)·cos) · range falloff, with multiplicative and additive noise,
+  clipped to [0, 1] and quantised to 0.01 as KITTI's reflectance.
+
+Points are in the sensor frame and written ring after ring like KITTI's ``.bin`` (laser id 0 first; each
+ring one counter-clockwise turn starting at the sensor's ``ring_start_azimuth``), so
+``service.rings.recover_rings(method="order")`` gives back the laser ids (when every laser has returns;
+``rings/NNNNNN.npy`` carries the exact ids regardless).
+
+Seeds. Frame ``i`` of a data set with seed ``S`` draws from ``np.random.SeedSequence(S, spawn_key=(split,
+i))``: ``split`` 0 (:data:`TRAIN_SPLIT`) for ``write_frames`` / ``lasernet simulate`` and 1
+(:data:`SIM_VAL_SPLIT`) for the sim-val evaluation split (seed :data:`SIM_VAL_SEED`), so no training seed
+ever yields a sim-val frame, and the output does not depend on the worker count.
+"""
+
+from __future__ import annotations
+
+import argparse
+import functools
+import json
+import math
+import multiprocessing
+import os
+import sys
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from model_export.data.kitti import (
+    Box3D,
+    Calibration,
+    box_to_label,
+    count_points_in_boxes,
+    write_calib,
+    write_label_file,
+)
+from model_export.data.kitti_stats import STATS_ENV, ObjectStats, builtin_stats, load_object_stats
+from model_export.data.raycast import Box, Hits, RayGrid, Solid, cast, make_ray_grid
+from model_export.data.scene import Scene, SceneConfig, generate_scene
+from service.errors import LaserNetError
+from service.sensor import SensorModel, default_sensor_model, load_sensor_model
+from service.sweep import Sweep, write_kitti_bin
+
+SIMULATOR_VERSION = 1
+TRAIN_SPLIT = 0
+SIM_VAL_SPLIT = 1
+SIM_VAL_SEED = 20190615
+SIM_VAL_FRAMES = 500
+SIM_VAL_NAME = f"sim-val-v{SIMULATOR_VERSION}"
+FOVS = ("front", "full")
+#: owner id of the sensor's own vehicle (its returns are removed)
+EGO = -4
+
+
+@dataclass(frozen=True)
+class SimConfig:
+    """Sensor behaviour beyond the geometry of the :class:`SensorModel`.
+
+    Attributes:
+        firings_per_turn: firings of each laser per turn; None: the sensor's ``columns_360``. The default
+            matches the real KITTI sweeps: a complete ring holds up to 2157 points over 360° (mean step
+            0.167°; KITTI's rings have steps of 0.18° with an extra point about every 7th step), so a
+            64 × 2048 range image sees about one point per cell and some cells with two, as real ones do.
+        front_margin_deg: degrees fired beyond ±45° in the ``front`` field of view.
+        range_noise: σ of the range noise, metres.
+        max_range: no returns beyond this, metres.
+        min_range: no returns nearer than this, metres.
+        power_threshold: received power (reflectivity · cos / r², r in metres) returned half of the time.
+        power_softness: width of the return-probability logistic in ln(power).
+        dropout: share of returns lost at random regardless of power.
+        intensity_cos_weight: the cos(incidence) share of the intensity (the rest is diffuse).
+        intensity_falloff: range (metres) at which intensity has fallen to half, with the falloff
+            ``1 / (1 + (r / falloff)^power)``; fitted by eye to the real sweeps, whose mean intensity is
+            about 0.3 within 20 m, 0.2–0.3 at 20–40 m and 0.05–0.07 at 40–80 m (ground and objects alike).
+        intensity_noise: σ of the multiplicative intensity noise; intensity_floor_noise: additive σ.
+        ego_boxes: the sensor's own vehicle as boxes (x0, x1, half width, z0, z1) in the sensor frame,
+            z relative to the road (metres above it).
+        labelled_min_points: label an object only with at least this many points in its box.
+        scene: what the scenes hold.
+    """
+
+    firings_per_turn: int | None = 2160
+    front_margin_deg: float = 5.0
+    range_noise: float = 0.015
+    max_range: float = 120.0
+    min_range: float = 1.0
+    power_threshold: float = 2.5e-6
+    power_softness: float = 0.6
+    dropout: float = 0.015
+    intensity_cos_weight: float = 0.3
+    intensity_falloff: float = 38.0
+    intensity_falloff_power: float = 4.0
+    intensity_noise: float = 0.3
+    intensity_floor_noise: float = 0.02
+    ego_boxes: tuple[tuple[float, float, float, float, float], ...] = (
+        (-2.7, 2.1, 0.9, 0.3, 0.95),
+        (-1.5, 0.5, 0.75, 0.95, 1.30),
+    )
+    labelled_min_points: int = 1
+    scene: SceneConfig = field(default_factory=SceneConfig)
+
+
+@dataclass(frozen=True, eq=False)
+class SimFrame:
+    """One simulated sweep and its ground truth.
+
+    Attributes:
+        points: float32[N, 4] x, y, z (sensor frame, metres), intensity [0, 1]; ring after ring.
+        laser: int16[N] the laser id of each point.
+        boxes: the labelled objects' boxes (LiDAR frame, volume centre).
+        types: their KITTI types.
+        truncated: float64[M] in [0, 1] (share of the projected box outside camera 2's image; 1 behind it).
+        occluded: int64[M] KITTI levels 0 (visible ≥ 80 %), 1 (≥ 40 %), 2 (less) by the share of the
+            object's rays it wins against the rest of the scene.
+        visibility: float64[M] that share; num_points: int64[M] points inside each box.
+        scene: the scene the sweep was cast from.
+    """
+
+    points: np.ndarray
+    laser: np.ndarray
+    boxes: tuple[Box3D, ...]
+    types: tuple[str, ...]
+    truncated: np.ndarray
+    occluded: np.ndarray
+    visibility: np.ndarray
+    num_points: np.ndarray
+    scene: Scene
+
+    @property
+    def sweep(self) -> Sweep:
+        return Sweep(points=self.points, ring=self.laser)
+
+
+def frame_seed(seed: int, index: int, split: int = TRAIN_SPLIT) -> np.random.SeedSequence:
+    """The seed sequence of frame ``index`` of the data set ``seed`` in ``split`` (see the module docs)."""
+    if seed < 0 or index < 0:
+        raise ValueError(f"seed and index must be non-negative, got {seed}, {index}")
+    return np.random.SeedSequence(int(seed), spawn_key=(int(split), int(index)))
+
+
+@functools.lru_cache(maxsize=8)
+def _ray_grid(sensor: SensorModel, fov: str, margin_deg: float, firings: int | None) -> RayGrid:
+    # a fixed per-laser phase (not per frame): it is a property of the sensor's firing pattern
+    phase = np.random.default_rng(SIMULATOR_VERSION).random(sensor.num_lasers)
+    span = None
+    if fov == "front":
+        half = math.radians(45.0 + margin_deg)
+        span = (-half, half)
+    columns = sensor.columns_360 if firings is None else int(firings)
+    return make_ray_grid(sensor.elevation, sensor.vertical_offset, columns, azimuth_range=span, phase=phase)
+
+
+def _ego_solid(sensor: SensorModel, config: SimConfig) -> Solid:
+    base = -sensor.mounting_height
+    parts = tuple(
+        Box((0.5 * (x0 + x1), 0.0, base + 0.5 * (z0 + z1)), (0.5 * (x1 - x0), hw, 0.5 * (z1 - z0)), 0.0, 0.0)
+        for x0, x1, hw, z0, z1 in config.ego_boxes
+    )
+    x0 = min(b[0] for b in config.ego_boxes)
+    x1 = max(b[1] for b in config.ego_boxes)
+    hw = max(b[2] for b in config.ego_boxes)
+    z1 = max(b[4] for b in config.ego_boxes)
+    return Solid(parts, (0.5 * (x0 + x1), 0.0), (x1 - x0, 2 * hw), 0.0, base, base + z1, EGO)
+
+
+def _truncation(box: Box3D, calib: Calibration) -> float:
+    uv, depth = calib.project_velo(box.corners_3d())
+    if not (depth > 0.1).all():
+        return 1.0
+    width, height = calib.image_size
+    lo, hi = uv.min(axis=0), uv.max(axis=0)
+    full = float(np.prod(hi - lo))
+    clipped = np.clip(hi, 0, [width, height]) - np.clip(lo, 0, [width, height])
+    if full <= 0.0:
+        return 1.0
+    return float(np.clip(1.0 - np.prod(np.maximum(clipped, 0.0)) / full, 0.0, 1.0))
+
+
+def _returns(
+    hits: Hits, grid: RayGrid, rng: np.random.Generator, config: SimConfig
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """(laser int64[n], column int64[n], noisy range float32[n], intensity float32[n]) of kept returns."""
+    candidate = np.isfinite(hits.t) & (hits.owner != EGO)
+    laser, column = np.nonzero(candidate)
+    t = hits.t[laser, column]
+    refl = hits.reflectivity[laser, column]
+    cos = np.maximum(hits.cos_incidence[laser, column], 1e-3)
+    noisy = t + np.float32(config.range_noise) * rng.standard_normal(t.shape[0], dtype=np.float32)
+    power = refl * cos / np.maximum(noisy, 0.5) ** 2
+    # logistic in ln(power): dark, grazing and far surfaces fade out gradually, as real returns do
+    p_return = 1.0 / (
+        1.0 + (config.power_threshold / np.maximum(power, 1e-12)) ** (1.0 / config.power_softness)
+    )
+    p_return *= 1.0 - config.dropout
+    keep = (
+        (rng.random(t.shape[0], dtype=np.float32) < p_return)
+        & (noisy >= config.min_range)
+        & (noisy <= config.max_range)
+    )
+    laser, column, noisy, refl, cos = laser[keep], column[keep], noisy[keep], refl[keep], cos[keep]
+    w = config.intensity_cos_weight
+    intensity = (
+        refl
+        * ((1.0 - w) + w * cos)
+        / (1.0 + (noisy / config.intensity_falloff) ** config.intensity_falloff_power)
+    )
+    intensity *= 1.0 + np.float32(config.intensity_noise) * rng.standard_normal(
+        intensity.shape[0], dtype=np.float32
+    )
+    intensity += np.float32(config.intensity_floor_noise) * rng.standard_normal(
+        intensity.shape[0], dtype=np.float32
+    )
+    intensity = np.round(np.clip(intensity, 0.0, 1.0), 2).astype(np.float32)
+    return laser, column, noisy.astype(np.float32), intensity
+
+
+def simulate_frame(
+    seed: int | np.random.SeedSequence,
+    *,
+    sensor: SensorModel | None = None,
+    fov: str = "front",
+    config: SimConfig | None = None,
+    stats: ObjectStats | None = None,
+) -> SimFrame:
+    """Simulate one sweep.
+
+    Args:
+        seed: an int or a SeedSequence (see :func:`frame_seed`); the same seed gives identical output.
+        sensor: the sensor model (default: the shipped HDL-64E calibrated on KITTI).
+        fov: ``front`` (±45° plus a margin) or ``full`` (360°).
+        config: sensor behaviour and scene content.
+        stats: object statistics (default :func:`load_object_stats`: ``$LASERNET_KITTI_STATS`` or built-in).
+
+    Returns:
+        A :class:`SimFrame`; it may have no points (e.g. an empty scene) or no labelled objects.
+        Labelled are the objects with at least ``config.labelled_min_points`` points in their box and,
+        for ``front``, a box centre within ±45° (KITTI labels the camera's view only); for ``full``, all
+        such objects around the sensor.
+    """
+    if fov not in FOVS:
+        raise ValueError(f"fov must be one of {', '.join(FOVS)}, got {fov!r}")
+    sensor = default_sensor_model() if sensor is None else sensor
+    config = SimConfig() if config is None else config
+    stats = _default_stats() if stats is None else stats
+    sequence = seed if isinstance(seed, np.random.SeedSequence) else np.random.SeedSequence(int(seed))
+    scene_rng, sensor_rng = (np.random.default_rng(s) for s in sequence.spawn(2))
+    scene = generate_scene(
+        scene_rng, stats=stats, mounting_height=sensor.mounting_height, config=config.scene
+    )
+    grid = _ray_grid(sensor, fov, config.front_margin_deg, config.firings_per_turn)
+    solids = [*scene.solids(), _ego_solid(sensor, config)]
+    hits = cast(grid, scene.ground, solids, max_range=config.max_range + 1.0)
+    laser, column, distance, intensity = _returns(hits, grid, sensor_rng, config)
+
+    origin_z = grid.origin_z[laser]
+    xyz = np.empty((laser.shape[0], 3), dtype=np.float32)
+    xyz[:, 0] = distance * grid.dx[laser, column]
+    xyz[:, 1] = distance * grid.dy[laser, column]
+    xyz[:, 2] = origin_z + distance * grid.dz[laser, column]
+    # KITTI's order: laser after laser, each ring counter-clockwise from the ring start azimuth
+    phi = (grid.azimuth[laser, column].astype(np.float64) - sensor.ring_start_azimuth) % (2 * math.pi)
+    order = np.lexsort((phi, laser))
+    points = np.column_stack([xyz, intensity])[order].astype(np.float32)
+    laser_ids = laser[order].astype(np.int16)
+
+    count = len(scene.objects)
+    won = np.bincount(hits.owner[hits.owner >= 0], minlength=count)[:count]
+    visibility = np.where(hits.unoccluded[:count] > 0, won / np.maximum(hits.unoccluded[:count], 1), 0.0)
+    boxes = [obj.box for obj in scene.objects]
+    inside = count_points_in_boxes(points[:, :3], boxes) if count else np.zeros(0, dtype=np.int64)
+    calib = Calibration.canonical()
+    keep = []
+    for index, obj in enumerate(scene.objects):
+        if inside[index] < config.labelled_min_points:
+            continue
+        if fov == "front" and abs(math.atan2(obj.box.center[1], obj.box.center[0])) > math.radians(45.0):
+            continue
+        keep.append(index)
+    vis = visibility[keep] if keep else np.zeros(0)
+    occluded = np.where(vis >= 0.8, 0, np.where(vis >= 0.4, 1, 2)).astype(np.int64)
+    return SimFrame(
+        points=points,
+        laser=laser_ids,
+        boxes=tuple(boxes[i] for i in keep),
+        types=tuple(scene.objects[i].kind for i in keep),
+        truncated=np.array([_truncation(boxes[i], calib) for i in keep], dtype=np.float64),
+        occluded=occluded,
+        visibility=np.asarray(vis, dtype=np.float64),
+        num_points=np.asarray(inside[keep] if keep else np.zeros(0), dtype=np.int64),
+        scene=scene,
+    )
+
+
+@functools.lru_cache(maxsize=4)
+def _stats_from(path: str | None, env: str | None) -> ObjectStats:
+    return load_object_stats(path)
+
+
+def _default_stats() -> ObjectStats:
+    # keyed by the variable's value so that a changed environment is honoured
+    return _stats_from(None, os.environ.get(STATS_ENV))
+
+
+# ------------------------------------------------------------------------------------------------ writing
+
+
+def write_frame(split_dir: Path, frame_id: str, frame: SimFrame) -> None:
+    """Write one frame's velodyne/, label_2/, calib/ and rings/ files under ``split_dir``."""
+    calib = Calibration.canonical()
+    write_kitti_bin(split_dir / "velodyne" / f"{frame_id}.bin", frame.sweep)
+    np.save(split_dir / "rings" / f"{frame_id}.npy", frame.laser.astype(np.int16), allow_pickle=False)
+    write_calib(split_dir / "calib" / f"{frame_id}.txt", calib)
+    labels = [
+        box_to_label(box, kind, calib, truncated=round(float(trunc), 2), occluded=int(occ))
+        for box, kind, trunc, occ in zip(
+            frame.boxes, frame.types, frame.truncated, frame.occluded, strict=True
+        )
+    ]
+    write_label_file(split_dir / "label_2" / f"{frame_id}.txt", labels)
+
+
+@dataclass(frozen=True)
+class _Job:
+    out_dir: str
+    seed: int
+    split: int
+    fov: str
+    sensor_json: str
+    stats_path: str | None
+    builtin_stats: bool
+    config: SimConfig
+
+
+def _job_stats(job: _Job) -> ObjectStats:
+    if job.builtin_stats:
+        return builtin_stats()
+    return _stats_from(job.stats_path, os.environ.get(STATS_ENV))
+
+
+def _run_one(job: _Job, index: int) -> int:
+    sensor = _sensor_from_json(job.sensor_json)
+    frame = simulate_frame(
+        frame_seed(job.seed, index, job.split),
+        sensor=sensor,
+        fov=job.fov,
+        config=job.config,
+        stats=_job_stats(job),
+    )
+    write_frame(Path(job.out_dir), f"{index:06d}", frame)
+    return int(frame.points.shape[0])
+
+
+@functools.lru_cache(maxsize=4)
+def _sensor_from_json(text: str) -> SensorModel:
+    return SensorModel.from_json(text)
+
+
+def _run_star(args: tuple[_Job, int]) -> int:
+    return _run_one(*args)
+
+
+def _progress(done: int, total: int, start: float, stream) -> None:
+    if stream is None:
+        return
+    elapsed = time.monotonic() - start
+    rate = done / elapsed if elapsed > 0 else 0.0
+    stream.write(f"\rsimulate: {done}/{total} frames, {rate:.1f} frames/s")
+    if done == total:
+        stream.write("\n")
+    stream.flush()
+
+
+def write_frames(
+    out_dir: str | os.PathLike[str],
+    frames: int,
+    *,
+    seed: int,
+    fov: str = "front",
+    workers: int = 1,
+    sensor: SensorModel | None = None,
+    split: int = TRAIN_SPLIT,
+    stats_path: str | os.PathLike[str] | None = None,
+    builtin_statistics: bool = False,
+    config: SimConfig | None = None,
+    progress: bool = True,
+) -> Path:
+    """Simulate ``frames`` sweeps into a KITTI layout under ``out_dir`` (``training/`` is not added).
+
+    Writes ``velodyne/``, ``label_2/``, ``calib/``, ``rings/`` (one file per frame ``000000``...) and
+    ``meta.json`` (seed, split, sensor name, fov, simulator version, frame count, stats source).
+    Object statistics: the CSV ``stats_path``, else ``$LASERNET_KITTI_STATS``, else the built-in summary;
+    ``builtin_statistics`` forces the built-in summary (output then independent of the machine's files).
+    ``workers`` > 1 uses a spawn-context process pool; the output is identical for any worker count.
+    A progress line goes to stderr when ``progress`` is true. Returns ``out_dir`` as a Path.
+
+    Raises:
+        ValueError: a bad ``fov``, ``frames`` or ``workers``, or a malformed statistics CSV.
+        FileNotFoundError: ``stats_path`` does not exist.
+    """
+    if fov not in FOVS:
+        raise ValueError(f"fov must be one of {', '.join(FOVS)}, got {fov!r}")
+    if frames < 0 or workers < 1:
+        raise ValueError(f"frames must be >= 0 and workers >= 1, got {frames}, {workers}")
+    sensor = default_sensor_model() if sensor is None else sensor
+    config = SimConfig() if config is None else config
+    out = Path(out_dir)
+    for name in ("velodyne", "label_2", "calib", "rings"):
+        (out / name).mkdir(parents=True, exist_ok=True)
+    # meta.json marks a complete data set: drop a stale one before (re)writing frames
+    (out / "meta.json").unlink(missing_ok=True)
+    if builtin_statistics:
+        stats = builtin_stats()
+    else:
+        stats = load_object_stats(stats_path) if stats_path is not None else _default_stats()
+    job = _Job(
+        str(out),
+        int(seed),
+        int(split),
+        fov,
+        sensor.to_json(),
+        None if stats_path is None else str(stats_path),
+        builtin_statistics,
+        config,
+    )
+    stream = sys.stderr if progress else None
+    start = time.monotonic()
+    if workers == 1 or frames <= 1:
+        for index in range(frames):
+            _run_one(job, index)
+            _progress(index + 1, frames, start, stream)
+    else:
+        context = multiprocessing.get_context("spawn")
+        with context.Pool(min(workers, frames)) as pool:
+            for done, _ in enumerate(pool.imap_unordered(_run_star, [(job, i) for i in range(frames)]), 1):
+                _progress(done, frames, start, stream)
+    meta = {
+        "format": "lasernet-sim",
+        "version": SIMULATOR_VERSION,
+        "seed": int(seed),
+        "split": int(split),
+        "frames": int(frames),
+        "fov": fov,
+        "sensor": sensor.name,
+        "stats": stats.source,
+        "config": asdict(config),
+    }
+    (out / "meta.json").write_text(json.dumps(meta, indent=1) + "\n", encoding="utf-8")
+    return out
+
+
+# ------------------------------------------------------------------------------------------------ sim-val
+
+
+def sim_val_dir(
+    cache_dir: str | os.PathLike[str] | None = None, frames: int = SIM_VAL_FRAMES, fov: str = "front"
+) -> Path:
+    """Where sim-val lives: ``cache_dir`` as given, else ``$LASERNET_CACHE_DIR/sim-val-v1`` (or
+    ``~/.cache/lasernet/sim-val-v1``). A non-default frame count or field of view gets its own folder
+    (``sim-val-v1-n20``, ``sim-val-v1-full``), so asking for a small split never clobbers the real one."""
+    if cache_dir is not None:
+        return Path(cache_dir)
+    base = os.environ.get("LASERNET_CACHE_DIR")
+    root = Path(base) if base else Path.home() / ".cache" / "lasernet"
+    name = SIM_VAL_NAME
+    if fov != "front":
+        name += f"-{fov}"
+    if frames != SIM_VAL_FRAMES:
+        name += f"-n{frames}"
+    return root / name
+
+
+def _sim_val_complete(path: Path, frames: int, fov: str) -> bool:
+    try:
+        meta = json.loads((path / "meta.json").read_text(encoding="utf-8"))
+    except (OSError, ValueError):
+        return False
+    if (
+        meta.get("version") != SIMULATOR_VERSION
+        or meta.get("seed") != SIM_VAL_SEED
+        or meta.get("split") != SIM_VAL_SPLIT
+        or meta.get("frames") != frames
+        or meta.get("fov") != fov
+        or meta.get("stats") != "builtin"
+    ):
+        return False
+    return all(
+        (path / "velodyne" / f"{i:06d}.bin").is_file() and (path / "label_2" / f"{i:06d}.txt").is_file()
+        for i in range(frames)
+    )
+
+
+def ensure_sim_val(
+    cache_dir: str | os.PathLike[str] | None = None,
+    frames: int = SIM_VAL_FRAMES,
+    *,
+    fov: str = "front",
+    workers: int = 1,
+    progress: bool = True,
+) -> Path:
+    """The sim-val evaluation split, generated into the cache when missing or incomplete; returns its folder
+    (see :func:`sim_val_dir`).
+
+    Frame ``i`` is ``simulate_frame(frame_seed(SIM_VAL_SEED, i, SIM_VAL_SPLIT))`` with the default sensor and
+    configuration and the BUILT-IN object statistics, so sim-val is the same on every machine whether or not
+    the statistics CSV is present; the split key keeps it disjoint from every training seed.
+    """
+    path = sim_val_dir(cache_dir, frames, fov)
+    if not _sim_val_complete(path, frames, fov):
+        write_frames(
+            path,
+            frames,
+            seed=SIM_VAL_SEED,
+            split=SIM_VAL_SPLIT,
+            fov=fov,
+            workers=workers,
+            builtin_statistics=True,
+            progress=progress,
+        )
+    return path
+
+
+# ------------------------------------------------------------------------------------------------ the CLI
+
+
+def add_simulate_command(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParser:
+    """Register ``lasernet simulate`` on a CLI's sub-parsers (handler :func:`_cmd_simulate`)."""
+    parser = subparsers.add_parser(
+        "simulate",
+        help="write simulated HDL-64E sweeps with labels in the KITTI layout",
+        description="Simulate street-scene sweeps (velodyne/, label_2/, calib/, rings/, meta.json).",
+    )
+    parser.add_argument("--out", required=True, type=Path, help="output folder (the KITTI split folder)")
+    parser.add_argument("--frames", required=True, type=int, help="number of frames")
+    parser.add_argument(
+        "--seed", required=True, type=int, help="data set seed (frame i: SeedSequence(seed, (0, i)))"
+    )
+    parser.add_argument("--fov", choices=FOVS, default="front", help="front ±45° (default) or full 360°")
+    parser.add_argument(
+        "--workers", type=int, default=1, help="worker processes (output does not depend on it)"
+    )
+    parser.add_argument(
+        "--sensor", type=Path, default=None, help="sensor model JSON (default: shipped HDL-64E)"
+    )
+    parser.add_argument(
+        "--stats", type=Path, default=None, help="KITTI statistics CSV (default $LASERNET_KITTI_STATS)"
+    )
+    parser.add_argument("--quiet", action="store_true", help="no progress line")
+    parser.set_defaults(handler=_cmd_simulate)
+    return parser
+
+
+def _cmd_simulate(args: argparse.Namespace) -> int:
+    if args.frames < 0:
+        raise LaserNetError(f"--frames must be >= 0, got {args.frames}")
+    if args.workers < 1:
+        raise LaserNetError(f"--workers must be >= 1, got {args.workers}")
+    if args.seed < 0:
+        raise LaserNetError(f"--seed must be >= 0, got {args.seed}")
+    if args.sensor is not None and not args.sensor.is_file():
+        raise LaserNetError(f"{args.sensor}: sensor model file not found")
+    if args.stats is not None and not args.stats.is_file():
+        raise LaserNetError(f"{args.stats}: statistics CSV not found")
+    sensor = load_sensor_model(args.sensor) if args.sensor is not None else default_sensor_model()
+    try:
+        out = write_frames(
+            args.out,
+            args.frames,
+            seed=args.seed,
+            fov=args.fov,
+            workers=args.workers,
+            sensor=sensor,
+            stats_path=args.stats,
+            progress=not args.quiet,
+        )
+    except ValueError as exc:
+        # a malformed statistics CSV: report it as the CLI's one-line error
+        raise LaserNetError(str(exc)) from None
+    print(f"wrote {args.frames} frame(s) to {out}")
+    return 0
+
+
+# ------------------------------------------------------------------------------------------------ realism
+
+#: distance bins (metres, horizontal) of :func:`points_per_object_table`
+DISTANCE_BINS = (0.0, 10.0, 20.0, 30.0, 50.0, 80.0)
+
+
+@dataclass(frozen=True)
+class SweepStats:
+    """Realism figures of one 360° sweep.
+
+    Attributes:
+        num_points: points in the sweep.
+        fill_full: share of filled cells of the 64 × 2048 (full) range image; fill_front: of the 64 × 512
+            front image.
+        ground_fraction: share of points with z < −1.5 m (sensor frame: about 0.2 m above the road).
+        intensity_hist: float64[10] share of points per intensity bin of width 0.1 over [0, 1].
+        row_fill: float64[L] fill of each full-image row (highest laser first).
+    """
+
+    num_points: int
+    fill_full: float
+    fill_front: float
+    ground_fraction: float
+    intensity_hist: np.ndarray
+    row_fill: np.ndarray
+
+
+def sweep_stats(sweep: Sweep, sensor: SensorModel, *, ring_method: str = "auto") -> SweepStats:
+    """The :class:`SweepStats` of a sweep (points float32[N, 4]); ring ids by ``ring_method``
+    (see :func:`service.range_image.build_range_image`). N = 0 gives zeros."""
+    from service.range_image import RangeImageConfig, build_range_image
+
+    points = sweep.points
+    full = build_range_image(sweep, sensor, RangeImageConfig(fov="full"), ring_method=ring_method)
+    front = build_range_image(sweep, sensor, RangeImageConfig(fov="front"), ring_method=ring_method)
+    n = int(points.shape[0])
+    hist = np.histogram(np.clip(points[:, 3], 0.0, 1.0), bins=10, range=(0.0, 1.0))[0] / max(n, 1)
+    return SweepStats(
+        num_points=n,
+        fill_full=float(full.image[4].mean()),
+        fill_front=float(front.image[4].mean()),
+        ground_fraction=float(np.mean(points[:, 2] < -1.5)) if n else 0.0,
+        intensity_hist=hist.astype(np.float64),
+        row_fill=full.image[4].mean(axis=1).astype(np.float64),
+    )
+
+
+def points_per_object(
+    points: np.ndarray, boxes: list[Box3D] | tuple[Box3D, ...]
+) -> tuple[np.ndarray, np.ndarray]:
+    """(horizontal distance float64[M] metres of each box centre, points inside each box int64[M])."""
+    if not boxes:
+        return np.zeros(0), np.zeros(0, dtype=np.int64)
+    distance = np.array([math.hypot(b.center[0], b.center[1]) for b in boxes])
+    return distance, count_points_in_boxes(points[:, :3], list(boxes))

@@ -1,0 +1,444 @@
+"""The LiDAR simulator: ray casting against slow references, scenes, sensor output, the KITTI layout,
+determinism, sim-val, the CLI command, and realism against the real KITTI sweeps."""
+
+from __future__ import annotations
+
+import csv
+import math
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from model_export.data import kitti_stats, raycast, scene, simulator
+from model_export.data.kitti import KittiDataset, count_points_in_boxes
+from model_export.data.raycast import Box, Cylinder, Ellipsoid
+from service.boxes import box_corners, rotated_iou_bev
+from service.rings import recover_rings
+from service.sensor import default_sensor_model
+
+SENSOR = default_sensor_model()
+STATS = kitti_stats.builtin_stats()
+
+
+def _frame(index: int, fov: str = "full", config: simulator.SimConfig | None = None) -> simulator.SimFrame:
+    return simulator.simulate_frame(simulator.frame_seed(11, index), fov=fov, stats=STATS, config=config)
+
+
+# ---------------------------------------------------------------------------- slow references (ray marching)
+
+
+def _inside_box(p: np.ndarray, box: Box) -> np.ndarray:
+    c, s = math.cos(box.yaw), math.sin(box.yaw)
+    d = p - np.array(box.center)
+    lx = c * d[..., 0] + s * d[..., 1]
+    ly = -s * d[..., 0] + c * d[..., 1]
+    return (np.abs(lx) <= box.half[0]) & (np.abs(ly) <= box.half[1]) & (np.abs(d[..., 2]) <= box.half[2])
+
+
+def _inside_cylinder(p: np.ndarray, cyl: Cylinder) -> np.ndarray:
+    r2 = (p[..., 0] - cyl.x) ** 2 + (p[..., 1] - cyl.y) ** 2
+    return (r2 <= cyl.radius**2) & (p[..., 2] >= cyl.z0) & (p[..., 2] <= cyl.z1)
+
+
+def _inside_ellipsoid(p: np.ndarray, ell: Ellipsoid) -> np.ndarray:
+    c, s = math.cos(ell.yaw), math.sin(ell.yaw)
+    d = p - np.array(ell.center)
+    lx = c * d[..., 0] + s * d[..., 1]
+    ly = -s * d[..., 0] + c * d[..., 1]
+    return (lx / ell.radii[0]) ** 2 + (ly / ell.radii[1]) ** 2 + (d[..., 2] / ell.radii[2]) ** 2 <= 1.0
+
+
+def _march(oz: np.ndarray, d: np.ndarray, inside, t_max: float, step: float) -> np.ndarray:
+    """First sample t (step apart) whose point is inside, per ray; inf when none. oz: [n], d: [n, 3]."""
+    t = np.arange(step, t_max, step)
+    points = d[:, None, :] * t[None, :, None]
+    points[..., 2] += oz[:, None]
+    hit = inside(points)
+    first = np.argmax(hit, axis=1)
+    return np.where(hit.any(axis=1), t[first], np.inf)
+
+
+def _random_rays(
+    rng: np.random.Generator, n: int, toward: float = 0.0, spread: float = math.pi
+) -> tuple[np.ndarray, np.ndarray]:
+    az = toward + rng.uniform(-spread, spread, n)
+    el = rng.uniform(-0.4, 0.2, n)
+    d = np.column_stack([np.cos(el) * np.cos(az), np.cos(el) * np.sin(az), np.sin(el)])
+    return rng.uniform(-0.2, 0.3, n), d
+
+
+def _check_against_march(rng, part, center, inside, intersect) -> None:
+    oz, d = _random_rays(rng, 1500, math.atan2(center[1], center[0]), 0.5)
+    t, cos = intersect(oz[:, None], d[:, :1], d[:, 1:2], d[:, 2:3], part)
+    t, cos = t[:, 0], cos[:, 0]
+    step = 0.01
+    ref = _march(oz, d, inside, math.hypot(center[0], center[1]) + 4.0, step)
+    assert np.isfinite(ref).sum() > 30, "the random primitive should be hit by some rays"
+    both = np.isfinite(ref) & np.isfinite(t)
+    # marching finds the first inside sample: at most one step beyond the surface
+    assert np.all((ref[both] >= t[both] - 1e-4) & (ref[both] <= t[both] + step + 1e-4))
+    # rays that only graze the surface may be missed by one method: allow a few
+    assert np.count_nonzero(np.isfinite(ref) != np.isfinite(t)) <= 0.01 * ref.size + 2
+    assert np.all((cos[np.isfinite(t)] >= 0) & (cos[np.isfinite(t)] <= 1.0 + 1e-6))
+
+
+def test_box_matches_ray_marching(rng):
+    for _ in range(3):
+        center = (rng.uniform(-8, 8), rng.uniform(-8, 8), rng.uniform(-1.5, 0.5))
+        box = Box(center, tuple(rng.uniform(0.3, 2.5, 3)), float(rng.uniform(-math.pi, math.pi)), 0.5)
+        if math.hypot(*center[:2]) < 3.5:
+            continue
+        _check_against_march(rng, box, center, lambda p, b=box: _inside_box(p, b), raycast.intersect_box)
+
+
+def test_cylinder_matches_ray_marching(rng):
+    for _ in range(3):
+        cyl = Cylinder(
+            float(rng.uniform(2, 8)), float(rng.uniform(-6, 6)), float(rng.uniform(0.2, 1.0)), -1.7, 0.8, 0.3
+        )
+        _check_against_march(
+            rng, cyl, (cyl.x, cyl.y), lambda p, c=cyl: _inside_cylinder(p, c), raycast.intersect_cylinder
+        )
+
+
+def test_ellipsoid_matches_ray_marching(rng):
+    for _ in range(3):
+        ell = Ellipsoid(
+            (float(rng.uniform(-8, 8)), float(rng.uniform(3, 8)), float(rng.uniform(-1.5, 0.5))),
+            tuple(rng.uniform(0.3, 2.0, 3)),
+            float(rng.uniform(-math.pi, math.pi)),
+            0.4,
+        )
+        _check_against_march(
+            rng, ell, ell.center, lambda p, e=ell: _inside_ellipsoid(p, e), raycast.intersect_ellipsoid
+        )
+
+
+def test_ground_matches_ray_marching(rng):
+    ground = scene.make_ground(rng, 1.7, scene.Reflectivity())
+    oz, d = _random_rays(rng, 800)
+    d[:, 2] = -np.abs(d[:, 2]) - 0.06  # downward rays, so most hit within the marching range
+    d /= np.linalg.norm(d, axis=1, keepdims=True)
+    t, _, refl = raycast.intersect_ground(oz[:, None], d[:, :1], d[:, 1:2], d[:, 2:3], ground)
+    ref = _march(oz, d, lambda p: p[..., 2] <= ground.height(p[..., 0], p[..., 1]), 30.0, 0.01)
+    both = np.isfinite(ref) & np.isfinite(t[:, 0])
+    assert both.sum() > 400
+    # the first inside sample is at most one step beyond the surface
+    assert np.all((ref[both] >= t[both, 0] - 0.005) & (ref[both] <= t[both, 0] + 0.015))
+    assert np.isin(
+        refl[np.isfinite(t[:, 0]), 0],
+        np.float32([ground.road_reflectivity, ground.marking_reflectivity, ground.curb_reflectivity,
+                    ground.sidewalk_reflectivity, ground.verge_reflectivity]),
+    ).all()  # fmt: skip
+
+
+def test_primitives_accept_no_rays():
+    empty = np.zeros((0, 0), dtype=np.float32)
+    oz = np.zeros((0, 1), dtype=np.float32)
+    for part in (
+        Box((5, 0, 0), (1, 1, 1), 0.0, 0.5),
+        Cylinder(5, 0, 0.5, -1, 1, 0.5),
+        Ellipsoid((5, 0, 0), (1, 1, 1), 0.0, 0.5),
+    ):
+        t, cos = raycast.intersect_part(oz, empty, empty, empty, part)
+        assert t.shape == (0, 0) and cos.shape == (0, 0)
+    grid = raycast.make_ray_grid(np.zeros(0), np.zeros(0), 2048)
+    hits = raycast.cast(grid, None, [])
+    assert hits.t.shape == (0, 2048) and hits.unoccluded.shape == (0,)
+
+
+def test_culling_gives_the_same_hits_as_testing_every_ray(rng):
+    """cast() tests each solid only on its azimuth / laser block; brute force tests every ray."""
+    sc = scene.generate_scene(rng, stats=STATS, mounting_height=SENSOR.mounting_height)
+    for fov_range in (None, (-0.9, 0.9)):
+        grid = raycast.make_ray_grid(
+            SENSOR.elevation, SENSOR.vertical_offset, 1024, azimuth_range=fov_range, phase=rng.random(64)
+        )
+        solids = sc.solids()
+        hits = raycast.cast(grid, sc.ground, solids)
+        best, _, _ = raycast.intersect_ground(grid.origin_z[:, None], grid.dx, grid.dy, grid.dz, sc.ground)
+        best = best.astype(np.float32)
+        owner = np.where(np.isfinite(best), raycast.GROUND, raycast.NO_HIT)
+        for solid in solids:
+            for part in solid.parts:
+                t, _ = raycast.intersect_part(grid.origin_z[:, None], grid.dx, grid.dy, grid.dz, part)
+                nearer = t < best
+                best = np.where(nearer, t, best).astype(np.float32)
+                owner = np.where(nearer, solid.owner, owner)
+        np.testing.assert_array_equal(hits.t, best)
+        np.testing.assert_array_equal(hits.owner, owner)
+
+
+# ---------------------------------------------------------------------------------------------------- scenes
+
+
+def _footprints(sc: scene.Scene) -> np.ndarray:
+    rows = [box_corners(o.box.center[:2], o.box.size[:2], o.box.heading) for o in sc.objects]
+    rows += [box_corners(s.center, s.size, s.yaw) for s in sc.scenery]
+    return np.array(rows)
+
+
+def test_scene_footprints_do_not_overlap(rng):
+    for _ in range(4):
+        sc = scene.generate_scene(rng, stats=STATS, mounting_height=1.73)
+        corners = _footprints(sc)
+        iou = rotated_iou_bev(corners, corners)
+        np.fill_diagonal(iou, 0.0)
+        assert iou.max() == 0.0
+        ego = box_corners(np.array([[-0.3, 0.0]]), np.array([[4.8, 1.8]]), np.array([0.0]))
+        assert rotated_iou_bev(ego, corners[: len(sc.objects)]).max() == 0.0
+
+
+def test_scene_has_objects_all_around_and_composite_shapes(rng):
+    sc = scene.generate_scene(rng, stats=STATS, mounting_height=1.73)
+    az = np.array([math.atan2(o.box.center[1], o.box.center[0]) for o in sc.objects])
+    assert (np.abs(az) > math.radians(90)).any() and (np.abs(az) < math.radians(45)).any()
+    for obj in sc.objects:
+        if obj.kind in ("Car", "Van", "Truck", "Pedestrian", "Cyclist"):
+            assert len(obj.solid.parts) >= 3
+        # the box stands on the ground under its centre
+        ground_z = float(sc.ground.height(np.float64(obj.box.center[0]), np.float64(obj.box.center[1])))
+        assert abs(obj.box.bottom_z - ground_z) < 1e-6
+
+
+def test_scene_is_deterministic_by_generator_state():
+    a = scene.generate_scene(np.random.default_rng(5), stats=STATS, mounting_height=1.73)
+    b = scene.generate_scene(np.random.default_rng(5), stats=STATS, mounting_height=1.73)
+    assert a.ground == b.ground
+    assert [s.parts for s in a.solids()] == [s.parts for s in b.solids()]
+
+
+# ---------------------------------------------------------------------------------------------------- sensor
+
+
+def test_order_method_recovers_the_exact_laser_ids():
+    for fov in ("full", "front"):
+        for index in range(3):
+            frame = _frame(index, fov)
+            assert frame.laser.dtype == np.int16 and frame.points.dtype == np.float32
+            recovered, method = recover_rings(frame.points[:, :3], method="order", sensor=SENSOR)
+            assert method == "order"
+            np.testing.assert_array_equal(recovered, frame.laser)
+
+
+def test_points_lie_on_their_lasers_lines():
+    frame = _frame(0)
+    rho = np.hypot(frame.points[:, 0], frame.points[:, 1])
+    k = frame.laser
+    predicted = SENSOR.vertical_offset[k] + np.tan(SENSOR.elevation[k]) * rho
+    assert np.abs(frame.points[:, 2] - predicted).max() < 1e-3
+
+
+def test_front_fov_gives_only_front_points():
+    frame = _frame(1, "front")
+    az = np.degrees(np.arctan2(frame.points[:, 1], frame.points[:, 0]))
+    margin = simulator.SimConfig().front_margin_deg
+    assert frame.points.shape[0] > 10_000
+    assert np.abs(az).max() <= 45.0 + margin + 0.2
+    assert all(abs(math.degrees(math.atan2(b.center[1], b.center[0]))) <= 45.0 for b in frame.boxes)
+    full = _frame(1, "full")
+    assert (np.abs(np.degrees(np.arctan2(full.points[:, 1], full.points[:, 0]))) > 90).mean() > 0.2
+
+
+def test_returns_beyond_max_range_and_ego_vehicle_are_absent():
+    frame = _frame(2)
+    distance = np.linalg.norm(
+        frame.points[:, :3]
+        - np.column_stack(
+            [0 * frame.points[:, 0], 0 * frame.points[:, 0], SENSOR.vertical_offset[frame.laser]]
+        ),
+        axis=1,
+    )
+    assert distance.max() <= simulator.SimConfig().max_range
+    on_ego = (
+        (np.abs(frame.points[:, 0] + 0.3) < 2.3)
+        & (np.abs(frame.points[:, 1]) < 0.85)
+        & (frame.points[:, 2] > -1.4)
+    )
+    assert not on_ego.any()
+    assert ((frame.points[:, 3] >= 0) & (frame.points[:, 3] <= 1)).all()
+
+
+def test_empty_scene_gives_ground_only():
+    config = simulator.SimConfig(scene=scene.SceneConfig(object_scale=0.0, scenery=False))
+    frame = _frame(3, "full", config)
+    assert frame.boxes == () and frame.points.shape[0] > 20_000
+    ground = frame.scene.ground
+    z = ground.height(frame.points[:, 0].astype(np.float64), frame.points[:, 1].astype(np.float64))
+    # only ground and curb faces: every point within a curb height (plus noise) of the ground
+    assert np.abs(frame.points[:, 2] - z).max() < ground.curb_height + 0.1
+
+
+def test_labelled_objects_have_points_and_visibility():
+    frame = _frame(4)
+    assert len(frame.boxes) > 3
+    assert (count_points_in_boxes(frame.points[:, :3], list(frame.boxes)) >= 1).all()
+    assert set(frame.occluded.tolist()) <= {0, 1, 2}
+    assert ((frame.truncated >= 0) & (frame.truncated <= 1)).all()
+    assert ((frame.visibility >= 0) & (frame.visibility <= 1)).all()
+
+
+# ------------------------------------------------------------------------------------------ the KITTI layout
+
+
+def _tree_bytes(root: Path) -> dict[str, bytes]:
+    return {str(p.relative_to(root)): p.read_bytes() for p in sorted(root.rglob("*")) if p.is_file()}
+
+
+def test_same_seed_gives_identical_files(tmp_path):
+    a = simulator.write_frames(tmp_path / "a", 2, seed=3, fov="front", progress=False)
+    b = simulator.write_frames(tmp_path / "b", 2, seed=3, fov="front", progress=False)
+    c = simulator.write_frames(tmp_path / "c", 2, seed=4, fov="front", progress=False)
+    assert _tree_bytes(a) == _tree_bytes(b)
+    assert _tree_bytes(a)["velodyne/000000.bin"] != _tree_bytes(c)["velodyne/000000.bin"]
+
+
+def test_worker_count_does_not_change_output(tmp_path):
+    one = simulator.write_frames(tmp_path / "one", 3, seed=8, fov="front", workers=1, progress=False)
+    two = simulator.write_frames(tmp_path / "two", 3, seed=8, fov="front", workers=2, progress=False)
+    assert _tree_bytes(one) == _tree_bytes(two)
+
+
+def test_labels_round_trip_through_the_dataset_reader(tmp_path):
+    out = simulator.write_frames(tmp_path / "sim", 2, seed=21, fov="full", progress=False)
+    dataset = KittiDataset(out)
+    assert len(dataset) == 2
+    for index, frame in enumerate(dataset):
+        sim = simulator.simulate_frame(simulator.frame_seed(21, index), fov="full")
+        np.testing.assert_array_equal(frame.sweep.points, sim.points)
+        np.testing.assert_array_equal(frame.rings, sim.laser)
+        assert [o.label.type for o in frame.objects] == list(sim.types)
+        boxes = [o.box for o in frame.objects]
+        assert len(boxes) > 0
+        assert (count_points_in_boxes(frame.sweep.points[:, :3], boxes) >= 1).all()
+        for read, truth in zip(boxes, sim.boxes, strict=True):
+            np.testing.assert_allclose(read.center, truth.center, atol=0.02)
+            np.testing.assert_allclose(read.size, truth.size, atol=0.01)
+            ground_z = sim.scene.ground.height(np.float64(truth.center[0]), np.float64(truth.center[1]))
+            assert abs(read.bottom_z - ground_z) < 0.03
+    meta = (out / "meta.json").read_text()
+    assert '"seed": 21' in meta and '"fov": "full"' in meta
+
+
+def test_frame_seeds_of_training_and_sim_val_are_disjoint():
+    train = simulator.frame_seed(simulator.SIM_VAL_SEED, 0, simulator.TRAIN_SPLIT)
+    val = simulator.frame_seed(simulator.SIM_VAL_SEED, 0, simulator.SIM_VAL_SPLIT)
+    assert not np.array_equal(train.generate_state(4), val.generate_state(4))
+    with pytest.raises(ValueError):
+        simulator.frame_seed(-1, 0)
+
+
+def test_ensure_sim_val_generates_once_and_repairs(tmp_path, monkeypatch):
+    monkeypatch.setenv("LASERNET_CACHE_DIR", str(tmp_path))
+    path = simulator.ensure_sim_val(frames=2, progress=False)
+    assert path == tmp_path / f"{simulator.SIM_VAL_NAME}-n2"
+    meta = (path / "meta.json").read_text()
+    assert '"split": 1' in meta and '"stats": "builtin"' in meta
+    bin_path = path / "velodyne" / "000001.bin"
+    stamp = bin_path.stat().st_mtime_ns
+    assert simulator.ensure_sim_val(frames=2, progress=False) == path
+    assert bin_path.stat().st_mtime_ns == stamp
+    expected = bin_path.read_bytes()
+    bin_path.unlink()
+    simulator.ensure_sim_val(frames=2, progress=False)
+    assert bin_path.read_bytes() == expected
+
+
+def test_data_package_imports_without_torch():
+    code = (
+        "import sys; sys.modules['torch'] = None; import model_export.data.simulator, model_export.data.scene"
+    )
+    subprocess.run([sys.executable, "-c", code], check=True, cwd=Path(__file__).resolve().parents[2])
+
+
+def test_simulate_command(tmp_path, capsys):
+    from service.cli import main
+
+    assert main(["simulate", "--out", str(tmp_path / "o"), "--frames", "1", "--seed", "2", "--quiet"]) == 0
+    assert (tmp_path / "o" / "velodyne" / "000000.bin").is_file()
+    assert "wrote 1 frame" in capsys.readouterr().out
+    bad_csv = tmp_path / "bad.csv"
+    bad_csv.write_text("frame,cls\n")
+    for bad, fact in (
+        (["--frames", "-1"], "frames"),
+        (["--frames", "1", "--workers", "0"], "workers"),
+        (["--frames", "1", "--sensor", str(tmp_path / "nope.json")], "nope.json"),
+        (["--frames", "1", "--stats", str(bad_csv)], "bad.csv"),
+    ):
+        assert main(["simulate", "--out", str(tmp_path / "x"), "--seed", "1", *bad]) == 2
+        err = capsys.readouterr().err
+        assert fact in err and "error" in err and len(err.strip().splitlines()) == 1, err
+
+
+# ------------------------------------------------------------------------------------------------ statistics
+
+
+def test_builtin_stats_are_used_without_a_csv(monkeypatch, rng):
+    monkeypatch.delenv(kitti_stats.STATS_ENV, raising=False)
+    stats = kitti_stats.load_object_stats()
+    assert stats.is_builtin
+    kinds = [o.kind for _ in range(200) for o in stats.sample_frame(rng)]
+    assert kinds.count("Car") > kinds.count("Pedestrian") > kinds.count("Tram")
+
+
+def test_stats_csv_is_replayed_with_jitter(tmp_path, rng):
+    path = tmp_path / "stats.csv"
+    with path.open("w", newline="") as fp:
+        writer = csv.writer(fp)
+        writer.writerow(
+            ["frame", "cls", "truncated", "occluded", "alpha", "h", "w", "l", "x", "y", "z", "yaw"]
+        )
+        writer.writerow(["000000", "Car", 0, 0, 0, 1.5, 1.6, 3.9, 20.0, 3.0, -0.9, 0.1])
+        writer.writerow(["000000", "DontCare", 0, 0, 0, 1, 1, 1, 1, 1, 1, 0])
+        writer.writerow(["000001", "Pedestrian", 0, 0, 0, 1.8, 0.6, 0.8, 10.0, -2.0, -0.8, 1.0])
+    stats = kitti_stats.load_object_stats(path)
+    seen = {o.kind: o for _ in range(20) for o in stats.sample_frame(rng)}
+    assert set(seen) == {"Car", "Pedestrian"}
+    assert abs(seen["Car"].xy[0] - 20.0) < 5 and abs(seen["Car"].size[0] - 3.9) < 0.8
+    bad = tmp_path / "bad.csv"
+    bad.write_text("frame,cls\n000000,Car\n")
+    with pytest.raises(ValueError, match="lacks column"):
+        kitti_stats.load_object_stats(bad)
+
+
+# ------------------------------------------------------------------------------------- realism vs real KITTI
+
+
+@pytest.mark.kitti
+def test_simulated_sweeps_match_real_kitti_statistics(kitti_dir):
+    real = KittiDataset(kitti_dir)
+    real_stats = [simulator.sweep_stats(f.sweep, SENSOR, ring_method="order") for f in real]
+    real_objects = []
+    for f in real:
+        distance, count = simulator.points_per_object(f.sweep.points, [o.box for o in f.objects])
+        real_objects += list(zip([o.label.type for o in f.objects], distance, count, strict=True))
+    frames = [simulator.simulate_frame(simulator.frame_seed(99, i), fov="full") for i in range(3)]
+    sim_stats = [simulator.sweep_stats(f.sweep, SENSOR, ring_method="field") for f in frames]
+
+    low = min(s.num_points for s in real_stats)
+    high = max(s.num_points for s in real_stats)
+    assert all(0.9 * low <= s.num_points <= 1.1 * high for s in sim_stats)
+    for name in ("fill_full", "fill_front"):
+        real_mean = np.mean([getattr(s, name) for s in real_stats])
+        sim_mean = np.mean([getattr(s, name) for s in sim_stats])
+        assert abs(sim_mean - real_mean) <= 0.1 * real_mean, name
+    real_ground = [s.ground_fraction for s in real_stats]
+    assert all(min(real_ground) - 0.1 <= s.ground_fraction <= max(real_ground) + 0.1 for s in sim_stats)
+    real_hist = np.mean([s.intensity_hist for s in real_stats], axis=0)
+    sim_hist = np.mean([s.intensity_hist for s in sim_stats], axis=0)
+    assert np.abs(real_hist - sim_hist).sum() < 0.3
+    sim_objects = []
+    for f in frames:
+        distance, count = simulator.points_per_object(f.points, f.boxes)
+        sim_objects += list(zip(f.types, distance, count, strict=True))
+    compared = 0
+    for kind, distance, count in real_objects:
+        near = [c for k, d, c in sim_objects if k == kind and abs(d - distance) < 0.3 * distance]
+        if near and count > 0:
+            ratio = np.median(near) / count
+            assert 0.1 <= ratio <= 10.0, (kind, distance, count, near)
+            compared += 1
+    assert compared >= 2
