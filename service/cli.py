@@ -37,6 +37,9 @@ def build_parser() -> argparse.ArgumentParser:
     from model_export.data.simulator import add_simulate_command
 
     add_simulate_command(sub)
+    from model_export.kitti_results import add_evaluate_command
+
+    add_evaluate_command(sub)
     return parser
 
 

@@ -1,0 +1,822 @@
+"""Evaluation as the paper does it: BEV average precision by range and KITTI difficulty, and the
+calibration of the predicted corner distribution (Meyer et al., CVPR 2019, section 4, Table 2 and
+Figure 5).
+
+numpy only (never torch), so it runs in a serving install; Pillow is imported by the two plotting
+functions alone.
+
+Inputs, per frame: a :class:`GroundTruth` (BEV boxes of the labels) and a :class:`FrameDetections`
+(BEV boxes, class, score and optionally the corner standard deviation σ). Boxes are BEV corners
+float[., 4, 2] in the LiDAR frame, in the order of :mod:`service.boxes`.
+
+Rules (per frame and class c; IoU is the rotated BEV IoU of :func:`service.boxes.rotated_iou_bev`):
+
+- **Pool.** Detections of class c are matched against the ground truth of class c together with
+  every ignored-type object (KITTI's Tram, Misc, ...: ``label == -1`` and ``ignored``), so that a
+  detection on a tram is never a false positive of any class.
+- **Matching.** Greedy, once per frame and class: detections in order of descending score (ties
+  keep their input order) each take the still unmatched ground truth of highest IoU, if that IoU
+  is ≥ the class's threshold (vehicle 0.7, pedestrian 0.5, bike 0.5). Care and ignored ground
+  truth compete alike on IoU. Matching does not depend on difficulty or range bin; those only
+  decide, afterwards, how a detection and a ground truth count.
+- **Ignored ground truth** (never counted as missed; a detection matched to one is neither TP nor
+  FP): a ground truth with no LiDAR points, of an ignored type, whose centre lies in a DontCare
+  region, or whose centre lies outside the evaluation region; at a KITTI difficulty level, also
+  one harder than the level (or without a difficulty at all). Ground truth outside the region are
+  thus not counted, but a detection on one is not punished either (the region's edge is not a
+  cliff for a detector whose box centre is a few centimetres off).
+- **Unmatched detections** are false positives unless their centre lies in a DontCare region
+  (tested at the detection's centre height, ``FrameDetections.center_z`` or
+  ``EvalConfig.default_center_z``) or outside the evaluation region; then they are neither.
+- **Evaluation region**: the front 90° (|atan2(y, x)| ≤ 45° of the box centre) up to 70 m (the
+  BEV range hypot(x, y) of the box centre), as in the paper.
+- **Range bins** (0–30, 30–50, 50–70 m; each bin is [lo, hi), the last one includes 70 m): a
+  ground truth belongs to the bin of its centre's range, a detection to the bin of its centre.
+  In a bin, a detection matched to a care ground truth counts as a TP when that ground truth is in
+  the bin, and is ignored otherwise (it matched a ground truth of another bin); an unmatched
+  detection counts as an FP in its own bin. The overall column ("0-70") is the union of the bins.
+- **Difficulty** (KITTI's easy/moderate/hard, :class:`model_export.data.kitti.Difficulty`):
+  cumulative as in KITTI — MODERATE counts every ground truth with difficulty ≤ MODERATE, easy
+  ones included; harder ones (and those without a difficulty) are ignored. Level ``"all"`` uses
+  no difficulty (every care ground truth with points counts); it is the paper's ATG4D protocol and
+  the one Table 2 reports.
+- **AP.** All frames' counted detections of one (level, class, bin) are sorted by descending
+  score; the precision/recall curve has one point per distinct score (tied detections enter
+  together, so their input order cannot change the AP). Interpolated precision at recall r is the
+  largest precision at recall ≥ r (0 when the curve never reaches r). AP@40 is its mean over r ∈
+  {1/40, 2/40, …, 1} (today's KITTI), AP@11 over r ∈ {0, 0.1, …, 1} (the paper's era). Recalls
+  are compared with a 1e-12 tolerance so that 3/10 reaches the point 0.3. With no ground truth
+  the AP, precision and recall are undefined: NaN (shown as "—" in tables, null in JSON); with
+  ground truth but no detection the AP is 0.
+- **Calibration** (Figure 5): for every care ground truth matched by a detection that has a σ
+  (level "all", every range), each of the 8 corner coordinates of the ground truth is scored under
+  the predicted Laplace distribution with mean = the predicted corner and scale b = σ (the
+  paper's loss |x − μ|/σ + log σ is that distribution's negative log-likelihood). Construction:
+  central intervals. u = F(gt) is the Laplace CDF; the ground truth lies inside the central
+  interval of probability p exactly when 2·|u − 0.5| = 1 − exp(−|gt − μ|/σ) ≤ p. The observed
+  frequency at expected level p is the fraction of coordinates for which that holds; a calibrated
+  model gives observed = expected (2·|u − 0.5| is then uniform on [0, 1]). Calibration error =
+  mean |observed − expected| over p ∈ {0.01, 0.02, …, 0.99}. Corner correspondence: a box and
+  the same box turned by 180° have the same footprint, so per pair the prediction's corners are
+  used either as they are or re-ordered b1↔b3, b2↔b4, whichever has the smaller sum of squared
+  corner distances to the ground truth.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import TYPE_CHECKING
+
+import numpy as np
+import numpy.typing as npt
+
+from model_export.data.kitti import CLASS_NAMES, Difficulty, IgnoreRegions, KittiFrame
+from service.boxes import box_centers, rotated_iou_bev
+
+if TYPE_CHECKING:
+    from service.postprocess import RawDetections
+
+__all__ = [
+    "LEVELS",
+    "CalibrationResult",
+    "CurveResult",
+    "EvalConfig",
+    "EvalResult",
+    "FrameDetections",
+    "GroundTruth",
+    "evaluate",
+    "format_table",
+    "greedy_match",
+    "interpolated_ap",
+    "laplace_calibration",
+    "plot_calibration",
+    "plot_pr_curves",
+    "precision_recall_curve",
+]
+
+#: Evaluation levels: no difficulty, then KITTI's three cumulative levels.
+LEVELS = ("all", "easy", "moderate", "hard")
+_LEVEL_DIFFICULTY = {"easy": Difficulty.EASY, "moderate": Difficulty.MODERATE, "hard": Difficulty.HARD}
+# Recall tolerance: tp / num_gt is computed in floating point and must reach the grid point it equals.
+_RECALL_EPS = 1e-12
+_CALIBRATION_LEVELS = np.round(np.arange(1, 100) / 100.0, 2)
+# KITTI's sensor height above the road and the mean height of the KITTI training vehicles (1.644 m):
+# the centre height at which a detection without z is tested against DontCare regions.
+_DEFAULT_CENTER_Z = -1.73 + 0.5 * 1.644
+
+
+def _corners(value: npt.ArrayLike, name: str) -> np.ndarray:
+    array = np.asarray(value, dtype=np.float64)
+    if array.size == 0:
+        return np.zeros((0, 4, 2))
+    if array.ndim != 3 or array.shape[1:] != (4, 2):
+        raise ValueError(f"{name} must have shape [N, 4, 2], got {list(array.shape)}")
+    if not np.all(np.isfinite(array)):
+        raise ValueError(f"{name} must be finite")
+    return array
+
+
+def _vector(
+    value: npt.ArrayLike | None, n: int, name: str, dtype: type, default: float | None = None
+) -> np.ndarray:
+    if value is None:
+        if default is None:
+            raise ValueError(f"{name} is required")
+        return np.full(n, default, dtype=dtype)
+    array = np.asarray(value)
+    if array.size == 0 and n == 0:
+        return np.zeros(0, dtype=dtype)
+    if array.shape != (n,):
+        raise ValueError(f"{name} must have shape [{n}], got {list(array.shape)}")
+    if array.dtype.kind == "f" and not np.all(np.isfinite(array)):
+        raise ValueError(f"{name} must be finite")
+    return array.astype(dtype)
+
+
+# --------------------------------------------------------------------------------------------------
+# Data types
+
+
+@dataclass(frozen=True, eq=False)
+class GroundTruth:
+    """The ground truth of one frame.
+
+    Attributes:
+        corners: float64[G, 4, 2] BEV corners, metres, LiDAR frame.
+        label: int64[G] class index into ``EvalConfig.class_names``, or −1 for an object of no
+            evaluated class (with ``ignored`` set, an ignored type that joins every class's pool;
+            without it, a class not being evaluated, which joins none).
+        ignored: bool[G] neither TP nor FP when matched and never missed, whatever the level: an
+            ignored KITTI type (Tram, Misc, ...) or a centre inside a DontCare region.
+        num_points: int64[G] LiDAR points inside the box (0 makes the object ignored).
+        difficulty: int64[G] KITTI :class:`Difficulty` value, −1 when it has none.
+        regions: the frame's DontCare regions, against which unmatched detections are tested, or
+            None (no regions).
+
+    For synthetic ground truth, ``ignored``, ``num_points`` and ``difficulty`` may be given as
+    None: nothing ignored, one point each, every object EASY.
+    """
+
+    corners: np.ndarray
+    label: np.ndarray
+    ignored: np.ndarray
+    num_points: np.ndarray
+    difficulty: np.ndarray
+    regions: IgnoreRegions | None = None
+
+    def __post_init__(self) -> None:
+        corners = _corners(self.corners, "corners")
+        g = corners.shape[0]
+        object.__setattr__(self, "corners", corners)
+        object.__setattr__(self, "label", _vector(self.label, g, "label", np.int64))
+        object.__setattr__(self, "ignored", _vector(self.ignored, g, "ignored", bool, default=False))
+        object.__setattr__(self, "num_points", _vector(self.num_points, g, "num_points", np.int64, default=1))
+        object.__setattr__(self, "difficulty", _vector(self.difficulty, g, "difficulty", np.int64, default=0))
+
+    def __len__(self) -> int:
+        return int(self.corners.shape[0])
+
+    @classmethod
+    def empty(cls) -> GroundTruth:
+        """A frame without objects or DontCare regions."""
+        return cls(
+            corners=np.zeros((0, 4, 2)),
+            label=np.zeros(0, np.int64),
+            ignored=None,
+            num_points=None,
+            difficulty=None,
+        )
+
+    @classmethod
+    def from_kitti_frame(cls, frame: KittiFrame, class_names: Sequence[str] = CLASS_NAMES) -> GroundTruth:
+        """The ground truth of a KITTI frame: its objects' BEV corners, class (−1 for ignored types
+        and for classes not in ``class_names``), points inside, difficulty, and DontCare regions
+        (objects whose centre is in one are ``ignored``)."""
+        objects = frame.objects
+        if not objects:
+            return cls(
+                corners=np.zeros((0, 4, 2)),
+                label=np.zeros(0, np.int64),
+                ignored=None,
+                num_points=None,
+                difficulty=None,
+                regions=frame.ignore,
+            )
+        names = list(class_names)
+        label = np.array([names.index(o.cls) if o.cls in names else -1 for o in objects], dtype=np.int64)
+        ignored_type = np.array([o.cls is None for o in objects])
+        in_dontcare = frame.ignore.contains_boxes([o.box for o in objects])
+        return cls(
+            corners=np.stack([o.box.corners_bev() for o in objects]),
+            label=label,
+            ignored=ignored_type | in_dontcare,
+            num_points=np.array([o.num_points for o in objects], dtype=np.int64),
+            difficulty=np.array([-1 if o.difficulty is None else int(o.difficulty) for o in objects]),
+            regions=frame.ignore,
+        )
+
+
+@dataclass(frozen=True, eq=False)
+class FrameDetections:
+    """The detections of one frame.
+
+    Attributes:
+        corners: float64[D, 4, 2] BEV corners, metres, LiDAR frame.
+        label: int64[D] class index into ``EvalConfig.class_names``.
+        score: float64[D] confidence; higher is more confident (any scale).
+        sigma: float64[D] corner standard deviation σ in metres (> 0), or None when the detector
+            gives none (then the frame adds nothing to the calibration).
+        center_z: float64[D] height of the box centre in metres, used only to test the centre
+            against DontCare regions, or None (``EvalConfig.default_center_z`` is used).
+    """
+
+    corners: np.ndarray
+    label: np.ndarray
+    score: np.ndarray
+    sigma: np.ndarray | None = None
+    center_z: np.ndarray | None = None
+
+    def __post_init__(self) -> None:
+        corners = _corners(self.corners, "corners")
+        d = corners.shape[0]
+        object.__setattr__(self, "corners", corners)
+        object.__setattr__(self, "label", _vector(self.label, d, "label", np.int64))
+        object.__setattr__(self, "score", _vector(self.score, d, "score", np.float64))
+        if self.sigma is not None:
+            sigma = _vector(self.sigma, d, "sigma", np.float64)
+            if np.any(sigma <= 0):
+                raise ValueError("sigma must be > 0")
+            object.__setattr__(self, "sigma", sigma)
+        if self.center_z is not None:
+            object.__setattr__(self, "center_z", _vector(self.center_z, d, "center_z", np.float64))
+
+    def __len__(self) -> int:
+        return int(self.corners.shape[0])
+
+    @classmethod
+    def empty(cls) -> FrameDetections:
+        """No detections."""
+        return cls(corners=np.zeros((0, 4, 2)), label=np.zeros(0, np.int64), score=np.zeros(0))
+
+    @classmethod
+    def from_raw(cls, raw: RawDetections) -> FrameDetections:
+        """From :class:`service.postprocess.RawDetections` (its ``label`` must index the evaluation's
+        ``class_names``; its likelihood ``score`` ranks, its fused ``sigma`` is the σ)."""
+        return cls(corners=raw.corners, label=raw.label, score=raw.score, sigma=raw.sigma)
+
+
+@dataclass(frozen=True)
+class EvalConfig:
+    """How detections are scored (see the module docstring for the rules).
+
+    class_names: the classes, in the order of the labels' indices.
+    iou_thresholds: BEV IoU a match needs, per class (KITTI/paper: vehicle 0.7, others 0.5).
+    max_range: metres; the evaluation region ends at this BEV range of the box centre.
+    half_fov: radians; the region is |azimuth of the centre| ≤ this (the front 90°).
+    range_bins: (lo, hi) metres, [lo, hi) each, the last one closed; they should tile [0, max_range].
+    difficulty: also evaluate KITTI's easy/moderate/hard levels (level "all" is always evaluated).
+    default_center_z: metres; the centre height at which a detection without ``center_z`` is
+        tested against DontCare regions (KITTI: ground at −1.73 m plus half a mean car's 1.644 m).
+    """
+
+    class_names: tuple[str, ...] = CLASS_NAMES
+    iou_thresholds: tuple[float, ...] = (0.7, 0.5, 0.5)
+    max_range: float = 70.0
+    half_fov: float = math.pi / 4
+    range_bins: tuple[tuple[float, float], ...] = ((0.0, 30.0), (30.0, 50.0), (50.0, 70.0))
+    difficulty: bool = True
+    default_center_z: float = _DEFAULT_CENTER_Z
+
+    def __post_init__(self) -> None:
+        if not self.class_names:
+            raise ValueError("class_names must name at least one class")
+        if len(self.iou_thresholds) != len(self.class_names):
+            raise ValueError(
+                f"iou_thresholds needs one value per class ({len(self.class_names)}), "
+                f"got {len(self.iou_thresholds)}"
+            )
+        if not all(0.0 < t <= 1.0 for t in self.iou_thresholds):
+            raise ValueError(f"iou_thresholds must lie in (0, 1], got {self.iou_thresholds}")
+        if not (self.max_range > 0 and 0 < self.half_fov <= math.pi):
+            raise ValueError("max_range must be > 0 and half_fov in (0, π]")
+        if not self.range_bins or any(not (0 <= lo < hi) for lo, hi in self.range_bins):
+            raise ValueError(
+                f"range_bins must be non-empty (lo, hi) pairs with 0 <= lo < hi, got {self.range_bins}"
+            )
+
+    @property
+    def levels(self) -> tuple[str, ...]:
+        return LEVELS if self.difficulty else LEVELS[:1]
+
+    @property
+    def bin_names(self) -> tuple[str, ...]:
+        """The overall column, then one per range bin: ``("0-70", "0-30", "30-50", "50-70")``."""
+        return (f"0-{self.max_range:g}", *(f"{lo:g}-{hi:g}" for lo, hi in self.range_bins))
+
+
+# --------------------------------------------------------------------------------------------------
+# Matching and AP
+
+
+def greedy_match(iou: npt.ArrayLike, score: npt.ArrayLike, threshold: float) -> np.ndarray:
+    """Greedy matching of detections to ground truth.
+
+    iou: float[D, G] IoU of each detection with each ground truth; score: float[D]; threshold: the
+    IoU a match needs. Detections in order of descending score (ties keep input order) take the
+    unmatched ground truth of highest IoU ≥ threshold (ties: the lowest index). Returns int64[D],
+    the matched ground-truth index per detection, −1 when unmatched (D = 0 or G = 0: all −1).
+    """
+    iou = np.asarray(iou, dtype=np.float64)
+    score = np.asarray(score, dtype=np.float64)
+    if iou.ndim != 2 or score.shape != (iou.shape[0],):
+        raise ValueError(f"iou must be [D, G] and score [D], got {list(iou.shape)} and {list(score.shape)}")
+    d, g = iou.shape
+    match = np.full(d, -1, dtype=np.int64)
+    if d == 0 or g == 0:
+        return match
+    available = iou >= threshold
+    for i in np.argsort(-score, kind="stable"):
+        candidates = np.where(available[i], iou[i], -1.0)
+        j = int(np.argmax(candidates))
+        if candidates[j] >= 0:
+            match[i] = j
+            available[:, j] = False
+    return match
+
+
+def precision_recall_curve(
+    score: npt.ArrayLike, is_tp: npt.ArrayLike, num_gt: int
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The precision/recall curve of counted detections.
+
+    score: float[N]; is_tp: bool[N] (False = false positive); num_gt: counted ground truth.
+    Returns ``(precision, recall, threshold)`` float64[P], one point per distinct score in
+    descending order (the point after every detection with score ≥ threshold is taken). N = 0
+    gives empty arrays; num_gt = 0 gives recall NaN.
+    """
+    score = np.asarray(score, dtype=np.float64).reshape(-1)
+    is_tp = np.asarray(is_tp, dtype=bool).reshape(-1)
+    if score.shape != is_tp.shape:
+        raise ValueError(f"score and is_tp must have the same length, got {score.size} and {is_tp.size}")
+    if num_gt < 0:
+        raise ValueError(f"num_gt must be >= 0, got {num_gt}")
+    if score.size == 0:
+        return np.zeros(0), np.zeros(0), np.zeros(0)
+    order = np.argsort(-score, kind="stable")
+    score, is_tp = score[order], is_tp[order]
+    tp = np.cumsum(is_tp)
+    fp = np.cumsum(~is_tp)
+    last_of_tie = np.append(score[1:] != score[:-1], True)
+    tp, fp, threshold = tp[last_of_tie], fp[last_of_tie], score[last_of_tie]
+    precision = tp / (tp + fp)
+    recall = tp / num_gt if num_gt > 0 else np.full(tp.shape, np.nan)
+    return precision, recall.astype(np.float64), threshold
+
+
+def interpolated_ap(precision: npt.ArrayLike, recall: npt.ArrayLike, num_points: int) -> float:
+    """Interpolated AP: the mean over the recall grid of the largest precision at recall ≥ r.
+
+    precision, recall: float[P] (a curve of :func:`precision_recall_curve`); num_points: 40 gives
+    r ∈ {1/40, …, 1}, 11 gives r ∈ {0, 0.1, …, 1}, any other n ≥ 2 gives n points in [0, 1].
+    Returns a float in [0, 1]; NaN when recall is NaN (no ground truth); 0 for an empty curve.
+    """
+    precision = np.asarray(precision, dtype=np.float64).reshape(-1)
+    recall = np.asarray(recall, dtype=np.float64).reshape(-1)
+    if num_points == 40:
+        grid = np.arange(1, 41) / 40.0
+    elif num_points >= 2:
+        grid = np.linspace(0.0, 1.0, num_points)
+    else:
+        raise ValueError(f"num_points must be >= 2, got {num_points}")
+    if recall.size and np.isnan(recall).any():
+        return math.nan
+    if recall.size == 0:
+        return 0.0
+    # Suffix maximum of precision in the recall order of the curve (recall never decreases along it).
+    best_after = np.maximum.accumulate(precision[::-1])[::-1]
+    first = np.searchsorted(recall, grid - _RECALL_EPS, side="left")
+    reached = first < recall.size
+    values = np.where(reached, best_after[np.minimum(first, recall.size - 1)], 0.0)
+    return float(values.mean())
+
+
+# --------------------------------------------------------------------------------------------------
+# Calibration
+
+
+@dataclass(frozen=True, eq=False)
+class CalibrationResult:
+    """Observed vs expected frequency of the ground truth in the predicted central intervals.
+
+    expected: float64[P] levels p; observed: float64[P] fractions (NaN without boxes);
+    error: mean |observed − expected| (NaN without boxes); num_boxes: matched boxes used.
+    """
+
+    expected: np.ndarray
+    observed: np.ndarray
+    error: float
+    num_boxes: int
+
+    def to_dict(self) -> dict:
+        return {
+            "error": _json_float(self.error),
+            "num_boxes": self.num_boxes,
+            "expected": [float(v) for v in self.expected],
+            "observed": [_json_float(v) for v in self.observed],
+        }
+
+
+def align_corners(pred: npt.ArrayLike, gt: npt.ArrayLike) -> np.ndarray:
+    """``pred`` with each box's corners in the order (identity, or b1↔b3 and b2↔b4) closer to ``gt``.
+
+    pred, gt: float[N, 4, 2] metres. Returns float64[N, 4, 2]. Ties keep the identity.
+    """
+    pred = _corners(pred, "pred")
+    gt = _corners(gt, "gt")
+    if pred.shape != gt.shape:
+        raise ValueError(f"pred and gt must have the same shape, got {list(pred.shape)} and {list(gt.shape)}")
+    turned = pred[:, [2, 3, 0, 1]]
+    keep = ((pred - gt) ** 2).sum(axis=(1, 2)) <= ((turned - gt) ** 2).sum(axis=(1, 2))
+    return np.where(keep[:, None, None], pred, turned)
+
+
+def laplace_calibration(
+    pred_corners: npt.ArrayLike,
+    sigma: npt.ArrayLike,
+    gt_corners: npt.ArrayLike,
+    levels: npt.ArrayLike | None = None,
+) -> CalibrationResult:
+    """Calibration of Laplace(μ = predicted corner, b = σ) per corner coordinate (module docstring).
+
+    pred_corners, gt_corners: float[N, 4, 2] metres (paired); sigma: float[N] metres, > 0;
+    levels: expected probabilities in (0, 1), default 0.01 … 0.99. N = 0 gives NaN observed/error.
+    """
+    pred = _corners(pred_corners, "pred_corners")
+    gt = _corners(gt_corners, "gt_corners")
+    n = pred.shape[0]
+    sigma = _vector(sigma, n, "sigma", np.float64)
+    if np.any(sigma <= 0):
+        raise ValueError("sigma must be > 0")
+    expected = _CALIBRATION_LEVELS if levels is None else np.asarray(levels, dtype=np.float64).reshape(-1)
+    if expected.size == 0 or np.any((expected <= 0) | (expected >= 1)):
+        raise ValueError("levels must be a non-empty set of probabilities in (0, 1)")
+    if n == 0:
+        return CalibrationResult(expected, np.full(expected.shape, np.nan), math.nan, 0)
+    pred = align_corners(pred, gt)
+    z = (np.abs(gt - pred) / sigma[:, None, None]).reshape(-1)
+    central = -np.expm1(-z)  # 2·|F(gt) − 0.5| = 1 − exp(−|gt − μ|/b), the central interval's mass
+    observed = (central[None, :] <= expected[:, None]).mean(axis=1)
+    return CalibrationResult(expected, observed, float(np.abs(observed - expected).mean()), n)
+
+
+# --------------------------------------------------------------------------------------------------
+# Evaluation
+
+
+@dataclass(frozen=True, eq=False)
+class CurveResult:
+    """The metrics of one (level, class, range bin).
+
+    ap40, ap11: interpolated AP (NaN without ground truth); recall: recall at the end of the curve
+    (NaN without ground truth); num_gt, num_tp, num_fp: counts; precision_curve, recall_curve,
+    threshold_curve: float64[P] (:func:`precision_recall_curve`).
+    """
+
+    ap40: float
+    ap11: float
+    recall: float
+    num_gt: int
+    num_tp: int
+    num_fp: int
+    precision_curve: np.ndarray
+    recall_curve: np.ndarray
+    threshold_curve: np.ndarray
+
+    def to_dict(self, *, curves: bool = False) -> dict:
+        out = {
+            "ap40": _json_float(self.ap40),
+            "ap11": _json_float(self.ap11),
+            "recall": _json_float(self.recall),
+            "num_gt": self.num_gt,
+            "num_tp": self.num_tp,
+            "num_fp": self.num_fp,
+        }
+        if curves:
+            out["precision_curve"] = [float(v) for v in self.precision_curve]
+            out["recall_curve"] = [_json_float(v) for v in self.recall_curve]
+            out["threshold_curve"] = [float(v) for v in self.threshold_curve]
+        return out
+
+
+@dataclass(frozen=True, eq=False)
+class EvalResult:
+    """Everything :func:`evaluate` measured.
+
+    config: the configuration; num_frames: frames evaluated;
+    metrics: (level, class name, bin name) → :class:`CurveResult`, for every level of
+        ``config.levels``, class and ``config.bin_names``;
+    calibration: class name → :class:`CalibrationResult` (num_boxes 0 when no matched detection
+        had a σ).
+    """
+
+    config: EvalConfig
+    num_frames: int
+    metrics: dict[tuple[str, str, str], CurveResult]
+    calibration: dict[str, CalibrationResult] = field(default_factory=dict)
+
+    def get(self, class_name: str, bin_name: str | None = None, level: str = "all") -> CurveResult:
+        """The metrics of one class; ``bin_name`` None is the overall 0–70 m column."""
+        return self.metrics[(level, class_name, bin_name or self.config.bin_names[0])]
+
+    def to_dict(self, *, curves: bool = True) -> dict:
+        """A JSON-ready dict: levels → classes → bins → metrics (PR curves for level "all",
+        overall bin, when ``curves``), and the calibration per class. NaN becomes null."""
+        levels: dict = {}
+        for (level, name, bin_name), metric in self.metrics.items():
+            with_curve = curves and level == "all" and bin_name == self.config.bin_names[0]
+            levels.setdefault(level, {}).setdefault(name, {})[bin_name] = metric.to_dict(curves=with_curve)
+        cfg = self.config
+        return {
+            "num_frames": self.num_frames,
+            "config": {
+                "class_names": list(cfg.class_names),
+                "iou_thresholds": list(cfg.iou_thresholds),
+                "max_range_m": cfg.max_range,
+                "half_fov_deg": math.degrees(cfg.half_fov),
+                "range_bins_m": [list(b) for b in cfg.range_bins],
+                "difficulty": cfg.difficulty,
+                "ap": "interpolated precision; ap40 at r = 1/40..1, ap11 at r = 0, 0.1..1",
+            },
+            "levels": levels,
+            "calibration": {name: c.to_dict() for name, c in self.calibration.items()},
+        }
+
+    def to_json(self, *, curves: bool = True) -> str:
+        """:meth:`to_dict` as JSON text (strict JSON: no NaN)."""
+        return json.dumps(self.to_dict(curves=curves), indent=2, allow_nan=False)
+
+
+def _json_float(value: float) -> float | None:
+    value = float(value)
+    return value if math.isfinite(value) else None
+
+
+def _region_and_bins(centers: np.ndarray, config: EvalConfig) -> np.ndarray:
+    """bool[N, 1 + B]: inside the region (overall column), and inside the region and bin b."""
+    distance = np.hypot(centers[:, 0], centers[:, 1])
+    azimuth = np.arctan2(centers[:, 1], centers[:, 0])
+    inside = (distance <= config.max_range) & (np.abs(azimuth) <= config.half_fov)
+    columns = [inside]
+    for k, (lo, hi) in enumerate(config.range_bins):
+        upper = distance <= hi if k == len(config.range_bins) - 1 else distance < hi
+        columns.append(inside & (distance >= lo) & upper)
+    return np.stack(columns, axis=1) if centers.shape[0] else np.zeros((0, len(columns)), dtype=bool)
+
+
+@dataclass
+class _Accumulator:
+    scores: list[np.ndarray] = field(default_factory=list)
+    status: list[np.ndarray] = field(default_factory=list)  # int8[D, L, B]: 1 TP, 0 FP, −1 not counted
+    num_gt: np.ndarray | None = None
+    calib_pred: list[np.ndarray] = field(default_factory=list)
+    calib_sigma: list[np.ndarray] = field(default_factory=list)
+    calib_gt: list[np.ndarray] = field(default_factory=list)
+
+
+def _frame_class(
+    gt: GroundTruth, det: FrameDetections, c: int, config: EvalConfig, acc: _Accumulator
+) -> None:
+    levels = config.levels
+    pool = (gt.label == c) | ((gt.label == -1) & gt.ignored)
+    gt_corners = gt.corners[pool]
+    gt_member = _region_and_bins(box_centers(gt_corners), config)  # [G, B]
+    care_base = (gt.label[pool] == c) & ~gt.ignored[pool] & (gt.num_points[pool] > 0) & gt_member[:, 0]
+    difficulty = gt.difficulty[pool]
+    care = np.stack(
+        [
+            care_base
+            if level == "all"
+            else care_base & (difficulty >= 0) & (difficulty <= int(_LEVEL_DIFFICULTY[level]))
+            for level in levels
+        ],
+        axis=1,
+    )  # [G, L]
+    acc.num_gt = acc.num_gt + (care[:, :, None] & gt_member[:, None, :]).sum(axis=0)  # type: ignore[operator]
+
+    mine = det.label == c
+    corners = det.corners[mine]
+    if corners.shape[0] == 0:
+        return
+    score = det.score[mine]
+    match = greedy_match(rotated_iou_bev(corners, gt_corners), score, config.iou_thresholds[c])
+    matched = match >= 0
+    safe = np.where(matched, match, 0)
+    centers = box_centers(corners)
+    det_member = _region_and_bins(centers, config)  # [D, B]
+    in_dontcare = np.zeros(corners.shape[0], dtype=bool)
+    if gt.regions is not None and len(gt.regions):
+        z = (
+            det.center_z[mine]
+            if det.center_z is not None
+            else np.full(corners.shape[0], config.default_center_z)
+        )
+        in_dontcare = gt.regions.contains_points(np.column_stack([centers, z]))
+    if gt_corners.shape[0]:
+        matched_care = matched[:, None] & care[safe]  # [D, L]
+        tp = matched_care[:, :, None] & gt_member[safe][:, None, :]
+    else:
+        tp = np.zeros((corners.shape[0], len(levels), gt_member.shape[1]), dtype=bool)
+    fp = (~matched & ~in_dontcare)[:, None, None] & det_member[:, None, :]
+    fp = np.broadcast_to(fp, tp.shape)
+    acc.scores.append(score)
+    acc.status.append(np.where(tp, 1, np.where(fp, 0, -1)).astype(np.int8))
+    if det.sigma is not None and gt_corners.shape[0]:
+        used = matched & care[safe, 0]  # column 0 is level "all": every care ground truth
+        acc.calib_pred.append(corners[used])
+        acc.calib_sigma.append(det.sigma[mine][used])
+        acc.calib_gt.append(gt_corners[match[used]])
+
+
+def evaluate(
+    frames_gt: Sequence[GroundTruth],
+    frames_det: Sequence[FrameDetections],
+    config: EvalConfig | None = None,
+    *,
+    progress: Callable[[int, int], None] | None = None,
+) -> EvalResult:
+    """Score detections against ground truth, frame by frame (the i-th of each sequence pair up).
+
+    Returns AP@40/AP@11, final recall, counts and PR curves per (level, class, range bin), and the
+    Laplace calibration per class; see the module docstring for the rules. ``progress(done,
+    total)`` is called after every frame. No frames gives NaN everywhere.
+    """
+    config = config or EvalConfig()
+    if len(frames_gt) != len(frames_det):
+        raise ValueError(f"{len(frames_gt)} ground-truth frames but {len(frames_det)} detection frames")
+    num_classes = len(config.class_names)
+    shape = (len(config.levels), len(config.bin_names))
+    accs = [_Accumulator(num_gt=np.zeros(shape, dtype=np.int64)) for _ in range(num_classes)]
+    for index, (gt, det) in enumerate(zip(frames_gt, frames_det, strict=True)):
+        bad = (det.label < 0) | (det.label >= num_classes)
+        if np.any(bad):
+            raise ValueError(
+                f"frame {index}: detection labels must lie in [0, {num_classes}), got {det.label[bad][:5]}"
+            )
+        for c in range(num_classes):
+            _frame_class(gt, det, c, config, accs[c])
+        if progress is not None:
+            progress(index + 1, len(frames_gt))
+
+    metrics: dict[tuple[str, str, str], CurveResult] = {}
+    calibration: dict[str, CalibrationResult] = {}
+    for c, name in enumerate(config.class_names):
+        acc = accs[c]
+        scores = np.concatenate(acc.scores) if acc.scores else np.zeros(0)
+        status = np.concatenate(acc.status) if acc.status else np.zeros((0, *shape), dtype=np.int8)
+        for li, level in enumerate(config.levels):
+            for bi, bin_name in enumerate(config.bin_names):
+                counted = status[:, li, bi] >= 0
+                is_tp = status[counted, li, bi] == 1
+                num_gt = int(acc.num_gt[li, bi])  # type: ignore[index]
+                precision, recall, threshold = precision_recall_curve(scores[counted], is_tp, num_gt)
+                num_tp = int(is_tp.sum())
+                final_recall = num_tp / num_gt if num_gt else math.nan
+                metrics[(level, name, bin_name)] = CurveResult(
+                    ap40=interpolated_ap(precision, recall, 40) if num_gt else math.nan,
+                    ap11=interpolated_ap(precision, recall, 11) if num_gt else math.nan,
+                    recall=final_recall,
+                    num_gt=num_gt,
+                    num_tp=num_tp,
+                    num_fp=int((~is_tp).sum()),
+                    precision_curve=precision,
+                    recall_curve=recall,
+                    threshold_curve=threshold,
+                )
+        if acc.calib_pred:
+            calibration[name] = laplace_calibration(
+                np.concatenate(acc.calib_pred), np.concatenate(acc.calib_sigma), np.concatenate(acc.calib_gt)
+            )
+        else:
+            calibration[name] = laplace_calibration(np.zeros((0, 4, 2)), np.zeros(0), np.zeros((0, 4, 2)))
+    return EvalResult(config=config, num_frames=len(frames_gt), metrics=metrics, calibration=calibration)
+
+
+# --------------------------------------------------------------------------------------------------
+# Reporting
+
+
+def _percent(value: float) -> str:
+    return "—" if not math.isfinite(value) else f"{100.0 * value:.2f}"
+
+
+def format_table(result: EvalResult, *, metric: str = "ap40", level: str = "all") -> str:
+    """The paper's Table 2 layout as markdown: one row per class, columns 0–70, 0–30, 30–50, 50–70 m,
+    AP in percent (``metric`` "ap40" or "ap11"); "—" where a class has no ground truth in a range."""
+    if metric not in ("ap40", "ap11"):
+        raise ValueError(f"metric must be 'ap40' or 'ap11', got {metric!r}")
+    cfg = result.config
+    header = "| class (IoU) | " + " | ".join(f"{b.replace('-', '–')} m" for b in cfg.bin_names) + " |"
+    lines = [
+        f"{metric.upper()}, level {level}, {result.num_frames} frames",
+        "",
+        header,
+        "|---|" + "---:|" * len(cfg.bin_names),
+    ]
+    for name, threshold in zip(cfg.class_names, cfg.iou_thresholds, strict=True):
+        cells = [_percent(getattr(result.metrics[(level, name, b)], metric)) for b in cfg.bin_names]
+        lines.append(f"| {name} ({threshold:g}) | " + " | ".join(cells) + " |")
+    return "\n".join(lines)
+
+
+_COLOURS = ((31, 119, 180), (214, 39, 40), (44, 160, 44), (148, 103, 189), (255, 127, 14))
+
+
+def _plot(
+    path: str | Path,
+    series: list[tuple[str, np.ndarray, np.ndarray]],
+    *,
+    title: str,
+    x_label: str,
+    y_label: str,
+    diagonal: bool,
+    size: int = 480,
+) -> Path:
+    from PIL import Image, ImageDraw  # Pillow only for plots: not needed to compute metrics
+
+    margin = 50
+    image = Image.new("RGB", (size, size), "white")
+    draw = ImageDraw.Draw(image)
+    span = size - 2 * margin
+
+    def xy(x: float, y: float) -> tuple[float, float]:
+        return margin + x * span, size - margin - y * span
+
+    draw.rectangle([xy(0, 1), xy(1, 0)], outline="black")
+    for t in np.linspace(0, 1, 6):
+        draw.line([xy(t, 0), (xy(t, 0)[0], xy(t, 0)[1] + 4)], fill="black")
+        draw.text((xy(t, 0)[0] - 8, xy(t, 0)[1] + 6), f"{t:.1f}", fill="black")
+        draw.line([xy(0, t), (xy(0, t)[0] - 4, xy(0, t)[1])], fill="black")
+        draw.text((xy(0, t)[0] - 28, xy(0, t)[1] - 5), f"{t:.1f}", fill="black")
+    if diagonal:
+        for k in range(0, 20, 2):  # dashed: the perfectly calibrated line
+            draw.line([xy(k / 20, k / 20), xy((k + 1) / 20, (k + 1) / 20)], fill=(120, 120, 120))
+    for k, (name, xs, ys) in enumerate(series):
+        colour = _COLOURS[k % len(_COLOURS)]
+        keep = np.isfinite(xs) & np.isfinite(ys)
+        points = [xy(float(a), float(b)) for a, b in zip(xs[keep], ys[keep], strict=True)]
+        if len(points) >= 2:
+            draw.line(points, fill=colour, width=2)
+        elif points:
+            draw.ellipse(
+                [points[0][0] - 2, points[0][1] - 2, points[0][0] + 2, points[0][1] + 2], fill=colour
+            )
+        draw.text((margin + 8, margin + 8 + 14 * k), name, fill=colour)
+    draw.text((margin, 15), title, fill="black")
+    draw.text((size // 2 - 30, size - 20), x_label, fill="black")
+    draw.text((4, 28), y_label, fill="black")
+    out = Path(path)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    image.save(out, format="PNG")
+    return out
+
+
+def plot_calibration(result: EvalResult, path: str | Path) -> Path:
+    """PNG: observed vs expected frequency per class (classes without σ-matched boxes are left
+    out), with the diagonal of perfect calibration (the paper's Figure 5)."""
+    series = [
+        (f"{name} (err {c.error:.3f}, n={c.num_boxes})", c.expected, c.observed)
+        for name, c in result.calibration.items()
+        if c.num_boxes
+    ]
+    return _plot(
+        path,
+        series,
+        title="Calibration (Laplace, central intervals)",
+        x_label="expected",
+        y_label="observed",
+        diagonal=True,
+    )
+
+
+def plot_pr_curves(result: EvalResult, path: str | Path, *, level: str = "all") -> Path:
+    """PNG: precision vs recall per class, overall range (a step curve of interpolated precision)."""
+    series = []
+    for name in result.config.class_names:
+        metric = result.metrics[(level, name, result.config.bin_names[0])]
+        if metric.num_gt == 0 or metric.recall_curve.size == 0:
+            continue
+        recall = np.concatenate([[0.0], metric.recall_curve])
+        precision = np.concatenate([[metric.precision_curve[0]], metric.precision_curve])
+        series.append((f"{name} AP40 {_percent(metric.ap40)}", recall, precision))
+    return _plot(
+        path,
+        series,
+        title=f"Precision/recall, level {level}",
+        x_label="recall",
+        y_label="precision",
+        diagonal=False,
+    )

@@ -1,0 +1,286 @@
+"""KITTI result files (label_2 lines with a score) for our detections, and ``lasernet evaluate``.
+
+A result file is ``DIR/NNNNNN.txt`` with one label line per detection (the KITTI format plus a 16th
+field, the score), so that the official KITTI devkit and other toolboxes can score our output.
+Our classes are written as KITTI types by :data:`model_export.data.kitti.CLASS_TO_KITTI` (vehicle →
+Car, pedestrian → Pedestrian, bike → Cyclist) and read back by :data:`KITTI_CLASS_MAP`.
+
+A detection of ours is a BEV box; a label line needs a 3D box. Its bottom and height are given per
+detection (``z_bottom``, ``height``); by default the bottom is the road under a KITTI sensor
+(z = −:data:`DEFAULT_MOUNTING_HEIGHT`) and the height the class's mean height in the KITTI training
+labels (:data:`TYPICAL_HEIGHT`). The 2D box and alpha come from projecting that 3D box with the
+frame's calibration (:func:`model_export.data.kitti.box_to_label`); truncated and occluded are 0.
+The σ of a detection has no place in the format and is not written.
+
+numpy only (no torch).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from collections.abc import Callable, Mapping, Sequence
+from pathlib import Path
+
+import numpy as np
+import numpy.typing as npt
+
+from model_export.data.kitti import (
+    CLASS_NAMES,
+    CLASS_TO_KITTI,
+    Box3D,
+    Calibration,
+    DatasetError,
+    KittiDataset,
+    box_to_label,
+    format_label_line,
+    kitti_class,
+    label_to_box,
+    read_calib,
+    read_label_file,
+)
+from model_export.evaluation import (
+    EvalConfig,
+    FrameDetections,
+    GroundTruth,
+    evaluate,
+    format_table,
+    plot_calibration,
+    plot_pr_curves,
+)
+from service.boxes import corners_to_boxes
+from service.errors import LaserNetError
+
+__all__ = [
+    "DEFAULT_MOUNTING_HEIGHT",
+    "TYPICAL_HEIGHT",
+    "add_evaluate_command",
+    "read_kitti_results",
+    "write_kitti_results",
+]
+
+#: KITTI's Velodyne height above the road, metres (the ground is at z = −1.73 in the LiDAR frame).
+DEFAULT_MOUNTING_HEIGHT = 1.73
+#: Mean box height h per class in the KITTI training labels (``shared/data/kitti_train_labels_lidar.csv``,
+#: Car/Van/Truck → vehicle: 32,731 boxes, Pedestrian/Person_sitting: 4,708, Cyclist: 1,626), metres.
+TYPICAL_HEIGHT = {"vehicle": 1.644, "pedestrian": 1.738, "bike": 1.737}
+
+
+def _per_detection(value: float | npt.ArrayLike | None, n: int, default: np.ndarray, name: str) -> np.ndarray:
+    if value is None:
+        return default
+    array = (
+        np.broadcast_to(np.asarray(value, dtype=np.float64), (n,))
+        if np.ndim(value) == 0
+        else np.asarray(value, dtype=np.float64)
+    )
+    if array.shape != (n,) or not np.all(np.isfinite(array)):
+        raise ValueError(f"{name} must be a finite number or float[{n}], got shape {list(np.shape(value))}")
+    return array
+
+
+def detections_to_boxes(
+    detections: FrameDetections,
+    class_names: Sequence[str] = CLASS_NAMES,
+    *,
+    z_bottom: float | npt.ArrayLike | None = None,
+    height: float | npt.ArrayLike | None = None,
+) -> list[Box3D]:
+    """3D boxes of BEV detections: centre, (l, w) and heading from the corners
+    (:func:`service.boxes.corners_to_boxes`), bottom ``z_bottom`` (float or float[D], metres;
+    default −1.73) and ``height`` (float or float[D], metres; default :data:`TYPICAL_HEIGHT` of
+    the class)."""
+    n = len(detections)
+    if n == 0:
+        return []
+    names = [class_names[int(k)] for k in detections.label]
+    bottom = _per_detection(z_bottom, n, np.full(n, -DEFAULT_MOUNTING_HEIGHT), "z_bottom")
+    heights = _per_detection(height, n, np.array([TYPICAL_HEIGHT.get(nm, 1.5) for nm in names]), "height")
+    if np.any(heights < 0):
+        raise ValueError("height must be >= 0")
+    center, size, heading = corners_to_boxes(detections.corners)
+    return [
+        Box3D(
+            center=(center[i, 0], center[i, 1], bottom[i] + 0.5 * heights[i]),
+            size=(size[i, 0], size[i, 1], heights[i]),
+            heading=float(heading[i]),
+        )
+        for i in range(n)
+    ]
+
+
+def write_kitti_results(
+    out_dir: str | Path,
+    frame_id: str,
+    detections: FrameDetections,
+    calib: Calibration,
+    class_names: Sequence[str] = CLASS_NAMES,
+    *,
+    z_bottom: float | npt.ArrayLike | None = None,
+    height: float | npt.ArrayLike | None = None,
+) -> Path:
+    """Write ``out_dir/frame_id.txt``: one KITTI label line with score per detection (module
+    docstring). Detections of a class without a KITTI type raise ValueError. Returns the path
+    (no detections: an empty file, as the devkit expects)."""
+    unknown = sorted({class_names[int(k)] for k in detections.label} - set(CLASS_TO_KITTI))
+    if unknown:
+        raise ValueError(f"no KITTI type for class(es) {unknown}; known: {sorted(CLASS_TO_KITTI)}")
+    boxes = detections_to_boxes(detections, class_names, z_bottom=z_bottom, height=height)
+    lines = [
+        format_label_line(box_to_label(box, CLASS_TO_KITTI[class_names[int(k)]], calib, score=float(s)))
+        for box, k, s in zip(boxes, detections.label, detections.score, strict=True)
+    ]
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    path = out / f"{frame_id}.txt"
+    path.write_text("".join(line + "\n" for line in lines))
+    return path
+
+
+def read_kitti_result_file(
+    path: str | Path, calib: Calibration, class_names: Sequence[str] = CLASS_NAMES
+) -> FrameDetections:
+    """One result file → :class:`FrameDetections` (BEV corners, class, score, centre height; no σ).
+    Lines of types outside ``class_names`` (DontCare, Tram, ...) are skipped. A line without a
+    score raises :class:`DatasetError`."""
+    names = list(class_names)
+    corners, labels, scores, center_z = [], [], [], []
+    for number, obj in enumerate(read_label_file(path), start=1):
+        cls = kitti_class(obj.type)
+        if cls not in names:
+            continue
+        if obj.score is None:
+            raise DatasetError(f"{path}: line {number} has no score (result files need 16 fields)")
+        box = label_to_box(obj, calib)
+        corners.append(box.corners_bev())
+        labels.append(names.index(cls))
+        scores.append(obj.score)
+        center_z.append(box.center[2])
+    if not corners:
+        return FrameDetections.empty()
+    return FrameDetections(
+        corners=np.stack(corners), label=np.array(labels), score=np.array(scores), center_z=np.array(center_z)
+    )
+
+
+def read_kitti_results(
+    results_dir: str | Path,
+    calibs: Mapping[str, Calibration] | str | Path,
+    class_names: Sequence[str] = CLASS_NAMES,
+) -> dict[str, FrameDetections]:
+    """Every ``results_dir/*.txt`` → frame id → :class:`FrameDetections`.
+
+    A label line is in the camera frame, so reading it back needs each frame's calibration:
+    ``calibs`` maps frame ids to calibrations, or is a KITTI ``calib/`` folder. Raises
+    :class:`DatasetError` for a missing folder or calibration.
+    """
+    folder = Path(results_dir)
+    if not folder.is_dir():
+        raise DatasetError(f"{folder}: results folder not found")
+    out = {}
+    for path in sorted(folder.glob("*.txt")):
+        frame_id = path.stem
+        if isinstance(calibs, Mapping):
+            if frame_id not in calibs:
+                raise DatasetError(f"{path}: no calibration given for frame {frame_id!r}")
+            calib = calibs[frame_id]
+        else:
+            calib = read_calib(Path(calibs) / f"{frame_id}.txt")
+        out[frame_id] = read_kitti_result_file(path, calib, class_names)
+    return out
+
+
+# --------------------------------------------------------------------------------------------------
+# lasernet evaluate
+
+
+def add_evaluate_command(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParser:
+    """Add ``lasernet evaluate`` to a sub-command parser (handler: :func:`_cmd_evaluate`)."""
+    p = subparsers.add_parser(
+        "evaluate",
+        help="score KITTI result files against a KITTI-layout folder (BEV AP by range, difficulty)",
+        description=(
+            "BEV average precision (rotated IoU 0.7 vehicle, 0.5 pedestrian and bike) in the front 90° up "
+            "to 70 m, also by range (0-30, 30-50, 50-70 m) and KITTI difficulty, AP@40 and AP@11. Detections "
+            "are KITTI result files (label lines with a score); they carry no σ, so no calibration."
+        ),
+    )
+    p.add_argument("--detections", required=True, metavar="DIR", help="folder of NNNNNN.txt result files")
+    p.add_argument(
+        "--data", required=True, metavar="DIR", help="KITTI layout (root or split folder with label_2/)"
+    )
+    p.add_argument("--frames", type=int, default=None, metavar="N", help="evaluate the first N frames only")
+    p.add_argument("--out", required=True, metavar="METRICS.json", help="where to write the metrics")
+    p.add_argument(
+        "--plots", default=None, metavar="DIR", help="also write pr_curves.png (and calibration.png)"
+    )
+    p.add_argument("--no-difficulty", action="store_true", help="skip the easy/moderate/hard levels")
+    p.set_defaults(handler=_cmd_evaluate)
+    return p
+
+
+def _result_file_source(
+    results_dir: Path, class_names: Sequence[str]
+) -> Callable[[str, Calibration], FrameDetections | None]:
+    """Detections of a frame from a results folder (None when the frame has no file). Other
+    sources (an ONNX model over the frame's sweep) plug in here with the same signature."""
+    if not results_dir.is_dir():
+        raise DatasetError(f"{results_dir}: detections folder not found")
+
+    def source(frame_id: str, calib: Calibration) -> FrameDetections | None:
+        path = results_dir / f"{frame_id}.txt"
+        return read_kitti_result_file(path, calib, class_names) if path.is_file() else None
+
+    return source
+
+
+def _cmd_evaluate(args: argparse.Namespace) -> int:
+    config = EvalConfig(difficulty=not args.no_difficulty)
+    dataset = KittiDataset(args.data)
+    if not dataset.label_dir.is_dir():
+        raise DatasetError(f"{dataset.label_dir}: no labels to evaluate against")
+    frame_ids = dataset.frame_ids
+    if args.frames is not None:
+        if args.frames < 1:
+            raise LaserNetError(f"--frames must be >= 1, got {args.frames}")
+        frame_ids = frame_ids[: args.frames]
+    if not frame_ids:
+        raise DatasetError(f"{dataset.split_dir}: no frames")
+    source = _result_file_source(Path(args.detections), config.class_names)
+    frames_gt, frames_det, missing = [], [], 0
+    step = max(1, len(frame_ids) // 20)
+    for k, frame_id in enumerate(frame_ids, start=1):
+        frame = dataset.load_frame(frame_id)
+        detections = source(frame_id, frame.calib)
+        if detections is None:
+            missing += 1
+            detections = FrameDetections.empty()
+        frames_gt.append(GroundTruth.from_kitti_frame(frame, config.class_names))
+        frames_det.append(detections)
+        if k % step == 0 or k == len(frame_ids):
+            print(f"read {k}/{len(frame_ids)} frames", file=sys.stderr, flush=True)
+    if missing:
+        print(f"warning: {missing} frame(s) have no result file; scored as no detections", file=sys.stderr)
+    result = evaluate(frames_gt, frames_det, config)
+    out = Path(args.out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    payload = result.to_dict()
+    payload["detections"] = str(args.detections)
+    payload["data"] = str(args.data)
+    payload["frames_without_results"] = missing
+    out.write_text(json.dumps(payload, indent=2, allow_nan=False) + "\n")
+    print(format_table(result, metric="ap40"))
+    print()
+    print(format_table(result, metric="ap11"))
+    if config.difficulty:
+        for level in ("easy", "moderate", "hard"):
+            print()
+            print(format_table(result, metric="ap40", level=level))
+    if args.plots:
+        plots = Path(args.plots)
+        plot_pr_curves(result, plots / "pr_curves.png")
+        if any(c.num_boxes for c in result.calibration.values()):
+            plot_calibration(result, plots / "calibration.png")
+    print(f"wrote {out}")
+    return 0

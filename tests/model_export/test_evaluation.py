@@ -1,0 +1,856 @@
+"""BEV AP by range and difficulty, the Laplace calibration, and KITTI result files.
+
+The AP and matching are compared with a slow reference written here from the rules of the
+module docstring (plain loops, shapely IoU, the PR curve walked detection by detection); hand
+computed APs and one test per ignore rule pin the conventions; the calibration is checked on
+samples drawn from the predicted distribution (calibrated) and from a 3× wider one (not).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from model_export.data.kitti import (
+    Box3D,
+    Calibration,
+    IgnoreRegions,
+    KittiDataset,
+    LabelObject,
+    box_to_label,
+    write_frame,
+)
+from model_export.evaluation import (
+    EvalConfig,
+    FrameDetections,
+    GroundTruth,
+    align_corners,
+    evaluate,
+    format_table,
+    greedy_match,
+    interpolated_ap,
+    laplace_calibration,
+    plot_calibration,
+    plot_pr_curves,
+    precision_recall_curve,
+)
+from model_export.kitti_results import (
+    DEFAULT_MOUNTING_HEIGHT,
+    TYPICAL_HEIGHT,
+    add_evaluate_command,
+    detections_to_boxes,
+    read_kitti_results,
+    write_kitti_results,
+)
+from service.boxes import box_corners
+from service.reference.geometry import iou_shapely
+from service.sweep import Sweep
+
+CONFIG = EvalConfig()
+LEVEL_MAX = {"easy": 0, "moderate": 1, "hard": 2}
+
+
+def _box(x: float, y: float, l: float = 4.0, w: float = 2.0, heading: float = 0.0) -> np.ndarray:  # noqa: E741
+    return box_corners(np.array([x, y]), np.array([l, w]), heading)
+
+
+def _gt(boxes, label=None, ignored=None, num_points=None, difficulty=None, regions=None) -> GroundTruth:
+    corners = np.array(boxes, dtype=np.float64).reshape(-1, 4, 2)
+    n = corners.shape[0]
+    return GroundTruth(
+        corners=corners,
+        label=np.zeros(n, np.int64) if label is None else label,
+        ignored=ignored,
+        num_points=num_points,
+        difficulty=difficulty,
+        regions=regions,
+    )
+
+
+def _det(boxes, score, label=None, sigma=None) -> FrameDetections:
+    corners = np.array(boxes, dtype=np.float64).reshape(-1, 4, 2)
+    n = corners.shape[0]
+    return FrameDetections(
+        corners=corners,
+        label=np.zeros(n, np.int64) if label is None else label,
+        score=np.asarray(score, dtype=np.float64),
+        sigma=sigma,
+    )
+
+
+# --------------------------------------------------------------------------------------------------
+# The slow reference
+
+
+def _ref_region_bin(corners: np.ndarray) -> tuple[bool, int | None]:
+    """(inside the front 90° up to 70 m, range-bin index or None)."""
+    x = sum(float(c[0]) for c in corners) / 4
+    y = sum(float(c[1]) for c in corners) / 4
+    r = math.sqrt(x * x + y * y)
+    inside = r <= 70.0 and abs(math.degrees(math.atan2(y, x))) <= 45.0
+    if not inside:
+        return False, None
+    if r < 30:
+        return True, 0
+    if r < 50:
+        return True, 1
+    return True, 2
+
+
+def _ref_match(iou: np.ndarray, scores: list[float], threshold: float) -> list[int]:
+    order = sorted(range(len(scores)), key=lambda i: (-scores[i], i))
+    taken: set[int] = set()
+    match = [-1] * len(scores)
+    for i in order:
+        best, best_iou = -1, -1.0
+        for j in range(iou.shape[1]):
+            if j not in taken and iou[i, j] >= threshold and iou[i, j] > best_iou:
+                best, best_iou = j, iou[i, j]
+        if best >= 0:
+            match[i] = best
+            taken.add(best)
+    return match
+
+
+def _ref_ap(pairs: list[tuple[float, bool]], num_gt: int, grid: list[float]) -> float:
+    if num_gt == 0:
+        return math.nan
+    pairs = sorted(pairs, key=lambda p: -p[0])
+    curve = []
+    tp = fp = 0
+    for k, (score, hit) in enumerate(pairs):
+        tp += hit
+        fp += not hit
+        if k == len(pairs) - 1 or pairs[k + 1][0] != score:
+            curve.append((tp / (tp + fp), tp / num_gt))
+    total = 0.0
+    for r in grid:
+        total += max([p for p, rec in curve if rec >= r - 1e-12], default=0.0)
+    return total / len(grid)
+
+
+GRID40 = [k / 40 for k in range(1, 41)]
+GRID11 = [k / 10 for k in range(11)]
+
+
+def _ref_care(gt: GroundTruth, j: int, c: int, level: str) -> bool:
+    inside, _ = _ref_region_bin(gt.corners[j])
+    ok = gt.label[j] == c and not gt.ignored[j] and gt.num_points[j] > 0 and inside
+    if level != "all":
+        ok = ok and 0 <= gt.difficulty[j] <= LEVEL_MAX[level]
+    return bool(ok)
+
+
+def _ref_in_bin(corners: np.ndarray, b: int) -> bool:
+    """Whether a box counts in column b (0 = the whole region, b ≥ 1 = range bin b − 1)."""
+    inside, k = _ref_region_bin(corners)
+    return inside and (b == 0 or k == b - 1)
+
+
+def _reference_evaluate(frames_gt, frames_det, config=CONFIG):
+    """(level, class, bin) → (ap40, ap11, num_gt, num_tp, num_fp), with plain loops."""
+    out = {}
+    bins = config.bin_names
+    for c, name in enumerate(config.class_names):
+        threshold = config.iou_thresholds[c]
+        for level in config.levels:
+            for b, bin_name in enumerate(bins):
+                pairs: list[tuple[float, bool]] = []
+                num_gt = 0
+                for gt, det in zip(frames_gt, frames_det, strict=True):
+                    pool = [
+                        j for j in range(len(gt)) if gt.label[j] == c or (gt.label[j] == -1 and gt.ignored[j])
+                    ]
+
+                    num_gt += sum(
+                        1 for j in pool if _ref_care(gt, j, c, level) and _ref_in_bin(gt.corners[j], b)
+                    )
+                    mine = [i for i in range(len(det)) if det.label[i] == c]
+                    if not mine:
+                        continue
+                    iou = (
+                        iou_shapely(det.corners[mine], gt.corners[pool]) if pool else np.zeros((len(mine), 0))
+                    )
+                    match = _ref_match(iou, [float(det.score[i]) for i in mine], threshold)
+                    for k, i in enumerate(mine):
+                        if match[k] >= 0:
+                            j = pool[match[k]]
+                            if _ref_care(gt, j, c, level) and _ref_in_bin(gt.corners[j], b):
+                                pairs.append((float(det.score[i]), True))
+                            continue
+                        centre = det.corners[i].mean(axis=0)
+                        if gt.regions is not None:
+                            z = config.default_center_z if det.center_z is None else det.center_z[i]
+                            if gt.regions.contains_points(np.array([[centre[0], centre[1], z]]))[0]:
+                                continue
+                        if _ref_in_bin(det.corners[i], b):
+                            pairs.append((float(det.score[i]), False))
+                out[(level, name, bin_name)] = (
+                    _ref_ap(pairs, num_gt, GRID40),
+                    _ref_ap(pairs, num_gt, GRID11),
+                    num_gt,
+                    sum(1 for _, hit in pairs if hit),
+                    sum(1 for _, hit in pairs if not hit),
+                )
+    return out
+
+
+def _random_scene(rng: np.random.Generator, calib: Calibration | None = None):
+    """A frame with GT of every kind (classes, ignored types, zero points, difficulties, all
+    ranges, some outside the region), detections near most of them plus clutter, tied scores."""
+    g = int(rng.integers(0, 12))
+    distance = rng.uniform(2, 80, g)
+    azimuth = rng.uniform(-1.0, 1.0, g)
+    centres = np.column_stack([distance * np.cos(azimuth), distance * np.sin(azimuth)])
+    sizes = np.column_stack([rng.uniform(0.6, 5, g), rng.uniform(0.5, 2.2, g)])
+    headings = rng.uniform(-np.pi, np.pi, g)
+    corners = box_corners(centres, sizes, headings) if g else np.zeros((0, 4, 2))
+    label = rng.integers(-1, 3, g)
+    ignored = (label == -1) & (rng.random(g) < 0.7) | (rng.random(g) < 0.1)
+    regions = None
+    if calib is not None:
+        regions = IgnoreRegions(bboxes=np.array([[400.0, 150, 600, 200], [800, 100, 900, 250]]), calib=calib)
+    gt = GroundTruth(
+        corners=corners,
+        label=label,
+        ignored=ignored,
+        num_points=rng.integers(0, 3, g) * rng.integers(1, 50, g),
+        difficulty=rng.integers(-1, 3, g),
+        regions=regions,
+    )
+    dets, labels = [], []
+    for j in range(g):
+        for _ in range(int(rng.integers(0, 3))):
+            noise = rng.normal(0, 0.25, 2)
+            dets.append(box_corners(centres[j] + noise, sizes[j] * rng.uniform(0.85, 1.15, 2), headings[j]))
+            labels.append(label[j] if label[j] >= 0 and rng.random() < 0.9 else rng.integers(0, 3))
+    for _ in range(int(rng.integers(0, 5))):
+        r, a = rng.uniform(1, 80), rng.uniform(-1.0, 1.0)
+        dets.append(
+            box_corners(np.array([r * np.cos(a), r * np.sin(a)]), np.array([4.0, 1.8]), rng.uniform(-3, 3))
+        )
+        labels.append(rng.integers(0, 3))
+    d = len(dets)
+    score = np.round(rng.random(d), 1)  # coarse: many ties
+    det = FrameDetections(
+        corners=np.array(dets).reshape(-1, 4, 2),
+        label=np.array(labels, dtype=np.int64),
+        score=score,
+        center_z=rng.uniform(-1.5, 0.5, d) if rng.random() < 0.5 else None,
+    )
+    return gt, det
+
+
+def _assert_matches_reference(result, reference):
+    for key, (ap40, ap11, num_gt, num_tp, num_fp) in reference.items():
+        metric = result.metrics[key]
+        assert (metric.num_gt, metric.num_tp, metric.num_fp) == (num_gt, num_tp, num_fp), key
+        np.testing.assert_allclose(metric.ap40, ap40, atol=1e-12, err_msg=str(key))
+        np.testing.assert_allclose(metric.ap11, ap11, atol=1e-12, err_msg=str(key))
+
+
+def test_evaluate_matches_reference_on_random_scenes(rng):
+    calib = Calibration.canonical()
+    frames = [_random_scene(rng, calib if k % 2 else None) for k in range(25)]
+    gts, dets = zip(*frames, strict=True)
+    result = evaluate(list(gts), list(dets))
+    reference = _reference_evaluate(gts, dets)
+    assert set(result.metrics) == set(reference)
+    _assert_matches_reference(result, reference)
+    # The scenes exercise every kind of outcome (a test whose scenes counted nothing could not fail).
+    assert sum(m.num_tp for m in result.metrics.values()) > 50
+    assert sum(m.num_fp for m in result.metrics.values()) > 50
+    assert 0 < result.get("vehicle").ap40 < 1
+
+
+def test_greedy_match_matches_reference(rng):
+    for _ in range(200):
+        d, g = rng.integers(0, 7, 2)
+        iou = np.round(rng.random((d, g)), 1)
+        score = np.round(rng.random(d), 1)
+        assert greedy_match(iou, score, 0.5).tolist() == _ref_match(iou, score.tolist(), 0.5)
+
+
+def test_greedy_match_is_greedy_by_score_not_optimal():
+    # Detection 0 (higher score) takes GT 0, its best; detection 1 then has nothing left above 0.5,
+    # although giving detection 0 GT 1 would have matched both.
+    iou = np.array([[0.9, 0.6], [0.8, 0.1]])
+    assert greedy_match(iou, np.array([0.9, 0.5]), 0.5).tolist() == [0, -1]
+    assert greedy_match(np.zeros((0, 3)), np.zeros(0), 0.5).tolist() == []
+    assert greedy_match(np.zeros((2, 0)), np.zeros(2), 0.5).tolist() == [-1, -1]
+    with pytest.raises(ValueError, match="score"):
+        greedy_match(np.zeros((2, 2)), np.zeros(3), 0.5)
+
+
+def test_interpolated_ap_matches_reference(rng):
+    for _ in range(200):
+        n = int(rng.integers(0, 15))
+        num_gt = int(rng.integers(1, 12))
+        score = np.round(rng.random(n), 1)
+        hit = rng.random(n) < 0.5
+        hit[np.cumsum(hit) > num_gt] = False
+        precision, recall, _ = precision_recall_curve(score, hit, num_gt)
+        pairs = list(zip(score.tolist(), hit.tolist(), strict=True))
+        assert interpolated_ap(precision, recall, 40) == pytest.approx(
+            _ref_ap(pairs, num_gt, GRID40), abs=1e-12
+        )
+        assert interpolated_ap(precision, recall, 11) == pytest.approx(
+            _ref_ap(pairs, num_gt, GRID11), abs=1e-12
+        )
+
+
+def test_precision_recall_curve_empty_and_bad_input():
+    precision, recall, threshold = precision_recall_curve(np.zeros(0), np.zeros(0, bool), 3)
+    assert precision.size == recall.size == threshold.size == 0
+    assert interpolated_ap(precision, recall, 40) == 0.0
+    _, recall, _ = precision_recall_curve(np.ones(2), np.zeros(2, bool), 0)
+    assert np.isnan(recall).all()
+    with pytest.raises(ValueError, match="same length"):
+        precision_recall_curve(np.ones(2), np.ones(3, bool), 1)
+    with pytest.raises(ValueError, match="num_points"):
+        interpolated_ap(np.ones(1), np.ones(1), 1)
+
+
+# --------------------------------------------------------------------------------------------------
+# Hand-computed cases and the rules
+
+
+def test_hand_computed_ap_three_gt_four_detections():
+    # 3 vehicles; detections by score: 0.9 on GT 0 (TP), 0.8 on nothing (FP), 0.7 on GT 1 (TP),
+    # 0.6 on nothing (FP); GT 2 is missed.
+    # PR points: (p 1, r 1/3), (1/2, 1/3), (2/3, 2/3), (1/2, 2/3).
+    # Interpolated precision: 1 for r ≤ 1/3, 2/3 for 1/3 < r ≤ 2/3, 0 above.
+    # AP@11: r = 0, .1, .2, .3 → 1 (4 points); .4, .5, .6 → 2/3 (3); .7 … 1 → 0 (4):
+    #        (4 + 3·2/3) / 11 = 6/11.
+    # AP@40: r = k/40 ≤ 1/3 ⇔ k ≤ 13 → 1 (13 points); k = 14 … 26 (26/40 = .65 ≤ 2/3) → 2/3 (13);
+    #        k = 27 … 40 → 0: (13 + 13·2/3) / 40 = 13/24.
+    gt = _gt([_box(10, 0), _box(20, 5), _box(25, -5)])
+    det = _det([_box(10, 0), _box(40, 0), _box(20, 5), _box(15, 10)], [0.9, 0.8, 0.7, 0.6])
+    metric = evaluate([gt], [det]).get("vehicle")
+    assert metric.ap11 == pytest.approx(6 / 11, abs=1e-12)
+    assert metric.ap40 == pytest.approx(13 / 24, abs=1e-12)
+    assert metric.recall == pytest.approx(2 / 3)
+    assert (metric.num_gt, metric.num_tp, metric.num_fp) == (3, 2, 2)
+    np.testing.assert_allclose(metric.precision_curve, [1, 0.5, 2 / 3, 0.5])
+    np.testing.assert_allclose(metric.recall_curve, [1 / 3, 1 / 3, 2 / 3, 2 / 3])
+
+
+def test_tied_scores_enter_together():
+    # A TP and an FP with the same score: one PR point (p 1/2, r 1/2), whichever comes first.
+    # AP@11 = 6 points (r ≤ .5) of 1/2 / 11 = 3/11.
+    gt = _gt([_box(10, 0), _box(20, 0)])
+    for order in ([0, 1], [1, 0]):
+        boxes = [_box(10, 0), _box(10, 8)]
+        det = _det([boxes[k] for k in order], [0.5, 0.5])
+        metric = evaluate([gt], [det]).get("vehicle")
+        assert metric.ap11 == pytest.approx(3 / 11, abs=1e-12)
+        assert metric.precision_curve.tolist() == [0.5]
+
+
+def test_detection_on_zero_point_gt_is_neither_tp_nor_fp():
+    gt = _gt([_box(10, 0), _box(20, 0)], num_points=np.array([10, 0]))
+    det = _det([_box(10, 0), _box(20, 0)], [0.5, 0.9])
+    metric = evaluate([gt], [det]).get("vehicle")
+    assert (metric.num_gt, metric.num_tp, metric.num_fp) == (1, 1, 0)
+    assert metric.ap40 == 1.0
+    # The same detection on nothing would be a false positive ranked first.
+    det_far = _det([_box(10, 0), _box(20, 9)], [0.5, 0.9])
+    assert evaluate([gt], [det_far]).get("vehicle").num_fp == 1
+
+
+def test_detection_on_ignored_type_is_neither_for_every_class():
+    gt = _gt([_box(10, 0)], label=np.array([-1]), ignored=np.array([True]))
+    for c, name in enumerate(CONFIG.class_names):
+        det = _det([_box(10, 0)], [0.9], label=np.array([c]))
+        metric = evaluate([gt], [det]).get(name)
+        assert (metric.num_gt, metric.num_tp, metric.num_fp) == (0, 0, 0)
+        assert math.isnan(metric.ap40)
+    # An object of a class not evaluated (label −1, not ignored) is just another object: FP.
+    other = _gt([_box(10, 0)], label=np.array([-1]), ignored=np.array([False]))
+    assert evaluate([other], [_det([_box(10, 0)], [0.9])]).get("vehicle").num_fp == 1
+
+
+def test_unmatched_detection_in_dontcare_is_neither():
+    calib = Calibration.canonical()
+    centre = np.array([20.0, 3.0])
+    (u, v), _ = calib.project_velo(np.array([*centre, CONFIG.default_center_z]))
+    regions = IgnoreRegions(bboxes=np.array([[u - 20, v - 20, u + 20, v + 20]]), calib=calib)
+    gt = _gt([_box(10, -3)], regions=regions)
+    det = _det([_box(10, -3), _box(*centre)], [0.5, 0.9])
+    metric = evaluate([gt], [det]).get("vehicle")
+    assert (metric.num_tp, metric.num_fp, metric.ap40) == (1, 0, 1.0)
+    no_regions = _gt([_box(10, -3)])
+    assert evaluate([no_regions], [det]).get("vehicle").num_fp == 1
+    # The centre height matters: high above the region, the detection projects outside it.
+    high = FrameDetections(
+        corners=det.corners, label=det.label, score=det.score, center_z=np.array([0.0, 30.0])
+    )
+    assert evaluate([gt], [high]).get("vehicle").num_fp == 1
+
+
+def test_gt_in_dontcare_is_ignored():
+    gt = _gt([_box(10, 0)], ignored=np.array([True]))
+    metric = evaluate([gt], [_det([_box(10, 0)], [0.9])]).get("vehicle")
+    assert (metric.num_gt, metric.num_tp, metric.num_fp) == (0, 0, 0)
+
+
+def test_evaluation_region():
+    side = 60.0  # degrees of azimuth: outside the front 90°
+    outside = [
+        _box(20 * math.cos(math.radians(side)), 20 * math.sin(math.radians(side))),
+        _box(75, 0),
+        _box(-20, 0),
+    ]
+    # Unmatched detections outside the region are neither; GT outside are not counted (and not missed).
+    metric = evaluate([_gt(outside)], [_det(outside[:0], [])]).get("vehicle")
+    assert metric.num_gt == 0
+    metric = evaluate([_gt([_box(10, 0)])], [_det([_box(10, 0), *outside], [0.1, 0.9, 0.9, 0.9])]).get(
+        "vehicle"
+    )
+    assert (metric.num_gt, metric.num_tp, metric.num_fp, metric.ap40) == (1, 1, 0, 1.0)
+    # A detection inside the region on a GT just outside it is neither (the edge is not a cliff).
+    gt = _gt([_box(10, 0), _box(70.2, 0)])
+    det = _det([_box(10, 0), _box(69.9, 0)], [0.1, 0.9])
+    metric = evaluate([gt], [det]).get("vehicle")
+    assert (metric.num_gt, metric.num_tp, metric.num_fp) == (1, 1, 0)
+
+
+def test_range_bins():
+    # GT at 29.9 m matched by a detection centred at 30.1 m (IoU 3.8/4.2): a TP of 0–30 and not
+    # counted in 30–50; GT at 40 m matched at 40 m; an FP at 60 m counts in 50–70 only.
+    gt = _gt([_box(29.9, 0), _box(40, 0)])
+    det = _det([_box(30.1, 0), _box(40, 0), _box(60, 0)], [0.9, 0.8, 0.7])
+    result = evaluate([gt], [det])
+    counts = {b: (m.num_gt, m.num_tp, m.num_fp) for b in CONFIG.bin_names for m in [result.get("vehicle", b)]}
+    assert counts == {"0-70": (2, 2, 1), "0-30": (1, 1, 0), "30-50": (1, 1, 0), "50-70": (0, 0, 1)}
+    assert result.get("vehicle", "0-30").ap40 == 1.0
+    assert math.isnan(result.get("vehicle", "50-70").ap40)
+    # 30 m exactly is in 30–50; 70 m exactly is in 50–70.
+    edges = evaluate([_gt([_box(30, 0), _box(70, 0)])], [FrameDetections.empty()])
+    assert [edges.get("vehicle", b).num_gt for b in CONFIG.bin_names] == [2, 0, 1, 1]
+
+
+def test_difficulty_levels_are_cumulative():
+    # Difficulties easy, moderate, hard, none; all detected, the easy one with the lowest score.
+    gt = _gt([_box(10, y) for y in (-6, -2, 2, 6)], difficulty=np.array([0, 1, 2, -1]))
+    det = _det([_box(10, y) for y in (-6, -2, 2, 6)], [0.1, 0.9, 0.8, 0.7])
+    result = evaluate([gt], [det])
+    assert [result.get("vehicle", level=lv).num_gt for lv in ("all", "easy", "moderate", "hard")] == [
+        4,
+        1,
+        2,
+        3,
+    ]
+    for level in ("all", "easy", "moderate", "hard"):
+        metric = result.get("vehicle", level=level)
+        assert (metric.num_fp, metric.ap40) == (0, 1.0)  # harder GT are ignored, their detections too
+    no_levels = evaluate([gt], [det], EvalConfig(difficulty=False))
+    assert {key[0] for key in no_levels.metrics} == {"all"}
+
+
+def test_empty_frames_give_nan_shown_as_dash(tmp_path):
+    result = evaluate([GroundTruth.empty()], [FrameDetections.empty()])
+    assert all(
+        math.isnan(m.ap40) and math.isnan(m.ap11) and math.isnan(m.recall) for m in result.metrics.values()
+    )
+    table = format_table(result)
+    assert table.count("—") == 12
+    data = json.loads(result.to_json())
+    assert data["levels"]["all"]["vehicle"]["0-70"]["ap40"] is None
+    assert evaluate([], []).num_frames == 0
+    # Ground truth but no detections: AP 0, not NaN.
+    missed = evaluate([_gt([_box(10, 0)])], [FrameDetections.empty()]).get("vehicle")
+    assert (missed.ap40, missed.ap11, missed.recall) == (0.0, 0.0, 0.0)
+    # False positives without ground truth: still NaN (nothing to recall), counted.
+    spurious = evaluate([GroundTruth.empty()], [_det([_box(10, 0)], [0.5])]).get("vehicle")
+    assert math.isnan(spurious.ap40) and spurious.num_fp == 1
+
+
+def test_perfect_detections_give_ap_one(rng):
+    frames_gt, frames_det = [], []
+    for _ in range(10):
+        g = 8
+        distance, azimuth = rng.uniform(2, 69, g), rng.uniform(-0.7, 0.7, g)
+        centres = np.column_stack([distance * np.cos(azimuth), distance * np.sin(azimuth)])
+        corners = box_corners(
+            centres, np.column_stack([rng.uniform(1, 5, g), rng.uniform(0.5, 2, g)]), rng.uniform(-3, 3, g)
+        )
+        label = rng.integers(0, 3, g)
+        frames_gt.append(_gt(corners, label=label))
+        frames_det.append(_det(corners, rng.random(g), label=label))
+    result = evaluate(frames_gt, frames_det)
+    for metric in result.metrics.values():
+        if metric.num_gt:
+            assert (metric.ap40, metric.ap11, metric.recall, metric.num_fp) == (1.0, 1.0, 1.0, 0)
+
+
+def test_table_layout_and_json():
+    gt = _gt([_box(10, 0), _box(40, 0)])
+    result = evaluate([gt], [_det([_box(10, 0)], [0.9])])
+    lines = format_table(result).splitlines()
+    assert lines[2] == "| class (IoU) | 0–70 m | 0–30 m | 30–50 m | 50–70 m |"
+    assert lines[4] == "| vehicle (0.7) | 50.00 | 100.00 | 0.00 | — |"
+    assert lines[5].startswith("| pedestrian (0.5) | — |")
+    # AP@11 of recall 1/2 at precision 1: 6 of 11 points.
+    assert "54.55" in format_table(result, metric="ap11")
+    data = json.loads(result.to_json())
+    vehicle = data["levels"]["all"]["vehicle"]["0-70"]
+    assert vehicle["num_gt"] == 2 and vehicle["precision_curve"] == [1.0] and vehicle["recall_curve"] == [0.5]
+    with pytest.raises(ValueError, match="metric"):
+        format_table(result, metric="ap")
+
+
+def test_from_raw_detections():
+    from service.postprocess import RawDetections
+
+    assert len(FrameDetections.from_raw(RawDetections.empty())) == 0
+    corners = np.stack([_box(10, 0), _box(20, 3)])
+    raw = RawDetections(
+        label=np.array([0, 2]),
+        probability=np.array([0.9, 0.8]),
+        alpha=np.ones(2),
+        sigma=np.array([0.2, 0.4]),
+        score=np.array([2.5, 1.25]),
+        corners=corners,
+        component=np.zeros(2, np.int64),
+        num_points=np.array([3, 4]),
+        member_indptr=np.array([0, 3, 7]),
+        member_pixels=np.arange(7),
+    )
+    det = FrameDetections.from_raw(raw)
+    assert (
+        det.label.tolist() == [0, 2]
+        and det.score.tolist() == [2.5, 1.25]
+        and det.sigma.tolist() == [0.2, 0.4]
+    )
+    np.testing.assert_array_equal(det.corners, corners)
+
+
+def test_bad_inputs():
+    with pytest.raises(ValueError, match="corners"):
+        GroundTruth(
+            corners=np.zeros((2, 3, 2)), label=np.zeros(2), ignored=None, num_points=None, difficulty=None
+        )
+    with pytest.raises(ValueError, match="label"):
+        _gt([_box(0, 0)], label=np.zeros(2))
+    with pytest.raises(ValueError, match="finite"):
+        _det([np.full((4, 2), np.nan)], [0.5])
+    with pytest.raises(ValueError, match="sigma"):
+        _det([_box(0, 0)], [0.5], sigma=np.array([0.0]))
+    with pytest.raises(ValueError, match="frames"):
+        evaluate([GroundTruth.empty()], [])
+    with pytest.raises(ValueError, match="labels"):
+        evaluate([GroundTruth.empty()], [_det([_box(0, 0)], [0.5], label=np.array([3]))])
+    with pytest.raises(ValueError, match="iou_thresholds"):
+        EvalConfig(iou_thresholds=(0.7,))
+
+
+# --------------------------------------------------------------------------------------------------
+# Calibration
+
+
+def _laplace_boxes(rng, n: int, sigma_scale: float, x0: float = 0.0):
+    centres = rng.uniform(-20, 20, (n, 2))
+    centres[:, 0] += x0
+    pred = box_corners(centres, np.tile([4.0, 2.0], (n, 1)), rng.uniform(-np.pi, np.pi, n))
+    sigma = rng.uniform(0.05, 0.2, n)
+    gt = pred + rng.laplace(0.0, 1.0, pred.shape) * (sigma_scale * sigma)[:, None, None]
+    return pred, sigma, gt
+
+
+def test_calibration_of_samples_from_the_predicted_laplace_is_small(rng):
+    pred, sigma, gt = _laplace_boxes(rng, 5000, 1.0)
+    result = laplace_calibration(pred, sigma, gt)
+    assert result.num_boxes == 5000
+    assert result.error < 0.02
+    # The 180° turned prediction is the same distribution over footprints: same answer.
+    turned = laplace_calibration(pred[:, [2, 3, 0, 1]], sigma, gt)
+    np.testing.assert_allclose(turned.observed, result.observed)
+
+
+def test_calibration_with_sigma_three_times_too_small_is_large(rng):
+    pred, sigma, gt = _laplace_boxes(rng, 5000, 3.0)
+    result = laplace_calibration(pred, sigma, gt)
+    assert result.error > 0.15
+    # Analytically |gt − μ|/σ = 3·Exp(1), so P(1 − exp(−3E) ≤ p) = 1 − (1 − p)^(1/3).
+    np.testing.assert_allclose(result.observed, 1 - (1 - result.expected) ** (1 / 3), atol=0.02)
+    # Over-estimated σ is as visible (observed above the diagonal).
+    wide = laplace_calibration(pred, 3 * sigma, pred + (gt - pred) / 3)
+    assert wide.error > 0.15 and np.all(wide.observed[10:-10] > wide.expected[10:-10])
+
+
+def test_calibration_empty_and_bad_input():
+    empty = laplace_calibration(np.zeros((0, 4, 2)), np.zeros(0), np.zeros((0, 4, 2)))
+    assert empty.num_boxes == 0 and math.isnan(empty.error) and np.isnan(empty.observed).all()
+    with pytest.raises(ValueError, match="sigma"):
+        laplace_calibration(np.zeros((1, 4, 2)), np.array([-1.0]), np.zeros((1, 4, 2)))
+    with pytest.raises(ValueError, match="levels"):
+        laplace_calibration(np.zeros((1, 4, 2)), np.ones(1), np.zeros((1, 4, 2)), levels=[0.0, 0.5])
+    with pytest.raises(ValueError, match="same shape"):
+        align_corners(np.zeros((1, 4, 2)), np.zeros((2, 4, 2)))
+
+
+def test_evaluate_collects_calibration_from_matched_detections(rng):
+    pred, sigma, gt_corners = _laplace_boxes(rng, 400, 1.0, x0=45.0)  # all in the front region
+    frames_gt = [_gt(gt_corners[k : k + 20]) for k in range(0, 400, 20)]
+    frames_det = [_det(pred[k : k + 20], np.ones(20), sigma=sigma[k : k + 20]) for k in range(0, 400, 20)]
+    result = evaluate(frames_gt, frames_det)
+    calibration = result.calibration["vehicle"]
+    tp = result.get("vehicle").num_tp
+    assert calibration.num_boxes == tp > 300
+    assert calibration.error < 0.05
+    assert result.calibration["bike"].num_boxes == 0
+
+
+def test_plots_are_pngs(tmp_path, rng):
+    from PIL import Image
+
+    pred, sigma, gt_corners = _laplace_boxes(rng, 50, 1.0, x0=45.0)
+    result = evaluate([_gt(gt_corners)], [_det(pred, rng.random(50), sigma=sigma)])
+    for path in (
+        plot_calibration(result, tmp_path / "c" / "calibration.png"),
+        plot_pr_curves(result, tmp_path / "pr.png"),
+    ):
+        image = np.asarray(Image.open(path).convert("RGB"))
+        assert image.shape == (480, 480, 3)
+        coloured = (np.abs(image.astype(int) - image.mean(axis=2, keepdims=True)) > 40).any(axis=2)
+        assert coloured.sum() > 200  # the class curve was drawn, not only black axes
+
+
+def test_modules_do_not_import_torch():
+    code = (
+        "import sys; import model_export.evaluation, model_export.kitti_results; "
+        "assert 'torch' not in sys.modules, 'torch imported'; assert 'PIL' not in sys.modules"
+    )
+    subprocess.run([sys.executable, "-c", code], check=True, cwd=Path(__file__).parent)
+
+
+# --------------------------------------------------------------------------------------------------
+# KITTI result files
+
+
+def test_result_files_round_trip(tmp_path, rng):
+    calib = Calibration.canonical()
+    n = 12
+    distance, azimuth = rng.uniform(5, 60, n), rng.uniform(-0.6, 0.6, n)
+    centres = np.column_stack([distance * np.cos(azimuth), distance * np.sin(azimuth)])
+    corners = box_corners(
+        centres, np.column_stack([rng.uniform(1, 5, n), rng.uniform(0.5, 2, n)]), rng.uniform(-3, 3, n)
+    )
+    det = _det(corners, rng.random(n), label=rng.integers(0, 3, n))
+    path = write_kitti_results(tmp_path, "000007", det, calib)
+    types = [line.split()[0] for line in path.read_text().splitlines()]
+    assert types == [("Car", "Pedestrian", "Cyclist")[k] for k in det.label]
+    back = read_kitti_results(tmp_path, {"000007": calib})["000007"]
+    assert back.label.tolist() == det.label.tolist()
+    np.testing.assert_allclose(back.score, det.score, rtol=1e-5)
+    # Labels are written to 0.01 m and 0.01 rad: corners agree to a few centimetres (up to the
+    # 180° ambiguity of rotation_y, which the IoU ignores).
+    np.testing.assert_allclose(align_corners(back.corners, det.corners), det.corners, atol=0.05)
+    # Default bottom on the road, default height per class.
+    heights = np.array([TYPICAL_HEIGHT[("vehicle", "pedestrian", "bike")[k]] for k in det.label])
+    np.testing.assert_allclose(back.center_z, -DEFAULT_MOUNTING_HEIGHT + heights / 2, atol=0.02)
+    # No detections: an empty file, read back as no detections.
+    write_kitti_results(tmp_path, "000008", FrameDetections.empty(), calib)
+    assert (tmp_path / "000008.txt").read_text() == ""
+    assert len(read_kitti_results(tmp_path, {"000007": calib, "000008": calib})["000008"]) == 0
+
+
+def test_detections_to_boxes_uses_given_bottom_and_height():
+    det = _det([_box(10, 2, heading=0.3)], [0.5], label=np.array([1]))
+    (box,) = detections_to_boxes(det, z_bottom=np.array([-1.5]), height=2.0)
+    assert box.bottom_z == pytest.approx(-1.5) and box.size[2] == pytest.approx(2.0)
+    np.testing.assert_allclose(box.corners_bev(), det.corners[0], atol=1e-12)
+    assert detections_to_boxes(FrameDetections.empty()) == []
+    with pytest.raises(ValueError, match="z_bottom"):
+        detections_to_boxes(det, z_bottom=np.array([1.0, 2.0]))
+
+
+def _write_gt_as_results(frames, out_dir: Path, shift_y: float = 0.0) -> None:
+    for frame in frames:
+        objects = [o for o in frame.objects if o.cls is not None]
+        gt = GroundTruth.from_kitti_frame(frame)
+        keep = gt.label >= 0
+        corners = gt.corners[keep] + np.array([0.0, shift_y])
+        det = FrameDetections(corners=corners, label=gt.label[keep], score=np.ones(int(keep.sum())))
+        write_kitti_results(
+            out_dir,
+            frame.frame_id,
+            det,
+            frame.calib,
+            z_bottom=np.array([o.box.bottom_z for o in objects]),
+            height=np.array([o.box.size[2] for o in objects]),
+        )
+
+
+@pytest.mark.kitti
+def test_real_frames_ground_truth_as_results(kitti_dir, tmp_path):
+    dataset = KittiDataset(kitti_dir)
+    frames = list(dataset)
+    gts = [GroundTruth.from_kitti_frame(f) for f in frames]
+    present = {
+        CONFIG.class_names[k]
+        for g in gts
+        for k, n in zip(g.label, g.num_points, strict=True)
+        if k >= 0 and n > 0
+    }
+    assert present == {"vehicle", "pedestrian", "bike"}
+    _write_gt_as_results(frames, tmp_path / "exact")
+    read = read_kitti_results(tmp_path / "exact", dataset.calib_dir)
+    result = evaluate(gts, [read[f.frame_id] for f in frames])
+    for name in present:
+        metric = result.get(name)
+        assert metric.num_gt > 0 and (metric.ap40, metric.ap11, metric.num_fp) == (1.0, 1.0, 0), name
+    # 0.5 m sideways: a car's IoU falls to ~(w − 0.5)/(w + 0.5) < 0.7.
+    _write_gt_as_results(frames, tmp_path / "shifted", shift_y=0.5)
+    read = read_kitti_results(tmp_path / "shifted", dataset.calib_dir)
+    shifted = evaluate(gts, [read[f.frame_id] for f in frames])
+    assert shifted.get("vehicle").ap40 < 1.0
+    # Frame 000001 has DontCare regions; its ground truth carries them.
+    assert len(gts[1].regions) == 4
+
+
+@pytest.mark.kitti
+def test_cli_evaluate(kitti_dir, tmp_path, capsys):
+    dataset = KittiDataset(kitti_dir)
+    _write_gt_as_results(list(dataset)[:2], tmp_path / "results")  # frame 000002 has no result file
+    parser = argparse.ArgumentParser()
+    add_evaluate_command(parser.add_subparsers(dest="command"))
+    out = tmp_path / "m" / "metrics.json"
+    args = parser.parse_args(
+        [
+            "evaluate",
+            "--detections",
+            str(tmp_path / "results"),
+            "--data",
+            str(kitti_dir),
+            "--out",
+            str(out),
+            "--plots",
+            str(tmp_path / "plots"),
+        ]
+    )
+    assert args.handler(args) == 0
+    captured = capsys.readouterr()
+    assert "| class (IoU) | 0–70 m | 0–30 m | 30–50 m | 50–70 m |" in captured.out
+    assert "1 frame(s) have no result file" in captured.err
+    data = json.loads(out.read_text())
+    assert data["num_frames"] == 3 and data["frames_without_results"] == 1
+    assert data["levels"]["all"]["pedestrian"]["0-70"]["ap40"] == 1.0
+    # Frame 000002's car is missed: vehicle recall < 1.
+    assert data["levels"]["all"]["vehicle"]["0-70"]["recall"] < 1.0
+    assert (tmp_path / "plots" / "pr_curves.png").is_file()
+    args = parser.parse_args(
+        [
+            "evaluate",
+            "--detections",
+            str(tmp_path / "results"),
+            "--data",
+            str(kitti_dir),
+            "--out",
+            str(out),
+            "--frames",
+            "1",
+            "--no-difficulty",
+        ]
+    )
+    assert args.handler(args) == 0
+    data = json.loads(out.read_text())
+    assert data["num_frames"] == 1 and set(data["levels"]) == {"all"}
+
+
+def test_recall_reaching_a_grid_point_counts_it():
+    # 3 of 10 found at precision 1: recall 3/10 must reach r = 0.3, which np.linspace(0, 1, 11) gives
+    # as 0.30000000000000004. AP@11 = r ∈ {0, .1, .2, .3} = 4/11; AP@40 = k ≤ 12 = 12/40.
+    precision, recall, _ = precision_recall_curve(np.ones(3), np.ones(3, bool), 10)
+    assert interpolated_ap(precision, recall, 11) == pytest.approx(4 / 11, abs=1e-12)
+    assert interpolated_ap(precision, recall, 40) == pytest.approx(12 / 40, abs=1e-12)
+
+
+def _synthetic_layout(root: Path) -> tuple[list[Box3D], Calibration]:
+    """One KITTI-layout frame: a car (with points), a pedestrian under a DontCare region, a tram."""
+    calib = Calibration.canonical()
+    boxes = [
+        Box3D(center=(15.0, -2.0, -0.9), size=(4.0, 1.7, 1.6), heading=0.2),
+        Box3D(center=(12.0, 4.0, -0.85), size=(0.8, 0.7, 1.75), heading=0.0),
+        Box3D(center=(30.0, 8.0, -0.2), size=(12.0, 2.6, 3.0), heading=0.0),
+    ]
+    labels = [box_to_label(b, t, calib) for b, t in zip(boxes, ("Car", "Pedestrian", "Tram"), strict=True)]
+    (u, v), _ = calib.project_velo(boxes[1].center)
+    labels.append(
+        LabelObject(
+            type="DontCare",
+            truncated=-1,
+            occluded=-1,
+            alpha=-10,
+            bbox=np.array([u - 30, v - 30, u + 30, v + 30]),
+            h=-1,
+            w=-1,
+            l=-1,
+            location=np.full(3, -1000.0),
+            rotation_y=-10,
+        )
+    )
+    rng = np.random.default_rng(5)
+    points = [rng.uniform(-0.4, 0.4, (25, 3)) * [b.size[0], b.size[1], b.size[2]] + b.center for b in boxes]
+    xyz = np.concatenate([*points, rng.uniform(-50, 50, (100, 3))])
+    sweep = Sweep(points=np.column_stack([xyz, np.full(len(xyz), 0.5)]).astype(np.float32))
+    write_frame(root / "training", "000000", sweep, calib, labels)
+    return boxes, calib
+
+
+def test_ground_truth_from_kitti_frame(tmp_path):
+    boxes, _ = _synthetic_layout(tmp_path)
+    frame = KittiDataset(tmp_path).load_frame("000000")
+    gt = GroundTruth.from_kitti_frame(frame)
+    assert gt.label.tolist() == [0, 1, -1]
+    assert gt.ignored.tolist() == [
+        False,
+        True,
+        True,
+    ]  # the pedestrian is in the DontCare region, the tram a type
+    assert gt.num_points.tolist() == [o.num_points for o in frame.objects] and (gt.num_points >= 20).all()
+    np.testing.assert_allclose(gt.corners, [b.corners_bev() for b in boxes], atol=0.02)
+    assert gt.regions is not None and len(gt.regions) == 1
+    vehicle_only = GroundTruth.from_kitti_frame(frame, class_names=("vehicle",))
+    assert vehicle_only.label.tolist() == [0, -1, -1] and vehicle_only.ignored.tolist() == [False, True, True]
+
+
+def test_cli_evaluate_on_a_synthetic_layout(tmp_path, capsys):
+    boxes, calib = _synthetic_layout(tmp_path)
+    # The car found, and a false positive on the tram's and the pedestrian's spot (both neither).
+    det = _det(
+        [boxes[0].corners_bev(), boxes[2].corners_bev(), boxes[1].corners_bev()],
+        [0.9, 0.8, 0.7],
+        label=np.array([0, 0, 1]),
+    )
+    write_kitti_results(tmp_path / "results", "000000", det, calib)
+    out = tmp_path / "metrics.json"
+    from service.cli import main  # through the real `lasernet` entry point
+
+    assert (
+        main(
+            [
+                "evaluate",
+                "--detections",
+                str(tmp_path / "results"),
+                "--data",
+                str(tmp_path),
+                "--out",
+                str(out),
+            ]
+        )
+        == 0
+    )
+    data = json.loads(out.read_text())
+    vehicle = data["levels"]["all"]["vehicle"]["0-70"]
+    assert (vehicle["ap40"], vehicle["num_tp"], vehicle["num_fp"]) == (1.0, 1, 0)
+    assert data["levels"]["all"]["pedestrian"]["0-70"]["num_fp"] == 0
+    assert "| vehicle (0.7) | 100.00 | 100.00 | — | — |" in capsys.readouterr().out
