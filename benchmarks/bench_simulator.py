@@ -30,6 +30,7 @@ import time  # noqa: E402
 from pathlib import Path  # noqa: E402
 
 import numpy as np  # noqa: E402
+from _harness import pin_to_one_core  # noqa: E402
 
 from model_export.data.kitti import KittiDataset  # noqa: E402
 from model_export.data.kitti_stats import load_object_stats  # noqa: E402
@@ -46,14 +47,6 @@ from service.sweep import Sweep  # noqa: E402
 
 _REPO = Path(__file__).resolve().parent.parent
 _CLASSES = ("Car", "Pedestrian", "Cyclist", "Van", "Truck")
-
-
-def _pin_to_one_core() -> str:
-    if not hasattr(os, "sched_setaffinity"):
-        return "not pinned (no sched_setaffinity)"
-    cpu = min(os.sched_getaffinity(0))
-    os.sched_setaffinity(0, {cpu})
-    return f"pinned to cpu {cpu}"
 
 
 def _range_strip(sweep: Sweep, sensor, ring_method: str) -> np.ndarray:
@@ -149,7 +142,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--seed", type=int, default=1, help="data set seed of the simulated frames")
     parser.add_argument("--picture", type=Path, default=None, help="write a PNG comparison here")
     args = parser.parse_args(argv)
-    pinned = _pin_to_one_core()
+    pinned = pin_to_one_core()
     sensor = default_sensor_model()
     stats = load_object_stats(args.stats if Path(args.stats).is_file() else None)
 

@@ -13,6 +13,7 @@ from hypothesis import strategies as st
 from service.errors import InvalidSweepError
 from service.pcd import MAX_HEADER_BYTES, parse_pcd, parse_pcd_header, read_pcd, write_pcd
 from service.sweep import Sweep, read_sweep
+from tests.strategies import mutated_bytes
 
 
 def random_sweep(rng: np.random.Generator, num_points: int, with_ring: bool) -> Sweep:
@@ -335,25 +336,12 @@ def _valid_pcds() -> list[bytes]:
     ]
 
 
-@st.composite
-def mutated_pcds(draw: st.DrawFn) -> bytes:
-    data = bytearray(draw(st.sampled_from(_valid_pcds())))
-    for _ in range(draw(st.integers(1, 4))):
-        position = draw(st.integers(0, len(data)))
-        operation = draw(st.sampled_from(["replace", "delete", "insert", "digit"]))
-        if operation == "replace" and position < len(data):
-            data[position] = draw(st.integers(0, 255))
-        elif operation == "digit" and position < len(data):
-            data[position] = draw(st.sampled_from(b"0123456789 \n"))
-        elif operation == "delete":
-            del data[position : position + draw(st.integers(1, 32))]
-        else:
-            data[position:position] = draw(st.binary(min_size=1, max_size=12))
-    return bytes(data)
-
-
 @settings(max_examples=300, deadline=None)
-@given(data=st.one_of(st.binary(max_size=300), mutated_pcds()))
+@given(
+    data=st.one_of(
+        st.binary(max_size=300), mutated_bytes(_valid_pcds(), max_cut=32, max_insert=12, digits=True)
+    )
+)
 def test_hostile_bytes_only_ever_raise_invalid_sweep_error(data: bytes) -> None:
     try:
         sweep = parse_pcd(data)

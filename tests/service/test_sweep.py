@@ -26,6 +26,7 @@ from service.sweep import (
     write_kitti_bin,
     write_npy,
 )
+from tests.strategies import mutated_bytes
 
 RING_FIELDS = ("x", "y", "z", "intensity", "ring")
 BAD_HEADER = "not a valid .npy header"
@@ -585,23 +586,8 @@ def _valid_payloads() -> list[bytes]:
     ]
 
 
-@st.composite
-def mutated_payloads(draw: st.DrawFn) -> bytes:
-    data = bytearray(draw(st.sampled_from(_valid_payloads())))
-    for _ in range(draw(st.integers(1, 4))):
-        position = draw(st.integers(0, len(data)))
-        operation = draw(st.sampled_from(["replace", "delete", "insert"]))
-        if operation == "replace" and position < len(data):
-            data[position] = draw(st.integers(0, 255))
-        elif operation == "delete":
-            del data[position : position + draw(st.integers(1, 64))]
-        else:
-            data[position:position] = draw(st.binary(min_size=1, max_size=16))
-    return bytes(data)
-
-
 @settings(max_examples=300, deadline=None)
-@given(data=st.one_of(st.binary(max_size=300), mutated_payloads()))
+@given(data=st.one_of(st.binary(max_size=300), mutated_bytes(_valid_payloads())))
 def test_hostile_bytes_only_ever_raise_invalid_sweep_error(data: bytes) -> None:
     for decode in (
         lambda: sweep_from_bytes(data),
