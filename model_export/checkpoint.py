@@ -1,0 +1,95 @@
+"""Self-describing checkpoints: the model rebuilds from the file alone (config, classes, sensor model).
+
+File layout (``torch.save`` of a dict; loaded with ``weights_only=True``, so only tensors and plain
+containers are read back)::
+
+    {"format": "lasernet-checkpoint", "version": 1,
+     "config": LaserNetConfig.to_dict(), "class_names": [...], "sensor": SensorModel.to_dict() | None,
+     "model": state_dict, "optimizer": optimizer state_dict | None, "step": int, "extra": dict}
+"""
+
+from __future__ import annotations
+
+import os
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import torch
+
+from model_export.network import LaserNet, LaserNetConfig
+from service.sensor import SensorModel
+
+__all__ = ["CHECKPOINT_FORMAT", "CheckpointState", "load_checkpoint", "save_checkpoint"]
+
+CHECKPOINT_FORMAT = "lasernet-checkpoint"
+CHECKPOINT_VERSION = 1
+
+
+@dataclass(frozen=True)
+class CheckpointState:
+    """What a checkpoint holds besides the weights.
+
+    step: the training step. sensor: the sensor model the training images were built with (or None).
+    optimizer: the optimizer's state_dict (or None); load it with ``optimizer.load_state_dict``.
+    extra: free-form JSON-like data (loss config, data digest, metrics, …).
+    """
+
+    step: int
+    sensor: SensorModel | None
+    optimizer: dict[str, Any] | None
+    extra: dict[str, Any] = field(default_factory=dict)
+
+
+def save_checkpoint(
+    path: str | os.PathLike[str],
+    model: LaserNet,
+    *,
+    optimizer: torch.optim.Optimizer | None = None,
+    step: int,
+    sensor: SensorModel | None,
+    extra: dict[str, Any] | None = None,
+) -> None:
+    """Write ``model`` (and optionally the optimizer) to ``path`` atomically (temp file, then rename)."""
+    payload = {
+        "format": CHECKPOINT_FORMAT,
+        "version": CHECKPOINT_VERSION,
+        "config": model.config.to_dict(),
+        "class_names": list(model.config.class_names),
+        "sensor": None if sensor is None else sensor.to_dict(),
+        "model": model.state_dict(),
+        "optimizer": None if optimizer is None else optimizer.state_dict(),
+        "step": int(step),
+        "extra": dict(extra or {}),
+    }
+    target = Path(path)
+    temporary = target.with_name(target.name + ".tmp")
+    torch.save(payload, temporary)
+    os.replace(temporary, target)
+
+
+def load_checkpoint(
+    path: str | os.PathLike[str], map_location: str | torch.device = "cpu"
+) -> tuple[LaserNet, CheckpointState]:
+    """Rebuild the model of a checkpoint written by :func:`save_checkpoint` (in eval mode).
+
+    Raises:
+        ValueError: the file is not a LaserNet checkpoint of a known version, or its class names
+            disagree with its config.
+    """
+    payload = torch.load(Path(path), map_location=map_location, weights_only=True)
+    if not isinstance(payload, dict) or payload.get("format") != CHECKPOINT_FORMAT:
+        raise ValueError(f"{path} is not a LaserNet checkpoint")
+    if payload.get("version") != CHECKPOINT_VERSION:
+        raise ValueError(f"{path}: unsupported checkpoint version {payload.get('version')!r}")
+    config = LaserNetConfig.from_dict(payload["config"])
+    if list(config.class_names) != list(payload["class_names"]):
+        raise ValueError(f"{path}: class_names {payload['class_names']} disagree with the config's")
+    model = LaserNet(config)
+    model.load_state_dict(payload["model"])
+    model.eval()
+    sensor = None if payload["sensor"] is None else SensorModel.from_dict(payload["sensor"])
+    state = CheckpointState(
+        step=int(payload["step"]), sensor=sensor, optimizer=payload["optimizer"], extra=payload["extra"]
+    )
+    return model, state

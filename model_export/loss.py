@@ -1,0 +1,188 @@
+"""LaserNet's end-to-end loss (paper §3.5): focal classification + best-of-K Laplace NLL on fused boxes.
+
+Per image, with P the valid, non-ignored pixels and the object pixels those with a labelled object:
+
+- ``L_cls = (1/P) Σ_i FL_i``: softmax focal loss over the C+1 classes,
+  ``FL = −α_t (1 − p_t)^γ log p_t`` with γ = 2. α: the paper does not give one; RetinaNet's α = 0.25 is
+  for its sigmoid formulation (it balances γ there). Here ``focal_alpha=None`` (the default) means
+  α_t = 1 for every class; a float α weights object classes by α and the background by 1 − α.
+- End-to-end fusion (§3.5, "each point's predicted bounding box and variance is replaced by the bounding
+  box and variance of its cluster"): for every object pixel, every real component k of the pixel's
+  GROUND-TRUTH class c (in training the predicted class is not yet reliable, and the loss is about that
+  class's boxes) takes part in a mean shift over predicted box centres (detached) per (image, c, k)
+  (:func:`model_export.meanshift_torch.mean_shift_clusters_torch`, groups = (b · C + c) · K + k); each
+  pixel's k-th box and σ are replaced by its cluster's product-of-Gaussians fusion (eq. 5). Gradients
+  flow through the fusion to every member. ``mean_shift=False`` (the ablation) keeps per-pixel boxes.
+- ``k* = argmin_k ‖b̂_k − b_gt‖`` over the real components, the plain Euclidean distance of the 8 corner
+  coordinates (the GT heading is defined; no 180° symmetry), on the fused boxes, detached.
+- ``L_box = Σ_n |b̂_{n,k*} − b_gt,n| / σ̂_{k*} + log_sigma_weight · log σ̂_{k*}``. Eq. 6 is the sum over
+  the 8 corner coordinates of Laplace negative log-likelihoods with one shared scale σ̂, so the default
+  weight is 8 (one log σ̂ per coordinate): σ̂ is then the per-coordinate Laplace scale, which is what the
+  calibration check (Fig. 5), the α/2σ̂ score and adaptive NMS read it as. Weight 1 (log σ̂ outside the
+  sum, the other reading of the typesetting) would train σ̂ towards the SUM of the 8 errors.
+  Mean-only ablation (``predict_sigma=False``): ``L_box = Σ_n |b̂_n − b_gt,n|`` (σ ≡ 1, no log term).
+- ``L_mix``: cross entropy of the mixture logits over the K_c real components towards k* (0 for K_c = 1).
+- ``L_reg = (1/N) Σ_i (L_box,i + λ L_mix,i) / n_i``, λ = 0.25, n_i the object pixels of i's object, N
+  the objects with pixels in the image (0 when there are none).
+
+The batch loss is the mean over images of ``L_cls + L_reg``; the parts are returned the same way.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import NamedTuple
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from model_export.meanshift_torch import fuse_clusters_torch, mean_shift_clusters_torch
+from model_export.network import LaserNetConfig, LaserNetRawOutputs
+from model_export.targets import BatchTargets
+
+__all__ = ["LaserNetLoss", "LossConfig", "LossParts", "focal_loss"]
+
+
+@dataclass(frozen=True)
+class LossConfig:
+    """Loss settings (the paper's defaults).
+
+    lambda_mix: λ of the mixture cross entropy. focal_gamma: γ. focal_alpha: None or α (module docstring).
+    mean_shift: fuse clusters before the box loss (False: the "no mean shift" ablation).
+    bin_size, iterations: mean shift's Δ (m) and iteration count.
+    log_sigma_weight: the weight of log σ̂ in L_box (8: one per corner coordinate; see the module docstring).
+    """
+
+    lambda_mix: float = 0.25
+    focal_gamma: float = 2.0
+    focal_alpha: float | None = None
+    mean_shift: bool = True
+    bin_size: float = 0.5
+    iterations: int = 3
+    log_sigma_weight: float = 8.0
+
+    def __post_init__(self) -> None:
+        if self.focal_alpha is not None and not 0.0 < self.focal_alpha < 1.0:
+            raise ValueError(f"focal_alpha must lie in (0, 1) or be None, got {self.focal_alpha}")
+        if self.focal_gamma < 0 or self.lambda_mix < 0 or self.bin_size <= 0 or self.iterations < 0:
+            raise ValueError("focal_gamma, lambda_mix, iterations must be ≥ 0 and bin_size > 0")
+
+
+class LossParts(NamedTuple):
+    """The total and its parts, each a scalar tensor (batch means of the per-image values)."""
+
+    total: torch.Tensor
+    classification: torch.Tensor
+    regression: torch.Tensor
+    box: torch.Tensor
+    mixture: torch.Tensor
+
+
+def focal_loss(
+    logits: torch.Tensor, target: torch.Tensor, gamma: float = 2.0, alpha: float | None = None
+) -> torch.Tensor:
+    """Softmax focal loss per sample: logits float[N, C+1], target int64[N] in [0, C+1) → float[N].
+
+    ``−α_t (1 − p_t)^γ log p_t``; α_t = 1 when ``alpha`` is None, else 1 − α for class 0 (background)
+    and α for the others.
+    """
+    log_p = F.log_softmax(logits, dim=1).gather(1, target[:, None])[:, 0]
+    p = log_p.exp()
+    loss = -((1.0 - p) ** gamma) * log_p
+    if alpha is not None:
+        loss = loss * torch.where(target == 0, 1.0 - alpha, alpha)
+    return loss
+
+
+class LaserNetLoss(nn.Module):
+    """The loss of the module docstring; call with the model's raw outputs and the batch targets."""
+
+    def __init__(self, network: LaserNetConfig, config: LossConfig | None = None) -> None:
+        super().__init__()
+        self.network = network
+        self.config = LossConfig() if config is None else config
+
+    def forward(self, raw: LaserNetRawOutputs, targets: BatchTargets) -> LossParts:
+        """The batch loss: ``LaserNet.forward_raw`` outputs and collated targets of one H × W."""
+        cfg = self.config
+        class_logits = raw.class_logits
+        b, _, h, w = class_logits.shape
+        device, dtype = class_logits.device, class_logits.dtype
+
+        # --- classification over valid, non-ignored pixels.
+        used = targets.valid & ~targets.ignore  # [B, H, W]
+        logits = class_logits.permute(0, 2, 3, 1).reshape(-1, class_logits.shape[1])
+        flat_used = used.reshape(-1)
+        per_pixel = focal_loss(
+            logits[flat_used], targets.labels.reshape(-1)[flat_used], cfg.focal_gamma, cfg.focal_alpha
+        )
+        image_of_used = torch.arange(b, device=device).repeat_interleave(h * w)[flat_used]
+        points = torch.bincount(image_of_used, minlength=b).to(dtype)
+        cls_sum = torch.zeros(b, dtype=dtype, device=device).index_add(0, image_of_used, per_pixel)
+        classification = cls_sum / points.clamp(min=1.0)
+
+        box, mixture = self._regression(raw, targets, used)
+        regression = box + cfg.lambda_mix * mixture
+        total = classification + regression
+        return LossParts(total.mean(), classification.mean(), regression.mean(), box.mean(), mixture.mean())
+
+    def _regression(
+        self, raw: LaserNetRawOutputs, targets: BatchTargets, used: torch.Tensor
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """Per-image (L_box, L_mix), each already normalised by n_i and N: float[B] twice."""
+        cfg, net = self.config, self.network
+        b = raw.corners.shape[0]
+        k_max = raw.corners.shape[2]
+        device, dtype = raw.corners.device, raw.corners.dtype
+        fg = used & (targets.object_index >= 0) & (targets.labels > 0)
+        zero = torch.zeros(b, dtype=dtype, device=device)
+        if not bool(fg.any()):
+            # Keep the graph connected so that backward() works on an image without objects.
+            return zero + 0.0 * raw.corners.sum(), zero
+        bi, hi, wi = fg.nonzero(as_tuple=True)
+        cls = targets.labels[bi, hi, wi] - 1  # [P]
+        corners = raw.corners[bi, cls, :, :, hi, wi]  # [P, K, 8]
+        log_sigma = raw.log_sigma[bi, cls, :, hi, wi]  # [P, K]
+        mix_logits = raw.mixture_logits[bi, cls, :, hi, wi]  # [P, K]
+        gt = targets.corners[bi, :, hi, wi].to(dtype)  # [P, 8]
+        k_of_class = torch.tensor(net.components_per_class, device=device)
+        real = torch.arange(k_max, device=device)[None, :] < k_of_class[cls][:, None]  # [P, K]
+        sigma = torch.exp(log_sigma)
+
+        if cfg.mean_shift:
+            point, comp = real.nonzero(as_tuple=True)
+            member_corners = corners[point, comp]  # [E, 8]
+            centres = member_corners.detach().reshape(-1, 4, 2).mean(dim=1)
+            groups = (bi[point] * net.num_classes + cls[point]) * k_max + comp
+            labels = mean_shift_clusters_torch(
+                centres, bin_size=cfg.bin_size, iterations=cfg.iterations, groups=groups
+            )
+            fused, fused_sigma = fuse_clusters_torch(labels, member_corners, sigma[point, comp])
+            corners = corners.index_put((point, comp), fused[labels])
+            sigma = sigma.index_put((point, comp), fused_sigma[labels])
+
+        distance = torch.linalg.vector_norm(corners.detach() - gt[:, None, :], dim=-1)  # [P, K]
+        distance = torch.where(real, distance, torch.full_like(distance, float("inf")))
+        best = distance.argmin(dim=1)  # k*
+        rows = torch.arange(best.shape[0], device=device)
+        error = (corners[rows, best] - gt).abs().sum(dim=1)
+        if net.predict_sigma:
+            s = sigma[rows, best]
+            box = error / s + cfg.log_sigma_weight * torch.log(s)
+        else:
+            box = error
+        masked_logits = torch.where(real, mix_logits, torch.full_like(mix_logits, float("-inf")))
+        mixture = F.cross_entropy(masked_logits, best, reduction="none")
+
+        # n_i per object and N per image: objects are (image, object index) pairs.
+        obj_key = bi * (int(targets.object_index.max()) + 1) + targets.object_index[bi, hi, wi]
+        unique_obj, obj = torch.unique(obj_key, return_inverse=True)
+        n_i = torch.bincount(obj).to(dtype)[obj]
+        objects_per_image = torch.bincount(
+            torch.div(unique_obj, int(targets.object_index.max()) + 1, rounding_mode="floor"), minlength=b
+        ).to(dtype)
+        scale = 1.0 / (n_i * objects_per_image[bi])
+        box_img = zero.index_add(0, bi, box * scale)
+        mix_img = zero.index_add(0, bi, mixture * scale)
+        return box_img, mix_img

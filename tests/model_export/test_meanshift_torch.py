@@ -1,0 +1,122 @@
+"""The torch mean shift and fusion agree with service.meanshift (partition, numbering, fused boxes)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+torch = pytest.importorskip("torch")
+
+from model_export.meanshift_torch import fuse_clusters_torch, mean_shift_clusters_torch  # noqa: E402
+from service.meanshift import fuse_clusters, mean_shift_clusters  # noqa: E402
+
+BIN = 0.5
+
+
+def clustered(rng: np.random.Generator, n_blobs: int = 8) -> np.ndarray:
+    """Blobs of box centres with spreads from tight to wider than a bin, so merges happen."""
+    centres = rng.uniform(-30, 30, (n_blobs, 2))
+    parts = [c + rng.normal(0, rng.uniform(0.05, 0.8), (int(rng.integers(1, 60)), 2)) for c in centres]
+    return np.concatenate(parts)
+
+
+def near_edges(rng: np.random.Generator, n: int = 300) -> np.ndarray:
+    """Centres within a few ulps / 1e-9 m of bin edges (and exactly on them)."""
+    edges = rng.integers(-20, 20, (n, 2)) * BIN
+    jitter = rng.choice([0.0, 1e-12, -1e-12, 1e-9, -1e-9, 0.01, -0.01], (n, 2))
+    return edges + jitter
+
+
+@pytest.mark.parametrize("seed", range(5))
+@pytest.mark.parametrize("kind", ["clustered", "near_edges"])
+def test_labels_equal_numpy_with_groups(seed: int, kind: str) -> None:
+    rng = np.random.default_rng(seed)
+    points = clustered(rng) if kind == "clustered" else near_edges(rng)
+    groups = rng.integers(0, 6, points.shape[0])
+    for g in (None, groups):
+        expected = mean_shift_clusters(points, bin_size=BIN, iterations=3, groups=g)
+        got = mean_shift_clusters_torch(
+            torch.tensor(points), bin_size=BIN, iterations=3, groups=None if g is None else torch.tensor(g)
+        )
+        np.testing.assert_array_equal(got.numpy(), expected)
+
+
+@pytest.mark.parametrize("iterations", [0, 1, 5])
+def test_iteration_counts_and_bin_sizes_match(rng: np.random.Generator, iterations: int) -> None:
+    points = clustered(rng)
+    for bin_size in (0.25, 1.0):
+        expected = mean_shift_clusters(points, bin_size=bin_size, iterations=iterations)
+        got = mean_shift_clusters_torch(torch.tensor(points), bin_size=bin_size, iterations=iterations)
+        np.testing.assert_array_equal(got.numpy(), expected)
+
+
+def test_float32_input_is_clustered_in_float64(rng: np.random.Generator) -> None:
+    points = clustered(rng).astype(np.float32)
+    expected = mean_shift_clusters(points, bin_size=BIN)
+    got = mean_shift_clusters_torch(torch.tensor(points, requires_grad=True), bin_size=BIN)
+    np.testing.assert_array_equal(got.numpy(), expected)
+
+
+def test_empty_and_bad_input() -> None:
+    assert mean_shift_clusters_torch(torch.zeros(0, 2)).shape == (0,)
+    with pytest.raises(ValueError, match="shape"):
+        mean_shift_clusters_torch(torch.zeros(3, 3))
+    with pytest.raises(ValueError, match="finite"):
+        mean_shift_clusters_torch(torch.tensor([[0.0, float("nan")]]))
+    with pytest.raises(ValueError, match="bin_size"):
+        mean_shift_clusters_torch(torch.zeros(2, 2), bin_size=0.0)
+    with pytest.raises(ValueError, match="non-negative"):
+        mean_shift_clusters_torch(torch.zeros(2, 2), groups=torch.tensor([0, -1]))
+
+
+@pytest.mark.parametrize("seed", range(3))
+def test_fusion_equals_numpy(seed: int) -> None:
+    rng = np.random.default_rng(seed)
+    centres = clustered(rng)
+    n = centres.shape[0]
+    corners = centres[:, None, :] + rng.normal(0, 1.0, (n, 4, 2))
+    sigma = rng.uniform(0.05, 2.0, n)
+    groups = rng.integers(0, 3, n)
+    labels = mean_shift_clusters(centres, bin_size=BIN, groups=groups)
+    expected_corners, expected_sigma = fuse_clusters(labels, corners, sigma)
+    got_corners, got_sigma = fuse_clusters_torch(
+        torch.tensor(labels), torch.tensor(corners), torch.tensor(sigma)
+    )
+    np.testing.assert_allclose(got_corners.numpy(), expected_corners, rtol=0, atol=1e-9)
+    np.testing.assert_allclose(got_sigma.numpy(), expected_sigma, rtol=1e-9)
+    flat, _ = fuse_clusters_torch(
+        torch.tensor(labels), torch.tensor(corners.reshape(n, 8)), torch.tensor(sigma)
+    )
+    np.testing.assert_allclose(flat.numpy().reshape(-1, 4, 2), expected_corners, rtol=0, atol=1e-9)
+
+
+def test_fusion_of_a_hand_made_cluster() -> None:
+    """Two boxes with σ = 1 and σ = 2: weights 1 and 1/4, so b̂ = (4 b₁ + b₂) / 5 and σ̂² = 1 / (1 + 1/4)."""
+    b1 = torch.zeros(1, 4, 2, dtype=torch.float64)
+    b2 = torch.full((1, 4, 2), 5.0, dtype=torch.float64)
+    fused, sigma = fuse_clusters_torch(
+        torch.tensor([0, 0]), torch.cat([b1, b2]), torch.tensor([1.0, 2.0], dtype=torch.float64)
+    )
+    torch.testing.assert_close(fused, torch.full((1, 4, 2), 1.0, dtype=torch.float64))
+    torch.testing.assert_close(sigma, torch.tensor([(1 / 1.25) ** 0.5], dtype=torch.float64))
+
+
+def test_fusion_empty_cluster_and_bad_input() -> None:
+    fused, sigma = fuse_clusters_torch(
+        torch.zeros(0, dtype=torch.int64), torch.zeros(0, 4, 2), torch.zeros(0), num_clusters=2
+    )
+    assert fused.shape == (2, 4, 2) and torch.isnan(fused).all() and torch.isinf(sigma).all()
+    with pytest.raises(ValueError, match="labels must lie"):
+        fuse_clusters_torch(torch.tensor([0, 3]), torch.zeros(2, 8), torch.ones(2), num_clusters=2)
+    with pytest.raises(ValueError, match="corners"):
+        fuse_clusters_torch(torch.tensor([0, 1]), torch.zeros(2, 7), torch.ones(2))
+
+
+def test_fusion_gradients_reach_every_member(rng: np.random.Generator) -> None:
+    labels = torch.tensor([0, 1, 0, 0, 1])
+    corners = torch.tensor(rng.normal(0, 1, (5, 8)), requires_grad=True)
+    sigma = torch.tensor(rng.uniform(0.5, 2.0, 5), requires_grad=True)
+    assert torch.autograd.gradcheck(lambda c, s: fuse_clusters_torch(labels, c, s), (corners, sigma))
+    fused, fused_sigma = fuse_clusters_torch(labels, corners, sigma)
+    (fused.sum() + fused_sigma.sum()).backward()
+    assert torch.all(corners.grad != 0) and torch.all(sigma.grad != 0)
