@@ -40,6 +40,13 @@ def build_parser() -> argparse.ArgumentParser:
     from model_export.kitti_results import add_evaluate_command
 
     add_evaluate_command(sub)
+    from service.cli_detect import add_detect_command
+
+    add_detect_command(sub)
+    # Registers the parser only; torch is imported when an export actually runs.
+    from model_export.export import add_export_command
+
+    add_export_command(sub)
     return parser
 
 

@@ -1,7 +1,8 @@
 """Domain errors of the runtime.
 
 Transports translate these into status codes: ``InvalidSweepError`` is a client's fault
-(HTTP 4xx / gRPC INVALID_ARGUMENT); any other ``LaserNetError`` is the server's.
+(HTTP 4xx / gRPC INVALID_ARGUMENT); any other ``LaserNetError`` is the server's (``ModelError``
+at start-up: a missing, corrupt or mismatched model file).
 """
 
 
@@ -15,3 +16,7 @@ class InvalidSweepError(LaserNetError, ValueError):
 
 class SensorModelError(LaserNetError, ValueError):
     """A sensor model file is malformed or does not fit the sweep it is applied to."""
+
+
+class ModelError(LaserNetError):
+    """A model file is missing, unreadable, or does not match this runtime; the message says why."""

@@ -1,0 +1,298 @@
+"""Export a LaserNet checkpoint (or model) to one self-describing ONNX file.
+
+The file follows DESIGN.md's ONNX contract: input ``range_image`` float32[B, 5, H, W] of raw channel
+values (the normalisation is part of the graph), outputs ``class_probs``, ``corners``, ``log_sigma``,
+``mixture_weights``; batch and width are dynamic axes, the height (the sensor's lasers) is fixed.
+Its ``metadata_props`` carry everything :class:`service.detector.Detector` needs
+(:mod:`service.model_metadata`), so the runtime reads nothing but the ``.onnx`` file.
+
+torch is imported when an export runs, not with this module, so that ``lasernet --help`` (which
+registers :func:`add_export_command`) works in a serving install without torch. The exporter is
+torch's TorchScript-based one (``dynamo=False``): it needs no extra package (the
+dynamo exporter needs ``onnxscript``) and handles this static, convolution-only graph exactly.
+"""
+
+from __future__ import annotations
+
+import argparse
+import datetime
+import hashlib
+import json
+import os
+import tempfile
+import warnings
+from pathlib import Path
+from typing import TYPE_CHECKING
+
+from service import __version__
+from service.model_metadata import INPUT_NAME, OUTPUT_NAMES, HeightRule, ModelMetadata
+from service.postprocess import PostprocessConfig
+from service.range_image import RangeImageConfig
+from service.sensor import SensorModel, default_sensor_model
+
+if TYPE_CHECKING:
+    from model_export.network import LaserNet, LaserNetConfig
+
+__all__ = ["OPSET", "add_export_command", "export_onnx", "training_digest", "write_metadata"]
+
+#: The ONNX opset of every exported model (17: LayerNorm-era, supported by onnxruntime ≥ 1.14).
+OPSET = 17
+
+# Which axes of each tensor are dynamic: batch and width (DESIGN.md).
+_DYNAMIC_AXES = {
+    INPUT_NAME: {0: "batch", 3: "width"},
+    "class_probs": {0: "batch", 3: "width"},
+    "corners": {0: "batch", 5: "width"},
+    "log_sigma": {0: "batch", 4: "width"},
+    "mixture_weights": {0: "batch", 4: "width"},
+}
+
+
+def training_digest(model: LaserNet) -> str:
+    """sha256 (hex) of the weights and the network config: names, dtypes, shapes and bytes of every
+    state-dict tensor in name order, then the config as canonical JSON. Equal weights give equal digests."""
+    import torch
+
+    digest = hashlib.sha256()
+    for name, tensor in sorted(model.state_dict().items()):
+        value = tensor.detach().cpu().contiguous()
+        digest.update(f"{name}|{value.dtype}|{tuple(value.shape)}|".encode())
+        digest.update(value.reshape(-1).view(torch.uint8).numpy().tobytes())
+    digest.update(json.dumps(model.config.to_dict(), sort_keys=True).encode())
+    return digest.hexdigest()
+
+
+def _load(checkpoint_or_model: LaserNet | str | os.PathLike[str]) -> tuple[LaserNet, SensorModel | None, str]:
+    """(model in eval mode, the checkpoint's sensor model or None, a default version string)."""
+    from model_export.network import LaserNet
+
+    if isinstance(checkpoint_or_model, LaserNet):
+        return checkpoint_or_model, None, __version__
+    from model_export.checkpoint import load_checkpoint
+
+    model, state = load_checkpoint(checkpoint_or_model)
+    return model, state.sensor, f"{__version__}+step{state.step}"
+
+
+def _default_postprocess(cfg: LaserNetConfig) -> PostprocessConfig:
+    """The runtime defaults for a network: KITTI mean widths for the default classes, else the
+    network's size-prior widths."""
+    defaults = PostprocessConfig()
+    widths = defaults.mean_widths
+    if cfg.class_names != defaults.class_names:
+        widths = tuple(w for _, w in cfg.size_priors)
+    return PostprocessConfig(
+        class_names=cfg.class_names, components_per_class=cfg.components_per_class, mean_widths=widths
+    )
+
+
+def _declare_output_shapes(graph: object, classes: int, components: int, height: int) -> None:
+    """Write the contract's static dims into the outputs' declared shapes (the tracer leaves the ones it
+    computed through reshapes symbolic), keeping batch and width symbolic."""
+    fixed = {
+        "class_probs": (classes + 1, height),
+        "corners": (classes, components, 8, height),
+        "log_sigma": (classes, components, height),
+        "mixture_weights": (classes, components, height),
+    }
+    for output in graph.graph.output:  # type: ignore[attr-defined]
+        dims = output.type.tensor_type.shape.dim
+        values = ("batch", *fixed[output.name], "width")
+        if len(dims) != len(values):
+            raise ValueError(f"output {output.name} has rank {len(dims)}, expected {len(values)}")
+        for dim, value in zip(dims, values, strict=True):
+            if isinstance(value, str):
+                dim.dim_param = value
+            else:
+                dim.dim_value = value
+
+
+def write_metadata(path: str | os.PathLike[str], metadata: ModelMetadata) -> None:
+    """Replace the ``lasernet.*`` metadata_props of the ONNX file at ``path`` (atomically)."""
+    import onnx
+
+    model = onnx.load(str(path))
+    keep = [p for p in model.metadata_props if not p.key.startswith("lasernet.")]
+    del model.metadata_props[:]
+    model.metadata_props.extend(keep)
+    for key, value in metadata.to_props().items():
+        model.metadata_props.add(key=key, value=value)
+    target = Path(path)
+    temporary = target.with_name(target.name + ".tmp")
+    onnx.save(model, str(temporary))
+    os.replace(temporary, target)
+
+
+def export_onnx(
+    checkpoint_or_model: LaserNet | str | os.PathLike[str],
+    out_path: str | os.PathLike[str],
+    *,
+    fov: str = "front",
+    opset: int = OPSET,
+    sensor: SensorModel | None = None,
+    model_name: str = "lasernet",
+    model_version: str | None = None,
+    postprocess: PostprocessConfig | None = None,
+    heights: HeightRule | None = None,
+) -> ModelMetadata:
+    """Write ``out_path`` (.onnx): the network and its metadata; returns the metadata written.
+
+    checkpoint_or_model: a checkpoint path (``model_export.checkpoint``) or a :class:`LaserNet`.
+    fov: the range image's field of view (``front`` 90°, ``full`` 360°); the width follows from the
+    sensor. sensor: default the checkpoint's, else the shipped HDL-64E model. postprocess: the
+    runtime's post-processing defaults (class fields are taken from the network; default
+    :class:`PostprocessConfig`'s mean widths for the default classes). heights: the z / h rule.
+
+    Raises:
+        ValueError: the classes of ``postprocess``/``heights`` disagree with the network's, or the
+            image width is not divisible by 4. onnx.checker.ValidationError: the graph is invalid.
+    """
+    import onnx
+    import torch
+
+    model, checkpoint_sensor, default_version = _load(checkpoint_or_model)
+    cfg = model.config
+    sensor = sensor or checkpoint_sensor or default_sensor_model()
+    image = RangeImageConfig(fov=fov)
+    height, width = image.height(sensor), image.width(sensor)
+    if width % 4:
+        raise ValueError(f"the image width {width} must be divisible by 4 (two width downsamplings)")
+    base = _default_postprocess(cfg) if postprocess is None else postprocess
+    if (base.class_names, base.components_per_class) != (cfg.class_names, cfg.components_per_class):
+        raise ValueError(
+            f"postprocess has classes {base.class_names} with components {base.components_per_class}; "
+            f"the network has {cfg.class_names} with {cfg.components_per_class}"
+        )
+    if heights is None:
+        # The default minimum heights are the default classes'; other classes measure h from points alone.
+        default = HeightRule()
+        heights = (
+            default
+            if len(default.min_height) == cfg.num_classes
+            else HeightRule(min_height=(0.0,) * cfg.num_classes)
+        )
+    if len(heights.min_height) != cfg.num_classes:
+        raise ValueError(f"heights.min_height needs one entry per class ({cfg.num_classes})")
+
+    metadata = ModelMetadata(
+        model_name=model_name,
+        model_version=model_version or default_version,
+        sensor=sensor,
+        image=RangeImageConfig(fov=fov, columns=width),
+        height=height,
+        width=width,
+        postprocess=base,
+        heights=heights,
+        training_digest=training_digest(model),
+        exported_at=datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
+        precision="fp32",
+        network=cfg.to_dict(),
+    )
+    was_training = model.training
+    model.eval()
+    example = torch.zeros(1, 5, height, width)
+    target = Path(out_path)
+    temporary = target.with_name(target.name + ".tmp")
+    try:
+        with warnings.catch_warnings():
+            # The legacy exporter announces its deprecation and constant-folding limits on every call.
+            warnings.simplefilter("ignore", (DeprecationWarning, UserWarning, torch.jit.TracerWarning))
+            torch.onnx.export(
+                model,
+                (example,),
+                str(temporary),
+                input_names=[INPUT_NAME],
+                output_names=list(OUTPUT_NAMES),
+                dynamic_axes=_DYNAMIC_AXES,
+                opset_version=opset,
+                do_constant_folding=True,
+                dynamo=False,
+            )
+    finally:
+        model.train(was_training)
+    graph = onnx.load(str(temporary))
+    _declare_output_shapes(graph, cfg.num_classes, cfg.max_components, height)
+    graph.producer_name = "lasernet"
+    graph.producer_version = __version__
+    graph.doc_string = f"LaserNet {model_name} {metadata.model_version} ({fov}, {height}x{width})"
+    for key, value in metadata.to_props().items():
+        graph.metadata_props.add(key=key, value=value)
+    onnx.checker.check_model(graph, full_check=True)
+    onnx.save(graph, str(temporary))
+    os.replace(temporary, target)
+    return metadata
+
+
+def add_export_command(sub: argparse._SubParsersAction) -> None:
+    """``lasernet export CHECKPOINT --out MODEL.onnx [--fov ...] [--int8 --calibration sim-val|DIR]``."""
+    p = sub.add_parser(
+        "export",
+        help="export a trained checkpoint to a self-describing ONNX model (optionally int8)",
+        description=(
+            "Export a LaserNet checkpoint to ONNX (dynamic batch and width, metadata for the runtime). "
+            "With --int8, also quantize it statically (QDQ, uint8 activations, int8 per-channel weights), "
+            "calibrated on simulated sim-val sweeps or on the sweeps of a folder."
+        ),
+    )
+    p.add_argument("checkpoint", metavar="CHECKPOINT", help="a checkpoint written by training")
+    p.add_argument("--out", required=True, metavar="MODEL.onnx", help="where to write the model")
+    p.add_argument("--fov", choices=("front", "full"), default="front", help="front 90° (default) or 360°")
+    p.add_argument("--name", default="lasernet", help="the model's name (default lasernet)")
+    p.add_argument("--version", dest="model_version", default=None, help="the model's version string")
+    p.add_argument("--opset", type=int, default=OPSET, help=f"ONNX opset (default {OPSET})")
+    p.add_argument("--int8", action="store_true", help="write a statically quantized int8 model instead")
+    p.add_argument(
+        "--calibration",
+        default="sim-val",
+        metavar="sim-val|DIR",
+        help="int8 calibration data: simulated sim-val sweeps (default) or a folder of sweep files",
+    )
+    p.add_argument(
+        "--calibration-frames", type=int, default=32, metavar="N", help="calibration sweeps (default 32)"
+    )
+    p.set_defaults(handler=_cmd_export)
+
+
+def _cmd_export(args: argparse.Namespace) -> int:
+    from service.errors import LaserNetError
+
+    out = Path(args.out)
+    if out.suffix.lower() != ".onnx":
+        raise LaserNetError(f"--out must end in .onnx, got {out.name!r}")
+    if not Path(args.checkpoint).is_file():
+        raise LaserNetError(f"checkpoint {args.checkpoint} does not exist")
+    if args.calibration_frames < 1:
+        raise LaserNetError(f"--calibration-frames must be at least 1, got {args.calibration_frames}")
+    with tempfile.TemporaryDirectory() as tmp:
+        # With --int8 the fp32 model is an intermediate: only the quantized one lands at --out.
+        fp32_path = Path(tmp) / "fp32.onnx" if args.int8 else out
+        try:
+            metadata = export_onnx(
+                args.checkpoint,
+                fp32_path,
+                fov=args.fov,
+                opset=args.opset,
+                model_name=args.name,
+                model_version=args.model_version,
+            )
+        except ValueError as exc:
+            raise LaserNetError(f"cannot export {args.checkpoint}: {exc}") from None
+        print(
+            f"exported {args.checkpoint} (opset {args.opset}, {args.fov} {metadata.height}x{metadata.width}, "
+            f"classes {', '.join(metadata.class_names)}, digest {metadata.training_digest[:12]})"
+        )
+        if args.int8:
+            from model_export.quantize import calibration_images, int8_node_counts, quantize_int8
+
+            try:
+                images = calibration_images(args.calibration, metadata, frames=args.calibration_frames)
+            except ValueError as exc:
+                raise LaserNetError(f"--calibration: {exc}") from None
+            quantize_int8(fp32_path, out, images)
+            counts = int8_node_counts(out)
+            print(
+                f"quantized to int8 (QDQ) on {len(images)} {args.calibration} image(s); optimized graph: "
+                + ", ".join(f"{k} {v}" for k, v in counts.items())
+            )
+    print(f"wrote {out}")
+    return 0

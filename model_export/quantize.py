@@ -1,0 +1,213 @@
+"""Static int8 quantization of an exported LaserNet model (onnxruntime.quantization, QDQ format).
+
+uint8 activations and int8 per-channel weights, calibrated (min/max) on range images of simulated
+sim-val sweeps or of the sweep files in a folder. Only the feature network is quantized (the
+``/extract*`` and ``/aggregate*`` nodes: convolutions, residual adds, concatenations, ReLUs); the input
+normalisation, the 1×1 head and the in-graph box decoding stay float32, because the corners are absolute
+metres (uint8 steps over a 100 m range would be ~0.4 m) and the class probabilities feed a threshold.
+
+:func:`int8_node_counts` reports what actually runs in int8: onnxruntime fuses each
+DequantizeLinear → op → QuantizeLinear group into one integer kernel (QLinearConv, QLinearAdd, …)
+when it can, and the counts come from the graph it optimised (``SessionOptions.optimized_model_filepath``).
+
+The AP change of quantization needs a trained model and an evaluation; :func:`quantization_ap_change`
+takes the evaluation as a callback (model path → AP), so the evaluation code stays where it lives.
+"""
+
+from __future__ import annotations
+
+import collections
+import dataclasses
+import os
+import tempfile
+from collections.abc import Callable, Iterator, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from service.model_metadata import INPUT_NAME, ModelMetadata
+from service.range_image import build_range_image
+from service.sweep import SUPPORTED_SUFFIXES, read_sweep
+
+__all__ = [
+    "INT8_OPS",
+    "QuantizationAPChange",
+    "calibration_images",
+    "int8_node_counts",
+    "quantization_ap_change",
+    "quantize_int8",
+]
+
+#: Operators of onnxruntime's optimised graph that compute in integers.
+INT8_OPS = (
+    "QLinearConv",
+    "QLinearAdd",
+    "QLinearMul",
+    "QLinearConcat",
+    "QLinearMatMul",
+    "QLinearLeakyRelu",
+    "QLinearSigmoid",
+    "QLinearAveragePool",
+    "QLinearGlobalAveragePool",
+    "QGemm",
+    "ConvInteger",
+    "MatMulInteger",
+    "DynamicQuantizeMatMul",
+)
+# Float operators worth counting next to them: what quantization left in float32.
+_FLOAT_OPS = ("Conv", "FusedConv", "NchwcConv", "ConvTranspose", "QuantizeLinear", "DequantizeLinear")
+_QUANTIZED_PREFIXES = ("/extract", "/aggregate")
+
+
+def calibration_images(source: str, metadata: ModelMetadata, *, frames: int = 32) -> list[np.ndarray]:
+    """float32[5, H, W] range images to calibrate on, built as the runtime builds them.
+
+    source: ``"sim-val"`` (frames 0 … frames−1 of the simulator's sim-val split, made on the fly with the
+    model's sensor and field of view) or a folder of sweep files (``.bin``/``.npy``/``.pcd``, sorted by
+    name; a KITTI layout's ``training/velodyne`` or ``velodyne`` subfolder is used when present).
+
+    Raises:
+        ValueError: the folder holds no sweep files, or ``frames`` < 1.
+    """
+    if frames < 1:
+        raise ValueError(f"frames must be at least 1, got {frames}")
+    if source == "sim-val":
+        from model_export.data.simulator import SIM_VAL_SEED, SIM_VAL_SPLIT, frame_seed, simulate_frame
+
+        sweeps: Iterator = (
+            simulate_frame(
+                frame_seed(SIM_VAL_SEED, i, SIM_VAL_SPLIT), sensor=metadata.sensor, fov=metadata.image.fov
+            ).sweep
+            for i in range(frames)
+        )
+    else:
+        folder = Path(source)
+        for sub in ("training/velodyne", "velodyne"):
+            if (folder / sub).is_dir():
+                folder = folder / sub
+                break
+        if not folder.is_dir():
+            raise ValueError(f"calibration source {source!r} is neither 'sim-val' nor a folder")
+        files = sorted(p for p in folder.iterdir() if p.suffix.lower() in SUPPORTED_SUFFIXES)[:frames]
+        if not files:
+            raise ValueError(f"{folder} holds no sweep files ({', '.join(SUPPORTED_SUFFIXES)})")
+        sweeps = (read_sweep(p) for p in files)
+    return [build_range_image(s, metadata.sensor, metadata.image).image for s in sweeps]
+
+
+class _Reader:
+    """onnxruntime's CalibrationDataReader protocol over a list of images (one per batch)."""
+
+    def __init__(self, images: Sequence[np.ndarray]) -> None:
+        self._images = iter(images)
+
+    def get_next(self) -> dict[str, np.ndarray] | None:
+        image = next(self._images, None)
+        return None if image is None else {INPUT_NAME: np.ascontiguousarray(image[None], dtype=np.float32)}
+
+    def rewind(self) -> None:  # pragma: no cover - the min/max calibrator reads once
+        raise NotImplementedError
+
+
+def quantize_int8(
+    fp32_path: str | os.PathLike[str], out_path: str | os.PathLike[str], images: Sequence[np.ndarray]
+) -> None:
+    """Write the static int8 (QDQ) version of the fp32 model at ``fp32_path`` to ``out_path``.
+
+    images: float32[5, H, W] calibration range images (:func:`calibration_images`). The metadata is
+    copied over with ``lasernet.precision`` set to ``"int8-qdq"``.
+
+    Raises:
+        ValueError: no calibration images.
+    """
+    import onnx
+    from onnxruntime.quantization import CalibrationDataReader, QuantFormat, QuantType, quantize_static
+    from onnxruntime.quantization.shape_inference import quant_pre_process
+
+    if not images:
+        raise ValueError("quantization needs at least one calibration image")
+    model = onnx.load(str(fp32_path))
+    target = Path(out_path)
+    temporary = target.with_name(target.name + ".tmp")
+    with tempfile.TemporaryDirectory() as tmp:
+        # onnxruntime's pre-processing turns the exporter's Constant nodes into initializers (the
+        # quantizer only quantizes initializer weights) and folds what it can; the symbolic shape
+        # pass is skipped because it cannot resolve the decode's dynamic reshapes (and is not needed).
+        prepared = Path(tmp) / "prepared.onnx"
+        quant_pre_process(str(fp32_path), str(prepared), skip_symbolic_shape=True)
+        names = [n.name for n in onnx.load(str(prepared)).graph.node]
+        reader = type("Reader", (_Reader, CalibrationDataReader), {})(images)
+        quantize_static(
+            str(prepared),
+            str(temporary),
+            reader,
+            quant_format=QuantFormat.QDQ,
+            activation_type=QuantType.QUInt8,
+            weight_type=QuantType.QInt8,
+            per_channel=True,
+            nodes_to_quantize=[n for n in names if n.startswith(_QUANTIZED_PREFIXES)],
+            op_types_to_quantize=["Conv", "Add", "Concat", "Relu"],
+        )
+    metadata = ModelMetadata.from_props({p.key: p.value for p in model.metadata_props})
+    metadata = dataclasses.replace(metadata, precision="int8-qdq")
+    quantized = onnx.load(str(temporary))
+    del quantized.metadata_props[:]
+    others = [p for p in model.metadata_props if not p.key.startswith("lasernet.")]
+    quantized.metadata_props.extend(others)
+    for key, value in metadata.to_props().items():
+        quantized.metadata_props.add(key=key, value=value)
+    quantized.producer_name = model.producer_name
+    quantized.producer_version = model.producer_version
+    quantized.doc_string = model.doc_string + " int8 QDQ"
+    onnx.checker.check_model(quantized)
+    onnx.save(quantized, str(temporary))
+    os.replace(temporary, target)
+
+
+def int8_node_counts(model_path: str | os.PathLike[str]) -> dict[str, int]:
+    """Operator counts of the graph onnxruntime runs (CPU; extended optimisations, which include the
+    QDQ fusions; the layout-specific level above them only re-blocks float convolutions).
+
+    Returns ``{"int8": n, "float conv": m, <op type>: count, …}``: ``int8`` sums the :data:`INT8_OPS`
+    nodes, ``float conv`` the convolutions still in float32; then each integer op type and the
+    remaining Q/DQ boundaries by name. Zero counts are left out of the per-type entries.
+    """
+    import onnx
+    import onnxruntime as ort
+
+    with tempfile.TemporaryDirectory() as tmp:
+        optimised = Path(tmp) / "optimised.onnx"
+        options = ort.SessionOptions()
+        options.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_EXTENDED
+        options.optimized_model_filepath = str(optimised)
+        options.intra_op_num_threads = 1
+        ort.InferenceSession(str(model_path), sess_options=options, providers=["CPUExecutionProvider"])
+        counts = collections.Counter(n.op_type for n in onnx.load(str(optimised)).graph.node)
+    int8 = sum(counts[op] for op in INT8_OPS)
+    float_conv = sum(counts[op] for op in ("Conv", "FusedConv", "NchwcConv", "ConvTranspose"))
+    report = {"int8": int8, "float conv": float_conv}
+    report.update({op: counts[op] for op in (*INT8_OPS, *_FLOAT_OPS) if counts[op]})
+    return report
+
+
+@dataclass(frozen=True)
+class QuantizationAPChange:
+    """AP of the fp32 and the int8 model under one evaluation, and the change (int8 − fp32)."""
+
+    fp32: float
+    int8: float
+
+    @property
+    def change(self) -> float:
+        return self.int8 - self.fp32
+
+
+def quantization_ap_change(
+    fp32_path: str | os.PathLike[str],
+    int8_path: str | os.PathLike[str],
+    evaluate: Callable[[Path], float],
+) -> QuantizationAPChange:
+    """Evaluate both models with ``evaluate`` (model path → AP, e.g. sim-val BEV AP through the
+    Detector) and return both figures. Needs a trained model to mean anything."""
+    return QuantizationAPChange(fp32=float(evaluate(Path(fp32_path))), int8=float(evaluate(Path(int8_path))))

@@ -1,0 +1,97 @@
+"""``lasernet detect``: run the detector on one sweep file and print (or write) the detections as JSON."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+from service.errors import InvalidSweepError, LaserNetError
+
+__all__ = ["add_detect_command"]
+
+
+def add_detect_command(sub: argparse._SubParsersAction) -> None:
+    from service.range_image import FOVS
+    from service.rings import RING_METHODS
+
+    p = sub.add_parser(
+        "detect",
+        help="detect objects in a sweep with an ONNX LaserNet model; print them as JSON",
+        description=(
+            "Detect the objects of one sweep (.bin, .npy, .pcd) and print the detections, the model and the "
+            "timings as JSON. The model defaults to $LASERNET_MODEL, then the packaged model, then the "
+            "repository's models/lasernet.onnx."
+        ),
+    )
+    p.add_argument("sweep", metavar="SWEEP", help="a sweep file (.bin, .npy, .pcd)")
+    p.add_argument("--model", metavar="MODEL.onnx", default=None, help="the model (default: see above)")
+    p.add_argument("--json", metavar="OUT", default=None, help="also write the JSON to this file")
+    p.add_argument("--png", metavar="OUT", default=None, help="write a top view picture (.png)")
+    p.add_argument(
+        "--fov",
+        choices=FOVS,
+        default=None,
+        help="the field of view the model was exported for (checked against the model; default: the model's)",
+    )
+    p.add_argument("--ring", choices=RING_METHODS, default="auto", help="how to get laser ids (default auto)")
+    p.add_argument(
+        "--threads", type=int, default=None, metavar="N", help="onnxruntime threads (default: all CPUs)"
+    )
+    p.set_defaults(handler=_cmd_detect)
+
+
+def _cmd_detect(args: argparse.Namespace) -> int:
+    from service.detector import Detector, DetectorSettings, default_model_path
+    from service.sweep import read_sweep
+
+    if args.threads is not None and args.threads < 1:
+        raise LaserNetError(f"--threads must be at least 1, got {args.threads}")
+    if args.png is not None and Path(args.png).suffix.lower() != ".png":
+        raise LaserNetError(f"--png must end in .png, got {Path(args.png).name!r}")
+    model_path = Path(args.model) if args.model is not None else default_model_path()
+    detector = Detector(model_path, settings=DetectorSettings(intra_op_threads=args.threads))
+    if args.fov is not None and args.fov != detector.metadata.image.fov:
+        raise LaserNetError(
+            f"--fov {args.fov}: the model {model_path} was exported for the {detector.metadata.image.fov!r} "
+            "field of view (export another model for this one)"
+        )
+    sweep_path = Path(args.sweep)
+    try:
+        result = detector.detect_file(sweep_path, ring_method=args.ring)
+    except InvalidSweepError as exc:
+        if str(sweep_path) in str(exc):
+            raise
+        raise InvalidSweepError(f"{sweep_path}: {exc}") from None
+    document = {
+        "sweep": str(sweep_path),
+        "model": {
+            "path": str(model_path),
+            "name": detector.model_name,
+            "version": detector.model_version,
+            "precision": detector.metadata.precision,
+            "training_digest": detector.metadata.training_digest,
+        },
+        **result.to_dict(),
+    }
+    text = json.dumps(document, indent=1, allow_nan=False)
+    if args.json is not None:
+        Path(args.json).write_text(text + "\n", encoding="utf-8")
+    if args.png is not None:
+        from service.topview import render_topview
+
+        x_range, y_range = (
+            ((0.0, 70.0), (-40.0, 40.0))
+            if detector.metadata.image.fov == "front"
+            else (
+                (-70.0, 70.0),
+                (-70.0, 70.0),
+            )
+        )
+        sweep = read_sweep(sweep_path)
+        Path(args.png).write_bytes(
+            render_topview(sweep.points, result.detections, x_range=x_range, y_range=y_range)
+        )
+    sys.stdout.write(text + "\n")
+    return 0

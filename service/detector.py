@@ -1,0 +1,304 @@
+"""The onnxruntime detector: sweep → range image → ONNX network → post-processing → detections.
+
+A :class:`Detector` is built from ONE ``.onnx`` file written by ``lasernet export`` and needs nothing
+else: classes, mixture components, sensor model, image size and post-processing defaults come from the
+file's metadata (:mod:`service.model_metadata`). It holds no mutable state after construction and
+onnxruntime's ``InferenceSession.run`` is thread-safe, so one detector serves many threads.
+"""
+
+from __future__ import annotations
+
+import importlib.resources
+import os
+import time
+from collections.abc import Sequence
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from service.detection import Detection, DetectionResult, Timings, detections_from_raw
+from service.errors import InvalidSweepError
+from service.model_metadata import INPUT_NAME, OUTPUT_NAMES, ModelError, ModelMetadata
+from service.postprocess import PostprocessConfig, postprocess
+from service.range_image import RangeImage, build_range_image
+from service.rings import RING_METHODS
+from service.sweep import Sweep, read_sweep
+
+__all__ = [
+    "MODEL_ENV",
+    "Detector",
+    "DetectorSettings",
+    "ModelError",
+    "default_model_path",
+    "model_search_paths",
+]
+
+#: Environment variable naming the model file; it overrides the packaged and repository models.
+MODEL_ENV = "LASERNET_MODEL"
+_PACKAGED_MODEL = "models/lasernet.onnx"
+
+
+def model_search_paths() -> list[tuple[str, Path]]:
+    """Where :func:`default_model_path` looks, in order, as (description, path); ``$LASERNET_MODEL``
+    is not included (when set, it is the only place looked at)."""
+    packaged = Path(str(importlib.resources.files("service").joinpath(_PACKAGED_MODEL)))
+    repository = Path(__file__).resolve().parent.parent / "models" / "lasernet.onnx"
+    return [("the packaged model", packaged), ("the repository's model", repository)]
+
+
+def default_model_path() -> Path:
+    """The model ``lasernet detect`` and the servers use when given none.
+
+    ``$LASERNET_MODEL`` when set (and then it must exist: a mistyped variable is an error, not a
+    silent fallback), else the packaged ``service/models/lasernet.onnx``, else the repository's
+    ``models/lasernet.onnx``.
+
+    Raises:
+        ModelError: no model in any of these places; the message names them all.
+    """
+    env = os.environ.get(MODEL_ENV)
+    if env:
+        path = Path(env)
+        if path.is_file():
+            return path
+        raise ModelError(f"${MODEL_ENV} names {path}, which is not a file")
+    places = model_search_paths()
+    for _, path in places:
+        if path.is_file():
+            return path
+    where = "; ".join(f"{what} {path}" for what, path in places)
+    raise ModelError(
+        f"no LaserNet model found: set ${MODEL_ENV} or pass a model file, or put one at {where} "
+        "(`lasernet export CHECKPOINT --out models/lasernet.onnx` makes one)"
+    )
+
+
+@dataclass(frozen=True)
+class DetectorSettings:
+    """How to run the model.
+
+    intra_op_threads: onnxruntime's threads for one run; None = the CPUs this process may use
+        (``len(os.sched_getaffinity(0))``). inter_op_threads: threads across independent graph nodes
+        (1: the LaserNet graph is a chain, and parallel requests already come from the caller's threads).
+    use_cuda: put onnxruntime's CUDA provider first when it is available (ignored otherwise; CPU
+        always stays as the fallback).
+    postprocess: overrides the model's post-processing defaults (its class fields must match the
+        model's); None keeps the model's.
+    warmup: run the network once on an empty image at load time, so the first request is not slow.
+    spin_wait: let onnxruntime's idle pool threads busy-wait for work. Off by default: after a run they
+        would keep the cores busy while this thread's numpy post-processing (or another model) needs them.
+    """
+
+    intra_op_threads: int | None = None
+    inter_op_threads: int = 1
+    use_cuda: bool = False
+    postprocess: PostprocessConfig | None = None
+    warmup: bool = True
+    spin_wait: bool = False
+
+    def __post_init__(self) -> None:
+        for name in ("intra_op_threads", "inter_op_threads"):
+            value = getattr(self, name)
+            if value is not None and (isinstance(value, bool) or not isinstance(value, int) or value < 1):
+                raise ValueError(f"{name} must be a positive integer, got {value!r}")
+
+
+def _allowed_cpus() -> int:
+    if hasattr(os, "sched_getaffinity"):
+        return len(os.sched_getaffinity(0))
+    return os.cpu_count() or 1
+
+
+class Detector:
+    """LaserNet inference with onnxruntime (module docstring).
+
+    Raises (at construction):
+        ModelError: the file is missing, unreadable, not an ONNX model, or its metadata, input or
+            outputs do not match this runtime (the message says which).
+    """
+
+    def __init__(
+        self, model_path: str | os.PathLike[str], *, settings: DetectorSettings | None = None
+    ) -> None:
+        import onnxruntime as ort
+
+        self.settings = DetectorSettings() if settings is None else settings
+        self.model_path = Path(model_path)
+        try:
+            data = self.model_path.read_bytes()
+        except FileNotFoundError:
+            raise ModelError(f"model file {self.model_path} does not exist") from None
+        except OSError as exc:
+            raise ModelError(f"cannot read model file {self.model_path}: {exc.strerror or exc}") from None
+        options = ort.SessionOptions()
+        options.intra_op_num_threads = self.settings.intra_op_threads or _allowed_cpus()
+        options.inter_op_num_threads = self.settings.inter_op_threads
+        options.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
+        options.add_session_config_entry(
+            "session.intra_op.allow_spinning", "1" if self.settings.spin_wait else "0"
+        )
+        options.add_session_config_entry(
+            "session.inter_op.allow_spinning", "1" if self.settings.spin_wait else "0"
+        )
+        providers = ["CPUExecutionProvider"]
+        if self.settings.use_cuda and "CUDAExecutionProvider" in ort.get_available_providers():
+            providers.insert(0, "CUDAExecutionProvider")
+        try:
+            session = ort.InferenceSession(data, sess_options=options, providers=providers)
+        except Exception as exc:  # onnxruntime raises its own pybind types (InvalidProtobuf, Fail, …)
+            first = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
+            raise ModelError(f"{self.model_path} is not a loadable ONNX model: {first}") from None
+        try:
+            self.metadata = ModelMetadata.from_props(session.get_modelmeta().custom_metadata_map)
+        except ModelError as exc:
+            raise ModelError(f"{self.model_path}: {exc}") from None
+        _check_signature(session, self.metadata, self.model_path)
+        self._session = session
+        self.providers = tuple(session.get_providers())
+        if self.settings.postprocess is None:
+            self.postprocess_config = self.metadata.postprocess
+        else:
+            self.postprocess_config = self.settings.postprocess
+            mine = (self.postprocess_config.class_names, self.postprocess_config.components_per_class)
+            if mine != (self.metadata.class_names, self.metadata.components_per_class):
+                raise ModelError(
+                    f"settings.postprocess has classes {mine[0]} with components {mine[1]}; the model "
+                    f"has {self.metadata.class_names} with {self.metadata.components_per_class}"
+                )
+        if self.settings.warmup:
+            m = self.metadata
+            self._run(np.zeros((1, 5, m.height, m.width), dtype=np.float32))
+
+    @property
+    def model_name(self) -> str:
+        return self.metadata.model_name
+
+    @property
+    def model_version(self) -> str:
+        return self.metadata.model_version
+
+    def _run(self, batch: np.ndarray) -> list[np.ndarray]:
+        outputs = self._session.run(list(OUTPUT_NAMES), {INPUT_NAME: batch})
+        for name, array in zip(OUTPUT_NAMES, outputs, strict=True):
+            if not np.isfinite(array).all():
+                raise ModelError(f"the network produced non-finite values in {name}")
+        return outputs
+
+    def _range_image(self, sweep: Sweep, ring_method: str) -> RangeImage:
+        if ring_method not in RING_METHODS:
+            raise InvalidSweepError(
+                f"ring_method must be one of {', '.join(RING_METHODS)}, got {ring_method!r}"
+            )
+        return build_range_image(sweep, self.metadata.sensor, self.metadata.image, ring_method=ring_method)
+
+    def _detections(
+        self, outputs: list[np.ndarray], b: int, image: RangeImage, sweep: Sweep
+    ) -> tuple[Detection, ...]:
+        probs, corners, log_sigma, weights = (o[b] for o in outputs)
+        try:
+            raw = postprocess(probs, corners, log_sigma, weights, image.mask > 0, self.postprocess_config)
+        except ValueError as exc:
+            raise ModelError(f"the network's outputs cannot be post-processed: {exc}") from None
+        return detections_from_raw(
+            raw, image.point_index, sweep.points, self.metadata.class_names, self.metadata.heights
+        )
+
+    def detect(self, sweep: Sweep, *, ring_method: str = "auto", decode_ms: float = 0.0) -> DetectionResult:
+        """Detect the objects of one sweep.
+
+        sweep: a validated :class:`Sweep`. ring_method: how laser ids are found (``auto`` | ``field`` |
+        ``order`` | ``geometry``). decode_ms: time the caller spent parsing the sweep, added to the
+        timings (see :meth:`detect_file`).
+
+        Raises:
+            InvalidSweepError: the sweep does not fit the model's sensor (e.g. ``ring_method='field'``
+                without a ring field). ModelError: the network produced non-finite outputs.
+        """
+        return self.detect_batch([sweep], ring_method=ring_method, decode_ms=decode_ms)[0]
+
+    def detect_batch(
+        self, sweeps: Sequence[Sweep], *, ring_method: str = "auto", decode_ms: float = 0.0
+    ) -> list[DetectionResult]:
+        """Detect the objects of several sweeps with ONE network run over the batch.
+
+        Every range image has the model's width, so any sweeps batch together. Each result's
+        ``network`` timing is the whole batch's run; ``range_image`` and ``postprocess`` are its own.
+        An empty sequence gives ``[]``.
+        """
+        if not sweeps:
+            return []
+        start = time.perf_counter()
+        images, image_ms = [], []
+        for sweep in sweeps:
+            t = time.perf_counter()
+            images.append(self._range_image(sweep, ring_method))
+            image_ms.append(1e3 * (time.perf_counter() - t))
+        batch = np.stack([image.image for image in images])
+        t = time.perf_counter()
+        outputs = self._run(batch)
+        network_ms = 1e3 * (time.perf_counter() - t)
+        results = []
+        for b, (sweep, image) in enumerate(zip(sweeps, images, strict=True)):
+            t = time.perf_counter()
+            detections = self._detections(outputs, b, image, sweep)
+            post_ms = 1e3 * (time.perf_counter() - t)
+            results.append((detections, post_ms))
+        total = decode_ms + 1e3 * (time.perf_counter() - start)
+        return [
+            DetectionResult(
+                detections=detections,
+                timings=Timings(
+                    decode=decode_ms,
+                    range_image=image_ms[b],
+                    network=network_ms,
+                    postprocess=post_ms,
+                    total=total if len(sweeps) == 1 else decode_ms + image_ms[b] + network_ms + post_ms,
+                ),
+                ring_method=images[b].ring_method,
+                num_points=sweeps[b].num_points,
+            )
+            for b, (detections, post_ms) in enumerate(results)
+        ]
+
+    def detect_file(self, path: str | os.PathLike[str], *, ring_method: str = "auto") -> DetectionResult:
+        """Read a sweep file (``.bin``, ``.npy``, ``.pcd``) and detect; the read is timed as ``decode``."""
+        t = time.perf_counter()
+        sweep = read_sweep(path)
+        return self.detect(sweep, ring_method=ring_method, decode_ms=1e3 * (time.perf_counter() - t))
+
+
+def _check_signature(session: object, metadata: ModelMetadata, path: Path) -> None:
+    """The graph's input and outputs must be the contract's, with shapes matching the metadata."""
+    inputs = session.get_inputs()  # type: ignore[attr-defined]
+    outputs = session.get_outputs()  # type: ignore[attr-defined]
+    if [i.name for i in inputs] != [INPUT_NAME]:
+        raise ModelError(
+            f"{path}: the model's inputs are {[i.name for i in inputs]}, expected [{INPUT_NAME!r}]"
+        )
+    names = [o.name for o in outputs]
+    if sorted(names) != sorted(OUTPUT_NAMES):
+        raise ModelError(f"{path}: the model's outputs are {names}, expected {list(OUTPUT_NAMES)}")
+    c, k, h = len(metadata.class_names), metadata.max_components, metadata.height
+    expected = {
+        INPUT_NAME: (None, 5, h, None),
+        "class_probs": (None, c + 1, h, None),
+        "corners": (None, c, k, 8, h, None),
+        "log_sigma": (None, c, k, h, None),
+        "mixture_weights": (None, c, k, h, None),
+    }
+    for arg in (*inputs, *outputs):
+        want = expected[arg.name]
+        if arg.type != "tensor(float)":
+            raise ModelError(f"{path}: {arg.name} is {arg.type}, expected tensor(float)")
+        shape = arg.shape
+        # Symbolic dims come back as strings (or None); only the fixed ones are compared.
+        fixed = tuple(d if isinstance(d, int) else None for d in shape)
+        if len(shape) != len(want) or any(
+            w is not None and f not in (None, w) for f, w in zip(fixed, want, strict=True)
+        ):
+            raise ModelError(
+                f"{path}: {arg.name} has shape {list(shape)}, "
+                f"expected {['?' if w is None else w for w in want]} "
+                "for the classes, components and image height in its metadata"
+            )

@@ -1,0 +1,271 @@
+"""What a LaserNet ``.onnx`` file says about itself: the metadata contract between export and runtime.
+
+The exporter (``model_export.export``) writes these keys into the model's ``metadata_props``; the
+:class:`service.detector.Detector` reads them back and needs nothing else. Every value is a JSON
+string (ONNX metadata values are strings), keys are prefixed ``lasernet.``:
+
+=============================  ==========================================================================
+``lasernet.format``            ``"lasernet-onnx"``
+``lasernet.format_version``    ``1`` (this runtime reads :data:`MODEL_FORMAT_VERSION` only)
+``lasernet.model_name``        e.g. ``"lasernet"``
+``lasernet.model_version``     free text, e.g. ``"0.1.0"`` or a training run id
+``lasernet.classes``           ``["vehicle", "pedestrian", "bike"]`` (the C class planes, in order)
+``lasernet.components``        K_c per class, e.g. ``[3, 1, 1]``
+``lasernet.sensor``            the sensor model (:meth:`service.sensor.SensorModel.to_dict`)
+``lasernet.image``             ``{"height": 64, "width": 512, "fov": "front", "row_mode": "laser"}``
+``lasernet.postprocess``       :class:`service.postprocess.PostprocessConfig` defaults (no class fields)
+``lasernet.heights``           the z / h rule: ``{"bottom_percentile": 5, "min_height": [...]}`` (m)
+``lasernet.training_digest``   sha256 hex of the weights and the network config
+``lasernet.exported_at``       ISO 8601 UTC time of the export
+``lasernet.precision``         ``"fp32"`` or ``"int8-qdq"``
+``lasernet.network``           the network config (provenance; the runtime does not read it)
+=============================  ==========================================================================
+
+The graph's input is ``range_image`` float32[B, 5, H, W] and its outputs are :data:`OUTPUT_NAMES`
+(DESIGN.md's ONNX contract).
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from collections.abc import Mapping
+from dataclasses import dataclass, field
+from typing import Any
+
+from service.errors import ModelError, SensorModelError
+from service.nms import NmsMode
+from service.postprocess import PostprocessConfig
+from service.range_image import FOVS, RangeImageConfig
+from service.sensor import SensorModel
+
+__all__ = [
+    "INPUT_NAME",
+    "MODEL_FORMAT",
+    "MODEL_FORMAT_VERSION",
+    "OUTPUT_NAMES",
+    "PRECISIONS",
+    "HeightRule",
+    "ModelError",
+    "ModelMetadata",
+]
+
+MODEL_FORMAT = "lasernet-onnx"
+MODEL_FORMAT_VERSION = 1
+INPUT_NAME = "range_image"
+OUTPUT_NAMES = ("class_probs", "corners", "log_sigma", "mixture_weights")
+PRECISIONS = ("fp32", "int8-qdq")
+_PREFIX = "lasernet."
+_REQUIRED = (
+    "format",
+    "format_version",
+    "model_name",
+    "model_version",
+    "classes",
+    "components",
+    "sensor",
+    "image",
+    "postprocess",
+    "heights",
+    "training_digest",
+    "exported_at",
+    "precision",
+)
+
+
+@dataclass(frozen=True)
+class HeightRule:
+    """How a detection's z and h come from its member points (the network predicts BEV boxes only).
+
+    bottom = the ``bottom_percentile``-th percentile of the member points' z (a low percentile rather
+    than the minimum, so that one stray ground return does not stretch the box); top = the highest
+    member z; when top − bottom is below the class's ``min_height`` (an object seen only from above, its
+    lower part hidden), the bottom is lowered to top − min_height. z is the middle of [bottom, top] (the
+    volume centre, as the KITTI reader's boxes) and h = top − bottom.
+
+    The default minimum heights are the 5th percentiles of the KITTI training labels' h
+    (``shared/data/kitti_train_labels_lidar.csv``): vehicle 1.37 m, pedestrian 1.48 m, bike 1.59 m.
+    """
+
+    bottom_percentile: float = 5.0
+    min_height: tuple[float, ...] = (1.37, 1.48, 1.59)
+
+    def __post_init__(self) -> None:
+        if not 0.0 <= self.bottom_percentile <= 100.0:
+            raise ValueError(f"bottom_percentile must lie in [0, 100], got {self.bottom_percentile}")
+        if not all(math.isfinite(h) and h >= 0 for h in self.min_height):
+            raise ValueError(f"min_height must be non-negative metres, got {self.min_height}")
+        object.__setattr__(self, "min_height", tuple(float(h) for h in self.min_height))
+
+    def to_dict(self) -> dict[str, Any]:
+        return {"bottom_percentile": self.bottom_percentile, "min_height": list(self.min_height)}
+
+
+@dataclass(frozen=True, eq=False)
+class ModelMetadata:
+    """Everything the runtime needs to know about a model (module docstring for the stored form)."""
+
+    model_name: str
+    model_version: str
+    sensor: SensorModel
+    image: RangeImageConfig
+    height: int
+    width: int
+    postprocess: PostprocessConfig
+    heights: HeightRule
+    training_digest: str
+    exported_at: str
+    precision: str = "fp32"
+    network: Mapping[str, Any] = field(default_factory=dict)
+
+    @property
+    def class_names(self) -> tuple[str, ...]:
+        return self.postprocess.class_names
+
+    @property
+    def components_per_class(self) -> tuple[int, ...]:
+        return self.postprocess.components_per_class
+
+    @property
+    def max_components(self) -> int:
+        return max(self.components_per_class)
+
+    def to_props(self) -> dict[str, str]:
+        """The ``metadata_props`` of the ONNX file: key → JSON text."""
+        pp = self.postprocess
+        values: dict[str, Any] = {
+            "format": MODEL_FORMAT,
+            "format_version": MODEL_FORMAT_VERSION,
+            "model_name": self.model_name,
+            "model_version": self.model_version,
+            "classes": list(pp.class_names),
+            "components": list(pp.components_per_class),
+            "sensor": self.sensor.to_dict(),
+            "image": {
+                "height": self.height,
+                "width": self.width,
+                "fov": self.image.fov,
+                "row_mode": self.image.row_mode.value,
+            },
+            "postprocess": {
+                "mean_widths": list(pp.mean_widths),
+                "probability_threshold": pp.probability_threshold,
+                "bin_size": pp.bin_size,
+                "iterations": pp.iterations,
+                "mean_shift": pp.mean_shift,
+                "nms": pp.nms.value,
+                "fixed_iou_threshold": pp.fixed_iou_threshold,
+                "min_sigma": pp.min_sigma,
+                "max_sigma": pp.max_sigma,
+            },
+            "heights": self.heights.to_dict(),
+            "training_digest": self.training_digest,
+            "exported_at": self.exported_at,
+            "precision": self.precision,
+            "network": dict(self.network),
+        }
+        return {_PREFIX + k: json.dumps(v, allow_nan=False, sort_keys=True) for k, v in values.items()}
+
+    @classmethod
+    def from_props(cls, props: Mapping[str, str]) -> ModelMetadata:
+        """Parse and validate ``metadata_props``.
+
+        Raises:
+            ModelError: a key is missing, a value is not JSON of the right form, or the format or its
+                version is not the one this runtime reads.
+        """
+        missing = [_PREFIX + k for k in _REQUIRED if _PREFIX + k not in props]
+        if missing:
+            raise ModelError(
+                f"model metadata is missing {', '.join(missing)} (was the file written by `lasernet export`?)"
+            )
+        values: dict[str, Any] = {}
+        for key in (*_REQUIRED, "network"):
+            text = props.get(_PREFIX + key)
+            if text is None:
+                continue
+            try:
+                values[key] = json.loads(text)
+            except json.JSONDecodeError as exc:
+                raise ModelError(f"model metadata {_PREFIX}{key} is not valid JSON ({exc})") from None
+        if values["format"] != MODEL_FORMAT:
+            raise ModelError(f"model metadata format is {values['format']!r}, expected {MODEL_FORMAT!r}")
+        if values["format_version"] != MODEL_FORMAT_VERSION:
+            raise ModelError(
+                f"unknown model format version {values['format_version']!r} "
+                f"(this runtime reads version {MODEL_FORMAT_VERSION})"
+            )
+        try:
+            return cls._build(values)
+        except ModelError:
+            raise
+        except (KeyError, TypeError, ValueError, SensorModelError) as exc:
+            detail = f"missing field {exc}" if isinstance(exc, KeyError) else str(exc)
+            raise ModelError(f"model metadata is malformed: {detail}") from None
+
+    @classmethod
+    def _build(cls, values: dict[str, Any]) -> ModelMetadata:
+        classes = values["classes"]
+        components = values["components"]
+        if not isinstance(classes, list) or not all(isinstance(c, str) for c in classes):
+            raise ModelError(f"model metadata classes must be a list of names, got {classes!r}")
+        if not isinstance(components, list) or not all(
+            isinstance(k, int) and not isinstance(k, bool) for k in components
+        ):
+            raise ModelError(f"model metadata components must be a list of integers, got {components!r}")
+        pp = dict(values["postprocess"])
+        postprocess = PostprocessConfig(
+            class_names=tuple(classes),
+            components_per_class=tuple(components),
+            mean_widths=tuple(float(w) for w in pp["mean_widths"]),
+            probability_threshold=pp["probability_threshold"],
+            bin_size=float(pp["bin_size"]),
+            iterations=int(pp["iterations"]),
+            mean_shift=bool(pp["mean_shift"]),
+            nms=NmsMode(pp["nms"]),
+            fixed_iou_threshold=float(pp["fixed_iou_threshold"]),
+            min_sigma=float(pp["min_sigma"]),
+            max_sigma=float(pp["max_sigma"]),
+        )
+        image = values["image"]
+        if image["fov"] not in FOVS:
+            raise ModelError(f"model metadata fov must be one of {', '.join(FOVS)}, got {image['fov']!r}")
+        height, width = image["height"], image["width"]
+        for name, value in (("height", height), ("width", width)):
+            if not isinstance(value, int) or isinstance(value, bool) or value < 1:
+                raise ModelError(f"model metadata image {name} must be a positive integer, got {value!r}")
+        sensor = SensorModel.from_dict(values["sensor"])
+        config = RangeImageConfig(fov=image["fov"], columns=width, row_mode=image.get("row_mode", "laser"))
+        if config.height(sensor) != height:
+            raise ModelError(
+                f"model metadata image height {height} disagrees with its sensor's "
+                f"{config.height(sensor)} rows"
+            )
+        rule = values["heights"]
+        heights = HeightRule(
+            bottom_percentile=float(rule["bottom_percentile"]), min_height=tuple(rule["min_height"])
+        )
+        if len(heights.min_height) != len(classes):
+            raise ModelError(
+                f"model metadata heights.min_height has {len(heights.min_height)} entries for "
+                f"{len(classes)} classes"
+            )
+        if values["precision"] not in PRECISIONS:
+            raise ModelError(
+                f"model metadata precision must be one of {', '.join(PRECISIONS)}, "
+                f"got {values['precision']!r}"
+            )
+        return cls(
+            model_name=str(values["model_name"]),
+            model_version=str(values["model_version"]),
+            sensor=sensor,
+            image=config,
+            height=height,
+            width=width,
+            postprocess=postprocess,
+            heights=heights,
+            training_digest=str(values["training_digest"]),
+            exported_at=str(values["exported_at"]),
+            precision=values["precision"],
+            network=values.get("network") or {},
+        )

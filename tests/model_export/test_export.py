@@ -1,0 +1,237 @@
+"""ONNX export: the graph is valid and dynamic, matches torch, and carries the runtime's metadata."""
+
+from __future__ import annotations
+
+import argparse
+import datetime
+import os
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+torch = pytest.importorskip("torch")
+onnx = pytest.importorskip("onnx")
+ort = pytest.importorskip("onnxruntime")
+
+from model_export.checkpoint import save_checkpoint  # noqa: E402
+from model_export.export import OPSET, add_export_command, export_onnx, training_digest  # noqa: E402
+from service.model_metadata import INPUT_NAME, OUTPUT_NAMES, ModelMetadata  # noqa: E402
+from service.range_image import build_range_image  # noqa: E402
+from service.sensor import default_sensor_model  # noqa: E402
+from service.sweep import read_sweep  # noqa: E402
+from tests.model_fixtures import random_range_images, tiny_model  # noqa: E402
+
+
+@pytest.fixture(scope="module")
+def tiny(tmp_path_factory: pytest.TempPathFactory) -> tuple[object, Path]:
+    model = tiny_model(0)
+    path = tmp_path_factory.mktemp("export") / "tiny.onnx"
+    export_onnx(model, path)
+    return model, path
+
+
+def _session(path: Path) -> ort.InferenceSession:
+    options = ort.SessionOptions()
+    options.intra_op_num_threads = 1
+    return ort.InferenceSession(str(path), sess_options=options, providers=["CPUExecutionProvider"])
+
+
+def _assert_parity(model: object, session: ort.InferenceSession, images: np.ndarray) -> None:
+    with torch.no_grad():
+        expected = model(torch.from_numpy(images))
+    got = session.run(list(OUTPUT_NAMES), {INPUT_NAME: images})
+    for name, want, have in zip(OUTPUT_NAMES, expected, got, strict=True):
+        want = want.numpy()
+        assert have.shape == want.shape, name
+        # class probabilities and weights are unitless in [0, 1]; corners are metres.
+        tolerance = 1e-3 if name == "corners" else 1e-4
+        np.testing.assert_allclose(have, want, rtol=0, atol=tolerance, err_msg=name)
+
+
+def test_registering_the_command_does_not_import_torch() -> None:
+    import subprocess
+    import sys
+
+    code = (
+        "import argparse, sys\n"
+        "from model_export.export import add_export_command\n"
+        "add_export_command(argparse.ArgumentParser().add_subparsers())\n"
+        "print('torch' in sys.modules)\n"
+    )
+    result = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    assert result.stdout.strip() == "False"
+
+
+def test_graph_is_checker_clean_with_the_contract_signature(tiny: tuple[object, Path]) -> None:
+    _, path = tiny
+    graph = onnx.load(str(path))
+    onnx.checker.check_model(graph, full_check=True)
+    assert {o.domain: o.version for o in graph.opset_import}[""] == OPSET
+    assert [i.name for i in graph.graph.input] == [INPUT_NAME]
+    assert [o.name for o in graph.graph.output] == list(OUTPUT_NAMES)
+    dims = [d.dim_param or d.dim_value for d in graph.graph.input[0].type.tensor_type.shape.dim]
+    assert dims == ["batch", 5, 64, "width"]
+    corners = [d.dim_param or d.dim_value for d in graph.graph.output[1].type.tensor_type.shape.dim]
+    assert corners == ["batch", 3, 3, 8, 64, "width"]
+
+
+def test_metadata_round_trip(tiny: tuple[object, Path]) -> None:
+    model, path = tiny
+    session = _session(path)
+    metadata = ModelMetadata.from_props(session.get_modelmeta().custom_metadata_map)
+    config = model.config
+    assert metadata.class_names == config.class_names
+    assert metadata.components_per_class == config.components_per_class
+    assert (metadata.height, metadata.width, metadata.image.fov) == (64, 512, "front")
+    assert metadata.sensor.to_dict() == default_sensor_model().to_dict()
+    assert metadata.training_digest == training_digest(model)
+    assert metadata.precision == "fp32"
+    assert type(config).from_dict(dict(metadata.network)) == config
+    exported = datetime.datetime.fromisoformat(metadata.exported_at)
+    assert abs((datetime.datetime.now(datetime.timezone.utc) - exported).total_seconds()) < 3600
+    # Writing the parsed metadata back gives the same properties.
+    assert ModelMetadata.from_props(metadata.to_props()).to_props() == metadata.to_props()
+
+
+@pytest.mark.parametrize("width", [512, 256])
+def test_onnxruntime_matches_torch_on_random_images(
+    tiny: tuple[object, Path], width: int, rng: np.random.Generator
+) -> None:
+    model, path = tiny
+    _assert_parity(model, _session(path), random_range_images(rng, 1, 64, width))
+
+
+def test_dynamic_batch_and_width(tiny: tuple[object, Path], rng: np.random.Generator) -> None:
+    _, path = tiny
+    session = _session(path)
+    for batch, width in ((1, 512), (3, 128), (2, 64)):
+        probs, corners, log_sigma, weights = session.run(
+            list(OUTPUT_NAMES), {INPUT_NAME: random_range_images(rng, batch, 64, width)}
+        )
+        assert probs.shape == (batch, 4, 64, width)
+        assert corners.shape == (batch, 3, 3, 8, 64, width)
+        assert log_sigma.shape == weights.shape == (batch, 3, 3, 64, width)
+        np.testing.assert_allclose(probs.sum(axis=1), 1.0, atol=1e-5)
+
+
+@pytest.mark.kitti
+@pytest.mark.slow
+def test_onnxruntime_matches_torch_on_real_kitti_images(
+    tiny: tuple[object, Path], kitti_bins: list[Path]
+) -> None:
+    model, path = tiny
+    sensor = default_sensor_model()
+    images = np.stack([build_range_image(read_sweep(p), sensor).image for p in kitti_bins])
+    session = _session(path)
+    _assert_parity(model, session, images)
+    _assert_parity(model, session, np.ascontiguousarray(images[:, :, :, 128:384]))
+
+
+def test_digest_follows_the_weights() -> None:
+    a, b = tiny_model(0), tiny_model(0)
+    assert training_digest(a) == training_digest(b)
+    with torch.no_grad():
+        b.head.bias[5] += 1e-3
+    assert training_digest(a) != training_digest(b)
+
+
+@pytest.mark.slow
+def test_export_from_checkpoint_keeps_its_sensor_and_step(tmp_path: Path) -> None:
+    model = tiny_model(1)
+    sensor = default_sensor_model()
+    checkpoint = tmp_path / "model.pt"
+    save_checkpoint(checkpoint, model, step=1234, sensor=sensor)
+    out = tmp_path / "model.onnx"
+    metadata = export_onnx(checkpoint, out, fov="full", model_name="tiny")
+    read = ModelMetadata.from_props(_session(out).get_modelmeta().custom_metadata_map)
+    assert read.model_name == "tiny" and "step1234" in read.model_version
+    assert (read.width, read.image.fov) == (2048, "full")
+    assert read.training_digest == metadata.training_digest == training_digest(model)
+    assert not (tmp_path / "model.onnx.tmp").exists()
+
+
+def test_export_rejects_postprocess_for_other_classes(tiny: tuple[object, Path], tmp_path: Path) -> None:
+    from service.postprocess import PostprocessConfig
+
+    other = PostprocessConfig(class_names=("car",), components_per_class=(1,), mean_widths=(1.0,))
+    with pytest.raises(ValueError, match="classes"):
+        export_onnx(tiny[0], tmp_path / "x.onnx", postprocess=other)
+
+
+@pytest.mark.slow
+def test_export_command_writes_a_loadable_model(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    checkpoint = tmp_path / "model.pt"
+    save_checkpoint(checkpoint, tiny_model(0), step=5, sensor=None)
+    parser = argparse.ArgumentParser()
+    add_export_command(parser.add_subparsers(dest="command"))
+    out = tmp_path / "exported.onnx"
+    args = parser.parse_args(["export", str(checkpoint), "--out", str(out)])
+    assert args.handler(args) == 0
+    assert "exported" in capsys.readouterr().out
+    assert ModelMetadata.from_props(_session(out).get_modelmeta().custom_metadata_map).model_version.endswith(
+        "step5"
+    )
+    int8 = tmp_path / "int8.onnx"
+    args = parser.parse_args(
+        ["export", str(checkpoint), "--out", str(int8), "--int8", "--calibration-frames", "1"]
+    )
+    assert args.handler(args) == 0
+    assert "QLinearConv" in capsys.readouterr().out
+    assert (
+        ModelMetadata.from_props(_session(int8).get_modelmeta().custom_metadata_map).precision == "int8-qdq"
+    )
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["exported.onnx", "int8.onnx", "model.pt"]
+
+
+def test_int8_quantization_runs_the_feature_network_in_int8(
+    tiny: tuple[object, Path], tmp_path: Path, monkeypatch: pytest.MonkeyPatch, rng: np.random.Generator
+) -> None:
+    from model_export.quantize import calibration_images, int8_node_counts, quantize_int8
+
+    _, path = tiny
+    metadata = ModelMetadata.from_props(_session(path).get_modelmeta().custom_metadata_map)
+    images = calibration_images("sim-val", metadata, frames=2)
+    assert len(images) == 2 and images[0].shape == (5, 64, 512)
+    monkeypatch.chdir(tmp_path)  # the quantizer must not leave files in the working directory
+    out = tmp_path / "int8.onnx"
+    quantize_int8(path, out, images)
+    assert sorted(os.listdir(tmp_path)) == ["int8.onnx"]
+
+    feature_convs = sum(
+        1 for n in onnx.load(str(path)).graph.node if n.op_type == "Conv" and not n.name.startswith("/head/")
+    )
+    counts = int8_node_counts(out)
+    assert counts["QLinearConv"] == feature_convs
+    assert int8_node_counts(path)["int8"] == 0
+    read = ModelMetadata.from_props(_session(out).get_modelmeta().custom_metadata_map)
+    assert read.precision == "int8-qdq" and read.training_digest == metadata.training_digest
+
+    # int8 stays close to fp32 on the calibration distribution (loose: a random network, 8 bits).
+    batch = images[0][None]
+    fp32 = _session(path).run(list(OUTPUT_NAMES), {INPUT_NAME: batch})
+    int8 = _session(out).run(list(OUTPUT_NAMES), {INPUT_NAME: batch})
+    assert np.abs(int8[0] - fp32[0]).mean() < 0.05
+    valid = batch[0, 4] > 0
+    assert np.median(np.abs(int8[1] - fp32[1])[..., valid]) < 0.5
+
+
+def test_calibration_from_a_folder(tmp_path: Path, tiny: tuple[object, Path]) -> None:
+    from model_export.data.simulator import simulate_frame
+    from model_export.quantize import calibration_images
+    from service.sweep import write_kitti_bin
+
+    _, path = tiny
+    metadata = ModelMetadata.from_props(_session(path).get_modelmeta().custom_metadata_map)
+    velodyne = tmp_path / "training" / "velodyne"
+    velodyne.mkdir(parents=True)
+    sweeps = [simulate_frame(seed).sweep for seed in (3, 4)]
+    for i, sweep in enumerate(sweeps):
+        write_kitti_bin(velodyne / f"{i:06d}.bin", sweep)
+    images = calibration_images(str(tmp_path), metadata, frames=5)
+    assert len(images) == 2
+    expected = build_range_image(read_sweep(velodyne / "000001.bin"), metadata.sensor, metadata.image).image
+    np.testing.assert_array_equal(images[1], expected)
+    (tmp_path / "empty").mkdir()
+    with pytest.raises(ValueError, match="no sweep files"):
+        calibration_images(str(tmp_path / "empty"), metadata)

@@ -1,0 +1,152 @@
+"""``lasernet detect``: JSON on stdout (and --json), a top-view PNG, and clear errors (exit 2)."""
+
+from __future__ import annotations
+
+import io
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+pytest.importorskip("onnxruntime")
+Image = pytest.importorskip("PIL.Image")
+
+from service.cli import main  # noqa: E402
+from service.detector import MODEL_ENV  # noqa: E402
+from service.sweep import Sweep, write_kitti_bin  # noqa: E402
+
+
+@pytest.fixture(scope="module")
+def model_path(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    pytest.importorskip("torch")
+    from tests.model_fixtures import export_tiny
+
+    return export_tiny(tmp_path_factory.mktemp("cli") / "tiny.onnx")
+
+
+@pytest.fixture(scope="module")
+def sweep_file(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    from model_export.data.simulator import simulate_frame
+
+    path = tmp_path_factory.mktemp("sweeps") / "sim.bin"
+    write_kitti_bin(path, simulate_frame(7).sweep)
+    return path
+
+
+def test_detect_prints_json_and_writes_json_and_png(
+    model_path: Path, sweep_file: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    out_json, out_png = tmp_path / "d.json", tmp_path / "d.png"
+    code = main(
+        [
+            "detect",
+            str(sweep_file),
+            "--model",
+            str(model_path),
+            "--json",
+            str(out_json),
+            "--png",
+            str(out_png),
+            "--threads",
+            "1",
+        ]
+    )
+    assert code == 0
+    printed = json.loads(capsys.readouterr().out)
+    assert printed == json.loads(out_json.read_text(encoding="utf-8"))
+    assert printed["model"]["name"] == "lasernet" and printed["model"]["precision"] == "fp32"
+    assert printed["num_points"] == np.fromfile(sweep_file, dtype=np.float32).size // 4
+    assert set(printed["timings"]) == {
+        "decode_ms",
+        "range_image_ms",
+        "network_ms",
+        "postprocess_ms",
+        "total_ms",
+    }
+    assert printed["detections"], "the test model detects something on this sweep"
+    fields = {
+        "label",
+        "score",
+        "probability",
+        "center",
+        "z",
+        "size",
+        "heading",
+        "corners",
+        "sigma",
+        "variance",
+    }
+    assert fields | {"component", "num_points"} == set(printed["detections"][0])
+    with Image.open(io.BytesIO(out_png.read_bytes())) as picture:
+        picture.load()
+        assert picture.format == "PNG" and picture.size == (800, 700)  # ±40 m × 70 m at 10 px/m
+        pixels = np.asarray(picture.convert("RGB"))
+    # Box outlines are drawn in the class colours (vehicle amber, pedestrian magenta).
+    amber = np.all(pixels == (255, 200, 0), axis=-1).sum()
+    magenta = np.all(pixels == (255, 60, 200), axis=-1).sum()
+    labels = {d["label"] for d in printed["detections"]}
+    assert (amber > 0) == ("vehicle" in labels) and (magenta > 0) == ("pedestrian" in labels)
+
+
+def test_topview_of_an_empty_sweep_decodes() -> None:
+    from service.topview import render_topview
+
+    data = render_topview(np.zeros((0, 4), np.float32), (), x_range=(-5.0, 5.0), y_range=(-2.0, 2.0))
+    with Image.open(io.BytesIO(data)) as picture:
+        assert picture.size == (40, 100)
+    with pytest.raises(ValueError, match="x0 < x1"):
+        render_topview(np.zeros((0, 4), np.float32), (), x_range=(1.0, 1.0))
+
+
+def test_empty_sweep_detects_nothing(
+    model_path: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    path = tmp_path / "empty.bin"
+    write_kitti_bin(path, Sweep(points=np.zeros((0, 4), dtype=np.float32)))
+    assert main(["detect", str(path), "--model", str(model_path)]) == 0
+    printed = json.loads(capsys.readouterr().out)
+    assert printed["detections"] == [] and printed["num_points"] == 0
+
+
+def test_missing_default_model_exits_2_naming_the_places(
+    sweep_file: Path, monkeypatch: pytest.MonkeyPatch, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    import service.detector as detector_module
+
+    monkeypatch.delenv(MODEL_ENV, raising=False)
+    places = [("the packaged model", tmp_path / "p.onnx"), ("the repository's model", tmp_path / "r.onnx")]
+    monkeypatch.setattr(detector_module, "model_search_paths", lambda: places)
+    assert main(["detect", str(sweep_file)]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("lasernet detect: error: no LaserNet model found")
+    assert MODEL_ENV in err and str(places[0][1]) in err and str(places[1][1]) in err
+    assert len(err.strip().splitlines()) == 1
+
+
+def test_bad_inputs_exit_2(
+    model_path: Path, sweep_file: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    (tmp_path / "broken.onnx").write_bytes(b"not a model")
+    assert main(["detect", str(sweep_file), "--model", str(tmp_path / "broken.onnx")]) == 2
+    assert "not a loadable ONNX model" in capsys.readouterr().err
+    (tmp_path / "bad.bin").write_bytes(b"\x00" * 10)
+    assert main(["detect", str(tmp_path / "bad.bin"), "--model", str(model_path)]) == 2
+    assert "bad.bin" in capsys.readouterr().err
+    assert main(["detect", str(sweep_file), "--model", str(model_path), "--fov", "full"]) == 2
+    assert "'front' field of view" in capsys.readouterr().err
+    assert (
+        main(["detect", str(sweep_file), "--model", str(model_path), "--png", str(tmp_path / "x.jpg")]) == 2
+    )
+
+
+@pytest.mark.kitti
+def test_detect_on_a_real_kitti_sweep(
+    model_path: Path, kitti_bins: list[Path], tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    png = tmp_path / "kitti.png"
+    assert main(["detect", str(kitti_bins[0]), "--model", str(model_path), "--png", str(png)]) == 0
+    printed = json.loads(capsys.readouterr().out)
+    assert printed["ring_method"] == "order" and printed["timings"]["decode_ms"] > 0
+    with Image.open(png) as picture:
+        assert picture.size == (800, 700)

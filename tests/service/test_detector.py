@@ -1,0 +1,356 @@
+"""The onnxruntime Detector: end to end against the pipeline built by hand, bad models, threads."""
+
+from __future__ import annotations
+
+import math
+import threading
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+ort = pytest.importorskip("onnxruntime")
+onnx = pytest.importorskip("onnx")
+
+from service.boxes import box_corners, corners_to_boxes  # noqa: E402
+from service.detection import member_heights  # noqa: E402
+from service.detector import (  # noqa: E402
+    MODEL_ENV,
+    Detector,
+    DetectorSettings,
+    default_model_path,
+)
+from service.model_metadata import INPUT_NAME, OUTPUT_NAMES, HeightRule, ModelError, ModelMetadata  # noqa: E402
+from service.postprocess import postprocess  # noqa: E402
+from service.range_image import build_range_image  # noqa: E402
+from service.sweep import Sweep, read_sweep  # noqa: E402
+
+
+@pytest.fixture(scope="module")
+def model_path(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    pytest.importorskip("torch")
+    from tests.model_fixtures import export_tiny
+
+    return export_tiny(tmp_path_factory.mktemp("detector") / "tiny.onnx")
+
+
+@pytest.fixture(scope="module")
+def detector(model_path: Path) -> Detector:
+    return Detector(model_path, settings=DetectorSettings(intra_op_threads=1))
+
+
+@pytest.fixture(scope="module")
+def sim_sweep() -> Sweep:
+    from model_export.data.simulator import simulate_frame
+
+    return simulate_frame(7).sweep
+
+
+def _by_hand(model_path: Path, sweep: Sweep):
+    """The pipeline written out: range image, a plain ORT session, post-processing (raw detections)."""
+    session = ort.InferenceSession(str(model_path), providers=["CPUExecutionProvider"])
+    metadata = ModelMetadata.from_props(session.get_modelmeta().custom_metadata_map)
+    image = build_range_image(sweep, metadata.sensor, metadata.image)
+    outputs = session.run(list(OUTPUT_NAMES), {INPUT_NAME: image.image[None]})
+    raw = postprocess(*(o[0] for o in outputs), image.image[4] > 0, metadata.postprocess)
+    return raw, image, metadata
+
+
+def _reference_heights(z: list[float], percentile: float, min_height: float) -> tuple[float, float]:
+    """(centre, height) by the documented rule, with the percentile computed by hand (linear)."""
+    ordered = sorted(z)
+    position = percentile / 100.0 * (len(ordered) - 1)
+    low = math.floor(position)
+    high = min(low + 1, len(ordered) - 1)
+    bottom = ordered[low] + (ordered[high] - ordered[low]) * (position - low)
+    top = ordered[-1]
+    bottom = min(bottom, top - min_height)
+    return 0.5 * (top + bottom), top - bottom
+
+
+def test_member_heights_match_the_rule(rng: np.random.Generator) -> None:
+    rule = HeightRule(bottom_percentile=5.0, min_height=(1.5, 0.2))
+    counts = rng.integers(1, 40, size=30)
+    indptr = np.concatenate([[0], np.cumsum(counts)])
+    label = rng.integers(0, 2, size=30)
+    z = rng.normal(-1.0, 0.6, size=int(indptr[-1])).astype(np.float32)
+    centre, height = member_heights(z, indptr, label, rule)
+    for i in range(30):
+        want = _reference_heights(z[indptr[i] : indptr[i + 1]].tolist(), 5.0, rule.min_height[label[i]])
+        assert centre[i] == pytest.approx(want[0], abs=1e-6)
+        assert height[i] == pytest.approx(want[1], abs=1e-6)
+        assert height[i] >= rule.min_height[label[i]] - 1e-9
+    empty = member_heights(np.zeros(0, np.float32), np.zeros(1, np.int64), np.zeros(0, np.int64), rule)
+    assert empty[0].shape == empty[1].shape == (0,)
+
+
+def test_empty_sweep_gives_no_detections(detector: Detector) -> None:
+    result = detector.detect(Sweep(points=np.zeros((0, 4), dtype=np.float32)))
+    assert result.detections == () and result.num_points == 0
+    t = result.timings
+    assert t.decode == 0.0 and min(t.range_image, t.network, t.postprocess) >= 0.0
+    assert t.total >= t.range_image + t.network + t.postprocess - 1e-6
+    assert result.to_dict()["detections"] == []
+
+
+def test_detections_match_the_pipeline_by_hand(
+    detector: Detector, model_path: Path, sim_sweep: Sweep
+) -> None:
+    result = detector.detect(sim_sweep)
+    raw, image, metadata = _by_hand(model_path, sim_sweep)
+    assert len(raw) > 0, "the test model should detect something on this sweep"
+    assert len(result.detections) == len(raw)
+    assert result.num_points == sim_sweep.num_points and result.ring_method == image.ring_method
+    for i, det in enumerate(result.detections):
+        assert det.label == metadata.class_names[raw.label[i]]
+        assert det.score == pytest.approx(raw.alpha[i] / (2.0 * raw.sigma[i]), rel=1e-6)
+        assert det.sigma == pytest.approx(raw.sigma[i], rel=1e-6)
+        assert det.variance == pytest.approx(det.sigma**2, rel=1e-12)
+        np.testing.assert_allclose(det.corners, raw.corners[i], atol=1e-5)
+        members = image.point_index.reshape(-1)[raw.members(i)]
+        assert det.num_points == members.size
+        want = _reference_heights(
+            sim_sweep.points[members, 2].tolist(),
+            metadata.heights.bottom_percentile,
+            metadata.heights.min_height[raw.label[i]],
+        )
+        assert (det.z, det.size[2]) == pytest.approx(want, abs=1e-5)
+
+
+def _assert_well_formed(result, class_names: tuple[str, ...]) -> None:
+    scores = [d.score for d in result.detections]
+    assert scores == sorted(scores, reverse=True)
+    for det in result.detections:
+        assert det.label in class_names
+        assert 0.0 <= det.probability <= 1.0 and det.sigma > 0 and det.num_points >= 1
+        corners = np.array(det.corners)
+        assert corners.shape == (4, 2)
+        center, size, heading = corners_to_boxes(corners)
+        np.testing.assert_allclose(center, det.center, atol=1e-9)
+        np.testing.assert_allclose(size, det.size[:2], atol=1e-9)
+        assert heading == pytest.approx(det.heading, abs=1e-9)
+        # The fused box is a mean of rectangles: close to the rectangle its centre/size/heading describe.
+        np.testing.assert_allclose(box_corners(center, size, heading), corners, atol=0.05 * max(size) + 1e-6)
+        assert -math.pi < det.heading <= math.pi
+        assert det.variance == pytest.approx(det.sigma**2)
+        assert det.size[2] > 0 and math.isfinite(det.z)
+
+
+@pytest.mark.kitti
+def test_real_kitti_sweeps(detector: Detector, kitti_bins: list[Path]) -> None:
+    found = 0
+    for path in kitti_bins:
+        result = detector.detect_file(path)
+        assert result.timings.decode > 0 and result.ring_method == "order"
+        assert result.num_points == read_sweep(path).num_points
+        _assert_well_formed(result, detector.metadata.class_names)
+        found += len(result.detections)
+    assert found > 0
+
+
+def test_batch_equals_singles(detector: Detector, sim_sweep: Sweep) -> None:
+    from model_export.data.simulator import simulate_frame
+
+    sweeps = [sim_sweep, simulate_frame(8).sweep, Sweep(points=np.zeros((0, 4), dtype=np.float32))]
+    batch = detector.detect_batch(sweeps)
+    assert detector.detect_batch([]) == []
+    for sweep, together in zip(sweeps, batch, strict=True):
+        alone = detector.detect(sweep)
+        assert len(together.detections) == len(alone.detections)
+        for a, b in zip(together.detections, alone.detections, strict=True):
+            assert a.label == b.label and a.component == b.component and a.num_points == b.num_points
+            assert a.score == pytest.approx(b.score, rel=1e-4)
+            np.testing.assert_allclose(a.corners, b.corners, atol=1e-4)
+
+
+def test_threads_give_the_sequential_results(detector: Detector, sim_sweep: Sweep) -> None:
+    from model_export.data.simulator import simulate_frame
+
+    sweeps = [sim_sweep, simulate_frame(9).sweep]
+    expected = [detector.detect(s).detections for s in sweeps]
+    results: dict[tuple[int, int], object] = {}
+    errors: list[BaseException] = []
+
+    def work(thread: int) -> None:
+        try:
+            for j in range(3):
+                results[thread, j] = detector.detect(sweeps[(thread + j) % 2]).detections
+        except BaseException as exc:  # collected so that the main thread fails the test with it
+            errors.append(exc)
+
+    threads = [threading.Thread(target=work, args=(t,)) for t in range(4)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    assert not errors, errors
+    for (thread, j), detections in results.items():
+        assert detections == expected[(thread + j) % 2]
+    assert len(results) == 12
+
+
+def test_settings_defaults_and_validation(model_path: Path) -> None:
+    import os
+
+    detector = Detector(model_path, settings=DetectorSettings(warmup=False))
+    assert detector.providers == ("CPUExecutionProvider",)
+    assert DetectorSettings().intra_op_threads is None  # resolved at load to the allowed CPUs
+    assert len(os.sched_getaffinity(0)) >= 1
+    with pytest.raises(ValueError, match="intra_op_threads"):
+        DetectorSettings(intra_op_threads=0)
+    # CUDA is asked for but absent here: the CPU provider carries on.
+    assert "CPUExecutionProvider" in Detector(model_path, settings=DetectorSettings(use_cuda=True)).providers
+
+
+# ----------------------------------------------------------------------------------------- bad models
+
+
+def _with_props(model_path: Path, out: Path, edit) -> Path:
+    graph = onnx.load(str(model_path))
+    props = {p.key: p.value for p in graph.metadata_props}
+    edit(props)
+    del graph.metadata_props[:]
+    for key, value in props.items():
+        graph.metadata_props.add(key=key, value=value)
+    onnx.save(graph, str(out))
+    return out
+
+
+def test_missing_file(tmp_path: Path) -> None:
+    with pytest.raises(ModelError, match="does not exist"):
+        Detector(tmp_path / "none.onnx")
+
+
+def test_truncated_file(model_path: Path, tmp_path: Path) -> None:
+    data = model_path.read_bytes()
+    for size in (0, 100, len(data) // 2):
+        (tmp_path / "cut.onnx").write_bytes(data[:size])
+        with pytest.raises(ModelError, match="not a loadable ONNX model"):
+            Detector(tmp_path / "cut.onnx")
+
+
+def test_missing_metadata(model_path: Path, tmp_path: Path) -> None:
+    path = _with_props(model_path, tmp_path / "m.onnx", lambda p: p.pop("lasernet.sensor"))
+    with pytest.raises(ModelError, match=r"missing lasernet\.sensor"):
+        Detector(path)
+    bare = _with_props(model_path, tmp_path / "bare.onnx", lambda p: p.clear())
+    with pytest.raises(ModelError, match="lasernet export"):
+        Detector(bare)
+
+
+def test_unknown_version_and_malformed_metadata(model_path: Path, tmp_path: Path) -> None:
+    path = _with_props(model_path, tmp_path / "v.onnx", lambda p: p.update({"lasernet.format_version": "99"}))
+    with pytest.raises(ModelError, match="unknown model format version 99"):
+        Detector(path)
+    path = _with_props(model_path, tmp_path / "j.onnx", lambda p: p.update({"lasernet.classes": "[oops"}))
+    with pytest.raises(ModelError, match=r"lasernet\.classes is not valid JSON"):
+        Detector(path)
+    path = _with_props(model_path, tmp_path / "s.onnx", lambda p: p.update({"lasernet.sensor": "{}"}))
+    with pytest.raises(ModelError, match="malformed"):
+        Detector(path)
+
+
+def test_metadata_disagreeing_with_the_graph(model_path: Path, tmp_path: Path) -> None:
+    def two_classes(props: dict[str, str]) -> None:
+        props["lasernet.classes"] = '["vehicle", "pedestrian"]'
+        props["lasernet.components"] = "[3, 1]"
+        props["lasernet.heights"] = '{"bottom_percentile": 5, "min_height": [1, 1]}'
+        props["lasernet.postprocess"] = props["lasernet.postprocess"].replace(
+            '"mean_widths": [1.685, 0.657, 0.597]', '"mean_widths": [1.685, 0.657]'
+        )
+
+    path = _with_props(model_path, tmp_path / "c.onnx", two_classes)
+    with pytest.raises(ModelError, match="class_probs has shape"):
+        Detector(path)
+
+
+def test_valid_onnx_with_the_wrong_outputs(model_path: Path, tmp_path: Path) -> None:
+    from onnx import TensorProto, helper
+
+    x = helper.make_tensor_value_info(INPUT_NAME, TensorProto.FLOAT, ["batch", 5, 64, "width"])
+    y = helper.make_tensor_value_info("scores", TensorProto.FLOAT, ["batch", 5, 64, "width"])
+    graph = helper.make_graph([helper.make_node("Identity", [INPUT_NAME], ["scores"])], "wrong", [x], [y])
+    model = helper.make_model(graph, opset_imports=[helper.make_opsetid("", 17)])
+    props = {p.key: p.value for p in onnx.load(str(model_path)).metadata_props}
+    for key, value in props.items():
+        model.metadata_props.add(key=key, value=value)
+    onnx.checker.check_model(model)
+    onnx.save(model, str(tmp_path / "wrong.onnx"))
+    with pytest.raises(ModelError, match="outputs are \\['scores'\\]"):
+        Detector(tmp_path / "wrong.onnx")
+
+
+def test_non_finite_network_outputs(model_path: Path, tmp_path: Path, sim_sweep: Sweep) -> None:
+    graph = onnx.load(str(model_path))
+    (bias,) = [t for t in graph.graph.initializer if t.name == "head.bias"]
+    values = onnx.numpy_helper.to_array(bias).copy()
+    values[1] = np.nan
+    bias.CopyFrom(onnx.numpy_helper.from_array(values, "head.bias"))
+    onnx.save(graph, str(tmp_path / "nan.onnx"))
+    with pytest.raises(ModelError, match="non-finite"):
+        Detector(tmp_path / "nan.onnx")  # the warm-up run already sees it
+    detector = Detector(tmp_path / "nan.onnx", settings=DetectorSettings(warmup=False))
+    with pytest.raises(ModelError, match="non-finite values in class_probs"):
+        detector.detect(sim_sweep)
+
+
+# ------------------------------------------------------------------------------------ default model
+
+
+def test_default_model_from_the_environment(
+    monkeypatch: pytest.MonkeyPatch, model_path: Path, tmp_path: Path
+) -> None:
+    monkeypatch.setenv(MODEL_ENV, str(model_path))
+    assert default_model_path() == model_path
+    monkeypatch.setenv(MODEL_ENV, str(tmp_path / "typo.onnx"))
+    with pytest.raises(ModelError, match=r"typo\.onnx"):
+        default_model_path()
+
+
+def test_no_default_model_names_every_place(monkeypatch: pytest.MonkeyPatch, tmp_path: Path) -> None:
+    import service.detector as detector_module
+
+    monkeypatch.delenv(MODEL_ENV, raising=False)
+    places = [("the packaged model", tmp_path / "a.onnx"), ("the repository's model", tmp_path / "b.onnx")]
+    monkeypatch.setattr(detector_module, "model_search_paths", lambda: places)
+    with pytest.raises(ModelError) as info:
+        default_model_path()
+    message = str(info.value)
+    assert MODEL_ENV in message and str(places[0][1]) in message and str(places[1][1]) in message
+    (tmp_path / "b.onnx").write_bytes(b"")
+    assert default_model_path() == tmp_path / "b.onnx"
+
+
+def test_search_paths_are_the_packaged_then_the_repository_model() -> None:
+    import service
+    from service.detector import model_search_paths
+
+    (_, packaged), (_, repository) = model_search_paths()
+    root = Path(service.__file__).resolve().parent
+    assert packaged == root / "models" / "lasernet.onnx"
+    assert repository == root.parent / "models" / "lasernet.onnx"
+
+
+def test_postprocess_override_must_match_the_model(model_path: Path, sim_sweep: Sweep) -> None:
+    from service.nms import NmsMode
+    from service.postprocess import PostprocessConfig
+
+    hard = PostprocessConfig(nms=NmsMode.ADAPTIVE_HARD)
+    detector = Detector(model_path, settings=DetectorSettings(postprocess=hard, warmup=False))
+    raw, _, _ = _by_hand(model_path, sim_sweep)
+    assert detector.postprocess_config.nms is NmsMode.ADAPTIVE_HARD
+    # The model's default is soft NMS, which keeps an overlapping box (raising its σ) where hard removes it.
+    assert len(detector.detect(sim_sweep).detections) <= len(raw)
+    other = PostprocessConfig(class_names=("car",), components_per_class=(1,), mean_widths=(1.0,))
+    with pytest.raises(ModelError, match=r"settings\.postprocess has classes"):
+        Detector(model_path, settings=DetectorSettings(postprocess=other))
+
+
+def test_unknown_ring_method_is_a_sweep_error(detector: Detector, sim_sweep: Sweep) -> None:
+    from service.errors import InvalidSweepError
+
+    with pytest.raises(InvalidSweepError, match="ring_method"):
+        detector.detect(sim_sweep, ring_method="guess")
+    no_ring = Sweep(points=sim_sweep.points)
+    with pytest.raises(InvalidSweepError):
+        detector.detect(no_ring, ring_method="field")
