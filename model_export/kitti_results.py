@@ -33,6 +33,7 @@ from model_export.data.kitti import (
     Calibration,
     DatasetError,
     KittiDataset,
+    KittiFrame,
     box_to_label,
     format_label_line,
     kitti_class,
@@ -199,16 +200,24 @@ def add_evaluate_command(subparsers: argparse._SubParsersAction) -> argparse.Arg
     """Add ``lasernet evaluate`` to a sub-command parser (handler: :func:`_cmd_evaluate`)."""
     p = subparsers.add_parser(
         "evaluate",
-        help="score KITTI result files against a KITTI-layout folder (BEV AP by range, difficulty)",
+        help="BEV AP by range and difficulty of a model or of KITTI result files (KITTI layout or sim-val)",
         description=(
             "BEV average precision (rotated IoU 0.7 vehicle, 0.5 pedestrian and bike) in the front 90° up "
-            "to 70 m, also by range (0-30, 30-50, 50-70 m) and KITTI difficulty, AP@40 and AP@11. Detections "
-            "are KITTI result files (label lines with a score); they carry no σ, so no calibration."
+            "to 70 m, also by range (0-30, 30-50, 50-70 m) and KITTI difficulty, AP@40 and AP@11, of an ONNX "
+            "model (with the calibration of its σ) or of KITTI result files (label lines with a score; they "
+            "carry no σ, so no calibration)."
         ),
     )
-    p.add_argument("--detections", required=True, metavar="DIR", help="folder of NNNNNN.txt result files")
+    source = p.add_mutually_exclusive_group(required=True)
+    source.add_argument("--detections", metavar="DIR", help="folder of NNNNNN.txt KITTI result files")
+    source.add_argument(
+        "--model", metavar="MODEL.onnx", help="run this ONNX model over the frames' sweeps (σ: calibration)"
+    )
     p.add_argument(
-        "--data", required=True, metavar="DIR", help="KITTI layout (root or split folder with label_2/)"
+        "--data",
+        required=True,
+        metavar="DIR|sim-val",
+        help="KITTI layout (root or split folder with label_2/), or sim-val (generated on demand)",
     )
     p.add_argument("--frames", type=int, default=None, metavar="N", help="evaluate the first N frames only")
     p.add_argument("--out", required=True, metavar="METRICS.json", help="where to write the metrics")
@@ -216,43 +225,105 @@ def add_evaluate_command(subparsers: argparse._SubParsersAction) -> argparse.Arg
         "--plots", default=None, metavar="DIR", help="also write pr_curves.png (and calibration.png)"
     )
     p.add_argument("--no-difficulty", action="store_true", help="skip the easy/moderate/hard levels")
+    p.add_argument(
+        "--kitti-results",
+        default=None,
+        metavar="DIR",
+        help="with --model: also write the detections as KITTI result files (for the official devkit)",
+    )
     p.set_defaults(handler=_cmd_evaluate)
     return p
 
 
-def _result_file_source(
-    results_dir: Path, class_names: Sequence[str]
-) -> Callable[[str, Calibration], FrameDetections | None]:
-    """Detections of a frame from a results folder (None when the frame has no file). Other
-    sources (an ONNX model over the frame's sweep) plug in here with the same signature."""
+#: Where the detections of a frame come from: KITTI result files or a model (None: the frame has none).
+DetectionSource = Callable[[KittiFrame], FrameDetections | None]
+
+
+def _result_file_source(results_dir: Path, class_names: Sequence[str]) -> DetectionSource:
+    """Detections of a frame from a results folder (None when the frame has no file)."""
     if not results_dir.is_dir():
         raise DatasetError(f"{results_dir}: detections folder not found")
 
-    def source(frame_id: str, calib: Calibration) -> FrameDetections | None:
-        path = results_dir / f"{frame_id}.txt"
-        return read_kitti_result_file(path, calib, class_names) if path.is_file() else None
+    def source(frame: KittiFrame) -> FrameDetections | None:
+        path = results_dir / f"{frame.frame_id}.txt"
+        return read_kitti_result_file(path, frame.calib, class_names) if path.is_file() else None
 
     return source
 
 
+def _model_source(
+    model_path: Path, class_names: Sequence[str], kitti_results: Path | None = None
+) -> DetectionSource:
+    """Detections of a frame from an ONNX model run over its sweep (σ included), optionally also
+    written as KITTI result files with the model's own box bottoms and heights."""
+    from service.detector import Detector  # onnxruntime is needed only when a model is evaluated
+
+    detector = Detector(model_path)
+    if tuple(detector.metadata.class_names) != tuple(class_names):
+        raise LaserNetError(
+            f"{model_path} detects {detector.metadata.class_names}; "
+            f"the evaluation scores {tuple(class_names)}"
+        )
+    index = {name: k for k, name in enumerate(class_names)}
+
+    def source(frame: KittiFrame) -> FrameDetections:
+        found = detector.detect(frame.sweep).detections
+        detections = FrameDetections(
+            corners=np.array([d.corners for d in found], dtype=np.float64).reshape(-1, 4, 2),
+            label=np.array([index[d.label] for d in found], dtype=np.int64),
+            score=np.array([d.score for d in found], dtype=np.float64),
+            sigma=np.array([d.sigma for d in found], dtype=np.float64),
+            center_z=np.array([d.z for d in found], dtype=np.float64),
+        )
+        if kitti_results is not None:
+            heights = np.array([d.size[2] for d in found], dtype=np.float64)
+            write_kitti_results(
+                kitti_results,
+                frame.frame_id,
+                detections,
+                frame.calib,
+                class_names,
+                z_bottom=detections.center_z - heights / 2,
+                height=heights,
+            )
+        return detections
+
+    return source
+
+
+def _evaluation_data(data: str, frames: int | None) -> Path:
+    """The KITTI-layout folder to score on: ``sim-val`` is generated (once, cached) on demand."""
+    if data != "sim-val":
+        return Path(data)
+    from model_export.data.simulator import ensure_sim_val
+
+    return ensure_sim_val(frames=500 if frames is None else frames)
+
+
 def _cmd_evaluate(args: argparse.Namespace) -> int:
     config = EvalConfig(difficulty=not args.no_difficulty)
-    dataset = KittiDataset(args.data)
+    if args.frames is not None and args.frames < 1:
+        raise LaserNetError(f"--frames must be >= 1, got {args.frames}")
+    if args.kitti_results is not None and args.model is None:
+        raise LaserNetError("--kitti-results writes a model's detections: it needs --model")
+    dataset = KittiDataset(_evaluation_data(args.data, args.frames))
     if not dataset.label_dir.is_dir():
         raise DatasetError(f"{dataset.label_dir}: no labels to evaluate against")
     frame_ids = dataset.frame_ids
     if args.frames is not None:
-        if args.frames < 1:
-            raise LaserNetError(f"--frames must be >= 1, got {args.frames}")
         frame_ids = frame_ids[: args.frames]
     if not frame_ids:
         raise DatasetError(f"{dataset.split_dir}: no frames")
-    source = _result_file_source(Path(args.detections), config.class_names)
+    if args.model is not None:
+        results = None if args.kitti_results is None else Path(args.kitti_results)
+        source = _model_source(Path(args.model), config.class_names, results)
+    else:
+        source = _result_file_source(Path(args.detections), config.class_names)
     frames_gt, frames_det, missing = [], [], 0
     step = max(1, len(frame_ids) // 20)
     for k, frame_id in enumerate(frame_ids, start=1):
         frame = dataset.load_frame(frame_id)
-        detections = source(frame_id, frame.calib)
+        detections = source(frame)
         if detections is None:
             missing += 1
             detections = FrameDetections.empty()
@@ -266,7 +337,7 @@ def _cmd_evaluate(args: argparse.Namespace) -> int:
     out = Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)
     payload = result.to_dict()
-    payload["detections"] = str(args.detections)
+    payload["detections"] = str(args.model if args.model is not None else args.detections)
     payload["data"] = str(args.data)
     payload["frames_without_results"] = missing
     out.write_text(json.dumps(payload, indent=2, allow_nan=False) + "\n")

@@ -854,3 +854,65 @@ def test_cli_evaluate_on_a_synthetic_layout(tmp_path, capsys):
     assert (vehicle["ap40"], vehicle["num_tp"], vehicle["num_fp"]) == (1.0, 1, 0)
     assert data["levels"]["all"]["pedestrian"]["0-70"]["num_fp"] == 0
     assert "| vehicle (0.7) | 100.00 | 100.00 | — | — |" in capsys.readouterr().out
+
+
+def test_cli_evaluate_a_model_on_simulated_frames(tmp_path, capsys, monkeypatch):
+    """`--model` runs the Detector over every frame's sweep: the metrics carry σ, so the calibration is
+    computed; `--kitti-results` writes the same detections as KITTI files, which score the same AP; and
+    `--data sim-val` generates the named split on demand."""
+    pytest.importorskip("torch")
+    pytest.importorskip("onnxruntime")
+    from model_export.data.simulator import write_frames
+    from service.cli import main
+    from tests.model_fixtures import export_tiny
+
+    model = export_tiny(tmp_path / "tiny.onnx")
+    data = write_frames(tmp_path / "sim", 3, seed=5, progress=False)
+    out, results = tmp_path / "model.json", tmp_path / "results"
+    args = ["evaluate", "--model", str(model), "--data", str(data), "--out", str(out)]
+    assert main([*args, "--kitti-results", str(results)]) == 0
+    by_model = json.loads(out.read_text())
+    assert by_model["num_frames"] == 3 and by_model["detections"] == str(model)
+    assert sorted(p.name for p in results.iterdir()) == ["000000.txt", "000001.txt", "000002.txt"]
+    vehicle = by_model["levels"]["all"]["vehicle"]["0-70"]
+    assert vehicle["num_gt"] > 0 and vehicle["num_tp"] + vehicle["num_fp"] > 0
+    # Every true positive of a σ-carrying detector enters the calibration.
+    tps = sum(by_model["levels"]["all"][c]["0-70"]["num_tp"] for c in ("vehicle", "pedestrian", "bike"))
+    assert sum(c["num_boxes"] for c in by_model["calibration"].values()) == tps
+
+    assert (
+        main(
+            ["evaluate", "--detections", str(results), "--data", str(data), "--out", str(tmp_path / "f.json")]
+        )
+        == 0
+    )
+    by_files = json.loads((tmp_path / "f.json").read_text())
+    # Result files round the boxes to centimetres: the counts agree, AP to rounding.
+    assert by_files["levels"]["all"]["vehicle"]["0-70"]["num_gt"] == vehicle["num_gt"]
+    assert by_files["levels"]["all"]["vehicle"]["0-70"]["ap40"] == pytest.approx(vehicle["ap40"], abs=0.02)
+
+    assert (
+        main(
+            [
+                "evaluate",
+                "--detections",
+                str(results),
+                "--data",
+                str(data),
+                "--out",
+                str(out),
+                "--kitti-results",
+                "x",
+            ]
+        )
+        == 2
+    )
+    assert "needs --model" in capsys.readouterr().err
+
+    monkeypatch.setenv("LASERNET_CACHE_DIR", str(tmp_path / "cache"))
+    assert (
+        main(["evaluate", "--model", str(model), "--data", "sim-val", "--frames", "2", "--out", str(out)])
+        == 0
+    )
+    assert json.loads(out.read_text())["num_frames"] == 2
+    assert any((tmp_path / "cache").iterdir())
