@@ -29,6 +29,11 @@ Edge cases, all of them consequences of the strict "exceeds":
 Fixed NMS (the paper's baseline for the ablation): the same greedy loop with a constant threshold,
 IoU > threshold removes the lower-scored box.
 
+Soft-NMS (Bodla et al., ICCV 2017; the ablation's "Soft" row, no threshold): the same greedy order,
+but every remaining box overlapping the taken one has its score multiplied by exp(−u²/τ) (Gaussian
+decay, τ = 0.5 as in that paper) instead of being removed. The paper notes it breaks the probabilistic
+reading of the score; it is here to reproduce the comparison.
+
 Cost. The IoU of every pair that can overlap (axis-aligned bounds intersect; found with a sweep
 over the boxes sorted by their lower x bound, never an N × N mask) is computed in one vectorised
 call when there are at most ``_PRECOMPUTE_MAX_PAIRS`` such pairs — the normal case after mean shift,
@@ -61,6 +66,8 @@ class NmsMode(enum.Enum):
     ADAPTIVE_HARD = "adaptive_hard"
     ADAPTIVE_SOFT = "adaptive_soft"
     FIXED = "fixed"
+    #: Soft-NMS of Bodla et al. (2017), Gaussian decay of the score: the ablation's "Soft, N/A" row.
+    SOFT = "soft"
 
 
 @dataclass(frozen=True)
@@ -293,3 +300,40 @@ def nms(corners: np.ndarray, scores: np.ndarray, *, iou_threshold: float) -> np.
     return _greedy(
         boxes, score, unused, unused, mean_width=1.0, soft=False, fixed_threshold=float(iou_threshold)
     )
+
+
+def soft_nms(corners: np.ndarray, scores: np.ndarray, *, tau: float = 0.5) -> tuple[np.ndarray, np.ndarray]:
+    """Gaussian Soft-NMS (module docstring): no box is removed, overlapped scores decay.
+
+    Args:
+        corners: float[N, 4, 2], BEV corners in metres.
+        scores: float[N], finite and ≥ 0; higher wins (ties: the lower index).
+        tau: τ of the decay exp(−IoU²/τ), > 0.
+
+    Returns:
+        (keep int64[N] in descending order of final score, the final scores float64[N] in that order).
+        Empty input gives empty arrays.
+    """
+    boxes = _as_boxes(corners)
+    n = boxes.shape[0]
+    current = _as_per_box(scores, n, "scores").astype(np.float64).tolist()
+    if not (np.isfinite(tau) and tau > 0):
+        raise ValueError(f"tau must be positive, got {tau}")
+    pairs = _PairIou(boxes)
+    remaining = [True] * n
+    heap = [(-value, i) for i, value in enumerate(current)]
+    heapq.heapify(heap)
+    keep = []
+    while heap:
+        negative, i = heapq.heappop(heap)
+        if not remaining[i] or -negative != current[i]:
+            continue
+        keep.append(i)
+        remaining[i] = False
+        pairs.gone(i)
+        for j, iou in pairs.row(i):
+            if remaining[j]:
+                current[j] *= float(np.exp(-iou * iou / tau))
+                heapq.heappush(heap, (-current[j], j))
+    order = np.array(keep, dtype=np.int64)
+    return order, np.array(current, dtype=np.float64)[order] if n else np.zeros(0)

@@ -35,7 +35,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from service.meanshift import cluster_means, cluster_sizes, fuse_clusters_planes, mean_shift_clusters
-from service.nms import NmsMode, adaptive_nms, likelihood_score, nms
+from service.nms import NmsMode, adaptive_nms, likelihood_score, nms, soft_nms
 
 __all__ = ["NmsMode", "PostprocessConfig", "RawDetections", "postprocess"]
 
@@ -334,6 +334,9 @@ def _suppress(
         score = likelihood_score(alpha, sigma)
         keep = nms(corners, score, iou_threshold=config.fixed_iou_threshold)
         return keep, sigma[keep], score[keep]
+    if config.nms is NmsMode.SOFT:
+        keep, score = soft_nms(corners, likelihood_score(alpha, sigma))
+        return keep, sigma[keep], score
     result = adaptive_nms(
         corners, sigma, alpha, mean_width=mean_width, soft=config.nms is NmsMode.ADAPTIVE_SOFT
     )

@@ -211,3 +211,17 @@ def nms_shapely_reference(corners: np.ndarray, scores: np.ndarray, *, iou_thresh
         kept.append(best)
         remaining = [j for j in remaining if _shapely_iou(corners[best], corners[j]) <= iou_threshold]
     return kept
+
+
+def soft_nms_shapely_reference(
+    corners: np.ndarray, scores: np.ndarray, *, tau: float = 0.5
+) -> list[tuple[int, float]]:
+    """Gaussian Soft-NMS with shapely IoU: (index, final score) in the order taken."""
+    current = {j: float(scores[j]) for j in range(len(corners))}
+    out = []
+    while current:
+        best = max(current, key=lambda j: (current[j], -j))
+        out.append((best, current.pop(best)))
+        for j in current:
+            current[j] *= math.exp(-(_shapely_iou(corners[best], corners[j]) ** 2) / tau)
+    return out

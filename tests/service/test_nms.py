@@ -13,9 +13,14 @@ from service.nms import (
     likelihood_score,
     nms,
     raised_sigma,
+    soft_nms,
     tolerated_iou,
 )
-from service.reference.postprocess import adaptive_nms_shapely_reference, nms_shapely_reference
+from service.reference.postprocess import (
+    adaptive_nms_shapely_reference,
+    nms_shapely_reference,
+    soft_nms_shapely_reference,
+)
 
 WIDTH = 1.7
 
@@ -119,6 +124,28 @@ def test_fixed_nms_matches_shapely_reference(iou_strategy: str, threshold: float
         assert keep.tolist() == expected
         removed += len(corners) - len(keep)
     assert removed > 10
+
+
+def test_soft_nms_matches_shapely_reference(iou_strategy: str) -> None:
+    rng = np.random.default_rng(12)
+    decayed = 0
+    for _ in range(25):
+        corners, _, _ = random_scene(rng)
+        scores = rng.uniform(0.0, 1.0, len(corners))
+        keep, final = soft_nms(corners, scores)
+        expected = soft_nms_shapely_reference(corners, scores)
+        assert keep.tolist() == [j for j, _ in expected]
+        np.testing.assert_allclose(final, [v for _, v in expected], rtol=1e-6, atol=1e-12)
+        assert len(keep) == len(corners)  # soft NMS removes nothing
+        decayed += int(np.count_nonzero(final < scores[keep] * (1 - 1e-9)))
+    assert decayed > 10
+
+
+def test_soft_nms_empty_and_bad_input() -> None:
+    keep, final = soft_nms(np.zeros((0, 4, 2)), np.zeros(0))
+    assert keep.shape == (0,) and final.shape == (0,)
+    with pytest.raises(ValueError, match="tau"):
+        soft_nms(car(0, 0)[None], np.ones(1), tau=0.0)
 
 
 def car(x: float, y: float, heading: float = 0.0) -> np.ndarray:

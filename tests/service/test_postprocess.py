@@ -17,6 +17,7 @@ from service.reference.postprocess import (
     adaptive_nms_shapely_reference,
     fuse_clusters_reference,
     nms_shapely_reference,
+    soft_nms_shapely_reference,
 )
 
 H, W, C, K = 16, 64, 3, 3
@@ -160,6 +161,10 @@ def reference_pipeline(out: Outputs, config: PostprocessConfig) -> dict[tuple, t
             score = alpha / (2 * sigma)
             keep = nms_shapely_reference(corners, score, iou_threshold=config.fixed_iou_threshold)
             kept_sigma, kept_score = sigma[keep], score[keep]
+        elif config.nms is NmsMode.SOFT:
+            taken = soft_nms_shapely_reference(corners, alpha / (2 * sigma))
+            keep = [j for j, _ in taken]
+            kept_sigma, kept_score = sigma[keep], [v for _, v in taken]
         else:
             keep, kept_sigma, kept_score = adaptive_nms_shapely_reference(
                 corners,
