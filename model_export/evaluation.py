@@ -78,6 +78,7 @@ from model_export.data.kitti import CLASS_NAMES, Difficulty, IgnoreRegions, Kitt
 from service.boxes import box_centers, rotated_iou_bev
 
 if TYPE_CHECKING:
+    from service.detection import Detection
     from service.postprocess import RawDetections
 
 __all__ = [
@@ -267,6 +268,19 @@ class FrameDetections:
         """From :class:`service.postprocess.RawDetections` (its ``label`` must index the evaluation's
         ``class_names``; its likelihood ``score`` ranks, its fused ``sigma`` is the σ)."""
         return cls(corners=raw.corners, label=raw.label, score=raw.score, sigma=raw.sigma)
+
+    @classmethod
+    def from_detections(cls, detections: Sequence[Detection], class_names: Sequence[str]) -> FrameDetections:
+        """From the Detector's :class:`service.detection.Detection` list (labels are class names,
+        looked up in ``class_names``; σ and the box centre height come along)."""
+        index = {name: k for k, name in enumerate(class_names)}
+        return cls(
+            corners=np.array([d.corners for d in detections], dtype=np.float64).reshape(-1, 4, 2),
+            label=np.array([index[d.label] for d in detections], dtype=np.int64),
+            score=np.array([d.score for d in detections], dtype=np.float64),
+            sigma=np.array([d.sigma for d in detections], dtype=np.float64),
+            center_z=np.array([d.z for d in detections], dtype=np.float64),
+        )
 
 
 @dataclass(frozen=True)

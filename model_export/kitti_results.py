@@ -264,17 +264,10 @@ def _model_source(
             f"{model_path} detects {detector.metadata.class_names}; "
             f"the evaluation scores {tuple(class_names)}"
         )
-    index = {name: k for k, name in enumerate(class_names)}
 
     def source(frame: KittiFrame) -> FrameDetections:
         found = detector.detect(frame.sweep).detections
-        detections = FrameDetections(
-            corners=np.array([d.corners for d in found], dtype=np.float64).reshape(-1, 4, 2),
-            label=np.array([index[d.label] for d in found], dtype=np.int64),
-            score=np.array([d.score for d in found], dtype=np.float64),
-            sigma=np.array([d.sigma for d in found], dtype=np.float64),
-            center_z=np.array([d.z for d in found], dtype=np.float64),
-        )
+        detections = FrameDetections.from_detections(found, class_names)
         if kitti_results is not None:
             heights = np.array([d.size[2] for d in found], dtype=np.float64)
             write_kitti_results(
@@ -291,7 +284,7 @@ def _model_source(
     return source
 
 
-def _evaluation_data(data: str, frames: int | None) -> Path:
+def evaluation_data(data: str, frames: int | None) -> Path:
     """The KITTI-layout folder to score on: ``sim-val`` is generated (once, cached) on demand."""
     if data != "sim-val":
         return Path(data)
@@ -306,7 +299,7 @@ def _cmd_evaluate(args: argparse.Namespace) -> int:
         raise LaserNetError(f"--frames must be >= 1, got {args.frames}")
     if args.kitti_results is not None and args.model is None:
         raise LaserNetError("--kitti-results writes a model's detections: it needs --model")
-    dataset = KittiDataset(_evaluation_data(args.data, args.frames))
+    dataset = KittiDataset(evaluation_data(args.data, args.frames))
     if not dataset.label_dir.is_dir():
         raise DatasetError(f"{dataset.label_dir}: no labels to evaluate against")
     frame_ids = dataset.frame_ids

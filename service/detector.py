@@ -192,12 +192,37 @@ class Detector:
             )
         return build_range_image(sweep, self.metadata.sensor, self.metadata.image, ring_method=ring_method)
 
+    def network_outputs(
+        self, sweep: Sweep, *, ring_method: str = "auto"
+    ) -> tuple[RangeImage, list[np.ndarray]]:
+        """The range image of ``sweep`` and the network's four outputs for it (batch of one), so that a
+        caller can post-process one network run several ways (the inference ablation does)."""
+        image = self._range_image(sweep, ring_method)
+        return image, self._run(image.image[None])
+
+    def detections_from_outputs(
+        self,
+        outputs: list[np.ndarray],
+        image: RangeImage,
+        sweep: Sweep,
+        *,
+        config: PostprocessConfig | None = None,
+    ) -> tuple[Detection, ...]:
+        """Post-process :meth:`network_outputs` into detections; ``config`` overrides the model's."""
+        return self._detections(outputs, 0, image, sweep, config)
+
     def _detections(
-        self, outputs: list[np.ndarray], b: int, image: RangeImage, sweep: Sweep
+        self,
+        outputs: list[np.ndarray],
+        b: int,
+        image: RangeImage,
+        sweep: Sweep,
+        config: PostprocessConfig | None = None,
     ) -> tuple[Detection, ...]:
         probs, corners, log_sigma, weights = (o[b] for o in outputs)
+        config = self.postprocess_config if config is None else config
         try:
-            raw = postprocess(probs, corners, log_sigma, weights, image.mask > 0, self.postprocess_config)
+            raw = postprocess(probs, corners, log_sigma, weights, image.mask > 0, config)
         except ValueError as exc:
             raise ModelError(f"the network's outputs cannot be post-processed: {exc}") from None
         return detections_from_raw(

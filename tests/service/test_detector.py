@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import math
 import threading
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -161,6 +162,18 @@ def test_batch_equals_singles(detector: Detector, sim_sweep: Sweep) -> None:
             assert a.label == b.label and a.component == b.component and a.num_points == b.num_points
             assert a.score == pytest.approx(b.score, rel=1e-4)
             np.testing.assert_allclose(a.corners, b.corners, atol=1e-4)
+
+
+def test_one_network_run_post_processed_several_ways(detector: Detector, sim_sweep: Sweep) -> None:
+    from service.postprocess import NmsMode
+
+    image, outputs = detector.network_outputs(sim_sweep)
+    same = detector.detections_from_outputs(outputs, image, sim_sweep)
+    assert same == detector.detect(sim_sweep).detections and len(same) > 0
+    config = replace(detector.postprocess_config, nms=NmsMode.FIXED, fixed_iou_threshold=0.0)
+    strict = detector.detections_from_outputs(outputs, image, sim_sweep, config=config)
+    # Any overlap at all removes the less likely box: never more boxes than adaptive soft NMS keeps.
+    assert 0 < len(strict) <= len(same)
 
 
 def test_threads_give_the_sequential_results(detector: Detector, sim_sweep: Sweep) -> None:
