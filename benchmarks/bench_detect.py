@@ -136,7 +136,7 @@ def main(argv: list[str] | None = None) -> int:
             "onnxruntime int8": _detect_breakdown(int8, args.sweep, args.repeats),
         }
 
-    print(f"# LaserNet end-to-end detect — {datetime.datetime.now(datetime.timezone.utc):%Y-%m-%d %H:%M} UTC")
+    print(f"# LaserNet end-to-end detect — {datetime.datetime.now(datetime.UTC):%Y-%m-%d %H:%M} UTC")
     print()
     print(
         f"{cpu_name()} ({platform.machine()}), onnxruntime {ort.__version__}, torch {torch.__version__}, "

@@ -184,7 +184,7 @@ def export_onnx(
         postprocess=base,
         heights=heights,
         training_digest=training_digest(model),
-        exported_at=datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
+        exported_at=datetime.datetime.now(datetime.UTC).isoformat(timespec="seconds"),
         precision="fp32",
         network=cfg.to_dict(),
     )

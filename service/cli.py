@@ -47,6 +47,10 @@ def build_parser() -> argparse.ArgumentParser:
     from model_export.export import add_export_command
 
     add_export_command(sub)
+    # Registers the parser only; torch is imported when training actually starts.
+    from model_export.train_cli import add_train_command
+
+    add_train_command(sub)
     return parser
 
 

@@ -44,7 +44,7 @@ FOVS = ("front", "full")
 _EMPTY_KEY = np.iinfo(np.int64).max
 
 
-class RowMode(str, enum.Enum):
+class RowMode(str, enum.Enum):  # noqa: UP042 -- str() and JSON forms are part of the sensor/metadata files
     """How points are mapped to image rows."""
 
     #: one row per laser id, ordered by the laser's elevation (the paper's choice)

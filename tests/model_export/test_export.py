@@ -89,7 +89,7 @@ def test_metadata_round_trip(tiny: tuple[object, Path]) -> None:
     assert metadata.precision == "fp32"
     assert type(config).from_dict(dict(metadata.network)) == config
     exported = datetime.datetime.fromisoformat(metadata.exported_at)
-    assert abs((datetime.datetime.now(datetime.timezone.utc) - exported).total_seconds()) < 3600
+    assert abs((datetime.datetime.now(datetime.UTC) - exported).total_seconds()) < 3600
     # Writing the parsed metadata back gives the same properties.
     assert ModelMetadata.from_props(metadata.to_props()).to_props() == metadata.to_props()
 

@@ -1,0 +1,377 @@
+"""Training data: torch datasets over the simulator and over KITTI-layout folders, augmentation, collation.
+
+A sample is a raw range image ``float32[5, H, W]`` (the channels of :mod:`service.range_image`) and its
+:class:`model_export.targets.Targets`; a batch is the stacked images and :class:`BatchTargets`.
+
+Which frames a process sees (so that a run is reproducible, independent of the DataLoader's worker
+count, and resumable at any step): process ``rank`` of ``world_size`` takes the global sample positions
+``g = n · world_size + rank`` for its local samples ``n = 0, 1, …``, and batch ``b`` holds the local
+samples ``b·B … b·B + B − 1``. Batches are made whole inside the workers (worker ``w`` of ``W`` makes
+batches ``start + w, start + w + W, …``; the DataLoader's round robin hands them out in order), and
+every random draw is keyed by ``g`` alone:
+
+- simulator: sample ``g`` is ``simulate_frame(frame_seed(seed, g, TRAIN_SPLIT))``;
+- folder: position ``g`` falls in epoch ``e = g // N`` (N frames) and takes frame ``perm_e[g % N]`` of a
+  permutation seeded by ``(seed, e)``: every frame once per epoch, spread over the processes;
+- augmentation of sample ``g`` draws from ``SeedSequence(seed, spawn_key=(AUGMENT_KEY, g))``, a key no
+  simulator split (0 train, 1 sim-val) uses.
+
+Augmentation (:func:`augment`):
+
+- **Flip** mirrors y: the image columns are reversed and the azimuth channel negated (range, height and
+  intensity are unchanged), so the image is that of the mirrored sweep (column ``W − 1 − j`` is where
+  azimuth −θ falls for both field-of-view layouts). Targets follow: columns reversed, every corner's y
+  negated, and the corner order re-labelled (mirroring turns the box's (+l, +w) corner into the mirrored
+  box's (+l, −w) one: b1↔b2, b3↔b4), so they equal the targets built from the mirrored boxes.
+- **Shift** rolls the columns by ``s`` pixels. Each pixel keeps its own azimuth channel, so the points,
+  the network's decoding (which uses the channel, never the column index) and the targets stay exactly
+  consistent; what changes is only the column ↔ azimuth relation, by s · Δ (0.18° per pixel at 512
+  columns over 90°), i.e. the network sees objects at other image positions (a translation
+  augmentation). For the 360° image the roll wraps around as the sensor does; for the front image the
+  ``|s|`` columns that wrap in from the other edge would put −45° next to +45°, so they are cleared
+  (no point, no target).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterator, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import NamedTuple
+
+import numpy as np
+import torch
+from torch.utils.data import DataLoader, Dataset, IterableDataset, Sampler, get_worker_info
+
+from model_export.data.kitti import KITTI_CLASS_MAP, KittiDataset, boxes_to_array
+from model_export.data.simulator import TRAIN_SPLIT, frame_seed, simulate_frame
+from model_export.targets import BatchTargets, Targets, build_targets, collate_targets, targets_from_frame
+from model_export.train_config import AugmentConfig, ConfigError, DataConfig
+from service.range_image import RangeImageConfig, RowMode, build_range_image
+from service.sensor import SensorModel, default_sensor_model, load_sensor_model
+
+__all__ = [
+    "AUGMENT_KEY",
+    "Batch",
+    "FolderBatchSampler",
+    "FolderDataset",
+    "ImageSpec",
+    "Sample",
+    "SimulatorDataset",
+    "augment",
+    "collate",
+    "flip_sample",
+    "image_spec",
+    "make_loader",
+    "shift_sample",
+    "simulated_sample",
+    "simulator_classes",
+]
+
+#: spawn_key[0] of the augmentation seeds (the simulator's splits use 0 and 1).
+AUGMENT_KEY = 2
+#: spawn_key[0] of the folder epochs' permutations.
+EPOCH_KEY = 3
+
+
+class Sample(NamedTuple):
+    """One training example: image float32[5, H, W] raw channels and its targets."""
+
+    image: np.ndarray
+    targets: Targets
+
+
+class Batch(NamedTuple):
+    """B examples: images float32[B, 5, H, W] and the collated targets."""
+
+    images: torch.Tensor
+    targets: BatchTargets
+
+    def to(self, device: torch.device | str) -> Batch:
+        return Batch(self.images.to(device), self.targets.to(device))
+
+
+@dataclass(frozen=True)
+class ImageSpec:
+    """What a frame becomes: the sensor, the range image layout and the network's classes."""
+
+    sensor: SensorModel
+    range_config: RangeImageConfig
+    class_names: tuple[str, ...]
+
+
+def image_spec(data: DataConfig, class_names: Sequence[str]) -> ImageSpec:
+    """The :class:`ImageSpec` of a data config (its sensor file, fov, columns and rows)."""
+    try:
+        sensor = default_sensor_model() if data.sensor is None else load_sensor_model(data.sensor)
+    except FileNotFoundError:
+        raise ConfigError(f"data.sensor: {data.sensor} not found") from None
+    if data.rows is None:
+        range_config = RangeImageConfig(fov=data.fov, columns=data.columns)
+    else:
+        range_config = RangeImageConfig(
+            fov=data.fov, columns=data.columns, row_mode=RowMode.UNIFORM, rows=data.rows
+        )
+    return ImageSpec(sensor=sensor, range_config=range_config, class_names=tuple(class_names))
+
+
+def collate(samples: Sequence[Sample]) -> Batch:
+    """Stack samples of one H × W into a :class:`Batch`."""
+    if not samples:
+        raise ValueError("collate needs at least one sample")
+    images = torch.from_numpy(np.stack([s.image for s in samples]).astype(np.float32, copy=False))
+    return Batch(images, collate_targets([s.targets for s in samples]))
+
+
+# ------------------------------------------------------------------------------------------ augmentation
+
+
+def flip_sample(sample: Sample) -> Sample:
+    """The sample mirrored in y (module docstring): columns reversed, azimuth, y and heading negated."""
+    image = sample.image[:, :, ::-1].copy()
+    image[2] = -image[2]
+    t = sample.targets
+    # [8, H, W] → [4 corners, 2, H, W]; mirrored order b2, b1, b4, b3 and y negated
+    corners = t.corners[:, :, ::-1].reshape(4, 2, *t.corners.shape[1:])[[1, 0, 3, 2]].copy()
+    corners[:, 1] = -corners[:, 1]
+    targets = Targets(
+        labels=t.labels[:, ::-1].copy(),
+        object_index=t.object_index[:, ::-1].copy(),
+        corners=corners.reshape(t.corners.shape),
+        valid=t.valid[:, ::-1].copy(),
+        ignore=t.ignore[:, ::-1].copy(),
+    )
+    return Sample(image, targets)
+
+
+def shift_sample(sample: Sample, shift: int, *, wrap: bool) -> Sample:
+    """The sample with its columns rolled right by ``shift`` pixels (negative: left).
+
+    ``wrap=False`` (the front image) clears the ``|shift|`` columns that came round from the other edge.
+    """
+    width = sample.image.shape[-1]
+    if shift == 0:
+        return sample
+    t = sample.targets
+    image = np.roll(sample.image, shift, axis=-1)
+    labels = np.roll(t.labels, shift, axis=-1)
+    object_index = np.roll(t.object_index, shift, axis=-1)
+    corners = np.roll(t.corners, shift, axis=-1)
+    valid = np.roll(t.valid, shift, axis=-1)
+    ignore = np.roll(t.ignore, shift, axis=-1)
+    if not wrap:
+        cleared = slice(0, min(shift, width)) if shift > 0 else slice(max(width + shift, 0), width)
+        image[..., cleared] = 0.0
+        labels[..., cleared] = 0
+        object_index[..., cleared] = -1
+        corners[..., cleared] = 0.0
+        valid[..., cleared] = False
+        ignore[..., cleared] = False
+    return Sample(image, Targets(labels, object_index, corners, valid, ignore))
+
+
+def augment(sample: Sample, config: AugmentConfig, rng: np.random.Generator, *, wrap: bool) -> Sample:
+    """Random flip (probability ``config.flip``) then a random shift in [−max_shift, max_shift].
+
+    Both draws are always made, so a sample's shift does not depend on whether it was flipped.
+    """
+    flip = rng.random() < config.flip
+    shift = int(rng.integers(-config.max_shift, config.max_shift + 1))
+    if flip:
+        sample = flip_sample(sample)
+    return shift_sample(sample, shift, wrap=wrap)
+
+
+def _augment_rng(seed: int, position: int) -> np.random.Generator:
+    return np.random.default_rng(np.random.SeedSequence(int(seed), spawn_key=(AUGMENT_KEY, int(position))))
+
+
+# ------------------------------------------------------------------------------------------ simulator
+
+
+def simulator_classes(types: Sequence[str], class_names: Sequence[str]) -> np.ndarray:
+    """int64[M] class index of each KITTI type (−1: an ignored type or a class the network lacks)."""
+    names = list(class_names)
+    mapped = (KITTI_CLASS_MAP.get(t) for t in types)
+    return np.array([names.index(c) if c in names else -1 for c in mapped], dtype=np.int64)
+
+
+def simulated_sample(spec: ImageSpec, seed: int, index: int) -> Sample:
+    """Simulated frame ``index`` of data seed ``seed`` (train split) as an un-augmented sample."""
+    frame = simulate_frame(
+        frame_seed(seed, index, TRAIN_SPLIT), sensor=spec.sensor, fov=spec.range_config.fov
+    )
+    image = build_range_image(frame.sweep, spec.sensor, spec.range_config).image
+    boxes = boxes_to_array(frame.boxes) if frame.boxes else np.zeros((0, 7))
+    targets = build_targets(image, boxes, simulator_classes(frame.types, spec.class_names))
+    return Sample(image, targets)
+
+
+def _worker_batches(start_batch: int) -> Iterator[int]:
+    info = get_worker_info()
+    worker, workers = (0, 1) if info is None else (info.id, info.num_workers)
+    batch = start_batch + worker
+    while True:
+        yield batch
+        batch += workers
+
+
+class SimulatorDataset(IterableDataset):
+    """An endless stream of simulated batches (module docstring for which frames and seeds).
+
+    Iterate it through a DataLoader with ``batch_size=None`` (it yields whole :class:`Batch` es).
+    """
+
+    def __init__(
+        self,
+        spec: ImageSpec,
+        *,
+        seed: int,
+        batch_size: int,
+        augment: AugmentConfig | None = None,
+        rank: int = 0,
+        world_size: int = 1,
+        start_batch: int = 0,
+    ) -> None:
+        super().__init__()
+        if batch_size < 1 or not 0 <= rank < world_size or start_batch < 0:
+            raise ValueError("need batch_size ≥ 1, 0 ≤ rank < world_size and start_batch ≥ 0")
+        self.spec = spec
+        self.seed = seed
+        self.batch_size = batch_size
+        self.augment = augment
+        self.rank = rank
+        self.world_size = world_size
+        self.start_batch = start_batch
+
+    def positions(self, batch: int) -> list[int]:
+        """The global sample positions of local batch ``batch``."""
+        return [
+            n * self.world_size + self.rank
+            for n in range(batch * self.batch_size, (batch + 1) * self.batch_size)
+        ]
+
+    def sample(self, position: int) -> Sample:
+        sample = simulated_sample(self.spec, self.seed, position)
+        if self.augment is not None:
+            wrap = self.spec.range_config.fov == "full"
+            sample = augment(sample, self.augment, _augment_rng(self.seed, position), wrap=wrap)
+        return sample
+
+    def __iter__(self) -> Iterator[Batch]:
+        for batch in _worker_batches(self.start_batch):
+            yield collate([self.sample(p) for p in self.positions(batch)])
+
+
+# ------------------------------------------------------------------------------------------ folder
+
+
+class FolderDataset(Dataset):
+    """A KITTI-layout folder as a map-style dataset of samples.
+
+    ``dataset[i]`` is frame i un-augmented; ``dataset[(i, position)]`` is frame i with the augmentation
+    of sample position ``position`` (what :class:`FolderBatchSampler` asks for).
+    """
+
+    def __init__(
+        self, root: str | Path, spec: ImageSpec, *, augment: AugmentConfig | None = None, seed: int = 0
+    ) -> None:
+        self.frames = KittiDataset(root)
+        if len(self.frames) == 0:
+            raise ValueError(f"{self.frames.split_dir}: no frames in velodyne/")
+        self.spec = spec
+        self.augment = augment
+        self.seed = seed
+
+    def __len__(self) -> int:
+        return len(self.frames)
+
+    def __getitem__(self, key: int | tuple[int, int]) -> Sample:
+        index, position = (key, None) if isinstance(key, (int, np.integer)) else key
+        frame = self.frames[int(index)]
+        image = build_range_image(frame.sweep, self.spec.sensor, self.spec.range_config).image
+        sample = Sample(image, targets_from_frame(image, frame, self.spec.class_names))
+        if self.augment is not None and position is not None:
+            wrap = self.spec.range_config.fov == "full"
+            sample = augment(sample, self.augment, _augment_rng(self.seed, position), wrap=wrap)
+        return sample
+
+
+class FolderBatchSampler(Sampler):
+    """Endless batches of ``(frame index, sample position)`` keys (module docstring for the order)."""
+
+    def __init__(
+        self,
+        num_frames: int,
+        *,
+        seed: int,
+        batch_size: int,
+        rank: int = 0,
+        world_size: int = 1,
+        start_batch: int = 0,
+    ) -> None:
+        if num_frames < 1 or batch_size < 1 or not 0 <= rank < world_size or start_batch < 0:
+            raise ValueError("need num_frames, batch_size ≥ 1, 0 ≤ rank < world_size and start_batch ≥ 0")
+        self.num_frames = num_frames
+        self.seed = seed
+        self.batch_size = batch_size
+        self.rank = rank
+        self.world_size = world_size
+        self.start_batch = start_batch
+        self._epoch = -1
+        self._perm = np.zeros(0, dtype=np.int64)
+
+    def frame_at(self, position: int) -> int:
+        epoch = position // self.num_frames
+        if epoch != self._epoch:
+            rng = np.random.default_rng(np.random.SeedSequence(int(self.seed), spawn_key=(EPOCH_KEY, epoch)))
+            self._perm, self._epoch = rng.permutation(self.num_frames), epoch
+        return int(self._perm[position % self.num_frames])
+
+    def __iter__(self) -> Iterator[list[tuple[int, int]]]:
+        batch = self.start_batch
+        while True:
+            local = range(batch * self.batch_size, (batch + 1) * self.batch_size)
+            positions = [n * self.world_size + self.rank for n in local]
+            yield [(self.frame_at(p), p) for p in positions]
+            batch += 1
+
+
+def make_loader(
+    data: DataConfig,
+    spec: ImageSpec,
+    *,
+    batch_size: int,
+    augment_config: AugmentConfig | None,
+    rank: int = 0,
+    world_size: int = 1,
+    start_batch: int = 0,
+) -> DataLoader:
+    """An endless DataLoader of :class:`Batch` es for the config's source, from batch ``start_batch`` on.
+
+    Workers are started with ``spawn`` (safe with threads and CUDA; everything they get is picklable).
+    """
+    options = {}
+    if data.workers > 0:
+        options = {"multiprocessing_context": "spawn", "prefetch_factor": 2}
+    if data.source == "simulator":
+        dataset = SimulatorDataset(
+            spec,
+            seed=data.seed,
+            batch_size=batch_size,
+            augment=augment_config,
+            rank=rank,
+            world_size=world_size,
+            start_batch=start_batch,
+        )
+        return DataLoader(dataset, batch_size=None, num_workers=data.workers, **options)
+    folder = FolderDataset(data.folder, spec, augment=augment_config, seed=data.seed)
+    sampler = FolderBatchSampler(
+        len(folder),
+        seed=data.seed,
+        batch_size=batch_size,
+        rank=rank,
+        world_size=world_size,
+        start_batch=start_batch,
+    )
+    return DataLoader(folder, batch_sampler=sampler, collate_fn=collate, num_workers=data.workers, **options)

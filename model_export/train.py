@@ -1,0 +1,514 @@
+"""The LaserNet training loop (paper §3.5, §4): single process or distributed (``torchrun``).
+
+One step: a batch per process (:mod:`model_export.dataset`), the network's raw outputs (under bf16
+autocast when asked; the outputs are cast back to fp32 so that the loss, its exp/log and the mean
+shift run in fp32), :class:`model_export.loss.LaserNetLoss`, Adam, then the StepLR decay (lr × decay
+every ``decay_every`` steps; the paper: 0.002, × 0.99 every 150).
+
+Distributed: started by ``torchrun`` (``RANK`` / ``WORLD_SIZE`` / ``LOCAL_RANK`` in the environment) the
+loop joins a process group (gloo on CPU, NCCL on CUDA) and wraps the network in DistributedDataParallel,
+so every process applies the same averaged gradients to the same weights; each process reads its own
+frames (rank-dependent sample positions, :mod:`model_export.dataset`). BatchNorm statistics are per
+process (plain BN, as DDP's default); DDP broadcasts rank 0's buffers at every forward. Only rank 0
+writes the CSV, validates and checkpoints; the logged losses are the mean over the processes.
+
+The run folder ``out``: ``config.toml`` (the effective config), ``metrics.csv`` (one ``train`` row every
+``log_every`` steps: step, lr of that step, the loss parts averaged over the interval, seconds spent
+waiting for data and computing, it/s; a ``val`` row with AP@40 per class at every validation),
+``last.pt`` and ``step_N.pt`` checkpoints (:func:`model_export.checkpoint.save_checkpoint`, with the
+optimizer, the scheduler and the torch RNG state in ``extra``), and ``tb/`` when TensorBoard is
+installed. ``resume=True`` continues from ``out/last.pt`` exactly: the same weights, optimizer and
+scheduler state, and the data stream from the next batch (it is keyed by sample position), so 2 + 2
+steps give the weights of 4.
+"""
+
+from __future__ import annotations
+
+import csv
+import math
+import os
+import time
+from collections.abc import Sequence
+from contextlib import nullcontext
+from dataclasses import dataclass, replace
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+import torch.distributed as dist
+from torch.nn.parallel import DistributedDataParallel
+
+from model_export.checkpoint import load_checkpoint, save_checkpoint
+from model_export.data.kitti import KittiDataset
+from model_export.data.simulator import ensure_sim_val
+from model_export.dataset import Batch, ImageSpec, image_spec, make_loader
+from model_export.evaluation import EvalConfig, EvalResult, FrameDetections, GroundTruth, evaluate
+from model_export.loss import LaserNetLoss, LossParts
+from model_export.network import LaserNet, LaserNetRawOutputs
+from model_export.train_config import TrainConfig, config_to_dict, config_to_toml
+from service.errors import LaserNetError
+from service.postprocess import PostprocessConfig, postprocess
+from service.range_image import build_range_image
+
+__all__ = [
+    "DistContext",
+    "TrainError",
+    "TrainResult",
+    "ValidationSet",
+    "dist_context",
+    "load_validation_set",
+    "parameter_digest",
+    "train",
+    "validate",
+]
+
+LOSS_PARTS = LossParts._fields
+METRIC_FIELDS = ("step", "phase", "lr", *LOSS_PARTS, "data_s", "compute_s", "it_per_s", "elapsed_s")
+# Settings a resumed run must share with the run it continues (the rest may change: more iterations,
+# other logging, another device or precision).
+RESUME_KEYS = ("network", "loss", "data", "augment", "optim", "batch_size", "seed")
+
+
+class TrainError(LaserNetError):
+    """A run that cannot start or continue (a run folder in the way, a diverged loss, …)."""
+
+
+@dataclass(frozen=True)
+class DistContext:
+    """This process's place in a (possibly one-process) run."""
+
+    rank: int = 0
+    world_size: int = 1
+    local_rank: int = 0
+
+    @property
+    def is_main(self) -> bool:
+        return self.rank == 0
+
+    @property
+    def distributed(self) -> bool:
+        return self.world_size > 1
+
+
+def dist_context(environ: dict[str, str] | None = None) -> DistContext:
+    """The context torchrun sets in the environment (one process when it is not set)."""
+    env = os.environ if environ is None else environ
+    world = int(env.get("WORLD_SIZE", "1"))
+    return DistContext(
+        rank=int(env.get("RANK", "0")), world_size=world, local_rank=int(env.get("LOCAL_RANK", "0"))
+    )
+
+
+@dataclass(frozen=True, eq=False)
+class TrainResult:
+    """What a finished run leaves in memory: the trained network (unwrapped), the last step, the run
+    folder and the mean loss parts of the last logging interval (empty when no step ran)."""
+
+    model: LaserNet
+    step: int
+    out: Path
+    last_losses: dict[str, float]
+
+
+def parameter_digest(model: torch.nn.Module) -> str:
+    """SHA-256 over the parameters' bytes in state-dict order (equal weights ⇔ equal digests)."""
+    import hashlib
+
+    digest = hashlib.sha256()
+    for name, tensor in model.named_parameters():
+        digest.update(name.encode())
+        digest.update(tensor.detach().cpu().contiguous().numpy().tobytes())
+    return digest.hexdigest()
+
+
+# ------------------------------------------------------------------------------------------ validation
+
+
+@dataclass(frozen=True, eq=False)
+class ValidationSet:
+    """Validation frames prepared once: images float32[5, H, W] and their ground truth."""
+
+    images: tuple[np.ndarray, ...]
+    ground_truth: tuple[GroundTruth, ...]
+
+
+def load_validation_set(spec: ImageSpec, frames: int) -> ValidationSet:
+    """sim-val's first ``frames`` frames (generated under ``$LASERNET_CACHE_DIR`` when missing) as images
+    of ``spec``'s layout.
+
+    sim-val is simulated with the default sensor; its images are built with ``spec.sensor``.
+    """
+    folder = ensure_sim_val(frames=frames, fov=spec.range_config.fov, progress=False)
+    dataset = KittiDataset(folder)
+    images, truth = [], []
+    for frame in dataset:
+        images.append(build_range_image(frame.sweep, spec.sensor, spec.range_config).image)
+        truth.append(GroundTruth.from_kitti_frame(frame, spec.class_names))
+    return ValidationSet(tuple(images), tuple(truth))
+
+
+def _eval_config(class_names: Sequence[str]) -> EvalConfig:
+    thresholds = tuple(0.7 if name == "vehicle" else 0.5 for name in class_names)
+    return EvalConfig(class_names=tuple(class_names), iou_thresholds=thresholds, difficulty=False)
+
+
+def _postprocess_config(model: LaserNet) -> PostprocessConfig:
+    cfg = model.config
+    return PostprocessConfig(
+        class_names=cfg.class_names,
+        components_per_class=cfg.components_per_class,
+        # the network's width priors stand in for the class mean widths of adaptive NMS
+        mean_widths=tuple(w for _, w in cfg.size_priors),
+    )
+
+
+@torch.no_grad()
+def validate(model: LaserNet, data: ValidationSet, device: torch.device | str = "cpu") -> EvalResult:
+    """BEV AP of ``model`` on ``data``: the network, then the numpy post-processing, then
+    :func:`model_export.evaluation.evaluate` (level "all"). Leaves the model's train/eval mode as it was."""
+    was_training = model.training
+    model.eval()
+    pp = _postprocess_config(model)
+    detections = []
+    try:
+        for image in data.images:
+            outputs = model(torch.from_numpy(image)[None].to(device))
+            probs, corners, log_sigma, weights = (t[0].float().cpu().numpy() for t in outputs)
+            raw = postprocess(probs, corners, log_sigma, weights, image[4] > 0, pp)
+            detections.append(FrameDetections.from_raw(raw))
+    finally:
+        model.train(was_training)
+    return evaluate(data.ground_truth, detections, _eval_config(model.config.class_names))
+
+
+def _ap_row(result: EvalResult) -> dict[str, float]:
+    overall = result.config.bin_names[0]
+    return {f"ap40_{name}": result.get(name, overall).ap40 for name in result.config.class_names}
+
+
+# ------------------------------------------------------------------------------------------ logging
+
+
+class _MetricsLog:
+    """metrics.csv (and TensorBoard when installed), written by rank 0 only."""
+
+    def __init__(self, out: Path, class_names: Sequence[str], resume_step: int | None) -> None:
+        self.path = out / "metrics.csv"
+        self.fields = [*METRIC_FIELDS, *(f"ap40_{name}" for name in class_names)]
+        kept: list[dict[str, str]] = []
+        if resume_step is not None and self.path.is_file():
+            # rows an interrupted run wrote after its last checkpoint are redone by the resumed run
+            with self.path.open(newline="", encoding="utf-8") as handle:
+                kept = [row for row in csv.DictReader(handle) if int(row["step"]) <= resume_step]
+        self.handle = self.path.open("w", newline="", encoding="utf-8")
+        self.writer = csv.DictWriter(self.handle, fieldnames=self.fields, restval="")
+        self.writer.writeheader()
+        self.writer.writerows(kept)
+        self.handle.flush()
+        self.board = None
+        try:
+            from torch.utils.tensorboard import SummaryWriter
+        except ImportError:
+            pass
+        else:
+            self.board = SummaryWriter(str(out / "tb"))
+
+    def write(self, row: dict[str, Any]) -> None:
+        self.writer.writerow(row)
+        self.handle.flush()
+        if self.board is not None:
+            for key, value in row.items():
+                if key not in ("step", "phase") and isinstance(value, float) and math.isfinite(value):
+                    self.board.add_scalar(f"{row['phase']}/{key}", value, int(row["step"]))
+
+    def close(self) -> None:
+        self.handle.close()
+        if self.board is not None:
+            self.board.close()
+
+
+# ------------------------------------------------------------------------------------------ the loop
+
+
+def _device(config: TrainConfig, ctx: DistContext) -> torch.device:
+    if config.device == "cuda":
+        if not torch.cuda.is_available():
+            raise TrainError("device cuda asked for, but torch sees no CUDA device")
+        torch.cuda.set_device(ctx.local_rank)
+        return torch.device("cuda", ctx.local_rank)
+    return torch.device("cpu")
+
+
+def _check_resumable(saved: dict[str, Any], config: TrainConfig, world_size: int, saved_world: int) -> None:
+    current = config_to_dict(config)
+    for section in (current, saved):
+        section.get("data", {}).pop("workers", None)
+    differ = [key for key in RESUME_KEYS if saved.get(key) != current.get(key)]
+    if differ:
+        raise TrainError(f"cannot resume: the config's {', '.join(differ)} differ from the checkpoint's")
+    if saved_world != world_size:
+        raise TrainError(f"cannot resume: the run had {saved_world} processes, this one has {world_size}")
+
+
+class _RawForward(torch.nn.Module):
+    """``forward`` = the network's ``forward_raw``: DistributedDataParallel synchronises through
+    ``forward`` only."""
+
+    def __init__(self, model: LaserNet) -> None:
+        super().__init__()
+        self.model = model
+
+    def forward(self, range_image: torch.Tensor) -> LaserNetRawOutputs:
+        return self.model.forward_raw(range_image)
+
+
+def _everywhere(ok: bool, ctx: DistContext, device: torch.device) -> bool:
+    """``ok`` on every process (one process stopping alone would leave the others waiting)."""
+    if not ctx.distributed:
+        return ok
+    flag = torch.tensor([1.0 if ok else 0.0], device=device)  # NCCL reduces CUDA tensors only
+    dist.all_reduce(flag, op=dist.ReduceOp.MIN)
+    return bool(flag.item() == 1.0)
+
+
+def _float_outputs(raw: LaserNetRawOutputs) -> LaserNetRawOutputs:
+    return LaserNetRawOutputs(*(t.float() for t in raw))
+
+
+def _checkpoint(
+    path: Path,
+    model: LaserNet,
+    optimizer: torch.optim.Optimizer,
+    scheduler: torch.optim.lr_scheduler.LRScheduler,
+    step: int,
+    spec: ImageSpec,
+    config: TrainConfig,
+    ctx: DistContext,
+) -> None:
+    extra: dict[str, Any] = {
+        "scheduler": scheduler.state_dict(),
+        "torch_rng": torch.get_rng_state(),
+        "train_config": config_to_dict(config),
+        "world_size": ctx.world_size,
+        "range_image": spec.range_config.to_dict(),
+    }
+    if torch.cuda.is_available() and config.device == "cuda":
+        extra["cuda_rng"] = torch.cuda.get_rng_state_all()
+    save_checkpoint(path, model, optimizer=optimizer, step=step, sensor=spec.sensor, extra=extra)
+
+
+def train(config: TrainConfig, *, resume: bool = False, progress: bool = True) -> TrainResult:
+    """Run (or, with ``resume``, continue) the training of ``config`` (module docstring for the folder).
+
+    Raises:
+        TrainError: ``out`` already holds a run and ``resume`` is False, ``resume`` without
+            ``out/last.pt``, a checkpoint of another config, or a non-finite loss.
+    """
+    ctx = dist_context()
+    if config.threads is not None:
+        torch.set_num_threads(config.threads)
+    device = _device(config, ctx)
+    if ctx.distributed and not dist.is_initialized():
+        dist.init_process_group(backend="nccl" if device.type == "cuda" else "gloo")
+    try:
+        return _train(config, ctx, device, resume=resume, progress=progress)
+    finally:
+        if ctx.distributed and dist.is_initialized():
+            dist.destroy_process_group()
+
+
+def _train(
+    config: TrainConfig, ctx: DistContext, device: torch.device, *, resume: bool, progress: bool
+) -> TrainResult:
+    out = Path(config.out)
+    last = out / "last.pt"
+    if resume and not last.is_file():
+        raise TrainError(f"--resume: {last} not found")
+    if not resume and last.is_file():
+        raise TrainError(f"{out} already holds a run (last.pt): pass --resume, or choose another --out")
+    spec = image_spec(config.data, config.network.class_names)
+    torch.manual_seed(config.seed)
+    model = LaserNet(config.network).to(device)
+    memory_format = torch.channels_last if config.channels_last else torch.contiguous_format
+    model = model.to(memory_format=memory_format)
+    optimizer = torch.optim.Adam(
+        model.parameters(), lr=config.optim.lr, weight_decay=config.optim.weight_decay
+    )
+    scheduler = torch.optim.lr_scheduler.StepLR(
+        optimizer, step_size=config.optim.decay_every, gamma=config.optim.decay
+    )
+    start = 0
+    if resume:
+        loaded, state = load_checkpoint(last, map_location=device)
+        _check_resumable(
+            dict(state.extra.get("train_config", {})),
+            config,
+            ctx.world_size,
+            int(state.extra.get("world_size", 1)),
+        )
+        model.load_state_dict(loaded.state_dict())
+        if state.optimizer is None:
+            raise TrainError(f"{last} holds no optimizer state")
+        optimizer.load_state_dict(state.optimizer)
+        scheduler.load_state_dict(state.extra["scheduler"])
+        torch.set_rng_state(state.extra["torch_rng"])
+        if "cuda_rng" in state.extra and device.type == "cuda":
+            torch.cuda.set_rng_state_all(state.extra["cuda_rng"])
+        start = state.step
+    net: torch.nn.Module = _RawForward(model)
+    if ctx.distributed:
+        net = DistributedDataParallel(net, device_ids=[device.index] if device.type == "cuda" else None)
+    model.train()
+    loss_fn = LaserNetLoss(config.network, config.loss)
+    autocast = (
+        torch.autocast(device_type=device.type, dtype=torch.bfloat16)
+        if config.precision == "bf16"
+        else nullcontext()
+    )
+
+    log = None
+    validation = None
+    if ctx.is_main:
+        out.mkdir(parents=True, exist_ok=True)
+        (out / "config.toml").write_text(config_to_toml(config), encoding="utf-8")
+        log = _MetricsLog(out, config.network.class_names, start if resume else None)
+        if config.validation.every:
+            validation = load_validation_set(spec, config.validation.frames)
+
+    from tqdm import tqdm
+
+    bar = tqdm(
+        total=config.iterations,
+        initial=start,
+        disable=not (progress and ctx.is_main),
+        unit="it",
+        dynamic_ncols=True,
+    )
+    loader = make_loader(
+        config.data,
+        spec,
+        batch_size=config.batch_size,
+        augment_config=config.augment,
+        rank=ctx.rank,
+        world_size=ctx.world_size,
+        start_batch=start,
+    )
+    batches = iter(loader)
+    sums = torch.zeros(len(LOSS_PARTS), dtype=torch.float64)
+    interval_steps, data_s, compute_s = 0, 0.0, 0.0
+    last_losses: dict[str, float] = {}
+    began = time.perf_counter()
+    interval_began = began
+    step = start
+    try:
+        while step < config.iterations:
+            t0 = time.perf_counter()
+            batch: Batch = next(batches)
+            t1 = time.perf_counter()
+            batch = batch.to(device)
+            images = batch.images.contiguous(memory_format=memory_format)
+            lr = optimizer.param_groups[0]["lr"]
+            with autocast:
+                raw = net(images)
+            raw = _float_outputs(raw)
+            # diverged weights: stop with the step, before the mean shift trips over non-finite boxes
+            finite = bool(torch.isfinite(raw.corners).all() and torch.isfinite(raw.class_logits).all())
+            if not _everywhere(finite, ctx, device):
+                raise TrainError(f"step {step + 1}: the network's outputs are not finite; lower optim.lr?")
+            parts = loss_fn(raw, batch.targets)
+            optimizer.zero_grad(set_to_none=True)
+            parts.total.backward()
+            optimizer.step()
+            scheduler.step()
+            values = torch.stack([p.detach().double().cpu() for p in parts])
+            if not _everywhere(bool(torch.isfinite(values).all()), ctx, device):
+                raise TrainError(
+                    f"step {step + 1}: the loss is not finite ({values.tolist()}); lower optim.lr?"
+                )
+            step += 1
+            sums += values
+            interval_steps += 1
+            data_s += t1 - t0
+            compute_s += time.perf_counter() - t1
+            bar.update(1)
+
+            if interval_steps == config.log_every or step == config.iterations:
+                if ctx.distributed:
+                    reduced = sums.to(device)
+                    dist.all_reduce(reduced)
+                    sums = reduced.cpu() / ctx.world_size
+                means = (sums / interval_steps).tolist()
+                last_losses = dict(zip(LOSS_PARTS, means, strict=True))
+                now = time.perf_counter()
+                if log is not None:
+                    log.write(
+                        {
+                            "step": step,
+                            "phase": "train",
+                            "lr": lr,
+                            **last_losses,
+                            "data_s": data_s,
+                            "compute_s": compute_s,
+                            "it_per_s": interval_steps / max(now - interval_began, 1e-9),
+                            "elapsed_s": now - began,
+                        }
+                    )
+                bar.set_postfix(
+                    loss=f"{last_losses['total']:.3f}",
+                    cls=f"{last_losses['classification']:.3f}",
+                    reg=f"{last_losses['regression']:.3f}",
+                    refresh=False,
+                )
+                sums.zero_()
+                interval_steps, data_s, compute_s, interval_began = 0, 0.0, 0.0, now
+
+            if ctx.is_main:
+                if validation is not None and (
+                    step % config.validation.every == 0 or step == config.iterations
+                ):
+                    result = validate(model, validation, device)
+                    log.write(
+                        {
+                            "step": step,
+                            "phase": "val",
+                            "elapsed_s": time.perf_counter() - began,
+                            **_ap_row(result),
+                        }
+                    )
+                if step % config.checkpoint_every == 0 or step == config.iterations:
+                    _checkpoint(last, model, optimizer, scheduler, step, spec, config, ctx)
+                    if step % config.checkpoint_every == 0:
+                        _checkpoint(
+                            out / f"step_{step}.pt", model, optimizer, scheduler, step, spec, config, ctx
+                        )
+    finally:
+        bar.close()
+        if log is not None:
+            log.close()
+        del batches
+    return TrainResult(model=model, step=step, out=out, last_losses=last_losses)
+
+
+def run_cli(
+    config_path: str | None,
+    overrides: Sequence[str],
+    *,
+    out: str | None = None,
+    device: str | None = None,
+    iterations: int | None = None,
+    resume: bool = False,
+    progress: bool = True,
+) -> TrainResult:
+    """``lasernet train``: the config file with its overrides, then the flags that shortcut them."""
+    from model_export.train_config import load_train_config
+
+    config = load_train_config(config_path, overrides)
+    changes: dict[str, Any] = {}
+    if out is not None:
+        changes["out"] = out
+    if device is not None:
+        changes["device"] = device
+    if iterations is not None:
+        changes["iterations"] = iterations
+    return train(replace(config, **changes), resume=resume, progress=progress)

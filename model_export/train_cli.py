@@ -1,0 +1,96 @@
+"""``lasernet train``: the sub-command's parser. Imports nothing heavy (torch is imported by the handler),
+so that the ``service`` CLI can register it in a serving install.
+
+Also runnable as a module, which is how ``torchrun`` starts distributed training::
+
+    torchrun --standalone --nproc_per_node 2 -m model_export.train_cli --config configs/smoke.toml
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from collections.abc import Sequence
+
+from service.errors import LaserNetError
+
+__all__ = ["add_train_command", "main"]
+
+
+def _configure(parser: argparse.ArgumentParser) -> argparse.ArgumentParser:
+    parser.add_argument(
+        "--config", metavar="FILE", default=None, help="a TOML training config (default: all defaults)"
+    )
+    parser.add_argument(
+        "--set",
+        dest="overrides",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="override a config key, e.g. --set batch_size=4 --set network.channels=[16,16,32] (repeatable)",
+    )
+    parser.add_argument(
+        "--out", default=None, metavar="DIR", help="the run folder (overrides the config's out)"
+    )
+    parser.add_argument("--resume", action="store_true", help="continue the run in --out from its last.pt")
+    parser.add_argument(
+        "--device", choices=("cpu", "cuda"), default=None, help="overrides the config's device"
+    )
+    parser.add_argument(
+        "--iterations", type=int, default=None, metavar="N", help="total steps (overrides the config)"
+    )
+    parser.add_argument("--no-progress", action="store_true", help="no progress bar")
+    parser.set_defaults(handler=_cmd_train)
+    return parser
+
+
+def add_train_command(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParser:
+    """Register ``lasernet train`` on a CLI's sub-parsers (handler :func:`_cmd_train`)."""
+    parser = subparsers.add_parser(
+        "train",
+        help="train LaserNet (on simulated frames or a KITTI-layout folder); torchrun for several processes",
+        description=(
+            "Train LaserNet: Adam with the paper's step decay, validation AP on sim-val, metrics.csv and "
+            "checkpoints (last.pt, step_N.pt) in the run folder. Start it with torchrun for distributed "
+            "data-parallel training (gloo on CPU, NCCL on CUDA)."
+        ),
+    )
+    return _configure(parser)
+
+
+def _cmd_train(args: argparse.Namespace) -> int:
+    try:
+        from model_export.train import dist_context, run_cli
+    except ImportError as error:
+        raise LaserNetError(
+            f"lasernet train needs the training extra (pip install 'lasernet[train]'): {error}"
+        ) from None
+    result = run_cli(
+        args.config,
+        args.overrides,
+        out=args.out,
+        device=args.device,
+        iterations=args.iterations,
+        resume=args.resume,
+        progress=not args.no_progress,
+    )
+    if not dist_context().is_main:
+        return 0
+    losses = ", ".join(f"{k} {v:.4f}" for k, v in result.last_losses.items())
+    print(f"step {result.step}, run folder {result.out}" + (f"; last losses: {losses}" if losses else ""))
+    return 0
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """``python -m model_export.train_cli [options]``: the options of ``lasernet train``."""
+    parser = _configure(argparse.ArgumentParser(prog="lasernet-train"))
+    args = parser.parse_args(argv)
+    try:
+        return args.handler(args)
+    except LaserNetError as error:
+        print(f"error: {error}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,365 @@
+"""Training configuration: frozen dataclasses, loaded from TOML and overridden by ``key.sub=value`` flags.
+
+A config file mirrors :class:`TrainConfig`: top-level keys are its scalar fields, tables are its nested
+dataclasses (``[network]`` → :class:`model_export.network.LaserNetConfig`, ``[loss]`` →
+:class:`model_export.loss.LossConfig`, ``[data]``, ``[augment]``, ``[optim]``, ``[validation]``). Every
+key is checked against the dataclass fields and converted by the field's annotation (a TOML array for a
+tuple, ``"none"`` for an optional field left unset); an unknown key or a value of the wrong type is a
+:class:`ConfigError` naming the dotted key. ``--set`` values are parsed as TOML values (``4``, ``0.5``,
+``true``, ``[16, 16, 32]``, ``"front"``); anything that is not a TOML value is taken as a bare string, so
+``--set data.source=folder`` works without quotes.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import enum
+import math
+import types
+import typing
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from model_export.data.simulator import FOVS
+from model_export.loss import LossConfig
+from model_export.network import LaserNetConfig
+from service.errors import LaserNetError
+
+try:
+    import tomllib
+except ImportError:  # Python 3.10: the same parser, as a package (the train extra needs it there)
+    import tomli as tomllib  # type: ignore[no-redef]
+
+__all__ = [
+    "AugmentConfig",
+    "ConfigError",
+    "DataConfig",
+    "OptimConfig",
+    "TrainConfig",
+    "ValidationConfig",
+    "apply_overrides",
+    "config_from_dict",
+    "config_to_dict",
+    "config_to_toml",
+    "load_train_config",
+    "parse_override",
+]
+
+DATA_SOURCES = ("simulator", "folder")
+DEVICES = ("cpu", "cuda")
+PRECISIONS = ("fp32", "bf16")
+
+
+class ConfigError(LaserNetError, ValueError):
+    """A config file or override that does not fit :class:`TrainConfig`."""
+
+
+@dataclass(frozen=True)
+class DataConfig:
+    """Where training frames come from and what images they become.
+
+    source: ``simulator`` (frames simulated on the fly, never stored) or ``folder`` (a KITTI-layout
+        folder, e.g. written by ``lasernet simulate`` or the real KITTI training split).
+    folder: the folder for ``source = "folder"`` (the split folder or the folder above ``training/``).
+    seed: data seed; simulated frame ``g`` is ``simulate_frame(frame_seed(seed, g, 0))`` and the
+        augmentation of sample ``g`` draws from its own seed (see :mod:`model_export.dataset`).
+    workers: DataLoader worker processes (0: in the training process).
+    fov: ``front`` (±45°) or ``full`` (360°), for the simulator and the range image alike.
+    columns: range-image width (None: the sensor's, 512 for the front view of the HDL-64E).
+    rows: None for one row per laser (the paper); an int for that many uniform elevation rows
+        (small test images).
+    sensor: a sensor model JSON (None: the shipped HDL-64E calibrated on KITTI).
+    """
+
+    source: str = "simulator"
+    folder: str | None = None
+    seed: int = 0
+    workers: int = 0
+    fov: str = "front"
+    columns: int | None = None
+    rows: int | None = None
+    sensor: str | None = None
+
+    def __post_init__(self) -> None:
+        if self.source not in DATA_SOURCES:
+            raise ConfigError(f"data.source must be one of {', '.join(DATA_SOURCES)}, got {self.source!r}")
+        if self.source == "folder" and not self.folder:
+            raise ConfigError('data.source = "folder" needs data.folder')
+        if self.fov not in FOVS:
+            raise ConfigError(f"data.fov must be one of {', '.join(FOVS)}, got {self.fov!r}")
+        if self.seed < 0 or self.workers < 0:
+            raise ConfigError("data.seed and data.workers must be ≥ 0")
+        for name in ("columns", "rows"):
+            value = getattr(self, name)
+            if value is not None and value < 2:
+                raise ConfigError(f"data.{name} must be ≥ 2 or unset, got {value}")
+
+
+@dataclass(frozen=True)
+class AugmentConfig:
+    """Training-time augmentation (:func:`model_export.dataset.augment`).
+
+    flip: probability of mirroring y (the image columns and the sign of azimuth, y and heading).
+    max_shift: horizontal pixel shifts are drawn uniformly from [−max_shift, max_shift] (0: none).
+    """
+
+    flip: float = 0.5
+    max_shift: int = 0
+
+    def __post_init__(self) -> None:
+        if not 0.0 <= self.flip <= 1.0:
+            raise ConfigError(f"augment.flip must be a probability, got {self.flip}")
+        if self.max_shift < 0:
+            raise ConfigError(f"augment.max_shift must be ≥ 0, got {self.max_shift}")
+
+
+@dataclass(frozen=True)
+class OptimConfig:
+    """Adam with a step decay (the paper: lr 0.002, ×0.99 every 150 iterations)."""
+
+    lr: float = 0.002
+    decay: float = 0.99
+    decay_every: int = 150
+    weight_decay: float = 0.0
+
+    def __post_init__(self) -> None:
+        if not (self.lr > 0 and 0 < self.decay <= 1 and self.decay_every >= 1 and self.weight_decay >= 0):
+            raise ConfigError("optim needs lr > 0, 0 < decay ≤ 1, decay_every ≥ 1, weight_decay ≥ 0")
+
+
+@dataclass(frozen=True)
+class ValidationConfig:
+    """Validation on sim-val (BEV AP@40 of level "all", 0–70 m, per class).
+
+    every: validate every this many steps and after the last one (0: never).
+    frames: sim-val frames (generated once into ``$LASERNET_CACHE_DIR`` by ``ensure_sim_val``).
+    """
+
+    every: int = 0
+    frames: int = 20
+
+    def __post_init__(self) -> None:
+        if self.every < 0 or self.frames < 1:
+            raise ConfigError("validation.every must be ≥ 0 and validation.frames ≥ 1")
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    """One training run.
+
+    batch_size: images per step and process (the global batch is batch_size × world size).
+    iterations: optimizer steps in total (a resumed run continues up to this).
+    device: ``cpu`` or ``cuda``; precision: ``fp32`` or ``bf16`` (autocast of the forward pass; the
+        loss runs in fp32); channels_last: NHWC memory format for the network and its input.
+    threads: torch intra-op threads (None: torch's default, one per core). Where the cores are shared
+        (a DataLoader worker, other jobs) set fewer: OpenMP threads spin-waiting for a descheduled
+        sibling made steps 10–70× slower on a 2-core machine.
+    log_every / checkpoint_every: steps between CSV rows / ``step_N.pt`` checkpoints (``last.pt`` is
+        written with every checkpoint and at the end).
+    out: the run folder (metrics.csv, checkpoints, config.toml).
+    seed: torch seed of the weight initialisation.
+    """
+
+    network: LaserNetConfig = field(default_factory=LaserNetConfig)
+    loss: LossConfig = field(default_factory=LossConfig)
+    data: DataConfig = field(default_factory=DataConfig)
+    augment: AugmentConfig = field(default_factory=AugmentConfig)
+    optim: OptimConfig = field(default_factory=OptimConfig)
+    validation: ValidationConfig = field(default_factory=ValidationConfig)
+    batch_size: int = 2
+    iterations: int = 1000
+    device: str = "cpu"
+    precision: str = "fp32"
+    channels_last: bool = False
+    threads: int | None = None
+    log_every: int = 10
+    checkpoint_every: int = 500
+    out: str = "runs/lasernet"
+    seed: int = 0
+
+    def __post_init__(self) -> None:
+        if self.device not in DEVICES:
+            raise ConfigError(f"device must be one of {', '.join(DEVICES)}, got {self.device!r}")
+        if self.precision not in PRECISIONS:
+            raise ConfigError(f"precision must be one of {', '.join(PRECISIONS)}, got {self.precision!r}")
+        if self.batch_size < 1 or self.iterations < 0 or self.log_every < 1 or self.checkpoint_every < 1:
+            raise ConfigError("batch_size, log_every, checkpoint_every must be ≥ 1 and iterations ≥ 0")
+        if self.threads is not None and self.threads < 1:
+            raise ConfigError(f"threads must be ≥ 1 or unset, got {self.threads}")
+
+
+# ------------------------------------------------------------------------------------------ conversion
+
+
+def _type_name(tp: Any) -> str:
+    return getattr(tp, "__name__", None) or str(tp)
+
+
+def _coerce(tp: Any, value: Any, key: str) -> Any:
+    """``value`` (from TOML or an override) as the annotated type ``tp``; ConfigError when it is not one."""
+    origin = typing.get_origin(tp)
+    if origin in (typing.Union, types.UnionType):
+        args = [a for a in typing.get_args(tp) if a is not type(None)]
+        if type(None) in typing.get_args(tp) and (value is None or value in ("none", "None", "null")):
+            return None
+        errors = []
+        for arg in args:
+            try:
+                return _coerce(arg, value, key)
+            except ConfigError as error:
+                errors.append(str(error))
+        raise ConfigError(errors[0] if len(errors) == 1 else f"{key}: {value!r} fits none of {tp}")
+    if dataclasses.is_dataclass(tp):
+        if not isinstance(value, Mapping):
+            raise ConfigError(f"{key} is a table ([{key}]), got {value!r}")
+        return _build(tp, value, key)
+    if origin is tuple:
+        args = typing.get_args(tp)
+        if isinstance(value, (str, bytes)) or not isinstance(value, Sequence):
+            raise ConfigError(f"{key} must be an array, got {value!r}")
+        if len(args) == 2 and args[1] is Ellipsis:
+            return tuple(_coerce(args[0], v, f"{key}[{i}]") for i, v in enumerate(value))
+        if len(value) != len(args):
+            raise ConfigError(f"{key} must have {len(args)} entries, got {len(value)}")
+        return tuple(_coerce(a, v, f"{key}[{i}]") for i, (a, v) in enumerate(zip(args, value, strict=True)))
+    if isinstance(tp, type) and issubclass(tp, enum.Enum):
+        try:
+            return tp(value)
+        except ValueError:
+            raise ConfigError(
+                f"{key} must be one of {', '.join(str(m.value) for m in tp)}, got {value!r}"
+            ) from None
+    if tp is bool:
+        if isinstance(value, bool):
+            return value
+        raise ConfigError(f"{key} must be true or false, got {value!r}")
+    if tp is int:
+        if isinstance(value, int) and not isinstance(value, bool):
+            return value
+        raise ConfigError(f"{key} must be an integer, got {value!r}")
+    if tp is float:
+        if isinstance(value, (int, float)) and not isinstance(value, bool) and math.isfinite(value):
+            return float(value)
+        raise ConfigError(f"{key} must be a finite number, got {value!r}")
+    if tp is str:
+        if isinstance(value, str):
+            return value
+        raise ConfigError(f"{key} must be a string, got {value!r}")
+    raise ConfigError(f"{key}: unsupported field type {_type_name(tp)}")
+
+
+def _build(cls: type, data: Mapping[str, Any], prefix: str = "") -> Any:
+    hints = typing.get_type_hints(cls)
+    names = [f.name for f in dataclasses.fields(cls) if f.init]
+    unknown = sorted(set(data) - set(names))
+    if unknown:
+        where = f"{prefix}." if prefix else ""
+        raise ConfigError(
+            f"unknown config key {where}{unknown[0]} (known {'in [' + prefix + ']' if prefix else 'keys'}: "
+            f"{', '.join(names)})"
+        )
+    kwargs = {
+        name: _coerce(hints[name], value, f"{prefix}.{name}" if prefix else name)
+        for name, value in data.items()
+    }
+    try:
+        return cls(**kwargs)
+    except ConfigError:
+        raise
+    except (ValueError, TypeError) as error:
+        raise ConfigError(f"[{prefix or 'top level'}] {error}") from None
+
+
+def config_from_dict(data: Mapping[str, Any]) -> TrainConfig:
+    """A :class:`TrainConfig` from nested plain data (as TOML gives); missing keys take the defaults."""
+    return _build(TrainConfig, data)
+
+
+def _plain(value: Any) -> Any:
+    if isinstance(value, enum.Enum):
+        return value.value
+    if isinstance(value, dict):
+        return {k: _plain(v) for k, v in value.items() if v is not None}
+    if isinstance(value, (list, tuple)):
+        return [_plain(v) for v in value]
+    return value
+
+
+def config_to_dict(config: TrainConfig) -> dict[str, Any]:
+    """Nested plain data (None fields left out, as TOML cannot hold them); :func:`config_from_dict`
+    inverts it."""
+    return _plain(dataclasses.asdict(config))
+
+
+def _toml_value(value: Any) -> str:
+    if isinstance(value, bool):
+        return "true" if value else "false"
+    if isinstance(value, (int, float)):
+        return repr(value)
+    if isinstance(value, str):
+        return '"' + value.replace("\\", "\\\\").replace('"', '\\"') + '"'
+    if isinstance(value, list):
+        return "[" + ", ".join(_toml_value(v) for v in value) + "]"
+    raise TypeError(f"cannot write {value!r} as TOML")
+
+
+def config_to_toml(config: TrainConfig) -> str:
+    """The config as a TOML file that :func:`load_train_config` reads back to an equal config."""
+    data = config_to_dict(config)
+    lines = [f"{k} = {_toml_value(v)}" for k, v in data.items() if not isinstance(v, dict)]
+    for section, table in data.items():
+        if isinstance(table, dict):
+            lines += ["", f"[{section}]"] + [f"{k} = {_toml_value(v)}" for k, v in table.items()]
+    return "\n".join(lines) + "\n"
+
+
+def parse_override(text: str) -> tuple[list[str], Any]:
+    """``"a.b=value"`` → (["a", "b"], value); the value is parsed as TOML, else kept as a bare string."""
+    key, sep, raw = text.partition("=")
+    key = key.strip()
+    if not sep or not key or any(not part for part in key.split(".")):
+        raise ConfigError(f"--set expects key.sub=value, got {text!r}")
+    raw = raw.strip()
+    try:
+        value = tomllib.loads(f"v = {raw}")["v"]
+    except tomllib.TOMLDecodeError:
+        value = raw
+    return key.split("."), value
+
+
+def apply_overrides(data: Mapping[str, Any], overrides: Sequence[str]) -> dict[str, Any]:
+    """A deep copy of ``data`` with every ``key.sub=value`` override set (later ones win)."""
+
+    def copy(node: Any) -> Any:
+        return {k: copy(v) for k, v in node.items()} if isinstance(node, Mapping) else node
+
+    result = copy(data)
+    for text in overrides:
+        path, value = parse_override(text)
+        node = result
+        for part in path[:-1]:
+            child = node.setdefault(part, {})
+            if not isinstance(child, dict):
+                raise ConfigError(f"--set {text!r}: {part} is not a table")
+            node = child
+        node[path[-1]] = value
+    return result
+
+
+def load_train_config(path: str | Path | None, overrides: Sequence[str] = ()) -> TrainConfig:
+    """The config of a TOML file (None: the defaults) with ``overrides`` applied."""
+    data: dict[str, Any] = {}
+    if path is not None:
+        try:
+            with open(path, "rb") as handle:
+                data = tomllib.load(handle)
+        except OSError as error:
+            raise ConfigError(f"{path}: cannot read the config ({error.strerror})") from None
+        except tomllib.TOMLDecodeError as error:
+            raise ConfigError(f"{path}: not valid TOML ({error})") from None
+    try:
+        return config_from_dict(apply_overrides(data, overrides))
+    except ConfigError as error:
+        raise ConfigError(f"{path}: {error}" if path is not None else str(error)) from None

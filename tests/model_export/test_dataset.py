@@ -1,0 +1,216 @@
+"""Training data: augmentation against targets rebuilt from mirrored / shifted inputs, the sample-position
+plan (ranks, resuming, epochs), the simulator stream and the folder dataset."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import pytest
+import torch
+
+from model_export.data.kitti import boxes_to_array
+from model_export.data.simulator import frame_seed, simulate_frame, write_frames
+from model_export.dataset import (
+    FolderBatchSampler,
+    FolderDataset,
+    Sample,
+    SimulatorDataset,
+    augment,
+    collate,
+    flip_sample,
+    image_spec,
+    make_loader,
+    shift_sample,
+    simulated_sample,
+    simulator_classes,
+)
+from model_export.targets import Targets, build_targets
+from model_export.train_config import AugmentConfig, DataConfig
+from service.range_image import build_range_image
+from service.sweep import Sweep
+
+CLASSES = ("vehicle", "pedestrian", "bike")
+SPEC = image_spec(DataConfig(columns=64, rows=16), CLASSES)
+
+
+def _frame_and_sample(index: int):
+    frame = simulate_frame(frame_seed(5, index), sensor=SPEC.sensor, fov="front")
+    boxes = boxes_to_array(frame.boxes) if frame.boxes else np.zeros((0, 7))
+    classes = simulator_classes(frame.types, CLASSES)
+    image = build_range_image(frame.sweep, SPEC.sensor, SPEC.range_config).image
+    return frame, boxes, classes, Sample(image, build_targets(image, boxes, classes))
+
+
+def _assert_targets_equal(actual: Targets, expected: Targets) -> None:
+    np.testing.assert_array_equal(actual.labels, expected.labels)
+    np.testing.assert_array_equal(actual.object_index, expected.object_index)
+    np.testing.assert_array_equal(actual.valid, expected.valid)
+    np.testing.assert_array_equal(actual.ignore, expected.ignore)
+    np.testing.assert_allclose(actual.corners, expected.corners, atol=1e-5)
+
+
+@pytest.fixture(scope="module")
+def frames():
+    return [_frame_and_sample(i) for i in range(3)]
+
+
+def test_flip_matches_targets_of_the_mirrored_boxes(frames):
+    for _, boxes, classes, sample in frames:
+        flipped = flip_sample(sample)
+        mirrored = boxes.copy()
+        mirrored[:, 1] *= -1.0
+        mirrored[:, 6] *= -1.0
+        _assert_targets_equal(flipped.targets, build_targets(flipped.image, mirrored, classes))
+        assert flipped.targets.num_objects == sample.targets.num_objects > 0
+
+
+def test_flipped_image_is_the_image_of_the_mirrored_sweep(frames):
+    for frame, _, _, sample in frames:
+        points = frame.points.copy()
+        points[:, 1] *= -1.0
+        mirrored = build_range_image(Sweep(points, frame.laser), SPEC.sensor, SPEC.range_config).image
+        flipped = flip_sample(sample).image
+        same = np.all(np.isclose(flipped, mirrored, atol=1e-6), axis=0)
+        # only points on a column boundary may land in the neighbouring column
+        assert same.mean() > 0.99
+
+
+def test_flip_twice_is_the_identity(frames):
+    sample = frames[0][3]
+    back = flip_sample(flip_sample(sample))
+    np.testing.assert_array_equal(back.image, sample.image)
+    _assert_targets_equal(back.targets, sample.targets)
+
+
+@pytest.mark.parametrize("shift", [3, -5])
+@pytest.mark.parametrize("wrap", [True, False])
+def test_shift_matches_targets_of_the_shifted_image(frames, shift, wrap):
+    for _, boxes, classes, sample in frames:
+        shifted = shift_sample(sample, shift, wrap=wrap)
+        # every pixel keeps its own azimuth: the targets of the shifted image are the shifted targets
+        _assert_targets_equal(shifted.targets, build_targets(shifted.image, boxes, classes))
+        rolled = np.roll(sample.image, shift, axis=-1)
+        cleared = np.zeros(sample.image.shape[-1], dtype=bool)
+        if not wrap:
+            cleared[slice(0, shift) if shift > 0 else slice(shift, None)] = True
+        np.testing.assert_array_equal(shifted.image[..., ~cleared], rolled[..., ~cleared])
+        assert not shifted.image[..., cleared].any()
+        assert not shifted.targets.valid[:, cleared].any()
+
+
+def test_shift_zero_and_wrapped_round_trip(frames):
+    sample = frames[1][3]
+    assert shift_sample(sample, 0, wrap=False) is sample
+    back = shift_sample(shift_sample(sample, 7, wrap=True), -7, wrap=True)
+    np.testing.assert_array_equal(back.image, sample.image)
+    _assert_targets_equal(back.targets, sample.targets)
+
+
+def test_augment_of_an_empty_image():
+    image = np.zeros((5, 16, 64), dtype=np.float32)
+    sample = Sample(image, build_targets(image, np.zeros((0, 7)), np.zeros(0, dtype=np.int64)))
+    rng = np.random.default_rng(0)
+    out = augment(sample, AugmentConfig(flip=1.0, max_shift=4), rng, wrap=False)
+    assert not out.image.any() and not out.targets.valid.any()
+    assert out.targets.num_objects == 0
+
+
+def test_augment_draws_depend_on_the_config():
+    sample = _frame_and_sample(0)[3]
+    never = augment(sample, AugmentConfig(flip=0.0, max_shift=0), np.random.default_rng(1), wrap=False)
+    np.testing.assert_array_equal(never.image, sample.image)
+    always = augment(sample, AugmentConfig(flip=1.0, max_shift=0), np.random.default_rng(1), wrap=False)
+    np.testing.assert_array_equal(always.image, flip_sample(sample).image)
+
+
+def test_simulator_classes():
+    got = simulator_classes(["Car", "Van", "Tram", "Pedestrian", "Cyclist", "Misc"], CLASSES)
+    np.testing.assert_array_equal(got, [0, 0, -1, 1, 2, -1])
+    np.testing.assert_array_equal(simulator_classes(["Car", "Cyclist"], ("bike",)), [-1, 0])
+    assert simulator_classes([], CLASSES).shape == (0,)
+
+
+def test_collate_shapes_and_empty():
+    samples = [_frame_and_sample(i)[3] for i in range(2)]
+    batch = collate(samples)
+    assert batch.images.shape == (2, 5, 16, 64) and batch.images.dtype == torch.float32
+    assert batch.targets.labels.shape == (2, 16, 64)
+    with pytest.raises(ValueError):
+        collate([])
+
+
+def test_simulator_stream_positions_ranks_and_resume():
+    ranks = [SimulatorDataset(SPEC, seed=3, batch_size=2, rank=r, world_size=2) for r in range(2)]
+    seen = [p for b in range(3) for d in ranks for p in d.positions(b)]
+    assert sorted(seen) == list(range(12))  # every position once, no rank overlap
+    stream = SimulatorDataset(SPEC, seed=3, batch_size=2, rank=1, world_size=2)
+    first, second = next(iter(stream)), None
+    resumed = SimulatorDataset(SPEC, seed=3, batch_size=2, rank=1, world_size=2, start_batch=1)
+    iterator = iter(stream)
+    next(iterator)
+    second = next(iterator)
+    assert torch.equal(next(iter(resumed)).images, second.images)
+    expected = collate([simulated_sample(SPEC, 3, p) for p in (1, 3)])
+    assert torch.equal(first.images, expected.images)
+    assert torch.equal(first.targets.labels, expected.targets.labels)
+
+
+def test_simulator_stream_with_augmentation_is_deterministic():
+    config = AugmentConfig(flip=0.5, max_shift=3)
+    a = next(iter(SimulatorDataset(SPEC, seed=4, batch_size=2, augment=config)))
+    b = next(iter(SimulatorDataset(SPEC, seed=4, batch_size=2, augment=config)))
+    assert torch.equal(a.images, b.images) and torch.equal(a.targets.corners, b.targets.corners)
+
+
+def test_folder_sampler_epochs_cover_every_frame_once():
+    samplers = [FolderBatchSampler(5, seed=1, batch_size=3, rank=r, world_size=2) for r in range(2)]
+    iterators = [iter(s) for s in samplers]
+    keys = [key for _ in range(5) for it in iterators for key in next(it)]  # 30 positions: 6 epochs
+    positions = sorted(p for _, p in keys)
+    assert positions == list(range(30))
+    by_position = dict((p, f) for f, p in keys)
+    for epoch in range(6):
+        assert sorted(by_position[p] for p in range(5 * epoch, 5 * epoch + 5)) == list(range(5))
+    resumed = FolderBatchSampler(5, seed=1, batch_size=3, rank=1, world_size=2, start_batch=2)
+    again = iter(FolderBatchSampler(5, seed=1, batch_size=3, rank=1, world_size=2))
+    next(again), next(again)
+    assert next(iter(resumed)) == next(again)
+    with pytest.raises(ValueError):
+        FolderBatchSampler(0, seed=1, batch_size=1)
+
+
+def test_folder_dataset_and_loader(tmp_path):
+    write_frames(tmp_path / "sim", 3, seed=9, progress=False)
+    data = DataConfig(source="folder", folder=str(tmp_path / "sim"), columns=64, rows=16)
+    folder = FolderDataset(data.folder, SPEC)
+    assert len(folder) == 3
+    sample = folder[1]
+    assert sample.image.shape == (5, 16, 64) and sample.targets.labels.shape == (16, 64)
+    # the labels written with the frame give back the simulator's objects (KITTI rounds to 1 cm)
+    frame = simulate_frame(frame_seed(9, 1), sensor=SPEC.sensor, fov="front")
+    reference = build_targets(
+        sample.image, boxes_to_array(frame.boxes), simulator_classes(frame.types, CLASSES)
+    )
+    assert np.mean(sample.targets.labels == reference.labels) > 0.99
+    loader = make_loader(data, SPEC, batch_size=2, augment_config=None)
+    batch = next(iter(loader))
+    assert batch.images.shape == (2, 5, 16, 64)
+
+
+def test_loader_workers_give_the_same_stream():
+    data = DataConfig(columns=64, rows=16, seed=2)
+    augment_config = AugmentConfig(max_shift=2)
+    plain = iter(make_loader(data, SPEC, batch_size=1, augment_config=augment_config))
+    parallel = iter(
+        make_loader(dataclasses.replace(data, workers=2), SPEC, batch_size=1, augment_config=augment_config)
+    )
+    for _ in range(3):
+        assert torch.equal(next(plain).images, next(parallel).images)
+
+
+def test_missing_sensor_file_is_a_config_error(tmp_path):
+    from model_export.train_config import ConfigError
+
+    with pytest.raises(ConfigError, match=r"data\.sensor"):
+        image_spec(DataConfig(sensor=str(tmp_path / "none.json")), CLASSES)

@@ -1,0 +1,231 @@
+"""`lasernet train`: config loading and overrides, the loop's outputs (CSV, checkpoints, validation rows),
+the learning-rate schedule, exact resume, the CLI, and that the CLI's parser module does not import torch."""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import dataclasses
+import math
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+import torch
+
+from model_export.checkpoint import load_checkpoint
+from model_export.train import TrainError, parameter_digest, train
+from model_export.train_cli import add_train_command, main
+from model_export.train_config import (
+    ConfigError,
+    TrainConfig,
+    config_to_toml,
+    load_train_config,
+    parse_override,
+)
+
+TINY = [
+    "network.channels=[8, 8, 8]",
+    "network.extraction_blocks=1",
+    "network.aggregation_blocks=1",
+    "data.columns=64",
+    "data.rows=16",
+    "batch_size=2",
+    "threads=1",
+    "log_every=1",
+    "augment.max_shift=2",
+]
+
+
+def _tiny(out: Path, *extra: str) -> TrainConfig:
+    return load_train_config(None, [*TINY, f"out={str(out)!r}", *extra])
+
+
+def _rows(out: Path) -> list[dict[str, str]]:
+    with (out / "metrics.csv").open(newline="", encoding="utf-8") as handle:
+        return list(csv.DictReader(handle))
+
+
+# ------------------------------------------------------------------------------------------ config
+
+
+def test_config_file_and_overrides(tmp_path):
+    path = tmp_path / "c.toml"
+    path.write_text(
+        "batch_size = 3\n[network]\nchannels = [16, 16, 32]\n"
+        '[data]\nfov = "full"\n[loss]\nfocal_alpha = 0.25\n',
+        encoding="utf-8",
+    )
+    config = load_train_config(
+        path, ["optim.lr=0.01", "data.source=folder", "data.folder=/x", "loss.focal_alpha=none"]
+    )
+    assert config.batch_size == 3 and config.network.channels == (16, 16, 32)
+    assert config.data.fov == "full" and config.data.source == "folder" and config.data.folder == "/x"
+    assert config.optim.lr == 0.01 and isinstance(config.optim.lr, float)
+    assert config.loss.focal_alpha is None
+    assert config.network.components_per_class == TrainConfig().network.components_per_class
+
+
+@pytest.mark.parametrize(
+    ("override", "message"),
+    [
+        ("optim.learning_rate=1", "optim.learning_rate"),
+        ("nosuch=1", "nosuch"),
+        ("batch_size=two", "batch_size"),
+        ("batch_size=2.5", "batch_size"),
+        ("channels_last=1", "channels_last"),
+        ("network.channels=[8, 8]", "network.channels"),
+        ("data.fov=side", "data.fov"),
+        ("optim=3", "optim"),
+        ("batch_size", "key.sub=value"),
+    ],
+)
+def test_bad_overrides_name_the_key(override, message):
+    with pytest.raises(ConfigError, match=message.replace(".", r"\.")):
+        load_train_config(None, [override])
+
+
+def test_bad_config_file(tmp_path):
+    path = tmp_path / "bad.toml"
+    path.write_text("[network\n", encoding="utf-8")
+    with pytest.raises(ConfigError, match="not valid TOML"):
+        load_train_config(path)
+    with pytest.raises(ConfigError, match="cannot read"):
+        load_train_config(tmp_path / "missing.toml")
+
+
+def test_config_toml_round_trip(tmp_path):
+    config = load_train_config(
+        None, [*TINY, "loss.focal_alpha=0.3", "data.sensor='/s.json'", "precision=bf16"]
+    )
+    path = tmp_path / "again.toml"
+    path.write_text(config_to_toml(config), encoding="utf-8")
+    assert load_train_config(path) == config
+
+
+def test_parse_override_values():
+    assert parse_override("a.b=[1, 2]") == (["a", "b"], [1, 2])
+    assert parse_override("x=true") == (["x"], True)
+    assert parse_override("x=front") == (["x"], "front")
+    assert parse_override("x = 'a=b'") == (["x"], "a=b")
+
+
+def test_shipped_configs_load():
+    root = Path(__file__).resolve().parents[2] / "configs"
+    paper = load_train_config(root / "paper.toml")
+    assert paper.optim.lr == 0.002 and paper.optim.decay == 0.99 and paper.optim.decay_every == 150
+    assert paper.network.channels == (64, 64, 128)
+    smoke = load_train_config(root / "smoke.toml")
+    assert smoke.data.source == "simulator"
+
+
+# ------------------------------------------------------------------------------------------ the loop
+
+
+def test_train_writes_metrics_checkpoints_and_lr_schedule(tmp_path):
+    out = tmp_path / "run"
+    config = _tiny(out, "iterations=5", "checkpoint_every=2", "optim.decay=0.5", "optim.decay_every=2")
+    result = train(config, progress=False)
+    assert result.step == 5 and math.isfinite(result.last_losses["total"])
+    rows = [r for r in _rows(out) if r["phase"] == "train"]
+    assert [int(r["step"]) for r in rows] == [1, 2, 3, 4, 5]
+    for row in rows:
+        # the lr a step ran with: 0.002 · 0.5^⌊(step − 1) / 2⌋ (StepLR after every step)
+        assert float(row["lr"]) == pytest.approx(0.002 * 0.5 ** ((int(row["step"]) - 1) // 2))
+        parts = {k: float(row[k]) for k in ("total", "classification", "regression")}
+        assert parts["total"] == pytest.approx(parts["classification"] + parts["regression"], rel=1e-6)
+    assert {p.name for p in out.glob("*.pt")} == {"last.pt", "step_2.pt", "step_4.pt"}
+    model, state = load_checkpoint(out / "last.pt")
+    assert state.step == 5 and parameter_digest(model) == parameter_digest(result.model)
+    assert load_train_config(out / "config.toml") == config
+
+
+def test_resume_continues_exactly(tmp_path):
+    # a decay after step 3: a resumed scheduler that restarted its count would miss it
+    schedule = ("optim.decay=0.5", "optim.decay_every=3")
+    straight = train(_tiny(tmp_path / "a", "iterations=4", *schedule), progress=False)
+    train(_tiny(tmp_path / "b", "iterations=2", *schedule), progress=False)
+    resumed = train(_tiny(tmp_path / "b", "iterations=4", *schedule), resume=True, progress=False)
+    assert resumed.step == 4
+    assert parameter_digest(resumed.model) == parameter_digest(straight.model)
+    for name, buffer in straight.model.state_dict().items():
+        assert torch.equal(buffer, resumed.model.state_dict()[name]), name
+    a, b = _rows(tmp_path / "a"), _rows(tmp_path / "b")
+    assert [r["step"] for r in a] == [r["step"] for r in b]
+    assert [(r["total"], r["lr"]) for r in a] == [(r["total"], r["lr"]) for r in b]
+
+
+def test_resume_refusals(tmp_path):
+    with pytest.raises(TrainError, match="not found"):
+        train(_tiny(tmp_path / "none", "iterations=1"), resume=True, progress=False)
+    train(_tiny(tmp_path / "r", "iterations=1"), progress=False)
+    with pytest.raises(TrainError, match="already holds a run"):
+        train(_tiny(tmp_path / "r", "iterations=2"), progress=False)
+    with pytest.raises(TrainError, match="optim"):
+        train(_tiny(tmp_path / "r", "iterations=2", "optim.lr=0.1"), resume=True, progress=False)
+
+
+def test_validation_rows_and_bf16_channels_last(tmp_path, monkeypatch):
+    monkeypatch.setenv("LASERNET_CACHE_DIR", str(tmp_path / "cache"))
+    out = tmp_path / "v"
+    config = _tiny(
+        out,
+        "iterations=2",
+        "validation.every=1",
+        "validation.frames=2",
+        "precision=bf16",
+        "channels_last=true",
+    )
+    result = train(config, progress=False)
+    assert math.isfinite(result.last_losses["total"])
+    val = [r for r in _rows(out) if r["phase"] == "val"]
+    assert [r["step"] for r in val] == ["1", "2"]
+    for row in val:
+        for name in ("vehicle", "pedestrian", "bike"):
+            value = float(row[f"ap40_{name}"])
+            assert math.isnan(value) or 0.0 <= value <= 1.0
+    assert (tmp_path / "cache").is_dir()
+
+
+def test_non_finite_loss_stops_the_run(tmp_path):
+    config = _tiny(tmp_path / "nan", "iterations=3")
+    config = dataclasses.replace(config, optim=dataclasses.replace(config.optim, lr=1e30))
+    with pytest.raises(TrainError, match="not finite"):
+        train(config, progress=False)
+
+
+# ------------------------------------------------------------------------------------------ the CLI
+
+
+def test_cli_trains_and_reports(tmp_path, capsys):
+    path = tmp_path / "c.toml"
+    path.write_text("iterations = 5\n", encoding="utf-8")
+    parser = argparse.ArgumentParser()
+    add_train_command(parser.add_subparsers(dest="command"))
+    out = tmp_path / "cli"
+    args = parser.parse_args(
+        ["train", "--config", str(path), "--out", str(out), "--iterations", "2", "--no-progress"]
+        + [f"--set={item}" for item in TINY]
+    )
+    assert args.handler(args) == 0
+    assert "step 2" in capsys.readouterr().out
+    assert load_checkpoint(out / "last.pt")[1].step == 2
+    assert (
+        main(
+            ["--config", str(path), "--out", str(out), "--iterations", "3", "--resume", "--no-progress"]
+            + [f"--set={item}" for item in TINY]
+        )
+        == 0
+    )
+    assert load_checkpoint(out / "last.pt")[1].step == 3
+
+
+def test_cli_reports_config_errors(tmp_path, capsys):
+    assert main(["--set", "optim.nope=1", "--out", str(tmp_path / "x")]) == 2
+    assert "optim.nope" in capsys.readouterr().err
+
+
+def test_cli_parser_module_does_not_import_torch():
+    code = "import sys, model_export.train_cli; assert 'torch' not in sys.modules, 'torch imported'"
+    subprocess.run([sys.executable, "-c", code], check=True)
