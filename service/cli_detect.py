@@ -39,6 +39,20 @@ def add_detect_command(sub: argparse._SubParsersAction) -> None:
     p.add_argument(
         "--threads", type=int, default=None, metavar="N", help="onnxruntime threads (default: all CPUs)"
     )
+    p.add_argument(
+        "--top",
+        type=int,
+        default=50,
+        metavar="N",
+        help="print (and draw) the N most likely detections (default 50; 0: all)",
+    )
+    p.add_argument(
+        "--min-score",
+        type=float,
+        default=0.0,
+        metavar="S",
+        help="only detections with score ≥ S (1/m; default 0)",
+    )
     p.set_defaults(handler=_cmd_detect)
 
 
@@ -46,6 +60,8 @@ def _cmd_detect(args: argparse.Namespace) -> int:
     from service.detector import Detector, DetectorSettings, default_model_path
     from service.sweep import read_sweep
 
+    if args.top < 0:
+        raise LaserNetError(f"--top must be ≥ 0, got {args.top}")
     if args.threads is not None and args.threads < 1:
         raise LaserNetError(f"--threads must be at least 1, got {args.threads}")
     if args.png is not None and Path(args.png).suffix.lower() != ".png":
@@ -75,6 +91,12 @@ def _cmd_detect(args: argparse.Namespace) -> int:
         },
         **result.to_dict(),
     }
+    # Detections come sorted by score; a weakly trained model keeps hundreds of unlikely boxes
+    # (soft NMS removes none), which nobody wants to read: show the most likely ones.
+    shown = [d for d in result.detections if d.score >= args.min_score]
+    shown = shown[: args.top] if args.top else shown
+    document["detections"] = [d.to_dict() for d in shown]
+    document["detections_total"] = len(result.detections)
     text = json.dumps(document, indent=1, allow_nan=False)
     if args.json is not None:
         Path(args.json).write_text(text + "\n", encoding="utf-8")
@@ -90,8 +112,6 @@ def _cmd_detect(args: argparse.Namespace) -> int:
             )
         )
         sweep = read_sweep(sweep_path)
-        Path(args.png).write_bytes(
-            render_topview(sweep.points, result.detections, x_range=x_range, y_range=y_range)
-        )
+        Path(args.png).write_bytes(render_topview(sweep.points, shown, x_range=x_range, y_range=y_range))
     sys.stdout.write(text + "\n")
     return 0

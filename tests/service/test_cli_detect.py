@@ -150,3 +150,27 @@ def test_detect_on_a_real_kitti_sweep(
     assert printed["ring_method"] == "order" and printed["timings"]["decode_ms"] > 0
     with Image.open(png) as picture:
         assert picture.size == (800, 700)
+
+
+def test_detect_shows_the_most_likely_detections(
+    model_path: Path, sweep_file: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    base = ["detect", str(sweep_file), "--model", str(model_path), "--threads", "1"]
+    assert main([*base, "--top", "0"]) == 0
+    everything = json.loads(capsys.readouterr().out)
+    total = everything["detections_total"]
+    assert total == len(everything["detections"]) >= 3
+    scores = [d["score"] for d in everything["detections"]]
+    assert scores == sorted(scores, reverse=True)
+
+    assert main([*base, "--top", "2"]) == 0
+    top = json.loads(capsys.readouterr().out)
+    assert top["detections_total"] == total and top["detections"] == everything["detections"][:2]
+
+    cut = scores[len(scores) // 2]
+    assert main([*base, "--min-score", str(cut)]) == 0
+    above = json.loads(capsys.readouterr().out)["detections"]
+    assert above == [d for d in everything["detections"] if d["score"] >= cut][:50]
+
+    assert main([*base, "--top", "-1"]) == 2
+    assert "--top" in capsys.readouterr().err

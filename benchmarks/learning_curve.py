@@ -1,0 +1,149 @@
+"""The learning curve of a training run, for its model card: a PNG and a markdown table.
+
+Reads the run folder's ``metrics.csv`` (written by ``lasernet train``): training loss parts every
+``log_every`` steps and validation AP rows. The PNG has the total loss (log scale, left) and the
+validation AP@40 per class (right); the table lists, at each validation, the step, elapsed time, the
+learning rate, the training loss (mean of the rows since the previous validation) and the AP.
+
+Usage: ``python benchmarks/learning_curve.py RUN_DIR --png models/learning_curve.png``
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import math
+from pathlib import Path
+
+from PIL import Image, ImageDraw
+
+CLASSES = ("vehicle", "pedestrian", "bike")
+COLOURS = {"vehicle": (220, 60, 60), "pedestrian": (60, 140, 220), "bike": (60, 170, 90)}
+
+
+def read_metrics(run: Path) -> tuple[list[dict[str, float]], list[dict[str, float]]]:
+    """(training rows, validation rows) of ``run/metrics.csv``, numbers as floats (NaN where empty)."""
+    train, val = [], []
+    with open(run / "metrics.csv", newline="") as handle:
+        for row in csv.DictReader(handle):
+            values = {
+                k: float(v) if v not in ("", None) else math.nan for k, v in row.items() if k != "phase"
+            }
+            (val if row["phase"] == "val" else train).append(values)
+    return train, val
+
+
+def _panel(draw: ImageDraw.ImageDraw, box, xs, series, *, log: bool, title: str, y_range=None) -> None:
+    left, top, right, bottom = box
+    draw.rectangle(box, outline=(90, 90, 90))
+    draw.text((left + 4, top - 14), title, fill=(0, 0, 0))
+    points = [
+        (x, y)
+        for values, _ in series
+        for x, y in zip(xs[id(values)], values, strict=True)
+        if math.isfinite(y)
+    ]
+    if not points:
+        return
+    fy = (lambda v: math.log10(max(v, 1e-6))) if log else (lambda v: v)
+    x_lo, x_hi = 0.0, max(p[0] for p in points) or 1.0
+    if y_range is None:
+        y_lo, y_hi = min(fy(p[1]) for p in points), max(fy(p[1]) for p in points)
+    else:
+        y_lo, y_hi = y_range
+    y_hi = y_hi if y_hi > y_lo else y_lo + 1.0
+
+    def at(x: float, y: float) -> tuple[float, float]:
+        return (
+            left + (right - left) * (x - x_lo) / (x_hi - x_lo),
+            bottom - (bottom - top) * (fy(y) - y_lo) / (y_hi - y_lo),
+        )
+
+    for k in range(5):
+        value = y_lo + (y_hi - y_lo) * k / 4
+        _, y = at(x_lo, 10**value if log else value)
+        draw.line((left, y, right, y), fill=(225, 225, 225))
+        draw.text((left + 2, y - 11), f"{10**value:.3g}" if log else f"{value:.2f}", fill=(90, 90, 90))
+    draw.text((right - 80, bottom + 2), f"step {int(x_hi)}", fill=(90, 90, 90))
+    for values, (name, colour) in series:
+        line = [at(x, y) for x, y in zip(xs[id(values)], values, strict=True) if math.isfinite(y)]
+        if len(line) > 1:
+            draw.line(line, fill=colour, width=2)
+        for x, y in line if len(line) < 40 else []:
+            draw.ellipse((x - 2, y - 2, x + 2, y + 2), fill=colour)
+        if line:
+            draw.text((line[-1][0] - 70, line[-1][1] - 14), name, fill=colour)
+
+
+def plot(train: list[dict[str, float]], val: list[dict[str, float]], path: Path) -> None:
+    image = Image.new("RGB", (1000, 380), (255, 255, 255))
+    draw = ImageDraw.Draw(image)
+    total = [r["total"] for r in train]
+    steps_train = [r["step"] for r in train]
+    aps = {c: [r.get(f"ap40_{c}", math.nan) for r in val] for c in CLASSES}
+    steps_val = [r["step"] for r in val]
+    xs = {id(total): steps_train, **{id(v): steps_val for v in aps.values()}}
+    _panel(
+        draw,
+        (40, 30, 480, 350),
+        xs,
+        [(total, ("total loss", (40, 40, 40)))],
+        log=True,
+        title="training loss (log)",
+    )
+    series = [(aps[c], (c, COLOURS[c])) for c in CLASSES]
+    _panel(
+        draw,
+        (540, 30, 980, 350),
+        xs,
+        series,
+        log=False,
+        title="sim-val BEV AP@40 (0-70 m)",
+        y_range=(0.0, 1.0),
+    )
+    path.parent.mkdir(parents=True, exist_ok=True)
+    image.save(path)
+
+
+def table(train: list[dict[str, float]], val: list[dict[str, float]]) -> str:
+    lines = [
+        "| step | elapsed (min) | lr | train loss | vehicle AP@40 | pedestrian AP@40 | bike AP@40 |",
+        "|---|---|---|---|---|---|---|",
+    ]
+    previous = 0.0
+    for row in val:
+        window = [r["total"] for r in train if previous < r["step"] <= row["step"]]
+        previous = row["step"]
+        loss = sum(window) / len(window) if window else math.nan
+        last = [r for r in train if r["step"] <= row["step"]]
+        lr = last[-1]["lr"] if last else math.nan
+        elapsed = last[-1]["elapsed_s"] / 60 if last else math.nan
+        cells = [f"{100 * row.get(f'ap40_{c}', math.nan):.1f}" for c in CLASSES]
+        lines.append(
+            f"| {int(row['step'])} | {elapsed:.1f} | {lr:.5f} | {loss:.3f} | " + " | ".join(cells) + " |"
+        )
+    return "\n".join(lines)
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("run", type=Path, help="the run folder (holds metrics.csv)")
+    parser.add_argument("--png", type=Path, default=None, help="write the curve here")
+    args = parser.parse_args(argv)
+    train, val = read_metrics(args.run)
+    if not train:
+        parser.error(f"{args.run}/metrics.csv has no training rows")
+    print(table(train, val))
+    last = train[-1]
+    print(
+        f"\n{int(last['step'])} steps in {last['elapsed_s'] / 60:.1f} min, "
+        f"last training loss {last['total']:.3f}"
+    )
+    if args.png is not None:
+        plot(train, val, args.png)
+        print(f"wrote {args.png}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
