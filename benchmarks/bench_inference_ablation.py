@@ -39,20 +39,26 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--model", required=True, type=Path, help="the ONNX model")
     parser.add_argument("--data", default="sim-val", help="KITTI-layout folder, or sim-val (default)")
     parser.add_argument("--frames", type=int, default=100, help="frames to score (default 100)")
+    parser.add_argument(
+        "--mean-shift-only",
+        action="store_true",
+        help="skip the rows without mean shift (every foreground pixel a candidate: slow on a noisy model)",
+    )
     args = parser.parse_args(argv)
 
+    rows = tuple(row for row in ROWS if row[3] or not args.mean_shift_only)
     detector = Detector(args.model)
     base = detector.postprocess_config
     config = EvalConfig(class_names=base.class_names, difficulty=False)
     dataset = KittiDataset(evaluation_data(args.data, args.frames))
     frame_ids = dataset.frame_ids[: args.frames]
-    gts, dets = [], {row: [] for row in ROWS}
-    spent = {row: 0.0 for row in ROWS}
+    gts, dets = [], {row: [] for row in rows}
+    spent = {row: 0.0 for row in rows}
     for k, frame_id in enumerate(frame_ids, start=1):
         frame = dataset.load_frame(frame_id)
         gts.append(GroundTruth.from_kitti_frame(frame, config.class_names))
         image, outputs = detector.network_outputs(frame.sweep)
-        for row in ROWS:
+        for row in rows:
             post = replace(base, mean_shift=row[3], nms=row[4], fixed_iou_threshold=0.1)
             t = time.perf_counter()
             found = detector.detections_from_outputs(outputs, image, frame.sweep, config=post)
@@ -69,7 +75,7 @@ def main(argv: list[str] | None = None) -> int:
     names = config.class_names
     print("| mean shift | IoU threshold | NMS | " + " | ".join(names) + " | post-processing ms/frame |")
     print("|---|---|---|" + "---|" * len(names) + "---|")
-    for row in ROWS:
+    for row in rows:
         result = evaluate(gts, dets[row], config)
         cells = []
         for name in names:
