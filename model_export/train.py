@@ -312,7 +312,12 @@ def train(config: TrainConfig, *, resume: bool = False, progress: bool = True) -
     if ctx.distributed and not dist.is_initialized():
         dist.init_process_group(backend="nccl" if device.type == "cuda" else "gloo")
     try:
-        return _train(config, ctx, device, resume=resume, progress=progress)
+        result = _train(config, ctx, device, resume=resume, progress=progress)
+        if ctx.distributed:
+            # No rank may tear the group down while another still talks to it (rank 0 writes the last
+            # checkpoint after the final step): gloo aborts the early leaver otherwise (seen in CI).
+            dist.barrier()
+        return result
     finally:
         if ctx.distributed and dist.is_initialized():
             dist.destroy_process_group()
