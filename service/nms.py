@@ -49,6 +49,7 @@ from __future__ import annotations
 
 import enum
 import heapq
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -198,8 +199,12 @@ def _greedy(
     mean_width: float,
     soft: bool,
     fixed_threshold: float | None,
+    decay_tau: float | None = None,
 ) -> np.ndarray:
-    """The greedy loop shared by the adaptive and fixed NMS; updates ``score`` and ``sigma`` in place.
+    """The greedy loop shared by the adaptive, fixed and Soft-NMS; updates ``score`` and ``sigma`` in place.
+
+    With ``decay_tau`` (Soft-NMS) every overlapping remaining box has its score multiplied by
+    exp(−IoU²/τ) instead of being tested against a threshold.
 
     Scalar Python over each taken box's few overlapping neighbours (a box overlaps a handful of
     others), with a heap for "the most likely remaining box": per-step numpy calls on arrays of a
@@ -228,6 +233,10 @@ def _greedy(
         sigma_i = current_sigma[i]
         for j, iou in pairs.row(i):
             if not remaining[j]:
+                continue
+            if decay_tau is not None:
+                current_score[j] *= math.exp(-iou * iou / decay_tau)
+                heapq.heappush(heap, (-current_score[j], j))
                 continue
             if fixed_threshold is not None:
                 threshold = fixed_threshold
@@ -316,24 +325,11 @@ def soft_nms(corners: np.ndarray, scores: np.ndarray, *, tau: float = 0.5) -> tu
     """
     boxes = _as_boxes(corners)
     n = boxes.shape[0]
-    current = _as_per_box(scores, n, "scores").astype(np.float64).tolist()
+    score = _as_per_box(scores, n, "scores").astype(np.float64)
     if not (np.isfinite(tau) and tau > 0):
         raise ValueError(f"tau must be positive, got {tau}")
-    pairs = _PairIou(boxes)
-    remaining = [True] * n
-    heap = [(-value, i) for i, value in enumerate(current)]
-    heapq.heapify(heap)
-    keep = []
-    while heap:
-        negative, i = heapq.heappop(heap)
-        if not remaining[i] or -negative != current[i]:
-            continue
-        keep.append(i)
-        remaining[i] = False
-        pairs.gone(i)
-        for j, iou in pairs.row(i):
-            if remaining[j]:
-                current[j] *= float(np.exp(-iou * iou / tau))
-                heapq.heappush(heap, (-current[j], j))
-    order = np.array(keep, dtype=np.int64)
-    return order, np.array(current, dtype=np.float64)[order] if n else np.zeros(0)
+    unused = np.zeros(n)
+    keep = _greedy(
+        boxes, score, unused, unused, mean_width=1.0, soft=False, fixed_threshold=None, decay_tau=float(tau)
+    )
+    return keep, score[keep]
