@@ -140,6 +140,16 @@ class LabelFormatError(DatasetError, ValueError):
     """A label line is malformed; the message gives the file and line number when known."""
 
 
+def _read_text(path: Path, what: str) -> str:
+    """The text of a KITTI ``what`` file; DatasetError naming the path when missing or unreadable."""
+    try:
+        return path.read_text()
+    except FileNotFoundError:
+        raise DatasetError(f"{path}: {what} file not found") from None
+    except (OSError, UnicodeDecodeError) as error:
+        raise DatasetError(f"{path}: cannot read the {what} file ({error})") from None
+
+
 # --------------------------------------------------------------------------------------------------
 # Calibration
 
@@ -349,12 +359,7 @@ def read_calib(path: PathLike, *, image_size: tuple[int, int] = DEFAULT_IMAGE_SI
         DatasetError: the file is missing, a line is malformed, or a required key is absent.
     """
     file_path = Path(path)
-    try:
-        text = file_path.read_text()
-    except FileNotFoundError:
-        raise DatasetError(f"{file_path}: calibration file not found") from None
-    except (OSError, UnicodeDecodeError) as error:
-        raise DatasetError(f"{file_path}: cannot read the calibration file ({error})") from None
+    text = _read_text(file_path, "calibration")
     values: dict[str, np.ndarray] = {}
     for number, line in enumerate(text.splitlines(), start=1):
         if not line.strip():
@@ -589,12 +594,7 @@ def read_label_file(path: PathLike) -> list[LabelObject]:
         LabelFormatError: a malformed line (the message gives the path and line number).
     """
     file_path = Path(path)
-    try:
-        text = file_path.read_text()
-    except FileNotFoundError:
-        raise DatasetError(f"{file_path}: label file not found") from None
-    except (OSError, UnicodeDecodeError) as error:
-        raise DatasetError(f"{file_path}: cannot read the label file ({error})") from None
+    text = _read_text(file_path, "label")
     return [
         parse_label_line(line, line_number=number, source=file_path)
         for number, line in enumerate(text.splitlines(), start=1)
