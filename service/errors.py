@@ -20,3 +20,24 @@ class SensorModelError(LaserNetError, ValueError):
 
 class ModelError(LaserNetError):
     """A model file is missing, unreadable, or does not match this runtime; the message says why."""
+
+
+class ServiceError(LaserNetError):
+    """A request the service refuses for a reason other than its content (transports map each subclass
+    to one status code: see :mod:`service.engine`)."""
+
+
+class OverloadedError(ServiceError):
+    """Too many requests are in flight (HTTP 503 / gRPC RESOURCE_EXHAUSTED); retry later."""
+
+
+class NotReadyError(ServiceError):
+    """The model is not loaded yet, or the server is shutting down (HTTP 503 / gRPC UNAVAILABLE)."""
+
+
+class DeadlineExceededError(ServiceError):
+    """The request's deadline passed before its work could start (HTTP 504 / gRPC DEADLINE_EXCEEDED)."""
+
+
+class UnauthenticatedError(ServiceError):
+    """No or an invalid API key (HTTP 401 / gRPC UNAUTHENTICATED). The message never echoes the key."""

@@ -40,3 +40,12 @@ def kitti_bins(kitti_dir: Path) -> list[Path]:
 @pytest.fixture
 def rng() -> np.random.Generator:
     return np.random.default_rng(20190615)
+
+
+@pytest.fixture(scope="session")
+def tiny_model_path(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """A tiny randomly initialised exported LaserNet (fast; a few detections per simulated sweep)."""
+    pytest.importorskip("torch", reason="exporting the tiny test model needs torch (the train extra)")
+    from tests.model_fixtures import export_tiny
+
+    return export_tiny(tmp_path_factory.mktemp("tiny-model") / "tiny.onnx")

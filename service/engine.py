@@ -1,0 +1,430 @@
+"""The transport-neutral core of ``lasernet serve``: one Detector, admission, decoding, auth, metrics.
+
+REST (:mod:`service.rest`) and gRPC (:mod:`service.grpc_server`) are thin adapters over one
+:class:`DetectionEngine`: they turn bytes into calls of :meth:`DetectionEngine.decode`,
+:meth:`DetectionEngine.admit` and :meth:`DetectionEngine.detect`, and the domain errors those raise into
+status codes with the one table below. Nothing here knows about HTTP or gRPC.
+
+Lifecycle (:class:`EngineState`)::
+
+    STARTING --load()--> READY --begin_drain()--> DRAINING --(in-flight work done)--> stopped by the caller
+        \\--load() fails--> FAILED
+
+Admission is a non-blocking counter, not a queue: when ``max_in_flight`` detections are running (or
+waiting for a core) the next request is refused at once with :class:`OverloadedError`, so overload shows
+up as fast 503s / RESOURCE_EXHAUSTED a load balancer can act on, instead of a growing, invisible queue.
+
+Error → status (the transports use exactly this):
+
+=============================  ====  ==================  =====================
+error                          HTTP  gRPC                metrics outcome
+=============================  ====  ==================  =====================
+UnsupportedMediaTypeError      415   INVALID_ARGUMENT    invalid_argument
+BodyTooLargeError              413   INVALID_ARGUMENT    invalid_argument
+InvalidSweepError              400   INVALID_ARGUMENT    invalid_argument
+UnauthenticatedError           401   UNAUTHENTICATED     unauthenticated
+OverloadedError                503   RESOURCE_EXHAUSTED  overloaded
+NotReadyError                  503   UNAVAILABLE         unavailable
+DeadlineExceededError          504   DEADLINE_EXCEEDED   deadline_exceeded
+any other LaserNetError        500   INTERNAL            internal
+=============================  ====  ==================  =====================
+"""
+
+from __future__ import annotations
+
+import enum
+import hmac
+import json
+import logging
+import threading
+import time
+from collections.abc import Callable, Iterator, Sequence
+from contextlib import contextmanager
+from dataclasses import dataclass
+from typing import Any
+
+from service.detection import DetectionResult
+from service.detector import Detector, DetectorSettings, default_model_path
+from service.errors import (
+    DeadlineExceededError,
+    InvalidSweepError,
+    LaserNetError,
+    NotReadyError,
+    OverloadedError,
+    UnauthenticatedError,
+)
+from service.metrics import ServiceMetrics
+from service.settings import ServiceSettings
+from service.sweep import (
+    DEFAULT_FIELDS,
+    Sweep,
+    sweep_from_bytes,
+    sweep_from_json_points,
+    sweep_from_npy_bytes,
+)
+
+__all__ = [
+    "MEDIA_TYPES",
+    "BodyTooLargeError",
+    "DecodedSweep",
+    "DetectionEngine",
+    "EngineState",
+    "UnsupportedMediaTypeError",
+    "outcome_of",
+]
+
+log = logging.getLogger("lasernet.engine")
+
+#: Request body encodings of a sweep.
+MEDIA_TYPES = ("application/octet-stream", "application/x-npy", "application/json")
+
+
+class UnsupportedMediaTypeError(InvalidSweepError):
+    """The body's media type is none of :data:`MEDIA_TYPES` (HTTP 415)."""
+
+
+class BodyTooLargeError(InvalidSweepError):
+    """The body is larger than ``max_body_bytes`` (HTTP 413)."""
+
+
+class EngineState(enum.Enum):
+    STARTING = "starting"
+    READY = "ready"
+    DRAINING = "draining"
+    FAILED = "failed"
+
+
+@dataclass(frozen=True)
+class DecodedSweep:
+    """A request's sweep with what the body said about it (JSON bodies may carry frame id and time)."""
+
+    sweep: Sweep
+    decode_ms: float
+    frame_id: str | None = None
+    timestamp_ns: int | None = None
+
+
+def outcome_of(exc: BaseException) -> str:
+    """The metrics outcome label of an error (module docstring table)."""
+    if isinstance(exc, InvalidSweepError):
+        return "invalid_argument"
+    if isinstance(exc, UnauthenticatedError):
+        return "unauthenticated"
+    if isinstance(exc, OverloadedError):
+        return "overloaded"
+    if isinstance(exc, NotReadyError):
+        return "unavailable"
+    if isinstance(exc, DeadlineExceededError):
+        return "deadline_exceeded"
+    return "internal"
+
+
+class DetectionEngine:
+    """One Detector behind admission control, shared by every transport of a process (thread-safe).
+
+    settings: the service settings (limits, model, keys). detector: an already built Detector (tests and
+    embedders); None builds one from ``settings.model`` in :meth:`load`.
+    """
+
+    def __init__(self, settings: ServiceSettings, *, detector: Detector | None = None) -> None:
+        self.settings = settings
+        self.metrics = ServiceMetrics()
+        self._detector = detector
+        self._state = EngineState.STARTING
+        self._failure: str | None = None
+        self._lock = threading.Condition()
+        self._in_flight = 0
+        self._keys = tuple(key.encode() for key in settings.accepted_keys())
+        self._listeners: list[Callable[[EngineState], None]] = []
+
+    # ------------------------------------------------------------------ lifecycle
+    @property
+    def state(self) -> EngineState:
+        return self._state
+
+    def add_state_listener(self, callback: Callable[[EngineState], None]) -> None:
+        """Call ``callback(new_state)`` on every state change (e.g. to flip gRPC health), and once now."""
+        with self._lock:
+            self._listeners.append(callback)
+            state = self._state
+        callback(state)
+
+    def _set_state(self, state: EngineState) -> None:
+        with self._lock:
+            if self._state is state:
+                return
+            self._state = state
+            self.metrics.ready.set(1 if state is EngineState.READY else 0)
+            listeners = list(self._listeners)
+            self._lock.notify_all()
+        for callback in listeners:
+            callback(state)
+
+    @property
+    def ready(self) -> bool:
+        return self._state is EngineState.READY
+
+    @property
+    def failure(self) -> str | None:
+        """Why :meth:`load` failed (None unless FAILED)."""
+        return self._failure
+
+    def load(self) -> Detector:
+        """Build (or adopt) the Detector, warm it up and turn READY. Blocking: seconds for a big model.
+
+        Raises:
+            ModelError: the model file is missing, corrupt or does not match this runtime (state FAILED).
+        """
+        try:
+            if self._detector is None:
+                path = self.settings.model if self.settings.model is not None else default_model_path()
+                log.info("loading model %s", path)
+                # threads=None: the Detector uses the CPUs this process may use (its cgroup limit included).
+                self._detector = Detector(
+                    path, settings=DetectorSettings(intra_op_threads=self.settings.threads, warmup=True)
+                )
+        except LaserNetError as exc:
+            self._failure = str(exc)
+            self._set_state(EngineState.FAILED)
+            raise
+        m = self._detector.metadata
+        self.metrics.model_info.labels(m.model_name, m.model_version, m.precision).set(1)
+        if self._state is EngineState.STARTING:
+            self._set_state(EngineState.READY)
+        log.info("model %s %s ready (%s)", m.model_name, m.model_version, self._detector.model_path)
+        return self._detector
+
+    def begin_drain(self) -> None:
+        """Stop admitting work (readiness turns false); running detections finish."""
+        if self._state in (EngineState.STARTING, EngineState.READY):
+            self._set_state(EngineState.DRAINING)
+
+    def wait_idle(self, timeout: float | None) -> bool:
+        """Wait until no detection is in flight; False if ``timeout`` seconds passed first."""
+        with self._lock:
+            return self._lock.wait_for(lambda: self._in_flight == 0, timeout=timeout)
+
+    @property
+    def in_flight(self) -> int:
+        return self._in_flight
+
+    @property
+    def detector(self) -> Detector:
+        """The loaded Detector. Raises NotReadyError while STARTING or FAILED."""
+        if self._detector is None or self._state in (EngineState.STARTING, EngineState.FAILED):
+            raise NotReadyError(self._not_ready_reason())
+        return self._detector
+
+    def _not_ready_reason(self) -> str:
+        if self._state is EngineState.DRAINING:
+            return "the server is shutting down; retry on another replica"
+        if self._state is EngineState.FAILED:
+            return f"the model failed to load: {self._failure}"
+        return "the model is still loading; retry shortly"
+
+    # ------------------------------------------------------------------ requests
+    @property
+    def auth_enabled(self) -> bool:
+        return bool(self._keys)
+
+    def authenticate(self, authorization: str | None) -> None:
+        """Check an ``Authorization`` header / metadata value (``Bearer KEY``) when API keys are set.
+
+        Compares in constant time against every key. Raises UnauthenticatedError; its message never
+        contains what the client sent.
+        """
+        if not self._keys:
+            return
+        if not authorization:
+            raise UnauthenticatedError("missing API key: send the header 'Authorization: Bearer <key>'")
+        scheme, _, token = authorization.strip().partition(" ")
+        if scheme.lower() != "bearer" or not token.strip():
+            raise UnauthenticatedError("malformed Authorization: expected 'Bearer <key>'")
+        sent = token.strip().encode()
+        # Check every key (no early exit), so timing does not tell which key prefix matched.
+        matched = False
+        for key in self._keys:
+            matched |= hmac.compare_digest(sent, key)
+        if not matched:
+            raise UnauthenticatedError("invalid API key")
+
+    @contextmanager
+    def admit(self) -> Iterator[None]:
+        """Hold one in-flight slot for the duration of the block.
+
+        Raises (at entry, never blocking): NotReadyError (loading, failed, draining); OverloadedError
+        (``max_in_flight`` reached).
+        """
+        with self._lock:
+            if self._state is not EngineState.READY:
+                raise NotReadyError(self._not_ready_reason())
+            if self._in_flight >= self.settings.max_in_flight:
+                raise OverloadedError(
+                    f"{self._in_flight} detections in flight, the limit (max_in_flight="
+                    f"{self.settings.max_in_flight}); retry later or add replicas"
+                )
+            self._in_flight += 1
+            self.metrics.in_flight.set(self._in_flight)
+        try:
+            yield
+        finally:
+            with self._lock:
+                self._in_flight -= 1
+                self.metrics.in_flight.set(self._in_flight)
+                self._lock.notify_all()
+
+    def decode(
+        self,
+        data: bytes | memoryview,
+        *,
+        media_type: str = "application/octet-stream",
+        fields: Sequence[str] | None = None,
+        intensity_scale: float = 1.0,
+    ) -> DecodedSweep:
+        """Decode a request body into a validated, non-empty sweep.
+
+        media_type: one of :data:`MEDIA_TYPES` (parameters such as ``; charset=utf-8`` are ignored).
+        fields: the row layout of packed float32 bodies (default x,y,z,intensity); not allowed with the
+        self-describing npy and JSON bodies. JSON bodies are ``{"points": [[x, y, z, i(, ring)], ...],
+        "frame_id": str?, "timestamp_ns": int?}``.
+
+        Raises:
+            BodyTooLargeError, UnsupportedMediaTypeError, InvalidSweepError (empty, malformed, too many
+            points, NaN, ... with a message that says what is wrong).
+        """
+        start = time.perf_counter()
+        size = memoryview(data).nbytes
+        if size > self.settings.max_body_bytes:
+            raise BodyTooLargeError(
+                f"the body has {size} bytes, more than max_body_bytes={self.settings.max_body_bytes}"
+            )
+        kind = media_type.split(";", 1)[0].strip().lower() or "application/octet-stream"
+        if kind not in MEDIA_TYPES:
+            raise UnsupportedMediaTypeError(
+                f"unsupported media type {kind!r}; send one of {', '.join(MEDIA_TYPES)}"
+            )
+        if size == 0:
+            raise InvalidSweepError(
+                "empty body: send the sweep's points (float32 x,y,z,intensity rows, an .npy array, or JSON)"
+            )
+        if fields is not None and kind != "application/octet-stream":
+            raise InvalidSweepError(
+                f"'fields' describes packed float32 bodies only; {kind} bodies describe themselves"
+            )
+        limit = self.settings.max_points
+        frame_id = timestamp_ns = None
+        if kind == "application/octet-stream":
+            sweep = sweep_from_bytes(
+                data, DEFAULT_FIELDS if fields is None else fields,
+                intensity_scale=intensity_scale, max_points=limit,
+            )  # fmt: skip
+        elif kind == "application/x-npy":
+            sweep = sweep_from_npy_bytes(data, intensity_scale=intensity_scale, max_points=limit)
+        else:
+            body = _parse_json(data)
+            sweep = sweep_from_json_points(body["points"], intensity_scale=intensity_scale, max_points=limit)
+            frame_id, timestamp_ns = _json_frame(body)
+        if sweep.num_points == 0:
+            raise InvalidSweepError("the sweep has no points")
+        self.metrics.points.observe(sweep.num_points)
+        return DecodedSweep(sweep, 1e3 * (time.perf_counter() - start), frame_id, timestamp_ns)
+
+    def detect(
+        self,
+        sweep: Sweep,
+        *,
+        ring_method: str | None = None,
+        decode_ms: float = 0.0,
+        deadline: float | None = None,
+        queue_ms: float = 0.0,
+    ) -> DetectionResult:
+        """Run the Detector on a decoded sweep (call inside :meth:`admit`).
+
+        ring_method: None = the settings' default. deadline: ``time.monotonic()`` value after which the
+        work is not started (DeadlineExceededError); a detection that has started runs to the end.
+        queue_ms: time the request waited before this call (recorded as the ``queue`` stage).
+
+        Raises:
+            DeadlineExceededError, NotReadyError, InvalidSweepError (the sweep does not fit the sensor,
+            e.g. ring_method='field' without a ring field), ModelError (non-finite network outputs).
+        """
+        detector = self.detector
+        if deadline is not None and time.monotonic() > deadline:
+            raise DeadlineExceededError(
+                f"the request waited {queue_ms:.0f} ms, past its deadline, before it could start"
+            )
+        result = detector.detect(
+            sweep, ring_method=ring_method or self.settings.ring_method, decode_ms=decode_ms
+        )
+        self.metrics.observe_timings(result.timings, queue_ms)
+        return result
+
+    def model_info(self) -> dict[str, Any]:
+        """The model's description in the KServe / Open Inference Protocol v2 model-metadata shape
+        (name, versions, platform, inputs, outputs) plus LaserNet's own fields."""
+        d = self.detector
+        m = d.metadata
+        c, k, h, w = len(m.class_names), m.max_components, m.height, -1
+        return {
+            "name": "lasernet",
+            "versions": [m.model_version],
+            "platform": "onnxruntime_onnx",
+            "inputs": [{"name": "range_image", "datatype": "FP32", "shape": [-1, 5, h, w]}],
+            "outputs": [
+                {"name": "class_probs", "datatype": "FP32", "shape": [-1, c + 1, h, w]},
+                {"name": "corners", "datatype": "FP32", "shape": [-1, c, k, 8, h, w]},
+                {"name": "log_sigma", "datatype": "FP32", "shape": [-1, c, k, h, w]},
+                {"name": "mixture_weights", "datatype": "FP32", "shape": [-1, c, k, h, w]},
+            ],
+            "model_name": m.model_name,
+            "classes": list(m.class_names),
+            "components_per_class": list(m.components_per_class),
+            "image": {"height": m.height, "width": m.width, "fov": m.image.fov},
+            "sensor": m.sensor.name,
+            "precision": m.precision,
+            "training_digest": m.training_digest,
+            "exported_at": m.exported_at,
+            "file": d.model_path.name,
+            "providers": list(d.providers),
+        }
+
+
+def _parse_json(data: bytes | memoryview) -> dict[str, Any]:
+    try:
+        body = json.loads(bytes(data))
+    except UnicodeDecodeError:
+        raise InvalidSweepError("the JSON body is not valid UTF-8") from None
+    except json.JSONDecodeError as exc:
+        raise InvalidSweepError(
+            f"malformed JSON at line {exc.lineno} column {exc.colno}: {exc.msg}"
+        ) from None
+    except RecursionError:
+        raise InvalidSweepError("the JSON body is nested too deeply") from None
+    if not isinstance(body, dict):
+        raise InvalidSweepError(
+            'the JSON body must be an object {"points": [[x, y, z, intensity], ...]}, '
+            f"got {type(body).__name__}"
+        )
+    if "points" not in body:
+        raise InvalidSweepError(
+            'the JSON body has no "points" key: send {"points": [[x, y, z, intensity], ...]}'
+        )
+    unknown = sorted(set(body) - {"points", "frame_id", "timestamp_ns"})
+    if unknown:
+        raise InvalidSweepError(
+            f"unknown keys in the JSON body: {', '.join(map(repr, unknown))}; "
+            "allowed: 'points', 'frame_id', 'timestamp_ns'"
+        )
+    return body
+
+
+def _json_frame(body: dict[str, Any]) -> tuple[str | None, int | None]:
+    frame_id = body.get("frame_id")
+    if frame_id is not None and not isinstance(frame_id, str):
+        raise InvalidSweepError(f"'frame_id' must be a string, got {type(frame_id).__name__}")
+    timestamp = body.get("timestamp_ns")
+    if timestamp is not None and (isinstance(timestamp, bool) or not isinstance(timestamp, int)):
+        raise InvalidSweepError(f"'timestamp_ns' must be an integer (nanoseconds), got {timestamp!r}"[:200])
+    if timestamp is not None and not -(2**63) <= timestamp < 2**63:
+        raise InvalidSweepError("'timestamp_ns' does not fit a signed 64-bit integer")
+    return frame_id, timestamp

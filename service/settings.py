@@ -1,0 +1,156 @@
+"""Settings of ``lasernet serve``: every limit and port is explicit, read from ``LASERNET_*`` variables.
+
+Precedence: command-line flags (``lasernet serve --http-port``) over environment variables
+(``LASERNET_HTTP_PORT``) over the defaults here. Settings are frozen once built; the app factories take
+one :class:`ServiceSettings` object and never read the environment themselves, so tests build their own.
+
+Sizes: a KITTI sweep is ~120,000 points, 1.9 MB as packed float32 x,y,z,intensity; a 360° sweep with a
+ring column ~2.5 MB; the same points as JSON ~6 MB. The defaults leave room for a 300,000-point sweep
+(the Detector's own ``max_points``) in every encoding.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Annotated, Literal
+
+from pydantic import Field, SecretStr, field_validator, model_validator
+from pydantic_settings import BaseSettings, NoDecode, SettingsConfigDict
+
+from service.sweep import DEFAULT_MAX_POINTS
+
+__all__ = ["ENV_PREFIX", "STREAM_POLICIES", "ServiceSettings"]
+
+ENV_PREFIX = "LASERNET_"
+STREAM_POLICIES = ("queue", "drop-oldest")
+_MiB = 1 << 20
+
+
+class ServiceSettings(BaseSettings):
+    """Everything ``lasernet serve`` can be told (environment variable = ``LASERNET_`` + upper-case name)."""
+
+    model_config = SettingsConfigDict(env_prefix=ENV_PREFIX, frozen=True, extra="ignore")
+
+    # --- the model
+    model: Path | None = Field(
+        default=None, description="the .onnx file; default: the packaged shipped model (LASERNET_MODEL)"
+    )
+    threads: int | None = Field(
+        default=None,
+        ge=1,
+        description="onnxruntime intra-op threads; default: the CPUs this process may use (cgroup limit)",
+    )
+    ring_method: Literal["auto", "field", "order", "geometry"] = Field(
+        default="auto", description="how laser ids are found when a request does not say"
+    )
+
+    # --- where to listen
+    host: str = Field(default="127.0.0.1", description="interface for both servers (0.0.0.0 in a container)")
+    http_port: int = Field(default=8000, ge=0, le=65535, description="REST port (0: any free port)")
+    grpc_port: int = Field(default=50051, ge=0, le=65535, description="gRPC port (0: any free port)")
+
+    # --- limits
+    max_points: int = Field(default=DEFAULT_MAX_POINTS, ge=1, description="points per sweep")
+    max_body_bytes: int = Field(
+        default=32 * _MiB, ge=1, description="REST request body, checked before the body is read whole"
+    )
+    grpc_max_message_bytes: int = Field(
+        default=16 * _MiB, ge=1024, description="gRPC message size limit, both directions"
+    )
+    max_in_flight: int = Field(
+        default=4,
+        ge=1,
+        description="detections running or waiting for a core, REST and gRPC together; beyond it a "
+        "request is refused at once (503 / RESOURCE_EXHAUSTED), not queued",
+    )
+    request_timeout_s: float = Field(
+        default=5.0,
+        gt=0,
+        description="a request (or stream frame) that cannot start within this many seconds is answered "
+        "504 / DEADLINE_EXCEEDED; a gRPC client's own shorter deadline wins",
+    )
+    grpc_max_concurrent_rpcs: int = Field(
+        default=32,
+        ge=1,
+        description="open gRPC calls (each stream holds one for its lifetime); beyond it RESOURCE_EXHAUSTED",
+    )
+    stream_policy: Literal["queue", "drop-oldest"] = Field(
+        default="drop-oldest",
+        description="when a stream's client sends faster than the server detects: 'queue' holds up to "
+        "stream_queue_size frames and then slows the sender (gRPC flow control); 'drop-oldest' answers the "
+        "oldest waiting frame DROPPED so results stay current",
+    )
+    stream_queue_size: int = Field(default=2, ge=1, description="frames waiting per stream")
+    shutdown_grace_s: float = Field(
+        default=10.0, ge=0, description="on SIGTERM, how long in-flight requests get to finish"
+    )
+
+    # --- access control (all optional; off by default for loopback development)
+    api_keys: Annotated[tuple[SecretStr, ...], NoDecode] = Field(
+        default=(),
+        description="accepted API keys, comma-separated (REST: 'Authorization: Bearer KEY'; gRPC: "
+        "metadata 'authorization: Bearer KEY'); empty: no authentication",
+    )
+    api_keys_file: Path | None = Field(
+        default=None, description="a file with one API key per line (e.g. a mounted Kubernetes secret)"
+    )
+    tls_cert_file: Path | None = Field(default=None, description="PEM certificate chain: TLS on both servers")
+    tls_key_file: Path | None = Field(default=None, description="PEM private key of tls_cert_file")
+    grpc_client_ca_file: Path | None = Field(
+        default=None, description="PEM CA bundle: gRPC requires client certificates signed by it (mutual TLS)"
+    )
+
+    log_level: Literal["debug", "info", "warning", "error"] = "info"
+
+    @field_validator("api_keys", mode="before")
+    @classmethod
+    def _split_keys(cls, value: object) -> object:
+        if isinstance(value, str):
+            return tuple(part.strip() for part in value.split(",") if part.strip())
+        return value
+
+    @model_validator(mode="after")
+    def _check_files(self) -> ServiceSettings:
+        if (self.tls_cert_file is None) != (self.tls_key_file is None):
+            raise ValueError("tls_cert_file and tls_key_file go together: set both or neither")
+        if self.grpc_client_ca_file is not None and self.tls_cert_file is None:
+            raise ValueError("grpc_client_ca_file (mutual TLS) needs tls_cert_file and tls_key_file")
+        for name in ("api_keys_file", "tls_cert_file", "tls_key_file", "grpc_client_ca_file"):
+            path = getattr(self, name)
+            if path is not None and not path.is_file():
+                raise ValueError(f"{name} names {path}, which is not a file")
+        return self
+
+    def accepted_keys(self) -> tuple[str, ...]:
+        """The API keys: ``api_keys`` plus the lines of ``api_keys_file`` (blank lines and ``#`` comments
+        skipped). Empty means authentication is off."""
+        keys = [key.get_secret_value() for key in self.api_keys]
+        if self.api_keys_file is not None:
+            for line in self.api_keys_file.read_text().splitlines():
+                line = line.strip()
+                if line and not line.startswith("#"):
+                    keys.append(line)
+        return tuple(keys)
+
+
+def load_settings(**overrides: object) -> ServiceSettings:
+    """Build settings from the environment with ``overrides`` (command-line flags) on top.
+
+    ``None`` overrides are dropped (a flag not given). Raises :class:`~service.errors.LaserNetError` with
+    one line per bad setting; unlike pydantic's own message it never echoes input values, which may be
+    secrets (API keys).
+    """
+    from pydantic import ValidationError
+
+    from service.errors import LaserNetError
+
+    given = {name: value for name, value in overrides.items() if value is not None}
+    try:
+        return ServiceSettings(**given)
+    except ValidationError as exc:
+        problems = []
+        for error in exc.errors(include_url=False, include_input=False):
+            where = ".".join(str(part) for part in error["loc"]) or "settings"
+            variable = f" ({ENV_PREFIX}{where.upper()})" if error["loc"] else ""
+            problems.append(f"{where}{variable}: {error['msg']}")
+        raise LaserNetError("invalid settings: " + "; ".join(problems)) from None
