@@ -391,7 +391,8 @@ class DetectionEngine:
 
 def _parse_json(data: bytes | memoryview) -> dict[str, Any]:
     try:
-        body = json.loads(bytes(data))
+        # Decoded as UTF-8 explicitly: json.loads(bytes) would guess UTF-16/32 from the first bytes.
+        body = json.loads(bytes(data).decode("utf-8"))
     except UnicodeDecodeError:
         raise InvalidSweepError("the JSON body is not valid UTF-8") from None
     except json.JSONDecodeError as exc:

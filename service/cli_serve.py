@@ -1,0 +1,56 @@
+"""``lasernet serve``: the REST and gRPC servers over one model (see :mod:`service.server`)."""
+
+from __future__ import annotations
+
+import argparse
+
+__all__ = ["add_serve_command"]
+
+
+def add_serve_command(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser(
+        "serve",
+        help="serve detections over REST (FastAPI/uvicorn) and gRPC in one process",
+        description=(
+            "Serve the model over REST and gRPC. Every setting can also come from an environment variable "
+            "LASERNET_<NAME> (e.g. LASERNET_MAX_IN_FLIGHT, LASERNET_API_KEYS_FILE, LASERNET_TLS_CERT_FILE; "
+            "see service/settings.py and the README); flags win over the environment. SIGTERM drains: "
+            "readiness turns false, in-flight work finishes, then the process exits 0."
+        ),
+    )
+    p.add_argument("--model", metavar="MODEL.onnx", default=None, help="the model (default: the shipped one)")
+    p.add_argument("--host", default=None, help="interface for both servers (default 127.0.0.1)")
+    p.add_argument(
+        "--http-port", type=int, default=None, metavar="PORT", help="REST port (default 8000; 0: any)"
+    )
+    p.add_argument(
+        "--grpc-port", type=int, default=None, metavar="PORT", help="gRPC port (default 50051; 0: any)"
+    )
+    p.add_argument(
+        "--threads", type=int, default=None, metavar="N", help="onnxruntime threads (default: the CPU limit)"
+    )
+    p.add_argument(
+        "--max-in-flight", type=int, default=None, metavar="N", help="concurrent detections (default 4)"
+    )
+    p.add_argument(
+        "--stream-policy", choices=("queue", "drop-oldest"), default=None, help="when a stream falls behind"
+    )
+    p.add_argument("--log-level", choices=("debug", "info", "warning", "error"), default=None)
+    p.set_defaults(handler=_cmd_serve)
+
+
+def _cmd_serve(args: argparse.Namespace) -> int:
+    from service.server import run
+    from service.settings import load_settings
+
+    settings = load_settings(
+        model=args.model,
+        host=args.host,
+        http_port=args.http_port,
+        grpc_port=args.grpc_port,
+        threads=args.threads,
+        max_in_flight=args.max_in_flight,
+        stream_policy=args.stream_policy,
+        log_level=args.log_level,
+    )
+    return run(settings)

@@ -1,0 +1,183 @@
+"""``lasernet serve``: REST (FastAPI on uvicorn) and gRPC in one process over one DetectionEngine.
+
+Start-up: both servers bind first (so liveness answers and the ports are known), then the model loads
+and warms up in a background thread; readiness (REST ``/v2/health/ready``, gRPC health) turns true only
+then. A model that cannot load (missing, corrupt, mismatched) ends the process with its one-line reason
+and exit status 2.
+
+Shutdown on SIGTERM or SIGINT (Kubernetes sends SIGTERM, then SIGKILL after the grace period):
+
+1. readiness turns false and new detections are refused (503 / UNAVAILABLE), so a load balancer moves
+   traffic elsewhere;
+2. detections in flight get up to ``shutdown_grace_s`` to finish (REST and gRPC alike);
+3. the gRPC server stops (open streams end), uvicorn closes its connections, the process exits 0.
+
+A second SIGINT skips the wait.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import logging
+import signal
+import sys
+import threading
+import time
+from collections.abc import Callable, Generator
+from types import FrameType
+
+import uvicorn
+
+from service.engine import DetectionEngine
+from service.errors import LaserNetError
+from service.settings import ServiceSettings
+
+__all__ = ["ServiceProcess", "configure_logging", "run"]
+
+log = logging.getLogger("lasernet.server")
+
+
+def configure_logging(level: str) -> None:
+    """One format for the service's and uvicorn's loggers, on stderr."""
+    logging.basicConfig(
+        level=level.upper(),
+        format="%(asctime)s %(levelname)s %(name)s: %(message)s",
+        stream=sys.stderr,
+        force=True,
+    )
+
+
+class _Uvicorn(uvicorn.Server):
+    """uvicorn, with process signals handled by :class:`ServiceProcess` (drain first, then stop).
+
+    uvicorn's own handler starts closing connections at once and re-raises the signal after shutdown
+    (the process would then die by SIGTERM instead of exiting 0).
+    """
+
+    def __init__(self, config: uvicorn.Config, on_signal: Callable[[int], None]) -> None:
+        super().__init__(config)
+        self._on_signal = on_signal
+
+    @contextlib.contextmanager
+    def capture_signals(self) -> Generator[None, None, None]:
+        if threading.current_thread() is not threading.main_thread():
+            yield
+            return
+        previous = {sig: signal.signal(sig, self._handle) for sig in (signal.SIGINT, signal.SIGTERM)}
+        try:
+            yield
+        finally:
+            for sig, handler in previous.items():
+                signal.signal(sig, handler)
+
+    def _handle(self, sig: int, frame: FrameType | None) -> None:
+        self._on_signal(sig)
+
+
+class ServiceProcess:
+    """Both servers over one engine; :meth:`run` blocks until shutdown and returns the exit status.
+
+    Tests and embedders can call :meth:`shutdown` from another thread instead of sending a signal.
+    """
+
+    def __init__(self, settings: ServiceSettings, *, engine: DetectionEngine | None = None) -> None:
+        from service.grpc_server import create_grpc_server
+        from service.rest import create_app
+
+        self.settings = settings
+        self.engine = DetectionEngine(settings) if engine is None else engine
+        self.grpc = create_grpc_server(self.engine, settings)
+        ssl = {}
+        if settings.tls_cert_file is not None:
+            ssl = {"ssl_certfile": str(settings.tls_cert_file), "ssl_keyfile": str(settings.tls_key_file)}
+        config = uvicorn.Config(
+            create_app(settings, engine=self.engine),
+            host=settings.host,
+            port=settings.http_port,
+            log_config=None,  # configure_logging's format for every logger
+            access_log=settings.log_level == "debug",
+            timeout_graceful_shutdown=max(1, round(settings.shutdown_grace_s)),
+            **ssl,
+        )
+        self.http = _Uvicorn(config, self._on_signal)
+        self._exit_status = 0
+        self._stopping = threading.Event()
+        self._signals = 0
+        self.http_port: int | None = None
+
+    def _on_signal(self, sig: int) -> None:
+        self._signals += 1
+        if self._signals > 1 and sig == signal.SIGINT:
+            log.warning("second interrupt: stopping without waiting for in-flight work")
+            self.http.force_exit = True
+            self.grpc.stop(0)
+            self.http.should_exit = True
+            return
+        log.info("received %s: draining", signal.Signals(sig).name)
+        self.shutdown()
+
+    def shutdown(self, exit_status: int | None = None) -> None:
+        """Drain and stop both servers (returns at once; the work happens in a thread)."""
+        if exit_status is not None:
+            self._exit_status = exit_status
+        if self._stopping.is_set():
+            return
+        self._stopping.set()
+        threading.Thread(target=self._drain, name="lasernet-drain", daemon=True).start()
+
+    def _drain(self) -> None:
+        grace = self.settings.shutdown_grace_s
+        start = time.monotonic()
+        self.engine.begin_drain()
+        if not self.engine.wait_idle(grace):
+            log.warning(
+                "%d detections still running after %.1f s; stopping anyway", self.engine.in_flight, grace
+            )
+        remaining = max(0.0, grace - (time.monotonic() - start))
+        self.grpc.stop(remaining).wait()
+        self.http.should_exit = True
+        log.info("stopped after %.2f s", time.monotonic() - start)
+
+    def _load(self) -> None:
+        try:
+            self.engine.load()
+        except LaserNetError as exc:
+            log.error("cannot serve: %s", exc)
+            self.shutdown(exit_status=2)
+            return
+        m = self.engine.detector.metadata
+        log.info("ready: model %s %s (%s)", m.model_name, m.model_version, m.precision)
+
+    def _announce(self) -> None:
+        """Log the bound ports once uvicorn listens (port 0 picks free ones), then load the model."""
+        while not self.http.started and not self._stopping.is_set():
+            time.sleep(0.01)
+        if self.http.started:
+            self.http_port = self.http.servers[0].sockets[0].getsockname()[1]
+            scheme = "https" if self.settings.tls_cert_file is not None else "http"
+            log.info(
+                "listening: REST %s://%s:%d  gRPC %s:%d",
+                scheme, self.settings.host, self.http_port, self.settings.host, self.grpc.port,
+            )  # fmt: skip
+        if not self._stopping.is_set():
+            self._load()
+
+    def run(self) -> int:
+        """Serve until shutdown; 0 after a graceful stop, 2 when the model could not load."""
+        self.grpc.start()
+        threading.Thread(target=self._announce, name="lasernet-load", daemon=True).start()
+        try:
+            asyncio.run(self.http.serve())
+        finally:
+            self.grpc.stop(0)
+        if not self.http.started and self._exit_status == 0:
+            log.error("the REST server could not start on %s:%d", self.settings.host, self.settings.http_port)
+            return 2
+        return self._exit_status
+
+
+def run(settings: ServiceSettings) -> int:
+    """``lasernet serve``: configure logging, serve, return the exit status."""
+    configure_logging(settings.log_level)
+    return ServiceProcess(settings).run()

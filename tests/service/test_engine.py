@@ -1,0 +1,303 @@
+"""The transport-neutral service core: settings, admission, auth, decoding, deadlines, metrics, lifecycle."""
+
+from __future__ import annotations
+
+import io
+import json
+import threading
+import time
+
+import numpy as np
+import pytest
+
+from service.engine import (
+    BodyTooLargeError,
+    DetectionEngine,
+    EngineState,
+    UnsupportedMediaTypeError,
+    outcome_of,
+)
+from service.errors import (
+    DeadlineExceededError,
+    InvalidSweepError,
+    LaserNetError,
+    ModelError,
+    NotReadyError,
+    OverloadedError,
+    UnauthenticatedError,
+)
+from service.settings import ServiceSettings, load_settings
+from service.sweep import sweep_from_array
+
+
+def _points(rng: np.random.Generator, n: int = 500) -> np.ndarray:
+    xyz = rng.uniform([2, -20, -2], [40, 20, 1], (n, 3))
+    return np.column_stack([xyz, rng.uniform(0, 1, n)]).astype(np.float32)
+
+
+@pytest.fixture(scope="module")
+def engine(tiny_model_path) -> DetectionEngine:
+    engine = DetectionEngine(ServiceSettings(model=tiny_model_path, max_in_flight=2, max_body_bytes=4 << 20))
+    engine.load()
+    return engine
+
+
+# ---------------------------------------------------------------- settings
+
+
+def test_settings_come_from_prefixed_environment_and_flags_win(monkeypatch):
+    monkeypatch.setenv("LASERNET_HTTP_PORT", "9123")
+    monkeypatch.setenv("LASERNET_MAX_IN_FLIGHT", "7")
+    monkeypatch.setenv("LASERNET_STREAM_POLICY", "queue")
+    settings = load_settings(http_port=9200, grpc_port=None)
+    assert settings.http_port == 9200  # the flag
+    assert settings.max_in_flight == 7 and settings.stream_policy == "queue"  # the environment
+    assert settings.grpc_port == 50051  # the default (a None flag is "not given")
+
+
+def test_api_keys_from_a_comma_list_and_a_file(tmp_path, monkeypatch):
+    keys = tmp_path / "keys"
+    keys.write_text("# rotated 2026-12\nfile-key-1\n\n  file-key-2  \n")
+    monkeypatch.setenv("LASERNET_API_KEYS", "env-a, env-b")
+    settings = load_settings(api_keys_file=keys)
+    assert settings.accepted_keys() == ("env-a", "env-b", "file-key-1", "file-key-2")
+    assert "env-a" not in repr(settings) and "env-a" not in str(settings)
+
+
+def test_bad_settings_name_the_variable_and_never_echo_secrets(monkeypatch):
+    monkeypatch.setenv("LASERNET_API_KEYS", "super-secret-key")
+    with pytest.raises(LaserNetError) as info:
+        load_settings(http_port=70000, max_in_flight=0)
+    message = str(info.value)
+    assert "http_port (LASERNET_HTTP_PORT)" in message and "max_in_flight (LASERNET_MAX_IN_FLIGHT)" in message
+    assert "super-secret-key" not in message
+
+
+def test_tls_files_must_exist_and_come_in_pairs(tmp_path):
+    cert = tmp_path / "cert.pem"
+    cert.write_text("x")
+    with pytest.raises(LaserNetError, match="go together"):
+        load_settings(tls_cert_file=cert)
+    with pytest.raises(LaserNetError, match="not a file"):
+        load_settings(tls_cert_file=cert, tls_key_file=tmp_path / "missing.pem")
+    with pytest.raises(LaserNetError, match="mutual TLS"):
+        load_settings(grpc_client_ca_file=cert)
+
+
+# ---------------------------------------------------------------- lifecycle
+
+
+def test_missing_model_fails_load_with_the_reason_and_stays_not_ready(tmp_path):
+    engine = DetectionEngine(ServiceSettings(model=tmp_path / "nope.onnx"))
+    states: list[EngineState] = []
+    engine.add_state_listener(states.append)
+    with pytest.raises(ModelError, match="does not exist"):
+        engine.load()
+    assert engine.state is EngineState.FAILED and not engine.ready
+    assert states == [EngineState.STARTING, EngineState.FAILED]
+    with pytest.raises(NotReadyError, match=r"failed to load.*does not exist"):
+        with engine.admit():
+            pass
+
+
+def test_not_ready_before_load_then_ready_then_draining(tiny_model_path):
+    engine = DetectionEngine(ServiceSettings(model=tiny_model_path))
+    states: list[EngineState] = []
+    engine.add_state_listener(states.append)
+    with pytest.raises(NotReadyError, match="still loading"):
+        with engine.admit():
+            pass
+    engine.load()
+    assert engine.ready and b"lasernet_ready 1.0" in engine.metrics.exposition()
+    engine.begin_drain()
+    assert not engine.ready and b"lasernet_ready 0.0" in engine.metrics.exposition()
+    with pytest.raises(NotReadyError, match="shutting down"):
+        with engine.admit():
+            pass
+    assert states == [EngineState.STARTING, EngineState.READY, EngineState.DRAINING]
+
+
+def test_admission_refuses_at_once_beyond_max_in_flight_and_frees_slots(engine):
+    with engine.admit(), engine.admit():
+        assert engine.in_flight == 2
+        start = time.perf_counter()
+        with pytest.raises(OverloadedError, match="max_in_flight=2"):
+            with engine.admit():
+                pass
+        assert time.perf_counter() - start < 0.05  # refused, not queued
+    assert engine.in_flight == 0
+    with pytest.raises(RuntimeError):
+        with engine.admit():
+            raise RuntimeError("a failing request still gives its slot back")
+    assert engine.in_flight == 0
+
+
+def test_wait_idle_waits_for_in_flight_work(engine):
+    release = threading.Event()
+
+    def hold():
+        with engine.admit():
+            release.wait(5)
+
+    worker = threading.Thread(target=hold)
+    worker.start()
+    while engine.in_flight == 0:
+        time.sleep(0.001)
+    assert not engine.wait_idle(0.05)
+    release.set()
+    assert engine.wait_idle(5)
+    worker.join()
+
+
+# ---------------------------------------------------------------- auth
+
+
+def test_authentication(tiny_model_path):
+    engine = DetectionEngine(ServiceSettings(model=tiny_model_path, api_keys="k-one,k-two"))
+    assert engine.auth_enabled
+    engine.authenticate("Bearer k-two")
+    engine.authenticate("bearer   k-one ")
+    for header, match in [
+        (None, "missing API key"),
+        ("", "missing API key"),
+        ("Basic k-one", "malformed"),
+        ("Bearer", "malformed"),
+        ("Bearer k-three", "invalid API key"),
+        ("Bearer k-one-and-more", "invalid API key"),
+    ]:
+        with pytest.raises(UnauthenticatedError, match=match) as info:
+            engine.authenticate(header)
+        assert "k-three" not in str(info.value) and "k-one" not in str(info.value)
+    DetectionEngine(ServiceSettings(model=tiny_model_path)).authenticate(None)  # keys off: anyone
+
+
+# ---------------------------------------------------------------- decoding
+
+
+def test_the_three_encodings_decode_to_the_same_sweep(engine, rng):
+    points = _points(rng)
+    buffer = io.BytesIO()
+    np.save(buffer, points)
+    body = json.dumps({"points": points.tolist(), "frame_id": "f7", "timestamp_ns": 123}).encode()
+    decoded = [
+        engine.decode(points.tobytes()),
+        engine.decode(buffer.getvalue(), media_type="application/x-npy"),
+        engine.decode(body, media_type="application/json; charset=utf-8"),
+    ]
+    for d in decoded:
+        np.testing.assert_array_equal(d.sweep.points, points)
+        assert d.decode_ms >= 0
+    assert (decoded[2].frame_id, decoded[2].timestamp_ns) == ("f7", 123)
+    with_ring = np.column_stack([points, np.arange(len(points)) % 64]).astype(np.float32)
+    sweep = engine.decode(with_ring.tobytes(), fields=("x", "y", "z", "intensity", "ring")).sweep
+    np.testing.assert_array_equal(sweep.ring, np.arange(len(points)) % 64)
+
+
+@pytest.mark.parametrize(
+    ("body", "media_type", "error", "match"),
+    [
+        (b"", "application/octet-stream", InvalidSweepError, "empty body"),
+        (b"\0" * 20, "application/octet-stream", InvalidSweepError, "not a multiple of 16"),
+        (b"\0" * 16, "text/plain", UnsupportedMediaTypeError, "unsupported media type 'text/plain'"),
+        (b"\0" * (5 << 20), "application/octet-stream", BodyTooLargeError, "max_body_bytes"),
+        (b"{not json", "application/json", InvalidSweepError, "malformed JSON at line 1"),
+        (b"\xff\xfe", "application/json", InvalidSweepError, "not valid UTF-8"),
+        (b"[1, 2]", "application/json", InvalidSweepError, "must be an object"),
+        (b'{"pts": []}', "application/json", InvalidSweepError, 'no "points" key'),
+        (
+            b'{"points": [[1,2,3,0.5]], "extra": 1}',
+            "application/json",
+            InvalidSweepError,
+            "unknown keys.*'extra'",
+        ),
+        (b'{"points": [[1,2,3,0.5]], "frame_id": 5}', "application/json", InvalidSweepError, "frame_id"),
+        (b'{"points": [[1,2,3,0.5]], "timestamp_ns": 1.5}', "application/json", InvalidSweepError, "integer"),
+        (
+            b'{"points": [[1,2,3,0.5]], "timestamp_ns": 1e30}',
+            "application/json",
+            InvalidSweepError,
+            "integer",
+        ),
+        (b'{"points": []}', "application/json", InvalidSweepError, "no points"),
+        (
+            b'{"points": [[1,2,"x",0.5]]}',
+            "application/json",
+            InvalidSweepError,
+            "every value must be a number",
+        ),
+        (b"[" * 100_000 + b"]" * 100_000, "application/json", InvalidSweepError, "nested too deeply"),
+        (b"\x93NUMPY garbage", "application/x-npy", InvalidSweepError, "npy|NPY"),
+    ],
+)
+def test_bad_bodies_raise_invalid_sweep_errors_that_say_what_is_wrong(engine, body, media_type, error, match):
+    with pytest.raises(error, match=match):
+        engine.decode(body, media_type=media_type)
+
+
+def test_nan_and_too_many_points_and_fields_on_self_describing_bodies(tiny_model_path, rng):
+    engine = DetectionEngine(ServiceSettings(model=tiny_model_path, max_points=100))
+    points = _points(rng, 50)
+    points[7, 2] = np.nan
+    with pytest.raises(InvalidSweepError, match=r"non-finite.*row 7"):
+        engine.decode(points.tobytes())
+    with pytest.raises(InvalidSweepError, match="max_points=100"):
+        engine.decode(_points(rng, 101).tobytes())
+    with pytest.raises(InvalidSweepError, match=r"'speed'"):
+        engine.decode(points.tobytes(), fields=("x", "y", "z", "speed"))
+    with pytest.raises(InvalidSweepError, match="describe themselves"):
+        engine.decode(b'{"points": []}', media_type="application/json", fields=("x", "y", "z", "intensity"))
+
+
+# ---------------------------------------------------------------- detect
+
+
+def test_detect_equals_the_detector_and_records_metrics(engine, kitti_bins):
+    data = kitti_bins[0].read_bytes()
+    decoded = engine.decode(data)
+    with engine.admit():
+        result = engine.detect(decoded.sweep, decode_ms=decoded.decode_ms, queue_ms=1.5)
+    direct = engine.detector.detect(decoded.sweep)
+    assert [d.to_dict() for d in result.detections] == [d.to_dict() for d in direct.detections]
+    assert result.timings.decode == decoded.decode_ms
+    text = engine.metrics.exposition().decode()
+    assert 'lasernet_stage_duration_seconds_count{stage="network"}' in text
+    assert 'lasernet_stage_duration_seconds_count{stage="queue"}' in text
+    assert "lasernet_points_per_sweep_count" in text
+
+
+def test_a_request_past_its_deadline_is_not_started(engine, rng):
+    sweep = sweep_from_array(_points(rng))
+    with engine.admit(), pytest.raises(DeadlineExceededError, match="past its deadline"):
+        engine.detect(sweep, deadline=time.monotonic() - 0.001, queue_ms=12)
+
+
+def test_bad_ring_method_is_the_clients_error(engine, rng):
+    sweep = sweep_from_array(_points(rng))
+    with engine.admit(), pytest.raises(InvalidSweepError, match="ring"):
+        engine.detect(sweep, ring_method="field")  # the sweep has no ring field
+
+
+def test_model_info_has_the_open_inference_protocol_shape(engine):
+    info = engine.model_info()
+    m = engine.detector.metadata
+    assert info["name"] == "lasernet" and info["versions"] == [m.model_version]
+    assert info["platform"] == "onnxruntime_onnx"
+    assert info["inputs"] == [{"name": "range_image", "datatype": "FP32", "shape": [-1, 5, m.height, -1]}]
+    assert [o["name"] for o in info["outputs"]] == ["class_probs", "corners", "log_sigma", "mixture_weights"]
+    assert info["classes"] == list(m.class_names)
+
+
+def test_outcomes_and_metric_labels(engine):
+    assert outcome_of(BodyTooLargeError("x")) == "invalid_argument"
+    assert outcome_of(OverloadedError("x")) == "overloaded"
+    assert outcome_of(NotReadyError("x")) == "unavailable"
+    assert outcome_of(DeadlineExceededError("x")) == "deadline_exceeded"
+    assert outcome_of(UnauthenticatedError("x")) == "unauthenticated"
+    assert outcome_of(ModelError("x")) == "internal"
+    engine.metrics.observe_request("rest", "detect", "overloaded", None)
+    engine.metrics.observe_request("rest", "detect", "ok", 0.12)
+    text = engine.metrics.exposition().decode()
+    assert 'lasernet_requests_total{method="detect",outcome="overloaded",transport="rest"} 1.0' in text
+    assert 'lasernet_request_duration_seconds_bucket{le="0.15",method="detect",transport="rest"} 1.0' in text
+    with pytest.raises(ValueError, match="outcome"):
+        engine.metrics.observe_request("rest", "detect", "weird", None)
