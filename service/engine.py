@@ -28,6 +28,9 @@ NotReadyError                  503   UNAVAILABLE         unavailable
 DeadlineExceededError          504   DEADLINE_EXCEEDED   deadline_exceeded
 any other LaserNetError        500   INTERNAL            internal
 =============================  ====  ==================  =====================
+
+REST adds 408 (``deadline_exceeded``) for a body that has not fully arrived by the deadline, so a slow
+upload cannot hold an in-flight slot (:class:`service.rest.RequestBodyTimeoutError`).
 """
 
 from __future__ import annotations
@@ -51,6 +54,7 @@ from service.errors import (
     LaserNetError,
     NotReadyError,
     OverloadedError,
+    SensorModelError,
     UnauthenticatedError,
 )
 from service.metrics import ServiceMetrics
@@ -187,6 +191,10 @@ class DetectionEngine:
             self._failure = str(exc)
             self._set_state(EngineState.FAILED)
             raise
+        except Exception as exc:  # anything else must not leave readiness "still loading" forever
+            self._failure = f"unexpected {type(exc).__name__}: {exc}"
+            self._set_state(EngineState.FAILED)
+            raise
         m = self._detector.metadata
         self.metrics.model_info.labels(m.model_name, m.model_version, m.precision).set(1)
         if self._state is EngineState.STARTING:
@@ -212,14 +220,17 @@ class DetectionEngine:
     def detector(self) -> Detector:
         """The loaded Detector. Raises NotReadyError while STARTING or FAILED."""
         if self._detector is None or self._state in (EngineState.STARTING, EngineState.FAILED):
-            raise NotReadyError(self._not_ready_reason())
+            raise NotReadyError(self.not_ready_reason())
         return self._detector
 
-    def _not_ready_reason(self) -> str:
+    def not_ready_reason(self) -> str:
+        """Why the engine does not admit work now (for 503 / UNAVAILABLE messages and readiness)."""
         if self._state is EngineState.DRAINING:
             return "the server is shutting down; retry on another replica"
         if self._state is EngineState.FAILED:
             return f"the model failed to load: {self._failure}"
+        if self._state is EngineState.READY:
+            return ""
         return "the model is still loading; retry shortly"
 
     # ------------------------------------------------------------------ requests
@@ -257,7 +268,7 @@ class DetectionEngine:
         """
         with self._lock:
             if self._state is not EngineState.READY:
-                raise NotReadyError(self._not_ready_reason())
+                raise NotReadyError(self.not_ready_reason())
             if self._in_flight >= self.settings.max_in_flight:
                 raise OverloadedError(
                     f"{self._in_flight} detections in flight, the limit (max_in_flight="
@@ -353,9 +364,13 @@ class DetectionEngine:
             raise DeadlineExceededError(
                 f"the request waited {queue_ms:.0f} ms, past its deadline, before it could start"
             )
-        result = detector.detect(
-            sweep, ring_method=ring_method or self.settings.ring_method, decode_ms=decode_ms
-        )
+        try:
+            result = detector.detect(
+                sweep, ring_method=ring_method or self.settings.ring_method, decode_ms=decode_ms
+            )
+        except SensorModelError as exc:
+            # The sweep does not fit the model's sensor (e.g. ring ids beyond its lasers): client input.
+            raise InvalidSweepError(f"the sweep does not fit the model's sensor: {exc}") from None
         self.metrics.observe_timings(result.timings, queue_ms)
         return result
 

@@ -1,0 +1,316 @@
+"""Service latency and throughput: REST and gRPC against a real ``lasernet serve`` on loopback.
+
+Starts ``lasernet serve`` (a separate process, so client and server do not share a GIL; on a 2-core
+machine they do share the cores) with ``--model`` (default: the shipped model) and measures, on one real
+KITTI sweep (front 90°):
+
+1. unary latency, p50 / p99 of ``--requests`` sequential requests: REST with the binary body, REST with
+   the JSON body (encoded once, outside the timing), gRPC ``Detect``; with the service overhead per
+   sweep = client round trip − the Detector's own total (``timings.total_ms``, decode included), the
+   time spent in HTTP/gRPC, (de)serialisation and the event loop;
+2. one ``StreamDetect`` stream at 10 Hz for ``--stream-seconds``: p50 / p99 latency (send → response),
+   frames dropped by the server's drop-oldest policy, errors;
+3. throughput: ``--streams`` concurrent streams sending as fast as the server answers them (each
+   stream keeps ``--window`` frames outstanding), for ``--throughput-seconds`` each: answered OK
+   sweeps/s in total.
+
+Usage: ``python benchmarks/bench_service.py [--model M.onnx] [--sweep F.bin] [--requests 50]
+[--stream-seconds 60] [--streams 1,2,4] [--throughput-seconds 15] [--quick]``
+"""
+
+from __future__ import annotations
+
+import argparse
+import datetime
+import json
+import os
+import platform
+import queue
+import re
+import statistics
+import subprocess
+import sys
+import threading
+import time
+from collections.abc import Iterator
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from _harness import cpu_name
+
+ROOT = Path(__file__).resolve().parents[1]
+DEFAULT_SWEEP = ROOT.parent / "shared" / "data" / "kitti" / "training" / "velodyne" / "000000.bin"
+_LISTENING = re.compile(r"listening: REST https?://[\d.]+:(\d+)\s+gRPC [\d.]+:(\d+)")
+
+
+def percentile(values: list[float], q: float) -> float:
+    """The q-th percentile (0-100) by linear interpolation between order statistics."""
+    ordered = sorted(values)
+    if not ordered:
+        return float("nan")
+    position = (len(ordered) - 1) * q / 100.0
+    low = int(position)
+    high = min(low + 1, len(ordered) - 1)
+    return ordered[low] + (ordered[high] - ordered[low]) * (position - low)
+
+
+class Server:
+    """``lasernet serve`` in a subprocess on free ports; ``with Server(...) as s: s.http, s.grpc``."""
+
+    def __init__(self, model: Path | None, env: dict[str, str]) -> None:
+        args = [sys.executable, "-m", "service.cli", "serve", "--http-port", "0", "--grpc-port", "0"]
+        if model is not None:
+            args += ["--model", str(model)]
+        self.process = subprocess.Popen(
+            args, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env={**os.environ, **env}
+        )
+        self.log: list[str] = []
+        ports: queue.Queue[tuple[int, int] | None] = queue.Queue()
+        threading.Thread(target=self._read, args=(ports,), daemon=True).start()
+        found = ports.get(timeout=60)
+        if found is None:
+            raise SystemExit("lasernet serve exited:\n" + "".join(self.log))
+        self.http_port, self.grpc_port = found
+        self.http = f"http://127.0.0.1:{self.http_port}"
+        self.grpc = f"127.0.0.1:{self.grpc_port}"
+
+    def _read(self, ports: queue.Queue) -> None:
+        announced = False
+        for line in self.process.stdout:  # type: ignore[union-attr]
+            self.log.append(line)
+            match = _LISTENING.search(line)
+            if match and not announced:
+                announced = True
+                ports.put((int(match.group(1)), int(match.group(2))))
+        if not announced:
+            ports.put(None)
+
+    def wait_ready(self, timeout: float = 120.0) -> None:
+        import httpx
+
+        deadline = time.monotonic() + timeout
+        while time.monotonic() < deadline:
+            try:
+                if httpx.get(f"{self.http}/v2/health/ready", timeout=2).status_code == 200:
+                    return
+            except httpx.TransportError:
+                pass
+            time.sleep(0.1)
+        raise SystemExit("the server never became ready:\n" + "".join(self.log))
+
+    def __enter__(self) -> Server:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.process.terminate()
+        try:
+            self.process.wait(timeout=30)
+        except subprocess.TimeoutExpired:
+            self.process.kill()
+
+
+def _unary(server: Server, data: bytes, requests: int) -> list[dict[str, object]]:
+    import grpc
+    import httpx
+    import numpy as np
+
+    from service.protos import detector_pb2, detector_pb2_grpc
+
+    points = np.frombuffer(data, dtype="<f4").reshape(-1, 4)
+    json_body = json.dumps({"points": points.tolist()}).encode()
+    rows = []
+    with httpx.Client(base_url=server.http, timeout=60) as client:
+        for name, body, media in (
+            ("REST, binary body", data, "application/octet-stream"),
+            ("REST, JSON body", json_body, "application/json"),
+        ):
+            rtt, server_total = [], []
+            for i in range(requests + 1):
+                t = time.perf_counter()
+                response = client.post("/v1/detect", content=body, headers={"content-type": media})
+                elapsed = 1e3 * (time.perf_counter() - t)
+                response.raise_for_status()
+                if i:  # the first request warms connections and caches
+                    rtt.append(elapsed)
+                    server_total.append(response.json()["timings"]["total_ms"])
+            rows.append(_row(name, len(body), rtt, server_total))
+    limit = 64 << 20
+    options = [("grpc.max_send_message_length", limit), ("grpc.max_receive_message_length", limit)]
+    with grpc.insecure_channel(server.grpc, options=options) as channel:
+        stub = detector_pb2_grpc.DetectorStub(channel)
+        request = detector_pb2.DetectRequest(frame_id="bench", points=data)
+        rtt, server_total = [], []
+        for i in range(requests + 1):
+            t = time.perf_counter()
+            answer = stub.Detect(request, timeout=60)
+            elapsed = 1e3 * (time.perf_counter() - t)
+            if i:
+                rtt.append(elapsed)
+                server_total.append(answer.timings.total_ms)
+        rows.append(_row("gRPC Detect", request.ByteSize(), rtt, server_total))
+    return rows
+
+
+def _row(name: str, size: int, rtt: list[float], server_total: list[float]) -> dict[str, object]:
+    overhead = [a - b for a, b in zip(rtt, server_total, strict=True)]
+    return {
+        "name": name,
+        "bytes": size,
+        "p50": statistics.median(rtt),
+        "p99": percentile(rtt, 99),
+        "detector": statistics.median(server_total),
+        "overhead": statistics.median(overhead),
+    }
+
+
+def _stream(
+    server: Server, data: bytes, rate_hz: float | None, seconds: float, window: int
+) -> dict[str, float]:
+    """One StreamDetect stream, paced at ``rate_hz`` or unpaced with ``window`` frames outstanding."""
+    import grpc
+
+    from service.protos import detector_pb2, detector_pb2_grpc
+
+    sent: dict[str, float] = {}
+    outstanding = threading.Semaphore(window)
+    stop = time.monotonic() + seconds
+
+    def requests() -> Iterator[detector_pb2.DetectRequest]:
+        start = time.monotonic()
+        i = 0
+        while time.monotonic() < stop:
+            if rate_hz is not None:
+                wait = start + i / rate_hz - time.monotonic()  # a schedule, not sleeps that drift
+                if wait > 0:
+                    time.sleep(wait)
+            else:
+                outstanding.acquire()
+            frame = str(i)
+            sent[frame] = time.perf_counter()
+            yield detector_pb2.DetectRequest(frame_id=frame, timestamp_ns=time.time_ns(), points=data)
+            i += 1
+
+    limit = 64 << 20
+    options = [("grpc.max_send_message_length", limit), ("grpc.max_receive_message_length", limit)]
+    latency: list[float] = []
+    counts = {"ok": 0, "dropped": 0, "errors": 0, "out_of_order": 0}
+    last = -1
+    t0 = time.perf_counter()
+    with grpc.insecure_channel(server.grpc, options=options) as channel:
+        for answer in detector_pb2_grpc.DetectorStub(channel).StreamDetect(requests()):
+            arrived = time.perf_counter()
+            if rate_hz is None:
+                outstanding.release()
+            index = int(answer.frame_id)
+            counts["out_of_order"] += index != last + 1
+            last = index
+            if answer.status == detector_pb2.FRAME_STATUS_OK:
+                counts["ok"] += 1
+                latency.append(1e3 * (arrived - sent[answer.frame_id]))
+            elif answer.status == detector_pb2.FRAME_STATUS_DROPPED:
+                counts["dropped"] += 1
+            else:
+                counts["errors"] += 1
+    elapsed = time.perf_counter() - t0
+    return {
+        "sent": float(len(sent)),
+        "ok": float(counts["ok"]),
+        "dropped": float(counts["dropped"]),
+        "errors": float(counts["errors"]),
+        "out_of_order": float(counts["out_of_order"]),
+        "p50": statistics.median(latency) if latency else float("nan"),
+        "p99": percentile(latency, 99),
+        "ok_per_s": counts["ok"] / elapsed,
+    }
+
+
+def _throughput(server: Server, data: bytes, streams: int, seconds: float, window: int) -> dict[str, float]:
+    results: list[dict[str, float]] = []
+    threads = [
+        threading.Thread(target=lambda: results.append(_stream(server, data, None, seconds, window)))
+        for _ in range(streams)
+    ]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    total = {key: sum(r[key] for r in results) for key in ("sent", "ok", "dropped", "errors", "ok_per_s")}
+    total["p50"] = statistics.median(r["p50"] for r in results)
+    total["p99"] = max(r["p99"] for r in results)
+    return total
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--model", type=Path, default=None, help="the .onnx to serve (default: the shipped)")
+    parser.add_argument("--sweep", type=Path, default=DEFAULT_SWEEP, help="a KITTI .bin sweep")
+    parser.add_argument("--requests", type=int, default=50, help="unary requests per row")
+    parser.add_argument("--stream-seconds", type=float, default=60.0, help="length of the 10 Hz stream")
+    parser.add_argument("--streams", default="1,2,4", help="concurrent streams for the throughput rows")
+    parser.add_argument("--throughput-seconds", type=float, default=15.0)
+    parser.add_argument("--window", type=int, default=2, help="frames outstanding per throughput stream")
+    parser.add_argument("--quick", action="store_true", help="a smoke run: 5 requests, 5 s stream, 1 stream")
+    args = parser.parse_args(argv)
+    if args.quick:
+        args.requests, args.stream_seconds, args.streams, args.throughput_seconds = 5, 5.0, "1", 5.0
+    if not args.sweep.is_file():
+        parser.error(f"{args.sweep} is not a file (pass --sweep)")
+    data = args.sweep.read_bytes()
+    streams = [int(s) for s in args.streams.split(",") if s.strip()]
+
+    import onnxruntime
+
+    from service.cpu import available_cpus
+
+    with Server(args.model, {"LASERNET_LOG_LEVEL": "warning"}) as server:
+        server.wait_ready()
+        unary = _unary(server, data, args.requests)
+        stream = _stream(server, data, 10.0, args.stream_seconds, window=1)
+        throughput = [
+            (n, _throughput(server, data, n, args.throughput_seconds, args.window)) for n in streams
+        ]
+
+    now = datetime.datetime.now(datetime.UTC).strftime("%Y-%m-%d %H:%M UTC")
+    print(f"### service latency and throughput — {platform.node()}, {now}\n")
+    print(
+        f"{cpu_name()} ({platform.machine()}), {available_cpus()} CPUs, "
+        f"onnxruntime {onnxruntime.__version__}; "
+        f"server `lasernet serve` (model {args.model or 'shipped'}) and client on the same machine\n"
+    )
+    print(f"sweep {args.sweep.name}: {len(data) // 16} points\n")
+    print(
+        "| request | body bytes | p50 ms | p99 ms | Detector total ms (median) "
+        "| service overhead ms (median) |"
+    )
+    print("|---|---:|---:|---:|---:|---:|")
+    for r in unary:
+        print(
+            f"| {r['name']} | {r['bytes']:,} | {r['p50']:.1f} | {r['p99']:.1f} | {r['detector']:.1f} | "
+            f"{r['overhead']:.1f} |"
+        )
+    print(f"\n{args.requests} sequential requests per row (after one warm-up).\n")
+    print(f"One 10 Hz StreamDetect stream for {args.stream_seconds:.0f} s:\n")
+    print("| frames sent | answered OK | dropped | errors | out of order | p50 ms | p99 ms |")
+    print("|---:|---:|---:|---:|---:|---:|---:|")
+    s = stream
+    print(
+        f"| {s['sent']:.0f} | {s['ok']:.0f} | {s['dropped']:.0f} | {s['errors']:.0f} | "
+        f"{s['out_of_order']:.0f} | {s['p50']:.1f} | {s['p99']:.1f} |"
+    )
+    print(
+        f"\nThroughput: concurrent streams, each with {args.window} frames outstanding, "
+        f"{args.throughput_seconds:.0f} s each:\n"
+    )
+    print("| streams | sweeps/s answered OK | dropped | errors | p50 ms | p99 ms |")
+    print("|---:|---:|---:|---:|---:|---:|")
+    for n, t in throughput:
+        print(
+            f"| {n} | {t['ok_per_s']:.2f} | {t['dropped']:.0f} | {t['errors']:.0f} | {t['p50']:.1f} | "
+            f"{t['p99']:.1f} |"
+        )
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

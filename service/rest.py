@@ -1,0 +1,711 @@
+"""The REST transport of ``lasernet serve``: a FastAPI app over one :class:`~service.engine.DetectionEngine`.
+
+Routes (details in :func:`create_app` and the OpenAPI document at ``/docs``, ``/openapi.json``):
+
+- ``POST /v1/detect``: one sweep in, its detections (JSON) or a top-view PNG out.
+- ``GET /v2``, ``/v2/health/live``, ``/v2/health/ready``, ``/v2/models/lasernet``,
+  ``/v2/models/lasernet/ready``: the KServe / Open Inference Protocol v2 server, health and model
+  metadata shapes, so Kubernetes probes and v2 tooling work unchanged.
+- ``GET /metrics``: Prometheus text format.
+
+Every error answers ``{"error": {"code": <HTTP status>, "type": <outcome>, "message": <what is wrong>}}``
+with ``type`` the metrics outcome of the engine's error table (``invalid_argument``, ``unauthenticated``,
+``overloaded``, ``unavailable``, ``deadline_exceeded``, ``internal``; plus ``not_found`` and
+``method_not_allowed`` for routing). A client's input never answers 500.
+
+The order of checks on ``/v1/detect`` is chosen so that refusing costs as little as possible: the API
+key, then the query and the media type (no body needed), then admission (overload is a 503 before a
+byte of the body is read), then the declared ``Content-Length``, then the body itself is read as a
+stream and abandoned as soon as it passes ``max_body_bytes`` (chunked uploads declare no length). A
+response sent before the body was read whole closes the connection, so the server never drains an
+unbounded upload it has already refused.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import threading
+import time
+from collections.abc import AsyncIterator, Callable, Coroutine
+from contextlib import aclosing, asynccontextmanager
+from typing import Annotated, Any, Literal
+
+import anyio
+import anyio.to_thread
+from fastapi import Depends, FastAPI, Query, Request, Security
+from fastapi.exceptions import RequestValidationError
+from fastapi.responses import JSONResponse, Response
+from fastapi.routing import APIRoute, APIRouter
+from fastapi.security import HTTPBearer
+from pydantic import BaseModel, ConfigDict, Field
+from starlette.exceptions import HTTPException as StarletteHTTPException
+from starlette.requests import ClientDisconnect
+
+from service import __version__
+from service.engine import (
+    MEDIA_TYPES,
+    BodyTooLargeError,
+    DetectionEngine,
+    EngineState,
+    UnsupportedMediaTypeError,
+    outcome_of,
+)
+from service.errors import (
+    DeadlineExceededError,
+    InvalidSweepError,
+    LaserNetError,
+    NotReadyError,
+    OverloadedError,
+    UnauthenticatedError,
+)
+from service.metrics import CONTENT_TYPE_LATEST
+from service.settings import ServiceSettings, load_settings
+from service.sweep import parse_fields
+
+__all__ = [
+    "MODEL_NAME",
+    "DetectResponseOut",
+    "DetectionOut",
+    "ErrorOut",
+    "PointsBody",
+    "RequestBodyTimeoutError",
+    "create_app",
+    "get_engine",
+]
+
+log = logging.getLogger("lasernet.rest")
+
+#: The model name of the v2 routes (``/v2/models/lasernet``); one model per server.
+MODEL_NAME = "lasernet"
+#: Seconds a client is told to wait after a 503 (overloaded, loading or draining).
+RETRY_AFTER_S = 1
+_DETECT_QUERY = frozenset({"fields", "frame_id", "timestamp_ns", "intensity_scale", "ring_method", "format"})
+
+
+class RequestBodyTimeoutError(DeadlineExceededError):
+    """The request body did not arrive within ``request_timeout_s`` (HTTP 408: the client's upload was
+    too slow, as opposed to 504 when the server could not start the work in time)."""
+
+
+# An ordered table (first match wins: the engine's subclasses come before their bases); the engine's
+# docstring lists the same statuses, 408 is REST's refinement of the deadline for slow uploads.
+_HTTP_STATUS: tuple[tuple[type[LaserNetError], int], ...] = (
+    (UnsupportedMediaTypeError, 415),
+    (BodyTooLargeError, 413),
+    (InvalidSweepError, 400),
+    (UnauthenticatedError, 401),
+    (OverloadedError, 503),
+    (NotReadyError, 503),
+    (RequestBodyTimeoutError, 408),
+    (DeadlineExceededError, 504),
+)
+
+
+def _http_status(exc: LaserNetError) -> int:
+    for kind, status in _HTTP_STATUS:
+        if isinstance(exc, kind):
+            return status
+    return 500
+
+
+# ---------------------------------------------------------------------------------------------- models
+class PointsBody(BaseModel):
+    """The ``application/json`` body of ``POST /v1/detect`` (documentation only: the engine parses it)."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    points: list[Annotated[list[float], Field(min_length=4, max_length=5)]] = Field(
+        description="the sweep, one row per point: [x, y, z, intensity] or [x, y, z, intensity, ring]; "
+        "x, y, z in metres in the LiDAR frame (x forward, y left, z up), intensity in [0, 1] "
+        "(or 0-255 with ?intensity_scale=255), ring the laser id (0-255)"
+    )
+    frame_id: str | None = Field(default=None, description="echoed in the answer (the query wins)")
+    timestamp_ns: int | None = Field(
+        default=None, description="the sweep's time, nanoseconds; echoed in the answer (the query wins)"
+    )
+
+
+class DetectionOut(BaseModel):
+    """One detected object (LiDAR frame: x forward, y left, z up; metres, radians)."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    label: str = Field(description="class name, e.g. 'vehicle', 'pedestrian', 'bike'")
+    score: float = Field(description="ranking key α/(2σ), 1/m: higher is more likely")
+    probability: float = Field(description="mean class probability of the member points, [0, 1]")
+    center: tuple[float, float] = Field(description="box centre (x, y), metres")
+    z: float = Field(description="vertical centre of the box, metres")
+    size: tuple[float, float, float] = Field(description="(length, width, height), metres")
+    heading: float = Field(description="yaw, radians counter-clockwise from +x, in (−π, π]")
+    corners: list[tuple[float, float]] = Field(description="the four bird's-eye-view corners (x, y), metres")
+    sigma: float = Field(description="standard deviation of a corner's position, metres")
+    variance: float = Field(description="sigma², square metres")
+    component: int = Field(description="the mixture component the box came from")
+    num_points: int = Field(description="LiDAR points (range-image pixels) in the object's cluster")
+
+
+class ModelOut(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+
+    name: str = Field(description="the model's name (from the .onnx metadata)")
+    version: str = Field(description="the model's version")
+
+
+class TimingsOut(BaseModel):
+    """Where the server's time went for this sweep, milliseconds (wall clock)."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    decode_ms: float = Field(description="parsing the body into a sweep")
+    range_image_ms: float = Field(description="projecting the sweep into the range image")
+    network_ms: float = Field(description="the ONNX network run")
+    postprocess_ms: float = Field(description="mean shift, box fusion and NMS")
+    total_ms: float = Field(description="decode through postprocess")
+    queue_ms: float = Field(
+        description="from the request's arrival to the start of decoding: the body upload and any wait "
+        "for a worker thread"
+    )
+
+
+class DetectResponseOut(BaseModel):
+    """The JSON answer of ``POST /v1/detect``."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    frame_id: str | None = Field(description="the request's frame id, echoed (null when none was given)")
+    timestamp_ns: int | None = Field(description="the request's timestamp, nanoseconds, echoed")
+    model: ModelOut
+    detections: list[DetectionOut] = Field(description="sorted by score, best first")
+    timings: TimingsOut
+    num_points: int = Field(description="points in the decoded sweep")
+    ring_method: str = Field(description="how laser ids were found: 'field', 'order' or 'geometry'")
+
+
+class ErrorBody(BaseModel):
+    code: int = Field(description="the HTTP status")
+    type: str = Field(
+        description="the error's family: invalid_argument, unauthenticated, overloaded, unavailable, "
+        "deadline_exceeded, internal, not_found, method_not_allowed"
+    )
+    message: str = Field(description="what is wrong and, where possible, how to fix it")
+
+
+class ErrorOut(BaseModel):
+    error: ErrorBody
+
+
+class ServerMetadataOut(BaseModel):
+    name: str
+    version: str
+    extensions: list[str]
+
+
+class LiveOut(BaseModel):
+    live: bool
+
+
+class ReadyOut(BaseModel):
+    ready: bool
+    state: str = Field(description="starting, ready, draining or failed")
+    reason: str | None = Field(default=None, description="why the server is not ready")
+
+
+class ModelReadyOut(ReadyOut):
+    name: str
+
+
+# ------------------------------------------------------------------------------------------- errors
+def _body_unread(request: Request) -> bool:
+    """A request with a body the handler did not read to its end."""
+    if getattr(request.state, "body_complete", False):
+        return False
+    length = request.headers.get("content-length")
+    return "transfer-encoding" in request.headers or (length is not None and length.strip() != "0")
+
+
+def _error_response(
+    request: Request, status: int, kind: str, message: str, headers: dict[str, str] | None = None
+) -> JSONResponse:
+    headers = dict(headers or {})
+    if _body_unread(request):
+        # Otherwise uvicorn would read (and discard) the rest of an upload it has already refused.
+        headers["Connection"] = "close"
+    return JSONResponse(
+        {"error": {"code": status, "type": kind, "message": message}}, status_code=status, headers=headers
+    )
+
+
+async def _lasernet_error(request: Request, exc: Exception) -> Response:
+    assert isinstance(exc, LaserNetError)
+    status = _http_status(exc)
+    headers = {}
+    if status == 401:
+        headers["WWW-Authenticate"] = 'Bearer realm="lasernet"'
+    elif status == 503:
+        headers["Retry-After"] = str(RETRY_AFTER_S)
+    if status == 500:
+        # The server's own fault (e.g. non-finite network outputs): the message is ours, not a secret.
+        log.error("%s %s failed: %s", request.method, request.url.path, exc)
+    return _error_response(request, status, outcome_of(exc), str(exc), headers)
+
+
+def _describe_validation(exc: RequestValidationError) -> str:
+    problems = []
+    for error in exc.errors():
+        loc = [str(part) for part in error.get("loc", ())]
+        where = f"{loc[0]} parameter {'.'.join(loc[1:])!r}" if len(loc) > 1 else ".".join(loc) or "request"
+        problems.append(f"{where}: {error.get('msg', 'invalid')}")
+    return "invalid request: " + "; ".join(problems)
+
+
+async def _validation_error(request: Request, exc: Exception) -> Response:
+    assert isinstance(exc, RequestValidationError)
+    return _error_response(request, 422, "invalid_argument", _describe_validation(exc))
+
+
+async def _http_error(request: Request, exc: Exception) -> Response:
+    assert isinstance(exc, StarletteHTTPException)
+    kind = {404: "not_found", 405: "method_not_allowed"}.get(exc.status_code, "invalid_argument")
+    if exc.status_code >= 500:
+        kind = "internal"
+    message = exc.detail if isinstance(exc.detail, str) else json.dumps(exc.detail)
+    if exc.status_code == 404 and message == "Not Found":
+        message = f"no route {request.method} {request.url.path}; see /docs for the API"
+    return _error_response(request, exc.status_code, kind, message, dict(exc.headers or {}))
+
+
+_EXPECTED = (LaserNetError, RequestValidationError, StarletteHTTPException)
+
+
+class _Route(APIRoute):
+    """Turns an unexpected exception into a logged traceback and a generic 500 (never the details:
+    they may quote the request), so the exception handlers see only the errors they know."""
+
+    def get_route_handler(self) -> Callable[[Request], Coroutine[Any, Any, Response]]:
+        handler = super().get_route_handler()
+
+        async def route_handler(request: Request) -> Response:
+            try:
+                return await handler(request)
+            except _EXPECTED:
+                raise
+            except Exception:
+                log.exception("unexpected error in %s %s", request.method, request.url.path)
+                return _error_response(request, 500, "internal", "internal server error (logged)")
+
+        return route_handler
+
+
+class _CountedRoute(_Route):
+    """Counts every answer of the route in the engine's metrics, whichever layer produced it (auth and
+    query validation happen before the endpoint runs), and stamps the request's arrival time."""
+
+    def get_route_handler(self) -> Callable[[Request], Coroutine[Any, Any, Response]]:
+        handler = super().get_route_handler()
+        method = self.name
+
+        async def counted_handler(request: Request) -> Response:
+            arrival = time.monotonic()
+            request.state.arrival = arrival
+            outcome = "internal"
+            try:
+                response = await handler(request)
+                outcome = "ok" if response.status_code < 400 else _outcome_of_status(response.status_code)
+                return response
+            except LaserNetError as exc:
+                outcome = outcome_of(exc)
+                raise
+            except RequestValidationError:
+                outcome = "invalid_argument"
+                raise
+            except StarletteHTTPException as exc:
+                outcome = _outcome_of_status(exc.status_code)
+                raise
+            finally:
+                engine = getattr(request.state, "engine", None) or request.app.state.engine
+                engine.metrics.observe_request("rest", method, outcome, time.monotonic() - arrival)
+
+        return counted_handler
+
+
+def _outcome_of_status(status: int) -> str:
+    if status == 401:
+        return "unauthenticated"
+    if status < 500:
+        return "invalid_argument"
+    return "internal"
+
+
+# ------------------------------------------------------------------------------------- dependencies
+def get_engine(request: Request) -> DetectionEngine:
+    """The app's engine (override with ``app.dependency_overrides[get_engine]``)."""
+    return request.app.state.engine
+
+
+def _request_engine(
+    request: Request, engine: Annotated[DetectionEngine, Depends(get_engine)]
+) -> DetectionEngine:
+    # Kept on the request so that the metrics and error paths use the same (possibly overridden) engine.
+    request.state.engine = engine
+    return engine
+
+
+# Documents the scheme in OpenAPI (/docs' "Authorize"); the check itself is the engine's, on the raw header.
+_bearer = HTTPBearer(
+    auto_error=False,
+    description="API key as 'Authorization: Bearer KEY'; required only when the server has API keys",
+)
+
+
+def _authorized_engine(
+    request: Request,
+    engine: Annotated[DetectionEngine, Depends(_request_engine)],
+    _credentials: Annotated[object, Security(_bearer)] = None,
+) -> DetectionEngine:
+    try:
+        engine.authenticate(request.headers.get("authorization"))
+    except UnauthenticatedError as exc:
+        client = f"{request.client.host}:{request.client.port}" if request.client else "unknown"
+        # The engine's message never contains what the client sent, so it is safe to log.
+        log.warning("refused %s %s from %s: %s", request.method, request.url.path, client, exc)
+        raise
+    return engine
+
+
+Engine = Annotated[DetectionEngine, Depends(_request_engine)]
+AuthorizedEngine = Annotated[DetectionEngine, Depends(_authorized_engine)]
+
+
+# ------------------------------------------------------------------------------------------ /v1/detect
+_BINARY = {"type": "string", "format": "binary"}
+_DETECT_OPENAPI: dict[str, Any] = {
+    "requestBody": {
+        "required": True,
+        "description": "One LiDAR sweep, in one of three encodings (the Content-Type says which): "
+        "application/octet-stream: packed float32 little-endian rows, the columns named by ?fields "
+        "(default x,y,z,intensity; a KITTI .bin file as is); application/x-npy: an .npy file of shape "
+        "[N, 4] or [N, 5] (ring last) or a structured array with fields x, y, z, intensity(, ring); "
+        'application/json: {"points": [[x, y, z, intensity], ...]}. Coordinates in metres in the '
+        "LiDAR frame (x forward, y left, z up).",
+        "content": {
+            "application/octet-stream": {"schema": _BINARY},
+            "application/x-npy": {"schema": _BINARY},
+            "application/json": {"schema": PointsBody.model_json_schema()},
+        },
+    }
+}
+_ERRORS: dict[int | str, dict[str, Any]] = {
+    400: {"model": ErrorOut, "description": "a malformed sweep: the message says what is wrong"},
+    401: {"model": ErrorOut, "description": "missing or invalid API key (when the server has keys)"},
+    408: {"model": ErrorOut, "description": "the body did not arrive within request_timeout_s"},
+    413: {"model": ErrorOut, "description": "the body is larger than max_body_bytes"},
+    415: {"model": ErrorOut, "description": "the Content-Type is none of the three encodings"},
+    422: {"model": ErrorOut, "description": "a bad query parameter"},
+    503: {"model": ErrorOut, "description": "overloaded, loading or shutting down (see Retry-After)"},
+    504: {"model": ErrorOut, "description": "the work could not start within request_timeout_s"},
+}
+
+detect_router = APIRouter(route_class=_CountedRoute)
+
+
+@detect_router.post(
+    "/v1/detect",
+    name="detect",
+    summary="Detect the objects of one LiDAR sweep",
+    response_model=DetectResponseOut,
+    responses={
+        200: {"content": {"image/png": {}}, "description": "the detections (or ?format=png)"},
+        **_ERRORS,
+    },
+    openapi_extra=_DETECT_OPENAPI,
+)
+async def detect(
+    request: Request,
+    engine: AuthorizedEngine,
+    fields: Annotated[
+        str | None,
+        Query(
+            max_length=200,
+            description="the column order of an application/octet-stream body, comma-separated: x, y, z, "
+            "intensity and optionally ring (default x,y,z,intensity); not allowed with npy or JSON",
+            examples=["x,y,z,intensity,ring"],
+        ),
+    ] = None,
+    frame_id: Annotated[
+        str | None, Query(max_length=256, description="echoed in the answer (overrides the JSON body's)")
+    ] = None,
+    timestamp_ns: Annotated[
+        int | None,
+        Query(ge=-(2**63), lt=2**63, description="the sweep's time, nanoseconds; echoed in the answer"),
+    ] = None,
+    intensity_scale: Annotated[
+        float, Query(gt=0, description="divides the intensities: 1 for [0, 1] sensors, 255 for 0-255 ones")
+    ] = 1.0,
+    ring_method: Annotated[
+        Literal["auto", "field", "order", "geometry"] | None,
+        Query(
+            description="how laser ids are found: the ring field, the order of the points, or their "
+            "elevation; auto picks the first that works (default: the server's setting)"
+        ),
+    ] = None,
+    output: Annotated[
+        Literal["json", "png"],
+        Query(alias="format", description="json: the detections; png: a top-view picture of them"),
+    ] = "json",
+) -> Response:
+    """Detects the objects in one sweep. The body is read in full before detection starts; the detection
+    runs on a worker thread so the server keeps answering health checks and other requests."""
+    unknown = sorted(set(request.query_params) - _DETECT_QUERY)
+    if unknown:
+        raise RequestValidationError(
+            [
+                {
+                    "loc": ("query", name),
+                    "msg": f"unknown parameter; known: {', '.join(sorted(_DETECT_QUERY))}",
+                }
+                for name in unknown
+            ]
+        )
+    layout = parse_fields(fields) if fields is not None else None
+    media_type = _media_type(request)
+    arrival: float = request.state.arrival
+    settings = engine.settings
+    deadline = arrival + settings.request_timeout_s
+    with engine.admit():
+        body = await _read_body(request, settings.max_body_bytes, deadline, settings.request_timeout_s)
+        limiter: anyio.CapacityLimiter = request.app.state.limiter
+
+        def work() -> tuple[bytes, str]:
+            started = time.monotonic()
+            decoded = engine.decode(
+                body, media_type=media_type, fields=layout, intensity_scale=intensity_scale
+            )
+            queue_ms = 1e3 * (started - arrival)
+            result = engine.detect(
+                decoded.sweep, ring_method=ring_method, decode_ms=decoded.decode_ms,
+                deadline=deadline, queue_ms=queue_ms,
+            )  # fmt: skip
+            if output == "png":
+                return _topview(engine, decoded.sweep.points, result.detections), "image/png"
+            metadata = engine.detector.metadata
+            document = {
+                "frame_id": frame_id if frame_id is not None else decoded.frame_id,
+                "timestamp_ns": timestamp_ns if timestamp_ns is not None else decoded.timestamp_ns,
+                "model": {"name": metadata.model_name, "version": metadata.model_version},
+                "detections": [d.to_dict() for d in result.detections],
+                "timings": {**result.timings.to_dict(), "queue_ms": queue_ms},
+                "num_points": result.num_points,
+                "ring_method": result.ring_method,
+            }
+            return json.dumps(document, allow_nan=False, separators=(",", ":")).encode(), "application/json"
+
+        # CPU-bound (numpy, onnxruntime): off the event loop, on threads of this app's own limiter so
+        # that detections never wait behind other blocking work sharing anyio's default pool.
+        content, content_type = await anyio.to_thread.run_sync(work, limiter=limiter)
+    return Response(content, media_type=content_type)
+
+
+def _media_type(request: Request) -> str:
+    # Checked before the body is read (the engine checks again), so a wrong type costs no upload.
+    content_type = request.headers.get("content-type", "")
+    kind = content_type.split(";", 1)[0].strip().lower() or "application/octet-stream"
+    if kind not in MEDIA_TYPES:
+        raise UnsupportedMediaTypeError(
+            f"unsupported media type {kind!r}; send one of {', '.join(MEDIA_TYPES)} "
+            "(curl: -H 'Content-Type: application/octet-stream' --data-binary @sweep.bin)"
+        )
+    return content_type
+
+
+async def _read_body(request: Request, limit: int, deadline: float, timeout_s: float) -> bytearray:
+    """The whole body, refused (413) before reading when its declared length is over ``limit`` and as
+    soon as the bytes read pass it; refused (408) when it has not arrived by ``deadline``."""
+    declared = request.headers.get("content-length")
+    if declared is not None:
+        try:
+            length = int(declared)
+        except ValueError:
+            raise InvalidSweepError("the Content-Length header is not a number") from None
+        if length > limit:
+            raise BodyTooLargeError(
+                f"the body is {length} bytes (Content-Length), more than max_body_bytes={limit}"
+            )
+    body = bytearray()
+    try:
+        with anyio.fail_after(max(0.0, deadline - time.monotonic())):
+            async with aclosing(request.stream()) as stream:
+                async for chunk in stream:
+                    if len(body) + len(chunk) > limit:
+                        raise BodyTooLargeError(
+                            f"the body is more than max_body_bytes={limit} bytes (stopped reading at "
+                            f"{len(body) + len(chunk)})"
+                        )
+                    body += chunk
+    except TimeoutError:
+        raise RequestBodyTimeoutError(
+            f"the body did not arrive within request_timeout_s={timeout_s} s ({len(body)} bytes received)"
+        ) from None
+    except ClientDisconnect:
+        raise InvalidSweepError("the client disconnected before the body was complete") from None
+    request.state.body_complete = True
+    return body
+
+
+def _topview(engine: DetectionEngine, points: Any, detections: Any) -> bytes:
+    from service.topview import render_topview
+
+    if engine.detector.metadata.image.fov == "front":
+        x_range, y_range = (0.0, 70.0), (-40.0, 40.0)
+    else:
+        x_range, y_range = (-70.0, 70.0), (-70.0, 70.0)
+    return render_topview(points, detections, x_range=x_range, y_range=y_range)
+
+
+# ------------------------------------------------------------------------------- v2 health, metadata
+v2_router = APIRouter(route_class=_Route, tags=["Open Inference Protocol v2"])
+_MODEL_ROUTE_ERRORS: dict[int | str, dict[str, Any]] = {
+    401: _ERRORS[401],
+    404: {"model": ErrorOut, "description": "no model of that name"},
+    503: {"model": ErrorOut, "description": "the model is not loaded (yet)"},
+}
+
+
+@v2_router.get("/v2", response_model=ServerMetadataOut, summary="Server metadata")
+async def server_metadata() -> dict[str, Any]:
+    return {"name": "lasernet", "version": __version__, "extensions": []}
+
+
+@v2_router.get("/v2/health/live", response_model=LiveOut, summary="Liveness (the process serves)")
+async def live() -> dict[str, Any]:
+    return {"live": True}
+
+
+@v2_router.get(
+    "/v2/health/ready",
+    response_model=ReadyOut,
+    summary="Readiness: 200 once the model is loaded and warmed up; 503 while loading, failed or draining",
+    responses={503: {"model": ReadyOut}},
+)
+async def ready(engine: Engine) -> Response:
+    if engine.ready:
+        return JSONResponse({"ready": True, "state": engine.state.value, "reason": None})
+    reason = engine.not_ready_reason()
+    return JSONResponse(
+        {"ready": False, "state": engine.state.value, "reason": reason},
+        status_code=503,
+        headers={"Retry-After": str(RETRY_AFTER_S)},
+    )
+
+
+def _check_model_name(name: str) -> None:
+    if name != MODEL_NAME:
+        raise StarletteHTTPException(404, f"no model {name!r}; this server serves {MODEL_NAME!r}")
+
+
+@v2_router.get(
+    "/v2/models/{name}",
+    summary="Model metadata (v2 shape plus LaserNet's fields)",
+    responses=_MODEL_ROUTE_ERRORS,
+)
+async def model_metadata(name: str, engine: AuthorizedEngine) -> dict[str, Any]:
+    _check_model_name(name)
+    return engine.model_info()
+
+
+@v2_router.get(
+    "/v2/models/{name}/ready",
+    response_model=ModelReadyOut,
+    summary="Model readiness: 200 once loaded",
+    responses={**_MODEL_ROUTE_ERRORS, 503: {"model": ModelReadyOut}},
+)
+async def model_ready(name: str, engine: AuthorizedEngine) -> Response:
+    _check_model_name(name)
+    # The model stays loaded while the server drains: that is the server's readiness, not the model's.
+    if engine.state in (EngineState.READY, EngineState.DRAINING):
+        return JSONResponse({"name": MODEL_NAME, "ready": True, "state": engine.state.value, "reason": None})
+    return JSONResponse(
+        {
+            "name": MODEL_NAME,
+            "ready": False,
+            "state": engine.state.value,
+            "reason": engine.not_ready_reason(),
+        },
+        status_code=503,
+        headers={"Retry-After": str(RETRY_AFTER_S)},
+    )
+
+
+@v2_router.get(
+    "/metrics",
+    summary="Prometheus metrics",
+    tags=["metrics"],
+    response_class=Response,
+    responses={200: {"content": {CONTENT_TYPE_LATEST.split(";")[0]: {}}}, 401: _ERRORS[401]},
+)
+async def metrics(engine: AuthorizedEngine) -> Response:
+    return Response(engine.metrics.exposition(), media_type=CONTENT_TYPE_LATEST)
+
+
+# ------------------------------------------------------------------------------------------- the app
+def _load_in_background(engine: DetectionEngine) -> None:
+    try:
+        engine.load()
+    except LaserNetError as exc:
+        log.error("the model failed to load; the server stays not ready: %s", exc)
+    except Exception:
+        log.exception("the model failed to load; the server stays not ready")
+
+
+def create_app(settings: ServiceSettings | None = None, *, engine: DetectionEngine | None = None) -> FastAPI:
+    """The REST app.
+
+    settings: the service settings; None: the engine's when one is given, else read from the
+    environment (``LASERNET_*``, so ``uvicorn --factory service.rest:create_app`` works).
+    engine: a shared engine whose loading the caller owns (``lasernet serve`` gives REST and gRPC one);
+    None: the app builds one and loads its model on a background thread at start-up, so
+    ``/v2/health/live`` answers at once and ``/v2/health/ready`` turns 200 once the model is warm (a
+    load failure is logged and readiness stays 503 with the reason). An app-built engine starts
+    draining at shutdown.
+
+    Raises:
+        ValueError: both given and ``settings`` is not the engine's.
+        LaserNetError: the environment's settings are invalid (``settings`` None, no engine).
+    """
+    if engine is not None:
+        if settings is not None and settings != engine.settings:
+            raise ValueError("give the settings or an engine built with them, not different ones")
+        settings = engine.settings
+    elif settings is None:
+        settings = load_settings()
+    owns_engine = engine is None
+    app_engine = DetectionEngine(settings) if engine is None else engine
+
+    @asynccontextmanager
+    async def lifespan(app: FastAPI) -> AsyncIterator[None]:
+        if owns_engine:
+            # Daemon: a load stuck on a slow disk must not keep a stopping process alive.
+            threading.Thread(
+                target=_load_in_background, args=(app_engine,), name="lasernet-model-load", daemon=True
+            ).start()
+        try:
+            yield
+        finally:
+            if owns_engine:
+                app_engine.begin_drain()
+
+    app = FastAPI(
+        title="LaserNet",
+        version=__version__,
+        summary="Probabilistic 3D object detection in LiDAR sweeps (Meyer et al., CVPR 2019)",
+        lifespan=lifespan,
+    )
+    app.state.engine = app_engine
+    app.state.settings = settings
+    app.state.limiter = anyio.CapacityLimiter(settings.max_in_flight)
+    app.add_exception_handler(LaserNetError, _lasernet_error)
+    app.add_exception_handler(RequestValidationError, _validation_error)
+    app.add_exception_handler(StarletteHTTPException, _http_error)
+    app.include_router(detect_router)
+    app.include_router(v2_router)
+    return app

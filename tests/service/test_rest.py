@@ -1,0 +1,660 @@
+"""The REST service against a real uvicorn server on a loopback port, with httpx and curl as clients.
+
+One Detector (the tiny random model) is shared by the module; each server gets its own
+DetectionEngine (settings, admission counter, metrics) over it, because the limits under test differ.
+"""
+
+from __future__ import annotations
+
+import io
+import json
+import logging
+import os
+import secrets
+import shutil
+import subprocess
+import threading
+import time
+from collections.abc import Iterator
+from concurrent.futures import ThreadPoolExecutor
+from pathlib import Path
+from typing import Any
+
+import httpx
+import numpy as np
+import pytest
+from prometheus_client.parser import text_string_to_metric_families
+
+from service.detector import Detector
+from service.engine import MEDIA_TYPES, DetectionEngine
+from service.rest import DetectResponseOut, create_app, get_engine
+from service.rings import recover_rings
+from service.settings import ServiceSettings
+from service.sweep import Sweep, read_sweep
+from tests.service.rest_helpers import running_server
+
+MiB = 1 << 20
+SMALL_ROWS = 30_000  # enough points for a few detections, fast enough for the many small requests
+
+
+@pytest.fixture(scope="module")
+def detector(tiny_model_path: Path) -> Detector:
+    return Detector(tiny_model_path)
+
+
+@pytest.fixture(scope="module")
+def kitti_bytes(kitti_bins: list[Path]) -> bytes:
+    """A real KITTI sweep as its .bin file holds it (packed float32 x, y, z, intensity)."""
+    return kitti_bins[0].read_bytes()
+
+
+@pytest.fixture(scope="module")
+def small_bytes(kitti_bytes: bytes) -> bytes:
+    """The first rows of the KITTI sweep: a valid, quick request body."""
+    return kitti_bytes[: SMALL_ROWS * 16]
+
+
+def make_engine(detector: Detector, cls: type[DetectionEngine] = DetectionEngine, **settings: Any):
+    engine = cls(ServiceSettings(**settings), detector=detector)
+    engine.load()
+    return engine
+
+
+@pytest.fixture(scope="module")
+def server(detector: Detector) -> Iterator[str]:
+    """A server with the default limits."""
+    with running_server(create_app(engine=make_engine(detector))) as url:
+        yield url
+
+
+@pytest.fixture(scope="module")
+def limited(detector: Detector) -> Iterator[str]:
+    """A server with small limits: 4 MiB bodies, 150,000 points."""
+    with running_server(
+        create_app(engine=make_engine(detector, max_body_bytes=4 * MiB, max_points=150_000))
+    ) as url:
+        yield url
+
+
+def post(url: str, content: Any = b"", *, media_type: str | None = None, **kwargs: Any) -> httpx.Response:
+    headers = kwargs.pop("headers", {})
+    if media_type is not None:
+        headers["Content-Type"] = media_type
+    return httpx.post(f"{url}/v1/detect", content=content, headers=headers, timeout=60, **kwargs)
+
+
+def npy_bytes(array: np.ndarray) -> bytes:
+    buffer = io.BytesIO()
+    np.save(buffer, array)
+    return buffer.getvalue()
+
+
+def error_of(response: httpx.Response) -> dict[str, Any]:
+    assert response.headers["content-type"] == "application/json", response.text
+    error = response.json()["error"]
+    assert error["code"] == response.status_code
+    return error
+
+
+def assert_serves(url: str, body: bytes) -> None:
+    response = post(url, body)
+    assert response.status_code == 200, response.text
+    assert response.json()["num_points"] == len(body) // 16
+
+
+def metric_samples(url: str, headers: dict[str, str] | None = None) -> dict[tuple[str, frozenset], float]:
+    response = httpx.get(f"{url}/metrics", headers=headers or {})
+    assert response.status_code == 200, response.text
+    assert response.headers["content-type"].startswith("text/plain")
+    return {
+        (sample.name, frozenset(sample.labels.items())): sample.value
+        for family in text_string_to_metric_families(response.text)
+        for sample in family.samples
+    }
+
+
+def requests_count(samples: dict, outcome: str) -> float:
+    labels = frozenset({"transport": "rest", "method": "detect", "outcome": outcome}.items())
+    return samples.get(("lasernet_requests_total", labels), 0.0)
+
+
+# ------------------------------------------------------------------------------------ detections
+@pytest.mark.kitti
+def test_a_kitti_sweep_gives_the_library_detections_in_all_three_encodings(
+    server: str, kitti_bins: list[Path], kitti_bytes: bytes, detector: Detector
+) -> None:
+    sweep = read_sweep(kitti_bins[0])
+    expected = detector.detect(sweep)
+    assert expected.detections, "the tiny model should find something in a real sweep, or this test is moot"
+    bodies = {
+        "application/octet-stream": kitti_bytes,
+        "application/x-npy": npy_bytes(sweep.points),
+        "application/json": json.dumps({"points": sweep.points.tolist()}).encode(),
+    }
+    for media_type, body in bodies.items():
+        response = post(server, body, media_type=media_type)
+        assert response.status_code == 200, (media_type, response.text)
+        answer = response.json()
+        DetectResponseOut.model_validate(answer)  # the documented schema is what is answered
+        assert answer["detections"] == [d.to_dict() for d in expected.detections], media_type
+        assert answer["num_points"] == sweep.num_points
+        assert answer["ring_method"] == expected.ring_method
+        assert answer["model"] == {
+            "name": detector.metadata.model_name,
+            "version": detector.metadata.model_version,
+        }
+        timings = answer["timings"]
+        assert timings["total_ms"] >= timings["network_ms"] > 0
+        assert timings["decode_ms"] > 0 and timings["queue_ms"] >= 0
+
+
+@pytest.mark.kitti
+def test_frame_id_and_timestamp_are_echoed(server: str, small_bytes: bytes) -> None:
+    stamp = 2**62 + 12_345  # needs all 64 bits: no float on the way
+    answer = post(server, small_bytes, params={"frame_id": "drive-7/000042", "timestamp_ns": stamp}).json()
+    assert (answer["frame_id"], answer["timestamp_ns"]) == ("drive-7/000042", stamp)
+
+    answer = post(server, small_bytes).json()
+    assert (answer["frame_id"], answer["timestamp_ns"]) == (None, None)
+
+    points = np.frombuffer(small_bytes, "<f4").reshape(-1, 4)[:2000].tolist()
+    body = json.dumps({"points": points, "frame_id": "from-body", "timestamp_ns": 17}).encode()
+    answer = post(server, body, media_type="application/json").json()
+    assert (answer["frame_id"], answer["timestamp_ns"]) == ("from-body", 17)
+    answer = post(server, body, media_type="application/json", params={"frame_id": "from-query"}).json()
+    assert (answer["frame_id"], answer["timestamp_ns"]) == ("from-query", 17)
+
+
+@pytest.mark.kitti
+def test_format_png_answers_the_top_view_picture(server: str, small_bytes: bytes) -> None:
+    from PIL import Image
+
+    response = post(server, small_bytes, params={"format": "png"})
+    assert response.status_code == 200
+    assert response.headers["content-type"] == "image/png"
+    image = Image.open(io.BytesIO(response.content))
+    assert image.format == "PNG"
+    # The front model's picture: KITTI's region, 80 m wide (y) × 70 m deep (x) at 10 px/m.
+    assert image.size == (800, 700)
+    assert np.asarray(image).any()
+
+
+@pytest.mark.kitti
+def test_a_ring_column_in_any_position_reaches_the_detector(
+    server: str, kitti_bins: list[Path], detector: Detector
+) -> None:
+    sweep = read_sweep(kitti_bins[0])
+    ring, _ = recover_rings(sweep.xyz, method="order", sensor=detector.metadata.sensor)
+    expected = detector.detect(Sweep(sweep.points, ring), ring_method="field")
+    rows = np.column_stack([sweep.points, ring.astype(np.float32)]).astype("<f4")
+    for fields, columns in (
+        ("x,y,z,intensity,ring", [0, 1, 2, 3, 4]),
+        ("ring,x,y,z,intensity", [4, 0, 1, 2, 3]),
+    ):
+        body = np.ascontiguousarray(rows[:, columns]).tobytes()
+        response = post(server, body, params={"fields": fields, "ring_method": "field"})
+        assert response.status_code == 200, response.text
+        answer = response.json()
+        assert answer["ring_method"] == "field"
+        assert answer["detections"] == [d.to_dict() for d in expected.detections], fields
+
+    lasers = detector.metadata.sensor.num_lasers
+    rows[:10, 4] = lasers  # one past the last laser
+    response = post(server, rows.tobytes(), params={"fields": "x,y,z,intensity,ring"})
+    assert response.status_code == 400
+    assert "laser ids" in error_of(response)["message"]
+
+
+# ------------------------------------------------------------------------------------- bad inputs
+def _nan_rows() -> bytes:
+    rows = np.ones((100, 4), "<f4")
+    rows[5, 2] = np.nan
+    return rows.tobytes()
+
+
+def _truncated_npy() -> bytes:
+    return npy_bytes(np.ones((100, 4), np.float32))[:-10]
+
+
+JSON = "application/json"
+NPY = "application/x-npy"
+BAD_INPUTS = {
+    # name: (body, media type, query, status, error type, words the message must contain)
+    "wrong byte length": (b"\0" * 18, None, {}, 400, "invalid_argument", "not a multiple of 16"),
+    "NaN": (_nan_rows(), None, {}, 400, "invalid_argument", "NaN"),
+    "unknown field": (
+        b"\0" * 20,
+        None,
+        {"fields": "x,y,z,intensity,colour"},
+        400,
+        "invalid_argument",
+        "'colour'",
+    ),
+    "fields with npy": (
+        _truncated_npy(),
+        NPY,
+        {"fields": "x,y,z,intensity"},
+        400,
+        "invalid_argument",
+        "fields",
+    ),
+    "malformed JSON": (b'{"points": [[1, 2, 3, 0.5],', JSON, {}, 400, "invalid_argument", "malformed JSON"),
+    "JSON unknown key": (
+        b'{"points": [[1, 2, 3, 0.5]], "colour": 1}',
+        JSON,
+        {},
+        400,
+        "invalid_argument",
+        "'colour'",
+    ),
+    "JSON not an object": (b"[[1, 2, 3, 0.5]]", JSON, {}, 400, "invalid_argument", "must be an object"),
+    "malformed npy": (b"\x93NUMPY\x01\x00garbage", NPY, {}, 400, "invalid_argument", ".npy"),
+    "truncated npy": (_truncated_npy(), NPY, {}, 400, "invalid_argument", "truncated"),
+    "empty body": (b"", None, {}, 400, "invalid_argument", "empty body"),
+    "wrong media type": (b"1,2,3,0.5\n", "text/csv", {}, 415, "invalid_argument", "'text/csv'"),
+    "too many points": (b"\0" * (150_001 * 16), None, {}, 400, "invalid_argument", "max_points=150000"),
+    "no ring for field": (
+        b"\0" * 1600,
+        None,
+        {"ring_method": "field"},
+        400,
+        "invalid_argument",
+        "ring field",
+    ),
+    "bad ring_method": (
+        b"\0" * 16,
+        None,
+        {"ring_method": "sideways"},
+        422,
+        "invalid_argument",
+        "ring_method",
+    ),
+    "bad scale": (b"\0" * 16, None, {"intensity_scale": "-1"}, 422, "invalid_argument", "intensity_scale"),
+    "bad format": (b"\0" * 16, None, {"format": "gif"}, 422, "invalid_argument", "'format'"),
+    "bad timestamp": (b"\0" * 16, None, {"timestamp_ns": "noon"}, 422, "invalid_argument", "timestamp_ns"),
+    "unknown parameter": (
+        b"\0" * 16,
+        None,
+        {"intensity_scal": "255"},
+        422,
+        "invalid_argument",
+        "intensity_scal",
+    ),
+}
+
+
+@pytest.mark.kitti
+@pytest.mark.parametrize("case", list(BAD_INPUTS))
+def test_a_bad_input_answers_a_clear_4xx_and_the_server_keeps_serving(
+    limited: str, small_bytes: bytes, case: str
+) -> None:
+    body, media_type, query, status, kind, words = BAD_INPUTS[case]
+    response = post(limited, body, media_type=media_type, params=query)
+    assert response.status_code == status, response.text
+    error = error_of(response)
+    assert error["type"] == kind
+    assert words in error["message"]
+    assert_serves(limited, small_bytes)
+
+
+def _counting(chunk: bytes, total: int, counter: list[int]) -> Iterator[bytes]:
+    """Yields ``total`` bytes lazily, counting in ``counter[0]`` how many the client has pulled."""
+    while counter[0] < total:
+        counter[0] += len(chunk)
+        yield chunk
+
+
+@pytest.mark.kitti
+def test_a_body_over_max_body_bytes_answers_413_without_being_read(limited: str, small_bytes: bytes) -> None:
+    huge = 1 << 30  # 256 times the limit: reading it all would show in the pulled count and the time
+    chunk = b"\0" * (64 * 1024)
+    # Declared length: refused on the header alone.
+    pulled = [0]
+    response = post(limited, _counting(chunk, huge, pulled), headers={"Content-Length": str(huge)})
+    assert response.status_code == 413
+    assert "max_body_bytes=4194304" in error_of(response)["message"]
+    assert response.headers["connection"] == "close"
+    assert pulled[0] < 64 * MiB
+    # Chunked (no declared length): refused once the bytes read pass the limit.
+    pulled = [0]
+    response = post(limited, _counting(chunk, huge, pulled))
+    assert response.status_code == 413
+    assert "max_body_bytes=4194304" in error_of(response)["message"]
+    assert pulled[0] < 64 * MiB
+    # Just over the limit, with a length.
+    response = post(limited, b"\0" * (4 * MiB + 16))
+    assert response.status_code == 413
+    assert_serves(limited, small_bytes)
+
+
+# ---------------------------------------------------------------------------- admission, deadlines
+class GatedEngine(DetectionEngine):
+    """An engine whose detections wait at a gate the test opens: a deliberately slow request."""
+
+    def __init__(self, settings: ServiceSettings, *, detector: Detector) -> None:
+        super().__init__(settings, detector=detector)
+        self.entered = threading.Event()
+        self.release = threading.Event()
+
+    def detect(self, sweep: Sweep, **kwargs: Any) -> Any:
+        self.entered.set()
+        if not self.release.wait(10):
+            raise AssertionError("the test never opened the gate")
+        return super().detect(sweep, **kwargs)
+
+
+HOLD_S = 0.8  # how long the slow request is held
+
+
+@pytest.mark.kitti
+def test_overload_is_refused_at_once_with_retry_after(detector: Detector, small_bytes: bytes) -> None:
+    engine = make_engine(detector, GatedEngine, max_in_flight=1)
+    with (
+        running_server(create_app(engine=engine)) as url,
+        ThreadPoolExecutor(1) as pool,
+        httpx.Client() as client,
+    ):
+        try:
+            started = time.perf_counter()
+            slow = pool.submit(post, url, small_bytes)
+            assert engine.entered.wait(10)
+            assert metric_samples(url)[("lasernet_in_flight_requests", frozenset())] == 1
+
+            sent = time.perf_counter()
+            refused = client.post(f"{url}/v1/detect", content=small_bytes)
+            refused_s = time.perf_counter() - sent
+            assert refused.status_code == 503
+            assert refused.headers["retry-after"] == "1"
+            error = error_of(refused)
+            assert error["type"] == "overloaded" and "max_in_flight=1" in error["message"]
+
+            time.sleep(max(0.0, HOLD_S - (time.perf_counter() - started)))
+        finally:
+            engine.release.set()
+        answered = slow.result(timeout=30)
+        slow_s = time.perf_counter() - started
+        assert answered.status_code == 200, answered.text
+        assert refused_s < HOLD_S / 2 and slow_s >= HOLD_S  # refused at once, not queued behind the slow one
+        assert_serves(url, small_bytes)
+        assert requests_count(metric_samples(url), "overloaded") == 1
+
+
+class SlowDecodeEngine(DetectionEngine):
+    """Decoding takes longer than the whole request deadline."""
+
+    def decode(self, data: Any, **kwargs: Any) -> Any:
+        time.sleep(2 * self.settings.request_timeout_s)
+        return super().decode(data, **kwargs)
+
+
+@pytest.mark.kitti
+def test_work_that_cannot_start_before_the_deadline_answers_504(
+    detector: Detector, small_bytes: bytes
+) -> None:
+    engine = make_engine(detector, SlowDecodeEngine, request_timeout_s=0.2)
+    with running_server(create_app(engine=engine)) as url:
+        response = post(url, small_bytes)
+        assert response.status_code == 504
+        error = error_of(response)
+        assert error["type"] == "deadline_exceeded" and "deadline" in error["message"]
+        assert httpx.get(f"{url}/v2/health/ready").status_code == 200
+        assert requests_count(metric_samples(url), "deadline_exceeded") == 1
+
+
+@pytest.mark.kitti
+def test_a_body_slower_than_the_deadline_answers_408(detector: Detector, small_bytes: bytes) -> None:
+    with running_server(create_app(engine=make_engine(detector, request_timeout_s=0.2))) as url:
+
+        def trickle() -> Iterator[bytes]:
+            yield small_bytes[:1600]
+            time.sleep(0.5)
+            yield small_bytes[1600:]
+
+        response = post(url, trickle())
+        assert response.status_code == 408
+        assert "request_timeout_s=0.2" in error_of(response)["message"]
+        assert_serves(url, small_bytes)
+
+
+# ------------------------------------------------------------------------------ readiness, draining
+@pytest.mark.kitti
+def test_readiness_follows_the_engine_and_draining_lets_in_flight_work_finish(
+    detector: Detector, small_bytes: bytes
+) -> None:
+    engine = GatedEngine(ServiceSettings(max_in_flight=2), detector=detector)
+    with running_server(create_app(engine=engine)) as url, ThreadPoolExecutor(1) as pool:
+        # Not loaded: alive, not ready, nothing served.
+        assert httpx.get(f"{url}/v2/health/live").json() == {"live": True}
+        response = httpx.get(f"{url}/v2/health/ready")
+        assert response.status_code == 503
+        assert response.json()["ready"] is False and "loading" in response.json()["reason"]
+        assert httpx.get(f"{url}/v2/models/lasernet").status_code == 503
+        assert httpx.get(f"{url}/v2/models/lasernet/ready").status_code == 503
+        refused = post(url, small_bytes)
+        assert refused.status_code == 503 and error_of(refused)["type"] == "unavailable"
+
+        engine.load()
+        assert httpx.get(f"{url}/v2/health/ready").json()["ready"] is True
+        assert httpx.get(f"{url}/v2/models/lasernet/ready").json()["ready"] is True
+        metadata = httpx.get(f"{url}/v2/models/lasernet").json()
+        assert metadata["name"] == "lasernet" and metadata["versions"] == [detector.metadata.model_version]
+        assert httpx.get(f"{url}/v2").json()["name"] == "lasernet"
+
+        try:
+            in_flight = pool.submit(post, url, small_bytes)
+            assert engine.entered.wait(10)
+            engine.begin_drain()
+            response = httpx.get(f"{url}/v2/health/ready")
+            assert response.status_code == 503 and response.json()["state"] == "draining"
+            refused = post(url, small_bytes)
+            assert refused.status_code == 503 and "shutting down" in error_of(refused)["message"]
+        finally:
+            engine.release.set()
+        assert in_flight.result(timeout=30).status_code == 200
+        assert engine.wait_idle(5)
+
+
+@pytest.mark.kitti
+def test_an_app_without_an_engine_loads_its_model_in_the_background(
+    tmp_path: Path, tiny_model_path: Path, small_bytes: bytes
+) -> None:
+    # A FIFO as the model file: the load blocks until the test writes the model, so the server is
+    # observably up (live) and not ready while it loads.
+    fifo = tmp_path / "model.onnx"
+    os.mkfifo(fifo)
+    written = False
+    try:
+        with running_server(create_app(ServiceSettings(model=fifo))) as url:
+            assert httpx.get(f"{url}/v2/health/live").status_code == 200
+            response = httpx.get(f"{url}/v2/health/ready")
+            assert response.status_code == 503 and response.json()["state"] == "starting"
+            assert post(url, small_bytes).status_code == 503
+
+            with open(fifo, "wb") as pipe:
+                pipe.write(tiny_model_path.read_bytes())
+            written = True
+            deadline = time.monotonic() + 20
+            while httpx.get(f"{url}/v2/health/ready").status_code != 200:
+                assert time.monotonic() < deadline, "the model did not load"
+                time.sleep(0.02)
+            assert_serves(url, small_bytes)
+    finally:
+        if not written:  # unblock the loader thread (it then fails on the empty file)
+            try:
+                os.close(os.open(fifo, os.O_WRONLY | os.O_NONBLOCK))
+            except OSError:
+                pass
+
+
+def test_a_model_that_fails_to_load_keeps_the_server_unready_with_the_reason(
+    tmp_path: Path, caplog: pytest.LogCaptureFixture
+) -> None:
+    missing = tmp_path / "missing.onnx"
+    with running_server(create_app(ServiceSettings(model=missing))) as url:
+        deadline = time.monotonic() + 10
+        while (answer := httpx.get(f"{url}/v2/health/ready").json())["state"] != "failed":
+            assert time.monotonic() < deadline
+            time.sleep(0.02)
+        assert answer["ready"] is False and str(missing) in answer["reason"]
+        assert httpx.get(f"{url}/v2/health/live").status_code == 200
+        response = httpx.get(f"{url}/v2/models/lasernet")
+        assert response.status_code == 503 and "failed to load" in error_of(response)["message"]
+    assert any(r.name == "lasernet.rest" and str(missing) in r.getMessage() for r in caplog.records)
+
+
+# ----------------------------------------------------------------------------- 500s, metrics, auth
+class FailingEngine(DetectionEngine):
+    def detect(self, sweep: Sweep, **kwargs: Any) -> Any:
+        raise RuntimeError("internal detail 7f1c")
+
+
+@pytest.mark.kitti
+def test_an_unexpected_error_answers_a_generic_500_and_logs_the_traceback(
+    detector: Detector, small_bytes: bytes, caplog: pytest.LogCaptureFixture
+) -> None:
+    good = make_engine(detector)
+    failing = make_engine(detector, FailingEngine)
+    app = create_app(engine=good)
+    app.dependency_overrides[get_engine] = lambda: failing
+    with running_server(app) as url:
+        response = post(url, small_bytes)
+        assert response.status_code == 500
+        error = error_of(response)
+        assert error["type"] == "internal" and "7f1c" not in response.text
+        logged = [r for r in caplog.records if r.name == "lasernet.rest" and r.exc_info]
+        assert logged and "internal detail 7f1c" in str(logged[0].exc_info[1])
+        assert requests_count(metric_samples(url), "internal") == 1  # counted in the overriding engine
+
+        app.dependency_overrides.clear()
+        assert_serves(url, small_bytes)
+
+
+@pytest.mark.kitti
+def test_metrics_count_the_outcomes_and_time_the_stages(detector: Detector, small_bytes: bytes) -> None:
+    with running_server(create_app(engine=make_engine(detector, max_body_bytes=MiB))) as url:
+        for _ in range(2):
+            assert post(url, small_bytes).status_code == 200
+        assert post(url, small_bytes[:-4]).status_code == 400
+        assert post(url, b"x", media_type="text/plain").status_code == 415
+        assert post(url, small_bytes, params={"format": "svg"}).status_code == 422
+        assert post(url, b"\0" * (MiB + 16)).status_code == 413
+        samples = metric_samples(url)
+    assert requests_count(samples, "ok") == 2
+    assert requests_count(samples, "invalid_argument") == 4
+    rest = frozenset({"transport": "rest", "method": "detect"}.items())
+    assert samples[("lasernet_request_duration_seconds_count", rest)] == 6
+    for stage in ("decode", "range_image", "network", "postprocess", "queue"):
+        assert samples[("lasernet_stage_duration_seconds_count", frozenset({"stage": stage}.items()))] == 2
+    assert samples[("lasernet_points_per_sweep_count", frozenset())] == 2
+    assert samples[("lasernet_points_per_sweep_sum", frozenset())] == 2 * SMALL_ROWS
+    assert samples[("lasernet_in_flight_requests", frozenset())] == 0
+    assert samples[("lasernet_ready", frozenset())] == 1
+
+
+@pytest.mark.kitti
+def test_api_keys_guard_detect_models_and_metrics_and_never_leak(
+    detector: Detector, small_bytes: bytes, caplog: pytest.LogCaptureFixture
+) -> None:
+    caplog.set_level(logging.DEBUG)
+    key, other, wrong = (f"{name}-{secrets.token_hex(12)}" for name in ("key", "other", "wrong"))
+    engine = make_engine(detector, api_keys=f"{key},{other}")
+    seen: list[str] = []
+    with running_server(create_app(engine=engine)) as url:
+
+        def get(path: str, token: str | None = None) -> httpx.Response:
+            response = httpx.get(
+                f"{url}{path}", headers={"Authorization": f"Bearer {token}"} if token else {}
+            )
+            seen.append(response.text + str(response.headers))
+            return response
+
+        for headers, words in (
+            ({}, "missing API key"),
+            ({"Authorization": f"Bearer {wrong}"}, "invalid API key"),
+            ({"Authorization": f"Basic {key}"}, "expected 'Bearer <key>'"),
+        ):
+            response = post(url, small_bytes, headers=headers)
+            seen.append(response.text + str(response.headers))
+            assert response.status_code == 401
+            assert response.headers["www-authenticate"].startswith("Bearer")
+            error = error_of(response)
+            assert error["type"] == "unauthenticated" and words in error["message"]
+        for token in (key, other):
+            response = post(url, small_bytes, headers={"Authorization": f"Bearer {token}"})
+            assert response.status_code == 200, response.text
+
+        for path in ("/v2/health/live", "/v2/health/ready", "/v2"):
+            assert get(path).status_code == 200, path  # probes carry no key
+        for path in ("/v2/models/lasernet", "/v2/models/lasernet/ready", "/metrics"):
+            assert get(path).status_code == 401, path
+            assert get(path, wrong).status_code == 401, path
+            assert get(path, key).status_code == 200, path
+        assert requests_count(metric_samples(url, {"Authorization": f"Bearer {key}"}), "unauthenticated") == 3
+
+    refusals = [r for r in caplog.records if r.name == "lasernet.rest" and "refused" in r.getMessage()]
+    assert any("/v1/detect" in r.getMessage() and "127.0.0.1" in r.getMessage() for r in refusals)
+    assert any("/metrics" in r.getMessage() for r in refusals)
+    logged = caplog.text + "".join(str(r.args) for r in caplog.records)
+    for secret in (key, other, wrong):
+        assert secret not in logged
+        assert not any(secret in text for text in seen)
+
+
+def test_openapi_documents_the_three_body_encodings_and_the_answer(server: str) -> None:
+    spec = httpx.get(f"{server}/openapi.json").json()
+    operation = spec["paths"]["/v1/detect"]["post"]
+    content = operation["requestBody"]["content"]
+    assert set(content) == set(MEDIA_TYPES)
+    assert content["application/octet-stream"]["schema"] == {"type": "string", "format": "binary"}
+    assert content["application/x-npy"]["schema"]["format"] == "binary"
+    assert "points" in content["application/json"]["schema"]["required"]
+    answers = operation["responses"]["200"]["content"]
+    assert answers["application/json"]["schema"]["$ref"].endswith("/DetectResponseOut")
+    assert "image/png" in answers
+    assert {"413", "415", "422", "503"} <= set(operation["responses"])
+    detection = spec["components"]["schemas"]["DetectionOut"]["properties"]
+    assert "metres" in detection["center"]["description"] and "radians" in detection["heading"]["description"]
+    assert {p["name"] for p in operation["parameters"]} == {
+        "fields", "frame_id", "timestamp_ns", "intensity_scale", "ring_method", "format",
+    }  # fmt: skip
+    assert httpx.get(f"{server}/docs").status_code == 200
+
+
+def test_routing_errors_answer_the_error_shape(server: str) -> None:
+    response = httpx.get(f"{server}/v1/detections")
+    assert response.status_code == 404 and error_of(response)["type"] == "not_found"
+    response = httpx.get(f"{server}/v2/models/pointpillars")
+    assert response.status_code == 404 and "'lasernet'" in error_of(response)["message"]
+    response = httpx.get(f"{server}/v1/detect")
+    assert response.status_code == 405 and error_of(response)["type"] == "method_not_allowed"
+    assert response.headers["allow"] == "POST"
+
+
+@pytest.mark.kitti
+@pytest.mark.skipif(shutil.which("curl") is None, reason="curl is not installed")
+def test_curl_posts_a_sweep_file(server: str, tmp_path: Path, small_bytes: bytes) -> None:
+    path = tmp_path / "sweep.bin"
+    path.write_bytes(small_bytes)
+
+    def curl(*args: str) -> tuple[int, str]:
+        done = subprocess.run(
+            ["curl", "-sS", "-o", "-", "-w", "\n%{http_code}", *args],
+            capture_output=True,
+            text=True,
+            timeout=60,
+        )
+        assert done.returncode == 0, done.stderr
+        body, _, status = done.stdout.rpartition("\n")
+        return int(status), body
+
+    status, body = curl(
+        "--data-binary", f"@{path}", "-H", "Content-Type: application/octet-stream",
+        f"{server}/v1/detect?frame_id=curl-1",
+    )  # fmt: skip
+    assert status == 200, body
+    answer = json.loads(body)
+    assert answer["frame_id"] == "curl-1"
+    assert answer["detections"] == post(server, small_bytes).json()["detections"]
+    # curl's default Content-Type is a form: refused with the fix in the message.
+    status, body = curl("--data-binary", f"@{path}", f"{server}/v1/detect")
+    assert status == 415 and "--data-binary" in json.loads(body)["error"]["message"]

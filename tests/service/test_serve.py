@@ -1,0 +1,185 @@
+"""``lasernet serve``: both servers in one process, start-up failures, and draining on SIGTERM."""
+
+from __future__ import annotations
+
+import os
+import re
+import signal
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+import grpc
+import httpx
+import numpy as np
+import pytest
+
+from service.engine import DetectionEngine
+from service.settings import ServiceSettings
+
+_LISTENING = re.compile(r"listening: REST (https?)://[\d.]+:(\d+)\s+gRPC [\d.]+:(\d+)")
+
+
+def _serve(*args: str, env: dict[str, str] | None = None) -> subprocess.Popen[str]:
+    return subprocess.Popen(
+        [sys.executable, "-m", "service.cli", "serve", "--host", "127.0.0.1", *args],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+        text=True,
+        env={**os.environ, **(env or {})},
+        cwd=Path(__file__).resolve().parent,  # not the repository root: nothing may depend on it
+    )
+
+
+def _ports(process: subprocess.Popen[str], log: list[str], timeout: float = 30.0) -> tuple[int, int]:
+    """Read the server's log until it says where it listens; keeps reading into ``log`` afterwards."""
+    found: dict[str, tuple[int, int]] = {}
+    ready = threading.Event()
+
+    def read() -> None:
+        for line in process.stdout:  # type: ignore[union-attr]
+            log.append(line)
+            match = _LISTENING.search(line)
+            if match and not found:
+                found["ports"] = (int(match.group(2)), int(match.group(3)))
+                ready.set()
+        ready.set()
+
+    threading.Thread(target=read, daemon=True).start()
+    assert ready.wait(timeout), "the server did not report its ports:\n" + "".join(log)
+    assert "ports" in found, "the server exited before listening:\n" + "".join(log)
+    return found["ports"]
+
+
+def _wait_ready(base: str, timeout: float = 30.0) -> None:
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        try:
+            if httpx.get(f"{base}/v2/health/ready", timeout=1).status_code == 200:
+                return
+        except httpx.TransportError:
+            pass
+        time.sleep(0.05)
+    raise AssertionError("the server never became ready")
+
+
+def test_serve_answers_rest_and_grpc_then_exits_0_on_sigterm(tiny_model_path, kitti_bins):
+    from grpc_health.v1 import health_pb2, health_pb2_grpc
+
+    from service.protos import detector_pb2, detector_pb2_grpc
+
+    process = _serve("--model", str(tiny_model_path), "--http-port", "0", "--grpc-port", "0")
+    log: list[str] = []
+    try:
+        http_port, grpc_port = _ports(process, log)
+        base = f"http://127.0.0.1:{http_port}"
+        assert httpx.get(f"{base}/v2/health/live", timeout=5).status_code == 200
+        _wait_ready(base)
+        data = kitti_bins[0].read_bytes()
+        rest = httpx.post(
+            f"{base}/v1/detect",
+            content=data,
+            headers={"content-type": "application/octet-stream"},
+            timeout=30,
+        )
+        assert rest.status_code == 200, rest.text
+        with grpc.insecure_channel(f"127.0.0.1:{grpc_port}") as channel:
+            health = health_pb2_grpc.HealthStub(channel).Check(health_pb2.HealthCheckRequest(), timeout=5)
+            assert health.status == health_pb2.HealthCheckResponse.SERVING
+            answer = detector_pb2_grpc.DetectorStub(channel).Detect(
+                detector_pb2.DetectRequest(frame_id="000000", points=data), timeout=30
+            )
+        # One engine behind both: the same sweep gives the same boxes over either transport.
+        assert answer.frame_id == "000000"
+        assert len(answer.detections) == len(rest.json()["detections"])
+        for mine, theirs in zip(answer.detections, rest.json()["detections"], strict=True):
+            assert mine.label == theirs["label"]
+            np.testing.assert_allclose([mine.center_x, mine.center_y], theirs["center"], atol=1e-4)
+        process.send_signal(signal.SIGTERM)
+        assert process.wait(timeout=30) == 0, "".join(log)
+    finally:
+        if process.poll() is None:
+            process.kill()
+            process.wait()
+    text = "".join(log)
+    assert "draining" in text and "Traceback" not in text
+
+
+@pytest.mark.parametrize(
+    ("content", "reason"),
+    [(None, "does not exist"), (b"this is not an onnx file", "not a loadable ONNX model")],
+)
+def test_a_bad_model_ends_serve_with_a_clear_message_and_status_2(tmp_path, content, reason):
+    model = tmp_path / "model.onnx"
+    if content is not None:
+        model.write_bytes(content)
+    process = _serve("--model", str(model), "--http-port", "0", "--grpc-port", "0")
+    output, _ = process.communicate(timeout=60)
+    assert process.returncode == 2, output
+    assert reason in output and "cannot serve" in output
+    assert "Traceback" not in output
+
+
+def test_bad_settings_from_the_environment_exit_2_naming_the_variable(tmp_path):
+    process = _serve(env={"LASERNET_MAX_IN_FLIGHT": "zero"})
+    output, _ = process.communicate(timeout=60)
+    assert process.returncode == 2
+    assert "LASERNET_MAX_IN_FLIGHT" in output and "Traceback" not in output
+
+
+class _GatedEngine(DetectionEngine):
+    """An engine whose detections wait for a gate: holds work in flight while the test shuts down."""
+
+    def __init__(self, *args, **kwargs) -> None:
+        super().__init__(*args, **kwargs)
+        self.gate = threading.Event()
+        self.entered = threading.Event()
+
+    def detect(self, *args, **kwargs):
+        self.entered.set()
+        assert self.gate.wait(30)
+        return super().detect(*args, **kwargs)
+
+
+def test_shutdown_turns_readiness_false_lets_in_flight_finish_and_refuses_new(tiny_model_path, kitti_bins):
+    from service.server import ServiceProcess
+
+    settings = ServiceSettings(model=tiny_model_path, http_port=0, grpc_port=0, shutdown_grace_s=20)
+    engine = _GatedEngine(settings)
+    service = ServiceProcess(settings, engine=engine)
+    status: list[int] = []
+    runner = threading.Thread(target=lambda: status.append(service.run()))
+    runner.start()
+    try:
+        while service.http_port is None or not engine.ready:
+            time.sleep(0.01)
+        base = f"http://127.0.0.1:{service.http_port}"
+        data = kitti_bins[0].read_bytes()
+        in_flight: list[httpx.Response] = []
+        client = threading.Thread(
+            target=lambda: in_flight.append(httpx.post(f"{base}/v1/detect", content=data, timeout=30))
+        )
+        client.start()
+        assert engine.entered.wait(10)
+        with httpx.Client(base_url=base, timeout=10) as other:  # an open keep-alive connection
+            assert other.get("/v2/health/ready").status_code == 200
+            service.shutdown()
+            deadline = time.monotonic() + 5
+            while other.get("/v2/health/ready").status_code != 503:
+                assert time.monotonic() < deadline, "readiness never turned false"
+                time.sleep(0.01)
+            refused = other.post("/v1/detect", content=data)
+            assert refused.status_code == 503 and "shutting down" in refused.text
+        assert runner.is_alive(), "the process stopped while a detection was in flight"
+        engine.gate.set()
+        client.join(30)
+        assert in_flight and in_flight[0].status_code == 200, in_flight
+        runner.join(30)
+        assert status == [0]
+    finally:
+        engine.gate.set()
+        if runner.is_alive():
+            service.shutdown()
+            runner.join(30)
