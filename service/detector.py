@@ -17,6 +17,7 @@ from pathlib import Path
 
 import numpy as np
 
+from service.cpu import available_cpus
 from service.detection import Detection, DetectionResult, Timings, detections_from_raw
 from service.errors import InvalidSweepError
 from service.model_metadata import INPUT_NAME, OUTPUT_NAMES, ModelError, ModelMetadata
@@ -79,8 +80,9 @@ class DetectorSettings:
     """How to run the model.
 
     intra_op_threads: onnxruntime's threads for one run; None = the CPUs this process may use
-        (``len(os.sched_getaffinity(0))``). inter_op_threads: threads across independent graph nodes
-        (1: the LaserNet graph is a chain, and parallel requests already come from the caller's threads).
+        (:func:`service.cpu.available_cpus`: the affinity mask capped by a container CPU limit).
+    inter_op_threads: threads across independent graph nodes (1: the LaserNet graph is a chain, and
+        parallel requests already come from the caller's threads).
     use_cuda: put onnxruntime's CUDA provider first when it is available (ignored otherwise; CPU
         always stays as the fallback).
     postprocess: overrides the model's post-processing defaults (its class fields must match the
@@ -104,10 +106,6 @@ class DetectorSettings:
                 raise ValueError(f"{name} must be a positive integer, got {value!r}")
 
 
-def _allowed_cpus() -> int:
-    if hasattr(os, "sched_getaffinity"):
-        return len(os.sched_getaffinity(0))
-    return os.cpu_count() or 1
 
 
 class Detector:
@@ -123,6 +121,9 @@ class Detector:
     ) -> None:
         import onnxruntime as ort
 
+        if hasattr(ort, "disable_telemetry_events"):
+            # A service must not phone home or write under a (possibly read-only) home directory.
+            ort.disable_telemetry_events()
         self.settings = DetectorSettings() if settings is None else settings
         self.model_path = Path(model_path)
         try:
@@ -132,7 +133,7 @@ class Detector:
         except OSError as exc:
             raise ModelError(f"cannot read model file {self.model_path}: {exc.strerror or exc}") from None
         options = ort.SessionOptions()
-        options.intra_op_num_threads = self.settings.intra_op_threads or _allowed_cpus()
+        options.intra_op_num_threads = self.settings.intra_op_threads or available_cpus()
         options.inter_op_num_threads = self.settings.inter_op_threads
         options.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
         options.add_session_config_entry(
