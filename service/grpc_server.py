@@ -1,0 +1,642 @@
+"""The gRPC transport of ``lasernet serve``: the Detector service with health and reflection.
+
+A thin adapter over the shared :class:`~service.engine.DetectionEngine`: it turns ``DetectRequest``
+messages into :meth:`~service.engine.DetectionEngine.decode` / :meth:`~service.engine.DetectionEngine.detect`
+calls inside :meth:`~service.engine.DetectionEngine.admit`, and the engine's domain errors into status
+codes with the engine's table (:func:`status_code_of`). It never loads the model: the runner loads the
+engine, and until the engine is READY every Detect / StreamDetect answers UNAVAILABLE and the health
+service says NOT_SERVING.
+
+Limits: ``grpc_max_concurrent_rpcs`` open calls (a stream holds one for its life, and health checks count
+too, so keep it above the streams expected; beyond it gRPC answers RESOURCE_EXHAUSTED at once, there is no
+queue of calls) served by a thread pool of that size;
+``grpc_max_message_bytes`` both directions (larger messages are refused by gRPC with RESOURCE_EXHAUSTED
+before any of this code runs); ``max_in_flight`` detections across REST and gRPC (the engine's admission).
+
+StreamDetect semantics (one response per request, in request order, ``frame_id``/``timestamp_ns`` echoed):
+
+- A reader thread per stream pulls requests off the call into a bounded per-stream queue of
+  ``stream_queue_size`` frames; the call's own thread takes frames from the queue one at a time, detects
+  and yields the response. A stream therefore runs at most one detection at a time.
+- ``stream_policy="queue"``: when the queue is full the reader stops reading, so the frames back up in
+  gRPC's HTTP/2 flow-control windows and the client's sends block: nothing is lost, latency grows.
+- ``stream_policy="drop-oldest"``: when the queue is full the OLDEST waiting frame becomes a tombstone (its
+  points are released at once) and the new frame is queued. Tombstones keep their place in the queue, so a
+  dropped frame is still answered in order, with FRAME_STATUS_DROPPED; they do not count toward
+  ``stream_queue_size``. ``dropped_frames`` in every response is the stream's drops so far.
+- Per-frame errors do not end the stream: a malformed sweep is answered FRAME_STATUS_INVALID_ARGUMENT, a
+  frame that could not start within ``request_timeout_s`` of its arrival FRAME_STATUS_DEADLINE_EXCEEDED, a
+  server fault FRAME_STATUS_INTERNAL.
+- Overload: when other requests hold all ``max_in_flight`` slots, a stream frame waits for a slot (polling
+  the engine's non-blocking admission with a short back-off) until its deadline, instead of failing at
+  once as a unary Detect does: the stream already bounds its own work to one frame, so waiting cannot
+  build a hidden queue beyond ``stream_queue_size`` frames per stream, and a 10 Hz logger wants its frame
+  late rather than lost. A frame still without a slot at its deadline is answered DEADLINE_EXCEEDED.
+- Ending: a client half-close ends the stream OK after the waiting frames are answered. A client cancel
+  or disconnect closes the queue at once (the waiting frames are discarded, the running detection, if
+  any, finishes and its slot is released, the reader thread ends with the call). When the engine leaves
+  READY (drain) or the server stops, each stream ends with UNAVAILABLE after the frame it is detecting,
+  so the client reconnects elsewhere; frames still waiting are not processed.
+- A client that stops reading: the call's thread blocks in gRPC's send of the next response (gRPC sends
+  one message at a time and waits for the HTTP/2 window), so it takes no more frames; the queue fills
+  and the reader stops reading ("queue"), or turns waiting frames into tombstones until at most
+  :data:`MAX_TOMBSTONES` of them (holding at most :data:`MAX_TOMBSTONE_ID_BYTES` of frame ids) wait and
+  then stops reading too ("drop-oldest"). Either way a stream holds at most ``stream_queue_size`` frames
+  plus one being detected plus a bounded number of tombstones, and the rest stays in the client.
+
+Access control: with API keys set, Detect and StreamDetect need the metadata ``authorization: Bearer KEY``
+(health and reflection stay open, so probes need no secret); refusals are logged with the peer and the
+method, never with what the client sent. TLS when ``tls_cert_file``/``tls_key_file`` are set; with
+``grpc_client_ca_file`` also mutual TLS (clients must present a certificate signed by that CA).
+"""
+
+from __future__ import annotations
+
+import collections
+import logging
+import threading
+import time
+from collections.abc import Callable, Iterator
+from concurrent import futures
+from contextlib import ExitStack
+from dataclasses import dataclass
+
+import grpc
+from grpc_health.v1 import health, health_pb2, health_pb2_grpc
+from grpc_reflection.v1alpha import reflection
+
+from service.detection import Detection, DetectionResult
+from service.engine import DetectionEngine, EngineState, outcome_of
+from service.errors import (
+    DeadlineExceededError,
+    InvalidSweepError,
+    LaserNetError,
+    NotReadyError,
+    OverloadedError,
+    UnauthenticatedError,
+)
+from service.protos import detector_pb2 as pb
+from service.protos import detector_pb2_grpc as pb_grpc
+from service.settings import ServiceSettings
+
+__all__ = [
+    "DETECTOR_SERVICE",
+    "MAX_TOMBSTONES",
+    "MAX_TOMBSTONE_ID_BYTES",
+    "GrpcServer",
+    "create_grpc_server",
+    "status_code_of",
+]
+
+log = logging.getLogger("lasernet.grpc")
+
+#: The Detector's full service name, as health checks and reflection name it.
+DETECTOR_SERVICE: str = pb.DESCRIPTOR.services_by_name["Detector"].full_name
+
+#: Tombstones (dropped frames not yet answered) one drop-oldest stream may hold before its reader stops
+#: reading. They only pile up while the stream cannot send (its client does not read) or one detection
+#: takes longer than this many frame intervals (6.4 s at 10 Hz).
+MAX_TOMBSTONES = 64
+#: The frame ids those tombstones may hold together (a frame id is echoed, so it is kept; a client could
+#: send large ones).
+MAX_TOMBSTONE_ID_BYTES = 1 << 20
+
+_RING_METHODS: dict[int, str | None] = {
+    # AUTO is also what an unset field reads as (proto3), i.e. "the request does not say": the server's
+    # configured default (settings.ring_method, itself "auto" unless changed).
+    pb.RING_METHOD_AUTO: None,
+    pb.RING_METHOD_FIELD: "field",
+    pb.RING_METHOD_ORDER: "order",
+    pb.RING_METHOD_GEOMETRY: "geometry",
+}
+_INTERNAL_MESSAGE = "internal error while detecting; the server's log has the details"
+# Back-off of a stream frame polling for an admission slot: short enough that a freed slot is taken
+# within a few milliseconds (a detection takes tens), long enough that waiting costs no CPU to speak of.
+_SLOT_POLL_FIRST_S = 0.001
+_SLOT_POLL_MAX_S = 0.01
+
+
+def status_code_of(exc: BaseException) -> grpc.StatusCode:
+    """The gRPC status of an error (the table in :mod:`service.engine`)."""
+    if isinstance(exc, InvalidSweepError):
+        return grpc.StatusCode.INVALID_ARGUMENT
+    if isinstance(exc, UnauthenticatedError):
+        return grpc.StatusCode.UNAUTHENTICATED
+    if isinstance(exc, OverloadedError):
+        return grpc.StatusCode.RESOURCE_EXHAUSTED
+    if isinstance(exc, NotReadyError):
+        return grpc.StatusCode.UNAVAILABLE
+    if isinstance(exc, DeadlineExceededError):
+        return grpc.StatusCode.DEADLINE_EXCEEDED
+    return grpc.StatusCode.INTERNAL
+
+
+def _frame_status_of(exc: LaserNetError) -> int:
+    """The FrameStatus of a frame's error (auth and readiness end the whole stream; overload waits)."""
+    if isinstance(exc, InvalidSweepError):
+        return pb.FRAME_STATUS_INVALID_ARGUMENT
+    if isinstance(exc, DeadlineExceededError):
+        return pb.FRAME_STATUS_DEADLINE_EXCEEDED
+    return pb.FRAME_STATUS_INTERNAL
+
+
+def _not_ready_error(engine: DetectionEngine, stopping: bool) -> NotReadyError:
+    state = engine.state
+    if stopping or state is EngineState.DRAINING:
+        return NotReadyError("the server is shutting down; retry on another replica")
+    if state is EngineState.FAILED:
+        return NotReadyError(f"the model failed to load: {engine.failure}")
+    return NotReadyError("the model is still loading; retry shortly")
+
+
+def _detection_message(d: Detection) -> pb.Detection:
+    length, width, height = d.size
+    return pb.Detection(
+        label=d.label,
+        score=d.score,
+        probability=d.probability,
+        center_x=d.center[0],
+        center_y=d.center[1],
+        z=d.z,
+        length=length,
+        width=width,
+        height=height,
+        heading=d.heading,
+        corners=[value for corner in d.corners for value in corner],
+        sigma=d.sigma,
+        variance=d.variance,
+        component=d.component,
+        num_points=d.num_points,
+    )
+
+
+@dataclass(frozen=True)
+class _Frame:
+    """One stream request waiting in its stream's queue; ``request`` None marks a tombstone (dropped)."""
+
+    request: pb.DetectRequest | None
+    frame_id: str
+    timestamp_ns: int
+    arrival: float  # time.monotonic() when the reader took it off the call
+
+
+class _StreamClosed(Exception):
+    """The stream's queue was closed while a frame waited for an admission slot."""
+
+
+class _StreamQueue:
+    """The frames of one stream between its reader thread (:meth:`put`) and the call's thread (:meth:`get`).
+
+    ``size`` bounds the frames waiting to be detected; tombstones are bounded separately
+    (:data:`MAX_TOMBSTONES`). All tombstones precede all waiting frames (a drop turns the oldest waiting
+    frame into one and :meth:`get` takes from the front), so the oldest waiting frame sits right after them.
+    """
+
+    def __init__(self, policy: str, size: int, on_drop: Callable[[], None]) -> None:
+        self._drop_oldest = policy == "drop-oldest"
+        self._size = size
+        self._on_drop = on_drop
+        self._cond = threading.Condition()
+        self._entries: collections.deque[_Frame] = collections.deque()
+        self._tombstones = 0
+        self._tombstone_id_bytes = 0
+        self._eof = False
+        self._closed = False
+        self.dropped = 0
+
+    def _must_wait(self) -> bool:
+        if len(self._entries) - self._tombstones < self._size:
+            return False
+        if not self._drop_oldest:
+            return True
+        return self._tombstones >= MAX_TOMBSTONES or self._tombstone_id_bytes >= MAX_TOMBSTONE_ID_BYTES
+
+    def put(self, request: pb.DetectRequest) -> bool:
+        """Queue a request (blocking while the policy says wait); False once the queue is closed."""
+        with self._cond:
+            while not self._closed and self._must_wait():
+                self._cond.wait()
+            if self._closed:
+                return False
+            if len(self._entries) - self._tombstones >= self._size:  # drop-oldest, room for a tombstone
+                old = self._entries[self._tombstones]
+                self._entries[self._tombstones] = _Frame(None, old.frame_id, old.timestamp_ns, old.arrival)
+                self._tombstones += 1
+                self._tombstone_id_bytes += len(old.frame_id)
+                self.dropped += 1
+                self._on_drop()
+            self._entries.append(_Frame(request, request.frame_id, request.timestamp_ns, time.monotonic()))
+            self._cond.notify_all()
+            return True
+
+    def get(self) -> _Frame | None:
+        """The next frame in request order; None when the client half-closed and all were taken, or closed."""
+        with self._cond:
+            while not self._entries and not self._eof and not self._closed:
+                self._cond.wait()
+            if self._closed or not self._entries:
+                return None
+            frame = self._entries.popleft()
+            if frame.request is None:
+                self._tombstones -= 1
+                self._tombstone_id_bytes -= len(frame.frame_id)
+            self._cond.notify_all()
+            return frame
+
+    def finish(self) -> None:
+        """The client sent its last request."""
+        with self._cond:
+            self._eof = True
+            self._cond.notify_all()
+
+    def close(self) -> None:
+        """Discard the waiting frames and wake both sides for good (idempotent)."""
+        with self._cond:
+            self._closed = True
+            self._entries.clear()
+            self._tombstones = self._tombstone_id_bytes = 0
+            self._cond.notify_all()
+
+    @property
+    def exhausted(self) -> bool:
+        """The client half-closed and every frame was taken (a normal end)."""
+        with self._cond:
+            return self._eof and not self._entries and not self._closed
+
+    def wait_closed(self, timeout: float) -> bool:
+        """Sleep up to ``timeout`` seconds, waking early when the queue is closed; True if closed."""
+        with self._cond:
+            return self._cond.wait_for(lambda: self._closed, timeout=timeout)
+
+
+def _read_requests(requests: Iterator[pb.DetectRequest], queue: _StreamQueue) -> None:
+    """The reader thread of one stream: requests off the call into the queue until either side ends."""
+    try:
+        for request in requests:
+            if not queue.put(request):
+                return
+    except grpc.RpcError:
+        pass  # the call was cancelled or ended: the client disconnected, the call's thread cleans up
+    except Exception:  # the thread's last line of defence: log, never die silently
+        log.exception("reading a StreamDetect request failed")
+    finally:
+        queue.finish()
+
+
+class _DetectorServicer(pb_grpc.DetectorServicer):
+    def __init__(self, engine: DetectionEngine, settings: ServiceSettings) -> None:
+        self._engine = engine
+        self._settings = settings
+        self._metrics = engine.metrics
+        self._lock = threading.Lock()
+        self._streams: set[_StreamQueue] = set()
+        self._stopping = False
+
+    # ------------------------------------------------------------------ shared
+    def _authenticate(self, context: grpc.ServicerContext, method: str) -> None:
+        authorization = None
+        for key, value in context.invocation_metadata():
+            if key == "authorization":
+                authorization = value
+        try:
+            self._engine.authenticate(authorization)
+        except UnauthenticatedError as exc:
+            # The engine's message never contains what the client sent, so it is safe to log.
+            log.warning("refused %s from %s: %s", method, context.peer(), exc)
+            raise
+
+    def _model_info(self) -> pb.ModelInfo:
+        m = self._engine.detector.metadata
+        return pb.ModelInfo(name=m.model_name, version=m.model_version, classes=list(m.class_names))
+
+    def _run(
+        self, request: pb.DetectRequest, *, deadline: float, arrival: float
+    ) -> tuple[DetectionResult, float]:
+        """Decode and detect one request (inside an admission slot); returns the result and queue_ms."""
+        if request.ring_method not in _RING_METHODS:
+            raise InvalidSweepError(
+                f"unknown ring_method {request.ring_method}; use one of "
+                + ", ".join(pb.RingMethod.Name(value) for value in _RING_METHODS)
+            )
+        decoded = self._engine.decode(
+            request.points,
+            fields=list(request.fields) or None,
+            intensity_scale=request.intensity_scale or 1.0,
+        )
+        queue_ms = max(0.0, 1e3 * (time.monotonic() - arrival) - decoded.decode_ms)
+        result = self._engine.detect(
+            decoded.sweep,
+            ring_method=_RING_METHODS[request.ring_method],
+            decode_ms=decoded.decode_ms,
+            deadline=deadline,
+            queue_ms=queue_ms,
+        )
+        return result, queue_ms
+
+    def _response(
+        self, request: pb.DetectRequest, result: DetectionResult, queue_ms: float, dropped: int = 0
+    ) -> pb.DetectResponse:
+        t = result.timings
+        return pb.DetectResponse(
+            frame_id=request.frame_id,
+            timestamp_ns=request.timestamp_ns,
+            status=pb.FRAME_STATUS_OK,
+            detections=[_detection_message(d) for d in result.detections],
+            timings=pb.Timings(
+                decode_ms=t.decode,
+                range_image_ms=t.range_image,
+                network_ms=t.network,
+                postprocess_ms=t.postprocess,
+                total_ms=t.total,
+                queue_ms=queue_ms,
+            ),
+            model=self._model_info(),
+            num_points=result.num_points,
+            ring_method=result.ring_method,
+            dropped_frames=dropped,
+        )
+
+    # ------------------------------------------------------------------ Detect
+    def Detect(self, request: pb.DetectRequest, context: grpc.ServicerContext) -> pb.DetectResponse:
+        arrival = time.monotonic()
+        # The client's own deadline wins when it is sooner (time_remaining() is huge without one).
+        deadline = min(arrival + self._settings.request_timeout_s, arrival + context.time_remaining())
+        try:
+            self._authenticate(context, "Detect")
+            with self._engine.admit():
+                result, queue_ms = self._run(request, deadline=deadline, arrival=arrival)
+            response = self._response(request, result, queue_ms)
+        except LaserNetError as exc:
+            outcome, code, message = outcome_of(exc), status_code_of(exc), str(exc)
+            if code is grpc.StatusCode.INTERNAL:
+                log.error("Detect from %s failed: %s", context.peer(), exc)
+        except Exception:
+            log.exception("Detect from %s failed", context.peer())
+            outcome, code, message = "internal", grpc.StatusCode.INTERNAL, _INTERNAL_MESSAGE
+        else:
+            self._metrics.observe_request("grpc", "Detect", "ok", time.monotonic() - arrival)
+            return response
+        self._metrics.observe_request("grpc", "Detect", outcome, time.monotonic() - arrival)
+        context.abort(code, message)
+        raise AssertionError("context.abort returned")  # abort always raises
+
+    # ------------------------------------------------------------------ StreamDetect
+    def StreamDetect(
+        self, request_iterator: Iterator[pb.DetectRequest], context: grpc.ServicerContext
+    ) -> Iterator[pb.DetectResponse]:
+        start = time.monotonic()
+        try:
+            self._authenticate(context, "StreamDetect")
+            if not self._engine.ready or self._stopping:
+                raise _not_ready_error(self._engine, self._stopping)
+        except LaserNetError as exc:
+            self._metrics.observe_request("grpc", "StreamDetect", outcome_of(exc), time.monotonic() - start)
+            context.abort(status_code_of(exc), str(exc))
+
+        queue = _StreamQueue(self._settings.stream_policy, self._settings.stream_queue_size, self._on_drop)
+        released = threading.Event()
+
+        def release() -> None:  # on every way out: the call's end (callback) or the generator's
+            with self._lock:
+                if released.is_set():
+                    return
+                released.set()
+                self._streams.discard(queue)
+            queue.close()
+            self._metrics.open_streams.dec()
+
+        with self._lock:
+            self._streams.add(queue)
+        self._metrics.open_streams.inc()
+        if not self._engine.ready or self._stopping:  # a drain between the check above and the add
+            queue.close()
+        if not context.add_callback(release):  # the call already ended
+            release()
+        threading.Thread(
+            target=_read_requests,
+            args=(request_iterator, queue),
+            name="lasernet-grpc-stream-reader",
+            daemon=True,
+        ).start()
+        try:
+            while True:
+                frame = queue.get()
+                if frame is None:
+                    if queue.exhausted or not context.is_active():
+                        return  # the client half-closed (all answered) or went away
+                    error = _not_ready_error(self._engine, self._stopping)  # a drain or the server's stop
+                    context.abort(status_code_of(error), str(error))
+                try:
+                    response = self._answer(frame, queue)
+                except _StreamClosed:
+                    continue  # the next get() sees why
+                except NotReadyError as exc:
+                    self._metrics.observe_request("grpc", "StreamDetect", "unavailable", None)
+                    context.abort(status_code_of(exc), str(exc))
+                yield response
+        finally:
+            release()
+
+    def _on_drop(self) -> None:
+        self._metrics.dropped.inc()
+        self._metrics.observe_request("grpc", "StreamDetect", "dropped", None)
+
+    def _answer(self, frame: _Frame, queue: _StreamQueue) -> pb.DetectResponse:
+        """The response to one stream frame. Raises NotReadyError (the stream ends) and _StreamClosed."""
+        if frame.request is None:
+            return pb.DetectResponse(
+                frame_id=frame.frame_id,
+                timestamp_ns=frame.timestamp_ns,
+                status=pb.FRAME_STATUS_DROPPED,
+                message="dropped: frames arrived faster than the server detects them, and the stream "
+                f"policy drop-oldest keeps only the newest {self._settings.stream_queue_size} waiting",
+                dropped_frames=queue.dropped,
+            )
+        request = frame.request
+        deadline = frame.arrival + self._settings.request_timeout_s
+        try:
+            with ExitStack() as slot:
+                self._wait_for_slot(slot, frame, deadline, queue)
+                result, queue_ms = self._run(request, deadline=deadline, arrival=frame.arrival)
+            response = self._response(request, result, queue_ms, queue.dropped)
+        except (NotReadyError, _StreamClosed):
+            raise
+        except LaserNetError as exc:
+            outcome, status, message = outcome_of(exc), _frame_status_of(exc), str(exc)
+            if status == pb.FRAME_STATUS_INTERNAL:
+                log.error("a StreamDetect frame failed: %s", exc)
+        except Exception:
+            log.exception("a StreamDetect frame failed")
+            outcome, status, message = "internal", pb.FRAME_STATUS_INTERNAL, _INTERNAL_MESSAGE
+        else:
+            self._metrics.observe_request("grpc", "StreamDetect", "ok", time.monotonic() - frame.arrival)
+            return response
+        self._metrics.observe_request("grpc", "StreamDetect", outcome, time.monotonic() - frame.arrival)
+        return pb.DetectResponse(
+            frame_id=request.frame_id,
+            timestamp_ns=request.timestamp_ns,
+            status=status,
+            message=message,
+            dropped_frames=queue.dropped,
+        )
+
+    def _wait_for_slot(self, slot: ExitStack, frame: _Frame, deadline: float, queue: _StreamQueue) -> None:
+        """Enter an admission slot into ``slot``, waiting while other requests hold them all (module doc)."""
+        timeout = self._settings.request_timeout_s
+        delay = _SLOT_POLL_FIRST_S
+        while True:
+            now = time.monotonic()
+            if now > deadline:
+                raise DeadlineExceededError(
+                    f"the frame waited {1e3 * (now - frame.arrival):.0f} ms (in the stream's queue and for a "
+                    f"free detection slot; max_in_flight={self._engine.settings.max_in_flight}), longer than "
+                    f"request_timeout_s={timeout:g}, before it could start"
+                )
+            try:
+                slot.enter_context(self._engine.admit())
+                return
+            except OverloadedError:
+                if queue.wait_closed(min(delay, max(0.0, deadline - now))):
+                    raise _StreamClosed from None
+                delay = min(2 * delay, _SLOT_POLL_MAX_S)
+
+    # ------------------------------------------------------------------ lifecycle
+    def end_streams(self) -> None:
+        """End every open stream after the frame it is detecting (drain or stop)."""
+        with self._lock:
+            streams = list(self._streams)
+        for queue in streams:
+            queue.close()
+
+    def stop(self) -> None:
+        self._stopping = True
+        self.end_streams()
+
+
+class GrpcServer:
+    """A built, bound gRPC server (:func:`create_grpc_server`); :meth:`start` it, :meth:`stop` it.
+
+    Also a context manager: ``with create_grpc_server(engine) as server:`` starts it and stops it
+    (grace 0) on the way out.
+    """
+
+    def __init__(
+        self,
+        server: grpc.Server,
+        port: int,
+        servicer: _DetectorServicer,
+        health_servicer: health.HealthServicer,
+        executor: futures.ThreadPoolExecutor,
+    ) -> None:
+        self._server = server
+        self._port = port
+        self._servicer = servicer
+        self._health = health_servicer
+        self._executor = executor
+
+    @property
+    def port(self) -> int:
+        """The bound port (the real one when the address asked for port 0)."""
+        return self._port
+
+    def start(self) -> None:
+        self._server.start()
+
+    def stop(self, grace: float | None = None) -> threading.Event:
+        """Stop accepting calls; calls in flight get ``grace`` seconds (None: cancelled now).
+
+        Health turns NOT_SERVING for good and open streams end with UNAVAILABLE after the frame they are
+        detecting (a stream never ends on its own; it would otherwise hold the whole grace period).
+        Returns an Event set once the server has terminated.
+        """
+        self._health.enter_graceful_shutdown()
+        self._servicer.stop()
+        done = self._server.stop(grace)
+        threading.Thread(
+            target=self._release_pool, args=(done,), name="lasernet-grpc-stop", daemon=True
+        ).start()
+        return done
+
+    def _release_pool(self, done: threading.Event) -> None:
+        done.wait()
+        self._executor.shutdown(wait=False)
+
+    def wait_for_termination(self, timeout: float | None = None) -> bool:
+        """Block until the server has stopped (True) or ``timeout`` seconds passed (False)."""
+        return not self._server.wait_for_termination(timeout)
+
+    def __enter__(self) -> GrpcServer:
+        self.start()
+        return self
+
+    def __exit__(self, *exc_info: object) -> None:
+        self.stop(0).wait()
+
+
+def _credentials(settings: ServiceSettings) -> grpc.ServerCredentials | None:
+    if settings.tls_cert_file is None or settings.tls_key_file is None:
+        return None
+    pair = (settings.tls_key_file.read_bytes(), settings.tls_cert_file.read_bytes())
+    if settings.grpc_client_ca_file is None:
+        return grpc.ssl_server_credentials([pair])
+    return grpc.ssl_server_credentials(
+        [pair], root_certificates=settings.grpc_client_ca_file.read_bytes(), require_client_auth=True
+    )
+
+
+def create_grpc_server(
+    engine: DetectionEngine, settings: ServiceSettings | None = None, *, address: str | None = None
+) -> GrpcServer:
+    """Build and bind (not start) the gRPC server over ``engine``.
+
+    settings: the transport's settings (address, message size, concurrent calls, stream policy and queue,
+    request_timeout_s, TLS); default ``engine.settings``. Admission (max_in_flight), API keys and
+    max_points are always the engine's own. address: ``host:port`` to listen on; default
+    ``f"{settings.host}:{settings.grpc_port}"`` (port 0: any free port, see :attr:`GrpcServer.port`).
+
+    Raises:
+        LaserNetError: the address cannot be bound, or the TLS files cannot be read or used.
+    """
+    settings = engine.settings if settings is None else settings
+    address = f"{settings.host}:{settings.grpc_port}" if address is None else address
+    limit = settings.grpc_max_concurrent_rpcs
+    executor = futures.ThreadPoolExecutor(max_workers=limit, thread_name_prefix="lasernet-grpc")
+    server = grpc.server(
+        executor,
+        maximum_concurrent_rpcs=limit,
+        options=[
+            ("grpc.max_receive_message_length", settings.grpc_max_message_bytes),
+            ("grpc.max_send_message_length", settings.grpc_max_message_bytes),
+            # gRPC enables SO_REUSEPORT by default: a second server on a taken port would silently share
+            # it (and half the calls) instead of failing to start.
+            ("grpc.so_reuseport", 0),
+        ],
+    )
+    servicer = _DetectorServicer(engine, settings)
+    pb_grpc.add_DetectorServicer_to_server(servicer, server)
+    health_servicer = health.HealthServicer()
+    health_pb2_grpc.add_HealthServicer_to_server(health_servicer, server)
+    reflection.enable_server_reflection(
+        (DETECTOR_SERVICE, health.SERVICE_NAME, reflection.SERVICE_NAME), server
+    )
+
+    def on_state(state: EngineState) -> None:
+        serving = health_pb2.HealthCheckResponse.SERVING
+        status = serving if state is EngineState.READY else health_pb2.HealthCheckResponse.NOT_SERVING
+        for service in ("", DETECTOR_SERVICE):
+            health_servicer.set(service, status)
+        if state is not EngineState.READY:
+            servicer.end_streams()
+
+    try:
+        credentials = _credentials(settings)
+        if credentials is None:
+            port = server.add_insecure_port(address)
+        else:
+            port = server.add_secure_port(address, credentials)
+    except (OSError, RuntimeError) as exc:
+        executor.shutdown(wait=False)
+        raise LaserNetError(f"the gRPC server cannot listen on {address}: {exc}") from None
+    engine.add_state_listener(on_state)
+    log.info("gRPC listening on %s (port %d, %s)", address, port, "TLS" if credentials else "plaintext")
+    return GrpcServer(server, port, servicer, health_servicer, executor)

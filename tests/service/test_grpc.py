@@ -1,0 +1,576 @@
+"""The gRPC server (service/grpc_server.py) over a real engine and the tiny model, on loopback with real
+channels and the generated stubs: Detect, StreamDetect order and policies, errors, limits, health,
+reflection, API keys, TLS / mTLS, graceful stop."""
+
+from __future__ import annotations
+
+import logging
+import threading
+import time
+from pathlib import Path
+
+import grpc
+import numpy as np
+import pytest
+from google.protobuf import descriptor_pool
+from grpc_health.v1 import health_pb2, health_pb2_grpc
+from grpc_reflection.v1alpha.proto_reflection_descriptor_database import ProtoReflectionDescriptorDatabase
+
+from service.detector import Detector, DetectorSettings
+from service.engine import DetectionEngine
+from service.grpc_server import DETECTOR_SERVICE
+from service.protos import detector_pb2 as pb
+from service.protos import detector_pb2_grpc as pb_grpc
+from service.sweep import read_sweep
+from tests.service.grpc_helpers import (
+    WAIT_S,
+    Feeder,
+    GatedEngine,
+    make_certificates,
+    ready_engine,
+    rpc_code,
+    service_settings,
+    serving,
+    sweep_bytes,
+    target,
+    wait_until,
+)
+
+SERVING = health_pb2.HealthCheckResponse.SERVING
+NOT_SERVING = health_pb2.HealthCheckResponse.NOT_SERVING
+READER_THREAD = "lasernet-grpc-stream-reader"
+
+
+@pytest.fixture(scope="module")
+def detector(tiny_model_path: Path) -> Detector:
+    return Detector(tiny_model_path, settings=DetectorSettings(warmup=False))
+
+
+@pytest.fixture(scope="module")
+def points() -> bytes:
+    return sweep_bytes(np.random.default_rng(7))
+
+
+def sample(engine: DetectionEngine, name: str, **labels: str) -> float:
+    return engine.metrics.registry.get_sample_value(name, labels) or 0.0
+
+
+def requests_total(engine: DetectionEngine, method: str, outcome: str) -> float:
+    return sample(engine, "lasernet_requests_total", transport="grpc", method=method, outcome=outcome)
+
+
+def frame(points: bytes, i: int, **fields: object) -> pb.DetectRequest:
+    return pb.DetectRequest(
+        frame_id=f"frame-{i}", timestamp_ns=1_700_000_000_000_000_000 + i, points=points, **fields
+    )
+
+
+def health_status(channel: grpc.Channel, service: str = "") -> int:
+    return (
+        health_pb2_grpc.HealthStub(channel)
+        .Check(health_pb2.HealthCheckRequest(service=service), timeout=5)
+        .status
+    )
+
+
+def readers_alive() -> int:
+    return sum(thread.name == READER_THREAD and thread.is_alive() for thread in threading.enumerate())
+
+
+# --------------------------------------------------------------------------- Detect
+def test_detect_kitti_sweep_equals_the_detectors_own_detections(
+    detector: Detector, kitti_bins: list[Path]
+) -> None:
+    path = kitti_bins[0]
+    expected = detector.detect(read_sweep(path))
+    assert expected.detections, "the tiny model should find something in a real sweep, or this test is void"
+    engine = ready_engine(detector)
+    with serving(engine) as server, grpc.insecure_channel(target(server)) as channel:
+        request = pb.DetectRequest(frame_id=path.stem, timestamp_ns=-5, points=path.read_bytes())
+        response = pb_grpc.DetectorStub(channel).Detect(request, timeout=30)
+
+    assert (response.frame_id, response.timestamp_ns, response.status) == (path.stem, -5, pb.FRAME_STATUS_OK)
+    assert response.num_points == expected.num_points == path.stat().st_size // 16
+    assert response.ring_method == expected.ring_method
+    m = detector.metadata
+    assert (response.model.name, response.model.version) == (m.model_name, m.model_version)
+    assert tuple(response.model.classes) == m.class_names
+    assert len(response.detections) == len(expected.detections)
+    approx = lambda value: pytest.approx(value, rel=1e-6, abs=1e-6)  # noqa: E731 (float32 on the wire)
+    for got, want in zip(response.detections, expected.detections, strict=True):
+        assert (got.label, got.component, got.num_points) == (want.label, want.component, want.num_points)
+        assert (got.score, got.probability, got.sigma, got.variance) == (
+            approx(want.score), approx(want.probability), approx(want.sigma), approx(want.variance)
+        )  # fmt: skip
+        assert (got.center_x, got.center_y, got.z, got.heading) == (
+            approx(want.center[0]), approx(want.center[1]), approx(want.z), approx(want.heading)
+        )  # fmt: skip
+        assert (got.length, got.width, got.height) == approx(want.size)
+        assert list(got.corners) == approx([v for corner in want.corners for v in corner])
+    t = response.timings
+    assert t.network_ms > 0 and t.decode_ms > 0 and t.total_ms >= t.network_ms and t.queue_ms >= 0
+    assert requests_total(engine, "Detect", "ok") == 1
+
+
+BAD_INPUTS = {
+    "wrong byte length": (dict(points=b"\0" * 17), "17 bytes, not a multiple of 16"),
+    "NaN": (dict(points=np.array([[1, 2, 0, 0.5], [np.nan, 2, 0, 0.5]], "<f4").tobytes()), "non-finite"),
+    "unknown field": (
+        dict(points=b"\0" * 20, fields=["x", "y", "z", "intensity", "colour"]),
+        "unknown field 'colour'",
+    ),
+    "empty points": (dict(points=b""), "empty"),
+    "too many points": (dict(points=b"\0" * 16 * 1001), "more than the limit max_points=1000"),
+    "bad intensity scale": (dict(points=b"\0" * 16, intensity_scale=-1), "intensity_scale"),
+    "unknown ring method": (dict(points=b"\0" * 16, ring_method=9), "unknown ring_method 9"),
+    "field ring method without a ring field": (
+        dict(points=np.array([[5, 0, 0, 0.5]], "<f4").tobytes(), ring_method=pb.RING_METHOD_FIELD),
+        "needs a ring field",
+    ),
+}
+
+
+@pytest.fixture(scope="module")
+def limited_server(detector: Detector):
+    engine = ready_engine(detector, max_points=1000)
+    with serving(engine) as server, grpc.insecure_channel(target(server)) as channel:
+        yield engine, pb_grpc.DetectorStub(channel)
+
+
+@pytest.mark.parametrize("case", BAD_INPUTS, ids=list(BAD_INPUTS))
+def test_bad_input_is_invalid_argument_naming_the_problem_and_the_server_keeps_serving(
+    limited_server, points: bytes, case: str
+) -> None:
+    engine, stub = limited_server
+    fields, problem = BAD_INPUTS[case]
+    before = requests_total(engine, "Detect", "invalid_argument")
+    code, details = rpc_code(lambda: stub.Detect(pb.DetectRequest(**fields), timeout=10))
+    assert code is grpc.StatusCode.INVALID_ARGUMENT
+    assert problem in details
+    assert requests_total(engine, "Detect", "invalid_argument") == before + 1
+    small = np.frombuffer(points, "<f4").reshape(-1, 4)[:500].tobytes()
+    assert stub.Detect(pb.DetectRequest(points=small), timeout=10).status == pb.FRAME_STATUS_OK
+    assert engine.in_flight == 0
+
+
+def test_message_over_the_size_limit_is_refused_and_the_server_keeps_serving(detector: Detector) -> None:
+    engine = ready_engine(detector, grpc_max_message_bytes=64 * 1024)
+    big = sweep_bytes(np.random.default_rng(1), 5000)  # 80 kB of points
+    with serving(engine) as server, grpc.insecure_channel(target(server)) as channel:
+        stub = pb_grpc.DetectorStub(channel)
+        code, details = rpc_code(lambda: stub.Detect(pb.DetectRequest(points=big), timeout=10))
+        assert code is grpc.StatusCode.RESOURCE_EXHAUSTED and "larger than max" in details
+        assert stub.Detect(pb.DetectRequest(points=big[: 16 * 1000]), timeout=10).status == pb.FRAME_STATUS_OK
+
+
+def test_detect_beyond_max_in_flight_is_resource_exhausted_at_once(detector: Detector, points: bytes) -> None:
+    engine = ready_engine(detector, GatedEngine, max_in_flight=1)
+    with serving(engine) as server, grpc.insecure_channel(target(server)) as channel:
+        stub = pb_grpc.DetectorStub(channel)
+        running = stub.Detect.future(pb.DetectRequest(points=points), timeout=WAIT_S)
+        engine.wait_entered()
+        start = time.monotonic()
+        code, details = rpc_code(lambda: stub.Detect(pb.DetectRequest(points=points), timeout=WAIT_S))
+        assert code is grpc.StatusCode.RESOURCE_EXHAUSTED and "max_in_flight=1" in details
+        assert time.monotonic() - start < WAIT_S / 2  # refused, not queued behind the held slot
+        engine.gate.set()
+        assert running.result(timeout=WAIT_S).status == pb.FRAME_STATUS_OK
+    assert requests_total(engine, "Detect", "overloaded") == 1
+    assert engine.in_flight == 0
+
+
+def test_open_calls_beyond_grpc_max_concurrent_rpcs_are_resource_exhausted(
+    detector: Detector, points: bytes
+) -> None:
+    engine = ready_engine(detector, grpc_max_concurrent_rpcs=1)
+    with serving(engine) as server, grpc.insecure_channel(target(server)) as channel:
+        stub = pb_grpc.DetectorStub(channel)
+        feeder = Feeder()
+        responses = stub.StreamDetect(iter(feeder), timeout=WAIT_S)
+        feeder.send(frame(points, 0))
+        assert next(responses).status == pb.FRAME_STATUS_OK  # the stream holds the one call
+        code, _ = rpc_code(lambda: stub.Detect(pb.DetectRequest(points=points), timeout=WAIT_S))
+        assert code is grpc.StatusCode.RESOURCE_EXHAUSTED
+        feeder.close()
+        assert list(responses) == []
+        wait_until(lambda: sample(engine, "lasernet_open_streams") == 0, "the stream to end")
+
+        def detect_ok() -> bool:
+            try:
+                return (
+                    stub.Detect(pb.DetectRequest(points=points), timeout=WAIT_S).status == pb.FRAME_STATUS_OK
+                )
+            except grpc.RpcError as exc:
+                assert (
+                    exc.code() is grpc.StatusCode.RESOURCE_EXHAUSTED
+                )  # the slot frees as the call completes
+                return False
+
+        wait_until(detect_ok, "a Detect once the stream's call is gone")
+
+
+# --------------------------------------------------------------------------- lifecycle, health, reflection
+def test_unavailable_until_ready_and_after_drain_with_health_following(
+    detector: Detector, points: bytes
+) -> None:
+    engine = DetectionEngine(service_settings(), detector=detector)  # not loaded: STARTING
+    with serving(engine) as server, grpc.insecure_channel(target(server)) as channel:
+        stub = pb_grpc.DetectorStub(channel)
+        assert health_status(channel) == health_status(channel, DETECTOR_SERVICE) == NOT_SERVING
+        code, details = rpc_code(lambda: stub.Detect(pb.DetectRequest(points=points), timeout=5))
+        assert code is grpc.StatusCode.UNAVAILABLE and "loading" in details
+        code, _ = rpc_code(lambda: next(stub.StreamDetect(iter([frame(points, 0)]), timeout=5)))
+        assert code is grpc.StatusCode.UNAVAILABLE
+
+        engine.load()
+        assert health_status(channel) == health_status(channel, DETECTOR_SERVICE) == SERVING
+        assert stub.Detect(pb.DetectRequest(points=points), timeout=10).status == pb.FRAME_STATUS_OK
+        feeder = Feeder()
+        stream = stub.StreamDetect(iter(feeder), timeout=WAIT_S)
+        feeder.send(frame(points, 0))
+        assert next(stream).status == pb.FRAME_STATUS_OK
+
+        engine.begin_drain()
+        assert health_status(channel) == health_status(channel, DETECTOR_SERVICE) == NOT_SERVING
+        code, details = rpc_code(lambda: stub.Detect(pb.DetectRequest(points=points), timeout=5))
+        assert code is grpc.StatusCode.UNAVAILABLE and "shutting down" in details
+        code, _ = rpc_code(lambda: next(stream))  # the open stream ends, so its client reconnects elsewhere
+        assert code is grpc.StatusCode.UNAVAILABLE
+    wait_until(lambda: readers_alive() == 0, "the stream's reader thread to end")
+    assert requests_total(engine, "Detect", "unavailable") == 2
+
+
+def test_reflection_lists_the_detector_and_health_services(detector: Detector) -> None:
+    engine = ready_engine(detector)
+    with serving(engine) as server, grpc.insecure_channel(target(server)) as channel:
+        database = ProtoReflectionDescriptorDatabase(channel)
+        assert {DETECTOR_SERVICE, "grpc.health.v1.Health"} <= set(database.get_services())
+        service = descriptor_pool.DescriptorPool(database).FindServiceByName(DETECTOR_SERVICE)
+        assert {method.name for method in service.methods} == {"Detect", "StreamDetect"}
+
+
+# --------------------------------------------------------------------------- StreamDetect
+def test_stream_answers_30_frames_in_order_with_ids_and_timestamps_echoed(
+    detector: Detector, points: bytes
+) -> None:
+    engine = ready_engine(detector, stream_policy="queue")
+    requests = [frame(points, i) for i in range(30)]
+    with serving(engine) as server, grpc.insecure_channel(target(server)) as channel:
+        responses = list(pb_grpc.DetectorStub(channel).StreamDetect(iter(requests), timeout=60))
+    assert [(r.frame_id, r.timestamp_ns) for r in responses] == [
+        (q.frame_id, q.timestamp_ns) for q in requests
+    ]
+    assert {r.status for r in responses} == {pb.FRAME_STATUS_OK}
+    assert all(r.num_points == 2000 and r.model.name and r.timings.network_ms > 0 for r in responses)
+    assert {r.dropped_frames for r in responses} == {0}
+    assert requests_total(engine, "StreamDetect", "ok") == 30
+    assert sample(engine, "lasernet_open_streams") == 0 and engine.in_flight == 0
+
+
+def burst(engine: GatedEngine, stub: pb_grpc.DetectorStub, points: bytes, count: int, *, opened) -> list:
+    """Frame 0, then (while it is detecting) frames 1..count-1 at once; ``opened()`` decides when the gate
+    opens; returns all responses."""
+    feeder = Feeder()
+    responses = stub.StreamDetect(iter(feeder), timeout=WAIT_S)
+    feeder.send(frame(points, 0))
+    engine.wait_entered()
+    feeder.send(*(frame(points, i) for i in range(1, count)))
+    feeder.close()
+    opened()
+    engine.gate.set()
+    return list(responses)
+
+
+def test_drop_oldest_answers_dropped_frames_in_order_and_counts_them(
+    detector: Detector, points: bytes
+) -> None:
+    engine = ready_engine(detector, GatedEngine, stream_policy="drop-oldest", stream_queue_size=2)
+    with serving(engine) as server, grpc.insecure_channel(target(server)) as channel:
+        stub = pb_grpc.DetectorStub(channel)
+        dropped = lambda: sample(engine, "lasernet_stream_dropped_frames_total")  # noqa: E731
+        # 8 frames: 0 runs, 6 and 7 are the newest two waiting, 1..5 were dropped for them.
+        responses = burst(
+            engine, stub, points, 8, opened=lambda: wait_until(lambda: dropped() == 5, "5 drops")
+        )
+    assert [r.frame_id for r in responses] == [f"frame-{i}" for i in range(8)]
+    assert [r.timestamp_ns % 1000 for r in responses] == list(range(8))
+    ok, gone = pb.FRAME_STATUS_OK, pb.FRAME_STATUS_DROPPED
+    assert [r.status for r in responses] == [ok, gone, gone, gone, gone, gone, ok, ok]
+    assert all("drop-oldest" in r.message and not r.detections for r in responses[1:6])
+    counts = [r.dropped_frames for r in responses]
+    assert counts == sorted(counts) and counts[-1] == 5 and all(c >= 1 for c in counts[1:6])
+    assert requests_total(engine, "StreamDetect", "dropped") == 5
+    assert requests_total(engine, "StreamDetect", "ok") == 3
+
+
+def test_queue_policy_drops_nothing(detector: Detector, points: bytes) -> None:
+    engine = ready_engine(detector, GatedEngine, stream_policy="queue", stream_queue_size=2)
+    with serving(engine) as server, grpc.insecure_channel(target(server)) as channel:
+        responses = burst(engine, pb_grpc.DetectorStub(channel), points, 8, opened=lambda: time.sleep(0.3))
+    assert [r.frame_id for r in responses] == [f"frame-{i}" for i in range(8)]
+    assert {r.status for r in responses} == {pb.FRAME_STATUS_OK}
+    assert {r.dropped_frames for r in responses} == {0}
+    assert sample(engine, "lasernet_stream_dropped_frames_total") == 0
+
+
+def test_bad_frames_mid_stream_are_answered_and_later_frames_succeed(
+    detector: Detector, points: bytes
+) -> None:
+    engine = ready_engine(detector, stream_policy="queue")  # a fast sender must not see drops here
+    nan = np.frombuffer(points, "<f4").copy()
+    nan[5] = np.nan
+    requests = [
+        frame(points, 0),
+        frame(points[:-3], 1),
+        frame(points, 2),
+        frame(nan.tobytes(), 3),
+        frame(points, 4, fields=["x", "y", "z", "reflectivity"]),
+        frame(points, 5),
+    ]
+    with serving(engine) as server, grpc.insecure_channel(target(server)) as channel:
+        responses = list(pb_grpc.DetectorStub(channel).StreamDetect(iter(requests), timeout=30))
+    ok, bad = pb.FRAME_STATUS_OK, pb.FRAME_STATUS_INVALID_ARGUMENT
+    assert [r.frame_id for r in responses] == [q.frame_id for q in requests]
+    assert [r.status for r in responses] == [ok, bad, ok, bad, bad, ok]
+    assert "not a multiple of 16" in responses[1].message
+    assert "non-finite" in responses[3].message
+    assert "unknown field 'reflectivity'" in responses[4].message
+    assert responses[5].detections == responses[0].detections  # same sweep, same answer
+    assert requests_total(engine, "StreamDetect", "invalid_argument") == 3
+
+
+def test_frame_that_waits_past_the_timeout_is_deadline_exceeded(detector: Detector, points: bytes) -> None:
+    engine = ready_engine(detector, GatedEngine, stream_policy="queue", request_timeout_s=0.5)
+    with serving(engine) as server, grpc.insecure_channel(target(server)) as channel:
+        feeder = Feeder()
+        responses = pb_grpc.DetectorStub(channel).StreamDetect(iter(feeder), timeout=WAIT_S)
+        feeder.send(frame(points, 0))
+        engine.wait_entered()
+        feeder.send(frame(points, 1), frame(points, 2))
+        time.sleep(0.9)  # frames 1 and 2 wait in the queue past request_timeout_s
+        engine.gate.set()
+        got = [next(responses) for _ in range(3)]
+        feeder.send(frame(points, 3))  # a frame sent now starts in time
+        got.append(next(responses))
+        feeder.close()
+        assert list(responses) == []
+    late = pb.FRAME_STATUS_DEADLINE_EXCEEDED
+    assert [r.status for r in got] == [pb.FRAME_STATUS_OK, late, late, pb.FRAME_STATUS_OK]
+    assert "request_timeout_s=0.5" in got[1].message and not got[1].detections
+    assert requests_total(engine, "StreamDetect", "deadline_exceeded") == 2
+
+
+def test_stream_frame_waits_for_a_slot_while_others_hold_max_in_flight(
+    detector: Detector, points: bytes
+) -> None:
+    engine = ready_engine(detector, GatedEngine, max_in_flight=1, request_timeout_s=5)
+    with serving(engine) as server, grpc.insecure_channel(target(server)) as channel:
+        stub = pb_grpc.DetectorStub(channel)
+        unary = stub.Detect.future(pb.DetectRequest(points=points), timeout=WAIT_S)
+        engine.wait_entered()  # the unary call holds the only slot
+        responses = stub.StreamDetect(iter([frame(points, 0)]), timeout=WAIT_S)
+        time.sleep(0.3)
+        engine.gate.set()
+        (response,) = list(responses)
+        assert unary.result(timeout=WAIT_S).status == pb.FRAME_STATUS_OK
+    assert response.status == pb.FRAME_STATUS_OK  # waited instead of failing
+    assert response.timings.queue_ms >= 200
+    assert requests_total(engine, "StreamDetect", "overloaded") == 0
+
+
+def test_stream_frame_without_a_slot_by_its_deadline_is_deadline_exceeded(
+    detector: Detector, points: bytes
+) -> None:
+    engine = ready_engine(detector, GatedEngine, max_in_flight=1, request_timeout_s=0.2)
+    with serving(engine) as server, grpc.insecure_channel(target(server)) as channel:
+        stub = pb_grpc.DetectorStub(channel)
+        unary = stub.Detect.future(pb.DetectRequest(points=points), timeout=WAIT_S)
+        engine.wait_entered()
+        (response,) = list(stub.StreamDetect(iter([frame(points, 0)]), timeout=WAIT_S))
+        engine.gate.set()
+        assert unary.result(timeout=WAIT_S).status == pb.FRAME_STATUS_OK
+    assert response.status == pb.FRAME_STATUS_DEADLINE_EXCEEDED
+    assert "max_in_flight=1" in response.message
+
+
+@pytest.mark.parametrize("how", ["cancel while detecting", "cancel while idle", "close the channel"])
+def test_client_that_goes_away_mid_stream_leaves_nothing_behind(
+    detector: Detector, points: bytes, how: str
+) -> None:
+    engine = ready_engine(detector, GatedEngine)
+    with serving(engine) as server:
+        channel = grpc.insecure_channel(target(server))
+        feeder = Feeder()
+        responses = pb_grpc.DetectorStub(channel).StreamDetect(iter(feeder), timeout=WAIT_S)
+        feeder.send(frame(points, 0), frame(points, 1))
+        engine.wait_entered()
+        if how == "cancel while idle":
+            engine.gate.set()
+            assert [next(responses).status for _ in range(2)] == [pb.FRAME_STATUS_OK] * 2
+        assert sample(engine, "lasernet_open_streams") == 1
+        if how == "close the channel":
+            channel.close()
+        else:
+            responses.cancel()
+        engine.gate.set()
+        wait_until(lambda: engine.in_flight == 0, "in-flight detections to end")
+        wait_until(lambda: sample(engine, "lasernet_open_streams") == 0, "open_streams back to 0")
+        wait_until(lambda: readers_alive() == 0, "the reader thread to end")
+        channel.close()
+        with grpc.insecure_channel(target(server)) as fresh:  # and the server still serves
+            assert pb_grpc.DetectorStub(fresh).Detect(pb.DetectRequest(points=points), timeout=10).status == 1
+
+
+def test_queue_policy_slows_the_sender_through_flow_control(detector: Detector, rng) -> None:
+    engine = ready_engine(detector, GatedEngine, stream_policy="queue", stream_queue_size=2)
+    payload, total, sent = sweep_bytes(rng, 4000), 2000, [0]  # 64 kB frames, 128 MB if all were taken
+
+    def requests():
+        for i in range(total):
+            sent[0] = i + 1
+            yield frame(payload, i)
+
+    with serving(engine) as server, grpc.insecure_channel(target(server)) as channel:
+        responses = pb_grpc.DetectorStub(channel).StreamDetect(requests(), timeout=60)
+        engine.wait_entered()  # frame 0 is stuck in a slow detection
+        last = -1
+        while last != sent[0]:  # until the sender blocks
+            last = sent[0]
+            time.sleep(0.3)
+        assert sent[0] < total / 4
+        assert sample(engine, "lasernet_stream_dropped_frames_total") == 0
+        responses.cancel()
+        engine.gate.set()
+        wait_until(lambda: sample(engine, "lasernet_open_streams") == 0 and engine.in_flight == 0, "cleanup")
+        wait_until(lambda: readers_alive() == 0, "the reader thread to end")
+
+
+def test_client_that_stops_reading_makes_the_server_stop_reading(detector: Detector, rng) -> None:
+    """Responses back up, so the server stops taking frames (drop-oldest included: its tombstones are
+    bounded too) and gRPC flow control blocks the sender: the server's memory for the stream stays
+    bounded however much the client tries to send."""
+    engine = ready_engine(detector, stream_policy="drop-oldest", stream_queue_size=2)
+    payload, tag = sweep_bytes(rng, 1000), "x" * 16_000  # big frame ids: every (echoing) answer is big too
+    total, sent = 3000, [0]
+
+    def requests():
+        for i in range(total):
+            sent[0] = i + 1
+            yield pb.DetectRequest(frame_id=f"{tag}{i}", points=payload)
+
+    with serving(engine) as server, grpc.insecure_channel(target(server)) as channel:
+        responses = pb_grpc.DetectorStub(channel).StreamDetect(requests(), timeout=60)  # never read
+        taken = lambda: sum(  # noqa: E731 (frames the server has answered or dropped)
+            requests_total(engine, "StreamDetect", outcome) for outcome in ("ok", "dropped")
+        )
+        wait_until(lambda: taken() > 0, "the first frame")
+        last = (-1.0, -1)
+        while last != (taken(), sent[0]):  # until the server stops taking frames and the sender blocks
+            last = (taken(), sent[0])
+            time.sleep(0.3)
+        assert sent[0] < total / 2
+        responses.cancel()
+        wait_until(lambda: sample(engine, "lasernet_open_streams") == 0 and engine.in_flight == 0, "cleanup")
+        wait_until(lambda: readers_alive() == 0, "the reader thread to end")
+
+
+# --------------------------------------------------------------------------- access control, TLS, shutdown
+def test_api_keys_guard_detect_and_stream_but_not_health_and_never_appear_in_logs(
+    detector: Detector, points: bytes, caplog: pytest.LogCaptureFixture
+) -> None:
+    key, wrong = "s3cret-key-in-settings", "guessed-key-from-client"
+    engine = ready_engine(detector, api_keys=(key,))
+    caplog.set_level(logging.DEBUG)
+    with serving(engine) as server, grpc.insecure_channel(target(server)) as channel:
+        stub = pb_grpc.DetectorStub(channel)
+        request = pb.DetectRequest(points=points)
+        for metadata in ((), (("authorization", f"Bearer {wrong}"),), (("authorization", key),)):
+            code, details = rpc_code(lambda m=metadata: stub.Detect(request, metadata=m, timeout=5))
+            assert code is grpc.StatusCode.UNAUTHENTICATED and key not in details and wrong not in details
+        code, _ = rpc_code(lambda: next(stub.StreamDetect(iter([frame(points, 0)]), timeout=5)))
+        assert code is grpc.StatusCode.UNAUTHENTICATED
+        good = (("authorization", f"Bearer {key}"),)
+        assert stub.Detect(request, metadata=good, timeout=10).status == pb.FRAME_STATUS_OK
+        streamed = list(stub.StreamDetect(iter([frame(points, 0)]), metadata=good, timeout=10))
+        assert [r.status for r in streamed] == [pb.FRAME_STATUS_OK]
+        assert health_status(channel) == SERVING  # probes need no key
+    refusals = [
+        r.getMessage() for r in caplog.records if r.name == "lasernet.grpc" and "refused" in r.message
+    ]
+    assert len(refusals) == 4
+    assert all("127.0.0.1" in line for line in refusals)
+    assert sum("refused Detect" in line for line in refusals) == 3
+    assert sum("refused StreamDetect" in line for line in refusals) == 1
+    assert key not in caplog.text and wrong not in caplog.text
+    assert requests_total(engine, "Detect", "unauthenticated") == 3
+
+
+@pytest.fixture(scope="module")
+def certificates(tmp_path_factory: pytest.TempPathFactory):
+    return make_certificates(tmp_path_factory.mktemp("certs"))
+
+
+def test_tls(detector: Detector, points: bytes, certificates) -> None:
+    c = certificates
+    engine = ready_engine(detector, tls_cert_file=c.server_cert, tls_key_file=c.server_key)
+    with serving(engine) as server:
+        credentials = grpc.ssl_channel_credentials(root_certificates=c.ca.read_bytes())
+        with grpc.secure_channel(target(server), credentials) as channel:
+            response = pb_grpc.DetectorStub(channel).Detect(pb.DetectRequest(points=points), timeout=10)
+            assert response.status == pb.FRAME_STATUS_OK
+        with grpc.insecure_channel(target(server)) as plain:
+            code, _ = rpc_code(
+                lambda: pb_grpc.DetectorStub(plain).Detect(pb.DetectRequest(points=points), timeout=5)
+            )
+            assert code is grpc.StatusCode.UNAVAILABLE
+
+
+def test_mutual_tls_refuses_a_client_without_a_certificate(
+    detector: Detector, points: bytes, certificates
+) -> None:
+    c = certificates
+    engine = ready_engine(
+        detector, tls_cert_file=c.server_cert, tls_key_file=c.server_key, grpc_client_ca_file=c.ca
+    )
+    ca = c.ca.read_bytes()
+    with serving(engine) as server:
+        anonymous = grpc.ssl_channel_credentials(root_certificates=ca)
+        with grpc.secure_channel(target(server), anonymous) as channel:
+            code, _ = rpc_code(lambda: health_status(channel))
+            assert code is grpc.StatusCode.UNAVAILABLE
+        identified = grpc.ssl_channel_credentials(
+            root_certificates=ca,
+            private_key=c.client_key.read_bytes(),
+            certificate_chain=c.client_cert.read_bytes(),
+        )
+        with grpc.secure_channel(target(server), identified) as channel:
+            response = pb_grpc.DetectorStub(channel).Detect(pb.DetectRequest(points=points), timeout=10)
+            assert response.status == pb.FRAME_STATUS_OK
+
+
+def test_graceful_stop_finishes_in_flight_work_refuses_new_calls_and_ends_streams(
+    detector: Detector, points: bytes
+) -> None:
+    engine = ready_engine(detector, GatedEngine, stream_policy="queue")
+    with serving(engine) as server, grpc.insecure_channel(target(server)) as channel:
+        stub = pb_grpc.DetectorStub(channel)
+        running = stub.Detect.future(pb.DetectRequest(points=points), timeout=WAIT_S)
+        engine.wait_entered()
+        feeder = Feeder()
+        stream = stub.StreamDetect(iter(feeder), timeout=WAIT_S)
+        feeder.send(frame(points, 0), frame(points, 1))
+        engine.wait_entered()  # frame 0 detecting, frame 1 waiting
+        done = server.stop(grace=WAIT_S)
+        with grpc.insecure_channel(target(server)) as late:
+            code, _ = rpc_code(
+                lambda: pb_grpc.DetectorStub(late).Detect(pb.DetectRequest(points=points), timeout=5)
+            )
+            assert code is grpc.StatusCode.UNAVAILABLE
+        assert not done.is_set()
+        engine.gate.set()
+        assert running.result(timeout=WAIT_S).status == pb.FRAME_STATUS_OK
+        assert next(stream).frame_id == "frame-0"  # the frame being detected is answered ...
+        code, details = rpc_code(lambda: next(stream))  # ... then the stream ends, so the client reconnects
+        assert code is grpc.StatusCode.UNAVAILABLE and "shutting down" in details
+        assert done.wait(WAIT_S)
+    assert engine.in_flight == 0 and sample(engine, "lasernet_open_streams") == 0
