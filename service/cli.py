@@ -46,6 +46,9 @@ def build_parser() -> argparse.ArgumentParser:
     from service.cli_serve import add_serve_command
 
     add_serve_command(sub)
+    from service.cli_replay import add_replay_command
+
+    add_replay_command(sub)
     # Registers the parser only; torch is imported when an export actually runs.
     from model_export.export import add_export_command
 

@@ -1,0 +1,158 @@
+"""``lasernet replay``: the command line of the vehicle-logger replay (:mod:`service.replay`).
+
+Kept apart from :mod:`service.replay` so that registering the sub-command costs no grpc import: every
+``lasernet`` invocation builds the whole parser.
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import os
+import sys
+from collections.abc import Sequence
+from pathlib import Path
+from typing import TYPE_CHECKING
+
+from service.errors import LaserNetError
+
+if TYPE_CHECKING:
+    from service.replay import ReplayConfig
+
+__all__ = ["add_replay_command", "cmd_replay", "config_from_args", "main"]
+
+
+# ------------------------------------------------------------------------------------------ the command
+
+
+def add_replay_command(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParser:
+    """Register ``lasernet replay`` on a CLI's sub-parsers (handler :func:`cmd_replay`)."""
+    p = subparsers.add_parser(
+        "replay",
+        help="stream a folder of sweeps to a LaserNet server over gRPC at the sensor's rate (a logger)",
+        description=(
+            "Stream the sweeps of a folder (KITTI layout, a `lasernet simulate` drive, or sweep files) "
+            "over one gRPC StreamDetect stream at the sensor's rate; one JSON line per frame; latency "
+            "percentiles, dropped and lost frames at the end; reconnects when the server restarts."
+        ),
+    )
+    p.add_argument("directory", type=Path, metavar="DIR", help="the folder of sweeps")
+    p.add_argument(
+        "--server", required=True, metavar="HOST:PORT", help="the gRPC address of `lasernet serve`"
+    )
+    p.add_argument("--out", required=True, type=Path, metavar="FILE.jsonl", help="one JSON line per frame")
+    p.add_argument(
+        "--rate", type=float, default=10.0, metavar="HZ", help="sweeps per second (default 10; 0: unpaced)"
+    )
+    p.add_argument("--loop", action="store_true", help="start over at the end (until --frames or Ctrl-C)")
+    p.add_argument("--frames", type=int, default=None, metavar="N", help="stop after N frames")
+    p.add_argument(
+        "--connect-timeout",
+        type=float,
+        default=5.0,
+        metavar="S",
+        help="give up at the start when the server is not ready within S seconds (default 5)",
+    )
+    p.add_argument(
+        "--reconnect-timeout",
+        type=float,
+        default=60.0,
+        metavar="S",
+        help="after the stream breaks, keep trying to reconnect for S seconds (default 60)",
+    )
+    p.add_argument(
+        "--api-key-env",
+        metavar="VAR",
+        default=None,
+        help="the environment variable holding the API key (a key on the command line would be visible "
+        "to other users of the machine)",
+    )
+    p.add_argument("--tls", action="store_true", help="TLS with the system's CA certificates")
+    p.add_argument("--ca", type=Path, metavar="FILE", default=None, help="PEM CA bundle of the server (TLS)")
+    p.add_argument(
+        "--cert", type=Path, metavar="FILE", default=None, help="PEM client certificate (mutual TLS)"
+    )
+    p.add_argument("--key", type=Path, metavar="FILE", default=None, help="PEM key of --cert")
+    p.add_argument("--quiet", action="store_true", help="no progress lines on stderr")
+    p.set_defaults(handler=cmd_replay)
+    return p
+
+
+def config_from_args(args: argparse.Namespace) -> ReplayConfig:
+    """A :class:`ReplayConfig` from parsed arguments. Raises LaserNetError for bad values."""
+    from service.replay import ReplayConfig
+
+    if not (math.isfinite(args.rate) and args.rate >= 0):
+        raise LaserNetError(f"--rate must be a number >= 0 (0: unpaced), got {args.rate}")
+    if args.frames is not None and args.frames < 1:
+        raise LaserNetError(f"--frames must be >= 1, got {args.frames}")
+    for flag, value in (
+        ("--connect-timeout", args.connect_timeout),
+        ("--reconnect-timeout", args.reconnect_timeout),
+    ):
+        if not (math.isfinite(value) and value > 0):
+            raise LaserNetError(f"{flag} must be a number of seconds > 0, got {value}")
+    if (args.cert is None) != (args.key is None):
+        raise LaserNetError("--cert and --key go together (mutual TLS): give both or neither")
+    api_key = None
+    if args.api_key_env is not None:
+        api_key = os.environ.get(args.api_key_env, "").strip()
+        if not api_key:
+            raise LaserNetError(
+                f"--api-key-env {args.api_key_env}: that environment variable is not set or empty"
+            )
+    pem = {name: (None if path is None else path.read_bytes()) for name, path in
+           (("ca", args.ca), ("cert", args.cert), ("key", args.key))}  # fmt: skip
+    return ReplayConfig(
+        directory=args.directory,
+        target=args.server,
+        out=args.out,
+        rate_hz=args.rate or None,
+        loop=args.loop,
+        max_frames=args.frames,
+        connect_timeout_s=args.connect_timeout,
+        reconnect_timeout_s=args.reconnect_timeout,
+        quiet=args.quiet,
+        api_key=api_key,
+        root_certificates=pem["ca"],
+        client_certificate=pem["cert"],
+        client_key=pem["key"],
+        tls=args.tls,
+    )
+
+
+def cmd_replay(args: argparse.Namespace) -> int:
+    """The handler of ``lasernet replay``: 0 when the replay finished, 130 when interrupted; raises
+    LaserNetError (the CLI prints one line, exit 2) when it could not start or gave up."""
+    from service.replay import ReplayError, run_replay
+
+    config = config_from_args(args)
+    try:
+        summary = run_replay(config)
+    except ReplayError as exc:
+        if exc.summary is not None and exc.summary.sent:
+            print(exc.summary.format())
+        raise
+    print(summary.format())
+    print(f"  wrote {summary.sent} line(s) to {config.out}")
+    return 130 if summary.interrupted else 0
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """``lasernet replay`` on its own (the same parser, handler and error convention as ``lasernet``)."""
+    parser = argparse.ArgumentParser(prog="lasernet")
+    add_replay_command(parser.add_subparsers(dest="command", required=True))
+    args = parser.parse_args(["replay", *(sys.argv[1:] if argv is None else argv)])
+    try:
+        return args.handler(args)
+    except LaserNetError as exc:
+        print(f"lasernet replay: error: {exc}", file=sys.stderr)
+        return 2
+    except OSError as exc:
+        where = f": {exc.filename}" if exc.filename else ""
+        print(f"lasernet replay: error: {exc.strerror or exc}{where}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

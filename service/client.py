@@ -1,0 +1,676 @@
+"""The gRPC client of ``lasernet serve``: what a vehicle logger (or any program) calls to get detections.
+
+Needs grpcio, the committed stubs (:mod:`service.protos`) and numpy; never torch or onnxruntime.
+
+::
+
+    from service.client import DetectorClient, stream_sweeps
+    from service.sweep import read_sweep
+
+    with DetectorClient("detector.local:50051", api_key=KEY) as client:
+        client.wait_ready(10.0)
+        answer = client.detect(read_sweep("000000.bin"), frame_id="000000")   # one sweep
+        frames = ((name, time.time_ns(), sweep) for name, sweep in my_sensor())  # a live sensor
+        for result in stream_sweeps(client, frames, rate_hz=10.0):            # one open stream
+            print(result.frame_id, result.status, result.latency_ms, len(result.response.detections))
+
+Errors are :class:`ClientError` (a :class:`~service.errors.LaserNetError`) carrying the gRPC status code,
+the server's message and the target; a stream that breaks raises :class:`StreamBrokenError`, which also
+says which frames were sent but never answered, so a caller can reconnect and carry on
+(``lasernet replay`` does: :mod:`service.replay`).
+"""
+
+from __future__ import annotations
+
+import collections
+import math
+import threading
+import time
+from collections.abc import Iterable, Iterator, Sequence
+from dataclasses import dataclass
+from typing import Any
+
+import grpc
+import numpy as np
+from grpc_health.v1 import health_pb2, health_pb2_grpc
+
+from service import __version__
+from service.errors import LaserNetError
+from service.protos import detector_pb2, detector_pb2_grpc
+from service.sweep import DEFAULT_FIELDS, Sweep, validate_fields
+
+__all__ = [
+    "DEFAULT_MAX_MESSAGE_BYTES",
+    "ClientError",
+    "DetectorClient",
+    "SentFrame",
+    "StreamBrokenError",
+    "StreamResult",
+    "frame_status_name",
+    "request_from_sweep",
+    "response_to_dict",
+    "stream_sweeps",
+]
+
+#: The message size limit of both directions; the server's default (LASERNET_GRPC_MAX_MESSAGE_BYTES) too.
+#: gRPC's own default of 4 MiB would refuse a 360° sweep with a ring column at ~2.5 MB only by luck.
+DEFAULT_MAX_MESSAGE_BYTES = 16 << 20
+
+_FIELDS_WITH_RING = (*DEFAULT_FIELDS, "ring")
+_RING_METHODS = {
+    "auto": detector_pb2.RING_METHOD_AUTO,
+    "field": detector_pb2.RING_METHOD_FIELD,
+    "order": detector_pb2.RING_METHOD_ORDER,
+    "geometry": detector_pb2.RING_METHOD_GEOMETRY,
+}
+
+
+class ClientError(LaserNetError):
+    """A call to the detection server failed.
+
+    code: the ``grpc.StatusCode`` (the server's, or gRPC's own for transport failures). details: the
+    server's (or gRPC's) message as received. target: the server address the client was built with.
+    """
+
+    def __init__(self, code: grpc.StatusCode, details: str, target: str, message: str | None = None) -> None:
+        self.code = code
+        self.details = details
+        self.target = target
+        super().__init__(message or f"{code.name} from {target}: {details}")
+
+
+@dataclass(frozen=True)
+class SentFrame:
+    """A frame handed to a stream. seq: 0-based position in the stream; sent_at: ``time.monotonic()``."""
+
+    seq: int
+    frame_id: str
+    timestamp_ns: int
+    sent_at: float
+
+
+class StreamBrokenError(ClientError):
+    """A stream ended before every sent frame was answered (server restart, network loss, ...).
+
+    answered: responses received before the break. unanswered: the frames sent but never answered, in
+    order (their fate is unknown: count them lost). unsent: frames already taken from the caller's
+    iterable but not sent, in order, as the caller gave them; a caller that reconnects sends these first.
+    """
+
+    def __init__(
+        self,
+        code: grpc.StatusCode,
+        details: str,
+        target: str,
+        *,
+        answered: int,
+        unanswered: tuple[SentFrame, ...],
+        unsent: tuple[tuple[str, int, Any], ...],
+    ) -> None:
+        self.answered = answered
+        self.unanswered = unanswered
+        self.unsent = unsent
+        super().__init__(
+            code,
+            details,
+            target,
+            f"the stream to {target} broke ({code.name}: {_one_line(details)}) after {answered} answers; "
+            f"{len(unanswered)} sent frame(s) unanswered",
+        )
+
+
+@dataclass(frozen=True)
+class StreamResult:
+    """One answered frame of :func:`stream_sweeps`.
+
+    latency_ms: round trip on the client's monotonic clock, from handing the request to gRPC to
+    receiving its response (transfer both ways, queueing and detection included).
+    """
+
+    seq: int
+    frame_id: str
+    timestamp_ns: int
+    sent_at: float
+    latency_ms: float
+    response: detector_pb2.DetectResponse
+
+    @property
+    def status(self) -> str:
+        """``"OK"``, ``"DROPPED"``, ``"INVALID_ARGUMENT"``, ``"DEADLINE_EXCEEDED"`` or ``"INTERNAL"``."""
+        return frame_status_name(self.response.status)
+
+    @property
+    def ok(self) -> bool:
+        return self.response.status == detector_pb2.FRAME_STATUS_OK
+
+
+def frame_status_name(status: int) -> str:
+    """A ``FrameStatus`` value without its prefix: ``FRAME_STATUS_OK`` → ``"OK"``."""
+    try:
+        name = detector_pb2.FrameStatus.Name(status)
+    except ValueError:
+        return f"UNKNOWN_{status}"
+    return name.removeprefix("FRAME_STATUS_")
+
+
+# ----------------------------------------------------------------------------------------- messages
+
+
+def request_from_sweep(
+    sweep: Sweep | np.ndarray | bytes | bytearray | memoryview,
+    frame_id: str = "",
+    timestamp_ns: int = 0,
+    *,
+    fields: Sequence[str] | None = None,
+    intensity_scale: float = 1.0,
+    ring_method: str | None = None,
+) -> detector_pb2.DetectRequest:
+    """Build the ``DetectRequest`` of one sweep (points packed as float32 little-endian rows).
+
+    sweep: a validated :class:`Sweep` (its ring, when it has one, travels as a 5th ``ring`` column; its
+    intensities are already in [0, 1], so ``intensity_scale`` must stay 1); an array [N, len(fields)]
+    of numbers (fields default to x,y,z,intensity, or x,y,z,intensity,ring for 5 columns); or bytes
+    already packed in the ``fields`` layout (a KITTI ``.bin`` file's content as is).
+    ring_method: "auto" (default), "field", "order" or "geometry" (see the proto's ``RingMethod``).
+
+    The server validates the points; this only checks what it must to pack them.
+
+    Raises:
+        ValueError: an array whose shape does not fit ``fields``, a Sweep with ``intensity_scale`` != 1,
+            a bad ring method; InvalidSweepError: a malformed ``fields`` layout.
+    """
+    if not isinstance(frame_id, str):
+        raise TypeError(f"frame_id must be a str, got {type(frame_id).__name__}")
+    if not math.isfinite(intensity_scale) or intensity_scale <= 0:
+        raise ValueError(f"intensity_scale must be a finite number > 0, got {intensity_scale}")
+    if isinstance(sweep, Sweep):
+        if intensity_scale != 1.0:
+            raise ValueError(
+                "a Sweep's intensities are already in [0, 1]; intensity_scale applies to raw arrays and bytes"
+            )
+        if fields is not None:
+            raise ValueError("a Sweep describes its own columns; fields applies to raw arrays and bytes")
+        layout = _FIELDS_WITH_RING if sweep.ring is not None else DEFAULT_FIELDS
+        columns = sweep.points if sweep.ring is None else np.column_stack([sweep.points, sweep.ring])
+        points = np.ascontiguousarray(columns, dtype="<f4").tobytes()
+    elif isinstance(sweep, np.ndarray):
+        if sweep.ndim != 2:
+            raise ValueError(f"expected points of shape [N, columns], got shape {sweep.shape}")
+        if fields is None:
+            layout = _FIELDS_WITH_RING if sweep.shape[1] == 5 else DEFAULT_FIELDS
+        else:
+            layout = validate_fields(fields)
+        if sweep.shape[1] != len(layout):
+            raise ValueError(
+                f"points have {sweep.shape[1]} columns but fields {','.join(layout)} name {len(layout)}"
+            )
+        points = np.ascontiguousarray(sweep, dtype="<f4").tobytes()
+    elif isinstance(sweep, (bytes, bytearray, memoryview)):
+        layout = DEFAULT_FIELDS if fields is None else validate_fields(fields)
+        points = bytes(sweep)
+    else:
+        raise TypeError(f"sweep must be a Sweep, a numpy array or bytes, got {type(sweep).__name__}")
+    method = "auto" if ring_method is None else ring_method
+    if method not in _RING_METHODS:
+        raise ValueError(f"ring_method must be one of {', '.join(_RING_METHODS)}, got {ring_method!r}")
+    return detector_pb2.DetectRequest(
+        frame_id=frame_id,
+        timestamp_ns=int(timestamp_ns),
+        points=points,
+        # The default layout travels as the empty list (the proto's default): 4 bytes less per frame.
+        fields=[] if tuple(layout) == DEFAULT_FIELDS else list(layout),
+        intensity_scale=0.0 if intensity_scale == 1.0 else float(intensity_scale),
+        ring_method=_RING_METHODS[method],
+    )
+
+
+def _f32(value: float) -> float:
+    # Proto floats are float32; their shortest float32 spelling (0.3, not 0.30000001192092896) is the
+    # same number and keeps JSON lines short.
+    return float(str(np.float32(value)))
+
+
+def _detection_to_dict(d: detector_pb2.Detection) -> dict[str, Any]:
+    c = [_f32(v) for v in d.corners]
+    return {
+        "label": d.label,
+        "score": _f32(d.score),
+        "probability": _f32(d.probability),
+        "center": [_f32(d.center_x), _f32(d.center_y)],
+        "z": _f32(d.z),
+        "size": [_f32(d.length), _f32(d.width), _f32(d.height)],
+        "heading": _f32(d.heading),
+        "corners": [c[i : i + 2] for i in range(0, len(c), 2)],
+        "sigma": _f32(d.sigma),
+        "variance": _f32(d.variance),
+        "component": int(d.component),
+        "num_points": int(d.num_points),
+    }
+
+
+def response_to_dict(response: detector_pb2.DetectResponse) -> dict[str, Any]:
+    """A ``DetectResponse`` as JSON-ready Python values.
+
+    Detections use the REST answer's field names (``service.detection.Detection.to_dict``: label, score,
+    probability, center [x, y], z, size [l, w, h], heading, corners [[x, y] × 4], sigma, variance,
+    component, num_points); ``status`` is the FrameStatus name without its prefix ("OK", "DROPPED", ...).
+    """
+    t = response.timings
+    return {
+        "frame_id": response.frame_id,
+        "timestamp_ns": int(response.timestamp_ns),
+        "status": frame_status_name(response.status),
+        "message": response.message,
+        "detections": [_detection_to_dict(d) for d in response.detections],
+        "timings": {
+            "decode_ms": _f32(t.decode_ms),
+            "range_image_ms": _f32(t.range_image_ms),
+            "network_ms": _f32(t.network_ms),
+            "postprocess_ms": _f32(t.postprocess_ms),
+            "total_ms": _f32(t.total_ms),
+            "queue_ms": _f32(t.queue_ms),
+        },
+        "model": {
+            "name": response.model.name,
+            "version": response.model.version,
+            "classes": list(response.model.classes),
+        },
+        "num_points": int(response.num_points),
+        "ring_method": response.ring_method,
+        "dropped_frames": int(response.dropped_frames),
+    }
+
+
+# ------------------------------------------------------------------------------------------- client
+
+
+def _one_line(text: str) -> str:
+    return " ".join(str(text).split())
+
+
+class DetectorClient:
+    """A channel to one ``lasernet serve`` gRPC endpoint (thread-safe; use one per process and target).
+
+    target: ``host:port``. api_key: sent as ``authorization: Bearer KEY`` metadata on every call.
+    TLS is on when any of root_certificates (PEM CA bundle; None with a client certificate: the system's
+    roots), client_certificate and client_key (PEM, mutual TLS; both or neither) is given, or ``tls``
+    is true. max_message_bytes: the send and receive limit (a 360° sweep is ~2 MB). timeout_s: the
+    deadline of each unary call (streams have none: they live as long as the logger).
+    """
+
+    def __init__(
+        self,
+        target: str,
+        *,
+        api_key: str | None = None,
+        root_certificates: bytes | None = None,
+        client_certificate: bytes | None = None,
+        client_key: bytes | None = None,
+        tls: bool | None = None,
+        max_message_bytes: int = DEFAULT_MAX_MESSAGE_BYTES,
+        timeout_s: float = 10.0,
+    ) -> None:
+        if not target or not isinstance(target, str):
+            raise ValueError(f"target must be 'host:port', got {target!r}")
+        if (client_certificate is None) != (client_key is None):
+            raise ValueError(
+                "client_certificate and client_key go together (mutual TLS): give both or neither"
+            )
+        if max_message_bytes < 1024:
+            raise ValueError(f"max_message_bytes must be >= 1024, got {max_message_bytes}")
+        if not (timeout_s > 0 and math.isfinite(timeout_s)):
+            raise ValueError(f"timeout_s must be a finite number > 0, got {timeout_s}")
+        if api_key is not None and (not api_key or any(ch in api_key for ch in "\r\n")):
+            raise ValueError("api_key must be a non-empty single-line string")
+        self.target = target
+        self.timeout_s = float(timeout_s)
+        self.max_message_bytes = int(max_message_bytes)
+        self._metadata = (("authorization", f"Bearer {api_key}"),) if api_key is not None else ()
+        options = [
+            ("grpc.max_send_message_length", self.max_message_bytes),
+            ("grpc.max_receive_message_length", self.max_message_bytes),
+            ("grpc.primary_user_agent", f"lasernet-client/{__version__}"),
+            # A private subchannel pool: a new client (a reconnect) starts connecting at once instead of
+            # inheriting another channel's back-off to the same address.
+            ("grpc.use_local_subchannel_pool", 1),
+            # gRPC's reconnect back-off starts at 1 s and grows to 120 s; a logger wants its server back
+            # within a second of it returning.
+            ("grpc.initial_reconnect_backoff_ms", 100),
+            ("grpc.min_reconnect_backoff_ms", 100),
+            ("grpc.max_reconnect_backoff_ms", 2000),
+        ]
+        secure = tls or any(v is not None for v in (root_certificates, client_certificate, client_key))
+        if secure:
+            credentials = grpc.ssl_channel_credentials(
+                root_certificates=root_certificates,
+                private_key=client_key,
+                certificate_chain=client_certificate,
+            )
+            self._channel = grpc.secure_channel(target, credentials, options=options)
+        else:
+            self._channel = grpc.insecure_channel(target, options=options)
+        self._stub = detector_pb2_grpc.DetectorStub(self._channel)
+        self._health = health_pb2_grpc.HealthStub(self._channel)
+
+    # -------------------------------------------------------------- lifecycle
+    def close(self) -> None:
+        """Close the channel (open streams end with CANCELLED)."""
+        self._channel.close()
+
+    def __enter__(self) -> DetectorClient:
+        return self
+
+    def __exit__(self, *exc_info: object) -> None:
+        self.close()
+
+    def __repr__(self) -> str:
+        return f"DetectorClient({self.target!r})"
+
+    # -------------------------------------------------------------- errors
+    def _error(self, exc: grpc.RpcError, *, timeout_s: float | None = None) -> ClientError:
+        code = exc.code() if callable(getattr(exc, "code", None)) else grpc.StatusCode.UNKNOWN
+        details = (exc.details() if callable(getattr(exc, "details", None)) else None) or str(exc)
+        message = None
+        if code is grpc.StatusCode.UNAVAILABLE:
+            message = (
+                f"the LaserNet server at {self.target} is unavailable (unreachable, not ready or shutting "
+                f"down): {_one_line(details)}"
+            )
+        elif code is grpc.StatusCode.DEADLINE_EXCEEDED and timeout_s is not None:
+            message = f"no answer from {self.target} within {timeout_s:g} s: {_one_line(details)}"
+        elif code is grpc.StatusCode.UNAUTHENTICATED:
+            message = f"{self.target} refused the call (UNAUTHENTICATED): {_one_line(details)}"
+        return ClientError(code, details, self.target, message)
+
+    def _check_size(self, request: detector_pb2.DetectRequest) -> None:
+        # gRPC would refuse it too, but as RESOURCE_EXHAUSTED, the same code as an overloaded server.
+        size = request.ByteSize()
+        if size > self.max_message_bytes:
+            raise ClientError(
+                grpc.StatusCode.RESOURCE_EXHAUSTED,
+                f"request of {size} bytes exceeds max_message_bytes={self.max_message_bytes}",
+                self.target,
+                f"the request for frame {request.frame_id!r} is {size} bytes, more than this client's "
+                f"max_message_bytes={self.max_message_bytes}; raise it (and the server's "
+                "LASERNET_GRPC_MAX_MESSAGE_BYTES) or send fewer points",
+            )
+
+    # -------------------------------------------------------------- calls
+    def detect(
+        self,
+        sweep: Sweep | np.ndarray | bytes,
+        *,
+        frame_id: str = "",
+        timestamp_ns: int = 0,
+        fields: Sequence[str] | None = None,
+        intensity_scale: float = 1.0,
+        ring_method: str | None = None,
+        timeout_s: float | None = None,
+    ) -> detector_pb2.DetectResponse:
+        """Detect objects in one sweep (unary ``Detect``); see :func:`request_from_sweep` for the inputs.
+
+        Raises:
+            ClientError: INVALID_ARGUMENT (the server's message says what is wrong with the sweep),
+                RESOURCE_EXHAUSTED (server overloaded, or the request exceeds max_message_bytes),
+                UNAVAILABLE (unreachable, not ready, shutting down), DEADLINE_EXCEEDED, UNAUTHENTICATED.
+        """
+        request = request_from_sweep(
+            sweep,
+            frame_id,
+            timestamp_ns,
+            fields=fields,
+            intensity_scale=intensity_scale,
+            ring_method=ring_method,
+        )
+        return self.detect_request(request, timeout_s=timeout_s)
+
+    def detect_request(
+        self, request: detector_pb2.DetectRequest, *, timeout_s: float | None = None
+    ) -> detector_pb2.DetectResponse:
+        """Send a ready-made ``DetectRequest`` (unary); errors as :meth:`detect`."""
+        self._check_size(request)
+        timeout = self.timeout_s if timeout_s is None else timeout_s
+        try:
+            return self._stub.Detect(request, timeout=timeout, metadata=self._metadata)
+        except grpc.RpcError as exc:
+            raise self._error(exc, timeout_s=timeout) from None
+
+    def stream(
+        self, requests: Iterable[detector_pb2.DetectRequest], *, timeout_s: float | None = None
+    ) -> Iterator[detector_pb2.DetectResponse]:
+        """One ``StreamDetect`` call: responses in request order, one per request, as they come.
+
+        The requests are consumed by a gRPC thread (pacing them is the caller's business; see
+        :func:`stream_sweeps`). timeout_s: a deadline for the whole stream (default none). Closing the
+        returned iterator early cancels the call.
+
+        Raises:
+            ClientError: the stream failed (its code and the server's message).
+        """
+        call = self._stub.StreamDetect(iter(requests), timeout=timeout_s, metadata=self._metadata)
+        try:
+            yield from call
+        except grpc.RpcError as exc:
+            raise self._error(exc, timeout_s=timeout_s) from None
+        finally:
+            call.cancel()
+
+    def health(self, service: str = "", *, timeout_s: float | None = None) -> str:
+        """The server's ``grpc.health.v1`` status for ``service`` ("" = the whole server):
+        ``"SERVING"``, ``"NOT_SERVING"``, ``"SERVICE_UNKNOWN"`` or ``"UNKNOWN"``. Raises ClientError."""
+        timeout = self.timeout_s if timeout_s is None else timeout_s
+        try:
+            answer = self._health.Check(
+                health_pb2.HealthCheckRequest(service=service), timeout=timeout, metadata=self._metadata
+            )
+        except grpc.RpcError as exc:
+            raise self._error(exc, timeout_s=timeout) from None
+        return health_pb2.HealthCheckResponse.ServingStatus.Name(answer.status)
+
+    def wait_ready(self, timeout_s: float = 10.0, *, service: str = "") -> None:
+        """Block until the server's health service answers SERVING (the model is loaded and warm).
+
+        Connection attempts and NOT_SERVING answers are retried until ``timeout_s`` has passed.
+
+        Raises:
+            ClientError: UNAVAILABLE when the server could not be reached, or did not turn SERVING, in
+                time (the message names the target and the last thing seen).
+        """
+        deadline = time.monotonic() + timeout_s
+        last = "no answer"
+        pause = 0.02
+        while True:
+            remaining = deadline - time.monotonic()
+            if remaining <= 0:
+                break
+            try:
+                # wait_for_ready: the call waits for the channel to connect (within its deadline) instead
+                # of failing at the first refused connection.
+                answer = self._health.Check(
+                    health_pb2.HealthCheckRequest(service=service),
+                    timeout=remaining,
+                    metadata=self._metadata,
+                    wait_for_ready=True,
+                )
+            except grpc.RpcError as exc:
+                code = exc.code()
+                if code in (grpc.StatusCode.UNAUTHENTICATED, grpc.StatusCode.PERMISSION_DENIED):
+                    raise self._error(exc) from None
+                if code is grpc.StatusCode.UNIMPLEMENTED:
+                    raise ClientError(
+                        code,
+                        exc.details() or "",
+                        self.target,
+                        f"{self.target} does not run the grpc.health.v1 service: is it a LaserNet server?",
+                    ) from None
+                last = f"{code.name}: {_one_line(exc.details() or '')}"
+                if code is grpc.StatusCode.DEADLINE_EXCEEDED:
+                    last = "could not connect"
+            else:
+                status = health_pb2.HealthCheckResponse.ServingStatus.Name(answer.status)
+                if answer.status == health_pb2.HealthCheckResponse.SERVING:
+                    return
+                last = f"health status {status}"
+            time.sleep(min(pause, max(0.0, deadline - time.monotonic())))
+            pause = min(2 * pause, 0.5)
+        raise ClientError(
+            grpc.StatusCode.UNAVAILABLE,
+            last,
+            self.target,
+            f"cannot reach a ready LaserNet server at {self.target} within {timeout_s:g} s ({last})",
+        )
+
+
+# ----------------------------------------------------------------------------------------- streaming
+
+_END = object()
+
+
+def stream_sweeps(
+    client: DetectorClient,
+    frames: Iterable[tuple[str, int, Any]],
+    *,
+    rate_hz: float | None = 10.0,
+    ring_method: str | None = None,
+) -> Iterator[StreamResult]:
+    """Send sweeps over one ``StreamDetect`` stream at the sensor's rate; yield the answers in order.
+
+    frames: ``(frame_id, timestamp_ns, sweep)`` tuples (sweep as for :func:`request_from_sweep`),
+    pulled lazily: a generator reading files or a sensor works. rate_hz: sends per second; frame k goes
+    out at ``start + k / rate_hz`` on the monotonic clock (no drift from sleeping in between); a frame
+    whose time has passed (the server's flow control held the stream back) goes out at once. None sends
+    as fast as the stream accepts.
+
+    A sender thread takes the next frame and packs it ahead of its time, then hands it to gRPC; the
+    calling thread receives. Each response is matched to its request by order (the server's contract,
+    checked against the echoed frame id) for the round-trip ``latency_ms``.
+
+    Raises:
+        StreamBrokenError: the stream ended with frames unanswered (its ``unanswered`` and ``unsent``
+            say which, for a caller that reconnects).
+        ClientError: the server answered a frame it was not sent (a broken contract).
+        Any exception of ``frames`` itself, after every frame sent before it has been answered.
+    """
+    if rate_hz is not None and not (math.isfinite(rate_hz) and rate_hz > 0):
+        raise ValueError(f"rate_hz must be a finite number > 0 or None, got {rate_hz}")
+    period = None if rate_hz is None else 1.0 / rate_hz
+    source = iter(frames)
+    cond = threading.Condition()
+    outbox: collections.deque[tuple[detector_pb2.DetectRequest, tuple[str, int, Any]] | object] = (
+        collections.deque()
+    )
+    pending: collections.deque[SentFrame] = collections.deque()
+    state: dict[str, Any] = {"stopped": False, "held": None, "error": None, "seq": 0}
+
+    def sender() -> None:
+        start = time.monotonic()
+        k = 0
+        try:
+            while True:
+                with cond:
+                    if state["stopped"]:
+                        return
+                try:
+                    item = next(source)
+                except StopIteration:
+                    break
+                with cond:
+                    state["held"] = item
+                frame_id, timestamp_ns, sweep = item
+                request = request_from_sweep(sweep, frame_id, timestamp_ns, ring_method=ring_method)
+                client._check_size(request)
+                due = start + k * period if period is not None else 0.0
+                with cond:
+                    # Wait for the frame's time and for gRPC to have taken the previous one (at most one
+                    # frame waits in the outbox, so flow control reaches the pacing).
+                    while not state["stopped"] and (outbox or time.monotonic() < due):
+                        cond.wait(None if outbox else max(0.0, due - time.monotonic()))
+                    if state["stopped"]:
+                        return
+                    outbox.append((request, item))
+                    state["held"] = None
+                    cond.notify_all()
+                k += 1
+        except BaseException as exc:  # the caller's frames failed: end the stream, raise it after the answers
+            with cond:
+                state["error"] = exc
+        with cond:
+            outbox.append(_END)
+            cond.notify_all()
+
+    def requests() -> Iterator[detector_pb2.DetectRequest]:
+        while True:
+            with cond:
+                while not outbox and not state["stopped"]:
+                    cond.wait()
+                if state["stopped"]:
+                    return
+                entry = outbox.popleft()
+                if entry is _END:
+                    return
+                request, (frame_id, timestamp_ns, _) = entry
+                pending.append(SentFrame(state["seq"], frame_id, timestamp_ns, time.monotonic()))
+                state["seq"] += 1
+                cond.notify_all()
+            yield request
+
+    def stop() -> None:
+        with cond:
+            state["stopped"] = True
+            cond.notify_all()
+
+    thread = threading.Thread(target=sender, name="lasernet-stream-sender", daemon=True)
+    thread.start()
+    call = client._stub.StreamDetect(requests(), metadata=client._metadata)
+    answered = 0
+    try:
+        try:
+            for response in call:
+                received = time.monotonic()
+                with cond:
+                    frame = pending.popleft() if pending else None
+                if frame is None or response.frame_id != frame.frame_id:
+                    expected = "no frame" if frame is None else f"frame {frame.frame_id!r}"
+                    raise ClientError(
+                        grpc.StatusCode.INTERNAL,
+                        "response out of order",
+                        client.target,
+                        f"{client.target} answered frame {response.frame_id!r} when {expected} was due "
+                        "(the stream's responses must come in request order)",
+                    )
+                answered += 1
+                yield StreamResult(
+                    frame.seq,
+                    frame.frame_id,
+                    frame.timestamp_ns,
+                    frame.sent_at,
+                    1e3 * (received - frame.sent_at),
+                    response,
+                )
+        except grpc.RpcError as exc:
+            error = client._error(exc)
+            code, details = error.code, error.details
+        else:
+            code, details = None, ""
+        stop()
+        thread.join()
+        with cond:
+            unanswered = tuple(pending)
+            unsent = [entry[1] for entry in outbox if entry is not _END]
+            if state["held"] is not None:
+                unsent.append(state["held"])
+        if code is not None or unanswered:
+            raise StreamBrokenError(
+                code or grpc.StatusCode.INTERNAL,
+                details or f"the server ended the stream with {len(unanswered)} frame(s) unanswered",
+                client.target,
+                answered=answered,
+                unanswered=unanswered,
+                unsent=tuple(unsent),
+            )
+        if state["error"] is not None:
+            raise state["error"]
+    finally:
+        stop()
+        call.cancel()
+        thread.join(timeout=5.0)

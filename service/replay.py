@@ -1,0 +1,503 @@
+"""``lasernet replay``: a vehicle logger in one command — stream a folder of sweeps to ``lasernet serve``.
+
+::
+
+    lasernet replay DIR --server HOST:PORT [--rate 10] [--loop] [--frames N] --out detections.jsonl
+
+DIR is a KITTI object layout (``DIR/training/velodyne/*.bin``), a split folder or a simulated drive from
+``lasernet simulate`` (``DIR/velodyne/*.bin``; its ``rings/NNNNNN.npy`` laser ids are sent as the ring
+field), or a folder of ``*.bin``/``*.npy``/``*.pcd`` sweeps; files go in name order. Every sweep goes over
+ONE ``StreamDetect`` stream, paced at ``--rate`` (:func:`service.client.stream_sweeps`), and every frame
+sent gets one JSON line in ``--out``, in send order:
+
+``{"seq", "frame_id", "source", "timestamp_ns", "status", "message", "latency_ms", "timings",
+"detections", ...}`` — status is the server's FrameStatus ("OK", "DROPPED", "INVALID_ARGUMENT",
+"DEADLINE_EXCEEDED", "INTERNAL") or "LOST": sent, but the stream broke before the server answered.
+frame_id is the file's stem; timestamp_ns the wall clock when the sweep was read; latency_ms the round
+trip on the client's clock.
+
+When the stream breaks (the server restarts, the network drops), the frames in flight are written as
+LOST, and the replay reconnects with capped exponential back-off with jitter and carries on with the
+next frame, for up to ``--reconnect-timeout`` seconds of outage. A server that cannot be reached at the
+start within ``--connect-timeout`` ends the command at once with one line and exit status 2 (the
+``lasernet`` CLI's convention for errors), as does giving up on a reconnect. The summary (frames
+sent/answered, latency percentiles, dropped and lost frames, errors) goes to stdout at the end; a
+progress line to stderr every second unless ``--quiet``. Ctrl-C stops cleanly with the summary (exit 130).
+"""
+
+from __future__ import annotations
+
+import collections
+import itertools
+import json
+import os
+import random
+import sys
+import threading
+import time
+from collections.abc import Iterator
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, TextIO
+
+import grpc
+import numpy as np
+
+from service.client import ClientError, DetectorClient, StreamBrokenError, response_to_dict, stream_sweeps
+from service.errors import InvalidSweepError, LaserNetError
+from service.sweep import SUPPORTED_SUFFIXES, Sweep, read_sweep, sweep_from_array
+
+__all__ = [
+    "Backoff",
+    "ReplayConfig",
+    "ReplayError",
+    "ReplaySummary",
+    "SweepFile",
+    "find_sweeps",
+    "load_sweep",
+    "run_replay",
+]
+
+#: Stream failures worth a reconnect: the server went away or was busy. Anything else (a refused API
+#: key, a server without the method) would fail the same way again.
+RETRYABLE_CODES = frozenset(
+    {
+        grpc.StatusCode.UNAVAILABLE,
+        grpc.StatusCode.CANCELLED,
+        grpc.StatusCode.RESOURCE_EXHAUSTED,
+        grpc.StatusCode.ABORTED,
+        grpc.StatusCode.UNKNOWN,
+        grpc.StatusCode.DEADLINE_EXCEEDED,
+    }
+)
+
+
+class ReplayError(LaserNetError):
+    """The replay could not start or had to give up; ``summary`` holds what was done until then."""
+
+    def __init__(self, message: str, summary: ReplaySummary | None = None) -> None:
+        super().__init__(message)
+        self.summary = summary
+
+
+# ------------------------------------------------------------------------------------------ the folder
+
+
+@dataclass(frozen=True)
+class SweepFile:
+    """One sweep of a replay folder: its file, its frame id (the stem), and the laser-id file of a
+    simulated drive (``rings/<stem>.npy``) when there is one."""
+
+    path: Path
+    frame_id: str
+    ring_path: Path | None = None
+
+
+def find_sweeps(directory: str | os.PathLike[str]) -> tuple[str, list[SweepFile]]:
+    """The sweeps of a replay folder in name order, with a description of the layout found.
+
+    Looked for in this order: ``training/velodyne/*.bin`` (KITTI object layout), ``velodyne/*.bin`` (a
+    KITTI split folder, or a ``lasernet simulate`` output with ``rings/``), then ``*.bin``, ``*.npy`` and
+    ``*.pcd`` directly in the folder.
+
+    Raises:
+        ReplayError: the folder does not exist or holds no sweeps in any of those layouts.
+    """
+    root = Path(directory)
+    if not root.is_dir():
+        raise ReplayError(f"{root}: no such folder")
+    for sub, name in ((root / "training" / "velodyne", "KITTI training/velodyne"), (root / "velodyne", "")):
+        paths = sorted(p for p in sub.glob("*.bin") if p.is_file()) if sub.is_dir() else []
+        if not paths:
+            continue
+        rings = sub.parent / "rings"
+        simulated = (sub.parent / "meta.json").is_file()
+        files = []
+        for path in paths:
+            ring = rings / f"{path.stem}.npy"
+            files.append(SweepFile(path, path.stem, ring if ring.is_file() else None))
+        if not name:
+            name = "simulated drive velodyne/" if simulated else "KITTI velodyne/"
+            if any(f.ring_path is not None for f in files):
+                name += " with rings/"
+        return name, files
+    direct = sorted(p for p in root.iterdir() if p.is_file() and p.suffix.lower() in SUPPORTED_SUFFIXES)
+    if direct:
+        return "sweep files", [SweepFile(p, p.stem) for p in direct]
+    raise ReplayError(
+        f"{root}: no sweeps found; expected training/velodyne/*.bin, velodyne/*.bin, or "
+        f"{'/'.join('*' + s for s in SUPPORTED_SUFFIXES)} files in the folder"
+    )
+
+
+def load_sweep(sweep_file: SweepFile) -> Sweep:
+    """Read one sweep, with its simulated laser ids as the ring field when it has a rings/ file.
+
+    Raises:
+        InvalidSweepError: a malformed file, or a rings file that does not match the sweep.
+        OSError: an unreadable file.
+    """
+    sweep = read_sweep(sweep_file.path)
+    if sweep_file.ring_path is None:
+        return sweep
+    ring = np.load(sweep_file.ring_path, allow_pickle=False)
+    if ring.ndim != 1 or ring.shape[0] != sweep.num_points:
+        raise InvalidSweepError(
+            f"{sweep_file.ring_path}: {ring.shape} laser ids for a sweep of {sweep.num_points} points"
+        )
+    return sweep_from_array(
+        np.column_stack([sweep.points, ring.astype(np.float32)]), ("x", "y", "z", "intensity", "ring")
+    )
+
+
+# ------------------------------------------------------------------------------------------ settings
+
+
+@dataclass(frozen=True)
+class Backoff:
+    """Reconnect delays: ``initial_s · multiplier^attempt``, capped at ``max_s``, each drawn uniformly
+    from ``[(1 - jitter) · d, d]`` so that many loggers cut off by one restart do not return in step."""
+
+    initial_s: float = 0.2
+    max_s: float = 5.0
+    multiplier: float = 2.0
+    jitter: float = 0.5
+
+    def delay(self, attempt: int, rng: random.Random) -> float:
+        cap = min(self.max_s, self.initial_s * self.multiplier ** min(attempt, 64))
+        return cap * (1.0 - self.jitter * rng.random())
+
+
+@dataclass(frozen=True)
+class ReplayConfig:
+    """What one replay does (the command's flags). rate_hz None: as fast as the stream accepts.
+    max_frames None: every file once (with ``loop``: forever)."""
+
+    directory: Path
+    target: str
+    out: Path
+    rate_hz: float | None = 10.0
+    loop: bool = False
+    max_frames: int | None = None
+    connect_timeout_s: float = 5.0
+    reconnect_timeout_s: float = 60.0
+    backoff: Backoff = field(default_factory=Backoff)
+    quiet: bool = False
+    api_key: str | None = field(default=None, repr=False)
+    root_certificates: bytes | None = field(default=None, repr=False)
+    client_certificate: bytes | None = field(default=None, repr=False)
+    client_key: bytes | None = field(default=None, repr=False)
+    tls: bool = False
+
+
+# ------------------------------------------------------------------------------------------ summary
+
+
+@dataclass
+class ReplaySummary:
+    """What a replay did. sent = answered + lost; errors = frames answered with an error status."""
+
+    target: str
+    layout: str = ""
+    files: int = 0
+    answered: int = 0
+    ok: int = 0
+    dropped: int = 0
+    errors: int = 0
+    lost: int = 0
+    unreadable: int = 0
+    reconnects: int = 0
+    elapsed_s: float = 0.0
+    interrupted: bool = False
+    latencies_ms: list[float] = field(default_factory=list)
+    statuses: collections.Counter[str] = field(default_factory=collections.Counter)
+
+    @property
+    def sent(self) -> int:
+        return self.answered + self.lost
+
+    def percentiles(self) -> dict[str, float | None]:
+        """p50/p90/p99/max round-trip latency (ms) of the frames answered OK (None when there are none)."""
+        if not self.latencies_ms:
+            return {"p50": None, "p90": None, "p99": None, "max": None}
+        values = np.asarray(self.latencies_ms)
+        p50, p90, p99 = np.percentile(values, [50, 90, 99])
+        return {"p50": float(p50), "p90": float(p90), "p99": float(p99), "max": float(values.max())}
+
+    def to_dict(self) -> dict[str, Any]:
+        return {
+            "target": self.target,
+            "sent": self.sent,
+            "answered": self.answered,
+            "ok": self.ok,
+            "dropped": self.dropped,
+            "errors": self.errors,
+            "lost": self.lost,
+            "unreadable": self.unreadable,
+            "reconnects": self.reconnects,
+            "elapsed_s": self.elapsed_s,
+            "interrupted": self.interrupted,
+            "statuses": dict(self.statuses),
+            "latency_ms": self.percentiles(),
+        }
+
+    def format(self) -> str:
+        p = self.percentiles()
+        rate = self.answered / self.elapsed_s if self.elapsed_s > 0 else 0.0
+        lines = [
+            f"replay to {self.target}: {self.sent} frames sent, {self.answered} answered in "
+            f"{self.elapsed_s:.1f} s ({rate:.1f} frames/s)" + (" — interrupted" if self.interrupted else ""),
+            f"  OK {self.ok}, dropped {self.dropped} (by the server), errors {self.errors}, "
+            f"lost {self.lost} (unanswered when the stream broke), reconnects {self.reconnects}, "
+            f"unreadable files {self.unreadable}",
+        ]
+        if p["p50"] is None:
+            lines.append("  latency: no frame answered OK")
+        else:
+            lines.append(
+                f"  latency (round trip, OK frames): p50 {p['p50']:.1f} ms  p90 {p['p90']:.1f} ms  "
+                f"p99 {p['p99']:.1f} ms  max {p['max']:.1f} ms"
+            )
+        others = {k: v for k, v in self.statuses.items() if k not in ("OK", "DROPPED", "LOST")}
+        if others:
+            lines.append("  error statuses: " + ", ".join(f"{k} {v}" for k, v in sorted(others.items())))
+        return "\n".join(lines)
+
+
+# ------------------------------------------------------------------------------------------ the replay
+
+
+@dataclass(frozen=True)
+class _Issued:
+    seq: int
+    frame_id: str
+    source: str
+    timestamp_ns: int
+
+
+class _Progress:
+    """A progress line on stderr about once a second: answered frames/s and recent latency."""
+
+    def __init__(self, stream: TextIO, enabled: bool) -> None:
+        self._stream = stream
+        self._enabled = enabled
+        self._tty = enabled and stream.isatty()
+        self._last = time.monotonic()
+        self._count = 0
+        self._recent: collections.deque[float] = collections.deque(maxlen=50)
+
+    def frame(self, summary: ReplaySummary, latency_ms: float | None) -> None:
+        if not self._enabled:
+            return
+        self._count += 1
+        if latency_ms is not None:
+            self._recent.append(latency_ms)
+        now = time.monotonic()
+        if now - self._last < 1.0:
+            return
+        rate = self._count / (now - self._last)
+        recent = f"{float(np.median(self._recent)):.0f} ms" if self._recent else "-"
+        line = (
+            f"replay: {summary.answered} answered, {rate:.1f} frames/s, latency p50 {recent} (last "
+            f"{len(self._recent)}), dropped {summary.dropped}, lost {summary.lost}, errors {summary.errors}"
+        )
+        self._stream.write(("\r" + line + "   ") if self._tty else line + "\n")
+        self._stream.flush()
+        self._last, self._count = now, 0
+
+    def close(self) -> None:
+        if self._tty:
+            self._stream.write("\n")
+            self._stream.flush()
+
+
+def _client(config: ReplayConfig) -> DetectorClient:
+    return DetectorClient(
+        config.target,
+        api_key=config.api_key,
+        root_certificates=config.root_certificates,
+        client_certificate=config.client_certificate,
+        client_key=config.client_key,
+        tls=config.tls or None,
+    )
+
+
+def _connect(config: ReplayConfig, timeout_s: float) -> DetectorClient:
+    client = _client(config)
+    try:
+        client.wait_ready(timeout_s)
+    except BaseException:
+        client.close()
+        raise
+    return client
+
+
+def run_replay(
+    config: ReplayConfig,
+    *,
+    stdout: TextIO | None = None,
+    stderr: TextIO | None = None,
+    rng: random.Random | None = None,
+) -> ReplaySummary:
+    """Replay ``config.directory`` to ``config.target`` (module docstring); returns the summary.
+
+    Raises:
+        ReplayError: no sweeps in the folder, the server unreachable at the start, a reconnect that
+            did not succeed within ``reconnect_timeout_s``, or a stream refused for good (API key).
+    """
+    err = sys.stderr if stderr is None else stderr
+    rng = random.Random() if rng is None else rng
+    layout, files = find_sweeps(config.directory)
+    summary = ReplaySummary(target=config.target, layout=layout, files=len(files))
+    write_lock = threading.Lock()
+
+    def warn(message: str) -> None:
+        with write_lock:
+            err.write(f"lasernet replay: {message}\n")
+            err.flush()
+
+    issued: collections.deque[_Issued] = collections.deque()
+
+    def frames() -> Iterator[tuple[str, int, Sweep]]:
+        # Runs in the stream's sender thread, one frame ahead of its send time.
+        seq = 0
+        for _ in itertools.count():
+            read = 0
+            for sweep_file in files:
+                if config.max_frames is not None and seq >= config.max_frames:
+                    return
+                try:
+                    sweep = load_sweep(sweep_file)
+                except (InvalidSweepError, OSError, ValueError) as exc:
+                    summary.unreadable += 1
+                    warn(f"skipping {sweep_file.path}: {exc}")
+                    continue
+                read += 1
+                item = _Issued(
+                    seq, sweep_file.frame_id, _relative(sweep_file.path, config.directory), time.time_ns()
+                )
+                issued.append(item)
+                seq += 1
+                yield item.frame_id, item.timestamp_ns, sweep
+            if not config.loop or read == 0:
+                return
+
+    try:
+        client = _connect(config, config.connect_timeout_s)
+    except ClientError as exc:
+        raise ReplayError(
+            f"cannot reach the LaserNet server at {config.target} within {config.connect_timeout_s:g} s "
+            f"({exc.details}); is `lasernet serve` running there?"
+            if exc.code is grpc.StatusCode.UNAVAILABLE
+            else str(exc)
+        ) from None
+
+    progress = _Progress(err, not config.quiet)
+    start = time.monotonic()
+    source: Iterator[tuple[str, int, Any]] = frames()
+    config.out.parent.mkdir(parents=True, exist_ok=True)
+    try:
+        # Line-buffered: each frame's line is in the file as soon as it is answered (tail -f works).
+        with config.out.open("w", encoding="utf-8", buffering=1) as out:
+            while True:
+                try:
+                    for result in stream_sweeps(client, source, rate_hz=config.rate_hz):
+                        meta = issued.popleft()
+                        answer = response_to_dict(result.response)
+                        _record(summary, answer["status"], result.latency_ms)
+                        line = {
+                            "seq": meta.seq,
+                            "frame_id": meta.frame_id,
+                            "source": meta.source,
+                            "timestamp_ns": meta.timestamp_ns,
+                            "status": answer.pop("status"),
+                            "message": answer.pop("message"),
+                            "latency_ms": round(result.latency_ms, 3),
+                            **{k: v for k, v in answer.items() if k not in ("frame_id", "timestamp_ns")},
+                        }
+                        out.write(json.dumps(line, separators=(",", ":")) + "\n")
+                        progress.frame(summary, result.latency_ms if result.ok else None)
+                    break
+                except StreamBrokenError as exc:
+                    reason = f"{exc.code.name}: {' '.join(exc.details.split())}"
+                    for _ in exc.unanswered:
+                        meta = issued.popleft()
+                        summary.lost += 1
+                        summary.statuses["LOST"] += 1
+                        out.write(json.dumps(_lost_line(meta, reason), separators=(",", ":")) + "\n")
+                    # What is left in `issued` was taken from the folder but not sent: sent next.
+                    source = itertools.chain(exc.unsent, source)
+                    client.close()
+                    if exc.code not in RETRYABLE_CODES:
+                        raise ReplayError(
+                            f"the server at {config.target} ended the stream: {exc}", summary
+                        ) from None
+                    warn(f"{exc}; reconnecting")
+                    client = _reconnect(config, exc, rng, summary)
+                    summary.reconnects += 1
+                    warn(f"reconnected to {config.target}")
+    except KeyboardInterrupt:
+        summary.interrupted = True
+    finally:
+        client.close()
+        progress.close()
+        summary.elapsed_s = time.monotonic() - start
+    return summary
+
+
+def _reconnect(
+    config: ReplayConfig, broken: StreamBrokenError, rng: random.Random, summary: ReplaySummary
+) -> DetectorClient:
+    start = time.monotonic()
+    last = broken.details
+    for attempt in itertools.count():
+        remaining = config.reconnect_timeout_s - (time.monotonic() - start)
+        if remaining <= 0:
+            break
+        time.sleep(min(config.backoff.delay(attempt, rng), remaining))
+        remaining = config.reconnect_timeout_s - (time.monotonic() - start)
+        if remaining <= 0:
+            break
+        try:
+            return _connect(config, min(config.connect_timeout_s, remaining))
+        except ClientError as exc:
+            if exc.code not in RETRYABLE_CODES:
+                raise ReplayError(str(exc), summary) from None
+            last = exc.details
+    raise ReplayError(
+        f"lost the server at {config.target} ({broken.code.name}) and could not reconnect within "
+        f"{config.reconnect_timeout_s:g} s ({' '.join(str(last).split())})",
+        summary,
+    )
+
+
+def _record(summary: ReplaySummary, status: str, latency_ms: float) -> None:
+    summary.answered += 1
+    summary.statuses[status] += 1
+    if status == "OK":
+        summary.ok += 1
+        summary.latencies_ms.append(latency_ms)
+    elif status == "DROPPED":
+        summary.dropped += 1
+    else:
+        summary.errors += 1
+
+
+def _lost_line(meta: _Issued, reason: str) -> dict[str, Any]:
+    return {
+        "seq": meta.seq,
+        "frame_id": meta.frame_id,
+        "source": meta.source,
+        "timestamp_ns": meta.timestamp_ns,
+        "status": "LOST",
+        "message": f"sent, but the stream broke before the server answered ({reason})",
+        "latency_ms": None,
+        "detections": [],
+    }
+
+
+def _relative(path: Path, root: Path) -> str:
+    try:
+        return path.relative_to(root).as_posix()
+    except ValueError:
+        return str(path)

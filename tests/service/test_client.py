@@ -1,0 +1,379 @@
+"""The client library (service/client.py) against real gRPC servers on loopback over the tiny model:
+unary detect from every input kind, stream order and pacing, API keys, message-size limits, TLS, the
+error codes a caller handles, readiness, and the bookkeeping of a stream that breaks."""
+
+from __future__ import annotations
+
+import socket
+import threading
+import time
+from pathlib import Path
+
+import grpc
+import numpy as np
+import pytest
+
+from service.client import (
+    ClientError,
+    DetectorClient,
+    StreamBrokenError,
+    request_from_sweep,
+    response_to_dict,
+    stream_sweeps,
+)
+from service.detector import Detector, DetectorSettings
+from service.engine import DetectionEngine
+from service.errors import LaserNetError
+from service.protos import detector_pb2 as pb
+from service.sweep import Sweep, read_sweep
+from tests.service.grpc_helpers import (
+    WAIT_S,
+    GatedEngine,
+    make_certificates,
+    ready_engine,
+    service_settings,
+    serving,
+    sweep_bytes,
+    target,
+)
+
+
+@pytest.fixture(scope="module")
+def detector(tiny_model_path: Path) -> Detector:
+    return Detector(tiny_model_path, settings=DetectorSettings(warmup=False))
+
+
+@pytest.fixture(scope="module")
+def kitti_sweep(kitti_bins: list[Path]) -> Sweep:
+    return read_sweep(kitti_bins[0])
+
+
+@pytest.fixture(scope="module")
+def server(detector: Detector):
+    with serving(ready_engine(detector, stream_policy="queue")) as running:
+        yield running
+
+
+@pytest.fixture
+def client(server) -> DetectorClient:
+    with DetectorClient(target(server), timeout_s=WAIT_S) as c:
+        yield c
+
+
+def free_port() -> int:
+    """A port nothing listens on (bound once, then released)."""
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def close(a: list[float], b: list[float]) -> bool:
+    return bool(np.allclose(a, b, rtol=1e-5, atol=1e-5))
+
+
+# ------------------------------------------------------------------------------------------- requests
+
+
+def test_request_packs_a_kitti_sweep_as_the_bin_file_bytes(
+    kitti_bins: list[Path], kitti_sweep: Sweep
+) -> None:
+    request = request_from_sweep(kitti_sweep, "000000", 17)
+    assert request.points == kitti_bins[0].read_bytes()
+    assert list(request.fields) == []  # the proto's default layout x,y,z,intensity
+    assert (request.frame_id, request.timestamp_ns) == ("000000", 17)
+
+
+def test_request_carries_the_ring_as_a_fifth_column(kitti_sweep: Sweep) -> None:
+    ring = (np.arange(kitti_sweep.num_points) % 64).astype(np.int16)
+    request = request_from_sweep(Sweep(kitti_sweep.points, ring))
+    assert list(request.fields) == ["x", "y", "z", "intensity", "ring"]
+    rows = np.frombuffer(request.points, dtype="<f4").reshape(-1, 5)
+    np.testing.assert_array_equal(rows[:, :4], kitti_sweep.points)
+    np.testing.assert_array_equal(rows[:, 4], ring)
+
+
+def test_request_refuses_what_it_cannot_pack(kitti_sweep: Sweep) -> None:
+    with pytest.raises(ValueError, match="columns"):
+        request_from_sweep(np.zeros((10, 3), np.float32))
+    with pytest.raises(ValueError, match="intensity_scale"):
+        request_from_sweep(kitti_sweep, intensity_scale=255.0)
+    with pytest.raises(ValueError, match="ring_method"):
+        request_from_sweep(kitti_sweep, ring_method="magic")
+
+
+# ------------------------------------------------------------------------------------------- detect
+
+
+def test_detect_answers_what_the_detector_finds_in_every_input_kind(
+    client: DetectorClient, detector: Detector, kitti_bins: list[Path], kitti_sweep: Sweep
+) -> None:
+    expected = [d.to_dict() for d in detector.detect(kitti_sweep).detections]
+    assert expected, "the tiny model should find something in a real sweep"
+    as_bytes = kitti_bins[0].read_bytes()
+    as_array = np.frombuffer(as_bytes, dtype="<f4").reshape(-1, 4)
+    for i, sweep in enumerate((kitti_sweep, as_bytes, as_array)):
+        response = client.detect(sweep, frame_id=f"f{i}", timestamp_ns=1_000 + i)
+        assert response.status == pb.FRAME_STATUS_OK
+        assert (response.frame_id, response.timestamp_ns) == (f"f{i}", 1_000 + i)
+        assert response.num_points == kitti_sweep.num_points
+        answer = response_to_dict(response)
+        assert answer["model"]["name"] == detector.metadata.model_name
+        got = answer["detections"]
+        assert len(got) == len(expected)
+        for g, e in zip(got, expected, strict=True):
+            # The REST answer's field names, with the same values (float32 on the wire).
+            assert g.keys() == e.keys()
+            assert g["label"] == e["label"] and g["component"] == e["component"]
+            assert g["num_points"] == e["num_points"]
+            for key in ("score", "probability", "z", "heading", "sigma", "variance"):
+                assert close([g[key]], [e[key]]), key
+            assert close(g["center"], e["center"]) and close(g["size"], e["size"])
+            assert close(np.ravel(g["corners"]), np.ravel(e["corners"]))
+
+
+def test_invalid_sweep_is_invalid_argument_with_the_servers_message(client: DetectorClient) -> None:
+    with pytest.raises(ClientError) as info:
+        client.detect(b"\x00" * 18)  # not a whole number of 16-byte rows
+    assert info.value.code is grpc.StatusCode.INVALID_ARGUMENT
+    assert "18" in info.value.details  # the server says what is wrong with the length
+    assert isinstance(info.value, LaserNetError)
+    assert info.value.target == client.target
+
+
+def test_deadline_exceeded_names_the_timeout(client: DetectorClient, kitti_sweep: Sweep) -> None:
+    with pytest.raises(ClientError) as info:
+        client.detect(kitti_sweep, timeout_s=1e-4)
+    assert info.value.code is grpc.StatusCode.DEADLINE_EXCEEDED
+    assert client.target in str(info.value)
+
+
+# ------------------------------------------------------------------------------------------- limits
+
+
+def test_client_refuses_a_request_over_its_message_limit_before_sending(server, kitti_sweep: Sweep) -> None:
+    size = request_from_sweep(kitti_sweep, "big").ByteSize()
+    with DetectorClient(target(server), max_message_bytes=size - 1) as small:
+        with pytest.raises(ClientError) as info:
+            small.detect(kitti_sweep, frame_id="big")
+    assert info.value.code is grpc.StatusCode.RESOURCE_EXHAUSTED
+    assert "max_message_bytes" in str(info.value) and str(size) in str(info.value)
+    with DetectorClient(target(server), max_message_bytes=size) as fits:
+        assert fits.detect(kitti_sweep, frame_id="big").status == pb.FRAME_STATUS_OK
+
+
+def test_default_limit_carries_a_360_degree_sweep_with_ring_beyond_grpcs_4_mib_default(
+    client: DetectorClient, rng: np.random.Generator
+) -> None:
+    # 250,000 points with a ring column: 5 MB, over gRPC's own 4 MiB default, under 16 MiB.
+    n = 250_000
+    azimuth = rng.uniform(-np.pi, np.pi, n)
+    r = rng.uniform(3.0, 60.0, n)
+    points = np.stack(
+        [r * np.cos(azimuth), r * np.sin(azimuth), rng.uniform(-1.7, 1.0, n), rng.uniform(0, 1, n),
+         rng.integers(0, 64, n)], axis=1,
+    )  # fmt: skip
+    assert request_from_sweep(points).ByteSize() > 4 << 20
+    response = client.detect(points, ring_method="field")
+    assert response.num_points == n and response.ring_method == "field"
+
+
+def test_server_message_limit_is_reported_as_resource_exhausted(
+    detector: Detector, kitti_sweep: Sweep
+) -> None:
+    with serving(ready_engine(detector, grpc_max_message_bytes=1 << 20)) as small:
+        with DetectorClient(target(small)) as c:
+            with pytest.raises(ClientError) as info:
+                c.detect(kitti_sweep)
+    assert info.value.code is grpc.StatusCode.RESOURCE_EXHAUSTED
+
+
+# ------------------------------------------------------------------------------------------- streams
+
+
+def test_stream_answers_in_order_and_keeps_going_after_a_bad_frame(
+    client: DetectorClient, kitti_bins: list[Path]
+) -> None:
+    good = kitti_bins[1].read_bytes()
+    requests = [
+        pb.DetectRequest(frame_id=f"s{i}", timestamp_ns=10 * i, points=good if i != 2 else b"\x01\x02")
+        for i in range(5)
+    ]
+    responses = list(client.stream(requests))
+    assert [r.frame_id for r in responses] == [f"s{i}" for i in range(5)]
+    assert [r.timestamp_ns for r in responses] == [10 * i for i in range(5)]
+    assert [r.status for r in responses] == [pb.FRAME_STATUS_OK] * 2 + [pb.FRAME_STATUS_INVALID_ARGUMENT] + [
+        pb.FRAME_STATUS_OK
+    ] * 2
+    assert responses[2].message
+
+
+def test_stream_sweeps_paces_on_the_monotonic_clock_and_measures_round_trips(
+    detector: Detector, rng: np.random.Generator
+) -> None:
+    # Small sweeps (32 kB): a 2 MB one needs HTTP/2 window updates from a busy server in between, and on a
+    # loaded machine those, not the client's schedule, would set the pace.
+    sweeps = [sweep_bytes(rng, 2000) for _ in range(3)]
+    rate = 20.0
+    frames = [(f"p{i}", i, sweeps[i % len(sweeps)]) for i in range(8)]
+    # drop-oldest: the server takes every frame off the stream at once, so gRPC's flow control never
+    # holds a send back and the timing is the client's alone.
+    with serving(ready_engine(detector, stream_policy="drop-oldest")) as dropping:
+        with DetectorClient(target(dropping)) as client:
+            before = time.monotonic()
+            results = list(stream_sweeps(client, iter(frames), rate_hz=rate))
+            after = time.monotonic()
+    assert [r.frame_id for r in results] == [f for f, _, _ in frames]
+    assert [r.seq for r in results] == list(range(8))
+    assert results[0].ok and results[-1].ok  # the first and the newest are never dropped
+    assert {r.status for r in results} <= {"OK", "DROPPED"}
+    sent = np.array([r.sent_at for r in results])
+    # Frame k is due at start + k/rate (start: when the stream began, after `before`). It never leaves
+    # early, and being late once (a loaded machine) does not shift the frames after it: no drift.
+    late = sent - before - np.arange(8) / rate
+    assert late.min() >= 0.0
+    assert np.median(late) < 0.03 and late.max() < 0.25
+    for r in results:
+        assert 0 < r.latency_ms < 1e3 * (after - before)
+        if r.ok:
+            assert r.latency_ms >= r.response.timings.total_ms  # the round trip includes the detection
+
+
+def test_stream_sweeps_unpaced_sends_everything(client: DetectorClient, kitti_sweep: Sweep) -> None:
+    results = list(stream_sweeps(client, ((f"u{i}", i, kitti_sweep) for i in range(4)), rate_hz=None))
+    assert [r.frame_id for r in results] == ["u0", "u1", "u2", "u3"]
+
+
+def test_stream_sweeps_reraises_the_callers_error_after_the_answers(
+    client: DetectorClient, kitti_sweep: Sweep
+) -> None:
+    def frames():
+        yield "a", 1, kitti_sweep
+        yield "b", 2, kitti_sweep
+        raise RuntimeError("sensor unplugged")
+
+    got = []
+    with pytest.raises(RuntimeError, match="sensor unplugged"):
+        for result in stream_sweeps(client, frames(), rate_hz=None):
+            got.append(result.frame_id)
+    assert got == ["a", "b"]
+
+
+def test_broken_stream_accounts_for_every_frame(detector: Detector, kitti_sweep: Sweep) -> None:
+    engine = GatedEngine(service_settings(stream_policy="queue"), detector=detector)
+    engine.load()
+    frames = [(f"b{i}", i, kitti_sweep) for i in range(12)]
+    source = iter(frames)
+    with serving(engine) as gated, DetectorClient(target(gated)) as c:
+        stream = stream_sweeps(c, source, rate_hz=200.0)
+        engine.gate.set()
+        first = next(stream)
+        engine.gate.clear()  # the next detection blocks: frames pile up in flight
+        engine.wait_entered(2)
+        gated.stop(0)
+        engine.gate.set()
+        with pytest.raises(StreamBrokenError) as info:
+            list(stream)
+    broken = info.value
+    assert broken.code in (grpc.StatusCode.UNAVAILABLE, grpc.StatusCode.CANCELLED)
+    unanswered = [f.frame_id for f in broken.unanswered]
+    unsent = [f for f, _, _ in broken.unsent]
+    rest = [f for f, _, _ in source]
+    assert broken.answered >= 1 and unanswered
+    # Every frame is answered, unanswered, taken but unsent, or still in the caller's iterator: once each,
+    # in order.
+    ids = [first.frame_id] + [f"b{i}" for i in range(1, broken.answered)] + unanswered + unsent + rest
+    assert ids == [f for f, _, _ in frames]
+
+
+# ------------------------------------------------------------------------------------------- keys, TLS
+
+
+def test_api_key_travels_as_bearer_metadata(detector: Detector, kitti_sweep: Sweep) -> None:
+    with serving(ready_engine(detector, api_keys="s3cret-key")) as locked:
+        with DetectorClient(target(locked)) as anonymous:
+            anonymous.wait_ready(WAIT_S)  # health stays open for probes
+            with pytest.raises(ClientError) as info:
+                anonymous.detect(kitti_sweep)
+            assert info.value.code is grpc.StatusCode.UNAUTHENTICATED
+        with DetectorClient(target(locked), api_key="wrong-key") as wrong:
+            with pytest.raises(ClientError) as info:
+                wrong.detect(kitti_sweep)
+            assert info.value.code is grpc.StatusCode.UNAUTHENTICATED
+            assert "wrong-key" not in str(info.value)
+        with DetectorClient(target(locked), api_key="s3cret-key") as right:
+            assert right.detect(kitti_sweep).status == pb.FRAME_STATUS_OK
+            results = list(stream_sweeps(right, [("k", 1, kitti_sweep)], rate_hz=None))
+            assert results[0].ok
+
+
+def test_mutual_tls(detector: Detector, kitti_sweep: Sweep, tmp_path: Path) -> None:
+    certs = make_certificates(tmp_path)
+    settings = service_settings(
+        tls_cert_file=certs.server_cert, tls_key_file=certs.server_key, grpc_client_ca_file=certs.ca
+    )
+    engine = DetectionEngine(settings, detector=detector)
+    engine.load()
+    with serving(engine, settings) as secure:
+        pem = {
+            "root_certificates": certs.ca.read_bytes(),
+            "client_certificate": certs.client_cert.read_bytes(),
+            "client_key": certs.client_key.read_bytes(),
+        }
+        with DetectorClient(target(secure), **pem) as c:
+            assert c.detect(kitti_sweep).status == pb.FRAME_STATUS_OK
+        with DetectorClient(
+            target(secure), root_certificates=pem["root_certificates"], timeout_s=3
+        ) as no_cert:
+            with pytest.raises(ClientError) as info:
+                no_cert.detect(kitti_sweep)
+            assert info.value.code is grpc.StatusCode.UNAVAILABLE
+        with DetectorClient(target(secure), timeout_s=3) as plaintext:
+            with pytest.raises(ClientError):
+                plaintext.detect(kitti_sweep)
+
+
+# ------------------------------------------------------------------------------------------- readiness
+
+
+def test_unreachable_server_fails_fast_naming_the_target(kitti_sweep: Sweep) -> None:
+    where = f"127.0.0.1:{free_port()}"
+    with DetectorClient(where) as c:
+        start = time.monotonic()
+        with pytest.raises(ClientError) as info:
+            c.detect(kitti_sweep)
+        assert time.monotonic() - start < 3.0
+        assert info.value.code is grpc.StatusCode.UNAVAILABLE
+        assert where in str(info.value)
+        start = time.monotonic()
+        with pytest.raises(ClientError) as info:
+            c.wait_ready(0.5)
+        assert 0.4 < time.monotonic() - start < 3.0
+        assert where in str(info.value) and "0.5 s" in str(info.value)
+
+
+def test_wait_ready_returns_once_the_model_is_loaded(detector: Detector, kitti_sweep: Sweep) -> None:
+    engine = DetectionEngine(service_settings(), detector=detector)  # not loaded yet: NOT_SERVING
+    with serving(engine) as loading, DetectorClient(target(loading)) as c:
+        assert c.health() == "NOT_SERVING"
+        with pytest.raises(ClientError) as info:
+            c.detect(kitti_sweep)
+        assert info.value.code is grpc.StatusCode.UNAVAILABLE
+        with pytest.raises(ClientError, match="NOT_SERVING"):
+            c.wait_ready(0.2)
+        timer = threading.Timer(0.3, engine.load)
+        timer.start()
+        start = time.monotonic()
+        c.wait_ready(WAIT_S)
+        assert time.monotonic() - start >= 0.25
+        timer.join()
+        assert c.health() == "SERVING"
+        assert c.detect(kitti_sweep).status == pb.FRAME_STATUS_OK
+
+
+def test_client_arguments_are_checked() -> None:
+    with pytest.raises(ValueError, match="together"):
+        DetectorClient("127.0.0.1:1", client_certificate=b"x")
+    with pytest.raises(ValueError, match="max_message_bytes"):
+        DetectorClient("127.0.0.1:1", max_message_bytes=10)
+    with pytest.raises(ValueError, match="api_key"):
+        DetectorClient("127.0.0.1:1", api_key="two\nlines")

@@ -1,0 +1,272 @@
+"""``lasernet replay`` (service/replay.py) against real gRPC servers on loopback over the tiny model: a
+folder of real KITTI sweeps streamed over one StreamDetect stream, the JSON lines and the summary, a
+server restart in the middle, no server at all, API keys, and the folder layouts it reads."""
+
+from __future__ import annotations
+
+import json
+import re
+import shutil
+import socket
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from service import cli_replay, replay
+from service.detector import Detector, DetectorSettings
+from service.grpc_server import create_grpc_server
+from service.sweep import read_sweep
+from tests.service.grpc_helpers import WAIT_S, ready_engine, serving, target, wait_until
+
+DETECTION_KEYS = {
+    "label", "score", "probability", "center", "z", "size", "heading", "corners", "sigma", "variance",
+    "component", "num_points",
+}  # fmt: skip
+
+
+@pytest.fixture(scope="module")
+def detector(tiny_model_path: Path) -> Detector:
+    return Detector(tiny_model_path, settings=DetectorSettings(warmup=False))
+
+
+@pytest.fixture(scope="module")
+def server(detector: Detector):
+    # "queue": at a replay rate above what the server keeps up with, frames wait instead of being dropped.
+    with serving(ready_engine(detector, stream_policy="queue")) as running:
+        yield running
+
+
+@pytest.fixture
+def drive(tmp_path: Path, kitti_bins: list[Path]) -> Path:
+    """A copy of the real KITTI sweeps in the KITTI object layout."""
+    root = tmp_path / "kitti"
+    (root / "training" / "velodyne").mkdir(parents=True)
+    for path in kitti_bins:
+        shutil.copy(path, root / "training" / "velodyne" / path.name)
+    return root
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def read_lines(path: Path) -> list[dict]:
+    return [json.loads(line) for line in path.read_text().splitlines()]
+
+
+def summary_numbers(text: str) -> dict[str, int]:
+    found = {}
+    for name, pattern in {
+        "sent": r"(\d+) frames sent",
+        "answered": r"(\d+) answered",
+        "ok": r"OK (\d+)",
+        "dropped": r"dropped (\d+)",
+        "errors": r"errors (\d+)",
+        "lost": r"lost (\d+)",
+        "reconnects": r"reconnects (\d+)",
+        "unreadable": r"unreadable files (\d+)",
+    }.items():
+        match = re.search(pattern, text)
+        assert match, f"the summary lacks {name!r}:\n{text}"
+        found[name] = int(match.group(1))
+    return found
+
+
+def test_replays_a_kitti_folder_over_one_stream(
+    server, drive: Path, kitti_bins: list[Path], tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    out = tmp_path / "out" / "detections.jsonl"
+    frames = 2 * len(kitti_bins)
+    code = cli_replay.main([str(drive), "--server", target(server), "--rate", "50", "--loop",
+                        "--frames", str(frames), "--out", str(out), "--quiet"])  # fmt: skip
+    captured = capsys.readouterr()
+    assert code == 0, captured.err
+    lines = read_lines(out)
+    stems = [p.stem for p in kitti_bins]
+    assert [line["seq"] for line in lines] == list(range(frames))
+    assert [line["frame_id"] for line in lines] == (stems * 2)[:frames]
+    assert all(line["status"] == "OK" and line["message"] == "" for line in lines)
+    for line, path in zip(lines, kitti_bins * 2, strict=False):
+        assert line["source"] == f"training/velodyne/{path.name}"
+        assert line["num_points"] == path.stat().st_size // 16
+        assert line["latency_ms"] > line["timings"]["total_ms"] > 0
+        assert all(d.keys() == DETECTION_KEYS for d in line["detections"])
+    assert sum(len(line["detections"]) for line in lines) > 0
+    timestamps = [line["timestamp_ns"] for line in lines]
+    assert timestamps == sorted(timestamps) and timestamps[0] > 1.6e18  # the wall clock, ns
+    numbers = summary_numbers(captured.out)
+    assert numbers == {"sent": frames, "answered": frames, "ok": frames, "dropped": 0, "errors": 0,
+                       "lost": 0, "reconnects": 0, "unreadable": 0}  # fmt: skip
+    latency = re.search(r"p50 ([\d.]+) ms\s+p90 ([\d.]+) ms\s+p99 ([\d.]+) ms", captured.out)
+    assert latency, captured.out
+    p50, p90, p99 = map(float, latency.groups())
+    measured = sorted(line["latency_ms"] for line in lines)
+    assert measured[0] <= p50 <= p90 <= p99 <= measured[-1]
+    assert captured.err == ""  # --quiet
+
+
+def test_replay_reconnects_after_a_server_restart_and_reports_lost_frames(
+    detector: Detector, drive: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    out = tmp_path / "restart.jsonl"
+    frames = 30
+    first = create_grpc_server(ready_engine(detector, stream_policy="queue"), address="127.0.0.1:0")
+    first.start()
+    port = first.port
+    codes: list[int] = []
+    argv = [str(drive), "--server", f"127.0.0.1:{port}", "--rate", "100", "--loop", "--frames", str(frames),
+            "--out", str(out), "--quiet"]  # fmt: skip
+    thread = threading.Thread(target=lambda: codes.append(cli_replay.main(argv)))
+    thread.start()
+    second = None
+    try:
+        wait_until(lambda: out.is_file() and len(out.read_text().splitlines()) >= 5, "the first answers")
+        # At 100 Hz the server is behind, so frames are in flight when it stops.
+        first.stop(0).wait(WAIT_S)
+        second = create_grpc_server(
+            ready_engine(detector, stream_policy="queue"), address=f"127.0.0.1:{port}"
+        )
+        second.start()
+        thread.join(WAIT_S * 3)
+        assert not thread.is_alive(), "the replay did not finish after the restart"
+    finally:
+        first.stop(0)
+        if second is not None:
+            second.stop(0).wait(WAIT_S)
+        thread.join(WAIT_S)
+    captured = capsys.readouterr()
+    assert codes == [0], captured.err
+    lines = read_lines(out)
+    # Every frame has exactly one line, in order: answered by either server, or lost in the break.
+    assert [line["seq"] for line in lines] == list(range(frames))
+    statuses = [line["status"] for line in lines]
+    assert set(statuses) == {"OK", "LOST"}
+    lost = [i for i, s in enumerate(statuses) if s == "LOST"]
+    assert lost == list(range(lost[0], lost[-1] + 1))  # the frames in flight when it broke, together
+    assert statuses[0] == "OK" and statuses[-1] == "OK"  # answered before and after the restart
+    assert all("stream broke" in lines[i]["message"] and lines[i]["latency_ms"] is None for i in lost)
+    numbers = summary_numbers(captured.out)
+    assert numbers["reconnects"] == 1
+    assert numbers["lost"] == len(lost) and numbers["sent"] == frames
+    assert numbers["ok"] == frames - len(lost)
+
+
+def test_no_server_fails_fast_with_one_clear_line(drive: Path, tmp_path: Path, capsys) -> None:
+    where = f"127.0.0.1:{free_port()}"
+    start = time.monotonic()
+    code = cli_replay.main(
+        [str(drive), "--server", where, "--connect-timeout", "1", "--out", str(tmp_path / "x.jsonl")]
+    )
+    elapsed = time.monotonic() - start
+    captured = capsys.readouterr()
+    assert code == 2
+    assert elapsed < 4.0
+    lines = captured.err.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("lasernet replay: error: cannot reach")
+    assert where in lines[0]
+
+
+def test_a_refused_api_key_ends_the_replay_instead_of_reconnecting(
+    detector: Detector, drive: Path, tmp_path: Path, capsys, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    out = tmp_path / "keys.jsonl"
+    with serving(ready_engine(detector, api_keys="right-key")) as locked:
+        argv = [str(drive), "--server", target(locked), "--rate", "0", "--out", str(out), "--quiet",
+                "--api-key-env", "REPLAY_TEST_KEY"]  # fmt: skip
+        monkeypatch.setenv("REPLAY_TEST_KEY", "right-key")
+        assert cli_replay.main(argv) == 0
+        assert {line["status"] for line in read_lines(out)} == {"OK"}
+        monkeypatch.setenv("REPLAY_TEST_KEY", "wrong-key")
+        start = time.monotonic()
+        assert cli_replay.main(argv) == 2
+        assert time.monotonic() - start < 5.0
+        err = capsys.readouterr().err
+        assert "UNAUTHENTICATED" in err and "wrong-key" not in err
+        monkeypatch.delenv("REPLAY_TEST_KEY")
+        assert cli_replay.main(argv) == 2
+        assert "REPLAY_TEST_KEY" in capsys.readouterr().err
+
+
+def test_replays_a_simulated_drive_with_its_ring_ids(server, tmp_path: Path, capsys) -> None:
+    from model_export.data.simulator import write_frames
+
+    drive = write_frames(tmp_path / "sim", 2, seed=3, builtin_statistics=True, progress=False)
+    out = tmp_path / "sim.jsonl"
+    assert (
+        cli_replay.main([str(drive), "--server", target(server), "--rate", "0", "--out", str(out), "--quiet"])
+        == 0
+    )
+    lines = read_lines(out)
+    assert [line["frame_id"] for line in lines] == ["000000", "000001"]
+    assert all(line["status"] == "OK" for line in lines)
+    # The simulator's exact laser ids went along as the ring field.
+    assert {line["ring_method"] for line in lines} == {"field"}
+    assert lines[0]["num_points"] == read_sweep(drive / "velodyne" / "000000.bin").num_points
+
+
+def test_skips_unreadable_files_and_reports_them(
+    server, kitti_bins: list[Path], tmp_path: Path, capsys
+) -> None:
+    folder = tmp_path / "flat"
+    folder.mkdir()
+    shutil.copy(kitti_bins[0], folder / "a.bin")
+    (folder / "b.bin").write_bytes(b"\x00" * 7)  # not whole float32 rows
+    np.save(folder / "c.npy", read_sweep(kitti_bins[1]).points)
+    (folder / "notes.txt").write_text("not a sweep")
+    out = tmp_path / "flat.jsonl"
+    assert cli_replay.main([str(folder), "--server", target(server), "--rate", "0", "--out", str(out)]) == 0
+    captured = capsys.readouterr()
+    assert [line["frame_id"] for line in read_lines(out)] == ["a", "c"]
+    assert summary_numbers(captured.out)["unreadable"] == 1
+    assert "b.bin" in captured.err
+
+
+def test_find_sweeps_layouts(tmp_path: Path) -> None:
+    kitti = tmp_path / "kitti" / "training" / "velodyne"
+    kitti.mkdir(parents=True)
+    for name in ("000001.bin", "000000.bin"):
+        (kitti / name).write_bytes(b"")
+    layout, files = replay.find_sweeps(tmp_path / "kitti")
+    assert "KITTI" in layout and [f.frame_id for f in files] == ["000000", "000001"]
+
+    sim = tmp_path / "sim"
+    (sim / "velodyne").mkdir(parents=True)
+    (sim / "rings").mkdir()
+    (sim / "velodyne" / "000000.bin").write_bytes(b"")
+    (sim / "rings" / "000000.npy").write_bytes(b"")
+    (sim / "meta.json").write_text("{}")
+    layout, files = replay.find_sweeps(sim)
+    assert "simulated" in layout and files[0].ring_path == sim / "rings" / "000000.npy"
+
+    empty = tmp_path / "empty"
+    (empty / "velodyne").mkdir(parents=True)
+    (empty / "notes.txt").write_text("not a sweep")
+    with pytest.raises(replay.ReplayError, match="no sweeps found"):
+        replay.find_sweeps(empty)
+    with pytest.raises(replay.ReplayError, match="no such folder"):
+        replay.find_sweeps(tmp_path / "missing")
+
+
+def test_bad_flags_are_one_line_errors(drive: Path, tmp_path: Path, capsys) -> None:
+    base = [str(drive), "--server", "127.0.0.1:1", "--out", str(tmp_path / "x.jsonl")]
+    for extra, words in ((["--rate", "-1"], "--rate"), (["--frames", "0"], "--frames"),
+                         (["--cert", str(drive)], "--cert and --key")):  # fmt: skip
+        assert cli_replay.main([*base, *extra]) == 2
+        assert words in capsys.readouterr().err
+
+
+def test_backoff_grows_to_its_cap_with_jitter() -> None:
+    import random
+
+    backoff = replay.Backoff(initial_s=0.1, max_s=1.0, multiplier=2.0, jitter=0.5)
+    rng = random.Random(1)
+    delays = [[backoff.delay(attempt, rng) for _ in range(200)] for attempt in range(8)]
+    for attempt, draws in enumerate(delays):
+        cap = min(1.0, 0.1 * 2**attempt)
+        assert all(0.5 * cap <= d <= cap for d in draws)
+        assert max(draws) - min(draws) > 0.3 * cap  # spread, so clients do not return in step
