@@ -1,0 +1,112 @@
+# The LaserNet detection service: `lasernet serve` (REST on 8000, gRPC on 50051) over the shipped model.
+# No `replicas`: the HorizontalPodAutoscaler (hpa.yaml) owns the count, and a replicas field here would
+# reset it on every `kubectl apply`.
+apiVersion: apps/v1
+kind: Deployment
+metadata:
+  name: lasernet
+  labels:
+    app.kubernetes.io/name: lasernet
+    app.kubernetes.io/component: detector
+    app.kubernetes.io/version: "0.1.0"
+spec:
+  revisionHistoryLimit: 5
+  selector:
+    matchLabels:
+      app.kubernetes.io/name: lasernet
+  strategy:
+    type: RollingUpdate
+    rollingUpdate:
+      # A new pod must be ready (model loaded and warm) before an old one goes.
+      maxSurge: 1
+      maxUnavailable: 0
+  template:
+    metadata:
+      labels:
+        app.kubernetes.io/name: lasernet
+        app.kubernetes.io/component: detector
+    spec:
+      # Longer than the service's shutdown grace (LASERNET_SHUTDOWN_GRACE_S below): on SIGTERM readiness
+      # turns false, in-flight detections get that grace to finish, then the process exits 0 well before
+      # the kubelet's SIGKILL.
+      terminationGracePeriodSeconds: 30
+      automountServiceAccountToken: false
+      enableServiceLinks: false
+      securityContext:
+        # The image's user (Dockerfile: USER 10001:10001).
+        runAsNonRoot: true
+        runAsUser: 10001
+        runAsGroup: 10001
+        fsGroup: 10001
+        seccompProfile:
+          type: RuntimeDefault
+      containers:
+        - name: lasernet
+          image: lasernet:0.1.0
+          imagePullPolicy: IfNotPresent
+          # Flags left out on purpose: every setting comes from the LASERNET_* variables below.
+          args: ["serve"]
+          ports:
+            - name: http
+              containerPort: 8000
+              protocol: TCP
+            - name: grpc
+              containerPort: 50051
+              protocol: TCP
+          env:
+            - name: LASERNET_HOST
+              value: "0.0.0.0"
+            - name: LASERNET_HTTP_PORT
+              value: "8000"
+            - name: LASERNET_GRPC_PORT
+              value: "50051"
+            - name: LASERNET_SHUTDOWN_GRACE_S
+              value: "10"
+            - name: LASERNET_LOG_LEVEL
+              value: info
+          resources:
+            # requests = limits: the Guaranteed QoS class (with a static CPU manager, whole cores). The
+            # service sizes onnxruntime's threads from the cgroup CPU limit, so 2 CPUs here = 2 threads.
+            requests:
+              cpu: "2"
+              memory: 2Gi
+            limits:
+              cpu: "2"
+              memory: 2Gi
+          # Ready only once the model is loaded and warmed up; the startup probe holds the liveness probe
+          # off until then (up to 2 minutes for a big model on a slow node).
+          startupProbe:
+            httpGet:
+              path: /v2/health/ready
+              port: http
+            periodSeconds: 2
+            timeoutSeconds: 2
+            failureThreshold: 60
+          readinessProbe:
+            httpGet:
+              path: /v2/health/ready
+              port: http
+            periodSeconds: 5
+            timeoutSeconds: 2
+            failureThreshold: 2
+          livenessProbe:
+            httpGet:
+              path: /v2/health/live
+              port: http
+            periodSeconds: 10
+            timeoutSeconds: 3
+            failureThreshold: 3
+          securityContext:
+            allowPrivilegeEscalation: false
+            readOnlyRootFilesystem: true
+            privileged: false
+            capabilities:
+              drop: ["ALL"]
+          volumeMounts:
+            # The root file system is read-only; Python and onnxruntime may still want a scratch folder.
+            - name: tmp
+              mountPath: /tmp
+      volumes:
+        - name: tmp
+          emptyDir:
+            sizeLimit: 64Mi
