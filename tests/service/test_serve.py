@@ -5,6 +5,7 @@ from __future__ import annotations
 import os
 import re
 import signal
+import ssl
 import subprocess
 import sys
 import threading
@@ -53,11 +54,11 @@ def _ports(process: subprocess.Popen[str], log: list[str], timeout: float = 30.0
     return found["ports"]
 
 
-def _wait_ready(base: str, timeout: float = 30.0) -> None:
+def _wait_ready(base: str, timeout: float = 30.0, verify: bool | ssl.SSLContext = True) -> None:
     deadline = time.monotonic() + timeout
     while time.monotonic() < deadline:
         try:
-            if httpx.get(f"{base}/v2/health/ready", timeout=1).status_code == 200:
+            if httpx.get(f"{base}/v2/health/ready", timeout=1, verify=verify).status_code == 200:
                 return
         except httpx.TransportError:
             pass
@@ -120,6 +121,79 @@ def test_a_bad_model_ends_serve_with_a_clear_message_and_status_2(tmp_path, cont
     assert process.returncode == 2, output
     assert reason in output and "cannot serve" in output
     assert "Traceback" not in output
+
+
+def test_a_model_for_another_runtime_version_is_refused_with_the_reason(tiny_model_path, tmp_path):
+    import onnx
+
+    graph = onnx.load(str(tiny_model_path))
+    for prop in graph.metadata_props:
+        if prop.key == "lasernet.format_version":
+            prop.value = "99"
+    model = tmp_path / "future.onnx"
+    onnx.save(graph, str(model))
+    process = _serve("--model", str(model), "--http-port", "0", "--grpc-port", "0")
+    output, _ = process.communicate(timeout=60)
+    assert process.returncode == 2, output
+    assert "unknown model format version 99" in output and "cannot serve" in output
+    assert "Traceback" not in output
+
+
+def test_tls_on_both_servers_with_api_keys_refused_requests_are_logged_without_secrets(
+    tiny_model_path, kitti_bins, tmp_path
+):
+    from service.protos import detector_pb2, detector_pb2_grpc
+    from tests.service.grpc_helpers import make_certificates
+
+    certs = make_certificates(tmp_path)
+    key, wrong = "k3y-0f-the-fleet-7f3a", "n0t-the-k3y-1b2c"
+    env = {
+        "LASERNET_TLS_CERT_FILE": str(certs.server_cert),
+        "LASERNET_TLS_KEY_FILE": str(certs.server_key),
+        "LASERNET_API_KEYS": key,
+    }
+    process = _serve("--model", str(tiny_model_path), "--http-port", "0", "--grpc-port", "0", env=env)
+    log: list[str] = []
+    try:
+        http_port, grpc_port = _ports(process, log)
+        assert "REST https://" in "".join(log)
+        base = f"https://127.0.0.1:{http_port}"
+        ca = ssl.create_default_context(cafile=str(certs.ca))
+        _wait_ready(base, verify=ca)  # health needs no key
+        with pytest.raises(httpx.ConnectError):  # TLS really is on: an unknown CA fails the handshake
+            httpx.get(f"{base}/v2/health/live", timeout=5)
+        data = kitti_bins[0].read_bytes()
+        octet = {"content-type": "application/octet-stream"}
+
+        def post(headers: dict[str, str]) -> httpx.Response:
+            return httpx.post(f"{base}/v1/detect", content=data, headers=headers, timeout=30, verify=ca)
+
+        for headers in ({}, {"authorization": f"Bearer {wrong}"}):
+            refused = post({**octet, **headers})
+            assert refused.status_code == 401, refused.text
+            assert wrong not in refused.text and key not in refused.text
+        assert post({**octet, "authorization": f"Bearer {key}"}).status_code == 200
+
+        credentials = grpc.ssl_channel_credentials(root_certificates=certs.ca.read_bytes())
+        with grpc.secure_channel(f"127.0.0.1:{grpc_port}", credentials) as channel:
+            stub = detector_pb2_grpc.DetectorStub(channel)
+            request = detector_pb2.DetectRequest(frame_id="000000", points=data)
+            with pytest.raises(grpc.RpcError) as info:
+                stub.Detect(request, timeout=30, metadata=(("authorization", f"Bearer {wrong}"),))
+            assert info.value.code() is grpc.StatusCode.UNAUTHENTICATED
+            assert wrong not in (info.value.details() or "")
+            answer = stub.Detect(request, timeout=30, metadata=(("authorization", f"Bearer {key}"),))
+            assert answer.frame_id == "000000"
+        process.send_signal(signal.SIGTERM)
+        assert process.wait(timeout=30) == 0, "".join(log)
+    finally:
+        if process.poll() is None:
+            process.kill()
+            process.wait()
+    text = "".join(log)
+    assert "refused POST /v1/detect from 127.0.0.1" in text and "missing API key" in text, text
+    assert text.count("invalid API key") == 2 and "refused Detect from ipv4:127.0.0.1" in text, text
+    assert key not in text and wrong not in text
 
 
 def test_bad_settings_from_the_environment_exit_2_naming_the_variable(tmp_path):
