@@ -10,8 +10,9 @@ simulated sim-val frames; with ``--model`` it is made from that file.
 
 GFLOP/s = 2 × MACs / network time, MACs counted by ``bench_network.count_macs`` (Conv2d and
 ConvTranspose2d hooks) on the torch model — for ``--model``, rebuilt from the file's network config;
-compared with this CPU's fp32 matrix-multiply rate, ≈ 270 GFLOP/s on 2 threads
-(``shared/notes/machine.md``). The int8 model's figure counts the same MACs (an "effective" rate).
+compared with this CPU's fp32 matrix-multiply rate, measured in the same run (:func:`matmul_gflops`:
+torch's 2048 × 2048 fp32 ``mm`` on ``--threads`` threads, the best a dense kernel gets here). The int8
+model's figure counts the same MACs (an "effective" rate).
 
 Threads: ``--threads`` (default 2, this machine's CPUs) for onnxruntime's intra-op pool and torch
 (OMP_NUM_THREADS / MKL_NUM_THREADS are set to it and OPENBLAS_NUM_THREADS to 1 before numpy and torch
@@ -38,10 +39,20 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from _harness import cpu_name, median_ms
 
-MATMUL_GFLOPS = 270.0  # fp32, torch/MKL, 2 threads: shared/notes/machine.md
 DEFAULT_SWEEP = (
     Path(__file__).resolve().parents[2] / "shared" / "data" / "kitti" / "training" / "velodyne" / "000000.bin"
 )
+
+
+def matmul_gflops(torch, n: int = 2048, repeats: int = 7) -> float:
+    """fp32 GFLOP/s of torch's ``n × n`` matrix multiply on its current threads (median of ``repeats``).
+
+    Measured, not taken from notes: these VMs change CPU model between sessions (Xeon with AMX, EPYC).
+    """
+    a = torch.randn(n, n)
+    b = torch.randn(n, n)
+    ms = median_ms(lambda: torch.mm(a, b), repeats, warmup=2)
+    return 2 * n**3 / (ms * 1e-3) / 1e9
 
 
 def _detect_breakdown(detector, sweep_path: Path, repeats: int) -> dict[str, float]:
@@ -116,6 +127,7 @@ def main(argv: list[str] | None = None) -> int:
             with torch.inference_mode():
                 model(torch.from_numpy(image))
 
+        matmul = matmul_gflops(torch)
         torch_ms = median_ms(torch_forward, args.repeats, warmup=1)
         # Also one thread: when another process takes a core, torch's OpenMP pool stalls at every
         # barrier (measured here: 0.1 s → 2.5 s for the half-width network); one thread is immune.
@@ -145,7 +157,9 @@ def main(argv: list[str] | None = None) -> int:
     print()
     print(f"- model: {what}")
     print(f"- sweep: {args.sweep} (front 90°, image 5 × {meta.height} × {meta.width})")
-    print(f"- MACs per image: {macs / 1e9:.2f} G; fp32 matmul reference {MATMUL_GFLOPS:.0f} GFLOP/s")
+    print(
+        f"- MACs per image: {macs / 1e9:.2f} G; fp32 matmul (torch mm 2048², measured) {matmul:.0f} GFLOP/s"
+    )
     print(
         f"- int8: quantized in {quantize_s:.1f} s on {args.calibration} sim-val frames; optimized graph: "
         + ", ".join(f"{k} {v}" for k, v in counts.items())
@@ -160,14 +174,14 @@ def main(argv: list[str] | None = None) -> int:
         gflops = 2 * macs / 1e6 / b["network"]
         print(
             f"| {name} | {b['decode']:.1f} | {b['range_image']:.1f} | {b['network']:.1f} | "
-            f"{b['postprocess']:.1f} | {b['total']:.1f} | {gflops:.0f} | {gflops / MATMUL_GFLOPS:.0%} |"
+            f"{b['postprocess']:.1f} | {b['total']:.1f} | {gflops:.0f} | {gflops / matmul:.0%} |"
         )
     for name, ms in (
         (f"torch eager fp32, {args.threads} threads", torch_ms),
         ("torch eager fp32, 1 thread", torch_one_ms),
     ):
         gflops = 2 * macs / 1e6 / ms
-        print(f"| {name} (network only) | | | {ms:.1f} | | | {gflops:.0f} | {gflops / MATMUL_GFLOPS:.0%} |")
+        print(f"| {name} (network only) | | | {ms:.1f} | | | {gflops:.0f} | {gflops / matmul:.0%} |")
     ratio = breakdowns["onnxruntime fp32"]["network"] / breakdowns["onnxruntime int8"]["network"]
     print()
     print(f"int8 network speed-up over fp32: {ratio:.2f}×")

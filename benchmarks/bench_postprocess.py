@@ -16,7 +16,17 @@ foreground pixels out of the planes), and side by side the slow references: exac
 (``exact_mean_shift``, per point to convergence, O(N²)) on the pedestrian and bike centres, and the
 shapely NMS on all candidates.
 
-Usage: ``python benchmarks/bench_postprocess.py [--repeats 21] [--width 2048] [--quick]``.
+With ``--model MODEL.onnx --sweep FILE.bin`` the frame is instead that model's outputs on a real sweep
+(one network run; the shipped model on KITTI 000000 leaves ~760 low-score vehicle clusters), and the
+table adds building the detections from the raw output (``service.detection.detections_from_raw``: each
+detection's z and h from its member points), the rest of ``Detector``'s post-processing time.
+
+The ``postprocess`` rows run unbounded (``max_candidates``, ``max_detections``, ``min_score`` None) and
+with the default bounds; the parts run on every fused cluster, and NMS also on the default
+``max_candidates`` best of each class (what the bounded call gives it).
+
+Usage: ``python benchmarks/bench_postprocess.py [--repeats 21] [--width 2048] [--quick]
+[--model MODEL.onnx --sweep FILE.bin]``.
 """
 
 from __future__ import annotations
@@ -30,7 +40,7 @@ import argparse  # noqa: E402
 import datetime  # noqa: E402
 import platform  # noqa: E402
 import sys  # noqa: E402
-from dataclasses import dataclass  # noqa: E402
+from dataclasses import dataclass, replace  # noqa: E402
 from pathlib import Path  # noqa: E402
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
@@ -39,9 +49,10 @@ import numpy as np  # noqa: E402
 from _harness import cpu_name, median_ms, pin_to_one_core  # noqa: E402
 
 from service.boxes import box_corners  # noqa: E402
+from service.detection import detections_from_raw  # noqa: E402
 from service.meanshift import cluster_means, fuse_clusters_planes, mean_shift_clusters  # noqa: E402
-from service.nms import adaptive_nms  # noqa: E402
-from service.postprocess import NmsMode, PostprocessConfig, postprocess  # noqa: E402
+from service.nms import adaptive_nms, likelihood_score  # noqa: E402
+from service.postprocess import NmsMode, PostprocessConfig, RawDetections, postprocess  # noqa: E402
 from service.reference.postprocess import adaptive_nms_shapely_reference, exact_mean_shift  # noqa: E402
 
 H = 64
@@ -166,22 +177,49 @@ def extract(frame: Frame, config: PostprocessConfig) -> Extracted:
     )
 
 
+def real_frame(model: Path, sweep_path: Path) -> tuple[Frame, object, object, object]:
+    """The model's outputs on a real sweep as a :class:`Frame`, with the sweep, its range image and the
+    :class:`service.detector.Detector`. One network run (before pinning: onnxruntime uses its threads)."""
+    from service.detector import Detector
+    from service.sweep import read_sweep
+
+    detector = Detector(model)
+    sweep = read_sweep(sweep_path)
+    image, outputs = detector.network_outputs(sweep)
+    probs, corners, log_sigma, weights = (o[0] for o in outputs)
+    frame = Frame(probs, corners, log_sigma, weights, image.mask > 0)
+    return frame, sweep, image, detector
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--repeats", type=int, default=21, help="timed runs per row (median reported)")
     parser.add_argument("--width", type=int, default=2048, help="output plane width (2048 or 512)")
     parser.add_argument("--points", type=int, default=20_000, help="foreground pixels")
     parser.add_argument("--quick", action="store_true", help="3 repeats, 4,000 points (smoke test)")
+    parser.add_argument("--model", type=Path, help="with --sweep: post-process this model's outputs")
+    parser.add_argument("--sweep", type=Path, help="with --model: a real sweep (.bin, .npy, .pcd)")
     args = parser.parse_args(argv)
+    if (args.model is None) != (args.sweep is None):
+        parser.error("--model and --sweep go together")
     if args.quick:
         args.repeats, args.points = 3, 4000
+    detector = None
+    if args.model is not None:
+        frame, sweep, image, detector = real_frame(args.model, args.sweep)
+        base = detector.postprocess_config
+        what = f"{args.model.name} on {args.sweep.name}, {frame.valid.shape[0]}×{frame.valid.shape[1]} planes"
+    else:
+        frame = make_frame(np.random.default_rng(2019), args.width, args.points)
+        base = PostprocessConfig()
+        what = f"{H}×{args.width} planes, {args.points} foreground pixels on 30 objects"
     pinned = pin_to_one_core()
-    rng = np.random.default_rng(2019)
-    frame = make_frame(rng, args.width, args.points)
-    hard = PostprocessConfig(nms=NmsMode.ADAPTIVE_HARD)
-    soft = PostprocessConfig(nms=NmsMode.ADAPTIVE_SOFT)
+    unbounded = replace(base, max_candidates=None, max_detections=None, min_score=None)
+    hard = replace(unbounded, nms=NmsMode.ADAPTIVE_HARD)
+    soft = replace(unbounded, nms=NmsMode.ADAPTIVE_SOFT)
+    bounded = replace(base, nms=NmsMode.ADAPTIVE_SOFT)
 
-    def run(config: PostprocessConfig) -> object:
+    def run(config: PostprocessConfig) -> RawDetections:
         return postprocess(
             frame.class_probs, frame.corners, frame.log_sigma, frame.mixture_weights, frame.valid, config
         )
@@ -200,25 +238,39 @@ def main(argv: list[str] | None = None) -> int:
         (fused[cluster_class == c], fused_sigma[cluster_class == c], cluster_alpha[cluster_class == c], w)
         for c, w in enumerate(hard.mean_widths)
     ]
+    # What the bounded call hands NMS: each class's max_candidates best by α/(2σ̂), in cluster order.
+    top = bounded.max_candidates
+    per_class_top = []
+    for boxes, sigma, alpha, width in per_class:
+        best = np.sort(np.argsort(-likelihood_score(alpha, sigma), kind="stable")[:top])
+        per_class_top.append((boxes[best], sigma[best], alpha[best], width))
 
-    def all_nms(soft_nms: bool) -> None:
-        for boxes, sigma, alpha, width in per_class:
+    def all_nms(classes: list, soft_nms: bool) -> None:
+        for boxes, sigma, alpha, width in classes:
             adaptive_nms(boxes, sigma, alpha, mean_width=width, soft=soft_nms)
 
     def all_shapely_nms() -> None:
         for boxes, sigma, alpha, width in per_class:
             adaptive_nms_shapely_reference(boxes, sigma, alpha, mean_width=width, soft=False)
 
+    bounds = f"max_candidates {bounded.max_candidates}, max_detections {bounded.max_detections}"
+    if bounded.min_score is not None:
+        bounds += f", min_score {bounded.min_score:g}"
     rows = [
         (
-            "postprocess, adaptive hard NMS",
+            "postprocess, adaptive hard NMS, unbounded",
             median_ms(lambda: run(hard), args.repeats),
             f"{len(run(hard))} detections",
         ),
         (
-            "postprocess, adaptive soft NMS",
+            "postprocess, adaptive soft NMS, unbounded",
             median_ms(lambda: run(soft), args.repeats),
             f"{len(run(soft))} detections",
+        ),
+        (
+            "postprocess, adaptive soft NMS, default bounds",
+            median_ms(lambda: run(bounded), args.repeats),
+            f"{len(run(bounded))} detections ({bounds})",
         ),
         (
             "part: mean shift, all classes × components in one grouped call",
@@ -230,29 +282,60 @@ def main(argv: list[str] | None = None) -> int:
             median_ms(lambda: fuse_clusters_planes(labels, data.planes, data.sigma, m), args.repeats),
             "",
         ),
-        ("part: adaptive NMS, hard", median_ms(lambda: all_nms(False), args.repeats), f"{m} candidates"),
-        ("part: adaptive NMS, soft", median_ms(lambda: all_nms(True), args.repeats), f"{m} candidates"),
+        (
+            "part: adaptive NMS, hard",
+            median_ms(lambda: all_nms(per_class, False), args.repeats),
+            f"{m} candidates",
+        ),
+        (
+            "part: adaptive NMS, soft",
+            median_ms(lambda: all_nms(per_class, True), args.repeats),
+            f"{m} candidates",
+        ),
+        (
+            "part: adaptive NMS, soft, max_candidates per class",
+            median_ms(lambda: all_nms(per_class_top, True), args.repeats),
+            f"{sum(len(c[1]) for c in per_class_top)} candidates",
+        ),
     ]
-    nms_ms = rows[4][1]
+    if detector is not None:
+        meta = detector.metadata
+        for name, config in (("unbounded", soft), ("default bounds", bounded)):
+            raw = run(config)
+            rows.append(
+                (
+                    f"detections from the raw output (z and h from the points), {name}",
+                    median_ms(
+                        lambda raw=raw: detections_from_raw(
+                            raw, image.point_index, sweep.points, meta.class_names, meta.heights
+                        ),
+                        args.repeats,
+                    ),
+                    f"{len(raw)} detections",
+                )
+            )
+    nms_ms = rows[5][1]
     shapely_ms = median_ms(all_shapely_nms, max(1, min(args.repeats, 3)))
     rows.append(("shapely adaptive NMS, hard (reference)", shapely_ms, f"{shapely_ms / nms_ms:.0f}× ours"))
 
     small = data.centers[data.stage_class[data.stage] > 0]
-    ours_small = median_ms(lambda: mean_shift_clusters(small), args.repeats)
-    exact_small = median_ms(lambda: exact_mean_shift(small, 2 * hard.bin_size**2), 1, warmup=0)
-    rows.append(("mean shift, pedestrian + bike centres", ours_small, f"{len(small)} centres"))
-    rows.append(
-        ("exact mean shift, same centres (reference)", exact_small, f"{exact_small / ours_small:.0f}× ours")
-    )
+    if len(small):
+        ours_small = median_ms(lambda: mean_shift_clusters(small), args.repeats)
+        exact_small = median_ms(lambda: exact_mean_shift(small, 2 * hard.bin_size**2), 1, warmup=0)
+        rows.append(("mean shift, pedestrian + bike centres", ours_small, f"{len(small)} centres"))
+        rows.append(
+            (
+                "exact mean shift, same centres (reference)",
+                exact_small,
+                f"{exact_small / ours_small:.0f}× ours",
+            )
+        )
 
     print(
         f"# post-processing of one frame — {platform.node()}, {cpu_name()}, "
         f"{datetime.datetime.now().astimezone():%Y-%m-%d %H:%M %Z}"
     )
-    print(
-        f"numpy {np.__version__}, {pinned}, {H}×{args.width} planes, {args.points} foreground pixels "
-        f"on 30 objects, median of {args.repeats} runs (references: 1–3)\n"
-    )
+    print(f"numpy {np.__version__}, {pinned}, {what}, median of {args.repeats} runs (references: 1–3)\n")
     print("| step | median ms | notes |")
     print("|---|---|---|")
     for name, ms, note in rows:

@@ -13,7 +13,10 @@ string (ONNX metadata values are strings), keys are prefixed ``lasernet.``:
 ``lasernet.components``        K_c per class, e.g. ``[3, 1, 1]``
 ``lasernet.sensor``            the sensor model (:meth:`service.sensor.SensorModel.to_dict`)
 ``lasernet.image``             ``{"height": 64, "width": 512, "fov": "front", "row_mode": "laser"}``
-``lasernet.postprocess``       :class:`service.postprocess.PostprocessConfig` defaults (no class fields)
+``lasernet.postprocess``       :class:`service.postprocess.PostprocessConfig` defaults (no class fields;
+                               ``max_candidates``, ``max_detections`` and ``min_score`` may be
+                               absent, as in files written before they existed: then this
+                               runtime's defaults apply; ``null`` means unbounded)
 ``lasernet.heights``           the z / h rule: ``{"bottom_percentile": 5, "min_height": [...]}`` (m)
 ``lasernet.training_digest``   sha256 hex of the weights and the network config
 ``lasernet.exported_at``       ISO 8601 UTC time of the export
@@ -30,7 +33,7 @@ from __future__ import annotations
 import json
 import math
 from collections.abc import Mapping
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, fields
 from typing import Any
 
 from service.errors import ModelError, SensorModelError
@@ -56,6 +59,8 @@ INPUT_NAME = "range_image"
 OUTPUT_NAMES = ("class_probs", "corners", "log_sigma", "mixture_weights")
 PRECISIONS = ("fp32", "int8-qdq")
 _PREFIX = "lasernet."
+# Post-processing fields added after format version 1 was first written: optional in a file.
+_BOUNDS = ("max_candidates", "max_detections", "min_score")
 _REQUIRED = (
     "format",
     "format_version",
@@ -157,6 +162,9 @@ class ModelMetadata:
                 "fixed_iou_threshold": pp.fixed_iou_threshold,
                 "min_sigma": pp.min_sigma,
                 "max_sigma": pp.max_sigma,
+                "max_candidates": pp.max_candidates,
+                "max_detections": pp.max_detections,
+                "min_score": pp.min_score,
             },
             "heights": self.heights.to_dict(),
             "training_digest": self.training_digest,
@@ -214,6 +222,8 @@ class ModelMetadata:
         ):
             raise ModelError(f"model metadata components must be a list of integers, got {components!r}")
         pp = dict(values["postprocess"])
+        # Absent from files written before the bounds existed: this runtime's defaults apply.
+        bounds = {f.name: pp.get(f.name, f.default) for f in fields(PostprocessConfig) if f.name in _BOUNDS}
         postprocess = PostprocessConfig(
             class_names=tuple(classes),
             components_per_class=tuple(components),
@@ -226,6 +236,7 @@ class ModelMetadata:
             fixed_iou_threshold=float(pp["fixed_iou_threshold"]),
             min_sigma=float(pp["min_sigma"]),
             max_sigma=float(pp["max_sigma"]),
+            **bounds,
         )
         image = values["image"]
         if image["fov"] not in FOVS:

@@ -43,6 +43,15 @@ NMS does not pay for the pairs among boxes that an earlier step removed (soft NM
 nothing, pays one such call per box: seconds for tens of thousands of boxes). Both give the same
 result. The greedy loop itself is scalar Python over each taken box's few overlapping neighbours,
 with a heap for the most likely remaining box.
+
+Adaptive NMS skips the IoU of every pair whose σs already sum to w or more: their tolerated IoU is
+1, which no IoU exceeds, and σ only grows (soft NMS raises it, hard NMS never changes it), so such a
+pair can never interact — the result is the same. A weak classifier's many low-score clusters have
+σ of metres, so this removes most of the pairs (measured on a real KITTI sweep with the shipped
+model: 21,477 pairs with overlapping bounds, 426 of them with σ₁ + σ₂ < w).
+
+``max_keep`` stops the loop once that many boxes are taken: since the taken order is the order of
+the final scores, the result is the first ``max_keep`` entries of the unbounded one.
 """
 
 from __future__ import annotations
@@ -59,6 +68,10 @@ from service.boxes import rotated_iou_bev, rotated_iou_bev_paired
 # Candidate pairs (bounds overlapping in x) up to which all IoUs are computed at once; the clipping
 # kernel takes ~2 µs a pair and ~0.3 ms a call, so this bounds that step to about half a second.
 _PRECOMPUTE_MAX_PAIRS = 200_000
+
+# Pairs are skipped when σᵢ + σⱼ ≥ w·(1 + this). Exactly, σ only grows; a soft update's rounding can
+# lower it by an ulp or so of w, so the margin keeps a pair whose σ-sum sits on w within reach.
+_SIGMA_SUM_MARGIN = 1e-9
 
 
 class NmsMode(enum.Enum):
@@ -135,27 +148,43 @@ def _as_per_box(values: np.ndarray, n: int, name: str) -> np.ndarray:
 
 
 class _PairIou:
-    """IoU of box pairs for the greedy loop: all overlapping pairs at once, or one row per step."""
+    """IoU of box pairs for the greedy loop: all overlapping pairs at once, or one row per step.
 
-    def __init__(self, boxes: np.ndarray) -> None:
+    ``sigma_limit`` (adaptive NMS: w·(1 + margin), with the boxes' ``sigma``): pairs whose σs sum to
+    at least it are left out, as if they did not overlap (module docstring).
+    """
+
+    def __init__(
+        self, boxes: np.ndarray, sigma: np.ndarray | None = None, sigma_limit: float | None = None
+    ) -> None:
         n = boxes.shape[0]
         self._boxes = boxes
         self._lo = boxes.min(axis=1)
         self._hi = boxes.max(axis=1)
-        order = np.argsort(self._lo[:, 0], kind="stable")
+        self._sigma = sigma if sigma_limit is not None else None
+        self._sigma_limit = sigma_limit
+        # Only boxes that can pair with some box take part in the sweep: with σ-pruning, a box whose
+        # σ plus the smallest σ reaches the limit pairs with none.
+        if self._sigma is not None and n:
+            (active,) = np.nonzero(self._sigma + self._sigma.min() < sigma_limit)
+        else:
+            active = np.arange(n)
+        order = active[np.argsort(self._lo[active, 0], kind="stable")]
         lo_x = self._lo[order, 0]
         # For the k-th box in x order, the boxes after it whose lower x bound is below its upper one.
         end = np.searchsorted(lo_x, self._hi[order, 0], side="left")
-        count = np.maximum(end - np.arange(n) - 1, 0)
+        count = np.maximum(end - np.arange(order.size) - 1, 0)
         total = int(count.sum())
         self._neighbours: list[list[tuple[int, float]]] | None = None
         self._remaining = np.ones(n, dtype=bool)
         if total > _PRECOMPUTE_MAX_PAIRS:
             return
-        first = np.repeat(np.arange(n), count)
+        first = np.repeat(np.arange(order.size), count)
         second = first + 1 + (np.arange(total) - np.repeat(np.cumsum(count) - count, count))
         a, b = order[first], order[second]
         meets = (self._lo[a, 1] < self._hi[b, 1]) & (self._lo[b, 1] < self._hi[a, 1])
+        if self._sigma is not None:
+            meets &= self._sigma[a] + self._sigma[b] < sigma_limit
         a, b = a[meets], b[meets]
         iou = rotated_iou_bev_paired(boxes[a], boxes[b]) if a.size else np.zeros(0)
         overlapping = iou > 0.0
@@ -182,6 +211,8 @@ class _PairIou:
             & (self._lo[:, 1] < self._hi[i, 1])
             & (self._lo[i, 1] < self._hi[:, 1])
         )
+        if self._sigma is not None:
+            meets &= self._sigma[i] + self._sigma < self._sigma_limit
         (cols,) = np.nonzero(meets)
         if cols.size == 0:
             return []
@@ -200,11 +231,13 @@ def _greedy(
     soft: bool,
     fixed_threshold: float | None,
     decay_tau: float | None = None,
+    max_keep: int | None = None,
 ) -> np.ndarray:
     """The greedy loop shared by the adaptive, fixed and Soft-NMS; updates ``score`` and ``sigma`` in place.
 
     With ``decay_tau`` (Soft-NMS) every overlapping remaining box has its score multiplied by
-    exp(−IoU²/τ) instead of being tested against a threshold.
+    exp(−IoU²/τ) instead of being tested against a threshold. With ``max_keep`` the loop stops once
+    that many boxes are taken (the boxes not taken keep whatever score and σ they had then).
 
     Scalar Python over each taken box's few overlapping neighbours (a box overlaps a handful of
     others), with a heap for "the most likely remaining box": per-step numpy calls on arrays of a
@@ -213,7 +246,9 @@ def _greedy(
     floating-point operations.
     """
     n = boxes.shape[0]
-    pairs = _PairIou(boxes)
+    limit = n if max_keep is None else min(n, max_keep)
+    adaptive = decay_tau is None and fixed_threshold is None
+    pairs = _PairIou(boxes, sigma, mean_width * (1.0 + _SIGMA_SUM_MARGIN)) if adaptive else _PairIou(boxes)
     current_sigma = sigma.tolist()
     current_score = score.tolist()
     weights = alpha.tolist()
@@ -222,8 +257,8 @@ def _greedy(
     # the box again with its new score; the stale entry is recognised by its score and skipped.
     heap = [(-value, i) for i, value in enumerate(current_score)]
     heapq.heapify(heap)
-    keep = []
-    while heap:
+    keep: list[int] = []
+    while heap and len(keep) < limit:
         negative, i = heapq.heappop(heap)
         if not remaining[i] or -negative != current_score[i]:
             continue
@@ -257,8 +292,19 @@ def _greedy(
     return np.array(keep, dtype=np.int64)
 
 
+def _check_max_keep(max_keep: int | None) -> None:
+    if max_keep is not None and (isinstance(max_keep, bool) or int(max_keep) != max_keep or max_keep < 0):
+        raise ValueError(f"max_keep must be a non-negative integer or None, got {max_keep!r}")
+
+
 def adaptive_nms(
-    corners: np.ndarray, sigma: np.ndarray, alpha: np.ndarray, *, mean_width: float, soft: bool
+    corners: np.ndarray,
+    sigma: np.ndarray,
+    alpha: np.ndarray,
+    *,
+    mean_width: float,
+    soft: bool,
+    max_keep: int | None = None,
 ) -> NmsResult:
     """Adaptive NMS of one class's boxes (module docstring), hard or soft.
 
@@ -268,14 +314,17 @@ def adaptive_nms(
         alpha: float[N], mixture weight of each box's component.
         mean_width: w, the class's mean box width in metres.
         soft: raise the σ of offending boxes instead of removing them.
+        max_keep: stop after this many boxes are kept (None: no limit). The result is the first
+            ``max_keep`` entries of the unbounded result.
 
     Returns:
         :class:`NmsResult` with the kept boxes in descending order of final score. Empty input gives
         empty arrays.
 
     Raises:
-        ValueError: on mismatched shapes, non-finite values, σ ≤ 0 or w ≤ 0.
+        ValueError: on mismatched shapes, non-finite values, σ ≤ 0, w ≤ 0 or a negative ``max_keep``.
     """
+    _check_max_keep(max_keep)
     boxes = _as_boxes(corners)
     n = boxes.shape[0]
     std = _as_per_box(sigma, n, "sigma").copy()
@@ -285,21 +334,34 @@ def adaptive_nms(
     if n and std.min() <= 0:
         raise ValueError("sigma must be positive")
     score = likelihood_score(weight, std)
-    keep = _greedy(boxes, score, std, weight, mean_width=float(mean_width), soft=soft, fixed_threshold=None)
+    keep = _greedy(
+        boxes,
+        score,
+        std,
+        weight,
+        mean_width=float(mean_width),
+        soft=soft,
+        fixed_threshold=None,
+        max_keep=max_keep,
+    )
     return NmsResult(keep=keep, sigma=std[keep], score=score[keep])
 
 
-def nms(corners: np.ndarray, scores: np.ndarray, *, iou_threshold: float) -> np.ndarray:
+def nms(
+    corners: np.ndarray, scores: np.ndarray, *, iou_threshold: float, max_keep: int | None = None
+) -> np.ndarray:
     """Plain greedy NMS with a fixed IoU threshold (the paper's baseline, e.g. 0.1).
 
     Args:
         corners: float[N, 4, 2], BEV corners in metres.
         scores: float[N], finite; higher wins (ties: the lower index).
         iou_threshold: a box whose IoU with a kept box exceeds this is removed; in [0, 1].
+        max_keep: stop after this many boxes are kept (None: no limit); the unbounded result's prefix.
 
     Returns:
         int64[K], kept indices in descending score order. Empty input gives an empty array.
     """
+    _check_max_keep(max_keep)
     boxes = _as_boxes(corners)
     n = boxes.shape[0]
     score = _as_per_box(scores, n, "scores").copy()
@@ -307,22 +369,34 @@ def nms(corners: np.ndarray, scores: np.ndarray, *, iou_threshold: float) -> np.
         raise ValueError(f"iou_threshold must lie in [0, 1], got {iou_threshold}")
     unused = np.zeros(n)
     return _greedy(
-        boxes, score, unused, unused, mean_width=1.0, soft=False, fixed_threshold=float(iou_threshold)
+        boxes,
+        score,
+        unused,
+        unused,
+        mean_width=1.0,
+        soft=False,
+        fixed_threshold=float(iou_threshold),
+        max_keep=max_keep,
     )
 
 
-def soft_nms(corners: np.ndarray, scores: np.ndarray, *, tau: float = 0.5) -> tuple[np.ndarray, np.ndarray]:
+def soft_nms(
+    corners: np.ndarray, scores: np.ndarray, *, tau: float = 0.5, max_keep: int | None = None
+) -> tuple[np.ndarray, np.ndarray]:
     """Gaussian Soft-NMS (module docstring): no box is removed, overlapped scores decay.
 
     Args:
         corners: float[N, 4, 2], BEV corners in metres.
         scores: float[N], finite and ≥ 0; higher wins (ties: the lower index).
         tau: τ of the decay exp(−IoU²/τ), > 0.
+        max_keep: stop after this many boxes are taken (None: all N); the unbounded result's prefix.
 
     Returns:
-        (keep int64[N] in descending order of final score, the final scores float64[N] in that order).
+        (keep int64[N] in descending order of final score, the final scores float64[N] in that order;
+        N = min(N, max_keep) with ``max_keep``).
         Empty input gives empty arrays.
     """
+    _check_max_keep(max_keep)
     boxes = _as_boxes(corners)
     n = boxes.shape[0]
     score = _as_per_box(scores, n, "scores").astype(np.float64)
@@ -330,6 +404,14 @@ def soft_nms(corners: np.ndarray, scores: np.ndarray, *, tau: float = 0.5) -> tu
         raise ValueError(f"tau must be positive, got {tau}")
     unused = np.zeros(n)
     keep = _greedy(
-        boxes, score, unused, unused, mean_width=1.0, soft=False, fixed_threshold=None, decay_tau=float(tau)
+        boxes,
+        score,
+        unused,
+        unused,
+        mean_width=1.0,
+        soft=False,
+        fixed_threshold=None,
+        decay_tau=float(tau),
+        max_keep=max_keep,
     )
     return keep, score[keep]

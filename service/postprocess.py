@@ -19,23 +19,43 @@ Steps, per class c:
    ``mean_shift=False``, the paper's ablation); each cluster becomes one candidate: the
    product-of-Gaussians fusion of its boxes (b̂, σ̂), the mean class probability and mean α of its
    members, the likelihood score α/(2σ̂);
-3. NMS over all of the class's candidates, every component together: adaptive hard or soft with the
+3. the bounds (all optional): candidates scoring below ``min_score`` are dropped, and of the rest
+   only the ``max_candidates`` best-scoring (ties: the lower cluster number) enter NMS;
+4. NMS over the class's candidates, every component together: adaptive hard or soft with the
    class's mean width, or fixed-threshold (ranked by the same likelihood score, so that the ablation
    changes the threshold alone).
 
 The detections of all classes are then sorted by score, descending (ties keep class order, then the
-NMS order). Non-finite network outputs at foreground pixels raise ValueError.
+NMS order); those whose score after NMS fell below ``min_score`` are dropped, and the first
+``max_detections`` are kept. Non-finite network outputs at foreground pixels raise ValueError.
+
+What the bounds change. Every NMS here takes boxes in descending score order and a score never rises,
+so a candidate can only affect boxes that end with a lower score than its own. Hence:
+
+- ``min_score`` gives exactly the unbounded detections that score at least ``min_score``;
+- ``max_detections`` gives exactly the first ``max_detections`` unbounded detections (NMS stops once
+  each class has that many);
+- ``max_candidates`` leaves every detection that scores above the best discarded candidate of its
+  class exactly as it is unbounded; with hard NMS (adaptive hard, fixed) the kept set is exactly the
+  unbounded one restricted to the candidates that entered. Below that score soft NMS may keep a box
+  with a higher score than unbounded (a discarded candidate would have raised its σ).
 """
 
 from __future__ import annotations
 
 import math
+import numbers
 from dataclasses import dataclass
 
 import numpy as np
 
 from service.meanshift import cluster_means, cluster_sizes, fuse_clusters_planes, mean_shift_clusters
 from service.nms import NmsMode, adaptive_nms, likelihood_score, nms, soft_nms
+
+#: The bounds' defaults, chosen on the shipped model (``benchmarks/bench_inference_ablation.py --bounds``):
+#: see :class:`PostprocessConfig`.
+DEFAULT_MAX_CANDIDATES = 100
+DEFAULT_MAX_DETECTIONS = 200
 
 __all__ = ["NmsMode", "PostprocessConfig", "RawDetections", "postprocess"]
 
@@ -60,6 +80,16 @@ class PostprocessConfig:
     fixed_iou_threshold: the threshold of ``NmsMode.FIXED`` (the paper's baseline: 0.1).
     min_sigma, max_sigma: σ = exp(log σ) is clamped to this range (metres), so that an underflow to
         0 or an overflow to inf cannot make 1/σ² infinite or zero for every member of a cluster.
+    max_candidates: per class, how many fused clusters (the best by the likelihood score α/(2σ̂)) enter
+        NMS; the rest are discarded. None: all. NMS is the step whose cost grows with the square of
+        the candidates, and a weakly trained classifier leaves hundreds of low-score clusters.
+    max_detections: the most detections one image returns (the best by final score, all classes
+        together). None: all. Building a detection (its height from its points) costs per
+        detection, and the tail of a long list scores too low to matter to a user.
+    min_score: a floor on the likelihood score α/(2σ̂) in 1/m: a candidate below it never enters
+        NMS and a detection whose score NMS lowered below it is dropped. None: no floor.
+    The module docstring says exactly what each bound changes; the defaults come from
+    ``benchmarks/bench_inference_ablation.py --bounds`` (BENCHMARKS.md).
     """
 
     class_names: tuple[str, ...] = ("vehicle", "pedestrian", "bike")
@@ -73,6 +103,9 @@ class PostprocessConfig:
     fixed_iou_threshold: float = 0.1
     min_sigma: float = 1e-3
     max_sigma: float = 1e3
+    max_candidates: int | None = DEFAULT_MAX_CANDIDATES
+    max_detections: int | None = DEFAULT_MAX_DETECTIONS
+    min_score: float | None = None
 
     def __post_init__(self) -> None:
         c = len(self.class_names)
@@ -101,6 +134,14 @@ class PostprocessConfig:
             raise ValueError(f"fixed_iou_threshold must lie in [0, 1], got {self.fixed_iou_threshold}")
         if not (0 < self.min_sigma <= self.max_sigma and math.isfinite(self.max_sigma)):
             raise ValueError(f"need 0 < min_sigma <= max_sigma < inf, got {self.min_sigma}, {self.max_sigma}")
+        for name in ("max_candidates", "max_detections"):
+            value = getattr(self, name)
+            if value is not None and (
+                isinstance(value, bool) or not isinstance(value, numbers.Integral) or value < 1
+            ):
+                raise ValueError(f"{name} must be a positive integer or None, got {value!r}")
+        if self.min_score is not None and not (math.isfinite(self.min_score) and self.min_score >= 0):
+            raise ValueError(f"min_score must be a non-negative number (1/m) or None, got {self.min_score!r}")
 
     @property
     def threshold(self) -> float:
@@ -288,9 +329,10 @@ def postprocess(
     member_start = np.cumsum(size) - size
 
     # Clusters are numbered stage after stage, so each class's candidates form one run.
+    cluster_score = likelihood_score(cluster_alpha, fused_sigma)
     kept, kept_sigma, kept_score = [], [], []
     for c in np.unique(cluster_class).tolist():
-        candidates = np.flatnonzero(cluster_class == c)
+        candidates = _bounded_candidates(np.flatnonzero(cluster_class == c), cluster_score, config)
         keep, nms_sigma, score = _suppress(
             fused[candidates],
             fused_sigma[candidates],
@@ -303,6 +345,12 @@ def postprocess(
         kept_score.append(score)
     score = np.concatenate(kept_score)
     order = np.argsort(-score, kind="stable")
+    if config.min_score is not None:
+        # Soft NMS lowers scores: what fell below the floor goes too.
+        order = order[score[order] >= config.min_score]
+    order = order[: config.max_detections]
+    if order.size == 0:
+        return RawDetections.empty()
     chosen = np.concatenate(kept)[order]
     num_points = size[chosen].astype(np.int64)
     indptr = np.concatenate([[0], np.cumsum(num_points)]).astype(np.int64)
@@ -326,18 +374,41 @@ def postprocess(
     )
 
 
+def _bounded_candidates(candidates: np.ndarray, score: np.ndarray, config: PostprocessConfig) -> np.ndarray:
+    """The class's clusters that enter NMS: ``min_score`` and ``max_candidates`` applied, in cluster order.
+
+    Kept in ascending cluster order, so NMS breaks score ties by the same index order as unbounded.
+    """
+    if config.min_score is not None:
+        candidates = candidates[score[candidates] >= config.min_score]
+    if config.max_candidates is not None and candidates.size > config.max_candidates:
+        best = np.argsort(-score[candidates], kind="stable")[: config.max_candidates]
+        candidates = candidates[np.sort(best)]
+    return candidates
+
+
 def _suppress(
     corners: np.ndarray, sigma: np.ndarray, alpha: np.ndarray, mean_width: float, config: PostprocessConfig
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """NMS over one class's candidates: (kept indices in score order, their σ, their scores)."""
+    """NMS over one class's candidates: (kept indices in score order, their σ, their scores).
+
+    At most ``config.max_detections`` are kept: the image keeps no more, and the taken order is the
+    order of the final scores, so the loop can stop there.
+    """
+    limit = config.max_detections
     if config.nms is NmsMode.FIXED:
         score = likelihood_score(alpha, sigma)
-        keep = nms(corners, score, iou_threshold=config.fixed_iou_threshold)
+        keep = nms(corners, score, iou_threshold=config.fixed_iou_threshold, max_keep=limit)
         return keep, sigma[keep], score[keep]
     if config.nms is NmsMode.SOFT:
-        keep, score = soft_nms(corners, likelihood_score(alpha, sigma))
+        keep, score = soft_nms(corners, likelihood_score(alpha, sigma), max_keep=limit)
         return keep, sigma[keep], score
     result = adaptive_nms(
-        corners, sigma, alpha, mean_width=mean_width, soft=config.nms is NmsMode.ADAPTIVE_SOFT
+        corners,
+        sigma,
+        alpha,
+        mean_width=mean_width,
+        soft=config.nms is NmsMode.ADAPTIVE_SOFT,
+        max_keep=limit,
     )
     return result.keep, result.sigma, result.score

@@ -232,3 +232,63 @@ def test_fixed_nms_bad_input_raises() -> None:
         nms(np.zeros((2, 4, 2)), np.array([1.0, np.inf]), iou_threshold=0.1)
     with pytest.raises(ValueError):
         nms(np.zeros((2, 4, 2)), np.ones(2), iou_threshold=1.5)
+
+
+@pytest.mark.parametrize("kind", ["adaptive_hard", "adaptive_soft", "fixed", "soft"])
+def test_max_keep_gives_the_unbounded_prefix(iou_strategy: str, kind: str) -> None:
+    rng = np.random.default_rng(21)
+
+    def run(corners, sigma, alpha, max_keep):
+        if kind == "fixed":
+            keep = nms(corners, likelihood_score(alpha, sigma), iou_threshold=0.1, max_keep=max_keep)
+            return keep, likelihood_score(alpha, sigma)[keep]
+        if kind == "soft":
+            return soft_nms(corners, likelihood_score(alpha, sigma), max_keep=max_keep)
+        result = adaptive_nms(
+            corners, sigma, alpha, mean_width=WIDTH, soft=kind == "adaptive_soft", max_keep=max_keep
+        )
+        return result.keep, result.score
+
+    for _ in range(15):
+        corners, sigma, alpha = random_scene(rng)
+        keep, score = run(corners, sigma, alpha, None)
+        for m in (0, 1, len(keep) // 2, len(keep), len(keep) + 5):
+            bounded_keep, bounded_score = run(corners, sigma, alpha, m)
+            assert bounded_keep.tolist() == keep[:m].tolist()
+            np.testing.assert_array_equal(bounded_score, score[:m])
+
+
+def test_bad_max_keep_raises() -> None:
+    corners, sigma, alpha = np.stack([car(0.0, 0.0)]), np.ones(1), np.ones(1)
+    for bad in (-1, 1.5, True):
+        with pytest.raises(ValueError, match="max_keep"):
+            adaptive_nms(corners, sigma, alpha, mean_width=WIDTH, soft=False, max_keep=bad)
+        with pytest.raises(ValueError, match="max_keep"):
+            nms(corners, np.ones(1), iou_threshold=0.1, max_keep=bad)
+        with pytest.raises(ValueError, match="max_keep"):
+            soft_nms(corners, np.ones(1), max_keep=bad)
+
+
+def test_adaptive_nms_skips_the_iou_of_pairs_that_cannot_interact(
+    iou_strategy: str, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    # Pairs whose σs sum to w or more tolerate any IoU (t = 1), and σ only grows: their IoU is never
+    # needed. A crowd of such duplicates must cost no IoU at all, and a crowd with small σ must.
+    computed = []
+    for name in ("rotated_iou_bev", "rotated_iou_bev_paired"):
+        original = getattr(nms_module, name)
+
+        def counting(a, b, _original=original):
+            computed.append(len(b))
+            return _original(a, b)
+
+        monkeypatch.setattr(nms_module, name, counting)
+    corners = np.stack([car(0.1 * i, 0.05 * i) for i in range(30)])
+    alpha = np.linspace(1.0, 0.5, 30)
+    for soft in (False, True):
+        result = adaptive_nms(corners, np.full(30, 0.6 * WIDTH), alpha, mean_width=WIDTH, soft=soft)
+        assert result.keep.tolist() == list(range(30))  # t = 1: all kept, σ unchanged
+        np.testing.assert_array_equal(result.sigma, np.full(30, 0.6 * WIDTH))
+    assert sum(computed) == 0
+    small = adaptive_nms(corners, np.full(30, 0.1), alpha, mean_width=WIDTH, soft=False)
+    assert sum(computed) > 0 and len(small.keep) < 30

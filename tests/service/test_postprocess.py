@@ -22,6 +22,7 @@ from service.reference.postprocess import (
 
 H, W, C, K = 16, 64, 3, 3
 HARD = PostprocessConfig(nms=NmsMode.ADAPTIVE_HARD)
+UNBOUNDED = PostprocessConfig(max_candidates=None, max_detections=None, min_score=None)
 
 
 Box = tuple[tuple[float, float], tuple[float, float], float]  # centre (x, y), size (l, w), heading
@@ -133,9 +134,9 @@ def test_one_detection_per_object_with_fused_sigma(rng: np.random.Generator) -> 
     assert matched == set(range(len(OBJECTS)))
 
 
-def reference_pipeline(out: Outputs, config: PostprocessConfig) -> dict[tuple, tuple]:
-    """The documented steps with separate calls and the loop/shapely references:
-    {(label, component, member pixels): (σ, score, corners, probability)}."""
+def reference_candidates(out: Outputs, config: PostprocessConfig) -> dict[int, list[tuple]]:
+    """The documented steps 1–2 with separate calls and the loop fusion, per class c:
+    [(component, member pixels, fused corners, fused σ, mean α)] in cluster order."""
     found = {}
     for c in range(C):
         p = out.class_probs[1 + c].reshape(-1)
@@ -154,13 +155,28 @@ def reference_pipeline(out: Outputs, config: PostprocessConfig) -> dict[tuple, t
                 cands.append(
                     (k, tuple(fg[members].tolist()), fused[j], fused_sigma[j], alpha[members].mean())
                 )
-        corners = np.array([cand[2] for cand in cands])
-        sigma = np.array([cand[3] for cand in cands])
-        alpha = np.array([cand[4] for cand in cands])
+        found[c] = cands
+    return found
+
+
+def reference_pipeline(out: Outputs, config: PostprocessConfig) -> list[tuple[tuple, tuple]]:
+    """The documented steps with separate calls, plain sorting for the bounds and the shapely NMS:
+    [((label, component, member pixels), (σ, score, corners, probability))] in the output order."""
+    found = []
+    for c, cands in reference_candidates(out, config).items():
+        p = out.class_probs[1 + c].reshape(-1)
+        score = [cand[4] / (2 * cand[3]) for cand in cands]
+        entering = [i for i in range(len(cands)) if config.min_score is None or score[i] >= config.min_score]
+        if config.max_candidates is not None:
+            best = sorted(entering, key=lambda i: (-score[i], i))[: config.max_candidates]
+            entering = sorted(best)
+        corners = np.array([cands[i][2] for i in entering]).reshape(-1, 4, 2)
+        sigma = np.array([cands[i][3] for i in entering])
+        alpha = np.array([cands[i][4] for i in entering])
         if config.nms is NmsMode.FIXED:
-            score = alpha / (2 * sigma)
-            keep = nms_shapely_reference(corners, score, iou_threshold=config.fixed_iou_threshold)
-            kept_sigma, kept_score = sigma[keep], score[keep]
+            nms_score = alpha / (2 * sigma)
+            keep = nms_shapely_reference(corners, nms_score, iou_threshold=config.fixed_iou_threshold)
+            kept_sigma, kept_score = sigma[keep], nms_score[keep]
         elif config.nms is NmsMode.SOFT:
             taken = soft_nms_shapely_reference(corners, alpha / (2 * sigma))
             keep = [j for j, _ in taken]
@@ -174,9 +190,26 @@ def reference_pipeline(out: Outputs, config: PostprocessConfig) -> dict[tuple, t
                 soft=config.nms is NmsMode.ADAPTIVE_SOFT,
             )
         for i, s_i, score_i in zip(keep, kept_sigma, kept_score, strict=True):
-            members = list(cands[i][1])
-            found[(c, cands[i][0], cands[i][1])] = (s_i, score_i, cands[i][2], p[members].mean())
-    return found
+            k, members, fused, _, _ = cands[entering[i]]
+            found.append(((c, k, members), (s_i, score_i, fused, p[list(members)].mean())))
+    # Classes in order, each in NMS order; a stable sort by score keeps that order among ties.
+    found.sort(key=lambda item: -item[1][1])
+    if config.min_score is not None:
+        found = [item for item in found if item[1][1] >= config.min_score]
+    return found[: config.max_detections]
+
+
+def assert_matches_reference(det: RawDetections, expected: list[tuple[tuple, tuple]]) -> None:
+    got = [
+        (int(det.label[i]), int(det.component[i]), tuple(det.members(i).tolist())) for i in range(len(det))
+    ]
+    assert got == [key for key, _ in expected]
+    for i, (key, (sigma, score, corners, probability)) in enumerate(expected):
+        assert det.probability[i] == pytest.approx(probability, rel=1e-6)
+        assert det.sigma[i] == pytest.approx(sigma, rel=1e-6)
+        assert det.score[i] == pytest.approx(score, rel=1e-6)
+        np.testing.assert_allclose(det.corners[i], corners, rtol=1e-9, atol=1e-9)
+        assert det.num_points[i] == len(key[2])
 
 
 @pytest.mark.parametrize("mode", list(NmsMode))
@@ -185,21 +218,11 @@ def test_matches_the_documented_steps_on_noisy_crowded_outputs(
 ) -> None:
     # Noise of 80 cm: components split into many overlapping clusters, so NMS has work to do.
     out = make_outputs(rng, noise=0.8)
-    config = PostprocessConfig(nms=mode)
+    config = dataclasses.replace(UNBOUNDED, nms=mode)
     det = out.run(config)
     expected = reference_pipeline(out, config)
-    got = {
-        (int(det.label[i]), int(det.component[i]), tuple(det.members(i).tolist())): i for i in range(len(det))
-    }
-    assert set(got) == set(expected)
     assert len(det) > 2 * len(OBJECTS)
-    for key, i in got.items():
-        sigma, score, corners, probability = expected[key]
-        assert det.probability[i] == pytest.approx(probability, rel=1e-6)
-        assert det.sigma[i] == pytest.approx(sigma, rel=1e-6)
-        assert det.score[i] == pytest.approx(score, rel=1e-6)
-        np.testing.assert_allclose(det.corners[i], corners, rtol=1e-9, atol=1e-9)
-        assert det.num_points[i] == len(key[2])
+    assert_matches_reference(det, expected)
 
 
 def test_float64_outputs_give_the_same_detections(rng: np.random.Generator) -> None:
@@ -301,12 +324,12 @@ def test_reading_a_nan_plane_raises(rng: np.random.Generator) -> None:
 
 def test_without_mean_shift_every_pixel_is_a_candidate(rng: np.random.Generator) -> None:
     out = make_outputs(rng)
-    soft = out.run(PostprocessConfig(mean_shift=False, nms=NmsMode.ADAPTIVE_SOFT))
+    soft = out.run(dataclasses.replace(UNBOUNDED, mean_shift=False, nms=NmsMode.ADAPTIVE_SOFT))
     expected = sum(pixels_of(obj, out.valid).size * len(obj.boxes) for obj in OBJECTS)
     assert len(soft) == expected
     assert np.all(soft.num_points == 1)
 
-    hard = out.run(PostprocessConfig(mean_shift=False, nms=NmsMode.ADAPTIVE_HARD))
+    hard = out.run(dataclasses.replace(UNBOUNDED, mean_shift=False, nms=NmsMode.ADAPTIVE_HARD))
     assert len(hard) == len(OBJECTS)
     for obj in OBJECTS:
         pix = pixels_of(obj, out.valid)
@@ -335,9 +358,132 @@ def test_min_sigma_floors_underflowing_sigma(rng: np.random.Generator) -> None:
     np.testing.assert_allclose(det.sigma, 1e-3 / np.sqrt(det.num_points), rtol=1e-9)
 
 
+def assert_same_detections(a: RawDetections, b: RawDetections) -> None:
+    """The same detections in the same order: members exactly, values to rounding (the IoU kernel's
+    last bit depends on which pairs it computes together)."""
+    for name in ("label", "component", "num_points", "member_indptr", "member_pixels"):
+        np.testing.assert_array_equal(getattr(a, name), getattr(b, name), err_msg=name)
+    for name in ("probability", "alpha", "sigma", "score", "corners"):
+        np.testing.assert_allclose(getattr(a, name), getattr(b, name), rtol=1e-12, atol=0, err_msg=name)
+
+
+def take(det: RawDetections, rows: np.ndarray) -> RawDetections:
+    """The detections ``rows`` of ``det`` (a boolean mask or indices), in that order."""
+    rows = np.arange(len(det))[rows]
+    members = [det.members(int(i)) for i in rows]
+    counts = np.array([m.size for m in members], dtype=np.int64)
+    return RawDetections(
+        label=det.label[rows],
+        probability=det.probability[rows],
+        alpha=det.alpha[rows],
+        sigma=det.sigma[rows],
+        score=det.score[rows],
+        corners=det.corners[rows],
+        component=det.component[rows],
+        num_points=det.num_points[rows],
+        member_indptr=np.concatenate([[0], np.cumsum(counts)]).astype(np.int64),
+        member_pixels=np.concatenate([np.zeros(0, dtype=np.int64), *members]),
+    )
+
+
+def candidate_scores(out: Outputs, config: PostprocessConfig) -> dict[int, np.ndarray]:
+    """Per class, every fused cluster's likelihood α/(2σ̂) before NMS (from the reference steps)."""
+    cands = reference_candidates(out, config)
+    return {c: np.array([alpha / (2 * sigma) for *_, sigma, alpha in rows]) for c, rows in cands.items()}
+
+
+@pytest.mark.parametrize("mode", list(NmsMode))
+@pytest.mark.parametrize("bound", ["max_candidates", "max_detections", "min_score", "all"])
+def test_bounded_pipeline_matches_the_reference(rng: np.random.Generator, mode: NmsMode, bound: str) -> None:
+    out = make_outputs(rng, noise=0.8)
+    unbounded = dataclasses.replace(UNBOUNDED, nms=mode)
+    scores = candidate_scores(out, unbounded)
+    # Bounds that bind: about half of the vehicle candidates, of the detections, of the score range.
+    values = {
+        "max_candidates": max(1, scores[0].size // 2),
+        "max_detections": max(1, len(out.run(unbounded)) // 2),
+        "min_score": float(np.median(np.concatenate(list(scores.values())))),
+    }
+    config = dataclasses.replace(unbounded, **(values if bound == "all" else {bound: values[bound]}))
+    det = out.run(config)
+    expected = reference_pipeline(out, config)
+    assert 0 < len(expected) < len(reference_pipeline(out, unbounded))
+    assert_matches_reference(det, expected)
+
+
+@pytest.mark.parametrize("mode", list(NmsMode))
+def test_bounds_keep_the_unbounded_top_detections(rng: np.random.Generator, mode: NmsMode) -> None:
+    out = make_outputs(rng, noise=0.8)
+    unbounded = dataclasses.replace(UNBOUNDED, nms=mode)
+    full = out.run(unbounded)
+    assert len(full) > 10
+
+    # max_detections: exactly the first ones.
+    for m in (1, 7, len(full) - 1):
+        assert_same_detections(
+            out.run(dataclasses.replace(unbounded, max_detections=m)), take(full, slice(m))
+        )
+
+    # min_score: exactly the unbounded detections at or above the floor (soft NMS lowers scores).
+    floor = float(np.median(full.score))
+    floored = out.run(dataclasses.replace(unbounded, min_score=floor))
+    assert_same_detections(floored, take(full, full.score >= floor))
+
+    # max_candidates: above the best discarded candidate's score nothing changes.
+    scores = candidate_scores(out, unbounded)
+    n = max(1, scores[0].size // 3)
+    bounded = out.run(dataclasses.replace(unbounded, max_candidates=n))
+    cut = np.full(C, -np.inf)
+    for c, values in scores.items():
+        if values.size > n:
+            cut[c] = np.sort(values)[::-1][n]  # the best discarded candidate
+    assert np.isfinite(cut[0])
+    above_b, above_f = bounded.score > cut[bounded.label], full.score > cut[full.label]
+    assert above_f.sum() >= 3
+    assert_same_detections(take(bounded, above_b), take(full, above_f))
+    if mode in (NmsMode.ADAPTIVE_HARD, NmsMode.FIXED):
+        # Hard NMS: the kept set is the unbounded one, restricted to the candidates that entered.
+        entered = set()
+        for c, rows in reference_candidates(out, unbounded).items():
+            best = sorted(range(len(rows)), key=lambda i: (-scores[c][i], i))[:n]
+            entered |= {(c, rows[i][0], rows[i][1]) for i in best}
+        keys = [
+            (int(full.label[i]), int(full.component[i]), tuple(full.members(i).tolist()))
+            for i in range(len(full))
+        ]
+        assert_same_detections(bounded, take(full, np.array([key in entered for key in keys])))
+
+
+@pytest.mark.parametrize("mode", list(NmsMode))
+def test_bounds_at_or_above_the_counts_change_nothing(rng: np.random.Generator, mode: NmsMode) -> None:
+    out = make_outputs(rng, noise=0.8)
+    unbounded = dataclasses.replace(UNBOUNDED, nms=mode)
+    full = out.run(unbounded)
+    most = max(values.size for values in candidate_scores(out, unbounded).values())
+    for scale in (1, 10):
+        config = dataclasses.replace(
+            unbounded, max_candidates=scale * most, max_detections=scale * len(full), min_score=0.0
+        )
+        bounded = out.run(config)
+        for name in dataclasses.fields(RawDetections):
+            np.testing.assert_array_equal(getattr(bounded, name.name), getattr(full, name.name))
+
+
+def test_default_bounds_are_on() -> None:
+    config = PostprocessConfig()
+    assert config.max_candidates is not None and config.max_detections is not None
+
+
 def test_empty_outputs(rng: np.random.Generator) -> None:
     out = make_outputs(rng, objects=[])
-    for config in (None, PostprocessConfig(mean_shift=False), PostprocessConfig(nms=NmsMode.FIXED)):
+    configs = (
+        None,
+        UNBOUNDED,
+        PostprocessConfig(mean_shift=False),
+        PostprocessConfig(nms=NmsMode.FIXED),
+        PostprocessConfig(max_candidates=1, max_detections=1, min_score=0.5),
+    )
+    for config in configs:
         det = out.run(config)
         assert len(det) == 0
         assert det.corners.shape == (0, 4, 2) and det.member_indptr.tolist() == [0]
@@ -345,6 +491,52 @@ def test_empty_outputs(rng: np.random.Generator) -> None:
     full = make_outputs(rng)
     full.valid[:] = False
     assert len(full.run()) == 0
+    # A floor above every candidate: nothing enters NMS, and the result is empty all the same.
+    above = full.run(PostprocessConfig(min_score=1e9))
+    assert len(above) == 0 and above.member_indptr.tolist() == [0]
+    crowded = make_outputs(rng)
+    nothing = crowded.run(PostprocessConfig(min_score=1e9))
+    assert len(nothing) == 0 and nothing.corners.shape == (0, 4, 2)
+
+
+def test_bounds_round_trip_through_model_metadata() -> None:
+    import json
+
+    from service.model_metadata import HeightRule, ModelMetadata
+    from service.range_image import RangeImageConfig
+    from service.sensor import default_sensor_model
+
+    sensor, image = default_sensor_model(), RangeImageConfig()
+
+    def metadata(postprocess: PostprocessConfig) -> ModelMetadata:
+        return ModelMetadata(
+            model_name="m",
+            model_version="1",
+            sensor=sensor,
+            image=image,
+            height=image.height(sensor),
+            width=image.width(sensor),
+            postprocess=postprocess,
+            heights=HeightRule(),
+            training_digest="0" * 64,
+            exported_at="2026-01-01T00:00:00Z",
+        )
+
+    for config in (UNBOUNDED, PostprocessConfig(max_candidates=7, max_detections=3, min_score=0.25)):
+        read = ModelMetadata.from_props(metadata(config).to_props()).postprocess
+        assert (read.max_candidates, read.max_detections, read.min_score) == (
+            config.max_candidates,
+            config.max_detections,
+            config.min_score,
+        )
+        assert read == config
+    # A file written before the bounds existed has none of the keys: this runtime's defaults apply.
+    props = metadata(UNBOUNDED).to_props()
+    stored = json.loads(props["lasernet.postprocess"])
+    for name in ("max_candidates", "max_detections", "min_score"):
+        del stored[name]
+    props["lasernet.postprocess"] = json.dumps(stored)
+    assert ModelMetadata.from_props(props).postprocess == PostprocessConfig()
 
 
 def test_shape_mismatches_raise(rng: np.random.Generator) -> None:
@@ -376,6 +568,14 @@ def test_shape_mismatches_raise(rng: np.random.Generator) -> None:
         {"fixed_iou_threshold": 1.5},
         {"min_sigma": 0.0},
         {"min_sigma": 2.0, "max_sigma": 1.0},
+        {"max_candidates": 0},
+        {"max_candidates": 2.5},
+        {"max_candidates": True},
+        {"max_detections": 0},
+        {"max_detections": -3},
+        {"min_score": -0.1},
+        {"min_score": float("nan")},
+        {"min_score": float("inf")},
     ],
 )
 def test_config_validation(kwargs: dict) -> None:
