@@ -106,8 +106,6 @@ class DetectorSettings:
                 raise ValueError(f"{name} must be a positive integer, got {value!r}")
 
 
-
-
 class Detector:
     """LaserNet inference with onnxruntime (module docstring).
 

@@ -39,6 +39,7 @@ import enum
 import hmac
 import json
 import logging
+import sys
 import threading
 import time
 from collections.abc import Callable, Iterator, Sequence
@@ -62,6 +63,7 @@ from service.settings import ServiceSettings
 from service.sweep import (
     DEFAULT_FIELDS,
     Sweep,
+    quoted,
     sweep_from_bytes,
     sweep_from_json_points,
     sweep_from_npy_bytes,
@@ -416,6 +418,13 @@ def _parse_json(data: bytes | memoryview) -> dict[str, Any]:
         ) from None
     except RecursionError:
         raise InvalidSweepError("the JSON body is nested too deeply") from None
+    except ValueError:
+        # Not a JSONDecodeError (caught above): json.loads hands an integer literal to int(), which refuses
+        # more than sys.get_int_max_str_digits() digits (a guard against quadratic-time conversion).
+        raise InvalidSweepError(
+            f"the JSON body holds an integer with more than {sys.get_int_max_str_digits()} digits; "
+            "coordinates are metres and intensities [0, 1]"
+        ) from None
     if not isinstance(body, dict):
         raise InvalidSweepError(
             'the JSON body must be an object {"points": [[x, y, z, intensity], ...]}, '
@@ -427,9 +436,12 @@ def _parse_json(data: bytes | memoryview) -> dict[str, Any]:
         )
     unknown = sorted(set(body) - {"points", "frame_id", "timestamp_ns"})
     if unknown:
+        # Quoted short and at most a few: the keys are the client's, of any length and number.
+        shown = ", ".join(map(quoted, unknown[:5])) + (
+            f" and {len(unknown) - 5} more" if len(unknown) > 5 else ""
+        )
         raise InvalidSweepError(
-            f"unknown keys in the JSON body: {', '.join(map(repr, unknown))}; "
-            "allowed: 'points', 'frame_id', 'timestamp_ns'"
+            f"unknown keys in the JSON body: {shown}; allowed: 'points', 'frame_id', 'timestamp_ns'"
         )
     return body
 

@@ -24,9 +24,9 @@ StreamDetect semantics (one response per request, in request order, ``frame_id``
   points are released at once) and the new frame is queued. Tombstones keep their place in the queue, so a
   dropped frame is still answered in order, with FRAME_STATUS_DROPPED; they do not count toward
   ``stream_queue_size``. ``dropped_frames`` in every response is the stream's drops so far.
-- Per-frame errors do not end the stream: a malformed sweep is answered FRAME_STATUS_INVALID_ARGUMENT, a
-  frame that could not start within ``request_timeout_s`` of its arrival FRAME_STATUS_DEADLINE_EXCEEDED, a
-  server fault FRAME_STATUS_INTERNAL.
+- Per-frame errors do not end the stream: a malformed sweep (or bytes that are not a DetectRequest at all)
+  is answered FRAME_STATUS_INVALID_ARGUMENT, a frame that could not start within ``request_timeout_s`` of
+  its arrival FRAME_STATUS_DEADLINE_EXCEEDED, a server fault FRAME_STATUS_INTERNAL.
 - Overload: when other requests hold all ``max_in_flight`` slots, a stream frame waits for a slot (polling
   the engine's non-blocking admission with a short back-off) until its deadline, instead of failing at
   once as a unary Detect does: the stream already bounds its own work to one frame, so waiting cannot
@@ -62,6 +62,7 @@ from contextlib import ExitStack
 from dataclasses import dataclass
 
 import grpc
+from google.protobuf.message import DecodeError
 from grpc_health.v1 import health, health_pb2, health_pb2_grpc
 from grpc_reflection.v1alpha import reflection
 
@@ -171,10 +172,32 @@ def _detection_message(d: Detection) -> pb.Detection:
 
 
 @dataclass(frozen=True)
+class _MalformedRequest:
+    """A request whose bytes are not a DetectRequest: answered INVALID_ARGUMENT (in a stream, that frame
+    FRAME_STATUS_INVALID_ARGUMENT) like any other bad input. With the generated deserializer gRPC itself
+    would answer INTERNAL "Exception deserializing request!" and end the stream."""
+
+    problem: str
+    frame_id: str = ""  # unknown: the message could not be read
+    timestamp_ns: int = 0
+
+
+def _parse_request(data: bytes) -> pb.DetectRequest | _MalformedRequest:
+    """The request deserializer of both RPCs: never raises on bad bytes."""
+    try:
+        return pb.DetectRequest.FromString(data)
+    except DecodeError as exc:
+        return _MalformedRequest(
+            f"the request is not a valid {pb.DetectRequest.DESCRIPTOR.full_name} message ({exc}); build it "
+            "with stubs generated from lasernet/v1/detector.proto"
+        )
+
+
+@dataclass(frozen=True)
 class _Frame:
     """One stream request waiting in its stream's queue; ``request`` None marks a tombstone (dropped)."""
 
-    request: pb.DetectRequest | None
+    request: pb.DetectRequest | _MalformedRequest | None
     frame_id: str
     timestamp_ns: int
     arrival: float  # time.monotonic() when the reader took it off the call
@@ -211,7 +234,7 @@ class _StreamQueue:
             return True
         return self._tombstones >= MAX_TOMBSTONES or self._tombstone_id_bytes >= MAX_TOMBSTONE_ID_BYTES
 
-    def put(self, request: pb.DetectRequest) -> bool:
+    def put(self, request: pb.DetectRequest | _MalformedRequest) -> bool:
         """Queue a request (blocking while the policy says wait); False once the queue is closed."""
         with self._cond:
             while not self._closed and self._must_wait():
@@ -269,7 +292,7 @@ class _StreamQueue:
             return self._cond.wait_for(lambda: self._closed, timeout=timeout)
 
 
-def _read_requests(requests: Iterator[pb.DetectRequest], queue: _StreamQueue) -> None:
+def _read_requests(requests: Iterator[pb.DetectRequest | _MalformedRequest], queue: _StreamQueue) -> None:
     """The reader thread of one stream: requests off the call into the queue until either side ends."""
     try:
         for request in requests:
@@ -310,9 +333,11 @@ class _DetectorServicer(pb_grpc.DetectorServicer):
         return pb.ModelInfo(name=m.model_name, version=m.model_version, classes=list(m.class_names))
 
     def _run(
-        self, request: pb.DetectRequest, *, deadline: float, arrival: float
+        self, request: pb.DetectRequest | _MalformedRequest, *, deadline: float, arrival: float
     ) -> tuple[DetectionResult, float]:
         """Decode and detect one request (inside an admission slot); returns the result and queue_ms."""
+        if isinstance(request, _MalformedRequest):
+            raise InvalidSweepError(request.problem)
         if request.ring_method not in _RING_METHODS:
             raise InvalidSweepError(
                 f"unknown ring_method {request.ring_method}; use one of "
@@ -357,7 +382,9 @@ class _DetectorServicer(pb_grpc.DetectorServicer):
         )
 
     # ------------------------------------------------------------------ Detect
-    def Detect(self, request: pb.DetectRequest, context: grpc.ServicerContext) -> pb.DetectResponse:
+    def Detect(
+        self, request: pb.DetectRequest | _MalformedRequest, context: grpc.ServicerContext
+    ) -> pb.DetectResponse:
         arrival = time.monotonic()
         # The client's own deadline wins when it is sooner (time_remaining() is huge without one).
         deadline = min(arrival + self._settings.request_timeout_s, arrival + context.time_remaining())
@@ -365,6 +392,7 @@ class _DetectorServicer(pb_grpc.DetectorServicer):
             self._authenticate(context, "Detect")
             with self._engine.admit():
                 result, queue_ms = self._run(request, deadline=deadline, arrival=arrival)
+            assert isinstance(request, pb.DetectRequest)  # _run refuses a malformed one
             response = self._response(request, result, queue_ms)
         except LaserNetError as exc:
             outcome, code, message = outcome_of(exc), status_code_of(exc), str(exc)
@@ -382,7 +410,7 @@ class _DetectorServicer(pb_grpc.DetectorServicer):
 
     # ------------------------------------------------------------------ StreamDetect
     def StreamDetect(
-        self, request_iterator: Iterator[pb.DetectRequest], context: grpc.ServicerContext
+        self, request_iterator: Iterator[pb.DetectRequest | _MalformedRequest], context: grpc.ServicerContext
     ) -> Iterator[pb.DetectResponse]:
         start = time.monotonic()
         try:
@@ -458,6 +486,7 @@ class _DetectorServicer(pb_grpc.DetectorServicer):
             with ExitStack() as slot:
                 self._wait_for_slot(slot, frame, deadline, queue)
                 result, queue_ms = self._run(request, deadline=deadline, arrival=frame.arrival)
+            assert isinstance(request, pb.DetectRequest)  # _run refuses a malformed one
             response = self._response(request, result, queue_ms, queue.dropped)
         except (NotReadyError, _StreamClosed):
             raise
@@ -584,6 +613,27 @@ def _credentials(settings: ServiceSettings) -> grpc.ServerCredentials | None:
     )
 
 
+def _add_detector_service(servicer: _DetectorServicer, server: grpc.Server) -> None:
+    """Register the Detector service as the generated ``add_DetectorServicer_to_server`` does, but with
+    :func:`_parse_request` as the request deserializer."""
+    serialize = pb.DetectResponse.SerializeToString
+    handlers = {
+        "Detect": grpc.unary_unary_rpc_method_handler(
+            servicer.Detect, request_deserializer=_parse_request, response_serializer=serialize
+        ),
+        "StreamDetect": grpc.stream_stream_rpc_method_handler(
+            servicer.StreamDetect, request_deserializer=_parse_request, response_serializer=serialize
+        ),
+    }
+    methods = set(pb.DESCRIPTOR.services_by_name["Detector"].methods_by_name)
+    if set(handlers) != methods:  # the .proto gained or lost an RPC: this table must follow
+        raise AssertionError(
+            f"the Detector service has methods {sorted(methods)}, handlers {sorted(handlers)}"
+        )
+    server.add_generic_rpc_handlers((grpc.method_handlers_generic_handler(DETECTOR_SERVICE, handlers),))
+    server.add_registered_method_handlers(DETECTOR_SERVICE, handlers)
+
+
 def create_grpc_server(
     engine: DetectionEngine, settings: ServiceSettings | None = None, *, address: str | None = None
 ) -> GrpcServer:
@@ -613,7 +663,7 @@ def create_grpc_server(
         ],
     )
     servicer = _DetectorServicer(engine, settings)
-    pb_grpc.add_DetectorServicer_to_server(servicer, server)
+    _add_detector_service(servicer, server)
     health_servicer = health.HealthServicer()
     health_pb2_grpc.add_HealthServicer_to_server(health_servicer, server)
     reflection.enable_server_reflection(

@@ -12,6 +12,7 @@ are checked against ``max_points`` before anything proportional to the claimed s
 from __future__ import annotations
 
 import ast
+import collections
 import io
 import itertools
 import math
@@ -78,6 +79,16 @@ _FIELDS_HELP = (
 )
 # An .npy header is a short dict literal; numpy itself refuses more than 10000 characters.
 _MAX_NPY_HEADER_BYTES = 10_000 + 64
+# What a message may quote of a client's value: gRPC sends the message in the call's trailers, whose
+# size it limits (a 40 kB message no longer arrives), so quoting a long field name would turn an
+# INVALID_ARGUMENT into a transport error.
+_MAX_QUOTED_CHARS = 60
+
+
+def quoted(value: object) -> str:
+    """``repr(value)`` for an error message, cut to about ``_MAX_QUOTED_CHARS`` characters when longer."""
+    text = repr(value)
+    return text if len(text) <= _MAX_QUOTED_CHARS else f"{text[:_MAX_QUOTED_CHARS]}… ({len(text)} characters)"
 
 
 def validate_fields(fields: Sequence[str]) -> tuple[str, ...]:
@@ -92,7 +103,7 @@ def validate_fields(fields: Sequence[str]) -> tuple[str, ...]:
     if isinstance(fields, (str, bytes)):
         raise InvalidSweepError(
             f"fields must be a sequence of names such as ('x', 'y', 'z', 'intensity'), not the string "
-            f"{fields!r}; use parse_fields() for a comma-separated list"
+            f"{quoted(fields)}; use parse_fields() for a comma-separated list"
         )
     try:
         names = tuple(fields)
@@ -102,17 +113,18 @@ def validate_fields(fields: Sequence[str]) -> tuple[str, ...]:
         ) from None
     for name in names:
         if not isinstance(name, str):
-            raise InvalidSweepError(f"field names must be strings, got {name!r}; {_FIELDS_HELP}")
-    shown = ",".join(names)
+            raise InvalidSweepError(f"field names must be strings, got {quoted(name)}; {_FIELDS_HELP}")
+    shown = quoted(",".join(names))
     unknown = [name for name in names if name not in KNOWN_FIELDS]
     if unknown:
-        raise InvalidSweepError(f"unknown field {unknown[0]!r} in fields ({shown}); {_FIELDS_HELP}")
-    duplicated = sorted({name for name in names if names.count(name) > 1}, key=names.index)
-    if duplicated:
-        raise InvalidSweepError(f"field {duplicated[0]!r} appears twice in fields ({shown}); {_FIELDS_HELP}")
+        raise InvalidSweepError(f"unknown field {quoted(unknown[0])} in fields {shown}; {_FIELDS_HELP}")
+    # One pass (a gRPC request may carry millions of names: names.count per name would take hours).
+    duplicated = next((name for name, count in collections.Counter(names).items() if count > 1), None)
+    if duplicated is not None:
+        raise InvalidSweepError(f"field {duplicated!r} appears twice in fields {shown}; {_FIELDS_HELP}")
     missing = [name for name in REQUIRED_FIELDS if name not in names]
     if missing:
-        raise InvalidSweepError(f"fields ({shown}) lack {', '.join(missing)}; {_FIELDS_HELP}")
+        raise InvalidSweepError(f"fields {shown} lack {', '.join(missing)}; {_FIELDS_HELP}")
     return names
 
 
@@ -126,7 +138,8 @@ def parse_fields(text: str) -> tuple[str, ...]:
     names = tuple(name.strip() for name in text.split(","))
     if any(not name for name in names):
         raise InvalidSweepError(
-            f"fields {text!r} has an empty name; write them comma-separated, e.g. 'x,y,z,intensity,ring'"
+            f"fields {quoted(text)} has an empty name; write them comma-separated, "
+            "e.g. 'x,y,z,intensity,ring'"
         )
     return validate_fields(names)
 
