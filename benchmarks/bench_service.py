@@ -68,9 +68,15 @@ class Server:
         self.log: list[str] = []
         ports: queue.Queue[tuple[int, int] | None] = queue.Queue()
         threading.Thread(target=self._read, args=(ports,), daemon=True).start()
-        found = ports.get(timeout=60)
+        try:
+            found = ports.get(timeout=60)
+        except queue.Empty:
+            found = None
         if found is None:
-            raise SystemExit("lasernet serve exited:\n" + "".join(self.log))
+            # Never leave a server behind when it did not say where it listens.
+            self.process.kill()
+            self.process.wait()
+            raise SystemExit("lasernet serve did not report its ports:\n" + "".join(self.log))
         self.http_port, self.grpc_port = found
         self.http = f"http://127.0.0.1:{self.http_port}"
         self.grpc = f"127.0.0.1:{self.grpc_port}"
@@ -263,7 +269,7 @@ def main(argv: list[str] | None = None) -> int:
 
     from service.cpu import available_cpus
 
-    with Server(args.model, {"LASERNET_LOG_LEVEL": "warning"}) as server:
+    with Server(args.model, {"LASERNET_LOG_LEVEL": "info"}) as server:
         server.wait_ready()
         unary = _unary(server, data, args.requests)
         stream = _stream(server, data, 10.0, args.stream_seconds, window=1)

@@ -33,6 +33,7 @@ from typing import Annotated, Any, Literal
 
 import anyio
 import anyio.to_thread
+import orjson
 from fastapi import Depends, FastAPI, Query, Request, Security
 from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse, Response
@@ -498,7 +499,10 @@ async def detect(
                 "num_points": result.num_points,
                 "ring_method": result.ring_method,
             }
-            return json.dumps(document, allow_nan=False, separators=(",", ":")).encode(), "application/json"
+            # orjson: 0.1 ms instead of the standard library's 1.8 ms for 100 detections (measured, see
+            # BENCHMARKS.md "Service"), a third of what the REST adapter adds to a detection. Every value is
+            # finite here (post-processing refuses non-finite outputs), so orjson's NaN → null never applies.
+            return orjson.dumps(document), "application/json"
 
         # CPU-bound (numpy, onnxruntime): off the event loop, on threads of this app's own limiter so
         # that detections never wait behind other blocking work sharing anyio's default pool.
