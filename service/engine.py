@@ -314,7 +314,7 @@ class DetectionEngine:
         kind = media_type.split(";", 1)[0].strip().lower() or "application/octet-stream"
         if kind not in MEDIA_TYPES:
             raise UnsupportedMediaTypeError(
-                f"unsupported media type {kind!r}; send one of {', '.join(MEDIA_TYPES)}"
+                f"unsupported media type {quoted(kind)}; send one of {', '.join(MEDIA_TYPES)}"
             )
         if size == 0:
             raise InvalidSweepError(

@@ -62,7 +62,7 @@ from service.errors import (
 )
 from service.metrics import CONTENT_TYPE_LATEST
 from service.settings import ServiceSettings, load_settings
-from service.sweep import parse_fields
+from service.sweep import parse_fields, quoted
 
 __all__ = [
     "MODEL_NAME",
@@ -516,7 +516,7 @@ def _media_type(request: Request) -> str:
     kind = content_type.split(";", 1)[0].strip().lower() or "application/octet-stream"
     if kind not in MEDIA_TYPES:
         raise UnsupportedMediaTypeError(
-            f"unsupported media type {kind!r}; send one of {', '.join(MEDIA_TYPES)} "
+            f"unsupported media type {quoted(kind)}; send one of {', '.join(MEDIA_TYPES)} "
             "(curl: -H 'Content-Type: application/octet-stream' --data-binary @sweep.bin)"
         )
     return content_type

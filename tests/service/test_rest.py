@@ -252,6 +252,8 @@ BAD_INPUTS = {
     "truncated npy": (_truncated_npy(), NPY, {}, 400, "invalid_argument", "truncated"),
     "empty body": (b"", None, {}, 400, "invalid_argument", "empty body"),
     "wrong media type": (b"1,2,3,0.5\n", "text/csv", {}, 415, "invalid_argument", "'text/csv'"),
+    # A client's value is quoted cut short, never whole (the words are the cut quote's length note).
+    "huge media type": (b"1", "text/" + "x" * 5000, {}, 415, "invalid_argument", "(5007 characters)"),
     "too many points": (b"\0" * (150_001 * 16), None, {}, 400, "invalid_argument", "max_points=150000"),
     "no ring for field": (
         b"\0" * 1600,
@@ -294,6 +296,7 @@ def test_a_bad_input_answers_a_clear_4xx_and_the_server_keeps_serving(
     error = error_of(response)
     assert error["type"] == kind
     assert words in error["message"]
+    assert len(error["message"]) < 1000
     assert_serves(limited, small_bytes)
 
 
