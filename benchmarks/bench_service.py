@@ -14,8 +14,12 @@ KITTI sweep (front 90°):
    stream keeps ``--window`` frames outstanding), for ``--throughput-seconds`` each: answered OK
    sweeps/s in total.
 
+``--rest-overhead ROUNDS`` measures only the REST overhead, per uvicorn HTTP parser (h11, httptools;
+``LASERNET_HTTP_PARSER``), next to the floor: a bare FastAPI route on the same uvicorn that reads the same
+body and answers 50 kB (:func:`bare_app`).
+
 Usage: ``python benchmarks/bench_service.py [--model M.onnx] [--sweep F.bin] [--requests 50]
-[--stream-seconds 60] [--streams 1,2,4] [--throughput-seconds 15] [--quick]``
+[--stream-seconds 60] [--streams 1,2,4] [--throughput-seconds 15] [--quick] [--rest-overhead ROUNDS]``
 """
 
 from __future__ import annotations
@@ -247,6 +251,102 @@ def _throughput(server: Server, data: bytes, streams: int, seconds: float, windo
     return total
 
 
+def bare_app():
+    """A FastAPI app with one route that reads the whole body and answers 50 kB of JSON: the floor of any
+    REST detection on this machine (``--rest-overhead``), run with ``uvicorn --factory``."""
+    from fastapi import FastAPI, Response
+
+    app = FastAPI()
+    answer = json.dumps({"detections": "x" * 50_000}).encode()
+
+    async def detect(request) -> Response:  # a plain Starlette route: no FastAPI parameter parsing
+        body = bytearray()
+        async for chunk in request.stream():
+            body += chunk
+        return Response(answer, media_type="application/json")
+
+    app.router.add_route("/v1/detect", detect, methods=["POST"])
+    return app
+
+
+def _rest_rtts(base: str, data: bytes, requests: int) -> tuple[list[float], list[float], list[float]]:
+    """Round trips (ms) of ``requests`` binary-body POSTs after one warm-up; with the server's Detector total
+    and queue_ms when it answers them (empty for the bare app)."""
+    import httpx
+
+    rtt, total, queue_ms = [], [], []
+    with httpx.Client(base_url=base, timeout=60) as client:
+        for i in range(requests + 1):
+            t = time.perf_counter()
+            response = client.post(
+                "/v1/detect", content=data, headers={"content-type": "application/octet-stream"}
+            )
+            elapsed = 1e3 * (time.perf_counter() - t)
+            response.raise_for_status()
+            if not i:
+                continue
+            rtt.append(elapsed)
+            timings = response.json().get("timings")
+            if isinstance(timings, dict):
+                total.append(timings["total_ms"])
+                queue_ms.append(timings["queue_ms"])
+    return rtt, total, queue_ms
+
+
+def rest_overhead(model: Path | None, data: bytes, requests: int, rounds: int) -> int:
+    """``--rest-overhead``: REST overhead per sweep with each uvicorn HTTP parser, against the bare route."""
+    import socket
+
+    rows: dict[str, dict[str, list[float]]] = {}
+    for _ in range(rounds):
+        for parser in ("h11", "httptools"):
+            row = rows.setdefault(parser, {"bare": [], "overhead": [], "queue": []})
+            with socket.socket() as sock:
+                sock.bind(("127.0.0.1", 0))
+                port = sock.getsockname()[1]
+            bare = subprocess.Popen(
+                [sys.executable, "-m", "uvicorn", "--factory", "bench_service:bare_app", "--app-dir",
+                 str(Path(__file__).resolve().parent), "--port", str(port), "--http", parser,
+                 "--log-level", "warning"],
+            )  # fmt: skip
+            try:
+                deadline = time.monotonic() + 30
+                while True:
+                    try:
+                        socket.create_connection(("127.0.0.1", port), timeout=1).close()
+                        break
+                    except OSError:
+                        if time.monotonic() > deadline:
+                            raise SystemExit("the bare app did not start") from None
+                        time.sleep(0.1)
+                row["bare"] += _rest_rtts(f"http://127.0.0.1:{port}", data, requests)[0]
+            finally:
+                bare.terminate()
+                bare.wait(timeout=30)
+            with Server(model, {"LASERNET_LOG_LEVEL": "info", "LASERNET_HTTP_PARSER": parser}) as server:
+                server.wait_ready()
+                rtt, total, queue_ms = _rest_rtts(server.http, data, requests)
+            row["overhead"] += [r - t for r, t in zip(rtt, total, strict=True)]
+            row["queue"] += queue_ms
+    now = datetime.datetime.now(datetime.UTC).strftime("%Y-%m-%d %H:%M UTC")
+    print(f"### REST overhead by HTTP parser — {platform.node()}, {now}\n")
+    print(
+        f"{cpu_name()}, {len(data):,}-byte binary body, httpx client on the same machine; {rounds} rounds of "
+        f"{requests} requests per parser, the parsers alternating; medians over all rounds\n"
+    )
+    print(
+        "| uvicorn parser | bare route round trip ms | lasernet overhead ms "
+        "| of it before detection (queue_ms) |"
+    )
+    print("|---|---:|---:|---:|")
+    for parser, row in rows.items():
+        print(
+            f"| {parser} | {statistics.median(row['bare']):.1f} | {statistics.median(row['overhead']):.1f} | "
+            f"{statistics.median(row['queue']):.1f} |"
+        )
+    return 0
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--model", type=Path, default=None, help="the .onnx to serve (default: the shipped)")
@@ -257,12 +357,21 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--throughput-seconds", type=float, default=15.0)
     parser.add_argument("--window", type=int, default=2, help="frames outstanding per throughput stream")
     parser.add_argument("--quick", action="store_true", help="a smoke run: 5 requests, 5 s stream, 1 stream")
+    parser.add_argument(
+        "--rest-overhead",
+        type=int,
+        metavar="ROUNDS",
+        default=None,
+        help="only the REST overhead per uvicorn HTTP parser against a bare route, ROUNDS alternations",
+    )
     args = parser.parse_args(argv)
     if args.quick:
         args.requests, args.stream_seconds, args.streams, args.throughput_seconds = 5, 5.0, "1", 5.0
     if not args.sweep.is_file():
         parser.error(f"{args.sweep} is not a file (pass --sweep)")
     data = args.sweep.read_bytes()
+    if args.rest_overhead is not None:
+        return rest_overhead(args.model, data, args.requests, args.rest_overhead)
     streams = [int(s) for s in args.streams.split(",") if s.strip()]
 
     import onnxruntime

@@ -97,6 +97,7 @@ class ServiceProcess:
             port=settings.http_port,
             log_config=None,  # configure_logging's format for every logger
             access_log=settings.log_level == "debug",
+            http=settings.http_parser,
             timeout_graceful_shutdown=max(1, round(settings.shutdown_grace_s)),
             **ssl,
         )

@@ -101,6 +101,11 @@ class ServiceSettings(BaseSettings):
     )
 
     log_level: Literal["debug", "info", "warning", "error"] = "info"
+    http_parser: Literal["auto", "h11", "httptools"] = Field(
+        default="auto",
+        description="uvicorn's HTTP/1.1 parser: auto takes httptools (C, installed with the serve extras) "
+        "when importable, else the pure-Python h11",
+    )
 
     @field_validator("api_keys", mode="before")
     @classmethod

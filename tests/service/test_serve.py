@@ -151,6 +151,8 @@ def test_tls_on_both_servers_with_api_keys_refused_requests_are_logged_without_s
         "LASERNET_TLS_CERT_FILE": str(certs.server_cert),
         "LASERNET_TLS_KEY_FILE": str(certs.server_key),
         "LASERNET_API_KEYS": key,
+        # The other tests serve with the default parser (httptools, installed with the serve extras).
+        "LASERNET_HTTP_PARSER": "h11",
     }
     process = _serve("--model", str(tiny_model_path), "--http-port", "0", "--grpc-port", "0", env=env)
     log: list[str] = []
