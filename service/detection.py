@@ -116,15 +116,23 @@ def member_heights(
     M = 0 gives two empty arrays.
     """
     m = int(label.shape[0])
-    centre = np.empty(m)
-    height = np.empty(m)
-    for i in range(m):
-        member = np.asarray(z[indptr[i] : indptr[i + 1]], dtype=np.float64)
-        top = float(member.max())
-        bottom = min(float(np.percentile(member, rule.bottom_percentile)), top - rule.min_height[label[i]])
-        centre[i] = 0.5 * (top + bottom)
-        height[i] = top - bottom
-    return centre, height
+    if m == 0:
+        return np.empty(0), np.empty(0)
+    indptr = np.asarray(indptr, dtype=np.int64)
+    start, count = indptr[:-1], np.diff(indptr)
+    # One sort for all detections (by detection, then z) instead of a np.percentile call each: the
+    # per-call overhead was 10 ms for 100 detections. The percentile is numpy's default ("linear"):
+    # the value at rank q·(n−1) of the sorted members, interpolated between its two neighbours.
+    owner = np.repeat(np.arange(m), count)
+    zs = np.asarray(z, dtype=np.float64)[np.lexsort((z, owner))]
+    rank = rule.bottom_percentile / 100.0 * (count - 1)
+    below = np.floor(rank).astype(np.int64)
+    above = np.minimum(below + 1, count - 1)
+    low, high = zs[start + below], zs[start + above]
+    percentile = low + (high - low) * (rank - below)
+    top = zs[start + count - 1]
+    bottom = np.minimum(percentile, top - np.asarray(rule.min_height, dtype=np.float64)[label])
+    return 0.5 * (top + bottom), top - bottom
 
 
 def detections_from_raw(

@@ -69,15 +69,17 @@ def _reference_heights(z: list[float], percentile: float, min_height: float) -> 
     return 0.5 * (top + bottom), top - bottom
 
 
-def test_member_heights_match_the_rule(rng: np.random.Generator) -> None:
-    rule = HeightRule(bottom_percentile=5.0, min_height=(1.5, 0.2))
-    counts = rng.integers(1, 40, size=30)
+@pytest.mark.parametrize("percentile", [0.0, 5.0, 37.5, 100.0])
+def test_member_heights_match_the_rule(rng: np.random.Generator, percentile: float) -> None:
+    rule = HeightRule(bottom_percentile=percentile, min_height=(1.5, 0.2))
+    counts = rng.integers(1, 400, size=30)
     indptr = np.concatenate([[0], np.cumsum(counts)])
     label = rng.integers(0, 2, size=30)
     z = rng.normal(-1.0, 0.6, size=int(indptr[-1])).astype(np.float32)
     centre, height = member_heights(z, indptr, label, rule)
     for i in range(30):
-        want = _reference_heights(z[indptr[i] : indptr[i + 1]].tolist(), 5.0, rule.min_height[label[i]])
+        members = z[indptr[i] : indptr[i + 1]].tolist()
+        want = _reference_heights(members, percentile, rule.min_height[label[i]])
         assert centre[i] == pytest.approx(want[0], abs=1e-6)
         assert height[i] == pytest.approx(want[1], abs=1e-6)
         assert height[i] >= rule.min_height[label[i]] - 1e-9
