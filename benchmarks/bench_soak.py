@@ -348,7 +348,10 @@ def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--minutes", type=float, default=10.0, help="length of the measured window")
     parser.add_argument(
-        "--warmup-s", type=float, default=30.0, help="traffic before the window (not counted)"
+        "--warmup-s",
+        type=float,
+        default=60.0,
+        help="traffic before the window (not counted; RSS reaches its plateau in about a minute)",
     )
     parser.add_argument("--streams", type=int, default=2, help="concurrent 10 Hz gRPC streams")
     parser.add_argument("--rate-hz", type=float, default=10.0, help="frames per second per stream")
