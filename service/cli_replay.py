@@ -139,19 +139,10 @@ def cmd_replay(args: argparse.Namespace) -> int:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    """``lasernet replay`` on its own (the same parser, handler and error convention as ``lasernet``)."""
-    parser = argparse.ArgumentParser(prog="lasernet")
-    add_replay_command(parser.add_subparsers(dest="command", required=True))
-    args = parser.parse_args(["replay", *(sys.argv[1:] if argv is None else argv)])
-    try:
-        return args.handler(args)
-    except LaserNetError as exc:
-        print(f"lasernet replay: error: {exc}", file=sys.stderr)
-        return 2
-    except OSError as exc:
-        where = f": {exc.filename}" if exc.filename else ""
-        print(f"lasernet replay: error: {exc.strerror or exc}{where}", file=sys.stderr)
-        return 2
+    """``lasernet replay`` on its own: ``lasernet replay ARGS`` (the same parser and error convention)."""
+    from service.cli import main as lasernet
+
+    return lasernet(["replay", *(sys.argv[1:] if argv is None else argv)])
 
 
 if __name__ == "__main__":
