@@ -122,7 +122,6 @@ class Server:
 
 def _unary(server: Server, data: bytes, requests: int) -> list[dict[str, object]]:
     import grpc
-    import httpx
     import numpy as np
 
     from service.protos import detector_pb2, detector_pb2_grpc
@@ -130,21 +129,12 @@ def _unary(server: Server, data: bytes, requests: int) -> list[dict[str, object]
     points = np.frombuffer(data, dtype="<f4").reshape(-1, 4)
     json_body = json.dumps({"points": points.tolist()}).encode()
     rows = []
-    with httpx.Client(base_url=server.http, timeout=60) as client:
-        for name, body, media in (
-            ("REST, binary body", data, "application/octet-stream"),
-            ("REST, JSON body", json_body, "application/json"),
-        ):
-            rtt, server_total = [], []
-            for i in range(requests + 1):
-                t = time.perf_counter()
-                response = client.post("/v1/detect", content=body, headers={"content-type": media})
-                elapsed = 1e3 * (time.perf_counter() - t)
-                response.raise_for_status()
-                if i:  # the first request warms connections and caches
-                    rtt.append(elapsed)
-                    server_total.append(response.json()["timings"]["total_ms"])
-            rows.append(_row(name, len(body), rtt, server_total))
+    for name, body, media in (
+        ("REST, binary body", data, "application/octet-stream"),
+        ("REST, JSON body", json_body, "application/json"),
+    ):
+        rtt, server_total, _ = _rest_rtts(server.http, body, requests, media)
+        rows.append(_row(name, len(body), rtt, server_total))
     limit = 64 << 20
     options = [("grpc.max_send_message_length", limit), ("grpc.max_receive_message_length", limit)]
     with grpc.insecure_channel(server.grpc, options=options) as channel:
@@ -269,18 +259,18 @@ def bare_app():
     return app
 
 
-def _rest_rtts(base: str, data: bytes, requests: int) -> tuple[list[float], list[float], list[float]]:
-    """Round trips (ms) of ``requests`` binary-body POSTs after one warm-up; with the server's Detector total
-    and queue_ms when it answers them (empty for the bare app)."""
+def _rest_rtts(
+    base: str, data: bytes, requests: int, media: str = "application/octet-stream"
+) -> tuple[list[float], list[float], list[float]]:
+    """Round trips (ms) of ``requests`` POSTs of ``data`` after one warm-up (it warms connections and
+    caches); with the server's Detector total and queue_ms when it answers them (empty for the bare app)."""
     import httpx
 
     rtt, total, queue_ms = [], [], []
     with httpx.Client(base_url=base, timeout=60) as client:
         for i in range(requests + 1):
             t = time.perf_counter()
-            response = client.post(
-                "/v1/detect", content=data, headers={"content-type": "application/octet-stream"}
-            )
+            response = client.post("/v1/detect", content=data, headers={"content-type": media})
             elapsed = 1e3 * (time.perf_counter() - t)
             response.raise_for_status()
             if not i:
