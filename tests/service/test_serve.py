@@ -10,6 +10,8 @@ import subprocess
 import sys
 import threading
 import time
+from collections.abc import Iterator
+from contextlib import contextmanager
 from pathlib import Path
 
 import grpc
@@ -54,6 +56,22 @@ def _ports(process: subprocess.Popen[str], log: list[str], timeout: float = 30.0
     return found["ports"]
 
 
+@contextmanager
+def _running(
+    *args: str, env: dict[str, str] | None = None
+) -> Iterator[tuple[subprocess.Popen[str], list[str], int, int]]:
+    """``lasernet serve ARGS`` until it says where it listens: (process, its log so far, http and gRPC
+    ports); killed on the way out if the test did not stop it."""
+    process = _serve(*args, env=env)
+    log: list[str] = []
+    try:
+        yield (process, log, *_ports(process, log))
+    finally:
+        if process.poll() is None:
+            process.kill()
+            process.wait()
+
+
 def _wait_ready(base: str, timeout: float = 30.0, verify: bool | ssl.SSLContext = True) -> None:
     deadline = time.monotonic() + timeout
     while time.monotonic() < deadline:
@@ -71,10 +89,8 @@ def test_serve_answers_rest_and_grpc_then_exits_0_on_sigterm(tiny_model_path, ki
 
     from service.protos import detector_pb2, detector_pb2_grpc
 
-    process = _serve("--model", str(tiny_model_path), "--http-port", "0", "--grpc-port", "0")
-    log: list[str] = []
-    try:
-        http_port, grpc_port = _ports(process, log)
+    with _running("--model", str(tiny_model_path), "--http-port", "0", "--grpc-port", "0") as running:
+        process, log, http_port, grpc_port = running
         base = f"http://127.0.0.1:{http_port}"
         assert httpx.get(f"{base}/v2/health/live", timeout=5).status_code == 200
         _wait_ready(base)
@@ -100,10 +116,6 @@ def test_serve_answers_rest_and_grpc_then_exits_0_on_sigterm(tiny_model_path, ki
             np.testing.assert_allclose([mine.center_x, mine.center_y], theirs["center"], atol=1e-4)
         process.send_signal(signal.SIGTERM)
         assert process.wait(timeout=30) == 0, "".join(log)
-    finally:
-        if process.poll() is None:
-            process.kill()
-            process.wait()
     text = "".join(log)
     assert "draining" in text and "Traceback" not in text
 
@@ -154,10 +166,10 @@ def test_tls_on_both_servers_with_api_keys_refused_requests_are_logged_without_s
         # The other tests serve with the default parser (httptools, installed with the serve extras).
         "LASERNET_HTTP_PARSER": "h11",
     }
-    process = _serve("--model", str(tiny_model_path), "--http-port", "0", "--grpc-port", "0", env=env)
-    log: list[str] = []
-    try:
-        http_port, grpc_port = _ports(process, log)
+    with _running(
+        "--model", str(tiny_model_path), "--http-port", "0", "--grpc-port", "0", env=env
+    ) as running:
+        process, log, http_port, grpc_port = running
         assert "REST https://" in "".join(log)
         base = f"https://127.0.0.1:{http_port}"
         ca = ssl.create_default_context(cafile=str(certs.ca))
@@ -188,10 +200,6 @@ def test_tls_on_both_servers_with_api_keys_refused_requests_are_logged_without_s
             assert answer.frame_id == "000000"
         process.send_signal(signal.SIGTERM)
         assert process.wait(timeout=30) == 0, "".join(log)
-    finally:
-        if process.poll() is None:
-            process.kill()
-            process.wait()
     text = "".join(log)
     assert "refused POST /v1/detect from 127.0.0.1" in text and "missing API key" in text, text
     assert text.count("invalid API key") == 2 and "refused Detect from ipv4:127.0.0.1" in text, text
