@@ -63,9 +63,11 @@ __all__ = [
     "LaserNetConfig",
     "LaserNetOutputs",
     "LaserNetRawOutputs",
+    "channel_softmax",
     "decode_corners",
     "decode_relative_torch",
     "point_xy",
+    "upsample_width_as_conv",
 ]
 
 # Box sizes between 5 cm and 90 m: exp of anything wider is no object, and a clamp keeps exp finite.
@@ -263,6 +265,17 @@ def decode_relative_torch(
     return flat.unflatten(-1, (4, 2))
 
 
+def channel_softmax(logits: torch.Tensor) -> torch.Tensor:
+    """Softmax over dim 1 of float[B, N, ...] (numerically stable: the maximum is subtracted first).
+
+    Written out rather than ``torch.softmax(x, 1)`` for the exported graph: onnxruntime's Softmax over a
+    non-last axis transposes to the last axis and back (≈ 3 ms for [1, 4, 64, 512] on 2 cores), while
+    ReduceMax, Exp, ReduceSum and Div over the channel axis cost a fraction of it.
+    """
+    exp = torch.exp(logits - logits.amax(dim=1, keepdim=True))
+    return exp / exp.sum(dim=1, keepdim=True)
+
+
 class ResidualBlock(nn.Module):
     """ResNet basic block; stride (1, s) along the width only, 1×1 shortcut conv when the shape changes."""
 
@@ -314,7 +327,32 @@ class FeatureAggregation(nn.Module):
         )
 
     def forward(self, shallow: torch.Tensor, deep: torch.Tensor) -> torch.Tensor:
-        return self.blocks(self.reshape(torch.cat([shallow, self.up(deep)], dim=1)))
+        up = upsample_width_as_conv(deep, self.up) if torch.onnx.is_in_onnx_export() else self.up(deep)
+        return self.blocks(self.reshape(torch.cat([shallow, up], dim=1)))
+
+
+def upsample_width_as_conv(x: torch.Tensor, up: nn.ConvTranspose2d) -> torch.Tensor:
+    """``up(x)`` for a ConvTranspose2d with kernel = stride = (1, 2), as a 1×1 conv and a width interleave.
+
+    x: float[B, C_in, H, W] → float[B, C_out, H, 2W]. With kernel = stride the output columns 2w and
+    2w + 1 are two 1×1 convolutions of input column w, so the layer is one 1×1 conv to 2·C_out channels
+    followed by a reshape. The exported graph uses this form: onnxruntime runs ConvTranspose in float32
+    through col2im (≈ 2.6 ms per full-width layer on 2 cores), while a 1×1 Conv quantizes to QLinearConv.
+    """
+    if up.kernel_size != (1, 2) or up.stride != (1, 2) or up.padding != (0, 0) or up.groups != 1:
+        raise ValueError("upsample_width_as_conv needs a ConvTranspose2d with kernel = stride = (1, 2)")
+    c_out = up.out_channels
+    # ConvTranspose2d weight [C_in, C_out, 1, 2] → conv weight [C_out·2, C_in, 1, 1], channel o·2 + k
+    # computing output column 2w + k of channel o.
+    weight = up.weight.permute(1, 3, 0, 2).reshape(c_out * 2, up.in_channels, 1, 1)
+    bias = None if up.bias is None else up.bias.repeat_interleave(2)
+    y = F.conv2d(x, weight, bias)
+    batch, _, height, width = y.shape
+    return (
+        y.reshape(batch, c_out, 2, height, width)
+        .permute(0, 1, 3, 4, 2)
+        .reshape(batch, c_out, height, 2 * width)
+    )
 
 
 class LaserNet(nn.Module):
@@ -334,14 +372,6 @@ class LaserNet(nn.Module):
         self.aggregate2b = FeatureAggregation(c2, c3, cfg.aggregation_blocks)
         self.aggregate1c = FeatureAggregation(c1, c2, cfg.aggregation_blocks)
         self.head = nn.Conv2d(c1, cfg.head_channels, 1)
-        # [C, K]: 1 for real planes, 0 for padding (None when no class is padded). Rank 2, so that
-        # .to(memory_format=torch.channels_last) leaves it alone.
-        mask = None
-        if any(k != cfg.max_components for k in cfg.components_per_class):
-            rows = [[float(k < k_c) for k in range(cfg.max_components)] for k_c in cfg.components_per_class]
-            mask = torch.tensor(rows)
-        self.component_mask: torch.Tensor | None
-        self.register_buffer("component_mask", mask, persistent=False)
         self._init_head()
 
     def _init_head(self) -> None:
@@ -375,7 +405,7 @@ class LaserNet(nn.Module):
         """range_image float[B, 5, H, W] raw channels (W divisible by 4) → the ONNX contract outputs."""
         raw = self.forward_raw(range_image)
         return LaserNetOutputs(
-            torch.softmax(raw.class_logits, dim=1), raw.corners, raw.log_sigma, self._mixture_weights(raw)
+            channel_softmax(raw.class_logits), raw.corners, raw.log_sigma, self._mixture_weights(raw)
         )
 
     def _mixture_weights(self, raw: LaserNetRawOutputs) -> torch.Tensor:
@@ -383,7 +413,9 @@ class LaserNet(nn.Module):
         k_max = self.config.max_components
         weights = []
         for c, k_c in enumerate(self.config.components_per_class):
-            w = torch.softmax(raw.mixture_logits[:, c, :k_c], dim=1)
+            logits = raw.mixture_logits[:, c, :k_c]
+            # The softmax over one component is 1; writing it so keeps a node out of the graph.
+            w = torch.ones_like(logits) if k_c == 1 else channel_softmax(logits)
             if k_c < k_max:
                 w = F.pad(w, (0, 0, 0, 0, 0, k_max - k_c))
             weights.append(w)
@@ -400,53 +432,58 @@ class LaserNet(nn.Module):
         # Decoding in float32 even under bf16 autocast: bf16 has 8 significant bits, ±0.25 m at 70 m.
         out = self.head(self.features(range_image)).float()
         range_image = range_image.float()
-        c_count, k_max, p = cfg.num_classes, cfg.max_components, cfg.params_per_component
+        c_count, p = cfg.num_classes, cfg.params_per_component
         class_logits = out[:, : c_count + 1]
         batch, _, height, width = out.shape
         x, y = point_xy(range_image)
         theta = range_image[:, 2]
-        # [B, 1, 1, H, W]: broadcast over class and component.
-        x, y = x[:, None, None], y[:, None, None]
-        cos_t, sin_t = torch.cos(theta)[:, None, None], torch.sin(theta)[:, None, None]
+        # [B, 1, H, W]: broadcast over the components.
+        x, y = x[:, None], y[:, None]
+        cos_t, sin_t = torch.cos(theta)[:, None], torch.sin(theta)[:, None]
 
-        per_class_params, per_class_logits = [], []
-        start = c_count + 1
-        for k_c in cfg.components_per_class:
-            block = out[:, start : start + p * k_c].reshape(batch, k_c, p, height, width)  # [B, K_c, p, H, W]
-            start += p * k_c
-            logits = block[:, :, p - 1]
-            params = block[:, :, : p - 1]
-            if k_c < k_max:
-                # F.pad's tuple runs from the last dimension back; only the component axis (1) grows.
-                pad = k_max - k_c
-                params = F.pad(params, (0, 0, 0, 0, 0, 0, 0, pad))
-                logits = F.pad(logits, (0, 0, 0, 0, 0, pad))
-            per_class_params.append(params)
-            per_class_logits.append(logits)
-        params = torch.stack(per_class_params, dim=1)  # [B, C, K, p−1, H, W]
-        mixture_logits = torch.stack(per_class_logits, dim=1)
-
-        log_size = torch.clamp(params[:, :, :, 4:6], LOG_SIZE_MIN, LOG_SIZE_MAX)
-        size = torch.exp(log_size)
+        # The real components of all classes are contiguous in the head: decode them in one pass, then
+        # pad each class to K_max (padding planes are 0), rather than decoding padding planes too.
+        block = out[:, c_count + 1 :].reshape(batch, sum(cfg.components_per_class), p, height, width)
+        params = block[:, :, : p - 1]  # [B, ΣK_c, p−1, H, W]
+        size = torch.exp(torch.clamp(params[:, :, 4:6], LOG_SIZE_MIN, LOG_SIZE_MAX))
         corners = decode_corners(
             x,
             y,
             cos_t,
             sin_t,
-            params[:, :, :, 0],
-            params[:, :, :, 1],
-            params[:, :, :, 2],
-            params[:, :, :, 3],
-            size[:, :, :, 0],
-            size[:, :, :, 1],
-            dim=3,
+            params[:, :, 0],
+            params[:, :, 1],
+            params[:, :, 2],
+            params[:, :, 3],
+            size[:, :, 0],
+            size[:, :, 1],
+            dim=2,
         )
         if cfg.predict_sigma:
-            log_sigma = torch.clamp(params[:, :, :, 6], LOG_SIGMA_MIN, LOG_SIGMA_MAX)
+            log_sigma = torch.clamp(params[:, :, 6], LOG_SIGMA_MIN, LOG_SIGMA_MAX)
         else:
-            log_sigma = torch.zeros_like(params[:, :, :, 0])
-        if self.component_mask is not None:
-            real = self.component_mask.to(corners.dtype)[None, :, :, None, None]
-            corners = corners * real[:, :, :, None]
-            log_sigma = log_sigma * real
-        return LaserNetRawOutputs(class_logits, corners, log_sigma, mixture_logits, params[:, :, :, :6])
+            log_sigma = torch.zeros_like(params[:, :, 0])
+        by_class = self._by_class
+        return LaserNetRawOutputs(
+            class_logits,
+            by_class(corners),
+            by_class(log_sigma),
+            by_class(block[:, :, p - 1]),
+            by_class(params[:, :, :6]),
+        )
+
+    def _by_class(self, planes: torch.Tensor) -> torch.Tensor:
+        """float[B, ΣK_c, ...] (each class's real components in turn) → float[B, C, K_max, ...], the
+        planes k ≥ K_c of class c zero."""
+        cfg = self.config
+        k_max = cfg.max_components
+        if all(k_c == k_max for k_c in cfg.components_per_class):
+            return planes.reshape(planes.shape[0], cfg.num_classes, k_max, *planes.shape[2:])
+        per_class = []
+        sizes = list(cfg.components_per_class)
+        for chunk, k_c in zip(torch.split(planes, sizes, dim=1), sizes, strict=True):
+            if k_c < k_max:
+                # F.pad's tuple runs from the last dimension back; only the component axis (1) grows.
+                chunk = F.pad(chunk, (0, 0) * (chunk.ndim - 2) + (0, k_max - k_c))
+            per_class.append(chunk)
+        return torch.stack(per_class, dim=1)

@@ -203,6 +203,9 @@ def test_int8_quantization_runs_the_feature_network_in_int8(
     )
     counts = int8_node_counts(out)
     assert counts["QLinearConv"] == feature_convs
+    # Only the head stays float: the width upsampling is exported as 1×1 convs that quantize.
+    assert counts["float conv"] == 1 and "ConvTranspose" not in counts
+    assert {"ConvTranspose", "Softmax"}.isdisjoint(n.op_type for n in onnx.load(str(path)).graph.node)
     assert int8_node_counts(path)["int8"] == 0
     read = ModelMetadata.from_props(_session(out).get_modelmeta().custom_metadata_map)
     assert read.precision == "int8-qdq" and read.training_digest == metadata.training_digest

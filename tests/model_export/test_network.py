@@ -13,8 +13,10 @@ torch = pytest.importorskip("torch")
 from model_export.network import (  # noqa: E402
     LaserNet,
     LaserNetConfig,
+    channel_softmax,
     decode_relative_torch,
     point_xy,
+    upsample_width_as_conv,
 )
 from service.boxes import decode_relative  # noqa: E402
 
@@ -100,6 +102,34 @@ def test_outputs_follow_the_contract_and_decode_the_raw_parameters(rng: np.rando
     got = np.moveaxis(out.corners.double().numpy(), 3, -1).reshape(*expected.shape)
     for cls, k_c in enumerate(TINY.components_per_class):
         np.testing.assert_allclose(got[:, cls, :k_c], expected[:, cls, :k_c], atol=2e-4)
+
+
+@pytest.mark.parametrize("bias", [True, False])
+@pytest.mark.parametrize(("c_in", "c_out", "width"), [(8, 4, 5), (3, 7, 1), (4, 4, 2)])
+def test_upsample_as_conv_equals_conv_transpose(bias: bool, c_in: int, c_out: int, width: int) -> None:
+    """The exported form of the width upsampling computes what the trained ConvTranspose2d does."""
+    torch.manual_seed(c_in + c_out + width)
+    up = torch.nn.ConvTranspose2d(c_in, c_out, kernel_size=(1, 2), stride=(1, 2), bias=bias)
+    x = torch.randn(2, c_in, 3, width)
+    with torch.no_grad():
+        got = upsample_width_as_conv(x, up)
+        assert got.shape == (2, c_out, 3, 2 * width)
+        torch.testing.assert_close(got, up(x), atol=1e-5, rtol=1e-5)
+
+
+def test_upsample_as_conv_rejects_other_transposed_convs() -> None:
+    with pytest.raises(ValueError, match="kernel = stride"):
+        upsample_width_as_conv(torch.zeros(1, 2, 1, 4), torch.nn.ConvTranspose2d(2, 2, (1, 3), stride=(1, 2)))
+
+
+@pytest.mark.parametrize("shape", [(2, 4, 3, 5), (1, 3, 2, 4, 6), (0, 4, 3, 5), (2, 1, 3)])
+def test_channel_softmax_equals_torch_softmax(shape: tuple[int, ...]) -> None:
+    torch.manual_seed(len(shape))
+    # Logits up to ±500: exp would overflow float32 without the subtracted maximum.
+    logits = torch.randn(shape) * 200.0
+    got = channel_softmax(logits)
+    assert torch.isfinite(got).all()
+    torch.testing.assert_close(got, torch.softmax(logits, dim=1))
 
 
 def test_masked_cells_do_not_see_their_channels(rng: np.random.Generator) -> None:
