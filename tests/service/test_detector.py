@@ -151,6 +151,14 @@ def test_real_kitti_sweeps(detector: Detector, kitti_bins: list[Path]) -> None:
     assert found > 0
 
 
+def test_orjson_writes_a_detection_as_its_to_dict(detector: Detector, sim_sweep: Sweep) -> None:
+    """The REST answer hands the Detection dataclasses to orjson directly; that must be to_dict's JSON."""
+    orjson = pytest.importorskip("orjson")
+    detections = detector.detect(sim_sweep).detections
+    assert detections
+    assert orjson.dumps(detections) == orjson.dumps([d.to_dict() for d in detections])
+
+
 def test_batch_equals_singles(detector: Detector, sim_sweep: Sweep) -> None:
     from model_export.data.simulator import simulate_frame
 
