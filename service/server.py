@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+import importlib.util
 import logging
 import signal
 import sys
@@ -46,6 +47,13 @@ def configure_logging(level: str) -> None:
         stream=sys.stderr,
         force=True,
     )
+
+
+def _resolve(setting: str, fast: str, fallback: str) -> str:
+    """``auto`` → ``fast`` when that module is importable (the serve extras install it), else ``fallback``."""
+    if setting != "auto":
+        return setting
+    return fast if importlib.util.find_spec(fast) is not None else fallback
 
 
 class _Uvicorn(uvicorn.Server):
@@ -88,6 +96,9 @@ class ServiceProcess:
         self.settings = settings
         self.engine = DetectionEngine(settings) if engine is None else engine
         self.grpc = create_grpc_server(self.engine, settings)
+        #: What ``auto`` resolved to: told in the start-up log, so an image missing an extra shows.
+        self.http_parser = _resolve(settings.http_parser, "httptools", "h11")
+        self.event_loop = _resolve(settings.event_loop, "uvloop", "asyncio")
         ssl = {}
         if settings.tls_cert_file is not None:
             ssl = {"ssl_certfile": str(settings.tls_cert_file), "ssl_keyfile": str(settings.tls_key_file)}
@@ -97,7 +108,8 @@ class ServiceProcess:
             port=settings.http_port,
             log_config=None,  # configure_logging's format for every logger
             access_log=settings.log_level == "debug",
-            http=settings.http_parser,
+            http=self.http_parser,
+            loop=self.event_loop,
             timeout_graceful_shutdown=max(1, round(settings.shutdown_grace_s)),
             **ssl,
         )
@@ -158,8 +170,9 @@ class ServiceProcess:
             self.http_port = self.http.servers[0].sockets[0].getsockname()[1]
             scheme = "https" if self.settings.tls_cert_file is not None else "http"
             log.info(
-                "listening: REST %s://%s:%d  gRPC %s:%d",
+                "listening: REST %s://%s:%d  gRPC %s:%d  (HTTP parser %s, event loop %s)",
                 scheme, self.settings.host, self.http_port, self.settings.host, self.grpc.port,
+                self.http_parser, self.event_loop,
             )  # fmt: skip
         if not self._stopping.is_set():
             self._load()
@@ -169,7 +182,10 @@ class ServiceProcess:
         self.grpc.start()
         threading.Thread(target=self._announce, name="lasernet-load", daemon=True).start()
         try:
-            asyncio.run(self.http.serve())
+            # uvicorn.Server.serve runs on whatever loop it is given: the configured factory (uvloop with
+            # the serve extras) is applied here, as uvicorn.run would.
+            with asyncio.Runner(loop_factory=self.http.config.get_loop_factory()) as runner:
+                runner.run(self.http.serve())
         finally:
             self.grpc.stop(0)
         if not self.http.started and self._exit_status == 0:

@@ -106,6 +106,11 @@ class ServiceSettings(BaseSettings):
         description="uvicorn's HTTP/1.1 parser: auto takes httptools (C, installed with the serve extras) "
         "when importable, else the pure-Python h11",
     )
+    event_loop: Literal["auto", "asyncio", "uvloop"] = Field(
+        default="auto",
+        description="the REST server's event loop: auto takes uvloop (libuv, installed with the serve extras "
+        "where it builds: not on Windows) when importable, else asyncio's",
+    )
 
     @field_validator("api_keys", mode="before")
     @classmethod

@@ -67,10 +67,10 @@ def test_api_keys_from_a_comma_list_and_a_file(tmp_path, monkeypatch):
 def test_bad_settings_name_the_variable_and_never_echo_secrets(monkeypatch):
     monkeypatch.setenv("LASERNET_API_KEYS", "super-secret-key")
     with pytest.raises(LaserNetError) as info:
-        load_settings(http_port=70000, max_in_flight=0, http_parser="nginx")
+        load_settings(http_port=70000, max_in_flight=0, http_parser="nginx", event_loop="trio")
     message = str(info.value)
     assert "http_port (LASERNET_HTTP_PORT)" in message and "max_in_flight (LASERNET_MAX_IN_FLIGHT)" in message
-    assert "http_parser (LASERNET_HTTP_PARSER)" in message
+    assert "http_parser (LASERNET_HTTP_PARSER)" in message and "event_loop (LASERNET_EVENT_LOOP)" in message
     assert "super-secret-key" not in message
 
 

@@ -118,6 +118,8 @@ def test_serve_answers_rest_and_grpc_then_exits_0_on_sigterm(tiny_model_path, ki
         assert process.wait(timeout=30) == 0, "".join(log)
     text = "".join(log)
     assert "draining" in text and "Traceback" not in text
+    # The serve extras' C parser and libuv loop are what auto picks (and the log says so).
+    assert "(HTTP parser httptools, event loop uvloop)" in text
 
 
 @pytest.mark.parametrize(
@@ -163,14 +165,16 @@ def test_tls_on_both_servers_with_api_keys_refused_requests_are_logged_without_s
         "LASERNET_TLS_CERT_FILE": str(certs.server_cert),
         "LASERNET_TLS_KEY_FILE": str(certs.server_key),
         "LASERNET_API_KEYS": key,
-        # The other tests serve with the default parser (httptools, installed with the serve extras).
+        # The other tests serve with the defaults (httptools and uvloop, installed with the serve extras).
         "LASERNET_HTTP_PARSER": "h11",
+        "LASERNET_EVENT_LOOP": "asyncio",
     }
     with _running(
         "--model", str(tiny_model_path), "--http-port", "0", "--grpc-port", "0", env=env
     ) as running:
         process, log, http_port, grpc_port = running
         assert "REST https://" in "".join(log)
+        assert "(HTTP parser h11, event loop asyncio)" in "".join(log)
         base = f"https://127.0.0.1:{http_port}"
         ca = ssl.create_default_context(cafile=str(certs.ca))
         _wait_ready(base, verify=ca)  # health needs no key
