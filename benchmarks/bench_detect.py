@@ -6,7 +6,8 @@ The model is the paper-size LaserNet (channels 64/64/128, 2 + 2 residual blocks)
 initialised head predicts background everywhere, so post-processing finds no foreground and its time is
 the threshold pass alone (``bench_postprocess.py`` measures post-processing under load). The int8
 model is quantized here (static QDQ, uint8 activations, int8 per-channel weights) on ``--calibration``
-simulated sim-val frames; with ``--model`` it is made from that file.
+simulated sim-val frames; with ``--model`` it is made from that file, and ``--int8-model PATH`` times that
+int8 file instead (the shipped one, quantized on its own calibration frames).
 
 GFLOP/s = 2 × MACs / network time, MACs counted by ``bench_network.count_macs`` (Conv2d and
 ConvTranspose2d hooks) on the torch model — for ``--model``, rebuilt from the file's network config;
@@ -19,7 +20,8 @@ Threads: ``--threads`` (default 2, this machine's CPUs) for onnxruntime's intra-
 load); torch is also timed on one thread.
 Every timing is the median of ``--repeats`` runs after a warm-up, all in one process.
 
-Usage: ``python benchmarks/bench_detect.py [--sweep FILE.bin] [--model MODEL.onnx] [--repeats 9] [--quick]``
+Usage: ``python benchmarks/bench_detect.py [--sweep FILE.bin] [--model MODEL.onnx] [--int8-model M.onnx]
+[--repeats 9] [--quick]``
 (``--quick``: the half-width network (32/32/64), 3 repeats, 2 calibration frames — a smoke run).
 """
 
@@ -72,6 +74,12 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--repeats", type=int, default=9)
     parser.add_argument("--threads", type=int, default=2)
     parser.add_argument("--calibration", type=int, default=8, help="sim-val frames to calibrate int8 on")
+    parser.add_argument(
+        "--int8-model",
+        type=Path,
+        default=None,
+        help="time this int8 .onnx (e.g. the shipped models/lasernet.onnx) instead of quantizing --model",
+    )
     parser.add_argument("--quick", action="store_true", help="half-width network, 3 repeats, 2 frames")
     args = parser.parse_args(argv)
     if args.quick:
@@ -137,10 +145,14 @@ def main(argv: list[str] | None = None) -> int:
         settings = DetectorSettings(intra_op_threads=args.threads)
         fp32 = Detector(fp32_path, settings=settings)
         meta = fp32.metadata
-        int8_path = Path(tmp) / "int8.onnx"
-        start = time.perf_counter()
-        quantize_int8(fp32_path, int8_path, calibration_images("sim-val", meta, frames=args.calibration))
-        quantize_s = time.perf_counter() - start
+        if args.int8_model is None:
+            int8_path = Path(tmp) / "int8.onnx"
+            start = time.perf_counter()
+            quantize_int8(fp32_path, int8_path, calibration_images("sim-val", meta, frames=args.calibration))
+            made = f"quantized in {time.perf_counter() - start:.1f} s on {args.calibration} sim-val frames"
+        else:
+            int8_path = args.int8_model
+            made = f"{int8_path} as given"
         int8 = Detector(int8_path, settings=settings)
         counts = int8_node_counts(int8_path)
         breakdowns = {
@@ -160,10 +172,7 @@ def main(argv: list[str] | None = None) -> int:
     print(
         f"- MACs per image: {macs / 1e9:.2f} G; fp32 matmul (torch mm 2048², measured) {matmul:.0f} GFLOP/s"
     )
-    print(
-        f"- int8: quantized in {quantize_s:.1f} s on {args.calibration} sim-val frames; optimized graph: "
-        + ", ".join(f"{k} {v}" for k, v in counts.items())
-    )
+    print(f"- int8: {made}; optimized graph: " + ", ".join(f"{k} {v}" for k, v in counts.items()))
     print()
     print(
         "| runtime | decode [ms] | range image [ms] | network [ms] | postprocess [ms] | total [ms] "

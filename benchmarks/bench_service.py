@@ -4,8 +4,9 @@ Starts ``lasernet serve`` (a separate process, so client and server do not share
 machine they do share the cores) with ``--model`` (default: the shipped model) and measures, on one real
 KITTI sweep (front 90°):
 
-1. unary latency, p50 / p99 of ``--requests`` sequential requests: REST with the binary body, REST with
-   the JSON body (encoded once, outside the timing), gRPC ``Detect``; with the service overhead per
+1. unary latency, p50 / p99 of ``--requests`` sequential requests: REST with the binary body (from httpx
+   and from curl, when curl is installed), REST with the JSON body (encoded once, outside the timing),
+   gRPC ``Detect``; with the service overhead per
    sweep = client round trip − the Detector's own total (``timings.total_ms``, decode included), the
    time spent in HTTP/gRPC, (de)serialisation and the event loop;
 2. one ``StreamDetect`` stream at 10 Hz for ``--stream-seconds``: p50 / p99 latency (send → response),
@@ -15,8 +16,9 @@ KITTI sweep (front 90°):
    sweeps/s in total.
 
 ``--rest-overhead ROUNDS`` measures only the REST overhead, per uvicorn HTTP parser (h11, httptools;
-``LASERNET_HTTP_PARSER``), next to the floor: a bare FastAPI route on the same uvicorn that reads the same
-body and answers 50 kB (:func:`bare_app`).
+``LASERNET_HTTP_PARSER``), event loop (asyncio, uvloop; ``LASERNET_EVENT_LOOP``) and client (httpx, curl),
+next to the floor: a bare FastAPI route on the same uvicorn that reads the same body and answers 50 kB
+(:func:`bare_app`).
 
 Usage: ``python benchmarks/bench_service.py [--model M.onnx] [--sweep F.bin] [--requests 50]
 [--stream-seconds 60] [--streams 1,2,4] [--throughput-seconds 15] [--quick] [--rest-overhead ROUNDS]``
@@ -129,11 +131,14 @@ def _unary(server: Server, data: bytes, requests: int) -> list[dict[str, object]
     points = np.frombuffer(data, dtype="<f4").reshape(-1, 4)
     json_body = json.dumps({"points": points.tolist()}).encode()
     rows = []
-    for name, body, media in (
-        ("REST, binary body", data, "application/octet-stream"),
-        ("REST, JSON body", json_body, "application/json"),
+    for name, body, media, client in (
+        ("REST, binary body (httpx)", data, "application/octet-stream", "httpx"),
+        ("REST, binary body (curl)", data, "application/octet-stream", "curl"),
+        ("REST, JSON body (httpx)", json_body, "application/json", "httpx"),
     ):
-        rtt, server_total, _ = _rest_rtts(server.http, body, requests, media)
+        if client not in _clients():
+            continue
+        rtt, server_total, _ = _rest_rtts(server.http, body, requests, media, client)
         rows.append(_row(name, len(body), rtt, server_total))
     limit = 64 << 20
     options = [("grpc.max_send_message_length", limit), ("grpc.max_receive_message_length", limit)]
@@ -260,44 +265,93 @@ def bare_app():
 
 
 def _rest_rtts(
-    base: str, data: bytes, requests: int, media: str = "application/octet-stream"
+    base: str, data: bytes, requests: int, media: str = "application/octet-stream", client: str = "httpx"
 ) -> tuple[list[float], list[float], list[float]]:
     """Round trips (ms) of ``requests`` POSTs of ``data`` after one warm-up (it warms connections and
-    caches); with the server's Detector total and queue_ms when it answers them (empty for the bare app)."""
+    caches); with the server's Detector total and queue_ms when it answers them (empty for the bare app).
+
+    client: ``httpx`` (Python, the tests' client) or ``curl`` (one curl process, one kept-alive
+    connection, ``time_total`` per transfer): httpx itself costs ≈ 2–3 ms per 1.8 MB POST on 2 cores, which
+    is the client's time, not the service's, so both are reported.
+    """
+    if client == "curl":
+        return _curl_rtts(base, data, requests, media)
     import httpx
 
     rtt, total, queue_ms = [], [], []
-    with httpx.Client(base_url=base, timeout=60) as client:
+    with httpx.Client(base_url=base, timeout=60) as http:
         for i in range(requests + 1):
             t = time.perf_counter()
-            response = client.post("/v1/detect", content=data, headers={"content-type": media})
+            response = http.post("/v1/detect", content=data, headers={"content-type": media})
             elapsed = 1e3 * (time.perf_counter() - t)
             response.raise_for_status()
             if not i:
                 continue
             rtt.append(elapsed)
-            timings = response.json().get("timings")
-            if isinstance(timings, dict):
-                total.append(timings["total_ms"])
-                queue_ms.append(timings["queue_ms"])
+            _server_timings(response.content, total, queue_ms)
     return rtt, total, queue_ms
 
 
+def _server_timings(answer: bytes, total: list[float], queue_ms: list[float]) -> None:
+    timings = json.loads(answer).get("timings")
+    if isinstance(timings, dict):
+        total.append(timings["total_ms"])
+        queue_ms.append(timings["queue_ms"])
+
+
+def _curl_rtts(
+    base: str, data: bytes, requests: int, media: str
+) -> tuple[list[float], list[float], list[float]]:
+    import tempfile
+
+    with tempfile.TemporaryDirectory() as tmp:
+        body = Path(tmp) / "body"
+        body.write_bytes(data)
+        command = ["curl", "--silent", "--show-error", "--fail"]
+        for i in range(requests + 1):
+            if i:
+                command.append("--next")
+            # "Expect:" drops curl's 100-continue handshake for bodies over 1 MiB: one more round trip
+            # that a client can avoid and that is not the service's work.
+            command += ["--output", str(Path(tmp) / f"{i}.json"), "--write-out", "%{time_total}\n",
+                        "-H", "Expect:", "-H", f"content-type: {media}", "--data-binary", f"@{body}",
+                        f"{base}/v1/detect"]  # fmt: skip
+        done = subprocess.run(command, capture_output=True, text=True, timeout=600, check=True)
+        rtt = [1e3 * float(t) for t in done.stdout.split()][1:]
+        total: list[float] = []
+        queue_ms: list[float] = []
+        for i in range(1, requests + 1):
+            _server_timings((Path(tmp) / f"{i}.json").read_bytes(), total, queue_ms)
+    return rtt, total, queue_ms
+
+
+def _clients() -> tuple[str, ...]:
+    import shutil
+
+    return ("httpx", "curl") if shutil.which("curl") else ("httpx",)
+
+
+#: (uvicorn HTTP parser, event loop) pairs of ``--rest-overhead``: the pure-Python baseline, then each
+#: serve extra added in turn (the last is what ``lasernet serve`` picks by default).
+_REST_CONFIGS = (("h11", "asyncio"), ("httptools", "asyncio"), ("httptools", "uvloop"))
+
+
 def rest_overhead(model: Path | None, data: bytes, requests: int, rounds: int) -> int:
-    """``--rest-overhead``: REST overhead per sweep with each uvicorn HTTP parser, against the bare route."""
+    """``--rest-overhead``: REST overhead per sweep for each uvicorn HTTP parser and event loop and each
+    client, against the bare route on the same parser and loop."""
     import socket
 
-    rows: dict[str, dict[str, list[float]]] = {}
+    rows: dict[tuple[str, str, str], dict[str, list[float]]] = {}
+    clients = _clients()
     for _ in range(rounds):
-        for parser in ("h11", "httptools"):
-            row = rows.setdefault(parser, {"bare": [], "overhead": [], "queue": []})
+        for parser, loop in _REST_CONFIGS:
             with socket.socket() as sock:
                 sock.bind(("127.0.0.1", 0))
                 port = sock.getsockname()[1]
             bare = subprocess.Popen(
                 [sys.executable, "-m", "uvicorn", "--factory", "bench_service:bare_app", "--app-dir",
                  str(Path(__file__).resolve().parent), "--port", str(port), "--http", parser,
-                 "--log-level", "warning"],
+                 "--loop", loop, "--log-level", "warning"],
             )  # fmt: skip
             try:
                 deadline = time.monotonic() + 30
@@ -309,30 +363,36 @@ def rest_overhead(model: Path | None, data: bytes, requests: int, rounds: int) -
                         if time.monotonic() > deadline:
                             raise SystemExit("the bare app did not start") from None
                         time.sleep(0.1)
-                row["bare"] += _rest_rtts(f"http://127.0.0.1:{port}", data, requests)[0]
+                for client in clients:
+                    row = rows.setdefault((parser, loop, client), {"bare": [], "overhead": [], "queue": []})
+                    row["bare"] += _rest_rtts(f"http://127.0.0.1:{port}", data, requests, client=client)[0]
             finally:
                 bare.terminate()
                 bare.wait(timeout=30)
-            with Server(model, {"LASERNET_LOG_LEVEL": "info", "LASERNET_HTTP_PARSER": parser}) as server:
+            env = {"LASERNET_LOG_LEVEL": "info", "LASERNET_HTTP_PARSER": parser, "LASERNET_EVENT_LOOP": loop}
+            with Server(model, env) as server:
                 server.wait_ready()
-                rtt, total, queue_ms = _rest_rtts(server.http, data, requests)
-            row["overhead"] += [r - t for r, t in zip(rtt, total, strict=True)]
-            row["queue"] += queue_ms
+                for client in clients:
+                    row = rows[(parser, loop, client)]
+                    rtt, total, queue_ms = _rest_rtts(server.http, data, requests, client=client)
+                    row["overhead"] += [r - t for r, t in zip(rtt, total, strict=True)]
+                    row["queue"] += queue_ms
     now = datetime.datetime.now(datetime.UTC).strftime("%Y-%m-%d %H:%M UTC")
-    print(f"### REST overhead by HTTP parser — {platform.node()}, {now}\n")
+    print(f"### REST overhead by HTTP parser, event loop and client — {platform.node()}, {now}\n")
     print(
-        f"{cpu_name()}, {len(data):,}-byte binary body, httpx client on the same machine; {rounds} rounds of "
-        f"{requests} requests per parser, the parsers alternating; medians over all rounds\n"
+        f"{cpu_name()}, {len(data):,}-byte binary body, client on the same machine; {rounds} rounds of "
+        f"{requests} requests per configuration and client, the configurations taking turns; medians over "
+        "all rounds\n"
     )
     print(
-        "| uvicorn parser | bare route round trip ms | lasernet overhead ms "
+        "| uvicorn parser | event loop | client | bare route round trip ms | lasernet overhead ms "
         "| of it before detection (queue_ms) |"
     )
-    print("|---|---:|---:|---:|")
-    for parser, row in rows.items():
+    print("|---|---|---|---:|---:|---:|")
+    for (parser, loop, client), row in rows.items():
         print(
-            f"| {parser} | {statistics.median(row['bare']):.1f} | {statistics.median(row['overhead']):.1f} | "
-            f"{statistics.median(row['queue']):.1f} |"
+            f"| {parser} | {loop} | {client} | {statistics.median(row['bare']):.1f} | "
+            f"{statistics.median(row['overhead']):.1f} | {statistics.median(row['queue']):.1f} |"
         )
     return 0
 
@@ -352,7 +412,7 @@ def main(argv: list[str] | None = None) -> int:
         type=int,
         metavar="ROUNDS",
         default=None,
-        help="only the REST overhead per uvicorn HTTP parser against a bare route, ROUNDS alternations",
+        help="only the REST overhead per HTTP parser and event loop against a bare route, ROUNDS rounds",
     )
     args = parser.parse_args(argv)
     if args.quick:
