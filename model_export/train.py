@@ -298,8 +298,16 @@ def _checkpoint(
     save_checkpoint(path, model, optimizer=optimizer, step=step, sensor=spec.sensor, extra=extra)
 
 
-def train(config: TrainConfig, *, resume: bool = False, progress: bool = True) -> TrainResult:
+def train(
+    config: TrainConfig, *, resume: bool = False, progress: bool = True, time_limit_s: float | None = None
+) -> TrainResult:
     """Run (or, with ``resume``, continue) the training of ``config`` (module docstring for the folder).
+
+    time_limit_s: stop after the step that ends past this many seconds of training (this call's, data
+    loading included; start-up and validation before the first step are not counted), as if it were the
+    last: its loss row, validation and ``last.pt`` are written, and ``resume`` with a larger budget or
+    ``iterations`` continues from it. For a fixed machine lease (a GPU for some minutes) or a session's
+    CPU budget. None: no limit.
 
     Raises:
         TrainError: ``out`` already holds a run and ``resume`` is False, ``resume`` without
@@ -312,7 +320,9 @@ def train(config: TrainConfig, *, resume: bool = False, progress: bool = True) -
     if ctx.distributed and not dist.is_initialized():
         dist.init_process_group(backend="nccl" if device.type == "cuda" else "gloo")
     try:
-        result = _train(config, ctx, device, resume=resume, progress=progress)
+        if time_limit_s is not None and not time_limit_s > 0:
+            raise TrainError(f"the time limit must be a positive number of seconds, got {time_limit_s!r}")
+        result = _train(config, ctx, device, resume=resume, progress=progress, time_limit_s=time_limit_s)
         if ctx.distributed:
             # No rank may tear the group down while another still talks to it (rank 0 writes the last
             # checkpoint after the final step): gloo aborts the early leaver otherwise (seen in CI).
@@ -324,7 +334,13 @@ def train(config: TrainConfig, *, resume: bool = False, progress: bool = True) -
 
 
 def _train(
-    config: TrainConfig, ctx: DistContext, device: torch.device, *, resume: bool, progress: bool
+    config: TrainConfig,
+    ctx: DistContext,
+    device: torch.device,
+    *,
+    resume: bool,
+    progress: bool,
+    time_limit_s: float | None,
 ) -> TrainResult:
     out = Path(config.out)
     last = out / "last.pt"
@@ -432,13 +448,19 @@ def _train(
                     f"step {step + 1}: the loss is not finite ({values.tolist()}); lower optim.lr?"
                 )
             step += 1
+            # Every rank stops at the same step: one past the limit stops them all (a rank stopping
+            # alone would leave the others waiting in the next all-reduce).
+            out_of_time = time_limit_s is not None and not _everywhere(
+                time.perf_counter() - began < time_limit_s, ctx, device
+            )
+            final = step == config.iterations or out_of_time
             sums += values
             interval_steps += 1
             data_s += t1 - t0
             compute_s += time.perf_counter() - t1
             bar.update(1)
 
-            if interval_steps == config.log_every or step == config.iterations:
+            if interval_steps == config.log_every or final:
                 if ctx.distributed:
                     reduced = sums.to(device)
                     dist.all_reduce(reduced)
@@ -469,9 +491,7 @@ def _train(
                 interval_steps, data_s, compute_s, interval_began = 0, 0.0, 0.0, now
 
             if ctx.is_main:
-                if validation is not None and (
-                    step % config.validation.every == 0 or step == config.iterations
-                ):
+                if validation is not None and (step % config.validation.every == 0 or final):
                     result = validate(model, validation, device)
                     log.write(
                         {
@@ -481,12 +501,14 @@ def _train(
                             **_ap_row(result),
                         }
                     )
-                if step % config.checkpoint_every == 0 or step == config.iterations:
+                if step % config.checkpoint_every == 0 or final:
                     _checkpoint(last, model, optimizer, scheduler, step, spec, config, ctx)
                     if step % config.checkpoint_every == 0:
                         _checkpoint(
                             out / f"step_{step}.pt", model, optimizer, scheduler, step, spec, config, ctx
                         )
+            if out_of_time:
+                break
     finally:
         bar.close()
         if log is not None:
@@ -504,6 +526,7 @@ def run_cli(
     iterations: int | None = None,
     resume: bool = False,
     progress: bool = True,
+    time_limit_s: float | None = None,
 ) -> TrainResult:
     """``lasernet train``: the config file with its overrides, then the flags that shortcut them."""
     from model_export.train_config import load_train_config
@@ -516,4 +539,4 @@ def run_cli(
         changes["device"] = device
     if iterations is not None:
         changes["iterations"] = iterations
-    return train(replace(config, **changes), resume=resume, progress=progress)
+    return train(replace(config, **changes), resume=resume, progress=progress, time_limit_s=time_limit_s)

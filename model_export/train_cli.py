@@ -39,6 +39,14 @@ def _configure(parser: argparse.ArgumentParser) -> argparse.ArgumentParser:
     parser.add_argument(
         "--iterations", type=int, default=None, metavar="N", help="total steps (overrides the config)"
     )
+    parser.add_argument(
+        "--time-limit",
+        type=float,
+        default=None,
+        metavar="MINUTES",
+        help="stop after the step that ends past MINUTES of training, checkpointed and validated as a last "
+        "step (--resume continues it); for a machine lent for a fixed time",
+    )
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
     parser.set_defaults(handler=_cmd_train)
     return parser
@@ -73,6 +81,7 @@ def _cmd_train(args: argparse.Namespace) -> int:
         iterations=args.iterations,
         resume=args.resume,
         progress=not args.no_progress,
+        time_limit_s=None if args.time_limit is None else 60.0 * args.time_limit,
     )
     if not dist_context().is_main:
         return 0

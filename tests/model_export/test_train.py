@@ -24,18 +24,9 @@ from model_export.train_config import (
     load_train_config,
     parse_override,
 )
+from tests.model_export.tiny_training import TINY_TRAINING
 
-TINY = [
-    "network.channels=[8, 8, 8]",
-    "network.extraction_blocks=1",
-    "network.aggregation_blocks=1",
-    "data.columns=64",
-    "data.rows=16",
-    "batch_size=2",
-    "threads=1",
-    "log_every=1",
-    "augment.max_shift=2",
-]
+TINY = [*TINY_TRAINING, "batch_size=2", "augment.max_shift=2"]
 
 
 def _tiny(out: Path, *extra: str) -> TrainConfig:
@@ -188,6 +179,26 @@ def test_validation_rows_and_bf16_channels_last(tmp_path, monkeypatch):
     assert (tmp_path / "cache").is_dir()
 
 
+def test_a_time_limit_ends_the_run_as_a_last_step_that_resume_continues(tmp_path, monkeypatch):
+    monkeypatch.setenv("LASERNET_CACHE_DIR", str(tmp_path / "cache"))
+    common = ("checkpoint_every=100", "validation.every=100", "validation.frames=2", "optim.decay_every=2")
+    out = tmp_path / "t"
+    config = _tiny(out, "iterations=50", *common)
+    # Any first step ends past a nanosecond: the run stops after it, checkpointed and validated.
+    stopped = train(config, progress=False, time_limit_s=1e-9)
+    assert stopped.step == 1 and math.isfinite(stopped.last_losses["total"])
+    assert load_checkpoint(out / "last.pt")[1].step == 1
+    assert [(r["step"], r["phase"]) for r in _rows(out)] == [("1", "train"), ("1", "val")]
+    resumed = train(dataclasses.replace(config, iterations=3), resume=True, progress=False)
+    straight = train(_tiny(tmp_path / "s", "iterations=3", *common), progress=False)
+    assert resumed.step == 3 and parameter_digest(resumed.model) == parameter_digest(straight.model)
+    # A generous limit changes nothing.
+    assert train(_tiny(tmp_path / "g", "iterations=2"), progress=False, time_limit_s=3600).step == 2
+    for bad in (0, -1.0, math.nan):
+        with pytest.raises(TrainError, match="time limit"):
+            train(_tiny(tmp_path / "z", "iterations=1"), progress=False, time_limit_s=bad)
+
+
 def test_non_finite_loss_stops_the_run(tmp_path):
     config = _tiny(tmp_path / "nan", "iterations=3")
     config = dataclasses.replace(config, optim=dataclasses.replace(config.optim, lr=1e30))
@@ -219,6 +230,14 @@ def test_cli_trains_and_reports(tmp_path, capsys):
         == 0
     )
     assert load_checkpoint(out / "last.pt")[1].step == 3
+
+
+def test_cli_time_limit_in_minutes(tmp_path, capsys):
+    out = tmp_path / "limited"
+    argv = ["--out", str(out), "--iterations", "40", "--time-limit", "1e-9", "--no-progress"]
+    assert main(argv + [f"--set={item}" for item in TINY]) == 0
+    assert "step 1," in capsys.readouterr().out
+    assert load_checkpoint(out / "last.pt")[1].step == 1
 
 
 def test_cli_reports_config_errors(tmp_path, capsys):
