@@ -11,6 +11,8 @@ from pathlib import Path
 
 import pytest
 
+from tests.model_export.tiny_training import TINY_TRAINING
+
 SCRIPT = textwrap.dedent(
     """
     import os, sys
@@ -26,17 +28,7 @@ SCRIPT = textwrap.dedent(
     """
 )
 
-TINY = [
-    "network.channels=[8, 8, 8]",
-    "network.extraction_blocks=1",
-    "network.aggregation_blocks=1",
-    "data.columns=64",
-    "data.rows=16",
-    "batch_size=1",
-    "threads=1",
-    "log_every=1",
-    "iterations=3",
-]
+TINY = [*TINY_TRAINING, "batch_size=1", "iterations=3"]
 
 
 def _torchrun(tmp_path: Path, *overrides: str) -> subprocess.CompletedProcess:

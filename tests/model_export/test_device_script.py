@@ -1,0 +1,64 @@
+"""scripts/device/train_paper_gpu.py, the prepared GPU run: a CPU smoke run leaves exactly the files the
+device tool brings back, resumes from them, and a missing GPU is a clear exit 2 (no GPU in these tests)."""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from tests.model_export.tiny_training import TINY_TRAINING
+
+pytest.importorskip("torch")
+
+SCRIPT = Path(__file__).resolve().parents[2] / "scripts" / "device" / "train_paper_gpu.py"
+TINY = [*TINY_TRAINING, "batch_size=2", "validation.frames=2"]
+
+
+def _run(tmp_path: Path, *args: str) -> subprocess.CompletedProcess[str]:
+    env = {**os.environ, "LASERNET_CACHE_DIR": str(tmp_path / "cache")}
+    sets = [f"--set={item}" for item in TINY]
+    return subprocess.run(
+        [sys.executable, str(SCRIPT), *args, *sets],
+        capture_output=True,
+        text=True,
+        timeout=600,
+        env=env,
+        cwd=tmp_path,  # the script finds the repository from its own path, not the working directory
+    )
+
+
+def test_a_cpu_smoke_run_leaves_the_returned_files_and_resumes_from_them(tmp_path: Path) -> None:
+    from model_export.checkpoint import load_checkpoint
+
+    first = tmp_path / "first"
+    done = _run(tmp_path, "--device", "cpu", "--minutes", "1e-9", "--workers", "0", "--out", str(first))
+    assert done.returncode == 0, done.stderr
+    assert sorted(p.name for p in first.iterdir()) == [
+        "config.toml",
+        "last.pt",
+        "metrics.csv",
+        "summary.json",
+    ]
+    summary = json.loads((first / "summary.json").read_text())
+    assert summary["step"] == summary["steps_this_run"] == 1 and summary["validation"]["step"] == "1"
+    second = tmp_path / "second"
+    args = ["--device", "cpu", "--minutes", "1e-9", "--workers", "0", "--out", str(second)]
+    done = _run(tmp_path, *args, "--resume-from", str(first / "last.pt"))
+    assert done.returncode == 0, done.stderr
+    assert load_checkpoint(second / "last.pt")[1].step == 2
+    assert json.loads((second / "summary.json").read_text())["steps_this_run"] == 1
+
+
+def test_no_gpu_is_a_clear_exit_2(tmp_path: Path) -> None:
+    import torch
+
+    if torch.cuda.is_available():
+        pytest.skip("this machine has a GPU")
+    done = _run(tmp_path, "--out", str(tmp_path / "out"))
+    assert done.returncode == 2 and "no CUDA device" in done.stderr
+    assert not (tmp_path / "out").exists()
