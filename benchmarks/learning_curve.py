@@ -22,13 +22,24 @@ COLOURS = {"vehicle": (220, 60, 60), "pedestrian": (60, 140, 220), "bike": (60, 
 
 
 def read_metrics(run: Path) -> tuple[list[dict[str, float]], list[dict[str, float]]]:
-    """(training rows, validation rows) of ``run/metrics.csv``, numbers as floats (NaN where empty)."""
+    """(training rows, validation rows) of ``run/metrics.csv``, numbers as floats (NaN where empty).
+
+    ``elapsed_s`` is made cumulative over the sessions of a resumed run: each ``lasernet train --resume``
+    process counts from 0, so a drop continues from the last time of the session before.
+    """
     train, val = [], []
+    offset, previous = 0.0, 0.0
     with open(run / "metrics.csv", newline="") as handle:
         for row in csv.DictReader(handle):
             values = {
                 k: float(v) if v not in ("", None) else math.nan for k, v in row.items() if k != "phase"
             }
+            elapsed = values.get("elapsed_s", math.nan)
+            if not math.isnan(elapsed):
+                if elapsed < previous:
+                    offset += previous
+                previous = elapsed
+                values["elapsed_s"] = elapsed + offset
             (val if row["phase"] == "val" else train).append(values)
     return train, val
 
