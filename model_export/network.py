@@ -47,6 +47,7 @@ x = ρ cos θ, y = ρ sin θ; b_c = (x, y) + R_θ (d_x, d_y); (cos φ, sin φ) =
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from dataclasses import asdict, dataclass, fields
 from typing import Any, NamedTuple
 
@@ -410,16 +411,12 @@ class LaserNet(nn.Module):
 
     def _mixture_weights(self, raw: LaserNetRawOutputs) -> torch.Tensor:
         """Softmax of the mixture logits over each class's K_c real planes; padding planes get 0."""
-        k_max = self.config.max_components
         weights = []
         for c, k_c in enumerate(self.config.components_per_class):
             logits = raw.mixture_logits[:, c, :k_c]
             # The softmax over one component is 1; writing it so keeps a node out of the graph.
-            w = torch.ones_like(logits) if k_c == 1 else channel_softmax(logits)
-            if k_c < k_max:
-                w = F.pad(w, (0, 0, 0, 0, 0, k_max - k_c))
-            weights.append(w)
-        return torch.stack(weights, dim=1)
+            weights.append(torch.ones_like(logits) if k_c == 1 else channel_softmax(logits))
+        return self._stack_classes(weights)
 
     def forward_raw(self, range_image: torch.Tensor) -> LaserNetRawOutputs:
         """range_image float[B, 5, H, W] raw channels → :class:`LaserNetRawOutputs` (what the loss needs)."""
@@ -479,11 +476,15 @@ class LaserNet(nn.Module):
         k_max = cfg.max_components
         if all(k_c == k_max for k_c in cfg.components_per_class):
             return planes.reshape(planes.shape[0], cfg.num_classes, k_max, *planes.shape[2:])
-        per_class = []
-        sizes = list(cfg.components_per_class)
-        for chunk, k_c in zip(torch.split(planes, sizes, dim=1), sizes, strict=True):
+        return self._stack_classes(torch.split(planes, list(cfg.components_per_class), dim=1))
+
+    def _stack_classes(self, per_class: Sequence[torch.Tensor]) -> torch.Tensor:
+        """One float[B, K_c, ...] per class → float[B, C, K_max, ...], zero-padded to K_max planes."""
+        k_max = self.config.max_components
+        padded = []
+        for chunk, k_c in zip(per_class, self.config.components_per_class, strict=True):
             if k_c < k_max:
                 # F.pad's tuple runs from the last dimension back; only the component axis (1) grows.
                 chunk = F.pad(chunk, (0, 0) * (chunk.ndim - 2) + (0, k_max - k_c))
-            per_class.append(chunk)
-        return torch.stack(per_class, dim=1)
+            padded.append(chunk)
+        return torch.stack(padded, dim=1)
