@@ -311,8 +311,11 @@ def train(
 
     Raises:
         TrainError: ``out`` already holds a run and ``resume`` is False, ``resume`` without
-            ``out/last.pt``, a checkpoint of another config, or a non-finite loss.
+            ``out/last.pt``, a checkpoint of another config, a non-finite loss, or a time limit that is
+            not a positive number.
     """
+    if time_limit_s is not None and not time_limit_s > 0:
+        raise TrainError(f"the time limit must be a positive number of seconds, got {time_limit_s!r}")
     ctx = dist_context()
     if config.threads is not None:
         torch.set_num_threads(config.threads)
@@ -320,8 +323,6 @@ def train(
     if ctx.distributed and not dist.is_initialized():
         dist.init_process_group(backend="nccl" if device.type == "cuda" else "gloo")
     try:
-        if time_limit_s is not None and not time_limit_s > 0:
-            raise TrainError(f"the time limit must be a positive number of seconds, got {time_limit_s!r}")
         result = _train(config, ctx, device, resume=resume, progress=progress, time_limit_s=time_limit_s)
         if ctx.distributed:
             # No rank may tear the group down while another still talks to it (rank 0 writes the last

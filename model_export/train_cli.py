@@ -14,13 +14,11 @@ from collections.abc import Sequence
 
 from service.errors import LaserNetError
 
-__all__ = ["add_train_command", "main"]
+__all__ = ["add_override_argument", "add_train_command", "main"]
 
 
-def _configure(parser: argparse.ArgumentParser) -> argparse.ArgumentParser:
-    parser.add_argument(
-        "--config", metavar="FILE", default=None, help="a TOML training config (default: all defaults)"
-    )
+def add_override_argument(parser: argparse.ArgumentParser) -> None:
+    """``--set KEY=VALUE`` (repeatable) into ``args.overrides``, for :func:`load_train_config`."""
     parser.add_argument(
         "--set",
         dest="overrides",
@@ -29,6 +27,13 @@ def _configure(parser: argparse.ArgumentParser) -> argparse.ArgumentParser:
         metavar="KEY=VALUE",
         help="override a config key, e.g. --set batch_size=4 --set network.channels=[16,16,32] (repeatable)",
     )
+
+
+def _configure(parser: argparse.ArgumentParser) -> argparse.ArgumentParser:
+    parser.add_argument(
+        "--config", metavar="FILE", default=None, help="a TOML training config (default: all defaults)"
+    )
+    add_override_argument(parser)
     parser.add_argument(
         "--out", default=None, metavar="DIR", help="the run folder (overrides the config's out)"
     )

@@ -40,6 +40,8 @@ from pathlib import Path
 REPO = Path(__file__).resolve().parents[2]
 sys.path.insert(0, str(REPO))
 
+from model_export.train_cli import add_override_argument  # noqa: E402  (torch-free: the parser only)
+
 DEFAULT_CONFIG = REPO / "configs" / "paper.toml"
 
 
@@ -61,14 +63,7 @@ def main(argv: list[str] | None = None) -> int:
         default=None,
         help="simulator worker processes (default: the CPUs less two; the simulator feeds the GPU)",
     )
-    parser.add_argument(
-        "--set",
-        dest="overrides",
-        action="append",
-        default=[],
-        metavar="KEY=VALUE",
-        help="more config overrides, as lasernet train --set",
-    )
+    add_override_argument(parser)
     args = parser.parse_args(argv)
     if args.kitti_stats is not None:
         if not args.kitti_stats.is_file():
