@@ -131,12 +131,13 @@ def _unary(server: Server, data: bytes, requests: int) -> list[dict[str, object]
     points = np.frombuffer(data, dtype="<f4").reshape(-1, 4)
     json_body = json.dumps({"points": points.tolist()}).encode()
     rows = []
+    clients = _clients()
     for name, body, media, client in (
         ("REST, binary body (httpx)", data, "application/octet-stream", "httpx"),
         ("REST, binary body (curl)", data, "application/octet-stream", "curl"),
         ("REST, JSON body (httpx)", json_body, "application/json", "httpx"),
     ):
-        if client not in _clients():
+        if client not in clients:
             continue
         rtt, server_total, _ = _rest_rtts(server.http, body, requests, media, client)
         rows.append(_row(name, len(body), rtt, server_total))
@@ -271,7 +272,7 @@ def _rest_rtts(
     caches); with the server's Detector total and queue_ms when it answers them (empty for the bare app).
 
     client: ``httpx`` (Python, the tests' client) or ``curl`` (one curl process, one kept-alive
-    connection, ``time_total`` per transfer): httpx itself costs ≈ 2–3 ms per 1.8 MB POST on 2 cores, which
+    connection, ``time_total`` per transfer): httpx itself costs ≈ 1.5–3 ms per 1.8 MB POST on 2 cores, which
     is the client's time, not the service's, so both are reported.
     """
     if client == "curl":

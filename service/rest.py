@@ -340,7 +340,8 @@ def _outcome_of_status(status: int) -> str:
 
 # ------------------------------------------------------------------------------------- dependencies
 # The dependencies are coroutines although they never await: FastAPI runs a plain ``def`` dependency on the
-# thread pool, three thread hops per request (≈ 1 ms of the REST overhead on 2 cores, measured).
+# thread pool, three thread hops per request (routing to the endpoint took 1.4 ms instead of 0.5 ms,
+# timed in process on 2 cores).
 async def get_engine(request: Request) -> DetectionEngine:
     """The app's engine (override with ``app.dependency_overrides[get_engine]``)."""
     return request.app.state.engine
