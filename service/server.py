@@ -30,6 +30,7 @@ from types import FrameType
 
 import uvicorn
 
+from service.allocator import tune_malloc
 from service.engine import DetectionEngine
 from service.errors import LaserNetError
 from service.settings import ServiceSettings
@@ -195,6 +196,12 @@ class ServiceProcess:
 
 
 def run(settings: ServiceSettings) -> int:
-    """``lasernet serve``: configure logging, serve, return the exit status."""
+    """``lasernet serve``: configure logging, tune malloc (``settings.malloc_tuning``), serve, return the
+    exit status."""
     configure_logging(settings.log_level)
+    if settings.malloc_tuning:
+        # Before anything serves: process-wide, and the entry point is where process-wide choices belong.
+        log.info(tune_malloc().describe())
+    else:
+        log.info("malloc tuning off (LASERNET_MALLOC_TUNING=false): glibc's defaults")
     return ServiceProcess(settings).run()

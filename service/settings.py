@@ -112,6 +112,12 @@ class ServiceSettings(BaseSettings):
         "where it builds: not on Windows) when importable, else asyncio's",
     )
 
+    malloc_tuning: bool = Field(
+        default=True,
+        description="raise glibc's mmap and trim thresholds at start-up (service/allocator.py) so each "
+        "sweep's multi-megabyte buffers are reused instead of mapped afresh; off: glibc's defaults",
+    )
+
     @field_validator("api_keys", mode="before")
     @classmethod
     def _split_keys(cls, value: object) -> object:

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import os
+import platform
 import re
 import signal
 import ssl
@@ -120,6 +121,8 @@ def test_serve_answers_rest_and_grpc_then_exits_0_on_sigterm(tiny_model_path, ki
     assert "draining" in text and "Traceback" not in text
     # The serve extras' C parser and libuv loop are what auto picks (and the log says so).
     assert "(HTTP parser httptools, event loop uvloop)" in text
+    if platform.libc_ver()[0] == "glibc":  # the default: malloc tuned, and the log says how
+        assert "malloc tuned (glibc): mmap threshold 32 MiB, trim threshold 128 MiB" in text
 
 
 @pytest.mark.parametrize(
@@ -168,6 +171,7 @@ def test_tls_on_both_servers_with_api_keys_refused_requests_are_logged_without_s
         # The other tests serve with the defaults (httptools and uvloop, installed with the serve extras).
         "LASERNET_HTTP_PARSER": "h11",
         "LASERNET_EVENT_LOOP": "asyncio",
+        "LASERNET_MALLOC_TUNING": "false",
     }
     with _running(
         "--model", str(tiny_model_path), "--http-port", "0", "--grpc-port", "0", env=env
@@ -175,6 +179,7 @@ def test_tls_on_both_servers_with_api_keys_refused_requests_are_logged_without_s
         process, log, http_port, grpc_port = running
         assert "REST https://" in "".join(log)
         assert "(HTTP parser h11, event loop asyncio)" in "".join(log)
+        assert "malloc tuning off (LASERNET_MALLOC_TUNING=false)" in "".join(log)
         base = f"https://127.0.0.1:{http_port}"
         ca = ssl.create_default_context(cafile=str(certs.ca))
         _wait_ready(base, verify=ca)  # health needs no key
