@@ -56,7 +56,7 @@ import collections
 import logging
 import threading
 import time
-from collections.abc import Callable, Iterator
+from collections.abc import Callable, Iterator, Sequence
 from concurrent import futures
 from contextlib import ExitStack
 from dataclasses import dataclass
@@ -150,25 +150,31 @@ def _not_ready_error(engine: DetectionEngine, stopping: bool) -> NotReadyError:
     return NotReadyError("the model is still loading; retry shortly")
 
 
-def _detection_message(d: Detection) -> pb.Detection:
-    length, width, height = d.size
-    return pb.Detection(
-        label=d.label,
-        score=d.score,
-        probability=d.probability,
-        center_x=d.center[0],
-        center_y=d.center[1],
-        z=d.z,
-        length=length,
-        width=width,
-        height=height,
-        heading=d.heading,
-        corners=[value for corner in d.corners for value in corner],
-        sigma=d.sigma,
-        variance=d.variance,
-        component=d.component,
-        num_points=d.num_points,
-    )
+def _add_detections(response: pb.DetectResponse, detections: Sequence[Detection]) -> None:
+    """Append each Detection to ``response.detections`` (DESIGN.md fields; corners flattened x0, y0, ...)."""
+    # add(**fields) in place: 40 % less time than building each pb.Detection and copying it into the
+    # repeated field (0.45 vs 0.75 ms for 100 detections on the 2-vCPU VM).
+    add = response.detections.add
+    for d in detections:
+        (x0, y0), (x1, y1), (x2, y2), (x3, y3) = d.corners
+        length, width, height = d.size
+        add(
+            label=d.label,
+            score=d.score,
+            probability=d.probability,
+            center_x=d.center[0],
+            center_y=d.center[1],
+            z=d.z,
+            length=length,
+            width=width,
+            height=height,
+            heading=d.heading,
+            corners=(x0, y0, x1, y1, x2, y2, x3, y3),
+            sigma=d.sigma,
+            variance=d.variance,
+            component=d.component,
+            num_points=d.num_points,
+        )
 
 
 @dataclass(frozen=True)
@@ -362,11 +368,10 @@ class _DetectorServicer(pb_grpc.DetectorServicer):
         self, request: pb.DetectRequest, result: DetectionResult, queue_ms: float, dropped: int = 0
     ) -> pb.DetectResponse:
         t = result.timings
-        return pb.DetectResponse(
+        response = pb.DetectResponse(
             frame_id=request.frame_id,
             timestamp_ns=request.timestamp_ns,
             status=pb.FRAME_STATUS_OK,
-            detections=[_detection_message(d) for d in result.detections],
             timings=pb.Timings(
                 decode_ms=t.decode,
                 range_image_ms=t.range_image,
@@ -380,6 +385,8 @@ class _DetectorServicer(pb_grpc.DetectorServicer):
             ring_method=result.ring_method,
             dropped_frames=dropped,
         )
+        _add_detections(response, result.detections)
+        return response
 
     # ------------------------------------------------------------------ Detect
     def Detect(
