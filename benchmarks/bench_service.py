@@ -20,8 +20,12 @@ KITTI sweep (front 90°):
 next to the floor: a bare FastAPI route on the same uvicorn that reads the same body and answers 50 kB
 (:func:`bare_app`).
 
+``--malloc-ab ROUNDS`` measures REST and gRPC unary latency and each server's memory with glibc malloc
+tuned (``service/allocator.py``, the default) and with glibc's defaults (``LASERNET_MALLOC_TUNING=false``).
+
 Usage: ``python benchmarks/bench_service.py [--model M.onnx] [--sweep F.bin] [--requests 50]
-[--stream-seconds 60] [--streams 1,2,4] [--throughput-seconds 15] [--quick] [--rest-overhead ROUNDS]``
+[--stream-seconds 60] [--streams 1,2,4] [--throughput-seconds 15] [--quick] [--rest-overhead ROUNDS]
+[--malloc-ab ROUNDS]``
 """
 
 from __future__ import annotations
@@ -123,10 +127,9 @@ class Server:
 
 
 def _unary(server: Server, data: bytes, requests: int) -> list[dict[str, object]]:
-    import grpc
     import numpy as np
 
-    from service.protos import detector_pb2, detector_pb2_grpc
+    from service.protos import detector_pb2
 
     points = np.frombuffer(data, dtype="<f4").reshape(-1, 4)
     json_body = json.dumps({"points": points.tolist()}).encode()
@@ -141,6 +144,19 @@ def _unary(server: Server, data: bytes, requests: int) -> list[dict[str, object]
             continue
         rtt, server_total, _ = _rest_rtts(server.http, body, requests, media, client)
         rows.append(_row(name, len(body), rtt, server_total))
+    rtt, server_total = _grpc_rtts(server, data, requests)
+    size = detector_pb2.DetectRequest(frame_id="bench", points=data).ByteSize()
+    rows.append(_row("gRPC Detect", size, rtt, server_total))
+    return rows
+
+
+def _grpc_rtts(server: Server, data: bytes, requests: int) -> tuple[list[float], list[float]]:
+    """Round trips (ms) of ``requests`` sequential Detect calls after one warm-up, with the server's
+    Detector total for each."""
+    import grpc
+
+    from service.protos import detector_pb2, detector_pb2_grpc
+
     limit = 64 << 20
     options = [("grpc.max_send_message_length", limit), ("grpc.max_receive_message_length", limit)]
     with grpc.insecure_channel(server.grpc, options=options) as channel:
@@ -154,8 +170,7 @@ def _unary(server: Server, data: bytes, requests: int) -> list[dict[str, object]
             if i:
                 rtt.append(elapsed)
                 server_total.append(answer.timings.total_ms)
-        rows.append(_row("gRPC Detect", request.ByteSize(), rtt, server_total))
-    return rows
+    return rtt, server_total
 
 
 def _row(name: str, size: int, rtt: list[float], server_total: list[float]) -> dict[str, object]:
@@ -252,6 +267,9 @@ def bare_app():
     REST detection on this machine (``--rest-overhead``), run with ``uvicorn --factory``."""
     from fastapi import FastAPI, Response
 
+    from service.allocator import tune_malloc
+
+    tune_malloc()  # as lasernet serve does by default: the floor is measured under the same allocator
     app = FastAPI()
     answer = json.dumps({"detections": "x" * 50_000}).encode()
 
@@ -398,6 +416,67 @@ def rest_overhead(model: Path | None, data: bytes, requests: int, rounds: int) -
     return 0
 
 
+def _memory_mib(pid: int) -> tuple[float, float]:
+    """(VmRSS, VmHWM) of a process in MiB: resident now and its peak (Linux /proc; NaN elsewhere)."""
+    values = {"VmRSS": float("nan"), "VmHWM": float("nan")}
+    try:
+        for line in Path(f"/proc/{pid}/status").read_text().splitlines():
+            key, _, rest = line.partition(":")
+            if key in values:
+                values[key] = int(rest.split()[0]) / 1024  # kB
+    except OSError:
+        pass
+    return values["VmRSS"], values["VmHWM"]
+
+
+def malloc_ab(model: Path | None, data: bytes, requests: int, rounds: int) -> int:
+    """``--malloc-ab``: the same service with glibc malloc tuned (the default) and with glibc's defaults
+    (``LASERNET_MALLOC_TUNING=false``), both servers up, taking turns request block by request block:
+    round trip, Detector total and overhead per transport and client, and each server's memory."""
+    modes = (("tuned (default)", "true"), ("glibc defaults", "false"))
+    transports = [f"REST binary ({client})" for client in _clients()] + ["gRPC Detect"]
+    rows = {(mode, t): {"rtt": [], "total": []} for mode, _ in modes for t in transports}
+    servers = {}
+    try:
+        for mode, value in modes:
+            servers[mode] = Server(model, {"LASERNET_LOG_LEVEL": "info", "LASERNET_MALLOC_TUNING": value})
+            servers[mode].wait_ready()
+        for _ in range(rounds):
+            for mode, _value in modes:
+                server = servers[mode]
+                for client in _clients():
+                    rtt, total, _ = _rest_rtts(server.http, data, requests, client=client)
+                    rows[(mode, f"REST binary ({client})")]["rtt"] += rtt
+                    rows[(mode, f"REST binary ({client})")]["total"] += total
+                rtt, total = _grpc_rtts(server, data, requests)
+                rows[(mode, "gRPC Detect")]["rtt"] += rtt
+                rows[(mode, "gRPC Detect")]["total"] += total
+        memory = {mode: _memory_mib(server.process.pid) for mode, server in servers.items()}
+    finally:
+        for server in servers.values():
+            server.__exit__()
+    now = datetime.datetime.now(datetime.UTC).strftime("%Y-%m-%d %H:%M UTC")
+    print(f"### malloc tuning A/B — {platform.node()}, {now}\n")
+    print(
+        f"{cpu_name()}, {len(data):,}-byte binary body, model {model or 'shipped'}, client on the same "
+        f"machine; both servers up, {rounds} rounds of {requests} requests per server, transport and client, "
+        "the servers taking turns; medians over all rounds\n"
+    )
+    print("| malloc | request | round trip p50 ms | Detector total ms | service overhead ms |")
+    print("|---|---|---:|---:|---:|")
+    for (mode, transport), row in rows.items():
+        overhead = [r - t for r, t in zip(row["rtt"], row["total"], strict=True)]
+        print(
+            f"| {mode} | {transport} | {statistics.median(row['rtt']):.1f} | "
+            f"{statistics.median(row['total']):.1f} | {statistics.median(overhead):.1f} |"
+        )
+    print("\n| malloc | server RSS after the run MiB | server peak RSS MiB |")
+    print("|---|---:|---:|")
+    for mode, (rss, hwm) in memory.items():
+        print(f"| {mode} | {rss:.0f} | {hwm:.0f} |")
+    return 0
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--model", type=Path, default=None, help="the .onnx to serve (default: the shipped)")
@@ -415,6 +494,14 @@ def main(argv: list[str] | None = None) -> int:
         default=None,
         help="only the REST overhead per HTTP parser and event loop against a bare route, ROUNDS rounds",
     )
+    parser.add_argument(
+        "--malloc-ab",
+        type=int,
+        metavar="ROUNDS",
+        default=None,
+        help="only REST and gRPC unary latency with glibc malloc tuned and not (LASERNET_MALLOC_TUNING), "
+        "ROUNDS rounds",
+    )
     args = parser.parse_args(argv)
     if args.quick:
         args.requests, args.stream_seconds, args.streams, args.throughput_seconds = 5, 5.0, "1", 5.0
@@ -423,6 +510,8 @@ def main(argv: list[str] | None = None) -> int:
     data = args.sweep.read_bytes()
     if args.rest_overhead is not None:
         return rest_overhead(args.model, data, args.requests, args.rest_overhead)
+    if args.malloc_ab is not None:
+        return malloc_ab(args.model, data, args.requests, args.malloc_ab)
     streams = [int(s) for s in args.streams.split(",") if s.strip()]
 
     import onnxruntime
