@@ -18,7 +18,8 @@ KITTI sweep (front 90°):
 ``--rest-overhead ROUNDS`` measures only the REST overhead, per uvicorn HTTP parser (h11, httptools;
 ``LASERNET_HTTP_PARSER``), event loop (asyncio, uvloop; ``LASERNET_EVENT_LOOP``) and client (httpx, curl),
 next to the floor: a bare FastAPI route on the same uvicorn that reads the same body and answers 50 kB
-(:func:`bare_app`).
+(:func:`bare_app`), once idle between requests and once running 100 ms of numpy work per request on a
+worker thread as a detection does (its overhead = round trip − that work).
 
 ``--malloc-ab ROUNDS`` measures REST and gRPC unary latency and each server's memory with glibc malloc
 tuned (``service/allocator.py``, the default) and with glibc's defaults (``LASERNET_MALLOC_TUNING=false``).
@@ -31,6 +32,7 @@ Usage: ``python benchmarks/bench_service.py [--model M.onnx] [--sweep F.bin] [--
 from __future__ import annotations
 
 import argparse
+import contextlib
 import datetime
 import json
 import os
@@ -262,21 +264,46 @@ def _throughput(server: Server, data: bytes, streams: int, seconds: float, windo
     return total
 
 
+#: Environment variable of the bare app: milliseconds of CPU work per request (0: none).
+BARE_WORK_ENV = "LASERNET_BENCH_BARE_WORK_MS"
+
+
 def bare_app():
     """A FastAPI app with one route that reads the whole body and answers 50 kB of JSON: the floor of any
-    REST detection on this machine (``--rest-overhead``), run with ``uvicorn --factory``."""
+    REST detection on this machine (``--rest-overhead``), run with ``uvicorn --factory``.
+
+    With ``LASERNET_BENCH_BARE_WORK_MS`` = W > 0 the route also runs W ms of numpy work per request on a
+    worker thread, as a detection does, and reports it as ``timings.total_ms``: what the same HTTP path
+    costs when the cores have just computed (caches cold) instead of idling between requests.
+    """
+    import anyio.to_thread
+    import numpy as np
     from fastapi import FastAPI, Response
 
     from service.allocator import tune_malloc
 
     tune_malloc()  # as lasernet serve does by default: the floor is measured under the same allocator
+    work_s = float(os.environ.get(BARE_WORK_ENV, "0")) / 1e3
     app = FastAPI()
-    answer = json.dumps({"detections": "x" * 50_000}).encode()
+    filler = "x" * 50_000
+
+    def work() -> float:
+        start = time.perf_counter()
+        m = np.random.default_rng(0).random((512, 512), dtype=np.float32)
+        while time.perf_counter() - start < work_s:
+            m = np.tanh(m @ m)
+        return 1e3 * (time.perf_counter() - start)
 
     async def detect(request) -> Response:  # a plain Starlette route: no FastAPI parameter parsing
+        arrival = time.monotonic()
         body = bytearray()
         async for chunk in request.stream():
             body += chunk
+        timings = {}
+        if work_s > 0:
+            queue_ms = 1e3 * (time.monotonic() - arrival)
+            timings = {"total_ms": await anyio.to_thread.run_sync(work), "queue_ms": queue_ms}
+        answer = json.dumps({"detections": filler, "timings": timings}).encode()
         return Response(answer, media_type="application/json")
 
     app.router.add_route("/v1/detect", detect, methods=["POST"])
@@ -313,7 +340,7 @@ def _rest_rtts(
 
 def _server_timings(answer: bytes, total: list[float], queue_ms: list[float]) -> None:
     timings = json.loads(answer).get("timings")
-    if isinstance(timings, dict):
+    if isinstance(timings, dict) and timings:
         total.append(timings["total_ms"])
         queue_ms.append(timings["queue_ms"])
 
@@ -357,37 +384,19 @@ _REST_CONFIGS = (("h11", "asyncio"), ("httptools", "asyncio"), ("httptools", "uv
 
 def rest_overhead(model: Path | None, data: bytes, requests: int, rounds: int) -> int:
     """``--rest-overhead``: REST overhead per sweep for each uvicorn HTTP parser and event loop and each
-    client, against the bare route on the same parser and loop."""
-    import socket
-
+    client, against the bare route on the same parser and loop, idle and busy between requests."""
     rows: dict[tuple[str, str, str], dict[str, list[float]]] = {}
     clients = _clients()
     for _ in range(rounds):
         for parser, loop in _REST_CONFIGS:
-            with socket.socket() as sock:
-                sock.bind(("127.0.0.1", 0))
-                port = sock.getsockname()[1]
-            bare = subprocess.Popen(
-                [sys.executable, "-m", "uvicorn", "--factory", "bench_service:bare_app", "--app-dir",
-                 str(Path(__file__).resolve().parent), "--port", str(port), "--http", parser,
-                 "--loop", loop, "--log-level", "warning"],
-            )  # fmt: skip
-            try:
-                deadline = time.monotonic() + 30
-                while True:
-                    try:
-                        socket.create_connection(("127.0.0.1", port), timeout=1).close()
-                        break
-                    except OSError:
-                        if time.monotonic() > deadline:
-                            raise SystemExit("the bare app did not start") from None
-                        time.sleep(0.1)
-                for client in clients:
-                    row = rows.setdefault((parser, loop, client), {"bare": [], "overhead": [], "queue": []})
-                    row["bare"] += _rest_rtts(f"http://127.0.0.1:{port}", data, requests, client=client)[0]
-            finally:
-                bare.terminate()
-                bare.wait(timeout=30)
+            for work_ms, column in ((0, "bare"), (BARE_WORK_MS, "busy")):
+                with _bare_server(parser, loop, work_ms) as base:
+                    for client in clients:
+                        row = rows.setdefault(
+                            (parser, loop, client), {"bare": [], "busy": [], "overhead": [], "queue": []}
+                        )
+                        rtt, total, _ = _rest_rtts(base, data, requests, client=client)
+                        row[column] += [r - t for r, t in zip(rtt, total, strict=True)] if total else rtt
             env = {"LASERNET_LOG_LEVEL": "info", "LASERNET_HTTP_PARSER": parser, "LASERNET_EVENT_LOOP": loop}
             with Server(model, env) as server:
                 server.wait_ready()
@@ -404,16 +413,51 @@ def rest_overhead(model: Path | None, data: bytes, requests: int, rounds: int) -
         "all rounds\n"
     )
     print(
-        "| uvicorn parser | event loop | client | bare route round trip ms | lasernet overhead ms "
-        "| of it before detection (queue_ms) |"
+        "| uvicorn parser | event loop | client | bare route round trip ms | bare route after "
+        f"{BARE_WORK_MS} ms of work: overhead ms | lasernet overhead ms | of it before detection (queue_ms) |"
     )
-    print("|---|---|---|---:|---:|---:|")
+    print("|---|---|---|---:|---:|---:|---:|")
     for (parser, loop, client), row in rows.items():
         print(
             f"| {parser} | {loop} | {client} | {statistics.median(row['bare']):.1f} | "
-            f"{statistics.median(row['overhead']):.1f} | {statistics.median(row['queue']):.1f} |"
+            f"{statistics.median(row['busy']):.1f} | {statistics.median(row['overhead']):.1f} | "
+            f"{statistics.median(row['queue']):.1f} |"
         )
     return 0
+
+
+#: CPU work per request of the busy bare route: about one detection on the 2-vCPU VM.
+BARE_WORK_MS = 100
+
+
+@contextlib.contextmanager
+def _bare_server(parser: str, loop: str, work_ms: float) -> Iterator[str]:
+    """:func:`bare_app` on uvicorn with this parser and loop on a free port; yields its base URL."""
+    import socket
+
+    with socket.socket() as sock:
+        sock.bind(("127.0.0.1", 0))
+        port = sock.getsockname()[1]
+    bare = subprocess.Popen(
+        [sys.executable, "-m", "uvicorn", "--factory", "bench_service:bare_app", "--app-dir",
+         str(Path(__file__).resolve().parent), "--port", str(port), "--http", parser,
+         "--loop", loop, "--log-level", "warning"],
+        env={**os.environ, BARE_WORK_ENV: str(work_ms)},
+    )  # fmt: skip
+    try:
+        deadline = time.monotonic() + 30
+        while True:
+            try:
+                socket.create_connection(("127.0.0.1", port), timeout=1).close()
+                break
+            except OSError:
+                if time.monotonic() > deadline:
+                    raise SystemExit("the bare app did not start") from None
+                time.sleep(0.1)
+        yield f"http://127.0.0.1:{port}"
+    finally:
+        bare.terminate()
+        bare.wait(timeout=30)
 
 
 def _memory_mib(pid: int) -> tuple[float, float]:
