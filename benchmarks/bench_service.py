@@ -22,7 +22,9 @@ next to the floor: a bare FastAPI route on the same uvicorn that reads the same 
 worker thread as a detection does (its overhead = round trip − that work).
 
 ``--malloc-ab ROUNDS`` measures REST and gRPC unary latency and each server's memory with glibc malloc
-tuned (``service/allocator.py``, the default) and with glibc's defaults (``LASERNET_MALLOC_TUNING=false``).
+tuned (``service/allocator.py``, the default) and with glibc's defaults (``LASERNET_MALLOC_TUNING=false``),
+next to a bare grpcio server of the same proto that answers a fixed 100-detection response at once
+(:func:`bare_grpc`), tuned and not: the transport's own floor.
 
 Usage: ``python benchmarks/bench_service.py [--model M.onnx] [--sweep F.bin] [--requests 50]
 [--stream-seconds 60] [--streams 1,2,4] [--throughput-seconds 15] [--quick] [--rest-overhead ROUNDS]
@@ -152,7 +154,7 @@ def _unary(server: Server, data: bytes, requests: int) -> list[dict[str, object]
     return rows
 
 
-def _grpc_rtts(server: Server, data: bytes, requests: int) -> tuple[list[float], list[float]]:
+def _grpc_rtts(server: Server | _BareGrpc, data: bytes, requests: int) -> tuple[list[float], list[float]]:
     """Round trips (ms) of ``requests`` sequential Detect calls after one warm-up, with the server's
     Detector total for each."""
     import grpc
@@ -473,20 +475,75 @@ def _memory_mib(pid: int) -> tuple[float, float]:
     return values["VmRSS"], values["VmHWM"]
 
 
+def bare_grpc(tuned: bool) -> int:
+    """``--bare-grpc``: a grpcio server of the LaserNet proto whose Detect answers a fixed 100-detection
+    response at once, with malloc tuned or not: the gRPC floor of ``--malloc-ab``. Prints its port."""
+    from concurrent import futures
+
+    import grpc
+
+    from service.allocator import tune_malloc
+    from service.protos import detector_pb2, detector_pb2_grpc
+
+    if tuned:
+        tune_malloc()
+    answer = detector_pb2.DetectResponse(frame_id="bare", status=detector_pb2.FRAME_STATUS_OK)
+    for i in range(100):
+        answer.detections.add(label="vehicle", score=1.0 / (i + 1), corners=[float(i)] * 8, num_points=40)
+
+    class Bare(detector_pb2_grpc.DetectorServicer):
+        def Detect(self, request, context):
+            return answer
+
+    limit = 64 << 20
+    options = [("grpc.max_send_message_length", limit), ("grpc.max_receive_message_length", limit)]
+    server = grpc.server(futures.ThreadPoolExecutor(max_workers=4), options=options)
+    detector_pb2_grpc.add_DetectorServicer_to_server(Bare(), server)
+    port = server.add_insecure_port("127.0.0.1:0")
+    server.start()
+    print(port, flush=True)
+    server.wait_for_termination()
+    return 0
+
+
+class _BareGrpc:
+    """:func:`bare_grpc` in a subprocess; ``.grpc`` is its address (what :func:`_grpc_rtts` needs)."""
+
+    def __init__(self, tuned: bool) -> None:
+        self.process = subprocess.Popen(
+            [sys.executable, str(Path(__file__).resolve()), "--bare-grpc", "tuned" if tuned else "default"],
+            stdout=subprocess.PIPE,
+            text=True,
+        )
+        line = self.process.stdout.readline()  # type: ignore[union-attr]
+        if not line.strip().isdigit():
+            self.process.kill()
+            raise SystemExit("the bare gRPC server did not start")
+        self.grpc = f"127.0.0.1:{int(line)}"
+
+    def __exit__(self, *exc: object) -> None:
+        self.process.kill()
+        self.process.wait()
+
+
 def malloc_ab(model: Path | None, data: bytes, requests: int, rounds: int) -> int:
     """``--malloc-ab``: the same service with glibc malloc tuned (the default) and with glibc's defaults
     (``LASERNET_MALLOC_TUNING=false``), both servers up, taking turns request block by request block:
     round trip, Detector total and overhead per transport and client, and each server's memory."""
     modes = (("tuned (default)", "true"), ("glibc defaults", "false"))
-    transports = [f"REST binary ({client})" for client in _clients()] + ["gRPC Detect"]
+    transports = [f"REST binary ({client})" for client in _clients()] + ["gRPC Detect", "bare gRPC echo"]
     rows = {(mode, t): {"rtt": [], "total": []} for mode, _ in modes for t in transports}
-    servers = {}
+    servers, bare = {}, {}
     try:
         for mode, value in modes:
             servers[mode] = Server(model, {"LASERNET_LOG_LEVEL": "info", "LASERNET_MALLOC_TUNING": value})
             servers[mode].wait_ready()
+            bare[mode] = _BareGrpc(tuned=value == "true")
         for _ in range(rounds):
             for mode, _value in modes:
+                rtt, _ = _grpc_rtts(bare[mode], data, requests)
+                rows[(mode, "bare gRPC echo")]["rtt"] += rtt
+                rows[(mode, "bare gRPC echo")]["total"] += [0.0] * len(rtt)
                 server = servers[mode]
                 for client in _clients():
                     rtt, total, _ = _rest_rtts(server.http, data, requests, client=client)
@@ -497,7 +554,7 @@ def malloc_ab(model: Path | None, data: bytes, requests: int, rounds: int) -> in
                 rows[(mode, "gRPC Detect")]["total"] += total
         memory = {mode: _memory_mib(server.process.pid) for mode, server in servers.items()}
     finally:
-        for server in servers.values():
+        for server in [*servers.values(), *bare.values()]:
             server.__exit__()
     now = datetime.datetime.now(datetime.UTC).strftime("%Y-%m-%d %H:%M UTC")
     print(f"### malloc tuning A/B — {platform.node()}, {now}\n")
@@ -546,7 +603,10 @@ def main(argv: list[str] | None = None) -> int:
         help="only REST and gRPC unary latency with glibc malloc tuned and not (LASERNET_MALLOC_TUNING), "
         "ROUNDS rounds",
     )
+    parser.add_argument("--bare-grpc", choices=("tuned", "default"), default=None, help=argparse.SUPPRESS)
     args = parser.parse_args(argv)
+    if args.bare_grpc is not None:
+        return bare_grpc(args.bare_grpc == "tuned")
     if args.quick:
         args.requests, args.stream_seconds, args.streams, args.throughput_seconds = 5, 5.0, "1", 5.0
     if not args.sweep.is_file():
