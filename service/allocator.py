@@ -5,10 +5,10 @@ Why: glibc serves an allocation above its mmap threshold with a fresh ``mmap`` a
 mmapped chunk freed so far, so a server that handles a 1.8 MB sweep keeps crossing it: gRPC core
 assembles the request message in such buffers, uvicorn the body, numpy the decoded points and the
 post-processing arrays. Every fresh mapping then costs one page fault per 4 KiB page on first touch,
-which in a VM is several microseconds each. Measured on the 2-vCPU AMD EPYC VM, 2026-12-17: a bare
-grpcio server echoing a 1.85 MB request took 8.1-8.6 ms per round trip by default and 2.8-2.9 ms with
-the tuning below; below ~1.4 MB both took ~2.5 ms. ``benchmarks/bench_service.py --malloc-ab`` measures
-it on the real service.
+which in a VM is several microseconds each. ``benchmarks/bench_service.py --malloc-ab`` measures it
+(BENCHMARKS.md, 2026-12-17, 2-vCPU AMD EPYC VM): a bare grpcio server answering a 1.85 MB request took
+9.0 ms per round trip with glibc's defaults and 3.5 ms with the tuning below; ``bench_malloc.py`` shows
+the Detector 8.5 % faster (decode and post-processing).
 
 What :func:`tune_malloc` sets (``mallopt(3)``):
 

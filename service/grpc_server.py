@@ -153,7 +153,7 @@ def _not_ready_error(engine: DetectionEngine, stopping: bool) -> NotReadyError:
 def _add_detections(response: pb.DetectResponse, detections: Sequence[Detection]) -> None:
     """Append each Detection to ``response.detections`` (DESIGN.md fields; corners flattened x0, y0, ...)."""
     # add(**fields) in place: 40 % less time than building each pb.Detection and copying it into the
-    # repeated field (0.45 vs 0.75 ms for 100 detections on the 2-vCPU VM).
+    # repeated field (0.45 vs 0.75 ms for 100 detections, timed in process on the 2-vCPU VM).
     add = response.detections.add
     for d in detections:
         (x0, y0), (x1, y1), (x2, y2), (x3, y3) = d.corners
