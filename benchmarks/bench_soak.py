@@ -119,6 +119,15 @@ class RssSampler:
         return [(t, v) for t, v in self.samples if start <= t <= end]
 
 
+def _every(samples: list[tuple[float, int]], start: float, period_s: float) -> list[tuple[float, float]]:
+    """The first sample of each ``period_s`` after ``start`` as (minutes since start, MiB)."""
+    picked: list[tuple[float, float]] = []
+    for t, v in samples:
+        if len(picked) <= (t - start) // period_s:
+            picked.append((round((t - start) / 60.0, 2), round(v / _MiB, 1)))
+    return picked
+
+
 def _slope_mib_per_min(samples: list[tuple[float, int]]) -> float:
     if len(samples) < 2:
         return float("nan")
@@ -290,6 +299,8 @@ def soak(
         "rss_max_mib": max(max(v for _, v in window), start_rss, end_rss) / _MiB,
         "rss_slope_mib_per_min": _slope_mib_per_min(window),
         "rss_samples": len(window),
+        # Every 30 s of the window as (minutes from its start, MiB): a plateau and a trend look different.
+        "rss_series": _every(window, start, 30.0),
         "warmup_errors": warm_grpc.errors + warm_rest.errors,
         "grpc": grpc_traffic.summary(),
         "rest": rest_traffic.summary(),
@@ -332,6 +343,10 @@ def _print_report(r: dict[str, object]) -> None:
     print(f"| at end | {r['rss_end_mib']:.1f} |")
     print(f"| max | {r['rss_max_mib']:.1f} |")
     print(f"| slope (least squares, {r['rss_samples']} samples) | {r['rss_slope_mib_per_min']:+.2f} / min |")
+    series = r.get("rss_series") or []
+    assert isinstance(series, list)
+    print("\nRSS every 30 s of the window (minute:MiB):\n")
+    print("```\n" + " ".join(f"{minute:.1f}:{mib:.0f}" for minute, mib in series) + "\n```")
     print(
         f"\nAfter the traffic: open streams {r['open_streams_after']:g}, in-flight detections "
         f"{r['in_flight_after']:g}; errors during warm-up {r['warmup_errors']}; `lasernet serve` exit "
