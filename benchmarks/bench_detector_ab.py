@@ -1,0 +1,153 @@
+"""The Detector in several configurations side by side, per-stage medians and peak memory on one real KITTI
+sweep: models (``--model``, repeatable) × malloc modes (``--malloc``: ``tuned`` is ``service/allocator.py``,
+what ``lasernet serve`` does; ``default`` is glibc's own behaviour).
+
+mallopt is process-wide, so each configuration runs in its own worker process (this script with
+``--worker``); the workers take turns, ``--rounds`` rounds of ``--repeats`` detections each, never two at
+once, and every timing is a median over all of a configuration's rounds. Decode (``sweep_from_bytes`` of
+the file's bytes, what the servers do with a request body) is timed with the rest, as the service's
+Detector total counts it.
+
+Usage: ``python benchmarks/bench_detector_ab.py [--model A.onnx [--model B.onnx]] [--malloc tuned,default]
+[--sweep F.bin] [--rounds 4] [--repeats 10]``
+"""
+
+from __future__ import annotations
+
+import argparse
+import datetime
+import json
+import platform
+import resource
+import statistics
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from _harness import cpu_name
+
+DEFAULT_SWEEP = (
+    Path(__file__).resolve().parents[2] / "shared" / "data" / "kitti" / "training" / "velodyne" / "000000.bin"
+)
+STAGES = ("decode", "range_image", "network", "postprocess", "total")
+MODES = ("tuned", "default")
+
+
+def worker(mode: str, model: Path | None, sweep: Path) -> int:
+    """Detect on request: reads a repeat count per stdin line, answers one JSON line of stage timings."""
+    if mode == "tuned":
+        from service.allocator import tune_malloc
+
+        tuning = tune_malloc()
+        if not tuning.applied:
+            raise SystemExit(tuning.describe())
+    from service.detector import Detector, default_model_path
+    from service.sweep import DEFAULT_FIELDS, sweep_from_bytes
+
+    detector = Detector(model if model is not None else default_model_path())
+    data = sweep.read_bytes()
+
+    def once() -> dict[str, float]:
+        start = time.perf_counter()
+        points = sweep_from_bytes(data, DEFAULT_FIELDS)
+        result = detector.detect(points, decode_ms=1e3 * (time.perf_counter() - start))
+        t = result.timings
+        return {stage: getattr(t, stage) for stage in STAGES}
+
+    for _ in range(3):
+        once()
+    print(json.dumps({"ready": True}), flush=True)
+    for line in sys.stdin:
+        rows = [once() for _ in range(int(line))]
+        peak_mib = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024  # Linux: kB
+        print(json.dumps({"rows": rows, "peak_mib": peak_mib}), flush=True)
+    return 0
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument(
+        "--model",
+        type=Path,
+        action="append",
+        default=None,
+        help="an .onnx (repeatable; default: the shipped)",
+    )
+    parser.add_argument(
+        "--malloc", default="tuned,default", help="malloc modes, comma-separated: tuned, default"
+    )
+    parser.add_argument("--sweep", type=Path, default=DEFAULT_SWEEP, help="a KITTI .bin sweep")
+    parser.add_argument("--rounds", type=int, default=4)
+    parser.add_argument("--repeats", type=int, default=10, help="detections per configuration and round")
+    parser.add_argument("--worker", choices=MODES, default=None, help=argparse.SUPPRESS)
+    args = parser.parse_args(argv)
+    if not args.sweep.is_file():
+        parser.error(f"{args.sweep} is not a file (pass --sweep)")
+    if args.worker is not None:
+        return worker(args.worker, args.model[0] if args.model else None, args.sweep)
+    modes = [m.strip() for m in args.malloc.split(",") if m.strip()]
+    if not modes or any(m not in MODES for m in modes):
+        parser.error(f"--malloc takes {', '.join(MODES)}, comma-separated; got {args.malloc!r}")
+    models: list[Path | None] = list(args.model) if args.model else [None]
+    for model in models:
+        if model is not None and not model.is_file():
+            parser.error(f"{model} is not a file")
+
+    configs = [(model, mode) for model in models for mode in modes]
+    workers = {}
+    for model, mode in configs:
+        command = [
+            sys.executable,
+            str(Path(__file__).resolve()),
+            "--sweep",
+            str(args.sweep),
+            "--worker",
+            mode,
+        ]
+        if model is not None:
+            command += ["--model", str(model)]
+        workers[(model, mode)] = subprocess.Popen(
+            command, stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True
+        )
+    timings = {config: {s: [] for s in STAGES} for config in configs}
+    peak: dict[tuple[Path | None, str], float] = {}
+    try:
+        for process in workers.values():
+            if json.loads(process.stdout.readline() or "{}").get("ready") is not True:  # type: ignore[union-attr]
+                raise SystemExit("a worker did not start (see its error above)")
+        for _ in range(args.rounds):
+            for config, process in workers.items():  # one at a time: they never share the cores
+                process.stdin.write(f"{args.repeats}\n")  # type: ignore[union-attr]
+                process.stdin.flush()  # type: ignore[union-attr]
+                answer = json.loads(process.stdout.readline())  # type: ignore[union-attr]
+                for row in answer["rows"]:
+                    for stage in STAGES:
+                        timings[config][stage].append(row[stage])
+                peak[config] = answer["peak_mib"]
+    finally:
+        for process in workers.values():
+            process.stdin.close()  # type: ignore[union-attr]
+            process.wait(timeout=60)
+
+    now = datetime.datetime.now(datetime.UTC).strftime("%Y-%m-%d %H:%M UTC")
+    print(f"### Detector A/B — {platform.node()}, {now}\n")
+    print(
+        f"{cpu_name()}, sweep {args.sweep.name}; {args.rounds} rounds of {args.repeats} detections per "
+        "configuration, the configurations taking turns; medians in ms\n"
+    )
+    print("| model | malloc | " + " | ".join(STAGES) + " | peak RSS MiB |")
+    print("|---|---|" + "---:|" * (len(STAGES) + 1))
+    for model, mode in configs:
+        cells = " | ".join(f"{statistics.median(timings[(model, mode)][s]):.1f}" for s in STAGES)
+        print(f"| {model or 'shipped'} | {mode} | {cells} | {peak[(model, mode)]:.0f} |")
+    if len(configs) == 2:
+        first, second = (statistics.median(timings[c]["total"]) for c in configs)
+        print(f"\ntotal, first / second: {first / second:.3f}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
