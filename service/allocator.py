@@ -7,8 +7,8 @@ assembles the request message in such buffers, uvicorn the body, numpy the decod
 post-processing arrays. Every fresh mapping then costs one page fault per 4 KiB page on first touch,
 which in a VM is several microseconds each. ``benchmarks/bench_service.py --malloc-ab`` measures it
 (BENCHMARKS.md, 2026-12-17, 2-vCPU AMD EPYC VM): a bare grpcio server answering a 1.85 MB request took
-9.0 ms per round trip with glibc's defaults and 3.5 ms with the tuning below; ``bench_detector_ab.py`` shows
-the Detector 8.5 % faster (decode and post-processing).
+9.0 ms per round trip with glibc's defaults and 3.5 ms with the tuning below. The Detector's own numpy
+work gains little (``bench_detector_ab.py``: within the VM's noise, a few percent at most).
 
 What :func:`tune_malloc` sets (``mallopt(3)``):
 

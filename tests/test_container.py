@@ -216,6 +216,9 @@ def test_serves_a_kitti_sweep_over_http_and_drains_on_sigterm(
         assert body["model"]["name"] == model_name
         _assert_same_detections(body["detections"], expected)
 
+        # The image's C library is glibc (Debian slim), so serve tunes malloc there as it does here.
+        assert any("malloc tuned (glibc)" in line for line in log), "".join(log)
+
         os.kill(pid, signal.SIGTERM)
         assert server.wait(timeout=60) == 0, "lasernet serve did not exit 0 on SIGTERM:\n" + "".join(log)
         # Nothing listens any more, and the image's health check says so.
