@@ -1,4 +1,5 @@
-"""What every benchmark script shares: one-core pinning, timed medians and the machine's name.
+"""What every benchmark script shares: one-core pinning, timed medians, the machine's name and a process's
+memory.
 
 The scripts run as ``python benchmarks/bench_*.py`` from any folder: Python puts this folder first on
 ``sys.path``, so ``import _harness`` finds this module.
@@ -44,3 +45,19 @@ def cpu_name() -> str:
     except OSError:
         pass
     return platform.processor() or platform.machine()
+
+
+def proc_status_kib(pid: int) -> dict[str, int]:
+    """The size fields of ``/proc/PID/status`` in KiB (``VmRSS``, ``VmHWM``, ...); empty once the process
+    has exited or where there is no /proc."""
+    sizes: dict[str, int] = {}
+    try:
+        text = Path(f"/proc/{pid}/status").read_text()
+    except OSError:
+        return sizes
+    for line in text.splitlines():
+        key, _, rest = line.partition(":")
+        parts = rest.split()
+        if len(parts) == 2 and parts[1] == "kB" and parts[0].isdigit():
+            sizes[key] = int(parts[0])
+    return sizes

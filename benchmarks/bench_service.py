@@ -51,10 +51,12 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from _harness import cpu_name
+from _harness import cpu_name, proc_status_kib
 
 ROOT = Path(__file__).resolve().parents[1]
 DEFAULT_SWEEP = ROOT.parent / "shared" / "data" / "kitti" / "training" / "velodyne" / "000000.bin"
+#: Every benchmark channel and bare server: room for any sweep (the service's own limit is 16 MiB).
+GRPC_OPTIONS = [("grpc.max_send_message_length", 64 << 20), ("grpc.max_receive_message_length", 64 << 20)]
 _LISTENING = re.compile(r"listening: REST https?://[\d.]+:(\d+)\s+gRPC [\d.]+:(\d+)")
 
 
@@ -161,9 +163,7 @@ def _grpc_rtts(server: Server | _BareGrpc, data: bytes, requests: int) -> tuple[
 
     from service.protos import detector_pb2, detector_pb2_grpc
 
-    limit = 64 << 20
-    options = [("grpc.max_send_message_length", limit), ("grpc.max_receive_message_length", limit)]
-    with grpc.insecure_channel(server.grpc, options=options) as channel:
+    with grpc.insecure_channel(server.grpc, options=GRPC_OPTIONS) as channel:
         stub = detector_pb2_grpc.DetectorStub(channel)
         request = detector_pb2.DetectRequest(frame_id="bench", points=data)
         rtt, server_total = [], []
@@ -216,13 +216,11 @@ def _stream(
             yield detector_pb2.DetectRequest(frame_id=frame, timestamp_ns=time.time_ns(), points=data)
             i += 1
 
-    limit = 64 << 20
-    options = [("grpc.max_send_message_length", limit), ("grpc.max_receive_message_length", limit)]
     latency: list[float] = []
     counts = {"ok": 0, "dropped": 0, "errors": 0, "out_of_order": 0}
     last = -1
     t0 = time.perf_counter()
-    with grpc.insecure_channel(server.grpc, options=options) as channel:
+    with grpc.insecure_channel(server.grpc, options=GRPC_OPTIONS) as channel:
         for answer in detector_pb2_grpc.DetectorStub(channel).StreamDetect(requests()):
             arrived = time.perf_counter()
             if rate_hz is None:
@@ -463,16 +461,10 @@ def _bare_server(parser: str, loop: str, work_ms: float) -> Iterator[str]:
 
 
 def _memory_mib(pid: int) -> tuple[float, float]:
-    """(VmRSS, VmHWM) of a process in MiB: resident now and its peak (Linux /proc; NaN elsewhere)."""
-    values = {"VmRSS": float("nan"), "VmHWM": float("nan")}
-    try:
-        for line in Path(f"/proc/{pid}/status").read_text().splitlines():
-            key, _, rest = line.partition(":")
-            if key in values:
-                values[key] = int(rest.split()[0]) / 1024  # kB
-    except OSError:
-        pass
-    return values["VmRSS"], values["VmHWM"]
+    """(VmRSS, VmHWM) of a process in MiB: resident now and its peak (NaN where unknown)."""
+    sizes = proc_status_kib(pid)
+    rss, peak = (sizes.get(key, float("nan")) / 1024 for key in ("VmRSS", "VmHWM"))
+    return rss, peak
 
 
 def bare_grpc(tuned: bool) -> int:
@@ -495,9 +487,7 @@ def bare_grpc(tuned: bool) -> int:
         def Detect(self, request, context):
             return answer
 
-    limit = 64 << 20
-    options = [("grpc.max_send_message_length", limit), ("grpc.max_receive_message_length", limit)]
-    server = grpc.server(futures.ThreadPoolExecutor(max_workers=4), options=options)
+    server = grpc.server(futures.ThreadPoolExecutor(max_workers=4), options=GRPC_OPTIONS)
     detector_pb2_grpc.add_DetectorServicer_to_server(Bare(), server)
     port = server.add_insecure_port("127.0.0.1:0")
     server.start()
@@ -521,6 +511,9 @@ class _BareGrpc:
             raise SystemExit("the bare gRPC server did not start")
         self.grpc = f"127.0.0.1:{int(line)}"
 
+    def __enter__(self) -> _BareGrpc:
+        return self
+
     def __exit__(self, *exc: object) -> None:
         self.process.kill()
         self.process.wait()
@@ -531,21 +524,23 @@ def malloc_ab(model: Path | None, data: bytes, requests: int, rounds: int) -> in
     (``LASERNET_MALLOC_TUNING=false``), both servers up, taking turns request block by request block:
     round trip, Detector total and overhead per transport and client, and each server's memory."""
     modes = (("tuned (default)", "true"), ("glibc defaults", "false"))
-    transports = [f"REST binary ({client})" for client in _clients()] + ["gRPC Detect", "bare gRPC echo"]
+    clients = _clients()
+    transports = [f"REST binary ({client})" for client in clients] + ["gRPC Detect", "bare gRPC echo"]
     rows = {(mode, t): {"rtt": [], "total": []} for mode, _ in modes for t in transports}
-    servers, bare = {}, {}
-    try:
+    with contextlib.ExitStack() as stack:
+        servers, bare = {}, {}
         for mode, value in modes:
-            servers[mode] = Server(model, {"LASERNET_LOG_LEVEL": "info", "LASERNET_MALLOC_TUNING": value})
+            env = {"LASERNET_LOG_LEVEL": "info", "LASERNET_MALLOC_TUNING": value}
+            servers[mode] = stack.enter_context(Server(model, env))
             servers[mode].wait_ready()
-            bare[mode] = _BareGrpc(tuned=value == "true")
+            bare[mode] = stack.enter_context(_BareGrpc(tuned=value == "true"))
         for _ in range(rounds):
             for mode, _value in modes:
                 rtt, _ = _grpc_rtts(bare[mode], data, requests)
                 rows[(mode, "bare gRPC echo")]["rtt"] += rtt
                 rows[(mode, "bare gRPC echo")]["total"] += [0.0] * len(rtt)
                 server = servers[mode]
-                for client in _clients():
+                for client in clients:
                     rtt, total, _ = _rest_rtts(server.http, data, requests, client=client)
                     rows[(mode, f"REST binary ({client})")]["rtt"] += rtt
                     rows[(mode, f"REST binary ({client})")]["total"] += total
@@ -553,9 +548,6 @@ def malloc_ab(model: Path | None, data: bytes, requests: int, rounds: int) -> in
                 rows[(mode, "gRPC Detect")]["rtt"] += rtt
                 rows[(mode, "gRPC Detect")]["total"] += total
         memory = {mode: _memory_mib(server.process.pid) for mode, server in servers.items()}
-    finally:
-        for server in [*servers.values(), *bare.values()]:
-            server.__exit__()
     now = datetime.datetime.now(datetime.UTC).strftime("%Y-%m-%d %H:%M UTC")
     print(f"### malloc tuning A/B — {platform.node()}, {now}\n")
     print(

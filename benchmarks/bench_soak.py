@@ -36,8 +36,8 @@ from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from _harness import cpu_name
-from bench_service import DEFAULT_SWEEP, ROOT, Server, percentile
+from _harness import cpu_name, proc_status_kib
+from bench_service import DEFAULT_SWEEP, GRPC_OPTIONS, ROOT, Server, percentile
 
 DEFAULT_MODEL = ROOT / "models" / "lasernet.onnx"
 _MiB = 1024.0
@@ -82,13 +82,7 @@ class Traffic:
 
 def rss_kib(pid: int) -> int | None:
     """The resident set size of process ``pid`` in KiB (``VmRSS``), None once it has exited."""
-    try:
-        for line in Path(f"/proc/{pid}/status").read_text().splitlines():
-            if line.startswith("VmRSS:"):
-                return int(line.split()[1])
-    except (OSError, ValueError):
-        return None
-    return None
+    return proc_status_kib(pid).get("VmRSS")
 
 
 class RssSampler:
@@ -140,11 +134,6 @@ def _slope_mib_per_min(samples: list[tuple[float, int]]) -> float:
     return 60.0 * sum((t - mt) * (v - mv) for t, v in zip(ts, vs, strict=True)) / var
 
 
-def _channel_options() -> list[tuple[str, int]]:
-    limit = 64 << 20
-    return [("grpc.max_send_message_length", limit), ("grpc.max_receive_message_length", limit)]
-
-
 def _stream(target: str, data: bytes, rate_hz: float, stop_at: float, out: Traffic) -> None:
     """One StreamDetect stream on its own channel, paced at ``rate_hz`` until ``stop_at`` (monotonic)."""
     import grpc
@@ -171,7 +160,7 @@ def _stream(target: str, data: bytes, rate_hz: float, stop_at: float, out: Traff
 
     expected = 0
     try:
-        with grpc.insecure_channel(target, options=_channel_options()) as channel:
+        with grpc.insecure_channel(target, options=GRPC_OPTIONS) as channel:
             stub = detector_pb2_grpc.DetectorStub(channel)
             for answer in stub.StreamDetect(requests(), timeout=stop_at - time.monotonic() + 120):
                 arrived = time.perf_counter()

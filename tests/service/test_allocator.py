@@ -16,8 +16,8 @@ glibc_only = pytest.mark.skipif(
     platform.system() != "Linux" or platform.libc_ver()[0] != "glibc", reason="mallopt is glibc's"
 )
 
-# Runs in a fresh interpreter (mallopt is process-wide): allocates a 4 MiB buffer, frees it, allocates
-# again, and reports glibc's own accounting (mallinfo2) after each step.
+# Runs in a fresh interpreter (mallopt is process-wide): allocates a 4 MiB buffer, touches it, frees it,
+# and reports glibc's own accounting (mallinfo2) before, while held and after the free.
 _PROBE = textwrap.dedent(
     """
     import ctypes, json, sys
