@@ -34,12 +34,12 @@ from typing import Annotated, Any, Literal
 import anyio
 import anyio.to_thread
 import orjson
-from fastapi import Depends, FastAPI, Query, Request, Security
+from fastapi import Depends, FastAPI, Request, Security
 from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse, Response
 from fastapi.routing import APIRoute, APIRouter
 from fastapi.security import HTTPBearer
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import BaseModel, ConfigDict, Field, ValidationError
 from starlette.exceptions import HTTPException as StarletteHTTPException
 from starlette.requests import ClientDisconnect
 
@@ -66,6 +66,7 @@ from service.sweep import parse_fields, quoted
 
 __all__ = [
     "MODEL_NAME",
+    "DetectParams",
     "DetectResponseOut",
     "DetectionOut",
     "ErrorOut",
@@ -81,7 +82,6 @@ log = logging.getLogger("lasernet.rest")
 MODEL_NAME = "lasernet"
 #: Seconds a client is told to wait after a 503 (overloaded, loading or draining).
 RETRY_AFTER_S = 1
-_DETECT_QUERY = frozenset({"fields", "frame_id", "timestamp_ns", "intensity_scale", "ring_method", "format"})
 
 
 class RequestBodyTimeoutError(DeadlineExceededError):
@@ -362,11 +362,7 @@ _bearer = HTTPBearer(
 )
 
 
-async def _authorized_engine(
-    request: Request,
-    engine: Annotated[DetectionEngine, Depends(_request_engine)],
-    _credentials: Annotated[object, Security(_bearer)] = None,
-) -> DetectionEngine:
+def _authenticate(request: Request, engine: DetectionEngine) -> None:
     try:
         engine.authenticate(request.headers.get("authorization"))
     except UnauthenticatedError as exc:
@@ -374,6 +370,14 @@ async def _authorized_engine(
         # The engine's message never contains what the client sent, so it is safe to log.
         log.warning("refused %s %s from %s: %s", request.method, request.url.path, client, exc)
         raise
+
+
+async def _authorized_engine(
+    request: Request,
+    engine: Annotated[DetectionEngine, Depends(_request_engine)],
+    _credentials: Annotated[object, Security(_bearer)] = None,
+) -> DetectionEngine:
+    _authenticate(request, engine)
     return engine
 
 
@@ -382,8 +386,77 @@ AuthorizedEngine = Annotated[DetectionEngine, Depends(_authorized_engine)]
 
 
 # ------------------------------------------------------------------------------------------ /v1/detect
+class DetectParams(BaseModel):
+    """The query parameters of ``POST /v1/detect``: validated by the route and documented in its OpenAPI
+    operation, both from this one definition."""
+
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+    fields: str | None = Field(
+        None,
+        max_length=200,
+        description="the column order of an application/octet-stream body, comma-separated: x, y, z, "
+        "intensity and optionally ring (default x,y,z,intensity); not allowed with npy or JSON",
+        examples=["x,y,z,intensity,ring"],
+    )
+    frame_id: str | None = Field(
+        None, max_length=256, description="echoed in the answer (overrides the JSON body's)"
+    )
+    timestamp_ns: int | None = Field(
+        None, ge=-(2**63), lt=2**63, description="the sweep's time, nanoseconds; echoed in the answer"
+    )
+    intensity_scale: float = Field(
+        1.0, gt=0, description="divides the intensities: 1 for [0, 1] sensors, 255 for 0-255 ones"
+    )
+    ring_method: Literal["auto", "field", "order", "geometry"] | None = Field(
+        None,
+        description="how laser ids are found: the ring field, the order of the points, or their "
+        "elevation; auto picks the first that works (default: the server's setting)",
+    )
+    output: Literal["json", "png"] = Field(
+        "json", alias="format", description="json: the detections; png: a top-view picture of them"
+    )
+
+
+_DETECT_QUERY = frozenset(field.alias or name for name, field in DetectParams.model_fields.items())
+
+
+def _detect_params(request: Request) -> DetectParams:
+    """The request's query as :class:`DetectParams`; a bad or unknown parameter raises
+    ``RequestValidationError`` (422), as a FastAPI query parameter would."""
+    query = request.query_params
+    unknown = sorted(set(query) - _DETECT_QUERY)
+    if unknown:
+        known = ", ".join(sorted(_DETECT_QUERY))
+        raise RequestValidationError(
+            [{"loc": ("query", name), "msg": f"unknown parameter; known: {known}"} for name in unknown]
+        )
+    try:
+        return DetectParams.model_validate(dict(query))
+    except ValidationError as exc:
+        errors = [{**error, "loc": ("query", *error["loc"])} for error in exc.errors(include_url=False)]
+        raise RequestValidationError(errors) from None
+
+
+def _query_parameters(model: type[BaseModel]) -> list[dict[str, Any]]:
+    """OpenAPI parameter objects (``in: query``) for the fields of ``model``, named by their aliases: what
+    FastAPI writes for the same fields declared as ``Query`` parameters."""
+    schema = model.model_json_schema(by_alias=True)
+    required = set(schema.get("required", ()))
+    parameters = []
+    for name, field_schema in schema["properties"].items():
+        parameter = {"name": name, "in": "query", "required": name in required, "schema": field_schema}
+        if "description" in field_schema:
+            parameter["description"] = field_schema["description"]
+        parameters.append(parameter)
+    return parameters
+
+
 _BINARY = {"type": "string", "format": "binary"}
 _DETECT_OPENAPI: dict[str, Any] = {
+    "parameters": _query_parameters(DetectParams),
+    # The same scheme as the routes that take the key as a dependency (``_bearer``).
+    "security": [{_bearer.scheme_name: []}],
     "requestBody": {
         "required": True,
         "description": "One LiDAR sweep, in one of three encodings (the Content-Type says which): "
@@ -397,7 +470,7 @@ _DETECT_OPENAPI: dict[str, Any] = {
             "application/x-npy": {"schema": _BINARY},
             "application/json": {"schema": PointsBody.model_json_schema()},
         },
-    }
+    },
 }
 _ERRORS: dict[int | str, dict[str, Any]] = {
     400: {"model": ErrorOut, "description": "a malformed sweep: the message says what is wrong"},
@@ -413,6 +486,12 @@ _ERRORS: dict[int | str, dict[str, Any]] = {
 detect_router = APIRouter(route_class=_CountedRoute)
 
 
+# The API key and the query (DetectParams) are checked in the endpoint, not as FastAPI dependencies and
+# Query parameters: FastAPI's solver for six parameters and four dependencies took about as long again as
+# the rest of the route's dispatch (timed in process on 2 cores), and the REST overhead is dominated by
+# such per-request Python work running cache-cold after a detection (BENCHMARKS.md "Service"). One
+# dependency stays so that ``app.dependency_overrides[get_engine]`` still applies; the OpenAPI operation
+# is the same as FastAPI wrote for the parameters (``_query_parameters``, ``security``).
 @detect_router.post(
     "/v1/detect",
     name="detect",
@@ -424,54 +503,12 @@ detect_router = APIRouter(route_class=_CountedRoute)
     },
     openapi_extra=_DETECT_OPENAPI,
 )
-async def detect(
-    request: Request,
-    engine: AuthorizedEngine,
-    fields: Annotated[
-        str | None,
-        Query(
-            max_length=200,
-            description="the column order of an application/octet-stream body, comma-separated: x, y, z, "
-            "intensity and optionally ring (default x,y,z,intensity); not allowed with npy or JSON",
-            examples=["x,y,z,intensity,ring"],
-        ),
-    ] = None,
-    frame_id: Annotated[
-        str | None, Query(max_length=256, description="echoed in the answer (overrides the JSON body's)")
-    ] = None,
-    timestamp_ns: Annotated[
-        int | None,
-        Query(ge=-(2**63), lt=2**63, description="the sweep's time, nanoseconds; echoed in the answer"),
-    ] = None,
-    intensity_scale: Annotated[
-        float, Query(gt=0, description="divides the intensities: 1 for [0, 1] sensors, 255 for 0-255 ones")
-    ] = 1.0,
-    ring_method: Annotated[
-        Literal["auto", "field", "order", "geometry"] | None,
-        Query(
-            description="how laser ids are found: the ring field, the order of the points, or their "
-            "elevation; auto picks the first that works (default: the server's setting)"
-        ),
-    ] = None,
-    output: Annotated[
-        Literal["json", "png"],
-        Query(alias="format", description="json: the detections; png: a top-view picture of them"),
-    ] = "json",
-) -> Response:
+async def detect(request: Request, engine: Engine) -> Response:
     """Detects the objects in one sweep. The body is read in full before detection starts; the detection
     runs on a worker thread so the server keeps answering health checks and other requests."""
-    unknown = sorted(set(request.query_params) - _DETECT_QUERY)
-    if unknown:
-        raise RequestValidationError(
-            [
-                {
-                    "loc": ("query", name),
-                    "msg": f"unknown parameter; known: {', '.join(sorted(_DETECT_QUERY))}",
-                }
-                for name in unknown
-            ]
-        )
-    layout = parse_fields(fields) if fields is not None else None
+    _authenticate(request, engine)
+    params = _detect_params(request)
+    layout = parse_fields(params.fields) if params.fields is not None else None
     media_type = _media_type(request)
     arrival: float = request.state.arrival
     settings = engine.settings
@@ -483,19 +520,21 @@ async def detect(
         def work() -> tuple[bytes, str]:
             started = time.monotonic()
             decoded = engine.decode(
-                body, media_type=media_type, fields=layout, intensity_scale=intensity_scale
+                body, media_type=media_type, fields=layout, intensity_scale=params.intensity_scale
             )
             queue_ms = 1e3 * (started - arrival)
             result = engine.detect(
-                decoded.sweep, ring_method=ring_method, decode_ms=decoded.decode_ms,
+                decoded.sweep, ring_method=params.ring_method, decode_ms=decoded.decode_ms,
                 deadline=deadline, queue_ms=queue_ms,
             )  # fmt: skip
-            if output == "png":
+            if params.output == "png":
                 return _topview(engine, decoded.sweep.points, result.detections), "image/png"
             metadata = engine.detector.metadata
+            frame_id = decoded.frame_id if params.frame_id is None else params.frame_id
+            timestamp_ns = decoded.timestamp_ns if params.timestamp_ns is None else params.timestamp_ns
             document = {
-                "frame_id": frame_id if frame_id is not None else decoded.frame_id,
-                "timestamp_ns": timestamp_ns if timestamp_ns is not None else decoded.timestamp_ns,
+                "frame_id": frame_id,
+                "timestamp_ns": timestamp_ns,
                 "model": {"name": metadata.model_name, "version": metadata.model_version},
                 # orjson writes a dataclass field by field in declaration order: Detection.to_dict's JSON
                 # without building 200 dicts first (0.5 ms on 2 cores).

@@ -582,6 +582,10 @@ def test_api_keys_guard_detect_models_and_metrics_and_never_leak(
             assert response.headers["www-authenticate"].startswith("Bearer")
             error = error_of(response)
             assert error["type"] == "unauthenticated" and words in error["message"]
+        # The key is checked before the query: a caller without one learns nothing about the API.
+        response = post(url, small_bytes, params={"format": "gif", "colour": "red"})
+        seen.append(response.text + str(response.headers))
+        assert response.status_code == 401 and error_of(response)["type"] == "unauthenticated"
         for token in (key, other):
             response = post(url, small_bytes, headers={"Authorization": f"Bearer {token}"})
             assert response.status_code == 200, response.text
@@ -592,7 +596,7 @@ def test_api_keys_guard_detect_models_and_metrics_and_never_leak(
             assert get(path).status_code == 401, path
             assert get(path, wrong).status_code == 401, path
             assert get(path, key).status_code == 200, path
-        assert requests_count(metric_samples(url, {"Authorization": f"Bearer {key}"}), "unauthenticated") == 3
+        assert requests_count(metric_samples(url, {"Authorization": f"Bearer {key}"}), "unauthenticated") == 4
 
     refusals = [r for r in caplog.records if r.name == "lasernet.rest" and "refused" in r.getMessage()]
     assert any("/v1/detect" in r.getMessage() and "127.0.0.1" in r.getMessage() for r in refusals)
@@ -617,9 +621,20 @@ def test_openapi_documents_the_three_body_encodings_and_the_answer(server: str) 
     assert {"413", "415", "422", "503"} <= set(operation["responses"])
     detection = spec["components"]["schemas"]["DetectionOut"]["properties"]
     assert "metres" in detection["center"]["description"] and "radians" in detection["heading"]["description"]
-    assert {p["name"] for p in operation["parameters"]} == {
-        "fields", "frame_id", "timestamp_ns", "intensity_scale", "ring_method", "format",
-    }  # fmt: skip
+    parameters = {p["name"]: p for p in operation["parameters"]}
+    assert set(parameters) == {
+        "fields",
+        "frame_id",
+        "timestamp_ns",
+        "intensity_scale",
+        "ring_method",
+        "format",
+    }
+    assert all(p["in"] == "query" and not p["required"] and p["description"] for p in parameters.values())
+    assert parameters["intensity_scale"]["schema"]["exclusiveMinimum"] == 0
+    assert parameters["format"]["schema"]["enum"] == ["json", "png"]
+    scheme = next(iter(operation["security"][0]))
+    assert spec["components"]["securitySchemes"][scheme]["scheme"] == "bearer"
     assert httpx.get(f"{server}/docs").status_code == 200
 
 
