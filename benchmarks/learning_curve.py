@@ -125,13 +125,15 @@ def table(train: list[dict[str, float]], val: list[dict[str, float]]) -> str:
     for row in val:
         window = [r["total"] for r in train if previous < r["step"] <= row["step"]]
         previous = row["step"]
-        loss = sum(window) / len(window) if window else math.nan
+        # A resume validates at its first interval step, right after the checkpoint's own validation:
+        # no training rows in between.
+        loss = f"{sum(window) / len(window):.3f}" if window else "—"
         last = [r for r in train if r["step"] <= row["step"]]
         lr = last[-1]["lr"] if last else math.nan
         elapsed = last[-1]["elapsed_s"] / 60 if last else math.nan
         cells = [f"{100 * row.get(f'ap40_{c}', math.nan):.1f}" for c in CLASSES]
         lines.append(
-            f"| {int(row['step'])} | {elapsed:.1f} | {lr:.5f} | {loss:.3f} | " + " | ".join(cells) + " |"
+            f"| {int(row['step'])} | {elapsed:.1f} | {lr:.5f} | {loss} | " + " | ".join(cells) + " |"
         )
     return "\n".join(lines)
 
