@@ -487,11 +487,11 @@ detect_router = APIRouter(route_class=_CountedRoute)
 
 
 # The API key and the query (DetectParams) are checked in the endpoint, not as FastAPI dependencies and
-# Query parameters: FastAPI's solver for six parameters and four dependencies took about as long again as
-# the rest of the route's dispatch (timed in process on 2 cores), and the REST overhead is dominated by
-# such per-request Python work running cache-cold after a detection (BENCHMARKS.md "Service"). One
-# dependency stays so that ``app.dependency_overrides[get_engine]`` still applies; the OpenAPI operation
-# is the same as FastAPI wrote for the parameters (``_query_parameters``, ``security``).
+# Query parameters: FastAPI's solver for six parameters and four dependencies made the dispatch 1.7× as
+# long (`benchmarks/bench_rest_dispatch.py`), and the REST overhead is dominated by such per-request Python
+# work running cache-cold after a detection (BENCHMARKS.md "Service"). One dependency stays so that
+# ``app.dependency_overrides[get_engine]`` still applies; the OpenAPI operation is the same as FastAPI
+# wrote for the parameters (``_query_parameters``, ``security``).
 @detect_router.post(
     "/v1/detect",
     name="detect",
