@@ -251,6 +251,35 @@ def _check_resumable(saved: dict[str, Any], config: TrainConfig, world_size: int
         raise TrainError(f"cannot resume: the run had {saved_world} processes, this one has {world_size}")
 
 
+#: LaserNetConfig fields the trunk's weights depend on (the prediction layer aside).
+TRUNK_KEYS = ("channels", "extraction_blocks", "aggregation_blocks", "input_mean", "input_std")
+
+
+def load_trunk(model: LaserNet, path: str | os.PathLike[str]) -> int:
+    """Copy every weight of the checkpoint at ``path`` into ``model`` except the prediction layer
+    (``head.*``), which keeps its fresh initialisation; returns the checkpoint's step.
+
+    Raises:
+        TrainError: ``path`` is not a LaserNet checkpoint, or its trunk config differs from ``model``'s.
+    """
+    try:
+        source, state = load_checkpoint(path, map_location="cpu")
+    except (OSError, ValueError) as error:
+        raise TrainError(f"init_trunk_from: cannot load {path}: {error}") from error
+    differ = [k for k in TRUNK_KEYS if getattr(source.config, k) != getattr(model.config, k)]
+    if differ:
+        raise TrainError(
+            f"init_trunk_from: {path}'s network {', '.join(differ)} differ from this run's "
+            f"({', '.join(f'{k}={getattr(source.config, k)}' for k in differ)})"
+        )
+    trunk = {k: v for k, v in source.state_dict().items() if not k.startswith("head.")}
+    missing, unexpected = model.load_state_dict(trunk, strict=False)
+    stray = [k for k in (*missing, *unexpected) if not k.startswith("head.")]
+    if stray:
+        raise TrainError(f"init_trunk_from: {path}'s layers do not fit this network ({', '.join(stray[:3])})")
+    return state.step
+
+
 class _RawForward(torch.nn.Module):
     """``forward`` = the network's ``forward_raw``: DistributedDataParallel synchronises through
     ``forward`` only."""
@@ -378,6 +407,10 @@ def _train(
         if "cuda_rng" in state.extra and device.type == "cuda":
             torch.cuda.set_rng_state_all(state.extra["cuda_rng"])
         start = state.step
+    elif config.init_trunk_from is not None:
+        trunk_step = load_trunk(model, config.init_trunk_from)
+        if ctx.is_main and progress:
+            print(f"trunk from {config.init_trunk_from} (step {trunk_step}); prediction layer fresh")
     net: torch.nn.Module = _RawForward(model)
     if ctx.distributed:
         net = DistributedDataParallel(net, device_ids=[device.index] if device.type == "cuda" else None)

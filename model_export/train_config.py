@@ -160,6 +160,12 @@ class TrainConfig:
         written with every checkpoint and at the end).
     out: the run folder (metrics.csv, checkpoints, config.toml).
     seed: torch seed of the weight initialisation.
+    init_trunk_from: a LaserNet checkpoint whose trunk (every layer but the final 1×1 prediction
+        convolution) a new run starts from; the prediction layer is initialised fresh, so runs whose
+        heads differ (K, σ) or whose losses differ share the same starting features. The trunk's
+        config (channels, blocks, input normalisation) must match. Used for the training-side
+        ablation at a CPU budget (BENCHMARKS.md); ignored on ``resume``, where the run's own
+        ``last.pt`` holds every weight. None: train from scratch.
     """
 
     network: LaserNetConfig = field(default_factory=LaserNetConfig)
@@ -178,6 +184,7 @@ class TrainConfig:
     checkpoint_every: int = 500
     out: str = "runs/lasernet"
     seed: int = 0
+    init_trunk_from: str | None = None
 
     def __post_init__(self) -> None:
         if self.device not in DEVICES:

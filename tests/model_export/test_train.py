@@ -15,6 +15,7 @@ import pytest
 import torch
 
 from model_export.checkpoint import load_checkpoint
+from model_export.network import LaserNet
 from model_export.train import TrainError, parameter_digest, train
 from model_export.train_cli import add_train_command, main
 from model_export.train_config import (
@@ -155,6 +156,38 @@ def test_resume_refusals(tmp_path):
         train(_tiny(tmp_path / "r", "iterations=2"), progress=False)
     with pytest.raises(TrainError, match="optim"):
         train(_tiny(tmp_path / "r", "iterations=2", "optim.lr=0.1"), resume=True, progress=False)
+
+
+def test_init_trunk_from_copies_the_trunk_and_starts_a_fresh_head(tmp_path):
+    source = train(_tiny(tmp_path / "src", "iterations=3"), progress=False).model
+    # another head (unimodal, mean-only) on the same trunk: the training-side ablation's set-up
+    variant = (
+        f"init_trunk_from={str(tmp_path / 'src' / 'last.pt')!r}",
+        "network.components_per_class=[1, 1, 1]",
+        "network.predict_sigma=false",
+        "seed=5",
+    )
+    started = train(_tiny(tmp_path / "dst", "iterations=0", *variant), progress=False).model
+    torch.manual_seed(5)
+    fresh = LaserNet(started.config)
+    for name, value in started.state_dict().items():
+        expected = (fresh if name.startswith("head.") else source).state_dict()[name]
+        assert torch.equal(value, expected), name
+    assert not torch.equal(started.head.bias, source.head.bias[: started.head.bias.numel()])
+    # a run started so trains and resumes as any other
+    trained = train(_tiny(tmp_path / "dst2", "iterations=2", *variant), progress=False)
+    assert trained.step == 2 and parameter_digest(trained.model) != parameter_digest(started)
+    resumed = train(_tiny(tmp_path / "dst2", "iterations=3", *variant), resume=True, progress=False)
+    assert resumed.step == 3
+
+
+def test_init_trunk_from_refuses_another_trunk(tmp_path):
+    train(_tiny(tmp_path / "src", "iterations=1"), progress=False)
+    ckpt = f"init_trunk_from={str(tmp_path / 'src' / 'last.pt')!r}"
+    with pytest.raises(TrainError, match="channels"):
+        train(_tiny(tmp_path / "a", "iterations=1", ckpt, "network.channels=[8, 8, 16]"), progress=False)
+    with pytest.raises(TrainError, match="cannot load"):
+        train(_tiny(tmp_path / "b", "iterations=1", "init_trunk_from='/nonexistent.pt'"), progress=False)
 
 
 def test_validation_rows_and_bf16_channels_last(tmp_path, monkeypatch):
