@@ -1,0 +1,245 @@
+"""Training-side ablation (the rows of the paper's Table 3 that need a network trained another way).
+
+Each variant is a `lasernet train` run of the same config with the variant's switches: mean-only (one
+component, no σ), unimodal without mean shift in the loss, unimodal, multimodal (the config's own
+components). On a CPU budget they do not start from scratch: with ``--trunk CHECKPOINT`` every variant
+starts from that checkpoint's trunk and a fresh prediction layer (``init_trunk_from``), and trains the
+same ``--steps`` on the same data. That is not the paper's protocol (each row trained from scratch for
+300k steps): the trunk was trained with the checkpoint's own loss, which favours that variant; the
+table says so in its header.
+
+Then every variant is exported to ONNX (fp32) and scored on the first ``--frames`` frames of
+``--data`` (BEV AP, front 90°, 0–70 m, ``lasernet evaluate``'s rules) with the paper's ablation NMS
+(fixed IoU 0.1, hard) and with adaptive soft NMS, mean shift at inference as in the variant's
+training. One network run per frame and variant; the two NMS settings share it.
+
+Runs go to ``--out/VARIANT`` (``train.log``, ``metrics.csv``, checkpoints, ``model.onnx``); a run that
+exists is resumed up to ``--steps`` (a run already there is only scored), so the script can be stopped
+and rerun, and ``--steps`` raised later. ``--jobs`` runs train side by side (``threads`` split among
+them).
+
+Usage: ``python benchmarks/train_ablation.py --config configs/shipped-cpu.toml --trunk CKPT --steps N
+--out DIR [--jobs 2] [--variants a,b] [--frames 500] [--data sim-val] [--set KEY=VALUE ...]``
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import datetime
+import os
+import platform
+import subprocess
+import sys
+import time
+from dataclasses import dataclass, replace
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from _harness import cpu_name
+
+from model_export.checkpoint import load_checkpoint
+from model_export.data.kitti import KittiDataset
+from model_export.evaluation import EvalConfig, FrameDetections, GroundTruth, evaluate
+from model_export.export import export_onnx
+from model_export.kitti_results import evaluation_data
+from model_export.train_cli import add_override_argument
+from service.detector import Detector
+from service.postprocess import NmsMode
+
+UNIMODAL = "network.components_per_class=[1, 1, 1]"
+
+
+@dataclass(frozen=True)
+class Variant:
+    """One trained row: its name, the table's cells, its overrides, and the paper's vehicle AP@0.7
+    (ATG4D, Table 3, fixed 0.1 hard NMS)."""
+
+    name: str
+    distribution: str
+    mean_shift: bool
+    overrides: tuple[str, ...]
+    paper: float
+
+
+VARIANTS = (
+    Variant("mean-only", "Mean-only", True, (UNIMODAL, "network.predict_sigma=false"), 77.05),
+    Variant("unimodal-no-ms", "Unimodal", False, (UNIMODAL, "loss.mean_shift=false"), 80.22),
+    Variant("unimodal", "Unimodal", True, (UNIMODAL,), 80.92),
+    Variant("multimodal", "Multimodal", True, (), 81.80),
+)
+NMS = (("0.1 hard", NmsMode.FIXED), ("adaptive soft", NmsMode.ADAPTIVE_SOFT))
+
+
+def _step(run: Path) -> int:
+    """The last step ``run/metrics.csv`` logged (0: none yet)."""
+    try:
+        with (run / "metrics.csv").open(newline="", encoding="utf-8") as handle:
+            steps = [int(row["step"]) for row in csv.DictReader(handle) if row["phase"] == "train"]
+    except (OSError, ValueError, KeyError):
+        return 0
+    return max(steps, default=0)
+
+
+def _checkpoint_step(run: Path) -> int:
+    last = run / "last.pt"
+    return load_checkpoint(last)[1].step if last.is_file() else 0
+
+
+def _train_command(args: argparse.Namespace, variant: Variant, threads: int) -> list[str]:
+    run = args.out / variant.name
+    command = [
+        sys.executable,
+        "-m",
+        "service.cli",
+        "train",
+        "--out",
+        str(run),
+        "--iterations",
+        str(args.steps),
+    ]
+    command += ["--no-progress"]
+    if args.config is not None:
+        command += ["--config", str(args.config)]
+    if (run / "last.pt").is_file():
+        command.append("--resume")
+    overrides = [f"threads={threads}", "validation.every=0", *args.overrides, *variant.overrides]
+    if args.trunk is not None:
+        overrides.append(f"init_trunk_from={str(args.trunk.resolve())!r}")
+    for item in overrides:
+        command += ["--set", item]
+    return command
+
+
+def train_all(args: argparse.Namespace, variants: list[Variant]) -> None:
+    """Train (or resume) every variant not yet at ``--steps``, ``--jobs`` at a time, with a progress line."""
+    todo = [v for v in variants if _checkpoint_step(args.out / v.name) < args.steps]
+    threads = max(1, (os.cpu_count() or 1) // args.jobs)
+    running: dict[str, tuple[subprocess.Popen, object]] = {}
+    started = time.monotonic()
+    while todo or running:
+        while todo and len(running) < args.jobs:
+            variant = todo.pop(0)
+            run = args.out / variant.name
+            run.mkdir(parents=True, exist_ok=True)
+            log = (run / "train.log").open("a", encoding="utf-8")
+            command = _train_command(args, variant, threads)
+            log.write(f"$ {' '.join(command)}\n")
+            log.flush()
+            running[variant.name] = (subprocess.Popen(command, stdout=log, stderr=subprocess.STDOUT), log)
+        time.sleep(5.0)
+        for name, (proc, log) in list(running.items()):
+            if proc.poll() is None:
+                continue
+            log.close()
+            del running[name]
+            if proc.returncode != 0:
+                for other, _ in running.values():
+                    other.terminate()
+                raise SystemExit(
+                    f"{name}: training failed (exit {proc.returncode}); see {args.out / name}/train.log"
+                )
+        minutes = (time.monotonic() - started) / 60
+        state = ", ".join(f"{name} {_step(args.out / name)}/{args.steps}" for name in running)
+        print(f"\r{minutes:6.1f} min  {state}".ljust(100), end="", file=sys.stderr, flush=True)
+    print(file=sys.stderr)
+
+
+def score(args: argparse.Namespace, variants: list[Variant]) -> list[tuple[Variant, int, list]]:
+    """Export each variant's ``last.pt`` and score it with each :data:`NMS` setting."""
+    dataset = KittiDataset(evaluation_data(args.data, args.frames))
+    frame_ids = dataset.frame_ids[: args.frames]
+    frames = [dataset.load_frame(frame_id) for frame_id in frame_ids]
+    table = []
+    for variant in variants:
+        run = args.out / variant.name
+        step = _checkpoint_step(run)
+        export_onnx(
+            run / "last.pt",
+            run / "model.onnx",
+            model_name=f"lasernet-ablation-{variant.name}",
+            model_version=f"step-{step}",
+        )
+        detector = Detector(run / "model.onnx")
+        base = detector.postprocess_config
+        config = EvalConfig(class_names=base.class_names, difficulty=False)
+        settings = [
+            replace(base, mean_shift=variant.mean_shift, nms=mode, fixed_iou_threshold=0.1) for _, mode in NMS
+        ]
+        gts = [GroundTruth.from_kitti_frame(frame, config.class_names) for frame in frames]
+        dets: list[list[FrameDetections]] = [[] for _ in settings]
+        for k, frame in enumerate(frames, start=1):
+            image, outputs = detector.network_outputs(frame.sweep)
+            for s, setting in enumerate(settings):
+                found = detector.detections_from_outputs(outputs, image, frame.sweep, config=setting)
+                dets[s].append(FrameDetections.from_detections(found, config.class_names))
+            print(f"\r{variant.name}: {k}/{len(frames)} frames", end="", file=sys.stderr, flush=True)
+        print(file=sys.stderr)
+        table.append((variant, step, [evaluate(gts, d, config) for d in dets]))
+    return table
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--config", type=Path, default=None, help="the training config all variants share")
+    parser.add_argument("--trunk", type=Path, default=None, help="start every variant from this trunk")
+    parser.add_argument("--steps", type=int, required=True, help="training steps per variant")
+    parser.add_argument("--out", type=Path, required=True, help="folder of the variants' runs")
+    parser.add_argument("--jobs", type=int, default=1, help="variants trained side by side (default 1)")
+    parser.add_argument(
+        "--variants",
+        default=",".join(v.name for v in VARIANTS),
+        help="comma-separated subset of the variants",
+    )
+    parser.add_argument("--data", default="sim-val", help="KITTI-layout folder, or sim-val (default)")
+    parser.add_argument("--frames", type=int, default=500, help="frames to score (default 500)")
+    add_override_argument(parser)  # for every variant, e.g. --set precision=fp32
+    args = parser.parse_args(argv)
+    known = {v.name: v for v in VARIANTS}
+    names = [n.strip() for n in args.variants.split(",") if n.strip()]
+    unknown = [n for n in names if n not in known]
+    if unknown or not names:
+        parser.error(f"unknown variant {unknown[0] if unknown else '(none)'}; known: {', '.join(known)}")
+    if args.steps < 1 or args.jobs < 1 or args.frames < 1:
+        parser.error("--steps, --jobs and --frames must be ≥ 1")
+    if args.trunk is not None and not args.trunk.is_file():
+        parser.error(f"--trunk {args.trunk} not found")
+    variants = [known[n] for n in names]
+
+    train_all(args, variants)
+    table = score(args, variants)
+
+    now = datetime.datetime.now(datetime.UTC)
+    print(f"# training-side ablation — {platform.node()}, {cpu_name()}, {now:%Y-%m-%d %H:%M} UTC")
+    start = f"trunk of {args.trunk.name}, fresh prediction layer" if args.trunk else "from scratch"
+    print(
+        f"config {args.config}, {start}, overrides {args.overrides or 'none'}; data {args.data}, "
+        f"{args.frames} frames; BEV AP@40 (AP@11) 0–70 m, front 90°\n"
+    )
+    classes = table[0][2][0].config.class_names
+    heads = [f"{classes[0]} {nms}" for nms, _ in NMS] + [f"{c} adaptive soft" for c in classes[1:]]
+    print(
+        "| variant | predicted distribution | mean shift | steps | "
+        + " | ".join(heads)
+        + " | paper vehicle (0.1 hard) |"
+    )
+    print("|---|---|---|---|" + "---|" * len(heads) + "---|")
+
+    def cell(result, name: str) -> str:
+        m = result.get(name)
+        return "—" if m.num_gt == 0 else f"{100 * m.ap40:.2f} ({100 * m.ap11:.2f})"
+
+    for variant, step, results in table:
+        cells = [cell(r, classes[0]) for r in results] + [cell(results[-1], c) for c in classes[1:]]
+        ms = "yes" if variant.mean_shift else "no"
+        print(
+            f"| {variant.name} | {variant.distribution} | {ms} | {step} | "
+            + " | ".join(cells)
+            + f" | {variant.paper:.2f} |"
+        )
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
