@@ -45,6 +45,7 @@ from model_export.evaluation import EvalConfig, FrameDetections, GroundTruth, ev
 from model_export.export import export_onnx
 from model_export.kitti_results import evaluation_data
 from model_export.train_cli import add_override_argument
+from model_export.train_config import load_train_config
 from service.detector import Detector
 from service.postprocess import NmsMode
 
@@ -212,10 +213,16 @@ def main(argv: list[str] | None = None) -> int:
 
     now = datetime.datetime.now(datetime.UTC)
     print(f"# training-side ablation — {platform.node()}, {cpu_name()}, {now:%Y-%m-%d %H:%M} UTC")
-    start = f"trunk of {args.trunk.name}, fresh prediction layer" if args.trunk else "from scratch"
+    saved = load_train_config(args.out / variants[0].name / "config.toml")
+    if saved.init_trunk_from is None:
+        start = "from scratch"
+    else:
+        how = "frozen" if saved.freeze_trunk else "fine-tuned"
+        start = f"trunk of {Path(saved.init_trunk_from).name} ({how}), fresh prediction layer"
     print(
-        f"config {args.config}, {start}, overrides {args.overrides or 'none'}; data {args.data}, "
-        f"{args.frames} frames; BEV AP@40 (AP@11) 0–70 m, front 90°\n"
+        f"config {args.config}, {start}, lr {saved.optim.lr:g}, data seed {saved.data.seed}, "
+        f"overrides {args.overrides or 'none'}; data {args.data}, {args.frames} frames; "
+        "BEV AP@40 (AP@11) 0–70 m, front 90°\n"
     )
     classes = table[0][2][0].config.class_names
     heads = [f"{classes[0]} {nms}" for nms, _ in NMS] + [f"{c} adaptive soft" for c in classes[1:]]

@@ -67,7 +67,7 @@ LOSS_PARTS = LossParts._fields
 METRIC_FIELDS = ("step", "phase", "lr", *LOSS_PARTS, "data_s", "compute_s", "it_per_s", "elapsed_s")
 # Settings a resumed run must share with the run it continues (the rest may change: more iterations,
 # other logging, another device or precision).
-RESUME_KEYS = ("network", "loss", "data", "augment", "optim", "batch_size", "seed")
+RESUME_KEYS = ("network", "loss", "data", "augment", "optim", "batch_size", "seed", "freeze_trunk")
 
 
 class TrainError(LaserNetError):
@@ -166,8 +166,9 @@ def _postprocess_config(model: LaserNet) -> PostprocessConfig:
 @torch.no_grad()
 def validate(model: LaserNet, data: ValidationSet, device: torch.device | str = "cpu") -> EvalResult:
     """BEV AP of ``model`` on ``data``: the network, then the numpy post-processing, then
-    :func:`model_export.evaluation.evaluate` (level "all"). Leaves the model's train/eval mode as it was."""
-    was_training = model.training
+    :func:`model_export.evaluation.evaluate` (level "all"). Leaves every module's train/eval mode as it
+    was (a frozen trunk stays in eval mode)."""
+    modes = [(module, module.training) for module in model.modules()]
     model.eval()
     pp = _postprocess_config(model)
     detections = []
@@ -178,7 +179,8 @@ def validate(model: LaserNet, data: ValidationSet, device: torch.device | str = 
             raw = postprocess(probs, corners, log_sigma, weights, image[4] > 0, pp)
             detections.append(FrameDetections.from_raw(raw))
     finally:
-        model.train(was_training)
+        for module, mode in modes:
+            module.training = mode
     return evaluate(data.ground_truth, detections, _eval_config(model.config.class_names))
 
 
@@ -242,6 +244,7 @@ def _device(config: TrainConfig, ctx: DistContext) -> torch.device:
 
 def _check_resumable(saved: dict[str, Any], config: TrainConfig, world_size: int, saved_world: int) -> None:
     current = config_to_dict(config)
+    saved = {"freeze_trunk": False, **saved}  # checkpoints from before the key
     for section in (current, saved):
         section.get("data", {}).pop("workers", None)
     differ = [key for key in RESUME_KEYS if saved.get(key) != current.get(key)]
@@ -383,8 +386,13 @@ def _train(
     model = LaserNet(config.network).to(device)
     memory_format = torch.channels_last if config.channels_last else torch.contiguous_format
     model = model.to(memory_format=memory_format)
+    if config.freeze_trunk:
+        for name, parameter in model.named_parameters():
+            parameter.requires_grad_(name.startswith("head."))
     optimizer = torch.optim.Adam(
-        model.parameters(), lr=config.optim.lr, weight_decay=config.optim.weight_decay
+        [p for p in model.parameters() if p.requires_grad],
+        lr=config.optim.lr,
+        weight_decay=config.optim.weight_decay,
     )
     scheduler = torch.optim.lr_scheduler.StepLR(
         optimizer, step_size=config.optim.decay_every, gamma=config.optim.decay
@@ -415,6 +423,10 @@ def _train(
     if ctx.distributed:
         net = DistributedDataParallel(net, device_ids=[device.index] if device.type == "cuda" else None)
     model.train()
+    if config.freeze_trunk:
+        # a frozen trunk normalises with the batch-norm statistics it was trained with
+        for name, module in model.named_children():
+            module.train(name == "head")
     loss_fn = LaserNetLoss(config.network, config.loss)
     autocast = (
         torch.autocast(device_type=device.type, dtype=torch.bfloat16)

@@ -166,6 +166,8 @@ class TrainConfig:
         config (channels, blocks, input normalisation) must match. Used for the training-side
         ablation at a CPU budget (BENCHMARKS.md); ignored on ``resume``, where the run's own
         ``last.pt`` holds every weight. None: train from scratch.
+    freeze_trunk: train the prediction layer alone on the ``init_trunk_from`` trunk, which keeps its
+        weights and batch-norm statistics (no backward pass through it).
     """
 
     network: LaserNetConfig = field(default_factory=LaserNetConfig)
@@ -185,6 +187,7 @@ class TrainConfig:
     out: str = "runs/lasernet"
     seed: int = 0
     init_trunk_from: str | None = None
+    freeze_trunk: bool = False
 
     def __post_init__(self) -> None:
         if self.device not in DEVICES:
@@ -195,6 +198,8 @@ class TrainConfig:
             raise ConfigError("batch_size, log_every, checkpoint_every must be ≥ 1 and iterations ≥ 0")
         if self.threads is not None and self.threads < 1:
             raise ConfigError(f"threads must be ≥ 1 or unset, got {self.threads}")
+        if self.freeze_trunk and self.init_trunk_from is None:
+            raise ConfigError("freeze_trunk needs init_trunk_from (a trunk to keep)")
 
 
 # ------------------------------------------------------------------------------------------ conversion

@@ -181,6 +181,32 @@ def test_init_trunk_from_copies_the_trunk_and_starts_a_fresh_head(tmp_path):
     assert resumed.step == 3
 
 
+def test_freeze_trunk_trains_the_prediction_layer_alone(tmp_path, monkeypatch):
+    source = train(_tiny(tmp_path / "src", "iterations=3"), progress=False).model
+    frozen = (
+        f"init_trunk_from={str(tmp_path / 'src' / 'last.pt')!r}",
+        "freeze_trunk=true",
+        "network.components_per_class=[1, 1, 1]",
+        "validation.every=2",
+        "validation.frames=1",
+    )
+    monkeypatch.setenv("LASERNET_CACHE_DIR", str(tmp_path / "cache"))
+    result = train(_tiny(tmp_path / "dst", "iterations=4", *frozen), progress=False)
+    trained, before = result.model.state_dict(), source.state_dict()
+    for name, value in trained.items():
+        if not name.startswith("head."):
+            # weights and batch-norm running statistics alike, through a validation in between
+            assert torch.equal(value, before[name]), name
+    torch.manual_seed(0)
+    assert not torch.equal(trained["head.weight"], LaserNet(result.model.config).head.weight)
+    resumed = train(_tiny(tmp_path / "dst", "iterations=5", *frozen), resume=True, progress=False)
+    assert resumed.step == 5
+    with pytest.raises(TrainError, match="freeze_trunk"):
+        train(_tiny(tmp_path / "dst", "iterations=6", *frozen[:1], *frozen[2:]), resume=True, progress=False)
+    with pytest.raises(ConfigError, match="needs init_trunk_from"):
+        _tiny(tmp_path / "x", "freeze_trunk=true")
+
+
 def test_init_trunk_from_refuses_another_trunk(tmp_path):
     train(_tiny(tmp_path / "src", "iterations=1"), progress=False)
     ckpt = f"init_trunk_from={str(tmp_path / 'src' / 'last.pt')!r}"
