@@ -4,9 +4,10 @@ Each variant is a `lasernet train` run of the same config with the variant's swi
 component, no σ), unimodal without mean shift in the loss, unimodal, multimodal (the config's own
 components). On a CPU budget they do not start from scratch: with ``--trunk CHECKPOINT`` every variant
 starts from that checkpoint's trunk and a fresh prediction layer (``init_trunk_from``), and trains the
-same ``--steps`` on the same data. That is not the paper's protocol (each row trained from scratch for
-300k steps): the trunk was trained with the checkpoint's own loss, which favours that variant; the
-table says so in its header.
+same ``--steps`` on the same data; ``--set freeze_trunk=true`` trains the prediction layer alone (no
+backward pass through the trunk, so a step is cheaper). That is not the paper's protocol (each row
+trained from scratch for 300k steps): the trunk was trained with the checkpoint's own loss, which
+favours that variant; the table's header says how the runs started.
 
 Then every variant is exported to ONNX (fp32) and scored on the first ``--frames`` frames of
 ``--data`` (BEV AP, front 90°, 0–70 m, ``lasernet evaluate``'s rules) with the paper's ablation NMS
@@ -27,6 +28,7 @@ from __future__ import annotations
 import argparse
 import csv
 import datetime
+import math
 import os
 import platform
 import subprocess
@@ -34,6 +36,8 @@ import sys
 import time
 from dataclasses import dataclass, replace
 from pathlib import Path
+
+import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
@@ -71,6 +75,27 @@ VARIANTS = (
     Variant("multimodal", "Multimodal", True, (), 81.80),
 )
 NMS = (("0.1 hard", NmsMode.FIXED), ("adaptive soft", NmsMode.ADAPTIVE_SOFT))
+
+
+class _Progress:
+    """One status line on stderr: rewritten in place on a terminal; in a log file, a line a minute."""
+
+    def __init__(self) -> None:
+        self.tty = sys.stderr.isatty()
+        self.last = -math.inf
+        self.text = ""
+
+    def show(self, text: str) -> None:
+        self.text = text
+        if self.tty:
+            print(f"\r{text}".ljust(100), end="", file=sys.stderr, flush=True)
+        elif time.monotonic() - self.last >= 60.0:
+            self.last = time.monotonic()
+            print(text, file=sys.stderr, flush=True)
+
+    def done(self) -> None:
+        print("" if self.tty else self.text, file=sys.stderr, flush=True)
+        self.last = -math.inf
 
 
 def _step(run: Path) -> int:
@@ -119,6 +144,7 @@ def train_all(args: argparse.Namespace, variants: list[Variant]) -> None:
     threads = max(1, (os.cpu_count() or 1) // args.jobs)
     running: dict[str, tuple[subprocess.Popen, object]] = {}
     started = time.monotonic()
+    progress = _Progress()
     while todo or running:
         while todo and len(running) < args.jobs:
             variant = todo.pop(0)
@@ -143,16 +169,81 @@ def train_all(args: argparse.Namespace, variants: list[Variant]) -> None:
                 )
         minutes = (time.monotonic() - started) / 60
         state = ", ".join(f"{name} {_step(args.out / name)}/{args.steps}" for name in running)
-        print(f"\r{minutes:6.1f} min  {state}".ljust(100), end="", file=sys.stderr, flush=True)
-    print(file=sys.stderr)
+        progress.show(f"{minutes:6.1f} min  {state}")
+    progress.done()
 
 
-def score(args: argparse.Namespace, variants: list[Variant]) -> list[tuple[Variant, int, list]]:
-    """Export each variant's ``last.pt`` and score it with each :data:`NMS` setting."""
+@dataclass(frozen=True)
+class BoxErrors:
+    """How the boxes of one class's matched objects err: each ground-truth object of the evaluation
+    region is matched to the best-scoring detection whose centre lies within ``MATCH_RADIUS``.
+
+    matched / objects: counts. length / width: median ratio predicted ÷ true. heading_pi /
+    heading_2pi: median heading error in degrees, modulo 180° (what BEV IoU sees) and modulo 360°
+    (front and back told apart)."""
+
+    matched: int
+    objects: int
+    length: float
+    width: float
+    heading_pi: float
+    heading_2pi: float
+
+
+MATCH_RADIUS = 1.5  # metres
+
+
+def _geometry(corners: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """float[N, 4, 2] corners (b1..b4, :mod:`service.boxes`) → centre [N, 2], length, width, heading [N]."""
+    front = 0.5 * (corners[:, 0] + corners[:, 1]) - 0.5 * (corners[:, 2] + corners[:, 3])
+    length = np.hypot(front[:, 0], front[:, 1])
+    width = np.hypot(*(corners[:, 0] - corners[:, 1]).T)
+    return corners.mean(axis=1), length, width, np.arctan2(front[:, 1], front[:, 0])
+
+
+def box_errors(
+    gts: list[GroundTruth], dets: list[FrameDetections], config: EvalConfig, class_index: int
+) -> BoxErrors:
+    """:class:`BoxErrors` of class ``class_index`` over frames (``gts[i]`` with ``dets[i]``)."""
+    length, width, pi_err, two_pi_err, objects = [], [], [], [], 0
+    for gt, det in zip(gts, dets, strict=True):
+        keep = (gt.label == class_index) & ~gt.ignored
+        if not keep.any():
+            continue
+        centre, l_gt, w_gt, h_gt = _geometry(gt.corners[keep])
+        distance, azimuth = np.hypot(*centre.T), np.arctan2(centre[:, 1], centre[:, 0])
+        inside = (distance <= config.max_range) & (np.abs(azimuth) <= config.half_fov)
+        objects += int(inside.sum())
+        own = det.label == class_index
+        if not own.any():
+            continue
+        d_centre, d_l, d_w, d_h = _geometry(det.corners[own])
+        score = det.score[own]
+        for g in np.flatnonzero(inside):
+            near = np.flatnonzero(np.hypot(*(d_centre - centre[g]).T) < MATCH_RADIUS)
+            if near.size == 0:
+                continue
+            best = near[np.argmax(score[near])]
+            length.append(d_l[best] / l_gt[g])
+            width.append(d_w[best] / w_gt[g])
+            error = abs((d_h[best] - h_gt[g] + np.pi) % (2 * np.pi) - np.pi)  # in [0, π]
+            two_pi_err.append(math.degrees(error))
+            pi_err.append(math.degrees(min(error, np.pi - error)))
+
+    def median(values: list[float]) -> float:
+        return float(np.median(values)) if values else math.nan
+
+    return BoxErrors(len(length), objects, median(length), median(width), median(pi_err), median(two_pi_err))
+
+
+def score(args: argparse.Namespace, variants: list[Variant]) -> list[tuple[Variant, int, list, BoxErrors]]:
+    """Export each variant's ``last.pt``, score it with each :data:`NMS` setting, and measure the box
+    errors of the first class (vehicles) with the last setting."""
     dataset = KittiDataset(evaluation_data(args.data, args.frames))
     frame_ids = dataset.frame_ids[: args.frames]
     frames = [dataset.load_frame(frame_id) for frame_id in frame_ids]
     table = []
+    progress = _Progress()
     for variant in variants:
         run = args.out / variant.name
         step = _checkpoint_step(run)
@@ -175,9 +266,10 @@ def score(args: argparse.Namespace, variants: list[Variant]) -> list[tuple[Varia
             for s, setting in enumerate(settings):
                 found = detector.detections_from_outputs(outputs, image, frame.sweep, config=setting)
                 dets[s].append(FrameDetections.from_detections(found, config.class_names))
-            print(f"\r{variant.name}: {k}/{len(frames)} frames", end="", file=sys.stderr, flush=True)
-        print(file=sys.stderr)
-        table.append((variant, step, [evaluate(gts, d, config) for d in dets]))
+            progress.show(f"{variant.name}: {k}/{len(frames)} frames")
+        progress.done()
+        errors = box_errors(gts, dets[-1], config, 0)
+        table.append((variant, step, [evaluate(gts, d, config) for d in dets], errors))
     return table
 
 
@@ -237,13 +329,28 @@ def main(argv: list[str] | None = None) -> int:
         m = result.get(name)
         return "—" if m.num_gt == 0 else f"{100 * m.ap40:.2f} ({100 * m.ap11:.2f})"
 
-    for variant, step, results in table:
+    for variant, step, results, _ in table:
         cells = [cell(r, classes[0]) for r in results] + [cell(results[-1], c) for c in classes[1:]]
         ms = "yes" if variant.mean_shift else "no"
         print(
             f"| {variant.name} | {variant.distribution} | {ms} | {step} | "
             + " | ".join(cells)
             + f" | {variant.paper:.2f} |"
+        )
+    print(
+        f"\n{classes[0]} boxes ({NMS[-1][0]} NMS): each object of the region matched to the best-scoring "
+        f"detection within {MATCH_RADIUS:g} m of its centre; medians\n"
+    )
+    print("| variant | matched | length ÷ true | width ÷ true | heading error mod 180° | mod 360° |")
+    print("|---|---|---|---|---|---|")
+
+    def value(x: float, unit: str = "") -> str:
+        return "—" if math.isnan(x) else f"{x:.2f}" if not unit else f"{x:.1f}{unit}"
+
+    for variant, _, _, e in table:
+        print(
+            f"| {variant.name} | {e.matched} of {e.objects} | {value(e.length)} | {value(e.width)} "
+            f"| {value(e.heading_pi, '°')} | {value(e.heading_2pi, '°')} |"
         )
     return 0
 
