@@ -1,0 +1,155 @@
+"""`benchmarks/train_ablation.py`'s box errors (the figures of BENCHMARKS.md's training-side ablation) against
+boxes whose errors are known by construction, and a per-object loop written out as the reference."""
+
+from __future__ import annotations
+
+import importlib.util
+import math
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from model_export.evaluation import EvalConfig, FrameDetections, GroundTruth
+from service.boxes import box_corners
+
+SCRIPT = Path(__file__).resolve().parents[1] / "benchmarks" / "train_ablation.py"
+
+
+@pytest.fixture(scope="module")
+def ablation():
+    sys.path.insert(0, str(SCRIPT.parent))  # the script imports its sibling _harness
+    try:
+        spec = importlib.util.spec_from_file_location("train_ablation", SCRIPT)
+        module = importlib.util.module_from_spec(spec)
+        sys.modules[spec.name] = module  # dataclasses look their module up while the class is built
+        spec.loader.exec_module(module)
+    finally:
+        sys.path.remove(str(SCRIPT.parent))
+    yield module
+    sys.modules.pop(spec.name, None)
+
+
+CONFIG = EvalConfig(class_names=("vehicle", "pedestrian", "bike"), difficulty=False)
+
+
+def _gt(centres, sizes, headings, labels, ignored=None) -> GroundTruth:
+    corners = box_corners(np.asarray(centres, float), np.asarray(sizes, float), np.asarray(headings, float))
+    return GroundTruth(corners=corners, label=labels, ignored=ignored, num_points=None, difficulty=None)
+
+
+def _dets(centres, sizes, headings, labels, scores) -> FrameDetections:
+    corners = box_corners(np.asarray(centres, float), np.asarray(sizes, float), np.asarray(headings, float))
+    return FrameDetections(
+        corners=corners.reshape(-1, 4, 2), label=np.asarray(labels), score=np.asarray(scores)
+    )
+
+
+def test_errors_of_boxes_made_wrong_on_purpose(ablation):
+    gt = _gt(
+        [(20, 0), (30, 5), (40, -5), (80, 0), (20, 30), (25, 1), (50, 0)],
+        [(4, 2)] * 7,
+        [0.3, -1.0, 2.0, 0.0, 0.0, 0.0, 0.0],
+        # (80, 0) is past 70 m, (20, 30) outside ±45°, (25, 1) a pedestrian, (50, 0) ignored (DontCare)
+        [0, 0, 0, 0, 0, 1, 0],
+        ignored=[False] * 6 + [True],
+    )
+    dets = _dets(
+        # a worse-scoring exact box beside the best one, which has half the size and is turned 180° (BEV IoU
+        # cannot see the turn); true size turned 10°; nothing within 1.5 m of the third object; a box on the
+        # ignored object, the pedestrian and the far one
+        [(20, 0), (20.5, 0), (30, 5), (43, -5), (50, 0), (25, 1), (80, 0)],
+        [(4, 2), (2, 1), (4, 2), (4, 2), (1, 1), (1, 1), (1, 1)],
+        [0.3, 0.3 + math.pi, -1.0 + math.radians(10), 2.0, 0.0, 0.0, 0.0],
+        [0, 0, 0, 0, 0, 0, 0],
+        [0.1, 0.9, 0.5, 0.5, 0.5, 0.5, 0.5],
+    )
+    errors = ablation.box_errors([gt], [dets], CONFIG, 0)
+    assert (errors.matched, errors.objects) == (2, 3)
+    assert errors.length == pytest.approx(np.median([0.5, 1.0]))
+    assert errors.width == pytest.approx(np.median([0.5, 1.0]))
+    assert errors.heading_pi == pytest.approx(np.median([0.0, 10.0]))
+    assert errors.heading_2pi == pytest.approx(np.median([180.0, 10.0]))
+
+
+def _reference(gts, dets, class_index):
+    """One object at a time, with plain Python geometry."""
+    ratios_l, ratios_w, errs = [], [], []
+    for gt, det in zip(gts, dets, strict=True):
+        for g in range(len(gt.label)):
+            if gt.label[g] != class_index or gt.ignored[g]:
+                continue
+            c = gt.corners[g]
+            cx, cy = c.mean(axis=0)
+            if math.hypot(cx, cy) > 70 or abs(math.atan2(cy, cx)) > math.pi / 4:
+                continue
+            best = None
+            for d in range(len(det.label)):
+                dc = det.corners[d]
+                if det.label[d] == class_index and math.dist(dc.mean(axis=0), (cx, cy)) < 1.5:
+                    if best is None or det.score[d] > det.score[best]:
+                        best = d
+            if best is None:
+                continue
+            dc = det.corners[best]
+
+            def geometry(k):
+                front = (k[0] + k[1]) / 2 - (k[2] + k[3]) / 2
+                return math.hypot(*front), math.dist(k[0], k[1]), math.atan2(front[1], front[0])
+
+            (l0, w0, h0), (l1, w1, h1) = geometry(c), geometry(dc)
+            ratios_l.append(l1 / l0)
+            ratios_w.append(w1 / w0)
+            errs.append(math.degrees(abs(math.remainder(h1 - h0, 2 * math.pi))))
+    return ratios_l, ratios_w, errs
+
+
+def test_random_frames_match_the_reference(ablation):
+    rng = np.random.default_rng(3)
+    gts, dets = [], []
+    for _ in range(5):
+        g = int(rng.integers(0, 12))
+        centres = rng.uniform((-10, -60), (90, 60), (g, 2))
+        gts.append(
+            _gt(
+                centres,
+                rng.uniform(0.5, 6, (g, 2)),
+                rng.uniform(-4, 4, g),
+                rng.integers(0, 3, g),
+                ignored=rng.random(g) < 0.2,
+            )
+        )
+        d = int(rng.integers(0, 20))
+        near = centres[rng.integers(0, max(g, 1), d)] if g else rng.uniform(0, 50, (d, 2))
+        dets.append(
+            _dets(
+                near + rng.normal(0, 1.0, (d, 2)),
+                rng.uniform(0.5, 6, (d, 2)),
+                rng.uniform(-4, 4, d),
+                rng.integers(0, 3, d),
+                rng.random(d),
+            )
+        )
+    errors = ablation.box_errors(gts, dets, CONFIG, 0)
+    ratios_l, ratios_w, errs = _reference(gts, dets, 0)
+    assert errors.matched == len(ratios_l) > 0
+    assert errors.length == pytest.approx(np.median(ratios_l))
+    assert errors.width == pytest.approx(np.median(ratios_w))
+    assert errors.heading_2pi == pytest.approx(np.median(errs))
+    assert errors.heading_pi == pytest.approx(np.median([min(e, 180 - e) for e in errs]))
+
+
+def test_no_detections_or_no_objects(ablation):
+    gt = _gt([(20, 0)], [(4, 2)], [0.0], [0])
+    none = FrameDetections(corners=np.zeros((0, 4, 2)), label=np.zeros(0, np.int64), score=np.zeros(0))
+    errors = ablation.box_errors([gt], [none], CONFIG, 0)
+    assert (errors.matched, errors.objects) == (0, 1) and math.isnan(errors.length)
+    empty = GroundTruth(
+        corners=np.zeros((0, 4, 2)),
+        label=np.zeros(0, np.int64),
+        ignored=None,
+        num_points=None,
+        difficulty=None,
+    )
+    assert ablation.box_errors([empty], [none], CONFIG, 0).objects == 0
