@@ -46,7 +46,13 @@ from model_export.dataset import Batch, ImageSpec, image_spec, make_loader
 from model_export.evaluation import EvalConfig, EvalResult, FrameDetections, GroundTruth, evaluate
 from model_export.loss import LaserNetLoss, LossParts
 from model_export.network import LaserNet, LaserNetRawOutputs
-from model_export.train_config import TrainConfig, config_to_dict, config_to_toml
+from model_export.train_config import (
+    ConfigError,
+    TrainConfig,
+    config_from_dict,
+    config_to_dict,
+    config_to_toml,
+)
 from service.errors import LaserNetError
 from service.postprocess import PostprocessConfig, postprocess
 from service.range_image import build_range_image
@@ -244,7 +250,11 @@ def _device(config: TrainConfig, ctx: DistContext) -> torch.device:
 
 def _check_resumable(saved: dict[str, Any], config: TrainConfig, world_size: int, saved_world: int) -> None:
     current = config_to_dict(config)
-    saved = {"freeze_trunk": False, **saved}  # checkpoints from before the key
+    try:
+        # through the dataclass: a key added since the checkpoint was written takes its default
+        saved = config_to_dict(config_from_dict(saved))
+    except ConfigError as error:
+        raise TrainError(f"cannot resume: the checkpoint's config no longer loads ({error})") from None
     for section in (current, saved):
         section.get("data", {}).pop("workers", None)
     differ = [key for key in RESUME_KEYS if saved.get(key) != current.get(key)]

@@ -158,11 +158,19 @@ def test_resume_refusals(tmp_path):
         train(_tiny(tmp_path / "r", "iterations=2", "optim.lr=0.1"), resume=True, progress=False)
 
 
-def test_init_trunk_from_copies_the_trunk_and_starts_a_fresh_head(tmp_path):
-    source = train(_tiny(tmp_path / "src", "iterations=3"), progress=False).model
+@pytest.fixture(scope="module")
+def trunk(tmp_path_factory) -> tuple[LaserNet, str]:
+    """A tiny trained run's model and the ``init_trunk_from`` override that points at it."""
+    out = tmp_path_factory.mktemp("trunk")
+    model = train(_tiny(out, "iterations=3"), progress=False).model
+    return model, f"init_trunk_from={str(out / 'last.pt')!r}"
+
+
+def test_init_trunk_from_copies_the_trunk_and_starts_a_fresh_head(tmp_path, trunk):
+    source, init = trunk
     # another head (unimodal, mean-only) on the same trunk: the training-side ablation's set-up
     variant = (
-        f"init_trunk_from={str(tmp_path / 'src' / 'last.pt')!r}",
+        init,
         "network.components_per_class=[1, 1, 1]",
         "network.predict_sigma=false",
         "seed=5",
@@ -181,10 +189,10 @@ def test_init_trunk_from_copies_the_trunk_and_starts_a_fresh_head(tmp_path):
     assert resumed.step == 3
 
 
-def test_freeze_trunk_trains_the_prediction_layer_alone(tmp_path, monkeypatch):
-    source = train(_tiny(tmp_path / "src", "iterations=3"), progress=False).model
+def test_freeze_trunk_trains_the_prediction_layer_alone(tmp_path, monkeypatch, trunk):
+    source, init = trunk
     frozen = (
-        f"init_trunk_from={str(tmp_path / 'src' / 'last.pt')!r}",
+        init,
         "freeze_trunk=true",
         "network.components_per_class=[1, 1, 1]",
         "validation.every=2",
@@ -207,13 +215,20 @@ def test_freeze_trunk_trains_the_prediction_layer_alone(tmp_path, monkeypatch):
         _tiny(tmp_path / "x", "freeze_trunk=true")
 
 
-def test_init_trunk_from_refuses_another_trunk(tmp_path):
-    train(_tiny(tmp_path / "src", "iterations=1"), progress=False)
-    ckpt = f"init_trunk_from={str(tmp_path / 'src' / 'last.pt')!r}"
+def test_init_trunk_from_refuses_another_trunk(tmp_path, trunk):
     with pytest.raises(TrainError, match="channels"):
-        train(_tiny(tmp_path / "a", "iterations=1", ckpt, "network.channels=[8, 8, 16]"), progress=False)
+        train(_tiny(tmp_path / "a", "iterations=1", trunk[1], "network.channels=[8, 8, 16]"), progress=False)
     with pytest.raises(TrainError, match="cannot load"):
         train(_tiny(tmp_path / "b", "iterations=1", "init_trunk_from='/nonexistent.pt'"), progress=False)
+
+
+def test_resume_of_a_checkpoint_from_before_a_config_key(tmp_path):
+    out = tmp_path / "old"
+    train(_tiny(out, "iterations=1"), progress=False)
+    payload = torch.load(out / "last.pt", weights_only=True)
+    del payload["extra"]["train_config"]["freeze_trunk"]  # as written before the key existed
+    torch.save(payload, out / "last.pt")
+    assert train(_tiny(out, "iterations=2"), resume=True, progress=False).step == 2
 
 
 def test_validation_rows_and_bf16_channels_last(tmp_path, monkeypatch):
