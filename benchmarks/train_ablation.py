@@ -45,11 +45,12 @@ from _harness import cpu_name
 
 from model_export.checkpoint import load_checkpoint
 from model_export.data.kitti import KittiDataset
-from model_export.evaluation import EvalConfig, FrameDetections, GroundTruth, evaluate
+from model_export.evaluation import EvalConfig, FrameDetections, GroundTruth, evaluate, in_region
 from model_export.export import export_onnx
 from model_export.kitti_results import evaluation_data
 from model_export.train_cli import add_override_argument
 from model_export.train_config import load_train_config
+from service.boxes import corners_to_boxes, wrap_angle
 from service.detector import Detector
 from service.postprocess import NmsMode
 
@@ -193,14 +194,6 @@ class BoxErrors:
 MATCH_RADIUS = 1.5  # metres
 
 
-def _geometry(corners: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-    """float[N, 4, 2] corners (b1..b4, :mod:`service.boxes`) → centre [N, 2], length, width, heading [N]."""
-    front = 0.5 * (corners[:, 0] + corners[:, 1]) - 0.5 * (corners[:, 2] + corners[:, 3])
-    length = np.hypot(front[:, 0], front[:, 1])
-    width = np.hypot(*(corners[:, 0] - corners[:, 1]).T)
-    return corners.mean(axis=1), length, width, np.arctan2(front[:, 1], front[:, 0])
-
-
 def box_errors(
     gts: list[GroundTruth], dets: list[FrameDetections], config: EvalConfig, class_index: int
 ) -> BoxErrors:
@@ -210,23 +203,22 @@ def box_errors(
         keep = (gt.label == class_index) & ~gt.ignored
         if not keep.any():
             continue
-        centre, l_gt, w_gt, h_gt = _geometry(gt.corners[keep])
-        distance, azimuth = np.hypot(*centre.T), np.arctan2(centre[:, 1], centre[:, 0])
-        inside = (distance <= config.max_range) & (np.abs(azimuth) <= config.half_fov)
+        centre, size, heading = corners_to_boxes(gt.corners[keep])
+        inside = in_region(centre, config)
         objects += int(inside.sum())
         own = det.label == class_index
         if not own.any():
             continue
-        d_centre, d_l, d_w, d_h = _geometry(det.corners[own])
+        d_centre, d_size, d_heading = corners_to_boxes(det.corners[own])
         score = det.score[own]
         for g in np.flatnonzero(inside):
             near = np.flatnonzero(np.hypot(*(d_centre - centre[g]).T) < MATCH_RADIUS)
             if near.size == 0:
                 continue
             best = near[np.argmax(score[near])]
-            length.append(d_l[best] / l_gt[g])
-            width.append(d_w[best] / w_gt[g])
-            error = abs((d_h[best] - h_gt[g] + np.pi) % (2 * np.pi) - np.pi)  # in [0, π]
+            length.append(d_size[best, 0] / size[g, 0])
+            width.append(d_size[best, 1] / size[g, 1])
+            error = abs(float(wrap_angle(d_heading[best] - heading[g])))  # in [0, π]
             two_pi_err.append(math.degrees(error))
             pi_err.append(math.degrees(min(error, np.pi - error)))
 

@@ -579,11 +579,18 @@ def _json_float(value: float) -> float | None:
     return value if math.isfinite(value) else None
 
 
+def in_region(centers: np.ndarray, config: EvalConfig) -> np.ndarray:
+    """bool[N]: box centres (float[N, 2] metres, LiDAR frame) inside the evaluation region (the front
+    ``half_fov`` up to ``max_range``)."""
+    distance = np.hypot(centers[:, 0], centers[:, 1])
+    azimuth = np.arctan2(centers[:, 1], centers[:, 0])
+    return (distance <= config.max_range) & (np.abs(azimuth) <= config.half_fov)
+
+
 def _region_and_bins(centers: np.ndarray, config: EvalConfig) -> np.ndarray:
     """bool[N, 1 + B]: inside the region (overall column), and inside the region and bin b."""
     distance = np.hypot(centers[:, 0], centers[:, 1])
-    azimuth = np.arctan2(centers[:, 1], centers[:, 0])
-    inside = (distance <= config.max_range) & (np.abs(azimuth) <= config.half_fov)
+    inside = in_region(centers, config)
     columns = [inside]
     for k, (lo, hi) in enumerate(config.range_bins):
         upper = distance <= hi if k == len(config.range_bins) - 1 else distance < hi
