@@ -13,9 +13,15 @@ Per image, with P the valid, non-ignored pixels and the object pixels those with
   (:func:`model_export.meanshift_torch.mean_shift_clusters_torch`, groups = (b · C + c) · K + k); each
   pixel's k-th box and σ are replaced by its cluster's product-of-Gaussians fusion (eq. 5). Gradients
   flow through the fusion to every member. ``mean_shift=False`` (the ablation) keeps per-pixel boxes.
-- ``k* = argmin_k ‖b̂_k − b_gt‖`` over the real components, the plain Euclidean distance of the 8 corner
-  coordinates (the GT heading is defined; no 180° symmetry), on the fused boxes, detached.
-- ``L_box = Σ_n |b̂_{n,k*} − b_gt,n| / σ̂_{k*} + log_sigma_weight · log σ̂_{k*}``. Eq. 6 is the sum over
+- ``(k*, j*) = argmin_{k, j} ‖b̂_k − R^j b_gt‖`` over the real components k and the turns j of the
+  ground-truth corners allowed for class c, the plain Euclidean distance of the 8 corner coordinates on
+  the fused boxes, detached. ``R`` renumbers the corners one place on (the same rectangle, its heading
+  turned 90° with l and w swapped); class c allows ``j ∈ {0, …, s_c − 1}`` turns of ``4 / s_c`` places,
+  ``s_c = corner_symmetry[c]``: 1 (the paper: the GT heading is the target), 2 (heading modulo 180°) or
+  4 (modulo 90°). Why: where the heading cannot be seen, the L1-optimal corners for a heading that is
+  uniform over 360° lie at the box centre, so the predicted box shrinks to a point. This project's
+  simulated pedestrians collapsed to 0.1 of their size that way (BENCHMARKS.md "Corner symmetry").
+- ``L_box = Σ_n |b̂_{n,k*} − (R^{j*} b_gt)_n| / σ̂_{k*} + log_sigma_weight · log σ̂_{k*}``. Eq. 6 is the sum over
   the 8 corner coordinates of Laplace negative log-likelihoods with one shared scale σ̂, so the default
   weight is 8 (one log σ̂ per coordinate): σ̂ is then the per-coordinate Laplace scale, which is what the
   calibration check (Fig. 5), the α/2σ̂ score and adaptive NMS read it as. Weight 1 (log σ̂ outside the
@@ -41,7 +47,9 @@ from model_export.meanshift_torch import fuse_clusters_torch, mean_shift_cluster
 from model_export.network import LaserNetConfig, LaserNetRawOutputs
 from model_export.targets import BatchTargets
 
-__all__ = ["LaserNetLoss", "LossConfig", "LossParts", "focal_loss"]
+__all__ = ["CORNER_SYMMETRIES", "LaserNetLoss", "LossConfig", "LossParts", "focal_loss", "turned_corners"]
+
+CORNER_SYMMETRIES = (1, 2, 4)
 
 
 @dataclass(frozen=True)
@@ -52,6 +60,10 @@ class LossConfig:
     mean_shift: fuse clusters before the box loss (False: the "no mean shift" ablation).
     bin_size, iterations: mean shift's Δ (m) and iteration count.
     log_sigma_weight: the weight of log σ̂ in L_box (8: one per corner coordinate; see the module docstring).
+    corner_symmetry: per class, the turns of its ground-truth box that count as the same box: 1 (the
+        heading is learnt modulo 360°, the paper), 2 (modulo 180°) or 4 (modulo 90°, l and w may swap);
+        None: 1 for every class (the paper's loss). A class whose heading the sensor cannot see needs
+        2 or 4, else its boxes shrink (module docstring).
     """
 
     lambda_mix: float = 0.25
@@ -61,8 +73,15 @@ class LossConfig:
     bin_size: float = 0.5
     iterations: int = 3
     log_sigma_weight: float = 8.0
+    corner_symmetry: tuple[int, ...] | None = None
 
     def __post_init__(self) -> None:
+        if self.corner_symmetry is not None:
+            object.__setattr__(self, "corner_symmetry", tuple(int(v) for v in self.corner_symmetry))
+            if any(v not in CORNER_SYMMETRIES for v in self.corner_symmetry):
+                raise ValueError(
+                    f"corner_symmetry entries must be 1, 2 or 4, got {list(self.corner_symmetry)}"
+                )
         if self.focal_alpha is not None and not 0.0 < self.focal_alpha < 1.0:
             raise ValueError(f"focal_alpha must lie in (0, 1) or be None, got {self.focal_alpha}")
         if self.focal_gamma < 0 or self.lambda_mix < 0 or self.bin_size <= 0 or self.iterations < 0:
@@ -95,6 +114,21 @@ def focal_loss(
     return loss
 
 
+def turned_corners(corners: torch.Tensor, symmetry: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """Every allowed renumbering of each box's corners.
+
+    corners: float[P, 8] (4 BEV corners in cyclic order, x/y interleaved, metres); symmetry: int64[P],
+    each 1, 2 or 4. Returns (turned float[P, 4, 8], allowed bool[P, 4]): ``turned[:, j]`` is the box
+    with its corners renumbered ``j`` places on (corner i becomes corner i + j), the same rectangle with
+    its heading turned by j · 90°; ``allowed[p, j]`` is whether j is a multiple of ``4 / symmetry[p]``.
+    """
+    quad = corners.reshape(-1, 4, 2)
+    turned = torch.stack([torch.roll(quad, -j, dims=1).reshape(-1, 8) for j in range(4)], dim=1)
+    j = torch.arange(4, device=corners.device)
+    allowed = (j[None, :] % torch.div(4, symmetry, rounding_mode="floor")[:, None]) == 0
+    return turned, allowed
+
+
 class LaserNetLoss(nn.Module):
     """The loss of the module docstring; call with the model's raw outputs and the batch targets."""
 
@@ -102,6 +136,13 @@ class LaserNetLoss(nn.Module):
         super().__init__()
         self.network = network
         self.config = LossConfig() if config is None else config
+        symmetry = self.config.corner_symmetry or (1,) * network.num_classes
+        if len(symmetry) != network.num_classes:
+            raise ValueError(
+                f"corner_symmetry has {len(symmetry)} entries for the network's {network.num_classes} "
+                f"classes ({', '.join(network.class_names)})"
+            )
+        self.symmetry = tuple(symmetry)
 
     def forward(self, raw: LaserNetRawOutputs, targets: BatchTargets) -> LossParts:
         """The batch loss: ``LaserNet.forward_raw`` outputs and collated targets of one H × W."""
@@ -162,11 +203,18 @@ class LaserNetLoss(nn.Module):
             corners = corners.index_put((point, comp), fused[labels])
             sigma = sigma.index_put((point, comp), fused_sigma[labels])
 
-        distance = torch.linalg.vector_norm(corners.detach() - gt[:, None, :], dim=-1)  # [P, K]
-        distance = torch.where(real, distance, torch.full_like(distance, float("inf")))
-        best = distance.argmin(dim=1)  # k*
+        symmetry = torch.tensor(self.symmetry, device=device)[cls]
+        turned, allowed = turned_corners(gt, symmetry)  # [P, 4, 8], [P, 4]
+        distance = torch.linalg.vector_norm(
+            corners.detach()[:, :, None, :] - turned[:, None, :, :], dim=-1
+        )  # [P, K, 4]
+        usable = real[:, :, None] & allowed[:, None, :]
+        distance = torch.where(usable, distance, torch.full_like(distance, float("inf")))
+        best_turn = distance.argmin(dim=2)  # [P, K]: the closest allowed turn per component
+        best = distance.amin(dim=2).argmin(dim=1)  # k*
         rows = torch.arange(best.shape[0], device=device)
-        error = (corners[rows, best] - gt).abs().sum(dim=1)
+        target = turned[rows, best_turn[rows, best]]  # R^{j*} b_gt: [P, 8]
+        error = (corners[rows, best] - target).abs().sum(dim=1)
         if net.predict_sigma:
             s = sigma[rows, best]
             box = error / s + cfg.log_sigma_weight * torch.log(s)

@@ -25,6 +25,7 @@ steps give the weights of 4.
 from __future__ import annotations
 
 import csv
+import dataclasses
 import math
 import os
 import time
@@ -275,21 +276,38 @@ def load_trunk(model: LaserNet, path: str | os.PathLike[str]) -> int:
     Raises:
         TrainError: ``path`` is not a LaserNet checkpoint, or its trunk config differs from ``model``'s.
     """
+    return _load_weights(model, path, TRUNK_KEYS, "init_trunk_from", head=False)
+
+
+def load_weights(model: LaserNet, path: str | os.PathLike[str]) -> int:
+    """Copy every weight of the checkpoint at ``path`` into ``model``, the prediction layer included;
+    returns the checkpoint's step.
+
+    Raises:
+        TrainError: ``path`` is not a LaserNet checkpoint, or its network config differs from ``model``'s.
+    """
+    keys = tuple(f.name for f in dataclasses.fields(model.config))
+    return _load_weights(model, path, keys, "init_weights_from", head=True)
+
+
+def _load_weights(
+    model: LaserNet, path: str | os.PathLike[str], keys: tuple[str, ...], setting: str, *, head: bool
+) -> int:
     try:
         source, state = load_checkpoint(path, map_location="cpu")
     except (OSError, ValueError) as error:
-        raise TrainError(f"init_trunk_from: cannot load {path}: {error}") from error
-    differ = [k for k in TRUNK_KEYS if getattr(source.config, k) != getattr(model.config, k)]
+        raise TrainError(f"{setting}: cannot load {path}: {error}") from error
+    differ = [k for k in keys if getattr(source.config, k) != getattr(model.config, k)]
     if differ:
         raise TrainError(
-            f"init_trunk_from: {path}'s network {', '.join(differ)} differ from this run's "
+            f"{setting}: {path}'s network {', '.join(differ)} differ from this run's "
             f"({', '.join(f'{k}={getattr(source.config, k)}' for k in differ)})"
         )
-    trunk = {k: v for k, v in source.state_dict().items() if not k.startswith("head.")}
-    missing, unexpected = model.load_state_dict(trunk, strict=False)
-    stray = [k for k in (*missing, *unexpected) if not k.startswith("head.")]
+    weights = {k: v for k, v in source.state_dict().items() if head or not k.startswith("head.")}
+    missing, unexpected = model.load_state_dict(weights, strict=False)
+    stray = [k for k in (*missing, *unexpected) if head or not k.startswith("head.")]
     if stray:
-        raise TrainError(f"init_trunk_from: {path}'s layers do not fit this network ({', '.join(stray[:3])})")
+        raise TrainError(f"{setting}: {path}'s layers do not fit this network ({', '.join(stray[:3])})")
     return state.step
 
 
@@ -429,6 +447,10 @@ def _train(
         trunk_step = load_trunk(model, config.init_trunk_from)
         if ctx.is_main and progress:
             print(f"trunk from {config.init_trunk_from} (step {trunk_step}); prediction layer fresh")
+    elif config.init_weights_from is not None:
+        weights_step = load_weights(model, config.init_weights_from)
+        if ctx.is_main and progress:
+            print(f"weights from {config.init_weights_from} (step {weights_step}); optimizer fresh")
     net: torch.nn.Module = _RawForward(model)
     if ctx.distributed:
         net = DistributedDataParallel(net, device_ids=[device.index] if device.type == "cuda" else None)

@@ -166,8 +166,13 @@ class TrainConfig:
         config (channels, blocks, input normalisation) must match. Used for the training-side
         ablation at a CPU budget (BENCHMARKS.md); ignored on ``resume``, where the run's own
         ``last.pt`` holds every weight. None: train from scratch.
-    freeze_trunk: train the prediction layer alone on the ``init_trunk_from`` trunk, which keeps its
-        weights and batch-norm statistics (no backward pass through it).
+    init_weights_from: a LaserNet checkpoint whose every weight (trunk and prediction layer) a new
+        run starts from: a fine-tune, e.g. with another loss, with a fresh optimizer and the learning
+        rate schedule from step 0 (set ``optim.lr`` to go on at the old run's rate). The network
+        config must match the checkpoint's in full. Ignored on ``resume``; not with ``init_trunk_from``.
+    freeze_trunk: train the prediction layer alone on the trunk of ``init_trunk_from`` or
+        ``init_weights_from``, which keeps its weights and batch-norm statistics (no backward pass
+        through it).
     """
 
     network: LaserNetConfig = field(default_factory=LaserNetConfig)
@@ -187,6 +192,7 @@ class TrainConfig:
     out: str = "runs/lasernet"
     seed: int = 0
     init_trunk_from: str | None = None
+    init_weights_from: str | None = None
     freeze_trunk: bool = False
 
     def __post_init__(self) -> None:
@@ -198,8 +204,16 @@ class TrainConfig:
             raise ConfigError("batch_size, log_every, checkpoint_every must be ≥ 1 and iterations ≥ 0")
         if self.threads is not None and self.threads < 1:
             raise ConfigError(f"threads must be ≥ 1 or unset, got {self.threads}")
-        if self.freeze_trunk and self.init_trunk_from is None:
-            raise ConfigError("freeze_trunk needs init_trunk_from (a trunk to keep)")
+        if self.init_trunk_from is not None and self.init_weights_from is not None:
+            raise ConfigError("init_trunk_from and init_weights_from exclude each other: set one")
+        if self.freeze_trunk and self.init_trunk_from is None and self.init_weights_from is None:
+            raise ConfigError("freeze_trunk needs init_trunk_from or init_weights_from (a trunk to keep)")
+        symmetry = self.loss.corner_symmetry
+        if symmetry is not None and len(symmetry) != self.network.num_classes:
+            raise ConfigError(
+                f"loss.corner_symmetry needs one entry per class ({', '.join(self.network.class_names)}), "
+                f"got {list(symmetry)}"
+            )
 
 
 # ------------------------------------------------------------------------------------------ conversion

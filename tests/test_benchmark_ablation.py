@@ -3,32 +3,20 @@ boxes whose errors are known by construction, and a per-object loop written out 
 
 from __future__ import annotations
 
-import importlib.util
 import math
-import sys
-from pathlib import Path
 
 import numpy as np
 import pytest
 
 from model_export.evaluation import EvalConfig, FrameDetections, GroundTruth
 from service.boxes import box_corners
-
-SCRIPT = Path(__file__).resolve().parents[1] / "benchmarks" / "train_ablation.py"
+from tests.benchmark_scripts import benchmark_script
 
 
 @pytest.fixture(scope="module")
 def ablation():
-    sys.path.insert(0, str(SCRIPT.parent))  # the script imports its sibling _harness
-    try:
-        spec = importlib.util.spec_from_file_location("train_ablation", SCRIPT)
-        module = importlib.util.module_from_spec(spec)
-        sys.modules[spec.name] = module  # dataclasses look their module up while the class is built
-        spec.loader.exec_module(module)
-    finally:
-        sys.path.remove(str(SCRIPT.parent))
-    yield module
-    sys.modules.pop(spec.name, None)
+    with benchmark_script("train_ablation") as module:
+        yield module
 
 
 CONFIG = EvalConfig(class_names=("vehicle", "pedestrian", "bike"), difficulty=False)

@@ -9,7 +9,7 @@ import pytest
 
 torch = pytest.importorskip("torch")
 
-from model_export.loss import LaserNetLoss, LossConfig, focal_loss  # noqa: E402
+from model_export.loss import LaserNetLoss, LossConfig, focal_loss, turned_corners  # noqa: E402
 from model_export.network import LaserNet, LaserNetConfig, LaserNetRawOutputs  # noqa: E402
 from model_export.targets import BatchTargets, build_targets, collate_targets  # noqa: E402
 from service.boxes import box_corners  # noqa: E402
@@ -172,6 +172,94 @@ def test_mean_only_ablation_is_plain_l1() -> None:
     raw.corners[0, 0, :, :, 0, 0] = flat_box(0.25, 0.0)
     parts = LaserNetLoss(net, LossConfig(mean_shift=False))(raw, targets_for([0], [gt]))
     assert float(parts.box) == pytest.approx(1.0, rel=1e-6)
+
+
+def test_turned_corners_match_a_corner_by_corner_reference(rng: np.random.Generator) -> None:
+    corners = rng.normal(0, 5, (40, 8))
+    symmetry = rng.choice([1, 2, 4], 40)
+    turned, allowed = turned_corners(torch.tensor(corners), torch.tensor(symmetry))
+    for p in range(40):
+        for j in range(4):
+            expected = [corners[p, 2 * ((i + j) % 4) + d] for i in range(4) for d in range(2)]
+            np.testing.assert_array_equal(turned[p, j].numpy(), expected)
+            assert bool(allowed[p, j]) == (j % (4 // symmetry[p]) == 0)
+    empty, none_allowed = turned_corners(torch.zeros(0, 8), torch.zeros(0, dtype=torch.int64))
+    assert empty.shape == (0, 4, 8) and none_allowed.shape == (0, 4)
+
+
+def box_loss_of(prediction: torch.Tensor, gt: torch.Tensor, symmetry: tuple[int, ...], cls: int = 1) -> float:
+    raw = raw_outputs(1)
+    raw.corners[0, cls, :, :, 0, 0] = prediction
+    config = LossConfig(mean_shift=False, corner_symmetry=symmetry)
+    return float(LaserNetLoss(NET, config)(raw, targets_for([0], [gt], cls=cls)).box)
+
+
+def test_corner_symmetry_counts_a_turned_box_as_the_same_box() -> None:
+    heading = 0.4
+    gt = flat_box(12.0, -3.0, 0.9, 0.7, heading)
+    quarter = flat_box(12.0, -3.0, 0.7, 0.9, heading + math.pi / 2)  # the same rectangle
+    half = flat_box(12.0, -3.0, 0.9, 0.7, heading - math.pi)
+    # σ = 1: a box on the target costs 0, anything else the sum of its corner errors
+    for symmetry, quarter_free, half_free in (
+        ((1, 1, 1), False, False),
+        ((1, 2, 1), False, True),
+        ((1, 4, 1), True, True),
+    ):
+        assert box_loss_of(gt, gt, symmetry) == pytest.approx(0.0, abs=1e-5)
+        assert (box_loss_of(quarter, gt, symmetry) == pytest.approx(0.0, abs=1e-5)) == quarter_free
+        assert (box_loss_of(half, gt, symmetry) == pytest.approx(0.0, abs=1e-5)) == half_free
+    # another class's symmetry does not apply: the pedestrian entry leaves vehicles (class 0) alone
+    assert box_loss_of(half, gt, (1, 4, 4), cls=0) > 1.0
+
+
+def test_corner_symmetry_picks_the_component_with_its_closest_turn() -> None:
+    gt = flat_box(10.0, 5.0, heading=0.2)
+    raw = raw_outputs(1)
+    raw.corners[0, 0, 0, :, 0, 0] = flat_box(10.0, 5.0, heading=0.2 + math.pi)  # exact, turned 180°
+    raw.corners[0, 0, 1, :, 0, 0] = flat_box(10.2, 5.0, heading=0.2)  # 0.2 m off, not turned
+    raw.corners[0, 0, 2, :, 0, 0] = flat_box(14.0, 5.0, heading=0.2)
+    raw.mixture_logits[0, 0, :, 0, 0] = torch.tensor([0.5, -0.3, 0.1], dtype=torch.float64)
+    log_softmax = torch.log_softmax(raw.mixture_logits[0, 0, :, 0, 0], 0)
+    for symmetry, best, box in (((1, 1, 1), 1, 4 * 0.2), ((2, 1, 1), 0, 0.0)):
+        config = LossConfig(mean_shift=False, corner_symmetry=symmetry)
+        parts = LaserNetLoss(NET, config)(raw, targets_for([0], [gt]))
+        assert float(parts.box) == pytest.approx(box, abs=1e-5)
+        assert float(parts.mixture) == pytest.approx(-float(log_softmax[best]), rel=1e-9)
+
+
+@pytest.mark.parametrize("symmetry, size_range", [((1, 1, 1), (0.0, 0.35)), ((1, 4, 1), (0.8, 1.1))])
+def test_a_heading_the_network_cannot_see_shrinks_the_box_unless_turns_are_allowed(
+    symmetry, size_range
+) -> None:
+    """The failure the setting exists for: one prediction (fixed heading, learnt l and w) for objects of
+    one size whose headings are uniform over 360°. With the paper's loss the best box collapses towards
+    its centre; with quarter turns allowed it keeps ≈ the objects' size."""
+    n = 64
+    headings = torch.linspace(0.0, 2 * math.pi, n + 1, dtype=torch.float64)[:-1]
+    gts = [flat_box(0.0, 0.0, 0.9, 0.7, float(h)) for h in headings]
+    targets = targets_for(list(range(n)), gts, cls=1)
+    log_size = torch.zeros(2, dtype=torch.float64, requires_grad=True)  # starts at 1 m × 1 m
+    loss_fn = LaserNetLoss(NET, LossConfig(mean_shift=False, corner_symmetry=symmetry))
+    optimizer = torch.optim.Adam([log_size], lr=0.05)
+    signs = torch.tensor([[1.0, 1.0], [1.0, -1.0], [-1.0, -1.0], [-1.0, 1.0]], dtype=torch.float64)
+    for _ in range(300):
+        optimizer.zero_grad()
+        box = (0.5 * torch.exp(log_size) * signs).reshape(8)  # heading 0, at the objects' centre
+        raw = raw_outputs(n)
+        raw = raw._replace(corners=raw.corners.detach().clone())
+        raw.corners[0, 1, 0, :, 0, :] = box[:, None].expand(8, n)
+        loss_fn(raw, targets).box.backward()
+        optimizer.step()
+    ratio = torch.exp(log_size).detach() / torch.tensor([0.9, 0.7], dtype=torch.float64)
+    assert size_range[0] <= float(ratio.mean()) <= size_range[1], ratio
+
+
+def test_corner_symmetry_validation() -> None:
+    with pytest.raises(ValueError, match="1, 2 or 4"):
+        LossConfig(corner_symmetry=(1, 3, 1))
+    with pytest.raises(ValueError, match="3 classes"):
+        LaserNetLoss(NET, LossConfig(corner_symmetry=(1, 4)))
+    assert LaserNetLoss(NET, LossConfig()).symmetry == (1, 1, 1)  # unset: the paper's loss
 
 
 def synthetic_sample(w: int = 32) -> tuple[torch.Tensor, BatchTargets]:

@@ -211,7 +211,7 @@ def test_freeze_trunk_trains_the_prediction_layer_alone(tmp_path, monkeypatch, t
     assert resumed.step == 5
     with pytest.raises(TrainError, match="freeze_trunk"):
         train(_tiny(tmp_path / "dst", "iterations=6", *frozen[:1], *frozen[2:]), resume=True, progress=False)
-    with pytest.raises(ConfigError, match="needs init_trunk_from"):
+    with pytest.raises(ConfigError, match="needs init_trunk_from or init_weights_from"):
         _tiny(tmp_path / "x", "freeze_trunk=true")
 
 
@@ -220,6 +220,40 @@ def test_init_trunk_from_refuses_another_trunk(tmp_path, trunk):
         train(_tiny(tmp_path / "a", "iterations=1", trunk[1], "network.channels=[8, 8, 16]"), progress=False)
     with pytest.raises(TrainError, match="cannot load"):
         train(_tiny(tmp_path / "b", "iterations=1", "init_trunk_from='/nonexistent.pt'"), progress=False)
+
+
+def test_init_weights_from_starts_a_fine_tune_from_every_weight(tmp_path, trunk):
+    source, init = trunk
+    init = init.replace("init_trunk_from", "init_weights_from")
+    # a fine-tune with another loss and learning rate: the weights carry over, the optimizer starts anew
+    tune = (init, "loss.corner_symmetry=[1, 4, 2]", "optim.lr=0.0005")
+    started = train(_tiny(tmp_path / "ft0", "iterations=0", *tune), progress=False).model
+    for name, value in started.state_dict().items():
+        assert torch.equal(value, source.state_dict()[name]), name
+    tuned = train(_tiny(tmp_path / "ft", "iterations=2", *tune), progress=False)
+    assert tuned.step == 2 and parameter_digest(tuned.model) != parameter_digest(source)
+    assert [float(r["lr"]) for r in _rows(tmp_path / "ft") if r["phase"] == "train"] == [0.0005, 0.0005]
+    assert train(_tiny(tmp_path / "ft", "iterations=3", *tune), resume=True, progress=False).step == 3
+    # the head too must fit: another K is refused, with the field named
+    with pytest.raises(TrainError, match="components_per_class"):
+        train(
+            _tiny(tmp_path / "k", "iterations=1", init, "network.components_per_class=[1, 1, 1]"),
+            progress=False,
+        )
+    with pytest.raises(ConfigError, match="exclude each other"):
+        _tiny(tmp_path / "both", init, trunk[1])
+    # a frozen trunk under the checkpoint's own head (the corner-symmetry probe)
+    frozen = train(_tiny(tmp_path / "fz", "iterations=2", init, "freeze_trunk=true"), progress=False).model
+    for name, value in frozen.state_dict().items():
+        if not name.startswith("head."):
+            assert torch.equal(value, source.state_dict()[name]), name
+
+
+def test_corner_symmetry_needs_one_entry_per_class(tmp_path):
+    with pytest.raises(ConfigError, match="one entry per class"):
+        _tiny(tmp_path / "s", "loss.corner_symmetry=[1, 4]")
+    with pytest.raises(ConfigError, match="1, 2 or 4"):
+        _tiny(tmp_path / "s", "loss.corner_symmetry=[1, 3, 1]")
 
 
 def test_resume_of_a_checkpoint_from_before_a_config_key(tmp_path):

@@ -1,0 +1,196 @@
+"""Box shapes per class: what the network predicts on each object's own points, and what detection it gets.
+
+For every labelled object in the evaluation region (front 90°, 0–70 m) of the first ``--frames`` frames
+of ``--data``, on the pixels that the training targets give that object (``targets_from_frame``):
+
+- the mean probability of its class and the fraction of its points whose most likely class it is;
+- each point's box of that class (the component of largest mixture weight), against the object's box:
+  length and width ratios, centre error, heading error modulo 180°, and the best IoU of any point's box.
+
+Per class, the medians over objects (probabilities: means). Then the detections of the runtime's
+post-processing (mean shift, fusion, NMS, the model's defaults), matched as in
+``benchmarks/train_ablation.py`` (the best-scoring detection of the class within 1.5 m): length and
+width ratios and heading errors, medians over the matched objects.
+
+It tells apart a classifier that does not fire from boxes of the wrong shape, which AP alone does not:
+both give AP 0. Several ``--model`` are measured side by side on the same frames.
+
+Usage: ``python benchmarks/box_shapes.py --model models/lasernet-fp32.onnx [--model B.onnx ...]
+[--data sim-val] [--frames 200]``
+"""
+
+from __future__ import annotations
+
+import argparse
+import datetime
+import math
+import platform
+import sys
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from _harness import cpu_name
+from train_ablation import BoxErrors, box_errors
+
+from model_export.data.kitti import KittiDataset
+from model_export.evaluation import EvalConfig, FrameDetections, GroundTruth, in_region
+from model_export.kitti_results import evaluation_data
+from model_export.targets import targets_from_frame
+from service.boxes import box_corners, corners_to_boxes, rotated_iou_bev, wrap_angle
+from service.detector import Detector
+
+#: Columns of :func:`object_rows`.
+COLUMNS = ("class", "points", "own_prob", "argmax_own", "length", "width", "centre", "heading_pi", "best_iou")
+
+
+def object_rows(
+    probs: np.ndarray,
+    corners: np.ndarray,
+    weights: np.ndarray,
+    labels: np.ndarray,
+    object_index: np.ndarray,
+    gt_corners: np.ndarray,
+    keep: np.ndarray,
+) -> np.ndarray:
+    """One row (:data:`COLUMNS`) per kept object with at least one pixel.
+
+    probs: float[C+1, H, W] class probabilities (0 background); corners: float[C, K, 8, H, W] metres;
+    weights: float[C, K, H, W] mixture weights; labels: int[H, W] (1 + class, 0 background or
+    ignored); object_index: int[H, W] (−1: none); gt_corners: float[M, 4, 2] metres of the M objects;
+    keep: bool[M], the objects to measure. Returns float64[R, 9]: the class, the pixel count, the mean
+    probability of the class, the fraction of pixels it is the most likely class of, the medians over
+    the pixels' boxes of l / l_gt, w / w_gt, the centre error (m) and the heading error modulo 180°
+    (degrees), and the best pixel box's IoU.
+    """
+    rows = []
+    for m in np.flatnonzero(keep):
+        pixels = (object_index == m) & (labels > 0)
+        if not pixels.any():
+            continue
+        c = int(labels[pixels][0]) - 1
+        component = weights[c][:, pixels].argmax(axis=0)  # [P]
+        boxes = corners[c][:, :, pixels]  # [K, 8, P]
+        own = boxes[component, :, np.arange(component.size)].reshape(-1, 4, 2)
+        centre, size, heading = corners_to_boxes(own)
+        g_centre, g_size, g_heading = corners_to_boxes(gt_corners[m][None])
+        turn = np.abs(wrap_angle(heading - g_heading[0]))
+        iou = rotated_iou_bev(own, gt_corners[m][None])[:, 0]
+        p = probs[:, pixels]
+        rows.append(
+            (
+                c,
+                int(pixels.sum()),
+                float(p[c + 1].mean()),
+                float(np.mean(p.argmax(axis=0) == c + 1)),
+                float(np.median(size[:, 0] / g_size[0, 0])),
+                float(np.median(size[:, 1] / g_size[0, 1])),
+                float(np.median(np.hypot(*(centre - g_centre[0]).T))),
+                math.degrees(float(np.median(np.minimum(turn, np.pi - turn)))),
+                float(iou.max()),
+            )
+        )
+    return np.array(rows, dtype=np.float64).reshape(-1, len(COLUMNS))
+
+
+@dataclass(frozen=True)
+class ModelShapes:
+    """One model's measurements: its classes, :func:`object_rows` of all frames, :class:`BoxErrors` per
+    class."""
+
+    names: tuple[str, ...]
+    rows: np.ndarray
+    detections: tuple[BoxErrors, ...]
+
+
+def measure(model: Path, frames: list, class_names_check: tuple[str, ...] | None = None) -> ModelShapes:
+    detector = Detector(model)
+    names = detector.metadata.class_names
+    if class_names_check is not None and tuple(names) != class_names_check:
+        raise SystemExit(f"{model}: classes {names} differ from the first model's {class_names_check}")
+    config = EvalConfig(class_names=names, difficulty=False)
+    rows, gts, dets = [], [], []
+    for frame in frames:
+        image, outputs = detector.network_outputs(frame.sweep)
+        probs, corners, _, weights = (o[0] for o in outputs)
+        targets = targets_from_frame(image.image, frame, names)
+        boxes = frame.boxes()
+        gt_corners = (
+            box_corners(boxes[:, :2], boxes[:, 3:5], boxes[:, 6]) if len(boxes) else np.zeros((0, 4, 2))
+        )
+        keep = in_region(gt_corners.mean(axis=1), config) if len(boxes) else np.zeros(0, bool)
+        rows.append(
+            object_rows(probs, corners, weights, targets.labels, targets.object_index, gt_corners, keep)
+        )
+        found = detector.detections_from_outputs(outputs, image, frame.sweep)
+        gts.append(GroundTruth.from_kitti_frame(frame, names))
+        dets.append(FrameDetections.from_detections(found, names))
+    errors = tuple(box_errors(gts, dets, config, c) for c in range(len(names)))
+    return ModelShapes(tuple(names), np.concatenate(rows), errors)
+
+
+def _cell(value: float, fmt: str) -> str:
+    return "—" if math.isnan(value) else format(value, fmt)
+
+
+def table(name: str, shapes: ModelShapes) -> str:
+    lines = [
+        f"**{name}**",
+        "",
+        "| class | objects | P(own class) | points it wins | point box l / l_gt | w / w_gt | centre err (m) "
+        "| heading err mod 180° | best point IoU | detected (1.5 m) | det. l / l_gt | det. w / w_gt "
+        "| det. heading mod 180° / 360° |",
+        "|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|",
+    ]
+    for c, cls in enumerate(shapes.names):
+        r = shapes.rows[shapes.rows[:, 0] == c]
+        e = shapes.detections[c]
+        if len(r):
+            mean = r[:, 2:4].mean(axis=0)
+            med = np.median(r[:, 4:], axis=0)
+            point = (
+                f"{len(r)} | {mean[0]:.3f} | {mean[1]:.3f} | {med[0]:.2f} | {med[1]:.2f} | {med[2]:.2f} "
+                f"| {med[3]:.1f}° | {med[4]:.2f}"
+            )
+        else:
+            point = "0 | — | — | — | — | — | — | —"
+        lines.append(
+            f"| {cls} | {point} | {e.matched} of {e.objects} | {_cell(e.length, '.2f')} "
+            f"| {_cell(e.width, '.2f')} | {_cell(e.heading_pi, '.1f')}° / {_cell(e.heading_2pi, '.1f')}° |"
+        )
+    return "\n".join(lines)
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument(
+        "--model", type=Path, action="append", required=True, help="an ONNX model (repeatable)"
+    )
+    parser.add_argument(
+        "--data", default="sim-val", help="sim-val or a KITTI-layout folder (default sim-val)"
+    )
+    parser.add_argument("--frames", type=int, default=200, help="the first N frames (default 200)")
+    args = parser.parse_args(argv)
+    if args.frames < 1:
+        parser.error("--frames must be ≥ 1")
+    dataset = KittiDataset(evaluation_data(args.data, args.frames))
+    frames = [dataset.load_frame(i) for i in dataset.frame_ids[: args.frames]]
+    started = datetime.datetime.now(datetime.UTC)
+    print(
+        f"box shapes on the first {len(frames)} frames of {args.data}; {platform.node()}, {cpu_name()}, "
+        f"Python {platform.python_version()}, {started:%Y-%m-%d %H:%M} UTC\n"
+    )
+    first: tuple[str, ...] | None = None
+    for model in args.model:
+        shapes = measure(model, frames, first)
+        first = first or shapes.names
+        print(table(str(model), shapes))
+        print()
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

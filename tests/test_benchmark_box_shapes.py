@@ -1,0 +1,72 @@
+"""`benchmarks/box_shapes.py`'s per-object point statistics (BENCHMARKS.md "Corner symmetry") against
+network outputs built so that every figure is known, and empty input."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from service.boxes import box_corners
+from tests.benchmark_scripts import benchmark_script
+
+C, K, H, W = 3, 3, 2, 6
+
+
+@pytest.fixture(scope="module")
+def shapes():
+    with benchmark_script("box_shapes") as module:
+        yield module
+
+
+def test_statistics_of_outputs_made_to_measure(shapes):
+    gt = box_corners(
+        np.array([[20.0, 0.0], [10.0, 2.0], [30.0, 0.0]]),
+        np.array([[4.0, 2.0], [0.8, 0.6], [4.0, 2.0]]),
+        np.array([0.0, 0.5, 0.0]),
+    )
+    labels = np.zeros((H, W), np.int64)
+    index = np.full((H, W), -1)
+    labels[0, :3], index[0, :3] = 1, 0  # three vehicle pixels
+    labels[1, :2], index[1, :2] = 2, 1  # two pedestrian pixels
+    labels[1, 5], index[1, 5] = 0, 2  # object 2's only pixel is ignored: no row
+    probs = np.full((C + 1, H, W), 0.25)
+    probs[:, 0, :3] = np.array([0.1, 0.6, 0.2, 0.1])[:, None]  # the vehicle wins its pixels
+    probs[:, 1, 0] = [0.5, 0.1, 0.3, 0.1]  # pedestrian pixel 0: background wins, P(ped) 0.3
+    probs[:, 1, 1] = [0.2, 0.1, 0.6, 0.1]  # pedestrian pixel 1: pedestrian wins
+    corners = np.zeros((C, K, 8, H, W))
+    weights = np.zeros((C, K, H, W))
+    weights[0, 2] = 1.0  # vehicle pixels read component 2
+    # vehicle: half length, true width, shifted 1 m in x, 10° turned, at every pixel
+    corners[0, 2, :, 0, :3] = box_corners([21.0, 0.0], [2.0, 2.0], math.radians(10)).reshape(8)[:, None]
+    corners[0, 0, :, 0, :3] = gt[0].reshape(8)[:, None]  # the exact box in a component not chosen
+    # pedestrian: pixel 0 exact but turned 180° (0° modulo 180°), pixel 1 twice the size
+    corners[1, 0, :, 1, 0] = box_corners([10.0, 2.0], [0.8, 0.6], 0.5 + math.pi).reshape(8)
+    corners[1, 0, :, 1, 1] = box_corners([10.0, 2.0], [1.6, 1.2], 0.5).reshape(8)
+    weights[1, 0] = 1.0
+    rows = shapes.object_rows(probs, corners, weights, labels, index, gt, np.array([True, True, True]))
+    assert rows.shape == (2, len(shapes.COLUMNS))
+    vehicle, ped = rows
+    np.testing.assert_allclose(vehicle[:4], [0, 3, 0.6, 1.0])
+    np.testing.assert_allclose(vehicle[4:8], [0.5, 1.0, 1.0, 10.0], atol=1e-9)
+    assert 0.0 < vehicle[8] < 0.5
+    np.testing.assert_allclose(ped[:4], [1, 2, 0.45, 0.5])
+    np.testing.assert_allclose(ped[4:8], [1.5, 1.5, 0.0, 0.0], atol=1e-9)  # medians of (1, 2)
+    assert ped[8] == pytest.approx(1.0)
+    # an object left out by the region mask gets no row
+    only = shapes.object_rows(probs, corners, weights, labels, index, gt, np.array([False, True, False]))
+    np.testing.assert_array_equal(only, rows[1:])
+
+
+def test_no_objects(shapes):
+    empty = shapes.object_rows(
+        np.zeros((C + 1, H, W)),
+        np.zeros((C, K, 8, H, W)),
+        np.zeros((C, K, H, W)),
+        np.zeros((H, W), np.int64),
+        np.full((H, W), -1),
+        np.zeros((0, 4, 2)),
+        np.zeros(0, bool),
+    )
+    assert empty.shape == (0, len(shapes.COLUMNS))
