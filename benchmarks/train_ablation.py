@@ -1,13 +1,15 @@
 """Training-side ablation (the rows of the paper's Table 3 that need a network trained another way).
 
 Each variant is a `lasernet train` run of the same config with the variant's switches: mean-only (one
-component, no σ), unimodal without mean shift in the loss, unimodal, multimodal (the config's own
+component, no σ), unimodal on an image of uniformly spaced rows (64, the sensor's laser count, instead of
+one row per laser), unimodal without mean shift in the loss, unimodal, multimodal (the config's own
 components). On a CPU budget they do not start from scratch: with ``--trunk CHECKPOINT`` every variant
 starts from that checkpoint's trunk and a fresh prediction layer (``init_trunk_from``), and trains the
 same ``--steps`` on the same data; ``--set freeze_trunk=true`` trains the prediction layer alone (no
 backward pass through the trunk, so a step is cheaper). That is not the paper's protocol (each row
 trained from scratch for 300k steps): the trunk was trained with the checkpoint's own loss, which
-favours that variant; the table's header says how the runs started.
+favours that variant, and on its own image (laser rows), which handicaps the uniform one; the table's
+header says how the runs started.
 
 Then every variant is exported to ONNX (fp32) and scored on the first ``--frames`` frames of
 ``--data`` (BEV AP, front 90°, 0–70 m, ``lasernet evaluate``'s rules) with the paper's ablation NMS
@@ -67,10 +69,13 @@ class Variant:
     mean_shift: bool
     overrides: tuple[str, ...]
     paper: float
+    spacing: str = "laser"
 
 
 VARIANTS = (
     Variant("mean-only", "Mean-only", True, (UNIMODAL, "network.predict_sigma=false"), 77.05),
+    # 64 uniform rows: the HDL-64E's laser count, so the image keeps its size (the export reads data.rows)
+    Variant("unimodal-uniform", "Unimodal", True, (UNIMODAL, "data.rows=64"), 79.14, spacing="uniform"),
     Variant("unimodal-no-ms", "Unimodal", False, (UNIMODAL, "loss.mean_shift=false"), 80.22),
     Variant("unimodal", "Unimodal", True, (UNIMODAL,), 80.92),
     Variant("multimodal", "Multimodal", True, (), 81.80),
@@ -298,11 +303,13 @@ def main(argv: list[str] | None = None) -> int:
     now = datetime.datetime.now(datetime.UTC)
     print(f"# training-side ablation — {platform.node()}, {cpu_name()}, {now:%Y-%m-%d %H:%M} UTC")
     saved = load_train_config(args.out / variants[0].name / "config.toml")
-    if saved.init_trunk_from is None:
-        start = "from scratch"
-    else:
-        how = "frozen" if saved.freeze_trunk else "fine-tuned"
+    how = "frozen" if saved.freeze_trunk else "fine-tuned"
+    if saved.init_trunk_from is not None:
         start = f"trunk of {Path(saved.init_trunk_from).name} ({how}), fresh prediction layer"
+    elif saved.init_weights_from is not None:
+        start = f"every weight of {Path(saved.init_weights_from).name} (trunk {how})"
+    else:
+        start = "from scratch"
     print(
         f"config {args.config}, {start}, lr {saved.optim.lr:g}, data seed {saved.data.seed}, "
         f"overrides {args.overrides or 'none'}; data {args.data}, {args.frames} frames; "
@@ -311,11 +318,11 @@ def main(argv: list[str] | None = None) -> int:
     classes = table[0][2][0].config.class_names
     heads = [f"{classes[0]} {nms}" for nms, _ in NMS] + [f"{c} adaptive soft" for c in classes[1:]]
     print(
-        "| variant | predicted distribution | mean shift | steps | "
+        "| variant | predicted distribution | image spacing | mean shift | steps | "
         + " | ".join(heads)
         + " | paper vehicle (0.1 hard) |"
     )
-    print("|---|---|---|---|" + "---|" * len(heads) + "---|")
+    print("|---|---|---|---|---|" + "---|" * len(heads) + "---|")
 
     def cell(result, name: str) -> str:
         m = result.get(name)
@@ -325,7 +332,7 @@ def main(argv: list[str] | None = None) -> int:
         cells = [cell(r, classes[0]) for r in results] + [cell(results[-1], c) for c in classes[1:]]
         ms = "yes" if variant.mean_shift else "no"
         print(
-            f"| {variant.name} | {variant.distribution} | {ms} | {step} | "
+            f"| {variant.name} | {variant.distribution} | {variant.spacing} | {ms} | {step} | "
             + " | ".join(cells)
             + f" | {variant.paper:.2f} |"
         )

@@ -21,13 +21,14 @@ import json
 import os
 import tempfile
 import warnings
+from dataclasses import replace
 from pathlib import Path
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Literal
 
 from service import __version__
 from service.model_metadata import INPUT_NAME, OUTPUT_NAMES, HeightRule, ModelMetadata
 from service.postprocess import PostprocessConfig
-from service.range_image import RangeImageConfig
+from service.range_image import RangeImageConfig, RowMode
 from service.sensor import SensorModel, default_sensor_model
 
 if TYPE_CHECKING:
@@ -62,16 +63,20 @@ def training_digest(model: LaserNet) -> str:
     return digest.hexdigest()
 
 
-def _load(checkpoint_or_model: LaserNet | str | os.PathLike[str]) -> tuple[LaserNet, SensorModel | None, str]:
-    """(model in eval mode, the checkpoint's sensor model or None, a default version string)."""
+def _load(
+    checkpoint_or_model: LaserNet | str | os.PathLike[str],
+) -> tuple[LaserNet, SensorModel | None, str, int | None]:
+    """(model in eval mode, the checkpoint's sensor model or None, a default version string, the uniform
+    rows its training images had or None for one row per laser)."""
     from model_export.network import LaserNet
 
     if isinstance(checkpoint_or_model, LaserNet):
-        return checkpoint_or_model, None, __version__
+        return checkpoint_or_model, None, __version__, None
     from model_export.checkpoint import load_checkpoint
 
     model, state = load_checkpoint(checkpoint_or_model)
-    return model, state.sensor, f"{__version__}+step{state.step}"
+    rows = (state.extra.get("train_config") or {}).get("data", {}).get("rows")
+    return model, state.sensor, f"{__version__}+step{state.step}", rows
 
 
 def _default_postprocess(cfg: LaserNetConfig) -> PostprocessConfig:
@@ -134,6 +139,7 @@ def export_onnx(
     model_version: str | None = None,
     postprocess: PostprocessConfig | None = None,
     heights: HeightRule | None = None,
+    rows: int | Literal["checkpoint"] | None = "checkpoint",
 ) -> ModelMetadata:
     """Write ``out_path`` (.onnx): the network and its metadata; returns the metadata written.
 
@@ -142,6 +148,10 @@ def export_onnx(
     sensor. sensor: default the checkpoint's, else the shipped HDL-64E model. postprocess: the
     runtime's post-processing defaults (class fields are taken from the network; default
     :class:`PostprocessConfig`'s mean widths for the default classes). heights: the z / h rule.
+    rows: the image's rows: None for one row per laser (the paper), an int for that many rows spaced
+    uniformly in elevation (the paper's "uniform spacing" ablation), ``"checkpoint"`` (the default) for
+    what the checkpoint was trained on (its training config's ``data.rows``; one row per laser for a
+    :class:`LaserNet` passed directly or a checkpoint that does not say).
 
     Raises:
         ValueError: the classes of ``postprocess``/``heights`` disagree with the network's, or the
@@ -150,10 +160,16 @@ def export_onnx(
     import onnx
     import torch
 
-    model, checkpoint_sensor, default_version = _load(checkpoint_or_model)
+    model, checkpoint_sensor, default_version, trained_rows = _load(checkpoint_or_model)
     cfg = model.config
     sensor = sensor or checkpoint_sensor or default_sensor_model()
-    image = RangeImageConfig(fov=fov)
+    if rows == "checkpoint":
+        rows = trained_rows
+    image = (
+        RangeImageConfig(fov=fov)
+        if rows is None
+        else RangeImageConfig(fov=fov, row_mode=RowMode.UNIFORM, rows=rows)
+    )
     height, width = image.height(sensor), image.width(sensor)
     if width % 4:
         raise ValueError(f"the image width {width} must be divisible by 4 (two width downsamplings)")
@@ -178,7 +194,7 @@ def export_onnx(
         model_name=model_name,
         model_version=model_version or default_version,
         sensor=sensor,
-        image=RangeImageConfig(fov=fov, columns=width),
+        image=replace(image, columns=width),
         height=height,
         width=width,
         postprocess=base,
@@ -214,7 +230,8 @@ def export_onnx(
     _declare_output_shapes(graph, cfg.num_classes, cfg.max_components, height)
     graph.producer_name = "lasernet"
     graph.producer_version = __version__
-    graph.doc_string = f"LaserNet {model_name} {metadata.model_version} ({fov}, {height}x{width})"
+    shape = f"{fov}, {height}x{width}, {image.row_mode.value} rows"
+    graph.doc_string = f"LaserNet {model_name} {metadata.model_version} ({shape})"
     for key, value in metadata.to_props().items():
         graph.metadata_props.add(key=key, value=value)
     onnx.checker.check_model(graph, full_check=True)
@@ -237,6 +254,13 @@ def add_export_command(sub: argparse._SubParsersAction) -> None:
     p.add_argument("checkpoint", metavar="CHECKPOINT", help="a checkpoint written by training")
     p.add_argument("--out", required=True, metavar="MODEL.onnx", help="where to write the model")
     p.add_argument("--fov", choices=("front", "full"), default="front", help="front 90° (default) or 360°")
+    p.add_argument(
+        "--rows",
+        type=_rows_argument,
+        default="checkpoint",
+        metavar="checkpoint|laser|N",
+        help="image rows: as the checkpoint was trained (default), one per laser, or N spaced uniformly",
+    )
     p.add_argument("--name", default="lasernet", help="the model's name (default lasernet)")
     p.add_argument("--version", dest="model_version", default=None, help="the model's version string")
     p.add_argument("--opset", type=int, default=OPSET, help=f"ONNX opset (default {OPSET})")
@@ -251,6 +275,18 @@ def add_export_command(sub: argparse._SubParsersAction) -> None:
         "--calibration-frames", type=int, default=32, metavar="N", help="calibration sweeps (default 32)"
     )
     p.set_defaults(handler=_cmd_export)
+
+
+def _rows_argument(text: str) -> int | str | None:
+    if text in ("checkpoint", "laser"):
+        return None if text == "laser" else text
+    try:
+        rows = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected checkpoint, laser or a row count, got {text!r}") from None
+    if rows < 2:
+        raise argparse.ArgumentTypeError(f"a uniform image needs at least 2 rows, got {rows}")
+    return rows
 
 
 def _cmd_export(args: argparse.Namespace) -> int:
@@ -271,6 +307,7 @@ def _cmd_export(args: argparse.Namespace) -> int:
                 args.checkpoint,
                 fp32_path,
                 fov=args.fov,
+                rows=args.rows,
                 opset=args.opset,
                 model_name=args.name,
                 model_version=args.model_version,
@@ -278,7 +315,8 @@ def _cmd_export(args: argparse.Namespace) -> int:
         except ValueError as exc:
             raise LaserNetError(f"cannot export {args.checkpoint}: {exc}") from None
         print(
-            f"exported {args.checkpoint} (opset {args.opset}, {args.fov} {metadata.height}x{metadata.width}, "
+            f"exported {args.checkpoint} (opset {args.opset}, {args.fov} {metadata.height}x{metadata.width} "
+            f"{metadata.image.row_mode.value} rows, "
             f"classes {', '.join(metadata.class_names)}, digest {metadata.training_digest[:12]})"
         )
         if args.int8:

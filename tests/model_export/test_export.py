@@ -238,3 +238,47 @@ def test_calibration_from_a_folder(tmp_path: Path, tiny: tuple[object, Path]) ->
     (tmp_path / "empty").mkdir()
     with pytest.raises(ValueError, match="no sweep files"):
         calibration_images(str(tmp_path / "empty"), metadata)
+
+
+def test_a_uniform_row_checkpoint_exports_and_serves_uniform_images(tmp_path: Path) -> None:
+    """The paper's uniform-spacing ablation end to end: a checkpoint trained on uniform rows exports a model
+    whose metadata says so, and the runtime builds that image for it (not laser rows)."""
+    from model_export.data.simulator import simulate_frame
+    from service.detector import Detector
+    from service.range_image import RangeImageConfig, RowMode
+
+    model = tiny_model(2)
+    checkpoint = tmp_path / "uniform.pt"
+    save_checkpoint(checkpoint, model, step=7, sensor=None, extra={"train_config": {"data": {"rows": 48}}})
+    sweep = simulate_frame(3).sweep
+    for rows, mode, height in (("checkpoint", RowMode.UNIFORM, 48), (None, RowMode.LASER, 64)):
+        out = tmp_path / f"{mode.value}.onnx"
+        metadata = export_onnx(checkpoint, out, rows=rows)
+        assert (metadata.image.row_mode, metadata.height) == (mode, height)
+        read = ModelMetadata.from_props(_session(out).get_modelmeta().custom_metadata_map)
+        assert read.image == metadata.image
+        detector = Detector(out)
+        image, outputs = detector.network_outputs(sweep)
+        expected = build_range_image(
+            sweep, read.sensor, RangeImageConfig(row_mode=mode, rows=48 if mode is RowMode.UNIFORM else None)
+        )
+        np.testing.assert_array_equal(image.image, expected.image)
+        assert outputs[0].shape[2] == height
+        _assert_parity(model, _session(out), image.image[None])
+    # an explicit row count overrides the checkpoint's
+    assert export_onnx(checkpoint, tmp_path / "u16.onnx", rows=16).height == 16
+
+
+def test_export_command_rows_argument(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    checkpoint = tmp_path / "model.pt"
+    save_checkpoint(checkpoint, tiny_model(0), step=1, sensor=None)
+    parser = argparse.ArgumentParser()
+    add_export_command(parser.add_subparsers(dest="command"))
+    out = tmp_path / "u.onnx"
+    args = parser.parse_args(["export", str(checkpoint), "--out", str(out), "--rows", "32"])
+    assert args.handler(args) == 0
+    assert "32x512 uniform rows" in capsys.readouterr().out
+    for bad in ("1", "many"):
+        with pytest.raises(SystemExit):
+            parser.parse_args(["export", str(checkpoint), "--out", str(out), "--rows", bad])
+    assert "a row count" in capsys.readouterr().err

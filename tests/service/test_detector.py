@@ -271,6 +271,13 @@ def test_unknown_version_and_malformed_metadata(model_path: Path, tmp_path: Path
     path = _with_props(model_path, tmp_path / "s.onnx", lambda p: p.update({"lasernet.sensor": "{}"}))
     with pytest.raises(ModelError, match="malformed"):
         Detector(path)
+    path = _with_props(
+        model_path,
+        tmp_path / "r.onnx",
+        lambda p: p.update({"lasernet.image": p["lasernet.image"].replace('"laser"', '"diagonal"')}),
+    )
+    with pytest.raises(ModelError, match="row_mode must be one of laser, uniform, got 'diagonal'"):
+        Detector(path)
 
 
 def test_metadata_disagreeing_with_the_graph(model_path: Path, tmp_path: Path) -> None:
