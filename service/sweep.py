@@ -370,6 +370,13 @@ def _read_npy_header(fp: BinaryIO, total_bytes: int, max_points: int) -> _NpyLay
             "this is not an array saved by numpy.save"
         )
     header_text = fp.read(header_length).decode("latin1")
+    if "\\" in header_text:
+        # numpy.save writes none (its dtype strings and field names here are plain), and a string
+        # literal with an invalid escape would make ast.literal_eval warn on the server's log
+        raise InvalidSweepError(
+            ".npy header holds a backslash, which numpy.save does not write; send the bytes written by "
+            "numpy.save of an [N, 4] or [N, 5] float32 array"
+        )
     try:
         # ast.literal_eval raises SyntaxError, ValueError, TypeError, or RecursionError/MemoryError on
         # deep nesting (the parser's limit, not real memory pressure); all mean a malformed header.

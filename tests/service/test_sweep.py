@@ -5,6 +5,7 @@ from __future__ import annotations
 import io
 import struct
 import tracemalloc
+import warnings
 
 import numpy as np
 import pytest
@@ -395,6 +396,16 @@ def test_sweep_from_npy_bytes_rejects_malformed_payloads(payload: bytes, facts: 
     with pytest.raises(InvalidSweepError) as info:
         sweep_from_npy_bytes(payload)
     assert all(fact in str(info.value) for fact in facts), str(info.value)
+
+
+def test_a_header_with_an_invalid_escape_is_refused_without_a_warning() -> None:
+    """Python warns (DeprecationWarning, SyntaxWarning from 3.12) when it parses ``'\\<tab>'``; a client's
+    malformed header must not put warnings in the server's log."""
+    payload = _npy_with_header("{'descr': '<f4\\\t', 'fortran_order': False, 'shape': (3, 4), }\n")
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        with pytest.raises(InvalidSweepError, match="backslash"):
+            sweep_from_npy_bytes(payload)
 
 
 _UNPICKLED: list[bool] = []
