@@ -5,7 +5,10 @@ Reads the run folder's ``metrics.csv`` (written by ``lasernet train``): training
 validation AP@40 per class (right); the table lists, at each validation, the step, elapsed time, the
 learning rate, the training loss (mean of the rows since the previous validation) and the AP.
 
-Usage: ``python benchmarks/learning_curve.py RUN_DIR --png models/learning_curve.png``
+A run that went on as a new run (``init_weights_from`` its last checkpoint, e.g. a fine-tune with another
+loss) follows with ``--then RUN_DIR``: its steps and times continue from the run before it.
+
+Usage: ``python benchmarks/learning_curve.py RUN_DIR [--then RUN_DIR ...] --png models/learning_curve.png``
 """
 
 from __future__ import annotations
@@ -42,6 +45,20 @@ def read_metrics(run: Path) -> tuple[list[dict[str, float]], list[dict[str, floa
                 values["elapsed_s"] = elapsed + offset
             (val if row["phase"] == "val" else train).append(values)
     return train, val
+
+
+def chain(runs: list[tuple[list[dict[str, float]], list[dict[str, float]]]]):
+    """One (training rows, validation rows) of runs that each started where the one before ended: every
+    run's steps and elapsed times are offset by the last training row of the runs before it."""
+    train_all: list[dict[str, float]] = []
+    val_all: list[dict[str, float]] = []
+    step0 = time0 = 0.0
+    for train, val in runs:
+        for rows, into in ((train, train_all), (val, val_all)):
+            into.extend({**r, "step": r["step"] + step0, "elapsed_s": r["elapsed_s"] + time0} for r in rows)
+        if train:
+            step0, time0 = train_all[-1]["step"], train_all[-1]["elapsed_s"]
+    return train_all, val_all
 
 
 def _panel(draw: ImageDraw.ImageDraw, box, xs, series, *, log: bool, title: str, y_range=None) -> None:
@@ -141,11 +158,24 @@ def table(train: list[dict[str, float]], val: list[dict[str, float]]) -> str:
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("run", type=Path, help="the run folder (holds metrics.csv)")
+    parser.add_argument(
+        "--then",
+        type=Path,
+        action="append",
+        default=[],
+        metavar="RUN_DIR",
+        help="a run that went on from the last checkpoint of the one before (repeatable)",
+    )
     parser.add_argument("--png", type=Path, default=None, help="write the curve here")
     args = parser.parse_args(argv)
-    train, val = read_metrics(args.run)
-    if not train:
-        parser.error(f"{args.run}/metrics.csv has no training rows")
+    runs = []
+    for run in (args.run, *args.then):
+        if not (run / "metrics.csv").is_file():
+            parser.error(f"{run}/metrics.csv not found")
+        runs.append(read_metrics(run))
+        if not runs[-1][0]:
+            parser.error(f"{run}/metrics.csv has no training rows")
+    train, val = chain(runs)
     print(table(train, val))
     last = train[-1]
     print(

@@ -1,0 +1,49 @@
+"""`benchmarks/learning_curve.py` (the model card's curve): resumed sessions and continued runs add up."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+
+from tests.benchmark_scripts import benchmark_script
+
+HEADER = "step,phase,lr,total,elapsed_s,ap40_vehicle,ap40_pedestrian,ap40_bike\n"
+
+
+@pytest.fixture(scope="module")
+def curve():
+    with benchmark_script("learning_curve") as module:
+        yield module
+
+
+def _run(folder: Path, rows: list[str]) -> Path:
+    folder.mkdir()
+    (folder / "metrics.csv").write_text(HEADER + "".join(r + "\n" for r in rows))
+    return folder
+
+
+def test_a_resume_and_a_continued_run_add_up(curve, tmp_path: Path, capsys) -> None:
+    first = _run(
+        tmp_path / "first",
+        [
+            "10,train,0.002,4.0,60,,,",
+            "20,train,0.002,3.0,120,,,",
+            "20,val,,,125,0.1,0.0,0.0",
+            "30,train,0.001,2.0,30,,,",  # a resumed session counts from 0 again: 125 s + 30 s
+        ],
+    )
+    then = _run(tmp_path / "then", ["5,train,0.0005,1.0,41,,,", "5,val,,,45,0.3,0.1,0.0"])
+    train, val = curve.chain([curve.read_metrics(first), curve.read_metrics(then)])
+    assert [(r["step"], r["elapsed_s"]) for r in train] == [(10, 60), (20, 120), (30, 155), (35, 196)]
+    assert [(r["step"], r["ap40_vehicle"]) for r in val] == [(20, 0.1), (35, 0.3)]
+    assert curve.main([str(first), "--then", str(then), "--png", str(tmp_path / "c.png")]) == 0
+    out = capsys.readouterr().out
+    # the continued run's validation: step 35, 196 s = 3.3 min, the mean loss of the rows since step 20
+    assert "| 35 | 3.3 | 0.00050 | 1.500 | 30.0 | 10.0 | 0.0 |" in out
+    assert "35 steps in 3.3 min" in out and (tmp_path / "c.png").is_file()
+
+
+def test_a_folder_without_metrics_is_an_error(curve, tmp_path: Path) -> None:
+    with pytest.raises(SystemExit):
+        curve.main([str(tmp_path)])
