@@ -108,6 +108,7 @@ def test_shipped_configs_load():
     paper = load_train_config(root / "paper.toml")
     assert paper.optim.lr == 0.002 and paper.optim.decay == 0.99 and paper.optim.decay_every == 150
     assert paper.network.channels == (64, 64, 128)
+    assert paper.loss.corner_symmetry == (1, 4, 2)  # vehicle, pedestrian, bike
     smoke = load_train_config(root / "smoke.toml")
     assert smoke.data.source == "simulator"
 
