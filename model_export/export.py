@@ -23,7 +23,7 @@ import tempfile
 import warnings
 from dataclasses import replace
 from pathlib import Path
-from typing import TYPE_CHECKING, Literal
+from typing import TYPE_CHECKING
 
 from service import __version__
 from service.model_metadata import INPUT_NAME, OUTPUT_NAMES, HeightRule, ModelMetadata
@@ -65,18 +65,32 @@ def training_digest(model: LaserNet) -> str:
 
 def _load(
     checkpoint_or_model: LaserNet | str | os.PathLike[str],
-) -> tuple[LaserNet, SensorModel | None, str, int | None]:
-    """(model in eval mode, the checkpoint's sensor model or None, a default version string, the uniform
-    rows its training images had or None for one row per laser)."""
+) -> tuple[LaserNet, SensorModel | None, str, RangeImageConfig]:
+    """(model in eval mode, the checkpoint's sensor model or None, a default version string, the range
+    image it was trained on: :func:`training_image`)."""
     from model_export.network import LaserNet
 
     if isinstance(checkpoint_or_model, LaserNet):
-        return checkpoint_or_model, None, __version__, None
+        return checkpoint_or_model, None, __version__, RangeImageConfig()
     from model_export.checkpoint import load_checkpoint
 
     model, state = load_checkpoint(checkpoint_or_model)
-    rows = (state.extra.get("train_config") or {}).get("data", {}).get("rows")
-    return model, state.sensor, f"{__version__}+step{state.step}", rows
+    return model, state.sensor, f"{__version__}+step{state.step}", training_image(state.extra)
+
+
+def training_image(extra: dict) -> RangeImageConfig:
+    """The range image a checkpoint's run trained on, from its training config (``extra["train_config"]``,
+    written by ``lasernet train``): ``data.fov``, ``data.columns``, and ``data.rows`` (uniform rows) or one
+    row per laser. A checkpoint without one (written by hand, or before it was recorded): front 90°, the
+    sensor's columns, laser rows."""
+    data = (extra.get("train_config") or {}).get("data") or {}
+    rows = data.get("rows")
+    return RangeImageConfig(
+        fov=data.get("fov", "front"),
+        columns=data.get("columns"),
+        row_mode=RowMode.LASER if rows is None else RowMode.UNIFORM,
+        rows=rows,
+    )
 
 
 def _default_postprocess(cfg: LaserNetConfig) -> PostprocessConfig:
@@ -132,26 +146,24 @@ def export_onnx(
     checkpoint_or_model: LaserNet | str | os.PathLike[str],
     out_path: str | os.PathLike[str],
     *,
-    fov: str = "front",
     opset: int = OPSET,
     sensor: SensorModel | None = None,
     model_name: str = "lasernet",
     model_version: str | None = None,
     postprocess: PostprocessConfig | None = None,
     heights: HeightRule | None = None,
-    rows: int | Literal["checkpoint"] | None = "checkpoint",
+    image: RangeImageConfig | None = None,
 ) -> ModelMetadata:
     """Write ``out_path`` (.onnx): the network and its metadata; returns the metadata written.
 
     checkpoint_or_model: a checkpoint path (``model_export.checkpoint``) or a :class:`LaserNet`.
-    fov: the range image's field of view (``front`` 90°, ``full`` 360°); the width follows from the
-    sensor. sensor: default the checkpoint's, else the shipped HDL-64E model. postprocess: the
+    sensor: default the checkpoint's, else the shipped HDL-64E model. postprocess: the
     runtime's post-processing defaults (class fields are taken from the network; default
     :class:`PostprocessConfig`'s mean widths for the default classes). heights: the z / h rule.
-    rows: the image's rows: None for one row per laser (the paper), an int for that many rows spaced
-    uniformly in elevation (the paper's "uniform spacing" ablation), ``"checkpoint"`` (the default) for
-    what the checkpoint was trained on (its training config's ``data.rows``; one row per laser for a
-    :class:`LaserNet` passed directly or a checkpoint that does not say).
+    image: the range image the model takes (its fov, columns, laser or uniform rows); None (the
+    default): the one the checkpoint was trained on (:func:`training_image`), front 90° with laser rows
+    for a :class:`LaserNet` passed directly. The paper's image is laser rows; uniform rows are its
+    "uniform spacing" ablation.
 
     Raises:
         ValueError: the classes of ``postprocess``/``heights`` disagree with the network's, or the
@@ -160,16 +172,10 @@ def export_onnx(
     import onnx
     import torch
 
-    model, checkpoint_sensor, default_version, trained_rows = _load(checkpoint_or_model)
+    model, checkpoint_sensor, default_version, trained_image = _load(checkpoint_or_model)
     cfg = model.config
     sensor = sensor or checkpoint_sensor or default_sensor_model()
-    if rows == "checkpoint":
-        rows = trained_rows
-    image = (
-        RangeImageConfig(fov=fov)
-        if rows is None
-        else RangeImageConfig(fov=fov, row_mode=RowMode.UNIFORM, rows=rows)
-    )
+    image = trained_image if image is None else image
     height, width = image.height(sensor), image.width(sensor)
     if width % 4:
         raise ValueError(f"the image width {width} must be divisible by 4 (two width downsamplings)")
@@ -230,7 +236,7 @@ def export_onnx(
     _declare_output_shapes(graph, cfg.num_classes, cfg.max_components, height)
     graph.producer_name = "lasernet"
     graph.producer_version = __version__
-    shape = f"{fov}, {height}x{width}, {image.row_mode.value} rows"
+    shape = f"{image.fov}, {height}x{width}, {image.row_mode.value} rows"
     graph.doc_string = f"LaserNet {model_name} {metadata.model_version} ({shape})"
     for key, value in metadata.to_props().items():
         graph.metadata_props.add(key=key, value=value)
@@ -253,13 +259,18 @@ def add_export_command(sub: argparse._SubParsersAction) -> None:
     )
     p.add_argument("checkpoint", metavar="CHECKPOINT", help="a checkpoint written by training")
     p.add_argument("--out", required=True, metavar="MODEL.onnx", help="where to write the model")
-    p.add_argument("--fov", choices=("front", "full"), default="front", help="front 90° (default) or 360°")
+    p.add_argument(
+        "--fov", choices=("front", "full"), default=None, help="front 90° or 360° (default: as trained)"
+    )
+    p.add_argument(
+        "--columns", type=_count_argument, default=None, metavar="N", help="image width (default: as trained)"
+    )
     p.add_argument(
         "--rows",
         type=_rows_argument,
-        default="checkpoint",
-        metavar="checkpoint|laser|N",
-        help="image rows: as the checkpoint was trained (default), one per laser, or N spaced uniformly",
+        default=None,
+        metavar="laser|N",
+        help="image rows: one per laser, or N spaced uniformly in elevation (default: as trained)",
     )
     p.add_argument("--name", default="lasernet", help="the model's name (default lasernet)")
     p.add_argument("--version", dest="model_version", default=None, help="the model's version string")
@@ -277,16 +288,39 @@ def add_export_command(sub: argparse._SubParsersAction) -> None:
     p.set_defaults(handler=_cmd_export)
 
 
-def _rows_argument(text: str) -> int | str | None:
-    if text in ("checkpoint", "laser"):
-        return None if text == "laser" else text
+def _count_argument(text: str) -> int:
     try:
-        rows = int(text)
+        value = int(text)
     except ValueError:
-        raise argparse.ArgumentTypeError(f"expected checkpoint, laser or a row count, got {text!r}") from None
-    if rows < 2:
-        raise argparse.ArgumentTypeError(f"a uniform image needs at least 2 rows, got {rows}")
-    return rows
+        raise argparse.ArgumentTypeError(f"expected a whole number, got {text!r}") from None
+    if value < 2:
+        raise argparse.ArgumentTypeError(f"expected at least 2, got {value}")
+    return value
+
+
+def _rows_argument(text: str) -> int | str:
+    if text == "laser":
+        return text
+    try:
+        return _count_argument(text)
+    except argparse.ArgumentTypeError:
+        raise argparse.ArgumentTypeError(f"expected laser or a row count (≥ 2), got {text!r}") from None
+
+
+def _export_image(args: argparse.Namespace) -> RangeImageConfig:
+    """The checkpoint's training image with the ``--fov`` / ``--columns`` / ``--rows`` given."""
+    from model_export.checkpoint import load_checkpoint
+
+    _, state = load_checkpoint(args.checkpoint)
+    image = training_image(state.extra)
+    fov = image.fov if args.fov is None else args.fov
+    # a new fov without --columns takes the sensor's width for it, not the old fov's
+    columns = image.columns if args.columns is None and args.fov is None else args.columns
+    if args.rows is None:
+        mode, rows = image.row_mode, image.rows
+    else:
+        mode, rows = (RowMode.LASER, None) if args.rows == "laser" else (RowMode.UNIFORM, args.rows)
+    return RangeImageConfig(fov=fov, columns=columns, row_mode=mode, rows=rows)
 
 
 def _cmd_export(args: argparse.Namespace) -> int:
@@ -306,8 +340,7 @@ def _cmd_export(args: argparse.Namespace) -> int:
             metadata = export_onnx(
                 args.checkpoint,
                 fp32_path,
-                fov=args.fov,
-                rows=args.rows,
+                image=_export_image(args),
                 opset=args.opset,
                 model_name=args.name,
                 model_version=args.model_version,
@@ -315,8 +348,8 @@ def _cmd_export(args: argparse.Namespace) -> int:
         except ValueError as exc:
             raise LaserNetError(f"cannot export {args.checkpoint}: {exc}") from None
         print(
-            f"exported {args.checkpoint} (opset {args.opset}, {args.fov} {metadata.height}x{metadata.width} "
-            f"{metadata.image.row_mode.value} rows, "
+            f"exported {args.checkpoint} (opset {args.opset}, {metadata.image.fov} "
+            f"{metadata.height}x{metadata.width} {metadata.image.row_mode.value} rows, "
             f"classes {', '.join(metadata.class_names)}, digest {metadata.training_digest[:12]})"
         )
         if args.int8:

@@ -17,7 +17,7 @@ ort = pytest.importorskip("onnxruntime")
 from model_export.checkpoint import save_checkpoint  # noqa: E402
 from model_export.export import OPSET, add_export_command, export_onnx, training_digest  # noqa: E402
 from service.model_metadata import INPUT_NAME, OUTPUT_NAMES, ModelMetadata  # noqa: E402
-from service.range_image import build_range_image  # noqa: E402
+from service.range_image import RangeImageConfig, RowMode, build_range_image  # noqa: E402
 from service.sensor import default_sensor_model  # noqa: E402
 from service.sweep import read_sweep  # noqa: E402
 from tests.model_fixtures import random_range_images, tiny_model  # noqa: E402
@@ -143,7 +143,7 @@ def test_export_from_checkpoint_keeps_its_sensor_and_step(tmp_path: Path) -> Non
     checkpoint = tmp_path / "model.pt"
     save_checkpoint(checkpoint, model, step=1234, sensor=sensor)
     out = tmp_path / "model.onnx"
-    metadata = export_onnx(checkpoint, out, fov="full", model_name="tiny")
+    metadata = export_onnx(checkpoint, out, image=RangeImageConfig(fov="full"), model_name="tiny")
     read = ModelMetadata.from_props(_session(out).get_modelmeta().custom_metadata_map)
     assert read.model_name == "tiny" and "step1234" in read.model_version
     assert (read.width, read.image.fov) == (2048, "full")
@@ -240,45 +240,48 @@ def test_calibration_from_a_folder(tmp_path: Path, tiny: tuple[object, Path]) ->
         calibration_images(str(tmp_path / "empty"), metadata)
 
 
-def test_a_uniform_row_checkpoint_exports_and_serves_uniform_images(tmp_path: Path) -> None:
-    """The paper's uniform-spacing ablation end to end: a checkpoint trained on uniform rows exports a model
-    whose metadata says so, and the runtime builds that image for it (not laser rows)."""
+def test_a_checkpoint_exports_the_image_it_was_trained_on(tmp_path: Path) -> None:
+    """The paper's uniform-spacing ablation end to end: a checkpoint trained on 48 uniform rows of 256 columns
+    exports a model whose metadata says so, and the runtime builds that image for it, not the sensor's
+    laser rows at its own width (which a fully convolutional network would run on without complaint)."""
     from model_export.data.simulator import simulate_frame
     from service.detector import Detector
-    from service.range_image import RangeImageConfig, RowMode
 
     model = tiny_model(2)
     checkpoint = tmp_path / "uniform.pt"
-    save_checkpoint(checkpoint, model, step=7, sensor=None, extra={"train_config": {"data": {"rows": 48}}})
+    trained = {"train_config": {"data": {"fov": "front", "rows": 48, "columns": 256}}}
+    save_checkpoint(checkpoint, model, step=7, sensor=None, extra=trained)
     sweep = simulate_frame(3).sweep
-    for rows, mode, height in (("checkpoint", RowMode.UNIFORM, 48), (None, RowMode.LASER, 64)):
-        out = tmp_path / f"{mode.value}.onnx"
-        metadata = export_onnx(checkpoint, out, rows=rows)
-        assert (metadata.image.row_mode, metadata.height) == (mode, height)
+    as_trained = RangeImageConfig(columns=256, row_mode=RowMode.UNIFORM, rows=48)
+    for image, expected in ((None, as_trained), (RangeImageConfig(), RangeImageConfig(columns=512))):
+        out = tmp_path / "model.onnx"
+        metadata = export_onnx(checkpoint, out, image=image)
+        assert metadata.image == expected
         read = ModelMetadata.from_props(_session(out).get_modelmeta().custom_metadata_map)
-        assert read.image == metadata.image
-        detector = Detector(out)
-        image, outputs = detector.network_outputs(sweep)
-        expected = build_range_image(
-            sweep, read.sensor, RangeImageConfig(row_mode=mode, rows=48 if mode is RowMode.UNIFORM else None)
-        )
-        np.testing.assert_array_equal(image.image, expected.image)
-        assert outputs[0].shape[2] == height
-        _assert_parity(model, _session(out), image.image[None])
-    # an explicit row count overrides the checkpoint's
-    assert export_onnx(checkpoint, tmp_path / "u16.onnx", rows=16).height == 16
+        assert (read.image, read.height, read.width) == (expected, *expected.shape(read.sensor)[1:])
+        built, outputs = Detector(out).network_outputs(sweep)
+        np.testing.assert_array_equal(built.image, build_range_image(sweep, read.sensor, expected).image)
+        assert outputs[0].shape[2:] == (read.height, read.width)
+        _assert_parity(model, _session(out), built.image[None])
 
 
-def test_export_command_rows_argument(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+def test_export_command_image_arguments(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     checkpoint = tmp_path / "model.pt"
-    save_checkpoint(checkpoint, tiny_model(0), step=1, sensor=None)
+    trained = {"train_config": {"data": {"fov": "front", "rows": 32, "columns": 128}}}
+    save_checkpoint(checkpoint, tiny_model(0), step=1, sensor=None, extra=trained)
     parser = argparse.ArgumentParser()
     add_export_command(parser.add_subparsers(dest="command"))
     out = tmp_path / "u.onnx"
-    args = parser.parse_args(["export", str(checkpoint), "--out", str(out), "--rows", "32"])
-    assert args.handler(args) == 0
-    assert "32x512 uniform rows" in capsys.readouterr().out
-    for bad in ("1", "many"):
+    for flags, shape in (
+        ([], "front 32x128 uniform rows"),  # as trained
+        (["--rows", "laser"], "front 64x128 laser rows"),
+        (["--rows", "16", "--columns", "256"], "front 16x256 uniform rows"),
+        (["--fov", "full"], "full 32x2048 uniform rows"),  # another fov: the sensor's width for it
+    ):
+        args = parser.parse_args(["export", str(checkpoint), "--out", str(out), *flags])
+        assert args.handler(args) == 0
+        assert shape in capsys.readouterr().out, flags
+    for bad in (["--rows", "1"], ["--rows", "many"], ["--columns", "x"]):
         with pytest.raises(SystemExit):
-            parser.parse_args(["export", str(checkpoint), "--out", str(out), "--rows", bad])
-    assert "a row count" in capsys.readouterr().err
+            parser.parse_args(["export", str(checkpoint), "--out", str(out), *bad])
+    assert "row count" in capsys.readouterr().err
