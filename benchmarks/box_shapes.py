@@ -44,12 +44,25 @@ from service.boxes import box_corners, corners_to_boxes, rotated_iou_bev, wrap_a
 from service.detector import Detector
 
 #: Columns of :func:`object_rows`.
-COLUMNS = ("class", "points", "own_prob", "argmax_own", "length", "width", "centre", "heading_pi", "best_iou")
+COLUMNS = (
+    "class",
+    "points",
+    "own_prob",
+    "argmax_own",
+    "length",
+    "width",
+    "centre",
+    "heading_pi",
+    "best_iou",
+    "fused_length",
+    "fused_width",
+)
 
 
 def object_rows(
     probs: np.ndarray,
     corners: np.ndarray,
+    log_sigma: np.ndarray,
     weights: np.ndarray,
     labels: np.ndarray,
     object_index: np.ndarray,
@@ -59,12 +72,14 @@ def object_rows(
     """One row (:data:`COLUMNS`) per kept object with at least one pixel.
 
     probs: float[C+1, H, W] class probabilities (0 background); corners: float[C, K, 8, H, W] metres;
-    weights: float[C, K, H, W] mixture weights; labels: int[H, W] (1 + class, 0 background or
-    ignored); object_index: int[H, W] (−1: none); gt_corners: float[M, 4, 2] metres of the M objects;
-    keep: bool[M], the objects to measure. Returns float64[R, 9]: the class, the pixel count, the mean
-    probability of the class, the fraction of pixels it is the most likely class of, the medians over
-    the pixels' boxes of l / l_gt, w / w_gt, the centre error (m) and the heading error modulo 180°
-    (degrees), and the best pixel box's IoU.
+    log_sigma: float[C, K, H, W] (log m); weights: float[C, K, H, W] mixture weights; labels: int[H, W] (1
+    + class, 0 background or ignored); object_index: int[H, W] (−1: none); gt_corners: float[M, 4, 2]
+    metres of the M objects; keep: bool[M], the objects to measure. Returns float64[R, 11]: the class, the
+    pixel count, the mean probability of the class, the fraction of pixels it is the most likely class of,
+    the medians over the pixels' boxes of l / l_gt, w / w_gt, the centre error (m) and the heading error
+    modulo 180° (degrees), the best pixel box's IoU, and l / l_gt, w / w_gt of the fusion of all the
+    object's pixel boxes (the runtime's product of Gaussians: corners averaged in their own order with
+    weights 1/σ²), what a cluster of exactly the object's pixels would detect.
     """
     rows = []
     for m in np.flatnonzero(keep):
@@ -75,6 +90,9 @@ def object_rows(
         component = weights[c][:, pixels].argmax(axis=0)  # [P]
         boxes = corners[c][:, :, pixels]  # [K, 8, P]
         own = boxes[component, :, np.arange(component.size)].reshape(-1, 4, 2)
+        sigma = np.exp(log_sigma[c][:, pixels][component, np.arange(component.size)].astype(np.float64))
+        fused = np.einsum("p,pij->ij", sigma**-2, own) / np.sum(sigma**-2)
+        _, fused_size, _ = corners_to_boxes(fused[None])
         centre, size, heading = corners_to_boxes(own)
         g_centre, g_size, g_heading = corners_to_boxes(gt_corners[m][None])
         turn = np.abs(wrap_angle(heading - g_heading[0]))
@@ -91,6 +109,8 @@ def object_rows(
                 float(np.median(np.hypot(*(centre - g_centre[0]).T))),
                 math.degrees(float(np.median(np.minimum(turn, np.pi - turn)))),
                 float(iou.max()),
+                float(fused_size[0, 0] / g_size[0, 0]),
+                float(fused_size[0, 1] / g_size[0, 1]),
             )
         )
     return np.array(rows, dtype=np.float64).reshape(-1, len(COLUMNS))
@@ -115,7 +135,7 @@ def measure(model: Path, frames: list, class_names_check: tuple[str, ...] | None
     rows, gts, dets = [], [], []
     for frame in frames:
         image, outputs = detector.network_outputs(frame.sweep)
-        probs, corners, _, weights = (o[0] for o in outputs)
+        probs, corners, log_sigma, weights = (o[0] for o in outputs)
         targets = targets_from_frame(image.image, frame, names)
         boxes = frame.boxes()
         gt_corners = (
@@ -123,7 +143,9 @@ def measure(model: Path, frames: list, class_names_check: tuple[str, ...] | None
         )
         keep = in_region(gt_corners.mean(axis=1), config) if len(boxes) else np.zeros(0, bool)
         rows.append(
-            object_rows(probs, corners, weights, targets.labels, targets.object_index, gt_corners, keep)
+            object_rows(
+                probs, corners, log_sigma, weights, targets.labels, targets.object_index, gt_corners, keep
+            )
         )
         found = detector.detections_from_outputs(outputs, image, frame.sweep)
         gts.append(GroundTruth.from_kitti_frame(frame, names))
@@ -141,9 +163,10 @@ def table(name: str, shapes: ModelShapes) -> str:
         f"**{name}**",
         "",
         "| class | objects | P(own class) | points it wins | point box l / l_gt | w / w_gt | centre err (m) "
-        "| heading err mod 180° | best point IoU | detected (1.5 m) | det. l / l_gt | det. w / w_gt "
+        "| heading err mod 180° | best point IoU | own pixels fused l / l_gt | w / w_gt "
+        "| detected (1.5 m) | det. l / l_gt | det. w / w_gt "
         "| det. heading mod 180° / 360° |",
-        "|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|",
+        "|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|",
     ]
     for c, cls in enumerate(shapes.names):
         r = shapes.rows[shapes.rows[:, 0] == c]
@@ -153,10 +176,10 @@ def table(name: str, shapes: ModelShapes) -> str:
             med = np.median(r[:, 4:], axis=0)
             point = (
                 f"{len(r)} | {mean[0]:.3f} | {mean[1]:.3f} | {med[0]:.2f} | {med[1]:.2f} | {med[2]:.2f} "
-                f"| {med[3]:.1f}° | {med[4]:.2f}"
+                f"| {med[3]:.1f}° | {med[4]:.2f} | {med[5]:.2f} | {med[6]:.2f}"
             )
         else:
-            point = "0 | — | — | — | — | — | — | —"
+            point = "0 | — | — | — | — | — | — | — | — | —"
         lines.append(
             f"| {cls} | {point} | {e.matched} of {e.objects} | {_cell(e.length, '.2f')} "
             f"| {_cell(e.width, '.2f')} | {_cell(e.heading_pi, '.1f')}° / {_cell(e.heading_2pi, '.1f')}° |"

@@ -38,6 +38,8 @@ def test_statistics_of_outputs_made_to_measure(shapes):
     corners = np.zeros((C, K, 8, H, W))
     weights = np.zeros((C, K, H, W))
     weights[0, 2] = 1.0  # vehicle pixels read component 2
+    log_sigma = np.zeros((C, K, H, W))
+    log_sigma[0, 0] = -5.0  # a confident box in a component not chosen must not enter the fusion
     # vehicle: half length, true width, shifted 1 m in x, 10° turned, at every pixel
     corners[0, 2, :, 0, :3] = box_corners([21.0, 0.0], [2.0, 2.0], math.radians(10)).reshape(8)[:, None]
     corners[0, 0, :, 0, :3] = gt[0].reshape(8)[:, None]  # the exact box in a component not chosen
@@ -45,7 +47,9 @@ def test_statistics_of_outputs_made_to_measure(shapes):
     corners[1, 0, :, 1, 0] = box_corners([10.0, 2.0], [0.8, 0.6], 0.5 + math.pi).reshape(8)
     corners[1, 0, :, 1, 1] = box_corners([10.0, 2.0], [1.6, 1.2], 0.5).reshape(8)
     weights[1, 0] = 1.0
-    rows = shapes.object_rows(probs, corners, weights, labels, index, gt, np.array([True, True, True]))
+    rows = shapes.object_rows(
+        probs, corners, log_sigma, weights, labels, index, gt, np.array([True, True, True])
+    )
     assert rows.shape == (2, len(shapes.COLUMNS))
     vehicle, ped = rows
     np.testing.assert_allclose(vehicle[:4], [0, 3, 0.6, 1.0])
@@ -54,8 +58,19 @@ def test_statistics_of_outputs_made_to_measure(shapes):
     np.testing.assert_allclose(ped[:4], [1, 2, 0.45, 0.5])
     np.testing.assert_allclose(ped[4:8], [1.5, 1.5, 0.0, 0.0], atol=1e-9)  # medians of (1, 2)
     assert ped[8] == pytest.approx(1.0)
+    # fusion in the corners' own order: the vehicle's identical boxes fuse to themselves; the pedestrian's
+    # 180°-turned exact box and its twice-sized one average corner by corner to half the size
+    np.testing.assert_allclose(vehicle[9:], [0.5, 1.0], atol=1e-9)
+    np.testing.assert_allclose(ped[9:], [0.5, 0.5], atol=1e-9)
+    # with weights 1/σ²: the twice-sized box 9 times as sure gives (9 · 2 − 1) / 10 = 1.7 of the size
+    sure = log_sigma.copy()
+    sure[1, 0, 1, 0], sure[1, 0, 1, 1] = 0.0, -math.log(3.0)
+    weighted = shapes.object_rows(probs, corners, sure, weights, labels, index, gt, np.ones(3, bool))
+    np.testing.assert_allclose(weighted[1, 9:], [1.7, 1.7], atol=1e-9)
     # an object left out by the region mask gets no row
-    only = shapes.object_rows(probs, corners, weights, labels, index, gt, np.array([False, True, False]))
+    only = shapes.object_rows(
+        probs, corners, log_sigma, weights, labels, index, gt, np.array([False, True, False])
+    )
     np.testing.assert_array_equal(only, rows[1:])
 
 
@@ -63,6 +78,7 @@ def test_no_objects(shapes):
     empty = shapes.object_rows(
         np.zeros((C + 1, H, W)),
         np.zeros((C, K, 8, H, W)),
+        np.zeros((C, K, H, W)),
         np.zeros((C, K, H, W)),
         np.zeros((H, W), np.int64),
         np.full((H, W), -1),
