@@ -40,7 +40,7 @@ from model_export.data.kitti import KittiDataset
 from model_export.evaluation import EvalConfig, FrameDetections, GroundTruth, in_region
 from model_export.kitti_results import evaluation_data
 from model_export.targets import targets_from_frame
-from service.boxes import box_corners, corners_to_boxes, rotated_iou_bev, wrap_angle
+from service.boxes import box_centers, corners_to_boxes, rotated_iou_bev, wrap_angle
 from service.detector import Detector
 
 #: Columns of :func:`object_rows`.
@@ -137,18 +137,16 @@ def measure(model: Path, frames: list, class_names_check: tuple[str, ...] | None
         image, outputs = detector.network_outputs(frame.sweep)
         probs, corners, log_sigma, weights = (o[0] for o in outputs)
         targets = targets_from_frame(image.image, frame, names)
-        boxes = frame.boxes()
-        gt_corners = (
-            box_corners(boxes[:, :2], boxes[:, 3:5], boxes[:, 6]) if len(boxes) else np.zeros((0, 4, 2))
-        )
-        keep = in_region(gt_corners.mean(axis=1), config) if len(boxes) else np.zeros(0, bool)
+        # the objects in frame order, as the targets' object_index counts them
+        gt = GroundTruth.from_kitti_frame(frame, names)
+        keep = in_region(box_centers(gt.corners), config)
         rows.append(
             object_rows(
-                probs, corners, log_sigma, weights, targets.labels, targets.object_index, gt_corners, keep
+                probs, corners, log_sigma, weights, targets.labels, targets.object_index, gt.corners, keep
             )
         )
         found = detector.detections_from_outputs(outputs, image, frame.sweep)
-        gts.append(GroundTruth.from_kitti_frame(frame, names))
+        gts.append(gt)
         dets.append(FrameDetections.from_detections(found, names))
     errors = tuple(box_errors(gts, dets, config, c) for c in range(len(names)))
     return ModelShapes(tuple(names), np.concatenate(rows), errors)

@@ -246,17 +246,17 @@ class ModelMetadata:
             if not isinstance(value, int) or isinstance(value, bool) or value < 1:
                 raise ModelError(f"model metadata image {name} must be a positive integer, got {value!r}")
         sensor = SensorModel.from_dict(values["sensor"])
+        mode = image.get("row_mode", RowMode.LASER.value)
         try:
-            mode = RowMode(image.get("row_mode", "laser"))
-        except ValueError:
-            raise ModelError(
-                f"model metadata row_mode must be one of {', '.join(m.value for m in RowMode)}, "
-                f"got {image.get('row_mode')!r}"
-            ) from None
-        # a uniform image has as many rows as the model's height; a laser image one per laser
-        config = RangeImageConfig(
-            fov=image["fov"], columns=width, row_mode=mode, rows=height if mode is RowMode.UNIFORM else None
-        )
+            # a uniform image has as many rows as the model's height; a laser image one per laser
+            config = RangeImageConfig(
+                fov=image["fov"],
+                columns=width,
+                row_mode=mode,
+                rows=height if mode == RowMode.UNIFORM.value else None,
+            )
+        except ValueError as exc:
+            raise ModelError(f"model metadata image: {exc}") from None
         if config.height(sensor) != height:
             raise ModelError(
                 f"model metadata image height {height} disagrees with its sensor's "
