@@ -6,6 +6,9 @@ Per image, with P the valid, non-ignored pixels and the object pixels those with
   ``FL = −α_t (1 − p_t)^γ log p_t`` with γ = 2. α: the paper does not give one; RetinaNet's α = 0.25 is
   for its sigmoid formulation (it balances γ there). Here ``focal_alpha=None`` (the default) means
   α_t = 1 for every class; a float α weights object classes by α and the background by 1 − α.
+  ``class_weights`` (C+1 floats, background first) sets α_t per class instead, for classes far rarer
+  than the others (in the simulator a pedestrian has 1/26 of the vehicles' pixels, a bike 1/181): the
+  sum stays divided by P, not by the weights, so a weight of 1 for the background keeps its scale.
 - End-to-end fusion (§3.5, "each point's predicted bounding box and variance is replaced by the bounding
   box and variance of its cluster"): for every object pixel, every real component k of the pixel's
   GROUND-TRUTH class c (in training the predicted class is not yet reliable, and the loss is about that
@@ -36,6 +39,8 @@ The batch loss is the mean over images of ``L_cls + L_reg``; the parts are retur
 
 from __future__ import annotations
 
+import math
+from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import NamedTuple
 
@@ -57,6 +62,8 @@ class LossConfig:
     """Loss settings (the paper's defaults).
 
     lambda_mix: λ of the mixture cross entropy. focal_gamma: γ. focal_alpha: None or α (module docstring).
+    class_weights: None or α_t per class, C+1 positive floats, the background first, then the classes
+        in the network's order (module docstring); excludes focal_alpha.
     mean_shift: fuse clusters before the box loss (False: the "no mean shift" ablation).
     bin_size, iterations: mean shift's Δ (m) and iteration count.
     log_sigma_weight: the weight of log σ̂ in L_box (8: one per corner coordinate; see the module docstring).
@@ -69,6 +76,7 @@ class LossConfig:
     lambda_mix: float = 0.25
     focal_gamma: float = 2.0
     focal_alpha: float | None = None
+    class_weights: tuple[float, ...] | None = None
     mean_shift: bool = True
     bin_size: float = 0.5
     iterations: int = 3
@@ -82,6 +90,12 @@ class LossConfig:
                 raise ValueError(
                     f"corner_symmetry entries must be 1, 2 or 4, got {list(self.corner_symmetry)}"
                 )
+        if self.class_weights is not None:
+            object.__setattr__(self, "class_weights", tuple(float(v) for v in self.class_weights))
+            if not all(math.isfinite(v) and v > 0 for v in self.class_weights):
+                raise ValueError(f"class_weights must be finite and > 0, got {list(self.class_weights)}")
+            if self.focal_alpha is not None:
+                raise ValueError("focal_alpha and class_weights exclude each other: set one")
         if self.focal_alpha is not None and not 0.0 < self.focal_alpha < 1.0:
             raise ValueError(f"focal_alpha must lie in (0, 1) or be None, got {self.focal_alpha}")
         if self.focal_gamma < 0 or self.lambda_mix < 0 or self.bin_size <= 0 or self.iterations < 0:
@@ -99,18 +113,31 @@ class LossParts(NamedTuple):
 
 
 def focal_loss(
-    logits: torch.Tensor, target: torch.Tensor, gamma: float = 2.0, alpha: float | None = None
+    logits: torch.Tensor,
+    target: torch.Tensor,
+    gamma: float = 2.0,
+    alpha: float | None = None,
+    class_weights: Sequence[float] | None = None,
 ) -> torch.Tensor:
     """Softmax focal loss per sample: logits float[N, C+1], target int64[N] in [0, C+1) → float[N].
 
-    ``−α_t (1 − p_t)^γ log p_t``; α_t = 1 when ``alpha`` is None, else 1 − α for class 0 (background)
-    and α for the others.
+    ``−α_t (1 − p_t)^γ log p_t``; α_t = 1 when ``alpha`` and ``class_weights`` are None; with
+    ``alpha``, 1 − α for class 0 (background) and α for the others; with ``class_weights`` (C+1
+    floats), ``class_weights[t]``. At most one of the two may be given.
     """
+    if alpha is not None and class_weights is not None:
+        raise ValueError("focal_alpha and class_weights exclude each other: set one")
     log_p = F.log_softmax(logits, dim=1).gather(1, target[:, None])[:, 0]
     p = log_p.exp()
     loss = -((1.0 - p) ** gamma) * log_p
     if alpha is not None:
         loss = loss * torch.where(target == 0, 1.0 - alpha, alpha)
+    if class_weights is not None:
+        if len(class_weights) != logits.shape[1]:
+            raise ValueError(
+                f"class_weights has {len(class_weights)} entries for {logits.shape[1]} logits per sample"
+            )
+        loss = loss * torch.as_tensor(class_weights, dtype=loss.dtype, device=loss.device)[target]
     return loss
 
 
@@ -143,6 +170,12 @@ class LaserNetLoss(nn.Module):
                 f"classes ({', '.join(network.class_names)})"
             )
         self.symmetry = tuple(symmetry)
+        weights = self.config.class_weights
+        if weights is not None and len(weights) != network.num_classes + 1:
+            raise ValueError(
+                f"class_weights has {len(weights)} entries; it needs {network.num_classes + 1}: the "
+                f"background, then {', '.join(network.class_names)}"
+            )
 
     def forward(self, raw: LaserNetRawOutputs, targets: BatchTargets) -> LossParts:
         """The batch loss: ``LaserNet.forward_raw`` outputs and collated targets of one H × W."""
@@ -156,7 +189,11 @@ class LaserNetLoss(nn.Module):
         logits = class_logits.permute(0, 2, 3, 1).reshape(-1, class_logits.shape[1])
         flat_used = used.reshape(-1)
         per_pixel = focal_loss(
-            logits[flat_used], targets.labels.reshape(-1)[flat_used], cfg.focal_gamma, cfg.focal_alpha
+            logits[flat_used],
+            targets.labels.reshape(-1)[flat_used],
+            cfg.focal_gamma,
+            cfg.focal_alpha,
+            cfg.class_weights,
         )
         image_of_used = torch.arange(b, device=device).repeat_interleave(h * w)[flat_used]
         points = torch.bincount(image_of_used, minlength=b).to(dtype)

@@ -214,6 +214,12 @@ class TrainConfig:
                 f"loss.corner_symmetry needs one entry per class ({', '.join(self.network.class_names)}), "
                 f"got {list(symmetry)}"
             )
+        weights = self.loss.class_weights
+        if weights is not None and len(weights) != self.network.num_classes + 1:
+            raise ConfigError(
+                "loss.class_weights needs the background's weight, then one per class "
+                f"({', '.join(self.network.class_names)}), got {list(weights)}"
+            )
 
 
 # ------------------------------------------------------------------------------------------ conversion

@@ -62,6 +62,13 @@ def test_focal_loss_matches_the_formula(rng: np.random.Generator) -> None:
             p = math.exp(logits[i, target[i]]) / sum(math.exp(v) for v in logits[i])
             a = 1.0 if alpha is None else (1 - alpha if target[i] == 0 else alpha)
             assert got[i] == pytest.approx(-a * (1 - p) ** 2 * math.log(p), rel=1e-9)
+    weights = (0.5, 1.0, 4.0, 9.0)
+    got = focal_loss(torch.tensor(logits), torch.tensor(target), gamma=2.0, class_weights=weights).numpy()
+    for i in range(50):
+        p = math.exp(logits[i, target[i]]) / sum(math.exp(v) for v in logits[i])
+        assert got[i] == pytest.approx(-weights[target[i]] * (1 - p) ** 2 * math.log(p), rel=1e-9)
+    empty = focal_loss(torch.zeros(0, 4), torch.zeros(0, dtype=torch.int64), class_weights=weights)
+    assert empty.shape == (0,)
     # γ = 0 without α is the plain cross entropy.
     ce = torch.nn.functional.cross_entropy(torch.tensor(logits), torch.tensor(target), reduction="none")
     torch.testing.assert_close(focal_loss(torch.tensor(logits), torch.tensor(target), gamma=0.0), ce)
@@ -252,6 +259,45 @@ def test_a_heading_the_network_cannot_see_shrinks_the_box_unless_turns_are_allow
         optimizer.step()
     ratio = torch.exp(log_size).detach() / torch.tensor([0.9, 0.7], dtype=torch.float64)
     assert size_range[0] <= float(ratio.mean()) <= size_range[1], ratio
+
+
+def test_class_weights_raise_a_rare_class_probability() -> None:
+    """One softmax learnt on pixels of which 1 in 100 is class 2: a weight lifts that class's p."""
+    target = torch.zeros(1000, dtype=torch.int64)
+    target[:10] = 2
+    probs = []
+    for weights in (None, (1.0, 1.0, 20.0, 1.0)):
+        bias = torch.zeros(4, requires_grad=True)
+        optimizer = torch.optim.Adam([bias], lr=0.05)
+        for _ in range(400):
+            optimizer.zero_grad()
+            focal_loss(bias.expand(1000, 4), target, class_weights=weights).mean().backward()
+            optimizer.step()
+        probs.append(float(torch.softmax(bias.detach(), 0)[2]))
+    assert probs[0] < 0.2 < probs[1], probs
+
+
+def test_class_weights_validation() -> None:
+    with pytest.raises(ValueError, match="> 0"):
+        LossConfig(class_weights=(1.0, 0.0, 1.0, 1.0))
+    with pytest.raises(ValueError, match="exclude each other"):
+        LossConfig(class_weights=(1.0, 1.0, 1.0, 1.0), focal_alpha=0.25)
+    with pytest.raises(ValueError, match="needs 4: the background, then vehicle, pedestrian, bike"):
+        LaserNetLoss(NET, LossConfig(class_weights=(1.0, 1.0, 1.0)))
+    with pytest.raises(ValueError, match="3 entries for 4 logits"):
+        focal_loss(torch.zeros(2, 4), torch.zeros(2, dtype=torch.int64), class_weights=(1.0, 1.0, 1.0))
+
+
+def test_class_weights_of_one_are_the_unweighted_loss(rng: np.random.Generator) -> None:
+    raw = raw_outputs(4)
+    raw.class_logits.copy_(torch.tensor(rng.normal(0, 1, raw.class_logits.shape)))
+    targets = targets_for([-1, -1, -1, -1], [])
+    plain = LaserNetLoss(NET, LossConfig(mean_shift=False))(raw, targets).classification
+    ones = LaserNetLoss(NET, LossConfig(mean_shift=False, class_weights=(1.0,) * 4))(raw, targets)
+    background_twice = LossConfig(mean_shift=False, class_weights=(2.0, 1.0, 1.0, 1.0))
+    doubled = LaserNetLoss(NET, background_twice)(raw, targets)
+    torch.testing.assert_close(ones.classification, plain)
+    torch.testing.assert_close(doubled.classification, 2 * plain)  # every pixel is background here
 
 
 def test_corner_symmetry_validation() -> None:

@@ -250,6 +250,13 @@ def test_init_weights_from_starts_a_fine_tune_from_every_weight(tmp_path, trunk)
             assert torch.equal(value, source.state_dict()[name]), name
 
 
+def test_class_weights_need_the_background_and_one_entry_per_class(tmp_path):
+    with pytest.raises(ConfigError, match="background's weight, then one per class"):
+        _tiny(tmp_path / "w", "loss.class_weights=[1, 5, 13]")
+    with pytest.raises(ConfigError, match="exclude each other"):
+        _tiny(tmp_path / "w", "loss.class_weights=[1, 1, 5, 13]", "loss.focal_alpha=0.25")
+
+
 def test_corner_symmetry_needs_one_entry_per_class(tmp_path):
     with pytest.raises(ConfigError, match="one entry per class"):
         _tiny(tmp_path / "s", "loss.corner_symmetry=[1, 4]")
