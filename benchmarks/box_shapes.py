@@ -163,8 +163,8 @@ def table(name: str, shapes: ModelShapes) -> str:
         "| class | objects | P(own class) | points it wins | point box l / l_gt | w / w_gt | centre err (m) "
         "| heading err mod 180° | best point IoU | own pixels fused l / l_gt | w / w_gt "
         "| detected (1.5 m) | det. l / l_gt | det. w / w_gt "
-        "| det. heading mod 180° / 360° |",
-        "|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|",
+        "| det. heading mod 180° / 360° | det. IoU |",
+        "|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|",
     ]
     for c, cls in enumerate(shapes.names):
         r = shapes.rows[shapes.rows[:, 0] == c]
@@ -180,7 +180,8 @@ def table(name: str, shapes: ModelShapes) -> str:
             point = "0 | — | — | — | — | — | — | — | — | —"
         lines.append(
             f"| {cls} | {point} | {e.matched} of {e.objects} | {_cell(e.length, '.2f')} "
-            f"| {_cell(e.width, '.2f')} | {_cell(e.heading_pi, '.1f')}° / {_cell(e.heading_2pi, '.1f')}° |"
+            f"| {_cell(e.width, '.2f')} | {_cell(e.heading_pi, '.1f')}° / {_cell(e.heading_2pi, '.1f')}° "
+            f"| {_cell(e.iou, '.2f')} |"
         )
     return "\n".join(lines)
 

@@ -52,7 +52,7 @@ from model_export.export import export_onnx
 from model_export.kitti_results import evaluation_data
 from model_export.train_cli import add_override_argument
 from model_export.train_config import load_train_config
-from service.boxes import corners_to_boxes, wrap_angle
+from service.boxes import corners_to_boxes, rotated_iou_bev_paired, wrap_angle
 from service.detector import Detector
 from service.postprocess import NmsMode
 
@@ -186,7 +186,8 @@ class BoxErrors:
 
     matched / objects: counts. length / width: median ratio predicted ÷ true. heading_pi /
     heading_2pi: median heading error in degrees, modulo 180° (what BEV IoU sees) and modulo 360°
-    (front and back told apart)."""
+    (front and back told apart). iou: median BEV IoU of the matched detection with its object (what
+    AP's threshold, 0.7 for vehicles, is held against)."""
 
     matched: int
     objects: int
@@ -194,6 +195,7 @@ class BoxErrors:
     width: float
     heading_pi: float
     heading_2pi: float
+    iou: float
 
 
 MATCH_RADIUS = 1.5  # metres
@@ -203,7 +205,7 @@ def box_errors(
     gts: list[GroundTruth], dets: list[FrameDetections], config: EvalConfig, class_index: int
 ) -> BoxErrors:
     """:class:`BoxErrors` of class ``class_index`` over frames (``gts[i]`` with ``dets[i]``)."""
-    length, width, pi_err, two_pi_err, objects = [], [], [], [], 0
+    length, width, pi_err, two_pi_err, iou, objects = [], [], [], [], [], 0
     for gt, det in zip(gts, dets, strict=True):
         keep = (gt.label == class_index) & ~gt.ignored
         if not keep.any():
@@ -226,11 +228,14 @@ def box_errors(
             error = abs(float(wrap_angle(d_heading[best] - heading[g])))  # in [0, π]
             two_pi_err.append(math.degrees(error))
             pi_err.append(math.degrees(min(error, np.pi - error)))
+            iou.append(float(rotated_iou_bev_paired(det.corners[own][best], gt.corners[keep][g])))
 
     def median(values: list[float]) -> float:
         return float(np.median(values)) if values else math.nan
 
-    return BoxErrors(len(length), objects, median(length), median(width), median(pi_err), median(two_pi_err))
+    return BoxErrors(
+        len(length), objects, median(length), median(width), median(pi_err), median(two_pi_err), median(iou)
+    )
 
 
 def score(args: argparse.Namespace, variants: list[Variant]) -> list[tuple[Variant, int, list, BoxErrors]]:

@@ -10,6 +10,7 @@ import pytest
 
 from model_export.evaluation import EvalConfig, FrameDetections, GroundTruth
 from service.boxes import box_corners
+from service.reference.geometry import iou_shapely_paired
 from tests.benchmark_scripts import benchmark_script
 
 
@@ -59,11 +60,14 @@ def test_errors_of_boxes_made_wrong_on_purpose(ablation):
     assert errors.width == pytest.approx(np.median([0.5, 1.0]))
     assert errors.heading_pi == pytest.approx(np.median([0.0, 10.0]))
     assert errors.heading_2pi == pytest.approx(np.median([180.0, 10.0]))
+    # the half-size box lies inside its 4 × 2 object (IoU 1/4); the turned one has IoU < 1
+    turned = iou_shapely_paired(dets.corners[2][None], gt.corners[1][None])[0]
+    assert errors.iou == pytest.approx(np.median([0.25, turned]))
 
 
 def _reference(gts, dets, class_index):
     """One object at a time, with plain Python geometry."""
-    ratios_l, ratios_w, errs = [], [], []
+    ratios_l, ratios_w, errs, ious = [], [], [], []
     for gt, det in zip(gts, dets, strict=True):
         for g in range(len(gt.label)):
             if gt.label[g] != class_index or gt.ignored[g]:
@@ -90,7 +94,8 @@ def _reference(gts, dets, class_index):
             ratios_l.append(l1 / l0)
             ratios_w.append(w1 / w0)
             errs.append(math.degrees(abs(math.remainder(h1 - h0, 2 * math.pi))))
-    return ratios_l, ratios_w, errs
+            ious.append(float(iou_shapely_paired(dc[None], c[None])[0]))
+    return ratios_l, ratios_w, errs, ious
 
 
 def test_random_frames_match_the_reference(ablation):
@@ -120,19 +125,20 @@ def test_random_frames_match_the_reference(ablation):
             )
         )
     errors = ablation.box_errors(gts, dets, CONFIG, 0)
-    ratios_l, ratios_w, errs = _reference(gts, dets, 0)
+    ratios_l, ratios_w, errs, ious = _reference(gts, dets, 0)
     assert errors.matched == len(ratios_l) > 0
     assert errors.length == pytest.approx(np.median(ratios_l))
     assert errors.width == pytest.approx(np.median(ratios_w))
     assert errors.heading_2pi == pytest.approx(np.median(errs))
     assert errors.heading_pi == pytest.approx(np.median([min(e, 180 - e) for e in errs]))
+    assert errors.iou == pytest.approx(np.median(ious), abs=1e-9)
 
 
 def test_no_detections_or_no_objects(ablation):
     gt = _gt([(20, 0)], [(4, 2)], [0.0], [0])
     none = FrameDetections(corners=np.zeros((0, 4, 2)), label=np.zeros(0, np.int64), score=np.zeros(0))
     errors = ablation.box_errors([gt], [none], CONFIG, 0)
-    assert (errors.matched, errors.objects) == (0, 1) and math.isnan(errors.length)
+    assert (errors.matched, errors.objects) == (0, 1) and math.isnan(errors.length) and math.isnan(errors.iou)
     empty = GroundTruth(
         corners=np.zeros((0, 4, 2)),
         label=np.zeros(0, np.int64),
