@@ -16,7 +16,8 @@ It tells apart a classifier that does not fire from boxes of the wrong shape, wh
 both give AP 0. Several ``--model`` are measured side by side on the same frames.
 
 Usage: ``python benchmarks/box_shapes.py --model models/lasernet-fp32.onnx [--model B.onnx ...]
-[--data sim-val] [--frames 200]``
+[--data sim-val] [--frames 200] [--objects]``; ``--objects`` adds a table of every object and its matched
+detection (size, centre and heading errors, IoU, score and rank), the view a handful of real frames needs.
 """
 
 from __future__ import annotations
@@ -34,7 +35,7 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from _harness import cpu_name
-from train_ablation import BoxErrors, box_errors
+from train_ablation import BoxErrors, box_errors, matched_objects
 
 from model_export.data.kitti import KittiDataset
 from model_export.evaluation import EvalConfig, FrameDetections, GroundTruth, in_region
@@ -119,11 +120,13 @@ def object_rows(
 @dataclass(frozen=True)
 class ModelShapes:
     """One model's measurements: its classes, :func:`object_rows` of all frames, :class:`BoxErrors` per
-    class."""
+    class, and what they come from: each frame's ground truth and detections."""
 
     names: tuple[str, ...]
     rows: np.ndarray
     detections: tuple[BoxErrors, ...]
+    ground_truth: tuple[GroundTruth, ...]
+    found: tuple[FrameDetections, ...]
 
 
 def measure(model: Path, frames: list, class_names_check: tuple[str, ...] | None = None) -> ModelShapes:
@@ -149,7 +152,7 @@ def measure(model: Path, frames: list, class_names_check: tuple[str, ...] | None
         gts.append(gt)
         dets.append(FrameDetections.from_detections(found, names))
     errors = tuple(box_errors(gts, dets, config, c) for c in range(len(names)))
-    return ModelShapes(tuple(names), np.concatenate(rows), errors)
+    return ModelShapes(tuple(names), np.concatenate(rows), errors, tuple(gts), tuple(dets))
 
 
 def _cell(value: float, fmt: str) -> str:
@@ -186,6 +189,38 @@ def table(name: str, shapes: ModelShapes) -> str:
     return "\n".join(lines)
 
 
+def object_table(name: str, shapes: ModelShapes, frame_ids: list[str]) -> str:
+    """Object by object (``--objects``): each labelled object of the region and its matched detection.
+
+    The detection's rank is its place among the frame's detections of the class by score (1 = first);
+    AP counts it a true positive only where its IoU reaches the class's threshold.
+    """
+    config = EvalConfig(class_names=shapes.names, difficulty=False)
+    lines = [
+        f"**{name}**, object by object",
+        "",
+        "| frame | class | range (m) | true l × w (m) | detected l × w (m) | centre err (m) "
+        "| heading err mod 360° | IoU | score | rank in frame |",
+        "|---|---|---:|---:|---:|---:|---:|---:|---:|---:|",
+    ]
+    for c, cls in enumerate(shapes.names):
+        for m in matched_objects(list(shapes.ground_truth), list(shapes.found), config, c):
+            centre, size, _ = corners_to_boxes(shapes.ground_truth[m.frame].corners[m.obj][None])
+            head = (
+                f"| {frame_ids[m.frame]} | {cls} | {np.hypot(*centre[0]):.1f} "
+                f"| {size[0, 0]:.2f} × {size[0, 1]:.2f} "
+            )
+            if m.detection < 0:
+                lines.append(head + "| — | — | — | — | — | — |")
+                continue
+            score = shapes.found[m.frame].score[m.detection]
+            lines.append(
+                head + f"| {m.length * size[0, 0]:.2f} × {m.width * size[0, 1]:.2f} | {m.centre:.2f} "
+                f"| {m.heading:.1f}° | {m.iou:.2f} | {score:.3f} | {m.rank} |"
+            )
+    return "\n".join(lines)
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument(
@@ -195,6 +230,11 @@ def main(argv: list[str] | None = None) -> int:
         "--data", default="sim-val", help="sim-val or a KITTI-layout folder (default sim-val)"
     )
     parser.add_argument("--frames", type=int, default=200, help="the first N frames (default 200)")
+    parser.add_argument(
+        "--objects",
+        action="store_true",
+        help="also print every object and its matched detection (for a few frames, e.g. the real KITTI ones)",
+    )
     args = parser.parse_args(argv)
     if args.frames < 1:
         parser.error("--frames must be ≥ 1")
@@ -211,6 +251,9 @@ def main(argv: list[str] | None = None) -> int:
         first = first or shapes.names
         print(table(str(model), shapes))
         print()
+        if args.objects:
+            print(object_table(str(model), shapes, [frame.frame_id for frame in frames]))
+            print()
     return 0
 
 

@@ -201,40 +201,85 @@ class BoxErrors:
 MATCH_RADIUS = 1.5  # metres
 
 
+@dataclass(frozen=True)
+class MatchedObject:
+    """One ground-truth object of the evaluation region and the detection matched to it: the
+    best-scoring detection of its class whose centre lies within ``MATCH_RADIUS``.
+
+    frame: the index of its frame in the lists given. obj: its index in that frame's ground truth.
+    detection: the matched detection's index in the frame's detections, −1 when none. rank: the
+    detection's place (1 = first) among the frame's detections of the class by score. length / width:
+    ratios detected ÷ true. centre: the centres' distance (m). heading: the heading error in degrees,
+    in [0, 180] (modulo 360°). iou: their BEV IoU. All NaN (rank 0) when nothing was matched.
+    """
+
+    frame: int
+    obj: int
+    detection: int
+    rank: int
+    length: float
+    width: float
+    centre: float
+    heading: float
+    iou: float
+
+
+def matched_objects(
+    gts: list[GroundTruth], dets: list[FrameDetections], config: EvalConfig, class_index: int
+) -> list[MatchedObject]:
+    """Every object of class ``class_index`` in the region, in frame order, with its match
+    (``gts[i]`` with ``dets[i]``; ignored objects are left out)."""
+    found = []
+    nan = math.nan
+    for f, (gt, det) in enumerate(zip(gts, dets, strict=True)):
+        keep = np.flatnonzero((gt.label == class_index) & ~gt.ignored)
+        if not keep.size:
+            continue
+        centre, size, heading = corners_to_boxes(gt.corners[keep])
+        own = np.flatnonzero(det.label == class_index)
+        d_centre, d_size, d_heading = corners_to_boxes(det.corners[own])
+        score = det.score[own]
+        for g in np.flatnonzero(in_region(centre, config)):
+            near = np.flatnonzero(np.hypot(*(d_centre - centre[g]).T) < MATCH_RADIUS)
+            if near.size == 0:
+                found.append(MatchedObject(f, int(keep[g]), -1, 0, nan, nan, nan, nan, nan))
+                continue
+            best = near[np.argmax(score[near])]
+            error = abs(float(wrap_angle(d_heading[best] - heading[g])))  # in [0, π]
+            found.append(
+                MatchedObject(
+                    frame=f,
+                    obj=int(keep[g]),
+                    detection=int(own[best]),
+                    rank=int((score > score[best]).sum()) + 1,
+                    length=float(d_size[best, 0] / size[g, 0]),
+                    width=float(d_size[best, 1] / size[g, 1]),
+                    centre=float(np.hypot(*(d_centre[best] - centre[g]))),
+                    heading=math.degrees(error),
+                    iou=float(rotated_iou_bev_paired(det.corners[own[best]], gt.corners[keep[g]])),
+                )
+            )
+    return found
+
+
 def box_errors(
     gts: list[GroundTruth], dets: list[FrameDetections], config: EvalConfig, class_index: int
 ) -> BoxErrors:
     """:class:`BoxErrors` of class ``class_index`` over frames (``gts[i]`` with ``dets[i]``)."""
-    length, width, pi_err, two_pi_err, iou, objects = [], [], [], [], [], 0
-    for gt, det in zip(gts, dets, strict=True):
-        keep = (gt.label == class_index) & ~gt.ignored
-        if not keep.any():
-            continue
-        centre, size, heading = corners_to_boxes(gt.corners[keep])
-        inside = in_region(centre, config)
-        objects += int(inside.sum())
-        own = det.label == class_index
-        if not own.any():
-            continue
-        d_centre, d_size, d_heading = corners_to_boxes(det.corners[own])
-        score = det.score[own]
-        for g in np.flatnonzero(inside):
-            near = np.flatnonzero(np.hypot(*(d_centre - centre[g]).T) < MATCH_RADIUS)
-            if near.size == 0:
-                continue
-            best = near[np.argmax(score[near])]
-            length.append(d_size[best, 0] / size[g, 0])
-            width.append(d_size[best, 1] / size[g, 1])
-            error = abs(float(wrap_angle(d_heading[best] - heading[g])))  # in [0, π]
-            two_pi_err.append(math.degrees(error))
-            pi_err.append(math.degrees(min(error, np.pi - error)))
-            iou.append(float(rotated_iou_bev_paired(det.corners[own][best], gt.corners[keep][g])))
+    objects = matched_objects(gts, dets, config, class_index)
+    matched = [m for m in objects if m.detection >= 0]
 
     def median(values: list[float]) -> float:
         return float(np.median(values)) if values else math.nan
 
     return BoxErrors(
-        len(length), objects, median(length), median(width), median(pi_err), median(two_pi_err), median(iou)
+        matched=len(matched),
+        objects=len(objects),
+        length=median([m.length for m in matched]),
+        width=median([m.width for m in matched]),
+        heading_pi=median([min(m.heading, 180.0 - m.heading) for m in matched]),
+        heading_2pi=median([m.heading for m in matched]),
+        iou=median([m.iou for m in matched]),
     )
 
 

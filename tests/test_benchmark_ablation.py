@@ -63,6 +63,13 @@ def test_errors_of_boxes_made_wrong_on_purpose(ablation):
     # the half-size box lies inside its 4 × 2 object (IoU 1/4); the turned one has IoU < 1
     turned = iou_shapely_paired(dets.corners[2][None], gt.corners[1][None])[0]
     assert errors.iou == pytest.approx(np.median([0.25, turned]))
+    # object by object: the frame, the object's and the detection's index, the detection's rank by score
+    objects = ablation.matched_objects([gt], [dets], CONFIG, 0)
+    got = [(m.frame, m.obj, m.detection, m.rank) for m in objects]
+    assert got == [(0, 0, 1, 1), (0, 1, 2, 2), (0, 2, -1, 0)]
+    assert [m.centre for m in objects[:2]] == pytest.approx([0.5, 0.0])
+    assert [m.heading for m in objects[:2]] == pytest.approx([180.0, 10.0])
+    assert math.isnan(objects[2].iou) and math.isnan(objects[2].length)
 
 
 def _reference(gts, dets, class_index):
