@@ -1,7 +1,9 @@
 """The learning curve of a training run, for its model card: a PNG and a markdown table.
 
 Reads the run folder's ``metrics.csv`` (written by ``lasernet train``): training loss parts every
-``log_every`` steps and validation AP rows. The PNG has the total loss (log scale, left) and the
+``log_every`` steps and validation AP rows. The PNG has the total loss (left: the running mean of
+``SMOOTH`` logged rows, since one row at batch 2 is mostly noise; a log scale while every value is
+positive, a linear one once the loss goes negative, as the Laplace NLL does when σ shrinks) and the
 validation AP@40 per class (right); the table lists, at each validation, the step, elapsed time, the
 learning rate, the training loss (mean of the rows since the previous validation) and the AP.
 
@@ -103,10 +105,29 @@ def _panel(draw: ImageDraw.ImageDraw, box, xs, series, *, log: bool, title: str,
             draw.text((line[-1][0] - 70, line[-1][1] - 14), name, fill=colour)
 
 
+SMOOTH = 20  # logged rows per point of the loss curve
+
+
+def loss_curve(total: list[float]) -> tuple[list[float], bool]:
+    """The plotted loss: the running mean of the last ``SMOOTH`` finite values at each row (NaN where
+    the row's own value is not finite), and whether a log scale can show it (every value positive)."""
+    finite: list[float] = []
+    smooth = []
+    for value in total:
+        if math.isfinite(value):
+            finite.append(value)
+            window = finite[-SMOOTH:]
+            smooth.append(sum(window) / len(window))
+        else:
+            smooth.append(math.nan)
+    shown = [v for v in smooth if math.isfinite(v)]
+    return smooth, bool(shown) and min(shown) > 0
+
+
 def plot(train: list[dict[str, float]], val: list[dict[str, float]], path: Path) -> None:
     image = Image.new("RGB", (1000, 380), (255, 255, 255))
     draw = ImageDraw.Draw(image)
-    total = [r["total"] for r in train]
+    total, log = loss_curve([r["total"] for r in train])
     steps_train = [r["step"] for r in train]
     aps = {c: [r.get(f"ap40_{c}", math.nan) for r in val] for c in CLASSES}
     steps_val = [r["step"] for r in val]
@@ -116,8 +137,8 @@ def plot(train: list[dict[str, float]], val: list[dict[str, float]], path: Path)
         (40, 30, 480, 350),
         xs,
         [(total, ("total loss", (40, 40, 40)))],
-        log=True,
-        title="training loss (log)",
+        log=log,
+        title=f"training loss, mean of {SMOOTH} logged rows" + (" (log)" if log else ""),
     )
     series = [(aps[c], (c, COLOURS[c])) for c in CLASSES]
     _panel(

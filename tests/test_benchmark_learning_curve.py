@@ -44,6 +44,25 @@ def test_a_resume_and_a_continued_run_add_up(curve, tmp_path: Path, capsys) -> N
     assert "35 steps in 3.3 min" in out and (tmp_path / "c.png").is_file()
 
 
+def test_the_loss_curve_is_a_running_mean_on_a_scale_that_shows_it(curve, rng) -> None:
+    values = list(rng.normal(1.0, 2.0, 57))
+    values[13] = float("nan")  # a row without a loss (a resume's first) is skipped, not averaged in
+    smooth, log = curve.loss_curve(values)
+    finite = [v for v in values if v == v]
+    k = 0
+    for value, got in zip(values, smooth, strict=True):
+        if value != value:
+            assert got != got
+            continue
+        k += 1
+        window = finite[max(0, k - curve.SMOOTH) : k]
+        assert got == pytest.approx(sum(window) / len(window))
+    assert log is (min(v for v in smooth if v == v) > 0)
+    assert curve.loss_curve([3.0, 2.0, 1.0])[1] is True
+    assert curve.loss_curve([3.0, -2.0, -1.0])[1] is False  # a negative mean: linear
+    assert curve.loss_curve([]) == ([], False)
+
+
 def test_a_folder_without_metrics_is_an_error(curve, tmp_path: Path) -> None:
     with pytest.raises(SystemExit):
         curve.main([str(tmp_path)])
