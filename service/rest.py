@@ -138,7 +138,12 @@ class DetectionOut(BaseModel):
     center: tuple[float, float] = Field(description="box centre (x, y), metres")
     z: float = Field(description="vertical centre of the box, metres")
     size: tuple[float, float, float] = Field(description="(length, width, height), metres")
-    heading: float = Field(description="yaw, radians counter-clockwise from +x, in (−π, π]")
+    heading: float = Field(
+        description=(
+            "yaw, radians counter-clockwise from +x, in (−π, π]; the shipped model knows pedestrian headings "
+            "modulo 90° and bike headings modulo 180° only (loss.corner_symmetry, models/README.md)"
+        )
+    )
     corners: list[tuple[float, float]] = Field(description="the four bird's-eye-view corners (x, y), metres")
     sigma: float = Field(description="standard deviation of a corner's position, metres")
     variance: float = Field(description="sigma², square metres")
