@@ -282,7 +282,13 @@ def sweep_from_array(
 
 def _number(value: np.generic) -> str:
     """A numpy scalar as a plain number for messages (``nan``, ``254``, ``0.5``), not ``np.float32(...)``."""
-    return repr(value.item())
+    item = value.item()
+    if isinstance(item, (bool, int, float)):
+        return repr(item)
+    # a longdouble stays a numpy scalar, whose repr spells out every digit: thousands for 1e4000
+    if np.isfinite(value) and abs(value) < 1e16:
+        return np.format_float_positional(value, precision=8, trim="-")
+    return np.format_float_scientific(value, precision=8, trim="-")
 
 
 def _byte_view(data: bytes | bytearray | memoryview, what: str) -> memoryview:

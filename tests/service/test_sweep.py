@@ -378,6 +378,11 @@ def _npy_with_header(header: str, data: bytes = b"", version: tuple[int, int] = 
         ),
         (npy_bytes(np.zeros((3, 1), [(n, "f4") for n in ("x", "y", "z", "intensity")])), ["1-D"]),
         (npy_bytes(np.full((2, 4), np.nan, "<f4")), ["8 non-finite"]),
+        # float128 beyond float32's range: the message names the value in a few characters, not 4951
+        (
+            npy_bytes(np.array([[np.longdouble("1e4000"), 0, 0, 0]])),
+            ["1 non-finite", "(x=1e+4000, y=0, z=0, intensity=0)"],
+        ),
         (_npy_with_header("{'descr': '<f4', 'fortran_order': False, 'shape': (-3, 4), }\n"), ["shape"]),
         (
             _npy_with_header("{'descr': 'ZZ9', 'fortran_order': False, 'shape': (3, 4), }\n"),
