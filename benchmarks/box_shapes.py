@@ -35,7 +35,7 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from _harness import cpu_name
-from train_ablation import BoxErrors, box_errors, matched_objects
+from train_ablation import BoxErrors, MatchedObject, matched_objects, summarize
 
 from model_export.data.kitti import KittiDataset
 from model_export.evaluation import EvalConfig, FrameDetections, GroundTruth, in_region
@@ -119,11 +119,13 @@ def object_rows(
 
 @dataclass(frozen=True)
 class ModelShapes:
-    """One model's measurements: its classes, :func:`object_rows` of all frames, :class:`BoxErrors` per
-    class, and what they come from: each frame's ground truth and detections."""
+    """One model's measurements: its classes, :func:`object_rows` of all frames, per class the
+    :func:`matched_objects` and their :class:`BoxErrors`, and what the matches index: each frame's
+    ground truth and detections."""
 
     names: tuple[str, ...]
     rows: np.ndarray
+    matched: tuple[list[MatchedObject], ...]
     detections: tuple[BoxErrors, ...]
     ground_truth: tuple[GroundTruth, ...]
     found: tuple[FrameDetections, ...]
@@ -151,8 +153,9 @@ def measure(model: Path, frames: list, class_names_check: tuple[str, ...] | None
         found = detector.detections_from_outputs(outputs, image, frame.sweep)
         gts.append(gt)
         dets.append(FrameDetections.from_detections(found, names))
-    errors = tuple(box_errors(gts, dets, config, c) for c in range(len(names)))
-    return ModelShapes(tuple(names), np.concatenate(rows), errors, tuple(gts), tuple(dets))
+    matched = tuple(matched_objects(gts, dets, config, c) for c in range(len(names)))
+    errors = tuple(summarize(m) for m in matched)
+    return ModelShapes(tuple(names), np.concatenate(rows), matched, errors, tuple(gts), tuple(dets))
 
 
 def _cell(value: float, fmt: str) -> str:
@@ -195,7 +198,6 @@ def object_table(name: str, shapes: ModelShapes, frame_ids: list[str]) -> str:
     The detection's rank is its place among the frame's detections of the class by score (1 = first);
     AP counts it a true positive only where its IoU reaches the class's threshold.
     """
-    config = EvalConfig(class_names=shapes.names, difficulty=False)
     lines = [
         f"**{name}**, object by object",
         "",
@@ -203,8 +205,8 @@ def object_table(name: str, shapes: ModelShapes, frame_ids: list[str]) -> str:
         "| heading err mod 360° | IoU | score | rank in frame |",
         "|---|---|---:|---:|---:|---:|---:|---:|---:|---:|",
     ]
-    for c, cls in enumerate(shapes.names):
-        for m in matched_objects(list(shapes.ground_truth), list(shapes.found), config, c):
+    for cls, objects in zip(shapes.names, shapes.matched, strict=True):
+        for m in objects:
             centre, size, _ = corners_to_boxes(shapes.ground_truth[m.frame].corners[m.obj][None])
             head = (
                 f"| {frame_ids[m.frame]} | {cls} | {np.hypot(*centre[0]):.1f} "

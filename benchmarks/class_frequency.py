@@ -25,10 +25,11 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from _harness import cpu_name
 
 from model_export.dataset import image_spec, simulated_sample
+from model_export.network import LaserNetConfig
 from model_export.targets import Targets
 from model_export.train_config import DataConfig
 
-CLASS_NAMES = ("vehicle", "pedestrian", "bike")
+CLASS_NAMES = LaserNetConfig().class_names  # the network's classes, those every shipped config names
 
 
 def class_counts(targets: Iterable[Targets], num_classes: int) -> tuple[np.ndarray, np.ndarray]:

@@ -266,7 +266,11 @@ def box_errors(
     gts: list[GroundTruth], dets: list[FrameDetections], config: EvalConfig, class_index: int
 ) -> BoxErrors:
     """:class:`BoxErrors` of class ``class_index`` over frames (``gts[i]`` with ``dets[i]``)."""
-    objects = matched_objects(gts, dets, config, class_index)
+    return summarize(matched_objects(gts, dets, config, class_index))
+
+
+def summarize(objects: list[MatchedObject]) -> BoxErrors:
+    """The :class:`BoxErrors` of one class's :func:`matched_objects`."""
     matched = [m for m in objects if m.detection >= 0]
 
     def median(values: list[float]) -> float:

@@ -89,14 +89,17 @@ def test_no_objects(shapes):
 
 
 def test_object_table_lists_every_object_and_its_match(shapes):
-    from model_export.evaluation import FrameDetections, GroundTruth
+    from model_export.evaluation import EvalConfig, FrameDetections, GroundTruth
 
     corners = box_corners(np.array([[30.0, 0.0], [10.0, 2.0]]), np.array([[4.0, 2.0], [0.8, 0.6]]), 0.0)
     gt = GroundTruth(corners=corners, label=np.array([0, 1]), ignored=None, num_points=None, difficulty=None)
     found = box_corners(np.array([[30.5, 0.0], [31.0, 0.0]]), np.array([[3.0, 2.0], [4.0, 2.0]]), 0.0)
     dets = FrameDetections(corners=found, label=np.array([0, 0]), score=np.array([0.2, 0.7]))
-    errors = (shapes.BoxErrors(1, 1, 0.75, 1.0, 0.0, 0.0, 0.75),) * 3
-    result = shapes.ModelShapes(("vehicle", "pedestrian", "bike"), np.zeros((0, 11)), errors, (gt,), (dets,))
+    names = ("vehicle", "pedestrian", "bike")
+    config = EvalConfig(class_names=names, difficulty=False)
+    matched = tuple(shapes.matched_objects([gt], [dets], config, c) for c in range(3))
+    errors = tuple(shapes.summarize(m) for m in matched)
+    result = shapes.ModelShapes(names, np.zeros((0, 11)), matched, errors, (gt,), (dets,))
     lines = shapes.object_table("m", result, ["000042"]).splitlines()
     # the vehicle's best-scoring detection within 1.5 m is the 4 × 2 one 1 m off (IoU 3/5), the frame's first
     vehicle = "| 000042 | vehicle | 30.0 | 4.00 × 2.00 | 4.00 × 2.00 | 1.00 | 0.0° | 0.60 | 0.700 | 1 |"
