@@ -5,7 +5,7 @@
 #   docker build -t lasernet .
 #   docker run --rm -p 8000:8000 -p 50051:50051 --cpus 2 lasernet
 # Offline: put wheels for linux x86_64 / CPython 3.11 in ./wheelhouse (the serving dependencies and
-# setuptools/wheel to build the project) and the same build installs from them with --no-index.
+# setuptools to build the project) and the same build installs from them with --no-index.
 #
 # On the development machines (no Docker engine, no registry; as root, see ../shared/notes/containers.md)
 # one script makes the local Debian base image once (cached), the wheelhouse, and the image:
