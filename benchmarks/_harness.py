@@ -7,6 +7,8 @@ The scripts run as ``python benchmarks/bench_*.py`` from any folder: Python puts
 
 from __future__ import annotations
 
+import argparse
+import datetime
 import os
 import platform
 import statistics
@@ -61,3 +63,39 @@ def proc_status_kib(pid: int) -> dict[str, int]:
         if len(parts) == 2 and parts[1] == "kB" and parts[0].isdigit():
             sizes[key] = int(parts[0])
     return sizes
+
+
+def add_model_data_frames(parser: argparse.ArgumentParser, *, frames: int = 200) -> None:
+    """``--model`` (repeatable ONNX files, side by side), ``--data`` (sim-val or a KITTI-layout folder) and
+    ``--frames`` (the first N), for the scripts that score models on the same frames."""
+    parser.add_argument(
+        "--model", type=Path, action="append", required=True, help="an ONNX model (repeatable)"
+    )
+    parser.add_argument(
+        "--data", default="sim-val", help="sim-val or a KITTI-layout folder (default sim-val)"
+    )
+    parser.add_argument("--frames", type=int, default=frames, help=f"the first N frames (default {frames})")
+
+
+def load_first_frames(parser: argparse.ArgumentParser, args: argparse.Namespace) -> list:
+    """The first ``args.frames`` frames of ``args.data`` (sim-val is generated once, cached), after the
+    checks of :func:`add_model_data_frames`'s arguments (``parser.error`` on a bad one)."""
+    if args.frames < 1:
+        parser.error("--frames must be ≥ 1")
+    for model in args.model:
+        if not model.is_file():
+            parser.error(f"{model} is not a file")
+    from model_export.data.kitti import KittiDataset
+    from model_export.kitti_results import evaluation_data
+
+    dataset = KittiDataset(evaluation_data(args.data, args.frames))
+    return [dataset.load_frame(i) for i in dataset.frame_ids[: args.frames]]
+
+
+def frames_header(what: str, frames: int, data: str) -> str:
+    """A report's first line: what, over how many frames of which data, machine, CPU, Python, UTC time."""
+    now = datetime.datetime.now(datetime.UTC)
+    return (
+        f"{what} on the first {frames} frames of {data}; {platform.node()}, {cpu_name()}, "
+        f"Python {platform.python_version()}, {now:%Y-%m-%d %H:%M} UTC"
+    )

@@ -23,9 +23,7 @@ detection (size, centre and heading errors, IoU, score and rank), the view a han
 from __future__ import annotations
 
 import argparse
-import datetime
 import math
-import platform
 import sys
 from dataclasses import dataclass
 from pathlib import Path
@@ -34,12 +32,10 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from _harness import cpu_name
+from _harness import add_model_data_frames, frames_header, load_first_frames
 from train_ablation import BoxErrors, MatchedObject, matched_objects, summarize
 
-from model_export.data.kitti import KittiDataset
 from model_export.evaluation import EvalConfig, FrameDetections, GroundTruth, in_region
-from model_export.kitti_results import evaluation_data
 from model_export.targets import targets_from_frame
 from service.boxes import box_centers, corners_to_boxes, rotated_iou_bev, wrap_angle
 from service.detector import Detector
@@ -225,28 +221,15 @@ def object_table(name: str, shapes: ModelShapes, frame_ids: list[str]) -> str:
 
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument(
-        "--model", type=Path, action="append", required=True, help="an ONNX model (repeatable)"
-    )
-    parser.add_argument(
-        "--data", default="sim-val", help="sim-val or a KITTI-layout folder (default sim-val)"
-    )
-    parser.add_argument("--frames", type=int, default=200, help="the first N frames (default 200)")
+    add_model_data_frames(parser)
     parser.add_argument(
         "--objects",
         action="store_true",
         help="also print every object and its matched detection (for a few frames, e.g. the real KITTI ones)",
     )
     args = parser.parse_args(argv)
-    if args.frames < 1:
-        parser.error("--frames must be ≥ 1")
-    dataset = KittiDataset(evaluation_data(args.data, args.frames))
-    frames = [dataset.load_frame(i) for i in dataset.frame_ids[: args.frames]]
-    started = datetime.datetime.now(datetime.UTC)
-    print(
-        f"box shapes on the first {len(frames)} frames of {args.data}; {platform.node()}, {cpu_name()}, "
-        f"Python {platform.python_version()}, {started:%Y-%m-%d %H:%M} UTC\n"
-    )
+    frames = load_first_frames(parser, args)
+    print(frames_header("box shapes", len(frames), args.data) + "\n")
     first: tuple[str, ...] | None = None
     for model in args.model:
         shapes = measure(model, frames, first)

@@ -59,7 +59,11 @@ Rules (per frame and class c; IoU is the rotated BEV IoU of :func:`service.boxes
   mean |observed − expected| over p ∈ {0.01, 0.02, …, 0.99}. Corner correspondence: a box and
   the same box turned by 180° have the same footprint, so per pair the prediction's corners are
   used either as they are or re-ordered b1↔b3, b2↔b4, whichever has the smaller sum of squared
-  corner distances to the ground truth.
+  corner distances to the ground truth. The σ scale is the factor s for which Laplace(b = s·σ) fits
+  the same coordinates best (maximum likelihood: s = mean |gt − μ|/σ): 1 when σ is right on average,
+  below 1 when σ is too large. Only matched detections count, so errors too large for the IoU
+  threshold are left out and the observed frequencies lean high (``benchmarks/sigma_calibration.py``
+  measures the same with a 1.5 m centre match).
 """
 
 from __future__ import annotations
@@ -90,6 +94,7 @@ __all__ = [
     "FrameDetections",
     "GroundTruth",
     "evaluate",
+    "format_calibration",
     "format_table",
     "greedy_match",
     "interpolated_ap",
@@ -427,18 +432,22 @@ class CalibrationResult:
     """Observed vs expected frequency of the ground truth in the predicted central intervals.
 
     expected: float64[P] levels p; observed: float64[P] fractions (NaN without boxes);
-    error: mean |observed − expected| (NaN without boxes); num_boxes: matched boxes used.
+    error: mean |observed − expected| (NaN without boxes); num_boxes: matched boxes used;
+    scale: the maximum-likelihood factor s of Laplace(b = s·σ), mean |gt − μ|/σ over every
+    coordinate (< 1: σ too large; NaN without boxes).
     """
 
     expected: np.ndarray
     observed: np.ndarray
     error: float
     num_boxes: int
+    scale: float = math.nan
 
     def to_dict(self) -> dict:
         return {
             "error": _json_float(self.error),
             "num_boxes": self.num_boxes,
+            "scale": _json_float(self.scale),
             "expected": [float(v) for v in self.expected],
             "observed": [_json_float(v) for v in self.observed],
         }
@@ -484,7 +493,8 @@ def laplace_calibration(
     z = (np.abs(gt - pred) / sigma[:, None, None]).reshape(-1)
     central = -np.expm1(-z)  # 2·|F(gt) − 0.5| = 1 − exp(−|gt − μ|/b), the central interval's mass
     observed = (central[None, :] <= expected[:, None]).mean(axis=1)
-    return CalibrationResult(expected, observed, float(np.abs(observed - expected).mean()), n)
+    error = float(np.abs(observed - expected).mean())
+    return CalibrationResult(expected, observed, error, n, scale=float(z.mean()))
 
 
 # --------------------------------------------------------------------------------------------------
@@ -750,6 +760,24 @@ def format_table(result: EvalResult, *, metric: str = "ap40", level: str = "all"
     for name, threshold in zip(cfg.class_names, cfg.iou_thresholds, strict=True):
         cells = [_percent(getattr(result.metrics[(level, name, b)], metric)) for b in cfg.bin_names]
         lines.append(f"| {name} ({threshold:g}) | " + " | ".join(cells) + " |")
+    return "\n".join(lines)
+
+
+def format_calibration(result: EvalResult) -> str:
+    """The Laplace calibration per class as markdown: matched boxes, calibration error and σ scale
+    (:class:`CalibrationResult`); "—" for a class without matched boxes."""
+    lines = [
+        f"σ calibration, {result.num_frames} frames (error: 0 is calibrated; σ scale < 1: σ too large)",
+        "",
+        "| class | matched boxes | error | σ scale |",
+        "|---|---:|---:|---:|",
+    ]
+    for name in result.config.class_names:
+        c = result.calibration.get(name)
+        if c is None or c.num_boxes == 0:
+            lines.append(f"| {name} | 0 | — | — |")
+        else:
+            lines.append(f"| {name} | {c.num_boxes} | {c.error:.3f} | {c.scale:.2f} |")
     return "\n".join(lines)
 
 

@@ -46,6 +46,7 @@ from model_export.evaluation import (
     FrameDetections,
     GroundTruth,
     evaluate,
+    format_calibration,
     format_table,
     plot_calibration,
     plot_pr_curves,
@@ -341,6 +342,8 @@ def _cmd_evaluate(args: argparse.Namespace) -> int:
         for level in ("easy", "moderate", "hard"):
             print()
             print(format_table(result, metric="ap40", level=level))
+    print()
+    print(format_calibration(result))
     if args.plots:
         plots = Path(args.plots)
         plot_pr_curves(result, plots / "pr_curves.png")

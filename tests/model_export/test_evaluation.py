@@ -33,6 +33,7 @@ from model_export.evaluation import (
     GroundTruth,
     align_corners,
     evaluate,
+    format_calibration,
     format_table,
     greedy_match,
     interpolated_ap,
@@ -586,9 +587,26 @@ def test_calibration_with_sigma_three_times_too_small_is_large(rng):
     assert wide.error > 0.15 and np.all(wide.observed[10:-10] > wide.expected[10:-10])
 
 
+@pytest.mark.parametrize("truth", [0.5, 1.0, 3.0])
+def test_calibration_scale_is_the_factor_sigma_is_off_by(rng, truth):
+    pred, sigma, gt = _laplace_boxes(rng, 3000, truth)
+    result = laplace_calibration(pred, sigma, gt)
+    # The Laplace MLE of s in b = s·σ, written out coordinate by coordinate, turned corners included.
+    total, count = 0.0, 0
+    for p, s, g in zip(pred, sigma, gt, strict=True):
+        use = p if ((p - g) ** 2).sum() <= ((p[[2, 3, 0, 1]] - g) ** 2).sum() else p[[2, 3, 0, 1]]
+        for a, b in zip(use.reshape(-1), g.reshape(-1), strict=True):
+            total += abs(b - a) / s
+            count += 1
+    assert result.scale == pytest.approx(total / count, rel=1e-9)
+    assert result.scale == pytest.approx(truth, rel=0.05)
+    assert result.to_dict()["scale"] == pytest.approx(result.scale)
+
+
 def test_calibration_empty_and_bad_input():
     empty = laplace_calibration(np.zeros((0, 4, 2)), np.zeros(0), np.zeros((0, 4, 2)))
     assert empty.num_boxes == 0 and math.isnan(empty.error) and np.isnan(empty.observed).all()
+    assert math.isnan(empty.scale) and empty.to_dict()["scale"] is None
     with pytest.raises(ValueError, match="sigma"):
         laplace_calibration(np.zeros((1, 4, 2)), np.array([-1.0]), np.zeros((1, 4, 2)))
     with pytest.raises(ValueError, match="levels"):
@@ -607,6 +625,9 @@ def test_evaluate_collects_calibration_from_matched_detections(rng):
     assert calibration.num_boxes == tp > 300
     assert calibration.error < 0.05
     assert result.calibration["bike"].num_boxes == 0
+    rows = {line.split(" | ")[0].strip("| "): line for line in format_calibration(result).splitlines()}
+    assert rows["vehicle"] == f"| vehicle | {tp} | {calibration.error:.3f} | {calibration.scale:.2f} |"
+    assert rows["bike"] == "| bike | 0 | — | — |"
 
 
 def test_plots_are_pngs(tmp_path, rng):
@@ -741,6 +762,7 @@ def test_cli_evaluate(kitti_dir, tmp_path, capsys):
     captured = capsys.readouterr()
     assert "| class (IoU) | 0–70 m | 0–30 m | 30–50 m | 50–70 m |" in captured.out
     assert "1 frame(s) have no result file" in captured.err
+    assert "| vehicle | 0 | — | — |" in captured.out  # KITTI result files carry no σ to calibrate
     data = json.loads(out.read_text())
     assert data["num_frames"] == 3 and data["frames_without_results"] == 1
     assert data["levels"]["all"]["pedestrian"]["0-70"]["ap40"] == 1.0
