@@ -54,13 +54,15 @@ class Pairs:
     """Detections paired with ground truth, one class.
 
     pred, gt: float64[N, 4, 2] BEV corners, metres; sigma: float64[N] metres; points: int64[N], the
-    detection's cluster size (pixels).
+    detection's cluster size (pixels); turns: the corner orders taken as the same footprint
+    (``EvalConfig.calibration_turns`` of the class).
     """
 
     pred: np.ndarray
     sigma: np.ndarray
     gt: np.ndarray
     points: np.ndarray
+    turns: int = 2
 
     @property
     def size(self) -> int:
@@ -68,8 +70,8 @@ class Pairs:
 
     def calibration(self, keep: np.ndarray | None = None) -> CalibrationResult:
         if keep is None:
-            return laplace_calibration(self.pred, self.sigma, self.gt)
-        return laplace_calibration(self.pred[keep], self.sigma[keep], self.gt[keep])
+            return laplace_calibration(self.pred, self.sigma, self.gt, turns=self.turns)
+        return laplace_calibration(self.pred[keep], self.sigma[keep], self.gt[keep], turns=self.turns)
 
 
 def centre_pairs(
@@ -97,6 +99,7 @@ def centre_pairs(
         sigma=np.array(sigma, dtype=np.float64),
         gt=np.array(gt, dtype=np.float64).reshape(-1, 4, 2),
         points=np.array(size, dtype=np.int64),
+        turns=config.calibration_turns[class_index],
     )
 
 

@@ -59,11 +59,13 @@ Rules (per frame and class c; IoU is the rotated BEV IoU of :func:`service.boxes
   mean |observed − expected| over p ∈ {0.01, 0.02, …, 0.99}. Corner correspondence: a box and
   the same box turned by 180° have the same footprint, so per pair the prediction's corners are
   used either as they are or re-ordered b1↔b3, b2↔b4, whichever has the smaller sum of squared
-  corner distances to the ground truth. The σ scale is the factor s for which Laplace(b = s·σ) fits
-  the same coordinates best (maximum likelihood: s = mean |gt − μ|/σ): 1 when σ is right on average,
-  below 1 when σ is too large. Only matched detections count, so errors too large for the IoU
-  threshold are left out and the observed frequencies lean high (``benchmarks/sigma_calibration.py``
-  measures the same with a 1.5 m centre match).
+  corner distances to the ground truth; for a class whose ``EvalConfig.calibration_turns`` is 4
+  (pedestrians by default) also renumbered one place either way, the same rectangle turned 90°.
+  The σ scale is the factor s for which Laplace(b = s·σ) fits the same coordinates best (maximum
+  likelihood: s = mean |gt − μ|/σ): 1 when σ is right on average, below 1 when σ is too large.
+  Only matched detections count, so errors too large for the IoU threshold are left out and the
+  observed frequencies lean high (``benchmarks/sigma_calibration.py`` measures the same with a
+  1.5 m centre match).
 """
 
 from __future__ import annotations
@@ -113,6 +115,8 @@ _CALIBRATION_LEVELS = np.round(np.arange(1, 100) / 100.0, 2)
 # KITTI's sensor height above the road and the mean height of the KITTI training vehicles (1.644 m):
 # the centre height at which a detection without z is tested against DontCare regions.
 _DEFAULT_CENTER_Z = -1.73 + 0.5 * 1.644
+#: Corner renumberings (``np.roll`` shifts, one place = 90°) per allowed number of turns.
+_TURNS: dict[int, tuple[int, ...]] = {1: (0,), 2: (0, 2), 4: (0, 2, 1, 3)}
 
 
 def _corners(value: npt.ArrayLike, name: str) -> np.ndarray:
@@ -300,6 +304,10 @@ class EvalConfig:
     difficulty: also evaluate KITTI's easy/moderate/hard levels (level "all" is always evaluated).
     default_center_z: metres; the centre height at which a detection without ``center_z`` is
         tested against DontCare regions (KITTI: ground at −1.73 m plus half a mean car's 1.644 m).
+    calibration_turns: per class, the renumberings of a box's corners under which the calibration
+        takes it as the same footprint (:func:`align_corners`): 2 (modulo 180°, the paper's corners)
+        or 4 (modulo 90°: the same rectangle turned 90° with l and w swapped, for a class whose
+        heading means something modulo 90° only, as the shipped model's pedestrians).
     """
 
     class_names: tuple[str, ...] = CLASS_NAMES
@@ -309,10 +317,18 @@ class EvalConfig:
     range_bins: tuple[tuple[float, float], ...] = ((0.0, 30.0), (30.0, 50.0), (50.0, 70.0))
     difficulty: bool = True
     default_center_z: float = _DEFAULT_CENTER_Z
+    calibration_turns: tuple[int, ...] = (2, 4, 2)
 
     def __post_init__(self) -> None:
         if not self.class_names:
             raise ValueError("class_names must name at least one class")
+        if len(self.calibration_turns) != len(self.class_names) or any(
+            turns not in _TURNS for turns in self.calibration_turns
+        ):
+            raise ValueError(
+                f"calibration_turns needs one of {sorted(_TURNS)} per class ({len(self.class_names)}), "
+                f"got {self.calibration_turns}"
+            )
         if len(self.iou_thresholds) != len(self.class_names):
             raise ValueError(
                 f"iou_thresholds needs one value per class ({len(self.class_names)}), "
@@ -453,18 +469,23 @@ class CalibrationResult:
         }
 
 
-def align_corners(pred: npt.ArrayLike, gt: npt.ArrayLike) -> np.ndarray:
-    """``pred`` with each box's corners in the order (identity, or b1↔b3 and b2↔b4) closer to ``gt``.
+def align_corners(pred: npt.ArrayLike, gt: npt.ArrayLike, turns: int = 2) -> np.ndarray:
+    """``pred`` with each box's corners renumbered to the order closest to ``gt``.
 
-    pred, gt: float[N, 4, 2] metres. Returns float64[N, 4, 2]. Ties keep the identity.
+    pred, gt: float[N, 4, 2] metres; turns: the orders tried, each the same footprint: 1 (as given),
+    2 (also b1↔b3, b2↔b4: turned 180°) or 4 (also one place on either way: turned ±90°, l and w
+    swapped). Closest: the smallest sum of squared corner distances; ties keep the earlier order
+    (the identity first). Returns float64[N, 4, 2].
     """
     pred = _corners(pred, "pred")
     gt = _corners(gt, "gt")
     if pred.shape != gt.shape:
         raise ValueError(f"pred and gt must have the same shape, got {list(pred.shape)} and {list(gt.shape)}")
-    turned = pred[:, [2, 3, 0, 1]]
-    keep = ((pred - gt) ** 2).sum(axis=(1, 2)) <= ((turned - gt) ** 2).sum(axis=(1, 2))
-    return np.where(keep[:, None, None], pred, turned)
+    if turns not in _TURNS:
+        raise ValueError(f"turns must be one of {sorted(_TURNS)}, got {turns}")
+    orders = np.stack([np.roll(pred, -shift, axis=1) for shift in _TURNS[turns]])  # [T, N, 4, 2]
+    distance = ((orders - gt[None]) ** 2).sum(axis=(2, 3))  # [T, N]
+    return orders[distance.argmin(axis=0), np.arange(pred.shape[0])]
 
 
 def laplace_calibration(
@@ -472,11 +493,14 @@ def laplace_calibration(
     sigma: npt.ArrayLike,
     gt_corners: npt.ArrayLike,
     levels: npt.ArrayLike | None = None,
+    *,
+    turns: int = 2,
 ) -> CalibrationResult:
     """Calibration of Laplace(μ = predicted corner, b = σ) per corner coordinate (module docstring).
 
     pred_corners, gt_corners: float[N, 4, 2] metres (paired); sigma: float[N] metres, > 0;
-    levels: expected probabilities in (0, 1), default 0.01 … 0.99. N = 0 gives NaN observed/error.
+    levels: expected probabilities in (0, 1), default 0.01 … 0.99; turns: the corner orders taken as
+    the same footprint (:func:`align_corners`). N = 0 gives NaN observed/error.
     """
     pred = _corners(pred_corners, "pred_corners")
     gt = _corners(gt_corners, "gt_corners")
@@ -489,7 +513,7 @@ def laplace_calibration(
         raise ValueError("levels must be a non-empty set of probabilities in (0, 1)")
     if n == 0:
         return CalibrationResult(expected, np.full(expected.shape, np.nan), math.nan, 0)
-    pred = align_corners(pred, gt)
+    pred = align_corners(pred, gt, turns)
     z = (np.abs(gt - pred) / sigma[:, None, None]).reshape(-1)
     central = -np.expm1(-z)  # 2·|F(gt) − 0.5| = 1 − exp(−|gt − μ|/b), the central interval's mass
     observed = (central[None, :] <= expected[:, None]).mean(axis=1)
@@ -729,7 +753,10 @@ def evaluate(
                 )
         if acc.calib_pred:
             calibration[name] = laplace_calibration(
-                np.concatenate(acc.calib_pred), np.concatenate(acc.calib_sigma), np.concatenate(acc.calib_gt)
+                np.concatenate(acc.calib_pred),
+                np.concatenate(acc.calib_sigma),
+                np.concatenate(acc.calib_gt),
+                turns=config.calibration_turns[c],
             )
         else:
             calibration[name] = laplace_calibration(np.zeros((0, 4, 2)), np.zeros(0), np.zeros((0, 4, 2)))

@@ -603,6 +603,50 @@ def test_calibration_scale_is_the_factor_sigma_is_off_by(rng, truth):
     assert result.to_dict()["scale"] == pytest.approx(result.scale)
 
 
+@pytest.mark.parametrize("turns", [1, 2, 4])
+def test_align_corners_against_a_loop_over_the_allowed_orders(rng, turns):
+    n = 200
+    truth = box_corners(rng.uniform(-20, 20, (n, 2)), rng.uniform(1, 5, (n, 2)), rng.uniform(-3, 3, n))
+    shift = rng.integers(0, 4, n)  # each prediction renumbered by 0–3 places, then moved a little
+    pred = np.stack([np.roll(b, -s, axis=0) for b, s in zip(truth, shift, strict=True)])
+    pred = pred + rng.normal(0, 0.05, pred.shape)
+    allowed = {1: [0], 2: [0, 2], 4: [0, 2, 1, 3]}[turns]
+    expected = []
+    for p, g in zip(pred, truth, strict=True):
+        best = None
+        for s in allowed:  # the first order of smallest squared distance wins ties
+            q = np.roll(p, -s, axis=0)
+            d = ((q - g) ** 2).sum()
+            if best is None or d < best[0]:
+                best = (d, q)
+        expected.append(best[1])
+    got = align_corners(pred, truth, turns)
+    np.testing.assert_array_equal(got, np.array(expected))
+    # back in the order the noise came from, where that order is allowed (a side ≥ 1 m moves some
+    # coordinate ≥ 0.7 m under any other order)
+    back = np.abs(got - truth).max(axis=(1, 2)) < 0.35
+    reachable = np.isin((-shift) % 4, allowed)
+    np.testing.assert_array_equal(back, reachable)
+    assert align_corners(np.zeros((0, 4, 2)), np.zeros((0, 4, 2)), turns).shape == (0, 4, 2)
+
+
+def test_a_pedestrian_turned_90_degrees_calibrates_as_its_twin(rng):
+    centres = np.column_stack([rng.uniform(10, 40, 30), rng.uniform(-5, 5, 30)])
+    truth = box_corners(centres, np.tile([0.8, 0.6], (30, 1)), rng.uniform(-3, 3, 30))
+    pred = truth + rng.laplace(0, 0.02, truth.shape)
+    sigma = np.full(30, 0.02)
+    turned = np.roll(pred, -1, axis=1)  # the same rectangles, headings +90°, l and w swapped
+    ped = np.ones(30, np.int64)
+    frames = [_gt(truth, label=ped)], [_det(turned, np.ones(30), sigma=sigma, label=ped)]
+    by_default = evaluate(*frames).calibration["pedestrian"]
+    twin = laplace_calibration(pred, sigma, truth)
+    assert by_default.num_boxes == 30
+    assert by_default.scale == pytest.approx(twin.scale) and by_default.error == pytest.approx(twin.error)
+    # Modulo 180° only, the turned corners sit a side's length (≥ 0.6 m) from the true ones.
+    strict = evaluate(*frames, EvalConfig(calibration_turns=(2, 2, 2))).calibration["pedestrian"]
+    assert strict.scale > 10 * twin.scale
+
+
 def test_calibration_empty_and_bad_input():
     empty = laplace_calibration(np.zeros((0, 4, 2)), np.zeros(0), np.zeros((0, 4, 2)))
     assert empty.num_boxes == 0 and math.isnan(empty.error) and np.isnan(empty.observed).all()
@@ -613,6 +657,12 @@ def test_calibration_empty_and_bad_input():
         laplace_calibration(np.zeros((1, 4, 2)), np.ones(1), np.zeros((1, 4, 2)), levels=[0.0, 0.5])
     with pytest.raises(ValueError, match="same shape"):
         align_corners(np.zeros((1, 4, 2)), np.zeros((2, 4, 2)))
+    with pytest.raises(ValueError, match="turns"):
+        align_corners(np.zeros((1, 4, 2)), np.zeros((1, 4, 2)), 3)
+    with pytest.raises(ValueError, match="calibration_turns"):
+        EvalConfig(calibration_turns=(2, 4))
+    with pytest.raises(ValueError, match="calibration_turns"):
+        EvalConfig(calibration_turns=(2, 3, 2))
 
 
 def test_evaluate_collects_calibration_from_matched_detections(rng):
