@@ -20,9 +20,11 @@ Run it through the device tool from the repository root, e.g.::
     PYTHONUNBUFFERED=1 python3 scripts/device/train_paper_gpu.py --minutes 7 --out "$OUT" \\
         --kitti-stats .device-data/kitti_train_labels_lidar.csv
 
-and continue a returned run later with ``--resume-from PATH/last.pt`` (same config; the step count and the
-learning-rate schedule go on where they stopped). ``--device cpu --minutes 0.2 --set ...`` smoke-tests it
-here.
+(add ``--set 'loss.class_weights=[1,1,5,13]'`` to weight the focal loss per class as the shipped model's
+last fine-tunes did: without it the simulator's pedestrians and bikes, 1/26 and 1/181 of the vehicles'
+pixels, were not learnt on CPU; BENCHMARKS.md "Class weights"), and continue a returned run later with
+``--resume-from PATH/last.pt`` (same config; the step count and the learning-rate schedule go on where
+they stopped). ``--device cpu --minutes 0.2 --set ...`` smoke-tests it here.
 """
 
 from __future__ import annotations
