@@ -69,9 +69,8 @@ class Pairs:
         return int(self.sigma.size)
 
     def calibration(self, keep: np.ndarray | None = None) -> CalibrationResult:
-        if keep is None:
-            return laplace_calibration(self.pred, self.sigma, self.gt, turns=self.turns)
-        return laplace_calibration(self.pred[keep], self.sigma[keep], self.gt[keep], turns=self.turns)
+        chosen = slice(None) if keep is None else keep
+        return laplace_calibration(self.pred[chosen], self.sigma[chosen], self.gt[chosen], turns=self.turns)
 
 
 def centre_pairs(
@@ -103,12 +102,16 @@ def centre_pairs(
     )
 
 
+def size_bin_labels() -> list[str]:
+    """The :data:`SIZE_BINS` as table headings, e.g. "5–19" and "≥ 80"."""
+    return [f"≥ {low}" if high is None else f"{low}–{high - 1}" for low, high in SIZE_BINS]
+
+
 def size_bin_masks(points: np.ndarray) -> list[tuple[str, np.ndarray]]:
     """(label, bool[N]) per :data:`SIZE_BINS`, e.g. ("5–19", mask)."""
     out = []
-    for low, high in SIZE_BINS:
+    for label, (low, high) in zip(size_bin_labels(), SIZE_BINS, strict=True):
         upper = np.inf if high is None else high
-        label = f"≥ {low}" if high is None else f"{low}–{high - 1}"
         out.append((label, (points >= low) & (points < upper)))
     return out
 
@@ -143,7 +146,7 @@ def tables(name: str, class_names: tuple[str, ...], results: dict[NmsMode, tuple
         "",
         "centre matches by cluster size (the detection's pixels): boxes | error | σ scale | median σ (m)",
         "",
-        "| class | NMS | " + " | ".join(label for label, _ in size_bin_masks(np.zeros(0))) + " |",
+        "| class | NMS | " + " | ".join(size_bin_labels()) + " |",
         "|---|---|" + "---|" * len(SIZE_BINS),
     ]
     for c, cls in enumerate(class_names):
