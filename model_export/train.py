@@ -28,6 +28,7 @@ import csv
 import dataclasses
 import math
 import os
+import sys
 import time
 from collections.abc import Sequence
 from contextlib import nullcontext
@@ -63,6 +64,7 @@ __all__ = [
     "TrainError",
     "TrainResult",
     "ValidationSet",
+    "bf16_is_native",
     "dist_context",
     "load_validation_set",
     "parameter_digest",
@@ -397,6 +399,21 @@ def train(
             dist.destroy_process_group()
 
 
+def bf16_is_native(device: torch.device) -> bool:
+    """Whether bf16 autocast on ``device`` runs on bf16 kernels: CUDA's own check, and on the CPU oneDNN's
+    (x86 with AVX-512 or AMX, Arm with its bf16 extension). Elsewhere autocast still works, emulated: an
+    AVX2-only machine is better off in fp32. On an AMD EPYC with AVX512-BF16, bf16 trained the half-width
+    network 1.5× as fast as fp32 (BENCHMARKS.md, "Training on the CPU")."""
+    if device.type == "cuda":
+        return bool(torch.cuda.is_bf16_supported())
+    if device.type != "cpu":
+        return True  # no check to ask; autocast decides
+    try:
+        return bool(torch.ops.mkldnn._is_mkldnn_bf16_supported())
+    except (AttributeError, RuntimeError):  # a torch built without oneDNN
+        return False
+
+
 def _train(
     config: TrainConfig,
     ctx: DistContext,
@@ -468,6 +485,12 @@ def _train(
         if config.precision == "bf16"
         else nullcontext()
     )
+    if config.precision == "bf16" and ctx.is_main and not bf16_is_native(device):
+        print(
+            f"warning: precision=bf16, but this {device.type} has no bf16 kernels: autocast runs emulated, "
+            "usually slower than fp32 (--set precision=fp32)",
+            file=sys.stderr,
+        )
 
     log = None
     validation = None

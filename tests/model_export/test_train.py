@@ -14,6 +14,7 @@ from pathlib import Path
 import pytest
 import torch
 
+import model_export.train as train_module
 from model_export.checkpoint import load_checkpoint
 from model_export.network import LaserNet
 from model_export.train import TrainError, parameter_digest, train
@@ -293,6 +294,23 @@ def test_validation_rows_and_bf16_channels_last(tmp_path, monkeypatch):
             value = float(row[f"ap40_{name}"])
             assert math.isnan(value) or 0.0 <= value <= 1.0
     assert (tmp_path / "cache").is_dir()
+
+
+@pytest.mark.parametrize("native", [False, True])
+def test_bf16_on_a_cpu_without_bf16_kernels_warns(tmp_path, monkeypatch, capsys, native):
+    monkeypatch.setattr(train_module, "bf16_is_native", lambda device: native)
+    train(_tiny(tmp_path / "w", "iterations=1", "precision=bf16"), progress=False)
+    warned = "warning: precision=bf16" in capsys.readouterr().err
+    assert warned is not native
+
+
+def test_fp32_never_asks_about_bf16(tmp_path, monkeypatch, capsys):
+    def ask(device):
+        raise AssertionError("fp32 training asked for bf16 support")
+
+    monkeypatch.setattr(train_module, "bf16_is_native", ask)
+    train(_tiny(tmp_path / "f", "iterations=1", "precision=fp32"), progress=False)
+    assert "warning" not in capsys.readouterr().err
 
 
 def test_a_time_limit_ends_the_run_as_a_last_step_that_resume_continues(tmp_path, monkeypatch):
