@@ -34,6 +34,8 @@ Augmentation (:func:`augment`):
 
 from __future__ import annotations
 
+import atexit
+import os
 from collections.abc import Iterator, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -60,6 +62,7 @@ __all__ = [
     "SimulatorDataset",
     "augment",
     "collate",
+    "end_worker_before_native_teardown",
     "flip_sample",
     "image_spec",
     "make_loader",
@@ -337,6 +340,20 @@ class FolderBatchSampler(Sampler):
             batch += 1
 
 
+def end_worker_before_native_teardown(worker_id: int) -> None:
+    """``worker_init_fn`` of every loader here: the worker process ends with ``os._exit(0)`` once
+    Python's exit handlers start, before the C++ teardown of process exit.
+
+    With torch 2.13 a spawned worker that ran torch ops aborts now and then in that teardown
+    ("terminate called without an active exception", SIGABRT), which the loader's shutdown reports
+    as a killed worker: 5 of 36 shutdowns of a 2-worker simulator loader on this VM, 0 of 84 with
+    this. By then the worker has nothing left to do: multiprocessing has flushed its queues and
+    standard streams. A worker that fails earlier still reports through the loader (its exception
+    travels with the data), so exit status 0 hides nothing the loader reads.
+    """
+    atexit.register(os._exit, 0)
+
+
 def make_loader(
     data: DataConfig,
     spec: ImageSpec,
@@ -353,7 +370,11 @@ def make_loader(
     """
     options = {}
     if data.workers > 0:
-        options = {"multiprocessing_context": "spawn", "prefetch_factor": 2}
+        options = {
+            "multiprocessing_context": "spawn",
+            "prefetch_factor": 2,
+            "worker_init_fn": end_worker_before_native_teardown,
+        }
     if data.source == "simulator":
         dataset = SimulatorDataset(
             spec,

@@ -3,11 +3,15 @@ plan (ranks, resuming, epochs), the simulator stream and the folder dataset."""
 
 from __future__ import annotations
 
+import ctypes
 import dataclasses
+import signal
+import sys
 
 import numpy as np
 import pytest
 import torch
+from torch.utils.data import DataLoader, IterableDataset
 
 from model_export.data.kitti import boxes_to_array
 from model_export.data.simulator import frame_seed, simulate_frame, write_frames
@@ -18,6 +22,7 @@ from model_export.dataset import (
     SimulatorDataset,
     augment,
     collate,
+    end_worker_before_native_teardown,
     flip_sample,
     image_spec,
     make_loader,
@@ -207,6 +212,41 @@ def test_loader_workers_give_the_same_stream():
     )
     for _ in range(3):
         assert torch.equal(next(plain).images, next(parallel).images)
+
+
+class _AbortsInNativeTeardown(IterableDataset):
+    """Yields a tensor after registering abort() the way C++ registers its static destructors, so the worker
+    aborts in the native teardown of process exit, where torch 2.13's workers sometimes do."""
+
+    def __iter__(self):
+        libc = ctypes.CDLL(None)
+        libc["__cxa_atexit"](ctypes.cast(libc.abort, ctypes.c_void_p), None, None)
+        yield torch.zeros(2)
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="registers with glibc's __cxa_atexit")
+@pytest.mark.parametrize("guarded", [False, True])
+def test_a_worker_ends_before_the_native_teardown_that_can_abort(guarded):
+    init = end_worker_before_native_teardown if guarded else None
+    loader = DataLoader(
+        _AbortsInNativeTeardown(),
+        batch_size=None,
+        num_workers=1,
+        multiprocessing_context="spawn",
+        worker_init_fn=init,
+    )
+    it = iter(loader)
+    assert torch.equal(next(it), torch.zeros(2))
+    with pytest.raises(StopIteration):
+        next(it)
+    worker = it._workers[0]  # the loader has let go of it; its exit status is the point
+    worker.join(timeout=30)
+    assert worker.exitcode == (0 if guarded else -signal.SIGABRT)
+
+
+def test_make_loader_guards_its_workers():
+    loader = make_loader(DataConfig(columns=64, rows=16, workers=1), SPEC, batch_size=1, augment_config=None)
+    assert loader.worker_init_fn is end_worker_before_native_teardown
 
 
 def test_missing_sensor_file_is_a_config_error(tmp_path):
