@@ -6,7 +6,9 @@ mallopt is process-wide, so each configuration runs in its own worker process (t
 ``--worker``); the workers take turns, ``--rounds`` rounds of ``--repeats`` detections each, never two at
 once, and every timing is a median over all of a configuration's rounds. Decode (``sweep_from_bytes`` of
 the file's bytes, what the servers do with a request body) is timed with the rest, as the service's
-Detector total counts it.
+Detector total counts it. Beside the timings each model's work on the sweep is counted: the foreground
+pixels per class (p_c above the model's threshold: the points mean shift and fusion take, times the
+class's K) and the detections returned, the first things to read when post-processing times differ.
 
 Usage: ``python benchmarks/bench_detector_ab.py [--model A.onnx [--model B.onnx]] [--malloc tuned,default]
 [--sweep F.bin] [--rounds 4] [--repeats 10]``
@@ -25,6 +27,8 @@ import sys
 import time
 from pathlib import Path
 
+import numpy as np
+
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from _harness import cpu_name
@@ -34,6 +38,19 @@ DEFAULT_SWEEP = (
 )
 STAGES = ("decode", "range_image", "network", "postprocess", "total")
 MODES = ("tuned", "default")
+
+
+def foreground_pixels(class_probs: np.ndarray, valid: np.ndarray, threshold: float) -> list[int]:
+    """Per class, the pixels post-processing takes as foreground: valid and p_c > threshold.
+
+    Args:
+        class_probs: float[C+1, H, W], the background first; valid: bool[H, W]; threshold: a probability.
+
+    Returns:
+        C counts, the background's left out.
+    """
+    foreground = (class_probs[1:] > threshold) & np.asarray(valid, dtype=bool)[None]
+    return [int(n) for n in foreground.reshape(foreground.shape[0], -1).sum(axis=1)]
 
 
 def worker(mode: str, model: Path | None, sweep: Path) -> int:
@@ -59,7 +76,13 @@ def worker(mode: str, model: Path | None, sweep: Path) -> int:
 
     for _ in range(3):
         once()
-    print(json.dumps({"ready": True}), flush=True)
+    points = sweep_from_bytes(data, DEFAULT_FIELDS)
+    image, outputs = detector.network_outputs(points)
+    work = {
+        "foreground": foreground_pixels(outputs[0][0], image.mask > 0, detector.postprocess_config.threshold),
+        "detections": len(detector.detections_from_outputs(outputs, image, points)),
+    }
+    print(json.dumps({"ready": True, **work}), flush=True)
     for line in sys.stdin:
         rows = [once() for _ in range(int(line))]
         peak_mib = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024  # Linux: kB
@@ -114,9 +137,11 @@ def main(argv: list[str] | None = None) -> int:
         )
     timings = {config: {s: [] for s in STAGES} for config in configs}
     peak: dict[tuple[Path | None, str], float] = {}
+    work: dict[tuple[Path | None, str], dict] = {}
     try:
-        for process in workers.values():
-            if json.loads(process.stdout.readline() or "{}").get("ready") is not True:  # type: ignore[union-attr]
+        for config, process in workers.items():
+            work[config] = json.loads(process.stdout.readline() or "{}")  # type: ignore[union-attr]
+            if work[config].get("ready") is not True:
                 raise SystemExit("a worker did not start (see its error above)")
         for _ in range(args.rounds):
             for config, process in workers.items():  # one at a time: they never share the cores
@@ -138,11 +163,20 @@ def main(argv: list[str] | None = None) -> int:
         f"{cpu_name()}, sweep {args.sweep.name}; {args.rounds} rounds of {args.repeats} detections per "
         "configuration, the configurations taking turns; medians in ms\n"
     )
-    print("| model | malloc | " + " | ".join(STAGES) + " | peak RSS MiB |")
-    print("|---|---|" + "---:|" * (len(STAGES) + 1))
-    for model, mode in configs:
-        cells = " | ".join(f"{statistics.median(timings[(model, mode)][s]):.1f}" for s in STAGES)
-        print(f"| {model or 'shipped'} | {mode} | {cells} | {peak[(model, mode)]:.0f} |")
+    print(
+        "| model | malloc | "
+        + " | ".join(STAGES)
+        + " | peak RSS MiB | foreground px per class | detections |"
+    )
+    print("|---|---|" + "---:|" * (len(STAGES) + 1) + "---|---:|")
+    for config in configs:
+        model, mode = config
+        cells = " | ".join(f"{statistics.median(timings[config][s]):.1f}" for s in STAGES)
+        foreground = " / ".join(str(n) for n in work[config]["foreground"])
+        print(
+            f"| {model or 'shipped'} | {mode} | {cells} | {peak[config]:.0f} | {foreground} | "
+            f"{work[config]['detections']} |"
+        )
     if len(configs) == 2:
         first, second = (statistics.median(timings[c]["total"]) for c in configs)
         print(f"\ntotal, first / second: {first / second:.3f}")
