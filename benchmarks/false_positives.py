@@ -1,0 +1,212 @@
+"""What lies under each false positive: a duplicate, a badly placed box, another class's object, or nothing.
+
+AP ranks detections by score, so what hurts it is the false positives that outrank the true ones. For the
+first ``--frames`` frames of ``--data``, each model's detections (the runtime's post-processing with the
+model's defaults) are matched as ``lasernet evaluate`` matches them at level "all" over the whole region
+(front 90°, 0–70 m; greedy by score at the class's IoU threshold, DontCare and ignored objects neither
+true nor false), and every false positive is put in the first of these that applies:
+
+- ``duplicate``: its centre lies inside, or within 1.5 m of the centre of, an object of its class that a
+  higher-scoring detection already matched (NMS left two boxes on one object);
+- ``localisation``: the same, but the object is unmatched (the box is there but too far off for the IoU);
+- ``on <class>``: the same test against an object of another class (the classifier's confusion);
+- ``background``: none of these (the classifier fired on the ground, walls, vegetation).
+
+Per class, the counts over all false positives, then over those scoring above the class's median true
+positive (the ones that outrank half of what was found, which set most of the AP).
+
+Usage: ``python benchmarks/false_positives.py --model models/lasernet-fp32.onnx [--model B.onnx ...]
+[--data sim-val] [--frames 200]``
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from collections.abc import Sequence
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from _harness import add_model_data_frames, frames_header, load_first_frames
+
+from model_export.evaluation import EvalConfig, FrameDetections, GroundTruth, greedy_match, in_region
+from service.boxes import box_centers, corners_to_boxes, rotated_iou_bev
+
+NEAR = 1.5  # metres, as benchmarks/train_ablation.py's MATCH_RADIUS
+DUPLICATE, LOCALISATION, BACKGROUND = -3, -2, -1  # a category ≥ 0 is the class of the object it lies on
+
+
+def near_or_inside(points: np.ndarray, corners: np.ndarray, radius: float = NEAR) -> np.ndarray:
+    """bool[P, G]: point p lies inside box g (edges included) or within ``radius`` of its centre.
+
+    Args:
+        points: float[P, 2] metres; corners: float[G, 4, 2] BEV boxes, metres; radius: metres.
+    """
+    points = np.asarray(points, dtype=np.float64).reshape(-1, 2)
+    corners = np.asarray(corners, dtype=np.float64).reshape(-1, 4, 2)
+    if points.shape[0] == 0 or corners.shape[0] == 0:
+        return np.zeros((points.shape[0], corners.shape[0]), dtype=bool)
+    centre, size, heading = corners_to_boxes(corners)
+    offset = points[:, None, :] - centre[None]  # [P, G, 2]
+    cos, sin = np.cos(heading)[None], np.sin(heading)[None]
+    along = offset[..., 0] * cos + offset[..., 1] * sin
+    across = -offset[..., 0] * sin + offset[..., 1] * cos
+    # a hair of slack, so that a point on an edge stays inside after the rotation's rounding
+    inside = (np.abs(along) <= 0.5 * size[None, :, 0] + 1e-9) & (
+        np.abs(across) <= 0.5 * size[None, :, 1] + 1e-9
+    )
+    return inside | (np.hypot(offset[..., 0], offset[..., 1]) < radius)
+
+
+@dataclass(frozen=True)
+class FrameOutcome:
+    """One frame's detections of one class that ``lasernet evaluate`` counts.
+
+    tp_score: float64[T], the true positives' scores. fp_score: float64[F], the false positives'.
+    fp_category: int64[F], per false positive :data:`DUPLICATE`, :data:`LOCALISATION`,
+    :data:`BACKGROUND`, or the index of the other class whose object it lies on.
+    """
+
+    tp_score: np.ndarray
+    fp_score: np.ndarray
+    fp_category: np.ndarray
+
+
+def frame_outcome(gt: GroundTruth, det: FrameDetections, c: int, config: EvalConfig) -> FrameOutcome:
+    """The true and false positives of class ``c`` in one frame, level "all", the whole region, matched as
+    ``model_export.evaluation`` does, with each false positive's category (module docstring)."""
+    empty = np.zeros(0)
+    mine = np.flatnonzero(det.label == c)
+    if mine.size == 0:
+        return FrameOutcome(empty, empty, np.zeros(0, dtype=np.int64))
+    pool = (gt.label == c) | ((gt.label == -1) & gt.ignored)
+    pool_corners = gt.corners[pool]
+    care = (
+        (gt.label[pool] == c)
+        & ~gt.ignored[pool]
+        & (gt.num_points[pool] > 0)
+        & in_region(box_centers(pool_corners), config)
+    )
+    corners, score = det.corners[mine], det.score[mine]
+    match = greedy_match(rotated_iou_bev(corners, pool_corners), score, config.iou_thresholds[c])
+    centres = box_centers(corners)
+    in_dontcare = np.zeros(mine.size, dtype=bool)
+    if gt.regions is not None and len(gt.regions):
+        z = det.center_z[mine] if det.center_z is not None else np.full(mine.size, config.default_center_z)
+        in_dontcare = gt.regions.contains_points(np.column_stack([centres, z]))
+    matched = match >= 0
+    tp = matched & care[np.where(matched, match, 0)] if pool_corners.shape[0] else np.zeros(mine.size, bool)
+    fp = ~matched & ~in_dontcare & in_region(centres, config)
+
+    # The objects a false positive may lie on: every labelled object of an evaluated class, in or out
+    # of the region (a box at 69 m may sit on a car at 71 m).
+    category = np.full(int(fp.sum()), BACKGROUND, dtype=np.int64)
+    fp_centres = centres[fp]
+    labelled = np.flatnonzero(gt.label >= 0)
+    near = near_or_inside(fp_centres, gt.corners[labelled])  # [F, G']
+    own = gt.label[labelled] == c
+    taken = np.zeros(gt.label.shape[0], dtype=bool)
+    taken[np.flatnonzero(pool)[match[tp]]] = True
+    for f in range(category.size):
+        hits = labelled[near[f]]
+        if hits.size == 0:
+            continue
+        own_hits = hits[own[near[f]]]
+        if own_hits.size:
+            category[f] = DUPLICATE if taken[own_hits].any() else LOCALISATION
+        else:
+            centre_distance = np.hypot(*(box_centers(gt.corners[hits]) - fp_centres[f]).T)
+            category[f] = int(gt.label[hits[np.argmin(centre_distance)]])
+    return FrameOutcome(score[tp], score[fp], category)
+
+
+@dataclass(frozen=True)
+class ClassFalsePositives:
+    """One class over all frames: its true positives, and its false positives by category (all of them,
+    and those scoring above the median true positive; ``categories`` names the columns)."""
+
+    true_positives: int
+    false_positives: int
+    counts: tuple[int, ...]
+    above_median_tp: int
+    counts_above: tuple[int, ...]
+
+
+def categories(class_names: Sequence[str], c: int) -> tuple[tuple[str, int], ...]:
+    """The columns of class ``c``'s counts: (name, category value), the other classes in class order."""
+    others = tuple((f"on {name}", k) for k, name in enumerate(class_names) if k != c)
+    return (("duplicate", DUPLICATE), ("localisation", LOCALISATION), *others, ("background", BACKGROUND))
+
+
+def summarize(outcomes: Sequence[FrameOutcome], class_names: Sequence[str], c: int) -> ClassFalsePositives:
+    """:class:`ClassFalsePositives` of class ``c`` from its frames' :func:`frame_outcome`."""
+    tp = np.concatenate([o.tp_score for o in outcomes]) if outcomes else np.zeros(0)
+    fp = np.concatenate([o.fp_score for o in outcomes]) if outcomes else np.zeros(0)
+    category = np.concatenate([o.fp_category for o in outcomes]) if outcomes else np.zeros(0, np.int64)
+    above = fp > np.median(tp) if tp.size else np.zeros(fp.size, dtype=bool)
+    columns = [value for _, value in categories(class_names, c)]
+    return ClassFalsePositives(
+        true_positives=int(tp.size),
+        false_positives=int(fp.size),
+        counts=tuple(int((category == v).sum()) for v in columns),
+        above_median_tp=int(above.sum()),
+        counts_above=tuple(int((category[above] == v).sum()) for v in columns),
+    )
+
+
+def table(name: str, class_names: Sequence[str], summaries: Sequence[ClassFalsePositives]) -> str:
+    """A markdown table, one row per class: false positives by category (share of the class's), all and
+    above the median true positive."""
+    lines = [f"#### {name}", ""]
+    for c, (class_name, s) in enumerate(zip(class_names, summaries, strict=True)):
+        names = [n for n, _ in categories(class_names, c)]
+        if not lines[-1] == "":
+            lines.append("")
+        lines.append(f"{class_name}: {s.true_positives} true positives, {s.false_positives} false positives")
+        lines.append("")
+        lines.append("| false positives | count | " + " | ".join(names) + " |")
+        lines.append("|---|---:|" + "---:|" * len(names))
+        for label, total, counts in (
+            ("all", s.false_positives, s.counts),
+            ("above the median TP", s.above_median_tp, s.counts_above),
+        ):
+            cells = " | ".join(f"{n} ({100 * n / total:.0f} %)" if total else "0" for n in counts)
+            lines.append(f"| {label} | {total} | {cells} |")
+    return "\n".join(lines)
+
+
+def measure(model: Path, frames: list) -> tuple[tuple[str, ...], list[ClassFalsePositives]]:
+    """One model's detections on ``frames``, summarised per class."""
+    from service.detector import Detector
+
+    detector = Detector(model)
+    names = tuple(detector.metadata.class_names)
+    config = EvalConfig(class_names=names, difficulty=False)
+    outcomes: list[list[FrameOutcome]] = [[] for _ in names]
+    for frame in frames:
+        found = FrameDetections.from_detections(detector.detect(frame.sweep).detections, names)
+        gt = GroundTruth.from_kitti_frame(frame, names)
+        for c in range(len(names)):
+            outcomes[c].append(frame_outcome(gt, found, c, config))
+    return names, [summarize(outcomes[c], names, c) for c in range(len(names))]
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    add_model_data_frames(parser)
+    args = parser.parse_args(argv)
+    frames = load_first_frames(parser, args)
+    print(frames_header("false positives", len(frames), args.data) + "\n")
+    for model in args.model:
+        names, summaries = measure(model, frames)
+        print(table(str(model), names, summaries))
+        print()
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,169 @@
+"""`benchmarks/false_positives.py`: the inside-or-near test against shapely, false positives put in the
+category a frame built for it says, the counts against `lasernet evaluate`'s on random frames, and a
+real run."""
+
+from __future__ import annotations
+
+import math
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+import shapely
+
+from model_export.evaluation import EvalConfig, FrameDetections, GroundTruth, evaluate
+from service.boxes import box_corners
+from tests.benchmark_scripts import BENCHMARKS, benchmark_script
+
+NAMES = ("vehicle", "pedestrian", "bike")
+
+
+@pytest.fixture(scope="module")
+def fps():
+    with benchmark_script("false_positives") as module:
+        yield module
+
+
+def test_near_or_inside_matches_shapely(fps, rng):
+    corners = box_corners(
+        rng.uniform(-10, 10, (7, 2)), rng.uniform(0.3, 6.0, (7, 2)), rng.uniform(-math.pi, math.pi, 7)
+    )
+    points = rng.uniform(-14, 14, (300, 2))
+    got = fps.near_or_inside(points, corners, radius=1.5)
+    for g, box in enumerate(corners):
+        polygon = shapely.Polygon(box)
+        centre = box.mean(axis=0)
+        for p, point in enumerate(points):
+            expected = polygon.covers(shapely.Point(point)) or np.hypot(*(point - centre)) < 1.5
+            assert got[p, g] == expected, (p, g)
+    assert got.any() and not got.all(), "the random points must fall both in and out"
+
+
+def test_near_or_inside_empty(fps):
+    assert fps.near_or_inside(np.zeros((0, 2)), np.zeros((3, 4, 2))).shape == (0, 3)
+    assert fps.near_or_inside(np.zeros((4, 2)), np.zeros((0, 4, 2))).shape == (4, 0)
+
+
+def _boxes(rows):
+    """float[N, 4, 2] from (x, y, l, w, heading) rows."""
+    rows = np.asarray(rows, dtype=np.float64).reshape(-1, 5)
+    return box_corners(rows[:, :2], rows[:, 2:4], rows[:, 4])
+
+
+def test_each_false_positive_gets_its_category(fps):
+    config = EvalConfig(class_names=NAMES, difficulty=False)
+    gt = GroundTruth(
+        corners=_boxes(
+            [
+                (20.0, 0.0, 4.0, 1.8, 0.0),  # 0: a car, found well
+                (30.0, 5.0, 4.0, 1.8, 0.0),  # 1: a car whose only box is turned 90°
+                (15.0, -4.0, 0.8, 0.6, 0.0),  # 2: a pedestrian
+                (40.0, -8.0, 1.8, 0.6, 0.0),  # 3: a bike
+            ]
+        ),
+        label=np.array([0, 0, 1, 2]),
+        ignored=None,
+        num_points=None,
+        difficulty=None,
+    )
+    det = FrameDetections(
+        corners=_boxes(
+            [
+                (20.0, 0.0, 4.0, 1.8, 0.0),  # true positive on car 0
+                (20.4, 0.1, 4.0, 1.8, 0.0),  # a second box on car 0: duplicate
+                (30.0, 5.0, 4.0, 1.8, math.pi / 2),  # car 1, IoU ≈ 0.3: localisation
+                (15.2, -4.1, 4.0, 1.8, 0.0),  # a vehicle box on the pedestrian
+                (40.5, -8.0, 4.0, 1.8, 0.0),  # a vehicle box on the bike
+                (50.0, 20.0, 4.0, 1.8, 0.0),  # nothing there: background
+                (-20.0, 0.0, 4.0, 1.8, 0.0),  # behind the car: outside the region, not counted
+            ]
+        ),
+        label=np.zeros(7, dtype=np.int64),
+        score=np.array([0.9, 0.8, 0.7, 0.6, 0.5, 0.4, 0.95]),
+    )
+    out = fps.frame_outcome(gt, det, 0, config)
+    np.testing.assert_array_equal(out.tp_score, [0.9])
+    np.testing.assert_array_equal(out.fp_score, [0.8, 0.7, 0.6, 0.5, 0.4])
+    np.testing.assert_array_equal(out.fp_category, [fps.DUPLICATE, fps.LOCALISATION, 1, 2, fps.BACKGROUND])
+
+    summary = fps.summarize([out, out], NAMES, 0)
+    assert (summary.true_positives, summary.false_positives) == (2, 10)
+    names = [name for name, _ in fps.categories(NAMES, 0)]
+    assert names == ["duplicate", "localisation", "on pedestrian", "on bike", "background"]
+    assert summary.counts == (2, 2, 2, 2, 2)
+    assert summary.above_median_tp == 0  # every false positive scores below the true positive's 0.9
+
+    # A class without detections and one without true positives: zero counts, nothing above a median.
+    none = fps.summarize([fps.frame_outcome(gt, det, 2, config)], NAMES, 2)
+    assert (none.true_positives, none.false_positives, sum(none.counts)) == (0, 0, 0)
+    text = fps.table("m", NAMES, [summary, summary, none])
+    assert "vehicle: 2 true positives, 10 false positives" in text
+    assert "| all | 10 | 2 (20 %) | 2 (20 %) | 2 (20 %) | 2 (20 %) | 2 (20 %) |" in text
+
+
+def _random_frame(rng, ignored_share=0.2):
+    g = int(rng.integers(0, 8))
+    label = rng.integers(0, 3, g)
+    sizes = np.array([[4.0, 1.8], [0.8, 0.6], [1.8, 0.6]])[label]
+    centres = np.column_stack([rng.uniform(2, 75, g), rng.uniform(-40, 40, g)])
+    headings = rng.uniform(-math.pi, math.pi, g)
+    ignored = rng.random(g) < ignored_share
+    label = np.where(ignored & (rng.random(g) < 0.5), -1, label)
+    gt = GroundTruth(
+        corners=box_corners(centres, sizes, headings).reshape(-1, 4, 2),
+        label=label,
+        ignored=ignored,
+        num_points=rng.integers(0, 3, g) * 10,
+        difficulty=None,
+    )
+    # detections jittered around the objects, and some anywhere
+    near = rng.integers(0, max(g, 1), 2 * g) if g else np.zeros(0, np.int64)
+    d_centres = np.concatenate(
+        [centres[near] + rng.normal(0, 0.3, (near.size, 2)), rng.uniform(-10, 75, (5, 2))]
+    )
+    d_sizes = np.concatenate([sizes[near] * rng.uniform(0.8, 1.2, (near.size, 2)), np.full((5, 2), 2.0)])
+    d_headings = np.concatenate([headings[near] + rng.normal(0, 0.2, near.size), rng.uniform(-3, 3, 5)])
+    d = d_centres.shape[0]
+    det = FrameDetections(
+        corners=box_corners(d_centres, d_sizes, d_headings).reshape(-1, 4, 2),
+        label=rng.integers(0, 3, d),
+        score=rng.random(d),
+    )
+    return gt, det
+
+
+def test_counts_agree_with_evaluate(fps, rng):
+    config = EvalConfig(class_names=NAMES, difficulty=False)
+    frames = [_random_frame(rng) for _ in range(40)]
+    result = evaluate([g for g, _ in frames], [d for _, d in frames], config)
+    for c, name in enumerate(NAMES):
+        summary = fps.summarize([fps.frame_outcome(g, d, c, config) for g, d in frames], NAMES, c)
+        metric = result.get(name)
+        assert (summary.true_positives, summary.false_positives) == (metric.num_tp, metric.num_fp), name
+        assert sum(summary.counts) == summary.false_positives
+        assert sum(summary.counts_above) == summary.above_median_tp
+    assert result.get("vehicle").num_tp > 0 and result.get("vehicle").num_fp > 0
+
+
+def test_a_real_run(tiny_model_path, monkeypatch, tmp_path):
+    """The script end to end on simulated frames with a tiny random model: one table per class."""
+    monkeypatch.setenv("LASERNET_CACHE_DIR", str(tmp_path / "cache"))
+    run = subprocess.run(
+        [
+            sys.executable,
+            str(BENCHMARKS / "false_positives.py"),
+            "--model",
+            str(tiny_model_path),
+            "--frames",
+            "2",
+        ],
+        capture_output=True,
+        text=True,
+        timeout=600,
+        check=True,
+    )
+    assert "false positives on the first 2 frames of sim-val" in run.stdout
+    for name in NAMES:
+        assert f"{name}: " in run.stdout
+    assert run.stdout.count("| above the median TP |") == 3
