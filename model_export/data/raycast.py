@@ -351,8 +351,13 @@ def intersect_ground(
     t_curb = np.where(t_curb > 0.0, t_curb, np.inf)
     on_road = t_road <= t_curb
     z_at_curb = oz + t_curb * dz
+    # A ray parallel to the curbs never crosses one (t_curb = inf; it stays on the road, so its curb
+    # point is never read): give it a finite stand-in, which keeps the roughness's sines from
+    # overflowing on nan_to_num's float max.
+    crosses = np.isfinite(t_curb)
     with np.errstate(invalid="ignore"):
-        curb_x, curb_y = t_curb * dx, t_curb * dy
+        curb_x = np.where(crosses, t_curb * dx, 0.0)
+        curb_y = np.where(crosses, t_curb * dy, 0.0)
         road_at_curb = ground.base + ground.slope_x * curb_x + ground.slope_y * curb_y
         road_at_curb = road_at_curb + ground.roughness(np.nan_to_num(curb_x), np.nan_to_num(curb_y))
     curb_face = ~on_road & (z_at_curb <= road_at_curb + ground.curb_height)

@@ -4,9 +4,11 @@ determinism, sim-val, the CLI command, and realism against the real KITTI sweeps
 from __future__ import annotations
 
 import csv
+import dataclasses
 import math
 import subprocess
 import sys
+import warnings
 from pathlib import Path
 
 import numpy as np
@@ -133,6 +135,26 @@ def test_ground_matches_ray_marching(rng):
         np.float32([ground.road_reflectivity, ground.marking_reflectivity, ground.curb_reflectivity,
                     ground.sidewalk_reflectivity, ground.verge_reflectivity]),
     ).all()  # fmt: skip
+
+
+def test_ground_ray_parallel_to_the_curbs(rng):
+    """A ray along the street never crosses a curb: it hits the road where marching finds it, quietly
+    (it once overflowed the roughness's sines, a RuntimeWarning in every long training log)."""
+    ground = scene.make_ground(rng, 1.7, scene.Reflectivity())
+    # wavenumbers above 1 rad/m (the generator draws up to 2π / 4 m ≈ 1.57), where the overflow showed
+    ground = dataclasses.replace(ground, rough_kx=(1.5, -2.0, 0.3, 1.2), rough_ky=(-1.4, 1.1, 2.2, -0.2))
+    c, s = math.cos(ground.street_yaw), math.sin(ground.street_yaw)
+    # not normalised, so that du = −s·dx + c·dy is exactly 0 (t is then in units of |d|, for the
+    # marching as for the intersection)
+    d = np.array([[c, s, -0.08], [-c, -s, -0.05]])
+    oz = np.zeros(2)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        t, _, refl = raycast.intersect_ground(oz[:, None], d[:, :1], d[:, 1:2], d[:, 2:3], ground)
+    ref = _march(oz, d, lambda p: p[..., 2] <= ground.height(p[..., 0], p[..., 1]), 60.0, 0.01)
+    assert np.all(np.isfinite(ref))
+    assert np.all((ref >= t[:, 0] - 0.005) & (ref <= t[:, 0] + 0.015))
+    assert np.all(refl[:, 0] != np.float32(ground.curb_reflectivity))
 
 
 def test_primitives_accept_no_rays():
