@@ -180,6 +180,12 @@ def main(argv: list[str] | None = None) -> int:
     if len(configs) == 2:
         first, second = (statistics.median(timings[c]["total"]) for c in configs)
         print(f"\ntotal, first / second: {first / second:.3f}")
+    elif len(configs) > 2:
+        last = statistics.median(timings[configs[-1]]["total"])
+        print()
+        for k, config in enumerate(configs[:-1], 1):
+            ratio = statistics.median(timings[config]["total"]) / last
+            print(f"total, configuration {k} / the last: {ratio:.3f}")
     return 0
 
 

@@ -48,8 +48,10 @@ def test_threshold_is_strict(ab):
     assert ab.foreground_pixels(probs, np.ones((1, 2), bool), 0.5) == [0]
 
 
-def test_a_run_prints_each_models_work(tmp_path, tiny_model_path):
-    """Two models on one sweep: the table has their timings, and the counts a Detector gives in-process."""
+@pytest.mark.parametrize("copies", [2, 3])
+def test_a_run_prints_each_models_work(tmp_path, tiny_model_path, copies):
+    """Two or three models on one sweep: the table has their timings, the counts a Detector gives
+    in-process, and the totals' ratios (first / second for two, each / the last for more)."""
     from model_export.data.simulator import simulate_frame
     from service.detector import Detector
     from service.sweep import DEFAULT_FIELDS, sweep_from_bytes
@@ -62,10 +64,7 @@ def test_a_run_prints_each_models_work(tmp_path, tiny_model_path):
         [
             sys.executable,
             str(BENCHMARKS / "bench_detector_ab.py"),
-            "--model",
-            str(tiny_onnx),
-            "--model",
-            str(tiny_onnx),
+            *(arg for _ in range(copies) for arg in ("--model", str(tiny_onnx))),
             "--malloc",
             "default",
             "--sweep",
@@ -90,10 +89,15 @@ def test_a_run_prints_each_models_work(tmp_path, tiny_model_path):
     detections = len(detector.detections_from_outputs(outputs, image, sweep))
     assert sum(expected) > 0, "the tiny model must leave some foreground to count"
     rows = [line for line in run.stdout.splitlines() if line.startswith(f"| {tiny_onnx}")]
-    assert len(rows) == 2
+    assert len(rows) == copies
     for row in rows:
         cells = [cell.strip() for cell in row.strip("|").split("|")]
         assert cells[-2] == " / ".join(str(n) for n in expected)
         assert cells[-1] == str(detections)
         assert all(re.fullmatch(r"\d+\.\d", cell) for cell in cells[2:7])
-    assert re.search(r"total, first / second: \d\.\d{3}", run.stdout)
+    if copies == 2:
+        assert re.search(r"total, first / second: \d+\.\d{3}", run.stdout)
+    else:
+        for k in range(1, copies):
+            assert re.search(rf"total, configuration {k} / the last: \d+\.\d{{3}}", run.stdout)
+        assert "first / second" not in run.stdout
