@@ -33,8 +33,8 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from _harness import add_model_data_frames, frames_header, load_first_frames
 
-from model_export.evaluation import EvalConfig, FrameDetections, GroundTruth, greedy_match, in_region
-from service.boxes import box_centers, corners_to_boxes, rotated_iou_bev
+from model_export.evaluation import EvalConfig, FrameDetections, GroundTruth, match_class
+from service.boxes import box_centers, corners_to_boxes
 
 NEAR = 1.5  # metres, as benchmarks/train_ablation.py's MATCH_RADIUS
 DUPLICATE, LOCALISATION, BACKGROUND = -3, -2, -1  # a category ≥ 0 is the class of the object it lies on
@@ -77,30 +77,12 @@ class FrameOutcome:
 
 
 def frame_outcome(gt: GroundTruth, det: FrameDetections, c: int, config: EvalConfig) -> FrameOutcome:
-    """The true and false positives of class ``c`` in one frame, level "all", the whole region, matched as
-    ``model_export.evaluation`` does, with each false positive's category (module docstring)."""
-    empty = np.zeros(0)
-    mine = np.flatnonzero(det.label == c)
-    if mine.size == 0:
-        return FrameOutcome(empty, empty, np.zeros(0, dtype=np.int64))
-    pool = (gt.label == c) | ((gt.label == -1) & gt.ignored)
-    pool_corners = gt.corners[pool]
-    care = (
-        (gt.label[pool] == c)
-        & ~gt.ignored[pool]
-        & (gt.num_points[pool] > 0)
-        & in_region(box_centers(pool_corners), config)
-    )
-    corners, score = det.corners[mine], det.score[mine]
-    match = greedy_match(rotated_iou_bev(corners, pool_corners), score, config.iou_thresholds[c])
-    centres = box_centers(corners)
-    in_dontcare = np.zeros(mine.size, dtype=bool)
-    if gt.regions is not None and len(gt.regions):
-        z = det.center_z[mine] if det.center_z is not None else np.full(mine.size, config.default_center_z)
-        in_dontcare = gt.regions.contains_points(np.column_stack([centres, z]))
-    matched = match >= 0
-    tp = matched & care[np.where(matched, match, 0)] if pool_corners.shape[0] else np.zeros(mine.size, bool)
-    fp = ~matched & ~in_dontcare & in_region(centres, config)
+    """The true and false positives of class ``c`` in one frame, level "all", the whole region
+    (:func:`model_export.evaluation.match_class`), with each false positive's category (module docstring)."""
+    m = match_class(gt, det, c, config)
+    tp, fp = m.tp[:, 0, 0], m.fp[:, 0, 0]  # level "all", the whole region
+    score = det.score[m.detections]
+    centres = box_centers(det.corners[m.detections])
 
     # The objects a false positive may lie on: every labelled object of an evaluated class, in or out
     # of the region (a box at 69 m may sit on a car at 71 m).
@@ -110,7 +92,7 @@ def frame_outcome(gt: GroundTruth, det: FrameDetections, c: int, config: EvalCon
     near = near_or_inside(fp_centres, gt.corners[labelled])  # [F, G']
     own = gt.label[labelled] == c
     taken = np.zeros(gt.label.shape[0], dtype=bool)
-    taken[np.flatnonzero(pool)[match[tp]]] = True
+    taken[m.pool[m.match[tp]]] = True
     for f in range(category.size):
         hits = labelled[near[f]]
         if hits.size == 0:

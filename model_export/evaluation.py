@@ -90,6 +90,7 @@ if TYPE_CHECKING:
 __all__ = [
     "LEVELS",
     "CalibrationResult",
+    "ClassMatch",
     "CurveResult",
     "EvalConfig",
     "EvalResult",
@@ -101,6 +102,7 @@ __all__ = [
     "greedy_match",
     "interpolated_ap",
     "laplace_calibration",
+    "match_class",
     "plot_calibration",
     "plot_pr_curves",
     "precision_recall_curve",
@@ -642,11 +644,35 @@ class _Accumulator:
     calib_gt: list[np.ndarray] = field(default_factory=list)
 
 
-def _frame_class(
-    gt: GroundTruth, det: FrameDetections, c: int, config: EvalConfig, acc: _Accumulator
-) -> None:
+@dataclass(frozen=True)
+class ClassMatch:
+    """Class c's detections of one frame matched to its ground truth, as :func:`evaluate` counts them
+    (the module docstring's rules).
+
+    detections: int64[D] indices of the frame's detections of class c, in their order.
+    pool: int64[G] indices of the ground truth they compete for: class c's objects and the ignored
+        objects of no class.
+    match: int64[D] the matched index into ``pool`` per detection, −1 when unmatched.
+    care: bool[G, L] per level of ``config.levels``: the object counts (found or missed).
+    gt_member: bool[G, 1 + B] and det_member: bool[D, 1 + B]: the box centre inside the region
+        (column 0) and inside each range bin.
+    tp, fp: bool[D, L, 1 + B]; a detection that is neither is not counted there.
+    """
+
+    detections: np.ndarray
+    pool: np.ndarray
+    match: np.ndarray
+    care: np.ndarray
+    gt_member: np.ndarray
+    det_member: np.ndarray
+    tp: np.ndarray
+    fp: np.ndarray
+
+
+def match_class(gt: GroundTruth, det: FrameDetections, c: int, config: EvalConfig) -> ClassMatch:
+    """Match class ``c``'s detections of one frame (:class:`ClassMatch`; no detections: D = 0)."""
     levels = config.levels
-    pool = (gt.label == c) | ((gt.label == -1) & gt.ignored)
+    pool = np.flatnonzero((gt.label == c) | ((gt.label == -1) & gt.ignored))
     gt_corners = gt.corners[pool]
     gt_member = _region_and_bins(box_centers(gt_corners), config)  # [G, B]
     care_base = (gt.label[pool] == c) & ~gt.ignored[pool] & (gt.num_points[pool] > 0) & gt_member[:, 0]
@@ -660,40 +686,56 @@ def _frame_class(
         ],
         axis=1,
     )  # [G, L]
-    acc.num_gt = acc.num_gt + (care[:, :, None] & gt_member[:, None, :]).sum(axis=0)  # type: ignore[operator]
 
-    mine = det.label == c
+    mine = np.flatnonzero(det.label == c)
     corners = det.corners[mine]
-    if corners.shape[0] == 0:
-        return
+    d = corners.shape[0]
+    if d == 0:
+        none = np.zeros((0, len(levels), gt_member.shape[1]), dtype=bool)
+        return ClassMatch(
+            mine,
+            pool,
+            np.zeros(0, np.int64),
+            care,
+            gt_member,
+            np.zeros((0, gt_member.shape[1]), bool),
+            none,
+            none,
+        )
     score = det.score[mine]
     match = greedy_match(rotated_iou_bev(corners, gt_corners), score, config.iou_thresholds[c])
     matched = match >= 0
     safe = np.where(matched, match, 0)
     centers = box_centers(corners)
     det_member = _region_and_bins(centers, config)  # [D, B]
-    in_dontcare = np.zeros(corners.shape[0], dtype=bool)
+    in_dontcare = np.zeros(d, dtype=bool)
     if gt.regions is not None and len(gt.regions):
-        z = (
-            det.center_z[mine]
-            if det.center_z is not None
-            else np.full(corners.shape[0], config.default_center_z)
-        )
+        z = det.center_z[mine] if det.center_z is not None else np.full(d, config.default_center_z)
         in_dontcare = gt.regions.contains_points(np.column_stack([centers, z]))
     if gt_corners.shape[0]:
         matched_care = matched[:, None] & care[safe]  # [D, L]
         tp = matched_care[:, :, None] & gt_member[safe][:, None, :]
     else:
-        tp = np.zeros((corners.shape[0], len(levels), gt_member.shape[1]), dtype=bool)
+        tp = np.zeros((d, len(levels), gt_member.shape[1]), dtype=bool)
     fp = (~matched & ~in_dontcare)[:, None, None] & det_member[:, None, :]
-    fp = np.broadcast_to(fp, tp.shape)
-    acc.scores.append(score)
-    acc.status.append(np.where(tp, 1, np.where(fp, 0, -1)).astype(np.int8))
-    if det.sigma is not None and gt_corners.shape[0]:
-        used = matched & care[safe, 0]  # column 0 is level "all": every care ground truth
-        acc.calib_pred.append(corners[used])
-        acc.calib_sigma.append(det.sigma[mine][used])
-        acc.calib_gt.append(gt_corners[match[used]])
+    return ClassMatch(mine, pool, match, care, gt_member, det_member, tp, np.broadcast_to(fp, tp.shape))
+
+
+def _frame_class(
+    gt: GroundTruth, det: FrameDetections, c: int, config: EvalConfig, acc: _Accumulator
+) -> None:
+    m = match_class(gt, det, c, config)
+    acc.num_gt = acc.num_gt + (m.care[:, :, None] & m.gt_member[:, None, :]).sum(axis=0)  # type: ignore[operator]
+    if m.detections.size == 0:
+        return
+    acc.scores.append(det.score[m.detections])
+    acc.status.append(np.where(m.tp, 1, np.where(m.fp, 0, -1)).astype(np.int8))
+    if det.sigma is not None and m.pool.size:
+        matched = m.match >= 0
+        used = matched & m.care[np.where(matched, m.match, 0), 0]  # column 0 is level "all"
+        acc.calib_pred.append(det.corners[m.detections[used]])
+        acc.calib_sigma.append(det.sigma[m.detections[used]])
+        acc.calib_gt.append(gt.corners[m.pool[m.match[used]]])
 
 
 def evaluate(
