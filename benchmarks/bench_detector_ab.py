@@ -26,12 +26,14 @@ import subprocess
 import sys
 import time
 from pathlib import Path
-
-import numpy as np
+from typing import TYPE_CHECKING
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from _harness import cpu_name
+
+if TYPE_CHECKING:  # the workers import nothing heavy before tune_malloc
+    import numpy as np
 
 DEFAULT_SWEEP = (
     Path(__file__).resolve().parents[2] / "shared" / "data" / "kitti" / "training" / "velodyne" / "000000.bin"
@@ -40,8 +42,9 @@ STAGES = ("decode", "range_image", "network", "postprocess", "total")
 MODES = ("tuned", "default")
 
 
-def foreground_pixels(class_probs: np.ndarray, valid: np.ndarray, threshold: float) -> list[int]:
-    """Per class, the pixels post-processing takes as foreground: valid and p_c > threshold.
+def foreground_counts(class_probs: np.ndarray, valid: np.ndarray, threshold: float) -> list[int]:
+    """Per class, how many pixels post-processing takes as foreground
+    (:func:`service.postprocess.foreground_pixels`).
 
     Args:
         class_probs: float[C+1, H, W], the background first; valid: bool[H, W]; threshold: a probability.
@@ -49,8 +52,9 @@ def foreground_pixels(class_probs: np.ndarray, valid: np.ndarray, threshold: flo
     Returns:
         C counts, the background's left out.
     """
-    foreground = (class_probs[1:] > threshold) & np.asarray(valid, dtype=bool)[None]
-    return [int(n) for n in foreground.reshape(foreground.shape[0], -1).sum(axis=1)]
+    from service.postprocess import foreground_pixels  # imported late, as the worker's others
+
+    return [int(pixels.size) for pixels in foreground_pixels(class_probs, valid, threshold)]
 
 
 def worker(mode: str, model: Path | None, sweep: Path) -> int:
@@ -79,7 +83,7 @@ def worker(mode: str, model: Path | None, sweep: Path) -> int:
     points = sweep_from_bytes(data, DEFAULT_FIELDS)
     image, outputs = detector.network_outputs(points)
     work = {
-        "foreground": foreground_pixels(outputs[0][0], image.mask > 0, detector.postprocess_config.threshold),
+        "foreground": foreground_counts(outputs[0][0], image.mask > 0, detector.postprocess_config.threshold),
         "detections": len(detector.detections_from_outputs(outputs, image, points)),
     }
     print(json.dumps({"ready": True, **work}), flush=True)

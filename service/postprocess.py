@@ -232,6 +232,21 @@ def _check_shapes(
     return h, w, k
 
 
+def foreground_pixels(class_probs: np.ndarray, valid: np.ndarray, threshold: float) -> list[np.ndarray]:
+    """Per class, the pixels post-processing takes as foreground (step 1 of the module docstring).
+
+    Args:
+        class_probs: float[C+1, H, W], the background first; valid: bool[H, W]; threshold: a probability.
+
+    Returns:
+        C arrays of int64 flat pixel indices (row-major over H × W), ascending: valid and p_c > threshold
+        (strictly; a NaN probability is never foreground). Empty arrays when no pixel passes.
+    """
+    object_probs = class_probs[1:].reshape(class_probs.shape[0] - 1, -1)
+    valid_flat = np.asarray(valid, dtype=bool).reshape(-1)
+    return [np.flatnonzero(valid_flat & (probs > threshold)) for probs in object_probs]
+
+
 def postprocess(
     class_probs: np.ndarray,
     corners: np.ndarray,
@@ -263,15 +278,12 @@ def postprocess(
     valid = np.asarray(valid, dtype=bool)
     h, w, _ = _check_shapes(class_probs, corners, log_sigma, mixture_weights, valid, config)
     pixels = h * w
-    valid_flat = valid.reshape(pixels)
     threshold = config.threshold
 
     # Gather every (class, component) stage's foreground pixels into one flat set of boxes, so that
     # mean shift and fusion run once per image (stages as groups) instead of once per stage.
     stages: list[tuple[int, int, np.ndarray]] = []
-    object_probs = class_probs[1:].reshape(len(config.class_names), pixels)
-    for c in range(len(config.class_names)):
-        foreground = np.flatnonzero(valid_flat & (object_probs[c] > threshold))
+    for c, foreground in enumerate(foreground_pixels(class_probs, valid, threshold)):
         if foreground.size:
             stages.extend((c, k, foreground) for k in range(config.components_per_class[c]))
     total = sum(fg.size for _, _, fg in stages)
@@ -359,6 +371,7 @@ def postprocess(
     member_pixels = grouped_pixels[np.repeat(member_start[chosen], num_points) + within]
     label = cluster_class[chosen]
     # The class probability is only reported, so it is averaged over the kept clusters alone.
+    object_probs = class_probs[1:].reshape(len(config.class_names), pixels)
     member_probability = object_probs[np.repeat(label, num_points), member_pixels].astype(np.float64)
     return RawDetections(
         label=label,

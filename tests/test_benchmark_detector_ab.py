@@ -29,23 +29,23 @@ def reference_foreground(class_probs, valid, threshold):
 
 
 @pytest.mark.parametrize("seed", range(4))
-def test_foreground_pixels_match_a_loop(ab, seed):
+def test_foreground_counts_match_a_loop(ab, seed):
     rng = np.random.default_rng(seed)
     probs = rng.dirichlet(np.ones(4), size=(6, 9)).transpose(2, 0, 1).astype(np.float32)
     valid = rng.random((6, 9)) < 0.7
     threshold = float(rng.uniform(0.2, 0.4))
-    assert ab.foreground_pixels(probs, valid, threshold) == reference_foreground(probs, valid, threshold)
+    assert ab.foreground_counts(probs, valid, threshold) == reference_foreground(probs, valid, threshold)
 
 
-def test_foreground_pixels_empty_image_and_none_valid(ab):
-    assert ab.foreground_pixels(np.zeros((4, 0, 5), np.float32), np.zeros((0, 5), bool), 0.25) == [0, 0, 0]
+def test_foreground_counts_empty_image_and_none_valid(ab):
+    assert ab.foreground_counts(np.zeros((4, 0, 5), np.float32), np.zeros((0, 5), bool), 0.25) == [0, 0, 0]
     probs = np.ones((4, 3, 3), np.float32)
-    assert ab.foreground_pixels(probs, np.zeros((3, 3), bool), 0.25) == [0, 0, 0]
+    assert ab.foreground_counts(probs, np.zeros((3, 3), bool), 0.25) == [0, 0, 0]
 
 
 def test_threshold_is_strict(ab):
     probs = np.full((2, 1, 2), 0.5, np.float32)
-    assert ab.foreground_pixels(probs, np.ones((1, 2), bool), 0.5) == [0]
+    assert ab.foreground_counts(probs, np.ones((1, 2), bool), 0.5) == [0]
 
 
 @pytest.mark.parametrize("copies", [2, 3])
@@ -83,7 +83,7 @@ def test_a_run_prints_each_models_work(tmp_path, tiny_model_path, copies):
     sweep = sweep_from_bytes(simulated_bin.read_bytes(), DEFAULT_FIELDS)
     image, outputs = detector.network_outputs(sweep)
     with benchmark_script("bench_detector_ab") as module:
-        expected = module.foreground_pixels(
+        expected = module.foreground_counts(
             outputs[0][0], image.mask > 0, detector.postprocess_config.threshold
         )
     detections = len(detector.detections_from_outputs(outputs, image, sweep))

@@ -12,7 +12,7 @@ import pytest
 
 from service.boxes import box_centers, box_corners, rotated_iou_bev
 from service.meanshift import mean_shift_clusters
-from service.postprocess import NmsMode, PostprocessConfig, RawDetections, postprocess
+from service.postprocess import NmsMode, PostprocessConfig, RawDetections, foreground_pixels, postprocess
 from service.reference.postprocess import (
     adaptive_nms_shapely_reference,
     fuse_clusters_reference,
@@ -596,3 +596,22 @@ def test_default_mean_widths_are_the_kitti_label_means(kitti_dir: Path) -> None:
                 widths[groups[row["cls"]]].append(float(row["w"]))
     means = [sum(w) / len(w) for w in widths]
     np.testing.assert_allclose(PostprocessConfig().mean_widths, means, atol=5e-4)
+
+
+def test_foreground_pixels_match_a_loop(rng: np.random.Generator) -> None:
+    """The foreground rule, pixel by pixel: valid and p_c strictly above the threshold; NaN never."""
+    probs = rng.dirichlet(np.ones(4), size=(5, 7)).transpose(2, 0, 1)
+    probs[2, 1, 3] = np.nan
+    probs[1, 0, 0] = 0.25  # exactly the threshold: not foreground
+    valid = rng.random((5, 7)) < 0.8
+    valid[1, 3] = valid[0, 0] = True
+    got = foreground_pixels(probs, valid, 0.25)
+    for c in range(3):
+        expected = [
+            i * 7 + j for i in range(5) for j in range(7) if valid[i, j] and probs[c + 1, i, j] > 0.25
+        ]
+        assert got[c].tolist() == expected
+    assert 0 not in got[0].tolist() and 1 * 7 + 3 not in got[1].tolist()
+    assert all(g.size for g in got), "every class must have some foreground here"
+    empty = foreground_pixels(np.zeros((4, 0, 7)), np.zeros((0, 7), bool), 0.25)
+    assert [e.size for e in empty] == [0, 0, 0]
