@@ -99,3 +99,20 @@ def frames_header(what: str, frames: int, data: str) -> str:
         f"{what} on the first {frames} frames of {data}; {platform.node()}, {cpu_name()}, "
         f"Python {platform.python_version()}, {now:%Y-%m-%d %H:%M} UTC"
     )
+
+
+def report_each_model(
+    argv: list[str] | None, description: str, what: str, report: Callable[[Path, list], str]
+) -> int:
+    """The ``main`` of a script that scores models side by side: ``--model`` / ``--data`` / ``--frames``
+    (:func:`add_model_data_frames`), the :func:`frames_header` line, then ``report(model, frames)`` of
+    each model in turn, a blank line after each. Returns the exit status (0)."""
+    parser = argparse.ArgumentParser(description=description)
+    add_model_data_frames(parser)
+    args = parser.parse_args(argv)
+    frames = load_first_frames(parser, args)
+    print(frames_header(what, len(frames), args.data) + "\n")
+    for model in args.model:
+        print(report(model, frames))
+        print()
+    return 0

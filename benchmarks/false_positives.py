@@ -21,7 +21,6 @@ Usage: ``python benchmarks/false_positives.py --model models/lasernet-fp32.onnx 
 
 from __future__ import annotations
 
-import argparse
 import sys
 from collections.abc import Sequence
 from dataclasses import dataclass
@@ -31,7 +30,7 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from _harness import add_model_data_frames, frames_header, load_first_frames
+from _harness import report_each_model
 
 from model_export.evaluation import EvalConfig, FrameDetections, GroundTruth, match_class
 from service.boxes import box_centers, corners_to_boxes
@@ -177,17 +176,13 @@ def measure(model: Path, frames: list) -> tuple[tuple[str, ...], list[ClassFalse
     return names, [summarize(outcomes[c], names, c) for c in range(len(names))]
 
 
+def report(model: Path, frames: list) -> str:
+    """One model's tables on ``frames``."""
+    return table(str(model), *measure(model, frames))
+
+
 def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    add_model_data_frames(parser)
-    args = parser.parse_args(argv)
-    frames = load_first_frames(parser, args)
-    print(frames_header("false positives", len(frames), args.data) + "\n")
-    for model in args.model:
-        names, summaries = measure(model, frames)
-        print(table(str(model), names, summaries))
-        print()
-    return 0
+    return report_each_model(argv, __doc__.splitlines()[0], "false positives", report)
 
 
 if __name__ == "__main__":

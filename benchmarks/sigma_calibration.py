@@ -21,7 +21,6 @@ Usage: ``python benchmarks/sigma_calibration.py --model models/lasernet-fp32.onn
 
 from __future__ import annotations
 
-import argparse
 import sys
 from dataclasses import dataclass, replace
 from pathlib import Path
@@ -30,7 +29,7 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from _harness import add_model_data_frames, frames_header, load_first_frames
+from _harness import report_each_model
 from train_ablation import matched_objects
 
 from model_export.evaluation import (
@@ -184,17 +183,13 @@ def measure(model: Path, frames: list) -> tuple[tuple[str, ...], dict[NmsMode, t
     return names, results
 
 
+def report(model: Path, frames: list) -> str:
+    """One model's tables on ``frames``."""
+    return tables(str(model), *measure(model, frames))
+
+
 def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    add_model_data_frames(parser)
-    args = parser.parse_args(argv)
-    frames = load_first_frames(parser, args)
-    print(frames_header("σ calibration", len(frames), args.data) + "\n")
-    for model in args.model:
-        names, results = measure(model, frames)
-        print(tables(str(model), names, results))
-        print()
-    return 0
+    return report_each_model(argv, __doc__.splitlines()[0], "σ calibration", report)
 
 
 if __name__ == "__main__":
