@@ -31,6 +31,9 @@ from model_export.data.raycast import Box, Cylinder, Ellipsoid, Ground, Part, So
 
 #: owner id of scenery solids (negative: not a labelled object; see raycast.NO_HIT / GROUND)
 SCENERY = -3
+#: what a scenery solid is (:attr:`Scene.scenery_kinds`): facades and the row behind them, low walls
+#: and fences, poles (some with a sign), trees (trunk and crown), bushes
+SCENERY_KINDS = ("building", "wall", "pole", "tree", "bush")
 VEHICLE_KINDS = ("Car", "Van", "Truck", "Tram", "Misc")
 
 
@@ -91,11 +94,22 @@ class SceneObject:
 
 @dataclass(frozen=True, eq=False)
 class Scene:
-    """Ground, labelled objects (owner id = index) and scenery."""
+    """Ground, labelled objects (owner id = index) and scenery.
+
+    ``scenery_kinds`` names each scenery solid (same order): one of :data:`SCENERY_KINDS`.
+    """
 
     ground: Ground
     objects: tuple[SceneObject, ...]
     scenery: tuple[Solid, ...]
+    scenery_kinds: tuple[str, ...]
+
+    def __post_init__(self) -> None:
+        if len(self.scenery_kinds) != len(self.scenery):
+            raise ValueError(f"{len(self.scenery)} scenery solids but {len(self.scenery_kinds)} kinds")
+        unknown = set(self.scenery_kinds) - set(SCENERY_KINDS)
+        if unknown:
+            raise ValueError(f"unknown scenery kinds {sorted(unknown)}; known: {', '.join(SCENERY_KINDS)}")
 
     def solids(self) -> list[Solid]:
         """Every solid, labelled objects first (in index order)."""
@@ -549,11 +563,11 @@ def _parked_rows(street: _Street, rng: np.random.Generator, half_length: float) 
 
 def _scenery(
     street: _Street, occupancy: _Occupancy, rng: np.random.Generator, config: SceneConfig
-) -> list[Solid]:
+) -> list[tuple[str, Solid]]:
     g = street.ground
     refl = config.reflectivity
     yaw = g.street_yaw
-    out: list[Solid] = []
+    out: list[tuple[str, Solid]] = []  # (kind, solid)
     half_length = _uniform(rng, config.street_half_length)
     sidewalk_outer = g.road_half_width + g.sidewalk_width
 
@@ -566,12 +580,13 @@ def _scenery(
         height: float,
         refl_value: float,
         margin: float = 0.2,
+        kind: str = "building",
     ) -> bool:
         x, y = street.to_xy(s, u)
         if not occupancy.try_add(x, y, length, width, yaw, margin):
             return False
         part = Box((x, y, z0 + 0.5 * height), (0.5 * length, 0.5 * width, 0.5 * height), yaw, refl_value)
-        out.append(Solid((part,), (x, y), (length, width), yaw, z0, z0 + height, SCENERY))
+        out.append((kind, Solid((part,), (x, y), (length, width), yaw, z0, z0 + height, SCENERY)))
         return True
 
     walk_z = g.base + g.curb_height
@@ -600,6 +615,7 @@ def _scenery(
                     wall_h + 0.3,
                     wall_refl,
                     0.05,
+                    kind="wall",
                 )
             s += length
         # a second row behind the facades: real streets rarely open onto nothing through a gap
@@ -647,7 +663,9 @@ def _scenery(
                     parts.append(
                         Box((x, y, z0 + 0.8 * height), (0.03, 0.35, 0.35), yaw + math.pi / 2, refl.sign)
                     )
-                out.append(Solid(tuple(parts), (x, y), (0.8, 0.8), yaw, z0, z0 + height + 0.4, SCENERY))
+                out.append(
+                    ("pole", Solid(tuple(parts), (x, y), (0.8, 0.8), yaw, z0, z0 + height + 0.4, SCENERY))
+                )
             s += _uniform(rng, (12.0, 35.0))
         s = -half_length + _uniform(rng, (0.0, 10.0))
         while s < half_length:
@@ -673,14 +691,17 @@ def _scenery(
                     ),
                 ]
                 out.append(
-                    Solid(
-                        tuple(parts),
-                        (x, y),
-                        (2 * crown, 2 * crown),
-                        0.0,
-                        z0,
-                        z0 + trunk_h + 2 * crown_h,
-                        SCENERY,
+                    (
+                        "tree",
+                        Solid(
+                            tuple(parts),
+                            (x, y),
+                            (2 * crown, 2 * crown),
+                            0.0,
+                            z0,
+                            z0 + trunk_h + 2 * crown_h,
+                            SCENERY,
+                        ),
                     )
                 )
             s += _uniform(rng, (6.0, 25.0))
@@ -698,7 +719,9 @@ def _scenery(
                     0.0,
                     _uniform(rng, refl.foliage),
                 )
-                out.append(Solid((part,), (x, y), (2 * radius, 2 * radius), 0.0, z0, z0 + height, SCENERY))
+                out.append(
+                    ("bush", Solid((part,), (x, y), (2 * radius, 2 * radius), 0.0, z0, z0 + height, SCENERY))
+                )
             s += _uniform(rng, (3.0, 20.0))
     return out
 
@@ -738,4 +761,9 @@ def generate_scene(
         samples.extend(_parked_rows(street, rng, min(half_length, 70.0)))
     objects = _place_objects(samples, street, occupancy, rng, refl)
     scenery = _scenery(street, occupancy, rng, config) if config.scenery else []
-    return Scene(ground=ground, objects=tuple(objects), scenery=tuple(scenery))
+    return Scene(
+        ground=ground,
+        objects=tuple(objects),
+        scenery=tuple(solid for _, solid in scenery),
+        scenery_kinds=tuple(kind for kind, _ in scenery),
+    )

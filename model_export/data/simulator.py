@@ -461,6 +461,56 @@ def write_frames(
     return out
 
 
+def resimulate(split_dir: str | os.PathLike[str], frame_id: str) -> SimFrame:
+    """Frame ``frame_id`` of a folder that :func:`write_frames` wrote, simulated again from its ``meta.json``.
+
+    The files hold the points and labels but not the scene they were cast from (which surface each point
+    lies on, the unlabelled objects): this gives the scene back. Only folders written with this simulator
+    version, the default sensor and the default :class:`SimConfig` can be regenerated; the points are
+    compared with the folder's sweep file, so a frame that differs is an error, never a wrong scene.
+
+    Raises:
+        DatasetError: no readable ``meta.json`` of a simulated folder, a version, sensor or configuration
+            this build cannot reproduce, a statistics CSV that is not at hand, or a regenerated sweep that
+            differs from the file.
+    """
+    from model_export.data.kitti import DatasetError
+
+    split = Path(split_dir)
+    try:
+        meta = json.loads((split / "meta.json").read_text(encoding="utf-8"))
+    except (OSError, ValueError) as exc:
+        raise DatasetError(f"{split}: no readable meta.json of a simulated folder ({exc})") from exc
+    if meta.get("format") != "lasernet-sim" or meta.get("version") != SIMULATOR_VERSION:
+        raise DatasetError(
+            f"{split}: written by simulator {meta.get('format')!r} version {meta.get('version')!r}; "
+            f"this build regenerates lasernet-sim version {SIMULATOR_VERSION} only"
+        )
+    sensor = default_sensor_model()
+    if meta.get("sensor") != sensor.name:
+        raise DatasetError(f"{split}: sensor {meta.get('sensor')!r}, not the default {sensor.name!r}")
+    if meta.get("config") != json.loads(json.dumps(asdict(SimConfig()))):
+        raise DatasetError(f"{split}: written with a non-default SimConfig, which meta.json cannot rebuild")
+    source = meta.get("stats")
+    if source == "builtin":
+        stats = builtin_stats()
+    elif isinstance(source, str) and Path(source).is_file():
+        stats = load_object_stats(source)
+    else:
+        raise DatasetError(f"{split}: its object statistics {source!r} are not at hand")
+    index = int(frame_id)
+    frame = simulate_frame(
+        frame_seed(int(meta["seed"]), index, int(meta["split"])), sensor=sensor, fov=meta["fov"], stats=stats
+    )
+    stored = np.fromfile(split / "velodyne" / f"{frame_id}.bin", dtype=np.float32).reshape(-1, 4)
+    if not np.array_equal(stored, frame.points):
+        raise DatasetError(
+            f"{split / 'velodyne' / (frame_id + '.bin')}: differs from its regeneration "
+            f"({stored.shape[0]} points in the file, {frame.points.shape[0]} regenerated)"
+        )
+    return frame
+
+
 # ------------------------------------------------------------------------------------------------ sim-val
 
 

@@ -226,6 +226,35 @@ def test_scene_has_objects_all_around_and_composite_shapes(rng):
         assert abs(obj.box.bottom_z - ground_z) < 1e-6
 
 
+def test_scenery_kinds_name_each_solid_by_its_shape(rng):
+    """Each scenery solid's kind agrees with its parts: a pole is a cylinder (and maybe a sign plate), a
+    tree a trunk and a crown, a bush one ellipsoid, a wall a 0.2 m thin box, a building a thicker box."""
+    seen = set()
+    for _ in range(3):
+        sc = scene.generate_scene(rng, stats=STATS, mounting_height=1.73)
+        assert len(sc.scenery_kinds) == len(sc.scenery)
+        for kind, solid in zip(sc.scenery_kinds, sc.scenery, strict=True):
+            shapes = [type(part) for part in solid.parts]
+            expected = {
+                "pole": shapes in ([Cylinder], [Cylinder, Box]),
+                "tree": shapes == [Cylinder, Ellipsoid],
+                "bush": shapes == [Ellipsoid],
+                "wall": shapes == [Box] and min(solid.size) <= 0.2 + 1e-9,
+                "building": shapes == [Box] and min(solid.size) >= 8.0,
+            }[kind]
+            assert expected, (kind, shapes, solid.size)
+            seen.add(kind)
+    assert seen == set(scene.SCENERY_KINDS)
+
+
+def test_scene_rejects_kinds_that_do_not_fit_its_scenery(rng):
+    sc = scene.generate_scene(rng, stats=STATS, mounting_height=1.73)
+    with pytest.raises(ValueError, match="scenery solids but"):
+        dataclasses.replace(sc, scenery_kinds=sc.scenery_kinds[:-1])
+    with pytest.raises(ValueError, match="unknown scenery kinds"):
+        dataclasses.replace(sc, scenery_kinds=("lamp", *sc.scenery_kinds[1:]))
+
+
 def test_scene_is_deterministic_by_generator_state():
     a = scene.generate_scene(np.random.default_rng(5), stats=STATS, mounting_height=1.73)
     b = scene.generate_scene(np.random.default_rng(5), stats=STATS, mounting_height=1.73)
@@ -343,6 +372,41 @@ def test_labels_round_trip_through_the_dataset_reader(tmp_path):
             assert abs(read.bottom_z - ground_z) < 0.03
     meta = (out / "meta.json").read_text()
     assert '"seed": 21' in meta and '"fov": "full"' in meta
+
+
+def test_resimulate_gives_back_each_frame_and_its_scene(tmp_path):
+    out = simulator.write_frames(tmp_path / "sim", 2, seed=13, fov="front", progress=False)
+    for index, frame in enumerate(KittiDataset(out)):
+        again = simulator.resimulate(out, frame.frame_id)
+        np.testing.assert_array_equal(again.points, frame.sweep.points)
+        assert list(again.types) == [o.label.type for o in frame.objects]
+        direct = simulator.simulate_frame(simulator.frame_seed(13, index), fov="front")
+        assert [s.parts for s in again.scene.solids()] == [s.parts for s in direct.scene.solids()]
+        assert again.scene.scenery_kinds == direct.scene.scenery_kinds
+
+
+def test_resimulate_refuses_what_it_cannot_reproduce(tmp_path):
+    from model_export.data.kitti import DatasetError
+
+    out = simulator.write_frames(tmp_path / "sim", 1, seed=13, fov="front", progress=False)
+    with pytest.raises(DatasetError, match=r"no readable meta\.json"):
+        simulator.resimulate(tmp_path, "000000")
+    meta_path = out / "meta.json"
+    meta = meta_path.read_text()
+    meta_path.write_text(meta.replace('"range_noise": 0.015', '"range_noise": 0.03'))
+    with pytest.raises(DatasetError, match="non-default SimConfig"):
+        simulator.resimulate(out, "000000")
+    meta_path.write_text(meta.replace(f'"version": {simulator.SIMULATOR_VERSION}', '"version": 99'))
+    with pytest.raises(DatasetError, match="version 99"):
+        simulator.resimulate(out, "000000")
+    meta_path.write_text(meta)
+    # a sweep file that is not the frame's: an error, never another frame's scene
+    bin_path = out / "velodyne" / "000000.bin"
+    points = np.fromfile(bin_path, dtype=np.float32)
+    points[:4] += 1.0
+    points.tofile(bin_path)
+    with pytest.raises(DatasetError, match="differs from its regeneration"):
+        simulator.resimulate(out, "000000")
 
 
 def test_frame_seeds_of_training_and_sim_val_are_disjoint():
