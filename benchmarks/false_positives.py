@@ -15,6 +15,12 @@ true nor false), and every false positive is put in the first of these that appl
 Per class, the counts over all false positives, then over those scoring above the class's median true
 positive (the ones that outrank half of what was found, which set most of the AP).
 
+On a simulated folder (sim-val, or one ``lasernet simulate`` wrote) each frame's scene is simulated again
+(:func:`model_export.data.simulator.resimulate`), and the background false positives are split by what
+they stand on: the nearest footprint within 1 m of the box centre among the scenery (building, wall, pole,
+tree, bush) and the scene's objects that the test above left out (an unlabelled object, a Misc or Tram,
+the edge of a long truck), else ``nothing`` (road, sidewalk, open ground).
+
 Usage: ``python benchmarks/false_positives.py --model models/lasernet-fp32.onnx [--model B.onnx ...]
 [--data sim-val] [--frames 200]``
 """
@@ -32,11 +38,16 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from _harness import report_each_model
 
+from model_export.data.scene import SCENERY_KINDS, Scene
 from model_export.evaluation import EvalConfig, FrameDetections, GroundTruth, match_class
 from service.boxes import box_centers, corners_to_boxes
 
 NEAR = 1.5  # metres, as benchmarks/train_ablation.py's MATCH_RADIUS
 DUPLICATE, LOCALISATION, BACKGROUND = -3, -2, -1  # a category ≥ 0 is the class of the object it lies on
+#: what a background false positive stands on (its ``fp_surface`` indexes this)
+SURFACES = (*SCENERY_KINDS, "object", "nothing")
+SURFACE_NEAR = 1.0  # metres from a footprint's edge
+NOT_BACKGROUND = -1  # fp_surface of a false positive that is not background, or of a frame without a scene
 
 
 def near_or_inside(points: np.ndarray, corners: np.ndarray, radius: float = NEAR) -> np.ndarray:
@@ -61,6 +72,51 @@ def near_or_inside(points: np.ndarray, corners: np.ndarray, radius: float = NEAR
     return inside | (np.hypot(offset[..., 0], offset[..., 1]) < radius)
 
 
+def footprint_distance(
+    points: np.ndarray, center: np.ndarray, size: np.ndarray, yaw: np.ndarray
+) -> np.ndarray:
+    """float64[P, G]: distance in metres from point p to rectangle g (0 inside or on its edge).
+
+    Args:
+        points: float[P, 2] metres; center: float[G, 2] metres; size: float[G, 2] (l along yaw, w across),
+            metres; yaw: float[G] radians, counter-clockwise from +x.
+    """
+    points = np.asarray(points, dtype=np.float64).reshape(-1, 2)
+    center = np.asarray(center, dtype=np.float64).reshape(-1, 2)
+    size = np.asarray(size, dtype=np.float64).reshape(-1, 2)
+    yaw = np.asarray(yaw, dtype=np.float64).reshape(-1)
+    if points.shape[0] == 0 or center.shape[0] == 0:
+        return np.zeros((points.shape[0], center.shape[0]))
+    offset = points[:, None, :] - center[None]
+    cos, sin = np.cos(yaw)[None], np.sin(yaw)[None]
+    along = np.abs(offset[..., 0] * cos + offset[..., 1] * sin) - 0.5 * size[None, :, 0]
+    across = np.abs(-offset[..., 0] * sin + offset[..., 1] * cos) - 0.5 * size[None, :, 1]
+    return np.hypot(np.maximum(along, 0.0), np.maximum(across, 0.0))
+
+
+def surfaces_under(points: np.ndarray, scene: Scene, radius: float = SURFACE_NEAR) -> np.ndarray:
+    """int64[P]: per point, the index in :data:`SURFACES` of the nearest footprint within ``radius`` metres
+    among the scene's scenery and objects (ties: the first, scenery before objects), else ``nothing``.
+
+    Args:
+        points: float[P, 2] BEV metres, LiDAR frame; scene: the frame's :class:`Scene`.
+    """
+    points = np.asarray(points, dtype=np.float64).reshape(-1, 2)
+    kinds = [SURFACES.index(kind) for kind in scene.scenery_kinds] + [SURFACES.index("object")] * len(
+        scene.objects
+    )
+    if points.shape[0] == 0 or not kinds:
+        return np.full(points.shape[0], SURFACES.index("nothing"), dtype=np.int64)
+    solids = list(scene.scenery)
+    center = [s.center for s in solids] + [o.box.center[:2] for o in scene.objects]
+    size = [s.size for s in solids] + [o.box.size[:2] for o in scene.objects]
+    yaw = [s.yaw for s in solids] + [o.box.heading for o in scene.objects]
+    distance = footprint_distance(points, np.array(center), np.array(size), np.array(yaw))
+    nearest = np.argmin(distance, axis=1)
+    within = distance[np.arange(points.shape[0]), nearest] <= radius
+    return np.where(within, np.array(kinds)[nearest], SURFACES.index("nothing")).astype(np.int64)
+
+
 @dataclass(frozen=True)
 class FrameOutcome:
     """One frame's detections of one class that ``lasernet evaluate`` counts.
@@ -68,16 +124,22 @@ class FrameOutcome:
     tp_score: float64[T], the true positives' scores. fp_score: float64[F], the false positives'.
     fp_category: int64[F], per false positive :data:`DUPLICATE`, :data:`LOCALISATION`,
     :data:`BACKGROUND`, or the index of the other class whose object it lies on.
+    fp_surface: int64[F], per background false positive its index in :data:`SURFACES`
+    (:func:`surfaces_under`); :data:`NOT_BACKGROUND` for the others, and for all without a scene.
     """
 
     tp_score: np.ndarray
     fp_score: np.ndarray
     fp_category: np.ndarray
+    fp_surface: np.ndarray
 
 
-def frame_outcome(gt: GroundTruth, det: FrameDetections, c: int, config: EvalConfig) -> FrameOutcome:
+def frame_outcome(
+    gt: GroundTruth, det: FrameDetections, c: int, config: EvalConfig, scene: Scene | None = None
+) -> FrameOutcome:
     """The true and false positives of class ``c`` in one frame, level "all", the whole region
-    (:func:`model_export.evaluation.match_class`), with each false positive's category (module docstring)."""
+    (:func:`model_export.evaluation.match_class`), with each false positive's category (module docstring)
+    and, given the frame's simulated ``scene``, what each background one stands on."""
     m = match_class(gt, det, c, config)
     tp, fp = m.tp[:, 0, 0], m.fp[:, 0, 0]  # level "all", the whole region
     score = det.score[m.detections]
@@ -102,19 +164,26 @@ def frame_outcome(gt: GroundTruth, det: FrameDetections, c: int, config: EvalCon
         else:
             centre_distance = np.hypot(*(box_centers(gt.corners[hits]) - fp_centres[f]).T)
             category[f] = int(gt.label[hits[np.argmin(centre_distance)]])
-    return FrameOutcome(score[tp], score[fp], category)
+    surface = np.full(category.size, NOT_BACKGROUND, dtype=np.int64)
+    if scene is not None:
+        background = category == BACKGROUND
+        surface[background] = surfaces_under(fp_centres[background], scene)
+    return FrameOutcome(score[tp], score[fp], category, surface)
 
 
 @dataclass(frozen=True)
 class ClassFalsePositives:
     """One class over all frames: its true positives, and its false positives by category (all of them,
-    and those scoring above the median true positive; ``categories`` names the columns)."""
+    and those scoring above the median true positive; ``categories`` names the columns). ``surfaces`` and
+    ``surfaces_above``: the background ones by :data:`SURFACES`, or None when a frame had no scene."""
 
     true_positives: int
     false_positives: int
     counts: tuple[int, ...]
     above_median_tp: int
     counts_above: tuple[int, ...]
+    surfaces: tuple[int, ...] | None = None
+    surfaces_above: tuple[int, ...] | None = None
 
 
 def categories(class_names: Sequence[str], c: int) -> tuple[tuple[str, int], ...]:
@@ -128,14 +197,21 @@ def summarize(outcomes: Sequence[FrameOutcome], class_names: Sequence[str], c: i
     tp = np.concatenate([o.tp_score for o in outcomes]) if outcomes else np.zeros(0)
     fp = np.concatenate([o.fp_score for o in outcomes]) if outcomes else np.zeros(0)
     category = np.concatenate([o.fp_category for o in outcomes]) if outcomes else np.zeros(0, np.int64)
+    surface = np.concatenate([o.fp_surface for o in outcomes]) if outcomes else np.zeros(0, np.int64)
     above = fp > np.median(tp) if tp.size else np.zeros(fp.size, dtype=bool)
     columns = [value for _, value in categories(class_names, c)]
+    # Without a scene every background false positive has NOT_BACKGROUND: no split to report.
+    known = bool(outcomes) and not np.any((category == BACKGROUND) & (surface == NOT_BACKGROUND))
     return ClassFalsePositives(
         true_positives=int(tp.size),
         false_positives=int(fp.size),
         counts=tuple(int((category == v).sum()) for v in columns),
         above_median_tp=int(above.sum()),
         counts_above=tuple(int((category[above] == v).sum()) for v in columns),
+        surfaces=tuple(int((surface == k).sum()) for k in range(len(SURFACES))) if known else None,
+        surfaces_above=tuple(int((surface[above] == k).sum()) for k in range(len(SURFACES)))
+        if known
+        else None,
     )
 
 
@@ -157,7 +233,33 @@ def table(name: str, class_names: Sequence[str], summaries: Sequence[ClassFalseP
         ):
             cells = " | ".join(f"{n} ({100 * n / total:.0f} %)" if total else "0" for n in counts)
             lines.append(f"| {label} | {total} | {cells} |")
+        if s.surfaces is not None and s.surfaces_above is not None:
+            lines.append("")
+            lines.append(
+                f"| background, within {SURFACE_NEAR:g} m of | count | " + " | ".join(SURFACES) + " |"
+            )
+            lines.append("|---|---:|" + "---:|" * len(SURFACES))
+            for label, counts in (("all", s.surfaces), ("above the median TP", s.surfaces_above)):
+                total = sum(counts)
+                cells = " | ".join(f"{n} ({100 * n / total:.0f} %)" if total else "0" for n in counts)
+                lines.append(f"| {label} | {total} | {cells} |")
     return "\n".join(lines)
+
+
+def scene_of(frame) -> Scene | None:
+    """The simulated scene of a KITTI-layout frame, or None when its folder is not a simulated one this
+    build can regenerate (a real KITTI folder; a note goes to stderr for a simulated one it cannot)."""
+    from model_export.data.kitti import DatasetError
+    from model_export.data.simulator import resimulate
+
+    split = frame.velodyne_path.parent.parent
+    if not (split / "meta.json").is_file():
+        return None
+    try:
+        return resimulate(split, frame.frame_id).scene
+    except DatasetError as exc:
+        print(f"no scene for frame {frame.frame_id}: {exc}", file=sys.stderr)
+        return None
 
 
 def measure(model: Path, frames: list) -> tuple[tuple[str, ...], list[ClassFalsePositives]]:
@@ -171,8 +273,9 @@ def measure(model: Path, frames: list) -> tuple[tuple[str, ...], list[ClassFalse
     for frame in frames:
         found = FrameDetections.from_detections(detector.detect(frame.sweep).detections, names)
         gt = GroundTruth.from_kitti_frame(frame, names)
+        scene = scene_of(frame)
         for c in range(len(names)):
-            outcomes[c].append(frame_outcome(gt, found, c, config))
+            outcomes[c].append(frame_outcome(gt, found, c, config, scene))
     return names, [summarize(outcomes[c], names, c) for c in range(len(names))]
 
 

@@ -1,9 +1,10 @@
-"""`benchmarks/false_positives.py`: the inside-or-near test against shapely, false positives put in the
-category a frame built for it says, the counts against `lasernet evaluate`'s on random frames, and a
-real run."""
+"""`benchmarks/false_positives.py`: the inside-or-near and footprint-distance tests against shapely, false
+positives put in the category (and background ones on the surface) a frame built for it says, the counts
+against `lasernet evaluate`'s on random frames, and a real run."""
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import subprocess
 import sys
@@ -43,6 +44,115 @@ def test_near_or_inside_matches_shapely(fps, rng):
 def test_near_or_inside_empty(fps):
     assert fps.near_or_inside(np.zeros((0, 2)), np.zeros((3, 4, 2))).shape == (0, 3)
     assert fps.near_or_inside(np.zeros((4, 2)), np.zeros((0, 4, 2))).shape == (4, 0)
+
+
+def test_footprint_distance_matches_shapely(fps, rng):
+    g = 6
+    center, size, yaw = rng.uniform(-10, 10, (g, 2)), rng.uniform(0.1, 8.0, (g, 2)), rng.uniform(-4, 4, g)
+    points = rng.uniform(-14, 14, (200, 2))
+    got = fps.footprint_distance(points, center, size, yaw)
+    for k, box in enumerate(box_corners(center, size, yaw)):
+        polygon = shapely.Polygon(box)
+        expected = [polygon.distance(shapely.Point(point)) for point in points]
+        np.testing.assert_allclose(got[:, k], expected, atol=1e-9)
+    assert (got == 0).any() and (got > 0).any(), "the random points must fall both in and out"
+    assert fps.footprint_distance(np.zeros((0, 2)), center, size, yaw).shape == (0, g)
+    assert fps.footprint_distance(points, np.zeros((0, 2)), np.zeros((0, 2)), np.zeros(0)).shape == (200, 0)
+
+
+def _scene():
+    """A hand-built scene: a pole at (10, 3), a tree of crown radius 2 at (20, -5), a 30 × 10 m building
+    at (40, 12), and one Misc object at (30, 0) (owner ids and parts do not matter to the test)."""
+    from model_export.data.kitti import Box3D
+    from model_export.data.raycast import Box, Cylinder, Ellipsoid, Solid
+    from model_export.data.scene import SCENERY, Scene, SceneObject
+
+    pole = Solid((Cylinder(10.0, 3.0, 0.1, 0.0, 4.0, 0.5),), (10.0, 3.0), (0.8, 0.8), 0.0, 0.0, 4.4, SCENERY)
+    crown = Ellipsoid((20.0, -5.0, 3.0), (2.0, 2.0, 1.0), 0.0, 0.3)
+    tree = Solid(
+        (Cylinder(20.0, -5.0, 0.2, 0.0, 3.0, 0.3), crown), (20.0, -5.0), (4.0, 4.0), 0.0, 0.0, 4.0, SCENERY
+    )
+    building = Solid(
+        (Box((40.0, 12.0, 5.0), (15.0, 5.0, 5.0), 0.0, 0.4),),
+        (40.0, 12.0),
+        (30.0, 10.0),
+        0.0,
+        0.0,
+        10.0,
+        SCENERY,
+    )
+    misc_box = Box3D(center=np.array([30.0, 0.0, 0.8]), size=np.array([2.0, 1.0, 1.6]), heading=0.0)
+    misc = SceneObject("Misc", misc_box, Solid((), (30.0, 0.0), (2.0, 1.0), 0.0, 0.0, 1.6, 0))
+    # Scene checks its scenery kinds only: no ground is needed to ask what stands where.
+    return Scene(
+        ground=None,
+        objects=(misc,),
+        scenery=(pole, tree, building),
+        scenery_kinds=("pole", "tree", "building"),
+    )
+
+
+def test_surfaces_under_names_the_nearest_footprint(fps):
+    points = np.array(
+        [
+            [10.5, 3.0],  # inside the pole's 0.8 m footprint
+            [10.0, 4.3],  # 0.9 m beyond the pole's footprint edge
+            [10.0, 4.5],  # 1.1 m beyond it: nothing
+            [21.0, -4.0],  # under the crown
+            [40.0, 6.5],  # 0.5 m in front of the building
+            [31.5, 0.0],  # 0.5 m off the Misc object
+            [0.0, -20.0],  # open ground
+        ]
+    )
+    got = [fps.SURFACES[k] for k in fps.surfaces_under(points, _scene())]
+    assert got == ["pole", "pole", "nothing", "tree", "building", "object", "nothing"]
+    assert fps.surfaces_under(np.zeros((0, 2)), _scene()).shape == (0,)
+    empty = dataclasses.replace(_scene(), objects=(), scenery=(), scenery_kinds=())
+    assert [fps.SURFACES[k] for k in fps.surfaces_under(points[:2], empty)] == ["nothing", "nothing"]
+
+
+def test_background_false_positives_get_their_surface(fps):
+    """With the frame's scene a background false positive is split by what it stands on; the others are
+    not, and without a scene there is no split to report."""
+    config = EvalConfig(class_names=NAMES, difficulty=False)
+    gt = GroundTruth(
+        corners=_boxes([(15.0, -4.0, 0.8, 0.6, 0.0)]),  # one pedestrian
+        label=np.array([1]),
+        ignored=None,
+        num_points=None,
+        difficulty=None,
+    )
+    det = FrameDetections(
+        corners=_boxes(
+            [
+                (15.0, -4.0, 0.8, 0.6, 0.0),  # the pedestrian: true positive
+                (10.3, 3.0, 0.8, 0.6, 0.0),  # by the pole
+                (21.0, -5.5, 0.8, 0.6, 0.0),  # by the tree
+                (45.0, -20.0, 0.8, 0.6, 0.0),  # open ground
+                (15.2, -4.1, 0.8, 0.6, 0.0),  # a duplicate of the pedestrian: not background
+            ]
+        ),
+        label=np.ones(5, dtype=np.int64),
+        score=np.array([0.9, 0.95, 0.8, 0.7, 0.6]),
+    )
+    out = fps.frame_outcome(gt, det, 1, config, _scene())
+    np.testing.assert_array_equal(out.fp_category, [fps.BACKGROUND] * 3 + [fps.DUPLICATE])
+    assert [fps.SURFACES[k] if k >= 0 else None for k in out.fp_surface] == ["pole", "tree", "nothing", None]
+
+    summary = fps.summarize([out], NAMES, 1)
+    expected = dict.fromkeys(fps.SURFACES, 0) | {"pole": 1, "tree": 1, "nothing": 1}
+    assert summary.surfaces == tuple(expected.values())
+    assert summary.surfaces_above == tuple(int(k == "pole") for k in fps.SURFACES)  # 0.95 > the TP's 0.9
+    text = fps.table("m", NAMES, [summary, summary, summary])
+    assert (
+        "| background, within 1 m of | count | building | wall | pole | tree | bush | object | nothing |"
+        in text
+    )
+    assert "| above the median TP | 1 | 0 | " not in text
+
+    unknown = fps.summarize([fps.frame_outcome(gt, det, 1, config)], NAMES, 1)
+    assert unknown.surfaces is None and unknown.surfaces_above is None
+    assert "background, within" not in fps.table("m", NAMES, [unknown, unknown, unknown])
 
 
 def _boxes(rows):
@@ -93,6 +203,7 @@ def test_each_false_positive_gets_its_category(fps):
     assert names == ["duplicate", "localisation", "on pedestrian", "on bike", "background"]
     assert summary.counts == (2, 2, 2, 2, 2)
     assert summary.above_median_tp == 0  # every false positive scores below the true positive's 0.9
+    assert summary.surfaces is None, "without the frame's scene there is no split of the background"
 
     # A class without detections and one without true positives: zero counts, nothing above a median.
     none = fps.summarize([fps.frame_outcome(gt, det, 2, config)], NAMES, 2)
@@ -166,4 +277,5 @@ def test_a_real_run(tiny_model_path, monkeypatch, tmp_path):
     assert "false positives on the first 2 frames of sim-val" in run.stdout
     for name in NAMES:
         assert f"{name}: " in run.stdout
-    assert run.stdout.count("| above the median TP |") == 3
+    assert run.stdout.count("| above the median TP |") == 6, "sim-val: each class's categories and surfaces"
+    assert run.stdout.count("| background, within 1 m of |") == 3
