@@ -15,6 +15,11 @@ true nor false), and every false positive is put in the first of these that appl
 Per class, the counts over all false positives, then over those scoring above the class's median true
 positive (the ones that outrank half of what was found, which set most of the AP).
 
+Then, for the true positives and for each category of those above the median, the median member pixels
+of a box (the cluster mean shift fused it from) and its fused σ: the likelihood score α/(2σ̂) rises as a
+cluster grows (σ̂ of n alike pixels is σ/√n), so a large cluster of wrongly classified pixels outranks a
+small true one.
+
 On a simulated folder (sim-val, or one ``lasernet simulate`` wrote) each frame's scene is simulated again
 (:func:`model_export.data.simulator.resimulate`), and the background false positives are split by what
 they stand on: the nearest footprint within 1 m of the box centre among the scenery (building, wall, pole,
@@ -27,6 +32,7 @@ Usage: ``python benchmarks/false_positives.py --model models/lasernet-fp32.onnx 
 
 from __future__ import annotations
 
+import math
 import sys
 from collections.abc import Sequence
 from dataclasses import dataclass
@@ -126,20 +132,32 @@ class FrameOutcome:
     :data:`BACKGROUND`, or the index of the other class whose object it lies on.
     fp_surface: int64[F], per background false positive its index in :data:`SURFACES`
     (:func:`surfaces_under`); :data:`NOT_BACKGROUND` for the others, and for all without a scene.
+    tp_points, fp_points: int64[T], int64[F] each box's member pixels (−1 when not given);
+    tp_sigma, fp_sigma: float64[T], float64[F] its fused σ in metres (NaN when the detections have none).
     """
 
     tp_score: np.ndarray
     fp_score: np.ndarray
     fp_category: np.ndarray
     fp_surface: np.ndarray
+    tp_points: np.ndarray
+    fp_points: np.ndarray
+    tp_sigma: np.ndarray
+    fp_sigma: np.ndarray
 
 
 def frame_outcome(
-    gt: GroundTruth, det: FrameDetections, c: int, config: EvalConfig, scene: Scene | None = None
+    gt: GroundTruth,
+    det: FrameDetections,
+    c: int,
+    config: EvalConfig,
+    scene: Scene | None = None,
+    num_points: np.ndarray | None = None,
 ) -> FrameOutcome:
     """The true and false positives of class ``c`` in one frame, level "all", the whole region
     (:func:`model_export.evaluation.match_class`), with each false positive's category (module docstring)
-    and, given the frame's simulated ``scene``, what each background one stands on."""
+    and, given the frame's simulated ``scene``, what each background one stands on. ``num_points``:
+    int[D], each detection's member pixels, or None."""
     m = match_class(gt, det, c, config)
     tp, fp = m.tp[:, 0, 0], m.fp[:, 0, 0]  # level "all", the whole region
     score = det.score[m.detections]
@@ -168,14 +186,21 @@ def frame_outcome(
     if scene is not None:
         background = category == BACKGROUND
         surface[background] = surfaces_under(fp_centres[background], scene)
-    return FrameOutcome(score[tp], score[fp], category, surface)
+    points = (
+        np.full(len(det), -1, dtype=np.int64) if num_points is None else np.asarray(num_points, np.int64)
+    )[m.detections]
+    sigma = (np.full(len(det), np.nan) if det.sigma is None else det.sigma)[m.detections]
+    return FrameOutcome(score[tp], score[fp], category, surface, points[tp], points[fp], sigma[tp], sigma[fp])
 
 
 @dataclass(frozen=True)
 class ClassFalsePositives:
     """One class over all frames: its true positives, and its false positives by category (all of them,
     and those scoring above the median true positive; ``categories`` names the columns). ``surfaces`` and
-    ``surfaces_above``: the background ones by :data:`SURFACES`, or None when a frame had no scene."""
+    ``surfaces_above``: the background ones by :data:`SURFACES`, or None when a frame had no scene.
+    ``median_points`` and ``median_sigma``: the median member pixels and fused σ (metres) of the true
+    positives, then of each category's false positives above the median true positive (NaN: none, or not
+    given)."""
 
     true_positives: int
     false_positives: int
@@ -184,6 +209,8 @@ class ClassFalsePositives:
     counts_above: tuple[int, ...]
     surfaces: tuple[int, ...] | None = None
     surfaces_above: tuple[int, ...] | None = None
+    median_points: tuple[float, ...] = ()
+    median_sigma: tuple[float, ...] = ()
 
 
 def categories(class_names: Sequence[str], c: int) -> tuple[tuple[str, int], ...]:
@@ -198,10 +225,24 @@ def summarize(outcomes: Sequence[FrameOutcome], class_names: Sequence[str], c: i
     fp = np.concatenate([o.fp_score for o in outcomes]) if outcomes else np.zeros(0)
     category = np.concatenate([o.fp_category for o in outcomes]) if outcomes else np.zeros(0, np.int64)
     surface = np.concatenate([o.fp_surface for o in outcomes]) if outcomes else np.zeros(0, np.int64)
+    traits = {
+        name: np.concatenate([getattr(o, name) for o in outcomes]).astype(np.float64)
+        if outcomes
+        else np.zeros(0)
+        for name in ("tp_points", "fp_points", "tp_sigma", "fp_sigma")
+    }
+    for name in ("tp_points", "fp_points"):
+        traits[name][traits[name] < 0] = np.nan  # −1: not given, like a missing σ
     above = fp > np.median(tp) if tp.size else np.zeros(fp.size, dtype=bool)
     columns = [value for _, value in categories(class_names, c)]
     # Without a scene every background false positive has NOT_BACKGROUND: no split to report.
     known = bool(outcomes) and not np.any((category == BACKGROUND) & (surface == NOT_BACKGROUND))
+
+    def medians(kind: str) -> tuple[float, ...]:
+        fp_values = traits[f"fp_{kind}"]
+        groups = [traits[f"tp_{kind}"]] + [fp_values[above & (category == v)] for v in columns]
+        return tuple(float(np.median(g)) if g.size and not np.isnan(g).any() else math.nan for g in groups)
+
     return ClassFalsePositives(
         true_positives=int(tp.size),
         false_positives=int(fp.size),
@@ -212,6 +253,8 @@ def summarize(outcomes: Sequence[FrameOutcome], class_names: Sequence[str], c: i
         surfaces_above=tuple(int((surface[above] == k).sum()) for k in range(len(SURFACES)))
         if known
         else None,
+        median_points=medians("points"),
+        median_sigma=medians("sigma"),
     )
 
 
@@ -233,6 +276,16 @@ def table(name: str, class_names: Sequence[str], summaries: Sequence[ClassFalseP
         ):
             cells = " | ".join(f"{n} ({100 * n / total:.0f} %)" if total else "0" for n in counts)
             lines.append(f"| {label} | {total} | {cells} |")
+        if s.median_points:
+            lines.append("")
+            lines.append("| median of | true positives | " + " | ".join(f"{n} above" for n in names) + " |")
+            lines.append("|---|---:|" + "---:|" * len(names))
+            for label, values, form in (
+                ("member pixels", s.median_points, "{:.0f}"),
+                ("fused σ (m)", s.median_sigma, "{:.3f}"),
+            ):
+                cells = " | ".join("–" if math.isnan(v) else form.format(v) for v in values)
+                lines.append(f"| {label} | {cells} |")
         if s.surfaces is not None and s.surfaces_above is not None:
             lines.append("")
             lines.append(
@@ -271,11 +324,13 @@ def measure(model: Path, frames: list) -> tuple[tuple[str, ...], list[ClassFalse
     config = EvalConfig(class_names=names, difficulty=False)
     outcomes: list[list[FrameOutcome]] = [[] for _ in names]
     for frame in frames:
-        found = FrameDetections.from_detections(detector.detect(frame.sweep).detections, names)
+        detections = detector.detect(frame.sweep).detections
+        found = FrameDetections.from_detections(detections, names)
+        points = np.array([d.num_points for d in detections], dtype=np.int64)
         gt = GroundTruth.from_kitti_frame(frame, names)
         scene = scene_of(frame)
         for c in range(len(names)):
-            outcomes[c].append(frame_outcome(gt, found, c, config, scene))
+            outcomes[c].append(frame_outcome(gt, found, c, config, scene, points))
     return names, [summarize(outcomes[c], names, c) for c in range(len(names))]
 
 

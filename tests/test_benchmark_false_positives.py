@@ -134,8 +134,9 @@ def test_background_false_positives_get_their_surface(fps):
         ),
         label=np.ones(5, dtype=np.int64),
         score=np.array([0.9, 0.95, 0.8, 0.7, 0.6]),
+        sigma=np.array([0.2, 0.1, 0.3, 0.4, 0.25]),
     )
-    out = fps.frame_outcome(gt, det, 1, config, _scene())
+    out = fps.frame_outcome(gt, det, 1, config, _scene(), num_points=np.array([30, 200, 50, 10, 40]))
     np.testing.assert_array_equal(out.fp_category, [fps.BACKGROUND] * 3 + [fps.DUPLICATE])
     assert [fps.SURFACES[k] if k >= 0 else None for k in out.fp_surface] == ["pole", "tree", "nothing", None]
 
@@ -149,9 +150,17 @@ def test_background_false_positives_get_their_surface(fps):
         in text
     )
     assert "| above the median TP | 1 | 0 | " not in text
+    # the true positive's traits, then per category those of the false positives above it: the pole's alone
+    nan = float("nan")
+    np.testing.assert_array_equal(summary.median_points, [30, nan, nan, nan, nan, 200])
+    np.testing.assert_array_equal(summary.median_sigma, [0.2, nan, nan, nan, nan, 0.1])
+    assert "| member pixels | 30 | – | – | – | – | 200 |" in text
+    assert "| fused σ (m) | 0.200 | – | – | – | – | 0.100 |" in text
 
     unknown = fps.summarize([fps.frame_outcome(gt, det, 1, config)], NAMES, 1)
     assert unknown.surfaces is None and unknown.surfaces_above is None
+    assert np.isnan(unknown.median_points).all(), "no member pixels given: no median"
+    assert unknown.median_sigma[0] == 0.2
     assert "background, within" not in fps.table("m", NAMES, [unknown, unknown, unknown])
 
 
@@ -279,3 +288,4 @@ def test_a_real_run(tiny_model_path, monkeypatch, tmp_path):
         assert f"{name}: " in run.stdout
     assert run.stdout.count("| above the median TP |") == 6, "sim-val: each class's categories and surfaces"
     assert run.stdout.count("| background, within 1 m of |") == 3
+    assert run.stdout.count("| member pixels |") == 3
