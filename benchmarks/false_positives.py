@@ -32,6 +32,7 @@ Usage: ``python benchmarks/false_positives.py --model models/lasernet-fp32.onnx 
 
 from __future__ import annotations
 
+import functools
 import math
 import sys
 from collections.abc import Sequence
@@ -67,15 +68,22 @@ def near_or_inside(points: np.ndarray, corners: np.ndarray, radius: float = NEAR
     if points.shape[0] == 0 or corners.shape[0] == 0:
         return np.zeros((points.shape[0], corners.shape[0]), dtype=bool)
     centre, size, heading = corners_to_boxes(corners)
-    offset = points[:, None, :] - centre[None]  # [P, G, 2]
-    cos, sin = np.cos(heading)[None], np.sin(heading)[None]
-    along = offset[..., 0] * cos + offset[..., 1] * sin
-    across = -offset[..., 0] * sin + offset[..., 1] * cos
+    offset, along, across = _in_box_frames(points, centre, heading)
     # a hair of slack, so that a point on an edge stays inside after the rotation's rounding
     inside = (np.abs(along) <= 0.5 * size[None, :, 0] + 1e-9) & (
         np.abs(across) <= 0.5 * size[None, :, 1] + 1e-9
     )
     return inside | (np.hypot(offset[..., 0], offset[..., 1]) < radius)
+
+
+def _in_box_frames(
+    points: np.ndarray, centre: np.ndarray, heading: np.ndarray
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Each point seen from each box: (offset float64[P, G, 2] from the centre in the LiDAR frame, and its
+    components along and across the heading, float64[P, G] each), metres."""
+    offset = points[:, None, :] - centre[None]
+    cos, sin = np.cos(heading)[None], np.sin(heading)[None]
+    return offset, offset[..., 0] * cos + offset[..., 1] * sin, -offset[..., 0] * sin + offset[..., 1] * cos
 
 
 def footprint_distance(
@@ -93,11 +101,10 @@ def footprint_distance(
     yaw = np.asarray(yaw, dtype=np.float64).reshape(-1)
     if points.shape[0] == 0 or center.shape[0] == 0:
         return np.zeros((points.shape[0], center.shape[0]))
-    offset = points[:, None, :] - center[None]
-    cos, sin = np.cos(yaw)[None], np.sin(yaw)[None]
-    along = np.abs(offset[..., 0] * cos + offset[..., 1] * sin) - 0.5 * size[None, :, 0]
-    across = np.abs(-offset[..., 0] * sin + offset[..., 1] * cos) - 0.5 * size[None, :, 1]
-    return np.hypot(np.maximum(along, 0.0), np.maximum(across, 0.0))
+    _, along, across = _in_box_frames(points, center, yaw)
+    beyond_length = np.abs(along) - 0.5 * size[None, :, 0]
+    beyond_width = np.abs(across) - 0.5 * size[None, :, 1]
+    return np.hypot(np.maximum(beyond_length, 0.0), np.maximum(beyond_width, 0.0))
 
 
 def surfaces_under(points: np.ndarray, scene: Scene, radius: float = SURFACE_NEAR) -> np.ndarray:
@@ -302,16 +309,21 @@ def table(name: str, class_names: Sequence[str], summaries: Sequence[ClassFalseP
 def scene_of(frame) -> Scene | None:
     """The simulated scene of a KITTI-layout frame, or None when its folder is not a simulated one this
     build can regenerate (a real KITTI folder; a note goes to stderr for a simulated one it cannot)."""
+    return _scene(frame.velodyne_path.parent.parent, frame.frame_id)
+
+
+@functools.cache
+def _scene(split: Path, frame_id: str) -> Scene | None:
+    # Cached: every model of a run is scored on the same frames, and regenerating a scene is a simulation.
     from model_export.data.kitti import DatasetError
     from model_export.data.simulator import resimulate
 
-    split = frame.velodyne_path.parent.parent
     if not (split / "meta.json").is_file():
         return None
     try:
-        return resimulate(split, frame.frame_id).scene
+        return resimulate(split, frame_id).scene
     except DatasetError as exc:
-        print(f"no scene for frame {frame.frame_id}: {exc}", file=sys.stderr)
+        print(f"no scene for frame {frame_id}: {exc}", file=sys.stderr)
         return None
 
 
