@@ -50,9 +50,9 @@ from model_export.data.kitti import (
 from model_export.data.kitti_stats import STATS_ENV, ObjectStats, builtin_stats, load_object_stats
 from model_export.data.raycast import Box, Hits, RayGrid, Solid, cast, make_ray_grid
 from model_export.data.scene import Scene, SceneConfig, generate_scene
-from service.errors import LaserNetError
+from service.errors import InvalidSweepError, LaserNetError
 from service.sensor import SensorModel, default_sensor_model, load_sensor_model
-from service.sweep import Sweep, write_kitti_bin
+from service.sweep import DEFAULT_MAX_POINTS, Sweep, read_sweep, write_kitti_bin
 
 SIMULATOR_VERSION = 1
 TRAIN_SPLIT = 0
@@ -502,10 +502,14 @@ def resimulate(split_dir: str | os.PathLike[str], frame_id: str) -> SimFrame:
     frame = simulate_frame(
         frame_seed(int(meta["seed"]), index, int(meta["split"])), sensor=sensor, fov=meta["fov"], stats=stats
     )
-    stored = np.fromfile(split / "velodyne" / f"{frame_id}.bin", dtype=np.float32).reshape(-1, 4)
+    sweep_path = split / "velodyne" / f"{frame_id}.bin"
+    try:
+        stored = read_sweep(sweep_path, max_points=max(DEFAULT_MAX_POINTS, frame.points.shape[0])).points
+    except (OSError, InvalidSweepError) as exc:
+        raise DatasetError(f"{sweep_path}: not the frame's sweep ({exc})") from exc
     if not np.array_equal(stored, frame.points):
         raise DatasetError(
-            f"{split / 'velodyne' / (frame_id + '.bin')}: differs from its regeneration "
+            f"{sweep_path}: differs from its regeneration "
             f"({stored.shape[0]} points in the file, {frame.points.shape[0]} regenerated)"
         )
     return frame

@@ -403,9 +403,12 @@ def test_resimulate_refuses_what_it_cannot_reproduce(tmp_path):
     # a sweep file that is not the frame's: an error, never another frame's scene
     bin_path = out / "velodyne" / "000000.bin"
     points = np.fromfile(bin_path, dtype=np.float32)
-    points[:4] += 1.0
+    points[:3] += 1.0  # the first point moved 1 m: still a valid sweep, but not this frame's
     points.tofile(bin_path)
     with pytest.raises(DatasetError, match="differs from its regeneration"):
+        simulator.resimulate(out, "000000")
+    bin_path.write_bytes(bin_path.read_bytes()[:-3])  # cut mid-row: no sweep at all
+    with pytest.raises(DatasetError, match="not the frame's sweep"):
         simulator.resimulate(out, "000000")
 
 
