@@ -6,7 +6,10 @@ ignored) by their target class, and the objects of each class that have at least
 ratios to the most frequent object class are what ``loss.class_weights`` balances (BENCHMARKS.md
 "Class weights").
 
-Usage: ``python benchmarks/class_frequency.py [--frames 60] [--seed 0] [--fov front]``
+``--vulnerable-draws K`` simulates the frames as a run with ``data.vulnerable_draws = K`` sees them
+(K extra draws of pedestrians and cyclists per direction).
+
+Usage: ``python benchmarks/class_frequency.py [--frames 60] [--seed 0] [--fov front] [--vulnerable-draws 0]``
 """
 
 from __future__ import annotations
@@ -24,7 +27,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from _harness import cpu_name
 
-from model_export.dataset import image_spec, simulated_sample
+from model_export.dataset import image_spec, simulated_sample, simulator_config
 from model_export.network import LaserNetConfig
 from model_export.targets import Targets
 from model_export.train_config import DataConfig
@@ -67,16 +70,24 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--seed", type=int, default=0, help="data seed (default 0, the shipped run's)")
     parser.add_argument("--fov", default="front", choices=("front", "full"), help="default front")
     parser.add_argument("--columns", type=int, default=None, help="range-image width (default the sensor's)")
+    parser.add_argument(
+        "--vulnerable-draws", type=int, default=0, help="as data.vulnerable_draws (default 0, as sim-val)"
+    )
     args = parser.parse_args(argv)
     if args.frames < 1:
         parser.error("--frames must be ≥ 1")
-    spec = image_spec(DataConfig(fov=args.fov, columns=args.columns), CLASS_NAMES)
+    if args.vulnerable_draws < 0:
+        parser.error("--vulnerable-draws must be ≥ 0")
+    data = DataConfig(fov=args.fov, columns=args.columns, vulnerable_draws=args.vulnerable_draws)
+    spec = image_spec(data, CLASS_NAMES)
+    sim = simulator_config(data)
     started = datetime.datetime.now(datetime.UTC)
-    samples = (simulated_sample(spec, args.seed, i).targets for i in range(args.frames))
+    samples = (simulated_sample(spec, args.seed, i, sim).targets for i in range(args.frames))
     pixels, objects = class_counts(samples, len(CLASS_NAMES))
     print(
         f"class frequency in the first {args.frames} simulated training frames of data seed {args.seed} "
-        f"({args.fov}); {platform.node()}, {cpu_name()}, {started:%Y-%m-%d %H:%M} UTC\n"
+        f"({args.fov}, vulnerable_draws {args.vulnerable_draws}); {platform.node()}, {cpu_name()}, "
+        f"{started:%Y-%m-%d %H:%M} UTC\n"
     )
     print(table(pixels, objects, CLASS_NAMES))
     return 0

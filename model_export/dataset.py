@@ -46,7 +46,8 @@ import torch
 from torch.utils.data import DataLoader, Dataset, IterableDataset, Sampler, get_worker_info
 
 from model_export.data.kitti import KITTI_CLASS_MAP, KittiDataset, boxes_to_array
-from model_export.data.simulator import TRAIN_SPLIT, frame_seed, simulate_frame
+from model_export.data.scene import SceneConfig
+from model_export.data.simulator import TRAIN_SPLIT, SimConfig, frame_seed, simulate_frame
 from model_export.targets import BatchTargets, Targets, build_targets, collate_targets, targets_from_frame
 from model_export.train_config import AugmentConfig, ConfigError, DataConfig
 from service.range_image import RangeImageConfig, RowMode, build_range_image
@@ -69,6 +70,7 @@ __all__ = [
     "shift_sample",
     "simulated_sample",
     "simulator_classes",
+    "simulator_config",
 ]
 
 #: spawn_key[0] of the augmentation seeds (the simulator's splits use 0 and 1).
@@ -199,10 +201,18 @@ def simulator_classes(types: Sequence[str], class_names: Sequence[str]) -> np.nd
     return np.array([names.index(c) if c in names else -1 for c in mapped], dtype=np.int64)
 
 
-def simulated_sample(spec: ImageSpec, seed: int, index: int) -> Sample:
-    """Simulated frame ``index`` of data seed ``seed`` (train split) as an un-augmented sample."""
+def simulator_config(data: DataConfig) -> SimConfig:
+    """The simulator's config for a data config (the default but for ``data.vulnerable_draws``)."""
+    return SimConfig(scene=SceneConfig(vulnerable_draws=data.vulnerable_draws))
+
+
+def simulated_sample(spec: ImageSpec, seed: int, index: int, sim: SimConfig | None = None) -> Sample:
+    """Simulated frame ``index`` of data seed ``seed`` (train split) as an un-augmented sample.
+
+    ``sim``: the simulator's config (None: the default, which sim-val is written with).
+    """
     frame = simulate_frame(
-        frame_seed(seed, index, TRAIN_SPLIT), sensor=spec.sensor, fov=spec.range_config.fov
+        frame_seed(seed, index, TRAIN_SPLIT), sensor=spec.sensor, fov=spec.range_config.fov, config=sim
     )
     image = build_range_image(frame.sweep, spec.sensor, spec.range_config).image
     boxes = boxes_to_array(frame.boxes) if frame.boxes else np.zeros((0, 7))
@@ -235,6 +245,7 @@ class SimulatorDataset(IterableDataset):
         rank: int = 0,
         world_size: int = 1,
         start_batch: int = 0,
+        sim: SimConfig | None = None,
     ) -> None:
         super().__init__()
         if batch_size < 1 or not 0 <= rank < world_size or start_batch < 0:
@@ -246,6 +257,7 @@ class SimulatorDataset(IterableDataset):
         self.rank = rank
         self.world_size = world_size
         self.start_batch = start_batch
+        self.sim = sim
 
     def positions(self, batch: int) -> list[int]:
         """The global sample positions of local batch ``batch``."""
@@ -255,7 +267,7 @@ class SimulatorDataset(IterableDataset):
         ]
 
     def sample(self, position: int) -> Sample:
-        sample = simulated_sample(self.spec, self.seed, position)
+        sample = simulated_sample(self.spec, self.seed, position, self.sim)
         if self.augment is not None:
             wrap = self.spec.range_config.fov == "full"
             sample = augment(sample, self.augment, _augment_rng(self.seed, position), wrap=wrap)
@@ -384,6 +396,7 @@ def make_loader(
             rank=rank,
             world_size=world_size,
             start_batch=start_batch,
+            sim=simulator_config(data),
         )
         return DataLoader(dataset, batch_size=None, num_workers=data.workers, **options)
     folder = FolderDataset(data.folder, spec, augment=augment_config, seed=data.seed)

@@ -71,6 +71,9 @@ class DataConfig:
     rows: None for one row per laser (the paper); an int for that many uniform elevation rows
         (small test images).
     sensor: a sensor model JSON (None: the shipped HDL-64E calibrated on KITTI).
+    vulnerable_draws: simulator only: extra draws of pedestrians and cyclists per direction
+        (:attr:`model_export.data.scene.SceneConfig.vulnerable_draws`; 0, the default, simulates
+        frames as sim-val's).
     """
 
     source: str = "simulator"
@@ -81,6 +84,7 @@ class DataConfig:
     columns: int | None = None
     rows: int | None = None
     sensor: str | None = None
+    vulnerable_draws: int = 0
 
     def __post_init__(self) -> None:
         if self.source not in DATA_SOURCES:
@@ -89,8 +93,10 @@ class DataConfig:
             raise ConfigError('data.source = "folder" needs data.folder')
         if self.fov not in FOVS:
             raise ConfigError(f"data.fov must be one of {', '.join(FOVS)}, got {self.fov!r}")
-        if self.seed < 0 or self.workers < 0:
-            raise ConfigError("data.seed and data.workers must be ≥ 0")
+        if self.seed < 0 or self.workers < 0 or self.vulnerable_draws < 0:
+            raise ConfigError("data.seed, data.workers and data.vulnerable_draws must be ≥ 0")
+        if self.vulnerable_draws and self.source != "simulator":
+            raise ConfigError("data.vulnerable_draws adds simulated objects: it needs source = simulator")
         for name in ("columns", "rows"):
             value = getattr(self, name)
             if value is not None and value < 2:

@@ -52,3 +52,7 @@ def test_the_command_on_simulated_frames(frequency, capsys):
     assert "first 2 simulated training frames of data seed 0" in out and "| vehicle |" in out
     with pytest.raises(SystemExit):
         frequency.main(["--frames", "0"])
+    assert frequency.main(["--frames", "1", "--columns", "64", "--vulnerable-draws", "2"]) == 0
+    assert "(front, vulnerable_draws 2)" in capsys.readouterr().out
+    with pytest.raises(SystemExit):
+        frequency.main(["--vulnerable-draws", "-1"])

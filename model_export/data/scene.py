@@ -34,6 +34,9 @@ SCENERY = -3
 #: what a scenery solid is (:attr:`Scene.scenery_kinds`): facades and the row behind them, low walls
 #: and fences, poles (some with a sign), trees (trunk and crown), bushes
 SCENERY_KINDS = ("building", "wall", "pole", "tree", "bush")
+
+#: the KITTI types :attr:`SceneConfig.vulnerable_draws` adds
+VULNERABLE_KINDS = ("Pedestrian", "Cyclist")
 VEHICLE_KINDS = ("Car", "Van", "Truck", "Tram", "Misc")
 
 
@@ -66,6 +69,11 @@ class SceneConfig:
 
     Attributes:
         object_scale: multiplies the number of labelled objects drawn from the statistics (0: none).
+        vulnerable_draws: extra draws from the statistics per direction of which only the pedestrians
+            and cyclists are kept (:data:`VULNERABLE_KINDS`): more of the rare classes per frame, at
+            their KITTI sizes and positions, without crowding the street with vehicles (the idea of
+            SECOND's ground-truth sampling, done in the scene so the occlusions stay right). 0: none,
+            and no random draw moves (sim-val is written with 0).
         surround: also place objects behind and beside the sensor (not only KITTI's front view).
         parked_rows: add rows of parked cars along the curbs outside the front view.
         scenery: buildings, walls, poles, trees and bushes.
@@ -75,12 +83,19 @@ class SceneConfig:
     """
 
     object_scale: float = 1.0
+    vulnerable_draws: int = 0
     surround: bool = True
     parked_rows: bool = True
     scenery: bool = True
     street_half_length: tuple[float, float] = (55.0, 110.0)
     ego_footprint: tuple[float, float, float] = (-2.7, 2.1, 0.9)
     reflectivity: Reflectivity = field(default_factory=Reflectivity)
+
+    def __post_init__(self) -> None:
+        if self.object_scale < 0:
+            raise ValueError(f"object_scale must be ≥ 0, got {self.object_scale}")
+        if self.vulnerable_draws < 0:
+            raise ValueError(f"vulnerable_draws must be ≥ 0, got {self.vulnerable_draws}")
 
 
 @dataclass(frozen=True, eq=False)
@@ -753,6 +768,8 @@ def generate_scene(
             keep = [s for s in frame if rng.random() < config.object_scale]
             while config.object_scale > 1.0 and len(keep) < config.object_scale * len(frame):
                 keep.append(frame[int(rng.integers(len(frame)))])
+            for _ in range(config.vulnerable_draws):
+                keep.extend(s for s in stats.sample_frame(rng) if s.kind in VULNERABLE_KINDS)
             samples.extend(_turn(s, angle) if angle else s for s in keep)
     # near objects first: they matter most and would otherwise lose their slot to far ones
     samples.sort(key=lambda s: math.hypot(*s.xy))

@@ -14,7 +14,8 @@ import torch
 from torch.utils.data import DataLoader, IterableDataset
 
 from model_export.data.kitti import boxes_to_array
-from model_export.data.simulator import frame_seed, simulate_frame, write_frames
+from model_export.data.scene import SceneConfig
+from model_export.data.simulator import SimConfig, frame_seed, simulate_frame, write_frames
 from model_export.dataset import (
     FolderBatchSampler,
     FolderDataset,
@@ -29,6 +30,7 @@ from model_export.dataset import (
     shift_sample,
     simulated_sample,
     simulator_classes,
+    simulator_config,
 )
 from model_export.targets import Targets, build_targets
 from model_export.train_config import AugmentConfig, DataConfig
@@ -159,6 +161,19 @@ def test_simulator_stream_positions_ranks_and_resume():
     expected = collate([simulated_sample(SPEC, 3, p) for p in (1, 3)])
     assert torch.equal(first.images, expected.images)
     assert torch.equal(first.targets.labels, expected.targets.labels)
+
+
+def test_the_stream_simulates_frames_with_the_data_configs_vulnerable_draws():
+    """``data.vulnerable_draws`` reaches the simulator: the stream's frames are those of a SimConfig with
+    it, and 0 (the default) gives the frames sim-val is written with."""
+    assert simulator_config(DataConfig()) == SimConfig()
+    sim = simulator_config(DataConfig(vulnerable_draws=3))
+    assert sim == SimConfig(scene=SceneConfig(vulnerable_draws=3))
+    batch = next(iter(SimulatorDataset(SPEC, seed=3, batch_size=2, sim=sim)))
+    expected = collate([simulated_sample(SPEC, 3, p, sim) for p in (0, 1)])
+    plain = collate([simulated_sample(SPEC, 3, p) for p in (0, 1)])
+    assert torch.equal(batch.targets.labels, expected.targets.labels)
+    assert not torch.equal(batch.targets.labels, plain.targets.labels)
 
 
 def test_simulator_stream_with_augmentation_is_deterministic():

@@ -262,6 +262,69 @@ def test_scene_is_deterministic_by_generator_state():
     assert [s.parts for s in a.solids()] == [s.parts for s in b.solids()]
 
 
+class _ScriptedStats:
+    """Statistics whose every frame holds a car, a van, a pedestrian and a cyclist at random places
+    far from each other (so each finds a free slot); counts its draws."""
+
+    def __init__(self) -> None:
+        self.draws = 0
+
+    def sample_frame(self, rng: np.random.Generator) -> list[kitti_stats.SampledObject]:
+        self.draws += 1
+        out = []
+        for kind, size in _SCRIPTED_KINDS:
+            xy = (float(rng.uniform(5, 60)), float(rng.uniform(-25, 25)))
+            out.append(kitti_stats.SampledObject(kind, size, xy, 0.0))
+        return out
+
+
+_SCRIPTED_KINDS = (
+    ("Car", (4.2, 1.7, 1.5)),
+    ("Van", (5.0, 2.0, 2.1)),
+    ("Pedestrian", (0.8, 0.6, 1.7)),
+    ("Cyclist", (1.8, 0.6, 1.7)),
+)
+
+
+def test_vulnerable_draws_add_pedestrians_and_cyclists_only(rng):
+    config = scene.SceneConfig(surround=False, parked_rows=False, scenery=False)
+    for k in (0, 1, 3):
+        stats = _ScriptedStats()
+        sc = scene.generate_scene(
+            rng, stats=stats, mounting_height=1.73, config=dataclasses.replace(config, vulnerable_draws=k)
+        )
+        assert stats.draws == 1 + k
+        kinds = [o.kind for o in sc.objects]
+        # the base draw's four objects, then k draws' pedestrian and cyclist
+        assert kinds.count("Car") == 1 and kinds.count("Van") == 1
+        assert kinds.count("Pedestrian") == 1 + k and kinds.count("Cyclist") == 1 + k
+        iou = rotated_iou_bev(_footprints(sc), _footprints(sc))
+        np.fill_diagonal(iou, 0.0)
+        assert iou.max() == 0.0
+    # every direction draws its own extra frames
+    stats = _ScriptedStats()
+    scene.generate_scene(rng, stats=stats, mounting_height=1.73, config=scene.SceneConfig(vulnerable_draws=2))
+    assert stats.draws == 4 * (1 + 2)
+
+
+def test_vulnerable_draws_multiply_the_labelled_rare_classes_of_simulated_frames():
+    def labelled(k: int) -> list[str]:
+        config = simulator.SimConfig(scene=scene.SceneConfig(vulnerable_draws=k))
+        return [t for i in range(6) for t in _frame(i, fov="front", config=config).types]
+
+    plain, more = labelled(0), labelled(3)
+    assert plain == [t for i in range(6) for t in _frame(i, fov="front").types]  # 0 is the default
+    rare = ("Pedestrian", "Cyclist")
+    assert sum(t in rare for t in more) >= 2 * max(1, sum(t in rare for t in plain))
+
+
+def test_scene_config_rejects_negative_counts():
+    with pytest.raises(ValueError, match="vulnerable_draws must be ≥ 0"):
+        scene.SceneConfig(vulnerable_draws=-1)
+    with pytest.raises(ValueError, match="object_scale must be ≥ 0"):
+        scene.SceneConfig(object_scale=-0.5)
+
+
 # ---------------------------------------------------------------------------------------------------- sensor
 
 

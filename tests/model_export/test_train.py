@@ -70,6 +70,7 @@ def test_config_file_and_overrides(tmp_path):
         ("channels_last=1", "channels_last"),
         ("network.channels=[8, 8]", "network.channels"),
         ("data.fov=side", "data.fov"),
+        ("data.vulnerable_draws=-1", "data.vulnerable_draws"),
         ("optim=3", "optim"),
         ("batch_size", "key.sub=value"),
     ],
@@ -77,6 +78,13 @@ def test_config_file_and_overrides(tmp_path):
 def test_bad_overrides_name_the_key(override, message):
     with pytest.raises(ConfigError, match=message.replace(".", r"\.")):
         load_train_config(None, [override])
+
+
+def test_vulnerable_draws_need_the_simulator():
+    overrides = ["data.source='folder'", "data.folder='/x'", "data.vulnerable_draws=2"]
+    with pytest.raises(ConfigError, match="needs source = simulator"):
+        load_train_config(None, overrides)
+    assert load_train_config(None, ["data.vulnerable_draws=2"]).data.vulnerable_draws == 2
 
 
 def test_bad_config_file(tmp_path):
