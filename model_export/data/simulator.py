@@ -461,6 +461,19 @@ def write_frames(
     return out
 
 
+def _is_default(stored: object, default: object) -> bool:
+    """Whether a ``meta.json`` config is the default one. A key missing from ``stored`` takes its default:
+    a folder written before a setting was added (at a default that keeps every random draw) still
+    regenerates; a key the default lacks does not."""
+    if isinstance(default, dict):
+        return (
+            isinstance(stored, dict)
+            and set(stored) <= set(default)
+            and all(_is_default(stored.get(key, value), value) for key, value in default.items())
+        )
+    return stored == default
+
+
 def resimulate(split_dir: str | os.PathLike[str], frame_id: str) -> SimFrame:
     """Frame ``frame_id`` of a folder that :func:`write_frames` wrote, simulated again from its ``meta.json``.
 
@@ -489,7 +502,7 @@ def resimulate(split_dir: str | os.PathLike[str], frame_id: str) -> SimFrame:
     sensor = default_sensor_model()
     if meta.get("sensor") != sensor.name:
         raise DatasetError(f"{split}: sensor {meta.get('sensor')!r}, not the default {sensor.name!r}")
-    if meta.get("config") != json.loads(json.dumps(asdict(SimConfig()))):
+    if not _is_default(meta.get("config"), json.loads(json.dumps(asdict(SimConfig())))):
         raise DatasetError(f"{split}: written with a non-default SimConfig, which meta.json cannot rebuild")
     source = meta.get("stats")
     if source == "builtin":

@@ -475,6 +475,30 @@ def test_resimulate_refuses_what_it_cannot_reproduce(tmp_path):
         simulator.resimulate(out, "000000")
 
 
+def test_resimulate_reads_folders_written_before_a_setting_was_added(tmp_path):
+    """A meta.json that lacks a setting added since (at a default that moves no random draw) is the
+    default config; a setting the simulator does not know, or one away from its default, is not."""
+    import json
+
+    from model_export.data.kitti import DatasetError
+
+    out = simulator.write_frames(tmp_path / "sim", 1, seed=13, fov="front", progress=False)
+    meta_path = out / "meta.json"
+    meta = json.loads(meta_path.read_text())
+    expected = simulator.resimulate(out, "000000")
+    older = json.loads(json.dumps(meta))
+    del older["config"]["scene"]["vulnerable_draws"]
+    meta_path.write_text(json.dumps(older))
+    again = simulator.resimulate(out, "000000")
+    np.testing.assert_array_equal(again.sweep.points, expected.sweep.points)
+    for change in ({"vulnerable_draws": 2}, {"lamp_posts": 3}):
+        changed = json.loads(json.dumps(meta))
+        changed["config"]["scene"].update(change)
+        meta_path.write_text(json.dumps(changed))
+        with pytest.raises(DatasetError, match="non-default SimConfig"):
+            simulator.resimulate(out, "000000")
+
+
 def test_frame_seeds_of_training_and_sim_val_are_disjoint():
     train = simulator.frame_seed(simulator.SIM_VAL_SEED, 0, simulator.TRAIN_SPLIT)
     val = simulator.frame_seed(simulator.SIM_VAL_SEED, 0, simulator.SIM_VAL_SPLIT)
