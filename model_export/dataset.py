@@ -10,7 +10,8 @@ samples ``b·B … b·B + B − 1``. Batches are made whole inside the workers (
 batches ``start + w, start + w + W, …``; the DataLoader's round robin hands them out in order), and
 every random draw is keyed by ``g`` alone:
 
-- simulator: sample ``g`` is ``simulate_frame(frame_seed(seed, g, TRAIN_SPLIT))``;
+- simulator: sample ``g`` is ``simulate_frame(frame_seed(seed, g, TRAIN_SPLIT), config=sim)`` with
+  ``sim = simulator_config(data)`` (the default SimConfig unless ``data.vulnerable_draws``);
 - folder: position ``g`` falls in epoch ``e = g // N`` (N frames) and takes frame ``perm_e[g % N]`` of a
   permutation seeded by ``(seed, e)``: every frame once per epoch, spread over the processes;
 - augmentation of sample ``g`` draws from ``SeedSequence(seed, spawn_key=(AUGMENT_KEY, g))``, a key no
