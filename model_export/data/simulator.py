@@ -51,16 +51,23 @@ from model_export.data.kitti_stats import STATS_ENV, ObjectStats, builtin_stats,
 from model_export.data.raycast import Box, Hits, RayGrid, Solid, cast, make_ray_grid
 from model_export.data.scene import Scene, SceneConfig, generate_scene
 from service.errors import InvalidSweepError, LaserNetError
+from service.range_image import RangeImageConfig, column_of_azimuth
 from service.sensor import SensorModel, default_sensor_model, load_sensor_model
 from service.sweep import DEFAULT_MAX_POINTS, Sweep, read_sweep, write_kitti_bin
 
-SIMULATOR_VERSION = 1
+#: 2 (2026-12-22): front frames label the objects the front image shows, centres beyond ±45° included.
+SIMULATOR_VERSION = 2
+#: seeds the sensor's per-laser firing phase; kept at version 1's value, so version 2's sweeps are
+#: version 1's point for point and only the labels differ
+_PHASE_SEED = 1
 TRAIN_SPLIT = 0
 SIM_VAL_SPLIT = 1
 SIM_VAL_SEED = 20190615
 SIM_VAL_FRAMES = 500
 SIM_VAL_NAME = f"sim-val-v{SIMULATOR_VERSION}"
 FOVS = ("front", "full")
+#: the front image whose view decides which objects of a front frame are labelled
+FRONT_IMAGE = RangeImageConfig(fov="front")
 #: owner id of the sensor's own vehicle (its returns are removed)
 EGO = -4
 
@@ -154,7 +161,7 @@ def frame_seed(seed: int, index: int, split: int = TRAIN_SPLIT) -> np.random.See
 @functools.lru_cache(maxsize=8)
 def _ray_grid(sensor: SensorModel, fov: str, margin_deg: float, firings: int | None) -> RayGrid:
     # a fixed per-laser phase (not per frame): it is a property of the sensor's firing pattern
-    phase = np.random.default_rng(SIMULATOR_VERSION).random(sensor.num_lasers)
+    phase = np.random.default_rng(_PHASE_SEED).random(sensor.num_lasers)
     span = None
     if fov == "front":
         half = math.radians(45.0 + margin_deg)
@@ -246,9 +253,11 @@ def simulate_frame(
 
     Returns:
         A :class:`SimFrame`; it may have no points (e.g. an empty scene) or no labelled objects.
-        Labelled are the objects with at least ``config.labelled_min_points`` points in their box and,
-        for ``front``, a box centre within ±45° (KITTI labels the camera's view only); for ``full``, all
-        such objects around the sensor.
+        Labelled are the objects with at least ``config.labelled_min_points`` points in their box; for
+        ``front``, points inside the front image (azimuth [−45°, +45°)), whatever the box centre's
+        azimuth: as KITTI labels a truncated object at the camera's edge. The evaluation region (box
+        centres within ±45°) decides later what is scored; an object beyond it is neither missed nor a
+        false positive's cause.
     """
     if fov not in FOVS:
         raise ValueError(f"fov must be one of {', '.join(FOVS)}, got {fov!r}")
@@ -281,14 +290,17 @@ def simulate_frame(
     visibility = np.where(hits.unoccluded[:count] > 0, won / np.maximum(hits.unoccluded[:count], 1), 0.0)
     boxes = [obj.box for obj in scene.objects]
     inside = count_points_in_boxes(points[:, :3], boxes) if count else np.zeros(0, dtype=np.int64)
+    seen = inside
+    if fov == "front" and count:
+        # Labelled by what the front image shows, not by where the box centre lies: a car whose centre
+        # is just beyond ±45° still fills the image's edge columns, and unlabelled its pixels would be
+        # trained as background (19 % of the vehicle pixels before simulator version 2).
+        _, in_view = column_of_azimuth(
+            np.arctan2(points[:, 1], points[:, 0]), FRONT_IMAGE, FRONT_IMAGE.width(sensor)
+        )
+        seen = count_points_in_boxes(points[in_view, :3], boxes)
     calib = Calibration.canonical()
-    keep = []
-    for index, obj in enumerate(scene.objects):
-        if inside[index] < config.labelled_min_points:
-            continue
-        if fov == "front" and abs(math.atan2(obj.box.center[1], obj.box.center[0])) > math.radians(45.0):
-            continue
-        keep.append(index)
+    keep = [index for index in range(count) if seen[index] >= config.labelled_min_points]
     vis = visibility[keep] if keep else np.zeros(0)
     occluded = np.where(vis >= 0.8, 0, np.where(vis >= 0.4, 1, 2)).astype(np.int64)
     return SimFrame(
@@ -534,9 +546,9 @@ def resimulate(split_dir: str | os.PathLike[str], frame_id: str) -> SimFrame:
 def sim_val_dir(
     cache_dir: str | os.PathLike[str] | None = None, frames: int = SIM_VAL_FRAMES, fov: str = "front"
 ) -> Path:
-    """Where sim-val lives: ``cache_dir`` as given, else ``$LASERNET_CACHE_DIR/sim-val-v1`` (or
-    ``~/.cache/lasernet/sim-val-v1``). A non-default frame count or field of view gets its own folder
-    (``sim-val-v1-n20``, ``sim-val-v1-full``), so asking for a small split never clobbers the real one."""
+    """Where sim-val lives: ``cache_dir`` as given, else ``$LASERNET_CACHE_DIR/sim-val-v2`` (or
+    ``~/.cache/lasernet/sim-val-v2``). A non-default frame count or field of view gets its own folder
+    (``sim-val-v2-n20``, ``sim-val-v2-full``), so asking for a small split never clobbers the real one."""
     if cache_dir is not None:
         return Path(cache_dir)
     base = os.environ.get("LASERNET_CACHE_DIR")

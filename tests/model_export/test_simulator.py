@@ -352,9 +352,41 @@ def test_front_fov_gives_only_front_points():
     margin = simulator.SimConfig().front_margin_deg
     assert frame.points.shape[0] > 10_000
     assert np.abs(az).max() <= 45.0 + margin + 0.2
-    assert all(abs(math.degrees(math.atan2(b.center[1], b.center[0]))) <= 45.0 for b in frame.boxes)
     full = _frame(1, "full")
     assert (np.abs(np.degrees(np.arctan2(full.points[:, 1], full.points[:, 0]))) > 90).mean() > 0.2
+
+
+def _points_in_box(points: np.ndarray, box) -> int:
+    """Slow reference: points inside an upright box, one box at a time in its own frame."""
+    offset = points[:, :3].astype(np.float64) - box.center
+    cos, sin = math.cos(box.heading), math.sin(box.heading)
+    along = cos * offset[:, 0] + sin * offset[:, 1]
+    across = -sin * offset[:, 0] + cos * offset[:, 1]
+    half = 0.5 * box.size
+    return int(
+        np.count_nonzero(
+            (np.abs(along) <= half[0]) & (np.abs(across) <= half[1]) & (np.abs(offset[:, 2]) <= half[2])
+        )
+    )
+
+
+def test_front_frames_label_every_object_the_front_image_shows_whatever_its_centre():
+    # An object whose centre lies beyond ±45° but whose points fill the image's edge columns must be
+    # labelled, or training would call its pixels background; one the image does not show must not be.
+    beyond = 0
+    for index in range(8):
+        frame = _frame(index, "front")
+        az = np.arctan2(frame.points[:, 1], frame.points[:, 0]).astype(np.float32)
+        in_view = frame.points[(az >= np.float32(-math.pi / 4)) & (az < np.float32(math.pi / 4))]
+        expected = [
+            obj.box for obj in frame.scene.objects
+            if _points_in_box(in_view, obj.box) >= simulator.SimConfig().labelled_min_points
+        ]  # fmt: skip
+        assert [(tuple(b.center), b.heading) for b in frame.boxes] == [
+            (tuple(b.center), b.heading) for b in expected
+        ]
+        beyond += sum(abs(math.atan2(b.center[1], b.center[0])) > math.pi / 4 for b in frame.boxes)
+    assert beyond > 0, "no labelled object with its centre beyond ±45° in 8 frames: the test proves nothing"
 
 
 def test_returns_beyond_max_range_and_ego_vehicle_are_absent():
