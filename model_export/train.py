@@ -447,7 +447,9 @@ def _train(
     )
     start = 0
     if resume:
-        loaded, state = load_checkpoint(last, map_location=device)
+        # On the CPU whatever the device: the RNG states must be CPU byte tensors for set_rng_state, and
+        # the weights and Adam's moments move to the model's device as they are loaded.
+        loaded, state = load_checkpoint(last, map_location="cpu")
         _check_resumable(
             dict(state.extra.get("train_config", {})),
             config,
