@@ -167,7 +167,15 @@ class Detector:
                 )
         if self.settings.warmup:
             m = self.metadata
-            self._run(np.zeros((1, 5, m.height, m.width), dtype=np.float32))
+            try:
+                self._run(np.zeros((1, 5, m.height, m.width), dtype=np.float32))
+            except ModelError as exc:
+                raise ModelError(f"{self.model_path}: the warm-up run failed: {exc}") from None
+            except Exception as exc:  # onnxruntime's own types: a graph that loads but cannot run this image
+                first = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
+                raise ModelError(
+                    f"{self.model_path}: the warm-up run on a {m.height}×{m.width} image failed: {first}"
+                ) from None
 
     @property
     def model_name(self) -> str:

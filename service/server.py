@@ -160,6 +160,10 @@ class ServiceProcess:
             log.error("cannot serve: %s", exc)
             self.shutdown(exit_status=2)
             return
+        except Exception:  # a bug, not a bad model file; still the process must end, not idle not-ready
+            log.exception("cannot serve: the model failed to load")
+            self.shutdown(exit_status=2)
+            return
         m = self.engine.detector.metadata
         log.info("ready: model %s %s (%s)", m.model_name, m.model_version, m.precision)
 
