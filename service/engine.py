@@ -155,9 +155,11 @@ class DetectionEngine:
             state = self._state
         callback(state)
 
-    def _set_state(self, state: EngineState) -> None:
+    def _set_state(self, state: EngineState, *, only_from: tuple[EngineState, ...] | None = None) -> None:
+        """Turn ``state`` (and tell the listeners); with ``only_from``, only from one of those states, tested
+        under the same lock, so a drain that begins while the model loads is never overwritten by READY."""
         with self._lock:
-            if self._state is state:
+            if self._state is state or (only_from is not None and self._state not in only_from):
                 return
             self._state = state
             self.metrics.ready.set(1 if state is EngineState.READY else 0)
@@ -199,15 +201,13 @@ class DetectionEngine:
             raise
         m = self._detector.metadata
         self.metrics.model_info.labels(m.model_name, m.model_version, m.precision).set(1)
-        if self._state is EngineState.STARTING:
-            self._set_state(EngineState.READY)
+        self._set_state(EngineState.READY, only_from=(EngineState.STARTING,))
         log.info("model %s %s ready (%s)", m.model_name, m.model_version, self._detector.model_path)
         return self._detector
 
     def begin_drain(self) -> None:
         """Stop admitting work (readiness turns false); running detections finish."""
-        if self._state in (EngineState.STARTING, EngineState.READY):
-            self._set_state(EngineState.DRAINING)
+        self._set_state(EngineState.DRAINING, only_from=(EngineState.STARTING, EngineState.READY))
 
     def wait_idle(self, timeout: float | None) -> bool:
         """Wait until no detection is in flight; False if ``timeout`` seconds passed first."""
@@ -334,7 +334,7 @@ class DetectionEngine:
         elif kind == "application/x-npy":
             sweep = sweep_from_npy_bytes(data, intensity_scale=intensity_scale, max_points=limit)
         else:
-            body = _parse_json(data)
+            body = _parse_json(data, limit)
             sweep = sweep_from_json_points(body["points"], intensity_scale=intensity_scale, max_points=limit)
             frame_id, timestamp_ns = _json_frame(body)
         if sweep.num_points == 0:
@@ -406,10 +406,38 @@ class DetectionEngine:
         }
 
 
-def _parse_json(data: bytes | memoryview) -> dict[str, Any]:
+#: characters of a frame id, in the JSON body as in the REST query (it is echoed in every answer)
+MAX_FRAME_ID = 256
+
+
+def _check_json_counts(data: bytes, max_points: int) -> None:
+    """Refuse a JSON body that would decode into more arrays or numbers than ``max_points`` rows hold.
+
+    json.loads builds a Python object for every array and number before the point count can be checked:
+    a body of empty arrays takes 22× its size in memory, numbers 9× (measured, BENCHMARKS.md
+    "Service"). Counting brackets and commas first (memchr speed, ~1 ms for 10 MB) bounds what it builds
+    by ``max_points`` instead of by the body size. A frame id's own brackets and commas are allowed for.
+    """
+    arrays = data.count(b"[")
+    if arrays > max_points + 1 + MAX_FRAME_ID:
+        raise InvalidSweepError(
+            f"the JSON body opens {arrays} arrays, more than max_points={max_points} rows need"
+        )
+    # rows of at most 5 numbers: 4 commas inside a row and 1 after it; 2 between the body's 3 keys
+    commas = data.count(b",")
+    if commas > 5 * max_points + 2 + MAX_FRAME_ID:
+        raise InvalidSweepError(
+            f"the JSON body holds {commas} commas, more than max_points={max_points} rows of at most 5 "
+            "numbers need"
+        )
+
+
+def _parse_json(data: bytes | memoryview, max_points: int) -> dict[str, Any]:
+    raw = bytes(data)
+    _check_json_counts(raw, max_points)
     try:
         # Decoded as UTF-8 explicitly: json.loads(bytes) would guess UTF-16/32 from the first bytes.
-        body = json.loads(bytes(data).decode("utf-8"))
+        body = json.loads(raw.decode("utf-8"))
     except UnicodeDecodeError:
         raise InvalidSweepError("the JSON body is not valid UTF-8") from None
     except json.JSONDecodeError as exc:
@@ -450,6 +478,8 @@ def _json_frame(body: dict[str, Any]) -> tuple[str | None, int | None]:
     frame_id = body.get("frame_id")
     if frame_id is not None and not isinstance(frame_id, str):
         raise InvalidSweepError(f"'frame_id' must be a string, got {type(frame_id).__name__}")
+    if frame_id is not None and len(frame_id) > MAX_FRAME_ID:
+        raise InvalidSweepError(f"'frame_id' has {len(frame_id)} characters, more than {MAX_FRAME_ID}")
     timestamp = body.get("timestamp_ns")
     if timestamp is not None and (isinstance(timestamp, bool) or not isinstance(timestamp, int)):
         raise InvalidSweepError(f"'timestamp_ns' must be an integer (nanoseconds), got {timestamp!r}"[:200])

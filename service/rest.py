@@ -45,6 +45,7 @@ from starlette.requests import ClientDisconnect
 
 from service import __version__
 from service.engine import (
+    MAX_FRAME_ID,
     MEDIA_TYPES,
     BodyTooLargeError,
     DetectionEngine,
@@ -405,7 +406,7 @@ class DetectParams(BaseModel):
         examples=["x,y,z,intensity,ring"],
     )
     frame_id: str | None = Field(
-        None, max_length=256, description="echoed in the answer (overrides the JSON body's)"
+        None, max_length=MAX_FRAME_ID, description="echoed in the answer (overrides the JSON body's)"
     )
     timestamp_ns: int | None = Field(
         None, ge=-(2**63), lt=2**63, description="the sweep's time, nanoseconds; echoed in the answer"

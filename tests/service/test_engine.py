@@ -6,11 +6,13 @@ import io
 import json
 import threading
 import time
+import tracemalloc
 
 import numpy as np
 import pytest
 
 from service.engine import (
+    MAX_FRAME_ID,
     BodyTooLargeError,
     DetectionEngine,
     EngineState,
@@ -247,6 +249,38 @@ def test_nan_and_too_many_points_and_fields_on_self_describing_bodies(tiny_model
         engine.decode(points.tobytes(), fields=("x", "y", "z", "speed"))
     with pytest.raises(InvalidSweepError, match="describe themselves"):
         engine.decode(b'{"points": []}', media_type="application/json", fields=("x", "y", "z", "intensity"))
+
+
+def test_json_bodies_are_counted_against_max_points_before_they_are_parsed(tiny_model_path, rng):
+    engine = DetectionEngine(ServiceSettings(model=tiny_model_path, max_points=100))
+    # the largest legal body: max_points rows of 5 numbers and a frame id of 256 brackets and commas
+    rows = np.column_stack([_points(rng, 100), np.arange(100) % 64]).astype(np.float32)
+    frame_id = "[," * (MAX_FRAME_ID // 2)
+    body = json.dumps({"points": rows.tolist(), "frame_id": frame_id, "timestamp_ns": 1}).encode()
+    decoded = engine.decode(body, media_type="application/json")
+    assert decoded.sweep.num_points == 100 and decoded.frame_id == frame_id
+    with pytest.raises(InvalidSweepError, match=r"opens 10001 arrays, more than max_points=100"):
+        engine.decode(b'{"points": [' + b"[]," * 9_999 + b"[]]}", media_type="application/json")
+    with pytest.raises(InvalidSweepError, match=r"holds 1000 commas, more than max_points=100 rows"):
+        engine.decode(b'{"points": [[' + b"1," * 1000 + b"1]]}", media_type="application/json")
+    with pytest.raises(InvalidSweepError, match=r"'frame_id' has 257 characters, more than 256"):
+        engine.decode(
+            json.dumps({"points": [[1, 2, 3, 0.5]], "frame_id": "f" * 257}).encode(),
+            media_type="application/json",
+        )
+
+
+def test_a_json_body_of_empty_arrays_is_refused_before_python_builds_them(engine):
+    # 2 MiB of "[]," would take ~45 MiB as Python lists; refused, it costs little beyond its own bytes.
+    body = b'{"points": [' + b"[]," * (700_000) + b"[]]}"
+    tracemalloc.start()
+    try:
+        with pytest.raises(InvalidSweepError, match="arrays, more than max_points"):
+            engine.decode(body, media_type="application/json")
+        _, peak = tracemalloc.get_traced_memory()
+    finally:
+        tracemalloc.stop()
+    assert peak < 2 * len(body), f"{peak / 2**20:.1f} MiB traced for a {len(body) / 2**20:.1f} MiB body"
 
 
 # ---------------------------------------------------------------- detect
