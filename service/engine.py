@@ -29,8 +29,10 @@ DeadlineExceededError          504   DEADLINE_EXCEEDED   deadline_exceeded
 any other LaserNetError        500   INTERNAL            internal
 =============================  ====  ==================  =====================
 
-REST adds 408 (``deadline_exceeded``) for a body that has not fully arrived by the deadline, so a slow
-upload cannot hold an in-flight slot (:class:`service.rest.RequestBodyTimeoutError`).
+REST receives a body whole under a slot of its own (:meth:`DetectionEngine.receiving`, ``max_uploads``)
+before its detection takes an in-flight slot, so a slow upload never holds a detection slot; it answers
+408 (``deadline_exceeded``) for a body that has not fully arrived by the deadline
+(:class:`service.rest.RequestBodyTimeoutError`).
 """
 
 from __future__ import annotations
@@ -140,6 +142,7 @@ class DetectionEngine:
         self._failure: str | None = None
         self._lock = threading.Condition()
         self._in_flight = 0
+        self._receiving = 0
         self._keys = tuple(key.encode() for key in settings.accepted_keys())
         self._listeners: list[Callable[[EngineState], None]] = []
 
@@ -285,6 +288,31 @@ class DetectionEngine:
                 self._in_flight -= 1
                 self.metrics.in_flight.set(self._in_flight)
                 self._lock.notify_all()
+
+    @contextmanager
+    def receiving(self) -> Iterator[None]:
+        """Hold one of REST's ``max_uploads`` body slots while a request body arrives (apart from the
+        in-flight slots, which :meth:`admit` takes once the body is whole).
+
+        Raises (at entry, never blocking): NotReadyError (loading, failed, draining): no body is read for
+        work that cannot be admitted; OverloadedError (``max_uploads`` reached).
+        """
+        with self._lock:
+            if self._state is not EngineState.READY:
+                raise NotReadyError(self.not_ready_reason())
+            if self._receiving >= self.settings.max_uploads:
+                raise OverloadedError(
+                    f"{self._receiving} request bodies being received, the limit (max_uploads="
+                    f"{self.settings.max_uploads}); retry later or add replicas"
+                )
+            self._receiving += 1
+            self.metrics.receiving.set(self._receiving)
+        try:
+            yield
+        finally:
+            with self._lock:
+                self._receiving -= 1
+                self.metrics.receiving.set(self._receiving)
 
     def decode(
         self,

@@ -10,6 +10,7 @@ Names follow Prometheus conventions (base units: seconds, bytes; ``_total`` coun
 - ``lasernet_request_duration_seconds{transport, method}``: wall time of answered requests, server side.
 - ``lasernet_stage_duration_seconds{stage}``: decode, range_image, network, postprocess, queue (streams).
 - ``lasernet_in_flight_requests``: detections admitted and not finished (bounded by max_in_flight).
+- ``lasernet_receiving_bodies``: REST request bodies being received (bounded by max_uploads).
 - ``lasernet_points_per_sweep``: sweep sizes seen.
 - ``lasernet_stream_dropped_frames_total``: frames dropped by the drop-oldest stream policy.
 - ``lasernet_open_streams``: open StreamDetect calls.
@@ -31,7 +32,7 @@ OUTCOMES = (
     "ok",
     "invalid_argument",  # 400/413/415/422, INVALID_ARGUMENT: the client's sweep or request
     "unauthenticated",  # 401, UNAUTHENTICATED
-    "overloaded",  # 503, RESOURCE_EXHAUSTED: max_in_flight reached
+    "overloaded",  # 503, RESOURCE_EXHAUSTED: max_in_flight (or REST's max_uploads) reached
     "unavailable",  # 503, UNAVAILABLE: not ready or shutting down
     "deadline_exceeded",  # 504, DEADLINE_EXCEEDED
     "dropped",  # stream frames answered DROPPED
@@ -65,6 +66,7 @@ class ServiceMetrics:
         self.in_flight = Gauge(
             "lasernet_in_flight_requests", "Detections admitted and not finished.", registry=r
         )
+        self.receiving = Gauge("lasernet_receiving_bodies", "REST request bodies being received.", registry=r)
         self.points = Histogram(
             "lasernet_points_per_sweep", "Points per decoded sweep.", buckets=_POINT_BUCKETS, registry=r
         )

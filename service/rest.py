@@ -519,8 +519,11 @@ async def detect(request: Request, engine: Engine) -> Response:
     arrival: float = request.state.arrival
     settings = engine.settings
     deadline = arrival + settings.request_timeout_s
-    with engine.admit():
+    # The body first, under a slot of its own: a slow upload must not hold a detection slot, which
+    # REST and gRPC share.
+    with engine.receiving():
         body = await _read_body(request, settings.max_body_bytes, deadline, settings.request_timeout_s)
+    with engine.admit():
         limiter: anyio.CapacityLimiter = request.app.state.limiter
 
         def work() -> tuple[bytes, str]:

@@ -63,6 +63,13 @@ class ServiceSettings(BaseSettings):
         description="detections running or waiting for a core, REST and gRPC together; beyond it a "
         "request is refused at once (503 / RESOURCE_EXHAUSTED), not queued",
     )
+    max_uploads: int = Field(
+        default=8,
+        ge=1,
+        description="REST request bodies being received at once, apart from max_in_flight: a body is "
+        "read whole before its detection takes a slot, so slow uploads never hold detection slots; beyond "
+        "it 503 at once. max_uploads × max_body_bytes bounds the memory of bodies on their way in",
+    )
     request_timeout_s: float = Field(
         default=5.0,
         gt=0,

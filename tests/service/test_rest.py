@@ -12,11 +12,13 @@ import logging
 import os
 import secrets
 import shutil
+import socket
 import subprocess
 import threading
 import time
 from collections.abc import Iterator
 from concurrent.futures import ThreadPoolExecutor
+from contextlib import contextmanager
 from pathlib import Path
 from typing import Any
 
@@ -416,6 +418,44 @@ def test_a_body_slower_than_the_deadline_answers_408(detector: Detector, small_b
         response = post(url, trickle())
         assert response.status_code == 408
         assert "request_timeout_s=0.2" in error_of(response)["message"]
+        assert_serves(url, small_bytes)
+
+
+@contextmanager
+def stalled_upload(url: str, declared: int = 16_000) -> Iterator[socket.socket]:
+    """A client that sends a detect request's headers and 16 bytes of its body, then nothing more."""
+    host, port = url.removeprefix("http://").split(":")
+    with socket.create_connection((host, int(port)), timeout=10) as sock:
+        sock.sendall(
+            b"POST /v1/detect HTTP/1.1\r\nHost: test\r\nContent-Type: application/octet-stream\r\n"
+            + f"Content-Length: {declared}\r\n\r\n".encode()
+            + bytes(16)
+        )
+        yield sock
+
+
+def _wait_receiving(url: str, count: int) -> None:
+    deadline = time.monotonic() + 10
+    while metric_samples(url)[("lasernet_receiving_bodies", frozenset())] != count:
+        assert time.monotonic() < deadline, f"the server never had {count} bodies on their way in"
+        time.sleep(0.02)
+
+
+@pytest.mark.kitti
+def test_slow_uploads_hold_body_slots_never_detection_slots(detector: Detector, small_bytes: bytes) -> None:
+    # One detection slot, shared with gRPC: a client trickling its body (a weak uplink) must not take it.
+    engine = make_engine(detector, max_in_flight=1, max_uploads=2, request_timeout_s=3.0)
+    with running_server(create_app(engine=engine)) as url:
+        with stalled_upload(url):
+            _wait_receiving(url, 1)
+            assert engine.in_flight == 0
+            assert_serves(url, small_bytes)
+            with stalled_upload(url):
+                _wait_receiving(url, 2)
+                refused = post(url, small_bytes)
+                assert refused.status_code == 503 and refused.headers["retry-after"] == "1"
+                assert "max_uploads=2" in error_of(refused)["message"]
+        _wait_receiving(url, 0)
         assert_serves(url, small_bytes)
 
 
