@@ -655,7 +655,11 @@ def create_grpc_server(
         LaserNetError: the address cannot be bound, or the TLS files cannot be read or used.
     """
     settings = engine.settings if settings is None else settings
-    address = f"{settings.host}:{settings.grpc_port}" if address is None else address
+    if address is None:
+        # an IPv6 literal (``::``, ``::1``) needs brackets before the port, as in a URL
+        host = settings.host
+        bracketed = f"[{host}]" if ":" in host and not host.startswith("[") else host
+        address = f"{bracketed}:{settings.grpc_port}"
     limit = settings.grpc_max_concurrent_rpcs
     executor = futures.ThreadPoolExecutor(max_workers=limit, thread_name_prefix="lasernet-grpc")
     server = grpc.server(

@@ -140,7 +140,15 @@ def load_sweep(sweep_file: SweepFile) -> Sweep:
     sweep = read_sweep(sweep_file.path)
     if sweep_file.ring_path is None:
         return sweep
-    ring = np.load(sweep_file.ring_path, allow_pickle=False)
+    try:
+        ring = np.load(sweep_file.ring_path, allow_pickle=False)
+    except (EOFError, ValueError) as exc:  # empty, truncated, not .npy, or pickled objects
+        raise InvalidSweepError(f"{sweep_file.ring_path}: not an .npy array of laser ids ({exc})") from None
+    if not isinstance(ring, np.ndarray) or ring.dtype.kind not in "iuf":
+        raise InvalidSweepError(
+            f"{sweep_file.ring_path}: laser ids must be numbers, got {type(ring).__name__}"
+            f"{'' if not isinstance(ring, np.ndarray) else ' of ' + str(ring.dtype)}"
+        )
     if ring.ndim != 1 or ring.shape[0] != sweep.num_points:
         raise InvalidSweepError(
             f"{sweep_file.ring_path}: {ring.shape} laser ids for a sweep of {sweep.num_points} points"

@@ -142,6 +142,18 @@ class ServiceSettings(BaseSettings):
             path = getattr(self, name)
             if path is not None and not path.is_file():
                 raise ValueError(f"{name} names {path}, which is not a file")
+        try:
+            keys = self.accepted_keys()
+        except (OSError, UnicodeDecodeError) as exc:
+            raise ValueError(f"api_keys_file {self.api_keys_file} cannot be read: {exc}") from None
+        for number, key in enumerate(keys, start=1):
+            # HTTP headers travel as bytes that servers decode as latin-1, gRPC metadata as ASCII: a key
+            # outside printable ASCII could never match. The message never shows the key itself.
+            if not all("!" <= char <= "~" for char in key):
+                raise ValueError(
+                    f"API key {number} (of api_keys, then api_keys_file) holds a space or a character "
+                    "outside printable ASCII; an Authorization header cannot carry it"
+                )
         return self
 
     def accepted_keys(self) -> tuple[str, ...]:

@@ -66,6 +66,16 @@ def test_api_keys_from_a_comma_list_and_a_file(tmp_path, monkeypatch):
     assert "env-a" not in repr(settings) and "env-a" not in str(settings)
 
 
+def test_an_api_key_no_authorization_header_can_carry_is_refused_without_being_shown(tmp_path):
+    keys = tmp_path / "keys"
+    keys.write_text("good-key\nschlüssel-ä\n")
+    with pytest.raises(LaserNetError, match=r"API key 2 .* outside printable ASCII") as info:
+        load_settings(api_keys_file=keys)
+    assert "schl" not in str(info.value)
+    with pytest.raises(LaserNetError, match=r"API key 1 .* a space"):
+        load_settings(api_keys="two words")
+
+
 def test_bad_settings_name_the_variable_and_never_echo_secrets(monkeypatch):
     monkeypatch.setenv("LASERNET_API_KEYS", "super-secret-key")
     with pytest.raises(LaserNetError) as info:

@@ -574,3 +574,30 @@ def test_graceful_stop_finishes_in_flight_work_refuses_new_calls_and_ends_stream
         assert code is grpc.StatusCode.UNAVAILABLE and "shutting down" in details
         assert done.wait(WAIT_S)
     assert engine.in_flight == 0 and sample(engine, "lasernet_open_streams") == 0
+
+
+def _ipv6_loopback() -> bool:
+    import socket
+
+    try:
+        with socket.socket(socket.AF_INET6) as probe:
+            probe.bind(("::1", 0))
+    except OSError:
+        return False
+    return True
+
+
+@pytest.mark.skipif(not _ipv6_loopback(), reason="this machine has no IPv6 loopback (::1)")
+def test_an_ipv6_host_setting_binds_and_serves(detector: Detector, points: bytes) -> None:
+    # LASERNET_HOST=:: (or ::1) is what uvicorn takes for IPv6; the gRPC address needs it in brackets.
+    from service.grpc_server import create_grpc_server
+
+    engine = ready_engine(detector, host="::1")
+    server = create_grpc_server(engine)
+    server.start()
+    try:
+        with grpc.insecure_channel(f"[::1]:{server.port}") as channel:
+            answer = pb_grpc.DetectorStub(channel).Detect(pb.DetectRequest(points=points), timeout=WAIT_S)
+            assert answer.status == pb.FRAME_STATUS_OK
+    finally:
+        server.stop(0).wait(WAIT_S)

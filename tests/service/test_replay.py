@@ -17,6 +17,7 @@ import pytest
 
 from service import cli_replay, replay
 from service.detector import Detector, DetectorSettings
+from service.errors import InvalidSweepError
 from service.grpc_server import create_grpc_server
 from service.sweep import read_sweep
 from tests.service.grpc_helpers import WAIT_S, ready_engine, serving, target, wait_until
@@ -224,6 +225,34 @@ def test_skips_unreadable_files_and_reports_them(
     assert [line["frame_id"] for line in read_lines(out)] == ["a", "c"]
     assert summary_numbers(captured.out)["unreadable"] == 1
     assert "b.bin" in captured.err
+
+
+@pytest.mark.parametrize(
+    ("content", "problem"),
+    [
+        (b"", "not an .npy array of laser ids"),  # a logger killed mid-write
+        (b"\x93NUMPY garbage", "not an .npy array of laser ids"),
+        ("strings", "laser ids must be numbers, got ndarray of <U1"),
+        ("short", r"\(3,\) laser ids for a sweep of 4 points"),
+    ],
+)
+def test_a_bad_rings_file_is_an_invalid_sweep_naming_the_file(tmp_path: Path, content, problem) -> None:
+    sweep = tmp_path / "000000.bin"
+    np.column_stack([np.arange(12, dtype=np.float32).reshape(4, 3) + 5, np.full(4, 0.5, np.float32)]).tofile(
+        sweep
+    )
+    rings = tmp_path / "000000.npy"
+    if content == "strings":
+        np.save(rings, np.array(list("abcd")))
+    elif content == "short":
+        np.save(rings, np.arange(3, dtype=np.int16))
+    else:
+        rings.write_bytes(content)
+    with pytest.raises(InvalidSweepError, match=problem) as info:
+        replay.load_sweep(replay.SweepFile(sweep, "000000", rings))
+    assert str(rings) in str(info.value)
+    np.save(rings, np.arange(4, dtype=np.int16))
+    assert replay.load_sweep(replay.SweepFile(sweep, "000000", rings)).ring.tolist() == [0, 1, 2, 3]
 
 
 def test_find_sweeps_layouts(tmp_path: Path) -> None:
