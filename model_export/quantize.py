@@ -64,7 +64,7 @@ def calibration_images(source: str, metadata: ModelMetadata, *, frames: int = 32
     """float32[5, H, W] range images to calibrate on, built as the runtime builds them.
 
     source: ``"sim-val"`` (frames 0 … frames−1 of the simulator's sim-val split, made on the fly with the
-    model's sensor and field of view) or a folder of sweep files (``.bin``/``.npy``/``.pcd``, sorted by
+    model's sensor and field of view and the built-in statistics, as sim-val is written) or a folder of sweep files (``.bin``/``.npy``/``.pcd``, sorted by
     name; a KITTI layout's ``training/velodyne`` or ``velodyne`` subfolder is used when present).
 
     Raises:
@@ -73,14 +73,19 @@ def calibration_images(source: str, metadata: ModelMetadata, *, frames: int = 32
     if frames < 1:
         raise ValueError(f"frames must be at least 1, got {frames}")
     if source == "sim-val":
+        from model_export.data.kitti_stats import builtin_stats
         from model_export.data.simulator import SIM_VAL_SEED, SIM_VAL_SPLIT, frame_seed, simulate_frame
 
+        # the built-in statistics, as sim-val itself is written: not $LASERNET_KITTI_STATS, which would
+        # make these frames, and so the int8 scales, depend on the environment
+        stats = builtin_stats()
         sweeps: Iterator = (
             simulate_frame(
-                frame_seed(SIM_VAL_SEED, i, SIM_VAL_SPLIT), sensor=metadata.sensor, fov=metadata.image.fov
+                frame_seed(SIM_VAL_SEED, i, SIM_VAL_SPLIT), sensor=metadata.sensor, fov=metadata.image.fov,
+                stats=stats,
             ).sweep
             for i in range(frames)
-        )
+        )  # fmt: skip
     else:
         folder = Path(source)
         for sub in ("training/velodyne", "velodyne"):

@@ -219,6 +219,32 @@ def test_int8_quantization_runs_the_feature_network_in_int8(
     assert np.median(np.abs(int8[1] - fp32[1])[..., valid]) < 0.5
 
 
+def test_sim_val_calibration_images_are_sim_val_whatever_the_statistics_variable_says(
+    tmp_path: Path, tiny: tuple[object, Path], monkeypatch: pytest.MonkeyPatch
+) -> None:
+    from model_export.data.kitti_stats import STATS_ENV
+    from model_export.data.simulator import ensure_sim_val
+    from model_export.quantize import calibration_images
+
+    _, path = tiny
+    metadata = ModelMetadata.from_props(_session(path).get_modelmeta().custom_metadata_map)
+    folder = ensure_sim_val(tmp_path / "sim-val", frames=2, progress=False)
+    expected = [
+        build_range_image(
+            read_sweep(folder / "velodyne" / f"{i:06d}.bin"), metadata.sensor, metadata.image
+        ).image
+        for i in range(2)
+    ]
+    stats = tmp_path / "stats.csv"  # a file of other statistics: every object a 9 m van at 30 m
+    stats.write_text(
+        "frame,cls,truncated,occluded,alpha,h,w,l,x,y,z,yaw\n"
+        + "".join(f"{i:06d},Van,0,0,0,3,2.5,9,30,{i % 5 - 2},-1,0\n" for i in range(40))
+    )
+    monkeypatch.setenv(STATS_ENV, str(stats))
+    for image, want in zip(calibration_images("sim-val", metadata, frames=2), expected, strict=True):
+        np.testing.assert_array_equal(image, want)
+
+
 def test_calibration_from_a_folder(tmp_path: Path, tiny: tuple[object, Path]) -> None:
     from model_export.data.simulator import simulate_frame
     from model_export.quantize import calibration_images
