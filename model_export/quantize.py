@@ -64,8 +64,9 @@ def calibration_images(source: str, metadata: ModelMetadata, *, frames: int = 32
     """float32[5, H, W] range images to calibrate on, built as the runtime builds them.
 
     source: ``"sim-val"`` (frames 0 … frames−1 of the simulator's sim-val split, made on the fly with the
-    model's sensor and field of view and the built-in statistics, as sim-val is written) or a folder of sweep files (``.bin``/``.npy``/``.pcd``, sorted by
-    name; a KITTI layout's ``training/velodyne`` or ``velodyne`` subfolder is used when present).
+    model's sensor and field of view and the built-in statistics, as sim-val is written) or a folder of
+    sweep files (``.bin``/``.npy``/``.pcd``, sorted by name; a KITTI layout's ``training/velodyne`` or
+    ``velodyne`` subfolder is used when present).
 
     Raises:
         ValueError: the folder holds no sweep files, or ``frames`` < 1.
