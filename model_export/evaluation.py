@@ -6,14 +6,15 @@ numpy only (never torch), so it runs in a serving install; Pillow is imported by
 functions alone.
 
 Inputs, per frame: a :class:`GroundTruth` (BEV boxes of the labels) and a :class:`FrameDetections`
-(BEV boxes, class, score and optionally the corner standard deviation σ). Boxes are BEV corners
-float[., 4, 2] in the LiDAR frame, in the order of :mod:`service.boxes`.
+(BEV boxes, class, score and optionally the corners' σ, the Laplace scale the network predicts).
+Boxes are BEV corners float[., 4, 2] in the LiDAR frame, in the order of :mod:`service.boxes`.
 
 Rules (per frame and class c; IoU is the rotated BEV IoU of :func:`service.boxes.rotated_iou_bev`):
 
 - **Pool.** Detections of class c are matched against the ground truth of class c together with
-  every ignored-type object (KITTI's Tram, Misc, ...: ``label == -1`` and ``ignored``), so that a
-  detection on a tram is never a false positive of any class.
+  every ignored-type object (KITTI's Tram, Misc, ...: ``label == -1`` and ``ignored``), so that the
+  detection matched to a tram is not a false positive of any class. As in KITTI's devkit, a tram is
+  matched once: a second detection on it (soft NMS keeps such duplicates) is a false positive.
 - **Matching.** Greedy, once per frame and class: detections in order of descending score (ties
   keep their input order) each take the still unmatched ground truth of highest IoU, if that IoU
   is ≥ the class's threshold (vehicle 0.7, pedestrian 0.5, bike 0.5). Care and ignored ground
@@ -37,7 +38,10 @@ Rules (per frame and class c; IoU is the rotated BEV IoU of :func:`service.boxes
   detection counts as an FP in its own bin. The overall column ("0-70") is the union of the bins.
 - **Difficulty** (KITTI's easy/moderate/hard, :class:`model_export.data.kitti.Difficulty`):
   cumulative as in KITTI — MODERATE counts every ground truth with difficulty ≤ MODERATE, easy
-  ones included; harder ones (and those without a difficulty) are ignored. Level ``"all"`` uses
+  ones included; harder ones (and those without a difficulty) are ignored. Unlike KITTI's devkit,
+  an unmatched detection is a false positive at every level: the devkit also ignores detections
+  whose image box is lower than the level's minimum height (40 px easy, 25 px otherwise), which a
+  BEV detector's boxes do not have; so the levels' APs are at most KITTI's. Level ``"all"`` uses
   no difficulty (every care ground truth with points counts); it is the paper's ATG4D protocol and
   the one Table 2 reports.
 - **AP.** All frames' counted detections of one (level, class, bin) are sorted by descending

@@ -26,9 +26,11 @@ class Detection:
     label: class name. score: the likelihood α/(2σ) (1/m; higher is better, the ranking key).
     probability: mean class probability of the member pixels. center: (x, y) metres. z: the box's
     vertical centre, metres. size: (l, w, h) metres. heading: radians. corners: the four BEV corners
-    ``((x, y) × 4)`` in :mod:`service.boxes` order. sigma: standard deviation of a corner (metres),
-    after NMS. variance: sigma². component: the mixture component k it came from. num_points: the
-    range-image pixels (one LiDAR point each) of its cluster.
+    ``((x, y) × 4)`` in :mod:`service.boxes` order. sigma: the paper's σ of a corner (metres),
+    after NMS: the scale of the Laplace distribution the network predicts per corner coordinate, whose
+    standard deviation is √2·σ. variance: sigma² (the Laplace's variance is 2σ²). component: the
+    mixture component k it came from. num_points: the range-image pixels (one LiDAR point each) of its
+    cluster.
     """
 
     label: str

@@ -146,8 +146,11 @@ class DetectionOut(BaseModel):
         )
     )
     corners: list[tuple[float, float]] = Field(description="the four bird's-eye-view corners (x, y), metres")
-    sigma: float = Field(description="standard deviation of a corner's position, metres")
-    variance: float = Field(description="sigma², square metres")
+    sigma: float = Field(
+        description="the paper's σ of a corner's position, metres: the scale of the Laplace distribution "
+        "the network predicts per corner coordinate (its standard deviation is √2·σ)"
+    )
+    variance: float = Field(description="sigma², square metres (the Laplace distribution's variance is 2σ²)")
     component: int = Field(description="the mixture component the box came from")
     num_points: int = Field(description="LiDAR points (range-image pixels) in the object's cluster")
 
