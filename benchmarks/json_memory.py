@@ -5,7 +5,7 @@ its points, so a hostile body can take many times its size in memory inside a de
 service counts brackets and commas against ``max_points`` first (``service.engine._check_json_counts``).
 For each body this script gives the peak memory ``tracemalloc`` traces while (a) ``json.loads`` alone
 parses it (the service's path before that check) and (b) ``DetectionEngine.decode`` decodes it or
-refuses it, as a multiple of the body's size.
+refuses it, as a multiple of the body's size; and the median time of the counts against json.loads's.
 
 Bodies: a real KITTI sweep written by ``json.dumps`` at full float precision and rounded to 3 decimals
 (what clients send), and three hostile ones of ``--hostile-mib`` MiB: empty arrays ``[],[],...``,
@@ -31,10 +31,10 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from _harness import cpu_name
+from _harness import cpu_name, median_ms
 
-from service.engine import DetectionEngine
-from service.errors import LaserNetError
+from service.engine import DetectionEngine, _check_json_counts
+from service.errors import InvalidSweepError, LaserNetError
 from service.settings import ServiceSettings
 from service.sweep import DEFAULT_MAX_POINTS, read_sweep
 
@@ -76,22 +76,33 @@ def bodies(points: np.ndarray | None, hostile_bytes: int, max_points: int) -> di
     return out
 
 
-def measure(engine: DetectionEngine, named: dict[str, bytes]) -> list[dict[str, object]]:
+def measure(engine: DetectionEngine, named: dict[str, bytes], repeats: int = 5) -> list[dict[str, object]]:
     rows = []
     for name, body in named.items():
         loads_peak, _ = traced_peak(lambda b=body: json.loads(b.decode("utf-8")))
         decode_peak, outcome = traced_peak(lambda b=body: engine.decode(b, media_type="application/json"))
+        # the time the counts add, against json.loads's own (untraced: tracemalloc slows both)
+        count_ms = median_ms(lambda b=body: _count(b, engine.settings.max_points), repeats)
+        loads_ms = median_ms(lambda b=body: json.loads(b.decode("utf-8")), repeats)
         rows.append(
-            {"body": name, "bytes": len(body), "loads": loads_peak, "decode": decode_peak, "outcome": outcome}
-        )
+            {"body": name, "bytes": len(body), "loads": loads_peak, "decode": decode_peak, "outcome": outcome,
+             "count_ms": count_ms, "loads_ms": loads_ms}
+        )  # fmt: skip
     return rows
+
+
+def _count(body: bytes, max_points: int) -> None:
+    try:
+        _check_json_counts(body, max_points)
+    except InvalidSweepError:
+        pass
 
 
 def table(rows: Sequence[dict[str, object]]) -> str:
     lines = [
         "| body | size MiB | json.loads alone: peak MiB (× size) | the service's decode: peak MiB (× size) "
-        "| outcome |",
-        "|---|---:|---:|---:|---|",
+        "| the counts ms | json.loads ms | outcome |",
+        "|---|---:|---:|---:|---:|---:|---|",
     ]
     mib = 1 << 20
     for r in rows:
@@ -101,7 +112,8 @@ def table(rows: Sequence[dict[str, object]]) -> str:
         short = outcome if len(outcome) <= 70 else outcome[:67] + "..."
         lines.append(
             f"| {r['body']} | {size / mib:.2f} | {loads / mib:.1f} ({loads / size:.1f}×) | "
-            f"{decode / mib:.1f} ({decode / size:.1f}×) | {short} |"
+            f"{decode / mib:.1f} ({decode / size:.1f}×) | {float(r['count_ms']):.1f} | "  # type: ignore[arg-type]
+            f"{float(r['loads_ms']):.0f} | {short} |"  # type: ignore[arg-type]
         )
     return "\n".join(lines)
 

@@ -442,9 +442,10 @@ def _check_json_counts(data: bytes, max_points: int) -> None:
     """Refuse a JSON body that would decode into more arrays or numbers than ``max_points`` rows hold.
 
     json.loads builds a Python object for every array and number before the point count can be checked:
-    a body of empty arrays takes 22× its size in memory, numbers 9× (measured, BENCHMARKS.md
-    "Service"). Counting brackets and commas first (memchr speed, ~1 ms for 10 MB) bounds what it builds
-    by ``max_points`` instead of by the body size. A frame id's own brackets and commas are allowed for.
+    a body of empty arrays takes 22× its size in memory, numbers 9× (measured, BENCHMARKS.md "Service").
+    Counting brackets and commas first (15 ms for a 9 MB KITTI sweep, 5 % of json.loads's time) bounds
+    what it builds by ``max_points`` instead of by the body size. A frame id's own brackets and commas are
+    allowed for.
     """
     arrays = data.count(b"[")
     if arrays > max_points + 1 + MAX_FRAME_ID:
