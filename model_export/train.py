@@ -43,7 +43,7 @@ from torch.nn.parallel import DistributedDataParallel
 
 from model_export.checkpoint import load_checkpoint, save_checkpoint
 from model_export.data.kitti import KittiDataset
-from model_export.data.simulator import ensure_sim_val
+from model_export.data.simulator import SIMULATOR_VERSION, ensure_sim_val
 from model_export.dataset import Batch, ImageSpec, image_spec, make_loader
 from model_export.evaluation import EvalConfig, EvalResult, FrameDetections, GroundTruth, evaluate
 from model_export.loss import LaserNetLoss, LossParts
@@ -270,6 +270,21 @@ def _check_resumable(saved: dict[str, Any], config: TrainConfig, world_size: int
         raise TrainError(f"cannot resume: the run had {saved_world} processes, this one has {world_size}")
 
 
+def _warn_simulator_change(extra: dict[str, Any], config: TrainConfig, ctx: DistContext) -> None:
+    """Say so when a simulator run resumes on another simulator version than it trained on: the config is
+    the same, so the resume goes on, but the labels (or scenes) it learns from have changed."""
+    if config.data.source != "simulator" or not ctx.is_main:
+        return
+    # checkpoints from before the key was written (2026-12-22) were all trained on version 1
+    saved = int(extra.get("simulator_version", 1))
+    if saved != SIMULATOR_VERSION:
+        print(
+            f"warning: this run trained on simulator version {saved}; it resumes on version "
+            f"{SIMULATOR_VERSION}, whose frames differ (model_export/data/simulator.py, SIMULATOR_VERSION)",
+            file=sys.stderr,
+        )
+
+
 #: LaserNetConfig fields the trunk's weights depend on (the prediction layer aside).
 TRUNK_KEYS = ("channels", "extraction_blocks", "aggregation_blocks", "input_mean", "input_std")
 
@@ -358,6 +373,8 @@ def _checkpoint(
         "world_size": ctx.world_size,
         "range_image": spec.range_config.to_dict(),
     }
+    if config.data.source == "simulator":
+        extra["simulator_version"] = SIMULATOR_VERSION
     if torch.cuda.is_available() and config.device == "cuda":
         extra["cuda_rng"] = torch.cuda.get_rng_state_all()
     save_checkpoint(path, model, optimizer=optimizer, step=step, sensor=spec.sensor, extra=extra)
@@ -456,6 +473,7 @@ def _train(
             ctx.world_size,
             int(state.extra.get("world_size", 1)),
         )
+        _warn_simulator_change(state.extra, config, ctx)
         model.load_state_dict(loaded.state_dict())
         if state.optimizer is None:
             raise TrainError(f"{last} holds no optimizer state")

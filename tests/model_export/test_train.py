@@ -282,6 +282,24 @@ def test_resume_of_a_checkpoint_from_before_a_config_key(tmp_path):
     assert train(_tiny(out, "iterations=2"), resume=True, progress=False).step == 2
 
 
+def test_a_resume_across_a_simulator_version_warns_and_continues(tmp_path, capsys):
+    from model_export.data.simulator import SIMULATOR_VERSION
+
+    out = tmp_path / "sim"
+    train(_tiny(out, "iterations=1"), progress=False)
+    assert torch.load(out / "last.pt", weights_only=True)["extra"]["simulator_version"] == SIMULATOR_VERSION
+    train(_tiny(out, "iterations=2"), resume=True, progress=False)
+    assert "simulator version" not in capsys.readouterr().err
+    payload = torch.load(out / "last.pt", weights_only=True)
+    del payload["extra"]["simulator_version"]  # as written before the key existed: version 1
+    torch.save(payload, out / "last.pt")
+    assert train(_tiny(out, "iterations=3"), resume=True, progress=False).step == 3
+    assert (
+        f"trained on simulator version 1; it resumes on version {SIMULATOR_VERSION}"
+        in capsys.readouterr().err
+    )
+
+
 def test_validation_rows_and_bf16_channels_last(tmp_path, monkeypatch):
     monkeypatch.setenv("LASERNET_CACHE_DIR", str(tmp_path / "cache"))
     out = tmp_path / "v"
