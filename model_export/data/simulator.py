@@ -294,7 +294,8 @@ def simulate_frame(
     if fov == "front" and count:
         # Labelled by what the front image shows, not by where the box centre lies: a car whose centre
         # is just beyond ±45° still fills the image's edge columns, and unlabelled its pixels would be
-        # trained as background (19 % of the vehicle pixels before simulator version 2).
+        # trained as background (12 % of the vehicle pixels of 60 training frames under version 1;
+        # BENCHMARKS.md "Labels at the front image's edge").
         _, in_view = column_of_azimuth(
             np.arctan2(points[:, 1], points[:, 0]), FRONT_IMAGE, FRONT_IMAGE.width(sensor)
         )
