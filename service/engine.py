@@ -49,6 +49,8 @@ from contextlib import contextmanager
 from dataclasses import dataclass
 from typing import Any
 
+from prometheus_client import Gauge
+
 from service.detection import DetectionResult
 from service.detector import Detector, DetectorSettings, default_model_path
 from service.errors import (
@@ -127,6 +129,17 @@ def outcome_of(exc: BaseException) -> str:
     return "internal"
 
 
+@dataclass
+class _Slots:
+    """A non-blocking count of held slots (guarded by the engine's lock): what they hold, the setting that
+    limits them (both for the refusal's message), and the gauge that shows the count."""
+
+    what: str
+    setting: str
+    gauge: Gauge
+    held: int = 0
+
+
 class DetectionEngine:
     """One Detector behind admission control, shared by every transport of a process (thread-safe).
 
@@ -141,8 +154,8 @@ class DetectionEngine:
         self._state = EngineState.STARTING
         self._failure: str | None = None
         self._lock = threading.Condition()
-        self._in_flight = 0
-        self._receiving = 0
+        self._detections = _Slots("detections in flight", "max_in_flight", self.metrics.in_flight)
+        self._uploads = _Slots("request bodies being received", "max_uploads", self.metrics.receiving)
         self._keys = tuple(key.encode() for key in settings.accepted_keys())
         self._listeners: list[Callable[[EngineState], None]] = []
 
@@ -215,11 +228,11 @@ class DetectionEngine:
     def wait_idle(self, timeout: float | None) -> bool:
         """Wait until no detection is in flight; False if ``timeout`` seconds passed first."""
         with self._lock:
-            return self._lock.wait_for(lambda: self._in_flight == 0, timeout=timeout)
+            return self._lock.wait_for(lambda: self._detections.held == 0, timeout=timeout)
 
     @property
     def in_flight(self) -> int:
-        return self._in_flight
+        return self._detections.held
 
     @property
     def detector(self) -> Detector:
@@ -271,23 +284,8 @@ class DetectionEngine:
         Raises (at entry, never blocking): NotReadyError (loading, failed, draining); OverloadedError
         (``max_in_flight`` reached).
         """
-        with self._lock:
-            if self._state is not EngineState.READY:
-                raise NotReadyError(self.not_ready_reason())
-            if self._in_flight >= self.settings.max_in_flight:
-                raise OverloadedError(
-                    f"{self._in_flight} detections in flight, the limit (max_in_flight="
-                    f"{self.settings.max_in_flight}); retry later or add replicas"
-                )
-            self._in_flight += 1
-            self.metrics.in_flight.set(self._in_flight)
-        try:
+        with self._hold(self._detections, self.settings.max_in_flight):
             yield
-        finally:
-            with self._lock:
-                self._in_flight -= 1
-                self.metrics.in_flight.set(self._in_flight)
-                self._lock.notify_all()
 
     @contextmanager
     def receiving(self) -> Iterator[None]:
@@ -297,22 +295,30 @@ class DetectionEngine:
         Raises (at entry, never blocking): NotReadyError (loading, failed, draining): no body is read for
         work that cannot be admitted; OverloadedError (``max_uploads`` reached).
         """
+        with self._hold(self._uploads, self.settings.max_uploads):
+            yield
+
+    @contextmanager
+    def _hold(self, slots: _Slots, limit: int) -> Iterator[None]:
+        """One of ``limit`` slots of ``slots`` for the block, its gauge kept in step; released with a
+        notify, so :meth:`wait_idle` wakes."""
         with self._lock:
             if self._state is not EngineState.READY:
                 raise NotReadyError(self.not_ready_reason())
-            if self._receiving >= self.settings.max_uploads:
+            if slots.held >= limit:
                 raise OverloadedError(
-                    f"{self._receiving} request bodies being received, the limit (max_uploads="
-                    f"{self.settings.max_uploads}); retry later or add replicas"
+                    f"{slots.held} {slots.what}, the limit ({slots.setting}={limit}); "
+                    "retry later or add replicas"
                 )
-            self._receiving += 1
-            self.metrics.receiving.set(self._receiving)
+            slots.held += 1
+            slots.gauge.set(slots.held)
         try:
             yield
         finally:
             with self._lock:
-                self._receiving -= 1
-                self.metrics.receiving.set(self._receiving)
+                slots.held -= 1
+                slots.gauge.set(slots.held)
+                self._lock.notify_all()
 
     def decode(
         self,
