@@ -289,8 +289,6 @@ def simulate_frame(
     won = np.bincount(hits.owner[hits.owner >= 0], minlength=count)[:count]
     visibility = np.where(hits.unoccluded[:count] > 0, won / np.maximum(hits.unoccluded[:count], 1), 0.0)
     boxes = [obj.box for obj in scene.objects]
-    inside = count_points_in_boxes(points[:, :3], boxes) if count else np.zeros(0, dtype=np.int64)
-    seen = inside
     if fov == "front" and count:
         # Labelled by what the front image shows, not by where the box centre lies: a car whose centre
         # is just beyond ±45° still fills the image's edge columns, and unlabelled its pixels would be
@@ -299,7 +297,14 @@ def simulate_frame(
         _, in_view = column_of_azimuth(
             np.arctan2(points[:, 1], points[:, 0]), FRONT_IMAGE, FRONT_IMAGE.width(sensor)
         )
+        beyond = np.ones(points.shape[0], dtype=bool)
+        beyond[in_view] = False
+        # the points beyond the image (the simulated margin) counted apart: one pass over every point
         seen = count_points_in_boxes(points[in_view, :3], boxes)
+        inside = seen + count_points_in_boxes(points[beyond, :3], boxes)
+    else:
+        inside = count_points_in_boxes(points[:, :3], boxes) if count else np.zeros(0, dtype=np.int64)
+        seen = inside
     calib = Calibration.canonical()
     keep = [index for index in range(count) if seen[index] >= config.labelled_min_points]
     vis = visibility[keep] if keep else np.zeros(0)
