@@ -73,3 +73,17 @@ def random_range_images(rng: np.random.Generator, batch: int, height: int, width
     mask = (rng.uniform(size=(batch, height, width)) < 0.7).astype(np.float64)
     image = np.stack([r, z, az, intensity, np.ones_like(r)], axis=1) * mask[:, None]
     return image.astype(np.float32)
+
+
+def with_image_width(path: Path, width: int) -> bytes:
+    """The ONNX file at ``path`` with the image width its metadata declares set to ``width`` (the graph
+    unchanged): a model that loads, but whose network cannot run that image when it does not halve evenly."""
+    import json
+
+    import onnx
+
+    graph = onnx.load(str(path))
+    for prop in graph.metadata_props:
+        if prop.key == "lasernet.image":
+            prop.value = json.dumps({**json.loads(prop.value), "width": width})
+    return graph.SerializeToString()

@@ -327,13 +327,9 @@ def test_non_finite_network_outputs(model_path: Path, tmp_path: Path, sim_sweep:
 def test_a_graph_that_cannot_run_the_declared_image_fails_at_load_with_model_error(
     model_path: Path, tmp_path: Path
 ) -> None:
-    import json
+    from tests.model_fixtures import with_image_width
 
-    graph = onnx.load(str(model_path))
-    for prop in graph.metadata_props:
-        if prop.key == "lasernet.image":
-            prop.value = json.dumps({**json.loads(prop.value), "width": 513})
-    onnx.save(graph, str(tmp_path / "odd.onnx"))
+    (tmp_path / "odd.onnx").write_bytes(with_image_width(model_path, 513))
     with pytest.raises(ModelError, match=r"odd.onnx: the warm-up run on a 64×513 image failed: "):
         Detector(tmp_path / "odd.onnx")
 

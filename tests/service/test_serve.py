@@ -22,6 +22,7 @@ import pytest
 
 from service.engine import DetectionEngine
 from service.settings import ServiceSettings
+from tests.model_fixtures import with_image_width
 
 _LISTENING = re.compile(r"listening: REST (https?)://[\d.]+:(\d+)\s+gRPC [\d.]+:(\d+)")
 
@@ -161,24 +162,12 @@ def test_a_model_that_loads_but_cannot_run_its_image_ends_serve_with_status_2(ti
     # network: onnxruntime fails at the warm-up run, not at load, and serve must still end, not idle
     # not-ready.
     model = tmp_path / "odd-width.onnx"
-    model.write_bytes(_with_image_width(tiny_model_path, 513))
+    model.write_bytes(with_image_width(tiny_model_path, 513))
     process = _serve("--model", str(model), "--http-port", "0", "--grpc-port", "0")
     output, _ = process.communicate(timeout=60)
     assert process.returncode == 2, output
     assert "warm-up run on a 64×513 image failed" in output and "cannot serve" in output
     assert "Traceback" not in output
-
-
-def _with_image_width(path: Path, width: int) -> bytes:
-    import json
-
-    import onnx
-
-    graph = onnx.load(str(path))
-    for prop in graph.metadata_props:
-        if prop.key == "lasernet.image":
-            prop.value = json.dumps({**json.loads(prop.value), "width": width})
-    return graph.SerializeToString()
 
 
 def test_tls_on_both_servers_with_api_keys_refused_requests_are_logged_without_secrets(
