@@ -1,5 +1,5 @@
-"""``lasernet train``: the sub-command's parser. Imports nothing heavy (torch is imported by the handler),
-so that the ``service`` CLI can register it in a serving install.
+"""``lasernet train`` and ``lasernet average``: the sub-commands' parsers. Imports nothing heavy (torch
+is imported by the handlers), so that the ``service`` CLI can register it in a serving install.
 
 Also runnable as a module, which is how ``torchrun`` starts distributed training::
 
@@ -14,7 +14,7 @@ from collections.abc import Sequence
 
 from service.errors import LaserNetError
 
-__all__ = ["add_override_argument", "add_train_command", "main"]
+__all__ = ["add_average_command", "add_override_argument", "add_train_command", "main"]
 
 
 def add_override_argument(parser: argparse.ArgumentParser) -> None:
@@ -71,13 +71,17 @@ def add_train_command(subparsers: argparse._SubParsersAction) -> argparse.Argume
     return _configure(parser)
 
 
+def _needs_training_extra(command: str, error: ImportError) -> LaserNetError:
+    return LaserNetError(
+        f"lasernet {command} needs the training extra (pip install 'lasernet[train]'): {error}"
+    )
+
+
 def _cmd_train(args: argparse.Namespace) -> int:
     try:
         from model_export.train import dist_context, run_cli
     except ImportError as error:
-        raise LaserNetError(
-            f"lasernet train needs the training extra (pip install 'lasernet[train]'): {error}"
-        ) from None
+        raise _needs_training_extra("train", error) from None
     result = run_cli(
         args.config,
         args.overrides,
@@ -92,6 +96,67 @@ def _cmd_train(args: argparse.Namespace) -> int:
         return 0
     losses = ", ".join(f"{k} {v:.4f}" for k, v in result.last_losses.items())
     print(f"step {result.step}, run folder {result.out}" + (f"; last losses: {losses}" if losses else ""))
+    return 0
+
+
+def add_average_command(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParser:
+    """Register ``lasernet average`` (handler :func:`_cmd_average`)."""
+    parser = subparsers.add_parser(
+        "average",
+        help="average the weights of several checkpoints of one run (SWA), BatchNorm re-estimated",
+        description=(
+            "Write the uniform mean of the checkpoints' weights as a new checkpoint (for lasernet export), "
+            "with the BatchNorm statistics estimated afresh over frames of the run's data source, "
+            "unaugmented. The last checkpoint given supplies the step and the training config."
+        ),
+    )
+    parser.add_argument(
+        "checkpoints", nargs="+", metavar="CHECKPOINT", help="two or more .pt files of one run"
+    )
+    parser.add_argument("--out", required=True, metavar="FILE", help="the averaged checkpoint (.pt)")
+    parser.add_argument(
+        "--batchnorm-frames",
+        type=int,
+        default=256,
+        metavar="N",
+        help="frames for the BatchNorm statistics, whole batches (default 256; 0: the mean of the "
+        "checkpoints' own)",
+    )
+    parser.add_argument(
+        "--seed",
+        type=int,
+        default=1001,
+        help="simulator seed of the BatchNorm frames; pick one no run or split uses (default 1001)",
+    )
+    parser.add_argument(
+        "--batch-size", type=int, default=2, metavar="B", help="frames per BatchNorm batch (default 2)"
+    )
+    parser.add_argument("--quiet", action="store_true", help="no progress on stderr")
+    parser.set_defaults(handler=_cmd_average)
+    return parser
+
+
+def _cmd_average(args: argparse.Namespace) -> int:
+    try:
+        from model_export.average import average_checkpoints
+    except ImportError as error:
+        raise _needs_training_extra("average", error) from None
+    try:
+        result = average_checkpoints(
+            args.checkpoints,
+            args.out,
+            batchnorm_frames=args.batchnorm_frames,
+            seed=args.seed,
+            batch_size=args.batch_size,
+            progress=not args.quiet,
+        )
+    except (ValueError, FileNotFoundError) as error:
+        raise LaserNetError(str(error)) from None
+    steps = ", ".join(str(s) for s in result.steps)
+    print(
+        f"wrote {result.out}: the mean of {len(result.steps)} checkpoints (steps {steps}), "
+        f"BatchNorm over {result.batchnorm_frames} frames"
+    )
     return 0
 
 

@@ -54,9 +54,10 @@ def build_parser() -> argparse.ArgumentParser:
 
     add_export_command(sub)
     # Registers the parser only; torch is imported when training actually starts.
-    from model_export.train_cli import add_train_command
+    from model_export.train_cli import add_average_command, add_train_command
 
     add_train_command(sub)
+    add_average_command(sub)
     return parser
 
 
