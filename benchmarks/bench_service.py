@@ -55,7 +55,7 @@ from _harness import cpu_name, proc_status_kib
 
 ROOT = Path(__file__).resolve().parents[1]
 DEFAULT_SWEEP = ROOT.parent / "shared" / "data" / "kitti" / "training" / "velodyne" / "000000.bin"
-#: Every benchmark channel and bare server: room for any sweep (the service's own limit is 16 MiB).
+#: Every benchmark channel and bare server: room for any sweep (the service's own limit is 8 MiB).
 GRPC_OPTIONS = [("grpc.max_send_message_length", 64 << 20), ("grpc.max_receive_message_length", 64 << 20)]
 _LISTENING = re.compile(r"listening: REST https?://[\d.]+:(\d+)\s+gRPC [\d.]+:(\d+)")
 

@@ -54,7 +54,7 @@ __all__ = [
 
 #: The message size limit of both directions; the server's default (LASERNET_GRPC_MAX_MESSAGE_BYTES) too.
 #: gRPC's own default of 4 MiB would refuse a 360° sweep with a ring column at ~2.5 MB only by luck.
-DEFAULT_MAX_MESSAGE_BYTES = 16 << 20
+DEFAULT_MAX_MESSAGE_BYTES = 8 << 20
 
 _FIELDS_WITH_RING = (*DEFAULT_FIELDS, "ring")
 _RING_METHODS = {

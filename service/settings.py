@@ -55,7 +55,10 @@ class ServiceSettings(BaseSettings):
         default=32 * _MiB, ge=1, description="REST request body, checked before the body is read whole"
     )
     grpc_max_message_bytes: int = Field(
-        default=16 * _MiB, ge=1024, description="gRPC message size limit, both directions"
+        default=8 * _MiB,
+        ge=1024,
+        description="gRPC message size limit, both directions: 8 MiB holds a max_points sweep with all five "
+        "fields (300,000 × 20 bytes); with grpc_max_concurrent_rpcs it sets the worst-case memory of streams",
     )
     max_in_flight: int = Field(
         default=4,
@@ -77,9 +80,11 @@ class ServiceSettings(BaseSettings):
         "504 / DEADLINE_EXCEEDED; a gRPC client's own shorter deadline wins",
     )
     grpc_max_concurrent_rpcs: int = Field(
-        default=32,
+        default=16,
         ge=1,
-        description="open gRPC calls (each stream holds one for its lifetime); beyond it RESOURCE_EXHAUSTED",
+        description="open gRPC calls (each stream holds one for its lifetime); beyond it RESOURCE_EXHAUSTED. "
+        "Each open stream can hold about 90 MiB when its client sends 8 MiB frames faster than they are "
+        "detected (benchmarks/grpc_memory.py): size it with grpc_max_message_bytes to the memory limit",
     )
     stream_policy: Literal["queue", "drop-oldest"] = Field(
         default="drop-oldest",
@@ -88,6 +93,11 @@ class ServiceSettings(BaseSettings):
         "oldest waiting frame DROPPED so results stay current",
     )
     stream_queue_size: int = Field(default=2, ge=1, description="frames waiting per stream")
+    grpc_bdp_probe: bool = Field(
+        default=False,
+        description="gRPC's bandwidth-delay-product probing, which grows HTTP/2 receive windows on fast "
+        "links; off (the default) so gRPC buffers no more than the message each stream is reading",
+    )
     shutdown_grace_s: float = Field(
         default=10.0, ge=0, description="on SIGTERM, how long in-flight requests get to finish"
     )

@@ -67,6 +67,9 @@ spec:
           resources:
             # requests = limits: the Guaranteed QoS class (with a static CPU manager, whole cores). The
             # service sizes onnxruntime's threads from the cgroup CPU limit, so 2 CPUs here = 2 threads.
+            # Memory: the worst gRPC load at the default limits measured 1691 MiB resident (16 streams of
+            # 8 MiB frames sent faster than detected; BENCHMARKS.md "gRPC stream memory"), REST bodies on
+            # their way in add up to max_uploads x max_body_bytes = 256 MiB.
             requests:
               cpu: "2"
               memory: 2Gi

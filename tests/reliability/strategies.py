@@ -110,7 +110,7 @@ layouts = st.one_of(
     st.permutations(["x", "y", "z", "intensity"]),
     st.permutations(list(KNOWN_FIELDS)),
     st.lists(field_names, max_size=7),
-    # As many names as a gRPC message holds (a 16 MiB one: millions); checking them must stay linear.
+    # As many names as a gRPC message holds (an 8 MiB one: millions); checking them must stay linear.
     st.integers(1_000, 200_000).map(lambda n: ["x", "y", "z", "intensity", *(["ring"] * n)]),
 )
 intensity_scales = st.one_of(

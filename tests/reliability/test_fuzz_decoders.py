@@ -182,7 +182,7 @@ def test_a_refusal_quotes_at_most_a_short_piece_of_a_huge_field_name() -> None:
 
 def test_a_layout_of_many_names_is_refused_in_linear_time() -> None:
     # Found by review while fuzzing the gRPC fields: validate_fields ran names.count(name) for every name,
-    # quadratic: 30,000 names took 3.2 s, and a 16 MiB DetectRequest holds millions (hours, holding an
+    # quadratic: 30,000 names took 3.2 s, and an 8 MiB DetectRequest holds millions (hours, holding an
     # admission slot). 200,000 names took about 140 s; now milliseconds.
     start = time.perf_counter()
     with pytest.raises(InvalidSweepError, match="'ring' appears twice") as info:

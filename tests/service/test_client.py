@@ -164,7 +164,7 @@ def test_client_refuses_a_request_over_its_message_limit_before_sending(server, 
 def test_default_limit_carries_a_360_degree_sweep_with_ring_beyond_grpcs_4_mib_default(
     client: DetectorClient, rng: np.random.Generator
 ) -> None:
-    # 250,000 points with a ring column: 5 MB, over gRPC's own 4 MiB default, under 16 MiB.
+    # 250,000 points with a ring column: 5 MB, over gRPC's own 4 MiB default, under 8 MiB.
     n = 250_000
     azimuth = rng.uniform(-np.pi, np.pi, n)
     r = rng.uniform(3.0, 60.0, n)

@@ -21,6 +21,7 @@ from service.engine import DetectionEngine
 from service.grpc_server import DETECTOR_SERVICE
 from service.protos import detector_pb2 as pb
 from service.protos import detector_pb2_grpc as pb_grpc
+from service.settings import ServiceSettings
 from service.sweep import read_sweep
 from tests.service.grpc_helpers import (
     WAIT_S,
@@ -151,6 +152,27 @@ def test_bad_input_is_invalid_argument_naming_the_problem_and_the_server_keeps_s
     small = np.frombuffer(points, "<f4").reshape(-1, 4)[:500].tobytes()
     assert stub.Detect(pb.DetectRequest(points=small), timeout=10).status == pb.FRAME_STATUS_OK
     assert engine.in_flight == 0
+
+
+def test_bdp_probing_is_off_unless_asked_for(detector: Detector, monkeypatch: pytest.MonkeyPatch) -> None:
+    # With BDP probing gRPC grows a stream's receive window with the link, and buffers a fast sender's
+    # frames beyond stream_queue_size (benchmarks/grpc_memory.py); the service turns it off by default.
+    assert ServiceSettings().grpc_bdp_probe is False
+    options: list[dict[str, object]] = []
+    real_server = grpc.server
+
+    def recording(*args: object, **kwargs: object) -> grpc.Server:
+        options.append(dict(kwargs["options"]))  # type: ignore[arg-type]
+        return real_server(*args, **kwargs)  # type: ignore[arg-type]
+
+    monkeypatch.setattr(grpc, "server", recording)
+    small = sweep_bytes(np.random.default_rng(2), 500)
+    for probe in (False, True):
+        with serving(ready_engine(detector, grpc_bdp_probe=probe)) as server:
+            with grpc.insecure_channel(target(server)) as channel:
+                answer = pb_grpc.DetectorStub(channel).Detect(pb.DetectRequest(points=small), timeout=10)
+                assert answer.status == pb.FRAME_STATUS_OK
+    assert [o["grpc.http2.bdp_probe"] for o in options] == [0, 1]
 
 
 def test_message_over_the_size_limit_is_refused_and_the_server_keeps_serving(detector: Detector) -> None:

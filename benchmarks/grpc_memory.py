@@ -1,0 +1,291 @@
+"""Memory a real ``lasernet serve`` holds for gRPC streams at their worst, against the frames they hold.
+
+Each open ``StreamDetect`` call holds up to ``stream_queue_size + 2`` requests by the service's own
+accounting: the queued ones, the one being detected (or waiting for a detection slot), and the one its
+reader thread has taken off the call and is waiting to queue; so the naive bound of the requests held is
+``streams × (stream_queue_size + 2) × frame bytes``. What a real server holds beyond it, gRPC's own
+buffers, the copies a message passes through, concurrent detections' arrays and what the allocator keeps,
+is what this script measures: it starts ``lasernet serve`` (``--model``, default the shipped model) with
+``LASERNET_GRPC_MAX_MESSAGE_BYTES`` = the frame size and ``LASERNET_MAX_POINTS`` raised so that the
+frames are valid (a harsher case than frames refused at decode), then opens ``--streams`` streams that
+each send the same frame of ``--frame-mib`` MiB (a real KITTI sweep tiled and jittered to that size) as
+fast as gRPC takes them, for ``--seconds``: faster than two cores detect, so every stream's queue fills.
+The server's RSS (``VmRSS``) is sampled every 100 ms. Every other setting is the service's default
+(``grpc_max_concurrent_rpcs`` is raised when ``--streams`` exceeds it).
+
+Per configuration (``--policies``, ``--malloc``, ``--arenas``, ``--bdp``; ``--rounds`` servers each,
+interleaved; medians): the median latency of 20 unary ``Detect`` calls of the real sweep before the load
+(what the common path pays for the setting), the RSS at rest (after one warm-up detection of the frame,
+so a detection's own buffers are in it), the peak under load, the growth, the bound for the open
+streams (streams × (stream_queue_size + 2) × frame bytes) and growth / bound.
+
+Usage: ``python benchmarks/grpc_memory.py [--streams 8] [--frame-mib 8] [--seconds 20]
+[--policies queue,drop-oldest] [--malloc tuned,default] [--arenas default,2] [--bdp off,on] [--rounds 3]
+[--model M.onnx] [--sweep F.bin]``
+"""
+
+from __future__ import annotations
+
+import argparse
+import datetime
+import platform
+import statistics
+import sys
+import threading
+import time
+from collections.abc import Iterator, Sequence
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from _harness import cpu_name
+from bench_service import DEFAULT_SWEEP, GRPC_OPTIONS, Server
+from bench_soak import RssSampler, rss_kib
+
+from service.settings import ServiceSettings
+
+MiB = 1 << 20
+DEFAULT_RPCS = int(ServiceSettings.model_fields["grpc_max_concurrent_rpcs"].default)
+#: frame_id, timestamp and the field tags: what a DetectRequest adds to its points.
+REQUEST_OVERHEAD = 64
+#: unary Detect requests of the real sweep, before the load: what the common path pays per setting.
+LATENCY_REQUESTS = 20
+
+
+def frame_points(sweep: np.ndarray, frame_bytes: int, seed: int = 0) -> np.ndarray:
+    """float32[N, 4]: ``sweep`` (float32[M, 4]) tiled to the most points whose request fits ``frame_bytes``,
+    each copy after the first jittered by up to 2 cm so no two points coincide."""
+    count = (frame_bytes - REQUEST_OVERHEAD) // 16
+    if count < 1:
+        raise ValueError(f"a frame of {frame_bytes} bytes holds no point")
+    copies = -(-count // len(sweep))
+    rng = np.random.default_rng(seed)
+    tiled = np.tile(sweep, (copies, 1))[:count].copy()
+    extra = max(0, count - len(sweep))  # a frame smaller than the sweep is its first points, unjittered
+    tiled[len(sweep) :, :3] += rng.uniform(-0.02, 0.02, (extra, 3)).astype(np.float32)
+    return tiled
+
+
+def _stream(target: str, points: bytes, stop: threading.Event, counts: dict[str, int]) -> None:
+    import grpc
+
+    from service.protos import detector_pb2, detector_pb2_grpc
+
+    request = detector_pb2.DetectRequest(frame_id="f", points=points)
+
+    def requests() -> Iterator[detector_pb2.DetectRequest]:
+        while not stop.is_set():
+            counts["sent"] += 1
+            yield request
+
+    with grpc.insecure_channel(target, options=GRPC_OPTIONS) as channel:
+        call = detector_pb2_grpc.DetectorStub(channel).StreamDetect(requests())
+        threading.Thread(target=lambda: (stop.wait(), call.cancel()), daemon=True).start()
+        try:
+            for answer in call:
+                key = detector_pb2.FrameStatus.Name(answer.status)
+                counts[key] = counts.get(key, 0) + 1
+        except grpc.RpcError as exc:
+            if exc.code() is not grpc.StatusCode.CANCELLED:  # type: ignore[attr-defined]
+                counts["errors"] += 1
+
+
+def measure(
+    model: Path | None,
+    points: np.ndarray,
+    *,
+    streams: int,
+    queue_size: int,
+    policy: str,
+    seconds: float,
+    malloc: str = "tuned",
+    bdp: str = "off",
+    arenas: str = "default",
+    latency_points: bytes | None = None,
+) -> dict[str, object]:
+    """One server, ``streams`` streams of ``points`` for ``seconds``; RSS figures in MiB."""
+    import grpc
+
+    from service.protos import detector_pb2, detector_pb2_grpc
+
+    data = points.tobytes()
+    frame_bytes = detector_pb2.DetectRequest(frame_id="f", points=data).ByteSize()
+    env = {
+        # the frame exactly (the worst case), or the real sweep of the latency calls if that is larger
+        "LASERNET_GRPC_MAX_MESSAGE_BYTES": str(
+            max(frame_bytes, len(latency_points or b"") + REQUEST_OVERHEAD)
+        ),
+        "LASERNET_MAX_POINTS": str(max(len(points), len(latency_points or b"") // 16)),
+        "LASERNET_STREAM_QUEUE_SIZE": str(queue_size),
+        "LASERNET_STREAM_POLICY": policy,
+        "LASERNET_MALLOC_TUNING": str(malloc == "tuned").lower(),
+        "LASERNET_GRPC_BDP_PROBE": str(bdp == "on").lower(),
+        "LASERNET_GRPC_MAX_CONCURRENT_RPCS": str(max(streams, DEFAULT_RPCS)),
+        "LASERNET_LOG_LEVEL": "info",  # the "listening:" line gives the ports
+    }
+    if arenas != "default":
+        env["MALLOC_ARENA_MAX"] = arenas  # glibc reads it at the process's first malloc
+    with Server(model, env) as server:
+        server.wait_ready()
+        with grpc.insecure_channel(server.grpc, options=GRPC_OPTIONS) as channel:
+            answer = detector_pb2_grpc.DetectorStub(channel).Detect(
+                detector_pb2.DetectRequest(frame_id="f", points=data), timeout=120
+            )
+            if answer.status != detector_pb2.FRAME_STATUS_OK:
+                raise SystemExit(f"the warm-up frame was answered {answer.status}: {answer.message}")
+            latency_ms = float("nan")
+            if latency_points is not None:
+                stub = detector_pb2_grpc.DetectorStub(channel)
+                request = detector_pb2.DetectRequest(frame_id="f", points=latency_points)
+                times = []
+                for _ in range(LATENCY_REQUESTS + 1):
+                    begin = time.perf_counter()
+                    stub.Detect(request, timeout=60)
+                    times.append(1e3 * (time.perf_counter() - begin))
+                latency_ms = statistics.median(times[1:])
+        time.sleep(1.0)
+        rest = rss_kib(server.process.pid) or 0
+        sampler = RssSampler(server.process.pid, interval_s=0.1)
+        sampler.start()
+        stop = threading.Event()
+        counts = [{"sent": 0, "errors": 0} for _ in range(streams)]
+        threads = [
+            threading.Thread(target=_stream, args=(server.grpc, data, stop, c), daemon=True) for c in counts
+        ]
+        start = time.monotonic()
+        for thread in threads:
+            thread.start()
+        time.sleep(seconds)
+        stop.set()
+        for thread in threads:
+            thread.join(timeout=60)
+        sampler.stop()
+        peak = max(kib for _, kib in sampler.window(start, time.monotonic())) if sampler.samples else rest
+    total: dict[str, int] = {}
+    for c in counts:
+        for key, value in c.items():
+            total[key] = total.get(key, 0) + value
+    bound = streams * (queue_size + 2) * frame_bytes
+    growth = (peak - rest) * 1024
+    return {
+        "policy": policy,
+        "malloc": malloc,
+        "bdp": bdp,
+        "arenas": arenas,
+        "latency_ms": latency_ms,
+        "streams": streams,
+        "queue_size": queue_size,
+        "frame_mib": frame_bytes / MiB,
+        "rest_mib": rest / 1024,
+        "peak_mib": peak / 1024,
+        "growth_mib": growth / MiB,
+        "bound_mib": bound / MiB,
+        "growth_over_bound": growth / bound,
+        "answers": {k: v for k, v in total.items() if k not in ("sent", "errors")},
+        "sent": total["sent"],
+        "errors": total["errors"],
+    }
+
+
+def summarise(runs: Sequence[dict[str, object]]) -> dict[str, object]:
+    """The rounds of one configuration: the median of each MiB figure, with the growths' range."""
+    row = dict(runs[0])
+    for key in ("rest_mib", "peak_mib", "growth_mib", "growth_over_bound", "latency_ms"):
+        row[key] = statistics.median(float(r[key]) for r in runs)  # type: ignore[arg-type]
+    growths = [float(r["growth_mib"]) for r in runs]  # type: ignore[arg-type]
+    row["growth_range"] = (min(growths), max(growths))
+    answers: dict[str, int] = {}
+    for r in runs:
+        for k, v in r["answers"].items():  # type: ignore[union-attr]
+            answers[k] = answers.get(k, 0) + v
+    row["answers"] = answers
+    row["errors"] = sum(int(r["errors"]) for r in runs)  # type: ignore[arg-type]
+    row["rounds"] = len(runs)
+    return row
+
+
+def table(rows: Sequence[dict[str, object]]) -> str:
+    lines = [
+        "| policy | malloc | arenas | BDP probe | streams | queue | frame MiB | unary ms, real sweep "
+        "| RSS at rest MiB | peak RSS MiB | growth MiB (range) | bound MiB | growth / bound "
+        "| answers, all rounds |",
+        "|---|---|---|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---|",
+    ]
+    for r in rows:
+        answers = ", ".join(f"{k.removeprefix('FRAME_STATUS_')} {v}" for k, v in sorted(r["answers"].items()))  # type: ignore[union-attr]
+        low, high = r["growth_range"]  # type: ignore[misc]
+        lines.append(
+            f"| {r['policy']} | {r['malloc']} | {r['arenas']} | {r['bdp']} | {r['streams']} "
+            f"| {r['queue_size']} "
+            f"| {r['frame_mib']:.2f} | {r['latency_ms']:.1f} | {r['rest_mib']:.0f} | {r['peak_mib']:.0f} "
+            f"| {r['growth_mib']:.0f} ({low:.0f}–{high:.0f}) | {r['bound_mib']:.0f} "
+            f"| {r['growth_over_bound']:.2f} | {answers} |"
+        )
+    return "\n".join(lines)
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--model", type=Path, default=None, help="the .onnx (default: the shipped model)")
+    parser.add_argument("--sweep", type=Path, default=DEFAULT_SWEEP, help="a KITTI .bin to tile")
+    parser.add_argument("--streams", type=int, default=8)
+    parser.add_argument("--queue-size", type=int, default=2, help="LASERNET_STREAM_QUEUE_SIZE")
+    parser.add_argument("--frame-mib", type=float, default=8.0, help="request size, MiB")
+    parser.add_argument("--seconds", type=float, default=20.0, help="load per policy")
+    parser.add_argument("--policies", default="queue,drop-oldest")
+    parser.add_argument(
+        "--malloc",
+        default="tuned",
+        help="tuned (the default) and/or default: LASERNET_MALLOC_TUNING, comma-separated",
+    )
+    parser.add_argument("--bdp", default="off", help="off (the default) and/or on: LASERNET_GRPC_BDP_PROBE")
+    parser.add_argument(
+        "--arenas",
+        default="default",
+        help="default and/or a number: MALLOC_ARENA_MAX of the server, comma-separated",
+    )
+    parser.add_argument("--rounds", type=int, default=3, help="servers per configuration, interleaved")
+    args = parser.parse_args(argv)
+    if not args.sweep.is_file():
+        parser.error(f"--sweep {args.sweep} not found (a KITTI velodyne .bin)")
+    sweep = np.fromfile(args.sweep, dtype="<f4").reshape(-1, 4)
+    points = frame_points(sweep, int(args.frame_mib * MiB))
+    configs = [
+        (policy, malloc, arenas, bdp)
+        for policy in args.policies.split(",")
+        for malloc in args.malloc.split(",")
+        for arenas in args.arenas.split(",")
+        for bdp in args.bdp.split(",")
+    ]
+    runs: dict[tuple[str, str, str, str], list[dict[str, object]]] = {c: [] for c in configs}
+    for _ in range(args.rounds):  # interleaved, so a noisy minute falls on every configuration
+        for policy, malloc, arenas, bdp in configs:
+            runs[(policy, malloc, arenas, bdp)].append(
+                measure(
+                    args.model,
+                    points,
+                    streams=args.streams,
+                    queue_size=args.queue_size,
+                    policy=policy,
+                    seconds=args.seconds,
+                    malloc=malloc,
+                    bdp=bdp,
+                    arenas=arenas,
+                    latency_points=sweep.tobytes(),
+                )
+            )
+    rows = [summarise(runs[c]) for c in configs]
+    stamp = datetime.datetime.now(datetime.UTC).strftime("%Y-%m-%d %H:%M UTC")
+    print(f"### gRPC stream memory — {platform.node()}, {cpu_name()}, {stamp}")
+    print(
+        f"{len(points)} points a frame, {args.seconds:g} s of load per server, "
+        f"medians of {args.rounds} rounds\n"
+    )
+    print(table(rows))
+    return 1 if any(r["errors"] for r in rows) else 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

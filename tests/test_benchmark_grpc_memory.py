@@ -1,0 +1,44 @@
+"""`benchmarks/grpc_memory.py`: its frames are the size they say, valid sweeps of distinct points, and its
+command runs a real server and reports a row per configuration."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from service.protos import detector_pb2
+from tests.benchmark_scripts import benchmark_script
+
+
+@pytest.fixture(scope="module")
+def memory():
+    with benchmark_script("grpc_memory") as module:
+        yield module
+
+
+def test_frames_fill_their_size_with_the_sweep_tiled_and_jittered(memory, rng):
+    sweep = rng.uniform(-50, 50, (1000, 4)).astype(np.float32)
+    size = 100_000
+    points = memory.frame_points(sweep, size)
+    request = detector_pb2.DetectRequest(frame_id="f", points=points.tobytes())
+    assert size - 16 - memory.REQUEST_OVERHEAD < request.ByteSize() <= size
+    np.testing.assert_array_equal(points[: len(sweep)], sweep)
+    copies = points[len(sweep) :].reshape(-1, 4)
+    originals = np.tile(sweep, (len(points) // len(sweep) + 1, 1))[len(sweep) : len(points)]
+    offset = np.abs(copies[:, :3] - originals[:, :3])
+    assert offset.max() <= 0.02 + 1e-5 and (offset > 0).any(axis=1).all()  # moved, by at most 2 cm
+    np.testing.assert_array_equal(copies[:, 3], originals[:, 3])  # intensities kept
+    np.testing.assert_array_equal(memory.frame_points(sweep, 16 * 10 + memory.REQUEST_OVERHEAD), sweep[:10])
+    with pytest.raises(ValueError, match="holds no point"):
+        memory.frame_points(sweep, memory.REQUEST_OVERHEAD)
+
+
+def test_the_command_measures_a_real_server(memory, kitti_bins, capsys):
+    argv = ["--sweep", str(kitti_bins[0]), "--streams", "2", "--frame-mib", "0.5", "--seconds", "1"]
+    assert memory.main([*argv, "--rounds", "1", "--policies", "queue"]) == 0
+    out = capsys.readouterr().out
+    row = next(line for line in out.splitlines() if line.startswith("| queue |"))
+    cells = [c.strip() for c in row.strip("|").split("|")]
+    assert cells[:7] == ["queue", "tuned", "default", "off", "2", "2", "0.50"]
+    assert float(cells[7]) > 0  # the unary latency of the real sweep
+    assert "OK " in cells[-1]  # frames were detected while the streams ran
