@@ -16,6 +16,7 @@ import shapely
 from model_export.evaluation import EvalConfig, FrameDetections, GroundTruth, evaluate
 from service.boxes import box_corners
 from tests.benchmark_scripts import BENCHMARKS, benchmark_script
+from tests.eval_frames import random_eval_frame
 
 NAMES = ("vehicle", "pedestrian", "bike")
 
@@ -222,40 +223,9 @@ def test_each_false_positive_gets_its_category(fps):
     assert "| all | 10 | 2 (20 %) | 2 (20 %) | 2 (20 %) | 2 (20 %) | 2 (20 %) |" in text
 
 
-def _random_frame(rng, ignored_share=0.2):
-    g = int(rng.integers(0, 8))
-    label = rng.integers(0, 3, g)
-    sizes = np.array([[4.0, 1.8], [0.8, 0.6], [1.8, 0.6]])[label]
-    centres = np.column_stack([rng.uniform(2, 75, g), rng.uniform(-40, 40, g)])
-    headings = rng.uniform(-math.pi, math.pi, g)
-    ignored = rng.random(g) < ignored_share
-    label = np.where(ignored & (rng.random(g) < 0.5), -1, label)
-    gt = GroundTruth(
-        corners=box_corners(centres, sizes, headings).reshape(-1, 4, 2),
-        label=label,
-        ignored=ignored,
-        num_points=rng.integers(0, 3, g) * 10,
-        difficulty=None,
-    )
-    # detections jittered around the objects, and some anywhere
-    near = rng.integers(0, max(g, 1), 2 * g) if g else np.zeros(0, np.int64)
-    d_centres = np.concatenate(
-        [centres[near] + rng.normal(0, 0.3, (near.size, 2)), rng.uniform(-10, 75, (5, 2))]
-    )
-    d_sizes = np.concatenate([sizes[near] * rng.uniform(0.8, 1.2, (near.size, 2)), np.full((5, 2), 2.0)])
-    d_headings = np.concatenate([headings[near] + rng.normal(0, 0.2, near.size), rng.uniform(-3, 3, 5)])
-    d = d_centres.shape[0]
-    det = FrameDetections(
-        corners=box_corners(d_centres, d_sizes, d_headings).reshape(-1, 4, 2),
-        label=rng.integers(0, 3, d),
-        score=rng.random(d),
-    )
-    return gt, det
-
-
 def test_counts_agree_with_evaluate(fps, rng):
     config = EvalConfig(class_names=NAMES, difficulty=False)
-    frames = [_random_frame(rng) for _ in range(40)]
+    frames = [random_eval_frame(rng) for _ in range(40)]
     result = evaluate([g for g, _ in frames], [d for _, d in frames], config)
     for c, name in enumerate(NAMES):
         summary = fps.summarize([fps.frame_outcome(g, d, c, config) for g, d in frames], NAMES, c)

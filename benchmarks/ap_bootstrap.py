@@ -1,0 +1,188 @@
+"""How much of an AP difference between two models is the frames' luck: a paired bootstrap over frames.
+
+The shipping rule compares two models' sim-val AP on the same 500 frames. Pedestrian AP rests on 286
+objects and moves by 1–3 points between checkpoints 500 steps apart, so one point of difference may be
+the frames' draw rather than the models. This script runs each ``--model`` over the same frames, keeps
+every frame's matched detections per class (:func:`model_export.evaluation.match_class`, level "all",
+0–70 m, the front 90°: what ``lasernet evaluate`` reports), and draws ``--resamples`` resamples of the
+frames with replacement. A resample is scored for every model alike (paired: the same frames), so a
+frame that is hard for both models moves both. AP of a resample is exact: a frame drawn k times counts
+its detections and objects k times, which :func:`weighted_ap40` computes with weights instead of copies.
+
+Reported per class and for the mean of the classes: each model's AP on all frames, its 90 % bootstrap
+interval, and, for every model after the first, the difference to the first with its 90 % interval and
+the share of resamples in which it is above the first.
+
+Usage: ``python benchmarks/ap_bootstrap.py --model A.onnx --model B.onnx [--data sim-val] [--frames 500]
+[--resamples 2000] [--seed 0]``
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from collections.abc import Sequence
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from _harness import add_model_data_frames, frames_header, load_first_frames
+
+from model_export.evaluation import (
+    EvalConfig,
+    FrameDetections,
+    GroundTruth,
+    interpolated_ap,
+    match_class,
+)
+
+_GRID = np.arange(1, 41) / 40.0
+
+
+@dataclass(frozen=True)
+class ClassRecords:
+    """One model's class-c detections over F frames, level "all", the region (0–70 m, front 90°).
+
+    frame: int64[D] the frame of each counted detection; score: float64[D]; tp: bool[D] (False: a false
+    positive); num_gt: int64[F] the counted objects of each frame.
+    """
+
+    frame: np.ndarray
+    score: np.ndarray
+    tp: np.ndarray
+    num_gt: np.ndarray
+
+
+def records(
+    gts: Sequence[GroundTruth], dets: Sequence[FrameDetections], c: int, config: EvalConfig
+) -> ClassRecords:
+    """Class ``c``'s counted detections of every frame, as ``evaluate`` counts them at level "all"."""
+    level = config.levels.index("all")
+    frames, scores, tps, num_gt = [], [], [], []
+    for f, (gt, det) in enumerate(zip(gts, dets, strict=True)):
+        m = match_class(gt, det, c, config)
+        num_gt.append(int((m.care[:, level] & m.gt_member[:, 0]).sum()))
+        if m.detections.size == 0:
+            continue
+        tp, fp = m.tp[:, level, 0], m.fp[:, level, 0]
+        counted = tp | fp
+        frames.append(np.full(int(counted.sum()), f, dtype=np.int64))
+        scores.append(det.score[m.detections][counted])
+        tps.append(tp[counted])
+    cat = lambda parts, dtype: np.concatenate(parts) if parts else np.zeros(0, dtype)  # noqa: E731
+    return ClassRecords(
+        cat(frames, np.int64), cat(scores, np.float64), cat(tps, bool), np.asarray(num_gt, dtype=np.int64)
+    )
+
+
+def weighted_ap40(score: np.ndarray, tp: np.ndarray, weight: np.ndarray, num_gt: float) -> float:
+    """AP@40 of detections counted ``weight`` times each (float[D]); equal to ``interpolated_ap`` of
+    ``precision_recall_curve`` over the detections repeated (ties grouped as there). NaN if num_gt is 0.
+
+    score, tp, weight: [D], sorted by descending score (:func:`sorted_records`).
+    """
+    if num_gt <= 0:
+        return float("nan")
+    keep = weight > 0
+    if not keep.any():
+        return 0.0
+    score, tp, weight = score[keep], tp[keep], weight[keep]
+    cum_tp = np.cumsum(weight * tp)
+    cum_fp = np.cumsum(weight * ~tp)
+    last = np.append(score[1:] != score[:-1], True)
+    cum_tp, cum_fp = cum_tp[last], cum_fp[last]
+    return interpolated_ap(cum_tp / (cum_tp + cum_fp), cum_tp / num_gt, 40)
+
+
+def sorted_records(r: ClassRecords) -> ClassRecords:
+    order = np.argsort(-r.score, kind="stable")
+    return ClassRecords(r.frame[order], r.score[order], r.tp[order], r.num_gt)
+
+
+def resampled_ap(r: ClassRecords, counts: np.ndarray) -> float:
+    """AP@40 when frame f is drawn ``counts[f]`` times (``r`` sorted by :func:`sorted_records`)."""
+    return weighted_ap40(r.score, r.tp, counts[r.frame].astype(np.float64), float(counts @ r.num_gt))
+
+
+def bootstrap(
+    per_model: Sequence[Sequence[ClassRecords]], frames: int, resamples: int, seed: int
+) -> np.ndarray:
+    """float64[resamples, M, C] AP@40 of each model and class on the same frame resamples."""
+    rng = np.random.default_rng(seed)
+    sorted_models = [[sorted_records(r) for r in classes] for classes in per_model]
+    out = np.empty((resamples, len(per_model), len(per_model[0])))
+    for s in range(resamples):
+        counts = np.bincount(rng.integers(0, frames, frames), minlength=frames)
+        for m, classes in enumerate(sorted_models):
+            for c, r in enumerate(classes):
+                out[s, m, c] = resampled_ap(r, counts)
+    return out
+
+
+def table(names: Sequence[str], classes: Sequence[str], full: np.ndarray, boot: np.ndarray) -> str:
+    """full: [M, C] AP on all frames; boot: [S, M, C]. Figures in AP points (×100)."""
+    columns = [*classes, "mean"]
+    full = np.concatenate([full, full.mean(axis=1, keepdims=True)], axis=1) * 100
+    boot = np.concatenate([boot, boot.mean(axis=2, keepdims=True)], axis=2) * 100
+    lines = [
+        "| model | " + " | ".join(f"{c}: AP@40 [90 % interval]" for c in columns) + " |",
+        "|---|" + "---:|" * len(columns),
+    ]
+    for m, name in enumerate(names):
+        cells = []
+        for c in range(len(columns)):
+            low, high = np.percentile(boot[:, m, c], [5, 95])
+            cell = f"{full[m, c]:.2f} [{low:.2f}, {high:.2f}]"
+            if m > 0:
+                diff = boot[:, m, c] - boot[:, 0, c]
+                d_low, d_high = np.percentile(diff, [5, 95])
+                cell += (
+                    f"; Δ {full[m, c] - full[0, c]:+.2f} [{d_low:+.2f}, {d_high:+.2f}], "
+                    f"above in {np.mean(diff > 0):.0%}"
+                )
+            cells.append(cell)
+        lines.append(f"| {name} | " + " | ".join(cells) + " |")
+    return "\n".join(lines)
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    add_model_data_frames(parser, frames=500)
+    parser.add_argument("--resamples", type=int, default=2000, help="bootstrap resamples (default 2000)")
+    parser.add_argument("--seed", type=int, default=0, help="the resamples' seed")
+    args = parser.parse_args(argv)
+    if args.resamples < 1:
+        parser.error("--resamples must be ≥ 1")
+    frames = load_first_frames(parser, args)
+    from service.detector import Detector
+
+    per_model, full, names = [], [], []
+    classes: tuple[str, ...] | None = None
+    for model in args.model:
+        detector = Detector(model)
+        model_classes = tuple(detector.metadata.class_names)
+        if classes is not None and model_classes != classes:
+            parser.error(f"{model} detects {model_classes}, the first model {classes}")
+        classes = model_classes
+        config = EvalConfig(class_names=classes, difficulty=False)
+        gts = [GroundTruth.from_kitti_frame(frame, classes) for frame in frames]
+        dets = [FrameDetections.from_detections(detector.detect(f.sweep).detections, classes) for f in frames]
+        class_records = [records(gts, dets, c, config) for c in range(len(classes))]
+        everything = np.ones(len(frames), dtype=np.int64)
+        per_model.append(class_records)
+        full.append([resampled_ap(sorted_records(r), everything) for r in class_records])
+        names.append(model.name if [m.name for m in args.model].count(model.name) == 1 else str(model))
+        print(f"ran {model}", file=sys.stderr, flush=True)
+    assert classes is not None
+    boot = bootstrap(per_model, len(frames), args.resamples, args.seed)
+    print(frames_header("AP@40 (level all, 0–70 m) with a paired bootstrap", len(frames), args.data))
+    print(f"{args.resamples} resamples of the frames, seed {args.seed}\n")
+    print(table(names, classes, np.asarray(full), boot))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

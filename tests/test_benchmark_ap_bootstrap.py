@@ -1,0 +1,89 @@
+"""`benchmarks/ap_bootstrap.py`: the weighted AP against the AP of repeated detections, the records against
+`lasernet evaluate`'s AP, a resample against the evaluation of the frames copied, and a real run."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from model_export.evaluation import EvalConfig, evaluate, interpolated_ap, precision_recall_curve
+from tests.benchmark_scripts import BENCHMARKS, benchmark_script
+from tests.eval_frames import random_eval_frame
+
+NAMES = ("vehicle", "pedestrian", "bike")
+
+
+@pytest.fixture(scope="module")
+def boot():
+    with benchmark_script("ap_bootstrap") as module:
+        yield module
+
+
+@pytest.mark.parametrize("n", [0, 1, 7, 300])
+def test_weighted_ap_is_the_ap_of_the_detections_repeated(boot, rng, n):
+    score = np.round(rng.random(n), 2)  # two decimals: ties
+    tp = rng.random(n) < 0.4
+    weight = rng.integers(0, 4, n)
+    num_gt = int(tp.sum()) + 5
+    order = np.argsort(-score, kind="stable")
+    got = boot.weighted_ap40(score[order], tp[order], weight[order].astype(float), float(num_gt * 2))
+    precision, recall, _ = precision_recall_curve(np.repeat(score, weight), np.repeat(tp, weight), num_gt * 2)
+    assert got == pytest.approx(interpolated_ap(precision, recall, 40), abs=1e-12)
+    assert np.isnan(boot.weighted_ap40(score[order], tp[order], weight[order].astype(float), 0.0))
+
+
+def _frames(rng, count=40):
+    return [random_eval_frame(rng, score_decimals=2) for _ in range(count)]
+
+
+def test_records_give_evaluates_ap_and_a_resample_the_ap_of_the_frames_copied(boot, rng):
+    config = EvalConfig(class_names=NAMES, difficulty=False)
+    frames = _frames(rng)
+    gts, dets = [g for g, _ in frames], [d for _, d in frames]
+    result = evaluate(gts, dets, config)
+    counts = rng.integers(0, 3, len(frames))
+    copied = [i for i, k in enumerate(counts) for _ in range(k)]
+    resampled = evaluate([gts[i] for i in copied], [dets[i] for i in copied], config)
+    for c, name in enumerate(NAMES):
+        records = boot.sorted_records(boot.records(gts, dets, c, config))
+        assert boot.resampled_ap(records, np.ones(len(frames), np.int64)) == pytest.approx(
+            result.get(name).ap40, abs=1e-12
+        )
+        assert boot.resampled_ap(records, counts) == pytest.approx(resampled.get(name).ap40, abs=1e-12)
+        assert int(records.num_gt.sum()) == result.get(name).num_gt
+    assert result.get("vehicle").num_tp > 0 and result.get("vehicle").num_fp > 0
+
+
+def test_the_bootstrap_is_paired(boot, rng):
+    config = EvalConfig(class_names=NAMES, difficulty=False)
+    frames = _frames(rng, 30)
+    gts, dets = [g for g, _ in frames], [d for _, d in frames]
+    records = [boot.records(gts, dets, c, config) for c in range(3)]
+    # a model and itself: the same AP in every resample, though the resamples' AP varies
+    draws = boot.bootstrap([records, records], len(frames), 50, seed=1)
+    assert draws.shape == (50, 2, 3)
+    assert np.array_equal(draws[:, 0], draws[:, 1], equal_nan=True)
+    assert np.nanstd(draws[:, 0, 0]) > 0
+    # the same seed, the same resamples
+    assert np.array_equal(draws, boot.bootstrap([records, records], len(frames), 50, seed=1), equal_nan=True)
+
+
+def test_a_real_run(tiny_model_path, monkeypatch, tmp_path):
+    """The script end to end on simulated frames with a tiny random model against itself."""
+    monkeypatch.setenv("LASERNET_CACHE_DIR", str(tmp_path / "cache"))
+    models = ["--model", str(tiny_model_path)] * 2
+    run = subprocess.run(
+        [sys.executable, str(BENCHMARKS / "ap_bootstrap.py"), *models, "--frames", "3", "--resamples", "20"],
+        capture_output=True,
+        text=True,
+        timeout=600,
+        check=True,
+    )
+    assert "paired bootstrap on the first 3 frames of sim-val" in run.stdout
+    # the same file twice: named by its path, not its name alone
+    rows = [line for line in run.stdout.splitlines() if line.startswith(f"| {tiny_model_path} |")]
+    assert len(rows) == 2
+    assert "Δ +0.00 [+0.00, +0.00], above in 0%" in rows[1]
