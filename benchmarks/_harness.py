@@ -72,7 +72,7 @@ def add_model_data_frames(parser: argparse.ArgumentParser, *, frames: int = 200)
         "--model", type=Path, action="append", required=True, help="an ONNX model (repeatable)"
     )
     parser.add_argument(
-        "--data", default="sim-val", help="sim-val or a KITTI-layout folder (default sim-val)"
+        "--data", default="sim-val", help="sim-val, sim-dev or a KITTI-layout folder (default sim-val)"
     )
     parser.add_argument("--frames", type=int, default=frames, help=f"the first N frames (default {frames})")
 

@@ -217,8 +217,9 @@ def add_evaluate_command(subparsers: argparse._SubParsersAction) -> argparse.Arg
     p.add_argument(
         "--data",
         required=True,
-        metavar="DIR|sim-val",
-        help="KITTI layout (root or split folder with label_2/), or sim-val (generated on demand)",
+        metavar="DIR|sim-val|sim-dev",
+        help="KITTI layout (root or split folder with label_2/), or sim-val, the reported split, or sim-dev, "
+        "its disjoint twin for choosing checkpoints (both generated on demand)",
     )
     p.add_argument("--frames", type=int, default=None, metavar="N", help="evaluate the first N frames only")
     p.add_argument("--out", required=True, metavar="METRICS.json", help="where to write the metrics")
@@ -286,12 +287,14 @@ def _model_source(
 
 
 def evaluation_data(data: str, frames: int | None) -> Path:
-    """The KITTI-layout folder to score on: ``sim-val`` is generated (once, cached) on demand."""
-    if data != "sim-val":
-        return Path(data)
-    from model_export.data.simulator import ensure_sim_val
+    """The KITTI-layout folder to score on: ``sim-val`` and ``sim-dev`` are generated (once, cached) on
+    demand; anything else is a folder."""
+    from model_export.data.simulator import ensure_sim_val, eval_split
 
-    return ensure_sim_val(frames=500 if frames is None else frames)
+    split = eval_split(data)
+    if split is None:
+        return Path(data)
+    return ensure_sim_val(frames=500 if frames is None else frames, split=split)
 
 
 def _cmd_evaluate(args: argparse.Namespace) -> int:

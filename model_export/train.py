@@ -43,7 +43,7 @@ from torch.nn.parallel import DistributedDataParallel
 
 from model_export.checkpoint import load_checkpoint, save_checkpoint
 from model_export.data.kitti import KittiDataset
-from model_export.data.simulator import SIMULATOR_VERSION, ensure_sim_val
+from model_export.data.simulator import SIMULATOR_VERSION, ensure_sim_val, eval_split
 from model_export.dataset import Batch, ImageSpec, image_spec, make_loader
 from model_export.evaluation import EvalConfig, EvalResult, FrameDetections, GroundTruth, evaluate
 from model_export.loss import LaserNetLoss, LossParts
@@ -142,13 +142,16 @@ class ValidationSet:
     ground_truth: tuple[GroundTruth, ...]
 
 
-def load_validation_set(spec: ImageSpec, frames: int) -> ValidationSet:
-    """sim-val's first ``frames`` frames (generated under ``$LASERNET_CACHE_DIR`` when missing) as images
-    of ``spec``'s layout.
+def load_validation_set(spec: ImageSpec, frames: int, split: str = "sim-val") -> ValidationSet:
+    """The first ``frames`` frames of the evaluation split ``split`` (``sim-val`` or ``sim-dev``; generated
+    under ``$LASERNET_CACHE_DIR`` when missing) as images of ``spec``'s layout.
 
-    sim-val is simulated with the default sensor; its images are built with ``spec.sensor``.
+    The splits are simulated with the default sensor; their images are built with ``spec.sensor``.
     """
-    folder = ensure_sim_val(frames=frames, fov=spec.range_config.fov, progress=False)
+    which = eval_split(split)
+    if which is None:
+        raise ValueError(f"unknown evaluation split {split!r}")
+    folder = ensure_sim_val(frames=frames, fov=spec.range_config.fov, progress=False, split=which)
     dataset = KittiDataset(folder)
     images, truth = [], []
     for frame in dataset:
@@ -519,7 +522,7 @@ def _train(
         (out / "config.toml").write_text(config_to_toml(config), encoding="utf-8")
         log = _MetricsLog(out, config.network.class_names, start if resume else None)
         if config.validation.every:
-            validation = load_validation_set(spec, config.validation.frames)
+            validation = load_validation_set(spec, config.validation.frames, config.validation.split)
 
     from tqdm import tqdm
 

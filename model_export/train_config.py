@@ -50,6 +50,8 @@ __all__ = [
 DATA_SOURCES = ("simulator", "folder")
 DEVICES = ("cpu", "cuda")
 PRECISIONS = ("fp32", "bf16")
+#: the simulator's evaluation splits (model_export.data.simulator.EVAL_SPLITS), by name
+VALIDATION_SPLITS = ("sim-val", "sim-dev")
 
 
 class ConfigError(LaserNetError, ValueError):
@@ -140,15 +142,22 @@ class ValidationConfig:
     """Validation on sim-val (BEV AP@40 of level "all", 0–70 m, per class).
 
     every: validate every this many steps and after the last one (0: never).
-    frames: sim-val frames (generated once into ``$LASERNET_CACHE_DIR`` by ``ensure_sim_val``).
+    frames: the split's first frames (generated once into ``$LASERNET_CACHE_DIR`` by ``ensure_sim_val``).
+    split: ``sim-val`` (the split the model card reports) or ``sim-dev`` (disjoint from it: for a run
+        whose validation rows will choose a checkpoint, so that sim-val stays unseen).
     """
 
     every: int = 0
     frames: int = 20
+    split: str = "sim-val"
 
     def __post_init__(self) -> None:
         if self.every < 0 or self.frames < 1:
             raise ConfigError("validation.every must be ≥ 0 and validation.frames ≥ 1")
+        if self.split not in VALIDATION_SPLITS:
+            raise ConfigError(
+                f"validation.split must be one of {', '.join(VALIDATION_SPLITS)}, got {self.split!r}"
+            )
 
 
 @dataclass(frozen=True)

@@ -19,9 +19,12 @@ ring one counter-clockwise turn starting at the sensor's ``ring_start_azimuth``)
 ``rings/NNNNNN.npy`` carries the exact ids regardless).
 
 Seeds. Frame ``i`` of a data set with seed ``S`` draws from ``np.random.SeedSequence(S, spawn_key=(split,
-i))``: ``split`` 0 (:data:`TRAIN_SPLIT`) for ``write_frames`` / ``lasernet simulate`` and 1
-(:data:`SIM_VAL_SPLIT`) for the sim-val evaluation split (seed :data:`SIM_VAL_SEED`), so no training seed
-ever yields a sim-val frame, and the output does not depend on the worker count.
+i))``: ``split`` 0 (:data:`TRAIN_SPLIT`) for ``write_frames`` / ``lasernet simulate``, 1
+(:data:`SIM_VAL_SPLIT`) for the sim-val evaluation split and 2 (:data:`SIM_DEV_SPLIT`) for the sim-dev
+split (both seed :data:`SIM_VAL_SEED`), so no training seed ever yields an evaluation frame, the two
+evaluation splits share none, and the output does not depend on the worker count. sim-val is the split
+the model card's figures are measured on; sim-dev, made the same way, is for choosing among checkpoints
+or settings without looking at sim-val.
 """
 
 from __future__ import annotations
@@ -62,6 +65,7 @@ SIMULATOR_VERSION = 2
 _PHASE_SEED = 1
 TRAIN_SPLIT = 0
 SIM_VAL_SPLIT = 1
+SIM_DEV_SPLIT = 2
 SIM_VAL_SEED = 20190615
 SIM_VAL_FRAMES = 500
 SIM_VAL_NAME = f"sim-val-v{SIMULATOR_VERSION}"
@@ -549,17 +553,43 @@ def resimulate(split_dir: str | os.PathLike[str], frame_id: str) -> SimFrame:
 # ------------------------------------------------------------------------------------------------ sim-val
 
 
+@dataclass(frozen=True)
+class EvalSplit:
+    """A simulated evaluation split: frame ``i`` is ``simulate_frame(frame_seed(seed, i, split))``."""
+
+    name: str
+    seed: int
+    split: int
+
+
+#: the split every reported figure is measured on
+SIM_VAL = EvalSplit("sim-val", SIM_VAL_SEED, SIM_VAL_SPLIT)
+#: made the same way, disjoint from sim-val: for choosing checkpoints and settings
+SIM_DEV = EvalSplit("sim-dev", SIM_VAL_SEED, SIM_DEV_SPLIT)
+EVAL_SPLITS = (SIM_VAL, SIM_DEV)
+
+
+def eval_split(name: str) -> EvalSplit | None:
+    """The evaluation split called ``name`` (``sim-val``, ``sim-dev``), or None."""
+    return next((s for s in EVAL_SPLITS if s.name == name), None)
+
+
 def sim_val_dir(
-    cache_dir: str | os.PathLike[str] | None = None, frames: int = SIM_VAL_FRAMES, fov: str = "front"
+    cache_dir: str | os.PathLike[str] | None = None,
+    frames: int = SIM_VAL_FRAMES,
+    fov: str = "front",
+    *,
+    split: EvalSplit = SIM_VAL,
 ) -> Path:
-    """Where sim-val lives: ``cache_dir`` as given, else ``$LASERNET_CACHE_DIR/sim-val-v2`` (or
-    ``~/.cache/lasernet/sim-val-v2``). A non-default frame count or field of view gets its own folder
-    (``sim-val-v2-n20``, ``sim-val-v2-full``), so asking for a small split never clobbers the real one."""
+    """Where an evaluation split lives: ``cache_dir`` as given, else ``$LASERNET_CACHE_DIR/sim-val-v2``
+    (or ``~/.cache/lasernet/sim-val-v2``; ``sim-dev-v2`` for :data:`SIM_DEV`). A non-default frame count or
+    field of view gets its own folder (``sim-val-v2-n20``, ``sim-val-v2-full``), so asking for a small split
+    never clobbers the real one."""
     if cache_dir is not None:
         return Path(cache_dir)
     base = os.environ.get("LASERNET_CACHE_DIR")
     root = Path(base) if base else Path.home() / ".cache" / "lasernet"
-    name = SIM_VAL_NAME
+    name = f"{split.name}-v{SIMULATOR_VERSION}"
     if fov != "front":
         name += f"-{fov}"
     if frames != SIM_VAL_FRAMES:
@@ -567,15 +597,15 @@ def sim_val_dir(
     return root / name
 
 
-def _sim_val_complete(path: Path, frames: int, fov: str) -> bool:
+def _sim_val_complete(path: Path, frames: int, fov: str, split: EvalSplit) -> bool:
     try:
         meta = json.loads((path / "meta.json").read_text(encoding="utf-8"))
     except (OSError, ValueError):
         return False
     if (
         meta.get("version") != SIMULATOR_VERSION
-        or meta.get("seed") != SIM_VAL_SEED
-        or meta.get("split") != SIM_VAL_SPLIT
+        or meta.get("seed") != split.seed
+        or meta.get("split") != split.split
         or meta.get("frames") != frames
         or meta.get("fov") != fov
         or meta.get("stats") != "builtin"
@@ -594,21 +624,22 @@ def ensure_sim_val(
     fov: str = "front",
     workers: int = 1,
     progress: bool = True,
+    split: EvalSplit = SIM_VAL,
 ) -> Path:
-    """The sim-val evaluation split, generated into the cache when missing or incomplete; returns its folder
-    (see :func:`sim_val_dir`).
+    """The sim-val evaluation split (or ``split``, e.g. :data:`SIM_DEV`), generated into the cache when
+    missing or incomplete; returns its folder (see :func:`sim_val_dir`).
 
-    Frame ``i`` is ``simulate_frame(frame_seed(SIM_VAL_SEED, i, SIM_VAL_SPLIT))`` with the default sensor and
-    configuration and the BUILT-IN object statistics, so sim-val is the same on every machine whether or not
-    the statistics CSV is present; the split key keeps it disjoint from every training seed.
+    Frame ``i`` is ``simulate_frame(frame_seed(split.seed, i, split.split))`` with the default sensor and
+    configuration and the BUILT-IN object statistics, so the split is the same on every machine whether or
+    not the statistics CSV is present; the split key keeps it disjoint from every training seed.
     """
-    path = sim_val_dir(cache_dir, frames, fov)
-    if not _sim_val_complete(path, frames, fov):
+    path = sim_val_dir(cache_dir, frames, fov, split=split)
+    if not _sim_val_complete(path, frames, fov, split):
         write_frames(
             path,
             frames,
-            seed=SIM_VAL_SEED,
-            split=SIM_VAL_SPLIT,
+            seed=split.seed,
+            split=split.split,
             fov=fov,
             workers=workers,
             builtin_statistics=True,

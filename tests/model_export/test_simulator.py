@@ -555,6 +555,30 @@ def test_ensure_sim_val_generates_once_and_repairs(tmp_path, monkeypatch):
     assert bin_path.read_bytes() == expected
 
 
+def test_sim_dev_is_made_as_sim_val_and_shares_no_frame_with_it(tmp_path, monkeypatch):
+    monkeypatch.setenv("LASERNET_CACHE_DIR", str(tmp_path))
+    assert simulator.eval_split("sim-dev") is simulator.SIM_DEV and simulator.eval_split("nope") is None
+    dev = simulator.ensure_sim_val(frames=2, progress=False, split=simulator.SIM_DEV)
+    val = simulator.ensure_sim_val(frames=2, progress=False)
+    assert dev == tmp_path / f"sim-dev-v{simulator.SIMULATOR_VERSION}-n2" and val != dev
+    assert '"split": 2' in (dev / "meta.json").read_text()
+    for i in range(2):
+        seed = simulator.frame_seed(simulator.SIM_VAL_SEED, i, simulator.SIM_DEV_SPLIT)
+        expected = simulator.simulate_frame(seed, stats=simulator.builtin_stats())
+        written = np.fromfile(dev / "velodyne" / f"{i:06d}.bin", dtype="<f4").reshape(-1, 4)
+        np.testing.assert_array_equal(written, expected.points[:, :4])
+        for j in range(2):
+            other = (val / "velodyne" / f"{j:06d}.bin").read_bytes()
+            assert (dev / "velodyne" / f"{i:06d}.bin").read_bytes() != other
+    # a sim-val folder is not taken for sim-dev: the split in meta.json is checked
+    assert not simulator._sim_val_complete(val, 2, "front", simulator.SIM_DEV)
+    # `lasernet evaluate --data sim-dev` and the benchmarks' --data find it by name
+    from model_export.kitti_results import evaluation_data
+
+    assert evaluation_data("sim-dev", 2) == dev and evaluation_data("sim-val", 2) == val
+    assert evaluation_data(str(tmp_path), 2) == tmp_path
+
+
 def test_data_package_imports_without_torch():
     code = (
         "import sys; sys.modules['torch'] = None; import model_export.data.simulator, model_export.data.scene"

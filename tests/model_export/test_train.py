@@ -322,6 +322,26 @@ def test_validation_rows_and_bf16_channels_last(tmp_path, monkeypatch):
     assert (tmp_path / "cache").is_dir()
 
 
+def test_validation_on_sim_dev_leaves_sim_val_unmade(tmp_path, monkeypatch):
+    monkeypatch.setenv("LASERNET_CACHE_DIR", str(tmp_path / "cache"))
+    out = tmp_path / "dev"
+    train(
+        _tiny(out, "iterations=1", "validation.every=1", "validation.frames=1", "validation.split='sim-dev'"),
+        progress=False,
+    )
+    assert [r["phase"] for r in _rows(out)] == ["train", "val"]
+    assert [p.name for p in (tmp_path / "cache").iterdir()] == ["sim-dev-v2-n1"]
+    with pytest.raises(ConfigError, match=r"validation\.split must be one of sim-val, sim-dev"):
+        _tiny(out, "validation.split='train'")
+
+
+def test_the_validation_splits_are_the_simulators():
+    from model_export.data.simulator import EVAL_SPLITS
+    from model_export.train_config import VALIDATION_SPLITS
+
+    assert VALIDATION_SPLITS == tuple(split.name for split in EVAL_SPLITS)
+
+
 @pytest.mark.parametrize("native", [False, True])
 def test_bf16_on_a_cpu_without_bf16_kernels_warns(tmp_path, monkeypatch, capsys, native):
     monkeypatch.setattr(train_module, "bf16_is_native", lambda device: native)
