@@ -139,7 +139,7 @@ class OptimConfig:
 
 @dataclass(frozen=True)
 class ValidationConfig:
-    """Validation on sim-val (BEV AP@40 of level "all", 0–70 m, per class).
+    """Validation on sim-val or sim-dev (BEV AP@40 of level "all", 0–70 m, per class).
 
     every: validate every this many steps and after the last one (0: never).
     frames: the split's first frames (generated once into ``$LASERNET_CACHE_DIR`` by ``ensure_sim_val``).
