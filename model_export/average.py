@@ -10,8 +10,9 @@ mean over batches of one size, so every frame counts the same).
 
 The result is a checkpoint like any other (:mod:`model_export.checkpoint`): ``lasernet export`` takes
 it. It has no optimizer state, so it starts a new run (``init_weights_from``), not a ``--resume``.
-Its ``extra`` keeps the run's ``train_config`` (the export reads its range image from it) and adds
-``averaged_from`` (the checkpoints' file names and steps) and ``batchnorm`` (frames and seed).
+Its ``extra`` keeps the latest checkpoint's ``train_config`` (the export reads its range image from
+it) and adds ``averaged_from`` (the checkpoints' file names and steps) and ``batchnorm`` (frames and
+seed).
 """
 
 from __future__ import annotations
@@ -121,25 +122,32 @@ def average_checkpoints(
     *,
     batchnorm_frames: int = 256,
     seed: int = 1001,
-    batch_size: int = 2,
+    batch_size: int | None = None,
     progress: bool = True,
 ) -> AveragedCheckpoint:
     """Average the checkpoints at ``paths`` (one network config, sensor and range image) into ``out``.
 
+    The latest checkpoint (the highest step) gives the result its step and training config.
     batchnorm_frames: frames for the BatchNorm statistics, rounded up to whole batches of ``batch_size``
-    (0 keeps the mean of the checkpoints' running statistics),
-    drawn from the data source of the last checkpoint's training config without augmentation; a
-    simulator source draws them with ``seed`` (pick one that no training run or split uses; sim-val's
-    is :data:`model_export.data.simulator.SIM_VAL_SEED`), a folder source reads its frames in order.
+    (None: the run's own batch size, so each batch's variance is the kind training saw; 0 frames keeps
+    the mean of the checkpoints' running statistics), drawn from the data source of the latest
+    checkpoint's training config without augmentation, with ``seed`` as its data seed: a simulator
+    source simulates frames of that seed (pick one that no training run or split uses; sim-val's is
+    :data:`model_export.data.simulator.SIM_VAL_SEED`), a folder source takes its frames in the order
+    of its shuffle with that seed (repeating them beyond one epoch).
 
     Raises:
-        ValueError: fewer than two paths, a file that is not a checkpoint, checkpoints that differ in
-            network config, class names, sensor model or range image, or a last checkpoint without a
-            training config when BatchNorm frames are asked for.
+        ValueError: fewer than two paths, a path given twice, a file that is not a checkpoint,
+            checkpoints that differ in network config, class names, sensor model or range image, or a
+            latest checkpoint without a training config when BatchNorm frames are asked for.
     """
     if len(paths) < 2:
         raise ValueError(f"averaging needs at least two checkpoints, got {len(paths)}")
-    if batchnorm_frames < 0 or batch_size < 1:
+    resolved = [Path(p).resolve() for p in paths]
+    twice = next((p for p, r in zip(paths, resolved, strict=True) if resolved.count(r) > 1), None)
+    if twice is not None:
+        raise ValueError(f"{twice} is given twice; each checkpoint counts once in the mean")
+    if batchnorm_frames < 0 or (batch_size is not None and batch_size < 1):
         raise ValueError("batchnorm_frames must be ≥ 0 and batch_size ≥ 1")
     models, states = [], []
     for path in paths:
@@ -148,9 +156,10 @@ def average_checkpoints(
             _check_same_run(paths[0], models[0], states[0], path, model, state)
         models.append(model)
         states.append(state)
-    model = models[-1]
+    latest = max(range(len(states)), key=lambda i: states[i].step)
+    model = models[latest]
     model.load_state_dict(average_state_dicts([m.state_dict() for m in models]))
-    last = states[-1]
+    last = states[latest]
     extra = {k: v for k, v in last.extra.items() if k not in _PER_STEP_EXTRAS}
     extra["averaged_from"] = [
         {"file": Path(p).name, "step": s.step} for p, s in zip(paths, states, strict=True)
@@ -166,6 +175,8 @@ def average_checkpoints(
 
 
 def _check_same_run(path0, model0: LaserNet, state0, path, model: LaserNet, state) -> None:
+    """Refuse what cannot average; warn when the runs' data differ (weights of two runs of one network
+    average without error, but rarely into a better network)."""
     if model.config != model0.config:
         raise ValueError(
             f"{path}: its network config differs from {path0}'s; only one network's weights average"
@@ -174,20 +185,31 @@ def _check_same_run(path0, model0: LaserNet, state0, path, model: LaserNet, stat
         raise ValueError(f"{path}: its sensor model differs from {path0}'s")
     if state.extra.get("range_image") != state0.extra.get("range_image"):
         raise ValueError(f"{path}: its range image ({state.extra.get('range_image')}) differs from {path0}'s")
+    data = (state.extra.get("train_config") or {}).get("data")
+    data0 = (state0.extra.get("train_config") or {}).get("data")
+    if data != data0:
+        print(
+            f"warning: {path} was trained on other data than {path0} ({data} against {data0}); "
+            "averaging checkpoints of one run is what this is for",
+            file=sys.stderr,
+        )
 
 
 def _batchnorm_images(
-    extra: Mapping[str, Any], frames: int, seed: int, batch_size: int, progress: bool
+    extra: Mapping[str, Any], frames: int, seed: int, batch_size: int | None, progress: bool
 ) -> Iterator[torch.Tensor]:
     """``frames`` raw images (whole batches) from the run's data source, unaugmented; the simulator's
     with ``seed``."""
     saved = extra.get("train_config")
     if not saved:
-        raise ValueError("the last checkpoint has no train_config, so there is no data source for BatchNorm")
+        raise ValueError(
+            "the latest checkpoint has no train_config, so there is no data source for BatchNorm"
+        )
     config = config_from_dict(saved)
     data = dataclasses.replace(config.data, seed=seed, workers=0)
     spec = image_spec(data, config.network.class_names)
-    loader = make_loader(data, spec, batch_size=batch_size, augment_config=None)
+    size = config.batch_size if batch_size is None else batch_size
+    loader = make_loader(data, spec, batch_size=size, augment_config=None)
     done = 0
     for batch in loader:
         # Whole batches only (rounding up): update_bn weighs each batch the same, not each frame.

@@ -74,10 +74,16 @@ def load_checkpoint(
     """Rebuild the model of a checkpoint written by :func:`save_checkpoint` (in eval mode).
 
     Raises:
-        ValueError: the file is not a LaserNet checkpoint of a known version, or its class names
-            disagree with its config.
+        FileNotFoundError: no such file.
+        ValueError: the file is not a LaserNet checkpoint of a known version (not a torch file at all,
+            e.g. an ONNX model or text, included), or its class names disagree with its config.
     """
-    payload = torch.load(Path(path), map_location=map_location, weights_only=True)
+    try:
+        payload = torch.load(Path(path), map_location=map_location, weights_only=True)
+    except (FileNotFoundError, IsADirectoryError):
+        raise
+    except Exception as exc:  # torch.load raises whatever its unpickler meets: say which file, not how
+        raise ValueError(f"{path} is not a LaserNet checkpoint (torch.load: {type(exc).__name__})") from None
     if not isinstance(payload, dict) or payload.get("format") != CHECKPOINT_FORMAT:
         raise ValueError(f"{path} is not a LaserNet checkpoint")
     if payload.get("version") != CHECKPOINT_VERSION:

@@ -107,7 +107,7 @@ def add_average_command(subparsers: argparse._SubParsersAction) -> argparse.Argu
         description=(
             "Write the uniform mean of the checkpoints' weights as a new checkpoint (for lasernet export), "
             "with the BatchNorm statistics estimated afresh over frames of the run's data source, "
-            "unaugmented. The last checkpoint given supplies the step and the training config."
+            "unaugmented. The latest checkpoint (the highest step) supplies the step and the training config."
         ),
     )
     parser.add_argument(
@@ -126,10 +126,15 @@ def add_average_command(subparsers: argparse._SubParsersAction) -> argparse.Argu
         "--seed",
         type=int,
         default=1001,
-        help="simulator seed of the BatchNorm frames; pick one no run or split uses (default 1001)",
+        help="data seed of the BatchNorm frames (the simulator's frames, or a folder's shuffle); pick one no "
+        "run or split uses (default 1001)",
     )
     parser.add_argument(
-        "--batch-size", type=int, default=2, metavar="B", help="frames per BatchNorm batch (default 2)"
+        "--batch-size",
+        type=int,
+        default=None,
+        metavar="B",
+        help="frames per BatchNorm batch (default: the run's batch size)",
     )
     parser.add_argument("--quiet", action="store_true", help="no progress on stderr")
     parser.set_defaults(handler=_cmd_average)

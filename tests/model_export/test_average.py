@@ -129,6 +129,13 @@ def test_averaged_checkpoint_holds_the_mean_weights_and_fresh_batchnorm(run, tmp
     ]
     assert state.extra["batchnorm"] == {"frames": 4, "seed": 5}
     assert "train_config" in state.extra and "scheduler" not in state.extra and "torch_rng" not in state.extra
+    # whole batches of the run's size (2), or of the size asked for
+    assert (
+        average_checkpoints(paths, tmp_path / "b.pt", batchnorm_frames=3, progress=False).batchnorm_frames
+        == 4
+    )
+    three = average_checkpoints(paths, tmp_path / "c.pt", batchnorm_frames=3, batch_size=3, progress=False)
+    assert three.batchnorm_frames == 3
     # the same frames give the same statistics; another seed, others
     again = average_checkpoints(paths, tmp_path / "again.pt", batchnorm_frames=4, seed=5, progress=False)
     other = average_checkpoints(paths, tmp_path / "other.pt", batchnorm_frames=4, seed=6, progress=False)
@@ -148,9 +155,30 @@ def test_no_batchnorm_frames_keeps_the_mean_of_the_checkpoints_statistics(run, t
     assert state.extra["batchnorm"] == {"frames": 0, "seed": None}
 
 
+def test_the_latest_checkpoint_gives_the_step_whatever_the_order(run, tmp_path):
+    # a shell glob sorts step_10000.pt before step_9000.pt
+    average_checkpoints(_steps(run, 4, 2, 3), tmp_path / "any.pt", batchnorm_frames=0, progress=False)
+    model, state = load_checkpoint(tmp_path / "any.pt")
+    assert state.step == 4
+    in_order = load_checkpoint(
+        average_checkpoints(
+            _steps(run, 2, 3, 4), tmp_path / "ordered.pt", batchnorm_frames=0, progress=False
+        ).out
+    )[0]
+    for key, value in model.state_dict().items():
+        if not _is_running_statistic(key):
+            torch.testing.assert_close(value, in_order.state_dict()[key], rtol=1e-6, atol=1e-8)
+
+
 def test_averaging_refuses_one_checkpoint_and_checkpoints_of_two_networks(run, tmp_path):
     with pytest.raises(ValueError, match="at least two"):
         average_checkpoints(_steps(run, 4), tmp_path / "x.pt", progress=False)
+    with pytest.raises(ValueError, match="given twice"):
+        average_checkpoints([*_steps(run, 3, 4), run / "." / "step_3.pt"], tmp_path / "x.pt", progress=False)
+    not_a_checkpoint = tmp_path / "model.onnx"
+    not_a_checkpoint.write_bytes(b"\x08\x07onnx, not torch")
+    with pytest.raises(ValueError, match="is not a LaserNet checkpoint"):
+        average_checkpoints([*_steps(run, 4), not_a_checkpoint], tmp_path / "x.pt", progress=False)
     wider = tmp_path / "wider"
     config = load_train_config(
         None,
@@ -166,6 +194,22 @@ def test_averaging_refuses_one_checkpoint_and_checkpoints_of_two_networks(run, t
     with pytest.raises(ValueError, match="network config differs"):
         average_checkpoints([*_steps(run, 4), wider / "step_1.pt"], tmp_path / "x.pt", progress=False)
     assert not (tmp_path / "x.pt").exists()
+
+
+def test_checkpoints_of_runs_on_other_data_average_with_a_warning(run, tmp_path, capsys):
+    other = tmp_path / "other"
+    config = load_train_config(
+        None,
+        [*TINY_TRAINING, "data.seed=5", "iterations=1", "checkpoint_every=1", f"out={str(other)!r}"],
+    )
+    train(config, progress=False)
+    capsys.readouterr()
+    average_checkpoints(
+        [*_steps(run, 4), other / "step_1.pt"], tmp_path / "mixed.pt", batchnorm_frames=0, progress=False
+    )
+    assert "was trained on other data" in capsys.readouterr().err
+    average_checkpoints(_steps(run, 3, 4), tmp_path / "same.pt", batchnorm_frames=0, progress=False)
+    assert capsys.readouterr().err == ""
 
 
 def test_cli_averages_and_the_export_takes_the_result(run, tmp_path, capsys):
@@ -184,3 +228,7 @@ def test_cli_averages_and_the_export_takes_the_result(run, tmp_path, capsys):
     assert main(["average", str(_steps(run, 4)[0]), "--out", str(tmp_path / "one.pt")]) == 2
     assert "at least two checkpoints" in capsys.readouterr().err
     assert main(["average", str(tmp_path / "missing.pt"), str(out), "--out", str(tmp_path / "m.pt")]) == 2
+    text = tmp_path / "notes.txt"
+    text.write_text("not a checkpoint\n")
+    assert main(["average", str(text), str(out), "--out", str(tmp_path / "t.pt")]) == 2
+    assert "is not a LaserNet checkpoint" in capsys.readouterr().err
