@@ -15,7 +15,7 @@ every random draw is keyed by ``g`` alone:
 - folder: position ``g`` falls in epoch ``e = g // N`` (N frames) and takes frame ``perm_e[g % N]`` of a
   permutation seeded by ``(seed, e)``: every frame once per epoch, spread over the processes;
 - augmentation of sample ``g`` draws from ``SeedSequence(seed, spawn_key=(AUGMENT_KEY, g))``, a key no
-  simulator split (0 train, 1 sim-val) uses.
+  simulator split (0 train, 1 sim-val, 4 sim-dev) uses.
 
 Augmentation (:func:`augment`):
 
@@ -74,7 +74,7 @@ __all__ = [
     "simulator_config",
 ]
 
-#: spawn_key[0] of the augmentation seeds (the simulator's splits use 0 and 1).
+#: spawn_key[0] of the augmentation seeds (the simulator's splits use 0, 1 and 4).
 AUGMENT_KEY = 2
 #: spawn_key[0] of the folder epochs' permutations.
 EPOCH_KEY = 3

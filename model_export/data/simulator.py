@@ -20,7 +20,7 @@ ring one counter-clockwise turn starting at the sensor's ``ring_start_azimuth``)
 
 Seeds. Frame ``i`` of a data set with seed ``S`` draws from ``np.random.SeedSequence(S, spawn_key=(split,
 i))``: ``split`` 0 (:data:`TRAIN_SPLIT`) for ``write_frames`` / ``lasernet simulate``, 1
-(:data:`SIM_VAL_SPLIT`) for the sim-val evaluation split and 2 (:data:`SIM_DEV_SPLIT`) for the sim-dev
+(:data:`SIM_VAL_SPLIT`) for the sim-val evaluation split and 4 (:data:`SIM_DEV_SPLIT`) for the sim-dev
 split (both seed :data:`SIM_VAL_SEED`), so no training seed ever yields an evaluation frame, the two
 evaluation splits share none, and the output does not depend on the worker count. sim-val is the split
 the model card's figures are measured on; sim-dev, made the same way, is for choosing among checkpoints
@@ -65,7 +65,8 @@ SIMULATOR_VERSION = 2
 _PHASE_SEED = 1
 TRAIN_SPLIT = 0
 SIM_VAL_SPLIT = 1
-SIM_DEV_SPLIT = 2
+#: 4, not 2 or 3: model_export.dataset keys its augmentation and folder epochs with those
+SIM_DEV_SPLIT = 4
 SIM_VAL_SEED = 20190615
 SIM_VAL_FRAMES = 500
 SIM_VAL_NAME = f"sim-val-v{SIMULATOR_VERSION}"

@@ -555,13 +555,21 @@ def test_ensure_sim_val_generates_once_and_repairs(tmp_path, monkeypatch):
     assert bin_path.read_bytes() == expected
 
 
+def test_every_seed_key_is_its_own():
+    from model_export.dataset import AUGMENT_KEY, EPOCH_KEY
+
+    keys = [simulator.TRAIN_SPLIT, simulator.SIM_VAL_SPLIT, simulator.SIM_DEV_SPLIT, AUGMENT_KEY, EPOCH_KEY]
+    assert len(set(keys)) == len(keys)
+    assert [s.split for s in simulator.EVAL_SPLITS] == [simulator.SIM_VAL_SPLIT, simulator.SIM_DEV_SPLIT]
+
+
 def test_sim_dev_is_made_as_sim_val_and_shares_no_frame_with_it(tmp_path, monkeypatch):
     monkeypatch.setenv("LASERNET_CACHE_DIR", str(tmp_path))
     assert simulator.eval_split("sim-dev") is simulator.SIM_DEV and simulator.eval_split("nope") is None
     dev = simulator.ensure_sim_val(frames=2, progress=False, split=simulator.SIM_DEV)
     val = simulator.ensure_sim_val(frames=2, progress=False)
     assert dev == tmp_path / f"sim-dev-v{simulator.SIMULATOR_VERSION}-n2" and val != dev
-    assert '"split": 2' in (dev / "meta.json").read_text()
+    assert '"split": 4' in (dev / "meta.json").read_text()
     for i in range(2):
         seed = simulator.frame_seed(simulator.SIM_VAL_SEED, i, simulator.SIM_DEV_SPLIT)
         expected = simulator.simulate_frame(seed, stats=simulator.builtin_stats())
