@@ -122,8 +122,16 @@ def bootstrap(
     return out
 
 
+def _interval(values: np.ndarray) -> tuple[float, float]:
+    """The 5th and 95th percentiles of the resamples that have a value (NaN: a class without objects)."""
+    kept = values[~np.isnan(values)]
+    return (float("nan"), float("nan")) if kept.size == 0 else tuple(np.percentile(kept, [5, 95]))
+
+
 def table(names: Sequence[str], classes: Sequence[str], full: np.ndarray, boot: np.ndarray) -> str:
-    """full: [M, C] AP on all frames; boot: [S, M, C]. Figures in AP points (×100)."""
+    """full: [M, C] AP on all frames; boot: [S, M, C]. Figures in AP points (×100). A resample in which a
+    class has no object (AP NaN) is left out of that class's intervals and of the mean's, and counted
+    under the table."""
     columns = [*classes, "mean"]
     full = np.concatenate([full, full.mean(axis=1, keepdims=True)], axis=1) * 100
     boot = np.concatenate([boot, boot.mean(axis=2, keepdims=True)], axis=2) * 100
@@ -134,17 +142,22 @@ def table(names: Sequence[str], classes: Sequence[str], full: np.ndarray, boot: 
     for m, name in enumerate(names):
         cells = []
         for c in range(len(columns)):
-            low, high = np.percentile(boot[:, m, c], [5, 95])
+            low, high = _interval(boot[:, m, c])
             cell = f"{full[m, c]:.2f} [{low:.2f}, {high:.2f}]"
             if m > 0:
                 diff = boot[:, m, c] - boot[:, 0, c]
-                d_low, d_high = np.percentile(diff, [5, 95])
+                d_low, d_high = _interval(diff)
+                kept = diff[~np.isnan(diff)]
+                above = float(np.mean(kept > 0)) if kept.size else float("nan")
                 cell += (
-                    f"; Δ {full[m, c] - full[0, c]:+.2f} [{d_low:+.2f}, {d_high:+.2f}], "
-                    f"above in {np.mean(diff > 0):.0%}"
+                    f"; Δ {full[m, c] - full[0, c]:+.2f} [{d_low:+.2f}, {d_high:+.2f}], above in {above:.0%}"
                 )
             cells.append(cell)
         lines.append(f"| {name} | " + " | ".join(cells) + " |")
+    empty = np.isnan(boot[:, 0, : len(classes)]).sum(axis=0)
+    if empty.any():
+        counts = ", ".join(f"{c} {n}" for c, n in zip(classes, empty, strict=True) if n)
+        lines.append(f"\nresamples without an object of a class, left out of its intervals: {counts}")
     return "\n".join(lines)
 
 

@@ -71,6 +71,16 @@ def test_the_bootstrap_is_paired(boot, rng):
     assert np.array_equal(draws, boot.bootstrap([records, records], len(frames), 50, seed=1), equal_nan=True)
 
 
+def test_a_class_without_objects_in_some_resamples_leaves_them_out(boot):
+    full = np.array([[0.5, 0.2], [0.6, 0.1]])
+    draws = np.tile(full, (10, 1, 1)).astype(float)
+    draws[:3, :, 1] = np.nan  # three resamples drew no object of the second class
+    text = boot.table(["a", "b"], ["car", "bike"], full, draws)
+    assert "nan" not in text.split("\n\n")[0]
+    assert "resamples without an object of a class, left out of its intervals: bike 3" in text
+    assert "| b | 60.00 [60.00, 60.00]; Δ +10.00 [+10.00, +10.00], above in 100% |" in text
+
+
 def test_a_real_run(tiny_model_path, monkeypatch, tmp_path):
     """The script end to end on simulated frames with a tiny random model against itself."""
     monkeypatch.setenv("LASERNET_CACHE_DIR", str(tmp_path / "cache"))
