@@ -208,4 +208,6 @@ def run(settings: ServiceSettings) -> int:
         log.info(tune_malloc().describe())
     else:
         log.info("malloc tuning off (LASERNET_MALLOC_TUNING=false): glibc's defaults")
+    for problem in settings.limit_warnings():
+        log.warning("settings: %s", problem)
     return ServiceProcess(settings).run()

@@ -17,13 +17,15 @@ from typing import Annotated, Literal
 from pydantic import Field, SecretStr, field_validator, model_validator
 from pydantic_settings import BaseSettings, NoDecode, SettingsConfigDict
 
-from service.sweep import DEFAULT_MAX_POINTS
+from service.sweep import DEFAULT_MAX_POINTS, KNOWN_FIELDS
 
 __all__ = ["ENV_PREFIX", "STREAM_POLICIES", "ServiceSettings"]
 
 ENV_PREFIX = "LASERNET_"
 STREAM_POLICIES = ("queue", "drop-oldest")
 _MiB = 1 << 20
+#: what a DetectRequest adds to its points: frame id (≤ 256 characters), timestamp, field names, tags
+_REQUEST_OVERHEAD = 512
 
 
 class ServiceSettings(BaseSettings):
@@ -134,6 +136,25 @@ class ServiceSettings(BaseSettings):
         description="raise glibc's mmap and trim thresholds at start-up (service/allocator.py) so each "
         "sweep's multi-megabyte buffers are reused instead of mapped afresh; off: glibc's defaults",
     )
+
+    def limit_warnings(self) -> list[str]:
+        """What the limits say together that none says alone: a ``max_points`` sweep that a transport's size
+        limit refuses (binary rows of all five fields, 20 bytes a point). Empty when they agree; ``lasernet
+        serve`` logs each at start-up."""
+        largest = self.max_points * 4 * len(KNOWN_FIELDS)
+        sweep = f"a max_points={self.max_points} sweep with all five fields"
+        problems = []
+        if self.grpc_max_message_bytes < largest + _REQUEST_OVERHEAD:
+            problems.append(
+                f"grpc_max_message_bytes={self.grpc_max_message_bytes} is less than {sweep} over gRPC (about "
+                f"{largest + _REQUEST_OVERHEAD} bytes): such sweeps are refused RESOURCE_EXHAUSTED"
+            )
+        if self.max_body_bytes < largest:
+            problems.append(
+                f"max_body_bytes={self.max_body_bytes} is less than {sweep} as a binary REST body "
+                f"({largest} bytes): such sweeps are refused 413"
+            )
+        return problems
 
     @field_validator("api_keys", mode="before")
     @classmethod

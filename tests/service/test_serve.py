@@ -120,10 +120,31 @@ def test_serve_answers_rest_and_grpc_then_exits_0_on_sigterm(tiny_model_path, ki
         assert process.wait(timeout=30) == 0, "".join(log)
     text = "".join(log)
     assert "draining" in text and "Traceback" not in text
+    assert "settings:" not in text  # the default limits agree with each other
     # The serve extras' C parser and libuv loop are what auto picks (and the log says so).
     assert "(HTTP parser httptools, event loop uvloop)" in text
     if platform.libc_ver()[0] == "glibc":  # the default: malloc tuned, and the log says how
         assert "malloc tuned (glibc): mmap threshold 32 MiB, trim threshold 128 MiB" in text
+
+
+def test_limits_that_refuse_a_max_points_sweep_are_logged_at_start_up(tiny_model_path):
+    env = {"LASERNET_MAX_POINTS": "500000"}  # 10 MB with five fields: over the 8 MiB gRPC message limit
+    with _running(
+        "--model", str(tiny_model_path), "--http-port", "0", "--grpc-port", "0", env=env
+    ) as running:
+        process, log, _, _ = running
+        process.send_signal(signal.SIGTERM)
+        assert process.wait(timeout=30) == 0
+    text = "".join(log)
+    assert "settings: grpc_max_message_bytes=8388608 is less than a max_points=500000 sweep" in text
+    assert "max_body_bytes" not in text  # 32 MiB holds it
+
+
+def test_limit_warnings_name_each_transport_that_refuses_a_max_points_sweep():
+    assert ServiceSettings().limit_warnings() == []
+    both = ServiceSettings(max_points=10_000, grpc_max_message_bytes=150_000, max_body_bytes=150_000)
+    assert [w.split("=")[0] for w in both.limit_warnings()] == ["grpc_max_message_bytes", "max_body_bytes"]
+    assert ServiceSettings(max_points=10_000, grpc_max_message_bytes=201_000).limit_warnings() == []
 
 
 @pytest.mark.parametrize(
