@@ -74,12 +74,15 @@ def percentile(values: list[float], q: float) -> float:
 class Server:
     """``lasernet serve`` in a subprocess on free ports; ``with Server(...) as s: s.http, s.grpc``."""
 
-    def __init__(self, model: Path | None, env: dict[str, str]) -> None:
+    def __init__(self, model: Path | None, env: dict[str, str], *, inherit_settings: bool = True) -> None:
+        """``env`` on top of this process's environment; without ``inherit_settings`` the caller's own
+        ``LASERNET_*`` variables are dropped first, so every setting ``env`` leaves out is the default."""
         args = [sys.executable, "-m", "service.cli", "serve", "--http-port", "0", "--grpc-port", "0"]
         if model is not None:
             args += ["--model", str(model)]
+        inherited = {k: v for k, v in os.environ.items() if inherit_settings or not k.startswith("LASERNET_")}
         self.process = subprocess.Popen(
-            args, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env={**os.environ, **env}
+            args, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env={**inherited, **env}
         )
         self.log: list[str] = []
         ports: queue.Queue[tuple[int, int] | None] = queue.Queue()

@@ -27,6 +27,7 @@ Usage: ``python benchmarks/grpc_memory.py [--streams 8] [--frame-mib 8] [--secon
 from __future__ import annotations
 
 import argparse
+import asyncio
 import datetime
 import platform
 import statistics
@@ -68,6 +69,105 @@ def frame_points(sweep: np.ndarray, frame_bytes: int, seed: int = 0) -> np.ndarr
     return tiled
 
 
+class DelayProxy:
+    """A TCP proxy on 127.0.0.1 that delivers every chunk ``delay_s`` after it arrived, in order, both ways:
+    a link with that one-way delay (round trip 2 × ``delay_s``), loopback's bandwidth and deep buffers, as
+    a long-distance path has. ``with DelayProxy(port, 0.025) as proxy: ... f"127.0.0.1:{proxy.port}"``."""
+
+    def __init__(self, target_port: int, delay_s: float) -> None:
+        self.target_port = target_port
+        self.delay_s = delay_s
+        self.loop = asyncio.new_event_loop()
+        self._thread = threading.Thread(target=self.loop.run_forever, name="delay-proxy", daemon=True)
+        self._thread.start()
+        self._server = asyncio.run_coroutine_threadsafe(
+            asyncio.start_server(self._handle, "127.0.0.1", 0), self.loop
+        ).result(timeout=10)
+        self.port = int(self._server.sockets[0].getsockname()[1])
+
+    async def _handle(self, reader: asyncio.StreamReader, writer: asyncio.StreamWriter) -> None:
+        try:
+            upstream_reader, upstream_writer = await asyncio.open_connection("127.0.0.1", self.target_port)
+        except OSError:
+            writer.close()
+            return
+        try:
+            await asyncio.gather(self._pipe(reader, upstream_writer), self._pipe(upstream_reader, writer))
+        except asyncio.CancelledError:
+            # close() cancels the connections; the server's done-callback would log a cancelled task
+            pass
+        finally:
+            writer.close()
+            upstream_writer.close()
+
+    async def _pipe(self, reader: asyncio.StreamReader, writer: asyncio.StreamWriter) -> None:
+        chunks: asyncio.Queue[tuple[float, bytes]] = asyncio.Queue()
+
+        async def deliver() -> None:
+            while True:
+                due, data = await chunks.get()
+                wait = due - self.loop.time()
+                if wait > 0:
+                    await asyncio.sleep(wait)
+                if not data:
+                    writer.close()
+                    return
+                writer.write(data)
+                await writer.drain()
+
+        delivery = asyncio.ensure_future(deliver())
+        try:
+            while True:
+                data = await reader.read(1 << 16)
+                await chunks.put((self.loop.time() + self.delay_s, data))
+                if not data:
+                    break
+        except ConnectionError:
+            await chunks.put((self.loop.time(), b""))
+        try:
+            await delivery
+        except ConnectionError:
+            pass
+
+    def close(self) -> None:
+        """Stop listening, end every connection's tasks, then the loop and its thread."""
+
+        async def shutdown() -> None:
+            self._server.close()
+            tasks = [t for t in asyncio.all_tasks() if t is not asyncio.current_task()]
+            for task in tasks:
+                task.cancel()
+            await asyncio.gather(*tasks, return_exceptions=True)
+
+        asyncio.run_coroutine_threadsafe(shutdown(), self.loop).result(timeout=10)
+        self.loop.call_soon_threadsafe(self.loop.stop)
+        self._thread.join(timeout=10)
+        self.loop.close()
+
+    def __enter__(self) -> DelayProxy:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+
+def unary_ms(target: str, request: object, count: int = LATENCY_REQUESTS) -> float:
+    """The median of ``count`` sequential unary Detect round trips of ``request`` (ms; one more first, to
+    warm up the channel)."""
+    import grpc
+
+    from service.protos import detector_pb2_grpc
+
+    with grpc.insecure_channel(target, options=GRPC_OPTIONS) as channel:
+        stub = detector_pb2_grpc.DetectorStub(channel)
+        times = []
+        for _ in range(count + 1):
+            begin = time.perf_counter()
+            stub.Detect(request, timeout=60)
+            times.append(1e3 * (time.perf_counter() - begin))
+    return statistics.median(times[1:])
+
+
 def _stream(target: str, points: bytes, stop: threading.Event, counts: dict[str, int]) -> None:
     import grpc
 
@@ -104,6 +204,8 @@ def measure(
     bdp: str = "off",
     arenas: str = "default",
     latency_points: bytes | None = None,
+    delay_ms: float = 0.0,
+    extra_env: dict[str, str] | None = None,
 ) -> dict[str, object]:
     """One server, ``streams`` streams of ``points`` for ``seconds``; RSS figures in MiB."""
     import grpc
@@ -127,7 +229,8 @@ def measure(
     }
     if arenas != "default":
         env["MALLOC_ARENA_MAX"] = arenas  # glibc reads it at the process's first malloc
-    with Server(model, env) as server:
+    env.update(extra_env or {})
+    with Server(model, env, inherit_settings=False) as server:
         server.wait_ready()
         with grpc.insecure_channel(server.grpc, options=GRPC_OPTIONS) as channel:
             answer = detector_pb2_grpc.DetectorStub(channel).Detect(
@@ -135,16 +238,13 @@ def measure(
             )
             if answer.status != detector_pb2.FRAME_STATUS_OK:
                 raise SystemExit(f"the warm-up frame was answered {answer.status}: {answer.message}")
-            latency_ms = float("nan")
-            if latency_points is not None:
-                stub = detector_pb2_grpc.DetectorStub(channel)
-                request = detector_pb2.DetectRequest(frame_id="f", points=latency_points)
-                times = []
-                for _ in range(LATENCY_REQUESTS + 1):
-                    begin = time.perf_counter()
-                    stub.Detect(request, timeout=60)
-                    times.append(1e3 * (time.perf_counter() - begin))
-                latency_ms = statistics.median(times[1:])
+        latency_ms = delayed_ms = float("nan")
+        if latency_points is not None:
+            request = detector_pb2.DetectRequest(frame_id="f", points=latency_points)
+            latency_ms = unary_ms(server.grpc, request)
+            if delay_ms > 0:
+                with DelayProxy(server.grpc_port, delay_ms / 1e3) as proxy:
+                    delayed_ms = unary_ms(f"127.0.0.1:{proxy.port}", request)
         time.sleep(1.0)
         rest = rss_kib(server.process.pid) or 0
         sampler = RssSampler(server.process.pid, interval_s=0.1)
@@ -162,7 +262,8 @@ def measure(
         for thread in threads:
             thread.join(timeout=60)
         sampler.stop()
-        peak = max(kib for _, kib in sampler.window(start, time.monotonic())) if sampler.samples else rest
+        window = sampler.window(start, time.monotonic())
+        peak = max(kib for _, kib in window) if window else rest
     total: dict[str, int] = {}
     for c in counts:
         for key, value in c.items():
@@ -175,6 +276,8 @@ def measure(
         "bdp": bdp,
         "arenas": arenas,
         "latency_ms": latency_ms,
+        "delayed_ms": delayed_ms,
+        "delay_ms": delay_ms,
         "streams": streams,
         "queue_size": queue_size,
         "frame_mib": frame_bytes / MiB,
@@ -192,7 +295,7 @@ def measure(
 def summarise(runs: Sequence[dict[str, object]]) -> dict[str, object]:
     """The rounds of one configuration: the median of each MiB figure, with the growths' range."""
     row = dict(runs[0])
-    for key in ("rest_mib", "peak_mib", "growth_mib", "growth_over_bound", "latency_ms"):
+    for key in ("rest_mib", "peak_mib", "growth_mib", "growth_over_bound", "latency_ms", "delayed_ms"):
         row[key] = statistics.median(float(r[key]) for r in runs)  # type: ignore[arg-type]
     growths = [float(r["growth_mib"]) for r in runs]  # type: ignore[arg-type]
     row["growth_range"] = (min(growths), max(growths))
@@ -209,9 +312,10 @@ def summarise(runs: Sequence[dict[str, object]]) -> dict[str, object]:
 def table(rows: Sequence[dict[str, object]]) -> str:
     lines = [
         "| policy | malloc | arenas | BDP probe | streams | queue | frame MiB | unary ms, real sweep "
+        "| the same over the delayed link "
         "| RSS at rest MiB | peak RSS MiB | growth MiB (range) | bound MiB | growth / bound "
         "| answers, all rounds |",
-        "|---|---|---|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---|",
+        "|---|---|---|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---|",
     ]
     for r in rows:
         answers = ", ".join(f"{k.removeprefix('FRAME_STATUS_')} {v}" for k, v in sorted(r["answers"].items()))  # type: ignore[union-attr]
@@ -219,7 +323,8 @@ def table(rows: Sequence[dict[str, object]]) -> str:
         lines.append(
             f"| {r['policy']} | {r['malloc']} | {r['arenas']} | {r['bdp']} | {r['streams']} "
             f"| {r['queue_size']} "
-            f"| {r['frame_mib']:.2f} | {r['latency_ms']:.1f} | {r['rest_mib']:.0f} | {r['peak_mib']:.0f} "
+            f"| {r['frame_mib']:.2f} | {r['latency_ms']:.1f} | {r['delayed_ms']:.1f} | {r['rest_mib']:.0f} "
+            f"| {r['peak_mib']:.0f} "
             f"| {r['growth_mib']:.0f} ({low:.0f}–{high:.0f}) | {r['bound_mib']:.0f} "
             f"| {r['growth_over_bound']:.2f} | {answers} |"
         )
@@ -246,10 +351,32 @@ def main(argv: Sequence[str] | None = None) -> int:
         default="default",
         help="default and/or a number: MALLOC_ARENA_MAX of the server, comma-separated",
     )
+    parser.add_argument(
+        "--delay-ms",
+        type=float,
+        default=0.0,
+        help="also time the unary calls through a local proxy that delays each direction by this much "
+        "(a link with twice it as round trip); 0: not",
+    )
+    parser.add_argument(
+        "--env",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="a server environment variable for every configuration, e.g. "
+        "LASERNET_GRPC_LOOKAHEAD_BYTES=65536 "
+        "(repeatable)",
+    )
     parser.add_argument("--rounds", type=int, default=3, help="servers per configuration, interleaved")
     args = parser.parse_args(argv)
     if not args.sweep.is_file():
         parser.error(f"--sweep {args.sweep} not found (a KITTI velodyne .bin)")
+    extra_env = {}
+    for item in args.env:
+        key, sep, value = item.partition("=")
+        if not sep or not key:
+            parser.error(f"--env {item!r}: expected KEY=VALUE")
+        extra_env[key] = value
     sweep = np.fromfile(args.sweep, dtype="<f4").reshape(-1, 4)
     points = frame_points(sweep, int(args.frame_mib * MiB))
     configs = [
@@ -274,6 +401,8 @@ def main(argv: Sequence[str] | None = None) -> int:
                     bdp=bdp,
                     arenas=arenas,
                     latency_points=sweep.tobytes(),
+                    delay_ms=args.delay_ms,
+                    extra_env=extra_env,
                 )
             )
     rows = [summarise(runs[c]) for c in configs]

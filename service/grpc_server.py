@@ -45,9 +45,10 @@ StreamDetect semantics (one response per request, in request order, ``frame_id``
   plus one being detected plus a bounded number of tombstones, and the rest stays in the client.
 - Memory: beyond those frames gRPC holds the message it is reading and the copies it passes through. With
   gRPC's BDP probing on it would also grow each stream's receive window with the link and buffer a fast
-  sender's frames ahead of the reader, so the server turns it off (``grpc_bdp_probe``). Measured at the
-  defaults: 16 streams of 8 MiB frames sent faster than they are detected took 1691 MiB resident
-  (``benchmarks/grpc_memory.py``, BENCHMARKS.md "gRPC stream memory"), about 90 MiB a stream.
+  sender's frames ahead of the reader, so the server turns it off (``grpc_bdp_probe``) and fixes the window
+  at ``grpc_lookahead_bytes`` (4 MiB: a sweep crosses a long link in one round trip, as with BDP). Measured
+  at the defaults: 16 streams of 8 MiB frames sent faster than they are detected took 1893 MiB resident
+  (``benchmarks/grpc_memory.py``, BENCHMARKS.md "gRPC stream memory"), about 100 MiB a stream.
 
 Access control: with API keys set, Detect and StreamDetect need the metadata ``authorization: Bearer KEY``
 (health and reflection stay open, so probes need no secret); refusals are logged with the peer and the
@@ -678,8 +679,10 @@ def create_grpc_server(
             ("grpc.so_reuseport", 0),
             # BDP probing grows each stream's HTTP/2 receive window with the link's bandwidth, so on a
             # fast link gRPC itself buffers a fast sender's frames beyond stream_queue_size (measured:
-            # BENCHMARKS.md "gRPC stream memory"). Off, a stream's window covers the message being read.
+            # BENCHMARKS.md "gRPC stream memory"). Off, the window is the fixed lookahead: bounded, and
+            # large enough that a sweep crosses a long link in one round trip (gRPC's 64 KiB takes three).
             ("grpc.http2.bdp_probe", int(settings.grpc_bdp_probe)),
+            ("grpc.http2.lookahead_bytes", settings.grpc_lookahead_bytes),
         ],
     )
     servicer = _DetectorServicer(engine, settings)

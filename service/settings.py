@@ -85,7 +85,7 @@ class ServiceSettings(BaseSettings):
         default=16,
         ge=1,
         description="open gRPC calls (each stream holds one for its lifetime); beyond it RESOURCE_EXHAUSTED. "
-        "Each open stream can hold about 90 MiB when its client sends 8 MiB frames faster than they are "
+        "Each open stream can hold about 100 MiB when its client sends 8 MiB frames faster than they are "
         "detected (benchmarks/grpc_memory.py): size it with grpc_max_message_bytes to the memory limit",
     )
     stream_policy: Literal["queue", "drop-oldest"] = Field(
@@ -97,8 +97,15 @@ class ServiceSettings(BaseSettings):
     stream_queue_size: int = Field(default=2, ge=1, description="frames waiting per stream")
     grpc_bdp_probe: bool = Field(
         default=False,
-        description="gRPC's bandwidth-delay-product probing, which grows HTTP/2 receive windows on fast "
-        "links; off (the default) so gRPC buffers no more than the message each stream is reading",
+        description="gRPC's bandwidth-delay-product probing, which grows HTTP/2 receive windows without "
+        "bound on fast links; off (the default), each stream's window is grpc_lookahead_bytes",
+    )
+    grpc_lookahead_bytes: int = Field(
+        default=4 * _MiB,
+        ge=65_535,
+        description="each gRPC stream's HTTP/2 receive window with BDP probing off: what a client may send "
+        "ahead of the server's reads. It bounds what gRPC buffers per stream, and a sweep smaller than it "
+        "crosses a long link in one round trip (gRPC's own default, 64 KiB, takes several)",
     )
     shutdown_grace_s: float = Field(
         default=10.0, ge=0, description="on SIGTERM, how long in-flight requests get to finish"

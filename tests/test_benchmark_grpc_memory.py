@@ -42,3 +42,34 @@ def test_the_command_measures_a_real_server(memory, kitti_bins, capsys):
     assert cells[:7] == ["queue", "tuned", "default", "off", "2", "2", "0.50"]
     assert float(cells[7]) > 0  # the unary latency of the real sweep
     assert "OK " in cells[-1]  # frames were detected while the streams ran
+
+
+def test_the_delay_proxy_delays_each_way_and_keeps_every_byte(memory, rng):
+    import socket
+    import threading
+    import time
+
+    listener = socket.create_server(("127.0.0.1", 0))
+    port = listener.getsockname()[1]
+
+    def echo() -> None:
+        connection, _ = listener.accept()
+        with connection:
+            while data := connection.recv(1 << 16):
+                connection.sendall(data)
+
+    threading.Thread(target=echo, daemon=True).start()
+    payload = rng.integers(0, 256, 300_000, dtype=np.uint8).tobytes()
+    with (
+        memory.DelayProxy(port, 0.05) as proxy,
+        socket.create_connection(("127.0.0.1", proxy.port)) as client,
+    ):
+        begin = time.monotonic()
+        client.sendall(payload)
+        received = bytearray()
+        while len(received) < len(payload):
+            received += client.recv(1 << 16)
+        elapsed = time.monotonic() - begin
+    listener.close()
+    assert bytes(received) == payload
+    assert elapsed >= 0.1  # there and back, 50 ms each way

@@ -67,15 +67,16 @@ spec:
           resources:
             # requests = limits: the Guaranteed QoS class (with a static CPU manager, whole cores). The
             # service sizes onnxruntime's threads from the cgroup CPU limit, so 2 CPUs here = 2 threads.
-            # Memory: the worst gRPC load at the default limits measured 1691 MiB resident (16 streams of
+            # Memory: the worst gRPC load at the default limits measured 1893 MiB resident (16 streams of
             # 8 MiB frames sent faster than detected; BENCHMARKS.md "gRPC stream memory"), REST bodies on
-            # their way in add up to max_uploads x max_body_bytes = 256 MiB.
+            # their way in add up to max_uploads x max_body_bytes = 256 MiB: 2149 MiB; 2560Mi leaves about
+            # 400 MiB for what was not measured together (one JSON body's decode peaks at 95 MiB).
             requests:
               cpu: "2"
-              memory: 2Gi
+              memory: 2560Mi
             limits:
               cpu: "2"
-              memory: 2Gi
+              memory: 2560Mi
           # Ready only once the model is loaded and warmed up; the startup probe holds the liveness probe
           # off until then (up to 2 minutes for a big model on a slow node).
           startupProbe:

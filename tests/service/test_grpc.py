@@ -154,10 +154,14 @@ def test_bad_input_is_invalid_argument_naming_the_problem_and_the_server_keeps_s
     assert engine.in_flight == 0
 
 
-def test_bdp_probing_is_off_unless_asked_for(detector: Detector, monkeypatch: pytest.MonkeyPatch) -> None:
+def test_bdp_probing_is_off_unless_asked_for_and_the_window_is_fixed(
+    detector: Detector, monkeypatch: pytest.MonkeyPatch
+) -> None:
     # With BDP probing gRPC grows a stream's receive window with the link, and buffers a fast sender's
-    # frames beyond stream_queue_size (benchmarks/grpc_memory.py); the service turns it off by default.
+    # frames beyond stream_queue_size (benchmarks/grpc_memory.py); the service turns it off by default and
+    # fixes the window instead, large enough for a sweep to cross a long link in one round trip.
     assert ServiceSettings().grpc_bdp_probe is False
+    assert ServiceSettings().grpc_lookahead_bytes == 4 << 20
     options: list[dict[str, object]] = []
     real_server = grpc.server
 
@@ -168,11 +172,12 @@ def test_bdp_probing_is_off_unless_asked_for(detector: Detector, monkeypatch: py
     monkeypatch.setattr(grpc, "server", recording)
     small = sweep_bytes(np.random.default_rng(2), 500)
     for probe in (False, True):
-        with serving(ready_engine(detector, grpc_bdp_probe=probe)) as server:
+        with serving(ready_engine(detector, grpc_bdp_probe=probe, grpc_lookahead_bytes=1 << 20)) as server:
             with grpc.insecure_channel(target(server)) as channel:
                 answer = pb_grpc.DetectorStub(channel).Detect(pb.DetectRequest(points=small), timeout=10)
                 assert answer.status == pb.FRAME_STATUS_OK
     assert [o["grpc.http2.bdp_probe"] for o in options] == [0, 1]
+    assert [o["grpc.http2.lookahead_bytes"] for o in options] == [1 << 20, 1 << 20]
 
 
 def test_message_over_the_size_limit_is_refused_and_the_server_keeps_serving(detector: Detector) -> None:
