@@ -105,7 +105,9 @@ valid_bodies = plausible_sweeps(max_rows=300).flatmap(
         ]
     )
 )
-_header_text = st.text(st.characters(min_codepoint=0x20, max_codepoint=0x7E), max_size=40)
+# Printable ASCII without leading or trailing spaces: an HTTP field value (RFC 9110 5.5), which is all a
+# client can send; httpx refuses b" " itself before the server sees it.
+_header_text = st.text(st.characters(min_codepoint=0x20, max_codepoint=0x7E), max_size=40).map(str.strip)
 content_types = st.one_of(
     st.none(),
     st.sampled_from(MEDIA_TYPES),
