@@ -153,20 +153,20 @@ def _unary(server: Server, data: bytes, requests: int) -> list[dict[str, object]
             continue
         rtt, server_total, _ = _rest_rtts(server.http, body, requests, media, client)
         rows.append(_row(name, len(body), rtt, server_total))
-    rtt, server_total = _grpc_rtts(server, data, requests)
+    rtt, server_total = grpc_rtts(server.grpc, data, requests)
     size = detector_pb2.DetectRequest(frame_id="bench", points=data).ByteSize()
     rows.append(_row("gRPC Detect", size, rtt, server_total))
     return rows
 
 
-def _grpc_rtts(server: Server | _BareGrpc, data: bytes, requests: int) -> tuple[list[float], list[float]]:
-    """Round trips (ms) of ``requests`` sequential Detect calls after one warm-up, with the server's
-    Detector total for each."""
+def grpc_rtts(target: str, data: bytes, requests: int) -> tuple[list[float], list[float]]:
+    """Round trips (ms) of ``requests`` sequential Detect calls of ``data`` to ``target`` (host:port) after
+    one warm-up, with the server's Detector total for each."""
     import grpc
 
     from service.protos import detector_pb2, detector_pb2_grpc
 
-    with grpc.insecure_channel(server.grpc, options=GRPC_OPTIONS) as channel:
+    with grpc.insecure_channel(target, options=GRPC_OPTIONS) as channel:
         stub = detector_pb2_grpc.DetectorStub(channel)
         request = detector_pb2.DetectRequest(frame_id="bench", points=data)
         rtt, server_total = [], []
@@ -500,7 +500,7 @@ def bare_grpc(tuned: bool) -> int:
 
 
 class _BareGrpc:
-    """:func:`bare_grpc` in a subprocess; ``.grpc`` is its address (what :func:`_grpc_rtts` needs)."""
+    """:func:`bare_grpc` in a subprocess; ``.grpc`` is its address (what :func:`grpc_rtts` takes)."""
 
     def __init__(self, tuned: bool) -> None:
         self.process = subprocess.Popen(
@@ -539,7 +539,7 @@ def malloc_ab(model: Path | None, data: bytes, requests: int, rounds: int) -> in
             bare[mode] = stack.enter_context(_BareGrpc(tuned=value == "true"))
         for _ in range(rounds):
             for mode, _value in modes:
-                rtt, _ = _grpc_rtts(bare[mode], data, requests)
+                rtt, _ = grpc_rtts(bare[mode].grpc, data, requests)
                 rows[(mode, "bare gRPC echo")]["rtt"] += rtt
                 rows[(mode, "bare gRPC echo")]["total"] += [0.0] * len(rtt)
                 server = servers[mode]
@@ -547,7 +547,7 @@ def malloc_ab(model: Path | None, data: bytes, requests: int, rounds: int) -> in
                     rtt, total, _ = _rest_rtts(server.http, data, requests, client=client)
                     rows[(mode, f"REST binary ({client})")]["rtt"] += rtt
                     rows[(mode, f"REST binary ({client})")]["total"] += total
-                rtt, total = _grpc_rtts(server, data, requests)
+                rtt, total = grpc_rtts(server.grpc, data, requests)
                 rows[(mode, "gRPC Detect")]["rtt"] += rtt
                 rows[(mode, "gRPC Detect")]["total"] += total
         memory = {mode: _memory_mib(server.process.pid) for mode, server in servers.items()}

@@ -42,7 +42,7 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from _harness import cpu_name
-from bench_service import DEFAULT_SWEEP, GRPC_OPTIONS, Server
+from bench_service import DEFAULT_SWEEP, GRPC_OPTIONS, Server, grpc_rtts
 from bench_soak import RssSampler, rss_kib
 
 from service.settings import ServiceSettings
@@ -151,23 +151,6 @@ class DelayProxy:
         self.close()
 
 
-def unary_ms(target: str, request: object, count: int = LATENCY_REQUESTS) -> float:
-    """The median of ``count`` sequential unary Detect round trips of ``request`` (ms; one more first, to
-    warm up the channel)."""
-    import grpc
-
-    from service.protos import detector_pb2_grpc
-
-    with grpc.insecure_channel(target, options=GRPC_OPTIONS) as channel:
-        stub = detector_pb2_grpc.DetectorStub(channel)
-        times = []
-        for _ in range(count + 1):
-            begin = time.perf_counter()
-            stub.Detect(request, timeout=60)
-            times.append(1e3 * (time.perf_counter() - begin))
-    return statistics.median(times[1:])
-
-
 def _stream(target: str, points: bytes, stop: threading.Event, counts: dict[str, int]) -> None:
     import grpc
 
@@ -240,11 +223,11 @@ def measure(
                 raise SystemExit(f"the warm-up frame was answered {answer.status}: {answer.message}")
         latency_ms = delayed_ms = float("nan")
         if latency_points is not None:
-            request = detector_pb2.DetectRequest(frame_id="f", points=latency_points)
-            latency_ms = unary_ms(server.grpc, request)
+            latency_ms = statistics.median(grpc_rtts(server.grpc, latency_points, LATENCY_REQUESTS)[0])
             if delay_ms > 0:
                 with DelayProxy(server.grpc_port, delay_ms / 1e3) as proxy:
-                    delayed_ms = unary_ms(f"127.0.0.1:{proxy.port}", request)
+                    rtts, _ = grpc_rtts(f"127.0.0.1:{proxy.port}", latency_points, LATENCY_REQUESTS)
+                    delayed_ms = statistics.median(rtts)
         time.sleep(1.0)
         rest = rss_kib(server.process.pid) or 0
         sampler = RssSampler(server.process.pid, interval_s=0.1)
