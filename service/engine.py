@@ -131,11 +131,12 @@ def outcome_of(exc: BaseException) -> str:
 
 @dataclass
 class _Slots:
-    """A non-blocking count of held slots (guarded by the engine's lock): what they hold, the setting that
-    limits them (both for the refusal's message), and the gauge that shows the count."""
+    """A non-blocking count of held slots (guarded by the engine's lock): what they hold and the setting
+    that limits them (both for the refusal's message), its value, and the gauge that shows the count."""
 
     what: str
     setting: str
+    limit: int
     gauge: Gauge
     held: int = 0
 
@@ -154,8 +155,12 @@ class DetectionEngine:
         self._state = EngineState.STARTING
         self._failure: str | None = None
         self._lock = threading.Condition()
-        self._detections = _Slots("detections in flight", "max_in_flight", self.metrics.in_flight)
-        self._uploads = _Slots("request bodies being received", "max_uploads", self.metrics.receiving)
+        self._detections = _Slots(
+            "detections in flight", "max_in_flight", settings.max_in_flight, self.metrics.in_flight
+        )
+        self._uploads = _Slots(
+            "request bodies being received", "max_uploads", settings.max_uploads, self.metrics.receiving
+        )
         self._keys = tuple(key.encode() for key in settings.accepted_keys())
         self._listeners: list[Callable[[EngineState], None]] = []
 
@@ -284,7 +289,7 @@ class DetectionEngine:
         Raises (at entry, never blocking): NotReadyError (loading, failed, draining); OverloadedError
         (``max_in_flight`` reached).
         """
-        with self._hold(self._detections, self.settings.max_in_flight):
+        with self._hold(self._detections):
             yield
 
     @contextmanager
@@ -295,19 +300,19 @@ class DetectionEngine:
         Raises (at entry, never blocking): NotReadyError (loading, failed, draining): no body is read for
         work that cannot be admitted; OverloadedError (``max_uploads`` reached).
         """
-        with self._hold(self._uploads, self.settings.max_uploads):
+        with self._hold(self._uploads):
             yield
 
     @contextmanager
-    def _hold(self, slots: _Slots, limit: int) -> Iterator[None]:
-        """One of ``limit`` slots of ``slots`` for the block, its gauge kept in step; released with a
-        notify, so :meth:`wait_idle` wakes."""
+    def _hold(self, slots: _Slots) -> Iterator[None]:
+        """One of ``slots.limit`` slots for the block, its gauge kept in step; released with a notify, so
+        :meth:`wait_idle` wakes."""
         with self._lock:
             if self._state is not EngineState.READY:
                 raise NotReadyError(self.not_ready_reason())
-            if slots.held >= limit:
+            if slots.held >= slots.limit:
                 raise OverloadedError(
-                    f"{slots.held} {slots.what}, the limit ({slots.setting}={limit}); "
+                    f"{slots.held} {slots.what}, the limit ({slots.setting}={slots.limit}); "
                     "retry later or add replicas"
                 )
             slots.held += 1
