@@ -69,7 +69,6 @@ SIM_VAL_SPLIT = 1
 SIM_DEV_SPLIT = 4
 SIM_VAL_SEED = 20190615
 SIM_VAL_FRAMES = 500
-SIM_VAL_NAME = f"sim-val-v{SIMULATOR_VERSION}"
 FOVS = ("front", "full")
 #: the front image whose view decides which objects of a front frame are labelled
 FRONT_IMAGE = RangeImageConfig(fov="front")
@@ -562,9 +561,15 @@ class EvalSplit:
     seed: int
     split: int
 
+    @property
+    def folder_name(self) -> str:
+        """Its cache folder's name: the name and the simulator version (``sim-val-v2``)."""
+        return f"{self.name}-v{SIMULATOR_VERSION}"
+
 
 #: the split every reported figure is measured on
 SIM_VAL = EvalSplit("sim-val", SIM_VAL_SEED, SIM_VAL_SPLIT)
+SIM_VAL_NAME = SIM_VAL.folder_name
 #: made the same way, disjoint from sim-val: for choosing checkpoints and settings
 SIM_DEV = EvalSplit("sim-dev", SIM_VAL_SEED, SIM_DEV_SPLIT)
 EVAL_SPLITS = (SIM_VAL, SIM_DEV)
@@ -590,7 +595,7 @@ def sim_val_dir(
         return Path(cache_dir)
     base = os.environ.get("LASERNET_CACHE_DIR")
     root = Path(base) if base else Path.home() / ".cache" / "lasernet"
-    name = f"{split.name}-v{SIMULATOR_VERSION}"
+    name = split.folder_name
     if fov != "front":
         name += f"-{fov}"
     if frames != SIM_VAL_FRAMES:
