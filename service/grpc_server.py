@@ -7,9 +7,10 @@ codes with the engine's table (:func:`status_code_of`). It never loads the model
 engine, and until the engine is READY every Detect / StreamDetect answers UNAVAILABLE and the health
 service says NOT_SERVING.
 
-Limits: ``grpc_max_concurrent_rpcs`` open calls (a stream holds one for its life, and health checks count
-too, so keep it above the streams expected; beyond it gRPC answers RESOURCE_EXHAUSTED at once, there is no
-queue of calls) served by a thread pool of that size;
+Limits: ``grpc_max_concurrent_rpcs`` open Detector calls (Detect and StreamDetect; a stream holds one for
+its life; beyond it the call is answered RESOURCE_EXHAUSTED at once, there is no queue of calls), plus
+``grpc_control_calls`` more for health checks and reflection, so a probe still answers while every
+Detector call is taken; gRPC itself refuses calls beyond the sum, and a thread pool of the sum serves them;
 ``grpc_max_message_bytes`` both directions (larger messages are refused by gRPC with RESOURCE_EXHAUSTED
 before any of this code runs); ``max_in_flight`` detections across REST and gRPC (the engine's admission).
 
@@ -326,8 +327,27 @@ class _DetectorServicer(pb_grpc.DetectorServicer):
         self._lock = threading.Lock()
         self._streams: set[_StreamQueue] = set()
         self._stopping = False
+        self._calls = 0  # open Detect and StreamDetect calls, guarded by _lock
 
     # ------------------------------------------------------------------ shared
+    def _take_call(self) -> None:
+        """Count one more open Detector call, or raise OverloadedError at ``grpc_max_concurrent_rpcs``.
+
+        gRPC's own limit is higher by ``grpc_control_calls``; counting here, not there, is what keeps
+        health checks and reflection answering while every Detector call is taken."""
+        limit = self._settings.grpc_max_concurrent_rpcs
+        with self._lock:
+            if self._calls >= limit:
+                raise OverloadedError(
+                    f"{self._calls} gRPC Detector calls are open, the limit (grpc_max_concurrent_rpcs="
+                    f"{limit}); retry later, close idle streams or add replicas"
+                )
+            self._calls += 1
+
+    def _give_call(self) -> None:
+        with self._lock:
+            self._calls -= 1
+
     def _authenticate(self, context: grpc.ServicerContext, method: str) -> None:
         authorization = None
         for key, value in context.invocation_metadata():
@@ -403,8 +423,12 @@ class _DetectorServicer(pb_grpc.DetectorServicer):
         deadline = min(arrival + self._settings.request_timeout_s, arrival + context.time_remaining())
         try:
             self._authenticate(context, "Detect")
-            with self._engine.admit():
-                result, queue_ms = self._run(request, deadline=deadline, arrival=arrival)
+            self._take_call()
+            try:
+                with self._engine.admit():
+                    result, queue_ms = self._run(request, deadline=deadline, arrival=arrival)
+            finally:
+                self._give_call()
             assert isinstance(request, pb.DetectRequest)  # _run refuses a malformed one
             response = self._response(request, result, queue_ms)
         except LaserNetError as exc:
@@ -430,6 +454,7 @@ class _DetectorServicer(pb_grpc.DetectorServicer):
             self._authenticate(context, "StreamDetect")
             if not self._engine.ready or self._stopping:
                 raise _not_ready_error(self._engine, self._stopping)
+            self._take_call()  # given back by release(), on every way out from here
         except LaserNetError as exc:
             self._metrics.observe_request("grpc", "StreamDetect", outcome_of(exc), time.monotonic() - start)
             context.abort(status_code_of(exc), str(exc))
@@ -443,6 +468,7 @@ class _DetectorServicer(pb_grpc.DetectorServicer):
                     return
                 released.set()
                 self._streams.discard(queue)
+                self._calls -= 1
             queue.close()
             self._metrics.open_streams.dec()
 
@@ -666,7 +692,8 @@ def create_grpc_server(
         host = settings.host
         bracketed = f"[{host}]" if ":" in host and not host.startswith("[") else host
         address = f"{bracketed}:{settings.grpc_port}"
-    limit = settings.grpc_max_concurrent_rpcs
+    # The Detector's own calls are counted by the servicer; gRPC's limit leaves room for control calls.
+    limit = settings.grpc_max_concurrent_rpcs + settings.grpc_control_calls
     executor = futures.ThreadPoolExecutor(max_workers=limit, thread_name_prefix="lasernet-grpc")
     server = grpc.server(
         executor,

@@ -84,9 +84,16 @@ class ServiceSettings(BaseSettings):
     grpc_max_concurrent_rpcs: int = Field(
         default=16,
         ge=1,
-        description="open gRPC calls (each stream holds one for its lifetime); beyond it RESOURCE_EXHAUSTED. "
+        description="open gRPC Detector calls (Detect and StreamDetect; each stream holds one for its "
+        "lifetime); beyond it RESOURCE_EXHAUSTED. "
         "Each open stream can hold about 100 MiB when its client sends 8 MiB frames faster than they are "
         "detected (benchmarks/grpc_memory.py): size it with grpc_max_message_bytes to the memory limit",
+    )
+    grpc_control_calls: int = Field(
+        default=4,
+        ge=1,
+        description="gRPC calls kept beyond grpc_max_concurrent_rpcs for health checks and reflection, so a "
+        "probe answers while every Detector call is taken (a health Watch holds one for its lifetime)",
     )
     stream_policy: Literal["queue", "drop-oldest"] = Field(
         default="drop-oldest",

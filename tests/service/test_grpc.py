@@ -206,18 +206,27 @@ def test_detect_beyond_max_in_flight_is_resource_exhausted_at_once(detector: Det
     assert engine.in_flight == 0
 
 
-def test_open_calls_beyond_grpc_max_concurrent_rpcs_are_resource_exhausted(
+def test_detector_calls_beyond_the_limit_are_refused_while_health_and_reflection_still_answer(
     detector: Detector, points: bytes
 ) -> None:
-    engine = ready_engine(detector, grpc_max_concurrent_rpcs=1)
+    engine = ready_engine(detector, grpc_max_concurrent_rpcs=1, grpc_control_calls=2)
     with serving(engine) as server, grpc.insecure_channel(target(server)) as channel:
         stub = pb_grpc.DetectorStub(channel)
         feeder = Feeder()
         responses = stub.StreamDetect(iter(feeder), timeout=WAIT_S)
         feeder.send(frame(points, 0))
-        assert next(responses).status == pb.FRAME_STATUS_OK  # the stream holds the one call
-        code, _ = rpc_code(lambda: stub.Detect(pb.DetectRequest(points=points), timeout=WAIT_S))
+        assert next(responses).status == pb.FRAME_STATUS_OK  # the stream holds the one Detector call
+        code, details = rpc_code(lambda: stub.Detect(pb.DetectRequest(points=points), timeout=WAIT_S))
+        assert code is grpc.StatusCode.RESOURCE_EXHAUSTED and "grpc_max_concurrent_rpcs=1" in details
+        code, _ = rpc_code(lambda: next(stub.StreamDetect(iter([frame(points, 1)]), timeout=WAIT_S)))
         assert code is grpc.StatusCode.RESOURCE_EXHAUSTED
+        assert requests_total(engine, "Detect", "overloaded") == 1
+        assert requests_total(engine, "StreamDetect", "overloaded") == 1
+        # a probe (as Kubernetes' gRPC probe sends) and reflection are not starved by the taken calls
+        assert health_status(channel) == health_status(channel, DETECTOR_SERVICE) == SERVING
+        assert DETECTOR_SERVICE in ProtoReflectionDescriptorDatabase(channel).get_services()
+        feeder.send(frame(points, 2))
+        assert next(responses).frame_id == "frame-2"  # the open stream is unaffected by the refusals
         feeder.close()
         assert list(responses) == []
         wait_until(lambda: sample(engine, "lasernet_open_streams") == 0, "the stream to end")
