@@ -5,7 +5,9 @@ Reads the run folder's ``metrics.csv`` (written by ``lasernet train``): training
 ``SMOOTH`` logged rows, since one row at batch 2 is mostly noise; a log scale while every value is
 positive, a linear one once the loss goes negative, as the Laplace NLL does when σ shrinks) and the
 validation AP@40 per class (right); the table lists, at each validation, the step, elapsed time, the
-learning rate, the training loss (mean of the rows since the previous validation) and the AP.
+learning rate, the training loss (mean of the rows since the previous validation) and the AP, and, when
+the rows record it (runs since 2026-12-22), what each validation was measured on: a run resumed onto another
+validation split holds AP of two kinds, and the script says so.
 
 A run that went on as a new run (``init_weights_from`` its last checkpoint, e.g. a fine-tune with another
 loss) follows with ``--then RUN_DIR``: its steps and times continue from the run before it.
@@ -18,16 +20,21 @@ from __future__ import annotations
 import argparse
 import csv
 import math
+import sys
 from pathlib import Path
+from typing import Any
 
 from PIL import Image, ImageDraw
 
 CLASSES = ("vehicle", "pedestrian", "bike")
+#: metrics.csv columns that hold words, not numbers
+TEXT_FIELDS = ("phase", "val_split")
 COLOURS = {"vehicle": (220, 60, 60), "pedestrian": (60, 140, 220), "bike": (60, 170, 90)}
 
 
-def read_metrics(run: Path) -> tuple[list[dict[str, float]], list[dict[str, float]]]:
-    """(training rows, validation rows) of ``run/metrics.csv``, numbers as floats (NaN where empty).
+def read_metrics(run: Path) -> tuple[list[dict[str, Any]], list[dict[str, Any]]]:
+    """(training rows, validation rows) of ``run/metrics.csv``, numbers as floats (NaN where empty); a
+    validation row's ``validated_on`` is ``sim-val-v2, 100 frames``, or "" where the file does not say.
 
     ``elapsed_s`` is made cumulative over the sessions of a resumed run: each ``lasernet train --resume``
     process counts from 0, so a drop continues from the last time of the session before.
@@ -36,9 +43,15 @@ def read_metrics(run: Path) -> tuple[list[dict[str, float]], list[dict[str, floa
     offset, previous = 0.0, 0.0
     with open(run / "metrics.csv", newline="") as handle:
         for row in csv.DictReader(handle):
-            values = {
-                k: float(v) if v not in ("", None) else math.nan for k, v in row.items() if k != "phase"
+            values: dict[str, Any] = {
+                k: float(v) if v not in ("", None) else math.nan
+                for k, v in row.items()
+                if k not in TEXT_FIELDS
             }
+            if row["phase"] == "val":
+                split = row.get("val_split") or ""
+                frames = values.get("val_frames", math.nan)
+                values["validated_on"] = f"{split}, {int(frames)} frames" if math.isfinite(frames) else split
             elapsed = values.get("elapsed_s", math.nan)
             if not math.isnan(elapsed):
                 if elapsed < previous:
@@ -49,11 +62,11 @@ def read_metrics(run: Path) -> tuple[list[dict[str, float]], list[dict[str, floa
     return train, val
 
 
-def chain(runs: list[tuple[list[dict[str, float]], list[dict[str, float]]]]):
+def chain(runs: list[tuple[list[dict[str, Any]], list[dict[str, Any]]]]):
     """One (training rows, validation rows) of runs that each started where the one before ended: every
     run's steps and elapsed times are offset by the last training row of the runs before it."""
-    train_all: list[dict[str, float]] = []
-    val_all: list[dict[str, float]] = []
+    train_all: list[dict[str, Any]] = []
+    val_all: list[dict[str, Any]] = []
     step0 = time0 = 0.0
     for train, val in runs:
         for rows, into in ((train, train_all), (val, val_all)):
@@ -124,7 +137,7 @@ def loss_curve(total: list[float]) -> tuple[list[float], bool]:
     return smooth, bool(shown) and min(shown) > 0
 
 
-def plot(train: list[dict[str, float]], val: list[dict[str, float]], path: Path) -> None:
+def plot(train: list[dict[str, Any]], val: list[dict[str, Any]], path: Path) -> None:
     image = Image.new("RGB", (1000, 380), (255, 255, 255))
     draw = ImageDraw.Draw(image)
     total, log = loss_curve([r["total"] for r in train])
@@ -147,17 +160,26 @@ def plot(train: list[dict[str, float]], val: list[dict[str, float]], path: Path)
         xs,
         series,
         log=False,
-        title="sim-val BEV AP@40 (0-70 m)",
+        title=f"{' / '.join(validated_on(val)) or 'validation'} BEV AP@40 (0-70 m)",
         y_range=(0.0, 1.0),
     )
     path.parent.mkdir(parents=True, exist_ok=True)
     image.save(path)
 
 
-def table(train: list[dict[str, float]], val: list[dict[str, float]]) -> str:
+def validated_on(val: list[dict[str, Any]]) -> list[str]:
+    """The splits the validation rows record, in order of first use (files before 2026-12-22: none)."""
+    names = (r["validated_on"].split(",")[0] for r in val if r["validated_on"])
+    return list(dict.fromkeys(names))
+
+
+def table(train: list[dict[str, Any]], val: list[dict[str, Any]]) -> str:
+    """The markdown table; a last column says what each validation was measured on, when rows record it."""
+    recorded = any(r["validated_on"] for r in val)
     lines = [
-        "| step | elapsed (min) | lr | train loss | vehicle AP@40 | pedestrian AP@40 | bike AP@40 |",
-        "|---|---|---|---|---|---|---|",
+        "| step | elapsed (min) | lr | train loss | vehicle AP@40 | pedestrian AP@40 | bike AP@40 |"
+        + (" validated on |" if recorded else ""),
+        "|---|---|---|---|---|---|---|" + ("---|" if recorded else ""),
     ]
     previous = 0.0
     for row in val:
@@ -170,6 +192,8 @@ def table(train: list[dict[str, float]], val: list[dict[str, float]]) -> str:
         lr = last[-1]["lr"] if last else math.nan
         elapsed = last[-1]["elapsed_s"] / 60 if last else math.nan
         cells = [f"{100 * row.get(f'ap40_{c}', math.nan):.1f}" for c in CLASSES]
+        if recorded:
+            cells.append(row["validated_on"] or "not recorded")
         lines.append(
             f"| {int(row['step'])} | {elapsed:.1f} | {lr:.5f} | {loss} | " + " | ".join(cells) + " |"
         )
@@ -197,6 +221,14 @@ def main(argv: list[str] | None = None) -> int:
         if not runs[-1][0]:
             parser.error(f"{run}/metrics.csv has no training rows")
     train, val = chain(runs)
+    kinds = {r["validated_on"] for r in val}
+    if len(kinds) > 1:
+        print(
+            f"warning: the validation rows were measured on {len(kinds)} kinds of data "
+            f"({'; '.join(sorted(k or 'not recorded' for k in kinds))}): their AP do not compare across "
+            "them (the table's last column says which is which)",
+            file=sys.stderr,
+        )
     print(table(train, val))
     last = train[-1]
     print(

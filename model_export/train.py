@@ -14,7 +14,8 @@ writes the CSV, validates and checkpoints; the logged losses are the mean over t
 
 The run folder ``out``: ``config.toml`` (the effective config), ``metrics.csv`` (one ``train`` row every
 ``log_every`` steps: step, lr of that step, the loss parts averaged over the interval, seconds spent
-waiting for data and computing, it/s; a ``val`` row with AP@40 per class at every validation),
+waiting for data and computing, it/s; a ``val`` row with AP@40 per class at every validation, and what it
+was measured on: ``val_split``, the split's folder name such as ``sim-val-v2``, and ``val_frames``),
 ``last.pt`` and ``step_N.pt`` checkpoints (:func:`model_export.checkpoint.save_checkpoint`, with the
 optimizer, the scheduler and the torch RNG state in ``extra``), and ``tb/`` when TensorBoard is
 installed. ``resume=True`` continues from ``out/last.pt`` exactly: the same weights, optimizer and
@@ -74,6 +75,8 @@ __all__ = [
 
 LOSS_PARTS = LossParts._fields
 METRIC_FIELDS = ("step", "phase", "lr", *LOSS_PARTS, "data_s", "compute_s", "it_per_s", "elapsed_s")
+#: what a validation row was measured on: the split's folder name (``sim-val-v2``) and its first N frames
+VALIDATION_FIELDS = ("val_split", "val_frames")
 # Settings a resumed run must share with the run it continues (the rest may change: more iterations,
 # other logging, another device or precision).
 RESUME_KEYS = ("network", "loss", "data", "augment", "optim", "batch_size", "seed", "freeze_trunk")
@@ -136,10 +139,12 @@ def parameter_digest(model: torch.nn.Module) -> str:
 
 @dataclass(frozen=True, eq=False)
 class ValidationSet:
-    """Validation frames prepared once: images float32[5, H, W] and their ground truth."""
+    """Validation frames prepared once: images float32[5, H, W] and their ground truth, and the name of the
+    split they are the first frames of (its folder's name, which carries the simulator version)."""
 
     images: tuple[np.ndarray, ...]
     ground_truth: tuple[GroundTruth, ...]
+    name: str
 
 
 def load_validation_set(spec: ImageSpec, frames: int, split: str = "sim-val") -> ValidationSet:
@@ -157,7 +162,7 @@ def load_validation_set(spec: ImageSpec, frames: int, split: str = "sim-val") ->
     for frame in dataset:
         images.append(build_range_image(frame.sweep, spec.sensor, spec.range_config).image)
         truth.append(GroundTruth.from_kitti_frame(frame, spec.class_names))
-    return ValidationSet(tuple(images), tuple(truth))
+    return ValidationSet(tuple(images), tuple(truth), which.folder_name)
 
 
 def _eval_config(class_names: Sequence[str]) -> EvalConfig:
@@ -212,12 +217,19 @@ class _MetricsLog:
 
     def __init__(self, out: Path, class_names: Sequence[str], resume_step: int | None) -> None:
         self.path = out / "metrics.csv"
-        self.fields = [*METRIC_FIELDS, *(f"ap40_{name}" for name in class_names)]
+        # the validation data after the AP columns, so that files written before they were recorded
+        # (2026-12-22) keep their columns where they were
+        self.fields = [*METRIC_FIELDS, *(f"ap40_{name}" for name in class_names), *VALIDATION_FIELDS]
         kept: list[dict[str, str]] = []
         if resume_step is not None and self.path.is_file():
             # rows an interrupted run wrote after its last checkpoint are redone by the resumed run
             with self.path.open(newline="", encoding="utf-8") as handle:
                 kept = [row for row in csv.DictReader(handle) if int(row["step"]) <= resume_step]
+        #: what the last kept validation row was measured on ("" when not recorded), None without one
+        self.last_validation: str | None = None
+        for row in kept:
+            if row["phase"] == "val":
+                self.last_validation = _validation_label(row.get("val_split"), row.get("val_frames"))
         self.handle = self.path.open("w", newline="", encoding="utf-8")
         self.writer = csv.DictWriter(self.handle, fieldnames=self.fields, restval="")
         self.writer.writeheader()
@@ -271,6 +283,25 @@ def _check_resumable(saved: dict[str, Any], config: TrainConfig, world_size: int
         raise TrainError(f"cannot resume: the config's {', '.join(differ)} differ from the checkpoint's")
     if saved_world != world_size:
         raise TrainError(f"cannot resume: the run had {saved_world} processes, this one has {world_size}")
+
+
+def _validation_label(split: str | None, frames: str | int | None) -> str:
+    """``sim-val-v2, 100 frames`` ("" when the row does not record it: files written before 2026-12-22)."""
+    return f"{split}, {frames} frames" if split else ""
+
+
+def _warn_validation_change(log: _MetricsLog, validation: ValidationSet) -> None:
+    """Say so when a resumed run validates on other frames than its last validation row: metrics.csv then
+    holds AP of two kinds, told apart by the rows' val_split and val_frames."""
+    now = _validation_label(validation.name, len(validation.images))
+    before = log.last_validation
+    if before is not None and before != now:
+        before = before or "frames it did not record"
+        print(
+            f"warning: the run's validation rows so far were measured on {before}; from here on they "
+            f"are measured on {now} (metrics.csv: val_split, val_frames)",
+            file=sys.stderr,
+        )
 
 
 def _warn_simulator_change(extra: dict[str, Any], config: TrainConfig, ctx: DistContext) -> None:
@@ -523,6 +554,7 @@ def _train(
         log = _MetricsLog(out, config.network.class_names, start if resume else None)
         if config.validation.every:
             validation = load_validation_set(spec, config.validation.frames, config.validation.split)
+            _warn_validation_change(log, validation)
 
     from tqdm import tqdm
 
@@ -626,6 +658,8 @@ def _train(
                             "phase": "val",
                             "elapsed_s": time.perf_counter() - began,
                             **_ap_row(result),
+                            "val_split": validation.name,
+                            "val_frames": len(validation.images),
                         }
                     )
                 if step % config.checkpoint_every == 0 or final:

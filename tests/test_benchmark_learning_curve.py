@@ -44,6 +44,37 @@ def test_a_resume_and_a_continued_run_add_up(curve, tmp_path: Path, capsys) -> N
     assert "35 steps in 3.3 min" in out and (tmp_path / "c.png").is_file()
 
 
+def test_validations_on_two_splits_are_told_apart_and_warned_of(curve, tmp_path: Path, capsys) -> None:
+    header = HEADER.rstrip("\n") + ",val_split,val_frames\n"
+    run = tmp_path / "switched"
+    run.mkdir()
+    rows = [
+        "10,train,0.002,4.0,60,,,,,",
+        "10,val,,,65,0.2,0.1,0.0,sim-dev-v2,100",
+        "20,train,0.002,3.0,120,,,,,",
+        "20,val,,,125,0.4,0.1,0.0,sim-val-v2,500",
+    ]
+    (run / "metrics.csv").write_text(header + "".join(r + "\n" for r in rows))
+    _, val = curve.read_metrics(run)
+    assert [r["validated_on"] for r in val] == ["sim-dev-v2, 100 frames", "sim-val-v2, 500 frames"]
+    assert curve.validated_on(val) == ["sim-dev-v2", "sim-val-v2"]
+    assert curve.main([str(run)]) == 0
+    captured = capsys.readouterr()
+    assert "| 10 | 1.0 | 0.00200 | 4.000 | 20.0 | 10.0 | 0.0 | sim-dev-v2, 100 frames |" in captured.out
+    assert "| 20 | 2.0 | 0.00200 | 3.000 | 40.0 | 10.0 | 0.0 | sim-val-v2, 500 frames |" in captured.out
+    assert "measured on 2 kinds of data" in captured.err
+
+    # the rows of a file from before the columns, continued by a run that records them
+    older = _run(tmp_path / "older", ["10,train,0.002,4.0,60,,,", "10,val,,,65,0.2,0.1,0.0"])
+    _, val = curve.chain([curve.read_metrics(older), curve.read_metrics(run)])
+    assert curve.table([], val).splitlines()[2].endswith("| not recorded |")
+    assert curve.main([str(older)]) == 0
+    captured = capsys.readouterr()
+    assert (
+        "validated on" not in captured.out and captured.err == ""
+    )  # nothing recorded: no column, no warning
+
+
 def test_the_loss_curve_is_a_running_mean_on_a_scale_that_shows_it(curve, rng) -> None:
     values = list(rng.normal(1.0, 2.0, 57))
     values[13] = float("nan")  # a row without a loss (a resume's first) is skipped, not averaged in

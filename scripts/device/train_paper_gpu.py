@@ -125,7 +125,11 @@ def main(argv: list[str] | None = None) -> int:
     shutil.rmtree(run, ignore_errors=True)
     with (args.out / "metrics.csv").open(newline="", encoding="utf-8") as handle:
         val_rows = [
-            {k: v for k, v in row.items() if k.startswith("ap40_") or k == "step"}
+            {
+                k: v
+                for k, v in row.items()
+                if k.startswith("ap40_") or k in ("step", "val_split", "val_frames")
+            }
             for row in csv.DictReader(handle)
             if row["phase"] == "val"
         ]

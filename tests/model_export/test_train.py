@@ -335,6 +335,39 @@ def test_validation_on_sim_dev_leaves_sim_val_unmade(tmp_path, monkeypatch):
         _tiny(out, "validation.split='train'")
 
 
+def test_validation_rows_record_their_split_and_a_resume_onto_another_warns(tmp_path, monkeypatch, capsys):
+    from model_export.data.simulator import SIM_DEV, SIM_VAL
+
+    monkeypatch.setenv("LASERNET_CACHE_DIR", str(tmp_path / "cache"))
+    out = tmp_path / "switch"
+    common = ("validation.every=1", "validation.frames=1")
+    train(_tiny(out, "iterations=1", *common, "validation.split='sim-dev'"), progress=False)
+    train(_tiny(out, "iterations=2", *common, "validation.split='sim-dev'"), resume=True, progress=False)
+    assert "validation rows" not in capsys.readouterr().err  # the same frames: nothing to say
+    train(_tiny(out, "iterations=3", *common, "validation.split='sim-val'"), resume=True, progress=False)
+    assert (
+        f"measured on {SIM_DEV.folder_name}, 1 frames; from here on they are measured on "
+        f"{SIM_VAL.folder_name}, 1 frames" in capsys.readouterr().err
+    )
+    val = [(r["step"], r["val_split"], r["val_frames"]) for r in _rows(out) if r["phase"] == "val"]
+    assert val == [
+        ("1", SIM_DEV.folder_name, "1"),
+        ("2", SIM_DEV.folder_name, "1"),
+        ("3", SIM_VAL.folder_name, "1"),
+    ]
+    assert all(r["val_split"] == r["val_frames"] == "" for r in _rows(out) if r["phase"] == "train")
+
+    # a metrics.csv from before the columns: its rows are kept, and the resume says it cannot compare
+    rows = _rows(out)
+    with (out / "metrics.csv").open("w", newline="", encoding="utf-8") as handle:
+        writer = csv.DictWriter(handle, [k for k in rows[0] if k not in ("val_split", "val_frames")])
+        writer.writeheader()
+        writer.writerows({k: v for k, v in r.items() if k not in ("val_split", "val_frames")} for r in rows)
+    train(_tiny(out, "iterations=4", *common, "validation.split='sim-val'"), resume=True, progress=False)
+    assert "measured on frames it did not record" in capsys.readouterr().err
+    assert [r["val_split"] for r in _rows(out) if r["phase"] == "val"] == ["", "", "", SIM_VAL.folder_name]
+
+
 def test_the_validation_splits_are_the_simulators():
     from model_export.data.simulator import EVAL_SPLITS
     from model_export.train_config import VALIDATION_SPLITS
