@@ -13,15 +13,22 @@ fast as gRPC takes them, for ``--seconds``: faster than two cores detect, so eve
 The server's RSS (``VmRSS``) is sampled every 100 ms. Every other setting is the service's default
 (``grpc_max_concurrent_rpcs`` is raised when ``--streams`` exceeds it).
 
-Per configuration (``--policies``, ``--malloc``, ``--arenas``, ``--bdp``; ``--rounds`` servers each,
-interleaved; medians): the median latency of 20 unary ``Detect`` calls of the real sweep before the load
-(what the common path pays for the setting), the RSS at rest (after one warm-up detection of the frame,
-so a detection's own buffers are in it), the peak under load, the growth, the bound for the open
-streams (streams × (stream_queue_size + 2) × frame bytes) and growth / bound.
+With ``--rest-uploads`` K (a comma list, default 0) K REST clients load the same server at the same time
+at REST's own worst: each sends a body of ``max_body_bytes`` (the default 32 MiB) but its last byte, holds
+it for ``--hold-s`` seconds (within ``request_timeout_s``, so the server keeps the body), then sends the
+byte and starts again. At ``max_uploads`` (8) of them the service holds 256 MiB of bodies on their way in,
+its documented REST bound; ``--streams 0`` measures them alone. The bound column then adds
+``rest_uploads × max_body_bytes``.
+
+Per configuration (``--policies``, ``--malloc``, ``--arenas``, ``--bdp``, ``--rest-uploads``; ``--rounds``
+servers each, interleaved; medians): the median latency of 20 unary ``Detect`` calls of the real sweep before
+the load (what the common path pays for the setting), the RSS at rest (after one warm-up detection of the
+frame, so a detection's own buffers are in it), the peak under load, the growth, the bound for the open
+streams (streams × (stream_queue_size + 2) × frame bytes, plus the REST bodies) and growth / bound.
 
 Usage: ``python benchmarks/grpc_memory.py [--streams 8] [--frame-mib 8] [--seconds 20]
-[--policies queue,drop-oldest] [--malloc tuned,default] [--arenas default,2] [--bdp off,on] [--rounds 3]
-[--model M.onnx] [--sweep F.bin]``
+[--policies queue,drop-oldest] [--malloc tuned,default] [--arenas default,2] [--bdp off,on]
+[--rest-uploads 0,8] [--hold-s 3] [--rounds 3] [--model M.onnx] [--sweep F.bin]``
 """
 
 from __future__ import annotations
@@ -30,6 +37,7 @@ import argparse
 import asyncio
 import datetime
 import platform
+import socket
 import statistics
 import sys
 import threading
@@ -49,6 +57,7 @@ from service.settings import ServiceSettings
 
 MiB = 1 << 20
 DEFAULT_RPCS = int(ServiceSettings.model_fields["grpc_max_concurrent_rpcs"].default)
+DEFAULT_BODY_BYTES = int(ServiceSettings.model_fields["max_body_bytes"].default)
 #: frame_id, timestamp and the field tags: what a DetectRequest adds to its points.
 REQUEST_OVERHEAD = 64
 #: unary Detect requests of the real sweep, before the load: what the common path pays per setting.
@@ -175,6 +184,35 @@ def _stream(target: str, points: bytes, stop: threading.Event, counts: dict[str,
                 counts["errors"] += 1
 
 
+def _upload(port: int, body_bytes: int, hold_s: float, stop: threading.Event, counts: dict[str, int]) -> None:
+    """REST bodies of ``body_bytes`` zeros, one after another until ``stop``: each but its last byte at
+    once, the last byte ``hold_s`` later, so the server holds the body meanwhile. Counts the answers by
+    status ("REST 503": refused, the detection slots being taken by the streams)."""
+    head = (
+        "POST /v1/detect HTTP/1.1\r\nHost: 127.0.0.1\r\nContent-Type: application/octet-stream\r\n"
+        f"Content-Length: {body_bytes}\r\nConnection: close\r\n\r\n"
+    ).encode()
+    chunk = memoryview(bytes(MiB))
+    while not stop.is_set():
+        try:
+            with socket.create_connection(("127.0.0.1", port), timeout=60) as conn:
+                conn.sendall(head)
+                left = body_bytes - 1
+                while left:
+                    n = min(left, len(chunk))
+                    conn.sendall(chunk[:n])
+                    left -= n
+                stop.wait(hold_s)
+                conn.sendall(b"\0")
+                answer = b""
+                while data := conn.recv(65536):  # Connection: close: the server ends the answer
+                    answer += data
+            key = f"REST {answer.split(b' ', 2)[1].decode()}" if answer else "REST no answer"
+        except OSError:
+            key = "REST errors"
+        counts[key] = counts.get(key, 0) + 1
+
+
 def measure(
     model: Path | None,
     points: np.ndarray,
@@ -189,14 +227,18 @@ def measure(
     latency_points: bytes | None = None,
     delay_ms: float = 0.0,
     extra_env: dict[str, str] | None = None,
+    rest_uploads: int = 0,
+    hold_s: float = 3.0,
 ) -> dict[str, object]:
-    """One server, ``streams`` streams of ``points`` for ``seconds``; RSS figures in MiB."""
+    """One server, ``streams`` streams of ``points`` and ``rest_uploads`` held REST bodies for ``seconds``;
+    RSS figures in MiB."""
     import grpc
 
     from service.protos import detector_pb2, detector_pb2_grpc
 
     data = points.tobytes()
     frame_bytes = detector_pb2.DetectRequest(frame_id="f", points=data).ByteSize()
+    body_bytes = int((extra_env or {}).get("LASERNET_MAX_BODY_BYTES", DEFAULT_BODY_BYTES))
     env = {
         # the frame exactly (the worst case), or the real sweep of the latency calls if that is larger
         "LASERNET_GRPC_MAX_MESSAGE_BYTES": str(
@@ -237,6 +279,13 @@ def measure(
         threads = [
             threading.Thread(target=_stream, args=(server.grpc, data, stop, c), daemon=True) for c in counts
         ]
+        uploads: list[dict[str, int]] = [{} for _ in range(rest_uploads)]
+        threads += [
+            threading.Thread(
+                target=_upload, args=(server.http_port, body_bytes, hold_s, stop, c), daemon=True
+            )
+            for c in uploads
+        ]
         start = time.monotonic()
         for thread in threads:
             thread.start()
@@ -247,11 +296,12 @@ def measure(
         sampler.stop()
         window = sampler.window(start, time.monotonic())
         peak = max(kib for _, kib in window) if window else rest
-    total: dict[str, int] = {}
-    for c in counts:
+    total: dict[str, int] = {"sent": 0, "errors": 0}
+    for c in (*counts, *uploads):
         for key, value in c.items():
             total[key] = total.get(key, 0) + value
-    bound = streams * (queue_size + 2) * frame_bytes
+    total["errors"] += total.pop("REST errors", 0) + total.pop("REST no answer", 0)
+    bound = streams * (queue_size + 2) * frame_bytes + rest_uploads * body_bytes
     growth = (peak - rest) * 1024
     return {
         "policy": policy,
@@ -262,6 +312,7 @@ def measure(
         "delayed_ms": delayed_ms,
         "delay_ms": delay_ms,
         "streams": streams,
+        "rest_uploads": rest_uploads,
         "queue_size": queue_size,
         "frame_mib": frame_bytes / MiB,
         "rest_mib": rest / 1024,
@@ -294,17 +345,19 @@ def summarise(runs: Sequence[dict[str, object]]) -> dict[str, object]:
 
 def table(rows: Sequence[dict[str, object]]) -> str:
     lines = [
-        "| policy | malloc | arenas | BDP probe | streams | queue | frame MiB | unary ms, real sweep "
+        "| policy | malloc | arenas | BDP probe | streams | REST uploads | queue | frame MiB "
+        "| unary ms, real sweep "
         "| the same over the delayed link "
         "| RSS at rest MiB | peak RSS MiB | growth MiB (range) | bound MiB | growth / bound "
         "| answers, all rounds |",
-        "|---|---|---|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---|",
+        "|---|---|---|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---|",
     ]
     for r in rows:
         answers = ", ".join(f"{k.removeprefix('FRAME_STATUS_')} {v}" for k, v in sorted(r["answers"].items()))  # type: ignore[union-attr]
         low, high = r["growth_range"]  # type: ignore[misc]
         lines.append(
             f"| {r['policy']} | {r['malloc']} | {r['arenas']} | {r['bdp']} | {r['streams']} "
+            f"| {r['rest_uploads']} "
             f"| {r['queue_size']} "
             f"| {r['frame_mib']:.2f} | {r['latency_ms']:.1f} | {r['delayed_ms']:.1f} | {r['rest_mib']:.0f} "
             f"| {r['peak_mib']:.0f} "
@@ -350,8 +403,23 @@ def main(argv: Sequence[str] | None = None) -> int:
         "LASERNET_GRPC_LOOKAHEAD_BYTES=65536 "
         "(repeatable)",
     )
+    parser.add_argument(
+        "--rest-uploads",
+        default="0",
+        help="REST clients that each hold a max_body_bytes body on its way in, alongside the streams "
+        "(comma-separated counts; max_uploads, 8, is REST's worst)",
+    )
+    parser.add_argument(
+        "--hold-s", type=float, default=3.0, help="how long each REST body's last byte is held back"
+    )
     parser.add_argument("--rounds", type=int, default=3, help="servers per configuration, interleaved")
     args = parser.parse_args(argv)
+    try:
+        rest_counts = [int(v) for v in args.rest_uploads.split(",")]
+    except ValueError:
+        parser.error(f"--rest-uploads {args.rest_uploads!r}: expected counts such as 0,8")
+    if args.streams < 0 or min(rest_counts) < 0:
+        parser.error("--streams and --rest-uploads count clients: 0 or more")
     if not args.sweep.is_file():
         parser.error(f"--sweep {args.sweep} not found (a KITTI velodyne .bin)")
     extra_env = {}
@@ -363,16 +431,17 @@ def main(argv: Sequence[str] | None = None) -> int:
     sweep = np.fromfile(args.sweep, dtype="<f4").reshape(-1, 4)
     points = frame_points(sweep, int(args.frame_mib * MiB))
     configs = [
-        (policy, malloc, arenas, bdp)
+        (policy, malloc, arenas, bdp, uploads)
         for policy in args.policies.split(",")
         for malloc in args.malloc.split(",")
         for arenas in args.arenas.split(",")
         for bdp in args.bdp.split(",")
+        for uploads in rest_counts
     ]
-    runs: dict[tuple[str, str, str, str], list[dict[str, object]]] = {c: [] for c in configs}
+    runs: dict[tuple[str, str, str, str, int], list[dict[str, object]]] = {c: [] for c in configs}
     for _ in range(args.rounds):  # interleaved, so a noisy minute falls on every configuration
-        for policy, malloc, arenas, bdp in configs:
-            runs[(policy, malloc, arenas, bdp)].append(
+        for policy, malloc, arenas, bdp, uploads in configs:
+            runs[(policy, malloc, arenas, bdp, uploads)].append(
                 measure(
                     args.model,
                     points,
@@ -386,6 +455,8 @@ def main(argv: Sequence[str] | None = None) -> int:
                     latency_points=sweep.tobytes(),
                     delay_ms=args.delay_ms,
                     extra_env=extra_env,
+                    rest_uploads=uploads,
+                    hold_s=args.hold_s,
                 )
             )
     rows = [summarise(runs[c]) for c in configs]

@@ -39,9 +39,23 @@ def test_the_command_measures_a_real_server(memory, kitti_bins, capsys):
     out = capsys.readouterr().out
     row = next(line for line in out.splitlines() if line.startswith("| queue |"))
     cells = [c.strip() for c in row.strip("|").split("|")]
-    assert cells[:7] == ["queue", "tuned", "default", "off", "2", "2", "0.50"]
-    assert float(cells[7]) > 0  # the unary latency of the real sweep
+    assert cells[:8] == ["queue", "tuned", "default", "off", "2", "0", "2", "0.50"]
+    assert float(cells[8]) > 0  # the unary latency of the real sweep
     assert "OK " in cells[-1]  # frames were detected while the streams ran
+
+
+def test_held_rest_bodies_load_the_same_server_and_are_answered(memory, kitti_bins, capsys):
+    argv = ["--sweep", str(kitti_bins[0]), "--streams", "1", "--frame-mib", "0.5", "--seconds", "1.5"]
+    argv += ["--rest-uploads", "0,2", "--hold-s", "0.3", "--env", "LASERNET_MAX_BODY_BYTES=2097152"]
+    assert memory.main([*argv, "--rounds", "1", "--policies", "queue"]) == 0  # 0: no client failed
+    rows = [line for line in capsys.readouterr().out.splitlines() if line.startswith("| queue |")]
+    cells = [[c.strip() for c in row.strip("|").split("|")] for row in rows]
+    assert [c[5] for c in cells] == ["0", "2"]
+    assert "REST" not in cells[0][-1] and "OK " in cells[0][-1]
+    # each held body was answered (200, or 503 while the stream held the detection slots), none lost
+    assert "REST " in cells[1][-1] and "OK " in cells[1][-1]
+    # the bound counts the held bodies: the stream's frames plus 2 × 2 MiB
+    assert float(cells[1][-3]) == pytest.approx(float(cells[0][-3]) + 4, abs=0.01)
 
 
 def test_the_delay_proxy_delays_each_way_and_keeps_every_byte(memory, rng):
