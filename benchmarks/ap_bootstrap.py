@@ -11,10 +11,12 @@ its detections and objects k times, which :func:`weighted_ap40` computes with we
 
 Reported per class and for the mean of the classes: each model's AP on all frames, its 90 % bootstrap
 interval, and, for every model after the first, the difference to the first with its 90 % interval and
-the share of resamples in which it is above the first.
+the share of resamples in which it is above the first. With ``--against previous`` each model is compared
+with the one listed before it instead: the steps of a trajectory (checkpoints or released versions in
+order), each paired on the same resamples.
 
 Usage: ``python benchmarks/ap_bootstrap.py --model A.onnx --model B.onnx [--data sim-val] [--frames 500]
-[--resamples 2000] [--seed 0]``
+[--resamples 2000] [--seed 0] [--against first|previous]``
 """
 
 from __future__ import annotations
@@ -24,6 +26,7 @@ import sys
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Literal
 
 import numpy as np
 
@@ -128,10 +131,17 @@ def _interval(values: np.ndarray) -> tuple[float, float]:
     return (float("nan"), float("nan")) if kept.size == 0 else tuple(np.percentile(kept, [5, 95]))
 
 
-def table(names: Sequence[str], classes: Sequence[str], full: np.ndarray, boot: np.ndarray) -> str:
-    """full: [M, C] AP on all frames; boot: [S, M, C]. Figures in AP points (×100). A resample in which a
-    class has no object (AP NaN) is left out of that class's intervals and of the mean's, and counted
-    under the table."""
+def table(
+    names: Sequence[str],
+    classes: Sequence[str],
+    full: np.ndarray,
+    boot: np.ndarray,
+    against: Literal["first", "previous"] = "first",
+) -> str:
+    """full: [M, C] AP on all frames; boot: [S, M, C]. Figures in AP points (×100). Each model after the
+    first gets its Δ to the first model, or with ``against="previous"`` to the model before it. A resample
+    in which a class has no object (AP NaN) is left out of that class's intervals and of the mean's, and
+    counted under the table."""
     columns = [*classes, "mean"]
     full = np.concatenate([full, full.mean(axis=1, keepdims=True)], axis=1) * 100
     boot = np.concatenate([boot, boot.mean(axis=2, keepdims=True)], axis=2) * 100
@@ -145,13 +155,13 @@ def table(names: Sequence[str], classes: Sequence[str], full: np.ndarray, boot: 
             low, high = _interval(boot[:, m, c])
             cell = f"{full[m, c]:.2f} [{low:.2f}, {high:.2f}]"
             if m > 0:
-                diff = boot[:, m, c] - boot[:, 0, c]
+                ref = 0 if against == "first" else m - 1
+                diff = boot[:, m, c] - boot[:, ref, c]
                 d_low, d_high = _interval(diff)
                 kept = diff[~np.isnan(diff)]
                 above = float(np.mean(kept > 0)) if kept.size else float("nan")
-                cell += (
-                    f"; Δ {full[m, c] - full[0, c]:+.2f} [{d_low:+.2f}, {d_high:+.2f}], above in {above:.0%}"
-                )
+                delta = full[m, c] - full[ref, c]
+                cell += f"; Δ {delta:+.2f} [{d_low:+.2f}, {d_high:+.2f}], above in {above:.0%}"
             cells.append(cell)
         lines.append(f"| {name} | " + " | ".join(cells) + " |")
     empty = np.isnan(boot[:, 0, : len(classes)]).sum(axis=0)
@@ -166,6 +176,12 @@ def main(argv: Sequence[str] | None = None) -> int:
     add_model_data_frames(parser, frames=500)
     parser.add_argument("--resamples", type=int, default=2000, help="bootstrap resamples (default 2000)")
     parser.add_argument("--seed", type=int, default=0, help="the resamples' seed")
+    parser.add_argument(
+        "--against",
+        choices=("first", "previous"),
+        default="first",
+        help="each model's Δ: to the first model (default) or to the one listed before it (a trajectory)",
+    )
     args = parser.parse_args(argv)
     if args.resamples < 1:
         parser.error("--resamples must be ≥ 1")
@@ -192,8 +208,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     assert classes is not None
     boot = bootstrap(per_model, len(frames), args.resamples, args.seed)
     print(frames_header("AP@40 (level all, 0–70 m) with a paired bootstrap", len(frames), args.data))
-    print(f"{args.resamples} resamples of the frames, seed {args.seed}\n")
-    print(table(names, classes, np.asarray(full), boot))
+    versus = "the first model" if args.against == "first" else "the model in the row above"
+    print(f"{args.resamples} resamples of the frames, seed {args.seed}; Δ: against {versus}\n")
+    print(table(names, classes, np.asarray(full), boot, args.against))
     return 0
 
 

@@ -81,6 +81,20 @@ def test_a_class_without_objects_in_some_resamples_leaves_them_out(boot):
     assert "| b | 60.00 [60.00, 60.00]; Δ +10.00 [+10.00, +10.00], above in 100% |" in text
 
 
+def test_against_previous_compares_each_model_with_the_row_above(boot):
+    full = np.array([[0.5], [0.7], [0.6]])
+    draws = np.tile(full, (10, 1, 1)).astype(float)
+    draws[:5, 1, 0] += 0.05  # the second model better still in half the resamples
+    first, previous = (
+        boot.table(["a", "b", "c"], ["car"], full, draws, against) for against in ("first", "previous")
+    )
+    assert "| c | 60.00 [60.00, 60.00]; Δ +10.00 [+10.00, +10.00], above in 100% |" in first
+    assert "| c | 60.00 [60.00, 60.00]; Δ -10.00 [-15.00, -10.00], above in 0% |" in previous
+    # the second row's reference is the first model either way
+    b_rows = {t.splitlines()[3] for t in (first, previous)}
+    assert len(b_rows) == 1 and "Δ +20.00" in b_rows.pop()
+
+
 def test_a_real_run(tiny_model_path, monkeypatch, tmp_path):
     """The script end to end on simulated frames with a tiny random model against itself."""
     monkeypatch.setenv("LASERNET_CACHE_DIR", str(tmp_path / "cache"))
