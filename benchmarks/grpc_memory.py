@@ -36,6 +36,7 @@ from __future__ import annotations
 import argparse
 import asyncio
 import datetime
+import math
 import platform
 import socket
 import statistics
@@ -343,6 +344,11 @@ def summarise(runs: Sequence[dict[str, object]]) -> dict[str, object]:
     return row
 
 
+def _ms(value: object) -> str:
+    # nan: not measured in this run (no --delay-ms, or no latency sweep)
+    return f"{value:.1f}" if isinstance(value, float) and not math.isnan(value) else "—"
+
+
 def table(rows: Sequence[dict[str, object]]) -> str:
     lines = [
         "| policy | malloc | arenas | BDP probe | streams | REST uploads | queue | frame MiB "
@@ -359,7 +365,7 @@ def table(rows: Sequence[dict[str, object]]) -> str:
             f"| {r['policy']} | {r['malloc']} | {r['arenas']} | {r['bdp']} | {r['streams']} "
             f"| {r['rest_uploads']} "
             f"| {r['queue_size']} "
-            f"| {r['frame_mib']:.2f} | {r['latency_ms']:.1f} | {r['delayed_ms']:.1f} | {r['rest_mib']:.0f} "
+            f"| {r['frame_mib']:.2f} | {_ms(r['latency_ms'])} | {_ms(r['delayed_ms'])} | {r['rest_mib']:.0f} "
             f"| {r['peak_mib']:.0f} "
             f"| {r['growth_mib']:.0f} ({low:.0f}–{high:.0f}) | {r['bound_mib']:.0f} "
             f"| {r['growth_over_bound']:.2f} | {answers} |"

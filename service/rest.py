@@ -33,6 +33,7 @@ from typing import Annotated, Any, Literal
 
 import anyio
 import anyio.to_thread
+import numpy as np
 import orjson
 from fastapi import Depends, FastAPI, Request, Security
 from fastapi.exceptions import RequestValidationError
@@ -578,38 +579,60 @@ def _media_type(request: Request) -> str:
     return content_type
 
 
-async def _read_body(request: Request, limit: int, deadline: float, timeout_s: float) -> bytearray:
+async def _read_body(request: Request, limit: int, deadline: float, timeout_s: float) -> memoryview:
     """The whole body, refused (413) before reading when its declared length is over ``limit`` and as
     soon as the bytes read pass it; refused (408) when it has not arrived by ``deadline``."""
     declared = request.headers.get("content-length")
+    length: int | None = None
     if declared is not None:
         try:
             length = int(declared)
         except ValueError:
             raise InvalidSweepError("the Content-Length header is not a number") from None
+        if length < 0:
+            raise InvalidSweepError(f"the Content-Length header is negative ({length})")
         if length > limit:
             raise BodyTooLargeError(
                 f"the body is {length} bytes (Content-Length), more than max_body_bytes={limit}"
             )
-    body = bytearray()
+    # A declared body goes into one buffer of its size, filled in place. A growing bytearray is
+    # re-allocated as it grows, and below glibc's mmap threshold (32 MiB, service.allocator) each step
+    # copies it beside the old one: at max_uploads bodies of max_body_bytes that held 1.6 times their
+    # bytes (BENCHMARKS.md, "gRPC stream memory"). np.empty leaves the pages untouched, so a slow upload
+    # still costs memory only as its bytes arrive.
+    filled = memoryview(np.empty(length, np.uint8)) if length is not None else None
+    grown = bytearray()  # a chunked body, whose length is known only at its end
+    received = 0
     try:
         with anyio.fail_after(max(0.0, deadline - time.monotonic())):
             async with aclosing(request.stream()) as stream:
                 async for chunk in stream:
-                    if len(body) + len(chunk) > limit:
+                    end = received + len(chunk)
+                    if end > limit:
                         raise BodyTooLargeError(
-                            f"the body is more than max_body_bytes={limit} bytes (stopped reading at "
-                            f"{len(body) + len(chunk)})"
+                            f"the body is more than max_body_bytes={limit} bytes (stopped reading at {end})"
                         )
-                    body += chunk
+                    if filled is None:
+                        grown += chunk
+                    elif end > len(filled):
+                        raise InvalidSweepError(
+                            f"the body is longer than its Content-Length of {len(filled)} bytes"
+                        )
+                    else:
+                        filled[received:end] = chunk
+                    received = end
     except TimeoutError:
         raise RequestBodyTimeoutError(
-            f"the body did not arrive within request_timeout_s={timeout_s} s ({len(body)} bytes received)"
+            f"the body did not arrive within request_timeout_s={timeout_s} s ({received} bytes received)"
         ) from None
     except ClientDisconnect:
         raise InvalidSweepError("the client disconnected before the body was complete") from None
+    if filled is not None and received < len(filled):
+        raise InvalidSweepError(
+            f"the body ended after {received} of the {len(filled)} bytes its Content-Length declares"
+        )
     request.state.body_complete = True
-    return body
+    return filled if filled is not None else memoryview(grown)
 
 
 def _topview(engine: DetectionEngine, points: Any, detections: Any) -> bytes:

@@ -41,6 +41,7 @@ def test_the_command_measures_a_real_server(memory, kitti_bins, capsys):
     cells = [c.strip() for c in row.strip("|").split("|")]
     assert cells[:8] == ["queue", "tuned", "default", "off", "2", "0", "2", "0.50"]
     assert float(cells[8]) > 0  # the unary latency of the real sweep
+    assert cells[9] == "—"  # no --delay-ms: the delayed link was not measured, and says so
     assert "OK " in cells[-1]  # frames were detected while the streams ran
 
 

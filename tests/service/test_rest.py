@@ -22,14 +22,17 @@ from contextlib import contextmanager
 from pathlib import Path
 from typing import Any
 
+import anyio
 import httpx
 import numpy as np
 import pytest
 from prometheus_client.parser import text_string_to_metric_families
+from starlette.requests import Request
 
 from service.detector import Detector
-from service.engine import MEDIA_TYPES, DetectionEngine
-from service.rest import DetectResponseOut, create_app, get_engine
+from service.engine import MEDIA_TYPES, BodyTooLargeError, DetectionEngine
+from service.errors import InvalidSweepError
+from service.rest import DetectResponseOut, _read_body, create_app, get_engine
 from service.rings import recover_rings
 from service.settings import ServiceSettings
 from service.sweep import Sweep, read_sweep
@@ -148,6 +151,60 @@ def test_a_kitti_sweep_gives_the_library_detections_in_all_three_encodings(
         timings = answer["timings"]
         assert timings["total_ms"] >= timings["network_ms"] > 0
         assert timings["decode_ms"] > 0 and timings["queue_ms"] >= 0
+
+
+def _pieces(body: bytes, size: int) -> Iterator[bytes]:
+    """``body`` in pieces of ``size`` bytes: not a multiple of a row, so rows straddle them."""
+    for start in range(0, len(body), size):
+        yield body[start : start + size]
+
+
+@pytest.mark.kitti
+def test_a_body_sent_in_pieces_declared_or_chunked_gives_the_same_detections(
+    server: str, kitti_bins: list[Path], kitti_bytes: bytes, detector: Detector
+) -> None:
+    expected = [d.to_dict() for d in detector.detect(read_sweep(kitti_bins[0])).detections]
+    declared = post(server, _pieces(kitti_bytes, 1000), headers={"Content-Length": str(len(kitti_bytes))})
+    chunked = post(server, _pieces(kitti_bytes, 1000))  # no length: Transfer-Encoding: chunked
+    for response in (declared, chunked):
+        assert response.status_code == 200, response.text
+        assert response.json()["detections"] == expected
+        assert response.json()["num_points"] == len(kitti_bytes) // 16
+
+
+def _scripted_request(chunks: list[bytes], content_length: str | None) -> Request:
+    """A starlette Request whose body arrives as ``chunks``: what a server that broke HTTP's framing
+    would hand over, which uvicorn never does (so these paths cannot be reached over a socket)."""
+    last = len(chunks) - 1
+    messages = [{"type": "http.request", "body": c, "more_body": i < last} for i, c in enumerate(chunks)]
+    headers = [] if content_length is None else [(b"content-length", content_length.encode())]
+
+    async def receive() -> dict[str, Any]:
+        return messages.pop(0) if messages else {"type": "http.disconnect"}
+
+    return Request({"type": "http", "method": "POST", "path": "/v1/detect", "headers": headers}, receive)
+
+
+def _read(chunks: list[bytes], content_length: str | None, limit: int = 1000) -> bytes:
+    request = _scripted_request(chunks, content_length)
+    return bytes(anyio.run(_read_body, request, limit, time.monotonic() + 10, 10.0))
+
+
+def test_read_body_keeps_every_byte_and_refuses_a_body_its_length_does_not_describe() -> None:
+    rng = np.random.default_rng(0)
+    body = rng.integers(0, 256, 900, dtype=np.uint8).tobytes()
+    pieces = [body[:1], body[1:300], b"", body[300:]]
+    assert _read(pieces, str(len(body))) == body
+    assert _read(pieces, None) == body  # chunked
+    assert _read([b""], "0") == b"" and _read([b""], None) == b""  # empty: the engine's "empty body" error
+    with pytest.raises(InvalidSweepError, match="longer than its Content-Length of 800 bytes"):
+        _read(pieces, "800")
+    with pytest.raises(InvalidSweepError, match="ended after 900 of the 950 bytes"):
+        _read(pieces, "950")
+    with pytest.raises(InvalidSweepError, match="Content-Length header is negative"):
+        _read(pieces, "-1")
+    with pytest.raises(BodyTooLargeError, match="stopped reading at 1200"):
+        _read([body, body[:300]], None)
 
 
 @pytest.mark.kitti
