@@ -67,10 +67,11 @@ spec:
           resources:
             # requests = limits: the Guaranteed QoS class (with a static CPU manager, whole cores). The
             # service sizes onnxruntime's threads from the cgroup CPU limit, so 2 CPUs here = 2 threads.
-            # Memory: the worst gRPC load at the default limits measured 1893 MiB resident (16 streams of
-            # 8 MiB frames sent faster than detected; BENCHMARKS.md "gRPC stream memory"), REST bodies on
-            # their way in add up to max_uploads x max_body_bytes = 256 MiB: 2149 MiB; 2560Mi leaves about
-            # 400 MiB for what was not measured together (one JSON body's decode peaks at 95 MiB).
+            # Memory: the worst load at the default limits, measured with REST and gRPC together: 16 gRPC
+            # streams of 8 MiB frames sent faster than detected, plus max_uploads (8) REST bodies of
+            # max_body_bytes (32 MiB) held on their way in, peaked at 2029 MiB resident (the worse of two
+            # servers 2047; BENCHMARKS.md "gRPC stream memory"). 2560Mi leaves about 500 MiB (one JSON
+            # body's decode peaks at 95 MiB).
             requests:
               cpu: "2"
               memory: 2560Mi
