@@ -39,6 +39,7 @@ import sys
 import time
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
+from typing import TextIO
 
 import numpy as np
 
@@ -394,14 +395,18 @@ def _run_star(args: tuple[_Job, int]) -> int:
     return _run_one(*args)
 
 
-def _progress(done: int, total: int, start: float, stream) -> None:
+def _progress(done: int, total: int, start: float, stream: TextIO | None) -> None:
+    """One line rewritten in place on a terminal; elsewhere (a log file, CI) a line at every tenth of
+    the frames, so a log holds about ten lines, not one carriage-return-joined line per frame."""
     if stream is None:
+        return
+    terminal = stream.isatty()
+    if not terminal and done != total and done % max(1, total // 10):
         return
     elapsed = time.monotonic() - start
     rate = done / elapsed if elapsed > 0 else 0.0
-    stream.write(f"\rsimulate: {done}/{total} frames, {rate:.1f} frames/s")
-    if done == total:
-        stream.write("\n")
+    line = f"simulate: {done}/{total} frames, {rate:.1f} frames/s"
+    stream.write(f"\r{line}" + ("\n" if done == total else "") if terminal else f"{line}\n")
     stream.flush()
 
 
