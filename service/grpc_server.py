@@ -10,7 +10,9 @@ service says NOT_SERVING.
 Limits: ``grpc_max_concurrent_rpcs`` open Detector calls (Detect and StreamDetect; a stream holds one for
 its life; beyond it the call is answered RESOURCE_EXHAUSTED at once, there is no queue of calls), plus
 ``grpc_control_calls`` more for health checks and reflection, so a probe still answers while every
-Detector call is taken; gRPC itself refuses calls beyond the sum, and a thread pool of the sum serves them;
+Detector call is taken; gRPC itself refuses calls beyond the sum, and a thread pool of the sum serves them
+(gRPC's limit counts every call: a health Watch holds a spare call while it lasts, and so does a Detector
+call while this code refuses it, after gRPC has read its message);
 ``grpc_max_message_bytes`` both directions (larger messages are refused by gRPC with RESOURCE_EXHAUSTED
 before any of this code runs); ``max_in_flight`` detections across REST and gRPC (the engine's admission).
 
@@ -450,15 +452,6 @@ class _DetectorServicer(pb_grpc.DetectorServicer):
         self, request_iterator: Iterator[pb.DetectRequest | _MalformedRequest], context: grpc.ServicerContext
     ) -> Iterator[pb.DetectResponse]:
         start = time.monotonic()
-        try:
-            self._authenticate(context, "StreamDetect")
-            if not self._engine.ready or self._stopping:
-                raise _not_ready_error(self._engine, self._stopping)
-            self._take_call()  # given back by release(), on every way out from here
-        except LaserNetError as exc:
-            self._metrics.observe_request("grpc", "StreamDetect", outcome_of(exc), time.monotonic() - start)
-            context.abort(status_code_of(exc), str(exc))
-
         queue = _StreamQueue(self._settings.stream_policy, self._settings.stream_queue_size, self._on_drop)
         released = threading.Event()
 
@@ -472,20 +465,29 @@ class _DetectorServicer(pb_grpc.DetectorServicer):
             queue.close()
             self._metrics.open_streams.dec()
 
-        with self._lock:
-            self._streams.add(queue)
-        self._metrics.open_streams.inc()
-        if not self._engine.ready or self._stopping:  # a drain between the check above and the add
-            queue.close()
-        if not context.add_callback(release):  # the call already ended
-            release()
-        threading.Thread(
-            target=_read_requests,
-            args=(request_iterator, queue),
-            name="lasernet-grpc-stream-reader",
-            daemon=True,
-        ).start()
         try:
+            self._authenticate(context, "StreamDetect")
+            if not self._engine.ready or self._stopping:
+                raise _not_ready_error(self._engine, self._stopping)
+            self._take_call()  # given back by release(), on every way out from here: the finally below
+        except LaserNetError as exc:
+            self._metrics.observe_request("grpc", "StreamDetect", outcome_of(exc), time.monotonic() - start)
+            context.abort(status_code_of(exc), str(exc))
+
+        try:
+            with self._lock:
+                self._streams.add(queue)
+                self._metrics.open_streams.inc()
+            if not self._engine.ready or self._stopping:  # a drain between the check above and the add
+                queue.close()
+            if not context.add_callback(release):  # the call already ended
+                release()
+            threading.Thread(
+                target=_read_requests,
+                args=(request_iterator, queue),
+                name="lasernet-grpc-stream-reader",
+                daemon=True,
+            ).start()
             while True:
                 frame = queue.get()
                 if frame is None:

@@ -243,6 +243,9 @@ def test_detector_calls_beyond_the_limit_are_refused_while_health_and_reflection
                 return False
 
         wait_until(detect_ok, "a Detect once the stream's call is gone")
+        # each finished call gives its count back: at a limit of 1 a leak would refuse the next one
+        for _ in range(3):
+            assert stub.Detect(pb.DetectRequest(points=points), timeout=WAIT_S).status == pb.FRAME_STATUS_OK
 
 
 # --------------------------------------------------------------------------- lifecycle, health, reflection
