@@ -197,18 +197,28 @@ def _upload(port: int, body_bytes: int, hold_s: float, stop: threading.Event, co
     while not stop.is_set():
         try:
             with socket.create_connection(("127.0.0.1", port), timeout=60) as conn:
-                conn.sendall(head)
-                left = body_bytes - 1
-                while left:
-                    n = min(left, len(chunk))
-                    conn.sendall(chunk[:n])
-                    left -= n
-                stop.wait(hold_s)
-                conn.sendall(b"\0")
+                try:
+                    conn.sendall(head)
+                    left = body_bytes - 1
+                    while left:
+                        n = min(left, len(chunk))
+                        conn.sendall(chunk[:n])
+                        left -= n
+                    stop.wait(hold_s)
+                    conn.sendall(b"\0")
+                except (BrokenPipeError, ConnectionResetError):
+                    pass  # answered before the whole body (503 at max_uploads, 408): read the answer
                 answer = b""
-                while data := conn.recv(65536):  # Connection: close: the server ends the answer
-                    answer += data
-            key = f"REST {answer.split(b' ', 2)[1].decode()}" if answer else "REST no answer"
+                try:
+                    while data := conn.recv(65536):  # Connection: close: the server ends the answer
+                        answer += data
+                except ConnectionResetError:
+                    pass  # what arrived before the reset is the answer
+            parts = answer.split(b" ", 2)
+            if answer.startswith(b"HTTP/") and len(parts) > 1:
+                key = f"REST {parts[1].decode('ascii', 'replace')}"
+            else:
+                key = "REST no answer"
         except OSError:
             key = "REST errors"
         counts[key] = counts.get(key, 0) + 1
@@ -426,6 +436,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         parser.error(f"--rest-uploads {args.rest_uploads!r}: expected counts such as 0,8")
     if args.streams < 0 or min(rest_counts) < 0:
         parser.error("--streams and --rest-uploads count clients: 0 or more")
+    if args.streams == 0 and 0 in rest_counts:
+        parser.error("--streams 0 with --rest-uploads 0 loads nothing: give streams, REST uploads or both")
     if not args.sweep.is_file():
         parser.error(f"--sweep {args.sweep} not found (a KITTI velodyne .bin)")
     extra_env = {}

@@ -45,16 +45,29 @@ def test_the_command_measures_a_real_server(memory, kitti_bins, capsys):
     assert "OK " in cells[-1]  # frames were detected while the streams ran
 
 
+def test_a_run_that_loads_nothing_is_refused(memory, kitti_bins, capsys):
+    with pytest.raises(SystemExit) as exit_info:
+        memory.main(["--sweep", str(kitti_bins[0]), "--streams", "0", "--rest-uploads", "0,8"])
+    assert exit_info.value.code == 2
+    assert "--streams 0 with --rest-uploads 0 loads nothing" in capsys.readouterr().err
+
+
 def test_held_rest_bodies_load_the_same_server_and_are_answered(memory, kitti_bins, capsys):
     argv = ["--sweep", str(kitti_bins[0]), "--streams", "1", "--frame-mib", "0.5", "--seconds", "1.5"]
     argv += ["--rest-uploads", "0,2", "--hold-s", "0.3", "--env", "LASERNET_MAX_BODY_BYTES=2097152"]
+    # one body slot for the two clients: the second is answered 503 before its body is read, and counted
+    argv += ["--env", "LASERNET_MAX_UPLOADS=1"]
     assert memory.main([*argv, "--rounds", "1", "--policies", "queue"]) == 0  # 0: no client failed
     rows = [line for line in capsys.readouterr().out.splitlines() if line.startswith("| queue |")]
     cells = [[c.strip() for c in row.strip("|").split("|")] for row in rows]
     assert [c[5] for c in cells] == ["0", "2"]
     assert "REST" not in cells[0][-1] and "OK " in cells[0][-1]
-    # each held body was answered (200, or 503 while the stream held the detection slots), none lost
-    assert "REST " in cells[1][-1] and "OK " in cells[1][-1]
+    # each held body was answered, none lost: the bodies are zeros of more rows than max_points, so 400 once
+    # decoded, or 503 while the stream held the detection slots
+    answers = dict(item.rsplit(" ", 1) for item in cells[1][-1].split(", "))
+    rest = {key for key in answers if key.startswith("REST ")}
+    assert rest and rest <= {"REST 400", "REST 503"}, answers
+    assert "OK" in answers
     # the bound counts the held bodies: the stream's frames plus 2 × 2 MiB
     assert float(cells[1][-3]) == pytest.approx(float(cells[0][-3]) + 4, abs=0.01)
 
