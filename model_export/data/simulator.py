@@ -401,7 +401,7 @@ def _progress(done: int, total: int, start: float, stream: TextIO | None) -> Non
     if stream is None:
         return
     terminal = stream.isatty()
-    if not terminal and done != total and done % max(1, total // 10):
+    if not terminal and done != total and done % math.ceil(total / 10):
         return
     elapsed = time.monotonic() - start
     rate = done / elapsed if elapsed > 0 else 0.0

@@ -465,17 +465,16 @@ def test_progress_rewrites_one_line_on_a_terminal_and_logs_a_line_every_tenth_of
             simulator._progress(done, 47, 0.0, stream)
     lines = log.getvalue().splitlines()
     assert "\r" not in log.getvalue()
-    assert [line.split()[1] for line in lines] == [
-        f"{d}/47" for d in (4, 8, 12, 16, 20, 24, 28, 32, 36, 40, 44, 47)
-    ]
+    assert [line.split()[1] for line in lines] == [f"{d}/47" for d in (5, 10, 15, 20, 25, 30, 35, 40, 45, 47)]
     shown = terminal.getvalue()
     assert shown.count("\r") == 47 and shown.count("\n") == 1  # one line, rewritten, ended once
     assert shown.rsplit("\r", 1)[1].startswith("simulate: 47/47 frames") and shown.endswith("\n")
-    # a run of few frames still reports each one, and writes nothing without a stream
-    few = _Stream(False)
-    for done in (1, 2, 3):
-        simulator._progress(done, 3, 0.0, few)
-    assert len(few.getvalue().splitlines()) == 3
+    # at most about ten lines however few the frames, each one's for fewer than ten; nothing without a stream
+    for total, lines in ((3, 3), (15, 8), (19, 10)):
+        few = _Stream(False)
+        for done in range(1, total + 1):
+            simulator._progress(done, total, 0.0, few)
+        assert len(few.getvalue().splitlines()) == lines, total
     simulator._progress(1, 3, 0.0, None)
 
 
