@@ -4,7 +4,8 @@ training targets need a GPU; see ``/work/.library/device`` for how such a machin
 One command on the device machine trains ``configs/paper.toml`` on CUDA for ``--minutes`` (``lasernet
 train --time-limit``) and leaves in ``--out`` what comes back: ``last.pt`` (weights, optimizer and
 scheduler state, so the run resumes anywhere), ``metrics.csv``, ``config.toml`` and ``summary.json`` (the
-GPU, steps, it/s, the last losses and validation AP). Nothing else is written there: the device tool
+GPU, steps, it/s, the last losses and validation AP, on sim-dev as the config says: sim-val is left for the
+model card). Nothing else is written there: the device tool
 returns at most 8 files of 16 MiB each, and a paper-size checkpoint with Adam's moments is ≈ 16 MB, so the
 periodic ``step_N.pt`` checkpoints are switched off. Exporting, int8 and the evaluation on sim-val and the
 real KITTI frames run afterwards on CPU, where time is not leased (the commands are in

@@ -118,6 +118,9 @@ def test_shipped_configs_load():
     assert paper.optim.lr == 0.002 and paper.optim.decay == 0.99 and paper.optim.decay_every == 150
     assert paper.network.channels == (64, 64, 128)
     assert paper.loss.corner_symmetry == (1, 4, 2)  # vehicle, pedestrian, bike
+    # runs choose checkpoints on sim-dev; sim-val is the model card's
+    assert paper.validation.split == "sim-dev"
+    assert load_train_config(root / "shipped-cpu.toml").validation.split == "sim-dev"
     smoke = load_train_config(root / "smoke.toml")
     assert smoke.data.source == "simulator"
 
