@@ -201,7 +201,8 @@ def add_evaluate_command(subparsers: argparse._SubParsersAction) -> argparse.Arg
     """Add ``lasernet evaluate`` to a sub-command parser (handler: :func:`_cmd_evaluate`)."""
     p = subparsers.add_parser(
         "evaluate",
-        help="BEV AP by range and difficulty of a model or of KITTI result files (KITTI layout or sim-val)",
+        help="BEV AP by range and difficulty of a model or of KITTI result files "
+        "(KITTI layout, sim-val or sim-dev)",
         description=(
             "BEV average precision (rotated IoU 0.7 vehicle, 0.5 pedestrian and bike) in the front 90° up "
             "to 70 m, also by range (0-30, 30-50, 50-70 m) and KITTI difficulty, AP@40 and AP@11, of an ONNX "
