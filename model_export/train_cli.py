@@ -63,7 +63,8 @@ def add_train_command(subparsers: argparse._SubParsersAction) -> argparse.Argume
         "train",
         help="train LaserNet (on simulated frames or a KITTI-layout folder); torchrun for several processes",
         description=(
-            "Train LaserNet: Adam with the paper's step decay, validation AP on sim-val, metrics.csv and "
+            "Train LaserNet: Adam with the paper's step decay, validation AP on sim-val or sim-dev "
+            "(validation.split), metrics.csv and "
             "checkpoints (last.pt, step_N.pt) in the run folder. Start it with torchrun for distributed "
             "data-parallel training (gloo on CPU, NCCL on CUDA)."
         ),

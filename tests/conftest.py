@@ -14,7 +14,9 @@ def _kitti_dir() -> Path | None:
     value = os.environ.get("LASERNET_KITTI_DIR")
     if not value:
         return None
-    return Path(value)
+    # Absolute, so a relative setting (the README's ../shared/data/kitti) also reaches the tests that hand the
+    # path to another process in another folder (buildah's --volume refuses a relative one).
+    return Path(value).resolve()
 
 
 @pytest.fixture(scope="session")
