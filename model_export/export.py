@@ -285,6 +285,14 @@ def add_export_command(sub: argparse._SubParsersAction) -> None:
     p.add_argument(
         "--calibration-frames", type=int, default=32, metavar="N", help="calibration sweeps (default 32)"
     )
+    p.add_argument(
+        "--int8-weight-bits",
+        type=int,
+        choices=(8, 7),
+        default=8,
+        help="7: weights in 7 bits, for x86 CPUs without VNNI (AVX2 only), where 8-bit products can "
+        "saturate in onnxruntime's int8 kernels (default 8)",
+    )
     p.set_defaults(handler=_cmd_export)
 
 
@@ -333,6 +341,8 @@ def _cmd_export(args: argparse.Namespace) -> int:
         raise LaserNetError(f"checkpoint {args.checkpoint} does not exist")
     if args.calibration_frames < 1:
         raise LaserNetError(f"--calibration-frames must be at least 1, got {args.calibration_frames}")
+    if args.int8_weight_bits != 8 and not args.int8:
+        raise LaserNetError("--int8-weight-bits applies to --int8 exports only")
     with tempfile.TemporaryDirectory() as tmp:
         # With --int8 the fp32 model is an intermediate: only the quantized one lands at --out.
         fp32_path = Path(tmp) / "fp32.onnx" if args.int8 else out
@@ -359,10 +369,11 @@ def _cmd_export(args: argparse.Namespace) -> int:
                 images = calibration_images(args.calibration, metadata, frames=args.calibration_frames)
             except ValueError as exc:
                 raise LaserNetError(f"--calibration: {exc}") from None
-            quantize_int8(fp32_path, out, images)
+            quantize_int8(fp32_path, out, images, reduce_range=args.int8_weight_bits == 7)
             counts = int8_node_counts(out)
             print(
-                f"quantized to int8 (QDQ) on {len(images)} {args.calibration} image(s); optimized graph: "
+                f"quantized to int8 (QDQ, {args.int8_weight_bits}-bit weights) on {len(images)} "
+                f"{args.calibration} image(s); optimized graph: "
                 + ", ".join(f"{k} {v}" for k, v in counts.items())
             )
     print(f"wrote {out}")

@@ -117,12 +117,20 @@ class _Reader:
 
 
 def quantize_int8(
-    fp32_path: str | os.PathLike[str], out_path: str | os.PathLike[str], images: Sequence[np.ndarray]
+    fp32_path: str | os.PathLike[str],
+    out_path: str | os.PathLike[str],
+    images: Sequence[np.ndarray],
+    *,
+    reduce_range: bool = False,
 ) -> None:
     """Write the static int8 (QDQ) version of the fp32 model at ``fp32_path`` to ``out_path``.
 
     images: float32[5, H, W] calibration range images (:func:`calibration_images`). The metadata is
-    copied over with ``lasernet.precision`` set to ``"int8-qdq"``.
+    copied over with ``lasernet.precision`` set to ``"int8-qdq"`` (``"int8-qdq-w7"`` with reduce_range).
+    reduce_range: weights in 7 bits instead of 8 (onnxruntime's ``reduce_range``). On x86 CPUs without
+    VNNI onnxruntime multiplies uint8 activations by int8 weights in pairs summed into int16, which can
+    saturate; a 7-bit range cannot. Where VNNI sums in int32 it only costs resolution (models/README.md,
+    "int8 depends on the CPU").
 
     Raises:
         ValueError: no calibration images.
@@ -152,11 +160,12 @@ def quantize_int8(
             activation_type=QuantType.QUInt8,
             weight_type=QuantType.QInt8,
             per_channel=True,
+            reduce_range=reduce_range,
             nodes_to_quantize=[n for n in names if n.startswith(_QUANTIZED_PREFIXES)],
             op_types_to_quantize=["Conv", "Add", "Concat", "Relu"],
         )
     metadata = ModelMetadata.from_props({p.key: p.value for p in model.metadata_props})
-    metadata = dataclasses.replace(metadata, precision="int8-qdq")
+    metadata = dataclasses.replace(metadata, precision="int8-qdq-w7" if reduce_range else "int8-qdq")
     quantized = onnx.load(str(temporary))
     del quantized.metadata_props[:]
     others = [p for p in model.metadata_props if not p.key.startswith("lasernet.")]

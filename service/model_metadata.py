@@ -20,7 +20,7 @@ string (ONNX metadata values are strings), keys are prefixed ``lasernet.``:
 ``lasernet.heights``           the z / h rule: ``{"bottom_percentile": 5, "min_height": [...]}`` (m)
 ``lasernet.training_digest``   sha256 hex of the weights and the network config
 ``lasernet.exported_at``       ISO 8601 UTC time of the export
-``lasernet.precision``         ``"fp32"`` or ``"int8-qdq"``
+``lasernet.precision``         ``"fp32"``, ``"int8-qdq"`` or ``"int8-qdq-w7"`` (7-bit weights)
 ``lasernet.network``           the network config (provenance; the runtime does not read it)
 =============================  ==========================================================================
 
@@ -57,7 +57,8 @@ MODEL_FORMAT = "lasernet-onnx"
 MODEL_FORMAT_VERSION = 1
 INPUT_NAME = "range_image"
 OUTPUT_NAMES = ("class_probs", "corners", "log_sigma", "mixture_weights")
-PRECISIONS = ("fp32", "int8-qdq")
+#: int8-qdq-w7: weights in 7 bits (``lasernet export --int8 --int8-weight-bits 7``), for CPUs without VNNI
+PRECISIONS = ("fp32", "int8-qdq", "int8-qdq-w7")
 _PREFIX = "lasernet."
 # Post-processing fields added after format version 1 was first written: optional in a file.
 _BOUNDS = ("max_candidates", "max_detections", "min_score")

@@ -87,3 +87,12 @@ def with_image_width(path: Path, width: int) -> bytes:
         if prop.key == "lasernet.image":
             prop.value = json.dumps({**json.loads(prop.value), "width": width})
     return graph.SerializeToString()
+
+
+def int8_weight_range(path: Path) -> int:
+    """The largest |value| among an ONNX model's int8 initializers (its quantized weights; needs onnx)."""
+    import onnx
+    from onnx import numpy_helper
+
+    weights = [numpy_helper.to_array(t) for t in onnx.load(str(path)).graph.initializer]
+    return max(int(np.abs(w.astype(np.int32)).max()) for w in weights if w.dtype == np.int8 and w.size)

@@ -16,11 +16,12 @@ ort = pytest.importorskip("onnxruntime")
 
 from model_export.checkpoint import save_checkpoint  # noqa: E402
 from model_export.export import OPSET, add_export_command, export_onnx, training_digest  # noqa: E402
+from service.errors import LaserNetError  # noqa: E402
 from service.model_metadata import INPUT_NAME, OUTPUT_NAMES, ModelMetadata  # noqa: E402
 from service.range_image import RangeImageConfig, RowMode, build_range_image  # noqa: E402
 from service.sensor import default_sensor_model  # noqa: E402
 from service.sweep import read_sweep  # noqa: E402
-from tests.model_fixtures import random_range_images, tiny_model  # noqa: E402
+from tests.model_fixtures import int8_weight_range, random_range_images, tiny_model  # noqa: E402
 
 
 @pytest.fixture(scope="module")
@@ -182,6 +183,31 @@ def test_export_command_writes_a_loadable_model(tmp_path: Path, capsys: pytest.C
         ModelMetadata.from_props(_session(int8).get_modelmeta().custom_metadata_map).precision == "int8-qdq"
     )
     assert sorted(p.name for p in tmp_path.iterdir()) == ["exported.onnx", "int8.onnx", "model.pt"]
+    # 7-bit weights, for CPUs without VNNI: every int8 weight within ±64 (8 bits reach ±127), and the
+    # metadata says so
+    w7 = tmp_path / "w7.onnx"
+    args = parser.parse_args(
+        [
+            "export",
+            str(checkpoint),
+            "--out",
+            str(w7),
+            "--int8",
+            "--calibration-frames",
+            "1",
+            "--int8-weight-bits",
+            "7",
+        ]
+    )
+    assert args.handler(args) == 0
+    assert "7-bit weights" in capsys.readouterr().out
+    assert (
+        ModelMetadata.from_props(_session(w7).get_modelmeta().custom_metadata_map).precision == "int8-qdq-w7"
+    )
+    assert int8_weight_range(w7) <= 64 < int8_weight_range(int8)
+    with pytest.raises(LaserNetError, match="--int8-weight-bits applies to --int8 exports only"):
+        args = parser.parse_args(["export", str(checkpoint), "--out", str(out), "--int8-weight-bits", "7"])
+        args.handler(args)
 
 
 def test_int8_quantization_runs_the_feature_network_in_int8(
