@@ -1,0 +1,57 @@
+"""The files in models/: one trained network in three precisions, as models/README.md describes them."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from service.detector import Detector
+from tests.model_fixtures import int8_weight_range
+
+MODELS = Path(__file__).resolve().parents[1] / "models"
+#: file → the precision its metadata must name
+SHIPPED = {
+    "lasernet-fp32.onnx": "fp32",
+    "lasernet.onnx": "int8-qdq",
+    "lasernet-int8-w7.onnx": "int8-qdq-w7",
+}
+
+
+def test_the_shipped_files_are_one_network_in_three_precisions() -> None:
+    assert sorted(p.name for p in MODELS.glob("*.onnx")) == sorted(SHIPPED)
+    metadata = {name: Detector(MODELS / name).metadata for name in SHIPPED}
+    for name, precision in SHIPPED.items():
+        assert metadata[name].precision == precision, name
+    # the same weights (the digest of the trained network) and the same version in every file
+    assert len({m.training_digest for m in metadata.values()}) == 1
+    assert len({m.model_version for m in metadata.values()}) == 1
+
+
+def test_the_7_bit_file_keeps_its_weights_within_7_bits() -> None:
+    pytest.importorskip("onnx", reason="reading the weights needs onnx (the train extra)")
+    # what makes it the file for CPUs without VNNI: no weight product can saturate onnxruntime's int16 sums
+    assert int8_weight_range(MODELS / "lasernet-int8-w7.onnx") <= 64
+    assert int8_weight_range(MODELS / "lasernet.onnx") > 64
+
+
+@pytest.mark.kitti
+def test_every_shipped_file_finds_the_same_vehicles_in_the_real_sweeps(kitti_bins: list[Path]) -> None:
+    from service.sweep import read_sweep
+
+    detectors = {name: Detector(MODELS / name) for name in SHIPPED}
+    for path in kitti_bins:
+        sweep = read_sweep(path)
+        found = {}
+        for name, detector in detectors.items():
+            centres = [d.center for d in detector.detect(sweep).detections if d.label == "vehicle"]
+            found[name] = np.array(centres, dtype=np.float64).reshape(-1, 2)
+        # the fp32 file's three best vehicles (detections come sorted by score) each have a vehicle box from
+        # every int8 file within 0.5 m: quantization moves boxes by centimetres, not objects
+        best = found["lasernet-fp32.onnx"][:3]
+        assert len(best) == 3, f"{path.name}: the fp32 model finds fewer than three vehicles"
+        for name, centres in found.items():
+            assert len(centres) > 0, (path.name, name)
+            gaps = np.linalg.norm(best[:, None] - centres[None], axis=2).min(axis=1)
+            assert gaps.max() < 0.5, (path.name, name, gaps)
