@@ -32,6 +32,7 @@ from model_export.checkpoint import load_checkpoint, save_checkpoint
 from model_export.dataset import image_spec, make_loader
 from model_export.network import LaserNet
 from model_export.train_config import config_from_dict
+from service.progress import ProgressLine
 from service.sensor import SensorModel
 
 __all__ = ["AveragedCheckpoint", "average_checkpoints", "average_state_dicts", "recalibrate_batchnorm"]
@@ -210,14 +211,15 @@ def _batchnorm_images(
     spec = image_spec(data, config.network.class_names)
     size = config.batch_size if batch_size is None else batch_size
     loader = make_loader(data, spec, batch_size=size, augment_config=None)
+    line = ProgressLine("BatchNorm statistics", max(frames, 1), sys.stderr if progress else None)
     done = 0
-    for batch in loader:
-        # Whole batches only (rounding up): update_bn weighs each batch the same, not each frame.
-        done += int(batch.images.shape[0])
-        if progress:
-            print(f"\rBatchNorm statistics: {done}/{frames} frames", end="", file=sys.stderr, flush=True)
-        yield batch.images
-        if done >= frames:
-            break
-    if progress:
-        print(file=sys.stderr)
+    try:
+        for batch in loader:
+            # Whole batches only (rounding up): update_bn weighs each batch the same, not each frame.
+            done += int(batch.images.shape[0])
+            line.update(done)
+            yield batch.images
+            if done >= frames:
+                break
+    finally:
+        line.close()

@@ -36,10 +36,8 @@ import math
 import multiprocessing
 import os
 import sys
-import time
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
-from typing import TextIO
 
 import numpy as np
 
@@ -55,6 +53,7 @@ from model_export.data.kitti_stats import STATS_ENV, ObjectStats, builtin_stats,
 from model_export.data.raycast import Box, Hits, RayGrid, Solid, cast, make_ray_grid
 from model_export.data.scene import Scene, SceneConfig, generate_scene
 from service.errors import InvalidSweepError, LaserNetError
+from service.progress import ProgressLine
 from service.range_image import RangeImageConfig, column_of_azimuth
 from service.sensor import SensorModel, default_sensor_model, load_sensor_model
 from service.sweep import DEFAULT_MAX_POINTS, Sweep, read_sweep, write_kitti_bin
@@ -395,21 +394,6 @@ def _run_star(args: tuple[_Job, int]) -> int:
     return _run_one(*args)
 
 
-def _progress(done: int, total: int, start: float, stream: TextIO | None) -> None:
-    """One line rewritten in place on a terminal; elsewhere (a log file, CI) a line at every tenth of
-    the frames, so a log holds about ten lines, not one carriage-return-joined line per frame."""
-    if stream is None:
-        return
-    terminal = stream.isatty()
-    if not terminal and done != total and done % math.ceil(total / 10):
-        return
-    elapsed = time.monotonic() - start
-    rate = done / elapsed if elapsed > 0 else 0.0
-    line = f"simulate: {done}/{total} frames, {rate:.1f} frames/s"
-    stream.write(f"\r{line}" + ("\n" if done == total else "") if terminal else f"{line}\n")
-    stream.flush()
-
-
 def write_frames(
     out_dir: str | os.PathLike[str],
     frames: int,
@@ -462,17 +446,17 @@ def write_frames(
         builtin_statistics,
         config,
     )
-    stream = sys.stderr if progress else None
-    start = time.monotonic()
+    line = ProgressLine("simulate", max(frames, 1), sys.stderr if progress else None)
     if workers == 1 or frames <= 1:
         for index in range(frames):
             _run_one(job, index)
-            _progress(index + 1, frames, start, stream)
+            line.update(index + 1)
     else:
         context = multiprocessing.get_context("spawn")
         with context.Pool(min(workers, frames)) as pool:
             for done, _ in enumerate(pool.imap_unordered(_run_star, [(job, i) for i in range(frames)]), 1):
-                _progress(done, frames, start, stream)
+                line.update(done)
+    line.close()
     meta = {
         "format": "lasernet-sim",
         "version": SIMULATOR_VERSION,

@@ -5,7 +5,6 @@ from __future__ import annotations
 
 import csv
 import dataclasses
-import io
 import math
 import subprocess
 import sys
@@ -447,35 +446,6 @@ def test_worker_count_does_not_change_output(tmp_path):
     one = simulator.write_frames(tmp_path / "one", 3, seed=8, fov="front", workers=1, progress=False)
     two = simulator.write_frames(tmp_path / "two", 3, seed=8, fov="front", workers=2, progress=False)
     assert _tree_bytes(one) == _tree_bytes(two)
-
-
-class _Stream(io.StringIO):
-    def __init__(self, terminal: bool) -> None:
-        super().__init__()
-        self.terminal = terminal
-
-    def isatty(self) -> bool:
-        return self.terminal
-
-
-def test_progress_rewrites_one_line_on_a_terminal_and_logs_a_line_every_tenth_of_the_frames():
-    log, terminal = _Stream(False), _Stream(True)
-    for done in range(1, 48):
-        for stream in (log, terminal):
-            simulator._progress(done, 47, 0.0, stream)
-    lines = log.getvalue().splitlines()
-    assert "\r" not in log.getvalue()
-    assert [line.split()[1] for line in lines] == [f"{d}/47" for d in (5, 10, 15, 20, 25, 30, 35, 40, 45, 47)]
-    shown = terminal.getvalue()
-    assert shown.count("\r") == 47 and shown.count("\n") == 1  # one line, rewritten, ended once
-    assert shown.rsplit("\r", 1)[1].startswith("simulate: 47/47 frames") and shown.endswith("\n")
-    # at most about ten lines however few the frames, each one's for fewer than ten; nothing without a stream
-    for total, lines in ((3, 3), (15, 8), (19, 10)):
-        few = _Stream(False)
-        for done in range(1, total + 1):
-            simulator._progress(done, total, 0.0, few)
-        assert len(few.getvalue().splitlines()) == lines, total
-    simulator._progress(1, 3, 0.0, None)
 
 
 def test_labels_round_trip_through_the_dataset_reader(tmp_path):

@@ -1,0 +1,55 @@
+"""Progress of a counted job (frames simulated, images read) on a text stream.
+
+On a terminal one line is rewritten in place. Anywhere else (a log file, CI, ``kubectl logs``) carriage
+returns would join every update into one unreadable line, so a line is written each time the count
+passes a multiple of ``ceil(total / 10)`` and at the end: about ten lines, however long the job.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from typing import TextIO
+
+
+class ProgressLine:
+    """``label: done/total unit[, rate unit/s]`` on ``stream``; nothing when ``stream`` is None.
+
+    total: the count at which the job is done (at least 1). rate: append the units per second since
+    the line was made. Counts may jump (whole batches): a log line is written for each tenth passed.
+    """
+
+    def __init__(
+        self, label: str, total: int, stream: TextIO | None, *, unit: str = "frames", rate: bool = True
+    ) -> None:
+        if total < 1:
+            raise ValueError(f"a progress total must be at least 1, got {total}")
+        self._label, self._total, self._stream, self._unit, self._rate = label, total, stream, unit, rate
+        self._terminal = stream is not None and stream.isatty()
+        self._step = math.ceil(total / 10)
+        self._shown = 0
+        self._ended = False
+        self._start = time.monotonic()
+
+    def update(self, done: int) -> None:
+        """Report ``done`` units finished; ``done >= total`` ends the line."""
+        if self._stream is None or self._ended:
+            return
+        finished = done >= self._total
+        if not self._terminal and not finished and done // self._step <= self._shown // self._step:
+            return
+        self._shown = done
+        line = f"{self._label}: {done}/{self._total} {self._unit}"
+        if self._rate:
+            elapsed = time.monotonic() - self._start
+            line += f", {done / elapsed if elapsed > 0 else 0.0:.1f} {self._unit}/s"
+        self._stream.write(f"\r{line}" + ("\n" if finished else "") if self._terminal else f"{line}\n")
+        self._stream.flush()
+        self._ended = finished
+
+    def close(self) -> None:
+        """End a terminal line left open (a job stopped before its total)."""
+        if self._stream is not None and self._terminal and self._shown and not self._ended:
+            self._stream.write("\n")
+            self._stream.flush()
+        self._ended = True

@@ -1,0 +1,82 @@
+"""ProgressLine: one rewritten line on a terminal, about ten plain lines in a log, however the count moves."""
+
+from __future__ import annotations
+
+import io
+
+import pytest
+
+from service.progress import ProgressLine
+
+
+class _Stream(io.StringIO):
+    def __init__(self, terminal: bool) -> None:
+        super().__init__()
+        self.terminal = terminal
+
+    def isatty(self) -> bool:
+        return self.terminal
+
+
+def _counts(text: str) -> list[str]:
+    return [line.split(": ", 1)[1].split()[0] for line in text.splitlines()]
+
+
+def test_a_log_gets_a_line_every_tenth_and_a_terminal_one_line_rewritten() -> None:
+    log, terminal = _Stream(False), _Stream(True)
+    lines = [ProgressLine("simulate", 47, stream) for stream in (log, terminal)]
+    for done in range(1, 48):
+        for line in lines:
+            line.update(done)
+    assert "\r" not in log.getvalue()
+    assert _counts(log.getvalue()) == [f"{d}/47" for d in (5, 10, 15, 20, 25, 30, 35, 40, 45, 47)]
+    assert log.getvalue().splitlines()[-1].startswith("simulate: 47/47 frames, ")
+    assert log.getvalue().splitlines()[-1].endswith(" frames/s")
+    shown = terminal.getvalue()
+    assert shown.count("\r") == 47 and shown.count("\n") == 1  # one line, rewritten, ended once
+    assert shown.rsplit("\r", 1)[1].startswith("simulate: 47/47 frames") and shown.endswith("\n")
+    # closing after the end writes nothing more
+    for line in lines:
+        line.close()
+    assert terminal.getvalue() == shown
+
+
+@pytest.mark.parametrize(("total", "expected"), [(1, 1), (3, 3), (15, 8), (19, 10), (1000, 10)])
+def test_a_log_holds_about_ten_lines_however_few_or_many_the_units(total: int, expected: int) -> None:
+    log = _Stream(False)
+    line = ProgressLine("read", total, log)
+    for done in range(1, total + 1):
+        line.update(done)
+    assert len(log.getvalue().splitlines()) == expected
+
+
+def test_counts_that_jump_by_batches_log_once_per_tenth_passed() -> None:
+    # 33 frames in batches of 4 overshoot the total (36), as the BatchNorm pass does
+    log = _Stream(False)
+    line = ProgressLine("BatchNorm statistics", 33, log, rate=False)
+    for done in range(4, 37, 4):
+        line.update(done)
+    assert log.getvalue().splitlines() == [
+        f"BatchNorm statistics: {d}/33 frames" for d in (4, 8, 12, 16, 20, 24, 28, 32, 36)
+    ]
+    line.update(40)  # after the end: nothing
+    assert len(log.getvalue().splitlines()) == 9
+    # batches of 8 of 100 frames: one line per tenth passed, none skipped, none repeated
+    log = _Stream(False)
+    line = ProgressLine("BatchNorm statistics", 100, log, rate=False)
+    for done in range(8, 105, 8):
+        line.update(done)
+    assert _counts(log.getvalue()) == [f"{d}/100" for d in (16, 24, 32, 40, 56, 64, 72, 80, 96, 104)]
+
+
+def test_a_terminal_line_left_open_is_ended_by_close_and_no_stream_writes_nothing() -> None:
+    terminal = _Stream(True)
+    line = ProgressLine("read", 10, terminal, unit="images")
+    line.update(3)
+    line.close()
+    assert terminal.getvalue().startswith("\rread: 3/10 images") and terminal.getvalue().endswith("\n")
+    quiet = ProgressLine("read", 10, None)
+    quiet.update(10)
+    quiet.close()
+    with pytest.raises(ValueError, match="at least 1"):
+        ProgressLine("read", 0, None)
