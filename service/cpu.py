@@ -1,4 +1,6 @@
-"""How many CPUs this process may really use: its affinity mask, capped by a cgroup CPU quota.
+"""What the CPU gives this process: how many CPUs it may really use, and how its int8 kernels sum.
+
+How many: its affinity mask, capped by a cgroup CPU quota.
 
 A container limited with ``--cpus 2`` on a 64-core host still sees 64 CPUs in its affinity mask; only
 the cgroup's CFS quota says it gets two CPUs' worth of time. Sizing onnxruntime's pool from the mask
@@ -8,6 +10,12 @@ Both cgroup layouts are read: v2 (``cpu.max``: ``"$QUOTA $PERIOD"`` or ``"max $P
 (``cpu/cpu.cfs_quota_us`` with ``cpu.cfs_period_us``; quota -1 means none). A limit on any ancestor of
 this process's cgroup applies too, so the smallest one along the path wins. Unreadable or malformed
 files count as "no limit": the answer falls back to the affinity mask and never raises.
+
+How int8 sums (:func:`int8_products_saturate`): onnxruntime's x86 int8 convolutions multiply uint8
+activations by int8 weights. With VNNI (``vpdpbusd``) the products are summed in int32; without it
+(AVX2, or AVX-512 without VNNI) ``vpmaddubsw`` adds each pair of products into an int16 with saturation,
+and two products of 255 × 127 reach 64770, twice what an int16 holds. Weights within ±64 (7 bits) cannot
+overflow that way (models/README.md, "int8 depends on the CPU").
 """
 
 from __future__ import annotations
@@ -15,10 +23,13 @@ from __future__ import annotations
 import os
 from pathlib import Path, PurePosixPath
 
-__all__ = ["available_cpus", "cgroup_cpu_quota"]
+__all__ = ["available_cpus", "cgroup_cpu_quota", "int8_products_saturate"]
 
 CGROUP_ROOT = Path("/sys/fs/cgroup")
 SELF_CGROUP = Path("/proc/self/cgroup")
+CPUINFO = Path("/proc/cpuinfo")
+# x86 instruction sets whose uint8 × int8 dot products sum in int32 (AMX implies AVX512-VNNI; listed anyway).
+_INT32_DOT_PRODUCT_FLAGS = frozenset({"avx512_vnni", "avx_vnni", "amx_int8"})
 # The names the v1 cpu controller's mount goes by (systemd links ``cpu`` to the combined one).
 _V1_CPU_MOUNTS = ("cpu", "cpu,cpuacct", "cpuacct,cpu")
 
@@ -38,6 +49,25 @@ def available_cpus(cgroup_root: Path = CGROUP_ROOT, self_cgroup: Path = SELF_CGR
     if quotas:
         cpus = min(cpus, min(-(-quota // period) for quota, period in quotas))
     return max(1, cpus)
+
+
+def int8_products_saturate(cpuinfo: Path = CPUINFO) -> bool | None:
+    """Whether this CPU's int8 convolutions (onnxruntime's x86 kernels) sum pairs of uint8 × int8
+    products in int16, where 8-bit weights can saturate: True for an x86 CPU without VNNI, False for one
+    with it, None when unknown (no x86 ``flags`` line, as on ARM, or no readable ``cpuinfo``: not Linux).
+
+    ``cpuinfo`` is the kernel's ``/proc/cpuinfo``; tests point it at fakes. Only the first CPU's flags
+    are read: a machine's cores share one instruction set.
+    """
+    try:
+        with open(cpuinfo, encoding="utf-8", errors="replace") as lines:
+            for line in lines:
+                key, _, value = line.partition(":")
+                if key.strip() == "flags":
+                    return not (_INT32_DOT_PRODUCT_FLAGS & set(value.split()))
+    except OSError:
+        return None
+    return None
 
 
 def cgroup_cpu_quota(cgroup_root: Path = CGROUP_ROOT, self_cgroup: Path = SELF_CGROUP) -> float | None:

@@ -9,6 +9,7 @@ onnxruntime's ``InferenceSession.run`` is thread-safe, so one detector serves ma
 from __future__ import annotations
 
 import importlib.resources
+import logging
 import os
 import time
 from collections.abc import Sequence
@@ -17,7 +18,7 @@ from pathlib import Path
 
 import numpy as np
 
-from service.cpu import available_cpus
+from service.cpu import available_cpus, int8_products_saturate
 from service.detection import Detection, DetectionResult, Timings, detections_from_raw
 from service.errors import InvalidSweepError
 from service.model_metadata import INPUT_NAME, OUTPUT_NAMES, ModelError, ModelMetadata
@@ -34,6 +35,8 @@ __all__ = [
     "default_model_path",
     "model_search_paths",
 ]
+
+log = logging.getLogger(__name__)
 
 #: Environment variable naming the model file; it overrides the packaged and repository models.
 MODEL_ENV = "LASERNET_MODEL"
@@ -155,6 +158,19 @@ class Detector:
         _check_signature(session, self.metadata, self.model_path)
         self._session = session
         self.providers = tuple(session.get_providers())
+        if (
+            self.metadata.precision == "int8-qdq"
+            and self.providers[0] == "CPUExecutionProvider"
+            and int8_products_saturate()
+        ):
+            log.warning(
+                "%s has 8-bit int8 weights and this CPU has no VNNI, so onnxruntime's int8 sums can saturate "
+                "and cost accuracy (the shipped 0.9.0 on an AVX2 CPU: bike AP 2.09 against fp32's 2.51); "
+                "a 7-bit export (lasernet export --int8 --int8-weight-bits 7, shipped as "
+                "models/lasernet-int8-w7.onnx) keeps fp32's accuracy here: models/README.md, "
+                '"int8 depends on the CPU"',
+                self.model_path,
+            )
         if self.settings.postprocess is None:
             self.postprocess_config = self.metadata.postprocess
         else:

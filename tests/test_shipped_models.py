@@ -55,3 +55,22 @@ def test_every_shipped_file_finds_the_same_vehicles_in_the_real_sweeps(kitti_bin
             assert len(centres) > 0, (path.name, name)
             gaps = np.linalg.norm(best[:, None] - centres[None], axis=2).min(axis=1)
             assert gaps.max() < 0.5, (path.name, name, gaps)
+
+
+@pytest.mark.parametrize("saturates", [True, False, None])
+def test_loading_the_8_bit_file_on_a_cpu_without_vnni_points_at_the_7_bit_one(
+    monkeypatch: pytest.MonkeyPatch, caplog: pytest.LogCaptureFixture, saturates: bool | None
+) -> None:
+    import service.detector
+
+    monkeypatch.setattr(service.detector, "int8_products_saturate", lambda: saturates)
+    for name in SHIPPED:
+        caplog.clear()
+        with caplog.at_level("WARNING", logger="service.detector"):
+            Detector(MODELS / name)
+        warned = [r.getMessage() for r in caplog.records if "no VNNI" in r.getMessage()]
+        if saturates and name == "lasernet.onnx":
+            assert len(warned) == 1 and "models/lasernet-int8-w7.onnx" in warned[0], warned
+            assert str(MODELS / name) in warned[0]
+        else:
+            assert warned == [], (name, saturates)

@@ -7,7 +7,7 @@ from pathlib import Path
 
 import pytest
 
-from service.cpu import available_cpus, cgroup_cpu_quota
+from service.cpu import available_cpus, cgroup_cpu_quota, int8_products_saturate
 
 AFFINITY = len(os.sched_getaffinity(0))
 
@@ -164,3 +164,34 @@ def test_missing_cgroup_tree_is_the_affinity_mask(tmp_path: Path) -> None:
 
 def test_this_machine_answers_within_the_affinity_mask() -> None:
     assert 1 <= available_cpus() <= AFFINITY
+
+
+_X86 = (
+    "processor\t: 0\nvendor_id\t: AuthenticAMD\nmodel name\t: AMD EPYC\n"
+    "flags\t\t: fpu sse4_1 avx2 fma {extra}\n\n"
+)
+
+
+@pytest.mark.parametrize(
+    ("extra", "saturates"),
+    [
+        ("", True),  # AVX2 only: vpmaddubsw sums pairs in int16
+        ("avx512f avx512bw", True),  # AVX-512 without VNNI: the same instruction, wider
+        ("avx512f avx512bw avx512_vnni", False),
+        ("avx_vnni", False),  # VNNI on 256-bit registers (Alder Lake and later)
+        ("avx512_vnni amx_int8 amx_tile", False),
+    ],
+)
+def test_int8_saturation_follows_the_x86_vnni_flags(tmp_path: Path, extra: str, saturates: bool) -> None:
+    cpuinfo = tmp_path / "cpuinfo"
+    cpuinfo.write_text(_X86.format(extra=extra) + _X86.format(extra="avx512_vnni"))  # the first CPU's flags
+    assert int8_products_saturate(cpuinfo) is saturates
+
+
+def test_int8_saturation_is_unknown_off_x86_and_without_cpuinfo(tmp_path: Path) -> None:
+    arm = tmp_path / "cpuinfo"
+    arm.write_text("processor\t: 0\nBogoMIPS\t: 50.00\nFeatures\t: fp asimd asimddp sve\n\n")
+    assert int8_products_saturate(arm) is None
+    assert int8_products_saturate(tmp_path / "missing") is None
+    assert int8_products_saturate(tmp_path) is None  # a folder: unreadable as a file
+    assert int8_products_saturate() in (True, False, None)  # this machine: answers, never raises
