@@ -41,6 +41,7 @@ log = logging.getLogger(__name__)
 #: Environment variable naming the model file; it overrides the packaged and repository models.
 MODEL_ENV = "LASERNET_MODEL"
 _PACKAGED_MODEL = "models/lasernet.onnx"
+_SEVEN_BIT_MODEL = "lasernet-int8-w7.onnx"
 
 
 def model_search_paths() -> list[tuple[str, Path]]:
@@ -163,13 +164,18 @@ class Detector:
             and self.providers[0] == "CPUExecutionProvider"
             and int8_products_saturate()
         ):
+            # The shipped default has its 7-bit twin beside it (models/, or service/models/ when installed).
+            twin = self.model_path.with_name(_SEVEN_BIT_MODEL)
+            if self.model_path.name == Path(_PACKAGED_MODEL).name and twin.is_file():
+                remedy = f"the same network with 7-bit weights, {twin} (LASERNET_MODEL or --model),"
+            else:
+                remedy = "a 7-bit export (lasernet export --int8 --int8-weight-bits 7)"
             log.warning(
                 "%s has 8-bit int8 weights and this CPU has no VNNI, so onnxruntime's int8 sums can saturate "
                 "and cost accuracy (the shipped 0.9.0 on an AVX2 CPU: bike AP 2.09 against fp32's 2.51); "
-                "a 7-bit export (lasernet export --int8 --int8-weight-bits 7, shipped as "
-                "models/lasernet-int8-w7.onnx) keeps fp32's accuracy here: models/README.md, "
-                '"int8 depends on the CPU"',
+                '%s keeps fp32\'s accuracy here (models/README.md, "int8 depends on the CPU")',
                 self.model_path,
+                remedy,
             )
         if self.settings.postprocess is None:
             self.postprocess_config = self.metadata.postprocess

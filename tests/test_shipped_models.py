@@ -70,7 +70,21 @@ def test_loading_the_8_bit_file_on_a_cpu_without_vnni_points_at_the_7_bit_one(
             Detector(MODELS / name)
         warned = [r.getMessage() for r in caplog.records if "no VNNI" in r.getMessage()]
         if saturates and name == "lasernet.onnx":
-            assert len(warned) == 1 and "models/lasernet-int8-w7.onnx" in warned[0], warned
+            assert len(warned) == 1 and str(MODELS / "lasernet-int8-w7.onnx") in warned[0], warned
             assert str(MODELS / name) in warned[0]
         else:
             assert warned == [], (name, saturates)
+
+
+def test_an_8_bit_file_without_the_7_bit_one_beside_it_is_told_how_to_make_one(
+    monkeypatch: pytest.MonkeyPatch, caplog: pytest.LogCaptureFixture, tmp_path: Path
+) -> None:
+    import service.detector
+
+    monkeypatch.setattr(service.detector, "int8_products_saturate", lambda: True)
+    alone = tmp_path / "lasernet.onnx"
+    alone.write_bytes((MODELS / "lasernet.onnx").read_bytes())
+    with caplog.at_level("WARNING", logger="service.detector"):
+        Detector(alone)
+    (warned,) = [r.getMessage() for r in caplog.records if "no VNNI" in r.getMessage()]
+    assert "--int8-weight-bits 7" in warned and "lasernet-int8-w7.onnx" not in warned
