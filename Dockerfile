@@ -44,6 +44,10 @@ ENV PATH=/opt/venv/bin:$PATH \
 RUN groupadd --gid 10001 lasernet \
  && useradd --uid 10001 --gid 10001 --no-create-home --home-dir /nonexistent --shell /usr/sbin/nologin lasernet
 COPY --from=builder /opt/venv /opt/venv
+# The shipped models at a path that does not name the Python version: LASERNET_MODEL=/models/lasernet-int8-w7.onnx
+# on x86 nodes without VNNI (models/README.md, "int8 depends on the CPU"). find_spec locates without importing.
+RUN ln -s "$(python -c "import importlib.util, pathlib; print(pathlib.Path(importlib.util.find_spec('service').origin).parent / 'models')")" /models \
+ && test -f /models/lasernet.onnx && test -f /models/lasernet-int8-w7.onnx
 USER 10001:10001
 WORKDIR /tmp
 EXPOSE 8000 50051

@@ -165,6 +165,19 @@ def test_image_has_no_torch_runs_as_non_root_and_detects_with_the_packaged_model
     assert answer["model"]["name"] == model_name
     _assert_same_detections(answer["detections"], expected)
 
+    # The other shipped files at the image's stable /models path, as LASERNET_MODEL names them
+    for name, precision in (("lasernet-int8-w7.onnx", "int8-qdq-w7"), ("lasernet-fp32.onnx", "fp32")):
+        result = subprocess.run(
+            _run_in(
+                container, "lasernet", "detect", SWEEP_IN_CONTAINER, env={"LASERNET_MODEL": f"/models/{name}"}
+            ),
+            capture_output=True,
+            text=True,
+            timeout=120,
+        )
+        assert result.returncode == 0, result.stderr
+        assert json.loads(result.stdout)["model"]["precision"] == precision
+
 
 def test_serves_a_kitti_sweep_over_http_and_drains_on_sigterm(
     container: tuple[str, Path], kitti_dir: Path
