@@ -172,8 +172,8 @@ class Detector:
                 remedy = "a 7-bit export (lasernet export --int8 --int8-weight-bits 7)"
             log.warning(
                 "%s has 8-bit int8 weights and this CPU has no VNNI, so onnxruntime's int8 sums can saturate "
-                "and cost accuracy (the shipped 0.9.0 on an AVX2 CPU: bike AP 2.09 against fp32's 2.51); "
-                '%s keeps fp32\'s accuracy here (models/README.md, "int8 depends on the CPU")',
+                "and cost accuracy (the shipped 0.9.0 on an AVX2 CPU: bike AP 2.09 against fp32's 2.51); %s "
+                'cannot saturate and comes closer to fp32 here (models/README.md, "int8 depends on the CPU")',
                 self.model_path,
                 remedy,
             )
