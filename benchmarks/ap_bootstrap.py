@@ -15,8 +15,13 @@ the share of resamples in which it is above the first. With ``--against previous
 with the one listed before it instead: the steps of a trajectory (checkpoints or released versions in
 order), each paired on the same resamples.
 
-Usage: ``python benchmarks/ap_bootstrap.py --model A.onnx --model B.onnx [--data sim-val] [--frames 500]
-[--resamples 2000] [--seed 0] [--against first|previous]``
+``--variant "NAME=VALUE ..."`` adds a row: the first model with its post-processing changed
+(:func:`service.postprocess.with_overrides`, e.g. ``--variant "bin_size=0.25 probability_threshold=0.3"``),
+post-processing the same network outputs as the first model's row, so a post-processing setting is
+compared on the same frames and the same network run.
+
+Usage: ``python benchmarks/ap_bootstrap.py --model A.onnx [--model B.onnx] [--variant SPEC ...]
+[--data sim-val] [--frames 500] [--resamples 2000] [--seed 0] [--against first|previous]``
 """
 
 from __future__ import annotations
@@ -182,29 +187,60 @@ def main(argv: Sequence[str] | None = None) -> int:
         default="first",
         help="each model's Δ: to the first model (default) or to the one listed before it (a trajectory)",
     )
+    parser.add_argument(
+        "--variant",
+        action="append",
+        default=[],
+        metavar="SPEC",
+        help='one more row: the first model with post-processing overrides, e.g. "bin_size=0.25 nms=fixed" '
+        "(repeatable; PostprocessConfig's fields, JSON values)",
+    )
     args = parser.parse_args(argv)
     if args.resamples < 1:
         parser.error("--resamples must be ≥ 1")
-    frames = load_first_frames(parser, args)
     from service.detector import Detector
+    from service.postprocess import with_overrides
+
+    first = Detector(args.model[0])
+    variants = []
+    for spec in args.variant:
+        try:
+            variants.append((spec, with_overrides(first.postprocess_config, spec.split())))
+        except ValueError as exc:
+            parser.error(f"--variant {spec!r}: {exc}")
+    frames = load_first_frames(parser, args)
 
     per_model, full, names = [], [], []
     classes: tuple[str, ...] | None = None
-    for model in args.model:
-        detector = Detector(model)
+    for index, model in enumerate(args.model):
+        detector = first if index == 0 else Detector(model)
         model_classes = tuple(detector.metadata.class_names)
         if classes is not None and model_classes != classes:
             parser.error(f"{model} detects {model_classes}, the first model {classes}")
         classes = model_classes
         config = EvalConfig(class_names=classes, difficulty=False)
         gts = [GroundTruth.from_kitti_frame(frame, classes) for frame in frames]
-        dets = [FrameDetections.from_detections(detector.detect(f.sweep).detections, classes) for f in frames]
-        class_records = [records(gts, dets, c, config) for c in range(len(classes))]
+        # The first model's network runs once per frame for its own row and every variant's.
+        configs = [None, *(c for _, c in variants)] if index == 0 else [None]
+        dets: list[list[FrameDetections]] = [[] for _ in configs]
+        for f in frames:
+            image, outputs = detector.network_outputs(f.sweep)
+            for row, post in zip(dets, configs, strict=True):
+                found = detector.detections_from_outputs(outputs, image, f.sweep, config=post)
+                row.append(FrameDetections.from_detections(found, classes))
+        name = model.name if [m.name for m in args.model].count(model.name) == 1 else str(model)
+        labels = [name] + ([f"{name} [{spec}]" for spec, _ in variants] if index == 0 else [])
         everything = np.ones(len(frames), dtype=np.int64)
-        per_model.append(class_records)
-        full.append([resampled_ap(sorted_records(r), everything) for r in class_records])
-        names.append(model.name if [m.name for m in args.model].count(model.name) == 1 else str(model))
-        print(f"ran {model}", file=sys.stderr, flush=True)
+        for label, row in zip(labels, dets, strict=True):
+            class_records = [records(gts, row, c, config) for c in range(len(classes))]
+            per_model.append(class_records)
+            full.append([resampled_ap(sorted_records(r), everything) for r in class_records])
+            names.append(label)
+        print(
+            f"ran {model}" + (f" and {len(variants)} variant(s)" if index == 0 and variants else ""),
+            file=sys.stderr,
+            flush=True,
+        )
     assert classes is not None
     boot = bootstrap(per_model, len(frames), args.resamples, args.seed)
     print(frames_header("AP@40 (level all, 0–70 m) with a paired bootstrap", len(frames), args.data))

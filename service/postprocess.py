@@ -43,8 +43,11 @@ so a candidate can only affect boxes that end with a lower score than its own. H
 
 from __future__ import annotations
 
+import dataclasses
+import json
 import math
 import numbers
+from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -57,7 +60,7 @@ from service.nms import NmsMode, adaptive_nms, likelihood_score, nms, soft_nms
 DEFAULT_MAX_CANDIDATES = 100
 DEFAULT_MAX_DETECTIONS = 200
 
-__all__ = ["NmsMode", "PostprocessConfig", "RawDetections", "postprocess"]
+__all__ = ["NmsMode", "PostprocessConfig", "RawDetections", "postprocess", "with_overrides"]
 
 
 @dataclass(frozen=True)
@@ -149,6 +152,57 @@ class PostprocessConfig:
         if self.probability_threshold is not None:
             return self.probability_threshold
         return 1.0 / (len(self.class_names) + 1)
+
+
+#: The fields :func:`with_overrides` may change: the classes belong to the network.
+_FIXED_FIELDS = ("class_names", "components_per_class")
+
+
+def with_overrides(base: PostprocessConfig, overrides: Sequence[str]) -> PostprocessConfig:
+    """``base`` with fields changed by ``NAME=VALUE`` strings (``bin_size=0.25``, ``nms=fixed``,
+    ``max_candidates=null``, ``mean_widths=[1.7,0.6,0.6]``); VALUE is JSON, or an NmsMode value for ``nms``.
+
+    Raises:
+        ValueError: a malformed item, an unknown or fixed field (the classes and components are the
+            network's), a value of the wrong kind, or a config :class:`PostprocessConfig` refuses.
+    """
+    names = [f.name for f in dataclasses.fields(PostprocessConfig)]
+    changes: dict[str, object] = {}
+    for item in overrides:
+        name, sep, text = item.partition("=")
+        name = name.strip()
+        if not sep or not name:
+            raise ValueError(f"a post-processing override is NAME=VALUE, got {item!r}")
+        if name in _FIXED_FIELDS:
+            raise ValueError(f"{name} is the network's and cannot be overridden")
+        if name not in names:
+            choices = ", ".join(n for n in names if n not in _FIXED_FIELDS)
+            raise ValueError(f"unknown post-processing field {name!r}; one of {choices}")
+        if name == "nms":
+            try:
+                changes[name] = NmsMode(text.strip())
+            except ValueError:
+                choices = ", ".join(m.value for m in NmsMode)
+                raise ValueError(f"nms must be one of {choices}, got {text.strip()!r}") from None
+            continue
+        try:
+            value = json.loads(text)
+        except json.JSONDecodeError:
+            raise ValueError(f"{name}: {text!r} is not a JSON value") from None
+        current = getattr(base, name)
+        if isinstance(value, list):
+            value = tuple(value)
+        if isinstance(current, bool) != isinstance(value, bool):
+            kind = "true or false" if isinstance(current, bool) else "a number"
+            raise ValueError(f"{name} takes {kind}, got {text!r}")
+        if isinstance(current, tuple) and not (
+            isinstance(value, tuple) and all(isinstance(v, numbers.Real) for v in value)
+        ):
+            raise ValueError(f"{name} takes a list of {len(current)} numbers, got {text!r}")
+        if isinstance(value, str | dict):
+            raise ValueError(f"{name} takes a number, got {text!r}")
+        changes[name] = value
+    return dataclasses.replace(base, **changes)
 
 
 @dataclass(frozen=True)

@@ -111,3 +111,43 @@ def test_a_real_run(tiny_model_path, monkeypatch, tmp_path):
     rows = [line for line in run.stdout.splitlines() if line.startswith(f"| {tiny_model_path} |")]
     assert len(rows) == 2
     assert "Δ +0.00 [+0.00, +0.00], above in 0%" in rows[1]
+
+
+def test_variants_post_process_the_first_models_network_run_with_overrides(monkeypatch, tmp_path):
+    """The shipped fp32 model on 3 simulated frames: a variant that repeats the model's own settings scores
+    the same, one that leaves no pixel foreground scores nothing, and a mistyped field is refused."""
+    monkeypatch.setenv("LASERNET_CACHE_DIR", str(tmp_path / "cache"))
+    model = BENCHMARKS.parent / "models" / "lasernet-fp32.onnx"
+    command = [sys.executable, str(BENCHMARKS / "ap_bootstrap.py"), "--model", str(model), "--frames", "3"]
+    run = subprocess.run(
+        [
+            *command,
+            "--resamples",
+            "20",
+            "--variant",
+            "bin_size=0.5",
+            "--variant",
+            "probability_threshold=0.999",
+        ],
+        capture_output=True,
+        text=True,
+        timeout=600,
+        check=True,
+    )
+    lines = [line for line in run.stdout.splitlines() if line.startswith("| lasernet-fp32.onnx")]
+    rows = {line.split(" | ")[0][2:]: line.split(" | ")[1:] for line in lines}
+    assert list(rows) == [
+        "lasernet-fp32.onnx",
+        "lasernet-fp32.onnx [bin_size=0.5]",
+        "lasernet-fp32.onnx [probability_threshold=0.999]",
+    ]
+    vehicle = {name: float(cells[0].split()[0]) for name, cells in rows.items()}
+    assert vehicle["lasernet-fp32.onnx"] > 0
+    assert vehicle["lasernet-fp32.onnx [bin_size=0.5]"] == vehicle["lasernet-fp32.onnx"]  # the default Δ
+    assert "Δ +0.00 [+0.00, +0.00]" in rows["lasernet-fp32.onnx [bin_size=0.5]"][0]
+    assert vehicle["lasernet-fp32.onnx [probability_threshold=0.999]"] == 0.0
+    refused = subprocess.run(
+        [*command, "--variant", "bin_siz=0.5"], capture_output=True, text=True, timeout=600, check=False
+    )
+    assert refused.returncode == 2
+    assert "--variant 'bin_siz=0.5': unknown post-processing field 'bin_siz'" in refused.stderr

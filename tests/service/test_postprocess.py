@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import csv
 import dataclasses
+import re
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -12,7 +13,14 @@ import pytest
 
 from service.boxes import box_centers, box_corners, rotated_iou_bev
 from service.meanshift import mean_shift_clusters
-from service.postprocess import NmsMode, PostprocessConfig, RawDetections, foreground_pixels, postprocess
+from service.postprocess import (
+    NmsMode,
+    PostprocessConfig,
+    RawDetections,
+    foreground_pixels,
+    postprocess,
+    with_overrides,
+)
 from service.reference.postprocess import (
     adaptive_nms_shapely_reference,
     fuse_clusters_reference,
@@ -615,3 +623,52 @@ def test_foreground_pixels_match_a_loop(rng: np.random.Generator) -> None:
     assert all(g.size for g in got), "every class must have some foreground here"
     empty = foreground_pixels(np.zeros((4, 0, 7)), np.zeros((0, 7), bool), 0.25)
     assert [e.size for e in empty] == [0, 0, 0]
+
+
+def test_overrides_change_the_named_fields_and_keep_the_rest() -> None:
+    base = PostprocessConfig()
+    changed = with_overrides(
+        base,
+        [
+            "bin_size=0.25",
+            "probability_threshold=0.3",
+            "nms=fixed",
+            "max_candidates=null",
+            "mean_widths=[2,1,1]",
+        ],
+    )
+    assert changed == dataclasses.replace(
+        base,
+        bin_size=0.25,
+        probability_threshold=0.3,
+        nms=NmsMode.FIXED,
+        max_candidates=None,
+        mean_widths=(2, 1, 1),
+    )
+    assert with_overrides(base, []) == base
+    assert with_overrides(base, ["mean_shift=false"]).mean_shift is False
+
+
+@pytest.mark.parametrize(
+    ("item", "message"),
+    [
+        ("bin_size", "is NAME=VALUE"),
+        ("=0.3", "is NAME=VALUE"),
+        ("bin_siz=0.3", "unknown post-processing field 'bin_siz'; one of mean_widths"),
+        ('class_names=["a","b","c"]', "class_names is the network's"),
+        ("components_per_class=[1,1,1]", "components_per_class is the network's"),
+        ("nms=hard", "nms must be one of adaptive_hard, adaptive_soft, fixed, soft"),
+        ("bin_size=abc", "not a JSON value"),
+        ('bin_size="0.3"', "bin_size takes a number"),
+        ("mean_shift=1", "mean_shift takes true or false"),
+        ("iterations=true", "iterations takes a number"),
+        ("probability_threshold=false", "probability_threshold takes a number"),
+        ("mean_widths=0.6", "mean_widths takes a list of 3 numbers"),
+        ("mean_widths=[1,2]", "one entry per class"),
+        ("bin_size=-1", "bin_size must be positive metres"),
+        ("max_candidates=0", "max_candidates must be a positive integer or None"),
+    ],
+)
+def test_overrides_refuse_what_the_config_cannot_take(item: str, message: str) -> None:
+    with pytest.raises(ValueError, match=re.escape(message)):
+        with_overrides(PostprocessConfig(), [item])
