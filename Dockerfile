@@ -47,7 +47,7 @@ COPY --from=builder /opt/venv /opt/venv
 # The shipped models at a path that does not name the Python version: LASERNET_MODEL=/models/lasernet-int8-w7.onnx
 # on x86 nodes without VNNI (models/README.md, "int8 depends on the CPU"). find_spec locates without importing.
 RUN ln -s "$(python -c "import importlib.util, pathlib; print(pathlib.Path(importlib.util.find_spec('service').origin).parent / 'models')")" /models \
- && test -f /models/lasernet.onnx && test -f /models/lasernet-int8-w7.onnx
+ && test -f /models/lasernet.onnx && test -f /models/lasernet-fp32.onnx && test -f /models/lasernet-int8-w7.onnx
 USER 10001:10001
 WORKDIR /tmp
 EXPOSE 8000 50051

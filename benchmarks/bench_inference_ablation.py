@@ -41,6 +41,7 @@ from model_export.evaluation import EvalConfig, FrameDetections, GroundTruth, ev
 from model_export.kitti_results import evaluation_data
 from service.detector import Detector
 from service.postprocess import NmsMode, PostprocessConfig
+from service.progress import ProgressLine
 
 ROWS = (
     ("yes", "0.1", "hard", True, NmsMode.FIXED),
@@ -124,6 +125,7 @@ def main(argv: list[str] | None = None) -> int:
     dets: list[list[FrameDetections]] = [[] for _ in settings]
     spent: list[list[float]] = [[] for _ in settings]
     counts: list[list[int]] = [[] for _ in settings]
+    progress = ProgressLine("inference ablation", max(len(frame_ids), 1), sys.stderr)
     for k, frame_id in enumerate(frame_ids, start=1):
         frame = dataset.load_frame(frame_id)
         gts.append(GroundTruth.from_kitti_frame(frame, config.class_names))
@@ -134,8 +136,8 @@ def main(argv: list[str] | None = None) -> int:
             spent[s].append(1e3 * (time.perf_counter() - t))
             counts[s].append(len(found))
             dets[s].append(FrameDetections.from_detections(found, config.class_names))
-        print(f"\r{k}/{len(frame_ids)} frames", end="", file=sys.stderr, flush=True)
-    print(file=sys.stderr)
+        progress.update(k)
+    progress.close()
 
     now = datetime.datetime.now(datetime.UTC)
     title = "post-processing bounds" if args.bounds else "inference ablation"

@@ -42,6 +42,7 @@ from model_export.evaluation import (
 )
 from service.detector import Detector
 from service.postprocess import NmsMode
+from service.progress import ProgressLine
 
 #: Cluster sizes (detection ``num_points``), half-open [low, high); None: no upper bound.
 SIZE_BINS: tuple[tuple[int, int | None], ...] = ((1, 5), (5, 20), (20, 80), (80, None))
@@ -166,6 +167,7 @@ def measure(model: Path, frames: list) -> tuple[tuple[str, ...], dict[NmsMode, t
     gts: list[GroundTruth] = []
     dets: dict[NmsMode, list[FrameDetections]] = {mode: [] for mode in MODES}
     points: dict[NmsMode, list[np.ndarray]] = {mode: [] for mode in MODES}
+    progress = ProgressLine(model.name, max(len(frames), 1), sys.stderr)
     for k, frame in enumerate(frames, start=1):
         gts.append(GroundTruth.from_kitti_frame(frame, names))
         image, outputs = detector.network_outputs(frame.sweep)
@@ -173,8 +175,8 @@ def measure(model: Path, frames: list) -> tuple[tuple[str, ...], dict[NmsMode, t
             found = detector.detections_from_outputs(outputs, image, frame.sweep, config=setting)
             dets[mode].append(FrameDetections.from_detections(found, names))
             points[mode].append(np.array([d.num_points for d in found], dtype=np.int64))
-        print(f"\r{model.name}: {k}/{len(frames)} frames", end="", file=sys.stderr, flush=True)
-    print(file=sys.stderr)
+        progress.update(k)
+    progress.close()
     results = {}
     for mode in MODES:
         by_iou = evaluate(gts, dets[mode], config).calibration

@@ -164,16 +164,20 @@ class Detector:
             and self.providers[0] == "CPUExecutionProvider"
             and int8_products_saturate()
         ):
-            # The shipped default has its 7-bit twin beside it (models/, or service/models/ when installed).
-            twin = self.model_path.with_name(_SEVEN_BIT_MODEL)
-            if self.model_path.name == Path(_PACKAGED_MODEL).name and twin.is_file():
-                remedy = f"the same network with 7-bit weights, {twin} (LASERNET_MODEL or --model),"
+            twin = _seven_bit_twin(self.model_path, self.metadata)
+            if twin is not None:
+                remedy = (
+                    f"the same network with 7-bit weights, {twin} (LASERNET_MODEL or --model), cannot "
+                    "saturate; on the shipped 0.9.0 it came closer to fp32 than the 8-bit file"
+                )
             else:
-                remedy = "a 7-bit export (lasernet export --int8 --int8-weight-bits 7)"
+                remedy = (
+                    "a 7-bit export of its checkpoint (lasernet export --int8 --int8-weight-bits 7) "
+                    "cannot saturate"
+                )
             log.warning(
                 "%s has 8-bit int8 weights and this CPU has no VNNI, so onnxruntime's int8 sums can saturate "
-                "and cost accuracy (the shipped 0.9.0 on an AVX2 CPU: bike AP 2.09 against fp32's 2.51); %s "
-                'cannot saturate and comes closer to fp32 here (models/README.md, "int8 depends on the CPU")',
+                'and cost accuracy; %s (models/README.md, "int8 depends on the CPU")',
                 self.model_path,
                 remedy,
             )
@@ -320,6 +324,24 @@ class Detector:
         t = time.perf_counter()
         sweep = read_sweep(path)
         return self.detect(sweep, ring_method=ring_method, decode_ms=1e3 * (time.perf_counter() - t))
+
+
+def _seven_bit_twin(path: Path, metadata: ModelMetadata) -> Path | None:
+    """The 7-bit export of the same network beside ``path`` (the shipped models' layout): the file named
+    ``lasernet-int8-w7.onnx`` in its folder when its precision is ``int8-qdq-w7`` and its training digest
+    is ``metadata``'s; None otherwise (a user's own lasernet.onnx beside the shipped 7-bit file)."""
+    twin = path.with_name(_SEVEN_BIT_MODEL)
+    if twin == path or not twin.is_file():
+        return None
+    import onnxruntime as ort
+
+    try:
+        props = ort.InferenceSession(str(twin), providers=["CPUExecutionProvider"]).get_modelmeta()
+        theirs = ModelMetadata.from_props(props.custom_metadata_map)
+    except Exception:  # onnxruntime's own types, or ModelError: a broken neighbour means no twin to name
+        return None
+    same = theirs.training_digest == metadata.training_digest and theirs.precision == "int8-qdq-w7"
+    return twin if same else None
 
 
 def _check_signature(session: object, metadata: ModelMetadata, path: Path) -> None:

@@ -16,7 +16,8 @@ class ProgressLine:
     """``label: done/total unit[, rate unit/s]`` on ``stream``; nothing when ``stream`` is None.
 
     total: the count at which the job is done (at least 1). rate: append the units per second since
-    the line was made. Counts may jump (whole batches): a log line is written for each tenth passed.
+    the line was made. Counts may jump (whole batches): a log gets a line whenever the count has passed
+    a multiple of ``ceil(total / 10)`` since its last line, so never more than about ten.
     """
 
     def __init__(
@@ -27,7 +28,8 @@ class ProgressLine:
         self._label, self._total, self._stream, self._unit, self._rate = label, total, stream, unit, rate
         self._terminal = stream is not None and stream.isatty()
         self._step = math.ceil(total / 10)
-        self._shown = 0
+        self._shown: int | None = None  # the count last written
+        self._done = 0  # the count last reported
         self._ended = False
         self._start = time.monotonic()
 
@@ -35,21 +37,34 @@ class ProgressLine:
         """Report ``done`` units finished; ``done >= total`` ends the line."""
         if self._stream is None or self._ended:
             return
+        self._done = done
         finished = done >= self._total
-        if not self._terminal and not finished and done // self._step <= self._shown // self._step:
+        shown = 0 if self._shown is None else self._shown
+        if not self._terminal and not finished and done // self._step <= shown // self._step:
             return
-        self._shown = done
+        self._write(done, finished)
+
+    def close(self) -> None:
+        """End the line of a job stopped before its total: a terminal's line is ended, and a log gets the
+        last count if its last line shows an earlier one."""
+        if self._stream is None or self._ended:
+            self._ended = True
+            return
+        if self._terminal:
+            if self._shown is not None:
+                self._stream.write("\n")
+                self._stream.flush()
+        elif self._done and self._shown != self._done:
+            self._write(self._done, False)
+        self._ended = True
+
+    def _write(self, done: int, finished: bool) -> None:
+        assert self._stream is not None
         line = f"{self._label}: {done}/{self._total} {self._unit}"
         if self._rate:
             elapsed = time.monotonic() - self._start
             line += f", {done / elapsed if elapsed > 0 else 0.0:.1f} {self._unit}/s"
         self._stream.write(f"\r{line}" + ("\n" if finished else "") if self._terminal else f"{line}\n")
         self._stream.flush()
+        self._shown = done
         self._ended = finished
-
-    def close(self) -> None:
-        """End a terminal line left open (a job stopped before its total)."""
-        if self._stream is not None and self._terminal and self._shown and not self._ended:
-            self._stream.write("\n")
-            self._stream.flush()
-        self._ended = True

@@ -20,7 +20,8 @@ SHIPPED = {
 
 
 def test_the_shipped_files_are_one_network_in_three_precisions() -> None:
-    assert sorted(p.name for p in MODELS.glob("*.onnx")) == sorted(SHIPPED)
+    # a subset: users export their own models into models/ too (README)
+    assert set(SHIPPED) <= {p.name for p in MODELS.glob("*.onnx")}
     metadata = {name: Detector(MODELS / name).metadata for name in SHIPPED}
     for name, precision in SHIPPED.items():
         assert metadata[name].precision == precision, name
@@ -76,15 +77,41 @@ def test_loading_the_8_bit_file_on_a_cpu_without_vnni_points_at_the_7_bit_one(
             assert warned == [], (name, saturates)
 
 
-def test_an_8_bit_file_without_the_7_bit_one_beside_it_is_told_how_to_make_one(
-    monkeypatch: pytest.MonkeyPatch, caplog: pytest.LogCaptureFixture, tmp_path: Path
-) -> None:
+def _warning(monkeypatch: pytest.MonkeyPatch, caplog: pytest.LogCaptureFixture, model: Path) -> str:
     import service.detector
 
     monkeypatch.setattr(service.detector, "int8_products_saturate", lambda: True)
-    alone = tmp_path / "lasernet.onnx"
-    alone.write_bytes((MODELS / "lasernet.onnx").read_bytes())
+    caplog.clear()
     with caplog.at_level("WARNING", logger="service.detector"):
-        Detector(alone)
+        Detector(model)
     (warned,) = [r.getMessage() for r in caplog.records if "no VNNI" in r.getMessage()]
+    return warned
+
+
+def test_the_warning_names_a_7_bit_file_beside_only_when_it_is_the_same_network(
+    monkeypatch: pytest.MonkeyPatch, caplog: pytest.LogCaptureFixture, tmp_path: Path
+) -> None:
+    onnx = pytest.importorskip("onnx", reason="editing a model's metadata needs onnx (the train extra)")
+    # alone: told how to make one
+    alone = tmp_path / "alone" / "lasernet.onnx"
+    alone.parent.mkdir()
+    alone.write_bytes((MODELS / "lasernet.onnx").read_bytes())
+    warned = _warning(monkeypatch, caplog, alone)
+    assert "--int8-weight-bits 7" in warned and "lasernet-int8-w7.onnx" not in warned
+    # beside the 7-bit export of the same network, whatever the 8-bit file is called: named
+    mine = tmp_path / "mine"
+    mine.mkdir()
+    (mine / "renamed.onnx").write_bytes((MODELS / "lasernet.onnx").read_bytes())
+    (mine / "lasernet-int8-w7.onnx").write_bytes((MODELS / "lasernet-int8-w7.onnx").read_bytes())
+    assert str(mine / "lasernet-int8-w7.onnx") in _warning(monkeypatch, caplog, mine / "renamed.onnx")
+    # beside a 7-bit file of another network (another training digest): not named
+    other = tmp_path / "other"
+    other.mkdir()
+    (other / "lasernet.onnx").write_bytes((MODELS / "lasernet.onnx").read_bytes())
+    model = onnx.load(str(MODELS / "lasernet-int8-w7.onnx"))
+    for prop in model.metadata_props:
+        if prop.key == "lasernet.training_digest":
+            prop.value = "0" * 64
+    onnx.save(model, str(other / "lasernet-int8-w7.onnx"))
+    warned = _warning(monkeypatch, caplog, other / "lasernet.onnx")
     assert "--int8-weight-bits 7" in warned and "lasernet-int8-w7.onnx" not in warned

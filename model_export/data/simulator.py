@@ -447,16 +447,19 @@ def write_frames(
         config,
     )
     line = ProgressLine("simulate", max(frames, 1), sys.stderr if progress else None)
-    if workers == 1 or frames <= 1:
-        for index in range(frames):
-            _run_one(job, index)
-            line.update(index + 1)
-    else:
-        context = multiprocessing.get_context("spawn")
-        with context.Pool(min(workers, frames)) as pool:
-            for done, _ in enumerate(pool.imap_unordered(_run_star, [(job, i) for i in range(frames)]), 1):
-                line.update(done)
-    line.close()
+    try:
+        if workers == 1 or frames <= 1:
+            for index in range(frames):
+                _run_one(job, index)
+                line.update(index + 1)
+        else:
+            context = multiprocessing.get_context("spawn")
+            with context.Pool(min(workers, frames)) as pool:
+                jobs = [(job, i) for i in range(frames)]
+                for done, _ in enumerate(pool.imap_unordered(_run_star, jobs), 1):
+                    line.update(done)
+    finally:
+        line.close()  # a failed frame's traceback starts on a line of its own
     meta = {
         "format": "lasernet-sim",
         "version": SIMULATOR_VERSION,

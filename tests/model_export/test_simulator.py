@@ -448,6 +448,15 @@ def test_worker_count_does_not_change_output(tmp_path):
     assert _tree_bytes(one) == _tree_bytes(two)
 
 
+def test_progress_goes_to_stderr_as_log_lines_ending_at_the_total(tmp_path, capsys):
+    simulator.write_frames(tmp_path / "sim", 2, seed=3, fov="front", progress=True)
+    lines = capsys.readouterr().err.splitlines()
+    # stderr is not a terminal under pytest: plain lines, one per frame for so few
+    assert [line.split(",")[0] for line in lines] == ["simulate: 1/2 frames", "simulate: 2/2 frames"]
+    simulator.write_frames(tmp_path / "quiet", 1, seed=3, fov="front", progress=False)
+    assert capsys.readouterr().err == ""
+
+
 def test_labels_round_trip_through_the_dataset_reader(tmp_path):
     out = simulator.write_frames(tmp_path / "sim", 2, seed=21, fov="full", progress=False)
     dataset = KittiDataset(out)

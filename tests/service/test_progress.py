@@ -51,7 +51,7 @@ def test_a_log_holds_about_ten_lines_however_few_or_many_the_units(total: int, e
 
 
 def test_counts_that_jump_by_batches_log_once_per_tenth_passed() -> None:
-    # 33 frames in batches of 4 overshoot the total (36), as the BatchNorm pass does
+    # 33 frames in batches of 4 overshoot the total (36), as the BatchNorm pass's whole batches do
     log = _Stream(False)
     line = ProgressLine("BatchNorm statistics", 33, log, rate=False)
     for done in range(4, 37, 4):
@@ -75,8 +75,36 @@ def test_a_terminal_line_left_open_is_ended_by_close_and_no_stream_writes_nothin
     line.update(3)
     line.close()
     assert terminal.getvalue().startswith("\rread: 3/10 images") and terminal.getvalue().endswith("\n")
+    # a line showing 0 is a line too
+    terminal = _Stream(True)
+    line = ProgressLine("read", 10, terminal)
+    line.update(0)
+    line.close()
+    assert terminal.getvalue().startswith("\rread: 0/10 frames") and terminal.getvalue().endswith("\n")
+    # nothing written, nothing to end
+    terminal = _Stream(True)
+    ProgressLine("read", 10, terminal).close()
+    assert terminal.getvalue() == ""
     quiet = ProgressLine("read", 10, None)
     quiet.update(10)
     quiet.close()
     with pytest.raises(ValueError, match="at least 1"):
         ProgressLine("read", 0, None)
+
+
+def test_a_log_of_a_job_stopped_early_ends_on_its_last_count() -> None:
+    log = _Stream(False)
+    line = ProgressLine("BatchNorm statistics", 100, log, rate=False)
+    for done in (8, 16, 24, 28):
+        line.update(done)
+    line.close()
+    assert _counts(log.getvalue()) == ["16/100", "24/100", "28/100"]
+    line.close()  # twice: nothing more
+    assert len(log.getvalue().splitlines()) == 3
+    # a jump across several tenths is one line
+    log = _Stream(False)
+    line = ProgressLine("read", 100, log, rate=False)
+    line.update(5)
+    line.update(35)
+    line.close()
+    assert _counts(log.getvalue()) == ["35/100"]
