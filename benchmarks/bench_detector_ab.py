@@ -25,6 +25,7 @@ import statistics
 import subprocess
 import sys
 import time
+from collections.abc import Sequence
 from pathlib import Path
 from typing import TYPE_CHECKING
 
@@ -42,12 +43,15 @@ STAGES = ("decode", "range_image", "network", "postprocess", "total")
 MODES = ("tuned", "default")
 
 
-def foreground_counts(class_probs: np.ndarray, valid: np.ndarray, threshold: float) -> list[int]:
+def foreground_counts(
+    class_probs: np.ndarray, valid: np.ndarray, threshold: float | Sequence[float]
+) -> list[int]:
     """Per class, how many pixels post-processing takes as foreground
     (:func:`service.postprocess.foreground_pixels`).
 
     Args:
-        class_probs: float[C+1, H, W], the background first; valid: bool[H, W]; threshold: a probability.
+        class_probs: float[C+1, H, W], the background first; valid: bool[H, W]; threshold: a probability,
+            or one per class.
 
     Returns:
         C counts, the background's left out.
@@ -83,7 +87,9 @@ def worker(mode: str, model: Path | None, sweep: Path) -> int:
     points = sweep_from_bytes(data, DEFAULT_FIELDS)
     image, outputs = detector.network_outputs(points)
     work = {
-        "foreground": foreground_counts(outputs[0][0], image.mask > 0, detector.postprocess_config.threshold),
+        "foreground": foreground_counts(
+            outputs[0][0], image.mask > 0, detector.postprocess_config.thresholds
+        ),
         "detections": len(detector.detections_from_outputs(outputs, image, points)),
     }
     print(json.dumps({"ready": True, **work}), flush=True)

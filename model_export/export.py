@@ -21,13 +21,14 @@ import json
 import os
 import tempfile
 import warnings
+from collections.abc import Sequence
 from dataclasses import replace
 from pathlib import Path
 from typing import TYPE_CHECKING
 
 from service import __version__
 from service.model_metadata import INPUT_NAME, OUTPUT_NAMES, HeightRule, ModelMetadata
-from service.postprocess import PostprocessConfig
+from service.postprocess import PostprocessConfig, with_overrides
 from service.range_image import RangeImageConfig, RowMode
 from service.sensor import SensorModel, default_sensor_model
 
@@ -153,6 +154,7 @@ def export_onnx(
     postprocess: PostprocessConfig | None = None,
     heights: HeightRule | None = None,
     image: RangeImageConfig | None = None,
+    postprocess_overrides: Sequence[str] = (),
 ) -> ModelMetadata:
     """Write ``out_path`` (.onnx): the network and its metadata; returns the metadata written.
 
@@ -163,11 +165,13 @@ def export_onnx(
     image: the range image the model takes (its fov, columns, laser or uniform rows); None (the
     default): the one the checkpoint was trained on (:func:`training_image`), front 90° with laser rows
     for a :class:`LaserNet` passed directly. The paper's image is laser rows; uniform rows are its
-    "uniform spacing" ablation.
+    "uniform spacing" ablation. postprocess_overrides: ``NAME=VALUE`` changes to those defaults
+    (:func:`service.postprocess.with_overrides`), e.g. ``class_bin_sizes=[0.5,0.25,0.25]``.
 
     Raises:
-        ValueError: the classes of ``postprocess``/``heights`` disagree with the network's, or the
-            image width is not divisible by 4. onnx.checker.ValidationError: the graph is invalid.
+        ValueError: the classes of ``postprocess``/``heights`` disagree with the network's, an override
+            is refused, or the image width is not divisible by 4. onnx.checker.ValidationError: the graph
+            is invalid.
     """
     import onnx
     import torch
@@ -180,6 +184,7 @@ def export_onnx(
     if width % 4:
         raise ValueError(f"the image width {width} must be divisible by 4 (two width downsamplings)")
     base = _default_postprocess(cfg) if postprocess is None else postprocess
+    base = with_overrides(base, postprocess_overrides)
     if (base.class_names, base.components_per_class) != (cfg.class_names, cfg.components_per_class):
         raise ValueError(
             f"postprocess has classes {base.class_names} with components {base.components_per_class}; "
@@ -290,8 +295,16 @@ def add_export_command(sub: argparse._SubParsersAction) -> None:
         type=int,
         choices=(8, 7),
         default=8,
-        help="7: weights in 7 bits, for x86 CPUs without VNNI (AVX2 only), where 8-bit products can "
-        "saturate in onnxruntime's int8 kernels (default 8)",
+        help="7: weights in 7 bits, for x86 CPUs without VNNI (AVX2-only, or AVX-512 before Cascade Lake), "
+        "where 8-bit products can saturate in onnxruntime's int8 kernels (default 8)",
+    )
+    p.add_argument(
+        "--postprocess",
+        action="append",
+        default=[],
+        metavar="NAME=VALUE",
+        help="change a post-processing default the model carries (repeatable; PostprocessConfig's fields, "
+        "JSON values), e.g. class_bin_sizes=[0.5,0.25,0.25]",
     )
     p.set_defaults(handler=_cmd_export)
 
@@ -354,6 +367,7 @@ def _cmd_export(args: argparse.Namespace) -> int:
                 opset=args.opset,
                 model_name=args.name,
                 model_version=args.model_version,
+                postprocess_overrides=args.postprocess,
             )
         except ValueError as exc:
             raise LaserNetError(f"cannot export {args.checkpoint}: {exc}") from None

@@ -16,7 +16,9 @@ string (ONNX metadata values are strings), keys are prefixed ``lasernet.``:
 ``lasernet.postprocess``       :class:`service.postprocess.PostprocessConfig` defaults (no class fields;
                                ``max_candidates``, ``max_detections`` and ``min_score`` may be
                                absent, as in files written before they existed: then this
-                               runtime's defaults apply; ``null`` means unbounded)
+                               runtime's defaults apply; ``null`` means unbounded;
+                               ``class_thresholds`` and ``class_bin_sizes``, one value per
+                               class, are present only when set)
 ``lasernet.heights``           the z / h rule: ``{"bottom_percentile": 5, "min_height": [...]}`` (m)
 ``lasernet.training_digest``   sha256 hex of the weights and the network config
 ``lasernet.exported_at``       ISO 8601 UTC time of the export
@@ -62,6 +64,8 @@ PRECISIONS = ("fp32", "int8-qdq", "int8-qdq-w7")
 _PREFIX = "lasernet."
 # Post-processing fields added after format version 1 was first written: optional in a file.
 _BOUNDS = ("max_candidates", "max_detections", "min_score")
+# Per-class post-processing settings, optional in a file (absent: the single value for every class).
+_PER_CLASS = ("class_thresholds", "class_bin_sizes")
 _REQUIRED = (
     "format",
     "format_version",
@@ -166,6 +170,9 @@ class ModelMetadata:
                 "max_candidates": pp.max_candidates,
                 "max_detections": pp.max_detections,
                 "min_score": pp.min_score,
+                # Written only when set, so a file without them is byte-for-byte what it was before they
+                # existed. A runtime older than them ignores them (and uses the one value for all).
+                **{name: list(getattr(pp, name)) for name in _PER_CLASS if getattr(pp, name) is not None},
             },
             "heights": self.heights.to_dict(),
             "training_digest": self.training_digest,
@@ -225,6 +232,7 @@ class ModelMetadata:
         pp = dict(values["postprocess"])
         # Absent from files written before the bounds existed: this runtime's defaults apply.
         bounds = {f.name: pp.get(f.name, f.default) for f in fields(PostprocessConfig) if f.name in _BOUNDS}
+        per_class = {name: pp[name] for name in _PER_CLASS if pp.get(name) is not None}
         postprocess = PostprocessConfig(
             class_names=tuple(classes),
             components_per_class=tuple(components),
@@ -238,6 +246,7 @@ class ModelMetadata:
             min_sigma=float(pp["min_sigma"]),
             max_sigma=float(pp["max_sigma"]),
             **bounds,
+            **per_class,
         )
         image = values["image"]
         if image["fov"] not in FOVS:

@@ -91,6 +91,10 @@ class PostprocessConfig:
         detection, and the tail of a long list scores too low to matter to a user.
     min_score: a floor on the likelihood score α/(2σ̂) in 1/m: a candidate below it never enters
         NMS and a detection whose score NMS lowered below it is dropped. None: no floor.
+    class_thresholds, class_bin_sizes: per class, in ``class_names`` order, the foreground threshold
+        and mean shift's Δ (metres), in place of ``probability_threshold`` and ``bin_size`` for every
+        class; None (the default) applies those to all. Small objects may want a smaller Δ than cars,
+        and a rare class a lower threshold (``benchmarks/ap_bootstrap.py --variant``, BENCHMARKS.md).
     The module docstring says exactly what each bound changes; the defaults come from
     ``benchmarks/bench_inference_ablation.py --bounds`` (BENCHMARKS.md).
     """
@@ -109,6 +113,8 @@ class PostprocessConfig:
     max_candidates: int | None = DEFAULT_MAX_CANDIDATES
     max_detections: int | None = DEFAULT_MAX_DETECTIONS
     min_score: float | None = None
+    class_thresholds: tuple[float, ...] | None = None
+    class_bin_sizes: tuple[float, ...] | None = None
 
     def __post_init__(self) -> None:
         c = len(self.class_names)
@@ -145,13 +151,42 @@ class PostprocessConfig:
                 raise ValueError(f"{name} must be a positive integer or None, got {value!r}")
         if self.min_score is not None and not (math.isfinite(self.min_score) and self.min_score >= 0):
             raise ValueError(f"min_score must be a non-negative number (1/m) or None, got {self.min_score!r}")
+        for name, ok, what in (
+            ("class_thresholds", lambda v: 0.0 <= v < 1.0, "probabilities in [0, 1)"),
+            ("class_bin_sizes", lambda v: math.isfinite(v) and v > 0, "positive metres"),
+        ):
+            values = getattr(self, name)
+            if values is None:
+                continue
+            if (
+                isinstance(values, str)
+                or not all(isinstance(v, numbers.Real) and not isinstance(v, bool) for v in values)
+                or len(values) != c
+                or not all(ok(float(v)) for v in values)
+            ):
+                raise ValueError(f"{name} must be None or {c} {what}, one per class, got {values!r}")
+            object.__setattr__(self, name, tuple(float(v) for v in values))
 
     @property
     def threshold(self) -> float:
-        """The foreground threshold in effect: ``probability_threshold`` or 1/(C+1)."""
+        """The foreground threshold of every class without its own: ``probability_threshold`` or 1/(C+1)."""
         if self.probability_threshold is not None:
             return self.probability_threshold
         return 1.0 / (len(self.class_names) + 1)
+
+    @property
+    def thresholds(self) -> tuple[float, ...]:
+        """The foreground threshold in effect per class: ``class_thresholds``, else :attr:`threshold`."""
+        if self.class_thresholds is not None:
+            return self.class_thresholds
+        return (self.threshold,) * len(self.class_names)
+
+    @property
+    def bin_sizes(self) -> tuple[float, ...]:
+        """Mean shift's Δ in effect per class (metres): ``class_bin_sizes``, else ``bin_size``."""
+        if self.class_bin_sizes is not None:
+            return self.class_bin_sizes
+        return (self.bin_size,) * len(self.class_names)
 
 
 #: The fields :func:`with_overrides` may change: the classes belong to the network.
@@ -286,11 +321,43 @@ def _check_shapes(
     return h, w, k
 
 
-def foreground_pixels(class_probs: np.ndarray, valid: np.ndarray, threshold: float) -> list[np.ndarray]:
+def _cluster_stages(
+    xy: np.ndarray,
+    stage_of_point: np.ndarray,
+    stages: Sequence[tuple[int, int, np.ndarray]],
+    config: PostprocessConfig,
+) -> np.ndarray:
+    """Mean shift over every stage's centres (xy: float64[2, n]), each stage its own group, with its
+    class's Δ: labels numbered stage after stage, as one call for all stages would number them."""
+    bins = config.bin_sizes
+    if len({bins[c] for c, _, _ in stages}) <= 1:
+        return mean_shift_clusters(
+            xy.T, bin_size=bins[stages[0][0]], iterations=config.iterations, groups=stage_of_point
+        )
+    # Stages are ordered by class, so each class's points form one run; a call per class with its Δ
+    # gives what one call gives per group (mean_shift_clusters: groups never interact), offset.
+    labels = np.empty(stage_of_point.size, dtype=np.int64)
+    stage_class = np.array([c for c, _, _ in stages], dtype=np.int64)
+    point_class = stage_class[stage_of_point]
+    offset = 0
+    for c in np.unique(stage_class).tolist():
+        run = np.flatnonzero(point_class == c)
+        part = mean_shift_clusters(
+            xy[:, run].T, bin_size=bins[c], iterations=config.iterations, groups=stage_of_point[run]
+        )
+        labels[run] = part + offset
+        offset += int(part.max()) + 1
+    return labels
+
+
+def foreground_pixels(
+    class_probs: np.ndarray, valid: np.ndarray, threshold: float | Sequence[float]
+) -> list[np.ndarray]:
     """Per class, the pixels post-processing takes as foreground (step 1 of the module docstring).
 
     Args:
-        class_probs: float[C+1, H, W], the background first; valid: bool[H, W]; threshold: a probability.
+        class_probs: float[C+1, H, W], the background first; valid: bool[H, W]; threshold: a probability,
+            or C of them (one per class).
 
     Returns:
         C arrays of int64 flat pixel indices (row-major over H × W), ascending: valid and p_c > threshold
@@ -298,7 +365,10 @@ def foreground_pixels(class_probs: np.ndarray, valid: np.ndarray, threshold: flo
     """
     object_probs = class_probs[1:].reshape(class_probs.shape[0] - 1, -1)
     valid_flat = np.asarray(valid, dtype=bool).reshape(-1)
-    return [np.flatnonzero(valid_flat & (probs > threshold)) for probs in object_probs]
+    per_class = [threshold] * len(object_probs) if isinstance(threshold, numbers.Real) else list(threshold)
+    if len(per_class) != len(object_probs):
+        raise ValueError(f"{len(per_class)} thresholds for {len(object_probs)} classes")
+    return [np.flatnonzero(valid_flat & (p > t)) for p, t in zip(object_probs, per_class, strict=True)]
 
 
 def postprocess(
@@ -332,12 +402,11 @@ def postprocess(
     valid = np.asarray(valid, dtype=bool)
     h, w, _ = _check_shapes(class_probs, corners, log_sigma, mixture_weights, valid, config)
     pixels = h * w
-    threshold = config.threshold
 
     # Gather every (class, component) stage's foreground pixels into one flat set of boxes, so that
     # mean shift and fusion run once per image (stages as groups) instead of once per stage.
     stages: list[tuple[int, int, np.ndarray]] = []
-    for c, foreground in enumerate(foreground_pixels(class_probs, valid, threshold)):
+    for c, foreground in enumerate(foreground_pixels(class_probs, valid, config.thresholds)):
         if foreground.size:
             stages.extend((c, k, foreground) for k in range(config.components_per_class[c]))
     total = sum(fg.size for _, _, fg in stages)
@@ -372,9 +441,7 @@ def postprocess(
             xy[axis] += planes[axis + 4]
             xy[axis] += planes[axis + 6]
             xy[axis] *= 0.25
-        labels = mean_shift_clusters(
-            xy.T, bin_size=config.bin_size, iterations=config.iterations, groups=stage_of_point
-        )
+        labels = _cluster_stages(xy, stage_of_point, stages, config)
     else:
         if not np.all(np.isfinite(planes)):
             raise ValueError("corners must be finite at foreground pixels")

@@ -161,6 +161,34 @@ def test_export_rejects_postprocess_for_other_classes(tiny: tuple[object, Path],
 
 
 @pytest.mark.slow
+def test_export_command_sets_post_processing_defaults_and_refuses_bad_ones(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    checkpoint = tmp_path / "model.pt"
+    save_checkpoint(checkpoint, tiny_model(0), step=5, sensor=None)
+    parser = argparse.ArgumentParser()
+    add_export_command(parser.add_subparsers(dest="command"))
+    out = tmp_path / "tuned.onnx"
+    overrides = [
+        "--postprocess",
+        "class_bin_sizes=[0.5,0.25,0.25]",
+        "--postprocess",
+        "class_thresholds=[0.25,0.25,0.2]",
+    ]
+    args = parser.parse_args(["export", str(checkpoint), "--out", str(out), *overrides])
+    assert args.handler(args) == 0
+    read = ModelMetadata.from_props(_session(out).get_modelmeta().custom_metadata_map).postprocess
+    assert read.bin_sizes == (0.5, 0.25, 0.25) and read.thresholds == (0.25, 0.25, 0.2)
+    assert read.nms.value == "adaptive_soft"  # the rest as without overrides
+    for bad, message in (("class_bin_sizes=[0.5]", "one per class"), ("class_names=[]", "the network's")):
+        args = parser.parse_args(
+            ["export", str(checkpoint), "--out", str(tmp_path / "bad.onnx"), "--postprocess", bad]
+        )
+        with pytest.raises(LaserNetError, match=message):
+            args.handler(args)
+    assert not (tmp_path / "bad.onnx").exists()
+
+
 def test_export_command_writes_a_loadable_model(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     checkpoint = tmp_path / "model.pt"
     save_checkpoint(checkpoint, tiny_model(0), step=5, sensor=None)

@@ -148,7 +148,7 @@ def reference_candidates(out: Outputs, config: PostprocessConfig) -> dict[int, l
     found = {}
     for c in range(C):
         p = out.class_probs[1 + c].reshape(-1)
-        fg = np.flatnonzero(out.valid.reshape(-1) & (p > config.threshold))
+        fg = np.flatnonzero(out.valid.reshape(-1) & (p > config.thresholds[c]))
         if fg.size == 0:
             continue
         cands = []
@@ -156,7 +156,10 @@ def reference_candidates(out: Outputs, config: PostprocessConfig) -> dict[int, l
             boxes = out.corners[c, k].reshape(8, -1)[:, fg].T.astype(np.float64).reshape(-1, 4, 2)
             sigma = np.exp(out.log_sigma[c, k].reshape(-1)[fg].astype(np.float64))
             alpha = out.mixture_weights[c, k].reshape(-1)[fg].astype(np.float64)
-            labels = mean_shift_clusters(box_centers(boxes)) if config.mean_shift else np.arange(fg.size)
+            if config.mean_shift:
+                labels = mean_shift_clusters(box_centers(boxes), bin_size=config.bin_sizes[c])
+            else:
+                labels = np.arange(fg.size)
             fused, fused_sigma = fuse_clusters_reference(labels, boxes, sigma)
             for j in range(labels.max() + 1):
                 members = labels == j
@@ -366,6 +369,27 @@ def test_min_sigma_floors_underflowing_sigma(rng: np.random.Generator) -> None:
     np.testing.assert_allclose(det.sigma, 1e-3 / np.sqrt(det.num_points), rtol=1e-9)
 
 
+@pytest.mark.parametrize(
+    ("thresholds", "bins"),
+    # object pixels' probabilities lie in [0.6, 0.75]: thresholds in there cut some of them
+    [((0.25, 0.7, 0.65), None), (None, (0.5, 0.25, 0.75)), ((0.68, 0.25, 0.7), (0.3, 0.6, 0.3))],
+)
+def test_per_class_thresholds_and_bin_sizes_match_the_documented_steps(
+    rng: np.random.Generator, thresholds: tuple | None, bins: tuple | None
+) -> None:
+    out = make_outputs(rng, noise=0.8)
+    config = dataclasses.replace(UNBOUNDED, class_thresholds=thresholds, class_bin_sizes=bins)
+    det = out.run(config)
+    assert_matches_reference(det, reference_pipeline(out, config))
+    # against the one value for all: the per-class settings do change the detections
+    assert len(det) != len(out.run(UNBOUNDED)) or not np.array_equal(det.corners, out.run(UNBOUNDED).corners)
+    # and one value per class that is the same for all is the one value
+    same = dataclasses.replace(
+        UNBOUNDED, class_thresholds=(UNBOUNDED.threshold,) * C, class_bin_sizes=(0.5,) * C
+    )
+    assert_same_detections(out.run(same), out.run(UNBOUNDED))
+
+
 def assert_same_detections(a: RawDetections, b: RawDetections) -> None:
     """The same detections in the same order: members exactly, values to rounding (the IoU kernel's
     last bit depends on which pairs it computes together)."""
@@ -545,6 +569,11 @@ def test_bounds_round_trip_through_model_metadata() -> None:
         del stored[name]
     props["lasernet.postprocess"] = json.dumps(stored)
     assert ModelMetadata.from_props(props).postprocess == PostprocessConfig()
+    # Per-class settings round-trip, and a file without them has none of their keys.
+    per_class = PostprocessConfig(class_thresholds=(0.25, 0.3, 0.2), class_bin_sizes=(0.5, 0.25, 0.25))
+    assert ModelMetadata.from_props(metadata(per_class).to_props()).postprocess == per_class
+    stored = json.loads(metadata(PostprocessConfig()).to_props()["lasernet.postprocess"])
+    assert not {"class_thresholds", "class_bin_sizes"} & stored.keys()
 
 
 def test_shape_mismatches_raise(rng: np.random.Generator) -> None:
@@ -584,6 +613,14 @@ def test_shape_mismatches_raise(rng: np.random.Generator) -> None:
         {"min_score": -0.1},
         {"min_score": float("nan")},
         {"min_score": float("inf")},
+        {"class_thresholds": (0.2, 0.3)},
+        {"class_thresholds": (0.2, 0.3, 1.0)},
+        {"class_thresholds": (0.2, 0.3, -0.1)},
+        {"class_thresholds": "0.2"},
+        {"class_bin_sizes": (0.5, 0.5, 0.0)},
+        {"class_bin_sizes": (0.5, 0.5, float("nan"))},
+        {"class_bin_sizes": (0.5, 0.5, True)},
+        {"class_bin_sizes": (0.5, 0.5, 0.5, 0.5)},
     ],
 )
 def test_config_validation(kwargs: dict) -> None:
@@ -623,6 +660,13 @@ def test_foreground_pixels_match_a_loop(rng: np.random.Generator) -> None:
     assert all(g.size for g in got), "every class must have some foreground here"
     empty = foreground_pixels(np.zeros((4, 0, 7)), np.zeros((0, 7), bool), 0.25)
     assert [e.size for e in empty] == [0, 0, 0]
+    # one threshold per class
+    per_class = foreground_pixels(probs, valid, (0.25, 0.5, 0.1))
+    for c, t in enumerate((0.25, 0.5, 0.1)):
+        expected = [i * 7 + j for i in range(5) for j in range(7) if valid[i, j] and probs[c + 1, i, j] > t]
+        assert per_class[c].tolist() == expected
+    with pytest.raises(ValueError, match="2 thresholds for 3 classes"):
+        foreground_pixels(probs, valid, (0.25, 0.5))
 
 
 def test_overrides_change_the_named_fields_and_keep_the_rest() -> None:
