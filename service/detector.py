@@ -168,7 +168,7 @@ class Detector:
             if twin is not None:
                 remedy = (
                     f"the same network with 7-bit weights, {twin} (LASERNET_MODEL or --model), cannot "
-                    "saturate; on the shipped 0.9.0 it came closer to fp32 than the 8-bit file"
+                    "saturate; with the shipped weights it came closer to fp32 than the 8-bit file"
                 )
             else:
                 remedy = (
