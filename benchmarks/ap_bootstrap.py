@@ -18,7 +18,9 @@ order), each paired on the same resamples.
 ``--variant "NAME=VALUE ..."`` adds a row: the first model with its post-processing changed
 (:func:`service.postprocess.with_overrides`, e.g. ``--variant "bin_size=0.25 probability_threshold=0.3"``),
 post-processing the same network outputs as the first model's row, so a post-processing setting is
-compared on the same frames and the same network run.
+compared on the same frames and the same network run. SPEC's items are split as a shell would (``shlex``):
+quote a JSON value that holds spaces. Rows come in the order first model, its variants, the other models,
+which is what ``--against previous`` pairs.
 
 Usage: ``python benchmarks/ap_bootstrap.py --model A.onnx [--model B.onnx] [--variant SPEC ...]
 [--data sim-val] [--frames 500] [--resamples 2000] [--seed 0] [--against first|previous]``
@@ -27,6 +29,7 @@ Usage: ``python benchmarks/ap_bootstrap.py --model A.onnx [--model B.onnx] [--va
 from __future__ import annotations
 
 import argparse
+import shlex
 import sys
 from collections.abc import Sequence
 from dataclasses import dataclass
@@ -205,7 +208,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     variants = []
     for spec in args.variant:
         try:
-            variants.append((spec, with_overrides(first.postprocess_config, spec.split())))
+            variants.append((spec, with_overrides(first.postprocess_config, shlex.split(spec))))
         except ValueError as exc:
             parser.error(f"--variant {spec!r}: {exc}")
     frames = load_first_frames(parser, args)

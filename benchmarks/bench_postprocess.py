@@ -157,7 +157,7 @@ def extract(frame: Frame, config: PostprocessConfig) -> Extracted:
     pixels = frame.valid.size
     planes, sigma, alpha, stage, stage_class = [], [], [], [], []
     for c in range(C):
-        mask = frame.valid.reshape(-1) & (frame.class_probs[1 + c].reshape(-1) > config.threshold)
+        mask = frame.valid.reshape(-1) & (frame.class_probs[1 + c].reshape(-1) > config.thresholds[c])
         fg = np.flatnonzero(mask)
         for k in range(config.components_per_class[c] if fg.size else 0):
             planes.append(np.take(frame.corners[c, k].reshape(8, pixels), fg, axis=1).astype(np.float64))
@@ -273,7 +273,7 @@ def main(argv: list[str] | None = None) -> int:
             f"{len(run(bounded))} detections ({bounds})",
         ),
         (
-            "part: mean shift, all classes × components in one grouped call",
+            "part: mean shift, all classes × components in one grouped call (one Δ, 0.5 m)",
             median_ms(lambda: mean_shift_clusters(data.centers, groups=data.stage), args.repeats),
             f"{len(labels)} centres → {m} clusters",
         ),

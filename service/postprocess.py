@@ -12,10 +12,10 @@ mixture planes and an H × W range image:
 
 Steps, per class c:
 
-1. foreground = ``valid`` and p_c > threshold (strictly; NaN probabilities are never foreground);
+1. foreground = ``valid`` and p_c > the class's threshold (strictly; NaN probabilities are never foreground);
 2. for each real component k < K_c (planes beyond K_c are never read): σ = exp(log σ) clamped to
    [min_sigma, max_sigma]; the foreground pixels' k-th box centres are clustered by
-   :func:`service.meanshift.mean_shift_clusters` (or each pixel is its own cluster when
+   :func:`service.meanshift.mean_shift_clusters` with the class's Δ (or each pixel is its own cluster when
    ``mean_shift=False``, the paper's ablation); each cluster becomes one candidate: the
    product-of-Gaussians fusion of its boxes (b̂, σ̂), the mean class probability and mean α of its
    members, the likelihood score α/(2σ̂);
@@ -159,7 +159,8 @@ class PostprocessConfig:
             if values is None:
                 continue
             if (
-                isinstance(values, str)
+                not isinstance(values, Sequence)
+                or isinstance(values, str | bytes)
                 or not all(isinstance(v, numbers.Real) and not isinstance(v, bool) for v in values)
                 or len(values) != c
                 or not all(ok(float(v)) for v in values)
@@ -191,11 +192,17 @@ class PostprocessConfig:
 
 #: The fields :func:`with_overrides` may change: the classes belong to the network.
 _FIXED_FIELDS = ("class_names", "components_per_class")
+#: Each field's default: a field whose default is None may be set back to it with ``NAME=null``.
+_DEFAULTS = {f.name: f.default for f in dataclasses.fields(PostprocessConfig)}
 
 
 def with_overrides(base: PostprocessConfig, overrides: Sequence[str]) -> PostprocessConfig:
     """``base`` with fields changed by ``NAME=VALUE`` strings (``bin_size=0.25``, ``nms=fixed``,
     ``max_candidates=null``, ``mean_widths=[1.7,0.6,0.6]``); VALUE is JSON, or an NmsMode value for ``nms``.
+
+    ``probability_threshold`` and ``bin_size`` set the value of every class: they clear ``base``'s
+    ``class_thresholds`` / ``class_bin_sizes`` unless the same overrides set those too (otherwise the
+    per-class values would silently win over what was asked).
 
     Raises:
         ValueError: a malformed item, an unknown or fixed field (the classes and components are the
@@ -225,6 +232,9 @@ def with_overrides(base: PostprocessConfig, overrides: Sequence[str]) -> Postpro
         except json.JSONDecodeError:
             raise ValueError(f"{name}: {text!r} is not a JSON value") from None
         current = getattr(base, name)
+        if value is None and _DEFAULTS[name] is None:
+            changes[name] = None
+            continue
         if isinstance(value, list):
             value = tuple(value)
         if isinstance(current, bool) != isinstance(value, bool):
@@ -237,6 +247,9 @@ def with_overrides(base: PostprocessConfig, overrides: Sequence[str]) -> Postpro
         if isinstance(value, str | dict):
             raise ValueError(f"{name} takes a number, got {text!r}")
         changes[name] = value
+    for single, per_class in (("probability_threshold", "class_thresholds"), ("bin_size", "class_bin_sizes")):
+        if single in changes and per_class not in changes:
+            changes[per_class] = None
     return dataclasses.replace(base, **changes)
 
 
@@ -342,8 +355,9 @@ def _cluster_stages(
     offset = 0
     for c in np.unique(stage_class).tolist():
         run = np.flatnonzero(point_class == c)
+        groups = stage_of_point[run]
         part = mean_shift_clusters(
-            xy[:, run].T, bin_size=bins[c], iterations=config.iterations, groups=stage_of_point[run]
+            xy[:, run].T, bin_size=bins[c], iterations=config.iterations, groups=groups - groups.min()
         )
         labels[run] = part + offset
         offset += int(part.max()) + 1

@@ -115,7 +115,8 @@ def test_a_real_run(tiny_model_path, monkeypatch, tmp_path):
 
 def test_variants_post_process_the_first_models_network_run_with_overrides(monkeypatch, tmp_path):
     """The shipped fp32 model on 3 simulated frames: a variant that repeats the model's own settings scores
-    the same, one that leaves no pixel foreground scores nothing, and a mistyped field is refused."""
+    the same, one that leaves no pixel foreground scores nothing (the one threshold for every class, whatever
+    per-class thresholds the model carries), and a mistyped field is refused."""
     monkeypatch.setenv("LASERNET_CACHE_DIR", str(tmp_path / "cache"))
     model = BENCHMARKS.parent / "models" / "lasernet-fp32.onnx"
     command = [sys.executable, str(BENCHMARKS / "ap_bootstrap.py"), "--model", str(model), "--frames", "3"]
@@ -125,7 +126,7 @@ def test_variants_post_process_the_first_models_network_run_with_overrides(monke
             "--resamples",
             "20",
             "--variant",
-            "bin_size=0.5",
+            "iterations=3",
             "--variant",
             "probability_threshold=0.999",
         ],
@@ -138,13 +139,15 @@ def test_variants_post_process_the_first_models_network_run_with_overrides(monke
     rows = {line.split(" | ")[0][2:]: line.split(" | ")[1:] for line in lines}
     assert list(rows) == [
         "lasernet-fp32.onnx",
-        "lasernet-fp32.onnx [bin_size=0.5]",
+        "lasernet-fp32.onnx [iterations=3]",
         "lasernet-fp32.onnx [probability_threshold=0.999]",
     ]
     vehicle = {name: float(cells[0].split()[0]) for name, cells in rows.items()}
     assert vehicle["lasernet-fp32.onnx"] > 0
-    assert vehicle["lasernet-fp32.onnx [bin_size=0.5]"] == vehicle["lasernet-fp32.onnx"]  # the default Δ
-    assert "Δ +0.00 [+0.00, +0.00]" in rows["lasernet-fp32.onnx [bin_size=0.5]"][0]
+    # iterations=3 is the shipped model's own setting: every class and the mean exactly as its own row
+    assert vehicle["lasernet-fp32.onnx [iterations=3]"] == vehicle["lasernet-fp32.onnx"]
+    same = rows["lasernet-fp32.onnx [iterations=3]"]
+    assert all("Δ +0.00 [+0.00, +0.00]" in cell or "Δ +nan" in cell for cell in same[:4]), same
     assert vehicle["lasernet-fp32.onnx [probability_threshold=0.999]"] == 0.0
     refused = subprocess.run(
         [*command, "--variant", "bin_siz=0.5"], capture_output=True, text=True, timeout=600, check=False

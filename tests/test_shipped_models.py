@@ -28,6 +28,8 @@ def test_the_shipped_files_are_one_network_in_three_precisions() -> None:
     # the same weights (the digest of the trained network) and the same version in every file
     assert len({m.training_digest for m in metadata.values()}) == 1
     assert len({m.model_version for m in metadata.values()}) == 1
+    # and the same post-processing defaults
+    assert len({m.postprocess for m in metadata.values()}) == 1
 
 
 def test_the_7_bit_file_keeps_its_weights_within_7_bits() -> None:

@@ -189,6 +189,7 @@ def test_export_command_sets_post_processing_defaults_and_refuses_bad_ones(
     assert not (tmp_path / "bad.onnx").exists()
 
 
+@pytest.mark.slow
 def test_export_command_writes_a_loadable_model(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     checkpoint = tmp_path / "model.pt"
     save_checkpoint(checkpoint, tiny_model(0), step=5, sensor=None)

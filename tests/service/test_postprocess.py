@@ -621,6 +621,9 @@ def test_shape_mismatches_raise(rng: np.random.Generator) -> None:
         {"class_bin_sizes": (0.5, 0.5, float("nan"))},
         {"class_bin_sizes": (0.5, 0.5, True)},
         {"class_bin_sizes": (0.5, 0.5, 0.5, 0.5)},
+        {"class_thresholds": 0.2},
+        {"class_bin_sizes": {"a": 1, "b": 2, "c": 3}},
+        {"class_bin_sizes": b"abc"},
     ],
 )
 def test_config_validation(kwargs: dict) -> None:
@@ -691,6 +694,14 @@ def test_overrides_change_the_named_fields_and_keep_the_rest() -> None:
     )
     assert with_overrides(base, []) == base
     assert with_overrides(base, ["mean_shift=false"]).mean_shift is False
+    # the one value for every class clears the per-class values, unless they are given too
+    per_class = PostprocessConfig(class_thresholds=(0.25, 0.25, 0.2), class_bin_sizes=(0.5, 0.25, 0.25))
+    one = with_overrides(per_class, ["probability_threshold=0.3", "bin_size=0.4"])
+    assert one.thresholds == (0.3, 0.3, 0.3) and one.bin_sizes == (0.4, 0.4, 0.4)
+    both = with_overrides(per_class, ["bin_size=0.4", "class_bin_sizes=[0.5,0.3,0.3]"])
+    assert both.bin_sizes == (0.5, 0.3, 0.3) and both.thresholds == (0.25, 0.25, 0.2)
+    # null sets a field whose default is None back to it
+    assert with_overrides(per_class, ["class_thresholds=null", "class_bin_sizes=null"]) == PostprocessConfig()
 
 
 @pytest.mark.parametrize(
@@ -711,6 +722,7 @@ def test_overrides_change_the_named_fields_and_keep_the_rest() -> None:
         ("mean_widths=[1,2]", "one entry per class"),
         ("bin_size=-1", "bin_size must be positive metres"),
         ("max_candidates=0", "max_candidates must be a positive integer or None"),
+        ("class_thresholds=0.2", "class_thresholds must be None or 3 probabilities in [0, 1), one per class"),
     ],
 )
 def test_overrides_refuse_what_the_config_cannot_take(item: str, message: str) -> None:
