@@ -201,10 +201,14 @@ def main(argv: Sequence[str] | None = None) -> int:
     args = parser.parse_args(argv)
     if args.resamples < 1:
         parser.error("--resamples must be ≥ 1")
-    from service.detector import Detector
+    from service.detector import Detector, ModelError
     from service.postprocess import with_overrides
 
-    first = Detector(args.model[0])
+    # Loaded before the frames (which may be simulated first), so that a bad --variant fails at once.
+    try:
+        first = Detector(args.model[0])
+    except ModelError as exc:
+        parser.error(str(exc))
     variants = []
     for spec in args.variant:
         try:

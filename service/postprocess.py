@@ -208,7 +208,6 @@ def with_overrides(base: PostprocessConfig, overrides: Sequence[str]) -> Postpro
         ValueError: a malformed item, an unknown or fixed field (the classes and components are the
             network's), a value of the wrong kind, or a config :class:`PostprocessConfig` refuses.
     """
-    names = [f.name for f in dataclasses.fields(PostprocessConfig)]
     changes: dict[str, object] = {}
     for item in overrides:
         name, sep, text = item.partition("=")
@@ -217,8 +216,8 @@ def with_overrides(base: PostprocessConfig, overrides: Sequence[str]) -> Postpro
             raise ValueError(f"a post-processing override is NAME=VALUE, got {item!r}")
         if name in _FIXED_FIELDS:
             raise ValueError(f"{name} is the network's and cannot be overridden")
-        if name not in names:
-            choices = ", ".join(n for n in names if n not in _FIXED_FIELDS)
+        if name not in _DEFAULTS:
+            choices = ", ".join(n for n in _DEFAULTS if n not in _FIXED_FIELDS)
             raise ValueError(f"unknown post-processing field {name!r}; one of {choices}")
         if name == "nms":
             try:

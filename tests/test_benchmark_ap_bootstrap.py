@@ -154,3 +154,7 @@ def test_variants_post_process_the_first_models_network_run_with_overrides(monke
     )
     assert refused.returncode == 2
     assert "--variant 'bin_siz=0.5': unknown post-processing field 'bin_siz'" in refused.stderr
+    # a missing model is a usage error too, not a traceback
+    missing = [sys.executable, str(BENCHMARKS / "ap_bootstrap.py"), "--model", str(tmp_path / "none.onnx")]
+    refused = subprocess.run(missing, capture_output=True, text=True, timeout=600, check=False)
+    assert refused.returncode == 2 and "none.onnx does not exist" in refused.stderr
