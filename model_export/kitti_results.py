@@ -53,6 +53,7 @@ from model_export.evaluation import (
 )
 from service.boxes import corners_to_boxes
 from service.errors import LaserNetError
+from service.progress import ProgressLine
 
 __all__ = [
     "DEFAULT_MOUNTING_HEIGHT",
@@ -318,17 +319,19 @@ def _cmd_evaluate(args: argparse.Namespace) -> int:
     else:
         source = _result_file_source(Path(args.detections), config.class_names)
     frames_gt, frames_det, missing = [], [], 0
-    step = max(1, len(frame_ids) // 20)
-    for k, frame_id in enumerate(frame_ids, start=1):
-        frame = dataset.load_frame(frame_id)
-        detections = source(frame)
-        if detections is None:
-            missing += 1
-            detections = FrameDetections.empty()
-        frames_gt.append(GroundTruth.from_kitti_frame(frame, config.class_names))
-        frames_det.append(detections)
-        if k % step == 0 or k == len(frame_ids):
-            print(f"read {k}/{len(frame_ids)} frames", file=sys.stderr, flush=True)
+    progress = ProgressLine("evaluate", len(frame_ids), sys.stderr)
+    try:
+        for k, frame_id in enumerate(frame_ids, start=1):
+            frame = dataset.load_frame(frame_id)
+            detections = source(frame)
+            if detections is None:
+                missing += 1
+                detections = FrameDetections.empty()
+            frames_gt.append(GroundTruth.from_kitti_frame(frame, config.class_names))
+            frames_det.append(detections)
+            progress.update(k)
+    finally:
+        progress.close()  # a frame that fails ends a terminal's line before the error is printed
     if missing:
         print(f"warning: {missing} frame(s) have no result file; scored as no detections", file=sys.stderr)
     result = evaluate(frames_gt, frames_det, config)

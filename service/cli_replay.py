@@ -74,6 +74,13 @@ def add_replay_command(subparsers: argparse._SubParsersAction) -> argparse.Argum
     )
     p.add_argument("--key", type=Path, metavar="FILE", default=None, help="PEM key of --cert")
     p.add_argument("--quiet", action="store_true", help="no progress lines on stderr")
+    p.add_argument(
+        "--progress-every",
+        type=float,
+        metavar="S",
+        default=None,
+        help="a progress line every S seconds (default: 1, rewritten in place, on a terminal; 10 in a log)",
+    )
     p.set_defaults(handler=cmd_replay)
     return p
 
@@ -92,6 +99,10 @@ def config_from_args(args: argparse.Namespace) -> ReplayConfig:
     ):
         if not (math.isfinite(value) and value > 0):
             raise LaserNetError(f"{flag} must be a number of seconds > 0, got {value}")
+    if args.progress_every is not None and not (
+        math.isfinite(args.progress_every) and args.progress_every > 0
+    ):
+        raise LaserNetError(f"--progress-every must be a number of seconds > 0, got {args.progress_every}")
     if (args.cert is None) != (args.key is None):
         raise LaserNetError("--cert and --key go together (mutual TLS): give both or neither")
     api_key = None
@@ -113,6 +124,7 @@ def config_from_args(args: argparse.Namespace) -> ReplayConfig:
         connect_timeout_s=args.connect_timeout,
         reconnect_timeout_s=args.reconnect_timeout,
         quiet=args.quiet,
+        progress_every_s=args.progress_every,
         api_key=api_key,
         root_certificates=pem["ca"],
         client_certificate=pem["cert"],

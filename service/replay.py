@@ -22,7 +22,8 @@ next frame, for up to ``--reconnect-timeout`` seconds of outage. A server that c
 start within ``--connect-timeout`` ends the command at once with one line and exit status 2 (the
 ``lasernet`` CLI's convention for errors), as does giving up on a reconnect. The summary (frames
 sent/answered, latency percentiles, dropped and lost frames, errors) goes to stdout at the end; a
-progress line to stderr every second unless ``--quiet``. Ctrl-C stops cleanly with the summary (exit 130).
+progress line to stderr unless ``--quiet``: rewritten every second on a terminal, a new line every 10 s in a
+log (``--progress-every``). Ctrl-C stops cleanly with the summary (exit 130).
 """
 
 from __future__ import annotations
@@ -35,7 +36,7 @@ import random
 import sys
 import threading
 import time
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, TextIO
@@ -191,6 +192,7 @@ class ReplayConfig:
     reconnect_timeout_s: float = 60.0
     backoff: Backoff = field(default_factory=Backoff)
     quiet: bool = False
+    progress_every_s: float | None = None  # None: 1 s on a terminal, 10 s in a log
     api_key: str | None = field(default=None, repr=False)
     root_certificates: bytes | None = field(default=None, repr=False)
     client_certificate: bytes | None = field(default=None, repr=False)
@@ -284,13 +286,25 @@ class _Issued:
 
 
 class _Progress:
-    """A progress line on stderr about once a second: answered frames/s and recent latency."""
+    """A progress line on stderr every ``every_s`` seconds: answered frames/s and recent latency.
 
-    def __init__(self, stream: TextIO, enabled: bool) -> None:
+    every_s None: 1 s on a terminal (one line, rewritten), 10 s anywhere else, where every update is a
+    new line: a vehicle logger replaying for hours would otherwise fill its log at 3600 lines an hour.
+    """
+
+    def __init__(
+        self,
+        stream: TextIO,
+        enabled: bool,
+        every_s: float | None = None,
+        clock: Callable[[], float] = time.monotonic,
+    ) -> None:
         self._stream = stream
         self._enabled = enabled
         self._tty = enabled and stream.isatty()
-        self._last = time.monotonic()
+        self._every_s = every_s if every_s is not None else (1.0 if self._tty else 10.0)
+        self._clock = clock
+        self._last = clock()
         self._count = 0
         self._recent: collections.deque[float] = collections.deque(maxlen=50)
 
@@ -300,8 +314,8 @@ class _Progress:
         self._count += 1
         if latency_ms is not None:
             self._recent.append(latency_ms)
-        now = time.monotonic()
-        if now - self._last < 1.0:
+        now = self._clock()
+        if now - self._last < self._every_s:
             return
         rate = self._count / (now - self._last)
         recent = f"{float(np.median(self._recent)):.0f} ms" if self._recent else "-"
@@ -400,7 +414,7 @@ def run_replay(
             else str(exc)
         ) from None
 
-    progress = _Progress(err, not config.quiet)
+    progress = _Progress(err, not config.quiet, config.progress_every_s)
     start = time.monotonic()
     source: Iterator[tuple[str, int, Any]] = frames()
     config.out.parent.mkdir(parents=True, exist_ok=True)

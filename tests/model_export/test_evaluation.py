@@ -925,7 +925,10 @@ def test_cli_evaluate_on_a_synthetic_layout(tmp_path, capsys):
     vehicle = data["levels"]["all"]["vehicle"]["0-70"]
     assert (vehicle["ap40"], vehicle["num_tp"], vehicle["num_fp"]) == (1.0, 1, 0)
     assert data["levels"]["all"]["pedestrian"]["0-70"]["num_fp"] == 0
-    assert "| vehicle (0.7) | 100.00 | 100.00 | — | — |" in capsys.readouterr().out
+    captured = capsys.readouterr()
+    assert "| vehicle (0.7) | 100.00 | 100.00 | — | — |" in captured.out
+    # Progress in a log (not a terminal): whole lines, the last one the total.
+    assert [line.split(",")[0] for line in captured.err.splitlines()] == ["evaluate: 1/1 frames"]
 
 
 def test_cli_evaluate_a_model_on_simulated_frames(tmp_path, capsys, monkeypatch):

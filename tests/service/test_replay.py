@@ -4,6 +4,7 @@ server restart in the middle, no server at all, API keys, and the folder layouts
 
 from __future__ import annotations
 
+import io
 import json
 import re
 import shutil
@@ -284,7 +285,8 @@ def test_find_sweeps_layouts(tmp_path: Path) -> None:
 def test_bad_flags_are_one_line_errors(drive: Path, tmp_path: Path, capsys) -> None:
     base = [str(drive), "--server", "127.0.0.1:1", "--out", str(tmp_path / "x.jsonl")]
     for extra, words in ((["--rate", "-1"], "--rate"), (["--frames", "0"], "--frames"),
-                         (["--cert", str(drive)], "--cert and --key")):  # fmt: skip
+                         (["--cert", str(drive)], "--cert and --key"),
+                         (["--progress-every", "0"], "--progress-every")):  # fmt: skip
         assert cli_replay.main([*base, *extra]) == 2
         assert words in capsys.readouterr().err
 
@@ -299,3 +301,46 @@ def test_backoff_grows_to_its_cap_with_jitter() -> None:
         cap = min(1.0, 0.1 * 2**attempt)
         assert all(0.5 * cap <= d <= cap for d in draws)
         assert max(draws) - min(draws) > 0.3 * cap  # spread, so clients do not return in step
+
+
+class _Stream(io.StringIO):
+    def __init__(self, tty: bool) -> None:
+        super().__init__()
+        self._tty = tty
+
+    def isatty(self) -> bool:
+        return self._tty
+
+
+@pytest.mark.parametrize(
+    ("tty", "every_s", "expected_s"), [(True, None, 1.0), (False, None, 10.0), (False, 2.5, 2.5)]
+)
+def test_progress_interval_by_where_it_goes(tty: bool, every_s: float | None, expected_s: float) -> None:
+    """A terminal gets its one line rewritten every second; a log a new line every 10 s (or as asked),
+    so an hours-long replay does not fill it; the line says what was answered."""
+    now = [0.0]
+    stream = _Stream(tty)
+    progress = replay._Progress(stream, True, every_s, clock=lambda: now[0])
+    summary = replay.ReplaySummary(target="t")
+    lines_at = []
+    for k in range(1, 201):  # 200 frames, 0.1 s apart: 20 s
+        now[0] = k * 0.1
+        summary.answered = k
+        before = stream.getvalue()
+        progress.frame(summary, 5.0)
+        if stream.getvalue() != before:
+            lines_at.append(round(now[0], 1))
+    progress.close()
+    steps = np.diff([0.0, *lines_at])
+    assert len(lines_at) == int(20 // expected_s) and np.all(steps >= expected_s - 1e-9), lines_at
+    text = stream.getvalue()
+    assert ("\r" in text) == tty and text.endswith("\n")
+    assert "200 answered" in text and "latency p50 5 ms" in text
+
+
+def test_quiet_progress_writes_nothing() -> None:
+    stream = _Stream(False)
+    progress = replay._Progress(stream, False, clock=lambda: 1e9)
+    progress.frame(replay.ReplaySummary(target="t"), 1.0)
+    progress.close()
+    assert stream.getvalue() == ""
