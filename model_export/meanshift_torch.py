@@ -2,8 +2,8 @@
 
 :func:`mean_shift_clusters_torch` follows the step-by-step algorithm of ``service.meanshift``'s module
 docstring exactly (keys, entities sorted by (group, x index, y index), three update-and-merge
-iterations over the nine neighbour offsets, keys clipped to the initial key range, dense labels in key
-order), in float64, with sorted keys and binary search for the neighbours. It returns the same
+iterations over the nine neighbour offsets, keys clipped to each group's initial key range, dense
+labels in key order), in float64, with sorted keys and binary search for the neighbours. It returns the same
 partition AND the same cluster numbering as :func:`service.meanshift.mean_shift_clusters`; only
 summation order differs, which can decide a bin only for a mean within an ulp of a bin edge.
 
@@ -93,6 +93,18 @@ def mean_shift_clusters_torch(
 
     entity_key, point_bin = torch.unique(point_key, sorted=True, return_inverse=True)
     n_bins = entity_key.numel()
+    if n_groups > 1:
+        # Each group's own range of initial bin indices (as the numpy reference: see its docstring).
+        entity_group = entity_key // block
+        rest = entity_key % block
+        initial = (rest // stride + (ix_lo - 1), rest % stride + (iy_lo - 1))
+        clip = [
+            torch.zeros(n_groups, dtype=torch.int64, device=device).scatter_reduce(
+                0, entity_group, index, reduce, include_self=False
+            )
+            for index in initial
+            for reduce in ("amin", "amax")
+        ]
     count = torch.bincount(point_bin, minlength=n_bins).to(torch.float64)
     mean_x = (
         torch.zeros(n_bins, dtype=torch.float64, device=device).index_add_(0, point_bin, points[:, 0]) / count
@@ -121,8 +133,15 @@ def mean_shift_clusters_torch(
         new_x = (weight * other_x).sum(dim=0) / total
         new_y = (weight * other_y).sum(dim=0) / total
 
-        new_ix = torch.clamp(torch.floor(new_x / bin_size).to(torch.int64), ix_lo, ix_hi)
-        new_iy = torch.clamp(torch.floor(new_y / bin_size).to(torch.int64), iy_lo, iy_hi)
+        new_ix = torch.floor(new_x / bin_size).to(torch.int64)
+        new_iy = torch.floor(new_y / bin_size).to(torch.int64)
+        if n_groups == 1:
+            new_ix = torch.clamp(new_ix, ix_lo, ix_hi)
+            new_iy = torch.clamp(new_iy, iy_lo, iy_hi)
+        else:
+            group = entity_key // block
+            new_ix = torch.minimum(torch.maximum(new_ix, clip[0][group]), clip[1][group])
+            new_iy = torch.minimum(torch.maximum(new_iy, clip[2][group]), clip[3][group])
         new_key = entity_key - entity_key % block + new_ix * stride + new_iy - origin
         entity_key, merged = torch.unique(new_key, sorted=True, return_inverse=True)
         size = entity_key.numel()

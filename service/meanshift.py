@@ -40,7 +40,9 @@ it only stops a rounding error from moving a mean one ulp past the outermost bin
 **Groups.** With ``groups`` (one id per centre, e.g. per class and mixture component), the key gets
 the group as its leading part: (group, x index, y index). Neighbours (step a) and merges (step c)
 only ever pair entities of one group, so the result is that of one call per group, the clusters
-numbered group after group; the clip above uses the range of all groups' initial keys. The pipeline
+numbered group after group; the clip above uses each group's own range of initial keys (one range for
+all groups would let a rounding error that a separate call clips move a mean past its group's
+outermost bin, changing the clusters). The pipeline
 clusters every class and component of an image in one call this way, the torch port a whole batch.
 
 Sums (means, counts, the update) may be accumulated in any order: implementations agree to
@@ -196,6 +198,7 @@ def mean_shift_clusters(
         entity_key, point_bin = np.unique(point_key, return_inverse=True)
         point_bin = point_bin.reshape(-1)
     n_bins = entity_key.size
+    clip_x, clip_y = _clip_ranges(entity_key, block, stride, ix_lo - 1, iy_lo - 1, n_groups)
     spread, lanes = _spread(point_bin, n_bins)
     count = _sum_by(spread, lanes, n_bins).astype(np.float64)
     mean_x = _sum_by(spread, lanes, n_bins, points[:, 0]) / count
@@ -225,8 +228,15 @@ def mean_shift_clusters(
         new_x = (weight * other_x).sum(axis=0) / total
         new_y = (weight * other_y).sum(axis=0) / total
 
-        new_ix = np.clip(np.floor(new_x / bin_size).astype(np.int64), ix_lo, ix_hi)
-        new_iy = np.clip(np.floor(new_y / bin_size).astype(np.int64), iy_lo, iy_hi)
+        new_ix = np.floor(new_x / bin_size).astype(np.int64)
+        new_iy = np.floor(new_y / bin_size).astype(np.int64)
+        if n_groups == 1:
+            new_ix = np.clip(new_ix, ix_lo, ix_hi)
+            new_iy = np.clip(new_iy, iy_lo, iy_hi)
+        else:
+            group = entity_key // block
+            new_ix = np.clip(new_ix, clip_x[0][group], clip_x[1][group])
+            new_iy = np.clip(new_iy, clip_y[0][group], clip_y[1][group])
         # An entity never leaves its group: keep the block part of its key.
         new_key = entity_key - entity_key % block + new_ix * stride + new_iy - origin
         if lookup is not None:
@@ -241,6 +251,33 @@ def mean_shift_clusters(
         count = merged_count
         bin_to_entity = merged[bin_to_entity]
     return bin_to_entity[point_bin]
+
+
+def _clip_ranges(
+    entity_key: np.ndarray, block: int, stride: int, ix_origin: int, iy_origin: int, n_groups: int
+) -> tuple[tuple[np.ndarray, np.ndarray], tuple[np.ndarray, np.ndarray]]:
+    """Each group's range of initial bin indices, ((x lo, x hi), (y lo, y hi)), each int64[n_groups].
+
+    From the sorted initial entity keys (group, x, y): a group's entities are one contiguous run, its
+    x extremes the run's ends. Groups without centres get an empty range; no entity ever reads it.
+    """
+    group = entity_key // block
+    rest = entity_key % block
+    ix = rest // stride + ix_origin
+    iy = rest % stride + iy_origin
+    starts = np.flatnonzero(np.r_[True, group[1:] != group[:-1]])
+    ends = np.r_[starts[1:], group.size] - 1
+    present = group[starts]
+    ranges = []
+    for lo, hi in (
+        (ix[starts], ix[ends]),
+        (np.minimum.reduceat(iy, starts), np.maximum.reduceat(iy, starts)),
+    ):
+        full_lo = np.zeros(n_groups, dtype=np.int64)
+        full_hi = np.zeros(n_groups, dtype=np.int64)
+        full_lo[present], full_hi[present] = lo, hi
+        ranges.append((full_lo, full_hi))
+    return ranges[0], ranges[1]
 
 
 def _as_labels(labels: np.ndarray, num_clusters: int | None) -> tuple[np.ndarray, int]:

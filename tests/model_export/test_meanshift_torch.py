@@ -41,6 +41,32 @@ def test_labels_equal_numpy_with_groups(seed: int, kind: str) -> None:
         np.testing.assert_array_equal(got.numpy(), expected)
 
 
+# Two groups on bin edges (x = 1.5 is bin 3's lower edge at Δ = 0.5) where torch's sums round group 0's
+# merged means to just below 1.5: a call of its own clips them back into its outermost bin 3, and one
+# clip range for both groups (group 1 reaches bin 1) would split group 0 in two. (numpy's sums round
+# differently: tests/service/test_meanshift.py has its own case.)
+TORCH_ON_EDGES = [
+    np.array([[1.5, 2.75], [1.5, 2.25], [1.5, 2.75], [1.5, 2.75], [1.5, 1.75], [1.5, 2.25], [1.5, 2.25]]),
+    np.array([[1.75, -1.5], [1.75, -1.5], [0.75, -1.5], [1.75, -1.5], [1.75, -1.0]]),
+]
+
+
+def test_groups_on_bin_edges_keep_their_own_clip_range() -> None:
+    """A grouped call equals one call per group, partition and numbering, also where rounding takes a
+    mean past its group's outermost bin."""
+    groups = np.concatenate([np.full(len(p), g) for g, p in enumerate(TORCH_ON_EDGES)])
+    got = mean_shift_clusters_torch(
+        torch.tensor(np.concatenate(TORCH_ON_EDGES)), bin_size=BIN, groups=torch.tensor(groups)
+    )
+    expected, offset = [], 0
+    for part in TORCH_ON_EDGES:
+        separate = mean_shift_clusters_torch(torch.tensor(part), bin_size=BIN).numpy()
+        expected.append(separate + offset)
+        offset += separate.max() + 1
+    np.testing.assert_array_equal(got.numpy(), np.concatenate(expected))
+    assert np.unique(expected[0]).size == 1  # group 0 is one cluster
+
+
 @pytest.mark.parametrize("iterations", [0, 1, 5])
 def test_iteration_counts_and_bin_sizes_match(rng: np.random.Generator, iterations: int) -> None:
     points = clustered(rng)

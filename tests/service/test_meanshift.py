@@ -165,6 +165,42 @@ def test_groups_equal_one_call_per_group(rng: np.random.Generator) -> None:
     np.testing.assert_array_equal(labels, np.concatenate(expected)[permutation])
 
 
+# Two groups whose centres sit exactly on bin edges (x = 1.5 is bin 3's lower edge at Δ = 0.5): group 1's
+# merged means round to just below 1.5. A separate call clips them back into bin 3, its own outermost;
+# one range for both groups would not (group 0 reaches bin 2) and group 1 would split in two.
+ON_EDGES = [
+    np.array([[1.5, 2.25], [1.5, 1.5], [2.0, 2.0], [1.25, 2.25], [1.5, 1.0], [2.5, 1.0]]),
+    np.array([[1.5, -0.5], [1.5, -1.5], [1.5, -1.0], [2.5, -1.25], [1.5, -1.0]]),
+]
+
+
+def one_call_per_group(parts: list[np.ndarray], **kwargs) -> np.ndarray:
+    expected, offset = [], 0
+    for part in parts:
+        separate = mean_shift_clusters(part, **kwargs)
+        expected.append(separate + offset)
+        offset += separate.max() + 1
+    return np.concatenate(expected)
+
+
+def test_groups_on_bin_edges_equal_one_call_per_group(rng: np.random.Generator) -> None:
+    """Each group keeps its own clip range, so a grouped call equals separate calls even where a
+    rounding error takes a mean past the group's outermost bin: the partition and the numbering."""
+    cases = [ON_EDGES]
+    for _ in range(300):  # grid-aligned centres, exactly on edges or within 1e-12 m / 1e-9 m of them
+        cases.append([
+            (rng.integers(-4, 4, 2) + rng.integers(0, 3, (int(rng.integers(2, 8)), 2))) * 0.5
+            + rng.choice([0.0, 0.25, 0.5 - 1e-9, 1e-12], (1, 2))
+            for _ in range(int(rng.integers(2, 4)))
+        ])  # fmt: skip
+    for parts in cases:
+        groups = np.concatenate([np.full(len(p), g) for g, p in enumerate(parts)])
+        labels = mean_shift_clusters(np.concatenate(parts), bin_size=0.5, groups=groups)
+        np.testing.assert_array_equal(labels, one_call_per_group(parts, bin_size=0.5))
+    group_one = mean_shift_clusters(ON_EDGES[1], bin_size=0.5)
+    assert group_one.tolist() == [0, 0, 0, 1, 0]  # the case above: one cluster at x = 1.5, one at 2.5
+
+
 @pytest.mark.parametrize(
     "groups", [np.array([0, -1]), np.array([0, 1, 2]), np.array([0.0, 1.0]), np.zeros((2, 1), dtype=int)]
 )
