@@ -23,7 +23,8 @@ __all__ = ["Detection", "DetectionResult", "Timings", "detections_from_raw", "me
 class Detection:
     """One detected object.
 
-    label: class name. score: the likelihood α/(2σ) (1/m; higher is better, the ranking key).
+    label: class name. score: the likelihood α/(2σ) (1/m; higher is better, the ranking key), times
+    ``probability`` when the model's post-processing sets ``probability_score``.
     probability: mean class probability of the member pixels. center: (x, y) metres. z: the box's
     vertical centre, metres. size: (l, w, h) metres. heading: radians. corners: the four BEV corners
     ``((x, y) × 4)`` in :mod:`service.boxes` order. sigma: the paper's σ of a corner (metres),

@@ -63,6 +63,7 @@ from service.errors import (
     UnauthenticatedError,
 )
 from service.metrics import ServiceMetrics
+from service.postprocess import PostprocessConfig
 from service.settings import ServiceSettings
 from service.sweep import (
     DEFAULT_FIELDS,
@@ -442,7 +443,22 @@ class DetectionEngine:
             "exported_at": m.exported_at,
             "file": d.model_path.name,
             "providers": list(d.providers),
+            "postprocess": _postprocess_info(d.postprocess_config),
         }
+
+
+def _postprocess_info(pp: PostprocessConfig) -> dict[str, Any]:
+    """What a user needs to read the detections: what ``score`` is, and the settings in effect per class."""
+    return {
+        "score": "probability * alpha / (2 sigma)" if pp.probability_score else "alpha / (2 sigma)",
+        "thresholds": dict(zip(pp.class_names, pp.thresholds, strict=True)),
+        "bin_sizes_m": dict(zip(pp.class_names, pp.bin_sizes, strict=True)),
+        "mean_shift": pp.mean_shift,
+        "nms": pp.nms.value,
+        "max_candidates": pp.max_candidates,
+        "max_detections": pp.max_detections,
+        "min_score": pp.min_score,
+    }
 
 
 #: characters of a frame id, in the JSON body as in the REST query (it is echoed in every answer)

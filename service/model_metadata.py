@@ -18,7 +18,8 @@ string (ONNX metadata values are strings), keys are prefixed ``lasernet.``:
                                absent, as in files written before they existed: then this
                                runtime's defaults apply; ``null`` means unbounded;
                                ``class_thresholds`` and ``class_bin_sizes``, one value per
-                               class, are present only when set)
+                               class, are present only when set, ``probability_score`` only
+                               when true)
 ``lasernet.heights``           the z / h rule: ``{"bottom_percentile": 5, "min_height": [...]}`` (m)
 ``lasernet.training_digest``   sha256 hex of the weights and the network config
 ``lasernet.exported_at``       ISO 8601 UTC time of the export
@@ -173,6 +174,7 @@ class ModelMetadata:
                 # Written only when set, so a file without them is byte-for-byte what it was before they
                 # existed. A runtime older than them ignores them (and uses the one value for all).
                 **{name: list(getattr(pp, name)) for name in _PER_CLASS if getattr(pp, name) is not None},
+                **({"probability_score": True} if pp.probability_score else {}),
             },
             "heights": self.heights.to_dict(),
             "training_digest": self.training_digest,
@@ -233,6 +235,12 @@ class ModelMetadata:
         # Absent from files written before the bounds existed: this runtime's defaults apply.
         bounds = {f.name: pp.get(f.name, f.default) for f in fields(PostprocessConfig) if f.name in _BOUNDS}
         per_class = {name: pp[name] for name in _PER_CLASS if pp.get(name) is not None}
+        probability_score = pp.get("probability_score", False)
+        if not isinstance(probability_score, bool):
+            raise ModelError(
+                "model metadata postprocess.probability_score must be true or false, "
+                f"got {probability_score!r}"
+            )
         postprocess = PostprocessConfig(
             class_names=tuple(classes),
             components_per_class=tuple(components),
@@ -247,6 +255,7 @@ class ModelMetadata:
             max_sigma=float(pp["max_sigma"]),
             **bounds,
             **per_class,
+            probability_score=probability_score,
         )
         image = values["image"]
         if image["fov"] not in FOVS:

@@ -18,7 +18,8 @@ Steps, per class c:
    :func:`service.meanshift.mean_shift_clusters` with the class's Δ (or each pixel is its own cluster when
    ``mean_shift=False``, the paper's ablation); each cluster becomes one candidate: the
    product-of-Gaussians fusion of its boxes (b̂, σ̂), the mean class probability and mean α of its
-   members, the likelihood score α/(2σ̂);
+   members, the likelihood score α/(2σ̂) (with ``probability_score``, p̄·α/(2σ̂), p̄ that mean class
+   probability);
 3. the bounds (all optional): candidates scoring below ``min_score`` are dropped, and of the rest
    only the ``max_candidates`` best-scoring (ties: the lower cluster number) enter NMS;
 4. NMS over the class's candidates, every component together: adaptive hard or soft with the
@@ -95,6 +96,11 @@ class PostprocessConfig:
         and mean shift's Δ (metres), in place of ``probability_threshold`` and ``bin_size`` for every
         class; None (the default) applies those to all. Small objects may want a smaller Δ than cars,
         and a rare class a lower threshold (``benchmarks/ap_bootstrap.py --variant``, BENCHMARKS.md).
+    probability_score: False (the paper): a cluster's score is its likelihood α/(2σ̂). True: p̄·α/(2σ̂),
+        p̄ the mean class probability of its members, everywhere the score is used (the candidate
+        bound, NMS's order, ``min_score``, the reported score). The product of Gaussians shrinks σ̂ as
+        a cluster grows, so under the likelihood alone a large cluster of weakly classified pixels
+        outranks a small confident one (BENCHMARKS.md "False positives").
     The module docstring says exactly what each bound changes; the defaults come from
     ``benchmarks/bench_inference_ablation.py --bounds`` (BENCHMARKS.md).
     """
@@ -115,6 +121,7 @@ class PostprocessConfig:
     min_score: float | None = None
     class_thresholds: tuple[float, ...] | None = None
     class_bin_sizes: tuple[float, ...] | None = None
+    probability_score: bool = False
 
     def __post_init__(self) -> None:
         c = len(self.class_names)
@@ -137,6 +144,8 @@ class PostprocessConfig:
             raise ValueError(f"bin_size must be positive metres, got {self.bin_size}")
         if int(self.iterations) != self.iterations or self.iterations < 0:
             raise ValueError(f"iterations must be a non-negative integer, got {self.iterations}")
+        if not isinstance(self.probability_score, bool):
+            raise ValueError(f"probability_score must be true or false, got {self.probability_score!r}")
         if not isinstance(self.nms, NmsMode):
             raise ValueError(f"nms must be an NmsMode, got {self.nms!r}")
         if not 0.0 <= self.fixed_iou_threshold <= 1.0:
@@ -432,6 +441,8 @@ def postprocess(
     planes = np.empty((8, total), dtype=corners.dtype if corners.dtype == np.float32 else np.float64)
     log_s = np.empty(total)
     alpha = np.empty(total)
+    # A foreground pixel's probability of its stage's class, when it enters the score.
+    prob = np.empty(total) if config.probability_score else None
     pixel = np.empty(total, dtype=np.int64)
     stage_of_point = np.empty(total, dtype=np.int64)
     start = 0
@@ -440,6 +451,8 @@ def postprocess(
         planes[:, start:end] = np.take(corners[c, k].reshape(8, pixels), foreground, axis=1)
         log_s[start:end] = log_sigma[c, k].reshape(pixels)[foreground]
         alpha[start:end] = mixture_weights[c, k].reshape(pixels)[foreground]
+        if prob is not None:
+            prob[start:end] = class_probs[c + 1].reshape(pixels)[foreground]
         pixel[start:end] = foreground
         stage_of_point[start:end] = index
         start = end
@@ -474,15 +487,18 @@ def postprocess(
     grouped_pixels = pixel[np.argsort(keys, kind="stable")]
     member_start = np.cumsum(size) - size
 
+    # The score is the likelihood α/(2σ̂) of a box of weight `weight`: α, or p̄·α (probability_score),
+    # which NMS scores the same way (soft NMS lowers it through σ alone).
+    weight = cluster_alpha if prob is None else cluster_alpha * cluster_means(labels, prob, m)
     # Clusters are numbered stage after stage, so each class's candidates form one run.
-    cluster_score = likelihood_score(cluster_alpha, fused_sigma)
+    cluster_score = likelihood_score(weight, fused_sigma)
     kept, kept_sigma, kept_score = [], [], []
     for c in np.unique(cluster_class).tolist():
         candidates = _bounded_candidates(np.flatnonzero(cluster_class == c), cluster_score, config)
         keep, nms_sigma, score = _suppress(
             fused[candidates],
             fused_sigma[candidates],
-            cluster_alpha[candidates],
+            weight[candidates],
             config.mean_widths[c],
             config,
         )
@@ -535,25 +551,26 @@ def _bounded_candidates(candidates: np.ndarray, score: np.ndarray, config: Postp
 
 
 def _suppress(
-    corners: np.ndarray, sigma: np.ndarray, alpha: np.ndarray, mean_width: float, config: PostprocessConfig
+    corners: np.ndarray, sigma: np.ndarray, weight: np.ndarray, mean_width: float, config: PostprocessConfig
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """NMS over one class's candidates: (kept indices in score order, their σ, their scores).
+    """NMS over one class's candidates: (kept indices in score order, their σ, their scores), the
+    score being the likelihood weight/(2σ) (weight: α, or p̄·α).
 
     At most ``config.max_detections`` are kept: the image keeps no more, and the taken order is the
     order of the final scores, so the loop can stop there.
     """
     limit = config.max_detections
     if config.nms is NmsMode.FIXED:
-        score = likelihood_score(alpha, sigma)
+        score = likelihood_score(weight, sigma)
         keep = nms(corners, score, iou_threshold=config.fixed_iou_threshold, max_keep=limit)
         return keep, sigma[keep], score[keep]
     if config.nms is NmsMode.SOFT:
-        keep, score = soft_nms(corners, likelihood_score(alpha, sigma), max_keep=limit)
+        keep, score = soft_nms(corners, likelihood_score(weight, sigma), max_keep=limit)
         return keep, sigma[keep], score
     result = adaptive_nms(
         corners,
         sigma,
-        alpha,
+        weight,
         mean_width=mean_width,
         soft=config.nms is NmsMode.ADAPTIVE_SOFT,
         max_keep=limit,

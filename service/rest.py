@@ -135,7 +135,10 @@ class DetectionOut(BaseModel):
     model_config = ConfigDict(extra="forbid")
 
     label: str = Field(description="class name, e.g. 'vehicle', 'pedestrian', 'bike'")
-    score: float = Field(description="ranking key α/(2σ), 1/m: higher is more likely")
+    score: float = Field(
+        description="ranking key α/(2σ), 1/m: higher is more likely; times probability when the model's "
+        "post-processing sets probability_score (GET /v2/models/lasernet: postprocess.score)"
+    )
     probability: float = Field(description="mean class probability of the member points, [0, 1]")
     center: tuple[float, float] = Field(description="box centre (x, y), metres")
     z: float = Field(description="vertical centre of the box, metres")

@@ -330,6 +330,23 @@ def test_model_info_has_the_open_inference_protocol_shape(engine):
     assert info["inputs"] == [{"name": "range_image", "datatype": "FP32", "shape": [-1, 5, m.height, -1]}]
     assert [o["name"] for o in info["outputs"]] == ["class_probs", "corners", "log_sigma", "mixture_weights"]
     assert info["classes"] == list(m.class_names)
+    # what a user needs to read the detections: what the score is, the settings in effect per class
+    pp = engine.detector.postprocess_config
+    assert info["postprocess"]["score"] == (
+        "probability * alpha / (2 sigma)" if pp.probability_score else "alpha / (2 sigma)"
+    )
+    assert list(info["postprocess"]["thresholds"].values()) == list(pp.thresholds)
+    assert list(info["postprocess"]["bin_sizes_m"]) == list(m.class_names)
+    assert info["postprocess"]["nms"] == pp.nms.value
+    json.dumps(info, allow_nan=False)  # what REST sends
+    from service.engine import _postprocess_info
+    from service.postprocess import PostprocessConfig
+
+    weighted = _postprocess_info(
+        PostprocessConfig(probability_score=True, class_thresholds=(0.25, 0.25, 0.2))
+    )
+    assert weighted["score"] == "probability * alpha / (2 sigma)"
+    assert weighted["thresholds"] == {"vehicle": 0.25, "pedestrian": 0.25, "bike": 0.2}
 
 
 def test_outcomes_and_metric_labels(engine):

@@ -176,14 +176,16 @@ def reference_pipeline(out: Outputs, config: PostprocessConfig) -> list[tuple[tu
     found = []
     for c, cands in reference_candidates(out, config).items():
         p = out.class_probs[1 + c].reshape(-1)
-        score = [cand[4] / (2 * cand[3]) for cand in cands]
+        # The box's weight in its likelihood: mean α, times the members' mean p_c with probability_score.
+        weight = [cand[4] * (p[list(cand[1])].mean() if config.probability_score else 1.0) for cand in cands]
+        score = [weight[i] / (2 * cand[3]) for i, cand in enumerate(cands)]
         entering = [i for i in range(len(cands)) if config.min_score is None or score[i] >= config.min_score]
         if config.max_candidates is not None:
             best = sorted(entering, key=lambda i: (-score[i], i))[: config.max_candidates]
             entering = sorted(best)
         corners = np.array([cands[i][2] for i in entering]).reshape(-1, 4, 2)
         sigma = np.array([cands[i][3] for i in entering])
-        alpha = np.array([cands[i][4] for i in entering])
+        alpha = np.array([weight[i] for i in entering])
         if config.nms is NmsMode.FIXED:
             nms_score = alpha / (2 * sigma)
             keep = nms_shapely_reference(corners, nms_score, iou_threshold=config.fixed_iou_threshold)
@@ -390,6 +392,38 @@ def test_per_class_thresholds_and_bin_sizes_match_the_documented_steps(
     assert_same_detections(out.run(same), out.run(UNBOUNDED))
 
 
+def key(det: RawDetections, i: int) -> tuple[int, int, tuple[int, ...]]:
+    """A detection by what it is made of: class, component, member pixels."""
+    return int(det.label[i]), int(det.component[i]), tuple(det.members(i).tolist())
+
+
+@pytest.mark.parametrize("mode", list(NmsMode))
+def test_probability_score_matches_the_documented_steps(rng: np.random.Generator, mode: NmsMode) -> None:
+    """probability_score multiplies each cluster's likelihood by its members' mean class probability
+    everywhere the score counts: candidates, NMS order, the floor, the reported score; the mixture
+    weight reported stays α."""
+    out = make_outputs(rng, noise=0.8)
+    # Probabilities that differ by object, so the weighting reorders the clusters.
+    for i, obj in enumerate(OBJECTS):
+        out.class_probs[1 + obj.label].reshape(-1)[pixels_of(obj)] = 0.3 + 0.1 * i
+    for config in (
+        dataclasses.replace(UNBOUNDED, nms=mode, probability_score=True),
+        dataclasses.replace(
+            PostprocessConfig(), nms=mode, probability_score=True, max_candidates=5, min_score=0.1
+        ),
+    ):
+        det = out.run(config)
+        assert_matches_reference(det, reference_pipeline(out, config))
+        plain = out.run(dataclasses.replace(config, probability_score=False))
+        alpha_of = {key(plain, j): plain.alpha[j] for j in range(len(plain))}
+        shared = [i for i in range(len(det)) if key(det, i) in alpha_of]
+        assert shared
+        for i in shared:
+            assert det.alpha[i] == pytest.approx(alpha_of[key(det, i)], rel=1e-12)
+    unbounded = out.run(dataclasses.replace(UNBOUNDED, nms=mode, probability_score=True))
+    assert not np.array_equal(unbounded.score, out.run(dataclasses.replace(UNBOUNDED, nms=mode)).score)
+
+
 def assert_same_detections(a: RawDetections, b: RawDetections) -> None:
     """The same detections in the same order: members exactly, values to rounding (the IoU kernel's
     last bit depends on which pairs it computes together)."""
@@ -573,7 +607,17 @@ def test_bounds_round_trip_through_model_metadata() -> None:
     per_class = PostprocessConfig(class_thresholds=(0.25, 0.3, 0.2), class_bin_sizes=(0.5, 0.25, 0.25))
     assert ModelMetadata.from_props(metadata(per_class).to_props()).postprocess == per_class
     stored = json.loads(metadata(PostprocessConfig()).to_props()["lasernet.postprocess"])
-    assert not {"class_thresholds", "class_bin_sizes"} & stored.keys()
+    assert not {"class_thresholds", "class_bin_sizes", "probability_score"} & stored.keys()
+    # The probability-weighted score round-trips; a file without the key has the paper's score.
+    weighted = PostprocessConfig(probability_score=True)
+    assert ModelMetadata.from_props(metadata(weighted).to_props()).postprocess == weighted
+    props = metadata(PostprocessConfig()).to_props()
+    stored["probability_score"] = 1
+    props["lasernet.postprocess"] = json.dumps(stored)
+    from service.errors import ModelError
+
+    with pytest.raises(ModelError, match="probability_score must be true or false"):
+        ModelMetadata.from_props(props)
 
 
 def test_shape_mismatches_raise(rng: np.random.Generator) -> None:
@@ -623,6 +667,8 @@ def test_shape_mismatches_raise(rng: np.random.Generator) -> None:
         {"class_bin_sizes": (0.5, 0.5, 0.5, 0.5)},
         {"class_thresholds": 0.2},
         {"class_bin_sizes": {"a": 1, "b": 2, "c": 3}},
+        {"probability_score": 1},
+        {"probability_score": "true"},
         {"class_bin_sizes": b"abc"},
     ],
 )
@@ -694,6 +740,7 @@ def test_overrides_change_the_named_fields_and_keep_the_rest() -> None:
     )
     assert with_overrides(base, []) == base
     assert with_overrides(base, ["mean_shift=false"]).mean_shift is False
+    assert with_overrides(base, ["probability_score=true"]).probability_score is True
     # the one value for every class clears the per-class values, unless they are given too
     per_class = PostprocessConfig(class_thresholds=(0.25, 0.25, 0.2), class_bin_sizes=(0.5, 0.25, 0.25))
     one = with_overrides(per_class, ["probability_threshold=0.3", "bin_size=0.4"])
@@ -716,6 +763,7 @@ def test_overrides_change_the_named_fields_and_keep_the_rest() -> None:
         ("bin_size=abc", "not a JSON value"),
         ('bin_size="0.3"', "bin_size takes a number"),
         ("mean_shift=1", "mean_shift takes true or false"),
+        ("probability_score=1", "probability_score takes true or false"),
         ("iterations=true", "iterations takes a number"),
         ("probability_threshold=false", "probability_threshold takes a number"),
         ("mean_widths=0.6", "mean_widths takes a list of 3 numbers"),
