@@ -4,8 +4,10 @@
 docstring exactly (keys, entities sorted by (group, x index, y index), three update-and-merge
 iterations over the nine neighbour offsets, keys clipped to each group's initial key range, dense
 labels in key order), in float64, with sorted keys and binary search for the neighbours. It returns the same
-partition AND the same cluster numbering as :func:`service.meanshift.mean_shift_clusters`; only
-summation order differs, which can decide a bin only for a mean within an ulp of a bin edge.
+partition AND the same cluster numbering as :func:`service.meanshift.mean_shift_clusters`. The update's
+sums over the nine neighbours run in numpy's order (row by row); the merges' sums (``index_add_``
+against ``np.bincount``) may round differently, which can decide a bin only for a mean within an ulp
+of a bin edge.
 
 :func:`fuse_clusters_torch` is equation (5); gradients flow to every member's corners and σ. The
 clustering has no gradient (its inputs are detached), as in the paper, where only the fusion and the
@@ -129,9 +131,12 @@ def mean_shift_clusters_torch(
         weight = torch.exp(-distance_sq / bandwidth_sq) * torch.where(
             present, count[slot], torch.zeros_like(dx)
         )
-        total = weight.sum(dim=0)
-        new_x = (weight * other_x).sum(dim=0) / total
-        new_y = (weight * other_y).sum(dim=0) / total
+        # The nine offsets added row by row, as numpy's sum over axis 0 does: torch's own reduction
+        # rounds a column differently depending on how many columns there are, which would make a
+        # grouped call differ from one call per group for a mean within an ulp of a bin edge.
+        total = _rows_sum(weight)
+        new_x = _rows_sum(weight * other_x) / total
+        new_y = _rows_sum(weight * other_y) / total
 
         new_ix = torch.floor(new_x / bin_size).to(torch.int64)
         new_iy = torch.floor(new_y / bin_size).to(torch.int64)
@@ -153,6 +158,14 @@ def mean_shift_clusters_torch(
         count = merged_count
         bin_to_entity = merged[bin_to_entity]
     return bin_to_entity[point_bin]
+
+
+def _rows_sum(values: torch.Tensor) -> torch.Tensor:
+    """float64[9, E] → [E]: ((row 0 + row 1) + row 2) + …, in that order for every column."""
+    total = values[0].clone()
+    for row in values[1:]:
+        total += row
+    return total
 
 
 def fuse_clusters_torch(

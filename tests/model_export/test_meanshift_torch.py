@@ -41,30 +41,58 @@ def test_labels_equal_numpy_with_groups(seed: int, kind: str) -> None:
         np.testing.assert_array_equal(got.numpy(), expected)
 
 
-# Two groups on bin edges (x = 1.5 is bin 3's lower edge at Δ = 0.5) where torch's sums round group 0's
-# merged means to just below 1.5: a call of its own clips them back into its outermost bin 3, and one
-# clip range for both groups (group 1 reaches bin 1) would split group 0 in two. (numpy's sums round
-# differently: tests/service/test_meanshift.py has its own case.)
+# Two groups with centres within 1e-12 m or 1e-9 m of bin edges (Δ = 0.5 m), found by a random search:
+# clipped to one range for both groups, this port took a merged mean of group 1 past its own outermost
+# bin and split the group. (The merges' sums, index_add_ against np.bincount, may round differently from
+# numpy's, so numpy has its own case: tests/service/test_meanshift.py ON_EDGES.)
 TORCH_ON_EDGES = [
-    np.array([[1.5, 2.75], [1.5, 2.25], [1.5, 2.75], [1.5, 2.75], [1.5, 1.75], [1.5, 2.25], [1.5, 2.25]]),
-    np.array([[1.75, -1.5], [1.75, -1.5], [0.75, -1.5], [1.75, -1.5], [1.75, -1.0]]),
-]
+    np.array([[-0.999999999999, 2.500000000001], [-1.499999999999, 1.500000000001],
+              [-1.499999999999, 1.500000000001]]),
+    np.array([[2.5, -0.499999999999], [1.5, -0.999999999999], [1.5, -0.499999999999], [1.5, -0.499999999999],
+              [1.5, 1e-12], [1.5, -0.499999999999]]),
+]  # fmt: skip
 
 
-def test_groups_on_bin_edges_keep_their_own_clip_range() -> None:
-    """A grouped call equals one call per group, partition and numbering, also where rounding takes a
-    mean past its group's outermost bin."""
-    groups = np.concatenate([np.full(len(p), g) for g, p in enumerate(TORCH_ON_EDGES)])
-    got = mean_shift_clusters_torch(
-        torch.tensor(np.concatenate(TORCH_ON_EDGES)), bin_size=BIN, groups=torch.tensor(groups)
-    )
+def torch_one_call_per_group(parts: list[np.ndarray]) -> np.ndarray:
     expected, offset = [], 0
-    for part in TORCH_ON_EDGES:
+    for part in parts:
         separate = mean_shift_clusters_torch(torch.tensor(part), bin_size=BIN).numpy()
         expected.append(separate + offset)
         offset += separate.max() + 1
-    np.testing.assert_array_equal(got.numpy(), np.concatenate(expected))
-    assert np.unique(expected[0]).size == 1  # group 0 is one cluster
+    return np.concatenate(expected)
+
+
+@pytest.mark.parametrize("parts", ["torch", "numpy"])
+def test_groups_on_bin_edges_keep_their_own_clip_range(parts: str) -> None:
+    """A grouped call equals one call per group, partition and numbering, also where rounding takes a
+    mean past its group's outermost bin; and it equals numpy."""
+    from tests.service.test_meanshift import ON_EDGES
+
+    cases = TORCH_ON_EDGES if parts == "torch" else ON_EDGES
+    groups = np.concatenate([np.full(len(p), g) for g, p in enumerate(cases)])
+    points = np.concatenate(cases)
+    got = mean_shift_clusters_torch(torch.tensor(points), bin_size=BIN, groups=torch.tensor(groups)).numpy()
+    np.testing.assert_array_equal(got, torch_one_call_per_group(cases))
+    np.testing.assert_array_equal(got, mean_shift_clusters(points, bin_size=BIN, groups=groups))
+
+
+@pytest.mark.parametrize("seed", range(3))
+def test_grouped_calls_on_bin_edges_equal_numpy_and_one_call_per_group(seed: int) -> None:
+    """Grid-aligned centres in 2–3 groups: torch grouped = torch per group = numpy, every case."""
+    rng = np.random.default_rng(seed)
+    for _ in range(100):
+        parts = [
+            (rng.integers(-4, 4, 2) + rng.integers(0, 3, (int(rng.integers(2, 8)), 2))) * BIN
+            + rng.choice([0.0, 0.25, BIN - 1e-9, 1e-12], (1, 2))
+            for _ in range(int(rng.integers(2, 4)))
+        ]
+        groups = np.concatenate([np.full(len(p), g) for g, p in enumerate(parts)])
+        points = np.concatenate(parts)
+        got = mean_shift_clusters_torch(
+            torch.tensor(points), bin_size=BIN, groups=torch.tensor(groups)
+        ).numpy()
+        np.testing.assert_array_equal(got, mean_shift_clusters(points, bin_size=BIN, groups=groups))
+        np.testing.assert_array_equal(got, torch_one_call_per_group(parts))
 
 
 @pytest.mark.parametrize("iterations", [0, 1, 5])

@@ -165,13 +165,15 @@ def test_groups_equal_one_call_per_group(rng: np.random.Generator) -> None:
     np.testing.assert_array_equal(labels, np.concatenate(expected)[permutation])
 
 
-# Two groups whose centres sit exactly on bin edges (x = 1.5 is bin 3's lower edge at Δ = 0.5): group 1's
-# merged means round to just below 1.5. A separate call clips them back into bin 3, its own outermost;
-# one range for both groups would not (group 0 reaches bin 2) and group 1 would split in two.
+# Two groups with centres within 1e-12 m or 1e-9 m of bin edges (Δ = 0.5 m), found by a random search:
+# clipped to one range for both groups, a merged mean of group 1 rounds past its own outermost bin (group
+# 0 reaches further) and group 1 splits in two; a call of its own clips the mean back.
 ON_EDGES = [
-    np.array([[1.5, 2.25], [1.5, 1.5], [2.0, 2.0], [1.25, 2.25], [1.5, 1.0], [2.5, 1.0]]),
-    np.array([[1.5, -0.5], [1.5, -1.5], [1.5, -1.0], [2.5, -1.25], [1.5, -1.0]]),
-]
+    np.array([[1.500000000001, 2.25], [1.499999999, 1.5], [2.000000000001, 1.999999999], [1.25, 2.25],
+              [1.500000000001, 1.0], [2.499999999, 1.0]]),
+    np.array([[1.5, -0.499999999999], [1.5, -1.5], [1.5, -0.999999999999], [2.500000000001, -1.25],
+              [1.5, -0.999999999999]]),
+]  # fmt: skip
 
 
 def one_call_per_group(parts: list[np.ndarray], **kwargs) -> np.ndarray:
@@ -198,7 +200,7 @@ def test_groups_on_bin_edges_equal_one_call_per_group(rng: np.random.Generator) 
         labels = mean_shift_clusters(np.concatenate(parts), bin_size=0.5, groups=groups)
         np.testing.assert_array_equal(labels, one_call_per_group(parts, bin_size=0.5))
     group_one = mean_shift_clusters(ON_EDGES[1], bin_size=0.5)
-    assert group_one.tolist() == [0, 0, 0, 1, 0]  # the case above: one cluster at x = 1.5, one at 2.5
+    assert group_one.tolist() == [0, 0, 0, 1, 0]  # the case above: one cluster at x ≈ 1.5, one at 2.5
 
 
 @pytest.mark.parametrize(
