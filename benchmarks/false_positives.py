@@ -18,7 +18,8 @@ positive (the ones that outrank half of what was found, which set most of the AP
 Then, for the true positives and for each category of those above the median, the median member pixels
 of a box (the cluster mean shift fused it from) and its fused σ: the likelihood score α/(2σ̂) rises as a
 cluster grows (σ̂ of n alike pixels is σ/√n), so a large cluster of wrongly classified pixels outranks a
-small true one.
+small true one (a model with ``probability_score`` multiplies that score by the cluster's mean class
+probability).
 
 On a simulated folder (sim-val, or one ``lasernet simulate`` wrote) each frame's scene is simulated again
 (:func:`model_export.data.simulator.resimulate`), and the background false positives are split by what

@@ -274,6 +274,8 @@ def response_to_dict(response: detector_pb2.DetectResponse) -> dict[str, Any]:
             "name": response.model.name,
             "version": response.model.version,
             "classes": list(response.model.classes),
+            # a server older than the field leaves it empty: its score is always the paper's
+            "score": response.model.score or "alpha / (2 sigma)",
         },
         "num_points": int(response.num_points),
         "ring_method": response.ring_method,

@@ -76,7 +76,7 @@ from grpc_health.v1 import health, health_pb2, health_pb2_grpc
 from grpc_reflection.v1alpha import reflection
 
 from service.detection import Detection, DetectionResult
-from service.engine import DetectionEngine, EngineState, outcome_of
+from service.engine import DetectionEngine, EngineState, outcome_of, score_formula
 from service.errors import (
     DeadlineExceededError,
     InvalidSweepError,
@@ -363,8 +363,14 @@ class _DetectorServicer(pb_grpc.DetectorServicer):
             raise
 
     def _model_info(self) -> pb.ModelInfo:
-        m = self._engine.detector.metadata
-        return pb.ModelInfo(name=m.model_name, version=m.model_version, classes=list(m.class_names))
+        d = self._engine.detector
+        m = d.metadata
+        return pb.ModelInfo(
+            name=m.model_name,
+            version=m.model_version,
+            classes=list(m.class_names),
+            score=score_formula(d.postprocess_config),
+        )
 
     def _run(
         self, request: pb.DetectRequest | _MalformedRequest, *, deadline: float, arrival: float

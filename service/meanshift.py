@@ -259,7 +259,7 @@ def _clip_ranges(
     """Each group's range of initial bin indices, ((x lo, x hi), (y lo, y hi)), each int64[n_groups].
 
     From the sorted initial entity keys (group, x, y): a group's entities are one contiguous run, its
-    x extremes the run's ends. Groups without centres get an empty range; no entity ever reads it.
+    x extremes the run's ends. Groups without centres get [0, 0]; no entity ever reads it.
     """
     group = entity_key // block
     rest = entity_key % block

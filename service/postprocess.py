@@ -84,13 +84,13 @@ class PostprocessConfig:
     fixed_iou_threshold: the threshold of ``NmsMode.FIXED`` (the paper's baseline: 0.1).
     min_sigma, max_sigma: σ = exp(log σ) is clamped to this range (metres), so that an underflow to
         0 or an overflow to inf cannot make 1/σ² infinite or zero for every member of a cluster.
-    max_candidates: per class, how many fused clusters (the best by the likelihood score α/(2σ̂)) enter
+    max_candidates: per class, how many fused clusters (the best by the score: α/(2σ̂), or p̄·α/(2σ̂)) enter
         NMS; the rest are discarded. None: all. NMS is the step whose cost grows with the square of
         the candidates, and a weakly trained classifier leaves hundreds of low-score clusters.
     max_detections: the most detections one image returns (the best by final score, all classes
         together). None: all. Building a detection (its height from its points) costs per
         detection, and the tail of a long list scores too low to matter to a user.
-    min_score: a floor on the likelihood score α/(2σ̂) in 1/m: a candidate below it never enters
+    min_score: a floor on the score (α/(2σ̂), or p̄·α/(2σ̂)) in 1/m: a candidate below it never enters
         NMS and a detection whose score NMS lowered below it is dropped. None: no floor.
     class_thresholds, class_bin_sizes: per class, in ``class_names`` order, the foreground threshold
         and mean shift's Δ (metres), in place of ``probability_threshold`` and ``bin_size`` for every
@@ -269,7 +269,8 @@ class RawDetections:
     probability: float64[M], mean class probability p_c of the cluster's pixels.
     alpha: float64[M], mean mixture weight α_k of the cluster's pixels.
     sigma: float64[M], the fused corner standard deviation σ̂ in metres, after NMS (soft NMS raises it).
-    score: float64[M], the likelihood α/(2σ) with that σ, in 1/m.
+    score: float64[M], the likelihood α/(2σ) with that σ (p̄·α/(2σ) with ``probability_score``; with
+        Soft-NMS after its decay), in 1/m.
     corners: float64[M, 4, 2], the fused BEV corners (metres, LiDAR frame, ``service.boxes`` order).
     component: int64[M], the mixture component k the detection came from.
     num_points: int64[M], the number of pixels in the cluster.
@@ -487,8 +488,8 @@ def postprocess(
     grouped_pixels = pixel[np.argsort(keys, kind="stable")]
     member_start = np.cumsum(size) - size
 
-    # The score is the likelihood α/(2σ̂) of a box of weight `weight`: α, or p̄·α (probability_score),
-    # which NMS scores the same way (soft NMS lowers it through σ alone).
+    # The score is the likelihood α/(2σ̂) of a box of weight `weight`: α, or p̄·α (probability_score);
+    # NMS starts from it (adaptive soft NMS lowers it by raising σ, Soft-NMS by its own decay).
     weight = cluster_alpha if prob is None else cluster_alpha * cluster_means(labels, prob, m)
     # Clusters are numbered stage after stage, so each class's candidates form one run.
     cluster_score = likelihood_score(weight, fused_sigma)

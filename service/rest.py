@@ -53,6 +53,7 @@ from service.engine import (
     EngineState,
     UnsupportedMediaTypeError,
     outcome_of,
+    score_formula,
 )
 from service.errors import (
     DeadlineExceededError,
@@ -137,7 +138,7 @@ class DetectionOut(BaseModel):
     label: str = Field(description="class name, e.g. 'vehicle', 'pedestrian', 'bike'")
     score: float = Field(
         description="ranking key α/(2σ), 1/m: higher is more likely; times probability when the model's "
-        "post-processing sets probability_score (GET /v2/models/lasernet: postprocess.score)"
+        "post-processing sets probability_score (the answer's model.score says which)"
     )
     probability: float = Field(description="mean class probability of the member points, [0, 1]")
     center: tuple[float, float] = Field(description="box centre (x, y), metres")
@@ -164,6 +165,11 @@ class ModelOut(BaseModel):
 
     name: str = Field(description="the model's name (from the .onnx metadata)")
     version: str = Field(description="the model's version")
+    score: str = Field(
+        description="what each detection's score is: \"alpha / (2 sigma)\" (the paper's likelihood) or "
+        '"probability * alpha / (2 sigma)" (a model whose post-processing sets probability_score); absent '
+        'from a server older than this field, whose score is always "alpha / (2 sigma)"'
+    )
 
 
 class TimingsOut(BaseModel):
@@ -551,7 +557,11 @@ async def detect(request: Request, engine: Engine) -> Response:
             document = {
                 "frame_id": frame_id,
                 "timestamp_ns": timestamp_ns,
-                "model": {"name": metadata.model_name, "version": metadata.model_version},
+                "model": {
+                    "name": metadata.model_name,
+                    "version": metadata.model_version,
+                    "score": score_formula(engine.detector.postprocess_config),
+                },
                 # orjson writes a dataclass field by field in declaration order: Detection.to_dict's JSON
                 # without building 200 dicts first (0.5 ms on 2 cores).
                 "detections": result.detections,

@@ -118,6 +118,7 @@ def test_detect_answers_what_the_detector_finds_in_every_input_kind(
         assert response.num_points == kitti_sweep.num_points
         answer = response_to_dict(response)
         assert answer["model"]["name"] == detector.metadata.model_name
+        assert answer["model"]["score"] == "alpha / (2 sigma)"
         got = answer["detections"]
         assert len(got) == len(expected)
         for g, e in zip(got, expected, strict=True):
@@ -377,3 +378,14 @@ def test_client_arguments_are_checked() -> None:
         DetectorClient("127.0.0.1:1", max_message_bytes=10)
     with pytest.raises(ValueError, match="api_key"):
         DetectorClient("127.0.0.1:1", api_key="two\nlines")
+
+
+def test_a_response_without_the_score_field_reads_as_the_papers_score() -> None:
+    """A server older than ModelInfo.score leaves it empty; its score was always α/(2σ). A newer one
+    says what its model's score is."""
+    old = pb.DetectResponse(model=pb.ModelInfo(name="m", version="1", classes=["vehicle"]))
+    assert response_to_dict(old)["model"]["score"] == "alpha / (2 sigma)"
+    new = pb.DetectResponse(
+        model=pb.ModelInfo(name="m", version="1", score="probability * alpha / (2 sigma)")
+    )
+    assert response_to_dict(new)["model"]["score"] == "probability * alpha / (2 sigma)"

@@ -96,6 +96,7 @@ def test_detect_kitti_sweep_equals_the_detectors_own_detections(
     m = detector.metadata
     assert (response.model.name, response.model.version) == (m.model_name, m.model_version)
     assert tuple(response.model.classes) == m.class_names
+    assert response.model.score == "alpha / (2 sigma)"  # the tiny model keeps the paper's score
     assert len(response.detections) == len(expected.detections)
     approx = lambda value: pytest.approx(value, rel=1e-6, abs=1e-6)  # noqa: E731 (float32 on the wire)
     for got, want in zip(response.detections, expected.detections, strict=True):

@@ -403,9 +403,12 @@ def test_probability_score_matches_the_documented_steps(rng: np.random.Generator
     everywhere the score counts: candidates, NMS order, the floor, the reported score; the mixture
     weight reported stays α."""
     out = make_outputs(rng, noise=0.8)
-    # Probabilities that differ by object, so the weighting reorders the clusters.
+    # Probabilities that vary per pixel (so a max, min or median would not pass for the mean) around a
+    # level that differs by object (so the weighting reorders the clusters).
     for i, obj in enumerate(OBJECTS):
-        out.class_probs[1 + obj.label].reshape(-1)[pixels_of(obj)] = 0.3 + 0.1 * i
+        pix = pixels_of(obj)
+        level = 0.35 + 0.5 * i / max(len(OBJECTS) - 1, 1)
+        out.class_probs[1 + obj.label].reshape(-1)[pix] = level + rng.uniform(-0.08, 0.08, pix.size)
     for config in (
         dataclasses.replace(UNBOUNDED, nms=mode, probability_score=True),
         dataclasses.replace(
@@ -420,8 +423,12 @@ def test_probability_score_matches_the_documented_steps(rng: np.random.Generator
         assert shared
         for i in shared:
             assert det.alpha[i] == pytest.approx(alpha_of[key(det, i)], rel=1e-12)
-    unbounded = out.run(dataclasses.replace(UNBOUNDED, nms=mode, probability_score=True))
-    assert not np.array_equal(unbounded.score, out.run(dataclasses.replace(UNBOUNDED, nms=mode)).score)
+        if mode is not NmsMode.SOFT:  # Soft-NMS decays the score itself; the others change σ alone
+            # the reported score is the reported probability times the likelihood at the reported σ
+            np.testing.assert_allclose(det.score, det.probability * det.alpha / (2 * det.sigma), rtol=1e-6)
+    weighted = out.run(dataclasses.replace(UNBOUNDED, nms=mode, probability_score=True))
+    plain = out.run(dataclasses.replace(UNBOUNDED, nms=mode))
+    assert [key(weighted, i) for i in range(len(weighted))] != [key(plain, i) for i in range(len(plain))]
 
 
 def assert_same_detections(a: RawDetections, b: RawDetections) -> None:

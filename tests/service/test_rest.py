@@ -147,6 +147,7 @@ def test_a_kitti_sweep_gives_the_library_detections_in_all_three_encodings(
         assert answer["model"] == {
             "name": detector.metadata.model_name,
             "version": detector.metadata.model_version,
+            "score": "alpha / (2 sigma)",  # the tiny model keeps the paper's score
         }
         timings = answer["timings"]
         assert timings["total_ms"] >= timings["network_ms"] > 0
