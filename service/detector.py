@@ -168,7 +168,8 @@ class Detector:
             if twin is not None:
                 remedy = (
                     f"the same network with 7-bit weights, {twin} (LASERNET_MODEL or --model), cannot "
-                    "saturate; with the shipped weights it came closer to fp32 than the 8-bit file"
+                    "saturate; with the shipped weights its outputs came closer to fp32's than the 8-bit "
+                    "file's (vehicle pixels within 1 % against 3.5 % short)"
                 )
             else:
                 remedy = (
