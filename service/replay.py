@@ -31,6 +31,7 @@ from __future__ import annotations
 import collections
 import itertools
 import json
+import math
 import os
 import random
 import sys
@@ -198,6 +199,26 @@ class ReplayConfig:
     client_certificate: bytes | None = field(default=None, repr=False)
     client_key: bytes | None = field(default=None, repr=False)
     tls: bool = False
+
+    def __post_init__(self) -> None:
+        # The CLI checks its flags with their names; this guards the Python API the same way.
+        for name in ("rate_hz", "progress_every_s", "connect_timeout_s", "reconnect_timeout_s"):
+            value = getattr(self, name)
+            optional = name in ("rate_hz", "progress_every_s")
+            if (value is None and optional) or (
+                isinstance(value, int | float)
+                and not isinstance(value, bool)
+                and math.isfinite(value)
+                and value > 0
+            ):
+                continue
+            raise ValueError(
+                f"{name} must be a finite number > 0{' or None' if optional else ''}, got {value!r}"
+            )
+        if self.max_frames is not None and (
+            isinstance(self.max_frames, bool) or not isinstance(self.max_frames, int) or self.max_frames < 1
+        ):
+            raise ValueError(f"max_frames must be an integer >= 1 or None, got {self.max_frames!r}")
 
 
 # ------------------------------------------------------------------------------------------ summary

@@ -344,3 +344,19 @@ def test_quiet_progress_writes_nothing() -> None:
     progress.frame(replay.ReplaySummary(target="t"), 1.0)
     progress.close()
     assert stream.getvalue() == ""
+
+
+@pytest.mark.parametrize(
+    ("field", "value"),
+    [("rate_hz", 0.0), ("rate_hz", float("nan")), ("progress_every_s", 0), ("connect_timeout_s", None),
+     ("reconnect_timeout_s", float("inf")), ("max_frames", 0), ("max_frames", 2.5)],
+)  # fmt: skip
+def test_replay_config_refuses_what_the_flags_refuse(tmp_path: Path, field: str, value: object) -> None:
+    """The Python API checks what the CLI checks: a zero interval would print a line per frame."""
+    with pytest.raises(ValueError, match=field):
+        replay.ReplayConfig(
+            directory=tmp_path, target="127.0.0.1:1", out=tmp_path / "x.jsonl", **{field: value}
+        )
+    replay.ReplayConfig(
+        directory=tmp_path, target="127.0.0.1:1", out=tmp_path / "x.jsonl"
+    )  # the defaults pass
