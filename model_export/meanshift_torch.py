@@ -5,8 +5,10 @@ docstring exactly (keys, entities sorted by (group, x index, y index), three upd
 iterations over the nine neighbour offsets, keys clipped to each group's initial key range, dense
 labels in key order), in float64, with sorted keys and binary search for the neighbours. It returns the same
 partition AND the same cluster numbering as :func:`service.meanshift.mean_shift_clusters`. The update's
-sums over the nine neighbours run in numpy's order (row by row); the merges' sums (``index_add_``
-against ``np.bincount``) may round differently, which can decide a bin only for a mean within an ulp
+sums over the nine neighbours run in numpy's order (row by row). What may still round differently:
+the bins' first means (numpy sums them over 8 lanes, torch with ``index_add_``), the merges' sums
+(``index_add_`` against ``np.bincount``; on CUDA ``index_add_`` adds in no fixed order) and ``exp``
+(torch's and numpy's can differ in the last bit). Each can decide a bin only for a mean within an ulp
 of a bin edge.
 
 :func:`fuse_clusters_torch` is equation (5); gradients flow to every member's corners and σ. The
@@ -132,8 +134,8 @@ def mean_shift_clusters_torch(
             present, count[slot], torch.zeros_like(dx)
         )
         # The nine offsets added row by row, as numpy's sum over axis 0 does: torch's own reduction
-        # rounds a column differently depending on how many columns there are, which would make a
-        # grouped call differ from one call per group for a mean within an ulp of a bin edge.
+        # rounds a column differently depending on how many columns there are, so a mean within an ulp
+        # of a bin edge could land in another bin than numpy's.
         total = _rows_sum(weight)
         new_x = _rows_sum(weight * other_x) / total
         new_y = _rows_sum(weight * other_y) / total

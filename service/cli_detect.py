@@ -88,6 +88,7 @@ def _cmd_detect(args: argparse.Namespace) -> int:
             "version": detector.model_version,
             "precision": detector.metadata.precision,
             "training_digest": detector.metadata.training_digest,
+            "score": detector.postprocess_config.score_formula,
         },
         **result.to_dict(),
     }

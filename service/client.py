@@ -274,8 +274,9 @@ def response_to_dict(response: detector_pb2.DetectResponse) -> dict[str, Any]:
             "name": response.model.name,
             "version": response.model.version,
             "classes": list(response.model.classes),
-            # a server older than the field leaves it empty: its score is always the paper's
-            "score": response.model.score or "alpha / (2 sigma)",
+            # a server older than the field leaves it empty: its score is always the paper's. A frame
+            # answered without a model (DROPPED, an error) says nothing about the score.
+            "score": response.model.score or ("alpha / (2 sigma)" if response.HasField("model") else ""),
         },
         "num_points": int(response.num_points),
         "ring_method": response.ring_method,

@@ -169,7 +169,8 @@ class Detector:
                 remedy = (
                     f"the same network with 7-bit weights, {twin} (LASERNET_MODEL or --model), cannot "
                     "saturate; with the shipped weights its outputs came closer to fp32's than the 8-bit "
-                    "file's (vehicle pixels within 1 % against 3.5 % short)"
+                    "file's (on a KITTI sweep, vehicle pixels within 1 % against 3.5 % short; "
+                    'models/README.md "Latency")'
                 )
             else:
                 remedy = (

@@ -447,16 +447,10 @@ class DetectionEngine:
         }
 
 
-def score_formula(pp: PostprocessConfig) -> str:
-    """What a detection's ``score`` is under ``pp``, as every answer states it (REST ``model.score``,
-    gRPC ``ModelInfo.score``)."""
-    return "probability * alpha / (2 sigma)" if pp.probability_score else "alpha / (2 sigma)"
-
-
 def _postprocess_info(pp: PostprocessConfig) -> dict[str, Any]:
     """What a user needs to read the detections: what ``score`` is, and the settings in effect per class."""
     return {
-        "score": score_formula(pp),
+        "score": pp.score_formula,
         "thresholds": dict(zip(pp.class_names, pp.thresholds, strict=True)),
         "bin_sizes_m": dict(zip(pp.class_names, pp.bin_sizes, strict=True)),
         "mean_widths_m": dict(zip(pp.class_names, pp.mean_widths, strict=True)),

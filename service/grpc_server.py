@@ -76,7 +76,7 @@ from grpc_health.v1 import health, health_pb2, health_pb2_grpc
 from grpc_reflection.v1alpha import reflection
 
 from service.detection import Detection, DetectionResult
-from service.engine import DetectionEngine, EngineState, outcome_of, score_formula
+from service.engine import DetectionEngine, EngineState, outcome_of
 from service.errors import (
     DeadlineExceededError,
     InvalidSweepError,
@@ -369,7 +369,7 @@ class _DetectorServicer(pb_grpc.DetectorServicer):
             name=m.model_name,
             version=m.model_version,
             classes=list(m.class_names),
-            score=score_formula(d.postprocess_config),
+            score=d.postprocess_config.score_formula,
         )
 
     def _run(

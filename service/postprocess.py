@@ -185,6 +185,12 @@ class PostprocessConfig:
         return 1.0 / (len(self.class_names) + 1)
 
     @property
+    def score_formula(self) -> str:
+        """What a detection's ``score`` is, as every answer states it (REST ``model.score``, gRPC
+        ``ModelInfo.score``)."""
+        return "probability * alpha / (2 sigma)" if self.probability_score else "alpha / (2 sigma)"
+
+    @property
     def thresholds(self) -> tuple[float, ...]:
         """The foreground threshold in effect per class: ``class_thresholds``, else :attr:`threshold`."""
         if self.class_thresholds is not None:

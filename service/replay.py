@@ -32,6 +32,7 @@ import collections
 import itertools
 import json
 import math
+import numbers
 import os
 import random
 import sys
@@ -206,7 +207,7 @@ class ReplayConfig:
             value = getattr(self, name)
             optional = name in ("rate_hz", "progress_every_s")
             if (value is None and optional) or (
-                isinstance(value, int | float)
+                isinstance(value, numbers.Real)
                 and not isinstance(value, bool)
                 and math.isfinite(value)
                 and value > 0
@@ -216,7 +217,9 @@ class ReplayConfig:
                 f"{name} must be a finite number > 0{' or None' if optional else ''}, got {value!r}"
             )
         if self.max_frames is not None and (
-            isinstance(self.max_frames, bool) or not isinstance(self.max_frames, int) or self.max_frames < 1
+            isinstance(self.max_frames, bool)
+            or not isinstance(self.max_frames, numbers.Integral)
+            or self.max_frames < 1
         ):
             raise ValueError(f"max_frames must be an integer >= 1 or None, got {self.max_frames!r}")
 

@@ -53,7 +53,6 @@ from service.engine import (
     EngineState,
     UnsupportedMediaTypeError,
     outcome_of,
-    score_formula,
 )
 from service.errors import (
     DeadlineExceededError,
@@ -166,9 +165,10 @@ class ModelOut(BaseModel):
     name: str = Field(description="the model's name (from the .onnx metadata)")
     version: str = Field(description="the model's version")
     score: str = Field(
+        default="alpha / (2 sigma)",
         description="what each detection's score is: \"alpha / (2 sigma)\" (the paper's likelihood) or "
         '"probability * alpha / (2 sigma)" (a model whose post-processing sets probability_score); absent '
-        'from a server older than this field, whose score is always "alpha / (2 sigma)"'
+        'from a server older than this field, whose score is always "alpha / (2 sigma)"',
     )
 
 
@@ -560,7 +560,7 @@ async def detect(request: Request, engine: Engine) -> Response:
                 "model": {
                     "name": metadata.model_name,
                     "version": metadata.model_version,
-                    "score": score_formula(engine.detector.postprocess_config),
+                    "score": engine.detector.postprocess_config.score_formula,
                 },
                 # orjson writes a dataclass field by field in declaration order: Detection.to_dict's JSON
                 # without building 200 dicts first (0.5 ms on 2 cores).

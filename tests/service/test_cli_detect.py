@@ -56,6 +56,7 @@ def test_detect_prints_json_and_writes_json_and_png(
     printed = json.loads(capsys.readouterr().out)
     assert printed == json.loads(out_json.read_text(encoding="utf-8"))
     assert printed["model"]["name"] == "lasernet" and printed["model"]["precision"] == "fp32"
+    assert printed["model"]["score"] == "alpha / (2 sigma)"  # the tiny model keeps the paper's score
     assert printed["num_points"] == np.fromfile(sweep_file, dtype=np.float32).size // 4
     assert set(printed["timings"]) == {
         "decode_ms",

@@ -389,3 +389,6 @@ def test_a_response_without_the_score_field_reads_as_the_papers_score() -> None:
         model=pb.ModelInfo(name="m", version="1", score="probability * alpha / (2 sigma)")
     )
     assert response_to_dict(new)["model"]["score"] == "probability * alpha / (2 sigma)"
+    # a frame answered without a model (DROPPED, an error) claims no score
+    dropped = pb.DetectResponse(frame_id="f", status=pb.FRAME_STATUS_DROPPED)
+    assert response_to_dict(dropped)["model"]["score"] == ""

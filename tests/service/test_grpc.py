@@ -4,6 +4,7 @@ reflection, API keys, TLS / mTLS, graceful stop."""
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 import threading
 import time
@@ -79,6 +80,24 @@ def readers_alive() -> int:
 
 
 # --------------------------------------------------------------------------- Detect
+def test_a_model_with_the_weighted_score_says_so_and_scores_with_it(
+    tiny_model_path: Path, detector: Detector, kitti_bins: list[Path]
+) -> None:
+    """With probability_score the answer's ModelInfo.score names the formula, and the detections carry
+    the weighted scores (tests/service/test_postprocess.py checks the formula against a reference)."""
+    weighted = dataclasses.replace(detector.postprocess_config, probability_score=True)
+    model = Detector(tiny_model_path, settings=DetectorSettings(warmup=False, postprocess=weighted))
+    with serving(ready_engine(model)) as server, grpc.insecure_channel(target(server)) as channel:
+        request = pb.DetectRequest(frame_id="w", points=kitti_bins[0].read_bytes())
+        response = pb_grpc.DetectorStub(channel).Detect(request, timeout=30)
+    assert response.model.score == "probability * alpha / (2 sigma)"
+    assert response.detections, "the tiny model should find something in a real sweep, or this test is void"
+    expected = model.detect(read_sweep(kitti_bins[0])).detections
+    assert [d.score for d in response.detections] == pytest.approx([d.score for d in expected], rel=1e-6)
+    plain = detector.detect(read_sweep(kitti_bins[0])).detections
+    assert [d.score for d in expected] != pytest.approx([d.score for d in plain], rel=1e-6)
+
+
 def test_detect_kitti_sweep_equals_the_detectors_own_detections(
     detector: Detector, kitti_bins: list[Path]
 ) -> None:

@@ -360,3 +360,10 @@ def test_replay_config_refuses_what_the_flags_refuse(tmp_path: Path, field: str,
     replay.ReplayConfig(
         directory=tmp_path, target="127.0.0.1:1", out=tmp_path / "x.jsonl"
     )  # the defaults pass
+    replay.ReplayConfig(
+        directory=tmp_path,
+        target="127.0.0.1:1",
+        out=tmp_path / "x.jsonl",
+        rate_hz=np.float32(10),
+        max_frames=np.int64(3),
+    )  # numpy numbers are numbers
