@@ -97,18 +97,17 @@ def mean_shift_clusters_torch(
 
     entity_key, point_bin = torch.unique(point_key, sorted=True, return_inverse=True)
     n_bins = entity_key.numel()
-    if n_groups > 1:
-        # Each group's own range of initial bin indices (as the numpy reference: see its docstring).
-        entity_group = entity_key // block
-        rest = entity_key % block
-        initial = (rest // stride + (ix_lo - 1), rest % stride + (iy_lo - 1))
-        clip = [
-            torch.zeros(n_groups, dtype=torch.int64, device=device).scatter_reduce(
-                0, entity_group, index, reduce, include_self=False
-            )
-            for index in initial
-            for reduce in ("amin", "amax")
-        ]
+    # Each group's own range of initial bin indices (as the numpy reference: see its docstring).
+    entity_group = entity_key // block
+    rest = entity_key % block
+    initial = (rest // stride + (ix_lo - 1), rest % stride + (iy_lo - 1))
+    clip = [
+        torch.zeros(n_groups, dtype=torch.int64, device=device).scatter_reduce(
+            0, entity_group, index, reduce, include_self=False
+        )
+        for index in initial
+        for reduce in ("amin", "amax")
+    ]
     count = torch.bincount(point_bin, minlength=n_bins).to(torch.float64)
     mean_x = (
         torch.zeros(n_bins, dtype=torch.float64, device=device).index_add_(0, point_bin, points[:, 0]) / count
@@ -140,15 +139,9 @@ def mean_shift_clusters_torch(
         new_x = _rows_sum(weight * other_x) / total
         new_y = _rows_sum(weight * other_y) / total
 
-        new_ix = torch.floor(new_x / bin_size).to(torch.int64)
-        new_iy = torch.floor(new_y / bin_size).to(torch.int64)
-        if n_groups == 1:
-            new_ix = torch.clamp(new_ix, ix_lo, ix_hi)
-            new_iy = torch.clamp(new_iy, iy_lo, iy_hi)
-        else:
-            group = entity_key // block
-            new_ix = torch.minimum(torch.maximum(new_ix, clip[0][group]), clip[1][group])
-            new_iy = torch.minimum(torch.maximum(new_iy, clip[2][group]), clip[3][group])
+        group = entity_key // block
+        new_ix = torch.clamp(torch.floor(new_x / bin_size).to(torch.int64), clip[0][group], clip[1][group])
+        new_iy = torch.clamp(torch.floor(new_y / bin_size).to(torch.int64), clip[2][group], clip[3][group])
         new_key = entity_key - entity_key % block + new_ix * stride + new_iy - origin
         entity_key, merged = torch.unique(new_key, sorted=True, return_inverse=True)
         size = entity_key.numel()

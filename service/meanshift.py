@@ -228,15 +228,9 @@ def mean_shift_clusters(
         new_x = (weight * other_x).sum(axis=0) / total
         new_y = (weight * other_y).sum(axis=0) / total
 
-        new_ix = np.floor(new_x / bin_size).astype(np.int64)
-        new_iy = np.floor(new_y / bin_size).astype(np.int64)
-        if n_groups == 1:
-            new_ix = np.clip(new_ix, ix_lo, ix_hi)
-            new_iy = np.clip(new_iy, iy_lo, iy_hi)
-        else:
-            group = entity_key // block
-            new_ix = np.clip(new_ix, clip_x[0][group], clip_x[1][group])
-            new_iy = np.clip(new_iy, clip_y[0][group], clip_y[1][group])
+        group = entity_key // block
+        new_ix = np.clip(np.floor(new_x / bin_size).astype(np.int64), clip_x[0][group], clip_x[1][group])
+        new_iy = np.clip(np.floor(new_y / bin_size).astype(np.int64), clip_y[0][group], clip_y[1][group])
         # An entity never leaves its group: keep the block part of its key.
         new_key = entity_key - entity_key % block + new_ix * stride + new_iy - origin
         if lookup is not None:

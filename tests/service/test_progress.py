@@ -9,7 +9,9 @@ import pytest
 from service.progress import ProgressLine
 
 
-class _Stream(io.StringIO):
+class FakeStream(io.StringIO):
+    """A text stream that says whether it is a terminal (progress output differs by that)."""
+
     def __init__(self, terminal: bool) -> None:
         super().__init__()
         self.terminal = terminal
@@ -23,7 +25,7 @@ def _counts(text: str) -> list[str]:
 
 
 def test_a_log_gets_a_line_every_tenth_and_a_terminal_one_line_rewritten() -> None:
-    log, terminal = _Stream(False), _Stream(True)
+    log, terminal = FakeStream(False), FakeStream(True)
     lines = [ProgressLine("simulate", 47, stream) for stream in (log, terminal)]
     for done in range(1, 48):
         for line in lines:
@@ -43,7 +45,7 @@ def test_a_log_gets_a_line_every_tenth_and_a_terminal_one_line_rewritten() -> No
 
 @pytest.mark.parametrize(("total", "expected"), [(1, 1), (3, 3), (15, 8), (19, 10), (1000, 10)])
 def test_a_log_holds_about_ten_lines_however_few_or_many_the_units(total: int, expected: int) -> None:
-    log = _Stream(False)
+    log = FakeStream(False)
     line = ProgressLine("read", total, log)
     for done in range(1, total + 1):
         line.update(done)
@@ -52,7 +54,7 @@ def test_a_log_holds_about_ten_lines_however_few_or_many_the_units(total: int, e
 
 def test_counts_that_jump_by_batches_log_once_per_tenth_passed() -> None:
     # 33 frames in batches of 4 overshoot the total (36), as the BatchNorm pass's whole batches do
-    log = _Stream(False)
+    log = FakeStream(False)
     line = ProgressLine("BatchNorm statistics", 33, log, rate=False)
     for done in range(4, 37, 4):
         line.update(done)
@@ -62,7 +64,7 @@ def test_counts_that_jump_by_batches_log_once_per_tenth_passed() -> None:
     line.update(40)  # after the end: nothing
     assert len(log.getvalue().splitlines()) == 9
     # batches of 8 of 100 frames: one line per tenth passed, none skipped, none repeated
-    log = _Stream(False)
+    log = FakeStream(False)
     line = ProgressLine("BatchNorm statistics", 100, log, rate=False)
     for done in range(8, 105, 8):
         line.update(done)
@@ -70,19 +72,19 @@ def test_counts_that_jump_by_batches_log_once_per_tenth_passed() -> None:
 
 
 def test_a_terminal_line_left_open_is_ended_by_close_and_no_stream_writes_nothing() -> None:
-    terminal = _Stream(True)
+    terminal = FakeStream(True)
     line = ProgressLine("read", 10, terminal, unit="images")
     line.update(3)
     line.close()
     assert terminal.getvalue().startswith("\rread: 3/10 images") and terminal.getvalue().endswith("\n")
     # a line showing 0 is a line too
-    terminal = _Stream(True)
+    terminal = FakeStream(True)
     line = ProgressLine("read", 10, terminal)
     line.update(0)
     line.close()
     assert terminal.getvalue().startswith("\rread: 0/10 frames") and terminal.getvalue().endswith("\n")
     # nothing written, nothing to end
-    terminal = _Stream(True)
+    terminal = FakeStream(True)
     ProgressLine("read", 10, terminal).close()
     assert terminal.getvalue() == ""
     quiet = ProgressLine("read", 10, None)
@@ -93,7 +95,7 @@ def test_a_terminal_line_left_open_is_ended_by_close_and_no_stream_writes_nothin
 
 
 def test_a_log_of_a_job_stopped_early_ends_on_its_last_count() -> None:
-    log = _Stream(False)
+    log = FakeStream(False)
     line = ProgressLine("BatchNorm statistics", 100, log, rate=False)
     for done in (8, 16, 24, 28):
         line.update(done)
@@ -102,7 +104,7 @@ def test_a_log_of_a_job_stopped_early_ends_on_its_last_count() -> None:
     line.close()  # twice: nothing more
     assert len(log.getvalue().splitlines()) == 3
     # a jump across several tenths is one line
-    log = _Stream(False)
+    log = FakeStream(False)
     line = ProgressLine("read", 100, log, rate=False)
     line.update(5)
     line.update(35)

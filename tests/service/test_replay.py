@@ -4,7 +4,6 @@ server restart in the middle, no server at all, API keys, and the folder layouts
 
 from __future__ import annotations
 
-import io
 import json
 import re
 import shutil
@@ -22,6 +21,7 @@ from service.errors import InvalidSweepError
 from service.grpc_server import create_grpc_server
 from service.sweep import read_sweep
 from tests.service.grpc_helpers import WAIT_S, ready_engine, serving, target, wait_until
+from tests.service.test_progress import FakeStream
 
 DETECTION_KEYS = {
     "label", "score", "probability", "center", "z", "size", "heading", "corners", "sigma", "variance",
@@ -303,15 +303,6 @@ def test_backoff_grows_to_its_cap_with_jitter() -> None:
         assert max(draws) - min(draws) > 0.3 * cap  # spread, so clients do not return in step
 
 
-class _Stream(io.StringIO):
-    def __init__(self, tty: bool) -> None:
-        super().__init__()
-        self._tty = tty
-
-    def isatty(self) -> bool:
-        return self._tty
-
-
 @pytest.mark.parametrize(
     ("tty", "every_s", "expected_s"), [(True, None, 1.0), (False, None, 10.0), (False, 2.5, 2.5)]
 )
@@ -319,7 +310,7 @@ def test_progress_interval_by_where_it_goes(tty: bool, every_s: float | None, ex
     """A terminal gets its one line rewritten every second; a log a new line every 10 s (or as asked),
     so an hours-long replay does not fill it; the line says what was answered."""
     now = [0.0]
-    stream = _Stream(tty)
+    stream = FakeStream(tty)
     progress = replay._Progress(stream, True, every_s, clock=lambda: now[0])
     summary = replay.ReplaySummary(target="t")
     lines_at = []
@@ -339,7 +330,7 @@ def test_progress_interval_by_where_it_goes(tty: bool, every_s: float | None, ex
 
 
 def test_quiet_progress_writes_nothing() -> None:
-    stream = _Stream(False)
+    stream = FakeStream(False)
     progress = replay._Progress(stream, False, clock=lambda: 1e9)
     progress.frame(replay.ReplaySummary(target="t"), 1.0)
     progress.close()
