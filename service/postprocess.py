@@ -482,7 +482,10 @@ def postprocess(
     m = int(labels.max()) + 1
     fused, fused_sigma = fuse_clusters_planes(labels, planes, sigma, m)
     size = cluster_sizes(labels, m)
-    cluster_alpha = cluster_means(labels, alpha, m)
+    if prob is None:
+        cluster_alpha, cluster_prob = cluster_means(labels, alpha, m), None
+    else:
+        cluster_alpha, cluster_prob = cluster_means(labels, np.stack([alpha, prob]), m)
     cluster_stage = np.empty(m, dtype=np.int64)
     cluster_stage[labels] = stage_of_point
     stage_class = np.array([c for c, _, _ in stages], dtype=np.int64)
@@ -496,7 +499,7 @@ def postprocess(
 
     # The score is the likelihood α/(2σ̂) of a box of weight `weight`: α, or p̄·α (probability_score);
     # NMS starts from it (adaptive soft NMS lowers it by raising σ, Soft-NMS by its own decay).
-    weight = cluster_alpha if prob is None else cluster_alpha * cluster_means(labels, prob, m)
+    weight = cluster_alpha if cluster_prob is None else cluster_alpha * cluster_prob
     # Clusters are numbered stage after stage, so each class's candidates form one run.
     cluster_score = likelihood_score(weight, fused_sigma)
     kept, kept_sigma, kept_score = [], [], []
@@ -527,12 +530,17 @@ def postprocess(
     within = np.arange(int(indptr[-1]), dtype=np.int64) - np.repeat(indptr[:-1], num_points)
     member_pixels = grouped_pixels[np.repeat(member_start[chosen], num_points) + within]
     label = cluster_class[chosen]
-    # The class probability is only reported, so it is averaged over the kept clusters alone.
-    object_probs = class_probs[1:].reshape(len(config.class_names), pixels)
-    member_probability = object_probs[np.repeat(label, num_points), member_pixels].astype(np.float64)
+    if cluster_prob is not None:
+        probability = cluster_prob[chosen]
+    else:
+        # Without probability_score the class probability is only reported, so it is averaged over
+        # the kept clusters alone.
+        object_probs = class_probs[1:].reshape(len(config.class_names), pixels)
+        member_probability = object_probs[np.repeat(label, num_points), member_pixels].astype(np.float64)
+        probability = np.add.reduceat(member_probability, indptr[:-1]) / num_points
     return RawDetections(
         label=label,
-        probability=np.add.reduceat(member_probability, indptr[:-1]) / num_points,
+        probability=probability,
         alpha=cluster_alpha[chosen],
         sigma=np.concatenate(kept_sigma)[order],
         score=score[order],
