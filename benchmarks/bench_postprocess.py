@@ -52,7 +52,13 @@ from service.boxes import box_corners  # noqa: E402
 from service.detection import detections_from_raw  # noqa: E402
 from service.meanshift import cluster_means, fuse_clusters_planes, mean_shift_clusters  # noqa: E402
 from service.nms import adaptive_nms, likelihood_score  # noqa: E402
-from service.postprocess import NmsMode, PostprocessConfig, RawDetections, postprocess  # noqa: E402
+from service.postprocess import (  # noqa: E402
+    NmsMode,
+    PostprocessConfig,
+    RawDetections,
+    foreground_pixels,
+    postprocess,
+)
 from service.reference.postprocess import adaptive_nms_shapely_reference, exact_mean_shift  # noqa: E402
 
 H = 64
@@ -156,9 +162,7 @@ class Extracted:
 def extract(frame: Frame, config: PostprocessConfig) -> Extracted:
     pixels = frame.valid.size
     planes, sigma, alpha, stage, stage_class = [], [], [], [], []
-    for c in range(C):
-        mask = frame.valid.reshape(-1) & (frame.class_probs[1 + c].reshape(-1) > config.thresholds[c])
-        fg = np.flatnonzero(mask)
+    for c, fg in enumerate(foreground_pixels(frame.class_probs, frame.valid, config.thresholds)):
         for k in range(config.components_per_class[c] if fg.size else 0):
             planes.append(np.take(frame.corners[c, k].reshape(8, pixels), fg, axis=1).astype(np.float64))
             sigma.append(np.exp(frame.log_sigma[c, k].reshape(-1)[fg].astype(np.float64)))
