@@ -14,7 +14,10 @@ Columns: ``front`` covers azimuth [−45°, +45°) with column 0 at +45° (the l
 sees it) and W = ``columns_360 / 4`` (512); ``full`` covers [−180°, +180°) with column 0 at +180° and
 W = ``columns_360`` (2048). Column c holds azimuths [a_hi − (c+1)Δ, a_hi − cΔ) with Δ = span / W; in
 the full image, azimuths at ±180° (float32 π exceeds π) wrap into the first or last column, whose
-directions they are. Points outside the field of view are dropped. In a cell with several points the
+directions they are. Points outside the field of view are dropped, and so are points at the origin
+(x = y = z = 0), which drivers of organised clouds write where a beam got no return: at range 0 such a
+placeholder would win its cell (azimuth atan2(0, 0) = 0, straight ahead) over the real return there,
+and break the ring order a KITTI-style sweep's laser ids are recovered from. In a cell with several points the
 smallest range (float32) wins, equal ranges going to the lowest point index, so the image is
 deterministic.
 
@@ -28,7 +31,7 @@ from __future__ import annotations
 import enum
 import io
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Any
 
 import numpy as np
@@ -194,6 +197,27 @@ def uniform_row_of_elevation(elevation: np.ndarray, sensor: SensorModel, rows: i
     return np.clip(row, 0, rows - 1).astype(np.int64)
 
 
+def returns_of(points: np.ndarray) -> np.ndarray | None:
+    """The points that are returns, not no-return placeholders at the origin (module docstring).
+
+    Args:
+        points: float[N, ≥3] (x, y, z metres first).
+
+    Returns:
+        None when every point is a return (the common case, checked on one column); else int64[M]
+        ascending indices of the points not at (0, 0, 0), M < N (M = 0 when none is).
+    """
+    on_x = np.flatnonzero(points[:, 0] == 0)
+    if on_x.size == 0:
+        return None
+    origin = on_x[(points[on_x, 1] == 0) & (points[on_x, 2] == 0)]
+    if origin.size == 0:
+        return None
+    keep = np.ones(points.shape[0], dtype=bool)
+    keep[origin] = False
+    return np.flatnonzero(keep)
+
+
 def empty_range_image(sensor: SensorModel, config: RangeImageConfig, ring_method: str) -> RangeImage:
     _, height, width = config.shape(sensor)
     return RangeImage(
@@ -230,6 +254,14 @@ def build_range_image(
     if ring_method not in RING_METHODS:
         raise ValueError(f"ring_method must be one of {', '.join(RING_METHODS)}, got {ring_method!r}")
     points = np.asarray(sweep.points, dtype=np.float32)  # a validated Sweep already is: no copy
+    returns = returns_of(points)
+    if returns is not None:
+        # The image of the real returns alone, its point index mapped back to the sweep's numbering.
+        ring = None if sweep.ring is None else sweep.ring[returns]
+        inner = build_range_image(Sweep(points[returns], ring), sensor, config, ring_method=ring_method)
+        index = inner.point_index
+        mapped = np.where(index >= 0, returns[np.maximum(index, 0)], -1) if returns.size else index
+        return replace(inner, point_index=mapped)
     num_points = int(points.shape[0])
     _, height, width = config.shape(sensor)
     az = azimuth(points)

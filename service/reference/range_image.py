@@ -39,6 +39,8 @@ def range_image_reference(
     best: dict[tuple[int, int], tuple[np.float32, int]] = {}
     for i in range(sweep.num_points):
         x, y, z = sweep.points[i, :3]  # float32 scalars: float32 arithmetic below
+        if x == 0 and y == 0 and z == 0:
+            continue  # a no-return placeholder, not a point
         a = np.arctan2(y, x)
         if config.fov == "front":
             if not lo <= a < hi:

@@ -177,6 +177,62 @@ def test_points_outside_the_front_are_dropped(rng: np.random.Generator) -> None:
     assert full.fill_fraction > 0
 
 
+def with_placeholders(
+    rng: np.random.Generator, sweep: Sweep, count: int, sensor: SensorModel
+) -> tuple[Sweep, np.ndarray]:
+    """The sweep with `count` no-return placeholders (0, 0, 0, intensity) inserted at random places, as
+    an organised cloud stores them; and the new index of each original point."""
+    n = sweep.num_points
+    where = np.sort(rng.integers(0, n + 1, count))
+    points = np.insert(sweep.points, where, np.zeros(4, np.float32), axis=0)
+    points[np.insert(np.zeros(n, bool), where, True), 3] = rng.uniform(0, 1, count)
+    new_index = np.arange(n) + np.searchsorted(where, np.arange(n), side="right")
+    ring = None
+    if sweep.ring is not None:
+        ring = np.insert(sweep.ring, where, rng.integers(0, sensor.num_lasers, count).astype(np.int16))
+    return Sweep(points, ring), new_index
+
+
+@pytest.mark.parametrize("config", CONFIGS, ids=lambda c: f"{c.fov}-{c.columns}-{c.row_mode.value}-{c.rows}")
+def test_points_at_the_origin_are_no_returns(rng: np.random.Generator, config: RangeImageConfig) -> None:
+    """Placeholders at (0, 0, 0) take no cell (at range 0 they would win the cells straight ahead) and
+    shift no index: the image is the one without them, its point index in the sweep's own numbering."""
+    sensor = small_sensor(rng)
+    sweep = random_sweep(rng, sensor, 2000)
+    padded, new_index = with_placeholders(rng, sweep, 300, sensor)
+    assert_matches_reference(padded, sensor, config)
+    plain = build_range_image(sweep, sensor, config, ring_method="field")
+    got = build_range_image(padded, sensor, config, ring_method="field")
+    np.testing.assert_array_equal(got.image, plain.image)
+    filled = plain.point_index >= 0
+    np.testing.assert_array_equal(got.point_index[filled], new_index[plain.point_index[filled]])
+    np.testing.assert_array_equal(got.point_index[~filled], -1)
+    # a point on one axis only (x = 0, or y = z = 0) is a real point
+    on_axes = np.array([[0, 5, 0, 0.5], [0, 0, -3, 0.5], [7, 0, 0, 0.5]], np.float32)
+    few = build_range_image(
+        Sweep(on_axes, np.arange(3, dtype=np.int16)), sensor, RangeImageConfig(fov="full")
+    )
+    assert np.count_nonzero(few.point_index >= 0) == 3
+    # nothing but placeholders: the empty image
+    blank = build_range_image(Sweep(np.zeros((5, 4), np.float32), None), sensor, config)
+    assert not blank.image.any() and np.all(blank.point_index == -1)
+
+
+def test_placeholders_do_not_break_the_ring_order() -> None:
+    """Ring after ring with no-returns interleaved (an organised cloud's missing beams): the laser ids
+    still come from the order, and the image is the one without the placeholders."""
+    sensor = default_sensor_model()
+    rng = np.random.default_rng(5)
+    points, _ = simulate_ordered_sweep(sensor, rng, points_per_ring=400)
+    padded, new_index = with_placeholders(rng, Sweep(points), 500, sensor)
+    plain = build_range_image(Sweep(points), sensor, ring_method="order")
+    got = build_range_image(padded, sensor, ring_method="order")
+    assert got.ring_method == "order" and build_range_image(padded, sensor).ring_method == "order"
+    np.testing.assert_array_equal(got.image, plain.image)
+    filled = plain.point_index >= 0
+    np.testing.assert_array_equal(got.point_index[filled], new_index[plain.point_index[filled]])
+
+
 def test_shapes_and_ring_methods() -> None:
     sensor = default_sensor_model()
     rng = np.random.default_rng(3)
