@@ -537,6 +537,15 @@ def _json_frame(body: dict[str, Any]) -> tuple[str | None, int | None]:
         raise InvalidSweepError(f"'frame_id' must be a string, got {type(frame_id).__name__}")
     if frame_id is not None and len(frame_id) > MAX_FRAME_ID:
         raise InvalidSweepError(f"'frame_id' has {len(frame_id)} characters, more than {MAX_FRAME_ID}")
+    if frame_id is not None and not frame_id.isascii():
+        # JSON's \ud800 escapes decode to lone surrogates, which no UTF-8 answer can echo: refused
+        # here, before the detection runs, rather than failing when the answer is encoded.
+        try:
+            frame_id.encode("utf-8")
+        except UnicodeEncodeError:
+            raise InvalidSweepError(
+                "'frame_id' is not valid Unicode: it holds a lone surrogate (\\ud800-\\udfff)"
+            ) from None
     timestamp = body.get("timestamp_ns")
     if timestamp is not None and (isinstance(timestamp, bool) or not isinstance(timestamp, int)):
         raise InvalidSweepError(f"'timestamp_ns' must be an integer (nanoseconds), got {timestamp!r}"[:200])

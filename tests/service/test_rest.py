@@ -224,6 +224,15 @@ def test_frame_id_and_timestamp_are_echoed(server: str, small_bytes: bytes) -> N
     answer = post(server, body, media_type="application/json", params={"frame_id": "from-query"}).json()
     assert (answer["frame_id"], answer["timestamp_ns"]) == ("from-query", 17)
 
+    # Any Unicode id is echoed; a lone surrogate (valid JSON, no valid UTF-8) is a 400, not a 500.
+    body = json.dumps({"points": points, "frame_id": "Straße/ü-7 🚗"}).encode()
+    assert post(server, body, media_type="application/json").json()["frame_id"] == "Straße/ü-7 🚗"
+    refused = post(
+        server, b'{"points": [[1, 2, 3, 0.5]], "frame_id": "a\\ud800"}', media_type="application/json"
+    )
+    assert refused.status_code == 400, refused.text
+    assert "'frame_id' is not valid Unicode" in refused.json()["error"]["message"]
+
 
 @pytest.mark.kitti
 def test_format_png_answers_the_top_view_picture(server: str, small_bytes: bytes) -> None:
