@@ -407,7 +407,8 @@ def _read_npy_header(fp: BinaryIO, total_bytes: int, max_points: int) -> _NpyLay
         )
     if dtype.subdtype is not None:
         raise InvalidSweepError(f".npy dtype {dtype} is a sub-array type; send a plain [N, 4] float32 array")
-    if any(dim < 0 for dim in shape):
+    # numpy's header parser takes any literal ints, bools among them ((True, 4) reshapes nothing)
+    if any(type(dim) is not int or dim < 0 for dim in shape):
         raise InvalidSweepError(f".npy header has an invalid shape {shape}")
 
     if dtype.names is None:

@@ -385,6 +385,18 @@ def _npy_with_header(header: str, data: bytes = b"", version: tuple[int, int] = 
         ),
         (_npy_with_header("{'descr': '<f4', 'fortran_order': False, 'shape': (-3, 4), }\n"), ["shape"]),
         (
+            _npy_with_header("{'descr': '<f4', 'fortran_order': False, 'shape': (True, 4), }\n", bytes(16)),
+            ["invalid shape (True, 4)"],
+        ),
+        (
+            _npy_with_header(
+                "{'descr': [('x', '<f4'), ('y', '<f4'), ('z', '<f4'), ('intensity', '<f4')], "
+                "'fortran_order': False, 'shape': (True,), }\n",
+                bytes(16),
+            ),
+            ["invalid shape (True,)"],
+        ),
+        (
             _npy_with_header("{'descr': 'ZZ9', 'fortran_order': False, 'shape': (3, 4), }\n"),
             [BAD_HEADER],
         ),
