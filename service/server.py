@@ -191,6 +191,11 @@ class ServiceProcess:
             # the serve extras) is applied here, as uvicorn.run would.
             with asyncio.Runner(loop_factory=self.http.config.get_loop_factory()) as runner:
                 runner.run(self.http.serve())
+        except SystemExit:
+            # uvicorn exits (status 3) when it cannot bind, after logging why: answered below with this
+            # CLI's status 2 and one line naming the address.
+            if self.http.started:
+                raise
         finally:
             self.grpc.stop(0)
         if not self.http.started and self._exit_status == 0:
