@@ -51,8 +51,10 @@ RUN ln -s "$(python -c "import importlib.util, pathlib; print(pathlib.Path(impor
 USER 10001:10001
 WORKDIR /tmp
 EXPOSE 8000 50051
-# The slim base has no curl; urlopen raises on anything but 2xx (503 while the model warms up).
-HEALTHCHECK --interval=15s --timeout=5s --start-period=30s --retries=3 \
-    CMD python -c "import os, urllib.request; urllib.request.urlopen('http://127.0.0.1:' + os.environ.get('LASERNET_HTTP_PORT', '8000') + '/v2/health/ready', timeout=4)"
+# Every interface, as a setting rather than a flag, so that LASERNET_HOST can still change it (flags win).
+ENV LASERNET_HOST=0.0.0.0
+# `lasernet health` reads the same LASERNET_* settings as serve (port, TLS, interface): 0 ready, 1 not
+# (503 while the model warms up or drains, or nothing listening).
+HEALTHCHECK --interval=15s --timeout=5s --start-period=30s --retries=3 CMD ["lasernet", "health", "--timeout", "4"]
 ENTRYPOINT ["lasernet"]
-CMD ["serve", "--host", "0.0.0.0"]
+CMD ["serve"]

@@ -46,6 +46,9 @@ def build_parser() -> argparse.ArgumentParser:
     from service.cli_serve import add_serve_command
 
     add_serve_command(sub)
+    from service.cli_health import add_health_command
+
+    add_health_command(sub)
     from service.cli_replay import add_replay_command
 
     add_replay_command(sub)

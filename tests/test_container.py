@@ -133,10 +133,12 @@ def _assert_same_detections(served: list[dict], expected: DetectionResult) -> No
 def test_image_config_runs_lasernet_serve_as_a_non_root_user_with_a_health_check(image: str) -> None:
     config = json.loads(_buildah("inspect", "--type", "image", image).stdout)["Docker"]["config"]
     assert config["Entrypoint"] == ["lasernet"]
-    assert config["Cmd"][:1] == ["serve"]
+    # Every interface through the setting, not a flag, so that LASERNET_HOST can still change it.
+    assert config["Cmd"] == ["serve"] and "LASERNET_HOST=0.0.0.0" in config["Env"]
     assert {"8000/tcp", "50051/tcp"} <= set(config["ExposedPorts"])
     assert config["User"] and not config["User"].startswith(("0", "root"))
-    assert "/v2/health/ready" in " ".join(config["Healthcheck"]["Test"])
+    # The check that reads serve's own settings (port, TLS), run below against a serving container.
+    assert config["Healthcheck"]["Test"][:3] == ["CMD", "lasernet", "health"]
 
 
 def test_image_has_no_torch_runs_as_non_root_and_detects_with_the_packaged_model(
@@ -184,9 +186,15 @@ def test_serves_a_kitti_sweep_over_http_and_drains_on_sigterm(
 ) -> None:
     sweep = kitti_dir / "training" / "velodyne" / "000000.bin"
     http_port, grpc_port = _free_ports(2)
-    env = {"LASERNET_HTTP_PORT": str(http_port), "LASERNET_GRPC_PORT": str(grpc_port)}
+    # LASERNET_HOST over the image's 0.0.0.0 (chroot isolation shares this machine's network), which
+    # the image's health check reads too.
+    env = {
+        "LASERNET_HTTP_PORT": str(http_port),
+        "LASERNET_GRPC_PORT": str(grpc_port),
+        "LASERNET_HOST": "127.0.0.1",
+    }
     # chroot isolation has no pid namespace: the shell's $$ is the server's pid on this machine too.
-    command = _run_in(container, "sh", "-c", 'echo "$$"; exec lasernet serve --host 127.0.0.1', env=env)
+    command = _run_in(container, "sh", "-c", 'echo "$$"; exec lasernet serve', env=env)
     server = subprocess.Popen(command, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
     log: list[str] = []
     pid = None

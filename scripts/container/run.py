@@ -7,7 +7,7 @@ drains and exits 0 (buildah, signalled itself, would kill it). The exit status i
 
     python3 scripts/container/run.py [--tag dev] [-e NAME=VALUE] [-v HOST:CONTAINER[:ro]] [-- COMMAND ...]
 
-Without a command it runs the image's own (``lasernet serve --host 0.0.0.0``).
+Without a command it runs the image's own (``lasernet serve``, on every interface: ``LASERNET_HOST=0.0.0.0``).
 """
 
 from __future__ import annotations

@@ -86,6 +86,18 @@ def _wait_ready(base: str, timeout: float = 30.0, verify: bool | ssl.SSLContext 
     raise AssertionError("the server never became ready")
 
 
+def _health(env: dict[str, str]) -> subprocess.CompletedProcess[str]:
+    """``lasernet health`` with these LASERNET_* settings (the container's HEALTHCHECK)."""
+    return subprocess.run(
+        [sys.executable, "-m", "service.cli", "health", "--timeout", "5"],
+        capture_output=True,
+        text=True,
+        env={**os.environ, **env},
+        cwd=Path(__file__).resolve().parent,
+        timeout=60,
+    )
+
+
 def test_serve_answers_rest_and_grpc_then_exits_0_on_sigterm(tiny_model_path, kitti_bins):
     from grpc_health.v1 import health_pb2, health_pb2_grpc
 
@@ -116,8 +128,16 @@ def test_serve_answers_rest_and_grpc_then_exits_0_on_sigterm(tiny_model_path, ki
         for mine, theirs in zip(answer.detections, rest.json()["detections"], strict=True):
             assert mine.label == theirs["label"]
             np.testing.assert_allclose([mine.center_x, mine.center_y], theirs["center"], atol=1e-4)
+        # The health check finds the server from the same settings (a server on every interface is
+        # asked on loopback), and fails once nothing listens there.
+        everywhere = {"LASERNET_HTTP_PORT": str(http_port), "LASERNET_HOST": "0.0.0.0"}
+        assert _health(everywhere).returncode == 0, _health(everywhere).stderr
         process.send_signal(signal.SIGTERM)
         assert process.wait(timeout=30) == 0, "".join(log)
+    gone = _health(everywhere)
+    assert gone.returncode == 1 and f"http://127.0.0.1:{http_port}/v2/health/ready" in gone.stderr, (
+        gone.stderr
+    )
     text = "".join(log)
     assert "draining" in text and "Traceback" not in text
     assert "settings:" not in text  # the default limits agree with each other
@@ -231,6 +251,10 @@ def test_tls_on_both_servers_with_api_keys_refused_requests_are_logged_without_s
             assert refused.status_code == 401, refused.text
             assert wrong not in refused.text and key not in refused.text
         assert post({**octet, "authorization": f"Bearer {key}"}).status_code == 200
+        # TLS in the settings: the health check asks over https (plain http would fail the check).
+        health = _health({**env, "LASERNET_HTTP_PORT": str(http_port)})
+        assert health.returncode == 0, health.stderr
+        assert _health({"LASERNET_HTTP_PORT": str(http_port)}).returncode == 1
 
         credentials = grpc.ssl_channel_credentials(root_certificates=certs.ca.read_bytes())
         with grpc.secure_channel(f"127.0.0.1:{grpc_port}", credentials) as channel:
@@ -248,6 +272,25 @@ def test_tls_on_both_servers_with_api_keys_refused_requests_are_logged_without_s
     assert "refused POST /v1/detect from 127.0.0.1" in text and "missing API key" in text, text
     assert text.count("invalid API key") == 2 and "refused Detect from ipv4:127.0.0.1" in text, text
     assert key not in text and wrong not in text
+
+
+@pytest.mark.parametrize("which", ["--http-port", "--grpc-port"])
+def test_a_port_already_taken_ends_serve_with_one_line_and_status_2(tiny_model_path, which):
+    import socket
+
+    with socket.socket() as taken:
+        taken.bind(("127.0.0.1", 0))
+        taken.listen()
+        port = str(taken.getsockname()[1])
+        ports = {"--http-port": "0", "--grpc-port": "0", which: port}
+        process = _serve("--model", str(tiny_model_path), *(a for item in ports.items() for a in item))
+        output, _ = process.communicate(timeout=60)
+    assert process.returncode == 2, output
+    said = {
+        "--http-port": "the REST server could not start on",
+        "--grpc-port": "the gRPC server cannot listen on",
+    }
+    assert f"{said[which]} 127.0.0.1:{port}" in output and "Traceback" not in output, output
 
 
 def test_bad_settings_from_the_environment_exit_2_naming_the_variable(tmp_path):

@@ -1,0 +1,98 @@
+"""``lasernet health``: is the server on this machine ready? The container image's HEALTHCHECK.
+
+It asks ``GET /v2/health/ready`` of the REST server that the same ``LASERNET_*`` settings describe as
+``lasernet serve`` reads them: the port (``LASERNET_HTTP_PORT``), the scheme (https when
+``LASERNET_TLS_CERT_FILE`` is set) and the interface (loopback when the server binds every interface).
+So a health check stays right when a deployment moves the port or turns TLS on, which a fixed
+``http://127.0.0.1:8000`` URL did not.
+
+Exit status: 0 when the server answers 200 (ready), 1 otherwise: not ready (503 while the model warms
+up or drains), unreachable, or settings that do not parse. Docker reserves 2 for itself, so this
+command never uses it; one line on stderr says why.
+"""
+
+from __future__ import annotations
+
+import argparse
+import ipaddress
+import ssl
+import sys
+import urllib.error
+import urllib.request
+
+__all__ = ["add_health_command", "ready_url"]
+
+READY_PATH = "/v2/health/ready"
+
+
+def add_health_command(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser(
+        "health",
+        help="exit 0 when the local server is ready, 1 when not (the container's health check)",
+        description=(
+            f"GET {READY_PATH} of the server that the LASERNET_* settings describe (port, TLS, interface) on "
+            "this machine: exit 0 on 200, else one line on stderr and exit 1. Over TLS the certificate is "
+            "not verified: this asks whether the server is ready, not who it is."
+        ),
+    )
+    p.add_argument(
+        "--url",
+        default=None,
+        help="the server's base URL, e.g. http://127.0.0.1:8000 (default: from the LASERNET_* settings)",
+    )
+    p.add_argument("--timeout", type=float, default=4.0, metavar="S", help="seconds to wait (default 4)")
+    p.set_defaults(handler=_cmd_health)
+
+
+def ready_url(host: str, port: int, tls: bool) -> str:
+    """The readiness URL of a server bound to ``host``:``port``, as seen from the same machine.
+
+    A server bound to every interface (``0.0.0.0``, ``::`` or empty) is asked on loopback; any other
+    host is asked as it is (an IPv6 address in brackets).
+    """
+    try:
+        address = ipaddress.ip_address(host) if host else None
+    except ValueError:
+        address = None  # a name: asked by that name
+    if not host or (address is not None and address.is_unspecified):
+        host = "::1" if address is not None and address.version == 6 else "127.0.0.1"
+        address = ipaddress.ip_address(host)
+    netloc = f"[{host}]" if address is not None and address.version == 6 else host
+    return f"{'https' if tls else 'http'}://{netloc}:{port}{READY_PATH}"
+
+
+def _cmd_health(args: argparse.Namespace) -> int:
+    from service.errors import LaserNetError
+
+    if not args.timeout > 0:
+        print(f"lasernet health: --timeout must be > 0 seconds, got {args.timeout}", file=sys.stderr)
+        return 1
+    if args.url is not None:
+        url = args.url.rstrip("/") + READY_PATH
+    else:
+        from service.settings import load_settings
+
+        try:
+            settings = load_settings()
+        except LaserNetError as exc:
+            print(f"lasernet health: {exc}", file=sys.stderr)
+            return 1
+        url = ready_url(settings.host, settings.http_port, settings.tls_cert_file is not None)
+    context = None
+    if url.startswith("https:"):
+        context = ssl.create_default_context()
+        context.check_hostname = False
+        context.verify_mode = ssl.CERT_NONE
+    try:
+        with urllib.request.urlopen(url, timeout=args.timeout, context=context) as response:
+            status = response.status
+    except urllib.error.HTTPError as exc:  # urlopen raises on every status but 2xx
+        print(f"lasernet health: {url} answered {exc.code} (not ready)", file=sys.stderr)
+        return 1
+    except (OSError, ValueError) as exc:  # refused, timed out, TLS failure, a malformed --url
+        print(f"lasernet health: {url}: {getattr(exc, 'reason', None) or exc}", file=sys.stderr)
+        return 1
+    if status != 200:
+        print(f"lasernet health: {url} answered {status} (not ready)", file=sys.stderr)
+        return 1
+    return 0

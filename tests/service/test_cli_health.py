@@ -1,0 +1,59 @@
+"""``lasernet health``: which URL it asks, and its exit status without a server or with bad settings."""
+
+from __future__ import annotations
+
+import os
+import socket
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from service.cli_health import ready_url
+
+
+@pytest.mark.parametrize(
+    ("host", "tls", "url"),
+    [
+        ("0.0.0.0", False, "http://127.0.0.1:8000/v2/health/ready"),
+        ("", False, "http://127.0.0.1:8000/v2/health/ready"),
+        ("::", True, "https://[::1]:8000/v2/health/ready"),
+        ("127.0.0.1", True, "https://127.0.0.1:8000/v2/health/ready"),
+        ("10.1.2.3", False, "http://10.1.2.3:8000/v2/health/ready"),
+        ("fd00::7", False, "http://[fd00::7]:8000/v2/health/ready"),
+        ("lidar-box.local", False, "http://lidar-box.local:8000/v2/health/ready"),
+    ],
+)
+def test_the_url_is_the_servers_as_seen_from_this_machine(host: str, tls: bool, url: str) -> None:
+    assert ready_url(host, 8000, tls) == url
+
+
+def _health(*args: str, env: dict[str, str]) -> subprocess.CompletedProcess[str]:
+    return subprocess.run(
+        [sys.executable, "-m", "service.cli", "health", *args],
+        capture_output=True,
+        text=True,
+        env={**os.environ, **env},
+        cwd=Path(__file__).resolve().parent,
+        timeout=60,
+    )
+
+
+def _closed_port() -> int:
+    with socket.socket() as probe:
+        probe.bind(("127.0.0.1", 0))
+        return probe.getsockname()[1]
+
+
+def test_no_server_bad_settings_and_bad_flags_exit_1_with_one_line() -> None:
+    """Docker reads 1 as unhealthy and reserves 2: every failure is 1, with the reason on stderr."""
+    port = _closed_port()
+    nobody = _health(env={"LASERNET_HTTP_PORT": str(port)})
+    assert nobody.returncode == 1 and f"http://127.0.0.1:{port}/v2/health/ready" in nobody.stderr
+    assert len(nobody.stderr.strip().splitlines()) == 1
+    bad = _health(env={"LASERNET_HTTP_PORT": "eighty"})
+    assert bad.returncode == 1 and "LASERNET_HTTP_PORT" in bad.stderr and "Traceback" not in bad.stderr
+    url = _health("--url", f"http://127.0.0.1:{port}/", env={})
+    assert url.returncode == 1 and f"http://127.0.0.1:{port}/v2/health/ready" in url.stderr
+    assert _health("--timeout", "0", env={}).returncode == 1
