@@ -330,8 +330,29 @@ class _DetectorServicer(pb_grpc.DetectorServicer):
         self._streams: set[_StreamQueue] = set()
         self._stopping = False
         self._calls = 0  # open Detect and StreamDetect calls, guarded by _lock
+        # Detector RPCs not yet terminated (their answer or status sent), for stop: a count of its own,
+        # since _calls is given back before a Detect's answer goes out.
+        self._rpcs = 0
+        self._rpcs_changed = threading.Condition()
 
     # ------------------------------------------------------------------ shared
+    def _track_rpc(self, context: grpc.ServicerContext) -> None:
+        """Count a Detector RPC until gRPC has terminated it (answered, aborted or cancelled)."""
+        with self._rpcs_changed:
+            self._rpcs += 1
+        if not context.add_callback(self._rpc_ended):  # it already ended
+            self._rpc_ended()
+
+    def _rpc_ended(self) -> None:
+        with self._rpcs_changed:
+            self._rpcs -= 1
+            self._rpcs_changed.notify_all()
+
+    def wait_rpcs_ended(self, timeout: float) -> bool:
+        """Block until no Detector RPC is open (True) or ``timeout`` seconds passed (False)."""
+        with self._rpcs_changed:
+            return self._rpcs_changed.wait_for(lambda: self._rpcs == 0, timeout)
+
     def _take_call(self) -> None:
         """Count one more open Detector call, or raise OverloadedError at ``grpc_max_concurrent_rpcs``.
 
@@ -431,6 +452,7 @@ class _DetectorServicer(pb_grpc.DetectorServicer):
         self, request: pb.DetectRequest | _MalformedRequest, context: grpc.ServicerContext
     ) -> pb.DetectResponse:
         arrival = time.monotonic()
+        self._track_rpc(context)
         # The client's own deadline wins when it is sooner (time_remaining() is huge without one).
         deadline = min(arrival + self._settings.request_timeout_s, arrival + context.time_remaining())
         try:
@@ -462,6 +484,7 @@ class _DetectorServicer(pb_grpc.DetectorServicer):
         self, request_iterator: Iterator[pb.DetectRequest | _MalformedRequest], context: grpc.ServicerContext
     ) -> Iterator[pb.DetectResponse]:
         start = time.monotonic()
+        self._track_rpc(context)
         queue = _StreamQueue(self._settings.stream_policy, self._settings.stream_queue_size, self._on_drop)
         released = threading.Event()
 
@@ -627,15 +650,25 @@ class GrpcServer:
 
         Health turns NOT_SERVING for good and open streams end with UNAVAILABLE after the frame they are
         detecting (a stream never ends on its own; it would otherwise hold the whole grace period).
-        Returns an Event set once the server has terminated.
+        Once no Detector call is left, the control calls that are still open (health Watch streams,
+        which Envoy and Linkerd keep open, and reflection streams) are cancelled instead of holding the
+        rest of the grace period too. Returns an Event set once the server has terminated.
         """
         self._health.enter_graceful_shutdown()
         self._servicer.stop()
         done = self._server.stop(grace)
+        if grace:
+            threading.Thread(
+                target=self._stop_after_detector_calls, args=(grace,), name="lasernet-grpc-drain", daemon=True
+            ).start()
         threading.Thread(
             target=self._release_pool, args=(done,), name="lasernet-grpc-stop", daemon=True
         ).start()
         return done
+
+    def _stop_after_detector_calls(self, grace: float) -> None:
+        if self._servicer.wait_rpcs_ended(grace):
+            self._server.stop(0)  # a shorter grace than the first call's takes effect
 
     def _release_pool(self, done: threading.Event) -> None:
         done.wait()

@@ -639,6 +639,31 @@ def test_graceful_stop_finishes_in_flight_work_refuses_new_calls_and_ends_stream
     assert engine.in_flight == 0 and sample(engine, "lasernet_open_streams") == 0
 
 
+def test_graceful_stop_ends_open_health_watches_once_no_detector_call_is_left(
+    detector: Detector, points: bytes
+) -> None:
+    """A health Watch stream (Envoy, Linkerd and grpc-health clients keep one open) would hold the stop for
+    the whole grace period; it is cancelled once the last Detector call has been answered."""
+    from grpc_health.v1 import health_pb2, health_pb2_grpc
+
+    engine = ready_engine(detector, GatedEngine)
+    with serving(engine) as server, grpc.insecure_channel(target(server)) as channel:
+        watch = health_pb2_grpc.HealthStub(channel).Watch(health_pb2.HealthCheckRequest(), timeout=120)
+        assert next(watch).status == health_pb2.HealthCheckResponse.SERVING
+        running = pb_grpc.DetectorStub(channel).Detect.future(pb.DetectRequest(points=points), timeout=WAIT_S)
+        engine.wait_entered()
+        start = time.monotonic()
+        done = server.stop(grace=60)
+        assert not done.wait(0.5)  # the detection in flight holds it ...
+        engine.gate.set()
+        assert running.result(timeout=WAIT_S).status == pb.FRAME_STATUS_OK  # ... and is answered
+        assert done.wait(WAIT_S), "the open Watch held the stop towards its 60 s grace"
+        assert time.monotonic() - start < WAIT_S
+        with pytest.raises(grpc.RpcError):  # the Watch ended (after NOT_SERVING), so the client reconnects
+            for update in watch:
+                assert update.status != health_pb2.HealthCheckResponse.SERVING
+
+
 def _ipv6_loopback() -> bool:
     import socket
 
