@@ -152,6 +152,8 @@ def test_image_has_no_torch_runs_as_non_root_and_detects_with_the_packaged_model
     uid, no_torch = result.stdout.split()
     assert int(uid) != 0
     assert no_torch == "True", "torch is importable in the serving image"
+    # deploy/k8s's preStop hook runs `sleep` in this image
+    assert subprocess.run(_run_in(container, "sleep", "0"), timeout=60).returncode == 0
 
     # No --model and no $LASERNET_MODEL: the model installed with the package.
     result = subprocess.run(

@@ -221,7 +221,12 @@ def test_resources_and_shutdown_grace() -> None:
     cpu = resources["limits"]["cpu"]
     assert re.fullmatch(r"[1-9]\d*", str(cpu)), f"CPU limit {cpu!r} is not a whole number of CPUs"
     grace = float(env(deployment).get("LASERNET_SHUTDOWN_GRACE_S", ServiceSettings().shutdown_grace_s))
-    assert deployment["spec"]["template"]["spec"]["terminationGracePeriodSeconds"] > grace
+    # The kubelet counts the preStop sleep (routing catches up meanwhile) against the same period.
+    command = container(deployment)["lifecycle"]["preStop"]["exec"]["command"]
+    assert command[0] == "sleep" and len(command) == 2
+    pre_stop = float(command[1])
+    assert 1 <= pre_stop <= 15
+    assert deployment["spec"]["template"]["spec"]["terminationGracePeriodSeconds"] > pre_stop + grace
 
 
 def test_the_pod_runs_unprivileged_as_the_images_user() -> None:

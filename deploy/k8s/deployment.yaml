@@ -26,9 +26,9 @@ spec:
         app.kubernetes.io/name: lasernet
         app.kubernetes.io/component: detector
     spec:
-      # Longer than the service's shutdown grace (LASERNET_SHUTDOWN_GRACE_S below): on SIGTERM readiness
-      # turns false, in-flight detections get that grace to finish, then the process exits 0 well before
-      # the kubelet's SIGKILL.
+      # Longer than the preStop sleep plus the service's shutdown grace (LASERNET_SHUTDOWN_GRACE_S below):
+      # on SIGTERM readiness turns false, in-flight detections get that grace to finish, then the process
+      # exits 0 well before the kubelet's SIGKILL.
       terminationGracePeriodSeconds: 30
       automountServiceAccountToken: false
       enableServiceLinks: false
@@ -102,6 +102,13 @@ spec:
             periodSeconds: 10
             timeoutSeconds: 3
             failureThreshold: 3
+          lifecycle:
+            # Endpoints, kube-proxy and load balancers stop routing to a terminating pod a few seconds after
+            # it starts terminating; connections arriving meanwhile would be refused once the service has
+            # drained. The kubelet sends SIGTERM after this sleep, so the service serves through it.
+            preStop:
+              exec:
+                command: ["sleep", "5"]
           securityContext:
             allowPrivilegeEscalation: false
             readOnlyRootFilesystem: true
