@@ -111,6 +111,12 @@ MAX_TOMBSTONES = 64
 #: send large ones).
 MAX_TOMBSTONE_ID_BYTES = 1 << 20
 
+
+def _utf8_bytes(text: str) -> int:
+    """The size of a frame id as it came (UTF-8), not its character count (up to 4 bytes each)."""
+    return len(text) if text.isascii() else len(text.encode("utf-8"))
+
+
 _RING_METHODS: dict[int, str | None] = {
     # AUTO is also what an unset field reads as (proto3), i.e. "the request does not say": the server's
     # configured default (settings.ring_method, itself "auto" unless changed).
@@ -260,7 +266,7 @@ class _StreamQueue:
                 old = self._entries[self._tombstones]
                 self._entries[self._tombstones] = _Frame(None, old.frame_id, old.timestamp_ns, old.arrival)
                 self._tombstones += 1
-                self._tombstone_id_bytes += len(old.frame_id)
+                self._tombstone_id_bytes += _utf8_bytes(old.frame_id)
                 self.dropped += 1
                 self._on_drop()
             self._entries.append(_Frame(request, request.frame_id, request.timestamp_ns, time.monotonic()))
@@ -277,7 +283,7 @@ class _StreamQueue:
             frame = self._entries.popleft()
             if frame.request is None:
                 self._tombstones -= 1
-                self._tombstone_id_bytes -= len(frame.frame_id)
+                self._tombstone_id_bytes -= _utf8_bytes(frame.frame_id)
             self._cond.notify_all()
             return frame
 

@@ -14,9 +14,12 @@ with ``type`` the metrics outcome of the engine's error table (``invalid_argumen
 ``method_not_allowed`` for routing). A client's input never answers 500.
 
 The order of checks on ``/v1/detect`` is chosen so that refusing costs as little as possible: the API
-key, then the query and the media type (no body needed), then admission (overload is a 503 before a
-byte of the body is read), then the declared ``Content-Length``, then the body itself is read as a
-stream and abandoned as soon as it passes ``max_body_bytes`` (chunked uploads declare no length). A
+key, then the query and the media type (no body needed), then an upload slot (``max_uploads`` bodies
+being received: a 503 before a byte of the body is read, as is a server loading or draining), then the
+declared ``Content-Length``, then the body itself is read as a stream and abandoned as soon as it
+passes ``max_body_bytes`` (chunked uploads declare no length). The detection's own slot
+(``max_in_flight``) is taken once the body is whole, so a slow upload never holds one; when they are
+all busy that 503 comes after the body was read. A
 response sent before the body was read whole closes the connection, so the server never drains an
 unbounded upload it has already refused.
 """

@@ -689,3 +689,24 @@ def test_an_ipv6_host_setting_binds_and_serves(detector: Detector, points: bytes
             assert answer.status == pb.FRAME_STATUS_OK
     finally:
         server.stop(0).wait(WAIT_S)
+
+
+def test_dropped_frames_ids_are_bounded_in_utf8_bytes_not_characters() -> None:
+    """drop-oldest keeps a dropped frame's id to answer it; those ids are bounded by
+    MAX_TOMBSTONE_ID_BYTES as sent (UTF-8), so ids of 3-byte characters stop the reader at a third of
+    the characters that ASCII ids would take."""
+    from service.grpc_server import MAX_TOMBSTONE_ID_BYTES, _StreamQueue
+
+    queue = _StreamQueue("drop-oldest", 1, lambda: None)
+    chars = MAX_TOMBSTONE_ID_BYTES // 10  # 4 ids of "€" × chars: 1.2 MiB in UTF-8, 0.4 Mi characters
+    for i in range(5):  # the first waits; each next one turns the one before into a tombstone
+        assert queue.put(pb.DetectRequest(frame_id="€" * chars + str(i)))
+    assert queue.dropped == 4
+    blocked = threading.Thread(target=queue.put, args=(pb.DetectRequest(frame_id="next"),), daemon=True)
+    blocked.start()
+    blocked.join(0.3)
+    assert blocked.is_alive(), "the reader went on past MAX_TOMBSTONE_ID_BYTES of dropped ids"
+    assert queue.get().request is None  # the client takes a tombstone's answer: room again
+    blocked.join(WAIT_S)
+    assert not blocked.is_alive()
+    queue.close()
