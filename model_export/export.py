@@ -252,7 +252,7 @@ def export_onnx(
 
 
 def add_export_command(sub: argparse._SubParsersAction) -> None:
-    """``lasernet export CHECKPOINT --out MODEL.onnx [--fov ...] [--int8 --calibration sim-val|DIR]``."""
+    """``lasernet export CHECKPOINT --out MODEL.onnx [--fov ...] [--int8 --calibration sim-calib|DIR]``."""
     p = sub.add_parser(
         "export",
         help="export a trained checkpoint to a self-describing ONNX model (optionally int8)",
@@ -283,9 +283,10 @@ def add_export_command(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--int8", action="store_true", help="write a statically quantized int8 model instead")
     p.add_argument(
         "--calibration",
-        default="sim-val",
-        metavar="sim-val|DIR",
-        help="int8 calibration data: simulated sim-val sweeps (default) or a folder of sweep files",
+        default="sim-calib",
+        metavar="sim-calib|sim-val|DIR",
+        help="int8 calibration data: simulated sweeps of a split no evaluation uses (sim-calib, the "
+        "default), the first sim-val sweeps (the default before 2026-12-23), or a folder of sweep files",
     )
     p.add_argument(
         "--calibration-frames", type=int, default=32, metavar="N", help="calibration sweeps (default 32)"

@@ -1,7 +1,8 @@
 """Static int8 quantization of an exported LaserNet model (onnxruntime.quantization, QDQ format).
 
 uint8 activations and int8 per-channel weights, calibrated (min/max) on range images of simulated
-sim-val sweeps or of the sweep files in a folder. Only the feature network is quantized (the
+sweeps of a split of their own (``sim-calib``, not one that is evaluated on) or of the sweep files in a
+folder. Only the feature network is quantized (the
 ``/extract*`` and ``/aggregate*`` nodes: convolutions, residual adds, concatenations, ReLUs); the input
 normalisation, the 1×1 head and the in-graph box decoding stay float32, because the corners are absolute
 metres (uint8 steps over a 100 m range would be ~0.4 m) and the class probabilities feed a threshold.
@@ -58,31 +59,42 @@ INT8_OPS = (
 # Float operators worth counting next to them: what quantization left in float32.
 _FLOAT_OPS = ("Conv", "FusedConv", "NchwcConv", "ConvTranspose", "QuantizeLinear", "DequantizeLinear")
 _QUANTIZED_PREFIXES = ("/extract", "/aggregate")
+#: The simulated calibration sources :func:`calibration_images` makes on the fly; the first is the default.
+SIMULATED_SOURCES = ("sim-calib", "sim-val")
 
 
 def calibration_images(source: str, metadata: ModelMetadata, *, frames: int = 32) -> list[np.ndarray]:
     """float32[5, H, W] range images to calibrate on, built as the runtime builds them.
 
-    source: ``"sim-val"`` (frames 0 … frames−1 of the simulator's sim-val split, made on the fly with the
-    model's sensor and field of view and the built-in statistics, as sim-val is written) or a folder of
-    sweep files (``.bin``/``.npy``/``.pcd``, sorted by name; a KITTI layout's ``training/velodyne`` or
-    ``velodyne`` subfolder is used when present).
+    source: ``"sim-calib"`` (frames 0 … frames−1 of the simulator's calibration split, made on the fly
+    with the model's sensor and field of view and the built-in statistics, as the evaluation splits are
+    written, but sharing no frame with them), ``"sim-val"`` (the same from the sim-val split, the
+    default of exports before 2026-12-23: its first frames are among those the model card scores) or a
+    folder of sweep files (``.bin``/``.npy``/``.pcd``, sorted by name; a KITTI layout's
+    ``training/velodyne`` or ``velodyne`` subfolder is used when present).
 
     Raises:
         ValueError: the folder holds no sweep files, or ``frames`` < 1.
     """
     if frames < 1:
         raise ValueError(f"frames must be at least 1, got {frames}")
-    if source == "sim-val":
+    if source in SIMULATED_SOURCES:
         from model_export.data.kitti_stats import builtin_stats
-        from model_export.data.simulator import SIM_VAL_SEED, SIM_VAL_SPLIT, frame_seed, simulate_frame
+        from model_export.data.simulator import (
+            SIM_CALIB_SPLIT,
+            SIM_VAL_SEED,
+            SIM_VAL_SPLIT,
+            frame_seed,
+            simulate_frame,
+        )
 
+        split = SIM_CALIB_SPLIT if source == "sim-calib" else SIM_VAL_SPLIT
         # the built-in statistics, as sim-val itself is written: not $LASERNET_KITTI_STATS, which would
         # make these frames, and so the int8 scales, depend on the environment
         stats = builtin_stats()
         sweeps: Iterator = (
             simulate_frame(
-                frame_seed(SIM_VAL_SEED, i, SIM_VAL_SPLIT), sensor=metadata.sensor, fov=metadata.image.fov,
+                frame_seed(SIM_VAL_SEED, i, split), sensor=metadata.sensor, fov=metadata.image.fov,
                 stats=stats,
             ).sweep
             for i in range(frames)
@@ -94,7 +106,9 @@ def calibration_images(source: str, metadata: ModelMetadata, *, frames: int = 32
                 folder = folder / sub
                 break
         if not folder.is_dir():
-            raise ValueError(f"calibration source {source!r} is neither 'sim-val' nor a folder")
+            raise ValueError(
+                f"calibration source {source!r} is neither {' nor '.join(SIMULATED_SOURCES)} nor a folder"
+            )
         files = sorted(p for p in folder.iterdir() if p.suffix.lower() in SUPPORTED_SUFFIXES)[:frames]
         if not files:
             raise ValueError(f"{folder} holds no sweep files ({', '.join(SUPPORTED_SUFFIXES)})")

@@ -20,11 +20,11 @@ ring one counter-clockwise turn starting at the sensor's ``ring_start_azimuth``)
 
 Seeds. Frame ``i`` of a data set with seed ``S`` draws from ``np.random.SeedSequence(S, spawn_key=(split,
 i))``: ``split`` 0 (:data:`TRAIN_SPLIT`) for ``write_frames`` / ``lasernet simulate``, 1
-(:data:`SIM_VAL_SPLIT`) for the sim-val evaluation split and 4 (:data:`SIM_DEV_SPLIT`) for the sim-dev
-split (both seed :data:`SIM_VAL_SEED`), so no training seed ever yields an evaluation frame, the two
-evaluation splits share none, and the output does not depend on the worker count. sim-val is the split
-the model card's figures are measured on; sim-dev, made the same way, is for choosing among checkpoints
-or settings without looking at sim-val.
+(:data:`SIM_VAL_SPLIT`) for the sim-val evaluation split, 4 (:data:`SIM_DEV_SPLIT`) for the sim-dev
+split and 5 (:data:`SIM_CALIB_SPLIT`) for int8 calibration (all seed :data:`SIM_VAL_SEED`), so no training
+seed ever yields an evaluation frame, the two evaluation splits share none, and the output does not depend
+on the worker count. sim-val is the split the model card's figures are measured on; sim-dev, made the same
+way, is for choosing among checkpoints or settings without looking at sim-val.
 """
 
 from __future__ import annotations
@@ -67,6 +67,8 @@ TRAIN_SPLIT = 0
 SIM_VAL_SPLIT = 1
 #: 4, not 2 or 3: model_export.dataset keys its augmentation and folder epochs with those
 SIM_DEV_SPLIT = 4
+#: int8 calibration frames (model_export.quantize, ``--calibration sim-calib``): neither split evaluated on
+SIM_CALIB_SPLIT = 5
 SIM_VAL_SEED = 20190615
 SIM_VAL_FRAMES = 500
 FOVS = ("front", "full")

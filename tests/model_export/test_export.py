@@ -246,7 +246,7 @@ def test_int8_quantization_runs_the_feature_network_in_int8(
 
     _, path = tiny
     metadata = ModelMetadata.from_props(_session(path).get_modelmeta().custom_metadata_map)
-    images = calibration_images("sim-val", metadata, frames=2)
+    images = calibration_images("sim-calib", metadata, frames=2)
     assert len(images) == 2 and images[0].shape == (5, 64, 512)
     monkeypatch.chdir(tmp_path)  # the quantizer must not leave files in the working directory
     out = tmp_path / "int8.onnx"
@@ -298,6 +298,20 @@ def test_sim_val_calibration_images_are_sim_val_whatever_the_statistics_variable
     monkeypatch.setenv(STATS_ENV, str(stats))
     for image, want in zip(calibration_images("sim-val", metadata, frames=2), expected, strict=True):
         np.testing.assert_array_equal(image, want)
+    # The default source, sim-calib, is made the same way from a split of its own: no sim-val frame.
+    from model_export.data.kitti_stats import builtin_stats
+    from model_export.data.simulator import SIM_CALIB_SPLIT, SIM_VAL_SEED, frame_seed, simulate_frame
+
+    calib = calibration_images("sim-calib", metadata, frames=3)
+    for i, image in enumerate(calib):
+        sweep = simulate_frame(
+            frame_seed(SIM_VAL_SEED, i, SIM_CALIB_SPLIT), sensor=metadata.sensor, fov=metadata.image.fov,
+            stats=builtin_stats(),
+        ).sweep  # fmt: skip
+        np.testing.assert_array_equal(image, build_range_image(sweep, metadata.sensor, metadata.image).image)
+        assert not any(np.array_equal(image, want) for want in expected)
+    with pytest.raises(ValueError, match="neither sim-calib nor sim-val nor a folder"):
+        calibration_images(str(tmp_path / "missing"), metadata)
 
 
 def test_calibration_from_a_folder(tmp_path: Path, tiny: tuple[object, Path]) -> None:
