@@ -664,7 +664,7 @@ def _train(
                     )
                 if step % config.checkpoint_every == 0 or final:
                     _checkpoint(last, model, optimizer, scheduler, step, spec, config, ctx)
-                    if step % config.checkpoint_every == 0:
+                    if step % config.checkpoint_every == 0 and config.step_checkpoints:
                         _checkpoint(
                             out / f"step_{step}.pt", model, optimizer, scheduler, step, spec, config, ctx
                         )

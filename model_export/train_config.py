@@ -173,6 +173,9 @@ class TrainConfig:
         sibling made steps 10–70× slower on a 2-core machine.
     log_every / checkpoint_every: steps between CSV rows / ``step_N.pt`` checkpoints (``last.pt`` is
         written with every checkpoint and at the end).
+    step_checkpoints: False writes ``last.pt`` alone every ``checkpoint_every`` steps, no ``step_N.pt``:
+        for a run whose output files are counted (a leased GPU machine returns a few), which still
+        loses at most ``checkpoint_every`` steps when it is killed.
     out: the run folder (metrics.csv, checkpoints, config.toml).
     seed: torch seed of the weight initialisation.
     init_trunk_from: a LaserNet checkpoint whose trunk (every layer but the final 1×1 prediction
@@ -204,6 +207,7 @@ class TrainConfig:
     threads: int | None = None
     log_every: int = 10
     checkpoint_every: int = 500
+    step_checkpoints: bool = True
     out: str = "runs/lasernet"
     seed: int = 0
     init_trunk_from: str | None = None

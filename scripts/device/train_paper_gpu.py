@@ -7,7 +7,9 @@ scheduler state, so the run resumes anywhere), ``metrics.csv``, ``config.toml`` 
 GPU, steps, it/s, the last losses and validation AP, on sim-dev as the config says: sim-val is left for the
 model card). Nothing else is written there: the device tool
 returns at most 8 files of 16 MiB each, and a paper-size checkpoint with Adam's moments is ≈ 16 MB, so the
-periodic ``step_N.pt`` checkpoints are switched off. Exporting, int8 and the evaluation on sim-val and the
+periodic ``step_N.pt`` checkpoints are switched off; ``last.pt`` is still rewritten every 500 steps
+(``step_checkpoints = false``), so a run killed past its time (the tool's ``timeout_s``) or by an error
+leaves its last 500-step checkpoint in ``--out``/run. Exporting, int8 and the evaluation on sim-val and the
 real KITTI frames run afterwards on CPU, where time is not leased (the commands are in
 ``models/README.md``).
 
@@ -88,8 +90,10 @@ def main(argv: list[str] | None = None) -> int:
     overrides = [
         f"device={args.device!r}",
         f"data.workers={workers}",
-        # last.pt only (written at the end): the device returns 8 files at most.
-        "checkpoint_every=1000000000",
+        # last.pt only, rewritten every 500 steps (atomically) and at the end: the device returns 8
+        # files at most, and a killed run keeps its last checkpoint.
+        "checkpoint_every=500",
+        "step_checkpoints=false",
         # A short validation at the end (the full sim-val evaluation runs on CPU afterwards).
         "validation.every=1000000000",
         "validation.frames=50",

@@ -146,6 +146,25 @@ def test_train_writes_metrics_checkpoints_and_lr_schedule(tmp_path):
     assert load_train_config(out / "config.toml") == config
 
 
+def test_without_step_checkpoints_last_pt_is_still_written_every_checkpoint_every(tmp_path, monkeypatch):
+    """A run whose files are counted (the leased GPU) keeps last.pt alone, rewritten as often as the
+    step checkpoints would be, so a killed run loses at most checkpoint_every steps."""
+    import model_export.train as train_module
+
+    written: list[tuple[str, int]] = []
+    save = train_module._checkpoint
+
+    def recording(path, model, optimizer, scheduler, step, *rest):
+        written.append((path.name, step))
+        save(path, model, optimizer, scheduler, step, *rest)
+
+    monkeypatch.setattr(train_module, "_checkpoint", recording)
+    out = tmp_path / "run"
+    train(_tiny(out, "iterations=5", "checkpoint_every=2", "step_checkpoints=false"), progress=False)
+    assert written == [("last.pt", 2), ("last.pt", 4), ("last.pt", 5)]
+    assert {p.name for p in out.glob("*.pt")} == {"last.pt"}
+
+
 def test_resume_continues_exactly(tmp_path):
     # a decay after step 3: a resumed scheduler that restarted its count would miss it
     schedule = ("optim.decay=0.5", "optim.decay_every=3")
