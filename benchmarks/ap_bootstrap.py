@@ -225,7 +225,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         if classes is not None and model_classes != classes:
             parser.error(f"{model} detects {model_classes}, the first model {classes}")
         classes = model_classes
-        config = EvalConfig(class_names=classes, difficulty=False)
+        config = EvalConfig.for_classes(classes, difficulty=False)
         gts = [GroundTruth.from_kitti_frame(frame, classes) for frame in frames]
         # The first model's network runs once per frame for its own row and every variant's.
         configs = [None, *(c for _, c in variants)] if index == 0 else [None]

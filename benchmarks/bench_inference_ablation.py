@@ -118,7 +118,7 @@ def main(argv: list[str] | None = None) -> int:
             for row in rows
         ]
 
-    config = EvalConfig(class_names=base.class_names, difficulty=False)
+    config = EvalConfig.for_classes(base.class_names, difficulty=False)
     dataset = KittiDataset(evaluation_data(args.data, args.frames))
     frame_ids = dataset.frame_ids[: args.frames]
     gts: list[GroundTruth] = []

@@ -132,7 +132,7 @@ def measure(model: Path, frames: list, class_names_check: tuple[str, ...] | None
     names = detector.metadata.class_names
     if class_names_check is not None and tuple(names) != class_names_check:
         raise SystemExit(f"{model}: classes {names} differ from the first model's {class_names_check}")
-    config = EvalConfig(class_names=names, difficulty=False)
+    config = EvalConfig.for_classes(names, difficulty=False)
     rows, gts, dets = [], [], []
     for frame in frames:
         image, outputs = detector.network_outputs(frame.sweep)

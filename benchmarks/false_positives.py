@@ -334,7 +334,7 @@ def measure(model: Path, frames: list) -> tuple[tuple[str, ...], list[ClassFalse
 
     detector = Detector(model)
     names = tuple(detector.metadata.class_names)
-    config = EvalConfig(class_names=names, difficulty=False)
+    config = EvalConfig.for_classes(names, difficulty=False)
     outcomes: list[list[FrameOutcome]] = [[] for _ in names]
     for frame in frames:
         detections = detector.detect(frame.sweep).detections

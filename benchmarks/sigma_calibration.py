@@ -162,7 +162,7 @@ def tables(name: str, class_names: tuple[str, ...], results: dict[NmsMode, tuple
 def measure(model: Path, frames: list) -> tuple[tuple[str, ...], dict[NmsMode, tuple[dict, list[Pairs]]]]:
     detector = Detector(model)
     names = tuple(detector.metadata.class_names)
-    config = EvalConfig(class_names=names)  # as `lasernet evaluate`
+    config = EvalConfig.for_classes(names)  # as `lasernet evaluate`
     settings = {mode: replace(detector.postprocess_config, nms=mode) for mode in MODES}
     gts: list[GroundTruth] = []
     dets: dict[NmsMode, list[FrameDetections]] = {mode: [] for mode in MODES}

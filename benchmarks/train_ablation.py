@@ -306,7 +306,7 @@ def score(args: argparse.Namespace, variants: list[Variant]) -> list[tuple[Varia
         )
         detector = Detector(run / "model.onnx")
         base = detector.postprocess_config
-        config = EvalConfig(class_names=base.class_names, difficulty=False)
+        config = EvalConfig.for_classes(base.class_names, difficulty=False)
         settings = [
             replace(base, mean_shift=variant.mean_shift, nms=mode, fixed_iou_threshold=0.1) for _, mode in NMS
         ]

@@ -79,7 +79,7 @@ import math
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 import numpy.typing as npt
@@ -324,6 +324,19 @@ class EvalConfig:
     difficulty: bool = True
     default_center_z: float = _DEFAULT_CENTER_Z
     calibration_turns: tuple[int, ...] = (2, 4, 2)
+
+    @classmethod
+    def for_classes(cls, class_names: Sequence[str], **fields: Any) -> EvalConfig:
+        """The config for a model's classes, whatever their order: IoU 0.7 for ``vehicle`` and 0.5 for
+        the others (KITTI/paper), 4 calibration turns for ``pedestrian`` and 2 for the others (the
+        defaults' rules by name, not by position); ``fields`` set the rest."""
+        names = tuple(class_names)
+        return cls(
+            class_names=names,
+            iou_thresholds=tuple(0.7 if name == "vehicle" else 0.5 for name in names),
+            calibration_turns=tuple(4 if name == "pedestrian" else 2 for name in names),
+            **fields,
+        )
 
     def __post_init__(self) -> None:
         if not self.class_names:

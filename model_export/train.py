@@ -166,11 +166,7 @@ def load_validation_set(spec: ImageSpec, frames: int, split: str = "sim-val") ->
 
 
 def _eval_config(class_names: Sequence[str]) -> EvalConfig:
-    thresholds = tuple(0.7 if name == "vehicle" else 0.5 for name in class_names)
-    turns = tuple(4 if name == "pedestrian" else 2 for name in class_names)  # as EvalConfig's default
-    return EvalConfig(
-        class_names=tuple(class_names), iou_thresholds=thresholds, difficulty=False, calibration_turns=turns
-    )
+    return EvalConfig.for_classes(class_names, difficulty=False)
 
 
 def _postprocess_config(model: LaserNet) -> PostprocessConfig:

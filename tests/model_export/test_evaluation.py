@@ -19,6 +19,7 @@ import numpy as np
 import pytest
 
 from model_export.data.kitti import (
+    CLASS_NAMES,
     Box3D,
     Calibration,
     IgnoreRegions,
@@ -551,6 +552,15 @@ def test_bad_inputs():
         evaluate([GroundTruth.empty()], [_det([_box(0, 0)], [0.5], label=np.array([3]))])
     with pytest.raises(ValueError, match="iou_thresholds"):
         EvalConfig(iou_thresholds=(0.7,))
+
+
+def test_a_config_for_a_models_classes_goes_by_name_not_position() -> None:
+    """Vehicles need IoU 0.7 and pedestrians 4 calibration turns wherever they sit in the class list; in
+    the standard order that is the defaults."""
+    swapped = EvalConfig.for_classes(["pedestrian", "bike", "vehicle"], difficulty=False)
+    assert swapped.iou_thresholds == (0.5, 0.5, 0.7) and swapped.calibration_turns == (4, 2, 2)
+    assert swapped.class_names == ("pedestrian", "bike", "vehicle") and not swapped.difficulty
+    assert EvalConfig.for_classes(CLASS_NAMES) == EvalConfig()
 
 
 # --------------------------------------------------------------------------------------------------
