@@ -39,6 +39,9 @@ __all__ = ["OPSET", "add_export_command", "export_onnx", "training_digest", "wri
 
 #: The ONNX opset of every exported model (17: LayerNorm-era, supported by onnxruntime ≥ 1.14).
 OPSET = 17
+#: The opsets ``lasernet export`` takes: 11 (dynamic Pad) to 23, each of which torch 2.13 exports this
+#: network at (older ones lack ops it uses; outside the range torch fails after printing its whole graph).
+OPSETS = range(11, 24)
 
 # Which axes of each tensor are dynamic: batch and width (DESIGN.md).
 _DYNAMIC_AXES = {
@@ -235,6 +238,13 @@ def export_onnx(
                 do_constant_folding=True,
                 dynamo=False,
             )
+    except (torch.onnx.errors.OnnxExporterError, RuntimeError) as exc:
+        # An opset too old for an op (repeat_interleave before 9) or newer than this torch knows.
+        temporary.unlink(missing_ok=True)
+        reason = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
+        raise ValueError(
+            f"torch cannot export it at opset {opset} ({OPSET}, the default, works): {reason}"
+        ) from None
     finally:
         model.train(was_training)
     graph = onnx.load(str(temporary))
@@ -259,7 +269,7 @@ def add_export_command(sub: argparse._SubParsersAction) -> None:
         description=(
             "Export a LaserNet checkpoint to ONNX (dynamic batch and width, metadata for the runtime). "
             "With --int8, also quantize it statically (QDQ, uint8 activations, int8 per-channel weights), "
-            "calibrated on simulated sim-val sweeps or on the sweeps of a folder."
+            "calibrated on simulated sweeps of their own split (sim-calib) or on the sweeps of a folder."
         ),
     )
     p.add_argument("checkpoint", metavar="CHECKPOINT", help="a checkpoint written by training")
@@ -279,7 +289,12 @@ def add_export_command(sub: argparse._SubParsersAction) -> None:
     )
     p.add_argument("--name", default="lasernet", help="the model's name (default lasernet)")
     p.add_argument("--version", dest="model_version", default=None, help="the model's version string")
-    p.add_argument("--opset", type=int, default=OPSET, help=f"ONNX opset (default {OPSET})")
+    p.add_argument(
+        "--opset",
+        type=int,
+        default=OPSET,
+        help=f"ONNX opset, {OPSETS.start}–{OPSETS.stop - 1} (default {OPSET})",
+    )
     p.add_argument("--int8", action="store_true", help="write a statically quantized int8 model instead")
     p.add_argument(
         "--calibration",
@@ -352,11 +367,21 @@ def _cmd_export(args: argparse.Namespace) -> int:
     if out.suffix.lower() != ".onnx":
         raise LaserNetError(f"--out must end in .onnx, got {out.name!r}")
     if not Path(args.checkpoint).is_file():
-        raise LaserNetError(f"checkpoint {args.checkpoint} does not exist")
+        what = "is a directory, not a checkpoint file" if Path(args.checkpoint).is_dir() else "does not exist"
+        raise LaserNetError(f"checkpoint {args.checkpoint} {what}")
+    if args.opset not in OPSETS:
+        raise LaserNetError(
+            f"--opset must be {OPSETS.start}–{OPSETS.stop - 1} (default {OPSET}), got {args.opset}"
+        )
     if args.calibration_frames < 1:
         raise LaserNetError(f"--calibration-frames must be at least 1, got {args.calibration_frames}")
-    if args.int8_weight_bits != 8 and not args.int8:
-        raise LaserNetError("--int8-weight-bits applies to --int8 exports only")
+    for given, flag in (
+        (args.int8_weight_bits != 8, "--int8-weight-bits"),
+        (args.calibration != "sim-calib", "--calibration"),
+        (args.calibration_frames != 32, "--calibration-frames"),
+    ):
+        if given and not args.int8:
+            raise LaserNetError(f"{flag} applies to --int8 exports only")
     with tempfile.TemporaryDirectory() as tmp:
         # With --int8 the fp32 model is an intermediate: only the quantized one lands at --out.
         fp32_path = Path(tmp) / "fp32.onnx" if args.int8 else out

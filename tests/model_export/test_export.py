@@ -234,8 +234,18 @@ def test_export_command_writes_a_loadable_model(tmp_path: Path, capsys: pytest.C
         ModelMetadata.from_props(_session(w7).get_modelmeta().custom_metadata_map).precision == "int8-qdq-w7"
     )
     assert int8_weight_range(w7) <= 64 < int8_weight_range(int8)
-    with pytest.raises(LaserNetError, match="--int8-weight-bits applies to --int8 exports only"):
-        args = parser.parse_args(["export", str(checkpoint), "--out", str(out), "--int8-weight-bits", "7"])
+    for flags, message in (
+        (["--int8-weight-bits", "7"], "--int8-weight-bits applies to --int8 exports only"),
+        (["--calibration", "sim-val"], "--calibration applies to --int8 exports only"),
+        (["--calibration-frames", "4"], "--calibration-frames applies to --int8 exports only"),
+        (["--opset", "7"], "--opset must be 11–23"),  # torch would fail after printing its whole graph
+        (["--opset", "99"], "--opset must be 11–23"),
+    ):
+        with pytest.raises(LaserNetError, match=message):
+            args = parser.parse_args(["export", str(checkpoint), "--out", str(out), *flags])
+            args.handler(args)
+    with pytest.raises(LaserNetError, match="is a directory, not a checkpoint file"):
+        args = parser.parse_args(["export", str(tmp_path), "--out", str(out)])
         args.handler(args)
 
 
