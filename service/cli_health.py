@@ -14,7 +14,9 @@ command never uses it; one line on stderr says why.
 from __future__ import annotations
 
 import argparse
+import http.client
 import ipaddress
+import math
 import ssl
 import sys
 import urllib.error
@@ -23,6 +25,8 @@ import urllib.request
 __all__ = ["add_health_command", "ready_url"]
 
 READY_PATH = "/v2/health/ready"
+#: A health check that waits longer than this is not one (and urllib overflows on inf).
+MAX_TIMEOUT_S = 3600.0
 
 
 def add_health_command(sub: argparse._SubParsersAction) -> None:
@@ -64,10 +68,19 @@ def ready_url(host: str, port: int, tls: bool) -> str:
 def _cmd_health(args: argparse.Namespace) -> int:
     from service.errors import LaserNetError
 
-    if not args.timeout > 0:
-        print(f"lasernet health: --timeout must be > 0 seconds, got {args.timeout}", file=sys.stderr)
+    if not (math.isfinite(args.timeout) and 0 < args.timeout <= MAX_TIMEOUT_S):
+        print(
+            f"lasernet health: --timeout must be seconds in (0, {MAX_TIMEOUT_S:g}], got {args.timeout}",
+            file=sys.stderr,
+        )
         return 1
     if args.url is not None:
+        if not args.url.startswith(("http://", "https://")):
+            print(
+                f"lasernet health: --url must start with http:// or https://, got {args.url!r}",
+                file=sys.stderr,
+            )
+            return 1
         url = args.url.rstrip("/") + READY_PATH
     else:
         from service.settings import load_settings
@@ -91,6 +104,9 @@ def _cmd_health(args: argparse.Namespace) -> int:
         return 1
     except (OSError, ValueError) as exc:  # refused, timed out, TLS failure, a malformed --url
         print(f"lasernet health: {url}: {getattr(exc, 'reason', None) or exc}", file=sys.stderr)
+        return 1
+    except http.client.HTTPException as exc:  # something else answers the port (the gRPC server, say)
+        print(f"lasernet health: {url}: not an HTTP answer ({type(exc).__name__})", file=sys.stderr)
         return 1
     if status != 200:
         print(f"lasernet health: {url} answered {status} (not ready)", file=sys.stderr)

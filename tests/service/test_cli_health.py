@@ -56,4 +56,33 @@ def test_no_server_bad_settings_and_bad_flags_exit_1_with_one_line() -> None:
     assert bad.returncode == 1 and "LASERNET_HTTP_PORT" in bad.stderr and "Traceback" not in bad.stderr
     url = _health("--url", f"http://127.0.0.1:{port}/", env={})
     assert url.returncode == 1 and f"http://127.0.0.1:{port}/v2/health/ready" in url.stderr
-    assert _health("--timeout", "0", env={}).returncode == 1
+    for flags in (
+        ["--timeout", "0"],
+        ["--timeout", "inf"],
+        ["--timeout", "nan"],
+        ["--url", "ftp://127.0.0.1:21"],
+    ):
+        refused = _health(*flags, env={})
+        assert refused.returncode == 1 and "Traceback" not in refused.stderr, refused.stderr
+        assert len(refused.stderr.strip().splitlines()) == 1, refused.stderr
+
+
+def test_a_port_where_something_else_answers_is_not_ready() -> None:
+    """LASERNET_HTTP_PORT pointed at the gRPC port, say: an answer that is not HTTP is exit 1, one line."""
+    import threading
+
+    with socket.socket() as listener:
+        listener.bind(("127.0.0.1", 0))
+        listener.listen()
+
+        def answer_garbage() -> None:
+            connection, _ = listener.accept()
+            with connection:
+                connection.recv(1024)
+                connection.sendall(b"\x00\x00\x12\x04\x00\x00\x00\x00\x00 not http\r\n\r\n")
+
+        threading.Thread(target=answer_garbage, daemon=True).start()
+        port = listener.getsockname()[1]
+        result = _health(env={"LASERNET_HTTP_PORT": str(port)})
+    assert result.returncode == 1 and "not an HTTP answer" in result.stderr, result.stderr
+    assert "Traceback" not in result.stderr
