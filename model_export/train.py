@@ -685,9 +685,17 @@ def run_cli(
     progress: bool = True,
     time_limit_s: float | None = None,
 ) -> TrainResult:
-    """``lasernet train``: the config file with its overrides, then the flags that shortcut them."""
-    from model_export.train_config import load_train_config
+    """``lasernet train``: the config file with its overrides, then the flags that shortcut them.
 
+    ``resume`` without a config file continues with the run folder's own ``config.toml`` (the config it
+    was started with, which training writes there), not with the defaults.
+    """
+    from model_export.train_config import TrainConfig, load_train_config
+
+    if resume and config_path is None:
+        saved = Path(out if out is not None else TrainConfig().out) / "config.toml"
+        if saved.is_file():
+            config_path = str(saved)
     config = load_train_config(config_path, overrides)
     changes: dict[str, Any] = {}
     if out is not None:

@@ -9,6 +9,7 @@ Also runnable as a module, which is how ``torchrun`` starts distributed training
 from __future__ import annotations
 
 import argparse
+import math
 import sys
 from collections.abc import Sequence
 
@@ -37,7 +38,11 @@ def _configure(parser: argparse.ArgumentParser) -> argparse.ArgumentParser:
     parser.add_argument(
         "--out", default=None, metavar="DIR", help="the run folder (overrides the config's out)"
     )
-    parser.add_argument("--resume", action="store_true", help="continue the run in --out from its last.pt")
+    parser.add_argument(
+        "--resume",
+        action="store_true",
+        help="continue the run in --out from its last.pt (with the run's own config.toml unless --config)",
+    )
     parser.add_argument(
         "--device", choices=("cpu", "cuda"), default=None, help="overrides the config's device"
     )
@@ -79,6 +84,8 @@ def _needs_training_extra(command: str, error: ImportError) -> LaserNetError:
 
 
 def _cmd_train(args: argparse.Namespace) -> int:
+    if args.time_limit is not None and not (math.isfinite(args.time_limit) and args.time_limit > 0):
+        raise LaserNetError(f"--time-limit must be a number of minutes > 0, got {args.time_limit:g}")
     try:
         from model_export.train import dist_context, run_cli
     except ImportError as error:

@@ -465,6 +465,9 @@ def test_cli_trains_and_reports(tmp_path, capsys):
         == 0
     )
     assert load_checkpoint(out / "last.pt")[1].step == 3
+    # --resume alone goes on with the run's own config.toml (the defaults would differ: another network)
+    assert main(["--out", str(out), "--iterations", "4", "--resume", "--no-progress"]) == 0
+    assert load_checkpoint(out / "last.pt")[1].step == 4
 
 
 def test_cli_time_limit_in_minutes(tmp_path, capsys):
@@ -473,6 +476,9 @@ def test_cli_time_limit_in_minutes(tmp_path, capsys):
     assert main(argv + [f"--set={item}" for item in TINY]) == 0
     assert "step 1," in capsys.readouterr().out
     assert load_checkpoint(out / "last.pt")[1].step == 1
+    for bad in ("-1", "0", "nan"):
+        assert main(["--out", str(tmp_path / "never"), "--time-limit", bad]) == 2
+        assert f"--time-limit must be a number of minutes > 0, got {bad}" in capsys.readouterr().err
 
 
 def test_cli_reports_config_errors(tmp_path, capsys):
