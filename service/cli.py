@@ -64,17 +64,22 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
-def _read_sweep(path: str) -> Sweep:
-    """``read_sweep``, with the file named in the error when the reader's message does not."""
+def read_sweep_file(path: str | Path) -> Sweep:
+    """``read_sweep`` for a command: the file named in the error when the reader's message does not,
+    and a sweep without points refused (as the servers refuse an empty body: an empty or truncated
+    file, not a measurement)."""
     from service.errors import InvalidSweepError
     from service.sweep import read_sweep
 
     try:
-        return read_sweep(path)
+        sweep = read_sweep(path)
     except InvalidSweepError as exc:
         if str(path) in str(exc):
             raise
         raise InvalidSweepError(f"{path}: {exc}") from None
+    if sweep.num_points == 0:
+        raise InvalidSweepError(f"{path}: the sweep has no points")
+    return sweep
 
 
 def _add_calibrate_sensor(sub: argparse._SubParsersAction) -> None:
@@ -110,7 +115,7 @@ def _cmd_calibrate_sensor(args: argparse.Namespace) -> int:
         raise LaserNetError(f"--mounting-height must be a finite number >= 0, got {args.mounting_height}")
     clouds, frames = [], []
     for path in args.sweeps:
-        sweep = _read_sweep(path)
+        sweep = read_sweep_file(path)
         clouds.append(sweep.xyz)
         digest = hashlib.sha256(Path(path).read_bytes()).hexdigest()
         frames.append(FrameRecord(path=str(path), sha256=digest, num_points=sweep.num_points))
@@ -210,7 +215,7 @@ def _cmd_range_image(args: argparse.Namespace) -> int:
     if suffix not in (".npy", ".png"):
         raise LaserNetError(f"--out must end in .npy or .png, got {out.name!r}")
     sensor = default_sensor_model() if args.sensor is None else load_sensor_model(args.sensor)
-    sweep = _read_sweep(args.sweep)
+    sweep = read_sweep_file(args.sweep)
     config = RangeImageConfig(fov=args.fov, row_mode=RowMode.UNIFORM if args.uniform else RowMode.LASER)
     result = build_range_image(sweep, sensor, config, ring_method=args.ring)
     if suffix == ".npy":

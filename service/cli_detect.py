@@ -4,7 +4,9 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import sys
+import time
 from pathlib import Path
 
 from service.errors import InvalidSweepError, LaserNetError
@@ -57,15 +59,22 @@ def add_detect_command(sub: argparse._SubParsersAction) -> None:
 
 
 def _cmd_detect(args: argparse.Namespace) -> int:
+    from service.cli import read_sweep_file
     from service.detector import Detector, DetectorSettings, default_model_path
-    from service.sweep import read_sweep
 
     if args.top < 0:
         raise LaserNetError(f"--top must be ≥ 0, got {args.top}")
+    if not math.isfinite(args.min_score):
+        raise LaserNetError(f"--min-score must be a finite number (1/m), got {args.min_score}")
     if args.threads is not None and args.threads < 1:
         raise LaserNetError(f"--threads must be at least 1, got {args.threads}")
     if args.png is not None and Path(args.png).suffix.lower() != ".png":
         raise LaserNetError(f"--png must end in .png, got {Path(args.png).name!r}")
+    sweep_path = Path(args.sweep)
+    # Read before the model loads: a missing or empty sweep file costs no model load.
+    start = time.perf_counter()
+    sweep = read_sweep_file(sweep_path)
+    decode_ms = 1e3 * (time.perf_counter() - start)
     model_path = Path(args.model) if args.model is not None else default_model_path()
     detector = Detector(model_path, settings=DetectorSettings(intra_op_threads=args.threads))
     if args.fov is not None and args.fov != detector.metadata.image.fov:
@@ -73,9 +82,8 @@ def _cmd_detect(args: argparse.Namespace) -> int:
             f"--fov {args.fov}: the model {model_path} was exported for the {detector.metadata.image.fov!r} "
             "field of view (export another model for this one)"
         )
-    sweep_path = Path(args.sweep)
     try:
-        result = detector.detect_file(sweep_path, ring_method=args.ring)
+        result = detector.detect(sweep, ring_method=args.ring, decode_ms=decode_ms)
     except InvalidSweepError as exc:
         if str(sweep_path) in str(exc):
             raise
@@ -112,7 +120,6 @@ def _cmd_detect(args: argparse.Namespace) -> int:
                 (-70.0, 70.0),
             )
         )
-        sweep = read_sweep(sweep_path)
         Path(args.png).write_bytes(render_topview(sweep.points, shown, x_range=x_range, y_range=y_range))
     sys.stdout.write(text + "\n")
     return 0

@@ -100,14 +100,21 @@ def test_topview_of_an_empty_sweep_decodes() -> None:
         render_topview(np.zeros((0, 4), np.float32), (), x_range=(1.0, 1.0))
 
 
-def test_empty_sweep_detects_nothing(
+def test_an_empty_sweep_file_is_refused_before_the_model_loads(
     model_path: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
+    """As the servers refuse an empty body: an empty file is a mistake, not a measurement (the Python
+    API still detects nothing in an empty Sweep: test_detector). The sweep is read first, so a bad one
+    costs no model load: a model path that does not exist is never reached."""
     path = tmp_path / "empty.bin"
     write_kitti_bin(path, Sweep(points=np.zeros((0, 4), dtype=np.float32)))
-    assert main(["detect", str(path), "--model", str(model_path)]) == 0
-    printed = json.loads(capsys.readouterr().out)
-    assert printed["detections"] == [] and printed["num_points"] == 0
+    for model in (model_path, tmp_path / "no-such-model.onnx"):
+        assert main(["detect", str(path), "--model", str(model)]) == 2
+        err = capsys.readouterr().err
+        assert f"{path}: the sweep has no points" in err and len(err.strip().splitlines()) == 1, err
+    assert main(["range-image", str(path), "--out", str(tmp_path / "image.npy")]) == 2
+    assert "the sweep has no points" in capsys.readouterr().err
+    assert not (tmp_path / "image.npy").exists()
 
 
 def test_missing_default_model_exits_2_naming_the_places(
@@ -139,6 +146,10 @@ def test_bad_inputs_exit_2(
     assert (
         main(["detect", str(sweep_file), "--model", str(model_path), "--png", str(tmp_path / "x.jpg")]) == 2
     )
+    capsys.readouterr()
+    # NaN would pass no detection (every comparison with it is false) and say nothing
+    assert main(["detect", str(sweep_file), "--model", str(model_path), "--min-score", "nan"]) == 2
+    assert "--min-score must be a finite number" in capsys.readouterr().err
 
 
 @pytest.mark.kitti
