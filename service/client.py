@@ -291,6 +291,13 @@ def _one_line(text: str) -> str:
     return " ".join(str(text).split())
 
 
+def _check_timeout(timeout_s: float) -> None:
+    if isinstance(timeout_s, bool) or not (
+        isinstance(timeout_s, int | float) and math.isfinite(timeout_s) and timeout_s > 0
+    ):
+        raise ValueError(f"timeout_s must be a finite number > 0, got {timeout_s!r}")
+
+
 class DetectorClient:
     """A channel to one ``lasernet serve`` gRPC endpoint (thread-safe; use one per process and target).
 
@@ -321,8 +328,7 @@ class DetectorClient:
             )
         if max_message_bytes < 1024:
             raise ValueError(f"max_message_bytes must be >= 1024, got {max_message_bytes}")
-        if not (timeout_s > 0 and math.isfinite(timeout_s)):
-            raise ValueError(f"timeout_s must be a finite number > 0, got {timeout_s}")
+        _check_timeout(timeout_s)
         if api_key is not None and (not api_key or any(ch in api_key for ch in "\r\n")):
             raise ValueError("api_key must be a non-empty single-line string")
         self.target = target
@@ -370,9 +376,18 @@ class DetectorClient:
         return f"DetectorClient({self.target!r})"
 
     # -------------------------------------------------------------- errors
+    def _timeout(self, timeout_s: float | None) -> float:
+        """A call's deadline in seconds: its own (checked as the client's is) or the client's."""
+        if timeout_s is None:
+            return self.timeout_s
+        _check_timeout(timeout_s)
+        return float(timeout_s)
+
     def _error(self, exc: grpc.RpcError, *, timeout_s: float | None = None) -> ClientError:
         code = exc.code() if callable(getattr(exc, "code", None)) else grpc.StatusCode.UNKNOWN
-        details = (exc.details() if callable(getattr(exc, "details", None)) else None) or str(exc)
+        # A status without details (NOT_FOUND from a health check, say) is named by its code: str(exc)
+        # is gRPC's multi-line debug dump.
+        details = (exc.details() if callable(getattr(exc, "details", None)) else None) or code.name
         message = None
         if code is grpc.StatusCode.UNAVAILABLE:
             message = (
@@ -432,7 +447,7 @@ class DetectorClient:
     ) -> detector_pb2.DetectResponse:
         """Send a ready-made ``DetectRequest`` (unary); errors as :meth:`detect`."""
         self._check_size(request)
-        timeout = self.timeout_s if timeout_s is None else timeout_s
+        timeout = self._timeout(timeout_s)
         try:
             return self._stub.Detect(request, timeout=timeout, metadata=self._metadata)
         except grpc.RpcError as exc:
@@ -450,6 +465,8 @@ class DetectorClient:
         Raises:
             ClientError: the stream failed (its code and the server's message).
         """
+        if timeout_s is not None:
+            _check_timeout(timeout_s)
         call = self._stub.StreamDetect(iter(requests), timeout=timeout_s, metadata=self._metadata)
         try:
             yield from call
@@ -460,8 +477,9 @@ class DetectorClient:
 
     def health(self, service: str = "", *, timeout_s: float | None = None) -> str:
         """The server's ``grpc.health.v1`` status for ``service`` ("" = the whole server):
-        ``"SERVING"``, ``"NOT_SERVING"``, ``"SERVICE_UNKNOWN"`` or ``"UNKNOWN"``. Raises ClientError."""
-        timeout = self.timeout_s if timeout_s is None else timeout_s
+        ``"SERVING"``, ``"NOT_SERVING"`` or ``"UNKNOWN"``. Raises ClientError, NOT_FOUND for a service
+        the server does not know (``Check`` answers that with a status, not ``SERVICE_UNKNOWN``)."""
+        timeout = self._timeout(timeout_s)
         try:
             answer = self._health.Check(
                 health_pb2.HealthCheckRequest(service=service), timeout=timeout, metadata=self._metadata
@@ -479,6 +497,7 @@ class DetectorClient:
             ClientError: UNAVAILABLE when the server could not be reached, or did not turn SERVING, in
                 time (the message names the target and the last thing seen).
         """
+        _check_timeout(timeout_s)
         deadline = time.monotonic() + timeout_s
         last = "no answer"
         pause = 0.02

@@ -4,6 +4,7 @@ error codes a caller handles, readiness, and the bookkeeping of a stream that br
 
 from __future__ import annotations
 
+import math
 import socket
 import threading
 import time
@@ -146,6 +147,23 @@ def test_deadline_exceeded_names_the_timeout(client: DetectorClient, kitti_sweep
         client.detect(kitti_sweep, timeout_s=1e-4)
     assert info.value.code is grpc.StatusCode.DEADLINE_EXCEEDED
     assert client.target in str(info.value)
+    # A call's own timeout is checked as the client's is (-1 reported "no answer within -1 s").
+    for bad in (0, -1, math.inf, math.nan, True):
+        with pytest.raises(ValueError, match="timeout_s must be a finite number > 0"):
+            client.detect(kitti_sweep, timeout_s=bad)
+    with pytest.raises(ValueError, match="timeout_s"):
+        client.health(timeout_s=0)
+    with pytest.raises(ValueError, match="timeout_s"):
+        client.wait_ready(timeout_s=-1)
+
+
+def test_an_unknown_health_service_is_not_found_in_one_line(client: DetectorClient) -> None:
+    """gRPC sends NOT_FOUND without details: the error names the code, not gRPC's debug dump."""
+    with pytest.raises(ClientError) as info:
+        client.health("no.such.Service")
+    assert info.value.code is grpc.StatusCode.NOT_FOUND
+    assert "\n" not in str(info.value) and "NOT_FOUND" in str(info.value)
+    assert client.health() == "SERVING"
 
 
 # ------------------------------------------------------------------------------------------- limits
