@@ -305,6 +305,12 @@ def _cmd_evaluate(args: argparse.Namespace) -> int:
         raise LaserNetError(f"--frames must be >= 1, got {args.frames}")
     if args.kitti_results is not None and args.model is None:
         raise LaserNetError("--kitti-results writes a model's detections: it needs --model")
+    # Checked before any frame is scored (500 sim-val frames take minutes), not when writing.
+    if Path(args.out).is_dir():
+        raise LaserNetError(f"--out {args.out} is a directory; name the metrics file (e.g. metrics.json)")
+    for flag, folder in (("--plots", args.plots), ("--kitti-results", args.kitti_results)):
+        if folder is not None and Path(folder).exists() and not Path(folder).is_dir():
+            raise LaserNetError(f"{flag} {folder} is a file; it names a folder to write into")
     dataset = KittiDataset(evaluation_data(args.data, args.frames))
     if not dataset.label_dir.is_dir():
         raise DatasetError(f"{dataset.label_dir}: no labels to evaluate against")

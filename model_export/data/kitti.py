@@ -1046,7 +1046,10 @@ class KittiDataset:
     ) -> None:
         root_path = Path(root)
         if not root_path.is_dir():
-            raise DatasetError(f"{root_path}: KITTI root folder not found")
+            what = (
+                "is a file, not a KITTI root folder" if root_path.exists() else "KITTI root folder not found"
+            )
+            raise DatasetError(f"{root_path}: {what}")
         is_split = any((root_path / name).is_dir() for name in ("velodyne", "calib", "label_2"))
         split_dir = root_path if is_split else root_path / split
         if not split_dir.is_dir():

@@ -940,6 +940,19 @@ def test_cli_evaluate_on_a_synthetic_layout(tmp_path, capsys):
     # Progress in a log (not a terminal): whole lines, the last one the total.
     assert [line.split(",")[0] for line in captured.err.splitlines()] == ["evaluate: 1/1 frames"]
 
+    # Paths that cannot be written are refused before a frame is scored, each in one line.
+    a_file = tmp_path / "a-file"
+    a_file.write_text("x")
+    base = ["evaluate", "--detections", str(tmp_path / "results"), "--data", str(tmp_path)]
+    for flags, message in (
+        (["--out", str(tmp_path)], "is a directory; name the metrics file"),
+        (["--out", str(out), "--plots", str(a_file)], "--plots " + str(a_file) + " is a file"),
+        (["--data", str(a_file), "--out", str(out)], "is a file, not a KITTI root folder"),
+    ):
+        assert main(base + flags) == 2
+        err = capsys.readouterr().err
+        assert message in err and "frames" not in err and len(err.strip().splitlines()) == 1, err
+
 
 def test_cli_evaluate_a_model_on_simulated_frames(tmp_path, capsys, monkeypatch):
     """`--model` runs the Detector over every frame's sweep: the metrics carry σ, so the calibration is
