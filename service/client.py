@@ -4,14 +4,19 @@ Needs grpcio, the committed stubs (:mod:`service.protos`) and numpy; never torch
 
 ::
 
+    import os
+    import time
+    from pathlib import Path
+
     from service.client import DetectorClient, stream_sweeps
     from service.sweep import read_sweep
 
-    with DetectorClient("detector.local:50051", api_key=KEY) as client:
+    velodyne = Path("kitti/training/velodyne")  # or a live sensor's sweeps
+    with DetectorClient("127.0.0.1:50051", api_key=os.environ.get("LASERNET_API_KEY")) as client:
         client.wait_ready(10.0)
-        answer = client.detect(read_sweep("000000.bin"), frame_id="000000")   # one sweep
-        frames = ((name, time.time_ns(), sweep) for name, sweep in my_sensor())  # a live sensor
-        for result in stream_sweeps(client, frames, rate_hz=10.0):            # one open stream
+        answer = client.detect(read_sweep(velodyne / "000000.bin"), frame_id="000000")  # one sweep
+        frames = ((p.stem, time.time_ns(), read_sweep(p)) for p in sorted(velodyne.glob("*.bin")))
+        for result in stream_sweeps(client, frames, rate_hz=10.0):  # one open stream
             print(result.frame_id, result.status, result.latency_ms, len(result.response.detections))
 
 Errors are :class:`ClientError` (a :class:`~service.errors.LaserNetError`) carrying the gRPC status code,
