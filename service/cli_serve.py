@@ -53,4 +53,13 @@ def _cmd_serve(args: argparse.Namespace) -> int:
         stream_policy=args.stream_policy,
         log_level=args.log_level,
     )
+    # A model file that is not there ends serve in one line before anything binds; one that is there
+    # loads in the background (readiness false meanwhile), and a corrupt one ends serve from there.
+    from service.detector import default_model_path
+    from service.errors import ModelError
+
+    model = settings.model if settings.model is not None else default_model_path()
+    if not model.is_file():
+        what = "is a directory" if model.is_dir() else "does not exist"
+        raise ModelError(f"cannot serve: the model file {model} {what}")
     return run(settings)

@@ -180,6 +180,8 @@ def test_a_bad_model_ends_serve_with_a_clear_message_and_status_2(tmp_path, cont
     assert process.returncode == 2, output
     assert reason in output and "cannot serve" in output
     assert "Traceback" not in output
+    if content is None:  # refused before anything binds: the one line is all there is
+        assert "listening" not in output and len(output.strip().splitlines()) == 1, output
 
 
 def test_a_model_for_another_runtime_version_is_refused_with_the_reason(tiny_model_path, tmp_path):
