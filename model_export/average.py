@@ -144,6 +144,8 @@ def average_checkpoints(
     """
     if len(paths) < 2:
         raise ValueError(f"averaging needs at least two checkpoints, got {len(paths)}")
+    if Path(out).suffix.lower() != ".pt":
+        raise ValueError(f"the averaged checkpoint is a torch file: name it *.pt, got {Path(out).name!r}")
     resolved = [Path(p).resolve() for p in paths]
     twice = next((p for p, r in zip(paths, resolved, strict=True) if resolved.count(r) > 1), None)
     if twice is not None:
@@ -211,7 +213,8 @@ def _batchnorm_images(
     spec = image_spec(data, config.network.class_names)
     size = config.batch_size if batch_size is None else batch_size
     loader = make_loader(data, spec, batch_size=size, augment_config=None)
-    line = ProgressLine("BatchNorm statistics", max(frames, 1), sys.stderr if progress else None)
+    total = -(-frames // size) * size  # whole batches: what the line counts up to
+    line = ProgressLine("BatchNorm statistics", max(total, 1), sys.stderr if progress else None)
     done = 0
     try:
         for batch in loader:

@@ -232,3 +232,17 @@ def test_cli_averages_and_the_export_takes_the_result(run, tmp_path, capsys):
     text.write_text("not a checkpoint\n")
     assert main(["average", str(text), str(out), "--out", str(tmp_path / "t.pt")]) == 2
     assert "is not a LaserNet checkpoint" in capsys.readouterr().err
+    # an .onnx name for a torch checkpoint would mislead lasernet serve and export alike
+    assert main(["average", *map(str, _steps(run, 3, 4)), "--out", str(tmp_path / "averaged.onnx")]) == 2
+    assert "name it *.pt" in capsys.readouterr().err and not (tmp_path / "averaged.onnx").exists()
+
+
+def test_batchnorm_progress_counts_to_the_whole_batches_it_takes(run, tmp_path, monkeypatch):
+    """5 frames in batches of 4 take 8 (whole batches): the line counts to 8, not '8/5 frames'."""
+    import model_export.average as average_module
+    from tests.service.test_progress import FakeStream
+
+    log = FakeStream(terminal=False)
+    monkeypatch.setattr(average_module.sys, "stderr", log)
+    average_checkpoints(_steps(run, 3, 4), tmp_path / "a.pt", batchnorm_frames=5, batch_size=4)
+    assert "8/8" in log.getvalue() and "/5" not in log.getvalue(), log.getvalue()
