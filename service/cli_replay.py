@@ -112,8 +112,21 @@ def config_from_args(args: argparse.Namespace) -> ReplayConfig:
             raise LaserNetError(
                 f"--api-key-env {args.api_key_env}: that environment variable is not set or empty"
             )
-    pem = {name: (None if path is None else path.read_bytes()) for name, path in
-           (("ca", args.ca), ("cert", args.cert), ("key", args.key))}  # fmt: skip
+    pem: dict[str, bytes | None] = {}
+    for flag, name, path in (
+        ("--ca", "ca", args.ca),
+        ("--cert", "cert", args.cert),
+        ("--key", "key", args.key),
+    ):
+        if path is None:
+            pem[name] = None
+            continue
+        if not path.is_file():
+            raise LaserNetError(f"{flag} {path}: no such file")
+        pem[name] = path.read_bytes()
+        # gRPC would log its own complaint and report the server as unreachable, never naming the file
+        if b"-----BEGIN " not in pem[name]:
+            raise LaserNetError(f"{flag} {path} is not a PEM file (it has no -----BEGIN line)")
     return ReplayConfig(
         directory=args.directory,
         target=args.server,

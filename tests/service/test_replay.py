@@ -284,11 +284,16 @@ def test_find_sweeps_layouts(tmp_path: Path) -> None:
 
 def test_bad_flags_are_one_line_errors(drive: Path, tmp_path: Path, capsys) -> None:
     base = [str(drive), "--server", "127.0.0.1:1", "--out", str(tmp_path / "x.jsonl")]
+    not_pem = tmp_path / "ca.der"
+    not_pem.write_bytes(b"\x30\x82\x01\x0a binary, not PEM")
     for extra, words in ((["--rate", "-1"], "--rate"), (["--frames", "0"], "--frames"),
                          (["--cert", str(drive)], "--cert and --key"),
-                         (["--progress-every", "0"], "--progress-every")):  # fmt: skip
+                         (["--progress-every", "0"], "--progress-every"),
+                         (["--ca", str(not_pem)], f"--ca {not_pem} is not a PEM file"),
+                         (["--ca", str(tmp_path / "missing.pem")], "no such file")):  # fmt: skip
         assert cli_replay.main([*base, *extra]) == 2
-        assert words in capsys.readouterr().err
+        err = capsys.readouterr().err
+        assert words in err and len(err.strip().splitlines()) == 1, err
 
 
 def test_backoff_grows_to_its_cap_with_jitter() -> None:
