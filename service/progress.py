@@ -2,13 +2,15 @@
 
 On a terminal one line is rewritten in place. Anywhere else (a log file, CI, ``kubectl logs``) carriage
 returns would join every update into one unreadable line, so a line is written each time the count
-passes a multiple of ``ceil(total / 10)`` and at the end: about ten lines, however long the job.
+passes a multiple of ``ceil(total / 10)`` and at the end: about ten lines, however long the job; and
+at least one a minute, so that a job whose tenth takes an hour still shows it is alive.
 """
 
 from __future__ import annotations
 
 import math
 import time
+from collections.abc import Callable
 from typing import TextIO
 
 
@@ -17,11 +19,20 @@ class ProgressLine:
 
     total: the count at which the job is done (at least 1). rate: append the units per second since
     the line was made. Counts may jump (whole batches): a log gets a line whenever the count has passed
-    a multiple of ``ceil(total / 10)`` since its last line, so never more than about ten.
+    a multiple of ``ceil(total / 10)`` since its last line, so about ten, and also whenever
+    ``log_every_s`` seconds have passed since its last line (or the start) without one.
     """
 
     def __init__(
-        self, label: str, total: int, stream: TextIO | None, *, unit: str = "frames", rate: bool = True
+        self,
+        label: str,
+        total: int,
+        stream: TextIO | None,
+        *,
+        unit: str = "frames",
+        rate: bool = True,
+        log_every_s: float = 60.0,
+        clock: Callable[[], float] = time.monotonic,
     ) -> None:
         if total < 1:
             raise ValueError(f"a progress total must be at least 1, got {total}")
@@ -31,7 +42,9 @@ class ProgressLine:
         self._shown: int | None = None  # the count last written
         self._done = 0  # the count last reported
         self._ended = False
-        self._start = time.monotonic()
+        self._clock = clock
+        self._log_every_s = log_every_s
+        self._start = self._last_line = clock()
 
     def update(self, done: int) -> None:
         """Report ``done`` units finished; ``done >= total`` ends the line."""
@@ -40,7 +53,12 @@ class ProgressLine:
         self._done = done
         finished = done >= self._total
         shown = 0 if self._shown is None else self._shown
-        if not self._terminal and not finished and done // self._step <= shown // self._step:
+        if (
+            not self._terminal
+            and not finished
+            and done // self._step <= shown // self._step
+            and self._clock() - self._last_line < self._log_every_s
+        ):
             return
         self._write(done, finished)
 
@@ -61,10 +79,12 @@ class ProgressLine:
     def _write(self, done: int, finished: bool) -> None:
         assert self._stream is not None
         line = f"{self._label}: {done}/{self._total} {self._unit}"
+        now = self._clock()
         if self._rate:
-            elapsed = time.monotonic() - self._start
+            elapsed = now - self._start
             line += f", {done / elapsed if elapsed > 0 else 0.0:.1f} {self._unit}/s"
         self._stream.write(f"\r{line}" + ("\n" if finished else "") if self._terminal else f"{line}\n")
         self._stream.flush()
         self._shown = done
+        self._last_line = now
         self._ended = finished

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import io
+import math
 
 import pytest
 
@@ -50,6 +51,23 @@ def test_a_log_holds_about_ten_lines_however_few_or_many_the_units(total: int, e
     for done in range(1, total + 1):
         line.update(done)
     assert len(log.getvalue().splitlines()) == expected
+
+
+def test_a_slow_job_logs_at_least_once_a_minute_between_its_tenths() -> None:
+    """A tenth of a long job may take hours: a log still gets a line a minute, and no more often."""
+    now = [0.0]
+    log = FakeStream(False)
+    line = ProgressLine("simulate", 10_000, log, clock=lambda: now[0])
+    for done in range(1, 400):  # one unit every 0.5 s: 200 s, far below the first tenth (1000)
+        now[0] = 0.5 * done
+        line.update(done)
+    assert _counts(log.getvalue()) == ["120/10000", "240/10000", "360/10000"]  # at 60, 120, 180 s
+    assert "frames/s" in log.getvalue()
+    quiet = FakeStream(False)
+    never = ProgressLine("read", 10_000, quiet, log_every_s=math.inf, clock=lambda: now[0])
+    now[0] = 1e6
+    never.update(5)
+    assert quiet.getvalue() == ""
 
 
 def test_counts_that_jump_by_batches_log_once_per_tenth_passed() -> None:
