@@ -215,4 +215,9 @@ def run(settings: ServiceSettings) -> int:
         log.info("malloc tuning off (LASERNET_MALLOC_TUNING=false): glibc's defaults")
     for problem in settings.limit_warnings():
         log.warning("settings: %s", problem)
+    keys = len(settings.accepted_keys())
+    if keys:
+        log.info("authentication on: %d API key(s) accepted (the health routes and checks stay open)", keys)
+    else:
+        log.info("authentication off: no API key set (LASERNET_API_KEYS, LASERNET_API_KEYS_FILE)")
     return ServiceProcess(settings).run()

@@ -28,6 +28,16 @@ _MiB = 1 << 20
 _REQUEST_OVERHEAD = 512
 
 
+#: Upper bound of the time settings: beyond an hour a timeout is a typo (inf overflowed uvicorn).
+_MAX_SECONDS = 3600.0
+_MAX_INT32 = 2**31 - 1
+
+
+def _var(name: str) -> str:
+    """A setting named with its environment variable, for messages that pydantic cannot place."""
+    return f"{name} ({ENV_PREFIX}{name.upper()})"
+
+
 class ServiceSettings(BaseSettings):
     """Everything ``lasernet serve`` can be told (environment variable = ``LASERNET_`` + upper-case name)."""
 
@@ -59,6 +69,7 @@ class ServiceSettings(BaseSettings):
     grpc_max_message_bytes: int = Field(
         default=8 * _MiB,
         ge=1024,
+        le=_MAX_INT32,  # gRPC's channel arguments are C ints
         description="gRPC message size limit, both directions: 8 MiB holds a max_points sweep with all five "
         "fields (300,000 × 20 bytes); with grpc_max_concurrent_rpcs it sets the worst-case memory of streams",
     )
@@ -78,6 +89,8 @@ class ServiceSettings(BaseSettings):
     request_timeout_s: float = Field(
         default=5.0,
         gt=0,
+        le=_MAX_SECONDS,
+        allow_inf_nan=False,
         description="a request (or stream frame) that cannot start within this many seconds is answered "
         "504 / DEADLINE_EXCEEDED; a gRPC client's own shorter deadline wins",
     )
@@ -110,12 +123,17 @@ class ServiceSettings(BaseSettings):
     grpc_lookahead_bytes: int = Field(
         default=4 * _MiB,
         ge=65_535,
+        le=_MAX_INT32,
         description="each gRPC stream's HTTP/2 receive window with BDP probing off: what a client may send "
         "ahead of the server's reads. It bounds what gRPC buffers per stream, and a sweep smaller than it "
         "crosses a long link in one round trip (gRPC's own default, 64 KiB, takes several)",
     )
     shutdown_grace_s: float = Field(
-        default=10.0, ge=0, description="on SIGTERM, how long in-flight requests get to finish"
+        default=10.0,
+        ge=0,
+        le=_MAX_SECONDS,
+        allow_inf_nan=False,
+        description="on SIGTERM, how long in-flight requests get to finish",
     )
 
     # --- access control (all optional; off by default for loopback development)
@@ -174,30 +192,45 @@ class ServiceSettings(BaseSettings):
     @classmethod
     def _split_keys(cls, value: object) -> object:
         if isinstance(value, str):
-            return tuple(part.strip() for part in value.split(",") if part.strip())
+            keys = tuple(part.strip() for part in value.split(",") if part.strip())
+            # Blank is unset; text without a key (",") is a mistake that would leave the server open.
+            if value.strip() and not keys:
+                raise ValueError("holds no key (only commas and spaces): authentication would be off")
+            return keys
         return value
 
     @model_validator(mode="after")
     def _check_files(self) -> ServiceSettings:
         if (self.tls_cert_file is None) != (self.tls_key_file is None):
-            raise ValueError("tls_cert_file and tls_key_file go together: set both or neither")
+            raise ValueError(
+                f"{_var('tls_cert_file')} and {_var('tls_key_file')} go together: set both or neither"
+            )
         if self.grpc_client_ca_file is not None and self.tls_cert_file is None:
-            raise ValueError("grpc_client_ca_file (mutual TLS) needs tls_cert_file and tls_key_file")
+            raise ValueError(
+                f"{_var('grpc_client_ca_file')} (mutual TLS) needs {_var('tls_cert_file')} and "
+                f"{_var('tls_key_file')}"
+            )
         for name in ("api_keys_file", "tls_cert_file", "tls_key_file", "grpc_client_ca_file"):
             path = getattr(self, name)
             if path is not None and not path.is_file():
-                raise ValueError(f"{name} names {path}, which is not a file")
+                raise ValueError(f"{_var(name)} names {path}, which is not a file")
         try:
             keys = self.accepted_keys()
         except (OSError, UnicodeDecodeError) as exc:
-            raise ValueError(f"api_keys_file {self.api_keys_file} cannot be read: {exc}") from None
+            raise ValueError(f"{_var('api_keys_file')} {self.api_keys_file} cannot be read: {exc}") from None
+        if self.api_keys_file is not None and len(keys) == len(self.api_keys):
+            # An empty or not yet populated secret must not leave the server open: fail closed.
+            raise ValueError(
+                f"{_var('api_keys_file')} {self.api_keys_file} holds no key (only blank lines and # "
+                "comments): authentication would be off"
+            )
         for number, key in enumerate(keys, start=1):
             # HTTP headers travel as bytes that servers decode as latin-1, gRPC metadata as ASCII: a key
             # outside printable ASCII could never match. The message never shows the key itself.
             if not all("!" <= char <= "~" for char in key):
                 raise ValueError(
-                    f"API key {number} (of api_keys, then api_keys_file) holds a space or a character "
-                    "outside printable ASCII; an Authorization header cannot carry it"
+                    f"API key {number} (of {_var('api_keys')}, then {_var('api_keys_file')}) holds a space "
+                    "or a character outside printable ASCII; an Authorization header cannot carry it"
                 )
         return self
 

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import io
 import json
+import math
 import threading
 import time
 import tracemalloc
@@ -66,6 +67,37 @@ def test_api_keys_from_a_comma_list_and_a_file(tmp_path, monkeypatch):
     assert "env-a" not in repr(settings) and "env-a" not in str(settings)
 
 
+def test_api_key_settings_that_hold_no_key_fail_closed(tmp_path, monkeypatch):
+    """A secret mounted empty, or a list of commas, would turn authentication off without a word: refused,
+    naming the variable. Blank (unset) stays authentication off, on purpose."""
+    empty = tmp_path / "keys"
+    empty.write_text("# rotated 2026-12, keys to come\n\n")
+    with pytest.raises(LaserNetError, match=r"api_keys_file \(LASERNET_API_KEYS_FILE\) .* holds no key"):
+        load_settings(api_keys_file=empty)
+    with pytest.raises(LaserNetError, match=r"api_keys \(LASERNET_API_KEYS\).*holds no key"):
+        load_settings(api_keys=" , ,")
+    monkeypatch.setenv("LASERNET_API_KEYS", ",")
+    with pytest.raises(LaserNetError, match="LASERNET_API_KEYS"):
+        load_settings()
+    monkeypatch.setenv("LASERNET_API_KEYS", "")
+    assert load_settings().accepted_keys() == ()
+    assert load_settings(api_keys="k1", api_keys_file=None).accepted_keys() == ("k1",)
+
+
+def test_time_and_size_settings_beyond_what_the_servers_take_are_refused() -> None:
+    """inf seconds overflowed uvicorn's grace and 2³¹ bytes gRPC's C ints, each a traceback after start."""
+    for name, value in (
+        ("shutdown_grace_s", math.inf),
+        ("shutdown_grace_s", 1e400),
+        ("request_timeout_s", math.inf),
+        ("request_timeout_s", math.nan),
+        ("grpc_max_message_bytes", 2**31),
+        ("grpc_lookahead_bytes", 3_000_000_000),
+    ):
+        with pytest.raises(LaserNetError, match=rf"{name} \(LASERNET_{name.upper()}\)"):
+            load_settings(**{name: value})
+
+
 def test_an_api_key_no_authorization_header_can_carry_is_refused_without_being_shown(tmp_path):
     keys = tmp_path / "keys"
     keys.write_text("good-key\nschlüssel-ä\n")
@@ -89,7 +121,7 @@ def test_bad_settings_name_the_variable_and_never_echo_secrets(monkeypatch):
 def test_tls_files_must_exist_and_come_in_pairs(tmp_path):
     cert = tmp_path / "cert.pem"
     cert.write_text("x")
-    with pytest.raises(LaserNetError, match="go together"):
+    with pytest.raises(LaserNetError, match=r"tls_cert_file \(LASERNET_TLS_CERT_FILE\) and tls_key_file"):
         load_settings(tls_cert_file=cert)
     with pytest.raises(LaserNetError, match="not a file"):
         load_settings(tls_cert_file=cert, tls_key_file=tmp_path / "missing.pem")

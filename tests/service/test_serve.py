@@ -141,6 +141,7 @@ def test_serve_answers_rest_and_grpc_then_exits_0_on_sigterm(tiny_model_path, ki
     text = "".join(log)
     assert "draining" in text and "Traceback" not in text
     assert "settings:" not in text  # the default limits agree with each other
+    assert "authentication off: no API key set" in text  # an open server says so
     # The serve extras' C parser and libuv loop are what auto picks (and the log says so).
     assert "(HTTP parser httptools, event loop uvloop)" in text
     if platform.libc_ver()[0] == "glibc":  # the default: malloc tuned, and the log says how
@@ -271,6 +272,7 @@ def test_tls_on_both_servers_with_api_keys_refused_requests_are_logged_without_s
         process.send_signal(signal.SIGTERM)
         assert process.wait(timeout=30) == 0, "".join(log)
     text = "".join(log)
+    assert "authentication on: 1 API key(s) accepted" in text, text
     assert "refused POST /v1/detect from 127.0.0.1" in text and "missing API key" in text, text
     assert text.count("invalid API key") == 2 and "refused Detect from ipv4:127.0.0.1" in text, text
     assert key not in text and wrong not in text
