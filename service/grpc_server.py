@@ -479,7 +479,11 @@ class _DetectorServicer(pb_grpc.DetectorServicer):
             log.exception("Detect from %s failed", context.peer())
             outcome, code, message = "internal", grpc.StatusCode.INTERNAL, _INTERNAL_MESSAGE
         else:
-            self._metrics.observe_request("grpc", "Detect", "ok", time.monotonic() - arrival)
+            # Detection runs to its end once started; a client whose own deadline passed meanwhile got
+            # DEADLINE_EXCEEDED from gRPC, not this answer, and is counted as what it saw.
+            remaining = context.time_remaining()
+            outcome = "deadline_exceeded" if remaining is not None and remaining <= 0 else "ok"
+            self._metrics.observe_request("grpc", "Detect", outcome, time.monotonic() - arrival)
             return response
         self._metrics.observe_request("grpc", "Detect", outcome, time.monotonic() - arrival)
         context.abort(code, message)

@@ -6,9 +6,14 @@ engines (tests, a process serving two models) never collide and a test sees only
 Names follow Prometheus conventions (base units: seconds, bytes; ``_total`` counters):
 
 - ``lasernet_requests_total{transport, method, outcome}``: requests (and stream frames) by result;
-  outcome is one of :data:`OUTCOMES`.
+  outcome is one of :data:`OUTCOMES`. A gRPC Detect whose client deadline passed while it ran counts
+  as ``deadline_exceeded``, what the client saw. Not counted: a gRPC message over
+  ``grpc_max_message_bytes``, which gRPC itself refuses (RESOURCE_EXHAUSTED) before the service sees
+  it; REST's oversize bodies (413) are counted ``invalid_argument``.
 - ``lasernet_request_duration_seconds{transport, method}``: wall time of answered requests, server side.
-- ``lasernet_stage_duration_seconds{stage}``: decode, range_image, network, postprocess, queue (streams).
+- ``lasernet_stage_duration_seconds{stage}``: decode, range_image, network, postprocess, and queue: from
+  arrival to the start of decoding (a stream frame's wait in its queue and for a slot; for REST the
+  body's upload too, so a slow client shows there).
 - ``lasernet_in_flight_requests``: detections admitted and not finished (bounded by max_in_flight).
 - ``lasernet_receiving_bodies``: REST request bodies being received (bounded by max_uploads).
 - ``lasernet_points_per_sweep``: sweep sizes seen.

@@ -214,6 +214,28 @@ def test_message_over_the_size_limit_is_refused_and_the_server_keeps_serving(det
         assert stub.Detect(pb.DetectRequest(points=big[: 16 * 1000]), timeout=10).status == pb.FRAME_STATUS_OK
 
 
+def test_a_detect_whose_client_deadline_passed_while_it_ran_counts_as_deadline_exceeded(
+    detector: Detector, points: bytes
+) -> None:
+    """The client saw DEADLINE_EXCEEDED; the success-rate metric must not count the call ok."""
+    engine = ready_engine(detector, GatedEngine)
+    with serving(engine) as server, grpc.insecure_channel(target(server)) as channel:
+        stub = pb_grpc.DetectorStub(channel)
+        late = stub.Detect.future(pb.DetectRequest(points=points), timeout=0.5)
+        engine.wait_entered()  # started in time, then held past the client's deadline
+        time.sleep(0.7)
+        engine.gate.set()
+        with pytest.raises(grpc.RpcError) as info:
+            late.result(timeout=WAIT_S)
+        assert info.value.code() is grpc.StatusCode.DEADLINE_EXCEEDED
+        assert stub.Detect(pb.DetectRequest(points=points), timeout=WAIT_S).status == pb.FRAME_STATUS_OK
+        deadline = time.monotonic() + WAIT_S
+        while requests_total(engine, "Detect", "deadline_exceeded") == 0 and time.monotonic() < deadline:
+            time.sleep(0.01)  # the held call counts once its detection returns, after the client gave up
+    assert requests_total(engine, "Detect", "deadline_exceeded") == 1
+    assert requests_total(engine, "Detect", "ok") == 1
+
+
 def test_detect_beyond_max_in_flight_is_resource_exhausted_at_once(detector: Detector, points: bytes) -> None:
     engine = ready_engine(detector, GatedEngine, max_in_flight=1)
     with serving(engine) as server, grpc.insecure_channel(target(server)) as channel:
