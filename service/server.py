@@ -150,6 +150,10 @@ class ServiceProcess:
             )
         remaining = max(0.0, grace - (time.monotonic() - start))
         self.grpc.stop(remaining).wait()
+        # uvicorn's own graceful wait (uploads still arriving) comes after this one: it gets what is
+        # left of the grace, not a second grace (it reads the setting when it shuts down; 0 would be
+        # no limit at all).
+        self.http.config.timeout_graceful_shutdown = max(0.1, grace - (time.monotonic() - start))
         self.http.should_exit = True
         log.info("stopped after %.2f s", time.monotonic() - start)
 

@@ -358,3 +358,45 @@ def test_shutdown_turns_readiness_false_lets_in_flight_finish_and_refuses_new(ti
         if runner.is_alive():
             service.shutdown()
             runner.join(30)
+
+
+def test_shutdown_takes_one_grace_period_even_with_an_upload_still_arriving(tiny_model_path, kitti_bins):
+    """A detection holding most of the grace, then an upload that never finishes: the process is gone
+    within one grace period (uvicorn's own graceful wait took a second one after the drain's)."""
+    import socket
+
+    from service.server import ServiceProcess
+
+    grace = 3.0
+    settings = ServiceSettings(model=tiny_model_path, http_port=0, grpc_port=0, shutdown_grace_s=grace)
+    engine = _GatedEngine(settings)
+    service = ServiceProcess(settings, engine=engine)
+    status: list[int] = []
+    runner = threading.Thread(target=lambda: status.append(service.run()))
+    runner.start()
+    slow = socket.socket()
+    try:
+        while service.http_port is None or not engine.ready:
+            time.sleep(0.01)
+        base = f"http://127.0.0.1:{service.http_port}"
+        data = kitti_bins[0].read_bytes()
+        threading.Thread(
+            target=lambda: httpx.post(f"{base}/v1/detect", content=data, timeout=30), daemon=True
+        ).start()
+        assert engine.entered.wait(10)
+        slow.connect(("127.0.0.1", service.http_port))  # an upload that sends its headers and 1 byte
+        slow.sendall(b"POST /v1/detect HTTP/1.1\r\nHost: x\r\nContent-Length: 1000000\r\n\r\n\x00")
+        time.sleep(0.2)
+        start = time.monotonic()
+        service.shutdown()
+        threading.Timer(grace - 0.5, engine.gate.set).start()  # the detection ends just inside the grace
+        runner.join(3 * grace)
+        took = time.monotonic() - start
+        assert not runner.is_alive() and status == [0]
+        assert took < grace + 1.5, f"shutdown took {took:.1f} s with a {grace} s grace"
+    finally:
+        slow.close()
+        engine.gate.set()
+        if runner.is_alive():
+            service.shutdown()
+            runner.join(30)
