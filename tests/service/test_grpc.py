@@ -23,7 +23,7 @@ from service.grpc_server import DETECTOR_SERVICE
 from service.protos import detector_pb2 as pb
 from service.protos import detector_pb2_grpc as pb_grpc
 from service.settings import ServiceSettings
-from service.sweep import read_sweep
+from service.sweep import Sweep, read_sweep
 from tests.service.grpc_helpers import (
     WAIT_S,
     Feeder,
@@ -98,19 +98,18 @@ def test_a_model_with_the_weighted_score_says_so_and_scores_with_it(
     assert [d.score for d in expected] != pytest.approx([d.score for d in plain], rel=1e-6)
 
 
-def test_detect_kitti_sweep_equals_the_detectors_own_detections(
-    detector: Detector, kitti_bins: list[Path]
-) -> None:
-    path = kitti_bins[0]
-    expected = detector.detect(read_sweep(path))
-    assert expected.detections, "the tiny model should find something in a real sweep, or this test is void"
+def _assert_detect_equals_the_detector(detector: Detector, frame_id: str, sweep: Sweep) -> None:
+    """Every field of a Detect answer is the Detector's own value for the same sweep (float32 on the wire)."""
+    expected = detector.detect(sweep)
+    assert expected.detections, "the tiny model should find something in this sweep, or this test is void"
+    data = np.ascontiguousarray(sweep.points, dtype="<f4").tobytes()
     engine = ready_engine(detector)
     with serving(engine) as server, grpc.insecure_channel(target(server)) as channel:
-        request = pb.DetectRequest(frame_id=path.stem, timestamp_ns=-5, points=path.read_bytes())
+        request = pb.DetectRequest(frame_id=frame_id, timestamp_ns=-5, points=data)
         response = pb_grpc.DetectorStub(channel).Detect(request, timeout=30)
 
-    assert (response.frame_id, response.timestamp_ns, response.status) == (path.stem, -5, pb.FRAME_STATUS_OK)
-    assert response.num_points == expected.num_points == path.stat().st_size // 16
+    assert (response.frame_id, response.timestamp_ns, response.status) == (frame_id, -5, pb.FRAME_STATUS_OK)
+    assert response.num_points == expected.num_points == sweep.num_points
     assert response.ring_method == expected.ring_method
     m = detector.metadata
     assert (response.model.name, response.model.version) == (m.model_name, m.model_version)
@@ -131,6 +130,21 @@ def test_detect_kitti_sweep_equals_the_detectors_own_detections(
     t = response.timings
     assert t.network_ms > 0 and t.decode_ms > 0 and t.total_ms >= t.network_ms and t.queue_ms >= 0
     assert requests_total(engine, "Detect", "ok") == 1
+
+
+def test_detect_kitti_sweep_equals_the_detectors_own_detections(
+    detector: Detector, kitti_bins: list[Path]
+) -> None:
+    _assert_detect_equals_the_detector(detector, kitti_bins[0].stem, read_sweep(kitti_bins[0]))
+
+
+def test_detect_simulated_sweep_equals_the_detectors_own_detections(detector: Detector) -> None:
+    """The same without the KITTI data, so that a CI without it still checks every field on the wire."""
+    from model_export.data.simulator import simulate_frame
+
+    simulated = simulate_frame(7).sweep
+    # sent as 4-column rows, so the server recovers the rings from the order as the Detector does here
+    _assert_detect_equals_the_detector(detector, "sim-7", Sweep(simulated.points))
 
 
 BAD_INPUTS = {
