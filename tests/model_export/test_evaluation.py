@@ -488,9 +488,10 @@ def test_perfect_detections_give_ap_one(rng):
         frames_gt.append(_gt(corners, label=label))
         frames_det.append(_det(corners, rng.random(g), label=label))
     result = evaluate(frames_gt, frames_det)
-    for metric in result.metrics.values():
-        if metric.num_gt:
-            assert (metric.ap40, metric.ap11, metric.recall, metric.num_fp) == (1.0, 1.0, 1.0, 0)
+    scored = [metric for metric in result.metrics.values() if metric.num_gt]
+    assert len(scored) >= 3  # every class has boxes (else the loop below checks nothing)
+    for metric in scored:
+        assert (metric.ap40, metric.ap11, metric.recall, metric.num_fp) == (1.0, 1.0, 1.0, 0)
 
 
 def test_table_layout_and_json():

@@ -468,12 +468,17 @@ def test_stream_frame_waits_for_a_slot_while_others_hold_max_in_flight(
         unary = stub.Detect.future(pb.DetectRequest(points=points), timeout=WAIT_S)
         engine.wait_entered()  # the unary call holds the only slot
         responses = stub.StreamDetect(iter([frame(points, 0)]), timeout=WAIT_S)
-        time.sleep(0.3)
+        deadline = time.monotonic() + WAIT_S
+        while sample(engine, "lasernet_open_streams") < 1:  # the stream is open, its frame on its way
+            assert time.monotonic() < deadline
+            time.sleep(0.01)
+        time.sleep(0.3)  # the frame waits while the slot is held (how long exactly depends on the reader)
         engine.gate.set()
         (response,) = list(responses)
         assert unary.result(timeout=WAIT_S).status == pb.FRAME_STATUS_OK
-    assert response.status == pb.FRAME_STATUS_OK  # waited instead of failing
-    assert response.timings.queue_ms >= 200
+    # It came while the only slot was held, and was answered OK instead of RESOURCE_EXHAUSTED: it waited.
+    assert response.status == pb.FRAME_STATUS_OK
+    assert response.timings.queue_ms > 0
     assert requests_total(engine, "StreamDetect", "overloaded") == 0
 
 

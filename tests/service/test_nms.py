@@ -63,6 +63,9 @@ def test_raised_sigma_inverts_tolerated_iou(rng: np.random.Generator) -> None:
     sigma = raised_sigma(iou, kept, WIDTH)
     np.testing.assert_allclose(tolerated_iou(kept, sigma, WIDTH), iou, rtol=1e-12)
     assert raised_sigma(1.0, 0.3, WIDTH) == pytest.approx(WIDTH - 0.3)
+    for op in (tolerated_iou, raised_sigma):  # empty in, empty out (float64)
+        out = op(np.zeros(0), np.zeros(0), WIDTH)
+        assert out.shape == (0,) and out.dtype == np.float64
 
 
 def random_scene(rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
