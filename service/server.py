@@ -21,6 +21,7 @@ import asyncio
 import contextlib
 import importlib.util
 import logging
+import os
 import signal
 import sys
 import threading
@@ -189,7 +190,8 @@ class ServiceProcess:
     def run(self) -> int:
         """Serve until shutdown; 0 after a graceful stop, 2 when the model could not load."""
         self.grpc.start()
-        threading.Thread(target=self._announce, name="lasernet-load", daemon=True).start()
+        loader = threading.Thread(target=self._announce, name="lasernet-load", daemon=True)
+        loader.start()
         try:
             # uvicorn.Server.serve runs on whatever loop it is given: the configured factory (uvloop with
             # the serve extras) is applied here, as uvicorn.run would.
@@ -202,6 +204,16 @@ class ServiceProcess:
                 raise
         finally:
             self.grpc.stop(0)
+        # A stop while the model loads: onnxruntime's session cannot be interrupted, and an interpreter
+        # that exits while that thread is inside it aborts (std::terminate, status -6). Wait for it.
+        loader.join(self.settings.shutdown_grace_s)
+        if loader.is_alive():
+            log.warning(
+                "the model was still loading %.0f s after the stop; exiting without waiting for it",
+                self.settings.shutdown_grace_s,
+            )
+            logging.shutdown()
+            os._exit(self._exit_status)
         if not self.http.started and self._exit_status == 0:
             log.error("the REST server could not start on %s:%d", self.settings.host, self.settings.http_port)
             return 2

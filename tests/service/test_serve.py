@@ -161,6 +161,19 @@ def test_limits_that_refuse_a_max_points_sweep_are_logged_at_start_up(tiny_model
     assert "max_body_bytes" not in text  # 32 MiB holds it
 
 
+def test_sigterm_while_the_model_loads_exits_0_not_aborted():
+    """The shipped model takes a moment to load: a SIGTERM right after the servers listen lands while
+    onnxruntime builds its session, and an interpreter that exited under it aborted (status -6)."""
+    for _ in range(3):
+        with _running("--http-port", "0", "--grpc-port", "0") as running:
+            process, log, _, _ = running
+            process.send_signal(signal.SIGTERM)
+            status = process.wait(timeout=60)
+        text = "".join(log)
+        assert status == 0, text
+        assert "terminate called" not in text and "Traceback" not in text, text
+
+
 def test_limit_warnings_name_each_transport_that_refuses_a_max_points_sweep():
     assert ServiceSettings().limit_warnings() == []
     both = ServiceSettings(max_points=10_000, grpc_max_message_bytes=150_000, max_body_bytes=150_000)
