@@ -31,6 +31,19 @@ def kitti_dir() -> Path:
 
 
 @pytest.fixture(scope="session")
+def kitti_stats() -> Path:
+    """KITTI's training-label statistics CSV (``LASERNET_KITTI_STATS``, set by .ci/run to
+    ``../shared/data/kitti_train_labels_lidar.csv``), the file the simulator samples scenes from."""
+    value = os.environ.get("LASERNET_KITTI_STATS")
+    if not value:
+        pytest.skip("LASERNET_KITTI_STATS is not set (e.g. ../shared/data/kitti_train_labels_lidar.csv)")
+    path = Path(value).resolve()
+    if not path.is_file():
+        pytest.skip(f"LASERNET_KITTI_STATS={value} is not a file")
+    return path
+
+
+@pytest.fixture(scope="session")
 def kitti_bins(kitti_dir: Path) -> list[Path]:
     """The real KITTI velodyne sweeps, sorted by frame id."""
     paths = sorted((kitti_dir / "training" / "velodyne").glob("*.bin"))

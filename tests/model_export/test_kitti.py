@@ -740,12 +740,10 @@ def test_real_boxes_project_onto_their_2d_boxes(real_frames: list) -> None:
 
 
 @pytest.mark.kitti
-def test_real_boxes_agree_with_the_project_csv(real_frames: list, kitti_dir: Path) -> None:
+def test_real_boxes_agree_with_the_project_csv(real_frames: list, kitti_stats: Path) -> None:
     """The shared CSV converted every KITTI label to the LiDAR frame on its own (3 decimals; its
     yaw is −rotation_y − π/2, so the heading may differ by the calibration's ~0.01 rad yaw)."""
-    path = kitti_dir.parent / "kitti_train_labels_lidar.csv"
-    if not path.is_file():
-        pytest.skip(f"{path} not found")
+    path = kitti_stats
     with path.open() as fp:
         rows = [row for row in csv.DictReader(fp) if row["frame"] in {f.frame_id for f in real_frames}]
     compared = 0

@@ -685,10 +685,8 @@ def test_config_validation(kwargs: dict) -> None:
 
 
 @pytest.mark.kitti
-def test_default_mean_widths_are_the_kitti_label_means(kitti_dir: Path) -> None:
-    table = kitti_dir.parent / "kitti_train_labels_lidar.csv"
-    if not table.is_file():
-        pytest.skip(f"{table} not found")
+def test_default_mean_widths_are_the_kitti_label_means(kitti_stats: Path) -> None:
+    table = kitti_stats
     groups = {"Car": 0, "Van": 0, "Truck": 0, "Pedestrian": 1, "Person_sitting": 1, "Cyclist": 2}
     widths: list[list[float]] = [[], [], []]
     with table.open(newline="") as handle:
