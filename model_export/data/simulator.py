@@ -271,7 +271,16 @@ def simulate_frame(
     config = SimConfig() if config is None else config
     stats = _default_stats() if stats is None else stats
     sequence = seed if isinstance(seed, np.random.SeedSequence) else np.random.SeedSequence(int(seed))
-    scene_rng, sensor_rng = (np.random.default_rng(s) for s in sequence.spawn(2))
+    # The children spawn() would give a fresh sequence, made without spawning: spawn() advances the
+    # caller's sequence, and the same SeedSequence passed twice gave two different frames.
+    scene_rng, sensor_rng = (
+        np.random.default_rng(
+            np.random.SeedSequence(
+                sequence.entropy, spawn_key=(*sequence.spawn_key, k), pool_size=sequence.pool_size
+            )
+        )
+        for k in (0, 1)
+    )
     scene = generate_scene(
         scene_rng, stats=stats, mounting_height=sensor.mounting_height, config=config.scene
     )

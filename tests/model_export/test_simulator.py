@@ -442,6 +442,18 @@ def test_same_seed_gives_identical_files(tmp_path):
     assert _tree_bytes(a)["velodyne/000000.bin"] != _tree_bytes(c)["velodyne/000000.bin"]
 
 
+def test_a_seed_sequence_passed_twice_gives_the_same_frame():
+    """spawn() advances a SeedSequence: simulating from the same object twice must not give a second
+    scene, and it is the frame a fresh sequence of the same key gives (so written data sets stay)."""
+    seed = simulator.frame_seed(5, 3, simulator.SIM_VAL_SPLIT)
+    first = simulator.simulate_frame(seed)
+    again = simulator.simulate_frame(seed)
+    fresh = simulator.simulate_frame(simulator.frame_seed(5, 3, simulator.SIM_VAL_SPLIT))
+    for other in (again, fresh):
+        np.testing.assert_array_equal(other.sweep.points, first.sweep.points)
+    assert seed.n_children_spawned == 0  # the caller's sequence is left as it was
+
+
 def test_worker_count_does_not_change_output(tmp_path):
     one = simulator.write_frames(tmp_path / "one", 3, seed=8, fov="front", workers=1, progress=False)
     two = simulator.write_frames(tmp_path / "two", 3, seed=8, fov="front", workers=2, progress=False)
