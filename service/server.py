@@ -204,6 +204,13 @@ class ServiceProcess:
                 raise
         finally:
             self.grpc.stop(0)
+            # The announcer waits for the REST server to start or for a stop: after a failed start
+            # neither would come, and the join below would wait out the grace.
+            self._stopping.set()
+        status = self._exit_status
+        if not self.http.started and status == 0:
+            log.error("the REST server could not start on %s:%d", self.settings.host, self.settings.http_port)
+            status = 2
         # A stop while the model loads: onnxruntime's session cannot be interrupted, and an interpreter
         # that exits while that thread is inside it aborts (std::terminate, status -6). Wait for it.
         loader.join(self.settings.shutdown_grace_s)
@@ -213,11 +220,8 @@ class ServiceProcess:
                 self.settings.shutdown_grace_s,
             )
             logging.shutdown()
-            os._exit(self._exit_status)
-        if not self.http.started and self._exit_status == 0:
-            log.error("the REST server could not start on %s:%d", self.settings.host, self.settings.http_port)
-            return 2
-        return self._exit_status
+            os._exit(status)
+        return status
 
 
 def run(settings: ServiceSettings) -> int:
