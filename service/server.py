@@ -12,7 +12,9 @@ Shutdown on SIGTERM or SIGINT (Kubernetes sends SIGTERM, then SIGKILL after the 
 2. detections in flight get up to ``shutdown_grace_s`` to finish (REST and gRPC alike);
 3. the gRPC server stops (open streams end), uvicorn closes its connections, the process exits 0.
 
-A second SIGINT skips the wait.
+A second SIGINT skips the wait. A stop while the model is still loading waits for the load (onnxruntime's
+session build cannot be interrupted, and exiting under it aborts the process), up to the grace; a second
+signal then exits at once.
 """
 
 from __future__ import annotations
@@ -170,6 +172,9 @@ class ServiceProcess:
             self.shutdown(exit_status=2)
             return
         m = self.engine.detector.metadata
+        if self._stopping.is_set():  # loaded after a stop began: it will not serve
+            log.info("model %s %s loaded after the stop; not serving", m.model_name, m.model_version)
+            return
         log.info("ready: model %s %s (%s)", m.model_name, m.model_version, m.precision)
 
     def _announce(self) -> None:
@@ -212,16 +217,36 @@ class ServiceProcess:
             log.error("the REST server could not start on %s:%d", self.settings.host, self.settings.http_port)
             status = 2
         # A stop while the model loads: onnxruntime's session cannot be interrupted, and an interpreter
-        # that exits while that thread is inside it aborts (std::terminate, status -6). Wait for it.
-        loader.join(self.settings.shutdown_grace_s)
+        # that exits while that thread is inside it aborts (std::terminate, status -6). Wait for it; a
+        # signal meanwhile (uvicorn has put the default handlers back) ends the wait the same way.
         if loader.is_alive():
-            log.warning(
-                "the model was still loading %.0f s after the stop; exiting without waiting for it",
-                self.settings.shutdown_grace_s,
-            )
+            self._wait_for_loader(loader, status)
+        return status
+
+    def _wait_for_loader(self, loader: threading.Thread, status: int) -> None:
+        """Join the model loader for up to ``shutdown_grace_s``; past that, or on a further signal, leave
+        with ``os._exit(status)``, which does not unwind the interpreter under onnxruntime's thread (so
+        ``run`` ends the whole process then, also when embedded)."""
+
+        def leave(reason: str) -> None:
+            log.warning("%s; exiting without waiting for the model load", reason)
             logging.shutdown()
             os._exit(status)
-        return status
+
+        handled = threading.current_thread() is threading.main_thread()
+        previous = {}
+        if handled:
+            for sig in (signal.SIGINT, signal.SIGTERM):
+                previous[sig] = signal.signal(
+                    sig, lambda number, _frame: leave(f"received {signal.Signals(number).name} again")
+                )
+        try:
+            loader.join(self.settings.shutdown_grace_s)
+        finally:
+            for sig, handler in previous.items():
+                signal.signal(sig, handler)
+        if loader.is_alive():
+            leave(f"the model was still loading {self.settings.shutdown_grace_s:.0f} s after the stop")
 
 
 def run(settings: ServiceSettings) -> int:
