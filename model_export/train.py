@@ -16,8 +16,9 @@ The run folder ``out``: ``config.toml`` (the effective config), ``metrics.csv`` 
 ``log_every`` steps: step, lr of that step, the loss parts averaged over the interval, seconds spent
 waiting for data and computing, it/s; a ``val`` row with AP@40 per class at every validation, and what it
 was measured on: ``val_split``, the split's folder name such as ``sim-val-v2``, and ``val_frames``),
-``last.pt`` and ``step_N.pt`` checkpoints (:func:`model_export.checkpoint.save_checkpoint`, with the
-optimizer, the scheduler and the torch RNG state in ``extra``), and ``tb/`` when TensorBoard is
+``last.pt`` and ``step_N.pt`` checkpoints every ``checkpoint_every`` steps (``last.pt`` alone with
+``step_checkpoints = false``; :func:`model_export.checkpoint.save_checkpoint`, with the optimizer, the
+scheduler and the torch RNG state in ``extra``), and ``tb/`` when TensorBoard is
 installed. ``resume=True`` continues from ``out/last.pt`` exactly: the same weights, optimizer and
 scheduler state, and the data stream from the next batch (it is keyed by sample position), so 2 + 2
 steps give the weights of 4.
@@ -690,10 +691,12 @@ def run_cli(
     ``resume`` without a config file continues with the run folder's own ``config.toml`` (the config it
     was started with, which training writes there), not with the defaults.
     """
-    from model_export.train_config import TrainConfig, load_train_config
+    from model_export.train_config import load_train_config
 
     if resume and config_path is None:
-        saved = Path(out if out is not None else TrainConfig().out) / "config.toml"
+        # The folder the run will use: --out, else an `out` override, else the default.
+        folder = out if out is not None else load_train_config(None, overrides).out
+        saved = Path(folder) / "config.toml"
         if saved.is_file():
             config_path = str(saved)
     config = load_train_config(config_path, overrides)

@@ -465,9 +465,12 @@ def test_cli_trains_and_reports(tmp_path, capsys):
         == 0
     )
     assert load_checkpoint(out / "last.pt")[1].step == 3
-    # --resume alone goes on with the run's own config.toml (the defaults would differ: another network)
+    # --resume alone goes on with the run's own config.toml (the defaults would differ: another network),
+    # whether the folder comes from --out or from an `out` override
     assert main(["--out", str(out), "--iterations", "4", "--resume", "--no-progress"]) == 0
     assert load_checkpoint(out / "last.pt")[1].step == 4
+    assert main([f"--set=out={str(out)!r}", "--iterations", "5", "--resume", "--no-progress"]) == 0
+    assert load_checkpoint(out / "last.pt")[1].step == 5
 
 
 def test_cli_time_limit_in_minutes(tmp_path, capsys):
