@@ -29,6 +29,7 @@ from __future__ import annotations
 
 import collections
 import math
+import numbers
 import threading
 import time
 from collections.abc import Iterable, Iterator, Sequence
@@ -297,8 +298,9 @@ def _one_line(text: str) -> str:
 
 
 def _check_timeout(timeout_s: float) -> None:
-    if isinstance(timeout_s, bool) or not (
-        isinstance(timeout_s, int | float) and math.isfinite(timeout_s) and timeout_s > 0
+    # numbers.Real takes numpy's scalars too (np.float32(5.0) was accepted before the per-call check)
+    if isinstance(timeout_s, bool | np.bool_) or not (
+        isinstance(timeout_s, numbers.Real) and math.isfinite(timeout_s) and timeout_s > 0
     ):
         raise ValueError(f"timeout_s must be a finite number > 0, got {timeout_s!r}")
 

@@ -389,6 +389,16 @@ def test_wait_ready_returns_once_the_model_is_loaded(detector: Detector, kitti_s
         assert c.detect(kitti_sweep).status == pb.FRAME_STATUS_OK
 
 
+def test_numpy_numbers_are_timeouts_too() -> None:
+    """np.float32 and np.int64 seconds are accepted as float seconds; the call then fails only because
+    nothing listens at the target."""
+    with DetectorClient(f"127.0.0.1:{free_port()}", timeout_s=np.float32(5.0)) as client:
+        for timeout in (np.float32(0.5), np.int64(1)):
+            with pytest.raises(ClientError) as info:
+                client.health(timeout_s=timeout)
+            assert info.value.code in (grpc.StatusCode.UNAVAILABLE, grpc.StatusCode.DEADLINE_EXCEEDED)
+
+
 def test_client_arguments_are_checked() -> None:
     with pytest.raises(ValueError, match="together"):
         DetectorClient("127.0.0.1:1", client_certificate=b"x")
