@@ -220,9 +220,10 @@ class ServiceSettings(BaseSettings):
             raise ValueError(f"{_var('api_keys_file')} {self.api_keys_file} cannot be read: {exc}") from None
         if self.api_keys_file is not None and len(keys) == len(self.api_keys):
             # An empty or not yet populated secret must not leave the server open: fail closed.
+            consequence = "" if self.api_keys else ": authentication would be off"
             raise ValueError(
                 f"{_var('api_keys_file')} {self.api_keys_file} holds no key (only blank lines and # "
-                "comments): authentication would be off"
+                f"comments){consequence}"
             )
         for number, key in enumerate(keys, start=1):
             # HTTP headers travel as bytes that servers decode as latin-1, gRPC metadata as ASCII: a key

@@ -79,6 +79,9 @@ def test_api_key_settings_that_hold_no_key_fail_closed(tmp_path, monkeypatch):
     monkeypatch.setenv("LASERNET_API_KEYS", ",")
     with pytest.raises(LaserNetError, match="LASERNET_API_KEYS"):
         load_settings()
+    with pytest.raises(LaserNetError, match=r"holds no key \(only blank lines and # comments\)$") as info:
+        load_settings(api_keys="k1", api_keys_file=empty)  # refused too, but k1 would still guard
+    assert "authentication would be off" not in str(info.value)
     monkeypatch.setenv("LASERNET_API_KEYS", "")
     assert load_settings().accepted_keys() == ()
     assert load_settings(api_keys="k1", api_keys_file=None).accepted_keys() == ("k1",)
