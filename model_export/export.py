@@ -239,12 +239,14 @@ def export_onnx(
                 dynamo=False,
             )
     except (torch.onnx.errors.OnnxExporterError, RuntimeError) as exc:
-        # An opset too old for an op (repeat_interleave before 9) or newer than this torch knows.
         temporary.unlink(missing_ok=True)
+        # An opset too old for an op (repeat_interleave before 9) or newer than this torch knows is the
+        # user's choice to revisit; anything else is a bug, raised as it is.
+        if not (isinstance(exc, torch.onnx.errors.OnnxExporterError) or "opset" in str(exc)):
+            raise
         reason = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
-        raise ValueError(
-            f"torch cannot export it at opset {opset} ({OPSET}, the default, works): {reason}"
-        ) from None
+        hint = f" ({OPSET}, the default, exports it)" if opset != OPSET else ""
+        raise ValueError(f"torch cannot export it at opset {opset}{hint}: {reason}") from None
     finally:
         model.train(was_training)
     graph = onnx.load(str(temporary))
