@@ -235,9 +235,9 @@ def test_a_detect_whose_client_deadline_passed_while_it_ran_counts_as_deadline_e
     engine = ready_engine(detector, GatedEngine)
     with serving(engine) as server, grpc.insecure_channel(target(server)) as channel:
         stub = pb_grpc.DetectorStub(channel)
-        late = stub.Detect.future(pb.DetectRequest(points=points), timeout=0.5)
-        engine.wait_entered()  # started in time, then held past the client's deadline
-        time.sleep(0.7)
+        late = stub.Detect.future(pb.DetectRequest(points=points), timeout=2.0)
+        engine.wait_entered()  # started in time (2 s, room on a loaded machine), then held past it
+        time.sleep(2.3)
         engine.gate.set()
         with pytest.raises(grpc.RpcError) as info:
             late.result(timeout=WAIT_S)

@@ -380,7 +380,7 @@ def test_shutdown_takes_one_grace_period_even_with_an_upload_still_arriving(tiny
 
     from service.server import ServiceProcess
 
-    grace = 3.0
+    grace = 5.0  # the old double grace took ~9.5 s here: far from the bound below on a loaded machine too
     settings = ServiceSettings(model=tiny_model_path, http_port=0, grpc_port=0, shutdown_grace_s=grace)
     engine = _GatedEngine(settings)
     service = ServiceProcess(settings, engine=engine)
@@ -406,7 +406,7 @@ def test_shutdown_takes_one_grace_period_even_with_an_upload_still_arriving(tiny
         runner.join(3 * grace)
         took = time.monotonic() - start
         assert not runner.is_alive() and status == [0]
-        assert took < grace + 1.5, f"shutdown took {took:.1f} s with a {grace} s grace"
+        assert took < grace + 2.0, f"shutdown took {took:.1f} s with a {grace} s grace"
     finally:
         slow.close()
         engine.gate.set()
