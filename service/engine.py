@@ -62,6 +62,7 @@ from service.errors import (
     SensorModelError,
     UnauthenticatedError,
 )
+from service.log_budget import LogBudget
 from service.metrics import ServiceMetrics
 from service.postprocess import PostprocessConfig
 from service.settings import ServiceSettings
@@ -164,6 +165,9 @@ class DetectionEngine:
         )
         self._keys = tuple(key.encode() for key in settings.accepted_keys())
         self._listeners: list[Callable[[EngineState], None]] = []
+        #: Refused credentials are logged within this budget, both transports together (a scanner
+        #: would otherwise fill the log); the lines held back are counted in the next one.
+        self.refusal_log = LogBudget(lines=20, interval_s=60.0)
 
     # ------------------------------------------------------------------ lifecycle
     @property

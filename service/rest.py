@@ -65,6 +65,7 @@ from service.errors import (
     OverloadedError,
     UnauthenticatedError,
 )
+from service.log_budget import held_back_note
 from service.metrics import CONTENT_TYPE_LATEST
 from service.settings import ServiceSettings, load_settings
 from service.sweep import parse_fields, quoted
@@ -390,7 +391,16 @@ def _authenticate(request: Request, engine: DetectionEngine) -> None:
     except UnauthenticatedError as exc:
         client = f"{request.client.host}:{request.client.port}" if request.client else "unknown"
         # The engine's message never contains what the client sent, so it is safe to log.
-        log.warning("refused %s %s from %s: %s", request.method, request.url.path, client, exc)
+        held = engine.refusal_log.take()
+        if held is not None:
+            log.warning(
+                "refused %s %s from %s: %s%s",
+                request.method,
+                request.url.path,
+                client,
+                exc,
+                held_back_note(held),
+            )
         raise
 
 

@@ -662,6 +662,27 @@ def test_metrics_count_the_outcomes_and_time_the_stages(detector: Detector, smal
 
 
 @pytest.mark.kitti
+def test_refused_credentials_are_logged_within_a_budget(
+    detector: Detector, small_bytes: bytes, caplog: pytest.LogCaptureFixture
+) -> None:
+    """A scanner's refusals do not fill the log: a window's lines pass, and the next line that passes
+    says how many were held back."""
+    from service.log_budget import LogBudget
+
+    caplog.set_level(logging.WARNING, logger="lasernet.rest")
+    engine = make_engine(detector, api_keys="the-key")
+    engine.refusal_log = LogBudget(lines=3, interval_s=1.0)
+    with running_server(create_app(engine=engine)) as url:
+        for _ in range(7):
+            assert post(url, small_bytes).status_code == 401  # every refusal is still answered 401
+        lines = [r.getMessage() for r in caplog.records if r.getMessage().startswith("refused")]
+        assert len(lines) == 3 and all("missing API key" in line for line in lines), lines
+        time.sleep(1.1)  # the next window
+        assert post(url, small_bytes).status_code == 401
+    lines = [r.getMessage() for r in caplog.records if r.getMessage().startswith("refused")]
+    assert len(lines) == 4 and lines[-1].endswith("(4 more not logged since the last such line)"), lines
+
+
 def test_api_keys_guard_detect_models_and_metrics_and_never_leak(
     detector: Detector, small_bytes: bytes, caplog: pytest.LogCaptureFixture
 ) -> None:
