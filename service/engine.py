@@ -152,7 +152,7 @@ class DetectionEngine:
 
     def __init__(self, settings: ServiceSettings, *, detector: Detector | None = None) -> None:
         self.settings = settings
-        self.metrics = ServiceMetrics()
+        self.metrics = ServiceMetrics(summary_every_s=settings.request_summary_s or None)
         self._detector = detector
         self._state = EngineState.STARTING
         self._failure: str | None = None

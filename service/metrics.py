@@ -25,12 +25,21 @@ Names follow Prometheus conventions (base units: seconds, bytes; ``_total`` coun
 
 from __future__ import annotations
 
+import collections
+import logging
+import math
+import threading
+import time
+from collections.abc import Callable
+
 from prometheus_client import CollectorRegistry, Counter, Gauge, Histogram, generate_latest
 from prometheus_client.exposition import CONTENT_TYPE_LATEST
 
 from service.detection import Timings
 
-__all__ = ["CONTENT_TYPE_LATEST", "OUTCOMES", "ServiceMetrics"]
+__all__ = ["CONTENT_TYPE_LATEST", "OUTCOMES", "RequestSummary", "ServiceMetrics"]
+
+log = logging.getLogger("lasernet.requests")
 
 #: Every outcome label value: one per status code family the transports answer.
 OUTCOMES = (
@@ -50,10 +59,69 @@ _STAGE_BUCKETS = (0.0005, 0.001, 0.0025, 0.005, 0.01, 0.025, 0.05, 0.075, 0.1, 0
 _POINT_BUCKETS = (0, 1_000, 10_000, 30_000, 60_000, 100_000, 130_000, 200_000, 300_000)
 
 
-class ServiceMetrics:
-    """The service's counters, gauges and histograms in their own registry."""
+class RequestSummary:
+    """What was answered since the last summary line, one INFO line per ``interval_s`` at most.
 
-    def __init__(self) -> None:
+    A line per request would flood a log at 10 Hz per vehicle; none leaves an operator reading logs
+    blind. :meth:`add` counts a request by transport and outcome and keeps its time (the first
+    ``max_samples`` of the interval, for the percentiles). The interval opens with the first answer after
+    the last line, and the answer that comes ``interval_s`` or more after that gets the line, so a quiet
+    server writes nothing. Thread-safe.
+    """
+
+    def __init__(
+        self,
+        interval_s: float = 60.0,
+        *,
+        max_samples: int = 10_000,
+        clock: Callable[[], float] = time.monotonic,
+    ) -> None:
+        if not (math.isfinite(interval_s) and interval_s > 0):
+            raise ValueError(f"interval_s must be a finite number > 0, got {interval_s}")
+        self._interval_s, self._max_samples, self._clock = interval_s, max_samples, clock
+        self._lock = threading.Lock()
+        self._since = clock()
+        self._counts: collections.Counter[tuple[str, str]] = collections.Counter()
+        self._seconds: list[float] = []
+
+    def add(self, transport: str, outcome: str, seconds: float | None) -> str | None:
+        with self._lock:
+            now = self._clock()
+            if not self._counts:  # the first answer after a line (or a quiet spell) opens the interval
+                self._since = now
+            self._counts[transport, outcome] += 1
+            if seconds is not None and outcome == "ok" and len(self._seconds) < self._max_samples:
+                self._seconds.append(seconds)
+            if now - self._since < self._interval_s:
+                return None
+            line = self._line(now - self._since)
+            self._since, self._counts, self._seconds = now, collections.Counter(), []
+            return line
+
+    def _line(self, elapsed: float) -> str:
+        parts = []
+        for transport in sorted({t for t, _ in self._counts}):
+            outcomes = {o: n for (t, o), n in self._counts.items() if t == transport}
+            detail = ", ".join(f"{o} {outcomes[o]}" for o in OUTCOMES if o in outcomes)
+            parts.append(f"{transport} {sum(outcomes.values())} ({detail})")
+        line = f"answered in the last {elapsed:.0f} s: " + "; ".join(parts)
+        if self._seconds:
+            ordered = sorted(self._seconds)
+            p50 = ordered[(len(ordered) - 1) // 2]
+            p99 = ordered[min(len(ordered) - 1, math.ceil(0.99 * len(ordered)) - 1)]
+            line += f"; ok p50 {1e3 * p50:.0f} ms, p99 {1e3 * p99:.0f} ms"
+        return line
+
+
+class ServiceMetrics:
+    """The service's counters, gauges and histograms in their own registry.
+
+    summary_every_s: a :class:`RequestSummary` line (logger ``lasernet.requests``, INFO) at most this
+    often while requests are answered; None: no summary lines.
+    """
+
+    def __init__(self, summary_every_s: float | None = None) -> None:
+        self.summary = None if summary_every_s is None else RequestSummary(summary_every_s)
         self.registry = CollectorRegistry(auto_describe=True)
         r = self.registry
         self.requests = Counter(
@@ -91,6 +159,10 @@ class ServiceMetrics:
         self.requests.labels(transport, method, outcome).inc()
         if seconds is not None:
             self.request_seconds.labels(transport, method).observe(seconds)
+        if self.summary is not None:
+            line = self.summary.add(transport, outcome, seconds)
+            if line is not None:
+                log.info(line)
 
     def observe_timings(self, timings: Timings, queue_ms: float = 0.0) -> None:
         """Record one detection's stage times (milliseconds in, seconds out)."""

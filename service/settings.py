@@ -152,6 +152,15 @@ class ServiceSettings(BaseSettings):
     )
 
     log_level: Literal["debug", "info", "warning", "error"] = "info"
+    request_summary_s: float = Field(
+        default=60.0,
+        ge=0,
+        le=_MAX_SECONDS,
+        allow_inf_nan=False,
+        description="an INFO line of what was answered (by transport and outcome, with the p50 and p99 of "
+        "the answered requests) at most this often while requests come; 0: none. A line per request would "
+        "flood the log at 10 Hz per vehicle (debug logs REST's per request)",
+    )
     http_parser: Literal["auto", "h11", "httptools"] = Field(
         default="auto",
         description="uvicorn's HTTP/1.1 parser: auto takes httptools (C, installed with the serve extras) "
