@@ -12,7 +12,7 @@ ring column ~2.5 MB; the same points as JSON ~6 MB. The defaults leave room for 
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Annotated, Literal
+from typing import Annotated, Any, Literal
 
 from pydantic import Field, SecretStr, field_validator, model_validator
 from pydantic_settings import BaseSettings, NoDecode, SettingsConfigDict
@@ -31,6 +31,12 @@ _REQUEST_OVERHEAD = 512
 #: Upper bound of the time settings: beyond an hour a timeout is a typo (inf overflowed uvicorn).
 _MAX_SECONDS = 3600.0
 _MAX_INT32 = 2**31 - 1
+
+
+def _seconds(default: float, description: str, *, positive: bool = False) -> Any:
+    """A time setting in seconds: finite and at most :data:`_MAX_SECONDS`; > 0 when ``positive``, else ≥ 0."""
+    bound = {"gt": 0} if positive else {"ge": 0}
+    return Field(default=default, le=_MAX_SECONDS, allow_inf_nan=False, description=description, **bound)
 
 
 def _var(name: str) -> str:
@@ -86,13 +92,11 @@ class ServiceSettings(BaseSettings):
         "read whole before its detection takes a slot, so slow uploads never hold detection slots; beyond "
         "it 503 at once. max_uploads × max_body_bytes bounds the memory of bodies on their way in",
     )
-    request_timeout_s: float = Field(
-        default=5.0,
-        gt=0,
-        le=_MAX_SECONDS,
-        allow_inf_nan=False,
-        description="a request (or stream frame) that cannot start within this many seconds is answered "
+    request_timeout_s: float = _seconds(
+        5.0,
+        "a request (or stream frame) that cannot start within this many seconds is answered "
         "504 / DEADLINE_EXCEEDED; a gRPC client's own shorter deadline wins",
+        positive=True,
     )
     grpc_max_concurrent_rpcs: int = Field(
         default=16,
@@ -128,13 +132,7 @@ class ServiceSettings(BaseSettings):
         "ahead of the server's reads. It bounds what gRPC buffers per stream, and a sweep smaller than it "
         "crosses a long link in one round trip (gRPC's own default, 64 KiB, takes several)",
     )
-    shutdown_grace_s: float = Field(
-        default=10.0,
-        ge=0,
-        le=_MAX_SECONDS,
-        allow_inf_nan=False,
-        description="on SIGTERM, how long in-flight requests get to finish",
-    )
+    shutdown_grace_s: float = _seconds(10.0, "on SIGTERM, how long in-flight requests get to finish")
 
     # --- access control (all optional; off by default for loopback development)
     api_keys: Annotated[tuple[SecretStr, ...], NoDecode] = Field(
@@ -152,14 +150,11 @@ class ServiceSettings(BaseSettings):
     )
 
     log_level: Literal["debug", "info", "warning", "error"] = "info"
-    request_summary_s: float = Field(
-        default=60.0,
-        ge=0,
-        le=_MAX_SECONDS,
-        allow_inf_nan=False,
-        description="an INFO line of what was answered (by transport and outcome, with the p50 and p99 of "
-        "the answered requests) at most this often while requests come; 0: none. A line per request would "
-        "flood the log at 10 Hz per vehicle (debug logs REST's per request)",
+    request_summary_s: float = _seconds(
+        60.0,
+        "an INFO line of what was answered (by transport and outcome, with the p50 and p99 of the answered "
+        "requests) at most this often while requests come; 0: none. A line per request would flood the log "
+        "at 10 Hz per vehicle (debug logs REST's per request)",
     )
     http_parser: Literal["auto", "h11", "httptools"] = Field(
         default="auto",
