@@ -266,6 +266,11 @@ class DetectionEngine:
     def auth_enabled(self) -> bool:
         return bool(self._keys)
 
+    @property
+    def api_key_count(self) -> int:
+        """How many API keys are accepted (0: authentication off)."""
+        return len(self._keys)
+
     def authenticate(self, authorization: str | None) -> None:
         """Check an ``Authorization`` header / metadata value (``Bearer KEY``) when API keys are set.
 

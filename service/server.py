@@ -73,18 +73,26 @@ class _Uvicorn(uvicorn.Server):
 
     @contextlib.contextmanager
     def capture_signals(self) -> Generator[None, None, None]:
-        if threading.current_thread() is not threading.main_thread():
+        with _signals_to(self._handle):
             yield
-            return
-        previous = {sig: signal.signal(sig, self._handle) for sig in (signal.SIGINT, signal.SIGTERM)}
-        try:
-            yield
-        finally:
-            for sig, handler in previous.items():
-                signal.signal(sig, handler)
 
     def _handle(self, sig: int, frame: FrameType | None) -> None:
         self._on_signal(sig)
+
+
+@contextlib.contextmanager
+def _signals_to(handler: Callable[[int, FrameType | None], None]) -> Generator[None, None, None]:
+    """SIGINT and SIGTERM go to ``handler`` for the block, the previous handlers back after it; in a
+    thread other than the main one (tests, embedders) signals cannot be handled, and nothing changes."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    previous = {sig: signal.signal(sig, handler) for sig in (signal.SIGINT, signal.SIGTERM)}
+    try:
+        yield
+    finally:
+        for sig, restored in previous.items():
+            signal.signal(sig, restored)
 
 
 class ServiceProcess:
@@ -233,18 +241,8 @@ class ServiceProcess:
             logging.shutdown()
             os._exit(status)
 
-        handled = threading.current_thread() is threading.main_thread()
-        previous = {}
-        if handled:
-            for sig in (signal.SIGINT, signal.SIGTERM):
-                previous[sig] = signal.signal(
-                    sig, lambda number, _frame: leave(f"received {signal.Signals(number).name} again")
-                )
-        try:
+        with _signals_to(lambda number, _frame: leave(f"received {signal.Signals(number).name} again")):
             loader.join(self.settings.shutdown_grace_s)
-        finally:
-            for sig, handler in previous.items():
-                signal.signal(sig, handler)
         if loader.is_alive():
             leave(f"the model was still loading {self.settings.shutdown_grace_s:.0f} s after the stop")
 
@@ -260,9 +258,11 @@ def run(settings: ServiceSettings) -> int:
         log.info("malloc tuning off (LASERNET_MALLOC_TUNING=false): glibc's defaults")
     for problem in settings.limit_warnings():
         log.warning("settings: %s", problem)
-    keys = len(settings.accepted_keys())
+    process = ServiceProcess(settings)
+    # The engine's keys, read once: the settings' check read the file, the engine kept what it found.
+    keys = process.engine.api_key_count
     if keys:
         log.info("authentication on: %d API key(s) accepted (the health routes and checks stay open)", keys)
     else:
         log.info("authentication off: no API key set (LASERNET_API_KEYS, LASERNET_API_KEYS_FILE)")
-    return ServiceProcess(settings).run()
+    return process.run()
