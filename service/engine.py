@@ -540,21 +540,28 @@ def _parse_json(data: bytes | memoryview, max_points: int) -> dict[str, Any]:
     return body
 
 
-def _json_frame(body: dict[str, Any]) -> tuple[str | None, int | None]:
-    frame_id = body.get("frame_id")
-    if frame_id is not None and not isinstance(frame_id, str):
-        raise InvalidSweepError(f"'frame_id' must be a string, got {type(frame_id).__name__}")
-    if frame_id is not None and len(frame_id) > MAX_FRAME_ID:
+def check_frame_id(frame_id: str) -> None:
+    """Refuse a frame id no answer can echo: over :data:`MAX_FRAME_ID` characters (REST and gRPC
+    alike), or a lone surrogate (JSON's ``\\ud800`` escapes decode to one, and no UTF-8 answer can
+    carry it), before the detection runs rather than when the answer is encoded. Raises
+    InvalidSweepError."""
+    if len(frame_id) > MAX_FRAME_ID:
         raise InvalidSweepError(f"'frame_id' has {len(frame_id)} characters, more than {MAX_FRAME_ID}")
-    if frame_id is not None and not frame_id.isascii():
-        # JSON's \ud800 escapes decode to lone surrogates, which no UTF-8 answer can echo: refused
-        # here, before the detection runs, rather than failing when the answer is encoded.
+    if not frame_id.isascii():
         try:
             frame_id.encode("utf-8")
         except UnicodeEncodeError:
             raise InvalidSweepError(
                 "'frame_id' is not valid Unicode: it holds a lone surrogate (\\ud800-\\udfff)"
             ) from None
+
+
+def _json_frame(body: dict[str, Any]) -> tuple[str | None, int | None]:
+    frame_id = body.get("frame_id")
+    if frame_id is not None and not isinstance(frame_id, str):
+        raise InvalidSweepError(f"'frame_id' must be a string, got {type(frame_id).__name__}")
+    if frame_id is not None:
+        check_frame_id(frame_id)
     timestamp = body.get("timestamp_ns")
     if timestamp is not None and (isinstance(timestamp, bool) or not isinstance(timestamp, int)):
         raise InvalidSweepError(f"'timestamp_ns' must be an integer (nanoseconds), got {timestamp!r}"[:200])

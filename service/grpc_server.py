@@ -76,7 +76,7 @@ from grpc_health.v1 import health, health_pb2, health_pb2_grpc
 from grpc_reflection.v1alpha import reflection
 
 from service.detection import Detection, DetectionResult
-from service.engine import MAX_FRAME_ID, DetectionEngine, EngineState, outcome_of
+from service.engine import DetectionEngine, EngineState, check_frame_id, outcome_of
 from service.errors import (
     DeadlineExceededError,
     InvalidSweepError,
@@ -408,10 +408,7 @@ class _DetectorServicer(pb_grpc.DetectorServicer):
         """Decode and detect one request (inside an admission slot); returns the result and queue_ms."""
         if isinstance(request, _MalformedRequest):
             raise InvalidSweepError(request.problem)
-        if len(request.frame_id) > MAX_FRAME_ID:  # REST's limit, so an id works over either
-            raise InvalidSweepError(
-                f"frame_id has {len(request.frame_id)} characters, more than {MAX_FRAME_ID}"
-            )
+        check_frame_id(request.frame_id)  # REST's rule, so an id works over either
         if request.ring_method not in _RING_METHODS:
             raise InvalidSweepError(
                 f"unknown ring_method {request.ring_method}; use one of "

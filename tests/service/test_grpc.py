@@ -157,7 +157,7 @@ BAD_INPUTS = {
     "empty points": (dict(points=b""), "empty"),
     "frame_id too long": (
         dict(points=b"\0" * 16, frame_id="f" * 257),
-        "frame_id has 257 characters, more than 256",
+        "'frame_id' has 257 characters, more than 256",
     ),
     "too many points": (dict(points=b"\0" * 16 * 1001), "more than the limit max_points=1000"),
     "bad intensity scale": (dict(points=b"\0" * 16, intensity_scale=-1), "intensity_scale"),
