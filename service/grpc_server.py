@@ -85,7 +85,6 @@ from service.errors import (
     OverloadedError,
     UnauthenticatedError,
 )
-from service.log_budget import held_back_note
 from service.protos import detector_pb2 as pb
 from service.protos import detector_pb2_grpc as pb_grpc
 from service.settings import ServiceSettings
@@ -387,9 +386,7 @@ class _DetectorServicer(pb_grpc.DetectorServicer):
             self._engine.authenticate(authorization)
         except UnauthenticatedError as exc:
             # The engine's message never contains what the client sent, so it is safe to log.
-            held = self._engine.refusal_log.take()
-            if held is not None:
-                log.warning("refused %s from %s: %s%s", method, context.peer(), exc, held_back_note(held))
+            self._engine.refusal_log.warning(log, "refused %s from %s: %s", method, context.peer(), exc)
             raise
 
     def _model_info(self) -> pb.ModelInfo:

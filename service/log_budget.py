@@ -8,6 +8,7 @@ refusals happened, how many, and from whom at least some came.
 
 from __future__ import annotations
 
+import logging
 import threading
 import time
 from collections.abc import Callable
@@ -44,6 +45,12 @@ class LogBudget:
             self._used += 1
             held, self._held = self._held, 0
             return held
+
+    def warning(self, logger: logging.Logger, message: str, *args: object) -> None:
+        """``logger.warning(message, *args)`` within the budget, the held-back count appended."""
+        held = self.take()
+        if held is not None:
+            logger.warning(message + "%s", *args, held_back_note(held))
 
 
 def held_back_note(held: int) -> str:

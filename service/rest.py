@@ -65,7 +65,6 @@ from service.errors import (
     OverloadedError,
     UnauthenticatedError,
 )
-from service.log_budget import held_back_note
 from service.metrics import CONTENT_TYPE_LATEST
 from service.settings import ServiceSettings, load_settings
 from service.sweep import parse_fields, quoted
@@ -391,16 +390,8 @@ def _authenticate(request: Request, engine: DetectionEngine) -> None:
     except UnauthenticatedError as exc:
         client = f"{request.client.host}:{request.client.port}" if request.client else "unknown"
         # The engine's message never contains what the client sent, so it is safe to log.
-        held = engine.refusal_log.take()
-        if held is not None:
-            log.warning(
-                "refused %s %s from %s: %s%s",
-                request.method,
-                request.url.path,
-                client,
-                exc,
-                held_back_note(held),
-            )
+        path = request.url.path
+        engine.refusal_log.warning(log, "refused %s %s from %s: %s", request.method, path, client, exc)
         raise
 
 
