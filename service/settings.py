@@ -268,7 +268,6 @@ def load_settings(**overrides: object) -> ServiceSettings:
     except ValidationError as exc:
         problems = []
         for error in exc.errors(include_url=False, include_input=False):
-            where = ".".join(str(part) for part in error["loc"]) or "settings"
-            variable = f" ({ENV_PREFIX}{where.upper()})" if error["loc"] else ""
-            problems.append(f"{where}{variable}: {error['msg']}")
+            where = ".".join(str(part) for part in error["loc"])
+            problems.append(f"{_var(where) if where else 'settings'}: {error['msg']}")
         raise LaserNetError("invalid settings: " + "; ".join(problems)) from None
