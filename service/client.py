@@ -297,11 +297,19 @@ def _one_line(text: str) -> str:
     return " ".join(str(text).split())
 
 
+def is_positive_number(value: object) -> bool:
+    """A finite real number > 0, numpy's scalars included, booleans not: what a timeout, a rate or an
+    interval in seconds must be (the client's and :class:`service.replay.ReplayConfig`'s checks)."""
+    return (
+        isinstance(value, numbers.Real)
+        and not isinstance(value, bool | np.bool_)
+        and math.isfinite(value)
+        and value > 0
+    )
+
+
 def _check_timeout(timeout_s: float) -> None:
-    # numbers.Real takes numpy's scalars too (np.float32(5.0) was accepted before the per-call check)
-    if isinstance(timeout_s, bool | np.bool_) or not (
-        isinstance(timeout_s, numbers.Real) and math.isfinite(timeout_s) and timeout_s > 0
-    ):
+    if not is_positive_number(timeout_s):
         raise ValueError(f"timeout_s must be a finite number > 0, got {timeout_s!r}")
 
 

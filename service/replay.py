@@ -31,7 +31,6 @@ from __future__ import annotations
 import collections
 import itertools
 import json
-import math
 import numbers
 import os
 import random
@@ -46,7 +45,14 @@ from typing import Any, TextIO
 import grpc
 import numpy as np
 
-from service.client import ClientError, DetectorClient, StreamBrokenError, response_to_dict, stream_sweeps
+from service.client import (
+    ClientError,
+    DetectorClient,
+    StreamBrokenError,
+    is_positive_number,
+    response_to_dict,
+    stream_sweeps,
+)
 from service.errors import InvalidSweepError, LaserNetError
 from service.sweep import SUPPORTED_SUFFIXES, Sweep, read_sweep, sweep_from_array
 
@@ -206,12 +212,7 @@ class ReplayConfig:
         for name in ("rate_hz", "progress_every_s", "connect_timeout_s", "reconnect_timeout_s"):
             value = getattr(self, name)
             optional = name in ("rate_hz", "progress_every_s")
-            if (value is None and optional) or (
-                isinstance(value, numbers.Real)
-                and not isinstance(value, bool)
-                and math.isfinite(value)
-                and value > 0
-            ):
+            if (value is None and optional) or is_positive_number(value):
                 continue
             raise ValueError(
                 f"{name} must be a finite number > 0{' or None' if optional else ''}, got {value!r}"
