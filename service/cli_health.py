@@ -65,22 +65,20 @@ def ready_url(host: str, port: int, tls: bool) -> str:
     return f"{'https' if tls else 'http'}://{netloc}:{port}{READY_PATH}"
 
 
+def _not_ready(message: str) -> int:
+    """The command's one line on stderr, and its status for "not ready" (1: Docker reserves 2)."""
+    print(f"lasernet health: {message}", file=sys.stderr)
+    return 1
+
+
 def _cmd_health(args: argparse.Namespace) -> int:
     from service.errors import LaserNetError
 
     if not (math.isfinite(args.timeout) and 0 < args.timeout <= MAX_TIMEOUT_S):
-        print(
-            f"lasernet health: --timeout must be seconds in (0, {MAX_TIMEOUT_S:g}], got {args.timeout}",
-            file=sys.stderr,
-        )
-        return 1
+        return _not_ready(f"--timeout must be seconds in (0, {MAX_TIMEOUT_S:g}], got {args.timeout}")
     if args.url is not None:
         if not args.url.startswith(("http://", "https://")):
-            print(
-                f"lasernet health: --url must start with http:// or https://, got {args.url!r}",
-                file=sys.stderr,
-            )
-            return 1
+            return _not_ready(f"--url must start with http:// or https://, got {args.url!r}")
         url = args.url.rstrip("/") + READY_PATH
     else:
         from service.settings import load_settings
@@ -88,8 +86,7 @@ def _cmd_health(args: argparse.Namespace) -> int:
         try:
             settings = load_settings()
         except LaserNetError as exc:
-            print(f"lasernet health: {exc}", file=sys.stderr)
-            return 1
+            return _not_ready(str(exc))
         url = ready_url(settings.host, settings.http_port, settings.tls_cert_file is not None)
     context = None
     if url.startswith("https:"):
@@ -100,15 +97,9 @@ def _cmd_health(args: argparse.Namespace) -> int:
         with urllib.request.urlopen(url, timeout=args.timeout, context=context) as response:
             status = response.status
     except urllib.error.HTTPError as exc:  # urlopen raises on every status but 2xx
-        print(f"lasernet health: {url} answered {exc.code} (not ready)", file=sys.stderr)
-        return 1
+        return _not_ready(f"{url} answered {exc.code} (not ready)")
     except (OSError, ValueError) as exc:  # refused, timed out, TLS failure, a malformed --url
-        print(f"lasernet health: {url}: {getattr(exc, 'reason', None) or exc}", file=sys.stderr)
-        return 1
+        return _not_ready(f"{url}: {getattr(exc, 'reason', None) or exc}")
     except http.client.HTTPException as exc:  # something else answers the port (the gRPC server, say)
-        print(f"lasernet health: {url}: not an HTTP answer ({type(exc).__name__})", file=sys.stderr)
-        return 1
-    if status != 200:
-        print(f"lasernet health: {url} answered {status} (not ready)", file=sys.stderr)
-        return 1
-    return 0
+        return _not_ready(f"{url}: not an HTTP answer ({type(exc).__name__})")
+    return 0 if status == 200 else _not_ready(f"{url} answered {status} (not ready)")
