@@ -302,7 +302,7 @@ def is_positive_number(value: object) -> bool:
     interval in seconds must be (the client's and :class:`service.replay.ReplayConfig`'s checks)."""
     return (
         isinstance(value, numbers.Real)
-        and not isinstance(value, bool | np.bool_)
+        and not isinstance(value, bool)  # numpy booleans are not numbers.Real
         and math.isfinite(value)
         and value > 0
     )
