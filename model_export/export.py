@@ -26,6 +26,7 @@ from dataclasses import replace
 from pathlib import Path
 from typing import TYPE_CHECKING
 
+from model_export.quantize import CALIBRATION_FRAMES, SIMULATED_SOURCES
 from service import __version__
 from service.model_metadata import INPUT_NAME, OUTPUT_NAMES, HeightRule, ModelMetadata
 from service.postprocess import PostprocessConfig, with_overrides
@@ -300,13 +301,17 @@ def add_export_command(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--int8", action="store_true", help="write a statically quantized int8 model instead")
     p.add_argument(
         "--calibration",
-        default="sim-calib",
+        default=SIMULATED_SOURCES[0],
         metavar="sim-calib|sim-val|DIR",
         help="int8 calibration data: simulated sweeps of a split no evaluation uses (sim-calib, the "
         "default), the first sim-val sweeps (the default before 2026-12-23), or a folder of sweep files",
     )
     p.add_argument(
-        "--calibration-frames", type=int, default=32, metavar="N", help="calibration sweeps (default 32)"
+        "--calibration-frames",
+        type=int,
+        default=CALIBRATION_FRAMES,
+        metavar="N",
+        help=f"calibration sweeps (default {CALIBRATION_FRAMES})",
     )
     p.add_argument(
         "--int8-weight-bits",
@@ -379,8 +384,8 @@ def _cmd_export(args: argparse.Namespace) -> int:
         raise LaserNetError(f"--calibration-frames must be at least 1, got {args.calibration_frames}")
     for given, flag in (
         (args.int8_weight_bits != 8, "--int8-weight-bits"),
-        (args.calibration != "sim-calib", "--calibration"),
-        (args.calibration_frames != 32, "--calibration-frames"),
+        (args.calibration != SIMULATED_SOURCES[0], "--calibration"),
+        (args.calibration_frames != CALIBRATION_FRAMES, "--calibration-frames"),
     ):
         if given and not args.int8:
             raise LaserNetError(f"{flag} applies to --int8 exports only")

@@ -61,9 +61,13 @@ _FLOAT_OPS = ("Conv", "FusedConv", "NchwcConv", "ConvTranspose", "QuantizeLinear
 _QUANTIZED_PREFIXES = ("/extract", "/aggregate")
 #: The simulated calibration sources :func:`calibration_images` makes on the fly; the first is the default.
 SIMULATED_SOURCES = ("sim-calib", "sim-val")
+#: Calibration sweeps by default (``lasernet export --calibration-frames``).
+CALIBRATION_FRAMES = 32
 
 
-def calibration_images(source: str, metadata: ModelMetadata, *, frames: int = 32) -> list[np.ndarray]:
+def calibration_images(
+    source: str, metadata: ModelMetadata, *, frames: int = CALIBRATION_FRAMES
+) -> list[np.ndarray]:
     """float32[5, H, W] range images to calibrate on, built as the runtime builds them.
 
     source: ``"sim-calib"`` (frames 0 … frames−1 of the simulator's calibration split, made on the fly
