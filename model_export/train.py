@@ -166,10 +166,6 @@ def load_validation_set(spec: ImageSpec, frames: int, split: str = "sim-val") ->
     return ValidationSet(tuple(images), tuple(truth), which.folder_name)
 
 
-def _eval_config(class_names: Sequence[str]) -> EvalConfig:
-    return EvalConfig.for_classes(class_names, difficulty=False)
-
-
 def _postprocess_config(model: LaserNet) -> PostprocessConfig:
     cfg = model.config
     return PostprocessConfig(
@@ -198,7 +194,9 @@ def validate(model: LaserNet, data: ValidationSet, device: torch.device | str = 
     finally:
         for module, mode in modes:
             module.training = mode
-    return evaluate(data.ground_truth, detections, _eval_config(model.config.class_names))
+    return evaluate(
+        data.ground_truth, detections, EvalConfig.for_classes(model.config.class_names, difficulty=False)
+    )
 
 
 def _ap_row(result: EvalResult) -> dict[str, float]:
