@@ -29,7 +29,9 @@ def test_the_url_is_the_servers_as_seen_from_this_machine(host: str, tls: bool, 
     assert ready_url(host, 8000, tls) == url
 
 
-def _health(*args: str, env: dict[str, str]) -> subprocess.CompletedProcess[str]:
+def run_health(*args: str, env: dict[str, str]) -> subprocess.CompletedProcess[str]:
+    """``lasernet health ARGS`` with these LASERNET_* settings (the container's HEALTHCHECK), in a folder
+    that is not the repository's."""
     return subprocess.run(
         [sys.executable, "-m", "service.cli", "health", *args],
         capture_output=True,
@@ -49,12 +51,12 @@ def _closed_port() -> int:
 def test_no_server_bad_settings_and_bad_flags_exit_1_with_one_line() -> None:
     """Docker reads 1 as unhealthy and reserves 2: every failure is 1, with the reason on stderr."""
     port = _closed_port()
-    nobody = _health(env={"LASERNET_HTTP_PORT": str(port)})
+    nobody = run_health(env={"LASERNET_HTTP_PORT": str(port)})
     assert nobody.returncode == 1 and f"http://127.0.0.1:{port}/v2/health/ready" in nobody.stderr
     assert len(nobody.stderr.strip().splitlines()) == 1
-    bad = _health(env={"LASERNET_HTTP_PORT": "eighty"})
+    bad = run_health(env={"LASERNET_HTTP_PORT": "eighty"})
     assert bad.returncode == 1 and "LASERNET_HTTP_PORT" in bad.stderr and "Traceback" not in bad.stderr
-    url = _health("--url", f"http://127.0.0.1:{port}/", env={})
+    url = run_health("--url", f"http://127.0.0.1:{port}/", env={})
     assert url.returncode == 1 and f"http://127.0.0.1:{port}/v2/health/ready" in url.stderr
     for flags in (
         ["--timeout", "0"],
@@ -62,7 +64,7 @@ def test_no_server_bad_settings_and_bad_flags_exit_1_with_one_line() -> None:
         ["--timeout", "nan"],
         ["--url", "ftp://127.0.0.1:21"],
     ):
-        refused = _health(*flags, env={})
+        refused = run_health(*flags, env={})
         assert refused.returncode == 1 and "Traceback" not in refused.stderr, refused.stderr
         assert len(refused.stderr.strip().splitlines()) == 1, refused.stderr
 
@@ -83,6 +85,6 @@ def test_a_port_where_something_else_answers_is_not_ready() -> None:
 
         threading.Thread(target=answer_garbage, daemon=True).start()
         port = listener.getsockname()[1]
-        result = _health(env={"LASERNET_HTTP_PORT": str(port)})
+        result = run_health(env={"LASERNET_HTTP_PORT": str(port)})
     assert result.returncode == 1 and "not an HTTP answer" in result.stderr, result.stderr
     assert "Traceback" not in result.stderr

@@ -87,15 +87,9 @@ def _wait_ready(base: str, timeout: float = 30.0, verify: bool | ssl.SSLContext 
 
 
 def _health(env: dict[str, str]) -> subprocess.CompletedProcess[str]:
-    """``lasernet health`` with these LASERNET_* settings (the container's HEALTHCHECK)."""
-    return subprocess.run(
-        [sys.executable, "-m", "service.cli", "health", "--timeout", "5"],
-        capture_output=True,
-        text=True,
-        env={**os.environ, **env},
-        cwd=Path(__file__).resolve().parent,
-        timeout=60,
-    )
+    from tests.service.test_cli_health import run_health
+
+    return run_health("--timeout", "5", env=env)
 
 
 def test_serve_answers_rest_and_grpc_then_exits_0_on_sigterm(tiny_model_path, kitti_bins):
