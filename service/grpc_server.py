@@ -236,10 +236,18 @@ class _StreamQueue:
     frame into one and :meth:`get` takes from the front), so the oldest waiting frame sits right after them.
     """
 
-    def __init__(self, policy: str, size: int, on_drop: Callable[[], None]) -> None:
+    def __init__(
+        self,
+        policy: str,
+        size: int,
+        on_drop: Callable[[], None],
+        on_waiting: Callable[[int], None] = lambda change: None,
+    ) -> None:
         self._drop_oldest = policy == "drop-oldest"
         self._size = size
         self._on_drop = on_drop
+        # Told every change (+1, −1, −n) in the frames waiting to be detected, tombstones excluded.
+        self._on_waiting = on_waiting
         self._cond = threading.Condition()
         self._entries: collections.deque[_Frame] = collections.deque()
         self._tombstones = 0
@@ -269,7 +277,9 @@ class _StreamQueue:
                 self._tombstone_id_bytes += _utf8_bytes(old.frame_id)
                 self.dropped += 1
                 self._on_drop()
+                self._on_waiting(-1)
             self._entries.append(_Frame(request, request.frame_id, request.timestamp_ns, time.monotonic()))
+            self._on_waiting(1)
             self._cond.notify_all()
             return True
 
@@ -284,6 +294,8 @@ class _StreamQueue:
             if frame.request is None:
                 self._tombstones -= 1
                 self._tombstone_id_bytes -= _utf8_bytes(frame.frame_id)
+            else:
+                self._on_waiting(-1)
             self._cond.notify_all()
             return frame
 
@@ -297,6 +309,8 @@ class _StreamQueue:
         """Discard the waiting frames and wake both sides for good (idempotent)."""
         with self._cond:
             self._closed = True
+            if len(self._entries) > self._tombstones:
+                self._on_waiting(self._tombstones - len(self._entries))
             self._entries.clear()
             self._tombstones = self._tombstone_id_bytes = 0
             self._cond.notify_all()
@@ -492,7 +506,12 @@ class _DetectorServicer(pb_grpc.DetectorServicer):
     ) -> Iterator[pb.DetectResponse]:
         start = time.monotonic()
         self._track_rpc(context)
-        queue = _StreamQueue(self._settings.stream_policy, self._settings.stream_queue_size, self._on_drop)
+        queue = _StreamQueue(
+            self._settings.stream_policy,
+            self._settings.stream_queue_size,
+            self._on_drop,
+            self._metrics.waiting_frames.inc,
+        )
         released = threading.Event()
 
         def release() -> None:  # on every way out: the call's end (callback) or the generator's

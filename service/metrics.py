@@ -19,6 +19,10 @@ Names follow Prometheus conventions (base units: seconds, bytes; ``_total`` coun
 - ``lasernet_points_per_sweep``: sweep sizes seen.
 - ``lasernet_stream_dropped_frames_total``: frames dropped by the drop-oldest stream policy.
 - ``lasernet_open_streams``: open StreamDetect calls.
+- ``lasernet_stream_waiting_frames``: stream frames received and waiting to be detected, all streams
+  together (dropped frames' tombstones not counted). A stream that keeps ``stream_queue_size`` frames
+  waiting is sending faster than the server detects: under the "queue" policy its sender is being held
+  back, under "drop-oldest" its frames are being dropped.
 - ``lasernet_model_info{name, version, precision}``: 1 for the loaded model.
 - ``lasernet_ready``: 1 when ready to serve.
 """
@@ -147,6 +151,9 @@ class ServiceMetrics:
             "lasernet_stream_dropped_frames", "Frames dropped by the drop-oldest stream policy.", registry=r
         )
         self.open_streams = Gauge("lasernet_open_streams", "Open StreamDetect calls.", registry=r)
+        self.waiting_frames = Gauge(
+            "lasernet_stream_waiting_frames", "Stream frames received and waiting to be detected.", registry=r
+        )
         self.model_info = Gauge(
             "lasernet_model_info", "The loaded model (value 1).", ("name", "version", "precision"), registry=r
         )

@@ -403,9 +403,20 @@ def test_drop_oldest_answers_dropped_frames_in_order_and_counts_them(
 
 
 def test_queue_policy_drops_nothing(detector: Detector, points: bytes) -> None:
+    """Frames sent faster than detected: the queue fills to its size and holds there (the reader stops
+    reading), and every frame is answered OK in order. The gate opens only once the queue is full with
+    frames still unread, so the test cannot pass because the burst never overflowed it."""
     engine = ready_engine(detector, GatedEngine, stream_policy="queue", stream_queue_size=2)
+    waiting = lambda: sample(engine, "lasernet_stream_waiting_frames")  # noqa: E731
+
+    def full_and_held() -> None:
+        wait_until(lambda: waiting() == 2, "the queue to fill")
+        time.sleep(0.3)  # the reader's chance to take a third frame, which this policy must refuse
+        assert waiting() == 2
+
     with serving(engine) as server, grpc.insecure_channel(target(server)) as channel:
-        responses = burst(engine, pb_grpc.DetectorStub(channel), points, 8, opened=lambda: time.sleep(0.3))
+        responses = burst(engine, pb_grpc.DetectorStub(channel), points, 8, opened=full_and_held)
+        wait_until(lambda: waiting() == 0, "the queue to empty")
     assert [r.frame_id for r in responses] == [f"frame-{i}" for i in range(8)]
     assert {r.status for r in responses} == {pb.FRAME_STATUS_OK}
     assert {r.dropped_frames for r in responses} == {0}
@@ -751,3 +762,30 @@ def test_dropped_frames_ids_are_bounded_in_utf8_bytes_not_characters() -> None:
     blocked.join(WAIT_S)
     assert not blocked.is_alive()
     queue.close()
+
+
+@pytest.mark.parametrize("policy", ["queue", "drop-oldest"])
+def test_waiting_frames_are_counted_through_puts_drops_gets_and_close(policy: str) -> None:
+    """The waiting-frames gauge's changes add up, after every step of a random run, to the frames a plain
+    list model of the queue holds (tombstones not counted), and to 0 once the queue is closed."""
+    from service.grpc_server import _StreamQueue
+
+    rng = np.random.default_rng(7)
+    changes: list[int] = []
+    for run in range(20):
+        changes.clear()
+        queue = _StreamQueue(policy, 3, lambda: None, changes.append)
+        model: list[bool] = []  # True: a waiting frame, False: a tombstone
+        for step in range(60):
+            waiting = sum(model)
+            if rng.random() < 0.6 and (policy == "drop-oldest" or waiting < 3):
+                assert queue.put(pb.DetectRequest(frame_id=f"{run}-{step}"))
+                if waiting == 3:  # drop-oldest: the oldest waiting frame becomes a tombstone
+                    model[model.index(True)] = False
+                model.append(True)
+            elif model:
+                got = queue.get()
+                assert (got.request is not None) == model.pop(0)
+            assert sum(changes) == sum(model), (run, step)
+        queue.close()
+        assert sum(changes) == 0
