@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import queue
 import shutil
+import socket
 import subprocess
 import threading
 import time
@@ -34,6 +35,16 @@ def service_settings(**overrides: object) -> ServiceSettings:
     values: dict[str, object] = {"host": "127.0.0.1", "grpc_port": 0, "grpc_max_concurrent_rpcs": 8}
     values.update(overrides)
     return ServiceSettings(**values)
+
+
+@contextmanager
+def unused_port() -> Iterator[int]:
+    """A loopback port that refuses connections for the block: bound to a socket that never listens, so
+    a connection gets ECONNREFUSED at once and no other process can take the port meanwhile (a port
+    bound, released and then named could be taken by another test's server in between)."""
+    with socket.socket() as held:
+        held.bind(("127.0.0.1", 0))
+        yield held.getsockname()[1]
 
 
 def ready_engine(

@@ -11,6 +11,7 @@ from pathlib import Path
 import pytest
 
 from service.cli_health import ready_url
+from tests.service.grpc_helpers import unused_port
 
 
 @pytest.mark.parametrize(
@@ -42,22 +43,16 @@ def run_health(*args: str, env: dict[str, str]) -> subprocess.CompletedProcess[s
     )
 
 
-def _closed_port() -> int:
-    with socket.socket() as probe:
-        probe.bind(("127.0.0.1", 0))
-        return probe.getsockname()[1]
-
-
 def test_no_server_bad_settings_and_bad_flags_exit_1_with_one_line() -> None:
     """Docker reads 1 as unhealthy and reserves 2: every failure is 1, with the reason on stderr."""
-    port = _closed_port()
-    nobody = run_health(env={"LASERNET_HTTP_PORT": str(port)})
-    assert nobody.returncode == 1 and f"http://127.0.0.1:{port}/v2/health/ready" in nobody.stderr
-    assert len(nobody.stderr.strip().splitlines()) == 1
-    bad = run_health(env={"LASERNET_HTTP_PORT": "eighty"})
-    assert bad.returncode == 1 and "LASERNET_HTTP_PORT" in bad.stderr and "Traceback" not in bad.stderr
-    url = run_health("--url", f"http://127.0.0.1:{port}/", env={})
-    assert url.returncode == 1 and f"http://127.0.0.1:{port}/v2/health/ready" in url.stderr
+    with unused_port() as port:
+        nobody = run_health(env={"LASERNET_HTTP_PORT": str(port)})
+        assert nobody.returncode == 1 and f"http://127.0.0.1:{port}/v2/health/ready" in nobody.stderr
+        assert len(nobody.stderr.strip().splitlines()) == 1
+        bad = run_health(env={"LASERNET_HTTP_PORT": "eighty"})
+        assert bad.returncode == 1 and "LASERNET_HTTP_PORT" in bad.stderr and "Traceback" not in bad.stderr
+        url = run_health("--url", f"http://127.0.0.1:{port}/", env={})
+        assert url.returncode == 1 and f"http://127.0.0.1:{port}/v2/health/ready" in url.stderr
     for flags in (
         ["--timeout", "0"],
         ["--timeout", "inf"],

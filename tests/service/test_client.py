@@ -5,7 +5,6 @@ error codes a caller handles, readiness, and the bookkeeping of a stream that br
 from __future__ import annotations
 
 import math
-import socket
 import threading
 import time
 from pathlib import Path
@@ -36,6 +35,7 @@ from tests.service.grpc_helpers import (
     serving,
     sweep_bytes,
     target,
+    unused_port,
 )
 
 
@@ -59,13 +59,6 @@ def server(detector: Detector):
 def client(server) -> DetectorClient:
     with DetectorClient(target(server), timeout_s=WAIT_S) as c:
         yield c
-
-
-def free_port() -> int:
-    """A port nothing listens on (bound once, then released)."""
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 def close(a: list[float], b: list[float]) -> bool:
@@ -355,19 +348,20 @@ def test_mutual_tls(detector: Detector, kitti_sweep: Sweep, tmp_path: Path) -> N
 
 
 def test_unreachable_server_fails_fast_naming_the_target(kitti_sweep: Sweep) -> None:
-    where = f"127.0.0.1:{free_port()}"
-    with DetectorClient(where) as c:
-        start = time.monotonic()
-        with pytest.raises(ClientError) as info:
-            c.detect(kitti_sweep)
-        assert time.monotonic() - start < 3.0
-        assert info.value.code is grpc.StatusCode.UNAVAILABLE
-        assert where in str(info.value)
-        start = time.monotonic()
-        with pytest.raises(ClientError) as info:
-            c.wait_ready(0.5)
-        assert 0.4 < time.monotonic() - start < 3.0
-        assert where in str(info.value) and "0.5 s" in str(info.value)
+    with unused_port() as port:
+        where = f"127.0.0.1:{port}"
+        with DetectorClient(where) as c:
+            start = time.monotonic()
+            with pytest.raises(ClientError) as info:
+                c.detect(kitti_sweep)
+            assert time.monotonic() - start < 3.0
+            assert info.value.code is grpc.StatusCode.UNAVAILABLE
+            assert where in str(info.value)
+            start = time.monotonic()
+            with pytest.raises(ClientError) as info:
+                c.wait_ready(0.5)
+            assert 0.4 < time.monotonic() - start < 3.0
+            assert where in str(info.value) and "0.5 s" in str(info.value)
 
 
 def test_wait_ready_returns_once_the_model_is_loaded(detector: Detector, kitti_sweep: Sweep) -> None:
@@ -392,7 +386,7 @@ def test_wait_ready_returns_once_the_model_is_loaded(detector: Detector, kitti_s
 def test_numpy_numbers_are_timeouts_too() -> None:
     """np.float32 and np.int64 seconds are accepted as float seconds; the call then fails only because
     nothing listens at the target."""
-    with DetectorClient(f"127.0.0.1:{free_port()}", timeout_s=np.float32(5.0)) as client:
+    with unused_port() as port, DetectorClient(f"127.0.0.1:{port}", timeout_s=np.float32(5.0)) as client:
         for timeout in (np.float32(0.5), np.int64(1)):
             with pytest.raises(ClientError) as info:
                 client.health(timeout_s=timeout)

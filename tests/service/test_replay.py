@@ -7,7 +7,6 @@ from __future__ import annotations
 import json
 import re
 import shutil
-import socket
 import threading
 import time
 from pathlib import Path
@@ -20,7 +19,7 @@ from service.detector import Detector, DetectorSettings
 from service.errors import InvalidSweepError
 from service.grpc_server import create_grpc_server
 from service.sweep import read_sweep
-from tests.service.grpc_helpers import WAIT_S, ready_engine, serving, target, wait_until
+from tests.service.grpc_helpers import WAIT_S, ready_engine, serving, target, unused_port, wait_until
 from tests.service.test_progress import FakeStream
 
 DETECTION_KEYS = {
@@ -49,12 +48,6 @@ def drive(tmp_path: Path, kitti_bins: list[Path]) -> Path:
     for path in kitti_bins:
         shutil.copy(path, root / "training" / "velodyne" / path.name)
     return root
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 def read_lines(path: Path) -> list[dict]:
@@ -159,12 +152,13 @@ def test_replay_reconnects_after_a_server_restart_and_reports_lost_frames(
 
 
 def test_no_server_fails_fast_with_one_clear_line(drive: Path, tmp_path: Path, capsys) -> None:
-    where = f"127.0.0.1:{free_port()}"
-    start = time.monotonic()
-    code = cli_replay.main(
-        [str(drive), "--server", where, "--connect-timeout", "1", "--out", str(tmp_path / "x.jsonl")]
-    )
-    elapsed = time.monotonic() - start
+    with unused_port() as port:
+        where = f"127.0.0.1:{port}"
+        start = time.monotonic()
+        code = cli_replay.main(
+            [str(drive), "--server", where, "--connect-timeout", "1", "--out", str(tmp_path / "x.jsonl")]
+        )
+        elapsed = time.monotonic() - start
     captured = capsys.readouterr()
     assert code == 2
     assert elapsed < 4.0
