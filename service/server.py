@@ -36,7 +36,7 @@ import uvicorn
 from service.allocator import tune_malloc
 from service.engine import DetectionEngine
 from service.errors import LaserNetError
-from service.settings import ServiceSettings
+from service.settings import ServiceSettings, misspelled_variables
 
 __all__ = ["ServiceProcess", "configure_logging", "run"]
 
@@ -257,6 +257,8 @@ def run(settings: ServiceSettings) -> int:
     else:
         log.info("malloc tuning off (LASERNET_MALLOC_TUNING=false): glibc's defaults")
     for problem in settings.limit_warnings():
+        log.warning("settings: %s", problem)
+    for problem in misspelled_variables(os.environ):
         log.warning("settings: %s", problem)
     process = ServiceProcess(settings)
     # The engine's keys, read once: the settings' check read the file, the engine kept what it found.

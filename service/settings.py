@@ -11,6 +11,8 @@ ring column ~2.5 MB; the same points as JSON ~6 MB. The defaults leave room for 
 
 from __future__ import annotations
 
+import difflib
+from collections.abc import Mapping
 from pathlib import Path
 from typing import Annotated, Any, Literal
 
@@ -19,7 +21,7 @@ from pydantic_settings import BaseSettings, NoDecode, SettingsConfigDict
 
 from service.sweep import DEFAULT_MAX_POINTS, KNOWN_FIELDS
 
-__all__ = ["ENV_PREFIX", "STREAM_POLICIES", "ServiceSettings"]
+__all__ = ["ENV_PREFIX", "STREAM_POLICIES", "ServiceSettings", "misspelled_variables"]
 
 ENV_PREFIX = "LASERNET_"
 STREAM_POLICIES = ("queue", "drop-oldest")
@@ -249,6 +251,26 @@ class ServiceSettings(BaseSettings):
                 if line and not line.startswith("#"):
                     keys.append(line)
         return tuple(keys)
+
+
+def misspelled_variables(environ: Mapping[str, str]) -> list[str]:
+    """The ``LASERNET_*`` variables of ``environ`` that name no setting but nearly name one, one message each.
+
+    Settings ignore variables they do not know (the tests' and benchmarks' ``LASERNET_KITTI_DIR``,
+    ``LASERNET_CACHE_DIR``, a client's ``LASERNET_API_KEY`` share the prefix), so a typo in a deployment
+    (``LASERNET_MAX_IN_FLIGH``) would leave its setting at the default without a word. A name within
+    difflib's ratio 0.85 of a setting's is taken for a typo of it; ``lasernet serve`` logs each at start-up.
+    """
+    names = [ENV_PREFIX + name.upper() for name in ServiceSettings.model_fields]
+    problems = []
+    for variable in sorted(environ):
+        upper = variable.upper()
+        if not upper.startswith(ENV_PREFIX) or upper in names:
+            continue
+        meant = difflib.get_close_matches(upper, names, n=1, cutoff=0.85)
+        if meant:
+            problems.append(f"{variable} is not a setting and is ignored; did you mean {meant[0]}?")
+    return problems
 
 
 def load_settings(**overrides: object) -> ServiceSettings:

@@ -21,7 +21,7 @@ import numpy as np
 import pytest
 
 from service.engine import DetectionEngine
-from service.settings import ServiceSettings
+from service.settings import ServiceSettings, misspelled_variables
 from tests.model_fixtures import with_image_width
 
 _LISTENING = re.compile(r"listening: REST (https?)://[\d.]+:(\d+)\s+gRPC [\d.]+:(\d+)")
@@ -143,7 +143,8 @@ def test_serve_answers_rest_and_grpc_then_exits_0_on_sigterm(tiny_model_path, ki
 
 
 def test_limits_that_refuse_a_max_points_sweep_are_logged_at_start_up(tiny_model_path):
-    env = {"LASERNET_MAX_POINTS": "500000"}  # 10 MB with five fields: over the 8 MiB gRPC message limit
+    # 500000 points: 10 MB with five fields, over the 8 MiB gRPC message limit; and a misspelled setting
+    env = {"LASERNET_MAX_POINTS": "500000", "LASERNET_MAX_IN_FLIGH": "2"}
     with _running(
         "--model", str(tiny_model_path), "--http-port", "0", "--grpc-port", "0", env=env
     ) as running:
@@ -153,6 +154,27 @@ def test_limits_that_refuse_a_max_points_sweep_are_logged_at_start_up(tiny_model
     text = "".join(log)
     assert "settings: grpc_max_message_bytes=8388608 is less than a max_points=500000 sweep" in text
     assert "max_body_bytes" not in text  # 32 MiB holds it
+    assert "LASERNET_MAX_IN_FLIGH is not a setting and is ignored; did you mean LASERNET_MAX_IN_FLIGHT?" in (
+        text
+    )
+
+
+def test_misspelled_variables_name_the_setting_meant_and_leave_other_tools_variables_alone():
+    environ = {
+        "LASERNET_HTTP_PROT": "8001",  # a typo
+        "lasernet_max_point": "9",  # case does not matter to the settings, nor here
+        "LASERNET_API_KEY": "k",  # the client's variable, not the server's LASERNET_API_KEYS
+        "LASERNET_HTTP_PORT": "8000",  # a setting
+        "LASERNET_KITTI_DIR": "/data",  # the tests' and benchmarks' own
+        "LASERNET_CACHE_DIR": "/cache",
+        "OTHER_HTTP_PROT": "1",
+    }
+    assert misspelled_variables(environ) == [
+        "LASERNET_API_KEY is not a setting and is ignored; did you mean LASERNET_API_KEYS?",
+        "LASERNET_HTTP_PROT is not a setting and is ignored; did you mean LASERNET_HTTP_PORT?",
+        "lasernet_max_point is not a setting and is ignored; did you mean LASERNET_MAX_POINTS?",
+    ]
+    assert misspelled_variables({}) == []
 
 
 def test_sigterm_while_the_model_loads_exits_0_not_aborted():
