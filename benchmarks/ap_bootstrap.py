@@ -22,13 +22,20 @@ compared on the same frames and the same network run. SPEC's items are split as 
 quote a JSON value that holds spaces. Rows come in the order first model, its variants, the other models,
 which is what ``--against previous`` pairs.
 
+``--mirror`` adds a row after the variants: the first model on every sweep mirrored in y (y → −y, the
+flip of training's augmentation), its detections mirrored back and scored against the same objects. A
+detector trained with flips should score the same on both (within the frames' luck); a gap says its
+weights are not mirror-symmetric, i.e. it finds objects on one side of the vehicle better than on the
+other.
+
 Usage: ``python benchmarks/ap_bootstrap.py --model A.onnx [--model B.onnx] [--variant SPEC ...]
-[--data sim-val] [--frames 500] [--resamples 2000] [--seed 0] [--against first|previous]``
+[--mirror] [--data sim-val] [--frames 500] [--resamples 2000] [--seed 0] [--against first|previous]``
 """
 
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import shlex
 import sys
 from collections.abc import Sequence
@@ -179,6 +186,17 @@ def table(
     return "\n".join(lines)
 
 
+def mirrored_detections(detector, sweep, classes: Sequence[str]) -> FrameDetections:
+    """The detections of ``sweep`` mirrored in y (y → −y), mirrored back into the sweep's own frame."""
+    from service.boxes import mirror_corners
+
+    points = sweep.points.copy()
+    points[:, 1] = -points[:, 1]
+    found = detector.detect(dataclasses.replace(sweep, points=points)).detections
+    detections = FrameDetections.from_detections(found, classes)
+    return dataclasses.replace(detections, corners=mirror_corners(detections.corners))
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     add_model_data_frames(parser, frames=500)
@@ -197,6 +215,11 @@ def main(argv: Sequence[str] | None = None) -> int:
         metavar="SPEC",
         help='one more row: the first model with post-processing overrides, e.g. "bin_size=0.25 nms=fixed" '
         "(repeatable; PostprocessConfig's fields, JSON values)",
+    )
+    parser.add_argument(
+        "--mirror",
+        action="store_true",
+        help="one more row: the first model on the sweeps mirrored in y, its detections mirrored back",
     )
     args = parser.parse_args(argv)
     if args.resamples < 1:
@@ -229,14 +252,18 @@ def main(argv: Sequence[str] | None = None) -> int:
         gts = [GroundTruth.from_kitti_frame(frame, classes) for frame in frames]
         # The first model's network runs once per frame for its own row and every variant's.
         configs = [None, *(c for _, c in variants)] if index == 0 else [None]
-        dets: list[list[FrameDetections]] = [[] for _ in configs]
+        mirror = index == 0 and args.mirror
+        dets: list[list[FrameDetections]] = [[] for _ in range(len(configs) + mirror)]
         for f in frames:
             image, outputs = detector.network_outputs(f.sweep)
-            for row, post in zip(dets, configs, strict=True):
+            for row, post in zip(dets, configs, strict=False):
                 found = detector.detections_from_outputs(outputs, image, f.sweep, config=post)
                 row.append(FrameDetections.from_detections(found, classes))
+            if mirror:
+                dets[-1].append(mirrored_detections(detector, f.sweep, classes))
         name = model.name if [m.name for m in args.model].count(model.name) == 1 else str(model)
         labels = [name] + ([f"{name} [{spec}]" for spec, _ in variants] if index == 0 else [])
+        labels += [f"{name} [mirrored]"] if mirror else []
         everything = np.ones(len(frames), dtype=np.int64)
         for label, row in zip(labels, dets, strict=True):
             class_records = [records(gts, row, c, config) for c in range(len(classes))]
@@ -244,7 +271,9 @@ def main(argv: Sequence[str] | None = None) -> int:
             full.append([resampled_ap(sorted_records(r), everything) for r in class_records])
             names.append(label)
         print(
-            f"ran {model}" + (f" and {len(variants)} variant(s)" if index == 0 and variants else ""),
+            f"ran {model}"
+            + (f" and {len(variants)} variant(s)" if index == 0 and variants else "")
+            + (" and its mirrored sweeps" if mirror else ""),
             file=sys.stderr,
             flush=True,
         )

@@ -48,6 +48,7 @@ __all__ = [
     "decode_relative",
     "encode_relative",
     "flat_to_corners",
+    "mirror_corners",
     "polygon_area",
     "rotated_iou_bev",
     "rotated_iou_bev_paired",
@@ -210,6 +211,20 @@ def box_centers(corners: npt.ArrayLike) -> FloatArray:
     (corners,) = _as_float(corners)
     _require_last(corners, (4, 2), "corners")
     return corners.mean(axis=-2)
+
+
+def mirror_corners(corners: npt.ArrayLike) -> FloatArray:
+    """Corners of the boxes mirrored in the x–z plane (y → −y), still in the order b1..b4.
+
+    corners: float[..., 4, 2] metres → float[..., 4, 2] metres. The mirror of the box (c, l, w, φ) is
+    ((cx, −cy), l, w, −φ); mirroring swaps left and right, so its front-left corner b1 is the mirror
+    of b2, and b2, b3, b4 those of b1, b4, b3. Mirroring twice gives the corners back.
+    """
+    (corners,) = _as_float(corners)
+    _require_last(corners, (4, 2), "corners")
+    mirrored = corners[..., [1, 0, 3, 2], :].copy()
+    mirrored[..., 1] = -mirrored[..., 1]
+    return mirrored
 
 
 def corners_to_flat(corners: npt.ArrayLike) -> FloatArray:

@@ -158,3 +158,27 @@ def test_variants_post_process_the_first_models_network_run_with_overrides(monke
     missing = [sys.executable, str(BENCHMARKS / "ap_bootstrap.py"), "--model", str(tmp_path / "none.onnx")]
     refused = subprocess.run(missing, capture_output=True, text=True, timeout=600, check=False)
     assert refused.returncode == 2 and "none.onnx does not exist" in refused.stderr
+
+
+def test_the_mirrored_row_scores_the_mirrored_sweeps_against_the_same_objects(boot, monkeypatch, tmp_path):
+    """The shipped fp32 model finds the vehicles of mirrored sweeps about as well as of the sweeps: only
+    if the detections are mirrored back (a box left at −y matches nothing at +y). The row comes last."""
+    monkeypatch.setenv("LASERNET_CACHE_DIR", str(tmp_path / "cache"))
+    model = BENCHMARKS.parent / "models" / "lasernet-fp32.onnx"
+    command = [sys.executable, str(BENCHMARKS / "ap_bootstrap.py"), "--model", str(model), "--frames", "4"]
+    run = subprocess.run(
+        [*command, "--resamples", "20", "--variant", "iterations=3", "--mirror"],
+        capture_output=True,
+        text=True,
+        timeout=600,
+        check=True,
+    )
+    lines = [line for line in run.stdout.splitlines() if line.startswith("| lasernet-fp32.onnx")]
+    names = [line.split(" | ")[0][2:] for line in lines]
+    assert names == [
+        "lasernet-fp32.onnx",
+        "lasernet-fp32.onnx [iterations=3]",
+        "lasernet-fp32.onnx [mirrored]",
+    ]
+    vehicle = [float(line.split(" | ")[1].split()[0]) for line in lines]
+    assert vehicle[0] > 20 and vehicle[2] > 0.5 * vehicle[0], vehicle

@@ -15,6 +15,7 @@ from service.boxes import (
     decode_relative,
     encode_relative,
     flat_to_corners,
+    mirror_corners,
     polygon_area,
     wrap_angle,
 )
@@ -177,6 +178,17 @@ def test_box_centers(rng):
     np.testing.assert_allclose(box_centers(box_corners(center, size, heading)), center, atol=1e-12)
 
 
+def test_mirror_corners_are_the_corners_of_the_mirrored_box(rng):
+    center, size, heading = _random_boxes(rng, 200)
+    mirrored_center = center * np.array([1.0, -1.0])
+    expected = np.array(
+        [_paper_corners(c, s[0], s[1], -h) for c, s, h in zip(mirrored_center, size, heading, strict=True)]
+    )
+    np.testing.assert_allclose(mirror_corners(box_corners(center, size, heading)), expected, atol=1e-12)
+    corners = box_corners(center, size, heading)
+    np.testing.assert_array_equal(mirror_corners(mirror_corners(corners)), corners)
+
+
 def test_wrap_angle():
     values = np.array(
         [0.0, math.pi, -math.pi, 3 * math.pi / 2, -3 * math.pi / 2, 7.0, -7.0, 1e3, 2 * math.pi]
@@ -231,6 +243,7 @@ def test_empty_inputs():
     assert polygon_area(np.zeros((0, 4, 2))).shape == (0,)
     assert corners_to_flat(np.zeros((0, 4, 2))).shape == (0, 8)
     assert flat_to_corners(np.zeros((0, 8))).shape == (0, 4, 2)
+    assert mirror_corners(np.zeros((0, 4, 2))).shape == (0, 4, 2)
     assert wrap_angle(np.zeros(0)).shape == (0,)
 
 
@@ -244,6 +257,7 @@ def test_dtype_is_preserved(rng, dtype):
     assert all(out.dtype == dtype for out in encode_relative(center, heading, center, size, heading))
     assert all(out.dtype == dtype for out in corners_to_boxes(corners))
     assert box_centers(corners).dtype == dtype
+    assert mirror_corners(corners).dtype == dtype
     assert polygon_area(corners).dtype == dtype
     assert wrap_angle(heading * 3).dtype == dtype
 
