@@ -494,9 +494,9 @@ class _DetectorServicer(pb_grpc.DetectorServicer):
             # DEADLINE_EXCEEDED from gRPC, not this answer, and is counted as what it saw.
             remaining = context.time_remaining()
             outcome = "deadline_exceeded" if remaining is not None and remaining <= 0 else "ok"
-            self._metrics.observe_request("grpc", "Detect", outcome, time.monotonic() - arrival)
+            self._answered("Detect", context.peer(), outcome, arrival)
             return response
-        self._metrics.observe_request("grpc", "Detect", outcome, time.monotonic() - arrival)
+        self._answered("Detect", context.peer(), outcome, arrival)
         context.abort(code, message)
         raise AssertionError("context.abort returned")  # abort always raises
 
@@ -506,10 +506,11 @@ class _DetectorServicer(pb_grpc.DetectorServicer):
     ) -> Iterator[pb.DetectResponse]:
         start = time.monotonic()
         self._track_rpc(context)
+        peer = context.peer()
         queue = _StreamQueue(
             self._settings.stream_policy,
             self._settings.stream_queue_size,
-            self._on_drop,
+            lambda: self._answered("StreamDetect", peer, "dropped", None),
             self._metrics.waiting_frames.inc,
         )
         released = threading.Event()
@@ -530,7 +531,7 @@ class _DetectorServicer(pb_grpc.DetectorServicer):
                 raise _not_ready_error(self._engine, self._stopping)
             self._take_call()  # given back by release(), on every way out from here: the finally below
         except LaserNetError as exc:
-            self._metrics.observe_request("grpc", "StreamDetect", outcome_of(exc), time.monotonic() - start)
+            self._answered("StreamDetect", peer, outcome_of(exc), start)
             context.abort(status_code_of(exc), str(exc))
 
         try:
@@ -555,21 +556,28 @@ class _DetectorServicer(pb_grpc.DetectorServicer):
                     error = _not_ready_error(self._engine, self._stopping)  # a drain or the server's stop
                     context.abort(status_code_of(error), str(error))
                 try:
-                    response = self._answer(frame, queue)
+                    response = self._answer(frame, queue, peer)
                 except _StreamClosed:
                     continue  # the next get() sees why
                 except NotReadyError as exc:
-                    self._metrics.observe_request("grpc", "StreamDetect", "unavailable", None)
+                    self._answered("StreamDetect", peer, "unavailable", None)
                     context.abort(status_code_of(exc), str(exc))
                 yield response
         finally:
             release()
 
-    def _on_drop(self) -> None:
-        self._metrics.dropped.inc()
-        self._metrics.observe_request("grpc", "StreamDetect", "dropped", None)
+    def _answered(self, method: str, peer: str, outcome: str, arrival: float | None) -> None:
+        """Count one answered request or stream frame (timed from ``arrival``; None: a dropped frame, not
+        timed) and log it at debug level, gRPC's counterpart of uvicorn's access lines."""
+        seconds = None if arrival is None else time.monotonic() - arrival
+        if outcome == "dropped":
+            self._metrics.dropped.inc()
+        self._metrics.observe_request("grpc", method, outcome, seconds)
+        if log.isEnabledFor(logging.DEBUG):
+            took = "" if seconds is None else f" in {1e3 * seconds:.1f} ms"
+            log.debug("grpc %s from %s: %s%s", method, peer, outcome, took)
 
-    def _answer(self, frame: _Frame, queue: _StreamQueue) -> pb.DetectResponse:
+    def _answer(self, frame: _Frame, queue: _StreamQueue, peer: str) -> pb.DetectResponse:
         """The response to one stream frame. Raises NotReadyError (the stream ends) and _StreamClosed."""
         if frame.request is None:
             return pb.DetectResponse(
@@ -598,9 +606,9 @@ class _DetectorServicer(pb_grpc.DetectorServicer):
             log.exception("a StreamDetect frame failed")
             outcome, status, message = "internal", pb.FRAME_STATUS_INTERNAL, _INTERNAL_MESSAGE
         else:
-            self._metrics.observe_request("grpc", "StreamDetect", "ok", time.monotonic() - frame.arrival)
+            self._answered("StreamDetect", peer, "ok", frame.arrival)
             return response
-        self._metrics.observe_request("grpc", "StreamDetect", outcome, time.monotonic() - frame.arrival)
+        self._answered("StreamDetect", peer, outcome, frame.arrival)
         return pb.DetectResponse(
             frame_id=request.frame_id,
             timestamp_ns=request.timestamp_ns,

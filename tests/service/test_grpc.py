@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import dataclasses
 import logging
+import re
 import threading
 import time
 from pathlib import Path
@@ -618,6 +619,38 @@ def test_api_keys_guard_detect_and_stream_but_not_health_and_never_appear_in_log
     assert sum("refused StreamDetect" in line for line in refusals) == 1
     assert key not in caplog.text and wrong not in caplog.text
     assert requests_total(engine, "Detect", "unauthenticated") == 3
+
+
+def test_every_answer_is_one_debug_line_with_method_peer_outcome_and_time(
+    detector: Detector, points: bytes, caplog: pytest.LogCaptureFixture
+) -> None:
+    """gRPC's counterpart of uvicorn's access lines: at debug level one line per Detect call and per stream
+    frame (dropped frames too), none at info."""
+    engine = ready_engine(detector)
+
+    def lines() -> list[str]:
+        ours = (r for r in caplog.records if r.name == "lasernet.grpc")
+        return [r.getMessage() for r in ours if r.levelno == logging.DEBUG]
+
+    with serving(engine) as server, grpc.insecure_channel(target(server)) as channel:
+        stub = pb_grpc.DetectorStub(channel)
+        caplog.set_level(logging.INFO)
+        assert stub.Detect(pb.DetectRequest(points=points), timeout=10).status == pb.FRAME_STATUS_OK
+        assert lines() == []
+        caplog.set_level(logging.DEBUG)
+        assert stub.Detect(pb.DetectRequest(points=points), timeout=10).status == pb.FRAME_STATUS_OK
+        assert rpc_code(lambda: stub.Detect(pb.DetectRequest(points=points[:-3]), timeout=10))[0] is (
+            grpc.StatusCode.INVALID_ARGUMENT
+        )
+        streamed = list(stub.StreamDetect(iter([frame(points, 0), frame(points[:-3], 1)]), timeout=10))
+        assert [r.status for r in streamed] == [pb.FRAME_STATUS_OK, pb.FRAME_STATUS_INVALID_ARGUMENT]
+    got = lines()
+    assert len(got) == 4, got
+    pattern = r"grpc (Detect|StreamDetect) from ipv4:127\.0\.0\.1:\d+: (ok|invalid_argument) in \d+\.\d ms"
+    assert all(re.fullmatch(pattern, line) for line in got), got
+    assert [line.split()[1] for line in got] == ["Detect", "Detect", "StreamDetect", "StreamDetect"]
+    outcomes = [line.split(": ")[1].split()[0] for line in got]
+    assert outcomes == ["ok", "invalid_argument", "ok", "invalid_argument"]
 
 
 @pytest.fixture(scope="module")
