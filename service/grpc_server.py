@@ -270,18 +270,20 @@ class _StreamQueue:
                 self._cond.wait()
             if self._closed:
                 return False
-            if len(self._entries) - self._tombstones >= self._size:  # drop-oldest, room for a tombstone
+            dropped = len(self._entries) - self._tombstones >= self._size  # drop-oldest, room for a tombstone
+            if dropped:
                 old = self._entries[self._tombstones]
                 self._entries[self._tombstones] = _Frame(None, old.frame_id, old.timestamp_ns, old.arrival)
                 self._tombstones += 1
                 self._tombstone_id_bytes += _utf8_bytes(old.frame_id)
                 self.dropped += 1
-                self._on_drop()
-                self._on_waiting(-1)
+            else:
+                self._on_waiting(1)  # a drop turns a waiting frame into a tombstone: no change
             self._entries.append(_Frame(request, request.frame_id, request.timestamp_ns, time.monotonic()))
-            self._on_waiting(1)
             self._cond.notify_all()
-            return True
+        if dropped:
+            self._on_drop()  # metrics and a debug line: outside the lock the call's thread waits on
+        return True
 
     def get(self) -> _Frame | None:
         """The next frame in request order; None when the client half-closed and all were taken, or closed."""

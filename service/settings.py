@@ -257,19 +257,22 @@ def misspelled_variables(environ: Mapping[str, str]) -> list[str]:
     """The ``LASERNET_*`` variables of ``environ`` that name no setting but nearly name one, one message each.
 
     Settings ignore variables they do not know (the tests' and benchmarks' ``LASERNET_KITTI_DIR``,
-    ``LASERNET_CACHE_DIR``, a client's ``LASERNET_API_KEY`` share the prefix), so a typo in a deployment
-    (``LASERNET_MAX_IN_FLIGH``) would leave its setting at the default without a word. A name within
-    difflib's ratio 0.85 of a setting's is taken for a typo of it; ``lasernet serve`` logs each at start-up.
+    ``LASERNET_CACHE_DIR`` share the prefix), so a typo in a deployment (``LASERNET_MAX_IN_FLIGH``) would
+    leave its setting at the default without a word. A name whose part after the prefix is within difflib's
+    ratio 0.85 of a setting's name is taken for a typo of it (``MAX_IN_FLIGH`` 0.96, ``HTTP_PROT`` 0.89;
+    ``MODEL_DIR`` against ``MODEL`` 0.71 is not). The client examples' ``LASERNET_API_KEY`` is one: set
+    where the server runs, it leaves authentication off, which the warning says. ``lasernet serve`` logs each
+    at start-up.
     """
-    names = [ENV_PREFIX + name.upper() for name in ServiceSettings.model_fields]
+    names = {name.upper(): ENV_PREFIX + name.upper() for name in ServiceSettings.model_fields}
     problems = []
     for variable in sorted(environ):
         upper = variable.upper()
-        if not upper.startswith(ENV_PREFIX) or upper in names:
+        if not upper.startswith(ENV_PREFIX) or upper[len(ENV_PREFIX) :] in names:
             continue
-        meant = difflib.get_close_matches(upper, names, n=1, cutoff=0.85)
+        meant = difflib.get_close_matches(upper[len(ENV_PREFIX) :], list(names), n=1, cutoff=0.85)
         if meant:
-            problems.append(f"{variable} is not a setting and is ignored; did you mean {meant[0]}?")
+            problems.append(f"{variable} is not a setting and is ignored; did you mean {names[meant[0]]}?")
     return problems
 
 

@@ -625,7 +625,7 @@ def test_every_answer_is_one_debug_line_with_method_peer_outcome_and_time(
     detector: Detector, points: bytes, caplog: pytest.LogCaptureFixture
 ) -> None:
     """gRPC's counterpart of uvicorn's access lines: at debug level one line per Detect call and per stream
-    frame (dropped frames too), none at info."""
+    frame, none at info."""
     engine = ready_engine(detector)
 
     def lines() -> list[str]:

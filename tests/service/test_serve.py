@@ -167,6 +167,7 @@ def test_misspelled_variables_name_the_setting_meant_and_leave_other_tools_varia
         "LASERNET_HTTP_PORT": "8000",  # a setting
         "LASERNET_KITTI_DIR": "/data",  # the tests' and benchmarks' own
         "LASERNET_CACHE_DIR": "/cache",
+        "LASERNET_MODEL_DIR": "/models",  # the shared prefix does not make it a typo of LASERNET_MODEL
         "OTHER_HTTP_PROT": "1",
     }
     assert misspelled_variables(environ) == [
