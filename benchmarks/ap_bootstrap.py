@@ -22,7 +22,8 @@ compared on the same frames and the same network run. SPEC's items are split as 
 quote a JSON value that holds spaces. Rows come in the order first model, its variants, the other models,
 which is what ``--against previous`` pairs.
 
-``--mirror`` adds a row after the variants: the first model on every sweep mirrored in y (y → −y, the
+``--mirror`` adds a row after the variants (so with ``--against previous`` the next model is compared with
+it): the first model on every sweep mirrored in y (y → −y, the
 flip of training's augmentation), its detections mirrored back and scored against the same objects. A
 detector trained with flips should score the same on both (within the frames' luck); a gap says its
 weights are not mirror-symmetric, i.e. it finds objects on one side of the vehicle better than on the
@@ -186,13 +187,28 @@ def table(
     return "\n".join(lines)
 
 
-def mirrored_detections(detector, sweep, classes: Sequence[str]) -> FrameDetections:
-    """The detections of ``sweep`` mirrored in y (y → −y), mirrored back into the sweep's own frame."""
-    from service.boxes import mirror_corners
+def mirrored_sweep(sweep, sensor):
+    """``sweep`` mirrored in y (y → −y), carrying the laser ids ``auto`` finds for ``sweep`` itself.
 
+    A KITTI ``.bin`` has no ring field, and its ring-after-ring order, which ``auto`` reads, runs the other
+    way round once mirrored (``auto`` would fall back to ``geometry``): with the sweep's own ids the mirrored
+    range image is the flip of the sweep's (training's flip), so the row measures the weights alone.
+    """
+    from service.rings import recover_rings
+
+    ring = sweep.ring
+    if ring is None:
+        ring, _ = recover_rings(sweep.xyz, sensor=sensor)
     points = sweep.points.copy()
     points[:, 1] = -points[:, 1]
-    found = detector.detect(dataclasses.replace(sweep, points=points)).detections
+    return dataclasses.replace(sweep, points=points, ring=ring)
+
+
+def mirrored_detections(detector, sweep, classes: Sequence[str]) -> FrameDetections:
+    """The detections of :func:`mirrored_sweep` mirrored back into ``sweep``'s own frame."""
+    from service.boxes import mirror_corners
+
+    found = detector.detect(mirrored_sweep(sweep, detector.metadata.sensor)).detections
     detections = FrameDetections.from_detections(found, classes)
     return dataclasses.replace(detections, corners=mirror_corners(detections.corners))
 

@@ -182,3 +182,24 @@ def test_the_mirrored_row_scores_the_mirrored_sweeps_against_the_same_objects(bo
     ]
     vehicle = [float(line.split(" | ")[1].split()[0]) for line in lines]
     assert vehicle[0] > 20 and vehicle[2] > 0.5 * vehicle[0], vehicle
+
+
+def test_the_mirrored_range_image_of_a_kitti_sweep_is_the_flip_of_its_range_image(boot, kitti_bins):
+    """A KITTI .bin has no ring field: the mirrored sweep carries the ids `auto` found for the sweep (its
+    order runs the other way once mirrored, where `auto` would fall back to geometry: on these three frames
+    the same image, not on every sweep), and its range image is training's flip of the sweep's."""
+    from service.range_image import RangeImageConfig, build_range_image
+    from service.sensor import default_sensor_model
+    from service.sweep import read_sweep
+
+    sensor = default_sensor_model()
+    for path in kitti_bins:
+        sweep = read_sweep(path)
+        assert sweep.ring is None
+        image = build_range_image(sweep, sensor, RangeImageConfig()).image
+        mirrored = build_range_image(boot.mirrored_sweep(sweep, sensor), sensor, RangeImageConfig())
+        flipped = image[:, :, ::-1].copy()
+        flipped[2] = -flipped[2]
+        same = np.all(np.isclose(mirrored.image, flipped, atol=1e-6), axis=0)
+        assert mirrored.ring_method == "field"
+        assert same.mean() > 0.99  # only points on a column boundary may land in the neighbouring column
