@@ -65,6 +65,8 @@ __all__ = [
     "augment",
     "collate",
     "end_worker_before_native_teardown",
+    "flip_corner_planes",
+    "flip_image",
     "flip_sample",
     "image_spec",
     "make_loader",
@@ -132,18 +134,31 @@ def collate(samples: Sequence[Sample]) -> Batch:
 # ------------------------------------------------------------------------------------------ augmentation
 
 
+def flip_image(image: np.ndarray) -> np.ndarray:
+    """float32[5, H, W] range image → that of the sweep mirrored in y: columns reversed, azimuth negated."""
+    flipped = image[:, :, ::-1].copy()
+    flipped[2] = -flipped[2]
+    return flipped
+
+
+def flip_corner_planes(corners: np.ndarray) -> np.ndarray:
+    """float[..., 8, H, W] BEV corner planes (``service.boxes`` order) → those of the mirrored image: columns
+    reversed, y negated, and the corners re-labelled b2, b1, b4, b3 (mirroring swaps left and right, as
+    ``service.boxes.mirror_corners``). Its own inverse."""
+    lead, (h, w) = corners.shape[:-3], corners.shape[-2:]
+    planes = corners[..., ::-1].reshape(*lead, 4, 2, h, w)[..., [1, 0, 3, 2], :, :, :].copy()
+    planes[..., 1, :, :] = -planes[..., 1, :, :]
+    return planes.reshape(corners.shape)
+
+
 def flip_sample(sample: Sample) -> Sample:
     """The sample mirrored in y (module docstring): columns reversed, azimuth, y and heading negated."""
-    image = sample.image[:, :, ::-1].copy()
-    image[2] = -image[2]
+    image = flip_image(sample.image)
     t = sample.targets
-    # [8, H, W] → [4 corners, 2, H, W]; mirrored order b2, b1, b4, b3 and y negated
-    corners = t.corners[:, :, ::-1].reshape(4, 2, *t.corners.shape[1:])[[1, 0, 3, 2]].copy()
-    corners[:, 1] = -corners[:, 1]
     targets = Targets(
         labels=t.labels[:, ::-1].copy(),
         object_index=t.object_index[:, ::-1].copy(),
-        corners=corners.reshape(t.corners.shape),
+        corners=flip_corner_planes(t.corners),
         valid=t.valid[:, ::-1].copy(),
         ignore=t.ignore[:, ::-1].copy(),
     )

@@ -46,7 +46,7 @@ from torch.nn.parallel import DistributedDataParallel
 from model_export.checkpoint import load_checkpoint, save_checkpoint
 from model_export.data.kitti import KittiDataset
 from model_export.data.simulator import SIMULATOR_VERSION, ensure_sim_val, eval_split
-from model_export.dataset import Batch, ImageSpec, image_spec, make_loader
+from model_export.dataset import Batch, ImageSpec, flip_corner_planes, flip_image, image_spec, make_loader
 from model_export.evaluation import EvalConfig, EvalResult, FrameDetections, GroundTruth, evaluate
 from model_export.loss import LaserNetLoss, LossParts
 from model_export.network import LaserNet, LaserNetRawOutputs
@@ -177,18 +177,30 @@ def _postprocess_config(model: LaserNet) -> PostprocessConfig:
 
 
 @torch.no_grad()
-def validate(model: LaserNet, data: ValidationSet, device: torch.device | str = "cpu") -> EvalResult:
+def validate(
+    model: LaserNet, data: ValidationSet, device: torch.device | str = "cpu", *, mirrored: bool = False
+) -> EvalResult:
     """BEV AP of ``model`` on ``data``: the network, then the numpy post-processing, then
     :func:`model_export.evaluation.evaluate` (level "all"). Leaves every module's train/eval mode as it
-    was (a frozen trunk stays in eval mode)."""
+    was (a frozen trunk stays in eval mode).
+
+    ``mirrored``: the network sees each image flipped (:func:`~model_export.dataset.flip_image`, the image
+    of the sweep mirrored in y) and its outputs are flipped back before the post-processing, so the
+    detections are scored against the same ground truth.
+    """
     modes = [(module, module.training) for module in model.modules()]
     model.eval()
     pp = _postprocess_config(model)
     detections = []
     try:
         for image in data.images:
-            outputs = model(torch.from_numpy(image)[None].to(device))
+            seen = flip_image(image) if mirrored else image
+            outputs = model(torch.from_numpy(seen)[None].to(device))
             probs, corners, log_sigma, weights = (t[0].float().cpu().numpy() for t in outputs)
+            if mirrored:
+                back = (np.ascontiguousarray(a[..., ::-1]) for a in (probs, log_sigma, weights))
+                probs, log_sigma, weights = back
+                corners = flip_corner_planes(corners)
             raw = postprocess(probs, corners, log_sigma, weights, image[4] > 0, pp)
             detections.append(FrameDetections.from_raw(raw))
     finally:
@@ -199,9 +211,9 @@ def validate(model: LaserNet, data: ValidationSet, device: torch.device | str = 
     )
 
 
-def _ap_row(result: EvalResult) -> dict[str, float]:
+def _ap_row(result: EvalResult, suffix: str = "") -> dict[str, float]:
     overall = result.config.bin_names[0]
-    return {f"ap40_{name}": result.get(name, overall).ap40 for name in result.config.class_names}
+    return {f"ap40_{name}{suffix}": result.get(name, overall).ap40 for name in result.config.class_names}
 
 
 # ------------------------------------------------------------------------------------------ logging
@@ -214,7 +226,12 @@ class _MetricsLog:
         self.path = out / "metrics.csv"
         # the validation data after the AP columns, so that files written before they were recorded
         # (2026-12-22) keep their columns where they were
-        self.fields = [*METRIC_FIELDS, *(f"ap40_{name}" for name in class_names), *VALIDATION_FIELDS]
+        self.fields = [
+            *METRIC_FIELDS,
+            *(f"ap40_{name}" for name in class_names),
+            *VALIDATION_FIELDS,
+            *(f"ap40_{name}_mirrored" for name in class_names),  # validation.mirror (since 2026-12-23)
+        ]
         kept: list[dict[str, str]] = []
         if resume_step is not None and self.path.is_file():
             # rows an interrupted run wrote after its last checkpoint are redone by the resumed run
@@ -647,6 +664,11 @@ def _train(
             if ctx.is_main:
                 if validation is not None and (step % config.validation.every == 0 or final):
                     result = validate(model, validation, device)
+                    mirrored = (
+                        _ap_row(validate(model, validation, device, mirrored=True), "_mirrored")
+                        if config.validation.mirror
+                        else {}
+                    )
                     log.write(
                         {
                             "step": step,
@@ -655,6 +677,7 @@ def _train(
                             **_ap_row(result),
                             "val_split": validation.name,
                             "val_frames": len(validation.images),
+                            **mirrored,
                         }
                     )
                 if step % config.checkpoint_every == 0 or final:

@@ -145,11 +145,16 @@ class ValidationConfig:
     frames: the split's first frames (generated once into ``$LASERNET_CACHE_DIR`` by ``ensure_sim_val``).
     split: ``sim-val`` (the split the model card reports) or ``sim-dev`` (disjoint from it: for a run
         whose validation rows will choose a checkpoint, so that sim-val stays unseen).
+    mirror: also score the frames mirrored in y (training's flip; the outputs mirrored back), as the
+        ``ap40_<class>_mirrored`` columns. A network trained on flips should score alike on both; the
+        shipped model's pedestrians drifted to one orientation in a fine-tune, and a choice made on one
+        orientation favours what suits it (BENCHMARKS.md "Mirror symmetry"). Doubles validation's time.
     """
 
     every: int = 0
     frames: int = 20
     split: str = "sim-val"
+    mirror: bool = False
 
     def __post_init__(self) -> None:
         if self.every < 0 or self.frames < 1:

@@ -94,9 +94,11 @@ def main(argv: list[str] | None = None) -> int:
         # files at most, and a killed run keeps its last checkpoint.
         "checkpoint_every=500",
         "step_checkpoints=false",
-        # A short validation at the end (the full sim-val evaluation runs on CPU afterwards).
+        # A short validation at the end (the full sim-val evaluation runs on CPU afterwards), on the
+        # frames and on their mirror images (BENCHMARKS.md "Mirror symmetry").
         "validation.every=1000000000",
         "validation.frames=50",
+        "validation.mirror=true",
         *args.overrides,
     ]
     run = args.out / "run"

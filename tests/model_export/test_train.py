@@ -390,6 +390,35 @@ def test_validation_rows_record_their_split_and_a_resume_onto_another_warns(tmp_
     assert [r["val_split"] for r in _rows(out) if r["phase"] == "val"] == ["", "", "", SIM_VAL.folder_name]
 
 
+def test_validation_mirror_adds_the_mirrored_ap_columns_to_the_validation_rows(tmp_path, monkeypatch):
+    monkeypatch.setenv("LASERNET_CACHE_DIR", str(tmp_path / "cache"))
+    common = ("iterations=1", "validation.every=1", "validation.frames=1", "validation.split='sim-dev'")
+    train(_tiny(tmp_path / "m", *common, "validation.mirror=true"), progress=False)
+    train(_tiny(tmp_path / "plain", *common), progress=False)
+    names = ("vehicle", "pedestrian", "bike")
+    mirrored = {r["phase"]: [r[f"ap40_{n}_mirrored"] for n in names] for r in _rows(tmp_path / "m")}
+    assert mirrored["train"] == ["", "", ""]
+    assert all(math.isnan(float(v)) or 0.0 <= float(v) <= 1.0 for v in mirrored["val"])
+    plain = [r for r in _rows(tmp_path / "plain") if r["phase"] == "val"]
+    assert [plain[0][f"ap40_{n}_mirrored"] for n in names] == ["", "", ""]
+
+
+def test_mirrored_validation_scores_the_flipped_images_against_the_same_objects(tmp_path, monkeypatch):
+    """The shipped checkpoint finds sim-dev's vehicles about as well on the flipped images as on the images:
+    only if its outputs are flipped back (boxes left at -y match nothing at +y)."""
+    from model_export.dataset import image_spec
+    from model_export.train import load_validation_set, validate
+    from model_export.train_config import DataConfig
+
+    monkeypatch.setenv("LASERNET_CACHE_DIR", str(tmp_path / "cache"))
+    shipped = Path(__file__).resolve().parents[2] / "models" / "shipped-cpu" / "checkpoint.pt"
+    model, _ = load_checkpoint(shipped)
+    data = load_validation_set(image_spec(DataConfig(), model.config.class_names), 4, "sim-dev")
+    ap = validate(model, data).get("vehicle").ap40
+    ap_mirrored = validate(model, data, mirrored=True).get("vehicle").ap40
+    assert ap > 0.3 and ap_mirrored > 0.5 * ap, (ap, ap_mirrored)
+
+
 def test_the_validation_splits_are_the_simulators():
     from model_export.data.simulator import EVAL_SPLITS
     from model_export.train_config import VALIDATION_SPLITS
