@@ -121,6 +121,8 @@ def test_shipped_configs_load():
     # runs choose checkpoints on sim-dev; sim-val is the model card's
     assert paper.validation.split == "sim-dev"
     assert load_train_config(root / "shipped-cpu.toml").validation.split == "sim-dev"
+    # and on both orientations (BENCHMARKS.md "Mirror symmetry")
+    assert paper.validation.mirror and load_train_config(root / "shipped-cpu.toml").validation.mirror
     smoke = load_train_config(root / "smoke.toml")
     assert smoke.data.source == "simulator"
 
