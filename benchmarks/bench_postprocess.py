@@ -17,7 +17,7 @@ foreground pixels out of the planes), and side by side the slow references: exac
 shapely NMS on all candidates.
 
 With ``--model MODEL.onnx --sweep FILE.bin`` the frame is instead that model's outputs on a real sweep
-(one network run; the shipped model on KITTI 000000 leaves ~760 low-score vehicle clusters), and the
+(one network run; the shipped model 0.9.2 on KITTI 000000 leaves ~960 low-score vehicle clusters), and the
 table adds building the detections from the raw output (``service.detection.detections_from_raw``: each
 detection's z and h from its member points), the rest of ``Detector``'s post-processing time.
 
@@ -56,6 +56,7 @@ from service.postprocess import (  # noqa: E402
     NmsMode,
     PostprocessConfig,
     RawDetections,
+    cluster_stages,
     foreground_pixels,
     postprocess,
 )
@@ -155,18 +156,20 @@ class Extracted:
     centers: np.ndarray  # float64[N, 2]
     sigma: np.ndarray  # float64[N]
     alpha: np.ndarray  # float64[N]
+    prob: np.ndarray  # float64[N]: p_c of the stage's class (the score's weight with ``probability_score``)
     stage: np.ndarray  # int64[N]
     stage_class: np.ndarray  # int64[S]
 
 
 def extract(frame: Frame, config: PostprocessConfig) -> Extracted:
     pixels = frame.valid.size
-    planes, sigma, alpha, stage, stage_class = [], [], [], [], []
+    planes, sigma, alpha, prob, stage, stage_class = [], [], [], [], [], []
     for c, fg in enumerate(foreground_pixels(frame.class_probs, frame.valid, config.thresholds)):
         for k in range(config.components_per_class[c] if fg.size else 0):
             planes.append(np.take(frame.corners[c, k].reshape(8, pixels), fg, axis=1).astype(np.float64))
             sigma.append(np.exp(frame.log_sigma[c, k].reshape(-1)[fg].astype(np.float64)))
             alpha.append(frame.mixture_weights[c, k].reshape(-1)[fg].astype(np.float64))
+            prob.append(frame.class_probs[c + 1].reshape(-1)[fg].astype(np.float64))
             stage.append(np.full(fg.size, len(stage_class)))
             stage_class.append(c)
     joined = np.concatenate(planes, axis=1)
@@ -176,6 +179,7 @@ def extract(frame: Frame, config: PostprocessConfig) -> Extracted:
         centers,
         np.concatenate(sigma),
         np.concatenate(alpha),
+        np.concatenate(prob),
         np.concatenate(stage),
         np.array(stage_class),
     )
@@ -231,18 +235,26 @@ def main(argv: list[str] | None = None) -> int:
     # The parts, on the inputs the pipeline gives them: one grouped mean shift over every class and
     # component, one fusion, then NMS per class over that class's fused clusters.
     data = extract(frame, hard)
-    labels = mean_shift_clusters(data.centers, groups=data.stage)
+    xy = np.ascontiguousarray(data.centers.T)
+    labels = cluster_stages(xy, data.stage, data.stage_class, hard)
     m = int(labels.max()) + 1
     fused, fused_sigma = fuse_clusters_planes(labels, data.planes, data.sigma, m)
+    # what the score weighs by, as postprocess: the mean α, times the mean p_c with probability_score
     cluster_alpha = cluster_means(labels, data.alpha, m)
+    if hard.probability_score:
+        cluster_alpha = cluster_alpha * cluster_means(labels, data.prob, m)
     cluster_stage = np.empty(m, dtype=np.int64)
     cluster_stage[labels] = data.stage
     cluster_class = data.stage_class[cluster_stage]
+    # Unbounded soft NMS drops nothing: the pipeline has as many detections as the parts have clusters,
+    # unless the parts cluster otherwise than the pipeline (its per-class Δ, say).
+    if len(run(soft)) != m:
+        parser.error(f"the parts found {m} clusters where postprocess keeps {len(run(soft))}: they disagree")
     per_class = [
         (fused[cluster_class == c], fused_sigma[cluster_class == c], cluster_alpha[cluster_class == c], w)
         for c, w in enumerate(hard.mean_widths)
     ]
-    # What the bounded call hands NMS: each class's max_candidates best by α/(2σ̂), in cluster order.
+    # What the bounded call hands NMS: each class's max_candidates best by its score, in cluster order.
     top = bounded.max_candidates
     per_class_top = []
     for boxes, sigma, alpha, width in per_class:
@@ -257,6 +269,7 @@ def main(argv: list[str] | None = None) -> int:
         for boxes, sigma, alpha, width in per_class:
             adaptive_nms_shapely_reference(boxes, sigma, alpha, mean_width=width, soft=False)
 
+    bins = hard.bin_sizes
     bounds = f"max_candidates {bounded.max_candidates}, max_detections {bounded.max_detections}"
     if bounded.min_score is not None:
         bounds += f", min_score {bounded.min_score:g}"
@@ -277,8 +290,8 @@ def main(argv: list[str] | None = None) -> int:
             f"{len(run(bounded))} detections ({bounds})",
         ),
         (
-            "part: mean shift, all classes × components in one grouped call (one Δ, 0.5 m)",
-            median_ms(lambda: mean_shift_clusters(data.centers, groups=data.stage), args.repeats),
+            f"part: mean shift, all classes × components, grouped (Δ {', '.join(f'{b:g}' for b in bins)} m)",
+            median_ms(lambda: cluster_stages(xy, data.stage, data.stage_class, hard), args.repeats),
             f"{len(labels)} centres → {m} clusters",
         ),
         (
@@ -323,10 +336,15 @@ def main(argv: list[str] | None = None) -> int:
     rows.append(("shapely adaptive NMS, hard (reference)", shapely_ms, f"{shapely_ms / nms_ms:.0f}× ours"))
 
     small = data.centers[data.stage_class[data.stage] > 0]
-    if len(small):
-        ours_small = median_ms(lambda: mean_shift_clusters(small), args.repeats)
-        exact_small = median_ms(lambda: exact_mean_shift(small, 2 * hard.bin_size**2), 1, warmup=0)
-        rows.append(("mean shift, pedestrian + bike centres", ours_small, f"{len(small)} centres"))
+    small_bins = set(bins[1:])
+    if len(small) and len(small_bins) == 1:  # one Δ for the small classes: one set of centres
+        delta = small_bins.pop()
+        ours_small = median_ms(
+            lambda: mean_shift_clusters(small, bin_size=delta, iterations=hard.iterations), args.repeats
+        )
+        exact_small = median_ms(lambda: exact_mean_shift(small, 2 * delta**2), 1, warmup=0)
+        label = f"mean shift, pedestrian + bike centres (Δ {delta:g} m)"
+        rows.append((label, ours_small, f"{len(small)} centres"))
         rows.append(
             (
                 "exact mean shift, same centres (reference)",

@@ -61,7 +61,7 @@ from service.nms import NmsMode, adaptive_nms, likelihood_score, nms, soft_nms
 DEFAULT_MAX_CANDIDATES = 100
 DEFAULT_MAX_DETECTIONS = 200
 
-__all__ = ["NmsMode", "PostprocessConfig", "RawDetections", "postprocess", "with_overrides"]
+__all__ = ["NmsMode", "PostprocessConfig", "RawDetections", "cluster_stages", "postprocess", "with_overrides"]
 
 
 @dataclass(frozen=True)
@@ -349,30 +349,41 @@ def _check_shapes(
     return h, w, k
 
 
-def _cluster_stages(
-    xy: np.ndarray,
-    stage_of_point: np.ndarray,
-    stages: Sequence[tuple[int, int, np.ndarray]],
-    config: PostprocessConfig,
+def cluster_stages(
+    centers_xy: np.ndarray, stage_of_point: np.ndarray, stage_class: np.ndarray, config: PostprocessConfig
 ) -> np.ndarray:
-    """Mean shift over every stage's centres (xy: float64[2, n]), each stage its own group, with its
-    class's Δ: labels numbered stage after stage, as one call for all stages would number them."""
+    """Mean shift of every (class, component) stage's box centres at once, each stage its own group, with
+    its class's Δ (``config.bin_sizes``) and ``config.iterations`` (step 2 of the module docstring).
+
+    Args:
+        centers_xy: float64[2, n] box centres (metres), rows x and y; stage_of_point: int64[n] each
+            centre's stage, in [0, S), the stages' points in runs ordered by class; stage_class: int64[S]
+            each stage's class.
+
+    Returns:
+        int64[n] cluster labels, numbered stage after stage as one grouped call would number them; empty
+        for n = 0.
+    """
     bins = config.bin_sizes
-    if len({bins[c] for c, _, _ in stages}) <= 1:
+    if stage_of_point.size == 0:
+        return np.zeros(0, dtype=np.int64)
+    classes = np.unique(stage_class).tolist()
+    if len({bins[c] for c in classes}) <= 1:
         return mean_shift_clusters(
-            xy.T, bin_size=bins[stages[0][0]], iterations=config.iterations, groups=stage_of_point
+            centers_xy.T, bin_size=bins[classes[0]], iterations=config.iterations, groups=stage_of_point
         )
     # Stages are ordered by class, so each class's points form one run; a call per class with its Δ
     # gives what one call gives per group (mean_shift_clusters: groups never interact), offset.
     labels = np.empty(stage_of_point.size, dtype=np.int64)
-    stage_class = np.array([c for c, _, _ in stages], dtype=np.int64)
     point_class = stage_class[stage_of_point]
     offset = 0
-    for c in np.unique(stage_class).tolist():
+    for c in classes:
         run = np.flatnonzero(point_class == c)
+        if run.size == 0:
+            continue
         groups = stage_of_point[run]
         part = mean_shift_clusters(
-            xy[:, run].T, bin_size=bins[c], iterations=config.iterations, groups=groups - groups.min()
+            centers_xy[:, run].T, bin_size=bins[c], iterations=config.iterations, groups=groups - groups.min()
         )
         labels[run] = part + offset
         offset += int(part.max()) + 1
@@ -464,6 +475,7 @@ def postprocess(
         stage_of_point[start:end] = index
         start = end
     sigma = np.exp(np.clip(log_s, math.log(config.min_sigma), math.log(config.max_sigma)))
+    stage_class = np.array([c for c, _, _ in stages], dtype=np.int64)
 
     if config.mean_shift:
         # Box centre = mean of the four corners (service.boxes.box_centers), in float64. Built as
@@ -474,7 +486,7 @@ def postprocess(
             xy[axis] += planes[axis + 4]
             xy[axis] += planes[axis + 6]
             xy[axis] *= 0.25
-        labels = _cluster_stages(xy, stage_of_point, stages, config)
+        labels = cluster_stages(xy, stage_of_point, stage_class, config)
     else:
         if not np.all(np.isfinite(planes)):
             raise ValueError("corners must be finite at foreground pixels")
@@ -488,7 +500,6 @@ def postprocess(
         cluster_alpha, cluster_prob = cluster_means(labels, np.stack([alpha, prob]), m)
     cluster_stage = np.empty(m, dtype=np.int64)
     cluster_stage[labels] = stage_of_point
-    stage_class = np.array([c for c, _, _ in stages], dtype=np.int64)
     stage_component = np.array([k for _, k, _ in stages], dtype=np.int64)
     cluster_class = stage_class[cluster_stage]
     # Pixels grouped by cluster; stable, so each cluster's pixels stay in ascending order. Labels

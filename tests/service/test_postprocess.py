@@ -17,6 +17,7 @@ from service.postprocess import (
     NmsMode,
     PostprocessConfig,
     RawDetections,
+    cluster_stages,
     foreground_pixels,
     postprocess,
     with_overrides,
@@ -390,6 +391,31 @@ def test_per_class_thresholds_and_bin_sizes_match_the_documented_steps(
         UNBOUNDED, class_thresholds=(UNBOUNDED.threshold,) * C, class_bin_sizes=(0.5,) * C
     )
     assert_same_detections(out.run(same), out.run(UNBOUNDED))
+
+
+@pytest.mark.parametrize("bins", [(0.5, 0.5, 0.5), (0.5, 0.25, 0.75)])
+def test_cluster_stages_is_each_stage_clustered_alone_with_its_class_bin_size(
+    rng: np.random.Generator, bins: tuple[float, ...]
+) -> None:
+    stage_class = np.array([0, 0, 0, 1, 2, 2])  # vehicles K = 3, pedestrians, bikes in two stages
+    sizes = rng.integers(0, 60, stage_class.size)
+    stage_of_point = np.repeat(np.arange(stage_class.size), sizes)
+    xy = rng.normal(0.0, 1.5, (2, stage_of_point.size))
+    config = PostprocessConfig(class_bin_sizes=bins)
+    labels = cluster_stages(xy, stage_of_point, stage_class, config)
+    assert labels.shape == stage_of_point.shape
+    for stage, c in enumerate(stage_class.tolist()):
+        mine = stage_of_point == stage
+        if not mine.any():
+            continue
+        alone = mean_shift_clusters(xy[:, mine].T, bin_size=bins[c], iterations=config.iterations)
+        # the same partition of the stage's points, and no cluster shared with another stage
+        _, expected = np.unique(alone, return_inverse=True)
+        _, got = np.unique(labels[mine], return_inverse=True)
+        np.testing.assert_array_equal(got, expected)
+        assert not set(labels[mine].tolist()) & set(labels[~mine].tolist())
+    empty = cluster_stages(np.zeros((2, 0)), np.zeros(0, np.int64), np.zeros(0, np.int64), config)
+    assert empty.shape == (0,) and empty.dtype == np.int64
 
 
 def key(det: RawDetections, i: int) -> tuple[int, int, tuple[int, ...]]:
