@@ -7,7 +7,9 @@ positive, a linear one once the loss goes negative, as the Laplace NLL does when
 validation AP@40 per class (right); the table lists, at each validation, the step, elapsed time, the
 learning rate, the training loss (mean of the rows since the previous validation) and the AP, and, when
 the rows record it (runs since 2026-12-22), what each validation was measured on: a run resumed onto another
-validation split holds AP of two kinds, and the script says so.
+validation split holds AP of two kinds, and the script says so. A run with ``validation.mirror`` (since
+2026-12-23) also has the AP on the mirrored frames: the table adds those columns and the PNG draws them in a
+lighter shade of each class's colour.
 
 A run that went on as a new run (``init_weights_from`` its last checkpoint, e.g. a fine-tune with another
 loss) follows with ``--then RUN_DIR``: its steps and times continue from the run before it.
@@ -143,8 +145,11 @@ def plot(train: list[dict[str, Any]], val: list[dict[str, Any]], path: Path) -> 
     total, log = loss_curve([r["total"] for r in train])
     steps_train = [r["step"] for r in train]
     aps = {c: [r.get(f"ap40_{c}", math.nan) for r in val] for c in CLASSES}
+    mirrored = {}
+    if has_mirrored(val):
+        mirrored = {c: [r.get(f"ap40_{c}_mirrored", math.nan) for r in val] for c in CLASSES}
     steps_val = [r["step"] for r in val]
-    xs = {id(total): steps_train, **{id(v): steps_val for v in aps.values()}}
+    xs = {id(total): steps_train, **{id(v): steps_val for v in [*aps.values(), *mirrored.values()]}}
     _panel(
         draw,
         (40, 30, 480, 350),
@@ -154,6 +159,7 @@ def plot(train: list[dict[str, Any]], val: list[dict[str, Any]], path: Path) -> 
         title=f"training loss, mean of {SMOOTH} logged rows" + (" (log)" if log else ""),
     )
     series = [(aps[c], (c, COLOURS[c])) for c in CLASSES]
+    series += [(mirrored[c], (f"{c} mirrored", _lighter(COLOURS[c]))) for c in mirrored]
     _panel(
         draw,
         (540, 30, 980, 350),
@@ -167,6 +173,15 @@ def plot(train: list[dict[str, Any]], val: list[dict[str, Any]], path: Path) -> 
     image.save(path)
 
 
+def has_mirrored(val: list[dict[str, Any]]) -> bool:
+    """Whether any validation row holds AP on the mirrored frames (``validation.mirror``)."""
+    return any(math.isfinite(r.get(f"ap40_{c}_mirrored", math.nan)) for r in val for c in CLASSES)
+
+
+def _lighter(colour: tuple[int, int, int]) -> tuple[int, int, int]:
+    return tuple(int(v + 0.55 * (255 - v)) for v in colour)  # type: ignore[return-value]
+
+
 def validated_on(val: list[dict[str, Any]]) -> list[str]:
     """The splits the validation rows record, in order of first use (files before 2026-12-22: none)."""
     names = (r["validated_on"].split(",")[0] for r in val if r["validated_on"])
@@ -176,10 +191,12 @@ def validated_on(val: list[dict[str, Any]]) -> list[str]:
 def table(train: list[dict[str, Any]], val: list[dict[str, Any]]) -> str:
     """The markdown table; a last column says what each validation was measured on, when rows record it."""
     recorded = any(r["validated_on"] for r in val)
+    mirrored = has_mirrored(val)
     lines = [
         "| step | elapsed (min) | lr | train loss | vehicle AP@40 | pedestrian AP@40 | bike AP@40 |"
+        + (" vehicle, mirrored | pedestrian, mirrored | bike, mirrored |" if mirrored else "")
         + (" validated on |" if recorded else ""),
-        "|---|---|---|---|---|---|---|" + ("---|" if recorded else ""),
+        "|---|---|---|---|---|---|---|" + ("---|---|---|" if mirrored else "") + ("---|" if recorded else ""),
     ]
     previous = 0.0
     for row in val:
@@ -192,6 +209,8 @@ def table(train: list[dict[str, Any]], val: list[dict[str, Any]]) -> str:
         lr = last[-1]["lr"] if last else math.nan
         elapsed = last[-1]["elapsed_s"] / 60 if last else math.nan
         cells = [f"{100 * row.get(f'ap40_{c}', math.nan):.1f}" for c in CLASSES]
+        if mirrored:
+            cells += [f"{100 * row.get(f'ap40_{c}_mirrored', math.nan):.1f}" for c in CLASSES]
         if recorded:
             cells.append(row["validated_on"] or "not recorded")
         lines.append(

@@ -97,3 +97,24 @@ def test_the_loss_curve_is_a_running_mean_on_a_scale_that_shows_it(curve, rng) -
 def test_a_folder_without_metrics_is_an_error(curve, tmp_path: Path) -> None:
     with pytest.raises(SystemExit):
         curve.main([str(tmp_path)])
+
+
+def test_mirrored_validation_columns_join_the_table_and_the_plot(curve, tmp_path: Path, capsys) -> None:
+    header = HEADER.rstrip("\n") + ",val_split,val_frames,ap40_vehicle_mirrored,ap40_pedestrian_mirrored,"
+    header += "ap40_bike_mirrored\n"
+    run = tmp_path / "mirrored"
+    run.mkdir()
+    rows = [
+        "10,train,0.002,4.0,60,,,,,,,,",
+        "10,val,,,65,0.2,0.15,0.0,sim-dev-v2,50,0.25,0.1,0.0",
+    ]
+    (run / "metrics.csv").write_text(header + "".join(r + "\n" for r in rows))
+    assert curve.main([str(run), "--png", str(tmp_path / "m.png")]) == 0
+    out = capsys.readouterr().out
+    assert "| vehicle, mirrored | pedestrian, mirrored | bike, mirrored | validated on |" in out
+    row = "| 10 | 1.0 | 0.00200 | 4.000 | 20.0 | 15.0 | 0.0 | 25.0 | 10.0 | 0.0 | sim-dev-v2, 50 frames |"
+    assert row in out
+    # without the columns, the table keeps its shape
+    _, val = curve.read_metrics(run)
+    assert curve.has_mirrored(val)
+    assert not curve.has_mirrored([{k: v for k, v in r.items() if "mirrored" not in k} for r in val])
