@@ -258,7 +258,13 @@ def main(argv: list[str] | None = None) -> int:
     top = bounded.max_candidates
     per_class_top = []
     for boxes, sigma, alpha, width in per_class:
-        best = np.sort(np.argsort(-likelihood_score(alpha, sigma), kind="stable")[:top])
+        score = likelihood_score(alpha, sigma)
+        floor = (
+            np.flatnonzero(score >= bounded.min_score)
+            if bounded.min_score is not None
+            else np.arange(len(score))
+        )
+        best = floor[np.sort(np.argsort(-score[floor], kind="stable")[:top])]
         per_class_top.append((boxes[best], sigma[best], alpha[best], width))
 
     def all_nms(classes: list, soft_nms: bool) -> None:

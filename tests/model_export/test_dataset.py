@@ -83,6 +83,23 @@ def test_flipped_image_is_the_image_of_the_mirrored_sweep(frames):
         assert same.mean() > 0.99
 
 
+def test_flip_corner_planes_mirrors_every_pixels_box_and_is_its_own_inverse(rng):
+    from model_export.dataset import flip_corner_planes
+    from service.boxes import box_corners, corners_to_flat, mirror_corners
+
+    # [C=2, K=3, 8, H=4, W=5] planes of random boxes, as the network's corners output
+    boxes = box_corners(
+        rng.normal(0, 10, (2, 3, 4, 5, 2)),
+        rng.uniform(0.5, 5, (2, 3, 4, 5, 2)),
+        rng.uniform(-3, 3, (2, 3, 4, 5)),
+    )
+    planes = np.moveaxis(corners_to_flat(boxes), -1, 2)  # [..., H, W, 8] → [..., 8, H, W]
+    flipped = flip_corner_planes(planes)
+    expected = np.moveaxis(corners_to_flat(mirror_corners(boxes)), -1, 2)[..., ::-1]  # and columns reversed
+    np.testing.assert_array_equal(flipped, expected)
+    np.testing.assert_array_equal(flip_corner_planes(flipped), planes)
+
+
 def test_flip_twice_is_the_identity(frames):
     sample = frames[0][3]
     back = flip_sample(flip_sample(sample))

@@ -394,11 +394,14 @@ def test_per_class_thresholds_and_bin_sizes_match_the_documented_steps(
 
 
 @pytest.mark.parametrize("bins", [(0.5, 0.5, 0.5), (0.5, 0.25, 0.75)])
+@pytest.mark.parametrize("empty_class", [None, 1])
 def test_cluster_stages_is_each_stage_clustered_alone_with_its_class_bin_size(
-    rng: np.random.Generator, bins: tuple[float, ...]
+    rng: np.random.Generator, bins: tuple[float, ...], empty_class: int | None
 ) -> None:
     stage_class = np.array([0, 0, 0, 1, 2, 2])  # vehicles K = 3, pedestrians, bikes in two stages
-    sizes = rng.integers(0, 60, stage_class.size)
+    sizes = rng.integers(1, 60, stage_class.size)
+    if empty_class is not None:
+        sizes[stage_class == empty_class] = 0  # a class whose stages hold no point
     stage_of_point = np.repeat(np.arange(stage_class.size), sizes)
     xy = rng.normal(0.0, 1.5, (2, stage_of_point.size))
     config = PostprocessConfig(class_bin_sizes=bins)
