@@ -12,7 +12,8 @@ int8 file instead (the shipped one, quantized on its own calibration frames).
 GFLOP/s = 2 × MACs / network time, MACs counted by ``bench_network.count_macs`` (Conv2d and
 ConvTranspose2d hooks) on the torch model — for ``--model``, rebuilt from the file's network config;
 compared with this CPU's fp32 matrix-multiply rate, measured in the same run (:func:`matmul_gflops`:
-torch's 2048 × 2048 fp32 ``mm`` on ``--threads`` threads, the best a dense kernel gets here). The int8
+torch's 2048 × 2048 fp32 ``mm`` on ``--threads`` threads: a yardstick, not a ceiling, since onnxruntime's
+fused convolutions have come out at 105 % of it in a ``--quick`` run). The int8
 model's figure counts the same MACs (an "effective" rate).
 
 Threads: ``--threads`` (default 2, this machine's CPUs) for onnxruntime's intra-op pool and torch

@@ -2,7 +2,7 @@
 
 One network run per frame; its outputs are post-processed several ways and each way is scored with
 the paper's evaluation (BEV AP, front 90°, 0–70 m): mean shift on/off × NMS fixed at IoU 0.1 (hard),
-Soft-NMS (Bodla et al.), adaptive hard, adaptive soft. Adaptive soft NMS without mean shift is left
+Soft-NMS (Bodla et al.), adaptive hard, adaptive soft. The two soft NMS rows without mean shift are left
 out: every pixel is its own candidate there, and soft NMS removes none (seconds per frame). The rows
 use the model's post-processing bounds (``max_candidates``, ``max_detections``, ``min_score`` of
 :class:`service.postprocess.PostprocessConfig`, printed in the header); ``--unbounded`` lifts them.

@@ -234,6 +234,8 @@ def main(argv: list[str] | None = None) -> int:
 
     # The parts, on the inputs the pipeline gives them: one grouped mean shift over every class and
     # component, one fusion, then NMS per class over that class's fused clusters.
+    if not hard.mean_shift:
+        parser.error("the parts time mean shift and fusion; this post-processing has mean_shift = false")
     data = extract(frame, hard)
     xy = np.ascontiguousarray(data.centers.T)
     labels = cluster_stages(xy, data.stage, data.stage_class, hard)

@@ -209,6 +209,8 @@ def _stream(
         i = 0
         while time.monotonic() < stop:
             if rate_hz is not None:
+                if start + i / rate_hz >= stop:
+                    break  # the next frame is due after the end: rate × seconds frames in all
                 wait = start + i / rate_hz - time.monotonic()  # a schedule, not sleeps that drift
                 if wait > 0:
                     time.sleep(wait)

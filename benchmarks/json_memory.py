@@ -13,7 +13,7 @@ rows of four zeros, and one row of floats ``1e0,1e0,...``; and the largest body 
 ``max_points`` rows of five short floats.
 
 Usage: ``python benchmarks/json_memory.py --kitti-bin ../shared/data/kitti/training/velodyne/000000.bin
-[--hostile-mib 32] [--max-points 300000]``
+[--hostile-mib 2] [--max-points 300000]``
 """
 
 from __future__ import annotations
