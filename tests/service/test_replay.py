@@ -101,7 +101,8 @@ def test_replays_a_kitti_folder_over_one_stream(
     assert latency, captured.out
     p50, p90, p99 = map(float, latency.groups())
     measured = sorted(line["latency_ms"] for line in lines)
-    assert measured[0] <= p50 <= p90 <= p99 <= measured[-1]
+    # the summary prints one decimal: 84.081 ms at the top shows as 84.1
+    assert round(measured[0], 1) <= p50 <= p90 <= p99 <= round(measured[-1], 1)
     assert captured.err == ""  # --quiet
 
 
