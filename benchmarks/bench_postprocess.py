@@ -236,6 +236,8 @@ def main(argv: list[str] | None = None) -> int:
     # component, one fusion, then NMS per class over that class's fused clusters.
     if not hard.mean_shift:
         parser.error("the parts time mean shift and fusion; this post-processing has mean_shift = false")
+    if not any(fg.size for fg in foreground_pixels(frame.class_probs, frame.valid, hard.thresholds)):
+        parser.error("no pixel of this frame is foreground for any class: there is nothing to post-process")
     data = extract(frame, hard)
     xy = np.ascontiguousarray(data.centers.T)
     labels = cluster_stages(xy, data.stage, data.stage_class, hard)

@@ -382,8 +382,9 @@ def burst(engine: GatedEngine, stub: pb_grpc.DetectorStub, points: bytes, count:
 
 
 def test_drop_oldest_answers_dropped_frames_in_order_and_counts_them(
-    detector: Detector, points: bytes
+    detector: Detector, points: bytes, caplog: pytest.LogCaptureFixture
 ) -> None:
+    caplog.set_level(logging.DEBUG, logger="lasernet.grpc")
     engine = ready_engine(detector, GatedEngine, stream_policy="drop-oldest", stream_queue_size=2)
     with serving(engine) as server, grpc.insecure_channel(target(server)) as channel:
         stub = pb_grpc.DetectorStub(channel)
@@ -401,6 +402,11 @@ def test_drop_oldest_answers_dropped_frames_in_order_and_counts_them(
     assert counts == sorted(counts) and counts[-1] == 5 and all(c >= 1 for c in counts[1:6])
     assert requests_total(engine, "StreamDetect", "dropped") == 5
     assert requests_total(engine, "StreamDetect", "ok") == 3
+    # each drop is a debug line too, untimed: the frame was never detected
+    lines = [r.getMessage() for r in caplog.records if r.name == "lasernet.grpc"]
+    drops = [line for line in lines if "dropped" in line]
+    assert len(drops) == 5
+    assert all(re.fullmatch(r"grpc StreamDetect from ipv4:\S+: dropped", line) for line in drops), drops
 
 
 def test_queue_policy_drops_nothing(detector: Detector, points: bytes) -> None:
