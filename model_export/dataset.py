@@ -51,6 +51,7 @@ from model_export.data.scene import SceneConfig
 from model_export.data.simulator import TRAIN_SPLIT, SimConfig, frame_seed, simulate_frame
 from model_export.targets import BatchTargets, Targets, build_targets, collate_targets, targets_from_frame
 from model_export.train_config import AugmentConfig, ConfigError, DataConfig
+from service.boxes import corners_to_flat, flat_to_corners, mirror_corners
 from service.range_image import RangeImageConfig, RowMode, build_range_image
 from service.sensor import SensorModel, default_sensor_model, load_sensor_model
 
@@ -143,12 +144,9 @@ def flip_image(image: np.ndarray) -> np.ndarray:
 
 def flip_corner_planes(corners: np.ndarray) -> np.ndarray:
     """float[..., 8, H, W] BEV corner planes (``service.boxes`` order) → those of the mirrored image: columns
-    reversed, y negated, and the corners re-labelled b2, b1, b4, b3 (mirroring swaps left and right, as
-    ``service.boxes.mirror_corners``). Its own inverse."""
-    lead, (h, w) = corners.shape[:-3], corners.shape[-2:]
-    planes = corners[..., ::-1].reshape(*lead, 4, 2, h, w)[..., [1, 0, 3, 2], :, :, :].copy()
-    planes[..., 1, :, :] = -planes[..., 1, :, :]
-    return planes.reshape(corners.shape)
+    reversed and every pixel's box mirrored (``service.boxes.mirror_corners``). Its own inverse."""
+    per_pixel = flat_to_corners(np.moveaxis(corners[..., ::-1], -3, -1))  # [..., H, W, 4, 2]
+    return np.ascontiguousarray(np.moveaxis(corners_to_flat(mirror_corners(per_pixel)), -1, -3))
 
 
 def flip_sample(sample: Sample) -> Sample:
