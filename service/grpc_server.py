@@ -512,7 +512,7 @@ class _DetectorServicer(pb_grpc.DetectorServicer):
         queue = _StreamQueue(
             self._settings.stream_policy,
             self._settings.stream_queue_size,
-            lambda: self._answered("StreamDetect", peer, "dropped", None),
+            lambda: self._on_drop(peer),
             self._metrics.waiting_frames.inc,
         )
         released = threading.Event()
@@ -568,12 +568,14 @@ class _DetectorServicer(pb_grpc.DetectorServicer):
         finally:
             release()
 
+    def _on_drop(self, peer: str) -> None:
+        self._metrics.dropped.inc()
+        self._answered("StreamDetect", peer, "dropped", None)
+
     def _answered(self, method: str, peer: str, outcome: str, arrival: float | None) -> None:
-        """Count one answered request or stream frame (timed from ``arrival``; None: a dropped frame, not
-        timed) and log it at debug level, gRPC's counterpart of uvicorn's access lines."""
+        """Count one answered request or stream frame (timed from ``arrival``; None: not timed, as a dropped
+        frame) and log it at debug level, gRPC's counterpart of uvicorn's access lines."""
         seconds = None if arrival is None else time.monotonic() - arrival
-        if outcome == "dropped":
-            self._metrics.dropped.inc()
         self._metrics.observe_request("grpc", method, outcome, seconds)
         if log.isEnabledFor(logging.DEBUG):
             took = "" if seconds is None else f" in {1e3 * seconds:.1f} ms"

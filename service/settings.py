@@ -264,15 +264,19 @@ def misspelled_variables(environ: Mapping[str, str]) -> list[str]:
     where the server runs, it leaves authentication off, which the warning says. ``lasernet serve`` logs each
     at start-up.
     """
-    names = {name.upper(): ENV_PREFIX + name.upper() for name in ServiceSettings.model_fields}
+    names = [name.upper() for name in ServiceSettings.model_fields]
     problems = []
     for variable in sorted(environ):
         upper = variable.upper()
-        if not upper.startswith(ENV_PREFIX) or upper[len(ENV_PREFIX) :] in names:
+        if not upper.startswith(ENV_PREFIX):
             continue
-        meant = difflib.get_close_matches(upper[len(ENV_PREFIX) :], list(names), n=1, cutoff=0.85)
+        name = upper[len(ENV_PREFIX) :]
+        if name in names:
+            continue
+        meant = difflib.get_close_matches(name, names, n=1, cutoff=0.85)
         if meant:
-            problems.append(f"{variable} is not a setting and is ignored; did you mean {names[meant[0]]}?")
+            meant_variable = ENV_PREFIX + meant[0]
+            problems.append(f"{variable} is not a setting and is ignored; did you mean {meant_variable}?")
     return problems
 
 
