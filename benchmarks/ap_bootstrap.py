@@ -23,11 +23,10 @@ quote a JSON value that holds spaces. Rows come in the order first model, its va
 which is what ``--against previous`` pairs.
 
 ``--mirror`` adds a row after the variants (so with ``--against previous`` the next model is compared with
-it): the first model on every sweep mirrored in y (y → −y, the
-flip of training's augmentation), its detections mirrored back and scored against the same objects. A
-detector trained with flips should score the same on both (within the frames' luck); a gap says its
-weights are not mirror-symmetric, i.e. it finds objects on one side of the vehicle better than on the
-other.
+it): the first model on every sweep mirrored in y (y → −y, the flip of training's augmentation), its
+detections mirrored back and scored against the same objects. A detector trained with flips should score
+the same on both (within the frames' luck); a gap says its weights are not mirror-symmetric, i.e. it finds
+objects in a scene better than in its mirror image.
 
 Usage: ``python benchmarks/ap_bootstrap.py --model A.onnx [--model B.onnx] [--variant SPEC ...]
 [--mirror] [--data sim-val] [--frames 500] [--resamples 2000] [--seed 0] [--against first|previous]``
@@ -272,7 +271,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         dets: list[list[FrameDetections]] = [[] for _ in range(len(configs) + mirror)]
         for f in frames:
             image, outputs = detector.network_outputs(f.sweep)
-            for row, post in zip(dets, configs, strict=False):
+            for row, post in zip(dets[: len(configs)], configs, strict=True):
                 found = detector.detections_from_outputs(outputs, image, f.sweep, config=post)
                 row.append(FrameDetections.from_detections(found, classes))
             if mirror:
