@@ -81,8 +81,8 @@ def test_distributed_resume_matches_a_straight_run(tmp_path):
     straight, resumed = tmp_path / "straight", tmp_path / "resumed"
     straight.mkdir()
     resumed.mkdir()
-    assert _torchrun(straight).returncode == 0
-    assert _torchrun(resumed, "iterations=1").returncode == 0
+    for run in (_torchrun(straight), _torchrun(resumed, "iterations=1")):
+        assert run.returncode == 0, run.stdout[-3000:] + run.stderr[-3000:]  # what a failing rank said
     # the same script, continuing the 1-step run to 3 steps
     script = resumed / "resume_rank.py"
     script.write_text(
