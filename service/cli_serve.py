@@ -62,4 +62,5 @@ def _cmd_serve(args: argparse.Namespace) -> int:
     if not model.is_file():
         what = "is a directory" if model.is_dir() else "does not exist"
         raise ModelError(f"cannot serve: the model file {model} {what}")
-    return run(settings)
+    # the file checked is the file served: the engine does not look for the default a second time
+    return run(settings.model_copy(update={"model": model}))

@@ -178,6 +178,27 @@ def test_misspelled_variables_name_the_setting_meant_and_leave_other_tools_varia
     assert misspelled_variables({}) == []
 
 
+def test_serve_runs_the_model_file_it_checked(tiny_model_path, monkeypatch):
+    """Without --model, serve checks the default model file and hands that path to the servers, so the
+    engine loads the file that was checked (it does not look for the default a second time)."""
+    import service.detector
+    import service.server
+    from service.cli import main
+
+    looked = []
+
+    def default_model_path() -> Path:  # a default that would change between two looks
+        looked.append(None)
+        return tiny_model_path if len(looked) == 1 else tiny_model_path.with_name("elsewhere.onnx")
+
+    served = []
+    monkeypatch.setattr(service.detector, "default_model_path", default_model_path)
+    monkeypatch.setattr(service.server, "run", lambda settings: served.append(settings) or 0)
+    monkeypatch.delenv("LASERNET_MODEL", raising=False)
+    assert main(["serve"]) == 0
+    assert served[0].model == tiny_model_path and len(looked) == 1
+
+
 def test_sigterm_while_the_model_loads_exits_0_not_aborted():
     """The shipped model takes a moment to load: a SIGTERM right after the servers listen lands while
     onnxruntime builds its session, and an interpreter that exited under it aborted (status -6)."""
