@@ -24,6 +24,10 @@ Augmentation (:func:`augment`):
   azimuth −θ falls for both field-of-view layouts). Targets follow: columns reversed, every corner's y
   negated, and the corner order re-labelled (mirroring turns the box's (+l, +w) corner into the mirrored
   box's (+l, −w) one: b1↔b2, b3↔b4), so they equal the targets built from the mirrored boxes.
+- **Paired flips** (``paired_flip``): instead of a random flip, each frame is shifted and then comes
+  twice, as it is and mirrored (:func:`augment_pair`), next to each other in one batch: batch ``b``
+  holds the frames (positions) ``b·B/2 … b·B/2 + B/2 − 1``, each followed by its mirror image. The
+  shift is the one :func:`augment` draws for the position (the flip draw is made and unused).
 - **Shift** rolls the columns by ``s`` pixels. Each pixel keeps its own azimuth channel, so the points,
   the network's decoding (which uses the channel, never the column index) and the targets stay exactly
   consistent; what changes is only the column ↔ azimuth relation, by s · Δ (0.18° per pixel at 512
@@ -64,7 +68,9 @@ __all__ = [
     "Sample",
     "SimulatorDataset",
     "augment",
+    "augment_pair",
     "collate",
+    "collate_pairs",
     "end_worker_before_native_teardown",
     "flip_corner_planes",
     "flip_image",
@@ -201,6 +207,20 @@ def augment(sample: Sample, config: AugmentConfig, rng: np.random.Generator, *, 
     return shift_sample(sample, shift, wrap=wrap)
 
 
+def augment_pair(
+    sample: Sample, config: AugmentConfig, rng: np.random.Generator, *, wrap: bool
+) -> tuple[Sample, Sample]:
+    """The sample shifted as :func:`augment` would shift it, and that sample mirrored (``paired_flip``).
+
+    Flipping after the shift equals shifting the flipped sample by the opposite amount, cleared columns
+    included, so the second is exactly the mirror image of the first.
+    """
+    rng.random()  # augment's flip draw: the same shift for the same position either way
+    shift = int(rng.integers(-config.max_shift, config.max_shift + 1))
+    shifted = shift_sample(sample, shift, wrap=wrap)
+    return shifted, flip_sample(shifted)
+
+
 def _augment_rng(seed: int, position: int) -> np.random.Generator:
     return np.random.default_rng(np.random.SeedSequence(int(seed), spawn_key=(AUGMENT_KEY, int(position))))
 
@@ -246,7 +266,9 @@ def _worker_batches(start_batch: int) -> Iterator[int]:
 class SimulatorDataset(IterableDataset):
     """An endless stream of simulated batches (module docstring for which frames and seeds).
 
-    Iterate it through a DataLoader with ``batch_size=None`` (it yields whole :class:`Batch` es).
+    Iterate it through a DataLoader with ``batch_size=None`` (it yields whole :class:`Batch` es). With
+    ``augment.paired_flip`` a batch of ``batch_size`` images holds ``batch_size / 2`` frames, each
+    followed by its mirror image.
     """
 
     def __init__(
@@ -264,6 +286,9 @@ class SimulatorDataset(IterableDataset):
         super().__init__()
         if batch_size < 1 or not 0 <= rank < world_size or start_batch < 0:
             raise ValueError("need batch_size ≥ 1, 0 ≤ rank < world_size and start_batch ≥ 0")
+        self.paired = augment is not None and augment.paired_flip
+        if self.paired and batch_size % 2:
+            raise ValueError(f"paired flips need an even batch_size, got {batch_size}")
         self.spec = spec
         self.seed = seed
         self.batch_size = batch_size
@@ -274,22 +299,23 @@ class SimulatorDataset(IterableDataset):
         self.sim = sim
 
     def positions(self, batch: int) -> list[int]:
-        """The global sample positions of local batch ``batch``."""
-        return [
-            n * self.world_size + self.rank
-            for n in range(batch * self.batch_size, (batch + 1) * self.batch_size)
-        ]
+        """The global sample positions of local batch ``batch`` (with paired flips: its frames)."""
+        frames = self.batch_size // 2 if self.paired else self.batch_size
+        return [n * self.world_size + self.rank for n in range(batch * frames, (batch + 1) * frames)]
 
-    def sample(self, position: int) -> Sample:
+    def samples(self, position: int) -> list[Sample]:
+        """The batch entries of ``position``: its augmented sample, or with paired flips the pair."""
         sample = simulated_sample(self.spec, self.seed, position, self.sim)
-        if self.augment is not None:
-            wrap = self.spec.range_config.fov == "full"
-            sample = augment(sample, self.augment, _augment_rng(self.seed, position), wrap=wrap)
-        return sample
+        if self.augment is None:
+            return [sample]
+        wrap = self.spec.range_config.fov == "full"
+        draw = augment_pair if self.paired else augment
+        result = draw(sample, self.augment, _augment_rng(self.seed, position), wrap=wrap)
+        return list(result) if self.paired else [result]
 
     def __iter__(self) -> Iterator[Batch]:
         for batch in _worker_batches(self.start_batch):
-            yield collate([self.sample(p) for p in self.positions(batch)])
+            yield collate([s for p in self.positions(batch) for s in self.samples(p)])
 
 
 # ------------------------------------------------------------------------------------------ folder
@@ -315,15 +341,44 @@ class FolderDataset(Dataset):
     def __len__(self) -> int:
         return len(self.frames)
 
-    def __getitem__(self, key: int | tuple[int, int]) -> Sample:
-        index, position = (key, None) if isinstance(key, (int, np.integer)) else key
+    def _frame(self, index: int) -> Sample:
         frame = self.frames[int(index)]
         image = build_range_image(frame.sweep, self.spec.sensor, self.spec.range_config).image
-        sample = Sample(image, targets_from_frame(image, frame, self.spec.class_names))
+        return Sample(image, targets_from_frame(image, frame, self.spec.class_names))
+
+    def __getitem__(self, key: int | tuple[int, int]) -> Sample:
+        index, position = (key, None) if isinstance(key, (int, np.integer)) else key
+        sample = self._frame(index)
         if self.augment is not None and position is not None:
             wrap = self.spec.range_config.fov == "full"
             sample = augment(sample, self.augment, _augment_rng(self.seed, position), wrap=wrap)
         return sample
+
+    def pair(self, key: tuple[int, int]) -> tuple[Sample, Sample]:
+        """Frame ``key[0]`` shifted as position ``key[1]`` draws, and its mirror image
+        (:func:`augment_pair`)."""
+        index, position = key
+        wrap = self.spec.range_config.fov == "full"
+        config = self.augment if self.augment is not None else AugmentConfig(paired_flip=True)
+        return augment_pair(self._frame(index), config, _augment_rng(self.seed, position), wrap=wrap)
+
+
+class _FolderPairs(Dataset):
+    """A :class:`FolderDataset` whose items are mirror pairs (``paired_flip``), for :func:`collate_pairs`."""
+
+    def __init__(self, folder: FolderDataset) -> None:
+        self.folder = folder
+
+    def __len__(self) -> int:
+        return len(self.folder)
+
+    def __getitem__(self, key: tuple[int, int]) -> tuple[Sample, Sample]:
+        return self.folder.pair(key)
+
+
+def collate_pairs(pairs: Sequence[tuple[Sample, Sample]]) -> Batch:
+    """Mirror pairs → one :class:`Batch`, each frame followed by its mirror image."""
+    return collate([s for pair in pairs for s in pair])
 
 
 class FolderBatchSampler(Sampler):
@@ -414,12 +469,23 @@ def make_loader(
         )
         return DataLoader(dataset, batch_size=None, num_workers=data.workers, **options)
     folder = FolderDataset(data.folder, spec, augment=augment_config, seed=data.seed)
+    paired = augment_config is not None and augment_config.paired_flip
+    if paired and batch_size % 2:
+        raise ValueError(f"paired flips need an even batch_size, got {batch_size}")
     sampler = FolderBatchSampler(
         len(folder),
         seed=data.seed,
-        batch_size=batch_size,
+        batch_size=batch_size // 2 if paired else batch_size,
         rank=rank,
         world_size=world_size,
         start_batch=start_batch,
     )
+    if paired:
+        return DataLoader(
+            _FolderPairs(folder),
+            batch_sampler=sampler,
+            collate_fn=collate_pairs,
+            num_workers=data.workers,
+            **options,
+        )
     return DataLoader(folder, batch_sampler=sampler, collate_fn=collate, num_workers=data.workers, **options)

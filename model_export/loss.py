@@ -34,7 +34,18 @@ Per image, with P the valid, non-ignored pixels and the object pixels those with
 - ``L_reg = (1/N) Σ_i (L_box,i + λ L_mix,i) / n_i``, λ = 0.25, n_i the object pixels of i's object, N
   the objects with pixels in the image (0 when there are none).
 
-The batch loss is the mean over images of ``L_cls + L_reg``; the parts are returned the same way.
+- ``L_mirror`` (not the paper's; ``mirror_consistency`` > 0, batches of mirror pairs, images 2i and 2i + 1
+  a frame and its mirror image, ``augment.paired_flip``): the symmetrised KL divergence (Jeffreys)
+  ``Σ_c (p_c − q_c)(log p_c − log q_c)`` between each valid pixel's class distribution p and q, that of
+  the same pixel in the mirror image (its column reversed), averaged over the pair's valid pixels, and
+  counted for both images of the pair. Training on random flips makes the objective symmetric only in
+  expectation, and a fine-tune of the shipped model drifted to one orientation for pedestrians
+  (BENCHMARKS.md "Mirror symmetry"); this term asks each step for the same classification of a scene
+  in both orientations. The class probabilities only: they pick the foreground and weigh the score,
+  and need no geometry to compare (a mirrored box's components need not keep their order).
+
+The batch loss is the mean over images of ``L_cls + L_reg + mirror_consistency · L_mirror``; the parts
+are returned the same way (``consistency`` is L_mirror unweighted, 0 unless the batches are pairs).
 """
 
 from __future__ import annotations
@@ -52,7 +63,15 @@ from model_export.meanshift_torch import fuse_clusters_torch, mean_shift_cluster
 from model_export.network import LaserNetConfig, LaserNetRawOutputs
 from model_export.targets import BatchTargets
 
-__all__ = ["CORNER_SYMMETRIES", "LaserNetLoss", "LossConfig", "LossParts", "focal_loss", "turned_corners"]
+__all__ = [
+    "CORNER_SYMMETRIES",
+    "LaserNetLoss",
+    "LossConfig",
+    "LossParts",
+    "focal_loss",
+    "mirror_divergence",
+    "turned_corners",
+]
 
 CORNER_SYMMETRIES = (1, 2, 4)
 
@@ -71,6 +90,8 @@ class LossConfig:
         heading is learnt modulo 360°, the paper), 2 (modulo 180°) or 4 (modulo 90°, l and w may swap);
         None: 1 for every class (the paper's loss). A class whose heading the sensor cannot see needs
         2 or 4, else its boxes shrink (module docstring).
+    mirror_consistency: the weight of L_mirror (module docstring; 0: the paper's loss). Needs batches of
+        mirror pairs.
     """
 
     lambda_mix: float = 0.25
@@ -82,8 +103,11 @@ class LossConfig:
     iterations: int = 3
     log_sigma_weight: float = 8.0
     corner_symmetry: tuple[int, ...] | None = None
+    mirror_consistency: float = 0.0
 
     def __post_init__(self) -> None:
+        if not (math.isfinite(self.mirror_consistency) and self.mirror_consistency >= 0):
+            raise ValueError(f"mirror_consistency must be finite and ≥ 0, got {self.mirror_consistency}")
         if self.corner_symmetry is not None:
             object.__setattr__(self, "corner_symmetry", tuple(int(v) for v in self.corner_symmetry))
             if any(v not in CORNER_SYMMETRIES for v in self.corner_symmetry):
@@ -110,6 +134,7 @@ class LossParts(NamedTuple):
     regression: torch.Tensor
     box: torch.Tensor
     mixture: torch.Tensor
+    consistency: torch.Tensor
 
 
 def focal_loss(
@@ -141,6 +166,23 @@ def focal_loss(
     return loss
 
 
+def mirror_divergence(class_logits: torch.Tensor, valid: torch.Tensor) -> torch.Tensor:
+    """L_mirror per pair (module docstring): class_logits float[2P, C+1, H, W], images 2i and 2i + 1 a
+    frame and its mirror image; valid bool[2P, H, W]. Returns float[P], ≥ 0, 0 for a pair whose
+    classifications are mirror images of each other and for one without a valid pixel.
+
+    A pixel counts where it is valid in both images (the mirror image's column reversed): by
+    construction the two masks are mirror images, so that is every valid pixel of the frame.
+    """
+    if class_logits.shape[0] % 2:
+        raise ValueError(f"mirror pairs need an even batch, got {class_logits.shape[0]} images")
+    log_p = F.log_softmax(class_logits, dim=1)
+    first, mirrored = log_p[0::2], log_p[1::2].flip(-1)
+    jeffreys = ((first.exp() - mirrored.exp()) * (first - mirrored)).sum(dim=1)  # [P, H, W]
+    used = (valid[0::2] & valid[1::2].flip(-1)).to(jeffreys.dtype)
+    return (jeffreys * used).sum(dim=(1, 2)) / used.sum(dim=(1, 2)).clamp(min=1.0)
+
+
 def turned_corners(corners: torch.Tensor, symmetry: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
     """Every allowed renumbering of each box's corners.
 
@@ -159,10 +201,17 @@ def turned_corners(corners: torch.Tensor, symmetry: torch.Tensor) -> tuple[torch
 class LaserNetLoss(nn.Module):
     """The loss of the module docstring; call with the model's raw outputs and the batch targets."""
 
-    def __init__(self, network: LaserNetConfig, config: LossConfig | None = None) -> None:
+    def __init__(
+        self, network: LaserNetConfig, config: LossConfig | None = None, *, mirror_pairs: bool = False
+    ) -> None:
+        """``mirror_pairs``: the batches are mirror pairs (``augment.paired_flip``), so L_mirror is
+        measured (and trained with ``config.mirror_consistency`` > 0, which needs them)."""
         super().__init__()
         self.network = network
         self.config = LossConfig() if config is None else config
+        if self.config.mirror_consistency > 0 and not mirror_pairs:
+            raise ValueError("mirror_consistency > 0 needs batches of mirror pairs (mirror_pairs=True)")
+        self.mirror_pairs = mirror_pairs
         symmetry = self.config.corner_symmetry or (1,) * network.num_classes
         if len(symmetry) != network.num_classes:
             raise ValueError(
@@ -203,7 +252,22 @@ class LaserNetLoss(nn.Module):
         box, mixture = self._regression(raw, targets, used)
         regression = box + cfg.lambda_mix * mixture
         total = classification + regression
-        return LossParts(total.mean(), classification.mean(), regression.mean(), box.mean(), mixture.mean())
+        if self.mirror_pairs:
+            consistency = mirror_divergence(class_logits, targets.valid).repeat_interleave(2)
+            if cfg.mirror_consistency > 0:
+                total = total + cfg.mirror_consistency * consistency
+            else:  # measured, not trained: it must not hold on to the graph
+                consistency = consistency.detach()
+        else:
+            consistency = torch.zeros(b, dtype=dtype, device=device)
+        return LossParts(
+            total.mean(),
+            classification.mean(),
+            regression.mean(),
+            box.mean(),
+            mixture.mean(),
+            consistency.mean(),
+        )
 
     def _regression(
         self, raw: LaserNetRawOutputs, targets: BatchTargets, used: torch.Tensor

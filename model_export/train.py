@@ -75,7 +75,9 @@ __all__ = [
 ]
 
 LOSS_PARTS = LossParts._fields
-METRIC_FIELDS = ("step", "phase", "lr", *LOSS_PARTS, "data_s", "compute_s", "it_per_s", "elapsed_s")
+# consistency (since 2026-12-23) is written last, so that older files keep their columns where they were
+_TRAIN_PARTS = tuple(p for p in LOSS_PARTS if p != "consistency")
+METRIC_FIELDS = ("step", "phase", "lr", *_TRAIN_PARTS, "data_s", "compute_s", "it_per_s", "elapsed_s")
 #: what a validation row was measured on: the split's folder name (``sim-val-v2``) and its first N frames
 VALIDATION_FIELDS = ("val_split", "val_frames")
 # Settings a resumed run must share with the run it continues (the rest may change: more iterations,
@@ -231,6 +233,7 @@ class _MetricsLog:
             *(f"ap40_{name}" for name in class_names),
             *VALIDATION_FIELDS,
             *(f"ap40_{name}_mirrored" for name in class_names),  # validation.mirror (since 2026-12-23)
+            "consistency",  # L_mirror of augment.paired_flip's pairs (since 2026-12-23)
         ]
         kept: list[dict[str, str]] = []
         if resume_step is not None and self.path.is_file():
@@ -545,7 +548,7 @@ def _train(
         # a frozen trunk normalises with the batch-norm statistics it was trained with
         for name, module in model.named_children():
             module.train(name == "head")
-    loss_fn = LaserNetLoss(config.network, config.loss)
+    loss_fn = LaserNetLoss(config.network, config.loss, mirror_pairs=config.augment.paired_flip)
     autocast = (
         torch.autocast(device_type=device.type, dtype=torch.bfloat16)
         if config.precision == "bf16"
@@ -638,6 +641,8 @@ def _train(
                     sums = reduced.cpu() / ctx.world_size
                 means = (sums / interval_steps).tolist()
                 last_losses = dict(zip(LOSS_PARTS, means, strict=True))
+                if not config.augment.paired_flip:
+                    del last_losses["consistency"]  # not measured: a blank column, not a 0
                 now = time.perf_counter()
                 if log is not None:
                     log.write(
@@ -652,10 +657,12 @@ def _train(
                             "elapsed_s": now - began,
                         }
                     )
+                mirror = last_losses.get("consistency")
                 bar.set_postfix(
                     loss=f"{last_losses['total']:.3f}",
                     cls=f"{last_losses['classification']:.3f}",
                     reg=f"{last_losses['regression']:.3f}",
+                    **({} if mirror is None else {"mirror": f"{mirror:.4f}"}),
                     refresh=False,
                 )
                 sums.zero_()

@@ -111,10 +111,15 @@ class AugmentConfig:
 
     flip: probability of mirroring y (the image columns and the sign of azimuth, y and heading).
     max_shift: horizontal pixel shifts are drawn uniformly from [−max_shift, max_shift] (0: none).
+    paired_flip: every frame comes with its mirror image, next to it in the same batch (images 2i and
+        2i + 1 are a frame, shifted, and that image flipped), so each step sees both orientations of
+        the same scenes; ``flip`` is then unused and ``batch_size`` counts images (it must be even:
+        ``batch_size / 2`` frames per step). Needed by ``loss.mirror_consistency``.
     """
 
     flip: float = 0.5
     max_shift: int = 0
+    paired_flip: bool = False
 
     def __post_init__(self) -> None:
         if not 0.0 <= self.flip <= 1.0:
@@ -243,6 +248,16 @@ class TrainConfig:
             raise ConfigError(
                 "loss.class_weights needs the background's weight, then one per class "
                 f"({', '.join(self.network.class_names)}), got {list(weights)}"
+            )
+        if self.augment.paired_flip and self.batch_size % 2:
+            raise ConfigError(
+                f"augment.paired_flip puts a frame and its mirror image in one batch: batch_size must be "
+                f"even, got {self.batch_size}"
+            )
+        if self.loss.mirror_consistency > 0 and not self.augment.paired_flip:
+            raise ConfigError(
+                "loss.mirror_consistency compares each frame's outputs with its mirror image's: it needs "
+                "augment.paired_flip = true"
             )
 
 

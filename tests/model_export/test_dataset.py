@@ -17,11 +17,13 @@ from model_export.data.kitti import boxes_to_array
 from model_export.data.scene import SceneConfig
 from model_export.data.simulator import SimConfig, frame_seed, simulate_frame, write_frames
 from model_export.dataset import (
+    AUGMENT_KEY,
     FolderBatchSampler,
     FolderDataset,
     Sample,
     SimulatorDataset,
     augment,
+    augment_pair,
     collate,
     end_worker_before_native_teardown,
     flip_sample,
@@ -148,6 +150,64 @@ def test_augment_draws_depend_on_the_config():
     np.testing.assert_array_equal(always.image, flip_sample(sample).image)
 
 
+def test_augment_pair_is_a_shifted_sample_and_its_exact_mirror_image(frames):
+    """The pair's first sample is the frame shifted as ``augment`` shifts that position (never flipped),
+    the second its mirror image, to the bit, cleared columns included."""
+    config = AugmentConfig(max_shift=6, paired_flip=True)
+    for seed, (_, _, _, sample) in enumerate(frames):
+        first, mirrored = augment_pair(sample, config, np.random.default_rng(seed), wrap=False)
+        rng = np.random.default_rng(seed)
+        rng.random()
+        shift = int(rng.integers(-6, 7))
+        expected = shift_sample(sample, shift, wrap=False)
+        np.testing.assert_array_equal(first.image, expected.image)
+        _assert_targets_equal(first.targets, expected.targets)
+        # the same shift as augment's for this draw, whichever way augment's flip went
+        plain = augment(sample, config, np.random.default_rng(seed), wrap=False)
+        assert np.array_equal(plain.image, first.image) or np.array_equal(
+            plain.image, shift_sample(flip_sample(sample), shift, wrap=False).image
+        )
+        reference = shift_sample(flip_sample(sample), -shift, wrap=False)
+        np.testing.assert_array_equal(mirrored.image, reference.image)
+        _assert_targets_equal(mirrored.targets, reference.targets)
+
+
+def test_augment_pair_of_an_empty_image():
+    image = np.zeros((5, 16, 64), dtype=np.float32)
+    sample = Sample(image, build_targets(image, np.zeros((0, 7)), np.zeros(0, dtype=np.int64)))
+    pair = augment_pair(
+        sample, AugmentConfig(max_shift=4, paired_flip=True), np.random.default_rng(0), wrap=False
+    )
+    assert all(not s.image.any() and s.targets.num_objects == 0 for s in pair)
+
+
+def test_paired_stream_puts_each_frame_next_to_its_mirror_image():
+    """batch_size counts images: a batch of 4 holds 2 frames, positions b·2 … b·2 + 1, each followed by
+    its mirror; ranks share the frames out as they share samples, and a resume picks up the same batch."""
+    config = AugmentConfig(max_shift=3, paired_flip=True)
+    stream = SimulatorDataset(SPEC, seed=3, batch_size=4, augment=config, rank=1, world_size=2)
+    assert stream.positions(0) == [1, 3] and stream.positions(1) == [5, 7]
+    iterator = iter(stream)
+    first, second = next(iterator), next(iterator)
+    assert first.images.shape[0] == 4
+    for i, position in enumerate((1, 3)):
+        pair = augment_pair(
+            simulated_sample(SPEC, 3, position),
+            config,
+            np.random.default_rng(np.random.SeedSequence(3, spawn_key=(AUGMENT_KEY, position))),
+            wrap=False,
+        )
+        assert torch.equal(first.images[2 * i], torch.from_numpy(pair[0].image))
+        assert torch.equal(first.images[2 * i + 1], torch.from_numpy(pair[1].image))
+        assert torch.equal(first.targets.labels[2 * i + 1], first.targets.labels[2 * i].flip(-1))
+    resumed = SimulatorDataset(
+        SPEC, seed=3, batch_size=4, augment=config, rank=1, world_size=2, start_batch=1
+    )
+    assert torch.equal(next(iter(resumed)).images, second.images)
+    with pytest.raises(ValueError, match="even batch_size"):
+        SimulatorDataset(SPEC, seed=3, batch_size=3, augment=config)
+
+
 def test_simulator_classes():
     got = simulator_classes(["Car", "Van", "Tram", "Pedestrian", "Cyclist", "Misc"], CLASSES)
     np.testing.assert_array_equal(got, [0, 0, -1, 1, 2, -1])
@@ -233,6 +293,16 @@ def test_folder_dataset_and_loader(tmp_path):
     loader = make_loader(data, SPEC, batch_size=2, augment_config=None)
     batch = next(iter(loader))
     assert batch.images.shape == (2, 5, 16, 64)
+    # paired flips: 4 images are the sampler's first 2 frames, each followed by its mirror image
+    paired = AugmentConfig(max_shift=2, paired_flip=True)
+    batch = next(iter(make_loader(data, SPEC, batch_size=4, augment_config=paired)))
+    keys = next(iter(FolderBatchSampler(3, seed=data.seed, batch_size=2)))
+    augmented = FolderDataset(data.folder, SPEC, augment=paired, seed=data.seed)
+    expected = collate([s for key in keys for s in augmented.pair(key)])
+    assert torch.equal(batch.images, expected.images)
+    assert torch.equal(batch.images[1, 0], batch.images[0, 0].flip(-1))
+    with pytest.raises(ValueError, match="even batch_size"):
+        make_loader(data, SPEC, batch_size=3, augment_config=paired)
 
 
 def test_loader_workers_give_the_same_stream():

@@ -3,13 +3,20 @@
 from __future__ import annotations
 
 import math
+from dataclasses import fields
 
 import numpy as np
 import pytest
 
 torch = pytest.importorskip("torch")
 
-from model_export.loss import LaserNetLoss, LossConfig, focal_loss, turned_corners  # noqa: E402
+from model_export.loss import (  # noqa: E402
+    LaserNetLoss,
+    LossConfig,
+    focal_loss,
+    mirror_divergence,
+    turned_corners,
+)
 from model_export.network import LaserNet, LaserNetConfig, LaserNetRawOutputs  # noqa: E402
 from model_export.targets import BatchTargets, build_targets, collate_targets  # noqa: E402
 from service.boxes import box_corners  # noqa: E402
@@ -500,3 +507,73 @@ def test_box_loss_is_minimised_at_the_per_coordinate_laplace_scale() -> None:
     grid = np.linspace(math.log(0.05), math.log(2.0), 301)
     best = grid[int(np.argmin([box_loss(v) for v in grid]))]
     assert math.exp(best) == pytest.approx(mean_abs, rel=0.02)
+
+
+# ------------------------------------------------------------------------------------------ L_mirror
+
+
+def _slow_mirror_divergence(logits: np.ndarray, valid: np.ndarray) -> np.ndarray:
+    """Pixel by pixel: image 2i's pixel (r, c) against image 2i + 1's pixel (r, W − 1 − c)."""
+    pairs, _, h, w = logits.shape[0] // 2, *logits.shape[1:]
+    out = np.zeros(pairs)
+    for i in range(pairs):
+        total, count = 0.0, 0
+        for r in range(h):
+            for c in range(w):
+                if not (valid[2 * i, r, c] and valid[2 * i + 1, r, w - 1 - c]):
+                    continue
+                a, b = logits[2 * i, :, r, c], logits[2 * i + 1, :, r, w - 1 - c]
+                p, q = np.exp(a - a.max()), np.exp(b - b.max())
+                p, q = p / p.sum(), q / q.sum()
+                total += float(np.sum((p - q) * (np.log(p) - np.log(q))))
+                count += 1
+        out[i] = total / count if count else 0.0
+    return out
+
+
+def test_mirror_divergence_matches_a_pixel_by_pixel_reference(rng: np.random.Generator) -> None:
+    logits = rng.normal(scale=3.0, size=(4, 4, 3, 7))
+    valid = rng.random((4, 3, 7)) < 0.7
+    got = mirror_divergence(torch.from_numpy(logits), torch.from_numpy(valid))
+    np.testing.assert_allclose(got.numpy(), _slow_mirror_divergence(logits, valid), rtol=1e-10)
+    assert got.shape == (2,) and bool((got > 0).all())
+
+
+def test_mirror_divergence_is_zero_for_mirror_images_and_without_valid_pixels(rng) -> None:
+    first = torch.from_numpy(rng.normal(size=(1, 4, 3, 6)))
+    pair = torch.cat([first, first.flip(-1) + 5.0])  # a constant shift leaves the softmax unchanged
+    valid = torch.ones(2, 3, 6, dtype=torch.bool)
+    assert float(mirror_divergence(pair, valid)[0]) == pytest.approx(0.0, abs=1e-12)
+    unflipped = torch.cat([first, first])  # the same image twice is not a mirror pair
+    assert float(mirror_divergence(unflipped, valid)[0]) > 0
+    assert float(mirror_divergence(torch.cat([first, first]), torch.zeros_like(valid))[0]) == 0.0
+    assert mirror_divergence(torch.zeros(0, 4, 3, 6), torch.zeros(0, 3, 6, dtype=torch.bool)).shape == (0,)
+    with pytest.raises(ValueError, match="even batch"):
+        mirror_divergence(first, valid[:1])
+
+
+def test_the_loss_measures_l_mirror_on_pairs_and_trains_it_only_with_a_weight(rng) -> None:
+    raw = raw_outputs(5)
+    logits = torch.from_numpy(rng.normal(size=(2, C + 1, 1, 5))).requires_grad_(True)
+    raw = raw._replace(
+        class_logits=logits,
+        **{f: getattr(raw, f).repeat(2, *([1] * (getattr(raw, f).dim() - 1))) for f in raw._fields[1:]},
+    )
+    one = targets_for([-1, 0, 0, -1, -1], [flat_box(0.0, 0.0)])
+    targets = BatchTargets(
+        **{f.name: torch.cat([getattr(one, f.name), getattr(one, f.name).flip(-1)]) for f in fields(one)}
+    )
+    expected = float(mirror_divergence(logits.detach(), targets.valid).mean())
+    plain = LaserNetLoss(NET, LossConfig(mean_shift=False))(raw, targets)
+    assert float(plain.consistency) == 0.0
+    measured = LaserNetLoss(NET, LossConfig(mean_shift=False), mirror_pairs=True)(raw, targets)
+    assert float(measured.consistency) == pytest.approx(expected) and expected > 0
+    assert float(measured.total) == pytest.approx(float(plain.total))
+    assert not measured.consistency.requires_grad
+    weighted = LaserNetLoss(NET, LossConfig(mean_shift=False, mirror_consistency=0.5), mirror_pairs=True)
+    parts = weighted(raw, targets)
+    assert float(parts.total) == pytest.approx(float(plain.total) + 0.5 * expected)
+    (grad,) = torch.autograd.grad(parts.total - plain.total, logits)
+    assert float(grad.abs().sum()) > 0
+    with pytest.raises(ValueError, match="mirror pairs"):
+        LaserNetLoss(NET, LossConfig(mirror_consistency=0.5))

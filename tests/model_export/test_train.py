@@ -297,6 +297,38 @@ def test_corner_symmetry_needs_one_entry_per_class(tmp_path):
         _tiny(tmp_path / "s", "loss.corner_symmetry=[1, 3, 1]")
 
 
+def test_mirror_consistency_needs_paired_flips_and_pairs_need_an_even_batch(tmp_path):
+    with pytest.raises(ConfigError, match=r"needs augment\.paired_flip"):
+        _tiny(tmp_path / "m", "loss.mirror_consistency=1.0")
+    with pytest.raises(ConfigError, match="batch_size must be even"):
+        _tiny(tmp_path / "m", "augment.paired_flip=true", "batch_size=3")
+    with pytest.raises(ConfigError, match="mirror_consistency"):
+        _tiny(tmp_path / "m", "augment.paired_flip=true", "loss.mirror_consistency=-1")
+
+
+def test_paired_runs_log_the_mirror_consistency_and_others_leave_it_blank(tmp_path):
+    """The consistency column is L_mirror of the step's pairs, measured whether or not it is trained;
+    a run without pairs did not measure it and leaves the column empty (not a 0 that reads as
+    perfectly symmetric). Trained with a weight, it is part of the total."""
+    plain = tmp_path / "plain"
+    train(_tiny(plain, "iterations=2", "log_every=1"), progress=False)
+    assert [row["consistency"] for row in _rows(plain)] == ["", ""]
+    measured = tmp_path / "measured"
+    train(_tiny(measured, "iterations=2", "log_every=1", "augment.paired_flip=true"), progress=False)
+    rows = _rows(measured)
+    assert all(float(row["consistency"]) > 0 for row in rows)
+    for row in rows:  # not trained: the total is the paper's loss
+        assert float(row["total"]) == pytest.approx(float(row["classification"]) + float(row["regression"]))
+    trained = tmp_path / "trained"
+    config = _tiny(
+        trained, "iterations=1", "log_every=1", "augment.paired_flip=true", "loss.mirror_consistency=2.0"
+    )
+    train(config, progress=False)
+    (row,) = _rows(trained)
+    parts = float(row["classification"]) + float(row["regression"]) + 2.0 * float(row["consistency"])
+    assert float(row["total"]) == pytest.approx(parts)
+
+
 def test_resume_of_a_checkpoint_from_before_a_config_key(tmp_path):
     out = tmp_path / "old"
     train(_tiny(out, "iterations=1"), progress=False)
