@@ -71,6 +71,10 @@ class RequestSummary:
     ``max_samples`` of the interval, for the percentiles). The interval opens with the first answer after
     the last line, and the answer that comes ``interval_s`` or more after that gets the line, so a quiet
     server writes nothing. Thread-safe.
+
+    The percentiles are nearest-rank (p50 the lower median): each is a time some request took, where
+    ``lasernet replay``'s summary interpolates (``np.percentile``); the two differ by at most the gap
+    between neighbouring times.
     """
 
     def __init__(
