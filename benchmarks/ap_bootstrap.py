@@ -28,8 +28,15 @@ detections mirrored back and scored against the same objects. A detector trained
 the same on both (within the frames' luck); a gap says its weights are not mirror-symmetric, i.e. it finds
 objects in a scene better than in its mirror image.
 
+``--both-orientations`` scores every row (each model and each variant) on every sweep and on its mirror
+image together: a frame's detections in both orientations (the mirrored ones mirrored back) count against
+its objects counted twice, and a resample draws a frame with its mirror image. This is the AP to choose
+a model or a setting by, where one orientation alone favours what suits it (BENCHMARKS.md "Mirror
+symmetry"). The network runs twice per frame. It excludes ``--mirror`` (whose row is one orientation's).
+
 Usage: ``python benchmarks/ap_bootstrap.py --model A.onnx [--model B.onnx] [--variant SPEC ...]
-[--mirror] [--data sim-val] [--frames 500] [--resamples 2000] [--seed 0] [--against first|previous]``
+[--mirror | --both-orientations] [--data sim-val] [--frames 500] [--resamples 2000] [--seed 0]
+[--against first|previous]``
 """
 
 from __future__ import annotations
@@ -113,6 +120,17 @@ def weighted_ap40(score: np.ndarray, tp: np.ndarray, weight: np.ndarray, num_gt:
     last = np.append(score[1:] != score[:-1], True)
     cum_tp, cum_fp = cum_tp[last], cum_fp[last]
     return interpolated_ap(cum_tp / (cum_tp + cum_fp), cum_tp / num_gt, 40)
+
+
+def joined_records(a: ClassRecords, b: ClassRecords) -> ClassRecords:
+    """The records of two scorings of the same F frames (a sweep and its mirror image) as one: frame f's
+    detections of both, against its objects of both (``--both-orientations``)."""
+    return ClassRecords(
+        np.concatenate([a.frame, b.frame]),
+        np.concatenate([a.score, b.score]),
+        np.concatenate([a.tp, b.tp]),
+        a.num_gt + b.num_gt,
+    )
 
 
 def sorted_records(r: ClassRecords) -> ClassRecords:
@@ -203,13 +221,17 @@ def mirrored_sweep(sweep, sensor):
     return dataclasses.replace(sweep, points=points, ring=ring)
 
 
-def mirrored_detections(detector, sweep, classes: Sequence[str]) -> FrameDetections:
-    """The detections of :func:`mirrored_sweep` mirrored back into ``sweep``'s own frame."""
+def mirrored_back(detections: FrameDetections) -> FrameDetections:
+    """Detections found on a :func:`mirrored_sweep`, mirrored back into the sweep's own frame."""
     from service.boxes import mirror_corners
 
-    found = detector.detect(mirrored_sweep(sweep, detector.metadata.sensor)).detections
-    detections = FrameDetections.from_detections(found, classes)
     return dataclasses.replace(detections, corners=mirror_corners(detections.corners))
+
+
+def mirrored_detections(detector, sweep, classes: Sequence[str]) -> FrameDetections:
+    """The detections of :func:`mirrored_sweep` mirrored back into ``sweep``'s own frame."""
+    found = detector.detect(mirrored_sweep(sweep, detector.metadata.sensor)).detections
+    return mirrored_back(FrameDetections.from_detections(found, classes))
 
 
 def main(argv: Sequence[str] | None = None) -> int:
@@ -236,9 +258,16 @@ def main(argv: Sequence[str] | None = None) -> int:
         action="store_true",
         help="one more row: the first model on the sweeps mirrored in y, its detections mirrored back",
     )
+    parser.add_argument(
+        "--both-orientations",
+        action="store_true",
+        help="score every row on each sweep and its mirror image together (the network runs twice)",
+    )
     args = parser.parse_args(argv)
     if args.resamples < 1:
         parser.error("--resamples must be ≥ 1")
+    if args.mirror and args.both_orientations:
+        parser.error("--mirror adds one orientation's row; --both-orientations scores every row on both")
     from service.detector import Detector, ModelError
     from service.postprocess import with_overrides
 
@@ -269,6 +298,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         configs = [None, *(c for _, c in variants)] if index == 0 else [None]
         mirror = index == 0 and args.mirror
         dets: list[list[FrameDetections]] = [[] for _ in range(len(configs) + mirror)]
+        # --both-orientations: each config's detections on the mirrored sweeps, mirrored back
+        flipped: list[list[FrameDetections]] = [[] for _ in configs] if args.both_orientations else []
         for f in frames:
             image, outputs = detector.network_outputs(f.sweep)
             for row, post in zip(dets[: len(configs)], configs, strict=True):
@@ -276,19 +307,33 @@ def main(argv: Sequence[str] | None = None) -> int:
                 row.append(FrameDetections.from_detections(found, classes))
             if mirror:
                 dets[-1].append(mirrored_detections(detector, f.sweep, classes))
+            if flipped:
+                sweep = mirrored_sweep(f.sweep, detector.metadata.sensor)
+                image, outputs = detector.network_outputs(sweep)
+                for row, post in zip(flipped, configs, strict=True):
+                    found = detector.detections_from_outputs(outputs, image, sweep, config=post)
+                    row.append(mirrored_back(FrameDetections.from_detections(found, classes)))
         name = model.name if [m.name for m in args.model].count(model.name) == 1 else str(model)
         labels = [name] + ([f"{name} [{spec}]" for spec, _ in variants] if index == 0 else [])
         labels += [f"{name} [mirrored]"] if mirror else []
+        if flipped:
+            labels = [f"{label} [both orientations]" for label in labels]
         everything = np.ones(len(frames), dtype=np.int64)
-        for label, row in zip(labels, dets, strict=True):
+        for r, (label, row) in enumerate(zip(labels, dets, strict=True)):
             class_records = [records(gts, row, c, config) for c in range(len(classes))]
+            if flipped:
+                class_records = [
+                    joined_records(one, records(gts, flipped[r], c, config))
+                    for c, one in enumerate(class_records)
+                ]
             per_model.append(class_records)
             full.append([resampled_ap(sorted_records(r), everything) for r in class_records])
             names.append(label)
         print(
             f"ran {model}"
             + (f" and {len(variants)} variant(s)" if index == 0 and variants else "")
-            + (" and its mirrored sweeps" if mirror else ""),
+            + (" and its mirrored sweeps" if mirror else "")
+            + (", each on the sweeps and their mirror images" if flipped else ""),
             file=sys.stderr,
             flush=True,
         )

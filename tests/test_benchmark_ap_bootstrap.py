@@ -71,6 +71,30 @@ def test_the_bootstrap_is_paired(boot, rng):
     assert np.array_equal(draws, boot.bootstrap([records, records], len(frames), 50, seed=1), equal_nan=True)
 
 
+def test_joined_records_score_a_frame_and_its_second_scoring_as_one_frame(boot, rng):
+    """--both-orientations: frame f's two scorings joined are, for AP and for every resample, the 2F frames
+    evaluated together with frame f and frame F + f always drawn alike."""
+    config = EvalConfig(class_names=NAMES, difficulty=False)
+    one, two = _frames(rng, 25), _frames(rng, 25)
+    gts, dets = [g for g, _ in one + two], [d for _, d in one + two]
+    counts = rng.integers(0, 3, 25)
+    copied = [i + 25 * half for half in range(2) for i, n in enumerate(counts) for _ in range(n)]
+    together = evaluate(gts, dets, config)
+    resampled = evaluate([gts[i] for i in copied], [dets[i] for i in copied], config)
+    for c, name in enumerate(NAMES):
+        halves = [
+            boot.records(gts[h * 25 : (h + 1) * 25], dets[h * 25 : (h + 1) * 25], c, config) for h in (0, 1)
+        ]
+        joined = boot.sorted_records(boot.joined_records(*halves))
+        assert boot.resampled_ap(joined, np.ones(25, np.int64)) == pytest.approx(
+            together.get(name).ap40, abs=1e-12
+        )
+        assert boot.resampled_ap(joined, counts) == pytest.approx(resampled.get(name).ap40, abs=1e-12)
+        assert int(joined.num_gt.sum()) == together.get(name).num_gt
+    empty = boot.ClassRecords(np.zeros(0, np.int64), np.zeros(0), np.zeros(0, bool), np.zeros(3, np.int64))
+    assert boot.joined_records(empty, empty).frame.size == 0
+
+
 def test_a_class_without_objects_in_some_resamples_leaves_them_out(boot):
     full = np.array([[0.5, 0.2], [0.6, 0.1]])
     draws = np.tile(full, (10, 1, 1)).astype(float)
@@ -182,6 +206,36 @@ def test_the_mirrored_row_scores_the_mirrored_sweeps_against_the_same_objects(bo
     ]
     vehicle = [float(line.split(" | ")[1].split()[0]) for line in lines]
     assert vehicle[0] > 20 and vehicle[2] > 0.5 * vehicle[0], vehicle
+
+
+def test_both_orientations_score_every_row_on_the_sweeps_and_their_mirror_images(boot, monkeypatch, tmp_path):
+    """Every row, variants included, is scored on both orientations; a variant that repeats the model's own
+    settings scores as the model does on both, and --mirror (one orientation's row) is refused beside it."""
+    monkeypatch.setenv("LASERNET_CACHE_DIR", str(tmp_path / "cache"))
+    model = BENCHMARKS.parent / "models" / "lasernet-fp32.onnx"
+    command = [sys.executable, str(BENCHMARKS / "ap_bootstrap.py"), "--model", str(model), "--frames", "4"]
+    run = subprocess.run(
+        [*command, "--resamples", "20", "--variant", "iterations=3", "--both-orientations"],
+        capture_output=True,
+        text=True,
+        timeout=600,
+        check=True,
+    )
+    lines = [line for line in run.stdout.splitlines() if line.startswith("| lasernet-fp32.onnx")]
+    assert [line.split(" | ")[0][2:] for line in lines] == [
+        "lasernet-fp32.onnx [both orientations]",
+        "lasernet-fp32.onnx [iterations=3] [both orientations]",
+    ]
+    vehicle = [float(line.split(" | ")[1].split()[0]) for line in lines]
+    assert vehicle[0] > 20 and vehicle[1] == vehicle[0], vehicle
+    refused = subprocess.run(
+        [*command, "--mirror", "--both-orientations"],
+        capture_output=True,
+        text=True,
+        timeout=600,
+        check=False,
+    )
+    assert refused.returncode == 2 and "--both-orientations scores every row on both" in refused.stderr
 
 
 def test_the_mirrored_range_image_of_a_kitti_sweep_is_the_flip_of_its_range_image(boot, kitti_bins):
