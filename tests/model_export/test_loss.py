@@ -568,11 +568,11 @@ def test_the_loss_measures_l_mirror_on_pairs_and_trains_it_only_with_a_weight(rn
     assert float(plain.consistency) == 0.0
     measured = LaserNetLoss(NET, LossConfig(mean_shift=False), mirror_pairs=True)(raw, targets)
     assert float(measured.consistency) == pytest.approx(expected) and expected > 0
-    assert float(measured.total) == pytest.approx(float(plain.total))
+    assert measured.total.item() == pytest.approx(plain.total.item())
     assert not measured.consistency.requires_grad
     weighted = LaserNetLoss(NET, LossConfig(mean_shift=False, mirror_consistency=0.5), mirror_pairs=True)
     parts = weighted(raw, targets)
-    assert float(parts.total) == pytest.approx(float(plain.total) + 0.5 * expected)
+    assert parts.total.item() == pytest.approx(plain.total.item() + 0.5 * expected)
     (grad,) = torch.autograd.grad(parts.total - plain.total, logits)
     assert float(grad.abs().sum()) > 0
     with pytest.raises(ValueError, match="mirror pairs"):
