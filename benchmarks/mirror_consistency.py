@@ -38,11 +38,6 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from _harness import frames_header
 
 
-def jeffreys(log_p, log_q):
-    """float[C+1, H, W] log-probabilities twice → float[H, W] Σ_c (p_c − q_c)(log p_c − log q_c)."""
-    return ((log_p.exp() - log_q.exp()) * (log_p - log_q)).sum(dim=0)
-
-
 def transforms(shifts: Sequence[int]) -> list[tuple[str, bool, int]]:
     """(name, mirrored, shift) of every transform compared: the image mirrored (then shifted by ``shift``
     columns) or shifted alone."""
@@ -79,6 +74,7 @@ def measure(
     from model_export.checkpoint import load_checkpoint
     from model_export.dataset import collate, image_spec, simulated_sample
     from model_export.export import training_image
+    from model_export.loss import jeffreys_divergence
     from model_export.train_config import DataConfig
 
     model, state = load_checkpoint(path)
@@ -96,7 +92,7 @@ def measure(
         for i, (name, mirrored, shift) in enumerate(names, start=1):
             back, valid = taken_back(log_p[i], batch.targets.valid[i], mirrored, shift)
             valid = valid & batch.targets.valid[0]
-            divergence = jeffreys(log_p[0], back)
+            divergence = jeffreys_divergence(log_p[0], back, dim=0)
             row = out[name][f]
             row[0] = float(divergence[valid].mean())
             row[1] = float((log_p[0].argmax(0) != back.argmax(0))[valid].float().mean())

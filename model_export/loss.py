@@ -69,6 +69,7 @@ __all__ = [
     "LossConfig",
     "LossParts",
     "focal_loss",
+    "jeffreys_divergence",
     "mirror_divergence",
     "turned_corners",
 ]
@@ -166,6 +167,12 @@ def focal_loss(
     return loss
 
 
+def jeffreys_divergence(log_p: torch.Tensor, log_q: torch.Tensor, dim: int = 1) -> torch.Tensor:
+    """The symmetrised KL divergence ``Σ_c (p_c − q_c)(log p_c − log q_c)`` (KL(p‖q) + KL(q‖p)) of two
+    log-probability tensors of one shape, summed over ``dim`` (the classes): ≥ 0, 0 where p = q."""
+    return ((log_p.exp() - log_q.exp()) * (log_p - log_q)).sum(dim=dim)
+
+
 def mirror_divergence(class_logits: torch.Tensor, valid: torch.Tensor) -> torch.Tensor:
     """L_mirror per pair (module docstring): class_logits float[2P, C+1, H, W], images 2i and 2i + 1 a
     frame and its mirror image; valid bool[2P, H, W]. Returns float[P], ≥ 0, 0 for a pair whose
@@ -178,9 +185,9 @@ def mirror_divergence(class_logits: torch.Tensor, valid: torch.Tensor) -> torch.
         raise ValueError(f"mirror pairs need an even batch, got {class_logits.shape[0]} images")
     log_p = F.log_softmax(class_logits, dim=1)
     first, mirrored = log_p[0::2], log_p[1::2].flip(-1)
-    jeffreys = ((first.exp() - mirrored.exp()) * (first - mirrored)).sum(dim=1)  # [P, H, W]
-    used = (valid[0::2] & valid[1::2].flip(-1)).to(jeffreys.dtype)
-    return (jeffreys * used).sum(dim=(1, 2)) / used.sum(dim=(1, 2)).clamp(min=1.0)
+    divergence = jeffreys_divergence(first, mirrored)  # [P, H, W]
+    used = (valid[0::2] & valid[1::2].flip(-1)).to(divergence.dtype)
+    return (divergence * used).sum(dim=(1, 2)) / used.sum(dim=(1, 2)).clamp(min=1.0)
 
 
 def turned_corners(corners: torch.Tensor, symmetry: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:

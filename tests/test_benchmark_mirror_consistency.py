@@ -1,5 +1,6 @@
 """`benchmarks/mirror_consistency.py`: a transformed image is taken back into the image's own columns, and the
-script end to end on the shipped checkpoint."""
+script end to end on the shipped checkpoint (its divergence, `model_export.loss.jeffreys_divergence`, is
+tested in tests/model_export/test_loss.py)."""
 
 from __future__ import annotations
 
@@ -36,16 +37,6 @@ def test_a_transformed_image_taken_back_is_the_image_where_both_are_valid(script
     np.testing.assert_array_equal(back.numpy()[unsigned][:, valid], sample.image[unsigned][:, valid])
     sign = -1.0 if mirrored else 1.0
     np.testing.assert_array_equal(back.numpy()[2][valid], sign * sample.image[2][valid])
-
-
-def test_jeffreys_is_zero_for_the_same_distribution_and_symmetric(script, rng):
-    a = torch.log_softmax(torch.from_numpy(rng.normal(size=(4, 2, 3))), dim=0)
-    b = torch.log_softmax(torch.from_numpy(rng.normal(size=(4, 2, 3))), dim=0)
-    assert float(script.jeffreys(a, a).abs().max()) == 0.0
-    torch.testing.assert_close(script.jeffreys(a, b), script.jeffreys(b, a))
-    p, q = a.exp().numpy(), b.exp().numpy()
-    expected = (p * np.log(p / q)).sum(0) + (q * np.log(q / p)).sum(0)  # KL(p‖q) + KL(q‖p)
-    np.testing.assert_allclose(script.jeffreys(a, b).numpy(), expected, rtol=1e-10)
 
 
 def test_on_the_shipped_checkpoint_a_shift_by_the_networks_stride_is_near_exact_and_the_mirror_is_not():

@@ -14,6 +14,7 @@ from model_export.loss import (  # noqa: E402
     LaserNetLoss,
     LossConfig,
     focal_loss,
+    jeffreys_divergence,
     mirror_divergence,
     turned_corners,
 )
@@ -529,6 +530,16 @@ def _slow_mirror_divergence(logits: np.ndarray, valid: np.ndarray) -> np.ndarray
                 count += 1
         out[i] = total / count if count else 0.0
     return out
+
+
+def test_jeffreys_is_zero_for_the_same_distribution_and_symmetric(rng) -> None:
+    a = torch.log_softmax(torch.from_numpy(rng.normal(size=(4, 2, 3))), dim=0)
+    b = torch.log_softmax(torch.from_numpy(rng.normal(size=(4, 2, 3))), dim=0)
+    assert float(jeffreys_divergence(a, a, dim=0).abs().max()) == 0.0
+    torch.testing.assert_close(jeffreys_divergence(a, b, dim=0), jeffreys_divergence(b, a, dim=0))
+    p, q = a.exp().numpy(), b.exp().numpy()
+    expected = (p * np.log(p / q)).sum(0) + (q * np.log(q / p)).sum(0)  # KL(p‖q) + KL(q‖p)
+    np.testing.assert_allclose(jeffreys_divergence(a, b, dim=0).numpy(), expected, rtol=1e-10)
 
 
 def test_mirror_divergence_matches_a_pixel_by_pixel_reference(rng: np.random.Generator) -> None:
