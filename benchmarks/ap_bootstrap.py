@@ -228,10 +228,16 @@ def mirrored_back(detections: FrameDetections) -> FrameDetections:
     return dataclasses.replace(detections, corners=mirror_corners(detections.corners))
 
 
-def mirrored_detections(detector, sweep, classes: Sequence[str]) -> FrameDetections:
-    """The detections of :func:`mirrored_sweep` mirrored back into ``sweep``'s own frame."""
-    found = detector.detect(mirrored_sweep(sweep, detector.metadata.sensor)).detections
-    return mirrored_back(FrameDetections.from_detections(found, classes))
+def frame_detections(
+    detector, sweep, configs: Sequence, classes: Sequence[str], *, mirrored: bool = False
+) -> list[FrameDetections]:
+    """One frame's detections under each post-processing config (None: the model's own), from one network
+    run on ``sweep`` or, ``mirrored``, on its :func:`mirrored_sweep` with the detections mirrored back."""
+    seen = mirrored_sweep(sweep, detector.metadata.sensor) if mirrored else sweep
+    image, outputs = detector.network_outputs(seen)
+    found = [detector.detections_from_outputs(outputs, image, seen, config=c) for c in configs]
+    found = [FrameDetections.from_detections(d, classes) for d in found]
+    return [mirrored_back(d) for d in found] if mirrored else found
 
 
 def main(argv: Sequence[str] | None = None) -> int:
@@ -297,31 +303,29 @@ def main(argv: Sequence[str] | None = None) -> int:
         # The first model's network runs once per frame for its own row and every variant's.
         configs = [None, *(c for _, c in variants)] if index == 0 else [None]
         mirror = index == 0 and args.mirror
-        dets: list[list[FrameDetections]] = [[] for _ in range(len(configs) + mirror)]
-        # --both-orientations: each config's detections on the mirrored sweeps, mirrored back
-        flipped: list[list[FrameDetections]] = [[] for _ in configs] if args.both_orientations else []
+        # the detections on the mirrored sweeps, mirrored back: every config's (--both-orientations) or
+        # the first model's own (--mirror's row)
+        mirrored_configs = configs if args.both_orientations else configs[:1] if mirror else []
+        dets: list[list[FrameDetections]] = [[] for _ in configs]
+        flipped: list[list[FrameDetections]] = [[] for _ in mirrored_configs]
         for f in frames:
-            image, outputs = detector.network_outputs(f.sweep)
-            for row, post in zip(dets[: len(configs)], configs, strict=True):
-                found = detector.detections_from_outputs(outputs, image, f.sweep, config=post)
-                row.append(FrameDetections.from_detections(found, classes))
-            if mirror:
-                dets[-1].append(mirrored_detections(detector, f.sweep, classes))
-            if flipped:
-                sweep = mirrored_sweep(f.sweep, detector.metadata.sensor)
-                image, outputs = detector.network_outputs(sweep)
-                for row, post in zip(flipped, configs, strict=True):
-                    found = detector.detections_from_outputs(outputs, image, sweep, config=post)
-                    row.append(mirrored_back(FrameDetections.from_detections(found, classes)))
+            for row, found in zip(dets, frame_detections(detector, f.sweep, configs, classes), strict=True):
+                row.append(found)
+            if mirrored_configs:
+                mirrored = frame_detections(detector, f.sweep, mirrored_configs, classes, mirrored=True)
+                for row, found in zip(flipped, mirrored, strict=True):
+                    row.append(found)
+        if mirror:
+            dets += flipped
         name = model.name if [m.name for m in args.model].count(model.name) == 1 else str(model)
         labels = [name] + ([f"{name} [{spec}]" for spec, _ in variants] if index == 0 else [])
         labels += [f"{name} [mirrored]"] if mirror else []
-        if flipped:
+        if args.both_orientations:
             labels = [f"{label} [both orientations]" for label in labels]
         everything = np.ones(len(frames), dtype=np.int64)
         for r, (label, row) in enumerate(zip(labels, dets, strict=True)):
             class_records = [records(gts, row, c, config) for c in range(len(classes))]
-            if flipped:
+            if args.both_orientations:
                 class_records = [
                     joined_records(one, records(gts, flipped[r], c, config))
                     for c, one in enumerate(class_records)
@@ -333,7 +337,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             f"ran {model}"
             + (f" and {len(variants)} variant(s)" if index == 0 and variants else "")
             + (" and its mirrored sweeps" if mirror else "")
-            + (", each on the sweeps and their mirror images" if flipped else ""),
+            + (", each on the sweeps and their mirror images" if args.both_orientations else ""),
             file=sys.stderr,
             flush=True,
         )
