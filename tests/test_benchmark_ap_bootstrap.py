@@ -137,36 +137,43 @@ def test_a_real_run(tiny_model_path, monkeypatch, tmp_path):
     assert "Δ +0.00 [+0.00, +0.00], above in 0%" in rows[1]
 
 
-def test_variants_post_process_the_first_models_network_run_with_overrides(monkeypatch, tmp_path):
-    """The shipped fp32 model on 3 simulated frames: a variant that repeats the model's own settings scores
-    the same, one that leaves no pixel foreground scores nothing (the one threshold for every class, whatever
-    per-class thresholds the model carries), and a mistyped field is refused."""
-    monkeypatch.setenv("LASERNET_CACHE_DIR", str(tmp_path / "cache"))
-    model = BENCHMARKS.parent / "models" / "lasernet-fp32.onnx"
-    command = [sys.executable, str(BENCHMARKS / "ap_bootstrap.py"), "--model", str(model), "--frames", "3"]
+SHIPPED_FP32 = BENCHMARKS.parent / "models" / "lasernet-fp32.onnx"
+
+
+def _shipped_command(frames: int) -> list[str]:
+    script = str(BENCHMARKS / "ap_bootstrap.py")
+    return [sys.executable, script, "--model", str(SHIPPED_FP32), "--frames", str(frames)]
+
+
+def _shipped_rows(frames: int, *extra: str) -> dict[str, list[str]]:
+    """The script on the shipped fp32 model, 20 resamples: its table's rows, in order, as name → cells."""
     run = subprocess.run(
-        [
-            *command,
-            "--resamples",
-            "20",
-            "--variant",
-            "iterations=3",
-            "--variant",
-            "probability_threshold=0.999",
-        ],
+        [*_shipped_command(frames), "--resamples", "20", *extra],
         capture_output=True,
         text=True,
         timeout=600,
         check=True,
     )
     lines = [line for line in run.stdout.splitlines() if line.startswith("| lasernet-fp32.onnx")]
-    rows = {line.split(" | ")[0][2:]: line.split(" | ")[1:] for line in lines}
+    return {line.split(" | ")[0][2:]: line.split(" | ")[1:] for line in lines}
+
+
+def _vehicle_ap(cells: list[str]) -> float:
+    return float(cells[0].split()[0])
+
+
+def test_variants_post_process_the_first_models_network_run_with_overrides(monkeypatch, tmp_path):
+    """The shipped fp32 model on 3 simulated frames: a variant that repeats the model's own settings scores
+    the same, one that leaves no pixel foreground scores nothing (the one threshold for every class, whatever
+    per-class thresholds the model carries), and a mistyped field is refused."""
+    monkeypatch.setenv("LASERNET_CACHE_DIR", str(tmp_path / "cache"))
+    rows = _shipped_rows(3, "--variant", "iterations=3", "--variant", "probability_threshold=0.999")
     assert list(rows) == [
         "lasernet-fp32.onnx",
         "lasernet-fp32.onnx [iterations=3]",
         "lasernet-fp32.onnx [probability_threshold=0.999]",
     ]
-    vehicle = {name: float(cells[0].split()[0]) for name, cells in rows.items()}
+    vehicle = {name: _vehicle_ap(cells) for name, cells in rows.items()}
     assert vehicle["lasernet-fp32.onnx"] > 0
     # iterations=3 is the shipped model's own setting: every class and the mean exactly as its own row
     assert vehicle["lasernet-fp32.onnx [iterations=3]"] == vehicle["lasernet-fp32.onnx"]
@@ -174,7 +181,11 @@ def test_variants_post_process_the_first_models_network_run_with_overrides(monke
     assert all("Δ +0.00 [+0.00, +0.00]" in cell or "Δ +nan" in cell for cell in same[:4]), same
     assert vehicle["lasernet-fp32.onnx [probability_threshold=0.999]"] == 0.0
     refused = subprocess.run(
-        [*command, "--variant", "bin_siz=0.5"], capture_output=True, text=True, timeout=600, check=False
+        [*_shipped_command(3), "--variant", "bin_siz=0.5"],
+        capture_output=True,
+        text=True,
+        timeout=600,
+        check=False,
     )
     assert refused.returncode == 2
     assert "--variant 'bin_siz=0.5': unknown post-processing field 'bin_siz'" in refused.stderr
@@ -188,23 +199,13 @@ def test_the_mirrored_row_scores_the_mirrored_sweeps_against_the_same_objects(bo
     """The shipped fp32 model finds the vehicles of mirrored sweeps about as well as of the sweeps: only
     if the detections are mirrored back (a box left at −y matches nothing at +y). The row comes last."""
     monkeypatch.setenv("LASERNET_CACHE_DIR", str(tmp_path / "cache"))
-    model = BENCHMARKS.parent / "models" / "lasernet-fp32.onnx"
-    command = [sys.executable, str(BENCHMARKS / "ap_bootstrap.py"), "--model", str(model), "--frames", "4"]
-    run = subprocess.run(
-        [*command, "--resamples", "20", "--variant", "iterations=3", "--mirror"],
-        capture_output=True,
-        text=True,
-        timeout=600,
-        check=True,
-    )
-    lines = [line for line in run.stdout.splitlines() if line.startswith("| lasernet-fp32.onnx")]
-    names = [line.split(" | ")[0][2:] for line in lines]
-    assert names == [
+    rows = _shipped_rows(4, "--variant", "iterations=3", "--mirror")
+    assert list(rows) == [
         "lasernet-fp32.onnx",
         "lasernet-fp32.onnx [iterations=3]",
         "lasernet-fp32.onnx [mirrored]",
     ]
-    vehicle = [float(line.split(" | ")[1].split()[0]) for line in lines]
+    vehicle = [_vehicle_ap(cells) for cells in rows.values()]
     assert vehicle[0] > 20 and vehicle[2] > 0.5 * vehicle[0], vehicle
 
 
@@ -212,24 +213,15 @@ def test_both_orientations_score_every_row_on_the_sweeps_and_their_mirror_images
     """Every row, variants included, is scored on both orientations; a variant that repeats the model's own
     settings scores as the model does on both, and --mirror (one orientation's row) is refused beside it."""
     monkeypatch.setenv("LASERNET_CACHE_DIR", str(tmp_path / "cache"))
-    model = BENCHMARKS.parent / "models" / "lasernet-fp32.onnx"
-    command = [sys.executable, str(BENCHMARKS / "ap_bootstrap.py"), "--model", str(model), "--frames", "4"]
-    run = subprocess.run(
-        [*command, "--resamples", "20", "--variant", "iterations=3", "--both-orientations"],
-        capture_output=True,
-        text=True,
-        timeout=600,
-        check=True,
-    )
-    lines = [line for line in run.stdout.splitlines() if line.startswith("| lasernet-fp32.onnx")]
-    assert [line.split(" | ")[0][2:] for line in lines] == [
+    rows = _shipped_rows(4, "--variant", "iterations=3", "--both-orientations")
+    assert list(rows) == [
         "lasernet-fp32.onnx [both orientations]",
         "lasernet-fp32.onnx [iterations=3] [both orientations]",
     ]
-    vehicle = [float(line.split(" | ")[1].split()[0]) for line in lines]
+    vehicle = [_vehicle_ap(cells) for cells in rows.values()]
     assert vehicle[0] > 20 and vehicle[1] == vehicle[0], vehicle
     refused = subprocess.run(
-        [*command, "--mirror", "--both-orientations"],
+        [*_shipped_command(4), "--mirror", "--both-orientations"],
         capture_output=True,
         text=True,
         timeout=600,
