@@ -309,9 +309,10 @@ class SimulatorDataset(IterableDataset):
         if self.augment is None:
             return [sample]
         wrap = self.spec.range_config.fov == "full"
-        draw = augment_pair if self.paired else augment
-        result = draw(sample, self.augment, _augment_rng(self.seed, position), wrap=wrap)
-        return list(result) if self.paired else [result]
+        rng = _augment_rng(self.seed, position)
+        if self.paired:
+            return list(augment_pair(sample, self.augment, rng, wrap=wrap))
+        return [augment(sample, self.augment, rng, wrap=wrap)]
 
     def __iter__(self) -> Iterator[Batch]:
         for batch in _worker_batches(self.start_batch):
