@@ -259,12 +259,12 @@ class LaserNetLoss(nn.Module):
         box, mixture = self._regression(raw, targets, used)
         regression = box + cfg.lambda_mix * mixture
         total = classification + regression
-        if self.mirror_pairs:
+        if self.mirror_pairs and cfg.mirror_consistency > 0:
             consistency = mirror_divergence(class_logits, targets.valid).repeat_interleave(2)
-            if cfg.mirror_consistency > 0:
-                total = total + cfg.mirror_consistency * consistency
-            else:  # measured, not trained: it must not hold on to the graph
-                consistency = consistency.detach()
+            total = total + cfg.mirror_consistency * consistency
+        elif self.mirror_pairs:
+            with torch.no_grad():  # measured, not trained: no graph for it
+                consistency = mirror_divergence(class_logits, targets.valid).repeat_interleave(2)
         else:
             consistency = torch.zeros(b, dtype=dtype, device=device)
         return LossParts(
