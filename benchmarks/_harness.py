@@ -8,6 +8,7 @@ The scripts run as ``python benchmarks/bench_*.py`` from any folder: Python puts
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import datetime
 import os
 import platform
@@ -116,3 +117,28 @@ def report_each_model(
         print(report(model, frames))
         print()
     return 0
+
+
+def mirrored_sweep(sweep, sensor):
+    """``sweep`` mirrored in y (y → −y), carrying the laser ids ``auto`` finds for ``sweep`` itself.
+
+    A KITTI ``.bin`` has no ring field, and its ring-after-ring order, which ``auto`` reads, runs the other
+    way round once mirrored (``auto`` would fall back to ``geometry``): with the sweep's own ids the mirrored
+    range image is the flip of the sweep's (training's flip), so the row measures the weights alone.
+    """
+    from service.rings import recover_rings
+
+    ring = sweep.ring
+    if ring is None:
+        ring, _ = recover_rings(sweep.xyz, sensor=sensor)
+    points = sweep.points.copy()
+    points[:, 1] = -points[:, 1]
+    return dataclasses.replace(sweep, points=points, ring=ring)
+
+
+def mirrored_back(detections):
+    """Detections found on a :func:`mirrored_sweep` (a ``model_export.evaluation.FrameDetections``), mirrored
+    back into the sweep's own frame."""
+    from service.boxes import mirror_corners
+
+    return dataclasses.replace(detections, corners=mirror_corners(detections.corners))

@@ -42,7 +42,6 @@ Usage: ``python benchmarks/ap_bootstrap.py --model A.onnx [--model B.onnx] [--va
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import shlex
 import sys
 from collections.abc import Sequence
@@ -54,7 +53,7 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from _harness import add_model_data_frames, frames_header, load_first_frames
+from _harness import add_model_data_frames, frames_header, load_first_frames, mirrored_back, mirrored_sweep
 
 from model_export.evaluation import (
     EvalConfig,
@@ -202,30 +201,6 @@ def table(
         counts = ", ".join(f"{c} {n}" for c, n in zip(classes, empty, strict=True) if n)
         lines.append(f"\nresamples without an object of a class, left out of its intervals: {counts}")
     return "\n".join(lines)
-
-
-def mirrored_sweep(sweep, sensor):
-    """``sweep`` mirrored in y (y → −y), carrying the laser ids ``auto`` finds for ``sweep`` itself.
-
-    A KITTI ``.bin`` has no ring field, and its ring-after-ring order, which ``auto`` reads, runs the other
-    way round once mirrored (``auto`` would fall back to ``geometry``): with the sweep's own ids the mirrored
-    range image is the flip of the sweep's (training's flip), so the row measures the weights alone.
-    """
-    from service.rings import recover_rings
-
-    ring = sweep.ring
-    if ring is None:
-        ring, _ = recover_rings(sweep.xyz, sensor=sensor)
-    points = sweep.points.copy()
-    points[:, 1] = -points[:, 1]
-    return dataclasses.replace(sweep, points=points, ring=ring)
-
-
-def mirrored_back(detections: FrameDetections) -> FrameDetections:
-    """Detections found on a :func:`mirrored_sweep`, mirrored back into the sweep's own frame."""
-    from service.boxes import mirror_corners
-
-    return dataclasses.replace(detections, corners=mirror_corners(detections.corners))
 
 
 def frame_detections(

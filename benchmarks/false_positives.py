@@ -27,12 +27,17 @@ they stand on: the nearest footprint within 1 m of the box centre among the scen
 tree, bush) and the scene's objects that the test above left out (an unlabelled object, a Misc or Tram,
 the edge of a long truck), else ``nothing`` (road, sidewalk, open ground).
 
+``--mirror`` adds, after each model's tables, the same model's on every sweep mirrored in y (the flip of
+training's augmentation), its detections mirrored back: what a gap between a scene and its mirror image
+(BENCHMARKS.md "Mirror symmetry") is made of.
+
 Usage: ``python benchmarks/false_positives.py --model models/lasernet-fp32.onnx [--model B.onnx ...]
-[--data sim-val] [--frames 200]``
+[--data sim-val] [--frames 200] [--mirror]``
 """
 
 from __future__ import annotations
 
+import argparse
 import functools
 import math
 import sys
@@ -44,7 +49,7 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from _harness import report_each_model
+from _harness import add_model_data_frames, frames_header, load_first_frames, mirrored_back, mirrored_sweep
 
 from model_export.data.scene import SCENERY_KINDS, Scene
 from model_export.evaluation import EvalConfig, FrameDetections, GroundTruth, match_class
@@ -328,8 +333,12 @@ def _scene(split: Path, frame_id: str) -> Scene | None:
         return None
 
 
-def measure(model: Path, frames: list) -> tuple[tuple[str, ...], list[ClassFalsePositives]]:
-    """One model's detections on ``frames``, summarised per class."""
+def measure(
+    model: Path, frames: list, *, mirrored: bool = False
+) -> tuple[tuple[str, ...], list[ClassFalsePositives]]:
+    """One model's detections on ``frames``, summarised per class; ``mirrored``: found on each sweep
+    mirrored in y (:func:`_harness.mirrored_sweep`) and mirrored back, so they are matched against the
+    same objects and stand on the same scenery as the sweep's own."""
     from service.detector import Detector
 
     detector = Detector(model)
@@ -337,8 +346,10 @@ def measure(model: Path, frames: list) -> tuple[tuple[str, ...], list[ClassFalse
     config = EvalConfig.for_classes(names, difficulty=False)
     outcomes: list[list[FrameOutcome]] = [[] for _ in names]
     for frame in frames:
-        detections = detector.detect(frame.sweep).detections
+        seen = mirrored_sweep(frame.sweep, detector.metadata.sensor) if mirrored else frame.sweep
+        detections = detector.detect(seen).detections
         found = FrameDetections.from_detections(detections, names)
+        found = mirrored_back(found) if mirrored else found
         points = np.array([d.num_points for d in detections], dtype=np.int64)
         gt = GroundTruth.from_kitti_frame(frame, names)
         scene = scene_of(frame)
@@ -347,13 +358,28 @@ def measure(model: Path, frames: list) -> tuple[tuple[str, ...], list[ClassFalse
     return names, [summarize(outcomes[c], names, c) for c in range(len(names))]
 
 
-def report(model: Path, frames: list) -> str:
-    """One model's tables on ``frames``."""
-    return table(str(model), *measure(model, frames))
+def report(model: Path, frames: list, *, mirrored: bool = False) -> str:
+    """One model's tables on ``frames`` (``mirrored``: on their mirror images, :func:`measure`)."""
+    name = f"{model} [mirrored]" if mirrored else str(model)
+    return table(name, *measure(model, frames, mirrored=mirrored))
 
 
 def main(argv: list[str] | None = None) -> int:
-    return report_each_model(argv, __doc__.splitlines()[0], "false positives", report)
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    add_model_data_frames(parser)
+    parser.add_argument(
+        "--mirror",
+        action="store_true",
+        help="after each model's tables, its tables on the sweeps mirrored in y (detections mirrored back)",
+    )
+    args = parser.parse_args(argv)
+    frames = load_first_frames(parser, args)
+    print(frames_header("false positives", len(frames), args.data) + "\n")
+    for model in args.model:
+        for mirrored in (False, True) if args.mirror else (False,):
+            print(report(model, frames, mirrored=mirrored))
+            print()
+    return 0
 
 
 if __name__ == "__main__":

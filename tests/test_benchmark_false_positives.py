@@ -259,3 +259,25 @@ def test_a_real_run(tiny_model_path, monkeypatch, tmp_path):
     assert run.stdout.count("| above the median TP |") == 6, "sim-val: each class's categories and surfaces"
     assert run.stdout.count("| background, within 1 m of |") == 3
     assert run.stdout.count("| member pixels |") == 3
+
+
+def test_mirror_adds_each_models_tables_on_the_mirrored_sweeps(monkeypatch, tmp_path):
+    """--mirror: after the model's tables, its tables on the mirrored sweeps, whose detections are mirrored
+    back before matching. The shipped fp32 model finds most of the same vehicles there; a box left at −y
+    would match nothing, and every vehicle would count as missed."""
+    monkeypatch.setenv("LASERNET_CACHE_DIR", str(tmp_path / "cache"))
+    model = BENCHMARKS.parent / "models" / "lasernet-fp32.onnx"
+    script = str(BENCHMARKS / "false_positives.py")
+    run = subprocess.run(
+        [sys.executable, script, "--model", str(model), "--frames", "4", "--mirror"],
+        capture_output=True,
+        text=True,
+        timeout=600,
+        check=True,
+    )
+    titles = [line for line in run.stdout.splitlines() if line.startswith("#### ")]
+    assert titles == [f"#### {model}", f"#### {model} [mirrored]"]
+    found = [
+        int(line.split()[1]) for line in run.stdout.splitlines() if line.startswith("vehicle: ")
+    ]  # "vehicle: N true positives, ..." per table
+    assert len(found) == 2 and found[0] >= 5 and found[1] >= 0.5 * found[0], found
