@@ -55,7 +55,7 @@ from model_export.data.scene import SceneConfig
 from model_export.data.simulator import TRAIN_SPLIT, SimConfig, frame_seed, simulate_frame
 from model_export.targets import BatchTargets, Targets, build_targets, collate_targets, targets_from_frame
 from model_export.train_config import AugmentConfig, ConfigError, DataConfig
-from service.boxes import corners_to_flat, flat_to_corners, mirror_corners
+from service.flip import mirror_corner_planes, mirror_images
 from service.range_image import RangeImageConfig, RowMode, build_range_image
 from service.sensor import SensorModel, default_sensor_model, load_sensor_model
 
@@ -142,17 +142,15 @@ def collate(samples: Sequence[Sample]) -> Batch:
 
 
 def flip_image(image: np.ndarray) -> np.ndarray:
-    """float32[5, H, W] range image → that of the sweep mirrored in y: columns reversed, azimuth negated."""
-    flipped = image[:, :, ::-1].copy()
-    flipped[2] = -flipped[2]
-    return flipped
+    """float32[5, H, W] range image → that of the sweep mirrored in y: columns reversed, azimuth negated
+    (:func:`service.flip.mirror_images`, which flip averaging at inference uses too)."""
+    return mirror_images(image)
 
 
 def flip_corner_planes(corners: np.ndarray) -> np.ndarray:
     """float[..., 8, H, W] BEV corner planes (``service.boxes`` order) → those of the mirrored image: columns
-    reversed and every pixel's box mirrored (``service.boxes.mirror_corners``). Its own inverse."""
-    per_pixel = flat_to_corners(np.moveaxis(corners[..., ::-1], -3, -1))  # [..., H, W, 4, 2]
-    return np.ascontiguousarray(np.moveaxis(corners_to_flat(mirror_corners(per_pixel)), -1, -3))
+    reversed and every pixel's box mirrored (:func:`service.flip.mirror_corner_planes`). Its own inverse."""
+    return mirror_corner_planes(corners)
 
 
 def flip_sample(sample: Sample) -> Sample:

@@ -21,6 +21,7 @@ import numpy as np
 from service.cpu import available_cpus, int8_products_saturate
 from service.detection import Detection, DetectionResult, Timings, detections_from_raw
 from service.errors import InvalidSweepError
+from service.flip import flip_average, mirror_images
 from service.model_metadata import INPUT_NAME, OUTPUT_NAMES, ModelError, ModelMetadata
 from service.postprocess import PostprocessConfig, postprocess
 from service.range_image import RangeImage, build_range_image
@@ -94,6 +95,9 @@ class DetectorSettings:
     warmup: run the network once on an empty image at load time, so the first request is not slow.
     spin_wait: let onnxruntime's idle pool threads busy-wait for work. Off by default: after a run they
         would keep the cores busy while this thread's numpy post-processing (or another model) needs them.
+    flip_average: run the network on each range image and on its mirror image, and average the outputs
+        (:mod:`service.flip`): the classes, and the boxes of single-component classes, become
+        mirror-symmetric. Off by default (the paper's detector): the network costs twice as much.
     """
 
     intra_op_threads: int | None = None
@@ -102,6 +106,7 @@ class DetectorSettings:
     postprocess: PostprocessConfig | None = None
     warmup: bool = True
     spin_wait: bool = False
+    flip_average: bool = False
 
     def __post_init__(self) -> None:
         for name in ("intra_op_threads", "inter_op_threads"):
@@ -214,6 +219,15 @@ class Detector:
         return self.metadata.model_version
 
     def _run(self, batch: np.ndarray) -> list[np.ndarray]:
+        """The network's four outputs for float32[B, 5, H, W] range images, flip-averaged when the settings
+        say so (the B images and their mirror images in one run of 2B)."""
+        if not self.settings.flip_average:
+            return self._run_network(batch)
+        both = self._run_network(np.concatenate([batch, mirror_images(batch)]))
+        b = batch.shape[0]
+        return flip_average([o[:b] for o in both], [o[b:] for o in both], self.metadata.components_per_class)
+
+    def _run_network(self, batch: np.ndarray) -> list[np.ndarray]:
         outputs = self._session.run(list(OUTPUT_NAMES), {INPUT_NAME: batch})
         for name, array in zip(OUTPUT_NAMES, outputs, strict=True):
             if not np.isfinite(array).all():
