@@ -22,7 +22,11 @@ compared on the same frames and the same network run. SPEC's items are split as 
 quote a JSON value that holds spaces. Rows come in the order first model, its variants, the other models,
 which is what ``--against previous`` pairs.
 
-``--mirror`` adds a row after the variants (so with ``--against previous`` the next model is compared with
+``--flip-average`` adds a row after the variants: the first model with flip averaging
+(``DetectorSettings.flip_average``, :mod:`service.flip`: the network on each range image and on its mirror
+image, the class probabilities and the single-component classes' boxes averaged), its own post-processing.
+
+``--mirror`` adds a row after those (so with ``--against previous`` the next model is compared with
 it): the first model on every sweep mirrored in y (y → −y, the flip of training's augmentation), its
 detections mirrored back and scored against the same objects. A detector trained with flips should score
 the same on both (within the frames' luck); a gap says its weights are not mirror-symmetric, i.e. it finds
@@ -35,8 +39,8 @@ a model or a setting by, where one orientation alone favours what suits it (BENC
 symmetry"). The network runs twice per frame. It excludes ``--mirror`` (whose row is one orientation's).
 
 Usage: ``python benchmarks/ap_bootstrap.py --model A.onnx [--model B.onnx] [--variant SPEC ...]
-[--mirror | --both-orientations] [--data sim-val] [--frames 500] [--resamples 2000] [--seed 0]
-[--against first|previous]``
+[--flip-average] [--mirror | --both-orientations] [--data sim-val] [--frames 500] [--resamples 2000]
+[--seed 0] [--against first|previous]``
 """
 
 from __future__ import annotations
@@ -235,6 +239,11 @@ def main(argv: Sequence[str] | None = None) -> int:
         "(repeatable; PostprocessConfig's fields, JSON values)",
     )
     parser.add_argument(
+        "--flip-average",
+        action="store_true",
+        help="one more row: the first model with flip averaging (the network on each image and its mirror)",
+    )
+    parser.add_argument(
         "--mirror",
         action="store_true",
         help="one more row: the first model on the sweeps mirrored in y, its detections mirrored back",
@@ -249,7 +258,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         parser.error("--resamples must be ≥ 1")
     if args.mirror and args.both_orientations:
         parser.error("--mirror adds one orientation's row; --both-orientations scores every row on both")
-    from service.detector import Detector, ModelError
+    from service.detector import Detector, DetectorSettings, ModelError
     from service.postprocess import with_overrides
 
     # Loaded before the frames (which may be simulated first), so that a bad --variant fails at once.
@@ -263,6 +272,9 @@ def main(argv: Sequence[str] | None = None) -> int:
             variants.append((spec, with_overrides(first.postprocess_config, shlex.split(spec))))
         except ValueError as exc:
             parser.error(f"--variant {spec!r}: {exc}")
+    averaged = (
+        Detector(args.model[0], settings=DetectorSettings(flip_average=True)) if args.flip_average else None
+    )
     frames = load_first_frames(parser, args)
 
     per_model, full, names = [], [], []
@@ -290,10 +302,17 @@ def main(argv: Sequence[str] | None = None) -> int:
                 mirrored = frame_detections(detector, f.sweep, mirrored_configs, classes, mirrored=True)
                 for row, found in zip(flipped, mirrored, strict=True):
                     row.append(found)
+        if index == 0 and averaged is not None:
+            dets.append([frame_detections(averaged, f.sweep, [None], classes)[0] for f in frames])
+            if args.both_orientations:
+                flipped.append(
+                    [frame_detections(averaged, f.sweep, [None], classes, mirrored=True)[0] for f in frames]
+                )
         if mirror:
             dets += flipped
         name = model.name if [m.name for m in args.model].count(model.name) == 1 else str(model)
         labels = [name] + ([f"{name} [{spec}]" for spec, _ in variants] if index == 0 else [])
+        labels += [f"{name} [flip-averaged]"] if index == 0 and averaged is not None else []
         labels += [f"{name} [mirrored]"] if mirror else []
         if args.both_orientations:
             labels = [f"{label} [both orientations]" for label in labels]
@@ -311,6 +330,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         print(
             f"ran {model}"
             + (f" and {len(variants)} variant(s)" if index == 0 and variants else "")
+            + (", flip-averaged too" if index == 0 and averaged is not None else "")
             + (" and its mirrored sweeps" if mirror else "")
             + (", each on the sweeps and their mirror images" if args.both_orientations else ""),
             file=sys.stderr,

@@ -230,6 +230,11 @@ def add_evaluate_command(subparsers: argparse._SubParsersAction) -> argparse.Arg
     )
     p.add_argument("--no-difficulty", action="store_true", help="skip the easy/moderate/hard levels")
     p.add_argument(
+        "--flip-average",
+        action="store_true",
+        help="with --model: average its network over each image and its mirror image (service.flip)",
+    )
+    p.add_argument(
         "--kitti-results",
         default=None,
         metavar="DIR",
@@ -256,13 +261,19 @@ def _result_file_source(results_dir: Path, class_names: Sequence[str]) -> Detect
 
 
 def _model_source(
-    model_path: Path, class_names: Sequence[str], kitti_results: Path | None = None
+    model_path: Path,
+    class_names: Sequence[str],
+    kitti_results: Path | None = None,
+    *,
+    flip_average: bool = False,
 ) -> DetectionSource:
-    """Detections of a frame from an ONNX model run over its sweep (σ included), optionally also
-    written as KITTI result files with the model's own box bottoms and heights."""
-    from service.detector import Detector  # onnxruntime is needed only when a model is evaluated
+    """Detections of a frame from an ONNX model run over its sweep (σ included; flip-averaged when asked,
+    :mod:`service.flip`), optionally also written as KITTI result files with the model's own box bottoms
+    and heights."""
+    # onnxruntime is needed only when a model is evaluated
+    from service.detector import Detector, DetectorSettings
 
-    detector = Detector(model_path)
+    detector = Detector(model_path, settings=DetectorSettings(flip_average=flip_average))
     if tuple(detector.metadata.class_names) != tuple(class_names):
         raise LaserNetError(
             f"{model_path} detects {detector.metadata.class_names}; "
@@ -303,6 +314,8 @@ def _cmd_evaluate(args: argparse.Namespace) -> int:
     config = EvalConfig(difficulty=not args.no_difficulty)
     if args.frames is not None and args.frames < 1:
         raise LaserNetError(f"--frames must be >= 1, got {args.frames}")
+    if args.flip_average and args.model is None:
+        raise LaserNetError("--flip-average needs --model (result files are detections already)")
     if args.kitti_results is not None and args.model is None:
         raise LaserNetError("--kitti-results writes a model's detections: it needs --model")
     # Checked before any frame is scored (500 sim-val frames take minutes), not when writing.
@@ -321,7 +334,7 @@ def _cmd_evaluate(args: argparse.Namespace) -> int:
         raise DatasetError(f"{dataset.split_dir}: no frames")
     if args.model is not None:
         results = None if args.kitti_results is None else Path(args.kitti_results)
-        source = _model_source(Path(args.model), config.class_names, results)
+        source = _model_source(Path(args.model), config.class_names, results, flip_average=args.flip_average)
     else:
         source = _result_file_source(Path(args.detections), config.class_names)
     frames_gt, frames_det, missing = [], [], 0
@@ -347,6 +360,7 @@ def _cmd_evaluate(args: argparse.Namespace) -> int:
     payload["detections"] = str(args.model if args.model is not None else args.detections)
     payload["data"] = str(args.data)
     payload["frames_without_results"] = missing
+    payload["flip_average"] = bool(args.flip_average)
     out.write_text(json.dumps(payload, indent=2, allow_nan=False) + "\n")
     print(format_table(result, metric="ap40"))
     print()

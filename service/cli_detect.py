@@ -42,6 +42,11 @@ def add_detect_command(sub: argparse._SubParsersAction) -> None:
         "--threads", type=int, default=None, metavar="N", help="onnxruntime threads (default: all CPUs)"
     )
     p.add_argument(
+        "--flip-average",
+        action="store_true",
+        help="average the network over the image and its mirror image (twice the network time)",
+    )
+    p.add_argument(
         "--top",
         type=int,
         default=50,
@@ -76,7 +81,8 @@ def _cmd_detect(args: argparse.Namespace) -> int:
     sweep = read_sweep_file(sweep_path)
     decode_ms = 1e3 * (time.perf_counter() - start)
     model_path = Path(args.model) if args.model is not None else default_model_path()
-    detector = Detector(model_path, settings=DetectorSettings(intra_op_threads=args.threads))
+    settings = DetectorSettings(intra_op_threads=args.threads, flip_average=args.flip_average)
+    detector = Detector(model_path, settings=settings)
     if args.fov is not None and args.fov != detector.metadata.image.fov:
         raise LaserNetError(
             f"--fov {args.fov}: the model {model_path} was exported for the {detector.metadata.image.fov!r} "
@@ -97,6 +103,7 @@ def _cmd_detect(args: argparse.Namespace) -> int:
             "precision": detector.metadata.precision,
             "training_digest": detector.metadata.training_digest,
             "score": detector.postprocess_config.score_formula,
+            "flip_average": detector.settings.flip_average,
         },
         **result.to_dict(),
     }

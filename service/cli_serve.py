@@ -30,6 +30,12 @@ def add_serve_command(sub: argparse._SubParsersAction) -> None:
         "--threads", type=int, default=None, metavar="N", help="onnxruntime threads (default: the CPU limit)"
     )
     p.add_argument(
+        "--flip-average",
+        action="store_true",
+        default=None,
+        help="average the network over each image and its mirror image (twice the network time)",
+    )
+    p.add_argument(
         "--max-in-flight", type=int, default=None, metavar="N", help="concurrent detections (default 4)"
     )
     p.add_argument(
@@ -49,6 +55,7 @@ def _cmd_serve(args: argparse.Namespace) -> int:
         http_port=args.http_port,
         grpc_port=args.grpc_port,
         threads=args.threads,
+        flip_average=args.flip_average,
         max_in_flight=args.max_in_flight,
         stream_policy=args.stream_policy,
         log_level=args.log_level,

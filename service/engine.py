@@ -215,7 +215,12 @@ class DetectionEngine:
                 log.info("loading model %s", path)
                 # threads=None: the Detector uses the CPUs this process may use (its cgroup limit included).
                 self._detector = Detector(
-                    path, settings=DetectorSettings(intra_op_threads=self.settings.threads, warmup=True)
+                    path,
+                    settings=DetectorSettings(
+                        intra_op_threads=self.settings.threads,
+                        warmup=True,
+                        flip_average=self.settings.flip_average,
+                    ),
                 )
         except LaserNetError as exc:
             self._failure = str(exc)
@@ -452,6 +457,7 @@ class DetectionEngine:
             "exported_at": m.exported_at,
             "file": d.model_path.name,
             "providers": list(d.providers),
+            "flip_average": d.settings.flip_average,
             "postprocess": _postprocess_info(d.postprocess_config),
         }
 

@@ -63,6 +63,11 @@ class ServiceSettings(BaseSettings):
     ring_method: Literal["auto", "field", "order", "geometry"] = Field(
         default="auto", description="how laser ids are found when a request does not say"
     )
+    flip_average: bool = Field(
+        default=False,
+        description="run the network on each range image and on its mirror image and average the two "
+        "(service.flip): mirror-symmetric classes, at twice the network's time; off: the paper's detector",
+    )
 
     # --- where to listen
     host: str = Field(default="127.0.0.1", description="interface for both servers (0.0.0.0 in a container)")

@@ -1011,6 +1011,27 @@ def test_cli_evaluate_a_model_on_simulated_frames(tmp_path, capsys, monkeypatch)
         == 2
     )
     assert "needs --model" in capsys.readouterr().err
+    flip = ["evaluate", "--data", str(data), "--out", str(tmp_path / "flip.json"), "--flip-average"]
+    assert main([*flip, "--detections", str(results)]) == 2
+    assert "--flip-average needs --model" in capsys.readouterr().err
+    # flip averaging: the Detector with DetectorSettings(flip_average=True) scores the frames, and says so
+    assert main([*flip, "--model", str(model)]) == 0
+    flipped = json.loads((tmp_path / "flip.json").read_text())
+    assert flipped["flip_average"] is True and by_model["flip_average"] is False
+    from model_export.evaluation import EvalConfig, FrameDetections, GroundTruth, evaluate
+    from service.detector import Detector, DetectorSettings
+
+    detector = Detector(model, settings=DetectorSettings(flip_average=True))
+    dataset = KittiDataset(data)
+    frames = [dataset.load_frame(i) for i in dataset.frame_ids]
+    names = detector.metadata.class_names
+    expected = evaluate(
+        [GroundTruth.from_kitti_frame(f, names) for f in frames],
+        [FrameDetections.from_detections(detector.detect(f.sweep).detections, names) for f in frames],
+        EvalConfig(),
+    ).get("vehicle")
+    assert flipped["levels"]["all"]["vehicle"]["0-70"]["ap40"] == pytest.approx(expected.ap40, abs=1e-9)
+    assert flipped["levels"]["all"]["vehicle"]["0-70"]["num_tp"] == expected.num_tp
 
     monkeypatch.setenv("LASERNET_CACHE_DIR", str(tmp_path / "cache"))
     assert (

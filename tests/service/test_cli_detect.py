@@ -186,3 +186,23 @@ def test_detect_shows_the_most_likely_detections(
 
     assert main([*base, "--top", "-1"]) == 2
     assert "--top" in capsys.readouterr().err
+
+
+def test_flip_average_detects_with_the_network_averaged_over_the_mirror_image(
+    model_path: Path, sweep_file: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """--flip-average: the detections of a flip-averaged Detector, and the JSON says which ran."""
+    from service.detector import Detector, DetectorSettings
+
+    base = ["detect", str(sweep_file), "--model", str(model_path), "--threads", "1", "--top", "0"]
+    assert main(base) == 0
+    plain = json.loads(capsys.readouterr().out)
+    assert main([*base, "--flip-average"]) == 0
+    flipped = json.loads(capsys.readouterr().out)
+    assert plain["model"]["flip_average"] is False and flipped["model"]["flip_average"] is True
+    detector = Detector(model_path, settings=DetectorSettings(intra_op_threads=1, flip_average=True))
+    expected = detector.detect_file(sweep_file).detections
+    assert [d["score"] for d in flipped["detections"]] == pytest.approx([d.score for d in expected], rel=1e-5)
+    assert [d["score"] for d in flipped["detections"]] != pytest.approx(
+        [d["score"] for d in plain["detections"]], rel=1e-3
+    )

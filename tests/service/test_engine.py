@@ -384,6 +384,23 @@ def test_model_info_has_the_open_inference_protocol_shape(engine):
     assert weighted["thresholds"] == {"vehicle": 0.25, "pedestrian": 0.25, "bike": 0.2}
 
 
+def test_flip_average_is_a_setting_that_reaches_the_detector_and_model_info(
+    engine, tiny_model_path, monkeypatch
+):
+    """LASERNET_FLIP_AVERAGE turns flip averaging on for the served detector, and model info says so."""
+    assert engine.model_info()["flip_average"] is False
+    monkeypatch.setenv("LASERNET_FLIP_AVERAGE", "true")
+    settings = load_settings(model=tiny_model_path)
+    assert settings.flip_average is True
+    flipped = DetectionEngine(settings)
+    flipped.load()
+    assert flipped.detector.settings.flip_average is True
+    assert flipped.model_info()["flip_average"] is True
+    monkeypatch.setenv("LASERNET_FLIP_AVERAGE", "maybe")
+    with pytest.raises(LaserNetError, match="LASERNET_FLIP_AVERAGE"):
+        load_settings()
+
+
 def test_outcomes_and_metric_labels(engine):
     assert outcome_of(BodyTooLargeError("x")) == "invalid_argument"
     assert outcome_of(OverloadedError("x")) == "overloaded"

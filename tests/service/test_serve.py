@@ -199,6 +199,21 @@ def test_serve_runs_the_model_file_it_checked(tiny_model_path, monkeypatch):
     assert served[0].model == tiny_model_path and len(looked) == 1
 
 
+def test_serve_flip_average_flag_sets_the_setting(tiny_model_path, monkeypatch):
+    """--flip-average turns flip averaging on; without it the environment (or the default, off) decides."""
+    import service.server
+    from service.cli import main
+
+    served = []
+    monkeypatch.setattr(service.server, "run", lambda settings: served.append(settings) or 0)
+    monkeypatch.delenv("LASERNET_FLIP_AVERAGE", raising=False)
+    assert main(["serve", "--model", str(tiny_model_path)]) == 0
+    assert main(["serve", "--model", str(tiny_model_path), "--flip-average"]) == 0
+    monkeypatch.setenv("LASERNET_FLIP_AVERAGE", "1")
+    assert main(["serve", "--model", str(tiny_model_path)]) == 0
+    assert [s.flip_average for s in served] == [False, True, True]
+
+
 def test_sigterm_while_the_model_loads_exits_0_not_aborted():
     """The shipped model takes a moment to load: a SIGTERM right after the servers listen lands while
     onnxruntime builds its session, and an interpreter that exited under it aborted (status -6)."""
