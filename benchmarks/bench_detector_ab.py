@@ -1,6 +1,8 @@
 """The Detector in several configurations side by side, per-stage medians and peak memory on one real KITTI
 sweep: models (``--model``, repeatable) × malloc modes (``--malloc``: ``tuned`` is ``service/allocator.py``,
-what ``lasernet serve`` does; ``default`` is glibc's own behaviour).
+what ``lasernet serve`` does; ``default`` is glibc's own behaviour) × flip averaging (``--flip-average
+off,on``: ``DetectorSettings.flip_average``, the network on the image and its mirror image; its rows say
+``[flip-averaged]`` after the model).
 
 mallopt is process-wide, so each configuration runs in its own worker process (this script with
 ``--worker``); the workers take turns, ``--rounds`` rounds of ``--repeats`` detections each, never two at
@@ -11,7 +13,7 @@ pixels per class (p_c above the model's threshold: the points mean shift and fus
 class's K) and the detections returned, the first things to read when post-processing times differ.
 
 Usage: ``python benchmarks/bench_detector_ab.py [--model A.onnx [--model B.onnx]] [--malloc tuned,default]
-[--sweep F.bin] [--rounds 4] [--repeats 10]``
+[--flip-average off,on] [--sweep F.bin] [--rounds 4] [--repeats 10]``
 """
 
 from __future__ import annotations
@@ -61,7 +63,7 @@ def foreground_counts(
     return [int(pixels.size) for pixels in foreground_pixels(class_probs, valid, threshold)]
 
 
-def worker(mode: str, model: Path | None, sweep: Path) -> int:
+def worker(mode: str, model: Path | None, sweep: Path, flip_average: bool = False) -> int:
     """Detect on request: reads a repeat count per stdin line, answers one JSON line of stage timings."""
     if mode == "tuned":
         from service.allocator import tune_malloc
@@ -69,10 +71,11 @@ def worker(mode: str, model: Path | None, sweep: Path) -> int:
         tuning = tune_malloc()
         if not tuning.applied:
             raise SystemExit(tuning.describe())
-    from service.detector import Detector, default_model_path
+    from service.detector import Detector, DetectorSettings, default_model_path
     from service.sweep import DEFAULT_FIELDS, sweep_from_bytes
 
-    detector = Detector(model if model is not None else default_model_path())
+    settings = DetectorSettings(flip_average=flip_average)
+    detector = Detector(model if model is not None else default_model_path(), settings=settings)
     data = sweep.read_bytes()
 
     def once() -> dict[str, float]:
@@ -112,26 +115,34 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument(
         "--malloc", default="tuned,default", help="malloc modes, comma-separated: tuned, default"
     )
+    parser.add_argument(
+        "--flip-average", default="off", help="flip averaging, comma-separated: off, on (default off)"
+    )
     parser.add_argument("--sweep", type=Path, default=DEFAULT_SWEEP, help="a KITTI .bin sweep")
     parser.add_argument("--rounds", type=int, default=4)
     parser.add_argument("--repeats", type=int, default=10, help="detections per configuration and round")
     parser.add_argument("--worker", choices=MODES, default=None, help=argparse.SUPPRESS)
+    parser.add_argument("--worker-flip-average", action="store_true", help=argparse.SUPPRESS)
     args = parser.parse_args(argv)
     if not args.sweep.is_file():
         parser.error(f"{args.sweep} is not a file (pass --sweep)")
     if args.worker is not None:
-        return worker(args.worker, args.model[0] if args.model else None, args.sweep)
+        model = args.model[0] if args.model else None
+        return worker(args.worker, model, args.sweep, args.worker_flip_average)
     modes = [m.strip() for m in args.malloc.split(",") if m.strip()]
     if not modes or any(m not in MODES for m in modes):
         parser.error(f"--malloc takes {', '.join(MODES)}, comma-separated; got {args.malloc!r}")
+    flips = [f.strip() for f in args.flip_average.split(",") if f.strip()]
+    if not flips or any(f not in ("off", "on") for f in flips):
+        parser.error(f"--flip-average takes off, on, comma-separated; got {args.flip_average!r}")
     models: list[Path | None] = list(args.model) if args.model else [None]
     for model in models:
         if model is not None and not model.is_file():
             parser.error(f"{model} is not a file")
 
-    configs = [(model, mode) for model in models for mode in modes]
+    configs = [(model, mode, flip == "on") for model in models for mode in modes for flip in flips]
     workers = {}
-    for model, mode in configs:
+    for model, mode, flip in configs:
         command = [
             sys.executable,
             str(Path(__file__).resolve()),
@@ -142,12 +153,14 @@ def main(argv: list[str] | None = None) -> int:
         ]
         if model is not None:
             command += ["--model", str(model)]
-        workers[(model, mode)] = subprocess.Popen(
+        if flip:
+            command.append("--worker-flip-average")
+        workers[(model, mode, flip)] = subprocess.Popen(
             command, stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True
         )
     timings = {config: {s: [] for s in STAGES} for config in configs}
-    peak: dict[tuple[Path | None, str], float] = {}
-    work: dict[tuple[Path | None, str], dict] = {}
+    peak: dict[tuple[Path | None, str, bool], float] = {}
+    work: dict[tuple[Path | None, str, bool], dict] = {}
     try:
         for config, process in workers.items():
             work[config] = json.loads(process.stdout.readline() or "{}")  # type: ignore[union-attr]
@@ -180,11 +193,12 @@ def main(argv: list[str] | None = None) -> int:
     )
     print("|---|---|" + "---:|" * (len(STAGES) + 1) + "---|---:|")
     for config in configs:
-        model, mode = config
+        model, mode, flip = config
         cells = " | ".join(f"{statistics.median(timings[config][s]):.1f}" for s in STAGES)
         foreground = " / ".join(str(n) for n in work[config]["foreground"])
+        name = f"{model or 'shipped'}" + (" [flip-averaged]" if flip else "")
         print(
-            f"| {model or 'shipped'} | {mode} | {cells} | {peak[config]:.0f} | {foreground} | "
+            f"| {name} | {mode} | {cells} | {peak[config]:.0f} | {foreground} | "
             f"{work[config]['detections']} |"
         )
     if len(configs) == 2:

@@ -101,3 +101,46 @@ def test_a_run_prints_each_models_work(tmp_path, tiny_model_path, copies):
         for k in range(1, copies):
             assert re.search(rf"total, configuration {k} / the last: \d+\.\d{{3}}", run.stdout)
         assert "first / second" not in run.stdout
+
+
+def test_flip_average_off_and_on_are_two_configurations(tmp_path, tiny_model_path):
+    """--flip-average off,on: the model twice, the second row flip-averaged, each counting the work its own
+    Detector does in process (flip averaging changes the foreground)."""
+    from model_export.data.simulator import simulate_frame
+    from service.detector import Detector, DetectorSettings
+    from service.sweep import DEFAULT_FIELDS, sweep_from_bytes
+
+    simulated_bin = tmp_path / "sweep.bin"
+    np.ascontiguousarray(simulate_frame(0).sweep.points, dtype=np.float32).tofile(simulated_bin)
+    script = str(BENCHMARKS / "bench_detector_ab.py")
+    common = ["--model", str(tiny_model_path), "--malloc", "default", "--sweep", str(simulated_bin)]
+    run = subprocess.run(
+        [sys.executable, script, *common, "--flip-average", "off,on", "--rounds", "1", "--repeats", "1"],
+        capture_output=True,
+        text=True,
+        timeout=300,
+        check=True,
+    )
+    rows = [line for line in run.stdout.splitlines() if line.startswith(f"| {tiny_model_path}")]
+    names = [row.strip("|").split("|")[0].strip() for row in rows]
+    assert names == [str(tiny_model_path), f"{tiny_model_path} [flip-averaged]"]
+    sweep = sweep_from_bytes(simulated_bin.read_bytes(), DEFAULT_FIELDS)
+    counts = []
+    for row, flip in zip(rows, (False, True), strict=True):
+        detector = Detector(tiny_model_path, settings=DetectorSettings(flip_average=flip))
+        image, outputs = detector.network_outputs(sweep)
+        with benchmark_script("bench_detector_ab") as module:
+            expected = module.foreground_counts(
+                outputs[0][0], image.mask > 0, detector.postprocess_config.threshold
+            )
+        cells = [cell.strip() for cell in row.strip("|").split("|")]
+        assert cells[-2] == " / ".join(str(n) for n in expected)
+        counts.append(expected)
+    assert counts[0] != counts[1]
+    refused = subprocess.run(
+        [sys.executable, script, *common, "--flip-average", "maybe"],
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
+    assert refused.returncode == 2 and "--flip-average takes off, on" in refused.stderr
