@@ -9,8 +9,9 @@ costs twice as much), maps the mirror image's outputs back onto the image's pixe
 - the class probabilities of every class;
 - for a class with one mixture component (K_c = 1), its corners, log σ and mixture weight too;
 - a class with K_c > 1 keeps its own corners, log σ and weights: the mirror does not map component k to
-  component k (in the shipped weights it swaps the vehicles' components 0 and 1), and averaging two
-  components' boxes, even re-paired, cost vehicle AP (BENCHMARKS.md "Flip averaging").
+  component k (in the shipped weights it swaps the vehicles' components 0 and 1), and in a probe on the
+  shipped weights averaging the vehicles' boxes, paired either way, cost vehicle AP (issue 4's note of
+  2026-12-24).
 
 The class probabilities, and every output of a K_c = 1 class, are then exactly mirror-symmetric: the sweep and
 its mirror image give mirrored detections of those classes (up to float rounding).

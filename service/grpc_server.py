@@ -413,6 +413,7 @@ class _DetectorServicer(pb_grpc.DetectorServicer):
             version=m.model_version,
             classes=list(m.class_names),
             score=d.postprocess_config.score_formula,
+            flip_average=d.settings.flip_average,
         )
 
     def _run(

@@ -173,6 +173,13 @@ class ModelOut(BaseModel):
         '"probability * alpha / (2 sigma)" (a model whose post-processing sets probability_score); absent '
         'from a server older than this field, whose score is always "alpha / (2 sigma)"',
     )
+    flip_average: bool = Field(
+        default=False,
+        description="true when the server runs flip averaging (LASERNET_FLIP_AVERAGE): the network on the "
+        "range image and on its mirror image (y → −y), the class probabilities and the boxes of "
+        "single-component classes averaged; false (and absent from a server older than this field): the "
+        "network once",
+    )
 
 
 class TimingsOut(BaseModel):
@@ -565,6 +572,7 @@ async def detect(request: Request, engine: Engine) -> Response:
                     "name": metadata.model_name,
                     "version": metadata.model_version,
                     "score": engine.detector.postprocess_config.score_formula,
+                    "flip_average": engine.detector.settings.flip_average,
                 },
                 # orjson writes a dataclass field by field in declaration order: Detection.to_dict's JSON
                 # without building 200 dicts first (0.5 ms on 2 cores).

@@ -100,16 +100,18 @@ class Timings(_message.Message):
     def __init__(self, decode_ms: _Optional[float] = ..., range_image_ms: _Optional[float] = ..., network_ms: _Optional[float] = ..., postprocess_ms: _Optional[float] = ..., total_ms: _Optional[float] = ..., queue_ms: _Optional[float] = ...) -> None: ...
 
 class ModelInfo(_message.Message):
-    __slots__ = ("name", "version", "classes", "score")
+    __slots__ = ("name", "version", "classes", "score", "flip_average")
     NAME_FIELD_NUMBER: _ClassVar[int]
     VERSION_FIELD_NUMBER: _ClassVar[int]
     CLASSES_FIELD_NUMBER: _ClassVar[int]
     SCORE_FIELD_NUMBER: _ClassVar[int]
+    FLIP_AVERAGE_FIELD_NUMBER: _ClassVar[int]
     name: str
     version: str
     classes: _containers.RepeatedScalarFieldContainer[str]
     score: str
-    def __init__(self, name: _Optional[str] = ..., version: _Optional[str] = ..., classes: _Optional[_Iterable[str]] = ..., score: _Optional[str] = ...) -> None: ...
+    flip_average: bool
+    def __init__(self, name: _Optional[str] = ..., version: _Optional[str] = ..., classes: _Optional[_Iterable[str]] = ..., score: _Optional[str] = ..., flip_average: _Optional[bool] = ...) -> None: ...
 
 class DetectResponse(_message.Message):
     __slots__ = ("frame_id", "timestamp_ns", "status", "message", "detections", "timings", "model", "num_points", "ring_method", "dropped_frames")

@@ -99,6 +99,15 @@ def test_a_model_with_the_weighted_score_says_so_and_scores_with_it(
     assert [d.score for d in expected] != pytest.approx([d.score for d in plain], rel=1e-6)
 
 
+def test_a_flip_averaging_server_says_so_and_detects_with_it(tiny_model_path: Path) -> None:
+    """A server whose Detector flip-averages answers ModelInfo.flip_average = true with that Detector's
+    detections (every field, as for the plain one; a simulated sweep, where the tiny model finds some)."""
+    from model_export.data.simulator import simulate_frame
+
+    model = Detector(tiny_model_path, settings=DetectorSettings(warmup=False, flip_average=True))
+    _assert_detect_equals_the_detector(model, "flip", Sweep(simulate_frame(3).sweep.points))
+
+
 def _assert_detect_equals_the_detector(detector: Detector, frame_id: str, sweep: Sweep) -> None:
     """Every field of a Detect answer is the Detector's own value for the same sweep (float32 on the wire)."""
     expected = detector.detect(sweep)
@@ -116,6 +125,7 @@ def _assert_detect_equals_the_detector(detector: Detector, frame_id: str, sweep:
     assert (response.model.name, response.model.version) == (m.model_name, m.model_version)
     assert tuple(response.model.classes) == m.class_names
     assert response.model.score == "alpha / (2 sigma)"  # the tiny model keeps the paper's score
+    assert response.model.flip_average is detector.settings.flip_average
     assert len(response.detections) == len(expected.detections)
     approx = lambda value: pytest.approx(value, rel=1e-6, abs=1e-6)  # noqa: E731 (float32 on the wire)
     for got, want in zip(response.detections, expected.detections, strict=True):

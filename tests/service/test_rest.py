@@ -148,6 +148,7 @@ def test_a_kitti_sweep_gives_the_library_detections_in_all_three_encodings(
             "name": detector.metadata.model_name,
             "version": detector.metadata.model_version,
             "score": "alpha / (2 sigma)",  # the tiny model keeps the paper's score
+            "flip_average": False,
         }
         timings = answer["timings"]
         assert timings["total_ms"] >= timings["network_ms"] > 0
@@ -804,3 +805,22 @@ def test_curl_posts_a_sweep_file(server: str, tmp_path: Path, small_bytes: bytes
     # curl's default Content-Type is a form: refused with the fix in the message.
     status, body = curl("--data-binary", f"@{path}", f"{server}/v1/detect")
     assert status == 415 and "--data-binary" in json.loads(body)["error"]["message"]
+
+
+def test_a_flip_averaging_server_says_so_and_detects_with_it(tiny_model_path: Path) -> None:
+    """A server whose Detector flip-averages answers model.flip_average = true, with that Detector's
+    detections."""
+    from model_export.data.simulator import simulate_frame
+    from service.detector import DetectorSettings
+
+    model = Detector(tiny_model_path, settings=DetectorSettings(warmup=False, flip_average=True))
+    sweep = Sweep(points=simulate_frame(3).sweep.points)  # the tiny model finds something in it
+    with running_server(create_app(engine=make_engine(model))) as url:
+        response = post(url, np.ascontiguousarray(sweep.points, dtype="<f4").tobytes())
+    assert response.status_code == 200, response.text
+    answer = response.json()
+    DetectResponseOut.model_validate(answer)
+    assert answer["model"]["flip_average"] is True
+    expected = model.detect(sweep).detections
+    assert expected, "the tiny model should find something in a real sweep, or this test is void"
+    assert [d["score"] for d in answer["detections"]] == pytest.approx([d.score for d in expected], rel=1e-6)
