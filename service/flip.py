@@ -28,12 +28,13 @@ from collections.abc import Sequence
 
 import numpy as np
 
-from service.boxes import corners_to_flat, flat_to_corners, mirror_corners
 from service.range_image import CHANNELS
 
 __all__ = ["flip_average", "mirror_corner_planes", "mirror_images", "mirror_outputs"]
 
 _AZIMUTH = CHANNELS.index("azimuth")
+#: the flat corner planes [b1x, b1y, b2x, b2y, b3x, b3y, b4x, b4y] the mirror's come from, in its order
+_MIRRORED_PLANES = [2, 3, 0, 1, 6, 7, 4, 5]
 
 
 def mirror_images(images: np.ndarray) -> np.ndarray:
@@ -48,9 +49,11 @@ def mirror_corner_planes(corners: np.ndarray) -> np.ndarray:
     """float[..., 8, H, W] BEV corner planes (``service.boxes`` order, metres) → those of the mirrored
     image: columns reversed, every pixel's box mirrored (:func:`service.boxes.mirror_corners`). Its own
     inverse."""
-    per_pixel = flat_to_corners(np.moveaxis(corners[..., ::-1], -3, -1))  # [..., H, W, 4, 2]
-    mirrored = np.moveaxis(corners_to_flat(mirror_corners(per_pixel)), -1, -3)
-    return np.ascontiguousarray(mirrored, dtype=corners.dtype)
+    # One gather instead of per-pixel corner arrays: the mirror's b1, b2, b3, b4 are b2, b1, b4, b3 with y
+    # negated (service.boxes.mirror_corners), and y is every odd plane.
+    mirrored = corners[..., _MIRRORED_PLANES, :, ::-1]
+    mirrored[..., 1::2, :, :] *= -1
+    return mirrored
 
 
 def mirror_outputs(outputs: Sequence[np.ndarray]) -> list[np.ndarray]:
@@ -72,25 +75,30 @@ def mirror_outputs(outputs: Sequence[np.ndarray]) -> list[np.ndarray]:
 def flip_average(
     outputs: Sequence[np.ndarray], mirrored: Sequence[np.ndarray], components_per_class: Sequence[int]
 ) -> list[np.ndarray]:
-    """The flip-averaged outputs (module docstring) of a batch of images.
+    """The flip-averaged outputs (module docstring) of a batch of images, written into ``outputs``.
 
-    outputs: the network's four outputs for B images (:func:`mirror_outputs` gives the shapes); mirrored:
-    its four outputs for their :func:`mirror_images`, in the same image order; components_per_class: K_c per
-    class (a class with K_c = 1 has its boxes averaged). Returns four new arrays of ``outputs``' shapes and
-    dtypes; B = 0 gives empty arrays.
+    outputs: the network's four outputs for B images (:func:`mirror_outputs` gives the shapes), which
+    receive the averages in place and are returned (the Detector's own buffers, fresh from each run: a copy
+    of the corners alone would cost more than the averaging); mirrored: its four outputs for their
+    :func:`mirror_images`, in the same image order, only read; components_per_class: K_c per class (a class
+    with K_c = 1 has its boxes averaged). B = 0 is an empty batch.
     """
-    back = mirror_outputs(mirrored)
-    for own, other in zip(outputs, back, strict=True):
+    for own, other in zip(outputs, mirrored, strict=True):
         if own.shape != other.shape:
             raise ValueError(f"outputs of shape {own.shape} and mirrored outputs of shape {other.shape}")
-    probs, corners, log_sigma, weights = (np.array(o, copy=True) for o in outputs)
+    probs, corners, log_sigma, weights = outputs
     if len(components_per_class) != corners.shape[1]:
         raise ValueError(
             f"components_per_class has {len(components_per_class)} classes, the corners {corners.shape[1]}"
         )
-    probs = (0.5 * (probs + back[0])).astype(outputs[0].dtype)
+    # Only what is averaged is mirrored back: the vehicles' corners are most of the outputs' bytes.
+    probs += mirrored[0][..., ::-1]
+    probs *= 0.5
     for c, k in enumerate(components_per_class):
         if k == 1:
-            for average, other in ((corners, back[1]), (log_sigma, back[2]), (weights, back[3])):
-                average[:, c] = 0.5 * (average[:, c] + other[:, c])
+            corners[:, c] += mirror_corner_planes(mirrored[1][:, c])
+            corners[:, c] *= 0.5
+            for average, other in ((log_sigma, mirrored[2]), (weights, mirrored[3])):
+                average[:, c] += other[:, c, ..., ::-1]
+                average[:, c] *= 0.5
     return [probs, corners, log_sigma, weights]

@@ -63,11 +63,12 @@ def test_mirror_corner_planes_mirrors_every_pixels_box(rng):
 
 
 def test_flip_average_matches_a_pixel_by_pixel_reference(rng):
-    own, mirrored = _outputs(rng, 2), _outputs(rng, 2)
-    copies = [o.copy() for o in own + mirrored]
-    probs, corners, log_sigma, weights = flip_average(own, mirrored, K)
-    for before, after in zip(copies, own + mirrored, strict=True):
-        np.testing.assert_array_equal(before, after)  # the inputs are not written to
+    given, mirrored = _outputs(rng, 2), _outputs(rng, 2)
+    own, copies = [o.copy() for o in given], [o.copy() for o in mirrored]
+    probs, corners, log_sigma, weights = flip_average(given, mirrored, K)
+    assert all(a is b for a, b in zip((probs, corners, log_sigma, weights), given, strict=True))  # in place
+    for before, after in zip(copies, mirrored, strict=True):
+        np.testing.assert_array_equal(before, after)  # the mirror image's outputs are only read
     _, c, k, _, h, w = own[1].shape
     for b in range(2):
         for row in range(h):
@@ -102,8 +103,8 @@ def test_flip_average_is_mirror_symmetric(rng):
     """Averaging (A, mirror of B) and averaging (B, mirror of A) give mirror images of each other: the
     probabilities and the single-component classes' outputs, not the vehicles' components."""
     a, b = _outputs(rng, 1), _outputs(rng, 1)
-    ab = flip_average(a, b, K)
-    ba_back = mirror_outputs(flip_average(b, a, K))
+    ab = flip_average([o.copy() for o in a], b, K)
+    ba_back = mirror_outputs(flip_average([o.copy() for o in b], a, K))
     np.testing.assert_allclose(ab[0], ba_back[0], rtol=1e-6)
     for i in (1, 2, 3):
         np.testing.assert_allclose(ab[i][:, 1:], ba_back[i][:, 1:], rtol=1e-5, atol=1e-5)
@@ -149,7 +150,7 @@ def test_detector_flip_average_is_two_network_runs_averaged(model_path):
     image, averaged = flipped.network_outputs(sweep)
     _, own = plain.network_outputs(sweep)
     _, other = plain.network_outputs(_mirrored_sweep(sweep))
-    for got, expected in zip(averaged, flip_average(own, other, K), strict=True):
+    for got, expected in zip(averaged, flip_average([o.copy() for o in own], other, K), strict=True):
         np.testing.assert_allclose(got, expected, rtol=1e-5, atol=1e-5)
     assert not np.allclose(averaged[0], own[0], atol=1e-3), "the tiny model is not symmetric already"
 
