@@ -22,9 +22,10 @@ compared on the same frames and the same network run. SPEC's items are split as 
 quote a JSON value that holds spaces. Rows come in the order first model, its variants, the other models,
 which is what ``--against previous`` pairs.
 
-``--flip-average`` adds a row after the variants: the first model with flip averaging
+``--flip-average`` adds rows after the variants: the first model with flip averaging
 (``DetectorSettings.flip_average``, :mod:`service.flip`: the network on each range image and on its mirror
-image, the class probabilities and the single-component classes' boxes averaged), its own post-processing.
+image, the class probabilities and the single-component classes' boxes averaged), with its own
+post-processing and then with each variant's, from one flip-averaged network run per frame.
 
 ``--mirror`` adds a row after those (so with ``--against previous`` the next model is compared with
 it): the first model on every sweep mirrored in y (y → −y, the flip of training's augmentation), its
@@ -303,16 +304,26 @@ def main(argv: Sequence[str] | None = None) -> int:
                 for row, found in zip(flipped, mirrored, strict=True):
                     row.append(found)
         if index == 0 and averaged is not None:
-            dets.append([frame_detections(averaged, f.sweep, [None], classes)[0] for f in frames])
+            rows: list[list[FrameDetections]] = [[] for _ in configs]
+            mirrored_rows: list[list[FrameDetections]] = [[] for _ in configs]
+            for f in frames:
+                seen = frame_detections(averaged, f.sweep, configs, classes)
+                for row, found in zip(rows, seen, strict=True):
+                    row.append(found)
+                if args.both_orientations:
+                    seen = frame_detections(averaged, f.sweep, configs, classes, mirrored=True)
+                    for row, found in zip(mirrored_rows, seen, strict=True):
+                        row.append(found)
+            dets += rows
             if args.both_orientations:
-                flipped.append(
-                    [frame_detections(averaged, f.sweep, [None], classes, mirrored=True)[0] for f in frames]
-                )
+                flipped += mirrored_rows
         if mirror:
             dets += flipped
         name = model.name if [m.name for m in args.model].count(model.name) == 1 else str(model)
         labels = [name] + ([f"{name} [{spec}]" for spec, _ in variants] if index == 0 else [])
-        labels += [f"{name} [flip-averaged]"] if index == 0 and averaged is not None else []
+        if index == 0 and averaged is not None:
+            labels += [f"{name} [flip-averaged]"]
+            labels += [f"{name} [flip-averaged] [{spec}]" for spec, _ in variants]
         labels += [f"{name} [mirrored]"] if mirror else []
         if args.both_orientations:
             labels = [f"{label} [both orientations]" for label in labels]

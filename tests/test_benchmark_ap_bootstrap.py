@@ -252,16 +252,24 @@ def test_the_mirrored_range_image_of_a_kitti_sweep_is_the_flip_of_its_range_imag
 
 
 def test_the_flip_averaged_row_runs_the_first_model_on_each_image_and_its_mirror(monkeypatch, tmp_path):
-    """--flip-average: a row after the variants (before --mirror's), the first model flip-averaged with its
-    own post-processing. Vehicles keep the model's own boxes (K = 3), so they score near its own row; the
-    averaging itself is tested against a pixel-by-pixel reference in tests/service/test_flip.py."""
+    """--flip-average: rows after the variants (before --mirror's), the first model flip-averaged with its
+    own post-processing and then with each variant's. Vehicles keep the model's own boxes (K = 3), so they
+    score near its own row; the averaging itself is tested against a pixel-by-pixel reference in
+    tests/service/test_flip.py."""
     monkeypatch.setenv("LASERNET_CACHE_DIR", str(tmp_path / "cache"))
-    rows = _shipped_rows(4, "--variant", "iterations=3", "--flip-average", "--mirror")
+    variants = ("--variant", "iterations=3", "--variant", "probability_threshold=0.999")
+    rows = _shipped_rows(4, *variants, "--flip-average", "--mirror")
     assert list(rows) == [
         "lasernet-fp32.onnx",
         "lasernet-fp32.onnx [iterations=3]",
+        "lasernet-fp32.onnx [probability_threshold=0.999]",
         "lasernet-fp32.onnx [flip-averaged]",
+        "lasernet-fp32.onnx [flip-averaged] [iterations=3]",
+        "lasernet-fp32.onnx [flip-averaged] [probability_threshold=0.999]",
         "lasernet-fp32.onnx [mirrored]",
     ]
     vehicle = [_vehicle_ap(cells) for cells in rows.values()]
-    assert vehicle[0] > 20 and vehicle[2] > 0.8 * vehicle[0], vehicle
+    assert vehicle[0] > 20 and vehicle[3] > 0.8 * vehicle[0], vehicle
+    # each variant post-processes the flip-averaged outputs: the model's own setting scores as its row,
+    # a threshold no pixel passes scores nothing
+    assert vehicle[4] == vehicle[3] and vehicle[5] == 0.0, vehicle
