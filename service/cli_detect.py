@@ -42,6 +42,13 @@ def add_detect_command(sub: argparse._SubParsersAction) -> None:
         "--threads", type=int, default=None, metavar="N", help="onnxruntime threads (default: all CPUs)"
     )
     p.add_argument(
+        "--postprocess",
+        action="append",
+        default=[],
+        metavar="NAME=VALUE",
+        help="change a post-processing default of the model (repeatable; class_thresholds=[0.2,0.15,0.15])",
+    )
+    p.add_argument(
         "--flip-average",
         action="store_true",
         help="average the network over the image and its mirror image (twice the network time)",
@@ -81,7 +88,11 @@ def _cmd_detect(args: argparse.Namespace) -> int:
     sweep = read_sweep_file(sweep_path)
     decode_ms = 1e3 * (time.perf_counter() - start)
     model_path = Path(args.model) if args.model is not None else default_model_path()
-    settings = DetectorSettings(intra_op_threads=args.threads, flip_average=args.flip_average)
+    settings = DetectorSettings(
+        intra_op_threads=args.threads,
+        flip_average=args.flip_average,
+        postprocess_overrides=tuple(args.postprocess),
+    )
     detector = Detector(model_path, settings=settings)
     if args.fov is not None and args.fov != detector.metadata.image.fov:
         raise LaserNetError(

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import shlex
 
 __all__ = ["add_serve_command"]
 
@@ -28,6 +29,13 @@ def add_serve_command(sub: argparse._SubParsersAction) -> None:
     )
     p.add_argument(
         "--threads", type=int, default=None, metavar="N", help="onnxruntime threads (default: the CPU limit)"
+    )
+    p.add_argument(
+        "--postprocess",
+        action="append",
+        default=None,
+        metavar="NAME=VALUE",
+        help="change a post-processing default of the model (repeatable; class_thresholds=[0.2,0.15,0.15])",
     )
     p.add_argument(
         "--flip-average",
@@ -56,6 +64,7 @@ def _cmd_serve(args: argparse.Namespace) -> int:
         grpc_port=args.grpc_port,
         threads=args.threads,
         flip_average=args.flip_average,
+        postprocess=None if args.postprocess is None else shlex.join(args.postprocess),
         max_in_flight=args.max_in_flight,
         stream_policy=args.stream_policy,
         log_level=args.log_level,

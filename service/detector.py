@@ -23,7 +23,7 @@ from service.detection import Detection, DetectionResult, Timings, detections_fr
 from service.errors import InvalidSweepError
 from service.flip import flip_average, mirror_images
 from service.model_metadata import INPUT_NAME, OUTPUT_NAMES, ModelError, ModelMetadata
-from service.postprocess import PostprocessConfig, postprocess
+from service.postprocess import PostprocessConfig, postprocess, with_overrides
 from service.range_image import RangeImage, build_range_image
 from service.rings import RING_METHODS
 from service.sweep import Sweep, read_sweep
@@ -92,6 +92,9 @@ class DetectorSettings:
         always stays as the fallback).
     postprocess: overrides the model's post-processing defaults (its class fields must match the
         model's); None keeps the model's.
+    postprocess_overrides: ``NAME=VALUE`` changes applied on top of those
+        (:func:`service.postprocess.with_overrides`: ``class_thresholds=[0.2,0.15,0.15]``, ``nms=fixed``), so
+        an operator tunes a setting without exporting the model again; checked against the model at load.
     warmup: run the network once on an empty image at load time, so the first request is not slow.
     spin_wait: let onnxruntime's idle pool threads busy-wait for work. Off by default: after a run they
         would keep the cores busy while this thread's numpy post-processing (or another model) needs them.
@@ -107,8 +110,15 @@ class DetectorSettings:
     warmup: bool = True
     spin_wait: bool = False
     flip_average: bool = False
+    postprocess_overrides: tuple[str, ...] = ()
 
     def __post_init__(self) -> None:
+        if isinstance(self.postprocess_overrides, str):  # a str is a sequence too: of one-letter "items"
+            raise ValueError(
+                f"postprocess_overrides is a sequence of NAME=VALUE strings, got the string "
+                f"{self.postprocess_overrides!r}"
+            )
+        object.__setattr__(self, "postprocess_overrides", tuple(self.postprocess_overrides))
         for name in ("intra_op_threads", "inter_op_threads"):
             value = getattr(self, name)
             if value is not None and (isinstance(value, bool) or not isinstance(value, int) or value < 1):
@@ -198,6 +208,15 @@ class Detector:
                     f"settings.postprocess has classes {mine[0]} with components {mine[1]}; the model "
                     f"has {self.metadata.class_names} with {self.metadata.components_per_class}"
                 )
+        if self.settings.postprocess_overrides:
+            try:
+                self.postprocess_config = with_overrides(
+                    self.postprocess_config, self.settings.postprocess_overrides
+                )
+            except ValueError as exc:
+                raise ModelError(
+                    f"{self.model_path}: a post-processing override does not fit: {exc}"
+                ) from None
         if self.settings.warmup:
             m = self.metadata
             try:

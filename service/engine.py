@@ -220,6 +220,7 @@ class DetectionEngine:
                         intra_op_threads=self.settings.threads,
                         warmup=True,
                         flip_average=self.settings.flip_average,
+                        postprocess_overrides=self.settings.postprocess_overrides(),
                     ),
                 )
         except LaserNetError as exc:

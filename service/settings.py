@@ -12,6 +12,7 @@ ring column ~2.5 MB; the same points as JSON ~6 MB. The defaults leave room for 
 from __future__ import annotations
 
 import difflib
+import shlex
 from collections.abc import Mapping
 from pathlib import Path
 from typing import Annotated, Any, Literal
@@ -62,6 +63,13 @@ class ServiceSettings(BaseSettings):
     )
     ring_method: Literal["auto", "field", "order", "geometry"] = Field(
         default="auto", description="how laser ids are found when a request does not say"
+    )
+    postprocess: str | None = Field(
+        default=None,
+        description="post-processing overrides on top of the model's defaults: NAME=VALUE items separated by "
+        "spaces, quoted as in a shell (e.g. 'class_thresholds=[0.2,0.15,0.15] nms=fixed'; "
+        "PostprocessConfig's fields, JSON values); checked when the model loads; GET /v2/models/lasernet "
+        "shows what is in effect",
     )
     flip_average: bool = Field(
         default=False,
@@ -198,6 +206,27 @@ class ServiceSettings(BaseSettings):
                 f"({largest} bytes): such sweeps are refused 413"
             )
         return problems
+
+    @field_validator("postprocess")
+    @classmethod
+    def _check_postprocess(cls, value: str | None) -> str | None:
+        # The fields and values are the model's to check (at load); here only the form, so that a typo in the
+        # quoting fails at start-up with the variable's name rather than when the model loads.
+        if value is None or not value.strip():
+            return None
+        try:
+            items = shlex.split(value)
+        except ValueError as exc:
+            raise ValueError(f"cannot be split into NAME=VALUE items: {exc}") from None
+        for item in items:
+            name, sep, _ = item.partition("=")
+            if not sep or not name.strip():
+                raise ValueError(f"holds {item!r}, not a NAME=VALUE item")
+        return value
+
+    def postprocess_overrides(self) -> tuple[str, ...]:
+        """The ``postprocess`` setting as its NAME=VALUE items (empty when unset)."""
+        return tuple(shlex.split(self.postprocess)) if self.postprocess else ()
 
     @field_validator("api_keys", mode="before")
     @classmethod

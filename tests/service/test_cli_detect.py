@@ -206,3 +206,18 @@ def test_flip_average_detects_with_the_network_averaged_over_the_mirror_image(
     assert [d["score"] for d in flipped["detections"]] != pytest.approx(
         [d["score"] for d in plain["detections"]], rel=1e-3
     )
+
+
+def test_postprocess_overrides_change_what_detect_finds(
+    model_path: Path, sweep_file: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """--postprocess NAME=VALUE changes a default of the model for this run; one the model cannot take is a
+    one-line error with status 2."""
+    base = ["detect", str(sweep_file), "--model", str(model_path), "--threads", "1"]
+    assert main(base) == 0
+    assert json.loads(capsys.readouterr().out)["detections_total"] > 0
+    assert main([*base, "--postprocess", "probability_threshold=0.999"]) == 0
+    assert json.loads(capsys.readouterr().out)["detections_total"] == 0
+    assert main([*base, "--postprocess", "nms=sideways"]) == 2
+    err = capsys.readouterr().err
+    assert "nms must be one of" in err and len(err.strip().splitlines()) == 1, err

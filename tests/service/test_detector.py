@@ -394,3 +394,26 @@ def test_unknown_ring_method_is_a_sweep_error(detector: Detector, sim_sweep: Swe
     no_ring = Sweep(points=sim_sweep.points)
     with pytest.raises(InvalidSweepError):
         detector.detect(no_ring, ring_method="field")
+
+
+def test_postprocess_overrides_change_the_models_defaults(model_path: Path, sim_sweep: Sweep) -> None:
+    """DetectorSettings.postprocess_overrides: NAME=VALUE changes on top of the model's defaults, checked
+    against the model at load (one clear ModelError), a bare string refused."""
+    plain = Detector(model_path, settings=DetectorSettings(warmup=False))
+    assert plain.detect(sim_sweep).detections, "the tiny model finds something here, or this test is void"
+    strict = Detector(
+        model_path,
+        settings=DetectorSettings(warmup=False, postprocess_overrides=["probability_threshold=0.999"]),
+    )
+    assert strict.settings.postprocess_overrides == ("probability_threshold=0.999",)
+    assert strict.postprocess_config == replace(plain.postprocess_config, probability_threshold=0.999)
+    assert strict.detect(sim_sweep).detections == ()
+    for bad, message in (
+        ("class_thresholds=[0.2, 0.2]", "one per class"),
+        ("bin_siz=0.5", "unknown post-processing field 'bin_siz'"),
+        ("components_per_class=[1,1,1]", "is the network's"),
+    ):
+        with pytest.raises(ModelError, match=rf"post-processing override does not fit: .*{message}"):
+            Detector(model_path, settings=DetectorSettings(warmup=False, postprocess_overrides=(bad,)))
+    with pytest.raises(ValueError, match="a sequence of NAME=VALUE strings"):
+        DetectorSettings(postprocess_overrides="nms=fixed")  # type: ignore[arg-type]

@@ -401,6 +401,25 @@ def test_flip_average_is_a_setting_that_reaches_the_detector_and_model_info(
         load_settings()
 
 
+def test_postprocess_overrides_are_a_setting_the_loaded_model_takes(tiny_model_path, monkeypatch):
+    """LASERNET_POSTPROCESS changes the model's post-processing defaults, and model info shows the result; a
+    malformed value is refused at start-up naming the variable."""
+    monkeypatch.setenv("LASERNET_POSTPROCESS", "nms=fixed 'class_thresholds=[0.3, 0.35, 0.4]'")
+    settings = load_settings(model=tiny_model_path)
+    assert settings.postprocess_overrides() == ("nms=fixed", "class_thresholds=[0.3, 0.35, 0.4]")
+    tuned = DetectionEngine(settings)
+    tuned.load()
+    info = tuned.model_info()["postprocess"]
+    assert info["nms"] == "fixed"
+    assert info["thresholds"] == {"vehicle": 0.3, "pedestrian": 0.35, "bike": 0.4}
+    for bad, message in (("'unbalanced", "cannot be split"), ("nms", "not a NAME=VALUE item")):
+        monkeypatch.setenv("LASERNET_POSTPROCESS", bad)
+        with pytest.raises(LaserNetError, match=rf"LASERNET_POSTPROCESS.*{message}"):
+            load_settings()
+    monkeypatch.setenv("LASERNET_POSTPROCESS", "  ")
+    assert load_settings().postprocess_overrides() == ()
+
+
 def test_outcomes_and_metric_labels(engine):
     assert outcome_of(BodyTooLargeError("x")) == "invalid_argument"
     assert outcome_of(OverloadedError("x")) == "overloaded"

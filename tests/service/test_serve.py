@@ -251,6 +251,35 @@ def test_a_bad_model_ends_serve_with_a_clear_message_and_status_2(tmp_path, cont
         assert "listening" not in output and len(output.strip().splitlines()) == 1, output
 
 
+def test_serve_postprocess_flags_and_a_bad_override(tiny_model_path, monkeypatch):
+    """--postprocess items reach the settings as the items given (quoting kept); an override the model cannot
+    take ends serve with one clear line and status 2, not a traceback."""
+    import service.server
+    from service.cli import main
+
+    served = []
+    monkeypatch.setattr(service.server, "run", lambda settings: served.append(settings) or 0)
+    monkeypatch.delenv("LASERNET_POSTPROCESS", raising=False)
+    items = ["class_thresholds=[0.2, 0.15, 0.15]", "nms=fixed"]
+    assert main(["serve", "--model", str(tiny_model_path), *(f"--postprocess={i}" for i in items)]) == 0
+    assert main(["serve", "--model", str(tiny_model_path)]) == 0
+    assert [s.postprocess_overrides() for s in served] == [tuple(items), ()]
+
+    process = _serve(
+        "--model",
+        str(tiny_model_path),
+        "--http-port",
+        "0",
+        "--grpc-port",
+        "0",
+        "--postprocess",
+        "bin_siz=0.5",
+    )
+    output, _ = process.communicate(timeout=60)
+    assert process.returncode == 2, output
+    assert "unknown post-processing field 'bin_siz'" in output and "Traceback" not in output, output
+
+
 def test_a_model_for_another_runtime_version_is_refused_with_the_reason(tiny_model_path, tmp_path):
     import onnx
 
