@@ -235,6 +235,13 @@ def add_evaluate_command(subparsers: argparse._SubParsersAction) -> argparse.Arg
         help="with --model: average its network over each image and its mirror image (service.flip)",
     )
     p.add_argument(
+        "--postprocess",
+        action="append",
+        default=[],
+        metavar="NAME=VALUE",
+        help="with --model: change a post-processing default of the model (repeatable)",
+    )
+    p.add_argument(
         "--kitti-results",
         default=None,
         metavar="DIR",
@@ -266,6 +273,7 @@ def _model_source(
     kitti_results: Path | None = None,
     *,
     flip_average: bool = False,
+    postprocess_overrides: Sequence[str] = (),
 ) -> DetectionSource:
     """Detections of a frame from an ONNX model run over its sweep (σ included; flip-averaged when asked,
     :mod:`service.flip`), optionally also written as KITTI result files with the model's own box bottoms
@@ -273,7 +281,8 @@ def _model_source(
     # onnxruntime is needed only when a model is evaluated
     from service.detector import Detector, DetectorSettings
 
-    detector = Detector(model_path, settings=DetectorSettings(flip_average=flip_average))
+    settings = DetectorSettings(flip_average=flip_average, postprocess_overrides=tuple(postprocess_overrides))
+    detector = Detector(model_path, settings=settings)
     if tuple(detector.metadata.class_names) != tuple(class_names):
         raise LaserNetError(
             f"{model_path} detects {detector.metadata.class_names}; "
@@ -314,8 +323,9 @@ def _cmd_evaluate(args: argparse.Namespace) -> int:
     config = EvalConfig(difficulty=not args.no_difficulty)
     if args.frames is not None and args.frames < 1:
         raise LaserNetError(f"--frames must be >= 1, got {args.frames}")
-    if args.flip_average and args.model is None:
-        raise LaserNetError("--flip-average needs --model (result files are detections already)")
+    if (args.flip_average or args.postprocess) and args.model is None:
+        flag = "--flip-average" if args.flip_average else "--postprocess"
+        raise LaserNetError(f"{flag} needs --model (result files are detections already)")
     if args.kitti_results is not None and args.model is None:
         raise LaserNetError("--kitti-results writes a model's detections: it needs --model")
     # Checked before any frame is scored (500 sim-val frames take minutes), not when writing.
@@ -334,7 +344,13 @@ def _cmd_evaluate(args: argparse.Namespace) -> int:
         raise DatasetError(f"{dataset.split_dir}: no frames")
     if args.model is not None:
         results = None if args.kitti_results is None else Path(args.kitti_results)
-        source = _model_source(Path(args.model), config.class_names, results, flip_average=args.flip_average)
+        source = _model_source(
+            Path(args.model),
+            config.class_names,
+            results,
+            flip_average=args.flip_average,
+            postprocess_overrides=args.postprocess,
+        )
     else:
         source = _result_file_source(Path(args.detections), config.class_names)
     frames_gt, frames_det, missing = [], [], 0
@@ -361,6 +377,7 @@ def _cmd_evaluate(args: argparse.Namespace) -> int:
     payload["data"] = str(args.data)
     payload["frames_without_results"] = missing
     payload["flip_average"] = bool(args.flip_average)
+    payload["postprocess_overrides"] = list(args.postprocess)
     out.write_text(json.dumps(payload, indent=2, allow_nan=False) + "\n")
     print(format_table(result, metric="ap40"))
     print()

@@ -1032,6 +1032,22 @@ def test_cli_evaluate_a_model_on_simulated_frames(tmp_path, capsys, monkeypatch)
     ).get("vehicle")
     assert flipped["levels"]["all"]["vehicle"]["0-70"]["ap40"] == pytest.approx(expected.ap40, abs=1e-9)
     assert flipped["levels"]["all"]["vehicle"]["0-70"]["num_tp"] == expected.num_tp
+    # a post-processing override for this evaluation: no pixel passes 0.999, so nothing is found
+    strict = ["evaluate", "--data", str(data), "--out", str(tmp_path / "strict.json")]
+    assert main([*strict, "--postprocess", "probability_threshold=0.999", "--detections", str(results)]) == 2
+    assert "--postprocess needs --model" in capsys.readouterr().err
+    assert main([*strict, "--model", str(model), "--postprocess", "probability_threshold=0.999"]) == 0
+    none = json.loads((tmp_path / "strict.json").read_text())
+    assert (
+        none["postprocess_overrides"] == ["probability_threshold=0.999"]
+        and by_model["postprocess_overrides"] == []
+    )
+
+    def found(metrics: dict) -> int:
+        cells = [metrics["levels"]["all"][c]["0-70"] for c in ("vehicle", "pedestrian", "bike")]
+        return sum(cell["num_tp"] + cell["num_fp"] for cell in cells)
+
+    assert found(none) == 0 < found(by_model)
 
     monkeypatch.setenv("LASERNET_CACHE_DIR", str(tmp_path / "cache"))
     assert (
