@@ -13,10 +13,10 @@ costs twice as much), maps the mirror image's outputs back onto the image's pixe
   shipped weights averaging the vehicles' boxes, paired either way, cost vehicle AP (issue 4's note of
   2026-12-24).
 
-The class probabilities, and every output of a K_c = 1 class, are then mirror-symmetric: a sweep and its mirror
-image give each other's outputs, mirrored, up to float rounding. Their detections of those classes mirror each
-other too, but for what post-processing itself does not mirror: a point on a mean-shift bin edge, and the cap
-on detections per image, which the vehicles share.
+The class probabilities, and every output of a K_c = 1 class, are then mirror-symmetric: a sweep and its
+mirror image give each other's outputs, mirrored, up to float rounding. Their detections of those classes
+mirror each other too, but for what post-processing itself does not mirror: a point on a mean-shift bin
+edge, and the cap on detections per image, which the vehicles share.
 
 Mirroring the sweep in y (y → −y) mirrors its range image exactly: columns reversed and the azimuth channel
 negated (``tests/model_export/test_dataset.py``). The network decodes its boxes with each pixel's own point,
