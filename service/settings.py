@@ -74,7 +74,8 @@ class ServiceSettings(BaseSettings):
     flip_average: bool = Field(
         default=False,
         description="run the network on each range image and on its mirror image and average the two "
-        "(service.flip): mirror-symmetric classes, at twice the network's time; off: the paper's detector",
+        "(service.flip): mirror-symmetric classes, at twice the network's time and ~67 MiB more peak memory "
+        "for one detection at a time (BENCHMARKS.md 'Flip averaging'); off: the paper's detector",
     )
 
     # --- where to listen
