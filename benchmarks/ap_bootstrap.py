@@ -220,6 +220,19 @@ def frame_detections(
     return [mirrored_back(d) for d in found] if mirrored else found
 
 
+def detection_rows(
+    detector, frames: Sequence, configs: Sequence, classes: Sequence[str], *, mirrored: bool = False
+) -> list[list[FrameDetections]]:
+    """Per post-processing config, the detections of every frame (:func:`frame_detections`: one network run
+    per frame for all the configs)."""
+    rows: list[list[FrameDetections]] = [[] for _ in configs]
+    for f in frames:
+        found = frame_detections(detector, f.sweep, configs, classes, mirrored=mirrored)
+        for row, one in zip(rows, found, strict=True):
+            row.append(one)
+    return rows
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     add_model_data_frames(parser, frames=500)
@@ -242,7 +255,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument(
         "--flip-average",
         action="store_true",
-        help="one more row: the first model with flip averaging (the network on each image and its mirror)",
+        help="more rows: the first model with flip averaging (the network on each image and its mirror), "
+        "with its own post-processing and each variant's",
     )
     parser.add_argument(
         "--mirror",
@@ -291,34 +305,17 @@ def main(argv: Sequence[str] | None = None) -> int:
         # The first model's network runs once per frame for its own row and every variant's.
         configs = [None, *(c for _, c in variants)] if index == 0 else [None]
         mirror = index == 0 and args.mirror
-        # the detections on the mirrored sweeps, mirrored back: every config's (--both-orientations) or
-        # the first model's own (--mirror's row)
-        mirrored_configs = configs if args.both_orientations else configs[:1] if mirror else []
-        dets: list[list[FrameDetections]] = [[] for _ in configs]
-        flipped: list[list[FrameDetections]] = [[] for _ in mirrored_configs]
-        for f in frames:
-            for row, found in zip(dets, frame_detections(detector, f.sweep, configs, classes), strict=True):
-                row.append(found)
-            if mirrored_configs:
-                mirrored = frame_detections(detector, f.sweep, mirrored_configs, classes, mirrored=True)
-                for row, found in zip(flipped, mirrored, strict=True):
-                    row.append(found)
-        if index == 0 and averaged is not None:
-            rows: list[list[FrameDetections]] = [[] for _ in configs]
-            mirrored_rows: list[list[FrameDetections]] = [[] for _ in configs]
-            for f in frames:
-                seen = frame_detections(averaged, f.sweep, configs, classes)
-                for row, found in zip(rows, seen, strict=True):
-                    row.append(found)
-                if args.both_orientations:
-                    seen = frame_detections(averaged, f.sweep, configs, classes, mirrored=True)
-                    for row, found in zip(mirrored_rows, seen, strict=True):
-                        row.append(found)
-            dets += rows
+        # Each row's detections on the sweeps (dets) and, with --both-orientations, on their mirror images,
+        # mirrored back (flipped): the model's own and its variants', then the same flip-averaged.
+        sources = [detector] + ([averaged] if index == 0 and averaged is not None else [])
+        dets: list[list[FrameDetections]] = []
+        flipped: list[list[FrameDetections]] = []
+        for source in sources:
+            dets += detection_rows(source, frames, configs, classes)
             if args.both_orientations:
-                flipped += mirrored_rows
-        if mirror:
-            dets += flipped
+                flipped += detection_rows(source, frames, configs, classes, mirrored=True)
+        if mirror:  # --mirror's row: the first model's own, on the mirrored sweeps
+            dets += detection_rows(detector, frames, configs[:1], classes, mirrored=True)
         name = model.name if [m.name for m in args.model].count(model.name) == 1 else str(model)
         labels = [name] + ([f"{name} [{spec}]" for spec, _ in variants] if index == 0 else [])
         if index == 0 and averaged is not None:
