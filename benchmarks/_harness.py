@@ -102,17 +102,31 @@ def frames_header(what: str, frames: int, data: str) -> str:
     )
 
 
-def report_each_model(
-    argv: list[str] | None, description: str, what: str, report: Callable[[Path, list], str]
-) -> int:
-    """The ``main`` of a script that scores models side by side: ``--model`` / ``--data`` / ``--frames``
-    (:func:`add_model_data_frames`), the :func:`frames_header` line, then ``report(model, frames)`` of
-    each model in turn, a blank line after each. Returns the exit status (0)."""
+def models_on_first_frames(
+    argv: list[str] | None,
+    description: str,
+    what: str,
+    add_arguments: Callable[[argparse.ArgumentParser], None] | None = None,
+) -> tuple[argparse.Namespace, list]:
+    """The start of a script that scores models side by side: its arguments (``--model`` / ``--data`` /
+    ``--frames``, :func:`add_model_data_frames`, and those ``add_arguments`` adds), the frames
+    (:func:`load_first_frames`), and the :func:`frames_header` line printed. Returns (args, frames)."""
     parser = argparse.ArgumentParser(description=description)
     add_model_data_frames(parser)
+    if add_arguments is not None:
+        add_arguments(parser)
     args = parser.parse_args(argv)
     frames = load_first_frames(parser, args)
     print(frames_header(what, len(frames), args.data) + "\n")
+    return args, frames
+
+
+def report_each_model(
+    argv: list[str] | None, description: str, what: str, report: Callable[[Path, list], str]
+) -> int:
+    """The ``main`` of a script that scores models side by side (:func:`models_on_first_frames`), then
+    ``report(model, frames)`` of each model in turn, a blank line after each. Returns the exit status (0)."""
+    args, frames = models_on_first_frames(argv, description, what)
     for model in args.model:
         print(report(model, frames))
         print()

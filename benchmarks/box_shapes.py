@@ -32,7 +32,7 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from _harness import add_model_data_frames, frames_header, load_first_frames
+from _harness import models_on_first_frames
 from train_ablation import BoxErrors, MatchedObject, matched_objects, summarize
 
 from model_export.evaluation import EvalConfig, FrameDetections, GroundTruth, in_region
@@ -219,17 +219,16 @@ def object_table(name: str, shapes: ModelShapes, frame_ids: list[str]) -> str:
     return "\n".join(lines)
 
 
-def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    add_model_data_frames(parser)
+def _add_objects(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--objects",
         action="store_true",
         help="also print every object and its matched detection (for a few frames, e.g. the real KITTI ones)",
     )
-    args = parser.parse_args(argv)
-    frames = load_first_frames(parser, args)
-    print(frames_header("box shapes", len(frames), args.data) + "\n")
+
+
+def main(argv: list[str] | None = None) -> int:
+    args, frames = models_on_first_frames(argv, __doc__.splitlines()[0], "box shapes", _add_objects)
     first: tuple[str, ...] | None = None
     for model in args.model:
         shapes = measure(model, frames, first)

@@ -49,7 +49,7 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from _harness import add_model_data_frames, frames_header, load_first_frames, mirrored_back, mirrored_sweep
+from _harness import mirrored_back, mirrored_sweep, models_on_first_frames
 
 from model_export.data.scene import SCENERY_KINDS, Scene
 from model_export.evaluation import EvalConfig, FrameDetections, GroundTruth, match_class
@@ -364,17 +364,16 @@ def report(model: Path, frames: list, *, mirrored: bool = False) -> str:
     return table(name, *measure(model, frames, mirrored=mirrored))
 
 
-def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    add_model_data_frames(parser)
+def _add_mirror(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--mirror",
         action="store_true",
         help="after each model's tables, its tables on the sweeps mirrored in y (detections mirrored back)",
     )
-    args = parser.parse_args(argv)
-    frames = load_first_frames(parser, args)
-    print(frames_header("false positives", len(frames), args.data) + "\n")
+
+
+def main(argv: list[str] | None = None) -> int:
+    args, frames = models_on_first_frames(argv, __doc__.splitlines()[0], "false positives", _add_mirror)
     for model in args.model:
         for mirrored in (False, True) if args.mirror else (False,):
             print(report(model, frames, mirrored=mirrored))
