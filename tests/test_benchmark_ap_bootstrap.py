@@ -140,20 +140,17 @@ def test_a_real_run(tiny_model_path, monkeypatch, tmp_path):
 SHIPPED_FP32 = BENCHMARKS.parent / "models" / "lasernet-fp32.onnx"
 
 
-def _shipped_command(frames: int) -> list[str]:
+def _shipped_run(frames: int, *extra: str, check: bool = True) -> subprocess.CompletedProcess[str]:
+    """The script on the first ``frames`` frames with the shipped fp32 model and ``extra`` arguments, its
+    output captured."""
     script = str(BENCHMARKS / "ap_bootstrap.py")
-    return [sys.executable, script, "--model", str(SHIPPED_FP32), "--frames", str(frames)]
+    command = [sys.executable, script, "--model", str(SHIPPED_FP32), "--frames", str(frames), *extra]
+    return subprocess.run(command, capture_output=True, text=True, timeout=600, check=check)
 
 
 def _shipped_rows(frames: int, *extra: str) -> dict[str, list[str]]:
     """The script on the shipped fp32 model, 20 resamples: its table's rows, in order, as name → cells."""
-    run = subprocess.run(
-        [*_shipped_command(frames), "--resamples", "20", *extra],
-        capture_output=True,
-        text=True,
-        timeout=600,
-        check=True,
-    )
+    run = _shipped_run(frames, "--resamples", "20", *extra)
     lines = [line for line in run.stdout.splitlines() if line.startswith("| lasernet-fp32.onnx")]
     return {line.split(" | ")[0][2:]: line.split(" | ")[1:] for line in lines}
 
@@ -180,13 +177,7 @@ def test_variants_post_process_the_first_models_network_run_with_overrides(monke
     same = rows["lasernet-fp32.onnx [iterations=3]"]
     assert all("Δ +0.00 [+0.00, +0.00]" in cell or "Δ +nan" in cell for cell in same[:4]), same
     assert vehicle["lasernet-fp32.onnx [probability_threshold=0.999]"] == 0.0
-    refused = subprocess.run(
-        [*_shipped_command(3), "--variant", "bin_siz=0.5"],
-        capture_output=True,
-        text=True,
-        timeout=600,
-        check=False,
-    )
+    refused = _shipped_run(3, "--variant", "bin_siz=0.5", check=False)
     assert refused.returncode == 2
     assert "--variant 'bin_siz=0.5': unknown post-processing field 'bin_siz'" in refused.stderr
     # a missing model is a usage error too, not a traceback
@@ -220,13 +211,7 @@ def test_both_orientations_score_every_row_on_the_sweeps_and_their_mirror_images
     ]
     vehicle = [_vehicle_ap(cells) for cells in rows.values()]
     assert vehicle[0] > 20 and vehicle[1] == vehicle[0], vehicle
-    refused = subprocess.run(
-        [*_shipped_command(4), "--mirror", "--both-orientations"],
-        capture_output=True,
-        text=True,
-        timeout=600,
-        check=False,
-    )
+    refused = _shipped_run(4, "--mirror", "--both-orientations", check=False)
     assert refused.returncode == 2 and "--both-orientations scores every row on both" in refused.stderr
 
 
