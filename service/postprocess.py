@@ -61,7 +61,15 @@ from service.nms import NmsMode, adaptive_nms, likelihood_score, nms, soft_nms
 DEFAULT_MAX_CANDIDATES = 100
 DEFAULT_MAX_DETECTIONS = 200
 
-__all__ = ["NmsMode", "PostprocessConfig", "RawDetections", "cluster_stages", "postprocess", "with_overrides"]
+__all__ = [
+    "NmsMode",
+    "PostprocessConfig",
+    "RawDetections",
+    "cluster_stages",
+    "postprocess",
+    "split_override",
+    "with_overrides",
+]
 
 
 @dataclass(frozen=True)
@@ -211,6 +219,16 @@ _FIXED_FIELDS = ("class_names", "components_per_class")
 _DEFAULTS = {f.name: f.default for f in dataclasses.fields(PostprocessConfig)}
 
 
+def split_override(item: str) -> tuple[str, str]:
+    """A ``NAME=VALUE`` override item → (NAME stripped, VALUE's text). Raises ValueError for an item without
+    ``=`` or without a name."""
+    name, sep, text = item.partition("=")
+    name = name.strip()
+    if not sep or not name:
+        raise ValueError(f"a post-processing override is NAME=VALUE, got {item!r}")
+    return name, text
+
+
 def with_overrides(base: PostprocessConfig, overrides: Sequence[str]) -> PostprocessConfig:
     """``base`` with fields changed by ``NAME=VALUE`` strings (``bin_size=0.25``, ``nms=fixed``,
     ``max_candidates=null``, ``mean_widths=[1.7,0.6,0.6]``); VALUE is JSON, or an NmsMode value for ``nms``.
@@ -225,10 +243,7 @@ def with_overrides(base: PostprocessConfig, overrides: Sequence[str]) -> Postpro
     """
     changes: dict[str, object] = {}
     for item in overrides:
-        name, sep, text = item.partition("=")
-        name = name.strip()
-        if not sep or not name:
-            raise ValueError(f"a post-processing override is NAME=VALUE, got {item!r}")
+        name, text = split_override(item)
         if name in _FIXED_FIELDS:
             raise ValueError(f"{name} is the network's and cannot be overridden")
         if name not in _DEFAULTS:

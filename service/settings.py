@@ -215,14 +215,17 @@ class ServiceSettings(BaseSettings):
         # quoting fails at start-up with the variable's name rather than when the model loads.
         if value is None or not value.strip():
             return None
+        from service.postprocess import split_override  # imports numpy: only when the setting is given
+
         try:
             items = shlex.split(value)
         except ValueError as exc:
             raise ValueError(f"cannot be split into NAME=VALUE items: {exc}") from None
         for item in items:
-            name, sep, _ = item.partition("=")
-            if not sep or not name.strip():
-                raise ValueError(f"holds {item!r}, not a NAME=VALUE item")
+            try:
+                split_override(item)
+            except ValueError:
+                raise ValueError(f"holds {item!r}, not a NAME=VALUE item") from None
         return value
 
     def postprocess_overrides(self) -> tuple[str, ...]:
