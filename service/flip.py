@@ -32,7 +32,7 @@ import numpy as np
 
 from service.range_image import CHANNELS
 
-__all__ = ["flip_average", "mirror_corner_planes", "mirror_images", "mirror_outputs"]
+__all__ = ["flip_average", "mirror_corner_planes", "mirror_images"]
 
 _AZIMUTH = CHANNELS.index("azimuth")
 #: the flat corner planes [b1x, b1y, b2x, b2y, b3x, b3y, b4x, b4y] the mirror's come from, in its order
@@ -58,32 +58,18 @@ def mirror_corner_planes(corners: np.ndarray) -> np.ndarray:
     return mirrored
 
 
-def mirror_outputs(outputs: Sequence[np.ndarray]) -> list[np.ndarray]:
-    """The network's four outputs for mirror images → the same outputs on the images' own pixels and frame.
-
-    outputs: (class_probs float32[B, C+1, H, W], corners float32[B, C, K, 8, H, W] metres, log_sigma
-    float32[B, C, K, H, W] log metres, mixture_weights float32[B, C, K, H, W]), DESIGN.md's ONNX order.
-    Columns are reversed in all four; the corners are mirrored too. Its own inverse.
-    """
-    probs, corners, log_sigma, weights = outputs
-    return [
-        np.ascontiguousarray(probs[..., ::-1]),
-        mirror_corner_planes(corners),
-        np.ascontiguousarray(log_sigma[..., ::-1]),
-        np.ascontiguousarray(weights[..., ::-1]),
-    ]
-
-
 def flip_average(
     outputs: Sequence[np.ndarray], mirrored: Sequence[np.ndarray], components_per_class: Sequence[int]
 ) -> list[np.ndarray]:
     """The flip-averaged outputs (module docstring) of a batch of images, written into ``outputs``.
 
-    outputs: the network's four outputs for B images (:func:`mirror_outputs` gives the shapes), which
-    receive the averages in place and are returned (the Detector's own buffers, fresh from each run: a copy
-    of the corners alone would cost more than the averaging); mirrored: its four outputs for their
-    :func:`mirror_images`, in the same image order, only read; components_per_class: K_c per class (a class
-    with K_c = 1 has its boxes averaged). B = 0 is an empty batch.
+    outputs: the network's four outputs for B images (class_probs float32[B, C+1, H, W], corners
+    float32[B, C, K, 8, H, W] metres, log_sigma float32[B, C, K, H, W] log metres, mixture_weights
+    float32[B, C, K, H, W]; DESIGN.md's ONNX order), which receive the averages in place and are
+    returned (the Detector's own buffers, fresh from each run: a copy of the corners alone would cost
+    more than the averaging); mirrored: its four outputs for their :func:`mirror_images`, in the same
+    image order, only read; components_per_class: K_c per class (a class with K_c = 1 has its boxes
+    averaged). B = 0 is an empty batch.
     """
     for own, other in zip(outputs, mirrored, strict=True):
         if own.shape != other.shape:

@@ -10,7 +10,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from service.flip import flip_average, mirror_corner_planes, mirror_images, mirror_outputs
+from service.flip import flip_average, mirror_corner_planes, mirror_images
 from service.range_image import CHANNELS
 
 K = (3, 1, 1)  # components per class, as the shipped model and the tiny test models
@@ -24,6 +24,13 @@ def _outputs(rng: np.random.Generator, b: int, h: int = 3, w: int = 7) -> list[n
         rng.normal(0, 1, (b, c, k, h, w)).astype(np.float32),
         rng.uniform(0, 1, (b, c, k, h, w)).astype(np.float32),
     ]
+
+
+def _mirror_outputs(outputs: list[np.ndarray]) -> list[np.ndarray]:
+    """The network's four outputs for mirror images mapped onto the images' own pixels and frame: columns
+    reversed in all four, the corners mirrored too."""
+    probs, corners, log_sigma, weights = outputs
+    return [probs[..., ::-1], mirror_corner_planes(corners), log_sigma[..., ::-1], weights[..., ::-1]]
 
 
 def _mirrored_box(flat: list[float]) -> list[float]:
@@ -104,7 +111,7 @@ def test_flip_average_is_mirror_symmetric(rng):
     probabilities and the single-component classes' outputs, not the vehicles' components."""
     a, b = _outputs(rng, 1), _outputs(rng, 1)
     ab = flip_average([o.copy() for o in a], b, K)
-    ba_back = mirror_outputs(flip_average([o.copy() for o in b], a, K))
+    ba_back = _mirror_outputs(flip_average([o.copy() for o in b], a, K))
     np.testing.assert_allclose(ab[0], ba_back[0], rtol=1e-6)
     for i in (1, 2, 3):
         np.testing.assert_allclose(ab[i][:, 1:], ba_back[i][:, 1:], rtol=1e-5, atol=1e-5)
@@ -155,7 +162,7 @@ def test_detector_flip_average_is_two_network_runs_averaged(model_path):
     assert not np.allclose(averaged[0], own[0], atol=1e-3), "the tiny model is not symmetric already"
 
     _, of_mirror = flipped.network_outputs(_mirrored_sweep(sweep))
-    back = mirror_outputs(of_mirror)
+    back = _mirror_outputs(of_mirror)
     np.testing.assert_allclose(back[0], averaged[0], rtol=1e-5, atol=1e-6)
     for i in (1, 2, 3):
         np.testing.assert_allclose(back[i][:, 1:], averaged[i][:, 1:], rtol=1e-4, atol=1e-4)
