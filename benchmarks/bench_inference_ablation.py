@@ -51,7 +51,7 @@ ROWS = (
     ("no", "0.1", "hard", False, NmsMode.FIXED),
     ("no", "adaptive", "hard", False, NmsMode.ADAPTIVE_HARD),
 )
-UNBOUNDED = {"max_candidates": None, "max_detections": None, "min_score": None}
+UNBOUNDED = {"max_candidates": None, "max_detections": None, "min_score": None, "class_min_scores": None}
 
 
 @dataclass(frozen=True)
@@ -108,7 +108,13 @@ def main(argv: list[str] | None = None) -> int:
         for candidates, detections, floor in grid:
             if (candidates, detections, floor) == (None, None, None):
                 continue
-            config = replace(base, max_candidates=candidates, max_detections=detections, min_score=floor)
+            config = replace(
+                base,
+                max_candidates=candidates,
+                max_detections=detections,
+                min_score=floor,
+                class_min_scores=None,
+            )
             settings.append(Setting((_cell(candidates), _cell(detections), _cell(floor)), config))
     else:
         rows = tuple(row for row in ROWS if row[3] or not args.mean_shift_only)

@@ -21,7 +21,7 @@ With ``--model MODEL.onnx --sweep FILE.bin`` the frame is instead that model's o
 table adds building the detections from the raw output (``service.detection.detections_from_raw``: each
 detection's z and h from its member points), the rest of ``Detector``'s post-processing time.
 
-The ``postprocess`` rows run unbounded (``max_candidates``, ``max_detections``, ``min_score`` None) and
+The ``postprocess`` rows run unbounded (``max_candidates``, ``max_detections``, the score floors None) and
 with the default bounds; the parts run on every fused cluster, and NMS also on the default
 ``max_candidates`` best of each class (what the bounded call gives it).
 
@@ -222,7 +222,7 @@ def main(argv: list[str] | None = None) -> int:
         base = PostprocessConfig()
         what = f"{H}×{args.width} planes, {args.points} foreground pixels on 30 objects"
     pinned = pin_to_one_core()
-    unbounded = replace(base, max_candidates=None, max_detections=None, min_score=None)
+    unbounded = replace(base, max_candidates=None, max_detections=None, min_score=None, class_min_scores=None)
     hard = replace(unbounded, nms=NmsMode.ADAPTIVE_HARD)
     soft = replace(unbounded, nms=NmsMode.ADAPTIVE_SOFT)
     bounded = replace(base, nms=NmsMode.ADAPTIVE_SOFT)
@@ -261,13 +261,9 @@ def main(argv: list[str] | None = None) -> int:
     # What the bounded call hands NMS: each class's max_candidates best by its score, in cluster order.
     top = bounded.max_candidates
     per_class_top = []
-    for boxes, sigma, alpha, width in per_class:
+    for (boxes, sigma, alpha, width), min_score in zip(per_class, bounded.min_scores, strict=True):
         score = likelihood_score(alpha, sigma)
-        floor = (
-            np.flatnonzero(score >= bounded.min_score)
-            if bounded.min_score is not None
-            else np.arange(len(score))
-        )
+        floor = np.flatnonzero(score >= min_score) if min_score is not None else np.arange(len(score))
         best = floor[np.sort(np.argsort(-score[floor], kind="stable")[:top])]
         per_class_top.append((boxes[best], sigma[best], alpha[best], width))
 
@@ -281,7 +277,9 @@ def main(argv: list[str] | None = None) -> int:
 
     bins = hard.bin_sizes
     bounds = f"max_candidates {bounded.max_candidates}, max_detections {bounded.max_detections}"
-    if bounded.min_score is not None:
+    if bounded.class_min_scores is not None:
+        bounds += ", class_min_scores " + "/".join(f"{v:g}" for v in bounded.class_min_scores)
+    elif bounded.min_score is not None:
         bounds += f", min_score {bounded.min_score:g}"
     rows = [
         (

@@ -475,6 +475,7 @@ def _postprocess_info(pp: PostprocessConfig) -> dict[str, Any]:
         "max_candidates": pp.max_candidates,
         "max_detections": pp.max_detections,
         "min_score": pp.min_score,
+        "min_scores": dict(zip(pp.class_names, pp.min_scores, strict=True)),
     }
 
 

@@ -17,9 +17,9 @@ string (ONNX metadata values are strings), keys are prefixed ``lasernet.``:
                                ``max_candidates``, ``max_detections`` and ``min_score`` may be
                                absent, as in files written before they existed: then this
                                runtime's defaults apply; ``null`` means unbounded;
-                               ``class_thresholds`` and ``class_bin_sizes``, one value per
-                               class, are present only when set, ``probability_score`` only
-                               when true)
+                               ``class_thresholds``, ``class_bin_sizes`` and
+                               ``class_min_scores``, one value per class, are present only
+                               when set, ``probability_score`` only when true)
 ``lasernet.heights``           the z / h rule: ``{"bottom_percentile": 5, "min_height": [...]}`` (m)
 ``lasernet.training_digest``   sha256 hex of the weights and the network config
 ``lasernet.exported_at``       ISO 8601 UTC time of the export
@@ -66,7 +66,7 @@ _PREFIX = "lasernet."
 # Post-processing fields added after format version 1 was first written: optional in a file.
 _BOUNDS = ("max_candidates", "max_detections", "min_score")
 # Per-class post-processing settings, optional in a file (absent: the single value for every class).
-_PER_CLASS = ("class_thresholds", "class_bin_sizes")
+_PER_CLASS = ("class_thresholds", "class_bin_sizes", "class_min_scores")
 _REQUIRED = (
     "format",
     "format_version",

@@ -20,20 +20,22 @@ Steps, per class c:
    product-of-Gaussians fusion of its boxes (b̂, σ̂), the mean class probability and mean α of its
    members, the likelihood score α/(2σ̂) (with ``probability_score``, p̄·α/(2σ̂), p̄ that mean class
    probability);
-3. the bounds (all optional): candidates scoring below ``min_score`` are dropped, and of the rest
+3. the bounds (all optional): candidates scoring below the class's floor (``class_min_scores``, else
+   ``min_score``) are dropped, and of the rest
    only the ``max_candidates`` best-scoring (ties: the lower cluster number) enter NMS;
 4. NMS over the class's candidates, every component together: adaptive hard or soft with the
    class's mean width, or fixed-threshold (ranked by the same likelihood score, so that the ablation
    changes the threshold alone).
 
 The detections of all classes are then sorted by score, descending (ties keep class order, then the
-NMS order); those whose score after NMS fell below ``min_score`` are dropped, and the first
+NMS order); those whose score after NMS fell below their class's floor are dropped, and the first
 ``max_detections`` are kept. Non-finite network outputs at foreground pixels raise ValueError.
 
 What the bounds change. Every NMS here takes boxes in descending score order and a score never rises,
 so a candidate can only affect boxes that end with a lower score than its own. Hence:
 
-- ``min_score`` gives exactly the unbounded detections that score at least ``min_score``;
+- ``min_score`` gives exactly the unbounded detections that score at least ``min_score``, and
+  ``class_min_scores`` those of each class c that score at least its floor (NMS never mixes classes);
 - ``max_detections`` gives exactly the first ``max_detections`` unbounded detections (NMS stops once
   each class has that many);
 - ``max_candidates`` leaves every detection that scores above the best discarded candidate of its
@@ -104,6 +106,9 @@ class PostprocessConfig:
         and mean shift's Δ (metres), in place of ``probability_threshold`` and ``bin_size`` for every
         class; None (the default) applies those to all. Small objects may want a smaller Δ than cars,
         and a rare class a lower threshold (``benchmarks/ap_bootstrap.py --variant``, BENCHMARKS.md).
+    class_min_scores: per class, a floor on the score (1/m) in place of ``min_score``; None (the
+        default) applies ``min_score`` to all. The classes' scores have different scales, so an
+        operating point (``lasernet evaluate``'s score thresholds) is a floor per class.
     probability_score: False (the paper): a cluster's score is its likelihood α/(2σ̂). True: p̄·α/(2σ̂),
         p̄ the mean class probability of its members, everywhere the score is used (the candidate
         bound, NMS's order, ``min_score``, the reported score). The product of Gaussians shrinks σ̂ as
@@ -129,6 +134,7 @@ class PostprocessConfig:
     min_score: float | None = None
     class_thresholds: tuple[float, ...] | None = None
     class_bin_sizes: tuple[float, ...] | None = None
+    class_min_scores: tuple[float, ...] | None = None
     probability_score: bool = False
 
     def __post_init__(self) -> None:
@@ -171,6 +177,7 @@ class PostprocessConfig:
         for name, ok, what in (
             ("class_thresholds", lambda v: 0.0 <= v < 1.0, "probabilities in [0, 1)"),
             ("class_bin_sizes", lambda v: math.isfinite(v) and v > 0, "positive metres"),
+            ("class_min_scores", lambda v: math.isfinite(v) and v >= 0, "non-negative scores (1/m)"),
         ):
             values = getattr(self, name)
             if values is None:
@@ -212,6 +219,13 @@ class PostprocessConfig:
             return self.class_bin_sizes
         return (self.bin_size,) * len(self.class_names)
 
+    @property
+    def min_scores(self) -> tuple[float | None, ...]:
+        """The score floor in effect per class (1/m; None: none): ``class_min_scores``, else ``min_score``."""
+        if self.class_min_scores is not None:
+            return self.class_min_scores
+        return (self.min_score,) * len(self.class_names)
+
 
 #: The fields :func:`with_overrides` may change: the classes belong to the network.
 _FIXED_FIELDS = ("class_names", "components_per_class")
@@ -233,9 +247,9 @@ def with_overrides(base: PostprocessConfig, overrides: Sequence[str]) -> Postpro
     """``base`` with fields changed by ``NAME=VALUE`` strings (``bin_size=0.25``, ``nms=fixed``,
     ``max_candidates=null``, ``mean_widths=[1.7,0.6,0.6]``); VALUE is JSON, or an NmsMode value for ``nms``.
 
-    ``probability_threshold`` and ``bin_size`` set the value of every class: they clear ``base``'s
-    ``class_thresholds`` / ``class_bin_sizes`` unless the same overrides set those too (otherwise the
-    per-class values would silently win over what was asked).
+    ``probability_threshold``, ``bin_size`` and ``min_score`` set the value of every class: they clear
+    ``base``'s ``class_thresholds`` / ``class_bin_sizes`` / ``class_min_scores`` unless the same overrides
+    set those too (otherwise the per-class values would silently win over what was asked).
 
     Raises:
         ValueError: a malformed item, an unknown or fixed field (the classes and components are the
@@ -276,7 +290,11 @@ def with_overrides(base: PostprocessConfig, overrides: Sequence[str]) -> Postpro
         if isinstance(value, str | dict):
             raise ValueError(f"{name} takes a number, got {text!r}")
         changes[name] = value
-    for single, per_class in (("probability_threshold", "class_thresholds"), ("bin_size", "class_bin_sizes")):
+    for single, per_class in (
+        ("probability_threshold", "class_thresholds"),
+        ("bin_size", "class_bin_sizes"),
+        ("min_score", "class_min_scores"),
+    ):
         if single in changes and per_class not in changes:
             changes[per_class] = None
     return dataclasses.replace(base, **changes)
@@ -530,7 +548,7 @@ def postprocess(
     cluster_score = likelihood_score(weight, fused_sigma)
     kept, kept_sigma, kept_score = [], [], []
     for c in np.unique(cluster_class).tolist():
-        candidates = _bounded_candidates(np.flatnonzero(cluster_class == c), cluster_score, config)
+        candidates = _bounded_candidates(np.flatnonzero(cluster_class == c), cluster_score, c, config)
         keep, nms_sigma, score = _suppress(
             fused[candidates],
             fused_sigma[candidates],
@@ -543,13 +561,16 @@ def postprocess(
         kept_score.append(score)
     score = np.concatenate(kept_score)
     order = np.argsort(-score, kind="stable")
-    if config.min_score is not None:
-        # Soft NMS lowers scores: what fell below the floor goes too.
-        order = order[score[order] >= config.min_score]
+    all_kept = np.concatenate(kept)
+    floors = config.min_scores
+    if any(f is not None for f in floors):
+        # Soft NMS lowers scores: what fell below its class's floor goes too.
+        floor = np.array([-np.inf if f is None else f for f in floors])
+        order = order[score[order] >= floor[cluster_class[all_kept[order]]]]
     order = order[: config.max_detections]
     if order.size == 0:
         return RawDetections.empty()
-    chosen = np.concatenate(kept)[order]
+    chosen = all_kept[order]
     num_points = size[chosen].astype(np.int64)
     indptr = np.concatenate([[0], np.cumsum(num_points)]).astype(np.int64)
     # Flat positions of every kept member: its cluster's run start plus 0 … num_points−1.
@@ -578,13 +599,17 @@ def postprocess(
     )
 
 
-def _bounded_candidates(candidates: np.ndarray, score: np.ndarray, config: PostprocessConfig) -> np.ndarray:
-    """The class's clusters that enter NMS: ``min_score`` and ``max_candidates`` applied, in cluster order.
+def _bounded_candidates(
+    candidates: np.ndarray, score: np.ndarray, c: int, config: PostprocessConfig
+) -> np.ndarray:
+    """Class ``c``'s clusters that enter NMS: its score floor and ``max_candidates`` applied, in cluster
+    order.
 
     Kept in ascending cluster order, so NMS breaks score ties by the same index order as unbounded.
     """
-    if config.min_score is not None:
-        candidates = candidates[score[candidates] >= config.min_score]
+    floor = config.min_scores[c]
+    if floor is not None:
+        candidates = candidates[score[candidates] >= floor]
     if config.max_candidates is not None and candidates.size > config.max_candidates:
         best = np.argsort(-score[candidates], kind="stable")[: config.max_candidates]
         candidates = candidates[np.sort(best)]

@@ -67,7 +67,8 @@ class ServiceSettings(BaseSettings):
     postprocess: str | None = Field(
         default=None,
         description="post-processing overrides on top of the model's defaults: NAME=VALUE items separated by "
-        "spaces, quoted as in a shell (e.g. 'class_thresholds=[0.2,0.15,0.15] nms=fixed'; "
+        "spaces, quoted as in a shell (e.g. 'class_thresholds=[0.2,0.15,0.15] nms=fixed', or per-class score "
+        "floors from `lasernet evaluate`'s operating points, 'class_min_scores=[0.3954,0.9878,0.9404]'; "
         "PostprocessConfig's fields, JSON values); checked when the model loads; GET /v2/models/lasernet "
         "shows what is in effect",
     )

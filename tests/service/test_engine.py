@@ -382,6 +382,9 @@ def test_model_info_has_the_open_inference_protocol_shape(engine):
     )
     assert weighted["score"] == "probability * alpha / (2 sigma)"
     assert weighted["thresholds"] == {"vehicle": 0.25, "pedestrian": 0.25, "bike": 0.2}
+    assert weighted["min_scores"] == {"vehicle": None, "pedestrian": None, "bike": None}
+    floored = _postprocess_info(PostprocessConfig(min_score=0.1, class_min_scores=(0.5, 1.0, 0.0)))
+    assert floored["min_scores"] == {"vehicle": 0.5, "pedestrian": 1.0, "bike": 0.0}
 
 
 def test_flip_average_is_a_setting_that_reaches_the_detector_and_model_info(

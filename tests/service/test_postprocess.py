@@ -180,7 +180,8 @@ def reference_pipeline(out: Outputs, config: PostprocessConfig) -> list[tuple[tu
         # The box's weight in its likelihood: mean α, times the members' mean p_c with probability_score.
         weight = [cand[4] * (p[list(cand[1])].mean() if config.probability_score else 1.0) for cand in cands]
         score = [weight[i] / (2 * cand[3]) for i, cand in enumerate(cands)]
-        entering = [i for i in range(len(cands)) if config.min_score is None or score[i] >= config.min_score]
+        floor = config.class_min_scores[c] if config.class_min_scores is not None else config.min_score
+        entering = [i for i in range(len(cands)) if floor is None or score[i] >= floor]
         if config.max_candidates is not None:
             best = sorted(entering, key=lambda i: (-score[i], i))[: config.max_candidates]
             entering = sorted(best)
@@ -208,8 +209,8 @@ def reference_pipeline(out: Outputs, config: PostprocessConfig) -> list[tuple[tu
             found.append(((c, k, members), (s_i, score_i, fused, p[list(members)].mean())))
     # Classes in order, each in NMS order; a stable sort by score keeps that order among ties.
     found.sort(key=lambda item: -item[1][1])
-    if config.min_score is not None:
-        found = [item for item in found if item[1][1] >= config.min_score]
+    floors = config.class_min_scores or (config.min_score,) * C
+    found = [item for item in found if floors[item[0][0]] is None or item[1][1] >= floors[item[0][0]]]
     return found[: config.max_detections]
 
 
@@ -495,16 +496,20 @@ def candidate_scores(out: Outputs, config: PostprocessConfig) -> dict[int, np.nd
 
 
 @pytest.mark.parametrize("mode", list(NmsMode))
-@pytest.mark.parametrize("bound", ["max_candidates", "max_detections", "min_score", "all"])
+@pytest.mark.parametrize(
+    "bound", ["max_candidates", "max_detections", "min_score", "class_min_scores", "all"]
+)
 def test_bounded_pipeline_matches_the_reference(rng: np.random.Generator, mode: NmsMode, bound: str) -> None:
     out = make_outputs(rng, noise=0.8)
     unbounded = dataclasses.replace(UNBOUNDED, nms=mode)
     scores = candidate_scores(out, unbounded)
-    # Bounds that bind: about half of the vehicle candidates, of the detections, of the score range.
+    # Bounds that bind: about half of the vehicle candidates, of the detections, of the score range
+    # (and of each class's own score range).
     values = {
         "max_candidates": max(1, scores[0].size // 2),
         "max_detections": max(1, len(out.run(unbounded)) // 2),
         "min_score": float(np.median(np.concatenate(list(scores.values())))),
+        "class_min_scores": tuple(float(np.median(scores[c])) if c in scores else 0.0 for c in range(C)),
     }
     config = dataclasses.replace(unbounded, **(values if bound == "all" else {bound: values[bound]}))
     det = out.run(config)
@@ -530,6 +535,15 @@ def test_bounds_keep_the_unbounded_top_detections(rng: np.random.Generator, mode
     floor = float(np.median(full.score))
     floored = out.run(dataclasses.replace(unbounded, min_score=floor))
     assert_same_detections(floored, take(full, full.score >= floor))
+    # class_min_scores: the same per class, each class with its own floor (one of them none at all).
+    floors = np.array(
+        [np.median(full.score[full.label == c]) if (full.label == c).any() else 0.0 for c in range(C)]
+    )
+    floors[1] = 0.0
+    per_class = out.run(dataclasses.replace(unbounded, class_min_scores=tuple(floors.tolist())))
+    kept = full.score >= floors[full.label]
+    assert 0 < kept.sum() < len(full) and kept[full.label == 1].all()
+    assert_same_detections(per_class, take(full, kept))
 
     # max_candidates: above the best discarded candidate's score nothing changes.
     scores = candidate_scores(out, unbounded)
@@ -640,10 +654,14 @@ def test_bounds_round_trip_through_model_metadata() -> None:
     props["lasernet.postprocess"] = json.dumps(stored)
     assert ModelMetadata.from_props(props).postprocess == PostprocessConfig()
     # Per-class settings round-trip, and a file without them has none of their keys.
-    per_class = PostprocessConfig(class_thresholds=(0.25, 0.3, 0.2), class_bin_sizes=(0.5, 0.25, 0.25))
+    per_class = PostprocessConfig(
+        class_thresholds=(0.25, 0.3, 0.2), class_bin_sizes=(0.5, 0.25, 0.25), class_min_scores=(0.5, 0, 1.5)
+    )
     assert ModelMetadata.from_props(metadata(per_class).to_props()).postprocess == per_class
     stored = json.loads(metadata(PostprocessConfig()).to_props()["lasernet.postprocess"])
-    assert not {"class_thresholds", "class_bin_sizes", "probability_score"} & stored.keys()
+    assert (
+        not {"class_thresholds", "class_bin_sizes", "class_min_scores", "probability_score"} & stored.keys()
+    )
     # The probability-weighted score round-trips; a file without the key has the paper's score.
     weighted = PostprocessConfig(probability_score=True)
     assert ModelMetadata.from_props(metadata(weighted).to_props()).postprocess == weighted
@@ -706,6 +724,10 @@ def test_shape_mismatches_raise(rng: np.random.Generator) -> None:
         {"probability_score": 1},
         {"probability_score": "true"},
         {"class_bin_sizes": b"abc"},
+        {"class_min_scores": (0.1, 0.2)},
+        {"class_min_scores": (0.1, 0.2, -0.1)},
+        {"class_min_scores": (0.1, 0.2, float("inf"))},
+        {"class_min_scores": (0.1, 0.2, None)},
     ],
 )
 def test_config_validation(kwargs: dict) -> None:
@@ -783,6 +805,11 @@ def test_overrides_change_the_named_fields_and_keep_the_rest() -> None:
     assert both.bin_sizes == (0.5, 0.3, 0.3) and both.thresholds == (0.25, 0.25, 0.2)
     # null sets a field whose default is None back to it
     assert with_overrides(per_class, ["class_thresholds=null", "class_bin_sizes=null"]) == PostprocessConfig()
+    # score floors: one per class, and min_score for all clears them as the other single values do
+    floored = with_overrides(base, ["class_min_scores=[0.5,1,0]"])
+    assert floored.class_min_scores == (0.5, 1.0, 0.0) and floored.min_scores == (0.5, 1.0, 0.0)
+    assert with_overrides(floored, ["min_score=0.2"]).min_scores == (0.2, 0.2, 0.2)
+    assert with_overrides(floored, ["min_score=null"]).min_scores == (None, None, None)
 
 
 @pytest.mark.parametrize(
@@ -805,6 +832,10 @@ def test_overrides_change_the_named_fields_and_keep_the_rest() -> None:
         ("bin_size=-1", "bin_size must be positive metres"),
         ("max_candidates=0", "max_candidates must be a positive integer or None"),
         ("class_thresholds=0.2", "class_thresholds must be None or 3 probabilities in [0, 1), one per class"),
+        (
+            "class_min_scores=[1,2]",
+            "class_min_scores must be None or 3 non-negative scores (1/m), one per class",
+        ),
     ],
 )
 def test_overrides_refuse_what_the_config_cannot_take(item: str, message: str) -> None:
