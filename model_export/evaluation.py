@@ -70,6 +70,12 @@ Rules (per frame and class c; IoU is the rotated BEV IoU of :func:`service.boxes
   Only matched detections count, so errors too large for the IoU threshold are left out and the
   observed frequencies lean high (``benchmarks/sigma_calibration.py`` measures the same with a
   1.5 m centre match).
+- **Operating points** (:func:`operating_points`): what a client that keeps only the detections scoring
+  at least a threshold gets, read off the overall curve of level "all": the threshold of the best F1,
+  and for each precision in :data:`OPERATING_PRECISIONS` the lowest threshold whose precision reaches
+  it (the most recall at that precision). The runtime's score floors (``class_min_scores``) keep exactly
+  the detections at or above them, so a floor set to a threshold here gives its precision and recall on
+  these frames (as long as ``max_detections`` does not bind).
 """
 
 from __future__ import annotations
@@ -93,6 +99,7 @@ if TYPE_CHECKING:
 
 __all__ = [
     "LEVELS",
+    "OPERATING_PRECISIONS",
     "CalibrationResult",
     "ClassMatch",
     "CurveResult",
@@ -100,13 +107,17 @@ __all__ = [
     "EvalResult",
     "FrameDetections",
     "GroundTruth",
+    "OperatingPoint",
+    "curve_counts",
     "evaluate",
     "format_calibration",
+    "format_operating_points",
     "format_table",
     "greedy_match",
     "interpolated_ap",
     "laplace_calibration",
     "match_class",
+    "operating_points",
     "plot_calibration",
     "plot_pr_curves",
     "precision_recall_curve",
@@ -114,6 +125,8 @@ __all__ = [
 
 #: Evaluation levels: no difficulty, then KITTI's three cumulative levels.
 LEVELS = ("all", "easy", "moderate", "hard")
+#: The precisions :func:`operating_points` finds a score threshold for.
+OPERATING_PRECISIONS = (0.5, 0.7, 0.9)
 _LEVEL_DIFFICULTY = {"easy": Difficulty.EASY, "moderate": Difficulty.MODERATE, "hard": Difficulty.HARD}
 # Recall tolerance: tp / num_gt is computed in floating point and must reach the grid point it equals.
 _RECALL_EPS = 1e-12
@@ -402,6 +415,27 @@ def greedy_match(iou: npt.ArrayLike, score: npt.ArrayLike, threshold: float) -> 
     return match
 
 
+def curve_counts(score: npt.ArrayLike, is_tp: npt.ArrayLike) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The true and false positives kept at each threshold of the precision/recall curve.
+
+    score: float[N]; is_tp: bool[N] (False = false positive). Returns ``(tp, fp, threshold)``: int64[P]
+    counts of the detections with score ≥ threshold, and float64[P] the distinct scores, descending.
+    N = 0 gives empty arrays.
+    """
+    score = np.asarray(score, dtype=np.float64).reshape(-1)
+    is_tp = np.asarray(is_tp, dtype=bool).reshape(-1)
+    if score.shape != is_tp.shape:
+        raise ValueError(f"score and is_tp must have the same length, got {score.size} and {is_tp.size}")
+    if score.size == 0:
+        return np.zeros(0, np.int64), np.zeros(0, np.int64), np.zeros(0)
+    order = np.argsort(-score, kind="stable")
+    score, is_tp = score[order], is_tp[order]
+    tp = np.cumsum(is_tp, dtype=np.int64)
+    fp = np.cumsum(~is_tp, dtype=np.int64)
+    last_of_tie = np.append(score[1:] != score[:-1], True)
+    return tp[last_of_tie], fp[last_of_tie], score[last_of_tie]
+
+
 def precision_recall_curve(
     score: npt.ArrayLike, is_tp: npt.ArrayLike, num_gt: int
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -412,20 +446,11 @@ def precision_recall_curve(
     descending order (the point after every detection with score ≥ threshold is taken). N = 0
     gives empty arrays; num_gt = 0 gives recall NaN.
     """
-    score = np.asarray(score, dtype=np.float64).reshape(-1)
-    is_tp = np.asarray(is_tp, dtype=bool).reshape(-1)
-    if score.shape != is_tp.shape:
-        raise ValueError(f"score and is_tp must have the same length, got {score.size} and {is_tp.size}")
     if num_gt < 0:
         raise ValueError(f"num_gt must be >= 0, got {num_gt}")
-    if score.size == 0:
+    tp, fp, threshold = curve_counts(score, is_tp)
+    if threshold.size == 0:
         return np.zeros(0), np.zeros(0), np.zeros(0)
-    order = np.argsort(-score, kind="stable")
-    score, is_tp = score[order], is_tp[order]
-    tp = np.cumsum(is_tp)
-    fp = np.cumsum(~is_tp)
-    last_of_tie = np.append(score[1:] != score[:-1], True)
-    tp, fp, threshold = tp[last_of_tie], fp[last_of_tie], score[last_of_tie]
     precision = tp / (tp + fp)
     recall = tp / num_gt if num_gt > 0 else np.full(tp.shape, np.nan)
     return precision, recall.astype(np.float64), threshold
@@ -456,6 +481,69 @@ def interpolated_ap(precision: npt.ArrayLike, recall: npt.ArrayLike, num_points:
     reached = first < recall.size
     values = np.where(reached, best_after[np.minimum(first, recall.size - 1)], 0.0)
     return float(values.mean())
+
+
+@dataclass(frozen=True)
+class OperatingPoint:
+    """What keeping the detections with score ≥ ``threshold`` (1/m) gives: precision and recall in [0, 1]
+    (recall NaN without ground truth) and the counts behind them."""
+
+    threshold: float
+    precision: float
+    recall: float
+    num_tp: int
+    num_fp: int
+
+    @property
+    def f1(self) -> float:
+        """The harmonic mean of precision and recall (0 when both are 0; NaN without ground truth)."""
+        if not math.isfinite(self.recall):
+            return math.nan
+        total = self.precision + self.recall
+        return 2.0 * self.precision * self.recall / total if total > 0 else 0.0
+
+    def to_dict(self) -> dict:
+        return {
+            "min_score": self.threshold,
+            "precision": self.precision,
+            "recall": _json_float(self.recall),
+            "f1": _json_float(self.f1),
+            "num_tp": self.num_tp,
+            "num_fp": self.num_fp,
+        }
+
+
+def operating_points(
+    curve: CurveResult, precisions: Sequence[float] = OPERATING_PRECISIONS
+) -> dict[str, OperatingPoint | None]:
+    """The score thresholds a client may keep detections at, from one precision/recall curve.
+
+    Returns ``"best_f1"``: the point of the highest F1 (ties: the higher threshold, fewer detections;
+    None when no threshold keeps a true positive), and ``"precision_P"`` for each P of ``precisions``:
+    of the points whose precision is at least P the one with the most recall (ties: the higher
+    threshold). A key maps to None when no point qualifies: no detection, no ground truth (every key),
+    or a precision never reached.
+    """
+    points = [
+        OperatingPoint(float(t), float(p), float(r), int(tp), int(fp))
+        for t, p, r, tp, fp in zip(
+            curve.threshold_curve,
+            curve.precision_curve,
+            curve.recall_curve,
+            curve.tp_curve,
+            curve.fp_curve,
+            strict=True,
+        )
+    ]
+    usable = [pt for pt in points if math.isfinite(pt.recall)]
+    out: dict[str, OperatingPoint | None] = {}
+    # The curve runs from the highest threshold down: max() keeps the first of equals, the higher one.
+    best = max(usable, key=lambda pt: pt.f1, default=None)
+    out["best_f1"] = best if best is not None and best.num_tp > 0 else None
+    for target in precisions:
+        reaching = [pt for pt in usable if pt.precision >= target]
+        out[f"precision_{target:g}"] = max(reaching, key=lambda pt: pt.recall, default=None)
+    return out
 
 
 # --------------------------------------------------------------------------------------------------
@@ -550,7 +638,8 @@ class CurveResult:
 
     ap40, ap11: interpolated AP (NaN without ground truth); recall: recall at the end of the curve
     (NaN without ground truth); num_gt, num_tp, num_fp: counts; precision_curve, recall_curve,
-    threshold_curve: float64[P] (:func:`precision_recall_curve`).
+    threshold_curve: float64[P] (:func:`precision_recall_curve`); tp_curve, fp_curve: int64[P], the
+    true and false positives at each of its points (:func:`curve_counts`).
     """
 
     ap40: float
@@ -562,6 +651,29 @@ class CurveResult:
     precision_curve: np.ndarray
     recall_curve: np.ndarray
     threshold_curve: np.ndarray
+    tp_curve: np.ndarray
+    fp_curve: np.ndarray
+
+    @classmethod
+    def from_scores(cls, score: npt.ArrayLike, is_tp: npt.ArrayLike, num_gt: int) -> CurveResult:
+        """The metrics of counted detections: score float[N], is_tp bool[N], num_gt counted ground truth."""
+        is_tp = np.asarray(is_tp, dtype=bool).reshape(-1)
+        precision, recall, threshold = precision_recall_curve(score, is_tp, num_gt)
+        tp, fp, _ = curve_counts(score, is_tp)
+        num_tp = int(is_tp.sum())
+        return cls(
+            ap40=interpolated_ap(precision, recall, 40) if num_gt else math.nan,
+            ap11=interpolated_ap(precision, recall, 11) if num_gt else math.nan,
+            recall=num_tp / num_gt if num_gt else math.nan,
+            num_gt=num_gt,
+            num_tp=num_tp,
+            num_fp=int((~is_tp).sum()),
+            precision_curve=precision,
+            recall_curve=recall,
+            threshold_curve=threshold,
+            tp_curve=tp,
+            fp_curve=fp,
+        )
 
     def to_dict(self, *, curves: bool = False) -> dict:
         out = {
@@ -576,6 +688,8 @@ class CurveResult:
             out["precision_curve"] = [float(v) for v in self.precision_curve]
             out["recall_curve"] = [_json_float(v) for v in self.recall_curve]
             out["threshold_curve"] = [float(v) for v in self.threshold_curve]
+            out["tp_curve"] = [int(v) for v in self.tp_curve]
+            out["fp_curve"] = [int(v) for v in self.fp_curve]
         return out
 
 
@@ -620,6 +734,14 @@ class EvalResult:
             },
             "levels": levels,
             "calibration": {name: c.to_dict() for name, c in self.calibration.items()},
+            # level "all", 0-70 m: the curve AP is read from
+            "operating_points": {
+                name: {
+                    key: None if point is None else point.to_dict()
+                    for key, point in operating_points(self.get(name)).items()
+                }
+                for name in cfg.class_names
+            },
         }
 
     def to_json(self, *, curves: bool = True) -> str:
@@ -796,20 +918,7 @@ def evaluate(
                 counted = status[:, li, bi] >= 0
                 is_tp = status[counted, li, bi] == 1
                 num_gt = int(acc.num_gt[li, bi])  # type: ignore[index]
-                precision, recall, threshold = precision_recall_curve(scores[counted], is_tp, num_gt)
-                num_tp = int(is_tp.sum())
-                final_recall = num_tp / num_gt if num_gt else math.nan
-                metrics[(level, name, bin_name)] = CurveResult(
-                    ap40=interpolated_ap(precision, recall, 40) if num_gt else math.nan,
-                    ap11=interpolated_ap(precision, recall, 11) if num_gt else math.nan,
-                    recall=final_recall,
-                    num_gt=num_gt,
-                    num_tp=num_tp,
-                    num_fp=int((~is_tp).sum()),
-                    precision_curve=precision,
-                    recall_curve=recall,
-                    threshold_curve=threshold,
-                )
+                metrics[(level, name, bin_name)] = CurveResult.from_scores(scores[counted], is_tp, num_gt)
         if acc.calib_pred:
             calibration[name] = laplace_calibration(
                 np.concatenate(acc.calib_pred),
@@ -864,6 +973,46 @@ def format_calibration(result: EvalResult) -> str:
             lines.append(f"| {name} | 0 | — | — |")
         else:
             lines.append(f"| {name} | {c.num_boxes} | {c.error:.3f} | {c.scale:.2f} |")
+    return "\n".join(lines)
+
+
+def _threshold_text(value: float, digits: int = 4) -> str:
+    """``value`` in ``digits`` significant digits, rounded down: a floor written from it keeps the
+    detection whose score the threshold is."""
+    if not math.isfinite(value) or value <= 0:
+        return "0"
+    step = 10.0 ** (math.floor(math.log10(value)) - digits + 1)
+    k = math.floor(value / step)
+    while k > 0 and float(f"{k * step:.{digits}g}") > value:  # value / step rounded up to an integer
+        k -= 1
+    return f"{k * step:.{digits}g}"
+
+
+def format_operating_points(result: EvalResult) -> str:
+    """Per class, the score thresholds of :func:`operating_points` as markdown (level "all", 0–70 m), and
+    the best-F1 thresholds as the runtime's per-class score floors (a ``--postprocess`` item)."""
+    cfg = result.config
+    targets = [f"precision ≥ {p:g}" for p in OPERATING_PRECISIONS]
+    lines = [
+        f"Score thresholds, level all, 0–70 m, {result.num_frames} frames: keeping the detections whose "
+        "score ≥ the threshold (1/m) gives this precision P and recall R",
+        "",
+        "| class (IoU) | best F1 | " + " | ".join(targets) + " |",
+        "|---|" + "---|" * (1 + len(targets)),
+    ]
+    floors = []
+    for name, iou in zip(cfg.class_names, cfg.iou_thresholds, strict=True):
+        points = operating_points(result.get(name))
+        cells = [
+            "—"
+            if point is None
+            else f"score ≥ {_threshold_text(point.threshold)}: P {point.precision:.2f}, R {point.recall:.2f}"
+            for point in points.values()
+        ]
+        lines.append(f"| {name} ({iou:g}) | " + " | ".join(cells) + " |")
+        best = points["best_f1"]
+        floors.append("0" if best is None else _threshold_text(best.threshold))
+    lines += ["", f"best-F1 floors as a post-processing override: class_min_scores=[{','.join(floors)}]"]
     return "\n".join(lines)
 
 

@@ -47,11 +47,13 @@ from model_export.evaluation import (
     GroundTruth,
     evaluate,
     format_calibration,
+    format_operating_points,
     format_table,
     plot_calibration,
     plot_pr_curves,
 )
 from service.boxes import corners_to_boxes
+from service.cli_args import add_detector_options
 from service.errors import LaserNetError
 from service.progress import ProgressLine
 
@@ -229,18 +231,7 @@ def add_evaluate_command(subparsers: argparse._SubParsersAction) -> argparse.Arg
         "--plots", default=None, metavar="DIR", help="also write pr_curves.png (and calibration.png)"
     )
     p.add_argument("--no-difficulty", action="store_true", help="skip the easy/moderate/hard levels")
-    p.add_argument(
-        "--flip-average",
-        action="store_true",
-        help="with --model: average its network over each image and its mirror image (service.flip)",
-    )
-    p.add_argument(
-        "--postprocess",
-        action="append",
-        default=[],
-        metavar="NAME=VALUE",
-        help="with --model: change a post-processing default of the model (repeatable)",
-    )
+    add_detector_options(p, scope="with --model: ")
     p.add_argument(
         "--kitti-results",
         default=None,
@@ -388,6 +379,8 @@ def _cmd_evaluate(args: argparse.Namespace) -> int:
             print(format_table(result, metric="ap40", level=level))
     print()
     print(format_calibration(result))
+    print()
+    print(format_operating_points(result))
     if args.plots:
         plots = Path(args.plots)
         plot_pr_curves(result, plots / "pr_curves.png")

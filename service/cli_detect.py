@@ -9,6 +9,7 @@ import sys
 import time
 from pathlib import Path
 
+from service.cli_args import add_detector_options
 from service.errors import InvalidSweepError, LaserNetError
 
 __all__ = ["add_detect_command"]
@@ -41,18 +42,7 @@ def add_detect_command(sub: argparse._SubParsersAction) -> None:
     p.add_argument(
         "--threads", type=int, default=None, metavar="N", help="onnxruntime threads (default: all CPUs)"
     )
-    p.add_argument(
-        "--postprocess",
-        action="append",
-        default=[],
-        metavar="NAME=VALUE",
-        help="change a post-processing default of the model (repeatable; class_thresholds=[0.2,0.15,0.15])",
-    )
-    p.add_argument(
-        "--flip-average",
-        action="store_true",
-        help="average the network over the image and its mirror image (twice the network time)",
-    )
+    add_detector_options(p)
     p.add_argument(
         "--top",
         type=int,

@@ -5,6 +5,8 @@ from __future__ import annotations
 import argparse
 import shlex
 
+from service.cli_args import add_detector_options
+
 __all__ = ["add_serve_command"]
 
 
@@ -30,19 +32,7 @@ def add_serve_command(sub: argparse._SubParsersAction) -> None:
     p.add_argument(
         "--threads", type=int, default=None, metavar="N", help="onnxruntime threads (default: the CPU limit)"
     )
-    p.add_argument(
-        "--postprocess",
-        action="append",
-        default=None,
-        metavar="NAME=VALUE",
-        help="change a post-processing default of the model (repeatable; class_thresholds=[0.2,0.15,0.15])",
-    )
-    p.add_argument(
-        "--flip-average",
-        action="store_true",
-        default=None,
-        help="average the network over each image and its mirror image (twice the network time)",
-    )
+    add_detector_options(p, unset_is_none=True)
     p.add_argument(
         "--max-in-flight", type=int, default=None, metavar="N", help="concurrent detections (default 4)"
     )

@@ -29,16 +29,21 @@ from model_export.data.kitti import (
     write_frame,
 )
 from model_export.evaluation import (
+    OPERATING_PRECISIONS,
+    CurveResult,
     EvalConfig,
     FrameDetections,
     GroundTruth,
+    _threshold_text,
     align_corners,
+    curve_counts,
     evaluate,
     format_calibration,
     format_table,
     greedy_match,
     interpolated_ap,
     laplace_calibration,
+    operating_points,
     plot_calibration,
     plot_pr_curves,
     precision_recall_curve,
@@ -306,6 +311,75 @@ def test_interpolated_ap_matches_reference(rng):
         assert interpolated_ap(precision, recall, 11) == pytest.approx(
             _ref_ap(pairs, num_gt, GRID11), abs=1e-12
         )
+
+
+def _ref_operating_points(score: np.ndarray, hit: np.ndarray, num_gt: int) -> dict[str, tuple | None]:
+    """Every distinct score tried as a threshold, the detections at or above it counted by hand:
+    {key: (threshold, precision, recall, tp, fp) or None}."""
+    rows = []
+    for t in sorted(set(score.tolist()), reverse=True):
+        kept = score >= t
+        tp = int(hit[kept].sum())
+        fp = int(kept.sum()) - tp
+        p, r = tp / (tp + fp), tp / num_gt
+        rows.append((t, p, r, tp, fp, 2 * p * r / (p + r) if p + r > 0 else 0.0))
+    best = None
+    for row in rows:  # from the highest threshold down: only a strictly better F1 replaces it
+        if best is None or row[5] > best[5]:
+            best = row
+    out = {"best_f1": best[:5] if best is not None and best[3] > 0 else None}
+    for target in OPERATING_PRECISIONS:
+        chosen = None
+        for row in rows:
+            if row[1] >= target and (chosen is None or row[2] > chosen[2]):
+                chosen = row
+        out[f"precision_{target:g}"] = None if chosen is None else chosen[:5]
+    return out
+
+
+def test_operating_points_match_reference(rng):
+    for _ in range(300):
+        n = int(rng.integers(0, 25))
+        num_gt = int(rng.integers(1, 15))
+        score = np.round(rng.random(n), 1)  # ties
+        hit = rng.random(n) < rng.random()
+        hit[np.cumsum(hit) > num_gt] = False
+        got = operating_points(CurveResult.from_scores(score, hit, num_gt))
+        expected = _ref_operating_points(score, hit, num_gt)
+        assert got.keys() == expected.keys()
+        for name, point in got.items():
+            want = expected[name]
+            if want is None:
+                assert point is None, name
+                continue
+            assert point is not None, name
+            assert (point.threshold, point.num_tp, point.num_fp) == (want[0], want[3], want[4]), name
+            assert (point.precision, point.recall) == pytest.approx((want[1], want[2]), abs=1e-12), name
+    # no detection, or no ground truth: no operating point at all
+    assert set(operating_points(CurveResult.from_scores(np.zeros(0), np.zeros(0, bool), 3)).values()) == {
+        None
+    }
+    assert set(operating_points(CurveResult.from_scores(np.ones(2), np.ones(2, bool), 0)).values()) == {None}
+    # detections but never a true positive: precision never reached, no best F1
+    only_fp = operating_points(CurveResult.from_scores(np.array([0.9, 0.4]), np.zeros(2, bool), 2))
+    assert set(only_fp.values()) == {None}
+    tp, fp, threshold = curve_counts(np.array([0.5, 0.9, 0.5]), np.array([True, False, False]))
+    assert (tp.tolist(), fp.tolist(), threshold.tolist()) == ([0, 1], [1, 2], [0.9, 0.5])
+
+
+def test_threshold_text_rounds_down_to_four_digits(rng):
+    for value in 10.0 ** rng.uniform(-4, 4, 2000):
+        text = _threshold_text(float(value))
+        shown = float(text)
+        assert shown <= value and value - shown <= value * 1e-3, (value, text)
+        assert len(text.replace(".", "").replace("-", "").lstrip("0").split("e")[0]) <= 4, text
+    assert [_threshold_text(v) for v in (0.5, 1.234, 1.23456, 1234.5, 0.0)] == [
+        "0.5",
+        "1.234",
+        "1.234",
+        "1234",
+        "0",
+    ]
 
 
 def test_precision_recall_curve_empty_and_bad_input():
@@ -938,6 +1012,14 @@ def test_cli_evaluate_on_a_synthetic_layout(tmp_path, capsys):
     assert data["levels"]["all"]["pedestrian"]["0-70"]["num_fp"] == 0
     captured = capsys.readouterr()
     assert "| vehicle (0.7) | 100.00 | 100.00 | — | — |" in captured.out
+    # the car at 0.9 is every vehicle there is: all four operating points keep it; the pedestrian under
+    # the DontCare region does not count, so that class has none, and its floor is none (0)
+    assert "| vehicle (0.7) | " + " | ".join(["score ≥ 0.9: P 1.00, R 1.00"] * 4) + " |" in captured.out
+    assert "| pedestrian (0.5) | — | — | — | — |" in captured.out
+    assert "class_min_scores=[0.9,0,0]" in captured.out
+    best = data["operating_points"]["vehicle"]["best_f1"]
+    assert (best["min_score"], best["precision"], best["recall"], best["num_tp"]) == (0.9, 1.0, 1.0, 1)
+    assert data["operating_points"]["pedestrian"] == {k: None for k in data["operating_points"]["vehicle"]}
     # Progress in a log (not a terminal): whole lines, the last one the total.
     assert [line.split(",")[0] for line in captured.err.splitlines()] == ["evaluate: 1/1 frames"]
 
@@ -1056,3 +1138,51 @@ def test_cli_evaluate_a_model_on_simulated_frames(tmp_path, capsys, monkeypatch)
     )
     assert json.loads(out.read_text())["num_frames"] == 2
     assert any((tmp_path / "cache").iterdir())
+
+
+def test_score_floors_at_a_curve_threshold_keep_what_the_curve_counts(tmp_path, monkeypatch):
+    """What the operating points promise: the runtime's per-class score floors (``class_min_scores``,
+    through ``--postprocess``) set to a threshold of the curve give exactly that point's true and false
+    positives, while the detection cap does not bind."""
+    pytest.importorskip("torch")
+    pytest.importorskip("onnxruntime")
+    from model_export.data.simulator import write_frames
+    from service.cli import main
+    from tests.model_fixtures import export_tiny
+
+    monkeypatch.delenv("LASERNET_KITTI_STATS", raising=False)
+    model = export_tiny(tmp_path / "tiny.onnx")
+    data = write_frames(tmp_path / "sim", 3, seed=5, progress=False)
+    base = ["evaluate", "--model", str(model), "--data", str(data), "--no-difficulty"]
+    uncapped = "max_detections=null"
+    assert main([*base, "--out", str(tmp_path / "all.json"), "--postprocess", uncapped]) == 0
+    full = json.loads((tmp_path / "all.json").read_text())["levels"]["all"]
+    names = ("vehicle", "pedestrian", "bike")
+    # a threshold in the middle of each class's curve (none where the class has no detection)
+    middle = {c: len(full[c]["0-70"].get("threshold_curve", [])) // 2 for c in names}
+    floors = [
+        full[c]["0-70"]["threshold_curve"][middle[c]] if full[c]["0-70"]["threshold_curve"] else 0.0
+        for c in names
+    ]
+    assert any(full[c]["0-70"]["threshold_curve"] for c in names)
+    item = "class_min_scores=" + json.dumps(floors)
+    assert (
+        main(
+            [*base, "--out", str(tmp_path / "floored.json"), "--postprocess", uncapped, "--postprocess", item]
+        )
+        == 0
+    )
+    floored = json.loads((tmp_path / "floored.json").read_text())["levels"]["all"]
+    for c in names:
+        curve = full[c]["0-70"]
+        if not curve["threshold_curve"]:
+            continue
+        cell = floored[c]["0-70"]
+        assert (cell["num_tp"], cell["num_fp"]) == (
+            curve["tp_curve"][middle[c]],
+            curve["fp_curve"][middle[c]],
+        ), c
+        assert (
+            cell["num_tp"] + cell["num_fp"] < curve["num_tp"] + curve["num_fp"]
+            or middle[c] == len(curve["threshold_curve"]) - 1
+        )
