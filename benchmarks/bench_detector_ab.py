@@ -2,7 +2,9 @@
 sweep: models (``--model``, repeatable) × malloc modes (``--malloc``: ``tuned`` is ``service/allocator.py``,
 what ``lasernet serve`` does; ``default`` is glibc's own behaviour) × flip averaging (``--flip-average
 off,on``: ``DetectorSettings.flip_average``, the network on the image and its mirror image; its rows say
-``[flip-averaged]`` after the model).
+``[flip-averaged]`` after the model) × post-processing (``--postprocess-variant "NAME=VALUE ..."``,
+repeatable: items as ``LASERNET_POSTPROCESS`` takes them, applied on top of the model's defaults; ``""``
+is the defaults; the rows name their items after the model).
 
 mallopt is process-wide, so each configuration runs in its own worker process (this script with
 ``--worker``); the workers take turns, ``--rounds`` rounds of ``--repeats`` detections each, never two at
@@ -13,7 +15,8 @@ pixels per class (p_c above the model's threshold: the points mean shift and fus
 class's K) and the detections returned, the first things to read when post-processing times differ.
 
 Usage: ``python benchmarks/bench_detector_ab.py [--model A.onnx [--model B.onnx]] [--malloc tuned,default]
-[--flip-average off,on] [--sweep F.bin] [--rounds 4] [--repeats 10]``
+[--flip-average off,on] [--postprocess-variant "" --postprocess-variant "class_min_scores=[0.4,1,0.9]"]
+[--sweep F.bin] [--rounds 4] [--repeats 10]``
 """
 
 from __future__ import annotations
@@ -23,6 +26,7 @@ import datetime
 import json
 import platform
 import resource
+import shlex
 import statistics
 import subprocess
 import sys
@@ -63,7 +67,9 @@ def foreground_counts(
     return [int(pixels.size) for pixels in foreground_pixels(class_probs, valid, threshold)]
 
 
-def worker(mode: str, model: Path | None, sweep: Path, flip_average: bool = False) -> int:
+def worker(
+    mode: str, model: Path | None, sweep: Path, flip_average: bool = False, postprocess: Sequence[str] = ()
+) -> int:
     """Detect on request: reads a repeat count per stdin line, answers one JSON line of stage timings."""
     if mode == "tuned":
         from service.allocator import tune_malloc
@@ -74,7 +80,7 @@ def worker(mode: str, model: Path | None, sweep: Path, flip_average: bool = Fals
     from service.detector import Detector, DetectorSettings, default_model_path
     from service.sweep import DEFAULT_FIELDS, sweep_from_bytes
 
-    settings = DetectorSettings(flip_average=flip_average)
+    settings = DetectorSettings(flip_average=flip_average, postprocess_overrides=tuple(postprocess))
     detector = Detector(model if model is not None else default_model_path(), settings=settings)
     data = sweep.read_bytes()
 
@@ -118,31 +124,51 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument(
         "--flip-average", default="off", help="flip averaging, comma-separated: off, on (default off)"
     )
+    parser.add_argument(
+        "--postprocess-variant",
+        action="append",
+        default=None,
+        metavar='"NAME=VALUE ..."',
+        help='post-processing overrides, quoted as in a shell (repeatable; "", the default: the model\'s)',
+    )
     parser.add_argument("--sweep", type=Path, default=DEFAULT_SWEEP, help="a KITTI .bin sweep")
     parser.add_argument("--rounds", type=int, default=4)
     parser.add_argument("--repeats", type=int, default=10, help="detections per configuration and round")
     parser.add_argument("--worker", choices=MODES, default=None, help=argparse.SUPPRESS)
     parser.add_argument("--worker-flip-average", action="store_true", help=argparse.SUPPRESS)
+    parser.add_argument("--worker-postprocess", action="append", default=[], help=argparse.SUPPRESS)
     args = parser.parse_args(argv)
     if not args.sweep.is_file():
         parser.error(f"{args.sweep} is not a file (pass --sweep)")
     if args.worker is not None:
         model = args.model[0] if args.model else None
-        return worker(args.worker, model, args.sweep, args.worker_flip_average)
+        return worker(args.worker, model, args.sweep, args.worker_flip_average, args.worker_postprocess)
     modes = [m.strip() for m in args.malloc.split(",") if m.strip()]
     if not modes or any(m not in MODES for m in modes):
         parser.error(f"--malloc takes {', '.join(MODES)}, comma-separated; got {args.malloc!r}")
     flips = [f.strip() for f in args.flip_average.split(",") if f.strip()]
     if not flips or any(f not in ("off", "on") for f in flips):
         parser.error(f"--flip-average takes off, on, comma-separated; got {args.flip_average!r}")
+    variants: list[tuple[str, ...]] = []
+    for text in args.postprocess_variant or [""]:
+        try:
+            variants.append(tuple(shlex.split(text)))
+        except ValueError as exc:
+            parser.error(f"--postprocess-variant {text!r}: {exc}")
     models: list[Path | None] = list(args.model) if args.model else [None]
     for model in models:
         if model is not None and not model.is_file():
             parser.error(f"{model} is not a file")
 
-    configs = [(model, mode, flip == "on") for model in models for mode in modes for flip in flips]
+    configs = [
+        (model, mode, flip == "on", variant)
+        for model in models
+        for mode in modes
+        for flip in flips
+        for variant in variants
+    ]
     workers = {}
-    for model, mode, flip in configs:
+    for model, mode, flip, variant in configs:
         command = [
             sys.executable,
             str(Path(__file__).resolve()),
@@ -155,12 +181,13 @@ def main(argv: list[str] | None = None) -> int:
             command += ["--model", str(model)]
         if flip:
             command.append("--worker-flip-average")
-        workers[(model, mode, flip)] = subprocess.Popen(
+        command += [f"--worker-postprocess={item}" for item in variant]
+        workers[(model, mode, flip, variant)] = subprocess.Popen(
             command, stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True
         )
     timings = {config: {s: [] for s in STAGES} for config in configs}
-    peak: dict[tuple[Path | None, str, bool], float] = {}
-    work: dict[tuple[Path | None, str, bool], dict] = {}
+    peak: dict[tuple[Path | None, str, bool, tuple[str, ...]], float] = {}
+    work: dict[tuple[Path | None, str, bool, tuple[str, ...]], dict] = {}
     try:
         for config, process in workers.items():
             work[config] = json.loads(process.stdout.readline() or "{}")  # type: ignore[union-attr]
@@ -193,10 +220,11 @@ def main(argv: list[str] | None = None) -> int:
     )
     print("|---|---|" + "---:|" * (len(STAGES) + 1) + "---|---:|")
     for config in configs:
-        model, mode, flip = config
+        model, mode, flip, variant = config
         cells = " | ".join(f"{statistics.median(timings[config][s]):.1f}" for s in STAGES)
         foreground = " / ".join(str(n) for n in work[config]["foreground"])
         name = f"{model or 'shipped'}" + (" [flip-averaged]" if flip else "")
+        name += "".join(f" [{item}]" for item in variant)
         print(
             f"| {name} | {mode} | {cells} | {peak[config]:.0f} | {foreground} | "
             f"{work[config]['detections']} |"

@@ -48,51 +48,58 @@ def test_threshold_is_strict(ab):
     assert ab.foreground_counts(probs, np.ones((1, 2), bool), 0.5) == [0]
 
 
+def _simulated_sweep(tmp_path):
+    """A simulated frame's sweep as a KITTI .bin file."""
+    from model_export.data.simulator import simulate_frame
+
+    path = tmp_path / "sweep.bin"
+    np.ascontiguousarray(simulate_frame(0).sweep.points, dtype=np.float32).tofile(path)
+    return path
+
+
+def _run(*args: str, check: bool = True) -> subprocess.CompletedProcess:
+    """The script with ``args``, one round of one detection per configuration, glibc's malloc."""
+    command = [sys.executable, str(BENCHMARKS / "bench_detector_ab.py"), "--malloc", "default", *args]
+    if check:
+        command += ["--rounds", "1", "--repeats", "1"]
+    return subprocess.run(command, capture_output=True, text=True, timeout=300, check=check)
+
+
+def _rows(run: subprocess.CompletedProcess, model) -> list[list[str]]:
+    """The table rows of ``model``, as cells."""
+    rows = [line for line in run.stdout.splitlines() if line.startswith(f"| {model}")]
+    return [[cell.strip() for cell in row.strip("|").split("|")] for row in rows]
+
+
+def _work(detector, sweep) -> tuple[str, int]:
+    """The foreground cell and the detection count the script's row for ``detector`` must show."""
+    from service.sweep import DEFAULT_FIELDS, sweep_from_bytes
+
+    points = sweep_from_bytes(sweep.read_bytes(), DEFAULT_FIELDS)
+    image, outputs = detector.network_outputs(points)
+    with benchmark_script("bench_detector_ab") as module:
+        counts = module.foreground_counts(
+            outputs[0][0], image.mask > 0, detector.postprocess_config.thresholds
+        )
+    assert sum(counts) > 0, "the tiny model must leave some foreground to count"
+    return " / ".join(str(n) for n in counts), len(detector.detections_from_outputs(outputs, image, points))
+
+
 @pytest.mark.parametrize("copies", [2, 3])
 def test_a_run_prints_each_models_work(tmp_path, tiny_model_path, copies):
     """Two or three models on one sweep: the table has their timings, the counts a Detector gives
     in-process, and the totals' ratios (first / second for two, each / the last for more)."""
-    from model_export.data.simulator import simulate_frame
     from service.detector import Detector
-    from service.sweep import DEFAULT_FIELDS, sweep_from_bytes
 
-    tiny_onnx = tiny_model_path
-    simulated_bin = tmp_path / "sweep.bin"
-    np.ascontiguousarray(simulate_frame(0).sweep.points, dtype=np.float32).tofile(simulated_bin)
-
-    run = subprocess.run(
-        [
-            sys.executable,
-            str(BENCHMARKS / "bench_detector_ab.py"),
-            *(arg for _ in range(copies) for arg in ("--model", str(tiny_onnx))),
-            "--malloc",
-            "default",
-            "--sweep",
-            str(simulated_bin),
-            "--rounds",
-            "1",
-            "--repeats",
-            "1",
-        ],
-        capture_output=True,
-        text=True,
-        timeout=300,
-        check=True,
+    sweep = _simulated_sweep(tmp_path)
+    run = _run(
+        *(arg for _ in range(copies) for arg in ("--model", str(tiny_model_path))), "--sweep", str(sweep)
     )
-    detector = Detector(tiny_onnx)
-    sweep = sweep_from_bytes(simulated_bin.read_bytes(), DEFAULT_FIELDS)
-    image, outputs = detector.network_outputs(sweep)
-    with benchmark_script("bench_detector_ab") as module:
-        expected = module.foreground_counts(
-            outputs[0][0], image.mask > 0, detector.postprocess_config.threshold
-        )
-    detections = len(detector.detections_from_outputs(outputs, image, sweep))
-    assert sum(expected) > 0, "the tiny model must leave some foreground to count"
-    rows = [line for line in run.stdout.splitlines() if line.startswith(f"| {tiny_onnx}")]
+    foreground, detections = _work(Detector(tiny_model_path), sweep)
+    rows = _rows(run, tiny_model_path)
     assert len(rows) == copies
-    for row in rows:
-        cells = [cell.strip() for cell in row.strip("|").split("|")]
-        assert cells[-2] == " / ".join(str(n) for n in expected)
+    for cells in rows:
+        assert cells[-2] == foreground
         assert cells[-1] == str(detections)
         assert all(re.fullmatch(r"\d+\.\d", cell) for cell in cells[2:7])
     if copies == 2:
@@ -106,41 +113,44 @@ def test_a_run_prints_each_models_work(tmp_path, tiny_model_path, copies):
 def test_flip_average_off_and_on_are_two_configurations(tmp_path, tiny_model_path):
     """--flip-average off,on: the model twice, the second row flip-averaged, each counting the work its own
     Detector does in process (flip averaging changes the foreground)."""
-    from model_export.data.simulator import simulate_frame
     from service.detector import Detector, DetectorSettings
-    from service.sweep import DEFAULT_FIELDS, sweep_from_bytes
 
-    simulated_bin = tmp_path / "sweep.bin"
-    np.ascontiguousarray(simulate_frame(0).sweep.points, dtype=np.float32).tofile(simulated_bin)
-    script = str(BENCHMARKS / "bench_detector_ab.py")
-    common = ["--model", str(tiny_model_path), "--malloc", "default", "--sweep", str(simulated_bin)]
-    run = subprocess.run(
-        [sys.executable, script, *common, "--flip-average", "off,on", "--rounds", "1", "--repeats", "1"],
-        capture_output=True,
-        text=True,
-        timeout=300,
-        check=True,
-    )
-    rows = [line for line in run.stdout.splitlines() if line.startswith(f"| {tiny_model_path}")]
-    names = [row.strip("|").split("|")[0].strip() for row in rows]
-    assert names == [str(tiny_model_path), f"{tiny_model_path} [flip-averaged]"]
-    sweep = sweep_from_bytes(simulated_bin.read_bytes(), DEFAULT_FIELDS)
+    sweep = _simulated_sweep(tmp_path)
+    common = ["--model", str(tiny_model_path), "--sweep", str(sweep)]
+    rows = _rows(_run(*common, "--flip-average", "off,on"), tiny_model_path)
+    assert [cells[0] for cells in rows] == [str(tiny_model_path), f"{tiny_model_path} [flip-averaged]"]
     counts = []
-    for row, flip in zip(rows, (False, True), strict=True):
-        detector = Detector(tiny_model_path, settings=DetectorSettings(flip_average=flip))
-        image, outputs = detector.network_outputs(sweep)
-        with benchmark_script("bench_detector_ab") as module:
-            expected = module.foreground_counts(
-                outputs[0][0], image.mask > 0, detector.postprocess_config.threshold
-            )
-        cells = [cell.strip() for cell in row.strip("|").split("|")]
-        assert cells[-2] == " / ".join(str(n) for n in expected)
-        counts.append(expected)
+    for cells, flip in zip(rows, (False, True), strict=True):
+        foreground, _ = _work(Detector(tiny_model_path, settings=DetectorSettings(flip_average=flip)), sweep)
+        assert cells[-2] == foreground
+        counts.append(foreground)
     assert counts[0] != counts[1]
-    refused = subprocess.run(
-        [sys.executable, script, *common, "--flip-average", "maybe"],
-        capture_output=True,
-        text=True,
-        timeout=300,
-    )
+    refused = _run(*common, "--flip-average", "maybe", check=False)
     assert refused.returncode == 2 and "--flip-average takes off, on" in refused.stderr
+
+
+def test_postprocess_variants_are_configurations(tmp_path, tiny_model_path):
+    """--postprocess-variant: one row per variant, named by its items, each counting the work of a Detector
+    with those overrides in process; a variant a shell could not split is refused with status 2."""
+    from service.detector import Detector, DetectorSettings
+
+    sweep = _simulated_sweep(tmp_path)
+    common = ["--model", str(tiny_model_path), "--sweep", str(sweep)]
+    items = ("max_detections=2", "probability_threshold=0.3")
+    rows = _rows(
+        _run(*common, "--postprocess-variant", "", "--postprocess-variant", " ".join(items)), tiny_model_path
+    )
+    names = [cells[0] for cells in rows]
+    assert names == [
+        str(tiny_model_path),
+        f"{tiny_model_path} [max_detections=2] [probability_threshold=0.3]",
+    ]
+    found = []
+    for cells, overrides in zip(rows, ((), items), strict=True):
+        settings = DetectorSettings(postprocess_overrides=overrides)
+        foreground, detections = _work(Detector(tiny_model_path, settings=settings), sweep)
+        assert (cells[-2], cells[-1]) == (foreground, str(detections))
+        found.append(detections)
+    assert found[1] <= 2 < found[0]
+    refused = _run(*common, "--postprocess-variant", "max_detections='2", check=False)
+    assert refused.returncode == 2 and "--postprocess-variant" in refused.stderr
