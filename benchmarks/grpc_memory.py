@@ -20,7 +20,9 @@ byte and starts again. At ``max_uploads`` (8) of them the service holds 256 MiB 
 its documented REST bound; ``--streams 0`` measures them alone. The bound column then adds
 ``rest_uploads × max_body_bytes``.
 
-Per configuration (``--policies``, ``--malloc``, ``--arenas``, ``--bdp``, ``--rest-uploads``; ``--rounds``
+Per configuration (``--policies``, ``--malloc``, ``--arenas``, ``--bdp``, ``--flip-average``
+(``LASERNET_FLIP_AVERAGE``: every detection runs the network on the image and its mirror image, so each of the
+``max_in_flight`` detections holds twice the network's buffers), ``--rest-uploads``; ``--rounds``
 servers each, interleaved; medians): the median latency of 20 unary ``Detect`` calls of the real sweep before
 the load (what the common path pays for the setting), the RSS at rest (after one warm-up detection of the
 frame, so a detection's own buffers are in it), the peak under load, the growth, the bound for the open
@@ -28,6 +30,7 @@ streams (streams × (stream_queue_size + 2) × frame bytes, plus the REST bodies
 
 Usage: ``python benchmarks/grpc_memory.py [--streams 8] [--frame-mib 8] [--seconds 20]
 [--policies queue,drop-oldest] [--malloc tuned,default] [--arenas default,2] [--bdp off,on]
+[--flip-average off,on]
 [--rest-uploads 0,8] [--hold-s 3] [--rounds 3] [--model M.onnx] [--sweep F.bin]``
 """
 
@@ -36,6 +39,7 @@ from __future__ import annotations
 import argparse
 import asyncio
 import datetime
+import json
 import math
 import platform
 import socket
@@ -43,6 +47,7 @@ import statistics
 import sys
 import threading
 import time
+import urllib.request
 from collections.abc import Iterator, Sequence
 from pathlib import Path
 
@@ -235,6 +240,7 @@ def measure(
     malloc: str = "tuned",
     bdp: str = "off",
     arenas: str = "default",
+    flip: str = "off",
     latency_points: bytes | None = None,
     delay_ms: float = 0.0,
     extra_env: dict[str, str] | None = None,
@@ -260,6 +266,7 @@ def measure(
         "LASERNET_STREAM_POLICY": policy,
         "LASERNET_MALLOC_TUNING": str(malloc == "tuned").lower(),
         "LASERNET_GRPC_BDP_PROBE": str(bdp == "on").lower(),
+        "LASERNET_FLIP_AVERAGE": str(flip == "on").lower(),
         "LASERNET_GRPC_MAX_CONCURRENT_RPCS": str(max(streams, DEFAULT_RPCS)),
         "LASERNET_LOG_LEVEL": "info",  # the "listening:" line gives the ports
     }
@@ -268,6 +275,13 @@ def measure(
     env.update(extra_env or {})
     with Server(model, env, inherit_settings=False) as server:
         server.wait_ready()
+        # what the server runs, by its own account (GET /v2/models/lasernet)
+        with urllib.request.urlopen(
+            f"http://127.0.0.1:{server.http_port}/v2/models/lasernet", timeout=10
+        ) as reply:
+            served_flip = "on" if json.load(reply)["flip_average"] else "off"
+        if served_flip != flip:
+            raise SystemExit(f"asked for flip averaging {flip}, the server runs it {served_flip}")
         with grpc.insecure_channel(server.grpc, options=GRPC_OPTIONS) as channel:
             answer = detector_pb2_grpc.DetectorStub(channel).Detect(
                 detector_pb2.DetectRequest(frame_id="f", points=data), timeout=120
@@ -319,6 +333,7 @@ def measure(
         "malloc": malloc,
         "bdp": bdp,
         "arenas": arenas,
+        "flip": flip,
         "latency_ms": latency_ms,
         "delayed_ms": delayed_ms,
         "delay_ms": delay_ms,
@@ -361,18 +376,19 @@ def _ms(value: object) -> str:
 
 def table(rows: Sequence[dict[str, object]]) -> str:
     lines = [
-        "| policy | malloc | arenas | BDP probe | streams | REST uploads | queue | frame MiB "
+        "| policy | malloc | arenas | BDP probe | flip averaging | streams | REST uploads | queue "
+        "| frame MiB "
         "| unary ms, real sweep "
         "| the same over the delayed link "
         "| RSS at rest MiB | peak RSS MiB | growth MiB (range) | bound MiB | growth / bound "
         "| answers, all rounds |",
-        "|---|---|---|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---|",
+        "|---|---|---|---|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---|",
     ]
     for r in rows:
         answers = ", ".join(f"{k.removeprefix('FRAME_STATUS_')} {v}" for k, v in sorted(r["answers"].items()))  # type: ignore[union-attr]
         low, high = r["growth_range"]  # type: ignore[misc]
         lines.append(
-            f"| {r['policy']} | {r['malloc']} | {r['arenas']} | {r['bdp']} | {r['streams']} "
+            f"| {r['policy']} | {r['malloc']} | {r['arenas']} | {r['bdp']} | {r['flip']} | {r['streams']} "
             f"| {r['rest_uploads']} "
             f"| {r['queue_size']} "
             f"| {r['frame_mib']:.2f} | {_ms(r['latency_ms'])} | {_ms(r['delayed_ms'])} | {r['rest_mib']:.0f} "
@@ -398,6 +414,9 @@ def main(argv: Sequence[str] | None = None) -> int:
         help="tuned (the default) and/or default: LASERNET_MALLOC_TUNING, comma-separated",
     )
     parser.add_argument("--bdp", default="off", help="off (the default) and/or on: LASERNET_GRPC_BDP_PROBE")
+    parser.add_argument(
+        "--flip-average", default="off", help="off (the default) and/or on: LASERNET_FLIP_AVERAGE"
+    )
     parser.add_argument(
         "--arenas",
         default="default",
@@ -448,18 +467,22 @@ def main(argv: Sequence[str] | None = None) -> int:
         extra_env[key] = value
     sweep = np.fromfile(args.sweep, dtype="<f4").reshape(-1, 4)
     points = frame_points(sweep, int(args.frame_mib * MiB))
+    flips = args.flip_average.split(",")
+    if any(f not in ("off", "on") for f in flips):
+        parser.error(f"--flip-average takes off and/or on, comma-separated; got {args.flip_average!r}")
     configs = [
-        (policy, malloc, arenas, bdp, uploads)
+        (policy, malloc, arenas, bdp, flip, uploads)
         for policy in args.policies.split(",")
         for malloc in args.malloc.split(",")
         for arenas in args.arenas.split(",")
         for bdp in args.bdp.split(",")
+        for flip in flips
         for uploads in rest_counts
     ]
-    runs: dict[tuple[str, str, str, str, int], list[dict[str, object]]] = {c: [] for c in configs}
+    runs: dict[tuple[str, str, str, str, str, int], list[dict[str, object]]] = {c: [] for c in configs}
     for _ in range(args.rounds):  # interleaved, so a noisy minute falls on every configuration
-        for policy, malloc, arenas, bdp, uploads in configs:
-            runs[(policy, malloc, arenas, bdp, uploads)].append(
+        for policy, malloc, arenas, bdp, flip, uploads in configs:
+            runs[(policy, malloc, arenas, bdp, flip, uploads)].append(
                 measure(
                     args.model,
                     points,
@@ -470,6 +493,7 @@ def main(argv: Sequence[str] | None = None) -> int:
                     malloc=malloc,
                     bdp=bdp,
                     arenas=arenas,
+                    flip=flip,
                     latency_points=sweep.tobytes(),
                     delay_ms=args.delay_ms,
                     extra_env=extra_env,

@@ -71,7 +71,8 @@ spec:
             # streams of 8 MiB frames sent faster than detected, plus max_uploads (8) REST bodies of
             # max_body_bytes (32 MiB) held on their way in, peaked at 2029 MiB resident (the worse of two
             # servers 2047; BENCHMARKS.md "gRPC stream memory"), on a VM where the streams alone took 1832;
-            # on another they took 1893, so about 2090 MiB there. 2560Mi leaves about 470 MiB for what that
+            # on another they took 1893, so about 2090 MiB there. Again on 2026-12-24 (model 0.9.3, another VM):
+            # 2214 MiB, and 2268 with LASERNET_FLIP_AVERAGE=true. 2560Mi leaves 292-470 MiB for what that
             # load leaves out (valid JSON bodies decoded while others arrive: one decode peaks at 95 MiB).
             requests:
               cpu: "2"
