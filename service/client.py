@@ -283,6 +283,8 @@ def response_to_dict(response: detector_pb2.DetectResponse) -> dict[str, Any]:
             # a server older than the field leaves it empty: its score is always the paper's. A frame
             # answered without a model (DROPPED, an error) says nothing about the score.
             "score": response.model.score or ("alpha / (2 sigma)" if response.HasField("model") else ""),
+            "flip_average": bool(response.model.flip_average),
+            "min_scores": dict(response.model.min_scores),
         },
         "num_points": int(response.num_points),
         "ring_method": response.ring_method,

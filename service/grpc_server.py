@@ -414,6 +414,7 @@ class _DetectorServicer(pb_grpc.DetectorServicer):
             classes=list(m.class_names),
             score=d.postprocess_config.score_formula,
             flip_average=d.settings.flip_average,
+            min_scores=d.postprocess_config.score_floors,
         )
 
     def _run(

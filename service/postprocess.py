@@ -220,6 +220,11 @@ class PostprocessConfig:
         return (self.bin_size,) * len(self.class_names)
 
     @property
+    def score_floors(self) -> dict[str, float]:
+        """The classes that have a score floor, name → floor (1/m): what every answer reports."""
+        return {n: f for n, f in zip(self.class_names, self.min_scores, strict=True) if f is not None}
+
+    @property
     def min_scores(self) -> tuple[float | None, ...]:
         """The score floor in effect per class (1/m; None: none): ``class_min_scores``, else ``min_score``."""
         if self.class_min_scores is not None:

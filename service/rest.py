@@ -180,6 +180,13 @@ class ModelOut(BaseModel):
         "single-component classes averaged; false (and absent from a server older than this field): the "
         "network once",
     )
+    min_scores: dict[str, float] = Field(
+        default_factory=dict,
+        description="per class name, the score floor the server applies (1/m; its post-processing's "
+        'class_min_scores or min_score, e.g. LASERNET_POSTPROCESS="class_min_scores=[0.4,1,0.9]"): no '
+        "detection of that class scoring below it is answered; a class absent has no floor (as every class "
+        "from a server older than this field)",
+    )
 
 
 class TimingsOut(BaseModel):
@@ -573,6 +580,7 @@ async def detect(request: Request, engine: Engine) -> Response:
                     "version": metadata.model_version,
                     "score": engine.detector.postprocess_config.score_formula,
                     "flip_average": engine.detector.settings.flip_average,
+                    "min_scores": engine.detector.postprocess_config.score_floors,
                 },
                 # orjson writes a dataclass field by field in declaration order: Detection.to_dict's JSON
                 # without building 200 dicts first (0.5 ms on 2 cores).

@@ -100,18 +100,27 @@ class Timings(_message.Message):
     def __init__(self, decode_ms: _Optional[float] = ..., range_image_ms: _Optional[float] = ..., network_ms: _Optional[float] = ..., postprocess_ms: _Optional[float] = ..., total_ms: _Optional[float] = ..., queue_ms: _Optional[float] = ...) -> None: ...
 
 class ModelInfo(_message.Message):
-    __slots__ = ("name", "version", "classes", "score", "flip_average")
+    __slots__ = ("name", "version", "classes", "score", "flip_average", "min_scores")
+    class MinScoresEntry(_message.Message):
+        __slots__ = ("key", "value")
+        KEY_FIELD_NUMBER: _ClassVar[int]
+        VALUE_FIELD_NUMBER: _ClassVar[int]
+        key: str
+        value: float
+        def __init__(self, key: _Optional[str] = ..., value: _Optional[float] = ...) -> None: ...
     NAME_FIELD_NUMBER: _ClassVar[int]
     VERSION_FIELD_NUMBER: _ClassVar[int]
     CLASSES_FIELD_NUMBER: _ClassVar[int]
     SCORE_FIELD_NUMBER: _ClassVar[int]
     FLIP_AVERAGE_FIELD_NUMBER: _ClassVar[int]
+    MIN_SCORES_FIELD_NUMBER: _ClassVar[int]
     name: str
     version: str
     classes: _containers.RepeatedScalarFieldContainer[str]
     score: str
     flip_average: bool
-    def __init__(self, name: _Optional[str] = ..., version: _Optional[str] = ..., classes: _Optional[_Iterable[str]] = ..., score: _Optional[str] = ..., flip_average: _Optional[bool] = ...) -> None: ...
+    min_scores: _containers.ScalarMap[str, float]
+    def __init__(self, name: _Optional[str] = ..., version: _Optional[str] = ..., classes: _Optional[_Iterable[str]] = ..., score: _Optional[str] = ..., flip_average: _Optional[bool] = ..., min_scores: _Optional[_Mapping[str, float]] = ...) -> None: ...
 
 class DetectResponse(_message.Message):
     __slots__ = ("frame_id", "timestamp_ns", "status", "message", "detections", "timings", "model", "num_points", "ring_method", "dropped_frames")

@@ -213,9 +213,26 @@ def test_postprocess_overrides_change_what_detect_finds(
 ) -> None:
     """--postprocess NAME=VALUE changes a default of the model for this run; one the model cannot take is a
     one-line error with status 2."""
-    base = ["detect", str(sweep_file), "--model", str(model_path), "--threads", "1"]
+    base = ["detect", str(sweep_file), "--model", str(model_path), "--threads", "1", "--top", "0"]
     assert main(base) == 0
-    assert json.loads(capsys.readouterr().out)["detections_total"] > 0
+    plain = json.loads(capsys.readouterr().out)
+    assert plain["detections_total"] > 0 and plain["model"]["min_scores"] == {}
+    # score floors per class: the answer says which, and keeps exactly the boxes at or above them (a box
+    # scoring the floor itself is kept, one just above it goes)
+    top = plain["detections"][0]
+    names = ["vehicle", "pedestrian", "bike"]
+    for floor, kept in ((top["score"], True), (float(np.nextafter(top["score"], np.inf)), False)):
+        floors = [floor if name == top["label"] else 0.0 for name in names]
+        assert main([*base, "--postprocess", "class_min_scores=" + json.dumps(floors)]) == 0
+        floored = json.loads(capsys.readouterr().out)
+        assert floored["model"]["min_scores"] == dict(zip(names, floors, strict=True))
+        expected = [
+            d for d in plain["detections"] if d["score"] >= floored["model"]["min_scores"][d["label"]]
+        ]
+        assert (top in expected) is kept
+        assert [(d["label"], d["score"]) for d in floored["detections"]] == [
+            (d["label"], d["score"]) for d in expected
+        ]
     assert main([*base, "--postprocess", "probability_threshold=0.999"]) == 0
     assert json.loads(capsys.readouterr().out)["detections_total"] == 0
     assert main([*base, "--postprocess", "nms=sideways"]) == 2

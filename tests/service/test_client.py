@@ -414,3 +414,14 @@ def test_a_response_without_the_score_field_reads_as_the_papers_score() -> None:
     # a frame answered without a model (DROPPED, an error) claims no score
     dropped = pb.DetectResponse(frame_id="f", status=pb.FRAME_STATUS_DROPPED)
     assert response_to_dict(dropped)["model"]["score"] == ""
+
+
+def test_a_response_carries_flip_averaging_and_the_score_floors() -> None:
+    """ModelInfo.flip_average and min_scores reach the dict (replay's JSON lines); absent: no flip, no
+    floor."""
+    old = response_to_dict(pb.DetectResponse(model=pb.ModelInfo(name="m", version="1")))
+    assert (old["model"]["flip_average"], old["model"]["min_scores"]) == (False, {})
+    info = pb.ModelInfo(name="m", version="1", flip_average=True, min_scores={"vehicle": 0.3954, "bike": 0.0})
+    new = response_to_dict(pb.DetectResponse(model=info))
+    assert new["model"]["flip_average"] is True
+    assert new["model"]["min_scores"] == {"vehicle": 0.3954, "bike": 0.0}  # doubles on the wire: exact

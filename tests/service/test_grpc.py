@@ -5,6 +5,7 @@ reflection, API keys, TLS / mTLS, graceful stop."""
 from __future__ import annotations
 
 import dataclasses
+import json
 import logging
 import re
 import threading
@@ -108,6 +109,29 @@ def test_a_flip_averaging_server_says_so_and_detects_with_it(tiny_model_path: Pa
     _assert_detect_equals_the_detector(model, "flip", Sweep(simulate_frame(3).sweep.points))
 
 
+def test_a_server_with_score_floors_says_so_and_answers_only_what_reaches_them(tiny_model_path: Path) -> None:
+    """Per-class score floors (class_min_scores, as LASERNET_POSTPROCESS sets them) are in
+    ModelInfo.min_scores, and the answer is that Detector's: the plain detections of each class at or above
+    its floor."""
+    from model_export.data.simulator import simulate_frame
+
+    sweep = Sweep(simulate_frame(3).sweep.points)
+    plain = Detector(tiny_model_path, settings=DetectorSettings(warmup=False)).detect(sweep).detections
+    names = ("vehicle", "pedestrian", "bike")
+    # each class's floor in the middle of its scores (none for a class the tiny model does not find)
+    floors = {c: sorted(d.score for d in plain if d.label == c)[len([d for d in plain if d.label == c]) // 2]
+              if any(d.label == c for d in plain) else 0.0 for c in names}  # fmt: skip
+    overrides = ("class_min_scores=" + json.dumps([floors[c] for c in names]),)
+    floored = Detector(
+        tiny_model_path, settings=DetectorSettings(warmup=False, postprocess_overrides=overrides)
+    )
+    assert floored.postprocess_config.score_floors == floors
+    kept = [(d.label, d.score) for d in plain if d.score >= floors[d.label]]
+    assert 0 < len(kept) < len(plain)
+    assert [(d.label, d.score) for d in floored.detect(sweep).detections] == kept
+    _assert_detect_equals_the_detector(floored, "floored", sweep)
+
+
 def _assert_detect_equals_the_detector(detector: Detector, frame_id: str, sweep: Sweep) -> None:
     """Every field of a Detect answer is the Detector's own value for the same sweep (float32 on the wire)."""
     expected = detector.detect(sweep)
@@ -126,6 +150,7 @@ def _assert_detect_equals_the_detector(detector: Detector, frame_id: str, sweep:
     assert tuple(response.model.classes) == m.class_names
     assert response.model.score == "alpha / (2 sigma)"  # the tiny model keeps the paper's score
     assert response.model.flip_average is detector.settings.flip_average
+    assert dict(response.model.min_scores) == detector.postprocess_config.score_floors
     assert len(response.detections) == len(expected.detections)
     approx = lambda value: pytest.approx(value, rel=1e-6, abs=1e-6)  # noqa: E731 (float32 on the wire)
     for got, want in zip(response.detections, expected.detections, strict=True):

@@ -149,6 +149,7 @@ def test_a_kitti_sweep_gives_the_library_detections_in_all_three_encodings(
             "version": detector.metadata.model_version,
             "score": "alpha / (2 sigma)",  # the tiny model keeps the paper's score
             "flip_average": False,
+            "min_scores": {},
         }
         timings = answer["timings"]
         assert timings["total_ms"] >= timings["network_ms"] > 0
@@ -807,6 +808,36 @@ def test_curl_posts_a_sweep_file(server: str, tmp_path: Path, small_bytes: bytes
     assert status == 415 and "--data-binary" in json.loads(body)["error"]["message"]
 
 
+def test_a_server_with_score_floors_says_so_and_answers_only_what_reaches_them(tiny_model_path: Path) -> None:
+    """Per-class score floors (class_min_scores) are in the answer's model.min_scores, and the detections are
+    the plain ones of each class at or above its floor."""
+    from model_export.data.simulator import simulate_frame
+    from service.detector import DetectorSettings
+
+    sweep = Sweep(points=simulate_frame(3).sweep.points)
+    plain = Detector(tiny_model_path, settings=DetectorSettings(warmup=False)).detect(sweep).detections
+    names = ("vehicle", "pedestrian", "bike")
+    # each class's floor in the middle of its scores (none for a class the tiny model does not find)
+    floors = {c: sorted(d.score for d in plain if d.label == c)[len([d for d in plain if d.label == c]) // 2]
+              if any(d.label == c for d in plain) else 0.0 for c in names}  # fmt: skip
+    overrides = ("class_min_scores=" + json.dumps([floors[c] for c in names]),)
+    model = Detector(
+        tiny_model_path, settings=DetectorSettings(warmup=False, postprocess_overrides=overrides)
+    )
+    with running_server(create_app(engine=make_engine(model))) as url:
+        response = post(url, np.ascontiguousarray(sweep.points, dtype="<f4").tobytes())
+    assert response.status_code == 200, response.text
+    answer = response.json()
+    DetectResponseOut.model_validate(answer)
+    assert answer["model"]["min_scores"] == floors
+    kept = [(d.label, d.score) for d in plain if d.score >= floors[d.label]]
+    assert 0 < len(kept) < len(plain)
+    assert [d["label"] for d in answer["detections"]] == [label for label, _ in kept]
+    assert [d["score"] for d in answer["detections"]] == pytest.approx(
+        [score for _, score in kept], rel=1e-12
+    )
+
+
 def test_a_flip_averaging_server_says_so_and_detects_with_it(tiny_model_path: Path) -> None:
     """A server whose Detector flip-averages answers model.flip_average = true, with that Detector's
     detections."""
@@ -820,7 +851,7 @@ def test_a_flip_averaging_server_says_so_and_detects_with_it(tiny_model_path: Pa
     assert response.status_code == 200, response.text
     answer = response.json()
     DetectResponseOut.model_validate(answer)
-    assert answer["model"]["flip_average"] is True
+    assert answer["model"]["flip_average"] is True and answer["model"]["min_scores"] == {}
     expected = model.detect(sweep).detections
     assert expected, "the tiny model should find something in a real sweep, or this test is void"
     assert [d["score"] for d in answer["detections"]] == pytest.approx([d.score for d in expected], rel=1e-6)
