@@ -96,3 +96,13 @@ def int8_weight_range(path: Path) -> int:
 
     weights = [numpy_helper.to_array(t) for t in onnx.load(str(path)).graph.initializer]
     return max(int(np.abs(w.astype(np.int32)).max()) for w in weights if w.dtype == np.int8 and w.size)
+
+
+def median_floors(detections) -> dict[str, float]:
+    """Per class of the tiny model, a score floor in the middle of ``detections``' scores of that class (0
+    for a class without any): floors that keep some of a class's boxes and drop others."""
+    floors = {}
+    for name in ("vehicle", "pedestrian", "bike"):
+        scores = sorted(d.score for d in detections if d.label == name)
+        floors[name] = scores[len(scores) // 2] if scores else 0.0
+    return floors

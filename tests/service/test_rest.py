@@ -813,14 +813,12 @@ def test_a_server_with_score_floors_says_so_and_answers_only_what_reaches_them(t
     the plain ones of each class at or above its floor."""
     from model_export.data.simulator import simulate_frame
     from service.detector import DetectorSettings
+    from tests.model_fixtures import median_floors
 
     sweep = Sweep(points=simulate_frame(3).sweep.points)
     plain = Detector(tiny_model_path, settings=DetectorSettings(warmup=False)).detect(sweep).detections
-    names = ("vehicle", "pedestrian", "bike")
-    # each class's floor in the middle of its scores (none for a class the tiny model does not find)
-    floors = {c: sorted(d.score for d in plain if d.label == c)[len([d for d in plain if d.label == c]) // 2]
-              if any(d.label == c for d in plain) else 0.0 for c in names}  # fmt: skip
-    overrides = ("class_min_scores=" + json.dumps([floors[c] for c in names]),)
+    floors = median_floors(plain)
+    overrides = ("class_min_scores=" + json.dumps(list(floors.values())),)
     model = Detector(
         tiny_model_path, settings=DetectorSettings(warmup=False, postprocess_overrides=overrides)
     )
