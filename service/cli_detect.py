@@ -105,7 +105,7 @@ def _cmd_detect(args: argparse.Namespace) -> int:
             "training_digest": detector.metadata.training_digest,
             "score": detector.postprocess_config.score_formula,
             "flip_average": detector.settings.flip_average,
-            "min_scores": detector.postprocess_config.score_floors,
+            "min_scores": result.score_floors,
         },
         **result.to_dict(),
     }

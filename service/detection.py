@@ -7,7 +7,8 @@ radians (LiDAR frame: x forward, y left, z up; heading counter-clockwise from +x
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from collections.abc import Mapping
+from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
@@ -98,6 +99,9 @@ class DetectionResult:
     timings: Timings
     ring_method: str
     num_points: int
+    #: per class name, the score floor the detections were kept at (1/m; the model's, raised by the
+    #: caller's ``min_scores``); a class absent had none
+    score_floors: Mapping[str, float] = field(default_factory=dict)
 
     def to_dict(self) -> dict[str, Any]:
         return {

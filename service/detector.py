@@ -12,7 +12,7 @@ import importlib.resources
 import logging
 import os
 import time
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -23,7 +23,7 @@ from service.detection import Detection, DetectionResult, Timings, detections_fr
 from service.errors import InvalidSweepError
 from service.flip import flip_average, mirror_images
 from service.model_metadata import INPUT_NAME, OUTPUT_NAMES, ModelError, ModelMetadata
-from service.postprocess import PostprocessConfig, postprocess, with_overrides
+from service.postprocess import PostprocessConfig, postprocess, with_overrides, with_score_floors
 from service.range_image import RangeImage, build_range_image
 from service.rings import RING_METHODS
 from service.sweep import Sweep, read_sweep
@@ -297,28 +297,54 @@ class Detector:
             raw, image.point_index, sweep.points, self.metadata.class_names, self.metadata.heights
         )
 
-    def detect(self, sweep: Sweep, *, ring_method: str = "auto", decode_ms: float = 0.0) -> DetectionResult:
+    def detect(
+        self,
+        sweep: Sweep,
+        *,
+        ring_method: str = "auto",
+        decode_ms: float = 0.0,
+        min_scores: Mapping[str, float] | None = None,
+    ) -> DetectionResult:
         """Detect the objects of one sweep.
 
         sweep: a validated :class:`Sweep`. ring_method: how laser ids are found (``auto`` | ``field`` |
         ``order`` | ``geometry``). decode_ms: time the caller spent parsing the sweep, added to the
-        timings (see :meth:`detect_file`).
+        timings (see :meth:`detect_file`). min_scores: class name → score floor (1/m) for this call,
+        raising the model's (:func:`service.postprocess.with_score_floors`): only the detections of each
+        class at or above its floor, as a Detector whose ``class_min_scores`` were those floors answers.
 
         Raises:
             InvalidSweepError: the sweep does not fit the model's sensor (e.g. ``ring_method='field'``
-                without a ring field). ModelError: the network produced non-finite outputs.
+                without a ring field), or ``min_scores`` names no class of the model or holds a floor
+                that is not a finite score ≥ 0. ModelError: the network produced non-finite outputs.
         """
-        return self.detect_batch([sweep], ring_method=ring_method, decode_ms=decode_ms)[0]
+        return self.detect_batch(
+            [sweep], ring_method=ring_method, decode_ms=decode_ms, min_scores=min_scores
+        )[0]
+
+    def postprocess_config_for(self, min_scores: Mapping[str, float] | None) -> PostprocessConfig:
+        """The post-processing a call with ``min_scores`` runs (:meth:`detect`); InvalidSweepError for bad
+        floors."""
+        try:
+            return with_score_floors(self.postprocess_config, min_scores or {})
+        except ValueError as exc:
+            raise InvalidSweepError(f"min_scores: {exc}") from None
 
     def detect_batch(
-        self, sweeps: Sequence[Sweep], *, ring_method: str = "auto", decode_ms: float = 0.0
+        self,
+        sweeps: Sequence[Sweep],
+        *,
+        ring_method: str = "auto",
+        decode_ms: float = 0.0,
+        min_scores: Mapping[str, float] | None = None,
     ) -> list[DetectionResult]:
         """Detect the objects of several sweeps with ONE network run over the batch.
 
         Every range image has the model's width, so any sweeps batch together. Each result's
         ``network`` timing is the whole batch's run; ``range_image`` and ``postprocess`` are its own.
-        An empty sequence gives ``[]``.
+        ``min_scores`` applies to every sweep (:meth:`detect`). An empty sequence gives ``[]``.
         """
+        config = self.postprocess_config_for(min_scores)  # refused before any work
         if not sweeps:
             return []
         start = time.perf_counter()
@@ -334,7 +360,7 @@ class Detector:
         results = []
         for b, (sweep, image) in enumerate(zip(sweeps, images, strict=True)):
             t = time.perf_counter()
-            detections = self._detections(outputs, b, image, sweep)
+            detections = self._detections(outputs, b, image, sweep, config)
             post_ms = 1e3 * (time.perf_counter() - t)
             results.append((detections, post_ms))
         total = decode_ms + 1e3 * (time.perf_counter() - start)
@@ -350,6 +376,7 @@ class Detector:
                 ),
                 ring_method=images[b].ring_method,
                 num_points=sweeps[b].num_points,
+                score_floors=config.score_floors,
             )
             for b, (detections, post_ms) in enumerate(results)
         ]

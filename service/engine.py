@@ -44,7 +44,7 @@ import logging
 import sys
 import threading
 import time
-from collections.abc import Callable, Iterator, Sequence
+from collections.abc import Callable, Iterator, Mapping, Sequence
 from contextlib import contextmanager
 from dataclasses import dataclass
 from typing import Any
@@ -405,12 +405,14 @@ class DetectionEngine:
         decode_ms: float = 0.0,
         deadline: float | None = None,
         queue_ms: float = 0.0,
+        min_scores: Mapping[str, float] | None = None,
     ) -> DetectionResult:
         """Run the Detector on a decoded sweep (call inside :meth:`admit`).
 
         ring_method: None = the settings' default. deadline: ``time.monotonic()`` value after which the
         work is not started (DeadlineExceededError); a detection that has started runs to the end.
         queue_ms: time the request waited before this call (recorded as the ``queue`` stage).
+        min_scores: the request's per-class score floors (:meth:`service.detector.Detector.detect`).
 
         Raises:
             DeadlineExceededError, NotReadyError, InvalidSweepError (the sweep does not fit the sensor,
@@ -423,7 +425,10 @@ class DetectionEngine:
             )
         try:
             result = detector.detect(
-                sweep, ring_method=ring_method or self.settings.ring_method, decode_ms=decode_ms
+                sweep,
+                ring_method=ring_method or self.settings.ring_method,
+                decode_ms=decode_ms,
+                min_scores=min_scores,
             )
         except SensorModelError as exc:
             # The sweep does not fit the model's sensor (e.g. ring ids beyond its lasers): client input.

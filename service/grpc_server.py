@@ -65,7 +65,7 @@ import collections
 import logging
 import threading
 import time
-from collections.abc import Callable, Iterator, Sequence
+from collections.abc import Callable, Iterator, Mapping, Sequence
 from concurrent import futures
 from contextlib import ExitStack
 from dataclasses import dataclass
@@ -405,7 +405,7 @@ class _DetectorServicer(pb_grpc.DetectorServicer):
             self._engine.refusal_log.warning(log, "refused %s from %s: %s", method, context.peer(), exc)
             raise
 
-    def _model_info(self) -> pb.ModelInfo:
+    def _model_info(self, score_floors: Mapping[str, float]) -> pb.ModelInfo:
         d = self._engine.detector
         m = d.metadata
         return pb.ModelInfo(
@@ -414,7 +414,7 @@ class _DetectorServicer(pb_grpc.DetectorServicer):
             classes=list(m.class_names),
             score=d.postprocess_config.score_formula,
             flip_average=d.settings.flip_average,
-            min_scores=d.postprocess_config.score_floors,
+            min_scores=score_floors,
         )
 
     def _run(
@@ -429,6 +429,9 @@ class _DetectorServicer(pb_grpc.DetectorServicer):
                 f"unknown ring_method {request.ring_method}; use one of "
                 + ", ".join(pb.RingMethod.Name(value) for value in _RING_METHODS)
             )
+        floors = dict(request.min_scores)
+        if floors:
+            self._engine.detector.postprocess_config_for(floors)  # refused before the points are decoded
         decoded = self._engine.decode(
             request.points,
             fields=list(request.fields) or None,
@@ -441,6 +444,7 @@ class _DetectorServicer(pb_grpc.DetectorServicer):
             decode_ms=decoded.decode_ms,
             deadline=deadline,
             queue_ms=queue_ms,
+            min_scores=floors,
         )
         return result, queue_ms
 
@@ -460,7 +464,7 @@ class _DetectorServicer(pb_grpc.DetectorServicer):
                 total_ms=t.total,
                 queue_ms=queue_ms,
             ),
-            model=self._model_info(),
+            model=self._model_info(result.score_floors),
             num_points=result.num_points,
             ring_method=result.ring_method,
             dropped_frames=dropped,

@@ -50,7 +50,7 @@ import dataclasses
 import json
 import math
 import numbers
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -68,9 +68,11 @@ __all__ = [
     "PostprocessConfig",
     "RawDetections",
     "cluster_stages",
+    "parse_score_floors",
     "postprocess",
     "split_override",
     "with_overrides",
+    "with_score_floors",
 ]
 
 
@@ -221,8 +223,9 @@ class PostprocessConfig:
 
     @property
     def score_floors(self) -> dict[str, float]:
-        """The classes that have a score floor, name → floor (1/m): what every answer reports."""
-        return {n: f for n, f in zip(self.class_names, self.min_scores, strict=True) if f is not None}
+        """The classes that have a score floor, name → floor (1/m): what every answer reports. A floor of 0
+        keeps every box (scores are never negative), so it is no floor and is left out."""
+        return {n: f for n, f in zip(self.class_names, self.min_scores, strict=True) if f}
 
     @property
     def min_scores(self) -> tuple[float | None, ...]:
@@ -303,6 +306,64 @@ def with_overrides(base: PostprocessConfig, overrides: Sequence[str]) -> Postpro
         if single in changes and per_class not in changes:
             changes[per_class] = None
     return dataclasses.replace(base, **changes)
+
+
+def parse_score_floors(text: str) -> dict[str, float]:
+    """Per-class score floors written ``"vehicle:0.4,pedestrian:1"`` (a query-string value, a CLI
+    argument) → ``{"vehicle": 0.4, "pedestrian": 1.0}``. Whitespace around the parts is ignored; an empty
+    text is no floor. Which names and values a model takes is :func:`with_score_floors`' business.
+
+    Raises:
+        ValueError: an item without ``:``, an empty name, a value that is not a number, or a class named
+            twice (the message quotes the item).
+    """
+    floors: dict[str, float] = {}
+    if not text.strip():
+        return floors
+    for item in text.split(","):
+        name, sep, value = item.partition(":")
+        name = name.strip()
+        if not sep or not name:
+            raise ValueError(f"{item.strip()!r} is not CLASS:SCORE (e.g. 'vehicle:0.4,pedestrian:1')")
+        if name in floors:
+            raise ValueError(f"{name!r} has two floors")
+        try:
+            floors[name] = float(value)
+        except ValueError:
+            raise ValueError(f"{item.strip()!r}: {value.strip()!r} is not a number") from None
+    return floors
+
+
+def with_score_floors(base: PostprocessConfig, floors: Mapping[str, float]) -> PostprocessConfig:
+    """``base`` with per-class score floors raised to ``floors`` (class name → floor, 1/m): each class keeps
+    the higher of its own floor and the one given, so a caller can ask for fewer boxes than ``base``
+    answers, never for more. Classes not named keep theirs. An empty mapping returns ``base`` itself.
+
+    Raises:
+        ValueError: a name that is not one of ``base.class_names``, or a floor that is not a finite number
+            ≥ 0 (the message names it).
+    """
+    if not floors:
+        return base
+    unknown = sorted(set(floors) - set(base.class_names))
+    if unknown:
+        raise ValueError(
+            f"no class {', '.join(repr(n) for n in unknown)}; "
+            f"the model's classes are {', '.join(base.class_names)}"
+        )
+    for name, value in floors.items():
+        if (
+            isinstance(value, bool)
+            or not isinstance(value, numbers.Real)
+            or not math.isfinite(value)
+            or value < 0
+        ):
+            raise ValueError(f"the floor of {name!r} must be a finite score ≥ 0 (1/m), got {value!r}")
+    merged = tuple(
+        max(own or 0.0, float(floors.get(name, 0.0)))
+        for name, own in zip(base.class_names, base.min_scores, strict=True)
+    )
+    return dataclasses.replace(base, class_min_scores=merged)
 
 
 @dataclass(frozen=True)

@@ -66,6 +66,7 @@ from service.errors import (
     UnauthenticatedError,
 )
 from service.metrics import CONTENT_TYPE_LATEST
+from service.postprocess import parse_score_floors
 from service.settings import ServiceSettings, load_settings
 from service.sweep import parse_fields, quoted
 
@@ -453,9 +454,27 @@ class DetectParams(BaseModel):
     output: Literal["json", "png"] = Field(
         "json", alias="format", description="json: the detections; png: a top-view picture of them"
     )
+    min_scores: str | None = Field(
+        None,
+        max_length=400,
+        description="per-class score floors for this request, CLASS:SCORE comma-separated (1/m, the unit of "
+        "score): only the detections of each class scoring at least its floor are answered; they raise the "
+        "server's own floors (the answer's model.min_scores has those in effect), never lower them",
+        examples=["vehicle:0.4,pedestrian:1,bike:0.9"],
+    )
 
 
 _DETECT_QUERY = frozenset(field.alias or name for name, field in DetectParams.model_fields.items())
+
+
+def _score_floors(text: str | None) -> dict[str, float] | None:
+    """The ``min_scores`` query value as floors (InvalidSweepError, a 400, when malformed)."""
+    if text is None:
+        return None
+    try:
+        return parse_score_floors(text)
+    except ValueError as exc:
+        raise InvalidSweepError(f"min_scores: {exc}") from None
 
 
 def _detect_params(request: Request) -> DetectParams:
@@ -546,6 +565,9 @@ async def detect(request: Request, engine: Engine) -> Response:
     _authenticate(request, engine)
     params = _detect_params(request)
     layout = parse_fields(params.fields) if params.fields is not None else None
+    floors = _score_floors(params.min_scores)
+    if floors:
+        engine.detector.postprocess_config_for(floors)  # a class the model lacks: refused before the body
     media_type = _media_type(request)
     arrival: float = request.state.arrival
     settings = engine.settings
@@ -565,7 +587,7 @@ async def detect(request: Request, engine: Engine) -> Response:
             queue_ms = 1e3 * (started - arrival)
             result = engine.detect(
                 decoded.sweep, ring_method=params.ring_method, decode_ms=decoded.decode_ms,
-                deadline=deadline, queue_ms=queue_ms,
+                deadline=deadline, queue_ms=queue_ms, min_scores=floors,
             )  # fmt: skip
             if params.output == "png":
                 return _topview(engine, decoded.sweep.points, result.detections), "image/png"
@@ -580,7 +602,7 @@ async def detect(request: Request, engine: Engine) -> Response:
                     "version": metadata.model_version,
                     "score": engine.detector.postprocess_config.score_formula,
                     "flip_average": engine.detector.settings.flip_average,
-                    "min_scores": engine.detector.postprocess_config.score_floors,
+                    "min_scores": result.score_floors,
                 },
                 # orjson writes a dataclass field by field in declaration order: Detection.to_dict's JSON
                 # without building 200 dicts first (0.5 ms on 2 cores).

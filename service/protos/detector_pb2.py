@@ -24,31 +24,35 @@ _sym_db = _symbol_database.Default()
 
 
 
-DESCRIPTOR = _descriptor_pool.Default().AddSerializedFile(b'\n\x1alasernet/v1/detector.proto\x12\x0blasernet.v1\"\x9e\x01\n\rDetectRequest\x12\x10\n\x08\x66rame_id\x18\x01 \x01(\t\x12\x14\n\x0ctimestamp_ns\x18\x02 \x01(\x03\x12\x0e\n\x06points\x18\x03 \x01(\x0c\x12\x0e\n\x06\x66ields\x18\x04 \x03(\t\x12\x17\n\x0fintensity_scale\x18\x05 \x01(\x02\x12,\n\x0bring_method\x18\x06 \x01(\x0e\x32\x17.lasernet.v1.RingMethod\"\x86\x02\n\tDetection\x12\r\n\x05label\x18\x01 \x01(\t\x12\r\n\x05score\x18\x02 \x01(\x02\x12\x13\n\x0bprobability\x18\x03 \x01(\x02\x12\x10\n\x08\x63\x65nter_x\x18\x04 \x01(\x02\x12\x10\n\x08\x63\x65nter_y\x18\x05 \x01(\x02\x12\t\n\x01z\x18\x06 \x01(\x02\x12\x0e\n\x06length\x18\x07 \x01(\x02\x12\r\n\x05width\x18\x08 \x01(\x02\x12\x0e\n\x06height\x18\t \x01(\x02\x12\x0f\n\x07heading\x18\n \x01(\x02\x12\x0f\n\x07\x63orners\x18\x0b \x03(\x02\x12\r\n\x05sigma\x18\x0c \x01(\x02\x12\x10\n\x08variance\x18\r \x01(\x02\x12\x11\n\tcomponent\x18\x0e \x01(\r\x12\x12\n\nnum_points\x18\x0f \x01(\r\"\x84\x01\n\x07Timings\x12\x11\n\tdecode_ms\x18\x01 \x01(\x02\x12\x16\n\x0erange_image_ms\x18\x02 \x01(\x02\x12\x12\n\nnetwork_ms\x18\x03 \x01(\x02\x12\x16\n\x0epostprocess_ms\x18\x04 \x01(\x02\x12\x10\n\x08total_ms\x18\x05 \x01(\x02\x12\x10\n\x08queue_ms\x18\x06 \x01(\x02\"\xcd\x01\n\tModelInfo\x12\x0c\n\x04name\x18\x01 \x01(\t\x12\x0f\n\x07version\x18\x02 \x01(\t\x12\x0f\n\x07\x63lasses\x18\x03 \x03(\t\x12\r\n\x05score\x18\x04 \x01(\t\x12\x14\n\x0c\x66lip_average\x18\x05 \x01(\x08\x12\x39\n\nmin_scores\x18\x06 \x03(\x0b\x32%.lasernet.v1.ModelInfo.MinScoresEntry\x1a\x30\n\x0eMinScoresEntry\x12\x0b\n\x03key\x18\x01 \x01(\t\x12\r\n\x05value\x18\x02 \x01(\x01:\x02\x38\x01\"\xae\x02\n\x0e\x44\x65tectResponse\x12\x10\n\x08\x66rame_id\x18\x01 \x01(\t\x12\x14\n\x0ctimestamp_ns\x18\x02 \x01(\x03\x12(\n\x06status\x18\x03 \x01(\x0e\x32\x18.lasernet.v1.FrameStatus\x12\x0f\n\x07message\x18\x04 \x01(\t\x12*\n\ndetections\x18\x05 \x03(\x0b\x32\x16.lasernet.v1.Detection\x12%\n\x07timings\x18\x06 \x01(\x0b\x32\x14.lasernet.v1.Timings\x12%\n\x05model\x18\x07 \x01(\x0b\x32\x16.lasernet.v1.ModelInfo\x12\x12\n\nnum_points\x18\x08 \x01(\r\x12\x13\n\x0bring_method\x18\t \x01(\t\x12\x16\n\x0e\x64ropped_frames\x18\n \x01(\x04*j\n\nRingMethod\x12\x14\n\x10RING_METHOD_AUTO\x10\x00\x12\x15\n\x11RING_METHOD_FIELD\x10\x01\x12\x15\n\x11RING_METHOD_ORDER\x10\x02\x12\x18\n\x14RING_METHOD_GEOMETRY\x10\x03*\xbc\x01\n\x0b\x46rameStatus\x12\x1c\n\x18\x46RAME_STATUS_UNSPECIFIED\x10\x00\x12\x13\n\x0f\x46RAME_STATUS_OK\x10\x01\x12\x18\n\x14\x46RAME_STATUS_DROPPED\x10\x02\x12!\n\x1d\x46RAME_STATUS_INVALID_ARGUMENT\x10\x03\x12\"\n\x1e\x46RAME_STATUS_DEADLINE_EXCEEDED\x10\x04\x12\x19\n\x15\x46RAME_STATUS_INTERNAL\x10\x05\x32\x9a\x01\n\x08\x44\x65tector\x12\x41\n\x06\x44\x65tect\x12\x1a.lasernet.v1.DetectRequest\x1a\x1b.lasernet.v1.DetectResponse\x12K\n\x0cStreamDetect\x12\x1a.lasernet.v1.DetectRequest\x1a\x1b.lasernet.v1.DetectResponse(\x01\x30\x01\x62\x06proto3')
+DESCRIPTOR = _descriptor_pool.Default().AddSerializedFile(b'\n\x1alasernet/v1/detector.proto\x12\x0blasernet.v1\"\x8f\x02\n\rDetectRequest\x12\x10\n\x08\x66rame_id\x18\x01 \x01(\t\x12\x14\n\x0ctimestamp_ns\x18\x02 \x01(\x03\x12\x0e\n\x06points\x18\x03 \x01(\x0c\x12\x0e\n\x06\x66ields\x18\x04 \x03(\t\x12\x17\n\x0fintensity_scale\x18\x05 \x01(\x02\x12,\n\x0bring_method\x18\x06 \x01(\x0e\x32\x17.lasernet.v1.RingMethod\x12=\n\nmin_scores\x18\x07 \x03(\x0b\x32).lasernet.v1.DetectRequest.MinScoresEntry\x1a\x30\n\x0eMinScoresEntry\x12\x0b\n\x03key\x18\x01 \x01(\t\x12\r\n\x05value\x18\x02 \x01(\x01:\x02\x38\x01\"\x86\x02\n\tDetection\x12\r\n\x05label\x18\x01 \x01(\t\x12\r\n\x05score\x18\x02 \x01(\x02\x12\x13\n\x0bprobability\x18\x03 \x01(\x02\x12\x10\n\x08\x63\x65nter_x\x18\x04 \x01(\x02\x12\x10\n\x08\x63\x65nter_y\x18\x05 \x01(\x02\x12\t\n\x01z\x18\x06 \x01(\x02\x12\x0e\n\x06length\x18\x07 \x01(\x02\x12\r\n\x05width\x18\x08 \x01(\x02\x12\x0e\n\x06height\x18\t \x01(\x02\x12\x0f\n\x07heading\x18\n \x01(\x02\x12\x0f\n\x07\x63orners\x18\x0b \x03(\x02\x12\r\n\x05sigma\x18\x0c \x01(\x02\x12\x10\n\x08variance\x18\r \x01(\x02\x12\x11\n\tcomponent\x18\x0e \x01(\r\x12\x12\n\nnum_points\x18\x0f \x01(\r\"\x84\x01\n\x07Timings\x12\x11\n\tdecode_ms\x18\x01 \x01(\x02\x12\x16\n\x0erange_image_ms\x18\x02 \x01(\x02\x12\x12\n\nnetwork_ms\x18\x03 \x01(\x02\x12\x16\n\x0epostprocess_ms\x18\x04 \x01(\x02\x12\x10\n\x08total_ms\x18\x05 \x01(\x02\x12\x10\n\x08queue_ms\x18\x06 \x01(\x02\"\xcd\x01\n\tModelInfo\x12\x0c\n\x04name\x18\x01 \x01(\t\x12\x0f\n\x07version\x18\x02 \x01(\t\x12\x0f\n\x07\x63lasses\x18\x03 \x03(\t\x12\r\n\x05score\x18\x04 \x01(\t\x12\x14\n\x0c\x66lip_average\x18\x05 \x01(\x08\x12\x39\n\nmin_scores\x18\x06 \x03(\x0b\x32%.lasernet.v1.ModelInfo.MinScoresEntry\x1a\x30\n\x0eMinScoresEntry\x12\x0b\n\x03key\x18\x01 \x01(\t\x12\r\n\x05value\x18\x02 \x01(\x01:\x02\x38\x01\"\xae\x02\n\x0e\x44\x65tectResponse\x12\x10\n\x08\x66rame_id\x18\x01 \x01(\t\x12\x14\n\x0ctimestamp_ns\x18\x02 \x01(\x03\x12(\n\x06status\x18\x03 \x01(\x0e\x32\x18.lasernet.v1.FrameStatus\x12\x0f\n\x07message\x18\x04 \x01(\t\x12*\n\ndetections\x18\x05 \x03(\x0b\x32\x16.lasernet.v1.Detection\x12%\n\x07timings\x18\x06 \x01(\x0b\x32\x14.lasernet.v1.Timings\x12%\n\x05model\x18\x07 \x01(\x0b\x32\x16.lasernet.v1.ModelInfo\x12\x12\n\nnum_points\x18\x08 \x01(\r\x12\x13\n\x0bring_method\x18\t \x01(\t\x12\x16\n\x0e\x64ropped_frames\x18\n \x01(\x04*j\n\nRingMethod\x12\x14\n\x10RING_METHOD_AUTO\x10\x00\x12\x15\n\x11RING_METHOD_FIELD\x10\x01\x12\x15\n\x11RING_METHOD_ORDER\x10\x02\x12\x18\n\x14RING_METHOD_GEOMETRY\x10\x03*\xbc\x01\n\x0b\x46rameStatus\x12\x1c\n\x18\x46RAME_STATUS_UNSPECIFIED\x10\x00\x12\x13\n\x0f\x46RAME_STATUS_OK\x10\x01\x12\x18\n\x14\x46RAME_STATUS_DROPPED\x10\x02\x12!\n\x1d\x46RAME_STATUS_INVALID_ARGUMENT\x10\x03\x12\"\n\x1e\x46RAME_STATUS_DEADLINE_EXCEEDED\x10\x04\x12\x19\n\x15\x46RAME_STATUS_INTERNAL\x10\x05\x32\x9a\x01\n\x08\x44\x65tector\x12\x41\n\x06\x44\x65tect\x12\x1a.lasernet.v1.DetectRequest\x1a\x1b.lasernet.v1.DetectResponse\x12K\n\x0cStreamDetect\x12\x1a.lasernet.v1.DetectRequest\x1a\x1b.lasernet.v1.DetectResponse(\x01\x30\x01\x62\x06proto3')
 
 _globals = globals()
 _builder.BuildMessageAndEnumDescriptors(DESCRIPTOR, _globals)
 _builder.BuildTopDescriptorsAndMessages(DESCRIPTOR, 'lasernet.v1.detector_pb2', _globals)
 if not _descriptor._USE_C_DESCRIPTORS:
   DESCRIPTOR._loaded_options = None
+  _globals['_DETECTREQUEST_MINSCORESENTRY']._loaded_options = None
+  _globals['_DETECTREQUEST_MINSCORESENTRY']._serialized_options = b'8\001'
   _globals['_MODELINFO_MINSCORESENTRY']._loaded_options = None
   _globals['_MODELINFO_MINSCORESENTRY']._serialized_options = b'8\001'
-  _globals['_RINGMETHOD']._serialized_start=1117
-  _globals['_RINGMETHOD']._serialized_end=1223
-  _globals['_FRAMESTATUS']._serialized_start=1226
-  _globals['_FRAMESTATUS']._serialized_end=1414
+  _globals['_RINGMETHOD']._serialized_start=1230
+  _globals['_RINGMETHOD']._serialized_end=1336
+  _globals['_FRAMESTATUS']._serialized_start=1339
+  _globals['_FRAMESTATUS']._serialized_end=1527
   _globals['_DETECTREQUEST']._serialized_start=44
-  _globals['_DETECTREQUEST']._serialized_end=202
-  _globals['_DETECTION']._serialized_start=205
-  _globals['_DETECTION']._serialized_end=467
-  _globals['_TIMINGS']._serialized_start=470
-  _globals['_TIMINGS']._serialized_end=602
-  _globals['_MODELINFO']._serialized_start=605
-  _globals['_MODELINFO']._serialized_end=810
-  _globals['_MODELINFO_MINSCORESENTRY']._serialized_start=762
-  _globals['_MODELINFO_MINSCORESENTRY']._serialized_end=810
-  _globals['_DETECTRESPONSE']._serialized_start=813
-  _globals['_DETECTRESPONSE']._serialized_end=1115
-  _globals['_DETECTOR']._serialized_start=1417
-  _globals['_DETECTOR']._serialized_end=1571
+  _globals['_DETECTREQUEST']._serialized_end=315
+  _globals['_DETECTREQUEST_MINSCORESENTRY']._serialized_start=267
+  _globals['_DETECTREQUEST_MINSCORESENTRY']._serialized_end=315
+  _globals['_DETECTION']._serialized_start=318
+  _globals['_DETECTION']._serialized_end=580
+  _globals['_TIMINGS']._serialized_start=583
+  _globals['_TIMINGS']._serialized_end=715
+  _globals['_MODELINFO']._serialized_start=718
+  _globals['_MODELINFO']._serialized_end=923
+  _globals['_MODELINFO_MINSCORESENTRY']._serialized_start=267
+  _globals['_MODELINFO_MINSCORESENTRY']._serialized_end=315
+  _globals['_DETECTRESPONSE']._serialized_start=926
+  _globals['_DETECTRESPONSE']._serialized_end=1228
+  _globals['_DETECTOR']._serialized_start=1530
+  _globals['_DETECTOR']._serialized_end=1684
 # @@protoc_insertion_point(module_scope)

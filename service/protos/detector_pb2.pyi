@@ -34,20 +34,29 @@ FRAME_STATUS_DEADLINE_EXCEEDED: FrameStatus
 FRAME_STATUS_INTERNAL: FrameStatus
 
 class DetectRequest(_message.Message):
-    __slots__ = ("frame_id", "timestamp_ns", "points", "fields", "intensity_scale", "ring_method")
+    __slots__ = ("frame_id", "timestamp_ns", "points", "fields", "intensity_scale", "ring_method", "min_scores")
+    class MinScoresEntry(_message.Message):
+        __slots__ = ("key", "value")
+        KEY_FIELD_NUMBER: _ClassVar[int]
+        VALUE_FIELD_NUMBER: _ClassVar[int]
+        key: str
+        value: float
+        def __init__(self, key: _Optional[str] = ..., value: _Optional[float] = ...) -> None: ...
     FRAME_ID_FIELD_NUMBER: _ClassVar[int]
     TIMESTAMP_NS_FIELD_NUMBER: _ClassVar[int]
     POINTS_FIELD_NUMBER: _ClassVar[int]
     FIELDS_FIELD_NUMBER: _ClassVar[int]
     INTENSITY_SCALE_FIELD_NUMBER: _ClassVar[int]
     RING_METHOD_FIELD_NUMBER: _ClassVar[int]
+    MIN_SCORES_FIELD_NUMBER: _ClassVar[int]
     frame_id: str
     timestamp_ns: int
     points: bytes
     fields: _containers.RepeatedScalarFieldContainer[str]
     intensity_scale: float
     ring_method: RingMethod
-    def __init__(self, frame_id: _Optional[str] = ..., timestamp_ns: _Optional[int] = ..., points: _Optional[bytes] = ..., fields: _Optional[_Iterable[str]] = ..., intensity_scale: _Optional[float] = ..., ring_method: _Optional[_Union[RingMethod, str]] = ...) -> None: ...
+    min_scores: _containers.ScalarMap[str, float]
+    def __init__(self, frame_id: _Optional[str] = ..., timestamp_ns: _Optional[int] = ..., points: _Optional[bytes] = ..., fields: _Optional[_Iterable[str]] = ..., intensity_scale: _Optional[float] = ..., ring_method: _Optional[_Union[RingMethod, str]] = ..., min_scores: _Optional[_Mapping[str, float]] = ...) -> None: ...
 
 class Detection(_message.Message):
     __slots__ = ("label", "score", "probability", "center_x", "center_y", "z", "length", "width", "height", "heading", "corners", "sigma", "variance", "component", "num_points")

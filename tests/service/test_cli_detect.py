@@ -225,10 +225,9 @@ def test_postprocess_overrides_change_what_detect_finds(
         floors = [floor if name == top["label"] else 0.0 for name in names]
         assert main([*base, "--postprocess", "class_min_scores=" + json.dumps(floors)]) == 0
         floored = json.loads(capsys.readouterr().out)
-        assert floored["model"]["min_scores"] == dict(zip(names, floors, strict=True))
-        expected = [
-            d for d in plain["detections"] if d["score"] >= floored["model"]["min_scores"][d["label"]]
-        ]
+        # a floor of 0 keeps every box: no floor, left out of the answer
+        assert floored["model"]["min_scores"] == {top["label"]: floor}
+        expected = [d for d in plain["detections"] if d["score"] >= floors[names.index(d["label"])]]
         assert (top in expected) is kept
         assert [(d["label"], d["score"]) for d in floored["detections"]] == [
             (d["label"], d["score"]) for d in expected

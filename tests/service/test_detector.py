@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+import re
 import threading
 from dataclasses import replace
 from pathlib import Path
@@ -172,6 +173,40 @@ def test_batch_equals_singles(detector: Detector, sim_sweep: Sweep) -> None:
             assert a.label == b.label and a.component == b.component and a.num_points == b.num_points
             assert a.score == pytest.approx(b.score, rel=1e-4)
             np.testing.assert_allclose(a.corners, b.corners, atol=1e-4)
+
+
+def test_a_calls_score_floors_are_a_detector_with_those_floors(detector: Detector, sim_sweep: Sweep) -> None:
+    """detect(min_scores=...) answers what post-processing with those class_min_scores answers (one network
+    run, post-processed both ways), applies to every sweep of a batch, and refuses what no model class or
+    no score could be."""
+    from model_export.data.simulator import simulate_frame
+    from service.errors import InvalidSweepError
+    from tests.model_fixtures import median_floors
+
+    sweep = Sweep(points=simulate_frame(3).sweep.points)  # where the tiny model finds a dozen boxes
+    plain = detector.detect(sweep)
+    floors = median_floors(plain.detections)
+    asked = detector.detect(sweep, min_scores=floors)
+    image, outputs = detector.network_outputs(sweep)
+    config = replace(detector.postprocess_config, class_min_scores=tuple(floors.values()))
+    assert asked.detections == detector.detections_from_outputs(outputs, image, sweep, config=config)
+    assert 0 < len(asked.detections) < len(plain.detections)
+    assert asked.score_floors == {c: f for c, f in floors.items() if f} and plain.score_floors == {}
+    sweeps = [sweep, sim_sweep]
+    for alone, together in zip(sweeps, detector.detect_batch(sweeps, min_scores=floors), strict=True):
+        assert [d.score for d in together.detections] == pytest.approx(
+            [d.score for d in detector.detect(alone, min_scores=floors).detections], rel=1e-4
+        )
+    for bad, words in (
+        ({"car": 1.0}, "min_scores: no class 'car'; the model's classes are vehicle, pedestrian, bike"),
+        ({"bike": -0.5}, "the floor of 'bike' must be a finite score ≥ 0"),
+        ({"bike": math.inf}, "the floor of 'bike' must be a finite score ≥ 0"),
+        ({"bike": "high"}, "the floor of 'bike' must be a finite score ≥ 0"),
+    ):
+        with pytest.raises(InvalidSweepError, match=re.escape(words)):
+            detector.detect(sim_sweep, min_scores=bad)
+    with pytest.raises(InvalidSweepError, match="no class 'car'"):
+        detector.detect_batch([], min_scores={"car": 1.0})  # refused before any work, even none
 
 
 def test_one_network_run_post_processed_several_ways(detector: Detector, sim_sweep: Sweep) -> None:

@@ -123,21 +123,30 @@ def test_a_server_with_score_floors_says_so_and_answers_only_what_reaches_them(t
     floored = Detector(
         tiny_model_path, settings=DetectorSettings(warmup=False, postprocess_overrides=overrides)
     )
-    assert floored.postprocess_config.score_floors == floors
+    assert floored.postprocess_config.score_floors == {c: f for c, f in floors.items() if f}  # 0: no floor
     kept = [(d.label, d.score) for d in plain if d.score >= floors[d.label]]
     assert 0 < len(kept) < len(plain)
     assert [(d.label, d.score) for d in floored.detect(sweep).detections] == kept
     _assert_detect_equals_the_detector(floored, "floored", sweep)
+    # the same floors asked for by the request, of a server without floors of its own
+    plain_model = Detector(tiny_model_path, settings=DetectorSettings(warmup=False))
+    asked = plain_model.detect(sweep, min_scores=floors)
+    assert [(d.label, d.score) for d in asked.detections] == kept
+    assert asked.score_floors == floored.postprocess_config.score_floors
+    _assert_detect_equals_the_detector(plain_model, "asked", sweep, min_scores=floors)
 
 
-def _assert_detect_equals_the_detector(detector: Detector, frame_id: str, sweep: Sweep) -> None:
-    """Every field of a Detect answer is the Detector's own value for the same sweep (float32 on the wire)."""
-    expected = detector.detect(sweep)
+def _assert_detect_equals_the_detector(
+    detector: Detector, frame_id: str, sweep: Sweep, min_scores: dict[str, float] | None = None
+) -> None:
+    """Every field of a Detect answer is the Detector's own value for the same sweep (float32 on the wire),
+    the request's score floors (``min_scores``) applied on both sides."""
+    expected = detector.detect(sweep, min_scores=min_scores)
     assert expected.detections, "the tiny model should find something in this sweep, or this test is void"
     data = np.ascontiguousarray(sweep.points, dtype="<f4").tobytes()
     engine = ready_engine(detector)
     with serving(engine) as server, grpc.insecure_channel(target(server)) as channel:
-        request = pb.DetectRequest(frame_id=frame_id, timestamp_ns=-5, points=data)
+        request = pb.DetectRequest(frame_id=frame_id, timestamp_ns=-5, points=data, min_scores=min_scores)
         response = pb_grpc.DetectorStub(channel).Detect(request, timeout=30)
 
     assert (response.frame_id, response.timestamp_ns, response.status) == (frame_id, -5, pb.FRAME_STATUS_OK)
@@ -148,7 +157,7 @@ def _assert_detect_equals_the_detector(detector: Detector, frame_id: str, sweep:
     assert tuple(response.model.classes) == m.class_names
     assert response.model.score == "alpha / (2 sigma)"  # the tiny model keeps the paper's score
     assert response.model.flip_average is detector.settings.flip_average
-    assert dict(response.model.min_scores) == detector.postprocess_config.score_floors
+    assert dict(response.model.min_scores) == expected.score_floors
     assert len(response.detections) == len(expected.detections)
     approx = lambda value: pytest.approx(value, rel=1e-6, abs=1e-6)  # noqa: E731 (float32 on the wire)
     for got, want in zip(response.detections, expected.detections, strict=True):
@@ -196,6 +205,14 @@ BAD_INPUTS = {
     "too many points": (dict(points=b"\0" * 16 * 1001), "more than the limit max_points=1000"),
     "bad intensity scale": (dict(points=b"\0" * 16, intensity_scale=-1), "intensity_scale"),
     "unknown ring method": (dict(points=b"\0" * 16, ring_method=9), "unknown ring_method 9"),
+    "min_scores of no class": (
+        dict(points=b"\0" * 16, min_scores={"car": 1.0}),
+        "min_scores: no class 'car'; the model's classes are vehicle, pedestrian, bike",
+    ),
+    "min_scores not finite": (
+        dict(points=b"\0" * 16, min_scores={"bike": float("nan")}),
+        "the floor of 'bike' must be a finite score ≥ 0",
+    ),
     "field ring method without a ring field": (
         dict(points=np.array([[5, 0, 0, 0.5]], "<f4").tobytes(), ring_method=pb.RING_METHOD_FIELD),
         "needs a ring field",
@@ -476,17 +493,20 @@ def test_bad_frames_mid_stream_are_answered_and_later_frames_succeed(
         frame(nan.tobytes(), 3),
         frame(points, 4, fields=["x", "y", "z", "reflectivity"]),
         frame(points, 5),
+        frame(points, 6, min_scores={"car": 1.0}),
+        frame(points, 7),
     ]
     with serving(engine) as server, grpc.insecure_channel(target(server)) as channel:
         responses = list(pb_grpc.DetectorStub(channel).StreamDetect(iter(requests), timeout=30))
     ok, bad = pb.FRAME_STATUS_OK, pb.FRAME_STATUS_INVALID_ARGUMENT
     assert [r.frame_id for r in responses] == [q.frame_id for q in requests]
-    assert [r.status for r in responses] == [ok, bad, ok, bad, bad, ok]
+    assert [r.status for r in responses] == [ok, bad, ok, bad, bad, ok, bad, ok]
     assert "not a multiple of 16" in responses[1].message
     assert "non-finite" in responses[3].message
     assert "unknown field 'reflectivity'" in responses[4].message
-    assert responses[5].detections == responses[0].detections  # same sweep, same answer
-    assert requests_total(engine, "StreamDetect", "invalid_argument") == 3
+    assert "min_scores: no class 'car'" in responses[6].message
+    assert responses[5].detections == responses[7].detections == responses[0].detections  # same sweep
+    assert requests_total(engine, "StreamDetect", "invalid_argument") == 4
 
 
 def test_frame_that_waits_past_the_timeout_is_deadline_exceeded(detector: Detector, points: bytes) -> None:

@@ -19,8 +19,10 @@ from service.postprocess import (
     RawDetections,
     cluster_stages,
     foreground_pixels,
+    parse_score_floors,
     postprocess,
     with_overrides,
+    with_score_floors,
 )
 from service.reference.postprocess import (
     adaptive_nms_shapely_reference,
@@ -841,3 +843,48 @@ def test_overrides_change_the_named_fields_and_keep_the_rest() -> None:
 def test_overrides_refuse_what_the_config_cannot_take(item: str, message: str) -> None:
     with pytest.raises(ValueError, match=re.escape(message)):
         with_overrides(PostprocessConfig(), [item])
+
+
+def test_score_floors_parse_from_text() -> None:
+    assert parse_score_floors("vehicle:0.4,pedestrian:1") == {"vehicle": 0.4, "pedestrian": 1.0}
+    assert parse_score_floors(" bike : 2.5e-1 ") == {"bike": 0.25}
+    assert parse_score_floors("") == parse_score_floors("  ") == {}
+    for text, words in (
+        ("vehicle=0.4", "'vehicle=0.4' is not CLASS:SCORE"),
+        ("vehicle:0.4,", "'' is not CLASS:SCORE"),
+        (":0.4", "':0.4' is not CLASS:SCORE"),
+        ("bike:high", "'bike:high': 'high' is not a number"),
+        ("bike:1,bike:2", "'bike' has two floors"),
+    ):
+        with pytest.raises(ValueError, match=re.escape(words)):
+            parse_score_floors(text)
+
+
+def test_with_score_floors_takes_the_higher_floor_per_class(rng: np.random.Generator) -> None:
+    names = ("vehicle", "pedestrian", "bike")
+    for _ in range(200):
+        own = [None if rng.random() < 0.3 else float(rng.uniform(0, 2)) for _ in names]
+        base = PostprocessConfig(class_min_scores=None if None in own else tuple(own))
+        if None in own and rng.random() < 0.5:
+            base = PostprocessConfig(min_score=float(rng.uniform(0, 2)))
+        asked = {n: float(rng.uniform(0, 2)) for n in names if rng.random() < 0.6}
+        merged = with_score_floors(base, asked)
+        for c, name in enumerate(names):  # by hand: the larger of the two, a missing one counting as 0
+            mine = base.min_scores[c] or 0.0
+            assert (merged.min_scores[c] or 0.0) == max(mine, asked.get(name, 0.0)), (base, asked)
+        assert merged.score_floors == {n: f for n, f in zip(names, merged.min_scores, strict=True) if f}
+        # everything else is the base's
+        assert dataclasses.replace(merged, class_min_scores=base.class_min_scores) == base
+    base = PostprocessConfig(min_score=0.3)
+    assert with_score_floors(base, {}) is base
+    for floors, words in (
+        (
+            {"car": 1.0, "bus": 2.0},
+            "no class 'bus', 'car'; the model's classes are vehicle, pedestrian, bike",
+        ),
+        ({"bike": -1.0}, "the floor of 'bike' must be a finite score ≥ 0 (1/m), got -1.0"),
+        ({"bike": float("nan")}, "the floor of 'bike' must be a finite score ≥ 0"),
+        ({"bike": True}, "the floor of 'bike' must be a finite score ≥ 0"),
+    ):
+        with pytest.raises(ValueError, match=re.escape(words)):
+            with_score_floors(base, floors)

@@ -344,6 +344,38 @@ BAD_INPUTS = {
     ),
     "bad scale": (b"\0" * 16, None, {"intensity_scale": "-1"}, 422, "invalid_argument", "intensity_scale"),
     "bad format": (b"\0" * 16, None, {"format": "gif"}, 422, "invalid_argument", "'format'"),
+    "min_scores not CLASS:SCORE": (
+        b"\0" * 16,
+        None,
+        {"min_scores": "vehicle=0.4"},
+        400,
+        "invalid_argument",
+        "min_scores: 'vehicle=0.4' is not CLASS:SCORE",
+    ),
+    "min_scores of no class": (
+        b"\0" * 16,
+        None,
+        {"min_scores": "car:0.4"},
+        400,
+        "invalid_argument",
+        "min_scores: no class 'car'; the model's classes are vehicle, pedestrian, bike",
+    ),
+    "min_scores negative": (
+        b"\0" * 16,
+        None,
+        {"min_scores": "bike:-1"},
+        400,
+        "invalid_argument",
+        "the floor of 'bike' must be a finite score ≥ 0",
+    ),
+    "min_scores not a number": (
+        b"\0" * 16,
+        None,
+        {"min_scores": "bike:high"},
+        400,
+        "invalid_argument",
+        "'bike:high': 'high' is not a number",
+    ),
     "bad timestamp": (b"\0" * 16, None, {"timestamp_ns": "noon"}, 422, "invalid_argument", "timestamp_ns"),
     "unknown parameter": (
         b"\0" * 16,
@@ -759,6 +791,7 @@ def test_openapi_documents_the_three_body_encodings_and_the_answer(server: str) 
         "intensity_scale",
         "ring_method",
         "format",
+        "min_scores",
     }
     assert all(p["in"] == "query" and not p["required"] and p["description"] for p in parameters.values())
     assert parameters["intensity_scale"]["schema"]["exclusiveMinimum"] == 0
@@ -808,32 +841,52 @@ def test_curl_posts_a_sweep_file(server: str, tmp_path: Path, small_bytes: bytes
     assert status == 415 and "--data-binary" in json.loads(body)["error"]["message"]
 
 
-def test_a_server_with_score_floors_says_so_and_answers_only_what_reaches_them(tiny_model_path: Path) -> None:
-    """Per-class score floors (class_min_scores) are in the answer's model.min_scores, and the detections are
-    the plain ones of each class at or above its floor."""
+def test_score_floors_of_the_server_and_of_the_request_answer_only_what_reaches_them(
+    tiny_model_path: Path,
+) -> None:
+    """Per-class score floors, the server's (class_min_scores) or a request's (?min_scores=CLASS:SCORE,...),
+    answer the plain detections of each class at or above its floor, and model.min_scores says which floors
+    were in effect; a request raises the server's floors, never lowers them."""
     from model_export.data.simulator import simulate_frame
     from service.detector import DetectorSettings
     from tests.model_fixtures import median_floors
 
     sweep = Sweep(points=simulate_frame(3).sweep.points)
-    plain = Detector(tiny_model_path, settings=DetectorSettings(warmup=False)).detect(sweep).detections
+    body = np.ascontiguousarray(sweep.points, dtype="<f4").tobytes()
+    plain_model = Detector(tiny_model_path, settings=DetectorSettings(warmup=False))
+    plain = plain_model.detect(sweep).detections
     floors = median_floors(plain)
-    overrides = ("class_min_scores=" + json.dumps(list(floors.values())),)
-    model = Detector(
-        tiny_model_path, settings=DetectorSettings(warmup=False, postprocess_overrides=overrides)
-    )
-    with running_server(create_app(engine=make_engine(model))) as url:
-        response = post(url, np.ascontiguousarray(sweep.points, dtype="<f4").tobytes())
-    assert response.status_code == 200, response.text
-    answer = response.json()
-    DetectResponseOut.model_validate(answer)
-    assert answer["model"]["min_scores"] == floors
+    in_effect = {c: f for c, f in floors.items() if f}  # a floor of 0 is none
     kept = [(d.label, d.score) for d in plain if d.score >= floors[d.label]]
     assert 0 < len(kept) < len(plain)
-    assert [d["label"] for d in answer["detections"]] == [label for label, _ in kept]
-    assert [d["score"] for d in answer["detections"]] == pytest.approx(
-        [score for _, score in kept], rel=1e-12
+
+    def assert_kept(answer: dict, expected: list) -> None:
+        DetectResponseOut.model_validate(answer)
+        assert [d["label"] for d in answer["detections"]] == [label for label, _ in expected]
+        assert [d["score"] for d in answer["detections"]] == pytest.approx(
+            [s for _, s in expected], rel=1e-12
+        )
+
+    request_floors = ",".join(f"{c}:{f!r}" for c, f in floors.items())
+    with running_server(create_app(engine=make_engine(plain_model))) as url:
+        answer = post(url, body, params={"min_scores": request_floors}).json()
+        assert answer["model"]["min_scores"] == in_effect
+        assert_kept(answer, kept)
+        assert post(url, body).json()["model"]["min_scores"] == {}  # the next request: no floor
+    overrides = ("class_min_scores=" + json.dumps(list(floors.values())),)
+    floored = Detector(
+        tiny_model_path, settings=DetectorSettings(warmup=False, postprocess_overrides=overrides)
     )
+    with running_server(create_app(engine=make_engine(floored))) as url:
+        answer = post(url, body).json()
+        assert answer["model"]["min_scores"] == in_effect
+        assert_kept(answer, kept)
+        lower = ",".join(f"{c}:0" for c in floors)  # cannot lower the server's floors
+        assert_kept(post(url, body, params={"min_scores": lower}).json(), kept)
+        top = max(kept, key=lambda item: item[1])
+        higher = post(url, body, params={"min_scores": f"{top[0]}:{top[1]!r}"}).json()
+        assert higher["model"]["min_scores"] == {**in_effect, top[0]: top[1]}
+        assert_kept(higher, [k for k in kept if k[0] != top[0] or k[1] >= top[1]])
 
 
 def test_a_flip_averaging_server_says_so_and_detects_with_it(tiny_model_path: Path) -> None:
