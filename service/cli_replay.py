@@ -73,6 +73,13 @@ def add_replay_command(subparsers: argparse._SubParsersAction) -> argparse.Argum
         "--cert", type=Path, metavar="FILE", default=None, help="PEM client certificate (mutual TLS)"
     )
     p.add_argument("--key", type=Path, metavar="FILE", default=None, help="PEM key of --cert")
+    p.add_argument(
+        "--min-scores",
+        default=None,
+        metavar="CLASS:SCORE,...",
+        help="per-class score floors sent with every frame (e.g. vehicle:0.4,pedestrian:1): only the "
+        "detections at or above them come back; the server checks the class names",
+    )
     p.add_argument("--quiet", action="store_true", help="no progress lines on stderr")
     p.add_argument(
         "--progress-every",
@@ -103,6 +110,17 @@ def config_from_args(args: argparse.Namespace) -> ReplayConfig:
         math.isfinite(args.progress_every) and args.progress_every > 0
     ):
         raise LaserNetError(f"--progress-every must be a number of seconds > 0, got {args.progress_every}")
+    min_scores = None
+    if args.min_scores is not None:
+        from service.postprocess import parse_score_floors
+
+        try:
+            min_scores = parse_score_floors(args.min_scores)
+        except ValueError as exc:
+            raise LaserNetError(f"--min-scores: {exc}") from None
+        bad = [name for name, value in min_scores.items() if not (math.isfinite(value) and value >= 0)]
+        if bad:
+            raise LaserNetError(f"--min-scores: the floor of {bad[0]!r} must be a finite score >= 0")
     if (args.cert is None) != (args.key is None):
         raise LaserNetError("--cert and --key go together (mutual TLS): give both or neither")
     api_key = None
@@ -138,6 +156,7 @@ def config_from_args(args: argparse.Namespace) -> ReplayConfig:
         reconnect_timeout_s=args.reconnect_timeout,
         quiet=args.quiet,
         progress_every_s=args.progress_every,
+        min_scores=min_scores,
         api_key=api_key,
         root_certificates=pem["ca"],
         client_certificate=pem["cert"],

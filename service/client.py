@@ -32,7 +32,7 @@ import math
 import numbers
 import threading
 import time
-from collections.abc import Iterable, Iterator, Sequence
+from collections.abc import Iterable, Iterator, Mapping, Sequence
 from dataclasses import dataclass
 from typing import Any
 
@@ -170,6 +170,7 @@ def request_from_sweep(
     fields: Sequence[str] | None = None,
     intensity_scale: float = 1.0,
     ring_method: str | None = None,
+    min_scores: Mapping[str, float] | None = None,
 ) -> detector_pb2.DetectRequest:
     """Build the ``DetectRequest`` of one sweep (points packed as float32 little-endian rows).
 
@@ -178,6 +179,8 @@ def request_from_sweep(
     of numbers (fields default to x,y,z,intensity, or x,y,z,intensity,ring for 5 columns); or bytes
     already packed in the ``fields`` layout (a KITTI ``.bin`` file's content as is).
     ring_method: "auto" (default), "field", "order" or "geometry" (see the proto's ``RingMethod``).
+    min_scores: class name → score floor (1/m) for this request (the proto's ``min_scores``): only the
+    detections scoring at least their class's floor come back; the server checks the names and values.
 
     The server validates the points; this only checks what it must to pack them.
 
@@ -227,6 +230,7 @@ def request_from_sweep(
         fields=[] if tuple(layout) == DEFAULT_FIELDS else list(layout),
         intensity_scale=0.0 if intensity_scale == 1.0 else float(intensity_scale),
         ring_method=_RING_METHODS[method],
+        min_scores={str(name): float(value) for name, value in (min_scores or {}).items()},
     )
 
 
@@ -441,6 +445,7 @@ class DetectorClient:
         intensity_scale: float = 1.0,
         ring_method: str | None = None,
         timeout_s: float | None = None,
+        min_scores: Mapping[str, float] | None = None,
     ) -> detector_pb2.DetectResponse:
         """Detect objects in one sweep (unary ``Detect``); see :func:`request_from_sweep` for the inputs.
 
@@ -456,6 +461,7 @@ class DetectorClient:
             fields=fields,
             intensity_scale=intensity_scale,
             ring_method=ring_method,
+            min_scores=min_scores,
         )
         return self.detect_request(request, timeout_s=timeout_s)
 
@@ -571,6 +577,7 @@ def stream_sweeps(
     *,
     rate_hz: float | None = 10.0,
     ring_method: str | None = None,
+    min_scores: Mapping[str, float] | None = None,
 ) -> Iterator[StreamResult]:
     """Send sweeps over one ``StreamDetect`` stream at the sensor's rate; yield the answers in order.
 
@@ -578,7 +585,8 @@ def stream_sweeps(
     pulled lazily: a generator reading files or a sensor works. rate_hz: sends per second; frame k goes
     out at ``start + k / rate_hz`` on the monotonic clock (no drift from sleeping in between); a frame
     whose time has passed (the server's flow control held the stream back) goes out at once. None sends
-    as fast as the stream accepts.
+    as fast as the stream accepts. min_scores: per-class score floors sent with every frame
+    (:func:`request_from_sweep`).
 
     A sender thread takes the next frame and packs it ahead of its time, then hands it to gRPC; the
     calling thread receives. Each response is matched to its request by order (the server's contract,
@@ -616,7 +624,9 @@ def stream_sweeps(
                 with cond:
                     state["held"] = item
                 frame_id, timestamp_ns, sweep = item
-                request = request_from_sweep(sweep, frame_id, timestamp_ns, ring_method=ring_method)
+                request = request_from_sweep(
+                    sweep, frame_id, timestamp_ns, ring_method=ring_method, min_scores=min_scores
+                )
                 client._check_size(request)
                 due = start + k * period if period is not None else 0.0
                 with cond:

@@ -37,7 +37,7 @@ import random
 import sys
 import threading
 import time
-from collections.abc import Callable, Iterator
+from collections.abc import Callable, Iterator, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, TextIO
@@ -206,6 +206,8 @@ class ReplayConfig:
     client_certificate: bytes | None = field(default=None, repr=False)
     client_key: bytes | None = field(default=None, repr=False)
     tls: bool = False
+    #: per-class score floors sent with every frame (class name → 1/m; ``--min-scores``)
+    min_scores: Mapping[str, float] | None = None
 
     def __post_init__(self) -> None:
         # The CLI checks its flags with their names; this guards the Python API the same way.
@@ -448,7 +450,9 @@ def run_replay(
         with config.out.open("w", encoding="utf-8", buffering=1) as out:
             while True:
                 try:
-                    for result in stream_sweeps(client, source, rate_hz=config.rate_hz):
+                    for result in stream_sweeps(
+                        client, source, rate_hz=config.rate_hz, min_scores=config.min_scores
+                    ):
                         meta = issued.popleft()
                         answer = response_to_dict(result.response)
                         _record(summary, answer["status"], result.latency_ms)

@@ -126,6 +126,26 @@ def test_detect_answers_what_the_detector_finds_in_every_input_kind(
             assert close(np.ravel(g["corners"]), np.ravel(e["corners"]))
 
 
+def test_score_floors_travel_with_the_request(
+    client: DetectorClient, detector: Detector, kitti_sweep: Sweep
+) -> None:
+    """detect(min_scores=...) sends the floors: the answer is the Detector's with them, and says so; a
+    class the model lacks is the server's INVALID_ARGUMENT."""
+    from tests.model_fixtures import median_floors
+
+    floors = median_floors(detector.detect(kitti_sweep).detections)
+    request = request_from_sweep(kitti_sweep, "f", min_scores=floors)
+    assert dict(request.min_scores) == floors
+    expected = detector.detect(kitti_sweep, min_scores=floors)
+    answer = response_to_dict(client.detect(kitti_sweep, min_scores=floors))
+    assert answer["model"]["min_scores"] == expected.score_floors != {}
+    assert [d["label"] for d in answer["detections"]] == [d.label for d in expected.detections]
+    assert close([d["score"] for d in answer["detections"]], [d.score for d in expected.detections])
+    with pytest.raises(ClientError) as info:
+        client.detect(kitti_sweep, min_scores={"car": 1.0})
+    assert info.value.code is grpc.StatusCode.INVALID_ARGUMENT and "no class 'car'" in info.value.details
+
+
 def test_invalid_sweep_is_invalid_argument_with_the_servers_message(client: DetectorClient) -> None:
     with pytest.raises(ClientError) as info:
         client.detect(b"\x00" * 18)  # not a whole number of 16-byte rows

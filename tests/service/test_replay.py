@@ -206,6 +206,42 @@ def test_replays_a_simulated_drive_with_its_ring_ids(server, tmp_path: Path, cap
     assert lines[0]["num_points"] == read_sweep(drive / "velodyne" / "000000.bin").num_points
 
 
+def test_score_floors_go_with_every_frame(server, tmp_path: Path, capsys) -> None:
+    """--min-scores: every frame asks for the floors; each line has the unfloored detections at or above them
+    and says which floors the server applied; a class the model lacks is each frame's INVALID_ARGUMENT."""
+    from model_export.data.simulator import write_frames
+
+    drive = write_frames(tmp_path / "sim", 3, seed=3, builtin_statistics=True, progress=False)
+    base = [str(drive), "--server", target(server), "--rate", "0", "--quiet"]
+    assert cli_replay.main([*base, "--out", str(tmp_path / "all.jsonl")]) == 0
+    plain = read_lines(tmp_path / "all.jsonl")
+    assert all(line["model"]["min_scores"] == {} for line in plain)
+    scores = sorted(d["score"] for line in plain for d in line["detections"] if d["label"] == "pedestrian")
+    assert len(scores) >= 2, "the tiny model must find pedestrians in these frames, or this test is void"
+    # between two scores: the lines carry them rounded to float32, the server compares the exact ones
+    k = next(k for k in range(len(scores) // 2, len(scores)) if scores[k] > scores[k - 1])
+    floor = (scores[k - 1] + scores[k]) / 2
+    assert (
+        cli_replay.main(
+            [*base, "--out", str(tmp_path / "floored.jsonl"), "--min-scores", f"pedestrian:{floor!r}"]
+        )
+        == 0
+    )
+    floored = read_lines(tmp_path / "floored.jsonl")
+    for mine, theirs in zip(floored, plain, strict=True):
+        assert mine["status"] == "OK" and mine["model"]["min_scores"] == {"pedestrian": floor}
+        kept = [d for d in theirs["detections"] if d["label"] != "pedestrian" or d["score"] >= floor]
+        assert [(d["label"], d["score"]) for d in mine["detections"]] == [
+            (d["label"], d["score"]) for d in kept
+        ]
+    assert sum(len(line["detections"]) for line in floored) < sum(len(line["detections"]) for line in plain)
+    assert cli_replay.main([*base, "--out", str(tmp_path / "car.jsonl"), "--min-scores", "car:1"]) == 0
+    refused = read_lines(tmp_path / "car.jsonl")
+    assert {line["status"] for line in refused} == {"INVALID_ARGUMENT"}
+    assert all("min_scores: no class 'car'" in line["message"] for line in refused)
+    capsys.readouterr()
+
+
 def test_skips_unreadable_files_and_reports_them(
     server, kitti_bins: list[Path], tmp_path: Path, capsys
 ) -> None:
@@ -285,7 +321,9 @@ def test_bad_flags_are_one_line_errors(drive: Path, tmp_path: Path, capsys) -> N
                          (["--cert", str(drive)], "--cert and --key"),
                          (["--progress-every", "0"], "--progress-every"),
                          (["--ca", str(not_pem)], f"--ca {not_pem} is not a PEM file"),
-                         (["--ca", str(tmp_path / "missing.pem")], "no such file")):  # fmt: skip
+                         (["--ca", str(tmp_path / "missing.pem")], "no such file"),
+                         (["--min-scores", "vehicle=1"], "--min-scores: 'vehicle=1' is not CLASS:SCORE"),
+                         (["--min-scores", "bike:-1"], "the floor of 'bike' must be")):  # fmt: skip
         assert cli_replay.main([*base, *extra]) == 2
         err = capsys.readouterr().err
         assert words in err and len(err.strip().splitlines()) == 1, err
