@@ -414,6 +414,12 @@ detect_requests = st.builds(
     fields=st.one_of(st.just([]), layouts.map(lambda f: list(f or []))),
     intensity_scale=st.one_of(st.just(0.0), st.floats(width=32)),
     ring_method=st.one_of(st.integers(0, 4), st.integers(-(2**31), 2**31 - 1)),
+    # score floors: the model's classes and others, any double (NaN, ±inf, negative, huge)
+    min_scores=st.dictionaries(
+        st.one_of(st.sampled_from(["vehicle", "pedestrian", "bike", "car", ""]), st.text(max_size=8)),
+        st.floats(),
+        max_size=4,
+    ),
 )
 #: Serialised DetectRequests as they would arrive on the wire: random bytes, good messages, mutations of them.
 detect_request_bytes = st.one_of(

@@ -128,6 +128,18 @@ _QUERY_VALUES = {
     "intensity_scale": ["255", "0", "-1", "nan", "inf", "1e400", "1e-320", "abc"],
     "ring_method": ["auto", "field", "order", "geometry", "AUTO", ""],
     "format": ["json", "png", "PNG", "xml"],
+    "min_scores": [
+        "vehicle:0.4",
+        "vehicle:0.4,bike:1e400",
+        "pedestrian:1,bike:0",
+        "car:1",
+        "bike:nan",
+        "bike:-1",
+        ":",
+        "vehicle:1,vehicle:2",
+        "é:1",
+        "," * 50,
+    ],
     "unknown": ["1"],
 }
 query_params = st.lists(
