@@ -183,10 +183,11 @@ class ModelOut(BaseModel):
     )
     min_scores: dict[str, float] = Field(
         default_factory=dict,
-        description="per class name, the score floor the server applies (1/m; its post-processing's "
-        'class_min_scores or min_score, e.g. LASERNET_POSTPROCESS="class_min_scores=[0.4,1,0.9]"): no '
-        "detection of that class scoring below it is answered; a class absent has no floor (as every class "
-        "from a server older than this field)",
+        description="per class name, the score floor this answer was kept at (1/m): the server's (its "
+        "post-processing's class_min_scores or min_score, e.g. LASERNET_POSTPROCESS="
+        '"class_min_scores=[0.4,1,0.9]"), raised by the request\'s ?min_scores=; no detection of that class '
+        "scoring below it is answered; a class absent has no floor (as every class from a server older than "
+        "this field)",
     )
 
 
