@@ -17,8 +17,8 @@ foreground pixels out of the planes), and side by side the slow references: exac
 shapely NMS on all candidates.
 
 With ``--model MODEL.onnx --sweep FILE.bin`` the frame is instead that model's outputs on a real sweep
-(one network run; the shipped model 0.9.2 on KITTI 000000 leaves ~960 low-score vehicle clusters), and the
-table adds building the detections from the raw output (``service.detection.detections_from_raw``: each
+(one network run; the shipped model 0.9.3 on KITTI 000000 leaves ~1300 clusters, 0.9.2 ~960 vehicle ones), and
+the table adds building the detections from the raw output (``service.detection.detections_from_raw``: each
 detection's z and h from its member points), the rest of ``Detector``'s post-processing time.
 
 The ``postprocess`` rows run unbounded (``max_candidates``, ``max_detections``, the score floors None) and
