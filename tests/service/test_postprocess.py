@@ -888,3 +888,13 @@ def test_with_score_floors_takes_the_higher_floor_per_class(rng: np.random.Gener
     ):
         with pytest.raises(ValueError, match=re.escape(words)):
             with_score_floors(base, floors)
+
+
+def test_score_floors_text_round_trips(rng: np.random.Generator) -> None:
+    """Floors written CLASS:SCORE (repr of the float) read back exactly, whatever the spacing."""
+    for _ in range(200):
+        names = [n for n in ("vehicle", "pedestrian", "bike", "cyclist_2") if rng.random() < 0.6]
+        floors = {n: float(10.0 ** rng.uniform(-6, 6)) for n in names}
+        pad = " " * int(rng.integers(0, 3))
+        text = ",".join(f"{pad}{n}{pad}:{pad}{v!r}{pad}" for n, v in floors.items())
+        assert parse_score_floors(text) == floors, text
