@@ -30,6 +30,7 @@ import threading
 import time
 from collections.abc import Callable, Generator
 from types import FrameType
+from typing import TYPE_CHECKING
 
 import uvicorn
 
@@ -37,6 +38,9 @@ from service.allocator import tune_malloc
 from service.engine import DetectionEngine
 from service.errors import LaserNetError
 from service.settings import ServiceSettings, misspelled_variables
+
+if TYPE_CHECKING:
+    from service.detector import Detector
 
 __all__ = ["ServiceProcess", "configure_logging", "run"]
 
@@ -58,6 +62,21 @@ def _resolve(setting: str, fast: str, fallback: str) -> str:
     if setting != "auto":
         return setting
     return fast if importlib.util.find_spec(fast) is not None else fallback
+
+
+def _running_with(detector: Detector) -> str:
+    """What the ready line adds when the operator changed how the model runs (empty otherwise): flip
+    averaging, post-processing overrides and the score floors they leave in effect, so the log says what
+    the answers are made with."""
+    parts = []
+    if detector.settings.flip_average:
+        parts.append("flip averaging on")
+    if detector.settings.postprocess_overrides:
+        parts.append("post-processing overrides " + " ".join(detector.settings.postprocess_overrides))
+    floors = detector.postprocess_config.score_floors
+    if floors:
+        parts.append("score floors " + ", ".join(f"{name} {value:g}" for name, value in floors.items()))
+    return "".join(f"; {part}" for part in parts)
 
 
 class _Uvicorn(uvicorn.Server):
@@ -179,11 +198,12 @@ class ServiceProcess:
             log.exception("cannot serve: the model failed to load")
             self.shutdown(exit_status=2)
             return
-        m = self.engine.detector.metadata
+        d = self.engine.detector
+        m = d.metadata
         if self._stopping.is_set():  # loaded after a stop began: it will not serve
             log.info("model %s %s loaded after the stop; not serving", m.model_name, m.model_version)
             return
-        log.info("ready: model %s %s (%s)", m.model_name, m.model_version, m.precision)
+        log.info("ready: model %s %s (%s)%s", m.model_name, m.model_version, m.precision, _running_with(d))
 
     def _announce(self) -> None:
         """Log the bound ports once uvicorn listens (port 0 picks free ones), then load the model."""

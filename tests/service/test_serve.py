@@ -23,6 +23,7 @@ import pytest
 from service.engine import DetectionEngine
 from service.settings import ServiceSettings, misspelled_variables
 from tests.model_fixtures import with_image_width
+from tests.service.grpc_helpers import wait_until
 
 _LISTENING = re.compile(r"listening: REST (https?)://[\d.]+:(\d+)\s+gRPC [\d.]+:(\d+)")
 
@@ -278,6 +279,27 @@ def test_serve_postprocess_flags_and_a_bad_override(tiny_model_path, monkeypatch
     output, _ = process.communicate(timeout=60)
     assert process.returncode == 2, output
     assert "unknown post-processing field 'bin_siz'" in output and "Traceback" not in output, output
+
+
+def test_the_ready_line_says_how_the_model_runs(tiny_model_path):
+    """An operator who changed how the model runs (flip averaging, post-processing items) reads it in the
+    ready line, with the score floors in effect; a plain serve's ready line has none of it."""
+    items = ("class_min_scores=[0.5,0,1.25]", "nms=fixed")
+    flags = ["--flip-average", *(f"--postprocess={item}" for item in items)]
+    lines = {}
+    for name, extra in (("changed", flags), ("plain", [])):
+        args = ("--model", str(tiny_model_path), "--http-port", "0", "--grpc-port", "0", *extra)
+        with _running(*args) as (process, log, http_port, _):
+            _wait_ready(f"http://127.0.0.1:{http_port}")
+            wait_until(lambda: any("ready: model" in line for line in log), "the ready line")
+            lines[name] = next(line for line in log if "ready: model" in line)
+            process.send_signal(signal.SIGTERM)
+            process.wait(timeout=30)
+    changed = lines["changed"]
+    assert "; flip averaging on" in changed
+    assert "; post-processing overrides class_min_scores=[0.5,0,1.25] nms=fixed" in changed
+    assert changed.rstrip().endswith("; score floors vehicle 0.5, bike 1.25"), changed  # 0 is no floor
+    assert ";" not in lines["plain"], lines["plain"]
 
 
 def test_a_model_for_another_runtime_version_is_refused_with_the_reason(tiny_model_path, tmp_path):
