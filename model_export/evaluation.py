@@ -1012,7 +1012,10 @@ def format_operating_points(result: EvalResult) -> str:
         lines.append(f"| {name} ({iou:g}) | " + " | ".join(cells) + " |")
         best = points["best_f1"]
         floors.append("0" if best is None else _threshold_text(best.threshold))
-    lines += ["", f"best-F1 floors as a post-processing override: class_min_scores=[{','.join(floors)}]"]
+    if all(f == "0" for f in floors):
+        lines += ["", "no class has a true positive at any threshold: no floor to suggest"]
+    else:
+        lines += ["", f"best-F1 floors as a post-processing override: class_min_scores=[{','.join(floors)}]"]
     return "\n".join(lines)
 
 

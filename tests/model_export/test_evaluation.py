@@ -1140,7 +1140,7 @@ def test_cli_evaluate_a_model_on_simulated_frames(tmp_path, capsys, monkeypatch)
     assert any((tmp_path / "cache").iterdir())
 
 
-def test_score_floors_at_a_curve_threshold_keep_what_the_curve_counts(tmp_path, monkeypatch):
+def test_score_floors_at_a_curve_threshold_keep_what_the_curve_counts(tmp_path, monkeypatch, capsys):
     """What the operating points promise: the runtime's per-class score floors (``class_min_scores``,
     through ``--postprocess``) set to a threshold of the curve give exactly that point's true and false
     positives, while the detection cap does not bind."""
@@ -1156,6 +1156,13 @@ def test_score_floors_at_a_curve_threshold_keep_what_the_curve_counts(tmp_path, 
     base = ["evaluate", "--model", str(model), "--data", str(data), "--no-difficulty"]
     uncapped = "max_detections=null"
     assert main([*base, "--out", str(tmp_path / "all.json"), "--postprocess", uncapped]) == 0
+    # the suggested floors line: none when no class has a best F1 (the tiny model's boxes are all false)
+    printed = capsys.readouterr().out
+    points = json.loads((tmp_path / "all.json").read_text())["operating_points"]
+    if all(p["best_f1"] is None for p in points.values()):
+        assert "no class has a true positive at any threshold: no floor to suggest" in printed
+    else:
+        assert "best-F1 floors as a post-processing override: class_min_scores=[" in printed
     full = json.loads((tmp_path / "all.json").read_text())["levels"]["all"]
     names = ("vehicle", "pedestrian", "bike")
     # a threshold in the middle of each class's curve (none where the class has no detection)
