@@ -434,6 +434,7 @@ class DetectionEngine:
             # The sweep does not fit the model's sensor (e.g. ring ids beyond its lasers): client input.
             raise InvalidSweepError(f"the sweep does not fit the model's sensor: {exc}") from None
         self.metrics.observe_timings(result.timings, queue_ms)
+        self.metrics.observe_detections(d.label for d in result.detections)
         return result
 
     def model_info(self) -> dict[str, Any]:

@@ -34,7 +34,7 @@ import logging
 import math
 import threading
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterable
 
 from prometheus_client import CollectorRegistry, Counter, Gauge, Histogram, generate_latest
 from prometheus_client.exposition import CONTENT_TYPE_LATEST
@@ -162,6 +162,16 @@ class ServiceMetrics:
             "lasernet_model_info", "The loaded model (value 1).", ("name", "version", "precision"), registry=r
         )
         self.ready = Gauge("lasernet_ready", "1 when the service is ready to serve.", registry=r)
+        self.detections = Counter(
+            "lasernet_detections", "Detections answered, by class (after every score floor).",
+            ("class_name",), registry=r,
+        )  # fmt: skip
+
+    def observe_detections(self, labels: Iterable[str]) -> None:
+        """Count one answer's detections by class: per class, boxes a sweep is this rate over the OK
+        requests' (with score floors set, a watch on what the model finds, e.g. after a sensor change)."""
+        for name, count in collections.Counter(labels).items():
+            self.detections.labels(name).inc(count)
 
     def observe_request(self, transport: str, method: str, outcome: str, seconds: float | None) -> None:
         """Count one request (or stream frame); ``seconds`` is its server-side wall time (None: not timed)."""

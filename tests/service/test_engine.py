@@ -331,9 +331,14 @@ def test_a_json_body_of_empty_arrays_is_refused_before_python_builds_them(engine
 # ---------------------------------------------------------------- detect
 
 
+def detections_total(engine, name: str) -> float:
+    return engine.metrics.registry.get_sample_value("lasernet_detections_total", {"class_name": name}) or 0.0
+
+
 def test_detect_equals_the_detector_and_records_metrics(engine, kitti_bins):
     data = kitti_bins[0].read_bytes()
     decoded = engine.decode(data)
+    before = {name: detections_total(engine, name) for name in engine.detector.metadata.class_names}
     with engine.admit():
         result = engine.detect(decoded.sweep, decode_ms=decoded.decode_ms, queue_ms=1.5)
     direct = engine.detector.detect(decoded.sweep)
@@ -343,6 +348,11 @@ def test_detect_equals_the_detector_and_records_metrics(engine, kitti_bins):
     assert 'lasernet_stage_duration_seconds_count{stage="network"}' in text
     assert 'lasernet_stage_duration_seconds_count{stage="queue"}' in text
     assert "lasernet_points_per_sweep_count" in text
+    # detections by class: this answer's, counted once (against the count before it: the engine is shared)
+    assert result.detections, "the tiny model must find something in a real sweep, or this check is void"
+    for name in engine.detector.metadata.class_names:
+        expected = sum(d.label == name for d in result.detections)
+        assert detections_total(engine, name) - before[name] == expected, name
 
 
 def test_a_request_past_its_deadline_is_not_started(engine, rng):
