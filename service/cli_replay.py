@@ -118,9 +118,6 @@ def config_from_args(args: argparse.Namespace) -> ReplayConfig:
             min_scores = parse_score_floors(args.min_scores)
         except ValueError as exc:
             raise LaserNetError(f"--min-scores: {exc}") from None
-        bad = [name for name, value in min_scores.items() if not (math.isfinite(value) and value >= 0)]
-        if bad:
-            raise LaserNetError(f"--min-scores: the floor of {bad[0]!r} must be a finite score >= 0")
     if (args.cert is None) != (args.key is None):
         raise LaserNetError("--cert and --key go together (mutual TLS): give both or neither")
     api_key = None

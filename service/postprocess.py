@@ -308,14 +308,26 @@ def with_overrides(base: PostprocessConfig, overrides: Sequence[str]) -> Postpro
     return dataclasses.replace(base, **changes)
 
 
+def _check_score_floor(name: str, value: object) -> None:
+    """ValueError naming the class unless ``value`` is a finite score ≥ 0 (1/m): what every floor must be,
+    whatever the model."""
+    if (
+        isinstance(value, bool)
+        or not isinstance(value, numbers.Real)
+        or not math.isfinite(value)
+        or value < 0
+    ):
+        raise ValueError(f"the floor of {name!r} must be a finite score ≥ 0 (1/m), got {value!r}")
+
+
 def parse_score_floors(text: str) -> dict[str, float]:
     """Per-class score floors written ``"vehicle:0.4,pedestrian:1"`` (a query-string value, a CLI
     argument) → ``{"vehicle": 0.4, "pedestrian": 1.0}``. Whitespace around the parts is ignored; an empty
-    text is no floor. Which names and values a model takes is :func:`with_score_floors`' business.
+    text is no floor. Which class names a model has is :func:`with_score_floors`' business.
 
     Raises:
-        ValueError: an item without ``:``, an empty name, a value that is not a number, or a class named
-            twice (the message quotes the item).
+        ValueError: an item without ``:``, an empty name, a value that is not a number or not a finite
+            score ≥ 0, or a class named twice (the message quotes the item or names the class).
     """
     floors: dict[str, float] = {}
     if not text.strip():
@@ -331,6 +343,7 @@ def parse_score_floors(text: str) -> dict[str, float]:
             floors[name] = float(value)
         except ValueError:
             raise ValueError(f"{item.strip()!r}: {value.strip()!r} is not a number") from None
+        _check_score_floor(name, floors[name])
     return floors
 
 
@@ -352,13 +365,7 @@ def with_score_floors(base: PostprocessConfig, floors: Mapping[str, float]) -> P
             f"the model's classes are {', '.join(base.class_names)}"
         )
     for name, value in floors.items():
-        if (
-            isinstance(value, bool)
-            or not isinstance(value, numbers.Real)
-            or not math.isfinite(value)
-            or value < 0
-        ):
-            raise ValueError(f"the floor of {name!r} must be a finite score ≥ 0 (1/m), got {value!r}")
+        _check_score_floor(name, value)
     merged = tuple(
         max(own or 0.0, float(floors.get(name, 0.0)))
         for name, own in zip(base.class_names, base.min_scores, strict=True)

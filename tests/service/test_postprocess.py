@@ -855,6 +855,8 @@ def test_score_floors_parse_from_text() -> None:
         (":0.4", "':0.4' is not CLASS:SCORE"),
         ("bike:high", "'bike:high': 'high' is not a number"),
         ("bike:1,bike:2", "'bike' has two floors"),
+        ("bike:-1", "the floor of 'bike' must be a finite score ≥ 0 (1/m), got -1.0"),
+        ("bike:inf", "the floor of 'bike' must be a finite score ≥ 0 (1/m), got inf"),
     ):
         with pytest.raises(ValueError, match=re.escape(words)):
             parse_score_floors(text)
