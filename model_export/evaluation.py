@@ -446,14 +446,19 @@ def precision_recall_curve(
     descending order (the point after every detection with score ≥ threshold is taken). N = 0
     gives empty arrays; num_gt = 0 gives recall NaN.
     """
+    tp, fp, threshold = curve_counts(score, is_tp)
+    return (*_precision_recall(tp, fp, num_gt), threshold)
+
+
+def _precision_recall(tp: np.ndarray, fp: np.ndarray, num_gt: int) -> tuple[np.ndarray, np.ndarray]:
+    """Precision and recall float64[P] at the points of :func:`curve_counts` (recall NaN for num_gt 0)."""
     if num_gt < 0:
         raise ValueError(f"num_gt must be >= 0, got {num_gt}")
-    tp, fp, threshold = curve_counts(score, is_tp)
-    if threshold.size == 0:
-        return np.zeros(0), np.zeros(0), np.zeros(0)
+    if tp.size == 0:
+        return np.zeros(0), np.zeros(0)
     precision = tp / (tp + fp)
     recall = tp / num_gt if num_gt > 0 else np.full(tp.shape, np.nan)
-    return precision, recall.astype(np.float64), threshold
+    return precision, recall.astype(np.float64)
 
 
 def interpolated_ap(precision: npt.ArrayLike, recall: npt.ArrayLike, num_points: int) -> float:
@@ -658,8 +663,8 @@ class CurveResult:
     def from_scores(cls, score: npt.ArrayLike, is_tp: npt.ArrayLike, num_gt: int) -> CurveResult:
         """The metrics of counted detections: score float[N], is_tp bool[N], num_gt counted ground truth."""
         is_tp = np.asarray(is_tp, dtype=bool).reshape(-1)
-        precision, recall, threshold = precision_recall_curve(score, is_tp, num_gt)
-        tp, fp, _ = curve_counts(score, is_tp)
+        tp, fp, threshold = curve_counts(score, is_tp)  # one sort for the curve and its counts
+        precision, recall = _precision_recall(tp, fp, num_gt)
         num_tp = int(is_tp.sum())
         return cls(
             ap40=interpolated_ap(precision, recall, 40) if num_gt else math.nan,
