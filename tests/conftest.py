@@ -9,6 +9,26 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+#: Variables the service or its client read besides ServiceSettings' own (``LASERNET_`` + field name).
+_SERVICE_VARIABLES = ("LASERNET_API_KEY", "LASERNET_MALLOC_TUNING")
+
+
+def pytest_configure(config: pytest.Config) -> None:
+    """Drop the service's ``LASERNET_*`` settings from the environment before any test runs.
+
+    ServiceSettings is a pydantic BaseSettings: even ``ServiceSettings(model=...)`` inside a test reads the
+    environment, and so does every ``lasernet serve`` a test starts. A developer's shell with
+    ``LASERNET_API_KEYS`` or ``LASERNET_GRPC_PORT`` set would otherwise fail every REST and gRPC test with
+    401s or a taken port. The data locations (``LASERNET_KITTI_DIR``, ``LASERNET_KITTI_STATS``,
+    ``LASERNET_CACHE_DIR``) are not settings and stay; a test that wants a setting from the environment sets
+    it with ``monkeypatch.setenv``.
+    """
+    from service.settings import ENV_PREFIX, ServiceSettings
+
+    names = {ENV_PREFIX + field.upper() for field in ServiceSettings.model_fields} | set(_SERVICE_VARIABLES)
+    for name in sorted(names & set(os.environ)):
+        del os.environ[name]
+
 
 def _kitti_dir() -> Path | None:
     value = os.environ.get("LASERNET_KITTI_DIR")
