@@ -91,6 +91,13 @@ log = logging.getLogger("lasernet.engine")
 MEDIA_TYPES = ("application/octet-stream", "application/x-npy", "application/json")
 
 
+class _SettingsLimit:
+    """The default of :meth:`DetectionEngine.decode`'s ``max_bytes``: the settings' ``max_body_bytes``."""
+
+
+_SETTINGS_LIMIT = _SettingsLimit()
+
+
 class UnsupportedMediaTypeError(InvalidSweepError):
     """The body's media type is none of :data:`MEDIA_TYPES` (HTTP 415)."""
 
@@ -348,13 +355,16 @@ class DetectionEngine:
         media_type: str = "application/octet-stream",
         fields: Sequence[str] | None = None,
         intensity_scale: float = 1.0,
+        max_bytes: int | _SettingsLimit | None = _SETTINGS_LIMIT,
     ) -> DecodedSweep:
         """Decode a request body into a validated, non-empty sweep.
 
         media_type: one of :data:`MEDIA_TYPES` (parameters such as ``; charset=utf-8`` are ignored).
         fields: the row layout of packed float32 bodies (default x,y,z,intensity); not allowed with the
         self-describing npy and JSON bodies. JSON bodies are ``{"points": [[x, y, z, i(, ring)], ...],
-        "frame_id": str?, "timestamp_ns": int?}``.
+        "frame_id": str?, "timestamp_ns": int?}``. max_bytes: the largest body accepted; by default the
+        settings' ``max_body_bytes`` (REST's limit); None for none, as gRPC passes: its messages are bounded
+        by ``grpc_max_message_bytes`` before they are read.
 
         Raises:
             BodyTooLargeError, UnsupportedMediaTypeError, InvalidSweepError (empty, malformed, too many
@@ -362,10 +372,9 @@ class DetectionEngine:
         """
         start = time.perf_counter()
         size = memoryview(data).nbytes
-        if size > self.settings.max_body_bytes:
-            raise BodyTooLargeError(
-                f"the body has {size} bytes, more than max_body_bytes={self.settings.max_body_bytes}"
-            )
+        limit_bytes = self.settings.max_body_bytes if isinstance(max_bytes, _SettingsLimit) else max_bytes
+        if limit_bytes is not None and size > limit_bytes:
+            raise BodyTooLargeError(f"the body has {size} bytes, more than max_body_bytes={limit_bytes}")
         kind = media_type.split(";", 1)[0].strip().lower() or "application/octet-stream"
         if kind not in MEDIA_TYPES:
             raise UnsupportedMediaTypeError(

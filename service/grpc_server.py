@@ -63,6 +63,7 @@ from __future__ import annotations
 
 import collections
 import logging
+import math
 import threading
 import time
 from collections.abc import Callable, Iterator, Mapping, Sequence
@@ -71,6 +72,7 @@ from contextlib import ExitStack
 from dataclasses import dataclass
 
 import grpc
+import numpy as np
 from google.protobuf.message import DecodeError
 from grpc_health.v1 import health, health_pb2, health_pb2_grpc
 from grpc_reflection.v1alpha import reflection
@@ -126,6 +128,9 @@ _RING_METHODS: dict[int, str | None] = {
     pb.RING_METHOD_GEOMETRY: "geometry",
 }
 _INTERNAL_MESSAGE = "internal error while detecting; the server's log has the details"
+#: π as float32 (3.1415927, above π): a heading just above -π would round to -_F32_PI on the wire, outside
+#: the proto's (-π, π] as float32 holds it; the same angle is sent as +_F32_PI.
+_F32_PI = float(np.float32(math.pi))
 # Back-off of a stream frame polling for an admission slot: short enough that a freed slot is taken
 # within a few milliseconds (a detection takes tens), long enough that waiting costs no CPU to speak of.
 _SLOT_POLL_FIRST_S = 0.001
@@ -183,7 +188,7 @@ def _add_detections(response: pb.DetectResponse, detections: Sequence[Detection]
             length=length,
             width=width,
             height=height,
-            heading=d.heading,
+            heading=_F32_PI if float(np.float32(d.heading)) <= -_F32_PI else d.heading,
             corners=(x0, y0, x1, y1, x2, y2, x3, y3),
             sigma=d.sigma,
             variance=d.variance,
@@ -432,10 +437,16 @@ class _DetectorServicer(pb_grpc.DetectorServicer):
         floors = dict(request.min_scores)
         if floors:
             self._engine.detector.postprocess_config_for(floors)  # refused before the points are decoded
+        if not request.points:
+            raise InvalidSweepError(
+                "DetectRequest.points is empty: send the sweep's points as packed little-endian float32 rows "
+                f"of {','.join(request.fields) or 'x,y,z,intensity'}"
+            )
         decoded = self._engine.decode(
             request.points,
             fields=list(request.fields) or None,
             intensity_scale=request.intensity_scale or 1.0,
+            max_bytes=None,  # grpc_max_message_bytes bounds a message before it is read (not max_body_bytes)
         )
         queue_ms = max(0.0, 1e3 * (time.monotonic() - arrival) - decoded.decode_ms)
         result = self._engine.detect(
@@ -515,6 +526,8 @@ class _DetectorServicer(pb_grpc.DetectorServicer):
         start = time.monotonic()
         self._track_rpc(context)
         peer = context.peer()
+        # The call's own deadline bounds every frame's, as Detect's does (time_remaining(): huge without one).
+        call_deadline = start + context.time_remaining()
         queue = _StreamQueue(
             self._settings.stream_policy,
             self._settings.stream_queue_size,
@@ -564,7 +577,7 @@ class _DetectorServicer(pb_grpc.DetectorServicer):
                     error = _not_ready_error(self._engine, self._stopping)  # a drain or the server's stop
                     context.abort(status_code_of(error), str(error))
                 try:
-                    response = self._answer(frame, queue, peer)
+                    response = self._answer(frame, queue, peer, call_deadline)
                 except _StreamClosed:
                     continue  # the next get() sees why
                 except NotReadyError as exc:
@@ -587,8 +600,12 @@ class _DetectorServicer(pb_grpc.DetectorServicer):
             took = "" if seconds is None else f" in {1e3 * seconds:.1f} ms"
             log.debug("grpc %s from %s: %s%s", method, peer, outcome, took)
 
-    def _answer(self, frame: _Frame, queue: _StreamQueue, peer: str) -> pb.DetectResponse:
-        """The response to one stream frame. Raises NotReadyError (the stream ends) and _StreamClosed."""
+    def _answer(
+        self, frame: _Frame, queue: _StreamQueue, peer: str, call_deadline: float
+    ) -> pb.DetectResponse:
+        """The response to one stream frame, not started after its deadline: ``request_timeout_s`` after
+        its arrival or the call's own deadline, the sooner. Raises NotReadyError (the stream ends) and
+        _StreamClosed."""
         if frame.request is None:
             return pb.DetectResponse(
                 frame_id=frame.frame_id,
@@ -599,7 +616,7 @@ class _DetectorServicer(pb_grpc.DetectorServicer):
                 dropped_frames=queue.dropped,
             )
         request = frame.request
-        deadline = frame.arrival + self._settings.request_timeout_s
+        deadline = min(frame.arrival + self._settings.request_timeout_s, call_deadline)
         try:
             with ExitStack() as slot:
                 self._wait_for_slot(slot, frame, deadline, queue)
@@ -634,10 +651,15 @@ class _DetectorServicer(pb_grpc.DetectorServicer):
         while True:
             now = time.monotonic()
             if now > deadline:
+                bound = (
+                    f"request_timeout_s={timeout:g}"
+                    if deadline >= frame.arrival + timeout
+                    else "the call's own deadline allows"
+                )
                 raise DeadlineExceededError(
                     f"the frame waited {1e3 * (now - frame.arrival):.0f} ms (in the stream's queue and for a "
                     f"free detection slot; max_in_flight={self._engine.settings.max_in_flight}), longer than "
-                    f"request_timeout_s={timeout:g}, before it could start"
+                    f"{bound}, before it could start"
                 )
             try:
                 slot.enter_context(self._engine.admit())

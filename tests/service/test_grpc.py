@@ -7,6 +7,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import logging
+import math
 import re
 import threading
 import time
@@ -19,9 +20,10 @@ from google.protobuf import descriptor_pool
 from grpc_health.v1 import health_pb2, health_pb2_grpc
 from grpc_reflection.v1alpha.proto_reflection_descriptor_database import ProtoReflectionDescriptorDatabase
 
+from service.detection import Detection
 from service.detector import Detector, DetectorSettings
 from service.engine import DetectionEngine
-from service.grpc_server import DETECTOR_SERVICE
+from service.grpc_server import DETECTOR_SERVICE, _add_detections
 from service.protos import detector_pb2 as pb
 from service.protos import detector_pb2_grpc as pb_grpc
 from service.settings import ServiceSettings
@@ -197,7 +199,7 @@ BAD_INPUTS = {
         dict(points=b"\0" * 20, fields=["x", "y", "z", "intensity", "colour"]),
         "unknown field 'colour'",
     ),
-    "empty points": (dict(points=b""), "empty"),
+    "empty points": (dict(points=b""), "DetectRequest.points is empty"),
     "frame_id too long": (
         dict(points=b"\0" * 16, frame_id="f" * 257),
         "'frame_id' has 257 characters, more than 256",
@@ -277,6 +279,20 @@ def test_message_over_the_size_limit_is_refused_and_the_server_keeps_serving(det
         code, details = rpc_code(lambda: stub.Detect(pb.DetectRequest(points=big), timeout=10))
         assert code is grpc.StatusCode.RESOURCE_EXHAUSTED and "larger than max" in details
         assert stub.Detect(pb.DetectRequest(points=big[: 16 * 1000]), timeout=10).status == pb.FRAME_STATUS_OK
+
+
+def test_max_body_bytes_is_rests_limit_and_never_refuses_a_grpc_message(
+    detector: Detector, points: bytes
+) -> None:
+    # A server that keeps REST bodies small still takes a whole sweep over gRPC, whose own limit is
+    # grpc_max_message_bytes.
+    engine = ready_engine(detector, max_body_bytes=16 * 1024, grpc_max_message_bytes=8 << 20)
+    assert len(points) > 16 * 1024
+    with serving(engine) as server, grpc.insecure_channel(target(server)) as channel:
+        stub = pb_grpc.DetectorStub(channel)
+        assert stub.Detect(pb.DetectRequest(points=points), timeout=30).status == pb.FRAME_STATUS_OK
+        answers = list(stub.StreamDetect(iter([frame(points, 0)]), timeout=30))
+        assert [a.status for a in answers] == [pb.FRAME_STATUS_OK]
 
 
 def test_a_detect_whose_client_deadline_passed_while_it_ran_counts_as_deadline_exceeded(
@@ -881,3 +897,22 @@ def test_waiting_frames_are_counted_through_puts_drops_gets_and_close(policy: st
             assert sum(changes) == sum(model), (run, step)
         queue.close()
         assert sum(changes) == 0
+
+
+def test_headings_on_the_wire_stay_in_the_protos_interval_as_float32_holds_it() -> None:
+    # A heading just above -π rounds to -float32(π) in the float32 field, outside (-π, π]; it goes out as
+    # +float32(π), the same angle. Every other heading goes out as the nearest float32.
+    f32_pi = float(np.float32(math.pi))
+    headings = [-math.pi + 1e-9, -math.pi + 1e-7, -3.0, 0.0, 1e-12, 3.0, math.pi - 1e-9, math.pi]
+    box = dict(
+        label="vehicle", score=1.0, probability=0.9, center=(1.0, 2.0), z=0.5, size=(4.0, 2.0, 1.5),
+        corners=((0.0, 0.0),) * 4, sigma=0.1, variance=0.01, component=0, num_points=10,
+    )  # fmt: skip
+    response = pb.DetectResponse()
+    _add_detections(response, [Detection(heading=h, **box) for h in headings])
+    sent = [d.heading for d in pb.DetectResponse.FromString(response.SerializeToString()).detections]
+    assert all(-f32_pi < h <= f32_pi for h in sent)
+    for h, got in zip(headings, sent, strict=True):
+        want = f32_pi if float(np.float32(h)) == -f32_pi else float(np.float32(h))
+        assert got == want
+    assert sent[0] == f32_pi and sent[1] == float(np.float32(-math.pi + 1e-7)) > -f32_pi
