@@ -4,7 +4,8 @@ It asks ``GET /v2/health/ready`` of the REST server that the same ``LASERNET_*``
 ``lasernet serve`` reads them: the port (``LASERNET_HTTP_PORT``), the scheme (https when
 ``LASERNET_TLS_CERT_FILE`` is set) and the interface (loopback when the server binds every interface).
 So a health check stays right when a deployment moves the port or turns TLS on, which a fixed
-``http://127.0.0.1:8000`` URL did not.
+``http://127.0.0.1:8000`` URL did not. It goes straight to the server: ``http_proxy`` / ``https_proxy``
+(set in a container for its other traffic) are not used.
 
 Exit status: 0 when the server answers 200 (ready), 1 otherwise: not ready (503 while the model warms
 up or drains), unreachable, or settings that do not parse. Docker reserves 2 for itself, so this
@@ -93,8 +94,13 @@ def _cmd_health(args: argparse.Namespace) -> int:
         context = ssl.create_default_context()
         context.check_hostname = False
         context.verify_mode = ssl.CERT_NONE
+    # Straight to the server, never through http_proxy / https_proxy: the probe asks this machine's (or the
+    # pod's) own server, and a container with a proxy set for its other traffic would read as unhealthy.
+    opener = urllib.request.build_opener(
+        urllib.request.ProxyHandler({}), urllib.request.HTTPSHandler(context=context)
+    )
     try:
-        with urllib.request.urlopen(url, timeout=args.timeout, context=context) as response:
+        with opener.open(url, timeout=args.timeout) as response:
             status = response.status
     except urllib.error.HTTPError as exc:  # urlopen raises on every status but 2xx
         return _not_ready(f"{url} answered {exc.code} (not ready)")

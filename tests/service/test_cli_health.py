@@ -83,3 +83,22 @@ def test_a_port_where_something_else_answers_is_not_ready() -> None:
         result = run_health(env={"LASERNET_HTTP_PORT": str(port)})
     assert result.returncode == 1 and "not an HTTP answer" in result.stderr, result.stderr
     assert "Traceback" not in result.stderr
+
+
+def test_a_ready_server_is_exit_0_even_with_a_proxy_set(tiny_model_path: Path) -> None:
+    """The container's HEALTHCHECK runs where http_proxy may be set for other traffic: the probe must go
+    straight to the server, not to a proxy (here a port nobody listens on)."""
+    from service.detector import Detector
+    from service.engine import DetectionEngine
+    from service.rest import create_app
+    from service.settings import ServiceSettings
+    from tests.service.rest_helpers import running_server
+
+    engine = DetectionEngine(ServiceSettings(), detector=Detector(tiny_model_path))
+    engine.load()
+    with unused_port() as dead, running_server(create_app(engine=engine)) as url:
+        proxy = f"http://127.0.0.1:{dead}"
+        env = {name: proxy for name in ("http_proxy", "HTTP_PROXY", "https_proxy", "HTTPS_PROXY")}
+        env |= {"no_proxy": "", "NO_PROXY": ""}
+        result = run_health("--url", url, env=env)
+    assert result.returncode == 0, result.stderr
