@@ -445,7 +445,10 @@ class DetectParams(BaseModel):
         None, ge=-(2**63), lt=2**63, description="the sweep's time, nanoseconds; echoed in the answer"
     )
     intensity_scale: float = Field(
-        1.0, gt=0, description="divides the intensities: 1 for [0, 1] sensors, 255 for 0-255 ones"
+        1.0,
+        gt=0,
+        allow_inf_nan=False,
+        description="divides the intensities: 1 for [0, 1] sensors, 255 for 0-255 ones",
     )
     ring_method: Literal["auto", "field", "order", "geometry"] | None = Field(
         None,
@@ -487,6 +490,15 @@ def _detect_params(request: Request) -> DetectParams:
         known = ", ".join(sorted(_DETECT_QUERY))
         raise RequestValidationError(
             [{"loc": ("query", name), "msg": f"unknown parameter; known: {known}"} for name in unknown]
+        )
+    # ?format=json&format=png would otherwise answer with the last one silently; which was meant is unknown.
+    repeated = sorted(name for name in set(query) if len(query.getlist(name)) > 1)
+    if repeated:
+        raise RequestValidationError(
+            [
+                {"loc": ("query", name), "msg": f"given {len(query.getlist(name))} times; give it once"}
+                for name in repeated
+            ]
         )
     try:
         return DetectParams.model_validate(dict(query))

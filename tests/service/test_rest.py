@@ -343,6 +343,16 @@ BAD_INPUTS = {
         "ring_method",
     ),
     "bad scale": (b"\0" * 16, None, {"intensity_scale": "-1"}, 422, "invalid_argument", "intensity_scale"),
+    "scale NaN": (b"\0" * 16, None, {"intensity_scale": "nan"}, 422, "invalid_argument", "finite number"),
+    "scale inf": (b"\0" * 16, None, {"intensity_scale": "inf"}, 422, "invalid_argument", "finite number"),
+    "a parameter given twice": (
+        b"\0" * 16,
+        None,
+        [("format", "json"), ("format", "png")],
+        422,
+        "invalid_argument",
+        "'format': given 2 times; give it once",
+    ),
     "bad format": (b"\0" * 16, None, {"format": "gif"}, 422, "invalid_argument", "'format'"),
     "min_scores not CLASS:SCORE": (
         b"\0" * 16,
