@@ -43,7 +43,7 @@ from service.errors import ModelError, SensorModelError
 from service.nms import NmsMode
 from service.postprocess import PostprocessConfig
 from service.range_image import FOVS, RangeImageConfig, RowMode
-from service.sensor import SensorModel
+from service.sensor import SensorModel, uniform_variant
 
 __all__ = [
     "INPUT_NAME",
@@ -281,6 +281,13 @@ class ModelMetadata:
                 f"model metadata image height {height} disagrees with its sensor's "
                 f"{config.height(sensor)} rows"
             )
+        if config.row_mode == RowMode.UNIFORM:
+            # Refused here, not on every request: a sensor without an elevation span has no uniform rows,
+            # and each sweep's range image would fail as if the sweep were at fault (a 400).
+            try:
+                uniform_variant(sensor, height)
+            except SensorModelError as exc:
+                raise ModelError(f"model metadata image: uniform rows of its sensor: {exc}") from None
         rule = values["heights"]
         heights = HeightRule(
             bottom_percentile=float(rule["bottom_percentile"]), min_height=tuple(rule["min_height"])

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import math
 import re
 import threading
@@ -24,7 +25,7 @@ from service.detector import (  # noqa: E402
 )
 from service.model_metadata import INPUT_NAME, OUTPUT_NAMES, HeightRule, ModelError, ModelMetadata  # noqa: E402
 from service.postprocess import postprocess  # noqa: E402
-from service.range_image import build_range_image  # noqa: E402
+from service.range_image import RowMode, build_range_image  # noqa: E402
 from service.sweep import Sweep, read_sweep  # noqa: E402
 
 
@@ -313,6 +314,34 @@ def test_unknown_version_and_malformed_metadata(model_path: Path, tmp_path: Path
     )
     with pytest.raises(ModelError, match="row_mode must be one of laser, uniform, got 'diagonal'"):
         Detector(path)
+
+
+def test_uniform_rows_of_a_sensor_without_an_elevation_span_are_refused_at_load(
+    model_path: Path, tmp_path: Path
+) -> None:
+    """Such a model would fail every request's range image, answered as the client's fault (400): it is the
+    model's, and loading it fails."""
+
+    def flat_uniform(props: dict[str, str]) -> None:  # one laser (two at one elevation are refused anyway)
+        sensor = json.loads(props["lasernet.sensor"])
+        sensor |= {"elevation": sensor["elevation"][:1], "vertical_offset": sensor["vertical_offset"][:1]}
+        sensor |= {"num_lasers": 1}
+        sensor.pop("calibration", None)
+        props["lasernet.sensor"] = json.dumps(sensor)
+        image = json.loads(props["lasernet.image"])
+        props["lasernet.image"] = json.dumps({**image, "row_mode": "uniform"})
+
+    path = _with_props(model_path, tmp_path / "flat.onnx", flat_uniform)
+    with pytest.raises(ModelError, match=r"uniform rows of its sensor: .* has a single elevation"):
+        Detector(path)
+
+    def uniform(props: dict[str, str]) -> None:
+        image = json.loads(props["lasernet.image"])
+        props["lasernet.image"] = json.dumps({**image, "row_mode": "uniform"})
+
+    # the same model with the sensor's own elevations loads, and detects
+    detector = Detector(_with_props(model_path, tmp_path / "uniform.onnx", uniform))
+    assert detector.metadata.image.row_mode is RowMode.UNIFORM
 
 
 def test_metadata_disagreeing_with_the_graph(model_path: Path, tmp_path: Path) -> None:
