@@ -18,6 +18,7 @@ from pathlib import Path
 from typing import TYPE_CHECKING
 
 from service import __version__
+from service.cli_args import add_sweep_options
 from service.errors import LaserNetError
 
 if TYPE_CHECKING:
@@ -64,15 +65,16 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
-def read_sweep_file(path: str | Path) -> Sweep:
+def read_sweep_file(path: str | Path, *, intensity_scale: float = 1.0) -> Sweep:
     """``read_sweep`` for a command: the file named in the error when the reader's message does not,
     and a sweep without points refused (as the servers refuse an empty body: an empty or truncated
-    file, not a measurement)."""
+    file, not a measurement). intensity_scale: the file's intensities are divided by it
+    (``--intensity-scale``, :func:`service.cli_args.add_sweep_options`)."""
     from service.errors import InvalidSweepError
     from service.sweep import read_sweep
 
     try:
-        sweep = read_sweep(path)
+        sweep = read_sweep(path, intensity_scale=intensity_scale)
     except InvalidSweepError as exc:
         if str(path) in str(exc):
             raise
@@ -102,6 +104,7 @@ def _add_calibrate_sensor(sub: argparse._SubParsersAction) -> None:
         help="sensor height above the ground in metres (default: estimated from the ground returns)",
     )
     p.add_argument("--table", action="store_true", help="also print every laser's fit")
+    add_sweep_options(p)
     p.set_defaults(handler=_cmd_calibrate_sensor)
 
 
@@ -115,7 +118,7 @@ def _cmd_calibrate_sensor(args: argparse.Namespace) -> int:
         raise LaserNetError(f"--mounting-height must be a finite number >= 0, got {args.mounting_height}")
     clouds, frames = [], []
     for path in args.sweeps:
-        sweep = read_sweep_file(path)
+        sweep = read_sweep_file(path, intensity_scale=args.intensity_scale)
         clouds.append(sweep.xyz)
         digest = hashlib.sha256(Path(path).read_bytes()).hexdigest()
         frames.append(FrameRecord(path=str(path), sha256=digest, num_points=sweep.num_points))
@@ -201,6 +204,7 @@ def _add_range_image(sub: argparse._SubParsersAction) -> None:
     )
     p.add_argument("--uniform", action="store_true", help="uniform elevation rows (the paper's ablation)")
     p.add_argument("--out", required=True, metavar="FILE", help="output .npy or .png")
+    add_sweep_options(p)
     p.set_defaults(handler=_cmd_range_image)
 
 
@@ -215,7 +219,7 @@ def _cmd_range_image(args: argparse.Namespace) -> int:
     if suffix not in (".npy", ".png"):
         raise LaserNetError(f"--out must end in .npy or .png, got {out.name!r}")
     sensor = default_sensor_model() if args.sensor is None else load_sensor_model(args.sensor)
-    sweep = read_sweep_file(args.sweep)
+    sweep = read_sweep_file(args.sweep, intensity_scale=args.intensity_scale)
     config = RangeImageConfig(fov=args.fov, row_mode=RowMode.UNIFORM if args.uniform else RowMode.LASER)
     result = build_range_image(sweep, sensor, config, ring_method=args.ring)
     if suffix == ".npy":

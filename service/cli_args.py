@@ -1,10 +1,12 @@
-"""Command-line options that ``lasernet detect``, ``serve`` and ``evaluate`` share: how the model runs."""
+"""Command-line options that several ``lasernet`` commands share: how the model runs (``detect``, ``serve``,
+``evaluate``) and how sweep files are read (``detect``, ``range-image``, ``calibrate-sensor``, ``replay``)."""
 
 from __future__ import annotations
 
 import argparse
+import math
 
-__all__ = ["add_detector_options"]
+__all__ = ["add_detector_options", "add_sweep_options"]
 
 
 def add_detector_options(p: argparse.ArgumentParser, *, unset_is_none: bool = False, scope: str = "") -> None:
@@ -29,3 +31,27 @@ def add_detector_options(p: argparse.ArgumentParser, *, unset_is_none: bool = Fa
         help=f"{scope}average the network over each image and its mirror image (twice the network time; "
         "service.flip)",
     )
+
+
+def add_sweep_options(p: argparse.ArgumentParser) -> None:
+    """Add ``--intensity-scale S``: the readers divide the intensities by S (the library's
+    ``intensity_scale``, REST's ``?intensity_scale=``)."""
+    p.add_argument(
+        "--intensity-scale",
+        type=_intensity_scale,
+        default=1.0,
+        metavar="S",
+        help="divide the sweep files' intensities by S: 1 for sensors reporting [0, 1] (KITTI; the default), "
+        "255 for 0-255 ones",
+    )
+
+
+def _intensity_scale(text: str) -> float:
+    """argparse's type of ``--intensity-scale``: a finite number > 0 (argparse names the flag)."""
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a number") from None
+    if not (math.isfinite(value) and value > 0):
+        raise argparse.ArgumentTypeError(f"must be a finite number > 0 (255 for 0-255 sensors), got {text}")
+    return value

@@ -9,7 +9,7 @@ import sys
 import time
 from pathlib import Path
 
-from service.cli_args import add_detector_options
+from service.cli_args import add_detector_options, add_sweep_options
 from service.errors import InvalidSweepError, LaserNetError
 
 __all__ = ["add_detect_command"]
@@ -43,6 +43,7 @@ def add_detect_command(sub: argparse._SubParsersAction) -> None:
         "--threads", type=int, default=None, metavar="N", help="onnxruntime threads (default: all CPUs)"
     )
     add_detector_options(p)
+    add_sweep_options(p)
     p.add_argument(
         "--top",
         type=int,
@@ -75,7 +76,7 @@ def _cmd_detect(args: argparse.Namespace) -> int:
     sweep_path = Path(args.sweep)
     # Read before the model loads: a missing or empty sweep file costs no model load.
     start = time.perf_counter()
-    sweep = read_sweep_file(sweep_path)
+    sweep = read_sweep_file(sweep_path, intensity_scale=args.intensity_scale)
     decode_ms = 1e3 * (time.perf_counter() - start)
     model_path = Path(args.model) if args.model is not None else default_model_path()
     settings = DetectorSettings(

@@ -14,6 +14,7 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import TYPE_CHECKING
 
+from service.cli_args import add_sweep_options
 from service.errors import LaserNetError
 
 if TYPE_CHECKING:
@@ -80,6 +81,7 @@ def add_replay_command(subparsers: argparse._SubParsersAction) -> argparse.Argum
         help="per-class score floors sent with every frame (e.g. vehicle:0.4,pedestrian:1): only the "
         "detections at or above them come back; the server checks the class names",
     )
+    add_sweep_options(p)
     p.add_argument("--quiet", action="store_true", help="no progress lines on stderr")
     p.add_argument(
         "--progress-every",
@@ -154,6 +156,7 @@ def config_from_args(args: argparse.Namespace) -> ReplayConfig:
         quiet=args.quiet,
         progress_every_s=args.progress_every,
         min_scores=min_scores,
+        intensity_scale=args.intensity_scale,
         api_key=api_key,
         root_certificates=pem["ca"],
         client_certificate=pem["cert"],

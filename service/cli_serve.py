@@ -37,9 +37,18 @@ def add_serve_command(sub: argparse._SubParsersAction) -> None:
         "--max-in-flight", type=int, default=None, metavar="N", help="concurrent detections (default 4)"
     )
     p.add_argument(
-        "--stream-policy", choices=("queue", "drop-oldest"), default=None, help="when a stream falls behind"
+        "--stream-policy",
+        choices=("queue", "drop-oldest"),
+        default=None,
+        help="when a stream's client sends faster than the server detects: hold the frames and slow the "
+        "sender (queue), or answer the oldest waiting one DROPPED (drop-oldest; the default)",
     )
-    p.add_argument("--log-level", choices=("debug", "info", "warning", "error"), default=None)
+    p.add_argument(
+        "--log-level",
+        choices=("debug", "info", "warning", "error"),
+        default=None,
+        help="the server's log level (default info; debug: one line per answered request)",
+    )
     p.set_defaults(handler=_cmd_serve)
 
 

@@ -139,14 +139,15 @@ def find_sweeps(directory: str | os.PathLike[str]) -> tuple[str, list[SweepFile]
     )
 
 
-def load_sweep(sweep_file: SweepFile) -> Sweep:
+def load_sweep(sweep_file: SweepFile, *, intensity_scale: float = 1.0) -> Sweep:
     """Read one sweep, with its simulated laser ids as the ring field when it has a rings/ file.
+    intensity_scale: the file's intensities are divided by it (255 for a 0-255 sensor).
 
     Raises:
         InvalidSweepError: a malformed file, or a rings file that does not match the sweep.
         OSError: an unreadable file.
     """
-    sweep = read_sweep(sweep_file.path)
+    sweep = read_sweep(sweep_file.path, intensity_scale=intensity_scale)
     if sweep_file.ring_path is None:
         return sweep
     try:
@@ -208,6 +209,8 @@ class ReplayConfig:
     tls: bool = False
     #: per-class score floors sent with every frame (class name → 1/m; ``--min-scores``)
     min_scores: Mapping[str, float] | None = None
+    #: the files' intensities are divided by it before they are sent (``--intensity-scale``; 255: 0-255)
+    intensity_scale: float = 1.0
 
     def __post_init__(self) -> None:
         # The CLI checks its flags with their names; this guards the Python API the same way.
@@ -219,6 +222,8 @@ class ReplayConfig:
             raise ValueError(
                 f"{name} must be a finite number > 0{' or None' if optional else ''}, got {value!r}"
             )
+        if not is_positive_number(self.intensity_scale):
+            raise ValueError(f"intensity_scale must be a finite number > 0, got {self.intensity_scale!r}")
         if self.max_frames is not None and (
             isinstance(self.max_frames, bool)
             or not isinstance(self.max_frames, numbers.Integral)
@@ -416,7 +421,7 @@ def run_replay(
                 if config.max_frames is not None and seq >= config.max_frames:
                     return
                 try:
-                    sweep = load_sweep(sweep_file)
+                    sweep = load_sweep(sweep_file, intensity_scale=config.intensity_scale)
                 except (InvalidSweepError, OSError, ValueError) as exc:
                     summary.unreadable += 1
                     warn(f"skipping {sweep_file.path}: {exc}")

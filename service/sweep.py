@@ -261,7 +261,8 @@ def sweep_from_array(
             f"{int(np.count_nonzero(out_of_range))} intensity values are outside [0, 1] after dividing by "
             f"intensity_scale={scale:g} (raw values range {_number(raw.min())}..{_number(raw.max())}; the "
             f"first is {_number(raw[row])} in row {row}); for a sensor reporting 0-255 "
-            "pass intensity_scale=255"
+            "pass intensity_scale=255 (lasernet's --intensity-scale, REST's ?intensity_scale=, gRPC's "
+            "DetectRequest.intensity_scale)"
         )
     np.clip(points[:, 3], 0.0, 1.0, out=points[:, 3])
 

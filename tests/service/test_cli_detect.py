@@ -237,3 +237,30 @@ def test_postprocess_overrides_change_what_detect_finds(
     assert main([*base, "--postprocess", "nms=sideways"]) == 2
     err = capsys.readouterr().err
     assert "nms must be one of" in err and len(err.strip().splitlines()) == 1, err
+
+
+def test_intensity_scale_reads_a_0_255_sensors_file_as_the_same_sweep(
+    model_path: Path, sweep_file: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """A sensor reporting 0-255: without --intensity-scale the file is refused with the flag to pass; with
+    --intensity-scale 255 it gives the detections of the same sweep in [0, 1]."""
+    points = np.fromfile(sweep_file, dtype="<f4").reshape(-1, 4).copy()
+    points[:, 3] *= 255.0
+    scaled = tmp_path / "0-255.bin"
+    points.tofile(scaled)
+    base = ["--model", str(model_path), "--threads", "1", "--top", "0"]
+    assert main(["detect", str(sweep_file), *base]) == 0
+    plain = json.loads(capsys.readouterr().out)
+    assert main(["detect", str(scaled), *base]) == 2
+    assert "--intensity-scale" in capsys.readouterr().err
+    assert main(["detect", str(scaled), *base, "--intensity-scale", "255"]) == 0
+    read = json.loads(capsys.readouterr().out)
+    assert read["detections_total"] == plain["detections_total"] > 0
+    assert [d["score"] for d in read["detections"]] == pytest.approx(
+        [d["score"] for d in plain["detections"]], rel=1e-5
+    )
+    for bad in ("0", "-255", "nan", "inf", "lots"):
+        with pytest.raises(SystemExit) as exited:
+            main(["detect", str(scaled), *base, "--intensity-scale", bad])
+        assert exited.value.code == 2
+        assert "--intensity-scale" in capsys.readouterr().err

@@ -242,6 +242,36 @@ def test_score_floors_go_with_every_frame(server, tmp_path: Path, capsys) -> Non
     capsys.readouterr()
 
 
+def test_intensity_scale_replays_a_0_255_sensors_files_as_the_same_sweeps(server, tmp_path, capsys) -> None:
+    """--intensity-scale 255: a drive whose files hold 0-255 intensities is answered as the same drive in
+    [0, 1]; without it every file is unreadable, and the summary says so."""
+    from model_export.data.simulator import write_frames
+
+    drive = write_frames(tmp_path / "sim", 2, seed=3, builtin_statistics=True, progress=False)
+    scaled = tmp_path / "sim-0-255"
+    shutil.copytree(drive, scaled)
+    for path in sorted((scaled / "velodyne").glob("*.bin")):
+        points = np.fromfile(path, dtype="<f4").reshape(-1, 4).copy()
+        points[:, 3] *= 255.0
+        points.tofile(path)
+    base = ["--server", target(server), "--rate", "0", "--quiet"]
+    assert cli_replay.main([str(drive), *base, "--out", str(tmp_path / "plain.jsonl")]) == 0
+    plain = read_lines(tmp_path / "plain.jsonl")
+    out = tmp_path / "scaled.jsonl"
+    assert cli_replay.main([str(scaled), *base, "--out", str(out), "--intensity-scale", "255"]) == 0
+    read = read_lines(out)
+    assert [line["status"] for line in read] == ["OK", "OK"]
+    for mine, theirs in zip(read, plain, strict=True):
+        assert [d["label"] for d in mine["detections"]] == [d["label"] for d in theirs["detections"]]
+        assert [d["score"] for d in mine["detections"]] == pytest.approx(
+            [d["score"] for d in theirs["detections"]], rel=1e-5
+        )
+    capsys.readouterr()
+    cli_replay.main([str(scaled), *base, "--out", str(out)])
+    captured = capsys.readouterr()
+    assert summary_numbers(captured.out)["unreadable"] == 2 and "--intensity-scale" in captured.err
+
+
 def test_skips_unreadable_files_and_reports_them(
     server, kitti_bins: list[Path], tmp_path: Path, capsys
 ) -> None:
@@ -327,6 +357,9 @@ def test_bad_flags_are_one_line_errors(drive: Path, tmp_path: Path, capsys) -> N
         assert cli_replay.main([*base, *extra]) == 2
         err = capsys.readouterr().err
         assert words in err and len(err.strip().splitlines()) == 1, err
+    with pytest.raises(SystemExit) as exited:  # argparse's own error, status 2
+        cli_replay.main([*base, "--intensity-scale", "0"])
+    assert exited.value.code == 2 and "--intensity-scale" in capsys.readouterr().err
 
 
 def test_backoff_grows_to_its_cap_with_jitter() -> None:
@@ -378,7 +411,8 @@ def test_quiet_progress_writes_nothing() -> None:
 @pytest.mark.parametrize(
     ("field", "value"),
     [("rate_hz", 0.0), ("rate_hz", float("nan")), ("progress_every_s", 0), ("connect_timeout_s", None),
-     ("reconnect_timeout_s", float("inf")), ("max_frames", 0), ("max_frames", 2.5)],
+     ("reconnect_timeout_s", float("inf")), ("max_frames", 0), ("max_frames", 2.5),
+     ("intensity_scale", 0.0), ("intensity_scale", float("nan"))],
 )  # fmt: skip
 def test_replay_config_refuses_what_the_flags_refuse(tmp_path: Path, field: str, value: object) -> None:
     """The Python API checks what the CLI checks: a zero interval would print a line per frame."""
