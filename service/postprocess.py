@@ -580,6 +580,11 @@ def postprocess(
         pixel[start:end] = foreground
         stage_of_point[start:end] = index
         start = end
+    # Checked where every foreground value is gathered: later, a NaN α would only drop below a score floor
+    # and an infinite log σ would be clipped to a bound, both hiding a broken network.
+    for name, values in (("log_sigma", log_s), ("mixture_weights", alpha), ("class_probs", prob)):
+        if values is not None and not np.all(np.isfinite(values)):
+            raise ValueError(f"{name} must be finite at foreground pixels")
     sigma = np.exp(np.clip(log_s, math.log(config.min_sigma), math.log(config.max_sigma)))
     stage_class = np.array([c for c, _, _ in stages], dtype=np.int64)
 

@@ -3,7 +3,8 @@
 x (forward) points up the picture, y (left) to the left, as a driver sees a map. Points are coloured
 by height (blue low → red high over [−2.5, 1.5] m). Each detection is drawn as its box (class colour)
 with a line from its centre to the middle of its front edge (the heading), an outer and an inner
-outline at ±σ (the box grown and shrunk by one corner standard deviation on every side), and its label
+outline at ±σ (the box grown and shrunk by σ, the Laplace scale of a corner, on every side; the corner's
+standard deviation is √2·σ), and its label
 and score. A grid line every metre (every 10 m stronger, labelled) gives the scale.
 """
 

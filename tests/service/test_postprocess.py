@@ -339,6 +339,33 @@ def test_reading_a_nan_plane_raises(rng: np.random.Generator) -> None:
         out.run(PostprocessConfig(components_per_class=(3, 2, 1)))
 
 
+@pytest.mark.parametrize(
+    ("plane", "value"),
+    [(p, v) for p in ("log_sigma", "mixture_weights") for v in (np.nan, np.inf, -np.inf)]
+    # a NaN or -inf probability makes no foreground pixel (the foreground test): only +inf reaches the score
+    + [("class_probs", np.inf)],
+)
+@pytest.mark.parametrize("floor", [None, 0.1])
+def test_a_non_finite_output_at_a_foreground_pixel_raises_whatever_the_bounds(
+    rng: np.random.Generator, plane: str, value: float, floor: float | None
+) -> None:
+    """Not dropped below a score floor (NaN compares false) nor clipped into [min_sigma, max_sigma] (±inf):
+    a broken network is an error, with or without bounds."""
+    out = make_outputs(rng)
+    config = dataclasses.replace(UNBOUNDED, min_score=floor)
+    obj = OBJECTS[0]
+    r, c = np.unravel_index(pixels_of(obj, out.valid)[0], (H, W))
+    array = getattr(out, plane).copy()
+    if plane == "class_probs":
+        array[obj.label + 1, r, c] = value
+    else:
+        array[obj.label, 0, r, c] = value
+    if plane == "class_probs":  # the paper's score reads no probability beyond the foreground test
+        config = dataclasses.replace(config, probability_score=True)
+    with pytest.raises(ValueError, match=f"{plane} must be finite at foreground pixels"):
+        dataclasses.replace(out, **{plane: array}).run(config)
+
+
 def test_without_mean_shift_every_pixel_is_a_candidate(rng: np.random.Generator) -> None:
     out = make_outputs(rng)
     soft = out.run(dataclasses.replace(UNBOUNDED, mean_shift=False, nms=NmsMode.ADAPTIVE_SOFT))
