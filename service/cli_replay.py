@@ -98,6 +98,10 @@ def config_from_args(args: argparse.Namespace) -> ReplayConfig:
     """A :class:`ReplayConfig` from parsed arguments. Raises LaserNetError for bad values."""
     from service.replay import ReplayConfig
 
+    if args.server.lower().startswith(("http://", "https://")):
+        raise LaserNetError(
+            f"--server takes the gRPC address HOST:PORT (e.g. 127.0.0.1:50051), not a REST URL: {args.server}"
+        )
     if not (math.isfinite(args.rate) and args.rate >= 0):
         raise LaserNetError(f"--rate must be a number >= 0 (0: unpaced), got {args.rate}")
     if args.frames is not None and args.frames < 1:

@@ -439,9 +439,11 @@ def run_replay(
     try:
         client = _connect(config, config.connect_timeout_s)
     except ClientError as exc:
+        plaintext = not config.tls and config.root_certificates is None
         raise ReplayError(
             f"cannot reach the LaserNet server at {config.target} within {config.connect_timeout_s:g} s "
-            f"({exc.details}); is `lasernet serve` running there?"
+            f"({exc.details}); is `lasernet serve` running there, at its gRPC port?"
+            + (" If it serves TLS, add --tls (or --ca FILE)." if plaintext else "")
             if exc.code is grpc.StatusCode.UNAVAILABLE
             else str(exc)
         ) from None

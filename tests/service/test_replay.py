@@ -165,7 +165,7 @@ def test_no_server_fails_fast_with_one_clear_line(drive: Path, tmp_path: Path, c
     assert elapsed < 4.0
     lines = captured.err.strip().splitlines()
     assert len(lines) == 1 and lines[0].startswith("lasernet replay: error: cannot reach")
-    assert where in lines[0]
+    assert where in lines[0] and "add --tls" in lines[0]  # a plaintext replay to a TLS server looks the same
 
 
 def test_a_refused_api_key_ends_the_replay_instead_of_reconnecting(
@@ -353,7 +353,8 @@ def test_bad_flags_are_one_line_errors(drive: Path, tmp_path: Path, capsys) -> N
                          (["--ca", str(not_pem)], f"--ca {not_pem} is not a PEM file"),
                          (["--ca", str(tmp_path / "missing.pem")], "no such file"),
                          (["--min-scores", "vehicle=1"], "--min-scores: 'vehicle=1' is not CLASS:SCORE"),
-                         (["--min-scores", "bike:-1"], "the floor of 'bike' must be")):  # fmt: skip
+                         (["--min-scores", "bike:-1"], "the floor of 'bike' must be"),
+                         (["--server", "http://127.0.0.1:8000"], "takes the gRPC address")):  # fmt: skip
         assert cli_replay.main([*base, *extra]) == 2
         err = capsys.readouterr().err
         assert words in err and len(err.strip().splitlines()) == 1, err
