@@ -41,9 +41,12 @@ Rules (per frame and class c; IoU is the rotated BEV IoU of :func:`service.boxes
   ones included; harder ones (and those without a difficulty) are ignored. Unlike KITTI's devkit,
   an unmatched detection is a false positive at every level: the devkit also ignores detections
   whose image box is lower than the level's minimum height (40 px easy, 25 px otherwise), which a
-  BEV detector's boxes do not have; so the levels' APs are at most KITTI's. Level ``"all"`` uses
-  no difficulty (every care ground truth with points counts); it is the paper's ATG4D protocol and
-  the one Table 2 reports.
+  BEV detector's boxes do not have; on that count alone the levels' APs are at most KITTI's. The other
+  rules here (matching in score order, Tram/Misc and DontCare regions ignored, Van and Truck counted as
+  vehicles, Person_sitting as pedestrians) depart from the devkit either way, so these figures are this
+  protocol's, not the devkit's (the real frames' results can be scored by it: ``--kitti-results``).
+  Level ``"all"`` uses no difficulty (every care ground truth with points counts); it is the paper's
+  ATG4D protocol and the one Table 2 reports.
 - **AP.** All frames' counted detections of one (level, class, bin) are sorted by descending
   score; the precision/recall curve has one point per distinct score (tied detections enter
   together, so their input order cannot change the AP). Interpolated precision at recall r is the
