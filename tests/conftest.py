@@ -84,3 +84,16 @@ def tiny_model_path(tmp_path_factory: pytest.TempPathFactory) -> Path:
     from tests.model_fixtures import export_tiny
 
     return export_tiny(tmp_path_factory.mktemp("tiny-model") / "tiny.onnx")
+
+
+@pytest.fixture(scope="session")
+def simulated_sweep():
+    """A simulated sweep of the front 90° (KITTI's sensor, ~35 000 points, x, y, z, intensity; no ring
+    column, as a .bin file has none): for tests that need a realistic sweep but not a real one, so that
+    they run without ``LASERNET_KITTI_DIR``."""
+    from model_export.data.kitti_stats import builtin_stats
+    from model_export.data.simulator import simulate_frame
+    from service.sweep import Sweep
+
+    # the built-in statistics: the same sweep whether LASERNET_KITTI_STATS is set or not
+    return Sweep(simulate_frame(7, stats=builtin_stats()).sweep.points)

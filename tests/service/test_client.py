@@ -77,22 +77,22 @@ def test_request_packs_a_kitti_sweep_as_the_bin_file_bytes(
     assert (request.frame_id, request.timestamp_ns) == ("000000", 17)
 
 
-def test_request_carries_the_ring_as_a_fifth_column(kitti_sweep: Sweep) -> None:
-    ring = (np.arange(kitti_sweep.num_points) % 64).astype(np.int16)
-    request = request_from_sweep(Sweep(kitti_sweep.points, ring))
+def test_request_carries_the_ring_as_a_fifth_column(simulated_sweep: Sweep) -> None:
+    ring = (np.arange(simulated_sweep.num_points) % 64).astype(np.int16)
+    request = request_from_sweep(Sweep(simulated_sweep.points, ring))
     assert list(request.fields) == ["x", "y", "z", "intensity", "ring"]
     rows = np.frombuffer(request.points, dtype="<f4").reshape(-1, 5)
-    np.testing.assert_array_equal(rows[:, :4], kitti_sweep.points)
+    np.testing.assert_array_equal(rows[:, :4], simulated_sweep.points)
     np.testing.assert_array_equal(rows[:, 4], ring)
 
 
-def test_request_refuses_what_it_cannot_pack(kitti_sweep: Sweep) -> None:
+def test_request_refuses_what_it_cannot_pack(simulated_sweep: Sweep) -> None:
     with pytest.raises(ValueError, match="columns"):
         request_from_sweep(np.zeros((10, 3), np.float32))
     with pytest.raises(ValueError, match="intensity_scale"):
-        request_from_sweep(kitti_sweep, intensity_scale=255.0)
+        request_from_sweep(simulated_sweep, intensity_scale=255.0)
     with pytest.raises(ValueError, match="ring_method"):
-        request_from_sweep(kitti_sweep, ring_method="magic")
+        request_from_sweep(simulated_sweep, ring_method="magic")
 
 
 # ------------------------------------------------------------------------------------------- detect
@@ -127,22 +127,22 @@ def test_detect_answers_what_the_detector_finds_in_every_input_kind(
 
 
 def test_score_floors_travel_with_the_request(
-    client: DetectorClient, detector: Detector, kitti_sweep: Sweep
+    client: DetectorClient, detector: Detector, simulated_sweep: Sweep
 ) -> None:
     """detect(min_scores=...) sends the floors: the answer is the Detector's with them, and says so; a
     class the model lacks is the server's INVALID_ARGUMENT."""
     from tests.model_fixtures import median_floors
 
-    floors = median_floors(detector.detect(kitti_sweep).detections)
-    request = request_from_sweep(kitti_sweep, "f", min_scores=floors)
+    floors = median_floors(detector.detect(simulated_sweep).detections)
+    request = request_from_sweep(simulated_sweep, "f", min_scores=floors)
     assert dict(request.min_scores) == floors
-    expected = detector.detect(kitti_sweep, min_scores=floors)
-    answer = response_to_dict(client.detect(kitti_sweep, min_scores=floors))
+    expected = detector.detect(simulated_sweep, min_scores=floors)
+    answer = response_to_dict(client.detect(simulated_sweep, min_scores=floors))
     assert answer["model"]["min_scores"] == expected.score_floors != {}
     assert [d["label"] for d in answer["detections"]] == [d.label for d in expected.detections]
     assert close([d["score"] for d in answer["detections"]], [d.score for d in expected.detections])
     with pytest.raises(ClientError) as info:
-        client.detect(kitti_sweep, min_scores={"car": 1.0})
+        client.detect(simulated_sweep, min_scores={"car": 1.0})
     assert info.value.code is grpc.StatusCode.INVALID_ARGUMENT and "no class 'car'" in info.value.details
 
 
@@ -155,15 +155,15 @@ def test_invalid_sweep_is_invalid_argument_with_the_servers_message(client: Dete
     assert info.value.target == client.target
 
 
-def test_deadline_exceeded_names_the_timeout(client: DetectorClient, kitti_sweep: Sweep) -> None:
+def test_deadline_exceeded_names_the_timeout(client: DetectorClient, simulated_sweep: Sweep) -> None:
     with pytest.raises(ClientError) as info:
-        client.detect(kitti_sweep, timeout_s=1e-4)
+        client.detect(simulated_sweep, timeout_s=1e-4)
     assert info.value.code is grpc.StatusCode.DEADLINE_EXCEEDED
     assert client.target in str(info.value)
     # A call's own timeout is checked as the client's is (-1 reported "no answer within -1 s").
     for bad in (0, -1, math.inf, math.nan, True):
         with pytest.raises(ValueError, match="timeout_s must be a finite number > 0"):
-            client.detect(kitti_sweep, timeout_s=bad)
+            client.detect(simulated_sweep, timeout_s=bad)
     with pytest.raises(ValueError, match="timeout_s"):
         client.health(timeout_s=0)
     with pytest.raises(ValueError, match="timeout_s"):
@@ -182,15 +182,15 @@ def test_an_unknown_health_service_is_not_found_in_one_line(client: DetectorClie
 # ------------------------------------------------------------------------------------------- limits
 
 
-def test_client_refuses_a_request_over_its_message_limit_before_sending(server, kitti_sweep: Sweep) -> None:
-    size = request_from_sweep(kitti_sweep, "big").ByteSize()
+def test_client_refuses_a_request_over_its_message_limit_before_sending(server, simulated_sweep) -> None:
+    size = request_from_sweep(simulated_sweep, "big").ByteSize()
     with DetectorClient(target(server), max_message_bytes=size - 1) as small:
         with pytest.raises(ClientError) as info:
-            small.detect(kitti_sweep, frame_id="big")
+            small.detect(simulated_sweep, frame_id="big")
     assert info.value.code is grpc.StatusCode.RESOURCE_EXHAUSTED
     assert "max_message_bytes" in str(info.value) and str(size) in str(info.value)
     with DetectorClient(target(server), max_message_bytes=size) as fits:
-        assert fits.detect(kitti_sweep, frame_id="big").status == pb.FRAME_STATUS_OK
+        assert fits.detect(simulated_sweep, frame_id="big").status == pb.FRAME_STATUS_OK
 
 
 def test_default_limit_carries_a_360_degree_sweep_with_ring_beyond_grpcs_4_mib_default(
@@ -210,12 +210,13 @@ def test_default_limit_carries_a_360_degree_sweep_with_ring_beyond_grpcs_4_mib_d
 
 
 def test_server_message_limit_is_reported_as_resource_exhausted(
-    detector: Detector, kitti_sweep: Sweep
+    detector: Detector, simulated_sweep: Sweep
 ) -> None:
-    with serving(ready_engine(detector, grpc_max_message_bytes=1 << 20)) as small:
+    assert simulated_sweep.num_points * 16 > 256 << 10
+    with serving(ready_engine(detector, grpc_max_message_bytes=256 << 10)) as small:
         with DetectorClient(target(small)) as c:
             with pytest.raises(ClientError) as info:
-                c.detect(kitti_sweep)
+                c.detect(simulated_sweep)
     assert info.value.code is grpc.StatusCode.RESOURCE_EXHAUSTED
 
 
@@ -223,9 +224,9 @@ def test_server_message_limit_is_reported_as_resource_exhausted(
 
 
 def test_stream_answers_in_order_and_keeps_going_after_a_bad_frame(
-    client: DetectorClient, kitti_bins: list[Path]
+    client: DetectorClient, simulated_sweep: Sweep
 ) -> None:
-    good = kitti_bins[1].read_bytes()
+    good = simulated_sweep.points.astype("<f4").tobytes()
     requests = [
         pb.DetectRequest(frame_id=f"s{i}", timestamp_ns=10 * i, points=good if i != 2 else b"\x01\x02")
         for i in range(5)
@@ -270,17 +271,17 @@ def test_stream_sweeps_paces_on_the_monotonic_clock_and_measures_round_trips(
             assert r.latency_ms >= r.response.timings.total_ms  # the round trip includes the detection
 
 
-def test_stream_sweeps_unpaced_sends_everything(client: DetectorClient, kitti_sweep: Sweep) -> None:
-    results = list(stream_sweeps(client, ((f"u{i}", i, kitti_sweep) for i in range(4)), rate_hz=None))
+def test_stream_sweeps_unpaced_sends_everything(client: DetectorClient, simulated_sweep: Sweep) -> None:
+    results = list(stream_sweeps(client, ((f"u{i}", i, simulated_sweep) for i in range(4)), rate_hz=None))
     assert [r.frame_id for r in results] == ["u0", "u1", "u2", "u3"]
 
 
 def test_stream_sweeps_reraises_the_callers_error_after_the_answers(
-    client: DetectorClient, kitti_sweep: Sweep
+    client: DetectorClient, simulated_sweep: Sweep
 ) -> None:
     def frames():
-        yield "a", 1, kitti_sweep
-        yield "b", 2, kitti_sweep
+        yield "a", 1, simulated_sweep
+        yield "b", 2, simulated_sweep
         raise RuntimeError("sensor unplugged")
 
     got = []
@@ -290,10 +291,10 @@ def test_stream_sweeps_reraises_the_callers_error_after_the_answers(
     assert got == ["a", "b"]
 
 
-def test_broken_stream_accounts_for_every_frame(detector: Detector, kitti_sweep: Sweep) -> None:
+def test_broken_stream_accounts_for_every_frame(detector: Detector, simulated_sweep: Sweep) -> None:
     engine = GatedEngine(service_settings(stream_policy="queue"), detector=detector)
     engine.load()
-    frames = [(f"b{i}", i, kitti_sweep) for i in range(12)]
+    frames = [(f"b{i}", i, simulated_sweep) for i in range(12)]
     source = iter(frames)
     with serving(engine) as gated, DetectorClient(target(gated)) as c:
         stream = stream_sweeps(c, source, rate_hz=200.0)
@@ -320,25 +321,25 @@ def test_broken_stream_accounts_for_every_frame(detector: Detector, kitti_sweep:
 # ------------------------------------------------------------------------------------------- keys, TLS
 
 
-def test_api_key_travels_as_bearer_metadata(detector: Detector, kitti_sweep: Sweep) -> None:
+def test_api_key_travels_as_bearer_metadata(detector: Detector, simulated_sweep: Sweep) -> None:
     with serving(ready_engine(detector, api_keys="s3cret-key")) as locked:
         with DetectorClient(target(locked)) as anonymous:
             anonymous.wait_ready(WAIT_S)  # health stays open for probes
             with pytest.raises(ClientError) as info:
-                anonymous.detect(kitti_sweep)
+                anonymous.detect(simulated_sweep)
             assert info.value.code is grpc.StatusCode.UNAUTHENTICATED
         with DetectorClient(target(locked), api_key="wrong-key") as wrong:
             with pytest.raises(ClientError) as info:
-                wrong.detect(kitti_sweep)
+                wrong.detect(simulated_sweep)
             assert info.value.code is grpc.StatusCode.UNAUTHENTICATED
             assert "wrong-key" not in str(info.value)
         with DetectorClient(target(locked), api_key="s3cret-key") as right:
-            assert right.detect(kitti_sweep).status == pb.FRAME_STATUS_OK
-            results = list(stream_sweeps(right, [("k", 1, kitti_sweep)], rate_hz=None))
+            assert right.detect(simulated_sweep).status == pb.FRAME_STATUS_OK
+            results = list(stream_sweeps(right, [("k", 1, simulated_sweep)], rate_hz=None))
             assert results[0].ok
 
 
-def test_mutual_tls(detector: Detector, kitti_sweep: Sweep, tmp_path: Path) -> None:
+def test_mutual_tls(detector: Detector, simulated_sweep: Sweep, tmp_path: Path) -> None:
     certs = make_certificates(tmp_path)
     settings = service_settings(
         tls_cert_file=certs.server_cert, tls_key_file=certs.server_key, grpc_client_ca_file=certs.ca
@@ -352,28 +353,28 @@ def test_mutual_tls(detector: Detector, kitti_sweep: Sweep, tmp_path: Path) -> N
             "client_key": certs.client_key.read_bytes(),
         }
         with DetectorClient(target(secure), **pem) as c:
-            assert c.detect(kitti_sweep).status == pb.FRAME_STATUS_OK
+            assert c.detect(simulated_sweep).status == pb.FRAME_STATUS_OK
         with DetectorClient(
             target(secure), root_certificates=pem["root_certificates"], timeout_s=3
         ) as no_cert:
             with pytest.raises(ClientError) as info:
-                no_cert.detect(kitti_sweep)
+                no_cert.detect(simulated_sweep)
             assert info.value.code is grpc.StatusCode.UNAVAILABLE
         with DetectorClient(target(secure), timeout_s=3) as plaintext:
             with pytest.raises(ClientError):
-                plaintext.detect(kitti_sweep)
+                plaintext.detect(simulated_sweep)
 
 
 # ------------------------------------------------------------------------------------------- readiness
 
 
-def test_unreachable_server_fails_fast_naming_the_target(kitti_sweep: Sweep) -> None:
+def test_unreachable_server_fails_fast_naming_the_target(simulated_sweep: Sweep) -> None:
     with unused_port() as port:
         where = f"127.0.0.1:{port}"
         with DetectorClient(where) as c:
             start = time.monotonic()
             with pytest.raises(ClientError) as info:
-                c.detect(kitti_sweep)
+                c.detect(simulated_sweep)
             assert time.monotonic() - start < 3.0
             assert info.value.code is grpc.StatusCode.UNAVAILABLE
             assert where in str(info.value)
@@ -384,12 +385,12 @@ def test_unreachable_server_fails_fast_naming_the_target(kitti_sweep: Sweep) -> 
             assert where in str(info.value) and "0.5 s" in str(info.value)
 
 
-def test_wait_ready_returns_once_the_model_is_loaded(detector: Detector, kitti_sweep: Sweep) -> None:
+def test_wait_ready_returns_once_the_model_is_loaded(detector: Detector, simulated_sweep: Sweep) -> None:
     engine = DetectionEngine(service_settings(), detector=detector)  # not loaded yet: NOT_SERVING
     with serving(engine) as loading, DetectorClient(target(loading)) as c:
         assert c.health() == "NOT_SERVING"
         with pytest.raises(ClientError) as info:
-            c.detect(kitti_sweep)
+            c.detect(simulated_sweep)
         assert info.value.code is grpc.StatusCode.UNAVAILABLE
         with pytest.raises(ClientError, match="NOT_SERVING"):
             c.wait_ready(0.2)
@@ -400,7 +401,7 @@ def test_wait_ready_returns_once_the_model_is_loaded(detector: Detector, kitti_s
         assert time.monotonic() - start >= 0.25
         timer.join()
         assert c.health() == "SERVING"
-        assert c.detect(kitti_sweep).status == pb.FRAME_STATUS_OK
+        assert c.detect(simulated_sweep).status == pb.FRAME_STATUS_OK
 
 
 def test_numpy_numbers_are_timeouts_too() -> None:

@@ -85,20 +85,20 @@ def readers_alive() -> int:
 
 # --------------------------------------------------------------------------- Detect
 def test_a_model_with_the_weighted_score_says_so_and_scores_with_it(
-    tiny_model_path: Path, detector: Detector, kitti_bins: list[Path]
+    tiny_model_path: Path, detector: Detector, simulated_sweep: Sweep
 ) -> None:
     """With probability_score the answer's ModelInfo.score names the formula, and the detections carry
     the weighted scores (tests/service/test_postprocess.py checks the formula against a reference)."""
     weighted = dataclasses.replace(detector.postprocess_config, probability_score=True)
     model = Detector(tiny_model_path, settings=DetectorSettings(warmup=False, postprocess=weighted))
     with serving(ready_engine(model)) as server, grpc.insecure_channel(target(server)) as channel:
-        request = pb.DetectRequest(frame_id="w", points=kitti_bins[0].read_bytes())
+        request = pb.DetectRequest(frame_id="w", points=simulated_sweep.points.astype("<f4").tobytes())
         response = pb_grpc.DetectorStub(channel).Detect(request, timeout=30)
     assert response.model.score == "probability * alpha / (2 sigma)"
-    assert response.detections, "the tiny model should find something in a real sweep, or this test is void"
-    expected = model.detect(read_sweep(kitti_bins[0])).detections
+    assert response.detections, "the tiny model should find something in the sweep, or this test is void"
+    expected = model.detect(simulated_sweep).detections
     assert [d.score for d in response.detections] == pytest.approx([d.score for d in expected], rel=1e-6)
-    plain = detector.detect(read_sweep(kitti_bins[0])).detections
+    plain = detector.detect(simulated_sweep).detections
     assert [d.score for d in expected] != pytest.approx([d.score for d in plain], rel=1e-6)
 
 
@@ -177,6 +177,7 @@ def _assert_detect_equals_the_detector(
     assert requests_total(engine, "Detect", "ok") == 1
 
 
+@pytest.mark.kitti
 def test_detect_kitti_sweep_equals_the_detectors_own_detections(
     detector: Detector, kitti_bins: list[Path]
 ) -> None:
@@ -565,7 +566,8 @@ def test_stream_frame_waits_for_a_slot_while_others_hold_max_in_flight(
         assert unary.result(timeout=WAIT_S).status == pb.FRAME_STATUS_OK
     # It came while the only slot was held, and was answered OK instead of RESOURCE_EXHAUSTED: it waited.
     assert response.status == pb.FRAME_STATUS_OK
-    assert response.timings.queue_ms > 0
+    # It waited while the slot was held (most of the 0.3 s), not a frame that ran beside the unary call.
+    assert response.timings.queue_ms >= 100
     assert requests_total(engine, "StreamDetect", "overloaded") == 0
 
 

@@ -54,9 +54,9 @@ def kitti_bytes(kitti_bins: list[Path]) -> bytes:
 
 
 @pytest.fixture(scope="module")
-def small_bytes(kitti_bytes: bytes) -> bytes:
-    """The first rows of the KITTI sweep: a valid, quick request body."""
-    return kitti_bytes[: SMALL_ROWS * 16]
+def small_bytes(simulated_sweep: Sweep) -> bytes:
+    """The first rows of a simulated sweep: a valid, quick request body (no real frames needed)."""
+    return simulated_sweep.points[:SMALL_ROWS].astype("<f4").tobytes()
 
 
 def make_engine(detector: Detector, cls: type[DetectionEngine] = DetectionEngine, **settings: Any):

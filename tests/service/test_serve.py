@@ -93,7 +93,7 @@ def _health(env: dict[str, str]) -> subprocess.CompletedProcess[str]:
     return run_health("--timeout", "5", env=env)
 
 
-def test_serve_answers_rest_and_grpc_then_exits_0_on_sigterm(tiny_model_path, kitti_bins):
+def test_serve_answers_rest_and_grpc_then_exits_0_on_sigterm(tiny_model_path, simulated_sweep):
     from grpc_health.v1 import health_pb2, health_pb2_grpc
 
     from service.protos import detector_pb2, detector_pb2_grpc
@@ -103,7 +103,7 @@ def test_serve_answers_rest_and_grpc_then_exits_0_on_sigterm(tiny_model_path, ki
         base = f"http://127.0.0.1:{http_port}"
         assert httpx.get(f"{base}/v2/health/live", timeout=5).status_code == 200
         _wait_ready(base)
-        data = kitti_bins[0].read_bytes()
+        data = simulated_sweep.points.astype("<f4").tobytes()
         rest = httpx.post(
             f"{base}/v1/detect",
             content=data,
@@ -332,7 +332,7 @@ def test_a_model_that_loads_but_cannot_run_its_image_ends_serve_with_status_2(ti
 
 
 def test_tls_on_both_servers_with_api_keys_refused_requests_are_logged_without_secrets(
-    tiny_model_path, kitti_bins, tmp_path
+    tiny_model_path, simulated_sweep, tmp_path
 ):
     from service.protos import detector_pb2, detector_pb2_grpc
     from tests.service.grpc_helpers import make_certificates
@@ -360,7 +360,7 @@ def test_tls_on_both_servers_with_api_keys_refused_requests_are_logged_without_s
         _wait_ready(base, verify=ca)  # health needs no key
         with pytest.raises(httpx.ConnectError):  # TLS really is on: an unknown CA fails the handshake
             httpx.get(f"{base}/v2/health/live", timeout=5)
-        data = kitti_bins[0].read_bytes()
+        data = simulated_sweep.points.astype("<f4").tobytes()
         octet = {"content-type": "application/octet-stream"}
 
         def post(headers: dict[str, str]) -> httpx.Response:
@@ -435,7 +435,18 @@ class _GatedEngine(DetectionEngine):
         return super().detect(*args, **kwargs)
 
 
-def test_shutdown_turns_readiness_false_lets_in_flight_finish_and_refuses_new(tiny_model_path, kitti_bins):
+def _wait_started(service, engine, runner: threading.Thread, timeout_s: float = 60.0) -> None:
+    """Until the service listens and its model is loaded; fails (never hangs) when it stops or takes long."""
+    deadline = time.monotonic() + timeout_s
+    while service.http_port is None or not engine.ready:
+        assert runner.is_alive(), "the service stopped before it was ready"
+        assert time.monotonic() < deadline, f"the service was not ready within {timeout_s:g} s"
+        time.sleep(0.01)
+
+
+def test_shutdown_turns_readiness_false_lets_in_flight_finish_and_refuses_new(
+    tiny_model_path, simulated_sweep
+):
     from service.server import ServiceProcess
 
     settings = ServiceSettings(model=tiny_model_path, http_port=0, grpc_port=0, shutdown_grace_s=20)
@@ -445,10 +456,9 @@ def test_shutdown_turns_readiness_false_lets_in_flight_finish_and_refuses_new(ti
     runner = threading.Thread(target=lambda: status.append(service.run()))
     runner.start()
     try:
-        while service.http_port is None or not engine.ready:
-            time.sleep(0.01)
+        _wait_started(service, engine, runner)
         base = f"http://127.0.0.1:{service.http_port}"
-        data = kitti_bins[0].read_bytes()
+        data = simulated_sweep.points.astype("<f4").tobytes()
         in_flight: list[httpx.Response] = []
         client = threading.Thread(
             target=lambda: in_flight.append(httpx.post(f"{base}/v1/detect", content=data, timeout=30))
@@ -477,7 +487,7 @@ def test_shutdown_turns_readiness_false_lets_in_flight_finish_and_refuses_new(ti
             runner.join(30)
 
 
-def test_shutdown_takes_one_grace_period_even_with_an_upload_still_arriving(tiny_model_path, kitti_bins):
+def test_shutdown_takes_one_grace_period_even_with_an_upload_still_arriving(tiny_model_path, simulated_sweep):
     """A detection holding most of the grace, then an upload that never finishes: the process is gone
     within one grace period (uvicorn's own graceful wait took a second one after the drain's)."""
     import socket
@@ -493,10 +503,9 @@ def test_shutdown_takes_one_grace_period_even_with_an_upload_still_arriving(tiny
     runner.start()
     slow = socket.socket()
     try:
-        while service.http_port is None or not engine.ready:
-            time.sleep(0.01)
+        _wait_started(service, engine, runner)
         base = f"http://127.0.0.1:{service.http_port}"
-        data = kitti_bins[0].read_bytes()
+        data = simulated_sweep.points.astype("<f4").tobytes()
         threading.Thread(
             target=lambda: httpx.post(f"{base}/v1/detect", content=data, timeout=30), daemon=True
         ).start()
