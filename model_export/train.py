@@ -30,7 +30,9 @@ import csv
 import dataclasses
 import math
 import os
+import signal
 import sys
+import threading
 import time
 from collections.abc import Sequence
 from contextlib import nullcontext
@@ -124,6 +126,9 @@ class TrainResult:
     step: int
     out: Path
     last_losses: dict[str, float]
+    #: why the run ended before ``iterations``: "time limit", or the signal's name ("SIGINT",
+    #: "SIGTERM"); None when it ran to its end
+    stopped: str | None = None
 
 
 def parameter_digest(model: torch.nn.Module) -> str:
@@ -401,6 +406,35 @@ def _everywhere(ok: bool, ctx: DistContext, device: torch.device) -> bool:
     return bool(flag.item() == 1.0)
 
 
+class _StopSignals:
+    """SIGINT (Ctrl-C) and SIGTERM (a scheduler's stop) while training: the step in progress finishes,
+    ``last.pt`` is written and the run ends, resumable, instead of dying mid-step with nothing saved
+    since the last checkpoint. A second signal acts as it would without this (the handlers before).
+    Only in the main thread (where Python delivers signals); elsewhere a no-op."""
+
+    def __init__(self) -> None:
+        self.received: str | None = None
+        self._previous: dict[int, Any] = {}
+
+    def __enter__(self) -> _StopSignals:
+        if threading.current_thread() is threading.main_thread():
+            for signum in (signal.SIGINT, signal.SIGTERM):
+                self._previous[signum] = signal.signal(signum, self._handle)
+        return self
+
+    def _handle(self, signum: int, frame: object) -> None:
+        self.received = signal.Signals(signum).name
+        self._restore()
+
+    def _restore(self) -> None:
+        for signum, handler in self._previous.items():
+            signal.signal(signum, handler)
+        self._previous.clear()
+
+    def __exit__(self, *exc: object) -> None:
+        self._restore()
+
+
 def _float_outputs(raw: LaserNetRawOutputs) -> LaserNetRawOutputs:
     return LaserNetRawOutputs(*(t.float() for t in raw))
 
@@ -596,7 +630,10 @@ def _train(
     began = time.perf_counter()
     interval_began = began
     step = start
+    stopped: str | None = None
+    signals = _StopSignals()
     try:
+        signals.__enter__()
         while step < config.iterations:
             t0 = time.perf_counter()
             batch: Batch = next(batches)
@@ -627,7 +664,15 @@ def _train(
             out_of_time = time_limit_s is not None and not _everywhere(
                 time.perf_counter() - began < time_limit_s, ctx, device
             )
-            final = step == config.iterations or out_of_time
+            # torchrun passes a signal to every rank, each between its own steps: they agree on the step.
+            interrupted = signals.received is not None
+            if ctx.distributed:
+                interrupted = not _everywhere(not interrupted, ctx, device)
+            if interrupted:
+                stopped = signals.received or "a signal on another rank"
+            elif out_of_time:
+                stopped = "time limit"
+            final = step == config.iterations or out_of_time or interrupted
             sums += values
             interval_steps += 1
             data_s += t1 - t0
@@ -669,7 +714,10 @@ def _train(
                 interval_steps, data_s, compute_s, interval_began = 0, 0.0, 0.0, now
 
             if ctx.is_main:
-                if validation is not None and (step % config.validation.every == 0 or final):
+                # an interrupted run stops at once: its validation waits for the resumed run
+                if validation is not None and (
+                    step % config.validation.every == 0 or (final and not interrupted)
+                ):
                     result = validate(model, validation, device)
                     mirrored = (
                         _ap_row(validate(model, validation, device, mirrored=True), "_mirrored")
@@ -693,14 +741,15 @@ def _train(
                         _checkpoint(
                             out / f"step_{step}.pt", model, optimizer, scheduler, step, spec, config, ctx
                         )
-            if out_of_time:
+            if out_of_time or interrupted:
                 break
     finally:
+        signals.__exit__()
         bar.close()
         if log is not None:
             log.close()
         del batches
-    return TrainResult(model=model, step=step, out=out, last_losses=last_losses)
+    return TrainResult(model=model, step=step, out=out, last_losses=last_losses, stopped=stopped)
 
 
 def run_cli(

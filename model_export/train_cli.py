@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import argparse
 import math
+import signal
 import sys
 from collections.abc import Sequence
 
@@ -104,7 +105,17 @@ def _cmd_train(args: argparse.Namespace) -> int:
         return 0
     losses = ", ".join(f"{k} {v:.4f}" for k, v in result.last_losses.items())
     print(f"step {result.step}, run folder {result.out}" + (f"; last losses: {losses}" if losses else ""))
-    return 0
+    if result.stopped is None:
+        return 0
+    why = "the time limit" if result.stopped == "time limit" else result.stopped
+    print(
+        f"stopped by {why} after step {result.step}, saved in {result.out / 'last.pt'}; "
+        f"`lasernet train --out {result.out} --resume` continues"
+    )
+    if result.stopped == "time limit":
+        return 0
+    # as a shell reports a process the signal ended: 128 + its number (130 for Ctrl-C)
+    return 128 + int(getattr(signal.Signals, result.stopped, signal.SIGINT))
 
 
 def add_average_command(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParser:

@@ -7,6 +7,7 @@ import argparse
 import csv
 import dataclasses
 import math
+import signal
 import subprocess
 import sys
 from pathlib import Path
@@ -495,6 +496,53 @@ def test_a_time_limit_ends_the_run_as_a_last_step_that_resume_continues(tmp_path
     for bad in (0, -1.0, math.nan):
         with pytest.raises(TrainError, match="time limit"):
             train(_tiny(tmp_path / "z", "iterations=1"), progress=False, time_limit_s=bad)
+
+
+@pytest.mark.parametrize("signum", [signal.SIGINT, signal.SIGTERM])
+def test_ctrl_c_or_sigterm_ends_the_run_after_its_step_checkpointed_for_resume(tmp_path, monkeypatch, signum):
+    """The signal comes during step 2: that step finishes, last.pt holds it (no validation), the handlers
+    are back as they were, and resume goes on exactly as a run that was never stopped."""
+    before = {s: signal.getsignal(s) for s in (signal.SIGINT, signal.SIGTERM)}
+    calls = []
+    real = train_module._float_outputs
+
+    def signalling(raw):
+        calls.append(1)
+        if len(calls) == 2:
+            signal.raise_signal(signum)  # delivered now, in this (the main) thread
+        return real(raw)
+
+    monkeypatch.setattr(train_module, "_float_outputs", signalling)
+    monkeypatch.setenv("LASERNET_CACHE_DIR", str(tmp_path / "cache"))
+    common = ("checkpoint_every=100", "validation.every=100", "validation.frames=2", "optim.decay_every=2")
+    out = tmp_path / "i"
+    config = _tiny(out, "iterations=50", *common)
+    stopped = train(config, progress=False)
+    assert stopped.step == 2 and stopped.stopped == signal.Signals(signum).name
+    assert load_checkpoint(out / "last.pt")[1].step == 2
+    assert [(r["step"], r["phase"]) for r in _rows(out)] == [("1", "train"), ("2", "train")]
+    assert {s: signal.getsignal(s) for s in before} == before
+    monkeypatch.setattr(train_module, "_float_outputs", real)
+    resumed = train(dataclasses.replace(config, iterations=4), resume=True, progress=False)
+    straight = train(_tiny(tmp_path / "s", "iterations=4", *common), progress=False)
+    assert resumed.step == 4 and resumed.stopped is None
+    assert parameter_digest(resumed.model) == parameter_digest(straight.model)
+
+
+def test_cli_reports_an_interrupted_run_with_the_signals_status(tmp_path, monkeypatch, capsys):
+    real = train_module._float_outputs
+
+    def interrupting(raw):
+        signal.raise_signal(signal.SIGINT)
+        return real(raw)
+
+    monkeypatch.setattr(train_module, "_float_outputs", interrupting)
+    out = tmp_path / "cli-int"
+    argv = ["--out", str(out), "--iterations", "40", "--no-progress", *(f"--set={item}" for item in TINY)]
+    assert main(argv) == 130  # as a shell reports Ctrl-C
+    printed = capsys.readouterr().out
+    assert "stopped by SIGINT after step 1" in printed and f"--out {out} --resume" in printed
+    assert load_checkpoint(out / "last.pt")[1].step == 1
 
 
 def test_non_finite_loss_stops_the_run(tmp_path):

@@ -264,3 +264,17 @@ def test_intensity_scale_reads_a_0_255_sensors_file_as_the_same_sweep(
             main(["detect", str(scaled), *base, "--intensity-scale", bad])
         assert exited.value.code == 2
         assert "--intensity-scale" in capsys.readouterr().err
+
+
+def test_ctrl_c_is_one_line_and_status_130_not_a_traceback(
+    sweep_file: Path, monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]
+) -> None:
+    import service.cli
+
+    def interrupted(*args: object, **kwargs: object) -> None:
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(service.cli, "read_sweep_file", interrupted)
+    assert main(["detect", str(sweep_file)]) == 130
+    err = capsys.readouterr().err
+    assert err.strip() == "lasernet detect: interrupted"
