@@ -64,8 +64,12 @@ def save_checkpoint(
     }
     target = Path(path)
     temporary = target.with_name(target.name + ".tmp")
-    torch.save(payload, temporary)
-    os.replace(temporary, target)
+    try:
+        torch.save(payload, temporary)
+        os.replace(temporary, target)
+    except BaseException:
+        temporary.unlink(missing_ok=True)  # a failed or interrupted write leaves no half file behind
+        raise
 
 
 def load_checkpoint(

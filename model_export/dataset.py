@@ -50,7 +50,7 @@ import numpy as np
 import torch
 from torch.utils.data import DataLoader, Dataset, IterableDataset, Sampler, get_worker_info
 
-from model_export.data.kitti import KITTI_CLASS_MAP, KittiDataset, boxes_to_array
+from model_export.data.kitti import KITTI_CLASS_MAP, DatasetError, KittiDataset, boxes_to_array
 from model_export.data.scene import SceneConfig
 from model_export.data.simulator import TRAIN_SPLIT, SimConfig, frame_seed, simulate_frame
 from model_export.targets import BatchTargets, Targets, build_targets, collate_targets, targets_from_frame
@@ -332,7 +332,7 @@ class FolderDataset(Dataset):
     ) -> None:
         self.frames = KittiDataset(root)
         if len(self.frames) == 0:
-            raise ValueError(f"{self.frames.split_dir}: no frames in velodyne/")
+            raise DatasetError(f"{self.frames.split_dir}: no frames in velodyne/ to train on (data.folder)")
         self.spec = spec
         self.augment = augment
         self.seed = seed

@@ -143,8 +143,12 @@ def write_metadata(path: str | os.PathLike[str], metadata: ModelMetadata) -> Non
         model.metadata_props.add(key=key, value=value)
     target = Path(path)
     temporary = target.with_name(target.name + ".tmp")
-    onnx.save(model, str(temporary))
-    os.replace(temporary, target)
+    try:
+        onnx.save(model, str(temporary))
+        os.replace(temporary, target)
+    except BaseException:
+        temporary.unlink(missing_ok=True)
+        raise
 
 
 def export_onnx(
@@ -224,43 +228,46 @@ def export_onnx(
     example = torch.zeros(1, 5, height, width)
     target = Path(out_path)
     temporary = target.with_name(target.name + ".tmp")
-    try:
-        with warnings.catch_warnings():
-            # The legacy exporter announces its deprecation and constant-folding limits on every call.
-            warnings.simplefilter("ignore", (DeprecationWarning, UserWarning, torch.jit.TracerWarning))
-            torch.onnx.export(
-                model,
-                (example,),
-                str(temporary),
-                input_names=[INPUT_NAME],
-                output_names=list(OUTPUT_NAMES),
-                dynamic_axes=_DYNAMIC_AXES,
-                opset_version=opset,
-                do_constant_folding=True,
-                dynamo=False,
-            )
-    except (torch.onnx.errors.OnnxExporterError, RuntimeError) as exc:
+    try:  # a failed or interrupted export leaves no half-written file behind
+        try:
+            with warnings.catch_warnings():
+                # The legacy exporter announces its deprecation and constant-folding limits on every call.
+                warnings.simplefilter("ignore", (DeprecationWarning, UserWarning, torch.jit.TracerWarning))
+                torch.onnx.export(
+                    model,
+                    (example,),
+                    str(temporary),
+                    input_names=[INPUT_NAME],
+                    output_names=list(OUTPUT_NAMES),
+                    dynamic_axes=_DYNAMIC_AXES,
+                    opset_version=opset,
+                    do_constant_folding=True,
+                    dynamo=False,
+                )
+        except (torch.onnx.errors.OnnxExporterError, RuntimeError) as exc:
+            # An opset too old for an op (repeat_interleave before 9) or newer than this torch knows is the
+            # user's choice to revisit; anything else is a bug, raised as it is.
+            if not (isinstance(exc, torch.onnx.errors.OnnxExporterError) or "opset" in str(exc)):
+                raise
+            reason = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
+            hint = f" ({OPSET}, the default, exports it)" if opset != OPSET else ""
+            raise ValueError(f"torch cannot export it at opset {opset}{hint}: {reason}") from None
+        finally:
+            model.train(was_training)
+        graph = onnx.load(str(temporary))
+        _declare_output_shapes(graph, cfg.num_classes, cfg.max_components, height)
+        graph.producer_name = "lasernet"
+        graph.producer_version = __version__
+        shape = f"{image.fov}, {height}x{width}, {image.row_mode.value} rows"
+        graph.doc_string = f"LaserNet {model_name} {metadata.model_version} ({shape})"
+        for key, value in metadata.to_props().items():
+            graph.metadata_props.add(key=key, value=value)
+        onnx.checker.check_model(graph, full_check=True)
+        onnx.save(graph, str(temporary))
+        os.replace(temporary, target)
+    except BaseException:
         temporary.unlink(missing_ok=True)
-        # An opset too old for an op (repeat_interleave before 9) or newer than this torch knows is the
-        # user's choice to revisit; anything else is a bug, raised as it is.
-        if not (isinstance(exc, torch.onnx.errors.OnnxExporterError) or "opset" in str(exc)):
-            raise
-        reason = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
-        hint = f" ({OPSET}, the default, exports it)" if opset != OPSET else ""
-        raise ValueError(f"torch cannot export it at opset {opset}{hint}: {reason}") from None
-    finally:
-        model.train(was_training)
-    graph = onnx.load(str(temporary))
-    _declare_output_shapes(graph, cfg.num_classes, cfg.max_components, height)
-    graph.producer_name = "lasernet"
-    graph.producer_version = __version__
-    shape = f"{image.fov}, {height}x{width}, {image.row_mode.value} rows"
-    graph.doc_string = f"LaserNet {model_name} {metadata.model_version} ({shape})"
-    for key, value in metadata.to_props().items():
-        graph.metadata_props.add(key=key, value=value)
-    onnx.checker.check_model(graph, full_check=True)
-    onnx.save(graph, str(temporary))
-    os.replace(temporary, target)
+        raise
     return metadata
 
 
@@ -368,11 +375,13 @@ def _export_image(args: argparse.Namespace) -> RangeImageConfig:
 
 
 def _cmd_export(args: argparse.Namespace) -> int:
+    from service.cli_args import check_output_file
     from service.errors import LaserNetError
 
     out = Path(args.out)
     if out.suffix.lower() != ".onnx":
         raise LaserNetError(f"--out must end in .onnx, got {out.name!r}")
+    check_output_file(out, "--out")
     if not Path(args.checkpoint).is_file():
         what = "is a directory, not a checkpoint file" if Path(args.checkpoint).is_dir() else "does not exist"
         raise LaserNetError(f"checkpoint {args.checkpoint} {what}")
@@ -389,6 +398,12 @@ def _cmd_export(args: argparse.Namespace) -> int:
     ):
         if given and not args.int8:
             raise LaserNetError(f"{flag} applies to --int8 exports only")
+    if args.int8 and args.calibration not in SIMULATED_SOURCES and not Path(args.calibration).is_dir():
+        # checked before the fp32 export, whose success line would read as the command's
+        raise LaserNetError(
+            f"--calibration {args.calibration}: no such folder (give one of sweep files, or "
+            f"{' / '.join(SIMULATED_SOURCES)})"
+        )
     with tempfile.TemporaryDirectory() as tmp:
         # With --int8 the fp32 model is an intermediate: only the quantized one lands at --out.
         fp32_path = Path(tmp) / "fp32.onnx" if args.int8 else out

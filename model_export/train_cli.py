@@ -161,6 +161,9 @@ def add_average_command(subparsers: argparse._SubParsersAction) -> argparse.Argu
 
 
 def _cmd_average(args: argparse.Namespace) -> int:
+    from service.cli_args import check_output_file
+
+    check_output_file(args.out, "--out")
     try:
         from model_export.average import average_checkpoints
     except ImportError as error:

@@ -103,6 +103,9 @@ class DataConfig:
             value = getattr(self, name)
             if value is not None and value < 2:
                 raise ConfigError(f"data.{name} must be ≥ 2 or unset, got {value}")
+        if self.columns is not None and self.columns % 4:
+            # refused here, not at the first step: the network halves the image width twice
+            raise ConfigError(f"data.columns must be divisible by 4 (or unset), got {self.columns}")
 
 
 @dataclass(frozen=True)

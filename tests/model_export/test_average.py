@@ -235,6 +235,16 @@ def test_cli_averages_and_the_export_takes_the_result(run, tmp_path, capsys):
     # an .onnx name for a torch checkpoint would mislead lasernet serve and export alike
     assert main(["average", *map(str, _steps(run, 3, 4)), "--out", str(tmp_path / "averaged.onnx")]) == 2
     assert "name it *.pt" in capsys.readouterr().err and not (tmp_path / "averaged.onnx").exists()
+    # an --out it could not write is refused before the averaging, and leaves nothing behind
+    (tmp_path / "a-dir.pt").mkdir()
+    for where, words in (
+        (tmp_path / "nowhere" / "avg.pt", "does not exist"),
+        (tmp_path / "a-dir.pt", "is a directory"),
+    ):
+        assert main(["average", *map(str, _steps(run, 3, 4)), "--out", str(where), "--quiet"]) == 2
+        err = capsys.readouterr().err
+        assert words in err and len(err.strip().splitlines()) == 1 and "Traceback" not in err
+    assert not list(tmp_path.glob("**/*.tmp"))
 
 
 def test_batchnorm_progress_counts_to_the_whole_batches_it_takes(run, tmp_path, monkeypatch):

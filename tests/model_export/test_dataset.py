@@ -305,6 +305,14 @@ def test_folder_dataset_and_loader(tmp_path):
         make_loader(data, SPEC, batch_size=3, augment_config=paired)
 
 
+def test_an_empty_folder_is_a_dataset_error_naming_it(tmp_path):
+    from model_export.data.kitti import DatasetError
+
+    write_frames(tmp_path / "empty", 0, seed=9, progress=False)
+    with pytest.raises(DatasetError, match="no frames in velodyne/ to train on"):
+        FolderDataset(tmp_path / "empty", SPEC)
+
+
 def test_loader_workers_give_the_same_stream():
     data = DataConfig(columns=64, rows=16, seed=2)
     augment_config = AugmentConfig(max_shift=2)

@@ -247,6 +247,18 @@ def test_export_command_writes_a_loadable_model(tmp_path: Path, capsys: pytest.C
     with pytest.raises(LaserNetError, match="is a directory, not a checkpoint file"):
         args = parser.parse_args(["export", str(tmp_path), "--out", str(out)])
         args.handler(args)
+    # checked before any work: an --out it could not write, a calibration folder that is not there
+    (tmp_path / "d.onnx").mkdir()
+    for flags, message in (
+        (["--out", str(tmp_path / "d.onnx")], "is a directory; name the file to write"),
+        (["--out", str(tmp_path / "nowhere" / "m.onnx")], "the folder .* does not exist"),
+        (["--out", str(out), "--int8", "--calibration", str(tmp_path / "none")], "no such folder"),
+    ):
+        with pytest.raises(LaserNetError, match=message):
+            args = parser.parse_args(["export", str(checkpoint), *flags])
+            args.handler(args)
+        assert "exported" not in capsys.readouterr().out
+    assert not list(tmp_path.glob("**/*.tmp"))
 
 
 def test_int8_quantization_runs_the_feature_network_in_int8(

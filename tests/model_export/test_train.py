@@ -72,6 +72,7 @@ def test_config_file_and_overrides(tmp_path):
         ("network.channels=[8, 8]", "network.channels"),
         ("data.fov=side", "data.fov"),
         ("data.vulnerable_draws=-1", "data.vulnerable_draws"),
+        ("data.columns=130", "data.columns must be divisible by 4"),
         ("optim=3", "optim"),
         ("batch_size", "key.sub=value"),
     ],
