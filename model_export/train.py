@@ -476,7 +476,7 @@ def train(
 
     Raises:
         TrainError: ``out`` already holds a run and ``resume`` is False, ``resume`` without
-            ``out/last.pt``, a checkpoint of another config, a non-finite loss, or a time limit that is
+            ``out/last.pt`` or with one already at ``iterations``, a checkpoint of another config, a non-finite loss, or a time limit that is
             not a positive number.
     """
     if time_limit_s is not None and not time_limit_s > 0:
@@ -566,6 +566,12 @@ def _train(
         if "cuda_rng" in state.extra and device.type == "cuda":
             torch.cuda.set_rng_state_all(state.extra["cuda_rng"])
         start = state.step
+        if start >= config.iterations:
+            # refused before config.toml is rewritten: a plain --resume later would be a no-op too
+            raise TrainError(
+                f"{last} is at step {start} and iterations is {config.iterations}: nothing to train; "
+                "resume with a larger --iterations"
+            )
     elif config.init_trunk_from is not None:
         trunk_step = load_trunk(model, config.init_trunk_from)
         if ctx.is_main and progress:

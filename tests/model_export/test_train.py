@@ -583,6 +583,12 @@ def test_cli_trains_and_reports(tmp_path, capsys):
     assert load_checkpoint(out / "last.pt")[1].step == 4
     assert main([f"--set=out={str(out)!r}", "--iterations", "5", "--resume", "--no-progress"]) == 0
     assert load_checkpoint(out / "last.pt")[1].step == 5
+    # a resume with nothing left to train says so, and leaves the run's config as it was
+    saved = (out / "config.toml").read_text(encoding="utf-8")
+    capsys.readouterr()
+    assert main(["--out", str(out), "--iterations", "3", "--resume", "--no-progress"]) == 2
+    assert "is at step 5 and iterations is 3: nothing to train" in capsys.readouterr().err
+    assert (out / "config.toml").read_text(encoding="utf-8") == saved
 
 
 def test_cli_time_limit_in_minutes(tmp_path, capsys):
