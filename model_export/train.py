@@ -476,8 +476,8 @@ def train(
 
     Raises:
         TrainError: ``out`` already holds a run and ``resume`` is False, ``resume`` without
-            ``out/last.pt`` or with one already at ``iterations``, a checkpoint of another config, a non-finite loss, or a time limit that is
-            not a positive number.
+            ``out/last.pt`` or with one already at ``iterations``, a checkpoint of another config, a
+            non-finite loss, or a time limit that is not a positive number.
     """
     if time_limit_s is not None and not time_limit_s > 0:
         raise TrainError(f"the time limit must be a positive number of seconds, got {time_limit_s!r}")
