@@ -428,8 +428,11 @@ def write_frames(
     ``workers`` > 1 uses a spawn-context process pool; the output is identical for any worker count.
     A progress line goes to stderr when ``progress`` is true. Returns ``out_dir`` as a Path.
 
+    Writing into a set written before replaces it: its frames from ``frames`` on are removed.
+
     Raises:
-        ValueError: a bad ``fov``, ``frames`` or ``workers``, or a malformed statistics CSV.
+        ValueError: a bad ``fov``, ``frames`` or ``workers``, a malformed statistics CSV, or ``out_dir``
+            holding sweeps the simulator did not write (``velodyne/`` without ``rings/``).
         FileNotFoundError: ``stats_path`` does not exist.
     """
     if fov not in FOVS:
@@ -439,6 +442,13 @@ def write_frames(
     sensor = default_sensor_model() if sensor is None else sensor
     config = SimConfig() if config is None else config
     out = Path(out_dir)
+    velodyne = out / "velodyne"
+    if velodyne.is_dir() and any(velodyne.iterdir()) and not (out / "rings").is_dir():
+        # every set the simulator writes has rings/: these sweeps are someone else's (a KITTI copy?)
+        raise ValueError(
+            f"{out} holds sweeps the simulator did not write (velodyne/ without rings/); "
+            "simulate into an empty folder"
+        )
     for name in ("velodyne", "label_2", "calib", "rings"):
         (out / name).mkdir(parents=True, exist_ok=True)
     # meta.json marks a complete data set: drop a stale one before (re)writing frames
@@ -471,6 +481,11 @@ def write_frames(
                     line.update(done)
     finally:
         line.close()  # a failed frame's traceback starts on a line of its own
+    # A set written again with fewer frames: the old run's later frames would still be read with it.
+    for name, suffix in (("velodyne", ".bin"), ("label_2", ".txt"), ("calib", ".txt"), ("rings", ".npy")):
+        for path in (out / name).glob(f"[0-9][0-9][0-9][0-9][0-9][0-9]{suffix}"):
+            if int(path.stem) >= frames:
+                path.unlink()
     meta = {
         "format": "lasernet-sim",
         "version": SIMULATOR_VERSION,

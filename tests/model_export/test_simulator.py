@@ -634,6 +634,26 @@ def test_simulate_command(tmp_path, capsys):
         assert fact in err and "error" in err and len(err.strip().splitlines()) == 1, err
 
 
+def test_simulating_a_set_again_replaces_it_and_never_writes_over_other_sweeps(tmp_path, capsys):
+    """Fewer frames the second time: the first run's later frames go (a reader would take them for part of
+    the set); a folder of sweeps the simulator did not write (a KITTI copy) is refused, untouched."""
+    from service.cli import main
+
+    out = tmp_path / "sim"
+    assert main(["simulate", "--out", str(out), "--frames", "3", "--seed", "5", "--quiet"]) == 0
+    assert main(["simulate", "--out", str(out), "--frames", "1", "--seed", "5", "--quiet"]) == 0
+    for name in ("velodyne", "label_2", "calib", "rings"):
+        assert [p.stem for p in sorted((out / name).iterdir())] == ["000000"], name
+    assert list(KittiDataset(out).frame_ids) == ["000000"]
+    kitti = tmp_path / "kitti"
+    (kitti / "velodyne").mkdir(parents=True)
+    (kitti / "velodyne" / "000007.bin").write_bytes(b"\0" * 16)
+    capsys.readouterr()
+    assert main(["simulate", "--out", str(kitti), "--frames", "1", "--seed", "5", "--quiet"]) == 2
+    assert "the simulator did not write" in capsys.readouterr().err
+    assert [p.name for p in kitti.rglob("*") if p.is_file()] == ["000007.bin"]
+
+
 # ------------------------------------------------------------------------------------------------ statistics
 
 
