@@ -13,6 +13,7 @@ import math
 import signal
 import sys
 from collections.abc import Sequence
+from pathlib import Path
 
 from service.errors import LaserNetError
 
@@ -164,6 +165,12 @@ def _cmd_average(args: argparse.Namespace) -> int:
     from service.cli_args import check_output_file
 
     check_output_file(args.out, "--out")
+    out = Path(args.out).resolve()
+    if out in {Path(c).resolve() for c in args.checkpoints} or (
+        out.name == "last.pt" and (out.parent / "config.toml").is_file()
+    ):
+        # the average holds no optimizer state: a run's last.pt overwritten with it could not resume
+        raise LaserNetError(f"--out {args.out} is a checkpoint of the run; write the average beside it")
     try:
         from model_export.average import average_checkpoints
     except ImportError as error:

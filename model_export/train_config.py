@@ -93,6 +93,11 @@ class DataConfig:
             raise ConfigError(f"data.source must be one of {', '.join(DATA_SOURCES)}, got {self.source!r}")
         if self.source == "folder" and not self.folder:
             raise ConfigError('data.source = "folder" needs data.folder')
+        if self.source != "folder" and self.folder:
+            # else the simulator would train in its place, unannounced
+            raise ConfigError(
+                f'data.folder is read with data.source = "folder" only (source is {self.source!r})'
+            )
         if self.fov not in FOVS:
             raise ConfigError(f"data.fov must be one of {', '.join(FOVS)}, got {self.fov!r}")
         if self.seed < 0 or self.workers < 0 or self.vulnerable_draws < 0:

@@ -245,6 +245,13 @@ def test_cli_averages_and_the_export_takes_the_result(run, tmp_path, capsys):
         err = capsys.readouterr().err
         assert words in err and len(err.strip().splitlines()) == 1 and "Traceback" not in err
     assert not list(tmp_path.glob("**/*.tmp"))
+    # nor over one of its inputs, or a run's last.pt (the average could not resume the run)
+    steps = list(map(str, _steps(run, 3, 4)))
+    for where in (steps[0], str(Path(steps[0]).parent / "last.pt")):
+        before = Path(where).read_bytes() if Path(where).is_file() else None
+        assert main(["average", *steps, "--out", where, "--quiet"]) == 2
+        assert "is a checkpoint of the run" in capsys.readouterr().err
+        assert (Path(where).read_bytes() if Path(where).is_file() else None) == before
 
 
 def test_batchnorm_progress_counts_to_the_whole_batches_it_takes(run, tmp_path, monkeypatch):

@@ -73,6 +73,7 @@ def test_config_file_and_overrides(tmp_path):
         ("data.fov=side", "data.fov"),
         ("data.vulnerable_draws=-1", "data.vulnerable_draws"),
         ("data.columns=130", "data.columns must be divisible by 4"),
+        ("data.folder='/x'", 'data.folder is read with data.source = "folder" only'),
         ("optim=3", "optim"),
         ("batch_size", "key.sub=value"),
     ],
