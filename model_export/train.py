@@ -155,16 +155,19 @@ class ValidationSet:
     name: str
 
 
-def load_validation_set(spec: ImageSpec, frames: int, split: str = "sim-val") -> ValidationSet:
+def load_validation_set(
+    spec: ImageSpec, frames: int, split: str = "sim-val", *, progress: bool = False
+) -> ValidationSet:
     """The first ``frames`` frames of the evaluation split ``split`` (``sim-val`` or ``sim-dev``; generated
-    under ``$LASERNET_CACHE_DIR`` when missing) as images of ``spec``'s layout.
+    under ``$LASERNET_CACHE_DIR`` when missing, with a progress line on stderr when ``progress``) as images
+    of ``spec``'s layout.
 
     The splits are simulated with the default sensor; their images are built with ``spec.sensor``.
     """
     which = eval_split(split)
     if which is None:
         raise ValueError(f"unknown evaluation split {split!r}")
-    folder = ensure_sim_val(frames=frames, fov=spec.range_config.fov, progress=False, split=which)
+    folder = ensure_sim_val(frames=frames, fov=spec.range_config.fov, progress=progress, split=which)
     dataset = KittiDataset(folder)
     images, truth = [], []
     for frame in dataset:
@@ -608,7 +611,10 @@ def _train(
         (out / "config.toml").write_text(config_to_toml(config), encoding="utf-8")
         log = _MetricsLog(out, config.network.class_names, start if resume else None)
         if config.validation.every:
-            validation = load_validation_set(spec, config.validation.frames, config.validation.split)
+            # the first run on a machine simulates the split (200 frames for paper.toml: minutes)
+            validation = load_validation_set(
+                spec, config.validation.frames, config.validation.split, progress=progress
+            )
             _warn_validation_change(log, validation)
 
     from tqdm import tqdm
