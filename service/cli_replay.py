@@ -170,7 +170,8 @@ def config_from_args(args: argparse.Namespace) -> ReplayConfig:
 
 
 def cmd_replay(args: argparse.Namespace) -> int:
-    """The handler of ``lasernet replay``: 0 when the replay finished, 130 when interrupted; raises
+    """The handler of ``lasernet replay``: 0 when the replay finished, 1 when no frame was answered OK
+    (all refused, or no file readable), 130 when interrupted; raises
     LaserNetError (the CLI prints one line, exit 2) when it could not start or gave up."""
     from service.replay import ReplayError, run_replay
 
@@ -183,7 +184,18 @@ def cmd_replay(args: argparse.Namespace) -> int:
         raise
     print(summary.format())
     print(f"  wrote {summary.sent} line(s) to {config.out}")
-    return 130 if summary.interrupted else 0
+    if summary.interrupted:
+        return 130
+    if not summary.ok and (summary.sent or summary.unreadable):
+        # every frame refused (a --min-scores class the model lacks, sweeps the sensor cannot take) or no
+        # file readable: a script running the replay must not read it as done
+        print(
+            f"lasernet replay: no frame was answered OK ({summary.sent} sent, "
+            f"{summary.unreadable} unreadable file(s))",
+            file=sys.stderr,
+        )
+        return 1
+    return 0
 
 
 def main(argv: Sequence[str] | None = None) -> int:

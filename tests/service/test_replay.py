@@ -235,11 +235,13 @@ def test_score_floors_go_with_every_frame(server, tmp_path: Path, capsys) -> Non
             (d["label"], d["score"]) for d in kept
         ]
     assert sum(len(line["detections"]) for line in floored) < sum(len(line["detections"]) for line in plain)
-    assert cli_replay.main([*base, "--out", str(tmp_path / "car.jsonl"), "--min-scores", "car:1"]) == 0
+    capsys.readouterr()
+    # every frame refused: the lines say why, and the status is 1 (a script must not read it as done)
+    assert cli_replay.main([*base, "--out", str(tmp_path / "car.jsonl"), "--min-scores", "car:1"]) == 1
     refused = read_lines(tmp_path / "car.jsonl")
     assert {line["status"] for line in refused} == {"INVALID_ARGUMENT"}
     assert all("min_scores: no class 'car'" in line["message"] for line in refused)
-    capsys.readouterr()
+    assert "no frame was answered OK (3 sent" in capsys.readouterr().err
 
 
 def test_intensity_scale_replays_a_0_255_sensors_files_as_the_same_sweeps(server, tmp_path, capsys) -> None:
@@ -267,7 +269,7 @@ def test_intensity_scale_replays_a_0_255_sensors_files_as_the_same_sweeps(server
             [d["score"] for d in theirs["detections"]], rel=1e-5
         )
     capsys.readouterr()
-    cli_replay.main([str(scaled), *base, "--out", str(out)])
+    assert cli_replay.main([str(scaled), *base, "--out", str(out)]) == 1  # no file readable
     captured = capsys.readouterr()
     assert summary_numbers(captured.out)["unreadable"] == 2 and "--intensity-scale" in captured.err
 
