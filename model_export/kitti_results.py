@@ -260,24 +260,25 @@ def _result_file_source(results_dir: Path, class_names: Sequence[str]) -> Detect
 
 def _model_source(
     model_path: Path,
-    class_names: Sequence[str],
     kitti_results: Path | None = None,
     *,
     flip_average: bool = False,
     postprocess_overrides: Sequence[str] = (),
-) -> DetectionSource:
+) -> tuple[DetectionSource, tuple[str, ...]]:
     """Detections of a frame from an ONNX model run over its sweep (σ included; flip-averaged when asked,
     :mod:`service.flip`), optionally also written as KITTI result files with the model's own box bottoms
-    and heights."""
+    and heights; and the model's classes, in its order (what the evaluation scores)."""
     # onnxruntime is needed only when a model is evaluated
     from service.detector import Detector, DetectorSettings
 
     settings = DetectorSettings(flip_average=flip_average, postprocess_overrides=tuple(postprocess_overrides))
     detector = Detector(model_path, settings=settings)
-    if tuple(detector.metadata.class_names) != tuple(class_names):
+    class_names = tuple(detector.metadata.class_names)
+    unknown = [name for name in class_names if name not in CLASS_NAMES]
+    if unknown:
         raise LaserNetError(
-            f"{model_path} detects {detector.metadata.class_names}; "
-            f"the evaluation scores {tuple(class_names)}"
+            f"{model_path} detects {', '.join(unknown)}, which KITTI's labels do not map to; "
+            f"the evaluation scores {', '.join(CLASS_NAMES)}"
         )
 
     def source(frame: KittiFrame) -> FrameDetections:
@@ -296,7 +297,7 @@ def _model_source(
             )
         return detections
 
-    return source
+    return source, class_names
 
 
 def evaluation_data(data: str, frames: int | None) -> Path:
@@ -311,7 +312,7 @@ def evaluation_data(data: str, frames: int | None) -> Path:
 
 
 def _cmd_evaluate(args: argparse.Namespace) -> int:
-    config = EvalConfig(difficulty=not args.no_difficulty)
+    config = EvalConfig(difficulty=not args.no_difficulty)  # result files: the default classes
     if args.frames is not None and args.frames < 1:
         raise LaserNetError(f"--frames must be >= 1, got {args.frames}")
     if (args.flip_average or args.postprocess) and args.model is None:
@@ -335,13 +336,14 @@ def _cmd_evaluate(args: argparse.Namespace) -> int:
         raise DatasetError(f"{dataset.split_dir}: no frames")
     if args.model is not None:
         results = None if args.kitti_results is None else Path(args.kitti_results)
-        source = _model_source(
+        source, class_names = _model_source(
             Path(args.model),
-            config.class_names,
             results,
             flip_average=args.flip_average,
             postprocess_overrides=args.postprocess,
         )
+        # a model's own classes, whatever their order (IoU 0.7 for vehicles, 0.5 for the others)
+        config = EvalConfig.for_classes(class_names, difficulty=not args.no_difficulty)
     else:
         source = _result_file_source(Path(args.detections), config.class_names)
     frames_gt, frames_det, missing = [], [], 0

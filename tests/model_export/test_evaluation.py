@@ -1037,6 +1037,72 @@ def test_cli_evaluate_on_a_synthetic_layout(tmp_path, capsys):
         assert message in err and "frames" not in err and len(err.strip().splitlines()) == 1, err
 
 
+def test_cli_evaluate_scores_a_model_of_other_classes_in_its_own_order(tmp_path, capsys, monkeypatch):
+    """A model of (pedestrian, vehicle) is scored in that order, vehicles at IoU 0.7 and pedestrians at 0.5,
+    its vehicle boxes against the vehicles (the classes by name, never by position); a class KITTI's
+    labels have no name for is refused in one line."""
+    pytest.importorskip("torch")
+    pytest.importorskip("onnxruntime")
+    import torch
+
+    from model_export.data.simulator import write_frames
+    from model_export.export import export_onnx
+    from model_export.network import LaserNet, LaserNetConfig
+    from service.cli import main
+
+    monkeypatch.delenv("LASERNET_KITTI_STATS", raising=False)
+    data = write_frames(tmp_path / "sim", 2, seed=5, progress=False)
+
+    def export(names: tuple[str, ...], path: Path) -> Path:
+        torch.manual_seed(0)
+        priors = {"vehicle": (4.0, 1.7), "pedestrian": (0.8, 0.66), "bike": (1.76, 0.6)}
+        config = LaserNetConfig(
+            channels=(4, 4, 8), extraction_blocks=1, aggregation_blocks=1, class_names=names,
+            components_per_class=tuple(3 if n == "vehicle" else 1 for n in names),
+            size_priors=tuple(priors.get(n, (1.0, 1.0)) for n in names),
+        )  # fmt: skip
+        export_onnx(LaserNet(config).eval(), path)
+        return path
+
+    model = export(("pedestrian", "vehicle"), tmp_path / "pv.onnx")
+    out = tmp_path / "pv.json"
+    assert main(["evaluate", "--model", str(model), "--data", str(data), "--out", str(out)]) == 0
+    metrics = json.loads(out.read_text())
+    assert metrics["config"]["class_names"] == ["pedestrian", "vehicle"]
+    assert metrics["config"]["iou_thresholds"] == [0.5, 0.7]
+    default = tmp_path / "default.json"
+    assert (
+        main(
+            [
+                "evaluate",
+                "--model",
+                str(export_tiny_default(tmp_path)),
+                "--data",
+                str(data),
+                "--out",
+                str(default),
+            ]
+        )
+        == 0
+    )
+    truth = json.loads(default.read_text())["levels"]["all"]
+    for name in ("pedestrian", "vehicle"):  # the same objects counted under the same names
+        assert metrics["levels"]["all"][name]["0-70"]["num_gt"] == truth[name]["0-70"]["num_gt"]
+    capsys.readouterr()
+    odd = export(("vehicle", "truck"), tmp_path / "vt.onnx")
+    assert (
+        main(["evaluate", "--model", str(odd), "--data", str(data), "--out", str(tmp_path / "vt.json")]) == 2
+    )
+    err = capsys.readouterr().err
+    assert "detects truck, which KITTI's labels do not map to" in err and len(err.strip().splitlines()) == 1
+
+
+def export_tiny_default(tmp_path: Path) -> Path:
+    from tests.model_fixtures import export_tiny
+
+    return export_tiny(tmp_path / "tiny-default.onnx")
+
+
 def test_cli_evaluate_a_model_on_simulated_frames(tmp_path, capsys, monkeypatch):
     """`--model` runs the Detector over every frame's sweep: the metrics carry σ, so the calibration is
     computed; `--kitti-results` writes the same detections as KITTI files, which score the same AP; and
