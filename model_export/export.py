@@ -98,9 +98,9 @@ def training_image(extra: dict) -> RangeImageConfig:
     )
 
 
-def _default_postprocess(cfg: LaserNetConfig) -> PostprocessConfig:
-    """The runtime defaults for a network: KITTI mean widths for the default classes, else the
-    network's size-prior widths."""
+def default_postprocess(cfg: LaserNetConfig) -> PostprocessConfig:
+    """The runtime defaults an export writes for a network (and training's validation runs): KITTI mean
+    widths for the default classes, else the network's size-prior widths."""
     defaults = PostprocessConfig()
     widths = defaults.mean_widths
     if cfg.class_names != defaults.class_names:
@@ -191,7 +191,7 @@ def export_onnx(
     height, width = image.height(sensor), image.width(sensor)
     if width % 4:
         raise ValueError(f"the image width {width} must be divisible by 4 (two width downsamplings)")
-    base = _default_postprocess(cfg) if postprocess is None else postprocess
+    base = default_postprocess(cfg) if postprocess is None else postprocess
     base = with_overrides(base, postprocess_overrides)
     if (base.class_names, base.components_per_class) != (cfg.class_names, cfg.components_per_class):
         raise ValueError(

@@ -50,6 +50,7 @@ from model_export.data.kitti import KittiDataset
 from model_export.data.simulator import SIMULATOR_VERSION, ensure_sim_val, eval_split
 from model_export.dataset import Batch, ImageSpec, flip_corner_planes, flip_image, image_spec, make_loader
 from model_export.evaluation import EvalConfig, EvalResult, FrameDetections, GroundTruth, evaluate
+from model_export.export import default_postprocess
 from model_export.loss import LaserNetLoss, LossParts
 from model_export.network import LaserNet, LaserNetRawOutputs
 from model_export.train_config import (
@@ -60,7 +61,7 @@ from model_export.train_config import (
     config_to_toml,
 )
 from service.errors import LaserNetError
-from service.postprocess import PostprocessConfig, postprocess
+from service.postprocess import postprocess
 from service.range_image import build_range_image
 
 __all__ = [
@@ -176,16 +177,6 @@ def load_validation_set(
     return ValidationSet(tuple(images), tuple(truth), which.folder_name)
 
 
-def _postprocess_config(model: LaserNet) -> PostprocessConfig:
-    cfg = model.config
-    return PostprocessConfig(
-        class_names=cfg.class_names,
-        components_per_class=cfg.components_per_class,
-        # the network's width priors stand in for the class mean widths of adaptive NMS
-        mean_widths=tuple(w for _, w in cfg.size_priors),
-    )
-
-
 @torch.no_grad()
 def validate(
     model: LaserNet, data: ValidationSet, device: torch.device | str = "cpu", *, mirrored: bool = False
@@ -200,7 +191,9 @@ def validate(
     """
     modes = [(module, module.training) for module in model.modules()]
     model.eval()
-    pp = _postprocess_config(model)
+    # what an export of the network writes as its defaults, so a row's AP is the exported model's (before
+    # any post-processing chosen afterwards; until 2026-12-24 the width priors stood in for the mean widths)
+    pp = default_postprocess(model.config)
     detections = []
     try:
         for image in data.images:
