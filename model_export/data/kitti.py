@@ -582,7 +582,9 @@ def format_label_line(obj: LabelObject) -> str:
             *(f"{v:.2f}" for v in (obj.h, obj.w, obj.l, *obj.location, obj.rotation_y)),
         ]
     if obj.score is not None:
-        fields.append(f"{obj.score:.6g}")
+        # 9 significant digits, float32's round trip (the devkit reads a float): 6 made ties of close
+        # scores, and a tie's order is the file's, not the detector's ranking
+        fields.append(f"{obj.score:.9g}")
     return " ".join(fields)
 
 

@@ -162,7 +162,9 @@ def test_label_line_round_trip_on_random_objects(rng: np.random.Generator) -> No
         if obj.score is None:
             assert back.score is None and len(line.split()) == 15
         else:
-            assert back.score == pytest.approx(obj.score, rel=1e-5)
+            # float32's precision at least: two scores a float32 tells apart keep their order in the file
+            assert back.score == pytest.approx(obj.score, rel=1e-8)
+            assert np.float32(back.score) == np.float32(obj.score)
         assert format_label_line(back) == line
 
 
