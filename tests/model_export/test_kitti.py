@@ -9,6 +9,7 @@ on the real frames with facts that do not come from this code: the LiDAR points,
 from __future__ import annotations
 
 import csv
+import dataclasses
 import math
 import subprocess
 import sys
@@ -162,9 +163,10 @@ def test_label_line_round_trip_on_random_objects(rng: np.random.Generator) -> No
         if obj.score is None:
             assert back.score is None and len(line.split()) == 15
         else:
-            # float32's precision at least: two scores a float32 tells apart keep their order in the file
+            # 9 digits: two scores 1e-7 apart (relative, float32's resolution) keep their order in the file
             assert back.score == pytest.approx(obj.score, rel=1e-8)
-            assert np.float32(back.score) == np.float32(obj.score)
+            close = dataclasses.replace(obj, score=obj.score * (1 + 1e-7))
+            assert parse_label_line(format_label_line(close)).score > back.score
         assert format_label_line(back) == line
 
 
