@@ -441,4 +441,14 @@ def load_train_config(path: str | Path | None, overrides: Sequence[str] = ()) ->
     try:
         return config_from_dict(apply_overrides(data, overrides))
     except ConfigError as error:
-        raise ConfigError(f"{path}: {error}" if path is not None else str(error)) from None
+        if path is None:
+            raise
+        # Name what is wrong: the file, unless the file alone is fine and an override broke it.
+        blame = str(path)
+        if overrides:
+            try:
+                config_from_dict(data)
+                blame = "--set"
+            except ConfigError:
+                pass
+        raise ConfigError(f"{blame}: {error}") from None

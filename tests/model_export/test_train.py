@@ -7,6 +7,7 @@ import argparse
 import csv
 import dataclasses
 import math
+import re
 import signal
 import subprocess
 import sys
@@ -97,6 +98,14 @@ def test_bad_config_file(tmp_path):
         load_train_config(path)
     with pytest.raises(ConfigError, match="cannot read"):
         load_train_config(tmp_path / "missing.toml")
+    # an error is blamed on what made it: the file, or an override on a good file
+    good, broken = tmp_path / "good.toml", tmp_path / "broken.toml"
+    good.write_text("iterations = 5\n", encoding="utf-8")
+    broken.write_text("iteratons = 5\n", encoding="utf-8")
+    with pytest.raises(ConfigError, match=r"^--set: .*iteratons"):
+        load_train_config(good, ["iteratons=3"])
+    with pytest.raises(ConfigError, match=rf"^{re.escape(str(broken))}: .*iteratons"):
+        load_train_config(broken, ["batch_size=2"])
 
 
 def test_config_toml_round_trip(tmp_path):
