@@ -331,6 +331,12 @@ def _cmd_evaluate(args: argparse.Namespace) -> int:
         raise DatasetError(f"{dataset.label_dir}: no labels to evaluate against")
     frame_ids = dataset.frame_ids
     if args.frames is not None:
+        if len(frame_ids) < args.frames:
+            print(
+                f"lasernet evaluate: {dataset.split_dir} has {len(frame_ids)} frame(s), fewer than "
+                f"--frames {args.frames}: scoring those",
+                file=sys.stderr,
+            )
         frame_ids = frame_ids[: args.frames]
     if not frame_ids:
         raise DatasetError(f"{dataset.split_dir}: no frames")

@@ -921,6 +921,12 @@ def test_cli_evaluate(kitti_dir, tmp_path, capsys):
     assert args.handler(args) == 0
     data = json.loads(out.read_text())
     assert data["num_frames"] == 1 and set(data["levels"]) == {"all"}
+    capsys.readouterr()
+    more = ["evaluate", "--detections", str(tmp_path / "results"), "--data", str(kitti_dir)]
+    args = parser.parse_args([*more, "--out", str(out), "--frames", "100"])
+    assert args.handler(args) == 0
+    assert json.loads(out.read_text())["num_frames"] == 3
+    assert "has 3 frame(s), fewer than --frames 100: scoring those" in capsys.readouterr().err
 
 
 def test_recall_reaching_a_grid_point_counts_it():
