@@ -58,12 +58,24 @@ def matmul_gflops(torch, n: int = 2048, repeats: int = 7) -> float:
     return 2 * n**3 / (ms * 1e-3) / 1e9
 
 
-def _detect_breakdown(detector, sweep_path: Path, repeats: int) -> dict[str, float]:
-    """Median of each timing field over ``repeats`` ``detect_file`` calls (after one warm-up)."""
-    detector.detect_file(sweep_path)
-    runs = [detector.detect_file(sweep_path).timings for _ in range(repeats)]
+def _detect_breakdowns(
+    detectors: dict[str, object], sweep_path: Path, repeats: int
+) -> dict[str, dict[str, float]]:
+    """Per detector, the median of each timing field over ``repeats`` ``detect_file`` calls (after one
+    warm-up each), the detectors taking turns call by call (who goes first alternates), so that a phase
+    of the noisy VM slows them alike and their ratio holds."""
+    names = list(detectors)
+    for name in names:
+        detectors[name].detect_file(sweep_path)
+    runs: dict[str, list] = {name: [] for name in names}
+    for k in range(repeats):
+        for name in names if k % 2 == 0 else names[::-1]:
+            runs[name].append(detectors[name].detect_file(sweep_path).timings)
     fields = ("decode", "range_image", "network", "postprocess", "total")
-    return {f: statistics.median(getattr(t, f) for t in runs) for f in fields}
+    return {
+        name: {f: statistics.median(getattr(t, f) for t in timings) for f in fields}
+        for name, timings in runs.items()
+    }
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -156,16 +168,16 @@ def main(argv: list[str] | None = None) -> int:
             made = f"{int8_path} as given"
         int8 = Detector(int8_path, settings=settings)
         counts = int8_node_counts(int8_path)
-        breakdowns = {
-            "onnxruntime fp32": _detect_breakdown(fp32, args.sweep, args.repeats),
-            "onnxruntime int8": _detect_breakdown(int8, args.sweep, args.repeats),
-        }
+        breakdowns = _detect_breakdowns(
+            {"onnxruntime fp32": fp32, "onnxruntime int8": int8}, args.sweep, args.repeats
+        )
 
     print(f"# LaserNet end-to-end detect — {datetime.datetime.now(datetime.UTC):%Y-%m-%d %H:%M} UTC")
     print()
     print(
         f"{cpu_name()} ({platform.machine()}), onnxruntime {ort.__version__}, torch {torch.__version__}, "
-        f"{args.threads} threads (of {len(os.sched_getaffinity(0))} allowed CPUs), median of {args.repeats}"
+        f"{args.threads} threads (of {len(os.sched_getaffinity(0))} allowed CPUs), median of {args.repeats} "
+        "(fp32 and int8 taking turns call by call; the torch rows before them)"
     )
     print()
     print(f"- model: {what}")
