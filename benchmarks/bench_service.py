@@ -222,50 +222,71 @@ def _stream(
             i += 1
 
     latency: list[float] = []
-    counts = {"ok": 0, "dropped": 0, "errors": 0, "out_of_order": 0}
+    counts = {"ok": 0, "dropped": 0, "errors": 0, "out_of_order": 0, "broken": 0}
     last = -1
     t0 = time.perf_counter()
     with grpc.insecure_channel(server.grpc, options=GRPC_OPTIONS) as channel:
-        for answer in detector_pb2_grpc.DetectorStub(channel).StreamDetect(requests()):
-            arrived = time.perf_counter()
+        try:
+            for answer in detector_pb2_grpc.DetectorStub(channel).StreamDetect(requests()):
+                arrived = time.perf_counter()
+                if rate_hz is None:
+                    outstanding.release()
+                index = int(answer.frame_id)
+                counts["out_of_order"] += index != last + 1
+                last = index
+                if answer.status == detector_pb2.FRAME_STATUS_OK:
+                    counts["ok"] += 1
+                    latency.append(1e3 * (arrived - sent[answer.frame_id]))
+                elif answer.status == detector_pb2.FRAME_STATUS_DROPPED:
+                    counts["dropped"] += 1
+                else:
+                    counts["errors"] += 1
+        except grpc.RpcError:
+            # A stream the server ended counts, with its frames never answered as errors: left out, it
+            # would vanish from the totals and the row would read "errors 0".
+            counts["broken"] += 1
             if rate_hz is None:
-                outstanding.release()
-            index = int(answer.frame_id)
-            counts["out_of_order"] += index != last + 1
-            last = index
-            if answer.status == detector_pb2.FRAME_STATUS_OK:
-                counts["ok"] += 1
-                latency.append(1e3 * (arrived - sent[answer.frame_id]))
-            elif answer.status == detector_pb2.FRAME_STATUS_DROPPED:
-                counts["dropped"] += 1
-            else:
-                counts["errors"] += 1
+                outstanding.release()  # the sender may wait on the window: let it see the end
     elapsed = time.perf_counter() - t0
+    answered = counts["ok"] + counts["dropped"] + counts["errors"]
     return {
         "sent": float(len(sent)),
         "ok": float(counts["ok"]),
         "dropped": float(counts["dropped"]),
-        "errors": float(counts["errors"]),
+        "errors": float(counts["errors"] + (len(sent) - answered if counts["broken"] else 0)),
+        "broken": float(counts["broken"]),
         "out_of_order": float(counts["out_of_order"]),
         "p50": statistics.median(latency) if latency else float("nan"),
         "p99": percentile(latency, 99),
         "ok_per_s": counts["ok"] / elapsed,
+        "latency": latency,
     }
 
 
 def _throughput(server: Server, data: bytes, streams: int, seconds: float, window: int) -> dict[str, float]:
-    results: list[dict[str, float]] = []
-    threads = [
-        threading.Thread(target=lambda: results.append(_stream(server, data, None, seconds, window)))
-        for _ in range(streams)
-    ]
+    """``streams`` concurrent unpaced streams: their counts summed, p50 and p99 over every answer of all of
+    them together (not a median of the streams' medians)."""
+    results: list[dict] = []
+    failures: list[BaseException] = []
+
+    def run() -> None:
+        try:
+            results.append(_stream(server, data, None, seconds, window))
+        except Exception as exc:  # a stream that could not even start: counted, not lost with its thread
+            failures.append(exc)
+
+    threads = [threading.Thread(target=run) for _ in range(streams)]
     for t in threads:
         t.start()
     for t in threads:
         t.join()
-    total = {key: sum(r[key] for r in results) for key in ("sent", "ok", "dropped", "errors", "ok_per_s")}
-    total["p50"] = statistics.median(r["p50"] for r in results)
-    total["p99"] = max(r["p99"] for r in results)
+    if failures:
+        raise RuntimeError(f"{len(failures)} of {streams} streams failed to run: {failures[0]!r}")
+    keys = ("sent", "ok", "dropped", "errors", "broken", "ok_per_s")
+    total: dict[str, float] = {key: sum(r[key] for r in results) for key in keys}
+    pooled = [ms for r in results for ms in r["latency"]]
+    total["p50"] = statistics.median(pooled) if pooled else float("nan")
+    total["p99"] = percentile(pooled, 99)
     return total
 
 
@@ -658,13 +679,14 @@ def main(argv: list[str] | None = None) -> int:
         f"\nThroughput: concurrent streams, each with {args.window} frames outstanding, "
         f"{args.throughput_seconds:.0f} s each:\n"
     )
-    print("| streams | sweeps/s answered OK | dropped | errors | p50 ms | p99 ms |")
-    print("|---:|---:|---:|---:|---:|---:|")
+    print("| streams | sweeps/s answered OK | dropped | errors | streams broken | p50 ms | p99 ms |")
+    print("|---:|---:|---:|---:|---:|---:|---:|")
     for n, t in throughput:
         print(
-            f"| {n} | {t['ok_per_s']:.2f} | {t['dropped']:.0f} | {t['errors']:.0f} | {t['p50']:.1f} | "
-            f"{t['p99']:.1f} |"
+            f"| {n} | {t['ok_per_s']:.2f} | {t['dropped']:.0f} | {t['errors']:.0f} | {t['broken']:.0f} | "
+            f"{t['p50']:.1f} | {t['p99']:.1f} |"
         )
+    print("\np50 and p99 over every OK answer of the row's streams together.")
     return 0
 
 
