@@ -470,6 +470,11 @@ def train(
     ``iterations`` continues from it. For a fixed machine lease (a GPU for some minutes) or a session's
     CPU budget. None: no limit.
 
+    SIGINT (Ctrl-C) or SIGTERM, called from the main thread, ends the run after the step in progress: its
+    ``last.pt`` is written (no validation) and the result's ``stopped`` names the signal, instead of a
+    KeyboardInterrupt mid-step; a second signal acts as it would without this. ``stopped`` is "time limit"
+    when the limit ended it, None when it ran to ``iterations``.
+
     Raises:
         TrainError: ``out`` already holds a run and ``resume`` is False, ``resume`` without
             ``out/last.pt`` or with one already at ``iterations``, a checkpoint of another config, a
