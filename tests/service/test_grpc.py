@@ -905,7 +905,11 @@ def test_headings_on_the_wire_stay_in_the_protos_interval_as_float32_holds_it() 
     # A heading just above -π rounds to -float32(π) in the float32 field, outside (-π, π]; it goes out as
     # +float32(π), the same angle. Every other heading goes out as the nearest float32.
     f32_pi = float(np.float32(math.pi))
-    headings = [-math.pi + 1e-9, -math.pi + 1e-7, -3.0, 0.0, 1e-12, 3.0, math.pi - 1e-9, math.pi]
+    from service.grpc_server import _MINUS_PI_EDGE
+
+    # the edge float32 rounds to -float32(π) and its neighbours, as well as ordinary headings
+    edge = [_MINUS_PI_EDGE, float(np.nextafter(_MINUS_PI_EDGE, 0)), float(np.nextafter(_MINUS_PI_EDGE, -4))]
+    headings = [-math.pi + 1e-9, -math.pi + 1e-7, *edge, -3.0, 0.0, 1e-12, 3.0, math.pi - 1e-9, math.pi]
     box = dict(
         label="vehicle", score=1.0, probability=0.9, center=(1.0, 2.0), z=0.5, size=(4.0, 2.0, 1.5),
         corners=((0.0, 0.0),) * 4, sigma=0.1, variance=0.01, component=0, num_points=10,
