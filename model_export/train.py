@@ -678,7 +678,10 @@ def _train(
             interrupted = signals.received is not None
             if ctx.distributed:
                 interrupted = not _everywhere(not interrupted, ctx, device)
-            if interrupted:
+            if step == config.iterations:
+                # the last step: the run is done, whatever came during it (its validation runs too)
+                interrupted = out_of_time = False
+            elif interrupted:
                 stopped = signals.received or "a signal on another rank"
             elif out_of_time:
                 stopped = "time limit"
@@ -724,9 +727,12 @@ def _train(
                 interval_steps, data_s, compute_s, interval_began = 0, 0.0, 0.0, now
 
             if ctx.is_main:
-                # an interrupted run stops at once: its validation waits for the resumed run
-                if validation is not None and (
-                    step % config.validation.every == 0 or (final and not interrupted)
+                # an interrupted run stops at once, checkpointed: its validation waits for the resumed run
+                # (a scheduler's grace, or torchrun's 30 s before SIGKILL, may not cover one)
+                if (
+                    validation is not None
+                    and not interrupted
+                    and (step % config.validation.every == 0 or final)
                 ):
                     result = validate(model, validation, device)
                     mirrored = (

@@ -102,21 +102,30 @@ def _cmd_train(args: argparse.Namespace) -> int:
         progress=not args.no_progress,
         time_limit_s=None if args.time_limit is None else 60.0 * args.time_limit,
     )
-    if not dist_context().is_main:
-        return 0
+    if result.stopped is None or result.stopped == "time limit":
+        status = 0
+    else:
+        # as a shell reports a process the signal ended: 128 + its number (130 for Ctrl-C); every rank alike
+        status = 128 + int(getattr(signal.Signals, result.stopped, signal.SIGINT))
+    context = dist_context()
+    if not context.is_main:
+        return status
     losses = ", ".join(f"{k} {v:.4f}" for k, v in result.last_losses.items())
     print(f"step {result.step}, run folder {result.out}" + (f"; last losses: {losses}" if losses else ""))
-    if result.stopped is None:
-        return 0
-    why = "the time limit" if result.stopped == "time limit" else result.stopped
-    print(
-        f"stopped by {why} after step {result.step}, saved in {result.out / 'last.pt'}; "
-        f"`lasernet train --out {result.out} --resume` continues"
-    )
-    if result.stopped == "time limit":
-        return 0
-    # as a shell reports a process the signal ended: 128 + its number (130 for Ctrl-C)
-    return 128 + int(getattr(signal.Signals, result.stopped, signal.SIGINT))
+    if result.stopped is not None:
+        why = "the time limit" if result.stopped == "time limit" else result.stopped
+        # a run of several processes resumes with as many (the checkpoint's data shards are per rank)
+        again = (
+            f"torchrun --standalone --nproc_per_node {context.world_size} -m model_export.train_cli "
+            f"--out {result.out} --resume"
+            if context.world_size > 1
+            else f"lasernet train --out {result.out} --resume"
+        )
+        print(
+            f"stopped by {why} after step {result.step}, saved in {result.out / 'last.pt'}; "
+            f"`{again}` continues"
+        )
+    return status
 
 
 def add_average_command(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParser:

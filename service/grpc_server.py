@@ -538,7 +538,8 @@ class _DetectorServicer(pb_grpc.DetectorServicer):
         self._track_rpc(context)
         peer = context.peer()
         # The call's own deadline bounds every frame's, as Detect's does (time_remaining(): huge without one).
-        call_deadline = start + context.time_remaining()
+        remaining = context.time_remaining()
+        call_deadline = math.inf if remaining is None else start + remaining
         queue = _StreamQueue(
             self._settings.stream_policy,
             self._settings.stream_queue_size,

@@ -540,6 +540,38 @@ def test_ctrl_c_or_sigterm_ends_the_run_after_its_step_checkpointed_for_resume(t
     assert parameter_digest(resumed.model) == parameter_digest(straight.model)
 
 
+def test_a_signal_or_the_time_limit_in_the_last_step_is_a_finished_run(tmp_path, monkeypatch):
+    """All iterations done: nothing to resume, so nothing "stopped" it, and its last validation runs; an
+    interrupted step that validation would fall on skips it (the checkpoint first: a grace may be short)."""
+    monkeypatch.setenv("LASERNET_CACHE_DIR", str(tmp_path / "cache"))
+    real = train_module._float_outputs
+    calls = []
+
+    def signalling_at(n):
+        def wrapper(raw):
+            calls.append(1)
+            if len(calls) == n:
+                signal.raise_signal(signal.SIGINT)
+            return real(raw)
+
+        return wrapper
+
+    common = ("validation.every=2", "validation.frames=2", "checkpoint_every=100")
+    monkeypatch.setattr(train_module, "_float_outputs", signalling_at(3))
+    done = train(_tiny(tmp_path / "last", "iterations=3", *common), progress=False)
+    assert done.step == 3 and done.stopped is None
+    assert ("3", "val") in [(r["step"], r["phase"]) for r in _rows(tmp_path / "last")]
+    calls.clear()
+    monkeypatch.setattr(train_module, "_float_outputs", signalling_at(2))
+    cut = train(_tiny(tmp_path / "cut", "iterations=9", *common), progress=False)
+    assert cut.step == 2 and cut.stopped == "SIGINT"
+    assert [r["phase"] for r in _rows(tmp_path / "cut")] == ["train", "train"]  # step 2's validation skipped
+    assert load_checkpoint(tmp_path / "cut" / "last.pt")[1].step == 2
+    monkeypatch.setattr(train_module, "_float_outputs", real)
+    limited = train(_tiny(tmp_path / "tl", "iterations=1", *common), progress=False, time_limit_s=1e-9)
+    assert limited.step == 1 and limited.stopped is None
+
+
 def test_cli_reports_an_interrupted_run_with_the_signals_status(tmp_path, monkeypatch, capsys):
     real = train_module._float_outputs
 

@@ -317,7 +317,7 @@ def test_unknown_version_and_malformed_metadata(model_path: Path, tmp_path: Path
 
 
 def test_uniform_rows_of_a_sensor_without_an_elevation_span_are_refused_at_load(
-    model_path: Path, tmp_path: Path
+    model_path: Path, tmp_path: Path, simulated_sweep: Sweep
 ) -> None:
     """Such a model would fail every request's range image, answered as the client's fault (400): it is the
     model's, and loading it fails."""
@@ -342,6 +342,7 @@ def test_uniform_rows_of_a_sensor_without_an_elevation_span_are_refused_at_load(
     # the same model with the sensor's own elevations loads, and detects
     detector = Detector(_with_props(model_path, tmp_path / "uniform.onnx", uniform))
     assert detector.metadata.image.row_mode is RowMode.UNIFORM
+    assert detector.detect(simulated_sweep).num_points == simulated_sweep.num_points
 
 
 def test_metadata_disagreeing_with_the_graph(model_path: Path, tmp_path: Path) -> None:
