@@ -782,17 +782,26 @@ def run_cli(
     """``lasernet train``: the config file with its overrides, then the flags that shortcut them.
 
     ``resume`` without a config file continues with the run folder's own ``config.toml`` (the config it
-    was started with, which training writes there), not with the defaults.
+    was started with, which training writes there), not with the defaults; without that file, with the
+    config its ``last.pt`` carries.
     """
-    from model_export.train_config import load_train_config
+    from model_export.train_config import apply_overrides, config_from_dict, load_train_config
 
+    config = None
     if resume and config_path is None:
         # The folder the run will use: --out, else an `out` override, else the default.
         folder = out if out is not None else load_train_config(None, overrides).out
         saved = Path(folder) / "config.toml"
         if saved.is_file():
             config_path = str(saved)
-    config = load_train_config(config_path, overrides)
+        elif (Path(folder) / "last.pt").is_file():
+            # a checkpoint carries its run's config: the folder's config.toml is a copy of it for people
+            _, state = load_checkpoint(Path(folder) / "last.pt", map_location="cpu")
+            carried = state.extra.get("train_config")
+            if carried:
+                config = config_from_dict(apply_overrides(carried, overrides))
+    if config is None:
+        config = load_train_config(config_path, overrides)
     changes: dict[str, Any] = {}
     if out is not None:
         changes["out"] = out

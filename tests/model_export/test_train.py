@@ -625,11 +625,18 @@ def test_cli_trains_and_reports(tmp_path, capsys):
     assert load_checkpoint(out / "last.pt")[1].step == 4
     assert main([f"--set=out={str(out)!r}", "--iterations", "5", "--resume", "--no-progress"]) == 0
     assert load_checkpoint(out / "last.pt")[1].step == 5
+    # without the folder's config.toml, the config its last.pt carries (not the defaults: another network)
+    kept = (out / "config.toml").read_text(encoding="utf-8")
+    (out / "config.toml").unlink()
+    assert main(["--out", str(out), "--iterations", "6", "--resume", "--no-progress"]) == 0
+    assert load_checkpoint(out / "last.pt")[1].step == 6
+    rewritten = (out / "config.toml").read_text(encoding="utf-8")
+    assert rewritten == kept.replace("iterations = 5", "iterations = 6")
     # a resume with nothing left to train says so, and leaves the run's config as it was
     saved = (out / "config.toml").read_text(encoding="utf-8")
     capsys.readouterr()
     assert main(["--out", str(out), "--iterations", "3", "--resume", "--no-progress"]) == 2
-    assert "is at step 5 and iterations is 3: nothing to train" in capsys.readouterr().err
+    assert "is at step 6 and iterations is 3: nothing to train" in capsys.readouterr().err
     assert (out / "config.toml").read_text(encoding="utf-8") == saved
 
 
