@@ -19,6 +19,7 @@ import datetime
 import hashlib
 import json
 import os
+import sys
 import tempfile
 import warnings
 from collections.abc import Sequence
@@ -367,6 +368,15 @@ def _export_image(args: argparse.Namespace) -> RangeImageConfig:
     fov = image.fov if args.fov is None else args.fov
     # a new fov without --columns takes the sensor's width for it, not the old fov's
     columns = image.columns if args.columns is None and args.fov is None else args.columns
+    if args.columns is None and fov != image.fov and image.columns is not None:
+        # the network learnt its kernels at the training image's angular resolution: say how to keep it
+        same = image.columns * 4 if fov == "full" else image.columns // 4
+        print(
+            f"note: trained at {image.columns} columns for the {image.fov} view; --fov {fov} without "
+            f"--columns takes the sensor's width for it; --columns {same} keeps the trained angular "
+            "resolution",
+            file=sys.stderr,
+        )
     if args.rows is None:
         mode, rows = image.row_mode, image.rows
     else:

@@ -397,7 +397,10 @@ def test_export_command_image_arguments(tmp_path: Path, capsys: pytest.CaptureFi
     ):
         args = parser.parse_args(["export", str(checkpoint), "--out", str(out), *flags])
         assert args.handler(args) == 0
-        assert shape in capsys.readouterr().out, flags
+        captured = capsys.readouterr()
+        assert shape in captured.out, flags
+        # another fov at the sensor's width changes the angular resolution the network learnt: it says so
+        assert ("--columns 512 keeps the trained angular resolution" in captured.err) == ("--fov" in flags)
     for bad in (["--rows", "1"], ["--rows", "many"], ["--columns", "x"]):
         with pytest.raises(SystemExit):
             parser.parse_args(["export", str(checkpoint), "--out", str(out), *bad])
