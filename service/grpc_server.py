@@ -449,9 +449,10 @@ class _DetectorServicer(pb_grpc.DetectorServicer):
         if floors:
             self._engine.detector.postprocess_config_for(floors)  # refused before the points are decoded
         if not request.points:
+            # the request's own fields are not echoed: unchecked here, they could make the message any size
             raise InvalidSweepError(
                 "DetectRequest.points is empty: send the sweep's points as packed little-endian float32 rows "
-                f"of {','.join(request.fields) or 'x,y,z,intensity'}"
+                "in the order of DetectRequest.fields (x,y,z,intensity by default)"
             )
         decoded = self._engine.decode(
             request.points,

@@ -201,6 +201,8 @@ BAD_INPUTS = {
         "unknown field 'colour'",
     ),
     "empty points": (dict(points=b""), "DetectRequest.points is empty"),
+    # the message must not echo the unchecked field names: a huge one would exceed gRPC's metadata limit
+    "empty, a huge field name": (dict(points=b"", fields=["x" * 20_000]), "DetectRequest.points is empty"),
     "frame_id too long": (
         dict(points=b"\0" * 16, frame_id="f" * 257),
         "'frame_id' has 257 characters, more than 256",
