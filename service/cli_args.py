@@ -4,7 +4,6 @@
 from __future__ import annotations
 
 import argparse
-import math
 from pathlib import Path
 
 __all__ = ["add_detector_options", "add_sweep_options", "check_output_file"]
@@ -48,14 +47,18 @@ def add_sweep_options(p: argparse.ArgumentParser) -> None:
 
 
 def _intensity_scale(text: str) -> float:
-    """argparse's type of ``--intensity-scale``: a finite number > 0 (argparse names the flag)."""
+    """argparse's type of ``--intensity-scale``: the readers' rule (argparse names the flag)."""
+    from service.errors import InvalidSweepError
+    from service.sweep import check_intensity_scale
+
     try:
         value = float(text)
     except ValueError:
         raise argparse.ArgumentTypeError(f"{text!r} is not a number") from None
-    if not (math.isfinite(value) and value > 0):
-        raise argparse.ArgumentTypeError(f"must be a finite number > 0 (255 for 0-255 sensors), got {text}")
-    return value
+    try:
+        return check_intensity_scale(value)
+    except InvalidSweepError as exc:
+        raise argparse.ArgumentTypeError(str(exc)) from None
 
 
 def check_output_file(path: str | Path, flag: str) -> None:

@@ -54,7 +54,7 @@ from service.client import (
     stream_sweeps,
 )
 from service.errors import InvalidSweepError, LaserNetError
-from service.sweep import SUPPORTED_SUFFIXES, Sweep, read_sweep, sweep_from_array
+from service.sweep import SUPPORTED_SUFFIXES, Sweep, check_intensity_scale, read_sweep, sweep_from_array
 
 __all__ = [
     "Backoff",
@@ -222,8 +222,7 @@ class ReplayConfig:
             raise ValueError(
                 f"{name} must be a finite number > 0{' or None' if optional else ''}, got {value!r}"
             )
-        if not is_positive_number(self.intensity_scale):
-            raise ValueError(f"intensity_scale must be a finite number > 0, got {self.intensity_scale!r}")
+        check_intensity_scale(self.intensity_scale)  # the readers' rule (InvalidSweepError is a ValueError)
         if self.max_frames is not None and (
             isinstance(self.max_frames, bool)
             or not isinstance(self.max_frames, numbers.Integral)

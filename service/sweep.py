@@ -152,7 +152,9 @@ def check_max_points(max_points: int) -> int:
     return int(max_points)
 
 
-def _check_intensity_scale(intensity_scale: float) -> float:
+def check_intensity_scale(intensity_scale: float) -> float:
+    """``intensity_scale`` as a float, or InvalidSweepError (a ValueError) unless it is a finite number > 0:
+    the rule for every reader, the CLI's ``--intensity-scale`` and :class:`service.replay.ReplayConfig`."""
     ok = isinstance(intensity_scale, (int, float, np.integer, np.floating)) and not isinstance(
         intensity_scale, bool
     )
@@ -200,7 +202,7 @@ def sweep_from_array(
     """
     layout = validate_fields(fields)
     limit = check_max_points(max_points)
-    scale = _check_intensity_scale(intensity_scale)
+    scale = check_intensity_scale(intensity_scale)
     if not isinstance(array, np.ndarray):
         raise InvalidSweepError(
             f"expected a numpy array of points, got {type(array).__name__} "
