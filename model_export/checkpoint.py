@@ -17,6 +17,7 @@ from typing import Any
 
 import torch
 
+from model_export.files import replacing
 from model_export.network import LaserNet, LaserNetConfig
 from service.sensor import SensorModel
 
@@ -62,14 +63,8 @@ def save_checkpoint(
         "step": int(step),
         "extra": dict(extra or {}),
     }
-    target = Path(path)
-    temporary = target.with_name(target.name + ".tmp")
-    try:
+    with replacing(path) as temporary:
         torch.save(payload, temporary)
-        os.replace(temporary, target)
-    except BaseException:
-        temporary.unlink(missing_ok=True)  # a failed or interrupted write leaves no half file behind
-        raise
 
 
 def load_checkpoint(

@@ -27,6 +27,7 @@ from dataclasses import replace
 from pathlib import Path
 from typing import TYPE_CHECKING
 
+from model_export.files import replacing
 from model_export.quantize import CALIBRATION_FRAMES, SIMULATED_SOURCES
 from service import __version__
 from service.model_metadata import INPUT_NAME, OUTPUT_NAMES, HeightRule, ModelMetadata
@@ -142,14 +143,8 @@ def write_metadata(path: str | os.PathLike[str], metadata: ModelMetadata) -> Non
     model.metadata_props.extend(keep)
     for key, value in metadata.to_props().items():
         model.metadata_props.add(key=key, value=value)
-    target = Path(path)
-    temporary = target.with_name(target.name + ".tmp")
-    try:
+    with replacing(path) as temporary:
         onnx.save(model, str(temporary))
-        os.replace(temporary, target)
-    except BaseException:
-        temporary.unlink(missing_ok=True)
-        raise
 
 
 def export_onnx(
@@ -227,9 +222,7 @@ def export_onnx(
     was_training = model.training
     model.eval()
     example = torch.zeros(1, 5, height, width)
-    target = Path(out_path)
-    temporary = target.with_name(target.name + ".tmp")
-    try:  # a failed or interrupted export leaves no half-written file behind
+    with replacing(out_path) as temporary:  # a failed or interrupted export leaves no half-written file
         try:
             with warnings.catch_warnings():
                 # The legacy exporter announces its deprecation and constant-folding limits on every call.
@@ -265,10 +258,6 @@ def export_onnx(
             graph.metadata_props.add(key=key, value=value)
         onnx.checker.check_model(graph, full_check=True)
         onnx.save(graph, str(temporary))
-        os.replace(temporary, target)
-    except BaseException:
-        temporary.unlink(missing_ok=True)
-        raise
     return metadata
 
 

@@ -27,6 +27,7 @@ from pathlib import Path
 
 import numpy as np
 
+from model_export.files import replacing
 from service.model_metadata import INPUT_NAME, ModelMetadata
 from service.range_image import build_range_image
 from service.sweep import SUPPORTED_SUFFIXES, read_sweep
@@ -160,42 +161,41 @@ def quantize_int8(
     if not images:
         raise ValueError("quantization needs at least one calibration image")
     model = onnx.load(str(fp32_path))
-    target = Path(out_path)
-    temporary = target.with_name(target.name + ".tmp")
-    with tempfile.TemporaryDirectory() as tmp:
-        # onnxruntime's pre-processing turns the exporter's Constant nodes into initializers (the
-        # quantizer only quantizes initializer weights) and folds what it can; the symbolic shape
-        # pass is skipped because it cannot resolve the decode's dynamic reshapes (and is not needed).
-        prepared = Path(tmp) / "prepared.onnx"
-        quant_pre_process(str(fp32_path), str(prepared), skip_symbolic_shape=True)
-        names = [n.name for n in onnx.load(str(prepared)).graph.node]
-        reader = type("Reader", (_Reader, CalibrationDataReader), {})(images)
-        quantize_static(
-            str(prepared),
-            str(temporary),
-            reader,
-            quant_format=QuantFormat.QDQ,
-            activation_type=QuantType.QUInt8,
-            weight_type=QuantType.QInt8,
-            per_channel=True,
-            reduce_range=reduce_range,
-            nodes_to_quantize=[n for n in names if n.startswith(_QUANTIZED_PREFIXES)],
-            op_types_to_quantize=["Conv", "Add", "Concat", "Relu"],
-        )
-    metadata = ModelMetadata.from_props({p.key: p.value for p in model.metadata_props})
-    metadata = dataclasses.replace(metadata, precision="int8-qdq-w7" if reduce_range else "int8-qdq")
-    quantized = onnx.load(str(temporary))
-    del quantized.metadata_props[:]
-    others = [p for p in model.metadata_props if not p.key.startswith("lasernet.")]
-    quantized.metadata_props.extend(others)
-    for key, value in metadata.to_props().items():
-        quantized.metadata_props.add(key=key, value=value)
-    quantized.producer_name = model.producer_name
-    quantized.producer_version = model.producer_version
-    quantized.doc_string = model.doc_string + " int8 QDQ"
-    onnx.checker.check_model(quantized)
-    onnx.save(quantized, str(temporary))
-    os.replace(temporary, target)
+    # a failed or interrupted quantization leaves no half-written file at out_path
+    with replacing(out_path) as temporary:
+        with tempfile.TemporaryDirectory() as tmp:
+            # onnxruntime's pre-processing turns the exporter's Constant nodes into initializers (the
+            # quantizer only quantizes initializer weights) and folds what it can; the symbolic shape
+            # pass is skipped because it cannot resolve the decode's dynamic reshapes (and is not needed).
+            prepared = Path(tmp) / "prepared.onnx"
+            quant_pre_process(str(fp32_path), str(prepared), skip_symbolic_shape=True)
+            names = [n.name for n in onnx.load(str(prepared)).graph.node]
+            reader = type("Reader", (_Reader, CalibrationDataReader), {})(images)
+            quantize_static(
+                str(prepared),
+                str(temporary),
+                reader,
+                quant_format=QuantFormat.QDQ,
+                activation_type=QuantType.QUInt8,
+                weight_type=QuantType.QInt8,
+                per_channel=True,
+                reduce_range=reduce_range,
+                nodes_to_quantize=[n for n in names if n.startswith(_QUANTIZED_PREFIXES)],
+                op_types_to_quantize=["Conv", "Add", "Concat", "Relu"],
+            )
+        metadata = ModelMetadata.from_props({p.key: p.value for p in model.metadata_props})
+        metadata = dataclasses.replace(metadata, precision="int8-qdq-w7" if reduce_range else "int8-qdq")
+        quantized = onnx.load(str(temporary))
+        del quantized.metadata_props[:]
+        others = [p for p in model.metadata_props if not p.key.startswith("lasernet.")]
+        quantized.metadata_props.extend(others)
+        for key, value in metadata.to_props().items():
+            quantized.metadata_props.add(key=key, value=value)
+        quantized.producer_name = model.producer_name
+        quantized.producer_version = model.producer_version
+        quantized.doc_string = model.doc_string + " int8 QDQ"
+        onnx.checker.check_model(quantized)
+        onnx.save(quantized, str(temporary))
 
 
 def int8_node_counts(model_path: str | os.PathLike[str]) -> dict[str, int]:
