@@ -406,29 +406,26 @@ class _StopSignals:
     """SIGINT (Ctrl-C) and SIGTERM (a scheduler's stop) while training: the step in progress finishes,
     ``last.pt`` is written and the run ends, resumable, instead of dying mid-step with nothing saved
     since the last checkpoint. A second signal acts as it would without this (the handlers before).
-    Only in the main thread (where Python delivers signals); elsewhere a no-op."""
+    Only in the main thread (where Python delivers signals); elsewhere a no-op. :meth:`install` takes
+    them over, :meth:`restore` (idempotent) gives them back."""
 
     def __init__(self) -> None:
         self.received: str | None = None
         self._previous: dict[int, Any] = {}
 
-    def __enter__(self) -> _StopSignals:
+    def install(self) -> None:
         if threading.current_thread() is threading.main_thread():
             for signum in (signal.SIGINT, signal.SIGTERM):
                 self._previous[signum] = signal.signal(signum, self._handle)
-        return self
 
     def _handle(self, signum: int, frame: object) -> None:
         self.received = signal.Signals(signum).name
-        self._restore()
+        self.restore()
 
-    def _restore(self) -> None:
+    def restore(self) -> None:
         for signum, handler in self._previous.items():
             signal.signal(signum, handler)
         self._previous.clear()
-
-    def __exit__(self, *exc: object) -> None:
-        self._restore()
 
 
 def _float_outputs(raw: LaserNetRawOutputs) -> LaserNetRawOutputs:
@@ -643,7 +640,7 @@ def _train(
     stopped: str | None = None
     signals = _StopSignals()
     try:
-        signals.__enter__()
+        signals.install()
         while step < config.iterations:
             t0 = time.perf_counter()
             batch: Batch = next(batches)
@@ -760,7 +757,7 @@ def _train(
             if out_of_time or interrupted:
                 break
     finally:
-        signals.__exit__()
+        signals.restore()
         bar.close()
         if log is not None:
             log.close()
