@@ -11,9 +11,9 @@ from __future__ import annotations
 import contextlib
 import json
 import os
+import re
 import shutil
 import signal
-import socket
 import subprocess
 import sys
 import threading
@@ -98,15 +98,21 @@ def _run_in(container: tuple[str, Path], *command: str, env: dict[str, str] | No
     return [*BUILDAH, "run", *options, name, "--", *command]
 
 
-def _free_ports(count: int) -> list[int]:
-    sockets = [socket.socket() for _ in range(count)]
-    try:
-        for s in sockets:
-            s.bind(("127.0.0.1", 0))
-        return [s.getsockname()[1] for s in sockets]
-    finally:
-        for s in sockets:
-            s.close()
+#: serve's line once both servers listen (port 0 picks free ones), naming the ports it bound.
+LISTENING = re.compile(r"listening: REST http://127\.0\.0\.1:(\d+)  gRPC 127\.0\.0\.1:(\d+)")
+
+
+def _bound_ports(log: list[str], server: subprocess.Popen[str], deadline: float) -> tuple[int, int]:
+    """The REST and gRPC ports a ``lasernet serve`` started on port 0 announces in ``log`` (filled by a
+    reader thread). Picking a free port here and handing it to the server would race with any other
+    process on the machine that binds one meanwhile: chroot isolation shares this machine's network."""
+    while True:
+        for line in list(log):
+            if match := LISTENING.search(line):
+                return int(match[1]), int(match[2])
+        assert server.poll() is None, "lasernet serve exited before it listened:\n" + "".join(log)
+        assert time.monotonic() < deadline, "lasernet serve did not listen in time:\n" + "".join(log)
+        time.sleep(0.05)
 
 
 def _host_detection(sweep: Path) -> tuple[str, DetectionResult]:
@@ -187,14 +193,9 @@ def test_serves_a_kitti_sweep_over_http_and_drains_on_sigterm(
     container: tuple[str, Path], kitti_dir: Path
 ) -> None:
     sweep = kitti_dir / "training" / "velodyne" / "000000.bin"
-    http_port, grpc_port = _free_ports(2)
-    # LASERNET_HOST over the image's 0.0.0.0 (chroot isolation shares this machine's network), which
-    # the image's health check reads too.
-    env = {
-        "LASERNET_HTTP_PORT": str(http_port),
-        "LASERNET_GRPC_PORT": str(grpc_port),
-        "LASERNET_HOST": "127.0.0.1",
-    }
+    # LASERNET_HOST over the image's 0.0.0.0 (chroot isolation shares this machine's network); port 0
+    # for both servers, which name the ports they bound.
+    env = {"LASERNET_HTTP_PORT": "0", "LASERNET_GRPC_PORT": "0", "LASERNET_HOST": "127.0.0.1"}
     # chroot isolation has no pid namespace: the shell's $$ is the server's pid on this machine too.
     command = _run_in(container, "sh", "-c", 'echo "$$"; exec lasernet serve', env=env)
     server = subprocess.Popen(command, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
@@ -208,8 +209,12 @@ def test_serves_a_kitti_sweep_over_http_and_drains_on_sigterm(
         assert first.strip().isdigit(), f"no pid from the container: {first!r}"
         pid = int(first)
 
-        base = f"http://127.0.0.1:{http_port}"
         deadline = time.monotonic() + READY_TIMEOUT_S
+        http_port, grpc_port = _bound_ports(log, server, deadline)
+        assert http_port != 0 and grpc_port != 0
+        # The image's health check reads the same settings as serve: here, the ports it bound.
+        env |= {"LASERNET_HTTP_PORT": str(http_port), "LASERNET_GRPC_PORT": str(grpc_port)}
+        base = f"http://127.0.0.1:{http_port}"
         while True:
             assert server.poll() is None, "lasernet serve exited before it was ready:\n" + "".join(log)
             assert time.monotonic() < deadline, "not ready in time:\n" + "".join(log)
