@@ -461,15 +461,18 @@ def _bare_server(parser: str, loop: str, work_ms: float) -> Iterator[str]:
     """:func:`bare_app` on uvicorn with this parser and loop on a free port; yields its base URL."""
     import socket
 
+    # The socket is bound here and handed to uvicorn (--fd), so no other process can take the port
+    # between choosing it and serving on it.
     with socket.socket() as sock:
         sock.bind(("127.0.0.1", 0))
         port = sock.getsockname()[1]
-    bare = subprocess.Popen(
-        [sys.executable, "-m", "uvicorn", "--factory", "bench_service:bare_app", "--app-dir",
-         str(Path(__file__).resolve().parent), "--port", str(port), "--http", parser,
-         "--loop", loop, "--log-level", "warning"],
-        env={**os.environ, BARE_WORK_ENV: str(work_ms)},
-    )  # fmt: skip
+        bare = subprocess.Popen(
+            [sys.executable, "-m", "uvicorn", "--factory", "bench_service:bare_app", "--app-dir",
+             str(Path(__file__).resolve().parent), "--fd", str(sock.fileno()), "--http", parser,
+             "--loop", loop, "--log-level", "warning"],
+            env={**os.environ, BARE_WORK_ENV: str(work_ms)},
+            pass_fds=(sock.fileno(),),
+        )  # fmt: skip
     try:
         deadline = time.monotonic() + 30
         while True:
