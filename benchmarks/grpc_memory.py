@@ -1,16 +1,17 @@
 """Memory a real ``lasernet serve`` holds for gRPC streams at their worst, against the frames they hold.
 
 Each open ``StreamDetect`` call holds up to ``stream_queue_size + 2`` requests by the service's own
-accounting: the queued ones, the one being detected (or waiting for a detection slot), and the one its
-reader thread has taken off the call and is waiting to queue; so the naive bound of the requests held is
-``streams × (stream_queue_size + 2) × frame bytes``. What a real server holds beyond it, gRPC's own
-buffers, the copies a message passes through, concurrent detections' arrays and what the allocator keeps,
-is what this script measures: it starts ``lasernet serve`` (``--model``, default the shipped model) with
-``LASERNET_GRPC_MAX_MESSAGE_BYTES`` = the frame size and ``LASERNET_MAX_POINTS`` raised so that the
-frames are valid (a harsher case than frames refused at decode), then opens ``--streams`` streams that
-each send the same frame of ``--frame-mib`` MiB (a real KITTI sweep tiled and jittered to that size) as
-fast as gRPC takes them, for ``--seconds``: faster than two cores detect, so every stream's queue fills.
-The server's RSS (``VmRSS``) is sampled every 100 ms. Every other setting is the service's default
+accounting: the queued ones, the one being detected (or waiting for a detection slot), and the one its reader
+thread has taken off the call and is waiting to queue; so the naive bound of the requests held is ``streams ×
+(stream_queue_size + 2) × frame bytes``. What a real server holds beyond it, gRPC's own buffers, the copies a
+message passes through, concurrent detections' arrays and what the allocator keeps, is what this script
+measures: it starts ``lasernet serve`` (``--model``, default the shipped model) with
+``LASERNET_GRPC_MAX_MESSAGE_BYTES`` = the frame size and ``LASERNET_MAX_POINTS`` raised so that the frames are
+valid (a harsher case than frames refused at decode), then opens ``--streams`` streams that each send the same
+frame of ``--frame-mib`` MiB (a real KITTI sweep tiled and jittered to that size) as fast as gRPC takes them,
+for ``--seconds``: faster than two cores detect, so every stream's queue fills. The server's RSS (``VmRSS``)
+is sampled every 100 ms, and its ``VmHWM`` (the kernel's peak RSS over the process's life, which a spike
+between two samples cannot escape) read at the end of the load. Every other setting is the service's default
 (``grpc_max_concurrent_rpcs`` is raised when ``--streams`` exceeds it).
 
 With ``--rest-uploads`` K (a comma list, default 0) K REST clients load the same server at the same time
@@ -25,8 +26,9 @@ Per configuration (``--policies``, ``--malloc``, ``--arenas``, ``--bdp``, ``--fl
 ``max_in_flight`` detections holds twice the network's buffers), ``--rest-uploads``; ``--rounds``
 servers each, interleaved; medians): the median latency of 20 unary ``Detect`` calls of the real sweep before
 the load (what the common path pays for the setting), the RSS at rest (after one warm-up detection of the
-frame, so a detection's own buffers are in it), the peak under load, the growth, the bound for the open
-streams (streams × (stream_queue_size + 2) × frame bytes, plus the REST bodies) and growth / bound.
+frame, so a detection's own buffers are in it), the peak under load (sampled, and VmHWM), the growth (of the
+sampled peak), the bound for the open streams (streams × (stream_queue_size + 2) × frame bytes, plus the REST
+bodies) and growth / bound.
 
 Usage: ``python benchmarks/grpc_memory.py [--streams 8] [--frame-mib 8] [--seconds 20]
 [--policies queue,drop-oldest] [--malloc tuned,default] [--arenas default,2] [--bdp off,on]
@@ -55,7 +57,7 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from _harness import cpu_name
+from _harness import cpu_name, proc_status_kib
 from bench_service import DEFAULT_SWEEP, GRPC_OPTIONS, Server, grpc_rtts
 from bench_soak import RssSampler, rss_kib
 
@@ -321,6 +323,9 @@ def measure(
         sampler.stop()
         window = sampler.window(start, time.monotonic())
         peak = max(kib for _, kib in window) if window else rest
+        # The kernel's own peak of the process's RSS: what a spike between two samples reached. It spans
+        # the process's whole life, start-up and warm-up included, so it is at least the sampled peak.
+        hwm = proc_status_kib(server.process.pid).get("VmHWM", float("nan"))
     total: dict[str, int] = {"sent": 0, "errors": 0}
     for c in (*counts, *uploads):
         for key, value in c.items():
@@ -343,6 +348,7 @@ def measure(
         "frame_mib": frame_bytes / MiB,
         "rest_mib": rest / 1024,
         "peak_mib": peak / 1024,
+        "hwm_mib": hwm / 1024,
         "growth_mib": growth / MiB,
         "bound_mib": bound / MiB,
         "growth_over_bound": growth / bound,
@@ -355,7 +361,8 @@ def measure(
 def summarise(runs: Sequence[dict[str, object]]) -> dict[str, object]:
     """The rounds of one configuration: the median of each MiB figure, with the growths' range."""
     row = dict(runs[0])
-    for key in ("rest_mib", "peak_mib", "growth_mib", "growth_over_bound", "latency_ms", "delayed_ms"):
+    medians = ("rest_mib", "peak_mib", "hwm_mib", "growth_mib", "growth_over_bound")
+    for key in (*medians, "latency_ms", "delayed_ms"):
         row[key] = statistics.median(float(r[key]) for r in runs)  # type: ignore[arg-type]
     growths = [float(r["growth_mib"]) for r in runs]  # type: ignore[arg-type]
     row["growth_range"] = (min(growths), max(growths))
@@ -374,15 +381,20 @@ def _ms(value: object) -> str:
     return f"{value:.1f}" if isinstance(value, float) and not math.isnan(value) else "—"
 
 
+def _mib(value: object) -> str:
+    # nan: the kernel gave no VmHWM (not Linux)
+    return f"{value:.0f}" if isinstance(value, float) and not math.isnan(value) else "—"
+
+
 def table(rows: Sequence[dict[str, object]]) -> str:
     lines = [
         "| policy | malloc | arenas | BDP probe | flip averaging | streams | REST uploads | queue "
         "| frame MiB "
         "| unary ms, real sweep "
         "| the same over the delayed link "
-        "| RSS at rest MiB | peak RSS MiB | growth MiB (range) | bound MiB | growth / bound "
+        "| RSS at rest MiB | peak RSS MiB | VmHWM MiB | growth MiB (range) | bound MiB | growth / bound "
         "| answers, all rounds |",
-        "|---|---|---|---|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---|",
+        "|---|---|---|---|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---|",
     ]
     for r in rows:
         answers = ", ".join(f"{k.removeprefix('FRAME_STATUS_')} {v}" for k, v in sorted(r["answers"].items()))  # type: ignore[union-attr]
@@ -392,7 +404,7 @@ def table(rows: Sequence[dict[str, object]]) -> str:
             f"| {r['rest_uploads']} "
             f"| {r['queue_size']} "
             f"| {r['frame_mib']:.2f} | {_ms(r['latency_ms'])} | {_ms(r['delayed_ms'])} | {r['rest_mib']:.0f} "
-            f"| {r['peak_mib']:.0f} "
+            f"| {r['peak_mib']:.0f} | {_mib(r['hwm_mib'])} "
             f"| {r['growth_mib']:.0f} ({low:.0f}–{high:.0f}) | {r['bound_mib']:.0f} "
             f"| {r['growth_over_bound']:.2f} | {answers} |"
         )

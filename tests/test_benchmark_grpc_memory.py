@@ -42,6 +42,8 @@ def test_the_command_measures_a_real_server(memory, kitti_bins, capsys):
     assert cells[:9] == ["queue", "tuned", "default", "off", "off", "2", "0", "2", "0.50"]
     assert float(cells[9]) > 0  # the unary latency of the real sweep
     assert cells[10] == "—"  # no --delay-ms: the delayed link was not measured, and says so
+    # the kernel's peak RSS, which no spike between two samples escapes, is at least the sampled peak
+    assert float(cells[13]) >= float(cells[12]) >= float(cells[11]) > 0
     assert "OK " in cells[-1]  # frames were detected while the streams ran
 
 
