@@ -11,9 +11,9 @@ its detections and objects k times, which :func:`weighted_ap40` computes with we
 
 Reported per class and for the mean of the classes: each model's AP on all frames, its 90 % bootstrap
 interval, and, for every model after the first, the difference to the first with its 90 % interval and
-the share of resamples in which it is above the first. With ``--against previous`` each model is compared
-with the one listed before it instead: the steps of a trajectory (checkpoints or released versions in
-order), each paired on the same resamples.
+the share of resamples in which it is above the first (and, where any, the share in which the two tie).
+With ``--against previous`` each model is compared with the one listed before it instead: the steps of a
+trajectory (checkpoints or released versions in order), each paired on the same resamples.
 
 ``--variant "NAME=VALUE ..."`` adds a row: the first model with its post-processing changed
 (:func:`service.postprocess.with_overrides`, e.g. ``--variant "bin_size=0.25 probability_threshold=0.3"``),
@@ -199,6 +199,11 @@ def table(
                 above = float(np.mean(kept > 0)) if kept.size else float("nan")
                 delta = full[m, c] - full[ref, c]
                 cell += f"; Δ {delta:+.2f} [{d_low:+.2f}, {d_high:+.2f}], above in {above:.0%}"
+                # A tie is not "above", but neither is it below: said apart, so that two rows that score
+                # alike (a variant that changes nothing) do not read as one always worse.
+                tied = float(np.mean(kept == 0)) if kept.size else 0.0
+                if tied > 0:
+                    cell += f", tied in {tied:.0%}"
             cells.append(cell)
         lines.append(f"| {name} | " + " | ".join(cells) + " |")
     empty = np.isnan(boot[:, 0, : len(classes)]).sum(axis=0)

@@ -105,6 +105,17 @@ def test_a_class_without_objects_in_some_resamples_leaves_them_out(boot):
     assert "| b | 60.00 [60.00, 60.00]; Δ +10.00 [+10.00, +10.00], above in 100% |" in text
 
 
+def test_resamples_where_two_models_tie_are_counted_apart_from_above(boot):
+    full = np.array([[0.5], [0.5]])
+    draws = np.tile(full, (10, 1, 1)).astype(float)
+    draws[:4, 1, 0] += 0.1  # better in 4 resamples, the same AP in the other 6
+    text = boot.table(["a", "b"], ["car"], full, draws)
+    assert "above in 40%, tied in 60% |" in text.splitlines()[3]
+    draws[4:, 1, 0] -= 0.1  # below in those 6: no tie, and none said
+    text = boot.table(["a", "b"], ["car"], full, draws)
+    assert "above in 40% |" in text.splitlines()[3] and "tied" not in text
+
+
 def test_against_previous_compares_each_model_with_the_row_above(boot):
     full = np.array([[0.5], [0.7], [0.6]])
     draws = np.tile(full, (10, 1, 1)).astype(float)
@@ -134,7 +145,7 @@ def test_a_real_run(tiny_model_path, monkeypatch, tmp_path):
     # the same file twice: named by its path, not its name alone
     rows = [line for line in run.stdout.splitlines() if line.startswith(f"| {tiny_model_path} |")]
     assert len(rows) == 2
-    assert "Δ +0.00 [+0.00, +0.00], above in 0%" in rows[1]
+    assert "Δ +0.00 [+0.00, +0.00], above in 0%, tied in 100%" in rows[1]
 
 
 SHIPPED_FP32 = BENCHMARKS.parent / "models" / "lasernet-fp32.onnx"
