@@ -32,7 +32,8 @@ any other LaserNetError        500   INTERNAL            internal
 REST receives a body whole under a slot of its own (:meth:`DetectionEngine.receiving`, ``max_uploads``)
 before its detection takes an in-flight slot, so a slow upload never holds a detection slot; it answers
 408 (``deadline_exceeded``) for a body that has not fully arrived by the deadline
-(:class:`service.rest.RequestBodyTimeoutError`).
+(:class:`service.rest.RequestBodyTimeoutError`). Both adapters run :meth:`DetectionEngine.check_body`
+before they take the in-flight slot and :meth:`DetectionEngine.decode` inside it.
 """
 
 from __future__ import annotations
@@ -69,6 +70,8 @@ from service.settings import ServiceSettings
 from service.sweep import (
     DEFAULT_FIELDS,
     Sweep,
+    check_npy_header,
+    check_packed_size,
     quoted,
     sweep_from_bytes,
     sweep_from_json_points,
@@ -371,6 +374,45 @@ class DetectionEngine:
             points, NaN, ... with a message that says what is wrong).
         """
         start = time.perf_counter()
+        kind = self.check_body(data, media_type=media_type, fields=fields, max_bytes=max_bytes)
+        limit = self.settings.max_points
+        frame_id = timestamp_ns = None
+        if kind == "application/octet-stream":
+            sweep = sweep_from_bytes(
+                data, DEFAULT_FIELDS if fields is None else fields,
+                intensity_scale=intensity_scale, max_points=limit,
+            )  # fmt: skip
+        elif kind == "application/x-npy":
+            sweep = sweep_from_npy_bytes(data, intensity_scale=intensity_scale, max_points=limit)
+        else:
+            body = _parse_json(data, limit)
+            sweep = sweep_from_json_points(body["points"], intensity_scale=intensity_scale, max_points=limit)
+            frame_id, timestamp_ns = _json_frame(body)
+        if sweep.num_points == 0:
+            raise InvalidSweepError("the sweep has no points")
+        self.metrics.points.observe(sweep.num_points)
+        return DecodedSweep(sweep, 1e3 * (time.perf_counter() - start), frame_id, timestamp_ns)
+
+    def check_body(
+        self,
+        data: bytes | memoryview,
+        *,
+        media_type: str = "application/octet-stream",
+        fields: Sequence[str] | None = None,
+        max_bytes: int | _SettingsLimit | None = _SETTINGS_LIMIT,
+    ) -> str:
+        """The checks of :meth:`decode` that read no point: the size, the media type, ``fields``, and what
+        the length (packed float32) or the header (npy) says. Microseconds, whatever the body's size.
+
+        The adapters run it before they take a detection slot, so that a body malformed in these ways is
+        a 4xx / INVALID_ARGUMENT even while every slot is busy, which a client does not retry (a 503 it
+        would). What only decoding finds (a NaN, a JSON body's structure) is still found in the slot:
+        decoding JSON takes hundreds of milliseconds, which the slots bound. Arguments as for
+        :meth:`decode`; returns the body's media type without parameters.
+
+        Raises:
+            BodyTooLargeError, UnsupportedMediaTypeError, InvalidSweepError.
+        """
         size = memoryview(data).nbytes
         limit_bytes = self.settings.max_body_bytes if isinstance(max_bytes, _SettingsLimit) else max_bytes
         if limit_bytes is not None and size > limit_bytes:
@@ -389,22 +431,11 @@ class DetectionEngine:
                 f"'fields' describes packed float32 bodies only; {kind} bodies describe themselves"
             )
         limit = self.settings.max_points
-        frame_id = timestamp_ns = None
         if kind == "application/octet-stream":
-            sweep = sweep_from_bytes(
-                data, DEFAULT_FIELDS if fields is None else fields,
-                intensity_scale=intensity_scale, max_points=limit,
-            )  # fmt: skip
+            check_packed_size(size, DEFAULT_FIELDS if fields is None else fields, max_points=limit)
         elif kind == "application/x-npy":
-            sweep = sweep_from_npy_bytes(data, intensity_scale=intensity_scale, max_points=limit)
-        else:
-            body = _parse_json(data, limit)
-            sweep = sweep_from_json_points(body["points"], intensity_scale=intensity_scale, max_points=limit)
-            frame_id, timestamp_ns = _json_frame(body)
-        if sweep.num_points == 0:
-            raise InvalidSweepError("the sweep has no points")
-        self.metrics.points.observe(sweep.num_points)
-        return DecodedSweep(sweep, 1e3 * (time.perf_counter() - start), frame_id, timestamp_ns)
+            check_npy_header(data, max_points=limit)
+        return kind
 
     def detect(
         self,

@@ -433,10 +433,11 @@ class _DetectorServicer(pb_grpc.DetectorServicer):
             min_scores=score_floors,
         )
 
-    def _run(
-        self, request: pb.DetectRequest | _MalformedRequest, *, deadline: float, arrival: float
-    ) -> tuple[DetectionResult, float]:
-        """Decode and detect one request (inside an admission slot); returns the result and queue_ms."""
+    def _check(self, request: pb.DetectRequest | _MalformedRequest) -> pb.DetectRequest:
+        """What can be checked of a request without decoding a point (microseconds: the length of
+        ``points``, not its values), before a detection slot is taken: a malformed request is
+        INVALID_ARGUMENT even while every slot is busy, where RESOURCE_EXHAUSTED would have a client
+        retry it. Returns the request, a DetectRequest."""
         if isinstance(request, _MalformedRequest):
             raise InvalidSweepError(request.problem)
         check_frame_id(request.frame_id)  # REST's rule, so an id works over either
@@ -454,11 +455,21 @@ class _DetectorServicer(pb_grpc.DetectorServicer):
                 "DetectRequest.points is empty: send the sweep's points as packed little-endian float32 rows "
                 "in the order of DetectRequest.fields (x,y,z,intensity by default)"
             )
+        # grpc_max_message_bytes bounds a message before it is read (not max_body_bytes)
+        self._engine.check_body(request.points, fields=list(request.fields) or None, max_bytes=None)
+        return request
+
+    def _run(
+        self, request: pb.DetectRequest, *, deadline: float, arrival: float
+    ) -> tuple[DetectionResult, float]:
+        """Decode and detect one request that :meth:`_check` passed (inside an admission slot); returns the
+        result and queue_ms."""
+        floors = dict(request.min_scores)
         decoded = self._engine.decode(
             request.points,
             fields=list(request.fields) or None,
             intensity_scale=request.intensity_scale or 1.0,
-            max_bytes=None,  # grpc_max_message_bytes bounds a message before it is read (not max_body_bytes)
+            max_bytes=None,
         )
         queue_ms = max(0.0, 1e3 * (time.monotonic() - arrival) - decoded.decode_ms)
         result = self._engine.detect(
@@ -505,14 +516,14 @@ class _DetectorServicer(pb_grpc.DetectorServicer):
         deadline = min(arrival + self._settings.request_timeout_s, arrival + context.time_remaining())
         try:
             self._authenticate(context, "Detect")
+            checked = self._check(request)
             self._take_call()
             try:
                 with self._engine.admit():
-                    result, queue_ms = self._run(request, deadline=deadline, arrival=arrival)
+                    result, queue_ms = self._run(checked, deadline=deadline, arrival=arrival)
             finally:
                 self._give_call()
-            assert isinstance(request, pb.DetectRequest)  # _run refuses a malformed one
-            response = self._response(request, result, queue_ms)
+            response = self._response(checked, result, queue_ms)
         except LaserNetError as exc:
             outcome, code, message = outcome_of(exc), status_code_of(exc), str(exc)
             if code is grpc.StatusCode.INTERNAL:
@@ -631,11 +642,11 @@ class _DetectorServicer(pb_grpc.DetectorServicer):
         request = frame.request
         deadline = min(frame.arrival + self._settings.request_timeout_s, call_deadline)
         try:
+            checked = self._check(request)  # a malformed frame waits for no slot
             with ExitStack() as slot:
                 self._wait_for_slot(slot, frame, deadline, queue)
-                result, queue_ms = self._run(request, deadline=deadline, arrival=frame.arrival)
-            assert isinstance(request, pb.DetectRequest)  # _run refuses a malformed one
-            response = self._response(request, result, queue_ms, queue.dropped)
+                result, queue_ms = self._run(checked, deadline=deadline, arrival=frame.arrival)
+            response = self._response(checked, result, queue_ms, queue.dropped)
         except (NotReadyError, _StreamClosed):
             raise
         except LaserNetError as exc:

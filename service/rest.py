@@ -589,6 +589,9 @@ async def detect(request: Request, engine: Engine) -> Response:
     # REST and gRPC share.
     with engine.receiving():
         body = await _read_body(request, settings.max_body_bytes, deadline, settings.request_timeout_s)
+    # What the length or an npy header shows wrong is a 4xx before a slot is taken, even with every slot
+    # busy (a 503 the client would retry); the values are checked as they are decoded, in the slot.
+    engine.check_body(body, media_type=media_type, fields=layout)
     with engine.admit():
         limiter: anyio.CapacityLimiter = request.app.state.limiter
 

@@ -17,6 +17,7 @@ import io
 import itertools
 import math
 import os
+import re
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -325,8 +326,24 @@ def sweep_from_bytes(
     layout = validate_fields(fields)
     limit = check_max_points(max_points)
     view = _byte_view(data, "sweep data")
+    num_points = check_packed_size(view.nbytes, layout, max_points=limit)
+    array = np.frombuffer(view, dtype="<f4").reshape(num_points, len(layout))
+    return sweep_from_array(array, layout, intensity_scale=intensity_scale, max_points=limit)
+
+
+def check_packed_size(
+    size: int, fields: Sequence[str] = DEFAULT_FIELDS, *, max_points: int = DEFAULT_MAX_POINTS
+) -> int:
+    """The row count of ``size`` bytes of packed float32 rows of ``fields``: what
+    :func:`sweep_from_bytes` checks before it reads a value, from the length alone.
+
+    Raises:
+        InvalidSweepError: an unknown or repeated field, a length that is not a whole number of rows, or
+            more than ``max_points`` rows.
+    """
+    layout = validate_fields(fields)
+    limit = check_max_points(max_points)
     row_bytes = 4 * len(layout)
-    size = view.nbytes
     if size % row_bytes:
         hint = ""
         for other in (DEFAULT_FIELDS, (*DEFAULT_FIELDS, "ring")):
@@ -338,8 +355,7 @@ def sweep_from_bytes(
         )
     num_points = size // row_bytes
     _check_count(num_points, limit, f"the data ({size} bytes = {num_points} rows of {row_bytes} bytes)")
-    array = np.frombuffer(view, dtype="<f4").reshape(num_points, len(layout))
-    return sweep_from_array(array, layout, intensity_scale=intensity_scale, max_points=limit)
+    return num_points
 
 
 @dataclass(frozen=True)
@@ -397,8 +413,11 @@ def _read_npy_header(fp: BinaryIO, total_bytes: int, max_points: int) -> _NpyLay
     # SyntaxError, KeyError, ... leak from ast and np.dtype); any of them means the client's header
     # is bad. Nothing but header parsing runs inside this block.
     except Exception as exc:
+        # without the addresses of ast's objects ("<ast.Name object at 0x7f...>"): the same header gets
+        # the same message
+        problem = re.sub(r" at 0x[0-9a-fA-F]+", "", str(exc))[:200]
         raise InvalidSweepError(
-            f"not a valid .npy header ({str(exc)[:200]}); send the bytes written by numpy.save of an "
+            f"not a valid .npy header ({problem}); send the bytes written by numpy.save of an "
             "[N, 4] or [N, 5] float32 array"
         ) from None
     data_offset = fp.tell()
@@ -487,8 +506,27 @@ def sweep_from_npy_bytes(
     """
     limit = check_max_points(max_points)
     view = _byte_view(data, ".npy payload")
-    layout = _read_npy_header(io.BytesIO(view), view.nbytes, limit)
+    layout = _read_npy_header(_npy_head(view), view.nbytes, limit)
     return _sweep_from_npy_buffer(layout, view, layout.data_offset, intensity_scale, limit)
+
+
+def _npy_head(view: memoryview) -> io.BytesIO:
+    # The magic and version (8 bytes), the header's length (2 or 4) and the longest header accepted: all
+    # that _read_npy_header reads. BytesIO copies what it is given, so not the whole payload.
+    return io.BytesIO(view[: 8 + 4 + _MAX_NPY_HEADER_BYTES])
+
+
+def check_npy_header(data: bytes | memoryview, *, max_points: int = DEFAULT_MAX_POINTS) -> int:
+    """The row count an ``.npy`` payload's header promises: what :func:`sweep_from_npy_bytes` checks
+    before it reads a value (magic, version, header, dtype, shape, the count against ``max_points``, the
+    data's length), reading the header only.
+
+    Raises:
+        InvalidSweepError: as :func:`sweep_from_npy_bytes` for everything but the values themselves.
+    """
+    limit = check_max_points(max_points)
+    view = _byte_view(data, ".npy payload")
+    return _read_npy_header(_npy_head(view), view.nbytes, limit).shape[0]
 
 
 def sweep_from_json_points(

@@ -336,6 +336,40 @@ def test_detect_beyond_max_in_flight_is_resource_exhausted_at_once(detector: Det
     assert engine.in_flight == 0
 
 
+def test_a_request_malformed_in_its_length_or_fields_is_invalid_argument_even_while_every_slot_is_busy(
+    detector: Detector, points: bytes
+) -> None:
+    """What needs no decoding is checked before a slot is taken: RESOURCE_EXHAUSTED would have a client
+    retry a request that can never succeed. A NaN is found only by decoding, in the slot."""
+    engine = ready_engine(detector, GatedEngine, max_in_flight=1)
+    nan = np.frombuffer(points, "<f4").copy()
+    nan[0] = np.nan
+    with serving(engine) as server, grpc.insecure_channel(target(server)) as channel:
+        stub = pb_grpc.DetectorStub(channel)
+        running = stub.Detect.future(pb.DetectRequest(points=points), timeout=WAIT_S)
+        engine.wait_entered()
+        for request, said in (
+            (pb.DetectRequest(points=points[:-3]), "not a multiple of 16"),
+            (pb.DetectRequest(points=points, fields=["x", "y", "z", "speed"]), "speed"),
+            (pb.DetectRequest(points=points, ring_method=99), "unknown ring_method"),
+        ):
+            code, details = rpc_code(lambda r=request: stub.Detect(r, timeout=WAIT_S))
+            assert code is grpc.StatusCode.INVALID_ARGUMENT and said in details, details
+        code, _ = rpc_code(lambda: stub.Detect(pb.DetectRequest(points=nan.tobytes()), timeout=WAIT_S))
+        assert code is grpc.StatusCode.RESOURCE_EXHAUSTED
+        # a stream's malformed frame is answered at once, not after waiting for the held slot
+        start = time.monotonic()
+        (answer,) = stub.StreamDetect(iter([frame(points[:-3], 0)]), timeout=WAIT_S)
+        assert answer.status == pb.FRAME_STATUS_INVALID_ARGUMENT and "not a multiple of 16" in answer.message
+        assert time.monotonic() - start < WAIT_S / 2 and not running.done()
+        engine.gate.set()
+        assert running.result(timeout=WAIT_S).status == pb.FRAME_STATUS_OK
+        code, details = rpc_code(lambda: stub.Detect(pb.DetectRequest(points=nan.tobytes()), timeout=WAIT_S))
+        assert code is grpc.StatusCode.INVALID_ARGUMENT and "NaN" in details
+    assert requests_total(engine, "Detect", "invalid_argument") == 4
+    assert engine.in_flight == 0
+
+
 def test_detector_calls_beyond_the_limit_are_refused_while_health_and_reflection_still_answer(
     detector: Detector, points: bytes
 ) -> None:

@@ -495,6 +495,34 @@ def test_overload_is_refused_at_once_with_retry_after(detector: Detector, small_
         assert requests_count(metric_samples(url), "overloaded") == 1
 
 
+def test_a_body_malformed_in_its_length_or_header_is_a_4xx_even_while_every_slot_is_busy(
+    detector: Detector, small_bytes: bytes
+) -> None:
+    """The checks that read no value run before a detection slot is taken: a client told 503 would retry
+    its bad body. A NaN is found only by decoding, which runs in the slot: 503 while the slot is held."""
+    engine = make_engine(detector, GatedEngine, max_in_flight=1)
+    with running_server(create_app(engine=engine)) as url, ThreadPoolExecutor(1) as pool:
+        try:
+            slow = pool.submit(post, url, small_bytes)
+            assert engine.entered.wait(10)
+            cut = post(url, small_bytes[:-3])
+            assert cut.status_code == 400 and "not a multiple of 16" in error_of(cut)["message"]
+            columns = post(url, npy_bytes(np.zeros((10, 3), np.float32)), media_type="application/x-npy")
+            assert columns.status_code == 400 and "expected [N, 4]" in error_of(columns)["message"]
+            fields = post(url, small_bytes[: 3 * 16], params={"fields": "x,y,z,intensity,ring"})
+            assert fields.status_code == 400 and "not a multiple of 20" in error_of(fields)["message"]
+            points = np.frombuffer(small_bytes, "<f4").copy()
+            points[0] = np.nan
+            busy = post(url, points.tobytes())
+            assert busy.status_code == 503 and error_of(busy)["type"] == "overloaded"
+        finally:
+            engine.release.set()
+        assert slow.result(timeout=30).status_code == 200
+        nan = post(url, points.tobytes())  # the slot free: decoded, and refused for what it holds
+        assert nan.status_code == 400 and "NaN" in error_of(nan)["message"], nan.text
+        assert requests_count(metric_samples(url), "invalid_argument") == 4
+
+
 class SlowDecodeEngine(DetectionEngine):
     """Decoding takes longer than the whole request deadline."""
 

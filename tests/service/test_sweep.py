@@ -17,6 +17,8 @@ from service.sweep import (
     DEFAULT_MAX_POINTS,
     KNOWN_FIELDS,
     Sweep,
+    check_npy_header,
+    check_packed_size,
     parse_fields,
     read_sweep,
     sweep_from_array,
@@ -629,6 +631,55 @@ def test_hostile_bytes_only_ever_raise_invalid_sweep_error(data: bytes) -> None:
         assert sweep.points.dtype == np.float32 and sweep.points.ndim == 2 and sweep.points.shape[1] == 4
         assert np.isfinite(sweep.points).all()
         assert ((sweep.intensity >= 0) & (sweep.intensity <= 1)).all()
+
+
+@settings(max_examples=300, deadline=None)
+@given(data=st.one_of(st.binary(max_size=300), mutated_bytes(_valid_payloads())))
+def test_the_length_and_header_checks_refuse_what_the_decoders_refuse_before_reading_a_value(
+    data: bytes,
+) -> None:
+    """check_packed_size and check_npy_header (what the servers run before a detection slot) refuse a body
+    exactly when its decoder refuses it for its length or header, with the same message; what passes
+    them is refused, if at all, for a value, and decodes to the rows they counted."""
+    for check, decode in (
+        (lambda: check_packed_size(len(data)), lambda: sweep_from_bytes(data)),
+        (lambda: check_packed_size(len(data), RING_FIELDS), lambda: sweep_from_bytes(data, RING_FIELDS)),
+        (lambda: check_npy_header(data), lambda: sweep_from_npy_bytes(data)),
+    ):
+        try:
+            rows = check()
+        except InvalidSweepError as refused:
+            with pytest.raises(InvalidSweepError) as info:
+                decode()
+            assert str(info.value) == str(refused)
+            continue
+        try:
+            sweep = decode()
+        except InvalidSweepError:
+            continue  # for a value (non-finite, out of range, a ring id): what only decoding reads
+        assert sweep.num_points == rows
+
+
+def test_the_header_check_reads_neither_the_values_nor_a_copy_of_the_payload(
+    rng: np.random.Generator,
+) -> None:
+    nan = npy_bytes(np.full((2, 4), np.nan, "<f4"))
+    assert check_npy_header(nan) == 2  # refused only when decoded
+    with pytest.raises(InvalidSweepError, match="non-finite"):
+        sweep_from_npy_bytes(nan)
+    assert check_packed_size(0) == 0 and check_npy_header(npy_bytes(np.zeros((0, 5), "<f4"))) == 0
+    large = npy_bytes(rng.standard_normal((500_000, 4)).astype("<f4"))  # 8 MB
+    tracemalloc.start()
+    try:
+        assert check_npy_header(large, max_points=1_000_000) == 500_000
+        peak = tracemalloc.get_traced_memory()[1]
+    finally:
+        tracemalloc.stop()
+    assert peak < 100_000
+    with pytest.raises(InvalidSweepError, match="max_points=1000"):
+        check_npy_header(large, max_points=1000)
+    with pytest.raises(InvalidSweepError, match="max_points=10"):
+        check_packed_size(16 * 11, max_points=10)
 
 
 # ---------------------------------------------------------------- real KITTI
