@@ -203,7 +203,7 @@ def table(
                 # alike (a variant that changes nothing) do not read as one always worse.
                 tied = float(np.mean(kept == 0)) if kept.size else 0.0
                 if tied > 0:
-                    cell += f", tied in {tied:.0%}"
+                    cell += f", tied in {tied:.0%}" if tied >= 0.005 else ", tied in <1%"
             cells.append(cell)
         lines.append(f"| {name} | " + " | ".join(cells) + " |")
     empty = np.isnan(boot[:, 0, : len(classes)]).sum(axis=0)

@@ -464,6 +464,10 @@ def _bare_server(parser: str, loop: str, work_ms: float) -> Iterator[str]:
     # The socket is bound here and handed to uvicorn (--fd), so no other process can take the port
     # between choosing it and serving on it.
     with socket.socket() as sock:
+        # uvicorn wraps an --fd socket as AF_UNIX, so asyncio does not set TCP_NODELAY on the connections
+        # it accepts as it does for a port it binds; they inherit it from the listener (Linux). Without it
+        # Nagle holds the response's body behind its headers until the client's delayed ACK: 40 ms.
+        sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
         sock.bind(("127.0.0.1", 0))
         port = sock.getsockname()[1]
         bare = subprocess.Popen(

@@ -85,6 +85,7 @@ __all__ = [
     "DetectionEngine",
     "EngineState",
     "UnsupportedMediaTypeError",
+    "media_kind",
     "outcome_of",
 ]
 
@@ -99,6 +100,13 @@ class _SettingsLimit:
 
 
 _SETTINGS_LIMIT = _SettingsLimit()
+
+_NO_POINTS = "the sweep has no points"
+
+
+def media_kind(content_type: str) -> str:
+    """A Content-Type without its parameters, lower case; ``application/octet-stream`` when empty."""
+    return content_type.split(";", 1)[0].strip().lower() or "application/octet-stream"
 
 
 class UnsupportedMediaTypeError(InvalidSweepError):
@@ -374,7 +382,7 @@ class DetectionEngine:
             points, NaN, ... with a message that says what is wrong).
         """
         start = time.perf_counter()
-        kind = self.check_body(data, media_type=media_type, fields=fields, max_bytes=max_bytes)
+        kind = self._check_envelope(data, media_type, fields, max_bytes)
         limit = self.settings.max_points
         frame_id = timestamp_ns = None
         if kind == "application/octet-stream":
@@ -389,7 +397,7 @@ class DetectionEngine:
             sweep = sweep_from_json_points(body["points"], intensity_scale=intensity_scale, max_points=limit)
             frame_id, timestamp_ns = _json_frame(body)
         if sweep.num_points == 0:
-            raise InvalidSweepError("the sweep has no points")
+            raise InvalidSweepError(_NO_POINTS)
         self.metrics.points.observe(sweep.num_points)
         return DecodedSweep(sweep, 1e3 * (time.perf_counter() - start), frame_id, timestamp_ns)
 
@@ -402,22 +410,43 @@ class DetectionEngine:
         max_bytes: int | _SettingsLimit | None = _SETTINGS_LIMIT,
     ) -> str:
         """The checks of :meth:`decode` that read no point: the size, the media type, ``fields``, and what
-        the length (packed float32) or the header (npy) says. Microseconds, whatever the body's size.
+        the length (packed float32) or the header (npy) says. Constant time for packed bodies; an npy
+        header is parsed, microseconds for what numpy.save writes and up to tens of milliseconds for
+        the longest header accepted (10 kB), whatever the body's size.
 
         The adapters run it before they take a detection slot, so that a body malformed in these ways is
-        a 4xx / INVALID_ARGUMENT even while every slot is busy, which a client does not retry (a 503 it
-        would). What only decoding finds (a NaN, a JSON body's structure) is still found in the slot:
-        decoding JSON takes hundreds of milliseconds, which the slots bound. Arguments as for
+        a 4xx / INVALID_ARGUMENT even while every detection slot is busy, which a client does not retry
+        (a 503 it would). What only decoding finds (a NaN, a JSON body's structure) is still found in
+        the slot: decoding JSON takes hundreds of milliseconds, which the slots bound. Arguments as for
         :meth:`decode`; returns the body's media type without parameters.
 
         Raises:
             BodyTooLargeError, UnsupportedMediaTypeError, InvalidSweepError.
         """
+        kind = self._check_envelope(data, media_type, fields, max_bytes)
+        limit = self.settings.max_points
+        if kind == "application/octet-stream":
+            check_packed_size(
+                memoryview(data).nbytes, DEFAULT_FIELDS if fields is None else fields, max_points=limit
+            )
+        elif kind == "application/x-npy" and check_npy_header(data, max_points=limit) == 0:
+            raise InvalidSweepError(_NO_POINTS)
+        return kind
+
+    def _check_envelope(
+        self,
+        data: bytes | memoryview,
+        media_type: str,
+        fields: Sequence[str] | None,
+        max_bytes: int | _SettingsLimit | None,
+    ) -> str:
+        """What :meth:`check_body` and :meth:`decode` check before the format's own reader (which checks
+        the length or header again as it decodes): the size, the media type and ``fields``."""
         size = memoryview(data).nbytes
         limit_bytes = self.settings.max_body_bytes if isinstance(max_bytes, _SettingsLimit) else max_bytes
         if limit_bytes is not None and size > limit_bytes:
             raise BodyTooLargeError(f"the body has {size} bytes, more than max_body_bytes={limit_bytes}")
-        kind = media_type.split(";", 1)[0].strip().lower() or "application/octet-stream"
+        kind = media_kind(media_type)
         if kind not in MEDIA_TYPES:
             raise UnsupportedMediaTypeError(
                 f"unsupported media type {quoted(kind)}; send one of {', '.join(MEDIA_TYPES)}"
@@ -430,11 +459,6 @@ class DetectionEngine:
             raise InvalidSweepError(
                 f"'fields' describes packed float32 bodies only; {kind} bodies describe themselves"
             )
-        limit = self.settings.max_points
-        if kind == "application/octet-stream":
-            check_packed_size(size, DEFAULT_FIELDS if fields is None else fields, max_points=limit)
-        elif kind == "application/x-npy":
-            check_npy_header(data, max_points=limit)
         return kind
 
     def detect(

@@ -90,6 +90,7 @@ from service.errors import (
 from service.protos import detector_pb2 as pb
 from service.protos import detector_pb2_grpc as pb_grpc
 from service.settings import ServiceSettings
+from service.sweep import KNOWN_FIELDS
 
 __all__ = [
     "DETECTOR_SERVICE",
@@ -434,10 +435,10 @@ class _DetectorServicer(pb_grpc.DetectorServicer):
         )
 
     def _check(self, request: pb.DetectRequest | _MalformedRequest) -> pb.DetectRequest:
-        """What can be checked of a request without decoding a point (microseconds: the length of
+        """What can be checked of a request without decoding a point (its fields, and the length of
         ``points``, not its values), before a detection slot is taken: a malformed request is
-        INVALID_ARGUMENT even while every slot is busy, where RESOURCE_EXHAUSTED would have a client
-        retry it. Returns the request, a DetectRequest."""
+        INVALID_ARGUMENT even while every detection slot is busy, where RESOURCE_EXHAUSTED would have a
+        client retry it. Returns the request, a DetectRequest."""
         if isinstance(request, _MalformedRequest):
             raise InvalidSweepError(request.problem)
         check_frame_id(request.frame_id)  # REST's rule, so an id works over either
@@ -454,6 +455,13 @@ class _DetectorServicer(pb_grpc.DetectorServicer):
             raise InvalidSweepError(
                 "DetectRequest.points is empty: send the sweep's points as packed little-endian float32 rows "
                 "in the order of DetectRequest.fields (x,y,z,intensity by default)"
+            )
+        if len(request.fields) > len(KNOWN_FIELDS):
+            # Before the names are listed: a message of millions of them would take a handler thread for
+            # seconds. So many must repeat one or name an unknown one.
+            raise InvalidSweepError(
+                f"DetectRequest.fields has {len(request.fields)} names; at most {len(KNOWN_FIELDS)} "
+                f"({','.join(KNOWN_FIELDS)}), each once"
             )
         # grpc_max_message_bytes bounds a message before it is read (not max_body_bytes)
         self._engine.check_body(request.points, fields=list(request.fields) or None, max_bytes=None)
@@ -516,6 +524,8 @@ class _DetectorServicer(pb_grpc.DetectorServicer):
         deadline = min(arrival + self._settings.request_timeout_s, arrival + context.time_remaining())
         try:
             self._authenticate(context, "Detect")
+            if not self._engine.ready or self._stopping:  # UNAVAILABLE comes first, as for StreamDetect
+                raise _not_ready_error(self._engine, self._stopping)
             checked = self._check(request)
             self._take_call()
             try:

@@ -26,6 +26,7 @@ unbounded upload it has already refused.
 
 from __future__ import annotations
 
+import functools
 import json
 import logging
 import threading
@@ -55,6 +56,7 @@ from service.engine import (
     DetectionEngine,
     EngineState,
     UnsupportedMediaTypeError,
+    media_kind,
     outcome_of,
 )
 from service.errors import (
@@ -589,9 +591,16 @@ async def detect(request: Request, engine: Engine) -> Response:
     # REST and gRPC share.
     with engine.receiving():
         body = await _read_body(request, settings.max_body_bytes, deadline, settings.request_timeout_s)
-    # What the length or an npy header shows wrong is a 4xx before a slot is taken, even with every slot
-    # busy (a 503 the client would retry); the values are checked as they are decoded, in the slot.
-    engine.check_body(body, media_type=media_type, fields=layout)
+        # What the length or an npy header shows wrong is a 4xx before a detection slot is taken, even
+        # with every one busy (a 503 the client would retry); the values are checked as they are decoded,
+        # in the slot. Still in the upload slot, so that max_uploads bounds these checks too; an npy
+        # header is parsed off the event loop (a hostile 10 kB one takes tens of ms).
+        if media_kind(media_type) == "application/x-npy":
+            await anyio.to_thread.run_sync(
+                functools.partial(engine.check_body, body, media_type=media_type, fields=layout)
+            )
+        else:
+            engine.check_body(body, media_type=media_type, fields=layout)
     with engine.admit():
         limiter: anyio.CapacityLimiter = request.app.state.limiter
 
@@ -641,7 +650,7 @@ async def detect(request: Request, engine: Engine) -> Response:
 def _media_type(request: Request) -> str:
     # Checked before the body is read (the engine checks again), so a wrong type costs no upload.
     content_type = request.headers.get("content-type", "")
-    kind = content_type.split(";", 1)[0].strip().lower() or "application/octet-stream"
+    kind = media_kind(content_type)
     if kind not in MEDIA_TYPES:
         raise UnsupportedMediaTypeError(
             f"unsupported media type {quoted(kind)}; send one of {', '.join(MEDIA_TYPES)} "

@@ -352,6 +352,8 @@ def test_a_request_malformed_in_its_length_or_fields_is_invalid_argument_even_wh
             (pb.DetectRequest(points=points[:-3]), "not a multiple of 16"),
             (pb.DetectRequest(points=points, fields=["x", "y", "z", "speed"]), "speed"),
             (pb.DetectRequest(points=points, ring_method=99), "unknown ring_method"),
+            # refused by its count, before a list of the names is built
+            (pb.DetectRequest(points=points, fields=["x"] * 100_000), "100000 names; at most 5"),
         ):
             code, details = rpc_code(lambda r=request: stub.Detect(r, timeout=WAIT_S))
             assert code is grpc.StatusCode.INVALID_ARGUMENT and said in details, details
@@ -366,7 +368,7 @@ def test_a_request_malformed_in_its_length_or_fields_is_invalid_argument_even_wh
         assert running.result(timeout=WAIT_S).status == pb.FRAME_STATUS_OK
         code, details = rpc_code(lambda: stub.Detect(pb.DetectRequest(points=nan.tobytes()), timeout=WAIT_S))
         assert code is grpc.StatusCode.INVALID_ARGUMENT and "NaN" in details
-    assert requests_total(engine, "Detect", "invalid_argument") == 4
+    assert requests_total(engine, "Detect", "invalid_argument") == 5
     assert engine.in_flight == 0
 
 
@@ -422,6 +424,9 @@ def test_unavailable_until_ready_and_after_drain_with_health_following(
         assert health_status(channel) == health_status(channel, DETECTOR_SERVICE) == NOT_SERVING
         code, details = rpc_code(lambda: stub.Detect(pb.DetectRequest(points=points), timeout=5))
         assert code is grpc.StatusCode.UNAVAILABLE and "loading" in details
+        # not ready comes before what is wrong with the request, as for a stream
+        code, details = rpc_code(lambda: stub.Detect(pb.DetectRequest(points=points[:-3]), timeout=5))
+        assert code is grpc.StatusCode.UNAVAILABLE and "loading" in details
         code, _ = rpc_code(lambda: next(stub.StreamDetect(iter([frame(points, 0)]), timeout=5)))
         assert code is grpc.StatusCode.UNAVAILABLE
 
@@ -437,10 +442,12 @@ def test_unavailable_until_ready_and_after_drain_with_health_following(
         assert health_status(channel) == health_status(channel, DETECTOR_SERVICE) == NOT_SERVING
         code, details = rpc_code(lambda: stub.Detect(pb.DetectRequest(points=points), timeout=5))
         assert code is grpc.StatusCode.UNAVAILABLE and "shutting down" in details
+        code, details = rpc_code(lambda: stub.Detect(pb.DetectRequest(points=b"\0"), timeout=5))
+        assert code is grpc.StatusCode.UNAVAILABLE and "shutting down" in details
         code, _ = rpc_code(lambda: next(stream))  # the open stream ends, so its client reconnects elsewhere
         assert code is grpc.StatusCode.UNAVAILABLE
     wait_until(lambda: readers_alive() == 0, "the stream's reader thread to end")
-    assert requests_total(engine, "Detect", "unavailable") == 2
+    assert requests_total(engine, "Detect", "unavailable") == 4
 
 
 def test_reflection_lists_the_detector_and_health_services(detector: Detector) -> None:
