@@ -9,10 +9,12 @@ from __future__ import annotations
 import argparse
 import math
 import os
+import signal
 import sys
+import threading
 from collections.abc import Sequence
 from pathlib import Path
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Any
 
 from service.cli_args import add_sweep_options
 from service.errors import LaserNetError
@@ -82,6 +84,14 @@ def add_replay_command(subparsers: argparse._SubParsersAction) -> argparse.Argum
         "detections at or above them come back; the server checks the class names",
     )
     add_sweep_options(p)
+    p.add_argument(
+        "--max-points",
+        type=int,
+        default=None,
+        metavar="N",
+        help="the most points a sweep file may hold (default 300000, the server's default "
+        "LASERNET_MAX_POINTS); a larger one is skipped as unreadable",
+    )
     p.add_argument("--quiet", action="store_true", help="no progress lines on stderr")
     p.add_argument(
         "--progress-every",
@@ -106,6 +116,8 @@ def config_from_args(args: argparse.Namespace) -> ReplayConfig:
         raise LaserNetError(f"--rate must be a number >= 0 (0: unpaced), got {args.rate}")
     if args.frames is not None and args.frames < 1:
         raise LaserNetError(f"--frames must be >= 1, got {args.frames}")
+    if args.max_points is not None and args.max_points < 1:
+        raise LaserNetError(f"--max-points must be >= 1, got {args.max_points}")
     for flag, value in (
         ("--connect-timeout", args.connect_timeout),
         ("--reconnect-timeout", args.reconnect_timeout),
@@ -161,6 +173,7 @@ def config_from_args(args: argparse.Namespace) -> ReplayConfig:
         progress_every_s=args.progress_every,
         min_scores=min_scores,
         intensity_scale=args.intensity_scale,
+        **({} if args.max_points is None else {"max_points": args.max_points}),
         api_key=api_key,
         root_certificates=pem["ca"],
         client_certificate=pem["cert"],
@@ -169,23 +182,62 @@ def config_from_args(args: argparse.Namespace) -> ReplayConfig:
     )
 
 
+class _StopOnSignals:
+    """SIGINT (Ctrl-C) and SIGTERM (systemd, Kubernetes) end a replay gracefully: the first sets ``stop``
+    (no further sweep is sent; the frames in flight are answered and written), a second one of either
+    stops at once (KeyboardInterrupt: the frames in flight then get no line)."""
+
+    def __init__(self, stop: threading.Event) -> None:
+        self.stop = stop
+        self.received: int | None = None
+        self._previous: dict[int, Any] = {}
+
+    def install(self) -> None:
+        if threading.current_thread() is not threading.main_thread():
+            return  # signal handlers belong to the main thread; a KeyboardInterrupt still stops
+        for signum in (signal.SIGINT, signal.SIGTERM):
+            self._previous[signum] = signal.signal(signum, self._handle)
+
+    def restore(self) -> None:
+        for signum, handler in self._previous.items():
+            signal.signal(signum, handler)
+        self._previous.clear()
+
+    def _handle(self, signum: int, frame: object) -> None:
+        if self.stop.is_set():
+            raise KeyboardInterrupt
+        self.received = signum
+        self.stop.set()
+        print(
+            f"lasernet replay: {signal.Signals(signum).name}: stopping after the frames in flight are "
+            "answered (again to stop at once)",
+            file=sys.stderr,
+            flush=True,
+        )
+
+
 def cmd_replay(args: argparse.Namespace) -> int:
     """The handler of ``lasernet replay``: 0 when the replay finished, 1 when no frame was answered OK
-    (all refused, or no file readable), 130 when interrupted; raises
+    (all refused, or no file readable), 130 when interrupted (143 on SIGTERM); raises
     LaserNetError (the CLI prints one line, exit 2) when it could not start or gave up."""
     from service.replay import ReplayError, run_replay
 
     config = config_from_args(args)
+    stop = threading.Event()
+    signals = _StopOnSignals(stop)
+    signals.install()
     try:
-        summary = run_replay(config)
+        summary = run_replay(config, stop=stop)
     except ReplayError as exc:
         if exc.summary is not None and exc.summary.sent:
             print(exc.summary.format())
         raise
+    finally:
+        signals.restore()
     print(summary.format())
     print(f"  wrote {summary.sent} line(s) to {config.out}")
     if summary.interrupted:
-        return 130
+        return 128 + (signals.received or signal.SIGINT)
     if not summary.ok and (summary.sent or summary.unreadable):
         # every frame refused (a --min-scores class the model lacks, sweeps the sensor cannot take) or no
         # file readable: a script running the replay must not read it as done

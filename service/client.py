@@ -326,7 +326,10 @@ class DetectorClient:
     TLS is on when any of root_certificates (PEM CA bundle; None with a client certificate: the system's
     roots), client_certificate and client_key (PEM, mutual TLS; both or neither) is given, or ``tls``
     is true. max_message_bytes: the send and receive limit (a 360° sweep is ~2 MB). timeout_s: the
-    deadline of each unary call (streams have none: they live as long as the logger).
+    deadline of each unary call (streams have none: they live as long as the logger). keepalive_s:
+    after this long without a byte from the server it is pinged, and a ping unanswered for as long
+    again (at most 20 s) ends the connection, so a frozen server or a dead link breaks a stream as
+    UNAVAILABLE instead of leaving it waiting (the server accepts pings every 5 s or slower).
     """
 
     def __init__(
@@ -340,6 +343,7 @@ class DetectorClient:
         tls: bool | None = None,
         max_message_bytes: int = DEFAULT_MAX_MESSAGE_BYTES,
         timeout_s: float = 10.0,
+        keepalive_s: float = 10.0,
     ) -> None:
         if not target or not isinstance(target, str):
             raise ValueError(f"target must be 'host:port', got {target!r}")
@@ -350,6 +354,8 @@ class DetectorClient:
         if max_message_bytes < 1024:
             raise ValueError(f"max_message_bytes must be >= 1024, got {max_message_bytes}")
         _check_timeout(timeout_s)
+        if not (is_positive_number(keepalive_s) and keepalive_s >= 1):
+            raise ValueError(f"keepalive_s must be a number of seconds >= 1, got {keepalive_s!r}")
         if api_key is not None and (not api_key or any(ch in api_key for ch in "\r\n")):
             raise ValueError("api_key must be a non-empty single-line string")
         self.target = target
@@ -368,6 +374,16 @@ class DetectorClient:
             ("grpc.initial_reconnect_backoff_ms", 100),
             ("grpc.min_reconnect_backoff_ms", 100),
             ("grpc.max_reconnect_backoff_ms", 2000),
+            # A server that froze, or a link that died without a reset, sends nothing and closes nothing:
+            # without pings a stream would wait for it forever. After keepalive_s without a byte from the
+            # server it is pinged, and the connection is given up (UNAVAILABLE, which a logger
+            # reconnects on) when the ping is not answered within keepalive_s more (at most 20 s).
+            ("grpc.keepalive_time_ms", int(1000 * keepalive_s)),
+            ("grpc.keepalive_timeout_ms", int(1000 * min(keepalive_s, 20.0))),
+            # what gRPC core times every ping by, the keepalive ping too (default 60 s)
+            ("grpc.http2.ping_timeout_ms", int(1000 * min(keepalive_s, 20.0))),
+            ("grpc.keepalive_permit_without_calls", 0),
+            ("grpc.http2.max_pings_without_data", 0),
         ]
         secure = tls or any(v is not None for v in (root_certificates, client_certificate, client_key))
         if secure:
@@ -571,6 +587,16 @@ class DetectorClient:
 _END = object()
 
 
+@dataclass(frozen=True)
+class _Waiting:
+    """A frame of a stream's ``pending`` queue: sent and awaiting its answer, or (``refused``) refused
+    by this client and answered in its turn; ``item`` is the caller's tuple, resent after a break."""
+
+    frame: SentFrame
+    item: tuple[str, int, Any]
+    refused: detector_pb2.DetectResponse | None = None
+
+
 def stream_sweeps(
     client: DetectorClient,
     frames: Iterable[tuple[str, int, Any]],
@@ -578,6 +604,7 @@ def stream_sweeps(
     rate_hz: float | None = 10.0,
     ring_method: str | None = None,
     min_scores: Mapping[str, float] | None = None,
+    stop: threading.Event | None = None,
 ) -> Iterator[StreamResult]:
     """Send sweeps over one ``StreamDetect`` stream at the sensor's rate; yield the answers in order.
 
@@ -586,11 +613,15 @@ def stream_sweeps(
     out at ``start + k / rate_hz`` on the monotonic clock (no drift from sleeping in between); a frame
     whose time has passed (the server's flow control held the stream back) goes out at once. None sends
     as fast as the stream accepts. min_scores: per-class score floors sent with every frame
-    (:func:`request_from_sweep`).
+    (:func:`request_from_sweep`). stop: once set, no further frame is taken from ``frames``; the frames
+    already sent are answered and the stream ends normally (a graceful stop, e.g. on Ctrl-C).
 
-    A sender thread takes the next frame and packs it ahead of its time, then hands it to gRPC; the
-    calling thread receives. Each response is matched to its request by order (the server's contract,
-    checked against the echoed frame id) for the round-trip ``latency_ms``.
+    A sender thread takes the next frame and packs it ahead of its time, then hands it to gRPC; a
+    receiver thread takes the answers; the calling thread yields them. Each response is matched to its
+    request by order (the server's contract, checked against the echoed frame id) for the round-trip
+    ``latency_ms``. A sweep this client cannot send (points of the wrong shape, a request over
+    ``max_message_bytes``) is not sent: its result, in its turn, is ``FRAME_STATUS_INVALID_ARGUMENT``
+    with the reason and latency 0, and the stream goes on, as for a frame the server refuses.
 
     Raises:
         StreamBrokenError: the stream ended with frames unanswered (its ``unanswered`` and ``unsent``
@@ -606,8 +637,14 @@ def stream_sweeps(
     outbox: collections.deque[tuple[detector_pb2.DetectRequest, tuple[str, int, Any]] | object] = (
         collections.deque()
     )
-    pending: collections.deque[SentFrame] = collections.deque()
-    state: dict[str, Any] = {"stopped": False, "held": None, "error": None, "seq": 0}
+    pending: collections.deque[_Waiting] = collections.deque()
+    responses: collections.deque[detector_pb2.DetectResponse] = collections.deque()
+    state: dict[str, Any] = {"stopped": False, "held": None, "error": None, "seq": 0, "ended": None}
+    # How often a waiting sender looks at ``stop``, which nothing notifies.
+    poll_s = None if stop is None else 0.05
+
+    def stopping() -> bool:
+        return state["stopped"] or (stop is not None and stop.is_set())
 
     def sender() -> None:
         start = time.monotonic()
@@ -615,8 +652,8 @@ def stream_sweeps(
         try:
             while True:
                 with cond:
-                    if state["stopped"]:
-                        return
+                    if stopping():
+                        break
                 try:
                     item = next(source)
                 except StopIteration:
@@ -624,18 +661,40 @@ def stream_sweeps(
                 with cond:
                     state["held"] = item
                 frame_id, timestamp_ns, sweep = item
-                request = request_from_sweep(
-                    sweep, frame_id, timestamp_ns, ring_method=ring_method, min_scores=min_scores
-                )
-                client._check_size(request)
+                try:
+                    request = request_from_sweep(
+                        sweep, frame_id, timestamp_ns, ring_method=ring_method, min_scores=min_scores
+                    )
+                    client._check_size(request)
+                except (ValueError, ClientError) as exc:  # this sweep cannot be sent; the next may
+                    refused = detector_pb2.DetectResponse(
+                        frame_id=frame_id,
+                        timestamp_ns=timestamp_ns,
+                        status=detector_pb2.FRAME_STATUS_INVALID_ARGUMENT,
+                        message=f"not sent: {_one_line(str(exc))}",
+                    )
+                    with cond:
+                        # behind the frame gRPC has not taken yet, so that the answers stay in order
+                        while not stopping() and outbox:
+                            cond.wait(poll_s)
+                        frame = SentFrame(state["seq"], frame_id, timestamp_ns, time.monotonic())
+                        pending.append(_Waiting(frame, item, refused))
+                        state["seq"] += 1
+                        state["held"] = None
+                        cond.notify_all()
+                    k += 1
+                    continue
                 due = start + k * period if period is not None else 0.0
                 with cond:
                     # Wait for the frame's time and for gRPC to have taken the previous one (at most one
                     # frame waits in the outbox, so flow control reaches the pacing).
-                    while not state["stopped"] and (outbox or time.monotonic() < due):
-                        cond.wait(None if outbox else max(0.0, due - time.monotonic()))
-                    if state["stopped"]:
-                        return
+                    while not stopping() and (outbox or time.monotonic() < due):
+                        timeout = None if outbox else max(0.0, due - time.monotonic())
+                        cond.wait(
+                            timeout if poll_s is None else poll_s if timeout is None else min(poll_s, timeout)
+                        )
+                    if stopping():
+                        break
                     outbox.append((request, item))
                     state["held"] = None
                     cond.notify_all()
@@ -657,55 +716,90 @@ def stream_sweeps(
                 entry = outbox.popleft()
                 if entry is _END:
                     return
-                request, (frame_id, timestamp_ns, _) = entry
-                pending.append(SentFrame(state["seq"], frame_id, timestamp_ns, time.monotonic()))
+                request, item = entry
+                frame = SentFrame(state["seq"], item[0], item[1], time.monotonic())
+                pending.append(_Waiting(frame, item))
                 state["seq"] += 1
                 cond.notify_all()
             yield request
 
-    def stop() -> None:
+    call = client._stub.StreamDetect(requests(), metadata=client._metadata)
+
+    def receiver() -> None:
+        try:
+            for response in call:
+                with cond:
+                    responses.append(response)
+                    cond.notify_all()
+            ended: tuple[grpc.StatusCode | None, str] = (None, "")
+        except grpc.RpcError as exc:
+            error = client._error(exc)
+            ended = (error.code, error.details)
+        except Exception as exc:  # not gRPC's: still the stream's end, which the caller waits for
+            ended = (grpc.StatusCode.INTERNAL, f"the stream's receiver failed: {exc!r}")
+        with cond:
+            state["ended"] = ended
+            cond.notify_all()
+
+    def stop_threads() -> None:
         with cond:
             state["stopped"] = True
             cond.notify_all()
 
-    thread = threading.Thread(target=sender, name="lasernet-stream-sender", daemon=True)
-    thread.start()
-    call = client._stub.StreamDetect(requests(), metadata=client._metadata)
+    threads = [
+        threading.Thread(target=sender, name="lasernet-stream-sender", daemon=True),
+        threading.Thread(target=receiver, name="lasernet-stream-receiver", daemon=True),
+    ]
+    for thread in threads:
+        thread.start()
     answered = 0
     try:
-        try:
-            for response in call:
-                received = time.monotonic()
-                with cond:
-                    frame = pending.popleft() if pending else None
-                if frame is None or response.frame_id != frame.frame_id:
-                    expected = "no frame" if frame is None else f"frame {frame.frame_id!r}"
-                    raise ClientError(
-                        grpc.StatusCode.INTERNAL,
-                        "response out of order",
-                        client.target,
-                        f"{client.target} answered frame {response.frame_id!r} when {expected} was due "
-                        "(the stream's responses must come in request order)",
-                    )
-                answered += 1
-                yield StreamResult(
-                    frame.seq,
-                    frame.frame_id,
-                    frame.timestamp_ns,
-                    frame.sent_at,
-                    1e3 * (received - frame.sent_at),
-                    response,
+        while True:
+            with cond:
+                while True:
+                    if pending and pending[0].refused is not None:
+                        waiting, response = pending.popleft(), None
+                        break
+                    if responses:
+                        response = responses.popleft()
+                        waiting = pending.popleft() if pending and pending[0].refused is None else None
+                        break
+                    if state["ended"] is not None:
+                        waiting = response = None
+                        break
+                    cond.wait()
+            if waiting is None and response is None:
+                break
+            if response is None:
+                assert waiting is not None and waiting.refused is not None
+                f = waiting.frame
+                yield StreamResult(f.seq, f.frame_id, f.timestamp_ns, f.sent_at, 0.0, waiting.refused)
+                continue
+            received = time.monotonic()
+            if waiting is None or response.frame_id != waiting.frame.frame_id:
+                expected = "no frame" if waiting is None else f"frame {waiting.frame.frame_id!r}"
+                raise ClientError(
+                    grpc.StatusCode.INTERNAL,
+                    "response out of order",
+                    client.target,
+                    f"{client.target} answered frame {response.frame_id!r} when {expected} was due "
+                    "(the stream's responses must come in request order)",
                 )
-        except grpc.RpcError as exc:
-            error = client._error(exc)
-            code, details = error.code, error.details
-        else:
-            code, details = None, ""
-        stop()
-        thread.join()
+            answered += 1
+            f = waiting.frame
+            yield StreamResult(
+                f.seq, f.frame_id, f.timestamp_ns, f.sent_at, 1e3 * (received - f.sent_at), response
+            )
+        code, details = state["ended"]
+        stop_threads()
+        for thread in threads:
+            thread.join()
         with cond:
-            unanswered = tuple(pending)
-            unsent = [entry[1] for entry in outbox if entry is not _END]
+            # Sent frames never answered; a refused frame behind one of them is sent again (refused again)
+            # by a caller that reconnects, with the frames not yet sent.
+            unanswered = tuple(w.frame for w in pending if w.refused is None)
+            unsent = [w.item for w in pending if w.refused is not None]
+            unsent += [entry[1] for entry in outbox if entry is not _END]
             if state["held"] is not None:
                 unsent.append(state["held"])
         if code is not None or unanswered:
@@ -720,6 +814,7 @@ def stream_sweeps(
         if state["error"] is not None:
             raise state["error"]
     finally:
-        stop()
+        stop_threads()
         call.cancel()
-        thread.join(timeout=5.0)
+        for thread in threads:
+            thread.join(timeout=5.0)

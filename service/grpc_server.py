@@ -173,6 +173,12 @@ def _frame_status_of(exc: LaserNetError) -> int:
     return pb.FRAME_STATUS_INTERNAL
 
 
+#: how long a connection may be quiet before the server pings the client (keepalive), milliseconds
+SERVER_KEEPALIVE_MS = 30_000
+#: the shortest interval between a client's pings that the server takes without a strike, milliseconds
+MIN_CLIENT_PING_INTERVAL_MS = 5_000
+
+
 def _not_ready_error(engine: DetectionEngine, stopping: bool) -> NotReadyError:
     state = engine.state
     if stopping or state is EngineState.DRAINING:
@@ -855,6 +861,16 @@ def create_grpc_server(
             # large enough that a sweep crosses a long link in one round trip (gRPC's 64 KiB takes three).
             ("grpc.http2.bdp_probe", int(settings.grpc_bdp_probe)),
             ("grpc.http2.lookahead_bytes", settings.grpc_lookahead_bytes),
+            # Keepalive: a client whose link died without a reset (a vehicle out of coverage) would hold
+            # its call, one of grpc_max_concurrent_rpcs, for good. Pinged after 30 s without a frame, it
+            # is dropped unless it answers within 10 s. And clients' own pings (service.client sends
+            # one every 10 s to notice a frozen server) are welcome every 5 s, with or without data: at
+            # gRPC's defaults (5 min, 2 strikes) a quiet stream pinging every 10 s would get GOAWAY.
+            ("grpc.keepalive_time_ms", SERVER_KEEPALIVE_MS),
+            ("grpc.keepalive_timeout_ms", 10_000),
+            ("grpc.http2.ping_timeout_ms", 10_000),  # what gRPC core times every ping by (default 60 s)
+            ("grpc.http2.max_pings_without_data", 0),
+            ("grpc.http2.min_recv_ping_interval_without_data_ms", MIN_CLIENT_PING_INTERVAL_MS),
         ],
     )
     servicer = _DetectorServicer(engine, settings)

@@ -16,14 +16,16 @@ sent gets one JSON line in ``--out``, in send order:
 frame_id is the file's stem; timestamp_ns the wall clock when the sweep was read; latency_ms the round
 trip on the client's clock.
 
-When the stream breaks (the server restarts, the network drops), the frames in flight are written as
-LOST, and the replay reconnects with capped exponential back-off with jitter and carries on with the
-next frame, for up to ``--reconnect-timeout`` seconds of outage. A server that cannot be reached at the
-start within ``--connect-timeout`` ends the command at once with one line and exit status 2 (the
-``lasernet`` CLI's convention for errors), as does giving up on a reconnect. The summary (frames
-sent/answered, latency percentiles, dropped and lost frames, errors) goes to stdout at the end; a
-progress line to stderr unless ``--quiet``: rewritten every second on a terminal, a new line every 10 s in a
-log (``--progress-every``). Ctrl-C stops cleanly with the summary (exit 130).
+When the stream breaks (the server restarts, the network drops), the frames in flight are written as LOST, and
+the replay reconnects with capped exponential back-off with jitter and carries on with the next frame, for up
+to ``--reconnect-timeout`` seconds of outage (from the break until a frame is answered again: a stream refused
+as it opens does not restart the clock or the back-off). A server that cannot be reached at the start within
+``--connect-timeout`` ends the command at once with one line and exit status 2 (the ``lasernet`` CLI's
+convention for errors), as does giving up on a reconnect. The summary (frames sent/answered, latency
+percentiles, dropped and lost frames, errors) goes to stdout at the end; a progress line to stderr unless
+``--quiet``: rewritten every second on a terminal, a new line every 10 s in a log (``--progress-every``). The
+first Ctrl-C or SIGTERM stops gracefully: nothing more is sent, the frames in flight are answered and written,
+then the summary (exit 130, 143 for SIGTERM); a second stops at once.
 """
 
 from __future__ import annotations
@@ -54,7 +56,15 @@ from service.client import (
     stream_sweeps,
 )
 from service.errors import InvalidSweepError, LaserNetError
-from service.sweep import SUPPORTED_SUFFIXES, Sweep, check_intensity_scale, read_sweep, sweep_from_array
+from service.sweep import (
+    DEFAULT_MAX_POINTS,
+    SUPPORTED_SUFFIXES,
+    Sweep,
+    check_intensity_scale,
+    check_max_points,
+    read_sweep,
+    sweep_from_array,
+)
 
 __all__ = [
     "Backoff",
@@ -139,15 +149,18 @@ def find_sweeps(directory: str | os.PathLike[str]) -> tuple[str, list[SweepFile]
     )
 
 
-def load_sweep(sweep_file: SweepFile, *, intensity_scale: float = 1.0) -> Sweep:
+def load_sweep(
+    sweep_file: SweepFile, *, intensity_scale: float = 1.0, max_points: int = DEFAULT_MAX_POINTS
+) -> Sweep:
     """Read one sweep, with its simulated laser ids as the ring field when it has a rings/ file.
-    intensity_scale: the file's intensities are divided by it (255 for a 0-255 sensor).
+    intensity_scale: the file's intensities are divided by it (255 for a 0-255 sensor). max_points: the
+    most points the file may hold.
 
     Raises:
         InvalidSweepError: a malformed file, or a rings file that does not match the sweep.
         OSError: an unreadable file.
     """
-    sweep = read_sweep(sweep_file.path, intensity_scale=intensity_scale)
+    sweep = read_sweep(sweep_file.path, intensity_scale=intensity_scale, max_points=max_points)
     if sweep_file.ring_path is None:
         return sweep
     try:
@@ -211,6 +224,8 @@ class ReplayConfig:
     min_scores: Mapping[str, float] | None = None
     #: the files' intensities are divided by it before they are sent (``--intensity-scale``; 255: 0-255)
     intensity_scale: float = 1.0
+    #: the most points a file may hold; a larger one is skipped as unreadable (``--max-points``)
+    max_points: int = DEFAULT_MAX_POINTS
 
     def __post_init__(self) -> None:
         # The CLI checks its flags with their names; this guards the Python API the same way.
@@ -223,6 +238,7 @@ class ReplayConfig:
                 f"{name} must be a finite number > 0{' or None' if optional else ''}, got {value!r}"
             )
         check_intensity_scale(self.intensity_scale)  # the readers' rule (InvalidSweepError is a ValueError)
+        check_max_points(self.max_points)
         if self.max_frames is not None and (
             isinstance(self.max_frames, bool)
             or not isinstance(self.max_frames, numbers.Integral)
@@ -391,8 +407,13 @@ def run_replay(
     stdout: TextIO | None = None,
     stderr: TextIO | None = None,
     rng: random.Random | None = None,
+    stop: threading.Event | None = None,
 ) -> ReplaySummary:
     """Replay ``config.directory`` to ``config.target`` (module docstring); returns the summary.
+
+    stop: once set (the CLI sets it on the first Ctrl-C or SIGTERM), no further sweep is sent, the frames
+    already sent are answered and written, and the summary comes back marked interrupted; a reconnect
+    in progress gives up. A KeyboardInterrupt still stops at once, without the frames in flight.
 
     Raises:
         ReplayError: no sweeps in the folder, the server unreachable at the start, a reconnect that
@@ -420,7 +441,9 @@ def run_replay(
                 if config.max_frames is not None and seq >= config.max_frames:
                     return
                 try:
-                    sweep = load_sweep(sweep_file, intensity_scale=config.intensity_scale)
+                    sweep = load_sweep(
+                        sweep_file, intensity_scale=config.intensity_scale, max_points=config.max_points
+                    )
                 except (InvalidSweepError, OSError, ValueError) as exc:
                     summary.unreadable += 1
                     warn(f"skipping {sweep_file.path}: {exc}")
@@ -451,17 +474,21 @@ def run_replay(
     start = time.monotonic()
     source: Iterator[tuple[str, int, Any]] = frames()
     config.out.parent.mkdir(parents=True, exist_ok=True)
+    # An outage lasts from a break until a frame is answered again: a stream refused as soon as it opens
+    # (RESOURCE_EXHAUSTED: every call of the server taken) must not restart the back-off and the
+    # --reconnect-timeout clock at every refusal.
+    outage: _Outage | None = None
     try:
         # Line-buffered: each frame's line is in the file as soon as it is answered (tail -f works).
         with config.out.open("w", encoding="utf-8", buffering=1) as out:
             while True:
                 try:
                     for result in stream_sweeps(
-                        client, source, rate_hz=config.rate_hz, min_scores=config.min_scores
+                        client, source, rate_hz=config.rate_hz, min_scores=config.min_scores, stop=stop
                     ):
+                        outage = None
                         meta = issued.popleft()
                         answer = response_to_dict(result.response)
-                        _record(summary, answer["status"], result.latency_ms)
                         line = {
                             "seq": meta.seq,
                             "frame_id": meta.frame_id,
@@ -473,26 +500,36 @@ def run_replay(
                             **{k: v for k, v in answer.items() if k not in ("frame_id", "timestamp_ns")},
                         }
                         out.write(json.dumps(line, separators=(",", ":")) + "\n")
+                        _record(summary, line["status"], result.latency_ms)
                         progress.frame(summary, result.latency_ms if result.ok else None)
                     break
                 except StreamBrokenError as exc:
                     reason = f"{exc.code.name}: {' '.join(exc.details.split())}"
-                    for _ in exc.unanswered:
-                        meta = issued.popleft()
+                    for frame in exc.unanswered:
+                        meta = _take_issued(issued, frame.frame_id, frame.timestamp_ns)
                         summary.lost += 1
                         summary.statuses["LOST"] += 1
                         out.write(json.dumps(_lost_line(meta, reason), separators=(",", ":")) + "\n")
                     # What is left in `issued` was taken from the folder but not sent: sent next.
                     source = itertools.chain(exc.unsent, source)
                     client.close()
+                    if stop is not None and stop.is_set():
+                        break
                     if exc.code not in RETRYABLE_CODES:
                         raise ReplayError(
-                            f"the server at {config.target} ended the stream: {exc}", summary
+                            f"the server at {config.target} ended the stream ({exc.code.name}: "
+                            f"{' '.join(exc.details.split())}){_remedy(exc.code, config)}",
+                            summary,
                         ) from None
                     warn(f"{exc}; reconnecting")
-                    client = _reconnect(config, exc, rng, summary)
+                    if outage is None:
+                        outage = _Outage(exc, time.monotonic())
+                    client = _reconnect(config, outage, rng, summary, stop)
+                    if client is None:  # stopped while reconnecting
+                        break
                     summary.reconnects += 1
                     warn(f"reconnected to {config.target}")
+        summary.interrupted = stop is not None and stop.is_set()
     except KeyboardInterrupt:
         summary.interrupted = True
     finally:
@@ -502,17 +539,56 @@ def run_replay(
     return summary
 
 
+@dataclass
+class _Outage:
+    """The break that began an outage, when it began and how many reconnects it has taken."""
+
+    broken: StreamBrokenError
+    since: float
+    attempts: int = 0
+
+
+def _take_issued(issued: collections.deque[_Issued], frame_id: str, timestamp_ns: int) -> _Issued:
+    """The entry of a sent frame (the oldest of that id and time): frames the client refused without
+    sending can sit between the unanswered ones."""
+    for index, meta in enumerate(issued):
+        if meta.frame_id == frame_id and meta.timestamp_ns == timestamp_ns:
+            del issued[index]
+            return meta
+    raise AssertionError(f"frame {frame_id!r} at {timestamp_ns} was sent but not issued")
+
+
+def _remedy(code: grpc.StatusCode, config: ReplayConfig) -> str:
+    """What to change when the server refuses the stream for good."""
+    if code in (grpc.StatusCode.UNAUTHENTICATED, grpc.StatusCode.PERMISSION_DENIED):
+        if config.api_key is None:
+            return "; the server asks for an API key: --api-key-env VAR names the variable that holds it"
+        return "; check the key in the --api-key-env variable"
+    return ""
+
+
 def _reconnect(
-    config: ReplayConfig, broken: StreamBrokenError, rng: random.Random, summary: ReplaySummary
-) -> DetectorClient:
-    start = time.monotonic()
-    last = broken.details
-    for attempt in itertools.count():
-        remaining = config.reconnect_timeout_s - (time.monotonic() - start)
+    config: ReplayConfig,
+    outage: _Outage,
+    rng: random.Random,
+    summary: ReplaySummary,
+    stop: threading.Event | None = None,
+) -> DetectorClient | None:
+    """A client of a ready server, with back-off, within ``reconnect_timeout_s`` of the outage's start
+    (not of this break's); None when ``stop`` was set meanwhile."""
+    last = outage.broken.details
+    while True:
+        remaining = config.reconnect_timeout_s - (time.monotonic() - outage.since)
         if remaining <= 0:
             break
-        time.sleep(min(config.backoff.delay(attempt, rng), remaining))
-        remaining = config.reconnect_timeout_s - (time.monotonic() - start)
+        delay = min(config.backoff.delay(outage.attempts, rng), remaining)
+        outage.attempts += 1
+        if stop is not None:
+            if stop.wait(delay):
+                return None
+        else:
+            time.sleep(delay)
+        remaining = config.reconnect_timeout_s - (time.monotonic() - outage.since)
         if remaining <= 0:
             break
         try:
@@ -522,7 +598,7 @@ def _reconnect(
                 raise ReplayError(str(exc), summary) from None
             last = exc.details
     raise ReplayError(
-        f"lost the server at {config.target} ({broken.code.name}) and could not reconnect within "
+        f"lost the server at {config.target} ({outage.broken.code.name}) and could not reconnect within "
         f"{config.reconnect_timeout_s:g} s ({' '.join(str(last).split())})",
         summary,
     )

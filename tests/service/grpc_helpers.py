@@ -139,6 +139,63 @@ class Feeder:
             yield item  # type: ignore[misc]
 
 
+class FreezingProxy:
+    """A TCP proxy on loopback to ``target_port`` that forwards both ways until :meth:`freeze`, then
+    forwards nothing and closes nothing: a server that froze, or a link that died without a reset, as
+    the client sees it. A context manager; closing it closes every connection."""
+
+    def __init__(self, target_port: int) -> None:
+        self._target_port = target_port
+        self._frozen = threading.Event()
+        self._closed = threading.Event()
+        self._sockets: list[socket.socket] = []
+        self._listener = socket.create_server(("127.0.0.1", 0))
+        self.port = self._listener.getsockname()[1]
+        threading.Thread(target=self._accept, daemon=True).start()
+
+    def freeze(self) -> None:
+        self._frozen.set()
+
+    def _accept(self) -> None:
+        while not self._closed.is_set():
+            try:
+                inbound, _ = self._listener.accept()
+            except OSError:
+                return
+            outbound = socket.create_connection(("127.0.0.1", self._target_port))
+            self._sockets += [inbound, outbound]
+            for source, sink in ((inbound, outbound), (outbound, inbound)):
+                threading.Thread(target=self._pump, args=(source, sink), daemon=True).start()
+
+    def _pump(self, source: socket.socket, sink: socket.socket) -> None:
+        source.settimeout(0.05)
+        while not self._closed.is_set():
+            if self._frozen.is_set():
+                time.sleep(0.05)  # nothing read, nothing written: the peer's bytes and pings go unanswered
+                continue
+            try:
+                data = source.recv(65536)
+            except TimeoutError:
+                continue
+            except OSError:
+                return
+            if not data:
+                return
+            try:
+                sink.sendall(data)
+            except OSError:
+                return
+
+    def __enter__(self) -> FreezingProxy:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self._closed.set()
+        self._listener.close()
+        for sock in self._sockets:
+            sock.close()
+
+
 @dataclass(frozen=True)
 class Certificates:
     ca: Path

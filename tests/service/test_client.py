@@ -5,6 +5,7 @@ error codes a caller handles, readiness, and the bookkeeping of a stream that br
 from __future__ import annotations
 
 import math
+import queue
 import threading
 import time
 from pathlib import Path
@@ -28,6 +29,7 @@ from service.protos import detector_pb2 as pb
 from service.sweep import Sweep, read_sweep
 from tests.service.grpc_helpers import (
     WAIT_S,
+    FreezingProxy,
     GatedEngine,
     make_certificates,
     ready_engine,
@@ -274,6 +276,91 @@ def test_stream_sweeps_paces_on_the_monotonic_clock_and_measures_round_trips(
 def test_stream_sweeps_unpaced_sends_everything(client: DetectorClient, simulated_sweep: Sweep) -> None:
     results = list(stream_sweeps(client, ((f"u{i}", i, simulated_sweep) for i in range(4)), rate_hz=None))
     assert [r.frame_id for r in results] == ["u0", "u1", "u2", "u3"]
+
+
+def test_a_sweep_the_client_cannot_send_is_answered_in_its_turn_and_the_stream_goes_on(
+    server, rng: np.random.Generator
+) -> None:
+    """Points of the wrong shape, or a request over the client's max_message_bytes, never reach the
+    server: the frame is answered INVALID_ARGUMENT by the client, in order, and the frames after it are
+    sent as before (as for a frame the server refuses)."""
+    small = np.frombuffer(sweep_bytes(rng, 300), "<f4").reshape(-1, 4)  # 4.8 kB
+    large = np.frombuffer(sweep_bytes(rng, 3000), "<f4").reshape(-1, 4)  # 48 kB
+    frames = [
+        ("a", 1, small),
+        ("columns", 2, small[:, :3]),
+        ("b", 3, small),
+        ("size", 4, large),
+        ("c", 5, small),
+    ]
+    with DetectorClient(target(server), max_message_bytes=16_384, timeout_s=WAIT_S) as limited:
+        results = list(stream_sweeps(limited, iter(frames), rate_hz=None))
+    assert [r.frame_id for r in results] == ["a", "columns", "b", "size", "c"]
+    assert [r.seq for r in results] == [0, 1, 2, 3, 4]
+    assert [r.status for r in results] == ["OK", "INVALID_ARGUMENT", "OK", "INVALID_ARGUMENT", "OK"]
+    assert "not sent" in results[1].response.message and "3 columns" in results[1].response.message
+    assert "max_message_bytes=16384" in results[3].response.message
+    assert results[1].latency_ms == 0.0 and results[1].response.timestamp_ns == 2
+    # The first frame refused, and the last: answered all the same, in their turn.
+    with DetectorClient(target(server), timeout_s=WAIT_S) as plain:
+        results = list(stream_sweeps(plain, iter([frames[1], frames[0], frames[1]]), rate_hz=None))
+    assert [(r.frame_id, r.status) for r in results] == [
+        ("columns", "INVALID_ARGUMENT"), ("a", "OK"), ("columns", "INVALID_ARGUMENT")
+    ]  # fmt: skip
+
+
+def test_a_stream_stopped_by_its_event_answers_what_it_sent_and_ends_normally(
+    client: DetectorClient, simulated_sweep: Sweep
+) -> None:
+    stop = threading.Event()
+    taken: list[int] = []
+
+    def endless():
+        for i in range(10_000):
+            taken.append(i)
+            yield f"e{i}", i, simulated_sweep
+
+    results = []
+    start = time.monotonic()
+    for result in stream_sweeps(client, endless(), rate_hz=50.0, stop=stop):
+        results.append(result)
+        if len(results) == 3:
+            stop.set()
+    assert time.monotonic() - start < WAIT_S
+    assert len(results) >= 3 and all(r.ok for r in results)
+    assert [r.seq for r in results] == list(range(len(results)))
+    # Nothing sent was left unanswered (no StreamBrokenError); at most the frame the sender held back.
+    assert len(taken) - len(results) <= 1
+
+
+def test_a_frozen_server_breaks_the_stream_as_unavailable_instead_of_leaving_it_waiting(
+    server, simulated_sweep: Sweep
+) -> None:
+    """No reset, no close, no answer (a server stopped with SIGSTOP, a link out of coverage): the
+    client's keepalive ping goes unanswered and the stream breaks, retryable, with its frames accounted."""
+    feed: queue.Queue = queue.Queue()
+
+    def frames():
+        while (item := feed.get()) is not None:
+            yield item
+
+    with (
+        FreezingProxy(server.port) as proxy,
+        DetectorClient(f"127.0.0.1:{proxy.port}", keepalive_s=1) as client,
+    ):
+        stream = stream_sweeps(client, frames(), rate_hz=None)
+        feed.put(("before", 1, simulated_sweep))
+        assert next(stream).ok
+        proxy.freeze()
+        feed.put(("during", 2, simulated_sweep))
+        feed.put(None)  # the source ends (a break waits for the frame the sender is reading)
+        start = time.monotonic()
+        with pytest.raises(StreamBrokenError) as info:
+            next(stream)
+        elapsed = time.monotonic() - start
+    assert info.value.code is grpc.StatusCode.UNAVAILABLE
+    assert [f.frame_id for f in info.value.unanswered] == ["during"]
+    assert elapsed < 6.0  # a ping after 1 s of silence, unanswered for 1 s more; without keepalive: never
 
 
 def test_stream_sweeps_reraises_the_callers_error_after_the_answers(

@@ -4,13 +4,18 @@ server restart in the middle, no server at all, API keys, and the folder layouts
 
 from __future__ import annotations
 
+import io
 import json
 import re
 import shutil
+import signal
+import subprocess
+import sys
 import threading
 import time
 from pathlib import Path
 
+import grpc
 import numpy as np
 import pytest
 
@@ -150,6 +155,86 @@ def test_replay_reconnects_after_a_server_restart_and_reports_lost_frames(
     assert numbers["reconnects"] == 1
     assert numbers["lost"] == len(lost) and numbers["sent"] == frames
     assert numbers["ok"] == frames - len(lost)
+
+
+def test_a_stopped_replay_answers_and_writes_every_frame_it_sent(server, drive: Path, tmp_path: Path) -> None:
+    """What the first Ctrl-C or SIGTERM does (the CLI sets ``stop``): nothing more is sent, the frames in
+    flight are answered and written, and the summary agrees with the file."""
+    out = tmp_path / "stopped.jsonl"
+    stop = threading.Event()
+    config = replay.ReplayConfig(
+        directory=drive, target=target(server), out=out, rate_hz=None, loop=True, quiet=True
+    )
+    stopper = threading.Thread(
+        target=lambda: (
+            wait_until(lambda: out.is_file() and len(out.read_text().splitlines()) >= 4, "answers"),
+            stop.set(),
+        )
+    )
+    stopper.start()
+    summary = replay.run_replay(config, stop=stop)
+    stopper.join(WAIT_S)
+    lines = read_lines(out)
+    assert summary.interrupted and summary.lost == 0 and summary.reconnects == 0
+    assert len(lines) == summary.sent == summary.answered >= 4
+    assert [line["seq"] for line in lines] == list(range(len(lines)))
+    assert {line["status"] for line in lines} == {"OK"}
+
+
+@pytest.mark.parametrize("signum", [signal.SIGINT, signal.SIGTERM])
+def test_the_first_ctrl_c_or_sigterm_stops_the_command_with_a_line_for_every_frame_sent(
+    server, drive: Path, tmp_path: Path, signum: int
+) -> None:
+    out = tmp_path / "signalled.jsonl"
+    command = [sys.executable, "-m", "service.cli", "replay", str(drive), "--server", target(server),
+               "--rate", "20", "--loop", "--out", str(out), "--quiet"]  # fmt: skip
+    process = subprocess.Popen(command, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        wait_until(lambda: out.is_file() and len(out.read_text().splitlines()) >= 3, "the first answers")
+        process.send_signal(signum)
+        stdout, stderr = process.communicate(timeout=WAIT_S)
+    finally:
+        if process.poll() is None:
+            process.kill()
+            process.wait()
+    assert process.returncode == 128 + signum, stderr
+    assert "stopping after the frames in flight" in stderr and "Traceback" not in stderr
+    lines = read_lines(out)
+    numbers = summary_numbers(stdout)
+    assert "interrupted" in stdout and f"wrote {len(lines)} line(s)" in stdout
+    assert numbers["sent"] == numbers["answered"] == numbers["ok"] == len(lines) and numbers["lost"] == 0
+    assert [line["seq"] for line in lines] == list(range(len(lines)))
+
+
+def test_a_stream_refused_at_once_backs_off_and_gives_up_within_the_reconnect_timeout(
+    detector: Detector, drive: Path, tmp_path: Path
+) -> None:
+    """Every Detector call of the server taken (RESOURCE_EXHAUSTED as each stream opens): the outage runs
+    from the first refusal, so the back-off grows and --reconnect-timeout ends it, where a clock restarted
+    at each refusal reconnected five times a second forever."""
+    from service.protos import detector_pb2 as pb
+    from service.protos import detector_pb2_grpc as pb_grpc
+    from tests.service.grpc_helpers import Feeder, sweep_bytes
+
+    engine = ready_engine(detector, grpc_max_concurrent_rpcs=1)
+    with serving(engine) as busy, grpc.insecure_channel(target(busy)) as channel:
+        feeder = Feeder()  # holds the server's one Detector call
+        held = pb_grpc.DetectorStub(channel).StreamDetect(iter(feeder), timeout=WAIT_S)
+        feeder.send(pb.DetectRequest(frame_id="held", points=sweep_bytes(np.random.default_rng(0), 100)))
+        assert next(held).status == pb.FRAME_STATUS_OK
+        config = replay.ReplayConfig(
+            directory=drive, target=target(busy), out=tmp_path / "busy.jsonl", rate_hz=None, loop=True,
+            quiet=True, reconnect_timeout_s=2.0,
+        )  # fmt: skip
+        start = time.monotonic()
+        with pytest.raises(replay.ReplayError, match="could not reconnect within 2 s") as info:
+            replay.run_replay(config, stderr=io.StringIO())
+        elapsed = time.monotonic() - start
+        feeder.close()
+    assert 2.0 <= elapsed < 2.0 + config.connect_timeout_s + 2.0
+    summary = info.value.summary
+    # back-off from 0.2 s, doubling: at most 4 waits fit in 2 s (0.1 + 0.2 + 0.4 + 0.8 at the least)
+    assert summary is not None and summary.answered == 0 and summary.reconnects <= 4
 
 
 def test_no_server_fails_fast_with_one_clear_line(drive: Path, tmp_path: Path, capsys) -> None:
