@@ -63,14 +63,15 @@ def add_detect_command(sub: argparse._SubParsersAction) -> None:
 
 def _cmd_detect(args: argparse.Namespace) -> int:
     from service.cli import read_sweep_file
+    from service.cpu import MAX_THREADS
     from service.detector import Detector, DetectorSettings, default_model_path
 
     if args.top < 0:
         raise LaserNetError(f"--top must be ≥ 0, got {args.top}")
     if not math.isfinite(args.min_score):
         raise LaserNetError(f"--min-score must be a finite number (1/m), got {args.min_score}")
-    if args.threads is not None and args.threads < 1:
-        raise LaserNetError(f"--threads must be at least 1, got {args.threads}")
+    if args.threads is not None and not 1 <= args.threads <= MAX_THREADS:
+        raise LaserNetError(f"--threads must be in [1, {MAX_THREADS}], got {args.threads}")
     if args.png is not None and Path(args.png).suffix.lower() != ".png":
         raise LaserNetError(f"--png must end in .png, got {Path(args.png).name!r}")
     sweep_path = Path(args.sweep)

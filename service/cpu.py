@@ -28,6 +28,9 @@ __all__ = ["available_cpus", "cgroup_cpu_quota", "int8_products_saturate"]
 CGROUP_ROOT = Path("/sys/fs/cgroup")
 SELF_CGROUP = Path("/proc/self/cgroup")
 CPUINFO = Path("/proc/cpuinfo")
+#: the most onnxruntime threads a setting may ask for: far beyond any machine's cores, and below what makes
+#: onnxruntime fail or exhaust memory creating them
+MAX_THREADS = 1024
 # x86 instruction sets whose uint8 × int8 dot products sum in int32 (AMX implies AVX512-VNNI; listed anyway).
 _INT32_DOT_PRODUCT_FLAGS = frozenset({"avx512_vnni", "avx_vnni", "amx_int8"})
 # The names the v1 cpu controller's mount goes by (systemd links ``cpu`` to the combined one).

@@ -11,6 +11,7 @@ from __future__ import annotations
 import importlib.resources
 import logging
 import os
+import stat
 import time
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
@@ -18,7 +19,7 @@ from pathlib import Path
 
 import numpy as np
 
-from service.cpu import available_cpus, int8_products_saturate
+from service.cpu import MAX_THREADS, available_cpus, int8_products_saturate
 from service.detection import Detection, DetectionResult, Timings, detections_from_raw
 from service.errors import InvalidSweepError
 from service.flip import flip_average, mirror_images
@@ -51,6 +52,29 @@ def model_search_paths() -> list[tuple[str, Path]]:
     packaged = Path(str(importlib.resources.files("service").joinpath(_PACKAGED_MODEL)))
     repository = Path(__file__).resolve().parent.parent / "models" / "lasernet.onnx"
     return [("the packaged model", packaged), ("the repository's model", repository)]
+
+
+#: protobuf's limit on one message, so on an .onnx file that onnxruntime loads from memory
+MAX_MODEL_BYTES = 2**31 - 1
+
+
+def _read_model_file(path: Path) -> bytes:
+    """The bytes of a model file, refused with a ModelError naming it when it is missing, a directory or a
+    device (/dev/zero would fill the memory), or too large. A named pipe is read (``--model <(...)``)."""
+    try:
+        info = path.stat()
+    except FileNotFoundError:
+        raise ModelError(f"model file {path} does not exist") from None
+    except OSError as exc:  # a symlink loop, a permission on a parent folder
+        raise ModelError(f"cannot read model file {path}: {exc.strerror or exc}") from None
+    if not (stat.S_ISREG(info.st_mode) or stat.S_ISFIFO(info.st_mode)):
+        raise ModelError(f"model file {path} is not a file (a directory or a device)")
+    if info.st_size > MAX_MODEL_BYTES:
+        raise ModelError(f"model file {path} has {info.st_size} bytes, more than an ONNX model can (2 GiB)")
+    try:
+        return path.read_bytes()
+    except OSError as exc:
+        raise ModelError(f"cannot read model file {path}: {exc.strerror or exc}") from None
 
 
 def default_model_path() -> Path:
@@ -121,8 +145,10 @@ class DetectorSettings:
         object.__setattr__(self, "postprocess_overrides", tuple(self.postprocess_overrides))
         for name in ("intra_op_threads", "inter_op_threads"):
             value = getattr(self, name)
-            if value is not None and (isinstance(value, bool) or not isinstance(value, int) or value < 1):
-                raise ValueError(f"{name} must be a positive integer, got {value!r}")
+            if value is not None and (
+                isinstance(value, bool) or not isinstance(value, int) or not 1 <= value <= MAX_THREADS
+            ):
+                raise ValueError(f"{name} must be an integer in [1, {MAX_THREADS}], got {value!r}")
 
 
 class Detector:
@@ -143,13 +169,11 @@ class Detector:
             ort.disable_telemetry_events()
         self.settings = DetectorSettings() if settings is None else settings
         self.model_path = Path(model_path)
-        try:
-            data = self.model_path.read_bytes()
-        except FileNotFoundError:
-            raise ModelError(f"model file {self.model_path} does not exist") from None
-        except OSError as exc:
-            raise ModelError(f"cannot read model file {self.model_path}: {exc.strerror or exc}") from None
+        data = _read_model_file(self.model_path)
         options = ort.SessionOptions()
+        # Errors only as exceptions, which become one ModelError line: onnxruntime would also print its own
+        # (coloured) error and shape-warning lines to stderr before it.
+        options.log_severity_level = 4
         options.intra_op_num_threads = self.settings.intra_op_threads or available_cpus()
         options.inter_op_num_threads = self.settings.inter_op_threads
         options.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL

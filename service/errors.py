@@ -41,3 +41,13 @@ class DeadlineExceededError(ServiceError):
 
 class UnauthenticatedError(ServiceError):
     """No or an invalid API key (HTTP 401 / gRPC UNAUTHENTICATED). The message never echoes the key."""
+
+
+_MAX_QUOTED_CHARS = 60
+
+
+def quoted(value: object) -> str:
+    """``repr(value)`` for an error message, cut to about ``_MAX_QUOTED_CHARS`` characters when longer: a
+    client's or a model file's value can be any size, and the message goes into logs and answers."""
+    text = repr(value)
+    return text if len(text) <= _MAX_QUOTED_CHARS else f"{text[:_MAX_QUOTED_CHARS]}… ({len(text)} characters)"

@@ -29,6 +29,12 @@ string (ONNX metadata values are strings), keys are prefixed ``lasernet.``:
 
 The graph's input is ``range_image`` float32[B, 5, H, W] and its outputs are :data:`OUTPUT_NAMES`
 (DESIGN.md's ONNX contract).
+
+A file is not trusted further than this contract: values must have their JSON types (``"false"`` is not a
+boolean, ``2.7`` not an iteration count), the name and version are one printable line of at most 200
+characters, class names are distinct (ignoring case), without spaces, ``,`` or ``:`` (they name the score
+floors, ``CLASS:SCORE,...``), and mean shift runs at most :data:`service.postprocess.MAX_ITERATIONS`
+iterations; a file that breaks a rule is refused at load (ModelError), its value quoted short.
 """
 
 from __future__ import annotations
@@ -39,7 +45,7 @@ from collections.abc import Mapping
 from dataclasses import dataclass, field, fields
 from typing import Any
 
-from service.errors import ModelError, SensorModelError
+from service.errors import ModelError, SensorModelError, quoted
 from service.nms import NmsMode
 from service.postprocess import PostprocessConfig
 from service.range_image import FOVS, RangeImageConfig, RowMode
@@ -226,11 +232,13 @@ class ModelMetadata:
         classes = values["classes"]
         components = values["components"]
         if not isinstance(classes, list) or not all(isinstance(c, str) for c in classes):
-            raise ModelError(f"model metadata classes must be a list of names, got {classes!r}")
+            raise ModelError(f"model metadata classes must be a list of names, got {quoted(classes)}")
         if not isinstance(components, list) or not all(
             isinstance(k, int) and not isinstance(k, bool) for k in components
         ):
-            raise ModelError(f"model metadata components must be a list of integers, got {components!r}")
+            raise ModelError(
+                f"model metadata components must be a list of integers, got {quoted(components)}"
+            )
         pp = dict(values["postprocess"])
         # Absent from files written before the bounds existed: this runtime's defaults apply.
         bounds = {f.name: pp.get(f.name, f.default) for f in fields(PostprocessConfig) if f.name in _BOUNDS}
@@ -241,18 +249,26 @@ class ModelMetadata:
                 "model metadata postprocess.probability_score must be true or false, "
                 f"got {probability_score!r}"
             )
+        widths = pp["mean_widths"]
+        if not isinstance(widths, list):
+            raise ModelError(f"model metadata postprocess.mean_widths must be a list, got {quoted(widths)}")
+        threshold = pp["probability_threshold"]
+        # JSON's own types as written by export, not what Python would convert: "false" is true to bool(),
+        # "0.5" a number to float(), 2.7 an iteration count to int().
         postprocess = PostprocessConfig(
             class_names=tuple(classes),
             components_per_class=tuple(components),
-            mean_widths=tuple(float(w) for w in pp["mean_widths"]),
-            probability_threshold=pp["probability_threshold"],
-            bin_size=float(pp["bin_size"]),
-            iterations=int(pp["iterations"]),
-            mean_shift=bool(pp["mean_shift"]),
+            mean_widths=tuple(_number(w, "postprocess.mean_widths") for w in widths),
+            probability_threshold=None
+            if threshold is None
+            else _number(threshold, "postprocess.probability_threshold"),
+            bin_size=_number(pp["bin_size"], "postprocess.bin_size"),
+            iterations=pp["iterations"],
+            mean_shift=pp["mean_shift"],
             nms=NmsMode(pp["nms"]),
-            fixed_iou_threshold=float(pp["fixed_iou_threshold"]),
-            min_sigma=float(pp["min_sigma"]),
-            max_sigma=float(pp["max_sigma"]),
+            fixed_iou_threshold=_number(pp["fixed_iou_threshold"], "postprocess.fixed_iou_threshold"),
+            min_sigma=_number(pp["min_sigma"], "postprocess.min_sigma"),
+            max_sigma=_number(pp["max_sigma"], "postprocess.max_sigma"),
             **bounds,
             **per_class,
             probability_score=probability_score,
@@ -302,9 +318,16 @@ class ModelMetadata:
                 f"model metadata precision must be one of {', '.join(PRECISIONS)}, "
                 f"got {values['precision']!r}"
             )
+        for key in ("model_name", "model_version"):
+            value = values[key]
+            # echoed in every answer and in log lines: one printable line of bounded length
+            if not isinstance(value, str) or not 0 < len(value) <= 200 or not value.isprintable():
+                raise ModelError(
+                    f"model metadata {key} must be printable text of 1 to 200 characters, got {quoted(value)}"
+                )
         return cls(
-            model_name=str(values["model_name"]),
-            model_version=str(values["model_version"]),
+            model_name=values["model_name"],
+            model_version=values["model_version"],
             sensor=sensor,
             image=config,
             height=height,
@@ -316,3 +339,10 @@ class ModelMetadata:
             precision=values["precision"],
             network=values.get("network") or {},
         )
+
+
+def _number(value: object, name: str) -> float:
+    """A JSON number of the metadata as a float; a string, a boolean or null is refused."""
+    if isinstance(value, bool) or not isinstance(value, int | float):
+        raise ModelError(f"model metadata {name} must be a number, got {quoted(value)}")
+    return float(value)

@@ -55,6 +55,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from service.errors import quoted
 from service.meanshift import cluster_means, cluster_sizes, fuse_clusters_planes, mean_shift_clusters
 from service.nms import NmsMode, adaptive_nms, likelihood_score, nms, soft_nms
 
@@ -74,6 +75,12 @@ __all__ = [
     "with_overrides",
     "with_score_floors",
 ]
+
+
+#: the most mean shift iterations a config may ask for (the paper uses 3; merging has stopped long before)
+MAX_ITERATIONS = 100
+#: the longest class name
+MAX_CLASS_NAME = 64
 
 
 @dataclass(frozen=True)
@@ -143,6 +150,7 @@ class PostprocessConfig:
         c = len(self.class_names)
         if c == 0:
             raise ValueError("class_names must name at least one class")
+        _check_class_names(self.class_names)
         if len(self.components_per_class) != c or len(self.mean_widths) != c:
             raise ValueError(
                 f"components_per_class ({len(self.components_per_class)}) and mean_widths "
@@ -158,10 +166,18 @@ class PostprocessConfig:
             raise ValueError(f"probability_threshold must lie in [0, 1), got {self.probability_threshold}")
         if not (math.isfinite(self.bin_size) and self.bin_size > 0):
             raise ValueError(f"bin_size must be positive metres, got {self.bin_size}")
-        if int(self.iterations) != self.iterations or self.iterations < 0:
-            raise ValueError(f"iterations must be a non-negative integer, got {self.iterations}")
-        if not isinstance(self.probability_score, bool):
-            raise ValueError(f"probability_score must be true or false, got {self.probability_score!r}")
+        if (
+            isinstance(self.iterations, bool)
+            or not isinstance(self.iterations, numbers.Integral)
+            or not 0 <= self.iterations <= MAX_ITERATIONS
+        ):
+            # bounded: each iteration is a pass over every occupied bin, and a model file is not trusted
+            raise ValueError(
+                f"iterations must be an integer in [0, {MAX_ITERATIONS}], got {quoted(self.iterations)}"
+            )
+        for name in ("mean_shift", "probability_score"):
+            if not isinstance(getattr(self, name), bool):
+                raise ValueError(f"{name} must be true or false, got {quoted(getattr(self, name))}")
         if not isinstance(self.nms, NmsMode):
             raise ValueError(f"nms must be an NmsMode, got {self.nms!r}")
         if not 0.0 <= self.fixed_iou_threshold <= 1.0:
@@ -191,7 +207,7 @@ class PostprocessConfig:
                 or len(values) != c
                 or not all(ok(float(v)) for v in values)
             ):
-                raise ValueError(f"{name} must be None or {c} {what}, one per class, got {values!r}")
+                raise ValueError(f"{name} must be None or {c} {what}, one per class, got {quoted(values)}")
             object.__setattr__(self, name, tuple(float(v) for v in values))
 
     @property
@@ -233,6 +249,27 @@ class PostprocessConfig:
         if self.class_min_scores is not None:
             return self.class_min_scores
         return (self.min_score,) * len(self.class_names)
+
+
+def _check_class_names(names: Sequence[object]) -> None:
+    """Class names are what answers label boxes with and what score floors name (``CLASS:SCORE,...``):
+    each a non-empty string of at most ``MAX_CLASS_NAME`` printable characters without whitespace, ``,``
+    or ``:``, none twice (ignoring case)."""
+    seen: set[str] = set()
+    for name in names:
+        if (
+            not isinstance(name, str)
+            or not 0 < len(name) <= MAX_CLASS_NAME
+            or not name.isprintable()
+            or any(ch.isspace() or ch in ",:" for ch in name)
+        ):
+            raise ValueError(
+                f"class_names must be names of 1 to {MAX_CLASS_NAME} printable characters without spaces, "
+                f"',' or ':', got {quoted(name)}"
+            )
+        if name.casefold() in seen:
+            raise ValueError(f"class_names must differ (ignoring case); {quoted(name)} is there twice")
+        seen.add(name.casefold())
 
 
 #: The fields :func:`with_overrides` may change: the classes belong to the network.

@@ -26,7 +26,7 @@ from typing import BinaryIO
 import numpy as np
 import numpy.lib.format as npy_format
 
-from service.errors import InvalidSweepError
+from service.errors import InvalidSweepError, quoted
 
 #: Default upper bound on points per sweep; a 360° HDL-64E sweep has about 120k.
 DEFAULT_MAX_POINTS = 300_000
@@ -80,18 +80,11 @@ _FIELDS_HELP = (
 )
 # An .npy header is a short dict literal; numpy itself refuses more than 10000 characters.
 _MAX_NPY_HEADER_BYTES = 10_000 + 64
+
+
 # What a message may quote of a client's value: gRPC sends the message in the call's trailers, whose
 # size it limits (a 40 kB message no longer arrives), so quoting a long field name would turn an
 # INVALID_ARGUMENT into a transport error.
-_MAX_QUOTED_CHARS = 60
-
-
-def quoted(value: object) -> str:
-    """``repr(value)`` for an error message, cut to about ``_MAX_QUOTED_CHARS`` characters when longer."""
-    text = repr(value)
-    return text if len(text) <= _MAX_QUOTED_CHARS else f"{text[:_MAX_QUOTED_CHARS]}… ({len(text)} characters)"
-
-
 def validate_fields(fields: Sequence[str]) -> tuple[str, ...]:
     """Check a field layout (the column order of a packed sweep) and return it as a tuple.
 

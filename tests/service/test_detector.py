@@ -316,6 +316,70 @@ def test_unknown_version_and_malformed_metadata(model_path: Path, tmp_path: Path
         Detector(path)
 
 
+def _postprocess_edit(**changes: object):
+    def edit(props: dict[str, str]) -> None:
+        props["lasernet.postprocess"] = json.dumps({**json.loads(props["lasernet.postprocess"]), **changes})
+
+    return edit
+
+
+@pytest.mark.parametrize(
+    ("edit", "reason"),
+    [
+        # JSON's own types: no conversion that would read "false" as true, or cut 2.7 iterations to 2
+        (_postprocess_edit(mean_shift="false"), "mean_shift must be true or false"),
+        (_postprocess_edit(iterations=2.7), "iterations must be an integer"),
+        (_postprocess_edit(iterations=True), "iterations must be an integer"),
+        (_postprocess_edit(bin_size="0.5"), "postprocess.bin_size must be a number"),
+        (_postprocess_edit(mean_widths=[1.7, "0.6", 0.6]), "postprocess.mean_widths must be a number"),
+        # a mean shift of 10^9 iterations would hang every request (and the server's stop)
+        (_postprocess_edit(iterations=10**9), r"iterations must be an integer in \[0, 100\]"),
+        # the classes label every box and name the score floors
+        (
+            lambda p: p.update({"lasernet.classes": '["vehicle", "vehicle", "bike"]'}),
+            "'vehicle' is there twice",
+        ),
+        (
+            lambda p: p.update({"lasernet.classes": '["vehicle", "Vehicle", "bike"]'}),
+            "'Vehicle' is there twice",
+        ),
+        (lambda p: p.update({"lasernet.classes": '["vehicle", "", "bike"]'}), "got ''"),
+        (lambda p: p.update({"lasernet.classes": '["vehicle", "a:b", "bike"]'}), "got 'a:b'"),
+        # echoed in every answer and log line
+        (
+            lambda p: p.update({"lasernet.model_name": '"x\\nERROR fake log line"'}),
+            "model_name must be printable",
+        ),
+        (lambda p: p.update({"lasernet.model_version": "null"}), "model_version must be printable"),
+    ],
+)
+def test_metadata_values_of_the_wrong_type_or_beyond_bounds_are_refused(
+    model_path: Path, tmp_path: Path, edit, reason: str
+) -> None:
+    with pytest.raises(ModelError, match=reason):
+        Detector(_with_props(model_path, tmp_path / "bad.onnx", edit))
+
+
+def test_a_huge_bad_value_is_quoted_short(model_path: Path, tmp_path: Path) -> None:
+    names = json.dumps(["vehicle", "pedestrian", "bike", *[f"c{i}" for i in range(100_000)], 7])
+    with pytest.raises(ModelError) as info:
+        Detector(
+            _with_props(model_path, tmp_path / "huge.onnx", lambda p: p.update({"lasernet.classes": names}))
+        )
+    assert len(str(info.value)) < 400 and "characters)" in str(info.value)
+
+
+def test_a_directory_or_a_device_as_the_model_is_refused_before_reading(tmp_path: Path) -> None:
+    with pytest.raises(ModelError, match="is not a file"):
+        Detector(tmp_path)
+    with pytest.raises(ModelError, match="is not a file"):
+        Detector("/dev/zero")  # read whole, it would fill the memory
+    loop = tmp_path / "loop.onnx"
+    loop.symlink_to(loop)
+    with pytest.raises(ModelError, match="cannot read model file"):
+        Detector(loop)
+
+
 def test_uniform_rows_of_a_sensor_without_an_elevation_span_are_refused_at_load(
     model_path: Path, tmp_path: Path, simulated_sweep: Sweep
 ) -> None:
