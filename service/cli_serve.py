@@ -75,7 +75,14 @@ def _cmd_serve(args: argparse.Namespace) -> int:
 
     model = settings.model if settings.model is not None else default_model_path()
     if not model.is_file():
-        what = "is a directory" if model.is_dir() else "does not exist"
+        if model.is_dir():
+            what = "is a directory"
+        elif model.is_symlink() and not model.exists():
+            what = "is a broken link (or a loop of links)"
+        elif model.exists():
+            what = "is not a regular file (a pipe or a device)"
+        else:
+            what = "does not exist"
         raise ModelError(f"cannot serve: the model file {model} {what}")
     # the file checked is the file served: the engine does not look for the default a second time
     return run(settings.model_copy(update={"model": model}))

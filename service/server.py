@@ -147,6 +147,7 @@ class ServiceProcess:
         self.http = _Uvicorn(config, self._on_signal)
         self._exit_status = 0
         self._stopping = threading.Event()
+        self._stuck = False  # detections were still running when the drain's grace ran out
         self._signals = 0
         self.http_port: int | None = None
 
@@ -174,7 +175,8 @@ class ServiceProcess:
         grace = self.settings.shutdown_grace_s
         start = time.monotonic()
         self.engine.begin_drain()
-        if not self.engine.wait_idle(grace):
+        self._stuck = not self.engine.wait_idle(grace)
+        if self._stuck:
             log.warning(
                 "%d detections still running after %.1f s; stopping anyway", self.engine.in_flight, grace
             )
@@ -249,6 +251,13 @@ class ServiceProcess:
         # signal meanwhile (uvicorn has put the default handlers back) ends the wait the same way.
         if loader.is_alive():
             self._wait_for_loader(loader, status)
+        if self._stuck or self.engine.in_flight:
+            # A detection past the grace cannot be interrupted, and the interpreter's exit would wait for
+            # its thread (REST's worker, or gRPC's pool, joined at exit): the process would outlive its
+            # stop for good. (uvicorn's cancel of the request released REST's slot: in_flight may be 0.)
+            log.warning("detections were still running after the stop's grace; exiting without them")
+            logging.shutdown()
+            os._exit(status)
         return status
 
     def _wait_for_loader(self, loader: threading.Thread, status: int) -> None:

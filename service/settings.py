@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import difflib
 import shlex
+import ssl
 from collections.abc import Mapping
 from pathlib import Path
 from typing import Annotated, Any, Literal
@@ -20,6 +21,7 @@ from typing import Annotated, Any, Literal
 from pydantic import Field, SecretStr, field_validator, model_validator
 from pydantic_settings import BaseSettings, NoDecode, SettingsConfigDict
 
+from service.cpu import MAX_THREADS
 from service.sweep import DEFAULT_MAX_POINTS, KNOWN_FIELDS
 
 __all__ = ["ENV_PREFIX", "STREAM_POLICIES", "ServiceSettings", "misspelled_variables"]
@@ -59,6 +61,7 @@ class ServiceSettings(BaseSettings):
     threads: int | None = Field(
         default=None,
         ge=1,
+        le=MAX_THREADS,
         description="onnxruntime intra-op threads; default: the CPUs this process may use (cgroup limit)",
     )
     ring_method: Literal["auto", "field", "order", "geometry"] = Field(
@@ -233,6 +236,31 @@ class ServiceSettings(BaseSettings):
         """The ``postprocess`` setting as its NAME=VALUE items (empty when unset)."""
         return tuple(shlex.split(self.postprocess)) if self.postprocess else ()
 
+    @field_validator(
+        "model",
+        "api_keys_file",
+        "tls_cert_file",
+        "tls_key_file",
+        "grpc_client_ca_file",
+        "threads",
+        mode="before",
+    )
+    @classmethod
+    def _blank_is_unset(cls, value: object) -> object:
+        # LASERNET_MODEL= (a variable set to nothing) means unset, as for every other setting; as a path
+        # it would be "." (the working directory).
+        return None if isinstance(value, str) and not value.strip() else value
+
+    @field_validator("host")
+    @classmethod
+    def _check_host(cls, value: str) -> str:
+        # gRPC would log its own line and then fail to bind ":0" without naming the setting
+        if not value or any(ch.isspace() for ch in value) or not value.isprintable():
+            raise ValueError(
+                f"must be an interface address or host name (0.0.0.0, ::, 127.0.0.1), got {value!r}"
+            )
+        return value
+
     @field_validator("api_keys", mode="before")
     @classmethod
     def _split_keys(cls, value: object) -> object:
@@ -259,6 +287,7 @@ class ServiceSettings(BaseSettings):
             path = getattr(self, name)
             if path is not None and not path.is_file():
                 raise ValueError(f"{_var(name)} names {path}, which is not a file")
+        self._check_tls_files()
         try:
             keys = self.accepted_keys()
         except (OSError, UnicodeDecodeError) as exc:
@@ -279,6 +308,33 @@ class ServiceSettings(BaseSettings):
                     "or a character outside printable ASCII; an Authorization header cannot carry it"
                 )
         return self
+
+    def _check_tls_files(self) -> None:
+        """Load the certificate, its key and the client CA as the servers will, so that a bad file (not
+        PEM, a key of another certificate, swapped, unreadable) is named here by its setting; gRPC would
+        log its own lines and then report that it cannot listen on the port."""
+        if self.tls_cert_file is None or self.tls_key_file is None:
+            return
+        context = ssl.SSLContext(ssl.PROTOCOL_TLS_SERVER)
+        files = f"{_var('tls_cert_file')} {self.tls_cert_file} and {_var('tls_key_file')} {self.tls_key_file}"
+        try:
+            context.load_cert_chain(self.tls_cert_file, self.tls_key_file)
+        except ssl.SSLError as exc:
+            raise ValueError(
+                f"{files} are not a PEM certificate and its private key ({exc.reason or exc}): check that "
+                "each holds what its name says and that the key is the certificate's"
+            ) from None
+        except OSError as exc:
+            raise ValueError(f"{files} cannot be read: {exc.strerror or exc}") from None
+        if self.grpc_client_ca_file is not None:
+            try:
+                context.load_verify_locations(cafile=self.grpc_client_ca_file)
+            except (ssl.SSLError, OSError) as exc:
+                reason = getattr(exc, "reason", None) or getattr(exc, "strerror", None) or exc
+                raise ValueError(
+                    f"{_var('grpc_client_ca_file')} {self.grpc_client_ca_file} is not a readable PEM file "
+                    f"of CA certificates ({reason})"
+                ) from None
 
     def accepted_keys(self) -> tuple[str, ...]:
         """The API keys: ``api_keys`` plus the lines of ``api_keys_file`` (blank lines and ``#`` comments

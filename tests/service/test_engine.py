@@ -111,6 +111,44 @@ def test_an_api_key_no_authorization_header_can_carry_is_refused_without_being_s
         load_settings(api_keys="two words")
 
 
+def test_a_path_or_thread_variable_set_to_nothing_is_unset(monkeypatch) -> None:
+    """LASERNET_MODEL= would otherwise be the path "." (the working directory: "is a directory")."""
+    for name in ("MODEL", "API_KEYS_FILE", "TLS_CERT_FILE", "TLS_KEY_FILE", "GRPC_CLIENT_CA_FILE", "THREADS"):
+        monkeypatch.setenv(f"LASERNET_{name}", " ")
+    settings = load_settings()
+    assert settings.model is None and settings.threads is None and settings.tls_cert_file is None
+    assert settings.api_keys_file is None and settings.grpc_client_ca_file is None
+
+
+@pytest.mark.parametrize("host", ["", "not a host", "127.0.0.1\n"])
+def test_a_host_that_no_server_can_bind_is_refused_naming_the_variable(host: str) -> None:
+    with pytest.raises(LaserNetError, match=r"host \(LASERNET_HOST\): .*interface address or host name"):
+        load_settings(host=host)
+
+
+def test_tls_files_that_do_not_load_are_refused_naming_the_settings(tmp_path) -> None:
+    """Loaded as the servers will: gRPC would otherwise log its own lines and report the port."""
+    from tests.service.grpc_helpers import make_certificates
+
+    certs = make_certificates(tmp_path)
+    load_settings(tls_cert_file=certs.server_cert, tls_key_file=certs.server_key)  # the good pair loads
+    garbage = tmp_path / "garbage.pem"
+    garbage.write_text("-----BEGIN CERTIFICATE-----\nnot base64\n-----END CERTIFICATE-----\n")
+    for cert, key in (
+        (garbage, certs.server_key),  # not PEM
+        (certs.server_key, certs.server_cert),  # swapped
+        (certs.server_cert, certs.client_key),  # the key of another certificate
+    ):
+        with pytest.raises(
+            LaserNetError, match=r"LASERNET_TLS_CERT_FILE.*LASERNET_TLS_KEY_FILE.*are not a PEM"
+        ):
+            load_settings(tls_cert_file=cert, tls_key_file=key)
+    with pytest.raises(LaserNetError, match=r"LASERNET_GRPC_CLIENT_CA_FILE.*is not a readable PEM file"):
+        load_settings(
+            tls_cert_file=certs.server_cert, tls_key_file=certs.server_key, grpc_client_ca_file=garbage
+        )
+
+
 def test_bad_settings_name_the_variable_and_never_echo_secrets(monkeypatch):
     monkeypatch.setenv("LASERNET_API_KEYS", "super-secret-key")
     with pytest.raises(LaserNetError) as info:

@@ -9,6 +9,7 @@ import signal
 import ssl
 import subprocess
 import sys
+import textwrap
 import threading
 import time
 from collections.abc import Iterator
@@ -485,6 +486,48 @@ def test_shutdown_turns_readiness_false_lets_in_flight_finish_and_refuses_new(
         if runner.is_alive():
             service.shutdown()
             runner.join(30)
+
+
+def test_a_detection_still_running_after_the_grace_does_not_keep_the_process_alive(tiny_model_path, tmp_path):
+    """A detection that never ends (a model whose post-processing takes for ever): after the grace the
+    process exits, with a line that says so, instead of waiting for the detection's thread."""
+    script = tmp_path / "stuck.py"
+    script.write_text(
+        textwrap.dedent(
+            f"""
+            import threading, time, httpx
+            from service.engine import DetectionEngine
+            from service.server import ServiceProcess
+            from service.settings import ServiceSettings
+
+            class Stuck(DetectionEngine):
+                def detect(self, sweep, **kwargs):
+                    entered.set()
+                    threading.Event().wait()  # never returns
+
+            entered = threading.Event()
+            settings = ServiceSettings(
+                model={str(tiny_model_path)!r}, host="127.0.0.1", http_port=0, grpc_port=0, shutdown_grace_s=1
+            )
+            service = ServiceProcess(settings, engine=Stuck(settings))
+            def client():
+                while service.http_port in (None, 0) or not service.engine.ready:
+                    time.sleep(0.05)
+                points = b"\\0" * 16 * 100
+                threading.Thread(target=lambda: httpx.post(f"http://127.0.0.1:{{service.http_port}}/v1/detect",
+                                                           content=points, timeout=60), daemon=True).start()
+                entered.wait(30)
+                service.shutdown()
+            threading.Thread(target=client, daemon=True).start()
+            raise SystemExit(service.run())
+            """
+        )
+    )
+    start = time.monotonic()
+    result = subprocess.run([sys.executable, str(script)], capture_output=True, text=True, timeout=60)
+    assert result.returncode == 0, result.stderr
+    assert "detections were still running after the stop's grace; exiting without them" in result.stderr
+    assert time.monotonic() - start < 30
 
 
 def test_shutdown_takes_one_grace_period_even_with_an_upload_still_arriving(tiny_model_path, simulated_sweep):
