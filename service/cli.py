@@ -11,6 +11,7 @@ import argparse
 import hashlib
 import itertools
 import math
+import os
 import shlex
 import sys
 from collections.abc import Sequence
@@ -238,6 +239,9 @@ def _cmd_range_image(args: argparse.Namespace) -> int:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
+    # gRPC core logs connection attempts and TLS handshakes on stderr at its default verbosity, several
+    # lines before the command's own one-line error; read when grpc is first imported, so set here.
+    os.environ.setdefault("GRPC_VERBOSITY", "ERROR")
     parser = build_parser()
     args = parser.parse_args(argv)
     try:

@@ -527,6 +527,17 @@ class DetectorClient:
             raise self._error(exc, timeout_s=timeout) from None
         return health_pb2.HealthCheckResponse.ServingStatus.Name(answer.status)
 
+    def _connect_failure(self) -> str:
+        """Why the channel does not connect, by gRPC's own account: a call that waits for the connection
+        only says its deadline passed, one that does not wait fails with the last connection error (a
+        refused port, a TLS handshake that failed on the certificate, an HTTP/1 server at the port)."""
+        try:
+            self._health.Check(health_pb2.HealthCheckRequest(), timeout=1.0, metadata=self._metadata)
+        except grpc.RpcError as exc:
+            if exc.code() is grpc.StatusCode.UNAVAILABLE and exc.details():
+                return f"could not connect: {_one_line(exc.details())}"
+        return "could not connect"
+
     def wait_ready(self, timeout_s: float = 10.0, *, service: str = "") -> None:
         """Block until the server's health service answers SERVING (the model is loaded and warm).
 
@@ -566,7 +577,7 @@ class DetectorClient:
                     ) from None
                 last = f"{code.name}: {_one_line(exc.details() or '')}"
                 if code is grpc.StatusCode.DEADLINE_EXCEEDED:
-                    last = "could not connect"
+                    last = self._connect_failure()
             else:
                 status = health_pb2.HealthCheckResponse.ServingStatus.Name(answer.status)
                 if answer.status == health_pb2.HealthCheckResponse.SERVING:

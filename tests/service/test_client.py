@@ -450,6 +450,13 @@ def test_mutual_tls(detector: Detector, simulated_sweep: Sweep, tmp_path: Path) 
         with DetectorClient(target(secure), timeout_s=3) as plaintext:
             with pytest.raises(ClientError):
                 plaintext.detect(simulated_sweep)
+        # Waiting for a server whose certificate the client does not trust says so, not just "could not
+        # connect" (gRPC's own reason, from a call that does not wait for the connection).
+        (tmp_path / "other").mkdir()
+        other = make_certificates(tmp_path / "other")
+        with DetectorClient(target(secure), root_certificates=other.ca.read_bytes()) as untrusting:
+            with pytest.raises(ClientError, match=r"could not connect: .*CERTIFICATE_VERIFY_FAILED"):
+                untrusting.wait_ready(1.0)
 
 
 # ------------------------------------------------------------------------------------------- readiness
