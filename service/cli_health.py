@@ -88,6 +88,12 @@ def _cmd_health(args: argparse.Namespace) -> int:
             settings = load_settings()
         except LaserNetError as exc:
             return _not_ready(str(exc))
+        if settings.http_port == 0:
+            # serve took a free port and logged it ("listening: REST ..."); the setting does not say which
+            return _not_ready(
+                "LASERNET_HTTP_PORT is 0 (any free port): the settings do not say which port serve took; "
+                "give it with --url http://HOST:PORT"
+            )
         url = ready_url(settings.host, settings.http_port, settings.tls_cert_file is not None)
     context = None
     if url.startswith("https:"):

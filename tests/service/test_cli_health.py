@@ -53,6 +53,13 @@ def test_no_server_bad_settings_and_bad_flags_exit_1_with_one_line() -> None:
         assert bad.returncode == 1 and "LASERNET_HTTP_PORT" in bad.stderr and "Traceback" not in bad.stderr
         url = run_health("--url", f"http://127.0.0.1:{port}/", env={})
         assert url.returncode == 1 and f"http://127.0.0.1:{port}/v2/health/ready" in url.stderr
+    # port 0: serve took a free port the settings cannot tell; asked of port 0 it read as "refused"
+    anywhere = run_health(env={"LASERNET_HTTP_PORT": "0"})
+    assert (
+        anywhere.returncode == 1
+        and "LASERNET_HTTP_PORT is 0" in anywhere.stderr
+        and "--url" in anywhere.stderr
+    )
     for flags in (
         ["--timeout", "0"],
         ["--timeout", "inf"],
