@@ -22,7 +22,7 @@ from hypothesis import given
 from hypothesis import strategies as st
 
 from service.engine import MEDIA_TYPES, DetectionEngine
-from service.errors import InvalidSweepError
+from service.errors import InvalidSweepError, LaserNetError
 from service.pcd import parse_pcd
 from service.protos import detector_pb2 as pb
 from service.settings import ServiceSettings
@@ -58,7 +58,15 @@ media_types = st.one_of(
 
 
 def decode_or_refuse(engine: DetectionEngine, body: bytes, **kwargs: object) -> None:
-    """The property: engine.decode gives a valid non-empty sweep within the limits, or refuses properly."""
+    """The property: engine.decode gives a valid non-empty sweep within the limits, or refuses properly;
+    and what check_body (run before a detection slot) refuses, decode refuses too, as the same kind of
+    error (the message may differ where a body has two faults: decode sees a bad intensity scale first)."""
+    checks = {k: v for k, v in kwargs.items() if k != "intensity_scale"}
+    try:
+        engine.check_body(body, **checks)
+    except LaserNetError as refused:
+        with pytest.raises(type(refused)):
+            engine.decode(body, **kwargs)
     try:
         decoded = engine.decode(body, **kwargs)
     except InvalidSweepError as exc:
