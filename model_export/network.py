@@ -55,6 +55,8 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from service.postprocess import check_class_names
+
 __all__ = [
     "LOG_SIGMA_MAX",
     "LOG_SIGMA_MIN",
@@ -111,6 +113,8 @@ class LaserNetConfig:
         c = len(self.class_names)
         if c == 0:
             raise ValueError("class_names must name at least one class")
+        # the runtime's rule, checked here so that a run fails at its config, not at its first validation
+        check_class_names(self.class_names)
         if len(self.channels) != 3 or any(int(v) != v or v < 1 for v in self.channels):
             raise ValueError(f"channels must be 3 positive integers, got {self.channels}")
         for name in ("extraction_blocks", "aggregation_blocks"):

@@ -28,6 +28,7 @@ says which frames were sent but never answered, so a caller can reconnect and ca
 from __future__ import annotations
 
 import collections
+import dataclasses
 import math
 import numbers
 import threading
@@ -139,6 +140,8 @@ class StreamResult:
     sent_at: float
     latency_ms: float
     response: detector_pb2.DetectResponse
+    #: answered by this client, not the server: a sweep it could not send (INVALID_ARGUMENT, latency 0)
+    local: bool = False
 
     @property
     def status(self) -> str:
@@ -329,7 +332,7 @@ class DetectorClient:
     deadline of each unary call (streams have none: they live as long as the logger). keepalive_s:
     after this long without a byte from the server it is pinged, and a ping unanswered for as long
     again (at most 20 s) ends the connection, so a frozen server or a dead link breaks a stream as
-    UNAVAILABLE instead of leaving it waiting (the server accepts pings every 5 s or slower).
+    UNAVAILABLE instead of leaving it waiting (the server takes a ping a second without complaint).
     """
 
     def __init__(
@@ -596,6 +599,18 @@ class DetectorClient:
 # ----------------------------------------------------------------------------------------- streaming
 
 _END = object()
+#: how long a stream's end waits for its threads: the sender may be inside the caller's iterable
+_JOIN_S = 1.0
+
+
+def _as_timestamp(value: object) -> int:
+    """A frame's timestamp as the int64 a DetectResponse holds, for an answer this client gives; 0 when the
+    caller's value is none (the sweep is refused anyway)."""
+    try:
+        stamp = int(value)  # type: ignore[call-overload]
+    except (TypeError, ValueError, OverflowError):
+        return 0
+    return stamp if -(2**63) <= stamp < 2**63 else 0
 
 
 @dataclass(frozen=True)
@@ -624,8 +639,9 @@ def stream_sweeps(
     out at ``start + k / rate_hz`` on the monotonic clock (no drift from sleeping in between); a frame
     whose time has passed (the server's flow control held the stream back) goes out at once. None sends
     as fast as the stream accepts. min_scores: per-class score floors sent with every frame
-    (:func:`request_from_sweep`). stop: once set, no further frame is taken from ``frames``; the frames
-    already sent are answered and the stream ends normally (a graceful stop, e.g. on Ctrl-C).
+    (:func:`request_from_sweep`). stop: once set, no further frame is taken from ``frames`` (one already
+    taken is sent at once), the frames sent are answered, and the stream ends normally (a graceful stop,
+    e.g. on Ctrl-C).
 
     A sender thread takes the next frame and packs it ahead of its time, then hands it to gRPC; a
     receiver thread takes the answers; the calling thread yields them. Each response is matched to its
@@ -636,7 +652,8 @@ def stream_sweeps(
 
     Raises:
         StreamBrokenError: the stream ended with frames unanswered (its ``unanswered`` and ``unsent``
-            say which, for a caller that reconnects).
+            say which, for a caller that reconnects). It is raised within a second of the break even
+            while ``frames`` has no next frame yet; a frame ``frames`` gives after that is not sent.
         ClientError: the server answered a frame it was not sent (a broken contract).
         Any exception of ``frames`` itself, after every frame sent before it has been answered.
     """
@@ -645,17 +662,20 @@ def stream_sweeps(
     period = None if rate_hz is None else 1.0 / rate_hz
     source = iter(frames)
     cond = threading.Condition()
-    outbox: collections.deque[tuple[detector_pb2.DetectRequest, tuple[str, int, Any]] | object] = (
+    # Frames on their way to gRPC, in the order taken: (request, item) to send, or a _Waiting refused by
+    # this client, which joins ``pending`` in its turn without being sent.
+    outbox: collections.deque[tuple[detector_pb2.DetectRequest, tuple[str, int, Any]] | _Waiting | object] = (
         collections.deque()
     )
     pending: collections.deque[_Waiting] = collections.deque()
-    responses: collections.deque[detector_pb2.DetectResponse] = collections.deque()
+    # The server's answers with the time each arrived (the round trip ends there, not when yielded).
+    responses: collections.deque[tuple[detector_pb2.DetectResponse, float]] = collections.deque()
     state: dict[str, Any] = {"stopped": False, "held": None, "error": None, "seq": 0, "ended": None}
     # How often a waiting sender looks at ``stop``, which nothing notifies.
     poll_s = None if stop is None else 0.05
 
-    def stopping() -> bool:
-        return state["stopped"] or (stop is not None and stop.is_set())
+    def stop_asked() -> bool:
+        return stop is not None and stop.is_set()
 
     def sender() -> None:
         start = time.monotonic()
@@ -663,7 +683,7 @@ def stream_sweeps(
         try:
             while True:
                 with cond:
-                    if stopping():
+                    if state["stopped"] or stop_asked():
                         break
                 try:
                     item = next(source)
@@ -673,40 +693,37 @@ def stream_sweeps(
                     state["held"] = item
                 frame_id, timestamp_ns, sweep = item
                 try:
-                    request = request_from_sweep(
-                        sweep, frame_id, timestamp_ns, ring_method=ring_method, min_scores=min_scores
+                    entry: Any = (
+                        request_from_sweep(
+                            sweep, frame_id, timestamp_ns, ring_method=ring_method, min_scores=min_scores
+                        ),
+                        item,
                     )
-                    client._check_size(request)
-                except (ValueError, ClientError) as exc:  # this sweep cannot be sent; the next may
-                    refused = detector_pb2.DetectResponse(
-                        frame_id=frame_id,
-                        timestamp_ns=timestamp_ns,
-                        status=detector_pb2.FRAME_STATUS_INVALID_ARGUMENT,
-                        message=f"not sent: {_one_line(str(exc))}",
+                    client._check_size(entry[0])
+                except (ValueError, TypeError, ClientError) as exc:  # this sweep cannot be sent; the next may
+                    entry = _Waiting(
+                        SentFrame(-1, str(frame_id), _as_timestamp(timestamp_ns), 0.0),
+                        item,
+                        detector_pb2.DetectResponse(
+                            frame_id=str(frame_id),
+                            timestamp_ns=_as_timestamp(timestamp_ns),
+                            status=detector_pb2.FRAME_STATUS_INVALID_ARGUMENT,
+                            message=f"not sent: {_one_line(str(exc))}",
+                        ),
                     )
-                    with cond:
-                        # behind the frame gRPC has not taken yet, so that the answers stay in order
-                        while not stopping() and outbox:
-                            cond.wait(poll_s)
-                        frame = SentFrame(state["seq"], frame_id, timestamp_ns, time.monotonic())
-                        pending.append(_Waiting(frame, item, refused))
-                        state["seq"] += 1
-                        state["held"] = None
-                        cond.notify_all()
-                    k += 1
-                    continue
-                due = start + k * period if period is not None else 0.0
+                due = start + k * period if period is not None and isinstance(entry, tuple) else 0.0
                 with cond:
-                    # Wait for the frame's time and for gRPC to have taken the previous one (at most one
-                    # frame waits in the outbox, so flow control reaches the pacing).
-                    while not stopping() and (outbox or time.monotonic() < due):
+                    # Wait for the frame's time (not once a stop is asked: a frame taken is sent) and for
+                    # gRPC to have taken the previous one (at most one frame waits in the outbox, so flow
+                    # control reaches the pacing).
+                    while not state["stopped"] and (outbox or (time.monotonic() < due and not stop_asked())):
                         timeout = None if outbox else max(0.0, due - time.monotonic())
                         cond.wait(
                             timeout if poll_s is None else poll_s if timeout is None else min(poll_s, timeout)
                         )
-                    if stopping():
+                    if state["stopped"]:
                         break
-                    outbox.append((request, item))
+                    outbox.append(entry)
                     state["held"] = None
                     cond.notify_all()
                 k += 1
@@ -727,9 +744,15 @@ def stream_sweeps(
                 entry = outbox.popleft()
                 if entry is _END:
                     return
+                now = time.monotonic()
+                if isinstance(entry, _Waiting):  # refused: answered in its turn, nothing to send
+                    frame = dataclasses.replace(entry.frame, seq=state["seq"], sent_at=now)
+                    pending.append(dataclasses.replace(entry, frame=frame))
+                    state["seq"] += 1
+                    cond.notify_all()
+                    continue
                 request, item = entry
-                frame = SentFrame(state["seq"], item[0], item[1], time.monotonic())
-                pending.append(_Waiting(frame, item))
+                pending.append(_Waiting(SentFrame(state["seq"], item[0], item[1], now), item))
                 state["seq"] += 1
                 cond.notify_all()
             yield request
@@ -739,8 +762,9 @@ def stream_sweeps(
     def receiver() -> None:
         try:
             for response in call:
+                received = time.monotonic()
                 with cond:
-                    responses.append(response)
+                    responses.append((response, received))
                     cond.notify_all()
             ended: tuple[grpc.StatusCode | None, str] = (None, "")
         except grpc.RpcError as exc:
@@ -769,24 +793,26 @@ def stream_sweeps(
             with cond:
                 while True:
                     if pending and pending[0].refused is not None:
-                        waiting, response = pending.popleft(), None
+                        waiting, answer = pending.popleft(), None
                         break
                     if responses:
-                        response = responses.popleft()
+                        answer = responses.popleft()
                         waiting = pending.popleft() if pending and pending[0].refused is None else None
                         break
                     if state["ended"] is not None:
-                        waiting = response = None
+                        waiting = answer = None
                         break
                     cond.wait()
-            if waiting is None and response is None:
+            if waiting is None and answer is None:
                 break
-            if response is None:
+            if answer is None:
                 assert waiting is not None and waiting.refused is not None
                 f = waiting.frame
-                yield StreamResult(f.seq, f.frame_id, f.timestamp_ns, f.sent_at, 0.0, waiting.refused)
+                yield StreamResult(
+                    f.seq, f.frame_id, f.timestamp_ns, f.sent_at, 0.0, waiting.refused, local=True
+                )
                 continue
-            received = time.monotonic()
+            response, received = answer
             if waiting is None or response.frame_id != waiting.frame.frame_id:
                 expected = "no frame" if waiting is None else f"frame {waiting.frame.frame_id!r}"
                 raise ClientError(
@@ -803,14 +829,16 @@ def stream_sweeps(
             )
         code, details = state["ended"]
         stop_threads()
+        # Not joined for long: a sender inside the caller's iterable (a sensor with no sweep yet) would
+        # hold the break's report until the next sweep; what it takes after this is not sent.
         for thread in threads:
-            thread.join()
+            thread.join(timeout=_JOIN_S)
         with cond:
             # Sent frames never answered; a refused frame behind one of them is sent again (refused again)
-            # by a caller that reconnects, with the frames not yet sent.
+            # by a caller that reconnects, with the frames not yet sent, all in the order taken.
             unanswered = tuple(w.frame for w in pending if w.refused is None)
             unsent = [w.item for w in pending if w.refused is not None]
-            unsent += [entry[1] for entry in outbox if entry is not _END]
+            unsent += [e.item if isinstance(e, _Waiting) else e[1] for e in outbox if e is not _END]  # type: ignore[index]
             if state["held"] is not None:
                 unsent.append(state["held"])
         if code is not None or unanswered:
@@ -828,4 +856,4 @@ def stream_sweeps(
         stop_threads()
         call.cancel()
         for thread in threads:
-            thread.join(timeout=5.0)
+            thread.join(timeout=_JOIN_S)

@@ -176,7 +176,7 @@ def _frame_status_of(exc: LaserNetError) -> int:
 #: how long a connection may be quiet before the server pings the client (keepalive), milliseconds
 SERVER_KEEPALIVE_MS = 30_000
 #: the shortest interval between a client's pings that the server takes without a strike, milliseconds
-MIN_CLIENT_PING_INTERVAL_MS = 5_000
+MIN_CLIENT_PING_INTERVAL_MS = 1_000
 
 
 def _not_ready_error(engine: DetectionEngine, stopping: bool) -> NotReadyError:
@@ -864,13 +864,15 @@ def create_grpc_server(
             # Keepalive: a client whose link died without a reset (a vehicle out of coverage) would hold
             # its call, one of grpc_max_concurrent_rpcs, for good. Pinged after 30 s without a frame, it
             # is dropped unless it answers within 10 s. And clients' own pings (service.client sends
-            # one every 10 s to notice a frozen server) are welcome every 5 s, with or without data: at
-            # gRPC's defaults (5 min, 2 strikes) a quiet stream pinging every 10 s would get GOAWAY.
+            # one after 10 s of silence to notice a frozen server) are welcome every second, with or
+            # without data: at gRPC's defaults (5 min, 2 strikes) a quiet stream would get GOAWAY
+            # "too_many_pings" after 30 s. (A misspelt key is ignored without a word: this one is
+            # GRPC_ARG_HTTP2_MIN_RECV_PING_INTERVAL_WITHOUT_DATA_MS.)
             ("grpc.keepalive_time_ms", SERVER_KEEPALIVE_MS),
             ("grpc.keepalive_timeout_ms", 10_000),
             ("grpc.http2.ping_timeout_ms", 10_000),  # what gRPC core times every ping by (default 60 s)
             ("grpc.http2.max_pings_without_data", 0),
-            ("grpc.http2.min_recv_ping_interval_without_data_ms", MIN_CLIENT_PING_INTERVAL_MS),
+            ("grpc.http2.min_ping_interval_without_data_ms", MIN_CLIENT_PING_INTERVAL_MS),
         ],
     )
     servicer = _DetectorServicer(engine, settings)

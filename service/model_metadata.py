@@ -32,9 +32,10 @@ The graph's input is ``range_image`` float32[B, 5, H, W] and its outputs are :da
 
 A file is not trusted further than this contract: values must have their JSON types (``"false"`` is not a
 boolean, ``2.7`` not an iteration count), the name and version are one printable line of at most 200
-characters, class names are distinct (ignoring case), without spaces, ``,`` or ``:`` (they name the score
-floors, ``CLASS:SCORE,...``), and mean shift runs at most :data:`service.postprocess.MAX_ITERATIONS`
-iterations; a file that breaks a rule is refused at load (ModelError), its value quoted short.
+characters, class names are distinct (ignoring case), without ``,`` or ``:`` (they name the score floors,
+``CLASS:SCORE,...``) or spaces at their ends, and mean shift runs at most
+:data:`service.postprocess.MAX_ITERATIONS` iterations; a file that breaks a rule is refused at load
+(ModelError), its value quoted short.
 """
 
 from __future__ import annotations

@@ -68,6 +68,7 @@ __all__ = [
     "NmsMode",
     "PostprocessConfig",
     "RawDetections",
+    "check_class_names",
     "cluster_stages",
     "parse_score_floors",
     "postprocess",
@@ -150,7 +151,7 @@ class PostprocessConfig:
         c = len(self.class_names)
         if c == 0:
             raise ValueError("class_names must name at least one class")
-        _check_class_names(self.class_names)
+        check_class_names(self.class_names)
         if len(self.components_per_class) != c or len(self.mean_widths) != c:
             raise ValueError(
                 f"components_per_class ({len(self.components_per_class)}) and mean_widths "
@@ -251,21 +252,26 @@ class PostprocessConfig:
         return (self.min_score,) * len(self.class_names)
 
 
-def _check_class_names(names: Sequence[object]) -> None:
-    """Class names are what answers label boxes with and what score floors name (``CLASS:SCORE,...``):
-    each a non-empty string of at most ``MAX_CLASS_NAME`` printable characters without whitespace, ``,``
-    or ``:``, none twice (ignoring case)."""
+def check_class_names(names: Sequence[object]) -> None:
+    """Class names label every box and name the score floors (``CLASS:SCORE,...``): each a non-empty
+    printable string of at most ``MAX_CLASS_NAME`` characters, without ``,`` or ``:`` and without
+    spaces at its ends, none twice (ignoring case).
+
+    Raises:
+        ValueError: the first name that breaks a rule, quoted short.
+    """
     seen: set[str] = set()
     for name in names:
         if (
             not isinstance(name, str)
             or not 0 < len(name) <= MAX_CLASS_NAME
             or not name.isprintable()
-            or any(ch.isspace() or ch in ",:" for ch in name)
+            or name != name.strip()
+            or any(ch in ",:" for ch in name)
         ):
             raise ValueError(
-                f"class_names must be names of 1 to {MAX_CLASS_NAME} printable characters without spaces, "
-                f"',' or ':', got {quoted(name)}"
+                f"class_names must be printable names of 1 to {MAX_CLASS_NAME} characters, without ',' or "
+                f"':' and without spaces at their ends, got {quoted(name)}"
             )
         if name.casefold() in seen:
             raise ValueError(f"class_names must differ (ignoring case); {quoted(name)} is there twice")

@@ -486,8 +486,13 @@ def run_replay(
                     for result in stream_sweeps(
                         client, source, rate_hz=config.rate_hz, min_scores=config.min_scores, stop=stop
                     ):
-                        outage = None
+                        if not result.local:  # the server answered: the outage, if any, is over
+                            outage = None
                         meta = issued.popleft()
+                        if meta.frame_id != result.frame_id:  # the results' order is the frames' order
+                            raise AssertionError(
+                                f"frame {result.frame_id!r} answered where {meta.frame_id!r} was due"
+                            )
                         answer = response_to_dict(result.response)
                         line = {
                             "seq": meta.seq,

@@ -148,6 +148,8 @@ class ServiceProcess:
         self._exit_status = 0
         self._stopping = threading.Event()
         self._stuck = False  # detections were still running when the drain's grace ran out
+        #: set by run(): it returned with detections still running (see leave_if_abandoned)
+        self.abandoned = False
         self._signals = 0
         self.http_port: int | None = None
 
@@ -251,13 +253,8 @@ class ServiceProcess:
         # signal meanwhile (uvicorn has put the default handlers back) ends the wait the same way.
         if loader.is_alive():
             self._wait_for_loader(loader, status)
-        if self._stuck or self.engine.in_flight:
-            # A detection past the grace cannot be interrupted, and the interpreter's exit would wait for
-            # its thread (REST's worker, or gRPC's pool, joined at exit): the process would outlive its
-            # stop for good. (uvicorn's cancel of the request released REST's slot: in_flight may be 0.)
-            log.warning("detections were still running after the stop's grace; exiting without them")
-            logging.shutdown()
-            os._exit(status)
+        # uvicorn's cancel of a REST request releases its slot while its thread runs on: in_flight may read 0
+        self.abandoned = self._stuck or self.engine.in_flight > 0
         return status
 
     def _wait_for_loader(self, loader: threading.Thread, status: int) -> None:
@@ -274,6 +271,18 @@ class ServiceProcess:
             loader.join(self.settings.shutdown_grace_s)
         if loader.is_alive():
             leave(f"the model was still loading {self.settings.shutdown_grace_s:.0f} s after the stop")
+
+
+def leave_if_abandoned(process: ServiceProcess, status: int) -> int:
+    """``status``, or the end of the process (``os._exit(1)``) when ``process.run()`` returned with
+    detections still running past the stop's grace: they cannot be interrupted, and the interpreter's exit
+    would wait for their threads (REST's worker, gRPC's pool) for good. For ``lasernet serve``; code that
+    embeds a ServiceProcess decides for itself."""
+    if not process.abandoned:
+        return status
+    log.warning("detections were still running after the stop's grace; exiting 1 without them")
+    logging.shutdown()
+    os._exit(1)
 
 
 def run(settings: ServiceSettings) -> int:
@@ -296,4 +305,4 @@ def run(settings: ServiceSettings) -> int:
         log.info("authentication on: %d API key(s) accepted (the health routes and checks stay open)", keys)
     else:
         log.info("authentication off: no API key set (LASERNET_API_KEYS, LASERNET_API_KEYS_FILE)")
-    return process.run()
+    return leave_if_abandoned(process, process.run())

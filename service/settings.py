@@ -44,6 +44,10 @@ def _seconds(default: float, description: str, *, positive: bool = False) -> Any
     return Field(default=default, le=_MAX_SECONDS, allow_inf_nan=False, description=description, **bound)
 
 
+class _EncryptedKey(Exception):
+    """Raised by the passphrase callback of the TLS check: the key file is encrypted."""
+
+
 def _var(name: str) -> str:
     """A setting named with its environment variable, for messages that pydantic cannot place."""
     return f"{name} ({ENV_PREFIX}{name.upper()})"
@@ -317,12 +321,23 @@ class ServiceSettings(BaseSettings):
             return
         context = ssl.SSLContext(ssl.PROTOCOL_TLS_SERVER)
         files = f"{_var('tls_cert_file')} {self.tls_cert_file} and {_var('tls_key_file')} {self.tls_key_file}"
+
+        def no_passphrase() -> bytes:
+            # OpenSSL would prompt on the terminal for an encrypted key (and block a probe); the servers
+            # cannot take one either
+            raise _EncryptedKey
+
         try:
-            context.load_cert_chain(self.tls_cert_file, self.tls_key_file)
+            context.load_cert_chain(self.tls_cert_file, self.tls_key_file, password=no_passphrase)
+        except _EncryptedKey:
+            raise ValueError(
+                f"{_var('tls_key_file')} {self.tls_key_file} is encrypted (it asks for a passphrase); the "
+                "servers need the key unencrypted (openssl pkey -in KEY -out PLAIN)"
+            ) from None
         except ssl.SSLError as exc:
             raise ValueError(
-                f"{files} are not a PEM certificate and its private key ({exc.reason or exc}): check that "
-                "each holds what its name says and that the key is the certificate's"
+                f"{files} cannot be loaded as a TLS certificate and its private key ({exc.reason or exc}): "
+                "check that each holds what its name says and that the key is the certificate's"
             ) from None
         except OSError as exc:
             raise ValueError(f"{files} cannot be read: {exc.strerror or exc}") from None

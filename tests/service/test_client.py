@@ -309,6 +309,87 @@ def test_a_sweep_the_client_cannot_send_is_answered_in_its_turn_and_the_stream_g
     ]  # fmt: skip
 
 
+class _SlowTransport:
+    """A StreamDetect whose transport takes each request ``write_s`` late and answers it OK (then, with
+    ``fail_after``, breaks as UNAVAILABLE): the HTTP/2 window of a slow or frozen server, which a real
+    loopback server does not hold steadily enough for the timing these tests need."""
+
+    def __init__(self, write_s: float, fail_after: int | None = None) -> None:
+        self.write_s, self.fail_after = write_s, fail_after
+
+    def StreamDetect(self, requests, metadata=()):
+        answers: queue.Queue = queue.Queue()
+
+        def consume() -> None:
+            for n, request in enumerate(requests, start=1):
+                time.sleep(self.write_s)
+                answers.put(pb.DetectResponse(frame_id=request.frame_id, status=pb.FRAME_STATUS_OK))
+                if self.fail_after is not None and n >= self.fail_after:
+                    answers.put("break")
+                    return
+            answers.put(None)
+
+        threading.Thread(target=consume, daemon=True).start()
+
+        class Call:
+            def __iter__(self):
+                while (answer := answers.get()) is not None:
+                    if answer == "break":
+                        raise _Unavailable()
+                    yield answer
+
+            def cancel(self) -> None:
+                pass
+
+        return Call()
+
+
+class _Unavailable(grpc.RpcError):
+    def code(self):
+        return grpc.StatusCode.UNAVAILABLE
+
+    def details(self):
+        return "gone"
+
+
+def test_a_refused_sweep_keeps_its_turn_behind_a_frame_the_transport_has_not_taken() -> None:
+    good, bad = np.zeros((10, 4), np.float32), np.zeros((10, 3), np.float32)
+    frames = [("f0", 0, good), ("f1", 1, good), ("f2", 2, bad), ("f3", 3, good)]
+    with DetectorClient("127.0.0.1:1") as client:
+        client._stub = _SlowTransport(write_s=0.3)
+        stop = threading.Event()
+        threading.Timer(0.15, stop.set).start()  # while f1 waits for the transport, f2 refused behind it
+        results = list(stream_sweeps(client, iter(frames), rate_hz=None, stop=stop))
+        assert [(r.frame_id, r.status, r.local) for r in results] == [
+            ("f0", "OK", False), ("f1", "OK", False), ("f2", "INVALID_ARGUMENT", True)
+        ]  # fmt: skip
+        assert [r.seq for r in results] == [0, 1, 2]
+        client._stub = _SlowTransport(write_s=0.3, fail_after=1)
+        with pytest.raises(StreamBrokenError) as info:
+            list(stream_sweeps(client, iter(frames), rate_hz=None))
+        assert [item[0] for item in info.value.unsent] == ["f1", "f2"]  # in the order taken
+
+
+def test_a_frame_taken_before_a_stop_is_sent_and_a_float_timestamp_does_not_end_the_stream() -> None:
+    good, bad = np.zeros((10, 4), np.float32), np.zeros((10, 3), np.float32)
+    with DetectorClient("127.0.0.1:1") as client:
+        client._stub = _SlowTransport(write_s=0.0)
+        taken: list[str] = []
+
+        def sensor():
+            for i in range(100):
+                taken.append(f"f{i}")
+                yield f"f{i}", i, good
+
+        stop = threading.Event()
+        threading.Timer(0.25, stop.set).start()
+        results = list(stream_sweeps(client, sensor(), rate_hz=10.0, stop=stop))
+        assert [r.frame_id for r in results] == taken  # the frame held for its send time went too
+        frames = [("a", 1.7e18, good), ("b", 1.7e18, bad), ("c", 1.7e18, good)]  # time.time() * 1e9
+        results = list(stream_sweeps(client, iter(frames), rate_hz=None))
+        assert [r.status for r in results] == ["OK", "INVALID_ARGUMENT", "OK"]
+
+
 def test_a_stream_stopped_by_its_event_answers_what_it_sent_and_ends_normally(
     client: DetectorClient, simulated_sweep: Sweep
 ) -> None:
@@ -331,6 +412,26 @@ def test_a_stream_stopped_by_its_event_answers_what_it_sent_and_ends_normally(
     assert [r.seq for r in results] == list(range(len(results)))
     # Nothing sent was left unanswered (no StreamBrokenError); at most the frame the sender held back.
     assert len(taken) - len(results) <= 1
+
+
+def test_a_quiet_stream_that_pings_the_server_is_not_cut_off(server, simulated_sweep: Sweep) -> None:
+    """A sensor that pauses: the client pings every keepalive_s of silence, which the server must take
+    (at gRPC's defaults, 5 min between pings and 2 strikes, it answers the third with GOAWAY
+    too_many_pings and the stream breaks)."""
+    feed: queue.Queue = queue.Queue()
+
+    def frames():
+        while (item := feed.get()) is not None:
+            yield item
+
+    with DetectorClient(target(server), keepalive_s=2) as client:
+        stream = stream_sweeps(client, frames(), rate_hz=None)
+        feed.put(("before", 1, simulated_sweep))
+        assert next(stream).ok
+        time.sleep(8.0)  # four pings' worth of silence
+        feed.put(("after", 2, simulated_sweep))
+        feed.put(None)
+        assert [r.status for r in stream] == ["OK"]
 
 
 def test_a_frozen_server_breaks_the_stream_as_unavailable_instead_of_leaving_it_waiting(

@@ -5,6 +5,7 @@ from __future__ import annotations
 import io
 import json
 import math
+import subprocess
 import threading
 import time
 import tracemalloc
@@ -140,9 +141,27 @@ def test_tls_files_that_do_not_load_are_refused_naming_the_settings(tmp_path) ->
         (certs.server_cert, certs.client_key),  # the key of another certificate
     ):
         with pytest.raises(
-            LaserNetError, match=r"LASERNET_TLS_CERT_FILE.*LASERNET_TLS_KEY_FILE.*are not a PEM"
+            LaserNetError, match=r"LASERNET_TLS_CERT_FILE.*LASERNET_TLS_KEY_FILE.*cannot be loaded as a TLS"
         ):
             load_settings(tls_cert_file=cert, tls_key_file=key)
+    encrypted = tmp_path / "encrypted.key"  # OpenSSL would prompt for its passphrase on the terminal
+    subprocess.run(
+        [
+            "openssl",
+            "pkey",
+            "-in",
+            str(certs.server_key),
+            "-aes256",
+            "-passout",
+            "pass:secret",
+            "-out",
+            str(encrypted),
+        ],
+        check=True,
+        capture_output=True,
+    )
+    with pytest.raises(LaserNetError, match=r"LASERNET_TLS_KEY_FILE.*is encrypted"):
+        load_settings(tls_cert_file=certs.server_cert, tls_key_file=encrypted)
     with pytest.raises(LaserNetError, match=r"LASERNET_GRPC_CLIENT_CA_FILE.*is not a readable PEM file"):
         load_settings(
             tls_cert_file=certs.server_cert, tls_key_file=certs.server_key, grpc_client_ca_file=garbage

@@ -497,7 +497,7 @@ def test_a_detection_still_running_after_the_grace_does_not_keep_the_process_ali
             f"""
             import threading, time, httpx
             from service.engine import DetectionEngine
-            from service.server import ServiceProcess
+            from service.server import ServiceProcess, leave_if_abandoned
             from service.settings import ServiceSettings
 
             class Stuck(DetectionEngine):
@@ -519,15 +519,45 @@ def test_a_detection_still_running_after_the_grace_does_not_keep_the_process_ali
                 entered.wait(30)
                 service.shutdown()
             threading.Thread(target=client, daemon=True).start()
-            raise SystemExit(service.run())
+            raise SystemExit(leave_if_abandoned(service, service.run()))
             """
         )
     )
     start = time.monotonic()
     result = subprocess.run([sys.executable, str(script)], capture_output=True, text=True, timeout=60)
-    assert result.returncode == 0, result.stderr
-    assert "detections were still running after the stop's grace; exiting without them" in result.stderr
+    assert result.returncode == 1, result.stderr
+    assert "detections were still running after the stop's grace; exiting 1 without them" in result.stderr
     assert time.monotonic() - start < 30
+
+
+def test_an_embedded_service_returns_from_run_with_a_detection_past_the_grace(
+    tiny_model_path, simulated_sweep
+):
+    """Only `lasernet serve` ends the process for a detection past the grace: code that embeds a
+    ServiceProcess (this test) gets run()'s status back, with ``abandoned`` saying what happened."""
+    from service.server import ServiceProcess
+
+    settings = ServiceSettings(model=tiny_model_path, http_port=0, grpc_port=0, shutdown_grace_s=1)
+    engine = _GatedEngine(settings)
+    service = ServiceProcess(settings, engine=engine)
+    status: list[int] = []
+    runner = threading.Thread(target=lambda: status.append(service.run()))
+    runner.start()
+    try:
+        _wait_started(service, engine, runner)
+        data = simulated_sweep.points.astype("<f4").tobytes()
+        base = f"http://127.0.0.1:{service.http_port}"
+        threading.Thread(
+            target=lambda: httpx.post(f"{base}/v1/detect", content=data, timeout=30), daemon=True
+        ).start()
+        assert engine.entered.wait(10)
+        service.shutdown()
+        runner.join(20)
+        assert not runner.is_alive() and status == [0] and service.abandoned
+    finally:
+        engine.gate.set()
+        if runner.is_alive():
+            runner.join(30)
 
 
 def test_shutdown_takes_one_grace_period_even_with_an_upload_still_arriving(tiny_model_path, simulated_sweep):
