@@ -445,12 +445,12 @@ def _wait_started(service, engine, runner: threading.Thread, timeout_s: float = 
         time.sleep(0.01)
 
 
-def test_shutdown_turns_readiness_false_lets_in_flight_finish_and_refuses_new(
-    tiny_model_path, simulated_sweep
-):
+def _run_gated(model: Path, grace_s: float):
+    """A ServiceProcess over a _GatedEngine running on a thread, listening and loaded:
+    (service, engine, runner thread, [run()'s status once it returns])."""
     from service.server import ServiceProcess
 
-    settings = ServiceSettings(model=tiny_model_path, http_port=0, grpc_port=0, shutdown_grace_s=20)
+    settings = ServiceSettings(model=model, http_port=0, grpc_port=0, shutdown_grace_s=grace_s)
     engine = _GatedEngine(settings)
     service = ServiceProcess(settings, engine=engine)
     status: list[int] = []
@@ -458,6 +458,18 @@ def test_shutdown_turns_readiness_false_lets_in_flight_finish_and_refuses_new(
     runner.start()
     try:
         _wait_started(service, engine, runner)
+    except BaseException:
+        service.shutdown()
+        runner.join(30)
+        raise
+    return service, engine, runner, status
+
+
+def test_shutdown_turns_readiness_false_lets_in_flight_finish_and_refuses_new(
+    tiny_model_path, simulated_sweep
+):
+    service, engine, runner, status = _run_gated(tiny_model_path, 20)
+    try:
         base = f"http://127.0.0.1:{service.http_port}"
         data = simulated_sweep.points.astype("<f4").tobytes()
         in_flight: list[httpx.Response] = []
@@ -535,16 +547,8 @@ def test_an_embedded_service_returns_from_run_with_a_detection_past_the_grace(
 ):
     """Only `lasernet serve` ends the process for a detection past the grace: code that embeds a
     ServiceProcess (this test) gets run()'s status back, with ``abandoned`` saying what happened."""
-    from service.server import ServiceProcess
-
-    settings = ServiceSettings(model=tiny_model_path, http_port=0, grpc_port=0, shutdown_grace_s=1)
-    engine = _GatedEngine(settings)
-    service = ServiceProcess(settings, engine=engine)
-    status: list[int] = []
-    runner = threading.Thread(target=lambda: status.append(service.run()))
-    runner.start()
+    service, engine, runner, status = _run_gated(tiny_model_path, 1)
     try:
-        _wait_started(service, engine, runner)
         data = simulated_sweep.points.astype("<f4").tobytes()
         base = f"http://127.0.0.1:{service.http_port}"
         threading.Thread(
