@@ -52,6 +52,13 @@ def add_serve_command(sub: argparse._SubParsersAction) -> None:
     p.set_defaults(handler=_cmd_serve)
 
 
+#: the settings serve takes as flags, each ``--`` + its name with dashes
+_FLAG_SETTINGS = (
+    "model", "host", "http_port", "grpc_port", "threads", "flip_average", "postprocess", "max_in_flight",
+    "stream_policy", "log_level",
+)  # fmt: skip
+
+
 def _cmd_serve(args: argparse.Namespace) -> int:
     from service.server import run
     from service.settings import load_settings
@@ -67,6 +74,7 @@ def _cmd_serve(args: argparse.Namespace) -> int:
         max_in_flight=args.max_in_flight,
         stream_policy=args.stream_policy,
         log_level=args.log_level,
+        flags={name: "--" + name.replace("_", "-") for name in _FLAG_SETTINGS},
     )
     # A model file that is not there ends serve in one line before anything binds; one that is there
     # loads in the background (readiness false meanwhile), and a corrupt one ends serve from there.

@@ -390,12 +390,13 @@ def misspelled_variables(environ: Mapping[str, str]) -> list[str]:
     return problems
 
 
-def load_settings(**overrides: object) -> ServiceSettings:
+def load_settings(*, flags: Mapping[str, str] | None = None, **overrides: object) -> ServiceSettings:
     """Build settings from the environment with ``overrides`` (command-line flags) on top.
 
-    ``None`` overrides are dropped (a flag not given). Raises :class:`~service.errors.LaserNetError` with
-    one line per bad setting; unlike pydantic's own message it never echoes input values, which may be
-    secrets (API keys).
+    ``None`` overrides are dropped (a flag not given). flags: the command-line flag of each override that
+    came from one (setting → ``--flag``), so that its error names the flag the user typed rather than the
+    variable. Raises :class:`~service.errors.LaserNetError` with one line per bad setting; unlike
+    pydantic's own message it never echoes input values, which may be secrets (API keys).
     """
     from pydantic import ValidationError
 
@@ -408,5 +409,9 @@ def load_settings(**overrides: object) -> ServiceSettings:
         problems = []
         for error in exc.errors(include_url=False, include_input=False):
             where = ".".join(str(part) for part in error["loc"])
-            problems.append(f"{_var(where) if where else 'settings'}: {error['msg']}")
+            if where in given and flags and where in flags:
+                name = f"{flags[where]} (the {where} setting)"
+            else:
+                name = _var(where) if where else "settings"
+            problems.append(f"{name}: {error['msg']}")
         raise LaserNetError("invalid settings: " + "; ".join(problems)) from None

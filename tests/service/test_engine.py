@@ -168,6 +168,16 @@ def test_tls_files_that_do_not_load_are_refused_naming_the_settings(tmp_path) ->
         )
 
 
+def test_a_bad_flag_is_named_as_the_flag_and_a_bad_variable_as_the_variable(monkeypatch) -> None:
+    monkeypatch.setenv("LASERNET_MAX_IN_FLIGHT", "0")
+    with pytest.raises(LaserNetError) as info:
+        load_settings(threads=0, flags={"threads": "--threads", "max_in_flight": "--max-in-flight"})
+    message = str(info.value)
+    assert "--threads (the threads setting)" in message and "LASERNET_THREADS" not in message
+    # not given as a flag: the environment's value, named by its variable
+    assert "max_in_flight (LASERNET_MAX_IN_FLIGHT)" in message and "--max-in-flight" not in message
+
+
 def test_bad_settings_name_the_variable_and_never_echo_secrets(monkeypatch):
     monkeypatch.setenv("LASERNET_API_KEYS", "super-secret-key")
     with pytest.raises(LaserNetError) as info:
