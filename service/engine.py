@@ -66,6 +66,7 @@ from service.errors import (
 from service.log_budget import LogBudget
 from service.metrics import ServiceMetrics
 from service.postprocess import PostprocessConfig
+from service.rings import FIELD_WITHOUT_RING
 from service.settings import ServiceSettings
 from service.sweep import (
     DEFAULT_FIELDS,
@@ -408,9 +409,12 @@ class DetectionEngine:
         media_type: str = "application/octet-stream",
         fields: Sequence[str] | None = None,
         max_bytes: int | _SettingsLimit | None = _SETTINGS_LIMIT,
+        ring_method: str | None = None,
     ) -> str:
         """The checks of :meth:`decode` that read no point: the size, the media type, ``fields``, and what
-        the length (packed float32) or the header (npy) says. Constant time for packed bodies; an npy
+        the length (packed float32) or the header (npy) says; and, when ``ring_method`` (None: the
+        settings' default) is ``field``, that the layout has a ring column (what :meth:`detect` would
+        refuse; a JSON body's rows are not looked at). Constant time for packed bodies; an npy
         header is parsed, microseconds for what numpy.save writes and up to tens of milliseconds for
         the longest header accepted (10 kB), whatever the body's size.
 
@@ -425,12 +429,21 @@ class DetectionEngine:
         """
         kind = self._check_envelope(data, media_type, fields, max_bytes)
         limit = self.settings.max_points
+        layout: Sequence[str] | None = None
         if kind == "application/octet-stream":
-            check_packed_size(
-                memoryview(data).nbytes, DEFAULT_FIELDS if fields is None else fields, max_points=limit
-            )
-        elif kind == "application/x-npy" and check_npy_header(data, max_points=limit) == 0:
-            raise InvalidSweepError(_NO_POINTS)
+            layout = DEFAULT_FIELDS if fields is None else fields
+            check_packed_size(memoryview(data).nbytes, layout, max_points=limit)
+        elif kind == "application/x-npy":
+            header = check_npy_header(data, max_points=limit)
+            if header.rows == 0:
+                raise InvalidSweepError(_NO_POINTS)
+            layout = header.fields
+        if (
+            layout is not None
+            and "ring" not in layout
+            and (ring_method or self.settings.ring_method) == "field"
+        ):
+            raise InvalidSweepError(FIELD_WITHOUT_RING)
         return kind
 
     def _check_envelope(

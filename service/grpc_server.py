@@ -470,7 +470,12 @@ class _DetectorServicer(pb_grpc.DetectorServicer):
                 f"({','.join(KNOWN_FIELDS)}), each once"
             )
         # grpc_max_message_bytes bounds a message before it is read (not max_body_bytes)
-        self._engine.check_body(request.points, fields=list(request.fields) or None, max_bytes=None)
+        self._engine.check_body(
+            request.points,
+            fields=list(request.fields) or None,
+            max_bytes=None,
+            ring_method=_RING_METHODS[request.ring_method],
+        )
         return request
 
     def _run(

@@ -589,6 +589,7 @@ async def detect(request: Request, engine: Engine) -> Response:
     deadline = arrival + settings.request_timeout_s
     # The body first, under a slot of its own: a slow upload must not hold a detection slot, which
     # REST and gRPC share.
+    check, ring_method = engine.check_body, params.ring_method
     with engine.receiving():
         body = await _read_body(request, settings.max_body_bytes, deadline, settings.request_timeout_s)
         # What the length or an npy header shows wrong is a 4xx before a detection slot is taken, even
@@ -597,10 +598,10 @@ async def detect(request: Request, engine: Engine) -> Response:
         # header is parsed off the event loop (a hostile 10 kB one takes tens of ms).
         if media_kind(media_type) == "application/x-npy":
             await anyio.to_thread.run_sync(
-                functools.partial(engine.check_body, body, media_type=media_type, fields=layout)
+                functools.partial(check, body, media_type=media_type, fields=layout, ring_method=ring_method)
             )
         else:
-            engine.check_body(body, media_type=media_type, fields=layout)
+            check(body, media_type=media_type, fields=layout, ring_method=ring_method)
     with engine.admit():
         limiter: anyio.CapacityLimiter = request.app.state.limiter
 

@@ -42,6 +42,13 @@ _CHUNK = 1 << 14
 _TWO_PI = 2.0 * math.pi
 
 
+#: the refusal of ring method 'field' for a sweep without a ring field (also the servers' check before a slot)
+FIELD_WITHOUT_RING = (
+    "ring method 'field' needs a ring field in the sweep; this one has none "
+    "(use 'order' for a KITTI .bin, or 'geometry' / 'auto')"
+)
+
+
 def azimuth(xyz: np.ndarray) -> np.ndarray:
     """Azimuth ``atan2(y, x)`` in radians, [-π, π], of ``xyz: float[N, ≥2]``, in xyz's precision
     (float32[N] for sweeps: the range image stores float32 anyway, and it halves the memory traffic)."""
@@ -384,10 +391,7 @@ def assign_rings(
     n = int(xyz.shape[0])
     if method == "field" or (method == "auto" and ring is not None):
         if ring is None:
-            raise InvalidSweepError(
-                "ring method 'field' needs a ring field in the sweep; this one has none "
-                "(use 'order' for a KITTI .bin, or 'geometry' / 'auto')"
-            )
+            raise InvalidSweepError(FIELD_WITHOUT_RING)
         return RingAssignment("field", None, _check_field(ring, n, sensor), n)
     if n == 0:
         return RingAssignment("geometry" if method == "geometry" else "order", None, np.zeros(0, np.int16), 0)

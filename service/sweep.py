@@ -21,7 +21,7 @@ import re
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import BinaryIO
+from typing import BinaryIO, NamedTuple
 
 import numpy as np
 import numpy.lib.format as npy_format
@@ -509,8 +509,15 @@ def _npy_head(view: memoryview) -> io.BytesIO:
     return io.BytesIO(view[: 8 + 4 + _MAX_NPY_HEADER_BYTES])
 
 
-def check_npy_header(data: bytes | memoryview, *, max_points: int = DEFAULT_MAX_POINTS) -> int:
-    """The row count an ``.npy`` payload's header promises: what :func:`sweep_from_npy_bytes` checks
+class NpyHeader(NamedTuple):
+    """What an ``.npy`` payload's header promises: its rows and the sweep fields its columns are."""
+
+    rows: int
+    fields: tuple[str, ...]
+
+
+def check_npy_header(data: bytes | memoryview, *, max_points: int = DEFAULT_MAX_POINTS) -> NpyHeader:
+    """The rows and fields an ``.npy`` payload's header promises: what :func:`sweep_from_npy_bytes` checks
     before it reads a value (magic, version, header, dtype, shape, the count against ``max_points``, the
     data's length), reading the header only.
 
@@ -519,7 +526,8 @@ def check_npy_header(data: bytes | memoryview, *, max_points: int = DEFAULT_MAX_
     """
     limit = check_max_points(max_points)
     view = _byte_view(data, ".npy payload")
-    return _read_npy_header(_npy_head(view), view.nbytes, limit).shape[0]
+    layout = _read_npy_header(_npy_head(view), view.nbytes, limit)
+    return NpyHeader(layout.shape[0], layout.fields)
 
 
 def sweep_from_json_points(

@@ -354,6 +354,8 @@ def test_a_request_malformed_in_its_length_or_fields_is_invalid_argument_even_wh
             (pb.DetectRequest(points=points, ring_method=99), "unknown ring_method"),
             # refused by its count, before a list of the names is built
             (pb.DetectRequest(points=points, fields=["x"] * 100_000), "100000 names; at most 5"),
+            # laser ids from a field the layout does not have
+            (pb.DetectRequest(points=points, ring_method=pb.RING_METHOD_FIELD), "needs a ring field"),
         ):
             code, details = rpc_code(lambda r=request: stub.Detect(r, timeout=WAIT_S))
             assert code is grpc.StatusCode.INVALID_ARGUMENT and said in details, details
@@ -368,7 +370,7 @@ def test_a_request_malformed_in_its_length_or_fields_is_invalid_argument_even_wh
         assert running.result(timeout=WAIT_S).status == pb.FRAME_STATUS_OK
         code, details = rpc_code(lambda: stub.Detect(pb.DetectRequest(points=nan.tobytes()), timeout=WAIT_S))
         assert code is grpc.StatusCode.INVALID_ARGUMENT and "NaN" in details
-    assert requests_total(engine, "Detect", "invalid_argument") == 5
+    assert requests_total(engine, "Detect", "invalid_argument") == 6
     assert engine.in_flight == 0
 
 

@@ -511,6 +511,8 @@ def test_a_body_malformed_in_its_length_or_header_is_a_4xx_even_while_every_slot
             assert columns.status_code == 400 and "expected [N, 4]" in error_of(columns)["message"]
             rows = post(url, npy_bytes(np.zeros((0, 4), np.float32)), media_type="application/x-npy")
             assert rows.status_code == 400 and "no points" in error_of(rows)["message"]
+            ringless = post(url, small_bytes, params={"ring_method": "field"})  # x,y,z,intensity rows
+            assert ringless.status_code == 400 and "needs a ring field" in error_of(ringless)["message"]
             fields = post(url, small_bytes[: 3 * 16], params={"fields": "x,y,z,intensity,ring"})
             assert fields.status_code == 400 and "not a multiple of 20" in error_of(fields)["message"]
             points = np.frombuffer(small_bytes, "<f4").copy()
@@ -522,7 +524,7 @@ def test_a_body_malformed_in_its_length_or_header_is_a_4xx_even_while_every_slot
         assert slow.result(timeout=30).status_code == 200
         nan = post(url, points.tobytes())  # the slot free: decoded, and refused for what it holds
         assert nan.status_code == 400 and "NaN" in error_of(nan)["message"], nan.text
-        assert requests_count(metric_samples(url), "invalid_argument") == 5
+        assert requests_count(metric_samples(url), "invalid_argument") == 6
 
 
 class SlowDecodeEngine(DetectionEngine):

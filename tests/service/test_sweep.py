@@ -644,7 +644,7 @@ def test_the_length_and_header_checks_refuse_what_the_decoders_refuse_before_rea
     for check, decode in (
         (lambda: check_packed_size(len(data)), lambda: sweep_from_bytes(data)),
         (lambda: check_packed_size(len(data), RING_FIELDS), lambda: sweep_from_bytes(data, RING_FIELDS)),
-        (lambda: check_npy_header(data), lambda: sweep_from_npy_bytes(data)),
+        (lambda: check_npy_header(data).rows, lambda: sweep_from_npy_bytes(data)),
     ):
         try:
             rows = check()
@@ -664,14 +664,14 @@ def test_the_header_check_reads_neither_the_values_nor_a_copy_of_the_payload(
     rng: np.random.Generator,
 ) -> None:
     nan = npy_bytes(np.full((2, 4), np.nan, "<f4"))
-    assert check_npy_header(nan) == 2  # refused only when decoded
+    assert check_npy_header(nan) == (2, ("x", "y", "z", "intensity"))  # refused only when decoded
     with pytest.raises(InvalidSweepError, match="non-finite"):
         sweep_from_npy_bytes(nan)
-    assert check_packed_size(0) == 0 and check_npy_header(npy_bytes(np.zeros((0, 5), "<f4"))) == 0
+    assert check_packed_size(0) == 0 and check_npy_header(npy_bytes(np.zeros((0, 5), "<f4"))).rows == 0
     large = npy_bytes(rng.standard_normal((500_000, 4)).astype("<f4"))  # 8 MB
     tracemalloc.start()
     try:
-        assert check_npy_header(large, max_points=1_000_000) == 500_000
+        assert check_npy_header(large, max_points=1_000_000).rows == 500_000
         peak = tracemalloc.get_traced_memory()[1]
     finally:
         tracemalloc.stop()
