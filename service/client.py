@@ -535,26 +535,34 @@ class DetectorClient:
         only says its deadline passed, one that does not wait fails with the last connection error (a
         refused port, a TLS handshake that failed on the certificate, an HTTP/1 server at the port)."""
         try:
-            self._health.Check(health_pb2.HealthCheckRequest(), timeout=1.0, metadata=self._metadata)
+            self._health.Check(health_pb2.HealthCheckRequest(), timeout=0.5, metadata=self._metadata)
         except grpc.RpcError as exc:
             if exc.code() is grpc.StatusCode.UNAVAILABLE and exc.details():
                 return f"could not connect: {_one_line(exc.details())}"
         return "could not connect"
 
-    def wait_ready(self, timeout_s: float = 10.0, *, service: str = "") -> None:
+    def wait_ready(
+        self, timeout_s: float = 10.0, *, service: str = "", stop: threading.Event | None = None
+    ) -> None:
         """Block until the server's health service answers SERVING (the model is loaded and warm).
 
-        Connection attempts and NOT_SERVING answers are retried until ``timeout_s`` has passed.
+        Connection attempts and NOT_SERVING answers are retried until ``timeout_s`` has passed, or until
+        ``stop`` is set (looked at every quarter second).
 
         Raises:
             ClientError: UNAVAILABLE when the server could not be reached, or did not turn SERVING, in
-                time (the message names the target and the last thing seen).
+                time (the message names the target and the last thing seen); CANCELLED when ``stop`` was
+                set first.
         """
         _check_timeout(timeout_s)
         deadline = time.monotonic() + timeout_s
         last = "no answer"
         pause = 0.02
         while True:
+            if stop is not None and stop.is_set():
+                raise ClientError(
+                    grpc.StatusCode.CANCELLED, "stopped", self.target, f"stopped waiting for {self.target}"
+                )
             remaining = deadline - time.monotonic()
             if remaining <= 0:
                 break
@@ -563,7 +571,7 @@ class DetectorClient:
                 # of failing at the first refused connection.
                 answer = self._health.Check(
                     health_pb2.HealthCheckRequest(service=service),
-                    timeout=remaining,
+                    timeout=remaining if stop is None else min(remaining, 0.25),
                     metadata=self._metadata,
                     wait_for_ready=True,
                 )
@@ -580,7 +588,7 @@ class DetectorClient:
                     ) from None
                 last = f"{code.name}: {_one_line(exc.details() or '')}"
                 if code is grpc.StatusCode.DEADLINE_EXCEEDED:
-                    last = self._connect_failure()
+                    last = "could not connect"  # why, once the time is up (_connect_failure)
             else:
                 status = health_pb2.HealthCheckResponse.ServingStatus.Name(answer.status)
                 if answer.status == health_pb2.HealthCheckResponse.SERVING:
@@ -588,6 +596,8 @@ class DetectorClient:
                 last = f"health status {status}"
             time.sleep(min(pause, max(0.0, deadline - time.monotonic())))
             pause = min(2 * pause, 0.5)
+        if last == "could not connect":
+            last = self._connect_failure()
         raise ClientError(
             grpc.StatusCode.UNAVAILABLE,
             last,

@@ -391,10 +391,10 @@ def _client(config: ReplayConfig) -> DetectorClient:
     )
 
 
-def _connect(config: ReplayConfig, timeout_s: float) -> DetectorClient:
+def _connect(config: ReplayConfig, timeout_s: float, stop: threading.Event | None = None) -> DetectorClient:
     client = _client(config)
     try:
-        client.wait_ready(timeout_s)
+        client.wait_ready(timeout_s, stop=stop)
     except BaseException:
         client.close()
         raise
@@ -459,8 +459,11 @@ def run_replay(
                 return
 
     try:
-        client = _connect(config, config.connect_timeout_s)
+        client = _connect(config, config.connect_timeout_s, stop)
     except ClientError as exc:
+        if stop is not None and stop.is_set():  # Ctrl-C while connecting: nothing was sent
+            summary.interrupted = True
+            return summary
         plaintext = not config.tls and config.root_certificates is None
         raise ReplayError(
             f"cannot reach the LaserNet server at {config.target} within {config.connect_timeout_s:g} s "
@@ -597,8 +600,10 @@ def _reconnect(
         if remaining <= 0:
             break
         try:
-            return _connect(config, min(config.connect_timeout_s, remaining))
+            return _connect(config, min(config.connect_timeout_s, remaining), stop)
         except ClientError as exc:
+            if stop is not None and stop.is_set():
+                return None
             if exc.code not in RETRYABLE_CODES:
                 raise ReplayError(str(exc), summary) from None
             last = exc.details

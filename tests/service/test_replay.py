@@ -206,6 +206,27 @@ def test_the_first_ctrl_c_or_sigterm_stops_the_command_with_a_line_for_every_fra
     assert [line["seq"] for line in lines] == list(range(len(lines)))
 
 
+def test_ctrl_c_while_connecting_stops_at_once_not_after_the_connect_timeout(
+    drive: Path, tmp_path: Path
+) -> None:
+    with unused_port() as port:
+        command = [sys.executable, "-m", "service.cli", "replay", str(drive), "--server", f"127.0.0.1:{port}",
+                   "--connect-timeout", "60", "--out", str(tmp_path / "never.jsonl"), "--quiet"]  # fmt: skip
+        process = subprocess.Popen(command, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+        try:
+            time.sleep(1.5)  # started, and waiting for a server that is not there
+            start = time.monotonic()
+            process.send_signal(signal.SIGINT)
+            stdout, stderr = process.communicate(timeout=WAIT_S)
+        finally:
+            if process.poll() is None:
+                process.kill()
+                process.wait()
+    assert process.returncode == 130, stderr
+    assert time.monotonic() - start < 5.0 and "Traceback" not in stderr
+    assert "interrupted" in stdout and summary_numbers(stdout)["sent"] == 0
+
+
 def test_a_stream_refused_at_once_backs_off_and_gives_up_within_the_reconnect_timeout(
     detector: Detector, drive: Path, tmp_path: Path
 ) -> None:
