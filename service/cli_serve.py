@@ -52,18 +52,12 @@ def add_serve_command(sub: argparse._SubParsersAction) -> None:
     p.set_defaults(handler=_cmd_serve)
 
 
-#: the settings serve takes as flags, each ``--`` + its name with dashes
-_FLAG_SETTINGS = (
-    "model", "host", "http_port", "grpc_port", "threads", "flip_average", "postprocess", "max_in_flight",
-    "stream_policy", "log_level",
-)  # fmt: skip
-
-
 def _cmd_serve(args: argparse.Namespace) -> int:
     from service.server import run
     from service.settings import load_settings
 
-    settings = load_settings(
+    # each a flag, ``--`` + the setting's name with dashes
+    from_flags = dict(
         model=args.model,
         host=args.host,
         http_port=args.http_port,
@@ -74,8 +68,8 @@ def _cmd_serve(args: argparse.Namespace) -> int:
         max_in_flight=args.max_in_flight,
         stream_policy=args.stream_policy,
         log_level=args.log_level,
-        flags={name: "--" + name.replace("_", "-") for name in _FLAG_SETTINGS},
     )
+    settings = load_settings(**from_flags, flags={name: "--" + name.replace("_", "-") for name in from_flags})
     # A model file that is not there ends serve in one line before anything binds; one that is there
     # loads in the background (readiness false meanwhile), and a corrupt one ends serve from there.
     from service.detector import default_model_path

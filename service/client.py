@@ -711,12 +711,13 @@ def stream_sweeps(
                     )
                     client._check_size(entry[0])
                 except (ValueError, TypeError, ClientError) as exc:  # this sweep cannot be sent; the next may
+                    stamp = _as_timestamp(timestamp_ns)
                     entry = _Waiting(
-                        SentFrame(-1, str(frame_id), _as_timestamp(timestamp_ns), 0.0),
+                        SentFrame(-1, str(frame_id), stamp, 0.0),  # its seq and time when it joins pending
                         item,
                         detector_pb2.DetectResponse(
                             frame_id=str(frame_id),
-                            timestamp_ns=_as_timestamp(timestamp_ns),
+                            timestamp_ns=stamp,
                             status=detector_pb2.FRAME_STATUS_INVALID_ARGUMENT,
                             message=f"not sent: {_one_line(str(exc))}",
                         ),

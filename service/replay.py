@@ -421,6 +421,7 @@ def run_replay(
     """
     err = sys.stderr if stderr is None else stderr
     rng = random.Random() if rng is None else rng
+    stop = threading.Event() if stop is None else stop  # one that is never set: a replay to its end
     layout, files = find_sweeps(config.directory)
     summary = ReplaySummary(target=config.target, layout=layout, files=len(files))
     write_lock = threading.Lock()
@@ -461,7 +462,7 @@ def run_replay(
     try:
         client = _connect(config, config.connect_timeout_s, stop)
     except ClientError as exc:
-        if stop is not None and stop.is_set():  # Ctrl-C while connecting: nothing was sent
+        if stop.is_set():  # Ctrl-C while connecting: nothing was sent
             summary.interrupted = True
             return summary
         plaintext = not config.tls and config.root_certificates is None
@@ -521,12 +522,12 @@ def run_replay(
                     # What is left in `issued` was taken from the folder but not sent: sent next.
                     source = itertools.chain(exc.unsent, source)
                     client.close()
-                    if stop is not None and stop.is_set():
+                    if stop.is_set():
                         break
                     if exc.code not in RETRYABLE_CODES:
                         raise ReplayError(
-                            f"the server at {config.target} ended the stream ({exc.code.name}: "
-                            f"{' '.join(exc.details.split())}){_remedy(exc.code, config)}",
+                            f"the server at {config.target} ended the stream ({reason})"
+                            + _remedy(exc.code, config),
                             summary,
                         ) from None
                     warn(f"{exc}; reconnecting")
@@ -537,7 +538,7 @@ def run_replay(
                         break
                     summary.reconnects += 1
                     warn(f"reconnected to {config.target}")
-        summary.interrupted = stop is not None and stop.is_set()
+        summary.interrupted = stop.is_set()
     except KeyboardInterrupt:
         summary.interrupted = True
     finally:
@@ -580,7 +581,7 @@ def _reconnect(
     outage: _Outage,
     rng: random.Random,
     summary: ReplaySummary,
-    stop: threading.Event | None = None,
+    stop: threading.Event,
 ) -> DetectorClient | None:
     """A client of a ready server, with back-off, within ``reconnect_timeout_s`` of the outage's start
     (not of this break's); None when ``stop`` was set meanwhile."""
@@ -591,18 +592,15 @@ def _reconnect(
             break
         delay = min(config.backoff.delay(outage.attempts, rng), remaining)
         outage.attempts += 1
-        if stop is not None:
-            if stop.wait(delay):
-                return None
-        else:
-            time.sleep(delay)
+        if stop.wait(delay):
+            return None
         remaining = config.reconnect_timeout_s - (time.monotonic() - outage.since)
         if remaining <= 0:
             break
         try:
             return _connect(config, min(config.connect_timeout_s, remaining), stop)
         except ClientError as exc:
-            if stop is not None and stop.is_set():
+            if stop.is_set():
                 return None
             if exc.code not in RETRYABLE_CODES:
                 raise ReplayError(str(exc), summary) from None

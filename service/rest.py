@@ -589,19 +589,19 @@ async def detect(request: Request, engine: Engine) -> Response:
     deadline = arrival + settings.request_timeout_s
     # The body first, under a slot of its own: a slow upload must not hold a detection slot, which
     # REST and gRPC share.
-    check, ring_method = engine.check_body, params.ring_method
     with engine.receiving():
         body = await _read_body(request, settings.max_body_bytes, deadline, settings.request_timeout_s)
         # What the length or an npy header shows wrong is a 4xx before a detection slot is taken, even
         # with every one busy (a 503 the client would retry); the values are checked as they are decoded,
         # in the slot. Still in the upload slot, so that max_uploads bounds these checks too; an npy
         # header is parsed off the event loop (a hostile 10 kB one takes tens of ms).
+        check = functools.partial(
+            engine.check_body, body, media_type=media_type, fields=layout, ring_method=params.ring_method
+        )
         if media_kind(media_type) == "application/x-npy":
-            await anyio.to_thread.run_sync(
-                functools.partial(check, body, media_type=media_type, fields=layout, ring_method=ring_method)
-            )
+            await anyio.to_thread.run_sync(check)
         else:
-            check(body, media_type=media_type, fields=layout, ring_method=ring_method)
+            check()
     with engine.admit():
         limiter: anyio.CapacityLimiter = request.app.state.limiter
 
