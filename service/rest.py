@@ -780,10 +780,12 @@ async def model_metadata(name: str, engine: AuthorizedEngine) -> dict[str, Any]:
 @v2_router.get(
     "/v2/models/{name}/ready",
     response_model=ModelReadyOut,
-    summary="Model readiness: 200 once loaded",
-    responses={**_MODEL_ROUTE_ERRORS, 503: {"model": ModelReadyOut}},
+    summary="Model readiness: 200 once loaded (open, as the other health routes: probes carry no key)",
+    responses={404: _MODEL_ROUTE_ERRORS[404], 503: {"model": ModelReadyOut}},
 )
-async def model_ready(name: str, engine: AuthorizedEngine) -> Response:
+async def model_ready(name: str, engine: Engine) -> Response:
+    # A health route in the v2 protocol, so it needs no key: it tells no more than /v2/health/ready
+    # and /v2 do (the one model's name and the engine's state).
     _check_model_name(name)
     # The model stays loaded while the server drains: that is the server's readiness, not the model's.
     if engine.state in (EngineState.READY, EngineState.DRAINING):

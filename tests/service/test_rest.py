@@ -794,9 +794,10 @@ def test_api_keys_guard_detect_models_and_metrics_and_never_leak(
             response = post(url, small_bytes, headers={"Authorization": f"Bearer {token}"})
             assert response.status_code == 200, response.text
 
-        for path in ("/v2/health/live", "/v2/health/ready", "/v2"):
+        for path in ("/v2/health/live", "/v2/health/ready", "/v2", "/v2/models/lasernet/ready"):
             assert get(path).status_code == 200, path  # probes carry no key
-        for path in ("/v2/models/lasernet", "/v2/models/lasernet/ready", "/metrics"):
+            assert get(path, wrong).status_code == 200, path
+        for path in ("/v2/models/lasernet", "/metrics"):
             assert get(path).status_code == 401, path
             assert get(path, wrong).status_code == 401, path
             assert get(path, key).status_code == 200, path
