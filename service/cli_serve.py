@@ -72,19 +72,12 @@ def _cmd_serve(args: argparse.Namespace) -> int:
     settings = load_settings(**from_flags, flags={name: "--" + name.replace("_", "-") for name in from_flags})
     # A model file that is not there ends serve in one line before anything binds; one that is there
     # loads in the background (readiness false meanwhile), and a corrupt one ends serve from there.
-    from service.detector import default_model_path
+    from service.detector import default_model_path, model_file_problem
     from service.errors import ModelError
 
     model = settings.model if settings.model is not None else default_model_path()
-    if not model.is_file():
-        if model.is_dir():
-            what = "is a directory"
-        elif model.is_symlink() and not model.exists():
-            what = "is a broken link (or a loop of links)"
-        elif model.exists():
-            what = "is not a regular file (a pipe or a device)"
-        else:
-            what = "does not exist"
-        raise ModelError(f"cannot serve: the model file {model} {what}")
+    problem = model_file_problem(model, allow_pipe=False)
+    if problem is not None:
+        raise ModelError(f"cannot serve: the model file {model} {problem}")
     # the file checked is the file served: the engine does not look for the default a second time
     return run(settings.model_copy(update={"model": model}))

@@ -58,19 +58,37 @@ def model_search_paths() -> list[tuple[str, Path]]:
 MAX_MODEL_BYTES = 2**31 - 1
 
 
-def _read_model_file(path: Path) -> bytes:
-    """The bytes of a model file, refused with a ModelError naming it when it is missing, a directory or a
-    device (/dev/zero would fill the memory), or too large. A named pipe is read (``--model <(...)``)."""
+def model_file_problem(path: Path, *, allow_pipe: bool) -> str | None:
+    """What keeps ``path`` from being read as a model file, as the words that follow its name ("does not
+    exist", "is a directory", ...); None when it can be read.
+
+    allow_pipe: a named pipe counts as a file (the Detector reads ``--model <(...)``; ``lasernet serve``
+    refuses one, because a server that restarts its load cannot read a pipe twice). A device never does:
+    /dev/zero read whole would fill the memory.
+    """
     try:
         info = path.stat()
     except FileNotFoundError:
-        raise ModelError(f"model file {path} does not exist") from None
-    except OSError as exc:  # a symlink loop, a permission on a parent folder
-        raise ModelError(f"cannot read model file {path}: {exc.strerror or exc}") from None
-    if not (stat.S_ISREG(info.st_mode) or stat.S_ISFIFO(info.st_mode)):
-        raise ModelError(f"model file {path} is not a file (a directory or a device)")
+        return "is a broken link" if path.is_symlink() else "does not exist"
+    except OSError as exc:  # a loop of links, a permission on a parent folder
+        if path.is_symlink():
+            return "is a broken link (or a loop of links)"
+        return f"cannot be read: {exc.strerror or exc}"
+    if stat.S_ISDIR(info.st_mode):
+        return "is a directory, not a file"
+    if not (stat.S_ISREG(info.st_mode) or (allow_pipe and stat.S_ISFIFO(info.st_mode))):
+        return "is not a regular file (a pipe or a device)" if not allow_pipe else "is not a file (a device)"
     if info.st_size > MAX_MODEL_BYTES:
-        raise ModelError(f"model file {path} has {info.st_size} bytes, more than an ONNX model can (2 GiB)")
+        return f"has {info.st_size} bytes, more than an ONNX model can (2 GiB)"
+    return None
+
+
+def _read_model_file(path: Path) -> bytes:
+    """The bytes of a model file, refused with a ModelError naming it (:func:`model_file_problem`, a named
+    pipe allowed) before it is read."""
+    problem = model_file_problem(path, allow_pipe=True)
+    if problem is not None:
+        raise ModelError(f"model file {path} {problem}")
     try:
         return path.read_bytes()
     except OSError as exc:

@@ -370,14 +370,18 @@ def test_a_huge_bad_value_is_quoted_short(model_path: Path, tmp_path: Path) -> N
 
 
 def test_a_directory_or_a_device_as_the_model_is_refused_before_reading(tmp_path: Path) -> None:
-    with pytest.raises(ModelError, match="is not a file"):
+    with pytest.raises(ModelError, match="is a directory"):
         Detector(tmp_path)
-    with pytest.raises(ModelError, match="is not a file"):
+    with pytest.raises(ModelError, match=r"is not a file \(a device\)"):
         Detector("/dev/zero")  # read whole, it would fill the memory
     loop = tmp_path / "loop.onnx"
     loop.symlink_to(loop)
-    with pytest.raises(ModelError, match="cannot read model file"):
+    with pytest.raises(ModelError, match="is a broken link"):
         Detector(loop)
+    dangling = tmp_path / "dangling.onnx"
+    dangling.symlink_to(tmp_path / "gone.onnx")
+    with pytest.raises(ModelError, match="is a broken link"):
+        Detector(dangling)
 
 
 def test_uniform_rows_of_a_sensor_without_an_elevation_span_are_refused_at_load(

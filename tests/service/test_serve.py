@@ -238,18 +238,30 @@ def test_limit_warnings_name_each_transport_that_refuses_a_max_points_sweep():
 
 @pytest.mark.parametrize(
     ("content", "reason"),
-    [(None, "does not exist"), (b"this is not an onnx file", "not a loadable ONNX model")],
+    [
+        (None, "does not exist"),
+        ("dir", "is a directory"),
+        ("link", "is a broken link"),
+        ("pipe", "is not a regular file"),
+        (b"this is not an onnx file", "not a loadable ONNX model"),
+    ],
 )
 def test_a_bad_model_ends_serve_with_a_clear_message_and_status_2(tmp_path, content, reason):
     model = tmp_path / "model.onnx"
-    if content is not None:
+    if content == "dir":
+        model.mkdir()
+    elif content == "link":
+        model.symlink_to(tmp_path / "gone.onnx")
+    elif content == "pipe":
+        os.mkfifo(model)  # a restarted load could not read it again
+    elif content is not None:
         model.write_bytes(content)
     process = _serve("--model", str(model), "--http-port", "0", "--grpc-port", "0")
     output, _ = process.communicate(timeout=60)
     assert process.returncode == 2, output
     assert reason in output and "cannot serve" in output
     assert "Traceback" not in output
-    if content is None:  # refused before anything binds: the one line is all there is
+    if not isinstance(content, bytes):  # refused before anything binds: the one line is all there is
         assert "listening" not in output and len(output.strip().splitlines()) == 1, output
 
 
