@@ -4,7 +4,8 @@ Starts ``lasernet serve`` (a separate process, so client and server do not share
 machine they do share the cores) with ``--model`` (default: the shipped model) and measures, on one real
 KITTI sweep (front 90°):
 
-1. unary latency, p50 / p99 of ``--requests`` sequential requests: REST with the binary body (from httpx
+1. unary latency, p50 / p99 of ``--requests`` sequential requests (the rows taking turns in ``--rounds``
+   rounds): REST with the binary body (from httpx
    and from curl, when curl is installed), REST with the JSON body (encoded once, outside the timing),
    gRPC ``Detect``; with the service overhead per
    sweep = client round trip − the Detector's own total (``timings.total_ms``, decode included), the
@@ -28,7 +29,7 @@ next to a bare grpcio server of the same proto that answers a fixed 100-detectio
 
 Usage: ``python benchmarks/bench_service.py [--model M.onnx] [--sweep F.bin] [--requests 50]
 [--stream-seconds 60] [--streams 1,2,4] [--throughput-seconds 15] [--quick] [--rest-overhead ROUNDS]
-[--malloc-ab ROUNDS]``
+[--malloc-ab ROUNDS] [--rounds 5]``
 """
 
 from __future__ import annotations
@@ -36,6 +37,7 @@ from __future__ import annotations
 import argparse
 import contextlib
 import datetime
+import functools
 import json
 import os
 import platform
@@ -46,7 +48,7 @@ import subprocess
 import sys
 import threading
 import time
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
@@ -135,28 +137,44 @@ class Server:
             self.process.kill()
 
 
-def _unary(server: Server, data: bytes, requests: int) -> list[dict[str, object]]:
+def _unary(server: Server, data: bytes, requests: int, rounds: int) -> list[dict[str, object]]:
+    """The unary rows, measured side by side: ``rounds`` rounds in which every row takes its turn (the
+    order rotated each round) with ``requests // rounds`` requests after a warm-up, so that a slower minute
+    of this shared machine falls on every row alike; each row's figures pool its rounds."""
     import numpy as np
 
     from service.protos import detector_pb2
 
     points = np.frombuffer(data, dtype="<f4").reshape(-1, 4)
     json_body = json.dumps({"points": points.tolist()}).encode()
-    rows = []
     clients = _clients()
-    for name, body, media, client in (
-        ("REST, binary body (httpx)", data, "application/octet-stream", "httpx"),
-        ("REST, binary body (curl)", data, "application/octet-stream", "curl"),
-        ("REST, JSON body (httpx)", json_body, "application/json", "httpx"),
-    ):
-        if client not in clients:
-            continue
-        rtt, server_total, _ = _rest_rtts(server.http, body, requests, media, client)
-        rows.append(_row(name, len(body), rtt, server_total))
-    rtt, server_total = grpc_rtts(server.grpc, data, requests)
-    size = detector_pb2.DetectRequest(frame_id="bench", points=data).ByteSize()
-    rows.append(_row("gRPC Detect", size, rtt, server_total))
-    return rows
+    grpc_size = detector_pb2.DetectRequest(frame_id="bench", points=data).ByteSize()
+    rows: list[tuple[str, int, Callable[[int], tuple[list[float], list[float]]]]] = [
+        (name, len(body), functools.partial(_rest_pair, server.http, body, media, client))
+        for name, body, media, client in (
+            ("REST, binary body (httpx)", data, "application/octet-stream", "httpx"),
+            ("REST, binary body (curl)", data, "application/octet-stream", "curl"),
+            ("REST, JSON body (httpx)", json_body, "application/json", "httpx"),
+        )
+        if client in clients
+    ]
+    rows.append(("gRPC Detect", grpc_size, functools.partial(grpc_rtts, server.grpc, data)))
+    per_round = max(1, requests // rounds)
+    rtts: dict[str, list[float]] = {name: [] for name, _, _ in rows}
+    totals: dict[str, list[float]] = {name: [] for name, _, _ in rows}
+    for r in range(rounds):
+        for name, _, measure in rows[r % len(rows) :] + rows[: r % len(rows)]:
+            rtt, server_total = measure(per_round)
+            rtts[name] += rtt
+            totals[name] += server_total
+    return [_row(name, size, rtts[name], totals[name]) for name, size, _ in rows]
+
+
+def _rest_pair(
+    base: str, data: bytes, media: str, client: str, requests: int
+) -> tuple[list[float], list[float]]:
+    rtt, server_total, _ = _rest_rtts(base, data, requests, media, client)
+    return rtt, server_total
 
 
 def grpc_rtts(target: str, data: bytes, requests: int) -> tuple[list[float], list[float]]:
@@ -608,6 +626,9 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--model", type=Path, default=None, help="the .onnx to serve (default: the shipped)")
     parser.add_argument("--sweep", type=Path, default=DEFAULT_SWEEP, help="a KITTI .bin sweep")
     parser.add_argument("--requests", type=int, default=50, help="unary requests per row")
+    parser.add_argument(
+        "--rounds", type=int, default=5, help="the unary rows take turns in this many rounds (default 5)"
+    )
     parser.add_argument("--stream-seconds", type=float, default=60.0, help="length of the 10 Hz stream")
     parser.add_argument("--streams", default="1,2,4", help="concurrent streams for the throughput rows")
     parser.add_argument("--throughput-seconds", type=float, default=15.0)
@@ -634,6 +655,9 @@ def main(argv: list[str] | None = None) -> int:
         return bare_grpc(args.bare_grpc == "tuned")
     if args.quick:
         args.requests, args.stream_seconds, args.streams, args.throughput_seconds = 5, 5.0, "1", 5.0
+        args.rounds = 1
+    if args.rounds < 1 or args.requests < args.rounds:
+        parser.error(f"--rounds must be at least 1 and at most --requests ({args.requests})")
     if not args.sweep.is_file():
         parser.error(f"{args.sweep} is not a file (pass --sweep)")
     data = args.sweep.read_bytes()
@@ -649,7 +673,7 @@ def main(argv: list[str] | None = None) -> int:
 
     with Server(args.model, {"LASERNET_LOG_LEVEL": "info"}) as server:
         server.wait_ready()
-        unary = _unary(server, data, args.requests)
+        unary = _unary(server, data, args.requests, args.rounds)
         stream = _stream(server, data, 10.0, args.stream_seconds, window=1)
         throughput = [
             (n, _throughput(server, data, n, args.throughput_seconds, args.window)) for n in streams
@@ -673,7 +697,11 @@ def main(argv: list[str] | None = None) -> int:
             f"| {r['name']} | {r['bytes']:,} | {r['p50']:.1f} | {r['p99']:.1f} | {r['detector']:.1f} | "
             f"{r['overhead']:.1f} |"
         )
-    print(f"\n{args.requests} sequential requests per row (after one warm-up).\n")
+    per_round = max(1, args.requests // args.rounds)
+    print(
+        f"\n{per_round * args.rounds} sequential requests per row, in {args.rounds} rounds of {per_round} "
+        "(each after one warm-up) in which the rows take turns, the order rotated each round.\n"
+    )
     print(f"One 10 Hz StreamDetect stream for {args.stream_seconds:.0f} s:\n")
     print("| frames sent | answered OK | dropped | errors | out of order | p50 ms | p99 ms |")
     print("|---:|---:|---:|---:|---:|---:|---:|")

@@ -52,3 +52,28 @@ def test_a_stream_the_server_breaks_is_counted_not_dropped(service_script, detec
         total = service_script._throughput(SimpleNamespace(grpc=target(server)), data, 2, 1.0, 2)
     assert total["broken"] == 2 and total["ok"] == 0
     assert total["sent"] >= 2 and total["errors"] == total["sent"]  # every frame sent went unanswered
+
+
+def test_unary_rows_take_turns_and_pool_their_rounds(service_script, monkeypatch) -> None:
+    calls: list[str] = []
+
+    def rest(base, body, requests, media, client):
+        calls.append(f"{client} {media}")
+        return [float(len(calls))] * requests, [1.0] * requests, [0.0] * requests
+
+    def grpc(target, data, requests):
+        calls.append("grpc")
+        return [float(len(calls))] * requests, [1.0] * requests
+
+    monkeypatch.setattr(service_script, "_rest_rtts", rest)
+    monkeypatch.setattr(service_script, "grpc_rtts", grpc)
+    monkeypatch.setattr(service_script, "_clients", lambda: ("httpx",))
+    server = SimpleNamespace(http="http://127.0.0.1:1", grpc="127.0.0.1:1")
+    rows = service_script._unary(server, np.zeros((3, 4), "<f4").tobytes(), requests=6, rounds=3)
+
+    binary, json_body = "httpx application/octet-stream", "httpx application/json"
+    assert calls == [binary, json_body, "grpc", json_body, "grpc", binary, "grpc", binary, json_body]
+    assert [r["name"] for r in rows] == ["REST, binary body (httpx)", "REST, JSON body (httpx)", "gRPC Detect"]
+    # 2 requests a round, 3 rounds, pooled: the binary row ran 1st, 6th and 8th, so its median is 6.
+    assert [r["p50"] for r in rows] == [6.0, 4.0, 5.0]
+    assert [r["overhead"] for r in rows] == [5.0, 3.0, 4.0]
