@@ -135,10 +135,17 @@ class PointsBody(BaseModel):
     )
 
 
+#: The answers' schemas are open (no ``additionalProperties: false``): a later server adds fields to an answer
+#: (``score``, ``flip_average`` and ``min_scores`` came so), and a client generated from this OpenAPI document
+#: must ignore what it does not know rather than refuse the answer. Requests stay closed: a misspelt field is
+#: an error, not a silent default.
+_ANSWER_CONFIG = ConfigDict(extra="ignore")
+
+
 class DetectionOut(BaseModel):
     """One detected object (LiDAR frame: x forward, y left, z up; metres, radians)."""
 
-    model_config = ConfigDict(extra="forbid")
+    model_config = _ANSWER_CONFIG
 
     label: str = Field(description="class name, e.g. 'vehicle', 'pedestrian', 'bike'")
     score: float = Field(
@@ -166,7 +173,7 @@ class DetectionOut(BaseModel):
 
 
 class ModelOut(BaseModel):
-    model_config = ConfigDict(extra="forbid")
+    model_config = _ANSWER_CONFIG
 
     name: str = Field(description="the model's name (from the .onnx metadata)")
     version: str = Field(description="the model's version")
@@ -196,7 +203,7 @@ class ModelOut(BaseModel):
 class TimingsOut(BaseModel):
     """Where the server's time went for this sweep, milliseconds (wall clock)."""
 
-    model_config = ConfigDict(extra="forbid")
+    model_config = _ANSWER_CONFIG
 
     decode_ms: float = Field(description="parsing the body into a sweep")
     range_image_ms: float = Field(description="projecting the sweep into the range image")
@@ -212,7 +219,7 @@ class TimingsOut(BaseModel):
 class DetectResponseOut(BaseModel):
     """The JSON answer of ``POST /v1/detect``."""
 
-    model_config = ConfigDict(extra="forbid")
+    model_config = _ANSWER_CONFIG
 
     frame_id: str | None = Field(description="the request's frame id, echoed (null when none was given)")
     timestamp_ns: int | None = Field(description="the request's timestamp, nanoseconds, echoed")

@@ -33,7 +33,7 @@ from service.detector import Detector, DetectorSettings
 from service.engine import MEDIA_TYPES, DetectionEngine
 from service.protos import detector_pb2 as pb
 from service.protos import detector_pb2_grpc as pb_grpc
-from service.rest import DetectResponseOut, create_app
+from service.rest import create_app
 from tests.reliability.strategies import (
     FUZZ_SLOW,
     detect_request_bytes,
@@ -44,7 +44,7 @@ from tests.reliability.strategies import (
     plausible_sweeps,
 )
 from tests.service.grpc_helpers import service_settings, serving, sweep_bytes, target
-from tests.service.rest_helpers import running_server
+from tests.service.rest_helpers import assert_documented_answer, running_server
 
 pytestmark = pytest.mark.slow
 
@@ -161,7 +161,7 @@ def check_rest_answer(response: httpx.Response) -> None:
     elif response.headers["content-type"] == "image/png":
         assert response.content.startswith(b"\x89PNG")
     else:
-        DetectResponseOut.model_validate(response.json())
+        assert_documented_answer(response.json())
 
 
 def test_detect_answers_generated_requests_with_a_result_or_a_client_error(

@@ -4,10 +4,35 @@ from __future__ import annotations
 
 import threading
 import time
+import typing
 from collections.abc import Iterator
 from contextlib import contextmanager
+from typing import Any
 
 import uvicorn
+from pydantic import BaseModel
+
+from service.rest import DetectResponseOut
+
+
+def assert_documented_answer(answer: dict[str, Any]) -> None:
+    """``answer`` is a ``DetectResponseOut`` and carries no field the schema leaves out. The published schema
+    is open, so that clients ignore fields a later server adds; the server's own answers must still be
+    documented to the last field, so the test is strict where the schema is not."""
+    DetectResponseOut.model_validate(answer)
+    _assert_fields(DetectResponseOut, answer, "answer")
+
+
+def _assert_fields(model: type[BaseModel], value: dict[str, Any], where: str) -> None:
+    undocumented = set(value) - set(model.model_fields)
+    assert not undocumented, f"{where} has fields its schema does not document: {sorted(undocumented)}"
+    for name, field in model.model_fields.items():
+        inner, kind = field.annotation, typing.get_origin(field.annotation)
+        if kind is list:
+            (inner,) = typing.get_args(inner)
+        if isinstance(inner, type) and issubclass(inner, BaseModel) and value.get(name) is not None:
+            for i, item in enumerate(value[name] if kind is list else [value[name]]):
+                _assert_fields(inner, item, f"{where}.{name}[{i}]" if kind is list else f"{where}.{name}")
 
 
 @contextmanager

@@ -32,11 +32,11 @@ from starlette.requests import Request
 from service.detector import Detector
 from service.engine import MEDIA_TYPES, BodyTooLargeError, DetectionEngine
 from service.errors import InvalidSweepError
-from service.rest import DetectResponseOut, _read_body, create_app, get_engine
+from service.rest import _read_body, create_app, get_engine
 from service.rings import recover_rings
 from service.settings import ServiceSettings
 from service.sweep import Sweep, read_sweep
-from tests.service.rest_helpers import running_server
+from tests.service.rest_helpers import assert_documented_answer, running_server
 
 MiB = 1 << 20
 SMALL_ROWS = 30_000  # enough points for a few detections, fast enough for the many small requests
@@ -140,7 +140,7 @@ def test_a_kitti_sweep_gives_the_library_detections_in_all_three_encodings(
         response = post(server, body, media_type=media_type)
         assert response.status_code == 200, (media_type, response.text)
         answer = response.json()
-        DetectResponseOut.model_validate(answer)  # the documented schema is what is answered
+        assert_documented_answer(answer)  # the documented schema is what is answered
         assert answer["detections"] == [d.to_dict() for d in expected.detections], media_type
         assert answer["num_points"] == sweep.num_points
         assert answer["ring_method"] == expected.ring_method
@@ -826,6 +826,12 @@ def test_openapi_documents_the_three_body_encodings_and_the_answer(server: str) 
     assert {"413", "415", "422", "503"} <= set(operation["responses"])
     detection = spec["components"]["schemas"]["DetectionOut"]["properties"]
     assert "metres" in detection["center"]["description"] and "radians" in detection["heading"]["description"]
+    # Answers are open to fields a later server adds (a strict generated client would refuse them); the
+    # JSON body of a request stays closed, so a misspelt field is refused.
+    schemas = spec["components"]["schemas"]
+    for name in ("DetectResponseOut", "DetectionOut", "ModelOut", "TimingsOut"):
+        assert schemas[name].get("additionalProperties", True) is not False, name
+    assert content["application/json"]["schema"]["additionalProperties"] is False
     parameters = {p["name"]: p for p in operation["parameters"]}
     assert set(parameters) == {
         "fields",
@@ -904,7 +910,7 @@ def test_score_floors_of_the_server_and_of_the_request_answer_only_what_reaches_
     assert 0 < len(kept) < len(plain)
 
     def assert_kept(answer: dict, expected: list) -> None:
-        DetectResponseOut.model_validate(answer)
+        assert_documented_answer(answer)
         assert [d["label"] for d in answer["detections"]] == [label for label, _ in expected]
         assert [d["score"] for d in answer["detections"]] == pytest.approx(
             [s for _, s in expected], rel=1e-12
@@ -944,7 +950,7 @@ def test_a_flip_averaging_server_says_so_and_detects_with_it(tiny_model_path: Pa
         response = post(url, np.ascontiguousarray(sweep.points, dtype="<f4").tobytes())
     assert response.status_code == 200, response.text
     answer = response.json()
-    DetectResponseOut.model_validate(answer)
+    assert_documented_answer(answer)
     assert answer["model"]["flip_average"] is True and answer["model"]["min_scores"] == {}
     expected = model.detect(sweep).detections
     assert expected, "the tiny model should find something in a real sweep, or this test is void"
