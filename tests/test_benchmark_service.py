@@ -73,7 +73,11 @@ def test_unary_rows_take_turns_and_pool_their_rounds(service_script, monkeypatch
 
     binary, json_body = "httpx application/octet-stream", "httpx application/json"
     assert calls == [binary, json_body, "grpc", json_body, "grpc", binary, "grpc", binary, json_body]
-    assert [r["name"] for r in rows] == ["REST, binary body (httpx)", "REST, JSON body (httpx)", "gRPC Detect"]
+    assert [r["name"] for r in rows] == [
+        "REST, binary body (httpx)",
+        "REST, JSON body (httpx)",
+        "gRPC Detect",
+    ]
     # 2 requests a round, 3 rounds, pooled: the binary row ran 1st, 6th and 8th, so its median is 6.
     assert [r["p50"] for r in rows] == [6.0, 4.0, 5.0]
     assert [r["overhead"] for r in rows] == [5.0, 3.0, 4.0]
