@@ -38,7 +38,7 @@ __all__ = [
     "model_search_paths",
 ]
 
-log = logging.getLogger(__name__)
+log = logging.getLogger("lasernet.detector")
 
 #: Environment variable naming the model file; it overrides the packaged and repository models.
 MODEL_ENV = "LASERNET_MODEL"

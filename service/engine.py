@@ -162,6 +162,19 @@ class _Slots:
     held: int = 0
 
 
+#: The settings ``lasernet_limit{name}`` publishes: what saturation and memory alerts divide by.
+PUBLISHED_LIMITS = (
+    "max_in_flight",
+    "max_uploads",
+    "max_points",
+    "max_body_bytes",
+    "grpc_max_message_bytes",
+    "grpc_max_concurrent_rpcs",
+    "stream_queue_size",
+    "request_timeout_s",
+)
+
+
 class DetectionEngine:
     """One Detector behind admission control, shared by every transport of a process (thread-safe).
 
@@ -172,6 +185,7 @@ class DetectionEngine:
     def __init__(self, settings: ServiceSettings, *, detector: Detector | None = None) -> None:
         self.settings = settings
         self.metrics = ServiceMetrics(summary_every_s=settings.request_summary_s or None)
+        self.metrics.set_limits({name: getattr(settings, name) for name in PUBLISHED_LIMITS})
         self._detector = detector
         self._state = EngineState.STARTING
         self._failure: str | None = None
@@ -253,7 +267,11 @@ class DetectionEngine:
         m = self._detector.metadata
         self.metrics.model_info.labels(m.model_name, m.model_version, m.precision).set(1)
         self._set_state(EngineState.READY, only_from=(EngineState.STARTING,))
-        log.info("model %s %s ready (%s)", m.model_name, m.model_version, self._detector.model_path)
+        d = self._detector
+        log.info(
+            "ready: model %s %s (%s, %s)%s",
+            m.model_name, m.model_version, m.precision, d.model_path, _running_with(d),
+        )  # fmt: skip
         return self._detector
 
     def begin_drain(self) -> None:
@@ -544,6 +562,21 @@ class DetectionEngine:
             "flip_average": d.settings.flip_average,
             "postprocess": _postprocess_info(d.postprocess_config),
         }
+
+
+def _running_with(detector: Detector) -> str:
+    """What the ready line adds when the operator changed how the model runs (empty otherwise): flip
+    averaging, post-processing overrides and the score floors they leave in effect, so the log says what
+    the answers are made with."""
+    parts = []
+    if detector.settings.flip_average:
+        parts.append("flip averaging on")
+    if detector.settings.postprocess_overrides:
+        parts.append("post-processing overrides " + " ".join(detector.settings.postprocess_overrides))
+    floors = detector.postprocess_config.score_floors
+    if floors:
+        parts.append("score floors " + ", ".join(f"{name} {value:g}" for name, value in floors.items()))
+    return "".join(f"; {part}" for part in parts)
 
 
 def _postprocess_info(pp: PostprocessConfig) -> dict[str, Any]:

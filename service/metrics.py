@@ -10,7 +10,10 @@ Names follow Prometheus conventions (base units: seconds, bytes; ``_total`` coun
   as ``deadline_exceeded``, what the client saw. Not counted: a gRPC message over
   ``grpc_max_message_bytes``, which gRPC itself refuses (RESOURCE_EXHAUSTED) before the service sees
   it; REST's oversize bodies (413) are counted ``invalid_argument``.
-- ``lasernet_request_duration_seconds{transport, method}``: wall time of answered requests, server side.
+- ``lasernet_request_duration_seconds{transport, method, outcome}``: wall time of answered requests, server
+  side, by the outcome of ``lasernet_requests_total``: a latency objective reads ``outcome="ok"``, because a
+  refusal (a 503 when every slot is busy) is answered in a millisecond and would pull every percentile down
+  exactly when the service saturates.
 - ``lasernet_stage_duration_seconds{stage}``: decode, range_image, network, postprocess, and queue: from
   arrival to the start of decoding (a stream frame's wait in its queue and for a slot; for REST the
   body's upload too, so a slow client shows there).
@@ -24,6 +27,12 @@ Names follow Prometheus conventions (base units: seconds, bytes; ``_total`` coun
   waiting is sending faster than the server detects: under the "queue" policy its sender is being held
   back, under "drop-oldest" its frames are being dropped.
 - ``lasernet_model_info{name, version, precision}``: 1 for the loaded model.
+- ``lasernet_build_info{version, onnxruntime, python}``: 1; the service's and its runtime's versions.
+- ``lasernet_limit{name}``: the configured limits (``max_in_flight``, ``max_uploads``, ``max_points``,
+  ``grpc_max_concurrent_rpcs``, ``stream_queue_size``, ...), so a saturation alert divides by the limit
+  instead of writing it down again.
+- ``process_*``, ``python_gc_*``, ``python_info``: prometheus_client's process collectors (resident memory,
+  CPU seconds, open file descriptors; the memory limit of the container is the tight one).
 - ``lasernet_ready``: 1 when ready to serve.
 """
 
@@ -32,11 +41,22 @@ from __future__ import annotations
 import collections
 import logging
 import math
+import platform
 import threading
 import time
-from collections.abc import Callable, Iterable
+from collections.abc import Callable, Iterable, Mapping
 
-from prometheus_client import CollectorRegistry, Counter, Gauge, Histogram, generate_latest
+from prometheus_client import (
+    GC_COLLECTOR,
+    CollectorRegistry,
+    Counter,
+    Gauge,
+    GCCollector,
+    Histogram,
+    PlatformCollector,
+    ProcessCollector,
+    generate_latest,
+)
 from prometheus_client.exposition import CONTENT_TYPE_LATEST
 
 from service.detection import Timings
@@ -59,8 +79,25 @@ OUTCOMES = (
 
 # 10 Hz sweeps: resolution where it matters (10-300 ms), a tail up to the request timeout.
 _LATENCY_BUCKETS = (0.005, 0.01, 0.025, 0.05, 0.075, 0.1, 0.15, 0.2, 0.3, 0.5, 0.75, 1.0, 2.0, 5.0, 10.0)
-_STAGE_BUCKETS = (0.0005, 0.001, 0.0025, 0.005, 0.01, 0.025, 0.05, 0.075, 0.1, 0.15, 0.2, 0.3, 0.5, 1.0)
+# Up to the request timeout's default (5 s): a stream frame's queue stage can wait that long for a slot.
+_STAGE_BUCKETS = (
+    0.0005, 0.001, 0.0025, 0.005, 0.01, 0.025, 0.05, 0.075, 0.1, 0.15, 0.2, 0.3, 0.5, 1.0, 2.0, 5.0,
+)  # fmt: skip
 _POINT_BUCKETS = (0, 1_000, 10_000, 30_000, 60_000, 100_000, 130_000, 200_000, 300_000)
+
+
+def _version() -> str:
+    from service import __version__
+
+    return __version__
+
+
+def _onnxruntime_version() -> str:
+    try:
+        import onnxruntime
+    except ImportError:  # metrics without a runtime (a test's engine with a stand-in detector)
+        return "none"
+    return onnxruntime.__version__
 
 
 class RequestSummary:
@@ -137,8 +174,8 @@ class ServiceMetrics:
             ("transport", "method", "outcome"), registry=r,
         )  # fmt: skip
         self.request_seconds = Histogram(
-            "lasernet_request_duration_seconds", "Server-side wall time of answered requests.",
-            ("transport", "method"), buckets=_LATENCY_BUCKETS, registry=r,
+            "lasernet_request_duration_seconds", "Server-side wall time of answered requests, by outcome.",
+            ("transport", "method", "outcome"), buckets=_LATENCY_BUCKETS, registry=r,
         )  # fmt: skip
         self.stage_seconds = Histogram(
             "lasernet_stage_duration_seconds", "Time per detection stage.",
@@ -162,6 +199,18 @@ class ServiceMetrics:
             "lasernet_model_info", "The loaded model (value 1).", ("name", "version", "precision"), registry=r
         )
         self.ready = Gauge("lasernet_ready", "1 when the service is ready to serve.", registry=r)
+        self.build_info = Gauge(
+            "lasernet_build_info", "The service's version and its runtime's (value 1).",
+            ("version", "onnxruntime", "python"), registry=r,
+        )  # fmt: skip
+        self.build_info.labels(_version(), _onnxruntime_version(), platform.python_version()).set(1)
+        self.limits = Gauge(
+            "lasernet_limit", "A configured limit of the service, by setting name.", ("name",), registry=r
+        )
+        ProcessCollector(registry=r)
+        PlatformCollector(registry=r)
+        if GC_COLLECTOR is not None:
+            GCCollector(registry=r)
         self.detections = Counter(
             "lasernet_detections", "Detections answered, by class (after every score floor).",
             ("class_name",), registry=r,
@@ -179,11 +228,16 @@ class ServiceMetrics:
             raise ValueError(f"outcome must be one of {OUTCOMES}, got {outcome!r}")
         self.requests.labels(transport, method, outcome).inc()
         if seconds is not None:
-            self.request_seconds.labels(transport, method).observe(seconds)
+            self.request_seconds.labels(transport, method, outcome).observe(seconds)
         if self.summary is not None:
             line = self.summary.add(transport, outcome, seconds)
             if line is not None:
                 log.info(line)
+
+    def set_limits(self, limits: Mapping[str, float]) -> None:
+        """Publish the configured limits (``lasernet_limit{name}``)."""
+        for name, value in limits.items():
+            self.limits.labels(name).set(value)
 
     def observe_timings(self, timings: Timings, queue_ms: float = 0.0) -> None:
         """Record one detection's stage times (milliseconds in, seconds out)."""

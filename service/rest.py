@@ -414,8 +414,10 @@ def _authenticate(request: Request, engine: DetectionEngine) -> None:
         engine.authenticate(request.headers.get("authorization"))
     except UnauthenticatedError as exc:
         client = f"{request.client.host}:{request.client.port}" if request.client else "unknown"
-        # The engine's message never contains what the client sent, so it is safe to log.
-        path = request.url.path
+        # The engine's message never contains what the client sent, so it is safe to log; the path is the
+        # route's template (a client's own path could carry terminal escapes, or be 60 kB long).
+        route = request.scope.get("route")
+        path = getattr(route, "path", None) or quoted(request.url.path)
         engine.refusal_log.warning(log, "refused %s %s from %s: %s", request.method, path, client, exc)
         raise
 

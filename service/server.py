@@ -24,23 +24,22 @@ import contextlib
 import importlib.util
 import logging
 import os
+import platform
 import signal
 import sys
 import threading
 import time
 from collections.abc import Callable, Generator
 from types import FrameType
-from typing import TYPE_CHECKING
 
+import prometheus_client
 import uvicorn
 
+from service import __version__
 from service.allocator import tune_malloc
-from service.engine import DetectionEngine
+from service.engine import PUBLISHED_LIMITS, DetectionEngine
 from service.errors import LaserNetError
 from service.settings import ServiceSettings, misspelled_variables
-
-if TYPE_CHECKING:
-    from service.detector import Detector
 
 __all__ = ["ServiceProcess", "configure_logging", "run"]
 
@@ -57,26 +56,27 @@ def configure_logging(level: str) -> None:
     )
 
 
+#: The start-up log's limits line: what bounds the work, the memory and the waits of this process.
+_LOGGED_LIMITS = (
+    *PUBLISHED_LIMITS,
+    "grpc_control_calls",
+    "stream_policy",
+    "shutdown_grace_s",
+    "request_summary_s",
+)
+
+
+def _onnxruntime() -> str:
+    import onnxruntime
+
+    return onnxruntime.__version__
+
+
 def _resolve(setting: str, fast: str, fallback: str) -> str:
     """``auto`` → ``fast`` when that module is importable (the serve extras install it), else ``fallback``."""
     if setting != "auto":
         return setting
     return fast if importlib.util.find_spec(fast) is not None else fallback
-
-
-def _running_with(detector: Detector) -> str:
-    """What the ready line adds when the operator changed how the model runs (empty otherwise): flip
-    averaging, post-processing overrides and the score floors they leave in effect, so the log says what
-    the answers are made with."""
-    parts = []
-    if detector.settings.flip_average:
-        parts.append("flip averaging on")
-    if detector.settings.postprocess_overrides:
-        parts.append("post-processing overrides " + " ".join(detector.settings.postprocess_overrides))
-    floors = detector.postprocess_config.score_floors
-    if floors:
-        parts.append("score floors " + ", ".join(f"{name} {value:g}" for name, value in floors.items()))
-    return "".join(f"; {part}" for part in parts)
 
 
 class _Uvicorn(uvicorn.Server):
@@ -202,12 +202,9 @@ class ServiceProcess:
             log.exception("cannot serve: the model failed to load")
             self.shutdown(exit_status=2)
             return
-        d = self.engine.detector
-        m = d.metadata
-        if self._stopping.is_set():  # loaded after a stop began: it will not serve
+        if self._stopping.is_set():  # loaded after a stop began: it will not serve (the engine said ready)
+            m = self.engine.detector.metadata
             log.info("model %s %s loaded after the stop; not serving", m.model_name, m.model_version)
-            return
-        log.info("ready: model %s %s (%s)%s", m.model_name, m.model_version, m.precision, _running_with(d))
 
     def _announce(self) -> None:
         """Log the bound ports once uvicorn listens (port 0 picks free ones), then load the model."""
@@ -289,6 +286,11 @@ def run(settings: ServiceSettings) -> int:
     """``lasernet serve``: configure logging, tune malloc (``settings.malloc_tuning``), serve, return the
     exit status."""
     configure_logging(settings.log_level)
+    # Process-wide, so here rather than in service.metrics: a *_created series beside every counter and
+    # histogram doubles what Prometheus stores and no dashboard of this service reads it.
+    prometheus_client.disable_created_metrics()
+    log.info("lasernet %s, onnxruntime %s, Python %s", __version__, _onnxruntime(), platform.python_version())
+    log.info("limits: %s", ", ".join(f"{name}={getattr(settings, name)}" for name in _LOGGED_LIMITS))
     if settings.malloc_tuning:
         # Before anything serves: process-wide, and the entry point is where process-wide choices belong.
         log.info(tune_malloc().describe())

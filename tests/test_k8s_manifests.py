@@ -207,6 +207,8 @@ def test_probes_hit_the_rest_apps_health_routes_on_its_http_port() -> None:
     }
     startup = main["startupProbe"]
     assert startup["periodSeconds"] * startup["failureThreshold"] >= 60  # room for a model load
+    scrape = deployment["spec"]["template"]["metadata"]["annotations"]
+    assert int(scrape["prometheus.io/port"]) == http_port and "get" in routes[scrape["prometheus.io/path"]]
     assert variables["LASERNET_HOST"] == "0.0.0.0"
 
 

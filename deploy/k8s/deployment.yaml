@@ -25,6 +25,12 @@ spec:
       labels:
         app.kubernetes.io/name: lasernet
         app.kubernetes.io/component: detector
+      annotations:
+        # For a Prometheus that discovers pods by these annotations (a prometheus-operator setup uses a
+        # PodMonitor on the same port and path instead). With API keys on, /metrics needs one (README).
+        prometheus.io/scrape: "true"
+        prometheus.io/port: "8000"
+        prometheus.io/path: /metrics
     spec:
       # Longer than the preStop sleep plus the service's shutdown grace (LASERNET_SHUTDOWN_GRACE_S below):
       # on SIGTERM readiness turns false, in-flight detections get that grace to finish, then the process

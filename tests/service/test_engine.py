@@ -511,6 +511,13 @@ def test_outcomes_and_metric_labels(engine):
     engine.metrics.observe_request("rest", "detect", "ok", 0.12)
     text = engine.metrics.exposition().decode()
     assert 'lasernet_requests_total{method="detect",outcome="overloaded",transport="rest"} 1.0' in text
-    assert 'lasernet_request_duration_seconds_bucket{le="0.15",method="detect",transport="rest"} 1.0' in text
+    ok_bucket = (
+        'lasernet_request_duration_seconds_bucket{le="0.15",method="detect",outcome="ok",transport="rest"}'
+    )
+    assert f"{ok_bucket} 1.0" in text
+    assert (
+        'outcome="overloaded",transport="rest"}' not in text.split("lasernet_request_duration")[1]
+    )  # untimed
+    assert 'lasernet_build_info{onnxruntime="' in text
     with pytest.raises(ValueError, match="outcome"):
         engine.metrics.observe_request("rest", "detect", "weird", None)

@@ -727,8 +727,13 @@ def test_metrics_count_the_outcomes_and_time_the_stages(detector: Detector, smal
         samples = metric_samples(url)
     assert requests_count(samples, "ok") == 2
     assert requests_count(samples, "invalid_argument") == 4
-    rest = frozenset({"transport": "rest", "method": "detect"}.items())
-    assert samples[("lasernet_request_duration_seconds_count", rest)] == 6
+    # Timed by outcome: the refusals (answered in a millisecond) stay out of the answered ones' percentiles.
+    for outcome, count in (("ok", 2), ("invalid_argument", 4)):
+        labels = frozenset({"transport": "rest", "method": "detect", "outcome": outcome}.items())
+        assert samples[("lasernet_request_duration_seconds_count", labels)] == count
+    limit = frozenset({"name": "max_body_bytes"}.items())
+    assert samples[("lasernet_limit", limit)] == MiB
+    assert samples[("process_resident_memory_bytes", frozenset())] > 0
     for stage in ("decode", "range_image", "network", "postprocess", "queue"):
         assert samples[("lasernet_stage_duration_seconds_count", frozenset({"stage": stage}.items()))] == 2
     assert samples[("lasernet_points_per_sweep_count", frozenset())] == 2
@@ -801,11 +806,15 @@ def test_api_keys_guard_detect_models_and_metrics_and_never_leak(
             assert get(path).status_code == 401, path
             assert get(path, wrong).status_code == 401, path
             assert get(path, key).status_code == 200, path
+        # A client's path reaches the log as its route's template: no terminal escape, no 60 kB line.
+        assert get("/v2/models/x%1B%5B31mRED" + "y" * 60_000).status_code == 401
         assert requests_count(metric_samples(url, {"Authorization": f"Bearer {key}"}), "unauthenticated") == 4
 
     refusals = [r for r in caplog.records if r.name == "lasernet.rest" and "refused" in r.getMessage()]
     assert any("/v1/detect" in r.getMessage() and "127.0.0.1" in r.getMessage() for r in refusals)
     assert any("/metrics" in r.getMessage() for r in refusals)
+    assert any("refused GET /v2/models/{name} from" in r.getMessage() for r in refusals)
+    assert not any("\x1b" in r.getMessage() or len(r.getMessage()) > 500 for r in refusals)
     logged = caplog.text + "".join(str(r.args) for r in caplog.records)
     for secret in (key, other, wrong):
         assert secret not in logged

@@ -155,7 +155,8 @@ def test_limits_that_refuse_a_max_points_sweep_are_logged_at_start_up(tiny_model
         assert process.wait(timeout=30) == 0
     text = "".join(log)
     assert "settings: grpc_max_message_bytes=8388608 is less than a max_points=500000 sweep" in text
-    assert "max_body_bytes" not in text  # 32 MiB holds it
+    assert "settings: max_body_bytes" not in text  # 32 MiB holds it
+    assert "limits: max_in_flight=4, max_uploads=8, max_points=500000, max_body_bytes=33554432," in text
     assert "LASERNET_MAX_IN_FLIGH is not a setting and is ignored; did you mean LASERNET_MAX_IN_FLIGHT?" in (
         text
     )
