@@ -40,6 +40,7 @@ from __future__ import annotations
 
 import enum
 import hmac
+import itertools
 import json
 import logging
 import sys
@@ -197,6 +198,11 @@ class DetectionEngine:
             "request bodies being received", "max_uploads", settings.max_uploads, self.metrics.receiving
         )
         self._keys = tuple(key.encode() for key in settings.accepted_keys())
+        #: Start times (time.monotonic) of the detections running now, by a token per call: counted where
+        #: they run, not by the slots, which a REST request's cancel gives back while its thread runs on.
+        self._running: dict[int, float] = {}
+        self._running_tokens = itertools.count()
+        self.metrics.oldest_detection.set_function(self.oldest_detection_s)
         self._listeners: list[Callable[[EngineState], None]] = []
         #: Refused credentials are logged within this budget, both transports together (a scanner
         #: would otherwise fill the log); the lines held back are counted in the next one.
@@ -305,6 +311,24 @@ class DetectionEngine:
         return "the model is still loading; retry shortly"
 
     # ------------------------------------------------------------------ requests
+    def oldest_detection_s(self) -> float:
+        """How long the longest-running detection has run, seconds (0 when none runs)."""
+        with self._lock:
+            started = min(self._running.values(), default=None)
+        return 0.0 if started is None else time.monotonic() - started
+
+    def stuck_reason(self) -> str | None:
+        """Why the process should be restarted: a detection running past ``stuck_detection_s``; None
+        when none is (or the setting is 0)."""
+        limit = self.settings.stuck_detection_s
+        oldest = self.oldest_detection_s()
+        if not limit or oldest <= limit:
+            return None
+        return (
+            f"a detection has run {oldest:.0f} s, longer than stuck_detection_s={limit:g}: it cannot be "
+            "interrupted, so restart the process"
+        )
+
     @property
     def auth_enabled(self) -> bool:
         return bool(self._keys)
@@ -518,6 +542,9 @@ class DetectionEngine:
             raise DeadlineExceededError(
                 f"the request waited {queue_ms:.0f} ms, past its deadline, before it could start"
             )
+        token = next(self._running_tokens)
+        with self._lock:
+            self._running[token] = time.monotonic()
         try:
             result = detector.detect(
                 sweep,
@@ -528,6 +555,9 @@ class DetectionEngine:
         except SensorModelError as exc:
             # The sweep does not fit the model's sensor (e.g. ring ids beyond its lasers): client input.
             raise InvalidSweepError(f"the sweep does not fit the model's sensor: {exc}") from None
+        finally:
+            with self._lock:
+                del self._running[token]
         self.metrics.observe_timings(result.timings, queue_ms)
         self.metrics.observe_detections(d.label for d in result.detections)
         return result

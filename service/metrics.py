@@ -34,6 +34,8 @@ Names follow Prometheus conventions (base units: seconds, bytes; ``_total`` coun
 - ``process_*``, ``python_gc_*``, ``python_info``: prometheus_client's process collectors (resident memory,
   CPU seconds, open file descriptors; the memory limit of the container is the tight one).
 - ``lasernet_ready``: 1 when ready to serve.
+- ``lasernet_oldest_detection_seconds``: how long the longest-running detection has run; past
+  ``stuck_detection_s`` liveness fails (a hung onnxruntime holds its slot for good).
 """
 
 from __future__ import annotations
@@ -199,6 +201,10 @@ class ServiceMetrics:
             "lasernet_model_info", "The loaded model (value 1).", ("name", "version", "precision"), registry=r
         )
         self.ready = Gauge("lasernet_ready", "1 when the service is ready to serve.", registry=r)
+        self.oldest_detection = Gauge(
+            "lasernet_oldest_detection_seconds",
+            "How long the longest-running detection has run (0: none runs).", registry=r,
+        )  # fmt: skip
         self.build_info = Gauge(
             "lasernet_build_info", "The service's version and its runtime's (value 1).",
             ("version", "onnxruntime", "python"), registry=r,

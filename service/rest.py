@@ -251,6 +251,7 @@ class ServerMetadataOut(BaseModel):
 
 class LiveOut(BaseModel):
     live: bool
+    reason: str | None = Field(default=None, description="why not: the detection that has run too long")
 
 
 class ReadyOut(BaseModel):
@@ -749,9 +750,19 @@ async def server_metadata() -> dict[str, Any]:
     return {"name": "lasernet", "version": __version__, "extensions": []}
 
 
-@v2_router.get("/v2/health/live", response_model=LiveOut, summary="Liveness (the process serves)")
-async def live() -> dict[str, Any]:
-    return {"live": True}
+@v2_router.get(
+    "/v2/health/live",
+    response_model=LiveOut,
+    summary="Liveness: 200 while the process serves; 503 when a detection has run past stuck_detection_s",
+    responses={503: {"model": LiveOut}},
+)
+async def live(engine: Engine) -> Response:
+    # A hung detection cannot be interrupted and keeps its slot: only a restart frees it, and liveness is
+    # how an orchestrator is asked for one. Loading, draining and overload are readiness's business.
+    reason = engine.stuck_reason()
+    if reason is None:
+        return JSONResponse({"live": True, "reason": None})
+    return JSONResponse({"live": False, "reason": reason}, status_code=503)
 
 
 @v2_router.get(

@@ -157,6 +157,12 @@ class ServiceSettings(BaseSettings):
         "crosses a long link in one round trip (gRPC's own default, 64 KiB, takes several)",
     )
     shutdown_grace_s: float = _seconds(10.0, "on SIGTERM, how long in-flight requests get to finish")
+    stuck_detection_s: float = _seconds(
+        60.0,
+        "a detection running longer than this makes /v2/health/live answer 503, so the orchestrator restarts "
+        "a process whose onnxruntime or post-processing hangs (a detection cannot be interrupted, and its "
+        "slot is never given back); 0: liveness never fails. A sweep takes 0.1-0.5 s on 2 cores",
+    )
 
     # --- access control (all optional; off by default for loopback development)
     api_keys: Annotated[tuple[SecretStr, ...], NoDecode] = Field(

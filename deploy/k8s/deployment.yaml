@@ -104,6 +104,8 @@ spec:
             timeoutSeconds: 2
             failureThreshold: 2
           livenessProbe:
+            # 503 once a detection has run past LASERNET_STUCK_DETECTION_S (60 s): a hung run keeps its slot
+            # for good, and only a restart frees it.
             httpGet:
               path: /v2/health/live
               port: http

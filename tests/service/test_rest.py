@@ -603,6 +603,37 @@ def test_slow_uploads_hold_body_slots_never_detection_slots(detector: Detector, 
 
 
 # ------------------------------------------------------------------------------ readiness, draining
+def test_liveness_fails_while_a_detection_runs_past_stuck_detection_s(
+    detector: Detector, small_bytes: bytes, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """A hung network run keeps its slot for good; liveness asks for the restart that frees it, and says
+    why. Readiness is not involved, and liveness recovers once the detection returns."""
+    running, release = threading.Event(), threading.Event()
+    real = detector.detect
+
+    def hanging(*args: Any, **kwargs: Any) -> Any:
+        running.set()
+        assert release.wait(30), "the test never released the detection"
+        return real(*args, **kwargs)
+
+    monkeypatch.setattr(detector, "detect", hanging)
+    engine = make_engine(detector, stuck_detection_s=0.5)
+    with running_server(create_app(engine=engine)) as url, ThreadPoolExecutor(1) as pool:
+        assert httpx.get(f"{url}/v2/health/live").json() == {"live": True, "reason": None}
+        answer = pool.submit(post, url, small_bytes)
+        assert running.wait(10)
+        assert httpx.get(f"{url}/v2/health/live").status_code == 200  # running, not yet for long
+        time.sleep(0.7)
+        response = httpx.get(f"{url}/v2/health/live")
+        assert response.status_code == 503 and response.json()["live"] is False
+        assert "stuck_detection_s=0.5" in response.json()["reason"]
+        assert metric_samples(url)[("lasernet_oldest_detection_seconds", frozenset())] > 0.5
+        release.set()
+        assert answer.result(timeout=30).status_code == 200
+        assert httpx.get(f"{url}/v2/health/live").status_code == 200
+        assert metric_samples(url)[("lasernet_oldest_detection_seconds", frozenset())] == 0
+
+
 @pytest.mark.kitti
 def test_readiness_follows_the_engine_and_draining_lets_in_flight_work_finish(
     detector: Detector, small_bytes: bytes
@@ -610,7 +641,7 @@ def test_readiness_follows_the_engine_and_draining_lets_in_flight_work_finish(
     engine = GatedEngine(ServiceSettings(max_in_flight=2), detector=detector)
     with running_server(create_app(engine=engine)) as url, ThreadPoolExecutor(1) as pool:
         # Not loaded: alive, not ready, nothing served.
-        assert httpx.get(f"{url}/v2/health/live").json() == {"live": True}
+        assert httpx.get(f"{url}/v2/health/live").json() == {"live": True, "reason": None}
         response = httpx.get(f"{url}/v2/health/ready")
         assert response.status_code == 503
         assert response.json()["ready"] is False and "loading" in response.json()["reason"]
