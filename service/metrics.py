@@ -108,8 +108,9 @@ class RequestSummary:
     A line per request would flood a log at 10 Hz per vehicle; none leaves an operator reading logs
     blind. :meth:`add` counts a request by transport and outcome and keeps its time (the first
     ``max_samples`` of the interval, for the percentiles). The interval opens with the first answer after
-    the last line, and the answer that comes ``interval_s`` or more after that gets the line, so a quiet
-    server writes nothing. Thread-safe.
+    the last line, and the answer that comes ``interval_s`` or more after that gets the line, or
+    :meth:`flush` does when it is called after that (``lasernet serve`` calls it on a timer and at its
+    stop), so a quiet server writes nothing. Thread-safe.
 
     The percentiles are nearest-rank (p50 the lower median): each is a time some request took, where
     ``lasernet replay``'s summary interpolates (``np.percentile``); the two differ by at most the gap
@@ -140,6 +141,18 @@ class RequestSummary:
             if seconds is not None and outcome == "ok" and len(self._seconds) < self._max_samples:
                 self._seconds.append(seconds)
             if now - self._since < self._interval_s:
+                return None
+            line = self._line(now - self._since)
+            self._since, self._counts, self._seconds = now, collections.Counter(), []
+            return line
+
+    def flush(self, *, force: bool = False) -> str | None:
+        """The line of the interval when it has run ``interval_s`` (or at once with ``force``: a stop) and
+        holds any answer; None otherwise. A timer calls it, so a burst followed by silence is reported
+        within an interval rather than with the next answer, hours later."""
+        with self._lock:
+            now = self._clock()
+            if not self._counts or (not force and now - self._since < self._interval_s):
                 return None
             line = self._line(now - self._since)
             self._since, self._counts, self._seconds = now, collections.Counter(), []
@@ -239,6 +252,12 @@ class ServiceMetrics:
             line = self.summary.add(transport, outcome, seconds)
             if line is not None:
                 log.info(line)
+
+    def flush_summary(self, *, force: bool = False) -> None:
+        """Log the summary line that is due (:meth:`RequestSummary.flush`); nothing without a summary."""
+        line = None if self.summary is None else self.summary.flush(force=force)
+        if line is not None:
+            log.info(line)
 
     def set_limits(self, limits: Mapping[str, float]) -> None:
         """Publish the configured limits (``lasernet_limit{name}``)."""

@@ -62,6 +62,7 @@ _LOGGED_LIMITS = (
     "grpc_control_calls",
     "stream_policy",
     "shutdown_grace_s",
+    "stuck_detection_s",
     "request_summary_s",
 )
 
@@ -173,6 +174,13 @@ class ServiceProcess:
         self._stopping.set()
         threading.Thread(target=self._drain, name="lasernet-drain", daemon=True).start()
 
+    def _summarize(self) -> None:
+        """Write the request summary when its interval is up, also while no request comes to trigger it,
+        and what is left of it at the stop."""
+        interval = self.settings.request_summary_s
+        while not self._stopping.wait(min(max(interval / 4, 0.25), 5.0)):
+            self.engine.metrics.flush_summary()
+
     def _drain(self) -> None:
         grace = self.settings.shutdown_grace_s
         start = time.monotonic()
@@ -189,6 +197,7 @@ class ServiceProcess:
         # no limit at all).
         self.http.config.timeout_graceful_shutdown = max(0.1, grace - (time.monotonic() - start))
         self.http.should_exit = True
+        self.engine.metrics.flush_summary(force=True)
         log.info("stopped after %.2f s", time.monotonic() - start)
 
     def _load(self) -> None:
@@ -226,6 +235,8 @@ class ServiceProcess:
         self.grpc.start()
         loader = threading.Thread(target=self._announce, name="lasernet-load", daemon=True)
         loader.start()
+        if self.settings.request_summary_s:
+            threading.Thread(target=self._summarize, name="lasernet-summary", daemon=True).start()
         try:
             # uvicorn.Server.serve runs on whatever loop it is given: the configured factory (uvloop with
             # the serve extras) is applied here, as uvicorn.run would.
@@ -238,6 +249,7 @@ class ServiceProcess:
                 raise
         finally:
             self.grpc.stop(0)
+            self.engine.metrics.flush_summary(force=True)  # what was answered after the drain's line
             # The announcer waits for the REST server to start or for a stop: after a failed start
             # neither would come, and the join below would wait out the grace.
             self._stopping.set()

@@ -44,6 +44,23 @@ def test_one_line_per_interval_with_counts_and_percentiles(rng: np.random.Genera
     assert summary.add("rest", "unavailable", 0.002) == "answered in the last 61 s: rest 2 (unavailable 2)"
 
 
+def test_flush_writes_a_due_line_without_a_next_answer_and_everything_when_forced() -> None:
+    now = [0.0]
+    summary = RequestSummary(10.0, clock=lambda: now[0])
+    assert summary.flush() is None and summary.flush(force=True) is None  # nothing answered: no line
+    summary.add("grpc", "dropped", None)
+    now[0] = 9.0
+    assert summary.flush() is None  # the interval is not over
+    now[0] = 10.5
+    assert summary.flush() == "answered in the last 10 s: grpc 1 (dropped 1)"
+    assert summary.flush() is None  # counted once
+    summary.add("rest", "ok", 0.25)
+    now[0] = 11.0
+    assert summary.flush(force=True) == "answered in the last 0 s: rest 1 (ok 1); ok p50 250 ms, p99 250 ms"
+    now[0] = 30.0
+    assert summary.add("rest", "ok", None) is None  # a new interval opens with the next answer
+
+
 def test_bad_intervals_are_refused() -> None:
     for bad in (0.0, -1.0, math.inf, math.nan):
         with pytest.raises(ValueError, match="interval_s"):

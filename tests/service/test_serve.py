@@ -144,6 +144,34 @@ def test_serve_answers_rest_and_grpc_then_exits_0_on_sigterm(tiny_model_path, si
         assert "malloc tuned (glibc): mmap threshold 32 MiB, trim threshold 128 MiB" in text
 
 
+def test_the_request_summary_comes_without_a_next_request_and_at_the_stop(tiny_model_path):
+    """A burst followed by silence is reported within the interval (it waited for the next request,
+    possibly hours), and what was answered after the last line is reported when serve stops."""
+    env = {"LASERNET_REQUEST_SUMMARY_S": "1"}
+    with _running(
+        "--model", str(tiny_model_path), "--http-port", "0", "--grpc-port", "0", env=env
+    ) as running:
+        process, log, http_port, _ = running
+        base = f"http://127.0.0.1:{http_port}"
+        _wait_ready(base)
+
+        def summaries() -> list[str]:
+            return [line for line in log if "answered in the last" in line]
+
+        def refused() -> None:
+            response = httpx.post(f"{base}/v1/detect", content=b"x", headers={"content-type": "text/plain"})
+            assert response.status_code == 415
+
+        for _ in range(3):
+            refused()
+        wait_until(lambda: len(summaries()) == 1, "the summary line of the burst", timeout=10)
+        assert "rest 3 (invalid_argument 3)" in summaries()[0]
+        refused()
+        process.send_signal(signal.SIGTERM)
+        assert process.wait(timeout=30) == 0
+    assert len(summaries()) == 2 and "rest 1 (invalid_argument 1)" in summaries()[1], summaries()
+
+
 def test_limits_that_refuse_a_max_points_sweep_are_logged_at_start_up(tiny_model_path):
     # 500000 points: 10 MB with five fields, over the 8 MiB gRPC message limit; and a misspelled setting
     env = {"LASERNET_MAX_POINTS": "500000", "LASERNET_MAX_IN_FLIGH": "2"}
