@@ -296,6 +296,7 @@ def response_to_dict(response: detector_pb2.DetectResponse) -> dict[str, Any]:
         "num_points": int(response.num_points),
         "ring_method": response.ring_method,
         "dropped_frames": int(response.dropped_frames),
+        "truncated": bool(response.truncated),
     }
 
 

@@ -102,10 +102,14 @@ class DetectionResult:
     #: per class name, the score floor the detections were kept at (1/m; the model's, raised by the
     #: caller's ``min_scores``); a class absent had none
     score_floors: Mapping[str, float] = field(default_factory=dict)
+    #: post-processing stopped at the model's ``max_detections``: the list is full, and a box beyond it
+    #: might have passed too (a client that wants every box above a score sets a floor, ``min_scores``)
+    truncated: bool = False
 
     def to_dict(self) -> dict[str, Any]:
         return {
             "detections": [d.to_dict() for d in self.detections],
+            "truncated": self.truncated,
             "timings": self.timings.to_dict(),
             "ring_method": self.ring_method,
             "num_points": self.num_points,

@@ -319,7 +319,7 @@ class Detector:
         config: PostprocessConfig | None = None,
     ) -> tuple[Detection, ...]:
         """Post-process :meth:`network_outputs` into detections; ``config`` overrides the model's."""
-        return self._detections(outputs, 0, image, sweep, config)
+        return self._detections(outputs, 0, image, sweep, config)[0]
 
     def _detections(
         self,
@@ -328,16 +328,18 @@ class Detector:
         image: RangeImage,
         sweep: Sweep,
         config: PostprocessConfig | None = None,
-    ) -> tuple[Detection, ...]:
+    ) -> tuple[tuple[Detection, ...], bool]:
+        """The detections of image ``b``, and whether post-processing stopped at ``max_detections``."""
         probs, corners, log_sigma, weights = (o[b] for o in outputs)
         config = self.postprocess_config if config is None else config
         try:
             raw = postprocess(probs, corners, log_sigma, weights, image.mask > 0, config)
         except ValueError as exc:
             raise ModelError(f"the network's outputs cannot be post-processed: {exc}") from None
-        return detections_from_raw(
+        detections = detections_from_raw(
             raw, image.point_index, sweep.points, self.metadata.class_names, self.metadata.heights
         )
+        return detections, raw.truncated
 
     def detect(
         self,
@@ -402,9 +404,9 @@ class Detector:
         results = []
         for b, (sweep, image) in enumerate(zip(sweeps, images, strict=True)):
             t = time.perf_counter()
-            detections = self._detections(outputs, b, image, sweep, config)
+            detections, truncated = self._detections(outputs, b, image, sweep, config)
             post_ms = 1e3 * (time.perf_counter() - t)
-            results.append((detections, post_ms))
+            results.append((detections, truncated, post_ms))
         total = decode_ms + 1e3 * (time.perf_counter() - start)
         return [
             DetectionResult(
@@ -419,8 +421,9 @@ class Detector:
                 ring_method=images[b].ring_method,
                 num_points=sweeps[b].num_points,
                 score_floors=config.score_floors,
+                truncated=truncated,
             )
-            for b, (detections, post_ms) in enumerate(results)
+            for b, (detections, truncated, post_ms) in enumerate(results)
         ]
 
     def detect_file(self, path: str | os.PathLike[str], *, ring_method: str = "auto") -> DetectionResult:

@@ -560,6 +560,8 @@ class DetectionEngine:
                 del self._running[token]
         self.metrics.observe_timings(result.timings, queue_ms)
         self.metrics.observe_detections(d.label for d in result.detections)
+        if result.truncated:
+            self.metrics.truncated.inc()
         return result
 
     def model_info(self) -> dict[str, Any]:

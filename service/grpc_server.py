@@ -521,6 +521,7 @@ class _DetectorServicer(pb_grpc.DetectorServicer):
             num_points=result.num_points,
             ring_method=result.ring_method,
             dropped_frames=dropped,
+            truncated=result.truncated,
         )
         _add_detections(response, result.detections)
         return response

@@ -26,6 +26,9 @@ Names follow Prometheus conventions (base units: seconds, bytes; ``_total`` coun
   together (dropped frames' tombstones not counted). A stream that keeps ``stream_queue_size`` frames
   waiting is sending faster than the server detects: under the "queue" policy its sender is being held
   back, under "drop-oldest" its frames are being dropped.
+- ``lasernet_truncated_answers_total``: answers whose post-processing stopped at the model's
+  ``max_detections`` (the list full, and more might have passed): over the OK requests, how often the
+  cap, not the model, decides what is answered.
 - ``lasernet_model_info{name, version, precision}``: 1 for the loaded model.
 - ``lasernet_build_info{version, onnxruntime, python}``: 1; the service's and its runtime's versions.
 - ``lasernet_limit{name}``: the configured limits (``max_in_flight``, ``max_uploads``, ``max_points``,
@@ -233,6 +236,10 @@ class ServiceMetrics:
         self.detections = Counter(
             "lasernet_detections", "Detections answered, by class (after every score floor).",
             ("class_name",), registry=r,
+        )  # fmt: skip
+        self.truncated = Counter(
+            "lasernet_truncated_answers",
+            "Answers whose post-processing stopped at the model's max_detections.", registry=r,
         )  # fmt: skip
 
     def observe_detections(self, labels: Iterable[str]) -> None:

@@ -432,6 +432,10 @@ class RawDetections:
     member_indptr: int64[M+1], member_pixels: int64[sum(num_points)]: the cluster's pixels as flat
         indices into H·W (row-major); detection i's are
         ``member_pixels[member_indptr[i]:member_indptr[i+1]]``, in ascending order.
+    truncated: post-processing stopped at ``max_detections``: more boxes were kept than it allows, or a
+        class's NMS stopped there with candidates left, so a box beyond the answer may have passed too.
+        (``max_candidates`` bounds what enters NMS; it is not counted here: its boxes score below the
+        candidates kept, and only those at the very bottom of a full list would have been answered.)
     """
 
     label: np.ndarray
@@ -444,6 +448,7 @@ class RawDetections:
     num_points: np.ndarray
     member_indptr: np.ndarray
     member_pixels: np.ndarray
+    truncated: bool = False
 
     def __len__(self) -> int:
         return int(self.label.shape[0])
@@ -668,6 +673,8 @@ def postprocess(
     # Clusters are numbered stage after stage, so each class's candidates form one run.
     cluster_score = likelihood_score(weight, fused_sigma)
     kept, kept_sigma, kept_score = [], [], []
+    limit = config.max_detections
+    truncated = False
     for c in np.unique(cluster_class).tolist():
         candidates = _bounded_candidates(np.flatnonzero(cluster_class == c), cluster_score, c, config)
         keep, nms_sigma, score = _suppress(
@@ -677,6 +684,8 @@ def postprocess(
             config.mean_widths[c],
             config,
         )
+        # NMS stops once it has kept `limit`: with candidates left, one of them might have been kept too.
+        truncated |= limit is not None and keep.size >= limit and candidates.size > limit
         kept.append(candidates[keep])
         kept_sigma.append(nms_sigma)
         kept_score.append(score)
@@ -688,7 +697,8 @@ def postprocess(
         # Soft NMS lowers scores: what fell below its class's floor goes too.
         floor = np.array([-np.inf if f is None else f for f in floors])
         order = order[score[order] >= floor[cluster_class[all_kept[order]]]]
-    order = order[: config.max_detections]
+    if limit is not None and order.size > limit:
+        truncated, order = True, order[:limit]
     if order.size == 0:
         return RawDetections.empty()
     chosen = all_kept[order]
@@ -717,6 +727,7 @@ def postprocess(
         num_points=num_points,
         member_indptr=indptr,
         member_pixels=member_pixels,
+        truncated=bool(truncated),
     )
 
 

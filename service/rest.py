@@ -228,6 +228,12 @@ class DetectResponseOut(BaseModel):
     timings: TimingsOut
     num_points: int = Field(description="points in the decoded sweep")
     ring_method: str = Field(description="how laser ids were found: 'field', 'order' or 'geometry'")
+    truncated: bool = Field(
+        default=False,
+        description="post-processing stopped at the model's max_detections (GET /v2/models/lasernet): the "
+        "list is full, and a box beyond it might have passed too; ?min_scores= keeps every box above a "
+        "score. Absent from a server older than this field",
+    )
 
 
 class ErrorBody(BaseModel):
@@ -646,6 +652,7 @@ async def detect(request: Request, engine: Engine) -> Response:
                 "timings": {**result.timings.to_dict(), "queue_ms": queue_ms},
                 "num_points": result.num_points,
                 "ring_method": result.ring_method,
+                "truncated": result.truncated,
             }
             # orjson: 0.1 ms instead of the standard library's 1.8 ms for 100 detections (measured, see
             # BENCHMARKS.md "Service"), a third of what the REST adapter adds to a detection. Every value is

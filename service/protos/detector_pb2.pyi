@@ -132,7 +132,7 @@ class ModelInfo(_message.Message):
     def __init__(self, name: _Optional[str] = ..., version: _Optional[str] = ..., classes: _Optional[_Iterable[str]] = ..., score: _Optional[str] = ..., flip_average: _Optional[bool] = ..., min_scores: _Optional[_Mapping[str, float]] = ...) -> None: ...
 
 class DetectResponse(_message.Message):
-    __slots__ = ("frame_id", "timestamp_ns", "status", "message", "detections", "timings", "model", "num_points", "ring_method", "dropped_frames")
+    __slots__ = ("frame_id", "timestamp_ns", "status", "message", "detections", "timings", "model", "num_points", "ring_method", "dropped_frames", "truncated")
     FRAME_ID_FIELD_NUMBER: _ClassVar[int]
     TIMESTAMP_NS_FIELD_NUMBER: _ClassVar[int]
     STATUS_FIELD_NUMBER: _ClassVar[int]
@@ -143,6 +143,7 @@ class DetectResponse(_message.Message):
     NUM_POINTS_FIELD_NUMBER: _ClassVar[int]
     RING_METHOD_FIELD_NUMBER: _ClassVar[int]
     DROPPED_FRAMES_FIELD_NUMBER: _ClassVar[int]
+    TRUNCATED_FIELD_NUMBER: _ClassVar[int]
     frame_id: str
     timestamp_ns: int
     status: FrameStatus
@@ -153,4 +154,5 @@ class DetectResponse(_message.Message):
     num_points: int
     ring_method: str
     dropped_frames: int
-    def __init__(self, frame_id: _Optional[str] = ..., timestamp_ns: _Optional[int] = ..., status: _Optional[_Union[FrameStatus, str]] = ..., message: _Optional[str] = ..., detections: _Optional[_Iterable[_Union[Detection, _Mapping]]] = ..., timings: _Optional[_Union[Timings, _Mapping]] = ..., model: _Optional[_Union[ModelInfo, _Mapping]] = ..., num_points: _Optional[int] = ..., ring_method: _Optional[str] = ..., dropped_frames: _Optional[int] = ...) -> None: ...
+    truncated: bool
+    def __init__(self, frame_id: _Optional[str] = ..., timestamp_ns: _Optional[int] = ..., status: _Optional[_Union[FrameStatus, str]] = ..., message: _Optional[str] = ..., detections: _Optional[_Iterable[_Union[Detection, _Mapping]]] = ..., timings: _Optional[_Union[Timings, _Mapping]] = ..., model: _Optional[_Union[ModelInfo, _Mapping]] = ..., num_points: _Optional[int] = ..., ring_method: _Optional[str] = ..., dropped_frames: _Optional[int] = ..., truncated: _Optional[bool] = ...) -> None: ...

@@ -160,6 +160,7 @@ def _assert_detect_equals_the_detector(
     assert response.model.score == "alpha / (2 sigma)"  # the tiny model keeps the paper's score
     assert response.model.flip_average is detector.settings.flip_average
     assert dict(response.model.min_scores) == expected.score_floors
+    assert response.truncated is expected.truncated
     assert len(response.detections) == len(expected.detections)
     approx = lambda value: pytest.approx(value, rel=1e-6, abs=1e-6)  # noqa: E731 (float32 on the wire)
     for got, want in zip(response.detections, expected.detections, strict=True):
@@ -175,6 +176,23 @@ def _assert_detect_equals_the_detector(
     t = response.timings
     assert t.network_ms > 0 and t.decode_ms > 0 and t.total_ms >= t.network_ms and t.queue_ms >= 0
     assert requests_total(engine, "Detect", "ok") == 1
+
+
+def test_an_answer_cut_at_max_detections_says_so(tiny_model_path: Path) -> None:
+    from model_export.data.simulator import simulate_frame
+
+    sweep = Sweep(simulate_frame(3).sweep.points)
+    found = len(Detector(tiny_model_path, settings=DetectorSettings(warmup=False)).detect(sweep).detections)
+    assert found > 2, "the tiny model should find several boxes in this sweep, or this test is void"
+    capped = Detector(
+        tiny_model_path, settings=DetectorSettings(warmup=False, postprocess_overrides=("max_detections=2",))
+    )
+    result = capped.detect(sweep)
+    assert result.truncated and len(result.detections) == 2
+    _assert_detect_equals_the_detector(capped, "capped", sweep)
+    engine = ready_engine(capped)
+    engine.detect(sweep)
+    assert "lasernet_truncated_answers_total 1.0" in engine.metrics.exposition().decode()
 
 
 @pytest.mark.kitti

@@ -554,11 +554,12 @@ def test_bounds_keep_the_unbounded_top_detections(rng: np.random.Generator, mode
     full = out.run(unbounded)
     assert len(full) > 10
 
-    # max_detections: exactly the first ones.
+    # max_detections: exactly the first ones, and the answer says it was cut.
+    assert not full.truncated
     for m in (1, 7, len(full) - 1):
-        assert_same_detections(
-            out.run(dataclasses.replace(unbounded, max_detections=m)), take(full, slice(m))
-        )
+        capped = out.run(dataclasses.replace(unbounded, max_detections=m))
+        assert_same_detections(capped, take(full, slice(m)))
+        assert capped.truncated
 
     # min_score: exactly the unbounded detections at or above the floor (soft NMS lowers scores).
     floor = float(np.median(full.score))

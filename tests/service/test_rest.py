@@ -144,6 +144,7 @@ def test_a_kitti_sweep_gives_the_library_detections_in_all_three_encodings(
         assert answer["detections"] == [d.to_dict() for d in expected.detections], media_type
         assert answer["num_points"] == sweep.num_points
         assert answer["ring_method"] == expected.ring_method
+        assert answer["truncated"] is expected.truncated
         assert answer["model"] == {
             "name": detector.metadata.model_name,
             "version": detector.metadata.model_version,
