@@ -72,17 +72,32 @@ def training_digest(model: LaserNet) -> str:
 
 def _load(
     checkpoint_or_model: LaserNet | str | os.PathLike[str],
-) -> tuple[LaserNet, SensorModel | None, str, RangeImageConfig]:
+) -> tuple[LaserNet, SensorModel | None, str, RangeImageConfig, tuple[int, ...] | None]:
     """(model in eval mode, the checkpoint's sensor model or None, a default version string, the range
-    image it was trained on: :func:`training_image`)."""
+    image it was trained on: :func:`training_image`, its heading symmetry: :func:`training_symmetry`)."""
     from model_export.network import LaserNet
 
     if isinstance(checkpoint_or_model, LaserNet):
-        return checkpoint_or_model, None, __version__, RangeImageConfig()
+        return checkpoint_or_model, None, __version__, RangeImageConfig(), None
     from model_export.checkpoint import load_checkpoint
 
     model, state = load_checkpoint(checkpoint_or_model)
-    return model, state.sensor, f"{__version__}+step{state.step}", training_image(state.extra)
+    version = f"{__version__}+step{state.step}"
+    return model, state.sensor, version, training_image(state.extra), training_symmetry(state.extra)
+
+
+def training_symmetry(extra: dict) -> tuple[int, ...] | None:
+    """The heading symmetry a checkpoint's run trained its boxes with, per class: ``loss.corner_symmetry``
+    of its training config (``extra["train_config"]``), all 1 (the paper: the ground-truth heading is the
+    target) when the run left it unset; None for a checkpoint without a training config (unknown)."""
+    config = extra.get("train_config")
+    if not isinstance(config, dict):
+        return None
+    symmetry = (config.get("loss") or {}).get("corner_symmetry")
+    if symmetry is None:
+        classes = (config.get("network") or {}).get("class_names")
+        return None if classes is None else (1,) * len(classes)
+    return tuple(int(v) for v in symmetry)
 
 
 def training_image(extra: dict) -> RangeImageConfig:
@@ -159,6 +174,7 @@ def export_onnx(
     heights: HeightRule | None = None,
     image: RangeImageConfig | None = None,
     postprocess_overrides: Sequence[str] = (),
+    heading_symmetry: Sequence[int] | None = None,
 ) -> ModelMetadata:
     """Write ``out_path`` (.onnx): the network and its metadata; returns the metadata written.
 
@@ -171,6 +187,9 @@ def export_onnx(
     for a :class:`LaserNet` passed directly. The paper's image is laser rows; uniform rows are its
     "uniform spacing" ablation. postprocess_overrides: ``NAME=VALUE`` changes to those defaults
     (:func:`service.postprocess.with_overrides`), e.g. ``class_bin_sizes=[0.5,0.25,0.25]``.
+    heading_symmetry: per class 1, 2 or 4 (``lasernet.heading_symmetry``); None: the checkpoint's
+    training config's ``loss.corner_symmetry`` (:func:`training_symmetry`), unrecorded for a
+    :class:`LaserNet` passed directly.
 
     Raises:
         ValueError: the classes of ``postprocess``/``heights`` disagree with the network's, an override
@@ -180,7 +199,7 @@ def export_onnx(
     import onnx
     import torch
 
-    model, checkpoint_sensor, default_version, trained_image = _load(checkpoint_or_model)
+    model, checkpoint_sensor, default_version, trained_image, trained_symmetry = _load(checkpoint_or_model)
     cfg = model.config
     sensor = sensor or checkpoint_sensor or default_sensor_model()
     image = trained_image if image is None else image
@@ -218,7 +237,10 @@ def export_onnx(
         exported_at=datetime.datetime.now(datetime.UTC).isoformat(timespec="seconds"),
         precision="fp32",
         network=cfg.to_dict(),
+        heading_symmetry=trained_symmetry if heading_symmetry is None else tuple(heading_symmetry),
     )
+    if metadata.heading_symmetry is not None and len(metadata.heading_symmetry) != cfg.num_classes:
+        raise ValueError(f"heading_symmetry needs one entry per class ({cfg.num_classes})")
     was_training = model.training
     model.eval()
     example = torch.zeros(1, 5, height, width)

@@ -62,6 +62,7 @@ from torch import nn
 from model_export.meanshift_torch import fuse_clusters_torch, mean_shift_clusters_torch
 from model_export.network import LaserNetConfig, LaserNetRawOutputs
 from model_export.targets import BatchTargets
+from service.model_metadata import HEADING_SYMMETRIES
 
 __all__ = [
     "CORNER_SYMMETRIES",
@@ -74,7 +75,8 @@ __all__ = [
     "turned_corners",
 ]
 
-CORNER_SYMMETRIES = (1, 2, 4)
+#: The runtime's word for the same choice: export writes the corner symmetry as the heading symmetry.
+CORNER_SYMMETRIES = HEADING_SYMMETRIES
 
 
 @dataclass(frozen=True)

@@ -292,6 +292,7 @@ def response_to_dict(response: detector_pb2.DetectResponse) -> dict[str, Any]:
             "score": response.model.score or ("alpha / (2 sigma)" if response.HasField("model") else ""),
             "flip_average": bool(response.model.flip_average),
             "min_scores": dict(response.model.min_scores),
+            "heading_period_rad": dict(response.model.heading_period_rad),
         },
         "num_points": int(response.num_points),
         "ring_method": response.ring_method,

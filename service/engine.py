@@ -593,6 +593,7 @@ class DetectionEngine:
             "providers": list(d.providers),
             "flip_average": d.settings.flip_average,
             "postprocess": _postprocess_info(d.postprocess_config),
+            "heading_period_rad": m.heading_periods,
         }
 
 

@@ -438,6 +438,7 @@ class _DetectorServicer(pb_grpc.DetectorServicer):
             score=d.postprocess_config.score_formula,
             flip_average=d.settings.flip_average,
             min_scores=score_floors,
+            heading_period_rad=m.heading_periods,
         )
 
     def _check(self, request: pb.DetectRequest | _MalformedRequest) -> pb.DetectRequest:

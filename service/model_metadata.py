@@ -25,6 +25,10 @@ string (ONNX metadata values are strings), keys are prefixed ``lasernet.``:
 ``lasernet.exported_at``       ISO 8601 UTC time of the export
 ``lasernet.precision``         ``"fp32"``, ``"int8-qdq"`` or ``"int8-qdq-w7"`` (7-bit weights)
 ``lasernet.network``           the network config (provenance; the runtime does not read it)
+``lasernet.heading_symmetry``  optional, per class the turns of a box the model does not tell apart, 1, 2
+                               or 4 (training's ``loss.corner_symmetry``): its headings are known modulo
+                               360°, 180° or 90° (:attr:`ModelMetadata.heading_periods`); absent from
+                               files written before it (then unknown)
 =============================  ==========================================================================
 
 The graph's input is ``range_image`` float32[B, 5, H, W] and its outputs are :data:`OUTPUT_NAMES`
@@ -53,6 +57,7 @@ from service.range_image import FOVS, RangeImageConfig, RowMode
 from service.sensor import SensorModel, uniform_variant
 
 __all__ = [
+    "HEADING_SYMMETRIES",
     "INPUT_NAME",
     "MODEL_FORMAT",
     "MODEL_FORMAT_VERSION",
@@ -74,6 +79,9 @@ _PREFIX = "lasernet."
 _BOUNDS = ("max_candidates", "max_detections", "min_score")
 # Per-class post-processing settings, optional in a file (absent: the single value for every class).
 _PER_CLASS = ("class_thresholds", "class_bin_sizes", "class_min_scores")
+#: The turns of a box a model may not tell apart: none (1), a half turn (2), a quarter turn (4).
+HEADING_SYMMETRIES = (1, 2, 4)
+
 _REQUIRED = (
     "format",
     "format_version",
@@ -135,6 +143,20 @@ class ModelMetadata:
     exported_at: str
     precision: str = "fp32"
     network: Mapping[str, Any] = field(default_factory=dict)
+    #: per class 1, 2 or 4: the turns (of 360°/n) of a box the model was trained not to tell apart; None:
+    #: not recorded (a file exported before the key existed)
+    heading_symmetry: tuple[int, ...] | None = None
+
+    @property
+    def heading_periods(self) -> dict[str, float]:
+        """Per class name, the period (radians) modulo which the model knows a box's heading: 2π, π or π/2
+        (a box turned by it has the same corners, up to their order); empty when not recorded."""
+        if self.heading_symmetry is None:
+            return {}
+        return {
+            name: 2 * math.pi / turns
+            for name, turns in zip(self.class_names, self.heading_symmetry, strict=True)
+        }
 
     @property
     def class_names(self) -> tuple[str, ...]:
@@ -188,6 +210,8 @@ class ModelMetadata:
             "exported_at": self.exported_at,
             "precision": self.precision,
             "network": dict(self.network),
+            # Written only when known, so a file without it is what it was before the key existed.
+            **({} if self.heading_symmetry is None else {"heading_symmetry": list(self.heading_symmetry)}),
         }
         return {_PREFIX + k: json.dumps(v, allow_nan=False, sort_keys=True) for k, v in values.items()}
 
@@ -205,7 +229,7 @@ class ModelMetadata:
                 f"model metadata is missing {', '.join(missing)} (was the file written by `lasernet export`?)"
             )
         values: dict[str, Any] = {}
-        for key in (*_REQUIRED, "network"):
+        for key in (*_REQUIRED, "network", "heading_symmetry"):
             text = props.get(_PREFIX + key)
             if text is None:
                 continue
@@ -339,7 +363,23 @@ class ModelMetadata:
             exported_at=str(values["exported_at"]),
             precision=values["precision"],
             network=values.get("network") or {},
+            heading_symmetry=_heading_symmetry(values.get("heading_symmetry"), len(classes)),
         )
+
+
+def _heading_symmetry(value: object, classes: int) -> tuple[int, ...] | None:
+    if value is None:
+        return None
+    if (
+        not isinstance(value, list)
+        or len(value) != classes
+        or not all(isinstance(v, int) and not isinstance(v, bool) and v in HEADING_SYMMETRIES for v in value)
+    ):
+        raise ModelError(
+            f"model metadata heading_symmetry must list one of {list(HEADING_SYMMETRIES)} per class "
+            f"({classes}), got {quoted(value)}"
+        )
+    return tuple(value)
 
 
 def _number(value: object, name: str) -> float:

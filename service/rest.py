@@ -159,7 +159,7 @@ class DetectionOut(BaseModel):
     heading: float = Field(
         description=(
             "yaw, radians counter-clockwise from +x, in (−π, π]; the shipped model knows pedestrian headings "
-            "modulo 90° and bike headings modulo 180° only (loss.corner_symmetry, models/README.md)"
+            "modulo 90° and bike headings modulo 180° only (model.heading_period_rad, models/README.md)"
         )
     )
     corners: list[tuple[float, float]] = Field(description="the four bird's-eye-view corners (x, y), metres")
@@ -197,6 +197,13 @@ class ModelOut(BaseModel):
         '"class_min_scores=[0.4,1,0.9]"), raised by the request\'s ?min_scores=; no detection of that class '
         "scoring below it is answered; a class absent has no floor (as every class from a server older than "
         "this field)",
+    )
+    heading_period_rad: dict[str, float] = Field(
+        default_factory=dict,
+        description="per class name, the period (radians) modulo which the model knows a box's heading: 2π "
+        "(the paper), π or π/2 (a model trained with loss.corner_symmetry; the shipped model's pedestrians "
+        "π/2, bikes π); a box turned by it (length and width swapped for a quarter turn) has the same "
+        "corners. Empty when the model file does not record it, and from a server older than this field",
     )
 
 
@@ -645,6 +652,7 @@ async def detect(request: Request, engine: Engine) -> Response:
                     "score": engine.detector.postprocess_config.score_formula,
                     "flip_average": engine.detector.settings.flip_average,
                     "min_scores": result.score_floors,
+                    "heading_period_rad": metadata.heading_periods,
                 },
                 # orjson writes a dataclass field by field in declaration order: Detection.to_dict's JSON
                 # without building 200 dicts first (0.5 ms on 2 cores).

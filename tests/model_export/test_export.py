@@ -152,6 +152,34 @@ def test_export_from_checkpoint_keeps_its_sensor_and_step(tmp_path: Path) -> Non
     assert not (tmp_path / "model.onnx.tmp").exists()
 
 
+def test_export_records_the_heading_symmetry_the_checkpoint_trained_with(tmp_path: Path) -> None:
+    """loss.corner_symmetry of the run becomes the model's heading symmetry (all 1 when the run left it
+    unset: the paper's loss); a checkpoint without a training config leaves it unrecorded; an export
+    argument wins."""
+    model = tiny_model(1)
+    cases = (
+        ({"train_config": {"loss": {"corner_symmetry": [1, 4, 2]}}}, None, (1, 4, 2)),
+        (
+            {"train_config": {"loss": {}, "network": {"class_names": ["vehicle", "pedestrian", "bike"]}}},
+            None,
+            (1, 1, 1),
+        ),
+        ({}, None, None),
+        ({}, (2, 2, 4), (2, 2, 4)),
+    )
+    for extra, given, expected in cases:
+        checkpoint = tmp_path / "model.pt"
+        save_checkpoint(checkpoint, model, step=1, sensor=None, extra=extra)
+        out = tmp_path / "model.onnx"
+        export_onnx(checkpoint, out, heading_symmetry=given)
+        read = ModelMetadata.from_props(_session(out).get_modelmeta().custom_metadata_map)
+        assert read.heading_symmetry == expected, extra
+        if expected is None:
+            assert "lasernet.heading_symmetry" not in _session(out).get_modelmeta().custom_metadata_map
+    with pytest.raises(ValueError, match="one entry per class"):
+        export_onnx(model, tmp_path / "bad.onnx", heading_symmetry=(1, 4))
+
+
 def test_export_rejects_postprocess_for_other_classes(tiny: tuple[object, Path], tmp_path: Path) -> None:
     from service.postprocess import PostprocessConfig
 

@@ -351,6 +351,11 @@ def _postprocess_edit(**changes: object):
             "model_name must be printable",
         ),
         (lambda p: p.update({"lasernet.model_version": "null"}), "model_version must be printable"),
+        # a period per class, from the turns a box may take
+        (lambda p: p.update({"lasernet.heading_symmetry": "[1, 3, 2]"}), "heading_symmetry must list"),
+        (lambda p: p.update({"lasernet.heading_symmetry": "[1, 4]"}), "one of .* per class"),
+        (lambda p: p.update({"lasernet.heading_symmetry": "[true, 4, 2]"}), "heading_symmetry must list"),
+        (lambda p: p.update({"lasernet.heading_symmetry": '"1,4,2"'}), "heading_symmetry must list"),
     ],
 )
 def test_metadata_values_of_the_wrong_type_or_beyond_bounds_are_refused(

@@ -9,6 +9,7 @@ from __future__ import annotations
 import io
 import json
 import logging
+import math
 import os
 import secrets
 import shutil
@@ -151,6 +152,7 @@ def test_a_kitti_sweep_gives_the_library_detections_in_all_three_encodings(
             "score": "alpha / (2 sigma)",  # the tiny model keeps the paper's score
             "flip_average": False,
             "min_scores": {},
+            "heading_period_rad": {},  # exported from a LaserNet, not a checkpoint: not recorded
         }
         timings = answer["timings"]
         assert timings["total_ms"] >= timings["network_ms"] > 0
@@ -977,6 +979,35 @@ def test_score_floors_of_the_server_and_of_the_request_answer_only_what_reaches_
         higher = post(url, body, params={"min_scores": f"{top[0]}:{top[1]!r}"}).json()
         assert higher["model"]["min_scores"] == {**in_effect, top[0]: top[1]}
         assert_kept(higher, [k for k in kept if k[0] != top[0] or k[1] >= top[1]])
+
+
+def test_answers_carry_the_heading_periods_the_model_records(tmp_path: Path) -> None:
+    """A model trained with corner symmetry knows some headings modulo 90° or 180°: every answer, over both
+    transports, and the model metadata say so per class, so a tracker compares headings modulo them."""
+    import grpc
+
+    from model_export.data.simulator import simulate_frame
+    from service.detector import DetectorSettings
+    from service.protos import detector_pb2, detector_pb2_grpc
+    from tests.model_fixtures import export_tiny
+    from tests.service.grpc_helpers import ready_engine, serving, target
+
+    model = Detector(
+        export_tiny(tmp_path / "turns.onnx", heading_symmetry=(1, 4, 2)),
+        settings=DetectorSettings(warmup=False),
+    )
+    periods = {"vehicle": 2 * math.pi, "pedestrian": math.pi / 2, "bike": math.pi}
+    assert model.metadata.heading_periods == pytest.approx(periods)
+    data = np.ascontiguousarray(simulate_frame(3).sweep.points, dtype="<f4").tobytes()
+    with running_server(create_app(engine=make_engine(model))) as url:
+        answer = post(url, data).json()
+        assert answer["model"]["heading_period_rad"] == pytest.approx(periods)
+        assert httpx.get(f"{url}/v2/models/lasernet").json()["heading_period_rad"] == pytest.approx(periods)
+    with serving(ready_engine(model)) as server, grpc.insecure_channel(target(server)) as channel:
+        response = detector_pb2_grpc.DetectorStub(channel).Detect(
+            detector_pb2.DetectRequest(points=data), timeout=30
+        )
+    assert dict(response.model.heading_period_rad) == pytest.approx(periods)
 
 
 def test_a_flip_averaging_server_says_so_and_detects_with_it(tiny_model_path: Path) -> None:
