@@ -108,6 +108,7 @@ def _cmd_detect(args: argparse.Namespace) -> int:
             "score": detector.postprocess_config.score_formula,
             "flip_average": detector.settings.flip_average,
             "min_scores": result.score_floors,
+            "heading_period_rad": detector.metadata.heading_periods,
         },
         **result.to_dict(),
     }

@@ -32,6 +32,18 @@ def test_the_shipped_files_are_one_network_in_three_precisions() -> None:
     assert len({m.postprocess for m in metadata.values()}) == 1
 
 
+def test_the_shipped_files_record_the_heading_symmetry_of_their_training() -> None:
+    import tomllib
+
+    # the last training run's config (the fine-tune that wrote the checkpoint they were exported from)
+    config = tomllib.loads((MODELS / "shipped-cpu" / "finetune2" / "config.toml").read_text())
+    trained = tuple(config["loss"]["corner_symmetry"])
+    for name in SHIPPED:
+        metadata = Detector(MODELS / name).metadata
+        assert metadata.heading_symmetry == trained, name
+        assert metadata.heading_periods["pedestrian"] == pytest.approx(np.pi / 2)  # models/README.md says so
+
+
 def test_the_7_bit_file_keeps_its_weights_within_7_bits() -> None:
     pytest.importorskip("onnx", reason="reading the weights needs onnx (the train extra)")
     # what makes it the file for CPUs without VNNI: no weight product can saturate onnxruntime's int16 sums
@@ -117,3 +129,22 @@ def test_the_warning_names_a_7_bit_file_beside_only_when_it_is_the_same_network(
     onnx.save(model, str(other / "lasernet-int8-w7.onnx"))
     warned = _warning(monkeypatch, caplog, other / "lasernet.onnx")
     assert "--int8-weight-bits 7" in warned and "lasernet-int8-w7.onnx" not in warned
+
+
+@pytest.mark.kitti
+def test_detect_says_the_heading_periods_and_that_the_shipped_model_fills_its_cap(
+    kitti_bins: list[Path], capsys: pytest.CaptureFixture[str]
+) -> None:
+    """What README and the card say of the shipped model on a real sweep: 200 boxes, the list cut there, and
+    pedestrian headings modulo 90°."""
+    import json
+
+    from service.cli import main
+
+    model = MODELS / "lasernet-fp32.onnx"
+    assert main(["detect", str(kitti_bins[0]), "--model", str(model), "--top", "0"]) == 0
+    printed = json.loads(capsys.readouterr().out)
+    cap = Detector(model).postprocess_config.max_detections
+    assert printed["truncated"] is True and printed["detections_total"] == cap == 200
+    periods = printed["model"]["heading_period_rad"]
+    assert periods == pytest.approx({"vehicle": 2 * np.pi, "pedestrian": np.pi / 2, "bike": np.pi})
