@@ -238,6 +238,19 @@ def _cmd_range_image(args: argparse.Namespace) -> int:
     return 0
 
 
+#: The extra that brings a module a command imports when it runs: a client install (``lasernet[client]``)
+#: runs replay, and ``detect`` there says what to install instead of a traceback.
+_SERVE_MODULES = (
+    "onnxruntime", "fastapi", "starlette", "uvicorn", "pydantic", "pydantic_settings", "prometheus_client",
+    "PIL", "orjson", "grpc_reflection",
+)  # fmt: skip
+_EXTRA_OF = {
+    **dict.fromkeys(_SERVE_MODULES, "serve"),
+    **dict.fromkeys(("grpc", "google", "grpc_health"), "client"),
+    **dict.fromkeys(("torch", "onnx", "tqdm"), "train"),
+}
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     # gRPC core logs connection attempts and TLS handshakes on stderr at its default verbosity, several
     # lines before the command's own one-line error; read when grpc is first imported, so set here.
@@ -253,6 +266,16 @@ def main(argv: Sequence[str] | None = None) -> int:
         # Missing, unreadable or mistyped paths (a folder where a file is wanted): one line, no traceback.
         where = f": {exc.filename}" if exc.filename else ""
         print(f"lasernet {args.command}: error: {exc.strerror or exc}{where}", file=sys.stderr)
+        return 2
+    except ModuleNotFoundError as exc:
+        extra = _EXTRA_OF.get((exc.name or "").split(".")[0])
+        if extra is None:
+            raise
+        print(
+            f"lasernet {args.command}: error: this command needs {exc.name}, which this install leaves out: "
+            f'pip install "lasernet[{extra}]"',
+            file=sys.stderr,
+        )
         return 2
     except KeyboardInterrupt:
         # Ctrl-C: what was written stays (the writers are atomic); no traceback. 130 as a shell reports it.

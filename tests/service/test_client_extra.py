@@ -20,7 +20,7 @@ import importlib.abc, sys
 class Block(importlib.abc.MetaPathFinder):
     def find_spec(self, name, path, target=None):
         if name.split(".")[0] in {_SERVE_ONLY!r}:
-            raise ImportError("not in the client extra: " + name)
+            raise ModuleNotFoundError("not in the client extra: " + name, name=name)
 sys.meta_path.insert(0, Block())
 from service.cli import main
 raise SystemExit(main(sys.argv[1:]))
@@ -52,6 +52,15 @@ def test_replay_runs_with_the_client_extra_alone(tmp_path: Path) -> None:
     assert done.returncode == 2, done.stderr
     assert "cannot reach the LaserNet server at 127.0.0.1:1" in done.stderr
     assert "not in the client extra" not in done.stderr and "Traceback" not in done.stderr
+
+
+def test_a_command_that_needs_the_serve_extra_says_so_in_one_line(tmp_path: Path) -> None:
+    sweep = tmp_path / "000000.bin"
+    sweep.write_bytes(b"\0" * 16 * 10)
+    done = _run("detect", str(sweep))
+    assert done.returncode == 2 and "Traceback" not in done.stderr, done.stderr
+    assert done.stderr.strip().endswith('pip install "lasernet[serve]"'), done.stderr
+    assert len(done.stderr.strip().splitlines()) == 1
 
 
 def test_the_client_extra_lists_what_the_client_imports() -> None:
