@@ -78,7 +78,14 @@ from grpc_health.v1 import health, health_pb2, health_pb2_grpc
 from grpc_reflection.v1alpha import reflection
 
 from service.detection import Detection, DetectionResult
-from service.engine import DetectionEngine, EngineState, check_frame_id, outcome_of
+from service.engine import (
+    REQUEST_ID_KEY,
+    DetectionEngine,
+    EngineState,
+    check_frame_id,
+    outcome_of,
+    request_id,
+)
 from service.errors import (
     DeadlineExceededError,
     InvalidSweepError,
@@ -263,7 +270,7 @@ class _StreamQueue:
         self,
         policy: str,
         size: int,
-        on_drop: Callable[[], None],
+        on_drop: Callable[[str], None],
         on_waiting: Callable[[int], None] = lambda change: None,
     ) -> None:
         self._drop_oldest = policy == "drop-oldest"
@@ -294,6 +301,7 @@ class _StreamQueue:
             if self._closed:
                 return False
             dropped = len(self._entries) - self._tombstones >= self._size  # drop-oldest, room for a tombstone
+            old = None
             if dropped:
                 old = self._entries[self._tombstones]
                 self._entries[self._tombstones] = _Frame(None, old.frame_id, old.timestamp_ns, old.arrival)
@@ -304,8 +312,10 @@ class _StreamQueue:
                 self._on_waiting(1)  # a drop turns a waiting frame into a tombstone: no change
             self._entries.append(_Frame(request, request.frame_id, request.timestamp_ns, time.monotonic()))
             self._cond.notify_all()
-        if dropped:
-            self._on_drop()  # metrics and a debug line: outside the lock the call's thread waits on
+        if old is not None:
+            self._on_drop(
+                old.frame_id
+            )  # metrics and a debug line: outside the lock the call's thread waits on
         return True
 
     def get(self) -> _Frame | None:
@@ -416,7 +426,7 @@ class _DetectorServicer(pb_grpc.DetectorServicer):
         with self._lock:
             self._calls -= 1
 
-    def _authenticate(self, context: grpc.ServicerContext, method: str) -> None:
+    def _authenticate(self, context: grpc.ServicerContext, method: str, who: str) -> None:
         authorization = None
         for key, value in context.invocation_metadata():
             if key == "authorization":
@@ -425,8 +435,16 @@ class _DetectorServicer(pb_grpc.DetectorServicer):
             self._engine.authenticate(authorization)
         except UnauthenticatedError as exc:
             # The engine's message never contains what the client sent, so it is safe to log.
-            self._engine.refusal_log.warning(log, "refused %s from %s: %s", method, context.peer(), exc)
+            self._engine.refusal_log.warning(log, "refused %s from %s: %s", method, who, exc)
             raise
+
+    @staticmethod
+    def _identify(context: grpc.ServicerContext) -> str:
+        """The call's id (the client's ``x-request-id`` metadata when sound, :func:`request_id`), and who
+        it is in log lines: the peer and that id."""
+        sent = next((v for k, v in context.invocation_metadata() if k == REQUEST_ID_KEY), None)
+        rid = request_id(sent if isinstance(sent, str) else None)
+        return rid, f"{context.peer()} [request {rid}]"
 
     def _model_info(self, score_floors: Mapping[str, float]) -> pb.ModelInfo:
         d = self._engine.detector
@@ -533,10 +551,13 @@ class _DetectorServicer(pb_grpc.DetectorServicer):
     ) -> pb.DetectResponse:
         arrival = time.monotonic()
         self._track_rpc(context)
+        rid, who = self._identify(context)
+        # Sent with the answer or the error alike (abort keeps the trailing metadata set before it).
+        context.set_trailing_metadata(((REQUEST_ID_KEY, rid),))
         # The client's own deadline wins when it is sooner (time_remaining() is huge without one).
         deadline = min(arrival + self._settings.request_timeout_s, arrival + context.time_remaining())
         try:
-            self._authenticate(context, "Detect")
+            self._authenticate(context, "Detect", who)
             if not self._engine.ready or self._stopping:  # UNAVAILABLE comes first, as for StreamDetect
                 raise _not_ready_error(self._engine, self._stopping)
             checked = self._check(request)
@@ -550,18 +571,18 @@ class _DetectorServicer(pb_grpc.DetectorServicer):
         except LaserNetError as exc:
             outcome, code, message = outcome_of(exc), status_code_of(exc), str(exc)
             if code is grpc.StatusCode.INTERNAL:
-                log.error("Detect from %s failed: %s", context.peer(), exc)
+                log.error("Detect from %s failed: %s", who, exc)
         except Exception:
-            log.exception("Detect from %s failed", context.peer())
+            log.exception("Detect from %s failed", who)
             outcome, code, message = "internal", grpc.StatusCode.INTERNAL, _INTERNAL_MESSAGE
         else:
             # Detection runs to its end once started; a client whose own deadline passed meanwhile got
             # DEADLINE_EXCEEDED from gRPC, not this answer, and is counted as what it saw.
             remaining = context.time_remaining()
             outcome = "deadline_exceeded" if remaining is not None and remaining <= 0 else "ok"
-            self._answered("Detect", context.peer(), outcome, arrival)
+            self._answered("Detect", who, outcome, arrival, request.frame_id)
             return response
-        self._answered("Detect", context.peer(), outcome, arrival)
+        self._answered("Detect", who, outcome, arrival, getattr(request, "frame_id", ""))
         context.abort(code, message)
         raise AssertionError("context.abort returned")  # abort always raises
 
@@ -571,14 +592,15 @@ class _DetectorServicer(pb_grpc.DetectorServicer):
     ) -> Iterator[pb.DetectResponse]:
         start = time.monotonic()
         self._track_rpc(context)
-        peer = context.peer()
+        rid, peer = self._identify(context)  # "peer" in the stream's log lines: the peer and the call's id
+        context.send_initial_metadata(((REQUEST_ID_KEY, rid),))
         # The call's own deadline bounds every frame's, as Detect's does (time_remaining(): huge without one).
         remaining = context.time_remaining()
         call_deadline = math.inf if remaining is None else start + remaining
         queue = _StreamQueue(
             self._settings.stream_policy,
             self._settings.stream_queue_size,
-            lambda: self._on_drop(peer),
+            lambda frame_id: self._on_drop(peer, frame_id),
             self._metrics.waiting_frames.inc,
         )
         released = threading.Event()
@@ -594,7 +616,7 @@ class _DetectorServicer(pb_grpc.DetectorServicer):
             self._metrics.open_streams.dec()
 
         try:
-            self._authenticate(context, "StreamDetect")
+            self._authenticate(context, "StreamDetect", peer)
             if not self._engine.ready or self._stopping:
                 raise _not_ready_error(self._engine, self._stopping)
             self._take_call()  # given back by release(), on every way out from here: the finally below
@@ -634,18 +656,21 @@ class _DetectorServicer(pb_grpc.DetectorServicer):
         finally:
             release()
 
-    def _on_drop(self, peer: str) -> None:
+    def _on_drop(self, who: str, frame_id: str) -> None:
         self._metrics.dropped.inc()
-        self._answered("StreamDetect", peer, "dropped", None)
+        self._answered("StreamDetect", who, "dropped", None, frame_id)
 
-    def _answered(self, method: str, peer: str, outcome: str, arrival: float | None) -> None:
+    def _answered(
+        self, method: str, who: str, outcome: str, arrival: float | None, frame_id: str = ""
+    ) -> None:
         """Count one answered request or stream frame (timed from ``arrival``; None: not timed, as a dropped
-        frame) and log it at debug level, gRPC's counterpart of uvicorn's access lines."""
+        frame) and log it at debug level, gRPC's counterpart of uvicorn's access lines, with the frame id."""
         seconds = None if arrival is None else time.monotonic() - arrival
         self._metrics.observe_request("grpc", method, outcome, seconds)
         if log.isEnabledFor(logging.DEBUG):
             took = "" if seconds is None else f" in {1e3 * seconds:.1f} ms"
-            log.debug("grpc %s from %s: %s%s", method, peer, outcome, took)
+            frame = f" frame {frame_id!r}" if frame_id else ""
+            log.debug("grpc %s%s from %s: %s%s", method, frame, who, outcome, took)
 
     def _answer(
         self, frame: _Frame, queue: _StreamQueue, peer: str, call_deadline: float
@@ -675,14 +700,14 @@ class _DetectorServicer(pb_grpc.DetectorServicer):
         except LaserNetError as exc:
             outcome, status, message = outcome_of(exc), _frame_status_of(exc), str(exc)
             if status == pb.FRAME_STATUS_INTERNAL:
-                log.error("a StreamDetect frame failed: %s", exc)
+                log.error("a StreamDetect frame (%r) from %s failed: %s", request.frame_id, peer, exc)
         except Exception:
-            log.exception("a StreamDetect frame failed")
+            log.exception("a StreamDetect frame (%r) from %s failed", request.frame_id, peer)
             outcome, status, message = "internal", pb.FRAME_STATUS_INTERNAL, _INTERNAL_MESSAGE
         else:
-            self._answered("StreamDetect", peer, "ok", frame.arrival)
+            self._answered("StreamDetect", peer, "ok", frame.arrival, request.frame_id)
             return response
-        self._answered("StreamDetect", peer, outcome, frame.arrival)
+        self._answered("StreamDetect", peer, outcome, frame.arrival, request.frame_id)
         return pb.DetectResponse(
             frame_id=request.frame_id,
             timestamp_ns=request.timestamp_ns,

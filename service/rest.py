@@ -52,12 +52,14 @@ from service import __version__
 from service.engine import (
     MAX_FRAME_ID,
     MEDIA_TYPES,
+    REQUEST_ID_KEY,
     BodyTooLargeError,
     DetectionEngine,
     EngineState,
     UnsupportedMediaTypeError,
     media_kind,
     outcome_of,
+    request_id,
 )
 from service.errors import (
     DeadlineExceededError,
@@ -250,6 +252,10 @@ class ErrorBody(BaseModel):
         "deadline_exceeded, internal, not_found, method_not_allowed"
     )
     message: str = Field(description="what is wrong and, where possible, how to fix it")
+    request_id: str = Field(
+        description="the request's id, as in the X-Request-ID header of the answer and in the server's log "
+        "lines about it (the client's X-Request-ID when it sent a sound one)"
+    )
 
 
 class ErrorOut(BaseModel):
@@ -293,9 +299,45 @@ def _error_response(
     if _body_unread(request):
         # Otherwise uvicorn would read (and discard) the rest of an upload it has already refused.
         headers["Connection"] = "close"
-    return JSONResponse(
-        {"error": {"code": status, "type": kind, "message": message}}, status_code=status, headers=headers
-    )
+    body = {"code": status, "type": kind, "message": message, "request_id": _request_id(request)}
+    return JSONResponse({"error": body}, status_code=status, headers=headers)
+
+
+def _request_id(request: Request) -> str:
+    """The request's id (:class:`_RequestIds` sets it; an app without the middleware, e.g. mounted
+    elsewhere, gets one made here)."""
+    rid = getattr(request.state, "request_id", None)
+    if rid is None:
+        rid = request.state.request_id = request_id(request.headers.get(REQUEST_ID_KEY))
+    return rid
+
+
+class _RequestIds:
+    """ASGI middleware: every HTTP request gets an id (the client's ``X-Request-ID`` when it is a sound
+    one, :func:`service.engine.request_id`), kept on ``request.state.request_id``, written in the log lines
+    about the request and in its error body, and echoed in the ``X-Request-ID`` header of every answer, so a
+    client's complaint and the server's log meet on it."""
+
+    def __init__(self, app: Any) -> None:
+        self.app = app
+
+    async def __call__(self, scope: dict[str, Any], receive: Any, send: Any) -> None:
+        if scope["type"] != "http":
+            await self.app(scope, receive, send)
+            return
+        sent = next((v for k, v in scope["headers"] if k == _REQUEST_ID_HEADER), None)
+        rid = request_id(sent.decode("latin-1") if sent is not None else None)
+        scope.setdefault("state", {})["request_id"] = rid
+
+        async def send_with_id(message: dict[str, Any]) -> None:
+            if message["type"] == "http.response.start":
+                message["headers"] = [*message.get("headers", []), (_REQUEST_ID_HEADER, rid.encode())]
+            await send(message)
+
+        await self.app(scope, receive, send_with_id)
+
+
+_REQUEST_ID_HEADER = REQUEST_ID_KEY.encode()
 
 
 async def _lasernet_error(request: Request, exc: Exception) -> Response:
@@ -308,7 +350,9 @@ async def _lasernet_error(request: Request, exc: Exception) -> Response:
         headers["Retry-After"] = str(RETRY_AFTER_S)
     if status == 500:
         # The server's own fault (e.g. non-finite network outputs): the message is ours, not a secret.
-        log.error("%s %s failed: %s", request.method, request.url.path, exc)
+        log.error(
+            "%s %s [request %s] failed: %s", request.method, request.url.path, _request_id(request), exc
+        )
     return _error_response(request, status, outcome_of(exc), str(exc), headers)
 
 
@@ -353,7 +397,12 @@ class _Route(APIRoute):
             except _EXPECTED:
                 raise
             except Exception:
-                log.exception("unexpected error in %s %s", request.method, request.url.path)
+                log.exception(
+                    "unexpected error in %s %s [request %s]",
+                    request.method,
+                    request.url.path,
+                    _request_id(request),
+                )
                 return _error_response(request, 500, "internal", "internal server error (logged)")
 
         return route_handler
@@ -432,7 +481,15 @@ def _authenticate(request: Request, engine: DetectionEngine) -> None:
         # route's template (a client's own path could carry terminal escapes, or be 60 kB long).
         route = request.scope.get("route")
         path = getattr(route, "path", None) or quoted(request.url.path)
-        engine.refusal_log.warning(log, "refused %s %s from %s: %s", request.method, path, client, exc)
+        engine.refusal_log.warning(
+            log,
+            "refused %s %s from %s [request %s]: %s",
+            request.method,
+            path,
+            client,
+            _request_id(request),
+            exc,
+        )
         raise
 
 
@@ -904,6 +961,7 @@ def create_app(settings: ServiceSettings | None = None, *, engine: DetectionEngi
     app.state.engine = app_engine
     app.state.settings = settings
     app.state.limiter = anyio.CapacityLimiter(settings.max_in_flight)
+    app.add_middleware(_RequestIds)
     app.add_exception_handler(LaserNetError, _lasernet_error)
     app.add_exception_handler(RequestValidationError, _validation_error)
     app.add_exception_handler(StarletteHTTPException, _http_error)

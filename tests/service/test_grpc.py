@@ -511,6 +511,35 @@ def burst(engine: GatedEngine, stub: pb_grpc.DetectorStub, points: bytes, count:
     return list(responses)
 
 
+def test_calls_answer_under_the_clients_request_id_or_one_of_their_own(
+    detector: Detector, points: bytes
+) -> None:
+    """Detect sends x-request-id in its trailing metadata (also with an error), StreamDetect in its initial
+    metadata: the client's own when sound, else a new one (a client's id goes into log lines)."""
+    with serving(ready_engine(detector)) as server, grpc.insecure_channel(target(server)) as channel:
+        stub = pb_grpc.DetectorStub(channel)
+        _, call = stub.Detect.with_call(
+            pb.DetectRequest(points=points), metadata=(("x-request-id", "trace-7f3a"),), timeout=30
+        )
+        assert dict(call.trailing_metadata())["x-request-id"] == "trace-7f3a"
+        _, call = stub.Detect.with_call(pb.DetectRequest(points=points), timeout=30)
+        assert re.fullmatch(r"[0-9a-f]{32}", dict(call.trailing_metadata())["x-request-id"])
+        with pytest.raises(grpc.RpcError) as refused:
+            stub.Detect(
+                pb.DetectRequest(points=points[:-4]),
+                metadata=(("x-request-id", "two words; " + "x" * 200),),
+                timeout=30,
+            )
+        assert refused.value.code() is grpc.StatusCode.INVALID_ARGUMENT
+        given = dict(refused.value.trailing_metadata())["x-request-id"]
+        assert re.fullmatch(r"[0-9a-f]{32}", given)  # replaced, not echoed into the log
+        stream = stub.StreamDetect(
+            iter([pb.DetectRequest(frame_id="a", points=points)]), metadata=(("x-request-id", "logger-1"),)
+        )
+        assert dict(stream.initial_metadata())["x-request-id"] == "logger-1"
+        assert [r.frame_id for r in stream] == ["a"]
+
+
 def test_drop_oldest_answers_dropped_frames_in_order_and_counts_them(
     detector: Detector, points: bytes, caplog: pytest.LogCaptureFixture
 ) -> None:
@@ -536,7 +565,11 @@ def test_drop_oldest_answers_dropped_frames_in_order_and_counts_them(
     lines = [r.getMessage() for r in caplog.records if r.name == "lasernet.grpc"]
     drops = [line for line in lines if "dropped" in line]
     assert len(drops) == 5
-    assert all(re.fullmatch(r"grpc StreamDetect from ipv4:\S+: dropped", line) for line in drops), drops
+    # each names the frame dropped and the stream's call, by its id
+    pattern = r"grpc StreamDetect frame 'frame-(\d)' from ipv4:\S+ \[request ([0-9a-f]{32})\]: dropped"
+    matches = [re.fullmatch(pattern, line) for line in drops]
+    assert all(matches), drops
+    assert [int(m.group(1)) for m in matches] == [1, 2, 3, 4, 5] and len({m.group(2) for m in matches}) == 1
 
 
 def test_queue_policy_drops_nothing(detector: Detector, points: bytes) -> None:
@@ -786,11 +819,20 @@ def test_every_answer_is_one_debug_line_with_method_peer_outcome_and_time(
         assert [r.status for r in streamed] == [pb.FRAME_STATUS_OK, pb.FRAME_STATUS_INVALID_ARGUMENT]
     got = lines()
     assert len(got) == 4, got
-    pattern = r"grpc (Detect|StreamDetect) from ipv4:127\.0\.0\.1:\d+: (ok|invalid_argument) in \d+\.\d ms"
-    assert all(re.fullmatch(pattern, line) for line in got), got
-    assert [line.split()[1] for line in got] == ["Detect", "Detect", "StreamDetect", "StreamDetect"]
-    outcomes = [line.split(": ")[1].split()[0] for line in got]
-    assert outcomes == ["ok", "invalid_argument", "ok", "invalid_argument"]
+    pattern = (
+        r"grpc (Detect|StreamDetect)(?: frame '(frame-\d)')? from ipv4:127\.0\.0\.1:\d+ "
+        r"\[request [0-9a-f]{32}\]: (ok|invalid_argument) in \d+\.\d ms"
+    )
+    matches = [re.fullmatch(pattern, line) for line in got]
+    assert all(matches), got
+    assert [m.group(1) for m in matches] == ["Detect", "Detect", "StreamDetect", "StreamDetect"]
+    assert [m.group(2) for m in matches] == [
+        None,
+        None,
+        "frame-0",
+        "frame-1",
+    ]  # a stream's lines name the frame
+    assert [m.group(3) for m in matches] == ["ok", "invalid_argument", "ok", "invalid_argument"]
 
 
 @pytest.fixture(scope="module")
@@ -922,7 +964,7 @@ def test_dropped_frames_ids_are_bounded_in_utf8_bytes_not_characters() -> None:
     the characters that ASCII ids would take."""
     from service.grpc_server import MAX_TOMBSTONE_ID_BYTES, _StreamQueue
 
-    queue = _StreamQueue("drop-oldest", 1, lambda: None)
+    queue = _StreamQueue("drop-oldest", 1, lambda frame_id: None)
     chars = MAX_TOMBSTONE_ID_BYTES // 10  # 4 ids of "€" × chars: 1.2 MiB in UTF-8, 0.4 Mi characters
     for i in range(5):  # the first waits; each next one turns the one before into a tombstone
         assert queue.put(pb.DetectRequest(frame_id="€" * chars + str(i)))
@@ -947,7 +989,7 @@ def test_waiting_frames_are_counted_through_puts_drops_gets_and_close(policy: st
     changes: list[int] = []
     for run in range(20):
         changes.clear()
-        queue = _StreamQueue(policy, 3, lambda: None, changes.append)
+        queue = _StreamQueue(policy, 3, lambda frame_id: None, changes.append)
         model: list[bool] = []  # True: a waiting frame, False: a tombstone
         for step in range(60):
             waiting = sum(model)
