@@ -44,6 +44,12 @@ def add_serve_command(sub: argparse._SubParsersAction) -> None:
         "sender (queue), or answer the oldest waiting one DROPPED (drop-oldest; the default)",
     )
     p.add_argument(
+        "--log-format",
+        choices=("text", "json"),
+        default=None,
+        help="text lines (the default) or one JSON object per line, for a log pipeline",
+    )
+    p.add_argument(
         "--log-level",
         choices=("debug", "info", "warning", "error"),
         default=None,
@@ -68,6 +74,7 @@ def _cmd_serve(args: argparse.Namespace) -> int:
         max_in_flight=args.max_in_flight,
         stream_policy=args.stream_policy,
         log_level=args.log_level,
+        log_format=args.log_format,
     )
     settings = load_settings(**from_flags, flags={name: "--" + name.replace("_", "-") for name in from_flags})
     # A model file that is not there ends serve in one line before anything binds; one that is there

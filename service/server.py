@@ -21,7 +21,9 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+import datetime
 import importlib.util
+import json
 import logging
 import os
 import platform
@@ -46,14 +48,34 @@ __all__ = ["ServiceProcess", "configure_logging", "run"]
 log = logging.getLogger("lasernet.server")
 
 
-def configure_logging(level: str) -> None:
-    """One format for the service's and uvicorn's loggers, on stderr."""
-    logging.basicConfig(
-        level=level.upper(),
-        format="%(asctime)s %(levelname)s %(name)s: %(message)s",
-        stream=sys.stderr,
-        force=True,
-    )
+class JsonLogFormatter(logging.Formatter):
+    """One JSON object per record, on one line: ``time`` (ISO 8601, UTC, milliseconds), ``level``,
+    ``logger``, ``message``, and ``exception`` (the traceback as one string) when there is one."""
+
+    def format(self, record: logging.LogRecord) -> str:
+        stamp = datetime.datetime.fromtimestamp(record.created, datetime.UTC)
+        document = {
+            "time": stamp.isoformat(timespec="milliseconds").replace("+00:00", "Z"),
+            "level": record.levelname,
+            "logger": record.name,
+            "message": record.getMessage(),
+        }
+        if record.exc_info:
+            document["exception"] = self.formatException(record.exc_info)
+        elif record.exc_text:
+            document["exception"] = record.exc_text
+        return json.dumps(document, ensure_ascii=False)
+
+
+def configure_logging(level: str, log_format: str = "text") -> None:
+    """One format for the service's and uvicorn's loggers, on stderr: ``text`` lines, or ``json`` objects
+    (:class:`JsonLogFormatter`)."""
+    handler = logging.StreamHandler(sys.stderr)
+    if log_format == "json":
+        handler.setFormatter(JsonLogFormatter())
+    else:
+        handler.setFormatter(logging.Formatter("%(asctime)s %(levelname)s %(name)s: %(message)s"))
+    logging.basicConfig(level=level.upper(), handlers=[handler], force=True)
 
 
 #: The start-up log's limits line: what bounds the work, the memory and the waits of this process.
@@ -297,7 +319,7 @@ def leave_if_abandoned(process: ServiceProcess, status: int) -> int:
 def run(settings: ServiceSettings) -> int:
     """``lasernet serve``: configure logging, tune malloc (``settings.malloc_tuning``), serve, return the
     exit status."""
-    configure_logging(settings.log_level)
+    configure_logging(settings.log_level, settings.log_format)
     # Process-wide, so here rather than in service.metrics: a *_created series beside every counter and
     # histogram doubles what Prometheus stores and no dashboard of this service reads it.
     prometheus_client.disable_created_metrics()

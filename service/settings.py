@@ -180,6 +180,12 @@ class ServiceSettings(BaseSettings):
     )
 
     log_level: Literal["debug", "info", "warning", "error"] = "info"
+    log_format: Literal["text", "json"] = Field(
+        default="text",
+        description="text: one 'time LEVEL logger: message' line per event; json: one JSON object per line "
+        "(time in UTC, level, logger, message, and a traceback as one string), for a log pipeline that "
+        "would split a traceback into events without a level",
+    )
     request_summary_s: float = _seconds(
         60.0,
         "an INFO line of what was answered (by transport and outcome, with the p50 and p99 of the answered "

@@ -172,6 +172,46 @@ def test_the_request_summary_comes_without_a_next_request_and_at_the_stop(tiny_m
     assert len(summaries()) == 2 and "rest 1 (invalid_argument 1)" in summaries()[1], summaries()
 
 
+def test_json_logs_are_one_object_a_line_with_a_traceback_in_one_field(tiny_model_path, tmp_path):
+    """--log-format json: every line of serve's stderr, its own and uvicorn's, is one JSON object (UTC time,
+    level, logger, message); nothing else comes out, not even a traceback's lines."""
+    import json
+
+    with _running(
+        "--model", str(tiny_model_path), "--http-port", "0", "--grpc-port", "0", "--log-format", "json"
+    ) as running:
+        process, log, http_port, _ = running
+        _wait_ready(f"http://127.0.0.1:{http_port}")
+        assert httpx.get(f"http://127.0.0.1:{http_port}/nowhere").status_code == 404
+        process.send_signal(signal.SIGTERM)
+        assert process.wait(timeout=30) == 0
+    records = [json.loads(line) for line in log]  # each line parses alone
+    assert {"time", "level", "logger", "message"} <= set(records[0])
+    assert all(r["time"].endswith("Z") and r["level"] in ("INFO", "WARNING") for r in records)
+    loggers = {r["logger"] for r in records}
+    assert {"lasernet.server", "lasernet.engine", "uvicorn.error"} <= loggers, loggers
+    assert any(r["message"].startswith("listening: REST http://") for r in records)
+
+
+def test_the_json_formatter_keeps_a_traceback_in_one_field() -> None:
+    import json
+    import logging
+
+    from service.server import JsonLogFormatter
+
+    try:
+        raise ValueError("bad\nthing")
+    except ValueError:
+        record = logging.LogRecord(
+            "lasernet.rest", logging.ERROR, __file__, 1, "failed: %s", ("x",), sys.exc_info()
+        )
+    line = JsonLogFormatter().format(record)
+    assert "\n" not in line
+    parsed = json.loads(line)
+    assert parsed["message"] == "failed: x" and parsed["level"] == "ERROR"
+    assert parsed["exception"].startswith("Traceback") and "ValueError: bad" in parsed["exception"]
+
+
 def test_limits_that_refuse_a_max_points_sweep_are_logged_at_start_up(tiny_model_path):
     # 500000 points: 10 MB with five fields, over the 8 MiB gRPC message limit; and a misspelled setting
     env = {"LASERNET_MAX_POINTS": "500000", "LASERNET_MAX_IN_FLIGH": "2"}
