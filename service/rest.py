@@ -164,7 +164,12 @@ class DetectionOut(BaseModel):
             "modulo 90° and bike headings modulo 180° only (model.heading_period_rad, models/README.md)"
         )
     )
-    corners: list[tuple[float, float]] = Field(description="the four bird's-eye-view corners (x, y), metres")
+    corners: list[tuple[float, float]] = Field(
+        description="the four bird's-eye-view corners (x, y), metres, front-left, front-right, rear-right, "
+        "rear-left (clockwise from above): the fused corners, the detection itself, a quadrilateral close to "
+        "a rectangle; center, size and heading are the rectangle read from them (service.boxes."
+        "corners_to_boxes), within centimetres"
+    )
     sigma: float = Field(
         description="the paper's σ of a corner's position, metres: the scale of the Laplace distribution "
         "the network predicts per corner coordinate (its standard deviation is √2·σ)"
