@@ -109,6 +109,7 @@ def _cmd_detect(args: argparse.Namespace) -> int:
             "flip_average": detector.settings.flip_average,
             "min_scores": result.score_floors,
             "heading_period_rad": detector.metadata.heading_periods,
+            "postprocess_overrides": list(detector.settings.postprocess_overrides),
         },
         **result.to_dict(),
     }

@@ -457,6 +457,9 @@ class _DetectorServicer(pb_grpc.DetectorServicer):
             flip_average=d.settings.flip_average,
             min_scores=score_floors,
             heading_period_rad=m.heading_periods,
+            precision=m.precision,
+            training_digest=m.training_digest,
+            postprocess_overrides=list(d.settings.postprocess_overrides),
         )
 
     def _check(self, request: pb.DetectRequest | _MalformedRequest) -> pb.DetectRequest:

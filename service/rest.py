@@ -212,6 +212,18 @@ class ModelOut(BaseModel):
         "π/2, bikes π); a box turned by it (length and width swapped for a quarter turn) has the same "
         "corners. Empty when the model file does not record it, and from a server older than this field",
     )
+    precision: str = Field(
+        default="", description="the model file's precision: fp32, int8-qdq or int8-qdq-w7 (7-bit weights)"
+    )
+    training_digest: str = Field(
+        default="",
+        description="sha256 (hex) of the model's trained weights and network config: which file answered",
+    )
+    postprocess_overrides: list[str] = Field(
+        default_factory=list,
+        description="the operator's post-processing overrides of the model's defaults "
+        "(LASERNET_POSTPROCESS), NAME=VALUE items in the order given; empty: the model's own post-processing",
+    )
 
 
 class TimingsOut(BaseModel):
@@ -715,6 +727,9 @@ async def detect(request: Request, engine: Engine) -> Response:
                     "flip_average": engine.detector.settings.flip_average,
                     "min_scores": result.score_floors,
                     "heading_period_rad": metadata.heading_periods,
+                    "precision": metadata.precision,
+                    "training_digest": metadata.training_digest,
+                    "postprocess_overrides": list(engine.detector.settings.postprocess_overrides),
                 },
                 # orjson writes a dataclass field by field in declaration order: Detection.to_dict's JSON
                 # without building 200 dicts first (0.5 ms on 2 cores).

@@ -109,7 +109,7 @@ class Timings(_message.Message):
     def __init__(self, decode_ms: _Optional[float] = ..., range_image_ms: _Optional[float] = ..., network_ms: _Optional[float] = ..., postprocess_ms: _Optional[float] = ..., total_ms: _Optional[float] = ..., queue_ms: _Optional[float] = ...) -> None: ...
 
 class ModelInfo(_message.Message):
-    __slots__ = ("name", "version", "classes", "score", "flip_average", "min_scores", "heading_period_rad")
+    __slots__ = ("name", "version", "classes", "score", "flip_average", "min_scores", "heading_period_rad", "precision", "training_digest", "postprocess_overrides")
     class MinScoresEntry(_message.Message):
         __slots__ = ("key", "value")
         KEY_FIELD_NUMBER: _ClassVar[int]
@@ -131,6 +131,9 @@ class ModelInfo(_message.Message):
     FLIP_AVERAGE_FIELD_NUMBER: _ClassVar[int]
     MIN_SCORES_FIELD_NUMBER: _ClassVar[int]
     HEADING_PERIOD_RAD_FIELD_NUMBER: _ClassVar[int]
+    PRECISION_FIELD_NUMBER: _ClassVar[int]
+    TRAINING_DIGEST_FIELD_NUMBER: _ClassVar[int]
+    POSTPROCESS_OVERRIDES_FIELD_NUMBER: _ClassVar[int]
     name: str
     version: str
     classes: _containers.RepeatedScalarFieldContainer[str]
@@ -138,7 +141,10 @@ class ModelInfo(_message.Message):
     flip_average: bool
     min_scores: _containers.ScalarMap[str, float]
     heading_period_rad: _containers.ScalarMap[str, float]
-    def __init__(self, name: _Optional[str] = ..., version: _Optional[str] = ..., classes: _Optional[_Iterable[str]] = ..., score: _Optional[str] = ..., flip_average: _Optional[bool] = ..., min_scores: _Optional[_Mapping[str, float]] = ..., heading_period_rad: _Optional[_Mapping[str, float]] = ...) -> None: ...
+    precision: str
+    training_digest: str
+    postprocess_overrides: _containers.RepeatedScalarFieldContainer[str]
+    def __init__(self, name: _Optional[str] = ..., version: _Optional[str] = ..., classes: _Optional[_Iterable[str]] = ..., score: _Optional[str] = ..., flip_average: _Optional[bool] = ..., min_scores: _Optional[_Mapping[str, float]] = ..., heading_period_rad: _Optional[_Mapping[str, float]] = ..., precision: _Optional[str] = ..., training_digest: _Optional[str] = ..., postprocess_overrides: _Optional[_Iterable[str]] = ...) -> None: ...
 
 class DetectResponse(_message.Message):
     __slots__ = ("frame_id", "timestamp_ns", "status", "message", "detections", "timings", "model", "num_points", "ring_method", "dropped_frames", "truncated")

@@ -161,6 +161,8 @@ def _assert_detect_equals_the_detector(
     assert response.model.flip_average is detector.settings.flip_average
     assert dict(response.model.min_scores) == expected.score_floors
     assert response.truncated is expected.truncated
+    assert (response.model.precision, response.model.training_digest) == (m.precision, m.training_digest)
+    assert list(response.model.postprocess_overrides) == list(detector.settings.postprocess_overrides)
     assert len(response.detections) == len(expected.detections)
     approx = lambda value: pytest.approx(value, rel=1e-6, abs=1e-6)  # noqa: E731 (float32 on the wire)
     for got, want in zip(response.detections, expected.detections, strict=True):

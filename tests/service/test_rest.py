@@ -154,6 +154,9 @@ def test_a_kitti_sweep_gives_the_library_detections_in_all_three_encodings(
             "flip_average": False,
             "min_scores": {},
             "heading_period_rad": {},  # exported from a LaserNet, not a checkpoint: not recorded
+            "precision": "fp32",
+            "training_digest": detector.metadata.training_digest,
+            "postprocess_overrides": [],
         }
         timings = answer["timings"]
         assert timings["total_ms"] >= timings["network_ms"] > 0
