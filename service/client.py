@@ -42,6 +42,7 @@ import numpy as np
 from grpc_health.v1 import health_pb2, health_pb2_grpc
 
 from service import __version__
+from service.detection import Detection
 from service.errors import LaserNetError
 from service.protos import detector_pb2, detector_pb2_grpc
 from service.sweep import DEFAULT_FIELDS, Sweep, validate_fields
@@ -53,6 +54,8 @@ __all__ = [
     "SentFrame",
     "StreamBrokenError",
     "StreamResult",
+    "corners_of",
+    "detections_of",
     "frame_status_name",
     "request_from_sweep",
     "response_to_dict",
@@ -259,6 +262,40 @@ def _detection_to_dict(d: detector_pb2.Detection) -> dict[str, Any]:
         "component": int(d.component),
         "num_points": int(d.num_points),
     }
+
+
+def detections_of(response: detector_pb2.DetectResponse) -> tuple[Detection, ...]:
+    """The answer's detections as the library's own :class:`service.detection.Detection` objects (the
+    type ``Detector.detect`` returns, so code written against the library takes a server's answer
+    unchanged), best first; the values are the wire's float32 numbers. ``()`` for an answer without any
+    (a DROPPED or refused stream frame too)."""
+    out = []
+    for d in response.detections:
+        c = [float(v) for v in d.corners]
+        out.append(
+            Detection(
+                label=d.label,
+                score=float(d.score),
+                probability=float(d.probability),
+                center=(float(d.center_x), float(d.center_y)),
+                z=float(d.z),
+                size=(float(d.length), float(d.width), float(d.height)),
+                heading=float(d.heading),
+                corners=tuple((c[i], c[i + 1]) for i in range(0, len(c), 2)),
+                sigma=float(d.sigma),
+                variance=float(d.variance),
+                component=int(d.component),
+                num_points=int(d.num_points),
+            )
+        )
+    return tuple(out)
+
+
+def corners_of(response: detector_pb2.DetectResponse) -> np.ndarray:
+    """float32[N, 4, 2]: the answer's BEV corners (metres, LiDAR frame, :mod:`service.boxes` order), one
+    box per detection in the answer's order; shape (0, 4, 2) when there is none."""
+    flat = [v for d in response.detections for v in d.corners]
+    return np.asarray(flat, dtype=np.float32).reshape(len(response.detections), 4, 2)
 
 
 def response_to_dict(response: detector_pb2.DetectResponse) -> dict[str, Any]:

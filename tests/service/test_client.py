@@ -18,10 +18,13 @@ from service.client import (
     ClientError,
     DetectorClient,
     StreamBrokenError,
+    corners_of,
+    detections_of,
     request_from_sweep,
     response_to_dict,
     stream_sweeps,
 )
+from service.detection import Detection
 from service.detector import Detector, DetectorSettings
 from service.engine import DetectionEngine
 from service.errors import LaserNetError
@@ -126,6 +129,30 @@ def test_detect_answers_what_the_detector_finds_in_every_input_kind(
                 assert close([g[key]], [e[key]]), key
             assert close(g["center"], e["center"]) and close(g["size"], e["size"])
             assert close(np.ravel(g["corners"]), np.ravel(e["corners"]))
+
+
+@pytest.mark.kitti
+def test_an_answer_reads_as_the_librarys_detections_and_a_corner_array(
+    client: DetectorClient, detector: Detector, kitti_sweep: Sweep
+) -> None:
+    expected = detector.detect(kitti_sweep).detections
+    response = client.detect(kitti_sweep)
+    got = detections_of(response)
+    assert len(got) == len(expected) > 0 and all(isinstance(d, Detection) for d in got)
+    for g, e in zip(got, expected, strict=True):
+        assert (g.label, g.component, g.num_points) == (e.label, e.component, e.num_points)
+        for name in ("score", "probability", "z", "heading", "sigma", "variance"):
+            assert close([getattr(g, name)], [getattr(e, name)]), name
+        assert (
+            close(g.center, e.center)
+            and close(g.size, e.size)
+            and close(np.ravel(g.corners), np.ravel(e.corners))
+        )
+    corners = corners_of(response)
+    assert corners.dtype == np.float32 and corners.shape == (len(expected), 4, 2)
+    np.testing.assert_array_equal(corners, np.array([d.corners for d in got], dtype=np.float32))
+    empty = pb.DetectResponse(status=pb.FRAME_STATUS_DROPPED)
+    assert detections_of(empty) == () and corners_of(empty).shape == (0, 4, 2)
 
 
 def test_score_floors_travel_with_the_request(
