@@ -30,7 +30,7 @@ from typing import TYPE_CHECKING
 from model_export.files import replacing
 from model_export.quantize import CALIBRATION_FRAMES, SIMULATED_SOURCES
 from service import __version__
-from service.model_metadata import INPUT_NAME, OUTPUT_NAMES, HeightRule, ModelMetadata
+from service.model_metadata import HEADING_SYMMETRIES, INPUT_NAME, OUTPUT_NAMES, HeightRule, ModelMetadata
 from service.postprocess import PostprocessConfig, with_overrides
 from service.range_image import RangeImageConfig, RowMode
 from service.sensor import SensorModel, default_sensor_model
@@ -239,8 +239,14 @@ def export_onnx(
         network=cfg.to_dict(),
         heading_symmetry=trained_symmetry if heading_symmetry is None else tuple(heading_symmetry),
     )
-    if metadata.heading_symmetry is not None and len(metadata.heading_symmetry) != cfg.num_classes:
-        raise ValueError(f"heading_symmetry needs one entry per class ({cfg.num_classes})")
+    symmetry = metadata.heading_symmetry
+    if symmetry is not None and (
+        len(symmetry) != cfg.num_classes or any(v not in HEADING_SYMMETRIES for v in symmetry)
+    ):
+        raise ValueError(
+            f"heading_symmetry needs one of {list(HEADING_SYMMETRIES)} per class ({cfg.num_classes}), "
+            f"got {list(symmetry)}"
+        )
     was_training = model.training
     model.eval()
     example = torch.zeros(1, 5, height, width)

@@ -251,21 +251,51 @@ _EXTRA_OF = {
 }
 
 
+def _json_logs(args: argparse.Namespace) -> bool:
+    """Whether ``serve`` logs JSON (``--log-format json`` or ``LASERNET_LOG_FORMAT=json``): then its fatal
+    error is a JSON line too."""
+    if args.command != "serve":
+        return False
+    chosen = getattr(args, "log_format", None) or os.environ.get("LASERNET_LOG_FORMAT", "")
+    return chosen.strip().lower() == "json"
+
+
+def _fail(args: argparse.Namespace, message: str, json_logs: bool) -> None:
+    """The command's one error line on stderr; a JSON object (as serve's log lines) in JSON mode."""
+    if not json_logs:
+        print(f"lasernet {args.command}: error: {message}", file=sys.stderr)
+        return
+    import datetime
+    import json
+
+    stamp = datetime.datetime.now(datetime.UTC).isoformat(timespec="milliseconds").replace("+00:00", "Z")
+    record = {
+        "time": stamp,
+        "level": "ERROR",
+        "logger": "lasernet.cli",
+        "message": f"{args.command}: {message}",
+    }
+    print(json.dumps(record, ensure_ascii=False), file=sys.stderr)
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     # gRPC core logs connection attempts and TLS handshakes on stderr at its default verbosity, several
     # lines before the command's own one-line error; read when grpc is first imported, so set here.
-    os.environ.setdefault("GRPC_VERBOSITY", "ERROR")
     parser = build_parser()
     args = parser.parse_args(argv)
+    json_logs = _json_logs(args)
+    # In JSON mode gRPC core's own (text) lines would break the one-object-a-line stream: the service says
+    # what failed in its own line.
+    os.environ.setdefault("GRPC_VERBOSITY", "NONE" if json_logs else "ERROR")
     try:
         return int(args.handler(args) or 0)
     except LaserNetError as exc:
-        print(f"lasernet {args.command}: error: {exc}", file=sys.stderr)
+        _fail(args, str(exc), json_logs)
         return 2
     except OSError as exc:
         # Missing, unreadable or mistyped paths (a folder where a file is wanted): one line, no traceback.
         where = f": {exc.filename}" if exc.filename else ""
-        print(f"lasernet {args.command}: error: {exc.strerror or exc}{where}", file=sys.stderr)
+        _fail(args, f"{exc.strerror or exc}{where}", json_logs)
         return 2
     except ModuleNotFoundError as exc:
         extra = _EXTRA_OF.get((exc.name or "").split(".")[0])

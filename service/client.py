@@ -33,6 +33,7 @@ import math
 import numbers
 import threading
 import time
+import uuid
 from collections.abc import Iterable, Iterator, Mapping, Sequence
 from dataclasses import dataclass
 from typing import Any
@@ -145,6 +146,8 @@ class StreamResult:
     response: detector_pb2.DetectResponse
     #: answered by this client, not the server: a sweep it could not send (INVALID_ARGUMENT, latency 0)
     local: bool = False
+    #: the stream's ``x-request-id``, which the server's log lines about it name (one per stream call)
+    request_id: str = ""
 
     @property
     def status(self) -> str:
@@ -527,13 +530,20 @@ class DetectorClient:
         return self.detect_request(request, timeout_s=timeout_s)
 
     def detect_request(
-        self, request: detector_pb2.DetectRequest, *, timeout_s: float | None = None
+        self,
+        request: detector_pb2.DetectRequest,
+        *,
+        timeout_s: float | None = None,
+        request_id: str | None = None,
     ) -> detector_pb2.DetectResponse:
-        """Send a ready-made ``DetectRequest`` (unary); errors as :meth:`detect`."""
+        """Send a ready-made ``DetectRequest`` (unary); errors as :meth:`detect`. request_id: sent as
+        ``x-request-id``, the id the server's log lines about the call name (1-128 of letters, digits and
+        ``-_.:/+=@``; the server makes one when none or another is sent)."""
         self._check_size(request)
         timeout = self._timeout(timeout_s)
+        metadata = self._metadata if request_id is None else (*self._metadata, ("x-request-id", request_id))
         try:
-            return self._stub.Detect(request, timeout=timeout, metadata=self._metadata)
+            return self._stub.Detect(request, timeout=timeout, metadata=metadata)
         except grpc.RpcError as exc:
             raise self._error(exc, timeout_s=timeout) from None
 
@@ -810,7 +820,10 @@ def stream_sweeps(
                 cond.notify_all()
             yield request
 
-    call = client._stub.StreamDetect(requests(), metadata=client._metadata)
+    # One id for the call (a reconnect is a new call, a new id): the server's log lines about the stream
+    # and its frames name it, and so does every StreamResult.
+    stream_id = uuid.uuid4().hex
+    call = client._stub.StreamDetect(requests(), metadata=(*client._metadata, ("x-request-id", stream_id)))
 
     def receiver() -> None:
         try:
@@ -862,8 +875,9 @@ def stream_sweeps(
                 assert waiting is not None and waiting.refused is not None
                 f = waiting.frame
                 yield StreamResult(
-                    f.seq, f.frame_id, f.timestamp_ns, f.sent_at, 0.0, waiting.refused, local=True
-                )
+                    f.seq, f.frame_id, f.timestamp_ns, f.sent_at, 0.0, waiting.refused, local=True,
+                    request_id=stream_id,
+                )  # fmt: skip
                 continue
             response, received = answer
             if waiting is None or response.frame_id != waiting.frame.frame_id:
@@ -878,8 +892,9 @@ def stream_sweeps(
             answered += 1
             f = waiting.frame
             yield StreamResult(
-                f.seq, f.frame_id, f.timestamp_ns, f.sent_at, 1e3 * (received - f.sent_at), response
-            )
+                f.seq, f.frame_id, f.timestamp_ns, f.sent_at, 1e3 * (received - f.sent_at), response,
+                request_id=stream_id,
+            )  # fmt: skip
         code, details = state["ended"]
         stop_threads()
         # Not joined for long: a sender inside the caller's iterable (a sensor with no sweep yet) would

@@ -8,6 +8,7 @@ onnxruntime's ``InferenceSession.run`` is thread-safe, so one detector serves ma
 
 from __future__ import annotations
 
+import errno
 import importlib.resources
 import logging
 import os
@@ -71,8 +72,8 @@ def model_file_problem(path: Path, *, allow_pipe: bool) -> str | None:
     except FileNotFoundError:
         return "is a broken link" if path.is_symlink() else "does not exist"
     except OSError as exc:  # a loop of links, a permission on a parent folder
-        if path.is_symlink():
-            return "is a broken link (or a loop of links)"
+        if exc.errno == errno.ELOOP:
+            return "is a broken link (a loop of links)"
         return f"cannot be read: {exc.strerror or exc}"
     if stat.S_ISDIR(info.st_mode):
         return "is a directory, not a file"

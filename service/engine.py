@@ -175,6 +175,7 @@ PUBLISHED_LIMITS = (
     "grpc_max_concurrent_rpcs",
     "stream_queue_size",
     "request_timeout_s",
+    "stuck_detection_s",
 )
 
 
@@ -222,18 +223,20 @@ class DetectionEngine:
             state = self._state
         callback(state)
 
-    def _set_state(self, state: EngineState, *, only_from: tuple[EngineState, ...] | None = None) -> None:
+    def _set_state(self, state: EngineState, *, only_from: tuple[EngineState, ...] | None = None) -> bool:
         """Turn ``state`` (and tell the listeners); with ``only_from``, only from one of those states, tested
-        under the same lock, so a drain that begins while the model loads is never overwritten by READY."""
+        under the same lock, so a drain that begins while the model loads is never overwritten by READY.
+        Returns whether the state changed."""
         with self._lock:
             if self._state is state or (only_from is not None and self._state not in only_from):
-                return
+                return False
             self._state = state
             self.metrics.ready.set(1 if state is EngineState.READY else 0)
             listeners = list(self._listeners)
             self._lock.notify_all()
         for callback in listeners:
             callback(state)
+        return True
 
     @property
     def ready(self) -> bool:
@@ -274,7 +277,8 @@ class DetectionEngine:
             raise
         m = self._detector.metadata
         self.metrics.model_info.labels(m.model_name, m.model_version, m.precision).set(1)
-        self._set_state(EngineState.READY, only_from=(EngineState.STARTING,))
+        if not self._set_state(EngineState.READY, only_from=(EngineState.STARTING,)):
+            return self._detector  # a drain began while it loaded: loaded, not ready (the server says so)
         d = self._detector
         log.info(
             "ready: model %s %s (%s, %s)%s",

@@ -439,7 +439,7 @@ class _DetectorServicer(pb_grpc.DetectorServicer):
             raise
 
     @staticmethod
-    def _identify(context: grpc.ServicerContext) -> str:
+    def _identify(context: grpc.ServicerContext) -> tuple[str, str]:
         """The call's id (the client's ``x-request-id`` metadata when sound, :func:`request_id`), and who
         it is in log lines: the peer and that id."""
         sent = next((v for k, v in context.invocation_metadata() if k == REQUEST_ID_KEY), None)

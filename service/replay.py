@@ -10,11 +10,12 @@ field), or a folder of ``*.bin``/``*.npy``/``*.pcd`` sweeps; files go in name or
 ONE ``StreamDetect`` stream, paced at ``--rate`` (:func:`service.client.stream_sweeps`), and every frame
 sent gets one JSON line in ``--out``, in send order:
 
-``{"seq", "frame_id", "source", "timestamp_ns", "status", "message", "latency_ms", "timings",
+``{"seq", "frame_id", "source", "timestamp_ns", "status", "message", "latency_ms", "request_id", "timings",
 "detections", ...}`` — status is the server's FrameStatus ("OK", "DROPPED", "INVALID_ARGUMENT",
 "DEADLINE_EXCEEDED", "INTERNAL") or "LOST": sent, but the stream broke before the server answered.
 frame_id is the file's stem; timestamp_ns the wall clock when the sweep was read; latency_ms the round
-trip on the client's clock.
+trip on the client's clock; request_id the stream's ``x-request-id``, which the server's log lines about the
+stream and its frames name (a reconnect opens a stream with a new one).
 
 When the stream breaks (the server restarts, the network drops), the frames in flight are written as LOST, and
 the replay reconnects with capped exponential back-off with jitter and carries on with the next frame, for up
@@ -506,6 +507,7 @@ def run_replay(
                             "status": answer.pop("status"),
                             "message": answer.pop("message"),
                             "latency_ms": round(result.latency_ms, 3),
+                            "request_id": result.request_id,
                             **{k: v for k, v in answer.items() if k not in ("frame_id", "timestamp_ns")},
                         }
                         out.write(json.dumps(line, separators=(",", ":")) + "\n")

@@ -257,8 +257,8 @@ class DetectResponseOut(BaseModel):
     truncated: bool = Field(
         default=False,
         description="post-processing stopped at the model's max_detections (GET /v2/models/lasernet): the "
-        "list is full, and a box beyond it might have passed too; ?min_scores= keeps every box above a "
-        "score. Absent from a server older than this field",
+        "list is full, and a box beyond it might have passed too (?min_scores= floors leave fewer boxes to "
+        "compete for it). Absent from a server older than this field",
     )
 
 
@@ -270,8 +270,10 @@ class ErrorBody(BaseModel):
     )
     message: str = Field(description="what is wrong and, where possible, how to fix it")
     request_id: str = Field(
+        default="",
         description="the request's id, as in the X-Request-ID header of the answer and in the server's log "
-        "lines about it (the client's X-Request-ID when it sent a sound one)"
+        "lines about it (the client's X-Request-ID when it sent a sound one); absent from a server older "
+        "than this field",
     )
 
 
@@ -318,6 +320,12 @@ def _error_response(
         headers["Connection"] = "close"
     body = {"code": status, "type": kind, "message": message, "request_id": _request_id(request)}
     return JSONResponse({"error": body}, status_code=status, headers=headers)
+
+
+def _logged_path(request: Request) -> str:
+    """The request's path as a log line takes it: its route's template (``/v2/models/{name}``), since a
+    client's own path could carry terminal escapes or be 60 kB long; quoted short without a route."""
+    return getattr(request.scope.get("route"), "path", None) or quoted(request.url.path)
 
 
 def _request_id(request: Request) -> str:
@@ -368,7 +376,7 @@ async def _lasernet_error(request: Request, exc: Exception) -> Response:
     if status == 500:
         # The server's own fault (e.g. non-finite network outputs): the message is ours, not a secret.
         log.error(
-            "%s %s [request %s] failed: %s", request.method, request.url.path, _request_id(request), exc
+            "%s %s [request %s] failed: %s", request.method, _logged_path(request), _request_id(request), exc
         )
     return _error_response(request, status, outcome_of(exc), str(exc), headers)
 
@@ -417,7 +425,7 @@ class _Route(APIRoute):
                 log.exception(
                     "unexpected error in %s %s [request %s]",
                     request.method,
-                    request.url.path,
+                    _logged_path(request),
                     _request_id(request),
                 )
                 return _error_response(request, 500, "internal", "internal server error (logged)")
@@ -452,7 +460,16 @@ class _CountedRoute(_Route):
                 raise
             finally:
                 engine = getattr(request.state, "engine", None) or request.app.state.engine
-                engine.metrics.observe_request("rest", method, outcome, time.monotonic() - arrival)
+                seconds = time.monotonic() - arrival
+                engine.metrics.observe_request("rest", method, outcome, seconds)
+                if log.isEnabledFor(logging.DEBUG):
+                    # uvicorn's access line has no request id: this line is the one that joins an answer
+                    # to the client's X-Request-ID
+                    client = f"{request.client.host}:{request.client.port}" if request.client else "unknown"
+                    log.debug(
+                        "rest %s from %s [request %s]: %s in %.1f ms",
+                        method, client, _request_id(request), outcome, 1e3 * seconds,
+                    )  # fmt: skip
 
         return counted_handler
 
@@ -494,10 +511,8 @@ def _authenticate(request: Request, engine: DetectionEngine) -> None:
         engine.authenticate(request.headers.get("authorization"))
     except UnauthenticatedError as exc:
         client = f"{request.client.host}:{request.client.port}" if request.client else "unknown"
-        # The engine's message never contains what the client sent, so it is safe to log; the path is the
-        # route's template (a client's own path could carry terminal escapes, or be 60 kB long).
-        route = request.scope.get("route")
-        path = getattr(route, "path", None) or quoted(request.url.path)
+        # The engine's message never contains what the client sent, so it is safe to log.
+        path = _logged_path(request)
         engine.refusal_log.warning(
             log,
             "refused %s %s from %s [request %s]: %s",

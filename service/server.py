@@ -84,7 +84,6 @@ _LOGGED_LIMITS = (
     "grpc_control_calls",
     "stream_policy",
     "shutdown_grace_s",
-    "stuck_detection_s",
     "request_summary_s",
 )
 
@@ -233,7 +232,7 @@ class ServiceProcess:
             log.exception("cannot serve: the model failed to load")
             self.shutdown(exit_status=2)
             return
-        if self._stopping.is_set():  # loaded after a stop began: it will not serve (the engine said ready)
+        if self._stopping.is_set():  # loaded after a stop began: it will not serve
             m = self.engine.detector.metadata
             log.info("model %s %s loaded after the stop; not serving", m.model_name, m.model_version)
 

@@ -81,7 +81,7 @@ def test_loading_the_8_bit_file_on_a_cpu_without_vnni_points_at_the_7_bit_one(
     monkeypatch.setattr(service.detector, "int8_products_saturate", lambda: saturates)
     for name in SHIPPED:
         caplog.clear()
-        with caplog.at_level("WARNING", logger="service.detector"):
+        with caplog.at_level("WARNING", logger="lasernet.detector"):
             Detector(MODELS / name)
         warned = [r.getMessage() for r in caplog.records if "no VNNI" in r.getMessage()]
         if saturates and name == "lasernet.onnx":
@@ -96,7 +96,7 @@ def _warning(monkeypatch: pytest.MonkeyPatch, caplog: pytest.LogCaptureFixture, 
 
     monkeypatch.setattr(service.detector, "int8_products_saturate", lambda: True)
     caplog.clear()
-    with caplog.at_level("WARNING", logger="service.detector"):
+    with caplog.at_level("WARNING", logger="lasernet.detector"):
         Detector(model)
     (warned,) = [r.getMessage() for r in caplog.records if "no VNNI" in r.getMessage()]
     return warned

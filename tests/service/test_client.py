@@ -4,8 +4,10 @@ error codes a caller handles, readiness, and the bookkeeping of a stream that br
 
 from __future__ import annotations
 
+import logging
 import math
 import queue
+import re
 import threading
 import time
 from pathlib import Path
@@ -303,6 +305,23 @@ def test_stream_sweeps_paces_on_the_monotonic_clock_and_measures_round_trips(
 def test_stream_sweeps_unpaced_sends_everything(client: DetectorClient, simulated_sweep: Sweep) -> None:
     results = list(stream_sweeps(client, ((f"u{i}", i, simulated_sweep) for i in range(4)), rate_hz=None))
     assert [r.frame_id for r in results] == ["u0", "u1", "u2", "u3"]
+
+
+def test_a_streams_results_carry_its_request_id_and_the_servers_log_names_it(
+    client: DetectorClient, simulated_sweep: Sweep, caplog: pytest.LogCaptureFixture
+) -> None:
+    caplog.set_level(logging.DEBUG, logger="lasernet.grpc")
+    frames = [(f"r{i}", i, simulated_sweep) for i in range(2)]
+    first = list(stream_sweeps(client, iter(frames), rate_hz=None))
+    again = list(stream_sweeps(client, iter(frames), rate_hz=None))
+    ids = {r.request_id for r in first}
+    assert len(ids) == 1 and re.fullmatch(r"[0-9a-f]{32}", next(iter(ids)))
+    assert {r.request_id for r in again} != ids  # a new call, a new id
+    (rid,) = ids
+    logged = [r.getMessage() for r in caplog.records if r.name == "lasernet.grpc" and rid in r.getMessage()]
+    assert [line.split("'")[1] for line in logged] == ["r0", "r1"], logged  # one line a frame, by frame id
+    response = client.detect_request(request_from_sweep(simulated_sweep, "u", 0), request_id="unary-1")
+    assert response.status == pb.FRAME_STATUS_OK
 
 
 def test_a_sweep_the_client_cannot_send_is_answered_in_its_turn_and_the_stream_goes_on(

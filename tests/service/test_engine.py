@@ -516,7 +516,7 @@ def test_outcomes_and_metric_labels(engine):
     )
     assert f"{ok_bucket} 1.0" in text
     assert (
-        'outcome="overloaded",transport="rest"}' not in text.split("lasernet_request_duration")[1]
+        'lasernet_request_duration_seconds_count{method="detect",outcome="overloaded"' not in text
     )  # untimed
     assert 'lasernet_build_info{onnxruntime="' in text
     with pytest.raises(ValueError, match="outcome"):

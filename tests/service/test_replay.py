@@ -97,6 +97,8 @@ def test_replays_a_kitti_folder_over_one_stream(
         assert line["latency_ms"] > line["timings"]["total_ms"] > 0
         assert all(d.keys() == DETECTION_KEYS for d in line["detections"])
     assert sum(len(line["detections"]) for line in lines) > 0
+    # one stream, one id, which the server's log lines about the stream name
+    assert len({line["request_id"] for line in lines}) == 1 and len(lines[0]["request_id"]) == 32
     timestamps = [line["timestamp_ns"] for line in lines]
     assert timestamps == sorted(timestamps) and timestamps[0] > 1.6e18  # the wall clock, ns
     numbers = summary_numbers(captured.out)

@@ -163,22 +163,28 @@ def test_a_kitti_sweep_gives_the_library_detections_in_all_three_encodings(
         assert timings["decode_ms"] > 0 and timings["queue_ms"] >= 0
 
 
-def test_every_answer_carries_a_request_id_the_client_may_choose(server: str, small_bytes: bytes) -> None:
+def test_every_answer_carries_a_request_id_the_client_may_choose(
+    server: str, small_bytes: bytes, caplog: pytest.LogCaptureFixture
+) -> None:
     """X-Request-ID: the client's when sound (echoed), else one the server makes; on answers, errors (in the
-    body too) and the health routes alike."""
+    body too) and the health routes alike; at debug level the answer's log line names it."""
+    caplog.set_level(logging.DEBUG, logger="lasernet.rest")
     ok = post(server, small_bytes, headers={"X-Request-ID": "trace-7f3a"})
     assert ok.status_code == 200 and ok.headers["x-request-id"] == "trace-7f3a"
+    lines = [
+        r.getMessage() for r in caplog.records if r.name == "lasernet.rest" and "trace-7f3a" in r.getMessage()
+    ]
+    assert len(lines) == 1 and re.fullmatch(
+        r"rest detect from 127\.0\.0\.1:\d+ \[request trace-7f3a\]: ok in \d+\.\d ms", lines[0]
+    ), lines
     made = post(server, small_bytes)
     assert re.fullmatch(r"[0-9a-f]{32}", made.headers["x-request-id"])
     assert made.headers["x-request-id"] != post(server, small_bytes).headers["x-request-id"]
     bad = post(server, small_bytes[:-4], headers={"X-Request-ID": "two words"})  # a space: not logged as sent
     assert bad.status_code == 400 and re.fullmatch(r"[0-9a-f]{32}", bad.headers["x-request-id"])
     assert error_of(bad)["request_id"] == bad.headers["x-request-id"]
-    for response in (
-        httpx.get(f"{server}/v2/health/ready", headers={"X-Request-ID": "probe-1"}),
-        httpx.get(f"{server}/nowhere", headers={"X-Request-ID": "probe-2"}),
-    ):
-        assert response.headers["x-request-id"] in ("probe-1", "probe-2")
+    for path, rid in (("/v2/health/ready", "probe-1"), ("/nowhere", "probe-2")):
+        assert httpx.get(f"{server}{path}", headers={"X-Request-ID": rid}).headers["x-request-id"] == rid
     assert error_of(httpx.get(f"{server}/nowhere", headers={"X-Request-ID": "z"}))["request_id"] == "z"
 
 

@@ -173,8 +173,8 @@ def test_the_request_summary_comes_without_a_next_request_and_at_the_stop(tiny_m
 
 
 def test_json_logs_are_one_object_a_line_with_a_traceback_in_one_field(tiny_model_path, tmp_path):
-    """--log-format json: every line of serve's stderr, its own and uvicorn's, is one JSON object (UTC time,
-    level, logger, message); nothing else comes out, not even a traceback's lines."""
+    """--log-format json: every line of a serve's stderr, its own and uvicorn's, is one JSON object (UTC
+    time, level, logger, message)."""
     import json
 
     with _running(
@@ -191,6 +191,37 @@ def test_json_logs_are_one_object_a_line_with_a_traceback_in_one_field(tiny_mode
     loggers = {r["logger"] for r in records}
     assert {"lasernet.server", "lasernet.engine", "uvicorn.error"} <= loggers, loggers
     assert any(r["message"].startswith("listening: REST http://") for r in records)
+
+
+@pytest.mark.parametrize("failure", ["missing model", "grpc port taken", "http port taken"])
+def test_json_logs_stay_json_when_serve_fails_to_start(tiny_model_path, tmp_path, failure, monkeypatch):
+    """The failures a supervisor most needs to parse (no model, a port taken) are JSON lines too: serve's
+    own error line, and no text from gRPC core."""
+    import json
+    import socket
+
+    # unset, as in a container (an in-process CLI test may have set it for this process)
+    monkeypatch.delenv("GRPC_VERBOSITY", raising=False)
+
+    with socket.socket() as taken:
+        taken.bind(("127.0.0.1", 0))
+        taken.listen()
+        port = str(taken.getsockname()[1])
+        model = str(tmp_path / "none.onnx") if failure == "missing model" else str(tiny_model_path)
+        ports = {"--http-port": "0", "--grpc-port": "0"}
+        if failure != "missing model":
+            ports["--grpc-port" if failure.startswith("grpc") else "--http-port"] = port
+        process = _serve(
+            "--model", model, "--log-format", "json", *(a for item in ports.items() for a in item)
+        )
+        output, _ = process.communicate(timeout=60)
+    assert process.returncode == 2, output
+    records = [json.loads(line) for line in output.splitlines()]  # nothing but JSON objects
+    assert records[-1]["level"] == "ERROR" and records[-1]["logger"].startswith("lasernet."), records[-1]
+    expected = {"missing model": "does not exist", "grpc port taken": "cannot listen on"}.get(
+        failure, "could not start"
+    )
+    assert any(expected in r["message"] for r in records), records
 
 
 def test_the_json_formatter_keeps_a_traceback_in_one_field() -> None:
