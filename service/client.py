@@ -83,11 +83,32 @@ class ClientError(LaserNetError):
     server's (or gRPC's) message as received. target: the server address the client was built with.
     """
 
-    def __init__(self, code: grpc.StatusCode, details: str, target: str, message: str | None = None) -> None:
+    def __init__(
+        self,
+        code: grpc.StatusCode,
+        details: str,
+        target: str,
+        message: str | None = None,
+        *,
+        error_type: str = "",
+    ) -> None:
         self.code = code
         self.details = details
         self.target = target
+        #: the server's outcome for a refusal it made (``lasernet-error-type``: "overloaded", "unavailable",
+        #: "invalid_argument", ...); empty when gRPC itself failed the call (unreachable, a message over a
+        #: size limit) or the server is older than the key
+        self.error_type = error_type
         super().__init__(message or f"{code.name} from {target}: {details}")
+
+    @property
+    def retryable(self) -> bool:
+        """Whether the same request may succeed later or on another replica: UNAVAILABLE (unreachable, not
+        ready, draining), or the server's own RESOURCE_EXHAUSTED (overloaded). Not a message over a size
+        limit, which gRPC refuses with RESOURCE_EXHAUSTED too, nor bad input."""
+        if self.code is grpc.StatusCode.UNAVAILABLE:
+            return True
+        return self.code is grpc.StatusCode.RESOURCE_EXHAUSTED and self.error_type == "overloaded"
 
 
 @dataclass(frozen=True)
@@ -483,7 +504,9 @@ class DetectorClient:
             message = f"no answer from {self.target} within {timeout_s:g} s: {_one_line(details)}"
         elif code is grpc.StatusCode.UNAUTHENTICATED:
             message = f"{self.target} refused the call (UNAUTHENTICATED): {_one_line(details)}"
-        return ClientError(code, details, self.target, message)
+        trailing = exc.trailing_metadata() if callable(getattr(exc, "trailing_metadata", None)) else None
+        error_type = next((str(v) for k, v in trailing or () if k == "lasernet-error-type"), "")
+        return ClientError(code, details, self.target, message, error_type=error_type)
 
     def _check_size(self, request: detector_pb2.DetectRequest) -> None:
         # gRPC would refuse it too, but as RESOURCE_EXHAUSTED, the same code as an overloaded server.

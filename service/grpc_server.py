@@ -586,6 +586,7 @@ class _DetectorServicer(pb_grpc.DetectorServicer):
             self._answered("Detect", who, outcome, arrival, request.frame_id)
             return response
         self._answered("Detect", who, outcome, arrival, getattr(request, "frame_id", ""))
+        context.set_trailing_metadata(((REQUEST_ID_KEY, rid), *_error_metadata(outcome)))
         context.abort(code, message)
         raise AssertionError("context.abort returned")  # abort always raises
 
@@ -625,6 +626,7 @@ class _DetectorServicer(pb_grpc.DetectorServicer):
             self._take_call()  # given back by release(), on every way out from here: the finally below
         except LaserNetError as exc:
             self._answered("StreamDetect", peer, outcome_of(exc), start)
+            context.set_trailing_metadata(_error_metadata(outcome_of(exc)))
             context.abort(status_code_of(exc), str(exc))
 
         try:
@@ -647,6 +649,7 @@ class _DetectorServicer(pb_grpc.DetectorServicer):
                     if queue.exhausted or not context.is_active():
                         return  # the client half-closed (all answered) or went away
                     error = _not_ready_error(self._engine, self._stopping)  # a drain or the server's stop
+                    context.set_trailing_metadata(_error_metadata("unavailable"))
                     context.abort(status_code_of(error), str(error))
                 try:
                     response = self._answer(frame, queue, peer, call_deadline)
@@ -654,6 +657,7 @@ class _DetectorServicer(pb_grpc.DetectorServicer):
                     continue  # the next get() sees why
                 except NotReadyError as exc:
                     self._answered("StreamDetect", peer, "unavailable", None)
+                    context.set_trailing_metadata(_error_metadata("unavailable"))
                     context.abort(status_code_of(exc), str(exc))
                 yield response
         finally:
@@ -755,6 +759,21 @@ class _DetectorServicer(pb_grpc.DetectorServicer):
     def stop(self) -> None:
         self._stopping = True
         self.end_streams()
+
+
+#: The trailing metadata key naming a refusal's outcome (:data:`service.metrics.OUTCOMES`): RESOURCE_EXHAUSTED
+#: is both this server's "overloaded, retry" and gRPC's own "message too large, do not", which carries none.
+ERROR_TYPE_KEY = "lasernet-error-type"
+#: gRPC's retry pushback (gRFC A6): how long a client's retry policy waits before the next attempt.
+RETRY_PUSHBACK_KEY = "grpc-retry-pushback-ms"
+#: Outcomes worth retrying (elsewhere or later), and the pushback they carry (REST's Retry-After: 1 s).
+_RETRYABLE = {"overloaded": "1000", "unavailable": "1000"}
+
+
+def _error_metadata(outcome: str) -> tuple[tuple[str, str], ...]:
+    """The trailing metadata of a refusal: its outcome, and a retry pushback when retrying can help."""
+    pushback = _RETRYABLE.get(outcome)
+    return ((ERROR_TYPE_KEY, outcome), *(((RETRY_PUSHBACK_KEY, pushback),) if pushback else ()))
 
 
 class GrpcServer:

@@ -27,6 +27,14 @@ if _version_not_supported:
 
 class DetectorStub:
     """Detects objects in LiDAR sweeps.
+
+    Metadata. A call may send "x-request-id" (1-128 of letters, digits and -_.:/+=@); the server answers under
+    it (or an id of its own) in Detect's trailing and StreamDetect's initial metadata, and its log lines about
+    the call name it. A call the server refuses carries the trailing "lasernet-error-type" (the outcome:
+    "overloaded", "unavailable", "invalid_argument", "unauthenticated", "deadline_exceeded", "internal") and,
+    when a retry can help ("overloaded", "unavailable"), "grpc-retry-pushback-ms" (gRPC's retry pushback, 1000).
+    A RESOURCE_EXHAUSTED without "lasernet-error-type" is gRPC's own (a message over the size limit): do not
+    retry it.
     """
 
     def __init__(self, channel):
@@ -49,6 +57,14 @@ class DetectorStub:
 
 class DetectorServicer:
     """Detects objects in LiDAR sweeps.
+
+    Metadata. A call may send "x-request-id" (1-128 of letters, digits and -_.:/+=@); the server answers under
+    it (or an id of its own) in Detect's trailing and StreamDetect's initial metadata, and its log lines about
+    the call name it. A call the server refuses carries the trailing "lasernet-error-type" (the outcome:
+    "overloaded", "unavailable", "invalid_argument", "unauthenticated", "deadline_exceeded", "internal") and,
+    when a retry can help ("overloaded", "unavailable"), "grpc-retry-pushback-ms" (gRPC's retry pushback, 1000).
+    A RESOURCE_EXHAUSTED without "lasernet-error-type" is gRPC's own (a message over the size limit): do not
+    retry it.
     """
 
     def Detect(self, request, context):
@@ -93,6 +109,14 @@ def add_DetectorServicer_to_server(servicer, server):
  # This class is part of an EXPERIMENTAL API.
 class Detector:
     """Detects objects in LiDAR sweeps.
+
+    Metadata. A call may send "x-request-id" (1-128 of letters, digits and -_.:/+=@); the server answers under
+    it (or an id of its own) in Detect's trailing and StreamDetect's initial metadata, and its log lines about
+    the call name it. A call the server refuses carries the trailing "lasernet-error-type" (the outcome:
+    "overloaded", "unavailable", "invalid_argument", "unauthenticated", "deadline_exceeded", "internal") and,
+    when a retry can help ("overloaded", "unavailable"), "grpc-retry-pushback-ms" (gRPC's retry pushback, 1000).
+    A RESOURCE_EXHAUSTED without "lasernet-error-type" is gRPC's own (a message over the size limit): do not
+    retry it.
     """
 
     @staticmethod

@@ -249,6 +249,27 @@ def test_server_message_limit_is_reported_as_resource_exhausted(
             with pytest.raises(ClientError) as info:
                 c.detect(simulated_sweep)
     assert info.value.code is grpc.StatusCode.RESOURCE_EXHAUSTED
+    assert not info.value.retryable and info.value.error_type == ""  # too large: retrying cannot help
+
+
+def test_errors_say_whether_a_retry_can_help(detector: Detector, simulated_sweep: Sweep) -> None:
+    engine = ready_engine(detector, GatedEngine, max_in_flight=1)
+    with serving(engine) as server, DetectorClient(target(server)) as c:
+        held = threading.Thread(target=c.detect, args=(simulated_sweep,))
+        held.start()
+        engine.wait_entered()
+        with pytest.raises(ClientError) as overloaded:
+            c.detect(simulated_sweep)
+        engine.gate.set()
+        held.join(WAIT_S)
+        with pytest.raises(ClientError) as invalid:
+            c.detect(b"\x01\x02\x03")
+    assert overloaded.value.code is grpc.StatusCode.RESOURCE_EXHAUSTED
+    assert overloaded.value.error_type == "overloaded" and overloaded.value.retryable
+    assert invalid.value.error_type == "invalid_argument" and not invalid.value.retryable
+    with DetectorClient("127.0.0.1:1", timeout_s=2) as nowhere, pytest.raises(ClientError) as unreachable:
+        nowhere.detect(simulated_sweep)
+    assert unreachable.value.code is grpc.StatusCode.UNAVAILABLE and unreachable.value.retryable
 
 
 # ------------------------------------------------------------------------------------------- streams

@@ -299,8 +299,12 @@ def test_message_over_the_size_limit_is_refused_and_the_server_keeps_serving(det
     big = sweep_bytes(np.random.default_rng(1), 5000)  # 80 kB of points
     with serving(engine) as server, grpc.insecure_channel(target(server)) as channel:
         stub = pb_grpc.DetectorStub(channel)
-        code, details = rpc_code(lambda: stub.Detect(pb.DetectRequest(points=big), timeout=10))
+        with pytest.raises(grpc.RpcError) as refused:
+            stub.Detect(pb.DetectRequest(points=big), timeout=10)
+        code, details = refused.value.code(), refused.value.details()
         assert code is grpc.StatusCode.RESOURCE_EXHAUSTED and "larger than max" in details
+        # gRPC's own refusal: no lasernet-error-type, so a client does not take it for an overload to retry
+        assert "lasernet-error-type" not in dict(refused.value.trailing_metadata() or ())
         assert stub.Detect(pb.DetectRequest(points=big[: 16 * 1000]), timeout=10).status == pb.FRAME_STATUS_OK
 
 
@@ -347,9 +351,17 @@ def test_detect_beyond_max_in_flight_is_resource_exhausted_at_once(detector: Det
         running = stub.Detect.future(pb.DetectRequest(points=points), timeout=WAIT_S)
         engine.wait_entered()
         start = time.monotonic()
-        code, details = rpc_code(lambda: stub.Detect(pb.DetectRequest(points=points), timeout=WAIT_S))
+        with pytest.raises(grpc.RpcError) as refused:
+            stub.Detect(pb.DetectRequest(points=points), timeout=WAIT_S)
+        code, details = refused.value.code(), refused.value.details()
         assert code is grpc.StatusCode.RESOURCE_EXHAUSTED and "max_in_flight=1" in details
         assert time.monotonic() - start < WAIT_S / 2  # refused, not queued behind the held slot
+        # the server's refusal says what it is and when to retry (gRPC's retry pushback), with the call's id
+        trailing = dict(refused.value.trailing_metadata())
+        assert (
+            trailing["lasernet-error-type"] == "overloaded" and trailing["grpc-retry-pushback-ms"] == "1000"
+        )
+        assert re.fullmatch(r"[0-9a-f]{32}", trailing["x-request-id"])
         engine.gate.set()
         assert running.result(timeout=WAIT_S).status == pb.FRAME_STATUS_OK
     assert requests_total(engine, "Detect", "overloaded") == 1
