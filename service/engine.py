@@ -26,12 +26,13 @@ UnauthenticatedError           401   UNAUTHENTICATED     unauthenticated
 OverloadedError                503   RESOURCE_EXHAUSTED  overloaded
 NotReadyError                  503   UNAVAILABLE         unavailable
 DeadlineExceededError          504   DEADLINE_EXCEEDED   deadline_exceeded
+ClientTimeoutError             408   (REST only)         client_timeout
 any other LaserNetError        500   INTERNAL            internal
 =============================  ====  ==================  =====================
 
 REST receives a body whole under a slot of its own (:meth:`DetectionEngine.receiving`, ``max_uploads``)
 before its detection takes an in-flight slot, so a slow upload never holds a detection slot; it answers
-408 (``deadline_exceeded``) for a body that has not fully arrived by the deadline
+408 (``client_timeout``) for a body that has not fully arrived by the deadline
 (:class:`service.rest.RequestBodyTimeoutError`). Both adapters run :meth:`DetectionEngine.check_body`
 before they take the in-flight slot and :meth:`DetectionEngine.decode` inside it.
 """
@@ -58,6 +59,7 @@ from prometheus_client import Gauge
 from service.detection import DetectionResult
 from service.detector import Detector, DetectorSettings, default_model_path
 from service.errors import (
+    ClientTimeoutError,
     DeadlineExceededError,
     InvalidSweepError,
     LaserNetError,
@@ -148,6 +150,8 @@ def outcome_of(exc: BaseException) -> str:
         return "overloaded"
     if isinstance(exc, NotReadyError):
         return "unavailable"
+    if isinstance(exc, ClientTimeoutError):
+        return "client_timeout"
     if isinstance(exc, DeadlineExceededError):
         return "deadline_exceeded"
     return "internal"

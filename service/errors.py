@@ -39,6 +39,12 @@ class DeadlineExceededError(ServiceError):
     """The request's deadline passed before its work could start (HTTP 504 / gRPC DEADLINE_EXCEEDED)."""
 
 
+class ClientTimeoutError(DeadlineExceededError):
+    """The client's request did not arrive within its deadline (HTTP 408): its upload was too slow, where
+    DeadlineExceededError proper is the server not starting the work in time (504). Counted apart
+    (outcome ``client_timeout``): more CPU would not have helped."""
+
+
 class UnauthenticatedError(ServiceError):
     """No or an invalid API key (HTTP 401 / gRPC UNAUTHENTICATED). The message never echoes the key."""
 

@@ -77,7 +77,8 @@ OUTCOMES = (
     "unauthenticated",  # 401, UNAUTHENTICATED
     "overloaded",  # 503, RESOURCE_EXHAUSTED: max_in_flight (or REST's max_uploads) reached
     "unavailable",  # 503, UNAVAILABLE: not ready or shutting down
-    "deadline_exceeded",  # 504, DEADLINE_EXCEEDED
+    "deadline_exceeded",  # 504, DEADLINE_EXCEEDED: the server could not start the work in time
+    "client_timeout",  # 408: the client's body did not arrive in time (its upload, not the server's load)
     "dropped",  # stream frames answered DROPPED
     "internal",  # 500, INTERNAL
 )

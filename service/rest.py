@@ -10,8 +10,8 @@ Routes (details in :func:`create_app` and the OpenAPI document at ``/docs``, ``/
 
 Every error answers ``{"error": {"code": <HTTP status>, "type": <outcome>, "message": <what is wrong>}}``
 with ``type`` the metrics outcome of the engine's error table (``invalid_argument``, ``unauthenticated``,
-``overloaded``, ``unavailable``, ``deadline_exceeded``, ``internal``; plus ``not_found`` and
-``method_not_allowed`` for routing). A client's input never answers 500.
+``overloaded``, ``unavailable``, ``deadline_exceeded``, ``client_timeout``, ``internal``; plus
+``not_found`` and ``method_not_allowed`` for routing). A client's input never answers 500.
 
 The order of checks on ``/v1/detect`` is chosen so that refusing costs as little as possible: the API
 key, then the query and the media type (no body needed), then an upload slot (``max_uploads`` bodies
@@ -62,6 +62,7 @@ from service.engine import (
     request_id,
 )
 from service.errors import (
+    ClientTimeoutError,
     DeadlineExceededError,
     InvalidSweepError,
     LaserNetError,
@@ -94,7 +95,7 @@ MODEL_NAME = "lasernet"
 RETRY_AFTER_S = 1
 
 
-class RequestBodyTimeoutError(DeadlineExceededError):
+class RequestBodyTimeoutError(ClientTimeoutError):
     """The request body did not arrive within ``request_timeout_s`` (HTTP 408: the client's upload was
     too slow, as opposed to 504 when the server could not start the work in time)."""
 
@@ -266,7 +267,7 @@ class ErrorBody(BaseModel):
     code: int = Field(description="the HTTP status")
     type: str = Field(
         description="the error's family: invalid_argument, unauthenticated, overloaded, unavailable, "
-        "deadline_exceeded, internal, not_found, method_not_allowed"
+        "deadline_exceeded, client_timeout (408), internal, not_found, method_not_allowed"
     )
     message: str = Field(description="what is wrong and, where possible, how to fix it")
     request_id: str = Field(

@@ -593,6 +593,10 @@ def test_a_body_slower_than_the_deadline_answers_408(detector: Detector, small_b
         response = post(url, trickle())
         assert response.status_code == 408
         assert "request_timeout_s=0.2" in error_of(response)["message"]
+        # the client's slow upload, counted apart from the server's own deadline (504): not the load
+        assert error_of(response)["type"] == "client_timeout"
+        assert requests_count(metric_samples(url), "client_timeout") == 1
+        assert requests_count(metric_samples(url), "deadline_exceeded") == 0
         assert_serves(url, small_bytes)
 
 
