@@ -535,8 +535,19 @@ async def _authorized_engine(
     return engine
 
 
+async def _metrics_engine(
+    request: Request,
+    engine: Annotated[DetectionEngine, Depends(_request_engine)],
+    _credentials: Annotated[object, Security(_bearer)] = None,
+) -> DetectionEngine:
+    if not engine.settings.metrics_open:  # LASERNET_METRICS_OPEN: a scraper without a detection key
+        _authenticate(request, engine)
+    return engine
+
+
 Engine = Annotated[DetectionEngine, Depends(_request_engine)]
 AuthorizedEngine = Annotated[DetectionEngine, Depends(_authorized_engine)]
+MetricsEngine = Annotated[DetectionEngine, Depends(_metrics_engine)]
 
 
 # ------------------------------------------------------------------------------------------ /v1/detect
@@ -937,7 +948,7 @@ async def model_ready(name: str, engine: Engine) -> Response:
     response_class=Response,
     responses={200: {"content": {CONTENT_TYPE_LATEST.split(";")[0]: {}}}, 401: _ERRORS[401]},
 )
-async def metrics(engine: AuthorizedEngine) -> Response:
+async def metrics(engine: MetricsEngine) -> Response:
     return Response(engine.metrics.exposition(), media_type=CONTENT_TYPE_LATEST)
 
 

@@ -337,7 +337,10 @@ def run(settings: ServiceSettings) -> int:
     # The engine's keys, read once: the settings' check read the file, the engine kept what it found.
     keys = process.engine.api_key_count
     if keys:
-        log.info("authentication on: %d API key(s) accepted (the health routes and checks stay open)", keys)
+        also = " and /metrics (LASERNET_METRICS_OPEN)" if settings.metrics_open else ""
+        log.info(
+            "authentication on: %d API key(s) accepted (the health routes and checks%s stay open)", keys, also
+        )
     else:
         log.info("authentication off: no API key set (LASERNET_API_KEYS, LASERNET_API_KEYS_FILE)")
     return leave_if_abandoned(process, process.run())

@@ -173,6 +173,12 @@ class ServiceSettings(BaseSettings):
     api_keys_file: Path | None = Field(
         default=None, description="a file with one API key per line (e.g. a mounted Kubernetes secret)"
     )
+    metrics_open: bool = Field(
+        default=False,
+        description="serve GET /metrics without a key even when API keys are on, for a Prometheus on the "
+        "cluster network that should not hold a key able to detect; the metrics are counts, timings, the "
+        "limits and the model's name and version, never a sweep or a detection",
+    )
     tls_cert_file: Path | None = Field(default=None, description="PEM certificate chain: TLS on both servers")
     tls_key_file: Path | None = Field(default=None, description="PEM private key of tls_cert_file")
     grpc_client_ca_file: Path | None = Field(

@@ -888,6 +888,18 @@ def test_api_keys_guard_detect_models_and_metrics_and_never_leak(
         assert not any(secret in text for text in seen)
 
 
+def test_metrics_open_lets_a_scraper_in_without_a_key_and_nothing_else(
+    detector: Detector, small_bytes: bytes
+) -> None:
+    engine = make_engine(detector, api_keys="k-1", metrics_open=True)
+    with running_server(create_app(engine=engine)) as url:
+        assert httpx.get(f"{url}/metrics").status_code == 200
+        assert "lasernet_requests_total" in httpx.get(f"{url}/metrics").text
+        assert httpx.get(f"{url}/v2/models/lasernet").status_code == 401  # metadata still needs the key
+        assert post(url, small_bytes).status_code == 401  # and detection
+        assert post(url, small_bytes, headers={"Authorization": "Bearer k-1"}).status_code == 200
+
+
 def test_openapi_documents_the_three_body_encodings_and_the_answer(server: str) -> None:
     spec = httpx.get(f"{server}/openapi.json").json()
     operation = spec["paths"]["/v1/detect"]["post"]
