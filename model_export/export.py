@@ -240,8 +240,10 @@ def export_onnx(
         heading_symmetry=trained_symmetry if heading_symmetry is None else tuple(heading_symmetry),
     )
     symmetry = metadata.heading_symmetry
+    # The runtime's own rule (JSON integers, not 2.0 or True): a file it would refuse is not written.
     if symmetry is not None and (
-        len(symmetry) != cfg.num_classes or any(v not in HEADING_SYMMETRIES for v in symmetry)
+        len(symmetry) != cfg.num_classes
+        or not all(type(v) is int and v in HEADING_SYMMETRIES for v in symmetry)
     ):
         raise ValueError(
             f"heading_symmetry needs one of {list(HEADING_SYMMETRIES)} per class ({cfg.num_classes}), "

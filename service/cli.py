@@ -301,10 +301,10 @@ def main(argv: Sequence[str] | None = None) -> int:
         extra = _EXTRA_OF.get((exc.name or "").split(".")[0])
         if extra is None:
             raise
-        print(
-            f"lasernet {args.command}: error: this command needs {exc.name}, which this install leaves out: "
-            f'pip install "lasernet[{extra}]"',
-            file=sys.stderr,
+        _fail(
+            args,
+            f'this command needs {exc.name}, which this install leaves out: pip install "lasernet[{extra}]"',
+            json_logs,
         )
         return 2
     except KeyboardInterrupt:

@@ -46,6 +46,7 @@ from service import __version__
 from service.detection import Detection
 from service.errors import LaserNetError
 from service.protos import detector_pb2, detector_pb2_grpc
+from service.request_ids import REQUEST_ID_KEY, is_sound_request_id
 from service.sweep import DEFAULT_FIELDS, Sweep, validate_fields
 
 __all__ = [
@@ -127,6 +128,7 @@ class StreamBrokenError(ClientError):
     answered: responses received before the break. unanswered: the frames sent but never answered, in
     order (their fate is unknown: count them lost). unsent: frames already taken from the caller's
     iterable but not sent, in order, as the caller gave them; a caller that reconnects sends these first.
+    request_id: the stream's ``x-request-id``, which the server's log lines about it name.
     """
 
     def __init__(
@@ -138,16 +140,20 @@ class StreamBrokenError(ClientError):
         answered: int,
         unanswered: tuple[SentFrame, ...],
         unsent: tuple[tuple[str, int, Any], ...],
+        error_type: str = "",
+        request_id: str = "",
     ) -> None:
         self.answered = answered
         self.unanswered = unanswered
         self.unsent = unsent
+        self.request_id = request_id
         super().__init__(
             code,
             details,
             target,
             f"the stream to {target} broke ({code.name}: {_one_line(details)}) after {answered} answers; "
             f"{len(unanswered)} sent frame(s) unanswered",
+            error_type=error_type,
         )
 
 
@@ -562,9 +568,14 @@ class DetectorClient:
         """Send a ready-made ``DetectRequest`` (unary); errors as :meth:`detect`. request_id: sent as
         ``x-request-id``, the id the server's log lines about the call name (1-128 of letters, digits and
         ``-_.:/+=@``; the server makes one when none or another is sent)."""
+        if request_id is not None and not is_sound_request_id(request_id):
+            raise ValueError(
+                "request_id must be 1 to 128 letters, digits or -_.:/+=@ (the server's rule), "
+                f"got {request_id!r}"
+            )
         self._check_size(request)
         timeout = self._timeout(timeout_s)
-        metadata = self._metadata if request_id is None else (*self._metadata, ("x-request-id", request_id))
+        metadata = self._metadata if request_id is None else (*self._metadata, (REQUEST_ID_KEY, request_id))
         try:
             return self._stub.Detect(request, timeout=timeout, metadata=metadata)
         except grpc.RpcError as exc:
@@ -844,23 +855,29 @@ def stream_sweeps(
             yield request
 
     # One id for the call (a reconnect is a new call, a new id): the server's log lines about the stream
-    # and its frames name it, and so does every StreamResult.
-    stream_id = uuid.uuid4().hex
-    call = client._stub.StreamDetect(requests(), metadata=(*client._metadata, ("x-request-id", stream_id)))
+    # and its frames name it, and so does every StreamResult; the server's echo wins (a proxy may rewrite it).
+    state["request_id"] = uuid.uuid4().hex
+    call = client._stub.StreamDetect(
+        requests(), metadata=(*client._metadata, (REQUEST_ID_KEY, state["request_id"]))
+    )
 
     def receiver() -> None:
         try:
+            echoed = next((v for k, v in call.initial_metadata() or () if k == REQUEST_ID_KEY), None)
+            if isinstance(echoed, str) and echoed:
+                with cond:
+                    state["request_id"] = echoed
             for response in call:
                 received = time.monotonic()
                 with cond:
                     responses.append((response, received))
                     cond.notify_all()
-            ended: tuple[grpc.StatusCode | None, str] = (None, "")
+            ended: tuple[grpc.StatusCode | None, str, str] = (None, "", "")
         except grpc.RpcError as exc:
             error = client._error(exc)
-            ended = (error.code, error.details)
+            ended = (error.code, error.details, error.error_type)
         except Exception as exc:  # not gRPC's: still the stream's end, which the caller waits for
-            ended = (grpc.StatusCode.INTERNAL, f"the stream's receiver failed: {exc!r}")
+            ended = (grpc.StatusCode.INTERNAL, f"the stream's receiver failed: {exc!r}", "")
         with cond:
             state["ended"] = ended
             cond.notify_all()
@@ -899,7 +916,7 @@ def stream_sweeps(
                 f = waiting.frame
                 yield StreamResult(
                     f.seq, f.frame_id, f.timestamp_ns, f.sent_at, 0.0, waiting.refused, local=True,
-                    request_id=stream_id,
+                    request_id=state["request_id"],
                 )  # fmt: skip
                 continue
             response, received = answer
@@ -916,9 +933,9 @@ def stream_sweeps(
             f = waiting.frame
             yield StreamResult(
                 f.seq, f.frame_id, f.timestamp_ns, f.sent_at, 1e3 * (received - f.sent_at), response,
-                request_id=stream_id,
+                request_id=state["request_id"],
             )  # fmt: skip
-        code, details = state["ended"]
+        code, details, error_type = state["ended"]
         stop_threads()
         # Not joined for long: a sender inside the caller's iterable (a sensor with no sweep yet) would
         # hold the break's report until the next sweep; what it takes after this is not sent.
@@ -940,6 +957,8 @@ def stream_sweeps(
                 answered=answered,
                 unanswered=unanswered,
                 unsent=tuple(unsent),
+                error_type=error_type,
+                request_id=state["request_id"],
             )
         if state["error"] is not None:
             raise state["error"]

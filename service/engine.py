@@ -44,11 +44,9 @@ import hmac
 import itertools
 import json
 import logging
-import string
 import sys
 import threading
 import time
-import uuid
 from collections.abc import Callable, Iterator, Mapping, Sequence
 from contextlib import contextmanager
 from dataclasses import dataclass
@@ -705,21 +703,6 @@ def _parse_json(data: bytes | memoryview, max_points: int) -> dict[str, Any]:
             f"unknown keys in the JSON body: {shown}; allowed: 'points', 'frame_id', 'timestamp_ns'"
         )
     return body
-
-
-#: The header (REST) and metadata key (gRPC) that carries a request's id: a client's, or one the server makes.
-REQUEST_ID_KEY = "x-request-id"
-_REQUEST_ID_CHARS = frozenset(string.ascii_letters + string.digits + "-_.:/+=@")
-
-
-def request_id(sent: str | None) -> str:
-    """The id a request is logged and answered under: the client's ``x-request-id`` when it is 1 to 128
-    characters of letters, digits and ``-_.:/+=@`` (a UUID, a trace id, a gateway's id), else a new one
-    (32 hex digits). A client's id outside that rule is replaced, not refused: it goes into log lines, so
-    it may not carry spaces, newlines or terminal escapes, and a request is not failed over its label."""
-    if sent and len(sent) <= 128 and _REQUEST_ID_CHARS.issuperset(sent):
-        return sent
-    return uuid.uuid4().hex
 
 
 def check_frame_id(frame_id: str) -> None:

@@ -79,12 +79,10 @@ from grpc_reflection.v1alpha import reflection
 
 from service.detection import Detection, DetectionResult
 from service.engine import (
-    REQUEST_ID_KEY,
     DetectionEngine,
     EngineState,
     check_frame_id,
     outcome_of,
-    request_id,
 )
 from service.errors import (
     DeadlineExceededError,
@@ -96,6 +94,7 @@ from service.errors import (
 )
 from service.protos import detector_pb2 as pb
 from service.protos import detector_pb2_grpc as pb_grpc
+from service.request_ids import REQUEST_ID_KEY, request_id
 from service.settings import ServiceSettings
 from service.sweep import KNOWN_FIELDS
 

@@ -520,7 +520,8 @@ def run_replay(
                         meta = _take_issued(issued, frame.frame_id, frame.timestamp_ns)
                         summary.lost += 1
                         summary.statuses["LOST"] += 1
-                        out.write(json.dumps(_lost_line(meta, reason), separators=(",", ":")) + "\n")
+                        line = _lost_line(meta, reason, exc.request_id)
+                        out.write(json.dumps(line, separators=(",", ":")) + "\n")
                     # What is left in `issued` was taken from the folder but not sent: sent next.
                     source = itertools.chain(exc.unsent, source)
                     client.close()
@@ -532,7 +533,7 @@ def run_replay(
                             + _remedy(exc.code, config),
                             summary,
                         ) from None
-                    warn(f"{exc}; reconnecting")
+                    warn(f"{exc} [request {exc.request_id}]; reconnecting")
                     if outage is None:
                         outage = _Outage(exc, time.monotonic())
                     client = _reconnect(config, outage, rng, summary, stop)
@@ -626,7 +627,7 @@ def _record(summary: ReplaySummary, status: str, latency_ms: float) -> None:
         summary.errors += 1
 
 
-def _lost_line(meta: _Issued, reason: str) -> dict[str, Any]:
+def _lost_line(meta: _Issued, reason: str, request_id: str) -> dict[str, Any]:
     return {
         "seq": meta.seq,
         "frame_id": meta.frame_id,
@@ -635,6 +636,7 @@ def _lost_line(meta: _Issued, reason: str) -> dict[str, Any]:
         "status": "LOST",
         "message": f"sent, but the stream broke before the server answered ({reason})",
         "latency_ms": None,
+        "request_id": request_id,  # the broken stream's: its frames' server log lines name it
         "detections": [],
     }
 

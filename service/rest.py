@@ -52,14 +52,12 @@ from service import __version__
 from service.engine import (
     MAX_FRAME_ID,
     MEDIA_TYPES,
-    REQUEST_ID_KEY,
     BodyTooLargeError,
     DetectionEngine,
     EngineState,
     UnsupportedMediaTypeError,
     media_kind,
     outcome_of,
-    request_id,
 )
 from service.errors import (
     ClientTimeoutError,
@@ -72,6 +70,7 @@ from service.errors import (
 )
 from service.metrics import CONTENT_TYPE_LATEST
 from service.postprocess import parse_score_floors
+from service.request_ids import REQUEST_ID_KEY, request_id
 from service.settings import ServiceSettings, load_settings
 from service.sweep import parse_fields, quoted
 
@@ -109,7 +108,7 @@ _HTTP_STATUS: tuple[tuple[type[LaserNetError], int], ...] = (
     (UnauthenticatedError, 401),
     (OverloadedError, 503),
     (NotReadyError, 503),
-    (RequestBodyTimeoutError, 408),
+    (ClientTimeoutError, 408),  # RequestBodyTimeoutError
     (DeadlineExceededError, 504),
 )
 

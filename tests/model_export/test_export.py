@@ -176,7 +176,12 @@ def test_export_records_the_heading_symmetry_the_checkpoint_trained_with(tmp_pat
         assert read.heading_symmetry == expected, extra
         if expected is None:
             assert "lasernet.heading_symmetry" not in _session(out).get_modelmeta().custom_metadata_map
-    for bad in ((1, 4), (1, 3, 2)):  # a file the runtime would refuse is not written
+    for bad in (
+        (1, 4),
+        (1, 3, 2),
+        (2.0, 1, 4),
+        (True, 2, 4),
+    ):  # a file the runtime would refuse is not written
         with pytest.raises(ValueError, match=r"one of \[1, 2, 4\] per class"):
             export_onnx(model, tmp_path / "bad.onnx", heading_symmetry=bad)
     assert not (tmp_path / "bad.onnx").exists()

@@ -10,6 +10,7 @@ import queue
 import re
 import threading
 import time
+from collections.abc import Iterator
 from pathlib import Path
 
 import grpc
@@ -343,6 +344,31 @@ def test_a_streams_results_carry_its_request_id_and_the_servers_log_names_it(
     assert [line.split("'")[1] for line in logged] == ["r0", "r1"], logged  # one line a frame, by frame id
     response = client.detect_request(request_from_sweep(simulated_sweep, "u", 0), request_id="unary-1")
     assert response.status == pb.FRAME_STATUS_OK
+    for bad in ("two words", "a\nb", "é", "x" * 129):  # the server's rule, checked before sending
+        with pytest.raises(ValueError, match="request_id must be"):
+            client.detect_request(request_from_sweep(simulated_sweep, "u", 0), request_id=bad)
+
+
+def test_a_stream_refused_for_overload_breaks_as_retryable_with_its_id(
+    detector: Detector, simulated_sweep: Sweep
+) -> None:
+    engine = ready_engine(detector, grpc_max_concurrent_rpcs=1)
+    with serving(engine) as server, DetectorClient(target(server)) as c:
+        held = threading.Event()
+
+        def frames() -> Iterator[tuple[str, int, Sweep]]:
+            yield ("h0", 0, simulated_sweep)
+            held.wait(WAIT_S)  # keeps the only call open
+
+        holder = stream_sweeps(c, frames(), rate_hz=None)
+        assert next(holder).ok
+        with pytest.raises(StreamBrokenError) as refused:
+            list(stream_sweeps(c, iter([("r0", 0, simulated_sweep)]), rate_hz=None))
+        held.set()
+        list(holder)
+    assert refused.value.code is grpc.StatusCode.RESOURCE_EXHAUSTED
+    assert refused.value.error_type == "overloaded" and refused.value.retryable
+    assert re.fullmatch(r"[0-9a-f]{32}", refused.value.request_id)
 
 
 def test_a_sweep_the_client_cannot_send_is_answered_in_its_turn_and_the_stream_goes_on(
@@ -404,6 +430,9 @@ class _SlowTransport:
                     if answer == "break":
                         raise _Unavailable()
                     yield answer
+
+            def initial_metadata(self):
+                return ()  # a server that echoes no request id (older than the key)
 
             def cancel(self) -> None:
                 pass

@@ -153,6 +153,8 @@ def test_replay_reconnects_after_a_server_restart_and_reports_lost_frames(
     assert lost == list(range(lost[0], lost[-1] + 1))  # the frames in flight when it broke, together
     assert statuses[0] == "OK" and statuses[-1] == "OK"  # answered before and after the restart
     assert all("stream broke" in lines[i]["message"] and lines[i]["latency_ms"] is None for i in lost)
+    # the broken stream's id, which the server's lines about those frames name
+    assert all(len(lines[i]["request_id"]) == 32 for i in lost)
     numbers = summary_numbers(captured.out)
     assert numbers["reconnects"] == 1
     assert numbers["lost"] == len(lost) and numbers["sent"] == frames
