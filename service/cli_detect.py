@@ -99,18 +99,7 @@ def _cmd_detect(args: argparse.Namespace) -> int:
         raise InvalidSweepError(f"{sweep_path}: {exc}") from None
     document = {
         "sweep": str(sweep_path),
-        "model": {
-            "path": str(model_path),
-            "name": detector.model_name,
-            "version": detector.model_version,
-            "precision": detector.metadata.precision,
-            "training_digest": detector.metadata.training_digest,
-            "score": detector.postprocess_config.score_formula,
-            "flip_average": detector.settings.flip_average,
-            "min_scores": result.score_floors,
-            "heading_period_rad": detector.metadata.heading_periods,
-            "postprocess_overrides": list(detector.settings.postprocess_overrides),
-        },
+        "model": {"path": str(model_path), **detector.answer_model(result.score_floors)},
         **result.to_dict(),
     }
     # Detections come sorted by score; a weakly trained model keeps hundreds of unlikely boxes

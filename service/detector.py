@@ -17,6 +17,7 @@ import time
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -279,6 +280,23 @@ class Detector:
     @property
     def model_version(self) -> str:
         return self.metadata.model_version
+
+    def answer_model(self, score_floors: Mapping[str, float]) -> dict[str, Any]:
+        """The ``model`` part of an answer, the same fields for REST, gRPC's ``ModelInfo`` and ``lasernet
+        detect``: which file answered and how it runs (the score it ranks by, flip averaging, the score floors
+        the answer was kept at, the heading periods, the operator's post-processing overrides)."""
+        m = self.metadata
+        return {
+            "name": m.model_name,
+            "version": m.model_version,
+            "score": self.postprocess_config.score_formula,
+            "flip_average": self.settings.flip_average,
+            "min_scores": dict(score_floors),
+            "heading_period_rad": m.heading_periods,
+            "precision": m.precision,
+            "training_digest": m.training_digest,
+            "postprocess_overrides": list(self.settings.postprocess_overrides),
+        }
 
     def _run(self, batch: np.ndarray) -> list[np.ndarray]:
         """The network's four outputs for float32[B, 5, H, W] range images, flip-averaged when the settings

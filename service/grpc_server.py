@@ -447,19 +447,7 @@ class _DetectorServicer(pb_grpc.DetectorServicer):
 
     def _model_info(self, score_floors: Mapping[str, float]) -> pb.ModelInfo:
         d = self._engine.detector
-        m = d.metadata
-        return pb.ModelInfo(
-            name=m.model_name,
-            version=m.model_version,
-            classes=list(m.class_names),
-            score=d.postprocess_config.score_formula,
-            flip_average=d.settings.flip_average,
-            min_scores=score_floors,
-            heading_period_rad=m.heading_periods,
-            precision=m.precision,
-            training_digest=m.training_digest,
-            postprocess_overrides=list(d.settings.postprocess_overrides),
-        )
+        return pb.ModelInfo(classes=list(d.metadata.class_names), **d.answer_model(score_floors))
 
     def _check(self, request: pb.DetectRequest | _MalformedRequest) -> pb.DetectRequest:
         """What can be checked of a request without decoding a point (its fields, and the length of

@@ -740,23 +740,12 @@ async def detect(request: Request, engine: Engine) -> Response:
             )  # fmt: skip
             if params.output == "png":
                 return _topview(engine, decoded.sweep.points, result.detections), "image/png"
-            metadata = engine.detector.metadata
             frame_id = decoded.frame_id if params.frame_id is None else params.frame_id
             timestamp_ns = decoded.timestamp_ns if params.timestamp_ns is None else params.timestamp_ns
             document = {
                 "frame_id": frame_id,
                 "timestamp_ns": timestamp_ns,
-                "model": {
-                    "name": metadata.model_name,
-                    "version": metadata.model_version,
-                    "score": engine.detector.postprocess_config.score_formula,
-                    "flip_average": engine.detector.settings.flip_average,
-                    "min_scores": result.score_floors,
-                    "heading_period_rad": metadata.heading_periods,
-                    "precision": metadata.precision,
-                    "training_digest": metadata.training_digest,
-                    "postprocess_overrides": list(engine.detector.settings.postprocess_overrides),
-                },
+                "model": engine.detector.answer_model(result.score_floors),
                 # orjson writes a dataclass field by field in declaration order: Detection.to_dict's JSON
                 # without building 200 dicts first (0.5 ms on 2 cores).
                 "detections": result.detections,
