@@ -144,23 +144,22 @@ class RequestSummary:
             self._counts[transport, outcome] += 1
             if seconds is not None and outcome == "ok" and len(self._seconds) < self._max_samples:
                 self._seconds.append(seconds)
-            if now - self._since < self._interval_s:
-                return None
-            line = self._line(now - self._since)
-            self._since, self._counts, self._seconds = now, collections.Counter(), []
-            return line
+            return self._take_line(now, force=False)
 
     def flush(self, *, force: bool = False) -> str | None:
         """The line of the interval when it has run ``interval_s`` (or at once with ``force``: a stop) and
         holds any answer; None otherwise. A timer calls it, so a burst followed by silence is reported
         within an interval rather than with the next answer, hours later."""
         with self._lock:
-            now = self._clock()
-            if not self._counts or (not force and now - self._since < self._interval_s):
-                return None
-            line = self._line(now - self._since)
-            self._since, self._counts, self._seconds = now, collections.Counter(), []
-            return line
+            return self._take_line(self._clock(), force=force)
+
+    def _take_line(self, now: float, *, force: bool) -> str | None:
+        """The interval's line, and a new interval, when it is due (under the lock)."""
+        if not self._counts or (not force and now - self._since < self._interval_s):
+            return None
+        line = self._line(now - self._since)
+        self._since, self._counts, self._seconds = now, collections.Counter(), []
+        return line
 
     def _line(self, elapsed: float) -> str:
         parts = []
