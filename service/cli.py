@@ -265,17 +265,14 @@ def _fail(args: argparse.Namespace, message: str, json_logs: bool) -> None:
     if not json_logs:
         print(f"lasernet {args.command}: error: {message}", file=sys.stderr)
         return
-    import datetime
-    import json
+    import logging
 
-    stamp = datetime.datetime.now(datetime.UTC).isoformat(timespec="milliseconds").replace("+00:00", "Z")
-    record = {
-        "time": stamp,
-        "level": "ERROR",
-        "logger": "lasernet.cli",
-        "message": f"{args.command}: {message}",
-    }
-    print(json.dumps(record, ensure_ascii=False), file=sys.stderr)
+    from service.json_logs import JsonLogFormatter
+
+    record = logging.LogRecord(
+        "lasernet.cli", logging.ERROR, __file__, 0, f"{args.command}: {message}", None, None
+    )
+    print(JsonLogFormatter().format(record), file=sys.stderr)
 
 
 def main(argv: Sequence[str] | None = None) -> int:

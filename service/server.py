@@ -21,9 +21,7 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
-import datetime
 import importlib.util
-import json
 import logging
 import os
 import platform
@@ -41,30 +39,12 @@ from service import __version__
 from service.allocator import tune_malloc
 from service.engine import PUBLISHED_LIMITS, DetectionEngine
 from service.errors import LaserNetError
+from service.json_logs import JsonLogFormatter
 from service.settings import ServiceSettings, misspelled_variables
 
 __all__ = ["ServiceProcess", "configure_logging", "run"]
 
 log = logging.getLogger("lasernet.server")
-
-
-class JsonLogFormatter(logging.Formatter):
-    """One JSON object per record, on one line: ``time`` (ISO 8601, UTC, milliseconds), ``level``,
-    ``logger``, ``message``, and ``exception`` (the traceback as one string) when there is one."""
-
-    def format(self, record: logging.LogRecord) -> str:
-        stamp = datetime.datetime.fromtimestamp(record.created, datetime.UTC)
-        document = {
-            "time": stamp.isoformat(timespec="milliseconds").replace("+00:00", "Z"),
-            "level": record.levelname,
-            "logger": record.name,
-            "message": record.getMessage(),
-        }
-        if record.exc_info:
-            document["exception"] = self.formatException(record.exc_info)
-        elif record.exc_text:
-            document["exception"] = record.exc_text
-        return json.dumps(document, ensure_ascii=False)
 
 
 def configure_logging(level: str, log_format: str = "text") -> None:
