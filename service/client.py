@@ -44,7 +44,7 @@ from grpc_health.v1 import health_pb2, health_pb2_grpc
 
 from service import __version__
 from service.detection import Detection
-from service.errors import LaserNetError
+from service.errors import ERROR_TYPE_KEY, LaserNetError
 from service.protos import detector_pb2, detector_pb2_grpc
 from service.request_ids import REQUEST_ID_KEY, is_sound_request_id
 from service.sweep import DEFAULT_FIELDS, Sweep, validate_fields
@@ -511,7 +511,7 @@ class DetectorClient:
         elif code is grpc.StatusCode.UNAUTHENTICATED:
             message = f"{self.target} refused the call (UNAUTHENTICATED): {_one_line(details)}"
         trailing = exc.trailing_metadata() if callable(getattr(exc, "trailing_metadata", None)) else None
-        error_type = next((str(v) for k, v in trailing or () if k == "lasernet-error-type"), "")
+        error_type = next((str(v) for k, v in trailing or () if k == ERROR_TYPE_KEY), "")
         return ClientError(code, details, self.target, message, error_type=error_type)
 
     def _check_size(self, request: detector_pb2.DetectRequest) -> None:

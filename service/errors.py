@@ -57,3 +57,9 @@ def quoted(value: object) -> str:
     client's or a model file's value can be any size, and the message goes into logs and answers."""
     text = repr(value)
     return text if len(text) <= _MAX_QUOTED_CHARS else f"{text[:_MAX_QUOTED_CHARS]}… ({len(text)} characters)"
+
+
+#: The gRPC trailing metadata key naming a refusal's outcome (:data:`service.metrics.OUTCOMES`), which the
+#: server sends and the client reads: RESOURCE_EXHAUSTED is both the server's "overloaded, retry" and gRPC's
+#: own "message too large, do not", which carries none.
+ERROR_TYPE_KEY = "lasernet-error-type"

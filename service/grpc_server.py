@@ -85,6 +85,7 @@ from service.engine import (
     outcome_of,
 )
 from service.errors import (
+    ERROR_TYPE_KEY,
     DeadlineExceededError,
     InvalidSweepError,
     LaserNetError,
@@ -311,10 +312,8 @@ class _StreamQueue:
                 self._on_waiting(1)  # a drop turns a waiting frame into a tombstone: no change
             self._entries.append(_Frame(request, request.frame_id, request.timestamp_ns, time.monotonic()))
             self._cond.notify_all()
-        if old is not None:
-            self._on_drop(
-                old.frame_id
-            )  # metrics and a debug line: outside the lock the call's thread waits on
+        if old is not None:  # metrics and a debug line: outside the lock the call's thread waits on
+            self._on_drop(old.frame_id)
         return True
 
     def get(self) -> _Frame | None:
@@ -748,9 +747,6 @@ class _DetectorServicer(pb_grpc.DetectorServicer):
         self.end_streams()
 
 
-#: The trailing metadata key naming a refusal's outcome (:data:`service.metrics.OUTCOMES`): RESOURCE_EXHAUSTED
-#: is both this server's "overloaded, retry" and gRPC's own "message too large, do not", which carries none.
-ERROR_TYPE_KEY = "lasernet-error-type"
 #: gRPC's retry pushback (gRFC A6): how long a client's retry policy waits before the next attempt.
 RETRY_PUSHBACK_KEY = "grpc-retry-pushback-ms"
 #: Outcomes worth retrying (elsewhere or later), and the pushback they carry (REST's Retry-After: 1 s).
