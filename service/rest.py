@@ -339,9 +339,9 @@ def _request_id(request: Request) -> str:
 
 class _RequestIds:
     """ASGI middleware: every HTTP request gets an id (the client's ``X-Request-ID`` when it is a sound
-    one, :func:`service.engine.request_id`), kept on ``request.state.request_id``, written in the log lines
-    about the request and in its error body, and echoed in the ``X-Request-ID`` header of every answer, so a
-    client's complaint and the server's log meet on it."""
+    one, :func:`service.request_ids.request_id`), kept on ``request.state.request_id``, written in the log
+    lines about the request and in its error body, and echoed in the ``X-Request-ID`` header of every answer,
+    so a client's complaint and the server's log meet on it."""
 
     def __init__(self, app: Any) -> None:
         self.app = app
