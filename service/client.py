@@ -603,6 +603,23 @@ class DetectorClient:
         finally:
             call.cancel()
 
+    def model(self, *, timeout_s: float | None = None) -> detector_pb2.GetModelResponse:
+        """The server's model and request limits (``GetModel``): its classes, version and score floors
+        (``.model``, as every answer's), the range image, ``max_points``, ``max_message_bytes`` and the
+        stream policy, to check before streaming.
+
+        Raises:
+            ClientError: UNAVAILABLE (unreachable, or the model still loading or failed to load; the
+                message says which), UNAUTHENTICATED, DEADLINE_EXCEEDED; UNIMPLEMENTED from a server older
+                than GetModel.
+        """
+        timeout = self._timeout(timeout_s)
+        try:
+            request = detector_pb2.GetModelRequest()
+            return self._stub.GetModel(request, timeout=timeout, metadata=self._metadata)
+        except grpc.RpcError as exc:
+            raise self._error(exc, timeout_s=timeout) from None
+
     def health(self, service: str = "", *, timeout_s: float | None = None) -> str:
         """The server's ``grpc.health.v1`` status for ``service`` ("" = the whole server):
         ``"SERVING"``, ``"NOT_SERVING"`` or ``"UNKNOWN"``. Raises ClientError, NOT_FOUND for a service

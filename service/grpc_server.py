@@ -5,7 +5,8 @@ messages into :meth:`~service.engine.DetectionEngine.decode` / :meth:`~service.e
 calls inside :meth:`~service.engine.DetectionEngine.admit`, and the engine's domain errors into status
 codes with the engine's table (:func:`status_code_of`). It never loads the model: the runner loads the
 engine, and until the engine is READY every Detect / StreamDetect answers UNAVAILABLE and the health
-service says NOT_SERVING.
+service says NOT_SERVING. GetModel answers the model and the request limits (REST's
+``GET /v2/models/lasernet``) whenever the model is loaded.
 
 Limits: ``grpc_max_concurrent_rpcs`` open Detector calls (Detect and StreamDetect; a stream holds one for
 its life; beyond it the call is answered RESOURCE_EXHAUSTED at once, there is no queue of calls), plus
@@ -53,8 +54,8 @@ StreamDetect semantics (one response per request, in request order, ``frame_id``
   at the defaults: 16 streams of 8 MiB frames sent faster than they are detected took 1893 MiB resident
   (``benchmarks/grpc_memory.py``, BENCHMARKS.md "gRPC stream memory"), about 100 MiB a stream.
 
-Access control: with API keys set, Detect and StreamDetect need the metadata ``authorization: Bearer KEY``
-(health and reflection stay open, so probes need no secret); refusals are logged with the peer and the
+Access control: with API keys set, Detect, StreamDetect and GetModel need the metadata ``authorization: Bearer
+KEY`` (health and reflection stay open, so probes need no secret); refusals are logged with the peer and the
 method, never with what the client sent. TLS when ``tls_cert_file``/``tls_key_file`` are set; with
 ``grpc_client_ca_file`` also mutual TLS (clients must present a certificate signed by that CA).
 """
@@ -78,6 +79,7 @@ from grpc_health.v1 import health, health_pb2, health_pb2_grpc
 from grpc_reflection.v1alpha import reflection
 
 from service.detection import Detection, DetectionResult
+from service.detector import Detector
 from service.engine import (
     DetectionEngine,
     EngineState,
@@ -576,6 +578,52 @@ class _DetectorServicer(pb_grpc.DetectorServicer):
         context.abort(code, message)
         raise AssertionError("context.abort returned")  # abort always raises
 
+    # ------------------------------------------------------------------ GetModel
+    def GetModel(self, request: pb.GetModelRequest, context: grpc.ServicerContext) -> pb.GetModelResponse:
+        """The model and the limits (REST's ``GET /v2/models/lasernet``): answered while the model is
+        loaded, a drain included, as REST answers it; not a detection, so neither counted nor admitted."""
+        rid, who = self._identify(context)
+        context.set_trailing_metadata(((REQUEST_ID_KEY, rid),))
+        try:
+            self._authenticate(context, "GetModel", who)
+            detector = self._engine.detector  # NotReadyError while loading or failed
+            response = self._get_model_response(detector)
+        except LaserNetError as exc:
+            outcome, code, message = outcome_of(exc), status_code_of(exc), str(exc)
+        except Exception:
+            log.exception("GetModel from %s failed", who)
+            outcome, code, message = "internal", grpc.StatusCode.INTERNAL, _INTERNAL_MESSAGE
+        else:
+            log.debug("grpc GetModel from %s: ok", who)
+            return response
+        log.debug("grpc GetModel from %s: %s", who, outcome)
+        context.set_trailing_metadata(((REQUEST_ID_KEY, rid), *_error_metadata(outcome)))
+        context.abort(code, message)
+        raise AssertionError("context.abort returned")  # abort always raises
+
+    def _get_model_response(self, detector: Detector) -> pb.GetModelResponse:
+        m = detector.metadata
+        s = self._settings
+        return pb.GetModelResponse(
+            model=pb.ModelInfo(
+                classes=list(m.class_names),
+                **detector.answer_model(detector.postprocess_config.score_floors),
+            ),
+            components_per_class=list(m.components_per_class),
+            image_height=m.height,
+            image_width=m.width,
+            image_fov=m.image.fov,
+            sensor=m.sensor.name,
+            exported_at=m.exported_at,
+            providers=list(detector.providers),
+            max_detections=detector.postprocess_config.max_detections,
+            max_points=self._engine.settings.max_points,  # the engine's, as _check enforces
+            max_message_bytes=s.grpc_max_message_bytes,
+            stream_policy=s.stream_policy,
+            stream_queue_size=s.stream_queue_size,
+            request_timeout_s=s.request_timeout_s,
+        )
+
     # ------------------------------------------------------------------ StreamDetect
     def StreamDetect(
         self, request_iterator: Iterator[pb.DetectRequest | _MalformedRequest], context: grpc.ServicerContext
@@ -850,6 +898,12 @@ def _add_detector_service(servicer: _DetectorServicer, server: grpc.Server) -> N
         ),
         "StreamDetect": grpc.stream_stream_rpc_method_handler(
             servicer.StreamDetect, request_deserializer=_parse_request, response_serializer=serialize
+        ),
+        # An empty message: any well-formed bytes parse, so the generated deserializer does.
+        "GetModel": grpc.unary_unary_rpc_method_handler(
+            servicer.GetModel,
+            request_deserializer=pb.GetModelRequest.FromString,
+            response_serializer=pb.GetModelResponse.SerializeToString,
         ),
     }
     methods = set(pb.DESCRIPTOR.services_by_name["Detector"].methods_by_name)

@@ -171,3 +171,39 @@ class DetectResponse(_message.Message):
     dropped_frames: int
     truncated: bool
     def __init__(self, frame_id: _Optional[str] = ..., timestamp_ns: _Optional[int] = ..., status: _Optional[_Union[FrameStatus, str]] = ..., message: _Optional[str] = ..., detections: _Optional[_Iterable[_Union[Detection, _Mapping]]] = ..., timings: _Optional[_Union[Timings, _Mapping]] = ..., model: _Optional[_Union[ModelInfo, _Mapping]] = ..., num_points: _Optional[int] = ..., ring_method: _Optional[str] = ..., dropped_frames: _Optional[int] = ..., truncated: _Optional[bool] = ...) -> None: ...
+
+class GetModelRequest(_message.Message):
+    __slots__ = ()
+    def __init__(self) -> None: ...
+
+class GetModelResponse(_message.Message):
+    __slots__ = ("model", "components_per_class", "image_height", "image_width", "image_fov", "sensor", "exported_at", "providers", "max_detections", "max_points", "max_message_bytes", "stream_policy", "stream_queue_size", "request_timeout_s")
+    MODEL_FIELD_NUMBER: _ClassVar[int]
+    COMPONENTS_PER_CLASS_FIELD_NUMBER: _ClassVar[int]
+    IMAGE_HEIGHT_FIELD_NUMBER: _ClassVar[int]
+    IMAGE_WIDTH_FIELD_NUMBER: _ClassVar[int]
+    IMAGE_FOV_FIELD_NUMBER: _ClassVar[int]
+    SENSOR_FIELD_NUMBER: _ClassVar[int]
+    EXPORTED_AT_FIELD_NUMBER: _ClassVar[int]
+    PROVIDERS_FIELD_NUMBER: _ClassVar[int]
+    MAX_DETECTIONS_FIELD_NUMBER: _ClassVar[int]
+    MAX_POINTS_FIELD_NUMBER: _ClassVar[int]
+    MAX_MESSAGE_BYTES_FIELD_NUMBER: _ClassVar[int]
+    STREAM_POLICY_FIELD_NUMBER: _ClassVar[int]
+    STREAM_QUEUE_SIZE_FIELD_NUMBER: _ClassVar[int]
+    REQUEST_TIMEOUT_S_FIELD_NUMBER: _ClassVar[int]
+    model: ModelInfo
+    components_per_class: _containers.RepeatedScalarFieldContainer[int]
+    image_height: int
+    image_width: int
+    image_fov: str
+    sensor: str
+    exported_at: str
+    providers: _containers.RepeatedScalarFieldContainer[str]
+    max_detections: int
+    max_points: int
+    max_message_bytes: int
+    stream_policy: str
+    stream_queue_size: int
+    request_timeout_s: float
+    def __init__(self, model: _Optional[_Union[ModelInfo, _Mapping]] = ..., components_per_class: _Optional[_Iterable[int]] = ..., image_height: _Optional[int] = ..., image_width: _Optional[int] = ..., image_fov: _Optional[str] = ..., sensor: _Optional[str] = ..., exported_at: _Optional[str] = ..., providers: _Optional[_Iterable[str]] = ..., max_detections: _Optional[int] = ..., max_points: _Optional[int] = ..., max_message_bytes: _Optional[int] = ..., stream_policy: _Optional[str] = ..., stream_queue_size: _Optional[int] = ..., request_timeout_s: _Optional[float] = ...) -> None: ...

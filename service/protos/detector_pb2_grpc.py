@@ -53,6 +53,11 @@ class DetectorStub:
                 request_serializer=lasernet_dot_v1_dot_detector__pb2.DetectRequest.SerializeToString,
                 response_deserializer=lasernet_dot_v1_dot_detector__pb2.DetectResponse.FromString,
                 _registered_method=True)
+        self.GetModel = channel.unary_unary(
+                '/lasernet.v1.Detector/GetModel',
+                request_serializer=lasernet_dot_v1_dot_detector__pb2.GetModelRequest.SerializeToString,
+                response_deserializer=lasernet_dot_v1_dot_detector__pb2.GetModelResponse.FromString,
+                _registered_method=True)
 
 
 class DetectorServicer:
@@ -86,6 +91,15 @@ class DetectorServicer:
         context.set_details('Method not implemented!')
         raise NotImplementedError('Method not implemented!')
 
+    def GetModel(self, request, context):
+        """The model this server runs and its limits; answered while the model is loaded (a draining server
+        answers it too). Errors: UNAVAILABLE (the model is still loading or failed to load; the message says
+        which), UNAUTHENTICATED (as Detect).
+        """
+        context.set_code(grpc.StatusCode.UNIMPLEMENTED)
+        context.set_details('Method not implemented!')
+        raise NotImplementedError('Method not implemented!')
+
 
 def add_DetectorServicer_to_server(servicer, server):
     rpc_method_handlers = {
@@ -98,6 +112,11 @@ def add_DetectorServicer_to_server(servicer, server):
                     servicer.StreamDetect,
                     request_deserializer=lasernet_dot_v1_dot_detector__pb2.DetectRequest.FromString,
                     response_serializer=lasernet_dot_v1_dot_detector__pb2.DetectResponse.SerializeToString,
+            ),
+            'GetModel': grpc.unary_unary_rpc_method_handler(
+                    servicer.GetModel,
+                    request_deserializer=lasernet_dot_v1_dot_detector__pb2.GetModelRequest.FromString,
+                    response_serializer=lasernet_dot_v1_dot_detector__pb2.GetModelResponse.SerializeToString,
             ),
     }
     generic_handler = grpc.method_handlers_generic_handler(
@@ -163,6 +182,33 @@ class Detector:
             '/lasernet.v1.Detector/StreamDetect',
             lasernet_dot_v1_dot_detector__pb2.DetectRequest.SerializeToString,
             lasernet_dot_v1_dot_detector__pb2.DetectResponse.FromString,
+            options,
+            channel_credentials,
+            insecure,
+            call_credentials,
+            compression,
+            wait_for_ready,
+            timeout,
+            metadata,
+            _registered_method=True)
+
+    @staticmethod
+    def GetModel(request,
+            target,
+            options=(),
+            channel_credentials=None,
+            call_credentials=None,
+            insecure=False,
+            compression=None,
+            wait_for_ready=None,
+            timeout=None,
+            metadata=None):
+        return grpc.experimental.unary_unary(
+            request,
+            target,
+            '/lasernet.v1.Detector/GetModel',
+            lasernet_dot_v1_dot_detector__pb2.GetModelRequest.SerializeToString,
+            lasernet_dot_v1_dot_detector__pb2.GetModelResponse.FromString,
             options,
             channel_credentials,
             insecure,

@@ -617,7 +617,11 @@ def test_api_key_travels_as_bearer_metadata(detector: Detector, simulated_sweep:
                 wrong.detect(simulated_sweep)
             assert info.value.code is grpc.StatusCode.UNAUTHENTICATED
             assert "wrong-key" not in str(info.value)
+            with pytest.raises(ClientError) as info:
+                wrong.model()
+            assert info.value.code is grpc.StatusCode.UNAUTHENTICATED and not info.value.retryable
         with DetectorClient(target(locked), api_key="s3cret-key") as right:
+            assert list(right.model().model.classes) == list(detector.metadata.class_names)
             assert right.detect(simulated_sweep).status == pb.FRAME_STATUS_OK
             results = list(stream_sweeps(right, [("k", 1, simulated_sweep)], rate_hz=None))
             assert results[0].ok
@@ -683,6 +687,9 @@ def test_wait_ready_returns_once_the_model_is_loaded(detector: Detector, simulat
         with pytest.raises(ClientError) as info:
             c.detect(simulated_sweep)
         assert info.value.code is grpc.StatusCode.UNAVAILABLE
+        with pytest.raises(ClientError, match="still loading") as info:
+            c.model()
+        assert info.value.code is grpc.StatusCode.UNAVAILABLE and info.value.retryable
         with pytest.raises(ClientError, match="NOT_SERVING"):
             c.wait_ready(0.2)
         timer = threading.Timer(0.3, engine.load)
@@ -692,6 +699,7 @@ def test_wait_ready_returns_once_the_model_is_loaded(detector: Detector, simulat
         assert time.monotonic() - start >= 0.25
         timer.join()
         assert c.health() == "SERVING"
+        assert c.model().max_points == engine.settings.max_points
         assert c.detect(simulated_sweep).status == pb.FRAME_STATUS_OK
 
 

@@ -23,6 +23,7 @@ from grpc_reflection.v1alpha.proto_reflection_descriptor_database import ProtoRe
 from service.detection import Detection
 from service.detector import Detector, DetectorSettings
 from service.engine import DetectionEngine
+from service.errors import LaserNetError
 from service.grpc_server import DETECTOR_SERVICE, _add_detections
 from service.protos import detector_pb2 as pb
 from service.protos import detector_pb2_grpc as pb_grpc
@@ -448,6 +449,75 @@ def test_detector_calls_beyond_the_limit_are_refused_while_health_and_reflection
             assert stub.Detect(pb.DetectRequest(points=points), timeout=WAIT_S).status == pb.FRAME_STATUS_OK
 
 
+# --------------------------------------------------------------------------- GetModel
+def test_get_model_answers_the_model_as_detect_names_it_and_the_limits_the_server_keeps(
+    tiny_model_path: Path, points: bytes
+) -> None:
+    """GetModel's ModelInfo is the one every answer carries (at the server's own floors), its range image
+    and limits are the ones the server applies, and it says what REST's GET /v2/models/lasernet says."""
+    model = Detector(
+        tiny_model_path,
+        settings=DetectorSettings(warmup=False, postprocess_overrides=("class_min_scores=[0.5,0,0.25]",)),
+    )
+    engine = ready_engine(
+        model,
+        max_points=54_321,
+        grpc_max_message_bytes=3_000_000,
+        stream_policy="queue",
+        stream_queue_size=3,
+        request_timeout_s=2.5,
+    )
+    with serving(engine) as server, grpc.insecure_channel(target(server)) as channel:
+        stub = pb_grpc.DetectorStub(channel)
+        answer = stub.GetModel(pb.GetModelRequest(), timeout=WAIT_S)
+        detected = stub.Detect(pb.DetectRequest(points=points), timeout=WAIT_S)
+    assert answer.model == detected.model  # a request without floors of its own: the server's
+    assert dict(answer.model.min_scores) == {"vehicle": 0.5, "bike": 0.25}
+    m = model.metadata
+    assert list(answer.model.classes) == list(m.class_names)
+    assert list(answer.components_per_class) == list(m.components_per_class)
+    assert (answer.image_height, answer.image_width, answer.image_fov) == (m.height, m.width, m.image.fov)
+    assert len(detected.detections) <= answer.max_detections == model.postprocess_config.max_detections
+    assert (answer.max_points, answer.max_message_bytes) == (54_321, 3_000_000)
+    assert (answer.stream_policy, answer.stream_queue_size, answer.request_timeout_s) == ("queue", 3, 2.5)
+    rest = engine.model_info()  # what GET /v2/models/lasernet answers
+    assert answer.model.name == rest["model_name"] and [answer.model.version] == rest["versions"]
+    assert (answer.sensor, answer.exported_at) == (rest["sensor"], rest["exported_at"])
+    assert list(answer.providers) == rest["providers"] and answer.model.precision == rest["precision"]
+    assert dict(answer.model.heading_period_rad) == pytest.approx(rest["heading_period_rad"])
+
+
+def test_get_model_is_unavailable_until_the_model_is_loaded_and_answers_while_draining(
+    detector: Detector, tmp_path: Path
+) -> None:
+    engine = DetectionEngine(service_settings(), detector=detector)  # STARTING
+    failed = DetectionEngine(service_settings(model=tmp_path / "gone.onnx"))
+    with pytest.raises(LaserNetError):
+        failed.load()
+    with serving(engine) as server, grpc.insecure_channel(target(server)) as channel:
+        stub = pb_grpc.DetectorStub(channel)
+        with pytest.raises(grpc.RpcError) as info:
+            stub.GetModel(pb.GetModelRequest(), timeout=WAIT_S)
+        assert info.value.code() is grpc.StatusCode.UNAVAILABLE and "loading" in info.value.details()
+        trailing = dict(info.value.trailing_metadata())
+        assert trailing["lasernet-error-type"] == "unavailable" and trailing["x-request-id"]
+        engine.load()
+        assert stub.GetModel(pb.GetModelRequest(), timeout=WAIT_S).model.version
+        engine.begin_drain()  # the model stays loaded while the server drains, as REST's metadata says
+        assert stub.GetModel(pb.GetModelRequest(), timeout=WAIT_S).model.version
+    with serving(failed) as server, grpc.insecure_channel(target(server)) as channel:
+        code, details = rpc_code(
+            lambda: pb_grpc.DetectorStub(channel).GetModel(pb.GetModelRequest(), timeout=WAIT_S)
+        )
+    assert code is grpc.StatusCode.UNAVAILABLE and "failed to load" in details and "gone.onnx" in details
+    # not a detection: the request metrics count Detect and StreamDetect only
+    assert not any(
+        s.labels.get("method") == "GetModel"
+        for family in engine.metrics.registry.collect()
+        for s in family.samples
+    )
+
+
 # --------------------------------------------------------------------------- lifecycle, health, reflection
 def test_unavailable_until_ready_and_after_drain_with_health_following(
     detector: Detector, points: bytes
@@ -490,7 +560,7 @@ def test_reflection_lists_the_detector_and_health_services(detector: Detector) -
         database = ProtoReflectionDescriptorDatabase(channel)
         assert {DETECTOR_SERVICE, "grpc.health.v1.Health"} <= set(database.get_services())
         service = descriptor_pool.DescriptorPool(database).FindServiceByName(DETECTOR_SERVICE)
-        assert {method.name for method in service.methods} == {"Detect", "StreamDetect"}
+        assert {method.name for method in service.methods} == {"Detect", "StreamDetect", "GetModel"}
 
 
 # --------------------------------------------------------------------------- StreamDetect
@@ -778,7 +848,7 @@ def test_client_that_stops_reading_makes_the_server_stop_reading(detector: Detec
 
 
 # --------------------------------------------------------------------------- access control, TLS, shutdown
-def test_api_keys_guard_detect_and_stream_but_not_health_and_never_appear_in_logs(
+def test_api_keys_guard_every_detector_call_but_not_health_and_never_appear_in_logs(
     detector: Detector, points: bytes, caplog: pytest.LogCaptureFixture
 ) -> None:
     key, wrong = "s3cret-key-in-settings", "guessed-key-from-client"
@@ -792,7 +862,10 @@ def test_api_keys_guard_detect_and_stream_but_not_health_and_never_appear_in_log
             assert code is grpc.StatusCode.UNAUTHENTICATED and key not in details and wrong not in details
         code, _ = rpc_code(lambda: next(stub.StreamDetect(iter([frame(points, 0)]), timeout=5)))
         assert code is grpc.StatusCode.UNAUTHENTICATED
+        code, _ = rpc_code(lambda: stub.GetModel(pb.GetModelRequest(), timeout=5))
+        assert code is grpc.StatusCode.UNAUTHENTICATED
         good = (("authorization", f"Bearer {key}"),)
+        assert stub.GetModel(pb.GetModelRequest(), metadata=good, timeout=10).model.classes
         assert stub.Detect(request, metadata=good, timeout=10).status == pb.FRAME_STATUS_OK
         streamed = list(stub.StreamDetect(iter([frame(points, 0)]), metadata=good, timeout=10))
         assert [r.status for r in streamed] == [pb.FRAME_STATUS_OK]
@@ -800,10 +873,11 @@ def test_api_keys_guard_detect_and_stream_but_not_health_and_never_appear_in_log
     refusals = [
         r.getMessage() for r in caplog.records if r.name == "lasernet.grpc" and "refused" in r.message
     ]
-    assert len(refusals) == 4
+    assert len(refusals) == 5
     assert all("127.0.0.1" in line for line in refusals)
     assert sum("refused Detect" in line for line in refusals) == 3
     assert sum("refused StreamDetect" in line for line in refusals) == 1
+    assert sum("refused GetModel" in line for line in refusals) == 1
     assert key not in caplog.text and wrong not in caplog.text
     assert requests_total(engine, "Detect", "unauthenticated") == 3
 
