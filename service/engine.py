@@ -602,6 +602,10 @@ class DetectionEngine:
             "flip_average": d.settings.flip_average,
             "postprocess": _postprocess_info(d.postprocess_config),
             "heading_period_rad": m.heading_periods,
+            # What a client must stay within (gRPC's GetModel answers them too): the published limits, as
+            # lasernet_limit{name} exposes them, and what a stream does beyond its queue.
+            "limits": {name: getattr(self.settings, name) for name in PUBLISHED_LIMITS},
+            "stream_policy": self.settings.stream_policy,
         }
 
 

@@ -485,6 +485,12 @@ def test_get_model_answers_the_model_as_detect_names_it_and_the_limits_the_serve
     assert (answer.sensor, answer.exported_at) == (rest["sensor"], rest["exported_at"])
     assert list(answer.providers) == rest["providers"] and answer.model.precision == rest["precision"]
     assert dict(answer.model.heading_period_rad) == pytest.approx(rest["heading_period_rad"])
+    limits = rest["limits"]
+    assert answer.max_points == limits["max_points"]
+    assert answer.max_message_bytes == limits["grpc_max_message_bytes"]
+    assert answer.stream_queue_size == limits["stream_queue_size"]
+    assert answer.request_timeout_s == limits["request_timeout_s"]
+    assert answer.stream_policy == rest["stream_policy"]
 
 
 def test_get_model_is_unavailable_until_the_model_is_loaded_and_answers_while_draining(

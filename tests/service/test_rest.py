@@ -691,6 +691,9 @@ def test_readiness_follows_the_engine_and_draining_lets_in_flight_work_finish(
         assert httpx.get(f"{url}/v2/models/lasernet/ready").json()["ready"] is True
         metadata = httpx.get(f"{url}/v2/models/lasernet").json()
         assert metadata["name"] == "lasernet" and metadata["versions"] == [detector.metadata.model_version]
+        assert metadata["limits"]["max_in_flight"] == 2  # the limits a client stays within
+        assert metadata["limits"]["max_points"] == engine.settings.max_points
+        assert metadata["limits"]["max_body_bytes"] == engine.settings.max_body_bytes
         assert httpx.get(f"{url}/v2").json()["name"] == "lasernet"
 
         try:
