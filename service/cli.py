@@ -260,8 +260,9 @@ def _json_logs(args: argparse.Namespace) -> bool:
     return chosen.strip().lower() == "json"
 
 
-def _fail(args: argparse.Namespace, message: str, json_logs: bool) -> None:
-    """The command's one error line on stderr; a JSON object (as serve's log lines) in JSON mode."""
+def _fail(args: argparse.Namespace, message: str, json_logs: bool, *, traceback: bool = False) -> None:
+    """The command's one error line on stderr; a JSON object (as serve's log lines) in JSON mode, with the
+    exception being handled in its ``exception`` field when ``traceback``."""
     if not json_logs:
         print(f"lasernet {args.command}: error: {message}", file=sys.stderr)
         return
@@ -270,7 +271,13 @@ def _fail(args: argparse.Namespace, message: str, json_logs: bool) -> None:
     from service.json_logs import JsonLogFormatter
 
     record = logging.LogRecord(
-        "lasernet.cli", logging.ERROR, __file__, 0, f"{args.command}: {message}", None, None
+        "lasernet.cli",
+        logging.ERROR,
+        __file__,
+        0,
+        f"{args.command}: {message}",
+        None,
+        sys.exc_info() if traceback else None,
     )
     print(JsonLogFormatter().format(record), file=sys.stderr)
 
@@ -306,8 +313,17 @@ def main(argv: Sequence[str] | None = None) -> int:
         return 2
     except KeyboardInterrupt:
         # Ctrl-C: what was written stays (the writers are atomic); no traceback. 130 as a shell reports it.
-        print(f"\nlasernet {args.command}: interrupted", file=sys.stderr)
+        if json_logs:
+            _fail(args, "interrupted", json_logs)
+        else:
+            print(f"\nlasernet {args.command}: interrupted", file=sys.stderr)
         return 130
+    except Exception as exc:
+        if not json_logs:
+            raise  # Python's traceback, and its status 1
+        # A log shipper reads one JSON object a line: the traceback goes in one field, not over many lines.
+        _fail(args, f"unexpected error: {type(exc).__name__}: {exc}", json_logs, traceback=True)
+        return 1
 
 
 if __name__ == "__main__":

@@ -56,6 +56,17 @@ def configure_logging(level: str, log_format: str = "text") -> None:
     else:
         handler.setFormatter(logging.Formatter("%(asctime)s %(levelname)s %(name)s: %(message)s"))
     logging.basicConfig(level=level.upper(), handlers=[handler], force=True)
+    # A thread that dies of an exception prints its traceback over many lines of stderr, which a log
+    # shipper reading JSON cannot parse: in JSON mode it is one record, the traceback in one field.
+    threading.excepthook = _log_thread_exception if log_format == "json" else threading.__excepthook__
+
+
+def _log_thread_exception(args: threading.ExceptHookArgs) -> None:
+    if args.exc_type is SystemExit:  # as threading's own hook: a thread's sys.exit() is no error
+        return
+    name = args.thread.name if args.thread is not None else "unknown"
+    exc_info = (args.exc_type, args.exc_value, args.exc_traceback)
+    logging.getLogger("lasernet").error("uncaught exception in thread %s", name, exc_info=exc_info)
 
 
 #: The start-up log's limits line: what bounds the work, the memory and the waits of this process.

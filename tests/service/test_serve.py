@@ -243,6 +243,72 @@ def test_the_json_formatter_keeps_a_traceback_in_one_field() -> None:
     assert parsed["exception"].startswith("Traceback") and "ValueError: bad" in parsed["exception"]
 
 
+@pytest.mark.parametrize("log_format", ["json", "text"])
+def test_an_unexpected_error_in_json_mode_is_one_json_line_with_its_traceback(
+    tiny_model_path, monkeypatch, capsys, log_format
+) -> None:
+    """A fault serve does not expect ends it with status 1: in JSON mode as one JSON object holding the
+    traceback in one field (a log shipper parses every line), in text mode as Python's own traceback."""
+    import json
+
+    import service.server
+    from service.cli import main
+
+    def run(settings: ServiceSettings) -> int:
+        raise RuntimeError("the disk went away\nmid-write")
+
+    monkeypatch.setattr(service.server, "run", run)
+    argv = ["serve", "--model", str(tiny_model_path), "--log-format", log_format]
+    if log_format == "text":
+        with pytest.raises(RuntimeError, match="the disk went away"):
+            main(argv)
+        return
+    assert main(argv) == 1
+    lines = capsys.readouterr().err.splitlines()
+    assert len(lines) == 1, lines
+    record = json.loads(lines[0])
+    assert record["level"] == "ERROR" and record["logger"] == "lasernet.cli"
+    assert "unexpected error: RuntimeError: the disk went away" in record["message"]
+    assert record["exception"].startswith("Traceback") and "in run" in record["exception"]
+
+    def interrupted(settings: ServiceSettings) -> int:
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(service.server, "run", interrupted)  # Ctrl-C before serve's own handlers are set
+    assert main(argv) == 130
+    (line,) = capsys.readouterr().err.splitlines()
+    assert json.loads(line)["message"] == "serve: interrupted"
+
+
+def test_a_thread_that_dies_in_json_mode_logs_one_json_record(monkeypatch, capsys) -> None:
+    """In JSON mode a thread's uncaught exception is one JSON record naming the thread (threading's own
+    hook would print a multi-line traceback); text mode gives the hook back."""
+    import json
+    import logging
+
+    from service.server import configure_logging
+
+    root = logging.getLogger()
+    monkeypatch.setattr(root, "handlers", list(root.handlers))  # restored after: configure_logging forces
+    monkeypatch.setattr(root, "level", root.level)
+    monkeypatch.setattr(threading, "excepthook", threading.excepthook)
+
+    def die() -> None:
+        raise ValueError("a bug in a worker")
+
+    configure_logging("info", "json")
+    worker = threading.Thread(target=die, name="lasernet-test-worker")
+    worker.start()
+    worker.join()
+    lines = [line for line in capsys.readouterr().err.splitlines() if line]
+    assert len(lines) == 1, lines
+    record = json.loads(lines[0])
+    assert record["level"] == "ERROR" and "lasernet-test-worker" in record["message"]
+    assert "ValueError: a bug in a worker" in record["exception"]
+    configure_logging("info", "text")
+    assert threading.excepthook is threading.__excepthook__
+
+
 def test_limits_that_refuse_a_max_points_sweep_are_logged_at_start_up(tiny_model_path):
     # 500000 points: 10 MB with five fields, over the 8 MiB gRPC message limit; and a misspelled setting
     env = {"LASERNET_MAX_POINTS": "500000", "LASERNET_MAX_IN_FLIGH": "2"}
