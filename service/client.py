@@ -29,12 +29,14 @@ from __future__ import annotations
 
 import collections
 import dataclasses
+import logging
 import math
 import numbers
+import random
 import threading
 import time
 import uuid
-from collections.abc import Iterable, Iterator, Mapping, Sequence
+from collections.abc import Callable, Iterable, Iterator, Mapping, Sequence
 from dataclasses import dataclass
 from typing import Any
 
@@ -44,7 +46,7 @@ from grpc_health.v1 import health_pb2, health_pb2_grpc
 
 from service import __version__
 from service.detection import Detection
-from service.errors import ERROR_TYPE_KEY, LaserNetError
+from service.errors import ERROR_TYPE_KEY, RETRY_PUSHBACK_KEY, LaserNetError
 from service.protos import detector_pb2, detector_pb2_grpc
 from service.request_ids import REQUEST_ID_KEY, is_sound_request_id
 from service.sweep import DEFAULT_FIELDS, Sweep, validate_fields
@@ -69,6 +71,10 @@ __all__ = [
 DEFAULT_MAX_MESSAGE_BYTES = 8 << 20
 
 _FIELDS_WITH_RING = (*DEFAULT_FIELDS, "ring")
+#: A retry's back-off when the server asks no particular wait: from the first, doubling to the last.
+_FIRST_BACKOFF_S = 0.1
+_MAX_BACKOFF_S = 2.0
+_log = logging.getLogger("lasernet.client")
 _RING_METHODS = {
     "auto": detector_pb2.RING_METHOD_AUTO,
     "field": detector_pb2.RING_METHOD_FIELD,
@@ -92,6 +98,7 @@ class ClientError(LaserNetError):
         message: str | None = None,
         *,
         error_type: str = "",
+        retry_after_s: float | None = None,
     ) -> None:
         self.code = code
         self.details = details
@@ -100,6 +107,9 @@ class ClientError(LaserNetError):
         #: "invalid_argument", ...); empty when gRPC itself failed the call (unreachable, a message over a
         #: size limit) or the server is older than the key
         self.error_type = error_type
+        #: how long the server asks a retry to wait (its ``grpc-retry-pushback-ms``), seconds; None when it
+        #: sent none
+        self.retry_after_s = retry_after_s
         super().__init__(message or f"{code.name} from {target}: {details}")
 
     @property
@@ -374,6 +384,20 @@ def response_to_dict(response: detector_pb2.DetectResponse) -> dict[str, Any]:
 # ------------------------------------------------------------------------------------------- client
 
 
+def _after_attempts(error: ClientError, attempts: int) -> ClientError:
+    """``error`` as the last of ``attempts`` tries says so (one try: unchanged)."""
+    if attempts == 1:
+        return error
+    return ClientError(
+        error.code,
+        error.details,
+        error.target,
+        f"{error} (the last of {attempts} attempts)",
+        error_type=error.error_type,
+        retry_after_s=error.retry_after_s,
+    )
+
+
 def _one_line(text: str) -> str:
     return " ".join(str(text).split())
 
@@ -405,6 +429,11 @@ class DetectorClient:
     after this long without a byte from the server it is pinged, and a ping unanswered for as long
     again (at most 20 s) ends the connection, so a frozen server or a dead link breaks a stream as
     UNAVAILABLE instead of leaving it waiting (the server takes a ping a second without complaint).
+    retries: how many times a unary call (:meth:`detect`, :meth:`detect_request`, :meth:`model`) is sent
+    again after a retryable error (:attr:`ClientError.retryable`: unreachable, not ready, draining,
+    overloaded; never bad input), waiting what the server asks (``grpc-retry-pushback-ms``) or backing off
+    exponentially from 0.1 s to 2 s, every attempt within the call's one ``timeout_s``; 0 (the default):
+    each error is the caller's. Streams are not retried (:func:`stream_sweeps` says what to resend).
     """
 
     def __init__(
@@ -419,6 +448,7 @@ class DetectorClient:
         max_message_bytes: int = DEFAULT_MAX_MESSAGE_BYTES,
         timeout_s: float = 10.0,
         keepalive_s: float = 10.0,
+        retries: int = 0,
     ) -> None:
         if not target or not isinstance(target, str):
             raise ValueError(f"target must be 'host:port', got {target!r}")
@@ -433,7 +463,10 @@ class DetectorClient:
             raise ValueError(f"keepalive_s must be a number of seconds >= 1, got {keepalive_s!r}")
         if api_key is not None and (not api_key or any(ch in api_key for ch in "\r\n")):
             raise ValueError("api_key must be a non-empty single-line string")
+        if isinstance(retries, bool) or not isinstance(retries, numbers.Integral) or not 0 <= retries <= 100:
+            raise ValueError(f"retries must be a whole number in [0, 100], got {retries!r}")
         self.target = target
+        self.retries = int(retries)
         self.timeout_s = float(timeout_s)
         self.max_message_bytes = int(max_message_bytes)
         self._metadata = (("authorization", f"Bearer {api_key}"),) if api_key is not None else ()
@@ -512,7 +545,41 @@ class DetectorClient:
             message = f"{self.target} refused the call (UNAUTHENTICATED): {_one_line(details)}"
         trailing = exc.trailing_metadata() if callable(getattr(exc, "trailing_metadata", None)) else None
         error_type = next((str(v) for k, v in trailing or () if k == ERROR_TYPE_KEY), "")
-        return ClientError(code, details, self.target, message, error_type=error_type)
+        pushback = next((str(v) for k, v in trailing or () if k == RETRY_PUSHBACK_KEY), "")
+        # gRFC A6: a pushback that is not a non-negative integer of milliseconds means "do not retry";
+        # this client then backs off on its own.
+        retry_after_s = int(pushback) / 1e3 if pushback.isdigit() else None
+        return ClientError(
+            code, details, self.target, message, error_type=error_type, retry_after_s=retry_after_s
+        )
+
+    def _unary(self, call: Callable[[float], Any], *, timeout_s: float | None, what: str) -> Any:
+        """Run ``call(seconds_left)``, a unary gRPC call, once and then up to ``retries`` more times after
+        a retryable error (:attr:`ClientError.retryable`), all within one deadline of ``timeout_s``. A retry
+        waits the server's pushback, else an exponential back-off with jitter; when the wait would pass the
+        deadline the last error is raised at once."""
+        timeout = self._timeout(timeout_s)
+        deadline = time.monotonic() + timeout
+        backoff = _FIRST_BACKOFF_S
+        for attempt in range(self.retries + 1):
+            try:
+                return call(max(0.0, deadline - time.monotonic()))
+            except grpc.RpcError as exc:
+                error = self._error(exc, timeout_s=timeout)
+            if not error.retryable or attempt == self.retries:
+                raise _after_attempts(error, attempt + 1)
+            wait = error.retry_after_s
+            if wait is None:
+                wait = backoff * random.uniform(0.5, 1.0)
+                backoff = min(2 * backoff, _MAX_BACKOFF_S)
+            if time.monotonic() + wait >= deadline:
+                raise _after_attempts(error, attempt + 1)
+            _log.info(
+                "%s to %s: %s; retry %d of %d in %.2f s",
+                what, self.target, error.error_type or error.code.name, attempt + 1, self.retries, wait,
+            )  # fmt: skip
+            time.sleep(wait)
+        raise AssertionError("unreachable: the last attempt raises or returns")
 
     def _check_size(self, request: detector_pb2.DetectRequest) -> None:
         # gRPC would refuse it too, but as RESOURCE_EXHAUSTED, the same code as an overloaded server.
@@ -574,12 +641,14 @@ class DetectorClient:
                 f"got {request_id!r}"
             )
         self._check_size(request)
-        timeout = self._timeout(timeout_s)
+        if request_id is None and self.retries:
+            request_id = uuid.uuid4().hex  # one id for every attempt: the server's lines of each name it
         metadata = self._metadata if request_id is None else (*self._metadata, (REQUEST_ID_KEY, request_id))
-        try:
-            return self._stub.Detect(request, timeout=timeout, metadata=metadata)
-        except grpc.RpcError as exc:
-            raise self._error(exc, timeout_s=timeout) from None
+        return self._unary(
+            lambda seconds: self._stub.Detect(request, timeout=seconds, metadata=metadata),
+            timeout_s=timeout_s,
+            what=f"Detect of frame {request.frame_id!r}",
+        )
 
     def stream(
         self, requests: Iterable[detector_pb2.DetectRequest], *, timeout_s: float | None = None
@@ -613,12 +682,12 @@ class DetectorClient:
                 message says which), UNAUTHENTICATED, DEADLINE_EXCEEDED; UNIMPLEMENTED from a server older
                 than GetModel.
         """
-        timeout = self._timeout(timeout_s)
-        try:
-            request = detector_pb2.GetModelRequest()
-            return self._stub.GetModel(request, timeout=timeout, metadata=self._metadata)
-        except grpc.RpcError as exc:
-            raise self._error(exc, timeout_s=timeout) from None
+        request = detector_pb2.GetModelRequest()
+        return self._unary(
+            lambda seconds: self._stub.GetModel(request, timeout=seconds, metadata=self._metadata),
+            timeout_s=timeout_s,
+            what="GetModel",
+        )
 
     def health(self, service: str = "", *, timeout_s: float | None = None) -> str:
         """The server's ``grpc.health.v1`` status for ``service`` ("" = the whole server):

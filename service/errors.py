@@ -63,3 +63,6 @@ def quoted(value: object) -> str:
 #: server sends and the client reads: RESOURCE_EXHAUSTED is both the server's "overloaded, retry" and gRPC's
 #: own "message too large, do not", which carries none.
 ERROR_TYPE_KEY = "lasernet-error-type"
+#: gRPC's retry pushback (gRFC A6), in a refusal's trailing metadata when a retry can help: how many
+#: milliseconds a client's retry waits before the next attempt.
+RETRY_PUSHBACK_KEY = "grpc-retry-pushback-ms"

@@ -88,6 +88,7 @@ from service.engine import (
 )
 from service.errors import (
     ERROR_TYPE_KEY,
+    RETRY_PUSHBACK_KEY,
     DeadlineExceededError,
     InvalidSweepError,
     LaserNetError,
@@ -795,8 +796,6 @@ class _DetectorServicer(pb_grpc.DetectorServicer):
         self.end_streams()
 
 
-#: gRPC's retry pushback (gRFC A6): how long a client's retry policy waits before the next attempt.
-RETRY_PUSHBACK_KEY = "grpc-retry-pushback-ms"
 #: Outcomes worth retrying (elsewhere or later), and the pushback they carry (REST's Retry-After: 1 s).
 _RETRYABLE = {"overloaded": "1000", "unavailable": "1000"}
 

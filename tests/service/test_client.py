@@ -267,10 +267,65 @@ def test_errors_say_whether_a_retry_can_help(detector: Detector, simulated_sweep
             c.detect(b"\x01\x02\x03")
     assert overloaded.value.code is grpc.StatusCode.RESOURCE_EXHAUSTED
     assert overloaded.value.error_type == "overloaded" and overloaded.value.retryable
+    assert overloaded.value.retry_after_s == 1.0  # the server's pushback
     assert invalid.value.error_type == "invalid_argument" and not invalid.value.retryable
     with DetectorClient("127.0.0.1:1", timeout_s=2) as nowhere, pytest.raises(ClientError) as unreachable:
         nowhere.detect(simulated_sweep)
     assert unreachable.value.code is grpc.StatusCode.UNAVAILABLE and unreachable.value.retryable
+
+
+def test_a_client_with_retries_waits_out_an_overload_within_its_deadline_and_never_retries_bad_input(
+    detector: Detector, simulated_sweep: Sweep, caplog: pytest.LogCaptureFixture
+) -> None:
+    engine = ready_engine(detector, GatedEngine, max_in_flight=1)
+    caplog.set_level(logging.INFO, logger="lasernet.client")
+    with (
+        serving(engine) as server,
+        DetectorClient(target(server)) as holder,
+        DetectorClient(target(server), retries=3, timeout_s=WAIT_S) as patient,
+        DetectorClient(target(server), retries=3, timeout_s=0.5) as hurried,
+    ):
+        held = threading.Thread(target=holder.detect, args=(simulated_sweep,))
+        held.start()
+        engine.wait_entered()
+        start = time.monotonic()
+        with pytest.raises(ClientError) as info:
+            hurried.detect(simulated_sweep)  # the server asks 1 s between tries: 0.5 s leaves no room
+        assert time.monotonic() - start < 0.45 and info.value.error_type == "overloaded"
+        opener = threading.Timer(0.3, engine.gate.set)  # the slot frees while the patient one waits
+        opener.start()
+        start = time.monotonic()
+        answer = patient.detect(simulated_sweep, frame_id="retried")
+        took = time.monotonic() - start
+        opener.join()
+        held.join(WAIT_S)
+        with pytest.raises(ClientError) as invalid:
+            patient.detect(b"\x01\x02\x03")
+    assert answer.status == pb.FRAME_STATUS_OK and answer.frame_id == "retried"
+    assert took >= 0.95  # it waited the server's pushback, not its own shorter back-off
+    assert invalid.value.error_type == "invalid_argument" and "attempts" not in str(invalid.value)
+
+    def refused(outcome: str) -> float:
+        labels = {"transport": "grpc", "method": "Detect", "outcome": outcome}
+        return engine.metrics.registry.get_sample_value("lasernet_requests_total", labels) or 0.0
+
+    assert (refused("overloaded"), refused("invalid_argument")) == (2, 1)  # bad input is sent once
+    retries = [r.getMessage() for r in caplog.records if r.name == "lasernet.client"]
+    assert len(retries) == 1 and "'retried'" in retries[0]
+    assert "overloaded; retry 1 of 3 in 1.00 s" in retries[0]
+
+
+def test_a_client_with_retries_backs_off_from_an_unreachable_server_and_says_how_often_it_tried(
+    simulated_sweep: Sweep,
+) -> None:
+    with unused_port() as port, DetectorClient(f"127.0.0.1:{port}", retries=2, timeout_s=WAIT_S) as c:
+        start = time.monotonic()
+        with pytest.raises(ClientError) as info:
+            c.detect(simulated_sweep)
+        took = time.monotonic() - start
+    assert info.value.code is grpc.StatusCode.UNAVAILABLE and info.value.retryable
+    assert "(the last of 3 attempts)" in str(info.value)
+    assert 0.15 <= took < 3.0  # back-offs of 0.05-0.1 s and 0.1-0.2 s, no server pushback to wait
 
 
 # ------------------------------------------------------------------------------------------- streams
@@ -720,6 +775,9 @@ def test_client_arguments_are_checked() -> None:
         DetectorClient("127.0.0.1:1", max_message_bytes=10)
     with pytest.raises(ValueError, match="api_key"):
         DetectorClient("127.0.0.1:1", api_key="two\nlines")
+    for retries in (-1, 101, 1.5, True, "3"):
+        with pytest.raises(ValueError, match="retries"):
+            DetectorClient("127.0.0.1:1", retries=retries)
 
 
 def test_a_response_without_the_score_field_reads_as_the_papers_score() -> None:
