@@ -231,7 +231,7 @@ def add_evaluate_command(subparsers: argparse._SubParsersAction) -> argparse.Arg
         "--plots", default=None, metavar="DIR", help="also write pr_curves.png (and calibration.png)"
     )
     p.add_argument("--no-difficulty", action="store_true", help="skip the easy/moderate/hard levels")
-    add_detector_options(p, scope="with --model: ")
+    add_detector_options(p, scope="with --model: ", surround=False)
     p.add_argument(
         "--kitti-results",
         default=None,

@@ -84,12 +84,17 @@ def _cmd_detect(args: argparse.Namespace) -> int:
         intra_op_threads=args.threads,
         flip_average=args.flip_average,
         postprocess_overrides=tuple(args.postprocess),
+        surround=args.surround,
     )
     detector = Detector(model_path, settings=settings)
-    if args.fov is not None and args.fov != detector.metadata.image.fov:
+    seen = "full" if args.surround else detector.metadata.image.fov  # surround: a front model all around
+    if args.fov is not None and args.fov != seen:
         raise LaserNetError(
             f"--fov {args.fov}: the model {model_path} was exported for the {detector.metadata.image.fov!r} "
-            "field of view (export another model for this one)"
+            "field of view"
+            + (" and --surround turns the sweep to see all around" if args.surround else "")
+            + " (export another model for this one"
+            + (", or detect all around with this one: --surround)" if args.fov == "full" else ")")
         )
     try:
         result = detector.detect(sweep, ring_method=args.ring, decode_ms=decode_ms)
@@ -116,7 +121,7 @@ def _cmd_detect(args: argparse.Namespace) -> int:
 
         x_range, y_range = (
             ((0.0, 70.0), (-40.0, 40.0))
-            if detector.metadata.image.fov == "front"
+            if seen == "front"
             else (
                 (-70.0, 70.0),
                 (-70.0, 70.0),

@@ -70,6 +70,7 @@ def _cmd_serve(args: argparse.Namespace) -> int:
         grpc_port=args.grpc_port,
         threads=args.threads,
         flip_average=args.flip_average,
+        surround=args.surround,
         postprocess=None if args.postprocess is None else shlex.join(args.postprocess),
         max_in_flight=args.max_in_flight,
         stream_policy=args.stream_policy,

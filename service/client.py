@@ -368,6 +368,7 @@ def response_to_dict(response: detector_pb2.DetectResponse) -> dict[str, Any]:
             # answered without a model (DROPPED, an error) says nothing about the score.
             "score": response.model.score or ("alpha / (2 sigma)" if response.HasField("model") else ""),
             "flip_average": bool(response.model.flip_average),
+            "surround": bool(response.model.surround),
             "min_scores": dict(response.model.min_scores),
             "heading_period_rad": dict(response.model.heading_period_rad),
             "precision": response.model.precision,

@@ -27,8 +27,9 @@ from service.errors import InvalidSweepError
 from service.flip import flip_average, mirror_images
 from service.model_metadata import INPUT_NAME, OUTPUT_NAMES, ModelError, ModelMetadata
 from service.postprocess import PostprocessConfig, postprocess, with_overrides, with_score_floors
-from service.range_image import RangeImage, build_range_image
-from service.rings import RING_METHODS
+from service.range_image import RangeImage, RowMode, build_range_image
+from service.rings import RING_METHODS, recover_rings
+from service.surround import QUARTERS, merge_quarters, turn_points
 from service.sweep import Sweep, read_sweep
 
 __all__ = [
@@ -145,6 +146,10 @@ class DetectorSettings:
     flip_average: run the network on each range image and on its mirror image, and average the outputs
         (:mod:`service.flip`): the classes, and the boxes of single-component classes, become
         mirror-symmetric. Off by default (the paper's detector): the network costs twice as much.
+    surround: detect all around with a model trained on the front 90°: the sweep turned to face each of
+        its four quarters, the four range images through the network in one batch, each quarter's boxes
+        turned back (:mod:`service.surround`). Off by default: the model's own view, at a quarter of the
+        network's cost. A model that takes the 360° image already sees all around and refuses it.
     """
 
     intra_op_threads: int | None = None
@@ -155,6 +160,7 @@ class DetectorSettings:
     spin_wait: bool = False
     flip_average: bool = False
     postprocess_overrides: tuple[str, ...] = ()
+    surround: bool = False
 
     def __post_init__(self) -> None:
         if isinstance(self.postprocess_overrides, str):  # a str is a sequence too: of one-letter "items"
@@ -216,6 +222,11 @@ class Detector:
         except ModelError as exc:
             raise ModelError(f"{self.model_path}: {exc}") from None
         _check_signature(session, self.metadata, self.model_path)
+        if self.settings.surround and self.metadata.image.fov != "front":
+            raise ModelError(
+                f"{self.model_path} takes the {self.metadata.image.fov!r} range image and sees all around "
+                "already: surround turns the sweep for a model of the front 90° only"
+            )
         self._session = session
         self.providers = tuple(session.get_providers())
         if (
@@ -291,6 +302,7 @@ class Detector:
             "version": m.model_version,
             "score": self.postprocess_config.score_formula,
             "flip_average": self.settings.flip_average,
+            "surround": self.settings.surround,
             "min_scores": dict(score_floors),
             "heading_period_rad": m.heading_periods,
             "precision": m.precision,
@@ -320,6 +332,26 @@ class Detector:
                 f"ring_method must be one of {', '.join(RING_METHODS)}, got {ring_method!r}"
             )
         return build_range_image(sweep, self.metadata.sensor, self.metadata.image, ring_method=ring_method)
+
+    def _quarter_images(self, sweep: Sweep, ring_method: str) -> tuple[list[Sweep], list[RangeImage], str]:
+        """The sweep turned to face each quarter (:data:`service.surround.QUARTERS`), their range images,
+        and how the laser ids were found. The ids are found once, on the sweep as it came (recovering them
+        from the point order depends on where a ring starts, which a turn moves), and travel with each turned
+        copy as its ring field."""
+        if ring_method not in RING_METHODS:
+            raise InvalidSweepError(
+                f"ring_method must be one of {', '.join(RING_METHODS)}, got {ring_method!r}"
+            )
+        if self.metadata.image.row_mode is RowMode.UNIFORM:  # rows by elevation: no laser ids needed
+            ring, method = sweep.ring, "none"
+        else:
+            laser, method = recover_rings(
+                sweep.points[:, :3], method=ring_method, ring=sweep.ring, sensor=self.metadata.sensor
+            )
+            ring = laser.astype(np.int16)
+        turned = [Sweep(points=turn_points(sweep.points, -k), ring=ring) for k in QUARTERS]
+        images = [self._range_image(s, "field" if ring is not None else ring_method) for s in turned]
+        return turned, images, method
 
     def network_outputs(
         self, sweep: Sweep, *, ring_method: str = "auto"
@@ -411,19 +443,34 @@ class Detector:
         if not sweeps:
             return []
         start = time.perf_counter()
-        images, image_ms = [], []
+        # Per sweep the images it runs as (one; four turned ones with surround) and its ring method.
+        inputs: list[tuple[list[Sweep], list[RangeImage], str]] = []
+        image_ms = []
         for sweep in sweeps:
             t = time.perf_counter()
-            images.append(self._range_image(sweep, ring_method))
+            if self.settings.surround:
+                inputs.append(self._quarter_images(sweep, ring_method))
+            else:
+                image = self._range_image(sweep, ring_method)
+                inputs.append(([sweep], [image], image.ring_method))
             image_ms.append(1e3 * (time.perf_counter() - t))
-        batch = np.stack([image.image for image in images])
+        batch = np.stack([image.image for _, images, _ in inputs for image in images])
         t = time.perf_counter()
         outputs = self._run(batch)
         network_ms = 1e3 * (time.perf_counter() - t)
         results = []
-        for b, (sweep, image) in enumerate(zip(sweeps, images, strict=True)):
+        b = 0
+        for turned, images, _ in inputs:
             t = time.perf_counter()
-            detections, truncated = self._detections(outputs, b, image, sweep, config)
+            found = []
+            for turned_sweep, image in zip(turned, images, strict=True):
+                found.append(self._detections(outputs, b, image, turned_sweep, config))
+                b += 1
+            if self.settings.surround:
+                detections, cut = merge_quarters([d for d, _ in found], config.max_detections)
+                truncated = cut or any(quarter_truncated for _, quarter_truncated in found)
+            else:
+                detections, truncated = found[0]
             post_ms = 1e3 * (time.perf_counter() - t)
             results.append((detections, truncated, post_ms))
         total = decode_ms + 1e3 * (time.perf_counter() - start)
@@ -437,7 +484,7 @@ class Detector:
                     postprocess=post_ms,
                     total=total if len(sweeps) == 1 else decode_ms + image_ms[b] + network_ms + post_ms,
                 ),
-                ring_method=images[b].ring_method,
+                ring_method=inputs[b][2],
                 num_points=sweeps[b].num_points,
                 score_floors=config.score_floors,
                 truncated=truncated,

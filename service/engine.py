@@ -267,6 +267,7 @@ class DetectionEngine:
                         warmup=True,
                         flip_average=self.settings.flip_average,
                         postprocess_overrides=self.settings.postprocess_overrides(),
+                        surround=self.settings.surround,
                     ),
                 )
         except LaserNetError as exc:
@@ -600,6 +601,7 @@ class DetectionEngine:
             "file": d.model_path.name,
             "providers": list(d.providers),
             "flip_average": d.settings.flip_average,
+            "surround": d.settings.surround,
             "postprocess": _postprocess_info(d.postprocess_config),
             "heading_period_rad": m.heading_periods,
             # What a client must stay within (gRPC's GetModel answers them too): the published limits, as
@@ -616,6 +618,8 @@ def _running_with(detector: Detector) -> str:
     parts = []
     if detector.settings.flip_average:
         parts.append("flip averaging on")
+    if detector.settings.surround:
+        parts.append("surround on")
     if detector.settings.postprocess_overrides:
         parts.append("post-processing overrides " + " ".join(detector.settings.postprocess_overrides))
     floors = detector.postprocess_config.score_floors

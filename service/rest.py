@@ -197,6 +197,13 @@ class ModelOut(BaseModel):
         "single-component classes averaged; false (and absent from a server older than this field): the "
         "network once",
     )
+    surround: bool = Field(
+        default=False,
+        description="true when the server detects all around (LASERNET_SURROUND): the sweep turned to face "
+        "each of its four quarters for a model of the front 90°, each quarter's boxes turned back; false "
+        "(and absent from a server older than this field): the model's own view (the shipped models: the "
+        "front 90°, azimuth [-45°, +45°))",
+    )
     min_scores: dict[str, float] = Field(
         default_factory=dict,
         description="per class name, the score floor this answer was kept at (1/m): the server's (its "

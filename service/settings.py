@@ -85,6 +85,13 @@ class ServiceSettings(BaseSettings):
         "(service.flip): mirror-symmetric classes, at twice the network's time and ~67 MiB more peak memory "
         "for one detection at a time (BENCHMARKS.md 'Flip averaging'); off: the paper's detector",
     )
+    surround: bool = Field(
+        default=False,
+        description="detect all around with a model of the front 90° (the shipped ones): the sweep turned "
+        "to face each of its four quarters, one batch through the network, each quarter's boxes turned back "
+        "(service.surround): four times the network's time (BENCHMARKS.md 'Surround detection'); off: the "
+        "model's own view",
+    )
 
     # --- where to listen
     host: str = Field(default="127.0.0.1", description="interface for both servers (0.0.0.0 in a container)")

@@ -109,7 +109,7 @@ class Timings(_message.Message):
     def __init__(self, decode_ms: _Optional[float] = ..., range_image_ms: _Optional[float] = ..., network_ms: _Optional[float] = ..., postprocess_ms: _Optional[float] = ..., total_ms: _Optional[float] = ..., queue_ms: _Optional[float] = ...) -> None: ...
 
 class ModelInfo(_message.Message):
-    __slots__ = ("name", "version", "classes", "score", "flip_average", "min_scores", "heading_period_rad", "precision", "training_digest", "postprocess_overrides")
+    __slots__ = ("name", "version", "classes", "score", "flip_average", "min_scores", "heading_period_rad", "precision", "training_digest", "postprocess_overrides", "surround")
     class MinScoresEntry(_message.Message):
         __slots__ = ("key", "value")
         KEY_FIELD_NUMBER: _ClassVar[int]
@@ -134,6 +134,7 @@ class ModelInfo(_message.Message):
     PRECISION_FIELD_NUMBER: _ClassVar[int]
     TRAINING_DIGEST_FIELD_NUMBER: _ClassVar[int]
     POSTPROCESS_OVERRIDES_FIELD_NUMBER: _ClassVar[int]
+    SURROUND_FIELD_NUMBER: _ClassVar[int]
     name: str
     version: str
     classes: _containers.RepeatedScalarFieldContainer[str]
@@ -144,7 +145,8 @@ class ModelInfo(_message.Message):
     precision: str
     training_digest: str
     postprocess_overrides: _containers.RepeatedScalarFieldContainer[str]
-    def __init__(self, name: _Optional[str] = ..., version: _Optional[str] = ..., classes: _Optional[_Iterable[str]] = ..., score: _Optional[str] = ..., flip_average: _Optional[bool] = ..., min_scores: _Optional[_Mapping[str, float]] = ..., heading_period_rad: _Optional[_Mapping[str, float]] = ..., precision: _Optional[str] = ..., training_digest: _Optional[str] = ..., postprocess_overrides: _Optional[_Iterable[str]] = ...) -> None: ...
+    surround: bool
+    def __init__(self, name: _Optional[str] = ..., version: _Optional[str] = ..., classes: _Optional[_Iterable[str]] = ..., score: _Optional[str] = ..., flip_average: _Optional[bool] = ..., min_scores: _Optional[_Mapping[str, float]] = ..., heading_period_rad: _Optional[_Mapping[str, float]] = ..., precision: _Optional[str] = ..., training_digest: _Optional[str] = ..., postprocess_overrides: _Optional[_Iterable[str]] = ..., surround: _Optional[bool] = ...) -> None: ...
 
 class DetectResponse(_message.Message):
     __slots__ = ("frame_id", "timestamp_ns", "status", "message", "detections", "timings", "model", "num_points", "ring_method", "dropped_frames", "truncated")

@@ -208,6 +208,30 @@ def test_flip_average_detects_with_the_network_averaged_over_the_mirror_image(
     )
 
 
+def test_surround_detects_all_around_and_takes_fov_full(
+    model_path: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """--surround: a surround Detector's detections (boxes behind the sensor too), the JSON says so, and
+    --fov full is accepted with it (and refused without it, naming --surround)."""
+    from model_export.data.kitti_stats import builtin_stats
+    from model_export.data.simulator import simulate_frame
+    from service.detector import Detector, DetectorSettings
+
+    sweep_file = tmp_path / "all-around.bin"
+    sweep_file.write_bytes(simulate_frame(11, fov="full", stats=builtin_stats()).sweep.points.tobytes())
+    base = ["detect", str(sweep_file), "--model", str(model_path), "--threads", "1", "--top", "0"]
+    assert main([*base, "--surround", "--fov", "full", "--png", str(tmp_path / "top.png")]) == 0
+    answer = json.loads(capsys.readouterr().out)
+    assert answer["model"]["surround"] is True
+    detector = Detector(model_path, settings=DetectorSettings(intra_op_threads=1, surround=True))
+    expected = detector.detect_file(sweep_file).detections
+    assert [d["center"] for d in answer["detections"]] == [list(d.center) for d in expected]
+    assert any(d.center[0] < -5 for d in expected)
+    assert (tmp_path / "top.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    assert main([*base, "--fov", "full"]) == 2
+    assert "--surround" in capsys.readouterr().err
+
+
 def test_postprocess_overrides_change_what_detect_finds(
     model_path: Path, sweep_file: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:

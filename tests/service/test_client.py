@@ -798,8 +798,10 @@ def test_a_response_carries_flip_averaging_and_the_score_floors() -> None:
     """ModelInfo.flip_average and min_scores reach the dict (replay's JSON lines); absent: no flip, no
     floor."""
     old = response_to_dict(pb.DetectResponse(model=pb.ModelInfo(name="m", version="1")))
-    assert (old["model"]["flip_average"], old["model"]["min_scores"]) == (False, {})
-    info = pb.ModelInfo(name="m", version="1", flip_average=True, min_scores={"vehicle": 0.3954, "bike": 0.0})
+    assert (old["model"]["flip_average"], old["model"]["surround"], old["model"]["min_scores"]) == (False, False, {})
+    info = pb.ModelInfo(
+        name="m", version="1", flip_average=True, surround=True, min_scores={"vehicle": 0.3954, "bike": 0.0}
+    )
     new = response_to_dict(pb.DetectResponse(model=info))
-    assert new["model"]["flip_average"] is True
+    assert new["model"]["flip_average"] is True and new["model"]["surround"] is True
     assert new["model"]["min_scores"] == {"vehicle": 0.3954, "bike": 0.0}  # doubles on the wire: exact

@@ -103,6 +103,18 @@ def test_a_model_with_the_weighted_score_says_so_and_scores_with_it(
     assert [d.score for d in expected] != pytest.approx([d.score for d in plain], rel=1e-6)
 
 
+def test_a_surround_server_says_so_and_detects_with_it(tiny_model_path: Path) -> None:
+    """A server whose Detector detects all around answers ModelInfo.surround = true with that Detector's
+    detections (every field, as for the plain one) on a 360° sweep."""
+    from model_export.data.kitti_stats import builtin_stats
+    from model_export.data.simulator import simulate_frame
+
+    model = Detector(tiny_model_path, settings=DetectorSettings(warmup=False, surround=True))
+    sweep = Sweep(simulate_frame(11, fov="full", stats=builtin_stats()).sweep.points)
+    response = _assert_detect_equals_the_detector(model, "surround", sweep)
+    assert response.model.surround and any(d.center_x < -5 for d in response.detections)
+
+
 def test_a_flip_averaging_server_says_so_and_detects_with_it(tiny_model_path: Path) -> None:
     """A server whose Detector flip-averages answers ModelInfo.flip_average = true with that Detector's
     detections (every field, as for the plain one; a simulated sweep, where the tiny model finds some)."""
@@ -141,7 +153,7 @@ def test_a_server_with_score_floors_says_so_and_answers_only_what_reaches_them(t
 
 def _assert_detect_equals_the_detector(
     detector: Detector, frame_id: str, sweep: Sweep, min_scores: dict[str, float] | None = None
-) -> None:
+) -> pb.DetectResponse:
     """Every field of a Detect answer is the Detector's own value for the same sweep (float32 on the wire),
     the request's score floors (``min_scores``) applied on both sides."""
     expected = detector.detect(sweep, min_scores=min_scores)
@@ -160,6 +172,7 @@ def _assert_detect_equals_the_detector(
     assert tuple(response.model.classes) == m.class_names
     assert response.model.score == "alpha / (2 sigma)"  # the tiny model keeps the paper's score
     assert response.model.flip_average is detector.settings.flip_average
+    assert response.model.surround is detector.settings.surround
     assert dict(response.model.min_scores) == expected.score_floors
     assert response.truncated is expected.truncated
     assert (response.model.precision, response.model.training_digest) == (m.precision, m.training_digest)
@@ -179,6 +192,7 @@ def _assert_detect_equals_the_detector(
     t = response.timings
     assert t.network_ms > 0 and t.decode_ms > 0 and t.total_ms >= t.network_ms and t.queue_ms >= 0
     assert requests_total(engine, "Detect", "ok") == 1
+    return response
 
 
 def test_an_answer_cut_at_max_detections_says_so(tiny_model_path: Path) -> None:

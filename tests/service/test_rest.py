@@ -152,6 +152,7 @@ def test_a_kitti_sweep_gives_the_library_detections_in_all_three_encodings(
             "version": detector.metadata.model_version,
             "score": "alpha / (2 sigma)",  # the tiny model keeps the paper's score
             "flip_average": False,
+            "surround": False,
             "min_scores": {},
             "heading_period_rad": {},  # exported from a LaserNet, not a checkpoint: not recorded
             "precision": "fp32",
@@ -1056,6 +1057,27 @@ def test_answers_carry_the_heading_periods_the_model_records(tmp_path: Path) -> 
             detector_pb2.DetectRequest(points=data), timeout=30
         )
     assert dict(response.model.heading_period_rad) == pytest.approx(periods)
+
+
+def test_a_surround_server_says_so_and_answers_boxes_all_around(tiny_model_path: Path) -> None:
+    """A server whose Detector detects all around (LASERNET_SURROUND) answers model.surround = true with
+    that Detector's detections, behind the sensor too; its model metadata says so."""
+    from model_export.data.kitti_stats import builtin_stats
+    from model_export.data.simulator import simulate_frame
+    from service.detector import DetectorSettings
+
+    model = Detector(tiny_model_path, settings=DetectorSettings(warmup=False, surround=True))
+    sweep = Sweep(points=simulate_frame(11, fov="full", stats=builtin_stats()).sweep.points)
+    with running_server(create_app(engine=make_engine(model))) as url:
+        response = post(url, np.ascontiguousarray(sweep.points, dtype="<f4").tobytes())
+        metadata = httpx.get(f"{url}/v2/models/lasernet").json()
+    assert response.status_code == 200, response.text
+    answer = response.json()
+    assert_documented_answer(answer)
+    assert answer["model"]["surround"] is True and metadata["surround"] is True
+    expected = model.detect(sweep).detections
+    assert any(d.center[0] < -5 for d in expected), "surround should find boxes behind, or this test is void"
+    assert [d["center"] for d in answer["detections"]] == [list(d.center) for d in expected]
 
 
 def test_a_flip_averaging_server_says_so_and_detects_with_it(tiny_model_path: Path) -> None:

@@ -380,6 +380,9 @@ def test_serve_flip_average_flag_sets_the_setting(tiny_model_path, monkeypatch):
     monkeypatch.setenv("LASERNET_FLIP_AVERAGE", "1")
     assert main(["serve", "--model", str(tiny_model_path)]) == 0
     assert [s.flip_average for s in served] == [False, True, True]
+    monkeypatch.delenv("LASERNET_SURROUND", raising=False)
+    assert main(["serve", "--model", str(tiny_model_path), "--surround"]) == 0
+    assert served[-1].surround and not served[0].surround
 
 
 def test_sigterm_while_the_model_loads_exits_0_not_aborted():
@@ -464,7 +467,7 @@ def test_the_ready_line_says_how_the_model_runs(tiny_model_path):
     """An operator who changed how the model runs (flip averaging, post-processing items) reads it in the
     ready line, with the score floors in effect; a plain serve's ready line has none of it."""
     items = ("class_min_scores=[0.5,0,1.25]", "nms=fixed")
-    flags = ["--flip-average", *(f"--postprocess={item}" for item in items)]
+    flags = ["--flip-average", "--surround", *(f"--postprocess={item}" for item in items)]
     lines = {}
     for name, extra in (("changed", flags), ("plain", [])):
         args = ("--model", str(tiny_model_path), "--http-port", "0", "--grpc-port", "0", *extra)
@@ -475,7 +478,7 @@ def test_the_ready_line_says_how_the_model_runs(tiny_model_path):
             process.send_signal(signal.SIGTERM)
             process.wait(timeout=30)
     changed = lines["changed"]
-    assert "; flip averaging on" in changed
+    assert "; flip averaging on; surround on" in changed
     assert "; post-processing overrides class_min_scores=[0.5,0,1.25] nms=fixed" in changed
     assert changed.rstrip().endswith("; score floors vehicle 0.5, bike 1.25"), changed  # 0 is no floor
     assert ";" not in lines["plain"], lines["plain"]

@@ -1,0 +1,120 @@
+"""Surround detection: a model trained on the front 90° sees all around, one quarter at a time.
+
+The shipped models take the front range image (azimuth [−45°, +45°), KITTI's labelled view), so a
+360° sweep gets boxes in that quarter only. The sensor spins, so every quarter of a sweep looks to it
+like a front quarter once the sweep is turned to face it: quarter k (centred on azimuth k·90°,
+counter-clockwise, k = 0 front, 1 left, 2 back, 3 right) is the front quarter of the sweep turned by
+−k·90°. Surround detection runs the network on the four turned sweeps in one batch, keeps each turn's
+boxes whose centre lies in its front quarter (each object once: the quarter its centre is in, as the
+front model was trained to own objects) and turns them back by +k·90°.
+
+Why not one 360° image through the same network: it is fully convolutional along the width, so it runs,
+but its azimuth input channel then holds values it never saw in training, and outside the front quarter
+it finds next to nothing (vehicle AP@40 0–4 against 27–48 turned, BENCHMARKS.md "Surround detection").
+
+Turns by multiples of 90° are exact in floating point (x, y swap and change sign), so the front quarter's
+boxes are the plain detector's to the bit.
+
+                 +x (forward)
+                   ▲   quarter 0: front
+        quarter 1  │
+          left     │      quarter 3: right
+        +y ◄───────┼────────
+                   │
+                     quarter 2: back
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from dataclasses import replace
+
+import numpy as np
+
+from service.detection import Detection
+
+__all__ = ["QUARTERS", "in_front_quarter", "merge_quarters", "turn_detection", "turn_points"]
+
+#: The quarters in the order their turned sweeps are batched: front, left, back, right.
+QUARTERS = (0, 1, 2, 3)
+
+
+def turn_points(points: np.ndarray, quarter_turns: int) -> np.ndarray:
+    """The points turned counter-clockwise about z by ``quarter_turns`` × 90° (any integer; negative
+    turns clockwise): x and y swap and change sign, exactly; the other columns (z, intensity, ...) are
+    kept.
+
+    points: float32[N, C] (C ≥ 2, x and y first; metres). Returns a new float32[N, C] array (N = 0
+    gives an empty one).
+    """
+    points = np.asarray(points)
+    if points.ndim != 2 or points.shape[1] < 2:
+        raise ValueError(f"points must be [N, C >= 2], got shape {points.shape}")
+    out = np.array(points, dtype=np.float32, copy=True)
+    x, y = points[:, 0], points[:, 1]
+    k = quarter_turns % 4
+    if k == 1:
+        out[:, 0], out[:, 1] = -y, x
+    elif k == 2:
+        out[:, 0], out[:, 1] = -x, -y
+    elif k == 3:
+        out[:, 0], out[:, 1] = y, -x
+    return out
+
+
+def _turn_xy(x: float, y: float, k: int) -> tuple[float, float]:
+    return ((x, y), (-y, x), (-x, -y), (y, -x))[k]
+
+
+def _wrap(angle: float) -> float:
+    """An angle in (−π, π]."""
+    wrapped = math.remainder(angle, 2 * math.pi)  # [−π, π]
+    return math.pi if wrapped <= -math.pi else wrapped
+
+
+def turn_detection(detection: Detection, quarter_turns: int) -> Detection:
+    """``detection`` turned counter-clockwise about the sensor's z axis by ``quarter_turns`` × 90°: its
+    centre and corners (metres) turned, its heading (radians) advanced and wrapped to (−π, π]; size, z,
+    σ, scores and counts unchanged."""
+    k = quarter_turns % 4
+    if k == 0:
+        return detection
+    return replace(
+        detection,
+        center=_turn_xy(*detection.center, k),
+        corners=tuple(_turn_xy(x, y, k) for x, y in detection.corners),
+        heading=_wrap(detection.heading + k * math.pi / 2),
+    )
+
+
+def in_front_quarter(x: float, y: float) -> bool:
+    """Whether a BEV point (metres, sensor frame) lies in the front quarter, azimuth [−45°, +45°) (the
+    front range image's interval). The four quarters' tests, each in its turned frame, split the plane
+    exactly; the sensor's own position (0, 0) has no azimuth and is in none (:func:`merge_quarters` gives
+    it to the front)."""
+    return x > 0 and -x <= y < x
+
+
+def merge_quarters(
+    per_quarter: Sequence[Sequence[Detection]], max_detections: int
+) -> tuple[tuple[Detection, ...], bool]:
+    """The surround detections of one sweep from its turned sweeps' detections.
+
+    per_quarter: for k = 0..3 (:data:`QUARTERS`), the detections of the sweep turned by −k·90°, in that
+    turned frame. Each keeps those whose centre is in its front quarter (:func:`in_front_quarter`), turned
+    back by +k·90°. Returns them sorted by score, highest first (a stable sort: equal scores keep quarter
+    order), at most ``max_detections``, and whether that bound cut the list.
+    """
+    if len(per_quarter) != len(QUARTERS):
+        raise ValueError(f"need one detection list per quarter ({len(QUARTERS)}), got {len(per_quarter)}")
+    if max_detections < 0:
+        raise ValueError(f"max_detections must be >= 0, got {max_detections}")
+    kept = [
+        turn_detection(d, k)
+        for k, detections in zip(QUARTERS, per_quarter, strict=True)
+        for d in detections
+        if in_front_quarter(*d.center) or (k == 0 and d.center == (0.0, 0.0))
+    ]
+    kept.sort(key=lambda d: -d.score)
+    return tuple(kept[:max_detections]), len(kept) > max_detections

@@ -1,0 +1,242 @@
+"""Surround detection (service/surround.py, ``DetectorSettings.surround``): the turns and the quarter split
+against slow rotation-matrix and atan2 references on random inputs (and empty ones), and the detector's
+surround answer against the plain detector run on the sweep turned by hand."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from service.boxes import corners_to_boxes
+from service.detection import Detection
+from service.detector import Detector, DetectorSettings, ModelError
+from service.rings import recover_rings
+from service.surround import QUARTERS, in_front_quarter, merge_quarters, turn_detection, turn_points
+from service.sweep import Sweep
+
+
+def rotation(quarter_turns: int) -> np.ndarray:
+    """The 2×2 counter-clockwise rotation by quarter_turns × 90°, from cos and sin (rounded: the exact
+    entries are 0 and ±1)."""
+    a = quarter_turns * math.pi / 2
+    return np.round(np.array([[math.cos(a), -math.sin(a)], [math.sin(a), math.cos(a)]]))
+
+
+def azimuth_quarter(x: float, y: float) -> int:
+    """The quarter of a BEV point by its azimuth: [−45°, 45°) front 0, then counter-clockwise."""
+    degrees = math.degrees(math.atan2(y, x))
+    return int(((degrees + 45.0) % 360.0) // 90.0)
+
+
+def random_detection(rng: np.random.Generator, label: str = "vehicle") -> Detection:
+    centre = rng.uniform(-60, 60, 2)
+    length, width = rng.uniform(0.5, 6.0), rng.uniform(0.4, 2.5)
+    heading = rng.uniform(-math.pi, math.pi)
+    c, s = math.cos(heading), math.sin(heading)
+    local = [
+        (length / 2, width / 2),
+        (length / 2, -width / 2),
+        (-length / 2, -width / 2),
+        (-length / 2, width / 2),
+    ]
+    corners = tuple((centre[0] + c * u - s * v, centre[1] + s * u + c * v) for u, v in local)
+    sigma = rng.uniform(0.05, 1.0)
+    return Detection(
+        label=label,
+        score=float(rng.uniform(0, 5)),
+        probability=float(rng.uniform(0, 1)),
+        center=(float(centre[0]), float(centre[1])),
+        z=float(rng.uniform(-2, 1)),
+        size=(float(length), float(width), float(rng.uniform(0.5, 3))),
+        heading=float(heading),
+        corners=corners,
+        sigma=float(sigma),
+        variance=float(sigma**2),
+        component=int(rng.integers(0, 3)),
+        num_points=int(rng.integers(1, 500)),
+    )
+
+
+# ------------------------------------------------------------------------------------------- the ops
+@pytest.mark.parametrize("quarter_turns", [-5, -1, 0, 1, 2, 3, 4, 7])
+def test_turned_points_are_the_rotation_matrix_times_the_points_exactly(rng, quarter_turns: int) -> None:
+    points = rng.normal(0, 30, (500, 5)).astype(np.float32)
+    turned = turn_points(points, quarter_turns)
+    expected = points[:, :2].astype(np.float64) @ rotation(quarter_turns).T
+    assert turned.dtype == np.float32 and turned.shape == points.shape
+    np.testing.assert_array_equal(turned[:, :2], expected.astype(np.float32))  # swaps and signs: exact
+    np.testing.assert_array_equal(turned[:, 2:], points[:, 2:])
+    assert turned is not points and not np.shares_memory(turned, points)
+
+
+def test_turning_no_points_gives_no_points_and_a_bad_shape_is_refused() -> None:
+    assert turn_points(np.zeros((0, 4), np.float32), 1).shape == (0, 4)
+    for bad in (np.zeros(4, np.float32), np.zeros((3, 1), np.float32)):
+        with pytest.raises(ValueError, match="points must be"):
+            turn_points(bad, 1)
+
+
+@pytest.mark.parametrize("quarter_turns", [-1, 0, 1, 2, 3, 6])
+def test_a_turned_detection_is_its_box_rotated_with_the_heading_advanced(rng, quarter_turns: int) -> None:
+    for _ in range(50):
+        d = random_detection(rng)
+        t = turn_detection(d, quarter_turns)
+        r = rotation(quarter_turns)
+        np.testing.assert_allclose(t.center, r @ np.array(d.center), atol=1e-12)
+        np.testing.assert_allclose(np.array(t.corners), np.array(d.corners) @ r.T, atol=1e-12)
+        assert -math.pi < t.heading <= math.pi
+        turn = (t.heading - d.heading - quarter_turns * math.pi / 2) % (2 * math.pi)
+        assert min(turn, 2 * math.pi - turn) < 1e-9
+        # the rectangle read from the turned corners has the turned heading (one box convention)
+        _, _, read = corners_to_boxes(np.array(t.corners)[None])
+        diff = (float(read[0]) - t.heading) % (2 * math.pi)
+        assert min(diff, 2 * math.pi - diff) < 1e-6
+        unchanged = (
+            "label",
+            "score",
+            "probability",
+            "z",
+            "size",
+            "sigma",
+            "variance",
+            "component",
+            "num_points",
+        )
+        assert all(getattr(t, name) == getattr(d, name) for name in unchanged)
+
+
+def test_the_four_quarter_tests_split_the_plane_as_the_azimuth_does(rng) -> None:
+    points = [tuple(p) for p in rng.uniform(-50, 50, (2000, 2))]
+    points += (
+        [(v, v) for v in (1.0, -1.0)] + [(v, -v) for v in (1.0, -1.0)] + [(0.0, 3.0), (3.0, 0.0), (-3.0, 0.0)]
+    )
+    for x, y in points:
+        owners = [k for k in QUARTERS if in_front_quarter(*turn_points(np.array([[x, y]]), -k)[0])]
+        assert len(owners) == 1, (x, y, owners)  # every point in exactly one quarter
+        assert owners[0] == azimuth_quarter(x, y), (x, y)
+    assert not in_front_quarter(0.0, 0.0)
+
+
+def reference_merge(per_quarter, max_detections):
+    """Slow: each quarter's boxes back through the rotation matrix, kept where atan2 puts their centre in
+    that quarter (the sensor's origin: the front), sorted by score."""
+    kept = []
+    for k, detections in enumerate(per_quarter):
+        for d in detections:
+            x, y = rotation(k) @ np.array(d.center)
+            at_sensor = d.center == (0.0, 0.0)  # no azimuth: the front's box
+            quarter = (0 if k == 0 else None) if at_sensor else azimuth_quarter(*d.center)  # turned frame
+            if quarter == 0:
+                kept.append((d.score, k, (float(x), float(y)), d.label))
+    kept.sort(key=lambda item: -item[0])
+    return kept[:max_detections], len(kept) > max_detections
+
+
+@pytest.mark.parametrize("max_detections", [0, 5, 200])
+def test_merged_quarters_match_the_reference(rng, max_detections: int) -> None:
+    per_quarter = [[random_detection(rng, label) for label in ("vehicle", "bike") * 8] for _ in QUARTERS]
+    # a box centred on the sensor (in every quarter's frame the same point: the front's alone) and one on
+    # a quarter's edge
+    at_sensor = dataclasses.replace(random_detection(rng), center=(0.0, 0.0))
+    on_edge = dataclasses.replace(random_detection(rng), center=(7.0, 7.0))
+    for k in QUARTERS:
+        per_quarter[k] += [at_sensor, on_edge]
+    merged, truncated = merge_quarters(per_quarter, max_detections)
+    expected, expected_cut = reference_merge(per_quarter, max_detections)
+    assert truncated == expected_cut
+    assert [d.score for d in merged] == [score for score, *_ in expected]
+    assert [d.label for d in merged] == [label for *_, label in expected]
+    centres = np.array([d.center for d in merged]).reshape(-1, 2)
+    np.testing.assert_allclose(centres, np.array([c for _, _, c, _ in expected]).reshape(-1, 2), atol=1e-12)
+    if max_detections == 200:
+        assert sum(d.center == (0.0, 0.0) for d in merged) == 1
+        assert len(merged) == sum(1 for q in per_quarter for d in q if azimuth_quarter(*d.center) == 0) - 3
+
+
+def test_merging_nothing_gives_nothing_and_the_quarters_are_counted() -> None:
+    assert merge_quarters([[], [], [], []], 200) == ((), False)
+    with pytest.raises(ValueError, match="one detection list per quarter"):
+        merge_quarters([[], []], 200)
+    with pytest.raises(ValueError, match="max_detections"):
+        merge_quarters([[], [], [], []], -1)
+
+
+# ------------------------------------------------------------------------------------------- the detector
+@pytest.fixture(scope="module")
+def all_around():
+    """A simulated 360° sweep (objects all around), without a ring column."""
+    from model_export.data.kitti_stats import builtin_stats
+    from model_export.data.simulator import simulate_frame
+
+    return Sweep(simulate_frame(11, fov="full", stats=builtin_stats()).sweep.points)
+
+
+def test_surround_is_the_plain_detector_on_each_quarter_turned_by_hand(
+    tiny_model_path: Path, all_around: Sweep
+) -> None:
+    """The surround answer of a sweep equals, box for box, the plain detector's on the sweep turned by the
+    rotation matrix to face each quarter (laser ids from the sweep as it came), its front-quarter boxes
+    turned back, sorted by score and cut at max_detections."""
+    plain = Detector(tiny_model_path, settings=DetectorSettings(warmup=False))
+    surround = Detector(tiny_model_path, settings=DetectorSettings(warmup=False, surround=True))
+    result = surround.detect(all_around)
+    laser, method = recover_rings(all_around.points[:, :3], sensor=plain.metadata.sensor)
+    per_quarter = []
+    for k in QUARTERS:
+        points = all_around.points.copy()
+        points[:, :2] = (all_around.points[:, :2].astype(np.float64) @ rotation(-k).T).astype(np.float32)
+        turned = Sweep(points=points, ring=laser.astype(np.int16))
+        per_quarter.append(plain.detect(turned, ring_method="field").detections)
+    expected, cut = reference_merge(per_quarter, plain.postprocess_config.max_detections)
+    assert not cut and not result.truncated  # a few boxes a quarter: no bound in play
+    assert result.ring_method == method and result.num_points == all_around.num_points
+    assert [d.score for d in result.detections] == [score for score, *_ in expected]
+    assert [d.label for d in result.detections] == [label for *_, label in expected]
+    centres = np.array([d.center for d in result.detections]).reshape(-1, 2)
+    np.testing.assert_allclose(centres, np.array([c for _, _, c, _ in expected]).reshape(-1, 2), atol=1e-9)
+    quarters = {azimuth_quarter(*d.center) for d in result.detections}
+    assert len(quarters) > 1, "the tiny model should find boxes beyond the front, or this test is void"
+    # the front quarter's boxes are the plain detector's own, to the bit
+    front = [d for d in plain.detect(all_around).detections if in_front_quarter(*d.center)]
+    assert front and [d for d in result.detections if in_front_quarter(*d.center)] == front
+
+
+def test_plain_detection_sees_the_front_and_surround_sees_all_around(
+    tiny_model_path: Path, all_around: Sweep
+) -> None:
+    plain = Detector(tiny_model_path, settings=DetectorSettings(warmup=False)).detect(all_around)
+    surround = Detector(tiny_model_path, settings=DetectorSettings(warmup=False, surround=True)).detect(
+        all_around
+    )
+    assert {azimuth_quarter(*d.center) for d in plain.detections} <= {0, 1, 3}  # the front image's boxes
+    assert all(d.center[0] > -5.0 for d in plain.detections)
+    assert any(d.center[0] < -5.0 for d in surround.detections)  # behind the sensor
+    assert surround.timings.network > 0 and surround.timings.range_image > 0
+
+
+def test_surround_on_an_empty_sweep_and_on_a_batch(tiny_model_path: Path, all_around: Sweep) -> None:
+    surround = Detector(tiny_model_path, settings=DetectorSettings(warmup=False, surround=True))
+    empty = surround.detect(Sweep(points=np.zeros((0, 4), np.float32)))
+    assert empty.detections == () and not empty.truncated
+    alone = surround.detect(all_around).detections
+    batch = surround.detect_batch([all_around, Sweep(points=np.zeros((0, 4), np.float32)), all_around])
+    assert [r.detections for r in batch] == [alone, (), alone]
+
+
+def test_a_model_of_the_full_360_degrees_refuses_surround(tiny_model_path: Path, tmp_path: Path) -> None:
+    import onnx
+
+    graph = onnx.load(str(tiny_model_path))
+    for prop in graph.metadata_props:
+        if prop.key == "lasernet.image":
+            prop.value = json.dumps({**json.loads(prop.value), "fov": "full", "width": 2048})
+    full = tmp_path / "full.onnx"
+    full.write_bytes(graph.SerializeToString())
+    Detector(full, settings=DetectorSettings(warmup=False))  # loads as it is
+    with pytest.raises(ModelError, match="sees all around already"):
+        Detector(full, settings=DetectorSettings(warmup=False, surround=True))
