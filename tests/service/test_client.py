@@ -798,7 +798,8 @@ def test_a_response_carries_flip_averaging_and_the_score_floors() -> None:
     """ModelInfo.flip_average and min_scores reach the dict (replay's JSON lines); absent: no flip, no
     floor."""
     old = response_to_dict(pb.DetectResponse(model=pb.ModelInfo(name="m", version="1")))
-    assert (old["model"]["flip_average"], old["model"]["surround"], old["model"]["min_scores"]) == (False, False, {})
+    model = old["model"]
+    assert (model["flip_average"], model["surround"], model["min_scores"]) == (False, False, {})
     info = pb.ModelInfo(
         name="m", version="1", flip_average=True, surround=True, min_scores={"vehicle": 0.3954, "bike": 0.0}
     )
