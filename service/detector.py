@@ -148,8 +148,9 @@ class DetectorSettings:
         mirror-symmetric. Off by default (the paper's detector): the network costs twice as much.
     surround: detect all around with a model trained on the front 90°: the sweep turned to face each of
         its four quarters, the four range images through the network in one batch, each quarter's boxes
-        turned back (:mod:`service.surround`). Off by default: the model's own view, at a quarter of the
-        network's cost. A model that takes the 360° image already sees all around and refuses it.
+        turned back (:mod:`service.surround`); ``max_detections`` bounds each quarter's boxes. Off by
+        default: the model's own view, at a quarter of the network's cost. A model that takes the 360° image
+        already sees all around and refuses it.
     """
 
     intra_op_threads: int | None = None
@@ -467,8 +468,8 @@ class Detector:
                 found.append(self._detections(outputs, b, image, turned_sweep, config))
                 b += 1
             if self.settings.surround:
-                detections, cut = merge_quarters([d for d, _ in found], config.max_detections)
-                truncated = cut or any(quarter_truncated for _, quarter_truncated in found)
+                detections = merge_quarters([d for d, _ in found])
+                truncated = any(quarter_truncated for _, quarter_truncated in found)
             else:
                 detections, truncated = found[0]
             post_ms = 1e3 * (time.perf_counter() - t)

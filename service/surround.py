@@ -96,20 +96,18 @@ def in_front_quarter(x: float, y: float) -> bool:
     return x > 0 and -x <= y < x
 
 
-def merge_quarters(
-    per_quarter: Sequence[Sequence[Detection]], max_detections: int
-) -> tuple[tuple[Detection, ...], bool]:
+def merge_quarters(per_quarter: Sequence[Sequence[Detection]]) -> tuple[Detection, ...]:
     """The surround detections of one sweep from its turned sweeps' detections.
 
     per_quarter: for k = 0..3 (:data:`QUARTERS`), the detections of the sweep turned by −k·90°, in that
     turned frame. Each keeps those whose centre is in its front quarter (:func:`in_front_quarter`), turned
     back by +k·90°. Returns them sorted by score, highest first (a stable sort: equal scores keep quarter
-    order), at most ``max_detections``, and whether that bound cut the list.
+    order). No bound of its own: each quarter's list is bounded by the post-processing's
+    ``max_detections``, as the plain detector's is, so the front quarter's boxes are the plain detector's
+    (one shared bound would drop the front's weaker boxes for the other quarters' stronger ones).
     """
     if len(per_quarter) != len(QUARTERS):
         raise ValueError(f"need one detection list per quarter ({len(QUARTERS)}), got {len(per_quarter)}")
-    if max_detections < 0:
-        raise ValueError(f"max_detections must be >= 0, got {max_detections}")
     kept = [
         turn_detection(d, k)
         for k, detections in zip(QUARTERS, per_quarter, strict=True)
@@ -117,4 +115,4 @@ def merge_quarters(
         if in_front_quarter(*d.center) or (k == 0 and d.center == (0.0, 0.0))
     ]
     kept.sort(key=lambda d: -d.score)
-    return tuple(kept[:max_detections]), len(kept) > max_detections
+    return tuple(kept)

@@ -122,7 +122,7 @@ def test_the_four_quarter_tests_split_the_plane_as_the_azimuth_does(rng) -> None
     assert not in_front_quarter(0.0, 0.0)
 
 
-def reference_merge(per_quarter, max_detections):
+def reference_merge(per_quarter):
     """Slow: each quarter's boxes back through the rotation matrix, kept where atan2 puts their centre in
     that quarter (the sensor's origin: the front), sorted by score."""
     kept = []
@@ -134,11 +134,10 @@ def reference_merge(per_quarter, max_detections):
             if quarter == 0:
                 kept.append((d.score, k, (float(x), float(y)), d.label))
     kept.sort(key=lambda item: -item[0])
-    return kept[:max_detections], len(kept) > max_detections
+    return kept
 
 
-@pytest.mark.parametrize("max_detections", [0, 5, 200])
-def test_merged_quarters_match_the_reference(rng, max_detections: int) -> None:
+def test_merged_quarters_match_the_reference(rng) -> None:
     per_quarter = [[random_detection(rng, label) for label in ("vehicle", "bike") * 8] for _ in QUARTERS]
     # a box centred on the sensor (in every quarter's frame the same point: the front's alone) and one on
     # a quarter's edge
@@ -146,24 +145,20 @@ def test_merged_quarters_match_the_reference(rng, max_detections: int) -> None:
     on_edge = dataclasses.replace(random_detection(rng), center=(7.0, 7.0))
     for k in QUARTERS:
         per_quarter[k] += [at_sensor, on_edge]
-    merged, truncated = merge_quarters(per_quarter, max_detections)
-    expected, expected_cut = reference_merge(per_quarter, max_detections)
-    assert truncated == expected_cut
+    merged = merge_quarters(per_quarter)
+    expected = reference_merge(per_quarter)
     assert [d.score for d in merged] == [score for score, *_ in expected]
     assert [d.label for d in merged] == [label for *_, label in expected]
     centres = np.array([d.center for d in merged]).reshape(-1, 2)
     np.testing.assert_allclose(centres, np.array([c for _, _, c, _ in expected]).reshape(-1, 2), atol=1e-12)
-    if max_detections == 200:
-        assert sum(d.center == (0.0, 0.0) for d in merged) == 1
-        assert len(merged) == sum(1 for q in per_quarter for d in q if azimuth_quarter(*d.center) == 0) - 3
+    assert sum(d.center == (0.0, 0.0) for d in merged) == 1
+    assert len(merged) == sum(1 for q in per_quarter for d in q if azimuth_quarter(*d.center) == 0) - 3
 
 
 def test_merging_nothing_gives_nothing_and_the_quarters_are_counted() -> None:
-    assert merge_quarters([[], [], [], []], 200) == ((), False)
+    assert merge_quarters([[], [], [], []]) == ()
     with pytest.raises(ValueError, match="one detection list per quarter"):
-        merge_quarters([[], []], 200)
-    with pytest.raises(ValueError, match="max_detections"):
-        merge_quarters([[], [], [], []], -1)
+        merge_quarters([[], []])
 
 
 # ------------------------------------------------------------------------------------------- the detector
@@ -181,7 +176,7 @@ def test_surround_is_the_plain_detector_on_each_quarter_turned_by_hand(
 ) -> None:
     """The surround answer of a sweep equals, box for box, the plain detector's on the sweep turned by the
     rotation matrix to face each quarter (laser ids from the sweep as it came), its front-quarter boxes
-    turned back, sorted by score and cut at max_detections."""
+    turned back and sorted by score."""
     plain = Detector(tiny_model_path, settings=DetectorSettings(warmup=False))
     surround = Detector(tiny_model_path, settings=DetectorSettings(warmup=False, surround=True))
     result = surround.detect(all_around)
@@ -192,8 +187,8 @@ def test_surround_is_the_plain_detector_on_each_quarter_turned_by_hand(
         points[:, :2] = (all_around.points[:, :2].astype(np.float64) @ rotation(-k).T).astype(np.float32)
         turned = Sweep(points=points, ring=laser.astype(np.int16))
         per_quarter.append(plain.detect(turned, ring_method="field").detections)
-    expected, cut = reference_merge(per_quarter, plain.postprocess_config.max_detections)
-    assert not cut and not result.truncated  # a few boxes a quarter: no bound in play
+    expected = reference_merge(per_quarter)
+    assert not result.truncated  # a few boxes a quarter: no bound in play
     assert result.ring_method == method and result.num_points == all_around.num_points
     assert [d.score for d in result.detections] == [score for score, *_ in expected]
     assert [d.label for d in result.detections] == [label for *_, label in expected]
@@ -204,6 +199,22 @@ def test_surround_is_the_plain_detector_on_each_quarter_turned_by_hand(
     # the front quarter's boxes are the plain detector's own, to the bit
     front = [d for d in plain.detect(all_around).detections if in_front_quarter(*d.center)]
     assert front and [d for d in result.detections if in_front_quarter(*d.center)] == front
+
+
+def test_max_detections_bounds_each_quarter_and_the_front_stays_the_plain_detectors(
+    tiny_model_path: Path, all_around: Sweep
+) -> None:
+    """With a bound in play each quarter keeps its own max_detections best (the answer says truncated), so
+    the front quarter's boxes are still the plain detector's and the others do not crowd them out."""
+    bound = DetectorSettings(warmup=False, postprocess_overrides=("max_detections=2",))
+    plain = Detector(tiny_model_path, settings=bound)
+    surround = Detector(tiny_model_path, settings=dataclasses.replace(bound, surround=True))
+    result = surround.detect(all_around)
+    assert result.truncated
+    per_quarter = [[d for d in result.detections if azimuth_quarter(*d.center) == k] for k in QUARTERS]
+    assert all(len(boxes) <= 2 for boxes in per_quarter) and len(result.detections) > 2
+    front = [d for d in plain.detect(all_around).detections if in_front_quarter(*d.center)]
+    assert per_quarter[0] == front
 
 
 def test_plain_detection_sees_the_front_and_surround_sees_all_around(
