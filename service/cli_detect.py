@@ -36,7 +36,8 @@ def add_detect_command(sub: argparse._SubParsersAction) -> None:
         "--fov",
         choices=FOVS,
         default=None,
-        help="the field of view the model was exported for (checked against the model; default: the model's)",
+        help="the field of view to detect in, checked against the model: front, or full for a 360° model "
+        "or with --surround (default: what the model sees)",
     )
     p.add_argument("--ring", choices=RING_METHODS, default="auto", help="how to get laser ids (default auto)")
     p.add_argument(
@@ -87,8 +88,7 @@ def _cmd_detect(args: argparse.Namespace) -> int:
         surround=args.surround,
     )
     detector = Detector(model_path, settings=settings)
-    seen = "full" if args.surround else detector.metadata.image.fov  # surround: a front model all around
-    if args.fov is not None and args.fov != seen:
+    if args.fov is not None and args.fov != detector.view:
         raise LaserNetError(
             f"--fov {args.fov}: the model {model_path} was exported for the {detector.metadata.image.fov!r} "
             "field of view"
@@ -117,16 +117,9 @@ def _cmd_detect(args: argparse.Namespace) -> int:
     if args.json is not None:
         Path(args.json).write_text(text + "\n", encoding="utf-8")
     if args.png is not None:
-        from service.topview import render_topview
+        from service.topview import render_topview, view_region
 
-        x_range, y_range = (
-            ((0.0, 70.0), (-40.0, 40.0))
-            if seen == "front"
-            else (
-                (-70.0, 70.0),
-                (-70.0, 70.0),
-            )
-        )
+        x_range, y_range = view_region(detector.view)
         Path(args.png).write_bytes(render_topview(sweep.points, shown, x_range=x_range, y_range=y_range))
     sys.stdout.write(text + "\n")
     return 0

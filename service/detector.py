@@ -29,7 +29,7 @@ from service.model_metadata import INPUT_NAME, OUTPUT_NAMES, ModelError, ModelMe
 from service.postprocess import PostprocessConfig, postprocess, with_overrides, with_score_floors
 from service.range_image import RangeImage, RowMode, build_range_image
 from service.rings import RING_METHODS, recover_rings
-from service.surround import QUARTERS, merge_quarters, turn_points
+from service.surround import QUARTERS, merge_quarters, seam_tolerance, turn_points
 from service.sweep import Sweep, read_sweep
 
 __all__ = [
@@ -286,6 +286,12 @@ class Detector:
                 ) from None
 
     @property
+    def view(self) -> str:
+        """What the detector sees of a sweep: ``front`` (azimuth [−45°, +45°)) or ``full`` (all around:
+        a 360° model's own image, or a front model with ``surround``)."""
+        return "full" if self.settings.surround else self.metadata.image.fov
+
+    @property
     def model_name(self) -> str:
         return self.metadata.model_name
 
@@ -468,7 +474,7 @@ class Detector:
                 found.append(self._detections(outputs, b, image, turned_sweep, config))
                 b += 1
             if self.settings.surround:
-                detections = merge_quarters([d for d, _ in found])
+                detections = merge_quarters([d for d, _ in found], seam_tolerance(config))
                 truncated = any(quarter_truncated for _, quarter_truncated in found)
             else:
                 detections, truncated = found[0]

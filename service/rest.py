@@ -841,12 +841,9 @@ async def _read_body(request: Request, limit: int, deadline: float, timeout_s: f
 
 
 def _topview(engine: DetectionEngine, points: Any, detections: Any) -> bytes:
-    from service.topview import render_topview
+    from service.topview import render_topview, view_region
 
-    if engine.detector.metadata.image.fov == "front":
-        x_range, y_range = (0.0, 70.0), (-40.0, 40.0)
-    else:
-        x_range, y_range = (-70.0, 70.0), (-70.0, 70.0)
+    x_range, y_range = view_region(engine.detector.view)
     return render_topview(points, detections, x_range=x_range, y_range=y_range)
 
 

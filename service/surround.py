@@ -6,7 +6,10 @@ like a front quarter once the sweep is turned to face it: quarter k (centred on 
 counter-clockwise, k = 0 front, 1 left, 2 back, 3 right) is the front quarter of the sweep turned by
 −k·90°. Surround detection runs the network on the four turned sweeps in one batch, keeps each turn's
 boxes whose centre lies in its front quarter (each object once: the quarter its centre is in, as the
-front model was trained to own objects) and turns them back by +k·90°.
+front model was trained to own objects) and turns them back by +k·90°. An object across the edge between
+two quarters can be found from both sides, each box centred on its own side of the edge: of two boxes of
+one class from different quarters that overlap by more than the post-processing's NMS tolerates, the less
+likely one is dropped (:func:`seam_tolerance`).
 
 Why not one 360° image through the same network: it is fully convolutional along the width, so it runs,
 but its azimuth input channel then holds values it never saw in training, and outside the front quarter
@@ -27,14 +30,29 @@ boxes are the plain detector's to the bit.
 from __future__ import annotations
 
 import math
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import replace
 
 import numpy as np
 
+from service.boxes import rotated_iou_bev
 from service.detection import Detection
+from service.nms import NmsMode, tolerated_iou
+from service.postprocess import PostprocessConfig
 
-__all__ = ["QUARTERS", "in_front_quarter", "merge_quarters", "turn_detection", "turn_points"]
+__all__ = [
+    "QUARTERS",
+    "SeamTolerance",
+    "in_front_quarter",
+    "merge_quarters",
+    "seam_tolerance",
+    "turn_detection",
+    "turn_points",
+]
+
+#: The IoU above which the less likely of two boxes (the second argument) of one class, found from two
+#: quarters, is the same object seen twice.
+SeamTolerance = Callable[[Detection, Detection], float]
 
 #: The quarters in the order their turned sweeps are batched: front, left, back, right.
 QUARTERS = (0, 1, 2, 3)
@@ -96,23 +114,54 @@ def in_front_quarter(x: float, y: float) -> bool:
     return x > 0 and -x <= y < x
 
 
-def merge_quarters(per_quarter: Sequence[Sequence[Detection]]) -> tuple[Detection, ...]:
+def seam_tolerance(config: PostprocessConfig) -> SeamTolerance:
+    """The post-processing's own NMS rule for two boxes from different quarters: the adaptive NMS's
+    tolerated IoU t(σ₁, σ₂) with the class's mean width (paper §3.6; the hard and the soft variant alike: a
+    box seen twice is one object, not a box whose σ is wrong), or the fixed threshold for ``fixed`` and
+    Soft-NMS (``soft``, which has no threshold of its own)."""
+    if config.nms in (NmsMode.FIXED, NmsMode.SOFT):
+        threshold = config.fixed_iou_threshold
+        return lambda kept, other: threshold
+    widths = dict(zip(config.class_names, config.mean_widths, strict=True))
+    return lambda kept, other: float(tolerated_iou(kept.sigma, other.sigma, widths[kept.label]))
+
+
+def merge_quarters(
+    per_quarter: Sequence[Sequence[Detection]], tolerance: SeamTolerance | None = None
+) -> tuple[Detection, ...]:
     """The surround detections of one sweep from its turned sweeps' detections.
 
     per_quarter: for k = 0..3 (:data:`QUARTERS`), the detections of the sweep turned by −k·90°, in that
     turned frame. Each keeps those whose centre is in its front quarter (:func:`in_front_quarter`), turned
-    back by +k·90°. Returns them sorted by score, highest first (a stable sort: equal scores keep quarter
-    order). No bound of its own: each quarter's list is bounded by the post-processing's
-    ``max_detections``, as the plain detector's is, so the front quarter's boxes are the plain detector's
-    (one shared bound would drop the front's weaker boxes for the other quarters' stronger ones).
+    back by +k·90°. tolerance: when given, a box whose BEV IoU with a more likely kept box of its class
+    from another quarter exceeds ``tolerance(kept, box)`` is dropped (the same object across a quarter's
+    edge; :func:`seam_tolerance`); None keeps every box. Returns them sorted by score, highest first (a
+    stable sort: equal scores keep quarter order). No bound of its own: each quarter's list is bounded by
+    the post-processing's ``max_detections``, as the plain detector's is, so the front quarter's boxes are
+    the plain detector's but for seam duplicates (one shared bound would drop the front's weaker boxes for
+    the other quarters' stronger ones).
     """
     if len(per_quarter) != len(QUARTERS):
         raise ValueError(f"need one detection list per quarter ({len(QUARTERS)}), got {len(per_quarter)}")
     kept = [
-        turn_detection(d, k)
+        (turn_detection(d, k), k)
         for k, detections in zip(QUARTERS, per_quarter, strict=True)
         for d in detections
         if in_front_quarter(*d.center) or (k == 0 and d.center == (0.0, 0.0))
     ]
-    kept.sort(key=lambda d: -d.score)
-    return tuple(kept)
+    kept.sort(key=lambda item: -item[0].score)
+    if tolerance is None or len(kept) < 2:
+        return tuple(d for d, _ in kept)
+    boxes = [d for d, _ in kept]
+    # every pair at once: the IoU's bounds test leaves the exact computation to the few that meet
+    iou = rotated_iou_bev(*(np.array([d.corners for d in boxes], dtype=np.float64),) * 2)
+    quarter = np.array([k for _, k in kept])
+    label = np.array([d.label for d in boxes])
+    across = (quarter[:, None] != quarter[None, :]) & (label[:, None] == label[None, :]) & (iou > 0)
+    dropped = np.zeros(len(boxes), dtype=bool)
+    for j in range(1, len(boxes)):
+        for i in np.flatnonzero(across[:j, j]):  # the more likely ones, in score order
+            if not dropped[i] and iou[i, j] > tolerance(boxes[i], boxes[j]):
+                dropped[j] = True
+                break
+    return tuple(d for d, gone in zip(boxes, dropped, strict=True) if not gone)

@@ -20,7 +20,7 @@ from service.boxes import box_corners
 from service.detection import Detection
 from service.errors import LaserNetError
 
-__all__ = ["render_topview"]
+__all__ = ["render_topview", "view_region"]
 
 _CLASS_COLOURS = {"vehicle": (255, 200, 0), "pedestrian": (255, 60, 200), "bike": (0, 230, 255)}
 _OTHER_COLOUR = (255, 255, 255)
@@ -34,6 +34,14 @@ _Z_COLOURS = np.array(
 def _height_colours(z: np.ndarray) -> np.ndarray:
     """uint8[N, 3] colours of heights z: float[N] metres (clamped to the anchors' range)."""
     return np.stack([np.interp(z, _Z_ANCHORS, _Z_COLOURS[:, i]) for i in range(3)], axis=-1).astype(np.uint8)
+
+
+def view_region(view: str) -> tuple[tuple[float, float], tuple[float, float]]:
+    """The (x_range, y_range) of :func:`render_topview` that shows what a detector sees (metres): the front
+    70 m × ±40 m for ``front`` (KITTI's evaluation region), ±70 m all around for ``full``."""
+    if view == "front":
+        return (0.0, 70.0), (-40.0, 40.0)
+    return (-70.0, 70.0), (-70.0, 70.0)
 
 
 def render_topview(

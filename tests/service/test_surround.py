@@ -155,6 +155,97 @@ def test_merged_quarters_match_the_reference(rng) -> None:
     assert len(merged) == sum(1 for q in per_quarter for d in q if azimuth_quarter(*d.center) == 0) - 3
 
 
+def reference_seams(merged, quarter_of, tolerance):
+    """Slow: in score order, drop a box whose IoU (one pair at a time) with a kept, more likely box of its
+    class from another quarter exceeds the tolerance."""
+    from service.boxes import rotated_iou_bev_paired
+
+    kept = []
+    for box in merged:
+        duplicate = any(
+            other.label == box.label
+            and quarter_of[id(other)] != quarter_of[id(box)]
+            and float(rotated_iou_bev_paired(np.array(other.corners), np.array(box.corners)))
+            > tolerance(other, box)
+            for other in kept
+        )
+        if not duplicate:
+            kept.append(box)
+    return kept
+
+
+def test_a_box_seen_from_two_quarters_is_kept_once_the_more_likely(rng) -> None:
+    """Across a quarter's edge the same car is found from both sides; the less likely box goes when the
+    two overlap more than the tolerance allows, against a pair-by-pair reference, and nothing goes
+    without a tolerance or between quarters' boxes of different classes."""
+    from service.boxes import box_corners
+
+    def box(x, y, heading, score, label="vehicle", size=(4.5, 1.9)):
+        corners = box_corners(np.array([[x, y]]), np.array([size]), np.array([heading]))[0]
+        d = random_detection(rng, label)
+        return dataclasses.replace(
+            d, center=(x, y), heading=heading, corners=tuple(map(tuple, corners)), score=score
+        )
+
+    front = box(10.0, 9.6, 0.8, 2.0)  # azimuth 43.8°: quarter 0
+    seen_again = box(9.7, 10.1, 0.78, 1.5)  # 46.2°: quarter 1, the same car
+    other_class = box(9.7, 10.1, 0.78, 1.4, label="bike", size=(1.8, 0.6))
+    per_quarter = [[front], [turn_detection(seen_again, -1), turn_detection(other_class, -1)], [], []]
+    assert [d.score for d in merge_quarters(per_quarter, lambda kept, other: 0.1)] == [2.0, 1.4]
+    assert [d.score for d in merge_quarters(per_quarter)] == [2.0, 1.5, 1.4]
+    assert [d.score for d in merge_quarters(per_quarter, lambda kept, other: 0.99)] == [2.0, 1.5, 1.4]
+    # the less likely one goes, whichever quarter it is in
+    swapped = [[dataclasses.replace(front, score=1.0)], per_quarter[1], [], []]
+    assert [d.score for d in merge_quarters(swapped, lambda kept, other: 0.1)] == [1.5, 1.4]
+
+    # many boxes near every edge, against the reference
+    quarter_boxes = []
+    for k in QUARTERS:
+        boxes = []
+        for _ in range(25):
+            angle = k * math.pi / 2 + math.pi / 4 * rng.choice([-1, 1]) + rng.normal(0, 0.02)
+            distance = rng.uniform(5, 40)
+            boxes.append(
+                box(
+                    distance * math.cos(angle),
+                    distance * math.sin(angle),
+                    rng.uniform(-3, 3),
+                    float(rng.uniform(0, 3)),
+                    label=str(rng.choice(["vehicle", "bike"])),
+                )
+            )
+        quarter_boxes.append([turn_detection(b, -k) for b in boxes])
+    tolerance = lambda kept, other: 0.05 + 0.1 * kept.sigma  # noqa: E731
+    merged = merge_quarters(quarter_boxes)
+    quarter_of = {}
+    for d in merged:
+        quarter_of[id(d)] = next(
+            k for k in QUARTERS if in_front_quarter(*turn_points(np.array([d.center]), -k)[0])
+        )
+    expected = reference_seams(merged, quarter_of, tolerance)
+    deduplicated = merge_quarters(quarter_boxes, tolerance)
+    assert [(d.score, d.center) for d in deduplicated] == [(d.score, d.center) for d in expected]
+    assert len(deduplicated) < len(merged), "some boxes should overlap across edges, or this test is void"
+
+
+def test_the_seam_tolerance_is_the_nms_rule_of_the_post_processing(tiny_model_path: Path, rng) -> None:
+    from service.nms import NmsMode
+    from service.surround import seam_tolerance
+
+    config = Detector(tiny_model_path, settings=DetectorSettings(warmup=False)).postprocess_config
+    a = dataclasses.replace(random_detection(rng, "vehicle"), sigma=0.3)
+    b = dataclasses.replace(random_detection(rng, "vehicle"), sigma=0.5)
+    w = dict(zip(config.class_names, config.mean_widths, strict=True))["vehicle"]
+    for mode in (NmsMode.ADAPTIVE_HARD, NmsMode.ADAPTIVE_SOFT):
+        adaptive = seam_tolerance(dataclasses.replace(config, nms=mode))
+        assert adaptive(a, b) == pytest.approx(0.8 / (2 * w - 0.8))
+    huge = dataclasses.replace(b, sigma=2 * w)
+    assert seam_tolerance(config)(a, huge) == 1.0  # σ that large: never the same object
+    for mode in (NmsMode.FIXED, NmsMode.SOFT):
+        fixed = seam_tolerance(dataclasses.replace(config, nms=mode, fixed_iou_threshold=0.25))
+        assert fixed(a, b) == 0.25
+
+
 def test_merging_nothing_gives_nothing_and_the_quarters_are_counted() -> None:
     assert merge_quarters([[], [], [], []]) == ()
     with pytest.raises(ValueError, match="one detection list per quarter"):
