@@ -18,7 +18,7 @@ def add_detector_options(
     unset_is_none: they default to None instead of ``[]`` / False, so that a caller whose settings also
         come from the environment (``serve``) can tell "not given" from "given". scope: a prefix for the
         help texts, e.g. ``"with --model: "``. surround: whether the command takes ``--surround``
-        (``evaluate`` scores the front 90° only, where surround changes nothing).
+        (``evaluate`` scores the front 90° only, which surround detects as the plain detector does).
     """
     p.add_argument(
         "--postprocess",

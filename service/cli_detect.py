@@ -89,13 +89,15 @@ def _cmd_detect(args: argparse.Namespace) -> int:
     )
     detector = Detector(model_path, settings=settings)
     if args.fov is not None and args.fov != detector.view:
-        raise LaserNetError(
-            f"--fov {args.fov}: the model {model_path} was exported for the {detector.metadata.image.fov!r} "
-            "field of view"
-            + (" and --surround turns the sweep to see all around" if args.surround else "")
-            + " (export another model for this one"
-            + (", or detect all around with this one: --surround)" if args.fov == "full" else ")")
-        )
+        fov = detector.metadata.image.fov
+        exported = f"the model {model_path} was exported for the {fov!r} field of view"
+        if args.surround:  # a front model all around; --fov front asks for the front alone
+            remedy = "--surround detects all around: leave it out to detect in the front alone"
+        elif args.fov == "full":
+            remedy = "detect all around with this model: --surround, or export another model"
+        else:
+            remedy = "export another model for this one"
+        raise LaserNetError(f"--fov {args.fov}: {exported}; {remedy}")
     try:
         result = detector.detect(sweep, ring_method=args.ring, decode_ms=decode_ms)
     except InvalidSweepError as exc:

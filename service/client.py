@@ -74,6 +74,8 @@ _FIELDS_WITH_RING = (*DEFAULT_FIELDS, "ring")
 #: A retry's back-off when the server asks no particular wait: from the first, doubling to the last.
 _FIRST_BACKOFF_S = 0.1
 _MAX_BACKOFF_S = 2.0
+#: The least time a retry must have left before the call's deadline to be sent.
+_MIN_ATTEMPT_S = 0.1
 _log = logging.getLogger("lasernet.client")
 _RING_METHODS = {
     "auto": detector_pb2.RING_METHOD_AUTO,
@@ -99,6 +101,7 @@ class ClientError(LaserNetError):
         *,
         error_type: str = "",
         retry_after_s: float | None = None,
+        retry_refused: bool = False,
     ) -> None:
         self.code = code
         self.details = details
@@ -110,13 +113,18 @@ class ClientError(LaserNetError):
         #: how long the server asks a retry to wait (its ``grpc-retry-pushback-ms``), seconds; None when it
         #: sent none
         self.retry_after_s = retry_after_s
+        #: the server said a retry cannot help (a negative pushback, gRFC A6: e.g. its model failed to load)
+        self.retry_refused = retry_refused
         super().__init__(message or f"{code.name} from {target}: {details}")
 
     @property
     def retryable(self) -> bool:
         """Whether the same request may succeed later or on another replica: UNAVAILABLE (unreachable, not
         ready, draining), or the server's own RESOURCE_EXHAUSTED (overloaded). Not a message over a size
-        limit, which gRPC refuses with RESOURCE_EXHAUSTED too, nor bad input."""
+        limit, which gRPC refuses with RESOURCE_EXHAUSTED too, nor bad input, nor a refusal whose pushback
+        says not to retry (:attr:`retry_refused`)."""
+        if self.retry_refused:
+            return False
         if self.code is grpc.StatusCode.UNAVAILABLE:
             return True
         return self.code is grpc.StatusCode.RESOURCE_EXHAUSTED and self.error_type == "overloaded"
@@ -396,6 +404,7 @@ def _after_attempts(error: ClientError, attempts: int) -> ClientError:
         f"{error} (the last of {attempts} attempts)",
         error_type=error.error_type,
         retry_after_s=error.retry_after_s,
+        retry_refused=error.retry_refused,
     )
 
 
@@ -432,8 +441,9 @@ class DetectorClient:
     UNAVAILABLE instead of leaving it waiting (the server takes a ping a second without complaint).
     retries: how many times a unary call (:meth:`detect`, :meth:`detect_request`, :meth:`model`) is sent
     again after a retryable error (:attr:`ClientError.retryable`: unreachable, not ready, draining,
-    overloaded; never bad input), waiting what the server asks (``grpc-retry-pushback-ms``) or backing off
-    exponentially from 0.1 s to 2 s, every attempt within the call's one ``timeout_s``; 0 (the default):
+    overloaded; never bad input), waiting what the server asks (``grpc-retry-pushback-ms``, plus up to 20 %)
+    or backing off exponentially from 0.1 s to 2 s, every attempt within the call's one ``timeout_s`` (one
+    with less than 0.1 s left is not sent: the last error is raised); 0 (the default):
     each error is the caller's. Streams are not retried (:func:`stream_sweeps` says what to resend).
     """
 
@@ -547,11 +557,16 @@ class DetectorClient:
         trailing = exc.trailing_metadata() if callable(getattr(exc, "trailing_metadata", None)) else None
         error_type = next((str(v) for k, v in trailing or () if k == ERROR_TYPE_KEY), "")
         pushback = next((str(v) for k, v in trailing or () if k == RETRY_PUSHBACK_KEY), "")
-        # gRFC A6: a pushback that is not a non-negative integer of milliseconds means "do not retry";
-        # this client then backs off on its own.
-        retry_after_s = int(pushback) / 1e3 if pushback.isdigit() else None
+        # gRFC A6: a pushback that is not a non-negative integer of milliseconds means "do not retry"
+        well_formed = pushback.isascii() and pushback.isdigit()
         return ClientError(
-            code, details, self.target, message, error_type=error_type, retry_after_s=retry_after_s
+            code,
+            details,
+            self.target,
+            message,
+            error_type=error_type,
+            retry_after_s=int(pushback) / 1e3 if well_formed else None,
+            retry_refused=bool(pushback) and not well_formed,
         )
 
     def _unary(self, call: Callable[[float], Any], *, timeout_s: float | None, what: str) -> Any:
@@ -569,11 +584,15 @@ class DetectorClient:
                 error = self._error(exc, timeout_s=timeout)
             if not error.retryable or attempt == self.retries:
                 raise _after_attempts(error, attempt + 1)
-            wait = error.retry_after_s
-            if wait is None:
+            if error.retry_after_s is not None:
+                # a little later than asked: the clients one overloaded server refused together do not
+                # all come back in the same millisecond
+                wait = error.retry_after_s * random.uniform(1.0, 1.2)
+            else:
                 wait = backoff * random.uniform(0.5, 1.0)
                 backoff = min(2 * backoff, _MAX_BACKOFF_S)
-            if time.monotonic() + wait >= deadline:
+            # an attempt left with next to no time would fail as DEADLINE_EXCEEDED and hide why
+            if time.monotonic() + wait + _MIN_ATTEMPT_S >= deadline:
                 raise _after_attempts(error, attempt + 1)
             _log.info(
                 "%s to %s: %s; retry %d of %d in %.2f s",
@@ -684,8 +703,9 @@ class DetectorClient:
                 than GetModel.
         """
         request = detector_pb2.GetModelRequest()
+        metadata = (*self._metadata, (REQUEST_ID_KEY, uuid.uuid4().hex)) if self.retries else self._metadata
         return self._unary(
-            lambda seconds: self._stub.GetModel(request, timeout=seconds, metadata=self._metadata),
+            lambda seconds: self._stub.GetModel(request, timeout=seconds, metadata=metadata),
             timeout_s=timeout_s,
             what="GetModel",
         )

@@ -103,7 +103,8 @@ class DetectionResult:
     #: caller's ``min_scores``); a class absent had none
     score_floors: Mapping[str, float] = field(default_factory=dict)
     #: post-processing stopped at the model's ``max_detections``: the list is full, and a box beyond it
-    #: might have passed too (score floors, ``min_scores``, leave fewer boxes to compete for it)
+    #: might have passed too (score floors, ``min_scores``, leave fewer boxes to compete for it); with
+    #: surround, some quarter's list was (each quarter keeps up to ``max_detections``, and only its own)
     truncated: bool = False
 
     def to_dict(self) -> dict[str, Any]:

@@ -27,7 +27,7 @@ from service.errors import InvalidSweepError
 from service.flip import flip_average, mirror_images
 from service.model_metadata import INPUT_NAME, OUTPUT_NAMES, ModelError, ModelMetadata
 from service.postprocess import PostprocessConfig, postprocess, with_overrides, with_score_floors
-from service.range_image import RangeImage, RowMode, build_range_image
+from service.range_image import RangeImage, RowMode, build_range_image, returns_of
 from service.rings import RING_METHODS, recover_rings
 from service.surround import QUARTERS, merge_quarters, seam_tolerance, turn_points
 from service.sweep import Sweep, read_sweep
@@ -276,7 +276,10 @@ class Detector:
         if self.settings.warmup:
             m = self.metadata
             try:
-                self._run(np.zeros((1, 5, m.height, m.width), dtype=np.float32))
+                # the batch one sweep runs as (four turned images with surround), so that the first
+                # request finds onnxruntime's buffers grown
+                batch = len(QUARTERS) if self.settings.surround else 1
+                self._run(np.zeros((batch, 5, m.height, m.width), dtype=np.float32))
             except ModelError as exc:
                 raise ModelError(f"{self.model_path}: the warm-up run failed: {exc}") from None
             except Exception as exc:  # onnxruntime's own types: a graph that loads but cannot run this image
@@ -352,10 +355,19 @@ class Detector:
         if self.metadata.image.row_mode is RowMode.UNIFORM:  # rows by elevation: no laser ids needed
             ring, method = sweep.ring, "none"
         else:
+            # The returns alone, as the range image takes them: no-return placeholders at the origin
+            # break the ring order the ids are recovered from. They keep id 0, and the image drops them.
+            returns = returns_of(sweep.points)
+            points = sweep.points if returns is None else sweep.points[returns]
+            given = sweep.ring if sweep.ring is None or returns is None else sweep.ring[returns]
             laser, method = recover_rings(
-                sweep.points[:, :3], method=ring_method, ring=sweep.ring, sensor=self.metadata.sensor
+                points[:, :3], method=ring_method, ring=given, sensor=self.metadata.sensor
             )
-            ring = laser.astype(np.int16)
+            if returns is None:
+                ring = laser.astype(np.int16)
+            else:
+                ring = np.zeros(sweep.num_points, dtype=np.int16)
+                ring[returns] = laser
         turned = [Sweep(points=turn_points(sweep.points, -k), ring=ring) for k in QUARTERS]
         images = [self._range_image(s, "field" if ring is not None else ring_method) for s in turned]
         return turned, images, method
@@ -364,7 +376,8 @@ class Detector:
         self, sweep: Sweep, *, ring_method: str = "auto"
     ) -> tuple[RangeImage, list[np.ndarray]]:
         """The range image of ``sweep`` and the network's four outputs for it (batch of one), so that a
-        caller can post-process one network run several ways (the inference ablation does)."""
+        caller can post-process one network run several ways (the inference ablation does). The model's
+        own view: ``surround`` does not apply here."""
         image = self._range_image(sweep, ring_method)
         return image, self._run(image.image[None])
 

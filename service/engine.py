@@ -602,6 +602,7 @@ class DetectionEngine:
             "providers": list(d.providers),
             "flip_average": d.settings.flip_average,
             "surround": d.settings.surround,
+            "view": d.view,  # where it finds objects: "front", or "full" (all around)
             "postprocess": _postprocess_info(d.postprocess_config),
             "heading_period_rad": m.heading_periods,
             # What a client must stay within (gRPC's GetModel answers them too): the published limits, as

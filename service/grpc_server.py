@@ -575,7 +575,7 @@ class _DetectorServicer(pb_grpc.DetectorServicer):
             self._answered("Detect", who, outcome, arrival, request.frame_id)
             return response
         self._answered("Detect", who, outcome, arrival, getattr(request, "frame_id", ""))
-        context.set_trailing_metadata(((REQUEST_ID_KEY, rid), *_error_metadata(outcome)))
+        context.set_trailing_metadata(((REQUEST_ID_KEY, rid), *_error_metadata(outcome, self._engine.state)))
         context.abort(code, message)
         raise AssertionError("context.abort returned")  # abort always raises
 
@@ -598,7 +598,7 @@ class _DetectorServicer(pb_grpc.DetectorServicer):
             log.debug("grpc GetModel from %s: ok", who)
             return response
         log.debug("grpc GetModel from %s: %s", who, outcome)
-        context.set_trailing_metadata(((REQUEST_ID_KEY, rid), *_error_metadata(outcome)))
+        context.set_trailing_metadata(((REQUEST_ID_KEY, rid), *_error_metadata(outcome, self._engine.state)))
         context.abort(code, message)
         raise AssertionError("context.abort returned")  # abort always raises
 
@@ -617,12 +617,13 @@ class _DetectorServicer(pb_grpc.DetectorServicer):
             sensor=m.sensor.name,
             exported_at=m.exported_at,
             providers=list(detector.providers),
-            max_detections=detector.postprocess_config.max_detections,
+            max_detections=detector.postprocess_config.max_detections or 0,  # None: no bound
             max_points=self._engine.settings.max_points,  # the engine's, as _check enforces
             max_message_bytes=s.grpc_max_message_bytes,
             stream_policy=s.stream_policy,
             stream_queue_size=s.stream_queue_size,
             request_timeout_s=s.request_timeout_s,
+            view=detector.view,
         )
 
     # ------------------------------------------------------------------ StreamDetect
@@ -661,7 +662,7 @@ class _DetectorServicer(pb_grpc.DetectorServicer):
             self._take_call()  # given back by release(), on every way out from here: the finally below
         except LaserNetError as exc:
             self._answered("StreamDetect", peer, outcome_of(exc), start)
-            context.set_trailing_metadata(_error_metadata(outcome_of(exc)))
+            context.set_trailing_metadata(_error_metadata(outcome_of(exc), self._engine.state))
             context.abort(status_code_of(exc), str(exc))
 
         try:
@@ -800,9 +801,17 @@ class _DetectorServicer(pb_grpc.DetectorServicer):
 _RETRYABLE = {"overloaded": "1000", "unavailable": "1000"}
 
 
-def _error_metadata(outcome: str) -> tuple[tuple[str, str], ...]:
-    """The trailing metadata of a refusal: its outcome, and a retry pushback when retrying can help."""
+#: The pushback that tells a retry policy not to retry (gRFC A6: a negative value): a model that failed to
+#: load stays failed until the process restarts.
+NO_RETRY_PUSHBACK = "-1"
+
+
+def _error_metadata(outcome: str, state: EngineState | None = None) -> tuple[tuple[str, str], ...]:
+    """The trailing metadata of a refusal: its outcome, and a retry pushback when retrying can help, or
+    the one that says it cannot (``state`` FAILED: the model failed to load)."""
     pushback = _RETRYABLE.get(outcome)
+    if outcome == "unavailable" and state is EngineState.FAILED:
+        pushback = NO_RETRY_PUSHBACK
     return ((ERROR_TYPE_KEY, outcome), *(((RETRY_PUSHBACK_KEY, pushback),) if pushback else ()))
 
 
@@ -898,7 +907,8 @@ def _add_detector_service(servicer: _DetectorServicer, server: grpc.Server) -> N
         "StreamDetect": grpc.stream_stream_rpc_method_handler(
             servicer.StreamDetect, request_deserializer=_parse_request, response_serializer=serialize
         ),
-        # An empty message: any well-formed bytes parse, so the generated deserializer does.
+        # An empty message: the generated deserializer (bytes that are no protobuf at all are gRPC's own
+        # INTERNAL "Exception deserializing request", as for any generated service).
         "GetModel": grpc.unary_unary_rpc_method_handler(
             servicer.GetModel,
             request_deserializer=pb.GetModelRequest.FromString,

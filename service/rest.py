@@ -265,7 +265,8 @@ class DetectResponseOut(BaseModel):
         default=False,
         description="post-processing stopped at the model's max_detections (GET /v2/models/lasernet): the "
         "list is full, and a box beyond it might have passed too (?min_scores= floors leave fewer boxes to "
-        "compete for it). Absent from a server older than this field",
+        "compete for it); with model.surround, some quarter's list was (each keeps up to max_detections of "
+        "its own). Absent from a server older than this field",
     )
 
 

@@ -57,8 +57,10 @@ def configure_logging(level: str, log_format: str = "text") -> None:
         handler.setFormatter(logging.Formatter("%(asctime)s %(levelname)s %(name)s: %(message)s"))
     logging.basicConfig(level=level.upper(), handlers=[handler], force=True)
     # A thread that dies of an exception prints its traceback over many lines of stderr, which a log
-    # shipper reading JSON cannot parse: in JSON mode it is one record, the traceback in one field.
-    threading.excepthook = _log_thread_exception if log_format == "json" else threading.__excepthook__
+    # shipper reading JSON cannot parse: in JSON mode it is one record, the traceback in one field. Text
+    # mode leaves the hook as it is (an embedding program's own, say).
+    if log_format == "json":
+        threading.excepthook = _log_thread_exception
 
 
 def _log_thread_exception(args: threading.ExceptHookArgs) -> None:

@@ -168,7 +168,8 @@ class ServiceSettings(BaseSettings):
         60.0,
         "a detection running longer than this makes /v2/health/live answer 503, so the orchestrator restarts "
         "a process whose onnxruntime or post-processing hangs (a detection cannot be interrupted, and its "
-        "slot is never given back); 0: liveness never fails. A sweep takes 0.1-0.5 s on 2 cores",
+        "slot is never given back); 0: liveness never fails. A sweep takes 0.1-0.5 s on 2 cores (0.3-0.5 s "
+        "with surround, 4 images a sweep)",
     )
 
     # --- access control (all optional; off by default for loopback development)

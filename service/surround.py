@@ -16,7 +16,8 @@ but its azimuth input channel then holds values it never saw in training, and ou
 it finds next to nothing (vehicle AP@40 0–4 against 27–48 turned, BENCHMARKS.md "Surround detection").
 
 Turns by multiples of 90° are exact in floating point (x, y swap and change sign), so the front quarter's
-boxes are the plain detector's to the bit.
+boxes are the plain detector's to the bit, but for seam duplicates dropped in favour of a more likely box
+from a neighbouring quarter.
 
                  +x (forward)
                    ▲   quarter 0: front
@@ -109,9 +110,25 @@ def turn_detection(detection: Detection, quarter_turns: int) -> Detection:
 def in_front_quarter(x: float, y: float) -> bool:
     """Whether a BEV point (metres, sensor frame) lies in the front quarter, azimuth [−45°, +45°) (the
     front range image's interval). The four quarters' tests, each in its turned frame, split the plane
-    exactly; the sensor's own position (0, 0) has no azimuth and is in none (:func:`merge_quarters` gives
-    it to the front)."""
+    exactly; the sensor's own position (0, 0) has no azimuth and is in none (:func:`quarter_of` gives it
+    to the front)."""
     return x > 0 and -x <= y < x
+
+
+def quarter_of(xy: np.ndarray) -> np.ndarray:
+    """The quarter (:data:`QUARTERS`: 0 front, 1 left, 2 back, 3 right) of each BEV point: the k whose
+    turned frame (the point turned by −k·90°) has it in the front quarter (:func:`in_front_quarter`), the
+    sensor's own position the front's.
+
+    xy: float[..., 2] metres, sensor frame. Returns int64[...] (an empty input gives an empty array).
+    """
+    xy = np.asarray(xy, dtype=np.float64)
+    x, y = xy[..., 0], xy[..., 1]
+    quarter = np.zeros(x.shape, dtype=np.int64)  # the front, and the origin
+    # (x, y) turned by −k·90°: k = 1 (y, −x), k = 2 (−x, −y), k = 3 (−y, x); each the front test
+    for k, (u, v) in ((1, (y, -x)), (2, (-x, -y)), (3, (-y, x))):
+        quarter[(u > 0) & (-u <= v) & (v < u)] = k
+    return quarter
 
 
 def seam_tolerance(config: PostprocessConfig) -> SeamTolerance:
@@ -134,34 +151,53 @@ def merge_quarters(
     per_quarter: for k = 0..3 (:data:`QUARTERS`), the detections of the sweep turned by −k·90°, in that
     turned frame. Each keeps those whose centre is in its front quarter (:func:`in_front_quarter`), turned
     back by +k·90°. tolerance: when given, a box whose BEV IoU with a more likely kept box of its class
-    from another quarter exceeds ``tolerance(kept, box)`` is dropped (the same object across a quarter's
-    edge; :func:`seam_tolerance`); None keeps every box. Returns them sorted by score, highest first (a
-    stable sort: equal scores keep quarter order). No bound of its own: each quarter's list is bounded by
-    the post-processing's ``max_detections``, as the plain detector's is, so the front quarter's boxes are
-    the plain detector's but for seam duplicates (one shared bound would drop the front's weaker boxes for
-    the other quarters' stronger ones).
+    from another quarter exceeds ``tolerance(kept, box)`` is dropped (the same object found from both sides
+    of a quarter's edge; :func:`seam_tolerance`); None keeps every box. Returns them sorted by score,
+    highest first (a stable sort: equal scores keep quarter order). No bound of its own: each quarter's
+    list is bounded by the post-processing's ``max_detections``, as the plain detector's is, so the front
+    quarter's boxes are the plain detector's but for seam duplicates (one shared bound would drop the
+    front's weaker boxes for the other quarters' stronger ones).
     """
     if len(per_quarter) != len(QUARTERS):
         raise ValueError(f"need one detection list per quarter ({len(QUARTERS)}), got {len(per_quarter)}")
-    kept = [
-        (turn_detection(d, k), k)
-        for k, detections in zip(QUARTERS, per_quarter, strict=True)
-        for d in detections
-        if in_front_quarter(*d.center) or (k == 0 and d.center == (0.0, 0.0))
-    ]
+    kept: list[tuple[Detection, int]] = []
+    for k, detections in zip(QUARTERS, per_quarter, strict=True):
+        if not detections:
+            continue
+        # in quarter k's own frame, the front is its quarter
+        front = quarter_of(np.array([d.center for d in detections], dtype=np.float64)) == 0
+        if k != 0:
+            front &= np.array([d.center != (0.0, 0.0) for d in detections])  # the sensor: the front's
+        kept += [(turn_detection(d, k), k) for d, mine in zip(detections, front, strict=True) if mine]
     kept.sort(key=lambda item: -item[0].score)
-    if tolerance is None or len(kept) < 2:
-        return tuple(d for d, _ in kept)
     boxes = [d for d, _ in kept]
-    # every pair at once: the IoU's bounds test leaves the exact computation to the few that meet
-    iou = rotated_iou_bev(*(np.array([d.corners for d in boxes], dtype=np.float64),) * 2)
-    quarter = np.array([k for _, k in kept])
-    label = np.array([d.label for d in boxes])
-    across = (quarter[:, None] != quarter[None, :]) & (label[:, None] == label[None, :]) & (iou > 0)
-    dropped = np.zeros(len(boxes), dtype=bool)
-    for j in range(1, len(boxes)):
-        for i in np.flatnonzero(across[:j, j]):  # the more likely ones, in score order
-            if not dropped[i] and iou[i, j] > tolerance(boxes[i], boxes[j]):
-                dropped[j] = True
-                break
+    if tolerance is None or len(boxes) < 2:
+        return tuple(boxes)
+    dropped = _seam_duplicates(boxes, np.array([k for _, k in kept]), tolerance)
     return tuple(d for d, gone in zip(boxes, dropped, strict=True) if not gone)
+
+
+def _seam_duplicates(boxes: Sequence[Detection], quarter: np.ndarray, tolerance: SeamTolerance) -> np.ndarray:
+    """bool[N]: the boxes (sorted by score) that a more likely kept box of their class from another quarter
+    overlaps beyond ``tolerance``. Two boxes each inside its own quarter's (closed, convex) wedge cannot
+    overlap, so only the pairs with a box that crosses its quarter's edge (a corner in another quarter) are
+    compared: a few of the hundreds of boxes."""
+    corners = np.array([d.corners for d in boxes], dtype=np.float64)  # [N, 4, 2]
+    crossing = np.flatnonzero((quarter_of(corners) != quarter[:, None]).any(axis=1))
+    dropped = np.zeros(len(boxes), dtype=bool)
+    if crossing.size == 0:
+        return dropped
+    iou = rotated_iou_bev(corners[crossing], corners)  # [C, N]; the bounds test skips far pairs
+    label = np.array([d.label for d in boxes])
+    rows, others = np.nonzero(
+        (iou > 0) & (quarter[crossing, None] != quarter[None, :]) & (label[crossing, None] == label[None, :])
+    )
+    # each overlapping pair once, as (more likely, less likely) indices in score order
+    pairs = {
+        (min(int(a), int(b)), max(int(a), int(b))): float(value)
+        for a, b, value in zip(crossing[rows], others, iou[rows, others], strict=True)
+    }
+    for (i, j), overlap in sorted(pairs.items(), key=lambda item: (item[0][1], item[0][0])):
+        if not dropped[j] and not dropped[i] and overlap > tolerance(boxes[i], boxes[j]):
+            dropped[j] = True
+    return dropped

@@ -179,7 +179,7 @@ class GetModelRequest(_message.Message):
     def __init__(self) -> None: ...
 
 class GetModelResponse(_message.Message):
-    __slots__ = ("model", "components_per_class", "image_height", "image_width", "image_fov", "sensor", "exported_at", "providers", "max_detections", "max_points", "max_message_bytes", "stream_policy", "stream_queue_size", "request_timeout_s")
+    __slots__ = ("model", "components_per_class", "image_height", "image_width", "image_fov", "sensor", "exported_at", "providers", "max_detections", "max_points", "max_message_bytes", "stream_policy", "stream_queue_size", "request_timeout_s", "view")
     MODEL_FIELD_NUMBER: _ClassVar[int]
     COMPONENTS_PER_CLASS_FIELD_NUMBER: _ClassVar[int]
     IMAGE_HEIGHT_FIELD_NUMBER: _ClassVar[int]
@@ -194,6 +194,7 @@ class GetModelResponse(_message.Message):
     STREAM_POLICY_FIELD_NUMBER: _ClassVar[int]
     STREAM_QUEUE_SIZE_FIELD_NUMBER: _ClassVar[int]
     REQUEST_TIMEOUT_S_FIELD_NUMBER: _ClassVar[int]
+    VIEW_FIELD_NUMBER: _ClassVar[int]
     model: ModelInfo
     components_per_class: _containers.RepeatedScalarFieldContainer[int]
     image_height: int
@@ -208,4 +209,5 @@ class GetModelResponse(_message.Message):
     stream_policy: str
     stream_queue_size: int
     request_timeout_s: float
-    def __init__(self, model: _Optional[_Union[ModelInfo, _Mapping]] = ..., components_per_class: _Optional[_Iterable[int]] = ..., image_height: _Optional[int] = ..., image_width: _Optional[int] = ..., image_fov: _Optional[str] = ..., sensor: _Optional[str] = ..., exported_at: _Optional[str] = ..., providers: _Optional[_Iterable[str]] = ..., max_detections: _Optional[int] = ..., max_points: _Optional[int] = ..., max_message_bytes: _Optional[int] = ..., stream_policy: _Optional[str] = ..., stream_queue_size: _Optional[int] = ..., request_timeout_s: _Optional[float] = ...) -> None: ...
+    view: str
+    def __init__(self, model: _Optional[_Union[ModelInfo, _Mapping]] = ..., components_per_class: _Optional[_Iterable[int]] = ..., image_height: _Optional[int] = ..., image_width: _Optional[int] = ..., image_fov: _Optional[str] = ..., sensor: _Optional[str] = ..., exported_at: _Optional[str] = ..., providers: _Optional[_Iterable[str]] = ..., max_detections: _Optional[int] = ..., max_points: _Optional[int] = ..., max_message_bytes: _Optional[int] = ..., stream_policy: _Optional[str] = ..., stream_queue_size: _Optional[int] = ..., request_timeout_s: _Optional[float] = ..., view: _Optional[str] = ...) -> None: ...

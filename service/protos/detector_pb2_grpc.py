@@ -32,7 +32,8 @@ class DetectorStub:
     it (or an id of its own) in Detect's trailing and StreamDetect's initial metadata, and its log lines about
     the call name it. A call the server refuses carries the trailing "lasernet-error-type" (the outcome:
     "overloaded", "unavailable", "invalid_argument", "unauthenticated", "deadline_exceeded", "internal") and,
-    when a retry can help ("overloaded", "unavailable"), "grpc-retry-pushback-ms" (gRPC's retry pushback, 1000).
+    when a retry can help ("overloaded", "unavailable"), "grpc-retry-pushback-ms" (gRPC's retry pushback, 1000);
+    -1 (gRPC's "do not retry") when the model failed to load, which only a restart of the server mends.
     A RESOURCE_EXHAUSTED without "lasernet-error-type" is gRPC's own (a message over the size limit): do not
     retry it.
     """
@@ -67,7 +68,8 @@ class DetectorServicer:
     it (or an id of its own) in Detect's trailing and StreamDetect's initial metadata, and its log lines about
     the call name it. A call the server refuses carries the trailing "lasernet-error-type" (the outcome:
     "overloaded", "unavailable", "invalid_argument", "unauthenticated", "deadline_exceeded", "internal") and,
-    when a retry can help ("overloaded", "unavailable"), "grpc-retry-pushback-ms" (gRPC's retry pushback, 1000).
+    when a retry can help ("overloaded", "unavailable"), "grpc-retry-pushback-ms" (gRPC's retry pushback, 1000);
+    -1 (gRPC's "do not retry") when the model failed to load, which only a restart of the server mends.
     A RESOURCE_EXHAUSTED without "lasernet-error-type" is gRPC's own (a message over the size limit): do not
     retry it.
     """
@@ -133,7 +135,8 @@ class Detector:
     it (or an id of its own) in Detect's trailing and StreamDetect's initial metadata, and its log lines about
     the call name it. A call the server refuses carries the trailing "lasernet-error-type" (the outcome:
     "overloaded", "unavailable", "invalid_argument", "unauthenticated", "deadline_exceeded", "internal") and,
-    when a retry can help ("overloaded", "unavailable"), "grpc-retry-pushback-ms" (gRPC's retry pushback, 1000).
+    when a retry can help ("overloaded", "unavailable"), "grpc-retry-pushback-ms" (gRPC's retry pushback, 1000);
+    -1 (gRPC's "do not retry") when the model failed to load, which only a restart of the server mends.
     A RESOURCE_EXHAUSTED without "lasernet-error-type" is gRPC's own (a message over the size limit): do not
     retry it.
     """

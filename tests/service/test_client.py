@@ -312,7 +312,21 @@ def test_a_client_with_retries_waits_out_an_overload_within_its_deadline_and_nev
     assert (refused("overloaded"), refused("invalid_argument")) == (2, 1)  # bad input is sent once
     retries = [r.getMessage() for r in caplog.records if r.name == "lasernet.client"]
     assert len(retries) == 1 and "'retried'" in retries[0]
-    assert "overloaded; retry 1 of 3 in 1.00 s" in retries[0]
+    assert re.search(r"overloaded; retry 1 of 3 in 1\.(0\d|1\d|20) s", retries[0]), retries[0]  # +0-20 %
+
+
+def test_a_client_with_retries_does_not_retry_a_server_whose_model_failed_to_load(tmp_path: Path) -> None:
+    engine = DetectionEngine(service_settings(model=tmp_path / "gone.onnx"))
+    with pytest.raises(LaserNetError):
+        engine.load()
+    with serving(engine) as server, DetectorClient(target(server), retries=5, timeout_s=WAIT_S) as c:
+        start = time.monotonic()
+        with pytest.raises(ClientError) as info:
+            c.model()
+        assert time.monotonic() - start < 0.5  # one attempt: no back-off
+    error = info.value
+    assert error.code is grpc.StatusCode.UNAVAILABLE and "failed to load" in str(error)
+    assert error.retry_refused and not error.retryable and "attempts" not in str(error)
 
 
 def test_a_client_with_retries_backs_off_from_an_unreachable_server_and_says_how_often_it_tried(

@@ -505,6 +505,7 @@ def test_get_model_answers_the_model_as_detect_names_it_and_the_limits_the_serve
     assert answer.stream_queue_size == limits["stream_queue_size"]
     assert answer.request_timeout_s == limits["request_timeout_s"]
     assert answer.stream_policy == rest["stream_policy"]
+    assert answer.view == rest["view"] == "front"  # the tiny model's own view, no surround
 
 
 def test_get_model_is_unavailable_until_the_model_is_loaded_and_answers_while_draining(
@@ -526,10 +527,14 @@ def test_get_model_is_unavailable_until_the_model_is_loaded_and_answers_while_dr
         engine.begin_drain()  # the model stays loaded while the server drains, as REST's metadata says
         assert stub.GetModel(pb.GetModelRequest(), timeout=WAIT_S).model.version
     with serving(failed) as server, grpc.insecure_channel(target(server)) as channel:
-        code, details = rpc_code(
-            lambda: pb_grpc.DetectorStub(channel).GetModel(pb.GetModelRequest(), timeout=WAIT_S)
-        )
+        stub = pb_grpc.DetectorStub(channel)
+        code, details = rpc_code(lambda: stub.GetModel(pb.GetModelRequest(), timeout=WAIT_S))
+        with pytest.raises(grpc.RpcError) as info:
+            stub.Detect(pb.DetectRequest(points=b"\0" * 16), timeout=WAIT_S)
     assert code is grpc.StatusCode.UNAVAILABLE and "failed to load" in details and "gone.onnx" in details
+    # a model that failed to load stays failed: the pushback says not to retry (gRFC A6, negative)
+    trailing = dict(info.value.trailing_metadata())
+    assert (trailing["lasernet-error-type"], trailing["grpc-retry-pushback-ms"]) == ("unavailable", "-1")
     # not a detection: the request metrics count Detect and StreamDetect only
     assert not any(
         s.labels.get("method") == "GetModel"

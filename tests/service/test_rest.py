@@ -1075,6 +1075,7 @@ def test_a_surround_server_says_so_and_answers_boxes_all_around(tiny_model_path:
     answer = response.json()
     assert_documented_answer(answer)
     assert answer["model"]["surround"] is True and metadata["surround"] is True
+    assert metadata["view"] == "full" and metadata["image"]["fov"] == "front"  # a front model all around
     expected = model.detect(sweep).detections
     assert any(d.center[0] < -5 for d in expected), "surround should find boxes behind, or this test is void"
     assert [d["center"] for d in answer["detections"]] == [list(d.center) for d in expected]

@@ -282,7 +282,7 @@ def test_an_unexpected_error_in_json_mode_is_one_json_line_with_its_traceback(
 
 def test_a_thread_that_dies_in_json_mode_logs_one_json_record(monkeypatch, capsys) -> None:
     """In JSON mode a thread's uncaught exception is one JSON record naming the thread (threading's own
-    hook would print a multi-line traceback); text mode gives the hook back."""
+    hook would print a multi-line traceback); text mode leaves a hook it finds alone."""
     import json
     import logging
 
@@ -305,8 +305,13 @@ def test_a_thread_that_dies_in_json_mode_logs_one_json_record(monkeypatch, capsy
     record = json.loads(lines[0])
     assert record["level"] == "ERROR" and "lasernet-test-worker" in record["message"]
     assert "ValueError: a bug in a worker" in record["exception"]
+
+    def embedders_hook(args: threading.ExceptHookArgs) -> None:
+        pass
+
+    threading.excepthook = embedders_hook
     configure_logging("info", "text")
-    assert threading.excepthook is threading.__excepthook__
+    assert threading.excepthook is embedders_hook
 
 
 def test_limits_that_refuse_a_max_points_sweep_are_logged_at_start_up(tiny_model_path):

@@ -122,6 +122,20 @@ def test_the_four_quarter_tests_split_the_plane_as_the_azimuth_does(rng) -> None
     assert not in_front_quarter(0.0, 0.0)
 
 
+def test_quarter_of_is_the_azimuths_quarter(rng) -> None:
+    from service.surround import quarter_of
+
+    points = rng.uniform(-50, 50, (3000, 2))
+    edges = np.array(
+        [[1.0, 1.0], [1.0, -1.0], [-1.0, -1.0], [-1.0, 1.0], [0.0, 3.0], [3.0, 0.0], [-3.0, 0.0]]
+    )
+    points = np.concatenate([points, edges, [[0.0, 0.0]]])
+    expected = [azimuth_quarter(x, y) for x, y in points[:-1]] + [0]  # the sensor: the front's
+    np.testing.assert_array_equal(quarter_of(points), expected)
+    np.testing.assert_array_equal(quarter_of(points.reshape(-1, 1, 2))[:, 0], expected)  # any leading shape
+    assert quarter_of(np.zeros((0, 2))).shape == (0,)
+
+
 def reference_merge(per_quarter):
     """Slow: each quarter's boxes back through the rotation matrix, kept where atan2 puts their centre in
     that quarter (the sensor's origin: the front), sorted by score."""
@@ -262,34 +276,115 @@ def all_around():
     return Sweep(simulate_frame(11, fov="full", stats=builtin_stats()).sweep.points)
 
 
+def surround_by_hand(plain: Detector, sweep: Sweep) -> list[Detection]:
+    """Slow surround: the plain detector on the sweep turned by the rotation matrix to face each quarter
+    (laser ids found once, on the returns of the sweep as it came), the boxes whose centre atan2 puts in
+    the turned frame's front turned back by the matrix, sorted by score, seam duplicates dropped pair by
+    pair by the post-processing's rule."""
+    from service.range_image import returns_of
+    from service.surround import seam_tolerance
+
+    n = sweep.num_points
+    returns = returns_of(sweep.points)
+    index = np.arange(n) if returns is None else returns
+    laser, _ = recover_rings(sweep.points[index, :3], sensor=plain.metadata.sensor)
+    ring = np.zeros(n, dtype=np.int16)
+    ring[index] = laser
+    kept, quarter_of_box = [], {}
+    for k in QUARTERS:
+        points = sweep.points.copy()
+        points[:, :2] = (sweep.points[:, :2].astype(np.float64) @ rotation(-k).T).astype(np.float32)
+        for d in plain.detect(Sweep(points=points, ring=ring), ring_method="field").detections:
+            mine = k == 0 if d.center == (0.0, 0.0) else azimuth_quarter(*d.center) == 0
+            if mine:
+                r = rotation(k)
+                back = dataclasses.replace(
+                    d,
+                    center=tuple(float(v) for v in r @ np.array(d.center)),
+                    corners=tuple(tuple(float(v) for v in c) for c in np.array(d.corners) @ r.T),
+                )
+                kept.append(back)
+                quarter_of_box[id(back)] = k
+    kept.sort(key=lambda d: -d.score)
+    return reference_seams(kept, quarter_of_box, seam_tolerance(plain.postprocess_config))
+
+
+def assert_same_boxes(got, expected) -> None:
+    assert [(d.label, d.score, d.sigma, d.num_points) for d in got] == [
+        (d.label, d.score, d.sigma, d.num_points) for d in expected
+    ]
+    for a, b in zip(got, expected, strict=True):
+        np.testing.assert_allclose(np.array(a.corners), np.array(b.corners), atol=1e-9)
+        np.testing.assert_allclose(a.center, b.center, atol=1e-9)
+
+
 def test_surround_is_the_plain_detector_on_each_quarter_turned_by_hand(
     tiny_model_path: Path, all_around: Sweep
 ) -> None:
-    """The surround answer of a sweep equals, box for box, the plain detector's on the sweep turned by the
-    rotation matrix to face each quarter (laser ids from the sweep as it came), its front-quarter boxes
-    turned back and sorted by score."""
+    """The surround answer of a sweep equals, box for box, the slow reference (:func:`surround_by_hand`),
+    and its front quarter's boxes are the plain detector's own."""
     plain = Detector(tiny_model_path, settings=DetectorSettings(warmup=False))
     surround = Detector(tiny_model_path, settings=DetectorSettings(warmup=False, surround=True))
     result = surround.detect(all_around)
-    laser, method = recover_rings(all_around.points[:, :3], sensor=plain.metadata.sensor)
-    per_quarter = []
-    for k in QUARTERS:
-        points = all_around.points.copy()
-        points[:, :2] = (all_around.points[:, :2].astype(np.float64) @ rotation(-k).T).astype(np.float32)
-        turned = Sweep(points=points, ring=laser.astype(np.int16))
-        per_quarter.append(plain.detect(turned, ring_method="field").detections)
-    expected = reference_merge(per_quarter)
     assert not result.truncated  # a few boxes a quarter: no bound in play
-    assert result.ring_method == method and result.num_points == all_around.num_points
-    assert [d.score for d in result.detections] == [score for score, *_ in expected]
-    assert [d.label for d in result.detections] == [label for *_, label in expected]
-    centres = np.array([d.center for d in result.detections]).reshape(-1, 2)
-    np.testing.assert_allclose(centres, np.array([c for _, _, c, _ in expected]).reshape(-1, 2), atol=1e-9)
+    assert result.ring_method == plain.detect(all_around).ring_method
+    assert result.num_points == all_around.num_points
+    assert_same_boxes(result.detections, surround_by_hand(plain, all_around))
     quarters = {azimuth_quarter(*d.center) for d in result.detections}
     assert len(quarters) > 1, "the tiny model should find boxes beyond the front, or this test is void"
-    # the front quarter's boxes are the plain detector's own, to the bit
     front = [d for d in plain.detect(all_around).detections if in_front_quarter(*d.center)]
     assert front and [d for d in result.detections if in_front_quarter(*d.center)] == front
+
+
+def test_surround_with_no_return_placeholders_finds_the_laser_ids_on_the_returns(
+    tiny_model_path: Path, all_around: Sweep
+) -> None:
+    """An organised cloud's no-return points at the origin do not change how the laser ids are found
+    (they break a ring's order): the same ring method as the plain detector, the reference's boxes."""
+    points = all_around.points.copy()
+    points[::50, :3] = 0.0
+    holes = Sweep(points=points)
+    plain = Detector(tiny_model_path, settings=DetectorSettings(warmup=False))
+    surround = Detector(tiny_model_path, settings=DetectorSettings(warmup=False, surround=True))
+    result = surround.detect(holes, ring_method="order")  # refused if the placeholders broke the order
+    assert result.ring_method == plain.detect(holes).ring_method == "order"
+    assert_same_boxes(result.detections, surround_by_hand(plain, holes))
+
+
+def test_surround_with_flip_averaging_flip_averages_each_quarter(
+    tiny_model_path: Path, all_around: Sweep
+) -> None:
+    flipped = Detector(tiny_model_path, settings=DetectorSettings(warmup=False, flip_average=True))
+    both = Detector(
+        tiny_model_path, settings=DetectorSettings(warmup=False, flip_average=True, surround=True)
+    )
+    expected = surround_by_hand(flipped, all_around)
+    assert expected
+    assert_same_boxes(both.detect(all_around).detections, expected)
+
+
+def test_the_detector_drops_a_box_found_again_across_a_quarters_edge(
+    tiny_model_path: Path, all_around: Sweep, rng
+) -> None:
+    """detect() merges the quarters with its post-processing's seam rule: the same car, found confidently
+    from the front image and from the left one, comes out once, the more likely box."""
+    from service.boxes import box_corners
+
+    def car(x, y, score):
+        corners = box_corners(np.array([[x, y]]), np.array([[4.5, 1.9]]), np.array([0.8]))[0]
+        return dataclasses.replace(
+            random_detection(rng, "vehicle"),
+            center=(x, y), heading=0.8, corners=tuple(map(tuple, corners)), score=score, sigma=0.1,
+        )  # fmt: skip
+
+    front, again = car(10.0, 9.6, 2.0), car(9.7, 10.1, 1.5)  # azimuth 43.8° and 46.2°
+    surround = Detector(tiny_model_path, settings=DetectorSettings(warmup=False, surround=True))
+    answers = {0: [front], 1: [turn_detection(again, -1)]}  # in each turned image's frame
+    surround._detections = lambda outputs, b, image, sweep, config: (tuple(answers.get(b, [])), False)
+    assert surround.detect(all_around).detections == (front,)
+    answers = {0: [dataclasses.replace(front, score=1.0)], 1: [turn_detection(again, -1)]}
+    kept = surround.detect(all_around).detections
+    assert [d.score for d in kept] == [1.5] and kept[0].center == pytest.approx(again.center)
 
 
 def test_max_detections_bounds_each_quarter_and_the_front_stays_the_plain_detectors(
@@ -325,9 +420,14 @@ def test_surround_on_an_empty_sweep_and_on_a_batch(tiny_model_path: Path, all_ar
     surround = Detector(tiny_model_path, settings=DetectorSettings(warmup=False, surround=True))
     empty = surround.detect(Sweep(points=np.zeros((0, 4), np.float32)))
     assert empty.detections == () and not empty.truncated
-    alone = surround.detect(all_around).detections
-    batch = surround.detect_batch([all_around, Sweep(points=np.zeros((0, 4), np.float32)), all_around])
-    assert [r.detections for r in batch] == [alone, (), alone]
+    from model_export.data.kitti_stats import builtin_stats
+    from model_export.data.simulator import simulate_frame
+
+    other = Sweep(simulate_frame(12, fov="full", stats=builtin_stats()).sweep.points)
+    sweeps = [all_around, Sweep(points=np.zeros((0, 4), np.float32)), other]
+    alone = [surround.detect(s).detections for s in sweeps]
+    assert alone[0] != alone[2]
+    assert [r.detections for r in surround.detect_batch(sweeps)] == alone  # each sweep its own four images
 
 
 def test_a_model_of_the_full_360_degrees_refuses_surround(tiny_model_path: Path, tmp_path: Path) -> None:
