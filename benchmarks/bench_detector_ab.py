@@ -2,7 +2,9 @@
 sweep: models (``--model``, repeatable) × malloc modes (``--malloc``: ``tuned`` is ``service/allocator.py``,
 what ``lasernet serve`` does; ``default`` is glibc's own behaviour) × flip averaging (``--flip-average
 off,on``: ``DetectorSettings.flip_average``, the network on the image and its mirror image; its rows say
-``[flip-averaged]`` after the model) × post-processing (``--postprocess-variant "NAME=VALUE ..."``,
+``[flip-averaged]`` after the model) × surround detection (``--surround off,on``:
+``DetectorSettings.surround``, the sweep turned to face each of its four quarters, one batch of four
+images; ``[surround]``) × post-processing (``--postprocess-variant "NAME=VALUE ..."``,
 repeatable: items as ``LASERNET_POSTPROCESS`` takes them, applied on top of the model's defaults; ``""``
 is the defaults; the rows name their items after the model).
 
@@ -15,8 +17,8 @@ pixels per class (p_c above the model's threshold: the points mean shift and fus
 class's K) and the detections returned, the first things to read when post-processing times differ.
 
 Usage: ``python benchmarks/bench_detector_ab.py [--model A.onnx [--model B.onnx]] [--malloc tuned,default]
-[--flip-average off,on] [--postprocess-variant "" --postprocess-variant "class_min_scores=[0.4,1,0.9]"]
-[--sweep F.bin] [--rounds 4] [--repeats 10]``
+[--flip-average off,on] [--surround off,on] [--postprocess-variant "" --postprocess-variant
+"class_min_scores=[0.4,1,0.9]"] [--sweep F.bin] [--rounds 4] [--repeats 10]``
 """
 
 from __future__ import annotations
@@ -68,7 +70,12 @@ def foreground_counts(
 
 
 def worker(
-    mode: str, model: Path | None, sweep: Path, flip_average: bool = False, postprocess: Sequence[str] = ()
+    mode: str,
+    model: Path | None,
+    sweep: Path,
+    flip_average: bool = False,
+    postprocess: Sequence[str] = (),
+    surround: bool = False,
 ) -> int:
     """Detect on request: reads a repeat count per stdin line, answers one JSON line of stage timings."""
     if mode == "tuned":
@@ -80,7 +87,9 @@ def worker(
     from service.detector import Detector, DetectorSettings, default_model_path
     from service.sweep import DEFAULT_FIELDS, sweep_from_bytes
 
-    settings = DetectorSettings(flip_average=flip_average, postprocess_overrides=tuple(postprocess))
+    settings = DetectorSettings(
+        flip_average=flip_average, postprocess_overrides=tuple(postprocess), surround=surround
+    )
     detector = Detector(model if model is not None else default_model_path(), settings=settings)
     data = sweep.read_bytes()
 
@@ -99,7 +108,8 @@ def worker(
         "foreground": foreground_counts(
             outputs[0][0], image.mask > 0, detector.postprocess_config.thresholds
         ),
-        "detections": len(detector.detections_from_outputs(outputs, image, points)),
+        # the answer's (with surround, the four quarters'); the foreground is the model's own image
+        "detections": len(detector.detect(points).detections),
     }
     print(json.dumps({"ready": True, **work}), flush=True)
     for line in sys.stdin:
@@ -135,20 +145,34 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--rounds", type=int, default=4)
     parser.add_argument("--repeats", type=int, default=10, help="detections per configuration and round")
     parser.add_argument("--worker", choices=MODES, default=None, help=argparse.SUPPRESS)
+    parser.add_argument(
+        "--surround", default="off", help="surround detection, comma-separated: off, on (default off)"
+    )
     parser.add_argument("--worker-flip-average", action="store_true", help=argparse.SUPPRESS)
+    parser.add_argument("--worker-surround", action="store_true", help=argparse.SUPPRESS)
     parser.add_argument("--worker-postprocess", action="append", default=[], help=argparse.SUPPRESS)
     args = parser.parse_args(argv)
     if not args.sweep.is_file():
         parser.error(f"{args.sweep} is not a file (pass --sweep)")
     if args.worker is not None:
         model = args.model[0] if args.model else None
-        return worker(args.worker, model, args.sweep, args.worker_flip_average, args.worker_postprocess)
+        return worker(
+            args.worker,
+            model,
+            args.sweep,
+            args.worker_flip_average,
+            args.worker_postprocess,
+            args.worker_surround,
+        )
     modes = [m.strip() for m in args.malloc.split(",") if m.strip()]
     if not modes or any(m not in MODES for m in modes):
         parser.error(f"--malloc takes {', '.join(MODES)}, comma-separated; got {args.malloc!r}")
     flips = [f.strip() for f in args.flip_average.split(",") if f.strip()]
     if not flips or any(f not in ("off", "on") for f in flips):
         parser.error(f"--flip-average takes off, on, comma-separated; got {args.flip_average!r}")
+    surrounds = [f.strip() for f in args.surround.split(",") if f.strip()]
+    if not surrounds or any(f not in ("off", "on") for f in surrounds):
+        parser.error(f"--surround takes off, on, comma-separated; got {args.surround!r}")
     variants: list[tuple[str, ...]] = []
     for text in args.postprocess_variant or [""]:
         try:
@@ -161,14 +185,15 @@ def main(argv: list[str] | None = None) -> int:
             parser.error(f"{model} is not a file")
 
     configs = [
-        (model, mode, flip == "on", variant)
+        (model, mode, flip == "on", around == "on", variant)
         for model in models
         for mode in modes
         for flip in flips
+        for around in surrounds
         for variant in variants
     ]
     workers = {}
-    for model, mode, flip, variant in configs:
+    for model, mode, flip, around, variant in configs:
         command = [
             sys.executable,
             str(Path(__file__).resolve()),
@@ -181,13 +206,15 @@ def main(argv: list[str] | None = None) -> int:
             command += ["--model", str(model)]
         if flip:
             command.append("--worker-flip-average")
+        if around:
+            command.append("--worker-surround")
         command += [f"--worker-postprocess={item}" for item in variant]
-        workers[(model, mode, flip, variant)] = subprocess.Popen(
+        workers[(model, mode, flip, around, variant)] = subprocess.Popen(
             command, stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True
         )
     timings = {config: {s: [] for s in STAGES} for config in configs}
-    peak: dict[tuple[Path | None, str, bool, tuple[str, ...]], float] = {}
-    work: dict[tuple[Path | None, str, bool, tuple[str, ...]], dict] = {}
+    peak: dict[tuple[Path | None, str, bool, bool, tuple[str, ...]], float] = {}
+    work: dict[tuple[Path | None, str, bool, bool, tuple[str, ...]], dict] = {}
     try:
         for config, process in workers.items():
             work[config] = json.loads(process.stdout.readline() or "{}")  # type: ignore[union-attr]
@@ -220,10 +247,11 @@ def main(argv: list[str] | None = None) -> int:
     )
     print("|---|---|" + "---:|" * (len(STAGES) + 1) + "---|---:|")
     for config in configs:
-        model, mode, flip, variant = config
+        model, mode, flip, around, variant = config
         cells = " | ".join(f"{statistics.median(timings[config][s]):.1f}" for s in STAGES)
         foreground = " / ".join(str(n) for n in work[config]["foreground"])
         name = f"{model or 'shipped'}" + (" [flip-averaged]" if flip else "")
+        name += " [surround]" if around else ""
         name += "".join(f" [{item}]" for item in variant)
         print(
             f"| {name} | {mode} | {cells} | {peak[config]:.0f} | {foreground} | "

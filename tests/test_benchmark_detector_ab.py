@@ -82,7 +82,7 @@ def _work(detector, sweep) -> tuple[str, int]:
             outputs[0][0], image.mask > 0, detector.postprocess_config.thresholds
         )
     assert sum(counts) > 0, "the tiny model must leave some foreground to count"
-    return " / ".join(str(n) for n in counts), len(detector.detections_from_outputs(outputs, image, points))
+    return " / ".join(str(n) for n in counts), len(detector.detect(points).detections)
 
 
 @pytest.mark.parametrize("copies", [2, 3])
@@ -127,6 +127,29 @@ def test_flip_average_off_and_on_are_two_configurations(tmp_path, tiny_model_pat
     assert counts[0] != counts[1]
     refused = _run(*common, "--flip-average", "maybe", check=False)
     assert refused.returncode == 2 and "--flip-average takes off, on" in refused.stderr
+
+
+def test_surround_off_and_on_are_two_configurations(tmp_path, tiny_model_path):
+    """--surround off,on: the model twice, the second row detecting all around (its detections the four
+    quarters', more than the front's on a 360° sweep); a value other than off or on is refused."""
+    from model_export.data.kitti_stats import builtin_stats
+    from model_export.data.simulator import simulate_frame
+    from service.detector import Detector, DetectorSettings
+
+    sweep = tmp_path / "all-around.bin"
+    points = simulate_frame(11, fov="full", stats=builtin_stats()).sweep.points
+    np.ascontiguousarray(points, dtype=np.float32).tofile(sweep)
+    common = ["--model", str(tiny_model_path), "--sweep", str(sweep)]
+    rows = _rows(_run(*common, "--surround", "off,on"), tiny_model_path)
+    assert [cells[0] for cells in rows] == [str(tiny_model_path), f"{tiny_model_path} [surround]"]
+    found = []
+    for cells, around in zip(rows, (False, True), strict=True):
+        _, detections = _work(Detector(tiny_model_path, settings=DetectorSettings(surround=around)), sweep)
+        assert int(cells[-1]) == detections
+        found.append(detections)
+    assert found[1] > found[0]
+    refused = _run(*common, "--surround", "maybe", check=False)
+    assert refused.returncode == 2 and "--surround takes off, on" in refused.stderr
 
 
 def test_postprocess_variants_are_configurations(tmp_path, tiny_model_path):
