@@ -260,9 +260,11 @@ def _json_logs(args: argparse.Namespace) -> bool:
     return chosen.strip().lower() == "json"
 
 
-def _fail(args: argparse.Namespace, message: str, json_logs: bool, *, traceback: bool = False) -> None:
-    """The command's one error line on stderr; a JSON object (as serve's log lines) in JSON mode, with the
-    exception being handled in its ``exception`` field when ``traceback``."""
+def _fail(
+    args: argparse.Namespace, message: str, json_logs: bool, *, traceback: bool = False, level: str = "ERROR"
+) -> None:
+    """The command's one error line on stderr; a JSON object (as serve's log lines) in JSON mode, at
+    ``level``, with the exception being handled in its ``exception`` field when ``traceback``."""
     if not json_logs:
         print(f"lasernet {args.command}: error: {message}", file=sys.stderr)
         return
@@ -272,7 +274,7 @@ def _fail(args: argparse.Namespace, message: str, json_logs: bool, *, traceback:
 
     record = logging.LogRecord(
         "lasernet.cli",
-        logging.ERROR,
+        logging.getLevelName(level),
         __file__,
         0,
         f"{args.command}: {message}",
@@ -304,7 +306,10 @@ def main(argv: Sequence[str] | None = None) -> int:
     except ModuleNotFoundError as exc:
         extra = _EXTRA_OF.get((exc.name or "").split(".")[0])
         if extra is None:
-            raise
+            if not json_logs:
+                raise
+            _fail(args, f"unexpected error: ModuleNotFoundError: {exc}", json_logs, traceback=True)
+            return 1
         _fail(
             args,
             f'this command needs {exc.name}, which this install leaves out: pip install "lasernet[{extra}]"',
@@ -314,7 +319,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     except KeyboardInterrupt:
         # Ctrl-C: what was written stays (the writers are atomic); no traceback. 130 as a shell reports it.
         if json_logs:
-            _fail(args, "interrupted", json_logs)
+            _fail(args, "interrupted", json_logs, level="WARNING")
         else:
             print(f"\nlasernet {args.command}: interrupted", file=sys.stderr)
         return 130

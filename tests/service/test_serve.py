@@ -277,7 +277,7 @@ def test_an_unexpected_error_in_json_mode_is_one_json_line_with_its_traceback(
     monkeypatch.setattr(service.server, "run", interrupted)  # Ctrl-C before serve's own handlers are set
     assert main(argv) == 130
     (line,) = capsys.readouterr().err.splitlines()
-    assert json.loads(line)["message"] == "serve: interrupted"
+    assert json.loads(line)["message"] == "serve: interrupted" and json.loads(line)["level"] == "WARNING"
 
 
 def test_a_thread_that_dies_in_json_mode_logs_one_json_record(monkeypatch, capsys) -> None:
