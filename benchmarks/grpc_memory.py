@@ -23,7 +23,8 @@ its documented REST bound; ``--streams 0`` measures them alone. The bound column
 
 Per configuration (``--policies``, ``--malloc``, ``--arenas``, ``--bdp``, ``--flip-average``
 (``LASERNET_FLIP_AVERAGE``: every detection runs the network on the image and its mirror image, so each of the
-``max_in_flight`` detections holds twice the network's buffers), ``--rest-uploads``; ``--rounds``
+``max_in_flight`` detections holds twice the network's buffers), ``--surround`` (``LASERNET_SURROUND``: four
+turned images a detection, so four times the network's buffers), ``--rest-uploads``; ``--rounds``
 servers each, interleaved; medians): the median latency of 20 unary ``Detect`` calls of the real sweep before
 the load (what the common path pays for the setting), the RSS at rest (after one warm-up detection of the
 frame, so a detection's own buffers are in it), the peak under load (sampled, and VmHWM), the growth (of the
@@ -32,7 +33,7 @@ bodies) and growth / bound.
 
 Usage: ``python benchmarks/grpc_memory.py [--streams 8] [--frame-mib 8] [--seconds 20]
 [--policies queue,drop-oldest] [--malloc tuned,default] [--arenas default,2] [--bdp off,on]
-[--flip-average off,on]
+[--flip-average off,on] [--surround off,on]
 [--rest-uploads 0,8] [--hold-s 3] [--rounds 3] [--model M.onnx] [--sweep F.bin]``
 """
 
@@ -243,6 +244,7 @@ def measure(
     bdp: str = "off",
     arenas: str = "default",
     flip: str = "off",
+    surround: str = "off",
     latency_points: bytes | None = None,
     delay_ms: float = 0.0,
     extra_env: dict[str, str] | None = None,
@@ -269,6 +271,7 @@ def measure(
         "LASERNET_MALLOC_TUNING": str(malloc == "tuned").lower(),
         "LASERNET_GRPC_BDP_PROBE": str(bdp == "on").lower(),
         "LASERNET_FLIP_AVERAGE": str(flip == "on").lower(),
+        "LASERNET_SURROUND": str(surround == "on").lower(),
         "LASERNET_GRPC_MAX_CONCURRENT_RPCS": str(max(streams, DEFAULT_RPCS)),
         "LASERNET_LOG_LEVEL": "info",  # the "listening:" line gives the ports
     }
@@ -281,9 +284,13 @@ def measure(
         with urllib.request.urlopen(
             f"http://127.0.0.1:{server.http_port}/v2/models/lasernet", timeout=10
         ) as reply:
-            served_flip = "on" if json.load(reply)["flip_average"] else "off"
+            served = json.load(reply)
+        served_flip = "on" if served["flip_average"] else "off"
         if served_flip != flip:
             raise SystemExit(f"asked for flip averaging {flip}, the server runs it {served_flip}")
+        served_surround = "on" if served.get("surround") else "off"
+        if served_surround != surround:
+            raise SystemExit(f"asked for surround {surround}, the server runs it {served_surround}")
         with grpc.insecure_channel(server.grpc, options=GRPC_OPTIONS) as channel:
             answer = detector_pb2_grpc.DetectorStub(channel).Detect(
                 detector_pb2.DetectRequest(frame_id="f", points=data), timeout=120
@@ -339,6 +346,7 @@ def measure(
         "bdp": bdp,
         "arenas": arenas,
         "flip": flip,
+        "surround": surround,
         "latency_ms": latency_ms,
         "delayed_ms": delayed_ms,
         "delay_ms": delay_ms,
@@ -388,19 +396,20 @@ def _mib(value: object) -> str:
 
 def table(rows: Sequence[dict[str, object]]) -> str:
     lines = [
-        "| policy | malloc | arenas | BDP probe | flip averaging | streams | REST uploads | queue "
+        "| policy | malloc | arenas | BDP probe | flip averaging | surround | streams | REST uploads | queue "
         "| frame MiB "
         "| unary ms, real sweep "
         "| the same over the delayed link "
         "| RSS at rest MiB | peak RSS MiB | VmHWM MiB | growth MiB (range) | bound MiB | growth / bound "
         "| answers, all rounds |",
-        "|---|---|---|---|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---|",
+        "|---|---|---|---|---|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---|",
     ]
     for r in rows:
         answers = ", ".join(f"{k.removeprefix('FRAME_STATUS_')} {v}" for k, v in sorted(r["answers"].items()))  # type: ignore[union-attr]
         low, high = r["growth_range"]  # type: ignore[misc]
         lines.append(
-            f"| {r['policy']} | {r['malloc']} | {r['arenas']} | {r['bdp']} | {r['flip']} | {r['streams']} "
+            f"| {r['policy']} | {r['malloc']} | {r['arenas']} | {r['bdp']} | {r['flip']} | {r['surround']} "
+            f"| {r['streams']} "
             f"| {r['rest_uploads']} "
             f"| {r['queue_size']} "
             f"| {r['frame_mib']:.2f} | {_ms(r['latency_ms'])} | {_ms(r['delayed_ms'])} | {r['rest_mib']:.0f} "
@@ -429,6 +438,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument(
         "--flip-average", default="off", help="off (the default) and/or on: LASERNET_FLIP_AVERAGE"
     )
+    parser.add_argument("--surround", default="off", help="off (the default) and/or on: LASERNET_SURROUND")
     parser.add_argument(
         "--arenas",
         default="default",
@@ -482,19 +492,23 @@ def main(argv: Sequence[str] | None = None) -> int:
     flips = args.flip_average.split(",")
     if any(f not in ("off", "on") for f in flips):
         parser.error(f"--flip-average takes off and/or on, comma-separated; got {args.flip_average!r}")
+    surrounds = args.surround.split(",")
+    if any(s not in ("off", "on") for s in surrounds):
+        parser.error(f"--surround takes off and/or on, comma-separated; got {args.surround!r}")
     configs = [
-        (policy, malloc, arenas, bdp, flip, uploads)
+        (policy, malloc, arenas, bdp, flip, around, uploads)
         for policy in args.policies.split(",")
         for malloc in args.malloc.split(",")
         for arenas in args.arenas.split(",")
         for bdp in args.bdp.split(",")
         for flip in flips
+        for around in surrounds
         for uploads in rest_counts
     ]
-    runs: dict[tuple[str, str, str, str, str, int], list[dict[str, object]]] = {c: [] for c in configs}
+    runs: dict[tuple[str, str, str, str, str, str, int], list[dict[str, object]]] = {c: [] for c in configs}
     for _ in range(args.rounds):  # interleaved, so a noisy minute falls on every configuration
-        for policy, malloc, arenas, bdp, flip, uploads in configs:
-            runs[(policy, malloc, arenas, bdp, flip, uploads)].append(
+        for policy, malloc, arenas, bdp, flip, around, uploads in configs:
+            runs[(policy, malloc, arenas, bdp, flip, around, uploads)].append(
                 measure(
                     args.model,
                     points,
@@ -506,6 +520,7 @@ def main(argv: Sequence[str] | None = None) -> int:
                     bdp=bdp,
                     arenas=arenas,
                     flip=flip,
+                    surround=around,
                     latency_points=sweep.tobytes(),
                     delay_ms=args.delay_ms,
                     extra_env=extra_env,

@@ -39,11 +39,11 @@ def test_the_command_measures_a_real_server(memory, kitti_bins, capsys):
     out = capsys.readouterr().out
     row = next(line for line in out.splitlines() if line.startswith("| queue |"))
     cells = [c.strip() for c in row.strip("|").split("|")]
-    assert cells[:9] == ["queue", "tuned", "default", "off", "off", "2", "0", "2", "0.50"]
-    assert float(cells[9]) > 0  # the unary latency of the real sweep
-    assert cells[10] == "—"  # no --delay-ms: the delayed link was not measured, and says so
+    assert cells[:10] == ["queue", "tuned", "default", "off", "off", "off", "2", "0", "2", "0.50"]
+    assert float(cells[10]) > 0  # the unary latency of the real sweep
+    assert cells[11] == "—"  # no --delay-ms: the delayed link was not measured, and says so
     # the kernel's peak RSS, which no spike between two samples escapes, is at least the sampled peak
-    assert float(cells[13]) >= float(cells[12]) >= float(cells[11]) > 0
+    assert float(cells[14]) >= float(cells[13]) >= float(cells[12]) > 0
     assert "OK " in cells[-1]  # frames were detected while the streams ran
 
 
@@ -57,6 +57,18 @@ def test_flip_averaging_is_a_configuration_the_server_runs(memory, kitti_bins, c
     with pytest.raises(SystemExit) as exit_info:
         memory.main([*argv, "--flip-average", "maybe"])
     assert exit_info.value.code == 2 and "--flip-average takes off and/or on" in capsys.readouterr().err
+
+
+def test_surround_is_a_configuration_the_server_runs(memory, kitti_bins, capsys):
+    """--surround off,on: two servers, the second with LASERNET_SURROUND, each row saying what its server
+    reported running."""
+    argv = ["--sweep", str(kitti_bins[0]), "--streams", "1", "--frame-mib", "0.5", "--seconds", "0.5"]
+    assert memory.main([*argv, "--rounds", "1", "--policies", "queue", "--surround", "off,on"]) == 0
+    rows = [line for line in capsys.readouterr().out.splitlines() if line.startswith("| queue |")]
+    assert [[c.strip() for c in row.strip("|").split("|")][5] for row in rows] == ["off", "on"]
+    with pytest.raises(SystemExit) as exit_info:
+        memory.main([*argv, "--surround", "maybe"])
+    assert exit_info.value.code == 2 and "--surround takes off and/or on" in capsys.readouterr().err
 
 
 def test_a_run_that_loads_nothing_is_refused(memory, kitti_bins, capsys):
@@ -74,7 +86,7 @@ def test_held_rest_bodies_load_the_same_server_and_are_answered(memory, kitti_bi
     assert memory.main([*argv, "--rounds", "1", "--policies", "queue"]) == 0  # 0: no client failed
     rows = [line for line in capsys.readouterr().out.splitlines() if line.startswith("| queue |")]
     cells = [[c.strip() for c in row.strip("|").split("|")] for row in rows]
-    assert [c[6] for c in cells] == ["0", "2"]
+    assert [c[7] for c in cells] == ["0", "2"]
     assert "REST" not in cells[0][-1] and "OK " in cells[0][-1]
     # each held body was answered, none lost: the bodies are zeros of more rows than max_points, so 400 once
     # decoded, or 503 while the stream held the detection slots
