@@ -89,8 +89,9 @@ class ServiceSettings(BaseSettings):
         default=False,
         description="detect all around with a model of the front 90° (the shipped ones): the sweep turned "
         "to face each of its four quarters, one batch through the network, each quarter's boxes turned back "
-        "(service.surround): four times the network's time (BENCHMARKS.md 'Surround detection'); off: the "
-        "model's own view",
+        "(service.surround): four times the network's time, ~166 MiB more peak memory per detection in "
+        "flight (BENCHMARKS.md 'Surround detection': size max_in_flight and the memory limit for it); off: "
+        "the model's own view",
     )
 
     # --- where to listen

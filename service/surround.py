@@ -13,11 +13,14 @@ likely one is dropped (:func:`seam_tolerance`).
 
 Why not one 360° image through the same network: it is fully convolutional along the width, so it runs,
 but its azimuth input channel then holds values it never saw in training, and outside the front quarter
-it finds next to nothing (vehicle AP@40 0–4 against 27–48 turned, BENCHMARKS.md "Surround detection").
+it finds next to nothing (vehicle AP@40 0–4.1 against 23.8–49.9 turned, BENCHMARKS.md "Surround detection").
 
-Turns by multiples of 90° are exact in floating point (x, y swap and change sign), so the front quarter's
-boxes are the plain detector's to the bit, but for seam duplicates dropped in favour of a more likely box
-from a neighbouring quarter.
+Turns by multiples of 90° are exact in floating point (x, y swap and change sign), so a box turned back is
+where its turned copy was. The front quarter is the sweep as it came, with the laser ids the plain detector
+finds, so its boxes are the plain detector's, but for seam duplicates dropped in favour of a more likely box
+from a neighbouring quarter, wherever the execution provider computes each image of a batch as it computes
+it alone (onnxruntime's CPU provider does, which the tests check; a GPU provider may pick other kernels for a
+batch of four).
 
                  +x (forward)
                    ▲   quarter 0: front

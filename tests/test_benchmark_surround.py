@@ -45,7 +45,63 @@ def test_a_box_behind_the_sensor_scores_in_the_back_quarter_only(surround_script
         assert (result.num_gt, result.num_tp, result.num_fp) == ((1, 1, 0) if name == "back" else (0, 0, 0))
 
 
-def test_a_run_scores_each_way_and_surrounds_front_is_the_plain_detectors(
+class _Oracle:
+    """A detector that answers each frame's ground truth itself (score 1), or only the boxes whose centre
+    lies in the front quarter."""
+
+    def __init__(self, frames, classes, *, front_only: bool) -> None:
+        from model_export.evaluation import GroundTruth
+        from service.detection import Detection
+        from service.surround import quarter_of
+
+        self._answers = {}
+        for frame in frames:
+            gt = GroundTruth.from_kitti_frame(frame, classes)
+            boxes = []
+            for corners, label in zip(gt.corners, gt.label, strict=True):
+                centre = corners.mean(axis=0)
+                if label < 0 or (front_only and quarter_of(centre) != 0):
+                    continue
+                boxes.append(
+                    Detection(
+                        label=classes[label], score=1.0, probability=1.0, center=tuple(centre), z=0.0,
+                        size=(1.0, 1.0, 1.0), heading=0.0, corners=tuple(map(tuple, corners)), sigma=0.1,
+                        variance=0.01, component=0, num_points=10,
+                    )
+                )  # fmt: skip
+            self._answers[id(frame.sweep)] = tuple(boxes)
+
+    def detect(self, sweep):
+        from types import SimpleNamespace
+
+        return SimpleNamespace(detections=self._answers[id(sweep)])
+
+
+def test_scoring_turns_boxes_and_truth_alike(surround_script, tmp_path, monkeypatch) -> None:
+    """A detector that answers the truth scores 100 in every quarter that has objects and all around; one
+    that answers the front's truth alone scores 100 in front and 0 in the others."""
+    from model_export.data.kitti import KittiDataset
+    from model_export.data.simulator import SIM_VAL, ensure_sim_val
+
+    monkeypatch.setenv("LASERNET_CACHE_DIR", str(tmp_path / "cache"))
+    dataset = KittiDataset(ensure_sim_val(frames=3, split=SIM_VAL, fov="full", progress=False))
+    frames = [dataset.load_frame(i) for i in dataset.frame_ids]
+    classes = ("vehicle", "pedestrian", "bike")
+    detectors = {
+        "surround": _Oracle(frames, classes, front_only=False),
+        "plain": _Oracle(frames, classes, front_only=True),
+    }
+    results = surround_script.score(frames, detectors, classes)
+    for region in (*surround_script.QUARTER_NAMES, "all around"):
+        vehicles = results[("surround", region)].get("vehicle")
+        assert vehicles.num_gt > 0, region  # the simulator puts vehicles in every quarter
+        assert vehicles.ap40 == pytest.approx(1.0), region
+        plain = results[("plain", region)].get("vehicle").ap40
+        assert plain == (pytest.approx(1.0) if region == "front" else 0.0) or region == "all around", region
+    assert 0 < results[("plain", "all around")].get("vehicle").ap40 < 1
+
+
+def test_a_run_scores_each_way_against_the_same_objects(
     surround_script, tiny_model_path, tmp_path, monkeypatch, capsys
 ) -> None:
     monkeypatch.setenv("LASERNET_CACHE_DIR", str(tmp_path / "cache"))

@@ -80,8 +80,9 @@ spec:
             # on another they took 1893, so about 2090 MiB there. Again on 2026-12-24 (model 0.9.3, another VM):
             # 2214 MiB, and 2268 with LASERNET_FLIP_AVERAGE=true. 2560Mi leaves 292-470 MiB for what that
             # load leaves out (valid JSON bodies decoded while others arrive: one decode peaks at 95 MiB).
-            # LASERNET_SURROUND=true (four images a detection) took the same load to 2528 MiB (2182 without,
-            # the same run): give it 3Gi or more, or lower LASERNET_MAX_IN_FLIGHT.
+            # LASERNET_SURROUND=true (four images a detection) took that load to 2528 MiB, 2182 without in
+            # the same run, and more is likely (it timed some REST bodies out): give it 3Gi or more, or
+            # lower LASERNET_MAX_IN_FLIGHT.
             requests:
               cpu: "2"
               memory: 2560Mi

@@ -28,14 +28,14 @@ if _version_not_supported:
 class DetectorStub:
     """Detects objects in LiDAR sweeps.
 
-    Metadata. A call may send "x-request-id" (1-128 of letters, digits and -_.:/+=@); the server answers under
-    it (or an id of its own) in Detect's trailing and StreamDetect's initial metadata, and its log lines about
-    the call name it. A call the server refuses carries the trailing "lasernet-error-type" (the outcome:
-    "overloaded", "unavailable", "invalid_argument", "unauthenticated", "deadline_exceeded", "internal") and,
-    when a retry can help ("overloaded", "unavailable"), "grpc-retry-pushback-ms" (gRPC's retry pushback, 1000);
-    -1 (gRPC's "do not retry") when the model failed to load, which only a restart of the server mends.
-    A RESOURCE_EXHAUSTED without "lasernet-error-type" is gRPC's own (a message over the size limit): do not
-    retry it.
+    Metadata. A call may send "x-request-id" (1-128 of letters, digits and -_.:/+=@); the server answers
+    under it (or an id of its own) in Detect's and GetModel's trailing and StreamDetect's initial metadata,
+    and its log lines about the call name it. A call the server refuses carries the trailing
+    "lasernet-error-type" (the outcome: "overloaded", "unavailable", "invalid_argument", "unauthenticated",
+    "deadline_exceeded", "internal") and, when a retry can help ("overloaded", "unavailable"),
+    "grpc-retry-pushback-ms" (gRPC's retry pushback, 1000); -1 (gRPC's "do not retry") when the model failed
+    to load, which only a restart of the server mends. A RESOURCE_EXHAUSTED without "lasernet-error-type" is
+    gRPC's own (a message over the size limit): do not retry it.
     """
 
     def __init__(self, channel):
@@ -64,14 +64,14 @@ class DetectorStub:
 class DetectorServicer:
     """Detects objects in LiDAR sweeps.
 
-    Metadata. A call may send "x-request-id" (1-128 of letters, digits and -_.:/+=@); the server answers under
-    it (or an id of its own) in Detect's trailing and StreamDetect's initial metadata, and its log lines about
-    the call name it. A call the server refuses carries the trailing "lasernet-error-type" (the outcome:
-    "overloaded", "unavailable", "invalid_argument", "unauthenticated", "deadline_exceeded", "internal") and,
-    when a retry can help ("overloaded", "unavailable"), "grpc-retry-pushback-ms" (gRPC's retry pushback, 1000);
-    -1 (gRPC's "do not retry") when the model failed to load, which only a restart of the server mends.
-    A RESOURCE_EXHAUSTED without "lasernet-error-type" is gRPC's own (a message over the size limit): do not
-    retry it.
+    Metadata. A call may send "x-request-id" (1-128 of letters, digits and -_.:/+=@); the server answers
+    under it (or an id of its own) in Detect's and GetModel's trailing and StreamDetect's initial metadata,
+    and its log lines about the call name it. A call the server refuses carries the trailing
+    "lasernet-error-type" (the outcome: "overloaded", "unavailable", "invalid_argument", "unauthenticated",
+    "deadline_exceeded", "internal") and, when a retry can help ("overloaded", "unavailable"),
+    "grpc-retry-pushback-ms" (gRPC's retry pushback, 1000); -1 (gRPC's "do not retry") when the model failed
+    to load, which only a restart of the server mends. A RESOURCE_EXHAUSTED without "lasernet-error-type" is
+    gRPC's own (a message over the size limit): do not retry it.
     """
 
     def Detect(self, request, context):
@@ -96,7 +96,7 @@ class DetectorServicer:
     def GetModel(self, request, context):
         """The model this server runs and its limits; answered while the model is loaded (a draining server
         answers it too). Errors: UNAVAILABLE (the model is still loading or failed to load; the message says
-        which), UNAUTHENTICATED (as Detect).
+        which), UNAUTHENTICATED (as Detect); UNIMPLEMENTED from a server older than this RPC.
         """
         context.set_code(grpc.StatusCode.UNIMPLEMENTED)
         context.set_details('Method not implemented!')
@@ -131,14 +131,14 @@ def add_DetectorServicer_to_server(servicer, server):
 class Detector:
     """Detects objects in LiDAR sweeps.
 
-    Metadata. A call may send "x-request-id" (1-128 of letters, digits and -_.:/+=@); the server answers under
-    it (or an id of its own) in Detect's trailing and StreamDetect's initial metadata, and its log lines about
-    the call name it. A call the server refuses carries the trailing "lasernet-error-type" (the outcome:
-    "overloaded", "unavailable", "invalid_argument", "unauthenticated", "deadline_exceeded", "internal") and,
-    when a retry can help ("overloaded", "unavailable"), "grpc-retry-pushback-ms" (gRPC's retry pushback, 1000);
-    -1 (gRPC's "do not retry") when the model failed to load, which only a restart of the server mends.
-    A RESOURCE_EXHAUSTED without "lasernet-error-type" is gRPC's own (a message over the size limit): do not
-    retry it.
+    Metadata. A call may send "x-request-id" (1-128 of letters, digits and -_.:/+=@); the server answers
+    under it (or an id of its own) in Detect's and GetModel's trailing and StreamDetect's initial metadata,
+    and its log lines about the call name it. A call the server refuses carries the trailing
+    "lasernet-error-type" (the outcome: "overloaded", "unavailable", "invalid_argument", "unauthenticated",
+    "deadline_exceeded", "internal") and, when a retry can help ("overloaded", "unavailable"),
+    "grpc-retry-pushback-ms" (gRPC's retry pushback, 1000); -1 (gRPC's "do not retry") when the model failed
+    to load, which only a restart of the server mends. A RESOURCE_EXHAUSTED without "lasernet-error-type" is
+    gRPC's own (a message over the size limit): do not retry it.
     """
 
     @staticmethod

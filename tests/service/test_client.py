@@ -279,6 +279,7 @@ def test_a_client_with_retries_waits_out_an_overload_within_its_deadline_and_nev
 ) -> None:
     engine = ready_engine(detector, GatedEngine, max_in_flight=1)
     caplog.set_level(logging.INFO, logger="lasernet.client")
+    caplog.set_level(logging.DEBUG, logger="lasernet.grpc")
     with (
         serving(engine) as server,
         DetectorClient(target(server)) as holder,
@@ -313,6 +314,45 @@ def test_a_client_with_retries_waits_out_an_overload_within_its_deadline_and_nev
     retries = [r.getMessage() for r in caplog.records if r.name == "lasernet.client"]
     assert len(retries) == 1 and "'retried'" in retries[0]
     assert re.search(r"overloaded; retry 1 of 3 in 1\.(0\d|1\d|20) s", retries[0]), retries[0]  # +0-20 %
+    # both attempts of the one call under one request id, in the server's lines
+    attempts = [
+        r.getMessage() for r in caplog.records if r.name == "lasernet.grpc" and "'retried'" in r.getMessage()
+    ]
+    ids = {re.search(r"\[request ([^\]]+)\]", line).group(1) for line in attempts}
+    assert len(attempts) == 2 and len(ids) == 1, attempts
+
+
+class _Refusal(grpc.RpcError):
+    """A refusal as grpc raises it: a status code, details and trailing metadata."""
+
+    def __init__(self, code: grpc.StatusCode, trailing: tuple[tuple[str, str], ...]) -> None:
+        self._code, self._trailing = code, trailing
+
+    def code(self) -> grpc.StatusCode:
+        return self._code
+
+    def details(self) -> str:
+        return "refused"
+
+    def trailing_metadata(self) -> tuple[tuple[str, str], ...]:
+        return self._trailing
+
+
+@pytest.mark.parametrize(
+    ("pushback", "after_s", "refused"),
+    [("1000", 1.0, False), ("0", 0.0, False), ("-1", None, True), ("abc", None, True), ("²", None, True),
+     (None, None, False)],
+)  # fmt: skip
+def test_the_servers_pushback_reads_as_a_wait_or_as_do_not_retry(pushback, after_s, refused) -> None:
+    """gRFC A6: a non-negative integer of milliseconds is the wait before a retry; anything else (negative,
+    not a number, digits that are not ASCII) says not to retry; none leaves the client its own back-off."""
+    trailing = (("lasernet-error-type", "overloaded"),) + (
+        (("grpc-retry-pushback-ms", pushback),) if pushback else ()
+    )
+    with DetectorClient("127.0.0.1:1") as c:
+        error = c._error(_Refusal(grpc.StatusCode.RESOURCE_EXHAUSTED, trailing))
+    assert (error.retry_after_s, error.retry_refused) == (after_s, refused)
+    assert error.retryable is not refused  # an overloaded server, unless it says not to retry
 
 
 def test_a_client_with_retries_does_not_retry_a_server_whose_model_failed_to_load(tmp_path: Path) -> None:

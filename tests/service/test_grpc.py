@@ -113,6 +113,9 @@ def test_a_surround_server_says_so_and_detects_with_it(tiny_model_path: Path) ->
     sweep = Sweep(simulate_frame(11, fov="full", stats=builtin_stats()).sweep.points)
     response = _assert_detect_equals_the_detector(model, "surround", sweep)
     assert response.model.surround and any(d.center_x < -5 for d in response.detections)
+    with serving(ready_engine(model)) as server, grpc.insecure_channel(target(server)) as channel:
+        answer = pb_grpc.DetectorStub(channel).GetModel(pb.GetModelRequest(), timeout=WAIT_S)
+    assert (answer.view, answer.image_fov, answer.model.surround) == ("full", "front", True)
 
 
 def test_a_flip_averaging_server_says_so_and_detects_with_it(tiny_model_path: Path) -> None:

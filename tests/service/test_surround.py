@@ -287,7 +287,8 @@ def surround_by_hand(plain: Detector, sweep: Sweep) -> list[Detection]:
     n = sweep.num_points
     returns = returns_of(sweep.points)
     index = np.arange(n) if returns is None else returns
-    laser, _ = recover_rings(sweep.points[index, :3], sensor=plain.metadata.sensor)
+    given = None if sweep.ring is None else sweep.ring[index]
+    laser, _ = recover_rings(sweep.points[index, :3], ring=given, sensor=plain.metadata.sensor)
     ring = np.zeros(n, dtype=np.int16)
     ring[index] = laser
     kept, quarter_of_box = [], {}
@@ -349,6 +350,22 @@ def test_surround_with_no_return_placeholders_finds_the_laser_ids_on_the_returns
     result = surround.detect(holes, ring_method="order")  # refused if the placeholders broke the order
     assert result.ring_method == plain.detect(holes).ring_method == "order"
     assert_same_boxes(result.detections, surround_by_hand(plain, holes))
+
+
+def test_a_sweep_with_its_own_ring_field_keeps_it_through_the_turns(
+    tiny_model_path: Path, all_around: Sweep
+) -> None:
+    """A sweep that carries its laser ids (and no-return placeholders) is detected with them: ring method
+    "field", the reference's boxes."""
+    plain = Detector(tiny_model_path, settings=DetectorSettings(warmup=False))
+    laser, _ = recover_rings(all_around.points[:, :3], sensor=plain.metadata.sensor)
+    points = all_around.points.copy()
+    points[::40, :3] = 0.0
+    ringed = Sweep(points=points, ring=laser.astype(np.int16))
+    surround = Detector(tiny_model_path, settings=DetectorSettings(warmup=False, surround=True))
+    result = surround.detect(ringed)
+    assert result.ring_method == plain.detect(ringed).ring_method == "field"
+    assert_same_boxes(result.detections, surround_by_hand(plain, ringed))
 
 
 def test_surround_with_flip_averaging_flip_averages_each_quarter(
