@@ -18,7 +18,9 @@ numpy only (no torch).
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
+import math
 import sys
 from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
@@ -207,10 +209,10 @@ def add_evaluate_command(subparsers: argparse._SubParsersAction) -> argparse.Arg
         help="BEV AP by range and difficulty of a model or of KITTI result files "
         "(KITTI layout, sim-val or sim-dev)",
         description=(
-            "BEV average precision (rotated IoU 0.7 vehicle, 0.5 pedestrian and bike) in the front 90° up "
-            "to 70 m, also by range (0-30, 30-50, 50-70 m) and KITTI difficulty, AP@40 and AP@11, of an ONNX "
-            "model (with the calibration of its σ) or of KITTI result files (label lines with a score; they "
-            "carry no σ, so no calibration)."
+            "BEV average precision (rotated IoU 0.7 vehicle, 0.5 pedestrian and bike) in the front 90° (or, "
+            "--region around, all around) up to 70 m, also by range (0-30, 30-50, 50-70 m) and KITTI "
+            "difficulty, AP@40 and AP@11, of an ONNX model (with the calibration of its σ) or of KITTI "
+            "result files (label lines with a score; they carry no σ, so no calibration)."
         ),
     )
     source = p.add_mutually_exclusive_group(required=True)
@@ -231,7 +233,14 @@ def add_evaluate_command(subparsers: argparse._SubParsersAction) -> argparse.Arg
         "--plots", default=None, metavar="DIR", help="also write pr_curves.png (and calibration.png)"
     )
     p.add_argument("--no-difficulty", action="store_true", help="skip the easy/moderate/hard levels")
-    add_detector_options(p, scope="with --model: ", surround=False)
+    add_detector_options(p, scope="with --model: ")
+    p.add_argument(
+        "--region",
+        choices=("front", "around"),
+        default="front",
+        help="where objects are scored: the front 90° (KITTI's view; the default) or all around (360°; "
+        "sim-val and sim-dev are then cast all around; a model of the front 90° needs --surround)",
+    )
     p.add_argument(
         "--kitti-results",
         default=None,
@@ -264,6 +273,7 @@ def _model_source(
     *,
     flip_average: bool = False,
     postprocess_overrides: Sequence[str] = (),
+    surround: bool = False,
 ) -> tuple[DetectionSource, tuple[str, ...]]:
     """Detections of a frame from an ONNX model run over its sweep (σ included; flip-averaged when asked,
     :mod:`service.flip`), optionally also written as KITTI result files with the model's own box bottoms
@@ -271,7 +281,9 @@ def _model_source(
     # onnxruntime is needed only when a model is evaluated
     from service.detector import Detector, DetectorSettings
 
-    settings = DetectorSettings(flip_average=flip_average, postprocess_overrides=tuple(postprocess_overrides))
+    settings = DetectorSettings(
+        flip_average=flip_average, postprocess_overrides=tuple(postprocess_overrides), surround=surround
+    )
     detector = Detector(model_path, settings=settings)
     class_names = tuple(detector.metadata.class_names)
     unknown = [name for name in class_names if name not in CLASS_NAMES]
@@ -300,23 +312,24 @@ def _model_source(
     return source, class_names
 
 
-def evaluation_data(data: str, frames: int | None) -> Path:
+def evaluation_data(data: str, frames: int | None, *, fov: str = "front") -> Path:
     """The KITTI-layout folder to score on: ``sim-val`` and ``sim-dev`` are generated (once, cached) on
-    demand; anything else is a folder."""
+    demand, cast over ``fov`` (``front``, or ``full``: objects labelled all around); anything else is a
+    folder."""
     from model_export.data.simulator import ensure_sim_val, eval_split
 
     split = eval_split(data)
     if split is None:
         return Path(data)
-    return ensure_sim_val(frames=500 if frames is None else frames, split=split)
+    return ensure_sim_val(frames=500 if frames is None else frames, split=split, fov=fov)
 
 
 def _cmd_evaluate(args: argparse.Namespace) -> int:
     config = EvalConfig(difficulty=not args.no_difficulty)  # result files: the default classes
     if args.frames is not None and args.frames < 1:
         raise LaserNetError(f"--frames must be >= 1, got {args.frames}")
-    if (args.flip_average or args.postprocess) and args.model is None:
-        flag = "--flip-average" if args.flip_average else "--postprocess"
+    if (args.flip_average or args.postprocess or args.surround) and args.model is None:
+        flag = "--flip-average" if args.flip_average else "--surround" if args.surround else "--postprocess"
         raise LaserNetError(f"{flag} needs --model (result files are detections already)")
     if args.kitti_results is not None and args.model is None:
         raise LaserNetError("--kitti-results writes a model's detections: it needs --model")
@@ -326,7 +339,8 @@ def _cmd_evaluate(args: argparse.Namespace) -> int:
     for flag, folder in (("--plots", args.plots), ("--kitti-results", args.kitti_results)):
         if folder is not None and Path(folder).exists() and not Path(folder).is_dir():
             raise LaserNetError(f"{flag} {folder} is a file; it names a folder to write into")
-    dataset = KittiDataset(evaluation_data(args.data, args.frames))
+    around = args.region == "around"
+    dataset = KittiDataset(evaluation_data(args.data, args.frames, fov="full" if around else "front"))
     if not dataset.label_dir.is_dir():
         raise DatasetError(f"{dataset.label_dir}: no labels to evaluate against")
     frame_ids = dataset.frame_ids
@@ -347,11 +361,14 @@ def _cmd_evaluate(args: argparse.Namespace) -> int:
             results,
             flip_average=args.flip_average,
             postprocess_overrides=args.postprocess,
+            surround=args.surround,
         )
         # a model's own classes, whatever their order (IoU 0.7 for vehicles, 0.5 for the others)
         config = EvalConfig.for_classes(class_names, difficulty=not args.no_difficulty)
     else:
         source = _result_file_source(Path(args.detections), config.class_names)
+    if around:
+        config = dataclasses.replace(config, half_fov=math.pi)
     frames_gt, frames_det, missing = [], [], 0
     progress = ProgressLine("evaluate", len(frame_ids), sys.stderr)
     try:
@@ -376,6 +393,8 @@ def _cmd_evaluate(args: argparse.Namespace) -> int:
     payload["data"] = str(args.data)
     payload["frames_without_results"] = missing
     payload["flip_average"] = bool(args.flip_average)
+    payload["surround"] = bool(args.surround)
+    payload["region"] = args.region
     payload["postprocess_overrides"] = list(args.postprocess)
     out.write_text(json.dumps(payload, indent=2, allow_nan=False) + "\n")
     print(format_table(result, metric="ap40"))

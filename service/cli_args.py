@@ -9,16 +9,12 @@ from pathlib import Path
 __all__ = ["add_detector_options", "add_sweep_options", "check_output_file"]
 
 
-def add_detector_options(
-    p: argparse.ArgumentParser, *, unset_is_none: bool = False, scope: str = "", surround: bool = True
-) -> None:
-    """Add ``--postprocess NAME=VALUE`` (repeatable), ``--flip-average`` and (``surround``) ``--surround``
-    to ``p``.
+def add_detector_options(p: argparse.ArgumentParser, *, unset_is_none: bool = False, scope: str = "") -> None:
+    """Add ``--postprocess NAME=VALUE`` (repeatable), ``--flip-average`` and ``--surround`` to ``p``.
 
     unset_is_none: they default to None instead of ``[]`` / False, so that a caller whose settings also
         come from the environment (``serve``) can tell "not given" from "given". scope: a prefix for the
-        help texts, e.g. ``"with --model: "``. surround: whether the command takes ``--surround``
-        (``evaluate`` scores the front 90° only, which surround detects as the plain detector does).
+        help texts, e.g. ``"with --model: "``.
     """
     p.add_argument(
         "--postprocess",
@@ -35,14 +31,13 @@ def add_detector_options(
         help=f"{scope}average the network over each image and its mirror image (twice the network time; "
         "service.flip)",
     )
-    if surround:
-        p.add_argument(
-            "--surround",
-            action="store_true",
-            default=None if unset_is_none else False,
-            help=f"{scope}detect all around with a front-90° model: the sweep turned to face each quarter "
-            "(four times the network time; service.surround)",
-        )
+    p.add_argument(
+        "--surround",
+        action="store_true",
+        default=None if unset_is_none else False,
+        help=f"{scope}detect all around with a front-90° model: the sweep turned to face each quarter "
+        "(four times the network time; service.surround)",
+    )
 
 
 def add_sweep_options(p: argparse.ArgumentParser) -> None:

@@ -1212,6 +1212,57 @@ def test_cli_evaluate_a_model_on_simulated_frames(tmp_path, capsys, monkeypatch)
     assert any((tmp_path / "cache").iterdir())
 
 
+def test_cli_evaluate_all_around_with_surround(tmp_path, capsys, monkeypatch):
+    """`--region around` scores the 360° (sim-val cast all around), `--surround` runs the model on each
+    quarter: the metrics are those of the surround Detector's detections against every object, and say
+    so; without `--surround` the front model misses what lies behind."""
+    pytest.importorskip("torch")
+    pytest.importorskip("onnxruntime")
+    import math
+
+    from model_export.data.simulator import SIM_VAL, ensure_sim_val
+    from model_export.evaluation import EvalConfig, FrameDetections, GroundTruth, evaluate
+    from service.cli import main
+    from service.detector import Detector, DetectorSettings
+    from tests.model_fixtures import export_tiny
+
+    monkeypatch.delenv("LASERNET_KITTI_STATS", raising=False)
+    monkeypatch.setenv("LASERNET_CACHE_DIR", str(tmp_path / "cache"))
+    model = export_tiny(tmp_path / "tiny.onnx")
+    base = ["evaluate", "--model", str(model), "--data", "sim-val", "--frames", "2", "--no-difficulty"]
+    out, plain_out = tmp_path / "around.json", tmp_path / "plain.json"
+    assert main([*base, "--region", "around", "--surround", "--out", str(out)]) == 0
+    assert main([*base, "--region", "around", "--out", str(plain_out)]) == 0
+    around, plain = json.loads(out.read_text()), json.loads(plain_out.read_text())
+    assert (around["surround"], around["region"], plain["surround"]) == (True, "around", False)
+    assert around["config"]["half_fov_deg"] == pytest.approx(180.0)
+
+    detector = Detector(model, settings=DetectorSettings(surround=True))
+    dataset = KittiDataset(ensure_sim_val(frames=2, split=SIM_VAL, fov="full", progress=False))
+    frames = [dataset.load_frame(i) for i in dataset.frame_ids]
+    names = detector.metadata.class_names
+    expected = evaluate(
+        [GroundTruth.from_kitti_frame(f, names) for f in frames],
+        [FrameDetections.from_detections(detector.detect(f.sweep).detections, names) for f in frames],
+        EvalConfig.for_classes(names, difficulty=False, half_fov=math.pi),
+    )
+    for name in names:
+        cell = around["levels"]["all"][name]["0-70"]
+        assert (cell["num_gt"], cell["num_tp"], cell["num_fp"]) == (
+            expected.get(name).num_gt, expected.get(name).num_tp, expected.get(name).num_fp
+        )  # fmt: skip
+    vehicles = [m["levels"]["all"]["vehicle"]["0-70"] for m in (around, plain)]
+    assert vehicles[0]["num_gt"] == vehicles[1]["num_gt"] > 0  # the same objects, all around
+    assert vehicles[0]["num_tp"] + vehicles[0]["num_fp"] > vehicles[1]["num_tp"] + vehicles[1]["num_fp"]
+    assert (
+        main(
+            ["evaluate", "--detections", str(tmp_path), "--data", "sim-val", "--surround", "--out", "x.json"]
+        )
+        == 2
+    )
+    assert "--surround needs --model" in capsys.readouterr().err
+
+
 def test_score_floors_at_a_curve_threshold_keep_what_the_curve_counts(tmp_path, monkeypatch, capsys):
     """What the operating points promise: the runtime's per-class score floors (``class_min_scores``,
     through ``--postprocess``) set to a threshold of the curve give exactly that point's true and false
