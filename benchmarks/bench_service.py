@@ -29,7 +29,7 @@ next to a bare grpcio server of the same proto that answers a fixed 100-detectio
 
 Usage: ``python benchmarks/bench_service.py [--model M.onnx] [--sweep F.bin] [--requests 50]
 [--stream-seconds 60] [--streams 1,2,4] [--throughput-seconds 15] [--quick] [--rest-overhead ROUNDS]
-[--malloc-ab ROUNDS] [--rounds 5]``
+[--malloc-ab ROUNDS] [--rounds 5] [--surround]``
 """
 
 from __future__ import annotations
@@ -621,6 +621,18 @@ def malloc_ab(model: Path | None, data: bytes, requests: int, rounds: int) -> in
     return 0
 
 
+def check_served_surround(http: str, asked: bool) -> None:
+    """Stop unless the server at ``http`` runs surround detection as asked (by its own account, GET
+    /v2/models/lasernet), so that no row is labelled with a setting the server did not run."""
+    import httpx
+
+    served = bool(httpx.get(f"{http}/v2/models/lasernet", timeout=10).json().get("surround"))
+    if served != asked:
+        raise SystemExit(
+            f"asked for surround {'on' if asked else 'off'}, the server runs it {'on' if served else 'off'}"
+        )
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--model", type=Path, default=None, help="the .onnx to serve (default: the shipped)")
@@ -634,6 +646,11 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--throughput-seconds", type=float, default=15.0)
     parser.add_argument("--window", type=int, default=2, help="frames outstanding per throughput stream")
     parser.add_argument("--quick", action="store_true", help="a smoke run: 5 requests, 5 s stream, 1 stream")
+    parser.add_argument(
+        "--surround",
+        action="store_true",
+        help="serve with surround detection (LASERNET_SURROUND: four turned images a sweep)",
+    )
     parser.add_argument(
         "--rest-overhead",
         type=int,
@@ -671,8 +688,10 @@ def main(argv: list[str] | None = None) -> int:
 
     from service.cpu import available_cpus
 
-    with Server(args.model, {"LASERNET_LOG_LEVEL": "info"}) as server:
+    env = {"LASERNET_LOG_LEVEL": "info", "LASERNET_SURROUND": str(args.surround).lower()}
+    with Server(args.model, env) as server:
         server.wait_ready()
+        check_served_surround(server.http, args.surround)
         unary = _unary(server, data, args.requests, args.rounds)
         stream = _stream(server, data, 10.0, args.stream_seconds, window=1)
         throughput = [
@@ -684,7 +703,8 @@ def main(argv: list[str] | None = None) -> int:
     print(
         f"{cpu_name()} ({platform.machine()}), {available_cpus()} CPUs, "
         f"onnxruntime {onnxruntime.__version__}; "
-        f"server `lasernet serve` (model {args.model or 'shipped'}) and client on the same machine\n"
+        f"server `lasernet serve` (model {args.model or 'shipped'}"
+        f"{', surround detection on' if args.surround else ''}) and client on the same machine\n"
     )
     print(f"sweep {args.sweep.name}: {len(data) // 16} points\n")
     print(

@@ -81,3 +81,22 @@ def test_unary_rows_take_turns_and_pool_their_rounds(service_script, monkeypatch
     # 2 requests a round, 3 rounds, pooled: the binary row ran 1st, 6th and 8th, so its median is 6.
     assert [r["p50"] for r in rows] == [6.0, 4.0, 5.0]
     assert [r["overhead"] for r in rows] == [5.0, 3.0, 4.0]
+
+
+def test_a_run_stops_when_the_server_does_not_run_surround_as_asked(service_script, tiny_model_path) -> None:
+    """The rows are labelled with what the server says it runs (a real REST server on loopback): asked for
+    surround, a plain server stops the run, and each server passes when asked for what it runs."""
+    from service.detector import Detector, DetectorSettings
+    from service.engine import DetectionEngine
+    from service.rest import create_app
+    from service.settings import ServiceSettings
+    from tests.service.rest_helpers import running_server
+
+    for surround in (False, True):
+        detector = Detector(tiny_model_path, settings=DetectorSettings(warmup=False, surround=surround))
+        engine = DetectionEngine(ServiceSettings(), detector=detector)
+        engine.load()
+        with running_server(create_app(engine=engine)) as url:
+            service_script.check_served_surround(url, surround)
+            with pytest.raises(SystemExit, match="asked for surround"):
+                service_script.check_served_surround(url, not surround)
