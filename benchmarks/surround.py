@@ -45,12 +45,12 @@ METHODS = ("plain", "surround", "one 360° image")
 
 
 def turned_xy(xy: np.ndarray, quarter_turns: int) -> np.ndarray:
-    """float64[..., 2] points turned counter-clockwise by ``quarter_turns`` × 90°, exactly (as
-    service.surround turns a sweep, here in float64 for boxes)."""
+    """float64[..., 2] points turned counter-clockwise by ``quarter_turns`` × 90°, exactly
+    (:func:`service.surround.turn_xy`, in float64 for boxes)."""
+    from service.surround import turn_xy
+
     xy = np.asarray(xy, dtype=np.float64)
-    x, y = xy[..., 0], xy[..., 1]
-    turned = ((x, y), (-y, x), (-x, -y), (y, -x))[quarter_turns % 4]
-    return np.stack(turned, axis=-1)
+    return np.stack(turn_xy(xy[..., 0], xy[..., 1], quarter_turns), axis=-1)
 
 
 def full_image_copy(model: Path, folder: Path) -> Path:

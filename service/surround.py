@@ -36,6 +36,7 @@ from __future__ import annotations
 import math
 from collections.abc import Callable, Sequence
 from dataclasses import replace
+from typing import Any
 
 import numpy as np
 
@@ -52,6 +53,7 @@ __all__ = [
     "seam_tolerance",
     "turn_detection",
     "turn_points",
+    "turn_xy",
 ]
 
 #: The IoU above which the less likely of two boxes (the second argument) of one class, found from two
@@ -60,6 +62,20 @@ SeamTolerance = Callable[[Detection, Detection], float]
 
 #: The quarters in the order their turned sweeps are batched: front, left, back, right.
 QUARTERS = (0, 1, 2, 3)
+
+
+def turn_xy(x: Any, y: Any, quarter_turns: int) -> tuple[Any, Any]:
+    """(x, y) turned counter-clockwise about z by ``quarter_turns`` × 90° (any integer; negative turns
+    clockwise), exactly: the coordinates swap and change sign. x, y: floats or arrays of any one shape
+    (metres); the result is of the same kind."""
+    k = quarter_turns % 4
+    if k == 0:
+        return x, y
+    if k == 1:
+        return -y, x
+    if k == 2:
+        return -x, -y
+    return y, -x
 
 
 def turn_points(points: np.ndarray, quarter_turns: int) -> np.ndarray:
@@ -74,19 +90,8 @@ def turn_points(points: np.ndarray, quarter_turns: int) -> np.ndarray:
     if points.ndim != 2 or points.shape[1] < 2:
         raise ValueError(f"points must be [N, C >= 2], got shape {points.shape}")
     out = np.array(points, dtype=np.float32, copy=True)
-    x, y = points[:, 0], points[:, 1]
-    k = quarter_turns % 4
-    if k == 1:
-        out[:, 0], out[:, 1] = -y, x
-    elif k == 2:
-        out[:, 0], out[:, 1] = -x, -y
-    elif k == 3:
-        out[:, 0], out[:, 1] = y, -x
+    out[:, 0], out[:, 1] = turn_xy(points[:, 0], points[:, 1], quarter_turns)
     return out
-
-
-def _turn_xy(x: float, y: float, k: int) -> tuple[float, float]:
-    return ((x, y), (-y, x), (-x, -y), (y, -x))[k]
 
 
 def _wrap(angle: float) -> float:
@@ -104,8 +109,8 @@ def turn_detection(detection: Detection, quarter_turns: int) -> Detection:
         return detection
     return replace(
         detection,
-        center=_turn_xy(*detection.center, k),
-        corners=tuple(_turn_xy(x, y, k) for x, y in detection.corners),
+        center=turn_xy(*detection.center, k),
+        corners=tuple(turn_xy(x, y, k) for x, y in detection.corners),
         heading=_wrap(detection.heading + k * math.pi / 2),
     )
 
@@ -128,8 +133,8 @@ def quarter_of(xy: np.ndarray) -> np.ndarray:
     xy = np.asarray(xy, dtype=np.float64)
     x, y = xy[..., 0], xy[..., 1]
     quarter = np.zeros(x.shape, dtype=np.int64)  # the front, and the origin
-    # (x, y) turned by −k·90°: k = 1 (y, −x), k = 2 (−x, −y), k = 3 (−y, x); each the front test
-    for k, (u, v) in ((1, (y, -x)), (2, (-x, -y)), (3, (-y, x))):
+    for k in QUARTERS[1:]:
+        u, v = turn_xy(x, y, -k)  # the front test in quarter k's turned frame
         quarter[(u > 0) & (-u <= v) & (v < u)] = k
     return quarter
 
