@@ -337,10 +337,7 @@ class Detector:
         return outputs
 
     def _range_image(self, sweep: Sweep, ring_method: str) -> RangeImage:
-        if ring_method not in RING_METHODS:
-            raise InvalidSweepError(
-                f"ring_method must be one of {', '.join(RING_METHODS)}, got {ring_method!r}"
-            )
+        _check_ring_method(ring_method)
         return build_range_image(sweep, self.metadata.sensor, self.metadata.image, ring_method=ring_method)
 
     def _quarter_images(self, sweep: Sweep, ring_method: str) -> tuple[list[Sweep], list[RangeImage], str]:
@@ -348,10 +345,7 @@ class Detector:
         and how the laser ids were found. The ids are found once, on the sweep as it came (recovering them
         from the point order depends on where a ring starts, which a turn moves), and travel with each turned
         copy as its ring field."""
-        if ring_method not in RING_METHODS:
-            raise InvalidSweepError(
-                f"ring_method must be one of {', '.join(RING_METHODS)}, got {ring_method!r}"
-            )
+        _check_ring_method(ring_method)  # before the ids are found with it
         if self.metadata.image.row_mode is RowMode.UNIFORM:  # rows by elevation: no laser ids needed
             ring, method = sweep.ring, "none"
         else:
@@ -479,6 +473,7 @@ class Detector:
         outputs = self._run(batch)
         network_ms = 1e3 * (time.perf_counter() - t)
         results = []
+        seams = seam_tolerance(config) if self.settings.surround else None
         b = 0
         for turned, images, _ in inputs:
             t = time.perf_counter()
@@ -487,7 +482,7 @@ class Detector:
                 found.append(self._detections(outputs, b, image, turned_sweep, config))
                 b += 1
             if self.settings.surround:
-                detections = merge_quarters([d for d, _ in found], seam_tolerance(config))
+                detections = merge_quarters([d for d, _ in found], seams)
                 truncated = any(quarter_truncated for _, quarter_truncated in found)
             else:
                 detections, truncated = found[0]
@@ -517,6 +512,12 @@ class Detector:
         t = time.perf_counter()
         sweep = read_sweep(path)
         return self.detect(sweep, ring_method=ring_method, decode_ms=1e3 * (time.perf_counter() - t))
+
+
+def _check_ring_method(ring_method: str) -> None:
+    """InvalidSweepError unless ``ring_method`` is one of :data:`service.rings.RING_METHODS`."""
+    if ring_method not in RING_METHODS:
+        raise InvalidSweepError(f"ring_method must be one of {', '.join(RING_METHODS)}, got {ring_method!r}")
 
 
 def _seven_bit_twin(path: Path, metadata: ModelMetadata) -> Path | None:
