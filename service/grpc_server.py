@@ -71,6 +71,7 @@ from collections.abc import Callable, Iterator, Mapping, Sequence
 from concurrent import futures
 from contextlib import ExitStack
 from dataclasses import dataclass
+from typing import NoReturn
 
 import grpc
 import numpy as np
@@ -80,12 +81,7 @@ from grpc_reflection.v1alpha import reflection
 
 from service.detection import Detection, DetectionResult
 from service.detector import Detector
-from service.engine import (
-    DetectionEngine,
-    EngineState,
-    check_frame_id,
-    outcome_of,
-)
+from service.engine import DetectionEngine, EngineState, check_frame_id, outcome_of
 from service.errors import (
     ERROR_TYPE_KEY,
     RETRY_PUSHBACK_KEY,
@@ -439,6 +435,23 @@ class _DetectorServicer(pb_grpc.DetectorServicer):
             self._engine.refusal_log.warning(log, "refused %s from %s: %s", method, who, exc)
             raise
 
+    def _refuse(
+        self,
+        context: grpc.ServicerContext,
+        outcome: str,
+        code: grpc.StatusCode,
+        message: str,
+        *,
+        rid: str | None = None,
+    ) -> NoReturn:
+        """End the call with ``code`` and ``message``, its trailing metadata a refusal's (the outcome and
+        the retry pushback, :func:`_error_metadata`) and, for the calls that answer their id there (Detect,
+        GetModel; a stream sent it up front), ``rid``."""
+        ids = () if rid is None else ((REQUEST_ID_KEY, rid),)
+        context.set_trailing_metadata((*ids, *_error_metadata(outcome, self._engine.state)))
+        context.abort(code, message)
+        raise AssertionError("context.abort returned")  # abort always raises
+
     @staticmethod
     def _identify(context: grpc.ServicerContext) -> tuple[str, str]:
         """The call's id (the client's ``x-request-id`` metadata when sound, :func:`request_id`), and who
@@ -575,9 +588,7 @@ class _DetectorServicer(pb_grpc.DetectorServicer):
             self._answered("Detect", who, outcome, arrival, request.frame_id)
             return response
         self._answered("Detect", who, outcome, arrival, getattr(request, "frame_id", ""))
-        context.set_trailing_metadata(((REQUEST_ID_KEY, rid), *_error_metadata(outcome, self._engine.state)))
-        context.abort(code, message)
-        raise AssertionError("context.abort returned")  # abort always raises
+        self._refuse(context, outcome, code, message, rid=rid)
 
     # ------------------------------------------------------------------ GetModel
     def GetModel(self, request: pb.GetModelRequest, context: grpc.ServicerContext) -> pb.GetModelResponse:
@@ -598,9 +609,7 @@ class _DetectorServicer(pb_grpc.DetectorServicer):
             log.debug("grpc GetModel from %s: ok", who)
             return response
         log.debug("grpc GetModel from %s: %s", who, outcome)
-        context.set_trailing_metadata(((REQUEST_ID_KEY, rid), *_error_metadata(outcome, self._engine.state)))
-        context.abort(code, message)
-        raise AssertionError("context.abort returned")  # abort always raises
+        self._refuse(context, outcome, code, message, rid=rid)
 
     def _get_model_response(self, detector: Detector) -> pb.GetModelResponse:
         m = detector.metadata
@@ -662,8 +671,7 @@ class _DetectorServicer(pb_grpc.DetectorServicer):
             self._take_call()  # given back by release(), on every way out from here: the finally below
         except LaserNetError as exc:
             self._answered("StreamDetect", peer, outcome_of(exc), start)
-            context.set_trailing_metadata(_error_metadata(outcome_of(exc), self._engine.state))
-            context.abort(status_code_of(exc), str(exc))
+            self._refuse(context, outcome_of(exc), status_code_of(exc), str(exc))
 
         try:
             with self._lock:
@@ -685,16 +693,14 @@ class _DetectorServicer(pb_grpc.DetectorServicer):
                     if queue.exhausted or not context.is_active():
                         return  # the client half-closed (all answered) or went away
                     error = _not_ready_error(self._engine, self._stopping)  # a drain or the server's stop
-                    context.set_trailing_metadata(_error_metadata("unavailable"))
-                    context.abort(status_code_of(error), str(error))
+                    self._refuse(context, "unavailable", status_code_of(error), str(error))
                 try:
                     response = self._answer(frame, queue, peer, call_deadline)
                 except _StreamClosed:
                     continue  # the next get() sees why
                 except NotReadyError as exc:
                     self._answered("StreamDetect", peer, "unavailable", None)
-                    context.set_trailing_metadata(_error_metadata("unavailable"))
-                    context.abort(status_code_of(exc), str(exc))
+                    self._refuse(context, "unavailable", status_code_of(exc), str(exc))
                 yield response
         finally:
             release()
@@ -806,7 +812,7 @@ _RETRYABLE = {"overloaded": "1000", "unavailable": "1000"}
 NO_RETRY_PUSHBACK = "-1"
 
 
-def _error_metadata(outcome: str, state: EngineState | None = None) -> tuple[tuple[str, str], ...]:
+def _error_metadata(outcome: str, state: EngineState) -> tuple[tuple[str, str], ...]:
     """The trailing metadata of a refusal: its outcome, and a retry pushback when retrying can help, or
     the one that says it cannot (``state`` FAILED: the model failed to load)."""
     pushback = _RETRYABLE.get(outcome)
