@@ -569,6 +569,14 @@ class DetectorClient:
             retry_refused=bool(pushback) and not well_formed,
         )
 
+    def _call_metadata(self, request_id: str | None) -> tuple[tuple[str, str], ...]:
+        """The metadata of one call: the API key, and ``request_id`` as ``x-request-id``; with retries and
+        no id of the caller's, one of the client's own, so that the server's lines about every attempt name
+        the same id (without, the server makes one)."""
+        if request_id is None and self.retries:
+            request_id = uuid.uuid4().hex
+        return self._metadata if request_id is None else (*self._metadata, (REQUEST_ID_KEY, request_id))
+
     def _unary(self, call: Callable[[float], Any], *, timeout_s: float | None, what: str) -> Any:
         """Run ``call(seconds_left)``, a unary gRPC call, once and then up to ``retries`` more times after
         a retryable error (:attr:`ClientError.retryable`), all within one deadline of ``timeout_s``. A retry
@@ -661,9 +669,7 @@ class DetectorClient:
                 f"got {request_id!r}"
             )
         self._check_size(request)
-        if request_id is None and self.retries:
-            request_id = uuid.uuid4().hex  # one id for every attempt: the server's lines of each name it
-        metadata = self._metadata if request_id is None else (*self._metadata, (REQUEST_ID_KEY, request_id))
+        metadata = self._call_metadata(request_id)
         return self._unary(
             lambda seconds: self._stub.Detect(request, timeout=seconds, metadata=metadata),
             timeout_s=timeout_s,
@@ -703,7 +709,7 @@ class DetectorClient:
                 than GetModel.
         """
         request = detector_pb2.GetModelRequest()
-        metadata = (*self._metadata, (REQUEST_ID_KEY, uuid.uuid4().hex)) if self.retries else self._metadata
+        metadata = self._call_metadata(None)
         return self._unary(
             lambda seconds: self._stub.GetModel(request, timeout=seconds, metadata=metadata),
             timeout_s=timeout_s,
@@ -964,9 +970,7 @@ def stream_sweeps(
     # One id for the call (a reconnect is a new call, a new id): the server's log lines about the stream
     # and its frames name it, and so does every StreamResult; the server's echo wins (a proxy may rewrite it).
     state["request_id"] = uuid.uuid4().hex
-    call = client._stub.StreamDetect(
-        requests(), metadata=(*client._metadata, (REQUEST_ID_KEY, state["request_id"]))
-    )
+    call = client._stub.StreamDetect(requests(), metadata=client._call_metadata(state["request_id"]))
 
     def receiver() -> None:
         try:
