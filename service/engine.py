@@ -191,7 +191,10 @@ class DetectionEngine:
     def __init__(self, settings: ServiceSettings, *, detector: Detector | None = None) -> None:
         self.settings = settings
         self.metrics = ServiceMetrics(summary_every_s=settings.request_summary_s or None)
-        self.metrics.set_limits({name: getattr(settings, name) for name in PUBLISHED_LIMITS})
+        #: The limits a client stays within, by setting name (:data:`PUBLISHED_LIMITS`): published as
+        #: ``lasernet_limit{name}`` and in the model metadata.
+        self.limits: dict[str, float] = {name: getattr(settings, name) for name in PUBLISHED_LIMITS}
+        self.metrics.set_limits(self.limits)
         self._detector = detector
         self._state = EngineState.STARTING
         self._failure: str | None = None
@@ -607,7 +610,7 @@ class DetectionEngine:
             "heading_period_rad": m.heading_periods,
             # What a client must stay within (gRPC's GetModel answers them too): the published limits, as
             # lasernet_limit{name} exposes them, and what a stream does beyond its queue.
-            "limits": {name: getattr(self.settings, name) for name in PUBLISHED_LIMITS},
+            "limits": dict(self.limits),
             "stream_policy": self.settings.stream_policy,
         }
 
