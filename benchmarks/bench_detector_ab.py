@@ -119,6 +119,14 @@ def worker(
     return 0
 
 
+def _off_on(parser: argparse.ArgumentParser, flag: str, text: str) -> list[str]:
+    """A comma-separated list of ``off`` and ``on`` (a configuration dimension); parser.error otherwise."""
+    values = [v.strip() for v in text.split(",") if v.strip()]
+    if not values or any(v not in ("off", "on") for v in values):
+        parser.error(f"{flag} takes off, on, comma-separated; got {text!r}")
+    return values
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument(
@@ -167,12 +175,8 @@ def main(argv: list[str] | None = None) -> int:
     modes = [m.strip() for m in args.malloc.split(",") if m.strip()]
     if not modes or any(m not in MODES for m in modes):
         parser.error(f"--malloc takes {', '.join(MODES)}, comma-separated; got {args.malloc!r}")
-    flips = [f.strip() for f in args.flip_average.split(",") if f.strip()]
-    if not flips or any(f not in ("off", "on") for f in flips):
-        parser.error(f"--flip-average takes off, on, comma-separated; got {args.flip_average!r}")
-    surrounds = [f.strip() for f in args.surround.split(",") if f.strip()]
-    if not surrounds or any(f not in ("off", "on") for f in surrounds):
-        parser.error(f"--surround takes off, on, comma-separated; got {args.surround!r}")
+    flips = _off_on(parser, "--flip-average", args.flip_average)
+    surrounds = _off_on(parser, "--surround", args.surround)
     variants: list[tuple[str, ...]] = []
     for text in args.postprocess_variant or [""]:
         try:

@@ -420,6 +420,14 @@ def table(rows: Sequence[dict[str, object]]) -> str:
     return "\n".join(lines)
 
 
+def _off_on(parser: argparse.ArgumentParser, flag: str, text: str) -> list[str]:
+    """A comma-separated list of ``off`` and/or ``on`` (a configuration dimension); parser.error otherwise."""
+    values = text.split(",")
+    if any(v not in ("off", "on") for v in values):
+        parser.error(f"{flag} takes off and/or on, comma-separated; got {text!r}")
+    return values
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--model", type=Path, default=None, help="the .onnx (default: the shipped model)")
@@ -489,12 +497,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         extra_env[key] = value
     sweep = np.fromfile(args.sweep, dtype="<f4").reshape(-1, 4)
     points = frame_points(sweep, int(args.frame_mib * MiB))
-    flips = args.flip_average.split(",")
-    if any(f not in ("off", "on") for f in flips):
-        parser.error(f"--flip-average takes off and/or on, comma-separated; got {args.flip_average!r}")
-    surrounds = args.surround.split(",")
-    if any(s not in ("off", "on") for s in surrounds):
-        parser.error(f"--surround takes off and/or on, comma-separated; got {args.surround!r}")
+    flips = _off_on(parser, "--flip-average", args.flip_average)
+    surrounds = _off_on(parser, "--surround", args.surround)
     configs = [
         (policy, malloc, arenas, bdp, flip, around, uploads)
         for policy in args.policies.split(",")
