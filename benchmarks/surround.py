@@ -71,17 +71,14 @@ def full_image_copy(model: Path, folder: Path) -> Path:
 
 
 def frame_detections(detections, classes: Sequence[str], quarter_turns: int = 0):
-    """:class:`FrameDetections` of a Detector's boxes, turned by ``quarter_turns``."""
+    """:class:`FrameDetections` of a Detector's boxes (as ``lasernet evaluate`` makes them), turned by
+    ``quarter_turns``."""
+    import dataclasses
+
     from model_export.evaluation import FrameDetections
 
-    if not detections:
-        return FrameDetections.empty()
-    corners = turned_xy(np.array([d.corners for d in detections], dtype=np.float64), quarter_turns)
-    return FrameDetections(
-        corners=corners,
-        label=np.array([classes.index(d.label) for d in detections]),
-        score=np.array([d.score for d in detections]),
-    )
+    found = FrameDetections.from_detections(detections, classes)
+    return dataclasses.replace(found, corners=turned_xy(found.corners, quarter_turns))
 
 
 def turned_truth(gt, quarter_turns: int):
