@@ -15,7 +15,10 @@ every random draw is keyed by ``g`` alone:
 - folder: position ``g`` falls in epoch ``e = g // N`` (N frames) and takes frame ``perm_e[g % N]`` of a
   permutation seeded by ``(seed, e)``: every frame once per epoch, spread over the processes;
 - augmentation of sample ``g`` draws from ``SeedSequence(seed, spawn_key=(AUGMENT_KEY, g))``, a key no
-  simulator split (0 train, 1 sim-val, 4 sim-dev) uses.
+  simulator split (0 train, 1 sim-val, 4 sim-dev) uses;
+- with ``data.turns``, which quarter simulated sample ``g`` faces (:func:`view_quarter`) draws from
+  ``SeedSequence(seed, spawn_key=(TURN_KEY, g))``; without, nothing is drawn, so the frames are those
+  of a run before the setting.
 
 Augmentation (:func:`augment`):
 
@@ -61,6 +64,7 @@ from service.sensor import SensorModel, default_sensor_model, load_sensor_model
 
 __all__ = [
     "AUGMENT_KEY",
+    "TURN_KEY",
     "Batch",
     "FolderBatchSampler",
     "FolderDataset",
@@ -81,12 +85,15 @@ __all__ = [
     "simulated_sample",
     "simulator_classes",
     "simulator_config",
+    "view_quarter",
 ]
 
 #: spawn_key[0] of the augmentation seeds (the simulator's splits use 0, 1 and 4).
 AUGMENT_KEY = 2
 #: spawn_key[0] of the folder epochs' permutations.
 EPOCH_KEY = 3
+#: spawn_key[0] of the quarter a simulated training frame faces (``data.turns``; 5 is sim-calib's split).
+TURN_KEY = 6
 
 
 class Sample(NamedTuple):
@@ -238,13 +245,32 @@ def simulator_config(data: DataConfig) -> SimConfig:
     return SimConfig(scene=SceneConfig(vulnerable_draws=data.vulnerable_draws))
 
 
-def simulated_sample(spec: ImageSpec, seed: int, index: int, sim: SimConfig | None = None) -> Sample:
+def view_quarter(seed: int, position: int, turns: float) -> int:
+    """The quarter (0 front, 1 left, 2 back, 3 right) simulated sample ``position`` of data seed ``seed``
+    faces when a share ``turns`` of the frames face the other three (``data.turns``): 0 with probability
+    1 − turns, else each of 1, 2, 3 alike. Draws nothing when ``turns`` is 0."""
+    if turns <= 0.0:
+        return 0
+    rng = np.random.default_rng(np.random.SeedSequence(int(seed), spawn_key=(TURN_KEY, int(position))))
+    if rng.random() >= turns:
+        return 0
+    return 1 + int(rng.integers(3))
+
+
+def simulated_sample(
+    spec: ImageSpec, seed: int, index: int, sim: SimConfig | None = None, *, quarter: int = 0
+) -> Sample:
     """Simulated frame ``index`` of data seed ``seed`` (train split) as an un-augmented sample.
 
-    ``sim``: the simulator's config (None: the default, which sim-val is written with).
+    ``sim``: the simulator's config (None: the default, which sim-val is written with). ``quarter``: the
+    quarter of the scene the front view faces (:func:`model_export.data.simulator.simulate_frame`).
     """
     frame = simulate_frame(
-        frame_seed(seed, index, TRAIN_SPLIT), sensor=spec.sensor, fov=spec.range_config.fov, config=sim
+        frame_seed(seed, index, TRAIN_SPLIT),
+        sensor=spec.sensor,
+        fov=spec.range_config.fov,
+        config=sim,
+        quarter=quarter,
     )
     image = build_range_image(frame.sweep, spec.sensor, spec.range_config).image
     boxes = boxes_to_array(frame.boxes) if frame.boxes else np.zeros((0, 7))
@@ -280,6 +306,7 @@ class SimulatorDataset(IterableDataset):
         world_size: int = 1,
         start_batch: int = 0,
         sim: SimConfig | None = None,
+        turns: float = 0.0,
     ) -> None:
         super().__init__()
         if batch_size < 1 or not 0 <= rank < world_size or start_batch < 0:
@@ -295,6 +322,7 @@ class SimulatorDataset(IterableDataset):
         self.world_size = world_size
         self.start_batch = start_batch
         self.sim = sim
+        self.turns = turns
 
     def positions(self, batch: int) -> list[int]:
         """The global sample positions of local batch ``batch`` (with paired flips: its frames)."""
@@ -303,7 +331,8 @@ class SimulatorDataset(IterableDataset):
 
     def samples(self, position: int) -> list[Sample]:
         """The batch entries of ``position``: its augmented sample, or with paired flips the pair."""
-        sample = simulated_sample(self.spec, self.seed, position, self.sim)
+        quarter = view_quarter(self.seed, position, self.turns)
+        sample = simulated_sample(self.spec, self.seed, position, self.sim, quarter=quarter)
         if self.augment is None:
             return [sample]
         wrap = self.spec.range_config.fov == "full"
@@ -465,6 +494,7 @@ def make_loader(
             world_size=world_size,
             start_batch=start_batch,
             sim=simulator_config(data),
+            turns=data.turns,
         )
         return DataLoader(dataset, batch_size=None, num_workers=data.workers, **options)
     folder = FolderDataset(data.folder, spec, augment=augment_config, seed=data.seed)

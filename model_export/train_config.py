@@ -76,6 +76,12 @@ class DataConfig:
     vulnerable_draws: simulator only: extra draws of pedestrians and cyclists per direction
         (:attr:`model_export.data.scene.SceneConfig.vulnerable_draws`; 0, the default, simulates
         frames as sim-val's).
+    turns: simulator, front view only: the share of frames cast facing another quarter of the scene
+        (left, back or right, each a third of them) and turned so that it lies in front, as surround
+        detection turns a sweep (:func:`model_export.data.simulator.simulate_frame`'s ``quarter``).
+        The scenes hold objects all around, and a front-view model trained on the front alone meets
+        cars along the road beside it only at inference. 0 (the default): every frame faces forward,
+        as sim-val's.
     """
 
     source: str = "simulator"
@@ -87,6 +93,7 @@ class DataConfig:
     rows: int | None = None
     sensor: str | None = None
     vulnerable_draws: int = 0
+    turns: float = 0.0
 
     def __post_init__(self) -> None:
         if self.source not in DATA_SOURCES:
@@ -104,6 +111,13 @@ class DataConfig:
             raise ConfigError("data.seed, data.workers and data.vulnerable_draws must be ≥ 0")
         if self.vulnerable_draws and self.source != "simulator":
             raise ConfigError("data.vulnerable_draws adds simulated objects: it needs source = simulator")
+        if not 0.0 <= self.turns <= 1.0:
+            raise ConfigError(f"data.turns is a share of the frames, in [0, 1]; got {self.turns}")
+        if self.turns and (self.source != "simulator" or self.fov != "front"):
+            raise ConfigError(
+                "data.turns casts the simulator's scenes facing other quarters: it needs source = "
+                f'simulator and fov = "front" (source is {self.source!r}, fov {self.fov!r})'
+            )
         for name in ("columns", "rows"):
             value = getattr(self, name)
             if value is not None and value < 2:

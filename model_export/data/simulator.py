@@ -56,6 +56,7 @@ from service.errors import InvalidSweepError, LaserNetError
 from service.progress import ProgressLine
 from service.range_image import RangeImageConfig, column_of_azimuth
 from service.sensor import SensorModel, default_sensor_model, load_sensor_model
+from service.surround import QUARTERS, turn_xy
 from service.sweep import DEFAULT_MAX_POINTS, Sweep, read_sweep, write_kitti_bin
 
 #: 2 (2026-12-22): front frames label the objects the front image shows, centres beyond ±45° included.
@@ -165,13 +166,18 @@ def frame_seed(seed: int, index: int, split: int = TRAIN_SPLIT) -> np.random.See
 
 
 @functools.lru_cache(maxsize=8)
-def _ray_grid(sensor: SensorModel, fov: str, margin_deg: float, firings: int | None) -> RayGrid:
+def _ray_grid(
+    sensor: SensorModel, fov: str, margin_deg: float, firings: int | None, quarter: int = 0
+) -> RayGrid:
     # a fixed per-laser phase (not per frame): it is a property of the sensor's firing pattern
     phase = np.random.default_rng(_PHASE_SEED).random(sensor.num_lasers)
     span = None
     if fov == "front":
+        # quarter q's wedge is the front wedge turned by q × 90°; the partial grid keeps the full
+        # turn's firing positions, so its rays are those of a 360° sweep in that wedge
         half = math.radians(45.0 + margin_deg)
-        span = (-half, half)
+        middle = quarter * 0.5 * math.pi
+        span = (middle - half, middle + half)
     columns = sensor.columns_360 if firings is None else int(firings)
     return make_ray_grid(sensor.elevation, sensor.vertical_offset, columns, azimuth_range=span, phase=phase)
 
@@ -187,6 +193,14 @@ def _ego_solid(sensor: SensorModel, config: SimConfig) -> Solid:
     hw = max(b[2] for b in config.ego_boxes)
     z1 = max(b[4] for b in config.ego_boxes)
     return Solid(parts, (0.5 * (x0 + x1), 0.0), (x1 - x0, 2 * hw), 0.0, base, base + z1, EGO)
+
+
+def _turned_box(box: Box3D, quarter_turns: int) -> Box3D:
+    """``box`` turned counter-clockwise about the sensor's z axis by ``quarter_turns`` × 90°, exactly."""
+    if quarter_turns % 4 == 0:
+        return box
+    x, y = turn_xy(float(box.center[0]), float(box.center[1]), quarter_turns)
+    return Box3D((x, y, box.center[2]), box.size, box.heading + quarter_turns * 0.5 * math.pi)
 
 
 def _truncation(box: Box3D, calib: Calibration) -> float:
@@ -247,6 +261,7 @@ def simulate_frame(
     fov: str = "front",
     config: SimConfig | None = None,
     stats: ObjectStats | None = None,
+    quarter: int = 0,
 ) -> SimFrame:
     """Simulate one sweep.
 
@@ -256,6 +271,11 @@ def simulate_frame(
         fov: ``front`` (±45° plus a margin) or ``full`` (360°).
         config: sensor behaviour and scene content.
         stats: object statistics (default :func:`load_object_stats`: ``$LASERNET_KITTI_STATS`` or built-in).
+        quarter: ``front`` only: the quarter of the scene the sensor faces (0 front, 1 left, 2 back,
+            3 right; :data:`service.surround.QUARTERS`), as surround detection turns a sweep: the rays of
+            that quarter are cast, then the points and boxes are turned by −quarter × 90° (exactly: swaps
+            and sign changes), so the quarter lies in front. A training view of the sides and the back
+            for a front-view model (``data.turns``); the frame's ``scene`` stays unturned.
 
     Returns:
         A :class:`SimFrame`; it may have no points (e.g. an empty scene) or no labelled objects.
@@ -267,6 +287,8 @@ def simulate_frame(
     """
     if fov not in FOVS:
         raise ValueError(f"fov must be one of {', '.join(FOVS)}, got {fov!r}")
+    if quarter not in QUARTERS or (quarter and fov != "front"):
+        raise ValueError(f"quarter must be one of 0, 1, 2, 3, and 0 for fov {fov!r}; got {quarter!r}")
     sensor = default_sensor_model() if sensor is None else sensor
     config = SimConfig() if config is None else config
     stats = _default_stats() if stats is None else stats
@@ -284,7 +306,7 @@ def simulate_frame(
     scene = generate_scene(
         scene_rng, stats=stats, mounting_height=sensor.mounting_height, config=config.scene
     )
-    grid = _ray_grid(sensor, fov, config.front_margin_deg, config.firings_per_turn)
+    grid = _ray_grid(sensor, fov, config.front_margin_deg, config.firings_per_turn, quarter)
     solids = [*scene.solids(), _ego_solid(sensor, config)]
     hits = cast(grid, scene.ground, solids, max_range=config.max_range + 1.0)
     laser, column, distance, intensity = _returns(hits, grid, sensor_rng, config)
@@ -294,8 +316,11 @@ def simulate_frame(
     xyz[:, 0] = distance * grid.dx[laser, column]
     xyz[:, 1] = distance * grid.dy[laser, column]
     xyz[:, 2] = origin_z + distance * grid.dz[laser, column]
-    # KITTI's order: laser after laser, each ring counter-clockwise from the ring start azimuth
-    phi = (grid.azimuth[laser, column].astype(np.float64) - sensor.ring_start_azimuth) % (2 * math.pi)
+    xyz[:, 0], xyz[:, 1] = turn_xy(xyz[:, 0].copy(), xyz[:, 1].copy(), -quarter)
+    # KITTI's order: laser after laser, each ring counter-clockwise from the ring start azimuth (of the
+    # turned sweep, as a sensor facing the quarter would write it)
+    azimuth = grid.azimuth[laser, column].astype(np.float64) - quarter * 0.5 * math.pi
+    phi = (azimuth - sensor.ring_start_azimuth) % (2 * math.pi)
     order = np.lexsort((phi, laser))
     points = np.column_stack([xyz, intensity])[order].astype(np.float32)
     laser_ids = laser[order].astype(np.int16)
@@ -303,7 +328,7 @@ def simulate_frame(
     count = len(scene.objects)
     won = np.bincount(hits.owner[hits.owner >= 0], minlength=count)[:count]
     visibility = np.where(hits.unoccluded[:count] > 0, won / np.maximum(hits.unoccluded[:count], 1), 0.0)
-    boxes = [obj.box for obj in scene.objects]
+    boxes = [_turned_box(obj.box, -quarter) for obj in scene.objects]
     if fov == "front" and count:
         # Labelled by what the front image shows, not by where the box centre lies: a car whose centre
         # is just beyond ±45° still fills the image's edge columns, and unlabelled its pixels would be

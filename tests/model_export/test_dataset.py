@@ -33,6 +33,7 @@ from model_export.dataset import (
     simulated_sample,
     simulator_classes,
     simulator_config,
+    view_quarter,
 )
 from model_export.targets import Targets, build_targets
 from model_export.train_config import AugmentConfig, DataConfig
@@ -251,6 +252,31 @@ def test_the_stream_simulates_frames_with_the_data_configs_vulnerable_draws():
     plain = collate([simulated_sample(SPEC, 3, p) for p in (0, 1)])
     assert torch.equal(batch.targets.labels, expected.targets.labels)
     assert not torch.equal(batch.targets.labels, plain.targets.labels)
+
+
+def test_view_quarter_turns_the_share_of_frames_asked_each_other_quarter_alike():
+    assert {view_quarter(3, p, 0.0) for p in range(200)} == {0}
+    turned = [view_quarter(3, p, 1.0) for p in range(300)]
+    assert set(turned) == {1, 2, 3}
+    assert min(turned.count(q) for q in (1, 2, 3)) > 70  # 100 each expected; 70 is 3.5 sigma below
+    half = [view_quarter(3, p, 0.5) for p in range(2000)]
+    assert abs(half.count(0) - 1000) < 120  # binomial sigma 22
+    assert half == [view_quarter(3, p, 0.5) for p in range(2000)]  # keyed by (seed, position) alone
+    assert half != [view_quarter(4, p, 0.5) for p in range(2000)]
+
+
+def test_the_stream_simulates_each_frame_facing_its_drawn_quarter():
+    """``data.turns`` reaches the stream: sample g is the frame facing ``view_quarter(seed, g, turns)``,
+    and with turns 0 the stream's frames are those of a run before the setting."""
+    batch = next(iter(SimulatorDataset(SPEC, seed=3, batch_size=4, turns=1.0)))
+    quarters = [view_quarter(3, p, 1.0) for p in range(4)]
+    expected = collate([simulated_sample(SPEC, 3, p, quarter=q) for p, q in enumerate(quarters)])
+    plain = collate([simulated_sample(SPEC, 3, p) for p in range(4)])
+    assert torch.equal(batch.images, expected.images)
+    assert torch.equal(batch.targets.labels, expected.targets.labels)
+    assert not torch.equal(batch.images, plain.images)
+    default = next(iter(SimulatorDataset(SPEC, seed=3, batch_size=4)))
+    assert torch.equal(default.images, plain.images)
 
 
 def test_simulator_stream_with_augmentation_is_deterministic():

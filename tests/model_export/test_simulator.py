@@ -389,6 +389,84 @@ def test_front_frames_label_every_object_the_front_image_shows_whatever_its_cent
     assert beyond > 0, "no labelled object with its centre beyond ±45° in 8 frames: the test proves nothing"
 
 
+#: every ray that hits returns, exactly: a frame's points depend on its rays alone, not on the order
+#: of the sensor's random draws (which a 360° and a quarter's grid make differently)
+_NOISELESS = simulator.SimConfig(
+    range_noise=0.0, dropout=0.0, power_threshold=1e-30, intensity_noise=0.0, intensity_floor_noise=0.0
+)
+
+
+def _facing(points: np.ndarray, quarter: int, half_deg: float) -> np.ndarray:
+    """bool[N]: the points within ``half_deg`` of quarter ``quarter``'s middle azimuth."""
+    azimuth = np.degrees(np.arctan2(points[:, 1], points[:, 0]))
+    return np.abs((azimuth - 90.0 * quarter + 180.0) % 360.0 - 180.0) <= half_deg
+
+
+def _by_laser_and_azimuth(laser: np.ndarray, points: np.ndarray) -> np.ndarray:
+    azimuth = np.round(np.degrees(np.arctan2(points[:, 1], points[:, 0])), 3)
+    order = np.lexsort((azimuth, laser))
+    return np.column_stack([laser, points])[order]
+
+
+@pytest.mark.parametrize("quarter", [0, 1, 2, 3])
+def test_a_quarter_frame_is_the_360_sweep_of_that_quarter_turned_to_face_forward(quarter):
+    """``quarter`` casts the rays a 360° sweep fires into that quarter, and turns their points so the
+    quarter lies in front: what surround detection makes of a real sweep."""
+    from service.surround import turn_points
+
+    seed = simulator.frame_seed(11, 4)
+    full = simulator.simulate_frame(seed, fov="full", stats=STATS, config=_NOISELESS)
+    frame = simulator.simulate_frame(seed, quarter=quarter, stats=STATS, config=_NOISELESS)
+    margin = simulator.SimConfig().front_margin_deg
+    assert _facing(frame.points, 0, 45.0 + margin + 0.2).all()
+    back = turn_points(frame.points, quarter)
+    # 1° inside the wedge's edge: which of the rays at the very edge a grid fires depends on its rounding
+    inner = 44.0 + margin
+    expected = _by_laser_and_azimuth(full.laser[_facing(full.points, quarter, inner)],
+                                     full.points[_facing(full.points, quarter, inner)])  # fmt: skip
+    found = _by_laser_and_azimuth(
+        frame.laser[_facing(back, quarter, inner)], back[_facing(back, quarter, inner)]
+    )
+    assert expected.shape[0] > 10_000
+    np.testing.assert_array_equal(found, expected)
+    recovered, _ = recover_rings(frame.points[:, :3], method="order", sensor=SENSOR)
+    np.testing.assert_array_equal(recovered, frame.laser)
+
+
+def test_a_quarter_frame_labels_the_objects_its_front_image_shows_turned_with_it():
+    from service.surround import turn_points, turn_xy
+
+    seen = 0
+    for index, quarter in ((0, 1), (1, 2), (2, 3), (3, 1)):
+        frame = simulator.simulate_frame(simulator.frame_seed(11, index), quarter=quarter, stats=STATS)
+        az = np.arctan2(frame.points[:, 1], frame.points[:, 0]).astype(np.float32)
+        in_view = turn_points(
+            frame.points[(az >= np.float32(-math.pi / 4)) & (az < np.float32(math.pi / 4))], quarter
+        )
+        expected = [
+            obj.box for obj in frame.scene.objects
+            if _points_in_box(in_view, obj.box) >= simulator.SimConfig().labelled_min_points
+        ]  # fmt: skip
+        assert len(frame.boxes) == len(expected)
+        for box, world in zip(frame.boxes, expected, strict=True):
+            # turned back, each label is its scene object's box
+            x, y = turn_xy(box.center[0], box.center[1], quarter)
+            np.testing.assert_allclose([x, y, box.center[2]], world.center, atol=1e-9)
+            np.testing.assert_array_equal(box.size, world.size)
+            turned = math.remainder(box.heading + quarter * math.pi / 2 - world.heading, 2 * math.pi)
+            assert abs(turned) < 1e-9
+        seen += len(frame.boxes)
+    assert seen > 0, "no labelled object in 4 turned frames: the test proves nothing"
+
+
+def test_quarter_is_one_of_four_and_front_view_only():
+    for quarter in (-1, 4):
+        with pytest.raises(ValueError, match="quarter must be one of 0, 1, 2, 3"):
+            simulator.simulate_frame(0, quarter=quarter, stats=STATS)
+    with pytest.raises(ValueError, match="0 for fov 'full'"):
+        simulator.simulate_frame(0, fov="full", quarter=2, stats=STATS)
+
+
 def test_returns_beyond_max_range_and_ego_vehicle_are_absent():
     frame = _frame(2)
     distance = np.linalg.norm(
@@ -577,9 +655,12 @@ def test_ensure_sim_val_generates_once_and_repairs(tmp_path, monkeypatch):
 
 
 def test_every_seed_key_is_its_own():
-    from model_export.dataset import AUGMENT_KEY, EPOCH_KEY
+    from model_export.dataset import AUGMENT_KEY, EPOCH_KEY, TURN_KEY
 
-    keys = [simulator.TRAIN_SPLIT, simulator.SIM_VAL_SPLIT, simulator.SIM_DEV_SPLIT, AUGMENT_KEY, EPOCH_KEY]
+    keys = [
+        simulator.TRAIN_SPLIT, simulator.SIM_VAL_SPLIT, simulator.SIM_DEV_SPLIT, simulator.SIM_CALIB_SPLIT,
+        AUGMENT_KEY, EPOCH_KEY, TURN_KEY,
+    ]  # fmt: skip
     assert len(set(keys)) == len(keys)
     assert [s.split for s in simulator.EVAL_SPLITS] == [simulator.SIM_VAL_SPLIT, simulator.SIM_DEV_SPLIT]
 

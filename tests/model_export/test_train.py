@@ -73,6 +73,8 @@ def test_config_file_and_overrides(tmp_path):
         ("network.channels=[8, 8]", "network.channels"),
         ("data.fov=side", "data.fov"),
         ("data.vulnerable_draws=-1", "data.vulnerable_draws"),
+        ("data.turns=1.5", "data.turns is a share of the frames"),
+        ("data.turns=-0.1", "data.turns is a share"),
         ("data.columns=130", "data.columns must be divisible by 4"),
         ("data.folder='/x'", 'data.folder is read with data.source = "folder" only'),
         ("optim=3", "optim"),
@@ -89,6 +91,14 @@ def test_vulnerable_draws_need_the_simulator():
     with pytest.raises(ConfigError, match="needs source = simulator"):
         load_train_config(None, overrides)
     assert load_train_config(None, ["data.vulnerable_draws=2"]).data.vulnerable_draws == 2
+
+
+def test_turns_need_the_simulators_front_view():
+    for overrides in (["data.source='folder'", "data.folder='/x'"], ["data.fov='full'"]):
+        with pytest.raises(ConfigError, match=r"data\.turns casts the simulator's scenes"):
+            load_train_config(None, [*overrides, "data.turns=0.5"])
+    assert load_train_config(None, ["data.turns=0.5"]).data.turns == 0.5
+    assert load_train_config(None, []).data.turns == 0.0
 
 
 def test_bad_config_file(tmp_path):
