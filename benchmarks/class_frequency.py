@@ -7,9 +7,11 @@ ratios to the most frequent object class are what ``loss.class_weights`` balance
 "Class weights").
 
 ``--vulnerable-draws K`` simulates the frames as a run with ``data.vulnerable_draws = K`` sees them
-(K extra draws of pedestrians and cyclists per direction).
+(K extra draws of pedestrians and cyclists per direction), ``--turns p`` as a run with ``data.turns = p``
+(a share p of the frames facing the scene's left, back or right quarter, turned to face forward).
 
-Usage: ``python benchmarks/class_frequency.py [--frames 60] [--seed 0] [--fov front] [--vulnerable-draws 0]``
+Usage: ``python benchmarks/class_frequency.py [--frames 60] [--seed 0] [--fov front] [--vulnerable-draws 0]
+[--turns 0]``
 """
 
 from __future__ import annotations
@@ -27,10 +29,10 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from _harness import cpu_name
 
-from model_export.dataset import image_spec, simulated_sample, simulator_config
+from model_export.dataset import image_spec, simulated_sample, simulator_config, view_quarter
 from model_export.network import LaserNetConfig
 from model_export.targets import Targets
-from model_export.train_config import DataConfig
+from model_export.train_config import ConfigError, DataConfig
 
 CLASS_NAMES = LaserNetConfig().class_names  # the network's classes, those every shipped config names
 
@@ -73,20 +75,30 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument(
         "--vulnerable-draws", type=int, default=0, help="as data.vulnerable_draws (default 0, as sim-val)"
     )
+    parser.add_argument("--turns", type=float, default=0.0, help="as data.turns (default 0, as sim-val)")
     args = parser.parse_args(argv)
     if args.frames < 1:
         parser.error("--frames must be ≥ 1")
     if args.vulnerable_draws < 0:
         parser.error("--vulnerable-draws must be ≥ 0")
-    data = DataConfig(fov=args.fov, columns=args.columns, vulnerable_draws=args.vulnerable_draws)
+    try:
+        data = DataConfig(
+            fov=args.fov, columns=args.columns, vulnerable_draws=args.vulnerable_draws, turns=args.turns
+        )
+    except ConfigError as exc:
+        parser.error(str(exc))
     spec = image_spec(data, CLASS_NAMES)
     sim = simulator_config(data)
     started = datetime.datetime.now(datetime.UTC)
-    samples = (simulated_sample(spec, args.seed, i, sim).targets for i in range(args.frames))
+    samples = (
+        simulated_sample(spec, args.seed, i, sim, quarter=view_quarter(args.seed, i, data.turns)).targets
+        for i in range(args.frames)
+    )
     pixels, objects = class_counts(samples, len(CLASS_NAMES))
     print(
         f"class frequency in the first {args.frames} simulated training frames of data seed {args.seed} "
-        f"({args.fov}, vulnerable_draws {args.vulnerable_draws}); {platform.node()}, {cpu_name()}, "
+        f"({args.fov}, vulnerable_draws {args.vulnerable_draws}, turns {data.turns:g}); "
+        f"{platform.node()}, {cpu_name()}, "
         f"{started:%Y-%m-%d %H:%M} UTC\n"
     )
     print(table(pixels, objects, CLASS_NAMES))

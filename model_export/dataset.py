@@ -10,12 +10,13 @@ samples ``b·B … b·B + B − 1``. Batches are made whole inside the workers (
 batches ``start + w, start + w + W, …``; the DataLoader's round robin hands them out in order), and
 every random draw is keyed by ``g`` alone:
 
-- simulator: sample ``g`` is ``simulate_frame(frame_seed(seed, g, TRAIN_SPLIT), config=sim)`` with
-  ``sim = simulator_config(data)`` (the default SimConfig unless ``data.vulnerable_draws``);
+- simulator: sample ``g`` is ``simulate_frame(frame_seed(seed, g, TRAIN_SPLIT), config=sim, quarter=q)``
+  with ``sim = simulator_config(data)`` (the default SimConfig unless ``data.vulnerable_draws``) and
+  ``q = view_quarter(seed, g, data.turns)`` (0, the front, unless ``data.turns``);
 - folder: position ``g`` falls in epoch ``e = g // N`` (N frames) and takes frame ``perm_e[g % N]`` of a
   permutation seeded by ``(seed, e)``: every frame once per epoch, spread over the processes;
 - augmentation of sample ``g`` draws from ``SeedSequence(seed, spawn_key=(AUGMENT_KEY, g))``, a key no
-  simulator split (0 train, 1 sim-val, 4 sim-dev) uses;
+  simulator split (0 train, 1 sim-val, 4 sim-dev, 5 sim-calib) uses;
 - with ``data.turns``, which quarter simulated sample ``g`` faces (:func:`view_quarter`) draws from
   ``SeedSequence(seed, spawn_key=(TURN_KEY, g))``; without, nothing is drawn, so the frames are those
   of a run before the setting.
@@ -88,7 +89,7 @@ __all__ = [
     "view_quarter",
 ]
 
-#: spawn_key[0] of the augmentation seeds (the simulator's splits use 0, 1 and 4).
+#: spawn_key[0] of the augmentation seeds (the simulator's splits use 0, 1, 4 and 5).
 AUGMENT_KEY = 2
 #: spawn_key[0] of the folder epochs' permutations.
 EPOCH_KEY = 3
@@ -311,6 +312,11 @@ class SimulatorDataset(IterableDataset):
         super().__init__()
         if batch_size < 1 or not 0 <= rank < world_size or start_batch < 0:
             raise ValueError("need batch_size ≥ 1, 0 ≤ rank < world_size and start_batch ≥ 0")
+        if not 0.0 <= turns <= 1.0 or (turns and spec.range_config.fov != "front"):
+            # here, not in a worker at the first batch
+            raise ValueError(
+                f"turns must be in [0, 1], and 0 for the {spec.range_config.fov} view; got {turns}"
+            )
         self.paired = augment is not None and augment.paired_flip
         if self.paired and batch_size % 2:
             raise ValueError(f"paired flips need an even batch_size, got {batch_size}")

@@ -65,8 +65,9 @@ class DataConfig:
     source: ``simulator`` (frames simulated on the fly, never stored) or ``folder`` (a KITTI-layout
         folder, e.g. written by ``lasernet simulate`` or the real KITTI training split).
     folder: the folder for ``source = "folder"`` (the split folder or the folder above ``training/``).
-    seed: data seed; simulated frame ``g`` is ``simulate_frame(frame_seed(seed, g, 0))`` and the
-        augmentation of sample ``g`` draws from its own seed (see :mod:`model_export.dataset`).
+    seed: data seed; simulated frame ``g`` is ``simulate_frame(frame_seed(seed, g, 0))`` (facing the
+        quarter ``turns`` draws for it) and the augmentation of sample ``g`` draws from its own seed (see
+        :mod:`model_export.dataset`).
     workers: DataLoader worker processes (0: in the training process).
     fov: ``front`` (±45°) or ``full`` (360°), for the simulator and the range image alike.
     columns: range-image width (None: the sensor's, 512 for the front view of the HDL-64E).

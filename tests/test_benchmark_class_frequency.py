@@ -53,6 +53,12 @@ def test_the_command_on_simulated_frames(frequency, capsys):
     with pytest.raises(SystemExit):
         frequency.main(["--frames", "0"])
     assert frequency.main(["--frames", "1", "--columns", "64", "--vulnerable-draws", "2"]) == 0
-    assert "(front, vulnerable_draws 2)" in capsys.readouterr().out
+    assert "(front, vulnerable_draws 2, turns 0)" in capsys.readouterr().out
+    # every frame facing another quarter: other frames, so other counts
+    assert frequency.main(["--frames", "2", "--columns", "64", "--turns", "1"]) == 0
+    turned = capsys.readouterr().out
+    assert "turns 1)" in turned and turned.split("\n\n", 1)[1] != out.split("\n\n", 1)[1]
+    with pytest.raises(SystemExit):
+        frequency.main(["--turns", "2"])
     with pytest.raises(SystemExit):
         frequency.main(["--vulnerable-draws", "-1"])

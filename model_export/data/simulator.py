@@ -176,7 +176,7 @@ def _ray_grid(
         # quarter q's wedge is the front wedge turned by q × 90°; the partial grid keeps the full
         # turn's firing positions, so its rays are those of a 360° sweep in that wedge
         half = math.radians(45.0 + margin_deg)
-        middle = quarter * 0.5 * math.pi
+        middle = quarter * 0.5 * math.pi  # 3π/2 for the right: raycast.column_slices looks a turn either way
         span = (middle - half, middle + half)
     columns = sensor.columns_360 if firings is None else int(firings)
     return make_ray_grid(sensor.elevation, sensor.vertical_offset, columns, azimuth_range=span, phase=phase)
@@ -287,7 +287,7 @@ def simulate_frame(
     """
     if fov not in FOVS:
         raise ValueError(f"fov must be one of {', '.join(FOVS)}, got {fov!r}")
-    if quarter not in QUARTERS or (quarter and fov != "front"):
+    if isinstance(quarter, bool) or quarter not in QUARTERS or (quarter and fov != "front"):
         raise ValueError(f"quarter must be one of 0, 1, 2, 3, and 0 for fov {fov!r}; got {quarter!r}")
     sensor = default_sensor_model() if sensor is None else sensor
     config = SimConfig() if config is None else config

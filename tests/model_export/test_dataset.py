@@ -41,7 +41,8 @@ from service.range_image import build_range_image
 from service.sweep import Sweep
 
 CLASSES = ("vehicle", "pedestrian", "bike")
-SPEC = image_spec(DataConfig(columns=64, rows=16), CLASSES)
+SPEC_DATA = DataConfig(columns=64, rows=16)
+SPEC = image_spec(SPEC_DATA, CLASSES)
 
 
 def _frame_and_sample(index: int):
@@ -277,6 +278,17 @@ def test_the_stream_simulates_each_frame_facing_its_drawn_quarter():
     assert not torch.equal(batch.images, plain.images)
     default = next(iter(SimulatorDataset(SPEC, seed=3, batch_size=4)))
     assert torch.equal(default.images, plain.images)
+    # the training loader passes data.turns on
+    loader = make_loader(
+        dataclasses.replace(SPEC_DATA, seed=3, turns=1.0), SPEC, batch_size=4, augment_config=None
+    )
+    assert torch.equal(next(iter(loader)).images, expected.images)
+    for bad in (1.5, -0.5):
+        with pytest.raises(ValueError, match="turns must be in"):
+            SimulatorDataset(SPEC, seed=3, batch_size=2, turns=bad)
+    full = image_spec(DataConfig(columns=64, rows=16, fov="full"), CLASSES)
+    with pytest.raises(ValueError, match="0 for the full view"):
+        SimulatorDataset(full, seed=3, batch_size=2, turns=0.5)
 
 
 def test_simulator_stream_with_augmentation_is_deterministic():

@@ -428,6 +428,9 @@ def test_a_quarter_frame_is_the_360_sweep_of_that_quarter_turned_to_face_forward
         frame.laser[_facing(back, quarter, inner)], back[_facing(back, quarter, inner)]
     )
     assert expected.shape[0] > 10_000
+    if quarter == 2:  # the back's wedge spans ±180°: rays on both sides of the seam must be cast
+        azimuth = np.degrees(np.arctan2(expected[:, 2], expected[:, 1]))
+        assert (azimuth > 175).sum() > 100 and (azimuth < -175).sum() > 100
     np.testing.assert_array_equal(found, expected)
     recovered, _ = recover_rings(frame.points[:, :3], method="order", sensor=SENSOR)
     np.testing.assert_array_equal(recovered, frame.laser)
@@ -448,6 +451,8 @@ def test_a_quarter_frame_labels_the_objects_its_front_image_shows_turned_with_it
             if _points_in_box(in_view, obj.box) >= simulator.SimConfig().labelled_min_points
         ]  # fmt: skip
         assert len(frame.boxes) == len(expected)
+        every = turn_points(frame.points, quarter)
+        assert frame.num_points.tolist() == [_points_in_box(every, box) for box in expected]
         for box, world in zip(frame.boxes, expected, strict=True):
             # turned back, each label is its scene object's box
             x, y = turn_xy(box.center[0], box.center[1], quarter)
@@ -460,7 +465,7 @@ def test_a_quarter_frame_labels_the_objects_its_front_image_shows_turned_with_it
 
 
 def test_quarter_is_one_of_four_and_front_view_only():
-    for quarter in (-1, 4):
+    for quarter in (-1, 4, True):
         with pytest.raises(ValueError, match="quarter must be one of 0, 1, 2, 3"):
             simulator.simulate_frame(0, quarter=quarter, stats=STATS)
     with pytest.raises(ValueError, match="0 for fov 'full'"):
