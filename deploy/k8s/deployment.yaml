@@ -91,7 +91,7 @@ spec:
               memory: 2560Mi
           # Ready only once the model is loaded and warmed up; the startup probe holds the liveness probe
           # off until then (up to 2 minutes for a big model on a slow node). With LASERNET_TLS_* set, add
-          # `scheme: HTTPS` to each httpGet below (README.md, "Probes").
+          # `scheme: HTTPS` to each httpGet below (deploy/k8s/README.md, "Probes").
           startupProbe:
             httpGet:
               path: /v2/health/ready
