@@ -63,6 +63,7 @@ from model_export.train_config import (
 from service.errors import LaserNetError
 from service.postprocess import postprocess
 from service.range_image import build_range_image
+from service.sweep import Sweep
 
 __all__ = [
     "DistContext",
@@ -177,6 +178,46 @@ def load_validation_set(
     return ValidationSet(tuple(images), tuple(truth), which.folder_name)
 
 
+def load_side_validation_set(
+    spec: ImageSpec, frames: int, split: str = "sim-val", *, progress: bool = False
+) -> ValidationSet:
+    """The side quarters of the first ``frames`` frames of ``split`` (``validation.sides``): the split
+    cast all around (``fov full``, generated under ``$LASERNET_CACHE_DIR`` when missing), each frame
+    turned by −1, −2 and −3 quarters so that its left, back and right quarter faces forward (as surround
+    detection turns a sweep, :func:`service.surround.turn_points`, the laser ids kept with their points),
+    as front images of ``spec``'s layout with their ground truth turned alike: 3 × ``frames`` images,
+    frame by frame (left, back, right). Scored in the front region, each image is its quarter's.
+
+    Raises ValueError for a split that is not an evaluation split or a spec of another view than the
+    front.
+    """
+    from service.rings import recover_rings
+    from service.surround import turn_points, turn_xy
+
+    which = eval_split(split)
+    if which is None:
+        raise ValueError(f"unknown evaluation split {split!r}")
+    if spec.range_config.fov != "front":
+        raise ValueError(
+            f"side quarters are turned to face a front view; the spec's is {spec.range_config.fov!r}"
+        )
+    folder = ensure_sim_val(frames=frames, fov="full", progress=progress, split=which)
+    images, truth = [], []
+    for frame in KittiDataset(folder):
+        sweep = frame.sweep
+        # found once, on the sweep as cast: recovering them from the point order depends on where a
+        # ring starts, which a turn moves
+        ring, _ = recover_rings(sweep.points[:, :3], ring=sweep.ring, sensor=spec.sensor)
+        gt = GroundTruth.from_kitti_frame(frame, spec.class_names)
+        for quarter in (1, 2, 3):
+            turned = Sweep(points=turn_points(sweep.points, -quarter), ring=ring)
+            images.append(build_range_image(turned, spec.sensor, spec.range_config).image)
+            x, y = turn_xy(gt.corners[..., 0], gt.corners[..., 1], -quarter)
+            # regions=None: simulated frames have no DontCare regions (an unturned one would be wrong)
+            truth.append(replace(gt, corners=np.stack([x, y], axis=-1), regions=None))
+    return ValidationSet(tuple(images), tuple(truth), f"{which.folder_name}-sides")
+
+
 @torch.no_grad()
 def validate(
     model: LaserNet, data: ValidationSet, device: torch.device | str = "cpu", *, mirrored: bool = False
@@ -235,6 +276,7 @@ class _MetricsLog:
             *VALIDATION_FIELDS,
             *(f"ap40_{name}_mirrored" for name in class_names),  # validation.mirror (since 2026-12-23)
             "consistency",  # L_mirror of augment.paired_flip's pairs (since 2026-12-23)
+            *(f"ap40_{name}_sides" for name in class_names),  # validation.sides (since 2026-12-24)
         ]
         kept: list[dict[str, str]] = []
         if resume_step is not None and self.path.is_file():
@@ -600,7 +642,7 @@ def _train(
         )
 
     log = None
-    validation = None
+    validation = sides = None
     if ctx.is_main:
         out.mkdir(parents=True, exist_ok=True)
         (out / "config.toml").write_text(config_to_toml(config), encoding="utf-8")
@@ -611,6 +653,10 @@ def _train(
                 spec, config.validation.frames, config.validation.split, progress=progress
             )
             _warn_validation_change(log, validation)
+            if config.validation.sides:
+                sides = load_side_validation_set(
+                    spec, config.validation.frames, config.validation.split, progress=progress
+                )
 
     from tqdm import tqdm
 
@@ -737,6 +783,7 @@ def _train(
                         if config.validation.mirror
                         else {}
                     )
+                    side_row = {} if sides is None else _ap_row(validate(model, sides, device), "_sides")
                     log.write(
                         {
                             "step": step,
@@ -746,6 +793,7 @@ def _train(
                             "val_split": validation.name,
                             "val_frames": len(validation.images),
                             **mirrored,
+                            **side_row,
                         }
                     )
                 if step % config.checkpoint_every == 0 or final:

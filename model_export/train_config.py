@@ -177,12 +177,19 @@ class ValidationConfig:
         ``ap40_<class>_mirrored`` columns. A network trained on flips should score alike on both; the
         shipped model's pedestrians drifted to one orientation in a fine-tune, and a choice made on one
         orientation favours what suits it (BENCHMARKS.md "Mirror symmetry"). Doubles validation's time.
+    sides: front view only: also score the other three quarters, as the ``ap40_<class>_sides`` columns:
+        the split's first frames cast all around, each turned to face its left, back and right quarter
+        (:func:`model_export.train.load_side_validation_set`), scored together as one set of 3 × frames.
+        What surround detection's side quarters get, and what a run with ``data.turns`` trains for (its
+        front rows alone showed only what it cost; BENCHMARKS.md "Training on turned views"). Adds 3 ×
+        validation's time.
     """
 
     every: int = 0
     frames: int = 20
     split: str = "sim-val"
     mirror: bool = False
+    sides: bool = False
 
     def __post_init__(self) -> None:
         if self.every < 0 or self.frames < 1:
@@ -276,6 +283,11 @@ class TrainConfig:
             raise ConfigError(
                 f"augment.paired_flip puts a frame and its mirror image in one batch: batch_size must be "
                 f"even, got {self.batch_size}"
+            )
+        if self.validation.sides and self.data.fov != "front":
+            raise ConfigError(
+                "validation.sides scores the quarters a front-view model sees turned: it needs "
+                f'data.fov = "front", got {self.data.fov!r}'
             )
         if self.loss.mirror_consistency > 0 and not self.augment.paired_flip:
             raise ConfigError(

@@ -13,6 +13,7 @@ import subprocess
 import sys
 from pathlib import Path
 
+import numpy as np
 import pytest
 import torch
 
@@ -473,6 +474,46 @@ def test_mirrored_validation_scores_the_flipped_images_against_the_same_objects(
     ap = validate(model, data).get("vehicle").ap40
     ap_mirrored = validate(model, data, mirrored=True).get("vehicle").ap40
     assert ap > 0.3 and ap_mirrored > 0.5 * ap, (ap, ap_mirrored)
+
+
+def test_validation_sides_adds_the_side_quarters_ap_columns_to_the_validation_rows(tmp_path, monkeypatch):
+    monkeypatch.setenv("LASERNET_CACHE_DIR", str(tmp_path / "cache"))
+    common = ("iterations=1", "validation.every=1", "validation.frames=1", "validation.split='sim-dev'")
+    train(_tiny(tmp_path / "s", *common, "validation.sides=true"), progress=False)
+    names = ("vehicle", "pedestrian", "bike")
+    sides = {r["phase"]: [r[f"ap40_{n}_sides"] for n in names] for r in _rows(tmp_path / "s")}
+    assert sides["train"] == ["", "", ""]
+    assert all(math.isnan(float(v)) or 0.0 <= float(v) <= 1.0 for v in sides["val"])
+    assert all(r[f"ap40_{n}_mirrored"] == "" for r in _rows(tmp_path / "s") for n in names)
+    with pytest.raises(ConfigError, match=r'validation\.sides .* needs data\.fov = "front"'):
+        _tiny(tmp_path / "f", "validation.sides=true", "data.fov='full'")
+
+
+def test_side_validation_scores_each_quarter_turned_to_face_forward(tmp_path, monkeypatch):
+    """The shipped checkpoint finds sim-dev's vehicles in the side quarters (surround's left, back and right
+    AP@40 are 22–49 % on 200 frames): only if the points and the boxes are turned alike, each quarter to the
+    front; a quarter left where it is lies outside the front view and scores nothing."""
+    from model_export.dataset import image_spec
+    from model_export.train import load_side_validation_set, validate
+    from model_export.train_config import DataConfig
+    from service.surround import turn_xy
+
+    monkeypatch.setenv("LASERNET_CACHE_DIR", str(tmp_path / "cache"))
+    shipped = Path(__file__).resolve().parents[2] / "models" / "shipped-cpu" / "checkpoint.pt"
+    model, _ = load_checkpoint(shipped)
+    spec = image_spec(DataConfig(), model.config.class_names)
+    data = load_side_validation_set(spec, 3, "sim-dev")
+    assert len(data.images) == len(data.ground_truth) == 9 and data.name.endswith("-sides")
+    assert validate(model, data).get("vehicle").ap40 > 0.15
+    # the same images against their quarters' boxes left unturned: the front region holds other objects
+    unturned = []
+    for index, gt in enumerate(data.ground_truth):
+        x, y = turn_xy(gt.corners[..., 0], gt.corners[..., 1], 1 + index % 3)
+        unturned.append(dataclasses.replace(gt, corners=np.stack([x, y], axis=-1)))
+    wrong = dataclasses.replace(data, ground_truth=tuple(unturned))
+    assert validate(model, wrong).get("vehicle").ap40 < 0.05
+    with pytest.raises(ValueError, match="turned to face a front view"):
+        load_side_validation_set(image_spec(DataConfig(fov="full"), model.config.class_names), 1, "sim-dev")
 
 
 def test_the_validation_splits_are_the_simulators():
