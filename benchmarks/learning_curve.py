@@ -8,8 +8,9 @@ validation AP@40 per class (right); the table lists, at each validation, the ste
 learning rate, the training loss (mean of the rows since the previous validation) and the AP, and, when
 the rows record it (runs since 2026-12-22), what each validation was measured on: a run resumed onto another
 validation split holds AP of two kinds, and the script says so. A run with ``validation.mirror`` (since
-2026-12-23) also has the AP on the mirrored frames: the table adds those columns and the PNG draws them in a
-lighter shade of each class's colour.
+2026-12-23) also has the AP on the mirrored frames, one with ``validation.sides`` (since 2026-12-24) the AP of
+the side quarters: the table adds those columns and the PNG draws them in lighter shades of each class's
+colour (mirrored lighter, sides lightest).
 
 A run that went on as a new run (``init_weights_from`` its last checkpoint, e.g. a fine-tune with another
 loss) follows with ``--then RUN_DIR``: its steps and times continue from the run before it.
@@ -32,6 +33,8 @@ CLASSES = ("vehicle", "pedestrian", "bike")
 #: metrics.csv columns that hold words, not numbers
 TEXT_FIELDS = ("phase", "val_split")
 COLOURS = {"vehicle": (220, 60, 60), "pedestrian": (60, 140, 220), "bike": (60, 170, 90)}
+#: the validation rows' optional AP columns (``ap40_<class><suffix>``): (suffix, name, how much lighter)
+EXTRA_AP = (("_mirrored", "mirrored", 0.45), ("_sides", "sides", 0.7))
 
 
 def read_metrics(run: Path) -> tuple[list[dict[str, Any]], list[dict[str, Any]]]:
@@ -145,11 +148,17 @@ def plot(train: list[dict[str, Any]], val: list[dict[str, Any]], path: Path) -> 
     total, log = loss_curve([r["total"] for r in train])
     steps_train = [r["step"] for r in train]
     aps = {c: [r.get(f"ap40_{c}", math.nan) for r in val] for c in CLASSES}
-    mirrored = {}
-    if has_mirrored(val):
-        mirrored = {c: [r.get(f"ap40_{c}_mirrored", math.nan) for r in val] for c in CLASSES}
+    series = [(aps[c], (c, COLOURS[c])) for c in CLASSES]
+    for suffix, name, lighter in extra_ap(val):
+        series += [
+            (
+                [r.get(f"ap40_{c}{suffix}", math.nan) for r in val],
+                (f"{c} {name}", _lighter(COLOURS[c], lighter)),
+            )
+            for c in CLASSES
+        ]
     steps_val = [r["step"] for r in val]
-    xs = {id(total): steps_train, **{id(v): steps_val for v in [*aps.values(), *mirrored.values()]}}
+    xs = {id(total): steps_train, **{id(values): steps_val for values, _ in series}}
     _panel(
         draw,
         (40, 30, 480, 350),
@@ -158,8 +167,6 @@ def plot(train: list[dict[str, Any]], val: list[dict[str, Any]], path: Path) -> 
         log=log,
         title=f"training loss, mean of {SMOOTH} logged rows" + (" (log)" if log else ""),
     )
-    series = [(aps[c], (c, COLOURS[c])) for c in CLASSES]
-    series += [(mirrored[c], (f"{c} mirrored", _lighter(COLOURS[c]))) for c in mirrored]
     _panel(
         draw,
         (540, 30, 980, 350),
@@ -173,13 +180,22 @@ def plot(train: list[dict[str, Any]], val: list[dict[str, Any]], path: Path) -> 
     image.save(path)
 
 
+def _has(val: list[dict[str, Any]], suffix: str) -> bool:
+    return any(math.isfinite(r.get(f"ap40_{c}{suffix}", math.nan)) for r in val for c in CLASSES)
+
+
 def has_mirrored(val: list[dict[str, Any]]) -> bool:
     """Whether any validation row holds AP on the mirrored frames (``validation.mirror``)."""
-    return any(math.isfinite(r.get(f"ap40_{c}_mirrored", math.nan)) for r in val for c in CLASSES)
+    return _has(val, "_mirrored")
 
 
-def _lighter(colour: tuple[int, int, int]) -> tuple[int, int, int]:
-    return tuple(int(v + 0.55 * (255 - v)) for v in colour)  # type: ignore[return-value]
+def extra_ap(val: list[dict[str, Any]]) -> list[tuple[str, str, float]]:
+    """The :data:`EXTRA_AP` groups some validation row holds (``validation.mirror``, ``validation.sides``)."""
+    return [group for group in EXTRA_AP if _has(val, group[0])]
+
+
+def _lighter(colour: tuple[int, int, int], share: float) -> tuple[int, int, int]:
+    return tuple(int(v + share * (255 - v)) for v in colour)  # type: ignore[return-value]
 
 
 def validated_on(val: list[dict[str, Any]]) -> list[str]:
@@ -191,12 +207,12 @@ def validated_on(val: list[dict[str, Any]]) -> list[str]:
 def table(train: list[dict[str, Any]], val: list[dict[str, Any]]) -> str:
     """The markdown table; a last column says what each validation was measured on, when rows record it."""
     recorded = any(r["validated_on"] for r in val)
-    mirrored = has_mirrored(val)
+    extra = extra_ap(val)
     lines = [
         "| step | elapsed (min) | lr | train loss | vehicle AP@40 | pedestrian AP@40 | bike AP@40 |"
-        + (" vehicle, mirrored | pedestrian, mirrored | bike, mirrored |" if mirrored else "")
+        + "".join(f" {c}, {name} |" for _, name, _ in extra for c in CLASSES)
         + (" validated on |" if recorded else ""),
-        "|---|---|---|---|---|---|---|" + ("---|---|---|" if mirrored else "") + ("---|" if recorded else ""),
+        "|---|---|---|---|---|---|---|" + "---|---|---|" * len(extra) + ("---|" if recorded else ""),
     ]
     previous = 0.0
     for row in val:
@@ -209,8 +225,8 @@ def table(train: list[dict[str, Any]], val: list[dict[str, Any]]) -> str:
         lr = last[-1]["lr"] if last else math.nan
         elapsed = last[-1]["elapsed_s"] / 60 if last else math.nan
         cells = [f"{100 * row.get(f'ap40_{c}', math.nan):.1f}" for c in CLASSES]
-        if mirrored:
-            cells += [f"{100 * row.get(f'ap40_{c}_mirrored', math.nan):.1f}" for c in CLASSES]
+        for suffix, _, _ in extra:
+            cells += [f"{100 * row.get(f'ap40_{c}{suffix}', math.nan):.1f}" for c in CLASSES]
         if recorded:
             cells.append(row["validated_on"] or "not recorded")
         lines.append(

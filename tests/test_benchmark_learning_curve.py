@@ -118,3 +118,23 @@ def test_mirrored_validation_columns_join_the_table_and_the_plot(curve, tmp_path
     _, val = curve.read_metrics(run)
     assert curve.has_mirrored(val)
     assert not curve.has_mirrored([{k: v for k, v in r.items() if "mirrored" not in k} for r in val])
+
+
+def test_side_quarter_columns_join_the_table_after_the_mirrored_ones(curve, tmp_path: Path, capsys) -> None:
+    header = HEADER.rstrip("\n") + ",val_split,val_frames,ap40_vehicle_mirrored,ap40_pedestrian_mirrored,"
+    header += "ap40_bike_mirrored,consistency,ap40_vehicle_sides,ap40_pedestrian_sides,ap40_bike_sides\n"
+    run = tmp_path / "sides"
+    run.mkdir()
+    rows = [
+        "10,train,0.002,4.0,60,,,,,,,,,,,,",
+        "10,val,,,65,0.2,0.15,0.0,sim-dev-v2,50,,,,,0.4,0.05,0.01",
+    ]
+    (run / "metrics.csv").write_text(header + "".join(r + "\n" for r in rows))
+    assert curve.main([str(run), "--png", str(tmp_path / "s.png")]) == 0
+    out = capsys.readouterr().out
+    # no mirrored values in the file: only the sides' columns are added
+    assert "| bike AP@40 | vehicle, sides | pedestrian, sides | bike, sides | validated on |" in out
+    assert (
+        "| 10 | 1.0 | 0.00200 | 4.000 | 20.0 | 15.0 | 0.0 | 40.0 | 5.0 | 1.0 | sim-dev-v2, 50 frames |" in out
+    )
+    assert (tmp_path / "s.png").stat().st_size > 0
