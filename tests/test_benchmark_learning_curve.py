@@ -99,18 +99,23 @@ def test_a_folder_without_metrics_is_an_error(curve, tmp_path: Path) -> None:
         curve.main([str(tmp_path)])
 
 
+def _run_and_table(curve, folder: Path, columns: str, rows: list[str], capsys) -> str:
+    """``lasernet train``'s metrics.csv with HEADER's columns and then ``columns``, in a new run folder;
+    the script's table of it (a PNG written too)."""
+    folder.mkdir()
+    (folder / "metrics.csv").write_text(
+        HEADER.rstrip("\n") + columns + "\n" + "".join(r + "\n" for r in rows)
+    )
+    assert curve.main([str(folder), "--png", str(folder / "curve.png")]) == 0
+    assert (folder / "curve.png").stat().st_size > 0
+    return capsys.readouterr().out
+
+
 def test_mirrored_validation_columns_join_the_table_and_the_plot(curve, tmp_path: Path, capsys) -> None:
-    header = HEADER.rstrip("\n") + ",val_split,val_frames,ap40_vehicle_mirrored,ap40_pedestrian_mirrored,"
-    header += "ap40_bike_mirrored\n"
     run = tmp_path / "mirrored"
-    run.mkdir()
-    rows = [
-        "10,train,0.002,4.0,60,,,,,,,,",
-        "10,val,,,65,0.2,0.15,0.0,sim-dev-v2,50,0.25,0.1,0.0",
-    ]
-    (run / "metrics.csv").write_text(header + "".join(r + "\n" for r in rows))
-    assert curve.main([str(run), "--png", str(tmp_path / "m.png")]) == 0
-    out = capsys.readouterr().out
+    columns = ",val_split,val_frames,ap40_vehicle_mirrored,ap40_pedestrian_mirrored,ap40_bike_mirrored"
+    rows = ["10,train,0.002,4.0,60,,,,,,,,", "10,val,,,65,0.2,0.15,0.0,sim-dev-v2,50,0.25,0.1,0.0"]
+    out = _run_and_table(curve, run, columns, rows, capsys)
     assert "| vehicle, mirrored | pedestrian, mirrored | bike, mirrored | validated on |" in out
     row = "| 10 | 1.0 | 0.00200 | 4.000 | 20.0 | 15.0 | 0.0 | 25.0 | 10.0 | 0.0 | sim-dev-v2, 50 frames |"
     assert row in out
@@ -121,20 +126,12 @@ def test_mirrored_validation_columns_join_the_table_and_the_plot(curve, tmp_path
 
 
 def test_side_quarter_columns_join_the_table_after_the_mirrored_ones(curve, tmp_path: Path, capsys) -> None:
-    header = HEADER.rstrip("\n") + ",val_split,val_frames,ap40_vehicle_mirrored,ap40_pedestrian_mirrored,"
-    header += "ap40_bike_mirrored,consistency,ap40_vehicle_sides,ap40_pedestrian_sides,ap40_bike_sides\n"
-    run = tmp_path / "sides"
-    run.mkdir()
-    rows = [
-        "10,train,0.002,4.0,60,,,,,,,,,,,,",
-        "10,val,,,65,0.2,0.15,0.0,sim-dev-v2,50,,,,,0.4,0.05,0.01",
-    ]
-    (run / "metrics.csv").write_text(header + "".join(r + "\n" for r in rows))
-    assert curve.main([str(run), "--png", str(tmp_path / "s.png")]) == 0
-    out = capsys.readouterr().out
+    columns = ",val_split,val_frames,ap40_vehicle_mirrored,ap40_pedestrian_mirrored,ap40_bike_mirrored,"
+    columns += "consistency,ap40_vehicle_sides,ap40_pedestrian_sides,ap40_bike_sides"
+    rows = ["10,train,0.002,4.0,60,,,,,,,,,,,,", "10,val,,,65,0.2,0.15,0.0,sim-dev-v2,50,,,,,0.4,0.05,0.01"]
+    out = _run_and_table(curve, tmp_path / "sides", columns, rows, capsys)
     # no mirrored values in the file: only the sides' columns are added
     assert "| bike AP@40 | vehicle, sides | pedestrian, sides | bike, sides | validated on |" in out
     assert (
         "| 10 | 1.0 | 0.00200 | 4.000 | 20.0 | 15.0 | 0.0 | 40.0 | 5.0 | 1.0 | sim-dev-v2, 50 frames |" in out
     )
-    assert (tmp_path / "s.png").stat().st_size > 0
