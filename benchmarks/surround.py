@@ -81,19 +81,6 @@ def frame_detections(detections, classes: Sequence[str], quarter_turns: int = 0)
     return dataclasses.replace(found, corners=turned_xy(found.corners, quarter_turns))
 
 
-def turned_truth(gt, quarter_turns: int):
-    from model_export.evaluation import GroundTruth
-
-    return GroundTruth(
-        corners=turned_xy(gt.corners, quarter_turns),
-        label=gt.label,
-        ignored=gt.ignored,
-        num_points=gt.num_points,
-        difficulty=gt.difficulty,
-        regions=None,  # simulated frames have no DontCare regions
-    )
-
-
 def score(frames, detectors: dict[str, object], classes: Sequence[str]) -> dict[tuple[str, str], object]:
     """(method, region) → EvalResult, region a quarter's name or "all around"."""
     from model_export.evaluation import EvalConfig, GroundTruth, evaluate
@@ -106,11 +93,11 @@ def score(frames, detectors: dict[str, object], classes: Sequence[str]) -> dict[
         found = [detector.detect(frame.sweep).detections for frame in frames]
         for k, name in enumerate(QUARTER_NAMES):
             # turned by −k quarters, quarter k faces forward
-            gts = [turned_truth(gt, -k) for gt in truth]
+            gts = [gt.turned(-k) for gt in truth]
             dets = [frame_detections(d, classes, -k) for d in found]
             results[(method, name)] = evaluate(gts, dets, quarter)
         results[(method, "all around")] = evaluate(
-            [turned_truth(gt, 0) for gt in truth], [frame_detections(d, classes) for d in found], around
+            [gt.turned(0) for gt in truth], [frame_detections(d, classes) for d in found], around
         )
     return results
 

@@ -86,7 +86,7 @@ from __future__ import annotations
 import json
 import math
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
@@ -211,6 +211,20 @@ class GroundTruth:
 
     def __len__(self) -> int:
         return int(self.corners.shape[0])
+
+    def turned(self, quarter_turns: int) -> GroundTruth:
+        """The same objects turned counter-clockwise about the sensor's z axis by ``quarter_turns`` × 90°
+        (:func:`service.surround.turn_xy`, exactly), as surround detection turns a sweep to face a quarter.
+
+        Raises ValueError for a frame with DontCare regions: they are boxes in camera 2's image, which a
+        turn of the sweep does not move (the simulator's frames have none).
+        """
+        from service.surround import turn_xy
+
+        if self.regions is not None and self.regions.bboxes.shape[0]:
+            raise ValueError("a frame with DontCare regions cannot be turned: they lie in the camera's image")
+        x, y = turn_xy(self.corners[..., 0], self.corners[..., 1], quarter_turns)
+        return replace(self, corners=np.stack([x, y], axis=-1), regions=None)
 
     @classmethod
     def empty(cls) -> GroundTruth:

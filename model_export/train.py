@@ -192,7 +192,7 @@ def load_side_validation_set(
     front.
     """
     from service.rings import recover_rings
-    from service.surround import turn_points, turn_xy
+    from service.surround import turn_points
 
     which = eval_split(split)
     if which is None:
@@ -212,9 +212,7 @@ def load_side_validation_set(
         for quarter in (1, 2, 3):
             turned = Sweep(points=turn_points(sweep.points, -quarter), ring=ring)
             images.append(build_range_image(turned, spec.sensor, spec.range_config).image)
-            x, y = turn_xy(gt.corners[..., 0], gt.corners[..., 1], -quarter)
-            # regions=None: simulated frames have no DontCare regions (an unturned one would be wrong)
-            truth.append(replace(gt, corners=np.stack([x, y], axis=-1), regions=None))
+            truth.append(gt.turned(-quarter))
     return ValidationSet(tuple(images), tuple(truth), f"{which.folder_name}-sides")
 
 

@@ -37,7 +37,7 @@ def test_a_box_behind_the_sensor_scores_in_the_back_quarter_only(surround_script
     det = FrameDetections(corners=corners, label=[0], score=[1.0])
     config = EvalConfig.for_classes(("vehicle", "pedestrian", "bike"), difficulty=False)
     for k, name in enumerate(surround_script.QUARTER_NAMES):
-        turned_gt = surround_script.turned_truth(gt, -k)
+        turned_gt = gt.turned(-k)
         turned_det = FrameDetections(
             corners=surround_script.turned_xy(det.corners, -k), label=[0], score=[1.0]
         )

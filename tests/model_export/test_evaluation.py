@@ -471,6 +471,28 @@ def test_unmatched_detection_in_dontcare_is_neither():
     assert evaluate([gt], [high]).get("vehicle").num_fp == 1
 
 
+def test_turned_ground_truth_is_the_rotation_matrix_applied_to_every_corner(rng):
+    corners = rng.uniform(-60, 60, (5, 4, 2))
+    gt = GroundTruth(
+        corners=corners, label=[0, 1, 2, 0, -1], ignored=None, num_points=[3] * 5, difficulty=None
+    )
+    for k in range(-1, 5):
+        angle = k * math.pi / 2
+        matrix = np.array([[math.cos(angle), -math.sin(angle)], [math.sin(angle), math.cos(angle)]])
+        turned = gt.turned(k)
+        np.testing.assert_allclose(turned.corners, corners @ matrix.T, atol=1e-12)
+        np.testing.assert_array_equal(turned.label, gt.label)
+        np.testing.assert_array_equal(turned.num_points, gt.num_points)
+    np.testing.assert_array_equal(gt.turned(4).corners, corners)  # exact: swaps and sign changes
+    assert len(GroundTruth.empty().turned(1)) == 0
+    calib = Calibration.canonical()
+    empty_regions = IgnoreRegions(bboxes=np.zeros((0, 4)), calib=calib)
+    assert _gt([_box(10, 0)], regions=empty_regions).turned(2).regions is None
+    regions = IgnoreRegions(bboxes=np.array([[0.0, 0.0, 10.0, 10.0]]), calib=calib)
+    with pytest.raises(ValueError, match="DontCare regions cannot be turned"):
+        _gt([_box(10, 0)], regions=regions).turned(1)
+
+
 def test_gt_in_dontcare_is_ignored():
     gt = _gt([_box(10, 0)], ignored=np.array([True]))
     metric = evaluate([gt], [_det([_box(10, 0)], [0.9])]).get("vehicle")
