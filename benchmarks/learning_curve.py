@@ -10,7 +10,7 @@ the rows record it (runs since 2026-12-22), what each validation was measured on
 validation split holds AP of two kinds, and the script says so. A run with ``validation.mirror`` (since
 2026-12-23) also has the AP on the mirrored frames, one with ``validation.sides`` (since 2026-12-24) the AP of
 the side quarters: the table adds those columns and the PNG draws them in lighter shades of each class's
-colour (mirrored lighter, sides lightest).
+colour (mirrored the lighter).
 
 A run that went on as a new run (``init_weights_from`` its last checkpoint, e.g. a fine-tune with another
 loss) follows with ``--then RUN_DIR``: its steps and times continue from the run before it.
@@ -34,7 +34,7 @@ CLASSES = ("vehicle", "pedestrian", "bike")
 TEXT_FIELDS = ("phase", "val_split")
 COLOURS = {"vehicle": (220, 60, 60), "pedestrian": (60, 140, 220), "bike": (60, 170, 90)}
 #: the validation rows' optional AP columns (``ap40_<class><suffix>``): (suffix, name, how much lighter)
-EXTRA_AP = (("_mirrored", "mirrored", 0.45), ("_sides", "sides", 0.7))
+EXTRA_AP = (("_mirrored", "mirrored", 0.55), ("_sides", "sides", 0.3))
 
 
 def read_metrics(run: Path) -> tuple[list[dict[str, Any]], list[dict[str, Any]]]:

@@ -63,7 +63,6 @@ from model_export.train_config import (
 from service.errors import LaserNetError
 from service.postprocess import postprocess
 from service.range_image import build_range_image
-from service.sweep import Sweep
 
 __all__ = [
     "DistContext",
@@ -191,8 +190,7 @@ def load_side_validation_set(
     Raises ValueError for a split that is not an evaluation split or a spec of another view than the
     front.
     """
-    from service.rings import recover_rings
-    from service.surround import turn_points
+    from service.surround import turned_sweeps
 
     which = eval_split(split)
     if which is None:
@@ -204,14 +202,14 @@ def load_side_validation_set(
     folder = ensure_sim_val(frames=frames, fov="full", progress=progress, split=which)
     images, truth = [], []
     for frame in KittiDataset(folder):
-        sweep = frame.sweep
-        # found once, on the sweep as cast: recovering them from the point order depends on where a
-        # ring starts, which a turn moves
-        ring, _ = recover_rings(sweep.points[:, :3], ring=sweep.ring, sensor=spec.sensor)
         gt = GroundTruth.from_kitti_frame(frame, spec.class_names)
-        for quarter in (1, 2, 3):
-            turned = Sweep(points=turn_points(sweep.points, -quarter), ring=ring)
-            images.append(build_range_image(turned, spec.sensor, spec.range_config).image)
+        sides = (1, 2, 3)
+        turned, _ = turned_sweeps(frame.sweep, spec.sensor, spec.range_config.row_mode, quarters=sides)
+        for quarter, sweep in zip(sides, turned, strict=True):
+            ring_method = "field" if sweep.ring is not None else "auto"
+            images.append(
+                build_range_image(sweep, spec.sensor, spec.range_config, ring_method=ring_method).image
+            )
             truth.append(gt.turned(-quarter))
     return ValidationSet(tuple(images), tuple(truth), f"{which.folder_name}-sides")
 

@@ -181,8 +181,9 @@ class ValidationConfig:
         the split's first frames cast all around, each turned to face its left, back and right quarter
         (:func:`model_export.train.load_side_validation_set`), scored together as one set of 3 × frames.
         What surround detection's side quarters get, and what a run with ``data.turns`` trains for (its
-        front rows alone showed only what it cost; BENCHMARKS.md "Training on turned views"). Adds 3 ×
-        validation's time.
+        front rows alone showed only what it cost; BENCHMARKS.md "Training on turned views"), pooled over
+        the three and without surround's seam rule, so near but not equal to ``benchmarks/surround.py``'s
+        per-quarter AP. Adds 3 × validation's time, which rank 0 alone spends while the other ranks wait.
     """
 
     every: int = 0

@@ -27,9 +27,9 @@ from service.errors import InvalidSweepError
 from service.flip import flip_average, mirror_images
 from service.model_metadata import INPUT_NAME, OUTPUT_NAMES, ModelError, ModelMetadata
 from service.postprocess import PostprocessConfig, postprocess, with_overrides, with_score_floors
-from service.range_image import RangeImage, RowMode, build_range_image, returns_of
-from service.rings import RING_METHODS, recover_rings
-from service.surround import QUARTERS, merge_quarters, seam_tolerance, turn_points
+from service.range_image import RangeImage, build_range_image
+from service.rings import RING_METHODS
+from service.surround import QUARTERS, merge_quarters, seam_tolerance, turned_sweeps
 from service.sweep import Sweep, read_sweep
 
 __all__ = [
@@ -346,24 +346,10 @@ class Detector:
         from the point order depends on where a ring starts, which a turn moves), and travel with each turned
         copy as its ring field."""
         _check_ring_method(ring_method)  # before the ids are found with it
-        if self.metadata.image.row_mode is RowMode.UNIFORM:  # rows by elevation: no laser ids needed
-            ring, method = sweep.ring, "none"
-        else:
-            # The returns alone, as the range image takes them: no-return placeholders at the origin
-            # break the ring order the ids are recovered from. They keep id 0, and the image drops them.
-            returns = returns_of(sweep.points)
-            points = sweep.points if returns is None else sweep.points[returns]
-            given = sweep.ring if sweep.ring is None or returns is None else sweep.ring[returns]
-            laser, method = recover_rings(
-                points[:, :3], method=ring_method, ring=given, sensor=self.metadata.sensor
-            )
-            if returns is None:
-                ring = laser.astype(np.int16)
-            else:
-                ring = np.zeros(sweep.num_points, dtype=np.int16)
-                ring[returns] = laser
-        turned = [Sweep(points=turn_points(sweep.points, -k), ring=ring) for k in QUARTERS]
-        images = [self._range_image(s, "field" if ring is not None else ring_method) for s in turned]
+        turned, method = turned_sweeps(
+            sweep, self.metadata.sensor, self.metadata.image.row_mode, ring_method=ring_method
+        )
+        images = [self._range_image(s, "field" if s.ring is not None else ring_method) for s in turned]
         return turned, images, method
 
     def network_outputs(

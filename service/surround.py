@@ -44,6 +44,10 @@ from service.boxes import rotated_iou_bev
 from service.detection import Detection
 from service.nms import NmsMode, tolerated_iou
 from service.postprocess import PostprocessConfig
+from service.range_image import RowMode, returns_of
+from service.rings import recover_rings
+from service.sensor import SensorModel
+from service.sweep import Sweep
 
 __all__ = [
     "QUARTERS",
@@ -92,6 +96,41 @@ def turn_points(points: np.ndarray, quarter_turns: int) -> np.ndarray:
     out = np.array(points, dtype=np.float32, copy=True)
     out[:, 0], out[:, 1] = turn_xy(points[:, 0], points[:, 1], quarter_turns)
     return out
+
+
+def turned_sweeps(
+    sweep: Sweep,
+    sensor: SensorModel,
+    row_mode: RowMode,
+    *,
+    ring_method: str = "auto",
+    quarters: Sequence[int] = QUARTERS,
+) -> tuple[list[Sweep], str]:
+    """The sweep turned by −k quarters for each k of ``quarters`` (quarter k then faces forward), and how
+    the laser ids were found (``field``, ``order``, ``geometry``; ``none`` for uniform rows, which need
+    none).
+
+    The ids are found once, on the sweep as it came, and travel with each turned copy as its ring field:
+    recovering them from the point order depends on where a ring starts, which a turn moves. Build the
+    copies' range images with ``ring_method="field"`` (or, for uniform rows without a ring field, any).
+
+    Raises what :func:`service.rings.recover_rings` raises for ``ring_method``.
+    """
+    if row_mode is RowMode.UNIFORM:  # rows by elevation: no laser ids needed
+        ring, method = sweep.ring, "none"
+    else:
+        # The returns alone, as the range image takes them: no-return placeholders at the origin
+        # break the ring order the ids are recovered from. They keep id 0, and the image drops them.
+        returns = returns_of(sweep.points)
+        points = sweep.points if returns is None else sweep.points[returns]
+        given = sweep.ring if sweep.ring is None or returns is None else sweep.ring[returns]
+        laser, method = recover_rings(points[:, :3], method=ring_method, ring=given, sensor=sensor)
+        if returns is None:
+            ring = laser.astype(np.int16)
+        else:
+            ring = np.zeros(sweep.num_points, dtype=np.int16)
+            ring[returns] = laser
+    return [Sweep(points=turn_points(sweep.points, -k), ring=ring) for k in quarters], method
 
 
 def _wrap(angle: float) -> float:

@@ -130,6 +130,13 @@ def test_side_quarter_columns_join_the_table_after_the_mirrored_ones(curve, tmp_
     columns += "consistency,ap40_vehicle_sides,ap40_pedestrian_sides,ap40_bike_sides"
     rows = ["10,train,0.002,4.0,60,,,,,,,,,,,,", "10,val,,,65,0.2,0.15,0.0,sim-dev-v2,50,,,,,0.4,0.05,0.01"]
     out = _run_and_table(curve, tmp_path / "sides", columns, rows, capsys)
+    both = [
+        "10,train,0.002,4.0,60,,,,,,,,,,,,",
+        "10,val,,,65,0.2,0.15,0.0,sim-dev-v2,50,0.3,0.2,0.1,,0.4,0.05,0.01",
+    ]
+    table = _run_and_table(curve, tmp_path / "both", columns, both, capsys)
+    assert "| bike, mirrored | vehicle, sides | pedestrian, sides | bike, sides | validated on |" in table
+    assert "| 0.0 | 30.0 | 20.0 | 10.0 | 40.0 | 5.0 | 1.0 | sim-dev-v2, 50 frames |" in table
     # no mirrored values in the file: only the sides' columns are added
     assert "| bike AP@40 | vehicle, sides | pedestrian, sides | bike, sides | validated on |" in out
     assert (
