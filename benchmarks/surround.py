@@ -33,8 +33,6 @@ import tempfile
 from collections.abc import Sequence
 from pathlib import Path
 
-import numpy as np
-
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from _harness import frames_header
@@ -42,15 +40,6 @@ from _harness import frames_header
 ROOT = Path(__file__).resolve().parents[1]
 QUARTER_NAMES = ("front", "left", "back", "right")
 METHODS = ("plain", "surround", "one 360° image")
-
-
-def turned_xy(xy: np.ndarray, quarter_turns: int) -> np.ndarray:
-    """float64[..., 2] points turned counter-clockwise by ``quarter_turns`` × 90°, exactly
-    (:func:`service.surround.turn_xy`, in float64 for boxes)."""
-    from service.surround import turn_xy
-
-    xy = np.asarray(xy, dtype=np.float64)
-    return np.stack(turn_xy(xy[..., 0], xy[..., 1], quarter_turns), axis=-1)
 
 
 def full_image_copy(model: Path, folder: Path) -> Path:
@@ -76,9 +65,10 @@ def frame_detections(detections, classes: Sequence[str], quarter_turns: int = 0)
     import dataclasses
 
     from model_export.evaluation import FrameDetections
+    from service.surround import turn_corners
 
     found = FrameDetections.from_detections(detections, classes)
-    return dataclasses.replace(found, corners=turned_xy(found.corners, quarter_turns))
+    return dataclasses.replace(found, corners=turn_corners(found.corners, quarter_turns))
 
 
 def score(frames, detectors: dict[str, object], classes: Sequence[str]) -> dict[tuple[str, str], object]:

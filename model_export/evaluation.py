@@ -214,17 +214,17 @@ class GroundTruth:
 
     def turned(self, quarter_turns: int) -> GroundTruth:
         """The same objects turned counter-clockwise about the sensor's z axis by ``quarter_turns`` × 90°
-        (:func:`service.surround.turn_xy`, exactly), as surround detection turns a sweep to face a quarter.
+        (:func:`service.surround.turn_corners`, exactly), as surround detection turns a sweep to face a
+        quarter.
 
         Raises ValueError for a frame with DontCare regions: they are boxes in camera 2's image, which a
         turn of the sweep does not move (the simulator's frames have none).
         """
-        from service.surround import turn_xy
+        from service.surround import turn_corners
 
         if self.regions is not None and self.regions.bboxes.shape[0]:
             raise ValueError("a frame with DontCare regions cannot be turned: they lie in the camera's image")
-        x, y = turn_xy(self.corners[..., 0], self.corners[..., 1], quarter_turns)
-        return replace(self, corners=np.stack([x, y], axis=-1), regions=None)
+        return replace(self, corners=turn_corners(self.corners, quarter_turns), regions=None)
 
     @classmethod
     def empty(cls) -> GroundTruth:

@@ -183,7 +183,7 @@ def load_side_validation_set(
     """The side quarters of the first ``frames`` frames of ``split`` (``validation.sides``): the split
     cast all around (``fov full``, generated under ``$LASERNET_CACHE_DIR`` when missing), each frame
     turned by −1, −2 and −3 quarters so that its left, back and right quarter faces forward (as surround
-    detection turns a sweep, :func:`service.surround.turn_points`, the laser ids kept with their points),
+    detection turns a sweep, :func:`service.surround.turned_sweeps`, the laser ids found once),
     as front images of ``spec``'s layout with their ground truth turned alike: 3 × ``frames`` images,
     frame by frame (left, back, right). Scored in the front region, each image is its quarter's.
 
@@ -201,9 +201,9 @@ def load_side_validation_set(
         )
     folder = ensure_sim_val(frames=frames, fov="full", progress=progress, split=which)
     images, truth = [], []
+    sides = (1, 2, 3)
     for frame in KittiDataset(folder):
         gt = GroundTruth.from_kitti_frame(frame, spec.class_names)
-        sides = (1, 2, 3)
         turned, _ = turned_sweeps(frame.sweep, spec.sensor, spec.range_config.row_mode, quarters=sides)
         for quarter, sweep in zip(sides, turned, strict=True):
             ring_method = "field" if sweep.ring is not None else "auto"

@@ -82,6 +82,14 @@ def turn_xy(x: Any, y: Any, quarter_turns: int) -> tuple[Any, Any]:
     return y, -x
 
 
+def turn_corners(xy: np.ndarray, quarter_turns: int) -> np.ndarray:
+    """BEV points (corners of boxes, say) turned counter-clockwise about z by ``quarter_turns`` × 90°,
+    exactly (:func:`turn_xy`). xy: float[..., 2] (x, y last; metres, any leading shape, empty included).
+    Returns a new float64[..., 2] array."""
+    xy = np.asarray(xy, dtype=np.float64)
+    return np.stack(turn_xy(xy[..., 0], xy[..., 1], quarter_turns), axis=-1)
+
+
 def turn_points(points: np.ndarray, quarter_turns: int) -> np.ndarray:
     """The points turned counter-clockwise about z by ``quarter_turns`` × 90° (any integer; negative
     turns clockwise): x and y swap and change sign, exactly; the other columns (z, intensity, ...) are

@@ -3,11 +3,10 @@ frames), and a run scores the three ways of running a model, surround's front th
 
 from __future__ import annotations
 
-import math
-
 import numpy as np
 import pytest
 
+from service.surround import turn_corners
 from tests.benchmark_scripts import benchmark_script
 
 
@@ -15,15 +14,6 @@ from tests.benchmark_scripts import benchmark_script
 def surround_script():
     with benchmark_script("surround") as module:
         yield module
-
-
-def test_turned_xy_is_the_rotation_matrix(rng, surround_script) -> None:
-    xy = rng.normal(0, 20, (7, 4, 2))
-    for k in range(-2, 6):
-        a = k * math.pi / 2
-        matrix = np.round([[math.cos(a), -math.sin(a)], [math.sin(a), math.cos(a)]])
-        np.testing.assert_array_equal(surround_script.turned_xy(xy, k), xy @ matrix.T)
-    assert surround_script.turned_xy(np.zeros((0, 4, 2)), 1).shape == (0, 4, 2)
 
 
 def test_a_box_behind_the_sensor_scores_in_the_back_quarter_only(surround_script) -> None:
@@ -38,9 +28,7 @@ def test_a_box_behind_the_sensor_scores_in_the_back_quarter_only(surround_script
     config = EvalConfig.for_classes(("vehicle", "pedestrian", "bike"), difficulty=False)
     for k, name in enumerate(surround_script.QUARTER_NAMES):
         turned_gt = gt.turned(-k)
-        turned_det = FrameDetections(
-            corners=surround_script.turned_xy(det.corners, -k), label=[0], score=[1.0]
-        )
+        turned_det = FrameDetections(corners=turn_corners(det.corners, -k), label=[0], score=[1.0])
         result = evaluate([turned_gt], [turned_det], config).get("vehicle")
         assert (result.num_gt, result.num_tp, result.num_fp) == ((1, 1, 0) if name == "back" else (0, 0, 0))
 

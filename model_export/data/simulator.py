@@ -316,7 +316,8 @@ def simulate_frame(
     xyz[:, 0] = distance * grid.dx[laser, column]
     xyz[:, 1] = distance * grid.dy[laser, column]
     xyz[:, 2] = origin_z + distance * grid.dz[laser, column]
-    xyz[:, 0], xyz[:, 1] = turn_xy(xyz[:, 0].copy(), xyz[:, 1].copy(), -quarter)
+    if quarter:
+        xyz[:, 0], xyz[:, 1] = turn_xy(xyz[:, 0].copy(), xyz[:, 1].copy(), -quarter)
     # KITTI's order: laser after laser, each ring counter-clockwise from the ring start azimuth (of the
     # turned sweep, as a sensor facing the quarter would write it)
     azimuth = grid.azimuth[laser, column].astype(np.float64) - quarter * 0.5 * math.pi

@@ -13,7 +13,6 @@ import subprocess
 import sys
 from pathlib import Path
 
-import numpy as np
 import pytest
 import torch
 
@@ -496,7 +495,6 @@ def test_side_validation_scores_each_quarter_turned_to_face_forward(tmp_path, mo
     from model_export.dataset import image_spec
     from model_export.train import load_side_validation_set, validate
     from model_export.train_config import DataConfig
-    from service.surround import turn_xy
 
     monkeypatch.setenv("LASERNET_CACHE_DIR", str(tmp_path / "cache"))
     shipped = Path(__file__).resolve().parents[2] / "models" / "shipped-cpu" / "checkpoint.pt"
@@ -506,11 +504,8 @@ def test_side_validation_scores_each_quarter_turned_to_face_forward(tmp_path, mo
     assert len(data.images) == len(data.ground_truth) == 9 and data.name.endswith("-sides")
     assert validate(model, data).get("vehicle").ap40 > 0.15
     # the same images against their quarters' boxes left unturned: the front region holds other objects
-    unturned = []
-    for index, gt in enumerate(data.ground_truth):
-        x, y = turn_xy(gt.corners[..., 0], gt.corners[..., 1], 1 + index % 3)
-        unturned.append(dataclasses.replace(gt, corners=np.stack([x, y], axis=-1)))
-    wrong = dataclasses.replace(data, ground_truth=tuple(unturned))
+    unturned = tuple(gt.turned(1 + index % 3) for index, gt in enumerate(data.ground_truth))
+    wrong = dataclasses.replace(data, ground_truth=unturned)
     assert validate(model, wrong).get("vehicle").ap40 < 0.05
     with pytest.raises(ValueError, match="turned to face a front view"):
         load_side_validation_set(image_spec(DataConfig(fov="full"), model.config.class_names), 1, "sim-dev")

@@ -16,7 +16,14 @@ from service.boxes import corners_to_boxes
 from service.detection import Detection
 from service.detector import Detector, DetectorSettings, ModelError
 from service.rings import recover_rings
-from service.surround import QUARTERS, in_front_quarter, merge_quarters, turn_detection, turn_points
+from service.surround import (
+    QUARTERS,
+    in_front_quarter,
+    merge_quarters,
+    turn_corners,
+    turn_detection,
+    turn_points,
+)
 from service.sweep import Sweep
 
 
@@ -72,6 +79,15 @@ def test_turned_points_are_the_rotation_matrix_times_the_points_exactly(rng, qua
     np.testing.assert_array_equal(turned[:, :2], expected.astype(np.float32))  # swaps and signs: exact
     np.testing.assert_array_equal(turned[:, 2:], points[:, 2:])
     assert turned is not points and not np.shares_memory(turned, points)
+
+
+def test_turned_corners_are_the_rotation_matrix_times_the_corners_exactly(rng) -> None:
+    xy = rng.normal(0, 20, (7, 4, 2))
+    for k in range(-2, 6):
+        turned = turn_corners(xy, k)
+        assert turned.dtype == np.float64
+        np.testing.assert_array_equal(turned, xy @ rotation(k).T)
+    assert turn_corners(np.zeros((0, 4, 2)), 1).shape == (0, 4, 2)
 
 
 def test_turning_no_points_gives_no_points_and_a_bad_shape_is_refused() -> None:
