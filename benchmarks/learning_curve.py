@@ -184,11 +184,6 @@ def _has(val: list[dict[str, Any]], suffix: str) -> bool:
     return any(math.isfinite(r.get(f"ap40_{c}{suffix}", math.nan)) for r in val for c in CLASSES)
 
 
-def has_mirrored(val: list[dict[str, Any]]) -> bool:
-    """Whether any validation row holds AP on the mirrored frames (``validation.mirror``)."""
-    return _has(val, "_mirrored")
-
-
 def extra_ap(val: list[dict[str, Any]]) -> list[tuple[str, str, float]]:
     """The :data:`EXTRA_AP` groups some validation row holds (``validation.mirror``, ``validation.sides``)."""
     return [group for group in EXTRA_AP if _has(val, group[0])]

@@ -10,7 +10,10 @@ loop joins a process group (gloo on CPU, NCCL on CUDA) and wraps the network in 
 so every process applies the same averaged gradients to the same weights; each process reads its own
 frames (rank-dependent sample positions, :mod:`model_export.dataset`). BatchNorm statistics are per
 process (plain BN, as DDP's default); DDP broadcasts rank 0's buffers at every forward. Only rank 0
-writes the CSV, validates and checkpoints; the logged losses are the mean over the processes.
+writes the CSV and checkpoints; the logged losses are the mean over the processes. Validation is shared:
+each rank scores its share of the frames with rank 0's weights and BatchNorm statistics (the model rank 0
+checkpoints), and rank 0 gathers the detections and computes the AP of the whole set, so that no rank
+waits for one validating alone (:func:`validate`).
 
 The run folder ``out``: ``config.toml`` (the effective config), ``metrics.csv`` (one ``train`` row every
 ``log_every`` steps: step, lr of that step, the loss parts averaged over the interval, seconds spent
@@ -70,9 +73,12 @@ __all__ = [
     "TrainResult",
     "ValidationSet",
     "bf16_is_native",
+    "detect_frames",
     "dist_context",
+    "load_side_validation_set",
     "load_validation_set",
     "parameter_digest",
+    "share_buffers",
     "train",
     "validate",
 ]
@@ -149,21 +155,53 @@ def parameter_digest(model: torch.nn.Module) -> str:
 @dataclass(frozen=True, eq=False)
 class ValidationSet:
     """Validation frames prepared once: images float32[5, H, W] and their ground truth, and the name of the
-    split they are the first frames of (its folder's name, which carries the simulator version)."""
+    split they are the first frames of (its folder's name, which carries the simulator version).
+
+    A rank's share of a distributed run's set holds some of the images: ``positions`` gives each image's
+    place in the whole set (empty: 0, 1, …, the whole set) and ``size`` the whole set's image count (0: as
+    many as ``images``), so that the shares gathered on rank 0 score as the whole set would.
+    """
 
     images: tuple[np.ndarray, ...]
     ground_truth: tuple[GroundTruth, ...]
     name: str
+    positions: tuple[int, ...] = ()
+    size: int = 0
+
+    def __post_init__(self) -> None:
+        if len(self.images) != len(self.ground_truth):
+            raise ValueError(f"{len(self.images)} images but {len(self.ground_truth)} ground truths")
+        if not self.positions:
+            object.__setattr__(self, "positions", tuple(range(len(self.images))))
+        if len(self.positions) != len(self.images):
+            raise ValueError(f"{len(self.images)} images but {len(self.positions)} positions")
+        if not self.size:
+            object.__setattr__(self, "size", len(self.images))
+
+
+def _shard_frames(count: int, shard: tuple[int, int]) -> range:
+    """The frame indices of ``shard`` = (rank, world size) among ``count``: rank, rank + world, …"""
+    rank, world = shard
+    if not 0 <= rank < world:
+        raise ValueError(f"shard must be (rank, world size) with 0 <= rank < world size, got {shard}")
+    return range(rank, count, world)
 
 
 def load_validation_set(
-    spec: ImageSpec, frames: int, split: str = "sim-val", *, progress: bool = False
+    spec: ImageSpec,
+    frames: int,
+    split: str = "sim-val",
+    *,
+    progress: bool = False,
+    shard: tuple[int, int] = (0, 1),
 ) -> ValidationSet:
     """The first ``frames`` frames of the evaluation split ``split`` (``sim-val`` or ``sim-dev``; generated
     under ``$LASERNET_CACHE_DIR`` when missing, with a progress line on stderr when ``progress``) as images
     of ``spec``'s layout.
 
     The splits are simulated with the default sensor; their images are built with ``spec.sensor``.
+    ``shard`` = (rank, world size): only the frames rank, rank + world size, … (a distributed run's share).
+    Two processes must not simulate the same missing split at once: let one load it first.
     """
     which = eval_split(split)
     if which is None:
@@ -171,14 +209,21 @@ def load_validation_set(
     folder = ensure_sim_val(frames=frames, fov=spec.range_config.fov, progress=progress, split=which)
     dataset = KittiDataset(folder)
     images, truth = [], []
-    for frame in dataset:
+    indices = _shard_frames(len(dataset), shard)
+    for index in indices:
+        frame = dataset[index]
         images.append(build_range_image(frame.sweep, spec.sensor, spec.range_config).image)
         truth.append(GroundTruth.from_kitti_frame(frame, spec.class_names))
-    return ValidationSet(tuple(images), tuple(truth), which.folder_name)
+    return ValidationSet(tuple(images), tuple(truth), which.folder_name, tuple(indices), len(dataset))
 
 
 def load_side_validation_set(
-    spec: ImageSpec, frames: int, split: str = "sim-val", *, progress: bool = False
+    spec: ImageSpec,
+    frames: int,
+    split: str = "sim-val",
+    *,
+    progress: bool = False,
+    shard: tuple[int, int] = (0, 1),
 ) -> ValidationSet:
     """The side quarters of the first ``frames`` frames of ``split`` (``validation.sides``): the split
     cast all around (``fov full``, generated under ``$LASERNET_CACHE_DIR`` when missing), each frame
@@ -186,6 +231,8 @@ def load_side_validation_set(
     detection turns a sweep, :func:`service.surround.turned_sweeps`, the laser ids found once),
     as front images of ``spec``'s layout with their ground truth turned alike: 3 × ``frames`` images,
     frame by frame (left, back, right). Scored in the front region, each image is its quarter's.
+
+    ``shard`` as for :func:`load_validation_set` (by frame: a frame's three quarters stay together).
 
     Raises ValueError for a split that is not an evaluation split or a spec of another view than the
     front.
@@ -200,24 +247,37 @@ def load_side_validation_set(
             f"side quarters are turned to face a front view; the spec's is {spec.range_config.fov!r}"
         )
     folder = ensure_sim_val(frames=frames, fov="full", progress=progress, split=which)
-    images, truth = [], []
+    images, truth, positions = [], [], []
     sides = (1, 2, 3)
-    for frame in KittiDataset(folder):
+    dataset = KittiDataset(folder)
+    for index in _shard_frames(len(dataset), shard):
+        frame = dataset[index]
         gt = GroundTruth.from_kitti_frame(frame, spec.class_names)
         turned, _ = turned_sweeps(frame.sweep, spec.sensor, spec.range_config.row_mode, quarters=sides)
-        for quarter, sweep in zip(sides, turned, strict=True):
+        for side, (quarter, sweep) in enumerate(zip(sides, turned, strict=True)):
             ring_method = "field" if sweep.ring is not None else "auto"
             images.append(
                 build_range_image(sweep, spec.sensor, spec.range_config, ring_method=ring_method).image
             )
             truth.append(gt.turned(-quarter))
-    return ValidationSet(tuple(images), tuple(truth), f"{which.folder_name}-sides")
+            positions.append(len(sides) * index + side)
+    return ValidationSet(
+        tuple(images),
+        tuple(truth),
+        f"{which.folder_name}-sides",
+        tuple(positions),
+        len(sides) * len(dataset),
+    )
 
 
-@torch.no_grad()
 def validate(
-    model: LaserNet, data: ValidationSet, device: torch.device | str = "cpu", *, mirrored: bool = False
-) -> EvalResult:
+    model: LaserNet,
+    data: ValidationSet,
+    device: torch.device | str = "cpu",
+    *,
+    mirrored: bool = False,
+    ctx: DistContext | None = None,
+) -> EvalResult | None:
     """BEV AP of ``model`` on ``data``: the network, then the numpy post-processing, then
     :func:`model_export.evaluation.evaluate` (level "all"). Leaves every module's train/eval mode as it
     was (a frozen trunk stays in eval mode).
@@ -225,7 +285,53 @@ def validate(
     ``mirrored``: the network sees each image flipped (:func:`~model_export.dataset.flip_image`, the image
     of the sweep mirrored in y) and its outputs are flipped back before the post-processing, so the
     detections are scored against the same ground truth.
+
+    ``ctx`` of a distributed run: a collective call. Every rank passes its share of the set (the loaders'
+    ``shard``) and the same weights and buffers (:func:`share_buffers`); rank 0 gathers every share's
+    detections and ground truth and returns the AP of the whole set, as one process would score it, and
+    the other ranks return None.
     """
+    detections = detect_frames(model, data.images, device, mirrored=mirrored)
+    positions, truth = data.positions, data.ground_truth
+    if ctx is not None and ctx.distributed:
+        shares: list[Any] | None = [None] * ctx.world_size if ctx.is_main else None
+        dist.gather_object((positions, detections, truth), shares, dst=0)
+        if shares is None:
+            return None
+        # frame order, as one process scores them (ties in score rank by it)
+        merged = sorted(
+            (item for share in shares for item in zip(*share, strict=True)), key=lambda item: item[0]
+        )
+        if [position for position, _, _ in merged] != list(range(data.size)):
+            raise TrainError(
+                f"validation: the ranks' shares do not make up the {data.size} images of {data.name}"
+            )
+        detections = [frame for _, frame, _ in merged]
+        truth = tuple(gt for _, _, gt in merged)
+    return evaluate(truth, detections, EvalConfig.for_classes(model.config.class_names, difficulty=False))
+
+
+def share_buffers(model: torch.nn.Module) -> None:
+    """Rank 0's buffers (BatchNorm statistics) on every rank, in place: a collective call.
+
+    DDP broadcasts them at the start of each forward, and each rank's training forward then moves its own
+    copy with its own batch; before a shared validation every rank must hold the model rank 0 checkpoints.
+    """
+    for buffer in model.buffers():
+        dist.broadcast(buffer, src=0)
+
+
+@torch.no_grad()
+def detect_frames(
+    model: LaserNet,
+    images: Sequence[np.ndarray],
+    device: torch.device | str = "cpu",
+    *,
+    mirrored: bool = False,
+) -> list[FrameDetections]:
+    """The detections of ``model`` on each of ``images`` (float32[5, H, W]): the network in eval mode,
+    then the numpy post-processing with the defaults an export writes (``mirrored`` as in
+    :func:`validate`)."""
     modes = [(module, module.training) for module in model.modules()]
     model.eval()
     # what an export of the network writes as its defaults, so a row's AP is the exported model's (before
@@ -233,7 +339,7 @@ def validate(
     pp = default_postprocess(model.config)
     detections = []
     try:
-        for image in data.images:
+        for image in images:
             seen = flip_image(image) if mirrored else image
             outputs = model(torch.from_numpy(seen)[None].to(device))
             probs, corners, log_sigma, weights = (t[0].float().cpu().numpy() for t in outputs)
@@ -246,9 +352,36 @@ def validate(
     finally:
         for module, mode in modes:
             module.training = mode
-    return evaluate(
-        data.ground_truth, detections, EvalConfig.for_classes(model.config.class_names, difficulty=False)
-    )
+    return detections
+
+
+def _validation_sets(
+    config: TrainConfig, spec: ImageSpec, ctx: DistContext, *, progress: bool
+) -> tuple[ValidationSet | None, ValidationSet | None]:
+    """This rank's share of the validation frames and of their side quarters (``validation.sides``; None
+    when off, both None without validation). The first run on a machine simulates the split (200 frames
+    for paper.toml: minutes): rank 0 alone, before the other ranks read it (two writing one cache folder
+    would race)."""
+    if not config.validation.every:
+        return None, None
+
+    def load() -> tuple[ValidationSet, ValidationSet | None]:
+        shard = (ctx.rank, ctx.world_size)
+        frames, split = config.validation.frames, config.validation.split
+        show = progress and ctx.is_main
+        validation = load_validation_set(spec, frames, split, progress=show, shard=shard)
+        sides = (
+            load_side_validation_set(spec, frames, split, progress=show, shard=shard)
+            if config.validation.sides
+            else None
+        )
+        return validation, sides
+
+    if not ctx.distributed:
+        return load()
+    loaded = load() if ctx.is_main else None
+    dist.barrier()
+    return loaded if loaded is not None else load()
 
 
 def _ap_row(result: EvalResult, suffix: str = "") -> dict[str, float]:
@@ -638,21 +771,13 @@ def _train(
         )
 
     log = None
-    validation = sides = None
     if ctx.is_main:
         out.mkdir(parents=True, exist_ok=True)
         (out / "config.toml").write_text(config_to_toml(config), encoding="utf-8")
         log = _MetricsLog(out, config.network.class_names, start if resume else None)
-        if config.validation.every:
-            # the first run on a machine simulates the split (200 frames for paper.toml: minutes)
-            validation = load_validation_set(
-                spec, config.validation.frames, config.validation.split, progress=progress
-            )
-            _warn_validation_change(log, validation)
-            if config.validation.sides:
-                sides = load_side_validation_set(
-                    spec, config.validation.frames, config.validation.split, progress=progress
-                )
+    validation, sides = _validation_sets(config, spec, ctx, progress=progress)
+    if log is not None and validation is not None:
+        _warn_validation_change(log, validation)
 
     from tqdm import tqdm
 
@@ -765,21 +890,20 @@ def _train(
                 sums.zero_()
                 interval_steps, data_s, compute_s, interval_began = 0, 0.0, 0.0, now
 
-            if ctx.is_main:
-                # an interrupted run stops at once, checkpointed: its validation waits for the resumed run
-                # (a scheduler's grace, or torchrun's 30 s before SIGKILL, may not cover one)
-                if (
-                    validation is not None
-                    and not interrupted
-                    and (step % config.validation.every == 0 or final)
-                ):
-                    result = validate(model, validation, device)
-                    mirrored = (
-                        _ap_row(validate(model, validation, device, mirrored=True), "_mirrored")
-                        if config.validation.mirror
-                        else {}
-                    )
-                    side_row = {} if sides is None else _ap_row(validate(model, sides, device), "_sides")
+            # an interrupted run stops at once, checkpointed: its validation waits for the resumed run
+            # (a scheduler's grace, or torchrun's 30 s before SIGKILL, may not cover one); every rank
+            # agrees on interrupted and final, so every rank takes its share or none
+            if validation is not None and not interrupted and (step % config.validation.every == 0 or final):
+                if ctx.distributed:
+                    share_buffers(model)
+                result = validate(model, validation, device, ctx=ctx)
+                mirrored = (
+                    validate(model, validation, device, mirrored=True, ctx=ctx)
+                    if config.validation.mirror
+                    else None
+                )
+                side = None if sides is None else validate(model, sides, device, ctx=ctx)
+                if log is not None and result is not None:
                     log.write(
                         {
                             "step": step,
@@ -787,11 +911,12 @@ def _train(
                             "elapsed_s": time.perf_counter() - began,
                             **_ap_row(result),
                             "val_split": validation.name,
-                            "val_frames": len(validation.images),
-                            **mirrored,
-                            **side_row,
+                            "val_frames": validation.size,
+                            **({} if mirrored is None else _ap_row(mirrored, "_mirrored")),
+                            **({} if side is None else _ap_row(side, "_sides")),
                         }
                     )
+            if ctx.is_main:
                 if step % config.checkpoint_every == 0 or final:
                     _checkpoint(last, model, optimizer, scheduler, step, spec, config, ctx)
                     if step % config.checkpoint_every == 0 and config.step_checkpoints:

@@ -183,7 +183,7 @@ class ValidationConfig:
         What surround detection's side quarters get, and what a run with ``data.turns`` trains for (its
         front rows alone showed only what it cost; BENCHMARKS.md "Training on turned views"), pooled over
         the three and without surround's seam rule, so near but not equal to ``benchmarks/surround.py``'s
-        per-quarter AP. Adds 3 × validation's time, which rank 0 alone spends while the other ranks wait.
+        per-quarter AP. Adds 3 × validation's time (shared among a distributed run's ranks).
     """
 
     every: int = 0

@@ -121,8 +121,8 @@ def test_mirrored_validation_columns_join_the_table_and_the_plot(curve, tmp_path
     assert row in out
     # without the columns, the table keeps its shape
     _, val = curve.read_metrics(run)
-    assert curve.has_mirrored(val)
-    assert not curve.has_mirrored([{k: v for k, v in r.items() if "mirrored" not in k} for r in val])
+    assert [group[0] for group in curve.extra_ap(val)] == ["_mirrored"]
+    assert curve.extra_ap([{k: v for k, v in r.items() if "mirrored" not in k} for r in val]) == []
 
 
 def test_side_quarter_columns_join_the_table_after_the_mirrored_ones(curve, tmp_path: Path, capsys) -> None:

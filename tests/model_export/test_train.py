@@ -488,6 +488,39 @@ def test_validation_sides_adds_the_side_quarters_ap_columns_to_the_validation_ro
         _tiny(tmp_path / "f", "validation.sides=true", "data.fov='full'")
 
 
+def test_validation_shards_split_the_frames_among_ranks(tmp_path, monkeypatch):
+    """A distributed run's ranks each load a share: frames rank, rank + world, …, each image with its
+    place in the whole set (a frame's three side quarters together), which the shares make up exactly."""
+    import numpy as np
+
+    from model_export.dataset import image_spec
+    from model_export.train import ValidationSet, load_side_validation_set, load_validation_set
+    from model_export.train_config import DataConfig
+
+    monkeypatch.setenv("LASERNET_CACHE_DIR", str(tmp_path / "cache"))
+    spec = image_spec(DataConfig(columns=64, rows=16), ("vehicle", "pedestrian", "bike"))
+    for load, frames, per_frame in ((load_validation_set, 5, 1), (load_side_validation_set, 3, 3)):
+        whole = load(spec, frames, "sim-dev")
+        shares = [load(spec, frames, "sim-dev", shard=(rank, 2)) for rank in range(2)]
+        assert whole.positions == tuple(range(frames * per_frame)) and whole.size == frames * per_frame
+        assert [s.size for s in shares] == [whole.size] * 2
+        frames_of = [sorted({p // per_frame for p in s.positions}) for s in shares]
+        assert frames_of == [list(range(0, frames, 2)), list(range(1, frames, 2))]
+        assert sorted(p for s in shares for p in s.positions) == list(whole.positions)
+        for share in shares:
+            for position, image, gt in zip(share.positions, share.images, share.ground_truth, strict=True):
+                assert np.array_equal(image, whole.images[position])
+                assert np.array_equal(gt.corners, whole.ground_truth[position].corners)
+        # more ranks than frames: a rank may hold none
+        assert load(spec, frames, "sim-dev", shard=(frames, frames + 1)).images == ()
+        with pytest.raises(ValueError, match="0 <= rank < world size"):
+            load(spec, frames, "sim-dev", shard=(2, 2))
+    with pytest.raises(ValueError, match="2 images but 1 positions"):
+        ValidationSet(whole.images[:2], whole.ground_truth[:2], "x", positions=(0,))
+    with pytest.raises(ValueError, match="2 images but 1 ground truths"):
+        ValidationSet(whole.images[:2], whole.ground_truth[:1], "x")
+
+
 def test_side_validation_scores_each_quarter_turned_to_face_forward(tmp_path, monkeypatch):
     """The shipped checkpoint finds sim-dev's vehicles in the side quarters (surround's left, back and right
     AP@40 are 22–49 % on 200 frames): only if the points and the boxes are turned alike, each quarter to the
