@@ -384,6 +384,30 @@ def _validation_sets(
     return loaded if loaded is not None else load()
 
 
+def _validation_summary(row: dict[str, Any], class_names: Sequence[str], seconds: float) -> str:
+    """One line for the terminal from a validation row of metrics.csv: the step, the split and its frames,
+    the time it took and AP@40 in % per class (then mirrored and side quarters when the row has them).
+    A class with no object in the frames has no AP: "—"."""
+
+    def aps(suffix: str) -> str:
+        cells = []
+        for name in class_names:
+            value = row[f"ap40_{name}{suffix}"]
+            cells.append(f"{name} {'—' if math.isnan(value) else f'{100 * value:.1f}'}")
+        return ", ".join(cells)
+
+    groups = [f"AP@40 {aps('')}"]
+    groups += [
+        f"{label} {aps(suffix)}"
+        for suffix, label in (("_mirrored", "mirrored"), ("_sides", "sides"))
+        if f"ap40_{class_names[0]}{suffix}" in row
+    ]
+    return (
+        f"validation at step {row['step']}, {row['val_split']} ({row['val_frames']} frames, "
+        f"{seconds:.1f} s): " + "; ".join(groups)
+    )
+
+
 def _ap_row(result: EvalResult, suffix: str = "") -> dict[str, float]:
     overall = result.config.bin_names[0]
     return {f"ap40_{name}{suffix}": result.get(name, overall).ap40 for name in result.config.class_names}
@@ -894,6 +918,7 @@ def _train(
             # (a scheduler's grace, or torchrun's 30 s before SIGKILL, may not cover one); every rank
             # agrees on interrupted and final, so every rank takes its share or none
             if validation is not None and not interrupted and (step % config.validation.every == 0 or final):
+                validation_began = time.perf_counter()
                 if ctx.distributed:
                     share_buffers(model)
                 result = validate(model, validation, device, ctx=ctx)
@@ -904,18 +929,20 @@ def _train(
                 )
                 side = None if sides is None else validate(model, sides, device, ctx=ctx)
                 if log is not None and result is not None:
-                    log.write(
-                        {
-                            "step": step,
-                            "phase": "val",
-                            "elapsed_s": time.perf_counter() - began,
-                            **_ap_row(result),
-                            "val_split": validation.name,
-                            "val_frames": validation.size,
-                            **({} if mirrored is None else _ap_row(mirrored, "_mirrored")),
-                            **({} if side is None else _ap_row(side, "_sides")),
-                        }
-                    )
+                    row = {
+                        "step": step,
+                        "phase": "val",
+                        "elapsed_s": time.perf_counter() - began,
+                        **_ap_row(result),
+                        "val_split": validation.name,
+                        "val_frames": validation.size,
+                        **({} if mirrored is None else _ap_row(mirrored, "_mirrored")),
+                        **({} if side is None else _ap_row(side, "_sides")),
+                    }
+                    log.write(row)
+                    if progress:
+                        seconds = time.perf_counter() - validation_began
+                        bar.write(_validation_summary(row, config.network.class_names, seconds))
             if ctx.is_main:
                 if step % config.checkpoint_every == 0 or final:
                     _checkpoint(last, model, optimizer, scheduler, step, spec, config, ctx)

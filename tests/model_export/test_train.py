@@ -400,6 +400,26 @@ def test_validation_rows_and_bf16_channels_last(tmp_path, monkeypatch):
     assert (tmp_path / "cache").is_dir()
 
 
+def test_progress_prints_each_validation_as_the_csv_row_records_it(tmp_path, monkeypatch, capsys):
+    monkeypatch.setenv("LASERNET_CACHE_DIR", str(tmp_path / "cache"))
+    out = tmp_path / "shown"
+    common = ("iterations=2", "validation.every=1", "validation.frames=2", "validation.split='sim-dev'")
+    train(_tiny(out, *common, "validation.mirror=true"), progress=True)
+    lines = [line for line in capsys.readouterr().out.splitlines() if line.startswith("validation at")]
+    rows = [r for r in _rows(out) if r["phase"] == "val"]
+    assert len(lines) == len(rows) == 2
+    for line, row in zip(lines, rows, strict=True):
+        head = f"validation at step {row['step']}, {row['val_split']} (2 frames, "
+        assert line.startswith(head), line
+        for suffix in ("", "_mirrored"):
+            cells = []
+            for name in ("vehicle", "pedestrian", "bike"):
+                value = float(row[f"ap40_{name}{suffix}"])
+                cells.append(f"{name} {'—' if math.isnan(value) else f'{100 * value:.1f}'}")
+            assert ", ".join(cells) in line, (suffix, line)
+        assert "; mirrored vehicle " in line and "sides" not in line
+
+
 def test_validation_on_sim_dev_leaves_sim_val_unmade(tmp_path, monkeypatch):
     monkeypatch.setenv("LASERNET_CACHE_DIR", str(tmp_path / "cache"))
     out = tmp_path / "dev"
