@@ -217,11 +217,13 @@ class GroundTruth:
         (:func:`service.surround.turn_corners`, exactly), as surround detection turns a sweep to face a
         quarter.
 
-        Raises ValueError for a frame with DontCare regions: they are boxes in camera 2's image, which a
-        turn of the sweep does not move (the simulator's frames have none).
+        Raises ValueError for a frame with DontCare regions turned by other than whole turns: they are
+        boxes in camera 2's image, which a turn of the sweep does not move (the simulator's frames have none).
         """
         from service.surround import turn_corners
 
+        if quarter_turns % 4 == 0:
+            return self
         if self.regions is not None and self.regions.bboxes.shape[0]:
             raise ValueError("a frame with DontCare regions cannot be turned: they lie in the camera's image")
         return replace(self, corners=turn_corners(self.corners, quarter_turns), regions=None)

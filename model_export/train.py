@@ -94,6 +94,10 @@ VALIDATION_FIELDS = ("val_split", "val_frames")
 RESUME_KEYS = ("network", "loss", "data", "augment", "optim", "batch_size", "seed", "freeze_trunk")
 
 
+#: how long a distributed process waits after destroy_process_group for gloo's worker threads (:func:`train`)
+_GLOO_DRAIN_S = 0.2
+
+
 class TrainError(LaserNetError):
     """A run that cannot start or continue (a run folder in the way, a diverged loss, …)."""
 
@@ -360,8 +364,9 @@ def _validation_sets(
 ) -> tuple[ValidationSet | None, ValidationSet | None]:
     """This rank's share of the validation frames and of their side quarters (``validation.sides``; None
     when off, both None without validation). The first run on a machine simulates the split (200 frames
-    for paper.toml: minutes): rank 0 alone, before the other ranks read it (two writing one cache folder
-    would race)."""
+    for paper.toml: minutes), one process per cache folder (two writing one folder would race): rank 0,
+    then each other machine's local rank 0 (a cache of its own, or rank 0's shared one, complete by then),
+    then the rest."""
     if not config.validation.every:
         return None, None
 
@@ -380,6 +385,9 @@ def _validation_sets(
     if not ctx.distributed:
         return load()
     loaded = load() if ctx.is_main else None
+    dist.barrier()
+    if loaded is None and ctx.local_rank == 0:
+        loaded = load()
     dist.barrier()
     return loaded if loaded is not None else load()
 
@@ -504,7 +512,7 @@ def _validation_label(split: str | None, frames: str | int | None) -> str:
 def _warn_validation_change(log: _MetricsLog, validation: ValidationSet) -> None:
     """Say so when a resumed run validates on other frames than its last validation row: metrics.csv then
     holds AP of two kinds, told apart by the rows' val_split and val_frames."""
-    now = _validation_label(validation.name, len(validation.images))
+    now = _validation_label(validation.name, validation.size)  # the whole set's, not this rank's share
     before = log.last_validation
     if before is not None and before != now:
         before = before or "frames it did not record"
@@ -690,6 +698,13 @@ def train(
     finally:
         if ctx.distributed and dist.is_initialized():
             dist.destroy_process_group()
+            # gloo's worker threads outlive destroy_process_group and free each finished collective's
+            # tensors after its caller has moved on: a tensor whose Python object has gone needs the GIL
+            # for that. A process exiting at once takes the GIL into the interpreter's finalisation, the
+            # worker thread is killed while taking it and the rank aborts ("terminate called without an
+            # active exception", SIGABRT, after a run that completed; seen in about 1 of 25 test runs, the
+            # worker's stack in ~AsyncBarrierWork). Sleeping lets it take the GIL first.
+            time.sleep(_GLOO_DRAIN_S)
 
 
 def bf16_is_native(device: torch.device) -> bool:

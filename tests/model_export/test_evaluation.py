@@ -491,6 +491,9 @@ def test_turned_ground_truth_is_the_rotation_matrix_applied_to_every_corner(rng)
     regions = IgnoreRegions(bboxes=np.array([[0.0, 0.0, 10.0, 10.0]]), calib=calib)
     with pytest.raises(ValueError, match="DontCare regions cannot be turned"):
         _gt([_box(10, 0)], regions=regions).turned(1)
+    # whole turns move nothing: the regions stay where they are
+    whole = _gt([_box(10, 0)], regions=regions)
+    assert whole.turned(0) is whole and whole.turned(-4) is whole
 
 
 def test_gt_in_dontcare_is_ignored():

@@ -13,6 +13,7 @@ import subprocess
 import sys
 from pathlib import Path
 
+import numpy as np
 import pytest
 import torch
 
@@ -539,6 +540,22 @@ def test_validation_shards_split_the_frames_among_ranks(tmp_path, monkeypatch):
         ValidationSet(whole.images[:2], whole.ground_truth[:2], "x", positions=(0,))
     with pytest.raises(ValueError, match="2 images but 1 ground truths"):
         ValidationSet(whole.images[:2], whole.ground_truth[:1], "x")
+
+
+def test_a_rank_s_share_of_the_validation_frames_warns_of_no_change(capsys):
+    """A distributed resume names the whole set, as its rows do (val_frames), not rank 0's share."""
+    from types import SimpleNamespace
+
+    from model_export.evaluation import GroundTruth
+    from model_export.train import ValidationSet, _warn_validation_change
+
+    share = ValidationSet((np.zeros(1),) * 2, (GroundTruth.empty(),) * 2, "sim-dev-v2", (0, 2), 4)
+    _warn_validation_change(SimpleNamespace(last_validation="sim-dev-v2, 4 frames"), share)
+    assert capsys.readouterr().err == ""
+    _warn_validation_change(SimpleNamespace(last_validation="sim-dev-v2, 8 frames"), share)
+    assert "measured on sim-dev-v2, 8 frames; from here on they are measured on sim-dev-v2, 4 frames" in (
+        capsys.readouterr().err
+    )
 
 
 def test_side_validation_scores_each_quarter_turned_to_face_forward(tmp_path, monkeypatch):
