@@ -809,6 +809,15 @@ def _train(
             file=sys.stderr,
         )
 
+    unused = [name for name in ("mirror", "sides") if getattr(config.validation, name)]
+    if unused and not config.validation.every and ctx.is_main:
+        # a warning, not an error: a quick run of a config that validates turns validation off by a flag
+        print(
+            f"warning: validation.every is 0, so {' and '.join('validation.' + n for n in unused)} score "
+            "nothing: this run writes no validation rows (--set validation.every=N)",
+            file=sys.stderr,
+        )
+
     log = None
     if ctx.is_main:
         out.mkdir(parents=True, exist_ok=True)

@@ -434,6 +434,21 @@ def test_validation_on_sim_dev_leaves_sim_val_unmade(tmp_path, monkeypatch):
         _tiny(out, "validation.split='train'")
 
 
+def test_mirror_or_sides_without_validation_warns_that_they_score_nothing(tmp_path, monkeypatch, capsys):
+    """A config that validates mirrored and side views, run with validation turned off by a flag, says the
+    two are unused rather than leaving the user to find no columns in metrics.csv."""
+    monkeypatch.setenv("LASERNET_CACHE_DIR", str(tmp_path / "cache"))
+    train(
+        _tiny(tmp_path / "off", "iterations=1", "validation.mirror=true", "validation.sides=true"),
+        progress=False,
+    )
+    err = capsys.readouterr().err
+    assert "validation.every is 0, so validation.mirror and validation.sides score nothing" in err
+    assert [r["phase"] for r in _rows(tmp_path / "off")] == ["train"]
+    train(_tiny(tmp_path / "plain", "iterations=1"), progress=False)
+    assert "validation.every is 0" not in capsys.readouterr().err
+
+
 def test_validation_rows_record_their_split_and_a_resume_onto_another_warns(tmp_path, monkeypatch, capsys):
     from model_export.data.simulator import SIM_DEV, SIM_VAL
 
