@@ -183,7 +183,8 @@ class ValidationConfig:
         What surround detection's side quarters get, and what a run with ``data.turns`` trains for (its
         front rows alone showed only what it cost; BENCHMARKS.md "Training on turned views"), pooled over
         the three and without surround's seam rule, so near but not equal to ``benchmarks/surround.py``'s
-        per-quarter AP. Adds 3 × validation's time (shared among a distributed run's ranks).
+        per-quarter AP. Adds 3 × validation's time and holds 3 × frames more images in memory (a 5×64×512
+        float32 image is 0.66 MB: 390 MB for 200 frames), both shared among a distributed run's ranks.
     """
 
     every: int = 0
