@@ -813,8 +813,9 @@ def _train(
     if unused and not config.validation.every and ctx.is_main:
         # a warning, not an error: a quick run of a config that validates turns validation off by a flag
         print(
-            f"warning: validation.every is 0, so {' and '.join('validation.' + n for n in unused)} score "
-            "nothing: this run writes no validation rows (--set validation.every=N)",
+            f"warning: validation.every is 0, so {' and '.join('validation.' + n for n in unused)} "
+            f"{'score' if len(unused) > 1 else 'scores'} nothing: this run writes no validation rows "
+            "(--set validation.every=N)",
             file=sys.stderr,
         )
 

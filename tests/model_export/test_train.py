@@ -445,6 +445,8 @@ def test_mirror_or_sides_without_validation_warns_that_they_score_nothing(tmp_pa
     err = capsys.readouterr().err
     assert "validation.every is 0, so validation.mirror and validation.sides score nothing" in err
     assert [r["phase"] for r in _rows(tmp_path / "off")] == ["train"]
+    train(_tiny(tmp_path / "mirror", "iterations=1", "validation.mirror=true"), progress=False)
+    assert "validation.every is 0, so validation.mirror scores nothing" in capsys.readouterr().err
     train(_tiny(tmp_path / "plain", "iterations=1"), progress=False)
     assert "validation.every is 0" not in capsys.readouterr().err
 
