@@ -160,13 +160,17 @@ SHARED_VALIDATION = textwrap.dedent(
     share_buffers(model)
     spec = image_spec(DataConfig(), model.config.class_names)
     shard = (ctx.rank, ctx.world_size)
+
+    def load():
+        return load_validation_set(spec, 5, "sim-dev", shard=shard), load_side_validation_set(
+            spec, 3, "sim-dev", shard=shard
+        )
+
     if ctx.rank == 0:  # simulates the splits into the cache, as training does before the others read them
-        front = load_validation_set(spec, 5, "sim-dev", shard=shard)
-        sides = load_side_validation_set(spec, 3, "sim-dev", shard=shard)
+        front, sides = load()
     dist.barrier()
     if ctx.rank != 0:
-        front = load_validation_set(spec, 5, "sim-dev", shard=shard)
-        sides = load_side_validation_set(spec, 3, "sim-dev", shard=shard)
+        front, sides = load()
     results = {
         "front": validate(model, front, ctx=ctx),
         "mirrored": validate(model, front, mirrored=True, ctx=ctx),
