@@ -174,6 +174,8 @@ PUBLISHED_LIMITS = (
     "max_uploads",
     "max_points",
     "max_body_bytes",
+    "http_max_head_bytes",
+    "http_head_timeout_s",
     "grpc_max_message_bytes",
     "grpc_max_concurrent_rpcs",
     "stream_queue_size",

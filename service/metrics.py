@@ -32,8 +32,8 @@ Names follow Prometheus conventions (base units: seconds, bytes; ``_total`` coun
 - ``lasernet_model_info{name, version, precision}``: 1 for the loaded model.
 - ``lasernet_build_info{version, onnxruntime, python}``: 1; the service's and its runtime's versions.
 - ``lasernet_limit{name}``: the configured limits (``max_in_flight``, ``max_uploads``, ``max_points``,
-  ``grpc_max_concurrent_rpcs``, ``stream_queue_size``, ...), so a saturation alert divides by the limit
-  instead of writing it down again.
+  ``http_max_head_bytes``, ``grpc_max_concurrent_rpcs``, ``stream_queue_size``, ...), so a saturation
+  alert divides by the limit instead of writing it down again.
 - ``process_*``, ``python_gc_*``, ``python_info``: prometheus_client's process collectors (resident memory,
   CPU seconds, open file descriptors; the memory limit of the container is the tight one).
 - ``lasernet_ready``: 1 when ready to serve.

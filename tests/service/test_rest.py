@@ -716,6 +716,9 @@ def test_readiness_follows_the_engine_and_draining_lets_in_flight_work_finish(
         assert metadata["limits"]["max_in_flight"] == 2  # the limits a client stays within
         assert metadata["limits"]["max_points"] == engine.settings.max_points
         assert metadata["limits"]["max_body_bytes"] == engine.settings.max_body_bytes
+        # The head limits too: a client sending long headers (tokens, tracing) stays within them.
+        assert metadata["limits"]["http_max_head_bytes"] == engine.settings.http_max_head_bytes
+        assert metadata["limits"]["http_head_timeout_s"] == engine.settings.http_head_timeout_s
         assert httpx.get(f"{url}/v2").json()["name"] == "lasernet"
 
         try:
@@ -833,6 +836,8 @@ def test_metrics_count_the_outcomes_and_time_the_stages(detector: Detector, smal
         assert samples[("lasernet_request_duration_seconds_count", labels)] == count
     limit = frozenset({"name": "max_body_bytes"}.items())
     assert samples[("lasernet_limit", limit)] == MiB
+    head = frozenset({"name": "http_max_head_bytes"}.items())
+    assert samples[("lasernet_limit", head)] == 64 * 1024
     assert samples[("process_resident_memory_bytes", frozenset())] > 0
     for stage in ("decode", "range_image", "network", "postprocess", "queue"):
         assert samples[("lasernet_stage_duration_seconds_count", frozenset({"stage": stage}.items()))] == 2
