@@ -125,10 +125,11 @@ def _cmd_calibrate_sensor(args: argparse.Namespace) -> int:
         raise LaserNetError(f"--mounting-height must be a finite number >= 0, got {args.mounting_height}")
     # before the fit: a path that is one of the sweeps would be overwritten, a missing folder found last
     check_output_file(args.out, "--out", inputs=args.sweeps)
-    clouds, frames = [], []
+    clouds, rings, frames = [], [], []
     for path in args.sweeps:
         sweep = read_sweep_file(path, intensity_scale=args.intensity_scale, max_points=args.max_points)
         clouds.append(sweep.xyz)
+        rings.append(sweep.ring)
         digest = hashlib.sha256(Path(path).read_bytes()).hexdigest()
         frames.append(FrameRecord(path=str(path), sha256=digest, num_points=sweep.num_points))
     command = [
@@ -148,6 +149,7 @@ def _cmd_calibrate_sensor(args: argparse.Namespace) -> int:
         mounting_height=args.mounting_height,
         command=shlex.join(command),
         frames=frames,
+        rings=rings,
     )
     with replacing(args.out) as temporary:
         model.save(temporary)

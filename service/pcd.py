@@ -23,6 +23,7 @@ the sensor's own frame for the range image to be right.
 
 from __future__ import annotations
 
+import io
 import itertools
 import os
 import re
@@ -375,11 +376,21 @@ def _ascii_columns(header: PcdHeader, body: memoryview) -> np.ndarray:
         raise InvalidSweepError(
             f"PCD DATA ascii has a non-ASCII byte at data offset {exc.start}; is the DATA line right?"
         ) from None
-    rows = [line.split() for line in text.split("\n")]
-    rows = [tokens for tokens in rows if tokens]
-    if len(rows) != header.points:
+    # Line by line, keeping the first POINTS non-empty lines and only counting the rest: a list of every
+    # line first held about 175 bytes per blank line (8 M of them in 7 MiB took 1.3 GiB).
+    rows: list[list[str]] = []
+    extra = 0
+    for line in io.StringIO(text, newline="\n"):  # lines end at \n only, as PCD writes them
+        tokens = line.split()
+        if not tokens:
+            continue
+        if len(rows) < header.points:
+            rows.append(tokens)
+        else:
+            extra += 1
+    if len(rows) + extra != header.points:
         raise InvalidSweepError(
-            f"PCD header says POINTS {header.points} but DATA ascii has {len(rows)} non-empty lines"
+            f"PCD header says POINTS {header.points} but DATA ascii has {len(rows) + extra} non-empty lines"
         )
     values_per_point = sum(field.count for field in header.fields)
     for index, tokens in enumerate(rows):

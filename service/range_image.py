@@ -37,7 +37,7 @@ from typing import Any
 import numpy as np
 
 from service.errors import LaserNetError
-from service.rings import RING_METHODS, assign_rings, azimuth
+from service.rings import RING_METHODS, assign_rings, azimuth, returns_of
 from service.sensor import MAX_COLUMNS, MAX_ROWS, SensorModel, uniform_variant
 from service.sweep import Sweep
 
@@ -198,27 +198,6 @@ def uniform_row_of_elevation(elevation: np.ndarray, sensor: SensorModel, rows: i
     step = (high - low) / (rows - 1)  # uniform_variant's spacing
     row = np.floor((high - elevation.astype(np.float64)) / step + 0.5)
     return np.clip(row, 0, rows - 1).astype(np.int64)
-
-
-def returns_of(points: np.ndarray) -> np.ndarray | None:
-    """The points that are returns, not no-return placeholders at the origin (module docstring).
-
-    Args:
-        points: float[N, ≥3] (x, y, z metres first).
-
-    Returns:
-        None when every point is a return (the common case, checked on one column); else int64[M]
-        ascending indices of the points not at (0, 0, 0), M < N (M = 0 when none is).
-    """
-    on_x = np.flatnonzero(points[:, 0] == 0)
-    if on_x.size == 0:
-        return None
-    origin = on_x[(points[on_x, 1] == 0) & (points[on_x, 2] == 0)]
-    if origin.size == 0:
-        return None
-    keep = np.ones(points.shape[0], dtype=bool)
-    keep[origin] = False
-    return np.flatnonzero(keep)
 
 
 def empty_range_image(sensor: SensorModel, config: RangeImageConfig, ring_method: str) -> RangeImage:

@@ -9,8 +9,10 @@ Methods (:func:`recover_rings`):
   :func:`ring_starts_from_order` for how ring starts are found robustly.
 - ``geometry``: for unordered points, each point goes to the laser whose line (origin at the laser's
   vertical offset, slope tan(elevation)) explains it best: ``argmin_k |atan2(z − o_k, ρ) − θ_k|``.
-- ``auto``: ``field`` if a ring field is present, else ``order`` if the point order passes the ordered-sweep
-  test (:func:`looks_ordered`), else ``geometry``.
+- ``auto``: ``field`` if a ring field is present and a sample of its points lies on their lasers' lines
+  (the order test's geometry check: a field numbered otherwise than the sensor model, such as a ROS
+  driver's ring 0 = lowest beam, fails it), else ``order`` if the point order passes the ordered-sweep
+  test (:func:`looks_ordered`), else ``geometry``. The method used is reported (``ring_method``).
 
 Also here: :func:`calibrate_sensor`, which fits a :class:`~service.sensor.SensorModel` to ordered sweeps
 (it needs the order segmentation, and the order method needs its ring start azimuth).
@@ -38,6 +40,8 @@ MAX_BACKWARD_FRACTION = 0.02
 #: to their ring's laser must stay under this fraction of the median spacing between lasers.
 MAX_RESIDUAL_SPACING_FRACTION = 0.25
 _CHECK_SAMPLE = 1024
+#: ``auto`` checks a ring field against the sensor's lines from this many points on (fewer say little).
+_MIN_FIELD_CHECK = 64
 _CHUNK = 1 << 14
 _TWO_PI = 2.0 * math.pi
 
@@ -62,6 +66,28 @@ def _check_xyz(xyz: np.ndarray) -> np.ndarray:
     return xyz
 
 
+def returns_of(points: np.ndarray) -> np.ndarray | None:
+    """The points that are returns, not no-return placeholders at the origin (``service.range_image``'s
+    module docstring says why they go).
+
+    Args:
+        points: float[N, ≥3] (x, y, z metres first).
+
+    Returns:
+        None when every point is a return (the common case, checked on one column); else int64[M]
+        ascending indices of the points not at (0, 0, 0), M < N (M = 0 when none is).
+    """
+    on_x = np.flatnonzero(points[:, 0] == 0)
+    if on_x.size == 0:
+        return None
+    origin = on_x[(points[on_x, 1] == 0) & (points[on_x, 2] == 0)]
+    if origin.size == 0:
+        return None
+    keep = np.ones(points.shape[0], dtype=bool)
+    keep[origin] = False
+    return np.flatnonzero(keep)
+
+
 def _check_tolerance(noise_tolerance: float) -> float:
     tol = float(noise_tolerance)
     if not 0.0 < tol < math.pi:
@@ -75,7 +101,7 @@ def _cut_relative(az: np.ndarray, ring_start_azimuth: float) -> np.ndarray:
     A negative zero counts as "just before the start": KITTI writes a ring's last points at azimuth −0.0
     (y = −0.0), and they belong to the ring that ends there, not the next one.
     """
-    phi = np.subtract(az, ring_start_azimuth)
+    phi = np.subtract(az, ring_start_azimuth + 0.0)  # a start of -0.0 would give +0.0 at -0.0
     np.add(phi, _TWO_PI, out=phi, where=np.signbit(phi))
     return phi
 
@@ -319,20 +345,31 @@ def looks_ordered(
     if n > 1 and backward > MAX_BACKWARD_FRACTION * (n - 1):
         return OrderCheck(False, f"{backward / (n - 1):.1%} of the azimuth steps go backwards", starts)
     if check_geometry and sensor.num_lasers > 1 and n:
-        sample = np.arange(0, n, max(1, n // _CHECK_SAMPLE))
-        laser = np.searchsorted(starts, sample, side="right") - 1
-        rho = np.hypot(xyz[sample, 0].astype(np.float64), xyz[sample, 1].astype(np.float64))
-        z = xyz[sample, 2].astype(np.float64)
-        err = np.abs(np.arctan2(z - sensor.vertical_offset[laser], rho) - sensor.elevation[laser])
-        limit = MAX_RESIDUAL_SPACING_FRACTION * _median_spacing(sensor)
-        if float(np.median(err)) > limit:
-            return OrderCheck(
-                False,
-                f"the rings do not fit the sensor model's lasers (median residual "
-                f"{math.degrees(float(np.median(err))):.3f}° > {math.degrees(limit):.3f}°)",
-                starts,
-            )
+        sample = _check_sample(n)
+        misfit = _misfit(xyz, sample, np.searchsorted(starts, sample, side="right") - 1, sensor)
+        if misfit:
+            return OrderCheck(False, f"the rings do not fit the sensor model's lasers ({misfit})", starts)
     return OrderCheck(True, "", starts)
+
+
+def _check_sample(n: int) -> np.ndarray:
+    """The points (int64 indices of N > 0) the geometry checks look at: about ``_CHECK_SAMPLE``."""
+    return np.arange(0, n, max(1, n // _CHECK_SAMPLE))
+
+
+def _misfit(xyz: np.ndarray, sample: np.ndarray, laser: np.ndarray, sensor: SensorModel) -> str:
+    """Why the points ``sample`` do not lie on the lines of their lasers ``laser`` (both int[M]): their
+    median angular residual is over ``MAX_RESIDUAL_SPACING_FRACTION`` of the laser spacing; "" when
+    they do (a wrong ring start, a reversed laser numbering or the wrong sensor model fails it)."""
+    rho = np.hypot(xyz[sample, 0].astype(np.float64), xyz[sample, 1].astype(np.float64))
+    z = xyz[sample, 2].astype(np.float64)
+    err = float(
+        np.median(np.abs(np.arctan2(z - sensor.vertical_offset[laser], rho) - sensor.elevation[laser]))
+    )
+    limit = MAX_RESIDUAL_SPACING_FRACTION * _median_spacing(sensor)
+    if err > limit:
+        return f"median residual {math.degrees(err):.3f}° > {math.degrees(limit):.3f}°"
+    return ""
 
 
 @dataclass(frozen=True, eq=False)
@@ -392,7 +429,15 @@ def assign_rings(
     if method == "field" or (method == "auto" and ring is not None):
         if ring is None:
             raise InvalidSweepError(FIELD_WITHOUT_RING)
-        return RingAssignment("field", None, _check_field(ring, n, sensor), n)
+        field = _check_field(ring, n, sensor)
+        if method == "field" or n < _MIN_FIELD_CHECK or sensor.num_lasers < 2:
+            return RingAssignment("field", None, field, n)
+        # auto: ids in range can still be another numbering (a ROS driver's ring 0 is the lowest beam,
+        # the sensor model's laser 0 the one it lists first), and that image would be upside down. A
+        # field whose points do not lie on their lasers' lines is left for the order or geometry.
+        sample = _check_sample(n)
+        if not _misfit(xyz, sample, field[sample].astype(np.int64), sensor):
+            return RingAssignment("field", None, field, n)
     if n == 0:
         return RingAssignment("geometry" if method == "geometry" else "order", None, np.zeros(0, np.int16), 0)
     if method == "geometry":
@@ -465,8 +510,8 @@ def _robust_line(
 
 
 def _wrap(angle: float) -> float:
-    """``angle`` in (-π, π]."""
-    wrapped = math.remainder(angle, _TWO_PI)
+    """``angle`` in (-π, π], never -0.0 (see ``SensorModel.ring_start_azimuth``)."""
+    wrapped = math.remainder(angle, _TWO_PI) + 0.0
     return math.pi if wrapped == -math.pi else wrapped
 
 
@@ -562,6 +607,31 @@ def _mounting_height(sweeps: Sequence[np.ndarray]) -> float:
     return round(float(np.median(heights)), 3)
 
 
+#: Share of a sweep's points whose ring field must agree with the order's laser ids (the rest: jitter
+#: at ring boundaries).
+_MIN_FIELD_AGREEMENT = 0.98
+
+
+def _check_ring_fields(
+    rings: Sequence[np.ndarray | None], returns: Sequence[np.ndarray | None], starts: Sequence[np.ndarray]
+) -> None:
+    """Refuse a sweep whose ring field numbers its lasers otherwise than the order does (a driver's
+    ring 0 is often the lowest beam, where the file's first ring is the highest)."""
+    for i, (field, kept, found) in enumerate(zip(rings, returns, starts, strict=False)):
+        if field is None:
+            continue
+        field = np.asarray(field) if kept is None else np.asarray(field)[kept]
+        labels = _labels_from_starts(found, field.shape[0])
+        agree = float(np.mean(field == labels)) if field.size else 1.0
+        if agree < _MIN_FIELD_AGREEMENT:
+            raise InvalidSweepError(
+                f"sweep {i}'s ring field agrees with the ring order of its points for only {agree:.1%} of "
+                "them: calibration numbers laser k as the k-th ring of the file, so a model fitted to "
+                "these sweeps would put their ring field's points on the wrong lasers (reorder the rings "
+                "to the field's numbering, or drop the ring field)"
+            )
+
+
 def calibrate_sensor(
     sweeps: Sequence[np.ndarray],
     *,
@@ -573,11 +643,15 @@ def calibrate_sensor(
     command: str = "",
     frames: Sequence[FrameRecord] = (),
     noise_tolerance: float = DEFAULT_NOISE_TOLERANCE,
+    rings: Sequence[np.ndarray | None] = (),
 ) -> SensorModel:
     """Fit a sensor model to ordered sweeps (stored ring after ring, like KITTI ``.bin`` files).
 
     Args:
         sweeps: float[N_i, ≥3] points of each sweep, in file order.
+        rings: each sweep's ring field (int[N_i]) or None, when the sweeps carry one; the field must
+            number the lasers as the fit does (laser k = the file's k-th ring), or the model would put
+            those sweeps' points on the wrong lasers.
         name: the model's name.
         mounting_height: metres above the ground; estimated from the ground returns when None
             (see :func:`_mounting_height`).
@@ -593,21 +667,36 @@ def calibrate_sensor(
     final segmentation. Elevation θ = atan(slope), vertical offset o = intercept.
 
     Raises:
-        InvalidSweepError: no sweeps, empty or non-finite sweeps, or sweeps whose ring counts differ.
+        InvalidSweepError: no sweeps, empty or non-finite sweeps, sweeps whose ring counts differ or
+            that are not stored ring after ring (fewer than 2 rings), or a ring field that numbers the
+            lasers otherwise.
     """
     if not sweeps:
         raise InvalidSweepError("calibration needs at least one sweep")
+    if rings and len(rings) != len(sweeps):
+        raise ValueError(f"got {len(rings)} ring fields for {len(sweeps)} sweeps")
     tol = _check_tolerance(noise_tolerance)
-    clouds = []
+    clouds, kept = [], []
     for i, xyz in enumerate(sweeps):
         _check_xyz(xyz)
         if xyz.shape[0] < 2:
             raise InvalidSweepError(f"sweep {i} has {xyz.shape[0]} points; calibration needs full sweeps")
         if not np.isfinite(xyz[:, :3]).all():
             raise InvalidSweepError(f"sweep {i} has non-finite coordinates")
+        # Without the no-return placeholders, as the range image drops them before it reads the order:
+        # each one is at azimuth atan2(0, 0) = 0, so one mid-ring splits its ring (a laser too many).
+        returns = returns_of(xyz)
+        if returns is not None:
+            xyz = xyz[returns]
+            if xyz.shape[0] < 2:
+                raise InvalidSweepError(
+                    f"sweep {i} has {xyz.shape[0]} points that are not at the origin; calibration needs "
+                    "full sweeps"
+                )
+        kept.append(xyz)
         clouds.append(np.asarray(xyz[:, :3], dtype=np.float64))
     # the same azimuths (and precision) the order method computes at run time
-    azimuths = [azimuth(xyz) for xyz in sweeps]
+    azimuths = [azimuth(xyz) for xyz in kept]
     rho = [np.hypot(c[:, 0], c[:, 1]) for c in clouds]
 
     def segment(ring_start: float) -> list[np.ndarray]:
@@ -617,6 +706,12 @@ def calibrate_sensor(
             raise InvalidSweepError(
                 f"the sweeps have different ring counts {counts} (ring start "
                 f"{math.degrees(ring_start):.3f}°); calibration needs ordered sweeps of one sensor"
+            )
+        if counts[0] < 2:
+            # A sweep stored in firing order (column after column) crosses the ring start once.
+            raise InvalidSweepError(
+                f"the point order gives {counts[0]} ring(s): the points are not stored ring after ring "
+                "(calibration needs ordered sweeps, such as KITTI .bin files, not a driver's firing order)"
             )
         return found
 
@@ -635,7 +730,8 @@ def calibrate_sensor(
             part = slice(bounds[k], bounds[k + 1])
             if bounds[k + 1] - bounds[k] < 2:
                 raise InvalidSweepError(
-                    f"laser {k} has fewer than 2 points beyond {min_range} m; cannot fit it"
+                    f"laser {k} of the {num} rings the point order gives has fewer than 2 points beyond "
+                    f"{min_range} m; cannot fit it (are the points stored ring after ring?)"
                 )
             offset, slope, rms, inlier = _robust_line(r[part], zz[part])
             out[:, k] = offset, math.atan(slope), rms, float(inlier.mean()), bounds[k + 1] - bounds[k]
@@ -658,6 +754,7 @@ def calibrate_sensor(
         ring_start = _wrap(float(ring_start_azimuth))
         start_method = f"ring start given: {math.degrees(ring_start):.6f}°"
     starts = segment(ring_start)
+    _check_ring_fields(rings, [returns_of(xyz) for xyz in sweeps], starts)
     offset, elevation, rms, inliers, counts = fit(starts)
     if mounting_height is None:
         height = _mounting_height(clouds)

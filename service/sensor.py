@@ -100,6 +100,13 @@ def _finite_number(value: object, what: str) -> float:
     return number
 
 
+def _count(value: object) -> int:
+    """A frame's point count: a whole number >= 0 (JSON reads 1e400 as inf, which int() cannot hold)."""
+    if not _is_number(value) or not math.isfinite(value) or value < 0 or value != math.floor(value):
+        raise SensorModelError(f"calibration frame num_points must be an integer >= 0, got {value!r}")
+    return int(value)
+
+
 @dataclass(frozen=True)
 class FrameRecord:
     """One sweep a model was calibrated on: the path as given, its SHA-256 and its point count."""
@@ -156,7 +163,7 @@ class CalibrationRecord:
             raise SensorModelError(f"calibration must be an object, got {type(data).__name__}")
         try:
             frames = tuple(
-                FrameRecord(path=str(f["path"]), sha256=str(f["sha256"]), num_points=int(f["num_points"]))
+                FrameRecord(path=str(f["path"]), sha256=str(f["sha256"]), num_points=_count(f["num_points"]))
                 for f in data.get("frames", [])
             )
             return cls(
@@ -230,7 +237,9 @@ class SensorModel:
             raise SensorModelError(f"columns_360 must be a positive multiple of 4, got {columns}")
         if columns > MAX_COLUMNS:
             raise SensorModelError(f"columns_360 must be at most {MAX_COLUMNS}, got {columns}")
-        start = _finite_number(self.ring_start_azimuth, "ring_start_azimuth")
+        # + 0.0 turns -0.0 into 0.0: the order method puts an azimuth of -0.0 (KITTI writes them) at the
+        # end of its ring by the sign of azimuth - start, which -0.0 - -0.0 = +0.0 gets wrong.
+        start = _finite_number(self.ring_start_azimuth, "ring_start_azimuth") + 0.0
         if not -math.pi <= start <= math.pi:
             raise SensorModelError(f"ring_start_azimuth must be in [-π, π] radians, got {start}")
         if not isinstance(self.provenance, str):
@@ -298,7 +307,7 @@ class SensorModel:
             raise SensorModelError(
                 f"not a sensor model: format is {data.get('format')!r}, expected {SENSOR_FORMAT!r}"
             )
-        if data.get("version") != SENSOR_FORMAT_VERSION:
+        if isinstance(data.get("version"), bool) or data.get("version") != SENSOR_FORMAT_VERSION:
             raise SensorModelError(
                 f"unsupported sensor model version {data.get('version')!r} "
                 f"(this runtime reads {SENSOR_FORMAT_VERSION})"
@@ -338,6 +347,8 @@ class SensorModel:
             data = json.loads(text, parse_constant=reject_constant)
         except (json.JSONDecodeError, UnicodeDecodeError) as exc:
             raise SensorModelError(f"sensor model is not valid JSON ({exc})") from None
+        except RecursionError:  # nested deeper than the parser goes: no sensor model is
+            raise SensorModelError("sensor model JSON is nested too deeply") from None
         return cls.from_dict(data)
 
     def save(self, path: str | os.PathLike[str]) -> None:

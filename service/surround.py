@@ -44,8 +44,8 @@ from service.boxes import rotated_iou_bev
 from service.detection import Detection
 from service.nms import NmsMode, tolerated_iou
 from service.postprocess import PostprocessConfig
-from service.range_image import RowMode, returns_of
-from service.rings import recover_rings
+from service.range_image import RowMode
+from service.rings import recover_rings, returns_of
 from service.sensor import SensorModel
 from service.sweep import Sweep
 

@@ -692,9 +692,11 @@ def read_sweep(
             return _sweep_from_npy_buffer(layout, buffer, 0, intensity_scale, limit)
         layout_fields = validate_fields(DEFAULT_FIELDS if fields is None else fields)
         row_bytes = 4 * len(layout_fields)
-        # Checked here too so an oversized file fails before it is read into memory.
+        # Checked here too so an oversized or ragged file fails before it is read into memory.
         if size % row_bytes == 0:
             _check_count(size // row_bytes, limit, f"{file_path} ({size} bytes)")
+        else:
+            check_packed_size(size, layout_fields, max_points=limit)  # raises: not whole rows
         return sweep_from_bytes(fp.read(), layout_fields, intensity_scale=intensity_scale, max_points=limit)
 
 

@@ -323,6 +323,23 @@ def test_read_pcd_checks_a_binary_files_size_before_reading(tmp_path) -> None:
     assert peak < 1_000_000
 
 
+def test_ascii_pcd_memory_stays_near_the_body_s_size_whatever_its_lines() -> None:
+    # One point then 2 M blank lines (2 MB): a list of every line took about 175 bytes a line (350 MB).
+    head = header("x y z intensity", "4 4 4 4", "F F F F", "1 1 1 1", 1, "ascii")
+    body = b"1 2 3 0.5\n" + b"\n" * 2_000_000
+    tracemalloc.start()
+    try:
+        sweep = parse_pcd(head + body)
+        peak = tracemalloc.get_traced_memory()[1]
+    finally:
+        tracemalloc.stop()
+    assert sweep.num_points == 1
+    assert peak < 10 * len(body)
+    # lines beyond POINTS are counted, not kept
+    with pytest.raises(InvalidSweepError, match="POINTS 1 but DATA ascii has 3 non-empty lines"):
+        parse_pcd(head + b"1 2 3 0.5\n" * 3)
+
+
 def test_read_pcd_reports_a_header_that_has_no_data_line(tmp_path) -> None:
     path = tmp_path / "comments.pcd"
     path.write_bytes(b"# comment\n" * (MAX_HEADER_BYTES // 10 + 100))

@@ -119,7 +119,8 @@ def test_equal_ranges_go_to_the_lowest_point_index(rng: np.random.Generator) -> 
     sweep = Sweep(points[perm], ring[perm])
     for config in (RangeImageConfig(), RangeImageConfig(fov="full")):
         assert_matches_reference(sweep, sensor, config)
-        built = build_range_image(sweep, sensor, config)
+        # "field": the mirrored copies' ring field is their laser's on purpose, not their geometry's
+        built = build_range_image(sweep, sensor, config, ring_method="field")
         # every winner is the lowest index among the copies of the closest point in its cell
         distance = np.linalg.norm(sweep.points[:, :3].astype(np.float64), axis=1).astype(np.float32)
         for i in built.point_index[built.point_index >= 0]:

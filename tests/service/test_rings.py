@@ -7,6 +7,7 @@ frames check that the order gives 64 rings and that geometry agrees with it on s
 from __future__ import annotations
 
 import math
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -173,6 +174,50 @@ def test_field_is_used_as_given_and_checked(rng: np.random.Generator) -> None:
         recover_rings(points[:, :3], method="field", sensor=sensor)
 
 
+def test_auto_leaves_a_field_numbered_otherwise_to_the_order(rng: np.random.Generator) -> None:
+    # A ROS driver numbers rings from the lowest beam up; the sensor model's laser 0 is the highest. The
+    # ids are all in range, so only their geometry tells: used as given, the image would be upside down.
+    sensor = hdl64_like(rng, lasers=16)
+    points, truth = simulate_ordered_sweep(sensor, rng, points_per_ring=200)
+    reversed_ids = (sensor.num_lasers - 1 - truth).astype(np.int16)
+    ring, method = recover_rings(points[:, :3], ring=reversed_ids, sensor=sensor)
+    assert method == "order"
+    np.testing.assert_array_equal(ring, truth)
+    perm = rng.permutation(len(points))  # unordered: the geometry, still the true lasers
+    ring, method = recover_rings(points[perm, :3], ring=reversed_ids[perm], sensor=sensor)
+    assert method == "geometry"
+    assert np.mean(ring == truth[perm]) > 0.99
+    # asked for by name, the field is the caller's word
+    ring, method = recover_rings(points[:, :3], method="field", ring=reversed_ids, sensor=sensor)
+    assert method == "field"
+    np.testing.assert_array_equal(ring, reversed_ids)
+
+
+def test_ring_start_of_negative_zero_keeps_kitti_s_minus_zero_azimuths_in_their_ring(
+    rng: np.random.Generator,
+) -> None:
+    # KITTI ends rings with points straight ahead at y = -0.0; a start of -0.0 (== 0.0, so valid) must
+    # put them at the end of their ring as a start of 0.0 does.
+    base = hdl64_like(rng, lasers=8)
+    points, laser = simulate_ordered_sweep(base, rng, points_per_ring=300)
+    parts, truth = [], []
+    for k in range(base.num_lasers):
+        ring = points[laser == k, :3]
+        tail = ring[-2:].copy()
+        tail[:, 0], tail[:, 1] = np.hypot(tail[:, 0], tail[:, 1]), -0.0
+        parts.append(np.vstack((ring, tail)))
+        truth.append(np.full(ring.shape[0] + 2, k))
+    xyz, truth_ids = np.vstack(parts), np.concatenate(truth)
+    for start in (0.0, -0.0):
+        sensor = replace(base, ring_start_azimuth=start)
+        assert math.copysign(1.0, sensor.ring_start_azimuth) == 1.0
+        ring, _ = recover_rings(xyz, method="order", sensor=sensor)
+        np.testing.assert_array_equal(ring, truth_ids)
+    fitted = calibrate_sensor([xyz], name="x", mounting_height=1.7, ring_start_azimuth=-0.0)
+    assert math.copysign(1.0, fitted.ring_start_azimuth) == 1.0
+    assert fitted.num_lasers == base.num_lasers
+
+
 @pytest.mark.parametrize("method", ["auto", "field", "order", "geometry"])
 def test_empty_input(method: str) -> None:
     sensor = default_sensor_model()
@@ -303,6 +348,39 @@ def test_calibration_errors(rng: np.random.Generator) -> None:
         calibrate_sensor([a[:, :3], b[laser != 4, :3]], name="x")
     with pytest.raises(InvalidSweepError):
         calibrate_sensor([np.zeros((1, 3), np.float32)], name="x")
+    # stored in firing order (every laser at one azimuth, then the next azimuth): the order crosses the
+    # ring start once, which made a one-laser model before
+    az = np.repeat(np.linspace(0.0, TWO_PI, 400, endpoint=False), truth.num_lasers)
+    lasers = np.tile(np.arange(truth.num_lasers), 400)
+    rho = rng.uniform(5.0, 40.0, az.size)
+    z = truth.vertical_offset[lasers] + np.tan(truth.elevation[lasers]) * rho
+    firing = np.column_stack((rho * np.cos(az), rho * np.sin(az), z)).astype(np.float32)
+    with pytest.raises(InvalidSweepError, match="not stored ring after ring"):
+        calibrate_sensor([firing], name="x", mounting_height=1.7)
+
+
+def test_calibration_leaves_out_no_return_placeholders(rng: np.random.Generator) -> None:
+    # Drivers write (0, 0, 0) where a beam got no return; at azimuth atan2(0, 0) = 0 one mid-ring would
+    # split its ring in two (a laser too many), as the range image, which drops them, would not.
+    truth = hdl64_like(rng, lasers=16)
+    points, laser = simulate_ordered_sweep(truth, rng, points_per_ring=400)
+    holes = points[:, :3].copy()
+    holes[np.flatnonzero(laser == 5)[200]] = 0.0
+    holes[np.flatnonzero(laser == 9)[100:110]] = 0.0
+    model = calibrate_sensor([holes], name="x", mounting_height=1.7)
+    assert model.num_lasers == 16
+    np.testing.assert_allclose(model.elevation, truth.elevation, atol=math.radians(0.01))
+    with pytest.raises(InvalidSweepError, match="not at the origin"):
+        calibrate_sensor([np.zeros((50, 3), np.float32)], name="x")
+
+
+def test_calibration_refuses_a_ring_field_numbered_otherwise(rng: np.random.Generator) -> None:
+    truth = hdl64_like(rng, lasers=16)
+    points, laser = simulate_ordered_sweep(truth, rng, points_per_ring=400)
+    # the field that numbers as the fit does (laser k = the k-th ring of the file) is fine
+    calibrate_sensor([points[:, :3]], name="x", mounting_height=1.7, rings=[laser])
+    with pytest.raises(InvalidSweepError, match="ring field agrees with the ring order"):
+        calibrate_sensor([points[:, :3]], name="x", mounting_height=1.7, rings=[15 - laser])
 
 
 # ------------------------------------------------------------------------------------------------ KITTI

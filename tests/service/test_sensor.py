@@ -112,6 +112,7 @@ def _mutations() -> list[tuple[str, object]]:
     return [
         ("format", set_key("format", "something-else")),
         ("version", set_key("version", 2)),
+        ("version a boolean", set_key("version", True)),  # True == 1 to Python
         ("missing elevation", drop("elevation")),
         ("missing mounting height", drop("mounting_height")),
         ("wrong length", set_key("vertical_offset", [0.1, 0.2, 0.3])),
@@ -134,6 +135,9 @@ def _mutations() -> list[tuple[str, object]]:
         ("num_lasers mismatch", set_key("num_lasers", 5)),
         ("calibration wrong length", lambda d: d["calibration"].update(residual_rms=[0.0])),
         ("calibration not an object", set_key("calibration", [1, 2])),
+        ("frame point count fractional", lambda d: d["calibration"]["frames"][0].update(num_points=12.7)),
+        ("frame point count negative", lambda d: d["calibration"]["frames"][0].update(num_points=-5)),
+        ("frame point count text", lambda d: d["calibration"]["frames"][0].update(num_points="12")),
         ("name empty", set_key("name", "")),
     ]
 
@@ -154,6 +158,17 @@ def test_bad_models_raise_sensor_model_error(rng: np.random.Generator, what: str
 def test_bad_json_raises_sensor_model_error(text: str) -> None:
     with pytest.raises(SensorModelError):
         SensorModel.from_json(text)
+
+
+def test_json_beyond_the_parser_raises_sensor_model_error(rng: np.random.Generator) -> None:
+    # Python's json reads 1e400 as inf (no NaN/Infinity token for parse_constant to refuse), which
+    # int() cannot hold; and nesting deeper than its recursion limit is a RecursionError.
+    text = random_sensor(rng, lasers=4).to_json().replace('"num_points": 1234', '"num_points": 1e400')
+    assert "1e400" in text
+    with pytest.raises(SensorModelError, match="num_points"):
+        SensorModel.from_json(text)
+    with pytest.raises(SensorModelError, match="nested too deeply"):
+        SensorModel.from_json("[" * 100_000 + "]" * 100_000)
 
 
 def test_load_names_the_file(tmp_path: Path) -> None:

@@ -297,7 +297,7 @@ def surround_by_hand(plain: Detector, sweep: Sweep) -> list[Detection]:
     (laser ids found once, on the returns of the sweep as it came), the boxes whose centre atan2 puts in
     the turned frame's front turned back by the matrix, sorted by score, seam duplicates dropped pair by
     pair by the post-processing's rule."""
-    from service.range_image import returns_of
+    from service.rings import returns_of
     from service.surround import seam_tolerance
 
     n = sweep.num_points

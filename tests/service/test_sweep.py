@@ -623,11 +623,18 @@ def test_read_sweep_refuses_fields_for_self_describing_formats(rng: np.random.Ge
 
 
 def test_read_sweep_checks_file_sizes_before_reading(tmp_path) -> None:
+    small = tmp_path / "small.bin"
+    small.write_bytes(np.zeros((2, 4), "<f4").tobytes())
+    read_sweep(small)  # its first call imports service.pcd, which is not what is measured
     bin_path = tmp_path / "huge.bin"
     with bin_path.open("wb") as fp:
         fp.truncate(16 * 100_000_000)  # sparse: 1.6 GB that are never written
     peak, message = peak_traced_bytes(lambda: read_sweep(bin_path))
     assert "100000000 points" in message and peak < 1_000_000
+    with bin_path.open("r+b") as fp:
+        fp.truncate(16 * 10_000_000 + 1)  # not whole rows: refused from the size as well
+    peak, message = peak_traced_bytes(lambda: read_sweep(bin_path))
+    assert "not a multiple of 16" in message and peak < 1_000_000
 
     npy_path = tmp_path / "huge.npy"
     header = "{'descr': '<f4', 'fortran_order': False, 'shape': (100000000, 4), }"
