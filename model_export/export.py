@@ -429,8 +429,9 @@ def _export_image(args: argparse.Namespace) -> RangeImageConfig:
     _, state = load_checkpoint(args.checkpoint)
     image = training_image(state.extra)
     fov = image.fov if args.fov is None else args.fov
-    # a new fov without --columns takes the sensor's width for it, not the old fov's
-    columns = image.columns if args.columns is None and args.fov is None else args.columns
+    # a new fov without --columns takes the sensor's width for it, not the old fov's (the trained fov,
+    # given by name, keeps the trained width)
+    columns = args.columns if args.columns is not None else image.columns if fov == image.fov else None
     if args.columns is None and fov != image.fov and image.columns is not None:
         # the network learnt its kernels at the training image's angular resolution: say how to keep it
         same = image.columns * 4 if fov == "full" else image.columns // 4
@@ -464,6 +465,13 @@ def _cmd_export(args: argparse.Namespace) -> int:
         )
     if args.calibration_frames < 1:
         raise LaserNetError(f"--calibration-frames must be at least 1, got {args.calibration_frames}")
+    if args.int8:
+        from model_export.quantize import INT8_MIN_OPSET
+
+        if args.opset < INT8_MIN_OPSET:  # before the fp32 export, whose success line would mislead
+            raise LaserNetError(
+                f"--int8 (per-channel QDQ) needs --opset {INT8_MIN_OPSET} or newer, got {args.opset}"
+            )
     for given, flag in (
         (args.int8_weight_bits != 8, "--int8-weight-bits"),
         (args.calibration != SIMULATED_SOURCES[0], "--calibration"),

@@ -141,6 +141,10 @@ class _Reader:
         raise NotImplementedError
 
 
+#: The oldest opset an int8 model can be: per-channel DequantizeLinear (its ``axis``) came in opset 13.
+INT8_MIN_OPSET = 13
+
+
 def quantize_int8(
     fp32_path: str | os.PathLike[str],
     out_path: str | os.PathLike[str],
@@ -158,7 +162,7 @@ def quantize_int8(
     "int8 depends on the CPU").
 
     Raises:
-        ValueError: no calibration images.
+        ValueError: no calibration images, or a model of an opset before :data:`INT8_MIN_OPSET`.
     """
     import onnx
     from onnxruntime.quantization import CalibrationDataReader, QuantFormat, QuantType, quantize_static
@@ -167,6 +171,12 @@ def quantize_int8(
     if not images:
         raise ValueError("quantization needs at least one calibration image")
     model = onnx.load(str(fp32_path))
+    opset = next((o.version for o in model.opset_import if o.domain in ("", "ai.onnx")), 0)
+    if opset < INT8_MIN_OPSET:
+        raise ValueError(
+            f"int8 (per-channel QDQ) needs opset {INT8_MIN_OPSET} or newer (DequantizeLinear's axis), "
+            f"the model is opset {opset}"
+        )
     # a failed or interrupted quantization leaves no half-written file at out_path
     with replacing(out_path) as temporary:
         with tempfile.TemporaryDirectory() as tmp:

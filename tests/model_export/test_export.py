@@ -275,6 +275,9 @@ def test_export_command_writes_a_loadable_model(tmp_path: Path, capsys: pytest.C
         (["--calibration-frames", "4"], "--calibration-frames applies to --int8 exports only"),
         (["--opset", "7"], "--opset must be 11–23"),  # torch would fail after printing its whole graph
         (["--opset", "99"], "--opset must be 11–23"),
+        # per-channel QDQ needs opset 13: refused before the fp32 export (it was a checker traceback after
+        # the "exported" line)
+        (["--int8", "--opset", "12"], "--int8 .per-channel QDQ. needs --opset 13 or newer, got 12"),
         # what the runtime refuses at load (every detect, every serve) is refused before the export
         (["--version", "run 7\nfinal"], r"model_version must be printable text of 1 to 200 characters"),
         (["--version", "v" * 201], r"model_version must be printable text of 1 to 200 characters"),
@@ -441,13 +444,15 @@ def test_export_command_image_arguments(tmp_path: Path, capsys: pytest.CaptureFi
         (["--rows", "laser"], "front 64x128 laser rows"),
         (["--rows", "16", "--columns", "256"], "front 16x256 uniform rows"),
         (["--fov", "full"], "full 32x2048 uniform rows"),  # another fov: the sensor's width for it
+        (["--fov", "front"], "front 32x128 uniform rows"),  # the trained fov by name: as trained
     ):
         args = parser.parse_args(["export", str(checkpoint), "--out", str(out), *flags])
         assert args.handler(args) == 0
         captured = capsys.readouterr()
         assert shape in captured.out, flags
         # another fov at the sensor's width changes the angular resolution the network learnt: it says so
-        assert ("--columns 512 keeps the trained angular resolution" in captured.err) == ("--fov" in flags)
+        changed = "full" in flags
+        assert ("--columns 512 keeps the trained angular resolution" in captured.err) == changed
     for bad in (["--rows", "1"], ["--rows", "many"], ["--columns", "x"]):
         with pytest.raises(SystemExit):
             parser.parse_args(["export", str(checkpoint), "--out", str(out), *bad])
