@@ -167,6 +167,9 @@ class ServiceProcess:
             port=settings.http_port,
             log_config=None,  # configure_logging's format for every logger
             access_log=settings.log_level == "debug",
+            # The peer is the socket's: uvicorn otherwise believes X-Forwarded-For from loopback (kubectl
+            # port-forward, a sidecar), and the refused-credentials log would name whom a client says.
+            proxy_headers=False,
             **http_protocol(self.http_parser, settings),
             loop=self.event_loop,
             timeout_graceful_shutdown=max(1, round(settings.shutdown_grace_s)),

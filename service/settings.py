@@ -100,9 +100,14 @@ class ServiceSettings(BaseSettings):
     grpc_port: int = Field(default=50051, ge=0, le=65535, description="gRPC port (0: any free port)")
 
     # --- limits
-    max_points: int = Field(default=DEFAULT_MAX_POINTS, ge=1, description="points per sweep")
+    # Upper bounds: "off" written as a huge number passed before, and each large declared body was a
+    # 500 with a traceback (numpy could not allocate it).
+    max_points: int = Field(default=DEFAULT_MAX_POINTS, ge=1, le=100_000_000, description="points per sweep")
     max_body_bytes: int = Field(
-        default=32 * _MiB, ge=1, description="REST request body, checked before the body is read whole"
+        default=32 * _MiB,
+        ge=1,
+        le=_MAX_INT32,
+        description="REST request body, checked before the body is read whole",
     )
     http_max_head_bytes: int = Field(
         default=64 * 1024,

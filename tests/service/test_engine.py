@@ -114,6 +114,9 @@ def test_time_and_size_settings_beyond_what_the_servers_take_are_refused() -> No
         ("request_timeout_s", math.nan),
         ("grpc_max_message_bytes", 2**31),
         ("grpc_lookahead_bytes", 3_000_000_000),
+        # "off" as a huge number: each large declared body was a 500 (numpy could not allocate it)
+        ("max_body_bytes", 10**20),
+        ("max_points", 10**12),
     ):
         with pytest.raises(LaserNetError, match=rf"{name} \(LASERNET_{name.upper()}\)"):
             load_settings(**{name: value})

@@ -639,7 +639,8 @@ def test_tls_on_both_servers_with_api_keys_refused_requests_are_logged_without_s
         def post(headers: dict[str, str]) -> httpx.Response:
             return httpx.post(f"{base}/v1/detect", content=data, headers=headers, timeout=30, verify=ca)
 
-        for headers in ({}, {"authorization": f"Bearer {wrong}"}):
+        # a forged X-Forwarded-For (uvicorn trusts it from loopback by default) must not name the peer
+        for headers in ({}, {"authorization": f"Bearer {wrong}", "x-forwarded-for": "203.0.113.9"}):
             refused = post({**octet, **headers})
             assert refused.status_code == 401, refused.text
             assert wrong not in refused.text and key not in refused.text
@@ -666,6 +667,7 @@ def test_tls_on_both_servers_with_api_keys_refused_requests_are_logged_without_s
     assert "refused POST /v1/detect from 127.0.0.1" in text and "missing API key" in text, text
     assert text.count("invalid API key") == 2 and "refused Detect from ipv4:127.0.0.1" in text, text
     assert key not in text and wrong not in text
+    assert "203.0.113.9" not in text, text
 
 
 @pytest.mark.parametrize("which", ["--http-port", "--grpc-port"])
