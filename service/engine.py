@@ -299,14 +299,23 @@ class DetectionEngine:
         """Stop admitting work (readiness turns false); running detections finish."""
         self._set_state(EngineState.DRAINING, only_from=(EngineState.STARTING, EngineState.READY))
 
-    def wait_idle(self, timeout: float | None) -> bool:
-        """Wait until no detection is in flight; False if ``timeout`` seconds passed first."""
+    def wait_idle(self, timeout: float | None, *, uploads: bool = False) -> bool:
+        """Wait until no detection is in flight (and, with ``uploads``, no REST body is arriving); False if
+        ``timeout`` seconds passed first."""
         with self._lock:
-            return self._lock.wait_for(lambda: self._detections.held == 0, timeout=timeout)
+            return self._lock.wait_for(
+                lambda: self._detections.held == 0 and not (uploads and self._uploads.held),
+                timeout=timeout,
+            )
 
     @property
     def in_flight(self) -> int:
         return self._detections.held
+
+    @property
+    def uploading(self) -> int:
+        """REST request bodies arriving now (each holds one of ``max_uploads``)."""
+        return self._uploads.held
 
     @property
     def detector(self) -> Detector:
@@ -384,7 +393,8 @@ class DetectionEngine:
         """Hold one in-flight slot for the duration of the block.
 
         during_drain: also admit while DRAINING, for work the server took in before the drain began (a
-        gRPC stream's frames already read), which a drain finishes as it finishes the detections running.
+        gRPC stream's frames already read, a REST body whose upload began), which a drain finishes as it
+        finishes the detections running.
 
         Raises (at entry, never blocking): NotReadyError (loading, failed, draining unless
         ``during_drain``); OverloadedError (``max_in_flight`` reached).
@@ -395,7 +405,9 @@ class DetectionEngine:
     @contextmanager
     def receiving(self) -> Iterator[None]:
         """Hold one of REST's ``max_uploads`` body slots while a request body arrives (apart from the
-        in-flight slots, which :meth:`admit` takes once the body is whole).
+        in-flight slots, which :meth:`admit` takes once the body is whole). An upload that began is work
+        the server took in: a drain waits for it (:meth:`wait_idle` with ``uploads``), and its detection
+        is admitted with ``during_drain`` (taken before this slot is released, so the drain sees no gap).
 
         Raises (at entry, never blocking): NotReadyError (loading, failed, draining): no body is read for
         work that cannot be admitted; OverloadedError (``max_uploads`` reached).

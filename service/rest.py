@@ -26,6 +26,7 @@ unbounded upload it has already refused.
 
 from __future__ import annotations
 
+import contextlib
 import functools
 import json
 import logging
@@ -729,7 +730,9 @@ async def detect(request: Request, engine: Engine) -> Response:
     settings = engine.settings
     deadline = arrival + settings.request_timeout_s
     # The body first, under a slot of its own: a slow upload must not hold a detection slot, which
-    # REST and gRPC share.
+    # REST and gRPC share. An upload that began before a drain is finished as a running detection is:
+    # the detection slot is taken during_drain, before the upload slot goes (the drain waits for both).
+    admission = contextlib.ExitStack()
     with engine.receiving():
         body = await _read_body(request, settings.max_body_bytes, deadline, settings.request_timeout_s)
         # What the length or an npy header shows wrong is a 4xx before a detection slot is taken, even
@@ -743,7 +746,8 @@ async def detect(request: Request, engine: Engine) -> Response:
             await anyio.to_thread.run_sync(check)
         else:
             check()
-    with engine.admit():
+        admission.enter_context(engine.admit(during_drain=True))
+    with admission:
         limiter: anyio.CapacityLimiter = request.app.state.limiter
 
         def work() -> tuple[bytes, str]:

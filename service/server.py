@@ -215,11 +215,13 @@ class ServiceProcess:
         grace = self.settings.shutdown_grace_s
         start = time.monotonic()
         self.engine.begin_drain()
-        self._stuck = not self.engine.wait_idle(grace)
-        if self._stuck:
+        # REST bodies still arriving are requests taken in too: their detections are admitted
+        if not self.engine.wait_idle(grace, uploads=True):
+            self._stuck = self.engine.in_flight > 0
             log.warning(
-                "%d detections still running after %.1f s; stopping anyway", self.engine.in_flight, grace
-            )
+                "%d detections still running and %d request bodies still arriving after %.1f s; "
+                "stopping anyway", self.engine.in_flight, self.engine.uploading, grace,
+            )  # fmt: skip
         remaining = max(0.0, grace - (time.monotonic() - start))
         self.grpc.stop(remaining).wait()
         # uvicorn's own graceful wait (uploads still arriving) comes after this one: it gets what is

@@ -6,6 +6,7 @@ import os
 import platform
 import re
 import signal
+import socket
 import ssl
 import subprocess
 import sys
@@ -769,6 +770,42 @@ def test_shutdown_turns_readiness_false_lets_in_flight_finish_and_refuses_new(
         assert status == [0]
     finally:
         engine.gate.set()
+        if runner.is_alive():
+            service.shutdown()
+            runner.join(30)
+
+
+def test_a_request_whose_body_is_arriving_at_the_stop_is_answered(tiny_model_path, simulated_sweep):
+    """The body began before the drain: it is work taken in, as a running detection is (it was a 503
+    once the whole sweep had arrived, the upload wasted)."""
+    service, engine, runner, status = _run_gated(tiny_model_path, 20)
+    engine.gate.set()  # detections run at once: only the upload is held
+    try:
+        data = simulated_sweep.points.astype("<f4").tobytes()
+        with socket.create_connection(("127.0.0.1", service.http_port), timeout=30) as sock:
+            sock.sendall(
+                b"POST /v1/detect HTTP/1.1\r\nHost: x\r\nContent-Type: application/octet-stream\r\n"
+                b"Content-Length: %d\r\n\r\n" % len(data) + data[:1000]
+            )
+            deadline = time.monotonic() + 10
+            while engine.uploading == 0:  # the server holds the upload's slot
+                assert time.monotonic() < deadline, "the upload never began"
+                time.sleep(0.01)
+            service.shutdown()
+            while engine.ready:
+                time.sleep(0.01)
+            time.sleep(0.3)  # the drain is under way, waiting for the upload
+            assert runner.is_alive(), "the process stopped while a body was arriving"
+            sock.sendall(data[1000:])
+            answer = b""
+            while b"\r\n\r\n" not in answer:
+                chunk = sock.recv(65536)
+                assert chunk, answer
+                answer += chunk
+        assert answer.startswith(b"HTTP/1.1 200 "), answer[:300]
+        runner.join(30)
+        assert status == [0]
+    finally:
         if runner.is_alive():
             service.shutdown()
             runner.join(30)
