@@ -215,6 +215,7 @@ class DetectionEngine:
         self._running_tokens = itertools.count()
         self.metrics.oldest_detection.set_function(self.oldest_detection_s)
         self._listeners: list[Callable[[EngineState], None]] = []
+        self._telling = threading.RLock()  # one state change told at a time (add_state_listener)
         #: Refused credentials are logged within this budget, both transports together (a scanner
         #: would otherwise fill the log); the lines held back are counted in the next one.
         self.refusal_log = LogBudget(lines=20, interval_s=60.0)
@@ -225,11 +226,22 @@ class DetectionEngine:
         return self._state
 
     def add_state_listener(self, callback: Callable[[EngineState], None]) -> None:
-        """Call ``callback(new_state)`` on every state change (e.g. to flip gRPC health), and once now."""
+        """Call ``callback(new_state)`` on every state change (e.g. to flip gRPC health), and once now.
+
+        Calls come one at a time, each with the state current when it is made, so the last call a
+        listener gets is always the engine's state (a READY told late cannot follow the DRAINING of a
+        SIGTERM that came as the model finished loading: health would say SERVING through the drain)."""
         with self._lock:
             self._listeners.append(callback)
+        self._tell([callback])
+
+    def _tell(self, listeners: list[Callable[[EngineState], None]]) -> None:
+        # Outside self._lock (a listener may take its own locks); under a lock of its own, so calls from
+        # two changes never interleave, and the state read under it is never older than a change told.
+        with self._telling:
             state = self._state
-        callback(state)
+            for callback in listeners:
+                callback(state)
 
     def _set_state(self, state: EngineState, *, only_from: tuple[EngineState, ...] | None = None) -> bool:
         """Turn ``state`` (and tell the listeners); with ``only_from``, only from one of those states, tested
@@ -242,8 +254,7 @@ class DetectionEngine:
             self.metrics.ready.set(1 if state is EngineState.READY else 0)
             listeners = list(self._listeners)
             self._lock.notify_all()
-        for callback in listeners:
-            callback(state)
+        self._tell(listeners)
         return True
 
     @property

@@ -257,6 +257,32 @@ def test_not_ready_before_load_then_ready_then_draining(tiny_model_path):
     assert states == [EngineState.STARTING, EngineState.READY, EngineState.DRAINING]
 
 
+def test_listeners_hear_draining_last_when_the_drain_comes_as_the_load_ends(tiny_model_path):
+    # The load's READY, told a moment late, must not follow the drain's DRAINING (gRPC health would say
+    # SERVING through the whole drain while every call is refused).
+    engine = DetectionEngine(ServiceSettings(model=tiny_model_path))
+    told: list[EngineState] = []
+
+    def slow_to_hear_ready(state: EngineState) -> None:
+        if state is EngineState.READY:
+            time.sleep(0.3)  # the gap between the change and the call, widened
+        told.append(state)
+
+    engine.add_state_listener(slow_to_hear_ready)
+    loader = threading.Thread(target=engine.load)
+    loader.start()
+    deadline = time.monotonic() + 30
+    while engine.state is EngineState.STARTING:
+        assert time.monotonic() < deadline, "the model did not load"
+        time.sleep(0.001)
+    drainer = threading.Thread(target=engine.begin_drain)
+    drainer.start()
+    loader.join(30)
+    drainer.join(30)
+    assert engine.state is EngineState.DRAINING
+    assert told[-1] is EngineState.DRAINING, told
+
+
 def test_admission_refuses_at_once_beyond_max_in_flight_and_frees_slots(engine):
     with engine.admit(), engine.admit():
         assert engine.in_flight == 2
