@@ -15,10 +15,11 @@ middle of the box volume and its heading counter-clockwise from +x. Every conver
 the calibration matrices (nothing hard-codes "heading = −rotation_y − π/2", which only holds for an
 ideal calibration): a point maps as ``x_rect = R0_rect · (Tr_velo_to_cam · [x_velo; 1])``.
 
-A KITTI box is upright in the camera frame, which is tilted by about half a degree against the
-LiDAR; :class:`Box3D` is upright in the LiDAR frame. The conversion keeps the box's centre exactly
-and its heading exactly (as the heading of the box's length axis seen from above), and ignores the
-tilt, which moves a corner of a car by a few millimetres.
+A KITTI box is upright in the camera frame, which is tilted by about 0.8° against the LiDAR (0.80° and
+0.85° in the calibrations of ``../shared/data/kitti``); :class:`Box3D` is upright in the LiDAR frame. The
+conversion keeps the box's centre exactly and its heading exactly (as the heading of the box's length
+axis seen from above), and ignores the tilt, which moves a car's corners by up to about 3 cm in height
+(8 cm for a 12 m truck) against the devkit's box; the points counted inside differ by at most a few.
 
 Classes: KITTI types map to the project's classes by :data:`KITTI_CLASS_MAP`. ``DontCare`` entries
 are 2D image regions without 3D boxes; they become :class:`IgnoreRegions`. Every other type
@@ -143,7 +144,9 @@ class LabelFormatError(DatasetError, ValueError):
 def _read_text(path: Path, what: str) -> str:
     """The text of a KITTI ``what`` file; DatasetError naming the path when missing or unreadable."""
     try:
-        return path.read_text()
+        # utf-8-sig: a byte-order mark (an editor's "UTF-8 with BOM") would stick to the first word, and
+        # a first label of type "\ufeffCar" is an ignored object, silently
+        return path.read_text(encoding="utf-8-sig")
     except FileNotFoundError:
         raise DatasetError(f"{path}: {what} file not found") from None
     except (OSError, UnicodeDecodeError) as error:
@@ -352,7 +355,8 @@ def read_calib(path: PathLike, *, image_size: tuple[int, int] = DEFAULT_IMAGE_SI
 
     P2, R0_rect and Tr_velo_to_cam are required; P0, P1, P3 and Tr_imu_to_velo are kept when
     present; other keys are ignored. The tracking benchmark's spellings (R_rect, Tr_velo_cam,
-    Tr_imu_velo) are accepted. ``image_size`` (width, height) is not in the file and is taken
+    Tr_imu_velo) are accepted, written as its files write them: without the colon
+    (``R_rect 9.99e-01 ...``). ``image_size`` (width, height) is not in the file and is taken
     from the argument.
 
     Raises:
@@ -365,6 +369,9 @@ def read_calib(path: PathLike, *, image_size: tuple[int, int] = DEFAULT_IMAGE_SI
         if not line.strip():
             continue
         key, sep, rest = line.partition(":")
+        if not sep and line.split(maxsplit=1)[0] in _CALIB_ALIASES:
+            key, rest = line.split(maxsplit=1) if len(line.split()) > 1 else (line.strip(), "")
+            sep = " "
         key = _CALIB_ALIASES.get(key.strip(), key.strip())
         if not sep:
             raise DatasetError(f"{file_path}:{number}: expected 'KEY: values', got {line[:60]!r}")

@@ -19,6 +19,7 @@ quantiles of the box centre's horizontal distance √(x² + y²) (metres) and az
 from __future__ import annotations
 
 import csv
+import math
 import os
 from collections.abc import Mapping
 from dataclasses import dataclass
@@ -177,7 +178,7 @@ def read_stats_csv(path: str | os.PathLike[str]) -> ObjectStats:
     by_frame: dict[str, list[int]] = {}
     kinds: list[str] = []
     values: list[list[float]] = []
-    with open(path, newline="", encoding="utf-8") as fp:
+    with open(path, newline="", encoding="utf-8-sig") as fp:  # -sig: a BOM is not part of "frame"
         reader = csv.DictReader(fp)
         try:
             fieldnames = reader.fieldnames
@@ -192,7 +193,10 @@ def read_stats_csv(path: str | os.PathLike[str]) -> ObjectStats:
                     continue
                 by_frame.setdefault(row["frame"], []).append(len(kinds))
                 kinds.append(row["cls"])
-                values.append([float(row[k]) for k in ("l", "w", "h", "x", "y", "yaw")])
+                row_values = [float(row[k]) for k in ("l", "w", "h", "x", "y", "yaw")]
+                if not all(map(math.isfinite, row_values)):  # float() takes "nan" and "inf"
+                    raise ValueError(f"l, w, h, x, y and yaw must be finite numbers, got {row_values}")
+                values.append(row_values)
         except ValueError as exc:
             raise ValueError(f"{path}: line {reader.line_num}: {exc}") from None
     if not kinds:

@@ -261,6 +261,35 @@ def test_calib_write_read_round_trip(tmp_path: Path, rng: np.random.Generator) -
     np.testing.assert_array_equal(back.Tr_imu_to_velo, np.hstack([np.eye(3), np.zeros((3, 1))]))
 
 
+def test_calib_reads_the_tracking_benchmark_layout(tmp_path: Path, rng: np.random.Generator) -> None:
+    # The tracking benchmark's calib files write R_rect, Tr_velo_cam and Tr_imu_velo without a colon.
+    calib = random_calibration(rng)
+    write_calib(tmp_path / "object.txt", calib)
+    lines = []
+    for line in (tmp_path / "object.txt").read_text().splitlines():
+        key, _, rest = line.partition(":")
+        tracking = {"R0_rect": "R_rect", "Tr_velo_to_cam": "Tr_velo_cam", "Tr_imu_to_velo": "Tr_imu_velo"}
+        lines.append(f"{tracking[key]}{rest}" if key in tracking else line)
+    path = tmp_path / "tracking.txt"
+    path.write_text("\n".join(lines) + "\n")
+    assert "R_rect " in path.read_text() and "R_rect:" not in path.read_text()
+    back = read_calib(path, image_size=calib.image_size)
+    for name in ("P2", "R0_rect", "Tr_velo_to_cam"):
+        np.testing.assert_allclose(getattr(back, name), getattr(calib, name), rtol=1e-12, atol=1e-15)
+
+
+def test_label_and_calib_files_saved_with_a_byte_order_mark_read_the_same(
+    tmp_path: Path, rng: np.random.Generator
+) -> None:
+    calib = random_calibration(rng)
+    write_calib(tmp_path / "calib.txt", calib)
+    (tmp_path / "bom.txt").write_bytes(b"\xef\xbb\xbf" + (tmp_path / "calib.txt").read_bytes())
+    np.testing.assert_array_equal(read_calib(tmp_path / "bom.txt").P0, read_calib(tmp_path / "calib.txt").P0)
+    line = "Truck 0.00 0 -1.57 599.41 156.40 629.75 189.25 2.85 2.63 12.34 0.47 1.49 69.44 -1.56\n"
+    (tmp_path / "label.txt").write_bytes(b"\xef\xbb\xbf" + line.encode())
+    assert [obj.type for obj in read_label_file(tmp_path / "label.txt")] == ["Truck"]
+
+
 def test_calib_errors_name_the_file(tmp_path: Path) -> None:
     with pytest.raises(DatasetError, match=r"nope\.txt: calibration file not found"):
         read_calib(tmp_path / "nope.txt")

@@ -769,6 +769,14 @@ def test_stats_csv_is_replayed_with_jitter(tmp_path, rng):
     bad.write_text("frame,cls\n000000,Car\n")
     with pytest.raises(ValueError, match="lacks column"):
         kitti_stats.load_object_stats(bad)
+    # float() reads "nan": refused with the file and line, not a Box3D error when the frame is drawn
+    header = "frame,cls,h,w,l,x,y,yaw\n"
+    bad.write_text(header + "000000,Car,1.5,1.6,3.9,12.0,-1.0,0.1\n000001,Car,1.5,1.6,3.9,12.0,-1.0,nan\n")
+    with pytest.raises(ValueError, match=r"bad\.csv: line 3: .*must be finite"):
+        kitti_stats.load_object_stats(bad)
+    # a byte-order mark is not part of the first column's name
+    bad.write_bytes(b"\xef\xbb\xbf" + (header + "000000,Car,1.5,1.6,3.9,12.0,-1.0,0.1\n").encode())
+    kitti_stats.load_object_stats(bad)  # it lacked column "frame"
 
 
 # ------------------------------------------------------------------------------------- realism vs real KITTI
