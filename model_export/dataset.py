@@ -54,11 +54,19 @@ import numpy as np
 import torch
 from torch.utils.data import DataLoader, Dataset, IterableDataset, Sampler, get_worker_info
 
-from model_export.data.kitti import KITTI_CLASS_MAP, DatasetError, KittiDataset, boxes_to_array
+from model_export.data.kitti import (
+    KITTI_CLASS_MAP,
+    DatasetError,
+    KittiDataset,
+    boxes_to_array,
+    read_calib,
+    read_label_file,
+)
 from model_export.data.scene import SceneConfig
 from model_export.data.simulator import TRAIN_SPLIT, SimConfig, frame_seed, simulate_frame
 from model_export.targets import BatchTargets, Targets, build_targets, collate_targets, targets_from_frame
 from model_export.train_config import AugmentConfig, ConfigError, DataConfig
+from service.errors import LaserNetError
 from service.flip import mirror_corner_planes, mirror_images
 from service.range_image import RangeImageConfig, RowMode, build_range_image
 from service.sensor import SensorModel, default_sensor_model, load_sensor_model
@@ -355,6 +363,34 @@ class SimulatorDataset(IterableDataset):
 # ------------------------------------------------------------------------------------------ folder
 
 
+def _check_labelled(frames: KittiDataset) -> None:
+    """Every frame has a label file, and each label and calibration file parses (in this process, once).
+
+    :class:`KittiDataset` reads a frame without a label file as one without objects (a testing split):
+    trained on, it would be all background. And a malformed file found by a loader worker hours into a
+    run would end it there (as a worker's traceback).
+
+    Raises:
+        DatasetError, LabelFormatError: naming the file (and line).
+    """
+    label_dir = frames.label_dir
+    if not label_dir.is_dir():
+        raise DatasetError(
+            f"{label_dir}: no label folder; training needs labels, and {frames.split_dir} has none (a "
+            "testing split?) (data.folder)"
+        )
+    missing = [i for i in frames.frame_ids if not (label_dir / f"{i}.txt").is_file()]
+    if missing:
+        raise DatasetError(
+            f"{label_dir}: {len(missing)} of {len(frames)} frames have no label file (first: "
+            f"{', '.join(missing[:3])}); each would be trained as all background (an empty file says "
+            "a frame has no objects)"
+        )
+    for frame_id in frames.frame_ids:
+        read_label_file(label_dir / f"{frame_id}.txt")
+        read_calib(frames.calib_dir / f"{frame_id}.txt")
+
+
 class FolderDataset(Dataset):
     """A KITTI-layout folder as a map-style dataset of samples.
 
@@ -368,6 +404,7 @@ class FolderDataset(Dataset):
         self.frames = KittiDataset(root)
         if len(self.frames) == 0:
             raise DatasetError(f"{self.frames.split_dir}: no frames in velodyne/ to train on (data.folder)")
+        _check_labelled(self.frames)
         self.spec = spec
         self.augment = augment
         self.seed = seed
@@ -472,6 +509,26 @@ def end_worker_before_native_teardown(worker_id: int) -> None:
     # SIGTERM quiet) and the loader would report it as a failure in the middle of the clean stop. Apart,
     # the worker still ends with the loader: its done event, its parent's SIGTERM, its parent watchdog.
     os.setpgrp()
+
+
+def next_batch(batches: Iterator[Batch]) -> Batch:
+    """``next(batches)`` of a :func:`make_loader` loader, a worker's error as the one line it raised.
+
+    torch re-raises a worker's exception as the same type with the worker's whole traceback for its
+    message ("Caught DatasetError in DataLoader worker process 0. Original Traceback ..."), which
+    ``lasernet train`` would print as 30 lines for a malformed file.
+    """
+    try:
+        return next(batches)
+    except LaserNetError as exc:
+        text = str(exc)
+        if not text.startswith("Caught "):
+            raise
+        last = text.rstrip().splitlines()[-1]
+        _, found, message = last.partition(f"{type(exc).__name__}: ")
+        if not found:
+            raise
+        raise type(exc)(message) from None
 
 
 def make_loader(

@@ -52,7 +52,15 @@ from torch.nn.parallel import DistributedDataParallel
 from model_export.checkpoint import CheckpointState, load_checkpoint, save_checkpoint
 from model_export.data.kitti import KittiDataset
 from model_export.data.simulator import SIMULATOR_VERSION, ensure_sim_val, eval_split
-from model_export.dataset import Batch, ImageSpec, flip_corner_planes, flip_image, image_spec, make_loader
+from model_export.dataset import (
+    Batch,
+    ImageSpec,
+    flip_corner_planes,
+    flip_image,
+    image_spec,
+    make_loader,
+    next_batch,
+)
 from model_export.evaluation import EvalConfig, EvalResult, FrameDetections, GroundTruth, evaluate
 from model_export.export import default_postprocess
 from model_export.files import replacing
@@ -928,7 +936,7 @@ def _train(
                 validate_at(start)
         while step < config.iterations:
             t0 = time.perf_counter()
-            batch: Batch = next(batches)
+            batch: Batch = next_batch(batches)
             t1 = time.perf_counter()
             batch = batch.to(device)
             images = batch.images.contiguous(memory_format=memory_format)

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import ctypes
 import dataclasses
+import shutil
 import signal
 import sys
 
@@ -29,6 +30,7 @@ from model_export.dataset import (
     flip_sample,
     image_spec,
     make_loader,
+    next_batch,
     shift_sample,
     simulated_sample,
     simulator_classes,
@@ -349,6 +351,40 @@ def test_an_empty_folder_is_a_dataset_error_naming_it(tmp_path):
     write_frames(tmp_path / "empty", 0, seed=9, progress=False)
     with pytest.raises(DatasetError, match="no frames in velodyne/ to train on"):
         FolderDataset(tmp_path / "empty", SPEC)
+
+
+def test_a_folder_without_labels_is_refused_before_training(tmp_path):
+    from model_export.data.kitti import DatasetError, LabelFormatError
+
+    write_frames(tmp_path / "sim", 3, seed=9, progress=False)
+    labels = tmp_path / "sim" / "label_2"
+    (labels / "000001.txt").unlink()  # lost in a copy: that frame would teach "no objects here"
+    with pytest.raises(DatasetError, match=r"1 of 3 frames have no label file \(first: 000001\)"):
+        FolderDataset(tmp_path / "sim", SPEC)
+    (labels / "000001.txt").write_text("")  # empty: a frame without objects, which is fine
+    FolderDataset(tmp_path / "sim", SPEC)
+    # a malformed label is found at once, not by a loader worker hours in
+    (labels / "000002.txt").write_text("Car 0.00 0 -1.57\n")
+    with pytest.raises(LabelFormatError, match=r"000002\.txt: line 1"):
+        FolderDataset(tmp_path / "sim", SPEC)
+    shutil.rmtree(labels)  # a testing split: every frame would be all background
+    with pytest.raises(DatasetError, match="no label folder; training needs labels"):
+        FolderDataset(tmp_path / "sim", SPEC)
+
+
+def test_a_loader_worker_s_error_is_the_one_line_it_raised(tmp_path):
+    from model_export.data.kitti import DatasetError
+
+    write_frames(tmp_path / "sim", 2, seed=9, progress=False)
+    for sweep in (tmp_path / "sim" / "velodyne").iterdir():
+        with sweep.open("ab") as fp:
+            fp.write(b"\0")  # not whole rows
+    data = DataConfig(source="folder", folder=str(tmp_path / "sim"), columns=64, rows=16, workers=1)
+    with pytest.raises(DatasetError) as info:
+        next_batch(iter(make_loader(data, SPEC, batch_size=1, augment_config=None)))
+    message = str(info.value)
+    assert "not a multiple of 16" in message and ".bin" in message
+    assert "Traceback" not in message and len(message.splitlines()) == 1, message
 
 
 def test_loader_workers_give_the_same_stream():
