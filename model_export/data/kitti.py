@@ -321,6 +321,15 @@ class Calibration:
         ``velo_to_rect(xyz)``. xyz: float[..., 3] m → (uv float64[..., 2] px, depth float64[...] m)."""
         return self.project_rect(self.velo_to_rect(xyz))
 
+    def in_view(self, xyz: npt.ArrayLike) -> np.ndarray:
+        """Whether LiDAR-frame points lie in camera 2's horizontal field of view: in front of it and
+        projecting between its image's left and right edges (``image_size``), at any height. KITTI labels
+        what camera 2 sees; an object whose points run above or below the image shows in it by others
+        (the road just ahead of the car is below it). xyz: float[..., 3] m → bool[...]."""
+        uv, depth = self.project_velo(xyz)
+        with np.errstate(invalid="ignore"):  # NaN u behind the camera compares False
+            return (uv[..., 0] >= 0) & (uv[..., 0] < self.image_size[0]) & (depth > 0)
+
     def heading_to_rotation_y(self, heading: npt.ArrayLike) -> np.ndarray:
         """LiDAR heading (rad, CCW from +x) → KITTI rotation_y (rad), both wrapped to (−π, π].
 

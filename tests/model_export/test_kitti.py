@@ -322,6 +322,20 @@ def test_transforms_match_the_reference_and_invert(rng: np.random.Generator) -> 
             calib.velo_to_rect(np.zeros((4, 2)))
 
 
+def test_in_view_is_the_projection_between_the_image_s_left_and_right_edges(rng: np.random.Generator) -> None:
+    for calib in (Calibration.canonical(), random_calibration(rng)):
+        xyz = rng.uniform([-30, -60, -5], [80, 60, 5], size=(2000, 3))
+        got = calib.in_view(xyz)
+        rect = ref_velo_to_rect(calib, xyz)
+        width = calib.image_size[0]
+        for point, rect_point, seen in zip(xyz, rect, got, strict=True):
+            h = calib.P2 @ np.append(rect_point, 1.0)
+            expected = h[2] > 0 and 0 <= h[0] / h[2] < width
+            assert seen == expected, point
+        assert 0 < got.sum() < len(xyz)
+        assert calib.in_view(np.zeros((0, 3))).shape == (0,)
+
+
 def test_calibration_rejects_bad_matrices() -> None:
     canonical = Calibration.canonical()
     with pytest.raises(ValueError, match="P2 must have shape"):

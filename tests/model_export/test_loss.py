@@ -471,6 +471,30 @@ def test_targets_of_a_real_frame_agree_with_the_sweep_points(kitti_dir) -> None:
     assert agree > 0.98
 
 
+@pytest.mark.kitti
+def test_real_frames_leave_what_the_camera_does_not_see_unlabelled_not_background(kitti_dir) -> None:
+    """KITTI labels only camera 2's view (about ±41°), the front image spans ±45°: beyond the camera's
+    edges a pixel outside every box is ignored, as an object there has no label; inside them, and in a
+    box anywhere, the targets are unchanged."""
+    from model_export.data.kitti import KittiDataset
+    from model_export.targets import range_image_xyz, targets_from_frame
+    from service.range_image import build_range_image
+    from service.sensor import default_sensor_model
+
+    for frame in KittiDataset(kitti_dir):
+        image = build_range_image(frame.sweep, default_sensor_model()).image
+        plain = targets_from_frame(image, frame, NET.class_names)
+        camera = targets_from_frame(image, frame, NET.class_names, camera_labels=True)
+        seen = frame.calib.in_view(range_image_xyz(image).reshape(-1, 3)).reshape(plain.valid.shape)
+        np.testing.assert_array_equal(camera.labels, plain.labels)
+        np.testing.assert_array_equal(camera.corners, plain.corners)
+        # (an ignored-type box's points were ignored already; a labelled box's never are)
+        expected = plain.ignore | (plain.valid & ~seen & (plain.object_index < 0))
+        np.testing.assert_array_equal(camera.ignore, expected)
+        assert (camera.ignore & ~plain.ignore).sum() > 0.05 * plain.valid.sum()
+        assert not (camera.ignore & (camera.labels > 0)).any()
+
+
 def test_batch_loss_is_the_mean_of_the_images_losses() -> None:
     torch.manual_seed(0)
     model = LaserNet(NET).eval()
