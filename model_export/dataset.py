@@ -396,7 +396,7 @@ class FolderDataset(Dataset):
 
     A folder the simulator did not write (no ``meta.json``) is taken as real KITTI, labelled only in
     camera 2's view: its points beyond the camera's left and right edges (and outside every box) are
-    ignored in the targets (:func:`~model_export.targets.targets_from_frame`'s ``camera_labels``).
+    ignored in the targets (``KittiDataset.camera_labels``).
 
     ``dataset[i]`` is frame i un-augmented; ``dataset[(i, position)]`` is frame i with the augmentation
     of sample position ``position`` (what :class:`FolderBatchSampler` asks for).
@@ -409,8 +409,6 @@ class FolderDataset(Dataset):
         if len(self.frames) == 0:
             raise DatasetError(f"{self.frames.split_dir}: no frames in velodyne/ to train on (data.folder)")
         _check_labelled(self.frames)
-        #: Labelled in camera 2's view only: any folder the simulator did not write (its meta.json).
-        self.camera_labels = not (self.frames.split_dir / "meta.json").is_file()
         self.spec = spec
         self.augment = augment
         self.seed = seed
@@ -421,8 +419,7 @@ class FolderDataset(Dataset):
     def _frame(self, index: int) -> Sample:
         frame = self.frames[int(index)]
         image = build_range_image(frame.sweep, self.spec.sensor, self.spec.range_config).image
-        targets = targets_from_frame(image, frame, self.spec.class_names, camera_labels=self.camera_labels)
-        return Sample(image, targets)
+        return Sample(image, targets_from_frame(image, frame, self.spec.class_names))
 
     def __getitem__(self, key: int | tuple[int, int]) -> Sample:
         index, position = (key, None) if isinstance(key, (int, np.integer)) else key

@@ -29,6 +29,12 @@ Rules (per frame and class c; IoU is the rotated BEV IoU of :func:`service.boxes
 - **Unmatched detections** are false positives unless their centre lies in a DontCare region
   (tested at the detection's centre height, ``FrameDetections.center_z`` or
   ``EvalConfig.default_center_z``) or outside the evaluation region; then they are neither.
+- **Labels in the camera's view only.** Real KITTI frames are labelled where camera 2 sees (about
+  ±41°), the evaluation region spans ±45°: for them (``IgnoreRegions.outside_view``, every folder the
+  simulator did not write) all beyond the camera's left and right edges counts as a DontCare region,
+  so a detection of an unlabelled car there is no false positive (and a labelled object whose centre
+  lies there is ignored). The simulator labels every object in its front image, and its frames have
+  no such region.
 - **Evaluation region**: the front 90° (|atan2(y, x)| ≤ 45° of the box centre) up to 70 m (the
   BEV range hypot(x, y) of the box centre), as in the paper.
 - **Range bins** (0–30, 30–50, 50–70 m; each bin is [lo, hi), the last one includes 70 m): a
@@ -196,8 +202,8 @@ class GroundTruth:
             ignored KITTI type (Tram, Misc, ...) or a centre inside a DontCare region.
         num_points: int64[G] LiDAR points inside the box (0 makes the object ignored).
         difficulty: int64[G] KITTI :class:`Difficulty` value, −1 when it has none.
-        regions: the frame's DontCare regions, against which unmatched detections are tested, or
-            None (no regions).
+        regions: the frame's DontCare regions (and, for a frame labelled in the camera's view only,
+            all outside it), against which unmatched detections are tested, or None (no regions).
 
     For synthetic ground truth, ``ignored``, ``num_points`` and ``difficulty`` may be given as
     None: nothing ignored, one point each, every object EASY.
@@ -234,8 +240,11 @@ class GroundTruth:
 
         if quarter_turns % 4 == 0:
             return self
-        if self.regions is not None and self.regions.bboxes.shape[0]:
-            raise ValueError("a frame with DontCare regions cannot be turned: they lie in the camera's image")
+        if self.regions is not None and not self.regions.covers_nothing:
+            raise ValueError(
+                "a frame with DontCare regions or labels only in the camera's view cannot be turned: they "
+                "lie in the camera's image"
+            )
         return replace(self, corners=turn_corners(self.corners, quarter_turns), regions=None)
 
     @classmethod
@@ -883,7 +892,7 @@ def match_class(gt: GroundTruth, det: FrameDetections, c: int, config: EvalConfi
     centers = box_centers(corners)
     det_member = _region_and_bins(centers, config)  # [D, B]
     in_dontcare = np.zeros(d, dtype=bool)
-    if gt.regions is not None and len(gt.regions):
+    if gt.regions is not None and not gt.regions.covers_nothing:
         z = det.center_z[mine] if det.center_z is not None else np.full(d, config.default_center_z)
         in_dontcare = gt.regions.contains_points(np.column_stack([centers, z]))
     if gt_corners.shape[0]:

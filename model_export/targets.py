@@ -116,26 +116,20 @@ def build_targets(
     return Targets(labels=labels, object_index=object_index, corners=corners, valid=valid, ignore=ignore)
 
 
-def targets_from_frame(
-    image: npt.ArrayLike, frame: KittiFrame, class_names: Sequence[str], *, camera_labels: bool = False
-) -> Targets:
-    """:func:`build_targets` for a KITTI frame: its objects' boxes and classes, its DontCare regions.
+def targets_from_frame(image: npt.ArrayLike, frame: KittiFrame, class_names: Sequence[str]) -> Targets:
+    """:func:`build_targets` for a KITTI frame: its objects' boxes and classes, its ignore regions.
 
-    Objects whose class is None (ignored KITTI types) or not in ``class_names`` are ignored types.
-    camera_labels: the frame's labels cover only what camera 2 sees (real KITTI: the camera spans about
-    ±41° at range, less near the car, and the front image ±45°): points beyond its left and right edges
-    (:meth:`~model_export.data.kitti.Calibration.in_view`) and outside every box are ignored, not
-    background, as an object there is unlabelled (the simulator labels every object in the range image,
-    and its frames leave this False).
+    Objects whose class is None (ignored KITTI types) or not in ``class_names`` are ignored types. The
+    ignore regions are the DontCare boxes and, for a frame labelled only in camera 2's view (real KITTI:
+    the camera sees about ±41°, the front image spans ±45°), all beyond the camera's left and right
+    edges (``IgnoreRegions.outside_view``): a point there outside every box is ignored, not background,
+    as an object there has no label.
     """
     names = list(class_names)
     classes = [names.index(obj.cls) if obj.cls in names else -1 for obj in frame.objects]
-    xyz = range_image_xyz(image).reshape(-1, 3)
-    h, w = np.shape(image)[1:]
-    ignore = frame.ignore.contains_points(xyz)
-    if camera_labels:
-        ignore |= ~frame.calib.in_view(xyz)
-    ignore = ignore.reshape(h, w) & (np.asarray(image)[4] > 0)
+    xyz = range_image_xyz(image)
+    h, w = xyz.shape[:2]
+    ignore = frame.ignore.contains_points(xyz.reshape(-1, 3)).reshape(h, w) & (np.asarray(image)[4] > 0)
     return build_targets(image, frame.boxes(), np.array(classes, dtype=np.int64), ignore)
 
 

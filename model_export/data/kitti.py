@@ -910,18 +910,25 @@ def count_points_in_boxes(xyz: npt.ArrayLike, boxes: Sequence[Box3D] | npt.Array
 
 @dataclass(frozen=True, eq=False)
 class IgnoreRegions:
-    """The DontCare regions of a frame: 2D boxes in camera 2's image, and the calibration to reach them.
+    """The regions of a frame without labels: its DontCare regions, 2D boxes in camera 2's image, and,
+    for a frame labelled only in camera 2's view (real KITTI), all beyond that view's left and right
+    edges; with the calibration to reach them.
 
     Attributes:
         bboxes: float64[D, 4] (x1, y1, x2, y2) pixels (D may be 0).
         calib: the frame's calibration.
+        outside_view: whatever lies outside camera 2's horizontal field of view is unlabelled too
+            (:meth:`Calibration.in_view`): KITTI labels what camera 2 sees, and the front image spans
+            ±45° where the camera sees about ±41°.
 
     A LiDAR point is ignored when it projects inside one of the boxes (edges included) with
-    positive depth; a box when its centre is.
+    positive depth, or with ``outside_view`` lies outside the view; a box when its centre is. The length
+    is the number of DontCare boxes; :attr:`covers_nothing` says whether any point can be ignored.
     """
 
     bboxes: np.ndarray
     calib: Calibration
+    outside_view: bool = False
 
     def __post_init__(self) -> None:
         boxes = (
@@ -935,13 +942,20 @@ class IgnoreRegions:
         object.__setattr__(self, "bboxes", boxes)
 
     @classmethod
-    def from_labels(cls, labels: Sequence[LabelObject], calib: Calibration) -> IgnoreRegions:
-        """The DontCare entries of ``labels`` (others are skipped)."""
+    def from_labels(
+        cls, labels: Sequence[LabelObject], calib: Calibration, *, outside_view: bool = False
+    ) -> IgnoreRegions:
+        """The DontCare entries of ``labels`` (others are skipped), and the ``outside_view`` choice."""
         boxes = [obj.bbox for obj in labels if obj.is_dontcare]
-        return cls(bboxes=np.array(boxes).reshape(-1, 4), calib=calib)
+        return cls(bboxes=np.array(boxes).reshape(-1, 4), calib=calib, outside_view=outside_view)
 
     def __len__(self) -> int:
         return int(self.bboxes.shape[0])
+
+    @property
+    def covers_nothing(self) -> bool:
+        """No DontCare box and no view limit: no point is ever ignored."""
+        return len(self) == 0 and not self.outside_view
 
     def contains_points(self, xyz: npt.ArrayLike) -> np.ndarray:
         """bool[N]: which LiDAR points (float[N, 3] metres) fall in an ignore region."""
@@ -949,8 +963,10 @@ class IgnoreRegions:
         if points.ndim != 2 or points.shape[1] < 3:
             raise ValueError(f"xyz must have shape [N, 3], got {list(points.shape)}")
         out = np.zeros(points.shape[0], dtype=bool)
-        if points.shape[0] == 0 or len(self) == 0:
+        if points.shape[0] == 0 or self.covers_nothing:
             return out
+        if self.outside_view:
+            out |= ~self.calib.in_view(points[:, :3])
         uv, _ = self.calib.project_velo(points[:, :3])
         # uv is NaN behind the camera, where every comparison below is False.
         u, v = uv[:, 0], uv[:, 1]
@@ -1049,6 +1065,8 @@ class KittiDataset:
     ``label_2/`` for a labelled split) or the folder above it holding ``split`` (``training`` by
     default). Frame ids are the stems of ``velodyne/*.bin``, sorted. A frame without a label file
     has no objects (the testing split). ``image_size`` is the image size every calibration gets.
+    ``camera_labels``: whether the labels cover only camera 2's view (:attr:`camera_labels`); None
+    decides by the folder: True unless the simulator wrote it.
 
     Raises:
         DatasetError: no split folder, or it lacks ``velodyne/`` or ``calib/`` (the message names
@@ -1062,6 +1080,7 @@ class KittiDataset:
         split: str = "training",
         image_size: tuple[int, int] = DEFAULT_IMAGE_SIZE,
         max_points: int = DEFAULT_MAX_POINTS,
+        camera_labels: bool | None = None,
     ) -> None:
         root_path = Path(root)
         if not root_path.is_dir():
@@ -1084,6 +1103,12 @@ class KittiDataset:
         self.split_dir = split_dir
         self.image_size = image_size
         self.max_points = max_points
+        #: Labelled only in camera 2's view, as KITTI is: every folder ``lasernet simulate`` did not write
+        #: (its ``meta.json``; the simulator labels every object in the range image). Its frames'
+        #: :class:`IgnoreRegions` then cover all beyond the camera's left and right edges.
+        self.camera_labels = (
+            not (split_dir / "meta.json").is_file() if camera_labels is None else bool(camera_labels)
+        )
         self.frame_ids: tuple[str, ...] = tuple(
             sorted(path.stem for path in (split_dir / "velodyne").glob("*.bin"))
         )
@@ -1166,7 +1191,7 @@ class KittiDataset:
             sweep=sweep,
             calib=calib,
             objects=objects,
-            ignore=IgnoreRegions.from_labels(labels, calib),
+            ignore=IgnoreRegions.from_labels(labels, calib, outside_view=self.camera_labels),
             label_path=label_path,
         )
 

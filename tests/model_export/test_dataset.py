@@ -374,11 +374,11 @@ def test_a_folder_without_labels_is_refused_before_training(tmp_path):
 
 def test_only_a_folder_the_simulator_did_not_write_is_labelled_in_the_camera_s_view_only(tmp_path):
     write_frames(tmp_path / "sim", 2, seed=9, progress=False)
-    assert FolderDataset(tmp_path / "sim", SPEC).camera_labels is False  # it labels the whole image
+    assert FolderDataset(tmp_path / "sim", SPEC).frames.camera_labels is False  # it labels the whole image
     simulated = FolderDataset(tmp_path / "sim", SPEC)[0]
     (tmp_path / "sim" / "meta.json").unlink()  # now as any KITTI folder
     real = FolderDataset(tmp_path / "sim", SPEC)
-    assert real.camera_labels is True
+    assert real.frames.camera_labels is True
     sample = real[0]
     np.testing.assert_array_equal(sample.targets.labels, simulated.targets.labels)
     assert sample.targets.ignore.sum() > simulated.targets.ignore.sum()

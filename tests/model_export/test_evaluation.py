@@ -474,6 +474,22 @@ def test_unmatched_detection_in_dontcare_is_neither():
     assert evaluate([gt], [high]).get("vehicle").num_fp == 1
 
 
+def test_a_detection_beyond_the_camera_s_view_of_a_camera_labelled_frame_is_neither():
+    # Real KITTI labels only what camera 2 sees (about ±41°); the evaluation region spans ±45°. A car at
+    # 43° has no label there, and a detection of it is no false positive; in the camera's view it is.
+    calib = Calibration.canonical()
+    edge = np.array([20 * math.cos(math.radians(43)), 20 * math.sin(math.radians(43))])
+    seen = np.array([20.0, 3.0])
+    assert not calib.in_view(np.array([[*edge, CONFIG.default_center_z]]))[0]
+    assert calib.in_view(np.array([[*seen, CONFIG.default_center_z]]))[0]
+    view_only = IgnoreRegions(bboxes=np.zeros((0, 4)), calib=calib, outside_view=True)
+    det = _det([_box(10, 0), _box(*edge), _box(*seen)], [0.5, 0.9, 0.8])
+    metric = evaluate([_gt([_box(10, 0)], regions=view_only)], [det]).get("vehicle")
+    assert (metric.num_tp, metric.num_fp) == (1, 1)  # the one in view still counts
+    whole = IgnoreRegions(bboxes=np.zeros((0, 4)), calib=calib)  # the simulator's: labelled everywhere
+    assert evaluate([_gt([_box(10, 0)], regions=whole)], [det]).get("vehicle").num_fp == 2
+
+
 def test_turned_ground_truth_is_the_rotation_matrix_applied_to_every_corner(rng):
     corners = rng.uniform(-60, 60, (5, 4, 2))
     gt = GroundTruth(
@@ -492,8 +508,11 @@ def test_turned_ground_truth_is_the_rotation_matrix_applied_to_every_corner(rng)
     empty_regions = IgnoreRegions(bboxes=np.zeros((0, 4)), calib=calib)
     assert _gt([_box(10, 0)], regions=empty_regions).turned(2).regions is None
     regions = IgnoreRegions(bboxes=np.array([[0.0, 0.0, 10.0, 10.0]]), calib=calib)
-    with pytest.raises(ValueError, match="DontCare regions cannot be turned"):
+    with pytest.raises(ValueError, match="DontCare regions or labels only in the camera's view cannot"):
         _gt([_box(10, 0)], regions=regions).turned(1)
+    view_only = IgnoreRegions(bboxes=np.zeros((0, 4)), calib=calib, outside_view=True)
+    with pytest.raises(ValueError, match="cannot be turned"):  # the camera does not turn with the sweep
+        _gt([_box(10, 0)], regions=view_only).turned(1)
     # whole turns move nothing: the regions stay where they are
     whole = _gt([_box(10, 0)], regions=regions)
     assert whole.turned(0) is whole and whole.turned(-4) is whole

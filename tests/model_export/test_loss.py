@@ -481,10 +481,12 @@ def test_real_frames_leave_what_the_camera_does_not_see_unlabelled_not_backgroun
     from service.range_image import build_range_image
     from service.sensor import default_sensor_model
 
-    for frame in KittiDataset(kitti_dir):
+    real = KittiDataset(kitti_dir)
+    assert real.camera_labels  # no meta.json: not the simulator's
+    for frame, whole in zip(real, KittiDataset(kitti_dir, camera_labels=False), strict=True):
         image = build_range_image(frame.sweep, default_sensor_model()).image
-        plain = targets_from_frame(image, frame, NET.class_names)
-        camera = targets_from_frame(image, frame, NET.class_names, camera_labels=True)
+        plain = targets_from_frame(image, whole, NET.class_names)
+        camera = targets_from_frame(image, frame, NET.class_names)
         seen = frame.calib.in_view(range_image_xyz(image).reshape(-1, 3)).reshape(plain.valid.shape)
         np.testing.assert_array_equal(camera.labels, plain.labels)
         np.testing.assert_array_equal(camera.corners, plain.corners)
