@@ -18,10 +18,12 @@ mirror image give each other's outputs, mirrored, up to float rounding. Their de
 mirror each other too, but for what post-processing itself does not mirror: a point on a mean-shift bin
 edge, and the cap on detections per image, which the vehicles share.
 
-Mirroring the sweep in y (y → −y) mirrors its range image exactly: columns reversed and the azimuth channel
-negated (``tests/model_export/test_dataset.py``). The network decodes its boxes with each pixel's own point,
-so the mirror image's corners are those of the mirrored points' boxes: mirrored back with
-:func:`service.boxes.mirror_corners` and their columns reversed, they are boxes of the image's own pixels.
+Mirroring the sweep in y (y → −y) mirrors its range image: columns reversed and the azimuth channel
+negated (``tests/model_export/test_dataset.py``), exactly but for points within float32 rounding of a column
+boundary, whose bin is not mirror-symmetric (5–50 of a real KITTI frame's pixels differ). The network decodes
+its boxes with each pixel's own point, so the mirror image's corners are those of the mirrored points' boxes:
+mirrored back with :func:`service.boxes.mirror_corners` and their columns reversed, they are boxes of the
+image's own pixels.
 """
 
 from __future__ import annotations

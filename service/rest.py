@@ -189,9 +189,11 @@ class ModelOut(BaseModel):
     version: str = Field(description="the model's version")
     score: str = Field(
         default="alpha / (2 sigma)",
-        description="what each detection's score is: \"alpha / (2 sigma)\" (the paper's likelihood) or "
-        '"probability * alpha / (2 sigma)" (a model whose post-processing sets probability_score); absent '
-        'from a server older than this field, whose score is always "alpha / (2 sigma)"',
+        description="what each detection's score is: \"alpha / (2 sigma)\" (the paper's likelihood), "
+        '"probability * alpha / (2 sigma)" (a model whose post-processing sets probability_score) or '
+        '"probability" (a model trained without sigma, the mean-only ablation: unitless, and its sigma says '
+        "nothing about the box); absent from a server older than this field, whose score is always "
+        '"alpha / (2 sigma)"',
     )
     flip_average: bool = Field(
         default=False,

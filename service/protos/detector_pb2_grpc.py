@@ -100,7 +100,8 @@ class DetectorServicer:
     def GetModel(self, request, context):
         """The model this server runs and its limits; answered while the model is loaded (a draining server
         answers it too). Errors: UNAVAILABLE (the model is still loading or failed to load; the message says
-        which), UNAUTHENTICATED (as Detect); UNIMPLEMENTED from a server older than this RPC.
+        which), UNAUTHENTICATED (as Detect), INVALID_ARGUMENT (bytes that are not a GetModelRequest);
+        UNIMPLEMENTED from a server older than this RPC.
         """
         context.set_code(grpc.StatusCode.UNIMPLEMENTED)
         context.set_details('Method not implemented!')
