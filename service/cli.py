@@ -8,7 +8,9 @@ a traceback.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import hashlib
+import io
 import itertools
 import math
 import os
@@ -265,6 +267,19 @@ _EXTRA_OF = {
 }
 
 
+def _serve_json_argv(argv: Sequence[str]) -> bool:
+    """Whether ``argv`` asks for serve in JSON mode, before it is parsed (:func:`_json_logs` after)."""
+    if argv[:1] != ["serve"]:
+        return False
+    chosen = os.environ.get("LASERNET_LOG_FORMAT", "")
+    for i, arg in enumerate(argv):
+        if arg == "--log-format" and i + 1 < len(argv):
+            chosen = argv[i + 1]
+        elif arg.startswith("--log-format="):
+            chosen = arg.partition("=")[2]
+    return chosen.strip().lower() == "json"
+
+
 def _json_logs(args: argparse.Namespace) -> bool:
     """Whether ``serve`` logs JSON (``--log-format json`` or ``LASERNET_LOG_FORMAT=json``): then its fatal
     error is a JSON line too."""
@@ -302,14 +317,22 @@ def main(argv: Sequence[str] | None = None) -> int:
     # gRPC core logs connection attempts and TLS handshakes on stderr at its default verbosity, several
     # lines before the command's own one-line error; read when grpc is first imported, so set here.
     argv = sys.argv[1:] if argv is None else list(argv)
+    # serve in JSON mode: argparse's usage and error lines would break the one-object-a-line stream
+    usage_errors = io.StringIO() if _serve_json_argv(argv) else None
     try:
         # Ctrl-C while the subcommands' modules import: a line and 130, as later
         parser = build_parser()
-        args = parser.parse_args(argv)
+        with contextlib.redirect_stderr(usage_errors) if usage_errors else contextlib.nullcontext():
+            args = parser.parse_args(argv)
     except KeyboardInterrupt:
         print("\nlasernet: interrupted", file=sys.stderr)
         return 130
     except SystemExit as exc:
+        if usage_errors is not None and exc.code == 2:
+            lines = usage_errors.getvalue().strip().splitlines()
+            message = lines[-1].partition(": error: ")[2] if lines else "invalid arguments"
+            _fail(argparse.Namespace(command="serve"), message, json_logs=True)
+            return 2
         # argparse's usage errors exit 2, which Docker reserves for itself: the health check's are 1
         # (service.cli_health), after argparse's own line
         if exc.code == 2 and argv[:1] == ["health"]:

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import os
 import platform
 import re
@@ -262,7 +263,6 @@ def test_the_request_summary_comes_without_a_next_request_and_at_the_stop(tiny_m
 def test_json_logs_are_one_object_a_line_with_a_traceback_in_one_field(tiny_model_path, tmp_path):
     """--log-format json: every line of a serve's stderr, its own and uvicorn's, is one JSON object (UTC
     time, level, logger, message)."""
-    import json
 
     with _running(
         "--model", str(tiny_model_path), "--http-port", "0", "--grpc-port", "0", "--log-format", "json"
@@ -284,8 +284,6 @@ def test_json_logs_are_one_object_a_line_with_a_traceback_in_one_field(tiny_mode
 def test_json_logs_stay_json_when_serve_fails_to_start(tiny_model_path, tmp_path, failure, monkeypatch):
     """The failures a supervisor most needs to parse (no model, a port taken) are JSON lines too: serve's
     own error line, and no text from gRPC core."""
-    import json
-    import socket
 
     # unset, as in a container (an in-process CLI test may have set it for this process)
     monkeypatch.delenv("GRPC_VERBOSITY", raising=False)
@@ -311,8 +309,30 @@ def test_json_logs_stay_json_when_serve_fails_to_start(tiny_model_path, tmp_path
     assert any(expected in r["message"] for r in records), records
 
 
+@pytest.mark.parametrize(
+    ("argv", "env", "fact"),
+    [
+        (["--log-format", "json", "--http-port", "eighty"], {}, "argument --http-port: invalid int value"),
+        (["--log-format=json", "--bogus"], {}, "unrecognized arguments: --bogus"),
+        (["--http-port", "eighty"], {"LASERNET_LOG_FORMAT": "json"}, "invalid int value: 'eighty'"),
+    ],
+)
+def test_a_bad_flag_in_json_mode_is_one_json_line(argv, env, fact, monkeypatch, capsys) -> None:
+    """argparse printed its usage and error as text, which breaks the one-object-a-line log stream."""
+    from service.cli import main
+
+    for name, value in env.items():
+        monkeypatch.setenv(name, value)
+    assert main(["serve", *argv]) == 2
+    lines = capsys.readouterr().err.strip().splitlines()
+    assert len(lines) == 1, lines
+    record = json.loads(lines[0])
+    assert (
+        record["level"] == "ERROR" and record["message"].startswith("serve: ") and fact in record["message"]
+    )
+
+
 def test_the_json_formatter_keeps_a_traceback_in_one_field() -> None:
-    import json
     import logging
 
     from service.server import JsonLogFormatter
@@ -336,7 +356,6 @@ def test_an_unexpected_error_in_json_mode_is_one_json_line_with_its_traceback(
 ) -> None:
     """A fault serve does not expect ends it with status 1: in JSON mode as one JSON object holding the
     traceback in one field (a log shipper parses every line), in text mode as Python's own traceback."""
-    import json
 
     import service.server
     from service.cli import main
@@ -370,7 +389,6 @@ def test_an_unexpected_error_in_json_mode_is_one_json_line_with_its_traceback(
 def test_a_thread_that_dies_in_json_mode_logs_one_json_record(monkeypatch, capsys) -> None:
     """In JSON mode a thread's uncaught exception is one JSON record naming the thread (threading's own
     hook would print a multi-line traceback); text mode leaves a hook it finds alone."""
-    import json
     import logging
 
     from service.server import configure_logging
