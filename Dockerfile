@@ -54,7 +54,8 @@ EXPOSE 8000 50051
 # Every interface, as a setting rather than a flag, so that LASERNET_HOST can still change it (flags win).
 ENV LASERNET_HOST=0.0.0.0
 # `lasernet health` reads the same LASERNET_* settings as serve (port, TLS, interface): 0 ready, 1 not
-# (503 while the model warms up or drains, or nothing listening).
+# (503 while the model warms up or drains, or nothing listening). It cannot see serve's flags: set the port,
+# host and TLS as LASERNET_* variables (-e LASERNET_HTTP_PORT=9000), not as flags to serve.
 HEALTHCHECK --interval=15s --timeout=5s --start-period=30s --retries=3 CMD ["lasernet", "health", "--timeout", "4"]
 ENTRYPOINT ["lasernet"]
 CMD ["serve"]
