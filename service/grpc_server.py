@@ -720,7 +720,7 @@ class _DetectorServicer(pb_grpc.DetectorServicer):
         )
         released = threading.Event()
 
-        def release() -> None:  # on every way out: the call's end (callback) or the generator's
+        def release() -> None:  # on the generator's every way out (its finally)
             with self._lock:
                 if released.is_set():
                     return
@@ -745,8 +745,12 @@ class _DetectorServicer(pb_grpc.DetectorServicer):
                 self._metrics.open_streams.inc()
             if not self._engine.ready or self._stopping:  # a drain between the check above and the add
                 queue.close()
-            if not context.add_callback(release):  # the call already ended
-                release()
+            # The call's end (a cancel) only closes the queue: the call is given back when this generator
+            # stops, as gRPC counts it until then; a frame still detecting holds gRPC's slot, and a reconnect
+            # let in on a count given back early took a control call's (health answered "Concurrent RPC
+            # limit exceeded!").
+            if not context.add_callback(queue.close):  # the call already ended
+                queue.close()
             threading.Thread(
                 target=_read_requests,
                 args=(request_iterator, queue),
@@ -773,6 +777,8 @@ class _DetectorServicer(pb_grpc.DetectorServicer):
                 except NotReadyError as exc:
                     self._answered("StreamDetect", peer, "unavailable", None)
                     self._refuse(context, "unavailable", status_code_of(exc), str(exc))
+                if not context.is_active():
+                    return  # cancelled while the frame ran: nobody to answer, the call given back now
                 yield response
         finally:
             release()

@@ -499,6 +499,31 @@ def test_detector_calls_beyond_the_limit_are_refused_while_health_and_reflection
             assert stub.Detect(pb.DetectRequest(points=points), timeout=WAIT_S).status == pb.FRAME_STATUS_OK
 
 
+def test_a_cancelled_stream_holds_its_call_until_its_frame_ends_and_probes_still_answer(
+    detector: Detector, points: bytes
+) -> None:
+    # gRPC counts a call until its handler returns, and a cancelled stream's handler runs until its frame's
+    # detection ends. Given back at the cancel, the count let a reconnect in on a control call's slot:
+    # health checks and Detect got gRPC's own "Concurrent RPC limit exceeded!", with no lasernet-error-type.
+    engine = ready_engine(detector, GatedEngine, grpc_max_concurrent_rpcs=1, grpc_control_calls=1)
+    with serving(engine) as server, grpc.insecure_channel(target(server)) as channel:
+        stub = pb_grpc.DetectorStub(channel)
+        first = Feeder()
+        cancelled = stub.StreamDetect(iter(first), timeout=WAIT_S)
+        first.send(frame(points, 0))
+        engine.wait_entered()  # its frame is detecting
+        cancelled.cancel()
+        code, details = rpc_code(lambda: next(stub.StreamDetect(iter([frame(points, 1)]), timeout=WAIT_S)))
+        assert code is grpc.StatusCode.RESOURCE_EXHAUSTED and "grpc_max_concurrent_rpcs=1" in details
+        assert health_status(channel) == SERVING  # the control call's slot is free
+        engine.gate.set()
+        wait_until(lambda: sample(engine, "lasernet_open_streams") == 0, "the cancelled stream to end")
+        assert engine.in_flight == 0
+        reconnect = stub.StreamDetect(iter([frame(points, 2)]), timeout=WAIT_S)
+        assert [r.frame_id for r in reconnect] == ["frame-2"]
+        assert health_status(channel) == SERVING
+
+
 # --------------------------------------------------------------------------- GetModel
 def test_get_model_answers_the_model_as_detect_names_it_and_the_limits_the_server_keeps(
     tiny_model_path: Path, points: bytes
