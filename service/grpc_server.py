@@ -88,7 +88,7 @@ from grpc_reflection.v1alpha import reflection
 
 from service.detection import Detection, DetectionResult
 from service.detector import Detector
-from service.engine import DetectionEngine, EngineState, check_frame_id, outcome_of
+from service.engine import MAX_FRAME_ID, DetectionEngine, EngineState, check_frame_id, outcome_of
 from service.errors import (
     ERROR_TYPE_KEY,
     RETRY_PUSHBACK_KEY,
@@ -343,7 +343,10 @@ class _StreamQueue:
                 self.dropped += 1
             else:
                 self._on_waiting(1)  # a drop turns a waiting frame into a tombstone: no change
-            self._entries.append(_Frame(request, request.frame_id, request.timestamp_ns, time.monotonic()))
+            # The id as answers echo it: at most MAX_FRAME_ID characters (a longer one is refused, and echoed
+            # whole its answer could pass the message limit and end the stream)
+            answerable = request.frame_id[:MAX_FRAME_ID]
+            self._entries.append(_Frame(request, answerable, request.timestamp_ns, time.monotonic()))
             self._cond.notify_all()
             read_on = not self._sealed
         if old is not None:  # metrics and a debug line: outside the lock the call's thread waits on
@@ -834,9 +837,9 @@ class _DetectorServicer(pb_grpc.DetectorServicer):
         else:
             self._answered("StreamDetect", peer, "ok", frame.arrival, request.frame_id)
             return response
-        self._answered("StreamDetect", peer, outcome, frame.arrival, request.frame_id)
+        self._answered("StreamDetect", peer, outcome, frame.arrival, frame.frame_id)
         return pb.DetectResponse(
-            frame_id=request.frame_id,
+            frame_id=frame.frame_id,  # cut to MAX_FRAME_ID characters: the id may be what was refused
             timestamp_ns=request.timestamp_ns,
             status=status,
             message=message,

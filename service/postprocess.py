@@ -433,10 +433,18 @@ def with_score_floors(base: PostprocessConfig, floors: Mapping[str, float]) -> P
     """
     if not floors:
         return base
+    if len(floors) > len(base.class_names):
+        # before any name is listed: a request of millions of them made a message of megabytes
+        raise ValueError(
+            f"{len(floors)} floors for a model of {len(base.class_names)} classes "
+            f"({', '.join(base.class_names)}): at most one each"
+        )
     unknown = sorted(set(floors) - set(base.class_names))
     if unknown:
+        # a name is the client's and any size: the message stays short (it goes into logs and answers)
+        more = f" and {len(unknown) - 3} more" if len(unknown) > 3 else ""
         raise ValueError(
-            f"no class {', '.join(repr(n) for n in unknown)}; "
+            f"no class {', '.join(quoted(n) for n in unknown[:3])}{more}; "
             f"the model's classes are {', '.join(base.class_names)}"
         )
     for name, value in floors.items():

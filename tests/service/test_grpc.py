@@ -254,6 +254,20 @@ BAD_INPUTS = {
         dict(points=b"\0" * 16, min_scores={"car": 1.0}),
         "min_scores: no class 'car'; the model's classes are vehicle, pedestrian, bike",
     ),
+    # a client's names are any size: the message quotes a few, cut (a 20 000-character one passed gRPC's
+    # metadata limit: RESOURCE_EXHAUSTED without lasernet-error-type)
+    "min_scores of a huge unknown name": (
+        dict(points=b"\0" * 16, min_scores={"c" * 20_000: 1.0}),
+        "(20002 characters); the model's classes are vehicle",
+    ),
+    "min_scores of many unknown names": (
+        dict(points=b"\0" * 16, min_scores={f"class{i}": 1.0 for i in range(3)}),
+        "no class 'class0', 'class1', 'class2'; the model's",
+    ),
+    "min_scores of more names than classes": (
+        dict(points=b"\0" * 16, min_scores={f"class{i}": 1.0 for i in range(100_000)}),
+        "100000 floors for a model of 3 classes",
+    ),
     "min_scores not finite": (
         dict(points=b"\0" * 16, min_scores={"bike": float("nan")}),
         "the floor of 'bike' must be a finite score ≥ 0",
@@ -286,6 +300,30 @@ def test_bad_input_is_invalid_argument_naming_the_problem_and_the_server_keeps_s
     small = np.frombuffer(points, "<f4").reshape(-1, 4)[:500].tobytes()
     assert stub.Detect(pb.DetectRequest(points=small), timeout=10).status == pb.FRAME_STATUS_OK
     assert engine.in_flight == 0
+
+
+def test_a_stream_frame_refused_for_its_huge_id_is_answered_and_the_stream_goes_on(
+    detector: Detector, points: bytes
+) -> None:
+    # Echoed whole, the refused id made an answer over the 8 MiB send limit, and gRPC ended the stream.
+    engine = ready_engine(detector)
+    small = np.frombuffer(points, "<f4").reshape(-1, 4)[:500].tobytes()
+    huge = pb.DetectRequest(frame_id="x" * (engine.settings.grpc_max_message_bytes - 64), points=b"\0" * 16)
+    big_channel = [("grpc.max_send_message_length", 64 << 20), ("grpc.max_receive_message_length", 64 << 20)]
+    with serving(engine) as server, grpc.insecure_channel(target(server), options=big_channel) as channel:
+        requests = [
+            pb.DetectRequest(frame_id="a", points=small),
+            huge,
+            pb.DetectRequest(frame_id="c", points=small),
+        ]
+        answers = list(pb_grpc.DetectorStub(channel).StreamDetect(iter(requests), timeout=WAIT_S))
+    assert [a.status for a in answers] == [
+        pb.FRAME_STATUS_OK,
+        pb.FRAME_STATUS_INVALID_ARGUMENT,
+        pb.FRAME_STATUS_OK,
+    ]
+    assert answers[1].frame_id == "x" * 256 and "more than 256" in answers[1].message
+    assert answers[2].frame_id == "c"
 
 
 def test_bdp_probing_is_off_unless_asked_for_and_the_window_is_fixed(
