@@ -121,14 +121,23 @@ class ClientError(LaserNetError):
     @property
     def retryable(self) -> bool:
         """Whether the same request may succeed later or on another replica: UNAVAILABLE (unreachable, not
-        ready, draining), or the server's own RESOURCE_EXHAUSTED (overloaded). Not a message over a size
-        limit, which gRPC refuses with RESOURCE_EXHAUSTED too, nor bad input, nor a refusal whose pushback
-        says not to retry (:attr:`retry_refused`)."""
+        ready, draining), or RESOURCE_EXHAUSTED for overload (the server's own, or gRPC core's at the
+        server's concurrent-call limit). Not a message over a size limit, which gRPC refuses with
+        RESOURCE_EXHAUSTED too, nor bad input, nor a refusal whose pushback says not to retry
+        (:attr:`retry_refused`)."""
         if self.retry_refused:
             return False
         if self.code is grpc.StatusCode.UNAVAILABLE:
             return True
-        return self.code is grpc.StatusCode.RESOURCE_EXHAUSTED and self.error_type == "overloaded"
+        if self.code is not grpc.StatusCode.RESOURCE_EXHAUSTED:
+            return False
+        # gRPC core's own refusal at the server's concurrent-call limit (a burst of calls the server was
+        # still refusing itself) is overload too, though it carries no lasernet-error-type
+        return self.error_type == "overloaded" or self.details == GRPC_CALL_LIMIT_DETAILS
+
+
+#: The details of gRPC core's RESOURCE_EXHAUSTED for a call over a server's ``maximum_concurrent_rpcs``.
+GRPC_CALL_LIMIT_DETAILS = "Concurrent RPC limit exceeded!"
 
 
 @dataclass(frozen=True)

@@ -35,7 +35,9 @@ class DetectorStub:
     "deadline_exceeded", "internal") and, when a retry can help ("overloaded", "unavailable"),
     "grpc-retry-pushback-ms" (gRPC's retry pushback, 1000); -1 (gRPC's "do not retry") when the model failed
     to load, which only a restart of the server mends. A RESOURCE_EXHAUSTED without "lasernet-error-type" is
-    gRPC's own (a message over the size limit): do not retry it.
+    gRPC's own: a message over the size limit (do not retry it), or, with the details "Concurrent RPC limit
+    exceeded!", a call over the server's own call limit in a burst it was still refusing itself (overloaded:
+    retry later, as lasernet.client does; the server's metrics do not count it).
     """
 
     def __init__(self, channel):
@@ -71,7 +73,9 @@ class DetectorServicer:
     "deadline_exceeded", "internal") and, when a retry can help ("overloaded", "unavailable"),
     "grpc-retry-pushback-ms" (gRPC's retry pushback, 1000); -1 (gRPC's "do not retry") when the model failed
     to load, which only a restart of the server mends. A RESOURCE_EXHAUSTED without "lasernet-error-type" is
-    gRPC's own (a message over the size limit): do not retry it.
+    gRPC's own: a message over the size limit (do not retry it), or, with the details "Concurrent RPC limit
+    exceeded!", a call over the server's own call limit in a burst it was still refusing itself (overloaded:
+    retry later, as lasernet.client does; the server's metrics do not count it).
     """
 
     def Detect(self, request, context):
@@ -143,7 +147,9 @@ class Detector:
     "deadline_exceeded", "internal") and, when a retry can help ("overloaded", "unavailable"),
     "grpc-retry-pushback-ms" (gRPC's retry pushback, 1000); -1 (gRPC's "do not retry") when the model failed
     to load, which only a restart of the server mends. A RESOURCE_EXHAUSTED without "lasernet-error-type" is
-    gRPC's own (a message over the size limit): do not retry it.
+    gRPC's own: a message over the size limit (do not retry it), or, with the details "Concurrent RPC limit
+    exceeded!", a call over the server's own call limit in a burst it was still refusing itself (overloaded:
+    retry later, as lasernet.client does; the server's metrics do not count it).
     """
 
     @staticmethod

@@ -32,9 +32,11 @@ from service.detector import Detector, DetectorSettings
 from service.engine import DetectionEngine
 from service.errors import LaserNetError
 from service.protos import detector_pb2 as pb
+from service.protos.detector_pb2_grpc import DetectorStub
 from service.sweep import Sweep, read_sweep
 from tests.service.grpc_helpers import (
     WAIT_S,
+    Feeder,
     FreezingProxy,
     GatedEngine,
     make_certificates,
@@ -44,6 +46,7 @@ from tests.service.grpc_helpers import (
     sweep_bytes,
     target,
     unused_port,
+    wait_until,
 )
 
 
@@ -325,6 +328,40 @@ def test_errors_say_whether_a_retry_can_help(detector: Detector, simulated_sweep
     with DetectorClient("127.0.0.1:1", timeout_s=2) as nowhere, pytest.raises(ClientError) as unreachable:
         nowhere.detect(simulated_sweep)
     assert unreachable.value.code is grpc.StatusCode.UNAVAILABLE and unreachable.value.retryable
+
+
+def test_grpc_core_s_refusal_at_the_servers_call_limit_is_overload_and_retryable(
+    detector: Detector, simulated_sweep: Sweep
+) -> None:
+    # Every call gRPC counts taken (the one Detector call by a stream, the one control call by an open
+    # reflection stream): gRPC core refuses the next call itself, RESOURCE_EXHAUSTED without
+    # lasernet-error-type, as in a burst of calls the server is still refusing.
+    from grpc_reflection.v1alpha import reflection_pb2, reflection_pb2_grpc
+
+    engine = ready_engine(detector, grpc_max_concurrent_rpcs=1, grpc_control_calls=1)
+    with serving(engine) as server, grpc.insecure_channel(target(server)) as channel:
+        frames, questions = Feeder(), Feeder()  # two open streams, holding their calls
+        stream = DetectorStub(channel).StreamDetect(iter(frames), timeout=WAIT_S)
+        registry = engine.metrics.registry
+        wait_until(
+            lambda: registry.get_sample_value("lasernet_open_streams") == 1, "the stream to hold its call"
+        )
+        reflection = reflection_pb2_grpc.ServerReflectionStub(channel).ServerReflectionInfo(
+            iter(questions), timeout=WAIT_S
+        )
+        questions.send(reflection_pb2.ServerReflectionRequest(list_services=""))
+        assert next(reflection).list_services_response.service
+        try:
+            with DetectorClient(target(server)) as c, pytest.raises(ClientError) as refused:
+                c.detect(simulated_sweep)
+        finally:
+            frames.close()
+            questions.close()
+            stream.cancel()
+            reflection.cancel()
+    assert refused.value.code is grpc.StatusCode.RESOURCE_EXHAUSTED and refused.value.error_type == ""
+    assert refused.value.details == "Concurrent RPC limit exceeded!"
+    assert refused.value.retryable  # overload, unlike gRPC's other RESOURCE_EXHAUSTED (a message too large)
 
 
 def test_a_client_with_retries_waits_out_an_overload_within_its_deadline_and_never_retries_bad_input(
