@@ -138,7 +138,8 @@ def average_checkpoints(
     of its shuffle with that seed (repeating them beyond one epoch).
 
     Raises:
-        ValueError: fewer than two paths, a path given twice, a file that is not a checkpoint,
+        ValueError: fewer than two paths, a path given twice (or two files of the same weights, as a
+            run's last.pt and its last step_N.pt), a file that is not a checkpoint,
             checkpoints that differ in network config, class names, sensor model or range image, or a
             latest checkpoint without a training config when BatchNorm frames are asked for.
     """
@@ -161,6 +162,13 @@ def average_checkpoints(
         model, state = load_checkpoint(path, map_location="cpu")
         if models:
             _check_same_run(paths[0], models[0], states[0], path, model, state)
+        for earlier, earlier_model, earlier_state in zip(paths, models, states, strict=False):
+            # last.pt and step_N.pt of a run's last step (a glob of its folder) are one checkpoint twice
+            if earlier_state.step == state.step and _same_weights(earlier_model, model):
+                raise ValueError(
+                    f"{earlier} and {path} hold the same weights (step {state.step}); pass one, as each "
+                    "checkpoint counts once in the mean"
+                )
         models.append(model)
         states.append(state)
     latest = max(range(len(states)), key=lambda i: states[i].step)
@@ -188,6 +196,11 @@ def average_checkpoints(
     extra["batchnorm"] = {"frames": seen, "seed": seed if seen else None}
     save_checkpoint(out, model, optimizer=None, step=last.step, sensor=last.sensor, extra=extra)
     return AveragedCheckpoint(Path(out), tuple(s.step for s in states), seen)
+
+
+def _same_weights(a: LaserNet, b: LaserNet) -> bool:
+    other = b.state_dict()
+    return all(torch.equal(value, other[name]) for name, value in a.state_dict().items())
 
 
 def _check_same_run(path0, model0: LaserNet, state0, path, model: LaserNet, state) -> None:

@@ -125,8 +125,16 @@ class LossConfig:
                 raise ValueError("focal_alpha and class_weights exclude each other: set one")
         if self.focal_alpha is not None and not 0.0 < self.focal_alpha < 1.0:
             raise ValueError(f"focal_alpha must lie in (0, 1) or be None, got {self.focal_alpha}")
-        if self.focal_gamma < 0 or self.lambda_mix < 0 or self.bin_size <= 0 or self.iterations < 0:
-            raise ValueError("focal_gamma, lambda_mix, iterations must be ≥ 0 and bin_size > 0")
+        if (
+            self.focal_gamma < 0
+            or self.lambda_mix < 0
+            or self.log_sigma_weight < 0  # negative: σ runs to its clamp and the box loss loses its weight
+            or self.bin_size <= 0
+            or self.iterations < 0
+        ):
+            raise ValueError(
+                "focal_gamma, lambda_mix, log_sigma_weight, iterations must be ≥ 0 and bin_size > 0"
+            )
 
 
 class LossParts(NamedTuple):

@@ -437,6 +437,18 @@ def _ap_row(result: EvalResult, suffix: str = "") -> dict[str, float]:
     return {f"ap40_{name}{suffix}": result.get(name, overall).ap40 for name in result.config.class_names}
 
 
+def _check_shift(config: TrainConfig, spec: ImageSpec) -> None:
+    """A front-view shift clears the columns it shifts in: one of the whole width blanks every image (the
+    run trained on nothing, its loss exactly 0)."""
+    width = spec.range_config.width(spec.sensor)
+    shift = config.augment.max_shift
+    if spec.range_config.fov == "front" and shift >= width:
+        raise TrainError(
+            f"augment.max_shift={shift} is not less than the image's width ({width} columns): a front "
+            "image shifted so far is blank"
+        )
+
+
 # ------------------------------------------------------------------------------------------ logging
 
 
@@ -481,7 +493,10 @@ class _MetricsLog:
         except ImportError:
             pass
         else:
-            self.board = SummaryWriter(str(out / "tb"))
+            # purge_step: the points an interrupted run logged after its last checkpoint are dropped, as
+            # the CSV's rows are, and redone (TensorBoard showed both)
+            purge = None if resume_step is None else resume_step + 1
+            self.board = SummaryWriter(str(out / "tb"), purge_step=purge)
 
     def write(self, row: dict[str, Any]) -> None:
         self.writer.writerow(row)
@@ -770,6 +785,7 @@ def _train(
     if not resume and last.is_file():
         raise TrainError(f"{out} already holds a run (last.pt): pass --resume, or choose another --out")
     spec = image_spec(config.data, config.network.class_names)
+    _check_shift(config, spec)
     torch.manual_seed(config.seed)
     model = LaserNet(config.network).to(device)
     memory_format = torch.channels_last if config.channels_last else torch.contiguous_format

@@ -176,6 +176,9 @@ def test_averaging_refuses_one_checkpoint_and_checkpoints_of_two_networks(run, t
         average_checkpoints(_steps(run, 4), tmp_path / "x.pt", progress=False)
     with pytest.raises(ValueError, match="given twice"):
         average_checkpoints([*_steps(run, 3, 4), run / "." / "step_3.pt"], tmp_path / "x.pt", progress=False)
+    # a glob of the run's folder: last.pt is step_4.pt again, which would count the last step twice
+    with pytest.raises(ValueError, match=r"step_4\.pt and .*last\.pt hold the same weights \(step 4\)"):
+        average_checkpoints([*_steps(run, 3, 4), run / "last.pt"], tmp_path / "x.pt", progress=False)
     not_a_checkpoint = tmp_path / "model.onnx"
     not_a_checkpoint.write_bytes(b"\x08\x07onnx, not torch")
     with pytest.raises(ValueError, match="is not a LaserNet checkpoint"):

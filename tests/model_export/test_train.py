@@ -65,6 +65,10 @@ def test_config_file_and_overrides(tmp_path):
     assert config.optim.lr == 0.01 and isinstance(config.optim.lr, float)
     assert config.loss.focal_alpha is None
     assert config.network.components_per_class == TrainConfig().network.components_per_class
+    # an inline table sets its keys, the file's others kept (it replaced the whole [data] table)
+    table = load_train_config(path, ["data={seed=3, columns=128}"])
+    assert (table.data.seed, table.data.columns, table.data.fov) == (3, 128, "full")
+    assert table.data == load_train_config(path, ["data.seed=3", "data.columns=128"]).data
 
 
 @pytest.mark.parametrize(
@@ -86,6 +90,7 @@ def test_config_file_and_overrides(tmp_path):
         ("batch_size", "key.sub=value"),
         ("dist_timeout_s=0", "dist_timeout_s must be a positive number of seconds"),
         ("dist_timeout_s=inf", "dist_timeout_s must be a finite number"),
+        ("loss.log_sigma_weight=-5", "log_sigma_weight"),  # σ would run to its clamp
     ],
 )
 def test_bad_overrides_name_the_key(override, message):
@@ -229,6 +234,43 @@ def test_resume_continues_exactly(tmp_path):
     a, b = _rows(tmp_path / "a"), _rows(tmp_path / "b")
     assert [r["step"] for r in a] == [r["step"] for r in b]
     assert [(r["total"], r["lr"]) for r in a] == [(r["total"], r["lr"]) for r in b]
+
+
+def test_a_shift_as_wide_as_the_front_image_is_refused(tmp_path):
+    # the shift clears the columns it brings in: at the width, every image was blank and the loss 0
+    with pytest.raises(TrainError, match=r"augment.max_shift=64 is not less than the image's width \(64"):
+        train(_tiny(tmp_path / "wide", "iterations=1", "augment.max_shift=64"), progress=False)
+    assert not (tmp_path / "wide" / "last.pt").exists()
+    train(_tiny(tmp_path / "ok", "iterations=1", "augment.max_shift=63"), progress=False)
+
+
+def test_a_resumed_run_drops_tensorboard_points_past_its_checkpoint(tmp_path, monkeypatch):
+    # The CSV drops the rows an interrupted run logged after its last checkpoint; TensorBoard keeps its
+    # events unless told the step to purge from, and showed both values of those steps.
+    import sys
+    import types
+
+    opened: list[dict] = []
+
+    class RecordingWriter:
+        def __init__(self, log_dir: str, **kwargs: object) -> None:
+            opened.append({"log_dir": log_dir, **kwargs})
+
+        def add_scalar(self, *args: object, **kwargs: object) -> None:
+            pass
+
+        def flush(self) -> None:
+            pass
+
+        def close(self) -> None:
+            pass
+
+    fake = types.ModuleType("torch.utils.tensorboard")
+    fake.SummaryWriter = RecordingWriter  # type: ignore[attr-defined]
+    monkeypatch.setitem(sys.modules, "torch.utils.tensorboard", fake)
+    train(_tiny(tmp_path / "r", "iterations=2"), progress=False)
+    train(_tiny(tmp_path / "r", "iterations=3"), resume=True, progress=False)
+    assert [o.get("purge_step") for o in opened] == [None, 3]
 
 
 def test_resume_refusals(tmp_path):
