@@ -47,7 +47,8 @@ def _session(path: Path, threads: int, profile_dir: str | None = None):
 
 
 def op_profile(path: Path, image, threads: int, runs: int = 5) -> dict[str, float]:
-    """Milliseconds per run by operator type (onnxruntime's profiler; its own overhead included)."""
+    """Milliseconds per run by operator type over ``runs`` runs after a warm-up one (onnxruntime's
+    profiler; its own overhead included)."""
     from service.model_metadata import INPUT_NAME
 
     with tempfile.TemporaryDirectory() as tmp:
@@ -55,11 +56,26 @@ def op_profile(path: Path, image, threads: int, runs: int = 5) -> dict[str, floa
         for _ in range(runs + 1):
             session.run(None, {INPUT_NAME: image})
         events = json.loads(Path(session.end_profiling()).read_text())
+    return kernel_ms_per_run(events)
+
+
+def kernel_ms_per_run(events: list[dict]) -> dict[str, float]:
+    """Per operator type, the mean kernel milliseconds of the profiled runs but the first (the cold one,
+    which the timed loop's warm-up runs leave out too: 56 ms against 35-37 for the runs after it), from
+    onnxruntime's profile ``events``; the types by descending time."""
+    ends = sorted(e["ts"] + e["dur"] for e in events if e.get("name") == "model_run")
+    if len(ends) < 2:
+        raise ValueError(f"the profile holds {len(ends)} run(s); a warm-up one and at least one more")
+    first_ends = ends[0]
     per_op: collections.Counter[str] = collections.Counter()
     for event in events:
-        if event.get("cat") == "Node" and event["name"].endswith("_kernel_time"):
+        if (
+            event.get("cat") == "Node"
+            and event["name"].endswith("_kernel_time")
+            and event["ts"] >= first_ends
+        ):
             per_op[event["args"]["op_name"]] += event["dur"]
-    return {op: us / 1e3 / (runs + 1) for op, us in per_op.most_common()}
+    return {op: us / 1e3 / (len(ends) - 1) for op, us in per_op.most_common()}
 
 
 def main(argv: list[str] | None = None) -> int:

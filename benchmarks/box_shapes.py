@@ -65,6 +65,9 @@ def object_rows(
     object_index: np.ndarray,
     gt_corners: np.ndarray,
     keep: np.ndarray,
+    *,
+    sigma_range: tuple[float, float] = (1e-3, 1e3),
+    components: tuple[int, ...] | None = None,
 ) -> np.ndarray:
     """One row (:data:`COLUMNS`) per kept object with at least one pixel.
 
@@ -74,10 +77,15 @@ def object_rows(
     metres of the M objects; keep: bool[M], the objects to measure. Returns float64[R, 11]: the class, the
     pixel count, the mean probability of the class, the fraction of pixels it is the most likely class of,
     the medians over the pixels' boxes of l / l_gt, w / w_gt, the centre error (m) and the heading error
-    modulo 180° (degrees), the best pixel box's IoU, and l / l_gt, w / w_gt of the fusion of all the
-    object's pixel boxes (the runtime's product of Gaussians: corners averaged in their own order with
-    weights 1/σ²), what a cluster of exactly the object's pixels would detect.
+    modulo 180° (degrees), the best pixel box's IoU, and l / l_gt, w / w_gt of the fusion of the object's
+    pixel boxes as the runtime fuses a cluster of exactly those pixels: per mixture component k, the k-th
+    boxes' product of Gaussians (corners averaged in their own order with weights 1/σ_k², σ clamped to
+    ``sigma_range``, metres), scored α̅_k / (2σ̂_k), over the class's ``components`` (K_c per class; None:
+    every plane); the best-scoring component's box (the candidate the
+    runtime ranks first). Components are never mixed: their boxes may number the corners differently (a
+    vehicle's 0° and 180° components), and averaged together they shrank the box (before 2026-12-25).
     """
+    low, high = sigma_range
     rows = []
     for m in np.flatnonzero(keep):
         pixels = (object_index == m) & (labels > 0)
@@ -87,8 +95,12 @@ def object_rows(
         component = weights[c][:, pixels].argmax(axis=0)  # [P]
         boxes = corners[c][:, :, pixels]  # [K, 8, P]
         own = boxes[component, :, np.arange(component.size)].reshape(-1, 4, 2)
-        sigma = np.exp(log_sigma[c][:, pixels][component, np.arange(component.size)].astype(np.float64))
-        fused = np.einsum("p,pij->ij", sigma**-2, own) / np.sum(sigma**-2)
+        k_c = boxes.shape[0] if components is None else components[c]  # planes beyond K_c: never read
+        sigmas = np.clip(np.exp(log_sigma[c][:k_c, pixels].astype(np.float64)), low, high)  # [K_c, P]
+        precision = sigmas**-2
+        fused_k = np.einsum("kp,kip->ki", precision, boxes[:k_c]) / precision.sum(axis=1)[:, None]
+        scores = weights[c][:k_c, pixels].mean(axis=1) * np.sqrt(precision.sum(axis=1)) / 2  # α̅ / (2σ̂)
+        fused = fused_k[int(np.argmax(scores))].reshape(4, 2)
         _, fused_size, _ = corners_to_boxes(fused[None])
         centre, size, heading = corners_to_boxes(own)
         g_centre, g_size, g_heading = corners_to_boxes(gt_corners[m][None])
@@ -141,9 +153,13 @@ def measure(model: Path, frames: list, class_names_check: tuple[str, ...] | None
         # the objects in frame order, as the targets' object_index counts them
         gt = GroundTruth.from_kitti_frame(frame, names)
         keep = in_region(box_centers(gt.corners), config)
+        post = detector.postprocess_config
         rows.append(
             object_rows(
-                probs, corners, log_sigma, weights, targets.labels, targets.object_index, gt.corners, keep
+                *(probs, corners, log_sigma, weights),
+                *(targets.labels, targets.object_index, gt.corners, keep),
+                sigma_range=(post.min_sigma, post.max_sigma),
+                components=tuple(detector.metadata.components_per_class),
             )
         )
         found = detector.detections_from_outputs(outputs, image, frame.sweep)

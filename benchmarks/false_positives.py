@@ -7,7 +7,8 @@ model's defaults) are matched as ``lasernet evaluate`` matches them at level "al
 true nor false), and every false positive is put in the first of these that applies:
 
 - ``duplicate``: its centre lies inside, or within 1.5 m of the centre of, an object of its class that a
-  higher-scoring detection already matched (NMS left two boxes on one object);
+  higher-scoring detection already matched (NMS left two boxes on one object; before 2026-12-25 also when
+  the box outranked the detection that matched the object, which is localisation);
 - ``localisation``: the same, but the object is unmatched (the box is there but too far off for the IoU);
 - ``on <class>``: the same test against an object of another class (the classifier's confusion);
 - ``background``: none of these (the classifier fired on the ground, walls, vegetation).
@@ -183,15 +184,22 @@ def frame_outcome(
     labelled = np.flatnonzero(gt.label >= 0)
     near = near_or_inside(fp_centres, gt.corners[labelled])  # [F, G']
     own = gt.label[labelled] == c
-    taken = np.zeros(gt.label.shape[0], dtype=bool)
-    taken[m.pool[m.match[tp]]] = True
+    # Each object's match by its place in the greedy order (descending score, ties in input order): a
+    # false positive is a duplicate when the object was matched before it, by a box ranked higher. One
+    # that outranks the box that matched its object is a badly placed box ranked first (localisation);
+    # counting any matched object as "taken" called it a duplicate.
+    rank = np.empty(score.size, dtype=np.int64)
+    rank[np.argsort(-score, kind="stable")] = np.arange(score.size)
+    matched_rank = np.full(gt.label.shape[0], np.iinfo(np.int64).max, dtype=np.int64)
+    matched_rank[m.pool[m.match[tp]]] = rank[tp]
+    fp_rank = rank[fp]
     for f in range(category.size):
         hits = labelled[near[f]]
         if hits.size == 0:
             continue
         own_hits = hits[own[near[f]]]
         if own_hits.size:
-            category[f] = DUPLICATE if taken[own_hits].any() else LOCALISATION
+            category[f] = DUPLICATE if (matched_rank[own_hits] < fp_rank[f]).any() else LOCALISATION
         else:
             centre_distance = np.hypot(*(box_centers(gt.corners[hits]) - fp_centres[f]).T)
             category[f] = int(gt.label[hits[np.argmin(centre_distance)]])

@@ -74,6 +74,29 @@ def test_statistics_of_outputs_made_to_measure(shapes):
     np.testing.assert_array_equal(only, rows[1:])
 
 
+def test_the_fusion_keeps_the_components_apart_as_the_runtime_does(shapes):
+    # One car, exact in both of two components: half its pixels prefer the 0° one, half the 180° one, whose
+    # corners are numbered from the other end. Averaged together the corners cancel (a box of size 0);
+    # the runtime fuses each component on its own, and ranks the surer one first.
+    gt = box_corners(np.array([[20.0, 0.0]]), np.array([[4.0, 2.0]]), np.array([0.0]))
+    labels = np.zeros((H, W), np.int64)
+    index = np.full((H, W), -1)
+    labels[0, :4], index[0, :4] = 1, 0
+    probs = np.full((C + 1, H, W), 0.25)
+    corners = np.zeros((C, K, 8, H, W))
+    corners[0, 0, :, 0, :4] = gt[0].reshape(8)[:, None]
+    corners[0, 1, :, 0, :4] = box_corners([20.0, 0.0], [4.0, 2.0], math.pi).reshape(8)[:, None]
+    weights = np.zeros((C, K, H, W))
+    weights[0, 0, 0, :2], weights[0, 1, 0, :2] = 0.9, 0.1
+    weights[0, 0, 0, 2:4], weights[0, 1, 0, 2:4] = 0.2, 0.8
+    log_sigma = np.zeros((C, K, H, W))
+    log_sigma[0, 2] = -20.0  # a sure plane beyond K_c = 2 is never read
+    row = shapes.object_rows(
+        probs, corners, log_sigma, weights, labels, index, gt, np.ones(1, bool), components=(2, 1, 1)
+    )
+    np.testing.assert_allclose(row[0, 9:], [1.0, 1.0], atol=1e-9)
+
+
 def test_no_objects(shapes):
     empty = shapes.object_rows(
         np.zeros((C + 1, H, W)),

@@ -223,6 +223,28 @@ def test_each_false_positive_gets_its_category(fps):
     assert "| all | 10 | 2 (20 %) | 2 (20 %) | 2 (20 %) | 2 (20 %) | 2 (20 %) |" in text
 
 
+def test_a_box_that_outranks_the_one_that_matched_its_object_is_localisation_not_a_duplicate(fps):
+    # Greedy by score: the 1 m-off box comes first and misses the IoU, the exact one after it matches.
+    # The off box is no second box on a found object but a badly placed one ranked above the good one.
+    config = EvalConfig(class_names=NAMES, difficulty=False)
+    gt = GroundTruth(
+        corners=_boxes([(20.0, 0.0, 4.0, 1.8, 0.0)]),
+        label=np.array([0]),
+        ignored=None,
+        num_points=None,
+        difficulty=None,
+    )
+    boxes = _boxes([(21.0, 0.0, 4.0, 1.8, 0.0), (20.0, 0.0, 4.0, 1.8, 0.0)])
+    off_first = FrameDetections(corners=boxes, label=np.zeros(2, np.int64), score=np.array([0.9, 0.5]))
+    out = fps.frame_outcome(gt, off_first, 0, config)
+    np.testing.assert_array_equal(out.tp_score, [0.5])
+    np.testing.assert_array_equal(out.fp_category, [fps.LOCALISATION])
+    exact_first = dataclasses.replace(off_first, score=np.array([0.5, 0.9]))  # now it is the second box
+    np.testing.assert_array_equal(fps.frame_outcome(gt, exact_first, 0, config).fp_category, [fps.DUPLICATE])
+    tied = dataclasses.replace(off_first, score=np.array([0.7, 0.7]))  # ties: the input order ranks
+    np.testing.assert_array_equal(fps.frame_outcome(gt, tied, 0, config).fp_category, [fps.LOCALISATION])
+
+
 def test_counts_agree_with_evaluate(fps, rng):
     config = EvalConfig(class_names=NAMES, difficulty=False)
     frames = [random_eval_frame(rng) for _ in range(40)]
