@@ -31,7 +31,7 @@ from PIL import Image, ImageDraw
 
 CLASSES = ("vehicle", "pedestrian", "bike")
 #: metrics.csv columns that hold words, not numbers
-TEXT_FIELDS = ("phase", "val_split")
+TEXT_FIELDS = ("phase", "val_split", "session")
 COLOURS = {"vehicle": (220, 60, 60), "pedestrian": (60, 140, 220), "bike": (60, 170, 90)}
 #: the validation rows' optional AP columns (``ap40_<class><suffix>``): (suffix, name, how much lighter)
 EXTRA_AP = (("_mirrored", "mirrored", 0.55), ("_sides", "sides", 0.3))
@@ -42,10 +42,13 @@ def read_metrics(run: Path) -> tuple[list[dict[str, Any]], list[dict[str, Any]]]
     validation row's ``validated_on`` is ``sim-val-v2, 100 frames``, or "" where the file does not say.
 
     ``elapsed_s`` is made cumulative over the sessions of a resumed run: each ``lasernet train --resume``
-    process counts from 0, so a drop continues from the last time of the session before.
+    process counts from 0, so a new session continues from the last time of the session before. A session
+    is told by the ``session`` column (its process's start, since 2026-12-25); in rows without one, by a
+    drop of ``elapsed_s`` (which misses a session whose first row comes later than the last row before it).
     """
     train, val = [], []
     offset, previous = 0.0, 0.0
+    session: str | None = None
     with open(run / "metrics.csv", newline="") as handle:
         for row in csv.DictReader(handle):
             values: dict[str, Any] = {
@@ -59,8 +62,11 @@ def read_metrics(run: Path) -> tuple[list[dict[str, Any]], list[dict[str, Any]]]
                 values["validated_on"] = f"{split}, {int(frames)} frames" if math.isfinite(frames) else split
             elapsed = values.get("elapsed_s", math.nan)
             if not math.isnan(elapsed):
-                if elapsed < previous:
+                marked = row.get("session") or ""
+                new_session = (marked != session) if marked and session is not None else elapsed < previous
+                if new_session:
                     offset += previous
+                session = marked
                 previous = elapsed
                 values["elapsed_s"] = elapsed + offset
             (val if row["phase"] == "val" else train).append(values)

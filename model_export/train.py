@@ -466,7 +466,11 @@ class _MetricsLog:
             *(f"ap40_{name}_mirrored" for name in class_names),  # validation.mirror (since 2026-12-23)
             "consistency",  # L_mirror of augment.paired_flip's pairs (since 2026-12-23)
             *(f"ap40_{name}_sides" for name in class_names),  # validation.sides (since 2026-12-24)
+            # when the process writing the row started (since 2026-12-25): elapsed_s counts from 0 in each
+            # session of a resumed run, and a session is told by this, not by guessing from a drop
+            "session",
         ]
+        self.session = datetime.datetime.now(datetime.UTC).isoformat(timespec="microseconds")
         kept: list[dict[str, str]] = []
         if resume_step is not None and self.path.is_file():
             # rows an interrupted run wrote after its last checkpoint are redone by the resumed run
@@ -499,7 +503,7 @@ class _MetricsLog:
             self.board = SummaryWriter(str(out / "tb"), purge_step=purge)
 
     def write(self, row: dict[str, Any]) -> None:
-        self.writer.writerow(row)
+        self.writer.writerow({**row, "session": self.session})
         self.handle.flush()
         if self.board is not None:
             for key, value in row.items():

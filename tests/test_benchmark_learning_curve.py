@@ -44,6 +44,28 @@ def test_a_resume_and_a_continued_run_add_up(curve, tmp_path: Path, capsys) -> N
     assert "35 steps in 3.3 min" in out and (tmp_path / "c.png").is_file()
 
 
+def test_a_session_marked_in_its_rows_is_told_apart_though_its_first_row_comes_late(
+    curve, tmp_path: Path
+) -> None:
+    # A 90 s session, then a resumed one whose first row (its resume validation) is at 120 s: no drop of
+    # elapsed_s tells it, its session column does. Rows of a file from before the column come first.
+    folder = tmp_path / "run"
+    folder.mkdir()
+    (folder / "metrics.csv").write_text(
+        HEADER.rstrip("\n")
+        + ",session\n"
+        + "10,train,0.002,4.0,50,,,,\n"  # written before the column existed: no session
+        + "20,train,0.002,3.0,90,,,,2026-12-25T01:00:00.000000+00:00\n"
+        + "20,val,,,120,0.1,0.0,0.0,2026-12-25T02:00:00.000000+00:00\n"
+        + "30,train,0.001,2.0,630,,,,2026-12-25T02:00:00.000000+00:00\n"
+    )
+    train, val = curve.read_metrics(folder)
+    # three sessions: the unmarked one (50 s), the first marked one (a resume of the old file: 90 s), the
+    # second marked one, which starts at its validation row
+    assert [(r["step"], r["elapsed_s"]) for r in train] == [(10, 50), (20, 140), (30, 770)]
+    assert [(r["step"], r["elapsed_s"]) for r in val] == [(20, 260)]
+
+
 def test_validations_on_two_splits_are_told_apart_and_warned_of(curve, tmp_path: Path, capsys) -> None:
     header = HEADER.rstrip("\n") + ",val_split,val_frames\n"
     run = tmp_path / "switched"

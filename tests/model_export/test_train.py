@@ -234,6 +234,8 @@ def test_resume_continues_exactly(tmp_path):
     a, b = _rows(tmp_path / "a"), _rows(tmp_path / "b")
     assert [r["step"] for r in a] == [r["step"] for r in b]
     assert [(r["total"], r["lr"]) for r in a] == [(r["total"], r["lr"]) for r in b]
+    # each row names its process's session, so the learning curve adds the sessions' times up
+    assert len({r["session"] for r in a}) == 1 and len({r["session"] for r in b}) == 2
 
 
 def test_a_shift_as_wide_as_the_front_image_is_refused(tmp_path):
