@@ -51,7 +51,7 @@ StreamDetect semantics (one response per request, in request order, ``frame_id``
 - A client that stops reading: the call's thread blocks in gRPC's send of the next response (gRPC sends
   one message at a time and waits for the HTTP/2 window), so it takes no more frames; the queue fills
   and the reader stops reading ("queue"), or turns waiting frames into tombstones until at most
-  :data:`MAX_TOMBSTONES` of them (holding at most :data:`MAX_TOMBSTONE_ID_BYTES` of frame ids) wait and
+  :data:`MAX_TOMBSTONES` of them (each keeping at most ``MAX_FRAME_ID`` characters of its id) wait and
   then stops reading too ("drop-oldest"). Either way a stream holds at most ``stream_queue_size`` frames
   plus one being detected plus a bounded number of tombstones, and the rest stays in the client.
 - Memory: beyond those frames gRPC holds the message it is reading and the copies it passes through. With
@@ -109,7 +109,6 @@ from service.sweep import KNOWN_FIELDS, check_intensity_scale
 __all__ = [
     "DETECTOR_SERVICE",
     "MAX_TOMBSTONES",
-    "MAX_TOMBSTONE_ID_BYTES",
     "GrpcServer",
     "create_grpc_server",
     "status_code_of",
@@ -124,14 +123,6 @@ DETECTOR_SERVICE: str = pb.DESCRIPTOR.services_by_name["Detector"].full_name
 #: reading. They only pile up while the stream cannot send (its client does not read) or one detection
 #: takes longer than this many frame intervals (6.4 s at 10 Hz).
 MAX_TOMBSTONES = 64
-#: The frame ids those tombstones may hold together (a frame id is echoed, so it is kept; a client could
-#: send large ones).
-MAX_TOMBSTONE_ID_BYTES = 1 << 20
-
-
-def _utf8_bytes(text: str) -> int:
-    """The size of a frame id as it came (UTF-8), not its character count (up to 4 bytes each)."""
-    return len(text) if text.isascii() else len(text.encode("utf-8"))
 
 
 _RING_METHODS: dict[int, str] = {
@@ -304,7 +295,6 @@ class _StreamQueue:
         self._cond = threading.Condition()
         self._entries: collections.deque[_Frame] = collections.deque()
         self._tombstones = 0
-        self._tombstone_id_bytes = 0
         self._eof = False
         self._closed = False
         self._sealed = False
@@ -318,7 +308,8 @@ class _StreamQueue:
             return False
         if not self._drop_oldest:
             return True
-        return self._tombstones >= MAX_TOMBSTONES or self._tombstone_id_bytes >= MAX_TOMBSTONE_ID_BYTES
+        # each keeps at most MAX_FRAME_ID characters of its id to echo: 64 hold at most 64 KiB of ids
+        return self._tombstones >= MAX_TOMBSTONES
 
     def put(self, request: pb.DetectRequest | _MalformedRequest) -> bool:
         """Queue a request (blocking while the policy says wait); returns whether to read on: False once
@@ -339,7 +330,6 @@ class _StreamQueue:
                 old = self._entries[self._tombstones]
                 self._entries[self._tombstones] = _Frame(None, old.frame_id, old.timestamp_ns, old.arrival)
                 self._tombstones += 1
-                self._tombstone_id_bytes += _utf8_bytes(old.frame_id)
                 self.dropped += 1
             else:
                 self._on_waiting(1)  # a drop turns a waiting frame into a tombstone: no change
@@ -364,7 +354,6 @@ class _StreamQueue:
             frame = self._entries.popleft()
             if frame.request is None:
                 self._tombstones -= 1
-                self._tombstone_id_bytes -= _utf8_bytes(frame.frame_id)
             else:
                 self._on_waiting(-1)
             self._cond.notify_all()
@@ -405,7 +394,7 @@ class _StreamQueue:
             if len(self._entries) > self._tombstones:
                 self._on_waiting(self._tombstones - len(self._entries))
             self._entries.clear()
-            self._tombstones = self._tombstone_id_bytes = 0
+            self._tombstones = 0
             self._cond.notify_all()
 
     @property

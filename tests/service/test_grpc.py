@@ -947,18 +947,21 @@ def test_client_that_stops_reading_makes_the_server_stop_reading(detector: Detec
     bounded too) and gRPC flow control blocks the sender: the server's memory for the stream stays
     bounded however much the client tries to send."""
     engine = ready_engine(detector, stream_policy="drop-oldest", stream_queue_size=2)
-    payload, tag = sweep_bytes(rng, 1000), "x" * 16_000  # big frame ids: every (echoing) answer is big too
+    # Frame ids too long to be valid: each frame is refused at once, its answer echoing 256 characters of
+    # the id; a client window of 16 KiB holds some 40 of those answers before gRPC blocks the server's send.
+    payload, tag = sweep_bytes(rng, 1000), "x" * 16_000
     total, sent = 3000, [0]
+    small_window = [("grpc.http2.bdp_probe", 0), ("grpc.http2.lookahead_bytes", 16 << 10)]
 
     def requests():
         for i in range(total):
             sent[0] = i + 1
             yield pb.DetectRequest(frame_id=f"{tag}{i}", points=payload)
 
-    with serving(engine) as server, grpc.insecure_channel(target(server)) as channel:
+    with serving(engine) as server, grpc.insecure_channel(target(server), options=small_window) as channel:
         responses = pb_grpc.DetectorStub(channel).StreamDetect(requests(), timeout=60)  # never read
         taken = lambda: sum(  # noqa: E731 (frames the server has answered or dropped)
-            requests_total(engine, "StreamDetect", outcome) for outcome in ("ok", "dropped")
+            requests_total(engine, "StreamDetect", outcome) for outcome in ("invalid_argument", "dropped")
         )
         wait_until(lambda: taken() > 0, "the first frame")
         last = (-1.0, -1)
@@ -1243,25 +1246,27 @@ def test_an_ipv6_host_setting_binds_and_serves(detector: Detector, points: bytes
         server.stop(0).wait(WAIT_S)
 
 
-def test_dropped_frames_ids_are_bounded_in_utf8_bytes_not_characters() -> None:
-    """drop-oldest keeps a dropped frame's id to answer it; those ids are bounded by
-    MAX_TOMBSTONE_ID_BYTES as sent (UTF-8), so ids of 3-byte characters stop the reader at a third of
-    the characters that ASCII ids would take."""
-    from service.grpc_server import MAX_TOMBSTONE_ID_BYTES, _StreamQueue
+def test_dropped_frames_keep_bounded_ids_and_the_reader_stops_at_max_tombstones() -> None:
+    """drop-oldest keeps a dropped frame's id to answer it: at most MAX_FRAME_ID characters of it (the
+    rest could be megabytes a frame), and at most MAX_TOMBSTONES of them before the reader stops."""
+    from service.engine import MAX_FRAME_ID
+    from service.grpc_server import MAX_TOMBSTONES, _StreamQueue
 
     queue = _StreamQueue("drop-oldest", 1, lambda frame_id: None)
-    chars = MAX_TOMBSTONE_ID_BYTES // 10  # 4 ids of "€" × chars: 1.2 MiB in UTF-8, 0.4 Mi characters
-    for i in range(5):  # the first waits; each next one turns the one before into a tombstone
-        assert queue.put(pb.DetectRequest(frame_id="€" * chars + str(i)))
-    assert queue.dropped == 4
+    for i in range(
+        MAX_TOMBSTONES + 1
+    ):  # the first waits; each next one turns the one before into a tombstone
+        assert queue.put(pb.DetectRequest(frame_id=f"{i}" + "€" * 100_000))
+    assert queue.dropped == MAX_TOMBSTONES
     blocked = threading.Thread(target=queue.put, args=(pb.DetectRequest(frame_id="next"),), daemon=True)
     blocked.start()
     blocked.join(0.3)
-    assert blocked.is_alive(), "the reader went on past MAX_TOMBSTONE_ID_BYTES of dropped ids"
-    assert queue.get().request is None  # the client takes a tombstone's answer: room again
-    blocked.join(WAIT_S)
+    assert blocked.is_alive(), "the reader went on past MAX_TOMBSTONES dropped frames"
+    tombstone = queue.get()
+    assert tombstone.request is None and len(tombstone.frame_id) == MAX_FRAME_ID
+    assert tombstone.frame_id.startswith("0€")
+    blocked.join(WAIT_S)  # the client took a tombstone's answer: room again
     assert not blocked.is_alive()
-    queue.close()
 
 
 @pytest.mark.parametrize("policy", ["queue", "drop-oldest"])
