@@ -24,6 +24,7 @@ import math
 import sys
 from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 import numpy.typing as npt
@@ -31,6 +32,7 @@ import numpy.typing as npt
 from model_export.data.kitti import (
     CLASS_NAMES,
     CLASS_TO_KITTI,
+    KITTI_TYPES,
     Box3D,
     Calibration,
     DatasetError,
@@ -56,9 +58,12 @@ from model_export.evaluation import (
 )
 from service.boxes import corners_to_boxes
 from service.cli_args import add_detector_options
-from service.errors import LaserNetError
+from service.errors import LaserNetError, quoted
 from service.files import check_output_file, check_output_folder, replacing, staged_folder
 from service.progress import ProgressLine
+
+if TYPE_CHECKING:
+    from service.detector import Detector
 
 __all__ = [
     "DEFAULT_MOUNTING_HEIGHT",
@@ -146,21 +151,35 @@ def write_kitti_results(
     return path
 
 
+#: KITTI's types by their lower-case spelling: result files are read as the devkit reads them.
+_RESULT_TYPES = {name.lower(): name for name in KITTI_TYPES}
+
+
 def read_kitti_result_file(
     path: str | Path, calib: Calibration, class_names: Sequence[str] = CLASS_NAMES
 ) -> FrameDetections:
     """One result file → :class:`FrameDetections` (BEV corners, class, score, centre height; no σ).
-    Lines of types outside ``class_names`` (DontCare, Tram, ...) are skipped. A line without a
-    score raises :class:`DatasetError`."""
+    Types are KITTI's in any case (``car`` is ``Car``, as the devkit reads them); lines of types outside
+    ``class_names`` (DontCare, Tram, ...) are skipped. A line without a score, of a type KITTI does not
+    define, or whose box cannot be (negative dimensions) raises :class:`DatasetError`."""
     names = list(class_names)
     corners, labels, scores, center_z = [], [], [], []
     for number, obj in enumerate(read_label_file(path), start=1):
-        cls = kitti_class(obj.type)
+        kitti_type = _RESULT_TYPES.get(obj.type.lower())  # the devkit compares types ignoring case
+        if kitti_type is None:
+            raise DatasetError(
+                f"{path}: line {number}: type {quoted(obj.type)} is not one of KITTI's "
+                f"({', '.join(KITTI_TYPES)}, in any case)"
+            )
+        cls = kitti_class(kitti_type)
         if cls not in names:
             continue
         if obj.score is None:
             raise DatasetError(f"{path}: line {number} has no score (result files need 16 fields)")
-        box = label_to_box(obj, calib)
+        try:
+            box = label_to_box(obj, calib)
+        except ValueError as error:  # e.g. a 2D-only line's -1 -1 -1 dimensions
+            raise DatasetError(f"{path}: line {number}: {error}") from None
         corners.append(box.corners_bev())
         labels.append(names.index(cls))
         scores.append(obj.score)
@@ -269,17 +288,20 @@ def _result_file_source(results_dir: Path, class_names: Sequence[str]) -> Detect
     return source
 
 
-def _model_source(
+#: The files ``--plots`` writes into its folder.
+PLOT_FILES = ("pr_curves.png", "calibration.png")
+
+
+def _load_model(
     model_path: Path,
-    kitti_results: Path | None = None,
     *,
     flip_average: bool = False,
     postprocess_overrides: Sequence[str] = (),
     surround: bool = False,
-) -> tuple[DetectionSource, tuple[str, ...]]:
-    """Detections of a frame from an ONNX model run over its sweep (σ included; flip-averaged when asked,
-    :mod:`service.flip`), optionally also written as KITTI result files with the model's own box bottoms
-    and heights; and the model's classes, in its order (what the evaluation scores)."""
+) -> Detector:
+    """The Detector of an ONNX model to evaluate (flip-averaged when asked, :mod:`service.flip`), its
+    classes checked against KITTI's: loaded before any frame is generated, so a missing model, a class
+    KITTI lacks or a bad --postprocess item fails at once, not after minutes of simulation."""
     # onnxruntime is needed only when a model is evaluated
     from service.detector import Detector, DetectorSettings
 
@@ -287,13 +309,22 @@ def _model_source(
         flip_average=flip_average, postprocess_overrides=tuple(postprocess_overrides), surround=surround
     )
     detector = Detector(model_path, settings=settings)
-    class_names = tuple(detector.metadata.class_names)
-    unknown = [name for name in class_names if name not in CLASS_NAMES]
+    unknown = [name for name in detector.metadata.class_names if name not in CLASS_NAMES]
     if unknown:
         raise LaserNetError(
             f"{model_path} detects {', '.join(unknown)}, which KITTI's labels do not map to; "
             f"the evaluation scores {', '.join(CLASS_NAMES)}"
         )
+    return detector
+
+
+def _model_source(
+    detector: Detector, kitti_results: Path | None = None
+) -> tuple[DetectionSource, tuple[str, ...]]:
+    """Detections of a frame from ``detector`` run over its sweep (σ included), optionally also written
+    as KITTI result files with the model's own box bottoms and heights; and the model's classes, in its
+    order (what the evaluation scores)."""
+    class_names = tuple(detector.metadata.class_names)
 
     def source(frame: KittiFrame) -> FrameDetections:
         found = detector.detect(frame.sweep).detections
@@ -345,6 +376,20 @@ def _cmd_evaluate(args: argparse.Namespace) -> int:
     # made now: a folder that cannot be made fails before the scoring, not after it
     out.parent.mkdir(parents=True, exist_ok=True)
     check_output_file(out, "--out", inputs=[p for p in (args.model, args.detections) if p is not None])
+    for other, flag in ((args.kitti_results, "--kitti-results"), (args.plots, "--plots")):
+        # one path for two outputs: the second to be written took the first's place after the scoring
+        if other is not None and Path(other).resolve() == out.resolve():
+            raise LaserNetError(f"--out {args.out} is also {flag}: name the metrics file apart")
+    if args.plots and out.resolve().parent == Path(args.plots).resolve() and out.name in PLOT_FILES:
+        raise LaserNetError(f"--out {args.out} is a file --plots writes: name the metrics file apart")
+    detector = None
+    if args.model is not None:
+        detector = _load_model(
+            Path(args.model),
+            flip_average=args.flip_average,
+            postprocess_overrides=args.postprocess,
+            surround=args.surround,
+        )
     if args.plots:
         Path(args.plots).mkdir(parents=True, exist_ok=True)
     around = args.region == "around"
@@ -362,29 +407,36 @@ def _cmd_evaluate(args: argparse.Namespace) -> int:
         frame_ids = frame_ids[: args.frames]
     if not frame_ids:
         raise DatasetError(f"{dataset.split_dir}: no frames")
+    unlabelled = [i for i in frame_ids if not (dataset.label_dir / f"{i}.txt").is_file()]
+    if unlabelled:
+        # scored as frames without objects, their true detections would count as false positives
+        raise DatasetError(
+            f"{dataset.label_dir}: {len(unlabelled)} of the {len(frame_ids)} frames scored have no label "
+            f"file (first: {', '.join(unlabelled[:3])}); an empty file says a frame has no objects"
+        )
     if args.kitti_results is None:
-        return _score(args, dataset, frame_ids, out, None)
+        return _score(args, dataset, frame_ids, out, None, detector)
     # Written beside the named folder and moved there whole once the metrics are: a failed or interrupted
     # run leaves none of its files (which the devkit would score as a whole run's).
     with staged_folder(args.kitti_results) as staging:
-        return _score(args, dataset, frame_ids, out, staging)
+        return _score(args, dataset, frame_ids, out, staging, detector)
 
 
 def _score(
-    args: argparse.Namespace, dataset: KittiDataset, frame_ids: Sequence[str], out: Path, results: Path | None
+    args: argparse.Namespace,
+    dataset: KittiDataset,
+    frame_ids: Sequence[str],
+    out: Path,
+    results: Path | None,
+    detector: Detector | None,
 ) -> int:
-    """Score ``frame_ids`` of ``dataset`` as ``args`` ask, writing KITTI result files into ``results``
-    (with --model), the tables to stdout and the metrics to ``out``."""
+    """Score ``frame_ids`` of ``dataset`` as ``args`` ask, with ``detector`` (--model) or the result
+    files, writing KITTI result files into ``results`` (with --model), the tables to stdout and the
+    metrics to ``out``."""
     config = EvalConfig(difficulty=not args.no_difficulty)  # result files: the default classes
     around = args.region == "around"
-    if args.model is not None:
-        source, class_names = _model_source(
-            Path(args.model),
-            results,
-            flip_average=args.flip_average,
-            postprocess_overrides=args.postprocess,
-            surround=args.surround,
-        )
+    if detector is not None:
+        source, class_names = _model_source(detector, results)
         # a model's own classes, whatever their order (IoU 0.7 for vehicles, 0.5 for the others)
         config = EvalConfig.for_classes(class_names, difficulty=not args.no_difficulty)
     else:
@@ -429,9 +481,9 @@ def _score(
     print(format_operating_points(result))
     if args.plots:
         plots = Path(args.plots)
-        plot_pr_curves(result, plots / "pr_curves.png")
+        plot_pr_curves(result, plots / PLOT_FILES[0])
         if any(c.num_boxes for c in result.calibration.values()):
-            plot_calibration(result, plots / "calibration.png")
+            plot_calibration(result, plots / PLOT_FILES[1])
     # last, and whole or not at all: a metrics file is there only when every output was written
     with replacing(out) as temporary:
         temporary.write_text(json.dumps(payload, indent=2, allow_nan=False) + "\n", encoding="utf-8")

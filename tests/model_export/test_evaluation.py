@@ -22,6 +22,7 @@ from model_export.data.kitti import (
     CLASS_NAMES,
     Box3D,
     Calibration,
+    DatasetError,
     IgnoreRegions,
     KittiDataset,
     LabelObject,
@@ -53,6 +54,7 @@ from model_export.kitti_results import (
     TYPICAL_HEIGHT,
     add_evaluate_command,
     detections_to_boxes,
+    read_kitti_result_file,
     read_kitti_results,
     write_kitti_results,
 )
@@ -866,6 +868,28 @@ def test_result_files_round_trip(tmp_path, rng):
     assert len(read_kitti_results(tmp_path, {"000007": calib, "000008": calib})["000008"]) == 0
 
 
+def test_result_files_are_read_as_the_devkit_reads_them(tmp_path):
+    calib = Calibration.canonical()
+    det = _det([_box(10, 2), _box(20, -3)], [0.9, 0.4], label=np.array([0, 2]))
+    path = write_kitti_results(tmp_path / "a", "000001", det, calib)
+    exact = read_kitti_result_file(path, calib)
+    # the devkit compares types ignoring case: lower-case lines were dropped, every class scoring 0
+    lower = tmp_path / "lower.txt"
+    lower.write_text(path.read_text().replace("Car", "car").replace("Cyclist", "CYCLIST"))
+    read = read_kitti_result_file(lower, calib)
+    assert read.label.tolist() == exact.label.tolist() == [0, 2]
+    np.testing.assert_array_equal(read.corners, exact.corners)
+    unknown = tmp_path / "unknown.txt"
+    unknown.write_text(path.read_text().replace("Car", "Automobile"))
+    with pytest.raises(DatasetError, match=r"unknown\.txt: line 1: type 'Automobile' is not one of KITTI's"):
+        read_kitti_result_file(unknown, calib)
+    # a 2D-only line (the devkit's -1 -1 -1 -1000 -1000 -1000 -10): one line naming the file, no traceback
+    flat = tmp_path / "flat.txt"
+    flat.write_text(path.read_text() + "Car -1 -1 -10 100 100 200 200 -1 -1 -1 -1000 -1000 -1000 -10 0.5\n")
+    with pytest.raises(DatasetError, match=r"flat\.txt: line 3: .*non-negative"):
+        read_kitti_result_file(flat, calib)
+
+
 def test_detections_to_boxes_uses_given_bottom_and_height():
     det = _det([_box(10, 2, heading=0.3)], [0.5], label=np.array([1]))
     (box,) = detections_to_boxes(det, z_bottom=np.array([-1.5]), height=2.0)
@@ -1084,10 +1108,18 @@ def test_cli_evaluate_on_a_synthetic_layout(tmp_path, capsys):
         (["--out", str(tmp_path)], "is a directory; name the metrics file"),
         (["--out", str(out), "--plots", str(a_file)], "--plots " + str(a_file) + " is a file"),
         (["--data", str(a_file), "--out", str(out)], "is a file, not a KITTI root folder"),
+        # two outputs at one path: the second written took the first's place after the scoring
+        (["--out", str(tmp_path / "p"), "--plots", str(tmp_path / "p")], "is also --plots"),
+        (["--out", str(tmp_path / "p" / "pr_curves.png"), "--plots", str(tmp_path / "p")], "a file --plots"),
     ):
         assert main(base + flags) == 2
         err = capsys.readouterr().err
         assert message in err and "frames" not in err and len(err.strip().splitlines()) == 1, err
+    # a frame without a label file would be scored as one without objects: refused, naming it
+    (tmp_path / "training" / "label_2" / "000000.txt").rename(tmp_path / "label.txt")
+    assert main([*base, "--out", str(out)]) == 2
+    assert "1 of the 1 frames scored have no label file (first: 000000)" in capsys.readouterr().err
+    (tmp_path / "label.txt").rename(tmp_path / "training" / "label_2" / "000000.txt")
 
 
 def test_cli_evaluate_scores_a_model_of_other_classes_in_its_own_order(tmp_path, capsys, monkeypatch):
@@ -1212,6 +1244,17 @@ def test_cli_evaluate_a_model_on_simulated_frames(tmp_path, capsys, monkeypatch)
         == 2
     )
     assert "needs --model" in capsys.readouterr().err
+    # --out and --kitti-results at one path: the results folder took the metrics file's place
+    same = tmp_path / "same"
+    both = ["--out", str(same), "--kitti-results", str(same)]
+    assert main(["evaluate", "--model", str(model), "--data", str(data), *both]) == 2
+    assert "is also --kitti-results" in capsys.readouterr().err and not same.exists()
+    # the model is opened before a split is generated: a missing one fails at once, nothing simulated
+    monkeypatch.setenv("LASERNET_CACHE_DIR", str(tmp_path / "cache"))
+    missing = ["evaluate", "--model", str(tmp_path / "none.onnx"), "--data", "sim-dev", "--frames", "2"]
+    assert main([*missing, "--out", str(tmp_path / "none.json")]) == 2
+    err = capsys.readouterr().err
+    assert "does not exist" in err and "simulate" not in err and not (tmp_path / "cache").exists()
     flip = ["evaluate", "--data", str(data), "--out", str(tmp_path / "flip.json"), "--flip-average"]
     assert main([*flip, "--detections", str(results)]) == 2
     assert "--flip-average needs --model" in capsys.readouterr().err
