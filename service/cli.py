@@ -87,9 +87,21 @@ def read_sweep_file(
         if str(path) in str(exc):
             raise
         raise InvalidSweepError(f"{path}: {exc}") from None
-    if sweep.num_points == 0:
+    if sweep.num_points == 0 and not _only_missing_returns(path, limit):
         raise InvalidSweepError(f"{path}: the sweep has no points")
     return sweep
+
+
+def _only_missing_returns(path: str | os.PathLike[str], max_points: int) -> bool:
+    """Whether ``path`` is a ``.pcd`` whose header counts points that were all missing returns (NaN x,
+    which the reader drops): a measurement with nothing in it, answered as a sweep of (0, 0, 0)
+    placeholders is (no detections), not refused as an empty file."""
+    from service.pcd import MAX_HEADER_BYTES, parse_pcd_header
+
+    if Path(path).suffix.lower() != ".pcd":
+        return False
+    with open(path, "rb") as handle:
+        return parse_pcd_header(handle.read(MAX_HEADER_BYTES), max_points=max_points).points > 0
 
 
 def _add_calibrate_sensor(sub: argparse._SubParsersAction) -> None:

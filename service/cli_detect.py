@@ -59,7 +59,8 @@ def add_detect_command(sub: argparse._SubParsersAction) -> None:
         type=float,
         default=0.0,
         metavar="S",
-        help="only detections with score ≥ S (1/m; default 0)",
+        help="only detections with score ≥ S (1/m; default 0): every class's score floor, raised to S "
+        "(the answer's model.min_scores names the floors applied)",
     )
     p.set_defaults(handler=_cmd_detect)
 
@@ -109,7 +110,11 @@ def _cmd_detect(args: argparse.Namespace) -> int:
             remedy = "export another model for this one"
         raise LaserNetError(f"--fov {args.fov}: {exported}; {remedy}")
     try:
-        result = detector.detect(sweep, ring_method=args.ring, decode_ms=decode_ms)
+        # --min-score as every class's score floor, so the answer's model.min_scores says it was applied
+        floors = (
+            {name: args.min_score for name in detector.metadata.class_names} if args.min_score > 0 else None
+        )
+        result = detector.detect(sweep, ring_method=args.ring, decode_ms=decode_ms, min_scores=floors)
     except InvalidSweepError as exc:
         if str(sweep_path) in str(exc):
             raise
@@ -121,8 +126,7 @@ def _cmd_detect(args: argparse.Namespace) -> int:
     }
     # Detections come sorted by score; a weakly trained model keeps hundreds of unlikely boxes
     # (soft NMS removes none), which nobody wants to read: show the most likely ones.
-    shown = [d for d in result.detections if d.score >= args.min_score]
-    shown = shown[: args.top] if args.top else shown
+    shown = result.detections[: args.top] if args.top else result.detections
     document["detections"] = [d.to_dict() for d in shown]
     document["detections_total"] = len(result.detections)
     text = json.dumps(document, indent=1, allow_nan=False)

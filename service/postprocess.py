@@ -6,7 +6,8 @@ mixture planes and an H × W range image:
 - ``class_probs`` float[C+1, H, W]: channel 0 is background, channel 1+c is class c;
 - ``corners`` float[C, K, 8, H, W]: each pixel's box for class c and component k, absolute BEV corners
   in the LiDAR frame (metres), flat ``[b1x, b1y, …, b4x, b4y]`` in the order of ``service.boxes``;
-- ``log_sigma`` float[C, K, H, W]: log of the corner standard deviation σ (metres);
+- ``log_sigma`` float[C, K, H, W]: log of σ (metres), the Laplace scale of a corner coordinate (its
+  standard deviation is √2·σ);
 - ``mixture_weights`` float[C, K, H, W]: α, probabilities over the K planes;
 - ``valid`` bool[H, W]: the range image's mask (pixels that hold a LiDAR point).
 
@@ -463,7 +464,8 @@ class RawDetections:
     label: int64[M], class index into ``PostprocessConfig.class_names``.
     probability: float64[M], mean class probability p_c of the cluster's pixels.
     alpha: float64[M], mean mixture weight α_k of the cluster's pixels.
-    sigma: float64[M], the fused corner standard deviation σ̂ in metres, after NMS (soft NMS raises it).
+    sigma: float64[M], the fused σ̂ in metres (the corners' Laplace scale, fused as Gaussians fuse: 1/σ̂² is
+        the sum of the members' 1/σ²), after NMS (soft NMS raises it).
     score: float64[M], the likelihood α/(2σ) with that σ (p̄·α/(2σ) with ``probability_score``; with
         Soft-NMS after its decay), in 1/m.
     corners: float64[M, 4, 2], the fused BEV corners (metres, LiDAR frame, ``service.boxes`` order).

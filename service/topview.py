@@ -36,27 +36,35 @@ def _height_colours(z: np.ndarray) -> np.ndarray:
     return np.stack([np.interp(z, _Z_ANCHORS, _Z_COLOURS[:, i]) for i in range(3)], axis=-1).astype(np.uint8)
 
 
+#: How far the picture reaches (metres): the evaluation region's 70 m and a margin, for the boxes a
+#: detector finds a little beyond it (KITTI's returns reach about 120 m: farther ones are counted, not drawn).
+VIEW_REACH = 80.0
+
+
 def view_region(view: str) -> tuple[tuple[float, float], tuple[float, float]]:
-    """The (x_range, y_range) of :func:`render_topview` that shows what a detector sees (metres): the front
-    70 m × ±40 m for ``front`` (KITTI's evaluation region), ±70 m all around for ``full``."""
+    """The (x_range, y_range) of :func:`render_topview` that shows what a detector sees (metres): for
+    ``front`` 0–80 m ahead and ±50 m (the front 90° up to 70 m, the evaluation region, reaches |y| =
+    49.5 m), ±80 m all around for ``full``."""
     if view == "front":
-        return (0.0, 70.0), (-40.0, 40.0)
-    return (-70.0, 70.0), (-70.0, 70.0)
+        return (0.0, VIEW_REACH), (-50.0, 50.0)
+    return (-VIEW_REACH, VIEW_REACH), (-VIEW_REACH, VIEW_REACH)
 
 
 def render_topview(
     points: np.ndarray,
     detections: Sequence[Detection],
     *,
-    x_range: tuple[float, float] = (0.0, 70.0),
-    y_range: tuple[float, float] = (-40.0, 40.0),
+    x_range: tuple[float, float] = (0.0, VIEW_REACH),
+    y_range: tuple[float, float] = (-50.0, 50.0),
     pixels_per_metre: float = 10.0,
 ) -> bytes:
     """PNG bytes of the top view (module docstring).
 
     points: float[N, ≥3] x, y, z metres (N = 0 draws the grid and boxes alone); detections: drawn in
-    reverse order so the best-scored box ends on top. x_range, y_range: the shown region, metres
-    (the front 70 m × ±40 m by default, KITTI's evaluation region). pixels_per_metre: the scale.
+    reverse order so the best-scored box ends on top; those whose centre lies outside the region are
+    counted in the picture's top-left corner ("2 of 50 boxes outside the picture"), so none goes missing
+    unsaid. x_range, y_range: the shown region, metres (by default :func:`view_region`'s front one).
+    pixels_per_metre: the scale.
 
     Raises:
         LaserNetError: Pillow is missing. ValueError: an empty range or a non-positive scale.
@@ -131,6 +139,9 @@ def render_topview(
         )
         draw.line([(cu, cv), (fu, fv)], fill=colour, width=2)
         draw.text((cu + 4, cv - 12), f"{det.label} {det.score:.2f}", fill=colour)
+    outside = sum(not (x0 <= d.center[0] <= x1 and y0 <= d.center[1] <= y1) for d in detections)
+    if outside:
+        draw.text((4, 4), f"{outside} of {len(detections)} boxes outside the picture", fill=(255, 255, 255))
     out = io.BytesIO()
     image.save(out, format="PNG")
     return out.getvalue()

@@ -81,13 +81,45 @@ def test_detect_prints_json_and_writes_json_and_png(
     assert fields | {"component", "num_points"} == set(printed["detections"][0])
     with Image.open(io.BytesIO(out_png.read_bytes())) as picture:
         picture.load()
-        assert picture.format == "PNG" and picture.size == (800, 700)  # ±40 m × 70 m at 10 px/m
+        assert picture.format == "PNG" and picture.size == (1000, 800)  # ±50 m × 80 m at 10 px/m
         pixels = np.asarray(picture.convert("RGB"))
     # Box outlines are drawn in the class colours (vehicle amber, pedestrian magenta).
     amber = np.all(pixels == (255, 200, 0), axis=-1).sum()
     magenta = np.all(pixels == (255, 60, 200), axis=-1).sum()
     labels = {d["label"] for d in printed["detections"]}
     assert (amber > 0) == ("vehicle" in labels) and (magenta > 0) == ("pedestrian" in labels)
+
+
+def test_the_front_picture_holds_the_evaluation_region_and_counts_boxes_beyond_it() -> None:
+    import math
+
+    from service.boxes import box_corners
+    from service.detection import Detection
+    from service.topview import render_topview, view_region
+
+    (x0, x1), (y0, y1) = view_region("front")
+    # the front 90° up to 70 m: its corners at ±45° reach |y| = 49.5 m, which ±40 m cut off
+    edge = 70 * math.sin(math.radians(45))
+    assert x0 <= 0 and x1 >= 70 and y0 <= -edge and y1 >= edge
+
+    def box(x: float, y: float) -> Detection:
+        corners = box_corners(np.array([x, y]), np.array([4.0, 1.8]), 0.0).reshape(4, 2)
+        return Detection(
+            label="vehicle", score=0.5, probability=0.5, center=(x, y), z=0.0, size=(4.0, 1.8, 1.5),
+            heading=0.0, corners=tuple(map(tuple, corners)), sigma=0.2, variance=0.04, component=0,
+            num_points=10,
+        )  # fmt: skip
+
+    inside, far = box(46.0, 45.0), box(95.0, 20.0)
+    alone = render_topview(np.zeros((0, 4)), [inside])
+    with_far = render_topview(np.zeros((0, 4)), [inside, far])
+    picture = np.asarray(Image.open(io.BytesIO(alone)).convert("RGB"))
+    assert np.all(picture == (255, 200, 0), axis=-1).any()  # the box at azimuth 44°, 64 m is drawn
+    # the far box is not drawn, and the picture says so: the two differ in the corner's note alone
+    a = np.asarray(Image.open(io.BytesIO(alone)).convert("RGB"))
+    b = np.asarray(Image.open(io.BytesIO(with_far)).convert("RGB"))
+    differ = np.argwhere(np.any(a != b, axis=-1))
+    assert differ.size and differ[:, 0].max() < 20 and differ[:, 1].max() < 300
 
 
 def test_topview_of_an_empty_sweep_decodes() -> None:
@@ -115,6 +147,26 @@ def test_an_empty_sweep_file_is_refused_before_the_model_loads(
     assert main(["range-image", str(path), "--out", str(tmp_path / "image.npy")]) == 2
     assert "the sweep has no points" in capsys.readouterr().err
     assert not (tmp_path / "image.npy").exists()
+
+
+def test_an_organised_pcd_of_only_missing_returns_is_answered_as_one_of_origin_placeholders(
+    model_path: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    # A blocked sensor's frame: every return missing, written NaN (PCL) or (0, 0, 0) by its driver. Both
+    # are a measurement with nothing in it; the NaN form was refused as an empty file.
+    head = "VERSION 0.7\nFIELDS x y z intensity\nSIZE 4 4 4 4\nTYPE F F F F\nCOUNT 1 1 1 1\n"
+    answers = []
+    for name, row in (("nan", "nan nan nan 0"), ("origin", "0 0 0 0")):
+        path = tmp_path / f"{name}.pcd"
+        path.write_text(head + "WIDTH 50\nHEIGHT 1\nPOINTS 50\nDATA ascii\n" + f"{row}\n" * 50)
+        assert main(["detect", str(path), "--model", str(model_path)]) == 0
+        answers.append(json.loads(capsys.readouterr().out))
+    assert [a["detections"] for a in answers] == [[], []]
+    # a file of no rows at all is still an empty file
+    none = tmp_path / "none.pcd"
+    none.write_text(head + "WIDTH 0\nHEIGHT 1\nPOINTS 0\nDATA ascii\n")
+    assert main(["detect", str(none), "--model", str(model_path)]) == 2
+    assert "the sweep has no points" in capsys.readouterr().err
 
 
 def test_missing_default_model_exits_2_naming_the_places(
@@ -161,7 +213,7 @@ def test_detect_on_a_real_kitti_sweep(
     printed = json.loads(capsys.readouterr().out)
     assert printed["ring_method"] == "order" and printed["timings"]["decode_ms"] > 0
     with Image.open(png) as picture:
-        assert picture.size == (800, 700)
+        assert picture.size == (1000, 800)
 
 
 def test_detect_shows_the_most_likely_detections(
@@ -181,8 +233,12 @@ def test_detect_shows_the_most_likely_detections(
 
     cut = scores[len(scores) // 2]
     assert main([*base, "--min-score", str(cut)]) == 0
-    above = json.loads(capsys.readouterr().out)["detections"]
+    floored = json.loads(capsys.readouterr().out)
+    above = floored["detections"]
     assert above == [d for d in everything["detections"] if d["score"] >= cut][:50]
+    # applied as the floor of every class, so the answer says so (it was filtered unsaid)
+    assert floored["model"]["min_scores"] == dict.fromkeys(("vehicle", "pedestrian", "bike"), cut)
+    assert floored["detections_total"] == sum(d["score"] >= cut for d in everything["detections"])
 
     assert main([*base, "--top", "-1"]) == 2
     assert "--top" in capsys.readouterr().err

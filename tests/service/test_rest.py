@@ -283,8 +283,8 @@ def test_format_png_answers_the_top_view_picture(server: str, small_bytes: bytes
     assert response.headers["content-type"] == "image/png"
     image = Image.open(io.BytesIO(response.content))
     assert image.format == "PNG"
-    # The front model's picture: KITTI's region, 80 m wide (y) × 70 m deep (x) at 10 px/m.
-    assert image.size == (800, 700)
+    # The front model's picture: the evaluation region and a margin, 100 m (y) × 80 m (x) at 10 px/m.
+    assert image.size == (1000, 800)
     assert np.asarray(image).any()
 
 
