@@ -132,6 +132,7 @@ def _add_calibrate_sensor(sub: argparse._SubParsersAction) -> None:
 def _cmd_calibrate_sensor(args: argparse.Namespace) -> int:
     from service.rings import calibrate_sensor
     from service.sensor import FrameRecord
+    from service.sweep import DEFAULT_MAX_POINTS
 
     if args.mounting_height is not None and not (
         math.isfinite(args.mounting_height) and args.mounting_height >= 0
@@ -157,6 +158,11 @@ def _cmd_calibrate_sensor(args: argparse.Namespace) -> int:
     ]
     if args.mounting_height is not None:
         command += ["--mounting-height", repr(args.mounting_height)]
+    # what the reading needed too, so that the recorded command reproduces the model
+    if args.max_points != DEFAULT_MAX_POINTS:
+        command += ["--max-points", str(args.max_points)]
+    if args.intensity_scale != 1.0:
+        command += ["--intensity-scale", repr(args.intensity_scale)]
     model = calibrate_sensor(
         clouds,
         name=args.name,

@@ -83,7 +83,10 @@ class ProgressLine:
         if self._rate:
             elapsed = now - self._start
             line += f", {done / elapsed if elapsed > 0 else 0.0:.1f} {self._unit}/s"
-        self._stream.write(f"\r{line}" + ("\n" if finished else "") if self._terminal else f"{line}\n")
+        # \x1b[K clears the rest of a terminal's line: a shorter line (10.3 → 9.8 frames/s) left the old
+        # line's last characters on screen
+        ending = "\x1b[K" + ("\n" if finished else "")
+        self._stream.write(f"\r{line}{ending}" if self._terminal else f"{line}\n")
         self._stream.flush()
         self._shown = done
         self._last_line = now

@@ -36,6 +36,7 @@ The module is numpy-only (no torch), so the simulator and the evaluation run in 
 from __future__ import annotations
 
 import enum
+import json
 import math
 import os
 import re
@@ -1058,6 +1059,28 @@ def _read_rings(path: Path, num_points: int) -> np.ndarray:
     return rings.astype(np.int16)
 
 
+def _simulated(split_dir: Path) -> bool:
+    """Whether ``lasernet simulate`` wrote ``split_dir`` (its ``meta.json``).
+
+    Raises:
+        DatasetError: a run of it that did not finish (``meta.json`` says incomplete): its frames are
+            part of a set, perhaps of two runs, and the last may be half written.
+    """
+    path = split_dir / "meta.json"
+    if not path.is_file():
+        return False
+    try:
+        complete = json.loads(path.read_text(encoding="utf-8")).get("complete", True)
+    except (OSError, ValueError, AttributeError):  # AttributeError: JSON that is not an object
+        raise DatasetError(f"{path}: not a readable meta.json of a simulated folder") from None
+    if complete is not True:
+        raise DatasetError(
+            f"{split_dir}: a `lasernet simulate` that did not finish wrote it (meta.json says incomplete); "
+            "simulate it again"
+        )
+    return True
+
+
 class KittiDataset:
     """A KITTI object-detection split on disk.
 
@@ -1070,7 +1093,7 @@ class KittiDataset:
 
     Raises:
         DatasetError: no split folder, or it lacks ``velodyne/`` or ``calib/`` (the message names
-            the path looked at).
+            the path looked at), or ``lasernet simulate`` did not finish writing it.
     """
 
     def __init__(
@@ -1103,12 +1126,11 @@ class KittiDataset:
         self.split_dir = split_dir
         self.image_size = image_size
         self.max_points = max_points
+        simulated = _simulated(split_dir)
         #: Labelled only in camera 2's view, as KITTI is: every folder ``lasernet simulate`` did not write
         #: (its ``meta.json``; the simulator labels every object in the range image). Its frames'
         #: :class:`IgnoreRegions` then cover all beyond the camera's left and right edges.
-        self.camera_labels = (
-            not (split_dir / "meta.json").is_file() if camera_labels is None else bool(camera_labels)
-        )
+        self.camera_labels = not simulated if camera_labels is None else bool(camera_labels)
         self.frame_ids: tuple[str, ...] = tuple(
             sorted(path.stem for path in (split_dir / "velodyne").glob("*.bin"))
         )

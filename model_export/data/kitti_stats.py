@@ -202,7 +202,7 @@ def read_stats_csv(path: str | os.PathLike[str]) -> ObjectStats:
     if not kinds:
         raise ValueError(f"{path}: statistics CSV has no object rows")
     return ObjectStats(
-        source=str(path),
+        source=str(Path(path).resolve()),  # meta.json records it: resimulate reads it from anywhere
         frame_rows=tuple(np.array(v, dtype=np.int64) for _, v in sorted(by_frame.items())),
         kinds=tuple(kinds),
         values=np.array(values, dtype=np.float64),

@@ -35,6 +35,7 @@ import json
 import math
 import multiprocessing
 import os
+import signal
 import sys
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -448,7 +449,9 @@ def write_frames(
     """Simulate ``frames`` sweeps into a KITTI layout under ``out_dir`` (``training/`` is not added).
 
     Writes ``velodyne/``, ``label_2/``, ``calib/``, ``rings/`` (one file per frame ``000000``...) and
-    ``meta.json`` (seed, split, sensor name, fov, simulator version, frame count, stats source).
+    ``meta.json`` (seed, split, sensor name, fov, simulator version, frame count, stats source, and
+    ``complete``: false from before the first frame until the last is written, so that an interrupted
+    run's folder is refused by :class:`~model_export.data.kitti.KittiDataset`).
     Object statistics: the CSV ``stats_path``, else ``$LASERNET_KITTI_STATS``, else the built-in summary;
     ``builtin_statistics`` forces the built-in summary (output then independent of the machine's files).
     ``workers`` > 1 uses a spawn-context process pool; the output is identical for any worker count.
@@ -482,8 +485,21 @@ def write_frames(
         stats = load_object_stats(stats_path) if stats_path is not None else _default_stats()
     for name in ("velodyne", "label_2", "calib", "rings"):
         (out / name).mkdir(parents=True, exist_ok=True)
-    # meta.json marks a complete data set: drop a stale one before (re)writing frames
-    (out / "meta.json").unlink(missing_ok=True)
+    meta = {
+        "format": "lasernet-sim",
+        "version": SIMULATOR_VERSION,
+        "seed": int(seed),
+        "split": int(split),
+        "frames": int(frames),
+        "fov": fov,
+        "sensor": sensor.name,
+        "stats": stats.source,
+        "config": asdict(config),
+    }
+    # Marked the simulator's, and incomplete, before a frame is written: an interrupted run leaves a
+    # folder that readers refuse (KittiDataset), not one that reads as real KITTI (no meta.json) or as a
+    # mix of two runs' frames taken for a whole set.
+    _write_meta(out, {**meta, "complete": False})
     job = _Job(
         str(out),
         int(seed),
@@ -502,7 +518,9 @@ def write_frames(
                 line.update(index + 1)
         else:
             context = multiprocessing.get_context("spawn")
-            with context.Pool(min(workers, frames)) as pool:
+            # Ctrl-C reaches the whole process group: the workers leave it to this process, which ends
+            # them (the pool's exit), instead of each printing a KeyboardInterrupt traceback
+            with context.Pool(min(workers, frames), initializer=_ignore_sigint) as pool:
                 jobs = [(job, i) for i in range(frames)]
                 for done, _ in enumerate(pool.imap_unordered(_run_star, jobs), 1):
                     line.update(done)
@@ -513,19 +531,18 @@ def write_frames(
         for path in (out / name).glob(f"[0-9][0-9][0-9][0-9][0-9][0-9]{suffix}"):
             if int(path.stem) >= frames:
                 path.unlink()
-    meta = {
-        "format": "lasernet-sim",
-        "version": SIMULATOR_VERSION,
-        "seed": int(seed),
-        "split": int(split),
-        "frames": int(frames),
-        "fov": fov,
-        "sensor": sensor.name,
-        "stats": stats.source,
-        "config": asdict(config),
-    }
-    (out / "meta.json").write_text(json.dumps(meta, indent=1) + "\n", encoding="utf-8")
+    _write_meta(out, {**meta, "complete": True})
     return out
+
+
+def _write_meta(out: Path, meta: dict[str, object]) -> None:
+    temporary = out / "meta.json.tmp"
+    temporary.write_text(json.dumps(meta, indent=1) + "\n", encoding="utf-8")
+    os.replace(temporary, out / "meta.json")  # whole or not at all
+
+
+def _ignore_sigint() -> None:
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
 
 
 def _is_default(stored: object, default: object) -> bool:
@@ -654,7 +671,8 @@ def _sim_val_complete(path: Path, frames: int, fov: str, split: EvalSplit) -> bo
     except (OSError, ValueError):
         return False
     if (
-        meta.get("version") != SIMULATOR_VERSION
+        meta.get("complete", True) is not True
+        or meta.get("version") != SIMULATOR_VERSION
         or meta.get("seed") != split.seed
         or meta.get("split") != split.split
         or meta.get("frames") != frames

@@ -584,7 +584,70 @@ def test_resimulate_gives_back_each_frame_and_its_scene(tmp_path):
         assert again.scene.scenery_kinds == direct.scene.scenery_kinds
 
 
-def test_resimulate_refuses_what_it_cannot_reproduce(tmp_path):
+def test_an_interrupted_simulation_is_refused_not_read_as_real_kitti(tmp_path, monkeypatch):
+    from model_export.data.kitti import DatasetError
+
+    out = simulator.write_frames(tmp_path / "sim", 3, seed=13, fov="front", progress=False)
+    assert KittiDataset(out).camera_labels is False  # the simulator's: labelled in the whole image
+    real = simulator._run_one
+
+    def interrupted(job, index):
+        if index == 1:
+            raise KeyboardInterrupt  # Ctrl-C while frame 1 is written
+        real(job, index)
+
+    monkeypatch.setattr(simulator, "_run_one", interrupted)
+    with pytest.raises(KeyboardInterrupt):
+        simulator.write_frames(out, 3, seed=14, fov="front", progress=False)
+    # frame 0 is seed 14's, frames 1 and 2 seed 13's: a set of two runs, once taken for a real KITTI one
+    with pytest.raises(DatasetError, match=r"did not finish .*simulate it again"):
+        KittiDataset(out)
+    monkeypatch.setattr(simulator, "_run_one", real)
+    simulator.write_frames(out, 3, seed=14, fov="front", progress=False)
+    assert len(KittiDataset(out)) == 3
+
+
+def test_the_statistics_file_is_recorded_so_resimulate_finds_it_from_anywhere(tmp_path, monkeypatch):
+    import csv as csv_module
+    import json
+
+    stats = tmp_path / "stats.csv"
+    with stats.open("w", newline="") as fp:
+        writer = csv_module.writer(fp)
+        writer.writerow(["frame", "cls", "h", "w", "l", "x", "y", "yaw"])
+        writer.writerow(["000000", "Car", 1.5, 1.6, 3.9, 20.0, 3.0, 0.1])
+    monkeypatch.chdir(tmp_path)
+    out = simulator.write_frames("sim", 1, seed=5, stats_path="stats.csv", progress=False)
+    recorded = json.loads((out / "meta.json").read_text())["stats"]
+    assert recorded == str(stats.resolve())
+    (tmp_path / "elsewhere").mkdir()
+    monkeypatch.chdir(tmp_path / "elsewhere")
+    simulator.resimulate(tmp_path / "sim", "000000")  # relative, it was "not at hand" from here
+
+
+def test_ctrl_c_to_a_pool_of_workers_is_one_line(tmp_path):
+    # A terminal's Ctrl-C reaches the whole process group: each spawn worker printed a KeyboardInterrupt
+    # traceback before the command's own line.
+    import os
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    process = subprocess.Popen(
+        [sys.executable, "-m", "service.cli", "simulate", "--out", str(tmp_path / "sim"), "--frames", "400",
+         "--seed", "3", "--workers", "2"],
+        stderr=subprocess.PIPE, text=True, start_new_session=True,
+    )  # fmt: skip
+    deadline = time.monotonic() + 120
+    while not list((tmp_path / "sim" / "velodyne").glob("*.bin")):
+        assert process.poll() is None and time.monotonic() < deadline, "no frame written"
+        time.sleep(0.05)
+    os.killpg(process.pid, signal.SIGINT)
+    _, err = process.communicate(timeout=60)
+    assert process.returncode == 130, err
+    assert "Traceback" not in err and "interrupted" in err, err
+
     from model_export.data.kitti import DatasetError
 
     out = simulator.write_frames(tmp_path / "sim", 1, seed=13, fov="front", progress=False)

@@ -157,6 +157,12 @@ def test_calibrate_sensor_then_use_it(tmp_path: Path, capsys: pytest.CaptureFixt
     code, stdout, _ = run(capsys, "calibrate-sensor", paths[0], "--mounting-height", "1.5", "--out", out)
     assert code == 0 and "given" in stdout
     assert load_sensor_model(out).mounting_height == 1.5
+    # the recorded command reproduces the model: the reading's options are in it (a sweep over the
+    # default max_points could not be read again without its --max-points)
+    code, _, _ = run(capsys, "calibrate-sensor", paths[0], "--out", out, "--max-points", "400000",
+                     "--intensity-scale", "255")  # fmt: skip
+    command = load_sensor_model(out).calibration.command
+    assert code == 0 and "--max-points 400000" in command and "--intensity-scale 255.0" in command
 
     code, _, stderr = run(capsys, "calibrate-sensor", paths[0], "--mounting-height", "-1", "--out", out)
     assert code == 2 and "mounting-height" in stderr

@@ -37,6 +37,8 @@ def test_a_log_gets_a_line_every_tenth_and_a_terminal_one_line_rewritten() -> No
     assert log.getvalue().splitlines()[-1].endswith(" frames/s")
     shown = terminal.getvalue()
     assert shown.count("\r") == 47 and shown.count("\n") == 1  # one line, rewritten, ended once
+    # each rewrite clears the rest of the line: a shorter one (10.3 → 9.8 frames/s) left a character behind
+    assert shown.count("\x1b[K") == 47 and all(part.endswith("\x1b[K") for part in shown[:-1].split("\r")[1:])
     assert shown.rsplit("\r", 1)[1].startswith("simulate: 47/47 frames") and shown.endswith("\n")
     # closing after the end writes nothing more
     for line in lines:
