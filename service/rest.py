@@ -130,13 +130,20 @@ class PointsBody(BaseModel):
     model_config = ConfigDict(extra="forbid")
 
     points: list[Annotated[list[float], Field(min_length=4, max_length=5)]] = Field(
-        description="the sweep, one row per point: [x, y, z, intensity] or [x, y, z, intensity, ring]; "
-        "x, y, z in metres in the LiDAR frame (x forward, y left, z up), intensity in [0, 1] "
-        "(or 0-255 with ?intensity_scale=255), ring the laser id (0-255)"
+        min_length=1,
+        description="the sweep, one row per point (at least one, every row as wide as the first): "
+        "[x, y, z, intensity] or [x, y, z, intensity, ring]; x, y, z in metres in the LiDAR frame "
+        "(x forward, y left, z up), intensity in [0, 1] (or 0-255 with ?intensity_scale=255), ring the "
+        "laser id (an integer, 0-255)",
     )
-    frame_id: str | None = Field(default=None, description="echoed in the answer (the query wins)")
+    frame_id: str | None = Field(
+        default=None, max_length=MAX_FRAME_ID, description="echoed in the answer (the query wins)"
+    )
     timestamp_ns: int | None = Field(
-        default=None, description="the sweep's time, nanoseconds; echoed in the answer (the query wins)"
+        default=None,
+        ge=-(2**63),
+        lt=2**63,
+        description="the sweep's time, nanoseconds (int64); echoed in the answer (the query wins)",
     )
 
 
@@ -688,11 +695,24 @@ _DETECT_OPENAPI: dict[str, Any] = {
     },
 }
 _ERRORS: dict[int | str, dict[str, Any]] = {
-    400: {"model": ErrorOut, "description": "a malformed sweep: the message says what is wrong"},
+    400: {
+        "model": ErrorOut,
+        "description": "a malformed sweep, or a fields or min_scores value that does not parse (their "
+        "values are the sweep's layout and floors): the message says what is wrong",
+    },
     401: {"model": ErrorOut, "description": "missing or invalid API key (when the server has keys)"},
-    408: {"model": ErrorOut, "description": "the body did not arrive within request_timeout_s"},
+    408: {
+        "model": ErrorOut,
+        "description": "the body did not arrive within request_timeout_s; or, before the app, the request "
+        "line and headers did not within http_head_timeout_s (that one in text/plain, the connection closed)",
+    },
     413: {"model": ErrorOut, "description": "the body is larger than max_body_bytes"},
     415: {"model": ErrorOut, "description": "the Content-Type is none of the three encodings"},
+    431: {
+        "content": {"text/plain": {"schema": {"type": "string"}}},
+        "description": "the request line and headers exceed http_max_head_bytes (answered before the app, "
+        "in text/plain, the connection closed)",
+    },
     422: {"model": ErrorOut, "description": "a bad query parameter"},
     503: {"model": ErrorOut, "description": "overloaded, loading or shutting down (see Retry-After)"},
     504: {"model": ErrorOut, "description": "the work could not start within request_timeout_s"},
@@ -953,7 +973,8 @@ async def model_ready(name: str, engine: Engine) -> Response:
             "reason": engine.not_ready_reason(),
         },
         status_code=503,
-        headers={"Retry-After": str(RETRY_AFTER_S)},
+        # after a failed load a retry cannot help until the process restarts (as /v2/health/ready)
+        headers={} if engine.state is EngineState.FAILED else {"Retry-After": str(RETRY_AFTER_S)},
     )
 
 
@@ -1030,4 +1051,25 @@ def create_app(settings: ServiceSettings | None = None, *, engine: DetectionEngi
     app.add_exception_handler(StarletteHTTPException, _http_error)
     app.include_router(detect_router)
     app.include_router(v2_router)
+    _document_security(app, keys=app_engine.auth_enabled, metrics_open=settings.metrics_open)
     return app
+
+
+def _document_security(app: FastAPI, *, keys: bool, metrics_open: bool) -> None:
+    """The OpenAPI document's security as this server's settings make it: the routes name the bearer key
+    whatever the settings, so without keys (the default) no operation needs one, and with
+    ``metrics_open`` /metrics does not (a client generated from the document sent a key, or refused to
+    call without one)."""
+    build = app.openapi
+
+    def openapi() -> dict[str, Any]:
+        if app.openapi_schema is None:
+            schema = build()
+            for path, operations in schema.get("paths", {}).items():
+                for operation in operations.values():
+                    if not keys or (metrics_open and path == "/metrics"):
+                        operation.pop("security", None)
+            app.openapi_schema = schema
+        return app.openapi_schema
+
+    app.openapi = openapi  # type: ignore[method-assign]

@@ -676,7 +676,7 @@ def calibrate_sensor(
     if rings and len(rings) != len(sweeps):
         raise ValueError(f"got {len(rings)} ring fields for {len(sweeps)} sweeps")
     tol = _check_tolerance(noise_tolerance)
-    clouds, kept = [], []
+    clouds, kept, placeholders_left_out = [], [], []
     for i, xyz in enumerate(sweeps):
         _check_xyz(xyz)
         if xyz.shape[0] < 2:
@@ -686,6 +686,7 @@ def calibrate_sensor(
         # Without the no-return placeholders, as the range image drops them before it reads the order:
         # each one is at azimuth atan2(0, 0) = 0, so one mid-ring splits its ring (a laser too many).
         returns = returns_of(xyz)
+        placeholders_left_out.append(returns)
         if returns is not None:
             xyz = xyz[returns]
             if xyz.shape[0] < 2:
@@ -754,7 +755,7 @@ def calibrate_sensor(
         ring_start = _wrap(float(ring_start_azimuth))
         start_method = f"ring start given: {math.degrees(ring_start):.6f}°"
     starts = segment(ring_start)
-    _check_ring_fields(rings, [returns_of(xyz) for xyz in sweeps], starts)
+    _check_ring_fields(rings, placeholders_left_out, starts)
     offset, elevation, rms, inliers, counts = fit(starts)
     if mounting_height is None:
         height = _mounting_height(clouds)

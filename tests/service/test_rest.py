@@ -786,7 +786,8 @@ def test_a_model_that_fails_to_load_keeps_the_server_unready_with_the_reason(
         )
         assert detect.status_code == 503 and "failed to load" in error_of(detect)["message"]
         ready = httpx.get(f"{url}/v2/health/ready")
-        for refused in (response, detect, ready):
+        model_ready = httpx.get(f"{url}/v2/models/lasernet/ready")
+        for refused in (response, detect, ready, model_ready):
             assert refused.status_code == 503 and "retry-after" not in refused.headers
     assert any(r.name == "lasernet.rest" and str(missing) in r.getMessage() for r in caplog.records)
 
@@ -971,9 +972,30 @@ def test_openapi_documents_the_three_body_encodings_and_the_answer(server: str) 
     assert all(p["in"] == "query" and not p["required"] and p["description"] for p in parameters.values())
     assert parameters["intensity_scale"]["schema"]["exclusiveMinimum"] == 0
     assert parameters["format"]["schema"]["enum"] == ["json", "png"]
-    scheme = next(iter(operation["security"][0]))
-    assert spec["components"]["securitySchemes"][scheme]["scheme"] == "bearer"
+    # a fields or min_scores value that does not parse is a 400, and the description says so
+    assert "min_scores" in operation["responses"]["400"]["description"]
+    assert "text/plain" in operation["responses"]["431"]["content"]  # answered before the app
+    # the JSON body's schema holds what the decoder holds: an id's length, int64 time, at least one row
+    body = content["application/json"]["schema"]["properties"]
+    assert body["frame_id"]["anyOf"][0]["maxLength"] == 256
+    assert body["timestamp_ns"]["anyOf"][0]["exclusiveMaximum"] == 2**63
+    assert body["points"]["minItems"] == 1
+    # this server has no API keys: no operation needs one (the document said every detect did)
+    assert all("security" not in op for ops in spec["paths"].values() for op in ops.values())
     assert httpx.get(f"{server}/docs").status_code == 200
+
+
+def test_openapi_security_is_the_settings(tiny_model_path: Path) -> None:
+    """The bearer key is documented where the server asks for it: with keys, on detect, the model routes
+    and /metrics, and not on /metrics when metrics_open serves it to anyone."""
+    for open_metrics in (False, True):
+        settings = ServiceSettings(model=tiny_model_path, api_keys="k-1", metrics_open=open_metrics)
+        spec = create_app(settings).openapi()
+        detect = spec["paths"]["/v1/detect"]["post"]
+        scheme = next(iter(detect["security"][0]))
+        assert spec["components"]["securitySchemes"][scheme]["scheme"] == "bearer"
+        assert "security" in spec["paths"]["/v2/models/{name}"]["get"]
+        assert ("security" in spec["paths"]["/metrics"]["get"]) is not open_metrics
 
 
 def test_routing_errors_answer_the_error_shape(server: str) -> None:
