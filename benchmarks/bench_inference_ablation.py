@@ -118,6 +118,10 @@ def main(argv: list[str] | None = None) -> int:
             settings.append(Setting((_cell(candidates), _cell(detections), _cell(floor)), config))
     else:
         rows = tuple(row for row in ROWS if row[3] or not args.mean_shift_only)
+        if base.mean_only:
+            # a network without σ: adaptive NMS reads σ, so only its fixed and soft rows can be scored
+            rows = tuple(row for row in rows if row[4] in (NmsMode.FIXED, NmsMode.SOFT))
+            print(f"{args.model} predicts no σ: the adaptive NMS rows are left out", file=sys.stderr)
         bounds = UNBOUNDED if args.unbounded else {}
         settings = [
             Setting(row[:3], replace(base, mean_shift=row[3], nms=row[4], fixed_iou_threshold=0.1, **bounds))

@@ -1,8 +1,9 @@
 """Training-side ablation (the rows of the paper's Table 3 that need a network trained another way).
 
 Each variant is a `lasernet train` run of the same config with the variant's switches: mean-only (one
-component, no σ), unimodal on an image of uniformly spaced rows (64, the sensor's laser count, instead of one
-row per laser), unimodal without mean shift in the loss, unimodal, multimodal (the config's own components).
+component, no σ), unimodal on an image of uniformly spaced rows (as many as the sensor has lasers, 64, instead
+of one row per laser), unimodal without mean shift in the loss and at inference, unimodal, multimodal (the
+config's own components); every variant but the uniform one on one row per laser, whatever ``--config`` says.
 On a CPU budget they do not start from scratch: with ``--trunk CHECKPOINT`` every variant starts from that
 checkpoint's trunk and a fresh prediction layer (``init_trunk_from``), and trains the same ``--steps`` on the
 same data; ``--set freeze_trunk=true`` trains the prediction layer alone (no backward pass through the trunk,
@@ -16,7 +17,8 @@ own image (laser rows), which handicaps the uniform one; the table's header says
 Then every variant is exported to ONNX (fp32) and scored on the first ``--frames`` frames of
 ``--data`` (BEV AP, front 90°, 0–70 m, ``lasernet evaluate``'s rules) with the paper's ablation NMS
 (fixed IoU 0.1, hard) and with adaptive soft NMS, mean shift at inference as in the variant's
-training. One network run per frame and variant; the two NMS settings share it.
+training, without the runtime's bounds on candidates and detections (which only the row without mean shift
+reached). One network run per frame and variant; the two NMS settings share it.
 
 Runs go to ``--out/VARIANT`` (``train.log``, ``metrics.csv``, checkpoints, ``model.onnx``); a run that
 exists is resumed up to ``--steps`` (a run already there is only scored), so the script can be stopped
@@ -76,8 +78,9 @@ class Variant:
 
 VARIANTS = (
     Variant("mean-only", "Mean-only", True, (UNIMODAL, "network.predict_sigma=false"), 77.05),
-    # 64 uniform rows: the HDL-64E's laser count, so the image keeps its size (the export reads data.rows)
-    Variant("unimodal-uniform", "Unimodal", True, (UNIMODAL, "data.rows=64"), 79.14, spacing="uniform"),
+    # as many uniform rows as the sensor has lasers, so the image keeps its size (the export reads data.rows;
+    # :func:`spacing_overrides` sets it)
+    Variant("unimodal-uniform", "Unimodal", True, (UNIMODAL,), 79.14, spacing="uniform"),
     Variant("unimodal-no-ms", "Unimodal", False, (UNIMODAL, "loss.mean_shift=false"), 80.22),
     Variant("unimodal", "Unimodal", True, (UNIMODAL,), 80.92),
     Variant("multimodal", "Multimodal", True, (), 81.80),
@@ -129,6 +132,13 @@ def loss_overrides_of(checkpoint: Path) -> list[str]:
     return [format_override(f"loss.{key}", value) for key, value in loss.items()]
 
 
+def spacing_overrides(variant: Variant, lasers: int) -> tuple[str, ...]:
+    """The rows of the variant's image, whatever ``--config`` says: one per laser, or for the uniform
+    variant ``lasers`` uniformly spaced ones (a config of uniform rows made every row uniform, the table
+    still saying "laser")."""
+    return (f"data.rows={lasers}",) if variant.spacing == "uniform" else ("data.rows=none",)
+
+
 def _train_command(args: argparse.Namespace, variant: Variant, threads: int) -> list[str]:
     run = args.out / variant.name
     command = [
@@ -153,7 +163,14 @@ def _train_command(args: argparse.Namespace, variant: Variant, threads: int) -> 
     # no validation (the variants are scored after training), so none of its extras either: a config's
     # validation.mirror would only warn that it scores nothing
     quiet = ["validation.every=0", "validation.mirror=false", "validation.sides=false"]
-    overrides = [f"threads={threads}", *quiet, *loss, *args.overrides, *variant.overrides]
+    overrides = [
+        f"threads={threads}",
+        *quiet,
+        *loss,
+        *args.overrides,
+        *variant.overrides,
+        *spacing_overrides(variant, args.lasers),
+    ]
     if args.trunk is not None:
         overrides.append(f"init_trunk_from={str(args.trunk.resolve())!r}")
     for item in overrides:
@@ -327,13 +344,17 @@ def score(
         base = detector.postprocess_config
         config = EvalConfig.for_classes(base.class_names, difficulty=False)
         # A network without σ (mean-only) is scored by its class probability with fixed NMS (the export's
-        # PostprocessConfig.mean_only): its adaptive-NMS column is not measured.
+        # PostprocessConfig.mean_only): its adaptive-NMS column is not measured. Unbounded: without mean
+        # shift every foreground pixel is a candidate, and the runtime's 100 per class into NMS (which no
+        # clustered row reaches) dropped a fifth of that row's matches.
         settings = [
             replace(
                 base,
                 mean_shift=variant.mean_shift,
                 nms=NmsMode.FIXED if base.mean_only else mode,
                 fixed_iou_threshold=0.1,
+                max_candidates=None,
+                max_detections=None,
             )
             for _, mode in NMS
         ]
@@ -391,6 +412,10 @@ def main(argv: list[str] | None = None) -> int:
         shown = ", ".join(item.removeprefix("loss.") for item in args.loss) or "none recorded"
         print(f"loss of the trunk's run: {shown}", file=sys.stderr)
 
+    from model_export.dataset import image_spec
+
+    shared = load_train_config(args.config, args.overrides)
+    args.lasers = image_spec(shared.data, shared.network.class_names).sensor.num_lasers
     train_all(args, variants)
     table = score(args, variants)
 
@@ -426,11 +451,14 @@ def main(argv: list[str] | None = None) -> int:
 
     for variant, step, results, _, sigma_free in table:
         cells = [cell(r, classes[0]) for r in results] + [cell(results[-1], c) for c in classes[1:]]
-        if sigma_free:  # fixed NMS for every class: the adaptive column has nothing of its own
+        if sigma_free:  # fixed NMS for every class: the adaptive columns hold the fixed NMS's figures
             cells[len(NMS) - 1] = "— (no σ)"
+            cells[len(NMS) :] = [f"{c} (fixed)" for c in cells[len(NMS) :]]
         ms = "yes" if variant.mean_shift else "no"
+        rows = load_train_config(args.out / variant.name / "config.toml").data.rows
+        spacing = "laser" if rows is None else f"uniform ({rows})"  # what the run trained on
         print(
-            f"| {variant.name} | {variant.distribution} | {variant.spacing} | {ms} | {step} | "
+            f"| {variant.name} | {variant.distribution} | {spacing} | {ms} | {step} | "
             + " | ".join(cells)
             + f" | {variant.paper:.2f} |"
         )

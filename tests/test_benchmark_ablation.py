@@ -176,7 +176,13 @@ def test_every_variant_trains_with_the_trunk_runs_loss_unless_told_otherwise(abl
     def trained_loss(loss: list[str], *flags: str, variant: str = "multimodal") -> LossConfig:
         """The loss of the run the script would start for ``variant``."""
         args = argparse.Namespace(
-            config=config, trunk=trunk, steps=1, out=tmp_path / "runs", overrides=list(flags), loss=loss
+            config=config,
+            trunk=trunk,
+            steps=1,
+            out=tmp_path / "runs",
+            overrides=list(flags),
+            loss=loss,
+            lasers=64,
         )
         chosen = next(v for v in ablation.VARIANTS if v.name == variant)
         command = ablation._train_command(args, chosen, threads=1)
@@ -190,6 +196,20 @@ def test_every_variant_trains_with_the_trunk_runs_loss_unless_told_otherwise(abl
     assert trained_loss(inherited, variant="mean-only").corner_symmetry == (1, 4, 2)
     own = trained_loss([])  # --config-loss
     assert (own.class_weights, own.focal_gamma, own.corner_symmetry) == ((1.0, 2.0, 2.0, 2.0), 1.0, None)
+
+    # every variant's rows, whatever the config's: one per laser, or the sensor's laser count uniform (a
+    # config of 32 uniform rows made every row uniform, the table still saying "laser")
+    def trained_rows(variant: str) -> int | None:
+        args = argparse.Namespace(
+            config=config, trunk=None, steps=1, out=tmp_path / "rows", overrides=[], loss=[], lasers=64
+        )
+        chosen = next(v for v in ablation.VARIANTS if v.name == variant)
+        command = ablation._train_command(args, chosen, threads=1)
+        sets = [command[i + 1] for i, w in enumerate(command) if w == "--set"]
+        return load_train_config(config, ["data.rows=32", *sets]).data.rows
+
+    assert trained_rows("unimodal-uniform") == 64
+    assert {trained_rows(v.name) for v in ablation.VARIANTS if v.spacing == "laser"} == {None}
 
     bare = tmp_path / "bare.pt"
     save_checkpoint(bare, tiny_model(), step=10, sensor=None)
