@@ -1,11 +1,14 @@
 """The paper-size LaserNet training run, prepared for a GPU machine lent for a few minutes (issue: the
 training targets need a GPU; see ``/work/.library/device`` for how such a machine is lent).
 
-One command on the device machine trains ``configs/paper.toml`` on CUDA for ``--minutes`` (``lasernet
-train --time-limit``) and leaves in ``--out`` what comes back: ``last.pt`` (weights, optimizer and
-scheduler state, so the run resumes anywhere), ``metrics.csv``, ``config.toml`` and ``summary.json`` (the
-GPU, steps, it/s, the last losses and validation AP, on sim-dev as the config says: sim-val is left for the
-model card). Nothing else is written there: the device tool
+One command on the device machine trains ``configs/paper.toml`` on CUDA and ends within ``--minutes`` of
+its own start, everything included: the imports and CUDA's start, simulating the validation frames (done
+first, so that they are not timed as training), the training (``lasernet train --time-limit`` gets what is
+left, less :data:`FINAL_S` for the last validation and the files), so the device call's ``timeout_s`` only
+needs a little more than ``--minutes``. It leaves in ``--out`` what comes back: ``last.pt`` (weights,
+optimizer and scheduler state, so the run resumes anywhere), ``metrics.csv``, ``config.toml`` and
+``summary.json`` (the GPU, steps, it/s, the last losses and validation AP, on sim-dev as the config says:
+sim-val is left for the model card). Nothing else is written there: the device tool
 returns at most 8 files of 16 MiB each, and a paper-size checkpoint with Adam's moments is ≈ 16 MB, so the
 periodic ``step_N.pt`` checkpoints are switched off; ``last.pt`` is still rewritten every 500 steps
 (``step_checkpoints = false``), so a run killed past its time (the tool's ``timeout_s``) or by an error
@@ -18,16 +21,20 @@ working tree (this script puts the repository on ``sys.path``; nothing is instal
 samples its scenes from KITTI's label statistics when ``--kitti-stats`` names the CSV (carry it in a
 git-ignored folder; the data must not be committed) and from its built-in summary otherwise.
 
-Run it through the device tool from the repository root, e.g.::
+Run it through the device tool from the repository root, with the statistics carried (``mkdir -p
+.device-data && cp ../shared/data/kitti_train_labels_lidar.csv .device-data/``; the run's ``carry``
+names ``.device-data``) and a ``timeout_s`` a minute above ``--minutes``, e.g.::
 
-    PYTHONUNBUFFERED=1 python3 scripts/device/train_paper_gpu.py --minutes 7 --out "$OUT" \\
-        --kitti-stats .device-data/kitti_train_labels_lidar.csv
+    PYTHONUNBUFFERED=1 python3 scripts/device/train_paper_gpu.py --minutes 8 --out "$OUT" \\
+        --kitti-stats .device-data/kitti_train_labels_lidar.csv     # timeout_s 540
 
 (add ``--set 'loss.class_weights=[1,1,5,13]'`` to weight the focal loss per class as the shipped model's
 last fine-tunes did: without it the simulator's pedestrians and bikes, 1/26 and 1/181 of the vehicles'
 pixels, were not learnt on CPU; BENCHMARKS.md "Class weights"), and continue a returned run later with
-``--resume-from PATH/last.pt`` (same config; the step count and the learning-rate schedule go on where
-they stopped). ``--device cpu --minutes 0.2 --set ...`` smoke-tests it here.
+``--resume-from PATH/last.pt`` (same config and the same ``--set`` items: a resume refuses another loss;
+the step count and the learning-rate schedule go on where they stopped; the returned ``config.toml`` names
+the device's cuda, ``--out`` and workers, so a CPU ``lasernet train --resume`` of it takes ``--device cpu
+--out DIR``). ``--device cpu --minutes 0.2 --set ...`` smoke-tests it here.
 """
 
 from __future__ import annotations
@@ -48,14 +55,38 @@ sys.path.insert(0, str(REPO))
 from model_export.train_cli import add_override_argument  # noqa: E402  (torch-free: the parser only)
 
 DEFAULT_CONFIG = REPO / "configs" / "paper.toml"
+#: Seconds kept from the training's time for what follows it: the last validation (the frames, their
+#: mirror images and side quarters through the network and the CPU post-processing: 5-10 s measured on the
+#: 2-core VM for 50 frames) and moving the files.
+FINAL_S = 45.0
+#: The shared memory the DataLoader's workers pass batches through should have (paper.toml: 27.5 MB a
+#: batch, 2 prefetched per worker): a container's 64 MiB default fails the first batch with a bus error.
+SHM_BYTES = 2 << 30
+#: The device tool brings back files of at most 16 MiB; a paper-size last.pt is 15.0 MiB.
+RETURN_LIMIT_BYTES = 16 << 20
+
+
+def _cpus() -> int:
+    """The CPUs this process may run on (a container's or sandbox's, where os.cpu_count() may be the
+    host's)."""
+    try:
+        return len(os.sched_getaffinity(0))
+    except (AttributeError, OSError):
+        return os.cpu_count() or 4
 
 
 def main(argv: list[str] | None = None) -> int:
+    started = time.perf_counter()
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument(
         "--out", type=Path, required=True, help="where the run's files go ($OUT on the device)"
     )
-    parser.add_argument("--minutes", type=float, default=7.0, help="training time (default 7)")
+    parser.add_argument(
+        "--minutes",
+        type=float,
+        default=7.0,
+        help="the whole run's time, set-up and last validation included (default 7)",
+    )
     parser.add_argument("--config", type=Path, default=DEFAULT_CONFIG, help="default configs/paper.toml")
     parser.add_argument("--device", choices=("cuda", "cpu"), default="cuda")
     parser.add_argument("--kitti-stats", type=Path, default=None, help="KITTI label statistics CSV")
@@ -86,7 +117,19 @@ def main(argv: list[str] | None = None) -> int:
     if args.device == "cuda" and not torch.cuda.is_available():
         print("no CUDA device visible to torch; pass --device cpu to smoke-test on CPU", file=sys.stderr)
         return 2
-    workers = args.workers if args.workers is not None else max(1, (os.cpu_count() or 4) - 2)
+    workers = args.workers if args.workers is not None else max(1, min(_cpus() - 2, 14))
+    if workers and args.device == "cuda":
+        free = shutil.disk_usage("/dev/shm").free if Path("/dev/shm").is_dir() else 0
+        if free < SHM_BYTES:
+            # the workers hand batches over through shared memory: too little is a bus error at batch 1
+            fewer = max(1, min(workers, int(free // (4 * 28e6))))
+            print(
+                f"/dev/shm has {free / 2**20:.0f} MiB free, less than {SHM_BYTES >> 20} MiB: "
+                f"{fewer} simulator workers instead of {workers}",
+                file=sys.stderr,
+                flush=True,
+            )
+            workers = fewer
     overrides = [
         f"device={args.device!r}",
         f"data.workers={workers}",
@@ -123,9 +166,20 @@ def main(argv: list[str] | None = None) -> int:
         f"training {args.config.name} on {gpu} for {args.minutes} min, {workers} simulator workers",
         flush=True,
     )
+    from model_export.dataset import image_spec
+    from model_export.train import load_side_validation_set, load_validation_set
+
+    # The validation frames first (a bare machine simulates them: a minute or so), so that the training's
+    # limit below is what is left of --minutes after them.
+    spec = image_spec(config.data, config.network.class_names)
+    load_validation_set(spec, config.validation.frames, config.validation.split)
+    if config.validation.sides:
+        load_side_validation_set(spec, config.validation.frames, config.validation.split)
     began = time.perf_counter()
+    left = 60.0 * args.minutes - (began - started) - FINAL_S
+    print(f"set-up took {began - started:.0f} s; training for {max(left, 0.0):.0f} s", flush=True)
     try:
-        result = train(config, resume=resume, progress=False, time_limit_s=60.0 * args.minutes)
+        result = train(config, resume=resume, progress=False, time_limit_s=max(left, 1e-6))
     except TrainError as exc:
         print(f"training failed: {exc}", file=sys.stderr)
         return 2
@@ -133,6 +187,12 @@ def main(argv: list[str] | None = None) -> int:
     # What comes back: the run's files one level up, nothing nested deeper than the tool returns.
     for name in ("last.pt", "metrics.csv", "config.toml"):
         shutil.move(str(run / name), str(args.out / name))
+    if (args.out / "last.pt").stat().st_size > RETURN_LIMIT_BYTES:
+        print(
+            f"last.pt is {(args.out / 'last.pt').stat().st_size / 2**20:.1f} MiB, over the "
+            f"{RETURN_LIMIT_BYTES >> 20} MiB the device tool brings back: it will be left out",
+            file=sys.stderr,
+        )
     shutil.rmtree(run, ignore_errors=True)
     with (args.out / "metrics.csv").open(newline="", encoding="utf-8") as handle:
         val_rows = [
@@ -146,6 +206,7 @@ def main(argv: list[str] | None = None) -> int:
         ]
     summary = {
         "device": gpu,
+        "setup_s": round(began - started, 1),
         "torch": torch.__version__,
         "config": args.config.name,
         "step": result.step,

@@ -46,6 +46,8 @@ def test_a_cpu_smoke_run_leaves_the_returned_files_and_resumes_from_them(tmp_pat
     ]
     summary = json.loads((first / "summary.json").read_text())
     assert summary["step"] == summary["steps_this_run"] == 1 and summary["validation"]["step"] == "1"
+    # --minutes is the whole run's: the set-up (the validation frames simulated first) is taken from it
+    assert summary["setup_s"] > 0 and "set-up took" in done.stdout and "training for 0 s" in done.stdout
     assert summary["validation"]["ap40_pedestrian_mirrored"] != ""  # validated on the mirrored frames too
     assert summary["validation"]["ap40_vehicle_sides"] != ""  # and on the side quarters surround shows
     second = tmp_path / "second"
