@@ -468,17 +468,13 @@ def apply_overrides(data: Mapping[str, Any], overrides: Sequence[str]) -> dict[s
             if not isinstance(child, dict):
                 raise ConfigError(f"--set {text!r}: {part} is not a table")
             node = child
-        key = path[-1]
-        if isinstance(value, Mapping) and isinstance(node.get(key), dict):
-            # an inline table sets its keys, as dotted ones would; it replaced the whole table, and the
-            # file's other keys of it fell back to their defaults unsaid
-            _merge(node[key], value)
-        else:
-            node[key] = value
+        _merge(node, {path[-1]: value})
     return result
 
 
 def _merge(into: dict[str, Any], table: Mapping[str, Any]) -> None:
+    """Set ``table``'s keys in ``into``; an inline table into a table sets its keys, as dotted ones would
+    (it replaced the whole table, and the file's other keys of it fell back to their defaults unsaid)."""
     for key, value in table.items():
         if isinstance(value, Mapping) and isinstance(into.get(key), dict):
             _merge(into[key], value)
