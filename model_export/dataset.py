@@ -379,7 +379,7 @@ def _check_labelled(frames: KittiDataset) -> None:
             f"{label_dir}: no label folder; training needs labels, and {frames.split_dir} has none (a "
             "testing split?) (data.folder)"
         )
-    missing = [i for i in frames.frame_ids if not (label_dir / f"{i}.txt").is_file()]
+    missing = frames.unlabelled()
     if missing:
         raise DatasetError(
             f"{label_dir}: {len(missing)} of {len(frames)} frames have no label file (first: "

@@ -407,7 +407,7 @@ def _cmd_evaluate(args: argparse.Namespace) -> int:
         frame_ids = frame_ids[: args.frames]
     if not frame_ids:
         raise DatasetError(f"{dataset.split_dir}: no frames")
-    unlabelled = [i for i in frame_ids if not (dataset.label_dir / f"{i}.txt").is_file()]
+    unlabelled = dataset.unlabelled(frame_ids)
     if unlabelled:
         # scored as frames without objects, their true detections would count as false positives
         raise DatasetError(

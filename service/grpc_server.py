@@ -103,7 +103,7 @@ from service.errors import (
 from service.protos import detector_pb2 as pb
 from service.protos import detector_pb2_grpc as pb_grpc
 from service.request_ids import REQUEST_ID_KEY, request_id
-from service.settings import ServiceSettings
+from service.settings import ServiceSettings, bracketed_host
 from service.sweep import KNOWN_FIELDS, check_intensity_scale
 
 __all__ = [
@@ -1026,10 +1026,7 @@ def create_grpc_server(
     """
     settings = engine.settings if settings is None else settings
     if address is None:
-        # an IPv6 literal (``::``, ``::1``) needs brackets before the port, as in a URL
-        host = settings.host
-        bracketed = f"[{host}]" if ":" in host and not host.startswith("[") else host
-        address = f"{bracketed}:{settings.grpc_port}"
+        address = f"{bracketed_host(settings.host)}:{settings.grpc_port}"
     # The Detector's own calls are counted by the servicer; gRPC's limit leaves room for control calls.
     limit = settings.grpc_max_concurrent_rpcs + settings.grpc_control_calls
     executor = futures.ThreadPoolExecutor(max_workers=limit, thread_name_prefix="lasernet-grpc")

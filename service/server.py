@@ -45,7 +45,7 @@ from service.engine import PUBLISHED_LIMITS, DetectionEngine
 from service.errors import LaserNetError
 from service.http_limits import bounded_httptools
 from service.json_logs import JsonLogFormatter
-from service.settings import ServiceSettings, misspelled_variables
+from service.settings import ServiceSettings, bracketed_host, misspelled_variables
 
 __all__ = ["ServiceProcess", "configure_logging", "run"]
 
@@ -254,8 +254,7 @@ class ServiceProcess:
         if self.http.started:
             self.http_port = self.http.servers[0].sockets[0].getsockname()[1]
             scheme = "https" if self.settings.tls_cert_file is not None else "http"
-            host = self.settings.host
-            host = f"[{host}]" if ":" in host else host  # an IPv6 address, as URLs and gRPC targets write it
+            host = bracketed_host(self.settings.host)
             log.info(
                 "listening: REST %s://%s:%d  gRPC %s:%d  (HTTP parser %s, event loop %s)",
                 scheme, host, self.http_port, host, self.grpc.port, self.http_parser, self.event_loop,

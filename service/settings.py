@@ -24,13 +24,19 @@ from pydantic_settings import BaseSettings, NoDecode, SettingsConfigDict
 from service.cpu import MAX_THREADS
 from service.sweep import DEFAULT_MAX_POINTS, KNOWN_FIELDS
 
-__all__ = ["ENV_PREFIX", "STREAM_POLICIES", "ServiceSettings", "misspelled_variables"]
+__all__ = ["ENV_PREFIX", "STREAM_POLICIES", "ServiceSettings", "bracketed_host", "misspelled_variables"]
 
 ENV_PREFIX = "LASERNET_"
 STREAM_POLICIES = ("queue", "drop-oldest")
 _MiB = 1 << 20
 #: what a DetectRequest adds to its points: frame id (≤ 256 characters), timestamp, field names, tags
 _REQUEST_OVERHEAD = 512
+
+
+def bracketed_host(host: str) -> str:
+    """``host`` as it stands before ``:port`` in a URL or a gRPC target: an IPv6 literal (``::``, ``::1``)
+    in brackets, anything else as it is."""
+    return f"[{host}]" if ":" in host and not host.startswith("[") else host
 
 
 #: Upper bound of the time settings: beyond an hour a timeout is a typo (inf overflowed uvicorn).

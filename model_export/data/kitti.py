@@ -379,9 +379,9 @@ def read_calib(path: PathLike, *, image_size: tuple[int, int] = DEFAULT_IMAGE_SI
         if not line.strip():
             continue
         key, sep, rest = line.partition(":")
-        if not sep and line.split(maxsplit=1)[0] in _CALIB_ALIASES:
-            key, rest = line.split(maxsplit=1) if len(line.split()) > 1 else (line.strip(), "")
-            sep = " "
+        if not sep:  # the tracking benchmark's R_rect, Tr_velo_cam, Tr_imu_velo lines have no colon
+            key, *tail = line.split(maxsplit=1)
+            rest, sep = (tail[0] if tail else ""), (" " if key in _CALIB_ALIASES else "")
         key = _CALIB_ALIASES.get(key.strip(), key.strip())
         if not sep:
             raise DatasetError(f"{file_path}:{number}: expected 'KEY: values', got {line[:60]!r}")
@@ -1146,6 +1146,12 @@ class KittiDataset:
     @property
     def label_dir(self) -> Path:
         return self.split_dir / "label_2"
+
+    def unlabelled(self, frame_ids: Sequence[str] | None = None) -> list[str]:
+        """The ids of ``frame_ids`` (default: every frame) without a label file, which
+        :meth:`load_frame` reads as frames without objects (a testing split's)."""
+        ids = self.frame_ids if frame_ids is None else frame_ids
+        return [i for i in ids if not (self.label_dir / f"{i}.txt").is_file()]
 
     @property
     def rings_dir(self) -> Path:

@@ -54,6 +54,7 @@ from model_export.data.kitti_stats import STATS_ENV, ObjectStats, builtin_stats,
 from model_export.data.raycast import Box, Hits, RayGrid, Solid, cast, make_ray_grid
 from model_export.data.scene import Scene, SceneConfig, generate_scene
 from service.errors import InvalidSweepError, LaserNetError
+from service.files import replacing
 from service.progress import ProgressLine
 from service.range_image import RangeImageConfig, column_of_azimuth
 from service.sensor import SensorModel, default_sensor_model, load_sensor_model
@@ -536,9 +537,8 @@ def write_frames(
 
 
 def _write_meta(out: Path, meta: dict[str, object]) -> None:
-    temporary = out / "meta.json.tmp"
-    temporary.write_text(json.dumps(meta, indent=1) + "\n", encoding="utf-8")
-    os.replace(temporary, out / "meta.json")  # whole or not at all
+    with replacing(out / "meta.json") as temporary:  # whole or not at all
+        temporary.write_text(json.dumps(meta, indent=1) + "\n", encoding="utf-8")
 
 
 def _ignore_sigint() -> None:

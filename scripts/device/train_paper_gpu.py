@@ -53,6 +53,7 @@ REPO = Path(__file__).resolve().parents[2]
 sys.path.insert(0, str(REPO))
 
 from model_export.train_cli import add_override_argument  # noqa: E402  (torch-free: the parser only)
+from service.cpu import available_cpus  # noqa: E402
 
 DEFAULT_CONFIG = REPO / "configs" / "paper.toml"
 #: Seconds kept from the training's time for what follows it: the last validation (the frames, their
@@ -64,15 +65,6 @@ FINAL_S = 45.0
 SHM_BYTES = 2 << 30
 #: The device tool brings back files of at most 16 MiB; a paper-size last.pt is 15.0 MiB.
 RETURN_LIMIT_BYTES = 16 << 20
-
-
-def _cpus() -> int:
-    """The CPUs this process may run on (a container's or sandbox's, where os.cpu_count() may be the
-    host's)."""
-    try:
-        return len(os.sched_getaffinity(0))
-    except (AttributeError, OSError):
-        return os.cpu_count() or 4
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -117,7 +109,8 @@ def main(argv: list[str] | None = None) -> int:
     if args.device == "cuda" and not torch.cuda.is_available():
         print("no CUDA device visible to torch; pass --device cpu to smoke-test on CPU", file=sys.stderr)
         return 2
-    workers = args.workers if args.workers is not None else max(1, min(_cpus() - 2, 14))
+    # the CPUs this process may use (a sandbox's or container's, where os.cpu_count() may be the host's)
+    workers = args.workers if args.workers is not None else max(1, min(available_cpus() - 2, 14))
     if workers and args.device == "cuda":
         free = shutil.disk_usage("/dev/shm").free if Path("/dev/shm").is_dir() else 0
         if free < SHM_BYTES:
