@@ -322,6 +322,76 @@ class ModelReadyOut(ReadyOut):
     name: str
 
 
+class TensorOut(BaseModel):
+    """One network input or output, as the Open Inference Protocol v2 describes tensors."""
+
+    model_config = _ANSWER_CONFIG
+
+    name: str
+    datatype: str = Field(description="the element type, e.g. FP32")
+    shape: list[int] = Field(description="the dimensions; -1 where any size is taken (batch, image width)")
+
+
+class ImageOut(BaseModel):
+    model_config = _ANSWER_CONFIG
+
+    height: int = Field(description="range-image rows (lasers)")
+    width: int = Field(description="range-image columns the model was trained on")
+    fov: str = Field(description="the azimuth span the image covers: front (the front 90°) or full (360°)")
+
+
+class PostprocessOut(BaseModel):
+    """The post-processing in effect (the model's defaults with the operator's LASERNET_POSTPROCESS)."""
+
+    model_config = _ANSWER_CONFIG
+
+    score: str = Field(description="what a detection's score is (as the detect answer's model.score)")
+    thresholds: dict[str, float] = Field(description="per class, the class probability a pixel needs")
+    bin_sizes_m: dict[str, float] = Field(description="per class, mean shift's bin size, metres")
+    mean_widths_m: dict[str, float] = Field(description="per class, the mean box width NMS adapts to, metres")
+    mean_shift: bool = Field(
+        description="false: every pixel's box is a candidate (the no-mean-shift ablation)"
+    )
+    nms: str = Field(description="the suppression: adaptive_soft, adaptive_hard, fixed or soft")
+    max_candidates: int | None = Field(description="per class, clusters kept for NMS (null: no bound)")
+    max_detections: int | None = Field(description="detections answered per sweep (null: no bound)")
+    min_score: float | None = Field(description="the score floor of every class, 1/m (null: none)")
+    min_scores: dict[str, float | None] = Field(description="per class, the score floor, 1/m (null: none)")
+
+
+class ModelMetadataOut(BaseModel):
+    """``GET /v2/models/lasernet``: the v2 model-metadata shape plus LaserNet's own fields."""
+
+    model_config = _ANSWER_CONFIG
+
+    name: str = Field(description="the v2 model name, always lasernet")
+    versions: list[str] = Field(description="the model's version")
+    platform: str = Field(description="onnxruntime_onnx")
+    inputs: list[TensorOut]
+    outputs: list[TensorOut]
+    model_name: str = Field(description="the model's own name (from the .onnx metadata)")
+    classes: list[str] = Field(description="class names, in the order of the network's outputs")
+    components_per_class: list[int] = Field(description="mixture components K per class")
+    image: ImageOut
+    sensor: str = Field(description="the sensor model the range image is built for")
+    precision: str = Field(description="fp32, int8-qdq or int8-qdq-w7 (7-bit weights)")
+    training_digest: str = Field(description="sha256 (hex) of the trained weights and network config")
+    exported_at: str = Field(description="when the .onnx was exported, ISO 8601")
+    file: str = Field(description="the model file's name")
+    providers: list[str] = Field(description="the onnxruntime execution providers in use")
+    flip_average: bool = Field(description="the server runs flip averaging (as the detect answer's model)")
+    surround: bool = Field(description="the server detects all around (as the detect answer's model)")
+    view: str = Field(description="where it finds objects: front (the front 90°) or full (all around)")
+    postprocess: PostprocessOut
+    heading_period_rad: dict[str, float] = Field(
+        description="per class, the period (radians) modulo which the model knows a box's heading"
+    )
+    limits: dict[str, float] = Field(
+        description="what a client stays within, by setting name (as lasernet_limit{name} publishes them)"
+    )
+    stream_policy: str = Field(description="what a gRPC stream does beyond its queue: drop-oldest or queue")
+
+
 # ------------------------------------------------------------------------------------------- errors
 def _body_unread(request: Request) -> bool:
     """A request with a body the handler did not read to its end."""
@@ -944,6 +1014,7 @@ def _check_model_name(name: str) -> None:
 
 @v2_router.get(
     "/v2/models/{name}",
+    response_model=ModelMetadataOut,
     summary="Model metadata (v2 shape plus LaserNet's fields)",
     responses=_MODEL_ROUTE_ERRORS,
 )
@@ -1056,10 +1127,16 @@ def create_app(settings: ServiceSettings | None = None, *, engine: DetectionEngi
 
 
 def _document_security(app: FastAPI, *, keys: bool, metrics_open: bool) -> None:
-    """The OpenAPI document's security as this server's settings make it: the routes name the bearer key
-    whatever the settings, so without keys (the default) no operation needs one, and with
-    ``metrics_open`` /metrics does not (a client generated from the document sent a key, or refused to
-    call without one)."""
+    """The OpenAPI document as this server answers.
+
+    Security as the settings make it: the routes name the bearer key whatever the settings, so without
+    keys (the default) no operation needs one, and with ``metrics_open`` /metrics does not (a client
+    generated from the document sent a key, or refused to call without one).
+
+    FastAPI lists its own 422 shape (HTTPValidationError) on every route with a parameter. This app never
+    writes it (its validation errors are ErrorOut), and a route whose only parameters are plain path
+    strings (the model routes' ``name``) cannot fail validation at all: there the 422 goes.
+    """
     build = app.openapi
 
     def openapi() -> dict[str, Any]:
@@ -1069,7 +1146,30 @@ def _document_security(app: FastAPI, *, keys: bool, metrics_open: bool) -> None:
                 for operation in operations.values():
                     if not keys or (metrics_open and path == "/metrics"):
                         operation.pop("security", None)
+                    _mend_validation_answer(operation)
+            schemas = schema.get("components", {}).get("schemas", {})
+            if "#/components/schemas/HTTPValidationError" not in json.dumps(schema.get("paths", {})):
+                schemas.pop("HTTPValidationError", None)
+                schemas.pop("ValidationError", None)
             app.openapi_schema = schema
         return app.openapi_schema
 
     app.openapi = openapi  # type: ignore[method-assign]
+
+
+def _mend_validation_answer(operation: dict[str, Any]) -> None:
+    """FastAPI's default 422 in one operation: dropped where no parameter can fail validation, the
+    ErrorOut shape this app answers elsewhere."""
+    answer = operation.get("responses", {}).get("422")
+    if answer is None or "HTTPValidationError" not in json.dumps(answer):
+        return
+    plain = "requestBody" not in operation and all(
+        p.get("in") == "path"
+        and set(p.get("schema", {})) <= {"type", "title"}
+        and p["schema"].get("type") == "string"
+        for p in operation.get("parameters", [])
+    )
+    if plain:
+        del operation["responses"]["422"]
+    else:
+        answer["content"] = {"application/json": {"schema": {"$ref": "#/components/schemas/ErrorOut"}}}

@@ -15,12 +15,12 @@ from pydantic import BaseModel
 from service.rest import DetectResponseOut
 
 
-def assert_documented_answer(answer: dict[str, Any]) -> None:
-    """``answer`` is a ``DetectResponseOut`` and carries no field the schema leaves out. The published schema
-    is open, so that clients ignore fields a later server adds; the server's own answers must still be
-    documented to the last field, so the test is strict where the schema is not."""
-    DetectResponseOut.model_validate(answer)
-    _assert_fields(DetectResponseOut, answer, "answer")
+def assert_documented_answer(answer: dict[str, Any], schema: type[BaseModel] = DetectResponseOut) -> None:
+    """``answer`` is a ``schema`` (a detect answer by default) and carries no field the schema leaves out.
+    The published schema is open, so that clients ignore fields a later server adds; the server's own
+    answers must still be documented to the last field, so the test is strict where the schema is not."""
+    schema.model_validate(answer)
+    _assert_fields(schema, answer, "answer")
 
 
 def _assert_fields(model: type[BaseModel], value: dict[str, Any], where: str) -> None:

@@ -34,7 +34,7 @@ from starlette.requests import Request
 from service.detector import Detector
 from service.engine import MEDIA_TYPES, BodyTooLargeError, DetectionEngine
 from service.errors import InvalidSweepError
-from service.rest import _read_body, create_app, get_engine
+from service.rest import ModelMetadataOut, _mend_validation_answer, _read_body, create_app, get_engine
 from service.rings import recover_rings
 from service.settings import ServiceSettings
 from service.sweep import Sweep, read_sweep
@@ -713,6 +713,10 @@ def test_readiness_follows_the_engine_and_draining_lets_in_flight_work_finish(
         assert httpx.get(f"{url}/v2/models/lasernet/ready").json()["ready"] is True
         metadata = httpx.get(f"{url}/v2/models/lasernet").json()
         assert metadata["name"] == "lasernet" and metadata["versions"] == [detector.metadata.model_version]
+        # The documented schema (ModelMetadataOut) is the answer, and filters out none of what the engine
+        # describes: a field model_info gains must be documented to be answered.
+        assert metadata == json.loads(json.dumps(engine.model_info()))
+        assert_documented_answer(metadata, ModelMetadataOut)
         assert metadata["limits"]["max_in_flight"] == 2  # the limits a client stays within
         assert metadata["limits"]["max_points"] == engine.settings.max_points
         assert metadata["limits"]["max_body_bytes"] == engine.settings.max_body_bytes
@@ -980,9 +984,33 @@ def test_openapi_documents_the_three_body_encodings_and_the_answer(server: str) 
     assert body["frame_id"]["anyOf"][0]["maxLength"] == 256
     assert body["timestamp_ns"]["anyOf"][0]["exclusiveMaximum"] == 2**63
     assert body["points"]["minItems"] == 1
+    # The model routes' answer is typed, and no route lists FastAPI's own 422 shape, which this app never
+    # writes (the model routes' only parameter, a path string, cannot fail validation).
+    model_route = spec["paths"]["/v2/models/{name}"]["get"]["responses"]
+    assert model_route["200"]["content"]["application/json"]["schema"]["$ref"].endswith("/ModelMetadataOut")
+    assert (
+        "422" not in model_route and "422" not in spec["paths"]["/v2/models/{name}/ready"]["get"]["responses"]
+    )
+    assert "HTTPValidationError" not in json.dumps(spec)
     # this server has no API keys: no operation needs one (the document said every detect did)
     assert all("security" not in op for ops in spec["paths"].values() for op in ops.values())
     assert httpx.get(f"{server}/docs").status_code == 200
+
+
+def test_a_parameter_that_can_fail_validation_documents_the_error_shape_this_app_answers() -> None:
+    """FastAPI's own 422 (HTTPValidationError) is never what this app writes: where a parameter can fail
+    validation the document names ErrorOut, and where none can (a plain path string) no 422 is listed."""
+    fastapi_422 = {
+        "content": {"application/json": {"schema": {"$ref": "#/components/schemas/HTTPValidationError"}}}
+    }
+    query = {"parameters": [{"in": "query", "name": "n", "schema": {"type": "integer"}}], "responses": {}}
+    query["responses"]["422"] = json.loads(json.dumps(fastapi_422))
+    _mend_validation_answer(query)
+    assert query["responses"]["422"]["content"]["application/json"]["schema"]["$ref"].endswith("/ErrorOut")
+    path = {"parameters": [{"in": "path", "name": "name", "schema": {"type": "string", "title": "Name"}}]}
+    path["responses"] = {"422": json.loads(json.dumps(fastapi_422))}
+    _mend_validation_answer(path)
+    assert "422" not in path["responses"]
 
 
 def test_openapi_security_is_the_settings(tiny_model_path: Path) -> None:
