@@ -191,6 +191,24 @@ SERVER_KEEPALIVE_MS = 30_000
 MIN_CLIENT_PING_INTERVAL_MS = 1_000
 
 
+def _one_request(
+    requests: Iterator[pb.DetectRequest | _MalformedRequest],
+) -> pb.DetectRequest | _MalformedRequest | None:
+    """The one message of a unary Detect call; None when the call ended (cancelled, its deadline passed or
+    the server stopped) before it arrived.
+
+    Raises InvalidSweepError: the client half-closed without a message (a unary stub cannot; a hand-made
+    streaming call to the Detect path can). Messages after the first are not read, as gRPC's own unary
+    handling reads none (waiting for a half-close would hold the call's thread)."""
+    try:
+        first = next(requests, None)
+    except grpc.RpcError:
+        return None
+    if first is None:
+        raise InvalidSweepError("Detect takes one DetectRequest and the call sent none")
+    return first
+
+
 def _not_ready_error(engine: DetectionEngine, stopping: bool) -> NotReadyError:
     state = engine.state
     if stopping or state is EngineState.DRAINING:
@@ -606,23 +624,33 @@ class _DetectorServicer(pb_grpc.DetectorServicer):
 
     # ------------------------------------------------------------------ Detect
     def Detect(
-        self, request: pb.DetectRequest | _MalformedRequest, context: grpc.ServicerContext
+        self, requests: Iterator[pb.DetectRequest | _MalformedRequest], context: grpc.ServicerContext
     ) -> pb.DetectResponse:
-        arrival = time.monotonic()
+        """A unary call, served by a request-streaming handler (the wire is the same) so that it starts when
+        the call does, not once its message is whole: a call that began before a drain is work taken in,
+        and its detection is admitted when its message arrives during the drain, as a REST body whose upload
+        began is (it was UNAVAILABLE after the upload). The drain's gRPC stop waits for it (it is counted
+        from here) within the grace."""
+        arrival = time.monotonic()  # the call's start, until its message is whole
         self._track_rpc(context)
         rid, who = self._identify(context)
         # Sent with the answer or the error alike (abort keeps the trailing metadata set before it).
         context.set_trailing_metadata(((REQUEST_ID_KEY, rid),))
-        # The client's own deadline wins when it is sooner (time_remaining() is huge without one).
-        deadline = min(arrival + self._settings.request_timeout_s, arrival + context.time_remaining())
+        request: pb.DetectRequest | _MalformedRequest | None = None
         try:
             self._authenticate(context, "Detect", who)
             if not self._engine.ready or self._stopping:  # UNAVAILABLE comes first, as for StreamDetect
                 raise _not_ready_error(self._engine, self._stopping)
+            request = _one_request(requests)
+            if request is None:
+                return pb.DetectResponse()  # the call ended first: gRPC sends nothing for it
+            arrival = time.monotonic()  # timed from the whole message, as a unary handler saw it
+            # The client's own deadline wins when it is sooner (time_remaining() is huge without one).
+            deadline = min(arrival + self._settings.request_timeout_s, arrival + context.time_remaining())
             checked = self._check(request)
             self._take_call()
             try:
-                with self._engine.admit():
+                with self._engine.admit(during_drain=True):  # taken in before any drain (checked above)
                     result, queue_ms = self._run(checked, deadline=deadline, arrival=arrival)
             finally:
                 self._give_call()
@@ -990,7 +1018,9 @@ def _add_detector_service(servicer: _DetectorServicer, server: grpc.Server) -> N
     :func:`_parse_request` as the request deserializer."""
     serialize = pb.DetectResponse.SerializeToString
     handlers = {
-        "Detect": grpc.unary_unary_rpc_method_handler(
+        # Unary on the wire (the .proto's rpc Detect): a request-streaming handler sees the call start
+        # before its message has arrived (_DetectorServicer.Detect).
+        "Detect": grpc.stream_unary_rpc_method_handler(
             servicer.Detect, request_deserializer=_parse_request, response_serializer=serialize
         ),
         "StreamDetect": grpc.stream_stream_rpc_method_handler(

@@ -562,6 +562,40 @@ def test_a_cancelled_stream_holds_its_call_until_its_frame_ends_and_probes_still
         assert health_status(channel) == SERVING
 
 
+#: The Detect method's path: a hand-made streaming call to it sends its message when the test says.
+DETECT_PATH = f"/{pb.DESCRIPTOR.services_by_name['Detector'].full_name}/Detect"
+
+
+def _detect_as_stream(channel: grpc.Channel):
+    return channel.stream_unary(
+        DETECT_PATH,
+        request_serializer=pb.DetectRequest.SerializeToString,
+        response_deserializer=pb.DetectResponse.FromString,
+    )
+
+
+def test_a_detect_call_without_a_message_is_invalid_argument_and_one_cancelled_before_it_holds_nothing(
+    detector: Detector, points: bytes
+) -> None:
+    """Detect starts with the call, before its message (so that a drain can take it in): a call that
+    half-closes without a message is told what is wrong, and one cancelled while its message has not come
+    is let go, the server's count of open calls back to zero and the next call answered."""
+    engine = ready_engine(detector)
+    with serving(engine) as server, grpc.insecure_channel(target(server)) as channel:
+        code, details = rpc_code(lambda: _detect_as_stream(channel)(iter([]), timeout=WAIT_S))
+        assert code is grpc.StatusCode.INVALID_ARGUMENT and "sent none" in details
+        waiting = Feeder()
+        call = _detect_as_stream(channel).future(iter(waiting), timeout=WAIT_S)
+        wait_until(lambda: server._servicer._rpcs == 1, "the call to reach the servicer")
+        call.cancel()
+        wait_until(lambda: server._servicer._rpcs == 0, "the cancelled call to be let go")
+        waiting.close()
+        small = np.frombuffer(points, "<f4").reshape(-1, 4)[:500].tobytes()
+        answer = pb_grpc.DetectorStub(channel).Detect(pb.DetectRequest(points=small), timeout=WAIT_S)
+        assert answer.status == pb.FRAME_STATUS_OK
+        assert engine.in_flight == 0
+
+
 # --------------------------------------------------------------------------- GetModel
 def test_get_model_answers_the_model_as_detect_names_it_and_the_limits_the_server_keeps(
     tiny_model_path: Path, points: bytes

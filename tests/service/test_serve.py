@@ -829,6 +829,44 @@ def test_a_request_whose_body_is_arriving_at_the_stop_is_answered(tiny_model_pat
             runner.join(30)
 
 
+def test_a_grpc_detect_whose_message_is_arriving_at_the_stop_is_answered(tiny_model_path, simulated_sweep):
+    """gRPC's counterpart of the REST upload above: a unary Detect that began before the drain and whose
+    message is still on its way is work taken in (it was UNAVAILABLE once the message had arrived). The
+    test's hand-made call to the Detect path sends its one message when the test says, as a large sweep's
+    last bytes arrive late."""
+    from service.protos import detector_pb2 as pb
+    from tests.service.grpc_helpers import Feeder
+
+    service, engine, runner, status = _run_gated(tiny_model_path, 20)
+    engine.gate.set()  # detections run at once: only the message is held
+    try:
+        path = f"/{pb.DESCRIPTOR.services_by_name['Detector'].full_name}/Detect"
+        with grpc.insecure_channel(f"127.0.0.1:{service.grpc.port}") as channel:
+            detect = channel.stream_unary(
+                path,
+                request_serializer=pb.DetectRequest.SerializeToString,
+                response_deserializer=pb.DetectResponse.FromString,
+            )
+            message = Feeder()
+            call = detect.future(iter(message), timeout=30)
+            wait_until(lambda: service.grpc._servicer._rpcs == 1, "the call to begin on the server")
+            service.shutdown()
+            wait_until(lambda: not engine.ready, "the drain to begin")
+            time.sleep(0.3)  # the drain is under way
+            assert runner.is_alive(), "the process stopped while a message was arriving"
+            data = simulated_sweep.points.astype("<f4").tobytes()
+            message.send(pb.DetectRequest(points=data, frame_id="late"))
+            message.close()
+            answer = call.result(timeout=30)
+        assert answer.status == pb.FRAME_STATUS_OK and answer.frame_id == "late"
+        runner.join(30)
+        assert status == [0]
+    finally:
+        if runner.is_alive():
+            service.shutdown()
+            runner.join(30)
+
+
 def test_a_detection_still_running_after_the_grace_does_not_keep_the_process_alive(tiny_model_path, tmp_path):
     """A detection that never ends (a model whose post-processing takes for ever): after the grace the
     process exits, with a line that says so, instead of waiting for the detection's thread."""
