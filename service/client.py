@@ -140,6 +140,20 @@ class ClientError(LaserNetError):
 GRPC_CALL_LIMIT_DETAILS = "Concurrent RPC limit exceeded!"
 
 
+def _refused_undetected(code: grpc.StatusCode | None, details: str, error_type: str) -> bool:
+    """A stream's end that the server chose and at which it had detected none of the frames it left
+    unanswered: its overload or unavailability (lasernet-error-type), or gRPC core's refusal of the call at
+    the server's concurrent-call limit. A LaserNet server answers every frame it has read before it ends a
+    stream so (service.grpc_server); a break of the connection, a deadline or INTERNAL say nothing of the
+    frames' fate."""
+    if code is grpc.StatusCode.RESOURCE_EXHAUSTED and details == GRPC_CALL_LIMIT_DETAILS:
+        return True
+    return code in (grpc.StatusCode.RESOURCE_EXHAUSTED, grpc.StatusCode.UNAVAILABLE) and error_type in (
+        "overloaded",
+        "unavailable",
+    )
+
+
 @dataclass(frozen=True)
 class SentFrame:
     """A frame handed to a stream. seq: 0-based position in the stream; sent_at: ``time.monotonic()``."""
@@ -154,15 +168,17 @@ class StreamBrokenError(ClientError):
     """A stream ended before every sent frame was answered (server restart, network loss, ...).
 
     answered: responses received before the break. unanswered: the frames sent but never answered, in
-    order (their fate is unknown: count them lost). refused: the results of frames this client refused
-    to send (``local``) that sat behind unanswered ones, so were not yielded; each has its ``seq``, so a
-    caller can report them among the unanswered in stream order. unsent: frames already taken from the
-    caller's iterable but not sent, in order, as the caller gave them; a caller that reconnects sends
-    these first. late: when the break came while the stream's sender was still inside the caller's
-    iterable (a slow read), a Future of the frame it is taking (None: the iterable ended; its exception,
-    if it raised): the caller must not draw from the iterable again before it is done, and sends its
-    frame after ``unsent``. request_id: the stream's ``x-request-id``, which the server's log lines about
-    it name.
+    order (their fate is unknown: count them lost); empty when the server ended the stream by its own
+    refusal (overloaded, draining, not ready), which leaves no frame it read unanswered: the frames it
+    did not answer were never detected, and are in ``unsent`` instead (``returned`` says how many).
+    refused: the results of frames this client refused to send (``local``) that sat behind unanswered
+    ones, so were not yielded; each has its ``seq``, so a caller can report them among the unanswered in
+    stream order. unsent: frames already taken from the caller's iterable but not sent (or returned), in
+    order, as the caller gave them; a caller that reconnects sends these first. late: when the break came
+    while the stream's sender was still inside the caller's iterable (a slow read), a Future of the frame
+    it is taking (None: the iterable ended; its exception, if it raised): the caller must not draw from
+    the iterable again before it is done, and sends its frame after ``unsent``. request_id: the stream's
+    ``x-request-id``, which the server's log lines about it name.
     """
 
     def __init__(
@@ -178,6 +194,7 @@ class StreamBrokenError(ClientError):
         late: concurrent.futures.Future[tuple[str, int, Any] | None] | None = None,
         error_type: str = "",
         request_id: str = "",
+        returned: int = 0,
     ) -> None:
         self.answered = answered
         self.unanswered = unanswered
@@ -185,12 +202,18 @@ class StreamBrokenError(ClientError):
         self.refused = refused
         self.late = late
         self.request_id = request_id
+        self.returned = returned
+        fate = (
+            f"{returned} sent frame(s) refused undetected, to be sent again"
+            if returned
+            else f"{len(unanswered)} sent frame(s) unanswered"
+        )
         super().__init__(
             code,
             details,
             target,
             f"the stream to {target} broke ({code.name}: {_one_line(details)}) after {answered} answers; "
-            f"{len(unanswered)} sent frame(s) unanswered",
+            + fate,
             error_type=error_type,
         )
 
@@ -1184,6 +1207,14 @@ def stream_sweeps(
             unsent = [e.item if isinstance(e, _Waiting) else e[1] for e in outbox if e is not _END]  # type: ignore[index]
             if state["held"] is not None:
                 unsent.append(state["held"])
+            returned = 0
+            if unanswered and _refused_undetected(code, details, error_type):
+                # The server's own refusal (overload, a drain, not ready): it detected none of the frames
+                # it left unanswered (it answers every frame it read before it ends a stream), so they are
+                # sent again, first, with the refused ones among them in their turn: not lost.
+                returned = len(unanswered)
+                unsent = [w.item for w in pending] + unsent
+                unanswered, refused = (), ()
             # The server may end a stream with an error after answering all of it (a drain that came
             # while its reader waited, before it read the client's end): nothing is lost then.
             complete = state["half_closed"] and state["seq"] > 0 and not unanswered and not unsent
@@ -1214,6 +1245,7 @@ def stream_sweeps(
                 late=late,
                 error_type=error_type,
                 request_id=state["request_id"],
+                returned=returned,
             )
         if state["error"] is not None:
             raise state["error"]

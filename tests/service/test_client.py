@@ -11,6 +11,7 @@ import re
 import threading
 import time
 from collections.abc import Iterator
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 import grpc
@@ -864,6 +865,36 @@ def test_broken_stream_accounts_for_every_frame(detector: Detector, simulated_sw
     # in order.
     ids = [first.frame_id] + [f"b{i}" for i in range(1, broken.answered)] + unanswered + unsent + rest
     assert ids == [f for f, _, _ in frames]
+
+
+def test_frames_a_draining_server_left_undetected_are_returned_to_be_sent_again_not_lost(
+    detector: Detector, simulated_sweep: Sweep
+) -> None:
+    """A drain ends a stream with the server's own UNAVAILABLE after answering every frame it detected:
+    the frames it read and left undetected (queued past the grace's first half) and those still on their
+    way are not lost but unsent, in order, for the caller to send again (a busy server's refusal at the
+    stream's open likewise: the replay had written them LOST)."""
+    engine = GatedEngine(service_settings(stream_policy="queue", stream_queue_size=4), detector=detector)
+    engine.load()
+    frames = [(f"d{i}", i, simulated_sweep) for i in range(4)]
+    with serving(engine) as server, DetectorClient(target(server)) as c, ThreadPoolExecutor(1) as pool:
+        stream = stream_sweeps(c, iter(frames), rate_hz=None)
+        first = pool.submit(next, stream)
+        engine.wait_entered()  # d0 is detecting, the others queue behind it on the server
+        wait_until(
+            lambda: engine.metrics.waiting_frames._value.get() == 3, "the other frames to reach the server"
+        )
+        engine.begin_drain()
+        server._servicer.end_streams(0.0)  # no queued frame may start any more
+        engine.gate.set()
+        assert first.result(WAIT_S).frame_id == "d0"
+        with pytest.raises(StreamBrokenError) as info:
+            next(stream)
+    broken = info.value
+    assert broken.code is grpc.StatusCode.UNAVAILABLE and broken.error_type == "unavailable"
+    assert broken.unanswered == () and broken.returned == 3
+    assert [f for f, _, _ in broken.unsent] == ["d1", "d2", "d3"]
+    assert "3 sent frame(s) refused undetected, to be sent again" in str(broken)
 
 
 # ------------------------------------------------------------------------------------------- keys, TLS

@@ -573,6 +573,8 @@ def test_a_stream_refused_at_once_backs_off_and_gives_up_within_the_reconnect_ti
     summary = info.value.summary
     # back-off from 0.2 s, doubling: at most 4 waits fit in 2 s (0.1 + 0.2 + 0.4 + 0.8 at the least)
     assert summary is not None and summary.answered == 0 and summary.reconnects <= 4
+    # the server refused every stream as it opened and detected nothing: no frame is written off as lost
+    assert summary.lost == 0 and "LOST" not in config.out.read_text()
 
 
 def test_an_out_that_is_one_of_the_sweeps_is_refused_before_anything_is_sent(
