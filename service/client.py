@@ -50,7 +50,7 @@ from service.detection import Detection
 from service.errors import ERROR_TYPE_KEY, RETRY_PUSHBACK_KEY, LaserNetError
 from service.protos import detector_pb2, detector_pb2_grpc
 from service.request_ids import REQUEST_ID_KEY, is_sound_request_id
-from service.sweep import DEFAULT_FIELDS, Sweep, validate_fields
+from service.sweep import DEFAULT_FIELDS, Sweep, check_frame_id, validate_fields
 
 __all__ = [
     "DEFAULT_MAX_MESSAGE_BYTES",
@@ -285,10 +285,14 @@ def request_from_sweep(
     Raises:
         ValueError: an array whose shape does not fit ``fields`` or of complex numbers, a Sweep with
             ``intensity_scale`` != 1, a bad ring method, a ``timestamp_ns`` that is not an int64 (inf,
-            NaN, beyond ±2^63); InvalidSweepError: a malformed ``fields`` layout.
+            NaN, beyond ±2^63); InvalidSweepError: a malformed ``fields`` layout, a ``frame_id`` the
+            server refuses (over ``MAX_FRAME_ID`` = 256 characters, or a lone surrogate).
     """
     if not isinstance(frame_id, str):
         raise TypeError(f"frame_id must be a str, got {type(frame_id).__name__}")
+    # The server's rule (its answers echo the id): refused here, one frame's problem, as the server would
+    # refuse it; a stream sent it and met the server's cut echo as an answer out of order, and ended.
+    check_frame_id(frame_id)
     stamp = _int64(timestamp_ns)
     if stamp is None:  # inf, NaN, beyond int64: one sweep's problem, not the stream's
         raise ValueError(

@@ -74,7 +74,9 @@ from service.rings import FIELD_WITHOUT_RING
 from service.settings import ServiceSettings
 from service.sweep import (
     DEFAULT_FIELDS,
+    MAX_FRAME_ID,
     Sweep,
+    check_frame_id,
     check_npy_header,
     check_packed_size,
     quoted,
@@ -683,10 +685,6 @@ def _postprocess_info(pp: PostprocessConfig) -> dict[str, Any]:
     }
 
 
-#: characters of a frame id, in the JSON body as in the REST query (it is echoed in every answer)
-MAX_FRAME_ID = 256
-
-
 def _check_json_counts(data: bytes, max_points: int) -> None:
     """Refuse a JSON body that would decode into more arrays or numbers than ``max_points`` rows hold.
 
@@ -750,22 +748,6 @@ def _parse_json(data: bytes | memoryview, max_points: int) -> dict[str, Any]:
             f"unknown keys in the JSON body: {shown}; allowed: 'points', 'frame_id', 'timestamp_ns'"
         )
     return body
-
-
-def check_frame_id(frame_id: str) -> None:
-    """Refuse a frame id no answer can echo: over :data:`MAX_FRAME_ID` characters (REST and gRPC
-    alike), or a lone surrogate (JSON's ``\\ud800`` escapes decode to one, and no UTF-8 answer can
-    carry it), before the detection runs rather than when the answer is encoded. Raises
-    InvalidSweepError."""
-    if len(frame_id) > MAX_FRAME_ID:
-        raise InvalidSweepError(f"'frame_id' has {len(frame_id)} characters, more than {MAX_FRAME_ID}")
-    if not frame_id.isascii():
-        try:
-            frame_id.encode("utf-8")
-        except UnicodeEncodeError:
-            raise InvalidSweepError(
-                "'frame_id' is not valid Unicode: it holds a lone surrogate (\\ud800-\\udfff)"
-            ) from None
 
 
 def _json_frame(body: dict[str, Any]) -> tuple[str | None, int | None]:

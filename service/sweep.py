@@ -29,6 +29,26 @@ import numpy.lib.format as npy_format
 
 from service.errors import InvalidSweepError, quoted
 
+#: characters of a frame id, in the JSON body as in the REST query and gRPC (it is echoed in every answer)
+MAX_FRAME_ID = 256
+
+
+def check_frame_id(frame_id: str) -> None:
+    """Refuse a frame id no answer can echo: over :data:`MAX_FRAME_ID` characters (REST and gRPC
+    alike), or a lone surrogate (JSON's ``\\ud800`` escapes decode to one, and no UTF-8 answer can
+    carry it), before the detection runs rather than when the answer is encoded. Raises
+    InvalidSweepError."""
+    if len(frame_id) > MAX_FRAME_ID:
+        raise InvalidSweepError(f"'frame_id' has {len(frame_id)} characters, more than {MAX_FRAME_ID}")
+    if not frame_id.isascii():
+        try:
+            frame_id.encode("utf-8")
+        except UnicodeEncodeError:
+            raise InvalidSweepError(
+                "'frame_id' is not valid Unicode: it holds a lone surrogate (\\ud800-\\udfff)"
+            ) from None
+
+
 #: Default upper bound on points per sweep; a 360° HDL-64E sweep has about 120k.
 DEFAULT_MAX_POINTS = 300_000
 

@@ -867,6 +867,22 @@ def test_broken_stream_accounts_for_every_frame(detector: Detector, simulated_sw
     assert ids == [f for f, _, _ in frames]
 
 
+def test_a_frame_id_the_server_would_refuse_is_refused_by_the_client_and_the_stream_goes_on(
+    detector: Detector, simulated_sweep: Sweep
+) -> None:
+    """The server echoes at most 256 characters of an id: a longer one sent on a stream came back cut, read
+    as an answer out of order, and ended the stream with the frames after it unsent."""
+    ids = ["a" * 10, "b" * 300, "c" * 10]
+    with serving(ready_engine(detector)) as server, DetectorClient(target(server)) as c:
+        results = list(stream_sweeps(c, [(i, 1, simulated_sweep) for i in ids], rate_hz=None))
+        assert [r.frame_id for r in results] == ids
+        assert [r.ok for r in results] == [True, False, True]
+        assert results[1].local and "300 characters, more than 256" in results[1].response.message
+        with pytest.raises(LaserNetError, match="more than 256"):  # unary: the same rule, before sending
+            c.detect(simulated_sweep, frame_id="b" * 300)
+        assert c.detect(simulated_sweep, frame_id="b" * 256).frame_id == "b" * 256
+
+
 def test_frames_a_draining_server_left_undetected_are_returned_to_be_sent_again_not_lost(
     detector: Detector, simulated_sweep: Sweep
 ) -> None:
