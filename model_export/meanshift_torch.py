@@ -136,8 +136,9 @@ def mean_shift_clusters_torch(
         # rounds a column differently depending on how many columns there are, so a mean within an ulp
         # of a bin edge could land in another bin than numpy's.
         total = _rows_sum(weight)
-        new_x = _rows_sum(weight * other_x) / total
-        new_y = _rows_sum(weight * other_y) / total
+        # The step from the mean, as service.meanshift takes it (equal neighbours: exactly no step).
+        new_x = mean_x + _rows_sum(weight * dx) / total
+        new_y = mean_y + _rows_sum(weight * dy) / total
 
         group = entity_key // block
         new_ix = torch.clamp(torch.floor(new_x / bin_size).to(torch.int64), clip[0][group], clip[1][group])

@@ -225,8 +225,11 @@ def mean_shift_clusters(
         distance_sq = np.where(present, dx * dx + dy * dy, 0.0)
         weight = np.exp(-distance_sq / bandwidth_sq) * np.where(present, count[slot], 0.0)
         total = weight.sum(axis=0)
-        new_x = (weight * other_x).sum(axis=0) / total
-        new_y = (weight * other_y).sum(axis=0) / total
+        # The step from the mean, not the weighted mean of the neighbours' positions: equal neighbours
+        # give a step of exactly 0 (the weighted mean of equal values is not always that value, and an
+        # ulp below a bin edge is the next bin), as exact arithmetic has it and the torch twin computes.
+        new_x = mean_x + (weight * dx).sum(axis=0) / total
+        new_y = mean_y + (weight * dy).sum(axis=0) / total
 
         group = entity_key // block
         new_ix = np.clip(np.floor(new_x / bin_size).astype(np.int64), clip_x[0][group], clip_x[1][group])

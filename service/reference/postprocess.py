@@ -7,11 +7,16 @@ and ``benchmarks/bench_postprocess.py`` compare ``service.meanshift`` and ``serv
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
+from fractions import Fraction
+from typing import Any
 
 import numpy as np
 
 
-def binned_mean_shift_reference(centers: np.ndarray, *, bin_size: float, iterations: int) -> np.ndarray:
+def binned_mean_shift_reference(
+    centers: np.ndarray, *, bin_size: float, iterations: int, exact: bool = False
+) -> np.ndarray:
     """The steps of ``service.meanshift``'s module docstring, one bin at a time with a dict.
 
     Keys are (floor(x/Δ), floor(y/Δ)); each occupied bin starts with its mean and count; every
@@ -19,49 +24,58 @@ def binned_mean_shift_reference(centers: np.ndarray, *, bin_size: float, iterati
     neighbours with K = exp(−d²/(2Δ²)), then every entity takes the key of its new mean and entities
     sharing a key merge (count-weighted mean). Cluster ids follow the sorted final keys.
 
+    exact: positions and sums in exact rational arithmetic (fractions.Fraction, the kernel's float
+    value taken exactly): no rounding decides a bin, as none should where float64 can hold the means
+    exactly (centres on a grid of the bin size).
+
     Returns:
         int64[N] cluster id per centre.
     """
     points = np.asarray(centers, dtype=np.float64).reshape(-1, 2)
     if len(points) == 0:
         return np.zeros(0, dtype=np.int64)
+    number: Callable[[float], Any] = Fraction if exact else float
+    bin_size = number(bin_size)
 
     def key(x: float, y: float) -> tuple[int, int]:
         return math.floor(x / bin_size), math.floor(y / bin_size)
 
+    points = [(number(x), number(y)) for x, y in points.tolist()]  # type: ignore[assignment]
     keys = [key(x, y) for x, y in points]
     lo_x, hi_x = min(k[0] for k in keys), max(k[0] for k in keys)
     lo_y, hi_y = min(k[1] for k in keys), max(k[1] for k in keys)
     # entity key -> [sum of x, sum of y, count, set of point indices]
     entities: dict[tuple[int, int], list] = {}
     for index, k in enumerate(keys):
-        entity = entities.setdefault(k, [0.0, 0.0, 0, set()])
-        entity[0] += points[index, 0]
-        entity[1] += points[index, 1]
+        entity = entities.setdefault(k, [0, 0, 0, set()])
+        entity[0] += points[index][0]
+        entity[1] += points[index][1]
         entity[2] += 1
         entity[3].add(index)
     means = {k: (e[0] / e[2], e[1] / e[2], e[2], e[3]) for k, e in entities.items()}
     for _ in range(iterations):
         updated = {}
         for (kx, ky), (mx, my, count, members) in means.items():
-            num_x = num_y = den = 0.0
+            num_x = num_y = den = number(0.0)
             for dx in (-1, 0, 1):
                 for dy in (-1, 0, 1):
                     other = means.get((kx + dx, ky + dy))
                     if other is None:
                         continue
                     ox, oy, ocount, _ = other
-                    weight = math.exp(-((mx - ox) ** 2 + (my - oy) ** 2) / (2 * bin_size**2)) * ocount
-                    num_x += weight * ox
-                    num_y += weight * oy
+                    kernel = math.exp(-float((mx - ox) ** 2 + (my - oy) ** 2) / float(2 * bin_size**2))
+                    weight = number(kernel) * ocount
+                    num_x += weight * (ox - mx)
+                    num_y += weight * (oy - my)
                     den += weight
-            updated[(kx, ky)] = (num_x / den, num_y / den, count, members)
+            # the weighted mean of the neighbours, as the mean plus the weighted mean of the steps to them
+            updated[(kx, ky)] = (mx + num_x / den, my + num_y / den, count, members)
         merged: dict[tuple[int, int], list] = {}
         for mx, my, count, members in updated.values():
             new_x, new_y = key(mx, my)
             # Means stay inside the centres' bounding box; the clip only absorbs rounding.
             new_key = (min(max(new_x, lo_x), hi_x), min(max(new_y, lo_y), hi_y))
-            entity = merged.setdefault(new_key, [0.0, 0.0, 0, set()])
+            entity = merged.setdefault(new_key, [0, 0, 0, set()])
             entity[0] += count * mx
             entity[1] += count * my
             entity[2] += count

@@ -87,6 +87,25 @@ def test_the_update_sums_the_neighbours_in_numpys_order() -> None:
     )
 
 
+def test_centres_on_a_grid_are_clustered_as_exact_arithmetic_and_numpy_cluster_them() -> None:
+    """Centres on a quarter-metre grid (float64 holds the means exactly): torch's exp and numpy's differ
+    by an ulp, and with the weighted mean of the neighbours' positions that decided bins (5 of 150
+    scenes apart); stepping from the mean leaves no rounding to decide one."""
+    from service.reference.postprocess import binned_mean_shift_reference
+
+    rng = np.random.default_rng(5)
+    scenes = [np.array([[41.25, -732.0], [40.5, -732.25], [41.5, -732.0]])]
+    scenes += [
+        np.round(rng.normal(0, 2, (int(rng.integers(20, 80)), 2)) * 4) / 4 + rng.integers(-50, 50, 2)
+        for _ in range(40)
+    ]
+    for points in scenes:
+        got = mean_shift_clusters_torch(torch.tensor(points), bin_size=BIN, iterations=3).numpy()
+        exact = binned_mean_shift_reference(points, bin_size=BIN, iterations=3, exact=True)
+        np.testing.assert_array_equal(got, exact)
+        np.testing.assert_array_equal(got, mean_shift_clusters(points, bin_size=BIN, iterations=3))
+
+
 @pytest.mark.parametrize("seed", range(3))
 def test_grouped_calls_on_bin_edges_equal_one_call_per_group(seed: int) -> None:
     """Grid-aligned centres in 2–3 groups: a grouped call = one call per group, every case. (Not
