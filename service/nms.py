@@ -281,7 +281,9 @@ def _greedy(
             if iou <= threshold:
                 continue
             if soft:
-                current_sigma[j] = 2.0 * mean_width * iou / (1.0 + iou) - sigma_i
+                # Mathematically above σ_j whenever the IoU passed the threshold; at the threshold itself
+                # rounding can put it an ulp below, and a score must never rise.
+                current_sigma[j] = max(current_sigma[j], 2.0 * mean_width * iou / (1.0 + iou) - sigma_i)
                 current_score[j] = weights[j] / (2.0 * current_sigma[j])
                 heapq.heappush(heap, (-current_score[j], j))
             else:

@@ -689,6 +689,10 @@ def postprocess(
             xy[axis] += planes[axis + 4]
             xy[axis] += planes[axis + 6]
             xy[axis] *= 0.25
+        # a corner that is not finite makes its centre so (no sum of finite values is): said as what it
+        # is, a broken network output, before mean shift refuses the centre for its range
+        if not np.all(np.isfinite(xy)):
+            raise ValueError("corners must be finite at foreground pixels")
         labels = cluster_stages(xy, stage_of_point, stage_class, config)
     else:
         if not np.all(np.isfinite(planes)):

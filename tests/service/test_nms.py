@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 import service.nms as nms_module
-from service.boxes import box_corners
+from service.boxes import box_corners, rotated_iou_bev
 from service.nms import (
     NmsResult,
     adaptive_nms,
@@ -142,6 +142,21 @@ def test_soft_nms_matches_shapely_reference(iou_strategy: str) -> None:
         assert len(keep) == len(corners)  # soft NMS removes nothing
         decayed += int(np.count_nonzero(final < scores[keep] * (1 - 1e-9)))
     assert decayed > 10
+
+
+def test_adaptive_soft_nms_never_lowers_a_sigma_even_at_the_threshold() -> None:
+    """A box whose IoU is a hair above its tolerated overlap: the new σ, 2w·u/(1+u) − σ_i, is σ_j itself
+    in exact arithmetic and came out an ulp below it in 11 of 400 such pairs, raising the score."""
+    w, sigma_i = 1.685, 0.05
+    a = box_corners([0.0, 0.0], [4.0, 1.8], 0.0)
+    for dx in np.linspace(0.5, 3.0, 400):
+        b = box_corners([dx, 0.3], [4.0, 1.8], 0.1)
+        u = float(rotated_iou_bev(a[None], b[None])[0, 0])
+        sigma_j = 2 * w * u / (1 + u) - sigma_i
+        for _ in range(6):
+            sigma_j = float(np.nextafter(sigma_j, 1.0))
+            result = adaptive_nms(np.stack([a, b]), [sigma_i, sigma_j], [1.0, 1.0], mean_width=w, soft=True)
+            assert result.sigma[1] >= sigma_j and result.score[1] <= 1.0 / (2 * sigma_j)
 
 
 def test_soft_nms_empty_and_bad_input() -> None:

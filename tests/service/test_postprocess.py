@@ -368,6 +368,23 @@ def test_a_non_finite_output_at_a_foreground_pixel_raises_whatever_the_bounds(
         dataclasses.replace(out, **{plane: array}).run(config)
 
 
+@pytest.mark.parametrize("value", [np.nan, np.inf])
+@pytest.mark.parametrize("mean_shift", [True, False])
+def test_a_non_finite_corner_at_a_foreground_pixel_is_named_as_such_with_or_without_mean_shift(
+    rng: np.random.Generator, value: float, mean_shift: bool
+) -> None:
+    """With mean shift the error named the centres' range ("within 2147483648 bins ... y in [nan, nan] m"),
+    which sent an operator to mean shift's bounds rather than to the network's output."""
+    out = make_outputs(rng)
+    obj = OBJECTS[0]
+    r, c = np.unravel_index(pixels_of(obj, out.valid)[0], (H, W))
+    corners = out.corners.copy()
+    corners[obj.label, 0, 3, r, c] = value
+    config = dataclasses.replace(UNBOUNDED, mean_shift=mean_shift)
+    with pytest.raises(ValueError, match=r"^corners must be finite at foreground pixels$"):
+        dataclasses.replace(out, corners=corners).run(config)
+
+
 def test_without_mean_shift_every_pixel_is_a_candidate(rng: np.random.Generator) -> None:
     out = make_outputs(rng)
     soft = out.run(dataclasses.replace(UNBOUNDED, mean_shift=False, nms=NmsMode.ADAPTIVE_SOFT))
