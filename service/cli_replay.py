@@ -210,8 +210,11 @@ class _StopOnSignals:
             raise KeyboardInterrupt
         self.received = signum
         self.stop.set()
+        # On a terminal the progress line is cleared first (the handler cannot take the progress's lock:
+        # it may interrupt the very thread holding it); the next progress line draws it again.
         print(
-            f"lasernet replay: {signal.Signals(signum).name}: stopping after the frames in flight are "
+            ("\r\x1b[K" if sys.stderr.isatty() else "")
+            + f"lasernet replay: {signal.Signals(signum).name}: stopping after the frames in flight are "
             "answered (again to stop at once)",
             file=sys.stderr,
             flush=True,
@@ -231,16 +234,16 @@ def cmd_replay(args: argparse.Namespace) -> int:
     try:
         summary = run_replay(config, stop=stop)
     except ReplayError as exc:
-        if exc.summary is not None and exc.summary.sent:
+        if exc.summary is not None and exc.summary.lines:
             print(exc.summary.format())
         raise
     finally:
         signals.restore()
     print(summary.format())
-    print(f"  wrote {summary.sent} line(s) to {config.out}")
+    print(f"  wrote {summary.lines} line(s) to {config.out}")
     if summary.interrupted:
         return 128 + (signals.received or signal.SIGINT)
-    if not summary.ok and (summary.sent or summary.unreadable):
+    if not summary.ok and (summary.lines or summary.unreadable):
         # every frame refused (a --min-scores class the model lacks, sweeps the sensor cannot take) or no
         # file readable: a script running the replay must not read it as done
         print(

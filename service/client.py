@@ -705,8 +705,9 @@ class DetectorClient:
                 f"request of {size} bytes exceeds max_message_bytes={self.max_message_bytes}",
                 self.target,
                 f"the request for frame {request.frame_id!r} is {size} bytes, more than this client's "
-                f"max_message_bytes={self.max_message_bytes}; raise it (and the server's "
-                "LASERNET_GRPC_MAX_MESSAGE_BYTES) or send fewer points",
+                f"max_message_bytes={self.max_message_bytes}; send fewer points, or raise the server's "
+                "LASERNET_GRPC_MAX_MESSAGE_BYTES and this client's max_message_bytes (lasernet replay takes "
+                "the server's)",
             )
 
     # -------------------------------------------------------------- calls

@@ -21,16 +21,19 @@ Before each stream the replay takes the server's message limit (GetModel) as its
 would refuse (which would end the stream) is answered ``not sent`` in its turn instead; if the server refuses
 one as too large all the same, the replay ends with the limit to change rather than reconnecting to meet it
 again. When the stream breaks (the server restarts, the network drops), the frames in flight are written as
-LOST (a frame this client refused among them in its turn), and the replay reconnects with capped exponential
+LOST (a frame this client refused among them in its turn); those a draining, not-ready or busy server refused
+without detecting them (its own refusal) are sent again instead. The replay reconnects with capped exponential
 back-off with jitter and carries on with the next frame (one being read at the break included), for up to
 ``--reconnect-timeout`` seconds of outage (from the break until a frame is answered again: a stream refused as
 it opens does not restart the clock or the back-off). A server that cannot be reached at the start within
 ``--connect-timeout`` ends the command at once with one line and exit status 2 (the ``lasernet`` CLI's
-convention for errors), as does giving up on a reconnect. The summary (frames sent/answered, latency
+convention for errors), as does giving up on a reconnect (a server that kept refusing the stream, every
+call of it taken, is said to be busy, not lost). A file that cannot be read is warned about and skipped
+once, and on every later pass of ``--loop``. The summary (frames sent/answered, not sent, latency
 percentiles, dropped and lost frames, errors) goes to stdout at the end; a progress line to stderr unless
-``--quiet``: rewritten every second on a terminal, a new line every 10 s in a log (``--progress-every``). The
-first Ctrl-C or SIGTERM stops gracefully: nothing more is sent, the frames in flight are answered and written,
-then the summary (exit 130, 143 for SIGTERM); a second stops at once.
+``--quiet`` (also while reconnecting): rewritten every second on a terminal, a new line every 10 s in a log
+(``--progress-every``). The first Ctrl-C or SIGTERM stops gracefully: nothing more is sent, the frames in
+flight are answered and written, then the summary (exit 130, 143 for SIGTERM); a second stops at once.
 """
 
 from __future__ import annotations
@@ -262,7 +265,9 @@ class ReplayConfig:
 
 @dataclass
 class ReplaySummary:
-    """What a replay did. sent = answered + lost; errors = frames answered with an error status."""
+    """What a replay did. Every frame taken from the folder gets one line: answered (by the server, or
+    by this client for a frame it could not send: ``not_sent``, counted among ``errors``) or lost.
+    sent = lines − not_sent; errors = frames answered with an error status."""
 
     target: str
     layout: str = ""
@@ -272,6 +277,7 @@ class ReplaySummary:
     dropped: int = 0
     errors: int = 0
     lost: int = 0
+    not_sent: int = 0
     unreadable: int = 0
     reconnects: int = 0
     elapsed_s: float = 0.0
@@ -280,8 +286,14 @@ class ReplaySummary:
     statuses: collections.Counter[str] = field(default_factory=collections.Counter)
 
     @property
-    def sent(self) -> int:
+    def lines(self) -> int:
+        """Lines written to ``--out``: one per frame answered or lost."""
         return self.answered + self.lost
+
+    @property
+    def sent(self) -> int:
+        """Frames that went to the server (the lines less the frames this client refused to send)."""
+        return self.lines - self.not_sent
 
     def percentiles(self) -> dict[str, float | None]:
         """p50/p90/p99/max round-trip latency (ms) of the frames answered OK (None when there are none)."""
@@ -300,6 +312,7 @@ class ReplaySummary:
             "dropped": self.dropped,
             "errors": self.errors,
             "lost": self.lost,
+            "not_sent": self.not_sent,
             "unreadable": self.unreadable,
             "reconnects": self.reconnects,
             "elapsed_s": self.elapsed_s,
@@ -318,6 +331,10 @@ class ReplaySummary:
             f"lost {self.lost} (unanswered when the stream broke), reconnects {self.reconnects}, "
             f"unreadable files {self.unreadable}",
         ]
+        if self.not_sent:
+            lines.append(
+                f"  not sent {self.not_sent} (refused by this client, among the errors: their lines say why)"
+            )
         if p["p50"] is None:
             lines.append("  latency: no frame answered OK")
         else:
@@ -343,10 +360,14 @@ class _Issued:
 
 
 class _Progress:
-    """A progress line on stderr every ``every_s`` seconds: answered frames/s and recent latency.
+    """A progress line on stderr every ``every_s`` seconds: answered frames/s and recent latency; while
+    no frame is answered (reconnecting), what the replay waits for, as often.
 
     every_s None: 1 s on a terminal (one line, rewritten), 10 s anywhere else, where every update is a
     new line: a vehicle logger replaying for hours would otherwise fill its log at 3600 lines an hour.
+    Warnings go through :meth:`message`, which on a terminal clears the progress line first and draws it
+    again after (they were written onto its end). Thread-safe: the folder's reader warns from the
+    stream's sender thread.
     """
 
     def __init__(
@@ -364,30 +385,68 @@ class _Progress:
         self._last = clock()
         self._count = 0
         self._recent: collections.deque[float] = collections.deque(maxlen=50)
+        self._lock = threading.Lock()
+        self._drawn = ""  # the progress line on the terminal now ("" when none is)
+
+    def begin(self) -> None:
+        """The replay's start (connected): the first interval, and its rate, count from here."""
+        with self._lock:
+            self._last, self._count = self._clock(), 0
 
     def frame(self, summary: ReplaySummary, latency_ms: float | None) -> None:
         if not self._enabled:
             return
-        self._count += 1
-        if latency_ms is not None:
-            self._recent.append(latency_ms)
-        now = self._clock()
-        if now - self._last < self._every_s:
+        with self._lock:
+            self._count += 1
+            if latency_ms is not None:
+                self._recent.append(latency_ms)
+            now = self._clock()
+            if now - self._last < self._every_s:
+                return
+            rate = self._count / (now - self._last)
+            recent = f"{float(np.median(self._recent)):.0f} ms" if self._recent else "-"
+            self._draw(
+                f"replay: {summary.answered} answered, {rate:.1f} frames/s, latency p50 {recent} (last "
+                f"{len(self._recent)}), dropped {summary.dropped}, lost {summary.lost}, errors "
+                f"{summary.errors}"
+            )
+            self._last, self._count = now, 0
+
+    def waiting(self, what: str) -> None:
+        """While no frame is answered: ``what`` the replay waits for, at most every ``every_s``."""
+        if not self._enabled:
             return
-        rate = self._count / (now - self._last)
-        recent = f"{float(np.median(self._recent)):.0f} ms" if self._recent else "-"
-        line = (
-            f"replay: {summary.answered} answered, {rate:.1f} frames/s, latency p50 {recent} (last "
-            f"{len(self._recent)}), dropped {summary.dropped}, lost {summary.lost}, errors {summary.errors}"
-        )
-        self._stream.write(("\r" + line + "   ") if self._tty else line + "\n")
+        with self._lock:
+            now = self._clock()
+            if now - self._last < self._every_s:
+                return
+            self._draw(f"replay: {what}")
+            self._last, self._count = now, 0
+
+    def message(self, text: str) -> None:
+        """A line of its own (a warning), whether progress is shown or not."""
+        with self._lock:
+            if self._drawn:
+                self._stream.write("\r\x1b[K")  # the progress line's place, cleared
+            self._stream.write(text + "\n")
+            if self._drawn:
+                self._stream.write(self._drawn)
+            self._stream.flush()
+
+    def _draw(self, line: str) -> None:
+        if self._tty:
+            self._stream.write("\r\x1b[K" + line)
+            self._drawn = line
+        else:
+            self._stream.write(line + "\n")
         self._stream.flush()
-        self._last, self._count = now, 0
 
     def close(self) -> None:
-        if self._tty:
-            self._stream.write("\n")
-            self._stream.flush()
+        with self._lock:
+            if self._drawn:  # leave the last progress line, ended
+                self._stream.write("\n")
+                self._stream.flush()
+                self._drawn = ""
 
 
 def _client(config: ReplayConfig, max_message_bytes: int | None = None) -> DetectorClient:
@@ -463,12 +522,10 @@ def run_replay(
     # this run's file from its start: one stopped while connecting holds no earlier run's lines
     config.out.open("w").close()
     summary = ReplaySummary(target=config.target, layout=layout, files=len(files))
-    write_lock = threading.Lock()
+    progress = _Progress(err, not config.quiet, config.progress_every_s)
 
     def warn(message: str) -> None:
-        with write_lock:
-            err.write(f"lasernet replay: {message}\n")
-            err.flush()
+        progress.message(f"lasernet replay: {message}")
 
     issued: collections.deque[_Issued] = collections.deque()
     # The folder's reader (the stream's sender thread, possibly a broken stream's, still reading at the
@@ -478,18 +535,25 @@ def run_replay(
     def frames() -> Iterator[tuple[str, int, Sweep]]:
         # Runs in the stream's sender thread, one frame ahead of its send time.
         seq = 0
+        # A file that failed once is skipped on later passes of --loop: warned about and counted once
+        # (a replay looping for hours repeated the warning every pass).
+        failed: set[Path] = set()
         for _ in itertools.count():
             read = 0
             for sweep_file in files:
                 if config.max_frames is not None and seq >= config.max_frames:
                     return
+                if sweep_file.path in failed:
+                    continue
                 try:
                     sweep = load_sweep(
                         sweep_file, intensity_scale=config.intensity_scale, max_points=config.max_points
                     )
                 except (InvalidSweepError, OSError, ValueError) as exc:
+                    failed.add(sweep_file.path)
                     summary.unreadable += 1
-                    warn(f"skipping {sweep_file.path}: {exc}")
+                    later = " (and on every later pass)" if config.loop else ""
+                    warn(f"skipping {sweep_file.path}: {exc}{later}")
                     continue
                 read += 1
                 item = _Issued(
@@ -517,8 +581,8 @@ def run_replay(
             else str(exc)
         ) from None
 
-    progress = _Progress(err, not config.quiet, config.progress_every_s)
     start = time.monotonic()
+    progress.begin()
     source: Iterator[tuple[str, int, Any]] = frames()
     # An outage lasts from a break until a frame is answered again: a stream refused as soon as it opens
     # (RESOURCE_EXHAUSTED: every call of the server taken) must not restart the back-off and the
@@ -543,6 +607,8 @@ def run_replay(
                 }
                 out.write(json.dumps(line, separators=(",", ":")) + "\n")
                 _record(summary, line["status"], result.latency_ms)
+                if result.local:
+                    summary.not_sent += 1
                 progress.frame(summary, result.latency_ms if result.ok else None)
 
             while True:
@@ -588,15 +654,24 @@ def run_replay(
                             + _remedy(exc, config),
                             summary,
                         ) from None
-                    warn(f"{exc} [request {exc.request_id}]; reconnecting")
+                    refused = _refused_at_open(exc)
                     if outage is None:
                         outage = _Outage(exc, time.monotonic())
-                    reconnected = _reconnect(config, outage, rng, summary, stop)
+                    outage.refusing = refused
+                    if not refused:
+                        warn(f"{exc} [request {exc.request_id}]; reconnecting")
+                    elif outage.attempts == 0:  # once an outage: every retry is refused the same way
+                        warn(
+                            f"the server at {config.target} refused the stream ({reason}): all its Detector "
+                            "calls are taken (its LASERNET_GRPC_MAX_CONCURRENT_RPCS); retrying with back-off"
+                        )
+                    reconnected = _reconnect(config, outage, rng, summary, stop, progress.waiting)
                     if reconnected is None:  # stopped while reconnecting (the closed client stays)
                         break
                     client = reconnected
-                    summary.reconnects += 1
-                    warn(f"reconnected to {config.target}")
+                    if not refused:  # a stream refused as it opened never ended a connection
+                        summary.reconnects += 1
+                        warn(f"reconnected to {config.target}")
         summary.interrupted = stop.is_set()
     except KeyboardInterrupt:
         summary.interrupted = True
@@ -642,11 +717,19 @@ def _too_large(broken: StreamBrokenError) -> bool:
 
 @dataclass
 class _Outage:
-    """The break that began an outage, when it began and how many reconnects it has taken."""
+    """The break that began an outage, when it began and how many reconnects it has taken; refusing:
+    the latest break was the server's refusal of the stream as it opened (busy), not a lost server."""
 
     broken: StreamBrokenError
     since: float
     attempts: int = 0
+    refusing: bool = False
+
+
+def _refused_at_open(broken: StreamBrokenError) -> bool:
+    """The server refused the stream before answering any frame because every Detector call is taken
+    (its own RESOURCE_EXHAUSTED, or gRPC core's at its concurrent-call limit): busy, not gone."""
+    return broken.answered == 0 and broken.code is grpc.StatusCode.RESOURCE_EXHAUSTED and broken.retryable
 
 
 def _take_issued(issued: collections.deque[_Issued], frame_id: str, timestamp_ns: int) -> _Issued:
@@ -680,9 +763,11 @@ def _reconnect(
     rng: random.Random,
     summary: ReplaySummary,
     stop: threading.Event,
+    waiting: Callable[[str], None] = lambda what: None,
 ) -> DetectorClient | None:
     """A client of a ready server, with back-off, within ``reconnect_timeout_s`` of the outage's start
-    (not of this break's); None when ``stop`` was set meanwhile."""
+    (not of this break's); None when ``stop`` was set meanwhile. ``waiting`` is told, about every
+    quarter second, what the replay waits for (the progress line)."""
     last = outage.broken.details
     while True:
         remaining = config.reconnect_timeout_s - (time.monotonic() - outage.since)
@@ -690,8 +775,17 @@ def _reconnect(
             break
         delay = min(config.backoff.delay(outage.attempts, rng), remaining)
         outage.attempts += 1
-        if stop.wait(delay):
-            return None
+        until = time.monotonic() + delay
+        while (left := until - time.monotonic()) > 0:
+            what = "refused by a busy server" if outage.refusing else "reconnecting"
+            why = " ".join(str(last).split())[:120]
+            into = time.monotonic() - outage.since
+            waiting(
+                f"{what}: {into:.0f} s into the outage, attempt {outage.attempts}, giving up after "
+                f"{config.reconnect_timeout_s:g} s ({why})"
+            )
+            if stop.wait(min(left, 0.25)):
+                return None
         remaining = config.reconnect_timeout_s - (time.monotonic() - outage.since)
         if remaining <= 0:
             break
@@ -703,6 +797,13 @@ def _reconnect(
             if exc.code not in RETRYABLE_CODES:
                 raise ReplayError(str(exc), summary) from None
             last = exc.details
+    if outage.refusing:
+        raise ReplayError(
+            f"the server at {config.target} kept refusing the stream for {config.reconnect_timeout_s:g} s "
+            f"(every Detector call taken: {' '.join(str(last).split())}); add replicas, raise its "
+            "LASERNET_GRPC_MAX_CONCURRENT_RPCS, or a longer --reconnect-timeout",
+            summary,
+        )
     raise ReplayError(
         f"lost the server at {config.target} ({outage.broken.code.name}) and could not reconnect within "
         f"{config.reconnect_timeout_s:g} s ({' '.join(str(last).split())})",

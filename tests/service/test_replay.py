@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import io
 import json
+import random
 import re
 import shutil
 import signal
@@ -297,6 +298,9 @@ def test_a_frame_over_the_servers_message_limit_is_not_sent_and_the_stream_goes_
     ]  # fmt: skip
     assert lines[2]["message"].startswith("not sent:") and str(limit) in lines[2]["message"]
     assert (summary.lost, summary.reconnects) == (0, 0)
+    # The summary counts what went to the server: the frame refused here was not sent (it said "5 sent").
+    assert (summary.sent, summary.not_sent, summary.lines) == (4, 1, 5)
+    assert "4 frames sent, 5 answered" in summary.format() and "not sent 1" in summary.format()
 
 
 def test_a_server_taking_larger_sweeps_than_the_clients_default_gets_them(
@@ -363,6 +367,25 @@ def test_only_a_message_over_the_size_limit_is_a_resource_exhausted_not_worth_a_
         error_type=error_type,
     )  # fmt: skip
     assert replay._worth_reconnecting(broken) is reconnect
+
+
+def test_reconnecting_tells_the_progress_line_what_it_waits_for(tmp_path: Path) -> None:
+    from service.client import StreamBrokenError
+
+    told: list[str] = []
+    with unused_port() as port:
+        config = replay.ReplayConfig(
+            directory=tmp_path, target=f"127.0.0.1:{port}", out=tmp_path / "o.jsonl", reconnect_timeout_s=1.0,
+            connect_timeout_s=0.3,
+        )  # fmt: skip
+        broken = StreamBrokenError(
+            grpc.StatusCode.UNAVAILABLE, "Socket closed", config.target, answered=3, unanswered=(), unsent=()
+        )
+        outage = replay._Outage(broken, time.monotonic())
+        with pytest.raises(replay.ReplayError, match="could not reconnect within 1 s"):
+            replay._reconnect(config, outage, random.Random(0), replay.ReplaySummary(target="t"),
+                              threading.Event(), told.append)  # fmt: skip
+    assert len(told) >= 3 and all(t.startswith("reconnecting: ") and "giving up after 1 s" in t for t in told)
 
 
 def test_a_refused_frame_among_lost_ones_keeps_its_place_in_the_output(
@@ -565,14 +588,22 @@ def test_a_stream_refused_at_once_backs_off_and_gives_up_within_the_reconnect_ti
             quiet=True, reconnect_timeout_s=2.0,
         )  # fmt: skip
         start = time.monotonic()
-        with pytest.raises(replay.ReplayError, match="could not reconnect within 2 s") as info:
-            replay.run_replay(config, stderr=io.StringIO())
+        err = io.StringIO()
+        with pytest.raises(replay.ReplayError, match="kept refusing the stream for 2 s") as info:
+            replay.run_replay(config, stderr=err)
         elapsed = time.monotonic() - start
         feeder.close()
+        refusals = engine.metrics.requests.labels("grpc", "StreamDetect", "overloaded")._value.get()
     assert 2.0 <= elapsed < 2.0 + config.connect_timeout_s + 2.0
     summary = info.value.summary
-    # back-off from 0.2 s, doubling: at most 4 waits fit in 2 s (0.1 + 0.2 + 0.4 + 0.8 at the least)
-    assert summary is not None and summary.answered == 0 and summary.reconnects <= 4
+    # back-off from 0.2 s, doubling: at most 4 waits fit in 2 s (0.1 + 0.2 + 0.4 + 0.8 at the least), so at
+    # most 5 streams were refused
+    assert summary is not None and summary.answered == 0 and 1 <= refusals <= 5
+    # Said once as what it is, a busy server: not a lost server "reconnected" after every refusal.
+    assert summary.reconnects == 0 and "reconnected" not in err.getvalue()
+    assert err.getvalue().count("refused the stream") == 1 and "LASERNET_GRPC_MAX_CONCURRENT_RPCS" in str(
+        info.value
+    )
     # the server refused every stream as it opened and detected nothing: no frame is written off as lost
     assert summary.lost == 0 and "LOST" not in config.out.read_text()
 
@@ -734,6 +765,34 @@ def test_skips_unreadable_files_and_reports_them(
     assert "b.bin" in captured.err
 
 
+def test_a_looping_replay_warns_of_an_unreadable_file_once_and_skips_it_after(
+    server, kitti_bins: list[Path], tmp_path: Path, capsys
+) -> None:
+    """Each pass of --loop warned again and counted the file again ("unreadable files 3" for one file)."""
+    folder = tmp_path / "flat"
+    folder.mkdir()
+    shutil.copy(kitti_bins[0], folder / "a.bin")
+    (folder / "b.bin").write_bytes(b"\x00" * 7)
+    out = tmp_path / "loop.jsonl"
+    argv = [
+        str(folder),
+        "--server",
+        target(server),
+        "--rate",
+        "0",
+        "--loop",
+        "--frames",
+        "3",
+        "--out",
+        str(out),
+    ]
+    assert cli_replay.main([*argv, "--quiet"]) == 0
+    captured = capsys.readouterr()
+    assert [line["frame_id"] for line in read_lines(out)] == ["a", "a", "a"]
+    assert summary_numbers(captured.out)["unreadable"] == 1
+    assert captured.err.count("b.bin") == 1 and "every later pass" in captured.err
+
+
 @pytest.mark.parametrize(
     ("content", "problem"),
     [
@@ -845,6 +904,37 @@ def test_progress_interval_by_where_it_goes(tty: bool, every_s: float | None, ex
     text = stream.getvalue()
     assert ("\r" in text) == tty and text.endswith("\n")
     assert "200 answered" in text and "latency p50 5 ms" in text
+
+
+def test_a_warning_on_a_terminal_gets_its_own_line_and_the_progress_line_comes_back() -> None:
+    """Warnings were written onto the end of the rewritten progress line ("...errors 0   lasernet replay:
+    skipping ...")."""
+    now = [0.0]
+    stream = FakeStream(True)
+    progress = replay._Progress(stream, True, 1.0, clock=lambda: now[0])
+    summary = replay.ReplaySummary(target="t", answered=3)
+    now[0] = 2.0
+    progress.frame(summary, 5.0)
+    drawn = stream.getvalue().split("\r\x1b[K")[-1]
+    assert drawn.startswith("replay: 3 answered")
+    progress.message("lasernet replay: skipping x.bin: truncated")
+    progress.close()
+    text = stream.getvalue()
+    assert "\r\x1b[Klasernet replay: skipping x.bin: truncated\n" + drawn + "\n" in text
+    assert text.endswith(drawn + "\n") and not text.endswith("\n\n")  # no stray empty line at the end
+
+
+def test_progress_goes_on_while_the_replay_waits_for_the_server() -> None:
+    """While reconnecting nothing was printed until a frame was answered again (12 s of silence with
+    --progress-every 1, up to --reconnect-timeout by default)."""
+    now = [0.0]
+    stream = FakeStream(False)
+    progress = replay._Progress(stream, True, 1.0, clock=lambda: now[0])
+    for k in range(1, 41):  # 10 s of reconnecting, told every quarter second
+        now[0] = k * 0.25
+        progress.waiting(f"reconnecting: {now[0]:.0f} s into the outage")
+    lines = stream.getvalue().splitlines()
+    assert len(lines) == 10 and all(line.startswith("replay: reconnecting:") for line in lines)
 
 
 def test_quiet_progress_writes_nothing() -> None:
