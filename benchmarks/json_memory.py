@@ -1,15 +1,16 @@
 """Memory of decoding a JSON request body: what ``json.loads`` alone takes, against the service's decode.
 
 ``json.loads`` builds a Python object for every array and number of a body before the service can count
-its points, so a hostile body can take many times its size in memory inside a detection slot. The
-service counts brackets and commas against ``max_points`` first (``service.engine._check_json_counts``).
+its points, so a hostile body can take many times its size in memory inside a detection slot. The service
+counts braces, brackets and commas against ``max_points`` first (``service.engine._check_json_counts``).
 For each body this script gives the peak memory ``tracemalloc`` traces while (a) ``json.loads`` alone
-parses it (the service's path before that check) and (b) ``DetectionEngine.decode`` decodes it or
-refuses it, as a multiple of the body's size; and the median time of the counts against json.loads's.
+parses it (the service's path before that check) and (b) ``DetectionEngine.decode`` decodes it or refuses
+it, as a multiple of the body's size; and the median time of the counts against json.loads's.
 
 Bodies: a real KITTI sweep written by ``json.dumps`` at full float precision and rounded to 3 decimals
-(what clients send), and three hostile ones of ``--hostile-mib`` MiB: empty arrays ``[],[],...``,
-rows of four zeros, and one row of floats ``1e0,1e0,...``; and the largest body the counts let through,
+(what clients send), and four hostile ones of ``--hostile-mib`` MiB: empty arrays ``[],[],...``,
+rows of four zeros, one row of floats ``1e0,1e0,...`` and nested objects ``{"":{"":{"":{}}}},...``; and
+the largest body the counts let through,
 ``max_points`` rows of five short floats.
 
 Usage: ``python benchmarks/json_memory.py --kitti-bin ../shared/data/kitti/training/velodyne/000000.bin
@@ -65,6 +66,8 @@ def bodies(points: np.ndarray | None, hostile_bytes: int, max_points: int) -> di
         ("empty arrays", b'{"points": [', b"[],", b"[]]}"),
         ("rows of four zeros", b'{"points": [', b"[0,0,0,0],", b"[0,0,0,0]]}"),
         ("one row of floats", b'{"points": [[', b"1e0,", b"1e0]]}"),
+        # no bracket and one comma an item: refused by the count of braces alone
+        ("nested objects", b'{"points": [', b'{"":{"":{"":{}}}},', b"{}]}"),
     ):
         # at most hostile_bytes in all, so a body of max_body_bytes is still read
         repeats = max(0, (hostile_bytes - len(head) - len(tail)) // len(unit))

@@ -691,9 +691,16 @@ def _check_json_counts(data: bytes, max_points: int) -> None:
     json.loads builds a Python object for every array and number before the point count can be checked:
     a body of empty arrays takes 22× its size in memory, numbers 9× (measured, BENCHMARKS.md "Service").
     Counting brackets and commas first (15 ms for a 9 MB KITTI sweep, 5 % of json.loads's time) bounds
-    what it builds by ``max_points`` instead of by the body size. A frame id's own brackets and commas are
-    allowed for.
+    what it builds by ``max_points`` instead of by the body size. A frame id's own brackets, braces and
+    commas are allowed for. The body is one object: more braces than that and a frame id's are refused
+    too (objects ``{"":{}}`` in place of rows passed both counts, and a 27 MB body of them took 960 MB).
     """
+    objects = data.count(b"{")
+    if objects > 1 + MAX_FRAME_ID:
+        raise InvalidSweepError(
+            f"the JSON body opens {objects} objects; it is one object of 'points' (rows of numbers), "
+            "'frame_id' and 'timestamp_ns'"
+        )
     arrays = data.count(b"[")
     if arrays > max_points + 1 + MAX_FRAME_ID:
         raise InvalidSweepError(

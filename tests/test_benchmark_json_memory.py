@@ -19,7 +19,7 @@ def memory():
 def test_the_hostile_bodies_fit_their_size_and_the_legal_ones_parse(memory):
     points = np.arange(40, dtype=np.float32).reshape(10, 4) / 7
     bodies = memory.bodies(points, 4096, max_points=50)
-    for name in ("empty arrays", "rows of four zeros", "one row of floats"):
+    for name in ("empty arrays", "rows of four zeros", "one row of floats", "nested objects"):
         assert 4096 - 32 < len(bodies[name]) <= 4096, name
         json.loads(bodies[name])  # valid JSON: refused for its content, not its syntax
     exact = json.loads(bodies["KITTI sweep, full precision"])["points"]
@@ -37,5 +37,6 @@ def test_the_command_reports_each_body_decoded_or_refused(memory, kitti_bins, ca
     # 0.5 MiB of "[]," opens 174763 arrays: under 200000, so refused only once parsed, for its rows
     assert "refused: 'points' row 0 is a list of 0 values" in out
     assert "| max_points rows of five floats |" in out
+    assert "refused: the JSON body opens" in out and "objects; it is one object" in out
     with pytest.raises(SystemExit):
         memory.main(["--max-points", "0"])

@@ -418,10 +418,10 @@ def test_json_bodies_are_counted_against_max_points_before_they_are_parsed(tiny_
     engine = DetectionEngine(ServiceSettings(model=tiny_model_path, max_points=100))
     # the largest legal body: max_points rows of 5 numbers and a frame id of 256 brackets and commas
     rows = np.column_stack([_points(rng, 100), np.arange(100) % 64]).astype(np.float32)
-    frame_id = "[," * (MAX_FRAME_ID // 2)
-    body = json.dumps({"points": rows.tolist(), "frame_id": frame_id, "timestamp_ns": 1}).encode()
-    decoded = engine.decode(body, media_type="application/json")
-    assert decoded.sweep.num_points == 100 and decoded.frame_id == frame_id
+    for frame_id in ("[," * (MAX_FRAME_ID // 2), "{" * MAX_FRAME_ID):
+        body = json.dumps({"points": rows.tolist(), "frame_id": frame_id, "timestamp_ns": 1}).encode()
+        decoded = engine.decode(body, media_type="application/json")
+        assert decoded.sweep.num_points == 100 and decoded.frame_id == frame_id
     with pytest.raises(InvalidSweepError, match=r"opens 10001 arrays, more than max_points=100"):
         engine.decode(b'{"points": [' + b"[]," * 9_999 + b"[]]}", media_type="application/json")
     with pytest.raises(InvalidSweepError, match=r"holds 1000 commas, more than max_points=100 rows"):
@@ -433,12 +433,20 @@ def test_json_bodies_are_counted_against_max_points_before_they_are_parsed(tiny_
         )
 
 
-def test_a_json_body_of_empty_arrays_is_refused_before_python_builds_them(engine):
-    # 2 MiB of "[]," would take ~45 MiB as Python lists; refused, it costs little beyond its own bytes.
-    body = b'{"points": [' + b"[]," * (700_000) + b"[]]}"
+@pytest.mark.parametrize(
+    ("item", "count", "refusal"),
+    [
+        # 2 MiB of "[]," would take ~45 MiB as Python lists
+        (b"[]", 700_000, "arrays, more than max_points"),
+        # objects in place of rows: no bracket, one comma each; 27 MB of them took 960 MB to build
+        (b'{"":{"":{"":{}}}}', 100_000, "opens 400001 objects; it is one object"),
+    ],
+)
+def test_a_json_body_of_empty_containers_is_refused_before_python_builds_them(engine, item, count, refusal):
+    body = b'{"points": [' + b",".join([item] * count) + b"]}"
     tracemalloc.start()
     try:
-        with pytest.raises(InvalidSweepError, match="arrays, more than max_points"):
+        with pytest.raises(InvalidSweepError, match=refusal):
             engine.decode(body, media_type="application/json")
         _, peak = tracemalloc.get_traced_memory()
     finally:
