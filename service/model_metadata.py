@@ -242,6 +242,10 @@ class ModelMetadata:
                 values[key] = json.loads(text)
             except json.JSONDecodeError as exc:
                 raise ModelError(f"model metadata {_PREFIX}{key} is not valid JSON ({exc})") from None
+            except ValueError as exc:  # an integer past Python's digit limit
+                raise ModelError(
+                    f"model metadata {_PREFIX}{key} holds a number that cannot be read ({exc})"
+                ) from None
             except RecursionError:  # nested deeper than the parser goes: no exporter writes that
                 raise ModelError(f"model metadata {_PREFIX}{key} is nested too deeply to be read") from None
         if values["format"] != MODEL_FORMAT:
@@ -257,7 +261,7 @@ class ModelMetadata:
             return cls._build(values)
         except ModelError:
             raise
-        except (KeyError, TypeError, ValueError, SensorModelError) as exc:
+        except (KeyError, TypeError, ValueError, OverflowError, RecursionError, SensorModelError) as exc:
             detail = f"missing field {exc}" if isinstance(exc, KeyError) else str(exc)
             raise ModelError(f"model metadata is malformed: {detail}") from None
 

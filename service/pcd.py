@@ -32,7 +32,7 @@ from pathlib import Path
 
 import numpy as np
 
-from service.errors import InvalidSweepError
+from service.errors import InvalidSweepError, quoted
 from service.sweep import DEFAULT_MAX_POINTS, Sweep, check_max_points, sweep_from_array
 
 INTENSITY_ALIASES = ("intensity", "i", "reflectance", "reflectivity")
@@ -181,11 +181,11 @@ def _check_header(values: dict[str, list[str]], data_offset: int, max_points: in
     for name, size, kind, count in zip(names, sizes, types, counts, strict=True):
         if kind not in _VALID_SIZES or size not in _VALID_SIZES[kind]:
             raise InvalidSweepError(
-                f"PCD field {name!r} has TYPE {kind[:8]} SIZE {size}; "
+                f"PCD field {quoted(name)} has TYPE {kind[:8]} SIZE {size}; "
                 "supported: F4 F8 I1 I2 I4 I8 U1 U2 U4 U8"
             )
         if count < 1:
-            raise InvalidSweepError(f"PCD field {name!r} has COUNT {count}; counts must be ≥ 1")
+            raise InvalidSweepError(f"PCD field {quoted(name)} has COUNT {count}; counts must be ≥ 1")
         fields.append(PcdField(name=name, size=size, type=kind, count=count, offset=offset))
         offset += size * count
 
@@ -233,6 +233,12 @@ def _single_int(values: dict[str, list[str]], key: str) -> int:
     return numbers[0]
 
 
+def _cut(text: str, limit: int = 80) -> str:
+    """``text`` for an error message: a header line can be 64 KiB, and the message goes into logs and
+    answers (as :func:`service.errors.quoted`, unquoted)."""
+    return text if len(text) <= limit else f"{text[:limit]}… ({len(text)} characters)"
+
+
 def _check_viewpoint(tokens: list[str]) -> None:
     try:
         viewpoint = tuple(float(token) for token in tokens)
@@ -245,8 +251,8 @@ def _check_viewpoint(tokens: list[str]) -> None:
     # q and −q are the same rotation: w = −1 is the identity too
     if viewpoint != _IDENTITY_VIEWPOINT and viewpoint != (*_IDENTITY_VIEWPOINT[:3], -1.0, 0.0, 0.0, 0.0):
         raise InvalidSweepError(
-            f"PCD VIEWPOINT {' '.join(tokens)} is not the identity (0 0 0 1 0 0 0); transform the cloud "
-            "into the sensor's frame (x forward, y left, z up, origin at the sensor) before sending"
+            f"PCD VIEWPOINT {_cut(' '.join(tokens))} is not the identity (0 0 0 1 0 0 0); transform the "
+            "cloud into the sensor's frame (x forward, y left, z up, origin at the sensor) before sending"
         )
 
 
@@ -255,17 +261,18 @@ def _resolve_columns(fields: list[PcdField]) -> tuple[int, ...]:
     for index, field in enumerate(fields):
         index_of.setdefault(field.name.lower(), index)
     lowered = [field.name.lower() for field in fields]
-    names = " ".join(field.name for field in fields)
+    names = _cut(" ".join(field.name for field in fields))
 
     def pick(candidates: tuple[str, ...]) -> int | None:
         for name in candidates:
             if name in index_of:
                 if lowered.count(name) > 1:
-                    raise InvalidSweepError(f"PCD FIELDS ({names}) name {name!r} more than once")
+                    raise InvalidSweepError(f"PCD FIELDS ({names}) name {quoted(name)} more than once")
                 field = fields[index_of[name]]
                 if field.count != 1:
                     raise InvalidSweepError(
-                        f"PCD field {field.name!r} has COUNT {field.count}; it must hold one value per point"
+                        f"PCD field {quoted(field.name)} has COUNT {field.count}; it must hold one value per "
+                        "point"
                     )
                 return index_of[name]
         return None
@@ -409,7 +416,7 @@ def _ascii_columns(header: PcdHeader, body: memoryview) -> np.ndarray:
         except ValueError:
             bad = next(k for k, token in enumerate(tokens) if not _is_float(token))
             raise InvalidSweepError(
-                f"PCD DATA ascii point {bad}: field {header.fields[field_index].name!r} is "
+                f"PCD DATA ascii point {bad}: field {quoted(header.fields[field_index].name)} is "
                 f"{tokens[bad][:40]!r}, not a number"
             ) from None
     return columns

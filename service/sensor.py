@@ -66,7 +66,7 @@ def _float_vector(value: object, what: str, length: int | None = None) -> np.nda
         raise SensorModelError(f"{what} must be numbers, got an array of {value.dtype}")
     try:
         array = np.array(value, dtype=np.float64)
-    except (TypeError, ValueError) as exc:
+    except (TypeError, ValueError, OverflowError) as exc:  # OverflowError: an integer beyond float64
         raise SensorModelError(f"{what} must be a list of numbers ({exc})") from None
     if array.ndim != 1:
         raise SensorModelError(f"{what} must be one-dimensional, got shape {array.shape}")
@@ -79,10 +79,11 @@ def _float_vector(value: object, what: str, length: int | None = None) -> np.nda
     return _readonly(array)
 
 
-def _is_number_or_list(value: object) -> bool:
-    """A JSON number (not a boolean), or a list, whose shape the caller checks."""
+def _is_number_or_list(value: object, depth: int = 0) -> bool:
+    """A JSON number (not a boolean), or a list, whose shape the caller checks; a list nested deeper than
+    any vector's is neither (and would take the recursion to Python's limit)."""
     if isinstance(value, list | tuple):
-        return all(_is_number_or_list(v) for v in value)
+        return depth < 2 and all(_is_number_or_list(v, depth + 1) for v in value)
     return _is_number(value)
 
 
@@ -94,17 +95,30 @@ def _is_number(value: object) -> bool:
 def _finite_number(value: object, what: str) -> float:
     if not _is_number(value):
         raise SensorModelError(f"{what} must be a number, got {type(value).__name__}")
-    number = float(value)
+    try:
+        number = float(value)  # type: ignore[arg-type]
+    except OverflowError:  # an integer beyond float64 (JSON has no bound on digits)
+        raise SensorModelError(f"{what} must be finite, got an integer of {len(str(value))} digits") from None
     if not math.isfinite(number):
         raise SensorModelError(f"{what} must be finite, got {number}")
     return number
 
 
+#: The largest point count a calibration record holds (int64; no sweep comes near it).
+_MAX_COUNT = 2**62
+
+
 def _count(value: object) -> int:
-    """A frame's point count: a whole number >= 0 (JSON reads 1e400 as inf, which int() cannot hold)."""
-    if not _is_number(value) or not math.isfinite(value) or value < 0 or value != math.floor(value):
-        raise SensorModelError(f"calibration frame num_points must be an integer >= 0, got {value!r}")
-    return int(value)
+    """A frame's point count: a whole number in [0, 2^62] (JSON reads 1e400 as inf, which int() cannot
+    hold, and an integer of any number of digits, which float() cannot)."""
+    whole = _is_number(value) and (
+        isinstance(value, int | np.integer) or (math.isfinite(value) and value == math.floor(value))  # type: ignore[arg-type]
+    )
+    if not whole or not 0 <= value <= _MAX_COUNT:  # type: ignore[operator]
+        raise SensorModelError(
+            f"calibration frame num_points must be an integer in [0, 2^62], got {quoted(value)}"
+        )
+    return int(value)  # type: ignore[arg-type]
 
 
 @dataclass(frozen=True)
@@ -140,8 +154,8 @@ class CalibrationRecord:
         rms = _float_vector(self.residual_rms, "calibration.residual_rms")
         inliers = _float_vector(self.inlier_fraction, "calibration.inlier_fraction", rms.shape[0])
         counts = _float_vector(self.num_points, "calibration.num_points", rms.shape[0])
-        if (counts < 0).any() or (counts != np.floor(counts)).any():
-            raise SensorModelError("calibration.num_points must be non-negative integers")
+        if (counts < 0).any() or (counts != np.floor(counts)).any() or (counts > _MAX_COUNT).any():
+            raise SensorModelError("calibration.num_points must be integers in [0, 2^62]")
         object.__setattr__(self, "residual_rms", rms)
         object.__setattr__(self, "inlier_fraction", inliers)
         object.__setattr__(self, "num_points", _readonly(counts.astype(np.int64)))
@@ -231,12 +245,12 @@ class SensorModel:
         if not 0 <= height <= MAX_OFFSET:
             raise SensorModelError(f"mounting_height must lie in [0, {MAX_OFFSET:g}] metres, got {height}")
         if isinstance(self.columns_360, bool) or not isinstance(self.columns_360, (int, np.integer)):
-            raise SensorModelError(f"columns_360 must be an integer, got {self.columns_360!r}")
+            raise SensorModelError(f"columns_360 must be an integer, got {quoted(self.columns_360)}")
         columns = int(self.columns_360)
         if columns < 4 or columns % 4:
-            raise SensorModelError(f"columns_360 must be a positive multiple of 4, got {columns}")
+            raise SensorModelError(f"columns_360 must be a positive multiple of 4, got {quoted(columns)}")
         if columns > MAX_COLUMNS:
-            raise SensorModelError(f"columns_360 must be at most {MAX_COLUMNS}, got {columns}")
+            raise SensorModelError(f"columns_360 must be at most {MAX_COLUMNS}, got {quoted(columns)}")
         # + 0.0 turns -0.0 into 0.0: the order method puts an azimuth of -0.0 (KITTI writes them) at the
         # end of its ring by the sign of azimuth - start, which -0.0 - -0.0 = +0.0 gets wrong.
         start = _finite_number(self.ring_start_azimuth, "ring_start_azimuth") + 0.0
@@ -347,6 +361,8 @@ class SensorModel:
             data = json.loads(text, parse_constant=reject_constant)
         except (json.JSONDecodeError, UnicodeDecodeError) as exc:
             raise SensorModelError(f"sensor model is not valid JSON ({exc})") from None
+        except ValueError as exc:  # an integer past Python's digit limit (int() refuses it, not the parser)
+            raise SensorModelError(f"sensor model JSON holds a number that cannot be read ({exc})") from None
         except RecursionError:  # nested deeper than the parser goes: no sensor model is
             raise SensorModelError("sensor model JSON is nested too deeply") from None
         return cls.from_dict(data)

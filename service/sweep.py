@@ -501,7 +501,8 @@ def _read_npy_header(fp: BinaryIO, total_bytes: int, max_points: int) -> _NpyLay
         missing = [name for name in REQUIRED_FIELDS if name not in dtype.names]
         if missing:
             raise InvalidSweepError(
-                f".npy structured dtype has fields {', '.join(dtype.names)} but lacks "
+                f".npy structured dtype has fields {', '.join(map(quoted, dtype.names[:8]))}"
+                f"{f' and {len(dtype.names) - 8} more' if len(dtype.names) > 8 else ''} but lacks "
                 f"{', '.join(missing)}; name them {', '.join(KNOWN_FIELDS)} (ring optional)"
             )
         layout = tuple(name for name in KNOWN_FIELDS if name in dtype.names)
@@ -642,7 +643,7 @@ def sweep_from_json_points(
             for value in row:
                 if not _is_json_number_type(type(value)):
                     raise InvalidSweepError(
-                        f"'points' row {index} holds {value!r} ({type(value).__name__}); "
+                        f"'points' row {index} holds {quoted(value)} ({type(value).__name__}); "
                         "every value must be a number"
                     )
     try:

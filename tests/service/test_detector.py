@@ -327,7 +327,16 @@ def test_metadata_a_model_file_could_abuse_is_refused_in_one_line(model_path: Pa
         ("lasernet.format_version", "1.0", "unknown model format version 1.0"),
         ("lasernet.training_digest", '"' + "a" * 1_000_000 + '"', "training_digest must be printable text"),
         ("lasernet.exported_at", '"2026-12-24\\u001b[31m"', "exported_at must be printable text"),
+        # an integer past Python's digit limit, and one beyond float64 in the sensor: plain ValueError and
+        # OverflowError escaped the loader
+        ("lasernet.format_version", "1" * 5000, "holds a number that cannot be read"),
+        ("lasernet.sensor", None, "mounting_height must be finite, got an integer of 401 digits"),
     ):
+        if value is None:
+            props = {p.key: p.value for p in onnx.load(str(model_path)).metadata_props}
+            sensor = json.loads(props["lasernet.sensor"])
+            sensor["mounting_height"] = 10**400
+            value = json.dumps(sensor)
         path = _with_props(model_path, tmp_path / "abuse.onnx", lambda p, k=key, v=value: p.update({k: v}))
         with pytest.raises(ModelError, match=re.escape(words)):
             Detector(path)

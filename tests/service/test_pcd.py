@@ -206,6 +206,27 @@ def test_the_good_file_parses() -> None:
     np.testing.assert_array_equal(parse_pcd(GOOD.encode()).points, [[1, 2, 3, 0.5], [4, 5, 6, 0.25]])
 
 
+@pytest.mark.parametrize(
+    ("old", "new"),
+    [
+        ("VIEWPOINT 0 0 0 1 0 0 0", "VIEWPOINT 0 0 0 1 0 0 " + "9" * 20_000),
+        ("FIELDS x y z intensity", "FIELDS x y z " + "i" * 20_000),  # no intensity field
+        (
+            "FIELDS x y z intensity\nSIZE 4 4 4 4",
+            "FIELDS x y z " + "i" * 20_000 + "\nSIZE 4 4 4 3",
+        ),  # bad size
+    ],
+    ids=["viewpoint", "field names", "field size"],
+)
+def test_a_refusal_quotes_at_most_a_short_piece_of_a_huge_header_value(old: str, new: str) -> None:
+    """A header line can be 64 KiB: its VIEWPOINT or its field names came back whole in the message
+    (20 170 characters), which goes into logs and answers (found by fuzzing, helper-101)."""
+    assert old in GOOD
+    with pytest.raises(InvalidSweepError) as info:
+        parse_pcd(GOOD.replace(old, new).encode())
+    assert len(str(info.value)) < 400, str(info.value)[:200]
+
+
 def test_a_viewpoint_quaternion_of_w_minus_one_is_the_identity_too() -> None:
     # q and −q are one rotation; a writer may normalise to either sign
     negated = GOOD.replace("VIEWPOINT 0 0 0 1 0 0 0", "VIEWPOINT 0 0 0 -1 0 0 0").encode()

@@ -171,6 +171,58 @@ def test_json_beyond_the_parser_raises_sensor_model_error(rng: np.random.Generat
         SensorModel.from_json("[" * 100_000 + "]" * 100_000)
 
 
+def _huge(path: tuple[object, ...]):
+    def mutate(data: dict) -> None:
+        *parents, last = path
+        for key in parents:
+            data = data[key]
+        data[last] = 10**400  # JSON holds an integer of any length; float() and isfinite() cannot
+
+    return mutate
+
+
+@pytest.mark.parametrize(
+    "path",
+    [
+        ("mounting_height",),
+        ("ring_start_azimuth",),
+        ("columns_360",),
+        ("elevation", 0),
+        ("calibration", "residual_rms", 0),
+        ("calibration", "num_points", 0),
+        ("calibration", "frames", 0, "num_points"),
+    ],
+    ids=lambda path: ".".join(map(str, path)),
+)
+def test_an_integer_of_400_digits_is_a_sensor_model_error_with_a_short_message(
+    rng: np.random.Generator, path: tuple[object, ...]
+) -> None:
+    """OverflowError escaped (a traceback from `lasernet range-image --sensor`), where a model file's
+    metadata or a hand-edited sensor file can hold such a number."""
+    data = _good_dict(rng)
+    _huge(path)(data)
+    with pytest.raises(SensorModelError) as info:
+        SensorModel.from_json(json.dumps(data))
+    assert len(str(info.value)) < 300
+
+
+def test_json_the_parser_reads_but_python_cannot_is_a_sensor_model_error(rng: np.random.Generator) -> None:
+    text = random_sensor(rng, lasers=4).to_json()
+    # an integer past Python's digit limit: int() refuses it with a plain ValueError
+    with pytest.raises(SensorModelError, match="number that cannot be read"):
+        SensorModel.from_json(text.replace('"version": 1', '"version": ' + "1" * 5000, 1))
+    # an elevation nested 900 deep: the parser takes it, a recursive check of it hit the recursion limit
+    nested = text.replace('"elevation": [', '"elevation": [' + "[" * 900 + "0.1" + "]" * 900 + ",", 1)
+    with pytest.raises(SensorModelError, match="must be a list of numbers") as info:
+        SensorModel.from_json(nested)
+    assert len(str(info.value)) < 300
+    # 1e300 points in a calibration record became garbage int64 counts
+    data = _good_dict(rng)
+    data["calibration"]["num_points"][0] = 1e300
+    with pytest.raises(SensorModelError, match=r"integers in \[0, 2\^62\]"):
+        SensorModel.from_json(json.dumps(data))
+
+
 def test_load_names_the_file(tmp_path: Path) -> None:
     path = tmp_path / "broken.json"
     path.write_text("{oops")

@@ -382,6 +382,22 @@ def test_sweep_from_npy_bytes_structured_without_ring_and_empty() -> None:
     assert sweep.points.shape == (0, 4) and sweep.ring is None
 
 
+def test_refusals_of_client_values_quote_at_most_a_short_piece_of_them() -> None:
+    """A structured .npy field named 'a' × 9000 (its dtype listed whole: 9 114 characters) and a JSON row
+    holding a 10 M-character string (echoed whole: a 50 MB answer to a 20 MB body), found by fuzzing."""
+    named = np.zeros(2, [("a" * 9000, "<f4"), ("x", "<f4")])
+    with pytest.raises(InvalidSweepError, match="lacks") as info:
+        sweep_from_npy_bytes(npy_bytes(named))
+    assert len(str(info.value)) < 400
+    many = np.zeros(2, [(f"f{i}", "<f4") for i in range(50)])
+    with pytest.raises(InvalidSweepError, match="and 42 more") as info:
+        sweep_from_npy_bytes(npy_bytes(many))
+    assert len(str(info.value)) < 400
+    with pytest.raises(InvalidSweepError, match="every value must be a number") as info:
+        sweep_from_json_points([[1.0, 2.0, 3.0, "\u0080" * 100_000]])
+    assert len(str(info.value)) < 400
+
+
 def test_an_npy_header_with_leading_blanks_reads_as_numpy_reads_it() -> None:
     points = np.array([[1, 2, 3, 0.5], [4, 5, 6, 0.25]], dtype=np.float32)
     written = io.BytesIO()
