@@ -1045,13 +1045,16 @@ def _check_frame_id(frame_id: str | int) -> str:
 
 def _read_rings(path: Path, num_points: int) -> np.ndarray:
     try:
-        rings = np.load(path, allow_pickle=False)
-    except (OSError, ValueError) as error:
-        raise DatasetError(f"{path}: cannot read the ring file ({error})") from None
+        # mapped, not read: the header's shape is checked before the ids are (a header claiming 10^12 ids
+        # was a 1.8 TiB allocation); an empty file is EOFError
+        rings = np.load(path, allow_pickle=False, mmap_mode="r")
+    except (OSError, ValueError, EOFError) as error:
+        raise DatasetError(f"{path}: cannot read the ring file ({error or 'empty'})") from None
     if rings.ndim != 1 or rings.shape[0] != num_points:
         raise DatasetError(
             f"{path}: expected {num_points} ring ids (one per point), got shape {list(rings.shape)}"
         )
+    rings = np.array(rings)
     if rings.dtype.kind not in "iu":
         raise DatasetError(f"{path}: ring ids must be integers, got dtype {rings.dtype}")
     if rings.size and (rings.min() < 0 or rings.max() > MAX_RING):
