@@ -8,16 +8,19 @@ and writes the input as ``crash-*``); an input slower than ``-timeout`` seconds 
 Targets: ``octet-stream`` (packed float32 rows; the first byte picks the ``fields`` layout, the second the
 intensity scale), ``npy``, ``json`` (``DetectionEngine.decode`` with each media type), ``pcd``
 (``parse_pcd`` on the bytes and ``read_sweep`` on a file holding them, which must agree) and
-``detect-request`` (the gRPC server's request deserializer, then the servicer's decode checks).
+``detect-request`` (the gRPC server's request deserializer, the servicer's checks of a request before it
+takes a detection slot, score floors included, then the decode of its points).
 
 Usage (fuzz/README.md has more)::
 
     python fuzz/fuzz_decoders.py --write-seeds /tmp/lasernet-corpus
     python fuzz/fuzz_decoders.py --target npy /tmp/lasernet-corpus/npy -max_total_time=120
 
-Arguments other than ``--target``, ``--write-seeds``, ``--engine`` and ``--seconds`` go to libFuzzer. Without
-atheris (it has no wheels for every Python) ``--engine hypothesis`` runs the same targets on inputs from
-Hypothesis for ``--seconds``, through ``fuzz_one_input`` (random and mutated seed bytes, no coverage).
+Arguments other than ``--target``, ``--write-seeds``, ``--engine``, ``--model`` and ``--seconds`` go to
+libFuzzer. Without atheris (it has no wheels for every Python) ``--engine hypothesis`` first runs each
+input file named (a crash file, or the files of a corpus folder, which also become seeds to mutate), then
+the targets on inputs from Hypothesis for ``--seconds``, through ``fuzz_one_input`` (random and mutated
+seed bytes, no coverage).
 """
 
 from __future__ import annotations
@@ -32,7 +35,7 @@ import random
 import sys
 import tempfile
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from pathlib import Path
 
 TARGETS = ("octet-stream", "npy", "json", "pcd", "detect-request")
@@ -48,8 +51,12 @@ LAYOUTS: tuple[tuple[str, ...] | None, ...] = (
 SCALES = (1.0, 255.0, 0.0, -1.0, math.nan, math.inf, 1e-30)
 
 
-def _load(instrument: bool) -> dict[str, object]:
-    """Import the code under test, instrumented for coverage when fuzzing with atheris."""
+def _load(instrument: bool, *, model: Path | None = None) -> dict[str, object]:
+    """Import the code under test, instrumented for coverage when fuzzing with atheris.
+
+    model: an ONNX model to load (the shipped one if None) for the ``detect-request`` target, whose checks
+    need the model's classes (a request's score floors name them); the other targets load none.
+    """
     context = contextlib.nullcontext()
     if instrument:
         import atheris
@@ -59,15 +66,18 @@ def _load(instrument: bool) -> dict[str, object]:
     with context:
         from service import errors, pcd, sweep
         from service.engine import DetectionEngine, outcome_of
-        from service.grpc_server import _RING_METHODS, _MalformedRequest, _parse_request
+        from service.grpc_server import _DetectorServicer, _MalformedRequest, _parse_request
         from service.settings import ServiceSettings
+    settings = ServiceSettings(max_points=50_000, model=model)
+    engine = DetectionEngine(settings)
     return {
         "errors": errors,
         "pcd": pcd,
         "sweep": sweep,
         "outcome_of": outcome_of,
-        "engine": DetectionEngine(ServiceSettings(max_points=50_000)),
-        "ring_methods": _RING_METHODS,
+        "engine": engine,
+        # built lazily by the detect-request target: loading a model takes seconds
+        "servicer": lambda: _DetectorServicer(engine, settings),
         "malformed": _MalformedRequest,
         "parse_request": _parse_request,
     }
@@ -123,36 +133,49 @@ def make_target(name: str, code: dict[str, object]) -> Callable[[bytes], None]:
         path = folder / f"lasernet-fuzz-{os.getpid()}.pcd"
 
         def one_input(data: bytes) -> None:
-            path.write_bytes(data)
             outcomes = []
-            for read in (
-                lambda: pcd.parse_pcd(data, max_points=max_points),  # type: ignore[attr-defined]
-                lambda: sweep_module.read_sweep(path, max_points=max_points),  # type: ignore[attr-defined]
-            ):
-                try:
-                    sweep = read()
-                except invalid as exc:
-                    refused(exc)
-                    outcomes.append(None)
-                    continue
-                check_sweep(sweep)
-                outcomes.append(sweep.points.tobytes())
+            try:
+                path.write_bytes(data)
+                for read in (
+                    lambda: pcd.parse_pcd(data, max_points=max_points),  # type: ignore[attr-defined]
+                    lambda: sweep_module.read_sweep(path, max_points=max_points),  # type: ignore[attr-defined]
+                ):
+                    try:
+                        sweep = read()
+                    except invalid as exc:
+                        refused(exc)
+                        outcomes.append(None)
+                        continue
+                    check_sweep(sweep)
+                    outcomes.append(sweep.points.tobytes())
+            finally:
+                # Removed after every input, not at exit: libFuzzer ends the process without running
+                # Python's exit handlers, which left one file per run in /dev/shm.
+                path.unlink(missing_ok=True)
             assert outcomes[0] == outcomes[1], "parse_pcd and read_sweep disagree"
 
     elif name == "detect-request":
-        parse, malformed, ring_methods = code["parse_request"], code["malformed"], code["ring_methods"]
+        parse, malformed = code["parse_request"], code["malformed"]
+        engine.load()  # type: ignore[attr-defined]
+        servicer = code["servicer"]()  # type: ignore[operator]
 
         def one_input(data: bytes) -> None:
             request = parse(data)  # type: ignore[operator]
             if isinstance(request, malformed):  # type: ignore[arg-type]
                 assert request.problem  # answered INVALID_ARGUMENT with it
+            try:
+                # What Detect and StreamDetect run before a detection slot is taken (frame id, ring
+                # method, score floors, intensity scale, fields and the length of points) ...
+                servicer._check(request)
+            except invalid as exc:
+                refused(exc)
                 return
-            if request.ring_method not in ring_methods:  # type: ignore[operator]
-                return  # refused by the servicer with INVALID_ARGUMENT before decoding
+            # ... then inside it, as the servicer's _run does.
             decode(
                 request.points,
                 fields=list(request.fields) or None,
                 intensity_scale=request.intensity_scale or 1.0,
+                max_bytes=None,
             )
 
     else:
@@ -199,6 +222,8 @@ def seeds(name: str) -> list[bytes]:
                 points=ringed.tobytes(), fields=["x", "y", "z", "intensity", "ring"], intensity_scale=1.0,
                 ring_method=pb.RING_METHOD_FIELD,
             ).SerializeToString(),
+            # score floors are checked against the model's classes before the points are decoded
+            pb.DetectRequest(points=points.tobytes(), min_scores={"vehicle": 0.3}).SerializeToString(),
         ]  # fmt: skip
     raise ValueError(f"unknown target {name!r}")
 
@@ -218,12 +243,34 @@ def _mutate(data: bytes, rnd: random.Random) -> bytes:
     return bytes(out)
 
 
-def _run_hypothesis(one_input: Callable[[bytes], None], name: str, seconds: float) -> int:
-    """The fallback without atheris: Hypothesis-driven inputs for ``seconds``; returns the inputs run."""
+def input_files(paths: list[Path]) -> list[Path]:
+    """The input files named by ``paths``: a file itself, a folder's files (a corpus), sorted by name.
+
+    Raises:
+        FileNotFoundError: a path does not exist.
+    """
+    files: list[Path] = []
+    for path in paths:
+        if path.is_dir():
+            files.extend(sorted(child for child in path.iterdir() if child.is_file()))
+        elif path.is_file():
+            files.append(path)
+        else:
+            raise FileNotFoundError(f"{path}: no such input file or corpus folder")
+    return files
+
+
+def _run_hypothesis(
+    one_input: Callable[[bytes], None], name: str, seconds: float, extra_seeds: Sequence[bytes] = ()
+) -> int:
+    """The fallback without atheris: Hypothesis-driven inputs for ``seconds``; returns the inputs run.
+
+    extra_seeds: more inputs to mutate (a corpus' files) beside the target's own seeds.
+    """
     from hypothesis import given, settings
     from hypothesis import strategies as st
 
-    starts = seeds(name)
+    starts = seeds(name) + list(extra_seeds)
     inputs = st.one_of(
         st.binary(max_size=2048),
         st.builds(
@@ -257,7 +304,14 @@ def main(argv: list[str] | None = None) -> int:
         "--engine", choices=("auto", "atheris", "hypothesis"), default="auto",
         help="auto: atheris when installed, else hypothesis",
     )  # fmt: skip
-    parser.add_argument("--seconds", type=float, default=60.0, help="run time of the hypothesis engine")
+    parser.add_argument(
+        "--seconds", type=float, default=60.0,
+        help="run time of the hypothesis engine after the input files named (0: run those only)",
+    )  # fmt: skip
+    parser.add_argument(
+        "--model", type=Path, default=None,
+        help="ONNX model of the detect-request target (its classes check score floors); default: shipped",
+    )  # fmt: skip
     args, libfuzzer_args = parser.parse_known_args(argv[1:])
 
     if args.write_seeds is not None:
@@ -279,12 +333,29 @@ def main(argv: list[str] | None = None) -> int:
             engine = "hypothesis"
         else:
             engine = "atheris"
-    code = _load(instrument=engine == "atheris")
+    if engine == "hypothesis":
+        flags = [arg for arg in libfuzzer_args if arg.startswith("-")]
+        if flags:
+            parser.error(f"{' '.join(flags)}: libFuzzer flags apply to --engine atheris only")
+        try:
+            files = input_files([Path(arg) for arg in libfuzzer_args])
+        except FileNotFoundError as exc:
+            parser.error(str(exc))
+    code = _load(instrument=engine == "atheris", model=args.model)
     one_input = make_target(args.target, code)
     if engine == "hypothesis":
         start = time.monotonic()
-        runs = _run_hypothesis(one_input, args.target, args.seconds)
-        print(f"hypothesis: {runs} inputs of {args.target} in {time.monotonic() - start:.0f} s, no failure")
+        corpus = []
+        for path in files:
+            data = path.read_bytes()
+            print(f"running {path} ({len(data)} bytes)", flush=True)
+            one_input(data)  # a failure raises with its traceback, as libFuzzer's reproduction does
+            corpus.append(data)
+        runs = _run_hypothesis(one_input, args.target, args.seconds, corpus) if args.seconds > 0 else 0
+        print(
+            f"hypothesis: {len(files)} input files and {runs} generated inputs of {args.target} "
+            f"in {time.monotonic() - start:.0f} s, no failure"
+        )
         return 0
 
     import atheris
