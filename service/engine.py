@@ -27,6 +27,7 @@ OverloadedError                503   RESOURCE_EXHAUSTED  overloaded
 NotReadyError                  503   UNAVAILABLE         unavailable
 DeadlineExceededError          504   DEADLINE_EXCEEDED   deadline_exceeded
 ClientTimeoutError             408   (REST only)         client_timeout
+ClientGoneError                499   CANCELLED           cancelled
 any other LaserNetError        500   INTERNAL            internal
 =============================  ====  ==================  =====================
 
@@ -57,6 +58,7 @@ from prometheus_client import Gauge
 from service.detection import DetectionResult
 from service.detector import Detector, DetectorSettings, default_model_path
 from service.errors import (
+    ClientGoneError,
     ClientTimeoutError,
     DeadlineExceededError,
     InvalidSweepError,
@@ -153,6 +155,8 @@ def outcome_of(exc: BaseException) -> str:
         return "unavailable"
     if isinstance(exc, ClientTimeoutError):
         return "client_timeout"
+    if isinstance(exc, ClientGoneError):
+        return "cancelled"
     if isinstance(exc, DeadlineExceededError):
         return "deadline_exceeded"
     return "internal"

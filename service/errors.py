@@ -50,6 +50,13 @@ class ClientTimeoutError(DeadlineExceededError):
     (outcome ``client_timeout``): more CPU would not have helped."""
 
 
+class ClientGoneError(ServiceError):
+    """The client went away before its answer: a REST client disconnected before its body was whole, a
+    gRPC call was cancelled before its message arrived. Nobody reads the answer (HTTP 499, nginx's "client
+    closed request", seen only in access logs; gRPC CANCELLED). Counted apart (outcome ``cancelled``), so
+    that a load balancer giving up on slow calls does not read as clients sending bad input."""
+
+
 class UnauthenticatedError(ServiceError):
     """No or an invalid API key (HTTP 401 / gRPC UNAUTHENTICATED). The message never echoes the key."""
 

@@ -92,6 +92,7 @@ from service.engine import MAX_FRAME_ID, DetectionEngine, EngineState, check_fra
 from service.errors import (
     ERROR_TYPE_KEY,
     RETRY_PUSHBACK_KEY,
+    ClientGoneError,
     DeadlineExceededError,
     InvalidSweepError,
     LaserNetError,
@@ -171,6 +172,8 @@ def status_code_of(exc: BaseException) -> grpc.StatusCode:
         return grpc.StatusCode.RESOURCE_EXHAUSTED
     if isinstance(exc, NotReadyError):
         return grpc.StatusCode.UNAVAILABLE
+    if isinstance(exc, ClientGoneError):
+        return grpc.StatusCode.CANCELLED
     if isinstance(exc, DeadlineExceededError):
         return grpc.StatusCode.DEADLINE_EXCEEDED
     return grpc.StatusCode.INTERNAL
@@ -304,12 +307,15 @@ class _StreamQueue:
         size: int,
         on_drop: Callable[[str], None],
         on_waiting: Callable[[int], None] = lambda change: None,
+        on_discard: Callable[[int], None] = lambda count: None,
     ) -> None:
         self._drop_oldest = policy == "drop-oldest"
         self._size = size
         self._on_drop = on_drop
         # Told every change (+1, −1, −n) in the frames waiting to be detected, tombstones excluded.
         self._on_waiting = on_waiting
+        # Told how many waiting frames a close discards, unanswered (tombstones excluded).
+        self._on_discard = on_discard
         self._cond = threading.Condition()
         self._entries: collections.deque[_Frame] = collections.deque()
         self._tombstones = 0
@@ -409,8 +415,10 @@ class _StreamQueue:
         """Discard the waiting frames and wake both sides for good (idempotent)."""
         with self._cond:
             self._closed = True
-            if len(self._entries) > self._tombstones:
-                self._on_waiting(self._tombstones - len(self._entries))
+            discarded = len(self._entries) - self._tombstones
+            if discarded > 0:
+                self._on_waiting(-discarded)
+                self._on_discard(discarded)
             self._entries.clear()
             self._tombstones = 0
             self._cond.notify_all()
@@ -642,8 +650,9 @@ class _DetectorServicer(pb_grpc.DetectorServicer):
             if not self._engine.ready or self._stopping:  # UNAVAILABLE comes first, as for StreamDetect
                 raise _not_ready_error(self._engine, self._stopping)
             request = _one_request(requests)
-            if request is None:
-                return pb.DetectResponse()  # the call ended first: gRPC sends nothing for it
+            if request is None:  # the call ended first: gRPC sends nothing for it
+                self._answered("Detect", who, self._unseen_outcome(context) or "cancelled", arrival)
+                return pb.DetectResponse()
             arrival = time.monotonic()  # timed from the whole message, as a unary handler saw it
             # The client's own deadline wins when it is sooner (time_remaining() is huge without one).
             deadline = min(arrival + self._settings.request_timeout_s, arrival + context.time_remaining())
@@ -663,14 +672,24 @@ class _DetectorServicer(pb_grpc.DetectorServicer):
             log.exception("Detect from %s failed", who)
             outcome, code, message = "internal", grpc.StatusCode.INTERNAL, _INTERNAL_MESSAGE
         else:
-            # Detection runs to its end once started; a client whose own deadline passed meanwhile got
-            # DEADLINE_EXCEEDED from gRPC, not this answer, and is counted as what it saw.
-            remaining = context.time_remaining()
-            outcome = "deadline_exceeded" if remaining is not None and remaining <= 0 else "ok"
-            self._answered("Detect", who, outcome, arrival, request.frame_id)
+            # Detection runs to its end once started; a client that went away meanwhile (its deadline
+            # passed, or it cancelled) never sees this answer and is counted as what it saw.
+            self._answered("Detect", who, self._unseen_outcome(context) or "ok", arrival, request.frame_id)
             return response
-        self._answered("Detect", who, outcome, arrival, getattr(request, "frame_id", ""))
+        seen = self._unseen_outcome(context) or outcome
+        self._answered("Detect", who, seen, arrival, getattr(request, "frame_id", ""))
         self._refuse(context, outcome, code, message, rid=rid)
+
+    def _unseen_outcome(self, context: grpc.ServicerContext) -> str | None:
+        """None while the call is active; once it is not, why its answer reaches nobody, as the client
+        saw it: its deadline passed (gRPC answered DEADLINE_EXCEEDED itself), the server stopped, or the
+        client cancelled."""
+        if context.is_active():
+            return None
+        remaining = context.time_remaining()
+        if remaining is not None and remaining <= 0:
+            return "deadline_exceeded"
+        return "unavailable" if self._stopping else "cancelled"
 
     # ------------------------------------------------------------------ GetModel
     def GetModel(
@@ -737,6 +756,7 @@ class _DetectorServicer(pb_grpc.DetectorServicer):
             self._settings.stream_queue_size,
             lambda frame_id: self._on_drop(peer, frame_id),
             self._metrics.waiting_frames.inc,
+            lambda count: self._on_discard(context, peer, count),
         )
         released = threading.Event()
 
@@ -791,13 +811,16 @@ class _DetectorServicer(pb_grpc.DetectorServicer):
                     error = _not_ready_error(self._engine, self._stopping)  # a drain or the server's stop
                     self._refuse(context, "unavailable", status_code_of(error), str(error))
                 try:
-                    response = self._answer(frame, queue, peer, call_deadline)
+                    response, outcome = self._answer(frame, queue, peer, call_deadline)
                 except _StreamClosed:
                     continue  # the next get() sees why
                 except NotReadyError as exc:
                     self._answered("StreamDetect", peer, "unavailable", None)
                     self._refuse(context, "unavailable", status_code_of(exc), str(exc))
-                if not context.is_active():
+                gone = self._unseen_outcome(context)
+                if outcome is not None:  # None: a dropped frame's tombstone, counted when it was dropped
+                    self._answered("StreamDetect", peer, gone or outcome, frame.arrival, frame.frame_id)
+                if gone:
                     return  # cancelled while the frame ran: nobody to answer, the call given back now
                 yield response
         finally:
@@ -806,6 +829,16 @@ class _DetectorServicer(pb_grpc.DetectorServicer):
     def _on_drop(self, who: str, frame_id: str) -> None:
         self._metrics.dropped.inc()
         self._answered("StreamDetect", who, "dropped", None, frame_id)
+
+    def _on_discard(self, context: grpc.ServicerContext, who: str, count: int) -> None:
+        """Count the frames a stream's end left waiting, never answered (not timed, as a dropped frame): the
+        server's drain or stop, or the client gone."""
+        if self._stopping or not self._engine.ready:
+            outcome = "unavailable"
+        else:
+            outcome = self._unseen_outcome(context) or "cancelled"
+        for _ in range(count):
+            self._answered("StreamDetect", who, outcome, None)
 
     def _answered(
         self, method: str, who: str, outcome: str, arrival: float | None, frame_id: str = ""
@@ -821,10 +854,10 @@ class _DetectorServicer(pb_grpc.DetectorServicer):
 
     def _answer(
         self, frame: _Frame, queue: _StreamQueue, peer: str, call_deadline: float
-    ) -> pb.DetectResponse:
+    ) -> tuple[pb.DetectResponse, str | None]:
         """The response to one stream frame, not started after its deadline: ``request_timeout_s`` after
-        its arrival or the call's own deadline, the sooner. Raises NotReadyError (the stream ends) and
-        _StreamClosed."""
+        its arrival or the call's own deadline, the sooner, and its outcome (None for a dropped frame's
+        tombstone). Raises NotReadyError (the stream ends) and _StreamClosed."""
         if frame.request is None:
             return pb.DetectResponse(
                 frame_id=frame.frame_id,
@@ -833,7 +866,7 @@ class _DetectorServicer(pb_grpc.DetectorServicer):
                 message="dropped: frames arrived faster than the server detects them, and the stream "
                 f"policy drop-oldest keeps only the newest {self._settings.stream_queue_size} waiting",
                 dropped_frames=queue.dropped,
-            )
+            ), None
         request = frame.request
         deadline = min(frame.arrival + self._settings.request_timeout_s, call_deadline)
         try:
@@ -852,16 +885,14 @@ class _DetectorServicer(pb_grpc.DetectorServicer):
             log.exception("a StreamDetect frame (%r) from %s failed", request.frame_id, peer)
             outcome, status, message = "internal", pb.FRAME_STATUS_INTERNAL, _INTERNAL_MESSAGE
         else:
-            self._answered("StreamDetect", peer, "ok", frame.arrival, request.frame_id)
-            return response
-        self._answered("StreamDetect", peer, outcome, frame.arrival, frame.frame_id)
+            return response, "ok"
         return pb.DetectResponse(
             frame_id=frame.frame_id,  # cut to MAX_FRAME_ID characters: the id may be what was refused
             timestamp_ns=request.timestamp_ns,
             status=status,
             message=message,
             dropped_frames=queue.dropped,
-        )
+        ), outcome
 
     def _wait_for_slot(self, slot: ExitStack, frame: _Frame, deadline: float, queue: _StreamQueue) -> None:
         """Enter an admission slot into ``slot``, waiting while other requests hold them all (module doc)."""

@@ -6,10 +6,16 @@ engines (tests, a process serving two models) never collide and a test sees only
 Names follow Prometheus conventions (base units: seconds, bytes; ``_total`` counters):
 
 - ``lasernet_requests_total{transport, method, outcome}``: requests (and stream frames) by result;
-  outcome is one of :data:`OUTCOMES`. A gRPC Detect whose client deadline passed while it ran counts
-  as ``deadline_exceeded``, what the client saw. Not counted: a gRPC message over
-  ``grpc_max_message_bytes``, which gRPC itself refuses (RESOURCE_EXHAUSTED) before the service sees
-  it; REST's oversize bodies (413) are counted ``invalid_argument``.
+  transport ``rest`` or ``grpc``, method the route's name (``detect`` for ``POST /v1/detect``; the v2
+  health and metadata routes, ``/metrics`` and ``/docs`` are not counted) or the gRPC method (``Detect``,
+  ``StreamDetect``; not ``GetModel`` or the health service); outcome is one of :data:`OUTCOMES`, what the
+  client saw: a gRPC call whose answer is ready after its client's deadline passed counts as
+  ``deadline_exceeded``, after its client cancelled as ``cancelled``, as do the stream frames still
+  waiting when a stream is cancelled. A dropped stream frame counts ``dropped`` when it is dropped. Not
+  counted: a gRPC message over ``grpc_max_message_bytes``, which gRPC itself refuses (RESOURCE_EXHAUSTED)
+  before the service sees it, and a call the server's ``grpc_max_concurrent_rpcs`` refuses; an HTTP
+  request the HTTP layer answers (a head over ``http_max_head_bytes``, 431, or slower than
+  ``http_head_timeout_s``, 408). REST's oversize bodies (413) are counted ``invalid_argument``.
 - ``lasernet_request_duration_seconds{transport, method, outcome}``: wall time of answered requests, server
   side, by the outcome of ``lasernet_requests_total``: a latency objective reads ``outcome="ok"``, because a
   refusal (a 503 when every slot is busy) is answered in a millisecond and would pull every percentile down
@@ -26,6 +32,8 @@ Names follow Prometheus conventions (base units: seconds, bytes; ``_total`` coun
   together (dropped frames' tombstones not counted). A stream that keeps ``stream_queue_size`` frames
   waiting is sending faster than the server detects: under the "queue" policy its sender is being held
   back, under "drop-oldest" its frames are being dropped.
+- ``lasernet_detections_total{class_name}``: detections answered, by class, after every score floor (a
+  request's own ``min_scores`` included): a class vanishing from the answers shows here.
 - ``lasernet_truncated_answers_total``: answers whose post-processing stopped at the model's
   ``max_detections`` (the list full, and more might have passed): over the OK requests, how often the
   cap, not the model, decides what is answered.
@@ -79,6 +87,7 @@ OUTCOMES = (
     "unavailable",  # 503, UNAVAILABLE: not ready or shutting down
     "deadline_exceeded",  # 504, DEADLINE_EXCEEDED: the server could not start the work in time
     "client_timeout",  # 408: the client's body did not arrive in time (its upload, not the server's load)
+    "cancelled",  # 499, CANCELLED: the client went away before its answer (nobody read it)
     "dropped",  # stream frames answered DROPPED
     "internal",  # 500, INTERNAL
 )

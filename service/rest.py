@@ -10,7 +10,7 @@ Routes (details in :func:`create_app` and the OpenAPI document at ``/docs``, ``/
 
 Every error answers ``{"error": {"code": <HTTP status>, "type": <outcome>, "message": <what is wrong>}}``
 with ``type`` the metrics outcome of the engine's error table (``invalid_argument``, ``unauthenticated``,
-``overloaded``, ``unavailable``, ``deadline_exceeded``, ``client_timeout``, ``internal``; plus
+``overloaded``, ``unavailable``, ``deadline_exceeded``, ``client_timeout``, ``cancelled``, ``internal``; plus
 ``not_found`` and ``method_not_allowed`` for routing). A client's input never answers 500.
 
 The order of checks on ``/v1/detect`` is chosen so that refusing costs as little as possible: the API
@@ -26,6 +26,7 @@ unbounded upload it has already refused.
 
 from __future__ import annotations
 
+import asyncio
 import contextlib
 import functools
 import json
@@ -62,6 +63,7 @@ from service.engine import (
     outcome_of,
 )
 from service.errors import (
+    ClientGoneError,
     ClientTimeoutError,
     DeadlineExceededError,
     InvalidSweepError,
@@ -112,6 +114,7 @@ _HTTP_STATUS: tuple[tuple[type[LaserNetError], int], ...] = (
     (OverloadedError, 503),
     (NotReadyError, 503),
     (ClientTimeoutError, 408),  # RequestBodyTimeoutError
+    (ClientGoneError, 499),  # nobody reads it: for the access log
     (DeadlineExceededError, 504),
 )
 
@@ -286,7 +289,8 @@ class ErrorBody(BaseModel):
     code: int = Field(description="the HTTP status")
     type: str = Field(
         description="the error's family: invalid_argument, unauthenticated, overloaded, unavailable, "
-        "deadline_exceeded, client_timeout (408), internal, not_found, method_not_allowed"
+        "deadline_exceeded, client_timeout (408), cancelled (499, the client gone), internal, not_found, "
+        "method_not_allowed"
     )
     message: str = Field(description="what is wrong and, where possible, how to fix it")
     request_id: str = Field(
@@ -548,6 +552,20 @@ class _CountedRoute(_Route):
             except StarletteHTTPException as exc:
                 outcome = _outcome_of_status(exc.status_code)
                 raise
+            except asyncio.CancelledError:
+                engine = getattr(request.state, "engine", None) or request.app.state.engine
+                if engine.state is not EngineState.DRAINING:
+                    raise  # not the shutdown's: not ours to end
+                # uvicorn cancels what outlives its graceful shutdown, and would answer 500 with a traceback
+                # for a request the drain did not wait for: the client is owed the drain's 503, which it
+                # retries elsewhere. The cancel is taken back so that the answer can be sent.
+                asyncio.current_task().uncancel()
+                outcome = "unavailable"
+                return _error_response(
+                    request, 503, outcome,
+                    "the server stopped before this request's detection ended (shutdown_grace_s ran out); "
+                    "retry on another replica", {"Retry-After": "1"},
+                )  # fmt: skip
             finally:
                 engine = getattr(request.state, "engine", None) or request.app.state.engine
                 seconds = time.monotonic() - arrival
@@ -944,7 +962,9 @@ async def _read_body(request: Request, limit: int, deadline: float, timeout_s: f
             f"the body did not arrive within request_timeout_s={timeout_s} s ({received} bytes received)"
         ) from None
     except ClientDisconnect:
-        raise InvalidSweepError("the client disconnected before the body was complete") from None
+        raise ClientGoneError(
+            f"the client disconnected before the body was complete ({received} bytes received)"
+        ) from None
     if filled is not None and received < len(filled):
         raise InvalidSweepError(
             f"the body ended after {received} of the {len(filled)} bytes its Content-Length declares"

@@ -402,6 +402,25 @@ def test_a_detect_whose_client_deadline_passed_while_it_ran_counts_as_deadline_e
     assert requests_total(engine, "Detect", "ok") == 1
 
 
+def test_a_detect_whose_client_cancelled_while_it_ran_counts_as_cancelled_not_ok(
+    detector: Detector, points: bytes
+) -> None:
+    """Nobody received the answer: a success-rate metric counting it ok would hide a client giving up."""
+    engine = ready_engine(detector, GatedEngine)
+    with serving(engine) as server, grpc.insecure_channel(target(server)) as channel:
+        stub = pb_grpc.DetectorStub(channel)
+        abandoned = stub.Detect.future(pb.DetectRequest(points=points), timeout=WAIT_S)
+        engine.wait_entered()
+        abandoned.cancel()
+        # the server has seen the cancel (gRPC has terminated the call) before the detection returns
+        wait_until(lambda: server._servicer._rpcs == 0, "the server to see the cancel")
+        engine.gate.set()
+        wait_until(lambda: requests_total(engine, "Detect", "cancelled") == 1, "the cancelled call counted")
+        assert stub.Detect(pb.DetectRequest(points=points), timeout=WAIT_S).status == pb.FRAME_STATUS_OK
+    assert requests_total(engine, "Detect", "ok") == 1
+    assert requests_total(engine, "Detect", "cancelled") == 1
+
+
 def test_detect_beyond_max_in_flight_is_resource_exhausted_at_once(detector: Detector, points: bytes) -> None:
     engine = ready_engine(detector, GatedEngine, max_in_flight=1)
     with serving(engine) as server, grpc.insecure_channel(target(server)) as channel:
@@ -590,6 +609,8 @@ def test_a_detect_call_without_a_message_is_invalid_argument_and_one_cancelled_b
         call.cancel()
         wait_until(lambda: server._servicer._rpcs == 0, "the cancelled call to be let go")
         waiting.close()
+        wait_until(lambda: requests_total(engine, "Detect", "cancelled") == 1, "the cancelled call counted")
+        assert requests_total(engine, "Detect", "invalid_argument") == 1  # the call that sent none
         small = np.frombuffer(points, "<f4").reshape(-1, 4)[:500].tobytes()
         answer = pb_grpc.DetectorStub(channel).Detect(pb.DetectRequest(points=small), timeout=WAIT_S)
         assert answer.status == pb.FRAME_STATUS_OK
@@ -938,13 +959,22 @@ def test_client_that_goes_away_mid_stream_leaves_nothing_behind(
         if how == "cancel while idle":
             engine.gate.set()
             assert [next(responses).status for _ in range(2)] == [pb.FRAME_STATUS_OK] * 2
+        else:  # frame 1 read and waiting behind frame 0
+            wait_until(lambda: sample(engine, "lasernet_stream_waiting_frames") == 1, "frame 1 to wait")
         assert sample(engine, "lasernet_open_streams") == 1
         if how == "close the channel":
             channel.close()
         else:
             responses.cancel()
+        wait_until(lambda: server._servicer._rpcs == 0, "the server to see the call end")
         engine.gate.set()
         wait_until(lambda: engine.in_flight == 0, "in-flight detections to end")
+        # what nobody received is counted so: frame 0 detected after the client went, frame 1 never
+        answered = 2 if how == "cancel while idle" else 0
+        wait_until(
+            lambda: requests_total(engine, "StreamDetect", "cancelled") == 2 - answered, "frames counted"
+        )
+        assert requests_total(engine, "StreamDetect", "ok") == answered
         wait_until(lambda: sample(engine, "lasernet_open_streams") == 0, "open_streams back to 0")
         wait_until(lambda: readers_alive() == 0, "the reader thread to end")
         channel.close()

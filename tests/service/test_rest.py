@@ -622,6 +622,30 @@ def test_a_body_slower_than_the_deadline_answers_408(detector: Detector, small_b
         assert_serves(url, small_bytes)
 
 
+@pytest.mark.kitti
+def test_a_client_gone_before_its_body_is_whole_counts_as_cancelled(
+    detector: Detector, small_bytes: bytes
+) -> None:
+    """A load balancer that gives up on an upload is not a client sending bad input: counted apart, and
+    the server serves on."""
+    with running_server(create_app(engine=make_engine(detector))) as url:
+        host, port = url.removeprefix("http://").split(":")
+        with socket.create_connection((host, int(port)), timeout=10) as sock:
+            head = (
+                f"POST /v1/detect HTTP/1.1\r\nHost: {host}\r\nContent-Type: application/octet-stream\r\n"
+                f"Content-Length: {len(small_bytes)}\r\n\r\n"
+            )
+            sock.sendall(head.encode() + small_bytes[:1600])
+            time.sleep(0.2)  # the server is reading the body
+        deadline = time.monotonic() + 10
+        while requests_count(metric_samples(url), "cancelled") == 0 and time.monotonic() < deadline:
+            time.sleep(0.02)
+        samples = metric_samples(url)
+        assert requests_count(samples, "cancelled") == 1
+        assert requests_count(samples, "invalid_argument") == 0
+        assert_serves(url, small_bytes)
+
+
 @contextmanager
 def stalled_upload(url: str, declared: int = 16_000) -> Iterator[socket.socket]:
     """A client that sends a detect request's headers and 16 bytes of its body, then nothing more."""

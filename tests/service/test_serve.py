@@ -918,13 +918,28 @@ def test_an_embedded_service_returns_from_run_with_a_detection_past_the_grace(
     try:
         data = simulated_sweep.points.astype("<f4").tobytes()
         base = f"http://127.0.0.1:{service.http_port}"
-        threading.Thread(
-            target=lambda: httpx.post(f"{base}/v1/detect", content=data, timeout=30), daemon=True
-        ).start()
+        answers: list[httpx.Response] = []
+        client = threading.Thread(
+            target=lambda: answers.append(httpx.post(f"{base}/v1/detect", content=data, timeout=30)),
+            daemon=True,
+        )
+        client.start()
         assert engine.entered.wait(10)
         service.shutdown()
         runner.join(20)
         assert not runner.is_alive() and status == [0] and service.abandoned
+        # the request cut by the stop is told to go elsewhere (uvicorn's cancel answered 500 with a
+        # traceback), and counted so
+        client.join(10)
+        assert [a.status_code for a in answers] == [503]
+        assert answers[0].json()["error"]["type"] == "unavailable" and "Retry-After" in answers[0].headers
+        counts = {
+            outcome: engine.metrics.registry.get_sample_value(
+                "lasernet_requests_total", {"transport": "rest", "method": "detect", "outcome": outcome}
+            )
+            for outcome in ("unavailable", "internal")
+        }
+        assert counts == {"unavailable": 1.0, "internal": None}
     finally:
         engine.gate.set()
         if runner.is_alive():
