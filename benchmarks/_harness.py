@@ -78,14 +78,33 @@ def add_model_data_frames(parser: argparse.ArgumentParser, *, frames: int = 200)
     parser.add_argument("--frames", type=int, default=frames, help=f"the first N frames (default {frames})")
 
 
-def load_first_frames(parser: argparse.ArgumentParser, args: argparse.Namespace) -> list:
-    """The first ``args.frames`` frames of ``args.data`` (sim-val is generated once, cached), after the
-    checks of :func:`add_model_data_frames`'s arguments (``parser.error`` on a bad one)."""
-    if args.frames < 1:
-        parser.error("--frames must be ≥ 1")
-    for model in args.model:
+def check_models(parser: argparse.ArgumentParser, models: list[Path], *, needs_sigma: bool = False) -> None:
+    """``parser.error`` (one line, exit 2) for a model that is not a file or does not load (a bad file, a
+    runtime too old for it), or, with ``needs_sigma``, predicts no σ: before the frames, which may take
+    minutes to simulate, and before any report, instead of a traceback part way."""
+    from service.detector import Detector, DetectorSettings
+    from service.errors import ModelError
+
+    for model in models:
         if not model.is_file():
             parser.error(f"{model} is not a file")
+        try:
+            detector = Detector(model, settings=DetectorSettings(warmup=False))
+        except ModelError as exc:
+            parser.error(str(exc))
+        if needs_sigma and detector.postprocess_config.mean_only:
+            parser.error(f"{model} is a mean-only model (its network predicts no σ): it has no σ to score")
+
+
+def load_first_frames(
+    parser: argparse.ArgumentParser, args: argparse.Namespace, *, needs_sigma: bool = False
+) -> list:
+    """The first ``args.frames`` frames of ``args.data`` (sim-val is generated once, cached), after the
+    checks of :func:`add_model_data_frames`'s arguments and :func:`check_models` (``parser.error`` on a
+    bad one)."""
+    if args.frames < 1:
+        parser.error("--frames must be ≥ 1")
+    check_models(parser, args.model, needs_sigma=needs_sigma)
     from model_export.data.kitti import KittiDataset
     from model_export.kitti_results import evaluation_data
 
@@ -107,6 +126,8 @@ def models_on_first_frames(
     description: str,
     what: str,
     add_arguments: Callable[[argparse.ArgumentParser], None] | None = None,
+    *,
+    needs_sigma: bool = False,
 ) -> tuple[argparse.Namespace, list]:
     """The start of a script that scores models side by side: its arguments (``--model`` / ``--data`` /
     ``--frames``, :func:`add_model_data_frames`, and those ``add_arguments`` adds), the frames
@@ -116,17 +137,22 @@ def models_on_first_frames(
     if add_arguments is not None:
         add_arguments(parser)
     args = parser.parse_args(argv)
-    frames = load_first_frames(parser, args)
+    frames = load_first_frames(parser, args, needs_sigma=needs_sigma)
     print(frames_header(what, len(frames), args.data) + "\n")
     return args, frames
 
 
 def report_each_model(
-    argv: list[str] | None, description: str, what: str, report: Callable[[Path, list], str]
+    argv: list[str] | None,
+    description: str,
+    what: str,
+    report: Callable[[Path, list], str],
+    *,
+    needs_sigma: bool = False,
 ) -> int:
     """The ``main`` of a script that scores models side by side (:func:`models_on_first_frames`), then
     ``report(model, frames)`` of each model in turn, a blank line after each. Returns the exit status (0)."""
-    args, frames = models_on_first_frames(argv, description, what)
+    args, frames = models_on_first_frames(argv, description, what, needs_sigma=needs_sigma)
     for model in args.model:
         print(report(model, frames))
         print()

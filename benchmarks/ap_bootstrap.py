@@ -47,6 +47,7 @@ Usage: ``python benchmarks/ap_bootstrap.py --model A.onnx [--model B.onnx] [--va
 from __future__ import annotations
 
 import argparse
+import math
 import shlex
 import sys
 from collections.abc import Sequence
@@ -178,10 +179,15 @@ def table(
     """full: [M, C] AP on all frames; boot: [S, M, C]. Figures in AP points (×100). Each model after the
     first gets its Δ to the first model, or with ``against="previous"`` to the model before it. A resample
     in which a class has no object (AP NaN) is left out of that class's intervals and of the mean's, and
-    counted under the table."""
+    counted under the table. A class without an object in all the frames (AP NaN for every model) is left
+    out of the mean, and said so."""
     columns = [*classes, "mean"]
-    full = np.concatenate([full, full.mean(axis=1, keepdims=True)], axis=1) * 100
-    boot = np.concatenate([boot, boot.mean(axis=2, keepdims=True)], axis=2) * 100
+    present = ~np.isnan(full).all(axis=0)  # the same frames for every model: all NaN or none
+    absent = [c for c, p in zip(classes, present, strict=True) if not p]
+    mean_full = full[:, present].mean(axis=1, keepdims=True) if present.any() else full[:, :1] * np.nan
+    mean_boot = boot[:, :, present].mean(axis=2, keepdims=True) if present.any() else boot[:, :, :1] * np.nan
+    full = np.concatenate([full, mean_full], axis=1) * 100
+    boot = np.concatenate([boot, mean_boot], axis=2) * 100
     lines = [
         "| model | " + " | ".join(f"{c}: AP@40 [90 % interval]" for c in columns) + " |",
         "|---|" + "---:|" * len(columns),
@@ -198,19 +204,34 @@ def table(
                 kept = diff[~np.isnan(diff)]
                 above = float(np.mean(kept > 0)) if kept.size else float("nan")
                 delta = full[m, c] - full[ref, c]
-                cell += f"; Δ {delta:+.2f} [{d_low:+.2f}, {d_high:+.2f}], above in {above:.0%}"
+                cell += f"; Δ {delta:+.2f} [{d_low:+.2f}, {d_high:+.2f}], above in {share(above)}"
                 # A tie is not "above", but neither is it below: said apart, so that two rows that score
                 # alike (a variant that changes nothing) do not read as one always worse.
                 tied = float(np.mean(kept == 0)) if kept.size else 0.0
                 if tied > 0:
-                    cell += f", tied in {tied:.0%}" if tied >= 0.005 else ", tied in <1%"
+                    cell += f", tied in {share(tied)}"
             cells.append(cell)
         lines.append(f"| {name} | " + " | ".join(cells) + " |")
     empty = np.isnan(boot[:, 0, : len(classes)]).sum(axis=0)
     if empty.any():
         counts = ", ".join(f"{c} {n}" for c, n in zip(classes, empty, strict=True) if n)
         lines.append(f"\nresamples without an object of a class, left out of its intervals: {counts}")
+    if absent:
+        kept_classes = ", ".join(c for c, p in zip(classes, present, strict=True) if p) or "no class"
+        lines.append(f"\nno {', '.join(absent)} in these frames: the mean is over {kept_classes}")
     return "\n".join(lines)
+
+
+def share(fraction: float) -> str:
+    """A share of resamples as a percentage that never rounds to all or none when it is not: 0.3 % is
+    "<1%", 99.7 % is ">99%" (NaN: "n/a")."""
+    if math.isnan(fraction):
+        return "n/a"
+    if 0 < fraction < 0.005:
+        return "<1%"
+    if 0.995 <= fraction < 1:
+        return ">99%"
+    return f"{fraction:.0%}"
 
 
 def frame_detections(

@@ -4,8 +4,9 @@ Training flips half its samples (or, with ``augment.paired_flip``, every frame c
 a trained network should classify a pixel of a scene as it classifies the same pixel of the scene
 mirrored. It need not exactly: its width convolutions of stride 2 see the columns of a mirrored image in
 the other phase, and the same is true of an image shifted by one column. This script measures both, on
-simulated training-split frames no run here trained on (data seed ``--seed``, default 7; runs use 0, 3
-and 5), with the checkpoint's own range image and in eval mode:
+simulated training-split frames no run here trained on (data seed ``--seed``, default 7; the runs in
+models/README.md and BENCHMARKS.md used seeds 0 to 5 and 8, the shipped model's 0, 2 and 3), with the
+checkpoint's own range image and in eval mode:
 
 - for each frame and each transform T (the mirror, the mirror then a one-column shift either way, and
   shifts of ``--shifts`` columns), the network's class probabilities on T(image), taken back through

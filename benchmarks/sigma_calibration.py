@@ -191,7 +191,7 @@ def report(model: Path, frames: list) -> str:
 
 
 def main(argv: list[str] | None = None) -> int:
-    return report_each_model(argv, __doc__.splitlines()[0], "σ calibration", report)
+    return report_each_model(argv, __doc__.splitlines()[0], "σ calibration", report, needs_sigma=True)
 
 
 if __name__ == "__main__":

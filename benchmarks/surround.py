@@ -35,7 +35,7 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from _harness import frames_header
+from _harness import check_models, frames_header
 
 ROOT = Path(__file__).resolve().parents[1]
 QUARTER_NAMES = ("front", "left", "back", "right")
@@ -144,9 +144,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     models = args.model or [ROOT / "models" / "lasernet.onnx"]
     if args.frames < 1 or args.repeats < 1:
         parser.error("--frames and --repeats must be >= 1")
-    for path in (*models, *([args.sweep] if args.sweep else [])):
-        if not path.is_file():
-            parser.error(f"{path} is not a file")
+    if args.sweep is not None and not args.sweep.is_file():
+        parser.error(f"{args.sweep} is not a file")
+    check_models(parser, models)  # before the frames are cast
 
     from model_export.data.kitti import KittiDataset
     from model_export.data.simulator import SIM_DEV, SIM_VAL, ensure_sim_val

@@ -269,3 +269,23 @@ def test_the_flip_averaged_row_runs_the_first_model_on_each_image_and_its_mirror
     # each variant post-processes the flip-averaged outputs: the model's own setting scores as its row,
     # a threshold no pixel passes scores nothing
     assert vehicle[4] == vehicle[3] and vehicle[5] == 0.0, vehicle
+
+
+def test_shares_that_are_not_all_or_none_never_round_to_all_or_none(boot):
+    full = np.array([[0.5], [0.6]])
+    draws = np.tile(full, (1000, 1, 1)).astype(float)
+    draws[:3, 1, 0] = 0.4  # below in 3 of 1000 resamples: above in 99.7 %
+    assert "above in >99% |" in boot.table(["a", "b"], ["car"], full, draws).splitlines()[3]
+    draws[:, 1, 0] = 0.4
+    draws[:3, 1, 0] = 0.6  # above in 3 of 1000: 0.3 %
+    assert "above in <1% |" in boot.table(["a", "b"], ["car"], full, draws).splitlines()[3]
+    assert [boot.share(x) for x in (0.0, 1.0, 0.5, float("nan"))] == ["0%", "100%", "50%", "n/a"]
+
+
+def test_a_class_without_any_object_is_left_out_of_the_mean_and_said_so(boot):
+    full = np.array([[0.5, 0.2, np.nan], [0.6, 0.1, np.nan]])
+    draws = np.tile(full, (10, 1, 1)).astype(float)
+    text = boot.table(["a", "b"], ["car", "walker", "bike"], full, draws)
+    rows = text.splitlines()
+    assert rows[2].endswith("| 35.00 [35.00, 35.00] |")  # the mean of car and walker, not NaN
+    assert "no bike in these frames: the mean is over car, walker" in text

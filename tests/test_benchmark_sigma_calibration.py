@@ -103,3 +103,26 @@ def test_the_script_runs_on_a_small_model(sigcal, tmp_path, capsys, monkeypatch)
         sigcal.main(["--model", str(tmp_path / "missing.onnx")])
     with pytest.raises(SystemExit):
         sigcal.main(["--model", str(model), "--frames", "0"])
+
+
+def test_models_it_cannot_score_are_refused_in_one_line_before_any_frame(
+    sigcal, tmp_path, capsys, monkeypatch
+):
+    """A file that is no model, or a mean-only model (no σ to score): exit 2 naming it, before the frames
+    are simulated (minutes for sim-val), not a traceback after them."""
+    pytest.importorskip("torch")
+    from model_export.export import export_onnx
+    from tests.model_fixtures import tiny_model
+
+    monkeypatch.setenv("LASERNET_CACHE_DIR", str(tmp_path / "cache"))
+    junk = tmp_path / "junk.onnx"
+    junk.write_bytes(b"not a model")
+    mean_only = tmp_path / "mean-only.onnx"
+    export_onnx(tiny_model(predict_sigma=False), mean_only)
+    for model, message in ((junk, "is not a loadable ONNX model"), (mean_only, "is a mean-only model")):
+        with pytest.raises(SystemExit) as exit_info:
+            sigcal.main(["--model", str(model), "--frames", "2"])
+        assert exit_info.value.code == 2
+        err = capsys.readouterr().err
+        assert str(model) in err and message in err and "Traceback" not in err
+    assert not (tmp_path / "cache").exists()  # refused before sim-val was generated
