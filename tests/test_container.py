@@ -269,3 +269,18 @@ def _healthcheck(container: tuple[str, Path]) -> list[str]:
     config = json.loads(_buildah("inspect", "--type", "container", name).stdout)["Docker"]["config"]
     kind, *rest = config["Healthcheck"]["Test"]
     return ["/bin/sh", "-c", rest[0]] if kind == "CMD-SHELL" else rest
+
+
+def test_run_refuses_an_image_that_is_not_here_with_how_to_build_it() -> None:
+    """``buildah from`` of a missing local image would go to a registry (none reachable from here) and fail
+    with a pull error; run.py says which image is missing and the command that builds it."""
+    if shutil.which("buildah") is None or os.geteuid() != 0:
+        pytest.skip("needs buildah and root (apt-get install -y buildah, as .ci/run does)")
+    tag = f"missing-{uuid.uuid4().hex[:10]}"
+    result = subprocess.run(
+        [sys.executable, str(REPO / "scripts" / "container" / "run.py"), "--tag", tag, "--", "true"],
+        capture_output=True, text=True, timeout=120, check=False, cwd="/",
+    )  # fmt: skip
+    assert result.returncode == 1
+    assert f"no image localhost/lasernet:{tag} here" in result.stderr
+    assert f"scripts/container/build.py --tag {tag}" in result.stderr

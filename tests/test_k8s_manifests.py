@@ -9,6 +9,7 @@ kubernetes-validate carries the Kubernetes JSON schemas in the package, so nothi
 from __future__ import annotations
 
 import copy
+import os
 import re
 import shutil
 import socket
@@ -229,6 +230,35 @@ def test_resources_and_shutdown_grace() -> None:
     pre_stop = float(command[1])
     assert 1 <= pre_stop <= 15
     assert deployment["spec"]["template"]["spec"]["terminationGracePeriodSeconds"] > pre_stop + grace
+
+
+def test_every_lasernet_variable_is_a_setting_and_the_settings_take_its_value(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    """The settings ignore variables they do not know (other tools share the prefix), so a misspelt name in
+    the manifest (LASERNET_SHUTDOWN_GRACE for LASERNET_SHUTDOWN_GRACE_S) would silently run the default:
+    each name the Deployment sets, the API-keys component's included, is a setting, and its value parses."""
+    from pydantic import TypeAdapter
+
+    from service.settings import ENV_PREFIX, ServiceSettings
+
+    known = {ENV_PREFIX + name.upper() for name in ServiceSettings.model_fields}
+    for deployment in (one("Deployment"), with_api_keys(one("Deployment"))):
+        variables = {name: value for name, value in env(deployment).items() if name.startswith(ENV_PREFIX)}
+        assert variables, "the Deployment sets no LASERNET_ variable"
+        assert not set(variables) - known, f"not settings: {sorted(set(variables) - known)}"
+    for name in list(os.environ):
+        if name.startswith(ENV_PREFIX):
+            monkeypatch.delenv(name)
+    values = {name: value for name, value in env(one("Deployment")).items() if name.startswith(ENV_PREFIX)}
+    for name, value in values.items():
+        assert value is not None, f"{name}: a literal value expected in the base Deployment"
+        monkeypatch.setenv(name, value)
+    settings = ServiceSettings()  # the manifest's values validate
+    for name, value in values.items():
+        field = name.removeprefix(ENV_PREFIX).lower()
+        expected = TypeAdapter(ServiceSettings.model_fields[field].annotation).validate_python(value)
+        assert getattr(settings, field) == expected, f"{name}={value!r} was not what the settings took"
 
 
 def test_the_pod_runs_unprivileged_as_the_images_user() -> None:

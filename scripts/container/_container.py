@@ -46,20 +46,27 @@ def require(*tools: str) -> None:
 
 
 def buildah(*args: str, capture: bool = False, check: bool = True) -> subprocess.CompletedProcess[str]:
-    return run(["buildah", *STORAGE, *args], capture=capture, check=check)
+    # named by its subcommand in a failure ("buildah from failed"), not by the storage option before it
+    return run(["buildah", *STORAGE, *args], capture=capture, check=check, what=f"buildah {args[0]}")
 
 
 def run(
-    command: Sequence[str], *, capture: bool = False, check: bool = True, **kwargs: object
+    command: Sequence[str],
+    *,
+    capture: bool = False,
+    check: bool = True,
+    what: str | None = None,
+    **kwargs: object,
 ) -> subprocess.CompletedProcess[str]:
-    """``command``, echoed first; its output streams through unless ``capture``."""
+    """``command``, echoed first; its output streams through unless ``capture``. A failure with ``check``
+    is a ContainerError naming ``what`` (default: the command's first two words) and, when captured, what
+    the command wrote to stderr."""
     print("+", " ".join(command), file=sys.stderr, flush=True)
     result = subprocess.run(list(command), capture_output=capture, text=True, check=False, **kwargs)
     if check and result.returncode != 0:
         detail = f":\n{result.stderr.strip()}" if capture and result.stderr else ""
-        raise ContainerError(
-            f"{command[0]} {command[1] if len(command) > 1 else ''} failed (exit {result.returncode}){detail}"
-        )
+        name = what or " ".join(command[:2])
+        raise ContainerError(f"{name} failed (exit {result.returncode}){detail}")
     return result
 
 

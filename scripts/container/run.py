@@ -44,8 +44,14 @@ def main(argv: list[str] | None = None) -> int:
     name = f"lasernet-run-{os.getpid()}"
     try:
         _container.require("buildah")
+        if not _container.image_exists(image):
+            # ``buildah from`` would look for it in a registry (this machine reaches none) and fail later
+            raise ContainerError(
+                f"no image {image} here: build it with python3 scripts/container/build.py"
+                + ("" if args.image else f" --tag {args.tag}")
+            )
         command = command or image_command(image)
-        _container.buildah("from", "--name", name, image, capture=True)
+        _container.buildah("from", "--pull=never", "--name", name, image, capture=True)
     except ContainerError as exc:
         print(f"run: error: {exc}", file=sys.stderr)
         return 1
