@@ -8,24 +8,46 @@ limits). The body limits (``max_body_bytes``, ``max_uploads``, ``request_timeout
 apply only once the head is complete and the app runs. :func:`bounded_httptools` makes uvicorn's protocol
 refuse a head longer than ``max_head_bytes`` (431, connection closed) or slower than ``head_timeout_s``
 (408, connection closed; a connection that sends nothing in that time is closed without an answer).
+Its refusals and uvicorn's own per-request warnings (a request line httptools cannot parse, answered 400; an
+upgrade it does not support) are logged with the peer, within one budget of 20 lines a minute: any client can
+cause them at will.
 
 h11, the pure-Python parser (``http_parser = "h11"``), bounds the head itself
 (``h11_max_incomplete_event_size``, which :class:`service.server.ServiceProcess` sets to the same
-``max_head_bytes``); its head has no time limit here.
+``max_head_bytes``); its head has no time limit here, and its warnings are uvicorn's, unbudgeted.
 """
 
 from __future__ import annotations
 
 import asyncio
 import logging
+from typing import Any
 
 from uvicorn.protocols.http.httptools_impl import HttpToolsProtocol
 
-from service.log_budget import LogBudget
+from service.log_budget import LogBudget, held_back_note
 
 __all__ = ["bounded_httptools"]
 
 log = logging.getLogger("lasernet.rest")
+
+
+class _BudgetedWarnings:
+    """A connection's uvicorn logger whose warnings (each malformed request, each upgrade request it does
+    not support: lines any client can cause at will) go through ``budget``, with the peer named; every
+    other call passes to the logger as it is."""
+
+    def __init__(self, logger: logging.Logger, budget: LogBudget, peer: str) -> None:
+        self._logger, self._budget, self._peer = logger, budget, peer
+
+    def warning(self, message: object, *args: object, **kwargs: Any) -> None:
+        held = self._budget.take()
+        if held is not None:
+            text = str(message) % args if args else str(message)
+            self._logger.warning("REST: %s (from %s)%s", text, self._peer, held_back_note(held), **kwargs)
+
+    def __getattr__(self, name: str) -> object:
+        return getattr(self._logger, name)
 
 
 def _reason(status: int) -> bytes:
@@ -42,7 +64,8 @@ def bounded_httptools(max_head_bytes: int, head_timeout_s: float) -> type[asynci
         raise ValueError(
             f"need max_head_bytes >= 1 and head_timeout_s > 0, got {max_head_bytes}, {head_timeout_s}"
         )
-    budget = LogBudget(lines=20, interval_s=60.0)  # a client can cause these at will
+    # a client can cause these at will: the refusals here and uvicorn's warnings share one budget
+    budget = LogBudget(lines=20, interval_s=60.0)
 
     class BoundedHttpToolsProtocol(HttpToolsProtocol):
         _in_head = False
@@ -52,6 +75,10 @@ def bounded_httptools(max_head_bytes: int, head_timeout_s: float) -> type[asynci
 
         def connection_made(self, transport: asyncio.Transport) -> None:  # type: ignore[override]
             super().connection_made(transport)
+            peer = "%s:%d" % self.client if self.client else "a client"  # noqa: UP031 (uvicorn's form)
+            # uvicorn warns once per bad request line ("Invalid HTTP request received.") or upgrade: a
+            # scanner's garbage filled the log at one line per request
+            self.logger = _BudgetedWarnings(self.logger, budget, peer)  # type: ignore[assignment]
             self._begin_head(seen=False)
 
         def connection_lost(self, exc: Exception | None) -> None:

@@ -210,6 +210,25 @@ def test_a_request_head_too_long_or_too_slow_is_refused_and_the_server_goes_on(
         assert "refused 127.0.0.1:" in text and "(431)" in text and "(408)" in text
 
 
+def test_garbage_requests_are_answered_400_and_logged_within_the_budget(tiny_model_path):
+    """uvicorn logs a WARNING for every request line it cannot parse: a scanner sending garbage wrote one
+    line per request. They share the REST refusals' budget (20 a minute), name the peer, and the server
+    goes on serving."""
+    args = ("--model", str(tiny_model_path), "--http-port", "0", "--grpc-port", "0")
+    with _running(*args, env={"LASERNET_HTTP_PARSER": "httptools"}) as (process, log, http_port, _):
+        base = f"http://127.0.0.1:{http_port}"
+        _wait_ready(base)
+        for _ in range(60):
+            answer, _ = _exchange(http_port, b"\x16\x03\x01 not HTTP at all\r\n\r\n")
+            assert answer.startswith(b"HTTP/1.1 400 "), answer[:200]
+        assert httpx.get(f"{base}/v2/health/live", timeout=10).status_code == 200
+        process.send_signal(signal.SIGTERM)
+        assert process.wait(timeout=30) == 0, "".join(log)
+    lines = [line for line in log if "Invalid HTTP request received" in line]
+    assert 1 <= len(lines) <= 20, "".join(log)
+    assert all("(from 127.0.0.1:" in line for line in lines), lines[0]
+
+
 def test_the_listening_line_brackets_an_ipv6_host(tiny_model_path):
     """``http://::1:8000`` is no URL and ``::1:50051`` no gRPC target: the line a user copies from."""
     import socket
