@@ -167,18 +167,19 @@ class SentFrame:
 class StreamBrokenError(ClientError):
     """A stream ended before every sent frame was answered (server restart, network loss, ...).
 
-    answered: responses received before the break. unanswered: the frames sent but never answered, in
-    order (their fate is unknown: count them lost); empty when the server ended the stream by its own
-    refusal (overloaded, draining, not ready), which leaves no frame it read unanswered: the frames it
-    did not answer were never detected, and are in ``unsent`` instead (``returned`` says how many).
-    refused: the results of frames this client refused to send (``local``) that sat behind unanswered
-    ones, so were not yielded; each has its ``seq``, so a caller can report them among the unanswered in
-    stream order. unsent: frames already taken from the caller's iterable but not sent (or returned), in
-    order, as the caller gave them; a caller that reconnects sends these first. late: when the break came
-    while the stream's sender was still inside the caller's iterable (a slow read), a Future of the frame
-    it is taking (None: the iterable ended; its exception, if it raised): the caller must not draw from
-    the iterable again before it is done, and sends its frame after ``unsent``. request_id: the stream's
-    ``x-request-id``, which the server's log lines about it name.
+        answered: responses received before the break. unanswered: the frames sent but never answered, in
+        order (their fate is unknown: count them lost); empty when the server ended the stream by its own
+        refusal (overloaded, draining, not ready), which leaves no frame it read unanswered: the frames it
+        did not answer were never detected, and are in ``unsent`` instead (``returned`` says how many).
+        refused: the results of frames this client refused to send (``local``) that sat behind unanswered
+        ones, so were not yielded; each has its ``seq``, so a caller can report them among the unanswered in
+        stream order. unsent: frames already taken from the caller's iterable but not sent (or returned), in
+        order, as the caller gave them; a caller that reconnects sends these first (after ``retry_after_s``, the
+    server's pushback with its refusal, when it sent one). late: when the break came
+        while the stream's sender was still inside the caller's iterable (a slow read), a Future of the frame
+        it is taking (None: the iterable ended; its exception, if it raised): the caller must not draw from
+        the iterable again before it is done, and sends its frame after ``unsent``. request_id: the stream's
+        ``x-request-id``, which the server's log lines about it name.
     """
 
     def __init__(
@@ -195,6 +196,8 @@ class StreamBrokenError(ClientError):
         error_type: str = "",
         request_id: str = "",
         returned: int = 0,
+        retry_after_s: float | None = None,
+        retry_refused: bool = False,
     ) -> None:
         self.answered = answered
         self.unanswered = unanswered
@@ -215,6 +218,8 @@ class StreamBrokenError(ClientError):
             f"the stream to {target} broke ({code.name}: {_one_line(details)}) after {answered} answers; "
             + fate,
             error_type=error_type,
+            retry_after_s=retry_after_s,
+            retry_refused=retry_refused,
         )
 
 
@@ -1009,10 +1014,11 @@ def stream_sweeps(
     # The server's answers with the time each arrived (the round trip ends there, not when yielded).
     responses: collections.deque[tuple[detector_pb2.DetectResponse, float]] = collections.deque()
     # taking: the sender is inside next(source); late: the Future a break leaves for what it takes then;
-    # half_closed: every frame taken went to gRPC, then the end of the requests
+    # half_closed: every frame taken went to gRPC, then the end of the requests; pushback: the server's
+    # retry pushback with its error (seconds or None, and whether it said not to retry)
     state: dict[str, Any] = {
         "stopped": False, "held": None, "error": None, "seq": 0, "ended": None,
-        "taking": False, "late": None, "half_closed": False,
+        "taking": False, "late": None, "half_closed": False, "pushback": (None, False),
     }  # fmt: skip
     # How often a waiting sender looks at ``stop``, which nothing notifies.
     poll_s = None if stop is None else 0.05
@@ -1143,6 +1149,7 @@ def stream_sweeps(
         except grpc.RpcError as exc:
             error = client._error(exc)
             ended = (error.code, error.details, error.error_type)
+            state["pushback"] = (error.retry_after_s, error.retry_refused)
         except Exception as exc:  # not gRPC's: still the stream's end, which the caller waits for
             ended = (grpc.StatusCode.INTERNAL, f"the stream's receiver failed: {exc!r}", "")
         with cond:
@@ -1251,6 +1258,8 @@ def stream_sweeps(
                 error_type=error_type,
                 request_id=state["request_id"],
                 returned=returned,
+                retry_after_s=state["pushback"][0],
+                retry_refused=state["pushback"][1],
             )
         if state["error"] is not None:
             raise state["error"]

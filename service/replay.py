@@ -665,7 +665,9 @@ def run_replay(
                             f"the server at {config.target} refused the stream ({reason}): all its Detector "
                             "calls are taken (its LASERNET_GRPC_MAX_CONCURRENT_RPCS); retrying with back-off"
                         )
-                    reconnected = _reconnect(config, outage, rng, summary, stop, progress.waiting)
+                    reconnected = _reconnect(
+                        config, outage, rng, summary, stop, progress.waiting, exc.retry_after_s
+                    )
                     if reconnected is None:  # stopped while reconnecting (the closed client stays)
                         break
                     client = reconnected
@@ -764,16 +766,21 @@ def _reconnect(
     summary: ReplaySummary,
     stop: threading.Event,
     waiting: Callable[[str], None] = lambda what: None,
+    pushback_s: float | None = None,
 ) -> DetectorClient | None:
     """A client of a ready server, with back-off, within ``reconnect_timeout_s`` of the outage's start
     (not of this break's); None when ``stop`` was set meanwhile. ``waiting`` is told, about every
-    quarter second, what the replay waits for (the progress line)."""
+    quarter second, what the replay waits for (the progress line). pushback_s: how long the server's
+    refusal asked a retry to wait (``grpc-retry-pushback-ms``): the first attempt waits at least that."""
     last = outage.broken.details
     while True:
         remaining = config.reconnect_timeout_s - (time.monotonic() - outage.since)
         if remaining <= 0:
             break
-        delay = min(config.backoff.delay(outage.attempts, rng), remaining)
+        delay = config.backoff.delay(outage.attempts, rng)
+        if pushback_s is not None:
+            delay, pushback_s = max(delay, pushback_s), None
+        delay = min(delay, remaining)
         outage.attempts += 1
         until = time.monotonic() + delay
         while (left := until - time.monotonic()) > 0:

@@ -568,6 +568,8 @@ def test_a_stream_refused_for_overload_breaks_as_retryable_with_its_id(
         list(holder)
     assert refused.value.code is grpc.StatusCode.RESOURCE_EXHAUSTED
     assert refused.value.error_type == "overloaded" and refused.value.retryable
+    # the server's pushback comes with the stream's refusal, as with a unary call's
+    assert refused.value.retry_after_s == 1.0 and not refused.value.retry_refused
     assert re.fullmatch(r"[0-9a-f]{32}", refused.value.request_id)
 
 
@@ -908,6 +910,7 @@ def test_frames_a_draining_server_left_undetected_are_returned_to_be_sent_again_
             next(stream)
     broken = info.value
     assert broken.code is grpc.StatusCode.UNAVAILABLE and broken.error_type == "unavailable"
+    assert broken.retry_after_s == 1.0
     assert broken.unanswered == () and broken.returned == 3
     assert [f for f, _, _ in broken.unsent] == ["d1", "d2", "d3"]
     assert "3 sent frame(s) refused undetected, to be sent again" in str(broken)

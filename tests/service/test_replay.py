@@ -567,6 +567,31 @@ def test_a_stop_while_reconnecting_ends_the_replay_with_its_summary(
     assert summary.interrupted and summary.sent == len(read_lines(out)) > 0  # type: ignore[attr-defined]
 
 
+def test_the_reconnect_after_a_refusal_waits_at_least_the_servers_pushback(server, tmp_path: Path) -> None:
+    """A draining or busy server asks a retry to wait (grpc-retry-pushback-ms): the replay's first
+    reconnect waits that long, where its back-off alone would have come back at once."""
+    from service.client import StreamBrokenError
+
+    config = replay.ReplayConfig(
+        directory=tmp_path, target=target(server), out=tmp_path / "o.jsonl",
+        backoff=replay.Backoff(initial_s=0.001, max_s=0.001),
+    )  # fmt: skip
+    broken = StreamBrokenError(
+        grpc.StatusCode.UNAVAILABLE, "draining", config.target, answered=0, unanswered=(), unsent=(),
+        retry_after_s=0.6,
+    )  # fmt: skip
+    waits = {}
+    for pushback in (None, 0.6):
+        start = time.monotonic()
+        client = replay._reconnect(
+            config, replay._Outage(broken, start), random.Random(0), replay.ReplaySummary(target="t"),
+            threading.Event(), pushback_s=pushback,
+        )  # fmt: skip
+        waits[pushback] = time.monotonic() - start
+        client.close()
+    assert waits[0.6] >= 0.6 > waits[None]
+
+
 def test_a_stream_refused_at_once_backs_off_and_gives_up_within_the_reconnect_timeout(
     detector: Detector, drive: Path, tmp_path: Path
 ) -> None:
