@@ -167,19 +167,19 @@ class SentFrame:
 class StreamBrokenError(ClientError):
     """A stream ended before every sent frame was answered (server restart, network loss, ...).
 
-        answered: responses received before the break. unanswered: the frames sent but never answered, in
-        order (their fate is unknown: count them lost); empty when the server ended the stream by its own
-        refusal (overloaded, draining, not ready), which leaves no frame it read unanswered: the frames it
-        did not answer were never detected, and are in ``unsent`` instead (``returned`` says how many).
-        refused: the results of frames this client refused to send (``local``) that sat behind unanswered
-        ones, so were not yielded; each has its ``seq``, so a caller can report them among the unanswered in
-        stream order. unsent: frames already taken from the caller's iterable but not sent (or returned), in
-        order, as the caller gave them; a caller that reconnects sends these first (after ``retry_after_s``, the
-    server's pushback with its refusal, when it sent one). late: when the break came
-        while the stream's sender was still inside the caller's iterable (a slow read), a Future of the frame
-        it is taking (None: the iterable ended; its exception, if it raised): the caller must not draw from
-        the iterable again before it is done, and sends its frame after ``unsent``. request_id: the stream's
-        ``x-request-id``, which the server's log lines about it name.
+    answered: responses received before the break. unanswered: the frames sent but never answered, in
+    order (their fate is unknown: count them lost); empty when the server ended the stream by its own
+    refusal (overloaded, draining, not ready), which leaves no frame it read unanswered: the frames it
+    did not answer were never detected, and are in ``unsent`` instead (``returned`` says how many).
+    refused: the results of frames this client refused to send (``local``) that sat behind unanswered
+    ones, so were not yielded; each has its ``seq``, so a caller can report them among the unanswered in
+    stream order. unsent: frames already taken from the caller's iterable but not sent (or returned), in
+    order, as the caller gave them; a caller that reconnects sends these first (after ``retry_after_s``,
+    the server's pushback with its refusal, when it sent one). late: when the break came while the
+    stream's sender was still inside the caller's iterable (a slow read), a Future of the frame it is
+    taking (None: the iterable ended; its exception, if it raised): the caller must not draw from the
+    iterable again before it is done, and sends its frame after ``unsent``. request_id: the stream's
+    ``x-request-id``, which the server's log lines about it name.
     """
 
     def __init__(
