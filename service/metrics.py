@@ -13,7 +13,9 @@ Names follow Prometheus conventions (base units: seconds, bytes; ``_total`` coun
   ``deadline_exceeded``, after its client cancelled as ``cancelled``, as do the stream frames still
   waiting when a stream is cancelled. A dropped stream frame counts ``dropped`` when it is dropped. Not
   counted: a gRPC message over ``grpc_max_message_bytes``, which gRPC itself refuses (RESOURCE_EXHAUSTED)
-  before the service sees it, and a call the server's ``grpc_max_concurrent_rpcs`` refuses; an HTTP
+  before the service sees it, and a call gRPC itself refuses at its concurrent-call limit ("Concurrent RPC
+  limit exceeded!", past ``grpc_max_concurrent_rpcs`` and the control calls; the service's own refusal at
+  ``grpc_max_concurrent_rpcs`` is counted ``overloaded``); an HTTP
   request the HTTP layer answers (a head over ``http_max_head_bytes``, 431, or slower than
   ``http_head_timeout_s``, 408). REST's oversize bodies (413) are counted ``invalid_argument``.
 - ``lasernet_request_duration_seconds{transport, method, outcome}``: wall time of answered requests, server
