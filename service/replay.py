@@ -357,6 +357,12 @@ class _Issued:
     frame_id: str
     source: str
     timestamp_ns: int
+    taken: float = field(default_factory=time.monotonic)  # when it was taken from the folder
+
+
+#: Seconds without an answer, while frames are out, after which the progress line says so: a frozen server
+#: keeps the connection (its keepalive answers) and the stream waits for it, silent, until it comes back.
+STALL_S = 3.0
 
 
 class _Progress:
@@ -583,6 +589,25 @@ def run_replay(
 
     start = time.monotonic()
     progress.begin()
+    last_answer = [start]
+    finished = threading.Event()
+
+    def watch_for_stalls() -> None:
+        # A server that stops answering and keeps its connection (a stuck model, a frozen process) is
+        # waited for by the stream: without this the progress line stood still, nothing said why.
+        while not finished.wait(0.25):
+            with issued_lock:
+                oldest, count = (issued[0], len(issued)) if issued else (None, 0)
+            if oldest is None or outage is not None:  # nothing out, or reconnecting (which says so)
+                continue
+            silent = time.monotonic() - max(last_answer[0], oldest.taken)
+            if silent >= STALL_S:
+                progress.waiting(
+                    f"no answer for {silent:.0f} s ({count} frame(s) out, the oldest {oldest.frame_id!r}): "
+                    f"the server at {config.target} is slow or stuck; waiting for it"
+                )
+
+    threading.Thread(target=watch_for_stalls, name="lasernet-replay-stalls", daemon=True).start()
     source: Iterator[tuple[str, int, Any]] = frames()
     # An outage lasts from a break until a frame is answered again: a stream refused as soon as it opens
     # (RESOURCE_EXHAUSTED: every call of the server taken) must not restart the back-off and the
@@ -618,6 +643,7 @@ def run_replay(
                     ):
                         if not result.local:  # the server answered: the outage, if any, is over
                             outage = None
+                            last_answer[0] = time.monotonic()
                         with issued_lock:
                             meta = issued.popleft()
                         if meta.frame_id != result.frame_id:  # the results' order is the frames' order
@@ -678,6 +704,7 @@ def run_replay(
     except KeyboardInterrupt:
         summary.interrupted = True
     finally:
+        finished.set()
         client.close()
         progress.close()
         summary.elapsed_s = time.monotonic() - start

@@ -567,6 +567,33 @@ def test_a_stop_while_reconnecting_ends_the_replay_with_its_summary(
     assert summary.interrupted and summary.sent == len(read_lines(out)) > 0  # type: ignore[attr-defined]
 
 
+def test_a_server_that_stops_answering_is_said_on_the_progress_line(
+    detector: Detector, drive: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """A stuck server keeps its connection (its keepalive answers), so the stream waits for it: the
+    progress line said nothing for as long, now it says how long no answer came and that it waits."""
+    monkeypatch.setattr(replay, "STALL_S", 0.5)
+    engine = ready_engine(detector, GatedEngine)
+    with serving(engine) as stuck:
+        config = replay.ReplayConfig(
+            directory=drive, target=target(stuck), out=tmp_path / "stuck.jsonl", max_frames=2,
+            progress_every_s=0.1,
+        )  # fmt: skip
+        err = io.StringIO()
+        done: dict = {}
+        thread = threading.Thread(
+            target=lambda: done.setdefault("summary", replay.run_replay(config, stderr=err)), daemon=True
+        )
+        thread.start()
+        engine.wait_entered()  # the first frame is held by the server
+        wait_until(lambda: "no answer for" in err.getvalue(), "the progress line to say the server is silent")
+        engine.gate.set()
+        thread.join(WAIT_S)
+    line = next(line for line in err.getvalue().splitlines() if "no answer for" in line)
+    assert "the oldest '000000'" in line and "slow or stuck" in line
+    assert done["summary"].answered == 2
+
+
 def test_the_reconnect_after_a_refusal_waits_at_least_the_servers_pushback(server, tmp_path: Path) -> None:
     """A draining or busy server asks a retry to wait (grpc-retry-pushback-ms): the replay's first
     reconnect waits that long, where its back-off alone would have come back at once."""
