@@ -87,6 +87,30 @@ def tiny_model_path(tmp_path_factory: pytest.TempPathFactory) -> Path:
 
 
 @pytest.fixture(scope="session")
+def flip_tiny_model_path(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """A tiny random LaserNet with more foreground (3 % of a sweep's pixels) than :func:`tiny_model_path`:
+    averaged with the mirror image (flip averaging), the default's random logits even out and it finds
+    nothing in a sweep of the built-in statistics; this one finds tens of boxes."""
+    pytest.importorskip("torch", reason="exporting the tiny test model needs torch (the train extra)")
+    from model_export.export import export_onnx
+    from tests.model_fixtures import tiny_model
+
+    path = tmp_path_factory.mktemp("flip-tiny-model") / "tiny.onnx"
+    export_onnx(tiny_model(0, foreground=0.03), path)
+    return path
+
+
+@pytest.fixture(scope="session")
+def builtin_sweep():
+    """Simulated frame 3 of the front 90° from the built-in statistics (x, y, z, intensity, ring): the same
+    sweep whether LASERNET_KITTI_STATS is set or not."""
+    from model_export.data.kitti_stats import builtin_stats
+    from model_export.data.simulator import simulate_frame
+
+    return simulate_frame(3, stats=builtin_stats()).sweep
+
+
+@pytest.fixture(scope="session")
 def simulated_sweep():
     """A simulated sweep of the front 90° (KITTI's sensor, ~35 000 points, x, y, z, intensity; no ring
     column, as a .bin file has none): for tests that need a realistic sweep but not a real one, so that

@@ -5,7 +5,6 @@ construction."""
 from __future__ import annotations
 
 import dataclasses
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -128,32 +127,24 @@ def test_flip_average_empty_batch_and_bad_shapes(rng):
         flip_average(_outputs(rng, 1), _outputs(rng, 1), (3, 1))
 
 
-@pytest.fixture(scope="module")
-def model_path(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    pytest.importorskip("torch")
-    from tests.model_fixtures import export_tiny
-
-    return export_tiny(tmp_path_factory.mktemp("flip") / "tiny.onnx")
-
-
 def _mirrored_sweep(sweep):
     points = sweep.points.copy()
     points[:, 1] = -points[:, 1]
     return dataclasses.replace(sweep, points=points)
 
 
-def test_detector_flip_average_is_two_network_runs_averaged(model_path):
+def test_detector_flip_average_is_two_network_runs_averaged(flip_tiny_model_path, builtin_sweep):
     """`DetectorSettings(flip_average=True)`: the outputs are `flip_average` of the plain detector's outputs
     for the image and for its mirror image; on a sweep and its mirror sweep they are mirror images of each
     other (a simulated sweep carries its ring field, so its mirror's image is the flipped image); detect and
     detect_batch run on them."""
-    from model_export.data.simulator import simulate_frame
     from service.detector import Detector, DetectorSettings
 
+    model_path = flip_tiny_model_path
     plain = Detector(model_path, settings=DetectorSettings(intra_op_threads=1))
     flipped = Detector(model_path, settings=DetectorSettings(intra_op_threads=1, flip_average=True))
     assert not DetectorSettings().flip_average
-    sweep = simulate_frame(3).sweep
+    sweep = builtin_sweep
     image, averaged = flipped.network_outputs(sweep)
     _, own = plain.network_outputs(sweep)
     _, other = plain.network_outputs(_mirrored_sweep(sweep))

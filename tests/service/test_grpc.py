@@ -120,13 +120,13 @@ def test_a_surround_server_says_so_and_detects_with_it(tiny_model_path: Path) ->
     assert (answer.view, answer.image_fov, answer.model.surround) == ("full", "front", True)
 
 
-def test_a_flip_averaging_server_says_so_and_detects_with_it(tiny_model_path: Path) -> None:
+def test_a_flip_averaging_server_says_so_and_detects_with_it(
+    flip_tiny_model_path: Path, builtin_sweep
+) -> None:
     """A server whose Detector flip-averages answers ModelInfo.flip_average = true with that Detector's
     detections (every field, as for the plain one; a simulated sweep, where the tiny model finds some)."""
-    from model_export.data.simulator import simulate_frame
-
-    model = Detector(tiny_model_path, settings=DetectorSettings(warmup=False, flip_average=True))
-    _assert_detect_equals_the_detector(model, "flip", Sweep(simulate_frame(3).sweep.points))
+    model = Detector(flip_tiny_model_path, settings=DetectorSettings(warmup=False, flip_average=True))
+    _assert_detect_equals_the_detector(model, "flip", Sweep(builtin_sweep.points))
 
 
 def test_a_server_with_score_floors_says_so_and_answers_only_what_reaches_them(tiny_model_path: Path) -> None:

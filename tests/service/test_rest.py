@@ -1189,14 +1189,15 @@ def test_a_surround_server_says_so_and_answers_boxes_all_around(tiny_model_path:
     assert [d["center"] for d in answer["detections"]] == [list(d.center) for d in expected]
 
 
-def test_a_flip_averaging_server_says_so_and_detects_with_it(tiny_model_path: Path) -> None:
+def test_a_flip_averaging_server_says_so_and_detects_with_it(
+    flip_tiny_model_path: Path, builtin_sweep
+) -> None:
     """A server whose Detector flip-averages answers model.flip_average = true, with that Detector's
     detections."""
-    from model_export.data.simulator import simulate_frame
     from service.detector import DetectorSettings
 
-    model = Detector(tiny_model_path, settings=DetectorSettings(warmup=False, flip_average=True))
-    sweep = Sweep(points=simulate_frame(3).sweep.points)  # the tiny model finds something in it
+    model = Detector(flip_tiny_model_path, settings=DetectorSettings(warmup=False, flip_average=True))
+    sweep = Sweep(points=builtin_sweep.points)  # the flip tiny model finds tens of boxes in it
     with running_server(create_app(engine=make_engine(model))) as url:
         response = post(url, np.ascontiguousarray(sweep.points, dtype="<f4").tobytes())
     assert response.status_code == 200, response.text
@@ -1204,5 +1205,5 @@ def test_a_flip_averaging_server_says_so_and_detects_with_it(tiny_model_path: Pa
     assert_documented_answer(answer)
     assert answer["model"]["flip_average"] is True and answer["model"]["min_scores"] == {}
     expected = model.detect(sweep).detections
-    assert expected, "the tiny model should find something in a real sweep, or this test is void"
+    assert expected, "the tiny model should find something in this sweep, or this test is void"
     assert [d["score"] for d in answer["detections"]] == pytest.approx([d.score for d in expected], rel=1e-6)
