@@ -15,7 +15,7 @@ import sys
 from collections.abc import Sequence
 from pathlib import Path
 
-from service.errors import LaserNetError, os_error_text
+from service.errors import LaserNetError, install_hint, os_error_text
 
 __all__ = ["add_average_command", "add_override_argument", "add_train_command", "main"]
 
@@ -80,9 +80,7 @@ def add_train_command(subparsers: argparse._SubParsersAction) -> argparse.Argume
 
 
 def _needs_training_extra(command: str, error: ImportError) -> LaserNetError:
-    return LaserNetError(
-        f"lasernet {command} needs the training extra (pip install 'lasernet[train]'): {error}"
-    )
+    return LaserNetError(f"lasernet {command} needs the training extra ({install_hint('train')}): {error}")
 
 
 def _cmd_train(args: argparse.Namespace) -> int:

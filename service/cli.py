@@ -22,7 +22,7 @@ from typing import TYPE_CHECKING
 
 from service import __version__
 from service.cli_args import add_max_points_option, add_sweep_options
-from service.errors import LaserNetError, os_error_text
+from service.errors import LaserNetError, install_hint, os_error_text
 from service.files import check_output_file, replacing
 
 if TYPE_CHECKING:
@@ -378,7 +378,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             return 1
         _fail(
             args,
-            f'this command needs {exc.name}, which this install leaves out: pip install "lasernet[{extra}]"',
+            f"this command needs {exc.name}, which this install leaves out: {install_hint(extra)}",
             json_logs,
         )
         return 2

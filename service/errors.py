@@ -61,6 +61,17 @@ class UnauthenticatedError(ServiceError):
     """No or an invalid API key (HTTP 401 / gRPC UNAUTHENTICATED). The message never echoes the key."""
 
 
+def install_hint(extra: str) -> str:
+    """How to add the ``extra`` of this package (``serve``, ``train``, ``client``): lasernet is installed
+    from its checkout or a wheel built from it (it is on no package index, so ``pip install
+    "lasernet[serve]"`` finds nothing)."""
+    command = f'pip install ".[{extra}]"'
+    if extra == "train":
+        # a bare torch requirement takes a multi-GB CUDA build on these machines (README, "Training")
+        command = f"pip install torch==2.13.0, then {command}"
+    return f"{command} in the lasernet checkout (or the wheel built from it, with [{extra}])"
+
+
 _MAX_QUOTED_CHARS = 60
 
 

@@ -36,7 +36,7 @@ from typing import Any
 
 import numpy as np
 
-from service.errors import LaserNetError
+from service.errors import LaserNetError, install_hint
 from service.rings import RING_METHODS, assign_rings, azimuth, returns_of
 from service.sensor import MAX_COLUMNS, MAX_ROWS, SensorModel, uniform_variant
 from service.sweep import Sweep
@@ -322,7 +322,7 @@ def range_image_channels_png(range_image: RangeImage) -> bytes:
     try:
         from PIL import Image, ImageDraw
     except ImportError:
-        raise LaserNetError("PNG output needs Pillow: pip install 'lasernet[serve]'") from None
+        raise LaserNetError(f"PNG output needs Pillow: {install_hint('serve')}") from None
     image = range_image.image
     filled = image[4] > 0
     _, height, width = image.shape

@@ -18,7 +18,7 @@ import numpy as np
 
 from service.boxes import box_corners
 from service.detection import Detection
-from service.errors import LaserNetError
+from service.errors import LaserNetError, install_hint
 
 __all__ = ["render_topview", "view_region"]
 
@@ -72,7 +72,7 @@ def render_topview(
     try:
         from PIL import Image, ImageDraw
     except ImportError:
-        raise LaserNetError("PNG output needs Pillow: pip install 'lasernet[serve]'") from None
+        raise LaserNetError(f"PNG output needs Pillow: {install_hint('serve')}") from None
     (x0, x1), (y0, y1) = x_range, y_range
     if not (x1 > x0 and y1 > y0 and pixels_per_metre > 0):
         raise ValueError(

@@ -59,7 +59,8 @@ def test_a_command_that_needs_the_serve_extra_says_so_in_one_line(tmp_path: Path
     sweep.write_bytes(b"\0" * 16 * 10)
     done = _run("detect", str(sweep))
     assert done.returncode == 2 and "Traceback" not in done.stderr, done.stderr
-    assert done.stderr.strip().endswith('pip install "lasernet[serve]"'), done.stderr
+    # a command that works: lasernet is on no package index, so 'pip install "lasernet[serve]"' did not
+    assert 'pip install ".[serve]" in the lasernet checkout' in done.stderr, done.stderr
     assert len(done.stderr.strip().splitlines()) == 1
 
 
