@@ -19,6 +19,7 @@ quantiles of the box centre's horizontal distance √(x² + y²) (metres) and az
 from __future__ import annotations
 
 import csv
+import logging
 import math
 import os
 from collections.abc import Mapping
@@ -26,6 +27,8 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
+
+log = logging.getLogger("lasernet.data")
 
 #: Environment variable naming the statistics CSV (CI sets it).
 STATS_ENV = "LASERNET_KITTI_STATS"
@@ -218,11 +221,17 @@ def load_object_stats(path: str | os.PathLike[str] | None = None) -> ObjectStats
     """The CSV at ``path``, else at ``$LASERNET_KITTI_STATS``, else the built-in summary.
 
     An explicit ``path`` that does not exist raises FileNotFoundError; an environment variable naming a
-    missing file falls back to the built-in summary (CI machines without the data still simulate).
+    missing file falls back to the built-in summary with a warning (logger ``lasernet.data``): a relative
+    path read from another folder, or a typo, silently trained a model on other scenes than asked for.
     """
     if path is not None:
         return read_stats_csv(path)
     env = os.environ.get(STATS_ENV)
     if env and Path(env).is_file():
         return read_stats_csv(env)
+    if env:
+        log.warning(
+            "%s=%s names no file (looked for from %s); the simulator uses its built-in statistics",
+            STATS_ENV, env, os.getcwd(),
+        )  # fmt: skip
     return builtin_stats()

@@ -814,6 +814,20 @@ def test_builtin_stats_are_used_without_a_csv(monkeypatch, rng):
     assert kinds.count("Car") > kinds.count("Pedestrian") > kinds.count("Tram")
 
 
+def test_a_stats_variable_naming_no_file_falls_back_with_a_warning(monkeypatch, tmp_path, caplog):
+    """A typo or a relative path read from another folder: the built-in statistics, said so (a training run
+    was silently fed other scenes than asked for)."""
+    missing = tmp_path / "typo.csv"
+    monkeypatch.setenv(kitti_stats.STATS_ENV, str(missing))
+    with caplog.at_level("WARNING", logger="lasernet.data"):
+        stats = kitti_stats.load_object_stats()
+    assert stats.is_builtin
+    (record,) = caplog.records
+    assert kitti_stats.STATS_ENV in record.getMessage() and str(missing) in record.getMessage()
+    with pytest.raises(FileNotFoundError):  # an explicit path is an error, as before
+        kitti_stats.load_object_stats(missing)
+
+
 def test_stats_csv_is_replayed_with_jitter(tmp_path, rng):
     path = tmp_path / "stats.csv"
     with path.open("w", newline="") as fp:
