@@ -202,7 +202,7 @@ class DetectionEngine:
         self.metrics = ServiceMetrics(summary_every_s=settings.request_summary_s or None)
         #: The limits a client stays within, by setting name (:data:`PUBLISHED_LIMITS`): published as
         #: ``lasernet_limit{name}`` and in the model metadata.
-        self.limits: dict[str, float] = {name: getattr(settings, name) for name in PUBLISHED_LIMITS}
+        self.limits: dict[str, int | float] = {name: getattr(settings, name) for name in PUBLISHED_LIMITS}
         self.metrics.set_limits(self.limits)
         self._detector = detector
         self._state = EngineState.STARTING

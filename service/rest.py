@@ -390,8 +390,11 @@ class ModelMetadataOut(BaseModel):
     heading_period_rad: dict[str, float] = Field(
         description="per class, the period (radians) modulo which the model knows a box's heading"
     )
-    limits: dict[str, float] = Field(
-        description="what a client stays within, by setting name (as lasernet_limit{name} publishes them)"
+    # int | float: the counts (max_points, max_in_flight, ...) stay integers in the JSON, which a typed
+    # client (Go's int) decodes; as float they came as 300000.0
+    limits: dict[str, int | float] = Field(
+        description="what a client stays within, by setting name (as lasernet_limit{name} publishes them): "
+        "counts and sizes in bytes are integers, times in seconds are numbers"
     )
     stream_policy: str = Field(description="what a gRPC stream does beyond its queue: drop-oldest or queue")
 

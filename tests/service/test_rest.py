@@ -742,6 +742,10 @@ def test_readiness_follows_the_engine_and_draining_lets_in_flight_work_finish(
         assert metadata == json.loads(json.dumps(engine.model_info()))
         assert_documented_answer(metadata, ModelMetadataOut)
         assert metadata["limits"]["max_in_flight"] == 2  # the limits a client stays within
+        # counts stay integers in the JSON (as floats, 300000.0, a typed client's int field refused them)
+        kinds = {name: type(value) for name, value in metadata["limits"].items()}
+        assert kinds == {name: type(getattr(engine.settings, name)) for name in metadata["limits"]}
+        assert kinds["max_points"] is int and kinds["request_timeout_s"] is float
         assert metadata["limits"]["max_points"] == engine.settings.max_points
         assert metadata["limits"]["max_body_bytes"] == engine.settings.max_body_bytes
         # The head limits too: a client sending long headers (tokens, tracing) stays within them.
