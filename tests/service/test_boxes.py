@@ -293,3 +293,14 @@ def test_integer_input_gives_float64():
 def test_bad_shapes_raise_value_error(call):
     with pytest.raises(ValueError, match="shape"):
         call()
+
+
+def test_wrap_angle_never_gives_minus_pi_for_an_angle_just_past_pi() -> None:
+    # π − a is a tiny negative number whose np.mod rounds up to 2π: −π without the correction
+    above = np.nextafter(math.pi, 4.0)
+    assert wrap_angle(above) == math.pi
+    near = np.array(
+        [above, np.nextafter(-math.pi, -4.0), 3 * math.pi, -3 * math.pi, np.nextafter(3 * math.pi, 10)]
+    )
+    wrapped = wrap_angle(near)
+    assert np.all((wrapped > -math.pi) & (wrapped <= math.pi)), wrapped

@@ -310,3 +310,14 @@ def test_adaptive_nms_skips_the_iou_of_pairs_that_cannot_interact(
     assert sum(computed) == 0
     small = adaptive_nms(corners, np.full(30, 0.1), alpha, mean_width=WIDTH, soft=False)
     assert sum(computed) > 0 and len(small.keep) < 30
+
+
+def test_identical_boxes_are_kept_at_a_threshold_of_one() -> None:
+    """ "IoU > threshold removes": at threshold 1 nothing goes, exact duplicates included (IoU 1.0); adaptive
+    NMS' threshold is 1 when σ₁ + σ₂ reaches the class's mean width, and there too both stay."""
+    box = box_corners(np.array([10.0, 2.0]), np.array([4.0, 1.7]), 0.3)
+    pair = np.stack([box, box])
+    assert rotated_iou_bev(pair[:1], pair[1:])[0, 0] == 1.0
+    assert nms(pair, np.array([1.0, 0.9]), iou_threshold=1.0).tolist() == [0, 1]
+    kept = adaptive_nms(pair, np.array([0.85, 0.85]), np.array([1.0, 0.9]), mean_width=1.7, soft=False)
+    assert kept.keep.tolist() == [0, 1]

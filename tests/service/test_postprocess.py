@@ -997,3 +997,74 @@ def test_score_floors_text_round_trips(rng: np.random.Generator) -> None:
         pad = " " * int(rng.integers(0, 3))
         text = ",".join(f"{pad}{n}{pad}:{pad}{v!r}{pad}" for n, v in floors.items())
         assert parse_score_floors(text) == floors, text
+
+
+@pytest.mark.parametrize("mode", [NmsMode.FIXED, NmsMode.ADAPTIVE_SOFT])
+def test_one_class_filling_max_detections_says_whether_it_was_cut(rng: np.random.Generator, mode) -> None:
+    """With one class, NMS stops at ``max_detections`` inside the class: whether more boxes were left is
+    decided there, not by the merge across classes (which never holds more than the limit then)."""
+    # pedestrians (one mixture component), six apart from each other
+    objects = [
+        Obj(1, slice(2, 6), slice(4 + 10 * i, 10 + 10 * i),
+            [((10.25 + 3 * i, 0.25), (0.8, 0.66), 0.0)], (1.0,), 0)
+        for i in range(6)
+    ]  # fmt: skip
+    out = make_outputs(rng, objects)
+    unbounded = dataclasses.replace(UNBOUNDED, nms=mode)
+    full = out.run(unbounded)
+    assert len(full) == 6 and set(full.label.tolist()) == {1} and not full.truncated
+    assert out.run(dataclasses.replace(unbounded, max_detections=5)).truncated  # one box was left out
+    assert not out.run(dataclasses.replace(unbounded, max_detections=6)).truncated  # all fit: nothing cut
+
+
+def test_equal_scores_keep_class_order_then_nms_order(rng: np.random.Generator) -> None:
+    """The documented order: by score, ties by class, then in each class as NMS kept them (what
+    ``max_detections`` cuts among tied boxes depends on it)."""
+    # pedestrians and bikes (one mixture component each), 21 of each, each class in its own rows
+    objects = [
+        Obj(label, slice(6 * label - 4, 6 * label), slice(3 * i, 3 * i + 3),
+            [((10.25 + 3 * i, 0.25 + 20 * label), (0.8, 0.66), 0.0)], (1.0,), 0)
+        for label in (1, 2) for i in range(21)
+    ]  # fmt: skip
+    out = make_outputs(rng, objects, noise=0.0)
+    # every pixel the same probability and σ, and one of three mixture weights by object: three score
+    # levels, each shared by seven boxes of each class
+    out.class_probs[2:4][out.class_probs[2:4] > 0.5] = 0.7
+    out.log_sigma[np.isfinite(out.log_sigma)] = np.log(0.15)
+    level = np.array([1.0, 0.8, 0.6], np.float32)[(np.arange(W) // 3) % 3]
+    for label in (1, 2):
+        plane = out.mixture_weights[label, 0]
+        plane[np.isfinite(plane)] = np.broadcast_to(level, (H, W))[np.isfinite(plane)]
+    out.valid[:] = True
+    det = out.run(dataclasses.replace(UNBOUNDED, nms=NmsMode.FIXED))
+    assert len(det) == 42 and np.unique(det.score).size == 3
+    centres = box_centers(det.corners)
+    for value in np.unique(det.score):
+        tied = det.score == value
+        assert det.label[tied].tolist() == [1] * 7 + [2] * 7  # class order among equal scores
+        for label in (1, 2):  # then NMS order: the lower index first, i.e. in the objects' order
+            xs = centres[tied & (det.label == label), 0]
+            assert np.all(np.diff(xs) > 0), xs
+
+
+def test_more_than_65536_clusters_keep_their_own_pixels(rng: np.random.Generator) -> None:
+    """Without mean shift every pixel is its own cluster: past 2¹⁶ clusters the labels no longer fit the
+    uint16 sort of the membership grouping, and each detection must still name its own pixel."""
+    h, w = 64, 1100  # 70 400 pixels, each a cluster
+    ys, xs = np.divmod(np.arange(h * w), w)
+    centre = np.column_stack([5.0 + 0.5 * xs, -16.0 + 0.5 * ys])  # one box per pixel, none overlapping
+    corners = box_corners(centre, np.array([0.3, 0.2]), 0.0).reshape(h * w, 8).T.reshape(8, h, w)
+    probs = np.zeros((2, h, w), dtype=np.float32)
+    probs[1] = rng.uniform(0.6, 0.9, (h, w))
+    probs[0] = 1 - probs[1]
+    config = PostprocessConfig(
+        class_names=("vehicle",), components_per_class=(1,), mean_widths=(1.0,), probability_threshold=0.5,
+        mean_shift=False, nms=NmsMode.FIXED, max_candidates=None, max_detections=300,
+    )  # fmt: skip
+    det = postprocess(
+        probs, corners[None, None].astype(np.float32), np.full((1, 1, h, w), np.log(0.1), np.float32),
+        np.ones((1, 1, h, w), np.float32), np.ones((h, w), bool), config,
+    )  # fmt: skip
+    assert len(det) == 300 and np.all(det.num_points == 1)
+    own = det.member_pixels  # one pixel each: the pixel whose box it is
+    np.testing.assert_allclose(box_centers(det.corners), centre[own], atol=1e-4)

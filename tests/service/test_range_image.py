@@ -73,6 +73,21 @@ def test_random_sweeps_match_the_reference(rng: np.random.Generator, config: Ran
         assert_matches_reference(random_sweep(rng, sensor, n), sensor, config)
 
 
+@pytest.mark.parametrize("n", [2, 3, 5, 17, 1025])
+def test_the_last_point_of_a_sweep_of_two_to_the_k_plus_one_points_keeps_its_cell(
+    rng: np.random.Generator, n: int
+) -> None:
+    """The winner of a cell is packed with the point's index in the low bits of one key: at n = 2^k + 1 the
+    last index needs one bit more than n - 1 = 2^k others would suggest; a bit short, it ran into the
+    range and came back as point 0."""
+    sensor = small_sensor(rng)
+    sweep = random_sweep(rng, sensor, n)
+    config = RangeImageConfig(fov="full")
+    assert_matches_reference(sweep, sensor, config)
+    built = build_range_image(sweep, sensor, config, ring_method="field")
+    assert (built.point_index == n - 1).any()
+
+
 @pytest.mark.parametrize("fov", ["front", "full"])
 def test_random_sweeps_without_ring_match_the_reference(rng: np.random.Generator, fov: str) -> None:
     # no ring field and no order: auto falls back to geometry, whose ids the reference takes as given

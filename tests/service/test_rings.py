@@ -85,6 +85,8 @@ def sweep_with_jitter(
         ([0.1, 3.0, 6.2, 0.01, 6.28, 0.02, 1.0, 6.0, 0.05, 2.0], [0, 3, 8]),
         # the first point just before the ring start stays in ring 0, the last just after it in the last ring
         ([6.28, 0.01, 3.0, 6.0, 0.02, 3.0, 6.27, 0.001], [0, 4]),
+        # the sweep's first points jitter back across the ring start: still one ring until the turn ends
+        ([0.01, 6.27, 0.02, 1.0, 3.0, 6.0, 0.01, 1.0, 3.0, 6.0], [0, 6]),
     ],
 )
 def test_ring_starts_on_hand_made_sequences(phi: list[float], starts: list[int]) -> None:
@@ -421,3 +423,12 @@ def test_kitti_shuffled_geometry_agrees_with_the_order(kitti_bins: list[Path]) -
             ring, method = recover_rings(points[perm, :3], sensor=sensor)
             assert method == "geometry"
             assert np.mean(ring == by_order[perm]) >= 0.99
+
+
+def test_geometry_gives_a_point_equally_near_two_lasers_to_the_lower_one() -> None:
+    """The documented tie rule (the reference's argmin: the lower elevation, listed later here), on the fast
+    path as on the slow one."""
+    sensor = SensorModel("sym", np.array([0.1, -0.1]), np.array([0.0, 0.0]), 1.7)
+    point = np.array([[10.0, 0.0, 0.0]])  # elevation 0: 0.1 rad from both
+    assert rings_from_geometry(point, sensor).tolist() == [1]
+    assert rings_from_geometry_reference(point, sensor).tolist() == [1]
