@@ -14,7 +14,8 @@ cause them at will.
 
 h11, the pure-Python parser (``http_parser = "h11"``), bounds the head itself
 (``h11_max_incomplete_event_size``, which :class:`service.server.ServiceProcess` sets to the same
-``max_head_bytes``); its head has no time limit here, and its warnings are uvicorn's, unbudgeted.
+``max_head_bytes``); its head has no time limit here. :func:`budgeted_h11` puts its per-request warnings
+within the same kind of budget.
 """
 
 from __future__ import annotations
@@ -23,11 +24,12 @@ import asyncio
 import logging
 from typing import Any
 
+from uvicorn.protocols.http.h11_impl import H11Protocol
 from uvicorn.protocols.http.httptools_impl import HttpToolsProtocol
 
 from service.log_budget import LogBudget, held_back_note
 
-__all__ = ["bounded_httptools"]
+__all__ = ["bounded_httptools", "budgeted_h11"]
 
 log = logging.getLogger("lasernet.rest")
 
@@ -143,3 +145,18 @@ def bounded_httptools(max_head_bytes: int, head_timeout_s: float) -> type[asynci
             self.transport.close()
 
     return BoundedHttpToolsProtocol
+
+
+def budgeted_h11() -> type[asyncio.Protocol]:
+    """uvicorn's h11 protocol with its per-request warnings (a request h11 cannot parse, answered 400; an
+    unsupported upgrade) logged with the peer within a budget of 20 lines a minute, as
+    :func:`bounded_httptools` does. For ``uvicorn.Config(http=...)``."""
+    budget = LogBudget(lines=20, interval_s=60.0)
+
+    class BudgetedH11Protocol(H11Protocol):
+        def connection_made(self, transport: asyncio.Transport) -> None:  # type: ignore[override]
+            super().connection_made(transport)
+            peer = "%s:%d" % self.client if self.client else "a client"  # noqa: UP031 (uvicorn's form)
+            self.logger = _BudgetedWarnings(self.logger, budget, peer)  # type: ignore[assignment]
+
+    return BudgetedH11Protocol

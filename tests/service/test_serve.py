@@ -210,12 +210,13 @@ def test_a_request_head_too_long_or_too_slow_is_refused_and_the_server_goes_on(
         assert "refused 127.0.0.1:" in text and "(431)" in text and "(408)" in text
 
 
-def test_garbage_requests_are_answered_400_and_logged_within_the_budget(tiny_model_path):
+@pytest.mark.parametrize("parser", ["httptools", "h11"])
+def test_garbage_requests_are_answered_400_and_logged_within_the_budget(tiny_model_path, parser):
     """uvicorn logs a WARNING for every request line it cannot parse: a scanner sending garbage wrote one
     line per request. They share the REST refusals' budget (20 a minute), name the peer, and the server
     goes on serving."""
     args = ("--model", str(tiny_model_path), "--http-port", "0", "--grpc-port", "0")
-    with _running(*args, env={"LASERNET_HTTP_PARSER": "httptools"}) as (process, log, http_port, _):
+    with _running(*args, env={"LASERNET_HTTP_PARSER": parser}) as (process, log, http_port, _):
         base = f"http://127.0.0.1:{http_port}"
         _wait_ready(base)
         for _ in range(60):
