@@ -9,9 +9,10 @@ Methods (:func:`recover_rings`):
   :func:`ring_starts_from_order` for how ring starts are found robustly.
 - ``geometry``: for unordered points, each point goes to the laser whose line (origin at the laser's
   vertical offset, slope tan(elevation)) explains it best: ``argmin_k |atan2(z − o_k, ρ) − θ_k|``.
-- ``auto``: ``field`` if a ring field is present and a sample of its points lies on their lasers' lines
-  (the order test's geometry check: a field numbered otherwise than the sensor model, such as a ROS
-  driver's ring 0 = lowest beam, fails it), else ``order`` if the point order passes the ordered-sweep
+- ``auto``: ``field`` if a ring field is present, its ids are the sensor's lasers (0 … L−1; a driver
+  counting from 1 is not) and a sample of its points lies on their lasers' lines (the order test's
+  geometry check: a field numbered otherwise than the sensor model, such as a ROS driver's ring 0 =
+  lowest beam, fails it), else ``order`` if the point order passes the ordered-sweep
   test (:func:`looks_ordered`), else ``geometry``. The method used is reported (``ring_method``).
 
 Also here: :func:`calibrate_sensor`, which fits a :class:`~service.sensor.SensorModel` to ordered sweeps
@@ -426,18 +427,26 @@ def assign_rings(
     if method not in RING_METHODS:
         raise ValueError(f"ring method must be one of {', '.join(RING_METHODS)}, got {method!r}")
     n = int(xyz.shape[0])
-    if method == "field" or (method == "auto" and ring is not None):
+    if method == "field":
         if ring is None:
             raise InvalidSweepError(FIELD_WITHOUT_RING)
-        field = _check_field(ring, n, sensor)
-        if method == "field" or n < _MIN_FIELD_CHECK or sensor.num_lasers < 2:
+        return RingAssignment("field", None, _check_field(ring, n, sensor), n)
+    if method == "auto" and ring is not None:
+        try:
+            field: np.ndarray | None = _check_field(ring, n, sensor)
+        except SensorModelError:
+            # ids beyond the sensor's lasers: another numbering (a driver counting from 1) or another
+            # sensor; the field is not this model's laser ids, so it is left for the order or geometry
+            field = None
+        if field is not None and (n < _MIN_FIELD_CHECK or sensor.num_lasers < 2):
             return RingAssignment("field", None, field, n)
         # auto: ids in range can still be another numbering (a ROS driver's ring 0 is the lowest beam,
         # the sensor model's laser 0 the one it lists first), and that image would be upside down. A
         # field whose points do not lie on their lasers' lines is left for the order or geometry.
-        sample = _check_sample(n)
-        if not _misfit(xyz, sample, field[sample].astype(np.int64), sensor):
-            return RingAssignment("field", None, field, n)
+        if field is not None:
+            sample = _check_sample(n)
+            if not _misfit(xyz, sample, field[sample].astype(np.int64), sensor):
+                return RingAssignment("field", None, field, n)
     if n == 0:
         return RingAssignment("geometry" if method == "geometry" else "order", None, np.zeros(0, np.int16), 0)
     if method == "geometry":
@@ -477,7 +486,8 @@ def recover_rings(
 
     Raises:
         InvalidSweepError: ``field`` without a ring field; ``order`` on points that are not ring after ring.
-        SensorModelError: ring field ids outside the sensor's lasers.
+        SensorModelError: ``field`` with ring field ids outside the sensor's lasers (``auto`` leaves such a
+            field for the order or the geometry).
     """
     result = assign_rings(xyz, sensor, method=method, ring=ring, noise_tolerance=noise_tolerance)
     return result.labels(), result.method

@@ -170,8 +170,10 @@ def test_field_is_used_as_given_and_checked(rng: np.random.Generator) -> None:
     np.testing.assert_array_equal(ring, truth[perm])
     # an explicit method overrides the field
     assert recover_rings(points[:, :3], method="order", ring=given, sensor=sensor)[1] == "order"
+    # ids beyond the sensor's lasers: refused as the field, left for the order by auto
     with pytest.raises(SensorModelError, match="16 lasers"):
-        recover_rings(points[:, :3], ring=np.full(len(points), 16), sensor=sensor)
+        recover_rings(points[:, :3], method="field", ring=np.full(len(points), 16), sensor=sensor)
+    assert recover_rings(points[:, :3], ring=np.full(len(points), 16), sensor=sensor)[1] == "order"
     with pytest.raises(InvalidSweepError, match="ring field"):
         recover_rings(points[:, :3], method="field", sensor=sensor)
 
@@ -193,6 +195,21 @@ def test_auto_leaves_a_field_numbered_otherwise_to_the_order(rng: np.random.Gene
     ring, method = recover_rings(points[:, :3], method="field", ring=reversed_ids, sensor=sensor)
     assert method == "field"
     np.testing.assert_array_equal(ring, reversed_ids)
+
+
+def test_auto_leaves_a_field_counted_from_one_to_the_order(rng: np.random.Generator) -> None:
+    """Ids 1..L are not the sensor's lasers 0..L-1: auto goes on to the order (it raised, telling the
+    user to pass a sensor model, which lasernet detect has no flag for); asked for by name, it is refused."""
+    sensor = hdl64_like(rng, lasers=16)
+    points, truth = simulate_ordered_sweep(sensor, rng, points_per_ring=200)
+    one_based = (truth + 1).astype(np.int16)
+    ring, method = recover_rings(points[:, :3], ring=one_based, sensor=sensor)
+    assert method == "order"
+    np.testing.assert_array_equal(ring, truth)
+    ring, method = recover_rings(points[: 3 * 200, :3], ring=one_based[: 3 * 200], sensor=sensor)
+    assert method in ("order", "geometry")  # fewer points than the field check's sample: still not the field
+    with pytest.raises(SensorModelError, match=r"ring field has laser ids 1\.\.16"):
+        recover_rings(points[:, :3], method="field", ring=one_based, sensor=sensor)
 
 
 def test_ring_start_of_negative_zero_keeps_kitti_s_minus_zero_azimuths_in_their_ring(
