@@ -72,6 +72,7 @@ from service.errors import (
 from service.log_budget import LogBudget
 from service.metrics import ServiceMetrics
 from service.postprocess import PostprocessConfig
+from service.range_image import RowMode
 from service.rings import FIELD_WITHOUT_RING
 from service.settings import ServiceSettings
 from service.sweep import (
@@ -537,9 +538,16 @@ class DetectionEngine:
             layout is not None
             and "ring" not in layout
             and (ring_method or self.settings.ring_method) == "field"
+            and self._uses_rings()
         ):
             raise InvalidSweepError(FIELD_WITHOUT_RING)
         return kind
+
+    def _uses_rings(self) -> bool:
+        """Whether the model's image rows are lasers (so a ring method applies); a uniform-row model's
+        detect ignores the ring method, and refusing ``field`` before it would refuse what it answers."""
+        detector = self._detector
+        return detector is None or detector.metadata.image.row_mode is RowMode.LASER
 
     def _check_envelope(
         self,

@@ -39,6 +39,9 @@ SENSOR_FORMAT_VERSION = 1
 #: would allocate gigabytes an image before anything failed.
 MAX_COLUMNS = 16384
 MAX_ROWS = 1024
+#: The most lasers a sensor model has (real sensors have up to 128): a ring field names laser ids 0..255
+#: (:data:`service.sweep.MAX_RING`), so a laser past 255 could never come from one.
+MAX_LASERS = 256
 #: metres: the largest |vertical_offset| and mounting_height (service.sweep.MAX_COORDINATE)
 MAX_OFFSET = 10_000.0
 #: The shipped default: an HDL-64E calibrated on real KITTI sweeps (package data).
@@ -225,8 +228,11 @@ class SensorModel:
         elevation = _float_vector(self.elevation, "elevation")
         if elevation.shape[0] == 0:
             raise SensorModelError("a sensor model needs at least one laser (elevation is empty)")
-        if elevation.shape[0] > MAX_ROWS:
-            raise SensorModelError(f"a sensor model has at most {MAX_ROWS} lasers, got {elevation.shape[0]}")
+        if elevation.shape[0] > MAX_LASERS:
+            raise SensorModelError(
+                f"a sensor model has at most {MAX_LASERS} lasers (ring ids 0..{MAX_LASERS - 1}), "
+                f"got {elevation.shape[0]}"
+            )
         if (np.abs(elevation) >= math.pi / 2).any():
             raise SensorModelError("elevation values must be radians strictly between -π/2 and π/2")
         unique, counts = np.unique(elevation, return_counts=True)

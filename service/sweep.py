@@ -28,6 +28,7 @@ import numpy as np
 import numpy.lib.format as npy_format
 
 from service.errors import InvalidSweepError, quoted
+from service.sensor import MAX_LASERS
 
 #: characters of a frame id, in the JSON body as in the REST query and gRPC (it is echoed in every answer)
 MAX_FRAME_ID = 256
@@ -86,8 +87,9 @@ KNOWN_FIELDS = ("x", "y", "z", "intensity", "ring")
 REQUIRED_FIELDS = ("x", "y", "z", "intensity")
 #: The KITTI ``.bin`` layout.
 DEFAULT_FIELDS = ("x", "y", "z", "intensity")
-#: Largest laser id accepted in a ``ring`` column; generic rather than per sensor (an HDL-64E uses 0..63).
-MAX_RING = 255
+#: Largest laser id accepted in a ``ring`` column; generic rather than per sensor (an HDL-64E uses 0..63),
+#: and the last laser a sensor model may have (:data:`service.sensor.MAX_LASERS`).
+MAX_RING = MAX_LASERS - 1
 #: Intensities this far outside [0, 1] (after scaling) are rounding, not a wrong scale; they are clipped.
 INTENSITY_TOLERANCE = 1e-6
 SUPPORTED_SUFFIXES = (".bin", ".npy", ".pcd")

@@ -580,3 +580,31 @@ def test_outcomes_and_metric_labels(engine):
     assert 'lasernet_build_info{onnxruntime="' in text
     with pytest.raises(ValueError, match="outcome"):
         engine.metrics.observe_request("rest", "detect", "weird", None)
+
+
+def test_ring_method_field_is_refused_early_only_where_the_model_reads_rings(
+    tiny_model_path, tmp_path
+) -> None:
+    """A uniform-row model maps points to rows by elevation and ignores the ring method; check_body
+    refused ``field`` for a body without a ring column there, though detect answers it (a packed body was
+    400 where the same points as JSON were detected)."""
+    pytest.importorskip("torch")
+    from model_export.export import export_onnx
+    from service.detector import Detector, DetectorSettings
+    from service.range_image import RangeImageConfig, RowMode
+    from tests.model_fixtures import tiny_model
+
+    uniform = tmp_path / "uniform.onnx"
+    export_onnx(tiny_model(0), uniform, image=RangeImageConfig(row_mode=RowMode.UNIFORM))
+    body = _points(np.random.default_rng(0)).astype("<f4").tobytes()
+    for path, reads_rings in ((uniform, False), (tiny_model_path, True)):
+        detector = Detector(path, settings=DetectorSettings(warmup=False))
+        engine = DetectionEngine(ServiceSettings(), detector=detector)
+        engine.load()
+        if reads_rings:
+            with pytest.raises(InvalidSweepError, match="ring"):
+                engine.check_body(body, ring_method="field")
+            continue
+        assert engine.check_body(body, ring_method="field") == "application/octet-stream"
+        result = engine.detect(engine.decode(body).sweep, ring_method="field")
+        assert result.ring_method == "none"

@@ -295,8 +295,18 @@ def test_config_validation() -> None:
     small = default_sensor_model()
     with pytest.raises(SensorModelError, match="columns_360 must be at most 16384"):
         dataclasses.replace(small, columns_360=1 << 20)
-    with pytest.raises(SensorModelError, match="at most 1024 lasers"):
-        dataclasses.replace(small, elevation=np.linspace(-0.4, 0.1, 2000), vertical_offset=np.zeros(2000))
+    # and no more lasers than a ring field can name (ids 0..255): laser 299 could never come from one
+    for lasers in (300, 2000):
+        with pytest.raises(SensorModelError, match="at most 256 lasers"):
+            dataclasses.replace(
+                small, elevation=np.linspace(-0.4, 0.1, lasers), vertical_offset=np.zeros(lasers)
+            )
+    assert (
+        dataclasses.replace(
+            small, elevation=np.linspace(-0.4, 0.1, 256), vertical_offset=np.zeros(256), calibration=None
+        ).num_lasers
+        == 256
+    )
     config = RangeImageConfig(fov="full", row_mode="uniform", rows=8)
     assert RangeImageConfig.from_dict(config.to_dict()) == config
     with pytest.raises(ValueError):
