@@ -642,6 +642,25 @@ def _check_ring_fields(
             )
 
 
+def _check_one_revolution(elevation: np.ndarray) -> None:
+    """Refuse lasers fitted twice: a file holding two revolutions (two sweeps written one after the other,
+    or one sweep twice) gives twice the rings, each laser with a twin a fit's noise away. A real sensor's
+    closest lasers are not ten times closer than its mean spacing for a quarter of them."""
+    num = elevation.size
+    if num < 4:
+        return
+    gaps = np.diff(np.sort(elevation))
+    mean_gap = float(elevation.max() - elevation.min()) / (num - 1)
+    twins = int(np.count_nonzero(gaps < 0.1 * mean_gap))
+    if twins >= num // 4:
+        raise InvalidSweepError(
+            f"{twins} of the {num} lasers the point order gives have a twin within "
+            f"{math.degrees(0.1 * mean_gap):.3f}° (a tenth of the mean spacing): the file holds each laser "
+            "twice, probably more than one revolution (two sweeps one after the other); calibrate from "
+            "files of one sweep each"
+        )
+
+
 def calibrate_sensor(
     sweeps: Sequence[np.ndarray],
     *,
@@ -746,6 +765,7 @@ def calibrate_sensor(
                 )
             offset, slope, rms, inlier = _robust_line(r[part], zz[part])
             out[:, k] = offset, math.atan(slope), rms, float(inlier.mean()), bounds[k + 1] - bounds[k]
+        _check_one_revolution(out[1])
         return tuple(out)
 
     if ring_start_azimuth is None:

@@ -376,6 +376,11 @@ def test_calibration_errors(rng: np.random.Generator) -> None:
     firing = np.column_stack((rho * np.cos(az), rho * np.sin(az), z)).astype(np.float32)
     with pytest.raises(InvalidSweepError, match="not stored ring after ring"):
         calibrate_sensor([firing], name="x", mounting_height=1.7)
+    # two revolutions in one file (sweeps written one after the other, or one twice): each laser twice,
+    # which fitted a 32-laser model of twin pairs (or failed on duplicate elevations)
+    for second in (b, a):
+        with pytest.raises(InvalidSweepError, match="more than one revolution"):
+            calibrate_sensor([np.concatenate([a[:, :3], second[:, :3]])], name="x", mounting_height=1.7)
 
 
 def test_calibration_leaves_out_no_return_placeholders(rng: np.random.Generator) -> None:
