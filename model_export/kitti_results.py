@@ -325,10 +325,14 @@ def _model_source(
     as KITTI result files with the model's own box bottoms and heights; and the model's classes, in its
     order (what the evaluation scores)."""
     class_names = tuple(detector.metadata.class_names)
+    # a mean-only network predicts no σ (its σ is a constant 1 m): there is nothing to calibrate
+    mean_only = detector.postprocess_config.mean_only
 
     def source(frame: KittiFrame) -> FrameDetections:
         found = detector.detect(frame.sweep).detections
         detections = FrameDetections.from_detections(found, class_names)
+        if mean_only:
+            detections = dataclasses.replace(detections, sigma=None)
         if kitti_results is not None:
             heights = np.array([d.size[2] for d in found], dtype=np.float64)
             write_kitti_results(
@@ -373,6 +377,11 @@ def _cmd_evaluate(args: argparse.Namespace) -> int:
     if args.kitti_results is not None:
         check_output_folder(args.kitti_results, "--kitti-results")
     out = Path(args.out)
+    if args.detections is not None and out.resolve().is_relative_to(Path(args.detections).resolve()):
+        # it would replace one of the result files it scores (0000xx.txt), or sit among them
+        raise LaserNetError(
+            f"--out {args.out} is inside --detections {args.detections}: name a file elsewhere"
+        )
     # made now: a folder that cannot be made fails before the scoring, not after it
     out.parent.mkdir(parents=True, exist_ok=True)
     check_output_file(out, "--out", inputs=[p for p in (args.model, args.detections) if p is not None])
@@ -393,7 +402,18 @@ def _cmd_evaluate(args: argparse.Namespace) -> int:
     if args.plots:
         Path(args.plots).mkdir(parents=True, exist_ok=True)
     around = args.region == "around"
+    if around and detector is not None and detector.view == "front":  # view is "full" with --surround
+        print(
+            "lasernet evaluate: warning: --region around with a model of the front 90° and no --surround: "
+            "the objects beyond its view count as missed",
+            file=sys.stderr,
+        )
     dataset = KittiDataset(evaluation_data(args.data, args.frames, fov="full" if around else "front"))
+    if out.resolve().is_relative_to(dataset.split_dir.resolve()):
+        # a label file of the frames scored would be replaced by the metrics (the next run fails on it)
+        raise LaserNetError(
+            f"--out {args.out} is inside the data's {dataset.split_dir}: name a file elsewhere"
+        )
     if not dataset.label_dir.is_dir():
         raise DatasetError(f"{dataset.label_dir}: no labels to evaluate against")
     frame_ids = dataset.frame_ids
@@ -457,6 +477,13 @@ def _score(
             progress.update(k)
     finally:
         progress.close()  # a frame that fails ends a terminal's line before the error is printed
+    if missing and missing == len(frame_ids):
+        # a folder of other files, or the devkit's results/<name>/ whose files are in data/
+        raise DatasetError(
+            f"--detections {args.detections}: none of the {len(frame_ids)} frames has a result file "
+            f"(<frame id>.txt, e.g. {frame_ids[0]}.txt); is it the folder that holds them (a devkit run "
+            "keeps them in data/)?"
+        )
     if missing:
         print(f"warning: {missing} frame(s) have no result file; scored as no detections", file=sys.stderr)
     result = evaluate(frames_gt, frames_det, config)
@@ -484,6 +511,8 @@ def _score(
         plot_pr_curves(result, plots / PLOT_FILES[0])
         if any(c.num_boxes for c in result.calibration.values()):
             plot_calibration(result, plots / PLOT_FILES[1])
+        else:  # an earlier run's plot would sit beside metrics that have no calibration
+            (plots / PLOT_FILES[1]).unlink(missing_ok=True)
     # last, and whole or not at all: a metrics file is there only when every output was written
     with replacing(out) as temporary:
         temporary.write_text(json.dumps(payload, indent=2, allow_nan=False) + "\n", encoding="utf-8")

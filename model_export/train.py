@@ -937,9 +937,9 @@ def _train(
                 **({} if side is None else _ap_row(side, "_sides")),
             }
             log.write(row)
-            if progress:
-                seconds = time.perf_counter() - validation_began
-                bar.write(_validation_summary(row, config.network.class_names, seconds))
+            # with or without the bar (--no-progress: a batch job's log keeps its AP lines)
+            seconds = time.perf_counter() - validation_began
+            bar.write(_validation_summary(row, config.network.class_names, seconds))
 
     step = start
     stopped: str | None = None

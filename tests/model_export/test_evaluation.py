@@ -1111,10 +1111,19 @@ def test_cli_evaluate_on_a_synthetic_layout(tmp_path, capsys):
         # two outputs at one path: the second written took the first's place after the scoring
         (["--out", str(tmp_path / "p"), "--plots", str(tmp_path / "p")], "is also --plots"),
         (["--out", str(tmp_path / "p" / "pr_curves.png"), "--plots", str(tmp_path / "p")], "a file --plots"),
+        # the metrics in place of a result file scored, or of a label file (exit 0 before, the input gone)
+        (["--out", str(tmp_path / "results" / "000000.txt")], "is inside --detections"),
+        (["--out", str(tmp_path / "training" / "label_2" / "000000.txt")], "is inside the data's"),
     ):
         assert main(base + flags) == 2
         err = capsys.readouterr().err
         assert message in err and "frames" not in err and len(err.strip().splitlines()) == 1, err
+    assert (tmp_path / "results" / "000000.txt").read_text().startswith("Car ")  # the inputs are whole
+    # a folder holding none of the frames' result files (the devkit's results/<name>/ with them in data/)
+    (tmp_path / "empty").mkdir()
+    empty = ["evaluate", "--detections", str(tmp_path / "empty"), "--data", str(tmp_path), "--out", str(out)]
+    assert main(empty) == 2
+    assert "none of the 1 frames has a result file" in capsys.readouterr().err
     # a frame without a label file would be scored as one without objects: refused, naming it
     (tmp_path / "training" / "label_2" / "000000.txt").rename(tmp_path / "label.txt")
     assert main([*base, "--out", str(out)]) == 2
@@ -1186,6 +1195,47 @@ def export_tiny_default(tmp_path: Path) -> Path:
     from tests.model_fixtures import export_tiny
 
     return export_tiny(tmp_path / "tiny-default.onnx")
+
+
+def test_cli_evaluate_a_mean_only_model_has_no_calibration_and_leaves_no_stale_plot(
+    tmp_path, capsys, monkeypatch
+):
+    """A mean-only network predicts no σ (a constant 1 m): no calibration is scored, printed or plotted,
+    and a calibration.png an earlier run left in --plots goes (it sat beside metrics without one). A
+    front model scored --region around without --surround is warned about."""
+    pytest.importorskip("torch")
+    pytest.importorskip("onnxruntime")
+    from model_export.data.simulator import write_frames
+    from model_export.export import export_onnx
+    from service.cli import main
+    from tests.model_fixtures import tiny_model
+
+    monkeypatch.delenv("LASERNET_KITTI_STATS", raising=False)
+    model = tmp_path / "mean-only.onnx"
+    export_onnx(tiny_model(0, predict_sigma=False, foreground=0.03), model)
+    data = write_frames(tmp_path / "sim", 2, seed=5, progress=False)
+    plots = tmp_path / "plots"
+    plots.mkdir()
+    (plots / "calibration.png").write_bytes(b"an earlier run's")
+    out = tmp_path / "m.json"
+    args = ["evaluate", "--model", str(model), "--data", str(data), "--out", str(out), "--plots", str(plots)]
+    assert main(args) == 0
+    metrics = json.loads(out.read_text())
+    assert sum(c["num_boxes"] for c in metrics["calibration"].values()) == 0
+    assert (plots / "pr_curves.png").is_file() and not (plots / "calibration.png").exists()
+    # the detections scored carry no σ (they carried the constant 1 m into the calibration before)
+    from model_export.data.kitti import KittiDataset
+    from model_export.kitti_results import _model_source
+    from service.detector import Detector, DetectorSettings
+
+    frame = KittiDataset(data).load_frame("000000")
+    source, _ = _model_source(Detector(model, settings=DetectorSettings(warmup=False)))
+    found = source(frame)
+    assert len(found.score) > 0 and found.sigma is None
+    capsys.readouterr()
+    around = ["evaluate", "--model", str(model), "--data", str(data), "--out", str(out), "--region", "around"]
+    assert main(around) == 0
+    assert "--region around with a model of the front 90° and no --surround" in capsys.readouterr().err
 
 
 def test_cli_evaluate_a_model_on_simulated_frames(tmp_path, capsys, monkeypatch):

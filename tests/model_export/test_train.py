@@ -457,7 +457,7 @@ def test_a_resume_across_a_simulator_version_warns_and_continues(tmp_path, capsy
     )
 
 
-def test_validation_rows_and_bf16_channels_last(tmp_path, monkeypatch):
+def test_validation_rows_and_bf16_channels_last(tmp_path, monkeypatch, capsys):
     monkeypatch.setenv("LASERNET_CACHE_DIR", str(tmp_path / "cache"))
     out = tmp_path / "v"
     config = _tiny(
@@ -477,6 +477,9 @@ def test_validation_rows_and_bf16_channels_last(tmp_path, monkeypatch):
             value = float(row[f"ap40_{name}"])
             assert math.isnan(value) or 0.0 <= value <= 1.0
     assert (tmp_path / "cache").is_dir()
+    # without the progress bar (--no-progress) each validation still prints its line, as README says
+    shown = [line for line in capsys.readouterr().out.splitlines() if line.startswith("validation at step")]
+    assert len(shown) == 2
 
 
 def test_progress_prints_each_validation_as_the_csv_row_records_it(tmp_path, monkeypatch, capsys):
