@@ -30,7 +30,7 @@ import numpy as np
 from model_export.files import replacing
 from service.model_metadata import INPUT_NAME, ModelMetadata
 from service.range_image import build_range_image
-from service.sweep import SUPPORTED_SUFFIXES, read_sweep
+from service.sweep import LOCAL_MAX_POINTS, SUPPORTED_SUFFIXES, read_sweep
 
 __all__ = [
     "INT8_OPS",
@@ -123,7 +123,8 @@ def calibration_images(
             for i in range(frames)
         )  # fmt: skip
     else:
-        sweeps = (read_sweep(p) for p in calibration_files(source, frames))
+        # the user's own files: not held to a server's limit on a request (LOCAL_MAX_POINTS)
+        sweeps = (read_sweep(p, max_points=LOCAL_MAX_POINTS) for p in calibration_files(source, frames))
     return [build_range_image(s, metadata.sensor, metadata.image).image for s in sweeps]
 
 

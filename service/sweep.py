@@ -52,6 +52,10 @@ def check_frame_id(frame_id: str) -> None:
 
 #: Default upper bound on points per sweep; a 360° HDL-64E sweep has about 120k.
 DEFAULT_MAX_POINTS = 300_000
+#: The bound on a sweep file a command reads from the user's own data (a dataset to train on or evaluate,
+#: int8 calibration frames), not a client's request: past any sensor (a 128-beam sensor's dual returns
+#: are some 520 000 points), still a bound on what a corrupt file makes the reader allocate (64 MB).
+LOCAL_MAX_POINTS = 4_000_000
 
 
 @dataclass(frozen=True, eq=False)

@@ -50,7 +50,7 @@ import numpy.typing as npt
 
 from service.boxes import box_corners, wrap_angle
 from service.errors import InvalidSweepError, LaserNetError
-from service.sweep import DEFAULT_MAX_POINTS, MAX_RING, Sweep, read_sweep, write_kitti_bin
+from service.sweep import LOCAL_MAX_POINTS, MAX_RING, Sweep, read_sweep, write_kitti_bin
 
 __all__ = [
     "CLASS_NAMES",
@@ -1105,7 +1105,7 @@ class KittiDataset:
         *,
         split: str = "training",
         image_size: tuple[int, int] = DEFAULT_IMAGE_SIZE,
-        max_points: int = DEFAULT_MAX_POINTS,
+        max_points: int = LOCAL_MAX_POINTS,
         camera_labels: bool | None = None,
     ) -> None:
         root_path = Path(root)

@@ -630,6 +630,24 @@ def test_dataset_reads_what_write_frame_wrote(tmp_path: Path, rng: np.random.Gen
         dataset[2]
 
 
+def test_a_dataset_sweep_is_not_held_to_a_servers_point_limit(
+    tmp_path: Path, rng: np.random.Generator
+) -> None:
+    """The user's own files (a 128-beam sensor with dual returns: some 520 000 points) load for training,
+    evaluation and int8 calibration; 300 000, a server's default for a request, refused them, naming a
+    --max-points those commands do not have."""
+    from service.sweep import DEFAULT_MAX_POINTS
+
+    split = tmp_path / "big" / "training"
+    calib, _, sweep = _write_scene(split, rng)
+    many = np.resize(sweep.points, (DEFAULT_MAX_POINTS + 46_152, 4))
+    write_frame(split, "000002", Sweep(points=many), calib, [])
+    frame = KittiDataset(split).load_frame("000002")
+    assert frame.sweep.num_points == DEFAULT_MAX_POINTS + 46_152
+    with pytest.raises(DatasetError, match="more than the limit max_points=1000"):
+        KittiDataset(split, max_points=1000).load_frame("000002")
+
+
 def test_dataset_errors_name_the_path(tmp_path: Path, rng: np.random.Generator) -> None:
     with pytest.raises(DatasetError, match="missing: KITTI root folder not found"):
         KittiDataset(tmp_path / "missing")
