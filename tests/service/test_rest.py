@@ -308,10 +308,15 @@ def test_a_ring_column_in_any_position_reaches_the_detector(
         assert answer["detections"] == [d.to_dict() for d in expected.detections], fields
 
     lasers = detector.metadata.sensor.num_lasers
-    rows[:10, 4] = lasers  # one past the last laser
-    response = post(server, rows.tobytes(), params={"fields": "x,y,z,intensity,ring"})
+    rows[:10, 4] = lasers  # one past the last laser: not this sensor's laser ids
+    params = {"fields": "x,y,z,intensity,ring"}
+    response = post(server, rows.tobytes(), params={**params, "ring_method": "field"})
     assert response.status_code == 400
     assert "laser ids" in error_of(response)["message"]
+    # auto leaves such a field for the order (the KITTI sweep is stored ring after ring)
+    response = post(server, rows.tobytes(), params=params)
+    assert response.status_code == 200, response.text
+    assert response.json()["ring_method"] == "order"
 
 
 # ------------------------------------------------------------------------------------- bad inputs
