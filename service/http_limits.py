@@ -52,6 +52,18 @@ class _BudgetedWarnings:
         return getattr(self._logger, name)
 
 
+def _peer(client: tuple[str, int] | None) -> str:
+    """A connection's peer as uvicorn names it (``host:port``)."""
+    return "%s:%d" % client if client else "a client"  # noqa: UP031 (uvicorn's form)
+
+
+def _budget_warnings(protocol: HttpToolsProtocol | H11Protocol, budget: LogBudget) -> None:
+    """Put ``protocol``'s (a new connection's) uvicorn warnings within ``budget``: uvicorn warns once per
+    bad request line ("Invalid HTTP request received.") or upgrade, and a scanner's garbage filled the log
+    at one line per request."""
+    protocol.logger = _BudgetedWarnings(protocol.logger, budget, _peer(protocol.client))  # type: ignore[assignment]
+
+
 def _reason(status: int) -> bytes:
     return {408: b"Request Timeout", 431: b"Request Header Fields Too Large"}[status]
 
@@ -77,10 +89,7 @@ def bounded_httptools(max_head_bytes: int, head_timeout_s: float) -> type[asynci
 
         def connection_made(self, transport: asyncio.Transport) -> None:  # type: ignore[override]
             super().connection_made(transport)
-            peer = "%s:%d" % self.client if self.client else "a client"  # noqa: UP031 (uvicorn's form)
-            # uvicorn warns once per bad request line ("Invalid HTTP request received.") or upgrade: a
-            # scanner's garbage filled the log at one line per request
-            self.logger = _BudgetedWarnings(self.logger, budget, peer)  # type: ignore[assignment]
+            _budget_warnings(self, budget)
             self._begin_head(seen=False)
 
         def connection_lost(self, exc: Exception | None) -> None:
@@ -132,8 +141,7 @@ def bounded_httptools(max_head_bytes: int, head_timeout_s: float) -> type[asynci
             self._end_head()
             if self.transport.is_closing():
                 return
-            peer = "%s:%d" % self.client if self.client else "a client"  # noqa: UP031 (uvicorn's form)
-            budget.warning(log, "REST: refused %s's request (%d): %s", peer, status, message)
+            budget.warning(log, "REST: refused %s's request (%d): %s", _peer(self.client), status, message)
             body = message.encode("ascii")
             self.transport.write(
                 b"HTTP/1.1 %d %s\r\n" % (status, _reason(status))
@@ -156,7 +164,6 @@ def budgeted_h11() -> type[asyncio.Protocol]:
     class BudgetedH11Protocol(H11Protocol):
         def connection_made(self, transport: asyncio.Transport) -> None:  # type: ignore[override]
             super().connection_made(transport)
-            peer = "%s:%d" % self.client if self.client else "a client"  # noqa: UP031 (uvicorn's form)
-            self.logger = _BudgetedWarnings(self.logger, budget, peer)  # type: ignore[assignment]
+            _budget_warnings(self, budget)
 
     return BudgetedH11Protocol

@@ -556,8 +556,7 @@ class _CountedRoute(_Route):
                 outcome = _outcome_of_status(exc.status_code)
                 raise
             except asyncio.CancelledError:
-                engine = getattr(request.state, "engine", None) or request.app.state.engine
-                if engine.state is not EngineState.DRAINING:
+                if _engine_of(request).state is not EngineState.DRAINING:
                     raise  # not the shutdown's: not ours to end
                 # uvicorn cancels what outlives its graceful shutdown, and would answer 500 with a traceback
                 # for a request the drain did not wait for: the client is owed the drain's 503, which it
@@ -570,9 +569,8 @@ class _CountedRoute(_Route):
                     "retry on another replica", {"Retry-After": "1"},
                 )  # fmt: skip
             finally:
-                engine = getattr(request.state, "engine", None) or request.app.state.engine
                 seconds = time.monotonic() - arrival
-                engine.metrics.observe_request("rest", method, outcome, seconds)
+                _engine_of(request).metrics.observe_request("rest", method, outcome, seconds)
                 if log.isEnabledFor(logging.DEBUG):
                     # uvicorn's access line has no request id: this line is the one that joins an answer
                     # to the client's X-Request-ID
@@ -583,6 +581,12 @@ class _CountedRoute(_Route):
                     )  # fmt: skip
 
         return counted_handler
+
+
+def _engine_of(request: Request) -> DetectionEngine:
+    """The engine that served ``request``: the one its dependencies resolved (an override's, in tests),
+    else the app's."""
+    return getattr(request.state, "engine", None) or request.app.state.engine
 
 
 def _outcome_of_status(status: int) -> str:

@@ -92,14 +92,9 @@ def test_centres_on_a_grid_are_clustered_as_exact_arithmetic_and_numpy_cluster_t
     by an ulp, and with the weighted mean of the neighbours' positions that decided bins (5 of 150
     scenes apart); stepping from the mean leaves no rounding to decide one."""
     from service.reference.postprocess import binned_mean_shift_reference
+    from tests.service.test_meanshift import quarter_metre_grid_scenes
 
-    rng = np.random.default_rng(5)
-    scenes = [np.array([[41.25, -732.0], [40.5, -732.25], [41.5, -732.0]])]
-    scenes += [
-        np.round(rng.normal(0, 2, (int(rng.integers(20, 80)), 2)) * 4) / 4 + rng.integers(-50, 50, 2)
-        for _ in range(40)
-    ]
-    for points in scenes:
+    for points in quarter_metre_grid_scenes():
         got = mean_shift_clusters_torch(torch.tensor(points), bin_size=BIN, iterations=3).numpy()
         exact = binned_mean_shift_reference(points, bin_size=BIN, iterations=3, exact=True)
         np.testing.assert_array_equal(got, exact)

@@ -59,18 +59,25 @@ def test_matches_exact_mean_shift_on_separated_blobs(seed: int) -> None:
     assert same_partition(labels, truth)
 
 
-def test_centres_on_a_grid_are_clustered_as_exact_arithmetic_clusters_them() -> None:
-    """Centres on a quarter-metre grid, where float64 holds the means exactly: no rounding may decide a
-    bin. The weighted mean of the neighbours' positions did (equal y values of three centres at y = -732
-    came out -732.0000000000001, an ulp into the bin below); in 15 of 150 such scenes the clusters were
-    not exact arithmetic's."""
+def quarter_metre_grid_scenes() -> list[np.ndarray]:
+    """float64[N, 2] centres on a quarter-metre grid (float64 holds their means exactly): the scene where
+    three equal y values once came out an ulp into the bin below, and 40 random ones (the same every call,
+    so the numpy and torch tests cluster the same scenes)."""
     rng = np.random.default_rng(5)
     scenes = [np.array([[41.25, -732.0], [40.5, -732.25], [41.5, -732.0]])]
     scenes += [
         np.round(rng.normal(0, 2, (int(rng.integers(20, 80)), 2)) * 4) / 4 + rng.integers(-50, 50, 2)
         for _ in range(40)
     ]
-    for points in scenes:
+    return scenes
+
+
+def test_centres_on_a_grid_are_clustered_as_exact_arithmetic_clusters_them() -> None:
+    """Centres on a quarter-metre grid, where float64 holds the means exactly: no rounding may decide a
+    bin. The weighted mean of the neighbours' positions did (equal y values of three centres at y = -732
+    came out -732.0000000000001, an ulp into the bin below); in 15 of 150 such scenes the clusters were
+    not exact arithmetic's."""
+    for points in quarter_metre_grid_scenes():
         for iterations in (1, 3):
             exact = binned_mean_shift_reference(points, bin_size=BIN, iterations=iterations, exact=True)
             np.testing.assert_array_equal(
