@@ -130,7 +130,13 @@ def test_replay_reconnects_after_a_server_restart_and_reports_lost_frames(
 ) -> None:
     out = tmp_path / "restart.jsonl"
     frames = 30
-    first = create_grpc_server(ready_engine(detector, stream_policy="queue"), address="127.0.0.1:0")
+    # A frame held in its detection when the server stops is in flight for sure: the server can neither
+    # answer it nor refuse the stream by its own word (which returns the frames it left undetected to be
+    # sent again, not lost), and gRPC's stop ends the call. A server merely behind at 100 Hz sometimes
+    # had nothing in flight, or refused first.
+    held = ready_engine(detector, GatedEngine, stream_policy="queue")
+    held.gate.set()
+    first = create_grpc_server(held, address="127.0.0.1:0")
     first.start()
     port = first.port
     codes: list[int] = []
@@ -141,8 +147,13 @@ def test_replay_reconnects_after_a_server_restart_and_reports_lost_frames(
     second = None
     try:
         wait_until(lambda: out.is_file() and len(out.read_text().splitlines()) >= 5, "the first answers")
-        # At 100 Hz the server is behind, so frames are in flight when it stops.
+        held.gate.clear()  # the next detection waits at the gate
+        wait_until(lambda: held.in_flight == 1, "a frame to be held in its detection")
+        time.sleep(0.2)  # past the detection that may have passed the gate as it closed
+        wait_until(lambda: held.in_flight == 1, "a frame to be held in its detection")
+        assert len(out.read_text().splitlines()) < frames  # frames are still to come after the restart
         first.stop(0).wait(WAIT_S)
+        held.gate.set()  # the held detection returns to a server that has stopped
         second = create_grpc_server(
             ready_engine(detector, stream_policy="queue"), address=f"127.0.0.1:{port}"
         )
@@ -150,6 +161,7 @@ def test_replay_reconnects_after_a_server_restart_and_reports_lost_frames(
         thread.join(WAIT_S * 3)
         assert not thread.is_alive(), "the replay did not finish after the restart"
     finally:
+        held.gate.set()
         first.stop(0)
         if second is not None:
             second.stop(0).wait(WAIT_S)
