@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import platform
@@ -758,9 +759,11 @@ def _wait_started(service, engine, runner: threading.Thread, timeout_s: float = 
         time.sleep(0.01)
 
 
-def _run_gated(model: Path, grace_s: float):
+@contextlib.contextmanager
+def _gated_service(model: Path, grace_s: float):
     """A ServiceProcess over a _GatedEngine running on a thread, listening and loaded:
-    (service, engine, runner thread, [run()'s status once it returns])."""
+    (service, engine, runner thread, [run()'s status once it returns]). On the way out the gate opens and
+    a service the test left running is stopped."""
     from service.server import ServiceProcess
 
     settings = ServiceSettings(model=model, http_port=0, grpc_port=0, shutdown_grace_s=grace_s)
@@ -771,18 +774,18 @@ def _run_gated(model: Path, grace_s: float):
     runner.start()
     try:
         _wait_started(service, engine, runner)
-    except BaseException:
-        service.shutdown()
-        runner.join(30)
-        raise
-    return service, engine, runner, status
+        yield service, engine, runner, status
+    finally:
+        engine.gate.set()
+        if runner.is_alive():
+            service.shutdown()
+            runner.join(30)
 
 
 def test_shutdown_turns_readiness_false_lets_in_flight_finish_and_refuses_new(
     tiny_model_path, simulated_sweep
 ):
-    service, engine, runner, status = _run_gated(tiny_model_path, 20)
-    try:
+    with _gated_service(tiny_model_path, 20) as (service, engine, runner, status):
         base = f"http://127.0.0.1:{service.http_port}"
         data = simulated_sweep.points.astype("<f4").tobytes()
         in_flight: list[httpx.Response] = []
@@ -806,19 +809,13 @@ def test_shutdown_turns_readiness_false_lets_in_flight_finish_and_refuses_new(
         assert in_flight and in_flight[0].status_code == 200, in_flight
         runner.join(30)
         assert status == [0]
-    finally:
-        engine.gate.set()
-        if runner.is_alive():
-            service.shutdown()
-            runner.join(30)
 
 
 def test_a_request_whose_body_is_arriving_at_the_stop_is_answered(tiny_model_path, simulated_sweep):
     """The body began before the drain: it is work taken in, as a running detection is (it was a 503
     once the whole sweep had arrived, the upload wasted)."""
-    service, engine, runner, status = _run_gated(tiny_model_path, 20)
-    engine.gate.set()  # detections run at once: only the upload is held
-    try:
+    with _gated_service(tiny_model_path, 20) as (service, engine, runner, status):
+        engine.gate.set()  # detections run at once: only the upload is held
         data = simulated_sweep.points.astype("<f4").tobytes()
         with socket.create_connection(("127.0.0.1", service.http_port), timeout=30) as sock:
             sock.sendall(
@@ -843,10 +840,6 @@ def test_a_request_whose_body_is_arriving_at_the_stop_is_answered(tiny_model_pat
         assert answer.startswith(b"HTTP/1.1 200 "), answer[:300]
         runner.join(30)
         assert status == [0]
-    finally:
-        if runner.is_alive():
-            service.shutdown()
-            runner.join(30)
 
 
 def test_a_grpc_detect_whose_message_is_arriving_at_the_stop_is_answered(tiny_model_path, simulated_sweep):
@@ -857,9 +850,8 @@ def test_a_grpc_detect_whose_message_is_arriving_at_the_stop_is_answered(tiny_mo
     from service.protos import detector_pb2 as pb
     from tests.service.grpc_helpers import Feeder
 
-    service, engine, runner, status = _run_gated(tiny_model_path, 20)
-    engine.gate.set()  # detections run at once: only the message is held
-    try:
+    with _gated_service(tiny_model_path, 20) as (service, engine, runner, status):
+        engine.gate.set()  # detections run at once: only the message is held
         path = f"/{pb.DESCRIPTOR.services_by_name['Detector'].full_name}/Detect"
         with grpc.insecure_channel(f"127.0.0.1:{service.grpc.port}") as channel:
             detect = channel.stream_unary(
@@ -881,10 +873,6 @@ def test_a_grpc_detect_whose_message_is_arriving_at_the_stop_is_answered(tiny_mo
         assert answer.status == pb.FRAME_STATUS_OK and answer.frame_id == "late"
         runner.join(30)
         assert status == [0]
-    finally:
-        if runner.is_alive():
-            service.shutdown()
-            runner.join(30)
 
 
 def test_a_detection_still_running_after_the_grace_does_not_keep_the_process_alive(tiny_model_path, tmp_path):
@@ -934,8 +922,7 @@ def test_an_embedded_service_returns_from_run_with_a_detection_past_the_grace(
 ):
     """Only `lasernet serve` ends the process for a detection past the grace: code that embeds a
     ServiceProcess (this test) gets run()'s status back, with ``abandoned`` saying what happened."""
-    service, engine, runner, status = _run_gated(tiny_model_path, 1)
-    try:
+    with _gated_service(tiny_model_path, 1) as (service, engine, runner, status):
         data = simulated_sweep.points.astype("<f4").tobytes()
         base = f"http://127.0.0.1:{service.http_port}"
         answers: list[httpx.Response] = []
@@ -960,29 +947,16 @@ def test_an_embedded_service_returns_from_run_with_a_detection_past_the_grace(
             for outcome in ("unavailable", "internal")
         }
         assert counts == {"unavailable": 1.0, "internal": None}
-    finally:
-        engine.gate.set()
-        if runner.is_alive():
-            runner.join(30)
 
 
 def test_shutdown_takes_one_grace_period_even_with_an_upload_still_arriving(tiny_model_path, simulated_sweep):
     """A detection holding most of the grace, then an upload that never finishes: the process is gone
     within one grace period (uvicorn's own graceful wait took a second one after the drain's)."""
-    import socket
-
-    from service.server import ServiceProcess
-
     grace = 5.0  # the old double grace took ~9.5 s here: far from the bound below on a loaded machine too
-    settings = ServiceSettings(model=tiny_model_path, http_port=0, grpc_port=0, shutdown_grace_s=grace)
-    engine = _GatedEngine(settings)
-    service = ServiceProcess(settings, engine=engine)
-    status: list[int] = []
-    runner = threading.Thread(target=lambda: status.append(service.run()))
-    runner.start()
-    slow = socket.socket()
-    try:
-        _wait_started(service, engine, runner)
+    with (
+        _gated_service(tiny_model_path, grace) as (service, engine, runner, status),
+        socket.socket() as slow,
+    ):
         base = f"http://127.0.0.1:{service.http_port}"
         data = simulated_sweep.points.astype("<f4").tobytes()
         threading.Thread(
@@ -999,12 +973,6 @@ def test_shutdown_takes_one_grace_period_even_with_an_upload_still_arriving(tiny
         took = time.monotonic() - start
         assert not runner.is_alive() and status == [0]
         assert took < grace + 2.0, f"shutdown took {took:.1f} s with a {grace} s grace"
-    finally:
-        slow.close()
-        engine.gate.set()
-        if runner.is_alive():
-            service.shutdown()
-            runner.join(30)
 
 
 def test_sigterm_during_start_up_ends_serve_at_once(tiny_model_path: Path) -> None:
