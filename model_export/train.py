@@ -39,7 +39,7 @@ import sys
 import threading
 import time
 from collections.abc import Sequence
-from contextlib import nullcontext
+from contextlib import nullcontext, suppress
 from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
@@ -491,6 +491,8 @@ class _MetricsLog:
             rewriter.writerows(kept)
         self.handle = self.path.open("a", newline="", encoding="utf-8")
         self.writer = csv.DictWriter(self.handle, fieldnames=self.fields, restval="")
+        #: rows this process wrote
+        self.rows = 0
         self.board = None
         try:
             from torch.utils.tensorboard import SummaryWriter
@@ -505,6 +507,7 @@ class _MetricsLog:
     def write(self, row: dict[str, Any]) -> None:
         self.writer.writerow({**row, "session": self.session})
         self.handle.flush()
+        self.rows += 1
         if self.board is not None:
             for key, value in row.items():
                 if key not in ("step", "phase") and isinstance(value, float) and math.isfinite(value):
@@ -514,6 +517,42 @@ class _MetricsLog:
         self.handle.close()
         if self.board is not None:
             self.board.close()
+
+
+@dataclass(frozen=True)
+class _RunFolder:
+    """What a run folder held before a fresh run wrote to it: a run that fails before its first row and
+    its first checkpoint (its first batch does not load, the validation split's simulation is
+    interrupted, the first step diverges) takes away what it wrote, as a run that cannot start does: a
+    config.toml and a metrics.csv of no rows read as a run that began."""
+
+    out: Path
+    existed: bool
+    board_files: frozenset[str]
+
+    @classmethod
+    def of(cls, out: Path) -> _RunFolder:
+        board = out / "tb"
+        files = frozenset(p.name for p in board.iterdir()) if board.is_dir() else frozenset()
+        return cls(out=out, existed=out.exists(), board_files=files)
+
+    def discard_unstarted(self, log: _MetricsLog) -> None:
+        """Remove what this run wrote when it wrote no row and no ``last.pt`` (nothing is removed
+        otherwise: the rows of a run that diverged at step 300 are how one sees why)."""
+        if log.rows or (self.out / "last.pt").exists():
+            return
+        for name in ("config.toml", "metrics.csv"):
+            (self.out / name).unlink(missing_ok=True)
+        board = self.out / "tb"
+        if board.is_dir():
+            for path in board.iterdir():
+                if path.name not in self.board_files and path.is_file():
+                    path.unlink()
+        for folder in (board, self.out):
+            if folder == self.out and self.existed:
+                break
+            with suppress(OSError):  # not empty: something else is in it, left as it is
+                folder.rmdir()
 
 
 # ------------------------------------------------------------------------------------------ the loop
@@ -883,11 +922,20 @@ def _train(
         start_batch=start,
     )
     log = None
+    # what a fresh run that fails before its first row or checkpoint takes away again (_discard_unstarted)
+    before = _RunFolder.of(out)
     if ctx.is_main:
         out.mkdir(parents=True, exist_ok=True)
         (out / "config.toml").write_text(config_to_toml(config), encoding="utf-8")
         log = _MetricsLog(out, config.network.class_names, start if resume else None)
-    validation, sides = _validation_sets(config, spec, ctx, progress=progress)
+    try:
+        validation, sides = _validation_sets(config, spec, ctx, progress=progress)
+    except BaseException:
+        if log is not None:
+            log.close()
+            if not resume:
+                before.discard_unstarted(log)
+        raise
     if log is not None and validation is not None:
         _warn_validation_change(log, validation)
 
@@ -944,6 +992,7 @@ def _train(
     step = start
     stopped: str | None = None
     signals = _StopSignals()
+    ended = False
     try:
         signals.install()
         if resume and validation is not None and start % config.validation.every == 0:
@@ -1054,11 +1103,14 @@ def _train(
                 validate_at(step)
             if out_of_time or interrupted:
                 break
+        ended = True
     finally:
         signals.restore()
         bar.close()
         if log is not None:
             log.close()
+            if not ended and not resume:
+                before.discard_unstarted(log)
         del batches
     return TrainResult(model=model, step=step, out=out, last_losses=last_losses, stopped=stopped)
 

@@ -1042,3 +1042,69 @@ def test_a_run_whose_data_cannot_be_read_leaves_no_run_folder_behind(tmp_path, c
     )
     assert code == 2 and "sweep.bin" in capsys.readouterr().err
     assert not out.exists() or not any(out.iterdir())
+
+
+class _FailingLoss:
+    """The loss of a run whose step ``fail_at`` (counted from 1) fails, as a first batch that does not
+    fit in memory would."""
+
+    def __init__(self, real: type, fail_at: int) -> None:
+        self.real, self.fail_at, self.calls = real, fail_at, 0
+
+    def __call__(self, *args, **kwargs):
+        loss = self.real(*args, **kwargs)
+
+        def forward(*a, **k):
+            self.calls += 1
+            if self.calls >= self.fail_at:
+                raise RuntimeError("out of memory (simulated)")
+            return loss(*a, **k)
+
+        return forward
+
+
+def test_a_fresh_run_that_fails_before_its_first_row_leaves_no_run_folder(tmp_path, monkeypatch):
+    """A run folder holding config.toml and a metrics.csv of no rows reads as a run that began."""
+    monkeypatch.setattr(train_module, "LaserNetLoss", _FailingLoss(train_module.LaserNetLoss, fail_at=1))
+    out = tmp_path / "never-started"
+    with pytest.raises(RuntimeError, match="out of memory"):
+        train(_tiny(out, "iterations=3", "log_every=1"), progress=False)
+    assert not out.exists()
+
+
+def test_a_fresh_run_in_a_folder_of_ones_own_files_takes_away_only_what_it_wrote(tmp_path, monkeypatch):
+    out = tmp_path / "mine"
+    (out / "tb").mkdir(parents=True)
+    (out / "notes.txt").write_text("kept", encoding="utf-8")
+    (out / "tb" / "older.events").write_bytes(b"kept")
+    monkeypatch.setattr(train_module, "LaserNetLoss", _FailingLoss(train_module.LaserNetLoss, fail_at=1))
+    with pytest.raises(RuntimeError, match="out of memory"):
+        train(_tiny(out, "iterations=3", "log_every=1"), progress=False)
+    assert sorted(p.relative_to(out).as_posix() for p in out.rglob("*")) == [
+        "notes.txt",
+        "tb",
+        "tb/older.events",
+    ]
+
+
+def test_a_run_that_fails_after_its_first_rows_keeps_them(tmp_path, monkeypatch):
+    """The rows before a failure are how one sees why (a loss that grew before it diverged)."""
+    monkeypatch.setattr(train_module, "LaserNetLoss", _FailingLoss(train_module.LaserNetLoss, fail_at=3))
+    out = tmp_path / "failed-at-3"
+    with pytest.raises(RuntimeError, match="out of memory"):
+        train(_tiny(out, "iterations=5", "log_every=1", "checkpoint_every=100"), progress=False)
+    assert [int(r["step"]) for r in _rows(out)] == [1, 2]
+    assert (out / "config.toml").is_file()
+
+
+def test_a_run_interrupted_while_simulating_its_validation_split_leaves_no_folder(tmp_path, monkeypatch):
+    """The first run on a machine simulates the validation split (minutes): Ctrl-C then leaves nothing."""
+
+    def interrupted(*args, **kwargs):
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(train_module, "load_validation_set", interrupted)
+    out = tmp_path / "interrupted"
+    with pytest.raises(KeyboardInterrupt):
+        train(_tiny(out, "iterations=3", "validation.every=2", "validation.frames=2"), progress=False)
+    assert not out.exists()
