@@ -12,10 +12,10 @@ Its refusals and uvicorn's own per-request warnings (a request line httptools ca
 upgrade it does not support) are logged with the peer, within one budget of 20 lines a minute: any client can
 cause them at will.
 
-h11, the pure-Python parser (``http_parser = "h11"``), bounds the head itself
+h11, the pure-Python parser (``http_parser = "h11"``), bounds the head's size itself
 (``h11_max_incomplete_event_size``, which :class:`service.server.ServiceProcess` sets to the same
-``max_head_bytes``); its head has no time limit here. :func:`budgeted_h11` puts its per-request warnings
-within the same kind of budget.
+``max_head_bytes``; a longer head is h11's 400). :func:`bounded_h11` gives it the same time limit (408,
+an idle new connection closed) and puts its per-request warnings within the same kind of budget.
 """
 
 from __future__ import annotations
@@ -24,12 +24,13 @@ import asyncio
 import logging
 from typing import Any
 
+import h11
 from uvicorn.protocols.http.h11_impl import H11Protocol
 from uvicorn.protocols.http.httptools_impl import HttpToolsProtocol
 
 from service.log_budget import LogBudget, held_back_note
 
-__all__ = ["bounded_httptools", "budgeted_h11"]
+__all__ = ["bounded_h11", "bounded_httptools"]
 
 log = logging.getLogger("lasernet.rest")
 
@@ -68,16 +69,41 @@ def _reason(status: int) -> bytes:
     return {408: b"Request Timeout", 431: b"Request Header Fields Too Large"}[status]
 
 
+def _refuse(transport: asyncio.Transport, budget: LogBudget, peer: str, status: int, message: str) -> None:
+    """Answer a head the HTTP layer refuses (408, 431) in plain text and close the connection; logged with
+    the peer within ``budget``."""
+    if transport.is_closing():
+        return
+    budget.warning(log, "REST: refused %s's request (%d): %s", peer, status, message)
+    body = message.encode("ascii")
+    transport.write(
+        b"HTTP/1.1 %d %s\r\n" % (status, _reason(status))
+        + b"content-type: text/plain; charset=utf-8\r\n"
+        + b"content-length: %d\r\n" % len(body)
+        + b"connection: close\r\n\r\n"
+        + body
+    )
+    transport.close()
+
+
+def _check_limits(max_head_bytes: int, head_timeout_s: float) -> None:
+    if max_head_bytes < 1 or not head_timeout_s > 0:
+        raise ValueError(
+            f"need max_head_bytes >= 1 and head_timeout_s > 0, got {max_head_bytes}, {head_timeout_s}"
+        )
+
+
+def _too_slow(head_timeout_s: float) -> str:
+    return f"the request line and headers did not arrive within {head_timeout_s:g} s"
+
+
 def bounded_httptools(max_head_bytes: int, head_timeout_s: float) -> type[asyncio.Protocol]:
     """uvicorn's httptools protocol, refusing a request head of more than ``max_head_bytes`` bytes (431) or
     one that takes more than ``head_timeout_s`` seconds from its first byte (408); either answer closes the
     connection. A new connection that sends nothing within ``head_timeout_s`` is closed.
 
     For ``uvicorn.Config(http=...)``."""
-    if max_head_bytes < 1 or not head_timeout_s > 0:
-        raise ValueError(
-            f"need max_head_bytes >= 1 and head_timeout_s > 0, got {max_head_bytes}, {head_timeout_s}"
-        )
+    _check_limits(max_head_bytes, head_timeout_s)
     # a client can cause these at will: the refusals here and uvicorn's warnings share one budget
     budget = LogBudget(lines=20, interval_s=60.0)
 
@@ -132,38 +158,69 @@ def bounded_httptools(max_head_bytes: int, head_timeout_s: float) -> type[asynci
             if not self._in_head or self.transport.is_closing():
                 return
             if self._head_seen:
-                self._refuse(408, f"the request line and headers did not arrive within {head_timeout_s:g} s")
+                self._refuse(408, _too_slow(head_timeout_s))
             else:
                 self._end_head()
                 self.transport.close()  # an idle connection: nothing to answer
 
         def _refuse(self, status: int, message: str) -> None:
             self._end_head()
-            if self.transport.is_closing():
-                return
-            budget.warning(log, "REST: refused %s's request (%d): %s", _peer(self.client), status, message)
-            body = message.encode("ascii")
-            self.transport.write(
-                b"HTTP/1.1 %d %s\r\n" % (status, _reason(status))
-                + b"content-type: text/plain; charset=utf-8\r\n"
-                + b"content-length: %d\r\n" % len(body)
-                + b"connection: close\r\n\r\n"
-                + body
-            )
-            self.transport.close()
+            _refuse(self.transport, budget, _peer(self.client), status, message)
 
     return BoundedHttpToolsProtocol
 
 
-def budgeted_h11() -> type[asyncio.Protocol]:
-    """uvicorn's h11 protocol with its per-request warnings (a request h11 cannot parse, answered 400; an
-    unsupported upgrade) logged with the peer within a budget of 20 lines a minute, as
-    :func:`bounded_httptools` does. For ``uvicorn.Config(http=...)``."""
+def bounded_h11(max_head_bytes: int, head_timeout_s: float) -> type[asyncio.Protocol]:
+    """uvicorn's h11 protocol refusing a request head that takes more than ``head_timeout_s`` seconds from
+    its first byte (408, the connection closed), and closing a new connection that sends nothing within
+    ``head_timeout_s``; its per-request warnings (a request h11 cannot parse, answered 400; an unsupported
+    upgrade) logged with the peer within a budget of 20 lines a minute, as :func:`bounded_httptools` does.
+    h11 bounds the head's size itself: ``uvicorn.Config(http=..., h11_max_incomplete_event_size=
+    max_head_bytes)``. The first request's head is timed from the connection's start, as httptools' is; a
+    keep-alive connection's next one from its first byte (between requests uvicorn's keep-alive timeout
+    applies)."""
+    _check_limits(max_head_bytes, head_timeout_s)
     budget = LogBudget(lines=20, interval_s=60.0)
 
-    class BudgetedH11Protocol(H11Protocol):
+    class BoundedH11Protocol(H11Protocol):
+        _head_timer: asyncio.TimerHandle | None = None
+        _head_seen = False
+
         def connection_made(self, transport: asyncio.Transport) -> None:  # type: ignore[override]
             super().connection_made(transport)
             _budget_warnings(self, budget)
+            self._time_head(seen=False)
 
-    return BudgetedH11Protocol
+        def connection_lost(self, exc: Exception | None) -> None:
+            self._end_head()
+            super().connection_lost(exc)
+
+        def data_received(self, data: bytes) -> None:
+            if data and self.conn.their_state is h11.IDLE:  # a byte of a head
+                if self._head_timer is None:
+                    self._time_head(seen=True)
+                self._head_seen = True
+            super().data_received(data)
+            if self.conn.their_state is not h11.IDLE:  # the head is complete (or h11 refused it)
+                self._end_head()
+
+        def _time_head(self, *, seen: bool) -> None:
+            self._end_head()
+            self._head_seen = seen
+            self._head_timer = self.loop.call_later(head_timeout_s, self._head_timed_out)
+
+        def _end_head(self) -> None:
+            if self._head_timer is not None:
+                self._head_timer.cancel()
+                self._head_timer = None
+
+        def _head_timed_out(self) -> None:
+            self._head_timer = None
+            if self.conn.their_state is not h11.IDLE or self.transport.is_closing():
+                return
+            if self._head_seen:
+                _refuse(self.transport, budget, _peer(self.client), 408, _too_slow(head_timeout_s))
+            else:
+                self.transport.close()  # an idle connection: nothing to answer
+
+    return BoundedH11Protocol

@@ -43,7 +43,7 @@ from service import __version__
 from service.allocator import tune_malloc
 from service.engine import PUBLISHED_LIMITS, DetectionEngine
 from service.errors import LaserNetError
-from service.http_limits import bounded_httptools, budgeted_h11
+from service.http_limits import bounded_h11, bounded_httptools
 from service.json_logs import JsonLogFormatter
 from service.settings import ServiceSettings, bracketed_host, misspelled_variables
 
@@ -104,7 +104,10 @@ def http_protocol(parser: str, settings: ServiceSettings) -> dict[str, Any]:
     request's head (:mod:`service.http_limits`)."""
     if parser == "httptools":
         return {"http": bounded_httptools(settings.http_max_head_bytes, settings.http_head_timeout_s)}
-    return {"http": budgeted_h11(), "h11_max_incomplete_event_size": settings.http_max_head_bytes}
+    return {
+        "http": bounded_h11(settings.http_max_head_bytes, settings.http_head_timeout_s),
+        "h11_max_incomplete_event_size": settings.http_max_head_bytes,
+    }
 
 
 class _Uvicorn(uvicorn.Server):

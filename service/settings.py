@@ -119,9 +119,10 @@ class ServiceSettings(BaseSettings):
         default=64 * 1024,
         ge=1024,
         le=_MAX_INT32,
-        description="a REST request's request line and headers; beyond it 431 and the connection is closed "
-        "(the httptools parser kept a header line of any length in memory; service/http_limits.py). Counted "
-        "by socket read: a head up to one read (asyncio's: 256 KiB) longer may pass",
+        description="a REST request's request line and headers; beyond it 431 (h11: its own 400) and the "
+        "connection is closed (the httptools parser kept a header line of any length in memory; "
+        "service/http_limits.py). Counted by socket read: a head up to one read (asyncio's: 256 KiB) longer "
+        "may pass",
     )
     http_head_timeout_s: float = _seconds(
         10.0,

@@ -147,6 +147,22 @@ def test_serve_answers_rest_and_grpc_then_exits_0_on_sigterm(tiny_model_path, si
         assert "malloc tuned (glibc): mmap threshold 32 MiB, trim threshold 128 MiB" in text
 
 
+def _read_response(sock: socket.socket) -> bytes:
+    """One whole HTTP/1.1 response with a content-length from ``sock``, the connection left open."""
+    answer = b""
+    while b"\r\n\r\n" not in answer:
+        chunk = sock.recv(65536)
+        assert chunk, answer
+        answer += chunk
+    head, _, body = answer.partition(b"\r\n\r\n")
+    length = int(re.search(rb"(?i)content-length: *(\d+)", head).group(1))
+    while len(body) < length:
+        chunk = sock.recv(65536)
+        assert chunk, answer
+        body += chunk
+    return head + b"\r\n\r\n" + body
+
+
 def _exchange(port: int, data: bytes, *, timeout: float = 10.0) -> tuple[bytes, float]:
     """Send ``data`` on a new connection and read until the server closes it: (what came back, seconds)."""
     import socket
@@ -174,9 +190,9 @@ def test_a_request_head_too_long_or_too_slow_is_refused_and_the_server_goes_on(
     tiny_model_path, simulated_sweep, parser
 ):
     """httptools kept a header line of any length in memory (BENCHMARKS.md "REST request heads"),
-    and waited for a head however slowly it came. Now a head beyond http_max_head_bytes is 431 (h11: its
-    own 400), one slower than http_head_timeout_s 408, an idle connection is closed; a body of any size
-    under max_body_bytes is not a head, and the server goes on serving."""
+    and waited for a head however slowly it came (so did h11). Now a head beyond http_max_head_bytes is
+    431 (h11: its own 400), one slower than http_head_timeout_s 408, an idle connection is closed; a body
+    of any size under max_body_bytes is not a head, and the server goes on serving."""
     env = {"LASERNET_HTTP_MAX_HEAD_BYTES": "4096", "LASERNET_HTTP_HEAD_TIMEOUT_S": "0.5"}
     args = ("--model", str(tiny_model_path), "--http-port", "0", "--grpc-port", "0")
     with _running(*args, env={**env, "LASERNET_HTTP_PARSER": parser}) as (process, log, http_port, _):
@@ -188,10 +204,19 @@ def test_a_request_head_too_long_or_too_slow_is_refused_and_the_server_goes_on(
         assert answer.startswith(refusal), answer[:200]
         if parser == "httptools":
             assert b"exceed 4096 bytes" in answer
-            answer, seconds = _exchange(http_port, head)  # and then nothing
-            assert answer.startswith(b"HTTP/1.1 408 ") and b"within 0.5 s" in answer and seconds < 5
-            answer, seconds = _exchange(http_port, b"")
-            assert answer == b"" and seconds < 5
+        answer, seconds = _exchange(http_port, head)  # and then nothing
+        assert answer.startswith(b"HTTP/1.1 408 ") and b"within 0.5 s" in answer and seconds < 5
+        answer, seconds = _exchange(http_port, b"")
+        assert answer == b"" and seconds < 5
+        # a keep-alive connection's second head, begun after the first answer, is timed as well
+        with socket.create_connection(("127.0.0.1", http_port), timeout=10) as sock:
+            sock.sendall(b"GET /v2/health/live HTTP/1.1\r\nHost: x\r\n\r\n")
+            first = _read_response(sock)
+            assert first.startswith(b"HTTP/1.1 200 "), first[:200]
+            start = time.monotonic()
+            sock.sendall(head)
+            rest = b"".join(iter(lambda: sock.recv(65536), b""))
+            assert rest.startswith(b"HTTP/1.1 408 ") and time.monotonic() - start < 5, rest[:200]
         # two requests on one connection, the second's head as long as the limit allows; then a sweep of
         # megabytes, far past the head limit
         with httpx.Client(base_url=base, timeout=30) as client:
@@ -207,8 +232,9 @@ def test_a_request_head_too_long_or_too_slow_is_refused_and_the_server_goes_on(
         assert process.wait(timeout=30) == 0, "".join(log)
     text = "".join(log)
     assert "Traceback" not in text
+    assert "refused 127.0.0.1:" in text and "(408)" in text
     if parser == "httptools":
-        assert "refused 127.0.0.1:" in text and "(431)" in text and "(408)" in text
+        assert "(431)" in text
 
 
 @pytest.mark.parametrize("parser", ["httptools", "h11"])
