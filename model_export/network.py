@@ -225,12 +225,19 @@ def decode_corners(
     x, y: the point (metres); cos_t, sin_t: cos θ, sin θ of its azimuth; dx, dy: offset in the azimuth
     frame (metres); wx, wy: orientation, any length (0 → φ = θ); length, width: metres.
     """
-    norm_sq = wx * wx + wy * wy
-    nonzero = norm_sq > 0
-    # rsqrt of a clamped value: finite everywhere, so the unused branch of where cannot give NaN gradients.
-    inv = torch.rsqrt(torch.clamp(norm_sq, min=1e-30))
-    cos_rel = torch.where(nonzero, wx * inv, torch.ones_like(wx))
-    sin_rel = torch.where(nonzero, wy * inv, torch.zeros_like(wy))
+    # ω's direction through ω / max(|ω_x|, |ω_y|), whose length is in [1, √2]: no clamp, so a tiny ω keeps
+    # its direction and unit length (ω² underflows in float32 below |ω| ≈ 1e-23, and a clamp on it shrank
+    # the box), and the scale is detached, which changes no gradient (the direction does not depend on
+    # it) but keeps d(1/m)/dm ≈ 1/m², infinite for |ω| below ≈ 1e-19, out of them (rsqrt's derivative
+    # gave NaN from |ω| ≈ 1e-13). ω = 0 takes φ = θ through where, whose unused branches see 1s (sqrt's
+    # derivative at 0 times where's 0 would be NaN).
+    scale = torch.maximum(wx.abs(), wy.abs()).detach()
+    nonzero = scale > 0
+    safe = torch.where(nonzero, scale, torch.ones_like(scale))
+    ux, uy = wx / safe, wy / safe
+    norm = torch.sqrt(torch.where(nonzero, ux * ux + uy * uy, torch.ones_like(ux)))
+    cos_rel = torch.where(nonzero, ux / norm, torch.ones_like(wx))
+    sin_rel = torch.where(nonzero, uy / norm, torch.zeros_like(wy))
     cos_p = cos_t * cos_rel - sin_t * sin_rel
     sin_p = sin_t * cos_rel + cos_t * sin_rel
     cx = x + cos_t * dx - sin_t * dy

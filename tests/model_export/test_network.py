@@ -48,6 +48,31 @@ def test_decode_matches_service_decode_relative(rng: np.random.Generator) -> Non
     np.testing.assert_allclose(got.numpy(), expected, atol=1e-5, rtol=0)
 
 
+def test_decode_of_a_tiny_orientation_keeps_its_direction_and_a_finite_gradient(
+    rng: np.random.Generator,
+) -> None:
+    """Equation 1 uses ω's direction only: a float32 ω of any length gives numpy's box (a clamp on |ω|²
+    shrank the box below |ω| ≈ 1e-15 and lost the heading below 1e-23), and a finite gradient (NaN from
+    rsqrt's derivative at |ω| ≈ 1e-15; one NaN spoils the optimiser step). ω = 0 is φ = θ."""
+    n = 400
+    xy = rng.uniform(-70, 70, (n, 2))
+    azimuth = rng.uniform(-math.pi, math.pi, n)
+    offset = rng.normal(0, 2, (n, 2))
+    scale = 10.0 ** rng.uniform(-36, 3, (n, 1))
+    orientation = rng.normal(0, 1, (n, 2)) * scale
+    orientation[:4] = 0.0
+    orientation[4:8, 1] = 0.0  # one component alone
+    size = rng.uniform(0.3, 12, (n, 2))
+    expected = decode_relative(xy, azimuth, offset, orientation.astype(np.float32), size)
+    inputs = [torch.tensor(a, dtype=torch.float32) for a in (xy, azimuth, offset, orientation, size)]
+    inputs[3].requires_grad_(True)
+    got = decode_relative_torch(*inputs)
+    np.testing.assert_allclose(got.detach().numpy(), expected, atol=1e-4, rtol=0)
+    weights = torch.tensor(rng.normal(size=(n, 4, 2)), dtype=torch.float32)
+    (got * weights).sum().backward()
+    assert torch.isfinite(inputs[3].grad).all()
+
+
 def test_decode_empty_input() -> None:
     empty = torch.zeros(0, 2, dtype=torch.float64)
     assert decode_relative_torch(empty, torch.zeros(0, dtype=torch.float64), empty, empty, empty).shape == (
