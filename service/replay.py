@@ -592,15 +592,21 @@ def run_replay(
     last_answer = [start]
     finished = threading.Event()
 
+    # The sender takes a frame up to one period before it sends it: a frame is out once that has passed
+    # (at 0.2 Hz every frame waited 5 s for its send time and read as "no answer for 3 s").
+    ahead = 0.0 if config.rate_hz is None else 1.0 / config.rate_hz
+
     def watch_for_stalls() -> None:
         # A server that stops answering and keeps its connection (a stuck model, a frozen process) is
         # waited for by the stream: without this the progress line stood still, nothing said why.
         while not finished.wait(0.25):
+            now = time.monotonic()
             with issued_lock:
-                oldest, count = (issued[0], len(issued)) if issued else (None, 0)
-            if oldest is None or outage is not None:  # nothing out, or reconnecting (which says so)
+                out_now = [item for item in issued if item.taken + ahead <= now]
+            if not out_now or outage is not None:  # nothing out, or reconnecting (which says so)
                 continue
-            silent = time.monotonic() - max(last_answer[0], oldest.taken)
+            oldest, count = out_now[0], len(out_now)
+            silent = now - max(last_answer[0], oldest.taken + ahead)
             if silent >= STALL_S:
                 progress.waiting(
                     f"no answer for {silent:.0f} s ({count} frame(s) out, the oldest {oldest.frame_id!r}): "

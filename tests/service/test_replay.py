@@ -606,6 +606,22 @@ def test_a_server_that_stops_answering_is_said_on_the_progress_line(
     assert done["summary"].answered == 2
 
 
+def test_frames_waiting_for_their_send_time_are_not_a_silent_server(
+    server, drive: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """At a rate slower than the stall time the sender holds each frame for most of a period before it
+    sends it: answered at once, it is no "no answer for" (at 0.2 Hz the line came every frame)."""
+    monkeypatch.setattr(replay, "STALL_S", 0.3)
+    config = replay.ReplayConfig(
+        directory=drive, target=target(server), out=tmp_path / "slow.jsonl", max_frames=3, rate_hz=1.0,
+        progress_every_s=0.1,
+    )  # fmt: skip
+    err = io.StringIO()
+    summary = replay.run_replay(config, stderr=err)
+    assert summary.answered == 3
+    assert "no answer for" not in err.getvalue(), err.getvalue()
+
+
 def test_the_reconnect_after_a_refusal_waits_at_least_the_servers_pushback(server, tmp_path: Path) -> None:
     """A draining or busy server asks a retry to wait (grpc-retry-pushback-ms): the replay's first
     reconnect waits that long, where its back-off alone would have come back at once."""
