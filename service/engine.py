@@ -26,7 +26,7 @@ UnauthenticatedError           401   UNAUTHENTICATED     unauthenticated
 OverloadedError                503   RESOURCE_EXHAUSTED  overloaded
 NotReadyError                  503   UNAVAILABLE         unavailable
 DeadlineExceededError          504   DEADLINE_EXCEEDED   deadline_exceeded
-ClientTimeoutError             408   (REST only)         client_timeout
+ClientTimeoutError             408   DEADLINE_EXCEEDED   client_timeout
 ClientGoneError                499   CANCELLED           cancelled
 any other LaserNetError        500   INTERNAL            internal
 =============================  ====  ==================  =====================
@@ -34,8 +34,10 @@ any other LaserNetError        500   INTERNAL            internal
 REST receives a body whole under a slot of its own (:meth:`DetectionEngine.receiving`, ``max_uploads``)
 before its detection takes an in-flight slot, so a slow upload never holds a detection slot; it answers
 408 (``client_timeout``) for a body that has not fully arrived by the deadline
-(:class:`service.rest.RequestBodyTimeoutError`). Both adapters run :meth:`DetectionEngine.check_body`
-before they take the in-flight slot and :meth:`DetectionEngine.decode` inside it.
+(:class:`service.rest.RequestBodyTimeoutError`); gRPC's Detect answers DEADLINE_EXCEEDED
+(``client_timeout``) for a call whose message has not arrived by then. Both adapters run
+:meth:`DetectionEngine.check_body` before they take the in-flight slot and :meth:`DetectionEngine.decode`
+inside it.
 """
 
 from __future__ import annotations

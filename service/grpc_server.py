@@ -13,7 +13,8 @@ its life; beyond it the call is answered RESOURCE_EXHAUSTED at once, there is no
 ``grpc_control_calls`` more for health checks and reflection, so a probe still answers while every
 Detector call is taken; gRPC itself refuses calls beyond the sum, and a thread pool of the sum serves them
 (gRPC's limit counts every call: a health Watch holds a spare call while it lasts, and so does a Detector
-call while this code refuses it, after gRPC has read its message);
+call while this code refuses it); a Detect call is counted from its start, before its message, which must
+arrive within ``request_timeout_s`` (DEADLINE_EXCEEDED otherwise, as REST's 408 for a slow body);
 ``grpc_max_message_bytes`` both directions (larger messages are refused by gRPC with RESOURCE_EXHAUSTED
 before any of this code runs); ``max_in_flight`` detections across REST and gRPC (the engine's admission).
 
@@ -93,6 +94,7 @@ from service.errors import (
     ERROR_TYPE_KEY,
     RETRY_PUSHBACK_KEY,
     ClientGoneError,
+    ClientTimeoutError,
     DeadlineExceededError,
     InvalidSweepError,
     LaserNetError,
@@ -195,21 +197,53 @@ MIN_CLIENT_PING_INTERVAL_MS = 1_000
 
 
 def _one_request(
-    requests: Iterator[pb.DetectRequest | _MalformedRequest],
+    requests: Iterator[pb.DetectRequest | _MalformedRequest], timeout_s: float
 ) -> pb.DetectRequest | _MalformedRequest | None:
-    """The one message of a unary Detect call; None when the call ended (cancelled, its deadline passed or
-    the server stopped) before it arrived.
+    """The one message of a unary Detect call; None when the call ended (cancelled, its deadline passed,
+    the server stopped, or gRPC refused the message: over ``grpc_max_message_bytes``) before it arrived.
 
-    Raises InvalidSweepError: the client half-closed without a message (a unary stub cannot; a hand-made
-    streaming call to the Detect path can). Messages after the first are not read, as gRPC's own unary
-    handling reads none (waiting for a half-close would hold the call's thread)."""
-    try:
-        first = next(requests, None)
-    except grpc.RpcError:
+    The message is read on a thread of its own, waited for ``timeout_s`` seconds: gRPC's request iterator
+    has no timeout, and a call whose message never came held the call's thread (and a call of gRPC's
+    limit) for as long as the client kept it open. Once the call ends (this call's refusal included) the
+    iterator returns and the thread with it.
+
+    Raises:
+        InvalidSweepError: the client half-closed without a message (a unary stub cannot; a hand-made
+            streaming call to the Detect path can).
+        ClientTimeoutError: no message within ``timeout_s``.
+
+    Messages after the first are not read, as gRPC's own unary handling reads none (waiting for a
+    half-close would hold the call's thread)."""
+    read: list[pb.DetectRequest | _MalformedRequest | BaseException | None] = []
+    arrived = threading.Event()
+
+    def take() -> None:
+        try:
+            read.append(next(requests, None))
+        except grpc.RpcError:
+            read.append(_CALL_ENDED)
+        except BaseException as exc:  # given to the call's thread, which raises it
+            read.append(exc)
+        finally:
+            arrived.set()
+
+    threading.Thread(target=take, name="lasernet-grpc-detect-reader", daemon=True).start()
+    if not arrived.wait(timeout_s):
+        raise ClientTimeoutError(
+            f"the DetectRequest did not arrive within request_timeout_s={timeout_s:g} s of the call's start"
+        )
+    (first,) = read
+    if isinstance(first, BaseException):
+        raise first
+    if first is _CALL_ENDED:
         return None
     if first is None:
         raise InvalidSweepError("Detect takes one DetectRequest and the call sent none")
     return first
+
+
+#: what the message reader of :func:`_one_request` found when the call ended before a message
+_CALL_ENDED: Any = object()
 
 
 def _not_ready_error(engine: DetectionEngine, stopping: bool) -> NotReadyError:
@@ -649,16 +683,18 @@ class _DetectorServicer(pb_grpc.DetectorServicer):
             self._authenticate(context, "Detect", who)
             if not self._engine.ready or self._stopping:  # UNAVAILABLE comes first, as for StreamDetect
                 raise _not_ready_error(self._engine, self._stopping)
-            request = _one_request(requests)
-            if request is None:  # the call ended first: gRPC sends nothing for it
-                self._answered("Detect", who, self._unseen_outcome(context) or "cancelled", arrival)
-                return pb.DetectResponse()
-            arrival = time.monotonic()  # timed from the whole message, as a unary handler saw it
-            # The client's own deadline wins when it is sooner (time_remaining() is huge without one).
-            deadline = min(arrival + self._settings.request_timeout_s, arrival + context.time_remaining())
-            checked = self._check(request)
+            # Counted from before its message: 20 calls whose messages never came took every call of
+            # gRPC's limit, health checks' included, as uncounted calls.
             self._take_call()
             try:
+                request = _one_request(requests, self._settings.request_timeout_s)
+                if request is None:  # the call ended first: gRPC sends nothing for it
+                    self._answered("Detect", who, self._unseen_outcome(context) or "cancelled", arrival)
+                    return pb.DetectResponse()
+                arrival = time.monotonic()  # timed from the whole message, as a unary handler saw it
+                # The client's own deadline wins when it is sooner (time_remaining() is huge without one).
+                deadline = min(arrival + self._settings.request_timeout_s, arrival + context.time_remaining())
+                checked = self._check(request)
                 with self._engine.admit(during_drain=True):  # taken in before any drain (checked above)
                     result, queue_ms = self._run(checked, deadline=deadline, arrival=arrival)
             finally:

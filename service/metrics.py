@@ -13,7 +13,9 @@ Names follow Prometheus conventions (base units: seconds, bytes; ``_total`` coun
   ``deadline_exceeded``, after its client cancelled as ``cancelled``, as do the stream frames still
   waiting when a stream is cancelled. A dropped stream frame counts ``dropped`` when it is dropped. Not
   counted: a gRPC message over ``grpc_max_message_bytes``, which gRPC itself refuses (RESOURCE_EXHAUSTED)
-  before the service sees it, and a call gRPC itself refuses at its concurrent-call limit ("Concurrent RPC
+  before the service sees it (but a unary Detect, which the service serves from the call's start, ends
+  for it as a call cancelled before its message does, and counts ``cancelled``: gRPC tells it nothing
+  else), and a call gRPC itself refuses at its concurrent-call limit ("Concurrent RPC
   limit exceeded!", past ``grpc_max_concurrent_rpcs`` and the control calls; the service's own refusal at
   ``grpc_max_concurrent_rpcs`` is counted ``overloaded``); an HTTP
   request the HTTP layer answers (a head over ``http_max_head_bytes``, 431, or slower than

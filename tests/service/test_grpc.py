@@ -617,6 +617,41 @@ def test_a_detect_call_without_a_message_is_invalid_argument_and_one_cancelled_b
         assert engine.in_flight == 0
 
 
+def test_detect_calls_waiting_for_their_messages_hold_detector_calls_and_time_out(
+    detector: Detector, points: bytes
+) -> None:
+    """A Detect call counts against grpc_max_concurrent_rpcs from its start: calls whose messages never
+    came were uncounted, and as many as gRPC's whole limit answered every call, health checks included,
+    "Concurrent RPC limit exceeded!", for as long as they stayed open. Now a probe still answers, the
+    next Detector call is refused naming the setting, and the waiting calls end after request_timeout_s
+    (DEADLINE_EXCEEDED, counted client_timeout), their reader threads with them."""
+    engine = ready_engine(detector, grpc_max_concurrent_rpcs=2, grpc_control_calls=1, request_timeout_s=1.0)
+    with serving(engine) as server, grpc.insecure_channel(target(server)) as channel:
+        feeders = [Feeder(), Feeder()]
+        try:
+            waiting = [_detect_as_stream(channel).future(iter(f), timeout=WAIT_S) for f in feeders]
+            wait_until(lambda: server._servicer._calls == 2, "both calls to be counted")
+            small = np.frombuffer(points, "<f4").reshape(-1, 4)[:500].tobytes()
+            stub = pb_grpc.DetectorStub(channel)
+            code, details = rpc_code(lambda: stub.Detect(pb.DetectRequest(points=small), timeout=WAIT_S))
+            assert code is grpc.StatusCode.RESOURCE_EXHAUSTED and "grpc_max_concurrent_rpcs=2" in details
+            assert health_status(channel) == SERVING
+            for call in waiting:
+                code, details = rpc_code(lambda call=call: call.result(timeout=WAIT_S))
+                assert code is grpc.StatusCode.DEADLINE_EXCEEDED, details
+                assert "did not arrive within request_timeout_s=1 s" in details
+            assert requests_total(engine, "Detect", "client_timeout") == 2
+            wait_until(
+                lambda: not any(t.name == "lasernet-grpc-detect-reader" for t in threading.enumerate()),
+                "the message readers to end with their calls",
+            )
+        finally:
+            for feeder in feeders:
+                feeder.close()
+        assert stub.Detect(pb.DetectRequest(points=small), timeout=WAIT_S).status == pb.FRAME_STATUS_OK
+        assert server._servicer._calls == 0
+
+
 # --------------------------------------------------------------------------- GetModel
 def test_get_model_answers_the_model_as_detect_names_it_and_the_limits_the_server_keeps(
     tiny_model_path: Path, points: bytes
