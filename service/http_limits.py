@@ -133,6 +133,11 @@ def bounded_httptools(max_head_bytes: int, head_timeout_s: float) -> type[asynci
             super().on_headers_complete()
 
         def data_received(self, data: bytes) -> None:
+            if data and self._in_head and not self._head_seen:
+                # the first byte of the connection's first head: it had head_timeout_s to begin, and the
+                # head has head_timeout_s from here (it was timed from the connection's start)
+                self._end_head()
+                self._begin_head(seen=True)
             was_in_head = self._in_head
             super().data_received(data)
             # A chunk counts when all of it was head: it began in one and the head did not end in it (the
@@ -176,9 +181,8 @@ def bounded_h11(max_head_bytes: int, head_timeout_s: float) -> type[asyncio.Prot
     ``head_timeout_s``; its per-request warnings (a request h11 cannot parse, answered 400; an unsupported
     upgrade) logged with the peer within a budget of 20 lines a minute, as :func:`bounded_httptools` does.
     h11 bounds the head's size itself: ``uvicorn.Config(http=..., h11_max_incomplete_event_size=
-    max_head_bytes)``. The first request's head is timed from the connection's start, as httptools' is; a
-    keep-alive connection's next one from its first byte (between requests uvicorn's keep-alive timeout
-    applies)."""
+    max_head_bytes)``. A head is timed from its first byte (between a keep-alive connection's requests
+    uvicorn's keep-alive timeout applies)."""
     _check_limits(max_head_bytes, head_timeout_s)
     budget = LogBudget(lines=20, interval_s=60.0)
 
@@ -196,10 +200,8 @@ def bounded_h11(max_head_bytes: int, head_timeout_s: float) -> type[asyncio.Prot
             super().connection_lost(exc)
 
         def data_received(self, data: bytes) -> None:
-            if data and self.conn.their_state is h11.IDLE:  # a byte of a head
-                if self._head_timer is None:
-                    self._time_head(seen=True)
-                self._head_seen = True
+            if data and self.conn.their_state is h11.IDLE and not self._head_seen:
+                self._time_head(seen=True)  # a head's first byte: its time starts here
             super().data_received(data)
             if self.conn.their_state is not h11.IDLE:  # the head is complete (or h11 refused it)
                 self._end_head()
@@ -210,6 +212,7 @@ def bounded_h11(max_head_bytes: int, head_timeout_s: float) -> type[asyncio.Prot
             self._head_timer = self.loop.call_later(head_timeout_s, self._head_timed_out)
 
         def _end_head(self) -> None:
+            self._head_seen = False  # the next head (a keep-alive connection's) is timed from its own byte
             if self._head_timer is not None:
                 self._head_timer.cancel()
                 self._head_timer = None

@@ -193,7 +193,7 @@ def test_a_request_head_too_long_or_too_slow_is_refused_and_the_server_goes_on(
     and waited for a head however slowly it came (so did h11). Now a head beyond http_max_head_bytes is
     431 (h11: its own 400), one slower than http_head_timeout_s 408, an idle connection is closed; a body
     of any size under max_body_bytes is not a head, and the server goes on serving."""
-    env = {"LASERNET_HTTP_MAX_HEAD_BYTES": "4096", "LASERNET_HTTP_HEAD_TIMEOUT_S": "0.5"}
+    env = {"LASERNET_HTTP_MAX_HEAD_BYTES": "4096", "LASERNET_HTTP_HEAD_TIMEOUT_S": "1"}
     args = ("--model", str(tiny_model_path), "--http-port", "0", "--grpc-port", "0")
     with _running(*args, env={**env, "LASERNET_HTTP_PARSER": parser}) as (process, log, http_port, _):
         base = f"http://127.0.0.1:{http_port}"
@@ -205,7 +205,16 @@ def test_a_request_head_too_long_or_too_slow_is_refused_and_the_server_goes_on(
         if parser == "httptools":
             assert b"exceed 4096 bytes" in answer
         answer, seconds = _exchange(http_port, head)  # and then nothing
-        assert answer.startswith(b"HTTP/1.1 408 ") and b"within 0.5 s" in answer and seconds < 5
+        assert answer.startswith(b"HTTP/1.1 408 ") and b"within 1 s" in answer and seconds < 5
+        # a connection may take the timeout to begin its first head, which then has the timeout from its
+        # first byte (it was timed from the connection's start: 408 here)
+        with socket.create_connection(("127.0.0.1", http_port), timeout=10) as sock:
+            time.sleep(0.6)
+            sock.sendall(head)
+            time.sleep(0.6)
+            sock.sendall(b"x\r\n\r\n")
+            answer = _read_response(sock)
+            assert answer.startswith(b"HTTP/1.1 200 "), answer[:200]
         answer, seconds = _exchange(http_port, b"")
         assert answer == b"" and seconds < 5
         # a keep-alive connection's second head, begun after the first answer, is timed as well
