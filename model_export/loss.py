@@ -63,6 +63,7 @@ from model_export.meanshift_torch import fuse_clusters_torch, mean_shift_cluster
 from model_export.network import LaserNetConfig, LaserNetRawOutputs
 from model_export.targets import BatchTargets
 from service.model_metadata import HEADING_SYMMETRIES
+from service.postprocess import MAX_ITERATIONS, MIN_BIN_SIZE
 
 __all__ = [
     "CORNER_SYMMETRIES",
@@ -129,12 +130,14 @@ class LossConfig:
             self.focal_gamma < 0
             or self.lambda_mix < 0
             or self.log_sigma_weight < 0  # negative: σ runs to its clamp and the box loss loses its weight
-            or self.bin_size <= 0
-            or self.iterations < 0
         ):
-            raise ValueError(
-                "focal_gamma, lambda_mix, log_sigma_weight, iterations must be ≥ 0 and bin_size > 0"
-            )
+            raise ValueError("focal_gamma, lambda_mix and log_sigma_weight must be ≥ 0")
+        # The runtime's bounds: validation and the export score the model with this mean shift (a run
+        # with 500 iterations failed at its first validation, its folder written).
+        if not (math.isfinite(self.bin_size) and self.bin_size >= MIN_BIN_SIZE):
+            raise ValueError(f"bin_size must be a finite ≥ {MIN_BIN_SIZE:g} m, got {self.bin_size}")
+        if not (isinstance(self.iterations, int) and 0 <= self.iterations <= MAX_ITERATIONS):
+            raise ValueError(f"iterations must be an integer in [0, {MAX_ITERATIONS}], got {self.iterations}")
 
 
 class LossParts(NamedTuple):

@@ -823,6 +823,8 @@ def _train(
 ) -> TrainResult:
     out = Path(config.out)
     last = out / "last.pt"
+    if out.exists() and not out.is_dir():  # it was "File exists: …" from the folder's mkdir
+        raise TrainError(f"{out} is a file: --out names the run's folder")
     if resume and not last.is_file():
         raise TrainError(f"--resume: {last} not found")
     if not resume and last.is_file():
@@ -910,6 +912,8 @@ def _train(
             file=sys.stderr,
         )
 
+    # what the exported model runs: the mean shift of this run's loss, no σ-based score without σ
+    scored_as = default_postprocess(config.network, config.loss)
     # made (and its data checked: a folder source that is not one fails here) before the run folder is
     # written: a run that cannot start leaves no config.toml or metrics.csv behind
     loader = make_loader(
@@ -954,9 +958,6 @@ def _train(
     last_losses: dict[str, float] = {}
     began = time.perf_counter()
     interval_began = began
-
-    # what the exported model runs: the mean shift of this run's loss, no σ-based score without σ
-    scored_as = default_postprocess(config.network, config.loss)
 
     def validate_at(step: int) -> None:
         """Validate the model as it is after ``step``: a ``val`` row, a line for the terminal."""
@@ -1003,6 +1004,9 @@ def _train(
                 missing = not _everywhere(not missing, ctx, device)
             if missing:
                 validate_at(start)
+        # the time limit counts from the first step (a resumed run's validation above is not charged to
+        # it, as the docstring says: with 300 frames it took a 3 s budget's whole but two steps)
+        limit_began = time.perf_counter()
         while step < config.iterations:
             t0 = time.perf_counter()
             batch: Batch = next_batch(batches)
@@ -1031,7 +1035,7 @@ def _train(
             # Every rank stops at the same step: one past the limit stops them all (a rank stopping
             # alone would leave the others waiting in the next all-reduce).
             out_of_time = time_limit_s is not None and not _everywhere(
-                time.perf_counter() - began < time_limit_s, ctx, device
+                time.perf_counter() - limit_began < time_limit_s, ctx, device
             )
             # torchrun passes a signal to every rank, each between its own steps: they agree on the step.
             interrupted = signals.received is not None

@@ -22,6 +22,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from model_export.data.kitti import KITTI_CLASS_MAP
 from model_export.data.simulator import FOVS
 from model_export.loss import LossConfig
 from model_export.network import LaserNetConfig
@@ -279,6 +280,14 @@ class TrainConfig:
             raise ConfigError("init_trunk_from and init_weights_from exclude each other: set one")
         if self.freeze_trunk and self.init_trunk_from is None and self.init_weights_from is None:
             raise ConfigError("freeze_trunk needs init_trunk_from or init_weights_from (a trunk to keep)")
+        labelled = list(dict.fromkeys(KITTI_CLASS_MAP.values()))
+        unlabelled = [name for name in self.network.class_names if name not in labelled]
+        if unlabelled:
+            # matched by name: a class "car" got no label and trained as background, unseen until evaluate
+            raise ConfigError(
+                f"network.class_names: no label maps to {', '.join(map(repr, unlabelled))}: the simulator's "
+                f"and KITTI's types map to {', '.join(labelled)} (model_export.data.kitti.KITTI_CLASS_MAP)"
+            )
         symmetry = self.loss.corner_symmetry
         if symmetry is not None and len(symmetry) != self.network.num_classes:
             raise ConfigError(

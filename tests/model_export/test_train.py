@@ -91,10 +91,16 @@ def test_config_file_and_overrides(tmp_path):
         ("dist_timeout_s=0", "dist_timeout_s must be a positive number of seconds"),
         ("dist_timeout_s=inf", "dist_timeout_s must be a finite number"),
         ("loss.log_sigma_weight=-5", "log_sigma_weight"),  # σ would run to its clamp
+        # the runtime's mean-shift bounds (validation and the export run it): a traceback at the first
+        # validation, after the run folder was written
+        ("loss.iterations=500", "iterations must be an integer in [0, 100]"),
+        ("loss.bin_size=0.0005", "bin_size must be a finite ≥ 0.001 m"),
+        # classes are matched to labels by name: "car" trained as background, seen only by evaluate
+        ('network.class_names=["car", "pedestrian", "bike"]', "no label maps to 'car'"),
     ],
 )
 def test_bad_overrides_name_the_key(override, message):
-    with pytest.raises(ConfigError, match=message.replace(".", r"\.")):
+    with pytest.raises(ConfigError, match=re.escape(message)):
         load_train_config(None, [override])
 
 
@@ -281,6 +287,9 @@ def test_resume_refusals(tmp_path):
     train(_tiny(tmp_path / "r", "iterations=1"), progress=False)
     with pytest.raises(TrainError, match="already holds a run"):
         train(_tiny(tmp_path / "r", "iterations=2"), progress=False)
+    (tmp_path / "a-file").write_text("kept")
+    with pytest.raises(TrainError, match="a-file is a file: --out names the run's folder"):
+        train(_tiny(tmp_path / "a-file", "iterations=1"), progress=False)
     with pytest.raises(TrainError, match="optim"):
         train(_tiny(tmp_path / "r", "iterations=2", "optim.lr=0.1"), resume=True, progress=False)
     # a last.pt cut short (a disk that filled): one line naming it, with and without the run's config.toml
@@ -1108,3 +1117,35 @@ def test_a_run_interrupted_while_simulating_its_validation_split_leaves_no_folde
     with pytest.raises(KeyboardInterrupt):
         train(_tiny(out, "iterations=3", "validation.every=2", "validation.frames=2"), progress=False)
     assert not out.exists()
+
+
+def test_a_resumed_runs_validation_before_its_first_step_is_not_charged_to_the_time_limit(
+    tmp_path, monkeypatch
+):
+    """The docstring says validation before the first step is not counted: a resumed run on a leased
+    GPU that validates 300 frames first must still get its budget of steps (it got two)."""
+    out = tmp_path / "resumed"
+    train(_tiny(out, "iterations=2", "validation.every=0"), progress=False)
+
+    class Clock:  # train's clock, on which each validation takes 100 s
+        offset = 0.0
+
+        def perf_counter(self) -> float:
+            return time.perf_counter() + self.offset
+
+        def __getattr__(self, name: str):
+            return getattr(time, name)
+
+    clock = Clock()
+    real_validate = train_module.validate
+
+    def slow_validate(*args, **kwargs):
+        clock.offset += 100.0
+        return real_validate(*args, **kwargs)
+
+    monkeypatch.setattr(train_module, "time", clock)
+    monkeypatch.setattr(train_module, "validate", slow_validate)
+    config = _tiny(out, "iterations=4", "validation.every=2", "validation.frames=2")
+    result = train(config, resume=True, progress=False, time_limit_s=50.0)
+    assert (result.step, result.stopped) == (4, None)
+    assert [int(r["step"]) for r in _rows(out) if r["phase"] == "val"] == [2, 4]  # the one before step 3
