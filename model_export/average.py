@@ -157,6 +157,9 @@ def average_checkpoints(
         raise ValueError(f"the batch size (--batch-size) must be ≥ 1, got {batch_size}")
     if seed < 0:
         raise ValueError(f"the BatchNorm frames' data seed (--seed) must be ≥ 0, got {seed}")
+    missing = next((p for p in paths if not Path(p).exists()), None)
+    if missing is not None:  # before any loads (it was "[Errno 2] No such file or directory: …")
+        raise ValueError(f"checkpoint {missing} does not exist")
     models, states = [], []
     for path in paths:
         model, state = load_checkpoint(path, map_location="cpu")

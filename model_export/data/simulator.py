@@ -462,7 +462,7 @@ def write_frames(
 
     Raises:
         ValueError: a bad ``fov``, ``frames`` or ``workers``, a malformed statistics CSV, or ``out_dir``
-            holding sweeps the simulator did not write (``velodyne/`` without ``rings/``).
+            a file or holding sweeps the simulator did not write (``velodyne/`` without ``rings/``).
         FileNotFoundError: ``stats_path`` does not exist.
     """
     if fov not in FOVS:
@@ -472,6 +472,8 @@ def write_frames(
     sensor = default_sensor_model() if sensor is None else sensor
     config = SimConfig() if config is None else config
     out = Path(out_dir)
+    if out.exists() and not out.is_dir():  # it was "Not a directory: out/velodyne"
+        raise ValueError(f"{out} is a file: the simulated frames go into a folder")
     velodyne = out / "velodyne"
     if velodyne.is_dir() and any(velodyne.iterdir()) and not (out / "rings").is_dir():
         # every set the simulator writes has rings/: these sweeps are someone else's (a KITTI copy?)

@@ -236,6 +236,7 @@ def test_cli_averages_and_the_export_takes_the_result(run, tmp_path, capsys):
     assert main(["average", str(_steps(run, 4)[0]), "--out", str(tmp_path / "one.pt")]) == 2
     assert "at least two checkpoints" in capsys.readouterr().err
     assert main(["average", str(tmp_path / "missing.pt"), str(out), "--out", str(tmp_path / "m.pt")]) == 2
+    assert f"checkpoint {tmp_path / 'missing.pt'} does not exist" in capsys.readouterr().err  # no [Errno 2]
     text = tmp_path / "notes.txt"
     text.write_text("not a checkpoint\n")
     assert main(["average", str(text), str(out), "--out", str(tmp_path / "t.pt")]) == 2

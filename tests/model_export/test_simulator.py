@@ -801,6 +801,10 @@ def test_simulating_a_set_again_replaces_it_and_never_writes_over_other_sweeps(t
     assert main(["simulate", "--out", str(kitti), "--frames", "1", "--seed", "5", "--quiet"]) == 2
     assert "the simulator did not write" in capsys.readouterr().err
     assert [p.name for p in kitti.rglob("*") if p.is_file()] == ["000007.bin"]
+    a_file = tmp_path / "notes.txt"
+    a_file.write_text("kept")
+    assert main(["simulate", "--out", str(a_file), "--frames", "1", "--seed", "5", "--quiet"]) == 2
+    assert f"{a_file} is a file: the simulated frames go into a folder" in capsys.readouterr().err
 
 
 # ------------------------------------------------------------------------------------------------ statistics
