@@ -228,13 +228,16 @@ def _add_range_image(sub: argparse._SubParsersAction) -> None:
     p.add_argument(
         "--ring",
         choices=RING_METHODS,
-        default="auto",
-        help="how to get laser ids: from the ring field, the point order, the sensor geometry, or auto",
+        default=None,
+        help="how to get laser ids: from the ring field, the point order, the sensor geometry, or auto "
+        "(the default); not with --uniform, whose rows need none",
     )
     p.add_argument(
         "--sensor", metavar="FILE", default=None, help="sensor model JSON (default: HDL-64E KITTI)"
     )
-    p.add_argument("--uniform", action="store_true", help="uniform elevation rows (the paper's ablation)")
+    p.add_argument(
+        "--uniform", action="store_true", help="uniform elevation rows (the paper's ablation; no laser ids)"
+    )
     p.add_argument("--out", required=True, metavar="FILE", help="output .npy or .png")
     add_sweep_options(p)
     add_max_points_option(p)
@@ -251,11 +254,17 @@ def _cmd_range_image(args: argparse.Namespace) -> int:
     suffix = out.suffix.lower()
     if suffix not in (".npy", ".png"):
         raise LaserNetError(f"--out must end in .npy or .png, got {out.name!r}")
+    if args.uniform and args.ring is not None:
+        # a flag that does nothing is refused, not dropped (--ring field passed a sweep without the field)
+        raise LaserNetError(
+            f"--ring {args.ring} with --uniform: uniform rows are placed by elevation and use no laser ids"
+        )
+    ring = "auto" if args.ring is None else args.ring
     check_output_file(out, "--out", inputs=(args.sweep, *(() if args.sensor is None else (args.sensor,))))
     sensor = default_sensor_model() if args.sensor is None else load_sensor_model(args.sensor)
     sweep = read_sweep_file(args.sweep, intensity_scale=args.intensity_scale, max_points=args.max_points)
     config = RangeImageConfig(fov=args.fov, row_mode=RowMode.UNIFORM if args.uniform else RowMode.LASER)
-    result = build_range_image(sweep, sensor, config, ring_method=args.ring)
+    result = build_range_image(sweep, sensor, config, ring_method=ring)
     with replacing(out) as temporary:  # whole or not at all, also on a full disk or Ctrl-C
         if suffix == ".npy":
             with temporary.open("wb") as fp:

@@ -72,8 +72,9 @@ def _cmd_detect(args: argparse.Namespace) -> int:
 
     if args.top < 0:
         raise LaserNetError(f"--top must be ≥ 0, got {args.top}")
-    if not math.isfinite(args.min_score):
-        raise LaserNetError(f"--min-score must be a finite number (1/m), got {args.min_score}")
+    if not (math.isfinite(args.min_score) and args.min_score >= 0):
+        # as replay's --min-scores and REST's min_scores refuse it (a negative floor was no floor, silently)
+        raise LaserNetError(f"--min-score must be a finite score ≥ 0 (1/m), got {args.min_score}")
     if args.threads is not None and not 1 <= args.threads <= MAX_THREADS:
         raise LaserNetError(f"--threads must be in [1, {MAX_THREADS}], got {args.threads}")
     if args.png is not None and Path(args.png).suffix.lower() != ".png":

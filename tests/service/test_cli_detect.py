@@ -201,7 +201,10 @@ def test_bad_inputs_exit_2(
     capsys.readouterr()
     # NaN would pass no detection (every comparison with it is false) and say nothing
     assert main(["detect", str(sweep_file), "--model", str(model_path), "--min-score", "nan"]) == 2
-    assert "--min-score must be a finite number" in capsys.readouterr().err
+    assert "--min-score must be a finite score ≥ 0" in capsys.readouterr().err
+    # a negative floor was no floor, said nowhere (replay's --min-scores and REST's min_scores refuse it)
+    assert main(["detect", str(sweep_file), "--model", str(model_path), "--min-score", "-0.5"]) == 2
+    assert "--min-score must be a finite score ≥ 0 (1/m), got -0.5" in capsys.readouterr().err
 
 
 @pytest.mark.kitti

@@ -87,6 +87,11 @@ def test_range_image_bad_input(ordered_bin: Path, tmp_path: Path, capsys: pytest
 
     code, _, stderr = run(capsys, "range-image", ordered_bin, "--ring", "field", "--out", tmp_path / "x.npy")
     assert code == 2 and "ring field" in stderr
+    # uniform rows use no laser ids: a --ring beside them did nothing, said nowhere
+    code, _, stderr = run(
+        capsys, "range-image", ordered_bin, "--uniform", "--ring", "field", "--out", tmp_path / "x.npy"
+    )
+    assert code == 2 and "--ring field with --uniform" in stderr and not (tmp_path / "x.npy").exists()
 
     bad_sensor = tmp_path / "sensor.json"
     bad_sensor.write_text('{"format": "lasernet-sensor-model"}')
