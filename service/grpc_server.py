@@ -103,6 +103,7 @@ from service.errors import (
     OverloadedError,
     UnauthenticatedError,
 )
+from service.listen import listen_problem
 from service.protos import detector_pb2 as pb
 from service.protos import detector_pb2_grpc as pb_grpc
 from service.request_ids import REQUEST_ID_KEY, request_id
@@ -1180,7 +1181,9 @@ def create_grpc_server(
             port = server.add_secure_port(address, credentials)
     except (OSError, RuntimeError) as exc:
         executor.shutdown(wait=False)
-        raise LaserNetError(f"the gRPC server cannot listen on {address}: {exc}") from None
+        host, _, port_text = address.rpartition(":")
+        reason = listen_problem(host, int(port_text)) if port_text.isdigit() else None
+        raise LaserNetError(f"the gRPC server cannot listen on {address}: {reason or exc}") from None
     engine.add_state_listener(on_state)
     log.info("gRPC listening on %s (port %d, %s)", address, port, "TLS" if credentials else "plaintext")
     return GrpcServer(server, port, servicer, health_servicer, executor)

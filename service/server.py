@@ -45,6 +45,7 @@ from service.engine import PUBLISHED_LIMITS, DetectionEngine
 from service.errors import LaserNetError
 from service.http_limits import bounded_h11, bounded_httptools
 from service.json_logs import JsonLogFormatter
+from service.listen import listen_problem
 from service.settings import ServiceSettings, bracketed_host, misspelled_variables
 
 __all__ = ["ServiceProcess", "configure_logging", "run"]
@@ -291,7 +292,10 @@ class ServiceProcess:
             self._stopping.set()
         status = self._exit_status
         if not self.http.started and status == 0:
-            log.error("the REST server could not start on %s:%d", self.settings.host, self.settings.http_port)
+            host, port = self.settings.host, self.settings.http_port
+            reason = listen_problem(host, port)  # uvicorn logged it a line before: the last line says it too
+            because = f": {reason}" if reason else ""
+            log.error("the REST server could not start on %s:%d%s", host, port, because)
             status = 2
         # A stop while the model loads: onnxruntime's session cannot be interrupted, and an interpreter
         # that exits while that thread is inside it aborts (std::terminate, status -6). Wait for it; a

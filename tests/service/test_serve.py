@@ -745,23 +745,26 @@ def test_tls_on_both_servers_with_api_keys_refused_requests_are_logged_without_s
     assert "203.0.113.9" not in text, text
 
 
+@pytest.mark.parametrize("log_format", ["text", "json"])
 @pytest.mark.parametrize("which", ["--http-port", "--grpc-port"])
-def test_a_port_already_taken_ends_serve_with_one_line_and_status_2(tiny_model_path, which):
-    import socket
-
+def test_a_port_already_taken_ends_serve_with_one_line_and_status_2(tiny_model_path, which, log_format):
+    """The line says why (gRPC's own said "Failed to bind", its reason only in gRPC core's log, which
+    JSON logs silence)."""
     with socket.socket() as taken:
         taken.bind(("127.0.0.1", 0))
         taken.listen()
         port = str(taken.getsockname()[1])
         ports = {"--http-port": "0", "--grpc-port": "0", which: port}
-        process = _serve("--model", str(tiny_model_path), *(a for item in ports.items() for a in item))
+        args = ("--model", str(tiny_model_path), "--log-format", log_format)
+        process = _serve(*args, *(a for item in ports.items() for a in item))
         output, _ = process.communicate(timeout=60)
     assert process.returncode == 2, output
     said = {
         "--http-port": "the REST server could not start on",
         "--grpc-port": "the gRPC server cannot listen on",
     }
-    assert f"{said[which]} 127.0.0.1:{port}" in output and "Traceback" not in output, output
+    assert f"{said[which]} 127.0.0.1:{port}: Address already in use" in output, output
+    assert "Traceback" not in output, output
 
 
 def test_bad_settings_from_the_environment_exit_2_naming_the_variable(tmp_path):
