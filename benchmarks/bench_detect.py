@@ -79,7 +79,7 @@ def _detect_breakdowns(
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser = argparse.ArgumentParser(description=" ".join(__doc__.split("\n\n")[0].split()))
     parser.add_argument("--sweep", type=Path, default=DEFAULT_SWEEP, help="a KITTI .bin sweep")
     parser.add_argument(
         "--model", type=Path, default=None, help="benchmark this .onnx instead of random weights"

@@ -69,7 +69,7 @@ RETURN_LIMIT_BYTES = 16 << 20
 
 def main(argv: list[str] | None = None) -> int:
     started = time.perf_counter()
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser = argparse.ArgumentParser(description=" ".join(__doc__.split("\n\n")[0].split()))
     parser.add_argument(
         "--out", type=Path, required=True, help="where the run's files go ($OUT on the device)"
     )
