@@ -98,6 +98,40 @@ def _run_in(container: tuple[str, Path], *command: str, env: dict[str, str] | No
     return [*BUILDAH, "run", *options, name, "--", *command]
 
 
+#: what a run may change in the root file system: buildah's own mounts and files for each run, and the
+#: scratch folder the Kubernetes manifest mounts writable (its root file system is read-only)
+_WRITABLE = ("tmp", "run", "dev", "proc", "sys", "kitti", "etc/hosts", "etc/hostname", "etc/resolv.conf")
+
+
+def _root_files(container: tuple[str, Path]) -> dict[str, tuple[int, int]]:
+    """Every file and folder of the working container's root file system but :data:`_WRITABLE`:
+    path → (size, mtime in ns)."""
+    name, _ = container
+    root = Path(_buildah("mount", name).stdout.strip())
+    files: dict[str, tuple[int, int]] = {}
+    for folder, folders, names in os.walk(root):
+        relative = Path(folder).relative_to(root).as_posix()
+        if relative == ".":
+            folders[:] = [f for f in folders if f not in _WRITABLE]
+        for entry in (*folders, *names):
+            path = entry if relative == "." else f"{relative}/{entry}"
+            if path in _WRITABLE:
+                continue
+            info = os.lstat(os.path.join(folder, entry))
+            files[path] = (info.st_size, info.st_mtime_ns)
+    # the walk saw the image (a mount point left empty would compare equal to anything)
+    assert any(path.endswith("site-packages/service/__init__.py") for path in files), sorted(files)[:20]
+    return files
+
+
+def _assert_nothing_written(container: tuple[str, Path], before: dict[str, tuple[int, int]]) -> None:
+    """deploy/k8s runs the image with a read-only root file system (/tmp writable): what ran here wrote
+    nowhere else."""
+    after = _root_files(container)
+    changed = sorted(path for path in before.keys() | after.keys() if before.get(path) != after.get(path))
+    assert not changed, f"written outside /tmp (read-only under deploy/k8s): {changed[:20]}"
+
+
 #: serve's line once both servers listen (port 0 picks free ones), naming the ports it bound.
 LISTENING = re.compile(r"listening: REST http://127\.0\.0\.1:(\d+)  gRPC 127\.0\.0\.1:(\d+)")
 
@@ -160,6 +194,7 @@ def test_image_has_no_torch_runs_as_non_root_and_detects_with_the_packaged_model
     assert no_torch == "True", "torch is importable in the serving image"
     # deploy/k8s's preStop hook runs `sleep` in this image
     assert subprocess.run(_run_in(container, "sleep", "0"), timeout=60).returncode == 0
+    before = _root_files(container)  # after a first run: buildah's own files are there
 
     # No --model and no $LASERNET_MODEL: the model installed with the package.
     result = subprocess.run(
@@ -187,6 +222,7 @@ def test_image_has_no_torch_runs_as_non_root_and_detects_with_the_packaged_model
         )
         assert result.returncode == 0, result.stderr
         assert json.loads(result.stdout)["model"]["precision"] == precision
+    _assert_nothing_written(container, before)
 
 
 def test_serves_a_kitti_sweep_over_http_and_drains_on_sigterm(
@@ -196,6 +232,8 @@ def test_serves_a_kitti_sweep_over_http_and_drains_on_sigterm(
     # LASERNET_HOST over the image's 0.0.0.0 (chroot isolation shares this machine's network); port 0
     # for both servers, which name the ports they bound.
     env = {"LASERNET_HTTP_PORT": "0", "LASERNET_GRPC_PORT": "0", "LASERNET_HOST": "127.0.0.1"}
+    assert subprocess.run(_run_in(container, "true"), timeout=60).returncode == 0
+    before = _root_files(container)  # after a first run: buildah's own files are there
     # chroot isolation has no pid namespace: the shell's $$ is the server's pid on this machine too.
     command = _run_in(container, "sh", "-c", 'echo "$$"; exec lasernet serve', env=env)
     server = subprocess.Popen(command, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
@@ -253,6 +291,7 @@ def test_serves_a_kitti_sweep_over_http_and_drains_on_sigterm(
         with pytest.raises(httpx.TransportError):
             httpx.get(f"{base}/v2/health/live", timeout=2)
         assert subprocess.run(_run_in(container, *healthcheck, env=env), timeout=60).returncode != 0
+        _assert_nothing_written(container, before)
     finally:
         if server.poll() is None:
             # Killing buildah alone would leave the server running outside any container.
