@@ -75,8 +75,8 @@ from service.sweep import (
     Sweep,
     check_intensity_scale,
     check_max_points,
+    read_ring_file,
     read_sweep,
-    sweep_from_array,
 )
 
 __all__ = [
@@ -176,22 +176,9 @@ def load_sweep(
     sweep = read_sweep(sweep_file.path, intensity_scale=intensity_scale, max_points=max_points)
     if sweep_file.ring_path is None:
         return sweep
-    try:
-        ring = np.load(sweep_file.ring_path, allow_pickle=False)
-    except (EOFError, ValueError) as exc:  # empty, truncated, not .npy, or pickled objects
-        raise InvalidSweepError(f"{sweep_file.ring_path}: not an .npy array of laser ids ({exc})") from None
-    if not isinstance(ring, np.ndarray) or ring.dtype.kind not in "iuf":
-        raise InvalidSweepError(
-            f"{sweep_file.ring_path}: laser ids must be numbers, got {type(ring).__name__}"
-            f"{'' if not isinstance(ring, np.ndarray) else ' of ' + str(ring.dtype)}"
-        )
-    if ring.ndim != 1 or ring.shape[0] != sweep.num_points:
-        raise InvalidSweepError(
-            f"{sweep_file.ring_path}: {ring.shape} laser ids for a sweep of {sweep.num_points} points"
-        )
-    return sweep_from_array(
-        np.column_stack([sweep.points, ring.astype(np.float32)]), ("x", "y", "z", "intensity", "ring")
-    )
+    # the points as read (their --max-points applied once: the re-validation with the ring column
+    # applied the default 300 000 and skipped a sweep the flag let in)
+    return Sweep(points=sweep.points, ring=read_ring_file(sweep_file.ring_path, sweep.num_points))
 
 
 # ------------------------------------------------------------------------------------------ settings

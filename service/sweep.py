@@ -748,3 +748,31 @@ def write_npy(path: str | os.PathLike[str], sweep: Sweep) -> None:
     """
     with Path(path).open("wb") as fp:
         np.save(fp, _sweep_columns(sweep), allow_pickle=False)
+
+
+def read_ring_file(path: str | os.PathLike[str], num_points: int) -> np.ndarray:
+    """The laser ids of a sweep's ``rings/`` file (``lasernet simulate`` writes one beside each sweep):
+    ``.npy`` int[num_points] → int16[num_points] in [0, MAX_RING].
+
+    The file is mapped, not read, so its header's shape is checked against ``num_points`` before the ids
+    are: a header claiming 10^12 ids was a 1.8 TiB allocation (MemoryError, a traceback).
+
+    Raises:
+        InvalidSweepError: naming the file: empty, truncated or not ``.npy``, not integer ids, not one
+            per point, or ids outside [0, MAX_RING].
+    """
+    try:
+        ids = np.load(path, allow_pickle=False, mmap_mode="r")
+    except (OSError, ValueError, EOFError) as exc:  # EOFError: empty; ValueError: not .npy, or pickled
+        raise InvalidSweepError(f"{path}: not an .npy array of laser ids ({exc or 'empty'})") from None
+    if not isinstance(ids, np.ndarray) or ids.dtype.kind not in "iu":  # an .npz is a zip of arrays
+        kind = ids.dtype if isinstance(ids, np.ndarray) else type(ids).__name__
+        raise InvalidSweepError(f"{path}: laser ids must be integers, got {kind}")
+    if ids.ndim != 1 or ids.shape[0] != num_points:
+        raise InvalidSweepError(f"{path}: {ids.shape} laser ids for a sweep of {num_points} points")
+    ids = np.array(ids)
+    if ids.size and (ids.min() < 0 or ids.max() > MAX_RING):
+        raise InvalidSweepError(
+            f"{path}: laser ids must lie in [0, {MAX_RING}], got {ids.min()}..{ids.max()}"
+        )
+    return ids.astype(np.int16)

@@ -50,7 +50,7 @@ import numpy.typing as npt
 
 from service.boxes import box_corners, wrap_angle
 from service.errors import InvalidSweepError, LaserNetError
-from service.sweep import LOCAL_MAX_POINTS, MAX_RING, Sweep, read_sweep, write_kitti_bin
+from service.sweep import LOCAL_MAX_POINTS, Sweep, read_ring_file, read_sweep, write_kitti_bin
 
 __all__ = [
     "CLASS_NAMES",
@@ -1045,21 +1045,9 @@ def _check_frame_id(frame_id: str | int) -> str:
 
 def _read_rings(path: Path, num_points: int) -> np.ndarray:
     try:
-        # mapped, not read: the header's shape is checked before the ids are (a header claiming 10^12 ids
-        # was a 1.8 TiB allocation); an empty file is EOFError
-        rings = np.load(path, allow_pickle=False, mmap_mode="r")
-    except (OSError, ValueError, EOFError) as error:
-        raise DatasetError(f"{path}: cannot read the ring file ({error or 'empty'})") from None
-    if rings.ndim != 1 or rings.shape[0] != num_points:
-        raise DatasetError(
-            f"{path}: expected {num_points} ring ids (one per point), got shape {list(rings.shape)}"
-        )
-    rings = np.array(rings)
-    if rings.dtype.kind not in "iu":
-        raise DatasetError(f"{path}: ring ids must be integers, got dtype {rings.dtype}")
-    if rings.size and (rings.min() < 0 or rings.max() > MAX_RING):
-        raise DatasetError(f"{path}: ring ids must lie in [0, {MAX_RING}], got {rings.min()}..{rings.max()}")
-    return rings.astype(np.int16)
+        return read_ring_file(path, num_points)
+    except InvalidSweepError as error:
+        raise DatasetError(str(error)) from None
 
 
 def _simulated(split_dir: Path) -> bool:

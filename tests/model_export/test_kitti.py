@@ -662,14 +662,14 @@ def test_dataset_errors_name_the_path(tmp_path: Path, rng: np.random.Generator) 
         dataset.load_frame("../000000")
     rings = split / "rings" / "000000.npy"
     rings.write_bytes(b"")  # EOFError escaped
-    with pytest.raises(DatasetError, match=r"rings/000000\.npy: cannot read the ring file"):
+    with pytest.raises(DatasetError, match=r"rings/000000\.npy: not an \.npy array of laser ids"):
         dataset.load_frame("000000")
     with rings.open("wb") as f:  # a header claiming 10^12 ids: a 1.8 TiB allocation (MemoryError) before
         np.lib.format.write_array_header_1_0(f, {"descr": "<i2", "fortran_order": False, "shape": (10**12,)})
-    with pytest.raises(DatasetError, match=r"rings/000000\.npy: (expected \d+ ring ids|cannot read)"):
+    with pytest.raises(DatasetError, match=r"rings/000000\.npy: (\(\d+,\) laser ids for a|not an \.npy)"):
         dataset.load_frame("000000")
     np.save(rings, np.zeros(3, dtype=np.int16))
-    with pytest.raises(DatasetError, match=r"rings/000000\.npy: expected \d+ ring ids"):
+    with pytest.raises(DatasetError, match=r"rings/000000\.npy: \(3,\) laser ids for a sweep of \d+ points"):
         dataset.load_frame("000000")
     (split / "calib" / "000001.txt").unlink()
     with pytest.raises(DatasetError, match=r"calib/000001\.txt: calibration file not found"):

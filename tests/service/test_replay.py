@@ -26,7 +26,7 @@ from service.detector import Detector, DetectorSettings
 from service.engine import DetectionEngine
 from service.errors import InvalidSweepError
 from service.grpc_server import create_grpc_server
-from service.sweep import read_sweep
+from service.sweep import DEFAULT_MAX_POINTS, read_sweep
 from tests.service.grpc_helpers import (
     WAIT_S,
     GatedEngine,
@@ -878,8 +878,10 @@ def test_a_looping_replay_warns_of_an_unreadable_file_once_and_skips_it_after(
     [
         (b"", "not an .npy array of laser ids"),  # a logger killed mid-write
         (b"\x93NUMPY garbage", "not an .npy array of laser ids"),
-        ("strings", "laser ids must be numbers, got ndarray of <U1"),
+        ("strings", "laser ids must be integers, got <U1"),
         ("short", r"\(3,\) laser ids for a sweep of 4 points"),
+        ("huge", r"\(1000000000000,\) laser ids for a sweep of 4 points|not an \.npy array"),  # 1.8 TiB
+        ("out of range", r"laser ids must lie in \[0, 255\], got 0\.\.300"),
     ],
 )
 def test_a_bad_rings_file_is_an_invalid_sweep_naming_the_file(tmp_path: Path, content, problem) -> None:
@@ -892,6 +894,14 @@ def test_a_bad_rings_file_is_an_invalid_sweep_naming_the_file(tmp_path: Path, co
         np.save(rings, np.array(list("abcd")))
     elif content == "short":
         np.save(rings, np.arange(3, dtype=np.int16))
+    elif content == "huge":  # a header claiming 10^12 ids: allocated whole, a MemoryError and a traceback
+        with rings.open("wb") as f:
+            np.lib.format.write_array_header_1_0(
+                f, {"descr": "<i2", "fortran_order": False, "shape": (10**12,)}
+            )
+            f.write(np.arange(4, dtype=np.int16).tobytes())
+    elif content == "out of range":
+        np.save(rings, np.array([0, 1, 2, 300], dtype=np.int16))
     else:
         rings.write_bytes(content)
     with pytest.raises(InvalidSweepError, match=problem) as info:
@@ -899,6 +909,22 @@ def test_a_bad_rings_file_is_an_invalid_sweep_naming_the_file(tmp_path: Path, co
     assert str(rings) in str(info.value)
     np.save(rings, np.arange(4, dtype=np.int16))
     assert replay.load_sweep(replay.SweepFile(sweep, "000000", rings)).ring.tolist() == [0, 1, 2, 3]
+
+
+def test_a_sweep_with_a_rings_file_is_read_up_to_its_max_points(tmp_path: Path) -> None:
+    """--max-points raised the limit for the sweep, then adding its ring column checked the points again
+    against the default 300 000: a 350 000-point simulated sweep was skipped with --max-points 400000."""
+    n = DEFAULT_MAX_POINTS + 10
+    sweep = tmp_path / "000000.bin"
+    points = np.zeros((n, 4), np.float32)
+    points[:, 0] = np.linspace(1, 50, n)
+    points.tofile(sweep)
+    rings = tmp_path / "000000.npy"
+    np.save(rings, (np.arange(n) % 64).astype(np.int16))
+    loaded = replay.load_sweep(replay.SweepFile(sweep, "000000", rings), max_points=n)
+    assert loaded.num_points == n and loaded.ring.tolist()[:3] == [0, 1, 2]
+    with pytest.raises(InvalidSweepError, match="more than the limit"):
+        replay.load_sweep(replay.SweepFile(sweep, "000000", rings))
 
 
 def test_find_sweeps_layouts(tmp_path: Path) -> None:
