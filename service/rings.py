@@ -583,6 +583,10 @@ def _refine_ring_start(
         count = int(np.count_nonzero(splits(float(candidate))))
         if count > best_count:
             best_count, best = count, float(candidate)
+    if best_count <= 0:
+        # no ring start splits any boundary (each split the geometry prefers falls between two points of
+        # one azimuth: a dual-return sensor's): the geometry does not place it; the caller keeps its own
+        return None
     chosen = splits(best)
     lo = max(best + _wrap(float(v) - best) for v in a[chosen])
     hi = min(best + _wrap(float(v) - best) for v in b[chosen])

@@ -357,6 +357,31 @@ def test_calibration_takes_given_values_and_records_them(rng: np.random.Generato
     assert "given" in model.calibration.method
 
 
+def test_calibration_where_the_preferred_split_falls_between_points_of_one_azimuth(
+    rng: np.random.Generator,
+) -> None:
+    """A ring boundary whose best split lies between two points of the same azimuth (a dual-return
+    sensor writes two returns per firing) splits at no ring start: calibration keeps its provisional start
+    (it was "max() arg is an empty sequence", a traceback from calibrate-sensor)."""
+
+    def ring(elevation: float, azimuth: np.ndarray, rho: np.ndarray) -> np.ndarray:
+        return np.column_stack([rho * np.cos(azimuth), rho * np.sin(azimuth), 0.1 + np.tan(elevation) * rho])
+
+    m = 200
+    first = np.linspace(0.01, 6.2, m)
+    first[150] = first[149]
+    near = rng.uniform(3, 40, m)
+    xyz = np.concatenate(
+        [
+            ring(0.05, first[:150], near[:150]),  # the first revolution: laser 0, then laser 1 ...
+            ring(-0.05, first[150:], near[150:]),  # ... from a point at its predecessor's azimuth
+            ring(-0.05, np.linspace(0.01, 6.2, m), rng.uniform(3, 40, m)),
+        ]
+    ).astype(np.float32)
+    model = calibrate_sensor([xyz], name="dual-return", mounting_height=1.7)
+    assert model.num_lasers == 2 and math.isfinite(model.ring_start_azimuth)
+
+
 def test_calibration_errors(rng: np.random.Generator) -> None:
     with pytest.raises(InvalidSweepError):
         calibrate_sensor([], name="x")
