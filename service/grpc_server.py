@@ -850,6 +850,9 @@ class _DetectorServicer(pb_grpc.DetectorServicer):
                 try:
                     response, outcome = self._answer(frame, queue, peer, call_deadline)
                 except _StreamClosed:
+                    # closed while the frame waited for a slot: off the queue, so the discard of the
+                    # frames still in it does not count it (it went uncounted)
+                    self._on_discard(context, peer, 1)
                     continue  # the next get() sees why
                 except NotReadyError as exc:
                     self._answered("StreamDetect", peer, "unavailable", None)

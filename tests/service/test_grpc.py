@@ -965,6 +965,33 @@ def test_stream_frame_waits_for_a_slot_while_others_hold_max_in_flight(
     assert requests_total(engine, "StreamDetect", "overloaded") == 0
 
 
+def test_a_stream_frame_waiting_for_a_slot_when_its_stream_is_cancelled_counts_cancelled(
+    detector: Detector, points: bytes
+) -> None:
+    """The frame has left the stream's queue to wait for a detection slot: the cancel's count of the
+    frames left waiting did not see it, and it was counted nowhere."""
+    engine = ready_engine(detector, GatedEngine, max_in_flight=1)
+    with serving(engine) as server, grpc.insecure_channel(target(server)) as channel:
+        stub = pb_grpc.DetectorStub(channel)
+        unary = stub.Detect.future(pb.DetectRequest(points=points), timeout=WAIT_S)
+        engine.wait_entered()  # the unary call holds the only slot
+        feeder = Feeder()
+        stream = stub.StreamDetect(iter(feeder), timeout=WAIT_S)
+        try:
+            feeder.send(frame(points, 0))
+            wait_until(lambda: sample(engine, "lasernet_open_streams") == 1, "the stream to open")
+            time.sleep(0.3)  # the frame is read, off the queue, waiting for the slot
+            assert sample(engine, "lasernet_stream_waiting_frames") == 0
+            stream.cancel()
+            wait_until(lambda: requests_total(engine, "StreamDetect", "cancelled") == 1, "the frame counted")
+        finally:
+            feeder.close()
+            engine.gate.set()
+        assert unary.result(timeout=WAIT_S).status == pb.FRAME_STATUS_OK
+        wait_until(lambda: sample(engine, "lasernet_open_streams") == 0, "the stream to end")
+    assert requests_total(engine, "StreamDetect", "ok") == 0
+
+
 def test_stream_frame_without_a_slot_by_its_deadline_is_deadline_exceeded(
     detector: Detector, points: bytes
 ) -> None:
