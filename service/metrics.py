@@ -10,7 +10,8 @@ Names follow Prometheus conventions (base units: seconds, bytes; ``_total`` coun
   health and metadata routes, ``/metrics`` and ``/docs`` are not counted) or the gRPC method (``Detect``,
   ``StreamDetect``; not ``GetModel`` or the health service); outcome is one of :data:`OUTCOMES`, what the
   client saw: a gRPC call whose answer is ready after its client's deadline passed counts as
-  ``deadline_exceeded``, after its client cancelled as ``cancelled``, as do the stream frames still
+  ``deadline_exceeded``, after its client cancelled (or a REST client closed its connection) as
+  ``cancelled``, as do the stream frames still
   waiting when a stream is cancelled. A dropped stream frame counts ``dropped`` when it is dropped. Not
   counted: a gRPC message over ``grpc_max_message_bytes``, which gRPC itself refuses (RESOURCE_EXHAUSTED)
   before the service sees it (but a unary Detect, which the service serves from the call's start, ends

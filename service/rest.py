@@ -544,7 +544,12 @@ class _CountedRoute(_Route):
             outcome = "internal"
             try:
                 response = await handler(request)
-                outcome = "ok" if response.status_code < 400 else _outcome_of_status(response.status_code)
+                if await request.is_disconnected():
+                    # gone after its body, before its answer: nobody reads it (it was counted ok, where
+                    # gRPC counts the same cancelled)
+                    outcome = "cancelled"
+                else:
+                    outcome = "ok" if response.status_code < 400 else _outcome_of_status(response.status_code)
                 return response
             except LaserNetError as exc:
                 outcome = outcome_of(exc)

@@ -651,6 +651,34 @@ def test_a_client_gone_before_its_body_is_whole_counts_as_cancelled(
         assert_serves(url, small_bytes)
 
 
+@pytest.mark.kitti
+def test_a_client_gone_during_its_detection_counts_as_cancelled_not_ok(
+    detector: Detector, small_bytes: bytes
+) -> None:
+    """Its whole body sent, it left before its answer: nobody reads the answer, as a gRPC Detect
+    cancelled while it runs (counted cancelled there; here it was ok)."""
+    engine = make_engine(detector, GatedEngine)
+    with running_server(create_app(engine=engine)) as url:
+        host, port = url.removeprefix("http://").split(":")
+        with socket.create_connection((host, int(port)), timeout=10) as sock:
+            head = (
+                f"POST /v1/detect HTTP/1.1\r\nHost: {host}\r\nContent-Type: application/octet-stream\r\n"
+                f"Content-Length: {len(small_bytes)}\r\n\r\n"
+            )
+            sock.sendall(head.encode() + small_bytes)
+            assert engine.entered.wait(10)
+        time.sleep(0.2)  # the server sees the connection closed
+        engine.release.set()
+        deadline = time.monotonic() + 10
+        while requests_count(metric_samples(url), "cancelled") == 0 and time.monotonic() < deadline:
+            time.sleep(0.02)
+        samples = metric_samples(url)
+        assert requests_count(samples, "cancelled") == 1
+        assert requests_count(samples, "ok") == 0
+        assert_serves(url, small_bytes)  # and a client that stays is ok
+        assert requests_count(metric_samples(url), "ok") == 1
+
+
 @contextmanager
 def stalled_upload(url: str, declared: int = 16_000) -> Iterator[socket.socket]:
     """A client that sends a detect request's headers and 16 bytes of its body, then nothing more."""
