@@ -179,7 +179,9 @@ class StreamBrokenError(ClientError):
     stream's sender was still inside the caller's iterable (a slow read), a Future of the frame it is
     taking (None: the iterable ended; its exception, if it raised): the caller must not draw from the
     iterable again before it is done, and sends its frame after ``unsent``. request_id: the stream's
-    ``x-request-id``, which the server's log lines about it name.
+    ``x-request-id``, which the server's log lines about it name. undetected: the sent frames the server
+    refused undetected (``returned`` of them, now among ``unsent``), for a caller that will not send them
+    again (it stops) and must say so.
     """
 
     def __init__(
@@ -198,6 +200,7 @@ class StreamBrokenError(ClientError):
         returned: int = 0,
         retry_after_s: float | None = None,
         retry_refused: bool = False,
+        undetected: tuple[SentFrame, ...] = (),
     ) -> None:
         self.answered = answered
         self.unanswered = unanswered
@@ -206,6 +209,7 @@ class StreamBrokenError(ClientError):
         self.late = late
         self.request_id = request_id
         self.returned = returned
+        self.undetected = undetected
         fate = (
             f"{returned} sent frame(s) refused undetected, to be sent again"
             if returned
@@ -1220,11 +1224,12 @@ def stream_sweeps(
             if state["held"] is not None:
                 unsent.append(state["held"])
             returned = 0
+            undetected: tuple[SentFrame, ...] = ()
             if unanswered and _refused_undetected(code, details, error_type):
                 # The server's own refusal (overload, a drain, not ready): it detected none of the frames
                 # it left unanswered (it answers every frame it read before it ends a stream), so they are
                 # sent again, first, with the refused ones among them in their turn: not lost.
-                returned = len(unanswered)
+                returned, undetected = len(unanswered), unanswered
                 unsent = [w.item for w in pending] + unsent
                 unanswered, refused = (), ()
             # The server may end a stream with an error after answering all of it (a drain that came
@@ -1258,6 +1263,7 @@ def stream_sweeps(
                 error_type=error_type,
                 request_id=state["request_id"],
                 returned=returned,
+                undetected=undetected,
                 retry_after_s=state["pushback"][0],
                 retry_refused=state["pushback"][1],
             )

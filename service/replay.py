@@ -629,6 +629,22 @@ def run_replay(
                     summary.not_sent += 1
                 progress.frame(summary, result.latency_ms if result.ok else None)
 
+            # Sent frames a break's server refused undetected, sent again on the next stream: those still
+            # unanswered when the replay stops or gives up get their line then (they went unwritten).
+            undetected: list[tuple[str, int]] = []
+
+            def write_undetected(reason: str, request_id: str) -> None:
+                for frame_id, timestamp_ns in undetected:
+                    with issued_lock:
+                        meta = _find_issued(issued, frame_id, timestamp_ns)
+                    if meta is None:  # answered on a later stream, or lost there (its line written)
+                        continue
+                    summary.lost += 1
+                    summary.statuses["LOST"] += 1
+                    line = _lost_line(meta, reason, request_id, undetected=True)
+                    out.write(json.dumps(line, separators=(",", ":")) + "\n")
+                undetected.clear()
+
             while True:
                 try:
                     for result in stream_sweeps(
@@ -664,10 +680,16 @@ def run_replay(
                     # What is left in `issued` was taken from the folder but not sent: sent next, then
                     # the frame the sender was still reading at the break, then the rest.
                     source = _resumed(exc.unsent, exc.late, source)
+                    with issued_lock:
+                        waiting = {(meta.frame_id, meta.timestamp_ns) for meta in issued}
+                    undetected[:] = [key for key in undetected if key in waiting]  # the rest answered
+                    undetected.extend((frame.frame_id, frame.timestamp_ns) for frame in exc.undetected)
                     client.close()
                     if stop.is_set():
+                        write_undetected(reason, exc.request_id)
                         break
                     if not _worth_reconnecting(exc):
+                        write_undetected(reason, exc.request_id)
                         raise ReplayError(
                             f"the server at {config.target} ended the stream ({reason})"
                             + _remedy(exc, config),
@@ -684,10 +706,15 @@ def run_replay(
                             f"the server at {config.target} refused the stream ({reason}): all its Detector "
                             "calls are taken (its LASERNET_GRPC_MAX_CONCURRENT_RPCS); retrying with back-off"
                         )
-                    reconnected = _reconnect(
-                        config, outage, rng, summary, stop, progress.waiting, exc.retry_after_s
-                    )
+                    try:
+                        reconnected = _reconnect(
+                            config, outage, rng, summary, stop, progress.waiting, exc.retry_after_s
+                        )
+                    except ReplayError:  # given up
+                        write_undetected(reason, exc.request_id)
+                        raise
                     if reconnected is None:  # stopped while reconnecting (the closed client stays)
+                        write_undetected(reason, exc.request_id)
                         break
                     client = reconnected
                     if not refused:  # a stream refused as it opened never ended a connection
@@ -754,14 +781,22 @@ def _refused_at_open(broken: StreamBrokenError) -> bool:
     return broken.answered == 0 and broken.code is grpc.StatusCode.RESOURCE_EXHAUSTED and broken.retryable
 
 
-def _take_issued(issued: collections.deque[_Issued], frame_id: str, timestamp_ns: int) -> _Issued:
-    """The entry of a sent frame (the oldest of that id and time): frames the client refused without
-    sending can sit between the unanswered ones."""
+def _find_issued(issued: collections.deque[_Issued], frame_id: str, timestamp_ns: int) -> _Issued | None:
+    """Take the entry of a sent frame (the oldest of that id and time) out of ``issued``; None when it is
+    not there. Frames the client refused without sending can sit between the unanswered ones."""
     for index, meta in enumerate(issued):
         if meta.frame_id == frame_id and meta.timestamp_ns == timestamp_ns:
             del issued[index]
             return meta
-    raise AssertionError(f"frame {frame_id!r} at {timestamp_ns} was sent but not issued")
+    return None
+
+
+def _take_issued(issued: collections.deque[_Issued], frame_id: str, timestamp_ns: int) -> _Issued:
+    """:func:`_find_issued` of a frame that must be there."""
+    meta = _find_issued(issued, frame_id, timestamp_ns)
+    if meta is None:
+        raise AssertionError(f"frame {frame_id!r} at {timestamp_ns} was sent but not issued")
+    return meta
 
 
 def _remedy(broken: StreamBrokenError, config: ReplayConfig) -> str:
@@ -850,14 +885,21 @@ def _record(summary: ReplaySummary, status: str, latency_ms: float) -> None:
         summary.errors += 1
 
 
-def _lost_line(meta: _Issued, reason: str, request_id: str) -> dict[str, Any]:
+def _lost_line(meta: _Issued, reason: str, request_id: str, *, undetected: bool = False) -> dict[str, Any]:
+    """A LOST frame's line: sent, never answered; ``undetected``: the server refused it undetected and the
+    replay stopped (or gave up) before it was sent again."""
+    message = (
+        f"sent, but the server refused it undetected ({reason}), and the replay ended before sending it again"
+        if undetected
+        else f"sent, but the stream broke before the server answered ({reason})"
+    )
     return {
         "seq": meta.seq,
         "frame_id": meta.frame_id,
         "source": meta.source,
         "timestamp_ns": meta.timestamp_ns,
         "status": "LOST",
-        "message": f"sent, but the stream broke before the server answered ({reason})",
+        "message": message,
         "latency_ms": None,
         "request_id": request_id,  # the broken stream's: its frames' server log lines name it
         "detections": [],

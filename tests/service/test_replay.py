@@ -15,6 +15,7 @@ import sys
 import threading
 import time
 from collections.abc import Callable
+from dataclasses import replace
 from pathlib import Path
 
 import grpc
@@ -577,6 +578,46 @@ def test_a_stop_while_reconnecting_ends_the_replay_with_its_summary(
         thread.join(WAIT_S)
     (summary,) = found
     assert summary.interrupted and summary.sent == len(read_lines(out)) > 0  # type: ignore[attr-defined]
+
+
+def test_a_replay_stopped_as_its_server_drains_writes_the_frames_the_drain_left_undetected(
+    detector: Detector, drive: Path, tmp_path: Path
+) -> None:
+    """Logger and server stopped together (``docker compose down``): the server's drain answers the frame
+    it detects and refuses the queued ones undetected, to be sent again; the replay, stopping, sends
+    nothing again, and those sent frames had no line and were counted nowhere. Now each is LOST, said
+    so, and the summary counts every line."""
+    engine = ready_engine(detector, GatedEngine, stream_policy="queue", stream_queue_size=4)
+    out = tmp_path / "drained.jsonl"
+    config = replay.ReplayConfig(
+        directory=drive, target="", out=out, rate_hz=None, loop=True, max_frames=40, quiet=True
+    )
+    stop = threading.Event()
+    done: dict = {}
+    with serving(engine) as server:
+        config = replace(config, target=target(server))
+        thread = threading.Thread(
+            target=lambda: done.setdefault("summary", replay.run_replay(config, stop=stop)), daemon=True
+        )
+        thread.start()
+        engine.wait_entered()  # the first frame held in its detection
+        waiting = lambda: engine.metrics.registry.get_sample_value("lasernet_stream_waiting_frames") or 0  # noqa: E731
+        wait_until(lambda: waiting() >= 2, "frames to wait in the stream's queue")
+        stop.set()
+        # queued frames may start in the grace's first half (0.5 s): none does, the held one ends within it
+        stopping = server.stop(1.0)
+        time.sleep(0.7)
+        engine.gate.set()
+        stopping.wait(WAIT_S)
+        thread.join(WAIT_S)
+        assert not thread.is_alive()
+    summary = done["summary"]
+    lines = read_lines(out)
+    statuses = [line["status"] for line in lines]
+    assert statuses[0] == "OK" and "LOST" in statuses
+    assert all("refused it undetected" in line["message"] for line in lines if line["status"] == "LOST")
+    assert summary.sent == len(lines) and summary.lost == statuses.count("LOST")
+    assert sorted(line["seq"] for line in lines) == list(range(len(lines)))
 
 
 def test_a_server_that_stops_answering_is_said_on_the_progress_line(
