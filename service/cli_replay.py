@@ -108,6 +108,8 @@ def config_from_args(args: argparse.Namespace) -> ReplayConfig:
     """A :class:`ReplayConfig` from parsed arguments. Raises LaserNetError for bad values."""
     from service.replay import ReplayConfig
 
+    if not args.server.strip():  # --server "$VAR" with the variable unset
+        raise LaserNetError("--server is empty: give the gRPC address HOST:PORT (e.g. 127.0.0.1:50051)")
     if args.server.lower().startswith(("http://", "https://")):
         raise LaserNetError(
             f"--server takes the gRPC address HOST:PORT (e.g. 127.0.0.1:50051), not a REST URL: {args.server}"
@@ -146,6 +148,11 @@ def config_from_args(args: argparse.Namespace) -> ReplayConfig:
         if not api_key:
             raise LaserNetError(
                 f"--api-key-env {args.api_key_env}: that environment variable is not set or empty"
+            )
+        if not (api_key.isascii() and api_key.isprintable()):
+            raise LaserNetError(
+                f"--api-key-env {args.api_key_env}: the key holds characters gRPC metadata cannot carry "
+                "(printable ASCII only; a byte-order mark or a tab copied in with it?)"
             )
     pem: dict[str, bytes | None] = {}
     for flag, name, path in (

@@ -493,6 +493,8 @@ MIN_MESSAGE_BYTES, MAX_MESSAGE_BYTES = 1024, 2**31 - 1
 #: The longest timeout_s: gRPC counts a deadline in int64 nanoseconds from the epoch, so one of ~7.4e9 s
 #: overflows and every call fails at once (and wait_ready would wait for good); 1e9 s is 31 years.
 MAX_TIMEOUT_S = 1e9
+#: The longest keepalive_s: gRPC's keepalive time is a C int of milliseconds (24.8 days).
+MAX_KEEPALIVE_S = (2**31 - 1) / 1000
 
 
 def _check_timeout(timeout_s: float) -> None:
@@ -544,8 +546,11 @@ class DetectorClient:
                 f"max_message_bytes must be in [{MIN_MESSAGE_BYTES}, 2**31 - 1], got {max_message_bytes}"
             )
         _check_timeout(timeout_s)
-        if not (is_positive_number(keepalive_s) and keepalive_s >= 1):
-            raise ValueError(f"keepalive_s must be a number of seconds >= 1, got {keepalive_s!r}")
+        if not (is_positive_number(keepalive_s) and 1 <= keepalive_s <= MAX_KEEPALIVE_S):
+            # gRPC takes it in milliseconds, as a C int (3e6 s was an OverflowError)
+            raise ValueError(
+                f"keepalive_s must be a number of seconds in [1, {MAX_KEEPALIVE_S:g}], got {keepalive_s!r}"
+            )
         if api_key is not None and not (api_key and api_key.isascii() and api_key.isprintable()):
             # gRPC refuses other metadata values on every call ("Invalid metadata"), which wait_ready
             # would retry for its whole timeout and report as an unreachable server

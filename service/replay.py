@@ -237,6 +237,12 @@ class ReplayConfig:
             raise ValueError(
                 f"{name} must be a finite number > 0{' or None' if optional else ''}, got {value!r}"
             )
+        if not (isinstance(self.target, str) and self.target.strip()):
+            raise ValueError(f"target must be 'host:port', got {self.target!r}")
+        if self.api_key is not None and not (
+            self.api_key and self.api_key.isascii() and self.api_key.isprintable()
+        ):
+            raise ValueError("api_key must be a non-empty string of printable ASCII characters")
         check_intensity_scale(self.intensity_scale)  # the readers' rule (InvalidSweepError is a ValueError)
         check_max_points(self.max_points)
         if self.max_frames is not None and (

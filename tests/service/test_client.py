@@ -249,6 +249,12 @@ def test_client_settings_grpc_cannot_use_are_refused_up_front() -> None:
             DetectorClient("127.0.0.1:1", api_key=key)
     with pytest.raises(ValueError, match=r"max_message_bytes must be in \[1024, 2\*\*31 - 1\]"):
         DetectorClient("127.0.0.1:1", max_message_bytes=2**31)
+    # gRPC's keepalive is a C int of milliseconds: 3e6 s (pings "off") was an OverflowError
+    bounds = r"keepalive_s must be a number of seconds in \[1, 2\.14748e\+06\]"
+    for seconds in (3e6, 1e10, 0.5):
+        with pytest.raises(ValueError, match=bounds):
+            DetectorClient("127.0.0.1:1", keepalive_s=seconds)
+    DetectorClient("127.0.0.1:1", keepalive_s=2_000_000).close()
     with pytest.raises(ValueError, match="points must be real numbers"):
         request_from_sweep(np.zeros((3, 4), dtype=complex))
 

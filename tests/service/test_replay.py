@@ -994,7 +994,7 @@ def test_find_sweeps_layouts(tmp_path: Path) -> None:
         replay.find_sweeps(tmp_path / "missing")
 
 
-def test_bad_flags_are_one_line_errors(drive: Path, tmp_path: Path, capsys) -> None:
+def test_bad_flags_are_one_line_errors(drive: Path, tmp_path: Path, capsys, monkeypatch) -> None:
     base = [str(drive), "--server", "127.0.0.1:1", "--out", str(tmp_path / "x.jsonl")]
     not_pem = tmp_path / "ca.der"
     not_pem.write_bytes(b"\x30\x82\x01\x0a binary, not PEM")
@@ -1006,10 +1006,16 @@ def test_bad_flags_are_one_line_errors(drive: Path, tmp_path: Path, capsys) -> N
                          (["--ca", str(tmp_path / "missing.pem")], "no such file"),
                          (["--min-scores", "vehicle=1"], "--min-scores: 'vehicle=1' is not CLASS:SCORE"),
                          (["--min-scores", "bike:-1"], "the floor of 'bike' must be"),
-                         (["--server", "http://127.0.0.1:8000"], "takes the gRPC address")):  # fmt: skip
+                         (["--server", "http://127.0.0.1:8000"], "takes the gRPC address"),
+                         # `--server "$VAR"` unset, and a key with a byte-order mark: ValueError
+                         # tracebacks from the client once connecting
+                         (["--server", ""], "--server is empty"),
+                         (["--api-key-env", "BOM_KEY"], "characters gRPC metadata cannot carry"),
+                         ):  # fmt: skip
+        monkeypatch.setenv("BOM_KEY", "\ufeffkey-1")
         assert cli_replay.main([*base, *extra]) == 2
         err = capsys.readouterr().err
-        assert words in err and len(err.strip().splitlines()) == 1, err
+        assert words in err and len(err.strip().splitlines()) == 1 and "Traceback" not in err, err
     with pytest.raises(SystemExit) as exited:  # argparse's own error, status 2
         cli_replay.main([*base, "--intensity-scale", "0"])
     assert exited.value.code == 2 and "--intensity-scale" in capsys.readouterr().err
