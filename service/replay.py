@@ -572,18 +572,29 @@ def run_replay(
             summary.interrupted = True
             return summary
         plaintext = not config.tls and config.root_certificates is None
+        if exc.code is not grpc.StatusCode.UNAVAILABLE:
+            raise ReplayError(str(exc)) from None
+        if exc.details.startswith("health status "):
+            # it answered: reachable, its model not ready (the port and TLS hints would mislead)
+            raise ReplayError(
+                f"the LaserNet server at {config.target} answers but was not ready within "
+                f"{config.connect_timeout_s:g} s ({exc.details}): its model is still loading (a longer "
+                "--connect-timeout), or failed to load (its log says why)"
+            ) from None
         raise ReplayError(
             f"cannot reach the LaserNet server at {config.target} within {config.connect_timeout_s:g} s "
             f"({exc.details}); is `lasernet serve` running there, at its gRPC port?"
             + (" If it serves TLS, add --tls (or --ca FILE)." if plaintext else "")
-            if exc.code is grpc.StatusCode.UNAVAILABLE
-            else str(exc)
         ) from None
 
     start = time.monotonic()
     progress.begin()
-    last_answer = [start]
+    last_answer = [start]  # or the latest reconnect: a new stream's silence counts from it
     finished = threading.Event()
+    # while the replay reconnects (its progress line says so): the stall line is for a stream that is
+    # open and unanswered, after a reconnect too (it was held back until the first answer, for good with
+    # a server stuck from the restart on)
+    reconnecting = threading.Event()
 
     # The sender takes a frame up to one period before it sends it: a frame is out once that has passed
     # (at 0.2 Hz every frame waited 5 s for its send time and read as "no answer for 3 s").
@@ -596,7 +607,7 @@ def run_replay(
             now = time.monotonic()
             with issued_lock:
                 out_now = [item for item in issued if item.taken + ahead <= now]
-            if not out_now or outage is not None:  # nothing out, or reconnecting (which says so)
+            if not out_now or reconnecting.is_set():  # nothing out, or reconnecting (which says so)
                 continue
             oldest, count = out_now[0], len(out_now)
             silent = now - max(last_answer[0], oldest.taken + ahead)
@@ -712,6 +723,7 @@ def run_replay(
                             f"the server at {config.target} refused the stream ({reason}): all its Detector "
                             "calls are taken (its LASERNET_GRPC_MAX_CONCURRENT_RPCS); retrying with back-off"
                         )
+                    reconnecting.set()
                     try:
                         reconnected = _reconnect(
                             config, outage, rng, summary, stop, progress.waiting, exc.retry_after_s
@@ -719,6 +731,9 @@ def run_replay(
                     except ReplayError:  # given up
                         write_undetected(reason, exc.request_id)
                         raise
+                    finally:
+                        last_answer[0] = time.monotonic()
+                        reconnecting.clear()
                     if reconnected is None:  # stopped while reconnecting (the closed client stays)
                         write_undetected(reason, exc.request_id)
                         break

@@ -590,7 +590,7 @@ def test_a_replay_stopped_as_its_server_drains_writes_the_frames_the_drain_left_
     engine = ready_engine(detector, GatedEngine, stream_policy="queue", stream_queue_size=4)
     out = tmp_path / "drained.jsonl"
     config = replay.ReplayConfig(
-        directory=drive, target="", out=out, rate_hz=None, loop=True, max_frames=40, quiet=True
+        directory=drive, target="127.0.0.1:1", out=out, rate_hz=None, loop=True, max_frames=40, quiet=True
     )
     stop = threading.Event()
     done: dict = {}
@@ -645,6 +645,44 @@ def test_a_server_that_stops_answering_is_said_on_the_progress_line(
     line = next(line for line in err.getvalue().splitlines() if "no answer for" in line)
     assert "the oldest '000000'" in line and "slow or stuck" in line
     assert done["summary"].answered == 2
+
+
+def test_a_server_stuck_after_a_reconnect_is_said_on_the_progress_line(
+    detector: Detector, drive: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """The stall line was held back until the outage's first answer: a server that took the new stream
+    and answered nothing left the replay silent (17 s and counting) after "reconnected"."""
+    monkeypatch.setattr(replay, "STALL_S", 0.5)
+    first = create_grpc_server(ready_engine(detector, stream_policy="queue"), address="127.0.0.1:0")
+    first.start()
+    port = first.port
+    stuck_engine = ready_engine(detector, GatedEngine, stream_policy="queue")
+    stuck = None
+    err = io.StringIO()
+    out = tmp_path / "stuck-after.jsonl"
+    config = replay.ReplayConfig(
+        directory=drive, target=f"127.0.0.1:{port}", out=out, rate_hz=20, loop=True, max_frames=200,
+        progress_every_s=0.1,
+    )  # fmt: skip
+    stop = threading.Event()
+    thread = threading.Thread(target=lambda: replay.run_replay(config, stderr=err, stop=stop), daemon=True)
+    thread.start()
+    try:
+        wait_until(lambda: out.is_file() and len(out.read_text().splitlines()) >= 2, "the first answers")
+        first.stop(0).wait(WAIT_S)
+        stuck = create_grpc_server(stuck_engine, address=f"127.0.0.1:{port}")
+        stuck.start()
+        wait_until(lambda: "reconnected to" in err.getvalue(), "the reconnect")
+        after = lambda: err.getvalue().split("reconnected to", 1)[1]  # noqa: E731
+        wait_until(lambda: "no answer for" in after(), "the progress line to say the new server is silent")
+    finally:
+        stop.set()
+        stuck_engine.gate.set()
+        first.stop(0)
+        if stuck is not None:
+            stuck.stop(0).wait(WAIT_S)
+        thread.join(WAIT_S)
+    assert "slow or stuck" in after()
 
 
 def test_frames_waiting_for_their_send_time_are_not_a_silent_server(
@@ -725,8 +763,12 @@ def test_a_stream_refused_at_once_backs_off_and_gives_up_within_the_reconnect_ti
     assert err.getvalue().count("refused the stream") == 1 and "LASERNET_GRPC_MAX_CONCURRENT_RPCS" in str(
         info.value
     )
-    # the server refused every stream as it opened and detected nothing: no frame is written off as lost
-    assert summary.lost == 0 and "LOST" not in config.out.read_text()
+    # the server refused every stream as it opened and detected nothing: the frames the replay had sent
+    # it before the refusal came (in some runs none) are written once each, LOST as refused undetected
+    # (they had no line), nothing as answered
+    lines = read_lines(config.out)
+    assert summary.lost == len(lines) == summary.sent
+    assert all(line["status"] == "LOST" and "refused it undetected" in line["message"] for line in lines)
 
 
 def test_an_out_that_is_one_of_the_sweeps_is_refused_before_anything_is_sent(
@@ -761,6 +803,20 @@ def test_no_server_fails_fast_with_one_clear_line(drive: Path, tmp_path: Path, c
     lines = captured.err.strip().splitlines()
     assert len(lines) == 1 and lines[0].startswith("lasernet replay: error: cannot reach")
     assert where in lines[0] and "add --tls" in lines[0]  # a plaintext replay to a TLS server looks the same
+
+
+def test_a_server_whose_model_is_not_ready_is_said_to_answer_not_to_be_unreachable(
+    detector: Detector, drive: Path, tmp_path: Path, capsys
+) -> None:
+    """Its health says NOT_SERVING (the model loading, or failed): "cannot reach … is lasernet serve
+    running there … add --tls" sent the user the wrong way."""
+    loading = DetectionEngine(ready_engine(detector).settings, detector=detector)  # never loaded
+    with serving(loading) as server:
+        argv = [str(drive), "--server", target(server), "--connect-timeout", "1"]
+        code = cli_replay.main([*argv, "--out", str(tmp_path / "x.jsonl")])
+    (line,) = capsys.readouterr().err.strip().splitlines()
+    assert code == 2 and "answers but was not ready within 1 s" in line and "NOT_SERVING" in line
+    assert "cannot reach" not in line and "--tls" not in line
 
 
 def test_a_refused_api_key_ends_the_replay_instead_of_reconnecting(
