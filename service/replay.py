@@ -648,10 +648,11 @@ def run_replay(
 
             # Sent frames a break's server refused undetected, sent again on the next stream: those still
             # unanswered when the replay stops or gives up get their line then (they went unwritten).
-            undetected: list[tuple[str, int]] = []
+            # (frame id, timestamp) → the refusal's reason and stream id
+            undetected: dict[tuple[str, int], tuple[str, str]] = {}
 
-            def write_undetected(reason: str, request_id: str) -> None:
-                for frame_id, timestamp_ns in undetected:
+            def write_undetected() -> None:
+                for (frame_id, timestamp_ns), (reason, request_id) in undetected.items():
                     with issued_lock:
                         meta = _find_issued(issued, frame_id, timestamp_ns)
                     if meta is None:  # answered on a later stream, or lost there (its line written)
@@ -699,14 +700,16 @@ def run_replay(
                     source = _resumed(exc.unsent, exc.late, source)
                     with issued_lock:
                         waiting = {(meta.frame_id, meta.timestamp_ns) for meta in issued}
-                    undetected[:] = [key for key in undetected if key in waiting]  # the rest answered
-                    undetected.extend((frame.frame_id, frame.timestamp_ns) for frame in exc.undetected)
+                    for key in [key for key in undetected if key not in waiting]:  # answered since
+                        del undetected[key]
+                    for frame in exc.undetected:  # refused again: the first refusal's reason is kept
+                        undetected.setdefault((frame.frame_id, frame.timestamp_ns), (reason, exc.request_id))
                     client.close()
                     if stop.is_set():
-                        write_undetected(reason, exc.request_id)
+                        write_undetected()
                         break
                     if not _worth_reconnecting(exc):
-                        write_undetected(reason, exc.request_id)
+                        write_undetected()
                         raise ReplayError(
                             f"the server at {config.target} ended the stream ({reason})"
                             + _remedy(exc, config),
@@ -729,13 +732,13 @@ def run_replay(
                             config, outage, rng, summary, stop, progress.waiting, exc.retry_after_s
                         )
                     except ReplayError:  # given up
-                        write_undetected(reason, exc.request_id)
+                        write_undetected()
                         raise
                     finally:
                         last_answer[0] = time.monotonic()
                         reconnecting.clear()
                     if reconnected is None:  # stopped while reconnecting (the closed client stays)
-                        write_undetected(reason, exc.request_id)
+                        write_undetected()
                         break
                     client = reconnected
                     if not refused:  # a stream refused as it opened never ended a connection
