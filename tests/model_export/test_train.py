@@ -965,7 +965,9 @@ def test_cli_reports_config_errors(tmp_path, capsys):
     # a file where the run folder goes: one line, as `lasernet train` (a traceback from torchrun's entry)
     (tmp_path / "afile").write_text("x")
     assert main(["--out", str(tmp_path / "afile"), "--no-progress", *(f"--set={item}" for item in TINY)]) == 2
-    assert capsys.readouterr().err.strip().splitlines() == [f"error: File exists: {tmp_path / 'afile'}"]
+    assert capsys.readouterr().err.strip().splitlines() == [
+        f"error: {tmp_path / 'afile'} is a file: --out names the run's folder"
+    ]
     assert main(["--set", "optim.nope=1", "--out", str(tmp_path / "x")]) == 2
     assert "optim.nope" in capsys.readouterr().err
     binary = tmp_path / "model.onnx"  # a file of another kind given as --config
