@@ -72,6 +72,36 @@ def test_every_shipped_file_finds_the_same_vehicles_in_the_real_sweeps(kitti_bin
             assert gaps.max() < 0.5, (path.name, name, gaps)
 
 
+@pytest.mark.kitti
+def test_the_fp32_file_is_what_its_checkpoint_exports_today(kitti_bins: list[Path], tmp_path: Path) -> None:
+    """models/README.md's fp32 recipe, run with today's export (its decoder changed since the file was
+    written: ω's direction, 2026-12-25), gives the shipped file's post-processing and detections."""
+    pytest.importorskip("torch", reason="exporting needs torch (the train extra)")
+    from model_export.export import export_onnx
+    from service.sweep import read_sweep
+
+    shipped = Detector(MODELS / "lasernet-fp32.onnx")
+    overrides = (  # the card's PP=(...)
+        "class_bin_sizes=[0.5,0.25,0.25]",
+        "class_thresholds=[0.2,0.15,0.15]",
+        "probability_score=true",
+    )
+    export_onnx(
+        MODELS / "shipped-cpu" / "checkpoint.pt", tmp_path / "fp32.onnx",
+        model_name="lasernet-shipped-cpu", model_version=shipped.metadata.model_version,
+        postprocess_overrides=overrides,
+    )  # fmt: skip
+    again = Detector(tmp_path / "fp32.onnx")
+    assert again.metadata.postprocess == shipped.metadata.postprocess
+    assert again.metadata.training_digest == shipped.metadata.training_digest
+    for path in kitti_bins:
+        sweep = read_sweep(path)
+        old, new = shipped.detect(sweep).detections, again.detect(sweep).detections
+        assert [d.label for d in new] == [d.label for d in old], path.name
+        np.testing.assert_allclose([d.center for d in new], [d.center for d in old], atol=1e-5)
+        np.testing.assert_allclose([d.score for d in new], [d.score for d in old], rtol=1e-5)
+
+
 @pytest.mark.parametrize("saturates", [True, False, None])
 def test_loading_the_8_bit_file_on_a_cpu_without_vnni_points_at_the_7_bit_one(
     monkeypatch: pytest.MonkeyPatch, caplog: pytest.LogCaptureFixture, saturates: bool | None
