@@ -85,7 +85,7 @@ import grpc
 import numpy as np
 from google.protobuf.message import DecodeError
 from grpc_health.v1 import health, health_pb2, health_pb2_grpc
-from grpc_reflection.v1alpha import reflection
+from grpc_reflection.v1alpha import reflection, reflection_pb2_grpc
 
 from service.detection import Detection, DetectionResult
 from service.detector import Detector
@@ -245,6 +245,35 @@ def _one_request(
 
 #: what the message reader of :func:`_one_request` found when the call ended before a message
 _CALL_ENDED: Any = object()
+
+
+class _BoundedReflection(reflection.ReflectionServicer):
+    """Server reflection with at most ``limit`` calls open at once (``grpc_control_calls`` − 1, leaving a
+    call for a health check); beyond them RESOURCE_EXHAUSTED at once. Reflection needs no key and each of
+    its streams holds one of gRPC's calls for as long as its client keeps it: 21 idle ones took every call
+    of gRPC's limit, the Detector's and the probes' included ("Concurrent RPC limit exceeded!")."""
+
+    def __init__(self, service_names: Sequence[str], *, limit: int) -> None:
+        super().__init__(service_names)
+        self._limit = limit
+        self._open = 0
+        self._lock = threading.Lock()
+
+    def ServerReflectionInfo(self, request_iterator: Any, context: grpc.ServicerContext) -> Iterator[Any]:
+        with self._lock:
+            taken = self._open < self._limit
+            self._open += taken
+        if not taken:
+            context.abort(
+                grpc.StatusCode.RESOURCE_EXHAUSTED,
+                f"{self._limit} reflection calls are open, the most this server keeps (grpc_control_calls "
+                "− 1, so that a health check always has a call); close one and retry",
+            )
+        try:
+            yield from super().ServerReflectionInfo(request_iterator, context)
+        finally:
+            with self._lock:
+                self._open -= 1
 
 
 def _not_ready_error(engine: DetectionEngine, stopping: bool) -> NotReadyError:
@@ -711,10 +740,13 @@ class _DetectorServicer(pb_grpc.DetectorServicer):
         else:
             # Detection runs to its end once started; a client that went away meanwhile (its deadline
             # passed, or it cancelled) never sees this answer and is counted as what it saw.
-            self._answered("Detect", who, self._unseen_outcome(context) or "ok", arrival, request.frame_id)
+            self._answered(
+                "Detect", who, self._unseen_outcome(context) or "ok", arrival, request.frame_id[:MAX_FRAME_ID]
+            )
             return response
         seen = self._unseen_outcome(context) or outcome
-        self._answered("Detect", who, seen, arrival, getattr(request, "frame_id", ""))
+        # cut as StreamDetect's: the id may be what was refused (7 MB of it was one debug line)
+        self._answered("Detect", who, seen, arrival, getattr(request, "frame_id", "")[:MAX_FRAME_ID])
         self._refuse(context, outcome, code, message, rid=rid)
 
     def _unseen_outcome(self, context: grpc.ServicerContext) -> str | None:
@@ -1164,8 +1196,12 @@ def create_grpc_server(
     _add_detector_service(servicer, server)
     health_servicer = health.HealthServicer()
     health_pb2_grpc.add_HealthServicer_to_server(health_servicer, server)
-    reflection.enable_server_reflection(
-        (DETECTOR_SERVICE, health.SERVICE_NAME, reflection.SERVICE_NAME), server
+    reflection_pb2_grpc.add_ServerReflectionServicer_to_server(
+        _BoundedReflection(
+            (DETECTOR_SERVICE, health.SERVICE_NAME, reflection.SERVICE_NAME),
+            limit=max(1, settings.grpc_control_calls - 1),
+        ),
+        server,
     )
 
     def on_state(state: EngineState) -> None:

@@ -777,6 +777,65 @@ def test_reflection_lists_the_detector_and_health_services(detector: Detector) -
         assert {method.name for method in service.methods} == {"Detect", "StreamDetect", "GetModel"}
 
 
+def test_a_refused_detects_frame_id_is_logged_cut_at_debug_level(
+    detector: Detector, points: bytes, caplog: pytest.LogCaptureFixture
+) -> None:
+    """The id may be what was refused: a 7 MB id was one 7 MB debug line (StreamDetect's were cut)."""
+    engine = ready_engine(detector)
+    small = np.frombuffer(points, "<f4").reshape(-1, 4)[:100].tobytes()
+    with serving(engine) as server, grpc.insecure_channel(target(server)) as channel:
+        stub = pb_grpc.DetectorStub(channel)
+        with caplog.at_level(logging.DEBUG, logger="lasernet.grpc"):
+            code, _ = rpc_code(
+                lambda: stub.Detect(pb.DetectRequest(points=small, frame_id="Z" * 100_000), timeout=WAIT_S)
+            )
+            assert code is grpc.StatusCode.INVALID_ARGUMENT
+            assert stub.Detect(pb.DetectRequest(points=small, frame_id="ok"), timeout=WAIT_S).frame_id == "ok"
+    lines = [
+        r.getMessage()
+        for r in caplog.records
+        if r.name == "lasernet.grpc" and "grpc Detect" in r.getMessage()
+    ]
+    assert len(lines) == 2 and all(len(line) < 1000 for line in lines), [len(line) for line in lines]
+
+
+def test_idle_reflection_streams_cannot_take_the_detectors_or_the_probes_calls(
+    detector: Detector, points: bytes
+) -> None:
+    """Reflection needs no key and each stream holds one of gRPC's calls: as many idle ones as gRPC's
+    limit answered every call, health checks and keyed Detects included, "Concurrent RPC limit
+    exceeded!". Reflection now keeps to grpc_control_calls − 1 calls."""
+    from grpc_reflection.v1alpha import reflection_pb2, reflection_pb2_grpc
+
+    from tests.service.grpc_helpers import Feeder
+
+    engine = ready_engine(detector, grpc_max_concurrent_rpcs=2, grpc_control_calls=2)
+    with serving(engine) as server, grpc.insecure_channel(target(server)) as channel:
+        reflect = reflection_pb2_grpc.ServerReflectionStub(channel)
+        feeders = [Feeder() for _ in range(4)]  # gRPC's whole limit: 2 + 2
+        try:
+            streams = [reflect.ServerReflectionInfo(iter(f), timeout=WAIT_S) for f in feeders]
+            for feeder in feeders:
+                feeder.send(reflection_pb2.ServerReflectionRequest(list_services=""))
+            held, refused = [], []
+            for stream in streams:
+                try:
+                    next(stream)
+                    held.append(stream)
+                except grpc.RpcError as exc:
+                    refused.append((exc.code(), exc.details()))
+            assert len(held) == 1  # the rest refused at once, naming why
+            assert all(code is grpc.StatusCode.RESOURCE_EXHAUSTED for code, _ in refused), refused
+            assert "reflection calls are open" in refused[0][1]
+            assert health_status(channel) == SERVING
+            small = np.frombuffer(points, "<f4").reshape(-1, 4)[:500].tobytes()
+            answer = pb_grpc.DetectorStub(channel).Detect(pb.DetectRequest(points=small), timeout=WAIT_S)
+            assert answer.status == pb.FRAME_STATUS_OK
+        finally:
+            for feeder in feeders:
+                feeder.close()
+
+
 # --------------------------------------------------------------------------- StreamDetect
 def test_stream_answers_30_frames_in_order_with_ids_and_timestamps_echoed(
     detector: Detector, points: bytes
