@@ -478,13 +478,23 @@ async def _lasernet_error(request: Request, exc: Exception) -> Response:
     return _error_response(request, status, outcome_of(exc), str(exc), headers)
 
 
+#: the problems a 422 names (the rest counted): one per query parameter, and a client picks their number
+_MAX_PROBLEMS = 5
+
+
 def _describe_validation(exc: RequestValidationError) -> str:
+    """The 422's message: at most :data:`_MAX_PROBLEMS` problems, each name cut (``quoted``): 15 000
+    unknown parameter names in a 60 kB request line were a 2 MB answer."""
     problems = []
-    for error in exc.errors():
+    errors = exc.errors()
+    for error in errors[:_MAX_PROBLEMS]:
         loc = [str(part) for part in error.get("loc", ())]
-        where = f"{loc[0]} parameter {'.'.join(loc[1:])!r}" if len(loc) > 1 else ".".join(loc) or "request"
+        where = (
+            f"{loc[0]} parameter {quoted('.'.join(loc[1:]))}" if len(loc) > 1 else ".".join(loc) or "request"
+        )
         problems.append(f"{where}: {error.get('msg', 'invalid')}")
-    return "invalid request: " + "; ".join(problems)
+    more = len(errors) - _MAX_PROBLEMS
+    return "invalid request: " + "; ".join(problems) + (f"; and {more} more" if more > 0 else "")
 
 
 async def _validation_error(request: Request, exc: Exception) -> Response:
@@ -499,7 +509,7 @@ async def _http_error(request: Request, exc: Exception) -> Response:
         kind = "internal"
     message = exc.detail if isinstance(exc.detail, str) else json.dumps(exc.detail)
     if exc.status_code == 404 and message == "Not Found":
-        message = f"no route {request.method} {request.url.path}; see /docs for the API"
+        message = f"no route {request.method} {quoted(request.url.path)}; see /docs for the API"
     return _error_response(request, exc.status_code, kind, message, dict(exc.headers or {}))
 
 
@@ -740,9 +750,16 @@ def _detect_params(request: Request) -> DetectParams:
     query = request.query_params
     unknown = sorted(set(query) - _DETECT_QUERY)
     if unknown:
-        known = ", ".join(sorted(_DETECT_QUERY))
+        # one problem for them all: the known names once, not once per unknown one
+        names = ", ".join(quoted(name) for name in unknown[:_MAX_PROBLEMS])
+        more = f" and {len(unknown) - _MAX_PROBLEMS} more" if len(unknown) > _MAX_PROBLEMS else ""
         raise RequestValidationError(
-            [{"loc": ("query", name), "msg": f"unknown parameter; known: {known}"} for name in unknown]
+            [
+                {
+                    "loc": ("query",),
+                    "msg": f"unknown parameter(s) {names}{more}; known: {', '.join(sorted(_DETECT_QUERY))}",
+                }
+            ]
         )
     # ?format=json&format=png would otherwise answer with the last one silently; which was meant is unknown.
     repeated = sorted(name for name in set(query) if len(query.getlist(name)) > 1)
@@ -1041,7 +1058,7 @@ async def ready(engine: Engine) -> Response:
 
 def _check_model_name(name: str) -> None:
     if name != MODEL_NAME:
-        raise StarletteHTTPException(404, f"no model {name!r}; this server serves {MODEL_NAME!r}")
+        raise StarletteHTTPException(404, f"no model {quoted(name)}; this server serves {MODEL_NAME!r}")
 
 
 @v2_router.get(

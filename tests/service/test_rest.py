@@ -441,6 +441,28 @@ BAD_INPUTS = {
 }
 
 
+def test_what_a_refusal_echoes_of_the_request_is_bounded(server: str) -> None:
+    """A 422 named every unknown query parameter with the list of known ones each time (15 000 names in
+    a 60 kB request line were a 2 MB answer), and 404s echoed a path or a model name whole."""
+    names = "&".join(f"p{i}" for i in range(10_000))  # 59 kB: within the head limit (64 KiB)
+    answer = httpx.post(f"{server}/v1/detect?{names}", content=b"\0" * 16, timeout=30)
+    assert answer.status_code == 422 and len(answer.content) < 2_000, len(answer.content)
+    message = error_of(answer)["message"]
+    assert "unknown parameter(s) 'p0', 'p1', 'p10', 'p100', 'p1000' and 9995 more" in message
+    assert message.count("known:") == 1
+    long = "x" * 30_000
+    for url, status in (
+        (f"{server}/v1/detect?{long}=1", 422),
+        (f"{server}/{long}", 404),
+        (f"{server}/v2/models/{long}/ready", 404),
+    ):
+        answer = (
+            httpx.get(url, timeout=30) if status == 404 else httpx.post(url, content=b"\0" * 16, timeout=30)
+        )
+        assert answer.status_code == status and len(answer.content) < 2_000, (url[:60], len(answer.content))
+        assert "characters)" in error_of(answer)["message"]  # cut, and said so
+
+
 @pytest.mark.kitti
 @pytest.mark.parametrize("case", list(BAD_INPUTS))
 def test_a_bad_input_answers_a_clear_4xx_and_the_server_keeps_serving(
