@@ -187,11 +187,14 @@ def frame_outcome(
     # Each object's match by its place in the greedy order (descending score, ties in input order): a
     # false positive is a duplicate when the object was matched before it, by a box ranked higher. One
     # that outranks the box that matched its object is a badly placed box ranked first (localisation);
-    # counting any matched object as "taken" called it a duplicate.
+    # counting any matched object as "taken" called it a duplicate. A match that is no true positive (an
+    # object just past 70 m, or without points) takes the object all the same: a second box on it is a
+    # duplicate (it was called localisation).
     rank = np.empty(score.size, dtype=np.int64)
     rank[np.argsort(-score, kind="stable")] = np.arange(score.size)
     matched_rank = np.full(gt.label.shape[0], np.iinfo(np.int64).max, dtype=np.int64)
-    matched_rank[m.pool[m.match[tp]]] = rank[tp]
+    taken = m.match >= 0
+    matched_rank[m.pool[m.match[taken]]] = rank[taken]
     fp_rank = rank[fp]
     for f in range(category.size):
         hits = labelled[near[f]]

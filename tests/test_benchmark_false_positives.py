@@ -245,6 +245,28 @@ def test_a_box_that_outranks_the_one_that_matched_its_object_is_localisation_not
     np.testing.assert_array_equal(fps.frame_outcome(gt, tied, 0, config).fp_category, [fps.LOCALISATION])
 
 
+@pytest.mark.parametrize(("x", "points"), [(70.6, None), (40.0, 0)])
+def test_a_second_box_on_an_object_matched_without_a_true_positive_is_a_duplicate(fps, x, points):
+    """A car just past 70 m, or one without points, is matched by the first box (counted neither way); a
+    second box on it was called localisation, as if the object had stood unmatched."""
+    config = EvalConfig(class_names=NAMES, difficulty=False)
+    gt = GroundTruth(
+        corners=_boxes([(x, 0.0, 4.0, 1.8, 0.0)]),
+        label=np.array([0]),
+        ignored=None,
+        num_points=None if points is None else np.array([points]),
+        difficulty=None,
+    )
+    det = FrameDetections(
+        corners=_boxes([(x, 0.0, 4.0, 1.8, 0.0), (x - 0.9, 0.0, 4.0, 1.8, 0.0)]),
+        label=np.zeros(2, np.int64),
+        score=np.array([0.9, 0.5]),
+    )
+    out = fps.frame_outcome(gt, det, 0, config)
+    assert out.tp_score.size == 0
+    np.testing.assert_array_equal(out.fp_category, [fps.DUPLICATE])
+
+
 def test_counts_agree_with_evaluate(fps, rng):
     config = EvalConfig(class_names=NAMES, difficulty=False)
     frames = [random_eval_frame(rng) for _ in range(40)]
