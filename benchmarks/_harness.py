@@ -16,6 +16,19 @@ import statistics
 import time
 from collections.abc import Callable
 from pathlib import Path
+from typing import Any
+
+
+def count(text: str) -> int:
+    """An argparse ``type`` for a count of runs, frames, rounds, threads: an integer ≥ 1 (0 ended in a
+    traceback: the median of nothing, a division by zero)."""
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a whole number") from None
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"must be ≥ 1, got {value}")
+    return value
 
 
 def median_ms(fn: Callable[[], object], repeats: int, *, warmup: int = 1) -> float:
@@ -75,7 +88,7 @@ def add_model_data_frames(parser: argparse.ArgumentParser, *, frames: int = 200)
     parser.add_argument(
         "--data", default="sim-val", help="sim-val, sim-dev or a KITTI-layout folder (default sim-val)"
     )
-    parser.add_argument("--frames", type=int, default=frames, help=f"the first N frames (default {frames})")
+    parser.add_argument("--frames", type=count, default=frames, help=f"the first N frames (default {frames})")
 
 
 def check_models(parser: argparse.ArgumentParser, models: list[Path], *, needs_sigma: bool = False) -> None:
@@ -102,14 +115,36 @@ def load_first_frames(
     """The first ``args.frames`` frames of ``args.data`` (sim-val is generated once, cached), after the
     checks of :func:`add_model_data_frames`'s arguments and :func:`check_models` (``parser.error`` on a
     bad one)."""
-    if args.frames < 1:
-        parser.error("--frames must be ≥ 1")
     check_models(parser, args.model, needs_sigma=needs_sigma)
-    from model_export.data.kitti import KittiDataset
+    return labelled_frames(parser, args.data, args.frames)
+
+
+def labelled_dataset(parser: argparse.ArgumentParser, data: str, frames: int) -> tuple[Any, list[str]]:
+    """The dataset of ``data`` (sim-val, sim-dev or a KITTI-layout folder) and the ids of its first
+    ``frames`` frames: ``parser.error`` for data that is not there or has no labels (whose frames read as
+    scenes without objects: every detection a false positive, an AP of nan), as ``lasernet evaluate``
+    refuses it."""
+    from model_export.data.kitti import DatasetError, KittiDataset
     from model_export.kitti_results import evaluation_data
 
-    dataset = KittiDataset(evaluation_data(args.data, args.frames))
-    return [dataset.load_frame(i) for i in dataset.frame_ids[: args.frames]]
+    try:
+        dataset = KittiDataset(evaluation_data(data, frames))
+    except DatasetError as exc:
+        parser.error(f"--data {data}: {exc}")
+    if not dataset.label_dir.is_dir():
+        parser.error(f"--data {data}: {dataset.label_dir} holds no labels to score against")
+    return dataset, list(dataset.frame_ids[:frames])
+
+
+def labelled_frames(parser: argparse.ArgumentParser, data: str, frames: int) -> list:
+    """The frames of :func:`labelled_dataset`, loaded (``parser.error`` for one that does not load)."""
+    from model_export.data.kitti import DatasetError
+
+    dataset, frame_ids = labelled_dataset(parser, data, frames)
+    try:
+        return [dataset.load_frame(i) for i in frame_ids]
+    except DatasetError as exc:
+        parser.error(f"--data {data}: {exc}")
 
 
 def frames_header(what: str, frames: int, data: str) -> str:

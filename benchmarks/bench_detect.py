@@ -40,7 +40,7 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from _harness import cpu_name, median_ms
+from _harness import count, cpu_name, median_ms
 
 DEFAULT_SWEEP = (
     Path(__file__).resolve().parents[2] / "shared" / "data" / "kitti" / "training" / "velodyne" / "000000.bin"
@@ -84,9 +84,9 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument(
         "--model", type=Path, default=None, help="benchmark this .onnx instead of random weights"
     )
-    parser.add_argument("--repeats", type=int, default=9)
-    parser.add_argument("--threads", type=int, default=2)
-    parser.add_argument("--calibration", type=int, default=8, help="sim-val frames to calibrate int8 on")
+    parser.add_argument("--repeats", type=count, default=9)
+    parser.add_argument("--threads", type=count, default=2)
+    parser.add_argument("--calibration", type=count, default=8, help="sim-val frames to calibrate int8 on")
     parser.add_argument(
         "--int8-model",
         type=Path,

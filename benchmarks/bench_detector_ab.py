@@ -39,7 +39,7 @@ from typing import TYPE_CHECKING
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from _harness import cpu_name
+from _harness import count, cpu_name
 
 if TYPE_CHECKING:  # the workers import nothing heavy before tune_malloc
     import numpy as np
@@ -150,8 +150,8 @@ def main(argv: list[str] | None = None) -> int:
         help='post-processing overrides, quoted as in a shell (repeatable; "", the default: the model\'s)',
     )
     parser.add_argument("--sweep", type=Path, default=DEFAULT_SWEEP, help="a KITTI .bin sweep")
-    parser.add_argument("--rounds", type=int, default=4)
-    parser.add_argument("--repeats", type=int, default=10, help="detections per configuration and round")
+    parser.add_argument("--rounds", type=count, default=4)
+    parser.add_argument("--repeats", type=count, default=10, help="detections per configuration and round")
     parser.add_argument("--worker", choices=MODES, default=None, help=argparse.SUPPRESS)
     parser.add_argument(
         "--surround", default="off", help="surround detection, comma-separated: off, on (default off)"

@@ -34,11 +34,9 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from _harness import cpu_name
+from _harness import check_models, count, cpu_name, labelled_dataset
 
-from model_export.data.kitti import KittiDataset
 from model_export.evaluation import EvalConfig, FrameDetections, GroundTruth, evaluate
-from model_export.kitti_results import evaluation_data
 from service.detector import Detector
 from service.postprocess import NmsMode, PostprocessConfig
 from service.progress import ProgressLine
@@ -83,7 +81,7 @@ def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--model", required=True, type=Path, help="the ONNX model")
     parser.add_argument("--data", default="sim-val", help="KITTI-layout folder, or sim-val (default)")
-    parser.add_argument("--frames", type=int, default=100, help="frames to score (default 100)")
+    parser.add_argument("--frames", type=count, default=100, help="frames to score (default 100)")
     parser.add_argument(
         "--mean-shift-only",
         action="store_true",
@@ -96,25 +94,34 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--min-score", default="none", help="with --bounds (1/m)")
     args = parser.parse_args(argv)
 
+    check_models(parser, [args.model])
     detector = Detector(args.model)
     base = detector.postprocess_config
     if args.bounds:
-        grid = itertools.product(
-            _values(args.max_candidates, int),
-            _values(args.max_detections, int),
-            _values(args.min_score, float),
-        )
+        try:
+            grid = list(
+                itertools.product(
+                    _values(args.max_candidates, int),
+                    _values(args.max_detections, int),
+                    _values(args.min_score, float),
+                )
+            )
+        except ValueError as exc:
+            parser.error(f"--max-candidates, --max-detections, --min-score take 'none' or numbers: {exc}")
         settings = [Setting(("none", "none", "none"), replace(base, **UNBOUNDED))]
         for candidates, detections, floor in grid:
             if (candidates, detections, floor) == (None, None, None):
                 continue
-            config = replace(
-                base,
-                max_candidates=candidates,
-                max_detections=detections,
-                min_score=floor,
-                class_min_scores=None,
-            )
+            try:
+                config = replace(
+                    base,
+                    max_candidates=candidates,
+                    max_detections=detections,
+                    min_score=floor,
+                    class_min_scores=None,
+                )
+            except ValueError as exc:  # PostprocessConfig's own bounds (a negative count)
+                parser.error(str(exc))
             settings.append(Setting((_cell(candidates), _cell(detections), _cell(floor)), config))
     else:
         rows = tuple(row for row in ROWS if row[3] or not args.mean_shift_only)
@@ -129,8 +136,7 @@ def main(argv: list[str] | None = None) -> int:
         ]
 
     config = EvalConfig.for_classes(base.class_names, difficulty=False)
-    dataset = KittiDataset(evaluation_data(args.data, args.frames))
-    frame_ids = dataset.frame_ids[: args.frames]
+    dataset, frame_ids = labelled_dataset(parser, args.data, args.frames)
     gts: list[GroundTruth] = []
     dets: list[list[FrameDetections]] = [[] for _ in settings]
     spent: list[list[float]] = [[] for _ in settings]

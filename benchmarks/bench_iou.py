@@ -27,7 +27,7 @@ import math  # noqa: E402
 import platform  # noqa: E402
 
 import numpy as np  # noqa: E402
-from _harness import median_ms, pin_to_one_core  # noqa: E402
+from _harness import count, median_ms, pin_to_one_core  # noqa: E402
 
 from service.boxes import box_corners, rotated_iou_bev  # noqa: E402
 from service.reference.geometry import iou_shapely  # noqa: E402
@@ -67,7 +67,7 @@ def _shapely_vectorised(a: np.ndarray, b: np.ndarray) -> np.ndarray:
 
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--repeats", type=int, default=5, help="timed runs per cell (median reported)")
+    parser.add_argument("--repeats", type=count, default=5, help="timed runs per cell (median reported)")
     parser.add_argument("--scene-n", type=int, default=300, help="boxes per side in the scene case")
     parser.add_argument("--dense-n", type=int, default=150, help="boxes per side in the dense case")
     parser.add_argument("--large-n", type=int, default=2000, help="boxes per side, ours only (0 skips)")

@@ -25,7 +25,7 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from _harness import cpu_name, median_ms
+from _harness import count, cpu_name, median_ms
 
 
 def count_macs(model, image) -> int:  # torch is imported lazily, hence no annotations
@@ -65,11 +65,11 @@ def count_macs(model, image) -> int:  # torch is imported lazily, hence no annot
 
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--repeats", type=int, default=11)
+    parser.add_argument("--repeats", type=count, default=11)
     parser.add_argument("--width", type=int, default=512)
     parser.add_argument("--height", type=int, default=64)
-    parser.add_argument("--batch", type=int, default=1)
-    parser.add_argument("--threads", type=int, default=2)
+    parser.add_argument("--batch", type=count, default=1)
+    parser.add_argument("--threads", type=count, default=2)
     parser.add_argument("--quick", action="store_true", help="64 × 64 image, 3 repeats")
     args = parser.parse_args(argv)
     if args.quick:

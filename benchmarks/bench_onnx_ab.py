@@ -26,7 +26,7 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from _harness import cpu_name
+from _harness import count, cpu_name
 
 DEFAULT_SWEEP = (
     Path(__file__).resolve().parents[2] / "shared" / "data" / "kitti" / "training" / "velodyne" / "000000.bin"
@@ -82,8 +82,8 @@ def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("models", type=Path, nargs="+", help="exported .onnx files (the first is the base)")
     parser.add_argument("--sweep", type=Path, default=DEFAULT_SWEEP, help="a KITTI .bin sweep")
-    parser.add_argument("--runs", type=int, default=21, help="timed runs per model (after 3 warm-up runs)")
-    parser.add_argument("--threads", type=int, default=2, help="onnxruntime intra-op threads")
+    parser.add_argument("--runs", type=count, default=21, help="timed runs per model (after 3 warm-up runs)")
+    parser.add_argument("--threads", type=count, default=2, help="onnxruntime intra-op threads")
     parser.add_argument("--top", type=int, default=8, help="operator types listed per model")
     args = parser.parse_args(argv)
     for path in [*args.models, args.sweep]:

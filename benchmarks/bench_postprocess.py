@@ -46,7 +46,7 @@ from pathlib import Path  # noqa: E402
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 import numpy as np  # noqa: E402
-from _harness import cpu_name, median_ms, pin_to_one_core  # noqa: E402
+from _harness import count, cpu_name, median_ms, pin_to_one_core  # noqa: E402
 
 from service.boxes import box_corners  # noqa: E402
 from service.detection import detections_from_raw  # noqa: E402
@@ -201,9 +201,9 @@ def real_frame(model: Path, sweep_path: Path) -> tuple[Frame, object, object, ob
 
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--repeats", type=int, default=21, help="timed runs per row (median reported)")
+    parser.add_argument("--repeats", type=count, default=21, help="timed runs per row (median reported)")
     parser.add_argument("--width", type=int, default=2048, help="output plane width (2048 or 512)")
-    parser.add_argument("--points", type=int, default=20_000, help="foreground pixels")
+    parser.add_argument("--points", type=count, default=20_000, help="foreground pixels")
     parser.add_argument("--quick", action="store_true", help="3 repeats, 4,000 points (smoke test)")
     parser.add_argument("--model", type=Path, help="with --sweep: post-process this model's outputs")
     parser.add_argument("--sweep", type=Path, help="with --model: a real sweep (.bin, .npy, .pcd)")

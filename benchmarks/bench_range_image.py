@@ -24,7 +24,7 @@ from collections.abc import Callable  # noqa: E402
 from pathlib import Path  # noqa: E402
 
 import numpy as np  # noqa: E402
-from _harness import median_ms, pin_to_one_core  # noqa: E402
+from _harness import count, median_ms, pin_to_one_core  # noqa: E402
 
 from service.range_image import RangeImageConfig, RowMode, build_range_image  # noqa: E402
 from service.rings import recover_rings  # noqa: E402
@@ -38,7 +38,7 @@ def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     default_dir = os.environ.get("LASERNET_KITTI_DIR") or str(_REPO.parent / "shared" / "data" / "kitti")
     parser.add_argument("--kitti-dir", default=default_dir, help="KITTI layout root (training/velodyne)")
-    parser.add_argument("--repeat", type=int, default=50, help="timed runs per case (median reported)")
+    parser.add_argument("--repeat", type=count, default=50, help="timed runs per case (median reported)")
     args = parser.parse_args(argv)
     bins = sorted((Path(args.kitti_dir) / "training" / "velodyne").glob("*.bin"))
     if not bins:

@@ -31,7 +31,7 @@ import time
 from pathlib import Path
 from typing import Annotated, Any, Literal
 
-from _harness import cpu_name
+from _harness import count, cpu_name
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # the repo's packages, from any folder
 
@@ -119,11 +119,9 @@ async def measure(requests: int, rounds: int) -> dict[str, list[float]]:
 
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--requests", type=int, default=2000, help="requests per route and round")
-    parser.add_argument("--rounds", type=int, default=5, help="rounds, the routes taking turns")
+    parser.add_argument("--requests", type=count, default=2000, help="requests per route and round")
+    parser.add_argument("--rounds", type=count, default=5, help="rounds, the routes taking turns")
     args = parser.parse_args(argv)
-    if args.requests < 1 or args.rounds < 1:
-        parser.error("--requests and --rounds must be at least 1")
     times = asyncio.run(measure(args.requests, args.rounds))
     now = datetime.datetime.now(datetime.UTC).strftime("%Y-%m-%d %H:%M UTC")
     print(f"### REST dispatch to a 415 answer, in process — {platform.node()}, {now}\n")

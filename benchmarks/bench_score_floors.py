@@ -25,7 +25,7 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from _harness import cpu_name
+from _harness import count, cpu_name
 from bench_service import DEFAULT_SWEEP, GRPC_OPTIONS, Server
 
 from service.postprocess import parse_score_floors
@@ -114,7 +114,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--model", type=Path, default=None, help="the .onnx to serve (default: the shipped)")
     parser.add_argument("--sweep", type=Path, default=DEFAULT_SWEEP, help="a KITTI .bin sweep")
-    parser.add_argument("--requests", type=int, default=30, help="calls per transport and setting")
+    parser.add_argument("--requests", type=count, default=30, help="calls per transport and setting")
     parser.add_argument(
         "--min-scores", default=DEFAULT_FLOORS, metavar="CLASS:SCORE,...", help="the request's floors"
     )
@@ -125,8 +125,6 @@ def main(argv: Sequence[str] | None = None) -> int:
         parser.error(f"--min-scores: {exc}")
     if not floors:
         parser.error("--min-scores names no floor: there is nothing to compare")
-    if args.requests < 1:
-        parser.error(f"--requests must be >= 1, got {args.requests}")
     if not args.sweep.is_file():
         parser.error(f"--sweep {args.sweep} not found (a KITTI velodyne .bin)")
     data = args.sweep.read_bytes()

@@ -53,7 +53,7 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from _harness import cpu_name, proc_status_kib
+from _harness import count, cpu_name, proc_status_kib
 
 ROOT = Path(__file__).resolve().parents[1]
 DEFAULT_SWEEP = ROOT.parent / "shared" / "data" / "kitti" / "training" / "velodyne" / "000000.bin"
@@ -637,14 +637,14 @@ def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--model", type=Path, default=None, help="the .onnx to serve (default: the shipped)")
     parser.add_argument("--sweep", type=Path, default=DEFAULT_SWEEP, help="a KITTI .bin sweep")
-    parser.add_argument("--requests", type=int, default=50, help="unary requests per row")
+    parser.add_argument("--requests", type=count, default=50, help="unary requests per row")
     parser.add_argument(
-        "--rounds", type=int, default=5, help="the unary rows take turns in this many rounds (default 5)"
+        "--rounds", type=count, default=5, help="the unary rows take turns in this many rounds (default 5)"
     )
     parser.add_argument("--stream-seconds", type=float, default=60.0, help="length of the 10 Hz stream")
     parser.add_argument("--streams", default="1,2,4", help="concurrent streams for the throughput rows")
     parser.add_argument("--throughput-seconds", type=float, default=15.0)
-    parser.add_argument("--window", type=int, default=2, help="frames outstanding per throughput stream")
+    parser.add_argument("--window", type=count, default=2, help="frames outstanding per throughput stream")
     parser.add_argument("--quick", action="store_true", help="a smoke run: 5 requests, 5 s stream, 1 stream")
     parser.add_argument(
         "--surround",

@@ -30,7 +30,7 @@ import time  # noqa: E402
 from pathlib import Path  # noqa: E402
 
 import numpy as np  # noqa: E402
-from _harness import pin_to_one_core  # noqa: E402
+from _harness import count, pin_to_one_core  # noqa: E402
 
 from model_export.data.kitti import KittiDataset  # noqa: E402
 from model_export.data.kitti_stats import load_object_stats  # noqa: E402
@@ -134,7 +134,9 @@ def main(argv: list[str] | None = None) -> int:
     default_stats = os.environ.get("LASERNET_KITTI_STATS") or str(
         _REPO.parent / "shared" / "data" / "kitti_train_labels_lidar.csv"
     )
-    parser.add_argument("--frames", type=int, default=20, help="simulated frames per case (median reported)")
+    parser.add_argument(
+        "--frames", type=count, default=20, help="simulated frames per case (median reported)"
+    )
     parser.add_argument("--kitti-dir", default=default_dir, help="KITTI layout root (training/velodyne)")
     parser.add_argument(
         "--stats", default=default_stats, help="statistics CSV (built-in summary when missing)"

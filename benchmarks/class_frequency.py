@@ -27,7 +27,7 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from _harness import cpu_name
+from _harness import count, cpu_name
 
 from model_export.dataset import image_spec, simulated_sample, simulator_config, view_quarter
 from model_export.network import LaserNetConfig
@@ -68,7 +68,7 @@ def table(pixels: np.ndarray, objects: np.ndarray, names: Sequence[str]) -> str:
 
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--frames", type=int, default=60, help="simulated training frames (default 60)")
+    parser.add_argument("--frames", type=count, default=60, help="simulated training frames (default 60)")
     parser.add_argument("--seed", type=int, default=0, help="data seed (default 0, the shipped run's)")
     parser.add_argument("--fov", default="front", choices=("front", "full"), help="default front")
     parser.add_argument("--columns", type=int, default=None, help="range-image width (default the sensor's)")
@@ -77,8 +77,6 @@ def main(argv: list[str] | None = None) -> int:
     )
     parser.add_argument("--turns", type=float, default=0.0, help="as data.turns (default 0, as sim-val)")
     args = parser.parse_args(argv)
-    if args.frames < 1:
-        parser.error("--frames must be ≥ 1")
     if args.vulnerable_draws < 0:
         parser.error("--vulnerable-draws must be ≥ 0")
     try:

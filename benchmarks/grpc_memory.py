@@ -58,7 +58,7 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from _harness import cpu_name, proc_status_kib
+from _harness import count, cpu_name, proc_status_kib
 from bench_service import DEFAULT_SWEEP, GRPC_OPTIONS, Server, grpc_rtts
 from bench_soak import RssSampler, rss_kib
 
@@ -76,13 +76,13 @@ LATENCY_REQUESTS = 20
 def frame_points(sweep: np.ndarray, frame_bytes: int, seed: int = 0) -> np.ndarray:
     """float32[N, 4]: ``sweep`` (float32[M, 4]) tiled to the most points whose request fits ``frame_bytes``,
     each copy after the first jittered by up to 2 cm so no two points coincide."""
-    count = (frame_bytes - REQUEST_OVERHEAD) // 16
-    if count < 1:
+    n = (frame_bytes - REQUEST_OVERHEAD) // 16
+    if n < 1:
         raise ValueError(f"a frame of {frame_bytes} bytes holds no point")
-    copies = -(-count // len(sweep))
+    copies = -(-n // len(sweep))
     rng = np.random.default_rng(seed)
-    tiled = np.tile(sweep, (copies, 1))[:count].copy()
-    extra = max(0, count - len(sweep))  # a frame smaller than the sweep is its first points, unjittered
+    tiled = np.tile(sweep, (copies, 1))[:n].copy()
+    extra = max(0, n - len(sweep))  # a frame smaller than the sweep is its first points, unjittered
     tiled[len(sweep) :, :3] += rng.uniform(-0.02, 0.02, (extra, 3)).astype(np.float32)
     return tiled
 
@@ -477,7 +477,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument(
         "--hold-s", type=float, default=3.0, help="how long each REST body's last byte is held back"
     )
-    parser.add_argument("--rounds", type=int, default=3, help="servers per configuration, interleaved")
+    parser.add_argument("--rounds", type=count, default=3, help="servers per configuration, interleaved")
     args = parser.parse_args(argv)
     try:
         rest_counts = [int(v) for v in args.rest_uploads.split(",")]

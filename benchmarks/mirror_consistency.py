@@ -36,7 +36,7 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from _harness import frames_header
+from _harness import count, frames_header
 
 
 def transforms(shifts: Sequence[int]) -> list[tuple[str, bool, int]]:
@@ -120,7 +120,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument(
         "--checkpoint", type=Path, action="append", required=True, help="a LaserNet checkpoint (repeatable)"
     )
-    parser.add_argument("--frames", type=int, default=50, help="simulated frames (default 50)")
+    parser.add_argument("--frames", type=count, default=50, help="simulated frames (default 50)")
     parser.add_argument("--seed", type=int, default=7, help="the simulator's data seed (default 7)")
     parser.add_argument(
         "--shifts",
@@ -130,8 +130,6 @@ def main(argv: Sequence[str] | None = None) -> int:
         help="column shifts to compare (default 1 2 4 8)",
     )
     args = parser.parse_args(argv)
-    if args.frames < 1:
-        parser.error("--frames must be ≥ 1")
     for path in args.checkpoint:
         if not path.is_file():
             parser.error(f"{path} is not a file")

@@ -35,7 +35,7 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from _harness import check_models, frames_header
+from _harness import check_models, count, frames_header
 
 ROOT = Path(__file__).resolve().parents[1]
 QUARTER_NAMES = ("front", "left", "back", "right")
@@ -137,13 +137,11 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--model", type=Path, action="append", help="an ONNX model (repeatable)")
     parser.add_argument("--split", choices=("sim-val", "sim-dev"), default="sim-val")
-    parser.add_argument("--frames", type=int, default=200, help="the first N frames (default 200)")
-    parser.add_argument("--repeats", type=int, default=15, help="timed detections per method (default 15)")
+    parser.add_argument("--frames", type=count, default=200, help="the first N frames (default 200)")
+    parser.add_argument("--repeats", type=count, default=15, help="timed detections per method (default 15)")
     parser.add_argument("--sweep", type=Path, default=None, help="a real sweep to time (a KITTI .bin)")
     args = parser.parse_args(argv)
     models = args.model or [ROOT / "models" / "lasernet.onnx"]
-    if args.frames < 1 or args.repeats < 1:
-        parser.error("--frames and --repeats must be >= 1")
     if args.sweep is not None and not args.sweep.is_file():
         parser.error(f"{args.sweep} is not a file")
     check_models(parser, models)  # before the frames are cast

@@ -47,13 +47,12 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from _harness import cpu_name
+from _harness import count, cpu_name, labelled_dataset
 
 from model_export.checkpoint import load_checkpoint
 from model_export.data.kitti import KittiDataset
 from model_export.evaluation import EvalConfig, FrameDetections, GroundTruth, evaluate, in_region
 from model_export.export import export_onnx
-from model_export.kitti_results import evaluation_data
 from model_export.train_cli import add_override_argument
 from model_export.train_config import format_override, load_train_config
 from service.boxes import corners_to_boxes, rotated_iou_bev_paired, wrap_angle
@@ -322,12 +321,10 @@ def summarize(objects: list[MatchedObject]) -> BoxErrors:
 
 
 def score(
-    args: argparse.Namespace, variants: list[Variant]
+    args: argparse.Namespace, variants: list[Variant], dataset: KittiDataset, frame_ids: list[str]
 ) -> list[tuple[Variant, int, list, BoxErrors, bool]]:
-    """Export each variant's ``last.pt``, score it with each :data:`NMS` setting, and measure the box
-    errors of the first class (vehicles) with the last setting."""
-    dataset = KittiDataset(evaluation_data(args.data, args.frames))
-    frame_ids = dataset.frame_ids[: args.frames]
+    """Export each variant's ``last.pt``, score it with each :data:`NMS` setting on ``frame_ids`` of
+    ``dataset``, and measure the box errors of the first class (vehicles) with the last setting."""
     frames = [dataset.load_frame(frame_id) for frame_id in frame_ids]
     table = []
     progress = _Progress()
@@ -376,16 +373,16 @@ def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--config", type=Path, default=None, help="the training config all variants share")
     parser.add_argument("--trunk", type=Path, default=None, help="start every variant from this trunk")
-    parser.add_argument("--steps", type=int, required=True, help="training steps per variant")
+    parser.add_argument("--steps", type=count, required=True, help="training steps per variant")
     parser.add_argument("--out", type=Path, required=True, help="folder of the variants' runs")
-    parser.add_argument("--jobs", type=int, default=1, help="variants trained side by side (default 1)")
+    parser.add_argument("--jobs", type=count, default=1, help="variants trained side by side (default 1)")
     parser.add_argument(
         "--variants",
         default=",".join(v.name for v in VARIANTS),
         help="comma-separated subset of the variants",
     )
     parser.add_argument("--data", default="sim-val", help="KITTI-layout folder, or sim-val (default)")
-    parser.add_argument("--frames", type=int, default=500, help="frames to score (default 500)")
+    parser.add_argument("--frames", type=count, default=500, help="frames to score (default 500)")
     parser.add_argument(
         "--config-loss",
         action="store_true",
@@ -398,8 +395,6 @@ def main(argv: list[str] | None = None) -> int:
     unknown = [n for n in names if n not in known]
     if unknown or not names:
         parser.error(f"unknown variant {unknown[0] if unknown else '(none)'}; known: {', '.join(known)}")
-    if args.steps < 1 or args.jobs < 1 or args.frames < 1:
-        parser.error("--steps, --jobs and --frames must be ≥ 1")
     if args.trunk is not None and not args.trunk.is_file():
         parser.error(f"--trunk {args.trunk} not found")
     variants = [known[n] for n in names]
@@ -416,8 +411,10 @@ def main(argv: list[str] | None = None) -> int:
 
     shared = load_train_config(args.config, args.overrides)
     args.lasers = image_spec(shared.data, shared.network.class_names).sensor.num_lasers
+    # the data checked before hours of training (a folder without labels scored every detection false)
+    dataset, frame_ids = labelled_dataset(parser, args.data, args.frames)
     train_all(args, variants)
-    table = score(args, variants)
+    table = score(args, variants, dataset, frame_ids)
 
     now = datetime.datetime.now(datetime.UTC)
     print(f"# training-side ablation — {platform.node()}, {cpu_name()}, {now:%Y-%m-%d %H:%M} UTC")
