@@ -1134,6 +1134,21 @@ def plot_calibration(result: EvalResult, path: str | Path) -> Path:
     )
 
 
+def interpolated_steps(recall: np.ndarray, precision: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The step curve of interpolated precision that AP averages: float[N] recall (ascending) and precision
+    after each detection in score order → float[2N] points (x, y) to draw joined: at recall r the best
+    precision reached at any recall ≥ r, constant between the recalls of the curve (the raw precision,
+    drawn joined, dipped below it and ran diagonally). Empty in, empty out."""
+    recall = np.asarray(recall, dtype=np.float64)
+    if recall.size == 0:
+        return np.zeros(0), np.zeros(0)
+    envelope = np.maximum.accumulate(np.asarray(precision, dtype=np.float64)[::-1])[::-1]
+    starts = np.concatenate([[0.0], recall[:-1]])
+    x = np.column_stack([starts, recall]).ravel()
+    y = np.repeat(envelope, 2)
+    return x, y
+
+
 def plot_pr_curves(result: EvalResult, path: str | Path, *, level: str = "all") -> Path:
     """PNG: precision vs recall per class, overall range (a step curve of interpolated precision)."""
     series = []
@@ -1141,8 +1156,7 @@ def plot_pr_curves(result: EvalResult, path: str | Path, *, level: str = "all") 
         metric = result.metrics[(level, name, result.config.bin_names[0])]
         if metric.num_gt == 0 or metric.recall_curve.size == 0:
             continue
-        recall = np.concatenate([[0.0], metric.recall_curve])
-        precision = np.concatenate([[metric.precision_curve[0]], metric.precision_curve])
+        recall, precision = interpolated_steps(metric.recall_curve, metric.precision_curve)
         series.append((f"{name} AP40 {_percent(metric.ap40)}", recall, precision))
     return _plot(
         path,

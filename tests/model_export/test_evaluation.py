@@ -43,6 +43,7 @@ from model_export.evaluation import (
     format_table,
     greedy_match,
     interpolated_ap,
+    interpolated_steps,
     laplace_calibration,
     operating_points,
     plot_calibration,
@@ -812,6 +813,32 @@ def test_evaluate_collects_calibration_from_matched_detections(rng):
     rows = {line.split(" | ")[0].strip("| "): line for line in format_calibration(result).splitlines()}
     assert rows["vehicle"] == f"| vehicle | {tp} | {calibration.error:.3f} | {calibration.scale:.2f} |"
     assert rows["bike"] == "| bike | 0 | — | — |"
+
+
+def test_the_pr_plot_draws_the_interpolated_precision_that_ap_averages(rng):
+    """The plot drew the raw precision joined point to point (dipping to 0.5 between two true positives
+    where AP counts 0.667); its docstring said the step curve of interpolated precision."""
+    x, y = interpolated_steps(np.array([0.5, 0.5, 1.0]), np.array([1.0, 0.5, 2 / 3]))
+    np.testing.assert_allclose(x, [0, 0.5, 0.5, 0.5, 0.5, 1.0])
+    np.testing.assert_allclose(y, [1, 1, 2 / 3, 2 / 3, 2 / 3, 2 / 3])
+    assert interpolated_steps(np.zeros(0), np.zeros(0))[0].size == 0
+    grid = np.arange(1, 41) / 40.0
+    for _ in range(200):
+        n = int(rng.integers(1, 30))
+        recall = np.sort(rng.choice(np.arange(1, 21) / 20.0, n))
+        precision = rng.random(n)
+        x, y = interpolated_steps(recall, precision)
+        assert np.all(np.diff(y) <= 1e-12)  # never rises: an envelope
+
+        # the step curve's value at each AP40 recall (slowly: the first segment that reaches it) is what
+        # interpolated_ap averages
+        ends = x[1::2]
+        values = []
+        for r in grid:
+            reached = np.flatnonzero(ends >= r - 1e-9)
+            values.append(float(y[2 * reached[0]]) if reached.size else 0.0)
+        expected = interpolated_ap(precision, recall, 40)
+        assert np.mean(values) == pytest.approx(expected, abs=1e-12)
 
 
 def test_plots_are_pngs(tmp_path, rng):
