@@ -128,6 +128,19 @@ def training_image(extra: dict) -> RangeImageConfig:
     )
 
 
+def default_heights(class_names: Sequence[str]) -> HeightRule:
+    """The height rule an export writes by default: each default class (vehicle, pedestrian, bike) keeps
+    its KITTI minimum height by name, in any order or subset; another class measures h from its points
+    alone (0). It went by the number of classes: reordered classes took each other's heights, and a
+    vehicle-and-bike model none."""
+    default = HeightRule()
+    by_name = dict(zip(PostprocessConfig().class_names, default.min_height, strict=True))
+    return HeightRule(
+        bottom_percentile=default.bottom_percentile,
+        min_height=tuple(by_name.get(name, 0.0) for name in class_names),
+    )
+
+
 def default_postprocess(cfg: LaserNetConfig, loss: LossConfig | None = None) -> PostprocessConfig:
     """The runtime defaults an export writes for a network (and training's validation runs): KITTI mean
     widths for the default classes, else the network's size-prior widths; the mean shift of the training
@@ -268,13 +281,7 @@ def export_onnx(
             f"the network has {cfg.class_names} with {cfg.components_per_class}"
         )
     if heights is None:
-        # The default minimum heights are the default classes'; other classes measure h from points alone.
-        default = HeightRule()
-        heights = (
-            default
-            if len(default.min_height) == cfg.num_classes
-            else HeightRule(min_height=(0.0,) * cfg.num_classes)
-        )
+        heights = default_heights(cfg.class_names)
     if len(heights.min_height) != cfg.num_classes:
         raise ValueError(f"heights.min_height needs one entry per class ({cfg.num_classes})")
 

@@ -195,6 +195,28 @@ def test_export_rejects_postprocess_for_other_classes(tiny: tuple[object, Path],
         export_onnx(tiny[0], tmp_path / "x.onnx", postprocess=other)
 
 
+@pytest.mark.parametrize(
+    ("names", "expected"),
+    [
+        (("vehicle", "pedestrian", "bike"), (1.37, 1.48, 1.59)),
+        (("pedestrian", "bike", "vehicle"), (1.48, 1.59, 1.37)),  # took the vehicles' 1.37 m and so on
+        (("vehicle", "bike"), (1.37, 1.59)),  # had no minimum height at all
+        (("car", "truck", "bus"), (0.0, 0.0, 0.0)),  # had the default classes' by position
+    ],
+)
+def test_the_default_minimum_heights_follow_the_class_names(
+    names: tuple[str, ...], expected: tuple[float, ...], tmp_path: Path
+) -> None:
+    from model_export.network import LaserNet, LaserNetConfig
+
+    config = LaserNetConfig(
+        channels=(4, 4, 8), extraction_blocks=1, aggregation_blocks=1, class_names=names,
+        components_per_class=(1,) * len(names), size_priors=((4.0, 1.7),) * len(names),
+    )  # fmt: skip
+    metadata = export_onnx(LaserNet(config).eval(), tmp_path / "m.onnx")
+    assert metadata.heights.min_height == expected
+
+
 @pytest.mark.slow
 def test_export_command_sets_post_processing_defaults_and_refuses_bad_ones(
     tmp_path: Path, capsys: pytest.CaptureFixture[str]
