@@ -82,7 +82,7 @@ def load_checkpoint(
         FileNotFoundError: no such file.
         ValueError: the path is not a regular file (a folder, a pipe, a device, a broken link), or the
             file is not a LaserNet checkpoint of a known version (not a torch file at all,
-            e.g. an ONNX model or text, included), or its class names disagree with its config.
+            e.g. an ONNX model or text, included), or its class names or weights disagree with its config.
     """
     problem = input_file_problem(path)
     if problem is not None and problem != "does not exist":
@@ -106,7 +106,13 @@ def load_checkpoint(
     if list(config.class_names) != list(payload["class_names"]):
         raise ValueError(f"{path}: class_names {payload['class_names']} disagree with the config's")
     model = LaserNet(config)
-    model.load_state_dict(payload["model"])
+    try:
+        model.load_state_dict(payload["model"])
+    except (RuntimeError, TypeError, AttributeError) as exc:  # missing, unexpected or misshapen weights
+        lines = str(exc).strip().splitlines()
+        detail = " ".join(line.strip() for line in lines[1:3]) if len(lines) > 1 else str(exc)
+        detail = detail if len(detail) <= 300 else detail[:300] + "…"
+        raise ValueError(f"{path}: its weights do not fit its config ({detail})") from None
     model.eval()
     sensor = None if payload["sensor"] is None else SensorModel.from_dict(payload["sensor"])
     state = CheckpointState(

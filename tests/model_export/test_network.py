@@ -276,6 +276,23 @@ def test_checkpoint_rejects_other_files(tmp_path) -> None:
         load_checkpoint(path)
 
 
+@pytest.mark.parametrize("edit", ["missing", "misshapen"])
+def test_a_checkpoint_whose_weights_do_not_fit_its_config_is_a_value_error(tmp_path, edit: str) -> None:
+    """load_state_dict's RuntimeError was a traceback from lasernet export."""
+    from model_export.checkpoint import load_checkpoint, save_checkpoint
+
+    path = tmp_path / "model.pt"
+    save_checkpoint(path, LaserNet(TINY), step=1, sensor=None)
+    payload = torch.load(path, weights_only=True)
+    if edit == "missing":
+        del payload["model"]["head.bias"]
+    else:
+        payload["model"]["head.bias"] = torch.zeros(3)
+    torch.save(payload, path)
+    with pytest.raises(ValueError, match=r"model\.pt: its weights do not fit its config \(.*head\.bias"):
+        load_checkpoint(path)
+
+
 def test_rejects_bad_input_shapes() -> None:
     model = LaserNet(TINY).eval()
     for shape in ((1, 5, 4, 18), (1, 4, 4, 16), (5, 4, 16)):
