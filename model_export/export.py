@@ -486,17 +486,18 @@ def _cmd_export(args: argparse.Namespace) -> int:
     ):
         if given and not args.int8:
             raise LaserNetError(f"{flag} applies to --int8 exports only")
+    calibration = None
     if args.int8 and args.calibration not in SIMULATED_SOURCES:
-        # checked before the fp32 export, whose success line would read as the command's
+        # read before the fp32 export, whose success line would read as the command's
         if not Path(args.calibration).is_dir():
             raise LaserNetError(
                 f"--calibration {args.calibration}: no such folder (give one of sweep files, or "
                 f"{' / '.join(SIMULATED_SOURCES)})"
             )
-        from model_export.quantize import calibration_files
+        from model_export.quantize import calibration_sweeps
 
         try:
-            calibration_files(args.calibration, args.calibration_frames)
+            calibration = calibration_sweeps(args.calibration, args.calibration_frames)
         except ValueError as exc:
             raise LaserNetError(f"--calibration: {exc}") from None
     with tempfile.TemporaryDirectory() as tmp:
@@ -523,7 +524,9 @@ def _cmd_export(args: argparse.Namespace) -> int:
             from model_export.quantize import calibration_images, int8_node_counts, quantize_int8
 
             try:
-                images = calibration_images(args.calibration, metadata, frames=args.calibration_frames)
+                images = calibration_images(
+                    args.calibration, metadata, frames=args.calibration_frames, sweeps=calibration
+                )
             except ValueError as exc:
                 raise LaserNetError(f"--calibration: {exc}") from None
             quantize_int8(fp32_path, out, images, reduce_range=args.int8_weight_bits == 7)

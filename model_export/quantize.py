@@ -28,9 +28,10 @@ from pathlib import Path
 import numpy as np
 
 from model_export.files import replacing
+from service.errors import InvalidSweepError
 from service.model_metadata import INPUT_NAME, ModelMetadata
 from service.range_image import build_range_image
-from service.sweep import LOCAL_MAX_POINTS, SUPPORTED_SUFFIXES, read_sweep
+from service.sweep import LOCAL_MAX_POINTS, SUPPORTED_SUFFIXES, Sweep, read_sweep
 
 __all__ = [
     "INT8_OPS",
@@ -84,8 +85,28 @@ def calibration_files(source: str | Path, frames: int) -> list[Path]:
     return files
 
 
+def calibration_sweeps(source: str | Path, frames: int) -> list[Sweep]:
+    """The sweeps of :func:`calibration_files`, read (up to ``LOCAL_MAX_POINTS`` points each).
+
+    Raises:
+        ValueError: as :func:`calibration_files`, or a file that does not read, named (the message of
+            its reader alone did not say which of the folder's files it was).
+    """
+    sweeps = []
+    for path in calibration_files(source, frames):
+        try:
+            sweeps.append(read_sweep(path, max_points=LOCAL_MAX_POINTS))
+        except (InvalidSweepError, OSError) as exc:
+            raise ValueError(f"{path}: {exc}") from None
+    return sweeps
+
+
 def calibration_images(
-    source: str, metadata: ModelMetadata, *, frames: int = CALIBRATION_FRAMES
+    source: str,
+    metadata: ModelMetadata,
+    *,
+    frames: int = CALIBRATION_FRAMES,
+    sweeps: Sequence[Sweep] | None = None,
 ) -> list[np.ndarray]:
     """float32[5, H, W] range images to calibrate on, built as the runtime builds them.
 
@@ -96,8 +117,11 @@ def calibration_images(
     folder of sweep files (``.bin``/``.npy``/``.pcd``, sorted by name; a KITTI layout's
     ``training/velodyne`` or ``velodyne`` subfolder is used when present).
 
+    sweeps: a folder's :func:`calibration_sweeps`, read already (the export checks them before its fp32
+    model, whose success line would read as the command's).
+
     Raises:
-        ValueError: the folder holds no sweep files, or ``frames`` < 1.
+        ValueError: the folder holds no sweep files or one that does not read, or ``frames`` < 1.
     """
     if frames < 1:
         raise ValueError(f"frames must be at least 1, got {frames}")
@@ -124,7 +148,7 @@ def calibration_images(
         )  # fmt: skip
     else:
         # the user's own files: not held to a server's limit on a request (LOCAL_MAX_POINTS)
-        sweeps = (read_sweep(p, max_points=LOCAL_MAX_POINTS) for p in calibration_files(source, frames))
+        sweeps = calibration_sweeps(source, frames) if sweeps is None else sweeps
     return [build_range_image(s, metadata.sensor, metadata.image).image for s in sweeps]
 
 

@@ -319,12 +319,18 @@ def test_export_command_writes_a_loadable_model(tmp_path: Path, capsys: pytest.C
         with pytest.raises(LaserNetError, match=message):
             args = parser.parse_args(["export", str(source), "--out", str(out)])
             args.handler(args)
-    # checked before any work: an --out it could not write, a calibration folder that is not there
+    # checked before any work: an --out it could not write, a calibration folder that is not there or
+    # holds a sweep that does not read (named: it failed after the fp32 export's success line, unnamed)
     (tmp_path / "d.onnx").mkdir()
+    broken = tmp_path / "calib"
+    broken.mkdir()
+    (broken / "000000.bin").write_bytes(bytes(16 * 200))
+    (broken / "000001.bin").write_bytes(b"\x00")
     for flags, message in (
         (["--out", str(tmp_path / "d.onnx")], "is a directory; name the file to write"),
         (["--out", str(tmp_path / "nowhere" / "m.onnx")], "the folder .* does not exist"),
         (["--out", str(out), "--int8", "--calibration", str(tmp_path / "none")], "no such folder"),
+        (["--out", str(out), "--int8", "--calibration", str(broken)], r"--calibration: .*000001\.bin: "),
     ):
         with pytest.raises(LaserNetError, match=message):
             args = parser.parse_args(["export", str(checkpoint), *flags])
