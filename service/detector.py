@@ -268,13 +268,7 @@ class Detector:
         if self.settings.postprocess is None:
             self.postprocess_config = self.metadata.postprocess
         else:
-            self.postprocess_config = self.settings.postprocess
-            mine = (self.postprocess_config.class_names, self.postprocess_config.components_per_class)
-            if mine != (self.metadata.class_names, self.metadata.components_per_class):
-                raise ModelError(
-                    f"settings.postprocess has classes {mine[0]} with components {mine[1]}; the model "
-                    f"has {self.metadata.class_names} with {self.metadata.components_per_class}"
-                )
+            self.postprocess_config = self._fitted(self.settings.postprocess, "settings.postprocess")
         if self.settings.postprocess_overrides:
             try:
                 self.postprocess_config = with_overrides(
@@ -425,6 +419,25 @@ class Detector:
         """Post-process :meth:`network_outputs` into detections; ``config`` overrides the model's."""
         return self._detections(outputs, 0, image, sweep, config)[0]
 
+    def _fitted(self, config: PostprocessConfig, what: str) -> PostprocessConfig:
+        """``config`` when it fits the network: its classes, their components and whether it predicts σ
+        (``mean_only`` is the network's: a config of the other kind scored a σ-free network by α/(2σ) with
+        σ fixed at 1, or a σ network by probability, silently). Raises ModelError."""
+        m = self.metadata
+        mine = (config.class_names, config.components_per_class)
+        if mine != (m.class_names, m.components_per_class):
+            raise ModelError(
+                f"{what} has classes {mine[0]} with components {mine[1]}; the model has {m.class_names} "
+                f"with {m.components_per_class}"
+            )
+        if config.mean_only != m.postprocess.mean_only:
+            kind = "predicts no σ" if m.postprocess.mean_only else "predicts σ"
+            raise ModelError(
+                f"{what} has mean_only={config.mean_only}, but the model's network {kind} (mean_only is "
+                f"the network's: start from the model's own postprocess_config)"
+            )
+        return config
+
     def _detections(
         self,
         outputs: list[np.ndarray],
@@ -435,7 +448,7 @@ class Detector:
     ) -> tuple[tuple[Detection, ...], bool]:
         """The detections of image ``b``, and whether post-processing stopped at ``max_detections``."""
         probs, corners, log_sigma, weights = (o[b] for o in outputs)
-        config = self.postprocess_config if config is None else config
+        config = self.postprocess_config if config is None else self._fitted(config, "config")
         try:
             raw = postprocess(probs, corners, log_sigma, weights, image.mask > 0, config)
         except ValueError as exc:
@@ -601,6 +614,18 @@ def _check_signature(session: object, metadata: ModelMetadata, path: Path) -> No
         if arg.type != "tensor(float)":
             raise ModelError(f"{path}: {arg.name} is {arg.type}, expected tensor(float)")
         shape = arg.shape
+        # Batch and width are the contract's dynamic axes: flip averaging runs a batch of 2, surround 4,
+        # and a fixed one failed in onnxruntime on each such request; a fixed width must be the metadata's.
+        if shape and isinstance(shape[0], int):
+            raise ModelError(
+                f"{path}: {arg.name}'s batch dimension is fixed at {shape[0]}; the contract's is dynamic "
+                "(export with lasernet export)"
+            )
+        if len(shape) == len(want) and isinstance(shape[-1], int) and shape[-1] != metadata.width:
+            raise ModelError(
+                f"{path}: {arg.name}'s width is fixed at {shape[-1]}, but its metadata's image is "
+                f"{metadata.width} columns wide"
+            )
         # Symbolic dims come back as strings (or None); only the fixed ones are compared.
         fixed = tuple(d if isinstance(d, int) else None for d in shape)
         if len(shape) != len(want) or any(

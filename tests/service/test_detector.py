@@ -26,7 +26,7 @@ from service.detector import (  # noqa: E402
     default_model_path,
 )
 from service.model_metadata import INPUT_NAME, OUTPUT_NAMES, HeightRule, ModelError, ModelMetadata  # noqa: E402
-from service.postprocess import postprocess  # noqa: E402
+from service.postprocess import NmsMode, postprocess  # noqa: E402
 from service.range_image import RowMode, build_range_image  # noqa: E402
 from service.sweep import Sweep, read_sweep  # noqa: E402
 
@@ -717,3 +717,47 @@ def test_postprocess_overrides_change_the_models_defaults(model_path: Path, sim_
             Detector(model_path, settings=DetectorSettings(warmup=False, postprocess_overrides=(bad,)))
     with pytest.raises(ValueError, match="a sequence of NAME=VALUE strings"):
         DetectorSettings(postprocess_overrides="nms=fixed")  # type: ignore[arg-type]
+
+
+def test_a_postprocess_config_of_the_other_kind_than_the_network_is_refused(
+    model_path: Path, tmp_path: Path, sim_sweep: Sweep
+) -> None:
+    """mean_only is the network's: a σ-free network was scored by α/(2σ) with σ fixed at 1 when given a
+    config without mean_only, and a σ network by probability with one, silently."""
+    from model_export.export import export_onnx
+    from tests.model_fixtures import tiny_model
+
+    sigma_free = tmp_path / "mean-only.onnx"
+    export_onnx(tiny_model(predict_sigma=False), sigma_free)
+    for path in (model_path, sigma_free):
+        own = Detector(path, settings=DetectorSettings(warmup=False)).postprocess_config
+        other = replace(own, mean_only=not own.mean_only, nms=NmsMode.FIXED)
+        with pytest.raises(ModelError, match=f"mean_only={other.mean_only}, but the model's network"):
+            Detector(path, settings=DetectorSettings(warmup=False, postprocess=other))
+        detector = Detector(path, settings=DetectorSettings(warmup=False, postprocess=own))  # its own: fine
+        image, outputs = detector.network_outputs(sim_sweep)
+        with pytest.raises(ModelError, match="mean_only"):
+            detector.detections_from_outputs(outputs, image, sim_sweep, config=other)
+
+
+@pytest.mark.parametrize("axis", ["batch", "width"])
+def test_a_graph_with_a_fixed_batch_or_another_width_fails_the_load(
+    model_path: Path, tmp_path: Path, axis: str
+) -> None:
+    """The contract's batch and width are dynamic: a graph fixed at batch 1 loaded and failed in
+    onnxruntime on every flip-averaged (batch 2) or surround (4) request; a fixed width other than the
+    metadata's on every request."""
+    width = Detector(model_path, settings=DetectorSettings(warmup=False)).metadata.width
+
+    def fix(graph) -> None:
+        for value in (*graph.graph.input, *graph.graph.output):
+            dims = value.type.tensor_type.shape.dim
+            if axis == "batch":
+                dims[0].dim_value = 1
+            else:
+                dims[-1].dim_value = width * 2
+
+    path = _graph_edited(model_path, tmp_path / f"fixed-{axis}.onnx", fix)
+    words = "batch dimension is fixed at 1" if axis == "batch" else f"width is fixed at {width * 2}"
+    with pytest.raises(ModelError, match=words):
+        Detector(path, settings=DetectorSettings(warmup=False))
