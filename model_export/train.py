@@ -529,20 +529,25 @@ class _RunFolder:
     out: Path
     existed: bool
     board_files: frozenset[str]
+    #: of config.toml and metrics.csv, those that were there (rewritten by the run, but not removed)
+    kept: frozenset[str]
 
     @classmethod
     def of(cls, out: Path) -> _RunFolder:
         board = out / "tb"
         files = frozenset(p.name for p in board.iterdir()) if board.is_dir() else frozenset()
-        return cls(out=out, existed=out.exists(), board_files=files)
+        kept = frozenset(name for name in ("config.toml", "metrics.csv") if (out / name).exists())
+        return cls(out=out, existed=out.exists(), board_files=files, kept=kept)
 
     def discard_unstarted(self, log: _MetricsLog) -> None:
         """Remove what this run wrote when it wrote no row and no ``last.pt`` (nothing is removed
-        otherwise: the rows of a run that diverged at step 300 are how one sees why)."""
+        otherwise: the rows of a run that diverged at step 300 are how one sees why); a config.toml or
+        metrics.csv that was there before (a user's config given as --config in its run folder) stays."""
         if log.rows or (self.out / "last.pt").exists():
             return
         for name in ("config.toml", "metrics.csv"):
-            (self.out / name).unlink(missing_ok=True)
+            if name not in self.kept:
+                (self.out / name).unlink(missing_ok=True)
         board = self.out / "tb"
         if board.is_dir():
             for path in board.iterdir():

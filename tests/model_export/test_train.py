@@ -1096,6 +1096,11 @@ def test_a_fresh_run_in_a_folder_of_ones_own_files_takes_away_only_what_it_wrote
         "tb",
         "tb/older.events",
     ]
+    # a config of one's own in the folder (given as --config) is rewritten by the run but not removed
+    (out / "config.toml").write_text("# mine\n", encoding="utf-8")
+    with pytest.raises(RuntimeError, match="out of memory"):
+        train(_tiny(out, "iterations=3", "log_every=1"), progress=False)
+    assert (out / "config.toml").is_file() and not (out / "metrics.csv").exists()
 
 
 def test_a_run_that_fails_after_its_first_rows_keeps_them(tmp_path, monkeypatch):
