@@ -706,7 +706,6 @@ def run_replay(
                         undetected.setdefault((frame.frame_id, frame.timestamp_ns), (reason, exc.request_id))
                     client.close()
                     if stop.is_set():
-                        write_undetected()
                         break
                     if not _worth_reconnecting(exc):
                         write_undetected()
@@ -738,12 +737,14 @@ def run_replay(
                         last_answer[0] = time.monotonic()
                         reconnecting.clear()
                     if reconnected is None:  # stopped while reconnecting (the closed client stays)
-                        write_undetected()
                         break
                     client = reconnected
                     if not refused:  # a stream refused as it opened never ended a connection
                         summary.reconnects += 1
                         warn(f"reconnected to {config.target}")
+            # stopped (at a break, while reconnecting, or on a later stream before they were sent again):
+            # the frames a server refused undetected that went unanswered get their line now
+            write_undetected()
         summary.interrupted = stop.is_set()
     except KeyboardInterrupt:
         summary.interrupted = True

@@ -620,6 +620,60 @@ def test_a_replay_stopped_as_its_server_drains_writes_the_frames_the_drain_left_
     assert sorted(line["seq"] for line in lines) == list(range(len(lines)))
 
 
+def test_a_replay_stopped_on_the_stream_after_a_drain_writes_the_frames_the_drain_left_undetected(
+    detector: Detector, drive: Path, tmp_path: Path
+) -> None:
+    """The drain's refused frames are sent again first on the next stream; a stop that comes as that
+    stream opens sends none of them, and they had no line (the stop at the break itself wrote them)."""
+    held = ready_engine(detector, GatedEngine, stream_policy="queue", stream_queue_size=4)
+    first = create_grpc_server(held, address="127.0.0.1:0")
+    first.start()
+    port = first.port
+    out = tmp_path / "after-drain.jsonl"
+    config = replay.ReplayConfig(
+        directory=drive, target=f"127.0.0.1:{port}", out=out, rate_hz=None, loop=True, max_frames=40,
+        progress_every_s=0.1,
+    )  # fmt: skip
+    stop = threading.Event()
+
+    class StopOnReconnect(io.StringIO):  # Ctrl-C as the replay says it is back
+        def write(self, text: str) -> int:
+            if "reconnected to" in text:
+                stop.set()
+            return super().write(text)
+
+    done: dict = {}
+    err = StopOnReconnect()
+    thread = threading.Thread(
+        target=lambda: done.setdefault("summary", replay.run_replay(config, stderr=err, stop=stop)),
+        daemon=True,
+    )
+    second = None
+    thread.start()
+    try:
+        held.wait_entered()
+        waiting = lambda: held.metrics.registry.get_sample_value("lasernet_stream_waiting_frames") or 0  # noqa: E731
+        wait_until(lambda: waiting() >= 2, "frames to wait in the stream's queue")
+        stopping = first.stop(1.0)  # the held frame ends within the grace, the queued ones are refused
+        time.sleep(0.7)
+        held.gate.set()
+        stopping.wait(WAIT_S)
+        second = create_grpc_server(ready_engine(detector, GatedEngine), address=f"127.0.0.1:{port}")
+        second.start()  # its detections wait at a gate never opened: nothing resent is answered
+        thread.join(WAIT_S * 2)
+        assert not thread.is_alive(), err.getvalue()
+    finally:
+        stop.set()
+        held.gate.set()
+        first.stop(0)
+        if second is not None:
+            second.stop(0).wait(WAIT_S)
+    summary = done["summary"]
+    lines = read_lines(out)
+    assert summary.sent == len(lines) and sorted(line["seq"] for line in lines) == list(range(len(lines)))
+    assert any("refused it undetected" in line["message"] for line in lines if line["status"] == "LOST")
+
+
 def test_a_server_that_stops_answering_is_said_on_the_progress_line(
     detector: Detector, drive: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:
