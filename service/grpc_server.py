@@ -16,7 +16,9 @@ Detector call is taken; gRPC itself refuses calls beyond the sum, and a thread p
 call while this code refuses it); a Detect call is counted from its start, before its message, which must
 arrive within ``request_timeout_s`` (DEADLINE_EXCEEDED otherwise, as REST's 408 for a slow body);
 ``grpc_max_message_bytes`` both directions (larger messages are refused by gRPC with RESOURCE_EXHAUSTED
-before any of this code runs); ``max_in_flight`` detections across REST and gRPC (the engine's admission).
+before any of this code sees them; a unary Detect, served from the call's start, then ends as a call
+cancelled before its message: :mod:`service.metrics` counts it so); ``max_in_flight`` detections across
+REST and gRPC (the engine's admission).
 
 StreamDetect semantics (one response per request, in request order, ``frame_id``/``timestamp_ns`` echoed):
 
@@ -267,7 +269,10 @@ class _BoundedReflection(reflection.ReflectionServicer):
             context.abort(
                 grpc.StatusCode.RESOURCE_EXHAUSTED,
                 f"{self._limit} reflection calls are open, the most this server keeps (grpc_control_calls "
-                "− 1, so that a health check always has a call); close one and retry",
+                "− 1, so that a health check always has a call); close one and retry"
+                if self._limit
+                else "this server keeps its one control call for health checks (grpc_control_calls=1): "
+                "raise grpc_control_calls for reflection",
             )
         try:
             yield from super().ServerReflectionInfo(request_iterator, context)
@@ -1199,7 +1204,7 @@ def create_grpc_server(
     reflection_pb2_grpc.add_ServerReflectionServicer_to_server(
         _BoundedReflection(
             (DETECTOR_SERVICE, health.SERVICE_NAME, reflection.SERVICE_NAME),
-            limit=max(1, settings.grpc_control_calls - 1),
+            limit=settings.grpc_control_calls - 1,  # 0 with one control call: the health check's
         ),
         server,
     )

@@ -836,6 +836,15 @@ def test_idle_reflection_streams_cannot_take_the_detectors_or_the_probes_calls(
                 feeder.close()
 
 
+def test_with_one_control_call_reflection_leaves_it_to_the_health_check(detector: Detector) -> None:
+    """grpc_control_calls=1: a reflection stream could take the one call a probe has left."""
+    engine = ready_engine(detector, grpc_control_calls=1)
+    with serving(engine) as server, grpc.insecure_channel(target(server)) as channel:
+        code, details = rpc_code(lambda: ProtoReflectionDescriptorDatabase(channel).get_services())
+        assert code is grpc.StatusCode.RESOURCE_EXHAUSTED and "grpc_control_calls=1" in details
+        assert health_status(channel) == SERVING
+
+
 # --------------------------------------------------------------------------- StreamDetect
 def test_stream_answers_30_frames_in_order_with_ids_and_timestamps_echoed(
     detector: Detector, points: bytes
