@@ -653,14 +653,14 @@ def main(argv: list[str] | None = None) -> int:
     )
     parser.add_argument(
         "--rest-overhead",
-        type=int,
+        type=count,
         metavar="ROUNDS",
         default=None,
         help="only the REST overhead per HTTP parser and event loop against a bare route, ROUNDS rounds",
     )
     parser.add_argument(
         "--malloc-ab",
-        type=int,
+        type=count,
         metavar="ROUNDS",
         default=None,
         help="only REST and gRPC unary latency with glibc malloc tuned and not (LASERNET_MALLOC_TUNING), "

@@ -780,10 +780,14 @@ def calibrate_sensor(
         labels = [rings_from_geometry(c, rough).astype(np.int64) for c in clouds]
         refined = _refine_ring_start(azimuths, labels, starts, provisional, tol)
         ring_start = provisional if refined is None else refined
+        outcome = (
+            "kept: no ring start splits the ring boundaries the fitted lines prefer"
+            if refined is None
+            else f"refined to {math.degrees(ring_start):.6f}° so ring boundaries agree with the fitted lines"
+        )
         start_method = (
             f"ring start estimated: provisional {math.degrees(provisional):.4f}° (middle of the sweeps' "
-            f"common start/end arc), refined to {math.degrees(ring_start):.6f}° so ring boundaries agree "
-            "with the fitted lines"
+            f"common start/end arc), {outcome}"
         )
     else:
         ring_start = _wrap(float(ring_start_azimuth))

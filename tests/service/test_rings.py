@@ -380,6 +380,8 @@ def test_calibration_where_the_preferred_split_falls_between_points_of_one_azimu
     ).astype(np.float32)
     model = calibrate_sensor([xyz], name="dual-return", mounting_height=1.7)
     assert model.num_lasers == 2 and math.isfinite(model.ring_start_azimuth)
+    method = model.calibration.method
+    assert "kept: no ring start splits" in method and "refined" not in method  # said as it was
 
 
 def test_calibration_errors(rng: np.random.Generator) -> None:
