@@ -649,6 +649,15 @@ def test_a_body_slower_than_the_deadline_answers_408(detector: Detector, small_b
         assert_serves(url, small_bytes)
 
 
+def _once_counted(url: str, outcome: str) -> dict:
+    """The server's metric samples once a request has been counted ``outcome`` (10 s at most): the count
+    comes after the answer, when the client has gone."""
+    deadline = time.monotonic() + 10
+    while requests_count(samples := metric_samples(url), outcome) == 0 and time.monotonic() < deadline:
+        time.sleep(0.02)
+    return samples
+
+
 @pytest.mark.kitti
 def test_a_client_gone_before_its_body_is_whole_counts_as_cancelled(
     detector: Detector, small_bytes: bytes
@@ -664,10 +673,7 @@ def test_a_client_gone_before_its_body_is_whole_counts_as_cancelled(
             )
             sock.sendall(head.encode() + small_bytes[:1600])
             time.sleep(0.2)  # the server is reading the body
-        deadline = time.monotonic() + 10
-        while requests_count(metric_samples(url), "cancelled") == 0 and time.monotonic() < deadline:
-            time.sleep(0.02)
-        samples = metric_samples(url)
+        samples = _once_counted(url, "cancelled")
         assert requests_count(samples, "cancelled") == 1
         assert requests_count(samples, "invalid_argument") == 0
         assert_serves(url, small_bytes)
@@ -691,10 +697,7 @@ def test_a_client_gone_during_its_detection_counts_as_cancelled_not_ok(
             assert engine.entered.wait(10)
         time.sleep(0.2)  # the server sees the connection closed
         engine.release.set()
-        deadline = time.monotonic() + 10
-        while requests_count(metric_samples(url), "cancelled") == 0 and time.monotonic() < deadline:
-            time.sleep(0.02)
-        samples = metric_samples(url)
+        samples = _once_counted(url, "cancelled")
         assert requests_count(samples, "cancelled") == 1
         assert requests_count(samples, "ok") == 0
         assert_serves(url, small_bytes)  # and a client that stays is ok
