@@ -33,11 +33,9 @@ from service.detector import Detector, DetectorSettings
 from service.engine import DetectionEngine
 from service.errors import LaserNetError
 from service.protos import detector_pb2 as pb
-from service.protos.detector_pb2_grpc import DetectorStub
 from service.sweep import Sweep, read_sweep
 from tests.service.grpc_helpers import (
     WAIT_S,
-    Feeder,
     FreezingProxy,
     GatedEngine,
     make_certificates,
@@ -337,35 +335,46 @@ def test_errors_say_whether_a_retry_can_help(detector: Detector, simulated_sweep
     assert unreachable.value.code is grpc.StatusCode.UNAVAILABLE and unreachable.value.retryable
 
 
-def test_grpc_core_s_refusal_at_the_servers_call_limit_is_overload_and_retryable(
-    detector: Detector, simulated_sweep: Sweep
+def test_grpc_core_s_refusal_at_a_servers_call_limit_is_overload_and_retryable(
+    simulated_sweep: Sweep,
 ) -> None:
-    # Every call gRPC counts taken (the one Detector call by a stream, the one control call by an open
-    # reflection stream): gRPC core refuses the next call itself, RESOURCE_EXHAUSTED without
-    # lasernet-error-type, as in a burst of calls the server is still refusing.
-    from grpc_reflection.v1alpha import reflection_pb2, reflection_pb2_grpc
+    # A server whose every call gRPC counts is taken (a proxy's, another server's: a LaserNet server keeps
+    # a call for health checks, its reflection bounded since 2026-12-25): gRPC core refuses the next call
+    # itself, RESOURCE_EXHAUSTED without lasernet-error-type, as in a burst of calls a server is refusing.
+    from concurrent import futures
 
-    engine = ready_engine(detector, grpc_max_concurrent_rpcs=1, grpc_control_calls=1)
-    with serving(engine) as server, grpc.insecure_channel(target(server)) as channel:
-        frames, questions = Feeder(), Feeder()  # two open streams, holding their calls
-        stream = DetectorStub(channel).StreamDetect(iter(frames), timeout=WAIT_S)
-        registry = engine.metrics.registry
-        wait_until(
-            lambda: registry.get_sample_value("lasernet_open_streams") == 1, "the stream to hold its call"
-        )
-        reflection = reflection_pb2_grpc.ServerReflectionStub(channel).ServerReflectionInfo(
-            iter(questions), timeout=WAIT_S
-        )
-        questions.send(reflection_pb2.ServerReflectionRequest(list_services=""))
-        assert next(reflection).list_services_response.service
-        try:
-            with DetectorClient(target(server)) as c, pytest.raises(ClientError) as refused:
+    entered, release = threading.Event(), threading.Event()
+
+    def hold(request: bytes, context: grpc.ServicerContext):
+        entered.set()
+        release.wait(WAIT_S)
+        yield b""
+
+    handlers = (
+        grpc.method_handlers_generic_handler(
+            "hold.Hold", {"Hold": grpc.unary_stream_rpc_method_handler(hold)}
+        ),
+        # the Detect path exists (gRPC looks a method up before it counts the call), never reached
+        grpc.method_handlers_generic_handler(
+            "lasernet.v1.Detector", {"Detect": grpc.unary_unary_rpc_method_handler(lambda r, c: b"")}
+        ),
+    )
+    executor = futures.ThreadPoolExecutor(max_workers=2)
+    server = grpc.server(executor, handlers=handlers, maximum_concurrent_rpcs=1)
+    port = server.add_insecure_port("127.0.0.1:0")
+    server.start()
+    try:
+        with grpc.insecure_channel(f"127.0.0.1:{port}") as channel:
+            held = channel.unary_stream("/hold.Hold/Hold")(b"", timeout=WAIT_S)
+            assert entered.wait(WAIT_S), "the held call did not begin"
+            with DetectorClient(f"127.0.0.1:{port}") as c, pytest.raises(ClientError) as refused:
                 c.detect(simulated_sweep)
-        finally:
-            frames.close()
-            questions.close()
-            stream.cancel()
-            reflection.cancel()
+            release.set()
+            assert [bytes(m) for m in held] == [b""]  # the held call ends as it was to
+    finally:
+        release.set()
+        server.stop(0).wait(WAIT_S)
+        executor.shutdown(wait=False)
     assert refused.value.code is grpc.StatusCode.RESOURCE_EXHAUSTED and refused.value.error_type == ""
     assert refused.value.details == "Concurrent RPC limit exceeded!"
     assert refused.value.retryable  # overload, unlike gRPC's other RESOURCE_EXHAUSTED (a message too large)

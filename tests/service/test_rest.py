@@ -695,7 +695,11 @@ def test_a_client_gone_during_its_detection_counts_as_cancelled_not_ok(
             )
             sock.sendall(head.encode() + small_bytes)
             assert engine.entered.wait(10)
-        time.sleep(0.2)  # the server sees the connection closed
+        # the server's event loop sees the connection closed: requests answered after the close have run
+        # it past the close's event (a fixed 0.2 s was not enough in a loaded CI run)
+        time.sleep(0.2)
+        for _ in range(3):
+            assert httpx.get(f"{url}/v2/health/live", timeout=10).status_code == 200
         engine.release.set()
         samples = _once_counted(url, "cancelled")
         assert requests_count(samples, "cancelled") == 1
