@@ -580,6 +580,20 @@ def test_a_stop_while_reconnecting_ends_the_replay_with_its_summary(
     assert summary.interrupted and summary.sent == len(read_lines(out)) > 0  # type: ignore[attr-defined]
 
 
+def _drain_leaving_the_queue_undetected(server, engine: GatedEngine, first=lambda: None) -> None:
+    """Stop ``server`` as a drain does once ``engine`` holds a stream's frame in its detection and two more
+    wait in the stream's queue: the held one ends within the grace, the queued ones (which may start in
+    the grace's first half only, 0.5 s) are refused undetected. ``first`` runs just before the stop."""
+    engine.wait_entered()
+    waiting = lambda: engine.metrics.registry.get_sample_value("lasernet_stream_waiting_frames") or 0  # noqa: E731
+    wait_until(lambda: waiting() >= 2, "frames to wait in the stream's queue")
+    first()
+    stopping = server.stop(1.0)
+    time.sleep(0.7)
+    engine.gate.set()
+    stopping.wait(WAIT_S)
+
+
 def test_a_replay_stopped_as_its_server_drains_writes_the_frames_the_drain_left_undetected(
     detector: Detector, drive: Path, tmp_path: Path
 ) -> None:
@@ -600,15 +614,7 @@ def test_a_replay_stopped_as_its_server_drains_writes_the_frames_the_drain_left_
             target=lambda: done.setdefault("summary", replay.run_replay(config, stop=stop)), daemon=True
         )
         thread.start()
-        engine.wait_entered()  # the first frame held in its detection
-        waiting = lambda: engine.metrics.registry.get_sample_value("lasernet_stream_waiting_frames") or 0  # noqa: E731
-        wait_until(lambda: waiting() >= 2, "frames to wait in the stream's queue")
-        stop.set()
-        # queued frames may start in the grace's first half (0.5 s): none does, the held one ends within it
-        stopping = server.stop(1.0)
-        time.sleep(0.7)
-        engine.gate.set()
-        stopping.wait(WAIT_S)
+        _drain_leaving_the_queue_undetected(server, engine, first=stop.set)
         thread.join(WAIT_S)
         assert not thread.is_alive()
     summary = done["summary"]
@@ -651,13 +657,7 @@ def test_a_replay_stopped_on_the_stream_after_a_drain_writes_the_frames_the_drai
     second = None
     thread.start()
     try:
-        held.wait_entered()
-        waiting = lambda: held.metrics.registry.get_sample_value("lasernet_stream_waiting_frames") or 0  # noqa: E731
-        wait_until(lambda: waiting() >= 2, "frames to wait in the stream's queue")
-        stopping = first.stop(1.0)  # the held frame ends within the grace, the queued ones are refused
-        time.sleep(0.7)
-        held.gate.set()
-        stopping.wait(WAIT_S)
+        _drain_leaving_the_queue_undetected(first, held)
         second = create_grpc_server(ready_engine(detector, GatedEngine), address=f"127.0.0.1:{port}")
         second.start()  # its detections wait at a gate never opened: nothing resent is answered
         thread.join(WAIT_S * 2)
