@@ -522,9 +522,9 @@ class _MetricsLog:
 @dataclass(frozen=True)
 class _RunFolder:
     """What a run folder held before a fresh run wrote to it: a run that fails before its first row and
-    its first checkpoint (its first batch does not load, the validation split's simulation is
-    interrupted, the first step diverges) takes away what it wrote, as a run that cannot start does: a
-    config.toml and a metrics.csv of no rows read as a run that began."""
+    its first checkpoint (its first batch does not load or fit, the first step diverges) takes away what
+    it wrote, as a run that cannot start does: a config.toml and a metrics.csv of no rows read as a run
+    that began."""
 
     out: Path
     existed: bool
@@ -930,6 +930,9 @@ def _train(
         world_size=ctx.world_size,
         start_batch=start,
     )
+    # the validation frames too: the first run on a machine simulates them (minutes), and a Ctrl-C then
+    # leaves no run folder
+    validation, sides = _validation_sets(config, spec, ctx, progress=progress)
     log = None
     # what a fresh run that fails before its first row or checkpoint takes away again (_discard_unstarted)
     before = _RunFolder.of(out)
@@ -937,14 +940,6 @@ def _train(
         out.mkdir(parents=True, exist_ok=True)
         (out / "config.toml").write_text(config_to_toml(config), encoding="utf-8")
         log = _MetricsLog(out, config.network.class_names, start if resume else None)
-    try:
-        validation, sides = _validation_sets(config, spec, ctx, progress=progress)
-    except BaseException:
-        if log is not None:
-            log.close()
-            if not resume:
-                before.discard_unstarted(log)
-        raise
     if log is not None and validation is not None:
         _warn_validation_change(log, validation)
 
