@@ -149,7 +149,9 @@ def config_from_args(args: argparse.Namespace) -> ReplayConfig:
             raise LaserNetError(
                 f"--api-key-env {args.api_key_env}: that environment variable is not set or empty"
             )
-        if not (api_key.isascii() and api_key.isprintable()):
+        from service.client import api_key_fits
+
+        if not api_key_fits(api_key):
             raise LaserNetError(
                 f"--api-key-env {args.api_key_env}: the key holds characters gRPC metadata cannot carry "
                 "(printable ASCII only; a byte-order mark or a tab copied in with it?)"

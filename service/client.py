@@ -59,6 +59,7 @@ __all__ = [
     "SentFrame",
     "StreamBrokenError",
     "StreamResult",
+    "api_key_fits",
     "corners_of",
     "detections_of",
     "frame_status_name",
@@ -66,6 +67,14 @@ __all__ = [
     "response_to_dict",
     "stream_sweeps",
 ]
+
+
+def api_key_fits(api_key: str) -> bool:
+    """Whether ``api_key`` can travel as gRPC metadata (``authorization: Bearer KEY``): non-empty printable
+    ASCII. gRPC refuses other values on every call ("Invalid metadata"), which ``wait_ready`` would retry
+    for its whole timeout and report as an unreachable server."""
+    return bool(api_key) and api_key.isascii() and api_key.isprintable()
+
 
 #: The message size limit of both directions; the server's default (LASERNET_GRPC_MAX_MESSAGE_BYTES) too.
 #: gRPC's own default of 4 MiB would refuse a 360° sweep with a ring column at ~2.5 MB only by luck.
@@ -551,9 +560,7 @@ class DetectorClient:
             raise ValueError(
                 f"keepalive_s must be a number of seconds in [1, {MAX_KEEPALIVE_S:g}], got {keepalive_s!r}"
             )
-        if api_key is not None and not (api_key and api_key.isascii() and api_key.isprintable()):
-            # gRPC refuses other metadata values on every call ("Invalid metadata"), which wait_ready
-            # would retry for its whole timeout and report as an unreachable server
+        if api_key is not None and not api_key_fits(api_key):
             raise ValueError("api_key must be a non-empty string of printable ASCII characters")
         if isinstance(retries, bool) or not isinstance(retries, numbers.Integral) or not 0 <= retries <= 100:
             raise ValueError(f"retries must be a whole number in [0, 100], got {retries!r}")

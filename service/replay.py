@@ -63,6 +63,7 @@ from service.client import (
     DetectorClient,
     StreamBrokenError,
     StreamResult,
+    api_key_fits,
     is_positive_number,
     response_to_dict,
     stream_sweeps,
@@ -239,9 +240,7 @@ class ReplayConfig:
             )
         if not (isinstance(self.target, str) and self.target.strip()):
             raise ValueError(f"target must be 'host:port', got {self.target!r}")
-        if self.api_key is not None and not (
-            self.api_key and self.api_key.isascii() and self.api_key.isprintable()
-        ):
+        if self.api_key is not None and not api_key_fits(self.api_key):
             raise ValueError("api_key must be a non-empty string of printable ASCII characters")
         check_intensity_scale(self.intensity_scale)  # the readers' rule (InvalidSweepError is a ValueError)
         check_max_points(self.max_points)
