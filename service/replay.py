@@ -645,6 +645,12 @@ def run_replay(
                     summary.not_sent += 1
                 progress.frame(summary, result.latency_ms if result.ok else None)
 
+            def write_lost(meta: _Issued, reason: str, request_id: str, *, undetected: bool = False) -> None:
+                summary.lost += 1
+                summary.statuses["LOST"] += 1
+                line = _lost_line(meta, reason, request_id, undetected=undetected)
+                out.write(json.dumps(line, separators=(",", ":")) + "\n")
+
             # Sent frames a break's server refused undetected, sent again on the next stream: those still
             # unanswered when the replay stops or gives up get their line then (they went unwritten).
             # (frame id, timestamp) → the refusal's reason and stream id
@@ -656,10 +662,7 @@ def run_replay(
                         meta = _find_issued(issued, frame_id, timestamp_ns)
                     if meta is None:  # answered on a later stream, or lost there (its line written)
                         continue
-                    summary.lost += 1
-                    summary.statuses["LOST"] += 1
-                    line = _lost_line(meta, reason, request_id, undetected=True)
-                    out.write(json.dumps(line, separators=(",", ":")) + "\n")
+                    write_lost(meta, reason, request_id, undetected=True)
                 undetected.clear()
 
             while True:
@@ -690,10 +693,7 @@ def run_replay(
                         if isinstance(frame, StreamResult):
                             write_result(meta, frame)
                             continue
-                        summary.lost += 1
-                        summary.statuses["LOST"] += 1
-                        line = _lost_line(meta, reason, exc.request_id)
-                        out.write(json.dumps(line, separators=(",", ":")) + "\n")
+                        write_lost(meta, reason, exc.request_id)
                     # What is left in `issued` was taken from the folder but not sent: sent next, then
                     # the frame the sender was still reading at the break, then the rest.
                     source = _resumed(exc.unsent, exc.late, source)
