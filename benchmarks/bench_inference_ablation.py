@@ -34,10 +34,11 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from _harness import check_models, count, cpu_name, labelled_dataset
+from _harness import count, cpu_name, labelled_dataset
 
 from model_export.evaluation import EvalConfig, FrameDetections, GroundTruth, evaluate
 from service.detector import Detector
+from service.errors import ModelError
 from service.postprocess import NmsMode, PostprocessConfig
 from service.progress import ProgressLine
 
@@ -94,8 +95,10 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--min-score", default="none", help="with --bounds (1/m)")
     args = parser.parse_args(argv)
 
-    check_models(parser, [args.model])
-    detector = Detector(args.model)
+    try:
+        detector = Detector(args.model)
+    except ModelError as exc:  # a bad or missing file: one line, as check_models says it
+        parser.error(str(exc))
     base = detector.postprocess_config
     if args.bounds:
         try:
