@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import asyncio
 import logging
+from collections.abc import Callable
 from typing import Any
 
 import h11
@@ -97,6 +98,53 @@ def _too_slow(head_timeout_s: float) -> str:
     return f"the request line and headers did not arrive within {head_timeout_s:g} s"
 
 
+class _HeadTimer:
+    """A connection's time limit on its current request head, shared by both parsers' protocols.
+
+    :meth:`start` with ``seen=False`` when a head may begin (the connection is new: it has
+    ``timeout_s`` to send its first byte), with ``seen=True`` at a head's first byte. When the time runs
+    out while the head is still incomplete (``in_head()``) the client is answered 408 and the connection
+    closed, or, when no byte came (an idle new connection), the connection is closed without an answer."""
+
+    def __init__(
+        self,
+        loop: asyncio.AbstractEventLoop,
+        timeout_s: float,
+        transport: asyncio.Transport,
+        budget: LogBudget,
+        peer: str,
+        in_head: Callable[[], bool],
+    ) -> None:
+        self._loop, self._timeout_s, self._transport = loop, timeout_s, transport
+        self._budget, self._peer, self._in_head = budget, peer, in_head
+        self._handle: asyncio.TimerHandle | None = None
+        self.seen = False  # a byte of the timed head has arrived
+
+    def start(self, *, seen: bool) -> None:
+        self.stop()
+        self.seen = seen
+        self._handle = self._loop.call_later(self._timeout_s, self._expired)
+
+    def stop(self) -> None:
+        if self._handle is not None:
+            self._handle.cancel()
+            self._handle = None
+
+    def refuse(self, status: int, message: str) -> None:
+        """Answer ``status`` with ``message`` and close the connection; the timer stops."""
+        self.stop()
+        _refuse(self._transport, self._budget, self._peer, status, message)
+
+    def _expired(self) -> None:
+        self._handle = None
+        if not self._in_head() or self._transport.is_closing():
+            return
+        if self.seen:
+            self.refuse(408, _too_slow(self._timeout_s))
+        else:
+            self._transport.close()  # an idle connection: nothing to answer
+
+
 def bounded_httptools(max_head_bytes: int, head_timeout_s: float) -> type[asyncio.Protocol]:
     """uvicorn's httptools protocol, refusing a request head of more than ``max_head_bytes`` bytes (431) or
     one that takes more than ``head_timeout_s`` seconds from its first byte (408); either answer closes the
@@ -110,12 +158,14 @@ def bounded_httptools(max_head_bytes: int, head_timeout_s: float) -> type[asynci
     class BoundedHttpToolsProtocol(HttpToolsProtocol):
         _in_head = False
         _head_bytes = 0
-        _head_timer: asyncio.TimerHandle | None = None
-        _head_seen = False  # a byte of this head has arrived
+        _head_timer: _HeadTimer | None = None
 
         def connection_made(self, transport: asyncio.Transport) -> None:  # type: ignore[override]
             super().connection_made(transport)
             _budget_warnings(self, budget)
+            self._head_timer = _HeadTimer(
+                self.loop, head_timeout_s, transport, budget, _peer(self.client), lambda: self._in_head
+            )
             self._begin_head(seen=False)
 
         def connection_lost(self, exc: Exception | None) -> None:
@@ -126,17 +176,18 @@ def bounded_httptools(max_head_bytes: int, head_timeout_s: float) -> type[asynci
             super().on_message_begin()
             if not self._in_head:  # the first request's head began when the connection was made
                 self._begin_head(seen=True)
-            self._head_seen = True
+            if self._head_timer is not None:
+                self._head_timer.seen = True
 
         def on_headers_complete(self) -> None:
             self._end_head()
             super().on_headers_complete()
 
         def data_received(self, data: bytes) -> None:
-            if data and self._in_head and not self._head_seen:
+            timer = self._head_timer
+            if data and self._in_head and timer is not None and not timer.seen:
                 # the first byte of the connection's first head: it had head_timeout_s to begin, and the
                 # head has head_timeout_s from here (it was timed from the connection's start)
-                self._end_head()
                 self._begin_head(seen=True)
             was_in_head = self._in_head
             super().data_received(data)
@@ -146,31 +197,19 @@ def bounded_httptools(max_head_bytes: int, head_timeout_s: float) -> type[asynci
             if was_in_head and self._in_head:
                 self._head_bytes += len(data)
                 if self._head_bytes > max_head_bytes:
-                    self._refuse(431, f"the request line and headers exceed {max_head_bytes} bytes")
+                    self._end_head()
+                    if timer is not None:
+                        timer.refuse(431, f"the request line and headers exceed {max_head_bytes} bytes")
 
         def _begin_head(self, *, seen: bool) -> None:
-            self._in_head, self._head_bytes, self._head_seen = True, 0, seen
-            self._head_timer = self.loop.call_later(head_timeout_s, self._head_timed_out)
+            self._in_head, self._head_bytes = True, 0
+            if self._head_timer is not None:
+                self._head_timer.start(seen=seen)
 
         def _end_head(self) -> None:
             self._in_head = False
             if self._head_timer is not None:
-                self._head_timer.cancel()
-                self._head_timer = None
-
-        def _head_timed_out(self) -> None:
-            self._head_timer = None
-            if not self._in_head or self.transport.is_closing():
-                return
-            if self._head_seen:
-                self._refuse(408, _too_slow(head_timeout_s))
-            else:
-                self._end_head()
-                self.transport.close()  # an idle connection: nothing to answer
-
-        def _refuse(self, status: int, message: str) -> None:
-            self._end_head()
-            _refuse(self.transport, budget, _peer(self.client), status, message)
+                self._head_timer.stop()
 
     return BoundedHttpToolsProtocol
 
@@ -187,43 +226,35 @@ def bounded_h11(max_head_bytes: int, head_timeout_s: float) -> type[asyncio.Prot
     budget = LogBudget(lines=20, interval_s=60.0)
 
     class BoundedH11Protocol(H11Protocol):
-        _head_timer: asyncio.TimerHandle | None = None
-        _head_seen = False
+        _head_timer: _HeadTimer | None = None
 
         def connection_made(self, transport: asyncio.Transport) -> None:  # type: ignore[override]
             super().connection_made(transport)
             _budget_warnings(self, budget)
-            self._time_head(seen=False)
+            self._head_timer = _HeadTimer(
+                self.loop, head_timeout_s, transport, budget, _peer(self.client), self._in_head
+            )
+            self._head_timer.start(seen=False)
 
         def connection_lost(self, exc: Exception | None) -> None:
             self._end_head()
             super().connection_lost(exc)
 
         def data_received(self, data: bytes) -> None:
-            if data and self.conn.their_state is h11.IDLE and not self._head_seen:
-                self._time_head(seen=True)  # a head's first byte: its time starts here
+            timer = self._head_timer
+            if data and timer is not None and self._in_head() and not timer.seen:
+                timer.start(seen=True)  # a head's first byte: its time starts here
             super().data_received(data)
-            if self.conn.their_state is not h11.IDLE:  # the head is complete (or h11 refused it)
+            if not self._in_head():  # the head is complete (or h11 refused it)
                 self._end_head()
 
-        def _time_head(self, *, seen: bool) -> None:
-            self._end_head()
-            self._head_seen = seen
-            self._head_timer = self.loop.call_later(head_timeout_s, self._head_timed_out)
+        def _in_head(self) -> bool:
+            return self.conn.their_state is h11.IDLE
 
         def _end_head(self) -> None:
-            self._head_seen = False  # the next head (a keep-alive connection's) is timed from its own byte
             if self._head_timer is not None:
-                self._head_timer.cancel()
-                self._head_timer = None
-
-        def _head_timed_out(self) -> None:
-            self._head_timer = None
-            if self.conn.their_state is not h11.IDLE or self.transport.is_closing():
-                return
-            if self._head_seen:
-                _refuse(self.transport, budget, _peer(self.client), 408, _too_slow(head_timeout_s))
-            else:
-                self.transport.close()  # an idle connection: nothing to answer
+                # the next head (a keep-alive connection's) is timed from its own first byte
+                self._head_timer.stop()
+                self._head_timer.seen = False
 
     return BoundedH11Protocol
