@@ -27,6 +27,7 @@ from model_export.data.simulator import FOVS
 from model_export.loss import LossConfig
 from model_export.network import LaserNetConfig
 from service.errors import LaserNetError
+from service.sensor import MAX_COLUMNS, MAX_ROWS
 
 try:
     import tomllib
@@ -120,10 +121,10 @@ class DataConfig:
                 "data.turns casts the simulator's scenes facing other quarters: it needs source = "
                 f'simulator and fov = "front" (source is {self.source!r}, fov {self.fov!r})'
             )
-        for name in ("columns", "rows"):
+        for name, limit in (("columns", MAX_COLUMNS), ("rows", MAX_ROWS)):
             value = getattr(self, name)
-            if value is not None and value < 2:
-                raise ConfigError(f"data.{name} must be ≥ 2 or unset, got {value}")
+            if value is not None and not 2 <= value <= limit:
+                raise ConfigError(f"data.{name} must be in [2, {limit}] or unset, got {value}")
         if self.columns is not None and self.columns % 4:
             # refused here, not at the first step: the network halves the image width twice
             raise ConfigError(f"data.columns must be divisible by 4 (or unset), got {self.columns}")

@@ -34,14 +34,15 @@ from service.errors import SensorModelError, quoted
 
 SENSOR_FORMAT = "lasernet-sensor-model"
 SENSOR_FORMAT_VERSION = 1
-#: The largest image a sensor or an image config may ask for: width (8× the HDL-64E's 2048 columns a
-#: turn) and rows (16× its 64 lasers). A sensor file or a model's metadata names its own size, and more
-#: would allocate gigabytes an image before anything failed.
-MAX_COLUMNS = 16384
-MAX_ROWS = 1024
 #: The most lasers a sensor model has (real sensors have up to 128): a ring field names laser ids 0..255
 #: (:data:`service.sweep.MAX_RING`), so a laser past 255 could never come from one.
 MAX_LASERS = 256
+#: The largest image a sensor or an image config may ask for: width (8× the HDL-64E's 2048 columns a
+#: turn) and rows. A sensor file or a model's metadata names its own size, and more would allocate
+#: gigabytes an image before anything failed. A uniform image's rows are the lasers of a pseudo-sensor
+#: (:func:`uniform_variant`), so they have the lasers' bound.
+MAX_COLUMNS = 16384
+MAX_ROWS = MAX_LASERS
 #: metres: the largest |vertical_offset| and mounting_height (service.sweep.MAX_COORDINATE)
 MAX_OFFSET = 10_000.0
 #: The shipped default: an HDL-64E calibrated on real KITTI sweeps (package data).

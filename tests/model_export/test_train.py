@@ -85,6 +85,10 @@ def test_config_file_and_overrides(tmp_path):
         ("data.turns=1.5", "data.turns is a share of the frames"),
         ("data.turns=-0.1", "data.turns is a share"),
         ("data.columns=130", "data.columns must be divisible by 4"),
+        # the image's bounds, at the config's reading (a traceback, or a sensor's "lasers" error once the
+        # validation frames were simulated)
+        ("data.rows=300", "data.rows must be in [2, 256] or unset, got 300"),
+        ("data.columns=20000", "data.columns must be in [2, 16384] or unset, got 20000"),
         ("data.folder='/x'", 'data.folder is read with data.source = "folder" only'),
         ("optim=3", "optim"),
         ("batch_size", "key.sub=value"),

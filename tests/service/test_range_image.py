@@ -23,7 +23,7 @@ from service.reference.range_image import (
     simulate_ordered_sweep,
 )
 from service.rings import recover_rings
-from service.sensor import SensorModel, default_sensor_model
+from service.sensor import SensorModel, default_sensor_model, uniform_variant
 from service.sweep import Sweep
 
 
@@ -286,8 +286,14 @@ def test_config_validation() -> None:
     # a size a model file or a flag could name, which would allocate gigabytes an image
     with pytest.raises(ValueError, match="columns must be at most 16384, got 1000000"):
         RangeImageConfig(columns=1_000_000)
-    with pytest.raises(ValueError, match="rows must be at most 1024"):
+    with pytest.raises(ValueError, match="rows must be at most 256"):
         RangeImageConfig(row_mode="uniform", rows=5000)
+    # uniform rows are a pseudo-sensor's lasers: rows the sensor bound refuses were accepted here, and
+    # an exported model with them could never be loaded
+    with pytest.raises(ValueError, match="rows must be at most 256, got 257"):
+        RangeImageConfig(row_mode="uniform", rows=257)
+    wide = RangeImageConfig(row_mode="uniform", rows=256)
+    assert uniform_variant(default_sensor_model(), 256).num_lasers == wide.height(default_sensor_model())
     assert RangeImageConfig(columns=16384).columns == 16384
     # nor through a sensor file, whose columns_360 sets the width when columns is None
     from service.sensor import SensorModelError
