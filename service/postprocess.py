@@ -59,11 +59,16 @@ import numpy as np
 from service.errors import quoted
 from service.meanshift import cluster_means, cluster_sizes, fuse_clusters_planes, mean_shift_clusters
 from service.nms import NmsMode, adaptive_nms, likelihood_score, nms, soft_nms
+from service.sensor import MAX_COLUMNS, MAX_ROWS
+from service.sweep import MAX_COORDINATE
 
 #: The bounds' defaults, chosen on the shipped model (``benchmarks/bench_inference_ablation.py --bounds``):
 #: see :class:`PostprocessConfig`.
 DEFAULT_MAX_CANDIDATES = 100
 DEFAULT_MAX_DETECTIONS = 200
+#: The most max_candidates and max_detections may be: no image has more pixels (hence clusters), and
+#: the bound fits the answers' uint32 (GetModel failed INTERNAL on every call for 2**32).
+MAX_COUNT = MAX_COLUMNS * MAX_ROWS
 
 __all__ = [
     "NmsMode",
@@ -166,6 +171,21 @@ class PostprocessConfig:
         if c == 0:
             raise ValueError("class_names must name at least one class")
         check_class_names(self.class_names)
+        # The kinds first: a list where a number belongs (``min_score=[1, 2, 3]`` for class_min_scores) or
+        # null for a field that has no None failed below as a TypeError traceback, and True passed as 1.
+        for name in _NUMBER_FIELDS:
+            value = getattr(self, name)
+            if not (value is None and _DEFAULTS[name] is None) and not _is_number(value):
+                kind = "a number or None" if _DEFAULTS[name] is None else "a number"
+                raise ValueError(f"{name} must be {kind}, got {quoted(value)}")
+        for name in ("components_per_class", "mean_widths"):
+            values = getattr(self, name)
+            if (
+                not isinstance(values, Sequence)
+                or isinstance(values, str | bytes)
+                or not all(_is_number(v) for v in values)
+            ):
+                raise ValueError(f"{name} must be a list of numbers, one per class, got {quoted(values)}")
         if len(self.components_per_class) != c or len(self.mean_widths) != c:
             raise ValueError(
                 f"components_per_class ({len(self.components_per_class)}) and mean_widths "
@@ -175,8 +195,12 @@ class PostprocessConfig:
             raise ValueError(
                 f"components_per_class must be positive integers, got {self.components_per_class}"
             )
-        if not all(math.isfinite(w) and w > 0 for w in self.mean_widths):
-            raise ValueError(f"mean_widths must be positive metres, got {self.mean_widths}")
+        # bounded as a sweep's coordinates are: adaptive NMS raises σ towards the mean width, and a width
+        # of 1e200 m made σ² an infinite variance in the answers
+        if not all(math.isfinite(w) and 0 < w <= MAX_COORDINATE for w in self.mean_widths):
+            raise ValueError(
+                f"mean_widths must be positive metres, at most {MAX_COORDINATE:g}, got {self.mean_widths}"
+            )
         if self.probability_threshold is not None and not 0.0 <= self.probability_threshold < 1.0:
             raise ValueError(f"probability_threshold must lie in [0, 1), got {self.probability_threshold}")
         if not (math.isfinite(self.bin_size) and self.bin_size >= MIN_BIN_SIZE):
@@ -214,9 +238,13 @@ class PostprocessConfig:
         for name in ("max_candidates", "max_detections"):
             value = getattr(self, name)
             if value is not None and (
-                isinstance(value, bool) or not isinstance(value, numbers.Integral) or value < 1
+                isinstance(value, bool)
+                or not isinstance(value, numbers.Integral)
+                or not 1 <= value <= MAX_COUNT
             ):
-                raise ValueError(f"{name} must be a positive integer or None, got {value!r}")
+                raise ValueError(
+                    f"{name} must be a positive integer (at most {MAX_COUNT}) or None, got {quoted(value)}"
+                )
         if self.min_score is not None and not (math.isfinite(self.min_score) and self.min_score >= 0):
             raise ValueError(f"min_score must be a non-negative number (1/m) or None, got {self.min_score!r}")
         for name, ok, what in (
@@ -315,6 +343,14 @@ def check_class_names(names: Sequence[object]) -> None:
 _FIXED_FIELDS = ("class_names", "components_per_class", "mean_only")
 #: Each field's default: a field whose default is None may be set back to it with ``NAME=null``.
 _DEFAULTS = {f.name: f.default for f in dataclasses.fields(PostprocessConfig)}
+#: the fields that hold one real number (or None where their default is None)
+_NUMBER_FIELDS = (
+    "probability_threshold", "bin_size", "fixed_iou_threshold", "min_sigma", "max_sigma", "min_score",
+)  # fmt: skip
+
+
+def _is_number(value: object) -> bool:
+    return isinstance(value, numbers.Real) and not isinstance(value, bool)
 
 
 def split_override(item: str) -> tuple[str, str]:

@@ -929,7 +929,19 @@ def test_overrides_change_the_named_fields_and_keep_the_rest() -> None:
         ("mean_widths=[1,2]", "one entry per class"),
         ("bin_size=-1", "bin_size must be at least 0.001 m"),
         ("bin_size=1e-300", "bin_size must be at least 0.001 m"),  # mean shift refused every request
-        ("max_candidates=0", "max_candidates must be a positive integer or None"),
+        ("max_candidates=0", "max_candidates must be a positive integer (at most 4194304) or None"),
+        # past the answers' uint32: GetModel failed INTERNAL on every call
+        ("max_detections=4294967296", "max_detections must be a positive integer (at most 4194304)"),
+        # a list or null where one number belongs was a TypeError traceback out of detect and serve
+        ("min_score=[0.4,1,0.9]", "min_score must be a number or None, got (0.4, 1, 0.9)"),
+        ("bin_size=[1]", "bin_size must be a number, got (1,)"),
+        ("fixed_iou_threshold=[0.1]", "fixed_iou_threshold must be a number, got (0.1,)"),
+        ("min_sigma=[1]", "min_sigma must be a number, got (1,)"),
+        ("bin_size=null", "bin_size must be a number, got None"),
+        # true passed as 1 m (an exported model with it was refused at load)
+        ("mean_widths=[true,1,1]", "mean_widths must be a list of numbers, one per class, got (True, 1, 1)"),
+        # adaptive NMS raises σ towards the mean width: σ² was an infinite variance
+        ("mean_widths=[1e200,1,1]", "mean_widths must be positive metres, at most 10000"),
         ("class_thresholds=0.2", "class_thresholds must be None or 3 probabilities in [0, 1), one per class"),
         (
             "class_min_scores=[1,2]",
