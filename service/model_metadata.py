@@ -55,6 +55,7 @@ from service.nms import NmsMode
 from service.postprocess import PostprocessConfig
 from service.range_image import FOVS, RangeImageConfig, RowMode
 from service.sensor import SensorModel, uniform_variant
+from service.sweep import MAX_COORDINATE
 
 __all__ = [
     "HEADING_SYMMETRIES",
@@ -123,8 +124,11 @@ class HeightRule:
     def __post_init__(self) -> None:
         if not 0.0 <= self.bottom_percentile <= 100.0:
             raise ValueError(f"bottom_percentile must lie in [0, 100], got {self.bottom_percentile}")
-        if not all(math.isfinite(h) and h >= 0 for h in self.min_height):
-            raise ValueError(f"min_height must be non-negative metres, got {self.min_height}")
+        # bounded as a sweep's coordinates are: 1e300 m became an infinite height in gRPC's float32
+        if not all(math.isfinite(h) and 0 <= h <= MAX_COORDINATE for h in self.min_height):
+            raise ValueError(
+                f"min_height must be non-negative metres, at most {MAX_COORDINATE:g}, got {self.min_height}"
+            )
         object.__setattr__(self, "min_height", tuple(float(h) for h in self.min_height))
 
     def to_dict(self) -> dict[str, Any]:

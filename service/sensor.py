@@ -43,6 +43,8 @@ MAX_LASERS = 256
 #: (:func:`uniform_variant`), so they have the lasers' bound.
 MAX_COLUMNS = 16384
 MAX_ROWS = MAX_LASERS
+#: The longest sensor name.
+MAX_NAME_CHARS = 200
 #: metres: the largest |vertical_offset| and mounting_height (service.sweep.MAX_COORDINATE)
 MAX_OFFSET = 10_000.0
 #: The shipped default: an HDL-64E calibrated on real KITTI sweeps (package data).
@@ -224,8 +226,18 @@ class SensorModel:
     calibration: CalibrationRecord | None = field(default=None)
 
     def __post_init__(self) -> None:
-        if not isinstance(self.name, str) or not self.name.strip():
-            raise SensorModelError("name must be a non-empty string")
+        # echoed in every answer about the model and in ring errors: one printable line of bounded length
+        # (a model file's million-character name made each ring error a megabyte, over gRPC's metadata
+        # limit; a lone surrogate failed every GET /v2/models/lasernet as a 500)
+        if (
+            not isinstance(self.name, str)
+            or not self.name.strip()
+            or len(self.name) > MAX_NAME_CHARS
+            or not self.name.isprintable()  # a lone surrogate is not
+        ):
+            raise SensorModelError(
+                f"name must be printable text of 1 to {MAX_NAME_CHARS} characters, got {quoted(self.name)}"
+            )
         elevation = _float_vector(self.elevation, "elevation")
         if elevation.shape[0] == 0:
             raise SensorModelError("a sensor model needs at least one laser (elevation is empty)")
@@ -423,8 +435,9 @@ def uniform_variant(model: SensorModel, rows: int = 64) -> SensorModel:
         raise SensorModelError(f"{model.name} has a single elevation; a uniform variant needs a span")
     step = (high - low) / (int(rows) - 1)
     elevation = high - step * np.arange(int(rows), dtype=np.float64)
+    suffix = f"-uniform{int(rows)}"
     return SensorModel(
-        name=f"{model.name}-uniform{int(rows)}",
+        name=model.name[: MAX_NAME_CHARS - len(suffix)] + suffix,
         elevation=elevation,
         vertical_offset=np.zeros(int(rows)),
         mounting_height=model.mounting_height,

@@ -513,6 +513,13 @@ def _sensor_edit(field: str, change):
             "model_name must be printable",
         ),
         (lambda p: p.update({"lasernet.model_version": "null"}), "model_version must be printable"),
+        # and so is the sensor's name (ring errors, GET /v2/models/lasernet, GetModel): a million characters
+        # made each ring error a megabyte; a lone surrogate made every model answer a 500
+        (_sensor_edit("name", lambda n: "s" * 1_000_000), "name must be printable text of 1 to 200"),
+        (_sensor_edit("name", lambda n: "hdl\ud800\u001b[2J"), "name must be printable text"),
+        # beyond any sweep's coordinates: an infinite height in gRPC's float32
+        (_edit("heights", min_height=[1e300, 1.48, 1.59]), "min_height must be non-negative metres, at most"),
+        (_postprocess_edit(max_detections=2**32), "max_detections must be a positive integer"),
         # a period per class, from the turns a box may take
         (lambda p: p.update({"lasernet.heading_symmetry": "[1, 3, 2]"}), "heading_symmetry must list"),
         (lambda p: p.update({"lasernet.heading_symmetry": "[1, 4]"}), "one of .* per class"),
