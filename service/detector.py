@@ -10,7 +10,6 @@ from __future__ import annotations
 
 import importlib.resources
 import logging
-import math
 import os
 import threading
 import time
@@ -60,6 +59,9 @@ def model_search_paths() -> list[tuple[str, Path]]:
 
 #: protobuf's limit on one message, so on an .onnx file that onnxruntime loads from memory
 MAX_MODEL_BYTES = 2**31 - 1
+#: The longest warm-up timeout, a day: far past any real warm-up, and inside what threading.Timer can wait
+#: (past threading.TIMEOUT_MAX, about 9.2e9 s, its thread failed unseen and the load had no timeout)
+MAX_WARMUP_TIMEOUT_S = 86_400.0
 #: Where onnxruntime would look for a model's external data: nowhere (a folder that does not exist)
 _NO_EXTERNAL_DATA_FOLDER = "/nonexistent/lasernet-no-external-data"
 
@@ -173,12 +175,21 @@ class DetectorSettings:
             )
         object.__setattr__(self, "postprocess_overrides", tuple(self.postprocess_overrides))
         timeout = self.warmup_timeout_s
-        if isinstance(timeout, bool) or not isinstance(timeout, (int, float)) or not 0 < timeout < math.inf:
-            raise ValueError(f"warmup_timeout_s must be a positive number of seconds, got {timeout!r}")
+        if (
+            isinstance(timeout, bool)
+            or not isinstance(timeout, (int, float))
+            or not 0 < timeout <= MAX_WARMUP_TIMEOUT_S
+        ):
+            raise ValueError(
+                f"warmup_timeout_s must be a positive number of seconds, at most {MAX_WARMUP_TIMEOUT_S:g}, "
+                f"got {timeout!r}"
+            )
         for name in ("intra_op_threads", "inter_op_threads"):
             value = getattr(self, name)
-            if value is not None and (
-                isinstance(value, bool) or not isinstance(value, int) or not 1 <= value <= MAX_THREADS
+            # intra_op_threads None: onnxruntime's choice (one a core); inter_op_threads has no such default
+            if (value is None and name == "inter_op_threads") or (
+                value is not None
+                and (isinstance(value, bool) or not isinstance(value, int) or not 1 <= value <= MAX_THREADS)
             ):
                 raise ValueError(f"{name} must be an integer in [1, {MAX_THREADS}], got {value!r}")
 
