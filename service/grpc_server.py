@@ -783,7 +783,8 @@ class _DetectorServicer(pb_grpc.DetectorServicer):
             outcome, code, message = outcome_of(exc), status_code_of(exc), str(exc)
         except Exception:
             log.exception("GetModel from %s failed", who)
-            outcome, code, message = "internal", grpc.StatusCode.INTERNAL, _INTERNAL_MESSAGE
+            message = "internal error while answering GetModel; the server's log has the details"
+            outcome, code = "internal", grpc.StatusCode.INTERNAL
         else:
             log.debug("grpc GetModel from %s: ok", who)
             return response
