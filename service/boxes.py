@@ -134,7 +134,8 @@ def decode_relative(
     cos, sin = np.cos(azimuth), np.sin(azimuth)
     center_x = xy[..., 0] + cos * offset[..., 0] - sin * offset[..., 1]
     center_y = xy[..., 1] + sin * offset[..., 0] + cos * offset[..., 1]
-    heading = azimuth + np.arctan2(orientation[..., 1], orientation[..., 0])
+    # + 0.0 turns an ω_x of −0.0 into +0.0: atan2(±0, −0) is ±π, which turned ω = (−0, 0) around
+    heading = azimuth + np.arctan2(orientation[..., 1], orientation[..., 0] + 0.0)
     return box_corners(np.stack([center_x, center_y], axis=-1), size, heading)
 
 

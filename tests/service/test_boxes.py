@@ -102,8 +102,10 @@ def test_decode_relative_matches_equations_1_and_2(rng):
 
 
 def test_decode_relative_zero_orientation_means_point_azimuth():
-    got = decode_relative([5.0, 5.0], math.pi / 2, [0.0, 0.0], [0.0, 0.0], [4.0, 2.0])
-    np.testing.assert_allclose(got, box_corners([5.0, 5.0], [4.0, 2.0], math.pi / 2), atol=1e-12)
+    # every signed zero: atan2(±0, −0) is ±π, and ω = (−0, 0) turned the box around (b1 the rear corner)
+    for omega in ([0.0, 0.0], [-0.0, 0.0], [-0.0, -0.0], [0.0, -0.0]):
+        got = decode_relative([5.0, 5.0], math.pi / 2, [0.0, 0.0], omega, [4.0, 2.0])
+        np.testing.assert_allclose(got, box_corners([5.0, 5.0], [4.0, 2.0], math.pi / 2), atol=1e-12)
 
 
 def test_encode_decode_round_trip(rng):
