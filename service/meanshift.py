@@ -152,6 +152,10 @@ def mean_shift_clusters(
             raise ValueError("groups must be non-negative")
     if n == 0:
         return np.zeros(0, dtype=np.int64)
+    if groups is not None and groups.max() >= n:
+        # sparse ids (an object's hash): numbered 0.. in their order, since tables here have a row per
+        # id up to the largest (ids to 10**12 asked for terabytes); the labels' order is the same
+        groups = np.unique(groups, return_inverse=True)[1]
 
     x = points[:, 0] / bin_size
     y = points[:, 1] / bin_size

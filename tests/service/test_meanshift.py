@@ -189,6 +189,12 @@ def test_groups_equal_one_call_per_group(rng: np.random.Generator) -> None:
         expected.append(separate + offset)
         offset += separate.max() + 1
     np.testing.assert_array_equal(labels, np.concatenate(expected)[permutation])
+    # ids far past the number of centres (an object's hash) give the same clusters: a table row per id up
+    # to the largest asked for terabytes
+    sparse = np.array([0, 10**6, 10**9, 10**12])[np.searchsorted(ids, groups)]
+    np.testing.assert_array_equal(
+        mean_shift_clusters(points[permutation], groups=sparse[permutation]), labels
+    )
 
 
 # Two groups with centres within 1e-12 m or 1e-9 m of bin edges (Δ = 0.5 m), found by a random search:
