@@ -13,6 +13,8 @@ from typing import Any
 
 import numpy as np
 
+from service.reference.geometry import iou_shapely_paired
+
 
 def binned_mean_shift_reference(
     centers: np.ndarray, *, bin_size: float, iterations: int, exact: bool = False
@@ -167,12 +169,10 @@ def fuse_clusters_reference(
 
 
 def _shapely_iou(a: np.ndarray, b: np.ndarray) -> float:
-    from shapely.geometry import Polygon
-
-    pa, pb = Polygon(a), Polygon(b)
-    inter = pa.intersection(pb).area
-    union = pa.area + pb.area - inter
-    return inter / union if union > 0 else 0.0
+    """IoU of two boxes by the geometry reference (GEOS on its 1e-9 m grid: the plain overlay is not
+    reliable for nearly coincident edges), at most 1 as the runtime's is (a box against itself came out
+    1.0000000000000004, past an iou_threshold of 1)."""
+    return min(float(iou_shapely_paired(a[None], b[None])[0]), 1.0)
 
 
 def _tolerated(sigma_1: float, sigma_2: float, width: float) -> float:
@@ -204,7 +204,7 @@ def adaptive_nms_shapely_reference(
         kept.append(best)
         survivors = []
         for j in remaining:
-            iou = min(_shapely_iou(corners[best], corners[j]), 1.0)
+            iou = _shapely_iou(corners[best], corners[j])
             if iou > _tolerated(sigma[best], sigma[j], mean_width):
                 if not soft:
                     continue

@@ -127,6 +127,14 @@ def test_fixed_nms_matches_shapely_reference(iou_strategy: str, threshold: float
         assert keep.tolist() == expected
         removed += len(corners) - len(keep)
     assert removed > 10
+    # at threshold 1 nothing is removed: an IoU is at most 1, the reference's too (a box against itself
+    # came out 1.0000000000000004 in its plain floating-point overlay)
+    for _ in range(25):
+        corners, _, _ = random_scene(rng)
+        twins = np.concatenate([corners, corners])
+        scores = rng.uniform(0.0, 1.0, len(twins))
+        expected = nms_shapely_reference(twins, scores, iou_threshold=1.0)
+        assert nms(twins, scores, iou_threshold=1.0).tolist() == expected == np.argsort(-scores).tolist()
 
 
 def test_soft_nms_matches_shapely_reference(iou_strategy: str) -> None:
