@@ -18,6 +18,7 @@ import itertools
 import math
 import os
 import re
+import stat
 import warnings
 from collections.abc import Sequence
 from dataclasses import dataclass
@@ -690,8 +691,8 @@ def read_sweep(
 
     Raises:
         FileNotFoundError: the file does not exist (left for the caller to report).
-        InvalidSweepError: unsupported suffix, ``fields`` given for a self-describing format, or
-            malformed content.
+        InvalidSweepError: unsupported suffix, ``fields`` given for a self-describing format, a path
+            that is no regular file (a directory, a pipe, a device), or malformed content.
     """
     # Deferred: service.pcd builds its sweeps with this module's sweep_from_array.
     from service import pcd
@@ -708,10 +709,16 @@ def read_sweep(
         raise InvalidSweepError(
             f"{file_path}: fields apply to .bin files only; {suffix} files name their own"
         )
+    # Sizes are checked before a file is read, which a device or a pipe has none of (0): /dev/zero
+    # behind a .bin name was read until the memory ran out.
+    info = file_path.stat()  # FileNotFoundError: the caller's to report
+    if not stat.S_ISREG(info.st_mode):
+        kind = "a directory" if stat.S_ISDIR(info.st_mode) else "a pipe or a device"
+        raise InvalidSweepError(f"{file_path} is not a regular file ({kind})")
     if suffix == ".pcd":
         return pcd.read_pcd(file_path, intensity_scale=intensity_scale, max_points=limit)
 
-    size = file_path.stat().st_size
+    size = info.st_size
     with file_path.open("rb") as fp:
         if suffix == ".npy":
             layout = _read_npy_header(fp, size, limit)

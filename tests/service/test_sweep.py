@@ -631,6 +631,23 @@ def test_read_sweep_missing_file_raises_file_not_found(tmp_path) -> None:
             read_sweep(tmp_path / name)
 
 
+def test_read_sweep_refuses_what_is_no_regular_file(tmp_path) -> None:
+    """Sizes are checked before reading, and a device or a pipe has none: /dev/zero behind a .bin name was
+    read until the memory ran out, a pipe with an endless writer likewise."""
+    import os
+
+    for name in ("zero.bin", "zero.npy", "zero.pcd"):
+        (tmp_path / name).symlink_to("/dev/zero")
+        with pytest.raises(InvalidSweepError, match=r"is not a regular file \(a pipe or a device\)"):
+            read_sweep(tmp_path / name)
+    os.mkfifo(tmp_path / "pipe.bin")  # no writer: opening it would block for good
+    with pytest.raises(InvalidSweepError, match="not a regular file"):
+        read_sweep(tmp_path / "pipe.bin")
+    (tmp_path / "folder.bin").mkdir()
+    with pytest.raises(InvalidSweepError, match=r"is not a regular file \(a directory\)"):
+        read_sweep(tmp_path / "folder.bin")
+
+
 def test_read_sweep_refuses_fields_for_self_describing_formats(rng: np.random.Generator, tmp_path) -> None:
     path = tmp_path / "s.npy"
     write_npy(path, random_sweep(rng, 3, with_ring=False))
