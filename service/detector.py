@@ -101,14 +101,14 @@ def _read_model_file(path: Path) -> bytes:
 def default_model_path() -> Path:
     """The model ``lasernet detect`` and the servers use when given none.
 
-    ``$LASERNET_MODEL`` when set (and then it must exist: a mistyped variable is an error, not a
-    silent fallback), else the packaged ``service/models/lasernet.onnx``, else the repository's
-    ``models/lasernet.onnx``.
+    ``$LASERNET_MODEL`` when set to a path (and then it must exist: a mistyped variable is an error, not
+    a silent fallback; set to nothing or blanks, it is unset), else the packaged
+    ``service/models/lasernet.onnx``, else the repository's ``models/lasernet.onnx``.
 
     Raises:
         ModelError: no model in any of these places; the message names them all.
     """
-    env = os.environ.get(MODEL_ENV)
+    env = os.environ.get(MODEL_ENV, "").strip()  # blank is unset, as for every setting (service.settings)
     if env:
         path = Path(env)
         if path.is_file():

@@ -139,6 +139,14 @@ def test_a_path_or_thread_variable_set_to_nothing_is_unset(monkeypatch) -> None:
     settings = load_settings()
     assert settings.model is None and settings.threads is None and settings.tls_cert_file is None
     assert settings.api_keys_file is None and settings.grpc_client_ca_file is None
+    # and so the model serve and detect look for is the default one (serve refused "names  , which is
+    # not a file")
+    from service.detector import default_model_path
+
+    monkeypatch.delenv("LASERNET_MODEL")
+    default = default_model_path()
+    monkeypatch.setenv("LASERNET_MODEL", " ")
+    assert default_model_path() == default
 
 
 @pytest.mark.parametrize("host", ["", "not a host", "127.0.0.1\n"])
