@@ -176,7 +176,12 @@ class ServiceSettings(BaseSettings):
         "stream_queue_size frames and then slows the sender (gRPC flow control); 'drop-oldest' answers the "
         "oldest waiting frame DROPPED so results stay current",
     )
-    stream_queue_size: int = Field(default=2, ge=1, description="frames waiting per stream")
+    stream_queue_size: int = Field(
+        default=2,
+        ge=1,
+        le=1024,  # 100 s of a 10 Hz sensor; the answers' uint32 failed every GetModel past 2**32
+        description="frames waiting per stream (each up to grpc_max_message_bytes)",
+    )
     grpc_bdp_probe: bool = Field(
         default=False,
         description="gRPC's bandwidth-delay-product probing, which grows HTTP/2 receive windows without "

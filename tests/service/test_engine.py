@@ -117,6 +117,8 @@ def test_time_and_size_settings_beyond_what_the_servers_take_are_refused() -> No
         # "off" as a huge number: each large declared body was a 500 (numpy could not allocate it)
         ("max_body_bytes", 10**20),
         ("max_points", 10**12),
+        # GetModel's uint32: every GetModel failed INTERNAL
+        ("stream_queue_size", 2**32),
     ):
         with pytest.raises(LaserNetError, match=rf"{name} \(LASERNET_{name.upper()}\)"):
             load_settings(**{name: value})
