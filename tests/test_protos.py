@@ -40,3 +40,18 @@ def test_stubs_import_inside_the_service_package():
     assert detector_pb2.DetectRequest.FromString(request.SerializeToString()) == request
     assert hasattr(detector_pb2_grpc, "DetectorStub")
     assert detector_pb2.DESCRIPTOR.package == "lasernet.v1"
+
+
+def test_the_proto_names_every_error_type_a_refusal_carries():
+    """A client switching on "lasernet-error-type" learns its values from the proto: the server sent
+    "client_timeout", which the list left out. Every outcome but a success, a stream frame's DROPPED and a
+    call the client cancelled (nobody reads its status) is a refusal's."""
+    import re
+
+    from service.metrics import OUTCOMES
+
+    text = " ".join((ROOT / "protos" / "lasernet" / "v1" / "detector.proto").read_text().split())
+    listed = re.search(r'"lasernet-error-type" \(the outcome: (.*?)\) and, when a retry', text)
+    assert listed is not None
+    named = set(re.findall(r'"([a-z_]+)"', listed.group(1)))
+    assert named == set(OUTCOMES) - {"ok", "dropped", "cancelled"}

@@ -32,12 +32,14 @@ class DetectorStub:
     under it (or an id of its own) in Detect's and GetModel's trailing and StreamDetect's initial metadata,
     and its log lines about the call name it. A call the server refuses carries the trailing
     "lasernet-error-type" (the outcome: "overloaded", "unavailable", "invalid_argument", "unauthenticated",
-    "deadline_exceeded", "internal") and, when a retry can help ("overloaded", "unavailable"),
-    "grpc-retry-pushback-ms" (gRPC's retry pushback, 1000); -1 (gRPC's "do not retry") when the model failed
-    to load, which only a restart of the server mends. A RESOURCE_EXHAUSTED without "lasernet-error-type" is
-    gRPC's own: a message over the size limit (do not retry it), or, with the details "Concurrent RPC limit
-    exceeded!", a call over the server's own call limit in a burst it was still refusing itself (overloaded:
-    retry later, as lasernet.client does; the server's metrics do not count it).
+    "deadline_exceeded", "client_timeout" (DEADLINE_EXCEEDED: the call's request did not arrive within the
+    server's request_timeout_s, the client's upload, not the server's load), "internal") and, when a retry
+    can help ("overloaded", "unavailable"), "grpc-retry-pushback-ms" (gRPC's retry pushback, 1000); -1
+    (gRPC's "do not retry") when the model failed to load, which only a restart of the server mends. A
+    RESOURCE_EXHAUSTED without "lasernet-error-type" is gRPC's own: a message over the size limit (do not
+    retry it), or, with the details "Concurrent RPC limit exceeded!", a call over the server's own call limit
+    in a burst it was still refusing itself (overloaded: retry later, as lasernet.client does; the server's
+    metrics do not count it).
     """
 
     def __init__(self, channel):
@@ -70,12 +72,14 @@ class DetectorServicer:
     under it (or an id of its own) in Detect's and GetModel's trailing and StreamDetect's initial metadata,
     and its log lines about the call name it. A call the server refuses carries the trailing
     "lasernet-error-type" (the outcome: "overloaded", "unavailable", "invalid_argument", "unauthenticated",
-    "deadline_exceeded", "internal") and, when a retry can help ("overloaded", "unavailable"),
-    "grpc-retry-pushback-ms" (gRPC's retry pushback, 1000); -1 (gRPC's "do not retry") when the model failed
-    to load, which only a restart of the server mends. A RESOURCE_EXHAUSTED without "lasernet-error-type" is
-    gRPC's own: a message over the size limit (do not retry it), or, with the details "Concurrent RPC limit
-    exceeded!", a call over the server's own call limit in a burst it was still refusing itself (overloaded:
-    retry later, as lasernet.client does; the server's metrics do not count it).
+    "deadline_exceeded", "client_timeout" (DEADLINE_EXCEEDED: the call's request did not arrive within the
+    server's request_timeout_s, the client's upload, not the server's load), "internal") and, when a retry
+    can help ("overloaded", "unavailable"), "grpc-retry-pushback-ms" (gRPC's retry pushback, 1000); -1
+    (gRPC's "do not retry") when the model failed to load, which only a restart of the server mends. A
+    RESOURCE_EXHAUSTED without "lasernet-error-type" is gRPC's own: a message over the size limit (do not
+    retry it), or, with the details "Concurrent RPC limit exceeded!", a call over the server's own call limit
+    in a burst it was still refusing itself (overloaded: retry later, as lasernet.client does; the server's
+    metrics do not count it).
     """
 
     def Detect(self, request, context):
@@ -144,12 +148,14 @@ class Detector:
     under it (or an id of its own) in Detect's and GetModel's trailing and StreamDetect's initial metadata,
     and its log lines about the call name it. A call the server refuses carries the trailing
     "lasernet-error-type" (the outcome: "overloaded", "unavailable", "invalid_argument", "unauthenticated",
-    "deadline_exceeded", "internal") and, when a retry can help ("overloaded", "unavailable"),
-    "grpc-retry-pushback-ms" (gRPC's retry pushback, 1000); -1 (gRPC's "do not retry") when the model failed
-    to load, which only a restart of the server mends. A RESOURCE_EXHAUSTED without "lasernet-error-type" is
-    gRPC's own: a message over the size limit (do not retry it), or, with the details "Concurrent RPC limit
-    exceeded!", a call over the server's own call limit in a burst it was still refusing itself (overloaded:
-    retry later, as lasernet.client does; the server's metrics do not count it).
+    "deadline_exceeded", "client_timeout" (DEADLINE_EXCEEDED: the call's request did not arrive within the
+    server's request_timeout_s, the client's upload, not the server's load), "internal") and, when a retry
+    can help ("overloaded", "unavailable"), "grpc-retry-pushback-ms" (gRPC's retry pushback, 1000); -1
+    (gRPC's "do not retry") when the model failed to load, which only a restart of the server mends. A
+    RESOURCE_EXHAUSTED without "lasernet-error-type" is gRPC's own: a message over the size limit (do not
+    retry it), or, with the details "Concurrent RPC limit exceeded!", a call over the server's own call limit
+    in a burst it was still refusing itself (overloaded: retry later, as lasernet.client does; the server's
+    metrics do not count it).
     """
 
     @staticmethod
