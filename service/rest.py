@@ -19,9 +19,9 @@ being received: a 503 before a byte of the body is read, as is a server loading 
 declared ``Content-Length``, then the body itself is read as a stream and abandoned as soon as it
 passes ``max_body_bytes`` (chunked uploads declare no length). The detection's own slot
 (``max_in_flight``) is taken once the body is whole, so a slow upload never holds one; when they are
-all busy that 503 comes after the body was read. A
-response sent before the body was read whole closes the connection, so the server never drains an
-unbounded upload it has already refused.
+all busy that 503 comes after the body was read. Any response sent before its request's body was read
+whole (an error, or a route that takes no body) closes the connection, so the server never drains an
+unbounded upload (:class:`_CloseWithBodyUnread`).
 """
 
 from __future__ import annotations
@@ -400,21 +400,10 @@ class ModelMetadataOut(BaseModel):
 
 
 # ------------------------------------------------------------------------------------------- errors
-def _body_unread(request: Request) -> bool:
-    """A request with a body the handler did not read to its end."""
-    if getattr(request.state, "body_complete", False):
-        return False
-    length = request.headers.get("content-length")
-    return "transfer-encoding" in request.headers or (length is not None and length.strip() != "0")
-
-
 def _error_response(
     request: Request, status: int, kind: str, message: str, headers: dict[str, str] | None = None
 ) -> JSONResponse:
     headers = dict(headers or {})
-    if _body_unread(request):
-        # Otherwise uvicorn would read (and discard) the rest of an upload it has already refused.
-        headers["Connection"] = "close"
     body = {"code": status, "type": kind, "message": message, "request_id": _request_id(request)}
     return JSONResponse({"error": body}, status_code=status, headers=headers)
 
@@ -460,6 +449,43 @@ class _RequestIds:
 
 
 _REQUEST_ID_HEADER = REQUEST_ID_KEY.encode()
+
+
+class _CloseWithBodyUnread:
+    """ASGI middleware: an answer sent before its request's body was read to its end closes the connection
+    (``connection: close``), whatever sent it: otherwise uvicorn reads and discards the rest of the body
+    before the connection's next request, however long it is and however slowly it comes (a refused
+    upload; a GET /v2/health/live declaring 100 GB; the router's 307 for a trailing slash), outside
+    every body limit. A request that declares no body keeps its connection, and so does one whose body the
+    route read whole."""
+
+    def __init__(self, app: Any) -> None:
+        self.app = app
+
+    async def __call__(self, scope: dict[str, Any], receive: Any, send: Any) -> None:
+        if scope["type"] != "http":
+            await self.app(scope, receive, send)
+            return
+        declared = any(
+            name == b"transfer-encoding" or (name == b"content-length" and value.strip() != b"0")
+            for name, value in scope["headers"]
+        )
+        read_whole = not declared
+
+        async def receive_watched() -> dict[str, Any]:
+            nonlocal read_whole
+            message = await receive()
+            if message["type"] == "http.request" and not message.get("more_body", False):
+                read_whole = True
+            return message
+
+        async def send_closing(message: dict[str, Any]) -> None:
+            if message["type"] == "http.response.start" and not read_whole:
+                headers = [(k, v) for k, v in message.get("headers", []) if k.lower() != b"connection"]
+                message = {**message, "headers": [*headers, (b"connection", b"close")]}
+            await send(message)
+
+        await self.app(scope, receive_watched, send_closing)
 
 
 async def _lasernet_error(request: Request, exc: Exception) -> Response:
@@ -998,7 +1024,6 @@ async def _read_body(request: Request, limit: int, deadline: float, timeout_s: f
         raise InvalidSweepError(
             f"the body ended after {received} of the {len(filled)} bytes its Content-Length declares"
         )
-    request.state.body_complete = True
     return filled if filled is not None else memoryview(grown)
 
 
@@ -1165,6 +1190,7 @@ def create_app(settings: ServiceSettings | None = None, *, engine: DetectionEngi
     app.state.engine = app_engine
     app.state.settings = settings
     app.state.limiter = anyio.CapacityLimiter(settings.max_in_flight)
+    app.add_middleware(_CloseWithBodyUnread)
     app.add_middleware(_RequestIds)
     app.add_exception_handler(LaserNetError, _lasernet_error)
     app.add_exception_handler(RequestValidationError, _validation_error)

@@ -494,6 +494,38 @@ def test_a_compressed_body_is_refused_as_compressed_not_for_what_its_bytes_look_
     assert_serves(limited, small_bytes)
 
 
+def _answer_then_close(url: str, head: bytes, body_start: bytes) -> tuple[bytes, float]:
+    """Send ``head`` and the first bytes of a body it declares, never the rest: (what the server sent
+    until it closed the connection, seconds until then)."""
+    host, port = url.removeprefix("http://").split(":")
+    with socket.create_connection((host, int(port)), timeout=10) as sock:
+        start = time.monotonic()
+        sock.sendall(head + body_start)
+        answer = b"".join(iter(lambda: sock.recv(65536), b""))
+        return answer, time.monotonic() - start
+
+
+def test_an_answer_sent_before_its_body_was_read_closes_the_connection(server: str) -> None:
+    """A route that takes no body, the router's redirect, a refusal: uvicorn would otherwise read and discard
+    a declared 100 GB (or a body trickled for ever) before the connection's next request, outside every
+    body limit. A request with no body, and one whose body was read whole, keep the connection."""
+    huge = b"Content-Length: 100000000000\r\n\r\n"
+    for head, status in (
+        (b"GET /v2/health/live HTTP/1.1\r\nHost: x\r\n", b"200"),
+        (b"POST /v1/detect/ HTTP/1.1\r\nHost: x\r\n", b"307"),
+        (b"POST /v1/detect?bogus_flag=1 HTTP/1.1\r\nHost: x\r\n", b"422"),
+    ):
+        answer, seconds = _answer_then_close(server, head + huge, b"\0" * 65536)
+        assert answer.startswith(b"HTTP/1.1 " + status), answer[:200]
+        assert b"\r\nconnection: close\r\n" in answer.lower() and seconds < 5
+    with httpx.Client(base_url=server, timeout=30) as client:
+        for _ in range(2):
+            assert client.get("/v2/health/live").headers.get("connection") != "close"
+        rest = client.post("/v1/detect", content=np.zeros((10, 4), "<f4").tobytes())
+        assert rest.status_code == 200 and rest.headers.get("connection") != "close"
+        assert client.get("/v2/health/live").status_code == 200
+
+
 def _counting(chunk: bytes, total: int, counter: list[int]) -> Iterator[bytes]:
     """Yields ``total`` bytes lazily, counting in ``counter[0]`` how many the client has pulled."""
     while counter[0] < total:
