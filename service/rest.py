@@ -1024,6 +1024,10 @@ async def _read_body(request: Request, limit: int, deadline: float, timeout_s: f
         raise InvalidSweepError(
             f"the body ended after {received} of the {len(filled)} bytes its Content-Length declares"
         )
+    # uvicorn stops reading a connection whose body runs ahead of the app (past 64 KiB) until the app
+    # asks for more; after the last chunk nobody asks, and a client closing during the detection went
+    # unseen (counted ok, not cancelled). A receive() resumes reading (cancelled here: it never waits).
+    await request.is_disconnected()
     return filled if filled is not None else memoryview(grown)
 
 

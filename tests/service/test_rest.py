@@ -712,20 +712,28 @@ def test_a_client_gone_before_its_body_is_whole_counts_as_cancelled(
 
 
 @pytest.mark.kitti
+@pytest.mark.parametrize("copies", [1, 8])
 def test_a_client_gone_during_its_detection_counts_as_cancelled_not_ok(
-    detector: Detector, small_bytes: bytes
+    detector: Detector, small_bytes: bytes, copies: int
 ) -> None:
     """Its whole body sent, it left before its answer: nobody reads the answer, as a gRPC Detect
-    cancelled while it runs (counted cancelled there; here it was ok)."""
+    cancelled while it runs (counted cancelled there; here it was ok). Also when the body's end comes in
+    one piece of more than 64 KiB, after which uvicorn reads the connection no further until the app asks
+    (nobody did: the close went unseen and was counted ok)."""
     engine = make_engine(detector, GatedEngine)
+    body = small_bytes * copies
+    last = 192 * 1024 if copies > 1 else 0
     with running_server(create_app(engine=engine)) as url:
         host, port = url.removeprefix("http://").split(":")
         with socket.create_connection((host, int(port)), timeout=10) as sock:
             head = (
                 f"POST /v1/detect HTTP/1.1\r\nHost: {host}\r\nContent-Type: application/octet-stream\r\n"
-                f"Content-Length: {len(small_bytes)}\r\n\r\n"
+                f"Content-Length: {len(body)}\r\n\r\n"
             )
-            sock.sendall(head.encode() + small_bytes)
+            sock.sendall(head.encode() + body[: len(body) - last])
+            if last:
+                time.sleep(0.3)  # the server reads all of that and waits for the end, sent in one piece
+                sock.sendall(body[len(body) - last :])
             assert engine.entered.wait(10)
         # the server's event loop sees the connection closed: requests answered after the close have run
         # it past the close's event (a fixed 0.2 s was not enough in a loaded CI run)
