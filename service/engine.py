@@ -601,9 +601,13 @@ class DetectionEngine:
             e.g. ring_method='field' without a ring field), ModelError (non-finite network outputs).
         """
         detector = self.detector
-        if deadline is not None and time.monotonic() > deadline:
+        now = time.monotonic()
+        if deadline is not None and now > deadline:
+            # the decoding counts: the message said "waited 712 ms, past its deadline" of 1 s for a
+            # JSON body whose decoding had taken the rest
             raise DeadlineExceededError(
-                f"the request waited {queue_ms:.0f} ms, past its deadline, before it could start"
+                f"the request was {1e3 * (now - deadline):.0f} ms past its deadline before its detection "
+                f"could start (it waited {queue_ms:.0f} ms; its sweep took {decode_ms:.0f} ms to decode)"
             )
         token = next(self._running_tokens)
         with self._lock:

@@ -152,7 +152,8 @@ class ServiceSettings(BaseSettings):
     )
     request_timeout_s: float = _seconds(
         5.0,
-        "a request (or stream frame) that cannot start within this many seconds is answered "
+        "a request (or stream frame) whose detection cannot start within this many seconds of its "
+        "arrival (its upload, its wait for a slot and its decoding count) is answered "
         "504 / DEADLINE_EXCEEDED; a gRPC client's own shorter deadline wins",
         positive=True,
     )

@@ -658,6 +658,9 @@ def test_work_that_cannot_start_before_the_deadline_answers_504(
         assert response.status_code == 504
         error = error_of(response)
         assert error["type"] == "deadline_exceeded" and "deadline" in error["message"]
+        # by how much, as measured (the message said "waited 8 ms, past its deadline" of 200 ms)
+        late, _, _ = map(int, re.findall(r"(\d+) ms", error["message"]))
+        assert late >= 200, error["message"]
         assert httpx.get(f"{url}/v2/health/ready").status_code == 200
         assert requests_count(metric_samples(url), "deadline_exceeded") == 1
 
