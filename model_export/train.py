@@ -1093,6 +1093,7 @@ def _train(
 
             # checkpointed before the validation: a lease or a grace that ends during it keeps the step
             # (validation changes nothing rank 0 saves)
+            aside = time.perf_counter()
             if ctx.is_main:
                 if step % config.checkpoint_every == 0 or final:
                     _checkpoint(last, model, optimizer, scheduler, step, spec, config, ctx)
@@ -1105,6 +1106,9 @@ def _train(
             # agrees on interrupted and final, so every rank takes its share or none
             if validation is not None and not interrupted and (step % config.validation.every == 0 or final):
                 validate_at(step)
+            # not training: the next row's it_per_s leaves the checkpoint and the validation out (a row after
+            # a validation of 200 frames said 1.7 it/s, its steps ran at 7)
+            interval_began += time.perf_counter() - aside
             if out_of_time or interrupted:
                 break
         ended = True

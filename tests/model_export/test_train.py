@@ -495,6 +495,25 @@ def test_validation_rows_and_bf16_channels_last(tmp_path, monkeypatch, capsys):
     assert len(shown) == 2
 
 
+def test_it_per_s_counts_the_training_steps_alone(tmp_path, monkeypatch):
+    """A row's rate leaves out the checkpoint and the validation since the row before (a row after a
+    validation of 200 frames said 1.7 it/s, its steps ran at 7): here each checkpoint takes 0.5 s more."""
+    real = train_module._checkpoint
+
+    def slow_checkpoint(*args, **kwargs):
+        time.sleep(0.5)
+        return real(*args, **kwargs)
+
+    monkeypatch.setattr(train_module, "_checkpoint", slow_checkpoint)
+    out = tmp_path / "rate"
+    train(_tiny(out, "iterations=3", "log_every=1", "checkpoint_every=1"), progress=False)
+    rows = [r for r in _rows(out) if r["phase"] == "train"]
+    assert len(rows) == 3
+    for row in rows:
+        step_s = float(row["data_s"]) + float(row["compute_s"])
+        assert 1 / float(row["it_per_s"]) < step_s + 0.25, row
+
+
 def test_progress_prints_each_validation_as_the_csv_row_records_it(tmp_path, monkeypatch, capsys):
     monkeypatch.setenv("LASERNET_CACHE_DIR", str(tmp_path / "cache"))
     out = tmp_path / "shown"
