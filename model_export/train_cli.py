@@ -214,6 +214,11 @@ def main(argv: Sequence[str] | None = None) -> int:
         # a path that cannot be used (a file where the run folder goes): one line, as `lasernet train`
         print(f"error: {os_error_text(error)}", file=sys.stderr)
         return 2
+    except KeyboardInterrupt:
+        # Ctrl-C before the first step (torchrun passes it to every rank): one line each, as `lasernet
+        # train` says it, not a traceback a rank; 130 as a shell reports it
+        print("\nlasernet-train: interrupted", file=sys.stderr)
+        return 130
 
 
 if __name__ == "__main__":

@@ -999,6 +999,18 @@ def test_cli_reports_config_errors(tmp_path, capsys):
     assert f"{binary}: not valid TOML (not UTF-8 text" in capsys.readouterr().err
 
 
+def test_cli_reports_ctrl_c_in_one_line(tmp_path, monkeypatch, capsys):
+    """torchrun's entry: Ctrl-C while rank 0 simulates the validation split was a traceback from every
+    rank; `lasernet train` says "interrupted" and exits 130."""
+
+    def interrupted(*args, **kwargs):
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(train_module, "train", interrupted)
+    assert main(["--out", str(tmp_path / "x"), "--no-progress", *(f"--set={item}" for item in TINY)]) == 130
+    assert capsys.readouterr().err.strip() == "lasernet-train: interrupted"
+
+
 def test_cli_parser_module_does_not_import_torch():
     code = "import sys, model_export.train_cli; assert 'torch' not in sys.modules, 'torch imported'"
     subprocess.run([sys.executable, "-c", code], check=True)
