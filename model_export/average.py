@@ -31,7 +31,7 @@ import torch
 from model_export.checkpoint import load_checkpoint, save_checkpoint
 from model_export.dataset import image_spec, make_loader
 from model_export.network import LaserNet
-from model_export.train_config import config_from_dict
+from model_export.train_config import config_from_dict, data_stream
 from service.progress import ProgressLine
 from service.sensor import SensorModel
 
@@ -219,7 +219,7 @@ def _check_same_run(path0, model0: LaserNet, state0, path, model: LaserNet, stat
         raise ValueError(f"{path}: its range image ({state.extra.get('range_image')}) differs from {path0}'s")
     data = (state.extra.get("train_config") or {}).get("data")
     data0 = (state0.extra.get("train_config") or {}).get("data")
-    if data != data0:
+    if data_stream(data) != data_stream(data0):  # a resume may change the workers, never the frames
         print(
             f"warning: {path} was trained on other data than {path0} ({data} against {data0}); "
             "averaging checkpoints of one run is what this is for",

@@ -72,6 +72,7 @@ from model_export.train_config import (
     config_from_dict,
     config_to_dict,
     config_to_toml,
+    data_stream,
 )
 from service.errors import LaserNetError
 from service.postprocess import PostprocessConfig, postprocess
@@ -588,7 +589,7 @@ def _check_resumable(saved: dict[str, Any], config: TrainConfig, world_size: int
     except ConfigError as error:
         raise TrainError(f"cannot resume: the checkpoint's config no longer loads ({error})") from None
     for section in (current, saved):
-        section.get("data", {}).pop("workers", None)
+        section["data"] = data_stream(section.get("data"))
     differ = [key for key in RESUME_KEYS if saved.get(key) != current.get(key)]
     if differ:
         raise TrainError(f"cannot resume: the config's {', '.join(differ)} differ from the checkpoint's")

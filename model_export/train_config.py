@@ -415,6 +415,17 @@ def _plain(value: Any) -> Any:
     return value
 
 
+#: ``data`` keys that change how the frames are made, never which: a resumed run and checkpoints of one run
+#: may differ in them (the simulator's worker count, chosen per machine).
+DATA_KEYS_NOT_IN_THE_STREAM = ("workers",)
+
+
+def data_stream(data: Mapping[str, Any] | None) -> dict[str, Any]:
+    """A config's ``data`` table (as :func:`config_to_dict` writes it) less
+    :data:`DATA_KEYS_NOT_IN_THE_STREAM`: what two runs compare to know whether they saw the same frames."""
+    return {k: v for k, v in (data or {}).items() if k not in DATA_KEYS_NOT_IN_THE_STREAM}
+
+
 def config_to_dict(config: TrainConfig) -> dict[str, Any]:
     """Nested plain data (None fields left out, as TOML cannot hold them); :func:`config_from_dict`
     inverts it."""

@@ -218,6 +218,15 @@ def test_checkpoints_of_runs_on_other_data_average_with_a_warning(run, tmp_path,
     assert "was trained on other data" in capsys.readouterr().err
     average_checkpoints(_steps(run, 3, 4), tmp_path / "same.pt", batchnorm_frames=0, progress=False)
     assert capsys.readouterr().err == ""
+    # a resume may change the simulator's worker count (resume itself allows it): the same frames
+    payload = torch.load(_steps(run, 4)[0], weights_only=True)
+    payload["extra"]["train_config"]["data"]["workers"] += 3
+    resumed = tmp_path / "resumed_step_4.pt"
+    torch.save(payload, resumed)
+    average_checkpoints(
+        [*_steps(run, 3), resumed], tmp_path / "workers.pt", batchnorm_frames=0, progress=False
+    )
+    assert capsys.readouterr().err == ""
 
 
 def test_cli_averages_and_the_export_takes_the_result(run, tmp_path, capsys):
