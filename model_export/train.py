@@ -51,7 +51,7 @@ from torch.nn.parallel import DistributedDataParallel
 
 from model_export.checkpoint import CheckpointState, load_checkpoint, save_checkpoint
 from model_export.data.kitti import KittiDataset
-from model_export.data.simulator import SIMULATOR_VERSION, ensure_sim_val, eval_split
+from model_export.data.simulator import SIMULATOR_VERSION, ensure_sim_val, eval_split, stats_identity
 from model_export.dataset import (
     Batch,
     ImageSpec,
@@ -629,6 +629,15 @@ def _warn_simulator_change(extra: dict[str, Any], config: TrainConfig, ctx: Dist
             f"{SIMULATOR_VERSION}, whose frames differ (model_export/data/simulator.py, SIMULATOR_VERSION)",
             file=sys.stderr,
         )
+    # the statistics come from the environment, not the config: a resume without LASERNET_KITTI_STATS
+    # (or --kitti-stats) went on silently on the built-in ones (checkpoints before 2026-12-25 lack the key)
+    stats = extra.get("simulator_stats")
+    if stats is not None and stats != stats_identity():
+        print(
+            f"warning: this run trained on the object statistics {stats}; it resumes on "
+            f"{stats_identity()} ($LASERNET_KITTI_STATS), whose scenes differ",
+            file=sys.stderr,
+        )
 
 
 #: LaserNetConfig fields the trunk's weights depend on (the prediction layer aside).
@@ -747,6 +756,7 @@ def _checkpoint(
     }
     if config.data.source == "simulator":
         extra["simulator_version"] = SIMULATOR_VERSION
+        extra["simulator_stats"] = stats_identity()
     if torch.cuda.is_available() and config.device == "cuda":
         extra["cuda_rng"] = torch.cuda.get_rng_state_all()
     save_checkpoint(path, model, optimizer=optimizer, step=step, sensor=spec.sensor, extra=extra)

@@ -31,6 +31,7 @@ from __future__ import annotations
 
 import argparse
 import functools
+import hashlib
 import json
 import math
 import multiprocessing
@@ -373,6 +374,20 @@ def _stats_from(path: str | None, env: str | None) -> ObjectStats:
 def _default_stats() -> ObjectStats:
     # keyed by the variable's value so that a changed environment is honoured
     return _stats_from(None, os.environ.get(STATS_ENV))
+
+
+@functools.lru_cache(maxsize=4)
+def _file_digest(path: str) -> str:
+    return hashlib.sha256(Path(path).read_bytes()).hexdigest()[:16]
+
+
+def stats_identity() -> str:
+    """Which object statistics the simulator samples its scenes from now (``$LASERNET_KITTI_STATS``):
+    ``"builtin"``, or ``"sha256:"`` and 16 hex digits of the CSV's contents, the same wherever the file
+    lies (a device's copy, this machine's original). A checkpoint records it, so that a resume on other
+    statistics, whose scenes differ, says so."""
+    stats = _default_stats()
+    return "builtin" if stats.source == "builtin" else f"sha256:{_file_digest(stats.source)}"
 
 
 # ------------------------------------------------------------------------------------------------ writing

@@ -10,6 +10,7 @@ import datetime
 import math
 import os
 import re
+import shutil
 import signal
 import subprocess
 import sys
@@ -468,6 +469,26 @@ def test_a_resume_across_a_simulator_version_warns_and_continues(tmp_path, capsy
         f"trained on simulator version 1; it resumes on version {SIMULATOR_VERSION}"
         in capsys.readouterr().err
     )
+
+
+def test_a_resume_on_other_object_statistics_warns(tmp_path, monkeypatch, capsys):
+    """The simulator's statistics come from $LASERNET_KITTI_STATS, not the config: a resume without it
+    went on silently on the built-in ones. The same file under another path is the same statistics."""
+    stats = Path(os.environ["LASERNET_KITTI_STATS"]) if os.environ.get("LASERNET_KITTI_STATS") else None
+    if stats is None:
+        pytest.skip("needs the KITTI label statistics: set LASERNET_KITTI_STATS")
+    copy = tmp_path / "elsewhere.csv"
+    shutil.copyfile(stats, copy)
+    out = tmp_path / "stats"
+    train(_tiny(out, "iterations=1"), progress=False)
+    monkeypatch.setenv("LASERNET_KITTI_STATS", str(copy))  # the device's copy: no warning
+    train(_tiny(out, "iterations=2"), resume=True, progress=False)
+    assert "object statistics" not in capsys.readouterr().err
+    monkeypatch.delenv("LASERNET_KITTI_STATS")
+    assert train(_tiny(out, "iterations=3"), resume=True, progress=False).step == 3
+    err = capsys.readouterr().err
+    assert "warning: this run trained on the object statistics sha256:" in err
+    assert "it resumes on builtin ($LASERNET_KITTI_STATS), whose scenes differ" in err
 
 
 def test_validation_rows_and_bf16_channels_last(tmp_path, monkeypatch, capsys):
