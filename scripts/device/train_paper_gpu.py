@@ -7,7 +7,8 @@ first, so that they are not timed as training), the training (``lasernet train -
 left, less :data:`FINAL_S` for the last validation and the files), so the device call's ``timeout_s`` only
 needs a little more than ``--minutes``. It leaves in ``--out`` what comes back: ``last.pt`` (weights,
 optimizer and scheduler state, so the run resumes anywhere), ``metrics.csv``, ``config.toml`` and
-``summary.json`` (the GPU, steps, it/s, the last losses and validation AP, on sim-dev as the config says:
+``summary.json`` (the GPU, steps, the training's steps a second (metrics.csv's median; ``wall_steps_per_s``
+counts the set-up and validation too), the last losses and validation AP, on sim-dev as the config says:
 sim-val is left for the model card). Nothing else is written there: the device tool
 returns at most 8 files of 16 MiB each, and a paper-size checkpoint with Adam's moments is ≈ 16 MB, so the
 periodic ``step_N.pt`` checkpoints are switched off; ``last.pt`` is still rewritten every 500 steps
@@ -31,10 +32,11 @@ names ``.device-data``) and a ``timeout_s`` a minute above ``--minutes``, e.g.::
 (add ``--set 'loss.class_weights=[1,1,5,13]'`` to weight the focal loss per class as the shipped model's
 last fine-tunes did: without it the simulator's pedestrians and bikes, 1/26 and 1/181 of the vehicles'
 pixels, were not learnt on CPU; BENCHMARKS.md "Class weights"), and continue a returned run later with
-``--resume-from PATH/last.pt`` (same config and the same ``--set`` items: a resume refuses another loss;
-the step count and the learning-rate schedule go on where they stopped; the returned ``config.toml`` names
-the device's cuda, ``--out`` and workers, so a CPU ``lasernet train --resume`` of it takes ``--device cpu
---out DIR``). ``--device cpu --minutes 0.2 --set ...`` smoke-tests it here.
+``--resume-from PATH/last.pt`` (same config, the same ``--set`` items and the same statistics, by
+``--kitti-stats`` or ``LASERNET_KITTI_STATS``, else a warning says the scenes differ; a resume refuses
+another loss; the step count and the learning-rate schedule go on where they stopped; the returned
+``config.toml`` names the device's cuda, ``--out`` and workers, so a CPU ``lasernet train --resume`` of it
+takes ``--device cpu --out DIR``). ``--device cpu --minutes 0.2 --set ...`` smoke-tests it here.
 """
 
 from __future__ import annotations
@@ -42,9 +44,11 @@ from __future__ import annotations
 import argparse
 import csv
 import json
+import math
 import os
 import platform
 import shutil
+import statistics
 import sys
 import time
 from pathlib import Path
@@ -67,6 +71,20 @@ SHM_BYTES = 2 << 30
 RETURN_LIMIT_BYTES = 16 << 20
 
 
+def _minutes(text: str) -> float:
+    value = float(text)
+    if not (math.isfinite(value) and value > 0):
+        raise argparse.ArgumentTypeError(f"must be a number of minutes > 0, got {text}")
+    return value
+
+
+def _fail(message: str) -> int:
+    """One line on stderr and exit status 2: a refusal before (or instead of) the run, never a traceback
+    that costs a lease its start."""
+    print(f"train_paper_gpu: error: {message}", file=sys.stderr)
+    return 2
+
+
 def main(argv: list[str] | None = None) -> int:
     started = time.perf_counter()
     parser = argparse.ArgumentParser(description=" ".join(__doc__.split("\n\n")[0].split()))
@@ -75,7 +93,7 @@ def main(argv: list[str] | None = None) -> int:
     )
     parser.add_argument(
         "--minutes",
-        type=float,
+        type=_minutes,
         default=7.0,
         help="the whole run's time, set-up and last validation included (default 7)",
     )
@@ -93,6 +111,8 @@ def main(argv: list[str] | None = None) -> int:
     )
     add_override_argument(parser)
     args = parser.parse_args(argv)
+    if args.resume_from is not None and not args.resume_from.is_file():
+        parser.error(f"--resume-from {args.resume_from} is not a file")
     if args.kitti_stats is not None:
         if not args.kitti_stats.is_file():
             parser.error(f"--kitti-stats {args.kitti_stats} is not a file")
@@ -103,8 +123,9 @@ def main(argv: list[str] | None = None) -> int:
 
     import torch
 
-    from model_export.train import TrainError, train
+    from model_export.train import train
     from model_export.train_config import load_train_config
+    from service.errors import LaserNetError
 
     if args.device == "cuda" and not torch.cuda.is_available():
         print("no CUDA device visible to torch; pass --device cpu to smoke-test on CPU", file=sys.stderr)
@@ -144,16 +165,22 @@ def main(argv: list[str] | None = None) -> int:
     run = args.out / "run"
     resume = args.resume_from is not None
     start = 0
-    if resume:
-        from model_export.checkpoint import load_checkpoint
+    # the config and the checkpoint are read before anything is written: a bad --set is one line, and
+    # leaves no run folder behind
+    try:
+        config = load_train_config(args.config, [*overrides, f"out={str(run)!r}"])
+        if resume:
+            from model_export.checkpoint import load_checkpoint
 
+            start = load_checkpoint(args.resume_from)[1].step
+    except (LaserNetError, ValueError, OSError) as exc:
+        return _fail(str(exc))
+    if resume:
         run.mkdir(parents=True, exist_ok=True)
         shutil.copyfile(args.resume_from, run / "last.pt")
-        start = load_checkpoint(run / "last.pt")[1].step
         earlier = args.resume_from.with_name("metrics.csv")
         if earlier.is_file():
             shutil.copyfile(earlier, run / "metrics.csv")
-    config = load_train_config(args.config, [*overrides, f"out={str(run)!r}"])
     gpu = torch.cuda.get_device_name(0) if args.device == "cuda" else platform.processor() or "cpu"
     print(
         f"training {args.config.name} on {gpu} for {args.minutes} min, {workers} simulator workers",
@@ -164,18 +191,20 @@ def main(argv: list[str] | None = None) -> int:
 
     # The validation frames first (a bare machine simulates them: a minute or so), so that the training's
     # limit below is what is left of --minutes after them.
-    spec = image_spec(config.data, config.network.class_names)
-    load_validation_set(spec, config.validation.frames, config.validation.split)
-    if config.validation.sides:
-        load_side_validation_set(spec, config.validation.frames, config.validation.split)
+    try:
+        spec = image_spec(config.data, config.network.class_names)
+        load_validation_set(spec, config.validation.frames, config.validation.split)
+        if config.validation.sides:
+            load_side_validation_set(spec, config.validation.frames, config.validation.split)
+    except LaserNetError as exc:
+        return _fail(str(exc))
     began = time.perf_counter()
     left = 60.0 * args.minutes - (began - started) - FINAL_S
     print(f"set-up took {began - started:.0f} s; training for {max(left, 0.0):.0f} s", flush=True)
     try:
         result = train(config, resume=resume, progress=False, time_limit_s=max(left, 1e-6))
-    except TrainError as exc:
-        print(f"training failed: {exc}", file=sys.stderr)
-        return 2
+    except LaserNetError as exc:
+        return _fail(f"training failed: {exc}")
     elapsed = time.perf_counter() - began
     # What comes back: the run's files one level up, nothing nested deeper than the tool returns.
     for name in ("last.pt", "metrics.csv", "config.toml"):
@@ -188,15 +217,15 @@ def main(argv: list[str] | None = None) -> int:
         )
     shutil.rmtree(run, ignore_errors=True)
     with (args.out / "metrics.csv").open(newline="", encoding="utf-8") as handle:
-        val_rows = [
-            {
-                k: v
-                for k, v in row.items()
-                if k.startswith("ap40_") or k in ("step", "val_split", "val_frames")
-            }
-            for row in csv.DictReader(handle)
-            if row["phase"] == "val"
-        ]
+        rows = list(csv.DictReader(handle))
+    val_rows = [
+        {k: v for k, v in row.items() if k.startswith("ap40_") or k in ("step", "val_split", "val_frames")}
+        for row in rows
+        if row["phase"] == "val"
+    ]
+    # the training's own rate, from this run's rows: the wall time also holds train()'s set-up, the
+    # checkpoints and the last validation (a CPU smoke run: 0.12 steps/s of wall time, 2.0 training)
+    rates = [float(r["it_per_s"]) for r in rows if r["phase"] == "train" and int(r["step"]) > start]
     summary = {
         "device": gpu,
         "setup_s": round(began - started, 1),
@@ -205,7 +234,8 @@ def main(argv: list[str] | None = None) -> int:
         "step": result.step,
         "steps_this_run": result.step - start,
         "minutes": round(elapsed / 60, 2),
-        "steps_per_s": round((result.step - start) / elapsed, 3),
+        "steps_per_s": round(statistics.median(rates), 3) if rates else None,
+        "wall_steps_per_s": round((result.step - start) / elapsed, 3),
         "last_losses": result.last_losses,
         "validation": val_rows[-1] if val_rows else None,
         "workers": workers,

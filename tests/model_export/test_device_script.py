@@ -50,6 +50,8 @@ def test_a_cpu_smoke_run_leaves_the_returned_files_and_resumes_from_them(tmp_pat
     assert summary["setup_s"] > 0 and "set-up took" in done.stdout and "training for 0 s" in done.stdout
     assert summary["validation"]["ap40_pedestrian_mirrored"] != ""  # validated on the mirrored frames too
     assert summary["validation"]["ap40_vehicle_sides"] != ""  # and on the side quarters surround shows
+    # the training's own rate (metrics.csv's), not the wall time's, which holds the set-up and validation
+    assert summary["steps_per_s"] > summary["wall_steps_per_s"] > 0
     second = tmp_path / "second"
     args = ["--device", "cpu", "--minutes", "1e-9", "--workers", "0", "--out", str(second)]
     done = _run(tmp_path, *args, "--resume-from", str(first / "last.pt"))
@@ -65,4 +67,24 @@ def test_no_gpu_is_a_clear_exit_2(tmp_path: Path) -> None:
         pytest.skip("this machine has a GPU")
     done = _run(tmp_path, "--out", str(tmp_path / "out"))
     assert done.returncode == 2 and "no CUDA device" in done.stderr
+    assert not (tmp_path / "out").exists()
+
+
+@pytest.mark.parametrize(
+    ("args", "message"),
+    [
+        (("--set", "data.turns=1.5"), "data.turns is a share of the frames"),
+        (("--set", "bogus=1"), "bogus"),
+        (("--resume-from", "nope/last.pt"), "--resume-from nope/last.pt is not a file"),
+        (("--minutes", "nan"), "must be a number of minutes > 0, got nan"),
+    ],
+)
+def test_a_bad_argument_is_one_line_and_exit_2_before_anything_is_written(
+    tmp_path: Path, args: tuple[str, ...], message: str
+) -> None:
+    """On a lease of minutes a traceback after the set-up, or one that left an empty run folder, cost a
+    start: a bad --set (a ConfigError), a missing checkpoint, a time that is no number."""
+    done = _run(tmp_path, "--device", "cpu", "--workers", "0", "--out", str(tmp_path / "out"), *args)
+    assert done.returncode == 2, done.stderr
+    assert "Traceback" not in done.stderr and message in done.stderr
     assert not (tmp_path / "out").exists()
