@@ -54,7 +54,7 @@ from model_export.data.kitti import KittiDataset
 from model_export.evaluation import EvalConfig, FrameDetections, GroundTruth, evaluate, in_region
 from model_export.export import export_onnx
 from model_export.train_cli import add_override_argument
-from model_export.train_config import format_override, load_train_config
+from model_export.train_config import ConfigError, format_override, load_train_config
 from service.boxes import corners_to_boxes, rotated_iou_bev_paired, wrap_angle
 from service.detector import Detector
 from service.postprocess import NmsMode
@@ -409,7 +409,12 @@ def main(argv: list[str] | None = None) -> int:
 
     from model_export.dataset import image_spec
 
-    shared = load_train_config(args.config, args.overrides)
+    # as each variant's run reads it: with the trunk, whose absence --set freeze_trunk=true refuses
+    trunk = [] if args.trunk is None else [f"init_trunk_from={str(args.trunk.resolve())!r}"]
+    try:
+        shared = load_train_config(args.config, [*args.overrides, *trunk])
+    except ConfigError as exc:
+        parser.error(str(exc))
     args.lasers = image_spec(shared.data, shared.network.class_names).sensor.num_lasers
     # the data checked before hours of training (a folder without labels scored every detection false)
     dataset, frame_ids = labelled_dataset(parser, args.data, args.frames)

@@ -223,3 +223,27 @@ def test_every_variant_trains_with_the_trunk_runs_loss_unless_told_otherwise(abl
     extra = {"train_config": config_to_dict(TrainConfig(loss=run_loss))}
     save_checkpoint(made / "last.pt", tiny_model(), step=10, sensor=None, extra=extra)
     assert trained_loss(inherited) == run_loss
+
+
+def test_the_documented_command_with_a_frozen_trunk_gets_past_its_config(ablation, monkeypatch, tmp_path):
+    """BENCHMARKS.md's command (--trunk with --set freeze_trunk=true) read the shared config without the
+    trunk each variant gets, and stopped at once with freeze_trunk's ConfigError traceback."""
+    from model_export.checkpoint import save_checkpoint
+    from tests.model_fixtures import tiny_model
+
+    trunk = tmp_path / "trunk.pt"
+    save_checkpoint(trunk, tiny_model(), step=10, sensor=None)
+
+    class Reached(Exception):
+        pass
+
+    def reached(*args, **kwargs):
+        raise Reached
+
+    monkeypatch.setattr(ablation, "labelled_dataset", reached)  # the step after the config's
+    argv = ["--trunk", str(trunk), "--steps", "1", "--out", str(tmp_path / "runs")]
+    with pytest.raises(Reached):
+        ablation.main([*argv, "--set", "freeze_trunk=true", "--set", "precision=fp32"])
+    with pytest.raises(SystemExit) as info:  # a config error is a usage error, not a traceback
+        ablation.main([*argv, "--set", "data.turns=2"])
+    assert info.value.code == 2
