@@ -5,7 +5,9 @@ head however slowly it comes: two clients each sending a 100 MiB header line too
 155 to 451 MiB resident, held until they closed their connections, and a client sending a byte now and
 then held its connection for good (measured 2026-12-25 on the 2-core VM; 155 MiB throughout with these
 limits). The body limits (``max_body_bytes``, ``max_uploads``, ``request_timeout_s``)
-apply only once the head is complete and the app runs. :func:`bounded_httptools` makes uvicorn's protocol
+apply only once the head is complete and the app runs. A chunked body's trailer fields, after its last
+chunk, are headers that httptools keeps the same way (four clients took it from 156 to 529 MiB and held
+the event loop for seconds): they count against ``max_head_bytes`` too (431, connection closed). :func:`bounded_httptools` makes uvicorn's protocol
 refuse a head longer than ``max_head_bytes`` (431, connection closed) or slower than ``head_timeout_s``
 (408, connection closed; a connection that sends nothing in that time is closed without an answer).
 Its refusals and uvicorn's own per-request warnings (a request line httptools cannot parse, answered 400; an
@@ -159,6 +161,11 @@ def bounded_httptools(max_head_bytes: int, head_timeout_s: float) -> type[asynci
         _in_head = False
         _head_bytes = 0
         _head_timer: _HeadTimer | None = None
+        # between a head's end and its message's end: the body section, whose reads that carry no body
+        # byte (chunk framing, the trailer fields after the last chunk) are counted as a head's are
+        _in_body = False
+        _body_seen = False
+        _framing_bytes = 0
 
         def connection_made(self, transport: asyncio.Transport) -> None:  # type: ignore[override]
             super().connection_made(transport)
@@ -181,7 +188,16 @@ def bounded_httptools(max_head_bytes: int, head_timeout_s: float) -> type[asynci
 
         def on_headers_complete(self) -> None:
             self._end_head()
+            self._in_body, self._framing_bytes = True, 0
             super().on_headers_complete()
+
+        def on_body(self, body: bytes) -> None:
+            self._body_seen = True
+            super().on_body(body)
+
+        def on_message_complete(self) -> None:
+            self._in_body = False
+            super().on_message_complete()
 
         def data_received(self, data: bytes) -> None:
             timer = self._head_timer
@@ -189,7 +205,8 @@ def bounded_httptools(max_head_bytes: int, head_timeout_s: float) -> type[asynci
                 # the first byte of the connection's first head: it had head_timeout_s to begin, and the
                 # head has head_timeout_s from here (it was timed from the connection's start)
                 self._begin_head(seen=True)
-            was_in_head = self._in_head
+            was_in_head, was_in_body = self._in_head, self._in_body
+            self._body_seen = False
             super().data_received(data)
             # A chunk counts when all of it was head: it began in one and the head did not end in it (the
             # part of a chunk that begins a head is not counted: a head is refused at most one socket
@@ -200,6 +217,16 @@ def bounded_httptools(max_head_bytes: int, head_timeout_s: float) -> type[asynci
                     self._end_head()
                     if timer is not None:
                         timer.refuse(431, f"the request line and headers exceed {max_head_bytes} bytes")
+            # Trailer fields are headers too, which httptools keeps in memory however long, as a head's:
+            # reads of a body section that bring no body byte count up to the same bound (a read with
+            # body bytes starts the count again, so chunk framing between chunks never adds up).
+            elif was_in_body and self._in_body:
+                self._framing_bytes = 0 if self._body_seen else self._framing_bytes + len(data)
+                if self._framing_bytes > max_head_bytes and timer is not None:
+                    self._in_body = False
+                    timer.refuse(
+                        431, f"the chunked body's framing and trailer fields exceed {max_head_bytes} bytes"
+                    )
 
         def _begin_head(self, *, seen: bool) -> None:
             self._in_head, self._head_bytes = True, 0

@@ -204,6 +204,16 @@ def test_a_request_head_too_long_or_too_slow_is_refused_and_the_server_goes_on(
         assert answer.startswith(refusal), answer[:200]
         if parser == "httptools":
             assert b"exceed 4096 bytes" in answer
+        # a chunked body's trailer fields are headers too, kept in memory however long (httptools):
+        # bounded as a head is (h11 bounds them itself)
+        chunked = (
+            b"POST /v1/detect HTTP/1.1\r\nHost: x\r\nContent-Type: application/octet-stream\r\n"
+            b"Transfer-Encoding: chunked\r\n\r\n10\r\n" + bytes(16) + b"\r\n0\r\nX-Trailer: "
+        )
+        answer, seconds = _exchange(http_port, chunked + b"a" * (1 << 20) + b"\r\n\r\n")
+        if parser == "httptools":
+            assert answer.startswith(b"HTTP/1.1 431 ") and b"trailer fields exceed 4096 bytes" in answer
+        assert seconds < 5, answer[:200]
         answer, seconds = _exchange(http_port, head)  # and then nothing
         assert answer.startswith(b"HTTP/1.1 408 ") and b"within 1 s" in answer and seconds < 5
         # a connection may take the timeout to begin its first head, which then has the timeout from its
