@@ -6,8 +6,8 @@ head however slowly it comes: two clients each sending a 100 MiB header line too
 then held its connection for good (measured 2026-12-25 on the 2-core VM; 155 MiB throughout with these
 limits). The body limits (``max_body_bytes``, ``max_uploads``, ``request_timeout_s``)
 apply only once the head is complete and the app runs. A chunked body's trailer fields, after its last
-chunk, are headers that httptools keeps the same way (four clients took it from 156 to 529 MiB and held
-the event loop for seconds): they count against ``max_head_bytes`` too (431, connection closed). :func:`bounded_httptools` makes uvicorn's protocol
+chunk, are headers that httptools keeps the same way, however long, while they grow the event loop
+stalls on them: they count against ``max_head_bytes`` too (431, connection closed). :func:`bounded_httptools` makes uvicorn's protocol
 refuse a head longer than ``max_head_bytes`` (431, connection closed) or slower than ``head_timeout_s``
 (408, connection closed; a connection that sends nothing in that time is closed without an answer).
 Its refusals and uvicorn's own per-request warnings (a request line httptools cannot parse, answered 400; an
