@@ -148,7 +148,8 @@ class ServiceSettings(BaseSettings):
         ge=1,
         description="REST request bodies being received at once, apart from max_in_flight: a body is "
         "read whole before its detection takes a slot, so slow uploads never hold detection slots; beyond "
-        "it 503 at once. max_uploads × max_body_bytes bounds the memory of bodies on their way in",
+        "it 503 at once. max_uploads × max_body_bytes bounds the memory of bodies on their way in (a chunked "
+        "body, which declares no length, grows as it comes and may hold up to 1.6 × its bytes)",
     )
     request_timeout_s: float = _seconds(
         5.0,
