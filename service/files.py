@@ -20,8 +20,14 @@ __all__ = ["check_output_file", "check_output_folder", "input_file_problem", "re
 def replacing(path: str | os.PathLike[str]) -> Iterator[Path]:
     """A temporary path beside ``path`` (``NAME.tmp``) to write to: when the block ends normally it replaces
     ``path`` (``os.replace``, atomic within one file system); when it fails or is interrupted it is
-    removed and ``path`` stays as it was, so a reader never sees half a checkpoint or model."""
-    target = Path(path)
+    removed and ``path`` stays as it was, so a reader never sees half a checkpoint or model.
+
+    A link is followed: the file it names is replaced, the link stays. A device or a pipe (``/dev/stdout``,
+    ``/dev/null``) is written straight, no temporary: renaming a file over it replaced the node itself."""
+    target = Path(os.path.realpath(path)) if Path(path).is_symlink() else Path(path)
+    if _special(target):
+        yield target
+        return
     temporary = target.with_name(target.name + ".tmp")
     try:
         yield temporary
@@ -43,7 +49,11 @@ def check_output_file(
     target = Path(path)
     if target.is_dir():
         raise LaserNetError(f"{flag} {target} is a directory; name the file to write")
-    parent = target.parent
+    if _special(target):  # a device or a pipe: written straight (replacing), its folder's rights aside
+        if not os.access(target, os.W_OK):
+            raise LaserNetError(f"{flag} {target} is not writable")
+        return
+    parent = Path(os.path.realpath(target)).parent if target.is_symlink() else target.parent
     if not parent.is_dir():
         what = "is a file" if parent.exists() else "does not exist"
         raise LaserNetError(f"{flag} {target}: the folder {parent} {what}")
@@ -77,6 +87,15 @@ def check_output_folder(path: str | os.PathLike[str], flag: str) -> None:
         raise LaserNetError(f"{flag} {shown}: cannot make the folder {target.parent} ({reason})") from None
     if not _writable(target.parent):
         raise LaserNetError(f"{flag} {shown}: the folder {target.parent} is not writable")
+
+
+def _special(path: Path) -> bool:
+    """Whether ``path`` (links followed) is there and is neither a regular file nor a directory."""
+    try:
+        mode = path.stat().st_mode
+    except OSError:
+        return False
+    return not (stat.S_ISREG(mode) or stat.S_ISDIR(mode))
 
 
 def _writable(folder: Path) -> bool:

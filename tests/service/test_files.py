@@ -1,0 +1,64 @@
+"""service.files: outputs written through a link to the file it names, straight into a device or a pipe, and
+refused before any work when they cannot be written."""
+
+from __future__ import annotations
+
+import os
+import threading
+
+import pytest
+
+from service.errors import LaserNetError
+from service.files import check_output_file, replacing
+
+
+def test_a_link_is_followed_and_stays_a_link(tmp_path) -> None:
+    """The link was replaced by a file and the file it named kept its old bytes."""
+    real = tmp_path / "real" / "out.json"
+    real.parent.mkdir()
+    real.write_text("old")
+    link = tmp_path / "link.json"
+    link.symlink_to(real)
+    check_output_file(link, "--json")
+    with replacing(link) as temporary:
+        assert temporary.parent == real.parent  # beside the file it replaces: one file system
+        temporary.write_text("new")
+    assert link.is_symlink() and real.read_text() == "new"
+    assert sorted(p.name for p in real.parent.iterdir()) == ["out.json"]
+    dangling = tmp_path / "dangling.json"  # a link to a file not there yet: the file is made
+    dangling.symlink_to(tmp_path / "real" / "made.json")
+    with replacing(dangling) as temporary:
+        temporary.write_text("made")
+    assert dangling.is_symlink() and (tmp_path / "real" / "made.json").read_text() == "made"
+
+
+def test_a_device_or_a_pipe_is_written_straight(tmp_path) -> None:
+    """Renaming NAME.tmp over /dev/null replaced the device node with a regular file."""
+    check_output_file("/dev/null", "--json")
+    with replacing("/dev/null") as path:
+        assert str(path) == "/dev/null"
+        path.write_text("gone")
+    assert not os.path.isfile("/dev/null")
+    pipe = tmp_path / "pipe"
+    os.mkfifo(pipe)
+    got: list[bytes] = []
+    reader = threading.Thread(target=lambda: got.append(pipe.read_bytes()))
+    reader.start()
+    with replacing(pipe) as path:
+        path.write_bytes(b"through the pipe")
+    reader.join(10)
+    assert got == [b"through the pipe"] and not (tmp_path / "pipe.tmp").exists()
+
+
+def test_outputs_that_cannot_be_written_are_refused_before_any_work(tmp_path) -> None:
+    with pytest.raises(LaserNetError, match="is a directory"):
+        check_output_file(tmp_path, "--out")
+    with pytest.raises(LaserNetError, match="does not exist"):
+        check_output_file(tmp_path / "nope" / "x.json", "--out")
+    (tmp_path / "file").write_text("x")
+    with pytest.raises(LaserNetError, match="is a file"):
+        check_output_file(tmp_path / "file" / "x.json", "--out")
+    link = tmp_path / "to_nowhere.json"
+    link.symlink_to(tmp_path / "missing" / "x.json")  # the link's folder is there, its target's is not
+    with pytest.raises(LaserNetError, match="does not exist"):
+        check_output_file(link, "--out")
