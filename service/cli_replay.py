@@ -18,6 +18,7 @@ from typing import TYPE_CHECKING, Any
 
 from service.cli_args import add_sweep_options
 from service.errors import LaserNetError
+from service.files import input_file_problem
 
 if TYPE_CHECKING:
     from service.replay import ReplayConfig
@@ -165,12 +166,14 @@ def config_from_args(args: argparse.Namespace) -> ReplayConfig:
         if path is None:
             pem[name] = None
             continue
-        if not path.is_file():
-            raise LaserNetError(f"{flag} {path}: no such file")
+        problem = input_file_problem(path)
+        if problem is not None:
+            raise LaserNetError(f"{flag} {path} {problem}")
         pem[name] = path.read_bytes()
         # gRPC would log its own complaint and report the server as unreachable, never naming the file
         if b"-----BEGIN " not in pem[name]:
             raise LaserNetError(f"{flag} {path} is not a PEM file (it has no -----BEGIN line)")
+    _check_tls_files(args.ca, args.cert, args.key)
     return ReplayConfig(
         directory=args.directory,
         target=args.server,
@@ -273,3 +276,33 @@ def main(argv: Sequence[str] | None = None) -> int:
 
 if __name__ == "__main__":
     raise SystemExit(main())
+
+
+def _check_tls_files(ca: Path | None, cert: Path | None, key: Path | None) -> None:
+    """Load the CA certificates, and the client certificate with its key, as a TLS client would: a key
+    given as --ca, a key of another certificate or swapped files are named here by their flags. gRPC logged
+    its own lines and reported the server unreachable ("is lasernet serve running there?")."""
+    import ssl
+
+    context = ssl.SSLContext(ssl.PROTOCOL_TLS_CLIENT)
+    if ca is not None:
+        try:
+            context.load_verify_locations(cafile=ca)
+        except ssl.SSLError as exc:
+            raise LaserNetError(
+                f"--ca {ca} holds no CA certificate OpenSSL can load ({exc.reason or exc}): it names the "
+                "certificate(s) the server's is checked against"
+            ) from None
+    if cert is not None and key is not None:
+
+        def no_passphrase() -> bytes:
+            raise LaserNetError(f"--key {key} is encrypted (it asks for a passphrase); gRPC needs it plain")
+
+        try:
+            context.load_cert_chain(cert, key, password=no_passphrase)
+        except ssl.SSLError as exc:
+            raise LaserNetError(
+                f"--cert {cert} and --key {key} cannot be loaded as a certificate and its private key "
+                f"({exc.reason or exc}): check that each holds what its flag says and that the key is the "
+                "certificate's"
+            ) from None

@@ -40,6 +40,7 @@ from __future__ import annotations
 
 import collections
 import concurrent.futures
+import contextlib
 import itertools
 import json
 import numbers
@@ -138,6 +139,8 @@ def find_sweeps(directory: str | os.PathLike[str]) -> tuple[str, list[SweepFile]
     """
     root = Path(directory)
     if not root.is_dir():
+        if root.exists():
+            raise ReplayError(f"{root} is a file, not a folder: replay takes the folder of the sweeps")
         raise ReplayError(f"{root}: no such folder")
     for sub, name in ((root / "training" / "velodyne", "KITTI training/velodyne"), (root / "velodyne", "")):
         paths = sorted(p for p in sub.glob("*.bin") if p.is_file()) if sub.is_dir() else []
@@ -514,7 +517,8 @@ def run_replay(
     stop = threading.Event() if stop is None else stop  # one that is never set: a replay to its end
     layout, files = find_sweeps(config.directory)
     # before connecting: an --out that is one of the sweeps would be emptied before it was read
-    config.out.parent.mkdir(parents=True, exist_ok=True)
+    with contextlib.suppress(OSError):  # a folder it cannot make: check_output_file says why
+        config.out.parent.mkdir(parents=True, exist_ok=True)
     inputs = [path for f in files for path in (f.path, f.ring_path) if path is not None]
     check_output_file(config.out, "--out", inputs=inputs)
     # this run's file from its start: one stopped while connecting holds no earlier run's lines

@@ -31,6 +31,7 @@ from service.sweep import DEFAULT_MAX_POINTS, read_sweep
 from tests.service.grpc_helpers import (
     WAIT_S,
     GatedEngine,
+    make_certificates,
     reader_waiting_for_room,
     ready_engine,
     serving,
@@ -1113,7 +1114,8 @@ def test_bad_flags_are_one_line_errors(drive: Path, tmp_path: Path, capsys, monk
                          (["--progress-every", "0"], "--progress-every"),
                          (["--connect-timeout", "2e9"], "--connect-timeout must be a number of seconds in"),
                          (["--ca", str(not_pem)], f"--ca {not_pem} is not a PEM file"),
-                         (["--ca", str(tmp_path / "missing.pem")], "no such file"),
+                         (["--ca", str(tmp_path / "missing.pem")], "missing.pem does not exist"),
+                         (["--ca", str(tmp_path)], "is a directory, not a file"),
                          (["--min-scores", "vehicle=1"], "--min-scores: 'vehicle=1' is not CLASS:SCORE"),
                          (["--min-scores", "bike:-1"], "the floor of 'bike' must be"),
                          (["--server", "http://127.0.0.1:8000"], "takes the gRPC address"),
@@ -1126,6 +1128,28 @@ def test_bad_flags_are_one_line_errors(drive: Path, tmp_path: Path, capsys, monk
         assert cli_replay.main([*base, *extra]) == 2
         err = capsys.readouterr().err
         assert words in err and len(err.strip().splitlines()) == 1 and "Traceback" not in err, err
+    # TLS material that does not hold what its flag says, named by the flag (gRPC reported the server
+    # unreachable: "is lasernet serve running there?")
+    certs = make_certificates(tmp_path)
+    for extra, words in (
+        (["--ca", str(certs.client_key)], f"--ca {certs.client_key} holds no CA certificate"),
+        (
+            ["--cert", str(certs.client_cert), "--key", str(certs.server_key)],
+            "cannot be loaded as a certificate",
+        ),
+        (
+            ["--cert", str(certs.client_key), "--key", str(certs.client_cert)],
+            "cannot be loaded as a certificate",
+        ),
+    ):
+        assert cli_replay.main([*base, *extra]) == 2
+        err = capsys.readouterr().err
+        assert words in err and len(err.strip().splitlines()) == 1 and "Traceback" not in err, err
+    # a file given as the folder, and an --out in a folder that is a file: each says what it is
+    assert cli_replay.main([str(certs.ca), *base[1:]]) == 2
+    assert f"{certs.ca} is a file, not a folder" in capsys.readouterr().err
+    assert cli_replay.main([*base[:-1], str(certs.ca / "x.jsonl")]) == 2
+    assert f"the folder {certs.ca} is a file" in capsys.readouterr().err
     with pytest.raises(SystemExit) as exited:  # argparse's own error, status 2
         cli_replay.main([*base, "--intensity-scale", "0"])
     assert exited.value.code == 2 and "--intensity-scale" in capsys.readouterr().err
