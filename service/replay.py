@@ -584,10 +584,21 @@ def run_replay(
                 f"{config.connect_timeout_s:g} s ({exc.details}): its model is still loading (a longer "
                 "--connect-timeout), or failed to load (its log says why)"
             ) from None
+        if "CERTIFICATE_VERIFY_FAILED" in exc.details:
+            # it answered TLS with a certificate this client does not trust: reachable, the port right
+            raise ReplayError(
+                f"the server at {config.target} presents a certificate this client does not trust "
+                f"({exc.details}): give its CA with --ca FILE (a self-signed server's own certificate)"
+            ) from None
         raise ReplayError(
             f"cannot reach the LaserNet server at {config.target} within {config.connect_timeout_s:g} s "
             f"({exc.details}); is `lasernet serve` running there, at its gRPC port?"
             + (" If it serves TLS, add --tls (or --ca FILE)." if plaintext else "")
+            + (
+                " If it asks for a client certificate (mutual TLS), add --cert FILE --key FILE."
+                if not plaintext and config.client_certificate is None
+                else ""
+            )
         ) from None
 
     start = time.monotonic()

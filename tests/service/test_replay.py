@@ -874,6 +874,34 @@ def test_a_server_whose_model_is_not_ready_is_said_to_answer_not_to_be_unreachab
     assert "cannot reach" not in line and "--tls" not in line
 
 
+def test_a_tls_server_it_cannot_trust_or_that_wants_a_client_certificate_is_said_so(
+    detector: Detector, drive: Path, tmp_path: Path, capsys
+) -> None:
+    """--tls against a server whose certificate the system roots do not hold said "cannot reach … is
+    lasernet serve running there?", the port and the server being right; a mutual-TLS server refusing
+    a replay without --cert likewise, without a word about the certificate."""
+    certs = make_certificates(tmp_path)
+    engine = ready_engine(
+        detector, tls_cert_file=certs.server_cert, tls_key_file=certs.server_key, grpc_client_ca_file=certs.ca
+    )
+    with serving(engine) as server:
+        argv = [
+            str(drive),
+            "--server",
+            target(server),
+            "--connect-timeout",
+            "1",
+            "--out",
+            str(tmp_path / "x"),
+        ]
+        assert cli_replay.main([*argv, "--tls"]) == 2
+        (line,) = capsys.readouterr().err.strip().splitlines()
+        assert "presents a certificate this client does not trust" in line and "--ca FILE" in line, line
+        assert cli_replay.main([*argv, "--ca", str(certs.ca)]) == 2
+        (line,) = capsys.readouterr().err.strip().splitlines()
+        assert "cannot reach" in line and "add --cert FILE --key FILE" in line, line
+
+
 def test_a_refused_api_key_ends_the_replay_instead_of_reconnecting(
     detector: Detector, drive: Path, tmp_path: Path, capsys, monkeypatch: pytest.MonkeyPatch
 ) -> None:
