@@ -1,18 +1,17 @@
 """Limits on a REST request's head (its request line and headers), which uvicorn's httptools protocol lacks.
 
 httptools (llhttp) keeps a header line that has not ended in memory, however long, and uvicorn waits for a
-head however slowly it comes: two clients each sending a 100 MiB header line took ``lasernet serve`` from
-155 to 451 MiB resident, held until they closed their connections, and a client sending a byte now and
-then held its connection for good (measured 2026-12-25 on the 2-core VM; 155 MiB throughout with these
-limits). The body limits (``max_body_bytes``, ``max_uploads``, ``request_timeout_s``)
-apply only once the head is complete and the app runs. A chunked body's trailer fields, after its last
-chunk, are headers that httptools keeps the same way, however long, while they grow the event loop
-stalls on them: they count against ``max_head_bytes`` too (431, connection closed). :func:`bounded_httptools` makes uvicorn's protocol
-refuse a head longer than ``max_head_bytes`` (431, connection closed) or slower than ``head_timeout_s``
-(408, connection closed; a connection that sends nothing in that time is closed without an answer).
-Its refusals and uvicorn's own per-request warnings (a request line httptools cannot parse, answered 400; an
-upgrade it does not support) are logged with the peer, within one budget of 20 lines a minute: any client can
-cause them at will.
+head however slowly it comes: two clients each sending a 100 MiB header line took ``lasernet serve`` from 155
+to 451 MiB resident, held until they closed their connections, and a client sending a byte now and then held
+its connection for good (measured 2026-12-25 on the 2-core VM; 155 MiB throughout with these limits). The body
+limits (``max_body_bytes``, ``max_uploads``, ``request_timeout_s``) apply only once the head is complete and
+the app runs. A chunked body's trailer fields, after its last chunk, are headers that httptools keeps the same
+way, however long, while they grow the event loop stalls on them: they count against ``max_head_bytes`` too
+(431, connection closed). :func:`bounded_httptools` makes uvicorn's protocol refuse a head longer than
+``max_head_bytes`` (431, connection closed) or slower than ``head_timeout_s`` (408, connection closed; a
+connection that sends nothing in that time is closed without an answer). Its refusals and uvicorn's own
+per-request warnings (a request line httptools cannot parse, answered 400; an upgrade it does not support) are
+logged with the peer, within one budget of 20 lines a minute: any client can cause them at will.
 
 h11, the pure-Python parser (``http_parser = "h11"``), bounds the head's size itself
 (``h11_max_incomplete_event_size``, which :class:`service.server.ServiceProcess` sets to the same

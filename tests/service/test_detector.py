@@ -264,7 +264,9 @@ def test_settings_defaults_and_validation(model_path: Path) -> None:
         DetectorSettings(inter_op_threads=None)  # type: ignore[arg-type]
     # past threading.Timer's bound the timer failed in its thread, unseen, and the load had no timeout
     for timeout in (1e10, math.inf, math.nan, 0):
-        with pytest.raises(ValueError, match="warmup_timeout_s must be a positive number of seconds, at most"):
+        with pytest.raises(
+            ValueError, match="warmup_timeout_s must be a positive number of seconds, at most"
+        ):
             DetectorSettings(warmup_timeout_s=timeout)
     assert DetectorSettings(warmup_timeout_s=86_400).warmup_timeout_s == 86_400
     # CUDA is asked for but absent here: the CPU provider carries on.
