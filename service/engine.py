@@ -625,10 +625,8 @@ class DetectionEngine:
         finally:
             with self._lock:
                 del self._running[token]
+        # the answer's detections are counted by the transport once it is the client's (observe_answer)
         self.metrics.observe_timings(result.timings, queue_ms)
-        self.metrics.observe_detections(d.label for d in result.detections)
-        if result.truncated:
-            self.metrics.truncated.inc()
         return result
 
     def model_info(self) -> dict[str, Any]:

@@ -745,9 +745,10 @@ class _DetectorServicer(pb_grpc.DetectorServicer):
         else:
             # Detection runs to its end once started; a client that went away meanwhile (its deadline
             # passed, or it cancelled) never sees this answer and is counted as what it saw.
-            self._answered(
-                "Detect", who, self._unseen_outcome(context) or "ok", arrival, request.frame_id[:MAX_FRAME_ID]
-            )
+            outcome = self._unseen_outcome(context) or "ok"
+            self._answered("Detect", who, outcome, arrival, request.frame_id[:MAX_FRAME_ID])
+            if outcome == "ok":
+                self._observe_answer(response)
             return response
         seen = self._unseen_outcome(context) or outcome
         # cut as StreamDetect's: the id may be what was refused (7 MB of it was one debug line)
@@ -898,11 +899,16 @@ class _DetectorServicer(pb_grpc.DetectorServicer):
                 gone = self._unseen_outcome(context)
                 if outcome is not None:  # None: a dropped frame's tombstone, counted when it was dropped
                     self._answered("StreamDetect", peer, gone or outcome, frame.arrival, frame.frame_id)
+                if outcome == "ok" and not gone:
+                    self._observe_answer(response)
                 if gone:
                     return  # cancelled while the frame ran: nobody to answer, the call given back now
                 yield response
         finally:
             release()
+
+    def _observe_answer(self, response: pb.DetectResponse) -> None:
+        self._metrics.observe_answer((d.label for d in response.detections), response.truncated)
 
     def _on_drop(self, who: str, frame_id: str) -> None:
         self._metrics.dropped.inc()

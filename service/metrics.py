@@ -38,8 +38,9 @@ Names follow Prometheus conventions (base units: seconds, bytes; ``_total`` coun
   waiting is sending faster than the server detects: under the "queue" policy its sender is being held
   back, under "drop-oldest" its frames are being dropped.
 - ``lasernet_detections_total{class_name}``: detections answered, by class, after every score floor (a
-  request's own ``min_scores`` included): a class vanishing from the answers shows here.
-- ``lasernet_truncated_answers_total``: answers whose post-processing stopped at the model's
+  request's own ``min_scores`` included): a class vanishing from the answers shows here. Counted with the
+  request's ``ok``: a detection whose client had gone (its deadline passed, it cancelled) answered nobody.
+- ``lasernet_truncated_answers_total``: OK answers whose post-processing stopped at the model's
   ``max_detections`` (the list full, and more might have passed): over the OK requests, how often the
   cap, not the model, decides what is answered.
 - ``lasernet_model_info{name, version, precision}``: 1 for the loaded model.
@@ -256,11 +257,15 @@ class ServiceMetrics:
             "Answers whose post-processing stopped at the model's max_detections.", registry=r,
         )  # fmt: skip
 
-    def observe_detections(self, labels: Iterable[str]) -> None:
-        """Count one answer's detections by class: per class, boxes a sweep is this rate over the OK
-        requests' (with score floors set, a watch on what the model finds, e.g. after a sensor change)."""
+    def observe_answer(self, labels: Iterable[str], truncated: bool) -> None:
+        """Count one OK answer's detections by class, and whether its list stopped at max_detections: per
+        class, boxes a sweep is this rate over the OK requests' (with score floors set, a watch on what the
+        model finds, e.g. after a sensor change). The transports call it once the answer is the client's:
+        a detection whose client had gone (its deadline passed, it cancelled) is not an answer."""
         for name, count in collections.Counter(labels).items():
             self.detections.labels(name).inc(count)
+        if truncated:
+            self.truncated.inc()
 
     def observe_request(self, transport: str, method: str, outcome: str, seconds: float | None) -> None:
         """Count one request (or stream frame); ``seconds`` is its server-side wall time (None: not timed)."""

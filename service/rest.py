@@ -611,7 +611,11 @@ class _CountedRoute(_Route):
                 )  # fmt: skip
             finally:
                 seconds = time.monotonic() - arrival
-                _engine_of(request).metrics.observe_request("rest", method, outcome, seconds)
+                metrics = _engine_of(request).metrics
+                metrics.observe_request("rest", method, outcome, seconds)
+                answered = getattr(request.state, "result", None)
+                if outcome == "ok" and answered is not None:  # its detections, once they are the client's
+                    metrics.observe_answer((d.label for d in answered.detections), answered.truncated)
                 if log.isEnabledFor(logging.DEBUG):
                     # uvicorn's access line has no request id: this line is the one that joins an answer
                     # to the client's X-Request-ID
@@ -925,6 +929,7 @@ async def detect(request: Request, engine: Engine) -> Response:
                 decoded.sweep, ring_method=params.ring_method, decode_ms=decoded.decode_ms,
                 deadline=deadline, queue_ms=queue_ms, min_scores=floors,
             )  # fmt: skip
+            request.state.result = result  # counted by _CountedRoute once the answer is ok
             if params.output == "png":
                 return _topview(engine, decoded.sweep.points, result.detections), "image/png"
             frame_id = decoded.frame_id if params.frame_id is None else params.frame_id

@@ -484,8 +484,11 @@ def test_detect_equals_the_detector_and_records_metrics(engine, kitti_bins):
     assert 'lasernet_stage_duration_seconds_count{stage="network"}' in text
     assert 'lasernet_stage_duration_seconds_count{stage="queue"}' in text
     assert "lasernet_points_per_sweep_count" in text
-    # detections by class: this answer's, counted once (against the count before it: the engine is shared)
+    # detections by class: counted by the transport once the answer is the client's, not by detect (a
+    # client gone meanwhile received none); then this answer's, once (the engine is shared)
     assert result.detections, "the tiny model must find something in a real sweep, or this check is void"
+    assert {name: detections_total(engine, name) for name in before} == before
+    engine.metrics.observe_answer((d.label for d in result.detections), result.truncated)
     for name in engine.detector.metadata.class_names:
         expected = sum(d.label == name for d in result.detections)
         assert detections_total(engine, name) - before[name] == expected, name

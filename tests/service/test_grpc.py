@@ -4,6 +4,7 @@ reflection, API keys, TLS / mTLS, graceful stop."""
 
 from __future__ import annotations
 
+import collections
 import dataclasses
 import json
 import logging
@@ -380,6 +381,20 @@ def test_max_body_bytes_is_rests_limit_and_never_refuses_a_grpc_message(
         assert [a.status for a in answers] == [pb.FRAME_STATUS_OK]
 
 
+def detections_counted(engine: DetectionEngine) -> collections.Counter[str]:
+    """lasernet_detections_total by class."""
+    sample = engine.metrics.registry.get_sample_value
+    return (
+        collections.Counter(
+            {
+                n: int(sample("lasernet_detections_total", {"class_name": n}) or 0)
+                for n in engine.detector.metadata.class_names
+            }
+        )
+        + collections.Counter()
+    )
+
+
 def test_a_detect_whose_client_deadline_passed_while_it_ran_counts_as_deadline_exceeded(
     detector: Detector, points: bytes
 ) -> None:
@@ -394,12 +409,15 @@ def test_a_detect_whose_client_deadline_passed_while_it_ran_counts_as_deadline_e
         with pytest.raises(grpc.RpcError) as info:
             late.result(timeout=WAIT_S)
         assert info.value.code() is grpc.StatusCode.DEADLINE_EXCEEDED
-        assert stub.Detect(pb.DetectRequest(points=points), timeout=WAIT_S).status == pb.FRAME_STATUS_OK
+        ok = stub.Detect(pb.DetectRequest(points=points), timeout=WAIT_S)
+        assert ok.status == pb.FRAME_STATUS_OK and ok.detections
+        answered = collections.Counter(d.label for d in ok.detections)
         deadline = time.monotonic() + WAIT_S
         while requests_total(engine, "Detect", "deadline_exceeded") == 0 and time.monotonic() < deadline:
             time.sleep(0.01)  # the held call counts once its detection returns, after the client gave up
     assert requests_total(engine, "Detect", "deadline_exceeded") == 1
     assert requests_total(engine, "Detect", "ok") == 1
+    assert detections_counted(engine) == answered  # the OK answer's alone: the late one reached nobody
 
 
 def test_a_detect_whose_client_cancelled_while_it_ran_counts_as_cancelled_not_ok(

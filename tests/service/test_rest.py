@@ -747,6 +747,8 @@ def test_a_client_gone_during_its_detection_counts_as_cancelled_not_ok(
         samples = _once_counted(url, "cancelled")
         assert requests_count(samples, "cancelled") == 1
         assert requests_count(samples, "ok") == 0
+        # nor its detections: they reached nobody
+        assert not any(name == "lasernet_detections_total" and value for (name, _), value in samples.items())
         assert_serves(url, small_bytes)  # and a client that stays is ok
         assert requests_count(metric_samples(url), "ok") == 1
 
