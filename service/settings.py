@@ -127,7 +127,8 @@ class ServiceSettings(BaseSettings):
     http_head_timeout_s: float = _seconds(
         10.0,
         "a REST request's request line and headers must arrive within this many seconds of its first byte "
-        "(408 and the connection is closed), and a new connection must send its first request within it",
+        "(408 and the connection is closed), and a new connection must send its first request within it "
+        "(over TLS, counted from the end of the handshake, which has the event loop's own 60 s)",
         positive=True,
     )
     grpc_max_message_bytes: int = Field(
