@@ -412,9 +412,17 @@ class _StreamQueue:
         with self._cond:
             if self._sealed:
                 return False
+            # A frame held here while the queue is full was received and waits as a queued one does: the
+            # waiting gauge counts it, and a close (the client gone) counts it discarded with the queue's.
+            held = not self._closed and self._must_wait()
+            if held:
+                self._on_waiting(1)
             while not self._closed and not self._sealed and self._must_wait():
                 self._cond.wait()
             if self._closed:
+                if held:
+                    self._on_waiting(-1)
+                    self._on_discard(1)
                 return False
             # drop-oldest with room for a tombstone; a sealed queue takes its last frame without a drop
             dropped = not self._sealed and len(self._entries) - self._tombstones >= self._size
@@ -424,7 +432,9 @@ class _StreamQueue:
                 self._entries[self._tombstones] = _Frame(None, old.frame_id, old.timestamp_ns, old.arrival)
                 self._tombstones += 1
                 self.dropped += 1
-            else:
+                if held:  # the old frame waits no more: a tombstone
+                    self._on_waiting(-1)
+            elif not held:
                 self._on_waiting(1)  # a drop turns a waiting frame into a tombstone: no change
             # The id as answers echo it: at most MAX_FRAME_ID characters (a longer one is refused, and echoed
             # whole its answer could pass the message limit and end the stream)

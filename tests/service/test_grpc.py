@@ -1130,6 +1130,29 @@ def test_client_that_goes_away_mid_stream_leaves_nothing_behind(
             assert pb_grpc.DetectorStub(fresh).Detect(pb.DetectRequest(points=points), timeout=10).status == 1
 
 
+def test_a_frame_the_reader_holds_for_room_is_waiting_and_counted_when_the_client_goes(
+    detector: Detector, points: bytes, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """Under "queue", the frame read while the queue is full waits in the reader's hand: the gauge left it
+    out (2 of 3 received frames waiting), and a cancel counted the queued two cancelled, not it."""
+    engine = ready_engine(detector, GatedEngine, stream_policy="queue", stream_queue_size=2)
+    holding = reader_waiting_for_room(monkeypatch)
+    with serving(engine) as server, grpc.insecure_channel(target(server)) as channel:
+        feeder = Feeder()
+        responses = pb_grpc.DetectorStub(channel).StreamDetect(iter(feeder), timeout=WAIT_S)
+        feeder.send(frame(points, 0))
+        engine.wait_entered()  # frame 0 detecting
+        feeder.send(frame(points, 1), frame(points, 2), frame(points, 3))
+        assert holding.wait(WAIT_S), "the reader never held frame 3"
+        wait_until(lambda: sample(engine, "lasernet_stream_waiting_frames") == 3, "three frames waiting")
+        responses.cancel()
+        wait_until(lambda: server._servicer._rpcs == 0, "the server to see the cancel")
+        engine.gate.set()
+        wait_until(lambda: requests_total(engine, "StreamDetect", "cancelled") == 4, "every frame counted")
+        wait_until(lambda: sample(engine, "lasernet_stream_waiting_frames") == 0, "the gauge back to 0")
+    assert requests_total(engine, "StreamDetect", "ok") == 0
+
+
 def test_queue_policy_slows_the_sender_through_flow_control(detector: Detector, rng) -> None:
     engine = ready_engine(detector, GatedEngine, stream_policy="queue", stream_queue_size=2)
     payload, total, sent = sweep_bytes(rng, 4000), 2000, [0]  # 64 kB frames, 128 MB if all were taken
@@ -1360,7 +1383,10 @@ def test_a_draining_stream_answers_every_frame_it_has_read_then_ends_unavailable
         feeder.send(frame(points, 1), frame(points, 2))
         if policy == "queue":  # frame 1 waits, the reader holds frame 2 until there is room
             assert holding.wait(WAIT_S), "the reader never waited for room with frame 2"
-            assert sample(engine, "lasernet_stream_waiting_frames") == 1
+            # both received and waiting: the held one too (the gauge said 1)
+            wait_until(
+                lambda: sample(engine, "lasernet_stream_waiting_frames") == 2, "the held frame counted"
+            )
         else:  # frame 2 arrived: frame 1 became a tombstone
             wait_until(lambda: sample(engine, "lasernet_stream_dropped_frames_total") == 1, "a drop")
         engine.begin_drain()
