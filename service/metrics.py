@@ -34,9 +34,10 @@ Names follow Prometheus conventions (base units: seconds, bytes; ``_total`` coun
 - ``lasernet_stream_dropped_frames_total``: frames dropped by the drop-oldest stream policy.
 - ``lasernet_open_streams``: open StreamDetect calls.
 - ``lasernet_stream_waiting_frames``: stream frames received and waiting to be detected, all streams
-  together (dropped frames' tombstones not counted). A stream that keeps ``stream_queue_size`` frames
-  waiting is sending faster than the server detects: under the "queue" policy its sender is being held
-  back, under "drop-oldest" its frames are being dropped.
+  together (dropped frames' tombstones not counted; under "queue", the frame a full queue's reader holds
+  counted). A stream that keeps ``stream_queue_size`` frames (or one more) waiting is sending faster
+  than the server detects: under the "queue" policy its sender is being held back, under "drop-oldest"
+  its frames are being dropped.
 - ``lasernet_detections_total{class_name}``: detections answered, by class, after every score floor (a
   request's own ``min_scores`` included): a class vanishing from the answers shows here. Counted with the
   request's ``ok``: a detection whose client had gone (its deadline passed, it cancelled) answered nobody.
