@@ -213,8 +213,10 @@ def test_an_answer_cut_at_max_detections_says_so(tiny_model_path: Path) -> None:
     result = capped.detect(sweep)
     assert result.truncated and len(result.detections) == 2
     _assert_detect_equals_the_detector(capped, "capped", sweep)
-    engine = ready_engine(capped)
-    engine.detect(sweep)
+    engine = ready_engine(capped)  # counted once the answer is the client's, by the transport
+    with serving(engine) as server, grpc.insecure_channel(target(server)) as channel:
+        request = pb.DetectRequest(points=sweep.points.astype("<f4").tobytes())
+        assert pb_grpc.DetectorStub(channel).Detect(request, timeout=WAIT_S).truncated
     assert "lasernet_truncated_answers_total 1.0" in engine.metrics.exposition().decode()
 
 
@@ -958,15 +960,16 @@ def test_drop_oldest_answers_dropped_frames_in_order_and_counts_them(
 
 def test_queue_policy_drops_nothing(detector: Detector, points: bytes) -> None:
     """Frames sent faster than detected: the queue fills to its size and holds there (the reader stops
-    reading), and every frame is answered OK in order. The gate opens only once the queue is full with
-    frames still unread, so the test cannot pass because the burst never overflowed it."""
+    reading, with one more frame in its hand, which waits too), and every frame is answered OK in order.
+    The gate opens only once the queue is full with frames still unread, so the test cannot pass because
+    the burst never overflowed it."""
     engine = ready_engine(detector, GatedEngine, stream_policy="queue", stream_queue_size=2)
     waiting = lambda: sample(engine, "lasernet_stream_waiting_frames")  # noqa: E731
 
     def full_and_held() -> None:
-        wait_until(lambda: waiting() == 2, "the queue to fill")
-        time.sleep(0.3)  # the reader's chance to take a third frame, which this policy must refuse
-        assert waiting() == 2
+        wait_until(lambda: waiting() == 3, "the queue to fill and the reader to hold a frame")
+        time.sleep(0.3)  # the reader's chance to take a fourth frame, which this policy must refuse
+        assert waiting() == 3
 
     with serving(engine) as server, grpc.insecure_channel(target(server)) as channel:
         responses = burst(engine, pb_grpc.DetectorStub(channel), points, 8, opened=full_and_held)
