@@ -338,6 +338,12 @@ class DetectionEngine:
         return self._uploads.held
 
     @property
+    def model_loaded(self) -> bool:
+        """Whether the model is loaded and warm: READY, or DRAINING after it loaded (a stop that came while
+        it loaded leaves it not loaded until the load ends)."""
+        return self._detector is not None and self._state in (EngineState.READY, EngineState.DRAINING)
+
+    @property
     def detector(self) -> Detector:
         """The loaded Detector. Raises NotReadyError while STARTING or FAILED."""
         if self._detector is None or self._state in (EngineState.STARTING, EngineState.FAILED):

@@ -1116,8 +1116,9 @@ async def model_ready(name: str, engine: Engine) -> Response:
     # A health route in the v2 protocol, so it needs no key: it tells no more than /v2/health/ready
     # and /v2 do (the one model's name and the engine's state).
     _check_model_name(name)
-    # The model stays loaded while the server drains: that is the server's readiness, not the model's.
-    if engine.state in (EngineState.READY, EngineState.DRAINING):
+    # The model stays loaded while the server drains: that is the server's readiness, not the model's;
+    # a stop that came while it loaded leaves it not loaded (ready said true for a model never loaded).
+    if engine.model_loaded:
         return JSONResponse({"name": MODEL_NAME, "ready": True, "state": engine.state.value, "reason": None})
     return JSONResponse(
         {

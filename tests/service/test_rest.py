@@ -872,6 +872,14 @@ def test_readiness_follows_the_engine_and_draining_lets_in_flight_work_finish(
             engine.release.set()
         assert in_flight.result(timeout=30).status_code == 200
         assert engine.wait_idle(5)
+        # draining with its model loaded: the model is ready, the server not
+        assert httpx.get(f"{url}/v2/models/lasernet/ready").json()["ready"] is True
+    # a stop that came before the model loaded: it is not (ready said true, state draining)
+    unloaded = DetectionEngine(ServiceSettings())  # its load() never called
+    with running_server(create_app(engine=unloaded)) as url:
+        unloaded.begin_drain()
+        response = httpx.get(f"{url}/v2/models/lasernet/ready")
+        assert response.status_code == 503 and response.json()["ready"] is False, response.text
 
 
 @pytest.mark.kitti
