@@ -589,6 +589,10 @@ class _CountedRoute(_Route):
                 return response
             except LaserNetError as exc:
                 outcome = outcome_of(exc)
+                if getattr(request.state, "body_read", False) and await request.is_disconnected():
+                    # gone after its body, before its answer: nobody reads the refusal either (an invalid
+                    # sweep counted bad input, where gRPC counts the same cancelled)
+                    outcome = "cancelled"
                 raise
             except RequestValidationError:
                 outcome = "invalid_argument"
@@ -1033,6 +1037,7 @@ async def _read_body(request: Request, limit: int, deadline: float, timeout_s: f
     # asks for more; after the last chunk nobody asks, and a client closing during the detection went
     # unseen (counted ok, not cancelled). A receive() resumes reading (cancelled here: it never waits).
     await request.is_disconnected()
+    request.state.body_read = True
     return filled if filled is not None else memoryview(grown)
 
 

@@ -753,6 +753,50 @@ def test_a_client_gone_during_its_detection_counts_as_cancelled_not_ok(
         assert requests_count(metric_samples(url), "ok") == 1
 
 
+class GatedDecodeEngine(DetectionEngine):
+    """An engine whose decoding waits at a gate the test opens."""
+
+    def __init__(self, settings: ServiceSettings, *, detector: Detector) -> None:
+        super().__init__(settings, detector=detector)
+        self.entered = threading.Event()
+        self.release = threading.Event()
+
+    def decode(self, data: Any, **kwargs: Any) -> Any:
+        self.entered.set()
+        if not self.release.wait(10):
+            raise AssertionError("the test never opened the gate")
+        return super().decode(data, **kwargs)
+
+
+def test_a_client_gone_before_its_sweep_is_refused_counts_as_cancelled(
+    detector: Detector, small_bytes: bytes
+) -> None:
+    """Its whole body sent, then gone while the server decoded it: the refusal of its NaN reached nobody,
+    and was counted bad input (gRPC counts the same cancelled)."""
+    engine = make_engine(detector, GatedDecodeEngine)
+    bad = bytearray(small_bytes)
+    bad[:4] = np.float32(np.nan).tobytes()
+    with running_server(create_app(engine=engine)) as url:
+        host, port = url.removeprefix("http://").split(":")
+        with socket.create_connection((host, int(port)), timeout=10) as sock:
+            head = (
+                f"POST /v1/detect HTTP/1.1\r\nHost: {host}\r\nContent-Type: application/octet-stream\r\n"
+                f"Content-Length: {len(bad)}\r\n\r\n"
+            )
+            sock.sendall(head.encode() + bytes(bad))
+            assert engine.entered.wait(10)
+        time.sleep(0.2)  # the server's event loop sees the close (as in the test above)
+        for _ in range(3):
+            assert httpx.get(f"{url}/v2/health/live", timeout=10).status_code == 200
+        engine.release.set()
+        samples = _once_counted(url, "cancelled")
+        assert requests_count(samples, "cancelled") == 1
+        assert requests_count(samples, "invalid_argument") == 0
+        refused = post(url, bytes(bad))  # a client that stays gets its 400, counted so
+        assert refused.status_code == 400 and "NaN" in error_of(refused)["message"]
+        assert requests_count(metric_samples(url), "invalid_argument") == 1
+
+
 @contextmanager
 def stalled_upload(url: str, declared: int = 16_000) -> Iterator[socket.socket]:
     """A client that sends a detect request's headers and 16 bytes of its body, then nothing more."""
