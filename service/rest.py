@@ -610,8 +610,9 @@ class _CountedRoute(_Route):
                 outcome = "unavailable"
                 return _error_response(
                     request, 503, outcome,
-                    "the server stopped before this request's detection ended (shutdown_grace_s ran out); "
-                    "retry on another replica", {"Retry-After": "1"},
+                    "the server stopped before this request was answered (its body still arriving or its "
+                    "detection running when shutdown_grace_s ran out, or a second stop signal); retry on "
+                    "another replica", {"Retry-After": "1"},
                 )  # fmt: skip
             finally:
                 seconds = time.monotonic() - arrival
