@@ -1018,6 +1018,7 @@ def _train(
         # the time limit counts from the first step (a resumed run's validation above is not charged to
         # it, as the docstring says: with 300 frames it took a 3 s budget's whole but two steps)
         limit_began = time.perf_counter()
+        interval_began = limit_began  # nor to the first row's it_per_s
         while step < config.iterations:
             t0 = time.perf_counter()
             batch: Batch = next_batch(batches)

@@ -1,17 +1,17 @@
 """The paper-size LaserNet training run, prepared for a GPU machine lent for a few minutes (issue: the
 training targets need a GPU; see ``/work/.library/device`` for how such a machine is lent).
 
-One command on the device machine trains ``configs/paper.toml`` on CUDA and ends within ``--minutes`` of
-its own start, everything included: the imports and CUDA's start, simulating the validation frames (done
-first, so that they are not timed as training), the training (``lasernet train --time-limit`` gets what is
-left, less :data:`FINAL_S` for the last validation and the files), so the device call's ``timeout_s`` only
-needs a little more than ``--minutes``. It leaves in ``--out`` what comes back: ``last.pt`` (weights,
-optimizer and scheduler state, so the run resumes anywhere), ``metrics.csv``, ``config.toml`` and
-``summary.json`` (the GPU, steps, the training's steps a second (metrics.csv's median; ``wall_steps_per_s``
-counts the set-up and validation too), the last losses and validation AP, on sim-dev as the config says:
-sim-val is left for the model card). Nothing else is written there: the device tool
-returns at most 8 files of 16 MiB each, and a paper-size checkpoint with Adam's moments is ≈ 16 MB, so the
-periodic ``step_N.pt`` checkpoints are switched off; ``last.pt`` is still rewritten every 500 steps
+One command on the device machine trains ``configs/paper.toml`` on CUDA and ends within ``--minutes`` of its
+own start, everything included: the imports and CUDA's start, simulating the validation frames (done first,
+so that they are not timed as training), the training (``lasernet train --time-limit`` gets what is left,
+less :data:`FINAL_S` for the last validation and the files), so the device call's ``timeout_s`` only needs a
+little more than ``--minutes``. It leaves in ``--out`` what comes back: ``last.pt`` (weights, optimizer and
+scheduler state, so the run resumes anywhere), ``metrics.csv``, ``config.toml`` and ``summary.json`` (the
+GPU, steps, the training's steps a second (metrics.csv's median; ``wall_steps_per_s`` counts ``train()``'s
+own set-up, checkpoints and last validation too), the last losses and validation AP, on sim-dev as the
+config says: sim-val is left for the model card). Nothing else is written there: the device tool returns at
+most 8 files of 16 MiB each, and a paper-size checkpoint with Adam's moments is ≈ 16 MB, so the periodic
+``step_N.pt`` checkpoints are switched off; ``last.pt`` is still rewritten every 500 steps
 (``step_checkpoints = false``), so a run killed past its time (the tool's ``timeout_s``) or by an error
 leaves its last 500-step checkpoint in ``--out``/run. Exporting, int8 and the evaluation on sim-val and the
 real KITTI frames run afterwards on CPU, where time is not leased (the commands are in

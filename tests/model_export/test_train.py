@@ -533,6 +533,22 @@ def test_it_per_s_counts_the_training_steps_alone(tmp_path, monkeypatch):
     for row in rows:
         step_s = float(row["data_s"]) + float(row["compute_s"])
         assert 1 / float(row["it_per_s"]) < step_s + 0.25, row
+    # nor the validation a resumed run owes its checkpoint's step before its first new one
+    monkeypatch.setattr(train_module, "_checkpoint", real)
+    real_validate = train_module.validate
+
+    def slow_validate(*args, **kwargs):
+        time.sleep(0.5)
+        return real_validate(*args, **kwargs)
+
+    monkeypatch.setattr(train_module, "validate", slow_validate)
+    monkeypatch.setenv("LASERNET_CACHE_DIR", str(tmp_path / "cache"))
+    resumed = ("iterations=4", "log_every=1", "validation.every=3", "validation.frames=1")
+    train(_tiny(out, *resumed), resume=True, progress=False)
+    rows = _rows(out)
+    assert [r["phase"] for r in rows if int(r["step"]) == 3] == ["train", "val"]  # validated at 3, then 4
+    row = next(r for r in rows if r["step"] == "4" and r["phase"] == "train")
+    assert 1 / float(row["it_per_s"]) < float(row["data_s"]) + float(row["compute_s"]) + 0.25, row
 
 
 def test_progress_prints_each_validation_as_the_csv_row_records_it(tmp_path, monkeypatch, capsys):
