@@ -108,8 +108,8 @@ def default_model_path() -> Path:
     Raises:
         ModelError: no model in any of these places; the message names them all.
     """
-    env = os.environ.get(MODEL_ENV, "").strip()  # blank is unset, as for every setting (service.settings)
-    if env:
+    env = os.environ.get(MODEL_ENV, "")
+    if env.strip():  # blanks alone are unset, as the settings read them; a path is taken as it is
         path = Path(env)
         if path.is_file():
             return path

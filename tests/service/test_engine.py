@@ -149,6 +149,10 @@ def test_a_path_or_thread_variable_set_to_nothing_is_unset(monkeypatch) -> None:
     default = default_model_path()
     monkeypatch.setenv("LASERNET_MODEL", " ")
     assert default_model_path() == default
+    # a path is taken as it is, spaces and all, as the settings take it (serve and detect agree)
+    monkeypatch.setenv("LASERNET_MODEL", f" {default}")
+    with pytest.raises(ModelError, match="which is not a file"):
+        default_model_path()
 
 
 @pytest.mark.parametrize("host", ["", "not a host", "127.0.0.1\n"])
