@@ -398,6 +398,10 @@ def load_sensor_model(path: str | os.PathLike[str]) -> SensorModel:
         SensorModelError: the file is not a valid sensor model; the message names the file.
     """
     file_path = Path(path)
+    if file_path.exists() and not file_path.is_file():
+        # a device or a pipe has no size to stop at: /dev/zero was read until the memory ran out
+        kind = "a directory" if file_path.is_dir() else "a pipe or a device"
+        raise SensorModelError(f"{file_path} is not a regular file ({kind})")
     data = file_path.read_bytes()
     try:
         return SensorModel.from_json(data)

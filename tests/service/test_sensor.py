@@ -230,6 +230,12 @@ def test_load_names_the_file(tmp_path: Path) -> None:
         load_sensor_model(path)
     with pytest.raises(FileNotFoundError):
         load_sensor_model(tmp_path / "missing.json")
+    # a device behind a .json name was read until the memory ran out (range-image --sensor, simulate)
+    (tmp_path / "zero.json").symlink_to("/dev/zero")
+    with pytest.raises(SensorModelError, match=r"zero\.json is not a regular file \(a pipe or a device\)"):
+        load_sensor_model(tmp_path / "zero.json")
+    with pytest.raises(SensorModelError, match=r"is not a regular file \(a directory\)"):
+        load_sensor_model(tmp_path)
 
 
 def test_uniform_variant_is_evenly_spaced_between_the_extremes(rng: np.random.Generator) -> None:
