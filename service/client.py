@@ -190,7 +190,9 @@ class StreamBrokenError(ClientError):
     iterable again before it is done, and sends its frame after ``unsent``. request_id: the stream's
     ``x-request-id``, which the server's log lines about it name. undetected: the sent frames the server
     refused undetected (``returned`` of them, now among ``unsent``), for a caller that will not send them
-    again (it stops) and must say so.
+    again (it stops) and must say so; undetected_refused: the results of the frames this client refused
+    that sat among them (returned to ``unsent`` too, to be answered in their turn on the next stream), for
+    such a caller to write in their turn.
     """
 
     def __init__(
@@ -210,8 +212,10 @@ class StreamBrokenError(ClientError):
         retry_after_s: float | None = None,
         retry_refused: bool = False,
         undetected: tuple[SentFrame, ...] = (),
+        undetected_refused: tuple[StreamResult, ...] = (),
     ) -> None:
         self.answered = answered
+        self.undetected_refused = undetected_refused
         self.unanswered = unanswered
         self.unsent = unsent
         self.refused = refused
@@ -1237,11 +1241,12 @@ def stream_sweeps(
                 unsent.append(state["held"])
             returned = 0
             undetected: tuple[SentFrame, ...] = ()
+            undetected_refused: tuple[StreamResult, ...] = ()
             if unanswered and _refused_undetected(code, details, error_type):
                 # The server's own refusal (overload, a drain, not ready): it detected none of the frames
                 # it left unanswered (it answers every frame it read before it ends a stream), so they are
                 # sent again, first, with the refused ones among them in their turn: not lost.
-                returned, undetected = len(unanswered), unanswered
+                returned, undetected, undetected_refused = len(unanswered), unanswered, refused
                 unsent = [w.item for w in pending] + unsent
                 unanswered, refused = (), ()
             # The server may end a stream with an error after answering all of it (a drain that came
@@ -1276,6 +1281,7 @@ def stream_sweeps(
                 request_id=state["request_id"],
                 returned=returned,
                 undetected=undetected,
+                undetected_refused=undetected_refused,
                 retry_after_s=state["pushback"][0],
                 retry_refused=state["pushback"][1],
             )

@@ -668,16 +668,23 @@ def run_replay(
 
             # Sent frames a break's server refused undetected, sent again on the next stream: those still
             # unanswered when the replay stops or gives up get their line then (they went unwritten).
-            # (frame id, timestamp) → the refusal's reason and stream id
-            undetected: dict[tuple[str, int], tuple[str, str]] = {}
+            # (frame id, timestamp) → the refusal's reason and stream id; or, for a frame this client
+            # refused that sat among them, its result (its "not sent" line, in its turn)
+            undetected: dict[tuple[str, int], tuple[str, str] | StreamResult] = {}
 
             def write_undetected() -> None:
-                for (frame_id, timestamp_ns), (reason, request_id) in undetected.items():
+                with issued_lock:  # in the order taken, as the frames' lines go
+                    owed = [m for m in issued if (m.frame_id, m.timestamp_ns) in undetected]
+                for waiting in owed:
                     with issued_lock:
-                        meta = _find_issued(issued, frame_id, timestamp_ns)
+                        meta = _find_issued(issued, waiting.frame_id, waiting.timestamp_ns)
                     if meta is None:  # answered on a later stream, or lost there (its line written)
                         continue
-                    write_lost(meta, reason, request_id, undetected=True)
+                    fate = undetected[(meta.frame_id, meta.timestamp_ns)]
+                    if isinstance(fate, StreamResult):
+                        write_result(meta, fate)
+                    else:
+                        write_lost(meta, *fate, undetected=True)
                 undetected.clear()
 
             while True:
@@ -718,6 +725,8 @@ def run_replay(
                         del undetected[key]
                     for frame in exc.undetected:  # refused again: the first refusal's reason is kept
                         undetected.setdefault((frame.frame_id, frame.timestamp_ns), (reason, exc.request_id))
+                    for result in exc.undetected_refused:  # this client's refusals among them
+                        undetected.setdefault((result.frame_id, result.timestamp_ns), result)
                     client.close()
                     if stop.is_set():
                         break

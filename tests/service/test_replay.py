@@ -627,6 +627,47 @@ def test_a_replay_stopped_as_its_server_drains_writes_the_frames_the_drain_left_
     assert sorted(line["seq"] for line in lines) == list(range(len(lines)))
 
 
+def test_frames_this_client_refused_among_those_a_drain_left_undetected_get_their_lines(
+    detector: Detector, kitti_bins: list[Path], tmp_path: Path
+) -> None:
+    """Sweeps over the server's message limit (refused here, not sent) between frames the drain refused
+    undetected went back with them to be answered in their turn; a replay that stopped there wrote no
+    line for them, counted nowhere (seqs missing from the output)."""
+    folder = tmp_path / "mixed"
+    folder.mkdir()
+    small = np.fromfile(kitti_bins[0], "<f4").reshape(-1, 4)[:3000]
+    for i in range(6):
+        small.tofile(folder / f"{2 * i:06d}.bin")
+        shutil.copy(kitti_bins[0], folder / f"{2 * i + 1:06d}.bin")  # 1.9 MB: over the 1 MiB limit
+    engine = ready_engine(
+        detector, GatedEngine, stream_policy="queue", stream_queue_size=4, grpc_max_message_bytes=1 << 20
+    )
+    out = tmp_path / "mixed.jsonl"
+    stop = threading.Event()
+    done: dict = {}
+    with serving(engine) as server:
+        config = replay.ReplayConfig(
+            directory=folder, target=target(server), out=out, rate_hz=None, loop=True, max_frames=40,
+            quiet=True,
+        )  # fmt: skip
+        thread = threading.Thread(
+            target=lambda: done.setdefault("summary", replay.run_replay(config, stop=stop)), daemon=True
+        )
+        thread.start()
+        _drain_leaving_the_queue_undetected(server, engine, first=stop.set)
+        thread.join(WAIT_S)
+        assert not thread.is_alive()
+    summary = done["summary"]
+    lines = read_lines(out)
+    assert [line["seq"] for line in lines] == list(range(len(lines)))  # each once, in order
+    statuses = [line["status"] for line in lines]
+    assert "LOST" in statuses and summary.lost == statuses.count("LOST")
+    assert summary.lines == len(lines) and summary.not_sent == statuses.count("INVALID_ARGUMENT")
+    for line in lines:
+        big = int(line["frame_id"]) % 2 == 1
+        assert (line["status"] == "INVALID_ARGUMENT" and "not sent" in line["message"]) == big, line
+
+
 def test_a_replay_stopped_on_the_stream_after_a_drain_writes_the_frames_the_drain_left_undetected(
     detector: Detector, drive: Path, tmp_path: Path
 ) -> None:
