@@ -632,7 +632,7 @@ def run_replay(
                 )
 
     threading.Thread(target=watch_for_stalls, name="lasernet-replay-stalls", daemon=True).start()
-    source: Iterator[tuple[str, int, Any]] = frames()
+    source = _Resumable(frames())
     # An outage lasts from a break until a frame is answered again: a stream refused as soon as it opens
     # (RESOURCE_EXHAUSTED: every call of the server taken) must not restart the back-off and the
     # --reconnect-timeout clock at every refusal.
@@ -718,7 +718,7 @@ def run_replay(
                         write_lost(meta, reason, exc.request_id)
                     # What is left in `issued` was taken from the folder but not sent: sent next, then
                     # the frame the sender was still reading at the break, then the rest.
-                    source = _resumed(exc.unsent, exc.late, source)
+                    source.resume(exc.unsent, exc.late)
                     with issued_lock:
                         waiting = {(meta.frame_id, meta.timestamp_ns) for meta in issued}
                     for key in [key for key in undetected if key not in waiting]:  # answered since
@@ -779,21 +779,44 @@ def run_replay(
     return summary
 
 
-def _resumed(
-    unsent: tuple[tuple[str, int, Any], ...],
-    late: concurrent.futures.Future[tuple[str, int, Any] | None] | None,
-    source: Iterator[tuple[str, int, Any]],
-) -> Iterator[tuple[str, int, Any]]:
-    """The frames of the next stream after a break: those taken but not sent, then the one the broken
-    stream's sender was still reading (waited for: the folder's generator is not drawn from again before
-    that read is done; None when the folder ended there), then the rest of ``source``."""
-    yield from unsent
-    if late is not None:
-        item = late.result()  # raises what the read raised, as the folder's generator would have
-        if item is None:
-            return
-        yield item
-    yield from source
+class _Resumable:
+    """The folder's frames, with those a break gave back put in front of the rest: the frames taken but
+    not sent, then the one the broken stream's sender was still reading (its Future, waited for: the
+    folder is not drawn from again before that read is done; None when the folder ended there). One flat
+    iterator however many breaks come (a generator wrapped around the last one at each break was a
+    RecursionError after about 980 reconnects of a --loop logger)."""
+
+    _SOURCE = object()
+
+    def __init__(self, source: Iterator[tuple[str, int, Any]]) -> None:
+        self._source = source
+        # the frames given back, and Futures of late reads, in the order they go out
+        self._front: collections.deque[Any] = collections.deque()
+        # a broken stream's sender may still be inside __next__ (a slow read) while resume() runs
+        self._lock = threading.Lock()
+
+    def resume(
+        self,
+        unsent: tuple[tuple[str, int, Any], ...],
+        late: concurrent.futures.Future[tuple[str, int, Any] | None] | None,
+    ) -> None:
+        with self._lock:
+            self._front.extendleft(reversed([*unsent, *(() if late is None else (late,))]))
+
+    def __iter__(self) -> _Resumable:
+        return self
+
+    def __next__(self) -> tuple[str, int, Any]:
+        with self._lock:
+            entry = self._front.popleft() if self._front else self._SOURCE
+        if entry is self._SOURCE:
+            return next(self._source)
+        if isinstance(entry, concurrent.futures.Future):
+            item = entry.result()  # raises what the read raised, as the folder's generator would have
+            if item is None:  # the folder ended during that read
+                raise StopIteration
+            return item
+        return entry
 
 
 def _worth_reconnecting(broken: StreamBrokenError) -> bool:

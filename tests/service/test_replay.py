@@ -429,6 +429,26 @@ def test_a_refused_frame_among_lost_ones_keeps_its_place_in_the_output(
     ]  # fmt: skip
 
 
+def test_the_frames_a_break_gives_back_go_first_however_many_breaks_come() -> None:
+    """Each break wrapped the folder's generator in one more: a --loop logger died of a RecursionError after
+    about 980 reconnects. The given-back frames go first, a late read's frame after them, in order."""
+    import concurrent.futures
+
+    source = replay._Resumable(iter([("a", 0, None), ("b", 1, None), ("c", 2, None)]))
+    assert next(source)[0] == "a"
+    for _ in range(5000):  # a break taking one frame back, again and again
+        source.resume((("a", 0, None),), None)
+        assert next(source)[0] == "a"
+    late = concurrent.futures.Future()  # the broken stream's sender was reading "b": it comes after these
+    source.resume((("x", 9, None), ("a", 0, None)), late)
+    late.set_result(next(source._source))
+    assert [frame[0] for frame in source] == ["x", "a", "b", "c"]
+    ended = concurrent.futures.Future()
+    ended.set_result(None)  # the folder ended during the read: nothing after it
+    source.resume((("z", 3, None),), ended)
+    assert [frame[0] for frame in source] == ["z"]
+
+
 def test_a_slow_read_during_a_break_is_sent_after_the_reconnect_not_lost(
     detector: Detector, kitti_bins: list[Path], tmp_path: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:
@@ -446,14 +466,14 @@ def test_a_slow_read_during_a_break_is_sent_after_the_reconnect_not_lost(
         return load(sweep_file, **kwargs)
 
     lates: list[object] = []
-    resumed = replay._resumed
+    resume = replay._Resumable.resume
 
-    def watched(unsent, late, source):
+    def watched(self, unsent, late):
         lates.append(late)
-        return resumed(unsent, late, source)
+        return resume(self, unsent, late)
 
     monkeypatch.setattr(replay, "load_sweep", slow_load)
-    monkeypatch.setattr(replay, "_resumed", watched)
+    monkeypatch.setattr(replay._Resumable, "resume", watched)
     out = tmp_path / "slow.jsonl"
 
     def reading_000003_after_three_answers() -> None:
