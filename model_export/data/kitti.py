@@ -1051,7 +1051,8 @@ def _read_rings(path: Path, num_points: int) -> np.ndarray:
 
 
 def _simulated(split_dir: Path) -> bool:
-    """Whether ``lasernet simulate`` wrote ``split_dir`` (its ``meta.json``).
+    """Whether ``lasernet simulate`` wrote ``split_dir`` (its ``meta.json``, ``format`` lasernet-sim;
+    another ``meta.json``, or one that cannot be read, is not the simulator's).
 
     Raises:
         DatasetError: a run of it that did not finish (``meta.json`` says incomplete): its frames are
@@ -1061,10 +1062,14 @@ def _simulated(split_dir: Path) -> bool:
     if not path.is_file():
         return False
     try:
-        complete = json.loads(path.read_text(encoding="utf-8")).get("complete", True)
-    except (OSError, ValueError, AttributeError):  # AttributeError: JSON that is not an object
-        raise DatasetError(f"{path}: not a readable meta.json of a simulated folder") from None
-    if complete is not True:
+        meta = json.loads(path.read_text(encoding="utf-8"))
+    except (OSError, ValueError):
+        meta = None
+    # the simulator's own (its "format"): a meta.json of something else in a real KITTI copy made it
+    # "simulated", its camera-view ignore region dropped (or refused as an unfinished simulation)
+    if not isinstance(meta, dict) or meta.get("format") != "lasernet-sim":
+        return False
+    if meta.get("complete", True) is not True:
         raise DatasetError(
             f"{split_dir}: a `lasernet simulate` that did not finish wrote it (meta.json says incomplete); "
             "simulate it again"

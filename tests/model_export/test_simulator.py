@@ -605,6 +605,11 @@ def test_an_interrupted_simulation_is_refused_not_read_as_real_kitti(tmp_path, m
     monkeypatch.setattr(simulator, "_run_one", real)
     simulator.write_frames(out, 3, seed=14, fov="front", progress=False)
     assert len(KittiDataset(out)) == 3
+    # a meta.json of something else (a real KITTI copy's notes) is not the simulator's: the folder stays
+    # real KITTI, labelled in camera 2's view (it lost its ignore region, or was refused as unfinished)
+    for other in ('{"dataset": "KITTI object training"}', '{"complete": false}', '["000000"]', "not json"):
+        (out / "meta.json").write_text(other)
+        assert KittiDataset(out).camera_labels is True, other
 
 
 def test_the_statistics_file_is_recorded_so_resimulate_finds_it_from_anywhere(tmp_path, monkeypatch):
