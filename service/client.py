@@ -800,11 +800,22 @@ class DetectorClient:
 
         Raises:
             ClientError: the stream failed (its code and the server's message).
+            Any exception of ``requests`` itself, after the answers to the requests it gave (gRPC would
+            cancel the call on it: the answers lost and the error "Exception iterating requests!",
+            UNKNOWN, as if from the server).
         """
         if timeout_s is not None:
             _check_timeout(timeout_s)
+        failed: list[BaseException] = []
+
+        def guarded() -> Iterator[detector_pb2.DetectRequest]:
+            try:
+                yield from requests
+            except Exception as exc:  # the caller's: end the requests, raise it after the answers
+                failed.append(exc)
+
         call = self._invoke(
-            lambda: self._stub.StreamDetect(iter(requests), timeout=timeout_s, metadata=self._metadata)
+            lambda: self._stub.StreamDetect(guarded(), timeout=timeout_s, metadata=self._metadata)
         )
         try:
             yield from call
@@ -812,6 +823,8 @@ class DetectorClient:
             raise self._error(exc, timeout_s=timeout_s) from None
         finally:
             call.cancel()
+        if failed:
+            raise failed[0]
 
     def model(self, *, timeout_s: float | None = None) -> detector_pb2.GetModelResponse:
         """The server's model and request limits (``GetModel``): its classes, version and score floors

@@ -508,6 +508,25 @@ def test_stream_answers_in_order_and_keeps_going_after_a_bad_frame(
     assert responses[2].message
 
 
+def test_a_stream_whose_requests_raise_answers_what_they_gave_then_raises_their_error(
+    client: DetectorClient, simulated_sweep: Sweep
+) -> None:
+    """gRPC cancels a call whose request iterator raises: the answers were lost, and the caller's error
+    came as "UNKNOWN: Exception iterating requests!" from the server."""
+    good = simulated_sweep.points.astype("<f4").tobytes()
+
+    def requests():
+        yield pb.DetectRequest(frame_id="a", points=good)
+        yield pb.DetectRequest(frame_id="b", points=good)
+        raise ValueError("the sensor broke")
+
+    answers = []
+    with pytest.raises(ValueError, match="the sensor broke"):
+        for response in client.stream(requests()):
+            answers.append(response.frame_id)
+    assert answers == ["a", "b"]
+
+
 def test_stream_sweeps_paces_on_the_monotonic_clock_and_measures_round_trips(
     detector: Detector, rng: np.random.Generator
 ) -> None:
