@@ -937,7 +937,8 @@ class DetectorClient:
                 if answer.status == health_pb2.HealthCheckResponse.SERVING:
                     return
                 last = f"health status {status}"
-            time.sleep(min(pause, max(0.0, deadline - time.monotonic())))
+            # a stop wakes the pause (which grows to 0.5 s): it was seen up to 0.65 s late
+            (time.sleep if stop is None else stop.wait)(min(pause, max(0.0, deadline - time.monotonic())))
             pause = min(2 * pause, 0.5)
         if last == "could not connect":
             last = self._connect_failure()

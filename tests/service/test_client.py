@@ -1051,6 +1051,23 @@ def test_wait_ready_returns_once_the_model_is_loaded(detector: Detector, simulat
         assert c.detect(simulated_sweep).status == pb.FRAME_STATUS_OK
 
 
+def test_wait_ready_sees_its_stop_within_a_quarter_second(detector: Detector) -> None:
+    """Its pause between NOT_SERVING answers grows to 0.5 s and did not look at ``stop``: a Ctrl-C while
+    the replay waited for a loading server was seen up to 0.65 s late."""
+    engine = DetectionEngine(service_settings(), detector=detector)  # never loaded: NOT_SERVING
+    with serving(engine) as loading, DetectorClient(target(loading)) as c:
+        stop, set_at = threading.Event(), []
+        # inside a 0.5 s pause (they begin at 0.02 s and double: one runs from about 1.12 s to 1.62 s)
+        timer = threading.Timer(1.2, lambda: (set_at.append(time.monotonic()), stop.set()))
+        timer.start()
+        with pytest.raises(ClientError) as info:
+            c.wait_ready(WAIT_S, stop=stop)
+        seen = time.monotonic()
+        timer.join()
+        assert info.value.code is grpc.StatusCode.CANCELLED
+        assert seen - set_at[0] < 0.25, f"the stop was seen {seen - set_at[0]:.2f} s after it was set"
+
+
 def test_numpy_numbers_are_timeouts_too() -> None:
     """np.float32 and np.int64 seconds are accepted as float seconds; the call then fails only because
     nothing listens at the target."""
