@@ -1202,6 +1202,7 @@ def stream_sweeps(
     for thread in threads:
         thread.start()
     answered = 0
+    joined = False
     try:
         while True:
             with cond:
@@ -1245,6 +1246,7 @@ def stream_sweeps(
         # hold the break's report until the next sweep; what it takes after this is not sent.
         for thread in threads:
             thread.join(timeout=_JOIN_S)
+        joined = True
         with cond:
             # Sent frames never answered, and the refused ones among them (answered in their turn, by
             # seq); the frames taken but not sent, in the order taken; the one being taken, if any.
@@ -1304,5 +1306,5 @@ def stream_sweeps(
     finally:
         stop_threads()
         call.cancel()
-        for thread in threads:
-            thread.join(timeout=_JOIN_S)
+        for thread in threads:  # once: a second wait for a sender inside the iterable made the break 2 s late
+            thread.join(timeout=0 if joined else _JOIN_S)

@@ -751,6 +751,28 @@ def test_an_iterable_that_raised_before_the_break_raises_where_a_reconnect_draws
     assert "sensor failed" in str(late.exception())
 
 
+def test_a_break_while_the_iterable_blocks_is_raised_within_a_second() -> None:
+    """As the docstring says: the sender inside the caller's iterable was waited for twice, 1 s each, and
+    the break came 2 s late (a replay's reconnect with it)."""
+    good = np.zeros((10, 4), np.float32)
+    release = threading.Event()
+
+    def sensor():
+        yield ("f0", 0, good)
+        release.wait(10)  # a sensor with no sweep yet
+        yield ("f1", 1, good)
+
+    with DetectorClient("127.0.0.1:1") as client:
+        client._stub = _SlowTransport(write_s=0.05, fail_after=1)
+        start = time.monotonic()
+        with pytest.raises(StreamBrokenError) as info:
+            list(stream_sweeps(client, sensor(), rate_hz=None))
+        took = time.monotonic() - start
+        release.set()
+    assert took < 1.5, f"the break came {took:.2f} s after the stream's start"
+    assert info.value.late is not None and info.value.late.result(timeout=5)[0] == "f1"
+
+
 def test_a_stream_the_server_ends_ok_before_the_clients_end_is_broken_not_done() -> None:
     """It returned normally with 3 results of 10 frames, and the replay counted nothing lost."""
     good = np.zeros((10, 4), np.float32)
