@@ -1015,7 +1015,8 @@ def stream_sweeps(
     as fast as the stream accepts. min_scores: per-class score floors sent with every frame
     (:func:`request_from_sweep`). stop: once set, no further frame is taken from ``frames`` (one already
     taken is sent at once), the frames sent are answered, and the stream ends normally (a graceful stop,
-    e.g. on Ctrl-C).
+    e.g. on Ctrl-C). It is seen between frames: a sender blocked inside ``frames`` (a sensor with no sweep
+    yet) keeps the stream open until that frame comes, which is then sent as one taken.
 
     A sender thread takes the next frame and packs it ahead of its time, then hands it to gRPC; a
     receiver thread takes the answers; the calling thread yields them. Each response is matched to its
