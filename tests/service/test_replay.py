@@ -260,8 +260,19 @@ def test_a_drain_that_answers_every_frame_ends_the_replay_without_a_reconnect(
     ends there instead of reconnecting to send nothing (and giving up after its reconnect timeout)."""
     points = _kitti_points(kitti_bins)[::4]
     drive = _drive_of(tmp_path, [points] * 4)
+    from service.grpc_server import _StreamQueue
+
     engine = ready_engine(detector, GatedEngine, stream_policy="queue", stream_queue_size=2)
     holding = reader_waiting_for_room(monkeypatch)
+    put, woken_by_the_seal = _StreamQueue.put, threading.Event()
+
+    def watched_put(self, request):
+        read_on = put(self, request)
+        if self.sealed:  # the held frame's put, woken by the drain's seal (it queues the frame)
+            woken_by_the_seal.set()
+        return read_on
+
+    monkeypatch.setattr(_StreamQueue, "put", watched_put)
     server = create_grpc_server(engine, address="127.0.0.1:0")
     server.start()
     out = tmp_path / "drain.jsonl"
@@ -272,11 +283,11 @@ def test_a_drain_that_answers_every_frame_ends_the_replay_without_a_reconnect(
     thread, result = _replay_in_thread(config)
     try:
         engine.wait_entered()  # frame 0 detecting
-        waiting = "lasernet_stream_waiting_frames"
-        wait_until(lambda: engine.metrics.registry.get_sample_value(waiting) == 2, "frames 1 and 2 to wait")
+        waiting = "lasernet_stream_waiting_frames"  # frames 1 and 2, and frame 3 in the reader's hand
+        wait_until(lambda: engine.metrics.registry.get_sample_value(waiting) == 3, "frames 1 to 3 to wait")
         assert holding.wait(WAIT_S), "the server's reader never waited for room with frame 3"
         done = server.stop(WAIT_S)
-        wait_until(lambda: engine.metrics.registry.get_sample_value(waiting) == 3, "the held frame queued")
+        assert woken_by_the_seal.wait(WAIT_S), "the drain's seal never took in the held frame"
         engine.gate.set()
         thread.join(WAIT_S)
         assert not thread.is_alive(), "the replay went on after every frame was answered"
