@@ -860,6 +860,9 @@ def test_liveness_fails_while_a_detection_runs_past_stuck_detection_s(
         response = httpx.get(f"{url}/v2/health/live")
         assert response.status_code == 503 and response.json()["live"] is False
         assert "stuck_detection_s=0.5" in response.json()["reason"]
+        # how long, to the tenth (a sub-second limit read "has run 0 s, longer than ...=0.5")
+        ran = re.search(r"has run (\d+\.\d+) s", response.json()["reason"])
+        assert ran is not None and float(ran.group(1)) > 0.5, response.json()["reason"]
         assert metric_samples(url)[("lasernet_oldest_detection_seconds", frozenset())] > 0.5
         release.set()
         assert answer.result(timeout=30).status_code == 200
