@@ -25,7 +25,7 @@ from service.detection import Detection, DetectionResult, Timings, detections_fr
 from service.errors import InvalidSweepError
 from service.files import input_file_problem
 from service.flip import flip_average, mirror_images
-from service.model_metadata import INPUT_NAME, OUTPUT_NAMES, ModelError, ModelMetadata
+from service.model_metadata import INPUT_NAME, OUTPUT_NAMES, ModelError, ModelMetadata, repeated_metadata_keys
 from service.postprocess import PostprocessConfig, postprocess, with_overrides, with_score_floors
 from service.range_image import RangeImage, build_range_image
 from service.rings import RING_METHODS
@@ -240,6 +240,13 @@ class Detector:
         except Exception as exc:  # onnxruntime raises its own pybind types (InvalidProtobuf, Fail, …)
             first = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
             raise ModelError(f"{self.model_path} is not a loadable ONNX model: {first}") from None
+        repeated = repeated_metadata_keys(data)
+        if repeated:  # onnxruntime's map keeps the last of each: the file contradicts itself
+            raise ModelError(
+                f"{self.model_path}: model metadata {', '.join(repeated[:3])} "
+                f"{'is' if len(repeated) == 1 else 'are'} there more than once; a model file holds one of "
+                "each"
+            )
         try:
             self.metadata = ModelMetadata.from_props(session.get_modelmeta().custom_metadata_map)
         except ModelError as exc:

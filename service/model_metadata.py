@@ -46,7 +46,7 @@ from __future__ import annotations
 
 import json
 import math
-from collections.abc import Mapping
+from collections.abc import Iterator, Mapping
 from dataclasses import dataclass, field, fields
 from typing import Any
 
@@ -418,3 +418,68 @@ def _number(value: object, name: str) -> float:
     if isinstance(value, bool) or not isinstance(value, int | float):
         raise ModelError(f"model metadata {name} must be a number, got {quoted(value)}")
     return float(value)
+
+
+#: ModelProto's field number of ``metadata_props`` (onnx.proto: ``repeated StringStringEntryProto``).
+_METADATA_PROPS_FIELD = 14
+
+
+def repeated_metadata_keys(model: bytes) -> list[str]:
+    """The ``lasernet.*`` metadata keys an ONNX file (``model``, its serialized ModelProto) holds more than
+    once, sorted; [] for bytes that are no protobuf (onnxruntime names that problem).
+
+    onnxruntime's ``custom_metadata_map`` keeps the last of each key, so two contradicting
+    ``lasernet.postprocess`` entries loaded silently, the second winning (``onnx.checker`` refuses such a
+    file). Only the top level of the message is walked: the graph, one length-delimited field, is skipped
+    by its length, so this reads a few bytes of a file of any size."""
+    counts: dict[str, int] = {}
+    try:
+        for number, value in _fields(model):
+            if number != _METADATA_PROPS_FIELD or not isinstance(value, memoryview):
+                continue
+            for entry_number, key in _fields(value):
+                if entry_number == 1 and isinstance(key, memoryview):
+                    name = bytes(key).decode("utf-8", "replace")
+                    if name.startswith(_PREFIX):
+                        counts[name] = counts.get(name, 0) + 1
+    except ValueError:
+        return []
+    return sorted(name for name, count in counts.items() if count > 1)
+
+
+def _fields(message: bytes | memoryview) -> Iterator[tuple[int, int | memoryview]]:
+    """The (field number, value) pairs of one protobuf message's top level: ints for varint and fixed
+    fields, views (no copy: the graph is most of the file) for length-delimited ones. Raises ValueError
+    on bytes that are no protobuf."""
+    view, at, end = memoryview(message), 0, len(message)
+    while at < end:
+        key, at = _varint(view, at)
+        number, wire = key >> 3, key & 7
+        if wire == 0:
+            value, at = _varint(view, at)
+        elif wire == 1 or wire == 5:
+            size = 8 if wire == 1 else 4
+            if at + size > end:
+                raise ValueError("truncated fixed field")
+            value, at = int.from_bytes(view[at : at + size], "little"), at + size
+        elif wire == 2:
+            length, at = _varint(view, at)
+            if at + length > end:
+                raise ValueError("truncated length-delimited field")
+            value, at = view[at : at + length], at + length
+        else:
+            raise ValueError(f"wire type {wire}")
+        yield number, value
+
+
+def _varint(view: memoryview, at: int) -> tuple[int, int]:
+    value = shift = 0
+    while True:
+        if at >= len(view) or shift > 63:
+            raise ValueError("truncated or overlong varint")
+        byte = view[at]
+        at += 1
+        value |= (byte & 0x7F) << shift
+        if not byte & 0x80:
+            return value, at
+        shift += 7

@@ -544,6 +544,57 @@ def test_metadata_values_of_the_wrong_type_or_beyond_bounds_are_refused(
         Detector(_with_props(model_path, tmp_path / "bad.onnx", edit))
 
 
+def test_a_metadata_key_there_twice_is_refused(model_path: Path, tmp_path: Path) -> None:
+    """onnxruntime keeps the last of each key: a second lasernet.postprocess (max_detections 1) and a second
+    model name loaded silently, the second winning (onnx.checker refuses such a file)."""
+    import copy
+
+    graph = onnx.load(str(model_path))
+    post = next(p.value for p in graph.metadata_props if p.key == "lasernet.postprocess")
+    twice = copy.deepcopy(graph)
+    twice.metadata_props.add(key="lasernet.model_name", value='"second"')
+    twice.metadata_props.add(
+        key="lasernet.postprocess", value=json.dumps({**json.loads(post), "max_detections": 1})
+    )
+    onnx.save(twice, str(tmp_path / "twice.onnx"))
+    with pytest.raises(
+        ModelError, match=r"lasernet.model_name, lasernet.postprocess are there more than once"
+    ):
+        Detector(tmp_path / "twice.onnx")
+    other = copy.deepcopy(graph)  # keys outside lasernet.* are the file's own business
+    other.metadata_props.add(key="producer_note", value="a")
+    other.metadata_props.add(key="producer_note", value="b")
+    onnx.save(other, str(tmp_path / "other.onnx"))
+    assert Detector(tmp_path / "other.onnx", settings=DetectorSettings(warmup=False)).metadata is not None
+
+
+def test_repeated_metadata_keys_match_onnx_s_own_reading(model_path: Path) -> None:
+    """The top-level protobuf walk against onnx's parser, on files with random repeats, and on bytes that
+    are no protobuf (truncated anywhere): [] and no exception, onnxruntime names that problem."""
+    import collections
+    import random
+
+    from service.model_metadata import repeated_metadata_keys
+
+    rng = random.Random(5)
+    data = model_path.read_bytes()
+    assert repeated_metadata_keys(data) == []
+    keys = [p.key for p in onnx.load(str(model_path)).metadata_props]
+    for _ in range(20):
+        graph = onnx.load(str(model_path))
+        for key in [*rng.sample(keys, 3), "other.key", "lasernet.extra"]:
+            for _ in range(rng.randint(0, 2)):
+                graph.metadata_props.add(key=key, value="x" * rng.randint(0, 300))
+        counts = collections.Counter(
+            p.key for p in onnx.load_from_string(graph.SerializeToString()).metadata_props
+        )
+        expected = sorted(k for k, n in counts.items() if n > 1 and k.startswith("lasernet."))
+        assert repeated_metadata_keys(graph.SerializeToString()) == expected
+    for cut in (1, 2, 10, len(data) // 2, len(data) - 1):
+        assert repeated_metadata_keys(data[:cut]) == []
+    assert repeated_metadata_keys(b"") == [] and repeated_metadata_keys(b"\xff" * 20) == []
+
+
 def test_a_huge_bad_value_is_quoted_short(model_path: Path, tmp_path: Path) -> None:
     names = json.dumps(["vehicle", "pedestrian", "bike", *[f"c{i}" for i in range(100_000)], 7])
     with pytest.raises(ModelError) as info:
