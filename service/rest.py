@@ -423,11 +423,8 @@ def _request_id(request: Request) -> str:
     return rid
 
 
-class _RequestIds:
-    """ASGI middleware: every HTTP request gets an id (the client's ``X-Request-ID`` when it is a sound
-    one, :func:`service.request_ids.request_id`), kept on ``request.state.request_id``, written in the log
-    lines about the request and in its error body, and echoed in the ``X-Request-ID`` header of every answer,
-    so a client's complaint and the server's log meet on it."""
+class _HttpMiddleware:
+    """An ASGI middleware for HTTP requests: :meth:`http` gets each one; other scopes (lifespan) pass."""
 
     def __init__(self, app: Any) -> None:
         self.app = app
@@ -436,6 +433,19 @@ class _RequestIds:
         if scope["type"] != "http":
             await self.app(scope, receive, send)
             return
+        await self.http(scope, receive, send)
+
+    async def http(self, scope: dict[str, Any], receive: Any, send: Any) -> None:
+        raise NotImplementedError
+
+
+class _RequestIds(_HttpMiddleware):
+    """ASGI middleware: every HTTP request gets an id (the client's ``X-Request-ID`` when it is a sound
+    one, :func:`service.request_ids.request_id`), kept on ``request.state.request_id``, written in the log
+    lines about the request and in its error body, and echoed in the ``X-Request-ID`` header of every answer,
+    so a client's complaint and the server's log meet on it."""
+
+    async def http(self, scope: dict[str, Any], receive: Any, send: Any) -> None:
         sent = next((v for k, v in scope["headers"] if k == _REQUEST_ID_HEADER), None)
         rid = request_id(sent.decode("latin-1") if sent is not None else None)
         scope.setdefault("state", {})["request_id"] = rid
@@ -451,7 +461,7 @@ class _RequestIds:
 _REQUEST_ID_HEADER = REQUEST_ID_KEY.encode()
 
 
-class _CloseWithBodyUnread:
+class _CloseWithBodyUnread(_HttpMiddleware):
     """ASGI middleware: an answer sent before its request's body was read to its end closes the connection
     (``connection: close``), whatever sent it: otherwise uvicorn reads and discards the rest of the body
     before the connection's next request, however long it is and however slowly it comes (a refused
@@ -459,13 +469,7 @@ class _CloseWithBodyUnread:
     every body limit. A request that declares no body keeps its connection, and so does one whose body the
     route read whole."""
 
-    def __init__(self, app: Any) -> None:
-        self.app = app
-
-    async def __call__(self, scope: dict[str, Any], receive: Any, send: Any) -> None:
-        if scope["type"] != "http":
-            await self.app(scope, receive, send)
-            return
+    async def http(self, scope: dict[str, Any], receive: Any, send: Any) -> None:
         declared = any(
             name == b"transfer-encoding" or (name == b"content-length" and value.strip() != b"0")
             for name, value in scope["headers"]
