@@ -565,10 +565,13 @@ class GatedEngine(DetectionEngine):
         self.entered = threading.Event()
         self.release = threading.Event()
 
-    def detect(self, sweep: Sweep, **kwargs: Any) -> Any:
+    def wait_at_gate(self) -> None:
         self.entered.set()
         if not self.release.wait(10):
             raise AssertionError("the test never opened the gate")
+
+    def detect(self, sweep: Sweep, **kwargs: Any) -> Any:
+        self.wait_at_gate()
         return super().detect(sweep, **kwargs)
 
 
@@ -753,18 +756,14 @@ def test_a_client_gone_during_its_detection_counts_as_cancelled_not_ok(
         assert requests_count(metric_samples(url), "ok") == 1
 
 
-class GatedDecodeEngine(DetectionEngine):
-    """An engine whose decoding waits at a gate the test opens."""
+class GatedDecodeEngine(GatedEngine):
+    """An engine whose decoding, not its detection, waits at the gate the test opens."""
 
-    def __init__(self, settings: ServiceSettings, *, detector: Detector) -> None:
-        super().__init__(settings, detector=detector)
-        self.entered = threading.Event()
-        self.release = threading.Event()
+    def detect(self, sweep: Sweep, **kwargs: Any) -> Any:
+        return DetectionEngine.detect(self, sweep, **kwargs)
 
     def decode(self, data: Any, **kwargs: Any) -> Any:
-        self.entered.set()
-        if not self.release.wait(10):
-            raise AssertionError("the test never opened the gate")
+        self.wait_at_gate()
         return super().decode(data, **kwargs)
 
 
