@@ -626,17 +626,13 @@ def _drain_leaving_the_queue_undetected(server, engine: GatedEngine, first=lambd
     stopping.wait(WAIT_S)
 
 
-def test_a_replay_stopped_as_its_server_drains_writes_the_frames_the_drain_left_undetected(
-    detector: Detector, drive: Path, tmp_path: Path
-) -> None:
-    """Logger and server stopped together (``docker compose down``): the server's drain answers the frame
-    it detects and refuses the queued ones undetected, to be sent again; the replay, stopping, sends
-    nothing again, and those sent frames had no line and were counted nowhere. Now each is LOST, said
-    so, and the summary counts every line."""
-    engine = ready_engine(detector, GatedEngine, stream_policy="queue", stream_queue_size=4)
-    out = tmp_path / "drained.jsonl"
+def _replay_stopped_as_its_server_drains(
+    engine: GatedEngine, directory: Path, out: Path
+) -> replay.ReplaySummary:
+    """A looping replay of ``directory`` into ``out``, stopped together with its server's drain (as
+    :func:`_drain_leaving_the_queue_undetected` leaves it); its summary."""
     config = replay.ReplayConfig(
-        directory=drive, target="127.0.0.1:1", out=out, rate_hz=None, loop=True, max_frames=40, quiet=True
+        directory=directory, target="127.0.0.1:1", out=out, rate_hz=None, loop=True, max_frames=40, quiet=True
     )
     stop = threading.Event()
     done: dict = {}
@@ -649,7 +645,19 @@ def test_a_replay_stopped_as_its_server_drains_writes_the_frames_the_drain_left_
         _drain_leaving_the_queue_undetected(server, engine, first=stop.set)
         thread.join(WAIT_S)
         assert not thread.is_alive()
-    summary = done["summary"]
+    return done["summary"]
+
+
+def test_a_replay_stopped_as_its_server_drains_writes_the_frames_the_drain_left_undetected(
+    detector: Detector, drive: Path, tmp_path: Path
+) -> None:
+    """Logger and server stopped together (``docker compose down``): the server's drain answers the frame
+    it detects and refuses the queued ones undetected, to be sent again; the replay, stopping, sends
+    nothing again, and those sent frames had no line and were counted nowhere. Now each is LOST, said
+    so, and the summary counts every line."""
+    engine = ready_engine(detector, GatedEngine, stream_policy="queue", stream_queue_size=4)
+    out = tmp_path / "drained.jsonl"
+    summary = _replay_stopped_as_its_server_drains(engine, drive, out)
     lines = read_lines(out)
     statuses = [line["status"] for line in lines]
     assert statuses[0] == "OK" and "LOST" in statuses
@@ -674,21 +682,7 @@ def test_frames_this_client_refused_among_those_a_drain_left_undetected_get_thei
         detector, GatedEngine, stream_policy="queue", stream_queue_size=4, grpc_max_message_bytes=1 << 20
     )
     out = tmp_path / "mixed.jsonl"
-    stop = threading.Event()
-    done: dict = {}
-    with serving(engine) as server:
-        config = replay.ReplayConfig(
-            directory=folder, target=target(server), out=out, rate_hz=None, loop=True, max_frames=40,
-            quiet=True,
-        )  # fmt: skip
-        thread = threading.Thread(
-            target=lambda: done.setdefault("summary", replay.run_replay(config, stop=stop)), daemon=True
-        )
-        thread.start()
-        _drain_leaving_the_queue_undetected(server, engine, first=stop.set)
-        thread.join(WAIT_S)
-        assert not thread.is_alive()
-    summary = done["summary"]
+    summary = _replay_stopped_as_its_server_drains(engine, folder, out)
     lines = read_lines(out)
     assert [line["seq"] for line in lines] == list(range(len(lines)))  # each once, in order
     statuses = [line["status"] for line in lines]
