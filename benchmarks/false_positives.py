@@ -332,10 +332,10 @@ def scene_of(frame) -> Scene | None:
 @functools.cache
 def _scene(split: Path, frame_id: str) -> Scene | None:
     # Cached: every model of a run is scored on the same frames, and regenerating a scene is a simulation.
-    from model_export.data.kitti import DatasetError
+    from model_export.data.kitti import DatasetError, simulator_wrote
     from model_export.data.simulator import resimulate
 
-    if not (split / "meta.json").is_file():
+    if not simulator_wrote(split):  # a real KITTI copy's own meta.json is no scene to regenerate
         return None
     try:
         return resimulate(split, frame_id).scene

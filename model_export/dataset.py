@@ -394,8 +394,8 @@ def _check_labelled(frames: KittiDataset) -> None:
 class FolderDataset(Dataset):
     """A KITTI-layout folder as a map-style dataset of samples.
 
-    A folder the simulator did not write (no ``meta.json``) is taken as real KITTI, labelled only in
-    camera 2's view: its points beyond the camera's left and right edges (and outside every box) are
+    A folder the simulator did not write (no ``meta.json`` of its format) is taken as real KITTI, labelled
+    only in camera 2's view: its points beyond the camera's left and right edges (and outside every box) are
     ignored in the targets (``KittiDataset.camera_labels``).
 
     ``dataset[i]`` is frame i un-augmented; ``dataset[(i, position)]`` is frame i with the augmentation

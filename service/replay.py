@@ -147,7 +147,7 @@ def find_sweeps(directory: str | os.PathLike[str]) -> tuple[str, list[SweepFile]
         if not paths:
             continue
         rings = sub.parent / "rings"
-        simulated = (sub.parent / "meta.json").is_file()
+        simulated = _simulator_wrote(sub.parent)
         files = []
         for path in paths:
             ring = rings / f"{path.stem}.npy"
@@ -817,6 +817,17 @@ class _Resumable:
                 raise StopIteration
             return item
         return entry
+
+
+def _simulator_wrote(folder: Path) -> bool:
+    """Whether ``lasernet simulate`` wrote ``folder``, by its ``meta.json``'s format (as the datasets
+    tell, ``model_export.data.kitti.simulator_wrote``; a real KITTI copy's own notes are not it). Only
+    the layout's name depends on it."""
+    try:
+        meta = json.loads((folder / "meta.json").read_text(encoding="utf-8"))
+    except (OSError, ValueError):
+        return False
+    return isinstance(meta, dict) and meta.get("format") == "lasernet-sim"
 
 
 def _worth_reconnecting(broken: StreamBrokenError) -> bool:

@@ -325,3 +325,11 @@ def test_mirror_adds_each_models_tables_on_the_mirrored_sweeps(monkeypatch, tmp_
         int(line.split()[1]) for line in run.stdout.splitlines() if line.startswith("vehicle: ")
     ]  # "vehicle: N true positives, ..." per table
     assert len(found) == 2 and found[0] >= 5 and found[1] >= 0.5 * found[0], found
+
+
+def test_a_real_kitti_folder_with_its_own_meta_json_has_no_scene(fps, tmp_path, capsys):
+    """Any meta.json made the folder the simulator's: every frame was regenerated in vain, "no scene for
+    frame ..." printed for each."""
+    (tmp_path / "meta.json").write_text('{"notes": "KITTI object training, frames 0-2"}')
+    assert fps._scene(tmp_path, "000000") is None
+    assert capsys.readouterr().err == ""

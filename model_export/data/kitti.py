@@ -1050,7 +1050,7 @@ def _read_rings(path: Path, num_points: int) -> np.ndarray:
         raise DatasetError(str(error)) from None
 
 
-def _simulated(split_dir: Path) -> bool:
+def simulator_wrote(split_dir: Path) -> bool:
     """Whether ``lasernet simulate`` wrote ``split_dir`` (its ``meta.json``, ``format`` lasernet-sim;
     another ``meta.json``, or one that cannot be read, is not the simulator's).
 
@@ -1122,7 +1122,7 @@ class KittiDataset:
         self.split_dir = split_dir
         self.image_size = image_size
         self.max_points = max_points
-        simulated = _simulated(split_dir)
+        simulated = simulator_wrote(split_dir)
         #: Labelled only in camera 2's view, as KITTI is: every folder ``lasernet simulate`` did not write
         #: (its ``meta.json``; the simulator labels every object in the range image). Its frames'
         #: :class:`IgnoreRegions` then cover all beyond the camera's left and right edges.

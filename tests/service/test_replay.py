@@ -1186,9 +1186,11 @@ def test_find_sweeps_layouts(tmp_path: Path) -> None:
     (sim / "rings").mkdir()
     (sim / "velodyne" / "000000.bin").write_bytes(b"")
     (sim / "rings" / "000000.npy").write_bytes(b"")
-    (sim / "meta.json").write_text("{}")
+    (sim / "meta.json").write_text('{"format": "lasernet-sim"}')
     layout, files = replay.find_sweeps(sim)
     assert "simulated" in layout and files[0].ring_path == sim / "rings" / "000000.npy"
+    (sim / "meta.json").write_text('{"notes": "a real KITTI copy"}')  # not the simulator's: KITTI
+    assert replay.find_sweeps(sim)[0].startswith("KITTI velodyne/")
 
     empty = tmp_path / "empty"
     (empty / "velodyne").mkdir(parents=True)
