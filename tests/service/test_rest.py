@@ -718,6 +718,14 @@ def test_a_client_gone_before_its_body_is_whole_counts_as_cancelled(
 
 
 @pytest.mark.kitti
+def _detect_head(host: str, length: int) -> bytes:
+    """A raw POST /v1/detect head for a packed body of ``length`` bytes."""
+    return (
+        f"POST /v1/detect HTTP/1.1\r\nHost: {host}\r\nContent-Type: application/octet-stream\r\n"
+        f"Content-Length: {length}\r\n\r\n"
+    ).encode()
+
+
 @pytest.mark.parametrize("copies", [1, 8])
 def test_a_client_gone_during_its_detection_counts_as_cancelled_not_ok(
     detector: Detector, small_bytes: bytes, copies: int
@@ -732,11 +740,7 @@ def test_a_client_gone_during_its_detection_counts_as_cancelled_not_ok(
     with running_server(create_app(engine=engine)) as url:
         host, port = url.removeprefix("http://").split(":")
         with socket.create_connection((host, int(port)), timeout=10) as sock:
-            head = (
-                f"POST /v1/detect HTTP/1.1\r\nHost: {host}\r\nContent-Type: application/octet-stream\r\n"
-                f"Content-Length: {len(body)}\r\n\r\n"
-            )
-            sock.sendall(head.encode() + body[: len(body) - last])
+            sock.sendall(_detect_head(host, len(body)) + body[: len(body) - last])
             if last:
                 time.sleep(0.3)  # the server reads all of that and waits for the end, sent in one piece
                 sock.sendall(body[len(body) - last :])
@@ -778,11 +782,7 @@ def test_a_client_gone_before_its_sweep_is_refused_counts_as_cancelled(
     with running_server(create_app(engine=engine)) as url:
         host, port = url.removeprefix("http://").split(":")
         with socket.create_connection((host, int(port)), timeout=10) as sock:
-            head = (
-                f"POST /v1/detect HTTP/1.1\r\nHost: {host}\r\nContent-Type: application/octet-stream\r\n"
-                f"Content-Length: {len(bad)}\r\n\r\n"
-            )
-            sock.sendall(head.encode() + bytes(bad))
+            sock.sendall(_detect_head(host, len(bad)) + bytes(bad))
             assert engine.entered.wait(10)
         time.sleep(0.2)  # the server's event loop sees the close (as in the test above)
         for _ in range(3):
