@@ -22,12 +22,14 @@ def replacing(path: str | os.PathLike[str]) -> Iterator[Path]:
     ``path`` (``os.replace``, atomic within one file system); when it fails or is interrupted it is
     removed and ``path`` stays as it was, so a reader never sees half a checkpoint or model.
 
-    A link is followed: the file it names is replaced, the link stays. A device or a pipe (``/dev/stdout``,
-    ``/dev/null``) is written straight, no temporary: renaming a file over it replaced the node itself."""
-    target = Path(os.path.realpath(path)) if Path(path).is_symlink() else Path(path)
-    if _special(target):
-        yield target
+    A link is followed: the file it names is replaced, the link stays. A device or a pipe (``/dev/null``),
+    and any path under ``/dev`` or ``/proc`` (``/dev/stdout``: this process's own stdout, a pipe or the
+    file a shell's ``>`` opened), is written straight, no temporary: renaming a file over it replaced the
+    node itself, or failed (a pipe's ``/proc/PID/fd/pipe:[N]``)."""
+    if _written_straight(Path(path)):
+        yield Path(path)
         return
+    target = Path(os.path.realpath(path)) if Path(path).is_symlink() else Path(path)
     temporary = target.with_name(target.name + ".tmp")
     try:
         yield temporary
@@ -49,8 +51,8 @@ def check_output_file(
     target = Path(path)
     if target.is_dir():
         raise LaserNetError(f"{flag} {target} is a directory; name the file to write")
-    if _special(target):  # a device or a pipe: written straight (replacing), its folder's rights aside
-        if not os.access(target, os.W_OK):
+    if _written_straight(target):  # a device, a pipe, a stream: written straight, its folder's rights aside
+        if target.exists() and not os.access(target, os.W_OK):
             raise LaserNetError(f"{flag} {target} is not writable")
         return
     parent = Path(os.path.realpath(target)).parent if target.is_symlink() else target.parent
@@ -89,8 +91,11 @@ def check_output_folder(path: str | os.PathLike[str], flag: str) -> None:
         raise LaserNetError(f"{flag} {shown}: the folder {target.parent} is not writable")
 
 
-def _special(path: Path) -> bool:
-    """Whether ``path`` (links followed) is there and is neither a regular file nor a directory."""
+def _written_straight(path: Path) -> bool:
+    """Whether an output at ``path`` is written in place, not replaced: it is there (links followed) and
+    neither a regular file nor a directory, or it lies under ``/dev`` or ``/proc`` (a process's streams)."""
+    if Path(os.path.abspath(path)).parts[1:2] in (("dev",), ("proc",)):
+        return not path.is_dir()
     try:
         mode = path.stat().st_mode
     except OSError:

@@ -50,6 +50,22 @@ def test_a_device_or_a_pipe_is_written_straight(tmp_path) -> None:
     assert got == [b"through the pipe"] and not (tmp_path / "pipe.tmp").exists()
 
 
+def test_a_process_stream_is_written_straight() -> None:
+    """``--json /dev/stdout`` into a pipe: /dev/stdout resolves to /proc/PID/fd/pipe:[N], a path that is
+    no file, and NAME.tmp beside it failed ("No such file or directory")."""
+    read, write = os.pipe()
+    try:
+        path = f"/proc/self/fd/{write}"
+        check_output_file(path, "--json")
+        with replacing(path) as target:
+            assert str(target) == path
+            target.write_bytes(b"to the reader")
+        assert os.read(read, 100) == b"to the reader"
+    finally:
+        os.close(read)
+        os.close(write)
+
+
 def test_outputs_that_cannot_be_written_are_refused_before_any_work(tmp_path) -> None:
     with pytest.raises(LaserNetError, match="is a directory"):
         check_output_file(tmp_path, "--out")
