@@ -285,6 +285,9 @@ def _check_tls_files(ca: Path | None, cert: Path | None, key: Path | None) -> No
     import ssl
 
     context = ssl.SSLContext(ssl.PROTOCOL_TLS_CLIENT)
+    # whether the files load and match, not OpenSSL's policy on key sizes: gRPC's TLS takes a 1024-bit
+    # client key that this context's default level refused (EE_KEY_TOO_SMALL)
+    context.set_ciphers("DEFAULT:@SECLEVEL=0")
     if ca is not None:
         try:
             context.load_verify_locations(cafile=ca)

@@ -1241,6 +1241,35 @@ def test_bad_flags_are_one_line_errors(drive: Path, tmp_path: Path, capsys, monk
         assert cli_replay.main([*base, *extra]) == 2
         err = capsys.readouterr().err
         assert words in err and len(err.strip().splitlines()) == 1 and "Traceback" not in err, err
+    # what gRPC's TLS takes passes: a 1024-bit client key (OpenSSL's default level refuses it)
+    openssl = shutil.which("openssl")
+    if openssl is not None:
+        run = lambda *a: subprocess.run([openssl, *a], cwd=tmp_path, check=True, capture_output=True)  # noqa: E731
+        run(
+            "req",
+            "-newkey",
+            "rsa:1024",
+            "-nodes",
+            "-keyout",
+            "small.key",
+            "-out",
+            "small.csr",
+            "-subj",
+            "/CN=s",
+        )
+        run("x509", "-req", "-in", "small.csr", "-CA", str(certs.ca), "-CAkey", "ca.key", "-set_serial", "9",
+            "-days", "2", "-out", "small.pem")  # fmt: skip
+        small = [
+            "--ca",
+            str(certs.ca),
+            "--cert",
+            str(tmp_path / "small.pem"),
+            "--key",
+            str(tmp_path / "small.key"),
+        ]
+        assert cli_replay.main([*base, *small, "--connect-timeout", "0.5"]) == 2
+        err = capsys.readouterr().err
+        assert "cannot be loaded" not in err and "cannot reach" in err, err  # past the check: no server there
     # a file given as the folder, and an --out in a folder that is a file: each says what it is
     assert cli_replay.main([str(certs.ca), *base[1:]]) == 2
     assert f"{certs.ca} is a file, not a folder" in capsys.readouterr().err
