@@ -432,10 +432,16 @@ def _is_float(token: str) -> bool:
 
 def _finish(header: PcdHeader, columns: np.ndarray, intensity_scale: float, max_points: int) -> Sweep:
     keep = ~np.isnan(columns[:, 0])
+    numbers = None
     if not keep.all():
+        # a refusal names the file's point, not its row among those kept (an organised cloud's first
+        # half missing returns: "row 50" was point 150)
+        numbers = np.flatnonzero(keep)
         columns = columns[keep]
     fields = ("x", "y", "z", "intensity", "ring") if header.has_ring else ("x", "y", "z", "intensity")
-    return sweep_from_array(columns, fields, intensity_scale=intensity_scale, max_points=max_points)
+    return sweep_from_array(
+        columns, fields, intensity_scale=intensity_scale, max_points=max_points, row_numbers=numbers
+    )
 
 
 def write_pcd(path: str | os.PathLike[str] | None, sweep: Sweep, binary: bool = True) -> bytes:

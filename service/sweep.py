@@ -202,6 +202,7 @@ def sweep_from_array(
     *,
     intensity_scale: float = 1.0,
     max_points: int = DEFAULT_MAX_POINTS,
+    row_numbers: np.ndarray | None = None,
 ) -> Sweep:
     """Validate an array of points and build a :class:`Sweep` (the one validation path).
 
@@ -211,6 +212,8 @@ def sweep_from_array(
         fields: the column layout (see :func:`validate_fields`).
         intensity_scale: the sensor's full-scale intensity; intensities are divided by it (255 for 0-255).
         max_points: the largest N accepted.
+        row_numbers: int[N], the number each row had where it was read (a PCD's point numbers, its
+            missing returns dropped), for the messages; None: the rows' own.
 
     Returns:
         A Sweep with ``points`` float32[N, 4] C-contiguous (x, y, z, intensity in [0, 1]; intensities
@@ -254,6 +257,9 @@ def sweep_from_array(
         points[:, 3] = array[:, column["intensity"]]
     ring_source = array[:, column["ring"]] if "ring" in column else None
 
+    def shown(row: int) -> int:
+        return row if row_numbers is None else int(row_numbers[row])
+
     finite = np.isfinite(points)
     ring_finite = np.isfinite(ring_source) if ring_source is not None else None
     bad_values = int(finite.size - np.count_nonzero(finite))
@@ -266,7 +272,7 @@ def sweep_from_array(
         values = ", ".join(f"{name}={_number(array[row, column[name]])}" for name in layout)
         raise InvalidSweepError(
             f"the sweep has {bad_values} non-finite values (NaN, ±inf, or beyond float32's range); "
-            f"the first is in row {row} ({values}); drop or fix those points before sending"
+            f"the first is in row {shown(row)} ({values}); drop or fix those points before sending"
         )
 
     far = np.abs(points[:, :3]) > MAX_COORDINATE
@@ -275,7 +281,7 @@ def sweep_from_array(
         values = ", ".join(f"{name}={_number(array[row, column[name]])}" for name in ("x", "y", "z"))
         raise InvalidSweepError(
             f"{int(np.count_nonzero(far.any(axis=1)))} points have a coordinate beyond ±{MAX_COORDINATE:g} m "
-            f"(the first is row {row}: {values}); coordinates are metres in the sensor frame"
+            f"(the first is row {shown(row)}: {values}); coordinates are metres in the sensor frame"
         )
 
     with np.errstate(over="ignore"):
@@ -287,7 +293,7 @@ def sweep_from_array(
         raise InvalidSweepError(
             f"{int(np.count_nonzero(out_of_range))} intensity values are outside [0, 1] after dividing by "
             f"intensity_scale={scale:g} (raw values range {_number(raw.min())}..{_number(raw.max())}; the "
-            f"first is {_number(raw[row])} in row {row}); for a sensor reporting 0-255 "
+            f"first is {_number(raw[row])} in row {shown(row)}); for a sensor reporting 0-255 "
             "pass intensity_scale=255 (lasernet's --intensity-scale, REST's ?intensity_scale=, gRPC's "
             "DetectRequest.intensity_scale)"
         )
@@ -303,7 +309,8 @@ def sweep_from_array(
             row = int(np.flatnonzero(bad)[0])
             raise InvalidSweepError(
                 f"{int(np.count_nonzero(bad))} ring values are not integers in [0, {MAX_RING}] "
-                f"(the first is {_number(ring_source[row])} in row {row}); ring is the 0-based laser id"
+                f"(the first is {_number(ring_source[row])} in row {shown(row)}); ring is the 0-based laser "
+                "id"
             )
         ring = ring_source.astype(np.int16)
     return Sweep(points=points, ring=ring)

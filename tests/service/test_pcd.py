@@ -185,6 +185,23 @@ def test_nan_elsewhere_in_a_kept_point_is_an_error(row: str) -> None:
     )
     with pytest.raises(InvalidSweepError, match="row 1"):
         parse_pcd(data)
+    # after missing returns were dropped, the refusal still names the file's point (it said row 1 here)
+    missing = header("x y z intensity", "4 4 4 4", "F F F F", "1 1 1 1", 4, "ascii")
+    with pytest.raises(InvalidSweepError, match="row 3"):
+        parse_pcd(missing + f"nan nan nan 0\n0 0 0 0\nnan 0 0 0\n{row}\n".encode())
+
+
+def test_a_refused_point_is_named_by_its_number_in_the_file_after_missing_returns() -> None:
+    """An organised cloud's missing returns are dropped first: "row 50" was the file's point 150."""
+    rows = [(np.nan, 0.0, 0.0, 0.0)] * 100 + [(1.0, 1.0, 1.0, 0.5)] * 100
+    rows[150] = (1.0, 2e4, 1.0, 0.5)  # beyond ±10 km
+    head = header("x y z intensity", "4 4 4 4", "F F F F", "1 1 1 1", 200, "binary")
+    with pytest.raises(InvalidSweepError, match=r"the first is row 150:"):
+        parse_pcd(head + b"".join(struct.pack("<4f", *r) for r in rows))
+    rows[150] = (1.0, 1.0, 1.0, 0.5)
+    rows[180] = (1.0, 1.0, 1.0, 7.0)  # intensity past [0, 1]
+    with pytest.raises(InvalidSweepError, match=r"in row 180\)"):
+        parse_pcd(head + b"".join(struct.pack("<4f", *r) for r in rows))
 
 
 def test_0_255_intensity_needs_the_scale() -> None:
