@@ -70,19 +70,24 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def read_sweep_file(
-    path: str | Path, *, intensity_scale: float = 1.0, max_points: int | None = None
+    path: str | Path,
+    *,
+    intensity_scale: float = 1.0,
+    max_points: int | None = None,
+    fields: tuple[str, ...] | None = None,
 ) -> Sweep:
     """``read_sweep`` for a command: the file named in the error when the reader's message does not,
     and a sweep without points refused (as the servers refuse an empty body: an empty or truncated
     file, not a measurement). intensity_scale: the file's intensities are divided by it
     (``--intensity-scale``, :func:`service.cli_args.add_sweep_options`); max_points: the most points it
-    may hold (``--max-points``, :func:`service.cli_args.add_max_points_option`; None: the default)."""
+    may hold (``--max-points``, :func:`service.cli_args.add_max_points_option`; None: the default);
+    fields: a ``.bin`` file's columns (``--fields``; None: x, y, z, intensity)."""
     from service.errors import InvalidSweepError
     from service.sweep import DEFAULT_MAX_POINTS, read_sweep
 
     try:
         limit = DEFAULT_MAX_POINTS if max_points is None else max_points
-        sweep = read_sweep(path, intensity_scale=intensity_scale, max_points=limit)
+        sweep = read_sweep(path, fields=fields, intensity_scale=intensity_scale, max_points=limit)
     except InvalidSweepError as exc:
         if str(path) in str(exc):
             raise
@@ -142,7 +147,9 @@ def _cmd_calibrate_sensor(args: argparse.Namespace) -> int:
     check_output_file(args.out, "--out", inputs=args.sweeps)
     clouds, rings, frames = [], [], []
     for path in args.sweeps:
-        sweep = read_sweep_file(path, intensity_scale=args.intensity_scale, max_points=args.max_points)
+        sweep = read_sweep_file(
+            path, intensity_scale=args.intensity_scale, max_points=args.max_points, fields=args.fields
+        )
         clouds.append(sweep.xyz)
         rings.append(sweep.ring)
         digest = hashlib.sha256(Path(path).read_bytes()).hexdigest()
@@ -262,7 +269,9 @@ def _cmd_range_image(args: argparse.Namespace) -> int:
     ring = "auto" if args.ring is None else args.ring
     check_output_file(out, "--out", inputs=(args.sweep, *(() if args.sensor is None else (args.sensor,))))
     sensor = default_sensor_model() if args.sensor is None else load_sensor_model(args.sensor)
-    sweep = read_sweep_file(args.sweep, intensity_scale=args.intensity_scale, max_points=args.max_points)
+    sweep = read_sweep_file(
+        args.sweep, intensity_scale=args.intensity_scale, max_points=args.max_points, fields=args.fields
+    )
     config = RangeImageConfig(fov=args.fov, row_mode=RowMode.UNIFORM if args.uniform else RowMode.LASER)
     result = build_range_image(sweep, sensor, config, ring_method=ring)
     with replacing(out) as temporary:  # whole or not at all, also on a full disk or Ctrl-C

@@ -42,7 +42,8 @@ def add_detector_options(p: argparse.ArgumentParser, *, unset_is_none: bool = Fa
 
 def add_sweep_options(p: argparse.ArgumentParser) -> None:
     """Add ``--intensity-scale S``: the readers divide the intensities by S (the library's
-    ``intensity_scale``, REST's ``?intensity_scale=``)."""
+    ``intensity_scale``, REST's ``?intensity_scale=``), and ``--fields``: the column layout of ``.bin``
+    files (REST's ``?fields=``, gRPC's ``DetectRequest.fields``)."""
     p.add_argument(
         "--intensity-scale",
         type=_intensity_scale,
@@ -51,6 +52,24 @@ def add_sweep_options(p: argparse.ArgumentParser) -> None:
         help="divide the sweep files' intensities by S: 1 for sensors reporting [0, 1] (KITTI; the default), "
         "255 for 0-255 ones",
     )
+    p.add_argument(
+        "--fields",
+        type=_fields,
+        default=None,
+        metavar="NAMES",
+        help="the columns of .bin sweep files, comma-separated float32: x,y,z,intensity (KITTI; the "
+        "default) or with ring, e.g. x,y,z,intensity,ring (.npy and .pcd files name their own)",
+    )
+
+
+def _fields(text: str) -> tuple[str, ...]:
+    from service.errors import InvalidSweepError
+    from service.sweep import parse_fields
+
+    try:
+        return parse_fields(text)
+    except InvalidSweepError as exc:
+        raise argparse.ArgumentTypeError(str(exc)) from None
 
 
 def add_max_points_option(p: argparse.ArgumentParser) -> None:

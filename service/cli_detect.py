@@ -91,7 +91,9 @@ def _cmd_detect(args: argparse.Namespace) -> int:
         raise LaserNetError("--json and --png name the same file")
     # Read before the model loads: a missing or empty sweep file costs no model load.
     start = time.perf_counter()
-    sweep = read_sweep_file(sweep_path, intensity_scale=args.intensity_scale, max_points=args.max_points)
+    sweep = read_sweep_file(
+        sweep_path, intensity_scale=args.intensity_scale, max_points=args.max_points, fields=args.fields
+    )
     decode_ms = 1e3 * (time.perf_counter() - start)
     settings = DetectorSettings(
         intra_op_threads=args.threads,

@@ -187,6 +187,7 @@ def config_from_args(args: argparse.Namespace) -> ReplayConfig:
         progress_every_s=args.progress_every,
         min_scores=min_scores,
         intensity_scale=args.intensity_scale,
+        fields=args.fields,
         **({} if args.max_points is None else {"max_points": args.max_points}),
         api_key=api_key,
         root_certificates=pem["ca"],

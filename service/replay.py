@@ -167,17 +167,23 @@ def find_sweeps(directory: str | os.PathLike[str]) -> tuple[str, list[SweepFile]
 
 
 def load_sweep(
-    sweep_file: SweepFile, *, intensity_scale: float = 1.0, max_points: int = DEFAULT_MAX_POINTS
+    sweep_file: SweepFile,
+    *,
+    intensity_scale: float = 1.0,
+    max_points: int = DEFAULT_MAX_POINTS,
+    fields: tuple[str, ...] | None = None,
 ) -> Sweep:
     """Read one sweep, with its simulated laser ids as the ring field when it has a rings/ file.
     intensity_scale: the file's intensities are divided by it (255 for a 0-255 sensor). max_points: the
-    most points the file may hold.
+    most points the file may hold. fields: a ``.bin`` file's columns (None: x, y, z, intensity; the
+    other formats name their own, so it applies to ``.bin`` files only).
 
     Raises:
         InvalidSweepError: a malformed file, or a rings file that does not match the sweep.
         OSError: an unreadable file.
     """
-    sweep = read_sweep(sweep_file.path, intensity_scale=intensity_scale, max_points=max_points)
+    layout = fields if sweep_file.path.suffix.lower() == ".bin" else None
+    sweep = read_sweep(sweep_file.path, fields=layout, intensity_scale=intensity_scale, max_points=max_points)
     if sweep_file.ring_path is None:
         return sweep
     # the points as read (their --max-points applied once: the re-validation with the ring column
@@ -230,6 +236,8 @@ class ReplayConfig:
     intensity_scale: float = 1.0
     #: the most points a file may hold; a larger one is skipped as unreadable (``--max-points``)
     max_points: int = DEFAULT_MAX_POINTS
+    #: the columns of the folder's .bin files (``--fields``; None: x, y, z, intensity)
+    fields: tuple[str, ...] | None = None
 
     def __post_init__(self) -> None:
         # The CLI checks its flags with their names; this guards the Python API the same way.
@@ -549,7 +557,10 @@ def run_replay(
                     continue
                 try:
                     sweep = load_sweep(
-                        sweep_file, intensity_scale=config.intensity_scale, max_points=config.max_points
+                        sweep_file,
+                        intensity_scale=config.intensity_scale,
+                        max_points=config.max_points,
+                        fields=config.fields,
                     )
                 except (InvalidSweepError, OSError, ValueError) as exc:
                     failed.add(sweep_file.path)

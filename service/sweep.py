@@ -407,7 +407,10 @@ def check_packed_size(
         hint = ""
         for other in (DEFAULT_FIELDS, (*DEFAULT_FIELDS, "ring")):
             if len(other) != len(layout) and size % (4 * len(other)) == 0:
-                hint = f"; the length fits {len(other)} fields: did you mean fields={','.join(other)}?"
+                hint = (
+                    f"; the length fits {len(other)} fields: did you mean fields={','.join(other)}? "
+                    "(lasernet's --fields, REST's ?fields=, gRPC's DetectRequest.fields)"
+                )
         raise InvalidSweepError(
             f"got {size} bytes, not a multiple of {row_bytes} = {len(layout)} fields × 4 bytes "
             f"({','.join(layout)}); send whole rows of float32 little-endian values{hint}"

@@ -14,7 +14,7 @@ Image = pytest.importorskip("PIL.Image")
 
 from service.cli import main  # noqa: E402
 from service.detector import MODEL_ENV  # noqa: E402
-from service.sweep import Sweep, write_kitti_bin  # noqa: E402
+from service.sweep import Sweep, read_sweep, write_kitti_bin  # noqa: E402
 
 
 @pytest.fixture(scope="module")
@@ -217,6 +217,33 @@ def test_detect_on_a_real_kitti_sweep(
     assert printed["ring_method"] == "order" and printed["timings"]["decode_ms"] > 0
     with Image.open(png) as picture:
         assert picture.size == (1000, 800)
+
+
+def test_a_bin_with_a_ring_column_is_read_with_fields(
+    model_path: Path, kitti_bins: list[Path], tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """An N×5 .bin (x, y, z, intensity, ring: nuScenes' layout) that REST's ?fields= and gRPC's fields take
+    could not be read by the CLI at all, and the error named a flag it lacked."""
+    from service.rings import recover_rings
+    from service.sensor import default_sensor_model
+
+    points = read_sweep(kitti_bins[0]).points
+    points = points[: len(points) - (len(points) % 4 == 0)]  # 5 × 4 × N bytes, no whole 16-byte rows
+    four, five = tmp_path / "four.bin", tmp_path / "five.bin"
+    points.astype("<f4").tofile(four)
+    ring, _ = recover_rings(points[:, :3], sensor=default_sensor_model(), method="order")
+    np.concatenate([points, ring[:, None].astype(np.float32)], axis=1).astype("<f4").tofile(five)
+    base = ["detect", "--model", str(model_path), "--top", "0", "--threads", "1"]
+    assert main([*base, str(four), "--ring", "order"]) == 0
+    plain = json.loads(capsys.readouterr().out)
+    assert main([*base, str(five), "--fields", "x,y,z,intensity,ring", "--ring", "field"]) == 0
+    read = json.loads(capsys.readouterr().out)
+    assert read["ring_method"] == "field" and read["detections"] == plain["detections"]
+    assert main([*base, str(five)]) == 2  # without the flag: the hint names it
+    assert "did you mean fields=x,y,z,intensity,ring? (lasernet's --fields" in capsys.readouterr().err
+    with pytest.raises(SystemExit):  # a layout that lacks a column is argparse's error
+        main([*base, str(five), "--fields", "x,y"])
+    assert "lack z, intensity" in capsys.readouterr().err
 
 
 def test_detect_shows_the_most_likely_detections(

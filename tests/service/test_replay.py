@@ -508,6 +508,25 @@ def test_a_slow_read_during_a_break_is_sent_after_the_reconnect_not_lost(
     assert len(lates) == 1 and lates[0] is not None, "the break did not come while 000003 was read"
 
 
+def test_a_folder_of_bins_with_a_ring_column_replays_with_fields(
+    server, kitti_bins: list[Path], tmp_path: Path, capsys
+) -> None:
+    """N×5 .bin files (with ring) were skipped as unreadable, their hint naming a flag replay lacked."""
+    points = _kitti_points(kitti_bins)[::8]
+    points = points[: len(points) - (len(points) % 4 == 0)]  # no whole 16-byte rows in 5-column files
+    folder = tmp_path / "five"
+    folder.mkdir()
+    ring = np.zeros((len(points), 1), np.float32)
+    for i in range(2):
+        np.concatenate([points, ring], axis=1).astype("<f4").tofile(folder / f"{i:06d}.bin")
+    out = tmp_path / "five.jsonl"
+    argv = [str(folder), "--server", target(server), "--out", str(out), "--rate", "0", "--quiet"]
+    assert cli_replay.main([*argv, "--fields", "x,y,z,intensity,ring"]) == 0, capsys.readouterr().err
+    assert [line["status"] for line in read_lines(out)] == ["OK", "OK"]
+    assert cli_replay.main(argv) == 1  # every file skipped (no frame answered OK): the hint names the flag
+    assert "lasernet's --fields" in capsys.readouterr().err
+
+
 def test_a_stopped_replay_answers_and_writes_every_frame_it_sent(server, drive: Path, tmp_path: Path) -> None:
     """What the first Ctrl-C or SIGTERM does (the CLI sets ``stop``): nothing more is sent, the frames in
     flight are answered and written, and the summary agrees with the file."""
