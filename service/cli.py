@@ -83,6 +83,7 @@ def read_sweep_file(
     may hold (``--max-points``, :func:`service.cli_args.add_max_points_option`; None: the default);
     fields: a ``.bin`` file's columns (``--fields``; None: x, y, z, intensity)."""
     from service.errors import InvalidSweepError
+    from service.pcd import only_missing_returns
     from service.sweep import DEFAULT_MAX_POINTS, read_sweep
 
     try:
@@ -92,21 +93,9 @@ def read_sweep_file(
         if str(path) in str(exc):
             raise
         raise InvalidSweepError(f"{path}: {exc}") from None
-    if sweep.num_points == 0 and not _only_missing_returns(path, limit):
+    if sweep.num_points == 0 and not only_missing_returns(path, limit):
         raise InvalidSweepError(f"{path}: the sweep has no points")
     return sweep
-
-
-def _only_missing_returns(path: str | os.PathLike[str], max_points: int) -> bool:
-    """Whether ``path`` is a ``.pcd`` whose header counts points that were all missing returns (NaN x,
-    which the reader drops): a measurement with nothing in it, answered as a sweep of (0, 0, 0)
-    placeholders is (no detections), not refused as an empty file."""
-    from service.pcd import MAX_HEADER_BYTES, parse_pcd_header
-
-    if Path(path).suffix.lower() != ".pcd":
-        return False
-    with open(path, "rb") as handle:
-        return parse_pcd_header(handle.read(MAX_HEADER_BYTES), max_points=max_points).points > 0
 
 
 def _add_calibrate_sensor(sub: argparse._SubParsersAction) -> None:

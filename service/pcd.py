@@ -444,6 +444,16 @@ def _finish(header: PcdHeader, columns: np.ndarray, intensity_scale: float, max_
     )
 
 
+def only_missing_returns(path: str | os.PathLike[str], max_points: int = DEFAULT_MAX_POINTS) -> bool:
+    """Whether ``path`` is a ``.pcd`` whose header counts points that were all missing returns (NaN x,
+    which the reader drops): a measurement with nothing in it, answered as a sweep of (0, 0, 0)
+    placeholders is (no detections), not refused as an empty file (``lasernet detect``, ``replay``)."""
+    if Path(path).suffix.lower() != ".pcd":
+        return False
+    with open(path, "rb") as handle:
+        return parse_pcd_header(handle.read(MAX_HEADER_BYTES), max_points=max_points).points > 0
+
+
 def write_pcd(path: str | os.PathLike[str] | None, sweep: Sweep, binary: bool = True) -> bytes:
     """Encode a sweep as PCD v0.7 (``x y z intensity`` F4, plus ``ring`` U2 when present), an
     unorganised cloud (WIDTH N, HEIGHT 1). ascii values are written with 9 significant digits, so

@@ -71,6 +71,7 @@ from service.client import (
 )
 from service.errors import InvalidSweepError, LaserNetError
 from service.files import check_output_file
+from service.pcd import only_missing_returns
 from service.sweep import (
     DEFAULT_MAX_POINTS,
     SUPPORTED_SUFFIXES,
@@ -184,6 +185,10 @@ def load_sweep(
     """
     layout = fields if sweep_file.path.suffix.lower() == ".bin" else None
     sweep = read_sweep(sweep_file.path, fields=layout, intensity_scale=intensity_scale, max_points=max_points)
+    if sweep.num_points == 0 and only_missing_returns(sweep_file.path, max_points):
+        # a frame that saw nothing: one (0, 0, 0) placeholder, answered with no detections as `lasernet
+        # detect` answers it (sent empty, the server refused it as an empty request)
+        sweep = Sweep(points=np.zeros((1, 4), np.float32))
     if sweep_file.ring_path is None:
         return sweep
     # the points as read (their --max-points applied once: the re-validation with the ring column

@@ -527,6 +527,22 @@ def test_a_folder_of_bins_with_a_ring_column_replays_with_fields(
     assert "lasernet's --fields" in capsys.readouterr().err
 
 
+def test_a_pcd_of_only_missing_returns_is_answered_with_no_detections(server, tmp_path: Path) -> None:
+    """A blocked sensor's frame (every return NaN): `lasernet detect` answers it with no detections, the
+    replay sent it empty and the server refused it, "DetectRequest.points is empty"."""
+    folder = tmp_path / "blocked"
+    folder.mkdir()
+    head = "VERSION 0.7\nFIELDS x y z intensity\nSIZE 4 4 4 4\nTYPE F F F F\nCOUNT 1 1 1 1\n"
+    (folder / "000000.pcd").write_text(
+        head + "WIDTH 50\nHEIGHT 1\nPOINTS 50\nDATA ascii\n" + "nan nan nan 0\n" * 50
+    )
+    out = tmp_path / "blocked.jsonl"
+    argv = [str(folder), "--server", target(server), "--out", str(out), "--rate", "0", "--quiet"]
+    assert cli_replay.main(argv) == 0
+    (line,) = read_lines(out)
+    assert line["status"] == "OK" and line["detections"] == [], line
+
+
 def test_a_stopped_replay_answers_and_writes_every_frame_it_sent(server, drive: Path, tmp_path: Path) -> None:
     """What the first Ctrl-C or SIGTERM does (the CLI sets ``stop``): nothing more is sent, the frames in
     flight are answered and written, and the summary agrees with the file."""
