@@ -440,9 +440,10 @@ def _read_npy_header(fp: BinaryIO, total_bytes: int, max_points: int) -> _NpyLay
             "not a .npy payload (it does not start with the .npy magic b'\\x93NUMPY'); send the bytes "
             "written by numpy.save of an [N, 4] or [N, 5] float32 array"
         ) from None
-    if version not in ((1, 0), (2, 0)):
+    # 3.0 is 2.0 with a UTF-8 header: numpy.save writes it for field names beyond latin-1
+    if version not in ((1, 0), (2, 0), (3, 0)):
         raise InvalidSweepError(
-            f".npy format version {version[0]}.{version[1]} is not supported (only 1.0 and 2.0); "
+            f".npy format version {version[0]}.{version[1]} is not supported (only 1.0, 2.0 and 3.0); "
             "save a plain float32 array with numpy.save"
         )
     # Read the header ourselves first: a 2.0 header may claim 4 GiB (numpy would try to read it), and a
@@ -462,7 +463,12 @@ def _read_npy_header(fp: BinaryIO, total_bytes: int, max_points: int) -> _NpyLay
             f".npy header claims {header_length} bytes but the payload ends after {len(header_bytes)}; "
             "send the whole file written by numpy.save"
         )
-    header_text = header_bytes.decode("latin1")
+    try:
+        header_text = header_bytes.decode("utf-8" if version == (3, 0) else "latin1")
+    except UnicodeDecodeError:
+        raise InvalidSweepError(
+            ".npy 3.0 header is not UTF-8; send the bytes written by numpy.save"
+        ) from None
     if "\\" in header_text:
         # numpy.save writes none (its dtype strings and field names here are plain), and a string
         # literal with an invalid escape would make ast.literal_eval warn on the server's log

@@ -468,8 +468,8 @@ def _npy_with_header(header: str, data: bytes = b"", version: tuple[int, int] = 
         (_npy_with_header("[" * 5000 + "]" * 5000), [BAD_HEADER]),
         (_npy_with_header("{'descr': '<f4'}\n"), [BAD_HEADER]),
         (
-            _npy_with_header("{'descr': '<f4', 'fortran_order': False, 'shape': (3, 4), }\n", version=(3, 0)),
-            ["3.0"],
+            _npy_with_header("{'descr': '<f4', 'fortran_order': False, 'shape': (3, 4), }\n", version=(4, 0)),
+            ["4.0", "only 1.0, 2.0 and 3.0"],
         ),
         (b"\x93NUMPY\x02\x00" + struct.pack("<I", 2**32 - 1), ["4294967295"]),
     ],
@@ -478,6 +478,25 @@ def test_sweep_from_npy_bytes_rejects_malformed_payloads(payload: bytes, facts: 
     with pytest.raises(InvalidSweepError) as info:
         sweep_from_npy_bytes(payload)
     assert all(fact in str(info.value) for fact in facts), str(info.value)
+
+
+def test_a_format_3_file_is_read_as_numpy_saved_it() -> None:
+    """numpy.save writes format 3.0 (2.0 with a UTF-8 header) for a field name beyond latin-1: a valid
+    structured sweep with such an extra field was refused, "save ... with numpy.save"."""
+    dtype = np.dtype([("x", "<f4"), ("y", "<f4"), ("z", "<f4"), ("intensity", "<f4"), ("温度", "<f4")])
+    array = np.zeros(5, dtype)
+    array["x"], array["intensity"] = np.arange(1, 6), 0.5
+    buffer = io.BytesIO()
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")  # numpy says it writes 3.0
+        np.save(buffer, array)
+    payload = buffer.getvalue()
+    assert payload[6:8] == b"\x03\x00"
+    sweep = sweep_from_npy_bytes(payload)
+    np.testing.assert_array_equal(sweep.points[:, 0], np.arange(1, 6))
+    assert sweep.intensity.tolist() == [0.5] * 5
+    with pytest.raises(InvalidSweepError, match="not UTF-8"):
+        sweep_from_npy_bytes(payload[:20] + b"\xff" + payload[21:])  # a byte of the header
 
 
 def test_a_header_with_an_invalid_escape_is_refused_without_a_warning() -> None:
