@@ -103,6 +103,11 @@ def test_request_refuses_what_it_cannot_pack(simulated_sweep: Sweep) -> None:
         request_from_sweep(simulated_sweep, intensity_scale=255.0)
     with pytest.raises(ValueError, match="ring_method"):
         request_from_sweep(simulated_sweep, ring_method="magic")
+    # the proto's float: 1e-46 became 0.0, which the server reads as "not set" (1), where REST refuses it
+    for scale in (1e-46, 1e39):
+        with pytest.raises(ValueError, match="beyond what DetectRequest's float carries"):
+            request_from_sweep(np.zeros((10, 4), np.float32), intensity_scale=scale)
+    assert request_from_sweep(np.zeros((10, 4), np.float32), intensity_scale=255.0).intensity_scale == 255.0
 
 
 # ------------------------------------------------------------------------------------------- detect
