@@ -322,7 +322,8 @@ def request_from_sweep(
         )
     if not math.isfinite(intensity_scale) or intensity_scale <= 0:
         raise ValueError(f"intensity_scale must be a finite number > 0, got {intensity_scale}")
-    carried = float(np.float32(intensity_scale))  # the proto's float: 1e-46 became 0, "not set", so 1
+    with np.errstate(over="ignore"):  # the proto's float: 1e-46 became 0, "not set", so 1
+        carried = float(np.float32(intensity_scale))
     if carried == 0.0 or not math.isfinite(carried):
         raise ValueError(f"intensity_scale {intensity_scale} is beyond what DetectRequest's float carries")
     if isinstance(sweep, Sweep):
