@@ -718,6 +718,18 @@ def test_a_client_gone_before_its_body_is_whole_counts_as_cancelled(
 
 
 @pytest.mark.kitti
+def _released_after_the_close(url: str, engine: GatedEngine) -> dict[tuple[str, frozenset], float]:
+    """Open ``engine``'s gate once the server's event loop has seen a client's close, and the metrics once
+    the request is counted cancelled."""
+    # requests answered after the close have run the loop past the close's event (a fixed 0.2 s alone
+    # was not enough in a loaded CI run)
+    time.sleep(0.2)
+    for _ in range(3):
+        assert httpx.get(f"{url}/v2/health/live", timeout=10).status_code == 200
+    engine.release.set()
+    return _once_counted(url, "cancelled")
+
+
 def _detect_head(host: str, length: int) -> bytes:
     """A raw POST /v1/detect head for a packed body of ``length`` bytes."""
     return (
@@ -745,13 +757,7 @@ def test_a_client_gone_during_its_detection_counts_as_cancelled_not_ok(
                 time.sleep(0.3)  # the server reads all of that and waits for the end, sent in one piece
                 sock.sendall(body[len(body) - last :])
             assert engine.entered.wait(10)
-        # the server's event loop sees the connection closed: requests answered after the close have run
-        # it past the close's event (a fixed 0.2 s was not enough in a loaded CI run)
-        time.sleep(0.2)
-        for _ in range(3):
-            assert httpx.get(f"{url}/v2/health/live", timeout=10).status_code == 200
-        engine.release.set()
-        samples = _once_counted(url, "cancelled")
+        samples = _released_after_the_close(url, engine)
         assert requests_count(samples, "cancelled") == 1
         assert requests_count(samples, "ok") == 0
         # nor its detections: they reached nobody
@@ -784,11 +790,7 @@ def test_a_client_gone_before_its_sweep_is_refused_counts_as_cancelled(
         with socket.create_connection((host, int(port)), timeout=10) as sock:
             sock.sendall(_detect_head(host, len(bad)) + bytes(bad))
             assert engine.entered.wait(10)
-        time.sleep(0.2)  # the server's event loop sees the close (as in the test above)
-        for _ in range(3):
-            assert httpx.get(f"{url}/v2/health/live", timeout=10).status_code == 200
-        engine.release.set()
-        samples = _once_counted(url, "cancelled")
+        samples = _released_after_the_close(url, engine)
         assert requests_count(samples, "cancelled") == 1
         assert requests_count(samples, "invalid_argument") == 0
         refused = post(url, bytes(bad))  # a client that stays gets its 400, counted so
