@@ -248,7 +248,11 @@ class Detector:
                 "each"
             )
         try:
-            self.metadata = ModelMetadata.from_props(session.get_modelmeta().custom_metadata_map)
+            props = session.get_modelmeta().custom_metadata_map
+        except UnicodeDecodeError:  # onnxruntime's map of a key or value that is no UTF-8
+            raise ModelError(f"{self.model_path}: a model metadata key or value is not UTF-8 text") from None
+        try:
+            self.metadata = ModelMetadata.from_props(props)
         except ModelError as exc:
             raise ModelError(f"{self.model_path}: {exc}") from None
         _check_signature(session, self.metadata, self.model_path)

@@ -432,29 +432,32 @@ def repeated_metadata_keys(model: bytes) -> list[str]:
     ``lasernet.postprocess`` entries loaded silently, the second winning (``onnx.checker`` refuses such a
     file). Only the top level of the message is walked: the graph, one length-delimited field, is skipped
     by its length, so this reads a few bytes of a file of any size."""
-    counts: dict[str, int] = {}
+    counts: dict[bytes, int] = {}  # by the key's bytes: two keys that are no UTF-8 are not one
+    prefix = _PREFIX.encode()
     try:
         for number, value in _fields(model):
             if number != _METADATA_PROPS_FIELD or not isinstance(value, memoryview):
                 continue
             for entry_number, key in _fields(value):
-                if entry_number == 1 and isinstance(key, memoryview):
-                    name = bytes(key).decode("utf-8", "replace")
-                    if name.startswith(_PREFIX):
-                        counts[name] = counts.get(name, 0) + 1
+                if entry_number == 1 and isinstance(key, memoryview) and bytes(key).startswith(prefix):
+                    counts[bytes(key)] = counts.get(bytes(key), 0) + 1
     except ValueError:
         return []
-    return sorted(name for name, count in counts.items() if count > 1)
+    return sorted(key.decode("utf-8", "replace") for key, count in counts.items() if count > 1)
 
 
 def _fields(message: bytes | memoryview) -> Iterator[tuple[int, int | memoryview]]:
     """The (field number, value) pairs of one protobuf message's top level: ints for varint and fixed
-    fields, views (no copy: the graph is most of the file) for length-delimited ones. Raises ValueError
-    on bytes that are no protobuf."""
+    fields, views (no copy: the graph is most of the file) for length-delimited ones; groups (the
+    deprecated wire types 3 and 4, which onnx still parses as unknown fields) are skipped. Raises
+    ValueError on bytes that are no protobuf."""
     view, at, end = memoryview(message), 0, len(message)
     while at < end:
         key, at = _varint(view, at)
         number, wire = key >> 3, key & 7
+        if wire == 3:
+            at = _skip_group(view, at, number)
+            continue
         if wire == 0:
             value, at = _varint(view, at)
         elif wire == 1 or wire == 5:
@@ -470,6 +473,33 @@ def _fields(message: bytes | memoryview) -> Iterator[tuple[int, int | memoryview
         else:
             raise ValueError(f"wire type {wire}")
         yield number, value
+
+
+def _skip_group(view: memoryview, at: int, number: int) -> int:
+    """The position after the end tag of the group ``number`` whose start tag ends at ``at``."""
+    depth = [number]
+    while depth:
+        if at >= len(view):
+            raise ValueError("unterminated group")
+        key, at = _varint(view, at)
+        field, wire = key >> 3, key & 7
+        if wire == 3:
+            depth.append(field)
+        elif wire == 4:
+            if depth.pop() != field:
+                raise ValueError("mismatched group end")
+        elif wire == 0:
+            _, at = _varint(view, at)
+        elif wire in (1, 5):
+            at += 8 if wire == 1 else 4
+        elif wire == 2:
+            length, at = _varint(view, at)
+            at += length
+        else:
+            raise ValueError(f"wire type {wire}")
+    if at > len(view):
+        raise ValueError("truncated group")
+    return at
 
 
 def _varint(view: memoryview, at: int) -> tuple[int, int]:

@@ -568,6 +568,21 @@ def test_a_metadata_key_there_twice_is_refused(model_path: Path, tmp_path: Path)
     assert Detector(tmp_path / "other.onnx", settings=DetectorSettings(warmup=False)).metadata is not None
 
 
+def _entry(key: bytes, value: bytes = b"v") -> bytes:
+    """One ModelProto.metadata_props entry (field 14) as its bytes, appended to a file's: protobuf
+    concatenates a message's fields."""
+    body = bytes([0x0A, len(key)]) + key + bytes([0x12, len(value)]) + value
+    return bytes([0x72, len(body)]) + body
+
+
+def test_a_metadata_key_that_is_no_utf8_is_a_model_error(model_path: Path, tmp_path: Path) -> None:
+    """onnxruntime's metadata map raised a raw UnicodeDecodeError: a traceback out of detect."""
+    path = tmp_path / "odd.onnx"
+    path.write_bytes(model_path.read_bytes() + _entry(b"producer.\xff"))
+    with pytest.raises(ModelError, match="not UTF-8 text"):
+        Detector(path)
+
+
 def test_repeated_metadata_keys_match_onnx_s_own_reading(model_path: Path) -> None:
     """The top-level protobuf walk against onnx's parser, on files with random repeats, and on bytes that
     are no protobuf (truncated anywhere): [] and no exception, onnxruntime names that problem."""
@@ -590,6 +605,16 @@ def test_repeated_metadata_keys_match_onnx_s_own_reading(model_path: Path) -> No
         )
         expected = sorted(k for k, n in counts.items() if n > 1 and k.startswith("lasernet."))
         assert repeated_metadata_keys(graph.SerializeToString()) == expected
+    # a group (wire types 3/4, which onnx parses as an unknown field) is skipped, not the end of the walk
+    twice = onnx.load(str(model_path))
+    twice.metadata_props.add(key="lasernet.postprocess", value="{}")
+    group = bytes([0xA3, 0x06, 0x08, 0x01, 0xA4, 0x06])  # field 100 start, a varint inside, field 100 end
+    for payload in (group + twice.SerializeToString(), twice.SerializeToString() + group):
+        assert len(onnx.load_from_string(payload).metadata_props) == len(twice.metadata_props)
+        assert repeated_metadata_keys(payload) == ["lasernet.postprocess"]
+    # keys that are no UTF-8 are told apart by their bytes (both read as "lasernet.\ufffd")
+    assert repeated_metadata_keys(data + _entry(b"lasernet.\xff") + _entry(b"lasernet.\xfe")) == []
+    assert repeated_metadata_keys(data + _entry(b"lasernet.\xff") * 2) == ["lasernet.\ufffd"]
     for cut in (1, 2, 10, len(data) // 2, len(data) - 1):
         assert repeated_metadata_keys(data[:cut]) == []
     assert repeated_metadata_keys(b"") == [] and repeated_metadata_keys(b"\xff" * 20) == []
