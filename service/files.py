@@ -23,9 +23,9 @@ def replacing(path: str | os.PathLike[str]) -> Iterator[Path]:
     removed and ``path`` stays as it was, so a reader never sees half a checkpoint or model.
 
     A link is followed: the file it names is replaced, the link stays. A device or a pipe (``/dev/null``),
-    and any path under ``/dev`` or ``/proc`` (``/dev/stdout``: this process's own stdout, a pipe or the
-    file a shell's ``>`` opened), is written straight, no temporary: renaming a file over it replaced the
-    node itself, or failed (a pipe's ``/proc/PID/fd/pipe:[N]``)."""
+    and a process's stream (``/dev/stdout``, ``/dev/fd/N``, ``/proc/…/fd/N``: a pipe or the file a shell's
+    ``>`` opened), is written straight, no temporary: renaming a file over it replaced the node itself,
+    or failed (a pipe's ``/proc/PID/fd/pipe:[N]``)."""
     if _written_straight(Path(path)):
         yield Path(path)
         return
@@ -93,8 +93,13 @@ def check_output_folder(path: str | os.PathLike[str], flag: str) -> None:
 
 def _written_straight(path: Path) -> bool:
     """Whether an output at ``path`` is written in place, not replaced: it is there (links followed) and
-    neither a regular file nor a directory, or it lies under ``/dev`` or ``/proc`` (a process's streams)."""
-    if Path(os.path.abspath(path)).parts[1:2] in (("dev",), ("proc",)):
+    neither a regular file nor a directory, or it names a process's stream (``/dev/stdout``,
+    ``/dev/fd/N``, ``/proc/…/fd/N``; not ``/dev/shm``'s regular files, which are replaced as any)."""
+    parts = Path(os.path.abspath(path)).parts
+    stream = parts[1:3] in (("dev", "stdout"), ("dev", "stderr"), ("dev", "fd")) or (
+        parts[1:2] == ("proc",) and "fd" in parts[2:]
+    )
+    if stream:
         return not path.is_dir()
     try:
         mode = path.stat().st_mode

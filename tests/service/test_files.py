@@ -4,7 +4,9 @@ refused before any work when they cannot be written."""
 from __future__ import annotations
 
 import os
+import shutil
 import threading
+from pathlib import Path
 
 import pytest
 
@@ -64,6 +66,29 @@ def test_a_process_stream_is_written_straight() -> None:
     finally:
         os.close(read)
         os.close(write)
+
+
+def test_a_regular_file_under_dev_shm_is_replaced_as_any() -> None:
+    """Every path under /dev was written straight: /dev/shm's regular files lost their atomic replace (a
+    failed write left half a file), and the check that an output is not an input."""
+    import tempfile
+
+    folder = Path(tempfile.mkdtemp(dir="/dev/shm"))
+    try:
+        target = folder / "model.onnx"
+        target.write_bytes(b"whole")
+        with pytest.raises(RuntimeError):
+            with replacing(target) as temporary:
+                assert temporary != target
+                temporary.write_bytes(b"HALF")
+                raise RuntimeError("interrupted")
+        assert target.read_bytes() == b"whole"
+        with pytest.raises(LaserNetError, match="one of this command's inputs"):
+            check_output_file(target, "--out", inputs=[target])
+        with pytest.raises(LaserNetError, match="does not exist"):
+            check_output_file(folder / "nope" / "x.json", "--out")
+    finally:
+        shutil.rmtree(folder)
 
 
 def test_outputs_that_cannot_be_written_are_refused_before_any_work(tmp_path) -> None:
