@@ -88,7 +88,9 @@ def read_sweep_file(
 
     try:
         limit = DEFAULT_MAX_POINTS if max_points is None else max_points
-        sweep = read_sweep(path, fields=fields, intensity_scale=intensity_scale, max_points=limit)
+        # the layout of .bin files: the others name their own columns (as replay reads a folder of both)
+        layout = fields if Path(path).suffix.lower() == ".bin" else None
+        sweep = read_sweep(path, fields=layout, intensity_scale=intensity_scale, max_points=limit)
     except InvalidSweepError as exc:
         if str(path) in str(exc):
             raise
@@ -159,6 +161,8 @@ def _cmd_calibrate_sensor(args: argparse.Namespace) -> int:
         command += ["--max-points", str(args.max_points)]
     if args.intensity_scale != 1.0:
         command += ["--intensity-scale", repr(args.intensity_scale)]
+    if args.fields is not None:
+        command += ["--fields", ",".join(args.fields)]
     model = calibrate_sensor(
         clouds,
         name=args.name,

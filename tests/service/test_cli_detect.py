@@ -241,6 +241,11 @@ def test_a_bin_with_a_ring_column_is_read_with_fields(
     assert read["ring_method"] == "field" and read["detections"] == plain["detections"]
     assert main([*base, str(five)]) == 2  # without the flag: the hint names it
     assert "did you mean fields=x,y,z,intensity,ring? (lasernet's --fields" in capsys.readouterr().err
+    # the layout of .bin files: an .npy names its own columns (replay reads a folder of both so)
+    npy = tmp_path / "four.npy"
+    np.save(npy, points)
+    assert main([*base, str(npy), "--fields", "x,y,z,intensity,ring", "--ring", "order"]) == 0
+    assert json.loads(capsys.readouterr().out)["detections"] == plain["detections"]
     with pytest.raises(SystemExit):  # a layout that lacks a column is argparse's error
         main([*base, str(five), "--fields", "x,y"])
     assert "lack z, intensity" in capsys.readouterr().err

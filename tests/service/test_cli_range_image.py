@@ -168,6 +168,9 @@ def test_calibrate_sensor_then_use_it(tmp_path: Path, capsys: pytest.CaptureFixt
                      "--intensity-scale", "255")  # fmt: skip
     command = load_sensor_model(out).calibration.command
     assert code == 0 and "--max-points 400000" in command and "--intensity-scale 255.0" in command
+    # and the .bin layout (N×5 files read again without it were read as N×4 rows)
+    code, _, _ = run(capsys, "calibrate-sensor", paths[0], "--out", out, "--fields", "x,y,z,intensity")
+    assert code == 0 and "--fields x,y,z,intensity" in load_sensor_model(out).calibration.command
 
     code, _, stderr = run(capsys, "calibrate-sensor", paths[0], "--mounting-height", "-1", "--out", out)
     assert code == 2 and "mounting-height" in stderr
