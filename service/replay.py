@@ -80,6 +80,7 @@ from service.sweep import (
     check_max_points,
     read_ring_file,
     read_sweep,
+    validate_fields,
 )
 
 __all__ = [
@@ -260,6 +261,8 @@ class ReplayConfig:
             raise ValueError("api_key must be a non-empty string of printable ASCII characters")
         check_intensity_scale(self.intensity_scale)  # the readers' rule (InvalidSweepError is a ValueError)
         check_max_points(self.max_points)
+        if self.fields is not None:  # a bad layout skipped every file as unreadable
+            object.__setattr__(self, "fields", validate_fields(self.fields))
         if self.max_frames is not None and (
             isinstance(self.max_frames, bool)
             or not isinstance(self.max_frames, numbers.Integral)

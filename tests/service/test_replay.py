@@ -1396,7 +1396,10 @@ def test_quiet_progress_writes_nothing() -> None:
     ("field", "value"),
     [("rate_hz", 0.0), ("rate_hz", float("nan")), ("progress_every_s", 0), ("connect_timeout_s", None),
      ("reconnect_timeout_s", float("inf")), ("max_frames", 0), ("max_frames", 2.5),
-     ("intensity_scale", 0.0), ("intensity_scale", float("nan"))],
+     ("intensity_scale", 0.0), ("intensity_scale", float("nan")),
+     # a bad layout skipped every file as unreadable
+     ("fields", "x,y,z,intensity,ring"), ("fields", ("x", "y")),
+     ("fields", ("x", "y", "z", "intensity", "x"))],
 )  # fmt: skip
 def test_replay_config_refuses_what_the_flags_refuse(tmp_path: Path, field: str, value: object) -> None:
     """The Python API checks what the CLI checks: a zero interval would print a line per frame."""
