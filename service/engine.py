@@ -380,7 +380,7 @@ class DetectionEngine:
         if not limit or oldest <= limit:
             return None
         return (
-            f"a detection has run {oldest:.3g} s, longer than stuck_detection_s={limit:g}: it cannot be "
+            f"a detection has run {oldest:.2f} s, longer than stuck_detection_s={limit:g}: it cannot be "
             "interrupted, so restart the process"
         )
 

@@ -625,3 +625,18 @@ def test_ring_method_field_is_refused_early_only_where_the_model_reads_rings(
         assert engine.check_body(body, ring_method="field") == "application/octet-stream"
         result = engine.detect(engine.decode(body).sweep, ring_method="field")
         assert result.ring_method == "none"
+
+
+@pytest.mark.parametrize(
+    ("ran", "limit", "said"), [(60.03, 60.0, "60.03 s"), (1234.5, 60.0, "1234.50 s"), (0.6, 0.5, "0.60 s")]
+)
+def test_a_stuck_detection_says_how_long_it_ran_in_plain_seconds(ran, limit, said, monkeypatch) -> None:
+    """'has run 0 s, longer than stuck_detection_s=0.5' (whole seconds), then '1.23e+03 s' and '60 s,
+    longer than stuck_detection_s=60' (three figures): the number must show it is past the limit."""
+    engine = DetectionEngine(ServiceSettings(stuck_detection_s=limit))
+    monkeypatch.setattr(engine, "oldest_detection_s", lambda: ran)
+    reason = engine.stuck_reason()
+    assert (
+        reason is not None
+        and f"a detection has run {said}, longer than stuck_detection_s={limit:g}" in reason
+    )
