@@ -376,6 +376,15 @@ def _default_stats() -> ObjectStats:
     return _stats_from(None, os.environ.get(STATS_ENV))
 
 
+def _written_here(folder: Path) -> bool:
+    """Whether the simulator wrote ``folder``, finished or not: its ``meta.json``'s format."""
+    try:
+        meta = json.loads((folder / "meta.json").read_text(encoding="utf-8"))
+    except (OSError, ValueError):
+        return False
+    return isinstance(meta, dict) and meta.get("format") == "lasernet-sim"
+
+
 @functools.lru_cache(maxsize=4)
 def _file_digest(path: str) -> str:
     return hashlib.sha256(Path(path).read_bytes()).hexdigest()[:16]
@@ -477,7 +486,8 @@ def write_frames(
 
     Raises:
         ValueError: a bad ``fov``, ``frames`` or ``workers``, a malformed statistics CSV, or ``out_dir``
-            a file or holding sweeps the simulator did not write (``velodyne/`` without ``rings/``).
+            a file or holding sweeps the simulator did not write (no ``meta.json`` of its format, finished or
+            not).
         FileNotFoundError: ``stats_path`` does not exist.
     """
     if fov not in FOVS:
@@ -490,10 +500,11 @@ def write_frames(
     if out.exists() and not out.is_dir():  # it was "Not a directory: out/velodyne"
         raise ValueError(f"{out} is a file: the simulated frames go into a folder")
     velodyne = out / "velodyne"
-    if velodyne.is_dir() and any(velodyne.iterdir()) and not (out / "rings").is_dir():
-        # every set the simulator writes has rings/: these sweeps are someone else's (a KITTI copy?)
+    if velodyne.is_dir() and any(velodyne.iterdir()) and not _written_here(out):
+        # every set the simulator writes has its meta.json (marked so before its first frame): these
+        # sweeps are someone else's (a KITTI copy: one with rings/ and a meta.json of its own was replaced)
         raise ValueError(
-            f"{out} holds sweeps the simulator did not write (velodyne/ without rings/); "
+            f"{out} holds sweeps the simulator did not write (no meta.json of format lasernet-sim); "
             "simulate into an empty folder"
         )
     # read before any folder is made: bad statistics leave nothing behind

@@ -806,6 +806,13 @@ def test_simulating_a_set_again_replaces_it_and_never_writes_over_other_sweeps(t
     assert main(["simulate", "--out", str(kitti), "--frames", "1", "--seed", "5", "--quiet"]) == 2
     assert "the simulator did not write" in capsys.readouterr().err
     assert [p.name for p in kitti.rglob("*") if p.is_file()] == ["000007.bin"]
+    # nor one with rings/ and a meta.json of its own (a copy replay reads with its laser ids): it was
+    # replaced, the copy's sweeps gone
+    (kitti / "rings").mkdir()
+    (kitti / "meta.json").write_text('{"note": "my copy"}')
+    assert main(["simulate", "--out", str(kitti), "--frames", "1", "--seed", "5", "--quiet"]) == 2
+    assert "the simulator did not write" in capsys.readouterr().err
+    assert sorted(p.name for p in kitti.rglob("*") if p.is_file()) == ["000007.bin", "meta.json"]
     a_file = tmp_path / "notes.txt"
     a_file.write_text("kept")
     assert main(["simulate", "--out", str(a_file), "--frames", "1", "--seed", "5", "--quiet"]) == 2
