@@ -56,7 +56,8 @@ StreamDetect semantics (one response per request, in request order, ``frame_id``
   and the reader stops reading ("queue"), or turns waiting frames into tombstones until at most
   :data:`MAX_TOMBSTONES` of them (each keeping at most ``MAX_FRAME_ID`` characters of its id) wait and
   then stops reading too ("drop-oldest"). Either way a stream holds at most ``stream_queue_size`` frames
-  plus one being detected plus a bounded number of tombstones, and the rest stays in the client.
+  waiting, one its reader holds (under "queue"), one being detected and a bounded number of tombstones,
+  and the rest stays in the client.
 - Memory: beyond those frames gRPC holds the message it is reading and the copies it passes through. With
   gRPC's BDP probing on it would also grow each stream's receive window with the link and buffer a fast
   sender's frames ahead of the reader, so the server turns it off (``grpc_bdp_probe``) and fixes the window

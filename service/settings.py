@@ -183,7 +183,8 @@ class ServiceSettings(BaseSettings):
         default=2,
         ge=1,
         le=1024,  # 100 s of a 10 Hz sensor; the answers' uint32 failed every GetModel past 2**32
-        description="frames waiting per stream (each up to grpc_max_message_bytes)",
+        description="frames waiting per stream in its queue (each up to grpc_max_message_bytes; under "
+        "'queue' its reader holds one more while the queue is full)",
     )
     grpc_bdp_probe: bool = Field(
         default=False,
