@@ -155,8 +155,9 @@ class ServiceSettings(BaseSettings):
     request_timeout_s: float = _seconds(
         5.0,
         "a request (or stream frame) whose detection cannot start within this many seconds of its "
-        "arrival (its upload, its wait for a slot and its decoding count) is answered "
-        "504 / DEADLINE_EXCEEDED; a gRPC client's own shorter deadline wins",
+        "arrival (REST: from its first byte, its upload included; gRPC: from its whole message; its wait "
+        "for a slot and its decoding count) is answered 504 / DEADLINE_EXCEEDED; a gRPC client's own "
+        "shorter deadline wins. A gRPC Detect's message itself must arrive within it too",
         positive=True,
     )
     grpc_max_concurrent_rpcs: int = Field(
