@@ -1,6 +1,7 @@
 """Output files: written whole or not at all (:func:`replacing`; a folder of them, :func:`staged_folder`),
 and refused before any work when they could not be written or would overwrite one of the command's inputs
-(:func:`check_output_file`, :func:`check_output_folder`)."""
+(:func:`check_output_file`, :func:`check_output_folder`). A device, a pipe or a process's stream
+(``/dev/stdout``) has no "whole or not at all": it is written straight, as it comes."""
 
 from __future__ import annotations
 
