@@ -866,8 +866,8 @@ _ERRORS: dict[int | str, dict[str, Any]] = {
     415: {"model": ErrorOut, "description": "the Content-Type is none of the three encodings"},
     431: {
         "content": {"text/plain": {"schema": {"type": "string"}}},
-        "description": "the request line and headers exceed http_max_head_bytes (answered before the app, "
-        "in text/plain, the connection closed)",
+        "description": "the request line and headers, or a chunked body's trailer fields, exceed "
+        "http_max_head_bytes (answered by the HTTP layer in text/plain, the connection closed)",
     },
     422: {"model": ErrorOut, "description": "a bad query parameter"},
     503: {"model": ErrorOut, "description": "overloaded, loading or shutting down (see Retry-After)"},
