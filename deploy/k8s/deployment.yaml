@@ -81,7 +81,8 @@ spec:
             # servers 2047; BENCHMARKS.md "gRPC stream memory"), on a VM where the streams alone took 1832;
             # on another they took 1893, so about 2090 MiB there. Again on 2026-12-24 (model 0.9.3, another VM):
             # 2214 MiB, and 2268 with LASERNET_FLIP_AVERAGE=true. 2560Mi leaves 292-470 MiB for what that
-            # load leaves out (valid JSON bodies decoded while others arrive: one decode peaks at 95 MiB).
+            # load leaves out (valid JSON bodies decoded while others arrive: one decode peaks at 95 MiB;
+            # chunked bodies, which grow to 1.4-1.6 x their bytes, about 100-150 MiB more: not measured).
             # LASERNET_SURROUND=true (four images a detection) took that load to 2528 MiB, 2182 without in
             # the same run, and more is likely (it timed some REST bodies out): give it 3Gi or more, or
             # lower LASERNET_MAX_IN_FLIGHT.
