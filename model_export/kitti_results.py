@@ -18,6 +18,7 @@ numpy only (no torch).
 from __future__ import annotations
 
 import argparse
+import contextlib
 import dataclasses
 import json
 import math
@@ -382,8 +383,10 @@ def _cmd_evaluate(args: argparse.Namespace) -> int:
         raise LaserNetError(
             f"--out {args.out} is inside --detections {args.detections}: name a file elsewhere"
         )
-    # made now: a folder that cannot be made fails before the scoring, not after it
-    out.parent.mkdir(parents=True, exist_ok=True)
+    # made now: a folder that cannot be made fails before the scoring, not after it (check_output_file
+    # says why: "File exists: one.bin" was the mkdir's word for a folder that is a file)
+    with contextlib.suppress(OSError):
+        out.parent.mkdir(parents=True, exist_ok=True)
     check_output_file(out, "--out", inputs=[p for p in (args.model, args.detections) if p is not None])
     for other, flag in ((args.kitti_results, "--kitti-results"), (args.plots, "--plots")):
         # one path for two outputs: the second to be written took the first's place after the scoring
@@ -391,6 +394,11 @@ def _cmd_evaluate(args: argparse.Namespace) -> int:
             raise LaserNetError(f"--out {args.out} is also {flag}: name the metrics file apart")
     if args.plots and out.resolve().parent == Path(args.plots).resolve() and out.name in PLOT_FILES:
         raise LaserNetError(f"--out {args.out} is a file --plots writes: name the metrics file apart")
+    if args.plots is not None:  # an unwritable one failed after the scoring, the metrics unwritten
+        with contextlib.suppress(OSError):
+            Path(args.plots).mkdir(parents=True, exist_ok=True)
+        for name in PLOT_FILES:
+            check_output_file(Path(args.plots) / name, "--plots")
     detector = None
     if args.model is not None:
         detector = _load_model(
@@ -399,8 +407,6 @@ def _cmd_evaluate(args: argparse.Namespace) -> int:
             postprocess_overrides=args.postprocess,
             surround=args.surround,
         )
-    if args.plots:
-        Path(args.plots).mkdir(parents=True, exist_ok=True)
     around = args.region == "around"
     if around and detector is not None and detector.view == "front":  # view is "full" with --surround
         print(

@@ -1141,6 +1141,10 @@ def test_cli_evaluate_on_a_synthetic_layout(tmp_path, capsys):
         # the metrics in place of a result file scored, or of a label file (exit 0 before, the input gone)
         (["--out", str(tmp_path / "results" / "000000.txt")], "is inside --detections"),
         (["--out", str(tmp_path / "training" / "label_2" / "000000.txt")], "is inside the data's"),
+        # under a file: named by the flag (the folder's mkdir said "File exists: a-file", then "Not a
+        # directory" after the scoring)
+        (["--out", str(a_file / "m.json")], f"--out {a_file / 'm.json'}: the folder {a_file} is a file"),
+        (["--out", str(out), "--plots", str(a_file / "p")], "--plots " + str(a_file / "p")),
     ):
         assert main(base + flags) == 2
         err = capsys.readouterr().err
