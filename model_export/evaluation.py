@@ -111,6 +111,7 @@ import numpy.typing as npt
 
 from model_export.data.kitti import CLASS_NAMES, Difficulty, IgnoreRegions, KittiFrame
 from service.boxes import box_centers, rotated_iou_bev
+from service.files import replacing
 
 if TYPE_CHECKING:
     from service.detection import Detection
@@ -1112,7 +1113,8 @@ def _plot(
     draw.text((4, 28), y_label, fill="black")
     out = Path(path)
     out.parent.mkdir(parents=True, exist_ok=True)
-    image.save(out, format="PNG")
+    with replacing(out) as temporary:  # whole or not at all: a Ctrl-C left half a picture
+        image.save(temporary, format="PNG")
     return out
 
 
