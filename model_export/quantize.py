@@ -30,7 +30,7 @@ import numpy as np
 from model_export.files import replacing
 from service.errors import InvalidSweepError
 from service.model_metadata import INPUT_NAME, ModelMetadata
-from service.range_image import build_range_image
+from service.range_image import CHANNELS, build_range_image
 from service.sweep import LOCAL_MAX_POINTS, SUPPORTED_SUFFIXES, Sweep, read_sweep
 
 __all__ = [
@@ -121,7 +121,8 @@ def calibration_images(
     model, whose success line would read as the command's).
 
     Raises:
-        ValueError: the folder holds no sweep files or one that does not read, or ``frames`` < 1.
+        ValueError: the folder holds no sweep files or one that does not read, ``frames`` < 1, or sweeps
+            that fill less than :data:`MIN_CALIBRATION_FILL` of the model's image (nothing in its view).
     """
     if frames < 1:
         raise ValueError(f"frames must be at least 1, got {frames}")
@@ -149,7 +150,18 @@ def calibration_images(
     else:
         # the user's own files: not held to a server's limit on a request (LOCAL_MAX_POINTS)
         sweeps = calibration_sweeps(source, frames) if sweeps is None else sweeps
-    return [build_range_image(s, metadata.sensor, metadata.image).image for s in sweeps]
+    images = [build_range_image(s, metadata.sensor, metadata.image).image for s in sweeps]
+    filled = float(np.mean([image[CHANNELS.index("mask")].mean() for image in images])) if images else 1.0
+    if filled < MIN_CALIBRATION_FILL:
+        # the activation ranges would be fit on empty images: an int8 file of vehicle AP 1.3 against 70,
+        # written without a word (sweeps of the rear half only, for a front model)
+        raise ValueError(
+            f"the calibration sweeps hold points in {filled:.2%} of the model's {metadata.image.fov} "
+            "image's pixels (a real sweep fills most of them): the int8 scales would not fit real sweeps; "
+            "give sweeps that see the model's view"
+            + (" (the front 90°, x ahead)" if metadata.image.fov == "front" else "")
+        )
+    return images
 
 
 class _Reader:
@@ -166,6 +178,9 @@ class _Reader:
         raise NotImplementedError
 
 
+#: The least share of the calibration images' pixels that must hold a point (KITTI and simulated sweeps
+#: fill 85-91 % of the front image; measured 2026-12-25 on the three real frames and sim-calib's first three).
+MIN_CALIBRATION_FILL = 0.2
 #: The oldest opset an int8 model can be: per-channel DequantizeLinear (its ``axis``) came in opset 13.
 INT8_MIN_OPSET = 13
 

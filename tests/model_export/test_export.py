@@ -20,7 +20,7 @@ from service.errors import LaserNetError  # noqa: E402
 from service.model_metadata import INPUT_NAME, OUTPUT_NAMES, ModelMetadata  # noqa: E402
 from service.range_image import RangeImageConfig, RowMode, build_range_image  # noqa: E402
 from service.sensor import default_sensor_model  # noqa: E402
-from service.sweep import read_sweep  # noqa: E402
+from service.sweep import Sweep, read_sweep  # noqa: E402
 from tests.model_fixtures import int8_weight_range, random_range_images, tiny_model  # noqa: E402
 
 
@@ -433,6 +433,14 @@ def test_calibration_from_a_folder(tmp_path: Path, tiny: tuple[object, Path]) ->
     (tmp_path / "empty").mkdir()
     with pytest.raises(ValueError, match="no sweep files"):
         calibration_images(str(tmp_path / "empty"), metadata)
+    # sweeps with nothing in the model's view (the rear half, for a front model): an int8 file fit on
+    # empty images was written without a word (vehicle AP 1.3 against 70)
+    behind = tmp_path / "behind"
+    behind.mkdir()
+    for i, sweep in enumerate(sweeps):
+        write_kitti_bin(behind / f"{i:06d}.bin", Sweep(sweep.points[sweep.points[:, 0] < 0]))
+    with pytest.raises(ValueError, match=r"hold points in 0\.00% of the model's front image's pixels"):
+        calibration_images(str(behind), metadata)
 
 
 def test_a_checkpoint_exports_the_image_it_was_trained_on(tmp_path: Path) -> None:
