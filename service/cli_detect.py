@@ -10,7 +10,7 @@ import time
 from pathlib import Path
 
 from service.cli_args import add_detector_options, add_max_points_option, add_sweep_options
-from service.errors import InvalidSweepError, LaserNetError
+from service.errors import InvalidSweepError, LaserNetError, SensorModelError
 from service.files import check_output_file, replacing
 
 __all__ = ["add_detect_command"]
@@ -118,10 +118,10 @@ def _cmd_detect(args: argparse.Namespace) -> int:
             {name: args.min_score for name in detector.metadata.class_names} if args.min_score > 0 else None
         )
         result = detector.detect(sweep, ring_method=args.ring, decode_ms=decode_ms, min_scores=floors)
-    except InvalidSweepError as exc:
+    except (InvalidSweepError, SensorModelError) as exc:  # the sensor's: ring ids beyond its lasers
         if str(sweep_path) in str(exc):
             raise
-        raise InvalidSweepError(f"{sweep_path}: {exc}") from None
+        raise type(exc)(f"{sweep_path}: {exc}") from None
     document = {
         "sweep": str(sweep_path),
         "model": {"path": str(model_path), **detector.answer_model(result.score_floors)},

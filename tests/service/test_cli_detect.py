@@ -246,6 +246,11 @@ def test_a_bin_with_a_ring_column_is_read_with_fields(
     np.save(npy, points)
     assert main([*base, str(npy), "--fields", "x,y,z,intensity,ring", "--ring", "order"]) == 0
     assert json.loads(capsys.readouterr().out)["detections"] == plain["detections"]
+    # ring ids the sensor has no laser for: refused naming the file, as every other problem of the sweep
+    beyond = tmp_path / "beyond.bin"
+    np.concatenate([points, np.full((len(points), 1), 200, np.float32)], axis=1).astype("<f4").tofile(beyond)
+    assert main([*base, str(beyond), "--fields", "x,y,z,intensity,ring", "--ring", "field"]) == 2
+    assert f"{beyond}: the sweep's ring field has laser ids 200..200" in capsys.readouterr().err
     with pytest.raises(SystemExit):  # a layout that lacks a column is argparse's error
         main([*base, str(five), "--fields", "x,y"])
     assert "lack z, intensity" in capsys.readouterr().err
