@@ -332,10 +332,11 @@ def scene_of(frame) -> Scene | None:
 @functools.cache
 def _scene(split: Path, frame_id: str) -> Scene | None:
     # Cached: every model of a run is scored on the same frames, and regenerating a scene is a simulation.
-    from model_export.data.kitti import DatasetError, simulator_wrote
+    from model_export.data.kitti import DatasetError
     from model_export.data.simulator import resimulate
+    from service.files import simulation_meta
 
-    if not simulator_wrote(split):  # a real KITTI copy's own meta.json is no scene to regenerate
+    if simulation_meta(split) is None:  # a real KITTI copy's own meta.json is no scene to regenerate
         return None
     try:
         return resimulate(split, frame_id).scene

@@ -6,6 +6,7 @@ and refused before any work when they could not be written or would overwrite on
 from __future__ import annotations
 
 import errno
+import json
 import os
 import shutil
 import stat
@@ -14,7 +15,15 @@ from collections.abc import Iterable, Iterator
 from contextlib import contextmanager
 from pathlib import Path
 
-__all__ = ["check_output_file", "check_output_folder", "input_file_problem", "replacing", "staged_folder"]
+__all__ = [
+    "SIMULATION_FORMAT",
+    "check_output_file",
+    "check_output_folder",
+    "input_file_problem",
+    "replacing",
+    "simulation_meta",
+    "staged_folder",
+]
 
 
 @contextmanager
@@ -135,6 +144,21 @@ def staged_folder(path: str | os.PathLike[str]) -> Iterator[Path]:
     except BaseException:
         shutil.rmtree(staging, ignore_errors=True)
         raise
+
+
+#: The ``format`` of the ``meta.json`` that ``lasernet simulate`` writes into its folder.
+SIMULATION_FORMAT = "lasernet-sim"
+
+
+def simulation_meta(folder: str | os.PathLike[str]) -> dict[str, object] | None:
+    """The ``meta.json`` of a folder ``lasernet simulate`` wrote, finished or not (its ``format`` is
+    :data:`SIMULATION_FORMAT`); None for any other folder: no such file, one that does not read, or a
+    ``meta.json`` of something else (a real KITTI copy's own notes were taken for the simulator's)."""
+    try:
+        meta = json.loads((Path(folder) / "meta.json").read_text(encoding="utf-8"))
+    except (OSError, ValueError):
+        return None
+    return meta if isinstance(meta, dict) and meta.get("format") == SIMULATION_FORMAT else None
 
 
 def input_file_problem(path: str | os.PathLike[str], *, allow_pipe: bool = False) -> str | None:

@@ -70,7 +70,7 @@ from service.client import (
     stream_sweeps,
 )
 from service.errors import InvalidSweepError, LaserNetError
-from service.files import check_output_file
+from service.files import check_output_file, simulation_meta
 from service.pcd import only_missing_returns
 from service.sweep import (
     DEFAULT_MAX_POINTS,
@@ -149,7 +149,7 @@ def find_sweeps(directory: str | os.PathLike[str]) -> tuple[str, list[SweepFile]
         if not paths:
             continue
         rings = sub.parent / "rings"
-        simulated = _simulator_wrote(sub.parent)
+        simulated = simulation_meta(sub.parent) is not None  # only the layout's name depends on it
         files = []
         for path in paths:
             ring = rings / f"{path.stem}.npy"
@@ -836,17 +836,6 @@ class _Resumable:
                 raise StopIteration
             return item
         return entry
-
-
-def _simulator_wrote(folder: Path) -> bool:
-    """Whether ``lasernet simulate`` wrote ``folder``, by its ``meta.json``'s format (as the datasets
-    tell, ``model_export.data.kitti.simulator_wrote``; a real KITTI copy's own notes are not it). Only
-    the layout's name depends on it."""
-    try:
-        meta = json.loads((folder / "meta.json").read_text(encoding="utf-8"))
-    except (OSError, ValueError):
-        return False
-    return isinstance(meta, dict) and meta.get("format") == "lasernet-sim"
 
 
 def _worth_reconnecting(broken: StreamBrokenError) -> bool:

@@ -36,7 +36,6 @@ The module is numpy-only (no torch), so the simulator and the evaluation run in 
 from __future__ import annotations
 
 import enum
-import json
 import math
 import os
 import re
@@ -50,6 +49,7 @@ import numpy.typing as npt
 
 from service.boxes import box_corners, wrap_angle
 from service.errors import InvalidSweepError, LaserNetError
+from service.files import simulation_meta
 from service.sweep import LOCAL_MAX_POINTS, Sweep, read_ring_file, read_sweep, write_kitti_bin
 
 __all__ = [
@@ -1058,16 +1058,10 @@ def simulator_wrote(split_dir: Path) -> bool:
         DatasetError: a run of it that did not finish (``meta.json`` says incomplete): its frames are
             part of a set, perhaps of two runs, and the last may be half written.
     """
-    path = split_dir / "meta.json"
-    if not path.is_file():
-        return False
-    try:
-        meta = json.loads(path.read_text(encoding="utf-8"))
-    except (OSError, ValueError):
-        meta = None
     # the simulator's own (its "format"): a meta.json of something else in a real KITTI copy made it
     # "simulated", its camera-view ignore region dropped (or refused as an unfinished simulation)
-    if not isinstance(meta, dict) or meta.get("format") != "lasernet-sim":
+    meta = simulation_meta(split_dir)
+    if meta is None:
         return False
     if meta.get("complete", True) is not True:
         raise DatasetError(

@@ -55,7 +55,7 @@ from model_export.data.kitti_stats import STATS_ENV, ObjectStats, builtin_stats,
 from model_export.data.raycast import Box, Hits, RayGrid, Solid, cast, make_ray_grid
 from model_export.data.scene import Scene, SceneConfig, generate_scene
 from service.errors import InvalidSweepError, LaserNetError
-from service.files import replacing
+from service.files import SIMULATION_FORMAT, replacing, simulation_meta
 from service.progress import ProgressLine
 from service.range_image import RangeImageConfig, column_of_azimuth
 from service.sensor import SensorModel, default_sensor_model, load_sensor_model
@@ -376,15 +376,6 @@ def _default_stats() -> ObjectStats:
     return _stats_from(None, os.environ.get(STATS_ENV))
 
 
-def _written_here(folder: Path) -> bool:
-    """Whether the simulator wrote ``folder``, finished or not: its ``meta.json``'s format."""
-    try:
-        meta = json.loads((folder / "meta.json").read_text(encoding="utf-8"))
-    except (OSError, ValueError):
-        return False
-    return isinstance(meta, dict) and meta.get("format") == "lasernet-sim"
-
-
 @functools.lru_cache(maxsize=4)
 def _file_digest(path: str) -> str:
     return hashlib.sha256(Path(path).read_bytes()).hexdigest()[:16]
@@ -500,7 +491,7 @@ def write_frames(
     if out.exists() and not out.is_dir():  # it was "Not a directory: out/velodyne"
         raise ValueError(f"{out} is a file: the simulated frames go into a folder")
     velodyne = out / "velodyne"
-    if velodyne.is_dir() and any(velodyne.iterdir()) and not _written_here(out):
+    if velodyne.is_dir() and any(velodyne.iterdir()) and simulation_meta(out) is None:
         # every set the simulator writes has its meta.json (marked so before its first frame): these
         # sweeps are someone else's (a KITTI copy: one with rings/ and a meta.json of its own was replaced)
         raise ValueError(
@@ -515,7 +506,7 @@ def write_frames(
     for name in ("velodyne", "label_2", "calib", "rings"):
         (out / name).mkdir(parents=True, exist_ok=True)
     meta = {
-        "format": "lasernet-sim",
+        "format": SIMULATION_FORMAT,
         "version": SIMULATOR_VERSION,
         "seed": int(seed),
         "split": int(split),
@@ -606,7 +597,7 @@ def resimulate(split_dir: str | os.PathLike[str], frame_id: str) -> SimFrame:
         meta = json.loads((split / "meta.json").read_text(encoding="utf-8"))
     except (OSError, ValueError) as exc:
         raise DatasetError(f"{split}: no readable meta.json of a simulated folder ({exc})") from exc
-    if meta.get("format") != "lasernet-sim" or meta.get("version") != SIMULATOR_VERSION:
+    if meta.get("format") != SIMULATION_FORMAT or meta.get("version") != SIMULATOR_VERSION:
         raise DatasetError(
             f"{split}: written by simulator {meta.get('format')!r} version {meta.get('version')!r}; "
             f"this build regenerates lasernet-sim version {SIMULATOR_VERSION} only"
