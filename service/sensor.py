@@ -31,6 +31,7 @@ from typing import Any
 import numpy as np
 
 from service.errors import SensorModelError, quoted
+from service.files import input_file_problem
 
 SENSOR_FORMAT = "lasernet-sensor-model"
 SENSOR_FORMAT_VERSION = 1
@@ -398,10 +399,10 @@ def load_sensor_model(path: str | os.PathLike[str]) -> SensorModel:
         SensorModelError: the file is not a valid sensor model; the message names the file.
     """
     file_path = Path(path)
-    if file_path.exists() and not file_path.is_file():
+    problem = input_file_problem(file_path)
+    if problem is not None and file_path.exists():
         # a device or a pipe has no size to stop at: /dev/zero was read until the memory ran out
-        kind = "a directory" if file_path.is_dir() else "a pipe or a device"
-        raise SensorModelError(f"{file_path} is not a regular file ({kind})")
+        raise SensorModelError(f"{file_path} {problem}")
     data = file_path.read_bytes()
     try:
         return SensorModel.from_json(data)

@@ -18,7 +18,6 @@ import itertools
 import math
 import os
 import re
-import stat
 import warnings
 from collections.abc import Sequence
 from dataclasses import dataclass
@@ -29,6 +28,7 @@ import numpy as np
 import numpy.lib.format as npy_format
 
 from service.errors import InvalidSweepError, quoted
+from service.files import input_file_problem
 from service.sensor import MAX_LASERS
 
 #: characters of a frame id, in the JSON body as in the REST query and gRPC (it is echoed in every answer)
@@ -726,15 +726,14 @@ def read_sweep(
             f"{file_path}: fields apply to .bin files only; {suffix} files name their own"
         )
     # Sizes are checked before a file is read, which a device or a pipe has none of (0): /dev/zero
-    # behind a .bin name was read until the memory ran out.
-    info = file_path.stat()  # FileNotFoundError: the caller's to report
-    if not stat.S_ISREG(info.st_mode):
-        kind = "a directory" if stat.S_ISDIR(info.st_mode) else "a pipe or a device"
-        raise InvalidSweepError(f"{file_path} is not a regular file ({kind})")
+    # behind a .bin name was read until the memory ran out. A missing file is the caller's to report.
+    problem = input_file_problem(file_path)
+    if problem is not None and file_path.exists():
+        raise InvalidSweepError(f"{file_path} {problem}")
     if suffix == ".pcd":
         return pcd.read_pcd(file_path, intensity_scale=intensity_scale, max_points=limit)
 
-    size = info.st_size
+    size = file_path.stat().st_size  # FileNotFoundError
     with file_path.open("rb") as fp:
         if suffix == ".npy":
             layout = _read_npy_header(fp, size, limit)

@@ -234,7 +234,7 @@ def test_load_names_the_file(tmp_path: Path) -> None:
     (tmp_path / "zero.json").symlink_to("/dev/zero")
     with pytest.raises(SensorModelError, match=r"zero\.json is not a regular file \(a pipe or a device\)"):
         load_sensor_model(tmp_path / "zero.json")
-    with pytest.raises(SensorModelError, match=r"is not a regular file \(a directory\)"):
+    with pytest.raises(SensorModelError, match="is a directory, not a file"):
         load_sensor_model(tmp_path)
 
 

@@ -663,7 +663,7 @@ def test_read_sweep_refuses_what_is_no_regular_file(tmp_path) -> None:
     with pytest.raises(InvalidSweepError, match="not a regular file"):
         read_sweep(tmp_path / "pipe.bin")
     (tmp_path / "folder.bin").mkdir()
-    with pytest.raises(InvalidSweepError, match=r"is not a regular file \(a directory\)"):
+    with pytest.raises(InvalidSweepError, match="is a directory, not a file"):
         read_sweep(tmp_path / "folder.bin")
 
 
