@@ -451,55 +451,45 @@ def _fields(message: bytes | memoryview) -> Iterator[tuple[int, int | memoryview
     fields, views (no copy: the graph is most of the file) for length-delimited ones; groups (the
     deprecated wire types 3 and 4, which onnx still parses as unknown fields) are skipped. Raises
     ValueError on bytes that are no protobuf."""
-    view, at, end = memoryview(message), 0, len(message)
-    while at < end:
-        key, at = _varint(view, at)
-        number, wire = key >> 3, key & 7
-        if wire == 3:
-            at = _skip_group(view, at, number)
-            continue
-        if wire == 0:
-            value, at = _varint(view, at)
-        elif wire == 1 or wire == 5:
-            size = 8 if wire == 1 else 4
-            if at + size > end:
-                raise ValueError("truncated fixed field")
-            value, at = int.from_bytes(view[at : at + size], "little"), at + size
-        elif wire == 2:
-            length, at = _varint(view, at)
-            if at + length > end:
-                raise ValueError("truncated length-delimited field")
-            value, at = view[at : at + length], at + length
-        else:
-            raise ValueError(f"wire type {wire}")
-        yield number, value
+    view, at = memoryview(message), 0
+    while at < len(view):
+        number, wire, value, at = _field(view, at)
+        if wire == 4:
+            raise ValueError("a group's end without its start")
+        if value is not None:
+            yield number, value
 
 
-def _skip_group(view: memoryview, at: int, number: int) -> int:
-    """The position after the end tag of the group ``number`` whose start tag ends at ``at``."""
-    depth = [number]
-    while depth:
-        if at >= len(view):
-            raise ValueError("unterminated group")
-        key, at = _varint(view, at)
-        field, wire = key >> 3, key & 7
-        if wire == 3:
-            depth.append(field)
-        elif wire == 4:
-            if depth.pop() != field:
-                raise ValueError("mismatched group end")
-        elif wire == 0:
-            _, at = _varint(view, at)
-        elif wire in (1, 5):
-            at += 8 if wire == 1 else 4
-        elif wire == 2:
-            length, at = _varint(view, at)
-            at += length
-        else:
-            raise ValueError(f"wire type {wire}")
-    if at > len(view):
-        raise ValueError("truncated group")
-    return at
+def _field(view: memoryview, at: int) -> tuple[int, int, int | memoryview | None, int]:
+    """The field whose tag starts at ``at``: (its number, its wire type, its value, None for a group's
+    start or end, the position after it: after a group's end tag for a group's start)."""
+    key, at = _varint(view, at)
+    number, wire = key >> 3, key & 7
+    value: int | memoryview | None = None
+    if wire == 0:
+        value, at = _varint(view, at)
+    elif wire == 1 or wire == 5:
+        size = 8 if wire == 1 else 4
+        if at + size > len(view):
+            raise ValueError("truncated fixed field")
+        value, at = int.from_bytes(view[at : at + size], "little"), at + size
+    elif wire == 2:
+        length, at = _varint(view, at)
+        if at + length > len(view):
+            raise ValueError("truncated length-delimited field")
+        value, at = view[at : at + length], at + length
+    elif wire == 3:  # a group: its fields up to its own end tag (nested as deep as protobuf parsed it)
+        while True:
+            if at >= len(view):
+                raise ValueError("unterminated group")
+            inner, inner_wire, _, at = _field(view, at)
+            if inner_wire == 4:
+                if inner != number:
+                    raise ValueError("mismatched group end")
+                break
+    elif wire != 4:
+        raise ValueError(f"wire type {wire}")
+    return number, wire, value, at
 
 
 def _varint(view: memoryview, at: int) -> tuple[int, int]:
