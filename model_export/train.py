@@ -631,11 +631,11 @@ def _warn_simulator_change(extra: dict[str, Any], config: TrainConfig, ctx: Dist
         )
     # the statistics come from the environment, not the config: a resume without LASERNET_KITTI_STATS
     # (or --kitti-stats) went on silently on the built-in ones (checkpoints before 2026-12-25 lack the key)
-    stats = extra.get("simulator_stats")
-    if stats is not None and stats != stats_identity():
+    stats, now = extra.get("simulator_stats"), stats_identity()
+    if stats is not None and stats != now:
         print(
             f"warning: this run trained on the object statistics {stats}; it resumes on "
-            f"{stats_identity()} ($LASERNET_KITTI_STATS), whose scenes differ",
+            f"{now} ($LASERNET_KITTI_STATS), whose scenes differ",
             file=sys.stderr,
         )
 
