@@ -728,6 +728,16 @@ def test_frames_this_client_refused_among_those_a_drain_left_undetected_get_thei
         assert (line["status"] == "INVALID_ARGUMENT" and "not sent" in line["message"]) == big, line
 
 
+def _stop_the_servers_of_one_port(stop: threading.Event, gated: GatedEngine, first, second) -> None:
+    """Stop a replay and the two servers one port had in turn (the second may not have started), the gated
+    engine's detections let go so that no thread stays blocked."""
+    stop.set()
+    gated.gate.set()
+    first.stop(0)
+    if second is not None:
+        second.stop(0).wait(WAIT_S)
+
+
 def test_a_replay_stopped_on_the_stream_after_a_drain_writes_the_frames_the_drain_left_undetected(
     detector: Detector, drive: Path, tmp_path: Path
 ) -> None:
@@ -765,11 +775,7 @@ def test_a_replay_stopped_on_the_stream_after_a_drain_writes_the_frames_the_drai
         thread.join(WAIT_S * 2)
         assert not thread.is_alive(), err.getvalue()
     finally:
-        stop.set()
-        held.gate.set()
-        first.stop(0)
-        if second is not None:
-            second.stop(0).wait(WAIT_S)
+        _stop_the_servers_of_one_port(stop, held, first, second)
     summary = done["summary"]
     lines = read_lines(out)
     assert summary.sent == len(lines) and sorted(line["seq"] for line in lines) == list(range(len(lines)))
@@ -832,11 +838,7 @@ def test_a_server_stuck_after_a_reconnect_is_said_on_the_progress_line(
         after = lambda: err.getvalue().split("reconnected to", 1)[1]  # noqa: E731
         wait_until(lambda: "no answer for" in after(), "the progress line to say the new server is silent")
     finally:
-        stop.set()
-        stuck_engine.gate.set()
-        first.stop(0)
-        if stuck is not None:
-            stuck.stop(0).wait(WAIT_S)
+        _stop_the_servers_of_one_port(stop, stuck_engine, first, stuck)
         thread.join(WAIT_S)
     assert "slow or stuck" in after()
 
