@@ -442,6 +442,16 @@ def _cmd_evaluate(args: argparse.Namespace) -> int:
         )
     if args.kitti_results is None:
         return _score(args, dataset, frame_ids, out, None, detector)
+    if (
+        out.resolve().parent == Path(args.kitti_results).resolve()
+        and out.suffix == ".txt"
+        and out.stem in frame_ids
+    ):
+        # the folder may hold the metrics, but not as a frame's result file, moved over them at the end
+        raise LaserNetError(
+            f"--out {args.out} is the result file of frame {out.stem} in --kitti-results: name the metrics "
+            "file apart (e.g. metrics.json)"
+        )
     # Written beside the named folder and moved there whole once the metrics are: a failed or interrupted
     # run leaves none of its files (which the devkit would score as a whole run's).
     with staged_folder(args.kitti_results) as staging:

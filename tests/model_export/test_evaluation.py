@@ -1420,6 +1420,10 @@ def test_kitti_results_appear_whole_or_not_at_all(tmp_path, capsys, monkeypatch)
     assert main([*args, "--out", str(both / "metrics.json")]) == 0
     names = ["000000.txt", "000001.txt", "000002.txt"]
     assert sorted(p.name for p in both.iterdir()) == [*names, "metrics.json"]
+    # but not as a frame's result file: the frames' files moved over it, the metrics lost and exit 0
+    clash = tmp_path / "clash"
+    assert main([*args[:-1], str(clash), "--out", str(clash / "000001.txt")]) == 2
+    assert "result file of frame 000001" in capsys.readouterr().err and not list(clash.glob("*"))
     here = tmp_path / "here"
     here.mkdir()
     monkeypatch.chdir(here)
