@@ -33,7 +33,6 @@ import numpy.typing as npt
 from model_export.data.kitti import (
     CLASS_NAMES,
     CLASS_TO_KITTI,
-    KITTI_TYPES,
     Box3D,
     Calibration,
     DatasetError,
@@ -59,7 +58,7 @@ from model_export.evaluation import (
 )
 from service.boxes import corners_to_boxes
 from service.cli_args import add_detector_options
-from service.errors import LaserNetError, quoted
+from service.errors import LaserNetError
 from service.files import check_output_file, check_output_folder, replacing, staged_folder
 from service.progress import ProgressLine
 
@@ -152,10 +151,6 @@ def write_kitti_results(
     return path
 
 
-#: KITTI's types by their lower-case spelling: result files are read as the devkit reads them.
-_RESULT_TYPES = {name.lower(): name for name in KITTI_TYPES}
-
-
 def read_kitti_result_file(
     path: str | Path, calib: Calibration, class_names: Sequence[str] = CLASS_NAMES
 ) -> FrameDetections:
@@ -165,14 +160,8 @@ def read_kitti_result_file(
     define, or whose box cannot be (negative dimensions) raises :class:`DatasetError`."""
     names = list(class_names)
     corners, labels, scores, center_z = [], [], [], []
-    for number, obj in enumerate(read_label_file(path), start=1):
-        kitti_type = _RESULT_TYPES.get(obj.type.lower())  # the devkit compares types ignoring case
-        if kitti_type is None:
-            raise DatasetError(
-                f"{path}: line {number}: type {quoted(obj.type)} is not one of KITTI's "
-                f"({', '.join(KITTI_TYPES)}, in any case)"
-            )
-        cls = kitti_class(kitti_type)
+    for number, obj in enumerate(read_label_file(path), start=1):  # types in KITTI's spelling
+        cls = kitti_class(obj.type)
         if cls not in names:
             continue
         if obj.score is None:

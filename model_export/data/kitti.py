@@ -48,7 +48,7 @@ import numpy as np
 import numpy.typing as npt
 
 from service.boxes import box_corners, wrap_angle
-from service.errors import InvalidSweepError, LaserNetError
+from service.errors import InvalidSweepError, LaserNetError, quoted
 from service.files import simulation_meta
 from service.sweep import LOCAL_MAX_POINTS, Sweep, read_ring_file, read_sweep, write_kitti_bin
 
@@ -103,6 +103,7 @@ CLASS_TO_KITTI = {"vehicle": "Car", "pedestrian": "Pedestrian", "bike": "Cyclist
 DONTCARE = "DontCare"
 #: Every type the KITTI object benchmark defines.
 KITTI_TYPES = ("Car", "Van", "Truck", "Pedestrian", "Person_sitting", "Cyclist", "Tram", "Misc", DONTCARE)
+_TYPES_BY_LOWER = {name.lower(): name for name in KITTI_TYPES}
 #: The 2D box :func:`box_to_label` writes for a box no part of which is seen by the camera.
 NO_BBOX = (-1.0, -1.0, -1.0, -1.0)
 #: KITTI's default image size (width, height) in pixels; the calibration files do not carry it.
@@ -443,7 +444,8 @@ class LabelObject:
     """One line of a KITTI label file.
 
     Attributes:
-        type: KITTI type (``Car``, ``Pedestrian``, ..., ``DontCare``); one token, no whitespace.
+        type: KITTI type (``Car``, ``Pedestrian``, ..., ``DontCare``: one of :data:`KITTI_TYPES`), read in
+            any case as the devkit compares them (``car`` is ``Car``) and kept in KITTI's spelling.
         truncated: fraction of the object outside the image, [0, 1] (−1 for DontCare).
         occluded: 0 fully visible, 1 partly, 2 largely occluded, 3 unknown (−1 for DontCare).
         alpha: observation angle, radians, [−π, π] (−10 for DontCare).
@@ -469,6 +471,12 @@ class LabelObject:
     def __post_init__(self) -> None:
         if not isinstance(self.type, str) or not self.type or any(c.isspace() for c in self.type):
             raise ValueError(f"type must be one non-empty token without whitespace, got {self.type!r}")
+        kitti_type = _TYPES_BY_LOWER.get(self.type.lower())
+        if kitti_type is None:  # a `Bus` or `Automobile` was ignored: its objects silently unscored
+            raise ValueError(
+                f"type {quoted(self.type)} is not one of KITTI's ({', '.join(KITTI_TYPES)}, in any case)"
+            )
+        object.__setattr__(self, "type", kitti_type)
         for name in ("truncated", "alpha", "h", "w", "l", "rotation_y"):
             object.__setattr__(self, name, _finite_float(getattr(self, name), name))
         if self.score is not None:

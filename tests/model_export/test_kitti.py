@@ -35,6 +35,7 @@ from model_export.data.kitti import (
     count_points_in_boxes,
     difficulty,
     format_label_line,
+    kitti_class,
     label_to_box,
     parse_label_line,
     points_in_boxes,
@@ -223,6 +224,25 @@ def test_malformed_label_file_names_the_path_and_line(tmp_path: Path) -> None:
         read_label_file(path)
     with pytest.raises(DatasetError, match=r"missing\.txt: label file not found"):
         read_label_file(tmp_path / "missing.txt")
+
+
+def test_label_types_are_read_in_any_case_and_unknown_ones_refused(tmp_path: Path) -> None:
+    """The devkit compares types ignoring case: `car` lines were ignored as an unknown type (no vehicle in
+    the ground truth, AP "—") and a `dontcare` line failed on its -1 size; a `Bus` was silently unscored."""
+    path = tmp_path / "label.txt"
+    dontcare = "-1 -1 -10 10 20 30 40 -1 -1 -1 -1000 -1000 -1000 -10"
+    path.write_text(
+        f"car 0.00 0 1.0 1 2 3 4 1.5 1.6 3.9 1 2 30 0.1\ndontcare {dontcare}\n"
+        "PERSON_SITTING 0 0 0 1 2 3 4 1 1 1 1 2 30 0\n"
+    )
+    objects = read_label_file(path)
+    assert [obj.type for obj in objects] == ["Car", "DontCare", "Person_sitting"]
+    assert objects[1].is_dontcare and kitti_class(objects[0].type) == "vehicle"
+    path.write_text(
+        "Car 0.00 0 1.0 1 2 3 4 1.5 1.6 3.9 1 2 30 0.1\nBus 0.00 0 1.0 1 2 3 4 1.5 1.6 3.9 1 2 30 0.1\n"
+    )
+    with pytest.raises(LabelFormatError, match=r"label\.txt: line 2: type 'Bus' is not one of KITTI's"):
+        read_label_file(path)
 
 
 def test_label_object_rejects_bad_values() -> None:
