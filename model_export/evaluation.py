@@ -1022,14 +1022,22 @@ def format_calibration(result: EvalResult) -> str:
 
 
 def _threshold_text(value: float, digits: int = 4) -> str:
-    """``value`` in ``digits`` significant digits, rounded down: a floor written from it keeps the
-    detection whose score the threshold is."""
-    if not math.isfinite(value) or value <= 0:
+    """``value`` in ``digits`` significant digits, rounded down (towards −∞): a floor written from it
+    keeps the detection whose score the threshold is. Result files from elsewhere may score below 0."""
+    if value == 0:
         return "0"
-    step = 10.0 ** (math.floor(math.log10(value)) - digits + 1)
+    if not math.isfinite(value):
+        return f"{value:g}"
+    magnitude = abs(value)
+    step = 10.0 ** (math.floor(math.log10(magnitude)) - digits + 1)
+    if value < 0:  # the magnitude rounded up
+        k = math.ceil(magnitude / step) - 1
+        while float(f"{k * step:.{digits}g}") < magnitude:
+            k += 1
+        return f"-{k * step:.{digits}g}"
     # one above the floor, then down: 0.3 / 1e-4 is 2999.99..., whose floor printed 0.2999 for 0.3
-    k = math.floor(value / step) + 1
-    while k > 0 and float(f"{k * step:.{digits}g}") > value:  # value / step rounded up to an integer
+    k = math.floor(magnitude / step) + 1
+    while k > 0 and float(f"{k * step:.{digits}g}") > magnitude:  # value / step rounded up to an integer
         k -= 1
     return f"{k * step:.{digits}g}"
 
@@ -1046,7 +1054,7 @@ def format_operating_points(result: EvalResult) -> str:
         "| class (IoU) | best F1 | " + " | ".join(targets) + " |",
         "|---|" + "---|" * (1 + len(targets)),
     ]
-    floors = []
+    bests = []
     for name, iou in zip(cfg.class_names, cfg.iou_thresholds, strict=True):
         points = operating_points(result.get(name))
         cells = [
@@ -1056,12 +1064,13 @@ def format_operating_points(result: EvalResult) -> str:
             for point in points.values()
         ]
         lines.append(f"| {name} ({iou:g}) | " + " | ".join(cells) + " |")
-        best = points["best_f1"]
-        floors.append("0" if best is None else _threshold_text(best.threshold))
-    if all(f == "0" for f in floors):
+        bests.append(points["best_f1"])
+    if all(best is None for best in bests):
         lines += ["", "no class has a true positive at any threshold: no floor to suggest"]
     else:
-        lines += ["", f"best-F1 floors as a post-processing override: class_min_scores=[{','.join(floors)}]"]
+        # the runtime's scores are ≥ 0: a threshold at or below 0 is no floor
+        texts = ["0" if best is None else _threshold_text(max(best.threshold, 0.0)) for best in bests]
+        lines += ["", f"best-F1 floors as a post-processing override: class_min_scores=[{','.join(texts)}]"]
     return "\n".join(lines)
 
 

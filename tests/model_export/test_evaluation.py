@@ -40,6 +40,7 @@ from model_export.evaluation import (
     curve_counts,
     evaluate,
     format_calibration,
+    format_operating_points,
     format_table,
     greedy_match,
     interpolated_ap,
@@ -386,6 +387,21 @@ def test_threshold_text_rounds_down_to_four_digits(rng):
     # values of four digits or fewer are themselves (0.3 / 1e-4 is 2999.99...: 0.2999 was printed)
     exact = [0.3, 0.6, 0.7, 0.35, 0.2999, 1.001, 0.1234]
     assert [_threshold_text(v) for v in exact] == [f"{v:g}" for v in exact]
+    # result files from elsewhere score below 0 too (logits): all were printed "0"
+    for value in -(10.0 ** rng.uniform(-4, 4, 2000)):
+        shown = float(_threshold_text(float(value)))
+        assert shown <= value and value - shown <= -value * 1e-3, (value, shown)
+    assert [_threshold_text(-v) for v in exact] == [f"{-v:g}" for v in exact]
+
+
+def test_operating_points_of_scores_below_zero():
+    """A true positive scored −1.25 is one: the table said "score ≥ 0" and "no class has a true positive";
+    the suggested floor is 0, below which the runtime's scores never are."""
+    gt = _gt([_box(10, 0), _box(20, 5)])
+    det = _det([_box(10, 0), _box(20, 5), _box(40, 0)], [-1.25, -1.5, -2.0])
+    text = format_operating_points(evaluate([gt], [det]))
+    assert "| vehicle (0.7) | score ≥ -1.5: P 1.00, R 1.00 |" in text
+    assert "no true positive" not in text and "class_min_scores=[0,0,0]" in text
 
 
 def test_precision_recall_curve_empty_and_bad_input():
