@@ -227,11 +227,12 @@ def share(fraction: float) -> str:
     "<1%", 99.7 % is ">99%" (NaN: "n/a")."""
     if math.isnan(fraction):
         return "n/a"
-    if 0 < fraction < 0.005:
+    text = f"{fraction:.0%}"  # rounded half to even: 0.5 %, 10 of the default 2000 resamples, is "0%"
+    if text == "0%" and fraction > 0:
         return "<1%"
-    if 0.995 <= fraction < 1:
+    if text == "100%" and fraction < 1:
         return ">99%"
-    return f"{fraction:.0%}"
+    return text
 
 
 def frame_detections(

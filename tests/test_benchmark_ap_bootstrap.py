@@ -280,6 +280,8 @@ def test_shares_that_are_not_all_or_none_never_round_to_all_or_none(boot):
     draws[:3, 1, 0] = 0.6  # above in 3 of 1000: 0.3 %
     assert "above in <1% |" in boot.table(["a", "b"], ["car"], full, draws).splitlines()[3]
     assert [boot.share(x) for x in (0.0, 1.0, 0.5, float("nan"))] == ["0%", "100%", "50%", "n/a"]
+    # 10 and 1990 of the default 2000 resamples: 0.5 % was "0%"
+    assert [boot.share(x) for x in (10 / 2000, 1990 / 2000, 0.0051, 0.015)] == ["<1%", ">99%", "1%", "2%"]
 
 
 def test_a_class_without_any_object_is_left_out_of_the_mean_and_said_so(boot):
