@@ -298,6 +298,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     args = parser.parse_args(argv)
     if args.resamples < 1:
         parser.error("--resamples must be ≥ 1")
+    if args.seed < 0:  # numpy's refusal came after every model had run over every frame
+        parser.error("--seed must be ≥ 0")
     if args.mirror and args.both_orientations:
         parser.error("--mirror adds one orientation's row; --both-orientations scores every row on both")
     from service.detector import Detector, DetectorSettings, ModelError

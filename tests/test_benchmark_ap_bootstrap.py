@@ -195,6 +195,11 @@ def test_variants_post_process_the_first_models_network_run_with_overrides(monke
     missing = [sys.executable, str(BENCHMARKS / "ap_bootstrap.py"), "--model", str(tmp_path / "none.onnx")]
     refused = subprocess.run(missing, capture_output=True, text=True, timeout=600, check=False)
     assert refused.returncode == 2 and "none.onnx does not exist" in refused.stderr
+    # a seed numpy refuses: a traceback after the detection passes (minutes at the default 500 frames)
+    refused = subprocess.run(
+        [*missing, "--seed", "-1"], capture_output=True, text=True, timeout=600, check=False
+    )
+    assert refused.returncode == 2 and "--seed must be ≥ 0" in refused.stderr
 
 
 def test_the_mirrored_row_scores_the_mirrored_sweeps_against_the_same_objects(boot, monkeypatch, tmp_path):
