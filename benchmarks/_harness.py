@@ -121,19 +121,19 @@ def load_first_frames(
 
 def labelled_dataset(parser: argparse.ArgumentParser, data: str, frames: int) -> tuple[Any, list[str]]:
     """The dataset of ``data`` (sim-val, sim-dev or a KITTI-layout folder) and the ids of its first
-    ``frames`` frames: ``parser.error`` for data that is not there or has no labels (whose frames read as
-    scenes without objects: every detection a false positive, an AP of nan), as ``lasernet evaluate``
-    refuses it."""
+    ``frames`` frames: ``parser.error`` for data that is not there, or whose frames are not each labelled
+    (a frame without a label file reads as a scene without objects: its detections false positives), as
+    ``lasernet evaluate`` refuses it."""
     from model_export.data.kitti import DatasetError, KittiDataset
-    from model_export.kitti_results import evaluation_data
+    from model_export.kitti_results import check_labelled, evaluation_data
 
     try:
         dataset = KittiDataset(evaluation_data(data, frames))
+        frame_ids = list(dataset.frame_ids[:frames])
+        check_labelled(dataset, frame_ids)
     except DatasetError as exc:
         parser.error(f"--data {data}: {exc}")
-    if not dataset.label_dir.is_dir():
-        parser.error(f"--data {data}: {dataset.label_dir} holds no labels to score against")
-    return dataset, list(dataset.frame_ids[:frames])
+    return dataset, frame_ids
 
 
 def labelled_frames(parser: argparse.ArgumentParser, data: str, frames: int) -> list:

@@ -69,6 +69,7 @@ __all__ = [
     "DEFAULT_MOUNTING_HEIGHT",
     "TYPICAL_HEIGHT",
     "add_evaluate_command",
+    "check_labelled",
     "read_kitti_results",
     "write_kitti_results",
 ]
@@ -339,6 +340,19 @@ def _model_source(
     return source, class_names
 
 
+def check_labelled(dataset: KittiDataset, frame_ids: Sequence[str]) -> None:
+    """Refuse to score ``frame_ids`` of ``dataset`` unless each has a label file (DatasetError): one
+    without is read as a frame without objects, its true detections counted as false positives."""
+    if not dataset.label_dir.is_dir():
+        raise DatasetError(f"{dataset.label_dir}: no labels to evaluate against")
+    unlabelled = dataset.unlabelled(frame_ids)
+    if unlabelled:
+        raise DatasetError(
+            f"{dataset.label_dir}: {len(unlabelled)} of the {len(frame_ids)} frames scored have no label "
+            f"file (first: {', '.join(unlabelled[:3])}); an empty file says a frame has no objects"
+        )
+
+
 def evaluation_data(data: str, frames: int | None, *, fov: str = "front") -> Path:
     """The KITTI-layout folder to score on: ``sim-val`` and ``sim-dev`` are generated (once, cached) on
     demand, cast over ``fov`` (``front``, or ``full``: objects labelled all around); anything else is a
@@ -409,8 +423,6 @@ def _cmd_evaluate(args: argparse.Namespace) -> int:
         raise LaserNetError(
             f"--out {args.out} is inside the data's {dataset.split_dir}: name a file elsewhere"
         )
-    if not dataset.label_dir.is_dir():
-        raise DatasetError(f"{dataset.label_dir}: no labels to evaluate against")
     frame_ids = dataset.frame_ids
     if args.frames is not None:
         if len(frame_ids) < args.frames:
@@ -422,13 +434,7 @@ def _cmd_evaluate(args: argparse.Namespace) -> int:
         frame_ids = frame_ids[: args.frames]
     if not frame_ids:
         raise DatasetError(f"{dataset.split_dir}: no frames")
-    unlabelled = dataset.unlabelled(frame_ids)
-    if unlabelled:
-        # scored as frames without objects, their true detections would count as false positives
-        raise DatasetError(
-            f"{dataset.label_dir}: {len(unlabelled)} of the {len(frame_ids)} frames scored have no label "
-            f"file (first: {', '.join(unlabelled[:3])}); an empty file says a frame has no objects"
-        )
+    check_labelled(dataset, frame_ids)
     if args.kitti_results is None:
         return _score(args, dataset, frame_ids, out, None, detector)
     if (

@@ -61,7 +61,7 @@ def test_a_model_or_bounds_that_are_not_there_are_usage_errors(tmp_path: Path) -
 
 
 @pytest.mark.kitti
-@pytest.mark.parametrize("script", ["false_positives.py", "bench_inference_ablation.py"])
+@pytest.mark.parametrize("script", ["false_positives.py", "bench_inference_ablation.py", "ap_bootstrap.py"])
 def test_data_without_labels_or_not_there_is_a_usage_error(
     script: str, kitti_dir: Path, tmp_path: Path
 ) -> None:
@@ -69,5 +69,9 @@ def test_data_without_labels_or_not_there_is_a_usage_error(
     for folder in ("velodyne", "calib"):
         shutil.copytree(kitti_dir / "training" / folder, unlabelled / folder)
     model = ("--model", str(MODELS / "lasernet.onnx"), "--frames", "2")
-    _refused(_run(script, *model, "--data", str(unlabelled.parent)), "holds no labels to score against")
+    _refused(_run(script, *model, "--data", str(unlabelled.parent)), "no labels to evaluate against")
+    # one scored frame without its label file: its objects' detections were all false positives
+    (unlabelled / "label_2").mkdir()
+    shutil.copy(kitti_dir / "training" / "label_2" / "000000.txt", unlabelled / "label_2")
+    _refused(_run(script, *model, "--data", str(unlabelled.parent)), "1 of the 2 frames scored have no label")
     _refused(_run(script, *model, "--data", str(tmp_path / "nowhere")), "--data", "nowhere")
