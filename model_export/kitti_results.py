@@ -423,6 +423,12 @@ def _cmd_evaluate(args: argparse.Namespace) -> int:
         raise LaserNetError(
             f"--out {args.out} is inside the data's {dataset.split_dir}: name a file elsewhere"
         )
+    if around and dataset.simulated_fov == "front":
+        # no point and no label beyond the front view: a surround model's detections there were all false
+        raise DatasetError(
+            f"--region around scores all around, but {dataset.split_dir} was simulated over the front 90° "
+            "only (its meta.json: fov front); simulate it with --fov full, or score --region front"
+        )
     frame_ids = dataset.frame_ids
     if args.frames is not None:
         if len(frame_ids) < args.frames:

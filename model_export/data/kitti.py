@@ -1129,6 +1129,10 @@ class KittiDataset:
         #: (its ``meta.json``; the simulator labels every object in the range image). Its frames'
         #: :class:`IgnoreRegions` then cover all beyond the camera's left and right edges.
         self.camera_labels = not simulated if camera_labels is None else bool(camera_labels)
+        meta = simulation_meta(split_dir) if simulated else None
+        #: The view ``lasernet simulate`` cast the frames over (``front``: its points and labels only in the
+        #: front 90° and a margin; ``full``), None for a folder it did not write.
+        self.simulated_fov: str | None = None if meta is None else str(meta.get("fov"))
         self.frame_ids: tuple[str, ...] = tuple(
             sorted(path.stem for path in (split_dir / "velodyne").glob("*.bin"))
         )

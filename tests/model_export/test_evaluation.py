@@ -1498,6 +1498,12 @@ def test_cli_evaluate_all_around_with_surround(tmp_path, capsys, monkeypatch):
         == 2
     )
     assert "--surround needs --model" in capsys.readouterr().err
+    # a folder simulated over the front only: every detection beyond it counted as false
+    front = ensure_sim_val(frames=2, split=SIM_VAL, fov="front", progress=False)
+    front_run = ["evaluate", "--model", str(model), "--data", str(front), "--region", "around", "--surround"]
+    assert main([*front_run, "--out", str(tmp_path / "front.json")]) == 2
+    assert "simulated over the front 90° only" in capsys.readouterr().err
+    assert not (tmp_path / "front.json").exists()
 
 
 def test_score_floors_at_a_curve_threshold_keep_what_the_curve_counts(tmp_path, monkeypatch, capsys):
