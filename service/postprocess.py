@@ -774,8 +774,16 @@ def postprocess(
             config.mean_widths[c],
             config,
         )
-        # NMS stops once it has kept `limit`: with candidates left, one of them might have been kept too.
-        truncated |= limit is not None and keep.size >= limit and candidates.size > limit
+        # NMS stops once it has kept `limit`: with candidates left, one of them might have been kept too,
+        # unless a kept box falls below the class's floor: those left score no higher (NMS takes them in
+        # the order of their final scores, which it only lowers), so none of them would pass it either.
+        floor = config.min_scores[c]
+        truncated |= (
+            limit is not None
+            and keep.size >= limit
+            and candidates.size > limit
+            and (floor is None or float(score.min()) >= floor)
+        )
         kept.append(candidates[keep])
         kept_sigma.append(nms_sigma)
         kept_score.append(score)

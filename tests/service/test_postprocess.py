@@ -1029,6 +1029,40 @@ def test_one_class_filling_max_detections_says_whether_it_was_cut(rng: np.random
     assert not out.run(dataclasses.replace(unbounded, max_detections=6)).truncated  # all fit: nothing cut
 
 
+@pytest.mark.parametrize("mode", [NmsMode.ADAPTIVE_SOFT, NmsMode.SOFT])
+def test_truncated_says_whether_the_floored_list_may_have_been_cut(mode) -> None:
+    """``truncated``: the list is full, and a box beyond it might have passed the floor too; always when
+    more than ``max_detections`` pass it unbounded. A short list was called cut when soft NMS had lowered
+    a kept box below the floor (the candidates left score no higher)."""
+    ctr = np.array([[0.0, 0.0], [0.3, 0.0], [0.0, 0.3]])  # three overlapping vehicles, one pixel each
+    corners = box_corners(ctr, np.array([[4.0, 1.7]] * 3), np.zeros(3)).reshape(3, 8).T.reshape(1, 1, 8, 1, 3)
+    log_sigma = np.log(np.array([0.1, 0.11, 0.12], np.float32)).reshape(1, 1, 1, 3)
+    inputs = (
+        np.array([[[0.1] * 3], [[0.9] * 3]], np.float32),
+        corners.astype(np.float32),
+        log_sigma,
+        np.ones((1, 1, 1, 3), np.float32),
+        np.ones((1, 3), bool),
+    )
+    base = PostprocessConfig(
+        class_names=("vehicle",), components_per_class=(1,), mean_widths=(1.685,), mean_shift=False,
+        max_candidates=None, max_detections=None, min_score=None, nms=mode,
+    )  # fmt: skip
+    scores = postprocess(*inputs, base).score
+    assert scores.size >= 2
+    # floors at, between and beyond the unbounded scores
+    floors = sorted({0.0, *scores.tolist(), *(scores[:-1] + np.diff(scores) / 2).tolist(), scores[0] * 2})
+    for floor in floors:
+        passing = postprocess(*inputs, dataclasses.replace(base, min_score=floor))
+        for limit in (1, 2, 3):
+            got = postprocess(*inputs, dataclasses.replace(base, min_score=floor, max_detections=limit))
+            if len(passing) > limit:
+                assert got.truncated, (floor, limit, passing.score)
+            if got.truncated:
+                assert len(got) == limit, (floor, limit, got.score)
+            np.testing.assert_array_equal(got.score, passing.score[:limit])
+
+
 def test_equal_scores_keep_class_order_then_nms_order(rng: np.random.Generator) -> None:
     """The documented order: by score, ties by class, then in each class as NMS kept them (what
     ``max_detections`` cuts among tied boxes depends on it)."""
