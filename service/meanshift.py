@@ -395,7 +395,7 @@ def fuse_clusters_planes(
         return np.full((m, 4, 2), np.nan), np.full(m, np.inf)
     with np.errstate(over="ignore", divide="ignore"):
         weight = 1.0 / (std * std)
-    if not (np.all(std > 0) and np.all(np.isfinite(weight))):
+    if not (np.all(std > 0) and np.all(np.isfinite(std)) and np.all(np.isfinite(weight))):
         raise ValueError("sigma must be positive, finite and large enough that 1/sigma**2 is finite")
     spread, lanes = _spread(array, m)
     weight_sum = _sum_by(spread, lanes, m, weight)

@@ -355,6 +355,7 @@ def test_fusion_empty_and_memberless_clusters() -> None:
         (np.array([0, 1]), np.zeros((2, 4, 2)), np.array([1.0, -1.0]), None),
         (np.array([0, 1]), np.zeros((2, 4, 2)), np.array([1.0, 1e-200]), None),  # 1/σ² overflows
         (np.array([0, 1]), np.zeros((2, 4, 2)), np.array([1.0, np.nan]), None),
+        (np.array([0, 1]), np.zeros((2, 4, 2)), np.array([1.0, np.inf]), None),  # NaN corners, no error
     ],
 )
 def test_fusion_bad_input_raises(labels, corners, sigma, num_clusters) -> None:
