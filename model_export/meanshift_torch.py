@@ -69,6 +69,10 @@ def mean_shift_clusters_torch(
             raise ValueError("groups must be non-negative")
     if n == 0:
         return torch.zeros(0, dtype=torch.int64, device=device)
+    if groups is not None and int(groups.max()) >= n:
+        # sparse ids, numbered 0.. in their order as the numpy twin does (a row per id to the largest:
+        # ids to 10**12 asked for terabytes); the labels' order is the same
+        groups = torch.unique(groups, return_inverse=True)[1]
 
     points = centers.detach().to(torch.float64)
     x = points[:, 0] / bin_size

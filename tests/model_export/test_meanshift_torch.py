@@ -39,6 +39,15 @@ def test_labels_equal_numpy_with_groups(seed: int, kind: str) -> None:
             torch.tensor(points), bin_size=BIN, iterations=3, groups=None if g is None else torch.tensor(g)
         )
         np.testing.assert_array_equal(got.numpy(), expected)
+    # sparse ids (an object's hash): renumbered as numpy renumbers them (a table per id to 10**12 asked
+    # for 8 TB)
+    ids = np.array([0, 10**6, 10**9, 10**12])[groups % 4]
+    got = mean_shift_clusters_torch(
+        torch.tensor(points), bin_size=BIN, iterations=3, groups=torch.tensor(ids)
+    )
+    np.testing.assert_array_equal(
+        got.numpy(), mean_shift_clusters(points, bin_size=BIN, iterations=3, groups=ids)
+    )
 
 
 # Two groups with centres within 1e-12 m or 1e-9 m of bin edges (Δ = 0.5 m), found by a random search:
