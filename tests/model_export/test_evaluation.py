@@ -1280,7 +1280,8 @@ def test_cli_evaluate_a_mean_only_model_has_no_calibration_and_leaves_no_stale_p
     found = source(frame)
     assert len(found.score) > 0 and found.sigma is None
     capsys.readouterr()
-    around = ["evaluate", "--model", str(model), "--data", str(data), "--out", str(out), "--region", "around"]
+    full = write_frames(tmp_path / "sim-full", 2, seed=5, fov="full", progress=False)
+    around = ["evaluate", "--model", str(model), "--data", str(full), "--out", str(out), "--region", "around"]
     assert main(around) == 0
     assert "--region around with a model of the front 90° and no --surround" in capsys.readouterr().err
 
