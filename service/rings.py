@@ -588,8 +588,10 @@ def _refine_ring_start(
         # one azimuth: a dual-return sensor's): the geometry does not place it; the caller keeps its own
         return None
     chosen = splits(best)
-    lo = max(best + _wrap(float(v) - best) for v in a[chosen])
-    hi = min(best + _wrap(float(v) - best) for v in b[chosen])
+    # each boundary's cuts run counter-clockwise from its a to its b, through `best`; measured from best
+    # each way (not wrapped to ±π: a gap wider than half a turn put the a's ahead of best, lo above hi)
+    lo = best - min((best - float(v)) % _TWO_PI for v in a[chosen])
+    hi = best + min((float(v) - best) % _TWO_PI for v in b[chosen])
     for digits in range(10):
         cut = round(0.5 * (lo + hi), digits) + 0.0  # + 0.0: no negative zero
         # closed bounds: with −0.0 ending rings, 0.0 can be right; the split count decides exactly

@@ -346,6 +346,30 @@ def test_calibration_recovers_a_synthetic_sensor(rng: np.random.Generator) -> No
         np.testing.assert_array_equal(ring, laser)
 
 
+@pytest.mark.parametrize("window", [(1.9, 4.4), (0.8, 3.0), (3.5, 6.2)])
+def test_calibration_of_rings_less_than_half_a_turn_puts_the_start_in_the_gap(
+    rng: np.random.Generator, window: tuple[float, float]
+) -> None:
+    """Sweeps cropped to less than half a turn (a rear or side view): the start went to a ring's first
+    point, the data's edge (90.01° for KITTI's rear half, 9 points of a held-out sweep on the wrong laser),
+    not into the empty gap, where every start splits the rings alike."""
+    truth = hdl64_like(rng, ring_start=0.7)
+    sweeps, lasers = [], []
+    for _ in range(3):
+        points, laser = simulate_ordered_sweep(truth, rng, points_per_ring=1500, min_range=1.5)
+        relative = np.remainder(np.arctan2(points[:, 1], points[:, 0]) - 0.7, TWO_PI)
+        keep = (relative > window[0]) & (relative < window[1])
+        sweeps.append(np.ascontiguousarray(points[keep, :3]))
+        lasers.append(laser[keep])
+    model = calibrate_sensor(sweeps[:2], name="cropped")
+    start = np.remainder(model.ring_start_azimuth - 0.7, TWO_PI)
+    gap = TWO_PI - (window[1] - window[0])
+    past_the_end = np.remainder(start - window[1], TWO_PI)  # counter-clockwise from the rings' end
+    assert 0.2 * gap < past_the_end < 0.8 * gap, math.degrees(model.ring_start_azimuth)
+    ring, _ = recover_rings(sweeps[2], sensor=model, method="order")
+    np.testing.assert_array_equal(ring, lasers[2])
+
+
 def test_calibration_takes_given_values_and_records_them(rng: np.random.Generator) -> None:
     truth = hdl64_like(rng, lasers=16)
     points, _ = simulate_ordered_sweep(truth, rng, points_per_ring=500)
