@@ -204,6 +204,11 @@ def bounded_httptools(max_head_bytes: int, head_timeout_s: float) -> type[asynci
                 # the first byte of the connection's first head: it had head_timeout_s to begin, and the
                 # head has head_timeout_s from here (it was timed from the connection's start)
                 self._begin_head(seen=True)
+            elif data and not self._in_head and not self._in_body:
+                # a byte after a message (a keep-alive connection's): uvicorn stops its keep-alive timer on
+                # it, and llhttp begins no message for the CRLFs it skips, so the next head is timed from
+                # here: one stray CRLF held a connection open for good
+                self._begin_head(seen=True)
             was_in_head, was_in_body = self._in_head, self._in_body
             self._body_seen = False
             super().data_received(data)

@@ -236,6 +236,15 @@ def test_a_request_head_too_long_or_too_slow_is_refused_and_the_server_goes_on(
             sock.sendall(head)
             rest = b"".join(iter(lambda: sock.recv(65536), b""))
             assert rest.startswith(b"HTTP/1.1 408 ") and time.monotonic() - start < 5, rest[:200]
+        # and so is a stray CRLF after an answer, which httptools skips without beginning a message: the
+        # connection was held open for good (uvicorn's keep-alive timer stops on any byte)
+        with socket.create_connection(("127.0.0.1", http_port), timeout=10) as sock:
+            sock.sendall(b"GET /v2/health/live HTTP/1.1\r\nHost: x\r\n\r\n")
+            assert _read_response(sock).startswith(b"HTTP/1.1 200 ")
+            start = time.monotonic()
+            sock.sendall(b"\r\n")
+            rest = b"".join(iter(lambda: sock.recv(65536), b""))
+            assert time.monotonic() - start < 5, rest[:200]
         # two requests on one connection, the second's head as long as the limit allows; then a sweep of
         # megabytes, far past the head limit
         with httpx.Client(base_url=base, timeout=30) as client:
