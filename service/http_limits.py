@@ -24,13 +24,15 @@ from __future__ import annotations
 import asyncio
 import logging
 from collections.abc import Callable
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import h11
 from uvicorn.protocols.http.h11_impl import H11Protocol
-from uvicorn.protocols.http.httptools_impl import HttpToolsProtocol
 
 from service.log_budget import LogBudget, held_back_note
+
+if TYPE_CHECKING:  # imported where it is used: a server without httptools runs on h11
+    from uvicorn.protocols.http.httptools_impl import HttpToolsProtocol
 
 __all__ = ["bounded_h11", "bounded_httptools"]
 
@@ -151,7 +153,9 @@ def bounded_httptools(max_head_bytes: int, head_timeout_s: float) -> type[asynci
     one that takes more than ``head_timeout_s`` seconds from its first byte (408); either answer closes the
     connection. A new connection that sends nothing within ``head_timeout_s`` is closed.
 
-    For ``uvicorn.Config(http=...)``."""
+    For ``uvicorn.Config(http=...)``. Raises ImportError without httptools."""
+    from uvicorn.protocols.http.httptools_impl import HttpToolsProtocol
+
     _check_limits(max_head_bytes, head_timeout_s)
     # a client can cause these at will: the refusals here and uvicorn's warnings share one budget
     budget = LogBudget(lines=20, interval_s=60.0)

@@ -24,7 +24,7 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
-import importlib.util
+import importlib
 import logging
 import os
 import platform
@@ -94,10 +94,14 @@ def _onnxruntime() -> str:
 
 
 def _resolve(setting: str, fast: str, fallback: str) -> str:
-    """``auto`` → ``fast`` when that module is importable (the serve extras install it), else ``fallback``."""
+    """``auto`` → ``fast`` when that module imports (the serve extras install it), else ``fallback``."""
     if setting != "auto":
         return setting
-    return fast if importlib.util.find_spec(fast) is not None else fallback
+    try:  # imported, not only found: a module there that does not load (a wheel of another ABI) is not
+        importlib.import_module(fast)
+    except ImportError:
+        return fallback
+    return fast
 
 
 def http_protocol(parser: str, settings: ServiceSettings) -> dict[str, Any]:

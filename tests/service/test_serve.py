@@ -265,6 +265,25 @@ def test_a_request_head_too_long_or_too_slow_is_refused_and_the_server_goes_on(
         assert "(431)" in text
 
 
+@pytest.mark.parametrize("setting", ["auto", "h11"])
+def test_serve_runs_on_h11_where_httptools_does_not_import(tiny_model_path, tmp_path, setting):
+    """The settings promise h11 where httptools is not there (a build without the C parser): service
+    imported uvicorn's httptools protocol whatever the setting, and serve stopped with a traceback."""
+    hidden = tmp_path / "hidden" / "httptools"
+    hidden.mkdir(parents=True)
+    (hidden / "__init__.py").write_text(
+        'raise ImportError("no httptools on this machine (the test hides it)")\n'
+    )
+    path = os.pathsep.join([str(hidden.parent), os.environ.get("PYTHONPATH", "")])
+    env = {"PYTHONPATH": path, "LASERNET_HTTP_PARSER": setting}
+    args = ("--model", str(tiny_model_path), "--http-port", "0", "--grpc-port", "0")
+    with _running(*args, env=env) as (process, log, http_port, _):
+        _wait_ready(f"http://127.0.0.1:{http_port}")
+        process.send_signal(signal.SIGTERM)
+        assert process.wait(timeout=30) == 0, "".join(log)
+    assert "(HTTP parser h11," in "".join(log)
+
+
 @pytest.mark.parametrize("parser", ["httptools", "h11"])
 def test_garbage_requests_are_answered_400_and_logged_within_the_budget(tiny_model_path, parser):
     """uvicorn logs a WARNING for every request line it cannot parse: a scanner sending garbage wrote one
