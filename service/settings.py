@@ -155,7 +155,8 @@ class ServiceSettings(BaseSettings):
     request_timeout_s: float = _seconds(
         5.0,
         "a request (or stream frame) whose detection cannot start within this many seconds of its "
-        "arrival (REST: from its first byte, its upload included; gRPC: from its whole message; its wait "
+        "arrival (REST: from its head's end, its body's upload included, the head itself timed by "
+        "http_head_timeout_s; gRPC: from its whole message; its wait "
         "for a slot and its decoding count) is answered 504 / DEADLINE_EXCEEDED; a gRPC client's own "
         "shorter deadline wins. A gRPC Detect's message itself must arrive within it too",
         positive=True,
