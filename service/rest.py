@@ -974,6 +974,13 @@ def _media_type(request: Request) -> str:
         raise UnsupportedMediaTypeError(
             f"Content-Encoding {quoted(encoding[:40])} is not supported; send the body uncompressed"
         )
+    coding = request.headers.get("transfer-encoding", "")
+    if any(c.strip().lower() not in ("", "chunked", "identity") for c in coding.split(",")):
+        # "gzip, chunked": httptools takes it off the chunks only, and the bytes were read as points
+        raise UnsupportedMediaTypeError(
+            f"Transfer-Encoding {quoted(coding[:40])} is not supported; send the body uncompressed, with a "
+            "Content-Length or chunked"
+        )
     content_type = request.headers.get("content-type", "")
     kind = media_kind(content_type)
     if kind not in MEDIA_TYPES:

@@ -491,6 +491,16 @@ def test_a_compressed_body_is_refused_as_compressed_not_for_what_its_bytes_look_
         in error_of(response)["message"]
     )
     assert post(limited, small_bytes, headers={"Content-Encoding": "identity"}).status_code == 200
+    # a compressing transfer coding too (httptools takes off the chunks, the gzip stayed: "not a multiple
+    # of 16 bytes" described the compressed bytes)
+    packed = gzip.compress(small_bytes[: 16 * 1000])  # small: refused unread, a long body's close is a reset
+    head = (
+        b"POST /v1/detect HTTP/1.1\r\nHost: x\r\nContent-Type: application/octet-stream\r\n"
+        b"Transfer-Encoding: gzip, chunked\r\nConnection: close\r\n\r\n"
+    )
+    answer, _ = _answer_then_close(limited, head, b"%x\r\n%s\r\n0\r\n\r\n" % (len(packed), packed))
+    assert answer.startswith(b"HTTP/1.1 415 "), answer[:300]
+    assert b"Transfer-Encoding 'gzip, chunked' is not supported" in answer
     assert_serves(limited, small_bytes)
 
 
