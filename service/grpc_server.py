@@ -410,6 +410,9 @@ class _StreamQueue:
         the queue is closed or sealed. A request put after the seal is discarded (the drain began before
         it came: it is left unanswered and undetected); one whose put was waiting for room when the seal
         came is still queued, beyond ``size`` by one, as the last."""
+        # Its arrival is now, when the reader took it off the call: a frame held below for room has waited
+        # as a queued one does, and its queue_ms and request_timeout_s count that wait too.
+        arrival = time.monotonic()
         with self._cond:
             if self._sealed:
                 return False
@@ -440,7 +443,7 @@ class _StreamQueue:
             # The id as answers echo it: at most MAX_FRAME_ID characters (a longer one is refused, and echoed
             # whole its answer could pass the message limit and end the stream)
             answerable = request.frame_id[:MAX_FRAME_ID]
-            self._entries.append(_Frame(request, answerable, request.timestamp_ns, time.monotonic()))
+            self._entries.append(_Frame(request, answerable, request.timestamp_ns, arrival))
             self._cond.notify_all()
             read_on = not self._sealed
         if old is not None:  # metrics and a debug line: outside the lock the call's thread waits on

@@ -897,6 +897,26 @@ def burst(engine: GatedEngine, stub: pb_grpc.DetectorStub, points: bytes, count:
     return list(responses)
 
 
+def test_a_frame_held_for_room_in_a_full_queue_counts_the_hold_in_its_queue_ms(
+    detector: Detector, points: bytes
+) -> None:
+    """Under the queue policy the reader holds a frame that finds the queue full: it was received, and
+    its queue_ms (and its request_timeout_s) count from then, not from when room came."""
+    engine = ready_engine(detector, GatedEngine, stream_policy="queue", stream_queue_size=1)
+    with serving(engine) as server, grpc.insecure_channel(target(server)) as channel:
+        stub = pb_grpc.DetectorStub(channel)
+
+        def opened() -> None:  # frame 1 queued, frame 2 held for room: both waiting, for 0.4 s
+            wait_until(lambda: sample(engine, "lasernet_stream_waiting_frames") == 2, "2 waiting frames")
+            time.sleep(0.4)
+
+        responses = burst(engine, stub, points, 3, opened=opened)
+    assert [r.status for r in responses] == [pb.FRAME_STATUS_OK] * 3
+    assert [r.timings.queue_ms >= 300 for r in responses[1:]] == [True, True], [
+        r.timings.queue_ms for r in responses
+    ]
+
+
 def test_calls_answer_under_the_clients_request_id_or_one_of_their_own(
     detector: Detector, points: bytes
 ) -> None:
