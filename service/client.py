@@ -660,18 +660,20 @@ class DetectorClient:
         # A status without details (NOT_FOUND from a health check, say) is named by its code: str(exc)
         # is gRPC's multi-line debug dump.
         details = (exc.details() if callable(getattr(exc, "details", None)) else None) or code.name
+        trailing = exc.trailing_metadata() if callable(getattr(exc, "trailing_metadata", None)) else None
+        error_type = next((str(v) for k, v in trailing or () if k == ERROR_TYPE_KEY), "")
         message = None
         if code is grpc.StatusCode.UNAVAILABLE:
             message = (
                 f"the LaserNet server at {self.target} is unavailable (unreachable, not ready or shutting "
                 f"down): {_one_line(details)}"
             )
-        elif code is grpc.StatusCode.DEADLINE_EXCEEDED and timeout_s is not None:
+        elif code is grpc.StatusCode.DEADLINE_EXCEEDED and timeout_s is not None and not error_type:
+            # gRPC's own: the call's deadline passed. The server's DEADLINE_EXCEEDED (its request_timeout_s,
+            # a lasernet-error-type with it) came well within timeout_s, and its details say what ran out.
             message = f"no answer from {self.target} within {timeout_s:g} s: {_one_line(details)}"
         elif code is grpc.StatusCode.UNAUTHENTICATED:
             message = f"{self.target} refused the call (UNAUTHENTICATED): {_one_line(details)}"
-        trailing = exc.trailing_metadata() if callable(getattr(exc, "trailing_metadata", None)) else None
-        error_type = next((str(v) for k, v in trailing or () if k == ERROR_TYPE_KEY), "")
         pushback = next((str(v) for k, v in trailing or () if k == RETRY_PUSHBACK_KEY), "")
         # gRFC A6: a pushback that is not a non-negative integer of milliseconds means "do not retry"
         well_formed = pushback.isascii() and pushback.isdigit()

@@ -212,6 +212,23 @@ def test_deadline_exceeded_names_the_timeout(client: DetectorClient, simulated_s
         client.wait_ready(timeout_s=-1)
 
 
+def test_the_servers_own_deadline_exceeded_is_not_reported_as_the_clients_timeout(
+    detector: Detector, simulated_sweep: Sweep
+) -> None:
+    """The server gives up on a call its request_timeout_s has passed for (1 µs: before the message is
+    read, or before its detection can start): the error is its DEADLINE_EXCEEDED with its reason, not
+    "no answer within" the client's far longer timeout."""
+    engine = ready_engine(detector, request_timeout_s=1e-6)
+    with serving(engine) as server, DetectorClient(target(server), timeout_s=WAIT_S) as client:
+        with pytest.raises(ClientError) as info:
+            client.detect(simulated_sweep)
+    error = info.value
+    assert error.code is grpc.StatusCode.DEADLINE_EXCEEDED
+    assert error.error_type in ("client_timeout", "deadline_exceeded")
+    assert re.search(r"did not arrive within request_timeout_s|past its deadline", str(error)), str(error)
+    assert "no answer" not in str(error) and f"{WAIT_S:g} s" not in str(error)
+
+
 def test_a_closed_client_raises_client_error_cancelled_for_every_call(server, simulated_sweep: Sweep) -> None:
     closed = DetectorClient(target(server))
     closed.close()
