@@ -7,7 +7,8 @@ key is checked against the dataclass fields and converted by the field's annotat
 tuple, ``"none"`` for an optional field left unset); an unknown key or a value of the wrong type is a
 :class:`ConfigError` naming the dotted key. ``--set`` values are parsed as TOML values (``4``, ``0.5``,
 ``true``, ``[16, 16, 32]``, ``"front"``); anything that is not a TOML value is taken as a bare string, so
-``--set data.source=folder`` works without quotes.
+``--set data.source=folder`` works without quotes; and a string field takes an unquoted value as typed
+even where TOML reads a number or a date (``--set data.folder=2011_09_26``, not 20110926).
 """
 
 from __future__ import annotations
@@ -325,8 +326,27 @@ def _type_name(tp: Any) -> str:
     return getattr(tp, "__name__", None) or str(tp)
 
 
+@dataclass(frozen=True)
+class _BareOverride:
+    """An unquoted ``--set`` value that TOML reads as other than a string: ``parsed`` for a field of that
+    type, its ``text`` for a string field (``data.folder=2011_09_26`` is a folder, not 20110926)."""
+
+    parsed: Any
+    text: str
+
+
+def _admits_str(tp: Any) -> bool:
+    if typing.get_origin(tp) in (typing.Union, types.UnionType):
+        return str in typing.get_args(tp)
+    return tp is str
+
+
 def _coerce(tp: Any, value: Any, key: str) -> Any:
     """``value`` (from TOML or an override) as the annotated type ``tp``; ConfigError when it is not one."""
+    if isinstance(value, _BareOverride):
+        if _admits_str(tp):
+            return value.text
+        value = value.parsed
     origin = typing.get_origin(tp)
     if origin in (typing.Union, types.UnionType):
         args = [a for a in typing.get_args(tp) if a is not type(None)]
@@ -483,6 +503,9 @@ def apply_overrides(data: Mapping[str, Any], overrides: Sequence[str]) -> dict[s
     result = copy(data)
     for text in overrides:
         path, value = parse_override(text)
+        raw = text.partition("=")[2].strip()
+        if not isinstance(value, (str, Mapping)) and raw[:1] not in ("[", "'", '"'):
+            value = _BareOverride(value, raw)
         node = result
         for part in path[:-1]:
             child = node.setdefault(part, {})

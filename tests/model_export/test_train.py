@@ -177,6 +177,20 @@ def test_parse_override_values():
     assert parse_override("x = 'a=b'") == (["x"], "a=b")
 
 
+def test_a_string_field_takes_an_unquoted_override_as_typed_where_toml_reads_a_number():
+    # KITTI's drive folders are dates: TOML reads 2011_09_26 as the integer 20110926
+    folder = ["data.source=folder", "data.folder=2011_09_26"]
+    config = load_train_config(None, [*folder, "out=1e3", "init_weights_from=2026-01-01"])
+    assert (config.data.folder, config.out, config.init_weights_from) == ("2011_09_26", "1e3", "2026-01-01")
+    # quoted, a TOML string as ever; numbers for number fields; "none" still unsets an optional one
+    config = load_train_config(None, [*folder, "out='0x10'", "batch_size=0x10", "init_weights_from=none"])
+    assert config.out == "0x10" and config.batch_size == 16 and config.init_weights_from is None
+    with pytest.raises(ConfigError, match=r"batch_size must be an integer, got 'x'"):
+        load_train_config(None, ["batch_size=x"])
+    with pytest.raises(ConfigError, match=r"network is a table \(\[network\]\), got 5"):
+        load_train_config(None, ["network=5"])
+
+
 def test_shipped_configs_load():
     root = Path(__file__).resolve().parents[2] / "configs"
     paper = load_train_config(root / "paper.toml")
