@@ -31,7 +31,7 @@ import torch
 from model_export.checkpoint import load_checkpoint, save_checkpoint
 from model_export.dataset import image_spec, make_loader
 from model_export.network import LaserNet
-from model_export.train_config import config_from_dict, data_stream
+from model_export.train_config import ConfigError, config_from_dict, config_to_dict, data_stream
 from service.progress import ProgressLine
 from service.sensor import SensorModel
 
@@ -217,14 +217,25 @@ def _check_same_run(path0, model0: LaserNet, state0, path, model: LaserNet, stat
         raise ValueError(f"{path}: its sensor model differs from {path0}'s")
     if state.extra.get("range_image") != state0.extra.get("range_image"):
         raise ValueError(f"{path}: its range image ({state.extra.get('range_image')}) differs from {path0}'s")
-    data = (state.extra.get("train_config") or {}).get("data")
-    data0 = (state0.extra.get("train_config") or {}).get("data")
-    if data_stream(data) != data_stream(data0):  # a resume may change the workers, never the frames
+    data, data0 = _data_stream(state.extra), _data_stream(state0.extra)
+    if data != data0:  # a resume may change the workers, never the frames
         print(
             f"warning: {path} was trained on other data than {path0} ({data} against {data0}); "
             "averaging checkpoints of one run is what this is for",
             file=sys.stderr,
         )
+
+
+def _data_stream(extra: Mapping[str, Any]) -> dict[str, Any]:
+    """A checkpoint's data table as the frames it names: through the config's dataclass, as a resume
+    compares it, so a key written out at its default (or added since, absent from an older checkpoint)
+    is no difference; as saved where the config no longer loads."""
+    saved = extra.get("train_config") or {}
+    try:
+        saved = config_to_dict(config_from_dict(saved))
+    except ConfigError:
+        pass
+    return data_stream(saved.get("data"))
 
 
 def _batchnorm_images(

@@ -227,6 +227,14 @@ def test_checkpoints_of_runs_on_other_data_average_with_a_warning(run, tmp_path,
         [*_steps(run, 3), resumed], tmp_path / "workers.pt", batchnorm_frames=0, progress=False
     )
     assert capsys.readouterr().err == ""
+    # a key at its default, written in one checkpoint and absent from another (one saved before the
+    # key existed, say): the same frames, as a resume reads them
+    payload = torch.load(_steps(run, 4)[0], weights_only=True)
+    del payload["extra"]["train_config"]["data"]["vulnerable_draws"]
+    older = tmp_path / "older_step_4.pt"
+    torch.save(payload, older)
+    average_checkpoints([*_steps(run, 3), older], tmp_path / "older.pt", batchnorm_frames=0, progress=False)
+    assert capsys.readouterr().err == ""
 
 
 def test_cli_averages_and_the_export_takes_the_result(run, tmp_path, capsys):
