@@ -674,9 +674,11 @@ def _load_weights(
         raise TrainError(f"{setting}: cannot load {path}: {error}") from error
     differ = [k for k in keys if getattr(source.config, k) != getattr(model.config, k)]
     if differ:
+        # both sides named: the checkpoint's values alone read as this run's
         raise TrainError(
-            f"{setting}: {path}'s network {', '.join(differ)} differ from this run's "
-            f"({', '.join(f'{k}={getattr(source.config, k)}' for k in differ)})"
+            f"{setting}: {path}'s network {', '.join(differ)} differ from this run's (the checkpoint's "
+            f"{', '.join(f'{k}={getattr(source.config, k)}' for k in differ)}; this run's "
+            f"{', '.join(f'{k}={getattr(model.config, k)}' for k in differ)})"
         )
     weights = {k: v for k, v in source.state_dict().items() if head or not k.startswith("head.")}
     missing, unexpected = model.load_state_dict(weights, strict=False)

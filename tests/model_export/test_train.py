@@ -379,7 +379,10 @@ def test_freeze_trunk_trains_the_prediction_layer_alone(tmp_path, monkeypatch, t
 
 
 def test_init_trunk_from_refuses_another_trunk(tmp_path, trunk):
-    with pytest.raises(TrainError, match="channels"):
+    # each side's value named as its own
+    channels = trunk[0].config.channels
+    theirs = re.escape(f"the checkpoint's channels={channels}; this run's channels=(8, 8, 16)")
+    with pytest.raises(TrainError, match=rf"network channels differ from this run's \({theirs}\)"):
         train(_tiny(tmp_path / "a", "iterations=1", trunk[1], "network.channels=[8, 8, 16]"), progress=False)
     with pytest.raises(TrainError, match="cannot load"):
         train(_tiny(tmp_path / "b", "iterations=1", "init_trunk_from='/nonexistent.pt'"), progress=False)
