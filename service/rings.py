@@ -292,8 +292,9 @@ def _check_field(ring: np.ndarray, n: int, sensor: SensorModel) -> np.ndarray:
     if n and (int(ring.min()) < 0 or int(ring.max()) >= sensor.num_lasers):
         raise SensorModelError(
             f"the sweep's ring field has laser ids {int(ring.min())}..{int(ring.max())}, but the sensor "
-            f"model {sensor.name!r} has {sensor.num_lasers} lasers (0..{sensor.num_lasers - 1}); "
-            "pass the sensor model that recorded this sweep"
+            f"model {sensor.name!r} has {sensor.num_lasers} lasers (0..{sensor.num_lasers - 1}): the "
+            "field numbers another sensor's lasers, or numbers them otherwise; the ring methods auto, "
+            "order and geometry find the ids without it"
         )
     return ring.astype(np.int16, copy=False)
 

@@ -250,7 +250,13 @@ def test_a_bin_with_a_ring_column_is_read_with_fields(
     beyond = tmp_path / "beyond.bin"
     np.concatenate([points, np.full((len(points), 1), 200, np.float32)], axis=1).astype("<f4").tofile(beyond)
     assert main([*base, str(beyond), "--fields", "x,y,z,intensity,ring", "--ring", "field"]) == 2
-    assert f"{beyond}: the sweep's ring field has laser ids 200..200" in capsys.readouterr().err
+    err = capsys.readouterr().err
+    assert f"{beyond}: the sweep's ring field has laser ids 200..200" in err
+    # advice a detect user can take (a served model's sensor is the model's own: there is none to pass)
+    assert "the ring methods auto, order and geometry find the ids without it" in err
+    assert "pass the sensor model" not in err
+    assert main([*base, str(beyond), "--fields", "x,y,z,intensity,ring", "--ring", "auto"]) == 0
+    assert json.loads(capsys.readouterr().out)["ring_method"] != "field"
     with pytest.raises(SystemExit):  # a layout that lacks a column is argparse's error
         main([*base, str(five), "--fields", "x,y"])
     assert "lack z, intensity" in capsys.readouterr().err
