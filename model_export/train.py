@@ -438,10 +438,20 @@ def _ap_row(result: EvalResult, suffix: str = "") -> dict[str, float]:
     return {f"ap40_{name}{suffix}": result.get(name, overall).ap40 for name in result.config.class_names}
 
 
-def _check_shift(config: TrainConfig, spec: ImageSpec) -> None:
-    """A front-view shift clears the columns it shifts in: one of the whole width blanks every image (the
-    run trained on nothing, its loss exactly 0)."""
+def _check_image(config: TrainConfig, spec: ImageSpec) -> None:
+    """Refuse an image the network cannot take, or one the shift blanks, before the first step.
+
+    The network halves the width twice: data.columns is checked so at the config, but an image as wide as
+    the sensor gives (a quarter of its columns_360 for the front) was a traceback at the first step. A
+    front-view shift clears the columns it shifts in: one of the whole width blanks every image (the run
+    trained on nothing, its loss exactly 0)."""
     width = spec.range_config.width(spec.sensor)
+    if width % 4:
+        raise TrainError(
+            f"the image is {width} columns wide (a quarter of data.sensor's columns_360="
+            f"{spec.sensor.columns_360}, the front view): the network needs a multiple of 4; set "
+            f"data.columns (e.g. {width - width % 4})"
+        )
     shift = config.augment.max_shift
     if spec.range_config.fov == "front" and shift >= width:
         raise TrainError(
@@ -848,7 +858,7 @@ def _train(
     if not resume and last.is_file():
         raise TrainError(f"{out} already holds a run (last.pt): pass --resume, or choose another --out")
     spec = image_spec(config.data, config.network.class_names)
-    _check_shift(config, spec)
+    _check_image(config, spec)
     torch.manual_seed(config.seed)
     model = LaserNet(config.network).to(device)
     memory_format = torch.channels_last if config.channels_last else torch.contiguous_format

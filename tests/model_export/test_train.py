@@ -34,6 +34,7 @@ from model_export.train_config import (
     parse_override,
 )
 from service.nms import NmsMode
+from service.sensor import default_sensor_model
 from tests.model_export.tiny_training import TINY_TRAINING
 
 TINY = [*TINY_TRAINING, "batch_size=2", "augment.max_shift=2"]
@@ -261,6 +262,17 @@ def test_resume_continues_exactly(tmp_path):
     assert [(r["total"], r["lr"]) for r in a] == [(r["total"], r["lr"]) for r in b]
     # each row names its process's session, so the learning curve adds the sessions' times up
     assert len({r["session"] for r in a}) == 1 and len({r["session"] for r in b}) == 2
+
+
+def test_a_sensor_whose_front_image_the_network_cannot_take_is_refused_before_the_first_step(tmp_path):
+    # columns_360 = 2056 is a multiple of 4, its front quarter (514 columns) is not: the network halves the
+    # width twice, and the run failed at its first step with a shape error
+    sensor = tmp_path / "sensor.json"
+    dataclasses.replace(default_sensor_model(), columns_360=2056).save(sensor)
+    odd = ("iterations=1", f"data.sensor={str(sensor)!r}", "data.columns=none", "data.rows=none")
+    with pytest.raises(TrainError, match=r"514 columns wide \(a quarter of data.sensor's columns_360=2056"):
+        train(_tiny(tmp_path / "odd", *odd), progress=False)
+    assert not (tmp_path / "odd").exists() or not any((tmp_path / "odd").iterdir())
 
 
 def test_a_shift_as_wide_as_the_front_image_is_refused(tmp_path):
