@@ -2,14 +2,16 @@
 
 ``json.loads`` builds a Python object for every array and number of a body before the service can count
 its points, so a hostile body can take many times its size in memory inside a detection slot. The service
-counts braces, brackets and commas against ``max_points`` first (``service.engine._check_json_counts``).
+counts braces, brackets, commas and colons against ``max_points`` first
+(``service.engine._check_json_counts``).
 For each body this script gives the peak memory ``tracemalloc`` traces while (a) ``json.loads`` alone
 parses it (the service's path before that check) and (b) ``DetectionEngine.decode`` decodes it or refuses
 it, as a multiple of the body's size; and the median time of the counts against json.loads's.
 
 Bodies: a real KITTI sweep written by ``json.dumps`` at full float precision and rounded to 3 decimals
-(what clients send), and four hostile ones of ``--hostile-mib`` MiB: empty arrays ``[],[],...``,
-rows of four zeros, one row of floats ``1e0,1e0,...`` and nested objects ``{"":{"":{"":{}}}},...``; and
+(what clients send), and five hostile ones of ``--hostile-mib`` MiB: empty arrays ``[],[],...``,
+rows of four zeros, one row of floats ``1e0,1e0,...``, nested objects ``{"":{"":{"":{}}}},...``; unknown keys
+``"1":0,"2":0,...``, as many as the commas let through (five a point) within that size; and
 the largest body the counts let through,
 ``max_points`` rows of five short floats.
 
@@ -72,6 +74,13 @@ def bodies(points: np.ndarray | None, hostile_bytes: int, max_points: int) -> di
         # at most hostile_bytes in all, so a body of max_body_bytes is still read
         repeats = max(0, (hostile_bytes - len(head) - len(tail)) // len(unit))
         out[name] = head + unit * repeats + tail
+    # a comma and a colon a key, distinct keys (a repeated one replaces the last), as many as the commas
+    # let through (5 a point): refused by the colons
+    keys, size = [b'{"points": [[0,0,0,0]]'], 23
+    while len(keys) <= 5 * max_points and size + len(b',"%x":0' % len(keys)) + 1 <= hostile_bytes:
+        keys.append(b',"%x":0' % len(keys))
+        size += len(keys[-1])
+    out["unknown keys"] = b"".join(keys) + b"}"
     # the most that passes the counts: max_points rows of 5 short floats (a legal sweep, if a dull one)
     out["max_points rows of five floats"] = (
         b'{"points": [' + b"[1e0,1e0,1e0,1e0,1e0]," * (max_points - 1) + b"[1e0,1e0,1e0,1e0,1e0]]}"

@@ -712,10 +712,11 @@ def _check_json_counts(data: bytes, max_points: int) -> None:
 
     json.loads builds a Python object for every array and number before the point count can be checked:
     a body of empty arrays takes 22× its size in memory, numbers 9× (measured, BENCHMARKS.md "Service").
-    Counting brackets and commas first (15 ms for a 9 MB KITTI sweep, 5 % of json.loads's time) bounds
-    what it builds by ``max_points`` instead of by the body size. A frame id's own brackets, braces and
-    commas are allowed for. The body is one object: more braces than that and a frame id's are refused
-    too (objects ``{"":{}}`` in place of rows passed both counts, and a 27 MB body of them took 960 MB).
+    Counting brackets and commas first (with braces and colons, 14 ms for a 9 MB KITTI sweep: a tenth of
+    json.loads's time) bounds what it builds by ``max_points`` instead of by the body size. A frame id's
+    own brackets, braces, commas and colons are allowed for. The body is one object of three keys: more
+    braces or colons than that and a frame id's are refused too (objects ``{"":{}}`` in place of rows
+    passed the other counts, and a 27 MB body of them took 960 MB; 1.5 million unknown keys took 234 MB).
     """
     objects = data.count(b"{")
     if objects > 1 + MAX_FRAME_ID:
@@ -734,6 +735,14 @@ def _check_json_counts(data: bytes, max_points: int) -> None:
         raise InvalidSweepError(
             f"the JSON body holds {commas} commas, more than max_points={max_points} rows of at most 5 "
             "numbers need"
+        )
+    # Keys are not bounded by the commas (a comma a key fits within 5 a row): a body of a million short
+    # unknown keys passed the counts above and took 40× its size in the dict before they were refused.
+    keys = data.count(b":")
+    if keys > 3 + MAX_FRAME_ID:
+        raise InvalidSweepError(
+            f"the JSON body holds {keys} colons (keys); it is one object of 'points', 'frame_id' and "
+            "'timestamp_ns'"
         )
 
 

@@ -22,6 +22,9 @@ def test_the_hostile_bodies_fit_their_size_and_the_legal_ones_parse(memory):
     for name in ("empty arrays", "rows of four zeros", "one row of floats", "nested objects"):
         assert 4096 - 32 < len(bodies[name]) <= 4096, name
         json.loads(bodies[name])  # valid JSON: refused for its content, not its syntax
+    # distinct keys, each a dict entry: as many as 50 points' commas let through, or as fit the size
+    assert len(json.loads(bodies["unknown keys"])) == 1 + 5 * 50 and len(bodies["unknown keys"]) <= 4096
+    assert len(json.loads(memory.bodies(None, 2048, max_points=1000)["unknown keys"])) > 200
     exact = json.loads(bodies["KITTI sweep, full precision"])["points"]
     np.testing.assert_array_equal(np.asarray(exact, np.float32), points)
     assert len(json.loads(bodies["max_points rows of five floats"])["points"]) == 50
@@ -38,5 +41,6 @@ def test_the_command_reports_each_body_decoded_or_refused(memory, kitti_bins, ca
     assert "refused: 'points' row 0 is a list of 0 values" in out
     assert "| max_points rows of five floats |" in out
     assert "refused: the JSON body opens" in out and "objects; it is one object" in out
+    assert "colons (keys); it is one object" in out
     with pytest.raises(SystemExit):
         memory.main(["--max-points", "0"])

@@ -430,9 +430,10 @@ def test_nan_and_too_many_points_and_fields_on_self_describing_bodies(tiny_model
 
 def test_json_bodies_are_counted_against_max_points_before_they_are_parsed(tiny_model_path, rng):
     engine = DetectionEngine(ServiceSettings(model=tiny_model_path, max_points=100))
-    # the largest legal body: max_points rows of 5 numbers and a frame id of 256 brackets and commas
+    # the largest legal body: max_points rows of 5 numbers and a frame id of 256 brackets and commas,
+    # braces or colons
     rows = np.column_stack([_points(rng, 100), np.arange(100) % 64]).astype(np.float32)
-    for frame_id in ("[," * (MAX_FRAME_ID // 2), "{" * MAX_FRAME_ID):
+    for frame_id in ("[," * (MAX_FRAME_ID // 2), "{" * MAX_FRAME_ID, ":" * MAX_FRAME_ID):
         body = json.dumps({"points": rows.tolist(), "frame_id": frame_id, "timestamp_ns": 1}).encode()
         decoded = engine.decode(body, media_type="application/json")
         assert decoded.sweep.num_points == 100 and decoded.frame_id == frame_id
@@ -466,6 +467,22 @@ def test_a_json_body_of_empty_containers_is_refused_before_python_builds_them(en
     finally:
         tracemalloc.stop()
     assert peak < 2 * len(body), f"{peak / 2**20:.1f} MiB traced for a {len(body) / 2**20:.1f} MiB body"
+
+
+def test_a_json_body_of_many_unknown_keys_is_refused_before_python_builds_its_dict(engine):
+    # a comma and a colon a key: the commas allow 5 a point, so only the colons bound the keys
+    body = b'{"points": [[1, 2, 3, 0.5]]' + b"".join(b',"k%d":0' % i for i in range(200_000)) + b"}"
+    tracemalloc.start()
+    try:
+        with pytest.raises(InvalidSweepError, match=r"holds 200001 colons \(keys\); it is one object"):
+            engine.decode(body, media_type="application/json")
+        _, peak = tracemalloc.get_traced_memory()
+    finally:
+        tracemalloc.stop()
+    assert peak < 2 * len(body), f"{peak / 2**20:.1f} MiB traced for a {len(body) / 2**20:.1f} MiB body"
+    # a few unknown keys still get the message that names them
+    with pytest.raises(InvalidSweepError, match=r"unknown keys in the JSON body: 'speed'"):
+        engine.decode(b'{"points": [[1, 2, 3, 0.5]], "speed": 3}', media_type="application/json")
 
 
 # ---------------------------------------------------------------- detect
