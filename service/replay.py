@@ -497,6 +497,28 @@ def _connect(config: ReplayConfig, timeout_s: float, stop: threading.Event | Non
     return client
 
 
+def _why_not_ready(config: ReplayConfig) -> str:
+    """Why a server whose health says NOT_SERVING is not ready, as its GetModel tells: it answers through a
+    drain (the model loaded: the server is shutting down), and refuses with the reason while its model
+    loads or after it failed to load. Health alone cannot tell them apart, and "still loading" sent the
+    user of a draining server to wait for it."""
+    try:
+        with _client(config) as client:
+            client.model(timeout_s=min(config.connect_timeout_s, 5.0))
+    except ClientError as exc:
+        if not exc.error_type:  # not the server's own refusal (unreachable by now, or too old to say)
+            return (
+                "its model is still loading (a longer --connect-timeout), "
+                "or failed to load (its log says why)"
+            )
+        if exc.details.startswith("the model is still loading"):
+            return f"{exc.details} (a longer --connect-timeout waits for it)"
+        return exc.details
+    return (
+        "the server is shutting down (its model is loaded but it takes no new work); retry on another replica"
+    )
+
+
 def _server_message_limit(client: DetectorClient, timeout_s: float) -> int | None:
     """The server's message limit (GetModel), which the client adopts: a sweep too large for the server
     is then refused here, answered ``not sent`` in its turn while the stream goes on, instead of by gRPC
@@ -600,8 +622,7 @@ def run_replay(
             # it answered: reachable, its model not ready (the port and TLS hints would mislead)
             raise ReplayError(
                 f"the LaserNet server at {config.target} answers but was not ready within "
-                f"{config.connect_timeout_s:g} s ({exc.details}): its model is still loading (a longer "
-                "--connect-timeout), or failed to load (its log says why)"
+                f"{config.connect_timeout_s:g} s ({exc.details}): {_why_not_ready(config)}"
             ) from None
         if "CERTIFICATE_VERIFY_FAILED" in exc.details:
             # it answered TLS with a certificate this client does not trust: reachable, the port right

@@ -966,8 +966,9 @@ def test_no_server_fails_fast_with_one_clear_line(drive: Path, tmp_path: Path, c
 def test_a_server_whose_model_is_not_ready_is_said_to_answer_not_to_be_unreachable(
     detector: Detector, drive: Path, tmp_path: Path, capsys
 ) -> None:
-    """Its health says NOT_SERVING (the model loading, or failed): "cannot reach … is lasernet serve
-    running there … add --tls" sent the user the wrong way."""
+    """Its health says NOT_SERVING (the model loading, or failed, or the server draining): "cannot reach …
+    is lasernet serve running there … add --tls" sent the user the wrong way, and "still loading" the user
+    of a draining one."""
     loading = DetectionEngine(ready_engine(detector).settings, detector=detector)  # never loaded
     with serving(loading) as server:
         argv = [str(drive), "--server", target(server), "--connect-timeout", "1"]
@@ -975,6 +976,16 @@ def test_a_server_whose_model_is_not_ready_is_said_to_answer_not_to_be_unreachab
     (line,) = capsys.readouterr().err.strip().splitlines()
     assert code == 2 and "answers but was not ready within 1 s" in line and "NOT_SERVING" in line
     assert "cannot reach" not in line and "--tls" not in line
+    assert "the model is still loading; retry shortly (a longer --connect-timeout waits for it)" in line
+    # a draining server's health says NOT_SERVING too: it is said to be shutting down, not loading
+    draining = ready_engine(detector)
+    with serving(draining) as server:
+        draining.begin_drain()
+        argv = [str(drive), "--server", target(server), "--connect-timeout", "1"]
+        code = cli_replay.main([*argv, "--out", str(tmp_path / "y.jsonl")])
+    (line,) = capsys.readouterr().err.strip().splitlines()
+    assert code == 2 and "NOT_SERVING" in line and "the server is shutting down" in line
+    assert "loading" not in line
 
 
 def test_a_tls_server_it_cannot_trust_or_that_wants_a_client_certificate_is_said_so(
