@@ -41,6 +41,11 @@ MAX_BACKWARD_FRACTION = 0.02
 #: to their ring's laser must stay under this fraction of the median spacing between lasers.
 MAX_RESIDUAL_SPACING_FRACTION = 0.25
 _CHECK_SAMPLE = 1024
+#: Calibration refuses rings whose points do not lie on one line z = o + tan(θ)·ρ: the median over the
+#: lasers of their fits' RMS residual must stay under this (metres). KITTI's lasers fit to 0.3 mm, a
+#: sensor's range noise (about 2 cm) gives under 1 cm in z; a sweep in firing order, each "ring" a turn of
+#: every laser, gives 0.5-0.8 m.
+MAX_CALIBRATION_RMS_M = 0.1
 #: ``auto`` checks a ring field against the sensor's lines from this many points on (fewer say little).
 _MIN_FIELD_CHECK = 64
 _CHUNK = 1 << 14
@@ -773,6 +778,15 @@ def calibrate_sensor(
             offset, slope, rms, inlier = _robust_line(r[part], zz[part])
             out[:, k] = offset, math.atan(slope), rms, float(inlier.mean()), bounds[k + 1] - bounds[k]
         _check_one_revolution(out[1])
+        median_rms = float(np.median(out[2]))
+        if median_rms > MAX_CALIBRATION_RMS_M:
+            # a firing order over more than one turn gives a ring a turn: it passed the ring count's check
+            raise InvalidSweepError(
+                f"the points of the {num} rings the point order gives do not lie on lines as a laser's "
+                f"do (median RMS residual {median_rms:.2f} m, more than {MAX_CALIBRATION_RMS_M:g} m): the "
+                "points are not stored ring after ring (calibration needs ordered sweeps, such as KITTI "
+                ".bin files, not a driver's firing order)"
+            )
         return tuple(out)
 
     if ring_start_azimuth is None:

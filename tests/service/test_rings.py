@@ -393,12 +393,14 @@ def test_calibration_where_the_preferred_split_falls_between_points_of_one_azimu
 
     m = 200
     first = np.linspace(0.01, 6.2, m)
-    first[150] = first[149]
+    first[190] = first[189]
     near = rng.uniform(3, 40, m)
     xyz = np.concatenate(
         [
-            ring(0.05, first[:150], near[:150]),  # the first revolution: laser 0, then laser 1 ...
-            ring(-0.05, first[150:], near[150:]),  # ... from a point at its predecessor's azimuth
+            # the first revolution: laser 0, then laser 1 (few points: a ring of more points than its
+            # fit trims is refused for being off its line) ...
+            ring(0.05, first[:190], near[:190]),
+            ring(-0.05, first[190:], near[190:]),  # ... from a point at its predecessor's azimuth
             ring(-0.05, np.linspace(0.01, 6.2, m), rng.uniform(3, 40, m)),
         ]
     ).astype(np.float32)
@@ -427,6 +429,12 @@ def test_calibration_errors(rng: np.random.Generator) -> None:
     firing = np.column_stack((rho * np.cos(az), rho * np.sin(az), z)).astype(np.float32)
     with pytest.raises(InvalidSweepError, match="not stored ring after ring"):
         calibrate_sensor([firing], name="x", mounting_height=1.7)
+    # more than a turn in firing order crosses the ring start again: a ring a turn, each of every laser
+    # (1.1 turns made a 2-laser model, exit 0, 0.5 m off its lines)
+    for extra in (40, 400):
+        more = np.concatenate([firing, firing[: extra * truth.num_lasers]])
+        with pytest.raises(InvalidSweepError, match=r"rings the point order gives do not lie on lines"):
+            calibrate_sensor([more], name="x", mounting_height=1.7)
     # two revolutions in one file (sweeps written one after the other, or one twice): each laser twice,
     # which fitted a 32-laser model of twin pairs (or failed on duplicate elevations)
     for second in (b, a):
