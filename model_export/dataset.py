@@ -59,6 +59,7 @@ from model_export.data.kitti import (
     DatasetError,
     KittiDataset,
     boxes_to_array,
+    label_to_box,
     read_calib,
     read_label_file,
 )
@@ -367,8 +368,8 @@ def _check_labelled(frames: KittiDataset) -> None:
     """Every frame has a label file, and each label and calibration file parses (in this process, once).
 
     :class:`KittiDataset` reads a frame without a label file as one without objects (a testing split):
-    trained on, it would be all background. And a malformed file found by a loader worker hours into a
-    run would end it there (as a worker's traceback).
+    trained on, it would be all background. And a malformed file, or a box that cannot be built (negative
+    dimensions), found by a loader worker hours into a run would end it there.
 
     Raises:
         DatasetError, LabelFormatError: naming the file (and line).
@@ -387,8 +388,18 @@ def _check_labelled(frames: KittiDataset) -> None:
             "a frame has no objects)"
         )
     for frame_id in frames.frame_ids:
-        read_label_file(label_dir / f"{frame_id}.txt")
-        read_calib(frames.calib_dir / f"{frame_id}.txt")
+        label_path = label_dir / f"{frame_id}.txt"
+        objects = read_label_file(label_path)
+        calib = read_calib(frames.calib_dir / f"{frame_id}.txt")
+        # each box built as the frame's loading builds it: a box that cannot be (negative dimensions)
+        # parses, and was found by a loader worker mid-run
+        for number, obj in enumerate(objects, start=1):
+            if obj.is_dontcare:
+                continue
+            try:
+                label_to_box(obj, calib)
+            except ValueError as error:
+                raise DatasetError(f"{label_path}: object {number} ({obj.type}): {error}") from None
 
 
 class FolderDataset(Dataset):

@@ -367,6 +367,13 @@ def test_a_folder_without_labels_is_refused_before_training(tmp_path):
     (labels / "000002.txt").write_text("Car 0.00 0 -1.57\n")
     with pytest.raises(LabelFormatError, match=r"000002\.txt: line 1"):
         FolderDataset(tmp_path / "sim", SPEC)
+    # a line that parses but whose box cannot be built (a 2D-only line's -1 sizes), after a DontCare's
+    (labels / "000002.txt").write_text(
+        "DontCare -1 -1 -10 0 0 10 10 -1 -1 -1 -1000 -1000 -1000 -10\n"
+        "Car 0.00 0 -1.57 0 0 10 10 -1 -1 -1 1 1.7 20 0\n"
+    )
+    with pytest.raises(DatasetError, match=r"000002\.txt: object 2 \(Car\): "):
+        FolderDataset(tmp_path / "sim", SPEC)
     shutil.rmtree(labels)  # a testing split: every frame would be all background
     with pytest.raises(DatasetError, match="no label folder; training needs labels"):
         FolderDataset(tmp_path / "sim", SPEC)
