@@ -345,8 +345,9 @@ def fuse_clusters(
     Args:
         labels: int[N], cluster id per box, in [0, M).
         corners: float[N, 4, 2], the member boxes' BEV corners in metres (one shared corner order).
-        sigma: float[N], each box's corner standard deviation σ in metres; positive and finite, and
-            not so small that 1/σ² overflows (the pipeline floors it with ``min_sigma``).
+        sigma: float[N], each box's corner standard deviation σ in metres; positive and finite (one
+            so small that 1/σ² overflows fuses as well: the weights are then taken relative to each
+            cluster's smallest σ).
         num_clusters: M; ``None`` means ``labels.max() + 1``.
 
     Returns:
@@ -393,14 +394,25 @@ def fuse_clusters_planes(
         raise ValueError(f"sigma must have shape ({n},), got {std.shape}")
     if n == 0:
         return np.full((m, 4, 2), np.nan), np.full(m, np.inf)
-    with np.errstate(over="ignore", divide="ignore"):
-        weight = 1.0 / (std * std)
-    if not (np.all(std > 0) and np.all(np.isfinite(std)) and np.all(np.isfinite(weight))):
-        raise ValueError("sigma must be positive, finite and large enough that 1/sigma**2 is finite")
+    if not (np.all(std > 0) and np.all(np.isfinite(std))):
+        raise ValueError("sigma must be positive and finite")
     spread, lanes = _spread(array, m)
-    weight_sum = _sum_by(spread, lanes, m, weight)
-    corner_sum = np.stack([_sum_by(spread, lanes, m, row * weight) for row in coords], axis=1)
+    with np.errstate(over="ignore", invalid="ignore", divide="ignore"):
+        weight = 1.0 / (std * std)
+        weight_sum = _sum_by(spread, lanes, m, weight)
+        corner_sum = np.stack([_sum_by(spread, lanes, m, row * weight) for row in coords], axis=1)
+    scale = np.ones(m)  # σ̂'s unit: 1, or each cluster's smallest σ where the weights are relative to it
+    if not (np.all(np.isfinite(weight_sum)) and np.all(np.isfinite(corner_sum))):
+        # 1/σ², or a sum of them or of their products with corners, overflowed (σ under ~1e-154 m): the
+        # weights relative to each cluster's smallest σ, at most 1, give the same fusion (inf and NaN
+        # corners before). Apart, so that every other call's sums are the plain ones, bit for bit.
+        smallest = np.full(m, np.inf)
+        np.minimum.at(smallest, array, std)
+        weight = (smallest[array] / std) ** 2
+        weight_sum = _sum_by(spread, lanes, m, weight)
+        corner_sum = np.stack([_sum_by(spread, lanes, m, row * weight) for row in coords], axis=1)
+        scale = np.where(np.isfinite(smallest), smallest, 1.0)
     with np.errstate(invalid="ignore", divide="ignore"):
         fused = corner_sum / weight_sum[:, None]
-        fused_sigma = 1.0 / np.sqrt(weight_sum)
+        fused_sigma = scale / np.sqrt(weight_sum)
     return fused.reshape(m, 4, 2), fused_sigma

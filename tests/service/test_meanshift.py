@@ -335,6 +335,29 @@ def test_equal_sigmas_give_the_plain_mean_and_sigma_over_sqrt_n(rng: np.random.G
     np.testing.assert_allclose(fused_sigma, [0.3 / 3.0], rtol=1e-12)
 
 
+def test_sigmas_so_small_that_their_weights_overflow_fuse_as_their_scaled_up_selves(
+    rng: np.random.Generator,
+) -> None:
+    """The fusion is the same for σ·s at any scale s, σ̂ scaled with it: also where 1/σ² or the sums of
+    the weights overflow (σ near 1e-154 m gave inf or NaN corners, silently; under 1e-154, a ValueError)."""
+    for scale in (1e-154, 1e-160, 1e-200, 1e-300):
+        m = int(rng.integers(1, 8))
+        labels, corners, sigma = random_members(rng, int(rng.integers(m, 60)), m)
+        fused, fused_sigma = fuse_clusters(labels, corners, sigma * scale, num_clusters=m + 1)
+        expected, expected_sigma = fuse_clusters_reference(labels, corners, sigma)
+        np.testing.assert_allclose(fused[:m], expected, rtol=1e-9)
+        np.testing.assert_allclose(fused_sigma[:m], expected_sigma * scale, rtol=1e-9)
+        assert np.all(np.isnan(fused[m])) and fused_sigma[m] == np.inf  # the cluster without members
+    # one box, and one box twice: itself, σ and σ/√2
+    box = rng.uniform(-30.0, 30.0, (1, 4, 2))
+    fused, fused_sigma = fuse_clusters(np.array([0]), box, np.array([1e-154]))
+    np.testing.assert_allclose(fused, box, rtol=1e-12)
+    np.testing.assert_allclose(fused_sigma, [1e-154], rtol=1e-12)
+    fused, fused_sigma = fuse_clusters(np.array([0, 0]), np.concatenate([box, box]), np.full(2, 1e-154))
+    np.testing.assert_allclose(fused, box, rtol=1e-12)
+    np.testing.assert_allclose(fused_sigma, [1e-154 / np.sqrt(2)], rtol=1e-12)
+
+
 def test_fusion_empty_and_memberless_clusters() -> None:
     fused, fused_sigma = fuse_clusters(np.zeros(0, dtype=np.int64), np.zeros((0, 4, 2)), np.zeros(0))
     assert fused.shape == (0, 4, 2) and fused_sigma.shape == (0,)
@@ -353,7 +376,6 @@ def test_fusion_empty_and_memberless_clusters() -> None:
         (np.array([0, 1]), np.zeros((2, 4, 2)), np.ones(3), None),
         (np.array([0, 1]), np.zeros((2, 4, 2)), np.array([1.0, 0.0]), None),
         (np.array([0, 1]), np.zeros((2, 4, 2)), np.array([1.0, -1.0]), None),
-        (np.array([0, 1]), np.zeros((2, 4, 2)), np.array([1.0, 1e-200]), None),  # 1/σ² overflows
         (np.array([0, 1]), np.zeros((2, 4, 2)), np.array([1.0, np.nan]), None),
         (np.array([0, 1]), np.zeros((2, 4, 2)), np.array([1.0, np.inf]), None),  # NaN corners, no error
     ],
