@@ -11,7 +11,11 @@ way, however long, while they grow the event loop stalls on them: they count aga
 ``max_head_bytes`` (431, connection closed) or slower than ``head_timeout_s`` (408, connection closed; a
 connection that sends nothing in that time is closed without an answer). Its refusals and uvicorn's own
 per-request warnings (a request line httptools cannot parse, answered 400; an upgrade it does not support) are
-logged with the peer, within one budget of 20 lines a minute: any client can cause them at will.
+logged with the peer, within one budget of 20 lines a minute: any client can cause them at will. An Upgrade
+offer (``curl --http2`` over ``http://`` offers h2c) is answered as HTTP/1.1, as RFC 9110 allows; but
+llhttp takes the bytes after such a head for the offered protocol, so under httptools a request that offers
+one and has a body is refused 400 naming the offer (the app saw a body of 0 bytes, uvicorn#2722). h11
+ignores the offer and reads the body.
 
 h11, the pure-Python parser (``http_parser = "h11"``), bounds the head's size itself
 (``h11_max_incomplete_event_size``, which :class:`service.server.ServiceProcess` sets to the same
@@ -70,7 +74,34 @@ def _budget_warnings(protocol: HttpToolsProtocol | H11Protocol, budget: LogBudge
 
 
 def _reason(status: int) -> bytes:
-    return {408: b"Request Timeout", 431: b"Request Header Fields Too Large"}[status]
+    return {400: b"Bad Request", 408: b"Request Timeout", 431: b"Request Header Fields Too Large"}[status]
+
+
+def _upgrade_warning(protocol: HttpToolsProtocol | H11Protocol) -> None:
+    """uvicorn's warning for an Upgrade offer it does not take, without its advice to install a WebSocket
+    library: the service serves no WebSocket, and an h2c offer (``curl --http2``) is not one."""
+    offer = protocol._get_upgrade() or b"?"
+    protocol.logger.warning(
+        "Unsupported upgrade request (Upgrade: %s): answered as HTTP/1.1", offer.decode("latin-1")[:40]
+    )
+
+
+def _declares_body(headers: list[tuple[bytes, bytes]]) -> bool:
+    """Whether a head's headers (lower-case names) announce a body: a Content-Length above 0, or a
+    Transfer-Encoding."""
+    for name, value in headers:
+        if name == b"transfer-encoding" or (name == b"content-length" and value.strip() not in (b"0", b"")):
+            return True
+    return False
+
+
+#: The refusal of a body behind an Upgrade offer under httptools (llhttp takes what follows such a head for
+#: the offered protocol: the body was lost, and the request answered as if it had ended at 0 bytes).
+UPGRADE_WITH_BODY = (
+    "the request offers to upgrade the connection (Upgrade: {offer}), which this server does not take, and "
+    "its HTTP parser (httptools) then cannot read the request's body: send it without the offer (curl: "
+    "--http1.1, not --http2 over http://), or serve with LASERNET_HTTP_PARSER=h11, which ignores the offer"
+)
 
 
 def _refuse(transport: asyncio.Transport, budget: LogBudget, peer: str, status: int, message: str) -> None:
@@ -169,6 +200,7 @@ def bounded_httptools(max_head_bytes: int, head_timeout_s: float) -> type[asynci
         _in_body = False
         _body_seen = False
         _framing_bytes = 0
+        _refused = False  # an Upgrade offer with a body was answered 400: the connection is closing
 
         def connection_made(self, transport: asyncio.Transport) -> None:  # type: ignore[override]
             super().connection_made(transport)
@@ -192,15 +224,32 @@ def bounded_httptools(max_head_bytes: int, head_timeout_s: float) -> type[asynci
         def on_headers_complete(self) -> None:
             self._end_head()
             self._in_body, self._framing_bytes = True, 0
+            if self.parser.should_upgrade() and not self._should_upgrade() and _declares_body(self.headers):
+                # uvicorn#2722: llhttp passes the bytes after an Upgrade offer's head to the offered
+                # protocol, so the app saw a body of 0 bytes ("body ended after 0 of N bytes", a 400 that
+                # names the wrong problem). Refused before the app sees the request.
+                self._in_body, self._refused = False, True
+                if self._head_timer is not None:
+                    offer = (self._get_upgrade() or b"?").decode("latin-1")[:40]
+                    self._head_timer.refuse(400, UPGRADE_WITH_BODY.format(offer=offer))
+                return
             super().on_headers_complete()
 
         def on_body(self, body: bytes) -> None:
+            if self._refused:
+                return
             self._body_seen = True
             super().on_body(body)
 
         def on_message_complete(self) -> None:
             self._in_body = False
+            if self._refused:
+                return
             super().on_message_complete()
+
+        def _unsupported_upgrade_warning(self) -> None:
+            if not self._refused:  # the refusal has its own line
+                _upgrade_warning(self)
 
         def data_received(self, data: bytes) -> None:
             timer = self._head_timer
@@ -282,6 +331,9 @@ def bounded_h11(max_head_bytes: int, head_timeout_s: float) -> type[asyncio.Prot
             super().data_received(data)
             if not self._in_head():  # the head is complete (or h11 refused it)
                 self._end_head()
+
+        def _unsupported_upgrade_warning(self) -> None:
+            _upgrade_warning(self)
 
         def _in_head(self) -> bool:
             return self.conn.their_state is h11.IDLE

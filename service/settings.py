@@ -247,7 +247,9 @@ class ServiceSettings(BaseSettings):
     http_parser: Literal["auto", "h11", "httptools"] = Field(
         default="auto",
         description="uvicorn's HTTP/1.1 parser: auto takes httptools (C, installed with the serve extras) "
-        "when importable, else the pure-Python h11",
+        "when importable, else the pure-Python h11. Under httptools a request with a body that offers an "
+        "upgrade (curl --http2 to http:// offers h2c) is refused 400, its body unreadable there; h11 "
+        "ignores the offer",
     )
     event_loop: Literal["auto", "asyncio", "uvloop"] = Field(
         default="auto",

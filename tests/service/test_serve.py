@@ -186,6 +186,42 @@ def _exchange(port: int, data: bytes, *, timeout: float = 10.0) -> tuple[bytes, 
 
 
 @pytest.mark.parametrize("parser", ["httptools", "h11"])
+def test_an_upgrade_offer_is_answered_as_http_1_1_or_refused_naming_it_where_its_body_is_lost(
+    tiny_model_path, simulated_sweep, parser
+):
+    """`curl --http2` to http:// offers h2c. h11 ignores the offer; httptools (llhttp) takes the bytes after
+    the head for the offered protocol, and the request was answered 400 "the body ended after 0 of N
+    bytes": now a 400 that names the offer and the way round it. Neither logs uvicorn's advice to install a
+    WebSocket library, and a bodyless offer is answered as any request."""
+    args = ("--model", str(tiny_model_path), "--http-port", "0", "--grpc-port", "0")
+    with _running(*args, env={"LASERNET_HTTP_PARSER": parser}) as (process, log, http_port, _):
+        _wait_ready(f"http://127.0.0.1:{http_port}")
+        offer = b"Connection: Upgrade, HTTP2-Settings\r\nUpgrade: h2c\r\n" + b"HTTP2-Settings: AAMAAABk\r\n"
+        data = simulated_sweep.points.astype("<f4").tobytes()
+        post = (
+            b"POST /v1/detect HTTP/1.1\r\nHost: x\r\nContent-Type: application/octet-stream\r\n"
+            + offer
+            + b"Content-Length: %d\r\n\r\n" % len(data)
+            + data
+        )
+        answer, _ = _exchange(http_port, post)
+        if parser == "httptools":
+            assert answer.startswith(b"HTTP/1.1 400 "), answer[:300]
+            assert b"offers to upgrade the connection (Upgrade: h2c)" in answer and b"--http1.1" in answer
+            assert b"LASERNET_HTTP_PARSER=h11" in answer and b"0 of" not in answer
+        else:
+            assert answer.startswith(b"HTTP/1.1 200 ") and b'"detections"' in answer, answer[:300]
+        with socket.create_connection(("127.0.0.1", http_port), timeout=10) as sock:
+            sock.sendall(b"GET /v2/health/live HTTP/1.1\r\nHost: x\r\n" + offer + b"\r\n")
+            assert _read_response(sock).startswith(b"HTTP/1.1 200 ")
+        process.send_signal(signal.SIGTERM)
+        assert process.wait(timeout=30) == 0, "".join(log)
+    text = "".join(log)
+    assert "Unsupported upgrade request (Upgrade: h2c): answered as HTTP/1.1" in text
+    assert "WebSocket" not in text
+
+
+@pytest.mark.parametrize("parser", ["httptools", "h11"])
 def test_a_request_head_too_long_or_too_slow_is_refused_and_the_server_goes_on(
     tiny_model_path, simulated_sweep, parser
 ):
