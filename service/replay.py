@@ -32,8 +32,9 @@ call of it taken, is said to be busy, not lost). A file that cannot be read is w
 once, and on every later pass of ``--loop``. The summary (frames sent/answered, not sent, latency
 percentiles, dropped and lost frames, errors) goes to stdout at the end; a progress line to stderr unless
 ``--quiet`` (also while reconnecting): rewritten every second on a terminal, a new line every 10 s in a log
-(``--progress-every``). The first Ctrl-C or SIGTERM stops gracefully: nothing more is sent, the frames in
-flight are answered and written, then the summary (exit 130, 143 for SIGTERM); a second stops at once.
+(``--progress-every``). The first Ctrl-C or SIGTERM stops gracefully: no further sweep is read (the one
+already read, waiting for its time, is sent at once: ``stream_sweeps`` sends a frame it has taken), the frames
+in flight are answered and written, then the summary (exit 130, 143 for SIGTERM); a second stops at once.
 """
 
 from __future__ import annotations
@@ -181,12 +182,17 @@ def load_sweep(
     other formats name their own, so it applies to ``.bin`` files only).
 
     Raises:
-        InvalidSweepError: a malformed file, or a rings file that does not match the sweep.
+        InvalidSweepError: a malformed file, one without points (all missing returns aside), or a rings
+            file that does not match the sweep.
         OSError: an unreadable file.
     """
     layout = fields if sweep_file.path.suffix.lower() == ".bin" else None
     sweep = read_sweep(sweep_file.path, fields=layout, intensity_scale=intensity_scale, max_points=max_points)
-    if sweep.num_points == 0 and only_missing_returns(sweep_file.path, max_points):
+    if sweep.num_points == 0:
+        if not only_missing_returns(sweep_file.path, max_points):
+            # an empty file (a logger's cut-off write): skipped as `lasernet detect` refuses it (sent, the
+            # server refused it with advice for gRPC programmers, counted an error)
+            raise InvalidSweepError("the sweep has no points")
         # a frame that saw nothing: one (0, 0, 0) placeholder, answered with no detections as `lasernet
         # detect` answers it (sent empty, the server refused it as an empty request)
         sweep = Sweep(points=np.zeros((1, 4), np.float32))

@@ -1131,12 +1131,13 @@ def test_skips_unreadable_files_and_reports_them(
     (folder / "b.bin").write_bytes(b"\x00" * 7)  # not whole float32 rows
     np.save(folder / "c.npy", read_sweep(kitti_bins[1]).points)
     (folder / "notes.txt").write_text("not a sweep")
+    (folder / "d.bin").write_bytes(b"")  # a logger's cut-off write: skipped as detect refuses it
     out = tmp_path / "flat.jsonl"
     assert cli_replay.main([str(folder), "--server", target(server), "--rate", "0", "--out", str(out)]) == 0
     captured = capsys.readouterr()
     assert [line["frame_id"] for line in read_lines(out)] == ["a", "c"]
-    assert summary_numbers(captured.out)["unreadable"] == 1
-    assert "b.bin" in captured.err
+    assert summary_numbers(captured.out)["unreadable"] == 2
+    assert "b.bin" in captured.err and "d.bin: the sweep has no points" in captured.err
 
 
 def test_a_looping_replay_warns_of_an_unreadable_file_once_and_skips_it_after(
