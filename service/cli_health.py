@@ -21,6 +21,7 @@ import ipaddress
 import math
 import ssl
 import sys
+import threading
 import urllib.error
 import urllib.request
 
@@ -44,9 +45,16 @@ def add_health_command(sub: argparse._SubParsersAction) -> None:
     p.add_argument(
         "--url",
         default=None,
-        help="the server's base URL, e.g. http://127.0.0.1:8000 (default: from the LASERNET_* settings)",
+        help="the server's base URL, e.g. http://127.0.0.1:8000, or its readiness URL (ending in "
+        f"{READY_PATH}) (default: from the LASERNET_* settings)",
     )
-    p.add_argument("--timeout", type=float, default=4.0, metavar="S", help="seconds to wait (default 4)")
+    p.add_argument(
+        "--timeout",
+        type=float,
+        default=4.0,
+        metavar="S",
+        help="seconds to wait for the whole answer (default 4)",
+    )
     p.set_defaults(handler=_cmd_health)
 
 
@@ -81,7 +89,9 @@ def _cmd_health(args: argparse.Namespace) -> int:
     if args.url is not None:
         if not args.url.startswith(("http://", "https://")):
             return _not_ready(f"--url must start with http:// or https://, got {args.url!r}")
-        url = args.url.rstrip("/") + READY_PATH
+        base = args.url.rstrip("/")
+        # the README's curl line names the readiness URL itself: asked with the path twice, it was a 404
+        url = base if base.endswith(READY_PATH) else base + READY_PATH
     else:
         from service.settings import load_settings
 
@@ -106,13 +116,30 @@ def _cmd_health(args: argparse.Namespace) -> int:
     opener = urllib.request.build_opener(
         urllib.request.ProxyHandler({}), urllib.request.HTTPSHandler(context=context)
     )
-    try:
-        with opener.open(url, timeout=args.timeout) as response:
-            status = response.status
-    except urllib.error.HTTPError as exc:  # urlopen raises on every status but 2xx
-        return _not_ready(f"{url} answered {exc.code} (not ready)")
-    except (OSError, ValueError) as exc:  # refused, timed out, TLS failure, a malformed --url
-        return _not_ready(f"{url}: {getattr(exc, 'reason', None) or exc}")
-    except http.client.HTTPException as exc:  # something else answers the port (the gRPC server, say)
-        return _not_ready(f"{url}: not an HTTP answer ({type(exc).__name__})")
-    return 0 if status == 200 else _not_ready(f"{url} answered {status} (not ready)")
+    outcome: list[int | str] = []
+
+    def ask() -> None:
+        try:
+            with opener.open(url, timeout=args.timeout) as response:
+                status = response.status
+        except urllib.error.HTTPError as exc:  # urlopen raises on every status but 2xx
+            outcome.append(f"{url} answered {exc.code} (not ready)")
+        except (OSError, ValueError) as exc:  # refused, timed out, TLS failure, a malformed --url
+            outcome.append(f"{url}: {getattr(exc, 'reason', None) or exc}")
+        except http.client.HTTPException as exc:  # something else answers the port (the gRPC server, say)
+            outcome.append(f"{url}: not an HTTP answer ({type(exc).__name__})")
+        else:
+            outcome.append(status)
+
+    # urllib's timeout bounds each socket operation, not the request: a server sending its answer a line
+    # a second (an event loop stalled) held the check for 30 s past --timeout 2, until Docker's own limit
+    # killed it. The request runs on a thread that the process leaves behind when the time is up.
+    worker = threading.Thread(target=ask, name="lasernet-health", daemon=True)
+    worker.start()
+    worker.join(args.timeout)
+    if not outcome:
+        return _not_ready(f"{url}: no whole answer within --timeout {args.timeout:g} s")
+    (result,) = outcome
+    if isinstance(result, str):
+        return _not_ready(result)
+    return 0 if result == 200 else _not_ready(f"{url} answered {result} (not ready)")

@@ -51,8 +51,9 @@ def test_no_server_bad_settings_and_bad_flags_exit_1_with_one_line() -> None:
         assert len(nobody.stderr.strip().splitlines()) == 1
         bad = run_health(env={"LASERNET_HTTP_PORT": "eighty"})
         assert bad.returncode == 1 and "LASERNET_HTTP_PORT" in bad.stderr and "Traceback" not in bad.stderr
-        url = run_health("--url", f"http://127.0.0.1:{port}/", env={})
-        assert url.returncode == 1 and f"http://127.0.0.1:{port}/v2/health/ready" in url.stderr
+        for given in (f"http://127.0.0.1:{port}/", f"http://127.0.0.1:{port}/v2/health/ready"):
+            url = run_health("--url", given, env={})  # the base URL, or the readiness URL itself
+            assert url.returncode == 1 and f"http://127.0.0.1:{port}/v2/health/ready:" in url.stderr
     # port 0: serve took a free port the settings cannot tell; asked of port 0 it read as "refused"
     anywhere = run_health(env={"LASERNET_HTTP_PORT": "0"})
     assert (
@@ -95,6 +96,37 @@ def test_a_port_where_something_else_answers_is_not_ready() -> None:
         result = run_health(env={"LASERNET_HTTP_PORT": str(port)})
     assert result.returncode == 1 and "not an HTTP answer" in result.stderr, result.stderr
     assert "Traceback" not in result.stderr
+
+
+def test_a_server_answering_a_line_at_a_time_is_not_ready_once_the_timeout_is_up() -> None:
+    """--timeout bounds the whole answer: urllib's bounds each socket read, and a server sending a header
+    line a second (a stalled event loop) held the check past its --timeout for as long as it went on."""
+    import threading
+    import time
+
+    stop = threading.Event()
+    with socket.socket() as listener:
+        listener.bind(("127.0.0.1", 0))
+        listener.listen()
+
+        def trickle() -> None:
+            connection, _ = listener.accept()
+            with connection:
+                connection.recv(1024)
+                connection.sendall(b"HTTP/1.1 200 OK\r\n")
+                while not stop.wait(0.3):
+                    connection.sendall(b"X-Slow: 1\r\n")
+
+        threading.Thread(target=trickle, daemon=True).start()
+        port = listener.getsockname()[1]
+        start = time.monotonic()
+        try:
+            result = run_health("--url", f"http://127.0.0.1:{port}", "--timeout", "1", env={})
+        finally:
+            stop.set()
+        elapsed = time.monotonic() - start
+    assert result.returncode == 1 and "no whole answer within --timeout 1 s" in result.stderr, result.stderr
+    assert elapsed < 8, elapsed  # the process's start-up, then 1 s
 
 
 def test_a_ready_server_is_exit_0_even_with_a_proxy_set(tiny_model_path: Path) -> None:
