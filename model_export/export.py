@@ -167,9 +167,17 @@ def default_postprocess(cfg: LaserNetConfig, loss: LossConfig | None = None) -> 
     )
 
 
+#: The loss keys the exported post-processing takes from the run (its mean shift's, as the loss ran it).
+MEAN_SHIFT_KEYS = ("mean_shift", "bin_size", "iterations")
+
+
 def training_loss(extra: dict) -> LossConfig | None:
-    """The loss config a checkpoint's run trained with (``extra["train_config"]``), None without one or
-    when it no longer reads (a checkpoint from before a key changed)."""
+    """The loss config a checkpoint's run trained with (``extra["train_config"]``), None without one.
+
+    A config that no longer reads whole (a key of another version, in any table) gives its mean shift's
+    keys alone (:data:`MEAN_SHIFT_KEYS`, what the export takes from it), the rest at their defaults: the
+    whole loss fell back to the paper's, and a run trained without mean shift was exported with it,
+    unsaid. None too when even those do not read (with a warning on stderr: the paper's are used)."""
     config = extra.get("train_config")
     if not isinstance(config, dict):
         return None
@@ -178,6 +186,17 @@ def training_loss(extra: dict) -> LossConfig | None:
     try:
         return config_from_dict(config).loss
     except (ValueError, TypeError, KeyError):
+        pass
+    table = config.get("loss")
+    shift = {k: table[k] for k in MEAN_SHIFT_KEYS if k in table} if isinstance(table, dict) else {}
+    try:
+        return config_from_dict({"loss": shift}).loss
+    except (ValueError, TypeError, KeyError) as error:
+        print(
+            f"warning: the checkpoint's loss.{'/'.join(MEAN_SHIFT_KEYS)} do not read ({error}): the model "
+            "file gets the paper's mean shift",
+            file=sys.stderr,
+        )
         return None
 
 

@@ -187,6 +187,37 @@ def test_export_records_the_heading_symmetry_the_checkpoint_trained_with(tmp_pat
     assert not (tmp_path / "bad.onnx").exists()
 
 
+def test_export_keeps_the_runs_mean_shift_when_its_config_holds_a_key_of_another_version(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """The model file's mean shift is the run's (loss.mean_shift, bin_size, iterations), also when another
+    key of the run's config does not read here: it fell back to the paper's, silently."""
+    model = tiny_model(1)
+    run = {"mean_shift": False, "bin_size": 0.3, "iterations": 2}
+    for config in (
+        {"loss": run},
+        {"loss": run, "augment": {"old_aug": 1}},  # a key of an older or newer version
+        {"loss": {**run, "old_loss_key": 1}},
+    ):
+        checkpoint = tmp_path / "model.pt"
+        save_checkpoint(checkpoint, model, step=1, sensor=None, extra={"train_config": config})
+        export_onnx(checkpoint, tmp_path / "model.onnx")
+        pp = ModelMetadata.from_props(_session(tmp_path / "model.onnx").get_modelmeta().custom_metadata_map)
+        assert (pp.postprocess.mean_shift, pp.postprocess.bin_size, pp.postprocess.iterations) == (
+            False,
+            0.3,
+            2,
+        )
+    assert capsys.readouterr().err == ""
+    # keys that do not read even alone: the paper's mean shift, said
+    bad = {"train_config": {"loss": {"mean_shift": "maybe"}}}
+    save_checkpoint(tmp_path / "bad.pt", model, step=1, sensor=None, extra=bad)
+    export_onnx(tmp_path / "bad.pt", tmp_path / "bad.onnx")
+    assert "the model file gets the paper's mean shift" in capsys.readouterr().err
+    read = ModelMetadata.from_props(_session(tmp_path / "bad.onnx").get_modelmeta().custom_metadata_map)
+    assert read.postprocess.mean_shift is True
+
+
 def test_export_rejects_postprocess_for_other_classes(tiny: tuple[object, Path], tmp_path: Path) -> None:
     from service.postprocess import PostprocessConfig
 
