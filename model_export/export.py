@@ -30,7 +30,7 @@ from typing import TYPE_CHECKING
 from model_export.files import replacing
 from model_export.quantize import CALIBRATION_FRAMES, SIMULATED_SOURCES
 from service import __version__
-from service.cli_args import int_at_least
+from service.cli_args import add_sweep_options, int_at_least
 from service.model_metadata import (
     HEADING_SYMMETRIES,
     INPUT_NAME,
@@ -420,6 +420,8 @@ def add_export_command(sub: argparse._SubParsersAction) -> None:
         metavar="N",
         help=f"calibration sweeps (default {CALIBRATION_FRAMES})",
     )
+    # the calibration folder's sweeps are read as detect reads sweeps (0-255 intensities, a ring column)
+    add_sweep_options(p)
     p.add_argument(
         "--int8-weight-bits",
         type=int,
@@ -460,11 +462,16 @@ def _export_image(args: argparse.Namespace) -> RangeImageConfig:
     columns = args.columns if args.columns is not None else image.columns if fov == image.fov else None
     if args.columns is None and fov != image.fov and image.columns is not None:
         # the network learnt its kernels at the training image's angular resolution: say how to keep it
-        same = image.columns * 4 if fov == "full" else image.columns // 4
+        if fov == "full":
+            keep = f"--columns {image.columns * 4} keeps the trained angular resolution"
+        elif image.columns % 16 == 0:
+            keep = f"--columns {image.columns // 4} keeps the trained angular resolution"
+        else:  # the network takes widths of multiples of 4: a quarter of 264 columns (66) is none
+            near = max(4, 4 * round(image.columns / 16))
+            keep = f"no width keeps the trained angular resolution exactly; --columns {near} is the nearest"
         print(
             f"note: trained at {image.columns} columns for the {image.fov} view; --fov {fov} without "
-            f"--columns takes the sensor's width for it; --columns {same} keeps the trained angular "
-            "resolution",
+            f"--columns takes the sensor's width for it; {keep}",
             file=sys.stderr,
         )
     if args.rows is None:
@@ -505,6 +512,12 @@ def _cmd_export(args: argparse.Namespace) -> int:
     ):
         if given and not args.int8:
             raise LaserNetError(f"{flag} applies to --int8 exports only")
+    for given, flag in (
+        (args.intensity_scale != 1.0, "--intensity-scale"),
+        (args.fields is not None, "--fields"),
+    ):
+        if given and (not args.int8 or args.calibration in SIMULATED_SOURCES):
+            raise LaserNetError(f"{flag} applies to the sweep files of --int8 --calibration DIR only")
     calibration = None
     if args.int8 and args.calibration not in SIMULATED_SOURCES:
         # read before the fp32 export, whose success line would read as the command's
@@ -516,7 +529,12 @@ def _cmd_export(args: argparse.Namespace) -> int:
         from model_export.quantize import calibration_sweeps
 
         try:
-            calibration = calibration_sweeps(args.calibration, args.calibration_frames)
+            calibration = calibration_sweeps(
+                args.calibration,
+                args.calibration_frames,
+                intensity_scale=args.intensity_scale,
+                fields=args.fields,
+            )
         except ValueError as exc:
             raise LaserNetError(f"--calibration: {exc}") from None
     with tempfile.TemporaryDirectory() as tmp:
@@ -534,20 +552,22 @@ def _cmd_export(args: argparse.Namespace) -> int:
             )
         except ValueError as exc:
             raise LaserNetError(f"cannot export {args.checkpoint}: {exc}") from None
+        if args.int8:
+            from model_export.quantize import calibration_images, int8_node_counts, quantize_int8
+
+            try:
+                # before the fp32 success line: a folder whose sweeps miss the model's view is refused here
+                images = calibration_images(
+                    args.calibration, metadata, frames=args.calibration_frames, sweeps=calibration
+                )
+            except ValueError as exc:
+                raise LaserNetError(f"--calibration: {exc}") from None
         print(
             f"exported {args.checkpoint} (opset {args.opset}, {metadata.image.fov} "
             f"{metadata.height}x{metadata.width} {metadata.image.row_mode.value} rows, "
             f"classes {', '.join(metadata.class_names)}, digest {metadata.training_digest[:12]})"
         )
         if args.int8:
-            from model_export.quantize import calibration_images, int8_node_counts, quantize_int8
-
-            try:
-                images = calibration_images(
-                    args.calibration, metadata, frames=args.calibration_frames, sweeps=calibration
-                )
-            except ValueError as exc:
-                raise LaserNetError(f"--calibration: {exc}") from None
             quantize_int8(fp32_path, out, images, reduce_range=args.int8_weight_bits == 7)
             counts = int8_node_counts(out)
             print(

@@ -85,8 +85,17 @@ def calibration_files(source: str | Path, frames: int) -> list[Path]:
     return files
 
 
-def calibration_sweeps(source: str | Path, frames: int) -> list[Sweep]:
+def calibration_sweeps(
+    source: str | Path,
+    frames: int,
+    *,
+    intensity_scale: float = 1.0,
+    fields: tuple[str, ...] | None = None,
+) -> list[Sweep]:
     """The sweeps of :func:`calibration_files`, read (up to ``LOCAL_MAX_POINTS`` points each).
+
+    intensity_scale: the files' intensities are divided by it (255 for a 0-255 sensor). fields: the
+    columns of ``.bin`` files (None: x, y, z, intensity; the other formats name their own).
 
     Raises:
         ValueError: as :func:`calibration_files`, or a file that does not read, named (the message of
@@ -94,8 +103,11 @@ def calibration_sweeps(source: str | Path, frames: int) -> list[Sweep]:
     """
     sweeps = []
     for path in calibration_files(source, frames):
+        layout = fields if path.suffix.lower() == ".bin" else None
         try:
-            sweeps.append(read_sweep(path, max_points=LOCAL_MAX_POINTS))
+            sweeps.append(
+                read_sweep(path, fields=layout, intensity_scale=intensity_scale, max_points=LOCAL_MAX_POINTS)
+            )
         except (InvalidSweepError, OSError) as exc:
             raise ValueError(f"{path}: {exc}") from None
     return sweeps

@@ -370,6 +370,58 @@ def test_export_command_writes_a_loadable_model(tmp_path: Path, capsys: pytest.C
     assert not list(tmp_path.glob("**/*.tmp"))
 
 
+@pytest.mark.slow
+def test_export_reads_calibration_sweeps_as_detect_does_and_checks_them_before_its_success_line(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """A folder of 0-255 intensities, or of .bin files with a ring column, calibrates with
+    --intensity-scale / --fields (export had neither: the refusal pointed at a flag it lacked); sweeps that
+    miss the model's view are refused before the fp32 model's "exported" line (it came first)."""
+    from model_export.data.simulator import simulate_frame
+
+    checkpoint = tmp_path / "model.pt"
+    save_checkpoint(checkpoint, tiny_model(0), step=5, sensor=None)
+    parser = argparse.ArgumentParser()
+    add_export_command(parser.add_subparsers(dest="command"))
+    points = simulate_frame(3).sweep.points
+    wide, ringed, behind = (tmp_path / name for name in ("wide", "ringed", "behind"))
+    for folder in (wide, ringed, behind):
+        folder.mkdir()
+    (points * np.float32([1, 1, 1, 255])).astype("<f4").tofile(wide / "000000.bin")
+    np.column_stack([points, np.zeros(len(points), np.float32)]).astype("<f4").tofile(ringed / "000000.bin")
+    points[points[:, 0] < 0].astype("<f4").tofile(behind / "000000.bin")  # the rear half: nothing in view
+    base = [
+        "export",
+        str(checkpoint),
+        "--out",
+        str(tmp_path / "q.onnx"),
+        "--int8",
+        "--calibration-frames",
+        "1",
+    ]
+    for folder, flags in (
+        (wide, ["--intensity-scale", "255"]),
+        (ringed, ["--fields", "x,y,z,intensity,ring"]),
+    ):
+        args = parser.parse_args([*base, "--calibration", str(folder)])
+        with pytest.raises(LaserNetError, match=r"--calibration: .*000000\.bin: "):
+            args.handler(args)
+        args = parser.parse_args([*base, "--calibration", str(folder), *flags])
+        assert args.handler(args) == 0
+        assert "quantized to int8" in capsys.readouterr().out
+    args = parser.parse_args([*base, "--calibration", str(behind)])
+    with pytest.raises(LaserNetError, match=r"--calibration: the calibration sweeps hold points in 0\.00%"):
+        args.handler(args)
+    assert "exported" not in capsys.readouterr().out
+    # the flags read a folder's files: refused where there is none to read
+    for flags in (["--intensity-scale", "255"], ["--int8", "--fields", "x,y,z,intensity,ring"]):
+        args = parser.parse_args(["export", str(checkpoint), "--out", str(tmp_path / "x.onnx"), *flags])
+        with pytest.raises(
+            LaserNetError, match="applies to the sweep files of --int8 --calibration DIR only"
+        ):
+            args.handler(args)
+
+
 def test_int8_quantization_runs_the_feature_network_in_int8(
     tiny: tuple[object, Path], tmp_path: Path, monkeypatch: pytest.MonkeyPatch, rng: np.random.Generator
 ) -> None:
@@ -520,6 +572,14 @@ def test_export_command_image_arguments(tmp_path: Path, capsys: pytest.CaptureFi
         # another fov at the sensor's width changes the angular resolution the network learnt: it says so
         changed = "full" in flags
         assert ("--columns 512 keeps the trained angular resolution" in captured.err) == changed
+    # a full image whose quarter is no multiple of 4 (264 columns: 66): no width keeps its resolution
+    save_checkpoint(checkpoint, tiny_model(0), step=1, sensor=None, extra={"train_config": {"data": {
+        "fov": "full", "rows": 32, "columns": 264}}})  # fmt: skip
+    args = parser.parse_args(["export", str(checkpoint), "--out", str(out), "--fov", "front"])
+    assert args.handler(args) == 0
+    err = capsys.readouterr().err
+    assert "no width keeps the trained angular resolution exactly; --columns 64 is the nearest" in err
+    assert "--columns 66" not in err
     for bad in (["--rows", "1"], ["--rows", "many"], ["--columns", "x"]):
         with pytest.raises(SystemExit):
             parser.parse_args(["export", str(checkpoint), "--out", str(out), *bad])
