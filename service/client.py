@@ -963,6 +963,8 @@ _END = object()
 _DETECTOR_SERVICE = detector_pb2.DESCRIPTOR.services_by_name["Detector"].full_name
 #: how long a stream's end waits for its threads: the sender may be inside the caller's iterable
 _JOIN_S = 1.0
+#: :func:`stream_sweeps`' default bound on frames sent and not yet yielded to its caller
+MAX_PENDING = 32
 
 
 def _int64(value: object) -> int | None:
@@ -1011,6 +1013,7 @@ def stream_sweeps(
     ring_method: str | None = None,
     min_scores: Mapping[str, float] | None = None,
     stop: threading.Event | None = None,
+    max_pending: int = MAX_PENDING,
 ) -> Iterator[StreamResult]:
     """Send sweeps over one ``StreamDetect`` stream at the sensor's rate; yield the answers in order.
 
@@ -1022,7 +1025,11 @@ def stream_sweeps(
     (:func:`request_from_sweep`). stop: once set, no further frame is taken from ``frames`` (one already
     taken is sent at once), the frames sent are answered, and the stream ends normally (a graceful stop,
     e.g. on Ctrl-C). It is seen between frames: a sender blocked inside ``frames`` (a sensor with no sweep
-    yet) keeps the stream open until that frame comes, which is then sent as one taken.
+    yet) keeps the stream open until that frame comes, which is then sent as one taken. max_pending: at
+    most this many frames are sent and not yet yielded (their sweeps kept for a resend); beyond it the
+    sender waits for the caller, so a caller slower than ``rate_hz`` holds the stream back (its frames go
+    out late) instead of every sweep of a drive in memory. It bounds what the server may hold of the
+    stream too: set it above the server's ``stream_queue_size`` + 2.
 
     A sender thread takes the next frame and packs it ahead of its time, then hands it to gRPC; a
     receiver thread takes the answers; the calling thread yields them. Each response is matched to its
@@ -1043,6 +1050,8 @@ def stream_sweeps(
     """
     if rate_hz is not None and not (math.isfinite(rate_hz) and rate_hz > 0):
         raise ValueError(f"rate_hz must be a finite number > 0 or None, got {rate_hz}")
+    if isinstance(max_pending, bool) or not isinstance(max_pending, int) or max_pending < 1:
+        raise ValueError(f"max_pending must be an integer ≥ 1, got {max_pending!r}")
     period = None if rate_hz is None else 1.0 / rate_hz
     source = iter(frames)
     cond = threading.Condition()
@@ -1123,11 +1132,15 @@ def stream_sweeps(
                     )
                 due = start + k * period if period is not None and isinstance(entry, tuple) else 0.0
                 with cond:
-                    # Wait for the frame's time (not once a stop is asked: a frame taken is sent) and for
+                    # Wait for the frame's time (not once a stop is asked: a frame taken is sent), for
                     # gRPC to have taken the previous one (at most one frame waits in the outbox, so flow
-                    # control reaches the pacing).
-                    while not state["stopped"] and (outbox or (time.monotonic() < due and not stop_asked())):
-                        timeout = None if outbox else max(0.0, due - time.monotonic())
+                    # control reaches the pacing) and for the caller to be within max_pending (a slow
+                    # caller held every sweep sent: 776 MiB after 40 answers at 100 Hz).
+                    while not state["stopped"] and (
+                        outbox or len(pending) >= max_pending or (time.monotonic() < due and not stop_asked())
+                    ):
+                        held_back = bool(outbox) or len(pending) >= max_pending
+                        timeout = None if held_back else max(0.0, due - time.monotonic())
                         cond.wait(
                             timeout if poll_s is None else poll_s if timeout is None else min(poll_s, timeout)
                         )
@@ -1225,6 +1238,7 @@ def stream_sweeps(
                         waiting = answer = None
                         break
                     cond.wait()
+                cond.notify_all()  # a sender held back by max_pending may go on
             if waiting is None and answer is None:
                 break
             if answer is None:

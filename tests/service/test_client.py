@@ -212,6 +212,32 @@ def test_deadline_exceeded_names_the_timeout(client: DetectorClient, simulated_s
         client.wait_ready(timeout_s=-1)
 
 
+def test_a_caller_slower_than_the_rate_holds_the_stream_back_not_every_sweep_in_memory(
+    client: DetectorClient, simulated_sweep: Sweep
+) -> None:
+    """Frames sent and not yet yielded keep their sweeps: a caller slower than the sensor had them all
+    held (776 MiB after 40 answers at 100 Hz). max_pending bounds them; the sender waits for the caller."""
+    taken = 0
+    small = Sweep(simulated_sweep.points[:2000])  # detected well within the caller's 0.1 s
+
+    def frames() -> Iterator[tuple[str, int, Sweep]]:
+        nonlocal taken
+        for i in range(15):
+            taken += 1
+            yield str(i), i, small
+
+    ahead = []
+    for result in stream_sweeps(client, frames(), rate_hz=None, max_pending=3):
+        ahead.append(taken - (result.seq + 1))  # taken from the caller's frames and not yet yielded
+        time.sleep(0.1)
+    assert len(ahead) == 15  # every frame answered, in turn
+    # the pending three, one in the outbox and one being packed
+    assert max(ahead) <= 3 + 2, ahead
+    for bad in (0, -1, 2.5, True):
+        with pytest.raises(ValueError, match="max_pending must be an integer"):
+            next(stream_sweeps(client, frames(), max_pending=bad))
+
+
 def test_the_servers_own_deadline_exceeded_is_not_reported_as_the_clients_timeout(
     detector: Detector, simulated_sweep: Sweep
 ) -> None:
