@@ -95,6 +95,14 @@ _RING_METHODS = {
 }
 
 
+def _restore_error(cls: type[ClientError], args: tuple[Any, ...], state: dict[str, Any]) -> ClientError:
+    """A :class:`ClientError` (or subclass) from its ``args`` and attributes, its ``__init__`` not run."""
+    error = Exception.__new__(cls)
+    error.args = args
+    error.__dict__.update(state)
+    return error
+
+
 class ClientError(LaserNetError):
     """A call to the detection server failed.
 
@@ -126,6 +134,18 @@ class ClientError(LaserNetError):
         #: the server said a retry cannot help (a negative pushback, gRFC A6: e.g. its model failed to load)
         self.retry_refused = retry_refused
         super().__init__(message or f"{code.name} from {target}: {details}")
+
+    def __reduce__(self) -> tuple[Any, ...]:
+        # Pickled as its attributes: a client in a process pool's worker raised errors that could not
+        # be unpickled (its __init__ takes more than the message), and the pool died "terminated
+        # abruptly". A stream's ``late`` Future belongs to the stream's process: unpickled, it is None.
+        state = dict(self.__dict__)
+        if state.get("late") is not None:
+            state["late"] = None
+        return (_restore_error, (type(self), self.args, state))
+
+    def __copy__(self) -> ClientError:
+        return _restore_error(type(self), self.args, dict(self.__dict__))
 
     @property
     def retryable(self) -> bool:

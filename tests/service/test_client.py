@@ -238,6 +238,50 @@ def test_a_caller_slower_than_the_rate_holds_the_stream_back_not_every_sweep_in_
             next(stream_sweeps(client, frames(), max_pending=bad))
 
 
+def test_client_errors_pickle_and_copy_whole() -> None:
+    """A client in a process pool's worker raised errors the pool could not unpickle (their __init__
+    takes more than the message): the pool died "terminated abruptly" instead of raising them."""
+    import concurrent.futures
+    import copy
+    import pickle
+
+    from service.client import SentFrame
+
+    error = ClientError(
+        grpc.StatusCode.RESOURCE_EXHAUSTED, "busy", "h:1", error_type="overloaded", retry_after_s=0.5
+    )
+    late: concurrent.futures.Future = concurrent.futures.Future()
+    broken = StreamBrokenError(
+        grpc.StatusCode.UNAVAILABLE,
+        "gone",
+        "h:1",
+        answered=3,
+        unanswered=(SentFrame(3, "f3", 30, 1.0),),
+        unsent=(("f4", 40, None),),
+        late=late,
+        request_id="r",
+    )
+    for original in (error, broken):
+        for twin in (pickle.loads(pickle.dumps(original)), copy.copy(original)):
+            assert type(twin) is type(original) and str(twin) == str(original)
+            assert (twin.code, twin.details, twin.target) == (
+                original.code,
+                original.details,
+                original.target,
+            )
+            assert (twin.error_type, twin.retry_after_s, twin.retryable) == (
+                original.error_type, original.retry_after_s, original.retryable
+            )  # fmt: skip
+    twin = pickle.loads(pickle.dumps(broken))
+    assert (twin.answered, twin.unanswered, twin.unsent, twin.request_id) == (
+        3,
+        broken.unanswered,
+        broken.unsent,
+        "r",
+    )
+    assert twin.late is None and copy.copy(broken).late is late  # the Future is this process's stream's
+
+
 def test_the_servers_own_deadline_exceeded_is_not_reported_as_the_clients_timeout(
     detector: Detector, simulated_sweep: Sweep
 ) -> None:
