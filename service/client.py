@@ -375,8 +375,7 @@ def request_from_sweep(
         points = bytes(sweep)
     else:
         raise TypeError(f"sweep must be a Sweep, a numpy array or bytes, got {type(sweep).__name__}")
-    if ring_method is not None and ring_method not in _RING_METHODS:
-        raise ValueError(f"ring_method must be one of {', '.join(_RING_METHODS)}, got {ring_method!r}")
+    floors = _check_options(ring_method, min_scores)
     return detector_pb2.DetectRequest(
         frame_id=frame_id,
         timestamp_ns=stamp,
@@ -386,8 +385,32 @@ def request_from_sweep(
         intensity_scale=0.0 if intensity_scale == 1.0 else float(intensity_scale),
         # not set (None): the server's default; "auto" set is auto whatever that default
         ring_method=None if ring_method is None else _RING_METHODS[ring_method],
-        min_scores={str(name): float(value) for name, value in (min_scores or {}).items()},
+        min_scores=floors,
     )
+
+
+def _check_options(ring_method: str | None, min_scores: Mapping[str, float] | None) -> dict[str, float]:
+    """The per-request options as a DetectRequest holds them (``min_scores`` as a dict of floats);
+    ValueError / TypeError naming the option (:func:`stream_sweeps` checks them before its stream: per
+    frame, a typo failed every frame of a drive as "not sent")."""
+    if ring_method is not None and ring_method not in _RING_METHODS:
+        raise ValueError(f"ring_method must be one of {', '.join(_RING_METHODS)}, got {ring_method!r}")
+    if min_scores is None:
+        return {}
+    if not isinstance(min_scores, Mapping):
+        raise TypeError(
+            f"min_scores must be a mapping of class name to score floor, got {type(min_scores).__name__}"
+        )
+    floors = {}
+    for name, value in min_scores.items():
+        if not isinstance(name, str):
+            raise TypeError(f"min_scores' class names must be str, got {type(name).__name__}")
+        if isinstance(value, bool) or not isinstance(value, (int, float, np.integer, np.floating)):
+            raise TypeError(f"min_scores[{name[:40]!r}] must be a number, got {type(value).__name__}")
+        if not math.isfinite(value):
+            raise ValueError(f"min_scores[{name[:40]!r}] must be a finite number, got {value}")
+        floors[name] = float(value)
+    return floors
 
 
 def _f32(value: float) -> float:
@@ -1072,6 +1095,7 @@ def stream_sweeps(
         raise ValueError(f"rate_hz must be a finite number > 0 or None, got {rate_hz}")
     if isinstance(max_pending, bool) or not isinstance(max_pending, int) or max_pending < 1:
         raise ValueError(f"max_pending must be an integer ≥ 1, got {max_pending!r}")
+    _check_options(ring_method, min_scores)  # here, not as every frame's "not sent"
     period = None if rate_hz is None else 1.0 / rate_hz
     source = iter(frames)
     cond = threading.Condition()

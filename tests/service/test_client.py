@@ -238,6 +238,38 @@ def test_a_caller_slower_than_the_rate_holds_the_stream_back_not_every_sweep_in_
             next(stream_sweeps(client, frames(), max_pending=bad))
 
 
+def test_bad_request_options_are_refused_before_a_stream_opens(
+    client: DetectorClient, simulated_sweep: Sweep
+) -> None:
+    """A typo in ring_method or min_scores failed every frame of a drive as "not sent" (a list for
+    min_scores: an AttributeError after the stream opened); now the call raises before a frame is taken."""
+    taken = []
+
+    def frames() -> Iterator[tuple[str, int, Sweep]]:
+        taken.append(1)
+        yield "a", 0, simulated_sweep
+
+    for options, error, message in (
+        ({"ring_method": "Field"}, ValueError, "ring_method must be one of auto, field, order, geometry"),
+        (
+            {"min_scores": {"vehicle": "high"}},
+            TypeError,
+            r"min_scores\['vehicle'\] must be a number, got str",
+        ),
+        ({"min_scores": [("vehicle", 0.3)]}, TypeError, "min_scores must be a mapping of class name"),
+        ({"min_scores": {"vehicle": math.nan}}, ValueError, "must be a finite number"),
+        ({"min_scores": {1: 0.3}}, TypeError, "class names must be str"),
+    ):
+        with pytest.raises(error, match=message):
+            next(stream_sweeps(client, frames(), **options))
+        with pytest.raises(error, match=message):
+            request_from_sweep(simulated_sweep, "a", **options)
+    assert taken == []
+    assert dict(
+        request_from_sweep(simulated_sweep, "a", min_scores={"vehicle": np.float32(0.5)}).min_scores
+    ) == {"vehicle": 0.5}
+
+
 def test_client_errors_pickle_and_copy_whole() -> None:
     """A client in a process pool's worker raised errors the pool could not unpickle (their __init__
     takes more than the message): the pool died "terminated abruptly" instead of raising them."""
