@@ -253,6 +253,13 @@ def add_evaluate_command(subparsers: argparse._SubParsersAction) -> argparse.Arg
         "sim-val and sim-dev are then cast all around; a model of the front 90° needs --surround)",
     )
     p.add_argument(
+        "--labels",
+        choices=("camera", "all"),
+        default=None,
+        help="whose view the folder's labels cover: camera 2's (real KITTI: points beyond it are ignored), "
+        "or all around; default: all for a folder lasernet simulate wrote, camera for any other",
+    )
+    p.add_argument(
         "--kitti-results",
         default=None,
         metavar="DIR",
@@ -362,6 +369,12 @@ def evaluation_data(data: str, frames: int | None, *, fov: str = "front") -> Pat
     split = eval_split(data)
     if split is None:
         return Path(data)
+    if Path(data).exists():
+        # the generated split won, and the folder named was ignored without a word
+        raise DatasetError(
+            f"--data {data} names the generated {data} split, and a folder of that name is here too: give "
+            f"the folder as ./{data} (or a path), or run elsewhere for the split"
+        )
     return ensure_sim_val(frames=500 if frames is None else frames, split=split, fov=fov)
 
 
@@ -417,11 +430,24 @@ def _cmd_evaluate(args: argparse.Namespace) -> int:
             "the objects beyond its view count as missed",
             file=sys.stderr,
         )
-    dataset = KittiDataset(evaluation_data(args.data, args.frames, fov="full" if around else "front"))
+    camera_labels = None if args.labels is None else args.labels == "camera"
+    dataset = KittiDataset(
+        evaluation_data(args.data, args.frames, fov="full" if around else "front"),
+        camera_labels=camera_labels,
+    )
     if out.resolve().is_relative_to(dataset.split_dir.resolve()):
         # a label file of the frames scored would be replaced by the metrics (the next run fails on it)
         raise LaserNetError(
             f"--out {args.out} is inside the data's {dataset.split_dir}: name a file elsewhere"
+        )
+    if around and dataset.camera_labels:
+        # everything beyond camera 2's view is ignored then: "around" scored about the camera's view
+        taken = "taken as" if args.labels is None else "said (--labels camera) to be"
+        raise DatasetError(
+            f"--region around scores all around, but the labels of {dataset.split_dir} are {taken} camera "
+            "2's view only (a folder lasernet simulate did not write is read as real KITTI): everything "
+            "beyond it would be ignored; for a folder labelled all around pass --labels all, else score "
+            "--region front"
         )
     if around and dataset.simulated_fov == "front":
         # no point and no label beyond the front view: a surround model's detections there were all false
@@ -511,6 +537,7 @@ def _score(
     payload["flip_average"] = bool(args.flip_average)
     payload["surround"] = bool(args.surround)
     payload["region"] = args.region
+    payload["labels"] = "camera" if dataset.camera_labels else "all"
     payload["postprocess_overrides"] = list(args.postprocess)
     print(format_table(result, metric="ap40"))
     print()

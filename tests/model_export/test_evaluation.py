@@ -1505,6 +1505,28 @@ def test_cli_evaluate_all_around_with_surround(tmp_path, capsys, monkeypatch):
     assert main([*front_run, "--out", str(tmp_path / "front.json")]) == 2
     assert "simulated over the front 90° only" in capsys.readouterr().err
     assert not (tmp_path / "front.json").exists()
+    # the 360° folder without its meta.json reads as real KITTI, labelled in camera 2's view: "around" scored
+    # about that view (vehicles counted 251 → 47 on ten frames), unsaid; refused, and --labels all says
+    import shutil
+
+    copy = tmp_path / "around360"
+    shutil.copytree(ensure_sim_val(frames=2, split=SIM_VAL, fov="full", progress=False), copy)
+    (copy / "meta.json").unlink()
+    copy_run = ["evaluate", "--model", str(model), "--data", str(copy), "--region", "around", "--surround"]
+    capsys.readouterr()
+    assert main([*copy_run, "--no-difficulty", "--out", str(tmp_path / "copy.json")]) == 2
+    err = capsys.readouterr().err
+    assert "are taken as camera 2's view only" in err and "pass --labels all" in err
+    assert not (tmp_path / "copy.json").exists()
+    assert main([*copy_run, "--no-difficulty", "--labels", "all", "--out", str(tmp_path / "copy.json")]) == 0
+    copied = json.loads((tmp_path / "copy.json").read_text())
+    assert (copied["labels"], around["labels"]) == ("all", "all")
+    assert copied["levels"]["all"]["vehicle"]["0-70"] == around["levels"]["all"]["vehicle"]["0-70"]
+    # a folder named as a generated split: it was ignored for the split, unsaid
+    monkeypatch.chdir(tmp_path)
+    (tmp_path / "sim-val").mkdir()
+    assert main([*base, "--out", str(tmp_path / "amb.json")]) == 2
+    assert "a folder of that name is here too: give the folder as ./sim-val" in capsys.readouterr().err
 
 
 def test_score_floors_at_a_curve_threshold_keep_what_the_curve_counts(tmp_path, monkeypatch, capsys):
