@@ -1030,6 +1030,8 @@ def _threshold_text(value: float, digits: int = 4) -> str:
         return f"{value:g}"
     magnitude = abs(value)
     step = 10.0 ** (math.floor(math.log10(magnitude)) - digits + 1)
+    if step == 0.0:  # a subnormal score: its step underflowed (a division by zero); its own repr is exact
+        return repr(value)
     if value < 0:  # the magnitude rounded up
         k = math.ceil(magnitude / step) - 1
         while float(f"{k * step:.{digits}g}") < magnitude:

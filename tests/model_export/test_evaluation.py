@@ -392,6 +392,9 @@ def test_threshold_text_rounds_down_to_four_digits(rng):
         shown = float(_threshold_text(float(value)))
         assert shown <= value and value - shown <= -value * 1e-3, (value, shown)
     assert [_threshold_text(-v) for v in exact] == [f"{-v:g}" for v in exact]
+    # subnormal scores (whose four-digit step underflows to 0: a ZeroDivisionError) are printed exactly
+    for value in (5e-324, -5e-324, 1e-320, -2.5e-310):
+        assert float(_threshold_text(value)) == value
 
 
 def test_operating_points_of_scores_below_zero():
