@@ -102,7 +102,20 @@ def load_checkpoint(
         raise ValueError(f"{path} is not a LaserNet checkpoint")
     if payload.get("version") != CHECKPOINT_VERSION:
         raise ValueError(f"{path}: unsupported checkpoint version {payload.get('version')!r}")
-    config = LaserNetConfig.from_dict(payload["config"])
+    # a payload of this format without its keys (written by hand, or by a tool that dropped one): named,
+    # not a KeyError traceback
+    for key, kinds in (
+        ("config", dict), ("class_names", (list, tuple)), ("sensor", (dict, type(None))), ("model", dict),
+        ("optimizer", (dict, type(None))), ("step", int), ("extra", dict),
+    ):  # fmt: skip
+        if key not in payload:
+            raise ValueError(f"{path}: the checkpoint has no {key!r}")
+        if not isinstance(payload[key], kinds) or isinstance(payload[key], bool):
+            raise ValueError(f"{path}: the checkpoint's {key!r} is a {type(payload[key]).__name__}")
+    try:
+        config = LaserNetConfig.from_dict(payload["config"])
+    except (ValueError, TypeError, KeyError) as exc:
+        raise ValueError(f"{path}: its network config does not read ({exc})") from None
     if list(config.class_names) != list(payload["class_names"]):
         raise ValueError(f"{path}: class_names {payload['class_names']} disagree with the config's")
     model = LaserNet(config)

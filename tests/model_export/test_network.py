@@ -293,6 +293,33 @@ def test_a_checkpoint_whose_weights_do_not_fit_its_config_is_a_value_error(tmp_p
         load_checkpoint(path)
 
 
+@pytest.mark.parametrize(
+    ("edit", "message"),
+    [
+        (lambda p: p.pop("config"), "the checkpoint has no 'config'"),
+        (lambda p: p.pop("step"), "the checkpoint has no 'step'"),
+        (lambda p: p.update(extra=None), "the checkpoint's 'extra' is a NoneType"),
+        (lambda p: p.update(step="7"), "the checkpoint's 'step' is a str"),
+        (
+            lambda p: p["config"].update(stray=1),
+            r"its network config does not read \(unknown LaserNetConfig keys",
+        ),
+    ],
+)
+def test_a_checkpoint_missing_a_part_is_a_value_error_naming_it(tmp_path, edit, message) -> None:
+    """A payload of the format that lacks a key (or holds one of another type) was a KeyError or
+    AttributeError traceback from lasernet export."""
+    from model_export.checkpoint import load_checkpoint, save_checkpoint
+
+    path = tmp_path / "model.pt"
+    save_checkpoint(path, LaserNet(TINY), step=1, sensor=None)
+    payload = torch.load(path, weights_only=True)
+    edit(payload)
+    torch.save(payload, path)
+    with pytest.raises(ValueError, match=rf"model\.pt: {message}"):
+        load_checkpoint(path)
+
+
 def test_rejects_bad_input_shapes() -> None:
     model = LaserNet(TINY).eval()
     for shape in ((1, 5, 4, 18), (1, 4, 4, 16), (5, 4, 16)):
