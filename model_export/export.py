@@ -299,6 +299,13 @@ def export_onnx(
             f"postprocess has classes {base.class_names} with components {base.components_per_class}; "
             f"the network has {cfg.class_names} with {cfg.components_per_class}"
         )
+    if base.mean_only == cfg.predict_sigma:
+        # a file the runtime loads without a word: a σ-free network scored by α/(2σ) with σ fixed at 1
+        kind = "predicts σ" if cfg.predict_sigma else "predicts no σ"
+        raise ValueError(
+            f"postprocess has mean_only={base.mean_only}, but the network {kind} (mean_only is the "
+            "network's: start from default_postprocess of its config)"
+        )
     if heights is None:
         heights = default_heights(cfg.class_names)
     if len(heights.min_height) != cfg.num_classes:

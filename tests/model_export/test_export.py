@@ -226,6 +226,28 @@ def test_export_rejects_postprocess_for_other_classes(tiny: tuple[object, Path],
         export_onnx(tiny[0], tmp_path / "x.onnx", postprocess=other)
 
 
+def test_export_refuses_postprocess_of_the_other_kind_than_the_network(tmp_path: Path) -> None:
+    """mean_only is the network's: a σ-free network exported with a σ post-processing was loaded and
+    scored by α/(2σ) with σ fixed at 1, without a word (and a σ network the other way round)."""
+    import dataclasses
+
+    from model_export.export import default_postprocess
+    from service.nms import NmsMode
+    from service.postprocess import PostprocessConfig
+
+    for network, given in (
+        (tiny_model(0, predict_sigma=False, foreground=0.01), PostprocessConfig(bin_size=0.4)),
+        (tiny_model(0), dataclasses.replace(PostprocessConfig(), mean_only=True, nms=NmsMode.FIXED)),
+    ):
+        with pytest.raises(
+            ValueError, match=r"postprocess has mean_only=(True|False), but the network predicts"
+        ):
+            export_onnx(network, tmp_path / "bad.onnx", postprocess=given)
+        assert not (tmp_path / "bad.onnx").exists()
+        mine = dataclasses.replace(default_postprocess(network.config), bin_size=0.4)
+        assert export_onnx(network, tmp_path / "ok.onnx", postprocess=mine).postprocess.bin_size == 0.4
+
+
 @pytest.mark.parametrize(
     ("names", "expected"),
     [
