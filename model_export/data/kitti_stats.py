@@ -196,9 +196,16 @@ def read_stats_csv(path: str | os.PathLike[str]) -> ObjectStats:
                     continue
                 by_frame.setdefault(row["frame"], []).append(len(kinds))
                 kinds.append(row["cls"])
+                short = [k for k in ("l", "w", "h", "x", "y", "yaw") if row.get(k) is None]
+                if (
+                    short
+                ):  # a row cut off (an interrupted copy): DictReader fills None, float(None) a TypeError
+                    raise ValueError(f"the row has no {', '.join(short)} (fewer fields than the header)")
                 row_values = [float(row[k]) for k in ("l", "w", "h", "x", "y", "yaw")]
                 if not all(map(math.isfinite, row_values)):  # float() takes "nan" and "inf"
                     raise ValueError(f"l, w, h, x, y and yaw must be finite numbers, got {row_values}")
+                if min(row_values[:3]) <= 0:  # simulated as a degenerate object, clamped to the minimum size
+                    raise ValueError(f"l, w and h must be > 0 metres, got {row_values[:3]}")
                 values.append(row_values)
         except ValueError as exc:
             raise ValueError(f"{path}: line {reader.line_num}: {exc}") from None

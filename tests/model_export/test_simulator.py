@@ -867,6 +867,14 @@ def test_stats_csv_is_replayed_with_jitter(tmp_path, rng):
     bad.write_text(header + "000000,Car,1.5,1.6,3.9,12.0,-1.0,0.1\n000001,Car,1.5,1.6,3.9,12.0,-1.0,nan\n")
     with pytest.raises(ValueError, match=r"bad\.csv: line 3: .*must be finite"):
         kitti_stats.load_object_stats(bad)
+    # a row cut off (a TypeError traceback from simulate) and a size that is none (a 0.30 m car, unsaid)
+    good = "000000,Car,1.5,1.6,3.9,12.0,-1.0,0.1\n"
+    for row, message in (("000001,Car,0.00,0,1.5\n", r"the row has no x, y, yaw"), (
+        "000001,Car,1.5,1.6,-3.9,10,0,0\n", r"l, w and h must be > 0 metres, got \[-3.9, 1.6, 1.5\]"
+    )):  # fmt: skip
+        bad.write_text(header + good + row)
+        with pytest.raises(ValueError, match=rf"bad\.csv: line 3: {message}"):
+            kitti_stats.load_object_stats(bad)
     # a byte-order mark is not part of the first column's name
     bad.write_bytes(b"\xef\xbb\xbf" + (header + "000000,Car,1.5,1.6,3.9,12.0,-1.0,0.1\n").encode())
     kitti_stats.load_object_stats(bad)  # it lacked column "frame"
