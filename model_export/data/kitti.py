@@ -872,7 +872,10 @@ def _membership(xyz: npt.ArrayLike, boxes: Sequence[Box3D] | npt.ArrayLike) -> t
     sorted_x = points[order, 0]
     for m, (cx, cy, cz, length, width, height, heading) in enumerate(rows):
         cos, sin = math.cos(heading), math.sin(heading)
+        # widened by a few ulps: cx ± reach, rounded, fell short of a point on the ±x face that the exact
+        # test below takes (0.1 − (−0.5) ≤ 0.6, but −0.5 + 0.6 is 0.09999999999999998)
         reach = 0.5 * (abs(cos) * length + abs(sin) * width)
+        reach += 1e-12 * (abs(cx) + reach + 1.0)
         lo = int(np.searchsorted(sorted_x, cx - reach, side="left"))
         hi = int(np.searchsorted(sorted_x, cx + reach, side="right"))
         candidates = order[lo:hi]
@@ -1133,8 +1136,10 @@ class KittiDataset:
         #: The view ``lasernet simulate`` cast the frames over (``front``: its points and labels only in the
         #: front 90° and a margin; ``full``), None for a folder it did not write.
         self.simulated_fov: str | None = None if meta is None else str(meta.get("fov"))
+        # hidden files are no frames: a copy from a Mac leaves AppleDouble "._000000.bin" beside each
+        # sweep (pathlib's glob matches them), and the folder was refused for a frame id it does not hold
         self.frame_ids: tuple[str, ...] = tuple(
-            sorted(path.stem for path in (split_dir / "velodyne").glob("*.bin"))
+            sorted(p.stem for p in (split_dir / "velodyne").glob("*.bin") if not p.name.startswith("."))
         )
 
     @property

@@ -552,6 +552,19 @@ def test_points_in_boxes_matches_the_reference(rng: np.random.Generator) -> None
     np.testing.assert_array_equal(points_in_boxes(with_intensity, rows), index)
 
 
+def test_a_point_on_any_face_of_a_box_is_inside() -> None:
+    """As documented: on a face counts as inside. A ±x face was missed where cx ± the box's reach rounded
+    short of it (0.1 − (−0.5) ≤ 0.6 exactly, but −0.5 + 0.6 is 0.09999999999999998); the ±y and ±z
+    faces, tested exactly, were not."""
+    box = Box3D(center=[-0.5, 0.0, 0.0], size=[1.2, 1.0, 1.0], heading=0.0)
+    on_faces = np.array([[0.1, 0, 0], [-0.5, 0.5, 0], [-0.5, -0.5, 0], [-0.5, 0, 0.5], [-0.5, 0, -0.5]])
+    assert float(np.abs(on_faces[0, 0] - box.center[0])) <= 0.6  # on the face for the exact test
+    assert points_in_boxes(on_faces, [box]).tolist() == [0] * 5
+    assert count_points_in_boxes(on_faces, [box]).tolist() == [5]
+    beyond = on_faces + np.array([[1e-9, 0, 0], [0, 1e-9, 0], [0, -1e-9, 0], [0, 0, 1e-9], [0, 0, -1e-9]])
+    assert points_in_boxes(beyond, [box]).tolist() == [-1] * 5
+
+
 def test_points_in_boxes_empty_and_bad_input() -> None:
     rows = np.array([[0.0, 0.0, 0.0, 2.0, 2.0, 2.0, 0.0]])
     assert points_in_boxes(np.zeros((0, 3)), rows).shape == (0,)
@@ -648,6 +661,9 @@ def test_dataset_reads_what_write_frame_wrote(tmp_path: Path, rng: np.random.Gen
     assert [f.frame_id for f in dataset] == ["000000", "000001"]
     with pytest.raises(IndexError):
         dataset[2]
+    # a copy from a Mac leaves AppleDouble files beside each sweep: no frames (the folder was refused)
+    (split / "velodyne" / "._000000.bin").write_bytes(b"\x00\x05\x16\x07")
+    assert KittiDataset(split).frame_ids == ("000000", "000001")
 
 
 def test_a_dataset_sweep_is_not_held_to_a_servers_point_limit(
