@@ -611,6 +611,8 @@ class DetectorClient:
             raise ValueError(
                 f"keepalive_s must be a number of seconds in [1, {MAX_KEEPALIVE_S:g}], got {keepalive_s!r}"
             )
+        if api_key is not None and not isinstance(api_key, str):  # a key file read in binary mode: bytes
+            raise TypeError(f"api_key must be a str, got {type(api_key).__name__}")
         if api_key is not None and not api_key_fits(api_key):
             raise ValueError("api_key must be a non-empty string of printable ASCII characters")
         if isinstance(retries, bool) or not isinstance(retries, numbers.Integral) or not 0 <= retries <= 100:
@@ -619,6 +621,9 @@ class DetectorClient:
         self.retries = int(retries)
         self.timeout_s = float(timeout_s)
         self._closed = False
+        # set by close(): a unary call waiting out a retry's back-off (or the server's pushback, seconds)
+        # wakes on it, as one inside gRPC does on the channel's close
+        self._closing = threading.Event()
         self.max_message_bytes = int(max_message_bytes)
         self._metadata = (("authorization", f"Bearer {api_key}"),) if api_key is not None else ()
         options = [
@@ -662,6 +667,7 @@ class DetectorClient:
         """Close the channel (open streams end with CANCELLED); a call after it (or one retrying when it
         comes) raises ClientError CANCELLED."""
         self._closed = True
+        self._closing.set()
         self._channel.close()
 
     def _closed_error(self) -> ClientError:
@@ -767,7 +773,8 @@ class DetectorClient:
                 "%s to %s: %s; retry %d of %d in %.2f s",
                 what, self.target, error.error_type or error.code.name, attempt + 1, self.retries, wait,
             )  # fmt: skip
-            time.sleep(wait)
+            if self._closing.wait(wait):
+                raise self._closed_error()
         raise AssertionError("unreachable: the last attempt raises or returns")
 
     def _check_size(self, request: detector_pb2.DetectRequest) -> None:

@@ -369,6 +369,10 @@ def test_client_settings_grpc_cannot_use_are_refused_up_front() -> None:
     for key in ("sécret", "key\x00x", "key\t", "two\nlines", ""):
         with pytest.raises(ValueError, match="api_key must be a non-empty string of printable ASCII"):
             DetectorClient("127.0.0.1:1", api_key=key)
+    # a key file read in binary mode, or a number: an AttributeError from inside the check before
+    for key, kind in ((b"secret", "bytes"), (1234, "int")):
+        with pytest.raises(TypeError, match=f"api_key must be a str, got {kind}"):
+            DetectorClient("127.0.0.1:1", api_key=key)  # type: ignore[arg-type]
     with pytest.raises(ValueError, match=r"max_message_bytes must be in \[1024, 2\*\*31 - 1\]"):
         DetectorClient("127.0.0.1:1", max_message_bytes=2**31)
     # gRPC's keepalive is a C int of milliseconds: 3e6 s (pings "off") was an OverflowError
@@ -550,6 +554,28 @@ def test_a_client_with_retries_waits_out_an_overload_within_its_deadline_and_nev
     ]
     ids = {re.search(r"\[request ([^\]]+)\]", line).group(1) for line in attempts}
     assert len(attempts) == 2 and len(ids) == 1, attempts
+
+
+def test_a_close_during_a_retrys_wait_ends_the_call_at_once(
+    detector: Detector, simulated_sweep: Sweep
+) -> None:
+    """close() from another thread: a call waiting out the server's pushback (1 s here, any the server
+    asks in general) raised CANCELLED only once the wait was over."""
+    engine = ready_engine(detector, GatedEngine, max_in_flight=1)
+    with serving(engine) as server, DetectorClient(target(server)) as holder:
+        held = threading.Thread(target=holder.detect, args=(simulated_sweep,))
+        held.start()
+        engine.wait_entered()  # the only slot is held: the next call is refused, pushback 1 s
+        patient = DetectorClient(target(server), retries=3, timeout_s=WAIT_S)
+        threading.Timer(0.2, patient.close).start()
+        start = time.monotonic()
+        with pytest.raises(ClientError) as info:
+            patient.detect(simulated_sweep)
+        took = time.monotonic() - start
+        engine.gate.set()
+        held.join(WAIT_S)
+    assert info.value.code is grpc.StatusCode.CANCELLED and "was closed" in str(info.value)
+    assert took < 0.8, took
 
 
 class _Refusal(grpc.RpcError):
