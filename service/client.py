@@ -1081,6 +1081,12 @@ def stream_sweeps(
     out late) instead of every sweep of a drive in memory. It bounds what the server may hold of the
     stream too: set it above the server's ``stream_queue_size`` + 2.
 
+    Leaving the loop early (a ``break``, an exception in it, the generator closed) cancels the stream:
+    what was sent and not yielded is not reported, and a frame the sender is taking from ``frames`` at
+    that moment (a sensor with no sweep yet) is dropped when it comes. The sender is waited for a second
+    at most: ``frames`` must not be drawn from again until it is out of it (a generator raises "already
+    executing"). A caller that means to go on with the same frames stops with ``stop`` instead.
+
     A sender thread takes the next frame and packs it ahead of its time, then hands it to gRPC; a
     receiver thread takes the answers; the calling thread yields them. Each response is matched to its
     request by order (the server's contract, checked against the echoed frame id) for the round-trip
