@@ -58,6 +58,8 @@ def check_output_file(
     otherwise fail only at the end, with the writer's temporary name in the message."""
     from service.errors import LaserNetError
 
+    if not os.fspath(path):  # Path("") is "." (the working folder): "--json . is a directory" said
+        raise LaserNetError(f"{flag} is an empty path; name the file to write")
     target = Path(path)
     if target.is_dir():
         raise LaserNetError(f"{flag} {target} is a directory; name the file to write")

@@ -103,3 +103,11 @@ def test_outputs_that_cannot_be_written_are_refused_before_any_work(tmp_path) ->
     link.symlink_to(tmp_path / "missing" / "x.json")  # the link's folder is there, its target's is not
     with pytest.raises(LaserNetError, match="does not exist"):
         check_output_file(link, "--out")
+
+
+def test_an_empty_output_path_is_said_to_be_empty() -> None:
+    """``--json ''``: Path("") is ".", and the refusal said "--json . is a directory"."""
+    from service.errors import LaserNetError
+
+    with pytest.raises(LaserNetError, match="--json is an empty path; name the file to write"):
+        check_output_file("", "--json")
