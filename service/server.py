@@ -15,9 +15,10 @@ Shutdown on SIGTERM or SIGINT (Kubernetes sends SIGTERM, then SIGKILL after the 
 3. the gRPC server stops (within what is left of the grace), uvicorn closes its connections, the process
    exits 0.
 
-A second SIGINT skips the wait. A stop while the model is still loading waits for the load (onnxruntime's
-session build cannot be interrupted, and exiting under it aborts the process), up to the grace; a second
-signal then exits at once.
+A second SIGINT skips the wait: ``lasernet serve`` exits 1 at once, its running detections not waited
+for (``ServiceProcess.abandoned``; the interpreter's exit waited for a REST worker's thread). A stop
+while the model is still loading waits for the load (onnxruntime's session build cannot be interrupted,
+and exiting under it aborts the process), up to the grace; a second signal then exits at once.
 """
 
 from __future__ import annotations
@@ -187,7 +188,9 @@ class ServiceProcess:
         self._exit_status = 0
         self._stopping = threading.Event()
         self._stuck = False  # detections were still running when the drain's grace ran out
-        #: set by run(): it returned with detections still running (see leave_if_abandoned)
+        self._forced = False  # a second interrupt: stopped without waiting for in-flight work
+        #: set by run(): it returned with detections still running, or without waiting for them (a second
+        #: interrupt) (see leave_if_abandoned)
         self.abandoned = False
         self._signals = 0
         self.http_port: int | None = None
@@ -196,6 +199,12 @@ class ServiceProcess:
         self._signals += 1
         if self._signals > 1 and sig == signal.SIGINT:
             log.warning("second interrupt: stopping without waiting for in-flight work")
+            # uvicorn's cancel of a REST request gives its slot back while its worker thread runs on, and
+            # the interpreter's exit waited for that thread (the "stop at once" took as long as the
+            # detection): leave_if_abandoned ends the process instead
+            self._forced = True
+            # a forced exit skips the app's lifespan shutdown, whose task uvicorn then logs cancelled
+            logging.getLogger("uvicorn.error").addFilter(_lifespan_cancelled)
             self.http.force_exit = True
             self.grpc.stop(0)
             self.http.should_exit = True
@@ -307,7 +316,7 @@ class ServiceProcess:
         if loader.is_alive():
             self._wait_for_loader(loader, status)
         # uvicorn's cancel of a REST request releases its slot while its thread runs on: in_flight may read 0
-        self.abandoned = self._stuck or self.engine.in_flight > 0
+        self.abandoned = self._stuck or self._forced or self.engine.in_flight > 0
         return status
 
     def _wait_for_loader(self, loader: threading.Thread, status: int) -> None:
@@ -326,6 +335,17 @@ class ServiceProcess:
             leave(f"the model was still loading {self.settings.shutdown_grace_s:.0f} s after the stop")
 
 
+def _lifespan_cancelled(record: logging.LogRecord) -> bool:
+    """False for uvicorn's ERROR record of the app's lifespan task cancelled by a forced exit (a traceback
+    in the log of a stop that was asked for)."""
+    if "lifespan" not in record.pathname:  # uvicorn/lifespan/on.py
+        return True
+    # starlette answers the cancel with "lifespan.shutdown.failed" and its traceback as the message
+    exc = record.exc_info[1] if record.exc_info else None
+    text = str(record.msg).rstrip()
+    return not (isinstance(exc, asyncio.CancelledError) or text.endswith("CancelledError"))
+
+
 def leave_if_abandoned(process: ServiceProcess, status: int) -> int:
     """``status``, or the end of the process (``os._exit(1)``) when ``process.run()`` returned with
     detections still running past the stop's grace: they cannot be interrupted, and the interpreter's exit
@@ -333,7 +353,10 @@ def leave_if_abandoned(process: ServiceProcess, status: int) -> int:
     embeds a ServiceProcess decides for itself."""
     if not process.abandoned:
         return status
-    log.warning("detections were still running after the stop's grace; exiting 1 without them")
+    if process._forced:
+        log.warning("stopped at a second interrupt; exiting 1 without waiting for in-flight work")
+    else:
+        log.warning("detections were still running after the stop's grace; exiting 1 without them")
     logging.shutdown()
     os._exit(1)
 

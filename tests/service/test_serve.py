@@ -1061,6 +1061,33 @@ def test_an_embedded_service_returns_from_run_with_a_detection_past_the_grace(
         assert counts == {"unavailable": 1.0, "internal": None}
 
 
+def test_a_second_interrupt_leaves_a_running_rest_detection_behind_without_a_traceback(
+    tiny_model_path, simulated_sweep, caplog
+):
+    """A second Ctrl-C stops at once: uvicorn's cancel of the REST request gave its slot back while its
+    thread ran on, so nothing said the process had work left, and serve's exit waited for the detection
+    (and logged the cancelled lifespan's traceback at ERROR)."""
+    import logging
+    import signal as signals
+
+    caplog.set_level(logging.INFO)
+    with _gated_service(tiny_model_path, 30) as (service, engine, runner, _):
+        data = simulated_sweep.points.astype("<f4").tobytes()
+        base = f"http://127.0.0.1:{service.http_port}"
+        threading.Thread(
+            target=lambda: httpx.post(f"{base}/v1/detect", content=data, timeout=30), daemon=True
+        ).start()
+        assert engine.entered.wait(10)
+        start = time.monotonic()
+        service._on_signal(signals.SIGINT)
+        service._on_signal(signals.SIGINT)
+        runner.join(10)
+        assert not runner.is_alive() and time.monotonic() - start < 5
+        assert service.abandoned  # lasernet serve ends the process (leave_if_abandoned): exit 1
+    errors = [r for r in caplog.records if r.levelno >= logging.ERROR]
+    assert not errors, [r.getMessage() for r in errors]
+
+
 def test_shutdown_takes_one_grace_period_even_with_an_upload_still_arriving(tiny_model_path, simulated_sweep):
     """A detection holding most of the grace, then an upload that never finishes: the process is gone
     within one grace period (uvicorn's own graceful wait took a second one after the drain's)."""
