@@ -337,6 +337,10 @@ class ServiceSettings(BaseSettings):
             raise ValueError(
                 f"must be an interface address or host name (0.0.0.0, ::, 127.0.0.1), got {value!r}"
             )
+        if value.startswith("[") and value.endswith("]") and ":" in value:
+            # an IPv6 literal written as in a URL: gRPC bound it, uvicorn could not resolve "[::1]" (the
+            # REST server failed to start, with no reason in serve's last line); brackets go where needed
+            value = value[1:-1]
         return value
 
     @field_validator("api_keys", mode="before")

@@ -161,6 +161,11 @@ def test_a_host_that_no_server_can_bind_is_refused_naming_the_variable(host: str
         load_settings(host=host)
 
 
+def test_a_bracketed_ipv6_host_is_the_address_inside() -> None:
+    # as written in a URL: the servers take the address, and bracket it where a URL or target needs it
+    assert load_settings(host="[::1]").host == "::1" and load_settings(host="::").host == "::"
+
+
 def test_tls_files_that_do_not_load_are_refused_naming_the_settings(tmp_path) -> None:
     """Loaded as the servers will: gRPC would otherwise log its own lines and report the port."""
     from tests.service.grpc_helpers import make_certificates

@@ -340,8 +340,10 @@ def test_garbage_requests_are_answered_400_and_logged_within_the_budget(tiny_mod
     assert all("(from 127.0.0.1:" in line for line in lines), lines[0]
 
 
-def test_the_listening_line_brackets_an_ipv6_host(tiny_model_path):
-    """``http://::1:8000`` is no URL and ``::1:50051`` no gRPC target: the line a user copies from."""
+@pytest.mark.parametrize("host", ["::1", "[::1]"])
+def test_the_listening_line_brackets_an_ipv6_host(tiny_model_path, host):
+    """``http://::1:8000`` is no URL and ``::1:50051`` no gRPC target: the line a user copies from. The
+    host written as in a URL serves too (gRPC bound "[::1]", uvicorn could not resolve it: exit 2)."""
     import socket
 
     try:
@@ -349,7 +351,7 @@ def test_the_listening_line_brackets_an_ipv6_host(tiny_model_path):
             probe.bind(("::1", 0))
     except OSError:
         pytest.skip("no IPv6 loopback on this machine")
-    process = _serve("--model", str(tiny_model_path), "--host", "::1", "--http-port", "0", "--grpc-port", "0")
+    process = _serve("--model", str(tiny_model_path), "--host", host, "--http-port", "0", "--grpc-port", "0")
     try:
         deadline, line = time.monotonic() + 30, ""
         while "listening:" not in line and time.monotonic() < deadline and process.poll() is None:
