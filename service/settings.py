@@ -355,6 +355,17 @@ class ServiceSettings(BaseSettings):
         return value
 
     @model_validator(mode="after")
+    def _check_ports(self) -> ServiceSettings:
+        # refused before anything binds: gRPC took the port, uvicorn failed on it, and serve's last line
+        # gave no reason (the gRPC server was stopped by the time it looked)
+        if self.http_port and self.http_port == self.grpc_port:
+            raise ValueError(
+                f"{_var('http_port')} and {_var('grpc_port')} are both {self.http_port}: the REST and gRPC "
+                "servers need a port each"
+            )
+        return self
+
+    @model_validator(mode="after")
     def _check_files(self) -> ServiceSettings:
         if (self.tls_cert_file is None) != (self.tls_key_file is None):
             raise ValueError(

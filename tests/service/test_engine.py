@@ -161,6 +161,14 @@ def test_a_host_that_no_server_can_bind_is_refused_naming_the_variable(host: str
         load_settings(host=host)
 
 
+def test_one_port_for_both_servers_is_refused_before_either_binds() -> None:
+    with pytest.raises(
+        LaserNetError, match=r"http_port \(LASERNET_HTTP_PORT\) and grpc_port .* are both 45123"
+    ):
+        load_settings(http_port=45123, grpc_port=45123)
+    assert load_settings(http_port=0, grpc_port=0).http_port == 0  # any free port, each its own
+
+
 def test_a_bracketed_ipv6_host_is_the_address_inside() -> None:
     # as written in a URL: the servers take the address, and bracket it where a URL or target needs it
     assert load_settings(host="[::1]").host == "::1" and load_settings(host="::").host == "::"
