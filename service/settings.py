@@ -459,7 +459,9 @@ def misspelled_variables(environ: Mapping[str, str]) -> list[str]:
     ``LASERNET_CACHE_DIR`` share the prefix), so a typo in a deployment (``LASERNET_MAX_IN_FLIGH``) would
     leave its setting at the default without a word. A name whose part after the prefix is within difflib's
     ratio 0.85 of a setting's name is taken for a typo of it (``MAX_IN_FLIGH`` 0.96, ``HTTP_PROT`` 0.89;
-    ``MODEL_DIR`` against ``MODEL`` 0.71 is not). The client examples' ``LASERNET_API_KEY`` is one: set
+    ``MODEL_DIR`` against ``MODEL`` 0.71 is not), and so is one that a single setting's name begins with
+    (``TLS_CERT`` of ``TLS_CERT_FILE``); any other ``TLS_`` name is said to leave TLS as it is. The
+    client examples' ``LASERNET_API_KEY`` is one: set
     where the server runs, it leaves authentication off, which the warning says. ``lasernet serve`` logs each
     at start-up.
     """
@@ -473,9 +475,19 @@ def misspelled_variables(environ: Mapping[str, str]) -> list[str]:
         if name in names:
             continue
         meant = difflib.get_close_matches(name, names, n=1, cutoff=0.85)
+        # a setting's name cut short: LASERNET_TLS_CERT for LASERNET_TLS_CERT_FILE (ratio 0.76) left the
+        # servers in plaintext without a word
+        longer = [n for n in names if n.startswith(name + "_")]
+        if not meant and len(longer) == 1:
+            meant = longer
         if meant:
             meant_variable = ENV_PREFIX + meant[0]
             problems.append(f"{variable} is not a setting and is ignored; did you mean {meant_variable}?")
+        elif name.startswith("TLS_"):
+            problems.append(
+                f"{variable} is not a setting and is ignored: TLS is on with {ENV_PREFIX}TLS_CERT_FILE and "
+                f"{ENV_PREFIX}TLS_KEY_FILE"
+            )
     return problems
 
 

@@ -579,10 +579,18 @@ def test_misspelled_variables_name_the_setting_meant_and_leave_other_tools_varia
         "LASERNET_CACHE_DIR": "/cache",
         "LASERNET_MODEL_DIR": "/models",  # the shared prefix does not make it a typo of LASERNET_MODEL
         "OTHER_HTTP_PROT": "1",
+        # a setting's name cut short, or a TLS name that is none: the servers ran plaintext, unsaid
+        "LASERNET_TLS_CERT": "/tls/cert.pem",
+        "LASERNET_GRPC_CLIENT_CA": "/tls/ca.pem",
+        "LASERNET_TLS_ENABLED": "true",
     }
     assert misspelled_variables(environ) == [
         "LASERNET_API_KEY is not a setting and is ignored; did you mean LASERNET_API_KEYS?",
+        "LASERNET_GRPC_CLIENT_CA is not a setting and is ignored; did you mean LASERNET_GRPC_CLIENT_CA_FILE?",
         "LASERNET_HTTP_PROT is not a setting and is ignored; did you mean LASERNET_HTTP_PORT?",
+        "LASERNET_TLS_CERT is not a setting and is ignored; did you mean LASERNET_TLS_CERT_FILE?",
+        "LASERNET_TLS_ENABLED is not a setting and is ignored: TLS is on with LASERNET_TLS_CERT_FILE and "
+        "LASERNET_TLS_KEY_FILE",
         "lasernet_max_point is not a setting and is ignored; did you mean LASERNET_MAX_POINTS?",
     ]
     assert misspelled_variables({}) == []
