@@ -105,6 +105,9 @@ VALIDATION_FIELDS = ("val_split", "val_frames")
 RESUME_KEYS = ("network", "loss", "data", "augment", "optim", "batch_size", "seed", "freeze_trunk")
 
 
+#: Box corners beyond this (metres, a thousand kilometres; no LiDAR sees a hundredth of it) mean the
+#: network diverged: the mean shift takes no centre beyond 2**31 of its bins.
+DIVERGED_M = 1e6
 #: how long a distributed process waits after destroy_process_group for gloo's worker threads (:func:`train`)
 _GLOO_DRAIN_S = 0.2
 
@@ -368,6 +371,13 @@ def detect_frames(
                 back = (np.ascontiguousarray(a[..., ::-1]) for a in (probs, log_sigma, weights))
                 probs, log_sigma, weights = back
                 corners = flip_corner_planes(corners)
+            if not np.abs(corners).max(initial=0.0) < DIVERGED_M:  # NaN too
+                # the training step's outputs passed; these, in eval mode (BatchNorm's running statistics),
+                # reached 1e15 m, and the mean shift's ValueError was a traceback
+                raise TrainError(
+                    f"the network's boxes lie beyond {DIVERGED_M:g} m in eval mode (it diverged); "
+                    "lower optim.lr?"
+                )
             raw = postprocess(probs, corners, log_sigma, weights, image[4] > 0, pp)
             detections.append(FrameDetections.from_raw(raw))
     finally:
@@ -1041,10 +1051,18 @@ def _train(
             with autocast:
                 raw = net(images)
             raw = _float_outputs(raw)
-            # diverged weights: stop with the step, before the mean shift trips over non-finite boxes
-            finite = bool(torch.isfinite(raw.corners).all() and torch.isfinite(raw.class_logits).all())
+            # diverged weights: stop with the step, before the mean shift trips over non-finite boxes or
+            # finite ones beyond its bins (a ValueError traceback from the loss's mean shift before)
+            finite = bool(
+                torch.isfinite(raw.class_logits).all()
+                and torch.isfinite(raw.corners).all()
+                and raw.corners.abs().max() < DIVERGED_M
+            )
             if not _everywhere(finite, ctx, device):
-                raise TrainError(f"step {step + 1}: the network's outputs are not finite; lower optim.lr?")
+                raise TrainError(
+                    f"step {step + 1}: the network's outputs are not finite or its boxes lie beyond "
+                    f"{DIVERGED_M:g} m (it diverged); lower optim.lr?"
+                )
             parts = loss_fn(raw, batch.targets)
             optimizer.zero_grad(set_to_none=True)
             parts.total.backward()

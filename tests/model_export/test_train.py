@@ -992,6 +992,25 @@ def test_non_finite_loss_stops_the_run(tmp_path):
         train(config, progress=False)
 
 
+def test_a_run_whose_boxes_diverge_far_but_finite_stops_with_the_advice(tmp_path):
+    """Corners finite but beyond the mean shift's bins (lr 1e4: ~1e9 m) passed the finite check, and the
+    loss's mean shift raised its ValueError as a traceback; so did validation's post-processing on eval-mode
+    outputs of 1e15 m after training steps that passed."""
+    from model_export.train import DIVERGED_M, detect_frames
+
+    with pytest.raises(
+        TrainError, match=r"step \d+: .* boxes lie beyond 1e\+06 m \(it diverged\); lower optim\.lr"
+    ):
+        train(_tiny(tmp_path / "far", "iterations=5", "optim.lr=1e4"), progress=False)
+    model = LaserNet(_tiny(tmp_path / "x").network)
+    with torch.no_grad():
+        model.head.bias.mul_(0).add_(10 * DIVERGED_M)  # every output, relative corners too, far off
+    image = np.zeros((5, 16, 64), np.float32)
+    image[4] = 1.0
+    with pytest.raises(TrainError, match=r"boxes lie beyond 1e\+06 m in eval mode \(it diverged\)"):
+        detect_frames(model, [image], torch.device("cpu"))
+
+
 # ------------------------------------------------------------------------------------------ the CLI
 
 
