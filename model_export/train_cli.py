@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import argparse
 import math
+import shlex
 import signal
 import sys
 from collections.abc import Sequence
@@ -113,11 +114,13 @@ def _cmd_train(args: argparse.Namespace) -> int:
     if result.stopped is not None:
         why = "the time limit" if result.stopped == "time limit" else result.stopped
         # a run of several processes resumes with as many (the checkpoint's data shards are per rank)
+        # quoted for a shell: pasted, "my run" was two arguments
+        out = shlex.quote(str(result.out))
         again = (
             f"torchrun --standalone --nproc_per_node {context.world_size} -m model_export.train_cli "
-            f"--out {result.out} --resume"
+            f"--out {out} --resume"
             if context.world_size > 1
-            else f"lasernet train --out {result.out} --resume"
+            else f"lasernet train --out {out} --resume"
         )
         print(
             f"stopped by {why} after step {result.step}, saved in {result.out / 'last.pt'}; "

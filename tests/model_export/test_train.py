@@ -977,11 +977,11 @@ def test_cli_reports_an_interrupted_run_with_the_signals_status(tmp_path, monkey
         return real(raw)
 
     monkeypatch.setattr(train_module, "_float_outputs", interrupting)
-    out = tmp_path / "cli-int"
+    out = tmp_path / "cli int"  # a space: the command to paste quotes it (it was two arguments)
     argv = ["--out", str(out), "--iterations", "40", "--no-progress", *(f"--set={item}" for item in TINY)]
     assert main(argv) == 130  # as a shell reports Ctrl-C
     printed = capsys.readouterr().out
-    assert "stopped by SIGINT after step 1" in printed and f"--out {out} --resume" in printed
+    assert "stopped by SIGINT after step 1" in printed and f"--out '{out}' --resume" in printed
     assert load_checkpoint(out / "last.pt")[1].step == 1
 
 
