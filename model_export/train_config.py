@@ -420,8 +420,43 @@ def _build(cls: type, data: Mapping[str, Any], prefix: str = "") -> Any:
         raise ConfigError(f"[{prefix or 'top level'}] {error}") from None
 
 
+#: The network's per-class settings whose defaults belong to the default classes by name.
+_PER_CLASS_KEYS = ("components_per_class", "size_priors")
+
+
+def _per_class_defaults(network: Any) -> Any:
+    """``network`` (the ``[network]`` table) with the per-class keys it leaves out taken by class name
+    from the defaults: they went by position, and ``class_names = ["pedestrian", "vehicle", "bike"]``
+    trained pedestrians as 3 components of a 4 m prior."""
+    if not isinstance(network, Mapping) or "class_names" not in network:
+        return network
+    names = network["class_names"]
+    if (
+        isinstance(names, str)
+        or not isinstance(names, Sequence)
+        or not all(isinstance(n, str) for n in names)
+    ):
+        return network  # the dataclass says what is wrong with it
+    left_out = [key for key in _PER_CLASS_KEYS if key not in network]
+    defaults = LaserNetConfig()
+    if not left_out or tuple(names) == defaults.class_names:
+        return network
+    if any(n not in defaults.class_names for n in names):
+        return network  # no label maps to it: refused as such by the config's check
+    index = [defaults.class_names.index(n) for n in names]
+    filled = dict(network)
+    for key in left_out:
+        filled[key] = [
+            list(v) if isinstance(v, tuple) else v for v in (getattr(defaults, key)[i] for i in index)
+        ]
+    return filled
+
+
 def config_from_dict(data: Mapping[str, Any]) -> TrainConfig:
-    """A :class:`TrainConfig` from nested plain data (as TOML gives); missing keys take the defaults."""
+    """A :class:`TrainConfig` from nested plain data (as TOML gives); missing keys take the defaults (the
+    network's per-class ones by class name: :func:`_per_class_defaults`)."""
+    if isinstance(data, Mapping) and "network" in data:
+        data = {**data, "network": _per_class_defaults(data["network"])}
     return _build(TrainConfig, data)
 
 

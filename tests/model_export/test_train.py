@@ -73,6 +73,27 @@ def test_config_file_and_overrides(tmp_path):
     assert table.data == load_train_config(path, ["data.seed=3", "data.columns=128"]).data
 
 
+def test_the_per_class_defaults_follow_the_class_names():
+    """They went by position: pedestrians first trained 3 components of a 4 m × 1.7 m prior, vehicles one
+    of pedestrian size, and the export's mean widths followed (exit 0, no word)."""
+    from model_export.export import default_postprocess
+
+    config = load_train_config(None, ['network.class_names=["pedestrian", "vehicle", "bike"]'])
+    net = config.network
+    assert net.components_per_class == (1, 3, 1)
+    assert net.size_priors == ((0.8, 0.66), (4.0, 1.7), (1.76, 0.6))
+    assert default_postprocess(net).mean_widths == (0.66, 1.7, 0.6)
+    # a subset (refused before: one per class), and what is given is kept as given
+    assert load_train_config(
+        None, ['network.class_names=["vehicle", "bike"]']
+    ).network.components_per_class == (3, 1)
+    given = load_train_config(
+        None,
+        ['network.class_names=["pedestrian", "vehicle", "bike"]', "network.components_per_class=[2, 2, 2]"],
+    ).network
+    assert given.components_per_class == (2, 2, 2) and given.size_priors == net.size_priors
+
+
 @pytest.mark.parametrize(
     ("override", "message"),
     [
