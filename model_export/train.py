@@ -1159,7 +1159,9 @@ def _train(
         bar.close()
         if log is not None:
             log.close()
-            if not ended and not resume:
+            # a fresh run that did not end, or ended before a step (iterations 0: a config.toml and a
+            # metrics.csv of no rows read as a run that began, and --resume found no last.pt)
+            if (not ended or step == 0) and not resume:
                 before.discard_unstarted(log)
         del batches
     return TrainResult(model=model, step=step, out=out, last_losses=last_losses, stopped=stopped)

@@ -110,6 +110,9 @@ def _cmd_train(args: argparse.Namespace) -> int:
     if not context.is_main:
         return status
     losses = ", ".join(f"{k} {v:.4f}" for k, v in result.last_losses.items())
+    if result.step == 0 and not (result.out / "last.pt").exists():
+        print(f"no step to run (iterations 0): nothing written to {result.out}")
+        return status
     print(f"step {result.step}, run folder {result.out}" + (f"; last losses: {losses}" if losses else ""))
     if result.stopped is not None:
         why = "the time limit" if result.stopped == "time limit" else result.stopped

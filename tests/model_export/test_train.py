@@ -1035,6 +1035,15 @@ def test_a_run_whose_boxes_diverge_far_but_finite_stops_with_the_advice(tmp_path
 # ------------------------------------------------------------------------------------------ the CLI
 
 
+def test_a_run_of_no_step_leaves_no_run_behind(tmp_path, capsys):
+    """--iterations 0 left a config.toml and a metrics.csv of no rows (what reads as a run that began; its
+    --resume found no last.pt) and said "step 0, run folder ..."."""
+    out = tmp_path / "none"
+    assert main(["--out", str(out), "--iterations", "0", "--no-progress", *(f"--set={i}" for i in TINY)]) == 0
+    assert f"no step to run (iterations 0): nothing written to {out}" in capsys.readouterr().out
+    assert not out.exists()
+
+
 def test_cli_trains_and_reports(tmp_path, capsys):
     path = tmp_path / "c.toml"
     path.write_text("iterations = 5\n", encoding="utf-8")
