@@ -510,9 +510,15 @@ def load_settings(*, flags: Mapping[str, str] | None = None, **overrides: object
         problems = []
         for error in exc.errors(include_url=False, include_input=False):
             where = ".".join(str(part) for part in error["loc"])
-            if where in given and flags and where in flags:
-                name = f"{flags[where]} (the {where} setting)"
-            else:
-                name = _var(where) if where else "settings"
-            problems.append(f"{name}: {error['msg']}")
+            # pydantic's "Value error, " is how it marks a validator's own message: not the user's concern
+            message = error["msg"].removeprefix("Value error, ")
+            if not where:  # a check across settings: its message names them
+                problems.append(message)
+                continue
+            name = (
+                f"{flags[where]} (the {where} setting)"
+                if where in given and flags and where in flags
+                else _var(where)
+            )
+            problems.append(f"{name}: {message}")
         raise LaserNetError("invalid settings: " + "; ".join(problems)) from None
