@@ -162,10 +162,13 @@ def test_a_host_that_no_server_can_bind_is_refused_naming_the_variable(host: str
 
 
 def test_one_port_for_both_servers_is_refused_before_either_binds() -> None:
-    with pytest.raises(
-        LaserNetError, match=r"http_port \(LASERNET_HTTP_PORT\) and grpc_port .* are both 45123"
-    ):
+    with pytest.raises(LaserNetError) as refused:
         load_settings(http_port=45123, grpc_port=45123)
+    # one line in the service's words (it read "invalid settings: settings: Value error, ...")
+    assert str(refused.value) == (
+        "invalid settings: http_port (LASERNET_HTTP_PORT) and grpc_port (LASERNET_GRPC_PORT) are both 45123: "
+        "the REST and gRPC servers need a port each"
+    )
     assert load_settings(http_port=0, grpc_port=0).http_port == 0  # any free port, each its own
 
 
