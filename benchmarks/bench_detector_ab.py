@@ -196,7 +196,9 @@ def main(argv: list[str] | None = None) -> int:
         for around in surrounds
         for variant in variants
     ]
-    workers = {}
+    # by position, not by configuration: a configuration given twice (an A/A check of the noise) has its own
+    # worker (as keys, the second replaced the first, and both rows read one worker: a ratio of 1.000)
+    workers: list[subprocess.Popen[str]] = []
     for model, mode, flip, around, variant in configs:
         command = [
             sys.executable,
@@ -213,19 +215,17 @@ def main(argv: list[str] | None = None) -> int:
         if around:
             command.append("--worker-surround")
         command += [f"--worker-postprocess={item}" for item in variant]
-        workers[(model, mode, flip, around, variant)] = subprocess.Popen(
-            command, stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True
-        )
-    timings = {config: {s: [] for s in STAGES} for config in configs}
-    peak: dict[tuple[Path | None, str, bool, bool, tuple[str, ...]], float] = {}
-    work: dict[tuple[Path | None, str, bool, bool, tuple[str, ...]], dict] = {}
+        workers.append(subprocess.Popen(command, stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True))
+    timings: list[dict[str, list[float]]] = [{s: [] for s in STAGES} for _ in configs]
+    peak: list[float] = [0.0] * len(configs)
+    work: list[dict] = [{} for _ in configs]
     try:
-        for config, process in workers.items():
+        for config, process in enumerate(workers):
             work[config] = json.loads(process.stdout.readline() or "{}")  # type: ignore[union-attr]
             if work[config].get("ready") is not True:
                 raise SystemExit("a worker did not start (see its error above)")
         for _ in range(args.rounds):
-            for config, process in workers.items():  # one at a time: they never share the cores
+            for config, process in enumerate(workers):  # one at a time: they never share the cores
                 process.stdin.write(f"{args.repeats}\n")  # type: ignore[union-attr]
                 process.stdin.flush()  # type: ignore[union-attr]
                 answer = json.loads(process.stdout.readline())  # type: ignore[union-attr]
@@ -234,7 +234,7 @@ def main(argv: list[str] | None = None) -> int:
                         timings[config][stage].append(row[stage])
                 peak[config] = answer["peak_mib"]
     finally:
-        for process in workers.values():
+        for process in workers:
             process.stdin.close()  # type: ignore[union-attr]
             process.wait(timeout=60)
 
@@ -250,8 +250,7 @@ def main(argv: list[str] | None = None) -> int:
         + " | peak RSS MiB | foreground px per class | detections |"
     )
     print("|---|---|" + "---:|" * (len(STAGES) + 1) + "---|---:|")
-    for config in configs:
-        model, mode, flip, around, variant = config
+    for config, (model, mode, flip, around, variant) in enumerate(configs):
         cells = " | ".join(f"{statistics.median(timings[config][s]):.1f}" for s in STAGES)
         foreground = " / ".join(str(n) for n in work[config]["foreground"])
         name = f"{model or 'shipped'}" + (" [flip-averaged]" if flip else "")
@@ -262,13 +261,13 @@ def main(argv: list[str] | None = None) -> int:
             f"{work[config]['detections']} |"
         )
     if len(configs) == 2:
-        first, second = (statistics.median(timings[c]["total"]) for c in configs)
+        first, second = (statistics.median(timings[c]["total"]) for c in range(2))
         print(f"\ntotal, first / second: {first / second:.3f}")
     elif len(configs) > 2:
-        last = statistics.median(timings[configs[-1]]["total"])
+        last = statistics.median(timings[-1]["total"])
         print()
-        for k, config in enumerate(configs[:-1], 1):
-            ratio = statistics.median(timings[config]["total"]) / last
+        for k in range(1, len(configs)):
+            ratio = statistics.median(timings[k - 1]["total"]) / last
             print(f"total, configuration {k} / the last: {ratio:.3f}")
     return 0
 
