@@ -14,7 +14,7 @@ import os
 import platform
 import statistics
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -41,6 +41,25 @@ def median_ms(fn: Callable[[], object], repeats: int, *, warmup: int = 1) -> flo
         fn()
         times.append(time.perf_counter() - start)
     return 1e3 * statistics.median(times)
+
+
+def medians_taking_turns(
+    fns: Sequence[Callable[[], object]], repeats: int, *, warmup: int = 1
+) -> list[float]:
+    """Median wall time of each of ``fns`` in milliseconds over ``repeats`` runs, the functions taking
+    turns run by run (after ``warmup`` untimed runs of each), so that a VM's slow and fast minutes fall
+    on all of them and their ratios compare one moment; :func:`median_ms` of each in a row compared as
+    many moments as there were functions."""
+    for fn in fns:
+        for _ in range(warmup):
+            fn()
+    times: list[list[float]] = [[] for _ in fns]
+    for _ in range(repeats):
+        for k, fn in enumerate(fns):
+            start = time.perf_counter()
+            fn()
+            times[k].append(time.perf_counter() - start)
+    return [1e3 * statistics.median(t) for t in times]
 
 
 def pin_to_one_core() -> str:

@@ -4,7 +4,7 @@ MACs are counted by forward hooks on every Conv2d (output elements × in-channel
 and ConvTranspose2d (input elements × out-channels × kernel area); BN, ReLU, additions and the decoding
 are not counted (well under 1 % of the total). Forward times are medians of ``--repeats`` runs of one
 ``model(image)`` in eval mode under ``torch.inference_mode`` with ``--threads`` threads (default 2,
-this machine's cores), all three modes in one run, side by side:
+this machine's cores), all three modes in one run, taking turns run by run (after 2 warm-up runs each):
 
 - fp32 eager (NCHW);
 - fp32 channels_last (model and input in NHWC memory format);
@@ -25,7 +25,7 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from _harness import count, cpu_name, median_ms
+from _harness import count, cpu_name, medians_taking_turns
 
 
 def count_macs(model, image) -> int:  # torch is imported lazily, hence no annotations
@@ -103,7 +103,10 @@ def main(argv: list[str] | None = None) -> int:
         ("fp32 channels_last", lambda: run(last_model, last_image, False)),
         ("bf16 autocast + channels_last", lambda: run(last_model, last_image, True)),
     ]
-    times = [(name, median_ms(fn, args.repeats, warmup=2)) for name, fn in modes]
+    # the modes taking turns run by run: one after the other, their ratios compared three moments of a
+    # noisy VM
+    medians = medians_taking_turns([fn for _, fn in modes], args.repeats, warmup=2)
+    times = [(name, ms) for (name, _), ms in zip(modes, medians, strict=True)]
 
     print(f"# LaserNet network forward — {datetime.datetime.now(datetime.UTC):%Y-%m-%d %H:%M} UTC")
     print()
