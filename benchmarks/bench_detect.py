@@ -97,6 +97,10 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     if args.quick:
         args.repeats, args.calibration = 3, 2
+    # before anything is timed: the int8 model's FileNotFoundError came after ~19 s of timing
+    for flag, model in (("--model", args.model), ("--int8-model", args.int8_model)):
+        if model is not None and not model.is_file():
+            parser.error(f"{flag} {model} is not a file")
     if not args.sweep.is_file():
         print(f"no sweep at {args.sweep}: pass --sweep FILE.bin", file=sys.stderr)
         return 2

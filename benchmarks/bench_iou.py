@@ -68,11 +68,13 @@ def _shapely_vectorised(a: np.ndarray, b: np.ndarray) -> np.ndarray:
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--repeats", type=count, default=5, help="timed runs per cell (median reported)")
-    parser.add_argument("--scene-n", type=int, default=300, help="boxes per side in the scene case")
-    parser.add_argument("--dense-n", type=int, default=150, help="boxes per side in the dense case")
+    parser.add_argument("--scene-n", type=count, default=300, help="boxes per side in the scene case")
+    parser.add_argument("--dense-n", type=count, default=150, help="boxes per side in the dense case")
     parser.add_argument("--large-n", type=int, default=2000, help="boxes per side, ours only (0 skips)")
     parser.add_argument("--quick", action="store_true", help="small sizes and 2 repeats (smoke test)")
     args = parser.parse_args(argv)
+    if args.large_n < 0:  # numpy's "negative dimensions" after the other cells were timed
+        parser.error(f"--large-n must be ≥ 0 (0 skips it), got {args.large_n}")
     if args.quick:
         args.repeats, args.scene_n, args.dense_n, args.large_n = 2, 60, 30, 200
     pinned = pin_to_one_core()

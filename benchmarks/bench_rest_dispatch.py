@@ -122,6 +122,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--requests", type=count, default=2000, help="requests per route and round")
     parser.add_argument("--rounds", type=count, default=5, help="rounds, the routes taking turns")
     args = parser.parse_args(argv)
+    if args.requests * args.rounds < 2:  # the p90 needs two values (statistics.quantiles raised)
+        parser.error("--requests × --rounds must be at least 2 (the p90 needs two)")
     times = asyncio.run(measure(args.requests, args.rounds))
     now = datetime.datetime.now(datetime.UTC).strftime("%Y-%m-%d %H:%M UTC")
     print(f"### REST dispatch to a 415 answer, in process — {platform.node()}, {now}\n")

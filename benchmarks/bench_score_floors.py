@@ -55,7 +55,10 @@ def measure(server: Server, data: bytes, floors: dict[str, float], requests: int
         def grpc_call(asked: dict[str, float]) -> tuple[float, float, int, int]:
             request = detector_pb2.DetectRequest(frame_id="bench", points=data, min_scores=asked)
             t = time.perf_counter()
-            answer = stub.Detect(request, timeout=60)
+            try:
+                answer = stub.Detect(request, timeout=60)
+            except grpc.RpcError as exc:  # as REST's refusal below: one line (a floor for no class, say)
+                raise SystemExit(f"gRPC answered {exc.code().name}: {exc.details()}") from None
             rtt = 1e3 * (time.perf_counter() - t)
             return rtt, answer.timings.total_ms, answer.ByteSize(), len(answer.detections)
 

@@ -373,6 +373,8 @@ def main(argv: list[str] | None = None) -> int:
         parser.error(f"{args.model} is not a file (pass --model)")
     if args.minutes <= 0 or args.streams < 0 or args.rate_hz <= 0 or args.rest_interval_s <= 0:
         parser.error("--minutes, --rate-hz and --rest-interval-s must be > 0, --streams >= 0")
+    if args.json is not None and not args.json.parent.is_dir():  # found after the whole soak, as a traceback
+        parser.error(f"--json {args.json}: the folder {args.json.parent} does not exist")
 
     result = soak(
         model=args.model,

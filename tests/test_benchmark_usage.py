@@ -44,11 +44,28 @@ def _refused(result: subprocess.CompletedProcess[str], *words: str) -> None:
         ("bench_detector_ab.py", "--rounds", "0"),
         ("bench_inference_ablation.py", "--model", str(MODELS / "lasernet.onnx"), "--frames", "0"),
         ("false_positives.py", "--model", str(MODELS / "lasernet.onnx"), "--frames", "-1"),
+        ("bench_iou.py", "--scene-n", "0"),  # numpy's "zero-size array" once the other cells were timed
     ],
     ids=lambda args: f"{args[0]} {args[-2] if args[-1] == '--quick' else args[-1]}",
 )
 def test_a_count_below_one_is_a_usage_error(args: tuple[str, ...]) -> None:
     _refused(_run(*args), "must be ≥ 1")
+
+
+@pytest.mark.parametrize(
+    ("args", "words"),
+    [
+        # tracebacks once the work was done: after the whole soak, after ~19 s of timing, in the p90
+        (("bench_soak.py", "--json", "/nonexistent-folder/out.json"), ("--json", "does not exist")),
+        (("bench_detect.py", "--int8-model", "/nonexistent.onnx"), ("--int8-model", "is not a file")),
+        (("bench_detect.py", "--model", "/nonexistent.onnx"), ("--model", "is not a file")),
+        (("bench_rest_dispatch.py", "--requests", "1", "--rounds", "1"), ("at least 2",)),
+        (("bench_iou.py", "--large-n", "-3"), ("--large-n must be ≥ 0",)),
+    ],
+    ids=lambda value: " ".join(value[:2]) if isinstance(value, tuple) and value[0].endswith(".py") else "",
+)
+def test_what_a_benchmark_would_fail_on_at_its_end_is_refused_at_its_start(args, words) -> None:
+    _refused(_run(*args), *words)
 
 
 def test_a_model_or_bounds_that_are_not_there_are_usage_errors(tmp_path: Path) -> None:
