@@ -340,12 +340,7 @@ def request_from_sweep(
         raise ValueError(
             f"timestamp_ns must be whole nanoseconds within int64 (the proto's field): {timestamp_ns!r}"
         )
-    if not math.isfinite(intensity_scale) or intensity_scale <= 0:
-        raise ValueError(f"intensity_scale must be a finite number > 0, got {intensity_scale}")
-    with np.errstate(over="ignore"):  # the proto's float: 1e-46 became 0, "not set", so 1
-        carried = float(np.float32(intensity_scale))
-    if carried == 0.0 or not math.isfinite(carried):
-        raise ValueError(f"intensity_scale {intensity_scale} is beyond what DetectRequest's float carries")
+    _check_scale(intensity_scale)
     if isinstance(sweep, Sweep):
         if intensity_scale != 1.0:
             raise ValueError(
@@ -387,6 +382,17 @@ def request_from_sweep(
         ring_method=None if ring_method is None else _RING_METHODS[ring_method],
         min_scores=floors,
     )
+
+
+def _check_scale(intensity_scale: float) -> None:
+    """ValueError for an ``intensity_scale`` a DetectRequest cannot carry (not a finite number > 0, or one
+    its float32 makes 0 or infinite)."""
+    if not math.isfinite(intensity_scale) or intensity_scale <= 0:
+        raise ValueError(f"intensity_scale must be a finite number > 0, got {intensity_scale}")
+    with np.errstate(over="ignore"):  # the proto's float: 1e-46 became 0, "not set", so 1
+        carried = float(np.float32(intensity_scale))
+    if carried == 0.0 or not math.isfinite(carried):
+        raise ValueError(f"intensity_scale {intensity_scale} is beyond what DetectRequest's float carries")
 
 
 def _check_options(ring_method: str | None, min_scores: Mapping[str, float] | None) -> dict[str, float]:
@@ -1064,22 +1070,25 @@ def stream_sweeps(
     min_scores: Mapping[str, float] | None = None,
     stop: threading.Event | None = None,
     max_pending: int = MAX_PENDING,
+    fields: Sequence[str] | None = None,
+    intensity_scale: float = 1.0,
 ) -> Iterator[StreamResult]:
     """Send sweeps over one ``StreamDetect`` stream at the sensor's rate; yield the answers in order.
 
-    frames: ``(frame_id, timestamp_ns, sweep)`` tuples (sweep as for :func:`request_from_sweep`),
-    pulled lazily: a generator reading files or a sensor works. rate_hz: sends per second; frame k goes
-    out at ``start + k / rate_hz`` on the monotonic clock (no drift from sleeping in between); a frame
-    whose time has passed (the server's flow control held the stream back) goes out at once. None sends
-    as fast as the stream accepts. min_scores: per-class score floors sent with every frame
-    (:func:`request_from_sweep`). stop: once set, no further frame is taken from ``frames`` (one already
-    taken is sent at once), the frames sent are answered, and the stream ends normally (a graceful stop,
-    e.g. on Ctrl-C). It is seen between frames: a sender blocked inside ``frames`` (a sensor with no sweep
-    yet) keeps the stream open until that frame comes, which is then sent as one taken. max_pending: at
-    most this many frames are sent and not yet yielded (their sweeps kept for a resend); beyond it the
-    sender waits for the caller, so a caller slower than ``rate_hz`` holds the stream back (its frames go
-    out late) instead of every sweep of a drive in memory. It bounds what the server may hold of the
-    stream too: set it above the server's ``stream_queue_size`` + 2.
+    frames: ``(frame_id, timestamp_ns, sweep)`` tuples (sweep as for :func:`request_from_sweep`), pulled
+    lazily: a generator reading files or a sensor works. rate_hz: sends per second; frame k goes out at
+    ``start + k / rate_hz`` on the monotonic clock (no drift from sleeping in between); a frame whose time has
+    passed (the server's flow control held the stream back) goes out at once. None sends as fast as the stream
+    accepts. min_scores, fields, intensity_scale: sent with every frame, as :func:`request_from_sweep` (and
+    :meth:`DetectorClient.detect`) take them: a raw array's or bytes' column layout, and its intensities'
+    scale (255 for a 0-255 sensor). stop: once set, no further frame is taken from ``frames`` (one already
+    taken is sent at once), the frames sent are answered, and the stream ends normally (a graceful stop, e.g.
+    on Ctrl-C). It is seen between frames: a sender blocked inside ``frames`` (a sensor with no sweep yet)
+    keeps the stream open until that frame comes, which is then sent as one taken. max_pending: at most this
+    many frames are sent and not yet yielded (their sweeps kept for a resend); beyond it the sender waits for
+    the caller, so a caller slower than ``rate_hz`` holds the stream back (its frames go out late) instead of
+    every sweep of a drive in memory. It bounds what the server may hold of the stream too: set it above the
+    server's ``stream_queue_size`` + 2.
 
     Leaving the loop early (a ``break``, an exception in it, the generator closed) cancels the stream:
     what was sent and not yielded is not reported, and a frame the sender is taking from ``frames`` at
@@ -1109,6 +1118,8 @@ def stream_sweeps(
     if isinstance(max_pending, bool) or not isinstance(max_pending, int) or max_pending < 1:
         raise ValueError(f"max_pending must be an integer ≥ 1, got {max_pending!r}")
     _check_options(ring_method, min_scores)  # here, not as every frame's "not sent"
+    _check_scale(intensity_scale)
+    layout = None if fields is None else validate_fields(fields)
     period = None if rate_hz is None else 1.0 / rate_hz
     source = iter(frames)
     cond = threading.Condition()
@@ -1168,7 +1179,13 @@ def stream_sweeps(
                 try:
                     entry: Any = (
                         request_from_sweep(
-                            sweep, frame_id, timestamp_ns, ring_method=ring_method, min_scores=min_scores
+                            sweep,
+                            frame_id,
+                            timestamp_ns,
+                            fields=layout,
+                            intensity_scale=intensity_scale,
+                            ring_method=ring_method,
+                            min_scores=min_scores,
                         ),
                         item,
                     )

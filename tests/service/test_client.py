@@ -270,6 +270,29 @@ def test_bad_request_options_are_refused_before_a_stream_opens(
     ) == {"vehicle": 0.5}
 
 
+def test_stream_sweeps_takes_the_per_request_options_detect_takes(
+    client: DetectorClient, simulated_sweep: Sweep
+) -> None:
+    """A 0-255 sensor's raw rows, and rows with the ring first: detect() took intensity_scale and fields,
+    the streaming helper did not (every frame refused, pointed at an option it lacked)."""
+    ring = np.zeros(simulated_sweep.num_points, np.float32)  # not its lasers: auto leaves it for the order
+    raw = np.column_stack([simulated_sweep.points, ring]).astype(np.float32)
+    scaled = raw * np.float32([1, 1, 1, 255, 1])
+    ring_first = np.ascontiguousarray(raw[:, [4, 0, 1, 2, 3]])
+    fields = ("ring", "x", "y", "z", "intensity")
+    expected = response_to_dict(client.detect(raw))["detections"]
+    for sweep, options in ((scaled, {"intensity_scale": 255}), (ring_first, {"fields": fields})):
+        assert response_to_dict(client.detect(sweep, **options))["detections"] == expected
+        (result,) = stream_sweeps(client, [("a", 0, sweep)], rate_hz=None, **options)
+        assert result.status == "OK" and response_to_dict(result.response)["detections"] == expected
+    for options, error in (
+        ({"intensity_scale": 0}, "intensity_scale must be"),
+        ({"fields": ("x", "y")}, "z"),
+    ):
+        with pytest.raises((ValueError, LaserNetError), match=error):
+            next(stream_sweeps(client, [("a", 0, raw)], **options))
+
+
 def test_client_errors_pickle_and_copy_whole() -> None:
     """A client in a process pool's worker raised errors the pool could not unpickle (their __init__
     takes more than the message): the pool died "terminated abruptly" instead of raising them."""
