@@ -337,6 +337,9 @@ class Detector:
         return {
             "name": m.model_name,
             "version": m.model_version,
+            # here, not only in gRPC's ModelInfo: a REST answer's model lacked it, and code written
+            # against response_to_dict's dicts met a KeyError there
+            "classes": list(m.class_names),
             "score": self.postprocess_config.score_formula,
             "flip_average": self.settings.flip_average,
             "surround": self.settings.surround,

@@ -666,6 +666,9 @@ class DetectionEngine:
             "surround": d.settings.surround,
             "view": d.view,  # where it finds objects: "front", or "full" (all around)
             "postprocess": _postprocess_info(d.postprocess_config),
+            # the operator's overrides as given (GetModel's model carries them too; "postprocess" is what
+            # they leave in effect)
+            "postprocess_overrides": list(d.settings.postprocess_overrides),
             "heading_period_rad": m.heading_periods,
             # What a client must stay within (gRPC's GetModel answers them too): the published limits, as
             # lasernet_limit{name} exposes them, and what a stream does beyond its queue.

@@ -624,7 +624,7 @@ class _DetectorServicer(pb_grpc.DetectorServicer):
 
     def _model_info(self, score_floors: Mapping[str, float]) -> pb.ModelInfo:
         d = self._engine.detector
-        return pb.ModelInfo(classes=list(d.metadata.class_names), **d.answer_model(score_floors))
+        return pb.ModelInfo(**d.answer_model(score_floors))
 
     def _check(self, request: pb.DetectRequest | _MalformedRequest) -> pb.DetectRequest:
         """What can be checked of a request without decoding a point (its fields, and the length of
@@ -810,10 +810,7 @@ class _DetectorServicer(pb_grpc.DetectorServicer):
         m = detector.metadata
         s = self._settings
         return pb.GetModelResponse(
-            model=pb.ModelInfo(
-                classes=list(m.class_names),
-                **detector.answer_model(detector.postprocess_config.score_floors),
-            ),
+            model=pb.ModelInfo(**detector.answer_model(detector.postprocess_config.score_floors)),
             components_per_class=list(m.components_per_class),
             image_height=m.height,
             image_width=m.width,

@@ -197,6 +197,11 @@ class ModelOut(BaseModel):
 
     name: str = Field(description="the model's name (from the .onnx metadata)")
     version: str = Field(description="the model's version")
+    classes: list[str] = Field(
+        default_factory=list,
+        description="the model's classes, in the order of its outputs (each detection's label is one); "
+        "absent from a server older than this field",
+    )
     score: str = Field(
         default="alpha / (2 sigma)",
         description="what each detection's score is: \"alpha / (2 sigma)\" (the paper's likelihood), "
@@ -387,6 +392,11 @@ class ModelMetadataOut(BaseModel):
     surround: bool = Field(description="the server detects all around (as the detect answer's model)")
     view: str = Field(description="where it finds objects: front (the front 90°) or full (all around)")
     postprocess: PostprocessOut
+    postprocess_overrides: list[str] = Field(
+        default_factory=list,
+        description="the operator's post-processing overrides as given (LASERNET_POSTPROCESS, serve "
+        "--postprocess), as the detect answer's model carries them; postprocess is what they leave in effect",
+    )
     heading_period_rad: dict[str, float] = Field(
         description="per class, the period (radians) modulo which the model knows a box's heading"
     )

@@ -150,6 +150,7 @@ def test_a_kitti_sweep_gives_the_library_detections_in_all_three_encodings(
         assert answer["model"] == {
             "name": detector.metadata.model_name,
             "version": detector.metadata.model_version,
+            "classes": list(detector.metadata.class_names),  # as gRPC's ModelInfo carries them
             "score": "alpha / (2 sigma)",  # the tiny model keeps the paper's score
             "flip_average": False,
             "surround": False,
@@ -1306,6 +1307,12 @@ def test_score_floors_of_the_server_and_of_the_request_answer_only_what_reaches_
     with running_server(create_app(engine=make_engine(floored))) as url:
         answer = post(url, body).json()
         assert answer["model"]["min_scores"] == in_effect
+        # the overrides as given, in the answer and in the model's document (gRPC's GetModel had them,
+        # REST's document did not)
+        document = httpx.get(f"{url}/v2/models/lasernet").json()
+        assert (
+            answer["model"]["postprocess_overrides"] == document["postprocess_overrides"] == list(overrides)
+        )
         assert_kept(answer, kept)
         lower = ",".join(f"{c}:0" for c in floors)  # cannot lower the server's floors
         assert_kept(post(url, body, params={"min_scores": lower}).json(), kept)
