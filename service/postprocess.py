@@ -51,6 +51,7 @@ import dataclasses
 import json
 import math
 import numbers
+import re
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 
@@ -432,6 +433,12 @@ def _check_score_floor(name: str, value: object) -> None:
         raise ValueError(f"the floor of {name!r} must be a finite score ≥ 0 (1/m), got {value!r}")
 
 
+# inf and nan too: refused by the floor's own check, which says why
+_DECIMAL = re.compile(
+    r"[+-]?(?:(?:[0-9]+(?:\.[0-9]*)?|\.[0-9]+)(?:e[+-]?[0-9]+)?|inf(?:inity)?|nan)", re.IGNORECASE
+)
+
+
 def parse_score_floors(text: str) -> dict[str, float]:
     """Per-class score floors written ``"vehicle:0.4,pedestrian:1"`` (a query-string value, a CLI
     argument) → ``{"vehicle": 0.4, "pedestrian": 1.0}``. Whitespace around the parts is ignored; an empty
@@ -451,10 +458,11 @@ def parse_score_floors(text: str) -> dict[str, float]:
             raise ValueError(f"{item.strip()!r} is not CLASS:SCORE (e.g. 'vehicle:0.4,pedestrian:1')")
         if name in floors:
             raise ValueError(f"{name!r} has two floors")
-        try:
-            floors[name] = float(value)
-        except ValueError:
+        # a decimal number as written in a query or a flag: float() also reads "0_5" as 5 and
+        # Arabic-Indic digits, which no one means as a floor
+        if not _DECIMAL.fullmatch(value.strip()):
             raise ValueError(f"{item.strip()!r}: {value.strip()!r} is not a number") from None
+        floors[name] = float(value)
         _check_score_floor(name, floors[name])
     return floors
 

@@ -966,6 +966,9 @@ def test_score_floors_parse_from_text() -> None:
         ("bike:1,bike:2", "'bike' has two floors"),
         ("bike:-1", "the floor of 'bike' must be a finite score ≥ 0 (1/m), got -1.0"),
         ("bike:inf", "the floor of 'bike' must be a finite score ≥ 0 (1/m), got inf"),
+        # float() reads these as 5 and 1: a REST query's ?min_scores=vehicle:0_5 became a floor of 5
+        ("vehicle:0_5", "'vehicle:0_5': '0_5' is not a number"),
+        ("vehicle:\u0661", "is not a number"),
     ):
         with pytest.raises(ValueError, match=re.escape(words)):
             parse_score_floors(text)
