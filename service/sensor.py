@@ -31,7 +31,7 @@ from typing import Any
 import numpy as np
 
 from service.errors import SensorModelError, quoted
-from service.files import input_file_problem
+from service.files import input_file_problem, replacing
 
 SENSOR_FORMAT = "lasernet-sensor-model"
 SENSOR_FORMAT_VERSION = 1
@@ -330,8 +330,16 @@ class SensorModel:
         }
 
     def to_json(self) -> str:
-        """The model as JSON text (floats written exactly: a round trip gives identical arrays)."""
-        return json.dumps(self.to_dict(), indent=1, allow_nan=False, ensure_ascii=False) + "\n"
+        """The model as JSON text (floats written exactly: a round trip gives identical arrays); non-ASCII
+        characters as they are, but a lone surrogate (a Linux file name's byte that is no UTF-8, recorded
+        in the calibration's command and frames) escaped, as UTF-8 cannot carry it."""
+        data = self.to_dict()
+        text = json.dumps(data, indent=1, allow_nan=False, ensure_ascii=False) + "\n"
+        try:
+            text.encode("utf-8")
+        except UnicodeEncodeError:
+            text = json.dumps(data, indent=1, allow_nan=False, ensure_ascii=True) + "\n"
+        return text
 
     @classmethod
     def from_dict(cls, data: object) -> SensorModel:
@@ -388,7 +396,11 @@ class SensorModel:
         return cls.from_dict(data)
 
     def save(self, path: str | os.PathLike[str]) -> None:
-        Path(path).write_text(self.to_json(), encoding="utf-8")
+        """Write :meth:`to_json` to ``path``, whole or not at all (the file it replaces stays as it was
+        when the write fails: a failed save emptied it)."""
+        data = self.to_json().encode("utf-8")
+        with replacing(path) as temporary:
+            temporary.write_bytes(data)
 
 
 def load_sensor_model(path: str | os.PathLike[str]) -> SensorModel:

@@ -77,6 +77,23 @@ def test_save_and_load(rng: np.random.Generator, tmp_path: Path) -> None:
     assert_same_model(load_sensor_model(path), model)
 
 
+def test_a_model_recording_a_file_name_that_is_no_utf8_saves_and_loads_back(
+    rng: np.random.Generator, tmp_path: Path
+) -> None:
+    """A Linux file name's Latin-1 byte reaches argv as a lone surrogate, and calibrate-sensor records it:
+    the save was a UnicodeEncodeError traceback, and it emptied the file it was replacing."""
+    import dataclasses
+
+    model = random_sensor(rng)
+    path = tmp_path / "sensor.json"
+    model.save(path)
+    odd = dataclasses.replace(model, provenance="calibrated from /data/caf\udce9.bin; 0.5°")
+    odd.save(path)
+    assert load_sensor_model(path).provenance == odd.provenance
+    # written as it is where UTF-8 carries it
+    assert '"0.5°"' in dataclasses.replace(model, provenance="0.5°").to_json()
+
+
 def test_arrays_are_read_only_copies(rng: np.random.Generator) -> None:
     elevation = np.radians(np.linspace(2, -24, 8))
     model = SensorModel("s", elevation, np.zeros(8), 1.7)
