@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import importlib.resources
 import logging
+import numbers
 import os
 import threading
 import time
@@ -168,6 +169,14 @@ class DetectorSettings:
     surround: bool = False
 
     def __post_init__(self) -> None:
+        for name in ("use_cuda", "warmup", "spin_wait", "flip_average", "surround"):
+            # "false" from a config file or the environment is truthy: it turned flip averaging on (twice the
+            # network's cost) and the answers reported the string
+            if not isinstance(getattr(self, name), (bool, np.bool_)):
+                raise ValueError(f"{name} must be true or false, got {getattr(self, name)!r}")
+            object.__setattr__(self, name, bool(getattr(self, name)))
+        if self.postprocess_overrides is None:
+            object.__setattr__(self, "postprocess_overrides", ())
         if isinstance(self.postprocess_overrides, str):  # a str is a sequence too: of one-letter "items"
             raise ValueError(
                 f"postprocess_overrides is a sequence of NAME=VALUE strings, got the string "
@@ -176,8 +185,8 @@ class DetectorSettings:
         object.__setattr__(self, "postprocess_overrides", tuple(self.postprocess_overrides))
         timeout = self.warmup_timeout_s
         if (
-            isinstance(timeout, bool)
-            or not isinstance(timeout, (int, float))
+            isinstance(timeout, (bool, np.bool_))
+            or not isinstance(timeout, numbers.Real)
             or not 0 < timeout <= MAX_WARMUP_TIMEOUT_S
         ):
             raise ValueError(
@@ -189,9 +198,16 @@ class DetectorSettings:
             # intra_op_threads None: onnxruntime's choice (one a core); inter_op_threads has no such default
             if (value is None and name == "inter_op_threads") or (
                 value is not None
-                and (isinstance(value, bool) or not isinstance(value, int) or not 1 <= value <= MAX_THREADS)
+                and (
+                    isinstance(value, (bool, np.bool_))
+                    or not isinstance(value, numbers.Integral)
+                    or not 1 <= value <= MAX_THREADS
+                )
             ):
                 raise ValueError(f"{name} must be an integer in [1, {MAX_THREADS}], got {value!r}")
+            if value is not None:  # numpy's integers too (a count from an array), as int
+                object.__setattr__(self, name, int(value))
+        object.__setattr__(self, "warmup_timeout_s", float(timeout))
 
 
 class Detector:

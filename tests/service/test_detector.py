@@ -269,6 +269,21 @@ def test_settings_defaults_and_validation(model_path: Path) -> None:
         ):
             DetectorSettings(warmup_timeout_s=timeout)
     assert DetectorSettings(warmup_timeout_s=86_400).warmup_timeout_s == 86_400
+    # "false" from a config file is truthy: it ran flip averaging (twice the network) and reported "false"
+    for name in ("flip_average", "surround", "warmup", "spin_wait", "use_cuda"):
+        with pytest.raises(ValueError, match=f"{name} must be true or false, got 'false'"):
+            DetectorSettings(**{name: "false"})
+    # numpy's numbers, as elsewhere in the library, and None overrides as none
+    numpy_made = DetectorSettings(
+        intra_op_threads=np.int64(2), warmup_timeout_s=np.float32(5), flip_average=np.bool_(True),
+        postprocess_overrides=None,  # type: ignore[arg-type]
+    )  # fmt: skip
+    assert (numpy_made.intra_op_threads, numpy_made.warmup_timeout_s, numpy_made.postprocess_overrides) == (
+        2,
+        5.0,
+        (),
+    )
+    assert type(numpy_made.intra_op_threads) is int and numpy_made.flip_average is True
     # CUDA is asked for but absent here: the CPU provider carries on.
     assert "CPUExecutionProvider" in Detector(model_path, settings=DetectorSettings(use_cuda=True)).providers
 
