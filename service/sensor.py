@@ -159,8 +159,14 @@ class CalibrationRecord:
 
     def __post_init__(self) -> None:
         rms = _float_vector(self.residual_rms, "calibration.residual_rms")
-        inliers = _float_vector(self.inlier_fraction, "calibration.inlier_fraction", rms.shape[0])
-        counts = _float_vector(self.num_points, "calibration.num_points", rms.shape[0])
+        inliers = _float_vector(self.inlier_fraction, "calibration.inlier_fraction")
+        counts = _float_vector(self.num_points, "calibration.num_points")
+        lengths = (rms.shape[0], inliers.shape[0], counts.shape[0])
+        if len(set(lengths)) > 1:  # all three named: the first one's length was taken as right
+            raise SensorModelError(
+                "calibration.residual_rms, inlier_fraction and num_points have {}, {} and {} values: one "
+                "per laser each".format(*lengths)
+            )
         if (counts < 0).any() or (counts != np.floor(counts)).any() or (counts > _MAX_COUNT).any():
             raise SensorModelError("calibration.num_points must be integers in [0, 2^62]")
         object.__setattr__(self, "residual_rms", rms)
@@ -372,6 +378,9 @@ class SensorModel:
             if data.get("calibration") is None
             else CalibrationRecord.from_dict(data["calibration"]),
         )
+        given = data.get("num_lasers")
+        if "num_lasers" in data and (isinstance(given, bool) or not isinstance(given, int)):
+            raise SensorModelError(f"num_lasers must be an integer, got {quoted(given)}")
         if "num_lasers" in data and data["num_lasers"] != model.num_lasers:
             raise SensorModelError(
                 f"num_lasers is {data['num_lasers']!r} but elevation lists {model.num_lasers} lasers"

@@ -94,6 +94,26 @@ def test_a_model_recording_a_file_name_that_is_no_utf8_saves_and_loads_back(
     assert '"0.5°"' in dataclasses.replace(model, provenance="0.5°").to_json()
 
 
+def test_a_calibration_list_of_the_wrong_length_is_the_one_named(rng: np.random.Generator) -> None:
+    """residual_rms cut to 3 values was reported as "calibration.inlier_fraction has 64 values, expected 3";
+    num_lasers "64" as "num_lasers is '64' but elevation lists 64 lasers"."""
+    import json
+
+    data = json.loads(random_sensor(rng, calibrated=True).to_json())
+    lasers = data["num_lasers"]
+    short = {
+        **data,
+        "calibration": {**data["calibration"], "residual_rms": data["calibration"]["residual_rms"][:3]},
+    }
+    with pytest.raises(
+        SensorModelError,
+        match=rf"residual_rms, inlier_fraction and num_points have 3, {lasers} and {lasers} values",
+    ):
+        SensorModel.from_dict(short)
+    with pytest.raises(SensorModelError, match=r"num_lasers must be an integer, got '64'"):
+        SensorModel.from_dict({**data, "num_lasers": "64"})
+
+
 def test_arrays_are_read_only_copies(rng: np.random.Generator) -> None:
     elevation = np.radians(np.linspace(2, -24, 8))
     model = SensorModel("s", elevation, np.zeros(8), 1.7)
