@@ -62,7 +62,12 @@ def _var(name: str) -> str:
 class ServiceSettings(BaseSettings):
     """Everything ``lasernet serve`` can be told (environment variable = ``LASERNET_`` + upper-case name)."""
 
-    model_config = SettingsConfigDict(env_prefix=ENV_PREFIX, frozen=True, extra="ignore")
+    # env_ignore_empty: a variable set to nothing (LASERNET_MAX_IN_FLIGHT=, a manifest's value left out) is
+    # unset, as the optional paths and counts below always took it; it was "unable to parse string as an
+    # integer" for the others
+    model_config = SettingsConfigDict(
+        env_prefix=ENV_PREFIX, frozen=True, extra="ignore", env_ignore_empty=True
+    )
 
     # --- the model
     model: Path | None = Field(
@@ -317,8 +322,8 @@ class ServiceSettings(BaseSettings):
     )
     @classmethod
     def _blank_is_unset(cls, value: object) -> object:
-        # LASERNET_MODEL= (a variable set to nothing) means unset, as for every other setting; as a path
-        # it would be "." (the working directory).
+        # LASERNET_MODEL=" " (a variable set to blanks) means unset, as one set to nothing does for every
+        # setting (env_ignore_empty); as a path it would be " " or "." (the working directory).
         return None if isinstance(value, str) and not value.strip() else value
 
     @field_validator(

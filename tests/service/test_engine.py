@@ -105,6 +105,17 @@ def test_api_key_settings_that_hold_no_key_fail_closed(tmp_path, monkeypatch):
     assert load_settings(api_keys="k1", api_keys_file=None).accepted_keys() == ("k1",)
 
 
+def test_a_variable_set_to_nothing_is_unset_for_every_setting(monkeypatch) -> None:
+    """A manifest's value left out (LASERNET_MAX_IN_FLIGHT=): the default, as the optional paths and counts
+    always took it; it was "unable to parse string as an integer" for the others."""
+    defaults = ServiceSettings()
+    for name in ("max_in_flight", "http_port", "request_timeout_s", "log_level", "stream_policy", "model"):
+        monkeypatch.setenv(f"LASERNET_{name.upper()}", "")
+    settings = load_settings()
+    for name in ("max_in_flight", "http_port", "request_timeout_s", "log_level", "stream_policy", "model"):
+        assert getattr(settings, name) == getattr(defaults, name), name
+
+
 def test_time_and_size_settings_beyond_what_the_servers_take_are_refused() -> None:
     """inf seconds overflowed uvicorn's grace and 2³¹ bytes gRPC's C ints, each a traceback after start."""
     for name, value in (
