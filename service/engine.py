@@ -739,8 +739,8 @@ def _check_json_counts(data: bytes, max_points: int) -> None:
             f"the JSON body holds {commas} commas, more than max_points={max_points} rows of at most 5 "
             "numbers need"
         )
-    # Keys are not bounded by the commas (a comma a key fits within 5 a row): a body of a million short
-    # unknown keys passed the counts above and took 40× its size in the dict before they were refused.
+    # Keys are not bounded by the commas (a comma a key fits within 5 a row): 1.5 million short unknown
+    # keys passed the counts above and took 16× their body's size in the dict before they were refused.
     keys = data.count(b":")
     if keys > 3 + MAX_FRAME_ID:
         raise InvalidSweepError(

@@ -197,9 +197,8 @@ def read_stats_csv(path: str | os.PathLike[str]) -> ObjectStats:
                 by_frame.setdefault(row["frame"], []).append(len(kinds))
                 kinds.append(row["cls"])
                 short = [k for k in ("l", "w", "h", "x", "y", "yaw") if row.get(k) is None]
-                if (
-                    short
-                ):  # a row cut off (an interrupted copy): DictReader fills None, float(None) a TypeError
+                # a row cut off (an interrupted copy): DictReader fills in None, float(None) a TypeError
+                if short:
                     raise ValueError(f"the row has no {', '.join(short)} (fewer fields than the header)")
                 row_values = [float(row[k]) for k in ("l", "w", "h", "x", "y", "yaw")]
                 if not all(map(math.isfinite, row_values)):  # float() takes "nan" and "inf"
