@@ -23,7 +23,6 @@ the sensor's own frame for the range image to be right.
 
 from __future__ import annotations
 
-import io
 import itertools
 import os
 import re
@@ -378,47 +377,63 @@ def _binary_columns(header: PcdHeader, body: memoryview) -> np.ndarray:
 def _ascii_columns(header: PcdHeader, body: memoryview) -> np.ndarray:
     """float64[N, 4 or 5] of the used fields."""
     try:
-        text = bytes(body).decode("ascii")
+        text = str(body, "ascii")  # from the buffer, without a copy of its bytes first
     except UnicodeDecodeError as exc:
         raise InvalidSweepError(
             f"PCD DATA ascii has a non-ASCII byte at data offset {exc.start}; is the DATA line right?"
         ) from None
-    # Line by line, keeping the first POINTS non-empty lines and only counting the rest: a list of every
-    # line first held about 175 bytes per blank line (8 M of them in 7 MiB took 1.3 GiB).
-    rows: list[list[str]] = []
-    extra = 0
-    for line in io.StringIO(text, newline="\n"):  # lines end at \n only, as PCD writes them
-        tokens = line.split()
-        if not tokens:
-            continue
-        if len(rows) < header.points:
-            rows.append(tokens)
-        else:
-            extra += 1
-    if len(rows) + extra != header.points:
+    # Python's float() reads "1_2.5" as 12.5, which no PCD writer means (PCL's reader stops at the "_")
+    underscore = text.find("_")
+    if underscore >= 0:
         raise InvalidSweepError(
-            f"PCD header says POINTS {header.points} but DATA ascii has {len(rows) + extra} non-empty lines"
+            f"PCD DATA ascii has '_' at data offset {underscore}: not part of a number (1_2.5 is not 12.5)"
         )
     values_per_point = sum(field.count for field in header.fields)
-    for index, tokens in enumerate(rows):
-        if len(tokens) != values_per_point:
-            raise InvalidSweepError(
-                f"PCD DATA ascii point {index} has {len(tokens)} values; the header's FIELDS/COUNT "
-                f"need {values_per_point}"
-            )
     starts = [0, *itertools.accumulate(field.count for field in header.fields)]
-    columns = np.empty((header.points, len(header.columns)), dtype=np.float64)
-    for j, field_index in enumerate(header.columns):
-        position = starts[field_index]
-        tokens = [row[position] for row in rows]
-        try:
-            columns[:, j] = np.array(tokens, dtype=np.float64)
-        except ValueError:
-            bad = next(k for k, token in enumerate(tokens) if not _is_float(token))
+    positions = [starts[index] for index in header.columns]
+    # a value is at most a few dozen characters: a longer line is refused before it is split (one line of
+    # 3 million values took 231 MB as strings)
+    longest = 64 * values_per_point + 64
+    # Line by line into the float columns, the used fields only: the lines' tokens, kept as strings until
+    # the end, took 14-26× the text (a point's value ~50 bytes as a str); blank lines are only skipped (a
+    # list of every line held about 175 bytes per blank one: 8 M of them in 7 MiB took 1.3 GiB).
+    columns = np.empty((header.points, len(positions)), dtype=np.float64)
+    count = 0
+    # one line at a time, found in the text (an io.StringIO of it held 4 bytes a character)
+    end = -1
+    while end < len(text):
+        begin, end = end + 1, text.find("\n", end + 1)  # lines end at \n only, as PCD writes them
+        if end < 0:
+            end = len(text)
+        if begin == end:
+            continue
+        if count < header.points and end - begin > longest:  # before a copy of it is made
             raise InvalidSweepError(
-                f"PCD DATA ascii point {bad}: field {quoted(header.fields[field_index].name)} is "
-                f"{tokens[bad][:40]!r}, not a number"
-            ) from None
+                f"PCD DATA ascii point {count}'s line has {end - begin} characters, more than "
+                f"{values_per_point} values take; the header's FIELDS/COUNT need {values_per_point}"
+            )
+        tokens = text[begin:end].split()
+        if not tokens:
+            continue
+        if count < header.points:
+            if len(tokens) != values_per_point:
+                raise InvalidSweepError(
+                    f"PCD DATA ascii point {count} has {len(tokens)} values; the header's FIELDS/COUNT "
+                    f"need {values_per_point}"
+                )
+            try:
+                columns[count] = [float(tokens[position]) for position in positions]
+            except ValueError:
+                j = next(j for j, position in enumerate(positions) if not _is_float(tokens[position]))
+                raise InvalidSweepError(
+                    f"PCD DATA ascii point {count}: field {quoted(header.fields[header.columns[j]].name)} is "
+                    f"{tokens[positions[j]][:40]!r}, not a number"
+                ) from None
+        count += 1
+    if count != header.points:
+        raise InvalidSweepError(
+            f"PCD header says POINTS {header.points} but DATA ascii has {count} non-empty lines"
+        )
     return columns
 
 

@@ -378,6 +378,46 @@ def test_ascii_pcd_memory_stays_near_the_body_s_size_whatever_its_lines() -> Non
         parse_pcd(head + b"1 2 3 0.5\n" * 3)
 
 
+def _peak(fn) -> int:
+    tracemalloc.start()
+    try:
+        fn()
+        return tracemalloc.get_traced_memory()[1]
+    finally:
+        tracemalloc.stop()
+
+
+def test_ascii_pcd_memory_stays_near_the_body_s_size_whatever_its_values() -> None:
+    """Every line's tokens were kept as strings (~50 bytes a value) until the end: a KITTI sweep took 14×
+    its text, a cloud of 33-value descriptors 25×, and one line of 3 million values 231 MB before it was
+    refused for its count."""
+    rng = np.random.default_rng(5)
+    points = 20_000
+    values = np.round(rng.uniform(-50, 50, (points, 4)), 3)
+    lines = "".join(f"{x} {y} {z} {abs(i) / 100:.3f} " + "10 " * 33 + "\n" for x, y, z, i in values)
+    head = header("x y z intensity fpfh", "4 4 4 4 4", "F F F F F", "1 1 1 1 33", points, "ascii")
+    body = lines.encode()
+    sweep = None
+
+    def parse() -> None:
+        nonlocal sweep
+        sweep = parse_pcd(head + body)
+
+    assert _peak(parse) < 3 * len(body)
+    np.testing.assert_array_equal(sweep.points[:, :3], values[:, :3].astype(np.float32))
+    one = header("x y z intensity", "4 4 4 4", "F F F F", "1 1 1 1", 1, "ascii")
+    long_line = b"10 " * 3_000_000 + b"\n"
+
+    def refuse() -> None:
+        with pytest.raises(InvalidSweepError, match="point 0's line has 9000000 characters"):
+            parse_pcd(one + long_line)
+
+    assert _peak(refuse) < 3 * len(long_line)
+    # float() reads 1_2.5 as 12.5; no PCD writer means it
+    with pytest.raises(InvalidSweepError, match=r"DATA ascii has '_' at data offset 1"):
+        parse_pcd(one + b"1_2.5 0 3 0.5\n")
+
+
 def test_read_pcd_reports_a_header_that_has_no_data_line(tmp_path) -> None:
     path = tmp_path / "comments.pcd"
     path.write_bytes(b"# comment\n" * (MAX_HEADER_BYTES // 10 + 100))
