@@ -105,12 +105,11 @@ def int_at_least(minimum: int) -> Callable[[str], int]:
 def _intensity_scale(text: str) -> float:
     """argparse's type of ``--intensity-scale``: the readers' rule (argparse names the flag)."""
     from service.errors import InvalidSweepError
-    from service.sweep import check_intensity_scale
+    from service.sweep import DECIMAL_NUMBER, check_intensity_scale
 
-    try:
-        value = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"{text!r} is not a number") from None
+    if not DECIMAL_NUMBER.fullmatch(text.strip()):  # float() read "2_55" as 255
+        raise argparse.ArgumentTypeError(f"{text!r} is not a number")
+    value = float(text)
     try:
         return check_intensity_scale(value)
     except InvalidSweepError as exc:

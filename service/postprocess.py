@@ -51,7 +51,6 @@ import dataclasses
 import json
 import math
 import numbers
-import re
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 
@@ -61,7 +60,7 @@ from service.errors import quoted
 from service.meanshift import cluster_means, cluster_sizes, fuse_clusters_planes, mean_shift_clusters
 from service.nms import NmsMode, adaptive_nms, likelihood_score, nms, soft_nms
 from service.sensor import MAX_COLUMNS, MAX_ROWS
-from service.sweep import MAX_COORDINATE
+from service.sweep import DECIMAL_NUMBER, MAX_COORDINATE
 
 #: The bounds' defaults, chosen on the shipped model (``benchmarks/bench_inference_ablation.py --bounds``):
 #: see :class:`PostprocessConfig`.
@@ -433,12 +432,6 @@ def _check_score_floor(name: str, value: object) -> None:
         raise ValueError(f"the floor of {name!r} must be a finite score ≥ 0 (1/m), got {value!r}")
 
 
-# inf and nan too: refused by the floor's own check, which says why
-_DECIMAL = re.compile(
-    r"[+-]?(?:(?:[0-9]+(?:\.[0-9]*)?|\.[0-9]+)(?:e[+-]?[0-9]+)?|inf(?:inity)?|nan)", re.IGNORECASE
-)
-
-
 def parse_score_floors(text: str) -> dict[str, float]:
     """Per-class score floors written ``"vehicle:0.4,pedestrian:1"`` (a query-string value, a CLI
     argument) → ``{"vehicle": 0.4, "pedestrian": 1.0}``. Whitespace around the parts is ignored; an empty
@@ -460,7 +453,7 @@ def parse_score_floors(text: str) -> dict[str, float]:
             raise ValueError(f"{name!r} has two floors")
         # a decimal number as written in a query or a flag: float() also reads "0_5" as 5 and
         # Arabic-Indic digits, which no one means as a floor
-        if not _DECIMAL.fullmatch(value.strip()):
+        if not DECIMAL_NUMBER.fullmatch(value.strip()):
             raise ValueError(f"{item.strip()!r}: {value.strip()!r} is not a number") from None
         floors[name] = float(value)
         _check_score_floor(name, floors[name])

@@ -47,7 +47,7 @@ from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse, Response
 from fastapi.routing import APIRoute, APIRouter
 from fastapi.security import HTTPBearer
-from pydantic import BaseModel, ConfigDict, Field, ValidationError
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, ValidationInfo, field_validator
 from starlette.exceptions import HTTPException as StarletteHTTPException
 from starlette.requests import ClientDisconnect
 
@@ -77,7 +77,7 @@ from service.metrics import CONTENT_TYPE_LATEST
 from service.postprocess import parse_score_floors
 from service.request_ids import REQUEST_ID_KEY, request_id
 from service.settings import ServiceSettings, load_settings
-from service.sweep import parse_fields, quoted
+from service.sweep import DECIMAL_INTEGER, DECIMAL_NUMBER, parse_fields, quoted
 
 __all__ = [
     "MODEL_NAME",
@@ -770,6 +770,16 @@ class DetectParams(BaseModel):
         "server's own floors (the answer's model.min_scores has those in effect), never lower them",
         examples=["vehicle:0.4,pedestrian:1,bike:0.9"],
     )
+
+    @field_validator("intensity_scale", "timestamp_ns", mode="before")
+    @classmethod
+    def _as_written(cls, value: object, info: ValidationInfo) -> object:
+        # a query's text as a person writes a number: pydantic read "25_5" as 255 and "1_0" as 10
+        syntax = DECIMAL_NUMBER if info.field_name == "intensity_scale" else DECIMAL_INTEGER
+        if isinstance(value, str) and not syntax.fullmatch(value.strip()):
+            kind = "a decimal number" if syntax is DECIMAL_NUMBER else "an integer"
+            raise ValueError(f"{value[:40]!r} is not {kind}")
+        return value
 
 
 _DETECT_QUERY = frozenset(field.alias or name for name, field in DetectParams.model_fields.items())

@@ -33,6 +33,14 @@ from service.sensor import MAX_LASERS
 
 #: characters of a frame id, in the JSON body as in the REST query and gRPC (it is echoed in every answer)
 MAX_FRAME_ID = 256
+#: A decimal number as a person writes one in a query or a flag (inf and nan included, for the checks that
+#: say why they are refused): Python's float() also reads "2_55" as 255 and Arabic-Indic digits, and a
+#: typo came through as another value.
+DECIMAL_NUMBER = re.compile(
+    r"[+-]?(?:(?:[0-9]+(?:\.[0-9]*)?|\.[0-9]+)(?:e[+-]?[0-9]+)?|inf(?:inity)?|nan)", re.IGNORECASE
+)
+#: An integer as written in a query: int() reads "1_0" as 10 too.
+DECIMAL_INTEGER = re.compile(r"[+-]?[0-9]+")
 
 
 def check_frame_id(frame_id: str) -> None:

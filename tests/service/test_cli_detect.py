@@ -385,7 +385,8 @@ def test_intensity_scale_reads_a_0_255_sensors_file_as_the_same_sweep(
     assert [d["score"] for d in read["detections"]] == pytest.approx(
         [d["score"] for d in plain["detections"]], rel=1e-5
     )
-    for bad in ("0", "-255", "nan", "inf", "lots"):
+    # "2_55" and Arabic-Indic digits: float() read them as 255
+    for bad in ("0", "-255", "nan", "inf", "lots", "2_55", "\u0662\u0665\u0665"):
         with pytest.raises(SystemExit) as exited:
             main(["detect", str(scaled), *base, "--intensity-scale", bad])
         assert exited.value.code == 2

@@ -389,6 +389,23 @@ BAD_INPUTS = {
     "bad scale": (b"\0" * 16, None, {"intensity_scale": "-1"}, 422, "invalid_argument", "intensity_scale"),
     "scale NaN": (b"\0" * 16, None, {"intensity_scale": "nan"}, 422, "invalid_argument", "finite number"),
     "scale inf": (b"\0" * 16, None, {"intensity_scale": "inf"}, 422, "invalid_argument", "finite number"),
+    # read by pydantic as 255 and 10 before: a typo came through as another value
+    "scale 25_5": (
+        b"\0" * 16,
+        None,
+        {"intensity_scale": "25_5"},
+        422,
+        "invalid_argument",
+        "not a decimal number",
+    ),
+    "timestamp 1_0": (
+        b"\0" * 16,
+        None,
+        {"timestamp_ns": "1_0"},
+        422,
+        "invalid_argument",
+        "'1_0' is not an integer",
+    ),
     "a parameter given twice": (
         b"\0" * 16,
         None,
