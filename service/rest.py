@@ -1008,6 +1008,16 @@ def _media_type(request: Request) -> str:
             f"unsupported media type {quoted(kind)}; send one of {', '.join(MEDIA_TYPES)} "
             "(curl: -H 'Content-Type: application/octet-stream' --data-binary @sweep.bin)"
         )
+    if kind == "application/json":
+        # JSON is read as UTF-8 (RFC 8259): a body declared latin-1 was read as UTF-8 all the same, and its
+        # frame id came back other than sent
+        for parameter in content_type.split(";")[1:]:
+            name, _, value = parameter.partition("=")
+            charset = value.strip().strip('"').lower()
+            if name.strip().lower() == "charset" and charset not in ("utf-8", "utf8"):
+                raise UnsupportedMediaTypeError(
+                    f"a JSON body in charset {quoted(charset[:40])} is not supported; send it as UTF-8"
+                )
     return content_type
 
 

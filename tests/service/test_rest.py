@@ -369,6 +369,15 @@ BAD_INPUTS = {
     "wrong media type": (b"1,2,3,0.5\n", "text/csv", {}, 415, "invalid_argument", "'text/csv'"),
     # A client's value is quoted cut short, never whole (the words are the cut quote's length note).
     "huge media type": (b"1", "text/" + "x" * 5000, {}, 415, "invalid_argument", "(5007 characters)"),
+    # read as UTF-8 all the same: a latin-1 frame id came back other than sent
+    "json latin-1": (
+        '{"points": [[1, 2, 3, 0.5]], "frame_id": "caf\u00e9"}'.encode("latin-1"),
+        "application/json; charset=ISO-8859-1",
+        {},
+        415,
+        "invalid_argument",
+        "a JSON body in charset 'iso-8859-1' is not supported; send it as UTF-8",
+    ),
     "too many points": (b"\0" * (150_001 * 16), None, {}, 400, "invalid_argument", "max_points=150000"),
     "no ring for field": (
         b"\0" * 1600,
