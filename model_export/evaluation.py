@@ -538,6 +538,8 @@ class OperatingPoint:
     recall: float
     num_tp: int
     num_fp: int
+    #: the curve's next lower score: a floor for this point must lie above it (−inf: none below)
+    below: float = -math.inf
 
     @property
     def f1(self) -> float:
@@ -569,14 +571,16 @@ def operating_points(
     threshold). A key maps to None when no point qualifies: no detection, no ground truth (every key),
     or a precision never reached.
     """
+    thresholds = [float(t) for t in curve.threshold_curve]  # from the highest down
     points = [
-        OperatingPoint(float(t), float(p), float(r), int(tp), int(fp))
-        for t, p, r, tp, fp in zip(
-            curve.threshold_curve,
+        OperatingPoint(t, float(p), float(r), int(tp), int(fp), below)
+        for t, p, r, tp, fp, below in zip(
+            thresholds,
             curve.precision_curve,
             curve.recall_curve,
             curve.tp_curve,
             curve.fp_curve,
+            [*thresholds[1:], -math.inf][: len(thresholds)],
             strict=True,
         )
     ]
@@ -1021,9 +1025,21 @@ def format_calibration(result: EvalResult) -> str:
     return "\n".join(lines)
 
 
-def _threshold_text(value: float, digits: int = 4) -> str:
-    """``value`` in ``digits`` significant digits, rounded down (towards −∞): a floor written from it
-    keeps the detection whose score the threshold is. Result files from elsewhere may score below 0."""
+def _threshold_text(value: float, digits: int = 4, below: float = -math.inf) -> str:
+    """``value`` in ``digits`` significant digits (more where needed), rounded down (towards −∞): a floor
+    written from it keeps the detection whose score the threshold is, and no score the curve has at or
+    below ``below`` (its next lower one: over many frames the scores are dense, and 1.183 for 1.1836 also
+    kept a detection at 1.18331, so the floor gave another precision than the one printed beside it).
+    Result files from elsewhere may score below 0."""
+    for places in range(digits, 18):
+        text = _round_down(value, places)
+        if float(text) > below:
+            return text
+    return repr(value)
+
+
+def _round_down(value: float, digits: int) -> str:
+    """``value`` in ``digits`` significant digits, rounded towards −∞."""
     if value == 0:
         return "0"
     if not math.isfinite(value):
@@ -1062,7 +1078,8 @@ def format_operating_points(result: EvalResult) -> str:
         cells = [
             "—"
             if point is None
-            else f"score ≥ {_threshold_text(point.threshold)}: P {point.precision:.2f}, R {point.recall:.2f}"
+            else f"score ≥ {_threshold_text(point.threshold, below=point.below)}: P {point.precision:.2f}, "
+            f"R {point.recall:.2f}"
             for point in points.values()
         ]
         lines.append(f"| {name} ({iou:g}) | " + " | ".join(cells) + " |")
@@ -1071,7 +1088,10 @@ def format_operating_points(result: EvalResult) -> str:
         lines += ["", "no class has a true positive at any threshold: no floor to suggest"]
     else:
         # the runtime's scores are ≥ 0: a threshold at or below 0 is no floor
-        texts = ["0" if best is None else _threshold_text(max(best.threshold, 0.0)) for best in bests]
+        texts = [
+            "0" if best is None else _threshold_text(max(best.threshold, 0.0), below=best.below)
+            for best in bests
+        ]
         lines += ["", f"best-F1 floors as a post-processing override: class_min_scores=[{','.join(texts)}]"]
     return "\n".join(lines)
 

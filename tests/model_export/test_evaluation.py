@@ -407,6 +407,26 @@ def test_operating_points_of_scores_below_zero():
     assert "no true positive" not in text and "class_min_scores=[0,0,0]" in text
 
 
+def test_a_printed_threshold_keeps_no_more_than_its_point(rng):
+    """Four digits rounded down could reach past the next lower score (1.183 for 1.18359 kept a detection at
+    1.18331 too: another precision than printed); the printed floor keeps exactly its point's detections."""
+    gt = _gt([_box(10, 0), _box(20, 5)])
+    det = _det([_box(10, 0), _box(40, 0), _box(20, 5)], [1.183589, 1.1833057, 0.5])
+    text = format_operating_points(evaluate([gt], [det]))
+    assert "| score ≥ 1.1835: P 1.00, R 0.50 |" in text and "1.183:" not in text, text
+    assert _threshold_text(1.183589) == "1.183"  # four digits where they keep the point apart
+    # on random dense curves: every point's text keeps its own score and excludes the next lower one
+    for _ in range(20):
+        score = np.round(rng.uniform(0, 3, 300), int(rng.integers(3, 8)))
+        hit = rng.random(300) < 0.5
+        curve = CurveResult.from_scores(score, hit, 200)
+        for point in operating_points(curve).values():
+            if point is not None:
+                floor = float(_threshold_text(point.threshold, below=point.below))
+                assert point.below < floor <= point.threshold, (point, floor)
+                assert (score >= floor).sum() == point.num_tp + point.num_fp
+
+
 def test_precision_recall_curve_empty_and_bad_input():
     precision, recall, threshold = precision_recall_curve(np.zeros(0), np.zeros(0, bool), 3)
     assert precision.size == recall.size == threshold.size == 0
