@@ -506,6 +506,15 @@ def _score(
         source = _result_file_source(Path(args.detections), config.class_names)
     if around:
         config = dataclasses.replace(config, half_fov=math.pi)
+        if config.difficulty:
+            # KITTI's levels need an object's box in camera 2's image: beyond its view none has one, so
+            # "hard" scored the camera's objects against every false positive all around, as 360° figures
+            print(
+                "lasernet evaluate: --region around scores level all only: KITTI's easy/moderate/hard need "
+                "an object's box in camera 2's image, which the objects beyond its view lack",
+                file=sys.stderr,
+            )
+            config = dataclasses.replace(config, difficulty=False)
     frames_gt, frames_det, missing = [], [], 0
     progress = ProgressLine("evaluate", len(frame_ids), sys.stderr)
     try:

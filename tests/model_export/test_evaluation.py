@@ -1494,6 +1494,13 @@ def test_cli_evaluate_all_around_with_surround(tmp_path, capsys, monkeypatch):
     out, plain_out = tmp_path / "around.json", tmp_path / "plain.json"
     assert main([*base, "--region", "around", "--surround", "--out", str(out)]) == 0
     assert main([*base, "--region", "around", "--out", str(plain_out)]) == 0
+    # KITTI's levels need a box in camera 2's image: all around, "hard" scored the camera's objects against
+    # every false positive in 360°; only level all is scored, and said so
+    capsys.readouterr()
+    levels = tmp_path / "levels.json"
+    assert main([*base[:-1], "--region", "around", "--surround", "--out", str(levels)]) == 0
+    assert "--region around scores level all only" in capsys.readouterr().err
+    assert set(json.loads(levels.read_text())["levels"]) == {"all"}
     around, plain = json.loads(out.read_text()), json.loads(plain_out.read_text())
     assert (around["surround"], around["region"], plain["surround"]) == (True, "around", False)
     assert around["config"]["half_fov_deg"] == pytest.approx(180.0)
