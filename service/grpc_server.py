@@ -12,9 +12,11 @@ Limits: ``grpc_max_concurrent_rpcs`` open Detector calls (Detect and StreamDetec
 its life; beyond it the call is answered RESOURCE_EXHAUSTED at once, there is no queue of calls), plus
 ``grpc_control_calls`` more for health checks and reflection, so a probe still answers while every
 Detector call is taken; gRPC itself refuses calls beyond the sum, and a thread pool of the sum serves them
-(gRPC's limit counts every call: a health Watch holds a spare call while it lasts, and so does a Detector
-call while this code refuses it); a Detect call is counted from its start, before its message, which must
-arrive within ``request_timeout_s`` (DEADLINE_EXCEEDED otherwise, as REST's 408 for a slow body);
+(gRPC's limit counts every call a thread serves: a Detector call while this code refuses it too; a health
+Watch, which grpcio's health servicer answers without holding a thread, takes none: 12 open Watches left
+Detect, GetModel and Check answering with 4 calls in all); a Detect call is counted from its start,
+before its message, which must arrive within ``request_timeout_s`` (DEADLINE_EXCEEDED otherwise, as
+REST's 408 for a slow body);
 ``grpc_max_message_bytes`` both directions (larger messages are refused by gRPC with RESOURCE_EXHAUSTED
 before any of this code sees them; a unary Detect, served from the call's start, then ends as a call
 cancelled before its message: :mod:`service.metrics` counts it so); ``max_in_flight`` detections across

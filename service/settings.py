@@ -178,7 +178,8 @@ class ServiceSettings(BaseSettings):
         default=4,
         ge=1,
         description="gRPC calls kept beyond grpc_max_concurrent_rpcs for health checks and reflection, so a "
-        "probe answers while every Detector call is taken (a health Watch holds one for its lifetime)",
+        "probe answers while every Detector call is taken (a health Watch takes none: grpcio's health "
+        "servicer answers it without a thread)",
     )
     stream_policy: Literal["queue", "drop-oldest"] = Field(
         default="drop-oldest",
