@@ -1368,7 +1368,9 @@ def test_graceful_stop_finishes_in_flight_work_refuses_new_calls_and_ends_stream
             code, _ = rpc_code(
                 lambda: pb_grpc.DetectorStub(late).Detect(pb.DetectRequest(points=points), timeout=5)
             )
-            assert code is grpc.StatusCode.UNAVAILABLE
+            # refused: UNAVAILABLE, or CANCELLED where gRPC core had taken the call in just as the stop came
+            # and cancels it itself, before any handler (seen once in CI on a loaded 2-core machine)
+            assert code in (grpc.StatusCode.UNAVAILABLE, grpc.StatusCode.CANCELLED)
         assert not done.is_set()
         engine.gate.set()
         assert running.result(timeout=WAIT_S).status == pb.FRAME_STATUS_OK
