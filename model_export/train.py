@@ -601,6 +601,24 @@ def _resume_checkpoint(path: Path) -> tuple[LaserNet, CheckpointState]:
         raise TrainError(f"--resume: cannot load {path}: {error}") from error
 
 
+def check_resume(state: CheckpointState, config: TrainConfig, world_size: int = 1) -> None:
+    """Whether ``config`` can resume the checkpoint ``state`` (its last.pt) in a run of ``world_size``
+    processes, as :func:`train` checks it: for a caller that wants the refusal before its own set-up.
+
+    Raises:
+        TrainError: the configs differ where a resume needs them equal, or another world size, or the
+            checkpoint is at ``config.iterations`` already.
+    """
+    _check_resumable(
+        dict(state.extra.get("train_config", {})), config, world_size, int(state.extra.get("world_size", 1))
+    )
+    if state.step >= config.iterations:
+        raise TrainError(
+            f"the checkpoint is at step {state.step} and iterations is {config.iterations}: nothing to "
+            "train; resume with a larger iterations (--set iterations=N)"
+        )
+
+
 def _check_resumable(saved: dict[str, Any], config: TrainConfig, world_size: int, saved_world: int) -> None:
     current = config_to_dict(config)
     try:

@@ -9,7 +9,8 @@ little more than ``--minutes``. It leaves in ``--out`` what comes back: ``last.p
 scheduler state, so the run resumes anywhere), ``metrics.csv``, ``config.toml`` and ``summary.json`` (the
 GPU, steps, the training's steps a second (metrics.csv's median; ``wall_steps_per_s`` counts ``train()``'s
 own set-up, checkpoints and last validation too), the last losses and validation AP, on sim-dev as the
-config says: sim-val is left for the model card). Nothing else is written there: the device tool returns at
+config says: sim-val is left for the model card; ``stopped``: "time limit" as planned, or the signal that
+ended it, which the exit status says too: 143 for SIGTERM). Nothing else is written there: the device tool returns at
 most 8 files of 16 MiB each, and a paper-size checkpoint with Adam's moments is ≈ 16 MB, so the periodic
 ``step_N.pt`` checkpoints are switched off; ``last.pt`` is still rewritten every 500 steps
 (``step_checkpoints = false``), so a run killed past its time (the tool's ``timeout_s``) or by an error
@@ -36,7 +37,10 @@ pixels, were not learnt on CPU; BENCHMARKS.md "Class weights"), and continue a r
 ``--kitti-stats`` or ``LASERNET_KITTI_STATS``, else a warning says the scenes differ; a resume refuses
 another loss; the step count and the learning-rate schedule go on where they stopped; the returned
 ``config.toml`` names the device's cuda, ``--out`` and workers, so a CPU ``lasernet train --resume`` of it
-takes ``--device cpu --out DIR``). ``--device cpu --minutes 0.2 --set ...`` smoke-tests it here.
+takes ``--device cpu --out DIR``). Before anything is set up, a fresh run into an ``--out`` that holds a run
+is refused (it replaced the returned run's last.pt), and so is a resume its checkpoint would refuse (another
+loss, a run at its iterations); a killed run resumes in place from ``--resume-from OUT/run/last.pt``.
+``--device cpu --minutes 0.2 --set ...`` smoke-tests it here.
 """
 
 from __future__ import annotations
@@ -48,6 +52,7 @@ import math
 import os
 import platform
 import shutil
+import signal
 import statistics
 import sys
 import time
@@ -69,6 +74,8 @@ FINAL_S = 45.0
 SHM_BYTES = 2 << 30
 #: The device tool brings back files of at most 16 MiB; a paper-size last.pt is 15.0 MiB.
 RETURN_LIMIT_BYTES = 16 << 20
+#: What a run leaves in --out (and what a fresh run into it would replace).
+RETURNED = ("last.pt", "metrics.csv", "config.toml", "summary.json", "run")
 
 
 def _minutes(text: str) -> float:
@@ -113,6 +120,15 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     if args.resume_from is not None and not args.resume_from.is_file():
         parser.error(f"--resume-from {args.resume_from} is not a file")
+    if args.out.exists() and not args.out.is_dir():
+        parser.error(f"--out {args.out} is a file; it names the folder the run's files come back in")
+    held = [name for name in RETURNED if (args.out / name).exists()]
+    if held and args.resume_from is None:
+        # a fresh run trains in OUT/run and moves its files up: it replaced a returned run's last.pt
+        parser.error(
+            f"--out {args.out} holds a run already ({', '.join(held)}): choose another --out, or go on from "
+            f"it with --resume-from {args.out / 'last.pt'}"
+        )
     if args.kitti_stats is not None:
         if not args.kitti_stats.is_file():
             parser.error(f"--kitti-stats {args.kitti_stats} is not a file")
@@ -165,22 +181,30 @@ def main(argv: list[str] | None = None) -> int:
     run = args.out / "run"
     resume = args.resume_from is not None
     start = 0
-    # the config and the checkpoint are read before anything is written: a bad --set is one line, and
-    # leaves no run folder behind
+    # the config and the checkpoint are read, and a resume checked, before anything is written or set up:
+    # a bad --set, a resume of another loss or of a finished run is one line, and leaves no folder behind
     try:
         config = load_train_config(args.config, [*overrides, f"out={str(run)!r}"])
+        if config.iterations < 1:
+            raise LaserNetError(f"iterations must be at least 1, got {config.iterations}")
         if resume:
             from model_export.checkpoint import load_checkpoint
+            from model_export.train import check_resume
 
-            start = load_checkpoint(args.resume_from)[1].step
+            state = load_checkpoint(args.resume_from)[1]
+            check_resume(state, config)
+            start = state.step
     except (LaserNetError, ValueError, OSError) as exc:
         return _fail(str(exc))
     if resume:
         run.mkdir(parents=True, exist_ok=True)
-        shutil.copyfile(args.resume_from, run / "last.pt")
-        earlier = args.resume_from.with_name("metrics.csv")
-        if earlier.is_file():
-            shutil.copyfile(earlier, run / "metrics.csv")
+        for source, name in (
+            (args.resume_from, "last.pt"),
+            (args.resume_from.with_name("metrics.csv"), "metrics.csv"),
+        ):
+            # a killed run resumed in place (--resume-from OUT/run/last.pt): the file is there already
+            if source.is_file() and not ((run / name).exists() and os.path.samefile(source, run / name)):
+                shutil.copyfile(source, run / name)
     gpu = torch.cuda.get_device_name(0) if args.device == "cuda" else platform.processor() or "cpu"
     print(
         f"training {args.config.name} on {gpu} for {args.minutes} min, {workers} simulator workers",
@@ -203,7 +227,7 @@ def main(argv: list[str] | None = None) -> int:
     print(f"set-up took {began - started:.0f} s; training for {max(left, 0.0):.0f} s", flush=True)
     try:
         result = train(config, resume=resume, progress=False, time_limit_s=max(left, 1e-6))
-    except LaserNetError as exc:
+    except (LaserNetError, OSError) as exc:
         return _fail(f"training failed: {exc}")
     elapsed = time.perf_counter() - began
     # What comes back: the run's files one level up, nothing nested deeper than the tool returns.
@@ -237,11 +261,17 @@ def main(argv: list[str] | None = None) -> int:
         "steps_per_s": round(statistics.median(rates), 3) if rates else None,
         "wall_steps_per_s": round((result.step - start) / elapsed, 3),
         "last_losses": result.last_losses,
-        "validation": val_rows[-1] if val_rows else None,
+        # this run's validation row only: a resumed run signalled before its own showed the earlier run's
+        "validation": val_rows[-1] if val_rows and int(val_rows[-1]["step"]) > start else None,
         "workers": workers,
+        # why it ended: "time limit" (the --minutes, as planned), a signal's name, or null (its iterations)
+        "stopped": result.stopped,
     }
     (args.out / "summary.json").write_text(json.dumps(summary, indent=1) + "\n", encoding="utf-8")
     print(json.dumps(summary, indent=1))
+    if result.stopped not in (None, "time limit"):
+        # a signal ended it: as a shell reports it (143 for SIGTERM), not as a run that went as planned
+        return 128 + int(getattr(signal.Signals, result.stopped, signal.SIGTERM))
     return 0
 
 

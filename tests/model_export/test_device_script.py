@@ -58,6 +58,35 @@ def test_a_cpu_smoke_run_leaves_the_returned_files_and_resumes_from_them(tmp_pat
     assert done.returncode == 0, done.stderr
     assert load_checkpoint(second / "last.pt")[1].step == 2
     assert json.loads((second / "summary.json").read_text())["steps_this_run"] == 1
+    # refused before the set-up, leaving nothing behind (on a lease of minutes): a fresh run into a returned
+    # run's folder (it replaced its last.pt), a resume of another loss, or of a run at its iterations
+    for extra, message, out in (
+        ((), "holds a run already (last.pt, metrics.csv, config.toml, summary.json)", first),
+        (
+            ("--resume-from", str(first / "last.pt"), "--set", "loss.focal_gamma=1"),
+            "cannot resume",
+            tmp_path / "x",
+        ),
+        (
+            ("--resume-from", str(second / "last.pt"), "--set", "iterations=2"),
+            "nothing to train",
+            tmp_path / "y",
+        ),
+    ):
+        done = _run(
+            tmp_path, "--device", "cpu", "--minutes", "1e-9", "--workers", "0", "--out", str(out), *extra
+        )
+        assert done.returncode == 2 and message in done.stderr and "set-up took" not in done.stdout, (
+            done.stderr
+        )
+    assert load_checkpoint(first / "last.pt")[1].step == 1 and not (tmp_path / "x").exists()
+    # a killed run, resumed in place from what it left in OUT/run (shutil's SameFileError before)
+    killed = tmp_path / "killed"
+    (killed / "run").mkdir(parents=True)
+    (killed / "run" / "last.pt").write_bytes((first / "last.pt").read_bytes())
+    done = _run(tmp_path, *args[:-1], str(killed), "--resume-from", str(killed / "run" / "last.pt"))
+    assert done.returncode == 0, done.stderr
+    assert json.loads((killed / "summary.json").read_text())["stopped"] == "time limit"
 
 
 def test_no_gpu_is_a_clear_exit_2(tmp_path: Path) -> None:
@@ -77,6 +106,7 @@ def test_no_gpu_is_a_clear_exit_2(tmp_path: Path) -> None:
         (("--set", "bogus=1"), "bogus"),
         (("--resume-from", "nope/last.pt"), "--resume-from nope/last.pt is not a file"),
         (("--minutes", "nan"), "must be a number of minutes > 0, got nan"),
+        (("--set", "iterations=0"), "iterations must be at least 1"),  # a FileNotFoundError after the set-up
     ],
 )
 def test_a_bad_argument_is_one_line_and_exit_2_before_anything_is_written(
