@@ -10,9 +10,9 @@ scheduler state, so the run resumes anywhere), ``metrics.csv``, ``config.toml`` 
 GPU, steps, the training's steps a second (metrics.csv's median; ``wall_steps_per_s`` counts ``train()``'s
 own set-up, checkpoints and last validation too), the last losses and validation AP, on sim-dev as the
 config says: sim-val is left for the model card; ``stopped``: "time limit" as planned, or the signal that
-ended it, which the exit status says too: 143 for SIGTERM). Nothing else is written there: the device tool returns at
-most 8 files of 16 MiB each, and a paper-size checkpoint with Adam's moments is ≈ 16 MB, so the periodic
-``step_N.pt`` checkpoints are switched off; ``last.pt`` is still rewritten every 500 steps
+ended it, which the exit status says too: 143 for SIGTERM). Nothing else is written there: the device tool
+returns at most 8 files of 16 MiB each, and a paper-size checkpoint with Adam's moments is ≈ 16 MB, so the
+periodic ``step_N.pt`` checkpoints are switched off; ``last.pt`` is still rewritten every 500 steps
 (``step_checkpoints = false``), so a run killed past its time (the tool's ``timeout_s``) or by an error
 leaves its last 500-step checkpoint in ``--out``/run. Exporting, int8 and the evaluation on sim-val and the
 real KITTI frames run afterwards on CPU, where time is not leased (the commands are in
