@@ -187,6 +187,12 @@ def main(argv: list[str] | None = None) -> int:
         config = load_train_config(args.config, [*overrides, f"out={str(run)!r}"])
         if config.iterations < 1:
             raise LaserNetError(f"iterations must be at least 1, got {config.iterations}")
+        if config.step_checkpoints:
+            # its step_N.pt files went with OUT/run, unsaid: the device tool brings back 8 files at most
+            raise LaserNetError(
+                "step_checkpoints=true: the step_N.pt files would not come back (the device tool returns 8 "
+                "files of 16 MiB at most); last.pt is rewritten every 500 steps"
+            )
         if resume:
             from model_export.checkpoint import load_checkpoint
             from model_export.train import check_resume

@@ -107,6 +107,7 @@ def test_no_gpu_is_a_clear_exit_2(tmp_path: Path) -> None:
         (("--resume-from", "nope/last.pt"), "--resume-from nope/last.pt is not a file"),
         (("--minutes", "nan"), "must be a number of minutes > 0, got nan"),
         (("--set", "iterations=0"), "iterations must be at least 1"),  # a FileNotFoundError after the set-up
+        (("--set", "step_checkpoints=true"), "the step_N.pt files would not come back"),  # deleted, unsaid
     ],
 )
 def test_a_bad_argument_is_one_line_and_exit_2_before_anything_is_written(
