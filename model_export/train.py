@@ -601,9 +601,17 @@ def _resume_checkpoint(path: Path) -> tuple[LaserNet, CheckpointState]:
         raise TrainError(f"--resume: cannot load {path}: {error}") from error
 
 
-def check_resume(state: CheckpointState, config: TrainConfig, world_size: int = 1) -> None:
+def check_resume(
+    state: CheckpointState,
+    config: TrainConfig,
+    world_size: int = 1,
+    *,
+    name: str = "the checkpoint",
+    larger: str = "iterations (--set iterations=N)",
+) -> None:
     """Whether ``config`` can resume the checkpoint ``state`` (its last.pt) in a run of ``world_size``
-    processes, as :func:`train` checks it: for a caller that wants the refusal before its own set-up.
+    processes: :func:`train`'s own check, for a caller that wants the refusal before its own set-up.
+    name: the checkpoint as the refusal names it; larger: how to ask for more iterations.
 
     Raises:
         TrainError: the configs differ where a resume needs them equal, or another world size, or the
@@ -614,8 +622,8 @@ def check_resume(state: CheckpointState, config: TrainConfig, world_size: int = 
     )
     if state.step >= config.iterations:
         raise TrainError(
-            f"the checkpoint is at step {state.step} and iterations is {config.iterations}: nothing to "
-            "train; resume with a larger iterations (--set iterations=N)"
+            f"{name} is at step {state.step} and iterations is {config.iterations}: nothing to train; "
+            f"resume with a larger {larger}"
         )
 
 
@@ -907,12 +915,8 @@ def _train(
         # On the CPU whatever the device: the RNG states must be CPU byte tensors for set_rng_state, and
         # the weights and Adam's moments move to the model's device as they are loaded.
         loaded, state = _resume_checkpoint(last)
-        _check_resumable(
-            dict(state.extra.get("train_config", {})),
-            config,
-            ctx.world_size,
-            int(state.extra.get("world_size", 1)),
-        )
+        # refused before config.toml is rewritten: a plain --resume later would be a no-op too
+        check_resume(state, config, ctx.world_size, name=str(last), larger="--iterations")
         _warn_simulator_change(state.extra, config, ctx)
         model.load_state_dict(loaded.state_dict())
         if state.optimizer is None:
@@ -923,12 +927,6 @@ def _train(
         if "cuda_rng" in state.extra and device.type == "cuda":
             torch.cuda.set_rng_state_all(state.extra["cuda_rng"])
         start = state.step
-        if start >= config.iterations:
-            # refused before config.toml is rewritten: a plain --resume later would be a no-op too
-            raise TrainError(
-                f"{last} is at step {start} and iterations is {config.iterations}: nothing to train; "
-                "resume with a larger --iterations"
-            )
     elif config.init_trunk_from is not None:
         trunk_step = load_trunk(model, config.init_trunk_from)
         if ctx.is_main and progress:

@@ -198,7 +198,7 @@ def main(argv: list[str] | None = None) -> int:
             from model_export.train import check_resume
 
             state = load_checkpoint(args.resume_from)[1]
-            check_resume(state, config)
+            check_resume(state, config, name=str(args.resume_from))
             start = state.step
     except (LaserNetError, ValueError, OSError) as exc:
         return _fail(str(exc))
