@@ -31,7 +31,7 @@ from model_export.files import replacing
 from service.errors import InvalidSweepError
 from service.model_metadata import INPUT_NAME, ModelMetadata
 from service.range_image import CHANNELS, build_range_image
-from service.sweep import LOCAL_MAX_POINTS, SUPPORTED_SUFFIXES, Sweep, read_sweep
+from service.sweep import LOCAL_MAX_POINTS, SUPPORTED_SUFFIXES, Sweep, bin_fields, read_sweep
 
 __all__ = [
     "INT8_OPS",
@@ -103,7 +103,7 @@ def calibration_sweeps(
     """
     sweeps = []
     for path in calibration_files(source, frames):
-        layout = fields if path.suffix.lower() == ".bin" else None
+        layout = bin_fields(path, fields)
         try:
             sweeps.append(
                 read_sweep(path, fields=layout, intensity_scale=intensity_scale, max_points=LOCAL_MAX_POINTS)

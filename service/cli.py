@@ -84,12 +84,12 @@ def read_sweep_file(
     fields: a ``.bin`` file's columns (``--fields``; None: x, y, z, intensity)."""
     from service.errors import InvalidSweepError
     from service.pcd import only_missing_returns
-    from service.sweep import DEFAULT_MAX_POINTS, read_sweep
+    from service.sweep import DEFAULT_MAX_POINTS, bin_fields, read_sweep
 
     try:
         limit = DEFAULT_MAX_POINTS if max_points is None else max_points
         # the layout of .bin files: the others name their own columns (as replay reads a folder of both)
-        layout = fields if Path(path).suffix.lower() == ".bin" else None
+        layout = bin_fields(path, fields)
         sweep = read_sweep(path, fields=layout, intensity_scale=intensity_scale, max_points=limit)
     except InvalidSweepError as exc:
         if str(path) in str(exc):

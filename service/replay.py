@@ -77,6 +77,7 @@ from service.sweep import (
     DEFAULT_MAX_POINTS,
     SUPPORTED_SUFFIXES,
     Sweep,
+    bin_fields,
     check_intensity_scale,
     check_max_points,
     read_ring_file,
@@ -186,7 +187,7 @@ def load_sweep(
             file that does not match the sweep.
         OSError: an unreadable file.
     """
-    layout = fields if sweep_file.path.suffix.lower() == ".bin" else None
+    layout = bin_fields(sweep_file.path, fields)
     sweep = read_sweep(sweep_file.path, fields=layout, intensity_scale=intensity_scale, max_points=max_points)
     if sweep.num_points == 0:
         if not only_missing_returns(sweep_file.path, max_points):

@@ -757,6 +757,12 @@ def read_sweep(
         return sweep_from_bytes(fp.read(), layout_fields, intensity_scale=intensity_scale, max_points=limit)
 
 
+def bin_fields(path: str | os.PathLike[str], fields: Sequence[str] | None) -> Sequence[str] | None:
+    """``fields`` as :func:`read_sweep` takes them for ``path`` of a folder of mixed files (a command's
+    ``--fields``): the column layout of a ``.bin`` file, None for the formats that name their own."""
+    return fields if Path(path).suffix.lower() == ".bin" else None
+
+
 def _sweep_columns(sweep: Sweep) -> np.ndarray:
     """float32[N, 4 or 5]: the points, with ring as a 5th column when present."""
     points = np.asarray(sweep.points, dtype="<f4")
