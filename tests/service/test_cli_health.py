@@ -2,10 +2,14 @@
 
 from __future__ import annotations
 
+import contextlib
 import os
 import socket
 import subprocess
 import sys
+import threading
+import time
+from collections.abc import Callable, Iterator
 from pathlib import Path
 
 import pytest
@@ -77,22 +81,31 @@ def test_no_server_bad_settings_and_bad_flags_exit_1_with_one_line() -> None:
         assert reason in refused.stderr.strip().splitlines()[-1] and "Traceback" not in refused.stderr
 
 
-def test_a_port_where_something_else_answers_is_not_ready() -> None:
-    """LASERNET_HTTP_PORT pointed at the gRPC port, say: an answer that is not HTTP is exit 1, one line."""
-    import threading
-
+@contextlib.contextmanager
+def _one_connection(answer: Callable[[socket.socket], None]) -> Iterator[int]:
+    """A loopback port whose first connection ``answer`` serves on a thread, after reading the request
+    (up to 1 KiB); yields the port."""
     with socket.socket() as listener:
         listener.bind(("127.0.0.1", 0))
         listener.listen()
 
-        def answer_garbage() -> None:
+        def serve() -> None:
             connection, _ = listener.accept()
             with connection:
                 connection.recv(1024)
-                connection.sendall(b"\x00\x00\x12\x04\x00\x00\x00\x00\x00 not http\r\n\r\n")
+                answer(connection)
 
-        threading.Thread(target=answer_garbage, daemon=True).start()
-        port = listener.getsockname()[1]
+        threading.Thread(target=serve, daemon=True).start()
+        yield listener.getsockname()[1]
+
+
+def test_a_port_where_something_else_answers_is_not_ready() -> None:
+    """LASERNET_HTTP_PORT pointed at the gRPC port, say: an answer that is not HTTP is exit 1, one line."""
+
+    def garbage(connection: socket.socket) -> None:
+        connection.sendall(b"\x00\x00\x12\x04\x00\x00\x00\x00\x00 not http\r\n\r\n")
+
+    with _one_connection(garbage) as port:
         result = run_health(env={"LASERNET_HTTP_PORT": str(port)})
     assert result.returncode == 1 and "not an HTTP answer" in result.stderr, result.stderr
     assert "Traceback" not in result.stderr
@@ -101,24 +114,14 @@ def test_a_port_where_something_else_answers_is_not_ready() -> None:
 def test_a_server_answering_a_line_at_a_time_is_not_ready_once_the_timeout_is_up() -> None:
     """--timeout bounds the whole answer: urllib's bounds each socket read, and a server sending a header
     line a second (a stalled event loop) held the check past its --timeout for as long as it went on."""
-    import threading
-    import time
-
     stop = threading.Event()
-    with socket.socket() as listener:
-        listener.bind(("127.0.0.1", 0))
-        listener.listen()
 
-        def trickle() -> None:
-            connection, _ = listener.accept()
-            with connection:
-                connection.recv(1024)
-                connection.sendall(b"HTTP/1.1 200 OK\r\n")
-                while not stop.wait(0.3):
-                    connection.sendall(b"X-Slow: 1\r\n")
+    def trickle(connection: socket.socket) -> None:
+        connection.sendall(b"HTTP/1.1 200 OK\r\n")
+        while not stop.wait(0.3):
+            connection.sendall(b"X-Slow: 1\r\n")
 
-        threading.Thread(target=trickle, daemon=True).start()
-        port = listener.getsockname()[1]
+    with _one_connection(trickle) as port:
         start = time.monotonic()
         try:
             result = run_health("--url", f"http://127.0.0.1:{port}", "--timeout", "1", env={})
