@@ -1061,9 +1061,9 @@ def _read_rings(path: Path, num_points: int) -> np.ndarray:
         raise DatasetError(str(error)) from None
 
 
-def simulator_wrote(split_dir: Path) -> bool:
-    """Whether ``lasernet simulate`` wrote ``split_dir`` (its ``meta.json``, ``format`` lasernet-sim;
-    another ``meta.json``, or one that cannot be read, is not the simulator's).
+def _simulation(split_dir: Path) -> dict[str, object] | None:
+    """The ``meta.json`` of ``split_dir`` when ``lasernet simulate`` wrote it (``format`` lasernet-sim;
+    another ``meta.json``, or one that cannot be read, is not the simulator's), else None.
 
     Raises:
         DatasetError: a run of it that did not finish (``meta.json`` says incomplete): its frames are
@@ -1072,14 +1072,12 @@ def simulator_wrote(split_dir: Path) -> bool:
     # the simulator's own (its "format"): a meta.json of something else in a real KITTI copy made it
     # "simulated", its camera-view ignore region dropped (or refused as an unfinished simulation)
     meta = simulation_meta(split_dir)
-    if meta is None:
-        return False
-    if meta.get("complete", True) is not True:
+    if meta is not None and meta.get("complete", True) is not True:
         raise DatasetError(
             f"{split_dir}: a `lasernet simulate` that did not finish wrote it (meta.json says incomplete); "
             "simulate it again"
         )
-    return True
+    return meta
 
 
 class KittiDataset:
@@ -1127,12 +1125,11 @@ class KittiDataset:
         self.split_dir = split_dir
         self.image_size = image_size
         self.max_points = max_points
-        simulated = simulator_wrote(split_dir)
+        meta = _simulation(split_dir)  # read once: whether the simulator wrote it, and over which view
         #: Labelled only in camera 2's view, as KITTI is: every folder ``lasernet simulate`` did not write
         #: (its ``meta.json``; the simulator labels every object in the range image). Its frames'
         #: :class:`IgnoreRegions` then cover all beyond the camera's left and right edges.
-        self.camera_labels = not simulated if camera_labels is None else bool(camera_labels)
-        meta = simulation_meta(split_dir) if simulated else None
+        self.camera_labels = meta is None if camera_labels is None else bool(camera_labels)
         #: The view ``lasernet simulate`` cast the frames over (``front``: its points and labels only in the
         #: front 90° and a margin; ``full``), None for a folder it did not write.
         self.simulated_fov: str | None = None if meta is None else str(meta.get("fov"))
