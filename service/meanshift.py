@@ -397,10 +397,14 @@ def fuse_clusters_planes(
     if not (np.all(std > 0) and np.all(np.isfinite(std))):
         raise ValueError("sigma must be positive and finite")
     spread, lanes = _spread(array, m)
-    with np.errstate(over="ignore", invalid="ignore", divide="ignore"):
-        weight = 1.0 / (std * std)
-        weight_sum = _sum_by(spread, lanes, m, weight)
+
+    def sums(weight: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Per cluster, Σ w and Σ w·b (each coordinate)."""
         corner_sum = np.stack([_sum_by(spread, lanes, m, row * weight) for row in coords], axis=1)
+        return _sum_by(spread, lanes, m, weight), corner_sum
+
+    with np.errstate(over="ignore", invalid="ignore", divide="ignore"):
+        weight_sum, corner_sum = sums(1.0 / (std * std))
     scale = np.ones(m)  # σ̂'s unit: 1, or each cluster's smallest σ where the weights are relative to it
     if not (np.all(np.isfinite(weight_sum)) and np.all(np.isfinite(corner_sum))):
         # 1/σ², or a sum of them or of their products with corners, overflowed (σ under ~1e-154 m): the
@@ -408,9 +412,7 @@ def fuse_clusters_planes(
         # corners before). Apart, so that every other call's sums are the plain ones, bit for bit.
         smallest = np.full(m, np.inf)
         np.minimum.at(smallest, array, std)
-        weight = (smallest[array] / std) ** 2
-        weight_sum = _sum_by(spread, lanes, m, weight)
-        corner_sum = np.stack([_sum_by(spread, lanes, m, row * weight) for row in coords], axis=1)
+        weight_sum, corner_sum = sums((smallest[array] / std) ** 2)
         scale = np.where(np.isfinite(smallest), smallest, 1.0)
     with np.errstate(invalid="ignore", divide="ignore"):
         fused = corner_sum / weight_sum[:, None]
