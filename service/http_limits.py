@@ -77,12 +77,16 @@ def _reason(status: int) -> bytes:
     return {400: b"Bad Request", 408: b"Request Timeout", 431: b"Request Header Fields Too Large"}[status]
 
 
+def _offer(protocol: HttpToolsProtocol | H11Protocol) -> str:
+    """The protocol a request's Upgrade header offers, cut short for a log line or an answer."""
+    return (protocol._get_upgrade() or b"?").decode("latin-1")[:40]
+
+
 def _upgrade_warning(protocol: HttpToolsProtocol | H11Protocol) -> None:
     """uvicorn's warning for an Upgrade offer it does not take, without its advice to install a WebSocket
     library: the service serves no WebSocket, and an h2c offer (``curl --http2``) is not one."""
-    offer = protocol._get_upgrade() or b"?"
     protocol.logger.warning(
-        "Unsupported upgrade request (Upgrade: %s): answered as HTTP/1.1", offer.decode("latin-1")[:40]
+        "Unsupported upgrade request (Upgrade: %s): answered as HTTP/1.1", _offer(protocol)
     )
 
 
@@ -230,8 +234,7 @@ def bounded_httptools(max_head_bytes: int, head_timeout_s: float) -> type[asynci
                 # names the wrong problem). Refused before the app sees the request.
                 self._in_body, self._refused = False, True
                 if self._head_timer is not None:
-                    offer = (self._get_upgrade() or b"?").decode("latin-1")[:40]
-                    self._head_timer.refuse(400, UPGRADE_WITH_BODY.format(offer=offer))
+                    self._head_timer.refuse(400, UPGRADE_WITH_BODY.format(offer=_offer(self)))
                 return
             super().on_headers_complete()
 
